@@ -1,0 +1,64 @@
+"""The ``ufg`` command line.
+
+Each area registers its own subcommands from a ``cli`` module (``server/human/cli.py`` and so on) with a
+``register(subparsers)`` function; a command's handler gets the parsed ``argparse.Namespace`` and returns an exit
+code. A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import sys
+from collections.abc import Sequence
+
+from server import __version__
+from server.errors import UserError
+
+# Modules that contribute subcommands, in --help order. A module that does not exist yet is skipped; one that
+# exists but fails to import is a real error and is not hidden.
+COMMAND_MODULES = (
+    "server.api.cli",
+    "server.human.cli",
+    "server.robots.cli",
+    "server.retarget.cli",
+    "server.objects.cli",
+    "server.sim.cli",
+    "annotation_db.cli",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ufg",
+        description="UFG Studio: turn human hand motion into functional grasps for many robot hands.",
+    )
+    parser.add_argument("--version", action="version", version=f"ufg-studio {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        if importlib.util.find_spec(name) is None:
+            continue
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    handler = getattr(args, "func", None)
+    if handler is None:
+        parser.print_help()
+        return 0 if args.command is None else 2
+    try:
+        return int(handler(args) or 0)
+    except UserError as exc:
+        print(f"ufg: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("ufg: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,73 @@
+"""Settings from the environment (``UFG_*``), one place for every path and URL.
+
+All mutable state lives under ``UFG_DATA_DIR`` (default ``./data``): the SQLite file, the hand and object stores,
+the content-addressed file store and exports. Bundled assets (``assets/``) are read-only.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+ASSETS_DIR = REPO_ROOT / "assets"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="UFG_", extra="ignore")
+
+    data_dir: Path = Path("./data")
+    database_url: str | None = None
+    shared_data: Path = REPO_ROOT.parent / "shared" / "data"
+    host: str = "127.0.0.1"
+    port: int = 8000
+    viewer_port: int = 8080
+    max_upload_bytes: int = 200 * 1024 * 1024
+
+    @property
+    def resolved_data_dir(self) -> Path:
+        return self.data_dir.expanduser().resolve()
+
+    @property
+    def db_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{self.resolved_data_dir / 'ufg.sqlite3'}"
+
+    @property
+    def hand_store(self) -> Path:
+        return self.resolved_data_dir / "hands"
+
+    @property
+    def object_store(self) -> Path:
+        return self.resolved_data_dir / "objects"
+
+    @property
+    def file_store(self) -> Path:
+        return self.resolved_data_dir / "files"
+
+    @property
+    def export_dir(self) -> Path:
+        return self.resolved_data_dir / "exports"
+
+    @property
+    def calibration_store(self) -> Path:
+        return self.resolved_data_dir / "calibrations"
+
+    @property
+    def cache_dir(self) -> Path:
+        return self.resolved_data_dir / "cache"
+
+
+@lru_cache(maxsize=1)
+def _cached() -> Settings:
+    return Settings()
+
+
+def get_settings(fresh: bool = False) -> Settings:
+    """The process settings. ``fresh=True`` re-reads the environment (tests that change ``UFG_*``)."""
+    if fresh:
+        _cached.cache_clear()
+    return _cached()

@@ -1,0 +1,570 @@
+"""Calibration: fitting JAM's per-finger ``W`` and ``b`` from paired postures, and the versioned calibration files.
+
+Fitting (:func:`fit_calibration`), per finger block ``theta_RH[f] = W_f theta_HH[f] + b_f``:
+
+* joint term: least squares over the samples that set the finger's robot joints,
+  ``sum_s ||W_f x_s + b_f - y_s||^2`` (radians^2);
+* subject to the outputs staying inside the joint limits on every sample (``lo <= W_f x_s + b_f <= hi``), a linear
+  inequality-constrained least squares solved with SLSQP when the plain least-squares solution leaves the limits (in
+  the noiseless, feasible case the plain solution is returned, so a known ``W`` is recovered exactly);
+* optionally (``fingertips=True``) fingertip-position consistency: ``weight * sum_s ||FK_robot(W_f x_s + b_f) - p_s||^2``
+  with ``p_s`` the fingertip target in the robot palm frame, in millimetres (``weight`` is in rad^2 per mm^2: the
+  default 1e-3 makes a 10 mm fingertip error cost as much as a 0.32 rad joint error). ``p_s`` is the sample's
+  measured fingertip target when it has one, else the human fingertip (biomimetic FK, ``server.human.model``, in the
+  human palm frame) scaled by one human-to-robot size ratio fitted over the samples;
+* optionally a ridge ``regularization * ||[W_f b_f] - [W0 b0]||^2`` towards the current block, for sample sets that do
+  not move every human angle.
+
+The fingertip FK is a callable ``tip_fk(finger, robot_joint_names, theta (S, r)) -> (S, 3)`` metres, robot palm frame;
+``server.retarget.robot_fk.RobotFK(desc).tip_fk`` is the MuJoCo one. The fit stays pure numpy/scipy.
+
+Files: ``settings.calibration_store/<hand>/v<N>.json`` (one per fitted version, never overwritten) and
+``active.json`` (the active version; 0 or absent = the description's own mapping).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from scipy.optimize import minimize
+
+from server.retarget.errors import CalibrationNotFoundError, RetargetError
+from server.retarget.mapping import FINGERS, HUMAN_INDEX, FingerBlock, JointMapping
+from server.retarget.samples import CalibrationSamples
+
+CALIBRATION_FORMAT = "ufg-calibration"
+TipFK = Callable[[str, list[str], np.ndarray], np.ndarray]
+DEFAULT_TIP_WEIGHT = 1e-3
+
+
+@dataclass
+class FingerFit:
+    """How well one finger's block fits: ``samples`` used; ``joint_rms`` / ``joint_max`` radians (fitted and clipped
+    output vs the robot targets); ``fingertip_mm`` / ``fingertip_max_mm`` mean / max fingertip distance to the targets
+    (None without a fingertip FK); ``limits_active`` True when the joint-limit constraints changed the solution."""
+
+    samples: int
+    joint_rms: float
+    joint_max: float
+    fingertip_mm: float | None = None
+    fingertip_max_mm: float | None = None
+    limits_active: bool = False
+
+
+@dataclass
+class Calibration:
+    """A fitted JAM (plus the RTJ ``J`` in use) for one hand. ``version`` 0 = not saved yet."""
+
+    hand: str
+    blocks: dict[str, FingerBlock]
+    J: np.ndarray | None = None
+    residuals: dict[str, FingerFit] = field(default_factory=dict)
+    sample_count: int = 0
+    version: int = 0
+    created_at: str = ""
+    author: str = ""
+    hand_version: int | None = None
+    handedness: str = "right"
+    fingertips: bool = False
+    weight: float = 0.0
+    regularization: float = 0.0
+    tip_scale: float | None = None
+    joint_names: list[str] = field(default_factory=list)
+    actuator_names: list[str] = field(default_factory=list)
+    note: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "format": CALIBRATION_FORMAT,
+            "hand": self.hand,
+            "version": self.version,
+            "hand_version": self.hand_version,
+            "handedness": self.handedness,
+            "created_at": self.created_at,
+            "author": self.author,
+            "note": self.note,
+            "sample_count": self.sample_count,
+            "fit": {
+                "fingertips": self.fingertips,
+                "weight": self.weight,
+                "regularization": self.regularization,
+                "tip_scale": self.tip_scale,
+            },
+            "units": {"angles": "rad", "fingertip_error": "mm"},
+            "joint_names": self.joint_names,
+            "actuator_names": self.actuator_names,
+            "blocks": {f: b.to_dict() for f, b in self.blocks.items()},
+            "J": None if self.J is None else np.asarray(self.J).tolist(),
+            "residuals": {f: asdict(r) for f, r in self.residuals.items()},
+        }
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=1) + "\n"
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "Calibration":
+        if not isinstance(data, Mapping) or data.get("format") != CALIBRATION_FORMAT:
+            raise RetargetError("not a calibration file (expected \"format\": \"ufg-calibration\")", code="calibration")
+        try:
+            fit = data.get("fit", {})
+            return cls(
+                hand=str(data["hand"]),
+                blocks={str(f): FingerBlock.from_dict(b) for f, b in data["blocks"].items()},
+                J=None if data.get("J") is None else np.asarray(data["J"], dtype=float),
+                residuals={str(f): FingerFit(**r) for f, r in data.get("residuals", {}).items()},
+                sample_count=int(data.get("sample_count", 0)),
+                version=int(data.get("version", 0)),
+                created_at=str(data.get("created_at", "")),
+                author=str(data.get("author", "")),
+                hand_version=data.get("hand_version"),
+                handedness=str(data.get("handedness", "right")),
+                fingertips=bool(fit.get("fingertips", False)),
+                weight=float(fit.get("weight", 0.0)),
+                regularization=float(fit.get("regularization", 0.0)),
+                tip_scale=fit.get("tip_scale"),
+                joint_names=list(data.get("joint_names", [])),
+                actuator_names=list(data.get("actuator_names", [])),
+                note=str(data.get("note", "")),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            if isinstance(exc, RetargetError):
+                raise
+            raise RetargetError(f"malformed calibration file: {exc}", code="calibration") from None
+
+    @classmethod
+    def from_json(cls, text: str) -> "Calibration":
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise RetargetError(f"calibration file is not valid JSON ({exc.msg})", code="calibration") from None
+        return cls.from_dict(data)
+
+
+# -- fitting ---------------------------------------------------------------------------------------------------------
+def _design(X: np.ndarray) -> np.ndarray:
+    """``[X, 1]``: the affine design matrix, ``(S, h + 1)``."""
+    return np.hstack([X, np.ones((X.shape[0], 1))])
+
+
+def _check_rank(finger: str, block: FingerBlock, X: np.ndarray, regularization: float) -> None:
+    h = len(block.human)
+    if regularization > 0:
+        return
+    if X.shape[0] < h + 1:
+        raise RetargetError(
+            f"finger {finger}: {X.shape[0]} samples set all of {block.robot}, but fitting W ({len(block.robot)}x{h}) "
+            f"and b needs at least {h + 1} samples with different postures (or use a regularization)",
+            code="too_few_samples",
+        )
+    A = _design(X)
+    if np.linalg.matrix_rank(A, tol=1e-9 * max(1.0, float(np.abs(A).max()))) < h + 1:
+        constant = [block.human[k] for k in range(h) if np.ptp(X[:, k]) < 1e-9]
+        why = f"the human angles {constant} do not vary" if constant else "the human angles are linearly dependent"
+        raise RetargetError(
+            f"finger {finger}: singular samples, {why} over the {X.shape[0]} samples; record postures that move every "
+            f"mapped human joint, or use a regularization",
+            code="singular",
+        )
+
+
+def _solve_block(
+    finger: str,
+    block: FingerBlock,
+    X_fit: np.ndarray,
+    Y_fit: np.ndarray,
+    X_all: np.ndarray,
+    limits: np.ndarray,
+    regularization: float,
+    tip_term: tuple[TipFK, np.ndarray, np.ndarray, float] | None,
+) -> tuple[np.ndarray, bool]:
+    """Parameters ``P`` ``(r, h + 1)`` = ``[W_f | b_f]`` and whether the limit constraints were active."""
+    r, h = len(block.robot), len(block.human)
+    A = _design(X_fit)
+    A_all = _design(X_all)
+    P0 = np.hstack([block.W, block.b[:, None]])
+    lam = float(regularization)
+    if lam > 0:
+        A_ls = np.vstack([A, np.sqrt(lam) * np.eye(h + 1)])
+        Y_ls = np.vstack([Y_fit, np.sqrt(lam) * P0.T])
+    else:
+        A_ls, Y_ls = A, Y_fit
+    P = np.linalg.lstsq(A_ls, Y_ls, rcond=None)[0].T  # (r, h + 1)
+    lo, hi = limits[:, 0], limits[:, 1]
+    out = A_all @ P.T
+    feasible = bool(np.all(out >= lo - 1e-9) and np.all(out <= hi + 1e-9))
+    if feasible and tip_term is None:
+        return P, False
+
+    S = max(1, A.shape[0])
+    G = A_ls.T @ A_ls / S  # normal equations of the joint term, scaled per sample
+    c = A_ls.T @ Y_ls / S
+
+    def joint_cost(p: np.ndarray) -> tuple[float, np.ndarray]:
+        Pm = p.reshape(r, h + 1)
+        R = Pm @ G - c.T  # gradient / 2 per row
+        value = float(np.sum(Pm * (Pm @ G)) - 2.0 * np.sum(Pm * c.T))
+        return value, 2.0 * R.ravel()
+
+    if tip_term is not None:
+        tip_fk, X_tip, targets_mm, weight = tip_term
+        A_tip = _design(X_tip)
+        St = max(1, A_tip.shape[0])
+
+        def cost(p: np.ndarray) -> float:
+            value, _ = joint_cost(p)
+            theta = np.clip(A_tip @ p.reshape(r, h + 1).T, lo, hi)
+            d = tip_fk(finger, block.robot, theta) * 1000.0 - targets_mm
+            return value + weight * float(np.sum(d * d)) / St
+
+        fun, jac = cost, None  # finite differences through the FK
+    else:
+
+        def fun(p: np.ndarray) -> float:
+            return joint_cost(p)[0]
+
+        def jac(p: np.ndarray) -> np.ndarray:
+            return joint_cost(p)[1]
+
+    # lo <= A_all P^T <= hi, as A_all P^T - lo >= 0 and hi - A_all P^T >= 0; p = vec(P) row-major (r rows of h + 1)
+    n_all = A_all.shape[0]
+    eye_r = np.eye(r)
+    D = np.kron(eye_r, A_all)  # (r * n_all, r * (h + 1)): stacked per robot joint
+    lo_v = np.repeat(lo, n_all)
+    hi_v = np.repeat(hi, n_all)
+    constraints = [
+        {"type": "ineq", "fun": lambda p: D @ p - lo_v, "jac": lambda p: D},
+        {"type": "ineq", "fun": lambda p: hi_v - D @ p, "jac": lambda p: -D},
+    ]
+    start = P if feasible else _feasible_start(P, A_all, lo, hi)
+    res = minimize(fun, start.ravel(), jac=jac, constraints=constraints, method="SLSQP",
+                   options={"maxiter": 500, "ftol": 1e-12})
+    P_new = res.x.reshape(r, h + 1)
+    if not np.all(np.isfinite(P_new)):
+        raise RetargetError(f"finger {finger}: the constrained fit did not converge ({res.message})", code="singular")
+    return P_new, not feasible
+
+
+def _feasible_start(P: np.ndarray, A_all: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Shrink the least-squares block towards the constant mid-range mapping until every output is inside limits."""
+    mid = 0.5 * (lo + hi)
+    P_mid = np.zeros_like(P)
+    P_mid[:, -1] = mid
+    for t in np.linspace(1.0, 0.0, 41):
+        Pt = t * P + (1 - t) * P_mid
+        out = A_all @ Pt.T
+        if np.all(out >= lo - 1e-12) and np.all(out <= hi + 1e-12):
+            return Pt
+    return P_mid
+
+
+def human_fingertips(samples: CalibrationSamples, palm_size: float | None = None) -> np.ndarray:
+    """Human fingertips ``(S, 5, 3)`` metres in the human palm frame from the biomimetic FK of ``samples.human``.
+
+    The palm size is the K2J one of each sample's keypoints when the samples have keypoints, else ``palm_size``.
+    """
+    from server.human import model as human_model
+
+    S = len(samples)
+    angles = np.nan_to_num(samples.human)
+    if samples.keypoints is not None:
+        from server.human.k2j import k2j
+
+        sizes = k2j(samples.keypoints, handedness=samples.handedness).palm_size
+    else:
+        if palm_size is None:
+            raise RetargetError(
+                "human fingertip targets need keypoints in the samples or a human palm size", code="samples_format"
+            )
+        sizes = np.full(S, float(palm_size))
+    R = np.broadcast_to(np.eye(3), (S, 3, 3)).copy()
+    T = np.zeros((S, 3))
+    points = human_model.forward_kinematics(angles, R, T, sizes)
+    return points[:, [4, 8, 12, 16, 20], :]
+
+
+def _tip_targets(
+    samples: CalibrationSamples,
+    fingers: list[str],
+    robot_rows: dict[str, np.ndarray],
+    tip_fk: TipFK,
+    blocks: Mapping[str, FingerBlock],
+    human_palm_size: float | None,
+) -> tuple[dict[str, np.ndarray], float | None]:
+    """Fingertip targets ``finger -> (S, 3)`` metres (NaN rows = none) and the human-to-robot size ratio used."""
+    targets = {f: np.full((len(samples), 3), np.nan) for f in fingers}
+    need_human = False
+    for f in fingers:
+        given = samples.fingertips.get(f)
+        if given is not None:
+            targets[f][:] = given
+        if given is None or not np.all(np.isfinite(given)):
+            need_human = True
+    scale = None
+    if not need_human:
+        return targets, scale
+    if samples.keypoints is None and human_palm_size is None:
+        return targets, scale
+    human = human_fingertips(samples, human_palm_size)
+    # One similarity scale human -> robot, fitted at the admin-set robot targets: s = <p_r, p_h> / <p_h, p_h>.
+    num = den = 0.0
+    for f in fingers:
+        rows = robot_rows[f]
+        if rows.size == 0:
+            continue
+        theta = samples.robot_columns(blocks[f].robot)[rows]
+        p_r = tip_fk(f, blocks[f].robot, theta)
+        p_h = human[rows, FINGERS.index(f)]
+        num += float(np.sum(p_r * p_h))
+        den += float(np.sum(p_h * p_h))
+    if den <= 0:
+        return targets, scale
+    scale = num / den
+    for f in fingers:
+        missing = ~np.all(np.isfinite(targets[f]), axis=1)
+        targets[f][missing] = scale * human[missing, FINGERS.index(f)]
+    return targets, scale
+
+
+def fit_calibration(
+    desc: Any,
+    samples: CalibrationSamples,
+    fingertips: bool = False,
+    weight: float = DEFAULT_TIP_WEIGHT,
+    tip_fk: TipFK | None = None,
+    regularization: float = 0.0,
+    fingers: list[str] | None = None,
+    human_palm_size: float | None = None,
+    author: str = "",
+    note: str = "",
+) -> Calibration:
+    """Fit JAM blocks for ``desc`` (a ``HandDescription``) from paired ``samples``; see the module docstring.
+
+    The block structure (which human angles feed which robot joints) is the hand's current one (its ``[mapping.*]``
+    blocks, else the default mapping). Fingers whose robot joints no sample sets keep their current block and get no
+    residual entry. ``tip_fk`` enables fingertip errors in the report and is required with ``fingertips=True``.
+    """
+    if fingertips and tip_fk is None:
+        raise RetargetError("fingertips=True needs a robot fingertip FK (server.retarget.robot_fk)", code="calibration")
+    if weight < 0 or regularization < 0:
+        raise RetargetError("weight and regularization must be >= 0", code="calibration")
+    samples.check_against(desc.joint_names, desc.limits, getattr(desc, "name", ""))
+    current = JointMapping.from_description(desc)
+    index = {n: i for i, n in enumerate(desc.joint_names)}
+    limits_all = np.asarray(desc.limits, dtype=float)
+    chosen = [f for f in current.blocks if fingers is None or f in fingers]
+    if fingers is not None:
+        unknown = [f for f in fingers if f not in current.blocks]
+        if unknown:
+            raise RetargetError(f"hand {desc.name!r} has no mapped fingers {unknown}", code="unknown_joint")
+
+    rows_fit: dict[str, np.ndarray] = {}
+    for f in chosen:
+        block = current.blocks[f]
+        cols = [HUMAN_INDEX[h] for h in block.human]
+        X = samples.human[:, cols]
+        Y = samples.robot_columns(block.robot)
+        rows_fit[f] = np.flatnonzero(np.all(np.isfinite(X), axis=1) & np.all(np.isfinite(Y), axis=1))
+    fitted = [f for f in chosen if rows_fit[f].size > 0]
+    if not fitted:
+        raise RetargetError(
+            f"no sample sets all the robot joints of any mapped finger of {desc.name!r} "
+            f"(mapped: { {f: current.blocks[f].robot for f in chosen} })",
+            code="too_few_samples",
+        )
+
+    targets: dict[str, np.ndarray] = {}
+    tip_scale = None
+    if tip_fk is not None:
+        targets, tip_scale = _tip_targets(samples, fitted, rows_fit, tip_fk, current.blocks, human_palm_size)
+        if fingertips and not any(np.any(np.all(np.isfinite(t), axis=1)) for t in targets.values()):
+            raise RetargetError(
+                "fingertips=True but the samples give no fingertip targets and no keypoints (or human palm size) "
+                "for the human fingertips",
+                code="samples_format",
+            )
+
+    blocks = dict(current.blocks)
+    residuals: dict[str, FingerFit] = {}
+    for f in fitted:
+        block = current.blocks[f]
+        cols = [HUMAN_INDEX[h] for h in block.human]
+        X_all_raw = samples.human[:, cols]
+        X_all = X_all_raw[np.all(np.isfinite(X_all_raw), axis=1)]
+        rows = rows_fit[f]
+        X, Y = samples.human[np.ix_(rows, cols)], samples.robot_columns(block.robot)[rows]
+        _check_rank(f, block, X, regularization)
+        limits = limits_all[[index[r] for r in block.robot]]
+        tip_term = None
+        tip_rows = np.zeros(0, dtype=int)
+        if tip_fk is not None and f in targets:
+            ok = np.all(np.isfinite(targets[f]), axis=1) & np.all(np.isfinite(X_all_raw), axis=1)
+            tip_rows = np.flatnonzero(ok)
+            if fingertips and tip_rows.size:
+                tip_term = (tip_fk, X_all_raw[tip_rows], targets[f][tip_rows] * 1000.0, float(weight))
+        P, active = _solve_block(f, block, X, Y, X_all, limits, regularization, tip_term)
+        new = FingerBlock(human=block.human, robot=block.robot, W=P[:, :-1], b=P[:, -1])
+        blocks[f] = new
+        pred = np.clip(_design(X) @ P.T, limits[:, 0], limits[:, 1])
+        err = pred - Y
+        fit = FingerFit(
+            samples=int(rows.size),
+            joint_rms=float(np.sqrt(np.mean(err**2))),
+            joint_max=float(np.max(np.abs(err))),
+            limits_active=bool(active),
+        )
+        if tip_fk is not None and tip_rows.size:
+            theta_tip = np.clip(_design(X_all_raw[tip_rows]) @ P.T, limits[:, 0], limits[:, 1])
+            d = np.linalg.norm(tip_fk(f, block.robot, theta_tip) - targets[f][tip_rows], axis=1) * 1000.0
+            fit.fingertip_mm = float(np.mean(d))
+            fit.fingertip_max_mm = float(np.max(d))
+        residuals[f] = fit
+
+    return Calibration(
+        hand=str(desc.name),
+        blocks=blocks,
+        J=np.asarray(desc.coupling, dtype=float).copy(),
+        residuals=residuals,
+        sample_count=len(samples),
+        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        author=author,
+        hand_version=getattr(desc, "version", None),
+        handedness=str(getattr(desc, "handedness", "right")),
+        fingertips=bool(fingertips),
+        weight=float(weight) if fingertips else 0.0,
+        regularization=float(regularization),
+        tip_scale=tip_scale,
+        joint_names=list(desc.joint_names),
+        actuator_names=list(desc.actuator_names),
+        note=note,
+    )
+
+
+# -- the calibration store -------------------------------------------------------------------------------------------
+def _store(store: str | Path | None) -> Path:
+    if store is not None:
+        return Path(store)
+    from server.core.config import get_settings
+
+    return get_settings().calibration_store
+
+
+def _hand_dir(hand: str, store: str | Path | None) -> Path:
+    if not hand or "/" in hand or "\\" in hand or hand.startswith("."):
+        raise RetargetError(f"invalid hand name {hand!r}", code="calibration")
+    return _store(store) / hand
+
+
+def list_calibrations(hand: str, store: str | Path | None = None) -> list[int]:
+    """Saved calibration versions of ``hand``, ascending."""
+    folder = _hand_dir(hand, store)
+    if not folder.is_dir():
+        return []
+    versions = []
+    for p in folder.glob("v*.json"):
+        if p.stem[1:].isdigit():
+            versions.append(int(p.stem[1:]))
+    return sorted(versions)
+
+
+def save_calibration(calibration: Calibration, store: str | Path | None = None) -> Calibration:
+    """Write ``calibration`` as the next version ``v<N>.json`` of its hand (never overwrites); returns it with
+    ``version`` set."""
+    folder = _hand_dir(calibration.hand, store)
+    folder.mkdir(parents=True, exist_ok=True)
+    version = (list_calibrations(calibration.hand, store) or [0])[-1] + 1
+    while True:
+        calibration.version = version
+        path = folder / f"v{version}.json"
+        try:
+            with open(path, "x") as fh:
+                fh.write(calibration.to_json())
+            return calibration
+        except FileExistsError:
+            version += 1
+
+
+def load_calibration(hand: str, version: int, store: str | Path | None = None) -> Calibration:
+    path = _hand_dir(hand, store) / f"v{int(version)}.json"
+    if not path.is_file():
+        have = list_calibrations(hand, store)
+        raise CalibrationNotFoundError(f"hand {hand!r} has no calibration version {version} (versions: {have or 'none'})")
+    calibration = Calibration.from_json(path.read_text())
+    if calibration.hand != hand:
+        raise RetargetError(f"{path} is a calibration of {calibration.hand!r}, not {hand!r}", code="calibration")
+    calibration.version = int(version)
+    return calibration
+
+
+def active_version(hand: str, store: str | Path | None = None) -> int:
+    """The active calibration version of ``hand`` (0 = the description's own mapping)."""
+    path = _hand_dir(hand, store) / "active.json"
+    if not path.is_file():
+        return 0
+    try:
+        return int(json.loads(path.read_text())["version"])
+    except (ValueError, KeyError, TypeError):
+        raise RetargetError(f"{path} is corrupt: expected {{\"version\": N}}", code="calibration") from None
+
+
+def activate_calibration(hand: str, version: int, store: str | Path | None = None, by: str = "") -> int:
+    """Make ``version`` the active calibration of ``hand`` (0 = back to the description's mapping)."""
+    version = int(version)
+    if version < 0:
+        raise RetargetError("calibration versions are >= 0", code="calibration")
+    if version > 0:
+        load_calibration(hand, version, store)  # must exist and parse
+    folder = _hand_dir(hand, store)
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".active.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps({"version": version, "activated_at": datetime.now(timezone.utc).isoformat(
+        timespec="seconds"), "by": by}) + "\n")
+    tmp.replace(folder / "active.json")
+    return version
+
+
+def active_calibration(hand: str, store: str | Path | None = None) -> Calibration | None:
+    """The active calibration of ``hand``, or None when the description's own mapping is in use."""
+    version = active_version(hand, store)
+    return load_calibration(hand, version, store) if version > 0 else None
+
+
+def check_calibration(calibration: Calibration, desc: Any) -> list[str]:
+    """Problems applying ``calibration`` to ``desc``: raises on unknown joints; returns warnings (e.g. the hand
+    description changed since the fit)."""
+    JointMapping.from_blocks(desc.joint_names, desc.limits, calibration.blocks)
+    warnings = []
+    if calibration.hand_version is not None and calibration.hand_version != getattr(desc, "version", None):
+        warnings.append(
+            f"calibration v{calibration.version} was fitted on {calibration.hand} description version "
+            f"{calibration.hand_version}, the hand is now version {getattr(desc, 'version', None)}"
+        )
+    if calibration.J is not None and np.asarray(calibration.J).shape != np.asarray(desc.coupling).shape:
+        raise RetargetError(
+            f"calibration J has shape {np.asarray(calibration.J).shape}, the hand's coupling "
+            f"{np.asarray(desc.coupling).shape}",
+            code="coupling",
+        )
+    return warnings
+
+
+__all__ = [
+    "Calibration",
+    "FingerFit",
+    "fit_calibration",
+    "human_fingertips",
+    "list_calibrations",
+    "save_calibration",
+    "load_calibration",
+    "active_version",
+    "activate_calibration",
+    "active_calibration",
+    "check_calibration",
+    "FINGERS",
+]

@@ -1,0 +1,136 @@
+"""Robot forward kinematics for calibration (MuJoCo): fingertips in the robot palm frame, and joint roles.
+
+This is the only retargeting module that imports MuJoCo; nothing in ``server.retarget`` imports it unless asked
+(``fit_calibration(..., tip_fk=RobotFK(desc).tip_fk)``, ``joint_roles(desc)``).
+
+Frames: the robot palm frame of the description (``desc.palm``: an offset ``pos``, ``quat_wxyz`` in the palm body's
+frame; origin at the palm centre, ``x`` distal, ``z`` dorsal, ``y = z x x``), metres.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from server.retarget.mapping import FINGERS, JointRole
+
+
+def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=float) / np.linalg.norm(q))
+    return R.reshape(3, 3)
+
+
+class RobotFK:
+    """Fingertip positions of a robot hand as a function of its joint angles (``mj_kinematics`` on the hand alone).
+
+    ``desc`` is a ``HandDescription``; ``model`` an optional compiled ``mujoco.MjModel`` of it (default
+    ``server.robots.compile_hand(desc)``). Joints a call does not set stay at the rest pose ``clip(0, lo, hi)``.
+    """
+
+    def __init__(self, desc: Any, model: mujoco.MjModel | None = None) -> None:
+        if model is None:
+            from server.robots import compile_hand
+
+            model = compile_hand(desc)
+        self.desc = desc
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.joint_names = list(desc.joint_names)
+        self.qpos_adr = {n: int(model.jnt_qposadr[model.joint(n).id]) for n in self.joint_names}
+        limits = np.asarray(desc.limits, dtype=float)
+        self.rest = np.clip(0.0, limits[:, 0], limits[:, 1])
+        self.palm_body = model.body(desc.palm.body).id
+        self.palm_pos = np.asarray(desc.palm.pos, dtype=float)
+        self.palm_rot = _quat_to_matrix(np.asarray(desc.palm.quat_wxyz, dtype=float))
+        self.tips: dict[str, tuple[str, int]] = {}
+        for finger, spec in desc.fingers.items():
+            kind = getattr(spec, "tip_kind", "body")
+            obj = model.site(spec.tip) if kind == "site" else model.body(spec.tip)
+            self.tips[finger] = (kind, obj.id)
+
+    def _set_rest(self) -> None:
+        qpos = self.data.qpos
+        qpos[:] = self.model.qpos0
+        for name, value in zip(self.joint_names, self.rest):
+            qpos[self.qpos_adr[name]] = value
+
+    def _tip_in_palm(self, finger: str) -> np.ndarray:
+        kind, i = self.tips[finger]
+        d = self.data
+        p = d.site_xpos[i] if kind == "site" else d.xpos[i]
+        Rb = d.xmat[self.palm_body].reshape(3, 3)
+        origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
+        R = Rb @ self.palm_rot
+        return R.T @ (p - origin)
+
+    def tip_fk(self, finger: str, joint_names: list[str], theta: np.ndarray) -> np.ndarray:
+        """Fingertip ``(S, 3)`` metres (robot palm frame) of ``finger`` with ``joint_names`` at ``theta`` ``(S, r)``.
+
+        This is the ``tip_fk`` callable that :func:`server.retarget.calibration.fit_calibration` takes.
+        """
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        adr = [self.qpos_adr[n] for n in joint_names]
+        out = np.empty((theta.shape[0], 3))
+        self._set_rest()
+        for s, row in enumerate(theta):
+            self.data.qpos[adr] = row
+            mujoco.mj_kinematics(self.model, self.data)
+            out[s] = self._tip_in_palm(finger)
+        return out
+
+    def fingertips(self, theta: np.ndarray) -> dict[str, np.ndarray]:
+        """All fingertips ``finger -> (T, 3)`` metres (robot palm frame) for full joint vectors ``theta`` ``(T, n)``."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        adr = [self.qpos_adr[n] for n in self.joint_names]
+        out = {f: np.empty((theta.shape[0], 3)) for f in self.tips}
+        self._set_rest()
+        for t, row in enumerate(theta):
+            self.data.qpos[adr] = row
+            mujoco.mj_kinematics(self.model, self.data)
+            for f in self.tips:
+                out[f][t] = self._tip_in_palm(f)
+        return out
+
+
+def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.05) -> dict[str, JointRole]:
+    """Measure each finger joint's role on the model, for :func:`server.retarget.mapping.default_mapping`.
+
+    At the rest pose, the fingertip's velocity ``v`` for a small positive rotation of the joint is expressed in the
+    palm frame. Fingers: mostly along ``y`` (sideways) means abduction, otherwise flexion. Signs follow K2J's
+    conventions (``server.human.k2j``): flexion is positive towards the palm (``-z``); abduction is positive away from
+    the middle finger, i.e. radial (``+y``) for index and middle and ulnar (``-y``) for ring and little
+    (``ABDUCTION_SIGN``). Thumb: the first joint of four or more is its CMC abduction (rotation), positive radial
+    (``+y``); the others flex, positive when the tip sweeps palmar and across the palm (``-z`` and ``-y``).
+    """
+    from server.human.k2j import ABDUCTION_SIGN
+
+    fk = RobotFK(desc, model)
+    roles: dict[str, JointRole] = {}
+    for ray, finger in enumerate(FINGERS):
+        spec = desc.fingers.get(finger)
+        if spec is None:
+            continue
+        count = len(spec.joints)
+        for k, joint in enumerate(spec.joints):
+            if joint not in fk.qpos_adr:
+                continue
+            i = fk.joint_names.index(joint)
+            q0 = fk.rest[i]
+            h = step if q0 + step <= desc.limits[i][1] else -step
+            p0 = fk.tip_fk(finger, [joint], np.array([[q0]]))[0]
+            p1 = fk.tip_fk(finger, [joint], np.array([[q0 + h]]))[0]
+            v = (p1 - p0) / h
+            if finger == "thumb":
+                if k == 0 and count >= 4:
+                    roles[joint] = JointRole("abduction", 1.0 if v[1] >= 0 else -1.0)
+                else:
+                    roles[joint] = JointRole("flexion", 1.0 if (v[1] + v[2]) <= 0 else -1.0)
+            elif abs(v[1]) > max(abs(v[2]), abs(v[0])):
+                radial = 1.0 if v[1] >= 0 else -1.0
+                roles[joint] = JointRole("abduction", radial * ABDUCTION_SIGN[ray])
+            else:
+                roles[joint] = JointRole("flexion", 1.0 if v[2] <= 0 else -1.0)
+    return roles

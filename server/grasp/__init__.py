@@ -1,1 +1,31 @@
+"""Grasp quality (pure numpy/scipy) and the grasp record the studio stores.
 
+- :func:`evaluate` (``points, normals into the object, center, torque_length, mu=0.5, rays=6``) ->
+  :class:`GraspQuality`: force closure and the Ferrari-Canny epsilon of UniFucGrasp's check.
+- Lower level: :func:`friction_cone_forces`, :func:`contact_wrenches`, :func:`hull_force_closure` (exact, fast),
+  :func:`plain_hull_force_closure` (qhull over all wrenches, the reference), :func:`lp_force_closure` (LP check).
+- :class:`GraspRecord`: every field of a stored grasp, ``to_dict()`` / ``from_dict()`` JSON-safe and exact.
+"""
+
+from server.grasp.closure import ClosureResult, hull_force_closure, plain_hull_force_closure
+from server.grasp.cones import friction_cone_forces, tangent_basis
+from server.grasp.errors import GraspInputError, GraspRecordError
+from server.grasp.lp import lp_closure_margin, lp_force_closure
+from server.grasp.quality import GraspQuality, evaluate, evaluate_contacts
+from server.grasp.wrenches import contact_wrenches
+
+__all__ = [
+    "ClosureResult",
+    "GraspInputError",
+    "GraspQuality",
+    "GraspRecordError",
+    "contact_wrenches",
+    "evaluate",
+    "evaluate_contacts",
+    "friction_cone_forces",
+    "hull_force_closure",
+    "lp_closure_margin",
+    "lp_force_closure",
+    "plain_hull_force_closure",
+    "tangent_basis",
+]

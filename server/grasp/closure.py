@@ -1,0 +1,195 @@
+"""Force closure and the Ferrari-Canny epsilon quality (L1 grasp wrench space) from a contact wrench matrix.
+
+A grasp is in **force closure** when the origin lies strictly inside the convex hull of all contact wrenches ``W``
+(``(n*rays, 6)``, see :mod:`server.grasp.wrenches`): the contacts can then resist any external wrench.
+**Epsilon** (Ferrari & Canny 1992, the L1 quality) is the radius of the largest origin-centred ball inside that
+hull, i.e. the smallest distance from the origin to a hull facet; 0 when the grasp is not in force closure. Units
+are those of the wrench rows (unit forces; torques divided by the torque length ``L``).
+
+Two exact implementations:
+
+- :func:`plain_hull_force_closure`: qhull over all ``n*rays`` points (the reference and the benchmark baseline).
+- :func:`hull_force_closure`: the same answer without building the whole 6-D hull. A cutting-plane loop builds the
+  hull of a small subset ``S`` of the wrenches; ``hull(S)`` lies inside ``hull(W)``, so its nearest facet is a lower
+  bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
+  is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
+  certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
+  support directions reject most open grasps before any hull is built. Degenerate sets (rank < 6) are never
+  passed to qhull, and qhull is never joggled (``QJ``): a joggled hull reports false closures.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial._qhull import _Qhull
+
+from server.grasp.errors import GraspInputError
+
+CLOSURE_TOL = 1e-9
+"""Force closure needs epsilon > ``CLOSURE_TOL * s`` (``s`` the largest wrench norm): "strictly inside"."""
+
+CERTIFY_TOL = 1e-12
+"""A wrench no further than ``CERTIFY_TOL * s`` beyond a facet counts as on it (qhull's own round-off ~1e-15)."""
+
+_AXES = np.vstack([np.eye(6), -np.eye(6)])
+_RANDOM_DIRECTIONS = np.random.default_rng(20260101).normal(size=(20, 6))
+_PROBE_DIRECTIONS = np.vstack([_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]])
+
+
+@dataclass(frozen=True)
+class ClosureResult:
+    """Force closure of a wrench set.
+
+    ``epsilon``: the Ferrari-Canny L1 quality (>= 0, 0 when not in force closure). ``weakest_direction``: a unit
+    6-D wrench direction ``u`` (world frame, ``[force; torque / L]``) minimising the support ``max_k u . w_k``: the
+    outward normal of the nearest hull facet (the direction the contacts push least), or one they cannot push at
+    all when there is no force closure (zeros when the set is empty). ``method``: how it was decided.
+    """
+
+    force_closure: bool
+    epsilon: float
+    weakest_direction: np.ndarray
+    method: str
+
+
+def check_wrenches(wrenches: object) -> np.ndarray:
+    """``wrenches`` as a finite float64 ``(k, 6)`` array."""
+    W = np.asarray(wrenches, dtype=np.float64)
+    if W.ndim == 1 and W.size == 0:
+        W = W.reshape(0, 6)
+    if W.ndim != 2 or W.shape[1] != 6:
+        raise GraspInputError(f"wrenches must have shape (k, 6), got {W.shape}", code="shape")
+    if not np.all(np.isfinite(W)):
+        raise GraspInputError("wrenches contain NaN or infinite values", code="nan")
+    return W
+
+
+def _degenerate(W: np.ndarray) -> ClosureResult | None:
+    """Not force closure when there are too few wrenches or they span fewer than 6 dimensions."""
+    direction = np.zeros(6)
+    if W.shape[0] == 0:
+        return ClosureResult(False, 0.0, direction, "empty")
+    scale = float(np.max(np.linalg.norm(W, axis=1)))
+    if scale == 0.0:
+        direction[0] = 1.0
+        return ClosureResult(False, 0.0, direction, "rank")
+    _, s, vt = np.linalg.svd(W, full_matrices=True)
+    if W.shape[0] < 7 or s[-1] <= CLOSURE_TOL * scale:
+        # The wrenches lie (numerically) in a hyperplane through the origin: push along its normal is free.
+        v = vt[-1]
+        if np.max(W @ v) > np.max(-(W @ v)):
+            v = -v
+        return ClosureResult(False, 0.0, v, "rank")
+    return None
+
+
+def _qhull_facets(points: np.ndarray, options: bytes) -> tuple[np.ndarray, np.ndarray]:
+    """Unit outward facet normals ``(F, 6)`` and offsets ``(F,)`` (``a . x <= b`` inside) of ``hull(points)``."""
+    qhull = _Qhull(b"i", np.ascontiguousarray(points), options)
+    try:
+        _, equations = qhull.get_hull_facets()
+    finally:
+        qhull.close()
+    equations = np.asarray(equations)
+    return equations[:, :6], -equations[:, 6]
+
+
+def plain_hull_force_closure(wrenches: object) -> ClosureResult:
+    """Force closure and epsilon from qhull over *all* wrenches (scipy ``ConvexHull``, default options).
+
+    The reference implementation: epsilon = min over facets of the facet's distance from the origin.
+    """
+    W = check_wrenches(wrenches)
+    degenerate = _degenerate(W)
+    if degenerate is not None:
+        return degenerate
+    scale = float(np.max(np.linalg.norm(W, axis=1)))
+    try:
+        hull = ConvexHull(W)
+    except QhullError:
+        # qhull found the input flat within its precision: no interior, so no strict force closure.
+        return ClosureResult(False, 0.0, np.linalg.svd(W)[2][-1], "qhull_flat")
+    offsets = -hull.equations[:, 6]
+    nearest = int(np.argmin(offsets))
+    eps = float(offsets[nearest])
+    closed = eps > CLOSURE_TOL * scale
+    return ClosureResult(closed, eps if closed else 0.0, hull.equations[nearest, :6].copy(), "plain_hull")
+
+
+def _cover_null_space(W: np.ndarray, chosen: np.ndarray) -> bool:
+    """Add to ``chosen`` the extreme wrenches along directions that ``W[chosen]`` does not span affinely."""
+    P = W[chosen]
+    centred = P - P.mean(axis=0)
+    _, s, vt = np.linalg.svd(centred, full_matrices=True)
+    rank = int(np.sum(s > 1e-9 * max(float(s[0]) if s.size else 0.0, 1e-300)))
+    if rank >= 6 and P.shape[0] >= 7:
+        return False
+    null = vt[rank:]
+    support = W @ np.vstack([null, -null]).T
+    before = int(chosen.sum())
+    chosen[np.argmax(support, axis=0)] = True
+    return int(chosen.sum()) > before
+
+
+def hull_force_closure(wrenches: object) -> ClosureResult:
+    """Force closure and epsilon, exactly as :func:`plain_hull_force_closure`, by the cutting-plane loop.
+
+    ``wrenches`` ``(k, 6)``. Returns a :class:`ClosureResult`; falls back to the plain hull where qhull rejects
+    a subset.
+    """
+    W = check_wrenches(wrenches)
+    degenerate = _degenerate(W)
+    if degenerate is not None:
+        return degenerate
+    scale = float(np.max(np.linalg.norm(W, axis=1)))
+    closure_tol = CLOSURE_TOL * scale
+    certify_tol = CERTIFY_TOL * scale
+
+    mean = W.mean(axis=0)
+    directions = _PROBE_DIRECTIONS
+    if np.linalg.norm(mean) > 0:
+        directions = np.vstack([directions, -mean / np.linalg.norm(mean)])
+    support = W @ directions.T
+    h = support.max(axis=0)
+    weakest = int(np.argmin(h))
+    if h[weakest] <= closure_tol:
+        # A direction no contact wrench has a positive component along: the origin is not strictly inside.
+        return ClosureResult(False, 0.0, directions[weakest].copy(), "probe")
+
+    chosen = np.zeros(W.shape[0], dtype=bool)
+    chosen[np.argmax(support, axis=0)] = True
+    for _ in range(W.shape[0] + 7):
+        if _cover_null_space(W, chosen):
+            continue
+        try:
+            normals, offsets = _qhull_facets(W[chosen], b"Q0")
+        except QhullError:
+            try:
+                normals, offsets = _qhull_facets(W[chosen], b"Qx")
+            except QhullError:
+                break
+        beyond = W @ normals.T - offsets  # (k, F): > 0 where a wrench lies outside a facet of hull(S)
+        worst = beyond.max(axis=0)
+        open_facets = np.flatnonzero(offsets <= closure_tol)
+        if open_facets.size:
+            # Origin outside (or on) hull(S). A facet no wrench passes is a facet of hull(W): no force closure.
+            certified = open_facets[worst[open_facets] <= certify_tol]
+            if certified.size:
+                return ClosureResult(False, 0.0, normals[certified[0]].copy(), "cutting_plane")
+            grow = open_facets
+        else:
+            nearest = int(np.argmin(offsets))
+            if worst[nearest] <= certify_tol:
+                eps = float(offsets[nearest])
+                return ClosureResult(True, eps, normals[nearest].copy(), "cutting_plane")
+            upper = float(np.min(offsets + np.maximum(worst, 0.0)))  # support of W along any facet normal
+            grow = np.flatnonzero((offsets < upper) & (worst > certify_tol))
+        before = int(chosen.sum())
+        chosen[np.argmax(beyond[:, grow], axis=0)] = True
+        if int(chosen.sum()) == before:
+            break
+    result = plain_hull_force_closure(W)
+    return ClosureResult(result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback")

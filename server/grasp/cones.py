@@ -1,0 +1,115 @@
+"""Polyhedral friction cones: the m unit forces a point contact with Coulomb friction can apply.
+
+For a contact with unit normal ``n`` pointing *into* the object (the direction a finger pushes), friction
+coefficient ``mu`` and ``m`` rays, ray ``j`` is
+
+    w_j = cos(theta) n + sin(theta) (cos(phi_j) t1 + sin(phi_j) t2),   theta = arctan(mu),  phi_j = 2 pi j / m,
+
+a unit force on the boundary of the Coulomb cone (UniFucGrasp's force-closure check, 6 rays and mu = 0.5 by
+default). ``t1, t2`` is a tangent basis of the contact plane. Its orientation about ``n`` matters for an m-ray
+cone, so it is fixed in the *object* frame: give ``object_rotation`` (object-to-world, 3x3) and the cones move with
+the object, which makes the grasp quality invariant to moving the object.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.grasp.errors import GraspInputError
+
+DEFAULT_MU = 0.5
+DEFAULT_RAYS = 6
+MIN_NORMAL_NORM = 1e-9
+
+
+def check_mu_rays(mu: float, rays: int) -> tuple[float, int]:
+    """Validate the friction coefficient (> 0, finite) and the ray count (integer >= 3)."""
+    try:
+        mu_f = float(mu)
+    except (TypeError, ValueError):
+        raise GraspInputError(f"friction coefficient mu must be a number, got {mu!r}", code="mu") from None
+    if not np.isfinite(mu_f) or mu_f <= 0.0:
+        raise GraspInputError(f"friction coefficient mu must be finite and > 0, got {mu!r}", code="mu")
+    if isinstance(rays, bool) or not isinstance(rays, (int, np.integer)) or rays < 3:
+        raise GraspInputError(f"friction cone rays must be an integer >= 3, got {rays!r}", code="rays")
+    return mu_f, int(rays)
+
+
+def check_vectors(values: object, name: str, n: int | None = None) -> np.ndarray:
+    """``values`` as a finite float64 ``(n, 3)`` array (``(3,)`` is one row); raise :class:`GraspInputError`."""
+    arr = np.asarray(values, dtype=np.float64)
+    if arr.ndim == 1 and arr.shape[0] == 3:
+        arr = arr[None, :]
+    if arr.ndim == 1 and arr.size == 0:
+        arr = arr.reshape(0, 3)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise GraspInputError(f"{name} must have shape (n, 3), got {arr.shape}", code="shape")
+    if n is not None and arr.shape[0] != n:
+        raise GraspInputError(f"{name} has {arr.shape[0]} rows, expected {n} (one per contact)", code="shape")
+    if not np.all(np.isfinite(arr)):
+        raise GraspInputError(f"{name} contains NaN or infinite values", code="nan")
+    return arr
+
+
+def check_rotation(rotation: object | None) -> np.ndarray:
+    """``rotation`` as a 3x3 rotation matrix (identity for ``None``)."""
+    if rotation is None:
+        return np.eye(3)
+    R = np.asarray(rotation, dtype=np.float64)
+    if R.shape != (3, 3):
+        raise GraspInputError(f"object_rotation must be a 3x3 matrix, got shape {R.shape}", code="shape")
+    if not np.all(np.isfinite(R)):
+        raise GraspInputError("object_rotation contains NaN or infinite values", code="nan")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise GraspInputError("object_rotation is not a rotation matrix (orthonormal, det +1)", code="rotation")
+    return R
+
+
+def unit_normals(normals: object) -> np.ndarray:
+    """Normalise ``(n, 3)`` contact normals; a (near) zero normal raises ``zero_normal``."""
+    arr = check_vectors(normals, "normals")
+    norms = np.linalg.norm(arr, axis=1)
+    bad = np.flatnonzero(norms < MIN_NORMAL_NORM)
+    if bad.size:
+        raise GraspInputError(
+            f"contact normal {int(bad[0])} has zero length: every contact needs a direction into the object",
+            code="zero_normal",
+        )
+    return arr / norms[:, None]
+
+
+def tangent_basis(normals: np.ndarray, object_rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Right-handed tangent vectors ``(t1, t2)``, each ``(n, 3)``, with ``t1 x t2 = n`` for unit ``normals``.
+
+    Built in the object frame (``object_rotation`` maps object to world; identity = world frame): ``t1`` is the
+    object x axis (or y when the normal is within ~25 deg of x) made orthogonal to ``n``.
+    """
+    R = np.eye(3) if object_rotation is None else object_rotation
+    local = normals @ R  # normals in the object frame (R^T n per row)
+    ref = np.zeros_like(local)
+    use_x = np.abs(local[:, 0]) < 0.9
+    ref[use_x, 0] = 1.0
+    ref[~use_x, 1] = 1.0
+    t1 = ref - np.sum(ref * local, axis=1, keepdims=True) * local
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(local, t1)
+    return t1 @ R.T, t2 @ R.T
+
+
+def friction_cone_forces(
+    normals: object,
+    mu: float = DEFAULT_MU,
+    rays: int = DEFAULT_RAYS,
+    object_rotation: object | None = None,
+) -> np.ndarray:
+    """The ``(n, rays, 3)`` unit ray forces of each contact's linearised friction cone (world frame).
+
+    ``normals`` ``(n, 3)`` point into the object (any non-zero length; normalised here).
+    """
+    mu_f, m = check_mu_rays(mu, rays)
+    n = unit_normals(normals)
+    t1, t2 = tangent_basis(n, check_rotation(object_rotation))
+    theta = np.arctan(mu_f)
+    phi = 2.0 * np.pi * np.arange(m) / m
+    tangential = np.cos(phi)[None, :, None] * t1[:, None, :] + np.sin(phi)[None, :, None] * t2[:, None, :]
+    return np.cos(theta) * n[:, None, :] + np.sin(theta) * tangential

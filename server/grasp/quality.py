@@ -1,0 +1,112 @@
+"""Grasp quality of a set of contacts: force closure and the Ferrari-Canny epsilon (UniFucGrasp's check).
+
+``evaluate`` is the one call the per-frame pipeline makes: contacts (world frame, normals into the object) ->
+friction cones (:mod:`~server.grasp.cones`) -> wrenches about the centre of mass (:mod:`~server.grasp.wrenches`)
+-> hull test (:mod:`~server.grasp.closure`). Exactly repeated contacts are merged first (they add nothing to the
+hull).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server.grasp.closure import hull_force_closure
+from server.grasp.cones import DEFAULT_MU, DEFAULT_RAYS, check_mu_rays, check_vectors, unit_normals
+from server.grasp.errors import GraspInputError
+from server.grasp.wrenches import check_torque_length, contact_wrenches
+
+
+@dataclass(frozen=True)
+class GraspQuality:
+    """The quality of one grasp.
+
+    ``force_closure``: the origin is strictly inside the hull of the contact wrenches. ``epsilon``: Ferrari-Canny
+    L1 quality (radius of the largest origin-centred ball in that hull; unit forces, torques divided by
+    ``torque_length`` metres; 0 without force closure). ``n_contacts``: contacts given. ``mu``, ``rays``: the
+    friction cones used. ``weakest_direction``: unit wrench ``[force; torque / L]`` (world frame) the grasp
+    resists least (see :class:`server.grasp.closure.ClosureResult`).
+    """
+
+    force_closure: bool
+    epsilon: float
+    n_contacts: int
+    torque_length: float
+    mu: float = DEFAULT_MU
+    rays: int = DEFAULT_RAYS
+    weakest_direction: np.ndarray = field(default_factory=lambda: np.zeros(6), compare=False)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (floats, ints, bools, lists)."""
+        return {
+            "force_closure": bool(self.force_closure),
+            "epsilon": float(self.epsilon),
+            "n_contacts": int(self.n_contacts),
+            "torque_length": float(self.torque_length),
+            "mu": float(self.mu),
+            "rays": int(self.rays),
+            "weakest_direction": [float(x) for x in self.weakest_direction],
+        }
+
+
+def evaluate(
+    points: object,
+    normals: object,
+    center: object,
+    torque_length: float,
+    mu: float = DEFAULT_MU,
+    rays: int = DEFAULT_RAYS,
+    object_rotation: object | None = None,
+) -> GraspQuality:
+    """Force closure and epsilon of point contacts with Coulomb friction.
+
+    ``points`` ``(n, 3)`` metres and ``normals`` ``(n, 3)`` pointing into the object (world frame; any non-zero
+    length), ``center`` ``(3,)`` the object's centre of mass, ``torque_length`` ``L`` metres (the object's radius
+    about ``center``), ``mu`` > 0, ``rays`` >= 3, ``object_rotation`` the object's orientation (3x3,
+    object-to-world) that fixes the cones' tangent directions (identity: world axes). Zero, one or degenerate
+    contacts give ``force_closure=False, epsilon=0``; bad input raises :class:`GraspInputError`.
+    """
+    mu_f, m = check_mu_rays(mu, rays)
+    length = check_torque_length(torque_length)
+    p = check_vectors(points, "points")
+    nrm = check_vectors(normals, "normals", n=p.shape[0])
+    n_contacts = int(p.shape[0])
+    if n_contacts:
+        nrm = unit_normals(nrm)
+        _, first = np.unique(np.hstack([p, nrm]), axis=0, return_index=True)
+        keep = np.sort(first)
+        p, nrm = p[keep], nrm[keep]
+    W = contact_wrenches(p, nrm, center, length, mu_f, m, object_rotation)
+    closure = hull_force_closure(W)
+    return GraspQuality(
+        force_closure=closure.force_closure,
+        epsilon=closure.epsilon,
+        n_contacts=n_contacts,
+        torque_length=length,
+        mu=mu_f,
+        rays=m,
+        weakest_direction=closure.weakest_direction,
+    )
+
+
+def evaluate_contacts(
+    contacts: Iterable[Any],
+    center: object,
+    torque_length: float,
+    mu: float = DEFAULT_MU,
+    rays: int = DEFAULT_RAYS,
+    object_rotation: object | None = None,
+) -> GraspQuality:
+    """:func:`evaluate` on contact objects with ``.pos`` and ``.normal`` (e.g. ``server.sim.contacts.Contact``)."""
+    items = list(contacts)
+    try:
+        points = np.array([np.asarray(c.pos, dtype=np.float64) for c in items]).reshape(-1, 3)
+        normals = np.array([np.asarray(c.normal, dtype=np.float64) for c in items]).reshape(-1, 3)
+    except AttributeError as exc:
+        raise GraspInputError(f"contacts need .pos and .normal: {exc}", code="shape") from None
+    except ValueError as exc:
+        raise GraspInputError(f"contact positions and normals must be 3-vectors: {exc}", code="shape") from None
+    return evaluate(points, normals, center, torque_length, mu, rays, object_rotation)

@@ -1,0 +1,396 @@
+"""K2J (keypoints to joints): the paper's 20 human joint angles and the palm pose from 21 hand keypoints.
+
+Angles are computed in the palm frame (see :mod:`server.human.keypoints`: origin = palm centre, ``x`` distal, ``z``
+dorsal normal ``n = (p_ring - p_palm) x (p_index - p_palm)``, ``y = z x x`` radial for a right hand). Each ray
+(thumb, index, middle, ring, little) has a *reference* vector, the paper's palm-to-base vector, taken along the
+metacarpal: from the wrist (keypoint 0) to the ray's first joint (thumb CMC 1, finger MCPs 5/9/13/17), projected on
+the palm plane. (From the palm centre instead, the reference of the ring and little fingers would sit 25-60 degrees
+off their straight-finger direction, measured on the real recording; from the wrist it is within a few degrees.)
+
+Fingers (index, middle, ring, little), keypoints MCP, PIP, DIP, tip; phalanx vectors ``v1, v2, v3``:
+
+* ``*_mcp_abd``: signed angle, in the palm plane, from the reference to the finger's direction ``d`` there. ``d`` is
+  the palm-plane projection of the proximal phalanx ``v1``; because the three phalanges share one flexion plane
+  (which contains the palm normal), ``d`` is fitted to the projections of all three, so it stays defined in a fist
+  where ``v1`` alone points along the normal. Positive = *away from the middle finger* (radial for index and middle,
+  ulnar for ring and little).
+* ``*_mcp_flex``: angle from ``d`` (in the palm plane) to ``v1``; ``*_pip_flex``: from ``v1`` to ``v2``;
+  ``*_dip_flex``: from ``v2`` to ``v3``; all measured in the finger's flexion plane (spanned by ``d`` and the palm
+  normal), positive = flexion (towards the palm), negative = hyperextension.
+
+Thumb (CMC 1, MCP 2, IP 3, tip 4; metacarpal ``v1``, phalanges ``v2, v3``):
+
+* ``thumb_cmc_abd``: signed palm-plane angle from the reference (wrist -> CMC) to the projection of ``v1``;
+  positive = radial, away from the index finger.
+* ``thumb_cmc_flex``: angle from the palm plane to ``v1``, positive towards the palm side.
+* ``thumb_mcp_flex`` (``v1 -> v2``) and ``thumb_ip_flex`` (``v2 -> v3``): in the thumb's own flexion plane, which
+  contains ``v1`` and is turned 90 degrees about it relative to a finger's (the thumb is pronated: its nail faces
+  sideways; on the real recording the measured bend axis is 88 degrees off, median). Positive = flexion, sweeping the
+  tip across the palm towards the little finger.
+
+Left hands are mirrored (``x -> -x`` in the input frame) into the right-hand convention first; the result says so
+(``mirrored=True``) and its palm pose is that of the mirrored keypoints.
+
+All angles are radians. :func:`k2j` is vectorised over frames; a single ``(21, 3)`` frame takes a specialised
+scalar path (numpy call overhead dominates at this size) with the same results.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from server.human.keypoints import (
+    KeypointError,
+    as_keypoint_array,
+    check_handedness,
+    frame_errors,
+    mirror_keypoints,
+    palm_frame,
+    validate_keypoints,
+)
+
+HUMAN_JOINT_NAMES: tuple[str, ...] = (
+    "thumb_cmc_abd", "thumb_cmc_flex", "thumb_mcp_flex", "thumb_ip_flex",
+    "index_mcp_abd", "index_mcp_flex", "index_pip_flex", "index_dip_flex",
+    "middle_mcp_abd", "middle_mcp_flex", "middle_pip_flex", "middle_dip_flex",
+    "ring_mcp_abd", "ring_mcp_flex", "ring_pip_flex", "ring_dip_flex",
+    "little_mcp_abd", "little_mcp_flex", "little_pip_flex", "little_dip_flex",
+)  # fmt: skip
+"""The 20 human joint angles (the paper's theta_HH), in the order of every angle vector."""
+
+_RANGES_DEG: dict[str, tuple[float, float]] = {
+    "thumb_cmc_abd": (-60.0, 45.0),
+    "thumb_cmc_flex": (-30.0, 70.0),
+    "thumb_mcp_flex": (-20.0, 70.0),
+    "thumb_ip_flex": (-30.0, 90.0),
+    "index_mcp_abd": (-35.0, 30.0),
+    "index_mcp_flex": (-30.0, 95.0),
+    "index_pip_flex": (-20.0, 110.0),
+    "index_dip_flex": (-30.0, 110.0),
+    "middle_mcp_abd": (-30.0, 30.0),
+    "middle_mcp_flex": (-30.0, 100.0),
+    "middle_pip_flex": (-20.0, 110.0),
+    "middle_dip_flex": (-30.0, 110.0),
+    "ring_mcp_abd": (-40.0, 30.0),
+    "ring_mcp_flex": (-30.0, 110.0),
+    "ring_pip_flex": (-20.0, 110.0),
+    "ring_dip_flex": (-30.0, 110.0),
+    "little_mcp_abd": (-45.0, 40.0),
+    "little_mcp_flex": (-30.0, 120.0),
+    "little_pip_flex": (-20.0, 110.0),
+    "little_dip_flex": (-30.0, 110.0),
+}
+
+ANATOMICAL_RANGES: np.ndarray = np.radians(np.array([_RANGES_DEG[n] for n in HUMAN_JOINT_NAMES]))
+"""``(20, 2)`` ``[lo, hi]`` radians per angle, rows in :data:`HUMAN_JOINT_NAMES` order: the range of motion of an
+adult hand (active motion plus a margin for passive hyperextension), in this module's angle definitions. Table with
+sources in ``docs/human.md``."""
+ANATOMICAL_RANGES.setflags(write=False)
+
+ABDUCTION_SIGN: tuple[float, ...] = (1.0, 1.0, 1.0, -1.0, -1.0)
+"""Per ray: +1 if positive abduction is a positive rotation about the palm normal ``z`` (radial), -1 if ulnar."""
+
+_FINGER_MCP = [5, 9, 13, 17]
+_FINGER_CHILD = [[6, 7, 8], [10, 11, 12], [14, 15, 16], [18, 19, 20]]
+_FINGER_PARENT = [[5, 6, 7], [9, 10, 11], [13, 14, 15], [17, 18, 19]]
+_FINGER_SIGN = np.array(ABDUCTION_SIGN[1:])
+_PLANE_WEIGHT = 0.25
+"""How much the finger's bend plane counts, against the proximal phalanx's own projection, in the estimate of the
+finger's palm-plane direction ``d`` (a 2-D line fit to ``p1 = xy(v1)`` and to the plane's trace on the palm plane,
+``t = |v1| xy((c1 + c2) x z)`` with ``c_i = v_i x v_(i+1) / (|v_i| |v_(i+1)|)``). A straight finger gives ``t = 0``
+(``d`` = the projection of ``v1``); in a fist ``v1`` points along the normal and the bend plane decides. 0.25 keeps
+every abduction of the real recording within -35..18 degrees with frame-to-frame jumps under 20 degrees (1 keeps
+ring-finger glitches of 90 degrees; 0 gives little-finger abductions of -88 degrees in fists)."""
+_FIT_PRIOR = 1e-6
+"""Weight (palm units squared) of the reference direction in the fit of a finger's direction ``d``: it only decides
+``d`` when the whole finger points along the palm normal (no projection at all), and biases nothing measurable
+otherwise (< 0.02 degrees)."""
+
+
+@dataclass(frozen=True)
+class K2JResult:
+    """K2J output over ``T`` frames.
+
+    ``angles`` ``(T, 20)`` radians in :data:`HUMAN_JOINT_NAMES` order; ``palm_R`` ``(T, 3, 3)`` (columns = palm
+    ``x, y, z`` in the input frame); ``palm_T`` ``(T, 3)`` palm centre, metres, input frame; ``palm_size`` ``(T,)``
+    wrist -> middle-MCP length, metres; ``handedness`` as given; ``mirrored`` True when a left hand was mirrored
+    into the right-hand convention (the palm pose is then that of the mirrored keypoints).
+    """
+
+    angles: np.ndarray
+    palm_R: np.ndarray
+    palm_T: np.ndarray
+    palm_size: np.ndarray
+    handedness: str
+    mirrored: bool
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.angles.shape[0])
+
+    def palm_quat_wxyz(self) -> np.ndarray:
+        """Palm orientation as unit quaternions ``(T, 4)``, ``wxyz``, ``w >= 0``."""
+        return rotation_to_quat_wxyz(self.palm_R)
+
+    def angle_dict(self, frame: int = 0) -> dict[str, float]:
+        """``{name: radians}`` for one frame."""
+        return {n: float(a) for n, a in zip(HUMAN_JOINT_NAMES, self.angles[frame])}
+
+
+def k2j(kp: object, handedness: str = "right") -> K2JResult:
+    """K2J on ``(21, 3)`` or ``(T, 21, 3)`` keypoints in metres (MediaPipe order, any rigid frame).
+
+    Raises :class:`~server.human.keypoints.KeypointError` if any frame is invalid (use :func:`k2j_frames` to skip
+    bad frames instead). A single ``(21, 3)`` frame gives ``T = 1`` and runs the fast scalar path.
+    """
+    hand = check_handedness(handedness)
+    mirrored = hand == "left"
+    arr = np.asarray(kp, dtype=np.float64) if not isinstance(kp, np.ndarray) else kp
+    if arr.shape == (21, 3):
+        single = _k2j_single(arr.astype(np.float64, copy=False), mirrored)
+        if single is not None:
+            angles, R, T, size = single
+            return K2JResult(angles[None], R[None], T[None], np.array([size]), hand, mirrored)
+        # invalid: fall through to the full validation for the precise error
+    arr = validate_keypoints(arr)
+    if mirrored:
+        arr = mirror_keypoints(arr)
+    angles, R, T, size = _k2j_batch(arr)
+    return K2JResult(angles, R, T, size, hand, mirrored)
+
+
+def k2j_frames(kp: object, handedness: str = "right") -> tuple[K2JResult, np.ndarray, dict[int, str]]:
+    """K2J that rejects bad frames one by one instead of failing.
+
+    Returns ``(result over the K valid frames, valid_index (K,) int, errors {frame: message})``. Only a wrong
+    overall shape (or handedness) raises. ``result`` may have ``K = 0`` frames.
+    """
+    hand = check_handedness(handedness)
+    mirrored = hand == "left"
+    arr = as_keypoint_array(kp)
+    bad = frame_errors(arr)
+    valid = np.array([i for i in range(arr.shape[0]) if i not in bad], dtype=np.int64)
+    good = arr[valid]
+    if mirrored:
+        good = mirror_keypoints(good)
+    if len(valid):
+        angles, R, T, size = _k2j_batch(good)
+    else:
+        angles, R, T, size = np.zeros((0, 20)), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
+    errors = {i: msg for i, (_, msg) in bad.items()}
+    return K2JResult(angles, R, T, size, hand, mirrored), valid, errors
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised K2J on valid right-hand keypoints ``(T, 21, 3)``: ``(angles, palm_R, palm_T, palm_size)``."""
+    T = kp.shape[0]
+    R, centre = palm_frame(kp)
+    size = np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
+    local = np.matmul(kp - centre[:, None, :], R)  # palm-frame coordinates (T, 21, 3)
+    out = np.empty((T, 20))
+
+    # --- fingers: (T, 4 fingers, 3 phalanges, 3)
+    v = local[:, _FINGER_CHILD] - local[:, _FINGER_PARENT]
+    ref = local[:, _FINGER_MCP, :2] - local[:, None, 0, :2]
+    ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
+    px, py = v[..., 0], v[..., 1]
+    # trace on the palm plane of the finger's bend plane: t = |v1| * xy((c1 + c2) x z), c_i = unit-scaled v_i x v_i+1
+    nv = np.sqrt(np.sum(v * v, axis=-1))
+    a, b, e = v[..., 0, :], v[..., 1, :], v[..., 2, :]
+    n01 = nv[..., 0] * nv[..., 1]
+    n12 = nv[..., 1] * nv[..., 2]
+    cx = (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]) / n01 + (b[..., 1] * e[..., 2] - b[..., 2] * e[..., 1]) / n12
+    cy = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) / n01 + (b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]) / n12
+    tx, ty = cy * nv[..., 0], -cx * nv[..., 0]
+    prior = _FIT_PRIOR * (size * size)[:, None]
+    p1x, p1y = px[..., 0], py[..., 0]
+    sxx = p1x * p1x + _PLANE_WEIGHT * tx * tx + prior * ref[..., 0] ** 2
+    syy = p1y * p1y + _PLANE_WEIGHT * ty * ty + prior * ref[..., 1] ** 2
+    sxy = p1x * p1y + _PLANE_WEIGHT * tx * ty + prior * ref[..., 0] * ref[..., 1]
+    phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
+    dx, dy = np.cos(phi), np.sin(phi)
+    flip = np.where(dx * ref[..., 0] + dy * ref[..., 1] < 0.0, -1.0, 1.0)
+    dx *= flip
+    dy *= flip
+    abd = np.arctan2(ref[..., 0] * dy - ref[..., 1] * dx, ref[..., 0] * dx + ref[..., 1] * dy)
+    elev = np.arctan2(-v[..., 2], px * dx[..., None] + py * dy[..., None])  # (T, 4, 3) angle in the flexion plane
+    fingers = out[:, 4:].reshape(T, 4, 4)
+    fingers[..., 0] = abd * _FINGER_SIGN
+    fingers[..., 1] = elev[..., 0]
+    fingers[..., 2:] = _wrap(np.diff(elev, axis=-1))
+
+    # --- thumb
+    tref = local[:, 1, :2] - local[:, 0, :2]
+    tref /= np.linalg.norm(tref, axis=-1, keepdims=True)
+    v1 = local[:, 2] - local[:, 1]
+    v2 = local[:, 3] - local[:, 2]
+    v3 = local[:, 4] - local[:, 3]
+    dxy = v1[:, :2] + 1e-6 * size[:, None] * tref
+    dxy /= np.linalg.norm(dxy, axis=-1, keepdims=True)
+    tdx, tdy = dxy[:, 0], dxy[:, 1]
+    out[:, 0] = np.arctan2(tref[:, 0] * tdy - tref[:, 1] * tdx, tref[:, 0] * tdx + tref[:, 1] * tdy)
+    along = v1[:, 0] * tdx + v1[:, 1] * tdy
+    out[:, 1] = np.arctan2(-v1[:, 2], along)
+    e1 = v1 / np.linalg.norm(v1, axis=-1, keepdims=True)
+    # thumb flexion plane basis: e1 and -h, h = z x d = (-dy, dx, 0)
+    a2 = np.arctan2(v2[:, 0] * tdy - v2[:, 1] * tdx, np.sum(v2 * e1, axis=-1))
+    a3 = np.arctan2(v3[:, 0] * tdy - v3[:, 1] * tdx, np.sum(v3 * e1, axis=-1))
+    out[:, 2] = a2
+    out[:, 3] = _wrap(a3 - a2)
+    return out, R, centre, size
+
+
+def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """Scalar K2J for one ``(21, 3)`` frame (pure-Python floats: ~10x faster than numpy at this size).
+
+    Returns ``None`` if the frame fails any validation check (the caller then raises the precise error). Same
+    definitions and results as :func:`_k2j_batch`.
+    """
+    p = kp.tolist()
+    if mirrored:
+        p = [[-a, b, c] for a, b, c in p]
+    sqrt, atan2, isfinite = math.sqrt, math.atan2, math.isfinite
+    for a, b, c in p:
+        if not (isfinite(a) and isfinite(b) and isfinite(c)):
+            return None
+    wx, wy, wz = p[0]
+    size = sqrt((p[9][0] - wx) ** 2 + (p[9][1] - wy) ** 2 + (p[9][2] - wz) ** 2)
+    if not 0.04 <= size <= 0.20:
+        return None
+    min_bone2 = (0.02 * size) ** 2
+    for child in range(1, 21):
+        parent = 0 if child % 4 == 1 else child - 1
+        q, r = p[child], p[parent]
+        if (q[0] - r[0]) ** 2 + (q[1] - r[1]) ** 2 + (q[2] - r[2]) ** 2 < min_bone2:
+            return None
+    # palm frame
+    cx = (wx + p[5][0] + p[9][0] + p[13][0] + p[17][0]) * 0.2
+    cy = (wy + p[5][1] + p[9][1] + p[13][1] + p[17][1]) * 0.2
+    cz = (wz + p[5][2] + p[9][2] + p[13][2] + p[17][2]) * 0.2
+    rx, ry, rz = p[13][0] - cx, p[13][1] - cy, p[13][2] - cz
+    ix, iy, iz = p[5][0] - cx, p[5][1] - cy, p[5][2] - cz
+    nx, ny, nz = ry * iz - rz * iy, rz * ix - rx * iz, rx * iy - ry * ix
+    nn = sqrt(nx * nx + ny * ny + nz * nz)
+    if nn < 0.1 * sqrt(rx * rx + ry * ry + rz * rz) * sqrt(ix * ix + iy * iy + iz * iz) or nn == 0.0:
+        return None
+    zx, zy, zz = nx / nn, ny / nn, nz / nn
+    mx, my, mz = p[9][0] - cx, p[9][1] - cy, p[9][2] - cz
+    mdz = mx * zx + my * zy + mz * zz
+    xx, xy, xz = mx - mdz * zx, my - mdz * zy, mz - mdz * zz
+    xn = sqrt(xx * xx + xy * xy + xz * xz)
+    if xn < 0.1 * size:
+        return None
+    xx, xy, xz = xx / xn, xy / xn, xz / xn
+    yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
+    # palm-frame coordinates of every keypoint (x, y, z components)
+    loc = [
+        ((a - cx) * xx + (b - cy) * xy + (c - cz) * xz,
+         (a - cx) * yx + (b - cy) * yy + (c - cz) * yz,
+         (a - cx) * zx + (b - cy) * zy + (c - cz) * zz)
+        for a, b, c in p
+    ]  # fmt: skip
+    out = [0.0] * 20
+    w0x, w0y, _ = loc[0]
+    pi, two_pi = math.pi, 2.0 * math.pi
+    prior = _FIT_PRIOR * size * size
+    mu = _PLANE_WEIGHT
+    for f in range(4):
+        base = 5 + 4 * f
+        m, q1, q2, q3 = loc[base], loc[base + 1], loc[base + 2], loc[base + 3]
+        fx, fy = m[0] - w0x, m[1] - w0y
+        fn = sqrt(fx * fx + fy * fy)
+        fx, fy = fx / fn, fy / fn
+        ax, ay, az = q1[0] - m[0], q1[1] - m[1], q1[2] - m[2]
+        bx, by, bz = q2[0] - q1[0], q2[1] - q1[1], q2[2] - q1[2]
+        ex, ey, ez = q3[0] - q2[0], q3[1] - q2[1], q3[2] - q2[2]
+        na = sqrt(ax * ax + ay * ay + az * az)
+        nb = sqrt(bx * bx + by * by + bz * bz)
+        ne = sqrt(ex * ex + ey * ey + ez * ez)
+        nab, nbe = na * nb, nb * ne
+        ccx = (ay * bz - az * by) / nab + (by * ez - bz * ey) / nbe
+        ccy = (az * bx - ax * bz) / nab + (bz * ex - bx * ez) / nbe
+        tx, ty = ccy * na, -ccx * na
+        sxx = ax * ax + mu * tx * tx + prior * fx * fx
+        syy = ay * ay + mu * ty * ty + prior * fy * fy
+        sxy = ax * ay + mu * tx * ty + prior * fx * fy
+        phi = 0.5 * atan2(2.0 * sxy, sxx - syy)
+        dx, dy = math.cos(phi), math.sin(phi)
+        if dx * fx + dy * fy < 0.0:
+            dx, dy = -dx, -dy
+        abd = atan2(fx * dy - fy * dx, fx * dx + fy * dy)
+        e1 = atan2(-az, ax * dx + ay * dy)
+        e2 = atan2(-bz, bx * dx + by * dy)
+        e3 = atan2(-ez, ex * dx + ey * dy)
+        k = 4 + 4 * f
+        out[k] = abd if f < 2 else -abd
+        out[k + 1] = e1
+        out[k + 2] = (e2 - e1 + pi) % two_pi - pi
+        out[k + 3] = (e3 - e2 + pi) % two_pi - pi
+    # thumb
+    c1, c2, c3, c4 = loc[1], loc[2], loc[3], loc[4]
+    tx, ty = c1[0] - w0x, c1[1] - w0y
+    tn = sqrt(tx * tx + ty * ty)
+    tx, ty = tx / tn, ty / tn
+    ax, ay, az = c2[0] - c1[0], c2[1] - c1[1], c2[2] - c1[2]
+    bx, by, bz = c3[0] - c2[0], c3[1] - c2[1], c3[2] - c2[2]
+    ex, ey, ez = c4[0] - c3[0], c4[1] - c3[1], c4[2] - c3[2]
+    dx, dy = ax + 1e-6 * size * tx, ay + 1e-6 * size * ty
+    dn = sqrt(dx * dx + dy * dy)
+    dx, dy = dx / dn, dy / dn
+    out[0] = atan2(tx * dy - ty * dx, tx * dx + ty * dy)
+    out[1] = atan2(-az, ax * dx + ay * dy)
+    an = sqrt(ax * ax + ay * ay + az * az)
+    ux, uy, uz = ax / an, ay / an, az / an
+    a2 = atan2(bx * dy - by * dx, bx * ux + by * uy + bz * uz)
+    a3 = atan2(ex * dy - ey * dx, ex * ux + ey * uy + ez * uz)
+    out[2] = a2
+    out[3] = (a3 - a2 + pi) % two_pi - pi
+    R = np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
+    return np.array(out), R, np.array([cx, cy, cz]), size
+
+
+def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:
+    """Rotation matrices ``(..., 3, 3)`` to unit quaternions ``(..., 4)`` ``wxyz`` with ``w >= 0``."""
+    R = np.asarray(R, dtype=np.float64)
+    m = R.reshape(-1, 3, 3)
+    tr = m[:, 0, 0] + m[:, 1, 1] + m[:, 2, 2]
+    # Shepperd's method: take the largest of 4 candidate components for numerical stability
+    cand = np.stack([tr, m[:, 0, 0], m[:, 1, 1], m[:, 2, 2]], axis=-1)
+    k = np.argmax(cand, axis=-1)
+    q = np.empty((m.shape[0], 4))
+    for i in range(m.shape[0]):
+        a = m[i]
+        if k[i] == 0:
+            s = 2.0 * math.sqrt(max(1.0 + tr[i], 0.0))
+            q[i] = (0.25 * s, (a[2, 1] - a[1, 2]) / s, (a[0, 2] - a[2, 0]) / s, (a[1, 0] - a[0, 1]) / s)
+        elif k[i] == 1:
+            s = 2.0 * math.sqrt(max(1.0 + a[0, 0] - a[1, 1] - a[2, 2], 0.0))
+            q[i] = ((a[2, 1] - a[1, 2]) / s, 0.25 * s, (a[0, 1] + a[1, 0]) / s, (a[0, 2] + a[2, 0]) / s)
+        elif k[i] == 2:
+            s = 2.0 * math.sqrt(max(1.0 - a[0, 0] + a[1, 1] - a[2, 2], 0.0))
+            q[i] = ((a[0, 2] - a[2, 0]) / s, (a[0, 1] + a[1, 0]) / s, 0.25 * s, (a[1, 2] + a[2, 1]) / s)
+        else:
+            s = 2.0 * math.sqrt(max(1.0 - a[0, 0] - a[1, 1] + a[2, 2], 0.0))
+            q[i] = ((a[1, 0] - a[0, 1]) / s, (a[0, 2] + a[2, 0]) / s, (a[1, 2] + a[2, 1]) / s, 0.25 * s)
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
+    return q.reshape(R.shape[:-2] + (4,))
+
+
+__all__ = [
+    "ABDUCTION_SIGN",
+    "ANATOMICAL_RANGES",
+    "HUMAN_JOINT_NAMES",
+    "K2JResult",
+    "KeypointError",
+    "k2j",
+    "k2j_frames",
+    "rotation_to_quat_wxyz",
+]

@@ -1,1 +1,46 @@
+"""Object library: bundled procedural objects, mesh/MJCF import, repair, convex decomposition, MuJoCo bodies.
 
+Public API::
+
+    load_object(name_or_path) -> ObjectDescription       # bundled first, then settings.object_store
+    list_objects() -> list[str]
+    import_object(path, category, name=None, scale=1.0, ...) -> ImportResult
+    add_object_to_spec(spec, obj, body_name="object", free=True, ...) -> ObjectElements
+    settle_on_plane(obj) -> SettleResult                   # compile + drop onto a plane
+
+Frames and units are described in :mod:`server.objects.description` and ``docs/objects.md``.
+"""
+
+from server.objects.check import SettleResult, settle_on_plane
+from server.objects.description import (
+    CATEGORIES,
+    FunctionalRegion,
+    ObjectDescription,
+    list_objects,
+    load_object,
+    normalize_category,
+)
+from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFoundError
+from server.objects.importer import ImportResult, import_object, remove_object
+from server.objects.mjcf import ObjectElements, add_object_to_spec, compile_object, object_spec
+
+__all__ = [
+    "CATEGORIES",
+    "FunctionalRegion",
+    "ImportResult",
+    "ObjectDescription",
+    "ObjectElements",
+    "ObjectError",
+    "ObjectNameTakenError",
+    "ObjectNotFoundError",
+    "SettleResult",
+    "add_object_to_spec",
+    "compile_object",
+    "import_object",
+    "list_objects",
+    "load_object",
+    "normalize_category",
+    "object_spec",
+    "remove_object",
+    "settle_on_plane",
+]

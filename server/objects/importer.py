@@ -1,0 +1,310 @@
+"""Import a real object (OBJ/STL/PLY/GLB mesh or MJCF model) into ``settings.object_store/<name>/``.
+
+Steps: size cap (before reading), format, category and name checks; read the mesh (or, for MJCF, compile the model
+and take the object body's geoms: geoms with ``contype = conaffinity = 0`` are visual, the rest collision); unit check
+(:mod:`units`); repair (:mod:`repair`); collision parts: the convex parts the file brings (MJCF collision geoms, or a
+``collision=`` file with one convex piece per OBJ object / connected component) or else a CoACD decomposition
+(:mod:`decompose`, cached by mesh hash); mass properties from the mesh (watertight) or its convex hull (not watertight:
+noted); a MuJoCo compile check; then the folder is written to a temporary directory in the store and renamed into
+place, so an error leaves nothing behind and a reader never sees half an object.
+
+The stored meshes stay in the file's units; ``scale`` in ``object.toml`` converts them to metres. The object frame is
+the file's frame (for MJCF: the object body's frame).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import secrets
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import trimesh
+
+from server.core.config import get_settings
+from server.objects.decompose import DecompositionParams, convex_decomposition
+from server.objects.description import (
+    BUNDLED_DIR,
+    OBJECT_TOML,
+    ObjectDescription,
+    name_from_filename,
+    normalize_category,
+    object_toml_text,
+    parse_object_toml,
+    validate_name,
+)
+from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFoundError
+from server.objects.massprops import DEFAULT_DENSITY, mass_properties
+from server.objects.meshfiles import check_file, file_kind, load_mesh, load_parts, write_obj
+from server.objects.repair import RepairReport, repair_mesh
+from server.objects.units import check_units
+
+#: A provided collision part whose volume is below this fraction of its convex hull's is reported as not convex.
+CONVEX_TOLERANCE = 0.9
+
+
+@dataclass(frozen=True)
+class ImportResult:
+    """What :func:`import_object` stored and what it did on the way (``notes`` are for the user)."""
+
+    description: ObjectDescription
+    repair: RepairReport
+    collision_source: str  # "coacd", "coacd-cache", "file", "mjcf"
+    notes: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Loaded:
+    visual: trimesh.Trimesh
+    parts: list[trimesh.Trimesh] | None
+    mass: float | None
+    source: str
+    notes: list[str]
+
+
+# ----------------------------------------------------------------------------------------------- MJCF
+
+
+def _geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
+    """Geom ``g`` as a triangle mesh in its body's frame (mesh geoms and the common primitives)."""
+    gtype = model.geom_type[g]
+    size = model.geom_size[g]
+    if gtype == mujoco.mjtGeom.mjGEOM_MESH:
+        mid = model.geom_dataid[g]
+        v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
+        f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
+        mesh = trimesh.Trimesh(model.mesh_vert[v0:v0 + nv].astype(float), model.mesh_face[f0:f0 + nf].astype(np.int64),
+                               process=False)
+    elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
+        mesh = trimesh.creation.box(extents=2 * size)
+    elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[16, 16])
+    elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
+        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+    elif gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        mesh.apply_scale(size)
+    else:
+        return None
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+    transform = np.eye(4)
+    transform[:3, :3] = rot.reshape(3, 3)
+    transform[:3, 3] = model.geom_pos[g]
+    mesh.apply_transform(transform)
+    return mesh
+
+
+def _read_mjcf(path: Path) -> _Loaded:
+    try:
+        spec = mujoco.MjSpec.from_file(str(path))
+    except Exception as exc:
+        raise ObjectError(f"{path}: not a valid MJCF file ({exc})", code="bad_mjcf") from None
+    base = Path(spec.modelfiledir or path.parent)
+    meshdir = base / (spec.meshdir or "")
+    for m in spec.meshes:
+        if m.file:
+            check_file(meshdir / m.file if not Path(m.file).is_absolute() else Path(m.file))
+    try:
+        model = spec.compile()
+    except Exception as exc:
+        raise ObjectError(f"{path}: MuJoCo cannot compile it ({exc})", code="bad_mjcf") from None
+    bodies = sorted({int(b) for b in model.geom_bodyid if b != 0})
+    if not bodies:
+        raise ObjectError(f"{path}: no body with geoms (the object must be a body, not world geoms)", code="bad_mjcf")
+    if len(bodies) > 1:
+        names = ", ".join(model.body(b).name or str(b) for b in bodies)
+        raise ObjectError(f"{path}: {len(bodies)} bodies carry geoms ({names}); import one rigid object per file",
+                          code="bad_mjcf")
+    body = bodies[0]
+    visual, parts, skipped = [], [], 0
+    for g in np.nonzero(model.geom_bodyid == body)[0]:
+        mesh = _geom_mesh(model, int(g))
+        if mesh is None:
+            skipped += 1
+            continue
+        if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
+            visual.append(mesh)
+        else:
+            parts.append(mesh)
+    notes = [f"{skipped} geoms of unsupported type were skipped"] if skipped else []
+    if not parts:
+        raise ObjectError(f"{path}: the object body has no collision geom", code="bad_mjcf")
+    if not visual:
+        visual = [trimesh.util.concatenate(parts)]
+        notes.append("the MJCF has no visual geom: the collision parts are the visual mesh")
+    mass = float(model.body_mass[body])
+    return _Loaded(trimesh.util.concatenate(visual), parts, mass if mass > 0 else None, "mjcf", notes)
+
+
+# ----------------------------------------------------------------------------------------------- helpers
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _convex_parts(parts: list[trimesh.Trimesh], notes: list[str]) -> list[trimesh.Trimesh]:
+    """Convex hull of every provided part (what MuJoCo collides anyway); non-convex ones are noted."""
+    hulls, not_convex = [], 0
+    for part in parts:
+        try:
+            hull = part.convex_hull
+        except Exception:
+            continue
+        if hull.volume <= 0:
+            continue
+        if part.is_watertight and part.volume < CONVEX_TOLERANCE * hull.volume:
+            not_convex += 1
+        hulls.append(hull)
+    if not hulls:
+        raise ObjectError("none of the provided collision parts encloses a volume", code="unrepairable")
+    if not_convex:
+        notes.append(f"{not_convex} provided collision parts were not convex: their convex hulls are used")
+    return hulls
+
+
+def _check_name(name: str, force: bool) -> Path:
+    store = get_settings().object_store
+    if (BUNDLED_DIR / name / OBJECT_TOML).is_file():
+        raise ObjectNameTakenError(f"object name {name!r} is a bundled object; choose another --name")
+    target = store / name
+    if target.exists() and not force:
+        raise ObjectNameTakenError(f"object {name!r} already exists in {store}; pass --force to replace it "
+                                   "or choose another --name")
+    return target
+
+
+def _install(tmp: Path, target: Path) -> None:
+    """Rename ``tmp`` to ``target`` (replacing an existing folder through a rename, never half-written)."""
+    old = None
+    if target.exists():
+        old = target.with_name(f".old-{target.name}-{secrets.token_hex(4)}")
+        os.rename(target, old)
+    try:
+        os.rename(tmp, target)
+    except OSError:
+        if old is not None:
+            os.rename(old, target)
+        raise
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+# ----------------------------------------------------------------------------------------------- import
+
+
+def import_object(
+    path: str | Path,
+    category: str,
+    name: str | None = None,
+    scale: float = 1.0,
+    *,
+    mass: float | None = None,
+    density: float = DEFAULT_DENSITY,
+    collision: str | Path | None = None,
+    force: bool = False,
+    decomposition: DecompositionParams | None = None,
+    description: str = "",
+) -> ImportResult:
+    """Import the mesh or MJCF file ``path`` as object ``name`` (default from the file name) of ``category``.
+
+    ``scale``: metres per file unit. ``mass`` kg (default: the MJCF body's mass, else ``density`` kg/m^3 times the
+    volume). ``collision``: a mesh file whose objects/components are the convex collision parts (skips CoACD).
+    ``force``: replace an imported object of the same name. Raises an :class:`ObjectError` subclass, storing nothing.
+    """
+    src = check_file(Path(path))
+    kind = file_kind(src)
+    category = normalize_category(category)
+    name = validate_name(name if name is not None else name_from_filename(src))
+    target = _check_name(name, force)
+    scale = float(scale)
+    if mass is not None and (not np.isfinite(mass) or mass <= 0):
+        raise ObjectError(f"--mass must be > 0 kg, got {mass}", code="bad_mass")
+
+    if kind == "mesh":
+        loaded = _Loaded(load_mesh(src), None, None, "mesh", [])
+    else:
+        loaded = _read_mjcf(src)
+    notes = list(loaded.notes)
+    check_units(loaded.visual.extents, scale, what=str(src))
+    visual, report = repair_mesh(loaded.visual, what=str(src))
+
+    params = decomposition or DecompositionParams()
+    if collision is not None:
+        parts = _convex_parts(load_parts(Path(collision)), notes)
+        collision_source = "file"
+    elif loaded.parts is not None:
+        parts = _convex_parts(loaded.parts, notes)
+        collision_source = "mjcf"
+    else:
+        pieces, cached = convex_decomposition(visual, params)
+        parts = pieces
+        collision_source = "coacd-cache" if cached else "coacd"
+        notes.append(f"convex decomposition (CoACD, threshold {params.threshold:g}): {len(parts)} parts"
+                     + (" (from the cache)" if cached else ""))
+
+    scaled = visual.copy()
+    scaled.apply_scale(scale)
+    props = mass_properties(scaled, mass=mass if mass is not None else loaded.mass, density=density)
+    if props.source == "convex_hull":
+        notes.append("the mesh is not watertight: centre of mass and inertia come from its convex hull")
+    if mass is None:
+        notes.append(f"mass {props.mass:.3f} kg " + ("from the MJCF" if loaded.mass is not None
+                                                       else f"from density {density:g} kg/m^3 x volume"))
+
+    store = target.parent
+    store.mkdir(parents=True, exist_ok=True)
+    tmp = store / f".tmp-{name}-{secrets.token_hex(4)}"
+    tmp.mkdir()
+    try:
+        write_obj(tmp / "visual.obj", visual, f"{name}: visual mesh imported from {src.name} (file units)")
+        files = []
+        for i, part in enumerate(parts):
+            fname = f"collision_{i:02d}.obj"
+            write_obj(tmp / fname, part, f"{name}: convex collision part {i} ({collision_source})")
+            files.append(fname)
+        source = {"file": str(src.resolve()), "sha256": _sha256(src), "format": kind,
+                  "collision": collision_source, "repair": report.summary()}
+        if collision is not None:
+            source["collision_file"] = str(Path(collision).resolve())
+        text = object_toml_text(
+            name=name, category=category, visual="visual.obj", collision=files, mass=props.mass, com=props.com,
+            inertia=props.inertia, radius=props.radius, bounds=scaled.bounds, scale=scale,
+            description=description or f"imported from {src.name}", mass_source=props.source, notes=notes,
+            source=source,
+        )
+        (tmp / OBJECT_TOML).write_text(text, encoding="utf-8")
+        desc = parse_object_toml(tmp / OBJECT_TOML)
+        from server.objects.mjcf import compile_object
+
+        compile_object(desc, visual=True)
+        _install(tmp, target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return ImportResult(parse_object_toml(target / OBJECT_TOML), report, collision_source, notes)
+
+
+def remove_object(name: str) -> Path:
+    """Delete an imported object's folder (bundled objects cannot be removed); returns the removed path."""
+    validate_name(name)
+    if (BUNDLED_DIR / name / OBJECT_TOML).is_file():
+        raise ObjectError(f"{name!r} is a bundled object and cannot be removed", code="bundled")
+    target = get_settings().object_store / name
+    if not (target / OBJECT_TOML).is_file():
+        raise ObjectNotFoundError(f"no imported object {name!r}")
+    trash = target.with_name(f".old-{name}-{secrets.token_hex(4)}")
+    os.rename(target, trash)
+    shutil.rmtree(trash, ignore_errors=True)
+    return target

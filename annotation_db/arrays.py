@@ -41,7 +41,9 @@ def encode_array(values: np.ndarray | Sequence, dtype: str | np.dtype = "<f8") -
     """Encode ``values`` as a self-describing little-endian blob (see the module docstring)."""
     want = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
     if want not in _CODES:
-        raise ArrayEncodingError(f"unsupported array dtype {np.dtype(dtype)}; use float64, float32, int64, int32, uint8 or bool")
+        raise ArrayEncodingError(
+            f"unsupported array dtype {np.dtype(dtype)}; use float64, float32, int64, int32, uint8 or bool"
+        )
     arr = np.asarray(values)
     if arr.dtype.kind not in "biuf":
         raise ArrayEncodingError(f"array must be numeric, got dtype {arr.dtype}")
@@ -73,6 +75,10 @@ def decode_array(blob: bytes | memoryview | None) -> np.ndarray | None:
     return np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape).copy()
 
 
+def _shape_matches(got: tuple[int, ...], want: tuple[int | None, ...]) -> bool:
+    return len(got) == len(want) and all(w is None or g == w for g, w in zip(got, want))
+
+
 def as_float_array(
     values: np.ndarray | Sequence | None,
     name: str,
@@ -92,10 +98,9 @@ def as_float_array(
         arr = np.asarray(values, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ArrayEncodingError(f"{name} must be numeric: {exc}") from None
-    if shape is not None:
-        if arr.ndim != len(shape) or any(want is not None and got != want for got, want in zip(arr.shape, shape)):
-            pretty = tuple("n" if s is None else s for s in shape)
-            raise ArrayEncodingError(f"{name} must have shape {pretty}, got {arr.shape}", code="shape")
+    if shape is not None and not _shape_matches(arr.shape, shape):
+        pretty = tuple("n" if s is None else s for s in shape)
+        raise ArrayEncodingError(f"{name} must have shape {pretty}, got {arr.shape}", code="shape")
     if not allow_nan and not np.all(np.isfinite(arr)):
         raise ArrayEncodingError(f"{name} contains NaN or infinite values", code="nan")
     return arr

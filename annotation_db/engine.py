@@ -52,7 +52,9 @@ def make_engine(url: str | None = None, echo: bool = False, **kwargs) -> Engine:
         return _sqlite_engine(parsed, echo=echo, **kwargs)
     if backend == "postgresql":
         if parsed.get_driver_name() not in ("psycopg",):
-            raise DatabaseError(f"use the psycopg 3 driver: postgresql+psycopg://... (got {parsed.drivername})")
+            raise DatabaseError(
+                f"use the psycopg 3 driver: postgresql+psycopg://... (got {parsed.drivername})"
+            )
         kwargs.setdefault("pool_pre_ping", True)
         return sa.create_engine(parsed, echo=echo, **kwargs)
     raise DatabaseError(f"unsupported database {backend!r}: use sqlite:///PATH or postgresql+psycopg://...")

@@ -1,0 +1,876 @@
+"""Repository functions: everything the server, the CLI and the importers do to the database.
+
+Every function takes an open :class:`sqlalchemy.orm.Session` (from :func:`annotation_db.engine.session_scope`, one
+transaction) and leaves committing to it, so a capture, a review or an import is all-or-nothing. Bad input raises a
+:class:`server.errors.UserError` subclass; a stale row version raises :class:`server.errors.ConflictError`.
+
+Grasp records come in as plain mappings (or any dataclass, e.g. ``server.grasp.record.GraspRecord``; this package
+never imports it). Keys (units: m, rad, N; quaternions wxyz):
+
+``hand`` (name), ``hand_version``, ``calibration_version``, ``object`` (name), ``object_scale``, ``base_pos`` (3,),
+``base_quat_wxyz`` (4,), ``pose_frame`` (default ``"palm"``), ``joint_names`` + ``joint_values`` (n,),
+``actuator_names`` + ``actuator_values`` (m,), ``human_keypoints`` (21, 3) and ``human_angles`` (20,) (optional),
+``handedness``, ``contacts`` (a (k, 10) array ``[pos 3, normal 3, normal_force, tangent_force 2, penetration]`` with
+``contact_bodies`` / ``contact_fingers``, or a list of contact mappings/objects with ``pos, normal, normal_force,
+tangent_force, penetration, hand_body, finger``), ``force_closure``, ``epsilon``, ``torque_length``, ``mu``, ``rays``
+(or a nested ``quality`` mapping with those names), ``penetration`` (max depth, m), ``lift_passed``,
+``lift_translation_m``, ``lift_rotation_deg``, ``lift_params`` (or a nested ``lift`` mapping ``passed,
+translation_m, rotation_deg, params``), ``status`` (default ``pending``), ``annotator`` / ``annotator_id``,
+``session_id``, ``source``, ``meta``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import secrets
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sqlalchemy as sa
+from sqlalchemy.orm import Session
+
+from annotation_db.arrays import ArrayEncodingError, as_float_array, decode_array, encode_array
+from annotation_db.filestore import FileStore
+from annotation_db.models import (
+    GRASP_STATUSES,
+    REVIEW_DECISIONS,
+    ROLES,
+    SPLITS,
+    AnnotationSession,
+    ApiToken,
+    AuditEntry,
+    Calibration,
+    Category,
+    Grasp,
+    GraspObject,
+    Hand,
+    HandFile,
+    Review,
+    StoredFile,
+    User,
+    utcnow,
+)
+from server.errors import ConflictError, NotFoundError, UserError
+
+CONTACT_COLUMNS = (
+    "pos_x",
+    "pos_y",
+    "pos_z",
+    "normal_x",
+    "normal_y",
+    "normal_z",
+    "normal_force",
+    "tangent_force_1",
+    "tangent_force_2",
+    "penetration",
+)
+TOKEN_BYTES = 32
+
+
+class AuthError(UserError):
+    """Missing, unknown or revoked API token."""
+
+    code = "unauthorized"
+
+
+class ForbiddenError(UserError):
+    """The user's role does not allow the action."""
+
+    code = "forbidden"
+
+
+class GraspRecordError(UserError):
+    """A grasp record cannot be stored as given (missing field, wrong shape, unknown hand/object)."""
+
+    code = "grasp_record"
+
+
+# --------------------------------------------------------------------------------------------------- users, tokens
+
+
+def hash_token(token: str) -> str:
+    """SHA-256 hex of an API token: what the database keeps (tokens are 256-bit random, so no salt is needed)."""
+    return hashlib.sha256(token.encode("utf-8")).hexdigest()
+
+
+def create_user(session: Session, name: str, role: str, actor: User | None = None) -> tuple[User, str]:
+    """Create a user with a first API token; returns ``(user, token)``. The token is not stored, only its hash."""
+    name = (name or "").strip()
+    if not name:
+        raise UserError("user name must not be empty", code="bad_name")
+    if role not in ROLES:
+        raise UserError(f"unknown role {role!r}: use one of {', '.join(ROLES)}", code="bad_role")
+    if session.scalar(sa.select(User.id).where(User.name == name)) is not None:
+        raise ConflictError(f"user {name!r} already exists")
+    user = User(name=name, role=role)
+    session.add(user)
+    session.flush()
+    token = issue_token(session, user, label="initial", actor=actor, _audit=False)
+    audit(session, actor, "user.create", "user", user.id, {"name": name, "role": role})
+    return user, token
+
+
+def issue_token(
+    session: Session, user: User, label: str = "", actor: User | None = None, _audit: bool = True
+) -> str:
+    token = "ufg_" + secrets.token_urlsafe(TOKEN_BYTES)
+    session.add(ApiToken(user_id=user.id, token_hash=hash_token(token), label=label))
+    session.flush()
+    if _audit:
+        audit(session, actor, "token.issue", "user", user.id, {"label": label})
+    return token
+
+
+def revoke_tokens(session: Session, user: User, actor: User | None = None) -> int:
+    """Revoke every live token of ``user``; returns how many."""
+    result = session.execute(
+        sa.update(ApiToken)
+        .where(ApiToken.user_id == user.id, ApiToken.revoked_at.is_(None))
+        .values(revoked_at=utcnow())
+    )
+    audit(session, actor, "token.revoke", "user", user.id, {"count": result.rowcount})
+    return result.rowcount
+
+
+def authenticate(session: Session, token: str | None) -> User:
+    """The active user owning ``token``; :class:`AuthError` otherwise."""
+    if not token:
+        raise AuthError("an API token is required")
+    row = session.execute(
+        sa.select(User, ApiToken.revoked_at)
+        .join(ApiToken, ApiToken.user_id == User.id)
+        .where(ApiToken.token_hash == hash_token(token))
+    ).first()
+    if row is None:
+        raise AuthError("unknown API token")
+    user, revoked_at = row
+    if revoked_at is not None:
+        raise AuthError("this API token was revoked")
+    if not user.active:
+        raise AuthError(f"user {user.name!r} is disabled")
+    return user
+
+
+def get_user(session: Session, name_or_id: str | int) -> User:
+    column = User.id if isinstance(name_or_id, int) else User.name
+    user = session.scalar(sa.select(User).where(column == name_or_id))
+    if user is None:
+        raise NotFoundError(f"no user {name_or_id!r}")
+    return user
+
+
+def require_role(user: User, *roles: str) -> None:
+    if user.role not in roles:
+        raise ForbiddenError(
+            f"user {user.name!r} ({user.role}) may not do this; needs role {' or '.join(roles)}"
+        )
+
+
+# --------------------------------------------------------------------------------------------------- audit
+
+
+def audit(
+    session: Session,
+    actor: User | int | None,
+    action: str,
+    target_type: str = "",
+    target_id: Any = "",
+    detail: Mapping[str, Any] | None = None,
+) -> AuditEntry:
+    """Append one audit-log entry (same transaction as the action it records)."""
+    actor_id = actor.id if isinstance(actor, User) else actor
+    entry = AuditEntry(
+        actor_id=actor_id,
+        action=action,
+        target_type=target_type,
+        target_id=str(target_id),
+        detail=dict(detail or {}),
+    )
+    session.add(entry)
+    session.flush()
+    return entry
+
+
+def list_audit(
+    session: Session, action: str | None = None, limit: int = 100, offset: int = 0
+) -> list[AuditEntry]:
+    query = sa.select(AuditEntry).order_by(AuditEntry.id.desc()).limit(limit).offset(offset)
+    if action:
+        query = query.where(AuditEntry.action == action)
+    return list(session.scalars(query))
+
+
+# --------------------------------------------------------------------------------------------------- files
+
+
+def store_file(
+    session: Session,
+    store: FileStore,
+    data: bytes | str | Path,
+    name: str = "",
+    media_type: str = "application/octet-stream",
+) -> StoredFile:
+    """Put bytes (or a file path) in the content-addressed store and register them; idempotent per checksum."""
+    if isinstance(data, (str, Path)):
+        path = Path(data)
+        sha = store.put_file(path)
+        size = path.stat().st_size
+        name = name or path.name
+    else:
+        sha = store.put_bytes(bytes(data))
+        size = len(data)
+    row = session.get(StoredFile, sha)
+    if row is None:
+        row = StoredFile(sha256=sha, size=size, media_type=media_type, original_name=name)
+        session.add(row)
+        session.flush()
+    return row
+
+
+# --------------------------------------------------------------------------------------------------- hands
+
+
+def register_hand(
+    session: Session,
+    name: str,
+    *,
+    joint_names: Sequence[str],
+    actuator_names: Sequence[str] = (),
+    version: int = 1,
+    handedness: str = "right",
+    description: Mapping[str, Any] | None = None,
+    files: Mapping[str, bytes | str | Path] | None = None,
+    model_path: str | None = None,
+    store: FileStore | None = None,
+    actor: User | None = None,
+) -> Hand:
+    """Register (or update to a newer ``version``) a robot hand.
+
+    ``description``: the hand.toml content as JSON-able data. ``files``: relative path -> bytes or file path (the
+    model and its meshes), kept in ``store``; ``model_path`` names the model among them. Registering the same name
+    and version again with the same description is a no-op; a different description needs a higher version.
+    """
+    if not name or "/" in name:
+        raise UserError(f"bad hand name {name!r}", code="bad_name")
+    joint_names = [str(j) for j in joint_names]
+    if len(set(joint_names)) != len(joint_names) or not joint_names:
+        raise UserError(f"hand {name!r}: joint names must be non-empty and unique", code="bad_joints")
+    if handedness not in ("right", "left"):
+        raise UserError(f"handedness must be 'right' or 'left', got {handedness!r}", code="bad_handedness")
+    if files and store is None:
+        raise UserError("a file store is needed to keep the hand's files")
+    if model_path is not None and model_path not in (files or {}):
+        raise UserError(f"model {model_path!r} is not among the hand's files", code="bad_model")
+    description = dict(description or {})
+    hand = session.scalar(sa.select(Hand).where(Hand.name == name))
+    if hand is not None:
+        if hand.version == version and hand.description == description and hand.joint_names == joint_names:
+            return hand
+        if version <= hand.version:
+            raise ConflictError(
+                f"hand {name!r} version {hand.version} is already registered; bump [hand].version to change it"
+            )
+        hand.files.clear()
+        session.flush()
+        action = "hand.update"
+    else:
+        hand = Hand(name=name)
+        session.add(hand)
+        action = "hand.register"
+    hand.version = version
+    hand.handedness = handedness
+    hand.joint_names = joint_names
+    hand.actuator_names = [str(a) for a in actuator_names]
+    hand.description = description
+    hand.updated_at = utcnow()
+    model_sha = None
+    for rel, data in sorted((files or {}).items()):
+        stored = store_file(session, store, data, name=Path(rel).name)
+        hand.files.append(HandFile(path=rel, sha256=stored.sha256))
+        if rel == model_path:
+            model_sha = stored.sha256
+    hand.model_sha256 = model_sha
+    session.flush()
+    audit(
+        session, actor, action, "hand", hand.id, {"name": name, "version": version, "files": len(files or {})}
+    )
+    return hand
+
+
+def get_hand(session: Session, name: str) -> Hand:
+    hand = session.scalar(sa.select(Hand).where(Hand.name == name))
+    if hand is None:
+        raise NotFoundError(f"no hand {name!r} in the database (register it first)")
+    return hand
+
+
+def list_hands(session: Session) -> list[Hand]:
+    return list(session.scalars(sa.select(Hand).order_by(Hand.name)))
+
+
+# --------------------------------------------------------------------------------------------------- calibrations
+
+
+def add_calibration(
+    session: Session,
+    hand: Hand | str,
+    payload: Mapping[str, Any],
+    *,
+    version: int | None = None,
+    sample_count: int = 0,
+    residual: float | None = None,
+    author: User | None = None,
+    activate: bool = False,
+) -> Calibration:
+    """Store a calibration (JAM's W blocks + b, RTJ's J; ``payload`` = the Calibration JSON). ``version`` defaults
+    to the next free one for the hand."""
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    if version is None:
+        version = (
+            session.scalar(sa.select(sa.func.max(Calibration.version)).where(Calibration.hand_id == hand.id))
+            or 0
+        ) + 1
+    if version < 1:
+        raise UserError(
+            "calibration versions start at 1 (0 is the built-in default mapping)", code="bad_version"
+        )
+    exists = session.scalar(
+        sa.select(Calibration.id).where(Calibration.hand_id == hand.id, Calibration.version == version)
+    )
+    if exists is not None:
+        raise ConflictError(f"hand {hand.name!r} already has calibration version {version}")
+    cal = Calibration(
+        hand_id=hand.id,
+        version=version,
+        payload=dict(payload),
+        sample_count=int(sample_count),
+        residual=None if residual is None else float(residual),
+        author_id=author.id if author else None,
+    )
+    session.add(cal)
+    session.flush()
+    audit(session, author, "calibration.add", "hand", hand.id, {"hand": hand.name, "version": version})
+    if activate:
+        activate_calibration(session, hand, version, actor=author)
+    return cal
+
+
+def activate_calibration(
+    session: Session, hand: Hand | str, version: int, actor: User | None = None
+) -> Calibration:
+    """Make ``version`` the hand's one active calibration (the others are deactivated in the same transaction)."""
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    cal = session.scalar(
+        sa.select(Calibration).where(Calibration.hand_id == hand.id, Calibration.version == version)
+    )
+    if cal is None:
+        raise NotFoundError(f"hand {hand.name!r} has no calibration version {version}")
+    session.execute(
+        sa.update(Calibration)
+        .where(Calibration.hand_id == hand.id, Calibration.active.is_(True), Calibration.id != cal.id)
+        .values(active=False)
+    )
+    session.execute(sa.update(Calibration).where(Calibration.id == cal.id).values(active=True))
+    session.refresh(cal)
+    audit(session, actor, "calibration.activate", "hand", hand.id, {"hand": hand.name, "version": version})
+    return cal
+
+
+def active_calibration(session: Session, hand: Hand | str) -> Calibration | None:
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    return session.scalar(
+        sa.select(Calibration).where(Calibration.hand_id == hand.id, Calibration.active.is_(True))
+    )
+
+
+# --------------------------------------------------------------------------------------------------- objects
+
+
+def get_or_create_category(session: Session, name: str) -> Category:
+    name = (name or "").strip()
+    if not name:
+        raise UserError("category name must not be empty", code="bad_name")
+    cat = session.scalar(sa.select(Category).where(Category.name == name))
+    if cat is None:
+        cat = Category(name=name)
+        session.add(cat)
+        session.flush()
+    return cat
+
+
+def register_object(
+    session: Session,
+    name: str,
+    category: str,
+    *,
+    scale: float = 1.0,
+    mesh: bytes | str | Path | None = None,
+    mesh_name: str | None = None,
+    store: FileStore | None = None,
+    split: str | None = None,
+    meta: Mapping[str, Any] | None = None,
+    actor: User | None = None,
+) -> GraspObject:
+    """Register an object of ``category``; its mesh goes to the file store. Same name again: ConflictError."""
+    if not name or "/" in name:
+        raise UserError(f"bad object name {name!r}", code="bad_name")
+    if not np.isfinite(scale) or scale <= 0:
+        raise UserError(f"object scale must be a positive number, got {scale}", code="bad_scale")
+    if split is not None and split not in SPLITS:
+        raise UserError(f"split must be one of {SPLITS} or empty, got {split!r}", code="bad_split")
+    if session.scalar(sa.select(GraspObject.id).where(GraspObject.name == name)) is not None:
+        raise ConflictError(f"object {name!r} already exists")
+    mesh_sha = None
+    if mesh is not None:
+        if store is None:
+            raise UserError("a file store is needed to keep the object's mesh")
+        stored = store_file(session, store, mesh, name=mesh_name or "")
+        mesh_sha = stored.sha256
+        mesh_name = mesh_name or stored.original_name
+    obj = GraspObject(
+        name=name,
+        category_id=get_or_create_category(session, category).id,
+        scale=float(scale),
+        mesh_sha256=mesh_sha,
+        mesh_name=mesh_name,
+        split=split,
+        meta=dict(meta or {}),
+    )
+    session.add(obj)
+    session.flush()
+    audit(session, actor, "object.register", "object", obj.id, {"name": name, "category": category})
+    return obj
+
+
+def get_object(session: Session, name: str) -> GraspObject:
+    obj = session.scalar(sa.select(GraspObject).where(GraspObject.name == name))
+    if obj is None:
+        raise NotFoundError(f"no object {name!r} in the database (register it first)")
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------- sessions
+
+
+def create_session(
+    session: Session,
+    user: User,
+    hand: Hand | str,
+    obj: GraspObject | str,
+    mode: str = "webcam",
+    meta: Mapping[str, Any] | None = None,
+) -> AnnotationSession:
+    """Start an annotation session for ``user`` on ``hand`` + ``obj`` with the hand's active calibration."""
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    obj = get_object(session, obj) if isinstance(obj, str) else obj
+    cal = active_calibration(session, hand)
+    row = AnnotationSession(
+        user_id=user.id,
+        hand_id=hand.id,
+        object_id=obj.id,
+        calibration_id=cal.id if cal else None,
+        mode=mode,
+        meta=dict(meta or {}),
+    )
+    session.add(row)
+    session.flush()
+    return row
+
+
+def end_session(session: Session, session_id: int) -> AnnotationSession:
+    row = session.get(AnnotationSession, session_id)
+    if row is None:
+        raise NotFoundError(f"no annotation session {session_id}")
+    if row.ended_at is None:
+        row.ended_at = utcnow()
+    return row
+
+
+# --------------------------------------------------------------------------------------------------- grasps
+
+
+def _record_mapping(record: Any) -> dict[str, Any]:
+    if dataclasses.is_dataclass(record) and not isinstance(record, type):
+        return {f.name: getattr(record, f.name) for f in dataclasses.fields(record)}
+    if isinstance(record, Mapping):
+        return dict(record)
+    raise GraspRecordError(f"a grasp record must be a mapping or a dataclass, got {type(record).__name__}")
+
+
+def _field(obj: Any, name: str, default: Any = None) -> Any:
+    if isinstance(obj, Mapping):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]:
+    contacts = rec.get("contacts")
+    if contacts is None:
+        return np.zeros((0, len(CONTACT_COLUMNS))), [], []
+    if isinstance(contacts, np.ndarray):
+        arr = as_float_array(contacts, "contacts", shape=(None, len(CONTACT_COLUMNS)))
+        bodies = [str(b) for b in rec.get("contact_bodies") or [""] * len(arr)]
+        fingers = [str(f) if f is not None else "" for f in rec.get("contact_fingers") or [""] * len(arr)]
+    else:
+        rows, bodies, fingers = [], [], []
+        for i, c in enumerate(contacts):
+            tangent = _field(c, "tangent_force", (0.0, 0.0))
+            values = [
+                *np.asarray(_field(c, "pos"), dtype=float).reshape(3),
+                *np.asarray(_field(c, "normal"), dtype=float).reshape(3),
+                float(_field(c, "normal_force", 0.0)),
+                *np.asarray(tangent, dtype=float).reshape(2),
+                float(_field(c, "penetration", 0.0)),
+            ]
+            rows.append(values)
+            bodies.append(str(_field(c, "hand_body", "")))
+            fingers.append(str(_field(c, "finger", "") or ""))
+        arr = as_float_array(np.array(rows).reshape(-1, len(CONTACT_COLUMNS)), "contacts")
+    if len(bodies) != len(arr) or len(fingers) != len(arr):
+        raise GraspRecordError(
+            f"{len(arr)} contacts but {len(bodies)} body names and {len(fingers)} finger names"
+        )
+    return arr, bodies, fingers
+
+
+def _opt_float(value: Any, name: str) -> float | None:
+    if value is None:
+        return None
+    value = float(value)
+    if not np.isfinite(value):
+        raise GraspRecordError(f"{name} must be finite, got {value}")
+    return value
+
+
+def grasp_row(
+    record: Any,
+    *,
+    hand: Hand,
+    obj: GraspObject,
+    annotator_id: int | None = None,
+    session_id: int | None = None,
+) -> dict[str, Any]:
+    """Validate one grasp record and turn it into the column values of a ``grasps`` row (nothing is written)."""
+    rec = _record_mapping(record)
+    try:
+        joint_names = [str(n) for n in rec.get("joint_names") or []]
+        joint_values = as_float_array(rec.get("joint_values"), "joint_values", shape=(len(joint_names),))
+        actuator_names = [str(n) for n in rec.get("actuator_names") or []]
+        actuator_values = as_float_array(
+            rec.get("actuator_values", np.zeros(len(actuator_names))),
+            "actuator_values",
+            shape=(len(actuator_names),),
+        )
+        base_pos = as_float_array(rec.get("base_pos"), "base_pos", shape=(3,))
+        quat = as_float_array(rec.get("base_quat_wxyz"), "base_quat_wxyz", shape=(4,))
+        keypoints = as_float_array(
+            rec.get("human_keypoints"), "human_keypoints", shape=(21, 3), allow_none=True
+        )
+        angles = as_float_array(rec.get("human_angles"), "human_angles", shape=(20,), allow_none=True)
+        contacts, bodies, fingers = _contacts(rec)
+    except ArrayEncodingError as exc:
+        raise GraspRecordError(f"grasp record: {exc}") from None
+    if not joint_names:
+        raise GraspRecordError(
+            "grasp record: joint_names is required (names are stored with every joint array)"
+        )
+    if len(set(joint_names)) != len(joint_names):
+        raise GraspRecordError("grasp record: joint_names contains duplicates")
+    unknown = sorted(set(joint_names) - set(hand.joint_names)) if hand.joint_names else []
+    if unknown:
+        raise GraspRecordError(f"grasp record: joints {unknown} are not joints of hand {hand.name!r}")
+    norm = float(np.linalg.norm(quat))
+    if abs(norm - 1.0) > 1e-6:
+        raise GraspRecordError(f"grasp record: base_quat_wxyz must be a unit quaternion (norm {norm:.6g})")
+    status = rec.get("status") or "pending"
+    if status not in GRASP_STATUSES:
+        raise GraspRecordError(f"grasp record: status must be one of {GRASP_STATUSES}, got {status!r}")
+    quality = rec.get("quality") or {}
+    lift = rec.get("lift") or {}
+    q = lambda key: rec.get(key, _field(quality, key))
+    lift_value = lambda key, nested: rec.get(key, _field(lift, nested))
+    params = {k: _field(quality, k) if rec.get(k) is None else rec.get(k) for k in ("mu", "rays")}
+    params = {k: v for k, v in params.items() if v is not None}
+    lift_params = rec.get("lift_params", _field(lift, "params")) or {}
+    if dataclasses.is_dataclass(lift_params) and not isinstance(lift_params, type):
+        lift_params = dataclasses.asdict(lift_params)
+    force_closure = q("force_closure")
+    lift_passed = lift_value("lift_passed", "passed")
+    scale = _opt_float(rec.get("object_scale", obj.scale), "object_scale")
+    penetration = rec.get("penetration")
+    if penetration is None and len(contacts):
+        penetration = float(contacts[:, -1].max())
+    return {
+        "session_id": session_id if session_id is not None else rec.get("session_id"),
+        "hand_id": hand.id,
+        "hand_version": int(rec.get("hand_version") or hand.version),
+        "calibration_version": int(rec.get("calibration_version") or 0),
+        "object_id": obj.id,
+        "object_scale": scale,
+        "source": str(rec.get("source") or "capture"),
+        "pose_frame": str(rec.get("pose_frame") or "palm"),
+        "base_pos": encode_array(base_pos),
+        "base_quat_wxyz": encode_array(quat),
+        "joint_names": joint_names,
+        "joint_values": encode_array(joint_values),
+        "actuator_names": actuator_names,
+        "actuator_values": encode_array(actuator_values),
+        "human_keypoints": None if keypoints is None else encode_array(keypoints),
+        "human_angles": None if angles is None else encode_array(angles),
+        "handedness": rec.get("handedness"),
+        "contacts": encode_array(contacts),
+        "contact_bodies": bodies,
+        "contact_fingers": fingers,
+        "force_closure": None if force_closure is None else bool(force_closure),
+        "epsilon": _opt_float(q("epsilon"), "epsilon"),
+        "torque_length": _opt_float(q("torque_length"), "torque_length"),
+        "quality_params": {k: (float(v) if k == "mu" else int(v)) for k, v in params.items()},
+        "penetration": _opt_float(penetration, "penetration"),
+        "lift_passed": None if lift_passed is None else bool(lift_passed),
+        "lift_translation_m": _opt_float(
+            lift_value("lift_translation_m", "translation_m"), "lift_translation_m"
+        ),
+        "lift_rotation_deg": _opt_float(lift_value("lift_rotation_deg", "rotation_deg"), "lift_rotation_deg"),
+        "lift_params": {str(k): v for k, v in dict(lift_params).items()},
+        "status": status,
+        "annotator_id": annotator_id if annotator_id is not None else rec.get("annotator_id"),
+        "meta": dict(rec.get("meta") or {}),
+    }
+
+
+def _resolve(session: Session, rec: Mapping[str, Any], cache: dict) -> tuple[Hand, GraspObject]:
+    hand_name, obj_name = rec.get("hand"), rec.get("object")
+    if not hand_name or not obj_name:
+        raise GraspRecordError("grasp record: 'hand' and 'object' (names) are required")
+    key = (hand_name, obj_name)
+    if key not in cache:
+        cache[key] = (get_hand(session, hand_name), get_object(session, obj_name))
+    return cache[key]
+
+
+def add_grasp(
+    session: Session, record: Any, annotator: User | None = None, session_id: int | None = None
+) -> Grasp:
+    """Store one grasp (validated first; nothing is written if any field is bad). Returns the new row."""
+    rec = _record_mapping(record)
+    hand, obj = _resolve(session, rec, {})
+    values = grasp_row(
+        rec, hand=hand, obj=obj, annotator_id=annotator.id if annotator else None, session_id=session_id
+    )
+    grasp = Grasp(**values)
+    session.add(grasp)
+    session.flush()
+    return grasp
+
+
+def add_grasps(
+    session: Session, records: Iterable[Any], annotator: User | None = None, batch: int = 1000
+) -> int:
+    """Store many grasps with batched INSERTs (executemany) in the caller's transaction; returns how many."""
+    cache: dict = {}
+    pending: list[dict[str, Any]] = []
+    count = 0
+    now = utcnow()
+    table = Grasp.__table__
+    for record in records:
+        rec = _record_mapping(record)
+        hand, obj = _resolve(session, rec, cache)
+        row = grasp_row(rec, hand=hand, obj=obj, annotator_id=annotator.id if annotator else None)
+        row.update(version=1, created_at=now, updated_at=now, reviewer_id=None, reviewed_at=None)
+        pending.append(row)
+        if len(pending) >= batch:
+            session.execute(table.insert(), pending)
+            count += len(pending)
+            pending = []
+    if pending:
+        session.execute(table.insert(), pending)
+        count += len(pending)
+    return count
+
+
+def get_grasp(session: Session, grasp_id: int) -> Grasp:
+    grasp = session.get(Grasp, grasp_id)
+    if grasp is None:
+        raise NotFoundError(f"no grasp {grasp_id}")
+    return grasp
+
+
+def review_grasp(
+    session: Session, grasp_id: int, reviewer: User, decision: str, expected_version: int, note: str = ""
+) -> Review:
+    """Accept or reject a grasp, compare-and-set on its row ``version``.
+
+    Exactly one of two reviewers deciding the same version wins; the other gets :class:`ConflictError` (reload and
+    decide again). Every decision is kept in ``reviews``; the grasp's ``status``/``reviewer_id`` show the latest.
+    """
+    require_role(reviewer, "reviewer", "admin")
+    if decision not in REVIEW_DECISIONS:
+        raise UserError(f"decision must be one of {REVIEW_DECISIONS}, got {decision!r}", code="bad_decision")
+    now = utcnow()
+    result = session.execute(
+        sa.update(Grasp)
+        .where(Grasp.id == grasp_id, Grasp.version == expected_version)
+        .values(
+            status="accepted" if decision == "accept" else "rejected",
+            reviewer_id=reviewer.id,
+            reviewed_at=now,
+            updated_at=now,
+            version=Grasp.version + 1,
+        )
+        .execution_options(synchronize_session=False)
+    )
+    if result.rowcount != 1:
+        current = session.scalar(sa.select(Grasp.version).where(Grasp.id == grasp_id))
+        if current is None:
+            raise NotFoundError(f"no grasp {grasp_id}")
+        raise ConflictError(
+            f"grasp {grasp_id} changed since you loaded it (version {expected_version}, now {current}): reload it"
+        )
+    review = Review(
+        grasp_id=grasp_id,
+        reviewer_id=reviewer.id,
+        decision=decision,
+        note=note or "",
+        grasp_version=expected_version,
+        created_at=now,
+    )
+    session.add(review)
+    session.flush()
+    return review
+
+
+def grasp_reviews(session: Session, grasp_id: int) -> list[Review]:
+    return list(session.scalars(sa.select(Review).where(Review.grasp_id == grasp_id).order_by(Review.id)))
+
+
+@dataclass(frozen=True)
+class Page:
+    """One page of a listing: ``items``, the ``total`` matching, and the ``offset`` of the next page (or None)."""
+
+    items: list[Any]
+    total: int
+    offset: int
+    limit: int
+
+    @property
+    def next_offset(self) -> int | None:
+        nxt = self.offset + len(self.items)
+        return nxt if nxt < self.total else None
+
+
+def grasp_filter(
+    *,
+    hand: str | None = None,
+    category: str | None = None,
+    obj: str | None = None,
+    status: str | Sequence[str] | None = None,
+    annotator_id: int | None = None,
+    session_id: int | None = None,
+) -> list[sa.ColumnElement[bool]]:
+    """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports)."""
+    where: list[sa.ColumnElement[bool]] = []
+    if hand:
+        where.append(Hand.name == hand)
+    if category:
+        where.append(Category.name == category)
+    if obj:
+        where.append(GraspObject.name == obj)
+    if status:
+        statuses = [status] if isinstance(status, str) else list(status)
+        bad = sorted(set(statuses) - set(GRASP_STATUSES))
+        if bad:
+            raise UserError(f"unknown status {bad}: use {', '.join(GRASP_STATUSES)}", code="bad_status")
+        where.append(Grasp.status.in_(statuses))
+    if annotator_id is not None:
+        where.append(Grasp.annotator_id == annotator_id)
+    if session_id is not None:
+        where.append(Grasp.session_id == session_id)
+    return where
+
+
+def joined_grasps(columns: Sequence[Any]) -> sa.Select:
+    return (
+        sa.select(*columns)
+        .select_from(Grasp)
+        .join(Hand, Hand.id == Grasp.hand_id)
+        .join(GraspObject, GraspObject.id == Grasp.object_id)
+        .join(Category, Category.id == GraspObject.category_id)
+    )
+
+
+def list_grasps(
+    session: Session,
+    *,
+    hand: str | None = None,
+    category: str | None = None,
+    obj: str | None = None,
+    status: str | Sequence[str] | None = None,
+    annotator_id: int | None = None,
+    session_id: int | None = None,
+    limit: int = 50,
+    offset: int = 0,
+) -> Page:
+    """Grasps matching the filters, newest first, one page at a time (``limit`` 1..1000)."""
+    if not 1 <= limit <= 1000:
+        raise UserError(f"limit must be between 1 and 1000, got {limit}", code="bad_limit")
+    if offset < 0:
+        raise UserError(f"offset must be >= 0, got {offset}", code="bad_offset")
+    where = grasp_filter(
+        hand=hand, category=category, obj=obj, status=status, annotator_id=annotator_id, session_id=session_id
+    )
+    total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
+    items = list(
+        session.scalars(
+            joined_grasps([Grasp]).where(*where).order_by(Grasp.id.desc()).limit(limit).offset(offset)
+        )
+    )
+    return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
+
+
+def grasp_to_record(grasp: Grasp | Mapping[str, Any]) -> dict[str, Any]:
+    """Decode a stored grasp (ORM row or row mapping) back into a record dict with numpy arrays."""
+    get = (lambda k: grasp[k]) if isinstance(grasp, Mapping) else (lambda k: getattr(grasp, k))
+    contacts = decode_array(get("contacts"))
+    out = {
+        "id": get("id"),
+        "hand_version": get("hand_version"),
+        "calibration_version": get("calibration_version"),
+        "object_scale": get("object_scale"),
+        "source": get("source"),
+        "pose_frame": get("pose_frame"),
+        "base_pos": decode_array(get("base_pos")),
+        "base_quat_wxyz": decode_array(get("base_quat_wxyz")),
+        "joint_names": list(get("joint_names")),
+        "joint_values": decode_array(get("joint_values")),
+        "actuator_names": list(get("actuator_names")),
+        "actuator_values": decode_array(get("actuator_values")),
+        "human_keypoints": decode_array(get("human_keypoints")),
+        "human_angles": decode_array(get("human_angles")),
+        "handedness": get("handedness"),
+        "contacts": contacts,
+        "contact_bodies": list(get("contact_bodies")),
+        "contact_fingers": list(get("contact_fingers")),
+        "force_closure": get("force_closure"),
+        "epsilon": get("epsilon"),
+        "torque_length": get("torque_length"),
+        "quality_params": dict(get("quality_params") or {}),
+        "penetration": get("penetration"),
+        "lift_passed": get("lift_passed"),
+        "lift_translation_m": get("lift_translation_m"),
+        "lift_rotation_deg": get("lift_rotation_deg"),
+        "lift_params": dict(get("lift_params") or {}),
+        "status": get("status"),
+        "annotator_id": get("annotator_id"),
+        "reviewer_id": get("reviewer_id"),
+        "session_id": get("session_id"),
+        "meta": dict(get("meta") or {}),
+        "version": get("version"),
+        "created_at": get("created_at"),
+        "updated_at": get("updated_at"),
+        "reviewed_at": get("reviewed_at"),
+    }
+    return out

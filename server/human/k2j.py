@@ -206,8 +206,12 @@ def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     a, b, e = v[..., 0, :], v[..., 1, :], v[..., 2, :]
     n01 = nv[..., 0] * nv[..., 1]
     n12 = nv[..., 1] * nv[..., 2]
-    cx = (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]) / n01 + (b[..., 1] * e[..., 2] - b[..., 2] * e[..., 1]) / n12
-    cy = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) / n01 + (b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]) / n12
+    cx = (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]) / n01 + (
+        b[..., 1] * e[..., 2] - b[..., 2] * e[..., 1]
+    ) / n12
+    cy = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) / n01 + (
+        b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]
+    ) / n12
     tx, ty = cy * nv[..., 0], -cx * nv[..., 0]
     prior = _FIT_PRIOR * (size * size)[:, None]
     p1x, p1y = px[..., 0], py[..., 0]
@@ -220,7 +224,9 @@ def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     dx *= flip
     dy *= flip
     abd = np.arctan2(ref[..., 0] * dy - ref[..., 1] * dx, ref[..., 0] * dx + ref[..., 1] * dy)
-    elev = np.arctan2(-v[..., 2], px * dx[..., None] + py * dy[..., None])  # (T, 4, 3) angle in the flexion plane
+    elev = np.arctan2(
+        -v[..., 2], px * dx[..., None] + py * dy[..., None]
+    )  # (T, 4, 3) angle in the flexion plane
     fingers = out[:, 4:].reshape(T, 4, 4)
     fingers[..., 0] = abd * _FINGER_SIGN
     fingers[..., 1] = elev[..., 0]

@@ -140,24 +140,24 @@ def _geometry_errors(kp: np.ndarray) -> dict[int, tuple[str, str]]:
     for i in np.flatnonzero((size < lo) | (size > hi) | short.any(axis=1) | flat):
         i = int(i)
         if not lo <= size[i] <= hi:
-            bad[i] = (
-                "bone_length",
+            msg = (
                 f"frame {i}: wrist to middle-finger MCP is {size[i] * 100:.1f} cm, outside "
-                f"{lo * 100:.0f}-{hi * 100:.0f} cm (keypoints must be a human hand in metres, MediaPipe order)",
+                f"{lo * 100:.0f}-{hi * 100:.0f} cm (keypoints must be a human hand in metres, MediaPipe order)"
             )
+            bad[i] = ("bone_length", msg)
         elif short[i].any():
             j = int(np.flatnonzero(short[i])[0])
-            bad[i] = (
-                "zero_bone",
+            msg = (
                 f"frame {i}: bone {bone_name(j)} is {bones[i, j] * 1000:.2f} mm long "
-                f"(under {MIN_BONE_FRACTION:.0%} of the palm size): two keypoints coincide",
+                f"(under {MIN_BONE_FRACTION:.0%} of the palm size): two keypoints coincide"
             )
+            bad[i] = ("zero_bone", msg)
         else:
-            bad[i] = (
-                "degenerate_palm",
+            msg = (
                 f"frame {i}: the palm is degenerate (index MCP, ring MCP and palm centre are nearly collinear, "
-                f"or the middle MCP lies on the palm normal): no palm plane",
+                "or the middle MCP lies on the palm normal): no palm plane"
             )
+            bad[i] = ("degenerate_palm", msg)
     return bad
 
 

@@ -156,4 +156,11 @@ def random_rotations(n: int, rng: np.random.Generator | int | None = None) -> np
     )
 
 
-__all__ = ["PALM_LAYOUT", "SEGMENT_LENGTHS", "fingertips", "forward_kinematics", "random_rotations", "sample_angles"]
+__all__ = [
+    "PALM_LAYOUT",
+    "SEGMENT_LENGTHS",
+    "fingertips",
+    "forward_kinematics",
+    "random_rotations",
+    "sample_angles",
+]

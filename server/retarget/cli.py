@@ -1,0 +1,279 @@
+"""``ufg calibrate ...`` and ``ufg retarget``: fit, inspect and activate JAM calibrations; retarget keypoint files.
+
+``ufg retarget FILE --hand NAME [--out FILE]`` writes JSON lines, one per keypoint frame:
+``{"frame": t, "joints": {name: rad}, "actuators": {name: value}, "residual": rad}``; a frame K2J rejects gives
+``{"frame": t, "error": "..."}`` and the run goes on. The hand's active calibration is used unless
+``--calibration`` says otherwise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.errors import UserError
+from server.retarget.errors import RetargetError
+
+
+# -- helpers ---------------------------------------------------------------------------------------------------------
+def _load_hand(name: str):
+    from server.robots import load_hand
+
+    return load_hand(name)
+
+
+def load_keypoint_file(path: str | Path, handedness: str | None = None) -> tuple[np.ndarray, str, dict[int, str]]:
+    """Keypoints ``(T, 21, 3)`` metres (NaN rows for frames with no hand), handedness, per-frame errors.
+
+    Any format ``server.human.io.read_keypoints`` reads (``.npy``, keypoint JSON, MediaPipe Tasks JSON);
+    ``handedness`` overrides the file's.
+    """
+    from server.human.io import read_keypoints
+
+    recording = read_keypoints(path, handedness=handedness)
+    return recording.keypoints, recording.handedness, dict(recording.errors)
+
+
+def _calibration_for(desc: Any, which: str):
+    """``"active"`` (default): the store's active one; ``"default"``/``"0"``: none; ``N``: that version; a path."""
+    from server.retarget.calibration import Calibration, active_calibration, check_calibration, load_calibration
+
+    if which in ("default", "0", "none"):
+        return None
+    if which == "active":
+        calib = active_calibration(desc.name)
+    elif which.isdigit():
+        calib = load_calibration(desc.name, int(which))
+    else:
+        path = Path(which)
+        if not path.is_file():
+            raise RetargetError(f"--calibration {which!r}: not 'active', 'default', a version number or a file",
+                                code="calibration")
+        calib = Calibration.from_json(path.read_text())
+    if calib is not None:
+        for w in check_calibration(calib, desc):
+            print(f"ufg: warning: {w}", file=sys.stderr)
+    return calib
+
+
+def _roles_if_unmapped(desc: Any):
+    """Measured joint roles for fingers with no mapping block (imported hands); None when all are mapped."""
+    missing = [f for f in desc.fingers if f not in (desc.mapping or {})]
+    if not missing:
+        return None
+    try:
+        from server.retarget.robot_fk import joint_roles
+
+        return joint_roles(desc)
+    except UserError:
+        return None
+
+
+def _fmt(x: float | None, unit: str, digits: int = 4) -> str:
+    return "-" if x is None else f"{x:.{digits}f} {unit}"
+
+
+def _print_calibration(calib, out=sys.stdout) -> None:
+    print(f"hand {calib.hand}  calibration v{calib.version}  samples {calib.sample_count}  "
+          f"created {calib.created_at or '-'}  author {calib.author or '-'}", file=out)
+    if calib.fingertips:
+        print(f"fit with fingertip consistency, weight {calib.weight:g} rad^2/mm^2"
+              + (f", human->robot scale {calib.tip_scale:.3f}" if calib.tip_scale else ""), file=out)
+    print(f"{'finger':8} {'samples':>7} {'joint RMS':>12} {'joint max':>12} {'tip mean':>11} {'tip max':>11}  limits",
+          file=out)
+    for f, r in calib.residuals.items():
+        print(f"{f:8} {r.samples:7d} {_fmt(r.joint_rms, 'rad'):>12} {_fmt(r.joint_max, 'rad'):>12} "
+              f"{_fmt(r.fingertip_mm, 'mm', 2):>11} {_fmt(r.fingertip_max_mm, 'mm', 2):>11}  "
+              f"{'active' if r.limits_active else '-'}", file=out)
+    for f, block in calib.blocks.items():
+        print(f"[{f}] human {block.human}", file=out)
+        for name, row, b in zip(block.robot, block.W, block.b):
+            print(f"  {name:28} = " + " ".join(f"{w:+.4f}" for w in row) + f"  {b:+.4f}", file=out)
+
+
+# -- handlers --------------------------------------------------------------------------------------------------------
+def cmd_fit(args: argparse.Namespace) -> int:
+    from server.retarget.calibration import activate_calibration, fit_calibration, save_calibration
+    from server.retarget.samples import read_samples
+
+    desc = _load_hand(args.hand)
+    samples = read_samples(args.samples, handedness=args.handedness)
+    if samples.hand and samples.hand != desc.name:
+        print(f"ufg: warning: samples were recorded for {samples.hand!r}, fitting {desc.name!r}", file=sys.stderr)
+    tip_fk = None
+    try:
+        from server.retarget.robot_fk import RobotFK
+
+        tip_fk = RobotFK(desc).tip_fk
+    except UserError as exc:
+        if args.fingertips:
+            raise
+        print(f"ufg: warning: no robot FK for fingertip errors ({exc})", file=sys.stderr)
+    fingers = args.fingers.split(",") if args.fingers else None
+    calib = fit_calibration(
+        desc, samples, fingertips=args.fingertips, weight=args.weight, tip_fk=tip_fk,
+        regularization=args.regularize, fingers=fingers, human_palm_size=args.human_palm_size,
+        author=args.author, note=args.note,
+    )
+    if not args.no_save:
+        save_calibration(calib)
+        if args.activate:
+            activate_calibration(desc.name, calib.version, by=args.author)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(calib.to_json())
+    if args.json:
+        print(calib.to_json(), end="")
+    else:
+        _print_calibration(calib)
+        if not args.no_save:
+            state = "active" if args.activate else f"not active (ufg calibrate activate {desc.name} {calib.version})"
+            print(f"saved as {desc.name} v{calib.version}, {state}")
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from server.retarget.calibration import active_version, list_calibrations, load_calibration
+    from server.retarget.mapping import JointMapping
+
+    versions = list_calibrations(args.hand)
+    active = active_version(args.hand)
+    version = active if args.version is None else args.version
+    if args.json:
+        payload: dict[str, Any] = {"hand": args.hand, "versions": versions, "active": active}
+        if version:
+            payload["calibration"] = load_calibration(args.hand, version).to_dict()
+        print(json.dumps(payload, indent=1))
+        return 0
+    print(f"hand {args.hand}: versions {versions or 'none'}; active: {'v' + str(active) if active else 'default (v0)'}")
+    if version:
+        _print_calibration(load_calibration(args.hand, version))
+    else:
+        desc = _load_hand(args.hand)
+        jam = JointMapping.from_description(desc, roles=_roles_if_unmapped(desc))
+        print("default mapping (hand description" + (", derived blocks" if not desc.mapping else "") + "):")
+        for f, block in jam.blocks.items():
+            print(f"[{f}] human {block.human}")
+            for name, row, b in zip(block.robot, block.W, block.b):
+                print(f"  {name:28} = " + " ".join(f"{w:+.4f}" for w in row) + f"  {b:+.4f}")
+    return 0
+
+
+def cmd_activate(args: argparse.Namespace) -> int:
+    from server.retarget.calibration import activate_calibration
+
+    version = activate_calibration(args.hand, args.version)
+    print(f"{args.hand}: active calibration is now " + (f"v{version}" if version else "the default mapping (v0)"))
+    return 0
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from server.retarget.record import prompt_targets, read_targets, record_samples
+
+    desc = _load_hand(args.hand)
+    kp, handedness, file_errors = load_keypoint_file(args.keypoints, args.handedness)
+    if args.targets:
+        targets = read_targets(args.targets)
+    else:
+        if not args.frames:
+            raise RetargetError("give --targets FILE, or --frames 10,250,... to be prompted for robot postures")
+        try:
+            frames = [int(f) for f in args.frames.split(",") if f.strip()]
+        except ValueError:
+            raise RetargetError(f"--frames {args.frames!r}: a comma-separated list of frame numbers") from None
+        targets = prompt_targets(frames, desc.joint_names, degrees=args.degrees)
+    samples = record_samples(kp, targets, desc.joint_names, handedness=handedness, window=args.window, hand=desc.name)
+    samples.check_against(desc.joint_names, desc.limits, desc.name)
+    samples.write(args.out)
+    print(f"wrote {len(samples)} samples for {desc.name} to {args.out}")
+    return 0
+
+
+def cmd_retarget(args: argparse.Namespace) -> int:
+    from server.retarget.retargeter import Retargeter
+
+    desc = _load_hand(args.hand)
+    kp, handedness, file_errors = load_keypoint_file(args.file, args.handedness)
+    calib = _calibration_for(desc, args.calibration)
+    retargeter = Retargeter(desc, calibration=calib, on_mismatch=args.on_mismatch, roles=_roles_if_unmapped(desc))
+    result, valid, errors = retargeter.retarget_frames(kp, handedness)
+    row_of = {int(t): k for k, t in enumerate(valid)}
+    out = open(args.out, "w") if args.out else sys.stdout
+    try:
+        for t in range(kp.shape[0]):
+            if t in row_of:
+                line = {"frame": t, **result.frame(row_of[t])}
+            else:
+                line = {"frame": t, "error": file_errors.get(t) or errors.get(t, "invalid frame")}
+            out.write(json.dumps(line) + "\n")
+    finally:
+        if args.out:
+            out.close()
+    version = getattr(calib, "version", 0) if calib is not None else 0
+    print(f"retargeted {len(valid)}/{kp.shape[0]} frames to {desc.name} (calibration v{version})"
+          + (f"; {len(errors)} invalid frames" if errors else "")
+          + (f"; wrote {args.out}" if args.out else ""), file=sys.stderr)
+    return 0
+
+
+# -- registration ----------------------------------------------------------------------------------------------------
+def register(subparsers: argparse._SubParsersAction) -> None:
+    cal = subparsers.add_parser("calibrate", help="fit, show and activate JAM calibrations (W, b per finger)")
+    csub = cal.add_subparsers(dest="calibrate_command", metavar="ACTION")
+    cal.set_defaults(func=lambda a: (cal.print_help(), 2)[1])
+
+    fit = csub.add_parser("fit", help="fit W and b per finger from paired samples (saved as the next version)")
+    fit.add_argument("hand")
+    fit.add_argument("samples", help="samples file (.json or .csv, see docs/calibration.md)")
+    fit.add_argument("--fingertips", action="store_true", help="add the fingertip-position consistency term")
+    fit.add_argument("--weight", type=float, default=1e-3, help="fingertip weight, rad^2 per mm^2 (default 1e-3)")
+    fit.add_argument("--regularize", type=float, default=0.0,
+                     help="ridge towards the current mapping, for samples that do not move every human joint")
+    fit.add_argument("--fingers", help="comma-separated fingers to fit (default: every finger the samples set)")
+    fit.add_argument("--human-palm-size", type=float, default=None,
+                     help="human wrist-to-middle-MCP length in metres when the samples have no keypoints")
+    fit.add_argument("--handedness", choices=("right", "left"), default=None)
+    fit.add_argument("--author", default="")
+    fit.add_argument("--note", default="")
+    fit.add_argument("--out", help="also write the calibration JSON here")
+    fit.add_argument("--activate", action="store_true", help="make the new version the active one")
+    fit.add_argument("--no-save", action="store_true", help="do not add a version to the calibration store")
+    fit.add_argument("--json", action="store_true", help="print the calibration as JSON")
+    fit.set_defaults(func=cmd_fit)
+
+    show = csub.add_parser("show", help="list a hand's calibrations and show the active (or a given) one")
+    show.add_argument("hand")
+    show.add_argument("--version", type=int, default=None)
+    show.add_argument("--json", action="store_true")
+    show.set_defaults(func=cmd_show)
+
+    act = csub.add_parser("activate", help="make a calibration version active (0 = the default mapping)")
+    act.add_argument("hand")
+    act.add_argument("version", type=int)
+    act.set_defaults(func=cmd_activate)
+
+    rec = csub.add_parser("record", help="pair keypoint frames with robot joint targets into a samples file")
+    rec.add_argument("--hand", required=True)
+    rec.add_argument("--keypoints", required=True, help="keypoint recording (.npy, keypoint JSON, MediaPipe JSON)")
+    rec.add_argument("--targets", help="robot targets per frame (.json or .csv); without it you are prompted")
+    rec.add_argument("--frames", help="frames to prompt for, comma-separated (with no --targets)")
+    rec.add_argument("--degrees", action="store_true", help="prompted values are in degrees")
+    rec.add_argument("--window", type=int, default=1, help="average this many frames around each target (odd)")
+    rec.add_argument("--handedness", choices=("right", "left"), default=None)
+    rec.add_argument("--out", required=True)
+    rec.set_defaults(func=cmd_record)
+
+    ret = subparsers.add_parser("retarget", help="retarget a keypoint file to a robot hand (JSON lines per frame)")
+    ret.add_argument("file", help="keypoints (T, 21, 3) metres: .npy, keypoint JSON or MediaPipe Tasks JSON")
+    ret.add_argument("--hand", required=True)
+    ret.add_argument("--out", help="output file (default: stdout)")
+    ret.add_argument("--handedness", choices=("right", "left"), default=None, help="default: the file's, else right")
+    ret.add_argument("--on-mismatch", choices=("error", "mirror"), default="error",
+                     help="a left human hand on a right robot hand (or vice versa): fail, or drive it mirrored")
+    ret.add_argument("--calibration", default="active", help="'active' (default), 'default', a version, or a file")
+    ret.set_defaults(func=cmd_retarget)

@@ -1,0 +1,153 @@
+"""Import of the real third-party objects in ../shared/data/objects: YCB mug and power drill (MJCF with convex
+parts), YCB knife (with its convex-decomposition OBJ), YCB hammer (CoACD, cached), the UniFucGrasp bottle with its
+broken/duplicate faces; each stored object compiles in MuJoCo, drops onto a plane and comes to rest."""
+
+from __future__ import annotations
+
+import time
+
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import require_shared
+from server.objects import import_object, list_objects, load_object, settle_on_plane
+from server.objects.decompose import DecompositionParams
+from server.objects.errors import ObjectError, ObjectNameTakenError
+from server.objects.massprops import satisfies_triangle_inequality
+from server.objects.mjcf import compile_object
+
+pytestmark = pytest.mark.shared
+
+
+def _ycb(name: str):
+    return require_shared("objects", "ycb_object_sim", "objects", "ycb", f"{name}.xml")
+
+
+def _store_is_clean(ufg_env) -> bool:
+    store = ufg_env / "objects"
+    return not store.exists() or not [p for p in store.iterdir() if p.name.startswith(".")]
+
+
+def _assert_stored_and_settles(obj, n_parts: int) -> None:
+    assert obj.name in list_objects() and not obj.bundled
+    assert len(obj.collision_parts) == n_parts and all(p.is_file() for p in obj.collision_parts)
+    assert obj.mass > 0 and satisfies_triangle_inequality(obj.inertia)
+    assert np.all(obj.com >= obj.bounds[0]) and np.all(obj.com <= obj.bounds[1])
+    model = compile_object(obj)
+    body = model.body("object").id
+    assert sum(1 for g in range(model.ngeom) if model.geom_bodyid[g] == body and model.geom_contype[g]) == n_parts
+    assert np.isclose(model.body_mass[body], obj.mass)
+    result = settle_on_plane(obj)
+    assert result.at_rest, result
+    assert result.contacts >= 1 and result.lowest_point > -0.005
+
+
+@pytest.mark.parametrize("ycb_name, category", [("025_mug", "mug"), ("035_power_drill", "drill")])
+def test_ycb_mjcf_imports_with_its_convex_parts(ufg_env, ycb_name, category):
+    path = _ycb(ycb_name)
+    spec = mujoco.MjSpec.from_file(str(path))
+    reference = spec.compile()
+    ref_body = reference.body("object_entity").id
+    n_contact = sum(1 for g in range(reference.ngeom) if reference.geom_contype[g] and reference.geom_bodyid[g])
+    result = import_object(path, category)
+    obj = result.description
+    assert obj.name == ycb_name and obj.category == category and result.collision_source == "mjcf"
+    assert np.isclose(obj.mass, reference.body_mass[ref_body])  # the MJCF author's mass is kept
+    assert 0.05 < np.max(obj.size) < 0.25  # metres, as in the source
+    assert obj.mass_source == "convex_hull" and any("convex hull" in n for n in result.notes)
+    _assert_stored_and_settles(obj, n_contact)
+    # the stored collision parts sit where the MJCF's contact STLs are (the body frame is the mesh files' frame)
+    source_parts = [trimesh.load(p, force="mesh") for p in (path.parents[2] / "ycb" / ycb_name).glob("contact*.stl")]
+    stored_parts = [trimesh.load(p, force="mesh") for p in obj.collision_parts]
+    assert len(source_parts) == n_contact
+    for agg in (np.min, np.max):
+        k = 0 if agg is np.min else 1
+        assert np.allclose(agg([m.bounds[k] for m in stored_parts], axis=0),
+                           agg([m.bounds[k] for m in source_parts], axis=0), atol=1e-5)
+    assert _store_is_clean(ufg_env)
+
+
+def test_ycb_knife_with_its_convex_decomposition_obj(ufg_env):
+    folder = require_shared("objects", "ycb_knife_hammer", "032_knife")
+    decomp = folder / "decomp.obj"
+    n_objects = sum(1 for line in decomp.read_text().splitlines() if line.startswith("o "))
+    result = import_object(folder / "nontextured.stl", "other", collision=decomp)
+    obj = result.description
+    assert obj.name == "032_knife", "a generic stem (nontextured) takes the folder's name"
+    assert result.collision_source == "file"
+    _assert_stored_and_settles(obj, n_objects)
+
+
+def test_ycb_hammer_via_coacd_is_cached(ufg_env):
+    stl = require_shared("objects", "ycb_knife_hammer", "048_hammer", "nontextured.stl")
+    params = DecompositionParams(threshold=0.25, max_convex_hull=6)
+    t0 = time.perf_counter()
+    first = import_object(stl, "other", decomposition=params)
+    t_first = time.perf_counter() - t0
+    assert first.collision_source == "coacd"
+    obj = first.description
+    assert 1 <= len(obj.collision_parts) <= 6
+    parts = [trimesh.load(p, force="mesh") for p in obj.collision_parts]
+    assert all(np.isclose(p.volume, p.convex_hull.volume, rtol=1e-6) for p in parts)
+    # the parts cover the hammer: together they span its bounding box
+    lo = np.min([p.bounds[0] for p in parts], axis=0)
+    hi = np.max([p.bounds[1] for p in parts], axis=0)
+    assert np.allclose(lo, obj.bounds[0], atol=0.01) and np.allclose(hi, obj.bounds[1], atol=0.01)
+    _assert_stored_and_settles(obj, len(parts))
+    second = import_object(stl, "other", name="hammer_again", decomposition=params)
+    assert second.collision_source == "coacd-cache"
+    assert len(second.description.collision_parts) == len(parts)
+    assert list((ufg_env / "cache" / "coacd").glob("*.npz")), "decompositions are cached under settings.cache_dir"
+    assert t_first < 30
+
+
+def test_unifucgrasp_bottle_with_broken_faces_is_repaired(ufg_env):
+    path = require_shared("objects", "unifucgrasp_objects", "bottle.obj")
+    raw = trimesh.load(path, process=False, force="mesh")
+    sorted_faces = np.sort(raw.faces, axis=1)
+    n_unique = len(np.unique(sorted_faces, axis=0))
+    result = import_object(path, "bottle", mass=0.4, decomposition=DecompositionParams(threshold=0.3))
+    report = result.repair
+    assert report.faces_in == len(raw.faces)
+    assert report.duplicate_faces >= len(raw.faces) - n_unique > 1000
+    assert report.faces_out <= n_unique and report.nonmanifold_edges < report.faces_out
+    assert not report.watertight and result.description.mass_source == "convex_hull"
+    assert "duplicate faces removed" in report.summary()
+    obj = result.description
+    assert np.isclose(obj.mass, 0.4) and 0.25 < obj.size[2] < 0.3
+    stored = trimesh.load(obj.visual_mesh, process=False, force="mesh")
+    assert len(stored.faces) == report.faces_out and stored.unique_faces().all()
+    _assert_stored_and_settles(obj, len(obj.collision_parts))
+
+
+def test_units_check_on_a_real_mesh_in_millimetres(ufg_env, tmp_path):
+    path = require_shared("objects", "unifucgrasp_objects", "bottle.obj")
+    mesh = trimesh.load(path, process=False, force="mesh")
+    mm = tmp_path / "bottle_mm.stl"
+    trimesh.Trimesh(mesh.vertices * 1000.0, mesh.faces, process=False).export(mm)
+    with pytest.raises(ObjectError) as err:
+        import_object(mm, "bottle")
+    assert err.value.code == "units"
+    assert "millimetres" in str(err.value) and "--scale 0.001" in str(err.value)
+    assert _store_is_clean(ufg_env) and "bottle_mm" not in list_objects()
+    with pytest.raises(ObjectError, match="too small") as small:
+        import_object(path, "bottle", scale=0.01)
+    assert small.value.code == "units"
+    fixed = import_object(mm, "bottle", scale=0.001).description
+    assert np.isclose(fixed.scale, 0.001) and np.allclose(fixed.size, mesh.extents, rtol=1e-4)
+    assert compile_object(fixed).body("object").mass[0] == pytest.approx(fixed.mass)
+
+
+def test_name_taken_and_force(ufg_env):
+    path = _ycb("025_mug")
+    first = import_object(path, "mug", name="mug_ycb")
+    with pytest.raises(ObjectNameTakenError):
+        import_object(path, "mug", name="mug_ycb")
+    with pytest.raises(ObjectNameTakenError, match="bundled"):
+        import_object(path, "mug", name="mug_small", force=True)
+    replaced = import_object(path, "mug", name="mug_ycb", mass=0.118, force=True).description
+    assert replaced.mass == pytest.approx(0.118) and first.description.mass != pytest.approx(0.118)
+    assert load_object("mug_ycb").mass == pytest.approx(0.118)
+    assert _store_is_clean(ufg_env)

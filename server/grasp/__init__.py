@@ -12,12 +12,16 @@ from server.grasp.cones import friction_cone_forces, tangent_basis
 from server.grasp.errors import GraspInputError, GraspRecordError
 from server.grasp.lp import lp_closure_margin, lp_force_closure
 from server.grasp.quality import GraspQuality, evaluate, evaluate_contacts
+from server.grasp.record import CONTACT_COLUMNS, GRASP_STATUSES, GraspRecord
 from server.grasp.wrenches import contact_wrenches
 
 __all__ = [
+    "CONTACT_COLUMNS",
     "ClosureResult",
+    "GRASP_STATUSES",
     "GraspInputError",
     "GraspQuality",
+    "GraspRecord",
     "GraspRecordError",
     "contact_wrenches",
     "evaluate",

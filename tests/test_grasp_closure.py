@@ -1,0 +1,75 @@
+"""The fast force-closure test against the references: the LP on 10k random contact sets, the plain hull's epsilon
+on a few hundred (same decision, same epsilon to 1e-9)."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from server.grasp import contact_wrenches, hull_force_closure, lp_force_closure, plain_hull_force_closure
+from server.grasp.samples import KINDS, random_contact_set
+
+
+def random_wrench_sets(seed: int, count: int, sizes: tuple[int, ...]):
+    rng = np.random.default_rng(seed)
+    for i in range(count):
+        kind = KINDS[i % len(KINDS)]
+        n = int(rng.choice(sizes))
+        points, normals, center, length = random_contact_set(rng, n, kind)
+        mu = float(rng.choice([0.3, 0.5, 0.8]))
+        yield kind, n, contact_wrenches(points, normals, center, length, mu=mu, rays=6)
+
+
+@pytest.mark.slow
+def test_decisions_equal_the_lp_on_10k_random_contact_sets():
+    mismatches = []
+    methods: Counter[str] = Counter()
+    closed = 0
+    for i, (kind, n, W) in enumerate(random_wrench_sets(2026, 10_000, (2, 3, 4, 5, 6))):
+        ours = hull_force_closure(W)
+        methods[ours.method] += 1
+        closed += ours.force_closure
+        if ours.force_closure != lp_force_closure(W):
+            mismatches.append((i, kind, n, ours.epsilon))
+    assert not mismatches, mismatches[:10]
+    # a real mix: both answers common, and every early exit exercised
+    assert 2000 < closed < 8000
+    assert {"rank", "probe", "cutting_plane"} <= set(methods), methods
+
+
+def test_epsilon_equals_the_plain_hull_on_300_random_contact_sets():
+    worst = 0.0
+    closed = 0
+    for kind, n, W in random_wrench_sets(7, 300, (3, 4, 5, 6, 8, 10)):
+        ours, ref = hull_force_closure(W), plain_hull_force_closure(W)
+        assert ours.force_closure == ref.force_closure, (kind, n, ours, ref)
+        worst = max(worst, abs(ours.epsilon - ref.epsilon))
+        closed += ref.force_closure
+        if ours.force_closure:
+            # the certificate: no wrench lies beyond the reported nearest facet
+            assert np.max(W @ ours.weakest_direction) == pytest.approx(ours.epsilon, abs=1e-9)
+    assert worst <= 1e-9
+    assert 60 < closed < 280
+
+
+def test_epsilon_matches_on_large_contact_sets():
+    rng = np.random.default_rng(99)
+    for n in (15, 20):
+        for kind in ("sphere", "box", "pinch"):
+            W = contact_wrenches(*random_contact_set(rng, n, kind))
+            ours, ref = hull_force_closure(W), plain_hull_force_closure(W)
+            assert ours.force_closure == ref.force_closure
+            assert ours.epsilon == pytest.approx(ref.epsilon, abs=1e-9)
+
+
+def test_row_order_and_duplicates_do_not_change_the_answer():
+    rng = np.random.default_rng(4)
+    W = contact_wrenches(*random_contact_set(rng, 6, "sphere"))
+    base = hull_force_closure(W)
+    assert base.force_closure
+    for _ in range(10):
+        shuffled = np.vstack([W, W[:7]])[rng.permutation(W.shape[0] + 7)]
+        again = hull_force_closure(shuffled)
+        assert again.force_closure and again.epsilon == pytest.approx(base.epsilon, abs=1e-12)

@@ -57,6 +57,13 @@ FLEXION = {
         "ring": {"ri_pro_act": 1, "ri_mid_act": -1}, "little": {"li_pro_act": -1, "li_mid_act": -1},
     },
 }
+# The robot's counterparts of K2J's palm keypoints 0, 5, 9, 13, 17: the wrist point (in the palm body) and the MCP
+# flexion joints of index, middle, ring, little. hand.toml's [palm] must be K2J's palm frame built from them.
+PALM_KEYPOINTS = {
+    "inspire": ((0.0, 0.0, 0.0), ("index_proximal", "middle_proximal", "ring_proximal", "little_proximal")),
+    "shadow": ((0.0, 0.0, 0.0), ("rh_FFJ3", "rh_MFJ3", "rh_RFJ3", "rh_LFJ3")),
+    "hnu": ((0.0, 0.0, 0.0), ("in_pro_joint", "mi_pro_joint", "ri_pro_joint", "li_pro_joint")),
+}
 OPPOSITION = {
     "inspire": {"thumb_yaw_act": 1},
     "shadow": {"rh_A_THJ5": 1, "rh_A_THJ4": 1},
@@ -107,7 +114,8 @@ def palm_pose(hand: Hand, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
     body = hand.model.body(palm["body"]).id
     R_body = data.xmat[body].reshape(3, 3)
     R_off = np.zeros(9)
-    mujoco.mju_quat2Mat(R_off, np.asarray(palm["quat_wxyz"], dtype=float))
+    quat = np.asarray(palm["quat_wxyz"], dtype=float)
+    mujoco.mju_quat2Mat(R_off, quat / np.linalg.norm(quat))
     R = R_body @ R_off.reshape(3, 3)
     return R, data.xpos[body] + R_body @ np.asarray(palm["pos"], dtype=float)
 
@@ -175,7 +183,7 @@ def test_hand_toml_names_exist_in_the_model(name):
     model_actuators = [model.actuator(a).name for a in range(model.nu)]
     assert sorted(hand.actuators) == sorted(model_actuators)
     model.body(t["palm"]["body"])  # raises KeyError when missing
-    assert len(t["palm"]["pos"]) == 3 and np.linalg.norm(t["palm"]["quat_wxyz"]) == pytest.approx(1.0)
+    assert len(t["palm"]["pos"]) == 3 and np.linalg.norm(t["palm"]["quat_wxyz"]) == pytest.approx(1.0, abs=1e-5)
     assert set(t["fingers"]) == {"thumb", "index", "middle", "ring", "little"}
     finger_joints = []
     for finger, spec in t["fingers"].items():
@@ -217,25 +225,47 @@ def test_mapping_blocks_use_contract_names_and_shapes(name):
 
 
 @pytest.mark.parametrize("name", BUNDLED)
+def test_palm_frame_is_k2j_palm_frame_of_the_robot_hand(name):
+    """[palm] is what K2J's construction gives on the robot's wrist point and MCP joint centres at q = 0."""
+    from server.human.keypoints import palm_frame
+
+    hand = load(name)
+    data = mujoco.MjData(hand.model)
+    mujoco.mj_forward(hand.model, data)
+    body = hand.model.body(hand.toml["palm"]["body"]).id
+    R_body, p_body = data.xmat[body].reshape(3, 3), data.xpos[body]
+    wrist, mcps = PALM_KEYPOINTS[name]
+    kp = np.zeros((1, 21, 3))
+    kp[0, 0] = p_body + R_body @ np.asarray(wrist)
+    for k, joint in zip((5, 9, 13, 17), mcps):
+        kp[0, k] = data.xanchor[hand.model.joint(joint).id]
+    R_k2j, centre = palm_frame(kp)
+    R, p = palm_pose(hand, data)
+    assert np.allclose(p, centre[0], atol=2e-4), (p, centre[0])
+    assert np.allclose(R, R_k2j[0], atol=2e-3), (R, R_k2j[0])
+
+
+@pytest.mark.parametrize("name", BUNDLED)
 def test_palm_frame_follows_the_contract(name):
     """Middle fingertip at +x, thumb side +y, fingers flex towards -z (z out of the back of the hand)."""
     hand = load(name)
     data = mujoco.MjData(hand.model)
     mujoco.mj_forward(hand.model, data)
-    R, _ = palm_pose(hand, data)
+    R, p = palm_pose(hand, data)
     assert np.allclose(R.T @ R, np.eye(3), atol=1e-9) and np.linalg.det(R) == pytest.approx(1.0)
     tips = {f: tip_in_palm(hand, data, f) for f in hand.toml["fingers"]}
     middle = tips["middle"]
-    assert middle[0] > 0.06 and abs(middle[1]) < 0.1 * middle[0] and abs(middle[2]) < 0.2 * middle[0]
+    # K2J's x points from the palm centre to the middle MCP, ~15-25 degrees radial of the finger itself
+    assert middle[0] > 0.06 and np.degrees(np.arctan2(abs(middle[1]), middle[0])) < 35.0
+    assert abs(middle[2]) < 0.2 * middle[0]
     assert tips["index"][1] > tips["middle"][1] > tips["ring"][1] > tips["little"][1]
     thumb_base = hand.model.jnt_bodyid[hand.model.joint(hand.toml["fingers"]["thumb"]["joints"][0]).id]
-    _, p = palm_pose(hand, data)
     assert (R.T @ (data.xpos[thumb_base] - p))[1] > 0.0
     assert tips["thumb"][1] > tips["index"][1]
     # flexing every finger but the thumb moves the tips to the palm side (-z)
     ctrl = rest_ctrl(hand)
     for finger in ("index", "middle", "ring", "little"):
-        for a in _finger_actuators(hand, finger, flexion_only=True):
+        for a in _finger_actuators(hand, finger):
             ctrl[a] = _flex_target(hand, a, 0.6)
     closed = settle(hand, ctrl)
     for finger in ("index", "middle", "ring", "little"):
@@ -255,7 +285,8 @@ def test_coupling_matrix_is_what_the_simulation_does(name):
     lo, hi = hand.model.actuator_ctrlrange[hand.actuator_index()].T
     for a in range(len(hand.actuators)):
         ctrl = base.copy()
-        ctrl[a] = lo[a] + 0.7 * (hi[a] - lo[a])
+        far = hi[a] if hi[a] - base[a] >= base[a] - lo[a] else lo[a]
+        ctrl[a] = base[a] + 0.7 * (far - base[a])
         q = joint_values(hand, settle(hand, ctrl))
         expected = J @ ctrl
         assert np.allclose(q, expected, atol=0.02), (hand.actuators[a], q - expected)

@@ -57,7 +57,9 @@
     <body name="palm" childclass="inspire" gravcomp="1">
       <!-- Palm housing: wrist flange to the knuckle row, the actuators live in it (mass of the real hand ~0.54 kg). -->
       <geom name="palm_box" class="palm" pos="0.0485 -0.002 -0.0003" size="0.0485 0.0405 0.0225" mass="0.35"/>
-      <site name="palm_centre" pos="0.053 0.013 0.0" size="0.004" rgba="0.1 0.6 1 1"/>
+      <!-- the palm frame of hand.toml: K2J's construction on the wrist flange centre and the four MCP joint centres -->
+      <site name="palm_centre" pos="0.08397 0.00269 0.00183" quat="0.975326 -0.002272 -0.010532 0.220508" size="0.004"
+            rgba="0.1 0.6 1 1"/>
 
       <!-- Thumb: yaw (rotation about the palm's long axis, opposition), then three flexion joints in one plane. -->
       <body name="thumb_base" pos="0.0375 0.02045 -0.01496" gravcomp="1">

@@ -106,6 +106,10 @@ class ObjectDescription:
     ``scale`` is metres per mesh-file unit, applied to ``visual_mesh`` and every ``collision_parts`` file when the
     object is put into MuJoCo; every other length here (``com``, ``inertia``, ``radius``, ``bounds``, functional
     regions) is already in metres. ``collision_parts`` are convex meshes (MuJoCo collides the convex hull of each).
+    ``bounds (2,3)`` is the axis-aligned box ``[min, max]`` around the visual mesh and the collision parts (object
+    frame, metres): ``-bounds[0, 2]`` lifts the object's lowest point onto z = 0. ``mass_source`` says where the
+    inertia came from: ``mesh`` (watertight), ``convex_hull`` (mesh not watertight), ``collision_parts`` (the union
+    of the convex parts). ``notes`` are the importer's remarks (repairs, assumptions).
     """
 
     name: str

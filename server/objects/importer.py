@@ -256,6 +256,8 @@ def import_object(
 
     scaled = visual.copy()
     scaled.apply_scale(scale)
+    bounds = np.vstack([scaled.bounds, *[p.bounds * scale for p in parts]])
+    bounds = np.array([bounds[0::2].min(axis=0), bounds[1::2].max(axis=0)])
     props = mass_properties(scaled, mass=mass if mass is not None else loaded.mass, density=density)
     if props.source == "convex_hull":
         notes.append("the mesh is not watertight: centre of mass and inertia come from its convex hull")
@@ -280,7 +282,7 @@ def import_object(
             source["collision_file"] = str(Path(collision).resolve())
         text = object_toml_text(
             name=name, category=category, visual="visual.obj", collision=files, mass=props.mass, com=props.com,
-            inertia=props.inertia, radius=props.radius, bounds=scaled.bounds, scale=scale,
+            inertia=props.inertia, radius=props.radius, bounds=bounds, scale=scale,
             description=description or f"imported from {src.name}", mass_source=props.source, notes=notes,
             source=source,
         )

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import numpy as np
 from scipy.optimize import linprog
-from scipy.sparse import csr_array, hstack, identity
 
 from server.grasp.closure import check_wrenches
 
@@ -41,7 +40,7 @@ def lp_closure_margin(wrenches: object) -> float:
     b_eq = np.zeros(7)
     b_eq[6] = 1.0
     # t - lam_k <= 0
-    a_ub = hstack([-identity(k, format="csr"), csr_array(np.ones((k, 1)))], format="csr")
+    a_ub = np.hstack([-np.eye(k), np.ones((k, 1))])
     bounds = [(0.0, None)] * k + [(None, 1.0)]
     res = linprog(cost, A_ub=a_ub, b_ub=np.zeros(k), A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs")
     if res.status == 2:  # infeasible: the origin is not a convex combination of the wrenches

@@ -97,13 +97,14 @@ _FINGER_MCP = [5, 9, 13, 17]
 _FINGER_CHILD = [[6, 7, 8], [10, 11, 12], [14, 15, 16], [18, 19, 20]]
 _FINGER_PARENT = [[5, 6, 7], [9, 10, 11], [13, 14, 15], [17, 18, 19]]
 _FINGER_SIGN = np.array(ABDUCTION_SIGN[1:])
-_PLANE_WEIGHT = 0.25
-"""How much the finger's bend plane counts, against the proximal phalanx's own projection, in the estimate of the
-finger's palm-plane direction ``d`` (a 2-D line fit to ``p1 = xy(v1)`` and to the plane's trace on the palm plane,
-``t = |v1| xy((c1 + c2) x z)`` with ``c_i = v_i x v_(i+1) / (|v_i| |v_(i+1)|)``). A straight finger gives ``t = 0``
-(``d`` = the projection of ``v1``); in a fist ``v1`` points along the normal and the bend plane decides. 0.25 keeps
-every abduction of the real recording within -35..18 degrees with frame-to-frame jumps under 20 degrees (1 keeps
-ring-finger glitches of 90 degrees; 0 gives little-finger abductions of -88 degrees in fists)."""
+_PLANE_WEIGHT = 1.0
+"""How much the finger's bend planes count, against the proximal phalanx's own projection, in the estimate of the
+finger's palm-plane direction ``d``: a 2-D line fit to ``p1 = xy(v1)`` and to the traces on the palm plane of the
+PIP and DIP bend planes, ``t_i = |v1| xy(c_i x z)`` with ``c_i = v_i x v_(i+1) / (|v_i| |v_(i+1)|)`` (each a line,
+so opposite bends do not cancel). A straight finger gives ``t_i = 0`` (``d`` = the projection of ``v1``); in a fist
+``v1`` points along the normal and the bend planes decide. With 1, every abduction of the real recording stays within
+-31..18 degrees with frame-to-frame jumps under 20 degrees (0.05 lets ring and little-finger jumps of 130-145
+degrees through in fists; 0.5-2 behave alike)."""
 _FIT_PRIOR = 1e-6
 """Weight (palm units squared) of the reference direction in the fit of a finger's direction ``d``: it only decides
 ``d`` when the whole finger points along the palm normal (no projection at all), and biases nothing measurable
@@ -201,23 +202,19 @@ def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     ref = local[:, _FINGER_MCP, :2] - local[:, None, 0, :2]
     ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
     px, py = v[..., 0], v[..., 1]
-    # trace on the palm plane of the finger's bend plane: t = |v1| * xy((c1 + c2) x z), c_i = unit-scaled v_i x v_i+1
+    # traces on the palm plane of the finger's two bend planes: t_i = |v1| xy(c_i x z), c_i = v_i x v_i+1 / (|v_i||v_i+1|)
     nv = np.sqrt(np.sum(v * v, axis=-1))
     a, b, e = v[..., 0, :], v[..., 1, :], v[..., 2, :]
-    n01 = nv[..., 0] * nv[..., 1]
-    n12 = nv[..., 1] * nv[..., 2]
-    cx = (a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]) / n01 + (
-        b[..., 1] * e[..., 2] - b[..., 2] * e[..., 1]
-    ) / n12
-    cy = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) / n01 + (
-        b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]
-    ) / n12
-    tx, ty = cy * nv[..., 0], -cx * nv[..., 0]
+    k1 = nv[..., 0] / (nv[..., 0] * nv[..., 1])
+    k2 = nv[..., 0] / (nv[..., 1] * nv[..., 2])
+    t1x, t1y = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) * k1, (a[..., 2] * b[..., 1] - a[..., 1] * b[..., 2]) * k1
+    t2x, t2y = (b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]) * k2, (b[..., 2] * e[..., 1] - b[..., 1] * e[..., 2]) * k2
     prior = _FIT_PRIOR * (size * size)[:, None]
     p1x, p1y = px[..., 0], py[..., 0]
-    sxx = p1x * p1x + _PLANE_WEIGHT * tx * tx + prior * ref[..., 0] ** 2
-    syy = p1y * p1y + _PLANE_WEIGHT * ty * ty + prior * ref[..., 1] ** 2
-    sxy = p1x * p1y + _PLANE_WEIGHT * tx * ty + prior * ref[..., 0] * ref[..., 1]
+    mu = _PLANE_WEIGHT
+    sxx = p1x * p1x + mu * (t1x * t1x + t2x * t2x) + prior * ref[..., 0] ** 2
+    syy = p1y * p1y + mu * (t1y * t1y + t2y * t2y) + prior * ref[..., 1] ** 2
+    sxy = p1x * p1y + mu * (t1x * t1y + t2x * t2y) + prior * ref[..., 0] * ref[..., 1]
     phi = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
     dx, dy = np.cos(phi), np.sin(phi)
     flip = np.where(dx * ref[..., 0] + dy * ref[..., 1] < 0.0, -1.0, 1.0)
@@ -319,13 +316,12 @@ def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray,
         na = sqrt(ax * ax + ay * ay + az * az)
         nb = sqrt(bx * bx + by * by + bz * bz)
         ne = sqrt(ex * ex + ey * ey + ez * ez)
-        nab, nbe = na * nb, nb * ne
-        ccx = (ay * bz - az * by) / nab + (by * ez - bz * ey) / nbe
-        ccy = (az * bx - ax * bz) / nab + (bz * ex - bx * ez) / nbe
-        tx, ty = ccy * na, -ccx * na
-        sxx = ax * ax + mu * tx * tx + prior * fx * fx
-        syy = ay * ay + mu * ty * ty + prior * fy * fy
-        sxy = ax * ay + mu * tx * ty + prior * fx * fy
+        k1, k2 = 1.0 / nb, na / (nb * ne)
+        t1x, t1y = (az * bx - ax * bz) * k1, (az * by - ay * bz) * k1
+        t2x, t2y = (bz * ex - bx * ez) * k2, (bz * ey - by * ez) * k2
+        sxx = ax * ax + mu * (t1x * t1x + t2x * t2x) + prior * fx * fx
+        syy = ay * ay + mu * (t1y * t1y + t2y * t2y) + prior * fy * fy
+        sxy = ax * ay + mu * (t1x * t1y + t2x * t2y) + prior * fx * fy
         phi = 0.5 * atan2(2.0 * sxy, sxx - syy)
         dx, dy = math.cos(phi), math.sin(phi)
         if dx * fx + dy * fy < 0.0:

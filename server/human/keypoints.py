@@ -88,7 +88,9 @@ def as_keypoint_array(kp: object) -> np.ndarray:
     try:
         arr = np.asarray(kp, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise KeypointError(f"keypoints are not a numeric array: {exc}", code="shape") from None
+        raise KeypointError(
+            f"keypoints must be a numeric array of shape (21, 3) or (T, 21, 3), metres: {exc}", code="shape"
+        ) from None
     if arr.ndim == 2:
         arr = arr[None]
     if arr.ndim != 3 or arr.shape[1:] != (NUM_KEYPOINTS, 3):

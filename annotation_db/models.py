@@ -235,7 +235,10 @@ class Grasp(Base):
     - ``base_pos`` (3,) m and ``base_quat_wxyz`` (4,): the base pose, in the frame named by ``pose_frame``
       (``"palm"``: the palm frame of the contract, in the object frame; other values for imported data).
     - ``joint_values`` (n,) rad in ``joint_names`` order; ``actuator_values`` (m,) in ``actuator_names`` order.
-    - ``human_keypoints`` (21, 3) m (MediaPipe order) and ``human_angles`` (20,) rad (K2J order), optional.
+    - ``human_keypoints`` (21, 3) m (MediaPipe order) and ``human_angles`` (20,) rad (K2J order, names in
+      ``human_angle_names``), optional.
+    - ``source`` / ``source_ref``: where the grasp came from (``capture``, ``dexfuncgrasp`` + file and checksum);
+      an imported file is imported once (unique per source).
     - ``contacts`` (k, 10): ``[pos xyz (m, object frame), normal xyz (unit, into the object), normal_force (N),
       tangent_force (2, N), penetration (m)]``; ``contact_bodies`` / ``contact_fingers`` name each row.
     """
@@ -247,6 +250,14 @@ class Grasp(Base):
         sa.CheckConstraint("object_scale > 0", name="object_scale_positive"),
         sa.Index("ix_grasps_hand_status", "hand_id", "status"),
         sa.Index("ix_grasps_object", "object_id"),
+        sa.Index(
+            "uq_grasps_source_ref",
+            "source",
+            "source_ref",
+            unique=True,
+            sqlite_where=sa.text("source_ref IS NOT NULL"),
+            postgresql_where=sa.text("source_ref IS NOT NULL"),
+        ),
     )
 
     id: Mapped[int] = mapped_column(primary_key=True)
@@ -257,6 +268,7 @@ class Grasp(Base):
     object_id: Mapped[int] = mapped_column(sa.ForeignKey("objects.id"))
     object_scale: Mapped[float] = mapped_column(sa.Float(53), default=1.0)
     source: Mapped[str] = mapped_column(sa.String(32), default="capture")
+    source_ref: Mapped[str | None] = mapped_column(sa.String(300), default=None)
     pose_frame: Mapped[str] = mapped_column(sa.String(64), default="palm")
     base_pos: Mapped[bytes] = mapped_column(sa.LargeBinary)
     base_quat_wxyz: Mapped[bytes] = mapped_column(sa.LargeBinary)
@@ -266,6 +278,7 @@ class Grasp(Base):
     actuator_values: Mapped[bytes] = mapped_column(sa.LargeBinary)
     human_keypoints: Mapped[bytes | None] = mapped_column(sa.LargeBinary, default=None)
     human_angles: Mapped[bytes | None] = mapped_column(sa.LargeBinary, default=None)
+    human_angle_names: Mapped[list[Any]] = mapped_column(default=list)
     handedness: Mapped[str | None] = mapped_column(sa.String(8), default=None)
     contacts: Mapped[bytes] = mapped_column(sa.LargeBinary)
     contact_bodies: Mapped[list[Any]] = mapped_column(default=list)
@@ -287,6 +300,11 @@ class Grasp(Base):
     created_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(default=utcnow)
     reviewed_at: Mapped[dt.datetime | None] = mapped_column(default=None)
+
+    hand: Mapped[Hand] = relationship(foreign_keys=[hand_id])
+    object: Mapped[GraspObject] = relationship(foreign_keys=[object_id])
+    annotator: Mapped[User | None] = relationship(foreign_keys=[annotator_id])
+    reviewer: Mapped[User | None] = relationship(foreign_keys=[reviewer_id])
 
 
 class Review(Base):

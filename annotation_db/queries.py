@@ -16,12 +16,13 @@ tangent_force, penetration, hand_body, finger``), ``force_closure``, ``epsilon``
 (or a nested ``quality`` mapping with those names), ``penetration`` (max depth, m), ``lift_passed``,
 ``lift_translation_m``, ``lift_rotation_deg``, ``lift_params`` (or a nested ``lift`` mapping ``passed,
 translation_m, rotation_deg, params``), ``status`` (default ``pending``), ``annotator`` / ``annotator_id``,
-``session_id``, ``source``, ``meta``.
+``session_id``, ``source``, ``source_ref`` (unique per source: a re-import is refused), ``meta``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import hashlib
 import secrets
 from collections.abc import Iterable, Mapping, Sequence
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 import sqlalchemy as sa
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, selectinload
 
 from annotation_db.arrays import ArrayEncodingError, as_float_array, decode_array, encode_array
 from annotation_db.filestore import FileStore
@@ -507,8 +508,34 @@ def _field(obj: Any, name: str, default: Any = None) -> Any:
     return getattr(obj, name, default)
 
 
+_SPLIT_CONTACTS = (
+    "contact_positions",
+    "contact_normals",
+    "contact_normal_forces",
+    "contact_tangent_forces",
+    "contact_penetrations",
+)
+
+
 def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]:
+    """Contacts as the stored (k, 10) matrix + body and finger names, from any of the accepted spellings."""
     contacts = rec.get("contacts")
+    if contacts is None and rec.get("contact_positions") is not None:
+        k = len(np.asarray(rec["contact_positions"]).reshape(-1, 3))
+        parts = [
+            as_float_array(rec.get("contact_positions"), "contact_positions", shape=(k, 3)),
+            as_float_array(rec.get("contact_normals"), "contact_normals", shape=(k, 3)),
+            as_float_array(
+                rec.get("contact_normal_forces", np.zeros(k)), "contact_normal_forces", shape=(k,)
+            )[:, None],
+            as_float_array(
+                rec.get("contact_tangent_forces", np.zeros((k, 2))), "contact_tangent_forces", shape=(k, 2)
+            ),
+            as_float_array(rec.get("contact_penetrations", np.zeros(k)), "contact_penetrations", shape=(k,))[
+                :, None
+            ],
+        ]
+        contacts = np.concatenate(parts, axis=1)
     if contacts is None:
         return np.zeros((0, len(CONTACT_COLUMNS))), [], []
     if isinstance(contacts, np.ndarray):
@@ -517,7 +544,7 @@ def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]
         fingers = [str(f) if f is not None else "" for f in rec.get("contact_fingers") or [""] * len(arr)]
     else:
         rows, bodies, fingers = [], [], []
-        for i, c in enumerate(contacts):
+        for c in contacts:
             tangent = _field(c, "tangent_force", (0.0, 0.0))
             values = [
                 *np.asarray(_field(c, "pos"), dtype=float).reshape(3),
@@ -535,6 +562,18 @@ def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]
             f"{len(arr)} contacts but {len(bodies)} body names and {len(fingers)} finger names"
         )
     return arr, bodies, fingers
+
+
+def _timestamp(value: Any) -> dt.datetime | None:
+    if value is None:
+        return None
+    if isinstance(value, str):
+        value = dt.datetime.fromisoformat(value)
+    if not isinstance(value, dt.datetime):
+        raise GraspRecordError(
+            f"grasp record: created_at must be a datetime or ISO 8601 string, got {value!r}"
+        )
+    return value if value.tzinfo else value.replace(tzinfo=dt.UTC)
 
 
 def _opt_float(value: Any, name: str) -> float | None:
@@ -601,6 +640,12 @@ def grasp_row(
     force_closure = q("force_closure")
     lift_passed = lift_value("lift_passed", "passed")
     scale = _opt_float(rec.get("object_scale", obj.scale), "object_scale")
+    meta = dict(rec.get("meta") or {})
+    if rec.get("review_note"):
+        meta.setdefault("review_note", str(rec["review_note"]))
+    if angles is not None and rec.get("human_angle_names") and len(rec["human_angle_names"]) != 20:
+        raise GraspRecordError("grasp record: human_angle_names must name the 20 K2J angles")
+    now = utcnow()
     penetration = rec.get("penetration")
     if penetration is None and len(contacts):
         penetration = float(contacts[:, -1].max())
@@ -612,6 +657,7 @@ def grasp_row(
         "object_id": obj.id,
         "object_scale": scale,
         "source": str(rec.get("source") or "capture"),
+        "source_ref": None if rec.get("source_ref") is None else str(rec["source_ref"]),
         "pose_frame": str(rec.get("pose_frame") or "palm"),
         "base_pos": encode_array(base_pos),
         "base_quat_wxyz": encode_array(quat),
@@ -621,6 +667,7 @@ def grasp_row(
         "actuator_values": encode_array(actuator_values),
         "human_keypoints": None if keypoints is None else encode_array(keypoints),
         "human_angles": None if angles is None else encode_array(angles),
+        "human_angle_names": [str(n) for n in rec.get("human_angle_names") or []],
         "handedness": rec.get("handedness"),
         "contacts": encode_array(contacts),
         "contact_bodies": bodies,
@@ -638,18 +685,47 @@ def grasp_row(
         "lift_params": {str(k): v for k, v in dict(lift_params).items()},
         "status": status,
         "annotator_id": annotator_id if annotator_id is not None else rec.get("annotator_id"),
-        "meta": dict(rec.get("meta") or {}),
+        "meta": meta,
+        "created_at": _timestamp(rec.get("created_at")) or now,
+        "updated_at": now,
     }
 
 
 def _resolve(session: Session, rec: Mapping[str, Any], cache: dict) -> tuple[Hand, GraspObject]:
-    hand_name, obj_name = rec.get("hand"), rec.get("object")
-    if not hand_name or not obj_name:
-        raise GraspRecordError("grasp record: 'hand' and 'object' (names) are required")
-    key = (hand_name, obj_name)
+    hand_name = rec.get("hand")
+    obj_name = rec.get("object") or rec.get("object_name")
+    if not hand_name or not (obj_name or rec.get("object_id") is not None):
+        raise GraspRecordError(
+            "grasp record: 'hand' and 'object' (or 'object_name' / 'object_id') are required"
+        )
+    key = (hand_name, obj_name, rec.get("object_id"))
     if key not in cache:
-        cache[key] = (get_hand(session, hand_name), get_object(session, obj_name))
+        hand = get_hand(session, hand_name)
+        if obj_name:
+            obj = get_object(session, obj_name)
+        else:
+            obj = session.get(GraspObject, int(rec["object_id"]))
+            if obj is None:
+                raise NotFoundError(f"no object with id {rec['object_id']}")
+        cache[key] = (hand, obj)
     return cache[key]
+
+
+def _user_id(session: Session, rec: Mapping[str, Any], key: str, cache: dict) -> int | None:
+    """``<key>_id`` or the user named by ``<key>`` (GraspRecord carries names)."""
+    if rec.get(f"{key}_id") is not None:
+        return int(rec[f"{key}_id"])
+    name = rec.get(key)
+    if name is None:
+        return None
+    if isinstance(name, User):
+        return name.id
+    if ("user", name) not in cache:
+        user_id = session.scalar(sa.select(User.id).where(User.name == str(name)))
+        if user_id is None:
+            raise GraspRecordError(f"grasp record: no user {name!r} ({key})")
+        cache[("user", name)] = user_id
+    return cache[("user", name)]
 
 
 def add_grasp(
@@ -657,10 +733,11 @@ def add_grasp(
 ) -> Grasp:
     """Store one grasp (validated first; nothing is written if any field is bad). Returns the new row."""
     rec = _record_mapping(record)
-    hand, obj = _resolve(session, rec, {})
-    values = grasp_row(
-        rec, hand=hand, obj=obj, annotator_id=annotator.id if annotator else None, session_id=session_id
-    )
+    cache: dict = {}
+    hand, obj = _resolve(session, rec, cache)
+    annotator_id = annotator.id if annotator else _user_id(session, rec, "annotator", cache)
+    values = grasp_row(rec, hand=hand, obj=obj, annotator_id=annotator_id, session_id=session_id)
+    values["reviewer_id"] = _user_id(session, rec, "reviewer", cache)
     grasp = Grasp(**values)
     session.add(grasp)
     session.flush()
@@ -674,13 +751,13 @@ def add_grasps(
     cache: dict = {}
     pending: list[dict[str, Any]] = []
     count = 0
-    now = utcnow()
     table = Grasp.__table__
     for record in records:
         rec = _record_mapping(record)
         hand, obj = _resolve(session, rec, cache)
-        row = grasp_row(rec, hand=hand, obj=obj, annotator_id=annotator.id if annotator else None)
-        row.update(version=1, created_at=now, updated_at=now, reviewer_id=None, reviewed_at=None)
+        annotator_id = annotator.id if annotator else _user_id(session, rec, "annotator", cache)
+        row = grasp_row(rec, hand=hand, obj=obj, annotator_id=annotator_id)
+        row.update(version=1, reviewer_id=_user_id(session, rec, "reviewer", cache), reviewed_at=None)
         pending.append(row)
         if len(pending) >= batch:
             session.execute(table.insert(), pending)
@@ -823,54 +900,108 @@ def list_grasps(
         hand=hand, category=category, obj=obj, status=status, annotator_id=annotator_id, session_id=session_id
     )
     total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
-    items = list(
-        session.scalars(
-            joined_grasps([Grasp]).where(*where).order_by(Grasp.id.desc()).limit(limit).offset(offset)
-        )
-    )
+    query = joined_grasps([Grasp]).where(*where).order_by(Grasp.id.desc()).limit(limit).offset(offset)
+    loads = [selectinload(rel) for rel in (Grasp.hand, Grasp.object, Grasp.annotator, Grasp.reviewer)]
+    items = list(session.scalars(query.options(*loads)))
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
 
 
-def grasp_to_record(grasp: Grasp | Mapping[str, Any]) -> dict[str, Any]:
-    """Decode a stored grasp (ORM row or row mapping) back into a record dict with numpy arrays."""
-    get = (lambda k: grasp[k]) if isinstance(grasp, Mapping) else (lambda k: getattr(grasp, k))
-    contacts = decode_array(get("contacts"))
-    out = {
-        "id": get("id"),
-        "hand_version": get("hand_version"),
-        "calibration_version": get("calibration_version"),
-        "object_scale": get("object_scale"),
-        "source": get("source"),
-        "pose_frame": get("pose_frame"),
-        "base_pos": decode_array(get("base_pos")),
-        "base_quat_wxyz": decode_array(get("base_quat_wxyz")),
-        "joint_names": list(get("joint_names")),
-        "joint_values": decode_array(get("joint_values")),
-        "actuator_names": list(get("actuator_names")),
-        "actuator_values": decode_array(get("actuator_values")),
-        "human_keypoints": decode_array(get("human_keypoints")),
-        "human_angles": decode_array(get("human_angles")),
-        "handedness": get("handedness"),
+def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
+    """Decode a stored grasp into a dict with numpy arrays whose keys are ``server.grasp.record.GraspRecord``'s
+    field names (``GraspRecord(**grasp_to_record(g))`` rebuilds the record), plus ``session_id``, ``source_ref``,
+    ``quality_params`` and the stored ``contacts`` matrix."""
+    contacts = decode_array(grasp.contacts)
+    meta = dict(grasp.meta or {})
+    return {
+        "id": grasp.id,
+        "hand": grasp.hand.name,
+        "hand_version": grasp.hand_version,
+        "calibration_version": grasp.calibration_version,
+        "object_name": grasp.object.name,
+        "object_id": grasp.object_id,
+        "object_scale": grasp.object_scale,
+        "pose_frame": grasp.pose_frame,
+        "base_pos": decode_array(grasp.base_pos),
+        "base_quat_wxyz": decode_array(grasp.base_quat_wxyz),
+        "joint_names": list(grasp.joint_names),
+        "joint_values": decode_array(grasp.joint_values),
+        "actuator_names": list(grasp.actuator_names),
+        "actuator_values": decode_array(grasp.actuator_values),
+        "handedness": grasp.handedness,
+        "human_keypoints": decode_array(grasp.human_keypoints),
+        "human_angles": decode_array(grasp.human_angles),
+        "human_angle_names": list(grasp.human_angle_names or []),
+        "contact_positions": contacts[:, 0:3].copy(),
+        "contact_normals": contacts[:, 3:6].copy(),
+        "contact_normal_forces": contacts[:, 6].copy(),
+        "contact_tangent_forces": contacts[:, 7:9].copy(),
+        "contact_penetrations": contacts[:, 9].copy(),
+        "contact_bodies": list(grasp.contact_bodies),
+        "contact_fingers": list(grasp.contact_fingers),
+        "force_closure": grasp.force_closure,
+        "epsilon": grasp.epsilon,
+        "torque_length": grasp.torque_length,
+        "mu": (grasp.quality_params or {}).get("mu", 0.5),
+        "rays": (grasp.quality_params or {}).get("rays", 6),
+        "penetration": grasp.penetration,
+        "lift_passed": grasp.lift_passed,
+        "lift_translation_m": grasp.lift_translation_m,
+        "lift_rotation_deg": grasp.lift_rotation_deg,
+        "lift_params": dict(grasp.lift_params or {}),
+        "annotator": grasp.annotator.name if grasp.annotator else None,
+        "reviewer": grasp.reviewer.name if grasp.reviewer else None,
+        "status": grasp.status,
+        "review_note": meta.pop("review_note", ""),
+        "source": grasp.source,
+        "meta": meta,
+        "version": grasp.version,
+        "created_at": grasp.created_at,
+        "updated_at": grasp.updated_at,
+        "reviewed_at": grasp.reviewed_at,
+        "session_id": grasp.session_id,
+        "source_ref": grasp.source_ref,
+        "quality_params": dict(grasp.quality_params or {}),
         "contacts": contacts,
-        "contact_bodies": list(get("contact_bodies")),
-        "contact_fingers": list(get("contact_fingers")),
-        "force_closure": get("force_closure"),
-        "epsilon": get("epsilon"),
-        "torque_length": get("torque_length"),
-        "quality_params": dict(get("quality_params") or {}),
-        "penetration": get("penetration"),
-        "lift_passed": get("lift_passed"),
-        "lift_translation_m": get("lift_translation_m"),
-        "lift_rotation_deg": get("lift_rotation_deg"),
-        "lift_params": dict(get("lift_params") or {}),
-        "status": get("status"),
-        "annotator_id": get("annotator_id"),
-        "reviewer_id": get("reviewer_id"),
-        "session_id": get("session_id"),
-        "meta": dict(get("meta") or {}),
-        "version": get("version"),
-        "created_at": get("created_at"),
-        "updated_at": get("updated_at"),
-        "reviewed_at": get("reviewed_at"),
     }
-    return out
+
+
+def register_hand_folder(
+    session: Session, folder: str | Path, store: FileStore | None = None, actor: User | None = None
+) -> Hand:
+    """Register a hand from its folder (``hand.toml`` + model + meshes, the layout of ``assets/hands/<name>/``).
+
+    The description JSON is the parsed hand.toml; joint order from ``[hand].joints``, actuators from
+    ``[actuators].names``. With a ``store``, every file of the folder is kept in the content-addressed store.
+    """
+    import tomllib
+
+    folder = Path(folder)
+    toml_path = folder / "hand.toml" if folder.is_dir() else folder
+    if not toml_path.is_file():
+        raise NotFoundError(f"no hand.toml at {toml_path}")
+    try:
+        description = tomllib.loads(toml_path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"{toml_path}: invalid TOML: {exc}", code="bad_hand") from None
+    head = description.get("hand") or {}
+    name, joints = head.get("name"), head.get("joints")
+    if not name or not joints:
+        raise UserError(f"{toml_path}: [hand] needs name and joints", code="bad_hand")
+    files: dict[str, Path] = {}
+    if store is not None:
+        root = toml_path.parent
+        files = {p.relative_to(root).as_posix(): p for p in sorted(root.rglob("*")) if p.is_file()}
+    model = head.get("model")
+    return register_hand(
+        session,
+        name,
+        joint_names=joints,
+        actuator_names=(description.get("actuators") or {}).get("names") or [],
+        version=int(head.get("version", 1)),
+        handedness=head.get("handedness", "right"),
+        description=description,
+        files=files,
+        model_path=model if model in files else None,
+        store=store,
+        actor=actor,
+    )

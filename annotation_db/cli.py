@@ -1,0 +1,209 @@
+"""``ufg db ...``, ``ufg export ...`` and ``ufg import dexfuncgrasp DIR``.
+
+- ``ufg db upgrade [--revision REV]`` creates or migrates the database at ``UFG_DATABASE_URL`` (default
+  ``<UFG_DATA_DIR>/ufg.sqlite3``); ``ufg db downgrade [--revision -1]``; ``ufg db current``; ``ufg db history``;
+  ``ufg db create-user NAME --role admin|reviewer|annotator`` (prints the API token once).
+- ``ufg export --hand H [--category C] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
+  --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
+- ``ufg import dexfuncgrasp DIR [--hand shadow]``.
+
+Every command takes ``--db URL`` to override the settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from annotation_db.engine import check_migrated, make_engine, session_scope
+from server.errors import NotFoundError, UserError
+
+
+def _engine(args: argparse.Namespace):
+    return make_engine(getattr(args, "db", None))
+
+
+def _add_db_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)"
+    )
+
+
+def register(subparsers) -> None:
+    db = subparsers.add_parser("db", help="create, migrate and inspect the annotation database")
+    dbsub = db.add_subparsers(dest="db_command", metavar="ACTION", required=True)
+    p = dbsub.add_parser("upgrade", help="create or migrate the database to the newest schema")
+    p.add_argument("--revision", default="head")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_upgrade)
+    p = dbsub.add_parser("downgrade", help="step the schema back (default: one revision)")
+    p.add_argument("--revision", default="-1")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_downgrade)
+    p = dbsub.add_parser("current", help="print the database's schema revision")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_current)
+    p = dbsub.add_parser("history", help="list the migrations")
+    p.set_defaults(func=cmd_history)
+    p = dbsub.add_parser("create-user", help="add a user and print their first API token")
+    p.add_argument("name")
+    p.add_argument("--role", required=True, choices=("admin", "reviewer", "annotator"))
+    _add_db_option(p)
+    p.set_defaults(func=cmd_create_user)
+
+    ex = subparsers.add_parser(
+        "export", help="export a training set (Parquet, NPZ, JSONL or UniFucGrasp .npy)"
+    )
+    ex.add_argument("--hand", required=True, help="robot hand name")
+    ex.add_argument("--category", help="only this object category")
+    ex.add_argument(
+        "--status", default="accepted", help="grasp statuses, comma-separated (default: accepted)"
+    )
+    ex.add_argument("--format", required=True, choices=("parquet", "npz", "jsonl", "unifucgrasp"))
+    ex.add_argument(
+        "--out", required=True, type=Path, help="output folder (must be empty or an earlier export)"
+    )
+    ex.add_argument("--split", type=float, default=0.85, help="train fraction of objects per category")
+    ex.add_argument("--seed", type=int, default=0, help="split seed (stored in the manifest)")
+    ex.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    ex.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    ex.add_argument("--job", action="store_true", help="record the run as an export job (as the API does)")
+    _add_db_option(ex)
+    ex.set_defaults(func=cmd_export)
+
+    im = subparsers.add_parser("import", help="import grasps from another dataset")
+    imsub = im.add_subparsers(dest="import_command", metavar="SOURCE", required=True)
+    p = imsub.add_parser(
+        "dexfuncgrasp", help="DexFuncGrasp GraspIt XML grasps (Shadow Hand) -> status imported"
+    )
+    p.add_argument("dir", type=Path)
+    p.add_argument("--hand", default="shadow", help="our Shadow hand's name (default: shadow)")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_import_dexfuncgrasp)
+
+
+def cmd_upgrade(args: argparse.Namespace) -> int:
+    from annotation_db.migrate import upgrade
+
+    engine = _engine(args)
+    print(f"database at revision {upgrade(engine, args.revision)}")
+    return 0
+
+
+def cmd_downgrade(args: argparse.Namespace) -> int:
+    from annotation_db.migrate import downgrade
+
+    engine = _engine(args)
+    print(f"database at revision {downgrade(engine, args.revision) or 'base (empty)'}")
+    return 0
+
+
+def cmd_current(args: argparse.Namespace) -> int:
+    from annotation_db.migrate import current_revision, head_revision
+
+    engine = _engine(args)
+    current = current_revision(engine)
+    head = head_revision()
+    state = "up to date" if current == head else f"behind (newest is {head}): run `ufg db upgrade`"
+    print(f"{current or 'none (empty database)'} - {state}")
+    return 0
+
+
+def cmd_history(args: argparse.Namespace) -> int:
+    from annotation_db.migrate import history
+
+    for rev, down, doc in history():
+        print(f"{rev} (after {down or 'empty'}): {doc.splitlines()[0] if doc else ''}")
+    return 0
+
+
+def cmd_create_user(args: argparse.Namespace) -> int:
+    from annotation_db.queries import create_user
+
+    engine = _engine(args)
+    check_migrated(engine)
+    with session_scope(engine) as s:
+        user, token = create_user(s, args.name, args.role)
+    print(f"user {user.name} ({user.role}) created; API token (shown once): {token}")
+    return 0
+
+
+def _statuses(text: str) -> tuple[str, ...]:
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from annotation_db.export import ExportQuery, export_dataset
+    from annotation_db.export.jobs import create_export_job, run_export_job
+
+    engine = _engine(args)
+    check_migrated(engine)
+    query = ExportQuery(
+        hand=args.hand,
+        fmt=args.format,
+        category=args.category,
+        statuses=_statuses(args.status),
+        ratio=args.split,
+        seed=args.seed,
+    )
+    if args.job:
+        with session_scope(engine) as s:
+            job_id = create_export_job(s, query, args.out.expanduser().resolve()).id
+        job = run_export_job(engine, job_id, overwrite=args.overwrite)
+        if job.status != "done":
+            raise UserError(f"export job {job_id} failed: {job.error}", code="export_failed")
+        print(f"export job {job_id} done: {job.rows_done} grasps -> {job.out_dir}")
+        return 0
+    result = export_dataset(
+        engine, args.out, query, progress_bar=not args.no_progress, overwrite=args.overwrite
+    )
+    counts = result.manifest["counts"]["grasps"]
+    print(
+        f"exported {result.rows} grasps of {args.hand} ({counts['train']} train, {counts['test']} test) "
+        f"as {args.format} -> {result.out_dir}"
+    )
+    return 0
+
+
+def _ensure_hand(session, name: str, store) -> None:
+    from annotation_db.queries import get_hand, register_hand_folder
+    from server.core.config import ASSETS_DIR, get_settings
+
+    try:
+        get_hand(session, name)
+        return
+    except NotFoundError:
+        pass
+    for folder in (get_settings().hand_store / name, ASSETS_DIR / "hands" / name):
+        if (folder / "hand.toml").is_file():
+            register_hand_folder(session, folder, store=store)
+            print(f"registered hand {name} from {folder}", file=sys.stderr)
+            return
+    raise NotFoundError(
+        f"hand {name!r} is not in the database and has no hand.toml in the hand store or assets/hands"
+    )
+
+
+def cmd_import_dexfuncgrasp(args: argparse.Namespace) -> int:
+    from annotation_db.dexfuncgrasp import import_dexfuncgrasp
+    from annotation_db.filestore import FileStore
+    from server.core.config import get_settings
+
+    engine = _engine(args)
+    check_migrated(engine)
+    with session_scope(engine) as s:
+        _ensure_hand(s, args.hand, FileStore(get_settings().file_store))
+        result = import_dexfuncgrasp(s, args.dir, hand=args.hand)
+    print(
+        json.dumps(
+            {
+                "imported": result.imported,
+                "objects_created": result.objects_created,
+                "skipped": result.skipped,
+            },
+            indent=2,
+        )
+    )
+    return 0

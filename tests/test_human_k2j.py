@@ -72,7 +72,7 @@ def test_round_trip_with_keypoint_noise_reports_E():
     report = {}
     for sigma in (0.002, 0.005):
         noisy = kp + rng.normal(scale=sigma, size=kp.shape)
-        res, valid, errors = k2j_frames(noisy)
+        res, valid, _ = k2j_frames(noisy)
         assert len(valid) >= 0.95 * len(kp)  # noise may collapse a short bone now and then
         e = np.degrees(joint_angle_error(res.angles, angles[valid]))
         per = np.degrees(per_joint_error(res.angles, angles[valid]))
@@ -224,7 +224,11 @@ def random_rotations_from_quat(q: np.ndarray) -> np.ndarray:
 
 
 @settings(max_examples=60, deadline=None)
-@given(q=st.tuples(_unit, _unit, _unit, _unit), t=st.tuples(*[st.floats(-5.0, 5.0)] * 3), noise_seed=st.integers(0, 99))
+@given(
+    q=st.tuples(_unit, _unit, _unit, _unit),
+    t=st.tuples(*[st.floats(-5.0, 5.0)] * 3),
+    noise_seed=st.integers(0, 99),
+)
 def test_rigid_motion_leaves_angles_unchanged(q, t, noise_seed):
     R = _rotation(q)
     # a noisy (non-model) hand, so the property is about K2J, not about FK

@@ -108,7 +108,9 @@ def test_palm_frame_is_orthonormal_right_handed():
     rng = np.random.default_rng(0)
     kp = GOOD[None] + rng.normal(scale=0.003, size=(50, 21, 3))
     R, centre = palm_frame(kp)
-    np.testing.assert_allclose(np.matmul(np.swapaxes(R, 1, 2), R), np.broadcast_to(np.eye(3), (50, 3, 3)), atol=1e-12)
+    np.testing.assert_allclose(
+        np.matmul(np.swapaxes(R, 1, 2), R), np.broadcast_to(np.eye(3), (50, 3, 3)), atol=1e-12
+    )
     np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
     # x points from the palm centre towards the middle MCP (positive component), z is normal to index/ring rays
     assert np.all(np.einsum("ti,ti->t", R[:, :, 0], kp[:, 9] - centre) > 0)

@@ -7,7 +7,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from scipy.optimize import LinearConstraint, minimize
+from scipy.optimize import nnls
 
 from server.human.k2j import HUMAN_JOINT_NAMES
 from server.retarget import (
@@ -59,6 +59,17 @@ def planar_tip_fk(finger, joint_names, theta):
     x = L1 * np.cos(q1) + L2 * np.cos(q1 + q2)
     z = -(L1 * np.sin(q1) + L2 * np.sin(q1 + q2))
     return np.stack([x, np.zeros_like(x), z], axis=1)
+
+
+def planar_tip_jac(finger, joint_names, theta):
+    theta = np.atleast_2d(theta)
+    q1, q12 = theta[:, 0], theta[:, 0] + theta[:, 1]
+    jac = np.zeros((theta.shape[0], 3, 2))
+    jac[:, 0, 0] = -L1 * np.sin(q1) - L2 * np.sin(q12)
+    jac[:, 0, 1] = -L2 * np.sin(q12)
+    jac[:, 2, 0] = -(L1 * np.cos(q1) + L2 * np.cos(q12))
+    jac[:, 2, 1] = -L2 * np.cos(q12)
+    return planar_tip_fk(finger, joint_names, theta), jac
 
 
 def index_samples(S=40, W=PAPER_W_INDEX, b=(0.05, -0.02), noise=0.0, seed=0, desc=None):
@@ -118,14 +129,19 @@ def test_outputs_stay_inside_limits_on_saturating_samples():
     out = X @ block.W.T + block.b
     assert out.max() <= 1.0 + 1e-6 and out.min() >= -1e-6
     assert calib.residuals["index"].limits_active
-    # it is the constrained optimum: an independent solver (trust-constr, per robot joint) finds the same cost
+    # it is the constrained optimum (KKT certificate): the cost gradient is balanced by non-negative multipliers on
+    # the active limit constraints, found independently with NNLS
     A = np.hstack([X, np.ones((S, 1))])
+    P = np.hstack([block.W, block.b[:, None]])
     for j in range(2):
-        ref = minimize(lambda w: np.sum((A @ w - Y[:, j]) ** 2) / S, np.array([0, 0, 0, 0.5]),
-                       jac=lambda w: 2 * A.T @ (A @ w - Y[:, j]) / S, constraints=[LinearConstraint(A, 0, 1)],
-                       method="trust-constr", options={"gtol": 1e-12, "xtol": 1e-14, "maxiter": 5000})
-        ours = np.mean((out[:, j] - Y[:, j]) ** 2)
-        assert ours <= ref.fun + 1e-7
+        w = P[j]
+        grad = 2 * A.T @ (A @ w - Y[:, j]) / S
+        upper = np.abs(A @ w - 1.0) < 1e-6
+        lower = np.abs(A @ w) < 1e-6
+        normals = np.vstack([A[upper], -A[lower]])  # outward constraint normals
+        assert normals.shape[0] > 0
+        _, rnorm = nnls(normals.T, -grad)
+        assert rnorm < 1e-5 * max(1.0, np.linalg.norm(grad))
 
 
 def test_fingertip_term_lowers_fingertip_error():
@@ -144,6 +160,9 @@ def test_fingertip_term_lowers_fingertip_error():
     assert e_plain > 5.0
     assert e_tips < 0.25 * e_plain
     assert tips.fingertips and tips.weight == 1e-2
+    # exact gradients (tip_jac) reach the same optimum as finite differences
+    exact = fit_calibration(desc, samples, fingertips=True, weight=1e-2, tip_fk=planar_tip_fk, tip_jac=planar_tip_jac)
+    assert exact.residuals["index"].fingertip_mm == pytest.approx(e_tips, rel=0.05, abs=0.05)
     # the weight trades joint error for fingertip error monotonically
     mid = fit_calibration(desc, samples, fingertips=True, weight=1e-4, tip_fk=planar_tip_fk)
     assert e_tips <= mid.residuals["index"].fingertip_mm + 1e-6 <= e_plain + 1e-3

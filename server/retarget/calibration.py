@@ -41,6 +41,7 @@ from server.retarget.samples import CalibrationSamples
 
 CALIBRATION_FORMAT = "ufg-calibration"
 TipFK = Callable[[str, list[str], np.ndarray], np.ndarray]
+TipJac = Callable[[str, list[str], np.ndarray], tuple[np.ndarray, np.ndarray]]
 DEFAULT_TIP_WEIGHT = 1e-3
 
 
@@ -182,7 +183,7 @@ def _solve_block(
     X_all: np.ndarray,
     limits: np.ndarray,
     regularization: float,
-    tip_term: tuple[TipFK, np.ndarray, np.ndarray, float] | None,
+    tip_term: tuple[TipFK, TipJac | None, np.ndarray, np.ndarray, float] | None,
 ) -> tuple[np.ndarray, bool]:
     """Parameters ``P`` ``(r, h + 1)`` = ``[W_f | b_f]`` and whether the limit constraints were active."""
     r, h = len(block.robot), len(block.human)
@@ -213,7 +214,7 @@ def _solve_block(
         return value, 2.0 * R.ravel()
 
     if tip_term is not None:
-        tip_fk, X_tip, targets_mm, weight = tip_term
+        tip_fk, tip_jac, X_tip, targets_mm, weight = tip_term
         A_tip = _design(X_tip)
         St = max(1, A_tip.shape[0])
 
@@ -223,7 +224,20 @@ def _solve_block(
             d = tip_fk(finger, block.robot, theta) * 1000.0 - targets_mm
             return value + weight * float(np.sum(d * d)) / St
 
-        fun, jac = cost, None  # finite differences through the FK
+        def cost_and_grad(p: np.ndarray) -> tuple[float, np.ndarray]:
+            value, grad = joint_cost(p)
+            raw = A_tip @ p.reshape(r, h + 1).T
+            theta = np.clip(raw, lo, hi)
+            pos, jac = tip_jac(finger, block.robot, theta)  # (St, 3), (St, 3, r)
+            d = pos * 1000.0 - targets_mm
+            g_theta = 2.0 * weight / St * 1000.0 * np.einsum("sc,scj->sj", d, jac)
+            g_theta *= (raw > lo) & (raw < hi)  # a clipped output does not move
+            return value + weight * float(np.sum(d * d)) / St, grad + (g_theta.T @ A_tip).ravel()
+
+        if tip_jac is None:
+            fun, jac = cost, None  # finite differences through the FK
+        else:
+            fun, jac = cost_and_grad, True
     else:
 
         def fun(p: np.ndarray) -> float:
@@ -339,6 +353,7 @@ def fit_calibration(
     weight: float = DEFAULT_TIP_WEIGHT,
     tip_fk: TipFK | None = None,
     regularization: float = 0.0,
+    tip_jac: TipJac | None = None,
     fingers: list[str] | None = None,
     human_palm_size: float | None = None,
     author: str = "",
@@ -348,7 +363,9 @@ def fit_calibration(
 
     The block structure (which human angles feed which robot joints) is the hand's current one (its ``[mapping.*]``
     blocks, else the default mapping). Fingers whose robot joints no sample sets keep their current block and get no
-    residual entry. ``tip_fk`` enables fingertip errors in the report and is required with ``fingertips=True``.
+    residual entry. ``tip_fk`` enables fingertip errors in the report and is required with ``fingertips=True``;
+    ``tip_jac`` (fingertip and its Jacobian ``(S, 3, r)``, e.g. ``RobotFK.tip_fk_jac``) gives the optimiser exact
+    gradients instead of finite differences.
     """
     if fingertips and tip_fk is None:
         raise RetargetError("fingertips=True needs a robot fingertip FK (server.retarget.robot_fk)", code="calibration")
@@ -407,7 +424,7 @@ def fit_calibration(
             ok = np.all(np.isfinite(targets[f]), axis=1) & np.all(np.isfinite(X_all_raw), axis=1)
             tip_rows = np.flatnonzero(ok)
             if fingertips and tip_rows.size:
-                tip_term = (tip_fk, X_all_raw[tip_rows], targets[f][tip_rows] * 1000.0, float(weight))
+                tip_term = (tip_fk, tip_jac, X_all_raw[tip_rows], targets[f][tip_rows] * 1000.0, float(weight))
         P, active = _solve_block(f, block, X, Y, X_all, limits, regularization, tip_term)
         new = FingerBlock(human=block.human, robot=block.robot, W=P[:, :-1], b=P[:, -1])
         blocks[f] = new

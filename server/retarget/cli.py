@@ -105,18 +105,19 @@ def cmd_fit(args: argparse.Namespace) -> int:
     samples = read_samples(args.samples, handedness=args.handedness)
     if samples.hand and samples.hand != desc.name:
         print(f"ufg: warning: samples were recorded for {samples.hand!r}, fitting {desc.name!r}", file=sys.stderr)
-    tip_fk = None
+    tip_fk = tip_jac = None
     try:
         from server.retarget.robot_fk import RobotFK
 
-        tip_fk = RobotFK(desc).tip_fk
+        robot_fk = RobotFK(desc)
+        tip_fk, tip_jac = robot_fk.tip_fk, robot_fk.tip_fk_jac
     except UserError as exc:
         if args.fingertips:
             raise
         print(f"ufg: warning: no robot FK for fingertip errors ({exc})", file=sys.stderr)
     fingers = args.fingers.split(",") if args.fingers else None
     calib = fit_calibration(
-        desc, samples, fingertips=args.fingertips, weight=args.weight, tip_fk=tip_fk,
+        desc, samples, fingertips=args.fingertips, weight=args.weight, tip_fk=tip_fk, tip_jac=tip_jac,
         regularization=args.regularize, fingers=fingers, human_palm_size=args.human_palm_size,
         author=args.author, note=args.note,
     )

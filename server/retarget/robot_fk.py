@@ -4,7 +4,9 @@ This is the only retargeting module that imports MuJoCo; nothing in ``server.ret
 (``fit_calibration(..., tip_fk=RobotFK(desc).tip_fk)``, ``joint_roles(desc)``).
 
 Frames: the robot palm frame of the description (``desc.palm``: an offset ``pos``, ``quat_wxyz`` in the palm body's
-frame; origin at the palm centre, ``x`` distal, ``z`` dorsal, ``y = z x x``), metres.
+frame; origin at the palm centre, ``x`` distal, ``z`` dorsal, ``y = z x x``), metres. For a left hand the positions
+are mirrored into the right-hand convention (``y -> -y``, so ``+y`` is always the thumb side), the convention K2J
+gives the human angles and fingertips in: one calibration target means the same thing for both sides.
 """
 
 from __future__ import annotations
@@ -45,6 +47,7 @@ class RobotFK:
         self.palm_body = model.body(desc.palm.body).id
         self.palm_pos = np.asarray(desc.palm.pos, dtype=float)
         self.palm_rot = _quat_to_matrix(np.asarray(desc.palm.quat_wxyz, dtype=float))
+        self.flip_y = str(getattr(desc, "handedness", "right")) == "left"
         self.tips: dict[str, tuple[str, int]] = {}
         for finger, spec in desc.fingers.items():
             kind = getattr(spec, "tip_kind", "body")
@@ -64,7 +67,10 @@ class RobotFK:
         Rb = d.xmat[self.palm_body].reshape(3, 3)
         origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
         R = Rb @ self.palm_rot
-        return R.T @ (p - origin)
+        local = R.T @ (p - origin)
+        if self.flip_y:
+            local[1] = -local[1]
+        return local
 
     def tip_fk(self, finger: str, joint_names: list[str], theta: np.ndarray) -> np.ndarray:
         """Fingertip ``(S, 3)`` metres (robot palm frame) of ``finger`` with ``joint_names`` at ``theta`` ``(S, r)``.
@@ -80,6 +86,34 @@ class RobotFK:
             mujoco.mj_kinematics(self.model, self.data)
             out[s] = self._tip_in_palm(finger)
         return out
+
+    def tip_fk_jac(self, finger: str, joint_names: list[str], theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Fingertip ``(S, 3)`` metres and its Jacobian ``(S, 3, r)`` (metres per radian) w.r.t. ``joint_names``,
+        robot palm frame; the ``tip_jac`` callable of :func:`server.retarget.calibration.fit_calibration`."""
+        theta = np.atleast_2d(np.asarray(theta, dtype=float))
+        m, d = self.model, self.data
+        adr = [self.qpos_adr[n] for n in joint_names]
+        dof = [int(m.jnt_dofadr[m.joint(n).id]) for n in joint_names]
+        kind, i = self.tips[finger]
+        jacp = np.zeros((3, m.nv))
+        pos = np.empty((theta.shape[0], 3))
+        jac = np.empty((theta.shape[0], 3, len(joint_names)))
+        self._set_rest()
+        for s, row in enumerate(theta):
+            d.qpos[adr] = row
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            if kind == "site":
+                mujoco.mj_jacSite(m, d, jacp, None, i)
+            else:
+                mujoco.mj_jacBody(m, d, jacp, None, i)
+            R = d.xmat[self.palm_body].reshape(3, 3) @ self.palm_rot
+            pos[s] = self._tip_in_palm(finger)
+            local = R.T @ jacp[:, dof]
+            if self.flip_y:
+                local[1] = -local[1]
+            jac[s] = local
+        return pos, jac
 
     def fingertips(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """All fingertips ``finger -> (T, 3)`` metres (robot palm frame) for full joint vectors ``theta`` ``(T, n)``."""

@@ -36,6 +36,8 @@ CERTIFY_TOL = 1e-12
 
 _AXES = np.vstack([np.eye(6), -np.eye(6)])
 _RANDOM_DIRECTIONS = np.random.default_rng(20260101).normal(size=(20, 6))
+_FACETS_PER_STEP = 64
+"""Facets of hull(S), nearest first, whose outside wrenches join S in one step of the cutting-plane loop."""
 _PROBE_DIRECTIONS = np.vstack([_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]])
 
 
@@ -76,7 +78,7 @@ def _degenerate(W: np.ndarray) -> ClosureResult | None:
     if scale == 0.0:
         direction[0] = 1.0
         return ClosureResult(False, 0.0, direction, "rank")
-    _, s, vt = np.linalg.svd(W, full_matrices=True)
+    _, s, vt = np.linalg.svd(W, full_matrices=W.shape[0] < 6)  # vt is 6x6 either way
     if W.shape[0] < 7 or s[-1] <= CLOSURE_TOL * scale:
         # The wrenches lie (numerically) in a hyperplane through the origin: push along its normal is free.
         v = vt[-1]
@@ -111,7 +113,7 @@ def plain_hull_force_closure(wrenches: object) -> ClosureResult:
         hull = ConvexHull(W)
     except QhullError:
         # qhull found the input flat within its precision: no interior, so no strict force closure.
-        return ClosureResult(False, 0.0, np.linalg.svd(W)[2][-1], "qhull_flat")
+        return ClosureResult(False, 0.0, np.linalg.svd(W, full_matrices=False)[2][-1], "qhull_flat")
     offsets = -hull.equations[:, 6]
     nearest = int(np.argmin(offsets))
     eps = float(offsets[nearest])
@@ -123,7 +125,7 @@ def _cover_null_space(W: np.ndarray, chosen: np.ndarray) -> bool:
     """Add to ``chosen`` the extreme wrenches along directions that ``W[chosen]`` does not span affinely."""
     P = W[chosen]
     centred = P - P.mean(axis=0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=True)
+    _, s, vt = np.linalg.svd(centred, full_matrices=centred.shape[0] < 6)
     rank = int(np.sum(s > 1e-9 * max(float(s[0]) if s.size else 0.0, 1e-300)))
     if rank >= 6 and P.shape[0] >= 7:
         return False
@@ -160,10 +162,10 @@ def hull_force_closure(wrenches: object) -> ClosureResult:
         return ClosureResult(False, 0.0, directions[weakest].copy(), "probe")
 
     chosen = np.zeros(W.shape[0], dtype=bool)
-    chosen[np.argmax(support, axis=0)] = True
-    for _ in range(W.shape[0] + 7):
-        if _cover_null_space(W, chosen):
-            continue
+    chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
+    while _cover_null_space(W, chosen):
+        pass
+    for _ in range(W.shape[0]):
         try:
             normals, offsets = _qhull_facets(W[chosen], b"Q0")
         except QhullError:
@@ -171,22 +173,28 @@ def hull_force_closure(wrenches: object) -> ClosureResult:
                 normals, offsets = _qhull_facets(W[chosen], b"Qx")
             except QhullError:
                 break
-        beyond = W @ normals.T - offsets  # (k, F): > 0 where a wrench lies outside a facet of hull(S)
-        worst = beyond.max(axis=0)
         open_facets = np.flatnonzero(offsets <= closure_tol)
         if open_facets.size:
             # Origin outside (or on) hull(S). A facet no wrench passes is a facet of hull(W): no force closure.
-            certified = open_facets[worst[open_facets] <= certify_tol]
-            if certified.size:
-                return ClosureResult(False, 0.0, normals[certified[0]].copy(), "cutting_plane")
-            grow = open_facets
+            candidates = open_facets
         else:
-            nearest = int(np.argmin(offsets))
-            if worst[nearest] <= certify_tol:
-                eps = float(offsets[nearest])
-                return ClosureResult(True, eps, normals[nearest].copy(), "cutting_plane")
-            upper = float(np.min(offsets + np.maximum(worst, 0.0)))  # support of W along any facet normal
-            grow = np.flatnonzero((offsets < upper) & (worst > certify_tol))
+            # Only the facets nearest the origin can bound epsilon; look at those first.
+            nearest_first = np.argsort(offsets)
+            candidates = nearest_first[:_FACETS_PER_STEP]
+        beyond = W @ normals[candidates].T - offsets[candidates]  # > 0 where a wrench is outside the facet
+        worst = beyond.max(axis=0)
+        if open_facets.size:
+            certified = np.flatnonzero(worst <= certify_tol)
+            if certified.size:
+                return ClosureResult(False, 0.0, normals[candidates[certified[0]]].copy(), "cutting_plane")
+            grow = np.arange(candidates.size)
+        else:
+            if worst[0] <= certify_tol:
+                nearest = int(candidates[0])
+                return ClosureResult(True, float(offsets[nearest]), normals[nearest].copy(), "cutting_plane")
+            # h_W(a) = offset + worst bounds epsilon from above; facets below that bound need their violators.
+            upper = float(np.min(offsets[candidates] + np.maximum(worst, 0.0)))
+            grow = np.flatnonzero((offsets[candidates] < upper) & (worst > certify_tol))
         before = int(chosen.sum())
         chosen[np.argmax(beyond[:, grow], axis=0)] = True
         if int(chosen.sum()) == before:

@@ -350,7 +350,7 @@ def test_scripted_power_grasp_closes_without_blowing_up(name):
     for finger in ("index", "middle", "ring", "little"):
         open_tip, closed_tip = tip_in_palm(hand, open_data, finger), tip_in_palm(hand, data, finger)
         assert closed_tip[0] < open_tip[0] - 0.05, finger  # curled back towards the wrist
-        assert closed_tip[2] < open_tip[2] - 0.005, finger  # on the palm side
+        assert closed_tip[2] < 0.0, finger  # on the palm side of the palm frame
     thumb_open, thumb_closed = tip_in_palm(hand, open_data, "thumb"), tip_in_palm(hand, data, "thumb")
     assert thumb_closed[1] < thumb_open[1] - 0.03  # swung in front of the palm, towards the little finger
     assert np.all(hand.model.jnt_range[:, 0] - 0.02 <= data.qpos)
@@ -384,9 +384,10 @@ def _reference(name: str):
         for mesh in spec.meshes:
             mesh.file = os.path.basename(mesh.file)
         spec.meshdir = str(folder / "meshes")
+        spec.compiler.fusestatic = False
         model = spec.compile()
         theirs = {model.joint(j).name: model.joint(j).name for j in range(model.njnt)}
-        return model, "plam_link", np.array([[0, 0, 1], [1, 0, 0], [0, -1, 0]], float), theirs
+        return model, "plam_link", np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]], float), theirs
     raise AssertionError(name)
 
 

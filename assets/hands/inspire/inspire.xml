@@ -12,9 +12,11 @@
   with joint equality constraints carrying the ratios of the real linkage.
 
   Contact bits (contype / conaffinity):
-    objects / world: 1 / 1 (MuJoCo default)     palm: 2 / 1     fingers: 8 / 1     thumb: 4 / 9
-  so every hand geom touches objects, the thumb touches the four fingers (no pass-through in a fist or a pinch), and
-  nothing else in the hand collides with itself (neighbouring phalanges, palm and finger bases never jam).
+    objects / world: 1 / 1 (MuJoCo default)     palm: 2 / 17     fingers: 8 / 1     thumb: 4 / 9
+    distal phalanges (pads): fingers 24 / 1, thumb 20 / 9
+  so every hand geom touches objects, the thumb touches the four fingers (no pass-through in a fist or a pinch), the
+  pads touch the palm (a fist closes on the palm, not through it), and nothing else in the hand collides with itself
+  (neighbouring phalanges, palm and finger bases would otherwise jam).
 -->
 <mujoco model="inspire">
   <compiler angle="radian" autolimits="true"/>
@@ -32,7 +34,7 @@
       <equality solref="0.005 1" solimp="0.95 0.99 0.001"/>
       <site type="sphere" size="0.003" rgba="1 0.3 0.1 1" group="4"/>
       <default class="palm">
-        <geom type="box" contype="2" conaffinity="1" material="palm"/>
+        <geom type="box" contype="2" conaffinity="17" material="palm"/>
       </default>
       <default class="finger">
         <geom size="0.0075" contype="8" conaffinity="1"/>
@@ -75,7 +77,7 @@
             <body name="thumb_distal" pos="0.01016 0.01977 -0.00452" gravcomp="1">
               <joint name="thumb_distal" axis="0 -0.28 -0.96" range="0 0.77"/>
               <!-- distal phalanx along r = (0.448, 0.872, -0.199); its pad faces n = axis x r = (0.893, -0.430, 0.125) -->
-              <geom name="thumb_distal_geom" class="thumb" material="pad"
+              <geom name="thumb_distal_geom" class="thumb" material="pad" contype="20"
                     fromto="0.0018 0.0035 -0.0008 0.0085 0.01656 -0.00378"/>
               <site name="thumb_tip" pos="0.01475 0.0103 -0.00212"/>
             </body>
@@ -90,7 +92,7 @@
         <geom name="index_proximal_geom" class="finger" fromto="0.002 0 0 0.030 0 -0.0024"/>
         <body name="index_intermediate" pos="0.03203 -0.001 -0.00261" gravcomp="1">
           <joint name="index_intermediate" range="0 1.84"/>
-          <geom name="index_intermediate_geom" class="finger" material="pad" fromto="0.003 0 0 0.0375 0 -0.002"/>
+          <geom name="index_intermediate_geom" class="finger" material="pad" contype="24" fromto="0.003 0 0 0.0375 0 -0.002"/>
           <site name="index_tip" pos="0.034 0 -0.0093"/>
         </body>
       </body>
@@ -100,7 +102,7 @@
         <geom name="middle_proximal_geom" class="finger" fromto="0.002 0 0 0.030 0 -0.0024"/>
         <body name="middle_intermediate" pos="0.03204 -0.001 -0.00242" gravcomp="1">
           <joint name="middle_intermediate" range="0 1.84"/>
-          <geom name="middle_intermediate_geom" class="finger" material="pad" fromto="0.003 0 0 0.041 0 -0.002"/>
+          <geom name="middle_intermediate_geom" class="finger" material="pad" contype="24" fromto="0.003 0 0 0.041 0 -0.002"/>
           <site name="middle_tip" pos="0.0375 0 -0.0093"/>
         </body>
       </body>
@@ -110,7 +112,7 @@
         <geom name="ring_proximal_geom" class="finger" fromto="0.002 0 0 0.030 0 -0.0024"/>
         <body name="ring_intermediate" pos="0.03204 -0.001 -0.00242" gravcomp="1">
           <joint name="ring_intermediate" range="0 1.75"/>
-          <geom name="ring_intermediate_geom" class="finger" material="pad" fromto="0.003 0 0 0.0375 0 -0.002"/>
+          <geom name="ring_intermediate_geom" class="finger" material="pad" contype="24" fromto="0.003 0 0 0.0375 0 -0.002"/>
           <site name="ring_tip" pos="0.034 0 -0.0093"/>
         </body>
       </body>
@@ -120,7 +122,7 @@
         <geom name="little_proximal_geom" class="finger" fromto="0.002 0 0 0.030 0 -0.0024"/>
         <body name="little_intermediate" pos="0.03204 -0.001 -0.00242" gravcomp="1">
           <joint name="little_intermediate" range="0 1.87"/>
-          <geom name="little_intermediate_geom" class="finger" material="pad" size="0.007"
+          <geom name="little_intermediate_geom" class="finger" material="pad" contype="24" size="0.007"
                 fromto="0.003 0 0 0.0295 0 -0.002"/>
           <site name="little_tip" pos="0.0265 0 -0.0088"/>
         </body>

@@ -16,8 +16,10 @@
   motion evenly (the real hand does this with a spring; under contact the soft equality lets J1 and J2 differ a bit).
 
   Contact bits (contype / conaffinity):
-    objects / world: 1 / 1 (MuJoCo default)    palm, wrist, forearm: 2 / 1    fingers: 8 / 1    thumb: 4 / 9
-  so every hand geom touches objects, the thumb touches the four fingers, nothing else in the hand self-collides.
+    objects / world: 1 / 1 (MuJoCo default)    palm, wrist, forearm: 2 / 17    fingers: 8 / 1    thumb: 4 / 9
+    distal phalanges (pads): fingers 24 / 1, thumb 20 / 9
+  so every hand geom touches objects, the thumb touches the four fingers, the pads touch the palm (a fist closes on
+  the palm, not through it), nothing else in the hand self-collides (neighbouring links would jam).
 -->
 <mujoco model="shadow">
   <compiler angle="radian" autolimits="true"/>
@@ -35,7 +37,7 @@
       <equality solref="0.01 1" solimp="0.95 0.99 0.001"/>
       <site type="sphere" size="0.003" rgba="1 0.3 0.1 1" group="4"/>
       <default class="palm">
-        <geom type="box" contype="2" conaffinity="1" material="palm"/>
+        <geom type="box" contype="2" conaffinity="17" material="palm"/>
       </default>
       <default class="finger">
         <geom size="0.009" contype="8" conaffinity="1"/>
@@ -99,7 +101,7 @@
                 <geom name="rh_ffmiddle_geom" class="finger" fromto="0.004 0 0 0.021 0 0"/>
                 <body name="rh_ffdistal" pos="0.025 0 0" gravcomp="1">
                   <joint name="rh_FFJ1" class="middle_distal"/>
-                  <geom name="rh_ffdistal_geom" class="finger" material="pad" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
+                  <geom name="rh_ffdistal_geom" class="finger" material="pad" contype="24" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
                   <site name="ff_tip" pos="0.022 0 -0.0093"/>
                 </body>
               </body>
@@ -117,7 +119,7 @@
                 <geom name="rh_mfmiddle_geom" class="finger" fromto="0.004 0 0 0.021 0 0"/>
                 <body name="rh_mfdistal" pos="0.025 0 0" gravcomp="1">
                   <joint name="rh_MFJ1" class="middle_distal"/>
-                  <geom name="rh_mfdistal_geom" class="finger" material="pad" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
+                  <geom name="rh_mfdistal_geom" class="finger" material="pad" contype="24" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
                   <site name="mf_tip" pos="0.022 0 -0.0093"/>
                 </body>
               </body>
@@ -135,7 +137,7 @@
                 <geom name="rh_rfmiddle_geom" class="finger" fromto="0.004 0 0 0.021 0 0"/>
                 <body name="rh_rfdistal" pos="0.025 0 0" gravcomp="1">
                   <joint name="rh_RFJ1" class="middle_distal"/>
-                  <geom name="rh_rfdistal_geom" class="finger" material="pad" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
+                  <geom name="rh_rfdistal_geom" class="finger" material="pad" contype="24" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
                   <site name="rf_tip" pos="0.022 0 -0.0093"/>
                 </body>
               </body>
@@ -157,7 +159,7 @@
                   <geom name="rh_lfmiddle_geom" class="finger" fromto="0.004 0 0 0.021 0 0"/>
                   <body name="rh_lfdistal" pos="0.025 0 0" gravcomp="1">
                     <joint name="rh_LFJ1" class="middle_distal"/>
-                    <geom name="rh_lfdistal_geom" class="finger" material="pad" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
+                    <geom name="rh_lfdistal_geom" class="finger" material="pad" contype="24" size="0.0085" fromto="0.004 0 0 0.0235 0 -0.001"/>
                     <site name="lf_tip" pos="0.022 0 -0.0093"/>
                   </body>
                 </body>
@@ -181,7 +183,7 @@
                   <geom name="rh_thmiddle_geom" class="thumb" fromto="0.00212 0.00212 0 0.0205 0.0205 0"/>
                   <body name="rh_thdistal" pos="0.022627 0.022627 0" gravcomp="1">
                     <joint name="rh_THJ1" axis="0 0 -1" range="-0.261799 1.5708"/>
-                    <geom name="rh_thdistal_geom" class="thumb" material="pad" fromto="0.00283 0.00283 0 0.0198 0.0198 0"/>
+                    <geom name="rh_thdistal_geom" class="thumb" material="pad" contype="20" fromto="0.00283 0.00283 0 0.0198 0.0198 0"/>
                     <site name="th_tip" pos="0.0251 0.01167 0"/>
                   </body>
                 </body>

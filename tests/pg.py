@@ -7,7 +7,7 @@ Outside CI a machine without PostgreSQL skips the PostgreSQL half with the reaso
 
 Use in a test module::
 
-    from pg import db_url  # noqa: F401  (the fixture: one fresh, migrated-or-empty database per test)
+    pytest_plugins = ("pg",)  # fixtures db_url (fresh empty database) and db_engine (migrated), both backends
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ import uuid
 from pathlib import Path
 
 import pytest
-
 from conftest import in_ci
 
 _SERVER: PgServer | None = None
@@ -50,7 +49,9 @@ class PgServer:
     def __init__(self) -> None:
         bindir = _pg_bin()
         if bindir is None:
-            raise RuntimeError("PostgreSQL is not installed (no /usr/lib/postgresql/*/bin/initdb; run `make test`)")
+            raise RuntimeError(
+                "PostgreSQL is not installed (no /usr/lib/postgresql/*/bin/initdb; run `make test`)"
+            )
         self.bindir = bindir
         self.root = Path(tempfile.mkdtemp(prefix="ufg-pg-"))
         self.data = self.root / "data"
@@ -60,11 +61,15 @@ class PgServer:
             try:
                 pw = pwd.getpwnam("postgres")
             except KeyError:
-                raise RuntimeError("running as root but there is no `postgres` user to run PostgreSQL as") from None
+                raise RuntimeError(
+                    "running as root but there is no `postgres` user to run PostgreSQL as"
+                ) from None
             os.chown(self.root, pw.pw_uid, pw.pw_gid)
         self.user = "postgres" if self._as_postgres else pwd.getpwuid(os.geteuid()).pw_name
         self._run("initdb", "-D", str(self.data), "--auth=trust", "-U", self.user, "-E", "UTF8", "--no-sync")
-        opts = f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.root} -c fsync=off -c max_connections=60"
+        opts = (
+            f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.root} -c fsync=off -c max_connections=60"
+        )
         self._run("pg_ctl", "-D", str(self.data), "-o", opts, "-w", "-l", str(self.root / "log.txt"), "start")
         atexit.register(self.stop)
 
@@ -72,7 +77,7 @@ class PgServer:
         cmd = [str(self.bindir / exe), *args]
         if self._as_postgres:
             cmd = ["runuser", "-u", "postgres", "--", *cmd]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        proc = subprocess.run(cmd, check=False, capture_output=True, text=True, timeout=60)
         if proc.returncode != 0:
             raise RuntimeError(f"{exe} failed: {proc.stderr.strip() or proc.stdout.strip()}")
 
@@ -83,7 +88,9 @@ class PgServer:
         import psycopg
 
         name = f"t{os.getpid()}_{next(_COUNTER)}_{uuid.uuid4().hex[:6]}"
-        with psycopg.connect(f"host=127.0.0.1 port={self.port} user={self.user} dbname=postgres", autocommit=True) as c:
+        with psycopg.connect(
+            f"host=127.0.0.1 port={self.port} user={self.user} dbname=postgres", autocommit=True
+        ) as c:
             c.execute(f'CREATE DATABASE "{name}"')
         return self.url(name)
 
@@ -118,3 +125,15 @@ def db_url(request, tmp_path) -> str:
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'ufg.sqlite3'}"
     return pg_server().create_database()
+
+
+@pytest.fixture()
+def db_engine(db_url):
+    """A migrated engine on a fresh database of each backend (disposed afterwards)."""
+    from annotation_db.engine import make_engine
+    from annotation_db.migrate import upgrade
+
+    engine = make_engine(db_url)
+    upgrade(engine)
+    yield engine
+    engine.dispose()

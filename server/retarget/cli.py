@@ -78,7 +78,8 @@ def _fmt(x: float | None, unit: str, digits: int = 4) -> str:
     return "-" if x is None else f"{x:.{digits}f} {unit}"
 
 
-def _print_calibration(calib, out=sys.stdout) -> None:
+def _print_calibration(calib, out=None) -> None:
+    out = out or sys.stdout
     print(f"hand {calib.hand}  calibration v{calib.version}  samples {calib.sample_count}  "
           f"created {calib.created_at or '-'}  author {calib.author or '-'}", file=out)
     if calib.fingertips:

@@ -124,14 +124,17 @@ def read_targets(path: str | Path) -> list[Target]:
 def prompt_targets(
     frames: Sequence[int],
     joint_names: Sequence[str],
-    read_line: Callable[[str], str] = input,
-    write: Callable[[str], None] = print,
+    read_line: Callable[[str], str] | None = None,
+    write: Callable[[str], None] | None = None,
     degrees: bool = False,
 ) -> list[Target]:
     """Ask for the robot posture of each frame: a line ``joint=value joint=value ... [# note]``; empty = skip.
 
-    Unknown joint names and non-numbers are reported and asked again.
+    Unknown joint names and non-numbers are reported and asked again. ``read_line`` / ``write`` default to
+    ``input`` / ``print`` (stdin / stdout).
     """
+    read_line = read_line or input
+    write = write or print
     scale = math.pi / 180.0 if degrees else 1.0
     known = set(joint_names)
     targets = []

@@ -79,13 +79,16 @@ class GeneratedActuators:
     """Position servos that ``hand_spec`` adds for a model without actuators (typical of URDF files).
 
     ``joints[i]`` is driven by ``HandDescription.actuator_names[i]``; ``kp`` in N m/rad (or N/m), ``kv`` damping in
-    N m s/rad, ``forcerange`` (2,) the servo's torque limits.
+    N m s/rad, ``forcerange`` (2,) the servo's torque limits, ``armature`` (kg m^2) the reflected motor inertia set
+    on driven joints that have none (URDF has no armature; without it light finger links make stiff servos
+    unstable at MuJoCo's default 2 ms step).
     """
 
     joints: list[str]
     kp: float = 2.0
     kv: float = 0.1
     forcerange: np.ndarray = field(default_factory=lambda: np.array([-5.0, 5.0]))
+    armature: float = 1e-3
 
 
 @dataclass(frozen=True, eq=False)
@@ -185,6 +188,7 @@ class HandDescription:
                 "kp": self.generated_actuators.kp,
                 "kv": self.generated_actuators.kv,
                 "forcerange": _floats(self.generated_actuators.forcerange),
+                "armature": self.generated_actuators.armature,
             },
             "limit_overrides": {k: list(v) for k, v in self.limit_overrides.items()},
             "range_overrides": None if self.range_overrides is None else _floats(self.range_overrides),
@@ -230,7 +234,11 @@ class HandDescription:
                 generated_actuators=None
                 if gen is None
                 else GeneratedActuators(
-                    list(gen["joints"]), float(gen["kp"]), float(gen["kv"]), np.asarray(gen["forcerange"], float)
+                    list(gen["joints"]),
+                    float(gen["kp"]),
+                    float(gen["kv"]),
+                    np.asarray(gen["forcerange"], float),
+                    float(gen.get("armature", 1e-3)),
                 ),
                 limit_overrides={k: (float(v[0]), float(v[1])) for k, v in data.get("limit_overrides", {}).items()},
                 range_overrides=None
@@ -275,7 +283,13 @@ class HandDescription:
             act["ranges"] = _floats(self.range_overrides)
         if self.generated_actuators is not None:
             g = self.generated_actuators
-            act["generate"] = {"joints": list(g.joints), "kp": g.kp, "kv": g.kv, "forcerange": _floats(g.forcerange)}
+            act["generate"] = {
+                "joints": list(g.joints),
+                "kp": g.kp,
+                "kv": g.kv,
+                "forcerange": _floats(g.forcerange),
+                "armature": g.armature,
+            }
         doc["actuators"] = act
         explicit = explicit_coupling if explicit_coupling is not None else self.coupling_source == "matrix"
         if explicit:
@@ -398,6 +412,7 @@ def parse_hand_table(data: dict[str, Any], path: Path) -> HandSource:
             _float(g, "kp", w, 2.0),
             _float(g, "kv", w, 0.1),
             _vector(g.get("forcerange", [-5.0, 5.0]), 2, w + " forcerange"),
+            _float(g, "armature", w, 1e-3),
         )
 
     coupling = _table(data, "coupling", where, default=None)

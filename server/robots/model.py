@@ -15,6 +15,9 @@
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import hashlib
 import logging
 import os
 import re
@@ -72,19 +75,27 @@ def hand_spec(desc: ModelRef) -> mujoco.MjSpec:
         from server.robots.mirror import mirror_spec_across_palm
 
         source_palm = _unmirrored_palm(desc.palm)
-        right = _source_spec(Path(desc.model_path), desc.model_format)
-        _add_generated_actuators(right, desc)
-        model = _compile(right, desc.model_path)
+        model = compile_hand(dataclasses.replace(desc, mirrored_from=None, palm=source_palm))
         R, p = palm_pose_in_world(model, source_palm)
         mirror_spec_across_palm(spec, p, R[:, 1])
     return spec
 
 
 def compile_hand(desc: ModelRef) -> mujoco.MjModel:
-    """The compiled ``MjModel`` of the hand (a private copy; compiled specs are cached by model file and mtime)."""
-    key = _cache_key(desc)
-    model = _compiled_cached(key, desc)
-    return _copy_model(model)
+    """The compiled ``MjModel`` of the hand (a private copy).
+
+    Compiled models are cached by content (model file, every asset's bytes, generated actuators, mirroring), so the
+    same hand in a staging folder, the store or a test compiles once per process.
+    """
+    spec = hand_spec(desc)
+    key = _content_key(Path(desc.model_path), spec, desc)
+    model = _MODEL_CACHE.get(key)
+    if model is None:
+        model = _compile(spec, desc.model_path)
+        if len(_MODEL_CACHE) >= 32:
+            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
+        _MODEL_CACHE[key] = model
+    return copy.copy(model)
 
 
 def compile_spec(spec: mujoco.MjSpec, where: str | Path = "model") -> mujoco.MjModel:
@@ -335,6 +346,8 @@ def _add_generated_actuators(spec: mujoco.MjSpec, desc: ModelRef) -> None:
         joint = joints.get(jname)
         if joint is None:
             raise HandModelError(f"[actuators.generate] joint {jname!r} is not in the model")
+        if float(joint.armature) <= 0.0:
+            joint.armature = float(gen.armature)
         act = spec.add_actuator(name=name, target=jname, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=float(gen.kp), kv=float(gen.kv))
         lo, hi = (float(joint.range[0]), float(joint.range[1]))
@@ -382,41 +395,17 @@ def _unmirrored_palm(palm: PalmFrame) -> PalmFrame:
     return PalmFrame(palm.body, pos, quat)
 
 
-def _cache_key(desc: ModelRef) -> tuple:
-    path = Path(desc.model_path)
-    try:
-        mtime = path.stat().st_mtime_ns
-    except OSError:
-        mtime = -1
+def _content_key(path: Path, spec: mujoco.MjSpec, desc: ModelRef) -> tuple:
+    digest = hashlib.sha1(path.read_bytes())
+    for name in sorted(spec.assets or {}):
+        digest.update(name.encode())
+        digest.update(hashlib.sha1(spec.assets[name]).digest())
     gen = desc.generated_actuators
-    gen_key = None if gen is None else (tuple(gen.joints), gen.kp, gen.kv, tuple(np.asarray(gen.forcerange).tolist()))
+    gen_key = None
+    if gen is not None:
+        gen_key = (tuple(desc.actuator_names), tuple(gen.joints), gen.kp, gen.kv, tuple(np.asarray(gen.forcerange).tolist()), gen.armature)
     palm_key = (desc.palm.body, tuple(np.round(desc.palm.pos, 12)), tuple(np.round(desc.palm.quat_wxyz, 12)))
-    return (
-        str(path),
-        mtime,
-        desc.model_format,
-        tuple(desc.actuator_names),
-        gen_key,
-        desc.mirrored_from,
-        palm_key if desc.mirrored_from else None,
-    )
+    return (digest.hexdigest(), desc.model_format, gen_key, bool(desc.mirrored_from), palm_key if desc.mirrored_from else None)
 
 
 _MODEL_CACHE: dict[tuple, mujoco.MjModel] = {}
-
-
-def _compiled_cached(key: tuple, desc: ModelRef) -> mujoco.MjModel:
-    model = _MODEL_CACHE.get(key)
-    if model is None:
-        model = _compile(hand_spec(desc), desc.model_path)
-        if len(_MODEL_CACHE) > 32:
-            _MODEL_CACHE.pop(next(iter(_MODEL_CACHE)))
-        _MODEL_CACHE[key] = model
-    return model
-
-
-def _copy_model(model: mujoco.MjModel) -> mujoco.MjModel:
-    import copy
-
-    return copy.copy(model)
-

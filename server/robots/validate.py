@@ -85,9 +85,16 @@ def validate_description(desc: HandDescription, model: mujoco.MjModel) -> Report
         r.errors.append("the hand has no actuators: list them in [actuators] names or add [actuators.generate]")
     _check_pairs(r, desc.limits, n, "limits", desc.joint_names)
     _check_pairs(r, desc.actuator_ranges, m, "actuator ranges", desc.actuator_names)
-    for name, (lo, hi) in zip(desc.joint_names, np.asarray(desc.limits).reshape(-1, 2), strict=False):
-        if is_placeholder_limit(lo, hi):
-            r.warnings.append(f"joint {name}: limits [{lo:g}, {hi:g}] look like URDF placeholders; set [limits]")
+    placeholders = [
+        name
+        for name, (lo, hi) in zip(desc.joint_names, np.asarray(desc.limits).reshape(-1, 2), strict=False)
+        if is_placeholder_limit(lo, hi)
+    ]
+    if placeholders:
+        r.warnings.append(
+            f"{len(placeholders)} joint(s) have limits of about +-3.14, URDF placeholders rather than real ranges; "
+            f"set them in [limits]: {', '.join(placeholders)}"
+        )
     for k in desc.limit_overrides:
         if k not in desc.joint_names:
             r.errors.append(f"[limits] {k!r} is not in [hand] joints")
@@ -197,8 +204,10 @@ def _check_fk_layout(r: Report, desc: HandDescription, model: mujoco.MjModel) ->
             "fingers are not ordered index -> little across the palm along -y (right hand) / +y (left hand): "
             f"palm-frame y of the finger bases {dict(zip(order, np.round([bases[f][1] for f in order], 4).tolist(), strict=True))}"
         )
-    if "thumb" in bases and order and sign * bases["thumb"][1] <= sign * bases[order[0]][1] - 0.01:
-        r.warnings.append("the thumb base is not on the index side of the palm: check [palm] and handedness")
+    if "thumb" in bases and len(order) >= 2:
+        mid_y = float(np.mean([bases[f][1] for f in order]))
+        if sign * bases["thumb"][1] <= sign * mid_y:
+            r.warnings.append("the thumb base is on the little-finger side of the palm: check [palm] and handedness")
 
 
 def mcp_anchor(model: mujoco.MjModel, data: mujoco.MjData, joints: list[str]) -> np.ndarray:

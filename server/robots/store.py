@@ -1,0 +1,77 @@
+"""The hand store: ``settings.hand_store/<name>/`` holds imported hands (hand.toml + model + meshes/).
+
+Writes are atomic: an import builds the hand in a hidden staging folder inside the store (same filesystem), validates
+it there, then renames it into place; a failed import removes its staging folder, so nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+
+from server.core.config import get_settings
+from server.robots.description import HAND_TOML
+from server.robots.errors import HandExistsError, HandNotFoundError
+from server.robots.loader import BUNDLED_HANDS_DIR
+
+
+def store_dir() -> Path:
+    return get_settings().hand_store
+
+
+def stored_hands() -> list[str]:
+    """Names of the imported hands (not the bundled ones)."""
+    root = store_dir()
+    if not root.is_dir():
+        return []
+    return sorted(d.name for d in root.iterdir() if not d.name.startswith(".") and (d / HAND_TOML).is_file())
+
+
+def is_bundled(name: str) -> bool:
+    return (BUNDLED_HANDS_DIR / name / HAND_TOML).is_file()
+
+
+def new_staging_dir() -> Path:
+    """A fresh hidden folder inside the store for building one import."""
+    root = store_dir()
+    root.mkdir(parents=True, exist_ok=True)
+    return Path(tempfile.mkdtemp(prefix=".import-", dir=root))
+
+
+def check_name_free(name: str, force: bool = False) -> None:
+    """Raise :class:`HandExistsError` when ``name`` is a bundled hand, or an imported one and not ``force``."""
+    if is_bundled(name):
+        raise HandExistsError(f"{name!r} is a bundled hand; choose another --name")
+    if (store_dir() / name).exists() and not force:
+        raise HandExistsError(f"a hand named {name!r} is already imported; use --force to replace it")
+
+
+def install(staging: Path, name: str, force: bool = False) -> Path:
+    """Move a validated staging folder to ``store/<name>`` (replacing an existing one only with ``force``)."""
+    check_name_free(name, force)
+    target = store_dir() / name
+    trash = None
+    if target.exists():
+        trash = store_dir() / f".trash-{name}-{uuid.uuid4().hex[:8]}"
+        target.rename(trash)
+    try:
+        staging.rename(target)
+    except OSError:
+        if trash is not None:
+            trash.rename(target)
+        raise
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
+    return target
+
+
+def remove_hand(name: str) -> None:
+    """Delete an imported hand (bundled hands are read-only)."""
+    if is_bundled(name) and not (store_dir() / name).exists():
+        raise HandExistsError(f"{name!r} is a bundled hand and cannot be removed")
+    target = store_dir() / name
+    if not (target / HAND_TOML).is_file():
+        raise HandNotFoundError(f"no imported hand named {name!r}")
+    shutil.rmtree(target)

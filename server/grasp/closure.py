@@ -36,7 +36,7 @@ CERTIFY_TOL = 1e-12
 
 _AXES = np.vstack([np.eye(6), -np.eye(6)])
 _RANDOM_DIRECTIONS = np.random.default_rng(20260101).normal(size=(20, 6))
-_FACETS_PER_STEP = 64
+_FACETS_PER_STEP = 16
 """Facets of hull(S), nearest first, whose outside wrenches join S in one step of the cutting-plane loop."""
 _PROBE_DIRECTIONS = np.vstack([_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]])
 

@@ -428,16 +428,30 @@ def _has_loader() -> bool:
 @pytest.mark.skipif(not _has_loader(), reason="server.robots.load_hand has not landed yet")
 @pytest.mark.parametrize("name", BUNDLED)
 def test_loads_and_validates_through_server_robots(name):
-    from server.robots import compile_hand, load_hand
+    """The loader reads our files as we wrote them: names, limits, J; `check_hand` has nothing to object to; J derived
+    from the model's tendons/equalities equals hand.toml's matrix; the hand mounts on the six-DoF base; the mirrored
+    left hand compiles with the same DoF."""
+    from server.robots import check_hand, compile_hand, coupling_from_model, load_hand, mirror_hand, mount_on_base
 
     hand = load(name)
     desc = load_hand(name)
     assert desc.name == name and desc.model_format == "mjcf" and desc.handedness == "right"
     assert list(desc.joint_names) == hand.joints and list(desc.actuator_names) == hand.actuators
     assert np.allclose(desc.coupling, hand.J)
-    assert desc.limits.shape == (len(hand.joints), 2)
     model = compile_hand(desc)
     assert (model.nq, model.nu) == EXPECTED_DOF[name]
+    expected_limits = np.array([hand.model.jnt_range[hand.model.joint(j).id] for j in hand.joints])
+    assert np.allclose(desc.limits, expected_limits)
+    assert np.allclose(desc.actuator_ranges, hand.model.actuator_ctrlrange[hand.actuator_index()])
+    report = check_hand(desc, model)
+    assert report.ok, report.errors
+    assert not [w for w in report.warnings if "placeholder" in w], report.warnings
+    assert np.allclose(coupling_from_model(model, desc), hand.J, atol=1e-6)
+    mounted = mount_on_base(desc).compile()
+    assert mounted.nq == EXPECTED_DOF[name][0] + 6 and mounted.nu == EXPECTED_DOF[name][1] + 6
+    left = mirror_hand(desc)
+    left_model = compile_hand(left)
+    assert left.handedness == "left" and (left_model.nq, left_model.nu) == EXPECTED_DOF[name]
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -43,6 +43,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from server.human.keypoints import (
+    MIN_BONE_FRACTION,
+    MIN_PALM_SINE,
     KeypointError,
     as_keypoint_array,
     check_handedness,
@@ -147,15 +149,15 @@ def k2j(kp: object, handedness: str = "right") -> K2JResult:
     Raises :class:`~server.human.keypoints.KeypointError` if any frame is invalid (use :func:`k2j_frames` to skip
     bad frames instead). A single ``(21, 3)`` frame gives ``T = 1`` and runs the fast scalar path.
     """
-    hand = check_handedness(handedness)
+    hand = handedness if handedness == "right" or handedness == "left" else check_handedness(handedness)
     mirrored = hand == "left"
-    arr = np.asarray(kp, dtype=np.float64) if not isinstance(kp, np.ndarray) else kp
-    if arr.shape == (21, 3):
-        single = _k2j_single(arr.astype(np.float64, copy=False), mirrored)
+    arr = kp if type(kp) is np.ndarray else np.asarray(kp, dtype=np.float64)
+    if arr.shape == (21, 3) and arr.dtype.kind in "fiu":
+        single = _k2j_single(arr if arr.dtype == np.float64 else arr.astype(np.float64), mirrored)
         if single is not None:
             angles, R, T, size = single
-            return K2JResult(angles[None], R[None], T[None], np.array([size]), hand, mirrored)
-        # invalid: fall through to the full validation for the precise error
+            return K2JResult(angles, R, T, np.array([size]), hand, mirrored)
+        # invalid (or an overflowing sum): the full validation gives the precise error, or the batch path the answer
     arr = validate_keypoints(arr)
     if mirrored:
         arr = mirror_keypoints(arr)
@@ -185,16 +187,25 @@ def k2j_frames(kp: object, handedness: str = "right") -> tuple[K2JResult, np.nda
     return K2JResult(angles, R, T, size, hand, mirrored), valid, errors
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
+_CHUNK = 1024
+"""Frames per vectorised block: keeps the temporaries in cache (a 60k-frame batch in one block is ~5x slower)."""
 
 
 def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Vectorised K2J on valid right-hand keypoints ``(T, 21, 3)``: ``(angles, palm_R, palm_T, palm_size)``."""
+    if kp.shape[0] <= _CHUNK:
+        return _k2j_block(kp)
+    parts = [_k2j_block(kp[i : i + _CHUNK]) for i in range(0, kp.shape[0], _CHUNK)]
+    return tuple(np.concatenate(x) for x in zip(*parts))  # type: ignore[return-value]
+
+
+def _k2j_block(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     T = kp.shape[0]
     R, centre = palm_frame(kp)
     size = np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
-    local = np.matmul(kp - centre[:, None, :], R)  # palm-frame coordinates (T, 21, 3)
+    d = kp - centre[:, None, :]
+    # palm-frame coordinates (T, 21, 3): local_j = sum_i d_i R_ij (cheaper than a batched matmul of 3x3s)
+    local = d[..., 0:1] * R[:, None, 0, :] + d[..., 1:2] * R[:, None, 1, :] + d[..., 2:3] * R[:, None, 2, :]
     out = np.empty((T, 20))
 
     # --- fingers: (T, 4 fingers, 3 phalanges, 3)
@@ -227,13 +238,14 @@ def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     dx *= flip
     dy *= flip
     abd = np.arctan2(ref[..., 0] * dy - ref[..., 1] * dx, ref[..., 0] * dx + ref[..., 1] * dy)
-    elev = np.arctan2(
-        -v[..., 2], px * dx[..., None] + py * dy[..., None]
-    )  # (T, 4, 3) angle in the flexion plane
+    # phalanges in the flexion plane: u along d, w towards the palm (-z); flexion = signed angle between neighbours
+    u = px * dx[..., None] + py * dy[..., None]
+    w = -v[..., 2]
+    ua, ub, wa, wb = u[..., :2], u[..., 1:], w[..., :2], w[..., 1:]
     fingers = out[:, 4:].reshape(T, 4, 4)
     fingers[..., 0] = abd * _FINGER_SIGN
-    fingers[..., 1] = elev[..., 0]
-    fingers[..., 2:] = _wrap(np.diff(elev, axis=-1))
+    fingers[..., 1] = np.arctan2(w[..., 0], u[..., 0])
+    fingers[..., 2:] = np.arctan2(ua * wb - wa * ub, ua * ub + wa * wb)
 
     # --- thumb
     tref = local[:, 1, :2] - local[:, 0, :2]
@@ -249,48 +261,47 @@ def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     out[:, 1] = np.arctan2(-v1[:, 2], along)
     e1 = v1 / np.linalg.norm(v1, axis=-1, keepdims=True)
     # thumb flexion plane basis: e1 and -h, h = z x d = (-dy, dx, 0)
-    a2 = np.arctan2(v2[:, 0] * tdy - v2[:, 1] * tdx, np.sum(v2 * e1, axis=-1))
-    a3 = np.arctan2(v3[:, 0] * tdy - v3[:, 1] * tdx, np.sum(v3 * e1, axis=-1))
-    out[:, 2] = a2
-    out[:, 3] = _wrap(a3 - a2)
+    u2, w2 = np.sum(v2 * e1, axis=-1), v2[:, 0] * tdy - v2[:, 1] * tdx
+    u3, w3 = np.sum(v3 * e1, axis=-1), v3[:, 0] * tdy - v3[:, 1] * tdx
+    out[:, 2] = np.arctan2(w2, u2)
+    out[:, 3] = np.arctan2(u2 * w3 - w2 * u3, u2 * u3 + w2 * w3)
     return out, R, centre, size
 
 
-def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
-    """Scalar K2J for one ``(21, 3)`` frame (pure-Python floats: ~10x faster than numpy at this size).
+_BONE_CHILD = np.arange(1, 21)
+_BONE_PARENT = np.array([0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19])
+_MIRROR = np.array([-1.0, 1.0, 1.0])
 
-    Returns ``None`` if the frame fails any validation check (the caller then raises the precise error). Same
-    definitions and results as :func:`_k2j_batch`.
+
+def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, float] | None:
+    """K2J for one ``(21, 3)`` frame: the palm frame and the angles in pure-Python floats, the one linear step (the
+    20 bone vectors into the palm frame) in numpy. ~10x faster than the batch path at this size.
+
+    Returns ``(angles (1, 20), palm_R (1, 3, 3), palm_T (1, 3), size)``, or ``None`` if the frame fails any
+    validation check (the caller then raises the precise error). Same definitions and results as the batch path.
     """
-    p = kp.tolist()
     if mirrored:
-        p = [[-a, b, c] for a, b, c in p]
-    sqrt, atan2, isfinite = math.sqrt, math.atan2, math.isfinite
-    for a, b, c in p:
-        if not (isfinite(a) and isfinite(b) and isfinite(c)):
-            return None
-    wx, wy, wz = p[0]
-    size = sqrt((p[9][0] - wx) ** 2 + (p[9][1] - wy) ** 2 + (p[9][2] - wz) ** 2)
+        kp = kp * _MIRROR
+    f = kp.ravel().tolist()
+    sqrt, atan2 = math.sqrt, math.atan2
+    if not math.isfinite(sum(f)):
+        return None
+    wx, wy, wz = f[0], f[1], f[2]
+    size = sqrt((f[27] - wx) ** 2 + (f[28] - wy) ** 2 + (f[29] - wz) ** 2)
     if not 0.04 <= size <= 0.20:
         return None
-    min_bone2 = (0.02 * size) ** 2
-    for child in range(1, 21):
-        parent = 0 if child % 4 == 1 else child - 1
-        q, r = p[child], p[parent]
-        if (q[0] - r[0]) ** 2 + (q[1] - r[1]) ** 2 + (q[2] - r[2]) ** 2 < min_bone2:
-            return None
-    # palm frame
-    cx = (wx + p[5][0] + p[9][0] + p[13][0] + p[17][0]) * 0.2
-    cy = (wy + p[5][1] + p[9][1] + p[13][1] + p[17][1]) * 0.2
-    cz = (wz + p[5][2] + p[9][2] + p[13][2] + p[17][2]) * 0.2
-    rx, ry, rz = p[13][0] - cx, p[13][1] - cy, p[13][2] - cz
-    ix, iy, iz = p[5][0] - cx, p[5][1] - cy, p[5][2] - cz
+    # palm frame: centre = centroid of keypoints 0, 5, 9, 13, 17; z = (ring - c) x (index - c); x -> middle MCP
+    cx = (wx + f[15] + f[27] + f[39] + f[51]) * 0.2
+    cy = (wy + f[16] + f[28] + f[40] + f[52]) * 0.2
+    cz = (wz + f[17] + f[29] + f[41] + f[53]) * 0.2
+    rx, ry, rz = f[39] - cx, f[40] - cy, f[41] - cz
+    ix, iy, iz = f[15] - cx, f[16] - cy, f[17] - cz
     nx, ny, nz = ry * iz - rz * iy, rz * ix - rx * iz, rx * iy - ry * ix
     nn = sqrt(nx * nx + ny * ny + nz * nz)
-    if nn < 0.1 * sqrt(rx * rx + ry * ry + rz * rz) * sqrt(ix * ix + iy * iy + iz * iz) or nn == 0.0:
+    if nn == 0.0 or nn < MIN_PALM_SINE * sqrt((rx * rx + ry * ry + rz * rz) * (ix * ix + iy * iy + iz * iz)):
         return None
     zx, zy, zz = nx / nn, ny / nn, nz / nn
-    mx, my, mz = p[9][0] - cx, p[9][1] - cy, p[9][2] - cz
+    mx, my, mz = f[27] - cx, f[28] - cy, f[29] - cz
     mdz = mx * zx + my * zy + mz * zz
     xx, xy, xz = mx - mdz * zx, my - mdz * zy, mz - mdz * zz
     xn = sqrt(xx * xx + xy * xy + xz * xz)
@@ -298,30 +309,23 @@ def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray,
         return None
     xx, xy, xz = xx / xn, xy / xn, xz / xn
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
-    # palm-frame coordinates of every keypoint (x, y, z components)
-    loc = [
-        ((a - cx) * xx + (b - cy) * xy + (c - cz) * xz,
-         (a - cx) * yx + (b - cy) * yy + (c - cz) * yz,
-         (a - cx) * zx + (b - cy) * zy + (c - cz) * zz)
-        for a, b, c in p
-    ]  # fmt: skip
+    R = np.array([[[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]]])
+    # the 20 bone vectors (wrist -> ray base, then the three segments of each ray) in the palm frame
+    V = ((kp[_BONE_CHILD] - kp[_BONE_PARENT]) @ R[0]).tolist()
     out = [0.0] * 20
-    w0x, w0y, _ = loc[0]
-    pi, two_pi = math.pi, 2.0 * math.pi
     prior = _FIT_PRIOR * size * size
     mu = _PLANE_WEIGHT
-    for f in range(4):
-        base = 5 + 4 * f
-        m, q1, q2, q3 = loc[base], loc[base + 1], loc[base + 2], loc[base + 3]
-        fx, fy = m[0] - w0x, m[1] - w0y
+    shortest = size
+    for k in range(4, 20, 4):
+        (fx, fy, fz), (ax, ay, az), (bx, by, bz), (ex, ey, ez) = V[k], V[k + 1], V[k + 2], V[k + 3]
         fn = sqrt(fx * fx + fy * fy)
-        fx, fy = fx / fn, fy / fn
-        ax, ay, az = q1[0] - m[0], q1[1] - m[1], q1[2] - m[2]
-        bx, by, bz = q2[0] - q1[0], q2[1] - q1[1], q2[2] - q1[2]
-        ex, ey, ez = q3[0] - q2[0], q3[1] - q2[1], q3[2] - q2[2]
         na = sqrt(ax * ax + ay * ay + az * az)
         nb = sqrt(bx * bx + by * by + bz * bz)
         ne = sqrt(ex * ex + ey * ey + ez * ez)
+        shortest = min(shortest, sqrt(fn * fn + fz * fz), na, nb, ne)
+        if shortest < MIN_BONE_FRACTION * size:
+            return None
+        fx, fy = fx / fn, fy / fn
         k1, k2 = 1.0 / nb, na / (nb * ne)
         t1x, t1y = (az * bx - ax * bz) * k1, (az * by - ay * bz) * k1
         t2x, t2y = (bz * ex - bx * ez) * k2, (bz * ey - by * ez) * k2
@@ -333,35 +337,30 @@ def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray,
         if dx * fx + dy * fy < 0.0:
             dx, dy = -dx, -dy
         abd = atan2(fx * dy - fy * dx, fx * dx + fy * dy)
-        e1 = atan2(-az, ax * dx + ay * dy)
-        e2 = atan2(-bz, bx * dx + by * dy)
-        e3 = atan2(-ez, ex * dx + ey * dy)
-        k = 4 + 4 * f
-        out[k] = abd if f < 2 else -abd
-        out[k + 1] = e1
-        out[k + 2] = (e2 - e1 + pi) % two_pi - pi
-        out[k + 3] = (e3 - e2 + pi) % two_pi - pi
+        u1, u2, u3 = ax * dx + ay * dy, bx * dx + by * dy, ex * dx + ey * dy
+        out[k] = abd if k < 12 else -abd
+        out[k + 1] = atan2(-az, u1)
+        out[k + 2] = atan2(-u1 * bz + az * u2, u1 * u2 + az * bz)
+        out[k + 3] = atan2(-u2 * ez + bz * u3, u2 * u3 + bz * ez)
     # thumb
-    c1, c2, c3, c4 = loc[1], loc[2], loc[3], loc[4]
-    tx, ty = c1[0] - w0x, c1[1] - w0y
+    (tx, ty, tz), (ax, ay, az), (bx, by, bz), (ex, ey, ez) = V[0], V[1], V[2], V[3]
     tn = sqrt(tx * tx + ty * ty)
+    an = sqrt(ax * ax + ay * ay + az * az)
+    if min(
+        sqrt(tn * tn + tz * tz), an, sqrt(bx * bx + by * by + bz * bz), sqrt(ex * ex + ey * ey + ez * ez)
+    ) < (MIN_BONE_FRACTION * size):
+        return None
     tx, ty = tx / tn, ty / tn
-    ax, ay, az = c2[0] - c1[0], c2[1] - c1[1], c2[2] - c1[2]
-    bx, by, bz = c3[0] - c2[0], c3[1] - c2[1], c3[2] - c2[2]
-    ex, ey, ez = c4[0] - c3[0], c4[1] - c3[1], c4[2] - c3[2]
     dx, dy = ax + 1e-6 * size * tx, ay + 1e-6 * size * ty
     dn = sqrt(dx * dx + dy * dy)
     dx, dy = dx / dn, dy / dn
     out[0] = atan2(tx * dy - ty * dx, tx * dx + ty * dy)
     out[1] = atan2(-az, ax * dx + ay * dy)
-    an = sqrt(ax * ax + ay * ay + az * az)
-    ux, uy, uz = ax / an, ay / an, az / an
-    a2 = atan2(bx * dy - by * dx, bx * ux + by * uy + bz * uz)
-    a3 = atan2(ex * dy - ey * dx, ex * ux + ey * uy + ez * uz)
-    out[2] = a2
-    out[3] = (a3 - a2 + pi) % two_pi - pi
-    R = np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
-    return np.array(out), R, np.array([cx, cy, cz]), size
+    u2, w2 = (bx * ax + by * ay + bz * az) / an, bx * dy - by * dx
+    u3, w3 = (ex * ax + ey * ay + ez * az) / an, ex * dy - ey * dx
+    out[2] = atan2(w2, u2)
+    out[3] = atan2(u2 * w3 - w2 * u3, u2 * u3 + w2 * w3)
+    return np.array([out]), R, np.array([[cx, cy, cz]]), size
 
 
 def rotation_to_quat_wxyz(R: np.ndarray) -> np.ndarray:

@@ -121,8 +121,19 @@ def frame_errors(kp: np.ndarray) -> dict[int, tuple[str, str]]:
     return dict(sorted(bad.items()))
 
 
-def _geometry_errors(kp: np.ndarray) -> dict[int, tuple[str, str]]:
-    bad: dict[int, tuple[str, str]] = {}
+def _geometry_errors(kp: np.ndarray, chunk: int = 1024) -> dict[int, tuple[str, str]]:
+    if kp.shape[0] > chunk:  # blocks keep the temporaries in cache
+        bad: dict[int, tuple[str, str]] = {}
+        for start in range(0, kp.shape[0], chunk):
+            part = _geometry_errors(kp[start : start + chunk], chunk)
+            bad.update(
+                {
+                    start + i: (c, m.replace(f"frame {i}:", f"frame {start + i}:", 1))
+                    for i, (c, m) in part.items()
+                }
+            )
+        return bad
+    bad = {}
     size = np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
     lo, hi = PALM_SIZE_RANGE_M
     bones = np.linalg.norm(kp[:, BONE_CHILDREN] - kp[:, BONE_PARENTS], axis=-1)

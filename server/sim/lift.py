@@ -43,7 +43,7 @@ class LiftParams:
     max_translation_m: float = 0.05
     max_rotation_deg: float = 15.0
     timestep: float | None = None
-    control_every: int = 10
+    control_every: int = 1
 
     def validate(self) -> None:
         for name in ("lift_duration_s", "hold_duration_s", "max_translation_m", "max_rotation_deg"):

@@ -44,8 +44,13 @@ HOLD_EQUALITY = "object_hold"
 TABLE_GEOM = "table"
 PALM_FINGER = "palm"
 
+# Rest orientation of the base hinges (wxyz): turns the hinge x axis onto (1, 1, 1)/sqrt(3), so the Euler
+# singularity of the x-y-z hinges (palm normal along that axis) is >= 35 deg away from every horizontal palm normal
+# (side grasps) and from palm up/down (top grasps).
+BASE_REST_QUAT = np.array([0.88807383, 0.0, -0.32505758, 0.32505758])
+
 # Base servo bandwidth (rad/s): the palm follows its target with a time constant of ~1/omega.
-_BASE_OMEGA = 60.0
+_BASE_OMEGA = 250.0
 _HOLD_SOLREF = (0.004, 1.0)
 # Object contacts: stiffer than MuJoCo's default (0.02 s) so finger forces of a few newtons press in ~1 mm, not 1 cm.
 OBJECT_SOLREF = (0.005, 1.0)
@@ -108,12 +113,12 @@ class _BaseKinematics:
     """Closed-form map from a palm pose in the world to the six base joint values.
 
     At zero base joints the palm frame is at ``palm0_pos``/``palm0_R`` (world). The slides translate along the world
-    axes ``slide_axes`` (columns); the hinges rotate about world axes ``hinge_seq`` (intrinsic sequence for scipy)
-    through ``pivot``.
+    axes ``slide_axes`` (columns); the hinges turn, one after the other (intrinsic x-y-z), about the axes of
+    ``hinge_frame`` (columns: their world axes at zero) through ``pivot``.
     """
 
     slide_axes: np.ndarray
-    hinge_seq: str
+    hinge_frame: np.ndarray
     pivot: np.ndarray
     palm0_pos: np.ndarray
     palm0_R: np.ndarray
@@ -218,7 +223,8 @@ def palm_pose_to_base_targets(
     palm_R = np.asarray(palm_R, dtype=float).reshape(3, 3)
     palm_T = np.asarray(palm_T, dtype=float).reshape(3)
     R_total = palm_R @ kin.palm0_R.T
-    angles = Rotation.from_matrix(R_total).as_euler(kin.hinge_seq)
+    H = kin.hinge_frame
+    angles = Rotation.from_matrix(H.T @ R_total @ H).as_euler("XYZ")
     shift = palm_T - kin.pivot - R_total @ (kin.palm0_pos - kin.pivot)
     slides = np.linalg.solve(kin.slide_axes, shift)
     out = np.concatenate([slides, angles])
@@ -257,7 +263,7 @@ def build_scene(
 
     desc = robots_pkg.load_hand(hand) if isinstance(hand, str | Path) else hand
     odesc = objects_pkg.load_object(obj) if isinstance(obj, str | Path) else obj
-    mounted = robots_pkg.mount_on_base(desc)
+    mounted = robots_pkg.mount_on_base(desc, rest_quat=BASE_REST_QUAT)
     spec = getattr(mounted, "spec", mounted)
     prefix = str(getattr(mounted, "prefix", "") or "")
     scene_hand = SceneHand.from_description(desc, prefix=prefix)
@@ -495,7 +501,8 @@ def _geom_bounds(model: mujoco.MjModel, data: mujoco.MjData, geoms: np.ndarray) 
 
 
 def _base_kinematics(scene: Scene, data: mujoco.MjData) -> _BaseKinematics:
-    """Read the base chain's axes at zero base joints and check it has the expected shape."""
+    """Read the base chain's axes at zero base joints and check it has the expected shape: three slides, then three
+    mutually orthogonal hinges chained in the order ``base_rx, base_ry, base_rz`` (intrinsic rotations)."""
     m = scene.model
     data.qpos[:] = m.qpos0
     mujoco.mj_kinematics(m, data)
@@ -505,25 +512,15 @@ def _base_kinematics(scene: Scene, data: mujoco.MjData) -> _BaseKinematics:
         if m.jnt_type[j] != want:
             raise SceneError(f"base joint {n} has the wrong type", code="mount")
     slide_axes = np.stack([data.xaxis[j] for j in ids[:3]], axis=1)
-    hinge_axes = np.stack([data.xaxis[j] for j in ids[3:]])
-    order = sorted(ids[3:], key=lambda j: m.jnt_qposadr[j])
-    letters = ""
-    for j in order:
-        ax = data.xaxis[j]
-        k = int(np.argmax(np.abs(ax)))
-        if abs(abs(ax[k]) - 1.0) > 1e-6 or ax[k] < 0:
-            raise SceneError("base hinge axes must be the world x, y, z axes at zero base joints", code="mount")
-        letters += "XYZ"[k]
-    if len(set(letters)) != 3:
-        raise SceneError(f"base hinges must turn about three different axes, got {letters}", code="mount")
-    # the hinges must come in qpos order rx, ry, rz as named; the Euler sequence follows the chain order
+    hinge_frame = np.stack([data.xaxis[j] for j in ids[3:]], axis=1)
+    if not np.allclose(hinge_frame.T @ hinge_frame, np.eye(3), atol=1e-6) or np.linalg.det(hinge_frame) < 0:
+        raise SceneError("base hinge axes must form a right-handed orthonormal frame", code="mount")
     if [m.jnt_qposadr[j] for j in ids[3:]] != sorted(m.jnt_qposadr[j] for j in ids[3:]):
         raise SceneError("base hinges are not chained in the order base_rx, base_ry, base_rz", code="mount")
-    del hinge_axes
     pivot = data.xanchor[ids[3]].copy()
     R0, p0 = scene.palm_pose(data)
     return _BaseKinematics(
-        slide_axes=slide_axes, hinge_seq=letters, pivot=pivot, palm0_pos=p0.copy(), palm0_R=R0.copy()
+        slide_axes=slide_axes, hinge_frame=hinge_frame, pivot=pivot, palm0_pos=p0.copy(), palm0_R=R0.copy()
     )
 
 

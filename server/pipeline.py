@@ -1,0 +1,349 @@
+"""The per-frame path of the studio: one keypoint frame -> :class:`FrameResult`.
+
+    keypoints (21, 3) -> K2J (20 human angles theta_HH + palm pose R, T)
+                      -> JAM (theta_RH = W theta_HH + b, clipped)      } server.retarget.Retargeter
+                      -> RTJ (u = J+ theta_RH, clipped)                 }
+                      -> palm placement (keypoint frame -> sim world)     PalmPlacement
+                      -> MuJoCo step (six base joints track R, T; actuators track u)   server.sim.SimSession
+                      -> hand-object contacts                                          server.sim.contacts
+                      -> force closure + epsilon (6-ray cones, mu 0.5)                 server.grasp.quality
+
+It owns no I/O: the API stream, the viewer and ``ufg sim replay`` feed it frames and read its results.
+
+The human palm pose comes in the keypoints' frame (camera, MediaPipe world or wrist frame). :class:`PalmPlacement`
+maps it into the sim world near the object: ``R_sim = R_w R_h`` and ``T_sim = offset + scale * R_w (T_h - ref)``.
+By default (:meth:`FramePipeline.anchor`) the first valid frame's palm lands on the scripted approach pose for the
+hand and object (``server.sim.grasps.approach_pose``), so a recording of a hand closing in front of a camera closes
+the robot hand around the object; an annotator can set rotation, offset and scale.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server.errors import UserError
+from server.sim.contacts import Contact, contact_arrays, fingers_in_contact, max_penetration
+from server.sim.scene import Scene
+from server.sim.session import SimSession, SimState
+
+#: Keypoint frame -> sim world rotations for the frames keypoints come in. ``camera``: OpenCV/MediaPipe image axes
+#: (x right, y down, z away from the camera) seen by a camera looking along world +y, so "up" in the image is world
+#: +z. ``world`` (MediaPipe world landmarks) uses the same axes; ``wrist`` (a wrist-centred frame) is taken as is.
+FRAME_ROTATIONS: dict[str, np.ndarray] = {
+    "camera": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+    "world": np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]]),
+    "wrist": np.eye(3),
+}
+
+
+class PlacementError(UserError):
+    code = "placement"
+
+
+@dataclass(frozen=True)
+class PalmPlacement:
+    """Map a human palm pose (keypoint frame, metres) into the sim world: ``R_sim = rotation @ R_h``,
+    ``T_sim = offset + scale * rotation @ (T_h - reference)``.
+
+    ``scale`` shrinks or enlarges the human's hand travel (not the hand); ``reference`` is the human palm position that
+    lands on ``offset``.
+    """
+
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    scale: float = 1.0
+    reference: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        R = np.asarray(self.rotation, dtype=float)
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise PlacementError("placement rotation must be a proper 3x3 rotation matrix")
+        off = np.asarray(self.offset, dtype=float).reshape(3)
+        ref = np.asarray(self.reference, dtype=float).reshape(3)
+        if not (np.all(np.isfinite(off)) and np.all(np.isfinite(ref))):
+            raise PlacementError("placement offset and reference must be finite")
+        if not (np.isfinite(self.scale) and self.scale > 0):
+            raise PlacementError(f"placement scale must be > 0, got {self.scale}")
+        object.__setattr__(self, "rotation", R)
+        object.__setattr__(self, "offset", off)
+        object.__setattr__(self, "reference", ref)
+
+    def apply(self, palm_R: np.ndarray, palm_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Human palm ``(R (3,3), T (3,))`` in the keypoint frame -> the palm target in the sim world."""
+        R = self.rotation @ palm_R
+        T = self.offset + self.scale * (self.rotation @ (np.asarray(palm_T) - self.reference))
+        return R, T
+
+    @classmethod
+    def anchored(
+        cls, human_R: np.ndarray, human_T: np.ndarray, target_R: np.ndarray, target_T: np.ndarray, scale: float = 1.0
+    ) -> PalmPlacement:
+        """The placement that puts the human palm pose ``(human_R, human_T)`` exactly on ``(target_R, target_T)``."""
+        R = np.asarray(target_R, dtype=float) @ np.asarray(human_R, dtype=float).T
+        return cls(rotation=_orthonormal(R), offset=np.asarray(target_T), scale=scale, reference=np.asarray(human_T))
+
+    def to_dict(self) -> dict:
+        return {
+            "rotation": self.rotation.tolist(),
+            "offset": self.offset.tolist(),
+            "scale": float(self.scale),
+            "reference": self.reference.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> PalmPlacement:
+        return cls(
+            rotation=np.asarray(d.get("rotation", np.eye(3)), dtype=float),
+            offset=np.asarray(d.get("offset", np.zeros(3)), dtype=float),
+            scale=float(d.get("scale", 1.0)),
+            reference=np.asarray(d.get("reference", np.zeros(3)), dtype=float),
+        )
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(R)
+    out = u @ vt
+    if np.linalg.det(out) < 0:
+        u[:, -1] *= -1
+        out = u @ vt
+    return out
+
+
+@dataclass(frozen=True)
+class GraspQualitySummary:
+    """Force closure of the current contacts (the paper's 6-ray friction cones, ``mu``; wrench torques about the
+    object's centre of mass, divided by ``torque_length`` metres) and the Ferrari-Canny epsilon (0 when not closed)."""
+
+    force_closure: bool
+    epsilon: float
+    n_contacts: int
+    torque_length: float
+    mu: float
+    rays: int
+
+
+@dataclass
+class FrameResult:
+    """Everything one frame produced. ``ok=False`` with ``error`` when the keypoints were rejected (the sim was not
+    stepped, the previous targets still hold). Angles in radians, poses in metres (palm targets in the sim world),
+    ``timings_ms`` per stage."""
+
+    index: int
+    ok: bool
+    error: str = ""
+    angles: np.ndarray | None = None
+    theta: np.ndarray | None = None
+    u: np.ndarray | None = None
+    residual: float = 0.0
+    human_palm_R: np.ndarray | None = None
+    human_palm_T: np.ndarray | None = None
+    palm_R: np.ndarray | None = None
+    palm_T: np.ndarray | None = None
+    state: SimState | None = None
+    contacts: list[Contact] = field(default_factory=list)
+    quality: GraspQualitySummary | None = None
+    max_penetration: float = 0.0
+    fingers: list[str] = field(default_factory=list)
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def force_closure(self) -> bool:
+        return bool(self.quality and self.quality.force_closure)
+
+    @property
+    def epsilon(self) -> float:
+        return float(self.quality.epsilon) if self.quality else 0.0
+
+    def to_dict(self, joint_names: list[str] | None = None, with_contacts: bool = True) -> dict:
+        """JSON-ready (one line of ``ufg sim replay --out``)."""
+        d: dict[str, Any] = {"frame": self.index, "ok": self.ok}
+        if not self.ok:
+            d["error"] = self.error
+            return d
+        assert self.state is not None and self.u is not None and self.theta is not None
+        d.update(
+            {
+                "time": self.state.time,
+                "force_closure": self.force_closure,
+                "epsilon": self.epsilon,
+                "n_contacts": len(self.contacts),
+                "fingers": self.fingers,
+                "max_penetration": self.max_penetration,
+                "residual": float(self.residual),
+                "theta": self.theta.tolist(),
+                "u": self.u.tolist(),
+                "q": self.state.q,
+                "palm_target": {"pos": self.palm_T.tolist(), "R": self.palm_R.tolist()},
+                "base_pose": self.state.to_dict()["base_pose"],
+                "object_pose": self.state.to_dict()["object_pose"],
+                "timings_ms": self.timings_ms,
+            }
+        )
+        if self.quality is not None:
+            d["torque_length"] = self.quality.torque_length
+        if with_contacts:
+            d["contacts"] = [c.to_dict() for c in self.contacts]
+        return d
+
+
+def evaluate_contacts(
+    scene: Scene, session: SimSession, contacts: list[Contact], mu: float = 0.5, rays: int = 6
+) -> GraspQualitySummary:
+    """Force closure + epsilon of ``contacts`` about the object's centre of mass, torques over the object's radius.
+
+    Uses ``server.grasp.quality.evaluate``; fewer than two contacts can never be force closure and are answered
+    without calling it.
+    """
+    L = float(scene.obj.radius)
+    if len(contacts) < 2:
+        return GraspQualitySummary(False, 0.0, len(contacts), L, mu, rays)
+    from server.grasp.quality import evaluate
+
+    pts, nrm, _ = contact_arrays(contacts)
+    q = evaluate(pts, nrm, scene.object_com(session.data), L, mu=mu, rays=rays)
+    return GraspQualitySummary(
+        bool(q.force_closure), float(q.epsilon), int(q.n_contacts), float(q.torque_length), float(q.mu), int(q.rays)
+    )
+
+
+class FramePipeline:
+    """K2J -> JAM -> RTJ -> MuJoCo step -> contacts -> force closure, one frame at a time.
+
+    ``scene``: a :class:`server.sim.Scene`; ``retargeter``: a ``server.retarget.Retargeter`` for the scene's hand
+    (made from the scene's description when omitted); ``placement``: human palm -> sim world (None = anchor the first
+    valid frame on the scripted approach pose, see :meth:`anchor`); ``substeps`` MuJoCo steps per frame;
+    ``mu``/``rays`` the friction cone used for force closure; ``quality=False`` skips force closure.
+    """
+
+    def __init__(
+        self,
+        scene: Scene,
+        retargeter: Any | None = None,
+        placement: PalmPlacement | None = None,
+        substeps: int = 8,
+        mu: float = 0.5,
+        rays: int = 6,
+        quality: bool = True,
+        handedness: str = "right",
+        session: SimSession | None = None,
+    ) -> None:
+        if retargeter is None:
+            if scene.description is None:
+                raise PlacementError("a retargeter is needed for a scene built without a hand description")
+            from server.retarget import Retargeter
+
+            retargeter = Retargeter(scene.description)
+        self.scene = scene
+        self.retargeter = retargeter
+        self.placement = placement
+        self.substeps = int(substeps)
+        self.mu = float(mu)
+        self.rays = int(rays)
+        self.quality = bool(quality)
+        self.handedness = handedness
+        self.session = session if session is not None else SimSession(scene)
+        self._count = 0
+        self._teleported = False
+
+    def anchor(self, human_R: np.ndarray, human_T: np.ndarray, scale: float = 1.0) -> PalmPlacement:
+        """Set the placement so this human palm pose lands on the scripted approach pose for the scene's hand and
+        object category (palm facing the object, fingers open around it)."""
+        from server.sim.grasps import approach_pose
+
+        target_R, target_T = approach_pose(self.scene)
+        self.placement = PalmPlacement.anchored(human_R, human_T, target_R, target_T, scale=scale)
+        return self.placement
+
+    def process(self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None) -> FrameResult:
+        """One frame ``(21, 3)`` metres. Rejected keypoints give ``ok=False`` (no exception, no step)."""
+        idx = self._count if index is None else int(index)
+        self._count += 1
+        t0 = time.perf_counter()
+        try:
+            rr = self.retargeter(keypoints, handedness or self.handedness)
+        except UserError as exc:
+            return FrameResult(index=idx, ok=False, error=str(exc))
+        t1 = time.perf_counter()
+        hR, hT = rr.palm_R[0], rr.palm_T[0]
+        if self.placement is None:
+            self.anchor(hR, hT)
+        assert self.placement is not None
+        R, T = self.placement.apply(hR, hT)
+        if not self._teleported:
+            # the first frame puts the palm there directly instead of flying in from the home pose
+            self.session.teleport(R, T, rr.u[0])
+            self._teleported = True
+        state = self.session.step(R, T, rr.u[0], substeps=self.substeps)
+        t2 = time.perf_counter()
+        contacts = self.session.contacts()
+        t3 = time.perf_counter()
+        quality = evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays) if self.quality else None
+        t4 = time.perf_counter()
+        return FrameResult(
+            index=idx,
+            ok=True,
+            angles=rr.angles[0],
+            theta=rr.theta[0],
+            u=rr.u[0],
+            residual=float(rr.residual[0]),
+            human_palm_R=hR,
+            human_palm_T=hT,
+            palm_R=R,
+            palm_T=T,
+            state=state,
+            contacts=contacts,
+            quality=quality,
+            max_penetration=max_penetration(contacts),
+            fingers=fingers_in_contact(contacts),
+            timings_ms={
+                "retarget": (t1 - t0) * 1e3,
+                "sim": (t2 - t1) * 1e3,
+                "contacts": (t3 - t2) * 1e3,
+                "quality": (t4 - t3) * 1e3,
+                "total": (t4 - t0) * 1e3,
+            },
+        )
+
+    def run(self, frames: Iterable[np.ndarray]) -> Iterator[FrameResult]:
+        """Process a sequence of ``(21, 3)`` frames in order."""
+        for i, kp in enumerate(frames):
+            yield self.process(kp, index=i)
+
+
+@dataclass(frozen=True)
+class ReplaySummary:
+    """What ``ufg sim replay`` prints: frame counts, force closure counts, epsilon, per-frame time (ms)."""
+
+    frames: int
+    valid_frames: int
+    frames_in_contact: int
+    frames_in_force_closure: int
+    max_epsilon: float
+    max_penetration: float
+    wall_time_s: float
+    frame_ms_p50: float
+    frame_ms_p99: float
+
+    def to_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+def summarize(results: list[FrameResult], wall_time_s: float) -> ReplaySummary:
+    ok = [r for r in results if r.ok]
+    totals = np.array([r.timings_ms["total"] for r in ok]) if ok else np.zeros(1)
+    return ReplaySummary(
+        frames=len(results),
+        valid_frames=len(ok),
+        frames_in_contact=sum(1 for r in ok if r.contacts),
+        frames_in_force_closure=sum(1 for r in ok if r.force_closure),
+        max_epsilon=max((r.epsilon for r in ok), default=0.0),
+        max_penetration=max((r.max_penetration for r in ok), default=0.0),
+        wall_time_s=float(wall_time_s),
+        frame_ms_p50=float(np.percentile(totals, 50)),
+        frame_ms_p99=float(np.percentile(totals, 99)),
+    )

@@ -1,0 +1,542 @@
+"""Scripted grasps: a palm pose and a closing posture per hand and object category, executed in the sim.
+
+A *power grasp* here is the hand wrapped around the graspable part of the object (a bottle's or a flashlight's body,
+a mug's body away from its handle, a drill's or a spray bottle's grip): the palm faces the part's axis from the side,
+the thumb points along the axis (up), the fingers (palm x, distal) wrap around it, and the actuators close from an
+open to a closed posture. Everything is expressed in the palm convention of docs/contracts.md (x distal, z dorsal,
+y = z x x towards the thumb of a right hand), so the same script works for any hand; what differs per hand is only
+the closing posture (:data:`CLOSING_POSTURES`, actuator space) and the palm geometry read from the model.
+
+Used by the tests, ``ufg sim grasp`` and the pipeline's default palm placement (:func:`approach_pose`).
+
+Public: :class:`GraspTarget`, :class:`ScriptedGrasp`, :class:`GraspRun`, :func:`grasp_target`, :func:`power_grasp`,
+:func:`execute_grasp`, :func:`find_power_grasp`, :func:`approach_pose`, :func:`closing_posture`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from server.errors import UserError
+from server.sim.contacts import Contact
+from server.sim.scene import PALM_FINGER, Scene
+from server.sim.session import SimSession, SimState
+
+
+class GraspScriptError(UserError):
+    code = "grasp_script"
+
+
+#: Per category: where along the graspable part's height (fraction from its bottom) a power grasp closes; the
+#: functional part whose region *is* the graspable part (``grip``: a drill's handle); the functional part the palm
+#: faces from the opposite side (``face``: a mug's handle, a spray bottle's trigger), and whether that part is an
+#: obstacle to leave out of the cross-section (a mug's handle sticks out of the body).
+CATEGORY_GRASPS: dict[str, dict[str, Any]] = {
+    "bottle": {"height": 0.40, "grip": None, "face": None, "face_is_obstacle": False},
+    "mug": {"height": 0.50, "grip": None, "face": "handle", "face_is_obstacle": True},
+    "flashlight": {"height": 0.40, "grip": None, "face": "button", "face_is_obstacle": True},
+    "spray_bottle": {"height": 0.30, "grip": None, "face": "trigger", "face_is_obstacle": True},
+    "drill": {"height": 0.50, "grip": "handle", "face": "trigger", "face_is_obstacle": True},
+    "other": {"height": 0.50, "grip": None, "face": None, "face_is_obstacle": False},
+}
+
+#: Per bundled hand: actuator targets ``(open, closed)`` by actuator name (radians of the joint each drive sits on).
+#: Hands not listed close every actuator from the low to the high end of its range (see :func:`closing_posture`).
+CLOSING_POSTURES: dict[str, tuple[dict[str, float], dict[str, float]]] = {
+    "inspire": (
+        {"thumb_yaw_act": 1.3, "thumb_bend_act": 0.0, "index_act": 0.0, "middle_act": 0.0, "ring_act": 0.0,
+         "little_act": 0.0},
+        {"thumb_yaw_act": 1.3, "thumb_bend_act": 0.68, "index_act": 1.62, "middle_act": 1.62, "ring_act": 1.62,
+         "little_act": 1.62},
+    ),
+}
+
+
+@dataclass(frozen=True)
+class GraspTarget:
+    """The part a power grasp closes around, in the world frame (metres): a vertical axis through ``center`` with
+    ``radius``; ``approach`` is the horizontal unit direction from the palm towards the axis."""
+
+    center: np.ndarray
+    axis: np.ndarray
+    radius: float
+    approach: np.ndarray
+    azimuth_deg: float
+
+
+@dataclass(frozen=True)
+class ScriptedGrasp:
+    """A scripted grasp: final palm pose ``(palm_R, palm_T)`` (world), the start of the approach ``approach_T``
+    (the palm backed off along its normal), actuator targets ``u_open`` -> ``u_close``."""
+
+    hand: str
+    object: str
+    kind: str
+    palm_R: np.ndarray
+    palm_T: np.ndarray
+    approach_T: np.ndarray
+    u_open: np.ndarray
+    u_close: np.ndarray
+    target: GraspTarget | None = None
+    params: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {
+            "hand": self.hand,
+            "object": self.object,
+            "kind": self.kind,
+            "palm_R": self.palm_R.tolist(),
+            "palm_T": self.palm_T.tolist(),
+            "approach_T": self.approach_T.tolist(),
+            "u_open": self.u_open.tolist(),
+            "u_close": self.u_close.tolist(),
+            "params": dict(self.params),
+        }
+
+
+@dataclass
+class GraspRun:
+    """A scripted grasp executed in a session: the captured state and its contacts."""
+
+    grasp: ScriptedGrasp
+    session: SimSession
+    state: SimState
+    contacts: list[Contact]
+
+    @property
+    def fingers(self) -> list[str]:
+        out: list[str] = []
+        for c in self.contacts:
+            if c.finger not in out:
+                out.append(c.finger)
+        return out
+
+
+# ---------------------------------------------------------------------------------------------- geometry
+
+
+def _object_vertices(scene: Scene, data: mujoco.MjData) -> np.ndarray:
+    """World vertices of the object's collision geoms (mesh vertices, or primitive surface samples)."""
+    m = scene.model
+    pts = []
+    for g in np.flatnonzero(scene.object_geom_mask):
+        if not (m.geom_contype[g] or m.geom_conaffinity[g]):
+            continue
+        R = data.geom_xmat[g].reshape(3, 3)
+        p = data.geom_xpos[g]
+        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
+            mid = m.geom_dataid[g]
+            a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
+            local = m.mesh_vert[a : a + n].astype(float)
+        else:
+            local = _primitive_samples(int(m.geom_type[g]), m.geom_size[g])
+        pts.append(local @ R.T + p)
+    if not pts:
+        raise GraspScriptError(f"object {scene.obj.name!r} has no collision geometry")
+    return np.concatenate(pts)
+
+
+def _primitive_samples(gtype: int, size: np.ndarray) -> np.ndarray:
+    t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    if gtype == mujoco.mjtGeom.mjGEOM_CYLINDER or gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
+        r, h = size[0], size[1]
+        zs = np.linspace(-h, h, 21)
+        return np.array([[r * math.cos(a), r * math.sin(a), z] for z in zs for a in t])
+    if gtype == mujoco.mjtGeom.mjGEOM_BOX:
+        s = size[:3]
+        g = np.linspace(-1, 1, 9)
+        return np.array([[x, y, z] for x in g for y in g for z in g]) * s
+    if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
+        r = size[0]
+        return np.array([[r * math.cos(a) * math.cos(b), r * math.sin(a) * math.cos(b), r * math.sin(b)]
+                         for a in t for b in np.linspace(-1.5, 1.5, 11)])
+    if gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
+        return _primitive_samples(mujoco.mjtGeom.mjGEOM_SPHERE, np.ones(3)) * size[:3]
+    return np.zeros((1, 3))
+
+
+def _region_world(scene: Scene, name: str) -> tuple[np.ndarray, np.ndarray] | None:
+    """A functional region's (centre, half extents) in the world at the object's home pose, if the object has it."""
+    desc = scene.object_description
+    parts = getattr(desc, "functional_parts", None) or {}
+    region = parts.get(name)
+    if region is None:
+        return None
+    home = scene.object_home
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, home[3:])
+    R = R.reshape(3, 3)
+    return R @ np.asarray(region.center, dtype=float) + home[:3], np.abs(R) @ np.asarray(region.half_extents, dtype=float)
+
+
+def _cross_section(scene: Scene, data: mujoco.MjData, centre: np.ndarray, z: float, reach: float,
+                   n_rays: int = 48) -> np.ndarray:
+    """Surface points of the object's collision geoms at height ``z``: horizontal rays from a circle of radius
+    ``reach`` around ``centre`` (world) towards it, each keeping its first hit. ``(k, 3)`` world points."""
+    m = scene.model
+    group = np.zeros(6, dtype=np.uint8)
+    for g in np.flatnonzero(scene.object_geom_mask):
+        group[int(m.geom_group[g])] = 1
+    geomid = np.zeros(1, dtype=np.int32)
+    hits = []
+    for k in range(n_rays):
+        a = 2 * math.pi * k / n_rays
+        start = np.array([centre[0] + reach * math.cos(a), centre[1] + reach * math.sin(a), z])
+        vec = np.array([-math.cos(a), -math.sin(a), 0.0])
+        dist = mujoco.mj_ray(m, data, start, vec, group, 1, -1, geomid)
+        if dist >= 0 and scene.object_geom_mask[geomid[0]] and dist < 2 * reach:
+            hits.append(start + dist * vec)
+    return np.array(hits).reshape(-1, 3)
+
+
+def _fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least-squares circle through 2-D points (algebraic fit): ``(centre (2,), radius)``."""
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    b = np.sum(xy**2, axis=1)
+    sol, *_ = np.linalg.lstsq(A, b, rcond=None)
+    c = sol[:2]
+    r = float(np.sqrt(max(sol[2] + c @ c, 0.0)))
+    return c, r
+
+
+def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float | None = None) -> GraspTarget:
+    """Where a power grasp of ``scene``'s object closes: the vertical axis of the graspable part at the category's
+    grasp height (``height`` overrides, as a fraction of the part's height from its bottom), and the approach.
+
+    The part's cross-section is found by casting horizontal rays at the object (so hollow or coarse convex parts
+    work) and fitting a circle, leaving out hits inside the functional part the category avoids (a mug's handle).
+    The approach is the azimuth ``azimuth_deg`` (world, about +z; 0 = the palm on the -x side facing +x) or, by
+    default, facing the category's functional part (the palm opposite a mug's handle, behind a drill's or a spray
+    bottle's trigger, opposite a flashlight's button).
+    """
+    data = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, data)
+    rules = CATEGORY_GRASPS.get(scene.obj.category, CATEGORY_GRASPS["other"])
+    grip = _region_world(scene, rules["grip"]) if rules["grip"] else None
+    face = _region_world(scene, rules["face"]) if rules["face"] else None
+    lo, hi = scene.object_bounds
+    if grip is not None:
+        lo, hi = grip[0] - grip[1], grip[0] + grip[1]
+    frac = rules["height"] if height is None else float(height)
+    z = float(lo[2] + frac * (hi[2] - lo[2]))
+    centre0 = 0.5 * (lo + hi)
+    reach = float(np.linalg.norm(scene.object_bounds[1] - scene.object_bounds[0])) + 0.05
+    pts = _cross_section(scene, data, centre0, z, reach)
+    if face is not None and rules["face_is_obstacle"] and len(pts):
+        keep = ~np.all(np.abs(pts - face[0]) <= face[1] + 2e-3, axis=1)
+        pts = pts[keep]
+    if grip is not None and len(pts):
+        keep = np.all(np.abs(pts[:, :2] - grip[0][:2]) <= grip[1][:2] + 5e-3, axis=1)
+        if keep.sum() >= 6:
+            pts = pts[keep]
+    if len(pts) < 6:
+        raise GraspScriptError(f"object {scene.obj.name!r}: no cross-section to grasp at height {z:.3f} m")
+    centre_xy, radius = _fit_circle(pts[:, :2])
+    # the hull of a non-round section (a drill grip) is what the fingers wrap: take the farthest point as radius
+    radius = max(radius, float(np.max(np.linalg.norm(pts[:, :2] - centre_xy, axis=1))))
+    if azimuth_deg is None:
+        azimuth_deg = 0.0
+        if face is not None:
+            towards = face[0][:2] - centre_xy
+            if np.linalg.norm(towards) > 1e-6:
+                azimuth_deg = math.degrees(math.atan2(towards[1], towards[0]))
+    a = math.radians(azimuth_deg)
+    approach = np.array([math.cos(a), math.sin(a), 0.0])
+    return GraspTarget(
+        center=np.array([centre_xy[0], centre_xy[1], z]),
+        axis=np.array([0.0, 0.0, 1.0]),
+        radius=radius,
+        approach=approach,
+        azimuth_deg=float(azimuth_deg),
+    )
+
+
+@dataclass(frozen=True)
+class HandGeometry:
+    """Palm-frame facts read from the compiled model at zero hand joints (metres): ``palm_thickness`` from the palm
+    centre to the palm surface (along -z), ``knuckle_x`` the mean x of the non-thumb fingers' first joints."""
+
+    palm_thickness: float
+    knuckle_x: float
+
+
+def hand_geometry(scene: Scene) -> HandGeometry:
+    m = scene.model
+    data = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, data)
+    R, p = scene.palm_pose(data)
+    lows = []
+    for g in np.flatnonzero(scene.hand_geom_mask):
+        if scene.geom_finger[g] != PALM_FINGER:
+            continue
+        c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
+        corners = (c + signs * h) @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+        local = (corners - p) @ R
+        # only the part of the palm around the palm centre (not a wrist flange far behind)
+        lows.append(local[:, 2].min())
+    thickness = float(-min(lows)) if lows else 0.01
+    xs = []
+    for finger, joints in scene.hand.fingers.items():
+        if finger == "thumb" or not joints:
+            continue
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, scene.hand.prefix + joints[0])
+        xs.append(((data.xanchor[j] - p) @ R)[0])
+    knuckle = float(np.mean(xs)) if xs else 0.05
+    return HandGeometry(palm_thickness=max(thickness, 0.0), knuckle_x=knuckle)
+
+
+def closing_posture(scene: Scene, thumb: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_open, u_close)`` in the hand's actuator order: :data:`CLOSING_POSTURES` for a bundled hand (also its
+    ``_left`` mirror), otherwise every actuator from the low to the high end of its range. ``thumb``: actuator
+    name -> value held in both postures (a thumb rotation that sets the opposition)."""
+    names = scene.hand.actuator_names
+    rng = scene.model.actuator_ctrlrange[scene.hand_actuator_ids]
+    lo, hi = rng[:, 0].copy(), rng[:, 1].copy()
+    unlimited = ~scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
+    lo[unlimited], hi[unlimited] = 0.0, 1.0
+    table = CLOSING_POSTURES.get(scene.hand.name.removesuffix("_left"))
+    if table is None:
+        return lo, hi
+    open_d, close_d = table
+    u_open = np.array([open_d.get(n, lo[i]) for i, n in enumerate(names)])
+    u_close = np.array([close_d.get(n, hi[i]) for i, n in enumerate(names)])
+    for n, v in (thumb or {}).items():
+        if n in names:
+            u_open[names.index(n)] = u_close[names.index(n)] = v
+    return np.clip(u_open, lo, hi), np.clip(u_close, lo, hi)
+
+
+def power_grasp(
+    scene: Scene,
+    azimuth_deg: float | None = None,
+    height: float | None = None,
+    axis_x: float | None = None,
+    gap: float = 0.004,
+    standoff: float = 0.06,
+    thumb_up: bool = True,
+    thumb: dict[str, float] | None = None,
+) -> ScriptedGrasp:
+    """The scripted power grasp of ``scene``'s hand on its object.
+
+    The palm's -z (palm side) faces the part's axis from ``azimuth_deg``; its y (thumb) points up along the axis
+    (``thumb_up``); the axis lies ``axis_x`` metres along the palm's x from the palm centre (default: half-way to the
+    knuckles, minus nothing), ``gap`` in front of the palm surface. ``standoff``: how far back the approach starts.
+    """
+    target = grasp_target(scene, azimuth_deg, height)
+    geo = hand_geometry(scene)
+    d = target.approach
+    y = target.axis if thumb_up else -target.axis
+    z = -d
+    x = np.cross(y, z)
+    R = np.stack([x, y, z], axis=1)
+    if axis_x is None:
+        axis_x = 0.5 * geo.knuckle_x
+    T = target.center - d * (target.radius + geo.palm_thickness + gap) - x * axis_x
+    u_open, u_close = closing_posture(scene, thumb)
+    return ScriptedGrasp(
+        hand=scene.hand.name,
+        object=scene.obj.name,
+        kind="power",
+        palm_R=R,
+        palm_T=T,
+        approach_T=T - d * standoff,
+        u_open=u_open,
+        u_close=u_close,
+        target=target,
+        params={"azimuth_deg": target.azimuth_deg, "axis_x": float(axis_x), "gap": float(gap),
+                "standoff": float(standoff), "radius": target.radius, "height": float(height or -1.0),
+                **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()}},
+    )
+
+
+def approach_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """The start of the scripted power grasp: palm facing the object, backed off (world ``R (3,3), T (3,)``)."""
+    g = power_grasp(scene)
+    return g.palm_R, g.approach_T
+
+
+def actuator_fingers(scene: Scene) -> list[str]:
+    """The finger each hand actuator moves (``"palm"`` when it moves none), through its joint or tendon."""
+    m = scene.model
+    out = []
+    for a in scene.hand_actuator_ids:
+        trn = int(m.actuator_trntype[a])
+        joints: list[int] = []
+        if trn == mujoco.mjtTrn.mjTRN_JOINT:
+            joints = [int(m.actuator_trnid[a, 0])]
+        elif trn == mujoco.mjtTrn.mjTRN_TENDON:
+            t = int(m.actuator_trnid[a, 0])
+            adr, num = m.tendon_adr[t], m.tendon_num[t]
+            joints = [int(m.wrap_objid[w]) for w in range(adr, adr + num) if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT]
+        finger = PALM_FINGER
+        for j in joints:
+            geoms = np.flatnonzero(m.geom_bodyid == m.jnt_bodyid[j])
+            body = int(m.jnt_bodyid[j])
+            # the finger of the joint's body: from any hand geom on it or below it
+            for g in np.flatnonzero(scene.hand_geom_mask):
+                b = int(m.geom_bodyid[g])
+                while b > 0 and b != body:
+                    b = int(m.body_parentid[b])
+                if b == body and scene.geom_finger[g] != PALM_FINGER:
+                    finger = scene.geom_finger[g]
+                    break
+            del geoms
+            if finger != PALM_FINGER:
+                break
+        out.append(finger)
+    return out
+
+
+def execute_grasp(
+    scene: Scene,
+    grasp: ScriptedGrasp,
+    session: SimSession | None = None,
+    open_s: float = 0.3,
+    approach_s: float = 0.25,
+    close_s: float = 0.5,
+    settle_s: float = 0.3,
+    substeps: int = 10,
+    squeeze: float | None = 0.15,
+    release: bool = True,
+) -> GraspRun:
+    """Run a scripted grasp: teleport to the approach pose, open the hand there, move the palm in, close the
+    actuators along a straight line from ``u_open`` to ``u_close``, let it settle. The object is held by the
+    annotation weld (or free, in a validation scene) throughout.
+
+    ``squeeze`` (actuator units, radians for joint drives): an actuator whose finger touches the object stops closing
+    and holds its present position plus ``squeeze`` (a grip force of about ``kp * squeeze``), so every finger presses
+    about equally instead of the strongest drives shoving the object; ``None`` closes all the way to ``u_close``.
+
+    ``release``: after closing, the hold weld is switched off and the object's weight is cancelled (an external
+    force at its centre of mass) for the settle phase, so it slides into the balance of the finger forces before
+    the state is captured; the lift test then turns its weight back on. Without it the captured state keeps the
+    weld's reaction (a grasp that only holds because the weld pushes back).
+    """
+    session = session or SimSession(scene)
+    dt = scene.model.opt.timestep * substeps
+    session.teleport(grasp.palm_R, grasp.approach_T, grasp.u_open)
+    for _ in range(max(1, int(round(open_s / dt)))):  # open the hand away from the object
+        session.step(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
+    n_app = max(1, int(round(approach_s / dt)))
+    for i in range(n_app):
+        s = (i + 1) / n_app
+        session.step(grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps)
+    n_close = max(1, int(round(close_s / dt)))
+    fingers = actuator_fingers(scene)
+    direction = np.sign(grasp.u_close - grasp.u_open)
+    frozen = np.full(len(fingers), np.nan)
+    lengths_of = scene.hand_actuator_ids
+    u = grasp.u_open.copy()
+    for i in range(n_close):
+        s = (i + 1) / n_close
+        u = grasp.u_open + s * (grasp.u_close - grasp.u_open)
+        if squeeze is not None:
+            touching = {c.finger for c in session.contacts()}
+            length = session.data.actuator_length[lengths_of]
+            for k, f in enumerate(fingers):
+                if np.isnan(frozen[k]) and direction[k] != 0 and f in touching:
+                    frozen[k] = length[k] + direction[k] * squeeze
+            u = np.where(np.isnan(frozen), u, frozen)
+        session.step(grasp.palm_R, grasp.palm_T, u, substeps)
+    d = session.data
+    if release:
+        session.hold_object(False)
+        d.xfrc_applied[scene.object_body_id, :3] = -scene.model.opt.gravity * scene.model.body_mass[scene.object_body_id]
+    state = session.state()
+    for _ in range(max(1, int(round(settle_s / dt)))):
+        state = session.step(grasp.palm_R, grasp.palm_T, u, substeps)
+    d.xfrc_applied[scene.object_body_id] = 0.0
+    return GraspRun(grasp=grasp, session=session, state=state, contacts=session.contacts())
+
+
+# ---------------------------------------------------------------------------------------------- search
+
+
+#: Per bundled hand: thumb settings to try (actuator -> value, held while the fingers close).
+THUMB_OPTIONS: dict[str, list[dict[str, float]]] = {
+    "inspire": [{"thumb_yaw_act": 1.3}, {"thumb_yaw_act": 0.7}, {"thumb_yaw_act": 0.2}],
+}
+
+
+@dataclass
+class GraspOutcome:
+    """A scripted grasp, executed and judged: force closure of its contacts and the lift test."""
+
+    grasp: ScriptedGrasp
+    run: GraspRun
+    quality: Any
+    lift: Any
+
+    @property
+    def ok(self) -> bool:
+        return bool(self.quality.force_closure and self.lift.passed)
+
+    def score(self) -> tuple:
+        return (
+            bool(self.lift.passed),
+            bool(self.quality.force_closure),
+            -float(self.lift.translation_m) - 0.001 * float(self.lift.rotation_deg),
+        )
+
+
+def judge(scene: Scene, run: GraspRun, lift_params: Any = None) -> tuple[Any, Any]:
+    """``(GraspQuality, LiftResult)`` of an executed grasp: force closure + epsilon of its contacts about the
+    object's centre of mass (torques over the object's radius, 6-ray cones, mu 0.5) and the lift test."""
+    from server.grasp import evaluate
+    from server.sim.contacts import contact_arrays
+    from server.sim.lift import LiftParams, lift_test
+
+    pts, nrm, _ = contact_arrays(run.contacts)
+    quality = evaluate(pts, nrm, scene.object_com(run.session.data), scene.obj.radius)
+    lift = lift_test(scene, run.state, lift_params or LiftParams())
+    return quality, lift
+
+
+def candidate_grasps(scene: Scene) -> list[dict[str, Any]]:
+    """The power-grasp parameters :func:`find_power_grasp` tries, most likely first: the table entry for this hand
+    and object (or category), then palm offsets along x and y around the knuckles, gaps and thumb settings."""
+    base = scene.hand.name.removesuffix("_left")
+    table = GRASP_TABLE.get(base, {})
+    first = [dict(table[k]) for k in (scene.obj.name, scene.obj.category) if k in table]
+    geo = hand_geometry(scene)
+    r = grasp_target(scene).radius
+    thumbs = THUMB_OPTIONS.get(base, [{}])
+    out = list(first)
+    for thumb in thumbs:
+        for k in (0.0, -0.5, 0.5, -1.0, 1.0):
+            for gap in (-0.006, 0.002):
+                out.append({"axis_x": geo.knuckle_x + k * r, "gap": gap, "thumb": thumb})
+    return out
+
+
+def find_power_grasp(
+    scene: Scene, candidates: list[dict[str, Any]] | None = None, max_tries: int | None = None
+) -> GraspOutcome:
+    """Try scripted power grasps (:func:`candidate_grasps`) until one is in force closure and passes the lift test;
+    return that one, or the best tried (lift passed, then force closure, then least slip)."""
+    best: GraspOutcome | None = None
+    cands = candidates if candidates is not None else candidate_grasps(scene)
+    for i, params in enumerate(cands):
+        if max_tries is not None and i >= max_tries:
+            break
+        grasp = power_grasp(scene, **params)
+        run = execute_grasp(scene, grasp)
+        quality, lift = judge(scene, run)
+        outcome = GraspOutcome(grasp, run, quality, lift)
+        if best is None or outcome.score() > best.score():
+            best = outcome
+        if outcome.ok:
+            return outcome
+    assert best is not None
+    return best
+
+
+#: Tuned scripted power grasps per hand and object (or category): :func:`power_grasp` keyword arguments found
+#: with :func:`find_power_grasp` (``ufg sim grasp --search`` prints them).
+GRASP_TABLE: dict[str, dict[str, dict[str, Any]]] = {}

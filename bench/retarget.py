@@ -114,7 +114,7 @@ def hands():
             path = SHARED / "hands" / folder / model
             if path.exists():
                 try:
-                    desc = import_hand(path, name=folder)
+                    desc = import_hand(path, name=folder).desc
                 except Exception as exc:  # noqa: BLE001 - report and go on with the other hands
                     print(f"# {folder}: import failed: {exc}", file=sys.stderr)
                     continue

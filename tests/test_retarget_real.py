@@ -121,7 +121,7 @@ def _import_real(folder: str, model: str, name: str):
     from server.robots import import_hand
 
     path = require_shared("hands", folder, model)
-    return import_hand(path, name=name)
+    return import_hand(path, name=name).desc
 
 
 @pytest.mark.shared
@@ -137,6 +137,17 @@ def test_real_hand_imported_and_retargeted(folder, model, frames, ufg_env):
     mapped = dict(zip(desc.joint_names, retargeter.mapping.mapped))
     assert finger_joints and all(mapped[j] for j in finger_joints)
     check_retargeted(desc, retargeter, frames)
+    # the derived signs are physical: when the person closes the hand the robot's fingertips come towards the palm
+    from server.retarget.robot_fk import RobotFK
+
+    res = retargeter(frames)
+    flex = res.angles[:, [5, 6, 7, 9, 10, 11, 13, 14, 15, 17, 18, 19]].sum(axis=1)
+    closed, opened = int(np.argmax(flex)), int(np.argmin(flex))
+    tips = RobotFK(desc).fingertips(res.theta[[closed, opened]])
+    for finger in ("index", "middle", "ring", "little"):
+        if finger in tips:
+            d_closed, d_open = np.linalg.norm(tips[finger], axis=1)
+            assert d_closed < d_open - 0.01, (finger, d_closed, d_open)
 
 
 @pytest.mark.shared

@@ -132,39 +132,64 @@ class RobotFK:
 def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.05) -> dict[str, JointRole]:
     """Measure each finger joint's role on the model, for :func:`server.retarget.mapping.default_mapping`.
 
-    At the rest pose, the fingertip's velocity ``v`` for a small positive rotation of the joint is expressed in the
-    palm frame. Fingers: mostly along ``y`` (sideways) means abduction, otherwise flexion. Signs follow K2J's
-    conventions (``server.human.k2j``): flexion is positive towards the palm (``-z``); abduction is positive away from
-    the middle finger, i.e. radial (``+y``) for index and middle and ulnar (``-y``) for ring and little
-    (``ABDUCTION_SIGN``). Thumb: the first joint of four or more is its CMC abduction (rotation), positive radial
-    (``+y``); the others flex, positive when the tip sweeps palmar and across the palm (``-z`` and ``-y``).
+    Signs follow K2J's conventions (``server.human.k2j``): flexion is positive towards the palm; abduction is
+    positive away from the middle finger, i.e. radial (palm ``+y``) for index and middle and ulnar (``-y``) for ring
+    and little (``ABDUCTION_SIGN``). Everything is measured at the rest pose in the palm frame (right-hand convention).
+
+    Fingers: from the hinge axis ``a``. A flexion axis lies along the palm's ``y`` (a finger pointing distally,
+    ``+x``, flexes towards ``-z`` under a positive rotation about ``+y``); an abduction axis along the palm normal
+    ``z`` (``z x x = +y``, radial). An axis along the finger itself (Allegro's base joint, a twist that spreads the
+    finger once it is flexed) is an abduction joint whose sign is the fingertip's sideways motion with the finger's
+    other joints half flexed. The axis test does not depend on where the fingertip site sits.
+    Thumb: the first joint of four or more is its CMC abduction (rotation), positive when the fingertip moves
+    radially (``+y``); the others flex, positive when the tip sweeps palmar and across the palm (``-z`` and ``-y``).
     """
     from server.human.k2j import ABDUCTION_SIGN
 
     fk = RobotFK(desc, model)
+    m, d = fk.model, fk.data
     roles: dict[str, JointRole] = {}
+
+    def velocity(finger: str, joint: str, base: dict[str, float]) -> np.ndarray:
+        names = [joint, *base]
+        i = fk.joint_names.index(joint)
+        q0 = base.get(joint, fk.rest[i])
+        h = step if q0 + step <= desc.limits[i][1] else -step
+        rows = np.array([[q0, *base.values()], [q0 + h, *base.values()]])
+        p = fk.tip_fk(finger, names, rows)
+        return (p[1] - p[0]) / h
+
+    fk._set_rest()
+    mujoco.mj_kinematics(m, d)
+    R = d.xmat[fk.palm_body].reshape(3, 3) @ fk.palm_rot
     for ray, finger in enumerate(FINGERS):
         spec = desc.fingers.get(finger)
         if spec is None:
             continue
-        count = len(spec.joints)
-        for k, joint in enumerate(spec.joints):
-            if joint not in fk.qpos_adr:
-                continue
-            i = fk.joint_names.index(joint)
-            q0 = fk.rest[i]
-            h = step if q0 + step <= desc.limits[i][1] else -step
-            p0 = fk.tip_fk(finger, [joint], np.array([[q0]]))[0]
-            p1 = fk.tip_fk(finger, [joint], np.array([[q0 + h]]))[0]
-            v = (p1 - p0) / h
+        joints = [j for j in spec.joints if j in fk.qpos_adr]
+        for k, joint in enumerate(joints):
             if finger == "thumb":
-                if k == 0 and count >= 4:
+                v = velocity(finger, joint, {})
+                if k == 0 and len(joints) >= 4:
                     roles[joint] = JointRole("abduction", 1.0 if v[1] >= 0 else -1.0)
                 else:
                     roles[joint] = JointRole("flexion", 1.0 if (v[1] + v[2]) <= 0 else -1.0)
-            elif abs(v[1]) > max(abs(v[2]), abs(v[0])):
-                radial = 1.0 if v[1] >= 0 else -1.0
-                roles[joint] = JointRole("abduction", radial * ABDUCTION_SIGN[ray])
+                continue
+            a = R.T @ d.xaxis[m.joint(joint).id]
+            if fk.flip_y:  # an axis is a pseudo-vector: under the y-reflection it maps to (-x, y, -z)
+                a = np.array([-a[0], a[1], -a[2]])
+            ax, ay, az = np.abs(a)
+            if ay >= max(ax, az):
+                roles[joint] = JointRole("flexion", 1.0 if a[1] >= 0 else -1.0)
+                continue
+            if az >= ax:
+                radial = 1.0 if a[2] >= 0 else -1.0
             else:
-                roles[joint] = JointRole("flexion", 1.0 if v[2] <= 0 else -1.0)
+                half = {}
+                for other in joints:
+                    if other != joint:
+                        lo, hi = desc.limits[fk.joint_names.index(other)]
+                        half[other] = float(np.clip(0.5 * (lo + hi) if hi - lo < 3.0 else 0.5, lo, hi))
+                radial = 1.0 if velocity(finger, joint, half)[1] >= 0 else -1.0
+            roles[joint] = JointRole("abduction", radial * ABDUCTION_SIGN[ray])
     return roles

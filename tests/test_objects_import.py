@@ -20,6 +20,9 @@ from server.objects.mjcf import compile_object
 
 pytestmark = pytest.mark.shared
 
+#: Coarse CoACD settings that keep each decomposition in the tests under a second or two.
+FAST = DecompositionParams(threshold=0.3, max_convex_hull=6, mcts_iterations=20, mcts_nodes=6, resolution=500)
+
 
 def _ycb(name: str):
     return require_shared("objects", "ycb_object_sim", "objects", "ycb", f"{name}.xml")
@@ -82,7 +85,7 @@ def test_ycb_knife_with_its_convex_decomposition_obj(ufg_env):
 
 def test_ycb_hammer_via_coacd_is_cached(ufg_env):
     stl = require_shared("objects", "ycb_knife_hammer", "048_hammer", "nontextured.stl")
-    params = DecompositionParams(threshold=0.25, max_convex_hull=6)
+    params = FAST
     t0 = time.perf_counter()
     first = import_object(stl, "other", decomposition=params)
     t_first = time.perf_counter() - t0
@@ -108,7 +111,7 @@ def test_unifucgrasp_bottle_with_broken_faces_is_repaired(ufg_env):
     raw = trimesh.load(path, process=False, force="mesh")
     sorted_faces = np.sort(raw.faces, axis=1)
     n_unique = len(np.unique(sorted_faces, axis=0))
-    result = import_object(path, "bottle", mass=0.4, decomposition=DecompositionParams(threshold=0.3))
+    result = import_object(path, "bottle", mass=0.4, decomposition=FAST)
     report = result.repair
     assert report.faces_in == len(raw.faces)
     assert report.duplicate_faces >= len(raw.faces) - n_unique > 1000
@@ -128,14 +131,14 @@ def test_units_check_on_a_real_mesh_in_millimetres(ufg_env, tmp_path):
     mm = tmp_path / "bottle_mm.stl"
     trimesh.Trimesh(mesh.vertices * 1000.0, mesh.faces, process=False).export(mm)
     with pytest.raises(ObjectError) as err:
-        import_object(mm, "bottle")
+        import_object(mm, "bottle", decomposition=FAST)
     assert err.value.code == "units"
     assert "millimetres" in str(err.value) and "--scale 0.001" in str(err.value)
     assert _store_is_clean(ufg_env) and "bottle_mm" not in list_objects()
     with pytest.raises(ObjectError, match="too small") as small:
         import_object(path, "bottle", scale=0.01)
     assert small.value.code == "units"
-    fixed = import_object(mm, "bottle", scale=0.001).description
+    fixed = import_object(mm, "bottle", scale=0.001, decomposition=FAST).description
     assert np.isclose(fixed.scale, 0.001) and np.allclose(fixed.size, mesh.extents, rtol=1e-4)
     assert compile_object(fixed).body("object").mass[0] == pytest.approx(fixed.mass)
 

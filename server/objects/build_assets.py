@@ -16,6 +16,7 @@ import numpy as np
 import trimesh
 
 from server.objects.description import BUNDLED_DIR, OBJECT_TOML, FunctionalRegion, object_toml_text
+from server.objects.errors import ObjectError
 from server.objects.meshfiles import write_obj
 from server.objects.procedural import ProceduralObject, bundled_catalog
 
@@ -69,7 +70,13 @@ def build_bundled(out_dir: Path = BUNDLED_DIR, names: list[str] | None = None) -
     """Write every bundled object (or only ``names``) under ``out_dir``; returns the object folders."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    catalog = [o for o in bundled_catalog() if names is None or o.name in names]
+    catalog = bundled_catalog()
+    if names is not None:
+        unknown = sorted(set(names) - {o.name for o in catalog})
+        if unknown:
+            raise ObjectError(f"no bundled object {', '.join(unknown)} (bundled: {', '.join(o.name for o in catalog)})",
+                              code="not_found")
+        catalog = [o for o in catalog if o.name in names]
     return [write_object(o, out_dir) for o in catalog]
 
 

@@ -52,6 +52,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.set_defaults(func=cmd_remove)
 
     q = sub.add_parser("build-bundled", help="regenerate the bundled procedural objects (deterministic)")
+    q.add_argument("names", nargs="*", help="only these objects (default: all)")
     q.add_argument("--out", type=Path, default=BUNDLED_DIR, help=f"output folder (default {BUNDLED_DIR})")
     q.set_defaults(func=cmd_build_bundled)
 
@@ -168,6 +169,6 @@ def cmd_remove(args: argparse.Namespace) -> int:
 def cmd_build_bundled(args: argparse.Namespace) -> int:
     from server.objects.build_assets import build_bundled
 
-    for folder in build_bundled(args.out):
+    for folder in build_bundled(args.out, names=args.names or None):
         print(folder)
     return 0

@@ -34,6 +34,13 @@ class DecompositionParams:
     mcts_nodes: int = 10
     mcts_max_depth: int = 2
     seed: int = 0
+    #: CoACD's manifold pre-processing remeshes on a voxel grid: at a resolution that runs in seconds it inflates the
+    #: parts by ~2.5 mm per side (measured on the UniFucGrasp bottle) and on our 500-face mug CoACD's "auto" took
+    #: ~9 s against ~2.5 s with "off". The default is "off"; "on" / "auto" are CoACD's modes.
+    preprocess: str = "off"
+
+    def preprocess_mode(self, mesh: trimesh.Trimesh) -> str:
+        return self.preprocess
 
 
 def mesh_hash(mesh: trimesh.Trimesh, params: DecompositionParams) -> str:
@@ -41,7 +48,7 @@ def mesh_hash(mesh: trimesh.Trimesh, params: DecompositionParams) -> str:
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
     h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
-    h.update(json.dumps(asdict(params), sort_keys=True).encode())
+    h.update(json.dumps({**asdict(params), "preprocess": params.preprocess_mode(mesh)}, sort_keys=True).encode())
     h.update(b"coacd-v1")
     return h.hexdigest()
 
@@ -97,7 +104,7 @@ def convex_decomposition(
         coacd.Mesh(np.asarray(mesh.vertices, float), np.asarray(mesh.faces, np.int64)),
         threshold=params.threshold,
         max_convex_hull=params.max_convex_hull,
-        preprocess_mode="auto",
+        preprocess_mode=params.preprocess_mode(mesh),
         preprocess_resolution=params.preprocess_resolution,
         resolution=params.resolution,
         mcts_nodes=params.mcts_nodes,

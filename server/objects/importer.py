@@ -185,10 +185,15 @@ def _check_name(name: str, force: bool) -> Path:
     return target
 
 
-def _install(tmp: Path, target: Path) -> None:
-    """Rename ``tmp`` to ``target`` (replacing an existing folder through a rename, never half-written)."""
+def _install(tmp: Path, target: Path, force: bool) -> None:
+    """Rename ``tmp`` to ``target``; with ``force`` an existing folder is swapped out by a rename, never half-written.
+
+    A concurrent import that got there first makes this a ``name_taken`` error (the rename cannot overwrite).
+    """
     old = None
     if target.exists():
+        if not force:
+            raise ObjectNameTakenError(f"object {target.name!r} was stored meanwhile by another import")
         old = target.with_name(f".old-{target.name}-{secrets.token_hex(4)}")
         os.rename(target, old)
     try:
@@ -196,7 +201,7 @@ def _install(tmp: Path, target: Path) -> None:
     except OSError:
         if old is not None:
             os.rename(old, target)
-        raise
+        raise ObjectNameTakenError(f"object {target.name!r} was stored meanwhile by another import") from None
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 
@@ -291,7 +296,7 @@ def import_object(
         from server.objects.mjcf import compile_object
 
         compile_object(desc, visual=True)
-        _install(tmp, target)
+        _install(tmp, target, force)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

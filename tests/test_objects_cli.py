@@ -1,0 +1,113 @@
+"""``ufg objects`` commands end to end (list/show/import/check/remove/build-bundled) and the other mesh formats."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+
+from conftest import require_shared
+from server.cli import main
+from server.objects import import_object, list_objects, load_object
+from server.objects.decompose import DecompositionParams
+from server.objects.description import bundled_names
+from server.objects.procedural import mug
+
+
+def _run(capsys, *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_list_and_show(ufg_env, capsys):
+    code, out, _ = _run(capsys, "objects", "list")
+    assert code == 0
+    for name in bundled_names():
+        assert name in out
+    code, out, _ = _run(capsys, "objects", "list", "--json")
+    rows = json.loads(out)
+    assert code == 0 and {r["name"] for r in rows} == set(list_objects())
+    assert all(r["origin"] == "bundled" for r in rows)
+    code, out, _ = _run(capsys, "objects", "show", "drill_small", "--json")
+    shown = json.loads(out)
+    obj = load_object("drill_small")
+    assert code == 0 and shown["mass"] == obj.mass and np.allclose(shown["inertia"], obj.inertia)
+    assert set(shown["functional_parts"]) == {"trigger", "handle"}
+    code, out, _ = _run(capsys, "objects", "show", "mug_small")
+    assert code == 0 and "handle" in out and "kg" in out and "radius" in out
+
+
+def test_import_check_remove_cycle(ufg_env, tmp_path, capsys):
+    path = tmp_path / "crate.stl"
+    trimesh.creation.box(extents=(80.0, 60.0, 120.0)).export(path)  # millimetres
+    code, _, err = _run(capsys, "objects", "import", str(path), "--category", "other")
+    assert code == 2 and "--scale 0.001" in err
+    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
+                        "--mass", "0.5", "--json")
+    stored = json.loads(out)
+    assert code == 0 and stored["name"] == "crate" and stored["settle"]["at_rest"]
+    assert np.allclose(stored["size"], [0.08, 0.06, 0.12]) and stored["mass"] == 0.5
+    assert stored["repair"]["watertight"] and stored["mass_source"] == "mesh"
+    code, out, _ = _run(capsys, "objects", "check", "crate")
+    assert code == 0 and "at rest" in out
+    code, out, _ = _run(capsys, "objects", "list", "--json")
+    assert "crate" in {r["name"] for r in json.loads(out)}
+    code, _, err = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001")
+    assert code == 2 and "--force" in err
+    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
+                        "--force")
+    assert code == 0 and "imported crate" in out and "drop test: comes to rest" in out
+    code, out, _ = _run(capsys, "objects", "remove", "crate")
+    assert code == 0 and "crate" not in list_objects()
+    code, _, err = _run(capsys, "objects", "remove", "mug_small")
+    assert code == 2 and "bundled" in err
+    assert not (ufg_env / "objects" / "crate").exists()
+
+
+def test_build_bundled_command_writes_every_object(tmp_path, capsys):
+    code, out, _ = _run(capsys, "objects", "build-bundled", "mug_small", "flashlight_large", "--out", str(tmp_path))
+    assert code == 0 and sorted(p.name for p in tmp_path.iterdir()) == ["flashlight_large", "mug_small"]
+    assert load_object(str(tmp_path / "mug_small")).mass == load_object("mug_small").mass
+    code, _, err = _run(capsys, "objects", "build-bundled", "teapot", "--out", str(tmp_path))
+    assert code == 2 and "teapot" in err and "bottle_small" in err
+
+
+@pytest.mark.parametrize("ext", ["ply", "glb"])
+def test_mesh_formats(ufg_env, tmp_path, ext):
+    generated = mug("cup", radius=0.04, height=0.09, mass=0.3)
+    path = tmp_path / f"cup.{ext}"
+    generated.visual.export(path)
+    fast = DecompositionParams(threshold=0.3, max_convex_hull=8, mcts_iterations=20, mcts_nodes=6, resolution=500)
+    result = import_object(path, "mug", mass=0.3, decomposition=fast)
+    obj = result.description
+    visual = trimesh.load(obj.visual_mesh, force="mesh")
+    assert np.allclose(visual.bounds, generated.visual.bounds, atol=1e-6)
+    assert np.all(obj.bounds[0] <= visual.bounds[0] + 1e-6) and np.all(obj.bounds[1] >= visual.bounds[1] - 1e-6)
+    # the generated mug is watertight: exact mass properties, same as the procedural computation
+    assert obj.mass_source == "mesh"
+    assert np.allclose(obj.com, generated.mass_properties().com, atol=1e-6)
+    # CoACD keeps the mug open: several parts, and no part spans the cavity (centre of the cup at mid height)
+    assert result.collision_source in {"coacd", "coacd-cache"} and len(obj.collision_parts) >= 4
+    cavity = np.array([[0.0, 0.0, 0.05]])
+    parts = [trimesh.load(p, force="mesh") for p in obj.collision_parts]
+    assert not any(p.contains(cavity)[0] for p in parts)
+
+
+def test_collision_file_with_a_non_convex_part_is_noted(ufg_env, tmp_path):
+    visual = tmp_path / "ring.obj"
+    ring = trimesh.creation.annulus(r_min=0.02, r_max=0.04, height=0.03)
+    ring.export(visual)
+    result = import_object(visual, "other", collision=visual, mass=0.1)
+    assert result.collision_source == "file" and len(result.description.collision_parts) == 1
+    assert any("not convex" in n for n in result.notes)
+
+
+def test_cli_imports_the_real_ycb_drill(ufg_env, capsys):
+    path = require_shared("objects", "ycb_object_sim", "objects", "ycb", "035_power_drill.xml")
+    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "drill", "--name", "ycb_drill")
+    assert code == 0 and "7 convex parts (mjcf)" in out and "comes to rest" in out
+    code, out, _ = _run(capsys, "objects", "show", "ycb_drill", "--json")
+    assert json.loads(out)["category"] == "drill" and json.loads(out)["mass_source"] == "convex_hull"

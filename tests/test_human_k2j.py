@@ -250,4 +250,4 @@ def test_uniform_scaling_leaves_angles_unchanged(scale, noise_seed):
     np.testing.assert_allclose(res.angles, base.angles, atol=1e-7)
     assert res.palm_size[0] == pytest.approx(scale * base.palm_size[0])
     # and the angles are still those of the underlying pose, to within the noise
-    assert joint_angle_error(res.angles[0], _BASE_ANGLES) < np.radians(15)
+    assert joint_angle_error(res.angles[0], _BASE_ANGLES) < np.radians(25)

@@ -115,3 +115,37 @@ def test_palm_frame_is_orthonormal_right_handed():
     # x points from the palm centre towards the middle MCP (positive component), z is normal to index/ring rays
     assert np.all(np.einsum("ti,ti->t", R[:, :, 0], kp[:, 9] - centre) > 0)
     np.testing.assert_allclose(np.einsum("ti,ti->t", R[:, :, 2], kp[:, 5] - centre), 0.0, atol=1e-12)
+
+
+def test_k2j_frames_agrees_with_the_validator_near_every_threshold():
+    # frames straddling each threshold: palm size 4/20 cm, bone 2 % of the palm, palm sine 0.1, plus NaN/inf
+    rng = np.random.default_rng(11)
+    frames = []
+    for scale in (0.039 / 0.09, 0.041 / 0.09, 0.199 / 0.09, 0.201 / 0.09):
+        frames.append(GOOD * scale)
+    for frac in (0.015, 0.025):
+        kp = GOOD.copy()
+        d = kp[15] - kp[14]
+        kp[15:17] -= d - d / np.linalg.norm(d) * frac * 0.09  # ring DIP at frac * palm size from the PIP
+        frames.append(kp)
+    w, m = GOOD[0], GOOD[9]
+    for t_shift in (0.0, 0.3, 1.0):
+        kp = GOOD.copy()
+        for j, t in ((5, 0.8), (13, 0.6), (17, 0.4)):
+            target = w + t * (m - w)
+            kp[j : j + 4] += (target - kp[j]) * (1.0 - t_shift)
+        frames.append(kp)
+    frames.append(np.where(np.arange(63).reshape(21, 3) == 40, np.inf, GOOD))
+    frames += list(GOOD + rng.normal(scale=0.004, size=(20, 21, 3)))
+    kp = np.stack(frames)
+    expected = frame_errors(kp)
+    assert {0, 3, 4, 6, 9} <= set(expected) and not {1, 2, 5, 8} & set(expected)
+    _, valid, errors = k2j_frames(kp)
+    assert set(errors) == set(expected)
+    assert set(valid.tolist()) == set(range(len(kp))) - set(expected)
+    for i in range(len(kp)):  # the single-frame path refuses exactly the same frames
+        if i in expected:
+            with pytest.raises(KeypointError):
+                k2j(kp[i])
+        else:
+            k2j(kp[i])

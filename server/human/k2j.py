@@ -45,12 +45,12 @@ import numpy as np
 from server.human.keypoints import (
     MIN_BONE_FRACTION,
     MIN_PALM_SINE,
+    PALM_SIZE_RANGE_M,
     KeypointError,
     as_keypoint_array,
     check_handedness,
     frame_errors,
     mirror_keypoints,
-    palm_frame,
     validate_keypoints,
 )
 
@@ -95,9 +95,6 @@ ANATOMICAL_RANGES.setflags(write=False)
 ABDUCTION_SIGN: tuple[float, ...] = (1.0, 1.0, 1.0, -1.0, -1.0)
 """Per ray: +1 if positive abduction is a positive rotation about the palm normal ``z`` (radial), -1 if ulnar."""
 
-_FINGER_MCP = [5, 9, 13, 17]
-_FINGER_CHILD = [[6, 7, 8], [10, 11, 12], [14, 15, 16], [18, 19, 20]]
-_FINGER_PARENT = [[5, 6, 7], [9, 10, 11], [13, 14, 15], [17, 18, 19]]
 _FINGER_SIGN = np.array(ABDUCTION_SIGN[1:])
 _PLANE_WEIGHT = 1.0
 """How much the finger's bend planes count, against the proximal phalanx's own projection, in the estimate of the
@@ -158,10 +155,10 @@ def k2j(kp: object, handedness: str = "right") -> K2JResult:
             angles, R, T, size = single
             return K2JResult(angles, R, T, np.array([size]), hand, mirrored)
         # invalid (or an overflowing sum): the full validation gives the precise error, or the batch path the answer
-    arr = validate_keypoints(arr)
-    if mirrored:
-        arr = mirror_keypoints(arr)
-    angles, R, T, size = _k2j_batch(arr)
+    arr = as_keypoint_array(arr)
+    angles, R, T, size, ok = _k2j_batch(mirror_keypoints(arr) if mirrored else arr)
+    if not ok.all():
+        validate_keypoints(arr)  # raises with the first bad frame (the quick check is only a filter)
     return K2JResult(angles, R, T, size, hand, mirrored)
 
 
@@ -174,58 +171,97 @@ def k2j_frames(kp: object, handedness: str = "right") -> tuple[K2JResult, np.nda
     hand = check_handedness(handedness)
     mirrored = hand == "left"
     arr = as_keypoint_array(kp)
-    bad = frame_errors(arr)
+    angles, R, T, size, ok = _k2j_batch(mirror_keypoints(arr) if mirrored else arr)
+    if ok.all():
+        return K2JResult(angles, R, T, size, hand, mirrored), np.arange(arr.shape[0]), {}
+    bad = frame_errors(arr)  # the authority on which frames are bad, and why
     valid = np.array([i for i in range(arr.shape[0]) if i not in bad], dtype=np.int64)
-    good = arr[valid]
-    if mirrored:
-        good = mirror_keypoints(good)
-    if len(valid):
-        angles, R, T, size = _k2j_batch(good)
-    else:
-        angles, R, T, size = np.zeros((0, 20)), np.zeros((0, 3, 3)), np.zeros((0, 3)), np.zeros(0)
     errors = {i: msg for i, (_, msg) in bad.items()}
-    return K2JResult(angles, R, T, size, hand, mirrored), valid, errors
+    result = K2JResult(angles[valid], R[valid], T[valid], size[valid], hand, mirrored)
+    return result, valid, errors
 
 
 _CHUNK = 1024
 """Frames per vectorised block: keeps the temporaries in cache (a 60k-frame batch in one block is ~5x slower)."""
 
 
-def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Vectorised K2J on valid right-hand keypoints ``(T, 21, 3)``: ``(angles, palm_R, palm_T, palm_size)``."""
+def _k2j_batch(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Vectorised K2J on right-hand keypoints ``(T, 21, 3)``: ``(angles, palm_R, palm_T, palm_size, ok)``.
+
+    ``ok`` ``(T,)`` is a quick validity check made from the quantities K2J computes anyway (finite, palm size,
+    bone lengths, palm plane); rows where it is False hold garbage. :func:`~server.human.keypoints.frame_errors`
+    stays the authority on bad frames and their messages.
+    """
     if kp.shape[0] <= _CHUNK:
         return _k2j_block(kp)
     parts = [_k2j_block(kp[i : i + _CHUNK]) for i in range(0, kp.shape[0], _CHUNK)]
     return tuple(np.concatenate(x) for x in zip(*parts))  # type: ignore[return-value]
 
 
-def _k2j_block(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _k2j_block(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        return _k2j_block_math(kp)
+
+
+def _k2j_block_math(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     T = kp.shape[0]
-    R, centre = palm_frame(kp)
-    size = np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
-    d = kp - centre[:, None, :]
-    # palm-frame coordinates (T, 21, 3): local_j = sum_i d_i R_ij (cheaper than a batched matmul of 3x3s)
-    local = d[..., 0:1] * R[:, None, 0, :] + d[..., 1:2] * R[:, None, 1, :] + d[..., 2:3] * R[:, None, 2, :]
+    # palm frame (same formulas as keypoints.palm_frame), keeping the norms for the validity check
+    centre = (kp[:, 0] + kp[:, 5] + kp[:, 9] + kp[:, 13] + kp[:, 17]) * 0.2
+    r = kp[:, 13] - centre
+    i = kp[:, 5] - centre
+    n = np.stack(
+        [
+            r[:, 1] * i[:, 2] - r[:, 2] * i[:, 1],
+            r[:, 2] * i[:, 0] - r[:, 0] * i[:, 2],
+            r[:, 0] * i[:, 1] - r[:, 1] * i[:, 0],
+        ],
+        axis=-1,
+    )
+    nn = np.sqrt(np.sum(n * n, axis=-1))
+    z = n / nn[:, None]
+    m = kp[:, 9] - centre
+    x = m - np.sum(m * z, axis=-1, keepdims=True) * z
+    xn = np.sqrt(np.sum(x * x, axis=-1))
+    x /= xn[:, None]
+    y = np.stack(
+        [
+            z[:, 1] * x[:, 2] - z[:, 2] * x[:, 1],
+            z[:, 2] * x[:, 0] - z[:, 0] * x[:, 2],
+            z[:, 0] * x[:, 1] - z[:, 1] * x[:, 0],
+        ],
+        axis=-1,
+    )
+    R = np.stack([x, y, z], axis=-1)
+    wm = kp[:, 9] - kp[:, 0]
+    size = np.sqrt(np.sum(wm * wm, axis=-1))
+    # the 20 bone vectors in the palm frame: V_j = sum_i B_i R_ij
+    B = kp[:, _BONE_CHILD] - kp[:, _BONE_PARENT]
+    V = B[..., 0:1] * R[:, None, 0, :] + B[..., 1:2] * R[:, None, 1, :] + B[..., 2:3] * R[:, None, 2, :]
+    bone2 = np.sum(V * V, axis=-1)
+    lo, hi = PALM_SIZE_RANGE_M
+    ok = (
+        (size >= lo)
+        & (size <= hi)
+        & (np.min(bone2, axis=-1) >= (MIN_BONE_FRACTION * size) ** 2)
+        & (nn >= MIN_PALM_SINE * np.sqrt(np.sum(r * r, axis=-1) * np.sum(i * i, axis=-1)))
+        & (xn >= 0.1 * size)
+    )
     out = np.empty((T, 20))
+    Vr = V.reshape(T, 5, 4, 3)  # rays thumb..little: [wrist -> base, segment 1, 2, 3]
 
     # --- fingers: (T, 4 fingers, 3 phalanges, 3)
-    v = local[:, _FINGER_CHILD] - local[:, _FINGER_PARENT]
-    ref = local[:, _FINGER_MCP, :2] - local[:, None, 0, :2]
-    ref /= np.linalg.norm(ref, axis=-1, keepdims=True)
+    v = Vr[:, 1:, 1:]
+    ref = Vr[:, 1:, 0, :2] / np.sqrt(np.sum(Vr[:, 1:, 0, :2] ** 2, axis=-1, keepdims=True))
     px, py = v[..., 0], v[..., 1]
     # traces on the palm plane of the finger's two bend planes: t_i = |v1| xy(c_i x z), c_i = v_i x v_i+1 / (|v_i||v_i+1|)
-    nv = np.sqrt(np.sum(v * v, axis=-1))
+    nv = np.sqrt(bone2.reshape(T, 5, 4)[:, 1:, 1:])
     a, b, e = v[..., 0, :], v[..., 1, :], v[..., 2, :]
-    k1 = nv[..., 0] / (nv[..., 0] * nv[..., 1])
+    k1 = 1.0 / nv[..., 1]
     k2 = nv[..., 0] / (nv[..., 1] * nv[..., 2])
-    t1x, t1y = (
-        (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) * k1,
-        (a[..., 2] * b[..., 1] - a[..., 1] * b[..., 2]) * k1,
-    )
-    t2x, t2y = (
-        (b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]) * k2,
-        (b[..., 2] * e[..., 1] - b[..., 1] * e[..., 2]) * k2,
-    )
+    t1x = (a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]) * k1
+    t1y = (a[..., 2] * b[..., 1] - a[..., 1] * b[..., 2]) * k1
+    t2x = (b[..., 2] * e[..., 0] - b[..., 0] * e[..., 2]) * k2
+    t2y = (b[..., 2] * e[..., 1] - b[..., 1] * e[..., 2]) * k2
     prior = _FIT_PRIOR * (size * size)[:, None]
     p1x, p1y = px[..., 0], py[..., 0]
     mu = _PLANE_WEIGHT
@@ -247,25 +283,22 @@ def _k2j_block(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.n
     fingers[..., 1] = np.arctan2(w[..., 0], u[..., 0])
     fingers[..., 2:] = np.arctan2(ua * wb - wa * ub, ua * ub + wa * wb)
 
-    # --- thumb
-    tref = local[:, 1, :2] - local[:, 0, :2]
-    tref /= np.linalg.norm(tref, axis=-1, keepdims=True)
-    v1 = local[:, 2] - local[:, 1]
-    v2 = local[:, 3] - local[:, 2]
-    v3 = local[:, 4] - local[:, 3]
+    # --- thumb: reference wrist -> CMC, metacarpal v1, phalanges v2, v3
+    tref = Vr[:, 0, 0, :2] / np.sqrt(np.sum(Vr[:, 0, 0, :2] ** 2, axis=-1, keepdims=True))
+    v1, v2, v3 = Vr[:, 0, 1], Vr[:, 0, 2], Vr[:, 0, 3]
     dxy = v1[:, :2] + 1e-6 * size[:, None] * tref
-    dxy /= np.linalg.norm(dxy, axis=-1, keepdims=True)
+    dxy /= np.sqrt(np.sum(dxy * dxy, axis=-1, keepdims=True))
     tdx, tdy = dxy[:, 0], dxy[:, 1]
     out[:, 0] = np.arctan2(tref[:, 0] * tdy - tref[:, 1] * tdx, tref[:, 0] * tdx + tref[:, 1] * tdy)
-    along = v1[:, 0] * tdx + v1[:, 1] * tdy
-    out[:, 1] = np.arctan2(-v1[:, 2], along)
-    e1 = v1 / np.linalg.norm(v1, axis=-1, keepdims=True)
+    out[:, 1] = np.arctan2(-v1[:, 2], v1[:, 0] * tdx + v1[:, 1] * tdy)
+    e1 = v1 / np.sqrt(bone2[:, 1:2])
     # thumb flexion plane basis: e1 and -h, h = z x d = (-dy, dx, 0)
     u2, w2 = np.sum(v2 * e1, axis=-1), v2[:, 0] * tdy - v2[:, 1] * tdx
     u3, w3 = np.sum(v3 * e1, axis=-1), v3[:, 0] * tdy - v3[:, 1] * tdx
     out[:, 2] = np.arctan2(w2, u2)
     out[:, 3] = np.arctan2(u2 * w3 - w2 * u3, u2 * u3 + w2 * w3)
-    return out, R, centre, size
+    ok &= np.isfinite(out).all(axis=-1) & np.isfinite(kp).all(axis=(1, 2))
+    return out, R, centre, size, ok
 
 
 _BONE_CHILD = np.arange(1, 21)

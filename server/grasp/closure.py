@@ -69,12 +69,16 @@ def check_wrenches(wrenches: object) -> np.ndarray:
     return W
 
 
-def _degenerate(W: np.ndarray) -> ClosureResult | None:
+def _scale(W: np.ndarray) -> float:
+    """The largest wrench norm (tolerances are relative to it)."""
+    return float(np.sqrt(np.max(np.einsum("ij,ij->i", W, W)))) if W.shape[0] else 0.0
+
+
+def _degenerate(W: np.ndarray, scale: float) -> ClosureResult | None:
     """Not force closure when there are too few wrenches or they span fewer than 6 dimensions."""
     direction = np.zeros(6)
     if W.shape[0] == 0:
         return ClosureResult(False, 0.0, direction, "empty")
-    scale = float(np.max(np.linalg.norm(W, axis=1)))
     if scale == 0.0:
         direction[0] = 1.0
         return ClosureResult(False, 0.0, direction, "rank")
@@ -105,10 +109,10 @@ def plain_hull_force_closure(wrenches: object) -> ClosureResult:
     The reference implementation: epsilon = min over facets of the facet's distance from the origin.
     """
     W = check_wrenches(wrenches)
-    degenerate = _degenerate(W)
+    scale = _scale(W)
+    degenerate = _degenerate(W, scale)
     if degenerate is not None:
         return degenerate
-    scale = float(np.max(np.linalg.norm(W, axis=1)))
     try:
         hull = ConvexHull(W)
     except QhullError:
@@ -143,23 +147,22 @@ def hull_force_closure(wrenches: object) -> ClosureResult:
     a subset.
     """
     W = check_wrenches(wrenches)
-    degenerate = _degenerate(W)
-    if degenerate is not None:
-        return degenerate
-    scale = float(np.max(np.linalg.norm(W, axis=1)))
+    scale = _scale(W)
     closure_tol = CLOSURE_TOL * scale
     certify_tol = CERTIFY_TOL * scale
-
-    mean = W.mean(axis=0)
-    directions = _PROBE_DIRECTIONS
-    if np.linalg.norm(mean) > 0:
-        directions = np.vstack([directions, -mean / np.linalg.norm(mean)])
-    support = W @ directions.T
-    h = support.max(axis=0)
-    weakest = int(np.argmin(h))
-    if h[weakest] <= closure_tol:
-        # A direction no contact wrench has a positive component along: the origin is not strictly inside.
-        return ClosureResult(False, 0.0, directions[weakest].copy(), "probe")
+    if W.shape[0] >= 7 and scale > 0.0:
+        # Cheap exact rejection first: a direction along which no wrench has a positive component.
+        mean = W.mean(axis=0)
+        norm = float(np.sqrt(mean @ mean))
+        directions = np.vstack([_PROBE_DIRECTIONS, -mean / norm]) if norm > 0.0 else _PROBE_DIRECTIONS
+        support = W @ directions.T
+        h = support.max(axis=0)
+        weakest = int(np.argmin(h))
+        if h[weakest] <= closure_tol:
+            return ClosureResult(False, 0.0, directions[weakest].copy(), "probe")
+    degenerate = _degenerate(W, scale)
+    if degenerate is not None:
+        return degenerate
 
     chosen = np.zeros(W.shape[0], dtype=bool)
     chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
@@ -179,8 +182,11 @@ def hull_force_closure(wrenches: object) -> ClosureResult:
             candidates = open_facets
         else:
             # Only the facets nearest the origin can bound epsilon; look at those first.
-            nearest_first = np.argsort(offsets)
-            candidates = nearest_first[:_FACETS_PER_STEP]
+            if offsets.size > _FACETS_PER_STEP:
+                candidates = np.argpartition(offsets, _FACETS_PER_STEP)[:_FACETS_PER_STEP]
+                candidates = candidates[np.argsort(offsets[candidates])]
+            else:
+                candidates = np.argsort(offsets)
         beyond = W @ normals[candidates].T - offsets[candidates]  # > 0 where a wrench is outside the facet
         worst = beyond.max(axis=0)
         if open_facets.size:

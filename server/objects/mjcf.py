@@ -59,8 +59,8 @@ def mesh_arrays(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def _add_mesh(spec: mujoco.MjSpec, name: str, path: Path, scale: float, shell: bool) -> None:
     vertices, faces = mesh_arrays(path)
     mesh = spec.add_mesh(name=name)
-    mesh.uservert = (vertices * scale).ravel().tolist()
-    mesh.userface = faces.ravel().tolist()
+    mesh.uservert = (vertices * scale).ravel()
+    mesh.userface = faces.ravel()
     if shell:
         # visual scans are rarely closed: their inertia (used only to place the mesh frame) is taken as a shell
         mesh.inertia = mujoco.mjtMeshInertia.mjMESH_INERTIA_SHELL

@@ -9,7 +9,7 @@ Sources, in this order:
    ``<mimic>`` which :func:`server.robots.model.hand_spec` turns into such constraints): row ``q_1`` = ``a_1`` x row
    ``q_2``, followed through chains. The offset ``a_0`` is not part of the linear ``J``.
 
-Joints no actuator reaches keep a zero row (passive). The result depends on the model only, not on a description.
+Joints no actuator reaches keep a zero row (passive); an actuator name the model lacks gets a zero column. The result depends on the model only, not on a description.
 """
 
 from __future__ import annotations
@@ -53,8 +53,8 @@ def coupling_from_model(
 
     for col, aname in enumerate(actuator_names):
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, aname)
-        if aid < 0:
-            raise KeyError(f"actuator {aname!r} is not in the model")
+        if aid < 0:  # validation reports it; its column stays zero
+            continue
         gear = float(model.actuator_gear[aid, 0]) or 1.0
         trn = int(model.actuator_trntype[aid])
         target = model.actuator_trnid[aid, 0]

@@ -5,7 +5,8 @@
 
 - URDF: MuJoCo's URDF defaults would fuse fixed-joint fingertip links and drop visual geoms; a
   ``<mujoco><compiler fusestatic="false" discardvisual="false"/></mujoco>`` extension is injected before parsing.
-  URDF ``<mimic>`` joints (MuJoCo ignores them) become joint equality constraints ``q = multiplier q_leader + offset``.
+  URDF ``<mimic>`` joints become joint equality constraints ``q = multiplier q_leader + offset`` (MuJoCo 4.0.1's
+  URDF parser already makes them; older ones dropped them, so any that is missing is added).
 - Meshes and textures are found by their path relative to the model (and ``meshdir``), or, for absolute,
   ``package://`` and ``file://`` paths from another machine, by basename inside the model's folder, and passed to
   MuJoCo as in-memory assets. GLB/glTF/DAE/PLY meshes are converted to OBJ with trimesh.
@@ -218,13 +219,16 @@ def _source_spec(path: Path, fmt: str) -> mujoco.MjSpec:
         meshdir = spec.meshdir or ""
     _resolve_assets(spec, path.parent, meshdir, spec.texturedir or meshdir)
     if fmt == "urdf":
+        existing = {(e.name1, e.name2) for e in spec.equalities if e.type == mujoco.mjtEq.mjEQ_JOINT}
         for m in urdf_mimic_joints(path):
+            if (m.joint, m.leader) in existing:  # this MuJoCo's URDF parser already made it
+                continue
             spec.add_equality(
                 name=f"mimic_{m.joint}",
                 type=mujoco.mjtEq.mjEQ_JOINT,
                 name1=m.joint,
                 name2=m.leader,
-                data=[m.offset, m.multiplier, 0.0, 0.0, 0.0] + [0.0] * 6,
+                data=[m.offset, m.multiplier, 0.0, 0.0, 0.0] + [0.0] * 7,
             )
     return spec
 
@@ -360,7 +364,11 @@ def _add_generated_actuators(spec: mujoco.MjSpec, desc: ModelRef) -> None:
 
 def _quiet_warning(message: str) -> None:
     """MuJoCo warning handler used while compiling: drop the empty-prefix attach notice, log the rest."""
-    if "empty prefix" not in message:
+    if "empty prefix" in message:
+        return
+    if "Attach conflict" in message:  # the scene keeps its own physics options: expected when mounting
+        _LOG.debug("MuJoCo: %s", message.strip())
+    else:
         _LOG.warning("MuJoCo: %s", message.strip())
 
 

@@ -1,0 +1,216 @@
+"""Left hands by mirroring, and the six virtual base joints (pure math + simulation).
+
+Mirroring: the left variant compiles with the same DoF, its fingertips in palm coordinates are the right hand's
+reflected across the palm's sagittal plane ((x, y, z) -> (x, -y, z)) at the same joint values, mesh winding stays
+outward (positive volumes), and hinge axes flip so equal joint values give the mirrored motion.
+Base pose math: (R, T) -> six joint targets -> (R, T) round trips, stays continuous through a rotation sequence and
+near gimbal lock, and matches MuJoCo's own kinematics of the mounted joints.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import pytest
+
+from server.robots import (
+    BASE_JOINT_NAMES,
+    base_joints_to_pose,
+    compile_hand,
+    fingertip_positions,
+    load_hand,
+    mirror_hand,
+    mount_on_base,
+    palm_pose_in_world,
+    pose_to_base_joints,
+)
+from server.robots.base_pose import euler_xyz_to_matrix, matrix_to_euler_xyz
+from server.robots.description import quat_to_matrix
+from server.robots.loader import BUNDLED_HANDS_DIR
+from server.robots.validate import check_hand
+from tests.conftest import require_shared
+
+RNG = np.random.default_rng(7)
+
+
+def random_rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    return quat_to_matrix(q / np.linalg.norm(q))
+
+
+def tips_in_palm(desc, model, qpos) -> dict[str, np.ndarray]:
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    R, p = palm_pose_in_world(model, desc.palm, qpos)
+    return {f: R.T @ (x - p) for f, x in fingertip_positions(model, data, desc).items()}
+
+
+def random_joint_values(desc, model, rng) -> np.ndarray:
+    q = model.qpos0.copy()
+    for name, (lo, hi) in zip(desc.joint_names, desc.limits, strict=True):
+        jid = model.joint(name).id
+        q[model.jnt_qposadr[jid]] = rng.uniform(lo, hi)
+    return q
+
+
+def signed_mesh_volumes(model) -> np.ndarray:
+    out = []
+    for i in range(model.nmesh):
+        v = model.mesh_vert[model.mesh_vertadr[i] : model.mesh_vertadr[i] + model.mesh_vertnum[i]]
+        f = model.mesh_face[model.mesh_faceadr[i] : model.mesh_faceadr[i] + model.mesh_facenum[i]]
+        out.append(np.einsum("ij,ij->i", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])).sum() / 6)
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def shadow_real(tmp_path_factory):
+    """The real Menagerie Shadow hand, imported once into a module store."""
+    from server.core.config import get_settings
+    from server.robots import import_hand
+
+    path = require_shared("hands", "shadow_hand_menagerie", "right_hand.xml")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("UFG_DATA_DIR", str(tmp_path_factory.mktemp("ufg")))
+    get_settings(fresh=True)
+    desc = import_hand(path, "shadow_real").desc
+    yield desc
+    mp.undo()
+    get_settings(fresh=True)
+
+
+def mirrored_pairs():
+    names = [d.name for d in sorted(BUNDLED_HANDS_DIR.iterdir()) if (d / "hand.toml").is_file()]
+    return names
+
+
+@pytest.mark.shared
+def test_mirrored_real_shadow_fingertips_are_mirror_images(shadow_real):
+    right = shadow_real
+    left = mirror_hand(right)
+    assert left.name == "shadow_real_left" and left.handedness == "left" and left.mirrored_from == "shadow_real"
+    mr, ml = compile_hand(right), compile_hand(left)
+    assert ml.nq == mr.nq and ml.nu == mr.nu and left.dof == right.dof
+    assert check_hand(left, ml).ok
+    for _ in range(3):
+        q = random_joint_values(right, mr, RNG)
+        tr, tl = tips_in_palm(right, mr, q), tips_in_palm(left, ml, q)
+        for f in tr:
+            np.testing.assert_allclose(tl[f], tr[f] * [1, -1, 1], atol=1e-9)
+    # same palm frame pose in the world at rest; meshes still wound outwards (positive volume)
+    Rr, pr = palm_pose_in_world(mr, right.palm)
+    Rl, pl = palm_pose_in_world(ml, left.palm)
+    np.testing.assert_allclose(pl, pr, atol=1e-9)
+    np.testing.assert_allclose(Rl, Rr, atol=1e-9)
+    assert np.all(signed_mesh_volumes(ml) > 0)
+    np.testing.assert_allclose(ml.body_mass, mr.body_mass, rtol=1e-6)
+
+
+@pytest.mark.shared
+def test_mirrored_shadow_matches_menagerie_left_hand(shadow_real):
+    """Our mirrored right hand against the Menagerie's own left hand: same fingertip layout in palm coordinates."""
+    from server.robots.detect import detect_hand
+    from server.robots.model import compile_spec
+
+    left_model = compile_spec(mujoco.MjSpec.from_file(str(require_shared("hands", "shadow_hand_menagerie", "left_hand.xml"))))
+    det = detect_hand(left_model)
+    assert det.handedness == "left"
+    data = mujoco.MjData(left_model)
+    mujoco.mj_kinematics(left_model, data)
+    R, p = palm_pose_in_world(left_model, det.palm)
+    ours = mirror_hand(shadow_real)
+    tl = tips_in_palm(ours, compile_hand(ours), compile_hand(ours).qpos0)
+    for f, spec in det.fingers.items():
+        theirs = R.T @ (data.body(spec.tip).xpos - p)
+        np.testing.assert_allclose(tl[f], theirs, atol=2e-3)
+
+
+@pytest.mark.parametrize("name", mirrored_pairs())
+def test_bundled_hands_mirror(name):
+    right = load_hand(name)
+    left = load_hand(f"{name}_left")
+    assert left.mirrored_from == name and left.handedness == "left"
+    mr, ml = compile_hand(right), compile_hand(left)
+    assert (ml.nq, ml.nu) == (mr.nq, mr.nu)
+    assert check_hand(left, ml).ok, check_hand(left, ml).errors
+    q = random_joint_values(right, mr, RNG)
+    tr, tl = tips_in_palm(right, mr, q), tips_in_palm(left, ml, q)
+    for f in tr:
+        np.testing.assert_allclose(tl[f], tr[f] * [1, -1, 1], atol=1e-9)
+
+
+def test_mirror_twice_is_refused():
+    left = load_hand(f"{mirrored_pairs()[0]}_left")
+    with pytest.raises(ValueError, match="already"):
+        mirror_hand(left)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# base pose math
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def test_base_pose_round_trip():
+    for _ in range(200):
+        R, T = random_rotation(RNG), RNG.normal(size=3)
+        q = pose_to_base_joints(R, T)
+        R2, T2 = base_joints_to_pose(q)
+        np.testing.assert_allclose(R2, R, atol=1e-9)
+        np.testing.assert_allclose(T2, T)
+    R0 = random_rotation(RNG)
+    R = random_rotation(RNG)
+    R2, _ = base_joints_to_pose(pose_to_base_joints(R, np.zeros(3), rest_R=R0), rest_R=R0)
+    np.testing.assert_allclose(R2, R, atol=1e-9)
+
+
+def test_base_targets_continuous_along_a_trajectory_and_through_gimbal_lock():
+    # a palm spinning twice about world z, then pitching through b = pi/2: targets never jump
+    t = np.linspace(0, 1, 400)
+    Rs = np.array([euler_xyz_to_matrix([0.2, 1.45 + 0.25 * np.sin(6 * s), 4 * np.pi * s]) for s in t])
+    q = pose_to_base_joints(Rs, np.zeros((len(t), 3)))
+    assert np.max(np.abs(np.diff(q[:, 3:], axis=0))) < 0.5
+    for k in range(len(t)):
+        np.testing.assert_allclose(base_joints_to_pose(q[k])[0], Rs[k], atol=1e-7)
+    assert q[-1, 5] > 3 * np.pi  # unwrapped, not folded back into (-pi, pi]
+    locked = euler_xyz_to_matrix([0.3, np.pi / 2, 0.5])
+    angles = matrix_to_euler_xyz(locked, previous=np.array([0.0, 1.5, 0.5]))
+    np.testing.assert_allclose(euler_xyz_to_matrix(angles), locked, atol=1e-9)
+    assert angles[2] == pytest.approx(0.5)
+
+
+def test_mounted_joint_kinematics_match_the_math():
+    desc = load_hand(mirrored_pairs()[0])
+    rest = np.array([0.9238795, 0.0, 0.3826834, 0.0])
+    mounted = mount_on_base(desc, rest_quat=rest)
+    model = mounted.compile()
+    data = mujoco.MjData(model)
+    assert list(mounted.base_joints) == list(BASE_JOINT_NAMES)
+    assert [model.actuator(a).name for a in mounted.base_actuators] == [f"{n}_act" for n in BASE_JOINT_NAMES]
+    for _ in range(20):
+        R, T = random_rotation(RNG), RNG.normal(scale=0.2, size=3)
+        q = mounted.base_targets(R, T)
+        data.qpos[:] = model.qpos0
+        for name, value in zip(mounted.base_joints, q, strict=True):
+            data.qpos[model.jnt_qposadr[model.joint(name).id]] = value
+        mujoco.mj_kinematics(model, data)
+        Rp, Tp = mounted.palm_pose(model, data)
+        np.testing.assert_allclose(Tp, T, atol=1e-9)
+        np.testing.assert_allclose(Rp, R, atol=1e-9)
+        np.testing.assert_allclose(data.body("base").xpos, T, atol=1e-9)
+    # gains scale with the hand's inertia; gravity compensation on every hand body
+    assert np.all(mounted.base_kp > 0) and np.all(mounted.base_damping > 0)
+    assert np.all(model.body_gravcomp[model.body("base").id :] == 1.0)
+
+
+def test_mount_into_an_existing_scene_with_prefix():
+    desc = load_hand(mirrored_pairs()[0])
+    scene = mujoco.MjSpec()
+    scene.worldbody.add_geom(name="table", type=mujoco.mjtGeom.mjGEOM_PLANE, size=[1, 1, 0.1])
+    mounted = mount_on_base(desc, scene, prefix="r/", gravity_compensation=False)
+    model = mounted.compile()
+    assert model.geom("table").id >= 0
+    assert model.joint("r/base_x").id >= 0 and model.body("r/base").id >= 0
+    assert all(model.joint(j).id >= 0 for j in mounted.joint_names)
+    assert all(model.actuator(a).id >= 0 for a in mounted.actuator_names)
+    assert mounted.joint_names[0] == "r/" + desc.joint_names[0]
+    assert model.body_gravcomp[model.body("r/base").id] == 0.0

@@ -102,8 +102,8 @@ finger's palm-plane direction ``d``: a 2-D line fit to ``p1 = xy(v1)`` and to th
 PIP and DIP bend planes, ``t_i = |v1| xy(c_i x z)`` with ``c_i = v_i x v_(i+1) / (|v_i| |v_(i+1)|)`` (each a line,
 so opposite bends do not cancel). A straight finger gives ``t_i = 0`` (``d`` = the projection of ``v1``); in a fist
 ``v1`` points along the normal and the bend planes decide. With 1, every abduction of the real recording stays within
--31..18 degrees with frame-to-frame jumps under 20 degrees (0.05 lets ring and little-finger jumps of 130-145
-degrees through in fists; 0.5-2 behave alike)."""
+-31..18 degrees with frame-to-frame jumps under 20 degrees (0, the projection of ``v1`` alone, gives -84..90 degrees
+and jumps of ~150 in fists; 0.05 still lets 130-145 degree jumps through; 0.5-2 behave alike)."""
 _FIT_PRIOR = 1e-6
 """Weight (palm units squared) of the reference direction in the fit of a finger's direction ``d``: it only decides
 ``d`` when the whole finger points along the palm normal (no projection at all), and biases nothing measurable

@@ -64,6 +64,9 @@ PALM_KEYPOINTS = {
     "shadow": ((0.0, 0.0, 0.0), ("rh_FFJ3", "rh_MFJ3", "rh_RFJ3", "rh_LFJ3")),
     "hnu": ((0.0, 0.0, 0.0), ("in_pro_joint", "mi_pro_joint", "ri_pro_joint", "li_pro_joint")),
 }
+# A cylinder for the power-grasp hold test, in the palm body's frame: (x, z) of its axis (along the palm's y), radius.
+# It lies against the palm under the proximal phalanges, where a person puts a handle.
+HELD_CYLINDER = {"inspire": (0.115, -0.0445, 0.02), "shadow": (0.12, -0.0355, 0.022), "hnu": (0.09, -0.045, 0.025)}
 OPPOSITION = {
     "inspire": {"thumb_yaw_act": 1},
     "shadow": {"rh_A_THJ5": 1, "rh_A_THJ4": 1},
@@ -220,6 +223,16 @@ def test_mapping_blocks_use_contract_names_and_shapes(name):
     assert len(seen) == len(set(seen))
 
 
+@pytest.mark.parametrize("name", [n for n in BUNDLED if n != "inspire"])
+def test_unifucgrasp_export_order_names_every_finger_joint(name):
+    """[export] unifucgrasp_joints: the finger joints (no wrist) in UniFucGrasp's order, each once."""
+    hand = load(name)
+    order = hand.toml["export"]["unifucgrasp_joints"]
+    finger_joints = [j for spec in hand.toml["fingers"].values() for j in spec["joints"]]
+    assert len(order) == len(set(order)) == len(finger_joints) == {"shadow": 22, "hnu": 20}[name]
+    assert set(order) == set(finger_joints)
+
+
 # --------------------------------------------------------------------------------------------------------------
 # palm frame
 
@@ -355,6 +368,60 @@ def test_scripted_power_grasp_closes_without_blowing_up(name):
     assert thumb_closed[1] < thumb_open[1] - 0.03  # swung in front of the palm, towards the little finger
     assert np.all(hand.model.jnt_range[:, 0] - 0.02 <= data.qpos)
     assert np.all(data.qpos <= hand.model.jnt_range[:, 1] + 0.02)
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_power_grasp_holds_a_cylinder_against_gravity_from_any_side(name):
+    """Collision geometry good enough to grasp with: a 150 g cylinder (radius 2-2.5 cm) is held still while the thumb
+    opposes, the fingers close and the thumb closes (as the annotator's hand holds the object), then released: under
+    gravity from each of the six palm-frame directions it stays in the hand (moves < 2.5 cm in 2 s, several contacts,
+    shallow penetration)."""
+    hand = load(name)
+    x, z, radius = HELD_CYLINDER[name]
+    spec = mujoco.MjSpec.from_file(str(HANDS_DIR / name / hand.toml["hand"]["model"]))
+    body = spec.worldbody.add_body(name="held", pos=[x, 0.0, z], quat=[np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
+    body.add_freejoint()
+    body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, 0.05, 0.0], mass=0.15,
+                  friction=[1.0, 0.005, 0.0001], condim=4)
+    model = spec.compile()
+    held = model.body("held").id
+    qadr, vadr = model.jnt_qposadr[model.body_jntadr[held]], model.jnt_dofadr[model.body_jntadr[held]]
+    act = [model.actuator(a).id for a in hand.actuators]
+    oppose = rest_ctrl(hand)
+    for a in _opposition_actuators(hand):
+        oppose[a] = _flex_target(hand, a, 0.7)
+    wrap = oppose.copy()
+    for finger in ("index", "middle", "ring", "little"):
+        for a in _finger_actuators(hand, finger):
+            wrap[a] = _flex_target(hand, a, 0.8)
+    close = wrap.copy()
+    for a in _finger_actuators(hand, "thumb"):
+        close[a] = _flex_target(hand, a, 0.7)
+    hand_geoms = {g for g in range(model.ngeom) if model.geom_bodyid[g] != held and model.geom_bodyid[g] != 0}
+    for gravity in np.vstack([np.eye(3), -np.eye(3)]) * 9.81:
+        data = mujoco.MjData(model)
+        model.opt.gravity[:] = 0.0
+        pinned = data.qpos[qadr:qadr + 7].copy()
+        for ctrl in (oppose, wrap, close):
+            data.ctrl[act] = ctrl
+            for _ in range(400):
+                mujoco.mj_step(model, data)
+                data.qpos[qadr:qadr + 7] = pinned
+                data.qvel[vadr:vadr + 6] = 0.0
+        for _ in range(100):  # released, no gravity yet: the grasp settles
+            mujoco.mj_step(model, data)
+        start = data.xpos[held].copy()
+        model.opt.gravity[:] = gravity
+        for _ in range(1000):
+            mujoco.mj_step(model, data)
+        model.opt.gravity[:] = [0.0, 0.0, -9.81]
+        touching = [i for i in range(data.ncon) if held in (model.geom_bodyid[data.contact[i].geom1],
+                                                            model.geom_bodyid[data.contact[i].geom2])
+                    and {data.contact[i].geom1, data.contact[i].geom2} & hand_geoms]
+        assert np.all(np.isfinite(data.qpos)), gravity
+        assert np.linalg.norm(data.xpos[held] - start) < 0.025, (gravity, data.xpos[held] - start)
+        assert len(touching) >= 3, (gravity, len(touching))
+        assert _max_penetration(data) < 0.004, gravity
 
 
 # --------------------------------------------------------------------------------------------------------------

@@ -62,9 +62,11 @@
 
   <worldbody>
     <body name="plam_link" childclass="hnu" gravcomp="1">
-      <!-- palm shell (the URDF's plam_link is a 10 cm wide, 8 cm deep box) and the knuckle housing in front of it -->
-      <geom name="plam_geom" class="palm" pos="0.045 0.0005 0.0075" size="0.045 0.0505 0.040" mass="0.13"/>
-      <geom name="plam_knuckle_geom" class="palm" pos="0.0975 0.0 0.0165" size="0.0075 0.048 0.0265"/>
+      <!-- palm shell, following the URDF palm's profile: 10 cm wide, 8 cm deep at the heel, its palmar face rising
+           towards the knuckle housing (palmar face at z = -0.033 up to x = 0.065, -0.02 to 0.09, -0.009 at the MCPs) -->
+      <geom name="plam_geom" class="palm" pos="0.0325 0.0005 0.007" size="0.0325 0.0505 0.040" mass="0.13"/>
+      <geom name="plam_front_geom" class="palm" pos="0.0775 0.0005 0.013" size="0.0125 0.0515 0.033"/>
+      <geom name="plam_knuckle_geom" class="palm" pos="0.0975 0.0 0.017" size="0.0075 0.048 0.026"/>
       <site name="palm_centre" pos="0.09041 -0.00037 0.00598" quat="0.986446 -0.00205 -0.031937 0.160937" size="0.004" rgba="0.1 0.6 1 1"/>
 
       <!-- thumb: th_ankle rotates the thumb about the palm's long axis (opposition), th_pro, th_mid, th_dis flex it.

@@ -69,7 +69,12 @@ def emit(case: str, value: float, unit: str, baseline: float | None, target: str
 
 
 def bench_hand(desc, kp: np.ndarray) -> None:
-    r = Retargeter(desc)
+    roles = None
+    if not desc.mapping:  # an imported hand: the default mapping with the roles measured on its model
+        from server.retarget.robot_fk import joint_roles
+
+        roles = joint_roles(desc)
+    r = Retargeter(desc, roles=roles)
     T = kp.shape[0]
     frames = [np.ascontiguousarray(kp[t]) for t in range(T)]
     index = {n: i for i, n in enumerate(desc.joint_names)}

@@ -133,6 +133,14 @@ def test_record_fit_show_activate_retarget(recording, tmp_path, capsys, ufg_env)
     expected = k2j(kp[f]).angles[0, 5:8] @ W_TRUE.T + B_TRUE
     np.testing.assert_allclose([joints[j] for j in INDEX], expected, atol=1e-6)
     assert before.read_text() != after.read_text()
+    # the left variant shares the calibration: the mirrored keypoints give the same joint values on inspire_left
+    left = tmp_path / "left.npy"
+    np.save(left, kp * np.array([-1.0, 1.0, 1.0]))
+    left_out = tmp_path / "left.jsonl"
+    code, _, err = run(capsys, "retarget", left, "--hand", "inspire_left", "--handedness", "left", "--out", left_out)
+    assert code == 0 and "calibration v1" in err, err
+    joints_left = json.loads(left_out.read_text().splitlines()[f])["joints"]
+    np.testing.assert_allclose([joints_left[j] for j in INDEX], expected, atol=1e-6)
     # back to the default mapping
     assert run(capsys, "calibrate", "activate", "inspire", "0")[0] == 0
     default = tmp_path / "default.jsonl"

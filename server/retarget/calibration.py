@@ -444,7 +444,7 @@ def fit_calibration(
         residuals[f] = fit
 
     return Calibration(
-        hand=str(desc.name),
+        hand=calibration_hand(desc),
         blocks=blocks,
         J=np.asarray(desc.coupling, dtype=float).copy(),
         residuals=residuals,
@@ -461,6 +461,12 @@ def fit_calibration(
         actuator_names=list(desc.actuator_names),
         note=note,
     )
+
+
+def calibration_hand(desc: Any) -> str:
+    """The name calibrations of ``desc`` are stored under: a mirrored variant (``inspire_left``) shares the
+    calibrations of the hand it was mirrored from (same joint values, same ``W``, ``b``, ``J``)."""
+    return str(getattr(desc, "mirrored_from", None) or desc.name)
 
 
 # -- the calibration store -------------------------------------------------------------------------------------------
@@ -583,5 +589,6 @@ __all__ = [
     "activate_calibration",
     "active_calibration",
     "check_calibration",
+    "calibration_hand",
     "FINGERS",
 ]

@@ -41,14 +41,20 @@ def load_keypoint_file(path: str | Path, handedness: str | None = None) -> tuple
 
 def _calibration_for(desc: Any, which: str):
     """``"active"`` (default): the store's active one; ``"default"``/``"0"``: none; ``N``: that version; a path."""
-    from server.retarget.calibration import Calibration, active_calibration, check_calibration, load_calibration
+    from server.retarget.calibration import (
+        Calibration,
+        active_calibration,
+        calibration_hand,
+        check_calibration,
+        load_calibration,
+    )
 
     if which in ("default", "0", "none"):
         return None
     if which == "active":
-        calib = active_calibration(desc.name)
+        calib = active_calibration(calibration_hand(desc))
     elif which.isdigit():
-        calib = load_calibration(desc.name, int(which))
+        calib = load_calibration(calibration_hand(desc), int(which))
     else:
         path = Path(which)
         if not path.is_file():
@@ -59,6 +65,16 @@ def _calibration_for(desc: Any, which: str):
         for w in check_calibration(calib, desc):
             print(f"ufg: warning: {w}", file=sys.stderr)
     return calib
+
+
+def _store_name(hand: str) -> str:
+    """The calibration store name for a hand name: a mirrored variant shares its source hand's calibrations."""
+    from server.retarget.calibration import calibration_hand
+
+    try:
+        return calibration_hand(_load_hand(hand))
+    except UserError:
+        return hand
 
 
 def _roles_if_unmapped(desc: Any):
@@ -125,7 +141,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
     if not args.no_save:
         save_calibration(calib)
         if args.activate:
-            activate_calibration(desc.name, calib.version, by=args.author)
+            activate_calibration(calib.hand, calib.version, by=args.author)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(calib.to_json())
@@ -134,8 +150,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
     else:
         _print_calibration(calib)
         if not args.no_save:
-            state = "active" if args.activate else f"not active (ufg calibrate activate {desc.name} {calib.version})"
-            print(f"saved as {desc.name} v{calib.version}, {state}")
+            state = "active" if args.activate else f"not active (ufg calibrate activate {calib.hand} {calib.version})"
+            print(f"saved as {calib.hand} v{calib.version}, {state}")
     return 0
 
 
@@ -143,18 +159,19 @@ def cmd_show(args: argparse.Namespace) -> int:
     from server.retarget.calibration import active_version, list_calibrations, load_calibration
     from server.retarget.mapping import JointMapping
 
-    versions = list_calibrations(args.hand)
-    active = active_version(args.hand)
+    hand = _store_name(args.hand)
+    versions = list_calibrations(hand)
+    active = active_version(hand)
     version = active if args.version is None else args.version
     if args.json:
-        payload: dict[str, Any] = {"hand": args.hand, "versions": versions, "active": active}
+        payload: dict[str, Any] = {"hand": hand, "versions": versions, "active": active}
         if version:
-            payload["calibration"] = load_calibration(args.hand, version).to_dict()
+            payload["calibration"] = load_calibration(hand, version).to_dict()
         print(json.dumps(payload, indent=1))
         return 0
-    print(f"hand {args.hand}: versions {versions or 'none'}; active: {'v' + str(active) if active else 'default (v0)'}")
+    print(f"hand {hand}: versions {versions or 'none'}; active: {'v' + str(active) if active else 'default (v0)'}")
     if version:
-        _print_calibration(load_calibration(args.hand, version))
+        _print_calibration(load_calibration(hand, version))
     else:
         desc = _load_hand(args.hand)
         jam = JointMapping.from_description(desc, roles=_roles_if_unmapped(desc))
@@ -169,8 +186,9 @@ def cmd_show(args: argparse.Namespace) -> int:
 def cmd_activate(args: argparse.Namespace) -> int:
     from server.retarget.calibration import activate_calibration
 
-    version = activate_calibration(args.hand, args.version)
-    print(f"{args.hand}: active calibration is now " + (f"v{version}" if version else "the default mapping (v0)"))
+    hand = _store_name(args.hand)
+    version = activate_calibration(hand, args.version)
+    print(f"{hand}: active calibration is now " + (f"v{version}" if version else "the default mapping (v0)"))
     return 0
 
 

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.grasp import contact_wrenches, evaluate, hull_force_closure, plain_hull_force_closure  # noqa: E402
+from server.grasp import contact_wrenches, evaluate, hull_closure, plain_hull_closure  # noqa: E402
 from server.grasp.samples import random_contact_set  # noqa: E402
 
 KINDS = ("sphere", "box", "pinch", "one_side")
@@ -68,8 +68,8 @@ def main() -> int:
         wrench_sets = [contact_wrenches(*c) for c in contact_sets]
         ours, base, closed_ours, closed_base = [], [], [], []
         for W in wrench_sets:
-            t_ours, r_ours = best_of(hull_force_closure, W)
-            t_base, r_base = best_of(plain_hull_force_closure, W)
+            t_ours, r_ours = best_of(hull_closure, W)
+            t_base, r_base = best_of(plain_hull_closure, W)
             if r_ours.force_closure != r_base.force_closure or abs(r_ours.epsilon - r_base.epsilon) > 1e-9:
                 print(f"MISMATCH at {n} contacts: {r_ours} vs {r_base}", file=sys.stderr)
                 return 1

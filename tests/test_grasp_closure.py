@@ -8,7 +8,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from server.grasp import contact_wrenches, hull_force_closure, lp_force_closure, plain_hull_force_closure
+from server.grasp import contact_wrenches, hull_closure, lp_force_closure, plain_hull_closure
 from server.grasp.samples import KINDS, random_contact_set
 
 
@@ -28,7 +28,7 @@ def test_decisions_equal_the_lp_on_10k_random_contact_sets():
     methods: Counter[str] = Counter()
     closed = 0
     for i, (kind, n, W) in enumerate(random_wrench_sets(2026, 10_000, (2, 3, 4, 5, 6))):
-        ours = hull_force_closure(W)
+        ours = hull_closure(W)
         methods[ours.method] += 1
         closed += ours.force_closure
         if ours.force_closure != lp_force_closure(W):
@@ -43,7 +43,7 @@ def test_epsilon_equals_the_plain_hull_on_300_random_contact_sets():
     worst = 0.0
     closed = 0
     for kind, n, W in random_wrench_sets(7, 300, (3, 4, 5, 6, 8, 10)):
-        ours, ref = hull_force_closure(W), plain_hull_force_closure(W)
+        ours, ref = hull_closure(W), plain_hull_closure(W)
         assert ours.force_closure == ref.force_closure, (kind, n, ours, ref)
         worst = max(worst, abs(ours.epsilon - ref.epsilon))
         closed += ref.force_closure
@@ -59,7 +59,7 @@ def test_epsilon_matches_on_large_contact_sets():
     for n in (15, 20):
         for kind in ("sphere", "box", "pinch"):
             W = contact_wrenches(*random_contact_set(rng, n, kind))
-            ours, ref = hull_force_closure(W), plain_hull_force_closure(W)
+            ours, ref = hull_closure(W), plain_hull_closure(W)
             assert ours.force_closure == ref.force_closure
             assert ours.epsilon == pytest.approx(ref.epsilon, abs=1e-9)
 
@@ -67,9 +67,9 @@ def test_epsilon_matches_on_large_contact_sets():
 def test_row_order_and_duplicates_do_not_change_the_answer():
     rng = np.random.default_rng(4)
     W = contact_wrenches(*random_contact_set(rng, 6, "sphere"))
-    base = hull_force_closure(W)
+    base = hull_closure(W)
     assert base.force_closure
     for _ in range(10):
         shuffled = np.vstack([W, W[:7]])[rng.permutation(W.shape[0] + 7)]
-        again = hull_force_closure(shuffled)
+        again = hull_closure(shuffled)
         assert again.force_closure and again.epsilon == pytest.approx(base.epsilon, abs=1e-12)

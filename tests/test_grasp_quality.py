@@ -11,8 +11,10 @@ from server.grasp import (
     contact_wrenches,
     evaluate,
     friction_cone_forces,
+    hull_closure,
     hull_force_closure,
     lp_force_closure,
+    plain_hull_closure,
     plain_hull_force_closure,
     tangent_basis,
 )
@@ -92,7 +94,7 @@ def test_two_antipodal_point_contacts_are_not_force_closure():
     assert abs(q.weakest_direction[3]) == pytest.approx(1.0, abs=1e-9)
     W = contact_wrenches(points, normals, np.zeros(3), RADIUS)
     assert not lp_force_closure(W)
-    assert not plain_hull_force_closure(W).force_closure
+    assert not plain_hull_closure(W).force_closure
 
 
 @pytest.mark.parametrize("directions", [TRIPOD, TETRA], ids=["3 on the equator", "4 tetrahedral"])
@@ -102,7 +104,7 @@ def test_well_spread_contacts_on_a_sphere_are_force_closure(directions):
     assert q.force_closure and q.epsilon > 0.05
     W = contact_wrenches(points, normals, np.zeros(3), RADIUS)
     assert lp_force_closure(W)
-    ref = plain_hull_force_closure(W)
+    ref = plain_hull_closure(W)
     assert ref.force_closure and q.epsilon == pytest.approx(ref.epsilon, abs=1e-12)
     # the weakest direction is the nearest facet's normal: the support along it is epsilon
     assert np.max(W @ q.weakest_direction) == pytest.approx(q.epsilon, abs=1e-12)
@@ -115,7 +117,7 @@ def test_contacts_all_on_one_side_are_not_force_closure():
     q = evaluate(points, normals, np.zeros(3), RADIUS)
     assert not q.force_closure and q.epsilon == 0.0
     W = contact_wrenches(points, normals, np.zeros(3), RADIUS)
-    assert not lp_force_closure(W) and not plain_hull_force_closure(W).force_closure
+    assert not lp_force_closure(W) and not plain_hull_closure(W).force_closure
     # no contact wrench has a positive component along the weakest direction
     assert np.max(W @ q.weakest_direction) <= 1e-9
 
@@ -127,7 +129,7 @@ def test_box_pinched_by_five_contacts():
     normals = np.array([[1.0, 0, 0]] + [[-1.0, 0, 0]] * 4)
     q = evaluate(points, normals, np.zeros(3), 0.06)
     W = contact_wrenches(points, normals, np.zeros(3), 0.06)
-    ref = plain_hull_force_closure(W)
+    ref = plain_hull_closure(W)
     assert q.force_closure == ref.force_closure == lp_force_closure(W)
     assert q.epsilon == pytest.approx(ref.epsilon, abs=1e-12)
     assert q.force_closure
@@ -208,8 +210,8 @@ def test_degenerate_contact_sets_are_not_force_closure(points, normals):
     assert q.n_contacts == len(points)
     W = contact_wrenches(points, normals, np.zeros(3), RADIUS)
     assert not lp_force_closure(W)
-    assert not plain_hull_force_closure(W).force_closure
-    assert not hull_force_closure(W).force_closure
+    assert not plain_hull_closure(W).force_closure
+    assert not hull_closure(W).force_closure
 
 
 def test_duplicated_contacts_do_not_change_a_closed_grasp():
@@ -256,6 +258,16 @@ def test_bad_input_raises_a_user_error(kwargs, code):
 
 @pytest.mark.parametrize("bad", [np.zeros((5, 5)), np.full((8, 6), np.nan), np.zeros(6)])
 def test_bad_wrench_matrices_raise(bad):
-    for fn in (hull_force_closure, plain_hull_force_closure, lp_force_closure):
+    for fn in (hull_closure, plain_hull_closure, lp_force_closure):
         with pytest.raises(GraspInputError):
             fn(bad)
+
+
+def test_contract_pair_functions_agree_with_the_detailed_results():
+    points, normals = on_sphere(TETRA)
+    W = contact_wrenches(points, normals, np.zeros(3), RADIUS)
+    closed, eps = hull_force_closure(W)
+    ref_closed, ref_eps = plain_hull_force_closure(W)
+    assert closed is True and ref_closed is True
+    assert eps == pytest.approx(ref_eps, abs=1e-12) and eps == hull_closure(W).epsilon
+    assert hull_force_closure(W[:6]) == (False, 0.0)

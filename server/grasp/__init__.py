@@ -2,12 +2,19 @@
 
 - :func:`evaluate` (``points, normals into the object, center, torque_length, mu=0.5, rays=6``) ->
   :class:`GraspQuality`: force closure and the Ferrari-Canny epsilon of UniFucGrasp's check.
-- Lower level: :func:`friction_cone_forces`, :func:`contact_wrenches`, :func:`hull_force_closure` (exact, fast),
-  :func:`plain_hull_force_closure` (qhull over all wrenches, the reference), :func:`lp_force_closure` (LP check).
+- Lower level: :func:`friction_cone_forces`, :func:`contact_wrenches`, :func:`hull_force_closure` /
+  :func:`hull_closure` (exact, fast), :func:`plain_hull_force_closure` / :func:`plain_hull_closure` (qhull over all
+  wrenches, the reference), :func:`lp_force_closure` (the LP cross-check).
 - :class:`GraspRecord`: every field of a stored grasp, ``to_dict()`` / ``from_dict()`` JSON-safe and exact.
 """
 
-from server.grasp.closure import ClosureResult, hull_force_closure, plain_hull_force_closure
+from server.grasp.closure import (
+    ClosureResult,
+    hull_closure,
+    hull_force_closure,
+    plain_hull_closure,
+    plain_hull_force_closure,
+)
 from server.grasp.cones import friction_cone_forces, tangent_basis
 from server.grasp.errors import GraspInputError, GraspRecordError
 from server.grasp.lp import lp_closure_margin, lp_force_closure
@@ -27,9 +34,11 @@ __all__ = [
     "evaluate",
     "evaluate_contacts",
     "friction_cone_forces",
+    "hull_closure",
     "hull_force_closure",
     "lp_closure_margin",
     "lp_force_closure",
+    "plain_hull_closure",
     "plain_hull_force_closure",
     "tangent_basis",
 ]

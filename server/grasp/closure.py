@@ -8,14 +8,17 @@ are those of the wrench rows (unit forces; torques divided by the torque length 
 
 Two exact implementations:
 
-- :func:`plain_hull_force_closure`: qhull over all ``n*rays`` points (the reference and the benchmark baseline).
-- :func:`hull_force_closure`: the same answer without building the whole 6-D hull. A cutting-plane loop builds the
+- :func:`plain_hull_closure`: qhull over all ``n*rays`` points (the reference and the benchmark baseline).
+- :func:`hull_closure`: the same answer without building the whole 6-D hull. A cutting-plane loop builds the
   hull of a small subset ``S`` of the wrenches; ``hull(S)`` lies inside ``hull(W)``, so its nearest facet is a lower
   bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
   support directions reject most open grasps before any hull is built. Degenerate sets (rank < 6) are never
   passed to qhull, and qhull is never joggled (``QJ``): a joggled hull reports false closures.
+
+Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plain_hull_force_closure` give the
+``(force_closure, epsilon)`` pair of the module contract.
 """
 
 from __future__ import annotations
@@ -103,7 +106,7 @@ def _qhull_facets(points: np.ndarray, options: bytes) -> tuple[np.ndarray, np.nd
     return equations[:, :6], -equations[:, 6]
 
 
-def plain_hull_force_closure(wrenches: object) -> ClosureResult:
+def plain_hull_closure(wrenches: object) -> ClosureResult:
     """Force closure and epsilon from qhull over *all* wrenches (scipy ``ConvexHull``, default options).
 
     The reference implementation: epsilon = min over facets of the facet's distance from the origin.
@@ -140,8 +143,8 @@ def _cover_null_space(W: np.ndarray, chosen: np.ndarray) -> bool:
     return int(chosen.sum()) > before
 
 
-def hull_force_closure(wrenches: object) -> ClosureResult:
-    """Force closure and epsilon, exactly as :func:`plain_hull_force_closure`, by the cutting-plane loop.
+def hull_closure(wrenches: object) -> ClosureResult:
+    """Force closure and epsilon, exactly as :func:`plain_hull_closure`, by the cutting-plane loop.
 
     ``wrenches`` ``(k, 6)``. Returns a :class:`ClosureResult`; falls back to the plain hull where qhull rejects
     a subset.
@@ -205,5 +208,17 @@ def hull_force_closure(wrenches: object) -> ClosureResult:
         chosen[np.argmax(beyond[:, grow], axis=0)] = True
         if int(chosen.sum()) == before:
             break
-    result = plain_hull_force_closure(W)
+    result = plain_hull_closure(W)
     return ClosureResult(result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback")
+
+
+def hull_force_closure(wrenches: object) -> tuple[bool, float]:
+    """``(force_closure, epsilon)`` of the ``(k, 6)`` wrenches (the fast exact :func:`hull_closure`)."""
+    result = hull_closure(wrenches)
+    return result.force_closure, result.epsilon
+
+
+def plain_hull_force_closure(wrenches: object) -> tuple[bool, float]:
+    """``(force_closure, epsilon)`` from the plain hull over all wrenches (:func:`plain_hull_closure`)."""
+    result = plain_hull_closure(wrenches)
+    return result.force_closure, result.epsilon

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from server.grasp.closure import hull_force_closure
+from server.grasp.closure import hull_closure
 from server.grasp.cones import DEFAULT_MU, DEFAULT_RAYS, check_mu_rays, check_vectors, unit_normals
 from server.grasp.errors import GraspInputError
 from server.grasp.wrenches import check_torque_length, contact_wrenches
@@ -80,7 +80,7 @@ def evaluate(
         keep = np.sort(first)
         p, nrm = p[keep], nrm[keep]
     W = contact_wrenches(p, nrm, center, length, mu_f, m, object_rotation)
-    closure = hull_force_closure(W)
+    closure = hull_closure(W)
     return GraspQuality(
         force_closure=closure.force_closure,
         epsilon=closure.epsilon,

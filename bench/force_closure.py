@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.grasp import contact_wrenches, evaluate, hull_closure, plain_hull_closure  # noqa: E402
-from server.grasp.samples import random_contact_set  # noqa: E402
+from server.grasp import contact_wrenches, evaluate, hull_closure, plain_hull_closure
+from server.grasp.samples import random_contact_set
 
 KINDS = ("sphere", "box", "pinch", "one_side")
 BASELINE_NAME = "scipy ConvexHull over all 6n wrenches"
@@ -57,7 +57,9 @@ def line(case: str, value: float, baseline: float | None, target: str | None, un
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sets", type=int, default=None, help="contact sets per case (default 120/120/60/24)")
+    parser.add_argument(
+        "--sets", type=int, default=None, help="contact sets per case (default 120/120/60/24)"
+    )
     parser.add_argument("--seed", type=int, default=2026)
     args = parser.parse_args()
     rng = np.random.default_rng(args.seed)

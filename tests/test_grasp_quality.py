@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -174,7 +176,7 @@ def test_epsilon_is_invariant_to_the_order_of_contacts():
 def test_epsilon_grows_with_friction(directions):
     points, normals = on_sphere(directions)
     eps = [evaluate(points, normals, np.zeros(3), RADIUS, mu=mu).epsilon for mu in (0.2, 0.35, 0.5, 0.8, 1.2)]
-    assert all(a < b for a, b in zip(eps, eps[1:], strict=False)), eps
+    assert all(a < b for a, b in itertools.pairwise(eps)), eps
 
 
 def test_epsilon_scales_with_the_torque_length_only_through_torques():
@@ -199,8 +201,10 @@ def test_epsilon_scales_with_the_torque_length_only_through_torques():
         # coplanar: four fingers on one face with the same normal
         ([[0, 0.01, 0.01], [0, -0.01, 0.01], [0, 0.01, -0.01], [0, -0.01, -0.01]], [[1.0, 0, 0]] * 4),
         # collinear contacts along x, normals all along x
-        ([[0.01, 0, 0], [0.02, 0, 0], [-0.01, 0, 0], [-0.02, 0, 0]], [[1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0],
-                                                                      [-1.0, 0, 0]]),
+        (
+            [[0.01, 0, 0], [0.02, 0, 0], [-0.01, 0, 0], [-0.02, 0, 0]],
+            [[1.0, 0, 0], [1.0, 0, 0], [-1.0, 0, 0], [-1.0, 0, 0]],
+        ),
     ],
     ids=["0 contacts", "1 contact", "1 contact x4", "antipodal pair x3", "coplanar face", "collinear"],
 )

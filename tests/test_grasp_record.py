@@ -13,7 +13,9 @@ import pytest
 from server.errors import UserError
 from server.grasp import CONTACT_COLUMNS, GraspRecord, GraspRecordError, evaluate
 
-HUMAN_NAMES = [f"{f}_{j}" for f in ("thumb", "index", "middle", "ring", "little") for j in ("a", "b", "c", "d")]
+HUMAN_NAMES = [
+    f"{f}_{j}" for f in ("thumb", "index", "middle", "ring", "little") for j in ("a", "b", "c", "d")
+]
 
 
 def full_record(rng: np.random.Generator) -> GraspRecord:
@@ -87,7 +89,9 @@ def test_every_field_round_trips_exactly_through_json():
 
 
 def test_minimal_record_has_empty_contacts_and_round_trips():
-    rec = GraspRecord(hand="shadow", hand_version=1, object_name="bottle", joint_names=["a"], joint_values=[0.3])
+    rec = GraspRecord(
+        hand="shadow", hand_version=1, object_name="bottle", joint_names=["a"], joint_values=[0.3]
+    )
     assert rec.contact_positions.shape == (0, 3) and rec.contact_tangent_forces.shape == (0, 2)
     assert rec.human_keypoints is None and rec.force_closure is None and rec.status == "pending"
     back = GraspRecord.from_dict(json.loads(json.dumps(rec.to_dict())))
@@ -137,7 +141,13 @@ def test_naive_timestamps_are_taken_as_utc():
     assert rec.created_at.tzinfo is dt.UTC
 
 
-BASE = {"hand": "h", "hand_version": 1, "object_name": "o", "joint_names": ["a", "b"], "joint_values": [0.0, 1.0]}
+BASE = {
+    "hand": "h",
+    "hand_version": 1,
+    "object_name": "o",
+    "joint_names": ["a", "b"],
+    "joint_values": [0.0, 1.0],
+}
 
 
 @pytest.mark.parametrize(

@@ -24,8 +24,8 @@ from server.grasp.wrenches import contact_wrenches
 
 __all__ = [
     "CONTACT_COLUMNS",
-    "ClosureResult",
     "GRASP_STATUSES",
+    "ClosureResult",
     "GraspInputError",
     "GraspQuality",
     "GraspRecord",

@@ -41,7 +41,9 @@ _AXES = np.vstack([np.eye(6), -np.eye(6)])
 _RANDOM_DIRECTIONS = np.random.default_rng(20260101).normal(size=(20, 6))
 _FACETS_PER_STEP = 16
 """Facets of hull(S), nearest first, whose outside wrenches join S in one step of the cutting-plane loop."""
-_PROBE_DIRECTIONS = np.vstack([_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]])
+_PROBE_DIRECTIONS = np.vstack(
+    [_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]]
+)
 
 
 @dataclass(frozen=True)
@@ -209,7 +211,9 @@ def hull_closure(wrenches: object) -> ClosureResult:
         if int(chosen.sum()) == before:
             break
     result = plain_hull_closure(W)
-    return ClosureResult(result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback")
+    return ClosureResult(
+        result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"
+    )
 
 
 def hull_force_closure(wrenches: object) -> tuple[bool, float]:

@@ -61,7 +61,9 @@ def check_rotation(rotation: object | None) -> np.ndarray:
     if not np.all(np.isfinite(R)):
         raise GraspInputError("object_rotation contains NaN or infinite values", code="nan")
     if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
-        raise GraspInputError("object_rotation is not a rotation matrix (orthonormal, det +1)", code="rotation")
+        raise GraspInputError(
+            "object_rotation is not a rotation matrix (orthonormal, det +1)", code="rotation"
+        )
     return R
 
 
@@ -78,7 +80,9 @@ def unit_normals(normals: object) -> np.ndarray:
     return arr / norms[:, None]
 
 
-def tangent_basis(normals: np.ndarray, object_rotation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def tangent_basis(
+    normals: np.ndarray, object_rotation: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Right-handed tangent vectors ``(t1, t2)``, each ``(n, 3)``, with ``t1 x t2 = n`` for unit ``normals``.
 
     Built in the object frame (``object_rotation`` maps object to world; identity = world frame): ``t1`` is the

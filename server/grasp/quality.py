@@ -108,5 +108,7 @@ def evaluate_contacts(
     except AttributeError as exc:
         raise GraspInputError(f"contacts need .pos and .normal: {exc}", code="shape") from None
     except ValueError as exc:
-        raise GraspInputError(f"contact positions and normals must be 3-vectors: {exc}", code="shape") from None
+        raise GraspInputError(
+            f"contact positions and normals must be 3-vectors: {exc}", code="shape"
+        ) from None
     return evaluate(points, normals, center, torque_length, mu, rays, object_rotation)

@@ -57,10 +57,6 @@ def _utcnow() -> dt.datetime:
     return dt.datetime.now(dt.UTC)
 
 
-def _empty(*shape: int) -> Any:
-    return field(default_factory=lambda: np.zeros(shape))
-
-
 @dataclass(eq=False)
 class GraspRecord:
     """One grasp of one robot hand on one object.
@@ -96,23 +92,23 @@ class GraspRecord:
     object_name: str
     joint_names: list[str]
     joint_values: np.ndarray
-    base_pos: np.ndarray = _empty(3)
+    base_pos: np.ndarray = field(default_factory=lambda: np.zeros((3,)))
     base_quat_wxyz: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     calibration_version: int = 0
     object_id: int | None = None
     object_scale: float = 1.0
     pose_frame: str = "palm"
     actuator_names: list[str] = field(default_factory=list)
-    actuator_values: np.ndarray = _empty(0)
+    actuator_values: np.ndarray = field(default_factory=lambda: np.zeros((0,)))
     handedness: str | None = None
     human_keypoints: np.ndarray | None = None
     human_angles: np.ndarray | None = None
     human_angle_names: list[str] = field(default_factory=list)
-    contact_positions: np.ndarray = _empty(0, 3)
-    contact_normals: np.ndarray = _empty(0, 3)
-    contact_normal_forces: np.ndarray = _empty(0)
-    contact_tangent_forces: np.ndarray = _empty(0, 2)
-    contact_penetrations: np.ndarray = _empty(0)
+    contact_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    contact_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    contact_normal_forces: np.ndarray = field(default_factory=lambda: np.zeros((0,)))
+    contact_tangent_forces: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    contact_penetrations: np.ndarray = field(default_factory=lambda: np.zeros((0,)))
     contact_bodies: list[str] = field(default_factory=list)
     contact_fingers: list[str] = field(default_factory=list)
     force_closure: bool | None = None
@@ -140,7 +136,13 @@ class GraspRecord:
     def __post_init__(self) -> None:
         for name, (shape, optional) in _ARRAYS.items():
             setattr(self, name, _check_array(name, getattr(self, name), shape, optional))
-        for name in ("joint_names", "actuator_names", "human_angle_names", "contact_bodies", "contact_fingers"):
+        for name in (
+            "joint_names",
+            "actuator_names",
+            "human_angle_names",
+            "contact_bodies",
+            "contact_fingers",
+        ):
             setattr(self, name, _check_names(name, getattr(self, name)))
         for name in ("hand", "object_name", "pose_frame", "status", "source"):
             _check_str(name, getattr(self, name))
@@ -177,7 +179,9 @@ class GraspRecord:
                 f"status must be one of {', '.join(GRASP_STATUSES)}, got {self.status!r}", code="status"
             )
         if self.handedness is not None and self.handedness not in ("right", "left"):
-            raise GraspRecordError(f"handedness must be 'right' or 'left', got {self.handedness!r}", code="type")
+            raise GraspRecordError(
+                f"handedness must be 'right' or 'left', got {self.handedness!r}", code="type"
+            )
         for name in ("lift_params", "meta"):
             _check_json(name, getattr(self, name))
         for name in _TIMESTAMPS:
@@ -191,7 +195,9 @@ class GraspRecord:
     def _check_consistency(self) -> None:
         q = float(np.linalg.norm(self.base_quat_wxyz))
         if abs(q - 1.0) > 1e-6:
-            raise GraspRecordError(f"base_quat_wxyz must be a unit quaternion (norm {q:.6g})", code="quaternion")
+            raise GraspRecordError(
+                f"base_quat_wxyz must be a unit quaternion (norm {q:.6g})", code="quaternion"
+            )
         _same_length("joint_names", self.joint_names, "joint_values", self.joint_values)
         _same_length("actuator_names", self.actuator_names, "actuator_values", self.actuator_values)
         if self.human_angles is not None and len(self.human_angle_names) != 20:
@@ -199,7 +205,12 @@ class GraspRecord:
         if self.human_angles is None and self.human_angle_names:
             raise GraspRecordError("human_angle_names given without human_angles", code="shape")
         k = self.contact_positions.shape[0]
-        for name in ("contact_normals", "contact_normal_forces", "contact_tangent_forces", "contact_penetrations"):
+        for name in (
+            "contact_normals",
+            "contact_normal_forces",
+            "contact_tangent_forces",
+            "contact_penetrations",
+        ):
             if getattr(self, name).shape[0] != k:
                 raise GraspRecordError(
                     f"{name} has {getattr(self, name).shape[0]} rows but there are {k} contact positions",
@@ -316,7 +327,9 @@ class GraspRecord:
         unknown = sorted(set(data) - names - {"schema"})
         if unknown:
             raise GraspRecordError(f"unknown grasp record fields: {', '.join(unknown)}", code="unknown_field")
-        missing = [n for n in ("hand", "hand_version", "object_name", "joint_names", "joint_values") if n not in data]
+        missing = [
+            n for n in ("hand", "hand_version", "object_name", "joint_names", "joint_values") if n not in data
+        ]
         if missing:
             raise GraspRecordError(f"grasp record is missing {', '.join(missing)}", code="missing")
         kwargs: dict[str, Any] = {}
@@ -351,8 +364,15 @@ def _check_array(name: str, value: Any, shape: tuple[int, ...], optional: bool) 
         raise GraspRecordError(f"{name} must be an array of numbers", code="type") from None
     if arr.size == 0 and shape[0] == -1:
         arr = arr.reshape((0, *shape[1:]))
-    if arr.ndim != len(shape) or any(want not in (-1, got) for want, got in zip(shape, arr.shape, strict=True)):
-        want = "(" + ", ".join("k" if s == -1 else str(s) for s in shape) + ("," if len(shape) == 1 else "") + ")"
+    if arr.ndim != len(shape) or any(
+        want not in (-1, got) for want, got in zip(shape, arr.shape, strict=True)
+    ):
+        want = (
+            "("
+            + ", ".join("k" if s == -1 else str(s) for s in shape)
+            + ("," if len(shape) == 1 else "")
+            + ")"
+        )
         raise GraspRecordError(f"{name} must have shape {want}, got {arr.shape}", code="shape")
     if not np.all(np.isfinite(arr)):
         raise GraspRecordError(f"{name} contains NaN or infinite values", code="nan")
@@ -436,5 +456,6 @@ def _parse_time(name: str, value: Any) -> dt.datetime:
 def _same_length(names_field: str, names: list[str], values_field: str, values: np.ndarray) -> None:
     if len(names) != values.shape[0]:
         raise GraspRecordError(
-            f"{names_field} has {len(names)} names but {values_field} has {values.shape[0]} values", code="shape"
+            f"{names_field} has {len(names)} names but {values_field} has {values.shape[0]} values",
+            code="shape",
         )

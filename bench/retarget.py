@@ -23,8 +23,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from server.human.k2j import HUMAN_JOINT_NAMES, k2j  # noqa: E402
-from server.retarget import Retargeter  # noqa: E402
+from server.human.k2j import HUMAN_JOINT_NAMES, k2j
+from server.retarget import Retargeter
 
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
 FRAMES = SHARED / "human" / "recorded_keypoints" / "human_joint_right.npy"

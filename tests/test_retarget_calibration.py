@@ -148,7 +148,7 @@ def test_fingertip_term_lowers_fingertip_error():
     # The admin's joint targets carry a systematic error on the distal joint (an affine one, so the joint-only fit
     # reproduces it exactly), while the measured fingertip positions are those of the true posture.
     desc = two_finger_hand()
-    samples, X = index_samples(S=30, b=(0.0, 0.0))
+    samples, _ = index_samples(S=30, b=(0.0, 0.0))
     true_theta = samples.robot.copy()
     samples.fingertips["index"] = planar_tip_fk("index", ["i_prox", "i_inter"], true_theta)
     samples.robot[:, 1] = 0.3 * samples.robot[:, 1] + 0.05

@@ -8,8 +8,8 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import require_shared
+
 from server.cli import main
 from server.human.k2j import k2j
 from server.robots import load_hand
@@ -181,7 +181,7 @@ def test_record_by_prompt(recording, tmp_path, capsys, monkeypatch, ufg_env):
 
 
 def test_cli_bad_input(recording, tmp_path, capsys, ufg_env):
-    path, kp = recording
+    path, _ = recording
     code, _, err = run(capsys, "calibrate", "fit", "inspire", tmp_path / "missing.json")
     assert code == 2 and "does not exist" in err
     bad = tmp_path / "bad.json"

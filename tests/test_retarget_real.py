@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import require_shared
 
-from server.robots import list_hands, load_hand
 from server.retarget import (
     Actuation,
     CalibrationSamples,
@@ -20,7 +20,7 @@ from server.retarget import (
     Retargeter,
     fit_calibration,
 )
-from conftest import require_shared
+from server.robots import list_hands, load_hand
 
 BUNDLED = list_hands()
 REAL_HANDS = [

@@ -25,15 +25,15 @@ from server.retarget.calibration import (
 )
 from server.retarget.errors import CalibrationNotFoundError, HandednessMismatchError, RetargetError
 from server.retarget.mapping import FINGERS, FingerBlock, JointMapping, JointRole, default_mapping
-from server.retarget.retargeter import RetargetResult, Retargeter
+from server.retarget.retargeter import Retargeter, RetargetResult
 from server.retarget.samples import CalibrationSamples, SamplesError, read_samples
 
 __all__ = [
+    "FINGERS",
     "Actuation",
     "Calibration",
     "CalibrationNotFoundError",
     "CalibrationSamples",
-    "FINGERS",
     "FingerBlock",
     "FingerFit",
     "HandednessMismatchError",

@@ -48,7 +48,7 @@ class Actuation:
         object.__setattr__(self, "J_pinv", np.linalg.pinv(J))
 
     @classmethod
-    def from_description(cls, desc, calibration=None) -> "Actuation":
+    def from_description(cls, desc, calibration=None) -> Actuation:
         """RTJ from ``desc.coupling`` and ``desc.actuator_ranges``; a calibration's ``J`` wins when it has one."""
         J = getattr(calibration, "J", None) if calibration is not None else None
         return cls(np.asarray(desc.coupling if J is None else J, dtype=float), np.asarray(desc.actuator_ranges))

@@ -28,7 +28,7 @@ import json
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +110,7 @@ class Calibration:
         return json.dumps(self.to_dict(), indent=1) + "\n"
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "Calibration":
+    def from_dict(cls, data: Mapping[str, Any]) -> Calibration:
         if not isinstance(data, Mapping) or data.get("format") != CALIBRATION_FORMAT:
             raise RetargetError("not a calibration file (expected \"format\": \"ufg-calibration\")", code="calibration")
         try:
@@ -140,7 +140,7 @@ class Calibration:
             raise RetargetError(f"malformed calibration file: {exc}", code="calibration") from None
 
     @classmethod
-    def from_json(cls, text: str) -> "Calibration":
+    def from_json(cls, text: str) -> Calibration:
         try:
             data = json.loads(text)
         except json.JSONDecodeError as exc:
@@ -449,7 +449,7 @@ def fit_calibration(
         J=np.asarray(desc.coupling, dtype=float).copy(),
         residuals=residuals,
         sample_count=len(samples),
-        created_at=datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
         author=author,
         hand_version=getattr(desc, "version", None),
         handedness=str(getattr(desc, "handedness", "right")),
@@ -546,7 +546,7 @@ def activate_calibration(hand: str, version: int, store: str | Path | None = Non
     folder = _hand_dir(hand, store)
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / f".active.{os.getpid()}.tmp"
-    tmp.write_text(json.dumps({"version": version, "activated_at": datetime.now(timezone.utc).isoformat(
+    tmp.write_text(json.dumps({"version": version, "activated_at": datetime.now(UTC).isoformat(
         timespec="seconds"), "by": by}) + "\n")
     tmp.replace(folder / "active.json")
     return version
@@ -578,17 +578,17 @@ def check_calibration(calibration: Calibration, desc: Any) -> list[str]:
 
 
 __all__ = [
+    "FINGERS",
     "Calibration",
     "FingerFit",
+    "activate_calibration",
+    "active_calibration",
+    "active_version",
+    "calibration_hand",
+    "check_calibration",
     "fit_calibration",
     "human_fingertips",
     "list_calibrations",
-    "save_calibration",
     "load_calibration",
-    "active_version",
-    "activate_calibration",
-    "active_calibration",
-    "check_calibration",
-    "calibration_hand",
-    "FINGERS",
+    "save_calibration",
 ]

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -207,6 +208,10 @@ def cmd_record(args: argparse.Namespace) -> int:
         except ValueError:
             raise RetargetError(f"--frames {args.frames!r}: a comma-separated list of frame numbers") from None
         targets = prompt_targets(frames, desc.joint_names, degrees=args.degrees)
+    for t in targets:
+        if t.frame in file_errors:
+            raise RetargetError(f"target frame {t.frame} has no usable hand in {args.keypoints}: {file_errors[t.frame]}",
+                                code="nan")
     samples = record_samples(kp, targets, desc.joint_names, handedness=handedness, window=args.window, hand=desc.name)
     samples.check_against(desc.joint_names, desc.limits, desc.name)
     samples.write(args.out)
@@ -223,17 +228,13 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     retargeter = Retargeter(desc, calibration=calib, on_mismatch=args.on_mismatch, roles=_roles_if_unmapped(desc))
     result, valid, errors = retargeter.retarget_frames(kp, handedness)
     row_of = {int(t): k for k, t in enumerate(valid)}
-    out = open(args.out, "w") if args.out else sys.stdout
-    try:
+    with open(args.out, "w") if args.out else contextlib.nullcontext(sys.stdout) as out:
         for t in range(kp.shape[0]):
             if t in row_of:
                 line = {"frame": t, **result.frame(row_of[t])}
             else:
                 line = {"frame": t, "error": file_errors.get(t) or errors.get(t, "invalid frame")}
             out.write(json.dumps(line) + "\n")
-    finally:
-        if args.out:
-            out.close()
     version = getattr(calib, "version", 0) if calib is not None else 0
     print(f"retargeted {len(valid)}/{kp.shape[0]} frames to {desc.name} (calibration v{version})"
           + (f"; {len(errors)} invalid frames" if errors else "")

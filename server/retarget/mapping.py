@@ -74,14 +74,14 @@ class FingerBlock:
         return {"human": self.human, "robot": self.robot, "W": self.W.tolist(), "b": self.b.tolist()}
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "FingerBlock":
+    def from_dict(cls, data: Mapping[str, Any]) -> FingerBlock:
         try:
             return cls(human=data["human"], robot=data["robot"], W=data["W"], b=data.get("b", [0.0] * len(data["robot"])))
         except KeyError as exc:
             raise RetargetError(f"mapping block is missing the field {exc.args[0]!r}", code="samples_format") from None
 
     @classmethod
-    def of(cls, block: Any) -> "FingerBlock":
+    def of(cls, block: Any) -> FingerBlock:
         """A :class:`FingerBlock` from any object with ``human``, ``robot``, ``W``, ``b`` (or a dict)."""
         if isinstance(block, FingerBlock):
             return block
@@ -211,7 +211,7 @@ class JointMapping:
     mapped: np.ndarray | None = None
 
     @classmethod
-    def from_blocks(cls, joint_names: list[str], limits: np.ndarray, blocks: Mapping[str, Any]) -> "JointMapping":
+    def from_blocks(cls, joint_names: list[str], limits: np.ndarray, blocks: Mapping[str, Any]) -> JointMapping:
         """Compile finger blocks (``FingerBlock``/``MappingBlock``/dict) over the robot joint vector ``joint_names``."""
         joint_names = list(joint_names)
         limits = np.asarray(limits, dtype=float)
@@ -263,7 +263,7 @@ class JointMapping:
         desc: Any,
         calibration: Any | None = None,
         roles: Mapping[str, JointRole] | None = None,
-    ) -> "JointMapping":
+    ) -> JointMapping:
         """The hand's JAM: ``calibration.blocks`` if a calibration is given, else ``desc.mapping``; a finger with no
         block gets :func:`default_mapping`'s block, so every hand retargets out of the box."""
         blocks: dict[str, Any] = dict(default_mapping(desc, roles))

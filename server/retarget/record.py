@@ -215,7 +215,7 @@ def record_samples(
         raise
     except Exception as exc:  # KeypointError names the frame index within `chosen`
         if hasattr(exc, "code"):
-            raise SamplesError(f"a target frame has invalid keypoints: {exc}", code=getattr(exc, "code")) from None
+            raise SamplesError(f"a target frame has invalid keypoints: {exc}", code=exc.code) from None
         raise
     tips: dict[str, np.ndarray] = {}
     for s, t in enumerate(targets):

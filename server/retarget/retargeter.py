@@ -29,7 +29,7 @@ from server.retarget.mapping import JointMapping
 MISMATCH_POLICIES = ("error", "mirror")
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)
 class RetargetResult:
     """One retargeted batch (``T`` frames).
 

@@ -19,14 +19,14 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 os.environ["UFG_DATA_DIR"] = tempfile.mkdtemp(prefix="ufg-bench-objects-")
 
-import trimesh  # noqa: E402
+import trimesh
 
-from server.core.config import get_settings  # noqa: E402
+from server.core.config import get_settings
 
 get_settings(fresh=True)
-from server.objects import import_object, load_object, object_spec  # noqa: E402
-from server.objects.decompose import DecompositionParams, convex_decomposition  # noqa: E402
-from server.objects.repair import repair_mesh  # noqa: E402
+from server.objects import import_object, load_object, object_spec
+from server.objects.decompose import DecompositionParams, convex_decomposition
+from server.objects.repair import repair_mesh
 
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
 
@@ -65,7 +65,7 @@ def main() -> None:
         emit("import 025_mug MJCF (16 convex parts)", (time.perf_counter() - t0) * 1000, "ms", target="< 2 s")
     for name in ("mug_small", "drill_small", "bottle_small"):
         obj = load_object(name)
-        ms = median_ms(lambda: object_spec(obj, visual=False).compile(), 10)
+        ms = median_ms(lambda obj=obj: object_spec(obj, visual=False).compile(), 10)
         emit(f"spec + compile {name} ({len(obj.collision_parts)} parts, no visual)", ms, "ms", target="< 20 ms")
 
 

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import require_shared
+
 from server.cli import main
 from server.objects import import_object, list_objects, load_object
 from server.objects.decompose import DecompositionParams
@@ -68,7 +68,7 @@ def test_import_check_remove_cycle(ufg_env, tmp_path, capsys):
 
 
 def test_build_bundled_command_writes_every_object(tmp_path, capsys):
-    code, out, _ = _run(capsys, "objects", "build-bundled", "mug_small", "flashlight_large", "--out", str(tmp_path))
+    code, _, _ = _run(capsys, "objects", "build-bundled", "mug_small", "flashlight_large", "--out", str(tmp_path))
     assert code == 0 and sorted(p.name for p in tmp_path.iterdir()) == ["flashlight_large", "mug_small"]
     assert load_object(str(tmp_path / "mug_small")).mass == load_object("mug_small").mass
     code, _, err = _run(capsys, "objects", "build-bundled", "teapot", "--out", str(tmp_path))

@@ -252,3 +252,32 @@ def test_cli_exit_code_2_and_message(ufg_env, tmp_path, capsys, case):
     assert err.startswith("ufg: error: ") and len(err) > 30
     assert _nothing_stored(ufg_env)
     assert isinstance(UserError("x"), ValueError) and "nothing_here" not in list_objects()
+
+
+def test_urdf_with_package_paths_primitives_and_origins(ufg_env, tmp_path):
+    trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24).export(tmp_path / "can_visual.stl")
+    path = tmp_path / "can.urdf"
+    path.write_text("""<?xml version="1.0"?>
+<robot name="can"><link name="world_anchor"/><link name="can">
+  <visual><origin xyz="0 0 0.06"/><geometry><mesh filename="package://cans/meshes/can_visual.stl"/></geometry></visual>
+  <collision><origin xyz="0 0 0.06"/><geometry><cylinder radius="0.03" length="0.12"/></geometry></collision>
+  <collision><origin xyz="0.035 0 0.06" rpy="0 1.5707963 0"/><geometry><box size="0.02 0.01 0.01"/></geometry>
+  </collision>
+  <inertial><mass value="0.33"/></inertial>
+</link></robot>""")
+    result = import_object(path, "bottle")
+    obj = result.description
+    assert result.collision_source == "urdf" and len(obj.collision_parts) == 2
+    assert obj.mass == pytest.approx(0.33) and obj.bounds[0, 2] == pytest.approx(0.0, abs=1e-9)
+    # the rotated box (0.02 long in x, turned about y) is 0.02 tall in z and reaches x = 0.035 + 0.005
+    assert obj.bounds[1, 0] == pytest.approx(0.04, abs=1e-6)
+    missing = tmp_path / "missing.urdf"
+    missing.write_text('<robot name="m"><link name="l"><visual><geometry><mesh filename="/home/x/none.obj"/>'
+                       "</geometry></visual></link></robot>")
+    with pytest.raises(ObjectError, match="none.obj") as err:
+        import_object(missing, "other")
+    assert _code(err) == "not_found"
+    with pytest.raises(ObjectError) as err:
+        (tmp_path / "bad.urdf").write_text("<robot><link")
+        import_object(tmp_path / "bad.urdf", "other")
+    assert _code(err) == "bad_urdf"

@@ -10,8 +10,8 @@ import mujoco
 import numpy as np
 import pytest
 import trimesh
-
 from conftest import require_shared
+
 from server.objects import import_object, list_objects, load_object, settle_on_plane
 from server.objects.decompose import DecompositionParams
 from server.objects.errors import ObjectError, ObjectNameTakenError
@@ -154,3 +154,14 @@ def test_name_taken_and_force(ufg_env):
     assert replaced.mass == pytest.approx(0.118) and first.description.mass != pytest.approx(0.118)
     assert load_object("mug_ycb").mass == pytest.approx(0.118)
     assert _store_is_clean(ufg_env)
+
+
+def test_unifucgrasp_bottle_urdf(ufg_env):
+    """The URDF collides with its visual mesh itself: decomposed; the link's inertial mass is kept."""
+    path = require_shared("objects", "unifucgrasp_objects", "bottle.urdf")
+    result = import_object(path, "bottle", name="bottle_urdf", decomposition=FAST)
+    obj = result.description
+    assert result.collision_source in {"coacd", "coacd-cache"} and obj.mass == pytest.approx(1.0)
+    assert result.repair.duplicate_faces > 1000
+    assert any("collides with its visual mesh" in n for n in result.notes)
+    _assert_stored_and_settles(obj, len(obj.collision_parts))

@@ -74,5 +74,5 @@ def settle_on_plane(
     at_rest = finite and lin < max_speed and ang < max_angular_speed and -max_penetration < lowest < 0.05
     return SettleResult(
         at_rest=at_rest, linear_speed=lin, angular_speed=ang, lowest_point=lowest,
-        com_height=float(data.xipos[body][2]), tilt_rad=tilt, sim_time=float(data.time), contacts=int(data.ncon),
+        com_height=float(data.xipos[body][2]), tilt_rad=tilt, sim_time=float(data.time), contacts=data.ncon,
     )

@@ -11,7 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
-from server.objects.description import CATEGORIES, BUNDLED_DIR, ObjectDescription, list_objects, load_object
+from server.objects.description import BUNDLED_DIR, CATEGORIES, ObjectDescription, list_objects, load_object
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import QhullError
 
 from server.core.config import get_settings
 
@@ -118,7 +119,7 @@ def convex_decomposition(
             continue
         try:
             hull = trimesh.Trimesh(np.asarray(vertices, float), process=False).convex_hull
-        except Exception:  # a flat piece: qhull refuses it
+        except (QhullError, ValueError):  # a flat piece: qhull refuses it
             continue
         if hull.volume > 0:
             parts.append(hull)

@@ -21,9 +21,9 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import trimesh
+from scipy.spatial import QhullError
 
 from server.core.config import get_settings
 from server.objects.decompose import DecompositionParams, convex_decomposition
@@ -41,6 +41,7 @@ from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFo
 from server.objects.massprops import DEFAULT_DENSITY, mass_properties
 from server.objects.meshfiles import check_file, file_kind, load_mesh, load_parts, write_obj
 from server.objects.repair import RepairReport, repair_mesh
+from server.objects.sources import SourceGeometry, read_mjcf, read_urdf
 from server.objects.units import check_units
 
 #: A provided collision part whose volume is below this fraction of its convex hull's is reported as not convex.
@@ -57,92 +58,6 @@ class ImportResult:
     notes: list[str] = field(default_factory=list)
 
 
-@dataclass
-class _Loaded:
-    visual: trimesh.Trimesh
-    parts: list[trimesh.Trimesh] | None
-    mass: float | None
-    source: str
-    notes: list[str]
-
-
-# ----------------------------------------------------------------------------------------------- MJCF
-
-
-def _geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
-    """Geom ``g`` as a triangle mesh in its body's frame (mesh geoms and the common primitives)."""
-    gtype = model.geom_type[g]
-    size = model.geom_size[g]
-    if gtype == mujoco.mjtGeom.mjGEOM_MESH:
-        mid = model.geom_dataid[g]
-        v0, nv = model.mesh_vertadr[mid], model.mesh_vertnum[mid]
-        f0, nf = model.mesh_faceadr[mid], model.mesh_facenum[mid]
-        mesh = trimesh.Trimesh(model.mesh_vert[v0:v0 + nv].astype(float), model.mesh_face[f0:f0 + nf].astype(np.int64),
-                               process=False)
-    elif gtype == mujoco.mjtGeom.mjGEOM_BOX:
-        mesh = trimesh.creation.box(extents=2 * size)
-    elif gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-        mesh = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
-    elif gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        mesh = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=[16, 16])
-    elif gtype == mujoco.mjtGeom.mjGEOM_CYLINDER:
-        mesh = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
-    elif gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-        mesh = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
-        mesh.apply_scale(size)
-    else:
-        return None
-    rot = np.zeros(9)
-    mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-    transform = np.eye(4)
-    transform[:3, :3] = rot.reshape(3, 3)
-    transform[:3, 3] = model.geom_pos[g]
-    mesh.apply_transform(transform)
-    return mesh
-
-
-def _read_mjcf(path: Path) -> _Loaded:
-    try:
-        spec = mujoco.MjSpec.from_file(str(path))
-    except Exception as exc:
-        raise ObjectError(f"{path}: not a valid MJCF file ({exc})", code="bad_mjcf") from None
-    base = Path(spec.modelfiledir or path.parent)
-    meshdir = base / (spec.meshdir or "")
-    for m in spec.meshes:
-        if m.file:
-            check_file(meshdir / m.file if not Path(m.file).is_absolute() else Path(m.file))
-    try:
-        model = spec.compile()
-    except Exception as exc:
-        raise ObjectError(f"{path}: MuJoCo cannot compile it ({exc})", code="bad_mjcf") from None
-    bodies = sorted({int(b) for b in model.geom_bodyid if b != 0})
-    if not bodies:
-        raise ObjectError(f"{path}: no body with geoms (the object must be a body, not world geoms)", code="bad_mjcf")
-    if len(bodies) > 1:
-        names = ", ".join(model.body(b).name or str(b) for b in bodies)
-        raise ObjectError(f"{path}: {len(bodies)} bodies carry geoms ({names}); import one rigid object per file",
-                          code="bad_mjcf")
-    body = bodies[0]
-    visual, parts, skipped = [], [], 0
-    for g in np.nonzero(model.geom_bodyid == body)[0]:
-        mesh = _geom_mesh(model, int(g))
-        if mesh is None:
-            skipped += 1
-            continue
-        if model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0:
-            visual.append(mesh)
-        else:
-            parts.append(mesh)
-    notes = [f"{skipped} geoms of unsupported type were skipped"] if skipped else []
-    if not parts:
-        raise ObjectError(f"{path}: the object body has no collision geom", code="bad_mjcf")
-    if not visual:
-        visual = [trimesh.util.concatenate(parts)]
-        notes.append("the MJCF has no visual geom: the collision parts are the visual mesh")
-    mass = float(model.body_mass[body])
-    return _Loaded(trimesh.util.concatenate(visual), parts, mass if mass > 0 else None, "mjcf", notes)
-
-
 # ----------------------------------------------------------------------------------------------- helpers
 
 
@@ -156,19 +71,23 @@ def _sha256(path: Path) -> str:
 
 def _convex_parts(parts: list[trimesh.Trimesh], notes: list[str]) -> list[trimesh.Trimesh]:
     """Convex hull of every provided part (what MuJoCo collides anyway); non-convex ones are noted."""
-    hulls, not_convex = [], 0
+    hulls, not_convex, flat = [], 0, 0
     for part in parts:
         try:
             hull = part.convex_hull
-        except Exception:
+        except (QhullError, ValueError):  # a flat or degenerate piece
+            flat += 1
             continue
         if hull.volume <= 0:
+            flat += 1
             continue
         if part.is_watertight and part.volume < CONVEX_TOLERANCE * hull.volume:
             not_convex += 1
         hulls.append(hull)
     if not hulls:
         raise ObjectError("none of the provided collision parts encloses a volume", code="unrepairable")
+    if flat:
+        notes.append(f"{flat} provided collision parts enclose no volume and were dropped")
     if not_convex:
         notes.append(f"{not_convex} provided collision parts were not convex: their convex hulls are used")
     return hulls
@@ -238,9 +157,11 @@ def import_object(
         raise ObjectError(f"--mass must be > 0 kg, got {mass}", code="bad_mass")
 
     if kind == "mesh":
-        loaded = _Loaded(load_mesh(src), None, None, "mesh", [])
+        loaded = SourceGeometry(load_mesh(src), None, None, "mesh", [])
+    elif kind == "urdf":
+        loaded = read_urdf(src)
     else:
-        loaded = _read_mjcf(src)
+        loaded = read_mjcf(src)
     notes = list(loaded.notes)
     check_units(loaded.visual.extents, scale, what=str(src))
     visual, report = repair_mesh(loaded.visual, what=str(src))
@@ -251,7 +172,7 @@ def import_object(
         collision_source = "file"
     elif loaded.parts is not None:
         parts = _convex_parts(loaded.parts, notes)
-        collision_source = "mjcf"
+        collision_source = loaded.kind
     else:
         pieces, cached = convex_decomposition(visual, params)
         parts = pieces
@@ -267,7 +188,7 @@ def import_object(
     if props.source == "convex_hull":
         notes.append("the mesh is not watertight: centre of mass and inertia come from its convex hull")
     if mass is None:
-        notes.append(f"mass {props.mass:.3f} kg " + ("from the MJCF" if loaded.mass is not None
+        notes.append(f"mass {props.mass:.3f} kg " + (f"from the {loaded.kind.upper()}" if loaded.mass is not None
                                                        else f"from density {density:g} kg/m^3 x volume"))
 
     store = target.parent

@@ -18,6 +18,7 @@ from server.objects.errors import ObjectError
 
 MESH_EXTENSIONS: tuple[str, ...] = (".obj", ".stl", ".ply", ".glb")
 MJCF_EXTENSIONS: tuple[str, ...] = (".xml", ".mjcf")
+URDF_EXTENSIONS: tuple[str, ...] = (".urdf",)
 
 
 def check_file(path: Path, max_bytes: int | None = None) -> Path:
@@ -41,15 +42,17 @@ def check_file(path: Path, max_bytes: int | None = None) -> Path:
 
 
 def file_kind(path: Path) -> str:
-    """``"mesh"`` or ``"mjcf"`` from the extension; anything else is ``unknown_format``."""
+    """``"mesh"``, ``"mjcf"`` or ``"urdf"`` from the extension; anything else is ``unknown_format``."""
     ext = Path(path).suffix.lower()
     if ext in MESH_EXTENSIONS:
         return "mesh"
     if ext in MJCF_EXTENSIONS:
         return "mjcf"
+    if ext in URDF_EXTENSIONS:
+        return "urdf"
     raise ObjectError(
         f"{path}: unknown file type {ext or '(no extension)'!r}: import a mesh ({', '.join(MESH_EXTENSIONS)}) "
-        f"or an MJCF model ({', '.join(MJCF_EXTENSIONS)})",
+        f"or a model ({', '.join(MJCF_EXTENSIONS + URDF_EXTENSIONS)})",
         code="unknown_format",
     )
 
@@ -71,7 +74,7 @@ def load_mesh(path: Path, max_bytes: int | None = None) -> trimesh.Trimesh:
     file_kind(path)
     try:
         loaded = trimesh.load(str(path), process=False, force=None)
-    except Exception as exc:  # trimesh raises many types on malformed files
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types on malformed files
         raise ObjectError(f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})", code="unreadable") from None
     mesh = _as_trimesh(loaded, path)
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
@@ -87,7 +90,7 @@ def load_parts(path: Path, max_bytes: int | None = None) -> list[trimesh.Trimesh
     file_kind(path)
     try:
         loaded = trimesh.load(str(path), process=False, split_object=True, group_material=False)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 - as in load_mesh
         raise ObjectError(f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})", code="unreadable") from None
     if isinstance(loaded, trimesh.Scene):
         parts = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]

@@ -14,6 +14,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import trimesh
+from scipy.spatial import QhullError
 
 from server.objects.errors import ObjectError
 
@@ -104,7 +105,7 @@ def repair_mesh(
     extent = float(np.max(m.extents))
     try:
         hull_volume = float(m.convex_hull.volume)
-    except Exception:  # qhull refuses flat/collinear input
+    except (QhullError, ValueError):  # qhull refuses flat/collinear input
         hull_volume = 0.0
     if hull_volume <= 1e-9 * max(extent, 1e-12) ** 3:
         raise ObjectError(

@@ -55,10 +55,17 @@ def test_k2j_stdout_left_hand_json(tmp_path, capsys):
     rows = _lines(cap.out)
     assert len(rows) == 3 and all("angles" in r for r in rows)
     assert "handedness left (mirrored" in cap.err
-    # forcing the wrong handedness still runs (the user asked for it) but gives different angles
+    # forcing the wrong handedness still runs (the user asked for it) but gives different angles, with a warning
     assert main(["k2j", str(src), "--handedness", "right"]) == 0
-    wrong = _lines(capsys.readouterr().out)
+    cap = capsys.readouterr()
+    wrong = _lines(cap.out)
     assert wrong[0]["angles"] != rows[0]["angles"]
+    assert "look like a left hand" in cap.err
+    # a left hand mislabelled in the file: --handedness auto decides from the geometry
+    src = write_keypoints_json(tmp_path / "mislabelled.json", kp, handedness="right")
+    assert main(["k2j", str(src), "--handedness", "auto"]) == 0
+    cap = capsys.readouterr()
+    assert _lines(cap.out) == rows and "handedness left" in cap.err and "warning" not in cap.err
 
 
 def test_k2j_bad_files_exit_2(tmp_path, capsys):

@@ -12,6 +12,8 @@ from server.human import (
     HUMAN_JOINT_NAMES,
     KeypointError,
     forward_kinematics,
+    guess_handedness,
+    handedness_score,
     joint_angle_error,
     k2j,
     k2j_frames,
@@ -163,6 +165,20 @@ def test_left_hand_is_mirrored_into_the_right_convention():
     with pytest.raises(KeypointError) as exc:
         k2j(left, handedness="both")
     assert exc.value.code == "handedness"
+
+
+def test_handedness_from_geometry():
+    angles, R, T, size, rng = _random_poses(2000, seed=8)
+    right = forward_kinematics(angles, R, T, size) + rng.normal(scale=0.002, size=(2000, 21, 3))
+    score = handedness_score(right)
+    assert np.mean(score > 0) > 0.99  # every in-range pose, noisy, reads as a right hand
+    np.testing.assert_allclose(handedness_score(mirror_keypoints(right)), -score, atol=1e-12)
+    assert guess_handedness(right) == "right" and guess_handedness(mirror_keypoints(right)) == "left"
+    bad = right[:3].copy()
+    bad[:, 0] = np.nan
+    assert np.isnan(handedness_score(bad)).all()
+    with pytest.raises(KeypointError):
+        guess_handedness(bad)
 
 
 def test_k2j_frames_rejects_bad_frames_one_by_one():

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 from conftest import require_shared
 
-from server.human import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES, forward_kinematics, joint_angle_error, k2j
+from server.human import (
+    ANATOMICAL_RANGES,
+    HUMAN_JOINT_NAMES,
+    forward_kinematics,
+    guess_handedness,
+    handedness_score,
+    joint_angle_error,
+    k2j,
+    mirror_keypoints,
+)
 from server.human.io import read_keypoints
 
 pytestmark = pytest.mark.shared
@@ -59,6 +68,13 @@ def test_mediapipe_json_all_frames(mediapipe):
     assert mediapipe.handedness == "right" and mediapipe.fps == 30.0
     res = k2j(mediapipe.keypoints, mediapipe.handedness)
     _check_angles(res.angles)
+
+
+def test_real_hands_are_right_hands_by_geometry(recorded, mediapipe):
+    for rec in (recorded, mediapipe):
+        score = handedness_score(rec.keypoints)
+        assert np.all(score > 0.1), score.min()
+        assert guess_handedness(mirror_keypoints(rec.keypoints)) == "left"
 
 
 def test_two_recordings_of_the_same_video_agree(recorded, mediapipe):

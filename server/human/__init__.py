@@ -9,6 +9,7 @@ Public API::
     forward_kinematics(angles, palm_R, palm_T, palm_size) -> (T, 21, 3); fingertips(...) -> (T, 5, 3)
     joint_angle_error(pred, true) -> float           the paper's E (RMS, radians)
     read_keypoints(path) -> KeypointRecording        .npy, our JSON, MediaPipe Tasks JSON
+    guess_handedness(kp) -> "right" | "left"          from geometry (MediaPipe labels are unreliable)
     HUMAN_JOINT_NAMES, ANATOMICAL_RANGES, sample_angles(n, rng)
 
 See ``docs/human.md`` for the definitions (palm frame, angles, ranges, file formats).
@@ -25,6 +26,8 @@ from server.human.k2j import (
 from server.human.keypoints import (
     KEYPOINT_NAMES,
     KeypointError,
+    guess_handedness,
+    handedness_score,
     mirror_keypoints,
     palm_frame,
     validate_keypoints,
@@ -40,6 +43,8 @@ __all__ = [
     "KeypointError",
     "fingertips",
     "forward_kinematics",
+    "guess_handedness",
+    "handedness_score",
     "joint_angle_error",
     "k2j",
     "k2j_frames",

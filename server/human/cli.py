@@ -25,6 +25,7 @@ import numpy as np
 from server.errors import UserError
 from server.human.io import read_keypoints
 from server.human.k2j import HUMAN_JOINT_NAMES, k2j, k2j_frames, rotation_to_quat_wxyz
+from server.human.keypoints import handedness_score
 from server.human.metrics import joint_angle_error
 from server.human.model import forward_kinematics
 
@@ -53,8 +54,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("file", nargs="?", type=Path, help="keypoint file (.npy, keypoint JSON, MediaPipe JSON)")
     p.add_argument("--out", "-o", type=Path, default=None, help="write the JSON lines here (default: stdout)")
     p.add_argument(
-        "--handedness", choices=("right", "left"), default=None,
-        help="override the file's handedness (MediaPipe labels are unreliable; .npy files default to right)",
+        "--handedness", choices=("right", "left", "auto"), default=None,
+        help="override the file's handedness; 'auto' decides from the hand's geometry (MediaPipe labels are "
+        "unreliable; .npy files default to right)",
     )  # fmt: skip
     p.add_argument(
         "--demo", action="store_true", help="run K2J on a built-in synthetic pose and print the angles"
@@ -67,8 +69,23 @@ def run_k2j(args: argparse.Namespace) -> int:
         return run_demo(sys.stdout)
     if args.file is None:
         raise UserError("ufg k2j needs a keypoint FILE (or --demo)", code="usage")
-    rec = read_keypoints(args.file, handedness=args.handedness)
-    result, valid, errors = k2j_frames(rec.keypoints, rec.handedness)
+    choice = args.handedness
+    rec = read_keypoints(args.file, handedness=None if choice in (None, "auto") else choice)
+    hand = rec.handedness
+    score = handedness_score(rec.keypoints)
+    looks = None
+    if np.isfinite(score).any():
+        median = float(np.nanmedian(score))
+        looks = "right" if median >= 0.0 else "left"
+        if choice == "auto":
+            hand = looks
+        elif looks != hand and abs(median) > 0.05:
+            print(
+                f"ufg k2j: warning: the keypoints look like a {looks} hand but are read as {hand} "
+                f"(from {'--handedness' if choice else 'the file'}); pass --handedness {looks} if that is wrong",
+                file=sys.stderr,
+            )
+    result, valid, errors = k2j_frames(rec.keypoints, hand)
     errors.update(rec.errors)  # the reader's reason ("no hand detected") beats the validator's ("NaN")
     quats = rotation_to_quat_wxyz(result.palm_R) if result.n_frames else np.zeros((0, 4))
     row_of = {int(f): k for k, f in enumerate(valid)}
@@ -94,7 +111,7 @@ def run_k2j(args: argparse.Namespace) -> int:
     mirrored = " (mirrored into the right-hand convention)" if result.mirrored else ""
     print(
         f"ufg k2j: {rec.n_frames} frames from {rec.source} file {args.file}: {n_ok} converted, "
-        f"{rec.n_frames - n_ok} rejected; handedness {rec.handedness}{mirrored}{dest}",
+        f"{rec.n_frames - n_ok} rejected; handedness {hand}{mirrored}{dest}",
         file=sys.stderr,
     )
     if n_ok == 0:

@@ -224,3 +224,35 @@ def palm_frame(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def palm_size(kp: np.ndarray) -> np.ndarray:
     """Palm size ``(T,)`` in metres: the wrist -> middle-finger-MCP length (keypoints 0 -> 9)."""
     return np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
+
+
+def handedness_score(kp: np.ndarray) -> np.ndarray:
+    """Per-frame chirality ``(T,)``: positive for a right hand, negative for a left one, NaN for invalid frames.
+
+    Computed in the right-hand palm frame (whose normal ``(p_ring - p_palm) x (p_index - p_palm)`` is dorsal only for
+    a right hand) from two anatomical facts: the thumb CMC lies on the palmar side of the palm plane, and fingers
+    curl towards the palm. Score = ``-(z_cmc + 0.5 * mean z of the four fingertips)`` in palm units (on the real
+    recording of a right hand: +0.14 or more in every frame). A mirrored hand flips the sign. MediaPipe's own label
+    is not reliable (it depends on whether the image was mirrored); this is geometry only.
+    """
+    arr = as_keypoint_array(kp)
+    out = np.full(arr.shape[0], np.nan)
+    bad = frame_errors(arr)
+    good = np.array([i for i in range(arr.shape[0]) if i not in bad], dtype=np.int64)
+    if len(good) == 0:
+        return out
+    sub = arr[good]
+    R, centre = palm_frame(sub)
+    size = palm_size(sub)
+    z = np.einsum("ti,tki->tk", R[:, :, 2], sub - centre[:, None, :]) / size[:, None]
+    out[good] = -(z[:, 1] + 0.5 * z[:, [8, 12, 16, 20]].mean(axis=1))
+    return out
+
+
+def guess_handedness(kp: np.ndarray) -> str:
+    """``"right"`` or ``"left"`` from the keypoints' geometry (the median of :func:`handedness_score`). Raises
+    :class:`KeypointError` if no frame is valid."""
+    score = handedness_score(kp)
+    if not np.isfinite(score).any():
+        raise KeypointError("cannot tell the handedness: no valid frame", code="handedness")
+    return "right" if float(np.nanmedian(score)) >= 0.0 else "left"

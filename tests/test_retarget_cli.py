@@ -55,10 +55,14 @@ def test_retarget_writes_named_json_lines(recording, tmp_path, capsys, ufg_env):
         assert np.all(q >= desc.limits[:, 0] - 1e-12) and np.all(q <= desc.limits[:, 1] + 1e-12)
         assert line["residual"] >= 0
     assert "39/40 frames" in err and "1 invalid" in err
-    # stdout variant, same numbers
-    code, stdout, _ = run(capsys, "retarget", path, "--hand", "inspire")
+    # stdout variant, same numbers; --palm adds the palm pose
+    code, stdout, _ = run(capsys, "retarget", path, "--hand", "inspire", "--palm")
     assert code == 0
-    assert [json.loads(x) for x in stdout.splitlines()] == lines
+    with_palm = [json.loads(x) for x in stdout.splitlines()]
+    assert [{k: v for k, v in x.items() if k != "palm"} for x in with_palm] == lines
+    palm = with_palm[3]["palm"]
+    assert np.linalg.norm(palm["quat_wxyz"]) == pytest.approx(1.0)
+    assert np.linalg.norm(np.asarray(palm["pos"]) - kp[3].mean(axis=0)) < 0.08  # the palm centre is on the hand
 
 
 def test_retarget_handedness_mismatch(recording, capsys, ufg_env):

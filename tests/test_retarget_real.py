@@ -127,11 +127,13 @@ def _import_real(folder: str, model: str, name: str):
 @pytest.mark.shared
 @pytest.mark.parametrize("folder,model", REAL_HANDS)
 def test_real_hand_imported_and_retargeted(folder, model, frames, ufg_env):
-    from server.retarget.robot_fk import joint_roles
+    from server.retarget.robot_fk import default_mapping_from_model
 
     desc = _import_real(folder, model, name=folder.split("_")[0] + "_real")
-    roles = joint_roles(desc) if not desc.mapping else None
-    retargeter = Retargeter(desc, roles=roles)
+    retargeter = Retargeter.for_hand(desc)  # no calibration in the fresh store, measured roles for the defaults
+    if not desc.mapping:
+        for finger, block in default_mapping_from_model(desc).items():
+            np.testing.assert_array_equal(retargeter.mapping.blocks[finger].W, block.W)
     # every finger joint of an imported hand is driven by the default mapping
     finger_joints = [j for spec in desc.fingers.values() for j in spec.joints]
     mapped = dict(zip(desc.joint_names, retargeter.mapping.mapped))

@@ -2,8 +2,8 @@
 
 ``ufg retarget FILE --hand NAME [--out FILE]`` writes JSON lines, one per keypoint frame:
 ``{"frame": t, "joints": {name: rad}, "actuators": {name: value}, "residual": rad}``; a frame K2J rejects gives
-``{"frame": t, "error": "..."}`` and the run goes on. The hand's active calibration is used unless
-``--calibration`` says otherwise.
+``{"frame": t, "error": "..."}`` and the run goes on; ``--palm`` adds ``"palm": {"pos", "quat_wxyz"}`` (the human
+palm frame in the keypoints' frame). The hand's active calibration is used unless ``--calibration`` says otherwise.
 """
 
 from __future__ import annotations
@@ -220,18 +220,23 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_retarget(args: argparse.Namespace) -> int:
+    from server.human.k2j import rotation_to_quat_wxyz
     from server.retarget.retargeter import Retargeter
 
     desc = _load_hand(args.hand)
     kp, handedness, file_errors = load_keypoint_file(args.file, args.handedness)
     calib = _calibration_for(desc, args.calibration)
-    retargeter = Retargeter(desc, calibration=calib, on_mismatch=args.on_mismatch, roles=_roles_if_unmapped(desc))
+    retargeter = Retargeter.for_hand(desc, calibration=calib, on_mismatch=args.on_mismatch)
     result, valid, errors = retargeter.retarget_frames(kp, handedness)
+    quats = rotation_to_quat_wxyz(result.palm_R) if args.palm else None
     row_of = {int(t): k for k, t in enumerate(valid)}
     with open(args.out, "w") if args.out else contextlib.nullcontext(sys.stdout) as out:
         for t in range(kp.shape[0]):
             if t in row_of:
-                line = {"frame": t, **result.frame(row_of[t])}
+                k = row_of[t]
+                line = {"frame": t, **result.frame(k)}
+                if quats is not None:
+                    line["palm"] = {"pos": result.palm_T[k].tolist(), "quat_wxyz": quats[k].tolist()}
             else:
                 line = {"frame": t, "error": file_errors.get(t) or errors.get(t, "invalid frame")}
             out.write(json.dumps(line) + "\n")
@@ -297,4 +302,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ret.add_argument("--on-mismatch", choices=("error", "mirror"), default="error",
                      help="a left human hand on a right robot hand (or vice versa): fail, or drive it mirrored")
     ret.add_argument("--calibration", default="active", help="'active' (default), 'default', a version, or a file")
+    ret.add_argument("--palm", action="store_true",
+                     help="add the human palm pose per frame (pos metres, quat_wxyz, in the keypoints' frame)")
     ret.set_defaults(func=cmd_retarget)

@@ -104,6 +104,28 @@ class Retargeter:
         self._uhi = np.ascontiguousarray(self.actuation.actuator_ranges[:, 1])
         self._warned = False
 
+    @classmethod
+    def for_hand(cls, desc: Any, calibration: Any = "active", on_mismatch: str = "error") -> Retargeter:
+        """The retargeter the studio uses for ``desc``: its active calibration from the store (``"active"``), none
+        (``None``/``"default"``), a version number or a :class:`Calibration`; fingers without a mapping block (an
+        imported hand) get the default mapping with joint roles measured on the model (``robot_fk.joint_roles``,
+        which imports MuJoCo only in that case)."""
+        from server.retarget.calibration import active_calibration, calibration_hand, load_calibration
+
+        if calibration == "active":
+            calibration = active_calibration(calibration_hand(desc))
+        elif calibration == "default":
+            calibration = None
+        elif isinstance(calibration, int) and not isinstance(calibration, bool):
+            calibration = load_calibration(calibration_hand(desc), calibration) if calibration > 0 else None
+        covered = set(desc.mapping or {}) | set(getattr(calibration, "blocks", {}) or {})
+        roles = None
+        if any(f not in covered for f in (desc.fingers or {})):
+            from server.retarget.robot_fk import joint_roles
+
+            roles = joint_roles(desc)
+        return cls(desc, calibration=calibration, on_mismatch=on_mismatch, roles=roles)
+
     # -- JAM + RTJ on angles -------------------------------------------------------------------------------------
     def from_angles(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """JAM + RTJ on human angles ``(T, 20)`` -> ``(theta (T, n), u (T, m), residual (T,))``."""

@@ -193,3 +193,11 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
                 radial = 1.0 if velocity(finger, joint, half)[1] >= 0 else -1.0
             roles[joint] = JointRole("abduction", radial * ABDUCTION_SIGN[ray])
     return roles
+
+
+def default_mapping_from_model(desc: Any, model: mujoco.MjModel | None = None) -> dict[str, Any]:
+    """:func:`server.retarget.mapping.default_mapping` with the joint roles measured on the model: the blocks an
+    importer can write into a new hand's ``[mapping.*]`` tables (``FingerBlock.to_dict()`` per finger)."""
+    from server.retarget.mapping import default_mapping
+
+    return default_mapping(desc, joint_roles(desc, model))

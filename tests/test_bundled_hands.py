@@ -256,6 +256,10 @@ def test_palm_frame_is_k2j_palm_frame_of_the_robot_hand(name):
     R, p = palm_pose(hand, data)
     assert np.allclose(p, centre[0], atol=2e-4), (p, centre[0])
     assert np.allclose(R, R_k2j[0], atol=2e-3), (R, R_k2j[0])
+    # the model marks the same frame with its site palm_centre
+    site = hand.model.site("palm_centre").id
+    assert np.allclose(data.site_xpos[site], p, atol=1e-5)
+    assert np.allclose(data.site_xmat[site].reshape(3, 3), R, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", BUNDLED)

@@ -5,10 +5,11 @@
   names (exports line up with UniFucGrasp). That URDF's limits are placeholders (+-3.14): the limits here are ours,
   chosen from human ranges of motion (see assets/hands/README.md). Geometry is ours: capsules and boxes.
 
-  Frames: every body's frame is parallel to the palm frame of docs/contracts.md at q = 0 (the fingers' ankle bodies
-  add their small fan-out as a rotation about the palm normal):
-    x = distal (wrist -> middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
-  (The URDF's plam_link has z distal, x towards the thumb, y dorsal.) Metres, radians.
+  Frames: every body's frame has the palm convention's axes at q = 0 (the fingers' ankle bodies add their small
+  fan-out as a rotation about the palm normal):
+    x = distal (along the middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
+  (The URDF's plam_link has z distal, x towards the thumb, y dorsal.) hand.toml's [palm] frame is K2J's construction
+  on the wrist and MCP points, turned 18.6 deg about z from these axes (site palm_centre). Metres, radians.
   Joint axes keep the URDF's directions, so signs are the URDF's: *_pro_joint flexes with positive angles
   (li_pro_joint with negative ones), every *_mid_joint and *_dis_joint flexes with negative angles, th_pro_joint and
   th_mid_joint flex with positive angles, th_dis_joint with negative ones.

@@ -1,10 +1,12 @@
 <!--
   InspireHand RH56 (right hand), written for UFG Studio from public kinematic facts.
 
-  Frames: every body's frame is parallel to the palm frame of docs/contracts.md at q = 0 except the four finger bases,
-  which carry the small fan-out (splay) of the real hand as a rotation about the palm normal.
-    x = distal (wrist -> middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
-  The body "palm" has its origin at the wrist flange, on the flange axis. Metres, radians.
+  Frames: every body's frame has the palm convention's axes at q = 0 except the four finger bases, which carry the
+  small fan-out (splay) of the real hand as a rotation about the palm normal.
+    x = distal (along the middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
+  The body "palm" has its origin at the wrist flange, on the flange axis. hand.toml's [palm] frame is K2J's
+  construction on the wrist and MCP points, turned 25.5 deg about z from these axes (site palm_centre).
+  Metres, radians.
 
   Kinematics (joint origins, axes, ranges) follow the robosuite InspireRightHand model (see assets/hands/README.md).
   Geometry is ours: capsules for the phalanges, boxes for the palm. 12 hinge joints, 6 position actuators; the

@@ -1,9 +1,10 @@
 <!--
   Shadow Dexterous Hand E (right hand), written for UFG Studio from public kinematic facts.
 
-  Frames: every body's frame is parallel to the palm frame of docs/contracts.md at q = 0:
-    x = distal (wrist -> middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
-  The body "rh_palm" has its origin on the WRJ1 axis, as on the real hand. Joint axes are written in that frame, so
+  Frames: every body's frame has the palm convention's axes at q = 0:
+    x = distal (along the middle finger), z = out of the back of the hand (dorsal), y = z x x (towards the thumb).
+  hand.toml's [palm] frame is K2J's construction on the wrist and MCP points, turned 24.7 deg about z from these
+  axes (site palm_centre). The body "rh_palm" has its origin on the WRJ1 axis, as on the real hand. Joint axes are written in that frame, so
   a positive angle means what it means on the real hand (Shadow convention: J3/J2/J1 > 0 flex, J4 > 0 moves the
   finger towards the little-finger side for FF and MF and towards the thumb side for RF and LF, LFJ5 > 0 cups the
   palm, THJ5 rotates the thumb base, THJ4 lifts the thumb out of the palm plane, THJ1/THJ2 flex the thumb tip).
@@ -88,7 +89,7 @@
           <joint name="rh_WRJ1" class="wrist" axis="0 1 0" range="-0.698132 0.488692"/>
           <geom name="rh_palm_geom" class="palm" pos="0.044 0.010 -0.0005" size="0.044 0.032 0.0115" mass="0.3"/>
           <geom name="rh_palm_ulnar_geom" class="palm" pos="0.010 -0.032 -0.0005" size="0.010 0.010 0.0115"/>
-          <site name="palm_centre" pos="0.048 0.011 0" size="0.004" rgba="0.1 0.6 1 1"/>
+          <site name="palm_centre" pos="0.0751 0 0" quat="0.976833 0 0 0.214005" size="0.004" rgba="0.1 0.6 1 1"/>
 
           <body name="rh_ffknuckle" pos="0.095 0.033 0" gravcomp="1">
             <joint name="rh_FFJ4" class="knuckle" axis="0 0 -1"/>

@@ -77,6 +77,10 @@ def test_k2j_bad_files_exit_2(tmp_path, capsys):
     assert "not found" in capsys.readouterr().err
     assert main(["k2j"]) == 2
     assert "needs a keypoint FILE" in capsys.readouterr().err
+    good = tmp_path / "good.npy"
+    np.save(good, forward_kinematics(np.zeros((1, 20)), np.eye(3), np.zeros(3), 0.09))
+    assert main(["k2j", str(good), "--out", str(tmp_path / "no" / "such" / "dir.jsonl")]) == 2
+    assert "cannot write" in capsys.readouterr().err
     # every frame rejected: the lines are still written, but the exit code says nothing was converted
     bad = tmp_path / "cm.npy"
     np.save(bad, forward_kinematics(np.zeros((2, 20)), np.eye(3), np.zeros(3), 0.09) * 100)

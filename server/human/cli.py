@@ -90,7 +90,11 @@ def run_k2j(args: argparse.Namespace) -> int:
     quats = rotation_to_quat_wxyz(result.palm_R) if result.n_frames else np.zeros((0, 4))
     row_of = {int(f): k for k, f in enumerate(valid)}
     target = args.out if args.out is not None and str(args.out) != "-" else None
-    with open(target, "w", encoding="utf-8") if target else nullcontext(sys.stdout) as out:
+    try:
+        sink = open(target, "w", encoding="utf-8") if target else nullcontext(sys.stdout)  # noqa: SIM115
+    except OSError as exc:
+        raise UserError(f"cannot write {target}: {exc.strerror or exc}", code="bad_output") from None
+    with sink as out:
         for i in range(rec.n_frames):
             k = row_of.get(i)
             if k is None:

@@ -152,6 +152,7 @@ def test_name_taken_and_force(ufg_env):
         import_object(path, "mug", name="mug_small", force=True)
     replaced = import_object(path, "mug", name="mug_ycb", mass=0.118, force=True).description
     assert replaced.mass == pytest.approx(0.118) and first.description.mass != pytest.approx(0.118)
+    assert first.description.version == 1 and replaced.version == 2
     assert load_object("mug_ycb").mass == pytest.approx(0.118)
     assert _store_is_clean(ufg_env)
 

@@ -1,7 +1,8 @@
 """Errors of the object library: each is a :class:`server.errors.UserError` with a stable ``code``.
 
 Codes: ``not_found``, ``name_taken``, ``bad_name``, ``unknown_category``, ``unknown_format``, ``too_large``,
-``unreadable``, ``empty_mesh``, ``unrepairable``, ``units``, ``bad_description``, ``bad_mjcf``, ``bad_mass``.
+``unreadable``, ``empty_mesh``, ``unrepairable``, ``units``, ``bad_description``, ``bad_mjcf``, ``bad_urdf``,
+``bad_mass``.
 """
 
 from __future__ import annotations

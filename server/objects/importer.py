@@ -1,4 +1,4 @@
-"""Import a real object (OBJ/STL/PLY/GLB mesh or MJCF model) into ``settings.object_store/<name>/``.
+"""Import a real object (OBJ/STL/PLY/GLB mesh, MJCF or URDF model) into ``settings.object_store/<name>/``.
 
 Steps: size cap (before reading), format, category and name checks; read the mesh (or, for MJCF, compile the model
 and take the object body's geoms: geoms with ``contype = conaffinity = 0`` are visual, the rest collision); unit check
@@ -191,6 +191,12 @@ def import_object(
         notes.append(f"mass {props.mass:.3f} kg " + (f"from the {loaded.kind.upper()}" if loaded.mass is not None
                                                        else f"from density {density:g} kg/m^3 x volume"))
 
+    version = 1
+    if force and (target / OBJECT_TOML).is_file():
+        try:  # a replaced object is a new version of it (stored grasps name the version they were made on)
+            version = parse_object_toml(target / OBJECT_TOML).version + 1
+        except ObjectError:
+            version = 1
     store = target.parent
     store.mkdir(parents=True, exist_ok=True)
     tmp = store / f".tmp-{name}-{secrets.token_hex(4)}"
@@ -208,7 +214,7 @@ def import_object(
             source["collision_file"] = str(Path(collision).resolve())
         text = object_toml_text(
             name=name, category=category, visual="visual.obj", collision=files, mass=props.mass, com=props.com,
-            inertia=props.inertia, radius=props.radius, bounds=bounds, scale=scale,
+            inertia=props.inertia, radius=props.radius, bounds=bounds, scale=scale, version=version,
             description=description or f"imported from {src.name}", mass_source=props.source, notes=notes,
             source=source,
         )

@@ -104,10 +104,11 @@ def repair_mesh(
 
     extent = float(np.max(m.extents))
     try:
-        hull_volume = float(m.convex_hull.volume)
+        with np.errstate(invalid="ignore", divide="ignore"):  # a flat hull divides by its zero volume
+            hull_volume = float(m.convex_hull.volume)
     except (QhullError, ValueError):  # qhull refuses flat/collinear input
         hull_volume = 0.0
-    if hull_volume <= 1e-9 * max(extent, 1e-12) ** 3:
+    if not np.isfinite(hull_volume) or hull_volume <= 1e-9 * max(extent, 1e-12) ** 3:
         raise ObjectError(
             f"{what}: the mesh is flat or a line (its convex hull has no volume); an object needs a solid shape",
             code="unrepairable",

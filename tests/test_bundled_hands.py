@@ -168,6 +168,9 @@ def test_compiles_with_the_dof_of_the_real_hand(name):
     assert hand.model.opt.timestep == pytest.approx(0.002)
     assert all(hand.model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE for j in range(hand.model.njnt))
     assert hand.model.nmesh == 0, "primitive geometry only: no third-party meshes"
+    data = mujoco.MjData(hand.model)
+    mujoco.mj_forward(hand.model, data)
+    assert data.ncon == 0, "the open hand touches itself"
 
 
 def test_all_three_hands_of_the_paper_are_bundled():

@@ -83,7 +83,9 @@ def test_import_show_check_remove(capsys, ufg_env):
     assert code == 2 and "already imported" in err
     code, _, err = run(capsys, "hands", "import", str(path), "--name", "hnu_cli2", "--finger", "thumb")
     assert code == 2 and "FINGER=VALUE" in err
-    code, out, _ = run(capsys, "hands", "import", str(path), "--name", "hnu_cli2", "--tip", "thumb=th_mid_link")
+    code, out, _ = run(
+        capsys, "hands", "import", str(path), "--name", "hnu_cli2", "--tip", "thumb=th_mid_link"
+    )
     assert code == 0 and "th_mid_link" in out
     code, out, _ = run(capsys, "hands", "remove", "hnu_cli")
     assert code == 0

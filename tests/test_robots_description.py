@@ -110,7 +110,9 @@ def test_load_fills_from_model(pinch):
     assert desc.dof == 3 and desc.n_actuators == 2
     np.testing.assert_allclose(desc.limits, [[0, 1.5], [0, 1.5], [0.1, 1.0]])  # override wins for thumb_j
     np.testing.assert_allclose(desc.actuator_ranges[0], [0, 1.5])
-    np.testing.assert_allclose(desc.actuator_ranges[1], [0.1, 1.0])  # unlimited servo borrows its joint's limits
+    np.testing.assert_allclose(
+        desc.actuator_ranges[1], [0.1, 1.0]
+    )  # unlimited servo borrows its joint's limits
     # no [coupling]: J from the model: actuator joints (1/gear) and the equality index_pip = 0.8 index_mcp
     assert desc.coupling_source == "model"
     np.testing.assert_allclose(desc.coupling, [[1.0, 0.0], [0.8, 0.0], [0.0, 0.5]])
@@ -140,7 +142,10 @@ def test_toml_and_dict_round_trip(pinch):
 
 
 def test_dumps_toml_is_valid_toml():
-    doc = {"a": {"x": 1, "y": [1.5, 2.0], "s": 'q"uote', "t": {"m": [[1.0, 0.0], [0.0, 1.0]]}}, "b": {"flag": True}}
+    doc = {
+        "a": {"x": 1, "y": [1.5, 2.0], "s": 'q"uote', "t": {"m": [[1.0, 0.0], [0.0, 1.0]]}},
+        "b": {"flag": True},
+    }
     assert tomllib.loads(dumps_toml(doc)) == doc
 
 
@@ -152,7 +157,10 @@ def test_dumps_toml_is_valid_toml():
         (lambda t: t.replace("[palm]", "[palmx]"), r"missing table \[palm\]"),
         (lambda t: t.replace("[fingers.thumb]", "[fingers.sixth]"), "unknown finger"),
         (lambda t: t.replace("W = [[1.0, 0.0], [0.0, 0.9]]", "W = [[1.0, 0.0]]"), "shape"),
-        (lambda t: t.replace("quat_wxyz = [0.7071068, 0.0, -0.7071068, 0.0]", "quat_wxyz = [0, 0, 0, 0]"), "zero quaternion"),
+        (
+            lambda t: t.replace("quat_wxyz = [0.7071068, 0.0, -0.7071068, 0.0]", "quat_wxyz = [0, 0, 0, 0]"),
+            "zero quaternion",
+        ),
         (lambda t: t + "\n[coupling]\nmatrix = [[1.0]]\n", "shape"),
         (lambda t: t.replace("[hand]", "[hand"), "not valid TOML"),
     ],
@@ -167,15 +175,30 @@ def test_malformed_hand_toml(pinch, edit, message):
     ("edit", "message"),
     [
         (lambda t: t.replace('tip = "index_tip"', 'tip = "nowhere"'), "fingertip site 'nowhere'"),
-        (lambda t: t.replace('joints = ["index_mcp", "index_pip", "thumb_j"]', 'joints = ["index_mcp", "thumb_j"]'),
-         "missing from"),
-        (lambda t: t.replace('names = ["index_act", "thumb_act"]', 'names = ["index_act", "ghost"]'), "'ghost'"),
+        (
+            lambda t: t.replace(
+                'joints = ["index_mcp", "index_pip", "thumb_j"]', 'joints = ["index_mcp", "thumb_j"]'
+            ),
+            "missing from",
+        ),
+        (
+            lambda t: t.replace('names = ["index_act", "thumb_act"]', 'names = ["index_act", "ghost"]'),
+            "'ghost'",
+        ),
         (lambda t: t.replace('body = "palm"', 'body = "hand"'), "palm body"),
-        (lambda t: t.replace('human = ["index_mcp_flex", "index_pip_flex"]', 'human = ["index_mcp_flex", "elbow"]'),
-         "not a human joint"),
+        (
+            lambda t: t.replace(
+                'human = ["index_mcp_flex", "index_pip_flex"]', 'human = ["index_mcp_flex", "elbow"]'
+            ),
+            "not a human joint",
+        ),
         (lambda t: t.replace("thumb_j = [0.1, 1.0]", "thumb_j = [1.0, 0.1]"), "lo >= hi"),
-        (lambda t: t.replace('tip = "thumb_tip"', 'tip = "palm"\ntip_kind = "body"').replace('tip_kind = "site"\n\n[limits]', "\n[limits]"),
-         "moves 0.00 mm"),
+        (
+            lambda t: t.replace('tip = "thumb_tip"', 'tip = "palm"\ntip_kind = "body"').replace(
+                'tip_kind = "site"\n\n[limits]', "\n[limits]"
+            ),
+            "moves 0.00 mm",
+        ),
     ],
 )
 def test_description_that_does_not_match_its_model(pinch, edit, message):
@@ -203,8 +226,8 @@ def test_coupling_from_urdf_mimic(tmp_path):
   <joint name="j_right" type="revolute"><parent link="base"/><child link="right"/><origin xyz="-0.02 0 0.05"/>
     <axis xyz="0 1 0"/><limit lower="-1.0" upper="0" effort="1" velocity="1"/><mimic joint="j_left" multiplier="-1" offset="0"/></joint>
 </robot>""")
-    from server.robots.model import urdf_mimic_joints
     from server.robots.importer import _Ref
+    from server.robots.model import urdf_mimic_joints
 
     mimic = urdf_mimic_joints(urdf)
     assert [(m.joint, m.leader, m.multiplier) for m in mimic] == [("j_right", "j_left", -1.0)]
@@ -229,7 +252,10 @@ def test_human_joint_names_match_k2j():
 
 def test_parse_table_rejects_wrong_types(tmp_path):
     with pytest.raises(HandFormatError, match="list of names"):
-        parse_hand_table({"hand": {"name": "x", "model": "x.xml", "joints": "j1"}, "palm": {"body": "p"}}, tmp_path / "hand.toml")
+        parse_hand_table(
+            {"hand": {"name": "x", "model": "x.xml", "joints": "j1"}, "palm": {"body": "p"}},
+            tmp_path / "hand.toml",
+        )
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -243,7 +269,9 @@ def test_bundled_paper_hands_are_present():
     assert {"shadow", "inspire", "hnu"} <= set(list_hands())
 
 
-@pytest.mark.parametrize("name", sorted(d.name for d in BUNDLED_HANDS_DIR.iterdir() if (d / "hand.toml").is_file()))
+@pytest.mark.parametrize(
+    "name", sorted(d.name for d in BUNDLED_HANDS_DIR.iterdir() if (d / "hand.toml").is_file())
+)
 def test_bundled_hand_loads_validates_and_checks(name):
     desc = load_hand(name)
     model = compile_hand(desc)

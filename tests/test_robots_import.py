@@ -129,7 +129,9 @@ def test_real_hand_mounts_and_reaches_commanded_base_pose(store, name):
         data.ctrl[model.actuator(act).id] = q
     for a in mounted.actuator_names:  # hold the fingers at their rest pose (clipped into range)
         aid = model.actuator(a).id
-        data.ctrl[aid] = np.clip(0.0, *model.actuator_ctrlrange[aid]) if model.actuator_ctrllimited[aid] else 0.0
+        data.ctrl[aid] = (
+            np.clip(0.0, *model.actuator_ctrlrange[aid]) if model.actuator_ctrllimited[aid] else 0.0
+        )
     for _ in range(int(1.5 / model.opt.timestep)):
         mujoco.mj_step(model, data)
     R, T = mounted.palm_pose(model, data)
@@ -171,7 +173,13 @@ def test_zip_import_of_real_hnu(tmp_path, ufg_env):
         for mesh in sorted((src / "meshes").iterdir()):
             zf.write(mesh, f"hnu/meshes/{mesh.name}")
     result = import_hand(archive, "hnu_zip")
-    assert result.desc.dof == 20 and set(result.desc.fingers) == {"thumb", "index", "middle", "ring", "little"}
+    assert result.desc.dof == 20 and set(result.desc.fingers) == {
+        "thumb",
+        "index",
+        "middle",
+        "ring",
+        "little",
+    }
     assert store_entries() == ["hnu_zip"]
 
 
@@ -239,8 +247,13 @@ def test_zip_slip(tmp_path, ufg_env):
 def test_archive_over_size_cap(tmp_path, ufg_env, monkeypatch):
     archive = tmp_path / "big.zip"
     with zipfile.ZipFile(archive, "w", compression=zipfile.ZIP_DEFLATED) as zf:
-        zf.writestr("hand.xml", BOX_HAND.replace("{fingers}", '<body name="f"><joint name="j"/><geom size="0.01"/></body>'))
-        zf.writestr("padding.bin", b"\0" * 200_000)  # compresses to almost nothing: the unpacked size is what counts
+        zf.writestr(
+            "hand.xml",
+            BOX_HAND.replace("{fingers}", '<body name="f"><joint name="j"/><geom size="0.01"/></body>'),
+        )
+        zf.writestr(
+            "padding.bin", b"\0" * 200_000
+        )  # compresses to almost nothing: the unpacked size is what counts
     monkeypatch.setenv("UFG_MAX_UPLOAD_BYTES", "100000")
     get_settings(fresh=True)
     assert archive.stat().st_size < 100_000

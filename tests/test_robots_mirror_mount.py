@@ -88,7 +88,9 @@ def mirrored_pairs():
 def test_mirrored_real_shadow_fingertips_are_mirror_images(shadow_real):
     right = shadow_real
     left = mirror_hand(right)
-    assert left.name == "shadow_real_left" and left.handedness == "left" and left.mirrored_from == "shadow_real"
+    assert (
+        left.name == "shadow_real_left" and left.handedness == "left" and left.mirrored_from == "shadow_real"
+    )
     mr, ml = compile_hand(right), compile_hand(left)
     assert ml.nq == mr.nq and ml.nu == mr.nu and left.dof == right.dof
     assert check_hand(left, ml).ok
@@ -112,7 +114,9 @@ def test_mirrored_shadow_matches_menagerie_left_hand(shadow_real):
     from server.robots.detect import detect_hand
     from server.robots.model import compile_spec
 
-    left_model = compile_spec(mujoco.MjSpec.from_file(str(require_shared("hands", "shadow_hand_menagerie", "left_hand.xml"))))
+    left_model = compile_spec(
+        mujoco.MjSpec.from_file(str(require_shared("hands", "shadow_hand_menagerie", "left_hand.xml")))
+    )
     det = detect_hand(left_model)
     assert det.handedness == "left"
     data = mujoco.MjData(left_model)
@@ -214,3 +218,98 @@ def test_mount_into_an_existing_scene_with_prefix():
     assert all(model.actuator(a).id >= 0 for a in mounted.actuator_names)
     assert mounted.joint_names[0] == "r/" + desc.joint_names[0]
     assert model.body_gravcomp[model.body("r/base").id] == 0.0
+
+
+ODD_HAND = """<mujoco model="odd">
+  <compiler angle="degree" eulerseq="zyx"/>
+  <asset><mesh name="wedge" file="wedge.stl" scale="0.001 0.001 0.001"/></asset>
+  <worldbody>
+    <body name="root" pos="0.1 0.2 0.3" euler="10 20 30">
+      <body name="palm" axisangle="1 1 0 25">
+        <inertial pos="0.01 0 0.02" mass="0.2" fullinertia="2e-4 2.5e-4 3e-4 1e-5 2e-5 3e-5"/>
+        <geom type="box" size="0.03 0.01 0.04"/>
+        <geom type="mesh" mesh="wedge" pos="0.01 -0.005 0.02" xyaxes="0 1 0 -1 0 1"/>
+        <body name="index_base" pos="0.015 0.002 0.045" zaxis="0.1 0.2 1">
+          <joint name="index_mcp" axis="1 0.2 0" range="0 80"/>
+          <geom type="capsule" fromto="0 0 0 0.005 0 0.04" size="0.007"/>
+          <body name="index_tip" pos="0.005 0 0.04" quat="0.9 0.1 0.3 0.1"><geom size="0.006"/></body>
+        </body>
+        <body name="thumb_base" pos="0.03 -0.02 0.0" euler="0 40 10">
+          <joint name="thumb_j" axis="0 1 0.3" range="0 60"/>
+          <joint name="thumb_slide" type="slide" axis="0.2 0 1" range="0 0.01"/>
+          <geom type="capsule" fromto="0 0 0 0 -0.02 0.04" size="0.008"/>
+          <site name="thumb_tip" pos="0 -0.02 0.04"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="a1" joint="index_mcp" ctrlrange="0 1.3"/>
+    <position name="a2" joint="thumb_j" ctrlrange="0 1"/>
+    <position name="a3" joint="thumb_slide" ctrlrange="0 0.01"/>
+  </actuator>
+</mujoco>"""
+
+ODD_TOML = """[hand]
+name = "odd"
+model = "odd.xml"
+joints = ["index_mcp", "thumb_j", "thumb_slide"]
+[palm]
+body = "palm"
+pos = [0.0, 0.003, 0.02]
+quat_wxyz = [0.9, 0.1, -0.2, 0.3]
+[fingers.index]
+joints = ["index_mcp"]
+tip = "index_tip"
+[fingers.thumb]
+joints = ["thumb_j", "thumb_slide"]
+tip = "thumb_tip"
+tip_kind = "site"
+[actuators]
+names = ["a1", "a2", "a3"]
+"""
+
+
+def test_mirror_handles_every_orientation_form_meshes_and_full_inertia(tmp_path):
+    import trimesh
+
+    wedge = trimesh.Trimesh(
+        vertices=[[0, 0, 0], [20, 0, 0], [0, 10, 0], [0, 0, 30], [5, 5, 5]],
+        faces=[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 4], [1, 4, 3], [2, 3, 4]],
+    )
+    wedge.fix_normals()
+    wedge.export(tmp_path / "wedge.stl")
+    (tmp_path / "odd.xml").write_text(ODD_HAND)
+    (tmp_path / "hand.toml").write_text(ODD_TOML)
+    right = load_hand(tmp_path, validate=False)
+    left = mirror_hand(right)
+    mr, ml = compile_hand(right), compile_hand(left)
+    Rr, pr = palm_pose_in_world(mr, right.palm)
+    np.testing.assert_allclose(palm_pose_in_world(ml, left.palm)[1], pr, atol=1e-12)
+    n = Rr[:, 1]
+    reflect = np.eye(3) - 2 * np.outer(n, n)
+
+    def world_points(model, qpos):
+        data = mujoco.MjData(model)
+        data.qpos[:] = qpos
+        mujoco.mj_kinematics(model, data)
+        pts = [
+            data.xpos[1:].copy(),
+            data.geom_xpos.copy(),
+            data.site_xpos.copy(),
+            data.xipos[model.body_mass > 0],
+        ]
+        g = 1  # the wedge mesh geom
+        v = model.mesh_vert[: model.mesh_vertnum[0]]
+        pts.append(v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
+        return np.concatenate(pts)
+
+    for q in ([0.0, 0.0, 0.0], [1.0, 0.7, 0.008]):
+        a = world_points(mr, np.array(q))
+        b = world_points(ml, np.array(q))
+        mirrored = (a - pr) @ reflect.T + pr
+        d = np.linalg.norm(mirrored[:, None, :] - b[None, :, :], axis=-1).min(axis=1)
+        assert d.max() < 1e-9
+    assert signed_mesh_volumes(ml)[0] > 0
+    # inertia is a mirror image too: same principal moments, same mass
+    np.testing.assert_allclose(np.sort(ml.body_inertia, axis=1), np.sort(mr.body_inertia, axis=1), rtol=1e-9)

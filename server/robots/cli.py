@@ -62,7 +62,13 @@ def cmd_list(args: argparse.Namespace) -> int:
 
     rows = []
     for name in list_hands():
-        rows.append({"name": name, "source": "bundled" if is_bundled(name) else "imported", "path": str(hand_toml_path(name).parent)})
+        rows.append(
+            {
+                "name": name,
+                "source": "bundled" if is_bundled(name) else "imported",
+                "path": str(hand_toml_path(name).parent),
+            }
+        )
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
@@ -86,11 +92,23 @@ def describe_json(name: str) -> dict:
         "model": str(desc.model_path),
         "format": desc.model_format,
         "dof": desc.dof,
-        "joints": [{"name": j, "limits": [float(lo), float(hi)]} for j, (lo, hi) in zip(desc.joint_names, desc.limits, strict=True)],
-        "actuators": [{"name": a, "range": [float(lo), float(hi)]} for a, (lo, hi) in zip(desc.actuator_names, desc.actuator_ranges, strict=True)],
-        "fingers": {f: {"joints": s.joints, "tip": s.tip, "tip_kind": s.tip_kind} for f, s in desc.fingers.items()},
+        "joints": [
+            {"name": j, "limits": [float(lo), float(hi)]}
+            for j, (lo, hi) in zip(desc.joint_names, desc.limits, strict=True)
+        ],
+        "actuators": [
+            {"name": a, "range": [float(lo), float(hi)]}
+            for a, (lo, hi) in zip(desc.actuator_names, desc.actuator_ranges, strict=True)
+        ],
+        "fingers": {
+            f: {"joints": s.joints, "tip": s.tip, "tip_kind": s.tip_kind} for f, s in desc.fingers.items()
+        },
         "fingertips": {f: s.tip for f, s in desc.fingers.items()},
-        "palm": {"body": desc.palm.body, "pos": desc.palm.pos.tolist(), "quat_wxyz": desc.palm.quat_wxyz.tolist()},
+        "palm": {
+            "body": desc.palm.body,
+            "pos": desc.palm.pos.tolist(),
+            "quat_wxyz": desc.palm.quat_wxyz.tolist(),
+        },
         "coupling": desc.coupling.tolist(),
         "coupling_source": desc.coupling_source,
         "mapping": sorted(desc.mapping),
@@ -131,7 +149,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     except HandValidationError as exc:
         report = Report(errors=exc.problems or [str(exc)])
     if getattr(args, "json", False):
-        print(json.dumps({"ok": report.ok, "errors": report.errors, "warnings": report.warnings, "info": report.info}, indent=2))
+        print(
+            json.dumps(
+                {"ok": report.ok, "errors": report.errors, "warnings": report.warnings, "info": report.info},
+                indent=2,
+            )
+        )
     else:
         status = "ok" if report.ok else "FAILED"
         info = report.info
@@ -157,10 +180,18 @@ def _pairs(items: list[str], what: str) -> dict[str, str]:
 def cmd_import(args: argparse.Namespace) -> int:
     from server.robots.importer import import_hand
 
-    fingers = {f: [j.strip() for j in v.split(",") if j.strip()] for f, v in _pairs(args.finger, "finger").items()}
+    fingers = {
+        f: [j.strip() for j in v.split(",") if j.strip()] for f, v in _pairs(args.finger, "finger").items()
+    }
     tips = _pairs(args.tip, "tip")
     result = import_hand(
-        args.path, args.name, fingers=fingers, tips=tips, handedness=args.handedness, force=args.force, model=args.model
+        args.path,
+        args.name,
+        fingers=fingers,
+        tips=tips,
+        handedness=args.handedness,
+        force=args.force,
+        model=args.model,
     )
     d = result.desc
     if args.json:

@@ -76,7 +76,11 @@ def coupling_from_model(
 
     followers: list[tuple[str, str, float]] = []
     for e in range(model.neq):
-        if int(model.eq_type[e]) != int(mujoco.mjtEq.mjEQ_JOINT) or not model.eq_active0[e] or model.eq_obj2id[e] < 0:
+        if (
+            int(model.eq_type[e]) != int(mujoco.mjtEq.mjEQ_JOINT)
+            or not model.eq_active0[e]
+            or model.eq_obj2id[e] < 0
+        ):
             continue
         j1 = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, model.eq_obj1id[e])
         j2 = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, model.eq_obj2id[e])
@@ -101,7 +105,9 @@ def coupling_from_model(
 
 def passive_joints(J: np.ndarray, joint_names: Sequence[str]) -> list[str]:
     """Joints whose row of ``J`` is zero: no actuator moves them."""
-    return [name for name, row in zip(joint_names, np.asarray(J), strict=True) if not np.any(np.abs(row) > 1e-12)]
+    return [
+        name for name, row in zip(joint_names, np.asarray(J), strict=True) if not np.any(np.abs(row) > 1e-12)
+    ]
 
 
 def coupling_rank(J: np.ndarray) -> int:

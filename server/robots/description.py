@@ -166,9 +166,14 @@ class HandDescription:
             "model_format": self.model_format,
             "joint_names": list(self.joint_names),
             "fingers": {
-                f: {"joints": list(s.joints), "tip": s.tip, "tip_kind": s.tip_kind} for f, s in self.fingers.items()
+                f: {"joints": list(s.joints), "tip": s.tip, "tip_kind": s.tip_kind}
+                for f, s in self.fingers.items()
             },
-            "palm": {"body": self.palm.body, "pos": _floats(self.palm.pos), "quat_wxyz": _floats(self.palm.quat_wxyz)},
+            "palm": {
+                "body": self.palm.body,
+                "pos": _floats(self.palm.pos),
+                "quat_wxyz": _floats(self.palm.quat_wxyz),
+            },
             "limits": _floats(self.limits),
             "actuator_names": list(self.actuator_names),
             "actuator_ranges": _floats(self.actuator_ranges),
@@ -212,7 +217,9 @@ class HandDescription:
                     for f, s in data["fingers"].items()
                 },
                 palm=PalmFrame(
-                    data["palm"]["body"], np.asarray(data["palm"]["pos"], float), np.asarray(data["palm"]["quat_wxyz"], float)
+                    data["palm"]["body"],
+                    np.asarray(data["palm"]["pos"], float),
+                    np.asarray(data["palm"]["quat_wxyz"], float),
                 ),
                 limits=np.asarray(data["limits"], float).reshape(-1, 2),
                 actuator_names=list(data["actuator_names"]),
@@ -240,7 +247,9 @@ class HandDescription:
                     np.asarray(gen["forcerange"], float),
                     float(gen.get("armature", 1e-3)),
                 ),
-                limit_overrides={k: (float(v[0]), float(v[1])) for k, v in data.get("limit_overrides", {}).items()},
+                limit_overrides={
+                    k: (float(v[0]), float(v[1])) for k, v in data.get("limit_overrides", {}).items()
+                },
                 range_overrides=None
                 if data.get("range_overrides") is None
                 else np.asarray(data["range_overrides"], float).reshape(-1, 2),
@@ -270,7 +279,11 @@ class HandDescription:
             hand["mirrored_from"] = self.mirrored_from
         doc: dict[str, Any] = {
             "hand": hand,
-            "palm": {"body": self.palm.body, "pos": _floats(self.palm.pos), "quat_wxyz": _floats(self.palm.quat_wxyz)},
+            "palm": {
+                "body": self.palm.body,
+                "pos": _floats(self.palm.pos),
+                "quat_wxyz": _floats(self.palm.quat_wxyz),
+            },
             "fingers": {
                 f: {"joints": list(s.joints), "tip": s.tip, "tip_kind": s.tip_kind}
                 for f, s in _ordered_fingers(self.fingers).items()
@@ -406,7 +419,9 @@ def parse_hand_table(data: dict[str, Any], path: Path) -> HandSource:
             raise HandFormatError(f"{w} must be a table")
         gj = _str_list(g, "joints", w)
         if len(gj) != len(actuator_names):
-            raise HandFormatError(f"{w} joints has {len(gj)} names but [actuators] names has {len(actuator_names)}")
+            raise HandFormatError(
+                f"{w} joints has {len(gj)} names but [actuators] names has {len(actuator_names)}"
+            )
         generated = GeneratedActuators(
             gj,
             _float(g, "kp", w, 2.0),
@@ -422,12 +437,14 @@ def parse_hand_table(data: dict[str, Any], path: Path) -> HandSource:
     elif coupling.get("source") == "model":
         source = "model"
     elif "source" in coupling and coupling["source"] not in ("matrix", "model"):
-        raise HandFormatError(f"{where} [coupling] source must be 'model' (or omitted), got {coupling['source']!r}")
+        raise HandFormatError(
+            f"{where} [coupling] source must be 'model' (or omitted), got {coupling['source']!r}"
+        )
     elif "matrix" in coupling:
         source = "matrix"
         matrix = _matrix(coupling["matrix"], (len(joints), len(actuator_names)), where + " [coupling] matrix")
     else:
-        raise HandFormatError(f"{where} [coupling] needs matrix = [[...]] or source = \"model\"")
+        raise HandFormatError(f'{where} [coupling] needs matrix = [[...]] or source = "model"')
 
     mapping: dict[str, MappingBlock] = {}
     for fname, mt in _table(data, "mapping", where, default={}).items():

@@ -35,7 +35,15 @@ _WORDS = {
     "ring": "ring", "little": "little", "pinky": "little", "pinkie": "little", "small": "little",
 }  # fmt: skip
 _PREFIX_CODES = {"th": "thumb", "ff": "index", "mf": "middle", "rf": "ring", "lf": "little"}
-_EXACT_CODES = {"in": "index", "idx": "index", "mi": "middle", "mid": None, "ri": "ring", "li": "little", "pi": "little"}
+_EXACT_CODES = {
+    "in": "index",
+    "idx": "index",
+    "mi": "middle",
+    "mid": None,
+    "ri": "ring",
+    "li": "little",
+    "pi": "little",
+}
 
 
 @dataclass
@@ -98,7 +106,11 @@ def detect_hand(
     palm_id, chains = _finger_chains(model, data)
     _assign_by_name(model, chains, notes)
     _assign_by_geometry(chains, notes)
-    fingers = {c.finger: FingerSpec([model.joint(j).name for j in c.joints], c.tip, c.tip_kind) for c in chains if c.finger}
+    fingers = {
+        c.finger: FingerSpec([model.joint(j).name for j in c.joints], c.tip, c.tip_kind)
+        for c in chains
+        if c.finger
+    }
     if overrides:
         for f, spec in overrides.items():
             fingers[f] = spec
@@ -157,7 +169,11 @@ def _finger_chains(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[int, lis
         if len(leaves) == 1:  # a single chain: the palm is the parent of its first moving body
             first = next(x for x in paths[0] if movable[x])
             lca = int(parent[first])
-        keep = [b for b, p in zip(leaves, paths, strict=True) if any(movable[x] for x in p[p.index(lca) + 1 :])] if lca else leaves
+        keep = (
+            [b for b, p in zip(leaves, paths, strict=True) if any(movable[x] for x in p[p.index(lca) + 1 :])]
+            if lca
+            else leaves
+        )
         if keep == leaves or not keep:
             break
         leaves = keep
@@ -182,6 +198,7 @@ def _finger_chains(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[int, lis
             joint_group[j] = gi
     chains = []
     for group in groups:
+
         def depth_key(leaf: int) -> tuple[int, float]:
             return (len(path(leaf)), float(np.linalg.norm(data.xpos[leaf] - data.xpos[lca])))
 
@@ -263,13 +280,17 @@ def _assign_by_geometry(chains: list[Chain], notes: list[str]) -> None:
         return
     used = {c.finger for c in chains if c.finger}
     if "thumb" not in used and len(chains) >= 2:
+
         def opposition(c: Chain) -> float:
             others = [o for o in chains if o is not c]
             mean_dir = np.mean([o.direction for o in others], axis=0)
             mean_dir /= max(np.linalg.norm(mean_dir), 1e-9)
             centroid = np.mean([o.base for o in others], axis=0)
             spread = np.mean([np.linalg.norm(o.base - centroid) for o in others]) + 1e-3
-            return float(np.arccos(np.clip(c.direction @ mean_dir, -1, 1))) + float(np.linalg.norm(c.base - centroid) / spread) * 0.25
+            return (
+                float(np.arccos(np.clip(c.direction @ mean_dir, -1, 1)))
+                + float(np.linalg.norm(c.base - centroid) / spread) * 0.25
+            )
 
         thumb = max(free, key=opposition)
         thumb.finger = "thumb"
@@ -364,7 +385,9 @@ def _palm_normal_right(mcp: dict[str, np.ndarray], distal: np.ndarray) -> np.nda
     return n / norm if norm > 1e-9 else None
 
 
-def _palm_frame(model, data, palm_id: int, mcp: dict[str, np.ndarray], side: str) -> tuple[np.ndarray, np.ndarray, str]:
+def _palm_frame(
+    model, data, palm_id: int, mcp: dict[str, np.ndarray], side: str
+) -> tuple[np.ndarray, np.ndarray, str]:
     knuckles = {f: v for f, v in mcp.items() if f != "thumb"}
     if not knuckles:
         knuckles = dict(mcp)
@@ -386,7 +409,10 @@ def _palm_frame(model, data, palm_id: int, mcp: dict[str, np.ndarray], side: str
     if float((origin - middle) @ d0) <= -0.6 * reach and reach > 0 or not len(pts):
         wrist, note = origin, f"palm: body {model.body(palm_id).name}, wrist at the body origin"
     else:
-        wrist, note = proximal, f"palm: body {model.body(palm_id).name}, wrist at the proximal end of its geometry"
+        wrist, note = (
+            proximal,
+            f"palm: body {model.body(palm_id).name}, wrist at the proximal end of its geometry",
+        )
     c = np.mean([wrist, *knuckles.values()], axis=0)
     radial = next((knuckles[f] for f in ("index", "middle") if f in knuckles), None)
     ulnar = next((knuckles[f] for f in ("ring", "little") if f in knuckles), None)
@@ -418,6 +444,8 @@ def _palm_geometry_points(model, data, body: int) -> np.ndarray:
             pts.append(v @ R.T + p)
         else:
             centre, half = model.geom_aabb[g, :3], model.geom_aabb[g, 3:]
-            corners = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half + centre
+            corners = (
+                np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]) * half + centre
+            )
             pts.append(corners @ R.T + p)
     return np.concatenate(pts) if pts else np.zeros((0, 3))

@@ -90,10 +90,14 @@ def import_hand(
         raise ImportRejectedError(f"{src}: no such file or folder", code="not_found")
     cap = int(max_bytes if max_bytes is not None else get_settings().max_upload_bytes)
     if handedness not in (None, "right", "left"):
-        raise ImportRejectedError(f"handedness must be 'right' or 'left', got {handedness!r}", code="bad_option")
+        raise ImportRejectedError(
+            f"handedness must be 'right' or 'left', got {handedness!r}", code="bad_option"
+        )
     for f in [*(fingers or {}), *(tips or {})]:
         if f not in FINGER_NAMES:
-            raise ImportRejectedError(f"unknown finger {f!r}; use {', '.join(FINGER_NAMES)}", code="bad_option")
+            raise ImportRejectedError(
+                f"unknown finger {f!r}; use {', '.join(FINGER_NAMES)}", code="bad_option"
+            )
 
     with tempfile.TemporaryDirectory(prefix="ufg-hand-") as unpack:
         if src.is_file() and src.suffix.lower() == ".zip":
@@ -136,34 +140,47 @@ def import_hand(
 def _safe_extract(archive: Path, dest: Path, cap: int) -> Path:
     size = archive.stat().st_size
     if size > cap:
-        raise ImportRejectedError(f"{archive.name} is {size} bytes, over the {cap}-byte limit", code="too_large")
+        raise ImportRejectedError(
+            f"{archive.name} is {size} bytes, over the {cap}-byte limit", code="too_large"
+        )
     try:
         zf = zipfile.ZipFile(archive)
     except zipfile.BadZipFile as exc:
-        raise ImportRejectedError(f"{archive.name} is not a valid zip archive: {exc}", code="bad_zip") from exc
+        raise ImportRejectedError(
+            f"{archive.name} is not a valid zip archive: {exc}", code="bad_zip"
+        ) from exc
     with zf:
         infos = zf.infolist()
         if len(infos) > MAX_ZIP_ENTRIES:
-            raise ImportRejectedError(f"{archive.name} has {len(infos)} entries (limit {MAX_ZIP_ENTRIES})", code="too_large")
+            raise ImportRejectedError(
+                f"{archive.name} has {len(infos)} entries (limit {MAX_ZIP_ENTRIES})", code="too_large"
+            )
         total = 0
         for info in infos:
             name = info.filename
             parts = PurePosixPath(name.replace("\\", "/")).parts
             if name.startswith(("/", "\\")) or re.match(r"^[A-Za-z]:", name) or ".." in parts:
-                raise ImportRejectedError(f"{archive.name}: entry {name!r} escapes the archive folder", code="zip_slip")
+                raise ImportRejectedError(
+                    f"{archive.name}: entry {name!r} escapes the archive folder", code="zip_slip"
+                )
             mode = info.external_attr >> 16
             if stat.S_ISLNK(mode):
-                raise ImportRejectedError(f"{archive.name}: entry {name!r} is a symbolic link", code="zip_slip")
+                raise ImportRejectedError(
+                    f"{archive.name}: entry {name!r} is a symbolic link", code="zip_slip"
+                )
             total += info.file_size
             if total > cap:
                 raise ImportRejectedError(
-                    f"{archive.name} unpacks to more than {cap} bytes (limit settings.max_upload_bytes)", code="too_large"
+                    f"{archive.name} unpacks to more than {cap} bytes (limit settings.max_upload_bytes)",
+                    code="too_large",
                 )
         dest = dest.resolve()
         for info in infos:
             target = (dest / info.filename).resolve()
             if dest not in target.parents and target != dest:
-                raise ImportRejectedError(f"{archive.name}: entry {info.filename!r} escapes the folder", code="zip_slip")
+                raise ImportRejectedError(
+                    f"{archive.name}: entry {info.filename!r} escapes the folder", code="zip_slip"
+                )
             if info.is_dir():
                 target.mkdir(parents=True, exist_ok=True)
                 continue
@@ -177,7 +194,9 @@ def _find_model(root: Path, model: str | None, handedness: str | None) -> Path:
     if model:
         candidate = (root / model).resolve()
         if not candidate.is_file() or root not in candidate.parents:
-            raise ImportRejectedError(f"--model {model!r} is not a file inside the archive/folder", code="no_model")
+            raise ImportRejectedError(
+                f"--model {model!r} is not a file inside the archive/folder", code="no_model"
+            )
         return candidate
     candidates = []
     for dirpath, dirnames, filenames in os.walk(root):
@@ -189,7 +208,9 @@ def _find_model(root: Path, model: str | None, handedness: str | None) -> Path:
                 if kind:
                     candidates.append((p, kind))
     if not candidates:
-        raise ImportRejectedError("no MJCF (.xml with <mujoco><worldbody><body>) or URDF (.urdf) model found", code="no_model")
+        raise ImportRejectedError(
+            "no MJCF (.xml with <mujoco><worldbody><body>) or URDF (.urdf) model found", code="no_model"
+        )
     if len(candidates) == 1:
         return candidates[0][0]
     want = handedness or "right"
@@ -197,7 +218,13 @@ def _find_model(root: Path, model: str | None, handedness: str | None) -> Path:
     def score(item: tuple[Path, str]) -> tuple:
         p, _ = item
         low = p.name.lower()
-        return ("scene" not in low, want in low, "left" not in low if want == "right" else True, -len(p.parts), low)
+        return (
+            "scene" not in low,
+            want in low,
+            "left" not in low if want == "right" else True,
+            -len(p.parts),
+            low,
+        )
 
     return max(candidates, key=score)[0]
 
@@ -209,7 +236,11 @@ def _sniff(path: Path) -> str | None:
         return "broken" if path.suffix.lower() == ".urdf" else None
     if root.tag == "robot" and root.find("joint") is not None:
         return "urdf"
-    if root.tag == "mujoco" and root.find("worldbody") is not None and root.find("worldbody").find("body") is not None:
+    if (
+        root.tag == "mujoco"
+        and root.find("worldbody") is not None
+        and root.find("worldbody").find("body") is not None
+    ):
         return "mjcf"
     return None
 
@@ -220,7 +251,10 @@ def _model_format(path: Path) -> str:
         return "urdf"
     if root.tag == "mujoco":
         return "mjcf"
-    raise ImportRejectedError(f"{path.name}: root element <{root.tag}> is neither <mujoco> (MJCF) nor <robot> (URDF)", code="unknown_type")
+    raise ImportRejectedError(
+        f"{path.name}: root element <{root.tag}> is neither <mujoco> (MJCF) nor <robot> (URDF)",
+        code="unknown_type",
+    )
 
 
 def _parse(path: Path):
@@ -241,7 +275,9 @@ def _hand_name(name: str | None, model_file: Path, fmt: str) -> str:
     if not clean:
         raise ImportRejectedError(f"cannot make a hand name from {raw!r}; pass --name", code="bad_name")
     if name and clean != name:
-        raise ImportRejectedError(f"hand name {name!r}: use lower-case letters, digits, '_', '-', '.'", code="bad_name")
+        raise ImportRejectedError(
+            f"hand name {name!r}: use lower-case letters, digits, '_', '-', '.'", code="bad_name"
+        )
     return clean
 
 
@@ -274,17 +310,23 @@ def _build(staging, model_file, fmt, confined, name, fingers, tips, handedness) 
     model = compile_hand(_Ref(out, fmt))
     joints = [model.joint(j).name for j in range(model.njnt) if int(model.jnt_type[j]) in MOVABLE]
     if not joints:
-        raise ImportRejectedError(f"{model_file.name} has no movable (hinge or slide) joints", code="no_joints")
+        raise ImportRejectedError(
+            f"{model_file.name} has no movable (hinge or slide) joints", code="no_joints"
+        )
     unnamed = [j for j in range(model.njnt) if int(model.jnt_type[j]) in MOVABLE and not model.joint(j).name]
     if unnamed:
-        raise ImportRejectedError(f"{model_file.name}: {len(unnamed)} movable joint(s) have no name", code="unnamed")
+        raise ImportRejectedError(
+            f"{model_file.name}: {len(unnamed)} movable joint(s) have no name", code="unnamed"
+        )
 
     overrides = _finger_overrides(model, fingers or {}, tips or {})
     detection = _detect(model, handedness, model_file, overrides, tips or {})
     actuators = [model.actuator(a).name for a in range(model.nu)]
     generated = None
     if any(not a for a in actuators):
-        raise ImportRejectedError(f"{model_file.name}: actuators without a name cannot be referenced", code="unnamed")
+        raise ImportRejectedError(
+            f"{model_file.name}: actuators without a name cannot be referenced", code="unnamed"
+        )
     if not actuators:
         followers = {model.joint(model.eq_obj1id[e]).name for e in range(model.neq)
                      if int(model.eq_type[e]) == int(mujoco.mjtEq.mjEQ_JOINT)}  # fmt: skip
@@ -293,7 +335,9 @@ def _build(staging, model_file, fmt, confined, name, fingers, tips, handedness) 
         driven = [j for j in joints if j not in followers]
         actuators = [f"{j}_act" for j in driven]
         generated = GeneratedActuators(driven)
-        repairs.append(f"the model has no actuators: added {len(driven)} position servos ([actuators.generate])")
+        repairs.append(
+            f"the model has no actuators: added {len(driven)} position servos ([actuators.generate])"
+        )
         model = compile_hand(_Ref(out, fmt, actuators, generated))
     limits = joint_limits(model, joints, {})
     J = coupling_from_model(model, joints, actuators, urdf_mimic_joints(out) if fmt == "urdf" else ())
@@ -316,11 +360,15 @@ def _build(staging, model_file, fmt, confined, name, fingers, tips, handedness) 
     )
     header = (
         f"# Imported by `ufg hands import` from {model_file.name}.\n"
-        "# Detected: " + "; ".join(detection.notes) + "\n"
+        "# Detected: "
+        + "; ".join(detection.notes)
+        + "\n"
         + "".join(f"# Repair: {r}\n" for r in repairs)
         + "# [mapping] is left empty: the retargeting module derives a default JAM mapping.\n\n"
     )
-    (staging / HAND_TOML).write_text(header + desc.to_toml(out.name, explicit_coupling=True), encoding="utf-8")
+    (staging / HAND_TOML).write_text(
+        header + desc.to_toml(out.name, explicit_coupling=True), encoding="utf-8"
+    )
     try:
         stored = load_hand(staging / HAND_TOML)
     except HandValidationError as exc:
@@ -344,7 +392,9 @@ def _detect(model, handedness, model_file, overrides, tips) -> Detection:
         if f in det.fingers and f not in overrides:
             det.fingers[f] = FingerSpec(det.fingers[f].joints, tip, _tip_kind(model, tip))
         elif f not in det.fingers:
-            raise ImportRejectedError(f"--tip {f}=...: no {f} finger was detected; give --finger {f}=j1,j2,...", code="bad_option")
+            raise ImportRejectedError(
+                f"--tip {f}=...: no {f} finger was detected; give --finger {f}=j1,j2,...", code="bad_option"
+            )
     return det
 
 
@@ -354,7 +404,9 @@ def _finger_overrides(model, fingers: dict[str, list[str]], tips: dict[str, str]
         for j in joints:
             jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, j)
             if jid < 0 or int(model.jnt_type[jid]) not in MOVABLE:
-                raise ImportRejectedError(f"--finger {f}: {j!r} is not a movable joint of the model", code="bad_option")
+                raise ImportRejectedError(
+                    f"--finger {f}: {j!r} is not a movable joint of the model", code="bad_option"
+                )
         if not joints:
             raise ImportRejectedError(f"--finger {f}: give at least one joint", code="bad_option")
         if f in tips:
@@ -417,8 +469,10 @@ class _MeshCopier:
         else:
             shutil.copyfile(found, self.dest / key)
         plain = ref.replace("\\", "/")
-        uri_or_abs = bool(re.match(r"^(package|file)://", plain, re.I)) or os.path.isabs(plain)
-        direct = not uri_or_abs and ((self.model_dir / subdir / plain).is_file() or (self.model_dir / plain).is_file())
+        uri_or_abs = bool(re.match(r"^(package|file)://", plain, re.IGNORECASE)) or os.path.isabs(plain)
+        direct = not uri_or_abs and (
+            (self.model_dir / subdir / plain).is_file() or (self.model_dir / plain).is_file()
+        )
         if not direct:
             self.repairs.append(f"{ref} -> {MESH_DIR}/{key} (found by basename)")
         self.copied[found] = key

@@ -115,7 +115,9 @@ def describe(source: HandSource, model: mujoco.MjModel) -> HandDescription:
     )
 
 
-def joint_limits(model: mujoco.MjModel, joints: list[str], overrides: dict[str, tuple[float, float]]) -> np.ndarray:
+def joint_limits(
+    model: mujoco.MjModel, joints: list[str], overrides: dict[str, tuple[float, float]]
+) -> np.ndarray:
     """(n, 2) limits: ``[limits]`` overrides, else the model's range; unlimited joints get NaN (a validation error)."""
     out = np.full((len(joints), 2), np.nan)
     for i, name in enumerate(joints):
@@ -156,7 +158,8 @@ def _raise_if_invalid(desc: HandDescription, model: mujoco.MjModel) -> None:
     report = validate_description(desc, model)
     if report.errors:
         raise HandValidationError(
-            f"hand {desc.name!r} ({desc.model_path.name}) is invalid: " + "; ".join(report.errors), report.errors
+            f"hand {desc.name!r} ({desc.model_path.name}) is invalid: " + "; ".join(report.errors),
+            report.errors,
         )
 
 

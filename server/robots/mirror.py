@@ -52,7 +52,9 @@ def mirror_spec_across_palm(spec, palm_point: np.ndarray, palm_normal: np.ndarra
         alt = getattr(el, alt_attr)
         q = np.asarray(getattr(el, quat_attr), float)
         if alt.type != mujoco.mjtOrientation.mjORIENTATION_QUAT:
-            q = np.asarray(mujoco.MjSpec.resolve_orientation(spec.compiler.degree, spec.compiler.eulerseq, alt))
+            q = np.asarray(
+                mujoco.MjSpec.resolve_orientation(spec.compiler.degree, spec.compiler.eulerseq, alt)
+            )
             alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
         setattr(el, quat_attr, _mirror_quat(q))
 

@@ -104,7 +104,9 @@ def compile_spec(spec: mujoco.MjSpec, where: str | Path = "model") -> mujoco.MjM
     return _compile(spec, where)
 
 
-def palm_pose_in_world(model: mujoco.MjModel, palm: PalmFrame, qpos: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def palm_pose_in_world(
+    model: mujoco.MjModel, palm: PalmFrame, qpos: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """World pose ``(R (3,3), p (3,))`` of the palm frame at ``qpos`` (default: the model's ``qpos0``)."""
     data = mujoco.MjData(model)
     data.qpos[:] = model.qpos0 if qpos is None else qpos
@@ -134,7 +136,9 @@ def urdf_mimic_joints(path: Path) -> list[Mimic]:
     return out
 
 
-def find_file(reference: str, model_dir: Path, subdir: str = "", index: dict[str, list[Path]] | None = None) -> Path | None:
+def find_file(
+    reference: str, model_dir: Path, subdir: str = "", index: dict[str, list[Path]] | None = None
+) -> Path | None:
     """Resolve a file reference from a model: relative to ``model_dir/subdir`` or ``model_dir``, else by basename.
 
     Absolute paths, ``package://`` and ``file://`` URIs from another machine are found by basename inside
@@ -323,7 +327,7 @@ def _converted(path: Path) -> bytes:
 def _unique_key(key: str, assets: dict[str, bytes], data: bytes) -> str:
     if key not in assets or assets[key] == data:
         return key
-    stem, dot, ext = key.rpartition(".")
+    stem, _dot, ext = key.rpartition(".")
     i = 1
     while f"{stem}_{i}.{ext}" in assets and assets[f"{stem}_{i}.{ext}"] != data:
         i += 1
@@ -411,9 +415,22 @@ def _content_key(path: Path, spec: mujoco.MjSpec, desc: ModelRef) -> tuple:
     gen = desc.generated_actuators
     gen_key = None
     if gen is not None:
-        gen_key = (tuple(desc.actuator_names), tuple(gen.joints), gen.kp, gen.kv, tuple(np.asarray(gen.forcerange).tolist()), gen.armature)
+        gen_key = (
+            tuple(desc.actuator_names),
+            tuple(gen.joints),
+            gen.kp,
+            gen.kv,
+            tuple(np.asarray(gen.forcerange).tolist()),
+            gen.armature,
+        )
     palm_key = (desc.palm.body, tuple(np.round(desc.palm.pos, 12)), tuple(np.round(desc.palm.quat_wxyz, 12)))
-    return (digest.hexdigest(), desc.model_format, gen_key, bool(desc.mirrored_from), palm_key if desc.mirrored_from else None)
+    return (
+        digest.hexdigest(),
+        desc.model_format,
+        gen_key,
+        bool(desc.mirrored_from),
+        palm_key if desc.mirrored_from else None,
+    )
 
 
 _MODEL_CACHE: dict[tuple, mujoco.MjModel] = {}

@@ -82,7 +82,9 @@ def validate_description(desc: HandDescription, model: mujoco.MjModel) -> Report
         if a not in ids["actuator"]:
             r.errors.append(f"actuator {a!r} is not in the model")
     if m == 0:
-        r.errors.append("the hand has no actuators: list them in [actuators] names or add [actuators.generate]")
+        r.errors.append(
+            "the hand has no actuators: list them in [actuators] names or add [actuators.generate]"
+        )
     _check_pairs(r, desc.limits, n, "limits", desc.joint_names)
     _check_pairs(r, desc.actuator_ranges, m, "actuator ranges", desc.actuator_names)
     placeholders = [
@@ -107,12 +109,16 @@ def validate_description(desc: HandDescription, model: mujoco.MjModel) -> Report
     for fname, block in desc.mapping.items():
         W = np.asarray(block.W)
         if W.shape != (len(block.robot), len(block.human)):
-            r.errors.append(f"mapping {fname}: W has shape {W.shape}, expected ({len(block.robot)}, {len(block.human)})")
+            r.errors.append(
+                f"mapping {fname}: W has shape {W.shape}, expected ({len(block.robot)}, {len(block.human)})"
+            )
         if np.asarray(block.b).shape != (len(block.robot),):
             r.errors.append(f"mapping {fname}: b must have {len(block.robot)} entries")
         for h in block.human:
             if h not in HUMAN_JOINT_NAMES:
-                r.errors.append(f"mapping {fname}: {h!r} is not a human joint (K2J names: thumb_cmc_abd, ...)")
+                r.errors.append(
+                    f"mapping {fname}: {h!r} is not a human joint (K2J names: thumb_cmc_abd, ...)"
+                )
         for j in block.robot:
             if j not in desc.joint_names:
                 r.errors.append(f"mapping {fname}: robot joint {j!r} is not in [hand] joints")
@@ -133,7 +139,9 @@ def check_hand(desc: HandDescription, model: mujoco.MjModel) -> Report:
     rank = coupling_rank(J)
     r.info["coupling_rank"] = rank
     if rank < desc.n_actuators:
-        r.errors.append(f"coupling J has rank {rank} < {desc.n_actuators} actuators: some actuators are redundant")
+        r.errors.append(
+            f"coupling J has rank {rank} < {desc.n_actuators} actuators: some actuators are redundant"
+        )
     passive = passive_joints(J, desc.joint_names)
     if passive:
         r.warnings.append(f"joints no actuator drives (passive): {', '.join(passive)}")
@@ -147,7 +155,9 @@ def check_hand(desc: HandDescription, model: mujoco.MjModel) -> Report:
 # ---------------------------------------------------------------------------------------------------------------
 
 
-def fingertip_positions(model: mujoco.MjModel, data: mujoco.MjData, desc: HandDescription) -> dict[str, np.ndarray]:
+def fingertip_positions(
+    model: mujoco.MjModel, data: mujoco.MjData, desc: HandDescription
+) -> dict[str, np.ndarray]:
     """World positions (3,) of each finger's tip after ``mj_kinematics`` has run on ``data``."""
     out = {}
     for f, spec in desc.fingers.items():
@@ -194,7 +204,9 @@ def _check_fk_layout(r: Report, desc: HandDescription, model: mujoco.MjModel) ->
     r.info["fingertips_in_palm_frame"] = {f: np.round(v, 4).tolist() for f, v in local.items()}
     for f, v in local.items():
         if f != "thumb" and v[0] <= 0:
-            r.errors.append(f"fingertip of {f} is not distal of the palm centre (palm x = {v[0]:+.3f} m): check [palm]")
+            r.errors.append(
+                f"fingertip of {f} is not distal of the palm centre (palm x = {v[0]:+.3f} m): check [palm]"
+            )
     bases = {f: R.T @ (mcp_anchor(model, data, spec.joints) - p) for f, spec in desc.fingers.items()}
     order = [f for f in FINGER_NAMES if f in bases and f != "thumb"]
     sign = 1.0 if desc.handedness == "right" else -1.0
@@ -207,7 +219,9 @@ def _check_fk_layout(r: Report, desc: HandDescription, model: mujoco.MjModel) ->
     if "thumb" in bases and len(order) >= 2:
         mid_y = float(np.mean([bases[f][1] for f in order]))
         if sign * bases["thumb"][1] <= sign * mid_y:
-            r.warnings.append("the thumb base is on the little-finger side of the palm: check [palm] and handedness")
+            r.warnings.append(
+                "the thumb base is on the little-finger side of the palm: check [palm] and handedness"
+            )
 
 
 def mcp_anchor(model: mujoco.MjModel, data: mujoco.MjData, joints: list[str]) -> np.ndarray:

@@ -210,6 +210,12 @@ def test_samples_checked_against_the_hand():
     with pytest.raises(SamplesError, match="outside its limits") as e:
         fit_calibration(desc, samples)
     assert e.value.code == "limits"
+    # a reading a hair past a stop (encoder noise) is clipped onto the stop, not refused
+    samples, _ = index_samples()
+    samples.robot[:] = np.clip(samples.robot, 0, 1)
+    samples.robot[4, 0] = 1.004
+    calib = fit_calibration(desc, samples)
+    assert samples.robot[4, 0] == 1.0 and calib.residuals["index"].samples == 40
 
 
 def test_samples_shape_errors():

@@ -187,3 +187,18 @@ def test_actuation_bad_input():
         Actuation(np.eye(1), [[1, 0]])
     with pytest.raises(RetargetError, match="expected"):
         Actuation(np.eye(2), [[0, 1]] * 2).command(np.zeros((4, 3)))
+
+
+def test_retarget_package_stays_pure_numpy():
+    """server.retarget (and its CLI module, at import) pulls in no MuJoCo, web, database or robot-model code."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, server.retarget, server.retarget.cli, server.retarget.record\n"
+        "bad = [m for m in ('mujoco', 'fastapi', 'sqlalchemy', 'annotation_db', 'trimesh', 'viser', 'server.robots')"
+        " if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stderr

@@ -111,8 +111,9 @@ class CalibrationSamples:
                 out[:, k] = self.robot[:, index[name]]
         return out
 
-    def check_against(self, joint_names: Sequence[str], limits: np.ndarray, hand: str = "") -> None:
-        """Raise when a robot joint name is not the hand's or a set value lies outside the joint's limits."""
+    def check_against(self, joint_names: Sequence[str], limits: np.ndarray, hand: str = "", tolerance: float = 0.01) -> None:
+        """Raise when a robot joint name is not the hand's or a set value lies outside the joint's limits by more than
+        ``tolerance`` radians (encoder readings a hair past a stop are clipped onto it, in place)."""
         index = {n: i for i, n in enumerate(joint_names)}
         unknown = [n for n in self.robot_joint_names if n not in index]
         if unknown:
@@ -124,12 +125,14 @@ class CalibrationSamples:
         for k, name in enumerate(self.robot_joint_names):
             lo, hi = limits[index[name]]
             col = self.robot[:, k]
-            bad = np.flatnonzero(np.isfinite(col) & ((col < lo - 1e-9) | (col > hi + 1e-9)))
+            bad = np.flatnonzero(np.isfinite(col) & ((col < lo - tolerance) | (col > hi + tolerance)))
             if bad.size:
                 s = int(bad[0])
                 raise SamplesError(
                     f"sample {s} sets {name} = {col[s]:.4f} rad, outside its limits [{lo:.4f}, {hi:.4f}]", code="limits"
                 )
+            finite = np.isfinite(col)
+            col[finite] = np.clip(col[finite], lo, hi)
 
     # -- writing ---------------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

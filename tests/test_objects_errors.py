@@ -281,3 +281,26 @@ def test_urdf_with_package_paths_primitives_and_origins(ufg_env, tmp_path):
         (tmp_path / "bad.urdf").write_text("<robot><link")
         import_object(tmp_path / "bad.urdf", "other")
     assert _code(err) == "bad_urdf"
+
+
+def test_repair_fills_a_hole_and_then_mass_comes_from_the_mesh(ufg_env, tmp_path):
+    box = trimesh.creation.box(extents=(0.04, 0.05, 0.06))
+    open_box = trimesh.Trimesh(box.vertices, box.faces[1:], process=False)  # one triangle missing
+    assert not open_box.is_watertight
+    fixed, report = repair_mesh(open_box)
+    assert report.holes_filled and report.watertight and fixed.volume == pytest.approx(0.04 * 0.05 * 0.06)
+    path = tmp_path / "open_box.obj"
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in open_box.vertices)
+                    + "".join(f"f {a + 1} {b + 1} {c + 1}\n" for a, b, c in open_box.faces))
+    obj = import_object(path, "other", mass=0.1).description
+    assert obj.mass_source == "mesh" and "holes filled" in obj.source["repair"]
+
+
+def test_list_survives_a_broken_imported_object(ufg_env, tmp_path, capsys):
+    import_object(_box_obj(tmp_path), "other", name="good_box", mass=0.1)
+    broken = ufg_env / "objects" / "broken_box"
+    broken.mkdir(parents=True)
+    (broken / "object.toml").write_text("[object]\nname = 'broken_box'\n")
+    assert main(["objects", "list"]) == 0
+    out = capsys.readouterr().out
+    assert "good_box" in out and "broken_box" in out and "cannot be loaded" in out

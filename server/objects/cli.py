@@ -11,6 +11,7 @@ import argparse
 import json
 from pathlib import Path
 
+from server.errors import UserError
 from server.objects.description import BUNDLED_DIR, CATEGORIES, ObjectDescription, list_objects, load_object
 
 
@@ -70,11 +71,16 @@ def _summary(obj: ObjectDescription) -> dict:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    rows = [_summary(load_object(n)) for n in list_objects()]
+    rows, broken = [], []
+    for name in list_objects():
+        try:
+            rows.append(_summary(load_object(name)))
+        except UserError as exc:  # one bad object.toml must not hide the others
+            broken.append({"name": name, "error": str(exc)})
     if args.json:
-        print(json.dumps(rows, indent=2))
+        print(json.dumps(rows + broken, indent=2))
         return 0
-    if not rows:
+    if not rows and not broken:
         print("no objects")
         return 0
     print(f"{'name':<24} {'category':<13} {'origin':<9} {'mass kg':>8}  {'size cm (x y z)':<20} {'parts':>5}  functional")
@@ -82,6 +88,8 @@ def cmd_list(args: argparse.Namespace) -> int:
         size = " ".join(f"{100 * v:.1f}" for v in r["size"])
         print(f"{r['name']:<24} {r['category']:<13} {r['origin']:<9} {r['mass']:>8.3f}  {size:<20} "
               f"{r['collision_parts']:>5}  {', '.join(r['functional_parts']) or '-'}")
+    for b in broken:
+        print(f"{b['name']:<24} cannot be loaded: {b['error']}")
     return 0
 
 

@@ -235,7 +235,7 @@ def _k2j_block_math(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     wm = kp[:, 9] - kp[:, 0]
     size = np.sqrt(np.sum(wm * wm, axis=-1))
     # the 20 bone vectors in the palm frame: V_j = sum_i B_i R_ij
-    B = kp[:, _BONE_CHILD] - kp[:, _BONE_PARENT]
+    B = kp[:, 1:] - kp[:, _BONE_PARENT]
     V = B[..., 0:1] * R[:, None, 0, :] + B[..., 1:2] * R[:, None, 1, :] + B[..., 2:3] * R[:, None, 2, :]
     bone2 = np.sum(V * V, axis=-1)
     lo, hi = PALM_SIZE_RANGE_M
@@ -301,7 +301,6 @@ def _k2j_block_math(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     return out, R, centre, size, ok
 
 
-_BONE_CHILD = np.arange(1, 21)
 _BONE_PARENT = np.array([0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19])
 _MIRROR = np.array([-1.0, 1.0, 1.0])
 
@@ -344,7 +343,7 @@ def _k2j_single(kp: np.ndarray, mirrored: bool) -> tuple[np.ndarray, np.ndarray,
     yx, yy, yz = zy * xz - zz * xy, zz * xx - zx * xz, zx * xy - zy * xx
     R = np.array([[[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]]])
     # the 20 bone vectors (wrist -> ray base, then the three segments of each ray) in the palm frame
-    V = ((kp[_BONE_CHILD] - kp[_BONE_PARENT]) @ R[0]).tolist()
+    V = ((kp[1:] - kp[_BONE_PARENT]) @ R[0]).tolist()
     out = [0.0] * 20
     prior = _FIT_PRIOR * size * size
     mu = _PLANE_WEIGHT

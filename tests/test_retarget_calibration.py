@@ -94,6 +94,7 @@ def test_recovers_known_W_and_b_exactly_without_noise():
     assert "thumb" not in calib.residuals  # no sample sets the thumb: its block is kept
     np.testing.assert_allclose(calib.blocks["thumb"].W, np.eye(4))
     assert calib.sample_count == 40 and calib.hand == "twofinger" and calib.hand_version == 3
+    assert calib.joint_rms < 1e-9
     np.testing.assert_allclose(calib.J, np.eye(6))
 
 
@@ -316,6 +317,12 @@ def test_store_versions_activation_and_round_trip(ufg_env):
     np.testing.assert_array_equal(back.J, c1.J)
     activate_calibration("twofinger", 2)
     assert active_version("twofinger") == 2 and active_calibration("twofinger").author == "bob"
+    assert active_calibration("twofinger").joint_rms == pytest.approx(c2.residuals["index"].joint_rms)
+    from server.retarget import Retargeter
+
+    assert Retargeter.for_hand(desc).calibration_version == 2
+    assert Retargeter.for_hand(desc, calibration="default").calibration_version == 0
+    assert Retargeter.for_hand(desc, calibration=1).calibration_version == 1
     jam = JointMapping.from_description(desc, active_calibration("twofinger"))
     np.testing.assert_allclose(jam.W[4:, 5:8], c2.blocks["index"].W)
     activate_calibration("twofinger", 0)

@@ -81,6 +81,17 @@ class Calibration:
     actuator_names: list[str] = field(default_factory=list)
     note: str = ""
 
+    @property
+    def joint_rms(self) -> float | None:
+        """Joint RMS (radians) over every fitted finger, weighted by each finger's samples x joints (one number for
+        a database row's ``residual``); None when nothing was fitted."""
+        num = den = 0.0
+        for finger, fit in self.residuals.items():
+            k = fit.samples * len(self.blocks[finger].robot) if finger in self.blocks else fit.samples
+            num += fit.joint_rms**2 * k
+            den += k
+        return float(np.sqrt(num / den)) if den else None
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "format": CALIBRATION_FORMAT,

@@ -104,6 +104,11 @@ class Retargeter:
         self._uhi = np.ascontiguousarray(self.actuation.actuator_ranges[:, 1])
         self._warned = False
 
+    @property
+    def calibration_version(self) -> int:
+        """The calibration version in use (0 = the hand description's own blocks): store it with every grasp."""
+        return int(getattr(self.calibration, "version", 0) or 0) if self.calibration is not None else 0
+
     @classmethod
     def for_hand(cls, desc: Any, calibration: Any = "active", on_mismatch: str = "error") -> Retargeter:
         """The retargeter the studio uses for ``desc``: its active calibration from the store (``"active"``), none

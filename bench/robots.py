@@ -49,43 +49,46 @@ def timed(fn, repeat: int = 5) -> float:
     return statistics.median(times)
 
 
+def bench_hand(name: str) -> None:
+    desc = load_hand(name)
+
+    def cold() -> None:
+        robot_model._MODEL_CACHE.clear()
+        compile_hand(desc)
+
+    raw = timed(lambda: mujoco.MjModel.from_xml_path(str(desc.model_path)))
+    emit(
+        f"{name}: compile_hand cold",
+        timed(cold, 3) * 1e3,
+        "ms",
+        raw * 1e3,
+        "MjModel.from_xml_path of the same file",
+    )
+    emit(
+        f"{name}: load_hand warm (cached model)",
+        timed(lambda: load_hand(name), 10) * 1e3,
+        "ms",
+        target="<= 50 ms",
+    )
+    emit(f"{name}: mount_on_base + compile", timed(lambda: mount_on_base(desc).compile(), 3) * 1e3, "ms")
+    left = mirror_hand(desc)
+
+    def mirrored() -> None:
+        robot_model._MODEL_CACHE.clear()
+        compile_hand(left)
+
+    emit(
+        f"{name}: mirrored left hand compile cold",
+        timed(mirrored, 3) * 1e3,
+        "ms",
+        timed(cold, 3) * 1e3,
+        "right hand compile cold",
+    )
+
+
 def main() -> None:
     for name in list_hands():
-        desc = load_hand(name)
-
-        def cold() -> None:
-            robot_model._MODEL_CACHE.clear()
-            compile_hand(desc)
-
-        raw = timed(lambda: mujoco.MjModel.from_xml_path(str(desc.model_path)))
-        emit(
-            f"{name}: compile_hand cold",
-            timed(cold, 3) * 1e3,
-            "ms",
-            raw * 1e3,
-            "MjModel.from_xml_path of the same file",
-        )
-        emit(
-            f"{name}: load_hand warm (cached model)",
-            timed(lambda: load_hand(name), 10) * 1e3,
-            "ms",
-            target="<= 50 ms",
-        )
-        emit(f"{name}: mount_on_base + compile", timed(lambda: mount_on_base(desc).compile(), 3) * 1e3, "ms")
-        left = mirror_hand(desc)
-
-        def mirrored() -> None:
-            robot_model._MODEL_CACHE.clear()
-            compile_hand(left)
-
-        emit(
-            f"{name}: mirrored left hand compile cold",
-            timed(mirrored, 3) * 1e3,
-            "ms",
-            timed(cold, 3) * 1e3,
-            "right hand compile cold",
-        )
-
+        bench_hand(name)
     rng = np.random.default_rng(0)
     q = rng.normal(size=(2000, 4))
     Rs = Rotation.from_quat(q / np.linalg.norm(q, axis=1, keepdims=True)).as_matrix()

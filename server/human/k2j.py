@@ -10,10 +10,10 @@ off their straight-finger direction, measured on the real recording; from the wr
 Fingers (index, middle, ring, little), keypoints MCP, PIP, DIP, tip; phalanx vectors ``v1, v2, v3``:
 
 * ``*_mcp_abd``: signed angle, in the palm plane, from the reference to the finger's direction ``d`` there. ``d`` is
-  the palm-plane projection of the proximal phalanx ``v1``; because the three phalanges share one flexion plane
-  (which contains the palm normal), ``d`` is fitted to the projections of all three, so it stays defined in a fist
-  where ``v1`` alone points along the normal. Positive = *away from the middle finger* (radial for index and middle,
-  ulnar for ring and little).
+  the palm-plane projection of the proximal phalanx ``v1``, refined by the PIP and DIP bend planes (which contain
+  the palm normal for a planar finger): a line fit to ``xy(v1)`` and to the planes' traces on the palm plane (see
+  ``_PLANE_WEIGHT``), so it stays defined in a fist where ``v1`` alone points along the normal. Positive = *away
+  from the middle finger* (radial for index and middle, ulnar for ring and little).
 * ``*_mcp_flex``: angle from ``d`` (in the palm plane) to ``v1``; ``*_pip_flex``: from ``v1`` to ``v2``;
   ``*_dip_flex``: from ``v2`` to ``v3``; all measured in the finger's flexion plane (spanned by ``d`` and the palm
   normal), positive = flexion (towards the palm), negative = hyperextension.
@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from server.human.keypoints import (
+    BONE_PARENTS,
     MIN_BONE_FRACTION,
     MIN_PALM_SINE,
     PALM_SIZE_RANGE_M,
@@ -88,8 +89,8 @@ _RANGES_DEG: dict[str, tuple[float, float]] = {
 
 ANATOMICAL_RANGES: np.ndarray = np.radians(np.array([_RANGES_DEG[n] for n in HUMAN_JOINT_NAMES]))
 """``(20, 2)`` ``[lo, hi]`` radians per angle, rows in :data:`HUMAN_JOINT_NAMES` order: the range of motion of an
-adult hand (active motion plus a margin for passive hyperextension), in this module's angle definitions. Table with
-sources in ``docs/human.md``."""
+adult hand (active motion plus a margin for passive hyperextension), in this module's angle definitions (MCP flexion from the
+palm plane, MediaPipe keypoints). Table, with the clinical ranges for comparison, in ``docs/human.md``."""
 ANATOMICAL_RANGES.setflags(write=False)
 
 ABDUCTION_SIGN: tuple[float, ...] = (1.0, 1.0, 1.0, -1.0, -1.0)
@@ -301,7 +302,7 @@ def _k2j_block_math(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray,
     return out, R, centre, size, ok
 
 
-_BONE_PARENT = np.array([0, 1, 2, 3, 0, 5, 6, 7, 0, 9, 10, 11, 0, 13, 14, 15, 0, 17, 18, 19])
+_BONE_PARENT = BONE_PARENTS  # bone i runs from keypoint _BONE_PARENT[i] to keypoint i + 1
 _MIRROR = np.array([-1.0, 1.0, 1.0])
 
 

@@ -57,6 +57,11 @@ def test_bundled_object_compiles_as_free_body(name):
     # MuJoCo's principal inertia equals the eigenvalues of the description's full inertia
     assert np.allclose(np.sort(model.body_inertia[body.id]), np.linalg.eigvalsh(obj.inertia), rtol=1e-6)
     assert np.allclose(model.body_ipos[body.id], obj.com, atol=1e-9)
+    # and the full tensor (off-diagonal terms included) is what MuJoCo uses: R diag(I) R^T
+    rot = np.zeros(9)
+    mujoco.mju_quat2Mat(rot, model.body_iquat[body.id])
+    rot = rot.reshape(3, 3)
+    assert np.allclose(rot @ np.diag(model.body_inertia[body.id]) @ rot.T, obj.inertia, atol=1e-9)
 
 
 @pytest.mark.parametrize("name", BUNDLED)

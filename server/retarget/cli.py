@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -230,16 +231,21 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     result, valid, errors = retargeter.retarget_frames(kp, handedness)
     quats = rotation_to_quat_wxyz(result.palm_R) if args.palm else None
     row_of = {int(t): k for k, t in enumerate(valid)}
-    with open(args.out, "w") if args.out else contextlib.nullcontext(sys.stdout) as out:
-        for t in range(kp.shape[0]):
-            if t in row_of:
-                k = row_of[t]
-                line = {"frame": t, **result.frame(k)}
-                if quats is not None:
-                    line["palm"] = {"pos": result.palm_T[k].tolist(), "quat_wxyz": quats[k].tolist()}
-            else:
-                line = {"frame": t, "error": file_errors.get(t) or errors.get(t, "invalid frame")}
-            out.write(json.dumps(line) + "\n")
+    try:
+        with open(args.out, "w") if args.out else contextlib.nullcontext(sys.stdout) as out:
+            for t in range(kp.shape[0]):
+                if t in row_of:
+                    k = row_of[t]
+                    line = {"frame": t, **result.frame(k)}
+                    if quats is not None:
+                        line["palm"] = {"pos": result.palm_T[k].tolist(), "quat_wxyz": quats[k].tolist()}
+                else:
+                    line = {"frame": t, "error": file_errors.get(t) or errors.get(t, "invalid frame")}
+                out.write(json.dumps(line) + "\n")
+            out.flush()
+    except BrokenPipeError:  # `ufg retarget ... | head`: the reader has all it wants
+        sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - stays open so the interpreter's final flush is quiet
+        return 0
     version = getattr(calib, "version", 0) if calib is not None else 0
     print(f"retargeted {len(valid)}/{kp.shape[0]} frames to {desc.name} (calibration v{version})"
           + (f"; {len(errors)} invalid frames" if errors else "")

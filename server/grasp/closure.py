@@ -32,7 +32,8 @@ from scipy.spatial._qhull import _Qhull
 from server.grasp.errors import GraspInputError
 
 CLOSURE_TOL = 1e-9
-"""Force closure needs epsilon > ``CLOSURE_TOL * s`` (``s`` the largest wrench norm): "strictly inside"."""
+"""Force closure needs epsilon > ``CLOSURE_TOL * s``, ``s`` the largest absolute wrench component (the origin
+strictly inside the hull)."""
 
 CERTIFY_TOL = 1e-12
 """A wrench no further than ``CERTIFY_TOL * s`` beyond a facet counts as on it (qhull's own round-off ~1e-15)."""
@@ -75,8 +76,8 @@ def check_wrenches(wrenches: object) -> np.ndarray:
 
 
 def _scale(W: np.ndarray) -> float:
-    """The largest wrench norm (tolerances are relative to it)."""
-    return float(np.sqrt(np.max(np.einsum("ij,ij->i", W, W)))) if W.shape[0] else 0.0
+    """The largest absolute wrench component (tolerances are relative to it)."""
+    return float(np.max(np.abs(W))) if W.shape[0] else 0.0
 
 
 def _degenerate(W: np.ndarray, scale: float) -> ClosureResult | None:
@@ -130,19 +131,29 @@ def plain_hull_closure(wrenches: object) -> ClosureResult:
     return ClosureResult(closed, eps if closed else 0.0, hull.equations[nearest, :6].copy(), "plain_hull")
 
 
-def _cover_null_space(W: np.ndarray, chosen: np.ndarray) -> bool:
-    """Add to ``chosen`` the extreme wrenches along directions that ``W[chosen]`` does not span affinely."""
-    P = W[chosen]
-    centred = P - P.mean(axis=0)
-    _, s, vt = np.linalg.svd(centred, full_matrices=centred.shape[0] < 6)
-    rank = int(np.sum(s > 1e-9 * max(float(s[0]) if s.size else 0.0, 1e-300)))
-    if rank >= 6 and P.shape[0] >= 7:
-        return False
-    null = vt[rank:]
-    support = W @ np.vstack([null, -null]).T
-    before = int(chosen.sum())
-    chosen[np.argmax(support, axis=0)] = True
-    return int(chosen.sum()) > before
+def _complete_affinely(W: np.ndarray, chosen: np.ndarray, tol: float) -> np.ndarray | None:
+    """Add to ``chosen`` the extreme wrenches along the directions ``W[chosen]`` does not span affinely.
+
+    Returns ``None`` once ``W[chosen]`` spans R^6 affinely, or a unit direction ``v`` along which all of ``W`` is
+    flat (``W @ v`` constant to ``tol``): then ``hull(W)`` has no interior and there is no force closure.
+    """
+    for _ in range(7):
+        P = W[chosen]
+        centred = P - P.mean(axis=0)
+        _, s, vt = np.linalg.svd(centred, full_matrices=centred.shape[0] < 6)
+        rank = int(np.sum(s > tol))
+        if rank >= 6:
+            return None
+        null = vt[rank:]
+        along = W @ null.T  # (k, 6 - rank)
+        spread = along.max(axis=0) - along.min(axis=0)
+        flat = np.flatnonzero(spread <= 2.0 * tol)
+        if flat.size:
+            v = null[flat[0]]
+            return -v if float(np.mean(W @ v)) > 0.0 else v
+        chosen[np.argmax(along, axis=0)] = True
+        chosen[np.argmin(along, axis=0)] = True
+    return None
 
 
 def hull_closure(wrenches: object) -> ClosureResult:
@@ -152,31 +163,39 @@ def hull_closure(wrenches: object) -> ClosureResult:
     a subset.
     """
     W = check_wrenches(wrenches)
-    scale = _scale(W)
+    if W.shape[0] < 7:
+        return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
+    support = W @ _PROBE_DIRECTIONS.T
+    h = support.max(axis=0)
+    scale = float(h[: _AXES.shape[0]].max())  # max |W_ij|: the +-axis supports
+    if scale <= 0.0:
+        return _degenerate(W, 0.0)  # type: ignore[return-value]
     closure_tol = CLOSURE_TOL * scale
     certify_tol = CERTIFY_TOL * scale
-    if W.shape[0] >= 7 and scale > 0.0:
-        # Cheap exact rejection first: a direction along which no wrench has a positive component.
-        mean = W.mean(axis=0)
-        norm = float(np.sqrt(mean @ mean))
-        directions = np.vstack([_PROBE_DIRECTIONS, -mean / norm]) if norm > 0.0 else _PROBE_DIRECTIONS
-        support = W @ directions.T
-        h = support.max(axis=0)
-        weakest = int(np.argmin(h))
-        if h[weakest] <= closure_tol:
-            return ClosureResult(False, 0.0, directions[weakest].copy(), "probe")
-    degenerate = _degenerate(W, scale)
-    if degenerate is not None:
-        return degenerate
+    # Cheap exact rejection first: a direction along which no wrench has a positive component.
+    weakest = int(np.argmin(h))
+    if h[weakest] <= closure_tol:
+        return ClosureResult(False, 0.0, _PROBE_DIRECTIONS[weakest].copy(), "probe")
+    mean = W.mean(axis=0)
+    along_mean = W @ mean
+    norm = float(np.sqrt(mean @ mean))
+    if norm > 0.0 and -float(along_mean.min()) <= closure_tol * norm:
+        return ClosureResult(False, 0.0, -mean / norm, "probe")
 
     chosen = np.zeros(W.shape[0], dtype=bool)
     chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
-    while _cover_null_space(W, chosen):
-        pass
-    for _ in range(W.shape[0]):
+    completed = False
+    for _ in range(W.shape[0] + 1):
         try:
             normals, offsets = _qhull_facets(W[chosen], b"Q0")
         except QhullError:
+            if not completed:
+                # Seed (or W itself) not full-dimensional: complete it once, or prove W flat.
+                completed = True
+                flat = _complete_affinely(W, chosen, closure_tol)
+                if flat is not None:
+                    return ClosureResult(False, 0.0, flat, "rank")
+                continue
             try:
                 normals, offsets = _qhull_facets(W[chosen], b"Qx")
             except QhullError:
@@ -185,31 +204,30 @@ def hull_closure(wrenches: object) -> ClosureResult:
         if open_facets.size:
             # Origin outside (or on) hull(S). A facet no wrench passes is a facet of hull(W): no force closure.
             candidates = open_facets
-        else:
+        elif offsets.size > _FACETS_PER_STEP:
             # Only the facets nearest the origin can bound epsilon; look at those first.
-            if offsets.size > _FACETS_PER_STEP:
-                candidates = np.argpartition(offsets, _FACETS_PER_STEP)[:_FACETS_PER_STEP]
-                candidates = candidates[np.argsort(offsets[candidates])]
-            else:
-                candidates = np.argsort(offsets)
+            candidates = np.argpartition(offsets, _FACETS_PER_STEP)[:_FACETS_PER_STEP]
+            candidates = candidates[np.argsort(offsets[candidates])]
+        else:
+            candidates = np.argsort(offsets)
         beyond = W @ normals[candidates].T - offsets[candidates]  # > 0 where a wrench is outside the facet
         worst = beyond.max(axis=0)
         if open_facets.size:
             certified = np.flatnonzero(worst <= certify_tol)
             if certified.size:
                 return ClosureResult(False, 0.0, normals[candidates[certified[0]]].copy(), "cutting_plane")
-            grow = np.arange(candidates.size)
+            grow = slice(None)
         else:
             if worst[0] <= certify_tol:
                 nearest = int(candidates[0])
                 return ClosureResult(True, float(offsets[nearest]), normals[nearest].copy(), "cutting_plane")
             # h_W(a) = offset + worst bounds epsilon from above; facets below that bound need their violators.
             upper = float(np.min(offsets[candidates] + np.maximum(worst, 0.0)))
-            grow = np.flatnonzero((offsets[candidates] < upper) & (worst > certify_tol))
-        before = int(chosen.sum())
-        chosen[np.argmax(beyond[:, grow], axis=0)] = True
-        if int(chosen.sum()) == before:
+            grow = (offsets[candidates] < upper) & (worst > certify_tol)
+        added = np.argmax(beyond[:, grow], axis=0)
+        if np.all(chosen[added]):
             break
+        chosen[added] = True
     result = plain_hull_closure(W)
     return ClosureResult(
         result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"

@@ -271,9 +271,14 @@ def _solve_block(
     res = minimize(fun, start.ravel(), jac=jac, constraints=constraints, method="SLSQP",
                    options={"maxiter": 500, "ftol": 1e-12})
     P_new = res.x.reshape(r, h + 1)
-    if not np.all(np.isfinite(P_new)):
-        raise RetargetError(f"finger {finger}: the constrained fit did not converge ({res.message})", code="singular")
-    return P_new, not feasible
+    slack = np.concatenate([D @ res.x - lo_v, hi_v - D @ res.x]) if np.all(np.isfinite(res.x)) else np.array([-1.0])
+    if slack.min() < -1e-6:
+        raise RetargetError(
+            f"finger {finger}: the constrained fit did not converge ({res.message}); check the samples for "
+            f"contradictory postures or use a regularization",
+            code="singular",
+        )
+    return P_new, bool(not feasible or slack.min() < 1e-7)
 
 
 def _feasible_start(P: np.ndarray, A_all: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:

@@ -12,6 +12,7 @@ Frames and units are described in :mod:`server.objects.description` and ``docs/o
 """
 
 from server.objects.check import SettleResult, settle_on_plane
+from server.objects.decompose import DecompositionParams
 from server.objects.description import (
     CATEGORIES,
     FunctionalRegion,
@@ -26,6 +27,7 @@ from server.objects.mjcf import ObjectElements, add_object_to_spec, compile_obje
 
 __all__ = [
     "CATEGORIES",
+    "DecompositionParams",
     "FunctionalRegion",
     "ImportResult",
     "ObjectDescription",

@@ -1,0 +1,377 @@
+"""The in-memory registry of live annotation sessions (one ``FramePipeline`` each, one worker thread each).
+
+A live session is the running half of a ``sessions`` database row: the MuJoCo scene of its hand and object, the
+K2J -> JAM -> RTJ -> MuJoCo -> force-closure pipeline (``server.pipeline.FramePipeline``) and a worker thread that
+processes keypoint frames. Frames are *submitted* into a one-slot mailbox: when the worker is busy a newer frame
+replaces the waiting one (the stale frame is dropped and counted), so the annotator always sees the newest hand pose
+and latency never grows under load. ``mj_step`` releases the GIL, so the worker never blocks the event loop.
+
+Each processed frame is published to the session's subscribers (the stream's owner connection, the viewer, ...) as
+a :class:`FrameUpdate` from the worker thread; subscribers must return quickly (hand the update to their own loop).
+
+One owner per session: :meth:`LiveSession.claim_stream` lets exactly one WebSocket feed a session at a time.
+
+Public: :class:`SessionRegistry` (``app.state.sessions``), :class:`LiveSession`, :class:`FrameUpdate`,
+:class:`KeypointFrame`.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server.errors import ConflictError, NotFoundError, UserError
+
+Subscriber = Callable[["FrameUpdate"], None]
+
+
+class SessionClosedError(ConflictError):
+    code = "session_closed"
+
+
+@dataclass(frozen=True)
+class KeypointFrame:
+    """One frame from a client: ``keypoints`` (21, 3) metres in ``frame`` (``camera|world|wrist``), the client's
+    ``seq`` (strictly increasing per stream) and time ``t`` (seconds, the client's clock), ``handedness``
+    (``right|left``), and ``received`` (``time.perf_counter()`` when the server got it, for latency)."""
+
+    seq: int
+    keypoints: np.ndarray
+    t: float = 0.0
+    frame: str = "camera"
+    handedness: str = "right"
+    received: float = field(default_factory=time.perf_counter)
+
+
+@dataclass
+class FrameUpdate:
+    """A processed frame: the pipeline's ``result`` (``server.pipeline.FrameResult``), the frame it came from,
+    ``latency_ms`` (server receive -> result ready) and ``dropped`` (frames dropped so far in this session)."""
+
+    session_id: int
+    frame: KeypointFrame
+    result: Any
+    latency_ms: float
+    dropped: int
+
+    def to_message(self) -> dict[str, Any]:
+        """The stream's reply (``docs/api.md``): seq, joint values by name, actuator targets u, base (palm) pose,
+        contacts, force closure, epsilon, latency; or an ``error`` for a frame the pipeline rejected."""
+        r = self.result
+        if not r.ok:
+            return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
+        st = r.state.to_dict()
+        return {
+            "seq": self.frame.seq,
+            "t": self.frame.t,
+            "q": st["q"],
+            "u": [float(x) for x in r.u],
+            "base_pose": st["base_pose"],
+            "object_pose": st["object_pose"],
+            "contacts": [c.to_dict() for c in r.contacts],
+            "fingers": list(r.fingers),
+            "force_closure": bool(r.force_closure),
+            "epsilon": float(r.epsilon),
+            "penetration": float(r.max_penetration),
+            "latency_ms": round(self.latency_ms, 4),
+            "dropped": self.dropped,
+        }
+
+
+@dataclass(frozen=True)
+class SessionInfo:
+    """What the API says about a live session."""
+
+    id: int
+    owner_id: int
+    owner: str
+    hand: str
+    object: str
+    calibration_version: int
+    handedness: str
+    frames_processed: int
+    frames_dropped: int
+    streaming: bool
+    created_at: float
+
+
+class LiveSession:
+    """A running session: ``pipeline`` (guarded by ``lock``), the newest-frame mailbox and the worker thread.
+
+    ``owner_id`` is the annotator who created it (only they, or an admin, may stream to it or capture from it).
+    """
+
+    def __init__(
+        self,
+        session_id: int,
+        owner_id: int,
+        owner_name: str,
+        pipeline: Any,
+        hand: str,
+        obj: str,
+        calibration_version: int,
+        handedness: str = "right",
+    ) -> None:
+        self.id = int(session_id)
+        self.owner_id = int(owner_id)
+        self.owner_name = owner_name
+        self.pipeline = pipeline
+        self.hand = hand
+        self.object = obj
+        self.calibration_version = int(calibration_version)
+        self.handedness = handedness
+        self.created_at = time.time()
+        self.lock = threading.RLock()  # held while the pipeline steps or a capture snapshots it
+        self.last_update: FrameUpdate | None = None  # the newest processed frame (ok or not)
+        self.last_good: FrameUpdate | None = None  # the newest frame the pipeline accepted
+        self.frames_processed = 0
+        self.frames_dropped = 0
+        self._mailbox: KeypointFrame | None = None
+        self._cv = threading.Condition()
+        self._subscribers: dict[int, Subscriber] = {}
+        self._sub_ids = itertools.count(1)
+        self._sub_lock = threading.Lock()
+        self._closed = False
+        self._stream_owner: object | None = None
+        self._thread = threading.Thread(target=self._run, name=f"ufg-session-{self.id}", daemon=True)
+        self._thread.start()
+
+    # -- frames -------------------------------------------------------------------------------------------------
+    def submit(self, frame: KeypointFrame) -> bool:
+        """Queue ``frame`` for the worker. Returns False when it replaced a frame still waiting (that one is
+        dropped: newest wins)."""
+        with self._cv:
+            if self._closed:
+                raise SessionClosedError(f"session {self.id} is closed")
+            replaced = self._mailbox is not None
+            if replaced:
+                self.frames_dropped += 1
+            self._mailbox = frame
+            self._cv.notify()
+        return not replaced
+
+    def process_now(self, frame: KeypointFrame) -> FrameUpdate:
+        """Process ``frame`` in the calling thread (tests, benchmarks, ``ufg sim``-like tools); publishes it too."""
+        return self._process(frame)
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._mailbox is None and not self._closed:
+                    self._cv.wait()
+                if self._closed:
+                    return
+                frame, self._mailbox = self._mailbox, None
+            try:
+                self._process(frame)
+            except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the session's worker)
+                self._publish_error(frame, exc)
+
+    def _process(self, frame: KeypointFrame) -> FrameUpdate:
+        with self.lock:
+            result = self.pipeline.process(frame.keypoints, index=frame.seq, handedness=frame.handedness)
+            self.frames_processed += 1
+            update = FrameUpdate(
+                self.id, frame, result, (time.perf_counter() - frame.received) * 1e3, self.frames_dropped
+            )
+            self.last_update = update
+            if result.ok:
+                self.last_good = update
+        self._publish(update)
+        return update
+
+    def _publish(self, update: FrameUpdate) -> None:
+        with self._sub_lock:
+            subs = list(self._subscribers.values())
+        for fn in subs:
+            try:
+                fn(update)
+            except Exception:  # noqa: BLE001 (a broken subscriber must not stop the others)
+                pass
+
+    def _publish_error(self, frame: KeypointFrame, exc: Exception) -> None:
+        from server.pipeline import FrameResult
+
+        reason = str(exc) if isinstance(exc, UserError) else f"internal error: {type(exc).__name__}: {exc}"
+        self._publish(FrameUpdate(self.id, frame, FrameResult(index=frame.seq, ok=False, error=reason), 0.0,
+                                  self.frames_dropped))
+
+    # -- subscribers ----------------------------------------------------------------------------------------------
+    def subscribe(self, callback: Subscriber) -> Callable[[], None]:
+        """Call ``callback(FrameUpdate)`` (from the worker thread) for every processed frame; returns the
+        function that unsubscribes."""
+        with self._sub_lock:
+            sid = next(self._sub_ids)
+            self._subscribers[sid] = callback
+
+        def unsubscribe() -> None:
+            with self._sub_lock:
+                self._subscribers.pop(sid, None)
+
+        return unsubscribe
+
+    # -- the one stream owner -----------------------------------------------------------------------------------
+    def claim_stream(self, token: object) -> bool:
+        """Make ``token`` (any object identifying a connection) the stream owner; False if another one holds it."""
+        with self._cv:
+            if self._closed or (self._stream_owner is not None and self._stream_owner is not token):
+                return False
+            self._stream_owner = token
+            return True
+
+    def release_stream(self, token: object) -> None:
+        with self._cv:
+            if self._stream_owner is token:
+                self._stream_owner = None
+
+    @property
+    def streaming(self) -> bool:
+        return self._stream_owner is not None
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the worker (a frame in progress finishes first) and drop the subscribers."""
+        with self._cv:
+            self._closed = True
+            self._mailbox = None
+            self._cv.notify_all()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout)
+        with self._sub_lock:
+            self._subscribers.clear()
+
+    def info(self) -> SessionInfo:
+        return SessionInfo(
+            id=self.id,
+            owner_id=self.owner_id,
+            owner=self.owner_name,
+            hand=self.hand,
+            object=self.object,
+            calibration_version=self.calibration_version,
+            handedness=self.handedness,
+            frames_processed=self.frames_processed,
+            frames_dropped=self.frames_dropped,
+            streaming=self.streaming,
+            created_at=self.created_at,
+        )
+
+
+def build_pipeline(hand: str, obj: str, calibration: int | str = "active", handedness: str = "right") -> Any:
+    """The live pipeline for ``hand`` (name; ``<name>_left`` for the mirrored variant) on ``obj`` (name):
+    scene in annotation mode (object held by the weld until the lift test), the store's active calibration
+    (or version ``calibration``; 0 = the description's mapping), 8 MuJoCo substeps per frame."""
+    from server.pipeline import FramePipeline
+    from server.retarget import Retargeter
+    from server.robots import load_hand
+    from server.sim import build_scene
+
+    desc = load_hand(hand)
+    scene = build_scene(desc, obj)
+    retargeter = Retargeter.for_hand(desc, calibration=calibration)
+    return FramePipeline(scene, retargeter=retargeter, handedness=handedness)
+
+
+class SessionRegistry:
+    """All live sessions of a server process (``app.state.sessions``). Thread-safe.
+
+    ``create`` builds the pipeline (MuJoCo compile, ~0.3 s) and starts its worker; ``get`` / ``close`` by id;
+    ``subscribe(id, callback)`` for the viewer; ``on_create(callback)`` tells a watcher (the viewer) about new
+    sessions. ``max_sessions`` bounds the memory a server can be made to spend.
+    """
+
+    def __init__(self, max_sessions: int = 64) -> None:
+        self.max_sessions = int(max_sessions)
+        self._sessions: dict[int, LiveSession] = {}
+        self._lock = threading.Lock()
+        self._create_hooks: list[Callable[[LiveSession], None]] = []
+        self._close_hooks: list[Callable[[LiveSession], None]] = []
+
+    def create(
+        self,
+        session_id: int,
+        owner_id: int,
+        owner_name: str,
+        hand: str,
+        obj: str,
+        calibration: int | str = "active",
+        handedness: str = "right",
+        pipeline: Any | None = None,
+    ) -> LiveSession:
+        with self._lock:
+            if session_id in self._sessions:
+                raise ConflictError(f"session {session_id} is already live")
+            if len(self._sessions) >= self.max_sessions:
+                raise ConflictError(
+                    f"the server already runs {self.max_sessions} live sessions: close one first",
+                    code="too_many_sessions",
+                )
+        pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness)
+        cal_version = int(getattr(pipe.retargeter, "calibration_version", 0) or 0)
+        live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness)
+        with self._lock:
+            self._sessions[session_id] = live
+            hooks = list(self._create_hooks)
+        for hook in hooks:
+            try:
+                hook(live)
+            except Exception:  # noqa: BLE001 (a watcher's failure must not fail the session)
+                pass
+        return live
+
+    def get(self, session_id: int) -> LiveSession:
+        with self._lock:
+            live = self._sessions.get(int(session_id))
+        if live is None:
+            raise NotFoundError(f"no live session {session_id} (closed, or the server restarted: create a new one)")
+        return live
+
+    def find(self, session_id: int) -> LiveSession | None:
+        with self._lock:
+            return self._sessions.get(int(session_id))
+
+    def list(self) -> list[LiveSession]:
+        with self._lock:
+            return list(self._sessions.values())
+
+    def close(self, session_id: int) -> bool:
+        """Stop and forget a live session; False when it was not live."""
+        with self._lock:
+            live = self._sessions.pop(int(session_id), None)
+            hooks = list(self._close_hooks)
+        if live is None:
+            return False
+        live.close()
+        for hook in hooks:
+            try:
+                hook(live)
+            except Exception:  # noqa: BLE001
+                pass
+        return True
+
+    def subscribe(self, session_id: int, callback: Subscriber) -> Callable[[], None]:
+        return self.get(session_id).subscribe(callback)
+
+    def on_create(self, callback: Callable[[LiveSession], None]) -> None:
+        with self._lock:
+            self._create_hooks.append(callback)
+
+    def on_close(self, callback: Callable[[LiveSession], None]) -> None:
+        with self._lock:
+            self._close_hooks.append(callback)
+
+    def close_all(self) -> None:
+        for live in self.list():
+            self.close(live.id)
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._sessions)

@@ -74,7 +74,7 @@ def test_import_show_check_remove(capsys, ufg_env):
     code, out, _ = run(capsys, "hands", "import", str(path), "--name", "hnu_cli", "--json")
     assert code == 0
     doc = json.loads(out)
-    assert doc["fingers"]["thumb"] == "th_dis_link" and doc["dof"] == 20
+    assert doc["fingers"]["thumb"] == "thumb_tip" and doc["dof"] == 20
     code, out, _ = run(capsys, "hands", "list")
     assert "hnu_cli" in out and "imported" in out
     code, out, _ = run(capsys, "hands", "check", "hnu_cli")

@@ -32,7 +32,9 @@ from server.robots import (
 from server.robots.base_pose import euler_xyz_to_matrix
 from tests.conftest import require_shared
 
-# name -> (source path in shared/data/hands, DoF, actuators, palm body, {finger: (tip, first joint, n joints)})
+# name -> (source path in shared/data/hands, DoF, actuators, palm body, {finger: (tip body, first joint, n joints)}).
+# Every one of these tip bodies sits on a joint (its origin is the DIP joint), so the importer adds a fingertip pad
+# "<finger>_tip" at the distal end of its geometry: a site in MJCF, a fixed child link in URDF.
 REAL_HANDS = {
     "shadow_menagerie": (
         ("shadow_hand_menagerie", "right_hand.xml"), 24, 20, "rh_palm",
@@ -92,10 +94,23 @@ def test_real_hand_detected_fingers_and_tips(store, name):
     assert desc.handedness == "right"
     assert desc.palm.body == palm_body
     assert list(desc.fingers) == list(fingers)
-    for f, (tip, first, count) in fingers.items():
-        assert desc.fingers[f].tip == tip, f
-        assert desc.fingers[f].joints[0] == first, f
-        assert len(desc.fingers[f].joints) == count, f
+    model = compile_hand(desc)
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    for f, (tip_body, first, count) in fingers.items():
+        spec = desc.fingers[f]
+        assert spec.tip == f"{f}_tip", f
+        assert spec.joints[0] == first, f
+        assert len(spec.joints) == count, f
+        if spec.tip_kind == "site":
+            assert model.body(model.site(spec.tip).bodyid[0]).name == tip_body
+            pad = data.site(spec.tip).xpos
+        else:
+            assert model.body(model.body(spec.tip).parentid[0]).name == tip_body
+            pad = data.body(spec.tip).xpos
+        assert spec.tip_kind == ("body" if name == "hnu_urdf" else "site")
+        # the pad is at the distal end, 2-6 cm beyond the finger's last joint
+        assert 0.02 < np.linalg.norm(pad - data.xanchor[model.joint(spec.joints[-1]).id]) < 0.06, f
     # the stored hand is self-contained and loads by name
     again = load_hand(name)
     assert again.model_path.is_relative_to(get_settings().hand_store / name)
@@ -340,3 +355,41 @@ def test_unknown_file_type(tmp_path, ufg_env):
 
 def _unused(_: Path) -> None:  # keep Path imported for type readers
     return None
+
+
+def test_zip_urdf_with_package_uri_dae_mesh_and_fixed_tip_link(tmp_path, ufg_env):
+    """A URDF zip as ROS packages ship it: package:// paths, a DAE mesh, a fingertip link on a fixed joint."""
+    import trimesh
+
+    dae = trimesh.exchange.dae.export_collada(trimesh.creation.box(extents=(0.016, 0.016, 0.04)))
+    inertial = '<inertial><mass value="0.02"/><inertia ixx="1e-6" iyy="1e-6" izz="1e-6" ixy="0" ixz="0" iyz="0"/></inertial>'
+    urdf = f"""<robot name="ros_finger">
+  <link name="palm">{inertial}<collision><geometry><box size="0.06 0.02 0.08"/></geometry></collision></link>
+  <link name="index_link">{inertial}
+    <visual><origin xyz="0 0 0.02"/><geometry><mesh filename="package://ros_finger/meshes/visual/link.dae"/></geometry></visual>
+    <collision><origin xyz="0 0 0.02"/><geometry><mesh filename="package://ros_finger/meshes/visual/link.dae"/></geometry></collision>
+  </link>
+  <link name="index_tip_link">{inertial}</link>
+  <link name="thumb_link">{inertial}<collision><origin xyz="0 0 0.02"/><geometry><box size="0.016 0.016 0.04"/></geometry></collision></link>
+  <joint name="index_joint" type="revolute"><parent link="palm"/><child link="index_link"/><origin xyz="0.01 0 0.05"/>
+    <axis xyz="1 0 0"/><limit lower="0" upper="1.5" effort="1" velocity="1"/></joint>
+  <joint name="index_tip_fixed" type="fixed"><parent link="index_link"/><child link="index_tip_link"/><origin xyz="0 0 0.04"/></joint>
+  <joint name="thumb_joint" type="revolute"><parent link="palm"/><child link="thumb_link"/><origin xyz="0.035 -0.02 0" rpy="0 0.7 0"/>
+    <axis xyz="1 0 0"/><limit lower="0" upper="1.2" effort="1" velocity="1"/></joint>
+</robot>"""
+    archive = tmp_path / "ros_finger.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("ros_finger/urdf/ros_finger.urdf", urdf)
+        zf.writestr("ros_finger/meshes/visual/link.dae", dae)
+    result = import_hand(archive)
+    assert result.path.name == "ros_finger"
+    assert any("converted link.dae to OBJ" in r for r in result.repairs)
+    assert any("package://ros_finger/meshes/visual/link.dae" in r for r in result.repairs)
+    desc = result.desc
+    assert (
+        desc.fingers["index"].tip == "index_tip_link"
+    )  # the fixed-joint fingertip link survived (fusestatic off)
+    assert desc.fingers["thumb"].tip == "thumb_tip"  # thumb_link sits on its joint: a pad link was added
+    model = compile_hand(desc)
+    assert model.nmesh == 1
+    assert check_hand(desc, model).ok

@@ -123,10 +123,14 @@ def test_mirrored_shadow_matches_menagerie_left_hand(shadow_real):
     mujoco.mj_kinematics(left_model, data)
     R, p = palm_pose_in_world(left_model, det.palm)
     ours = mirror_hand(shadow_real)
-    tl = tips_in_palm(ours, compile_hand(ours), compile_hand(ours).qpos0)
+    mo = compile_hand(ours)
+    do = mujoco.MjData(mo)
+    mujoco.mj_kinematics(mo, do)
+    Ro, po = palm_pose_in_world(mo, ours.palm)
     for f, spec in det.fingers.items():
         theirs = R.T @ (data.body(spec.tip).xpos - p)
-        np.testing.assert_allclose(tl[f], theirs, atol=2e-3)
+        mine = Ro.T @ (do.body(spec.tip.replace("lh_", "rh_")).xpos - po)
+        np.testing.assert_allclose(mine, theirs, atol=2e-3)
 
 
 @pytest.mark.parametrize("name", mirrored_pairs())

@@ -449,3 +449,41 @@ def _palm_geometry_points(model, data, body: int) -> np.ndarray:
             )
             pts.append(corners @ R.T + p)
     return np.concatenate(pts) if pts else np.zeros((0, 3))
+
+
+def fingertip_pads(
+    model: mujoco.MjModel, fingers: dict[str, FingerSpec]
+) -> dict[str, tuple[str, np.ndarray]]:
+    """Fingertip pad points for fingers whose tip is a body sitting on one of its own joints.
+
+    A body tip whose origin lies on a joint of its finger (Shadow's ``rh_ffdistal`` sits on the DIP joint, a one-link
+    finger's link on its only joint) is not at the fingertip and does not move with that joint. For those the pad is
+    the distal end of the body's geometry: the centroid of its geometry points within 2 mm of the farthest one along
+    the direction from the last joint to the geometry's centroid. Returns finger -> (body name, point in the body
+    frame, metres); the importer adds a site (MJCF) or a fixed link (URDF) there.
+    """
+    data = mujoco.MjData(model)
+    data.qpos[:] = model.qpos0
+    mujoco.mj_kinematics(model, data)
+    out: dict[str, tuple[str, np.ndarray]] = {}
+    for f, spec in fingers.items():
+        if spec.tip_kind != "body":
+            continue
+        bid = model.body(spec.tip).id
+        origin = data.xpos[bid]
+        anchors = [data.xanchor[model.joint(j).id] for j in spec.joints]
+        if min(np.linalg.norm(origin - a) for a in anchors) > 1e-3:
+            continue
+        pts = _palm_geometry_points(model, data, bid)
+        if not len(pts):
+            continue
+        last = anchors[-1]
+        d = pts.mean(axis=0) - last
+        if np.linalg.norm(d) < 1e-6:
+            d = origin - anchors[0]
+        d /= max(np.linalg.norm(d), 1e-12)
+        proj = (pts - last) @ d
+        pad = pts[proj >= proj.max() - 0.002].mean(axis=0)
+        R = data.xmat[bid].reshape(3, 3)
+        out[f] = (spec.tip, R.T @ (pad - origin))
+    return out

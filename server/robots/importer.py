@@ -44,7 +44,7 @@ from server.robots.description import (
     HandDescription,
     PalmFrame,
 )
-from server.robots.detect import Detection, detect_hand
+from server.robots.detect import Detection, detect_hand, fingertip_pads
 from server.robots.errors import HandModelError, HandValidationError, ImportRejectedError, MeshNotFoundError
 from server.robots.loader import actuator_ranges, joint_limits, load_hand
 from server.robots.model import (
@@ -321,6 +321,18 @@ def _build(staging, model_file, fmt, confined, name, fingers, tips, handedness) 
 
     overrides = _finger_overrides(model, fingers or {}, tips or {})
     detection = _detect(model, handedness, model_file, overrides, tips or {})
+    pads = {f: v for f, v in fingertip_pads(model, detection.fingers).items() if f not in (tips or {})}
+    if pads:
+        taken = _element_names(model)
+        new_tips = _add_tip_markers(out, fmt, pads, taken)
+        for f, (tip, kind) in new_tips.items():
+            detection.fingers[f] = FingerSpec(detection.fingers[f].joints, tip, kind)
+        repairs.append(
+            "added fingertip pads at the distal end of "
+            + ", ".join(f"{pads[f][0]} ({tip})" for f, (tip, _) in new_tips.items())
+            + ": those tip bodies sit on a joint"
+        )
+        model = compile_hand(_Ref(out, fmt))
     actuators = [model.actuator(a).name for a in range(model.nu)]
     generated = None
     if any(not a for a in actuators):
@@ -396,6 +408,44 @@ def _detect(model, handedness, model_file, overrides, tips) -> Detection:
                 f"--tip {f}=...: no {f} finger was detected; give --finger {f}=j1,j2,...", code="bad_option"
             )
     return det
+
+
+def _element_names(model) -> set[str]:
+    names = set()
+    for kind, count in ((mujoco.mjtObj.mjOBJ_BODY, model.nbody), (mujoco.mjtObj.mjOBJ_SITE, model.nsite),
+                        (mujoco.mjtObj.mjOBJ_JOINT, model.njnt), (mujoco.mjtObj.mjOBJ_GEOM, model.ngeom)):  # fmt: skip
+        names |= {mujoco.mj_id2name(model, kind, i) for i in range(count)}
+    return names
+
+
+def _add_tip_markers(
+    out: Path, fmt: str, pads: dict[str, tuple[str, np.ndarray]], taken: set[str]
+) -> dict[str, tuple[str, str]]:
+    """Write a site (MJCF) or a fixed child link (URDF) named ``<finger>_tip`` at each pad; returns finger -> (name, kind)."""
+    root = _parse(out)
+    result = {}
+    for f, (body, pos) in pads.items():
+        name = f"{f}_tip"
+        while name in taken:
+            name = "ufg_" + name
+        taken.add(name)
+        xyz = " ".join(f"{v:.6g}" for v in pos)
+        if fmt == "mjcf":
+            el = next((b for b in root.iter("body") if b.get("name") == body), None)
+            if el is None:
+                continue
+            etree.SubElement(el, "site", name=name, pos=xyz, size="0.004", group="4", rgba="1 0.3 0.3 0.5")
+            result[f] = (name, "site")
+        else:
+            link = etree.SubElement(root, "link", name=name)
+            link.tail = "\n"
+            joint = etree.SubElement(root, "joint", name=f"{name}_fixed", type="fixed")
+            etree.SubElement(joint, "parent", link=body)
+            etree.SubElement(joint, "child", link=name)
+            etree.SubElement(joint, "origin", xyz=xyz, rpy="0 0 0")
+            result[f] = (name, "body")
+    etree.ElementTree(root).write(str(out), xml_declaration=fmt == "urdf", encoding="utf-8")
+    return result
 
 
 def _finger_overrides(model, fingers: dict[str, list[str]], tips: dict[str, str]) -> dict[str, FingerSpec]:

@@ -573,3 +573,13 @@ def _flex_target(hand: Hand, a: int, fraction: float) -> float:
 
 def _max_penetration(data: mujoco.MjData) -> float:
     return max([-data.contact[i].dist for i in range(data.ncon)] + [0.0])
+
+
+@pytest.mark.parametrize("name", ["shadow", "hnu"])
+def test_unifucgrasp_exporter_uses_the_hand_toml_order(name):
+    """The exporter's joint order and the hand description's [export] list are one order, not two."""
+    from annotation_db.export import unifucgrasp
+
+    order = load(name).toml["export"]["unifucgrasp_joints"]
+    exporter = {"shadow": unifucgrasp.SHADOW_JOINTS, "hnu": unifucgrasp.HNU_JOINTS}[name]
+    assert list(exporter) == list(order)

@@ -127,7 +127,7 @@ def test_mirrored_shadow_matches_menagerie_left_hand(shadow_real):
     do = mujoco.MjData(mo)
     mujoco.mj_kinematics(mo, do)
     Ro, po = palm_pose_in_world(mo, ours.palm)
-    for f, spec in det.fingers.items():
+    for spec in det.fingers.values():
         theirs = R.T @ (data.body(spec.tip).xpos - p)
         mine = Ro.T @ (do.body(spec.tip.replace("lh_", "rh_")).xpos - po)
         np.testing.assert_allclose(mine, theirs, atol=2e-3)

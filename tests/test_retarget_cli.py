@@ -122,6 +122,25 @@ def test_record_fit_show_activate_retarget(recording, tmp_path, capsys, ufg_env)
 
     code, out, _ = run(capsys, "calibrate", "show", "inspire")
     assert code == 0 and "versions [1]" in out and "default (v0)" in out
+    # check on held-out postures: the fitted version maps them exactly, the default mapping does not
+    held_targets, _ = _targets(kp[100:], frames_wanted=6)
+    held_kp = tmp_path / "held.npy"
+    np.save(held_kp, kp[100:])
+    held = tmp_path / "held_targets.json"
+    held.write_text(json.dumps(held_targets))
+    held_samples = tmp_path / "held.json"
+    assert run(capsys, "calibrate", "record", "--hand", "inspire", "--keypoints", held_kp, "--targets", held,
+               "--out", held_samples)[0] == 0
+    code, out, err = run(capsys, "calibrate", "check", "inspire", held_samples, "--calibration", "1", "--json")
+    assert code == 0, err
+    fitted = json.loads(out)["residuals"]
+    code, out, _ = run(capsys, "calibrate", "check", "inspire", held_samples, "--calibration", "default", "--json")
+    default = json.loads(out)["residuals"]
+    for finger in ("index", "middle"):
+        assert fitted[finger]["samples"] == 6 and fitted[finger]["joint_rms"] < 1e-6
+        assert default[finger]["joint_rms"] > 0.01
+    code, out, _ = run(capsys, "calibrate", "check", "inspire", held_samples, "--calibration", "1")
+    assert code == 0 and "calibration v1 on 6 samples" in out
     code, out, _ = run(capsys, "calibrate", "show", "inspire", "--version", "1", "--json")
     assert json.loads(out)["calibration"]["author"] == "ada"
 

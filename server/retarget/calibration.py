@@ -479,6 +479,55 @@ def fit_calibration(
     )
 
 
+def evaluate_calibration(
+    desc: Any,
+    samples: CalibrationSamples,
+    calibration: Calibration | None = None,
+    tip_fk: TipFK | None = None,
+    human_palm_size: float | None = None,
+) -> dict[str, FingerFit]:
+    """How well ``calibration`` (None: the description's own blocks) maps ``samples`` it was not fitted on: per finger
+    the joint RMS / max error of ``clip(W x + b)`` against the robot targets and, with ``tip_fk``, the fingertip error
+    in mm against the samples' fingertip targets (measured, else the scaled human fingertips). ``limits_active`` says
+    whether any mapped output sits on a joint limit."""
+    samples.check_against(desc.joint_names, desc.limits, getattr(desc, "name", ""))
+    jam = JointMapping.from_description(desc, calibration)
+    index = {n: i for i, n in enumerate(desc.joint_names)}
+    rows_by: dict[str, np.ndarray] = {}
+    for f, block in jam.blocks.items():
+        cols = [HUMAN_INDEX[h] for h in block.human]
+        ok = np.all(np.isfinite(samples.human[:, cols]), axis=1)
+        ok &= np.all(np.isfinite(samples.robot_columns(block.robot)), axis=1)
+        if ok.any():
+            rows_by[f] = np.flatnonzero(ok)
+    if not rows_by:
+        raise RetargetError("no sample sets all the robot joints of any mapped finger", code="too_few_samples")
+    targets: dict[str, np.ndarray] = {}
+    if tip_fk is not None:
+        targets, _ = _tip_targets(samples, list(rows_by), rows_by, tip_fk, jam.blocks, human_palm_size)
+    report: dict[str, FingerFit] = {}
+    for f, rows in rows_by.items():
+        block = jam.blocks[f]
+        cols = [HUMAN_INDEX[h] for h in block.human]
+        limits = np.asarray(desc.limits, dtype=float)[[index[r] for r in block.robot]]
+        raw = samples.human[np.ix_(rows, cols)] @ block.W.T + block.b
+        pred = np.clip(raw, limits[:, 0], limits[:, 1])
+        err = pred - samples.robot_columns(block.robot)[rows]
+        fit = FingerFit(
+            samples=int(rows.size),
+            joint_rms=float(np.sqrt(np.mean(err**2))),
+            joint_max=float(np.max(np.abs(err))),
+            limits_active=bool(np.any((raw <= limits[:, 0] + 1e-7) | (raw >= limits[:, 1] - 1e-7))),
+        )
+        if f in targets:
+            ok = np.all(np.isfinite(targets[f][rows]), axis=1)
+            if ok.any():
+                d = np.linalg.norm(tip_fk(f, block.robot, pred[ok]) - targets[f][rows][ok], axis=1) * 1000.0
+                fit.fingertip_mm, fit.fingertip_max_mm = float(np.mean(d)), float(np.max(d))
+        report[f] = fit
+    return report
+
+
 def calibration_hand(desc: Any) -> str:
     """The name calibrations of ``desc`` are stored under: a mirrored variant (``inspire_left``) shares the
     calibrations of the hand it was mirrored from (same joint values, same ``W``, ``b``, ``J``)."""
@@ -602,6 +651,7 @@ __all__ = [
     "active_version",
     "calibration_hand",
     "check_calibration",
+    "evaluate_calibration",
     "fit_calibration",
     "human_fingertips",
     "list_calibrations",

@@ -1,4 +1,5 @@
-"""``ufg calibrate ...`` and ``ufg retarget``: fit, inspect and activate JAM calibrations; retarget keypoint files.
+"""``ufg calibrate ...`` and ``ufg retarget``: record, fit, check, show and activate JAM calibrations; retarget
+keypoint files.
 
 ``ufg retarget FILE --hand NAME [--out FILE]`` writes JSON lines, one per keypoint frame:
 ``{"frame": t, "joints": {name: rad}, "actuators": {name: value}, "residual": rad}``; a frame K2J rejects gives
@@ -157,6 +158,37 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_check(args: argparse.Namespace) -> int:
+    from server.retarget.calibration import FingerFit, evaluate_calibration
+    from server.retarget.samples import read_samples
+
+    desc = _load_hand(args.hand)
+    samples = read_samples(args.samples, handedness=args.handedness)
+    calib = _calibration_for(desc, args.calibration)
+    tip_fk = None
+    try:
+        from server.retarget.robot_fk import RobotFK
+
+        tip_fk = RobotFK(desc).tip_fk
+    except UserError as exc:
+        print(f"ufg: warning: no robot FK for fingertip errors ({exc})", file=sys.stderr)
+    report: dict[str, FingerFit] = evaluate_calibration(desc, samples, calib, tip_fk, args.human_palm_size)
+    version = calib.version if calib is not None else 0
+    if args.json:
+        from dataclasses import asdict
+
+        print(json.dumps({"hand": desc.name, "calibration_version": version, "samples": len(samples),
+                          "residuals": {f: asdict(r) for f, r in report.items()}}, indent=1))
+        return 0
+    print(f"hand {desc.name}: calibration v{version} on {len(samples)} samples from {args.samples}")
+    print(f"{'finger':8} {'samples':>7} {'joint RMS':>12} {'joint max':>12} {'tip mean':>11} {'tip max':>11}  at limit")
+    for f, r in report.items():
+        print(f"{f:8} {r.samples:7d} {_fmt(r.joint_rms, 'rad'):>12} {_fmt(r.joint_max, 'rad'):>12} "
+              f"{_fmt(r.fingertip_mm, 'mm', 2):>11} {_fmt(r.fingertip_max_mm, 'mm', 2):>11}  "
+              f"{'yes' if r.limits_active else '-'}")
+    return 0
+
+
 def cmd_show(args: argparse.Namespace) -> int:
     from server.retarget.calibration import active_version, list_calibrations, load_calibration
     from server.retarget.mapping import JointMapping
@@ -277,6 +309,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.add_argument("--no-save", action="store_true", help="do not add a version to the calibration store")
     fit.add_argument("--json", action="store_true", help="print the calibration as JSON")
     fit.set_defaults(func=cmd_fit)
+
+    chk = csub.add_parser("check", help="evaluate a calibration on a samples file (e.g. held-out postures)")
+    chk.add_argument("hand")
+    chk.add_argument("samples")
+    chk.add_argument("--calibration", default="active", help="'active' (default), 'default', a version, or a file")
+    chk.add_argument("--human-palm-size", type=float, default=None)
+    chk.add_argument("--handedness", choices=("right", "left"), default=None)
+    chk.add_argument("--json", action="store_true")
+    chk.set_defaults(func=cmd_check)
 
     show = csub.add_parser("show", help="list a hand's calibrations and show the active (or a given) one")
     show.add_argument("hand")

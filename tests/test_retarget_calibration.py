@@ -346,3 +346,16 @@ def test_human_names_constant_is_the_k2j_one():
     from server.retarget.mapping import HUMAN_INDEX
 
     assert list(HUMAN_INDEX) == list(HUMAN_JOINT_NAMES)
+
+
+def test_evaluate_on_held_out_samples():
+    from server.retarget import evaluate_calibration
+
+    desc = two_finger_hand()
+    calib = fit_calibration(desc, index_samples(seed=1)[0])
+    held, _ = index_samples(S=12, seed=2)
+    held.fingertips["index"] = planar_tip_fk("index", ["i_prox", "i_inter"], held.robot)
+    fitted = evaluate_calibration(desc, held, calib, tip_fk=planar_tip_fk)["index"]
+    default = evaluate_calibration(desc, held, None, tip_fk=planar_tip_fk)["index"]
+    assert fitted.samples == 12 and fitted.joint_rms < 1e-9 and fitted.fingertip_mm < 1e-6
+    assert default.joint_rms > 0.05 and default.fingertip_mm > 1.0

@@ -194,3 +194,30 @@ def test_from_dict_rejects_unknown_and_missing_fields_and_other_schemas():
         GraspRecord.from_dict({**BASE, "schema": 99})
     with pytest.raises(GraspRecordError):
         GraspRecord.from_dict([1, 2])
+
+
+def test_a_record_survives_the_database_round_trip(tmp_path):
+    """GraspRecord -> annotation_db (SQLite) -> grasp_to_record -> GraspRecord: every captured field is kept."""
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+
+    engine = make_engine(f"sqlite:///{tmp_path / 'grasps.sqlite3'}")
+    upgrade(engine)
+    rec = full_record(np.random.default_rng(2))
+    with session_scope(engine) as s:
+        queries.register_hand(s, rec.hand, joint_names=rec.joint_names, actuator_names=rec.actuator_names,
+                              version=rec.hand_version)  # fmt: skip
+        queries.register_object(s, rec.object_name, "mug", scale=rec.object_scale)
+        queries.create_user(s, "alice", "annotator")
+        queries.create_user(s, "bob", "reviewer")
+        grasp_id = queries.add_grasp(s, rec).id
+    with session_scope(engine, readonly=True) as s:
+        back = GraspRecord.from_dict(queries.grasp_to_record(queries.get_grasp(s, grasp_id)), strict=False)
+    assigned_by_the_database = {"id", "object_id", "version", "updated_at", "reviewed_at"}
+    a, b = rec.to_dict(), back.to_dict()
+    assert {k for k in a if a[k] != b[k]} <= assigned_by_the_database
+    assert back.contact_positions.tobytes() == rec.contact_positions.tobytes()
+    assert back.epsilon == rec.epsilon and back.annotator == "alice" and back.reviewer == "bob"
+    with pytest.raises(GraspRecordError):
+        GraspRecord.from_dict({**a, "contacts": []})  # strict by default: unknown keys are an error

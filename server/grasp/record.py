@@ -82,8 +82,8 @@ class GraspRecord:
     ``None`` = not evaluated.
 
     Review: ``annotator``, ``reviewer``, ``status`` (one of :data:`GRASP_STATUSES`), ``review_note``, ``source``
-    (``capture``, ``replay``, ``import``, ``proposal``, ...), ``meta`` (free JSON), ``id`` and ``version`` (the
-    database row), ``created_at``/``updated_at``/``reviewed_at`` (timezone-aware UTC; naive values are taken as
+    (``capture``, ``replay``, ``import``, ``proposal``, ...) with ``source_ref`` (e.g. the recording and frame),
+    ``session_id`` (the annotation session), ``meta`` (free JSON), ``id`` and ``version`` (the database row), ``created_at``/``updated_at``/``reviewed_at`` (timezone-aware UTC; naive values are taken as
     UTC).
     """
 
@@ -126,6 +126,8 @@ class GraspRecord:
     status: str = "pending"
     review_note: str = ""
     source: str = "capture"
+    source_ref: str | None = None
+    session_id: int | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     id: int | None = None
     version: int = 1
@@ -146,7 +148,7 @@ class GraspRecord:
             setattr(self, name, _check_names(name, getattr(self, name)))
         for name in ("hand", "object_name", "pose_frame", "status", "source"):
             _check_str(name, getattr(self, name))
-        for name in ("handedness", "annotator", "reviewer"):
+        for name in ("handedness", "annotator", "reviewer", "source_ref"):
             if getattr(self, name) is not None:
                 _check_str(name, getattr(self, name))
         if not isinstance(self.review_note, str):
@@ -159,8 +161,9 @@ class GraspRecord:
         self.version = _check_int("version", self.version, minimum=1)
         if self.object_id is not None:
             self.object_id = _check_int("object_id", self.object_id, minimum=0)
-        if self.id is not None:
-            self.id = _check_int("id", self.id, minimum=0)
+        for name in ("id", "session_id"):
+            if getattr(self, name) is not None:
+                setattr(self, name, _check_int(name, getattr(self, name), minimum=0))
         self.object_scale = _check_float("object_scale", self.object_scale, positive=True)
         self.mu = _check_float("mu", self.mu, positive=True)
         for name in ("epsilon", "penetration", "lift_translation_m", "lift_rotation_deg"):
@@ -316,8 +319,12 @@ class GraspRecord:
         return out
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> GraspRecord:
-        """Read a :meth:`to_dict` dict (e.g. after ``json.loads``); raises :class:`GraspRecordError`."""
+    def from_dict(cls, data: Mapping[str, Any], strict: bool = True) -> GraspRecord:
+        """Read a :meth:`to_dict` dict (e.g. after ``json.loads``); raises :class:`GraspRecordError`.
+
+        Arrays may be lists or numpy arrays, timestamps ISO strings or datetimes. ``strict=False`` ignores keys
+        that are not fields (e.g. the extra keys of ``annotation_db.queries.grasp_to_record``).
+        """
         if not isinstance(data, Mapping):
             raise GraspRecordError("a grasp record must be a JSON object", code="type")
         schema = data.get("schema", RECORD_SCHEMA)
@@ -325,7 +332,7 @@ class GraspRecord:
             raise GraspRecordError(f"unsupported grasp record schema {schema!r} (this is {RECORD_SCHEMA})")
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names - {"schema"})
-        if unknown:
+        if unknown and strict:
             raise GraspRecordError(f"unknown grasp record fields: {', '.join(unknown)}", code="unknown_field")
         missing = [
             n for n in ("hand", "hand_version", "object_name", "joint_names", "joint_values") if n not in data

@@ -63,8 +63,22 @@ names = ["a"]
     assert "FAILED" in out and "not distal of the palm centre" in out
 
 
+def test_check_of_a_hand_that_does_not_compile(capsys, ufg_env, tmp_path):
+    hand = tmp_path / "broken"
+    hand.mkdir()
+    (hand / "m.xml").write_text('<mujoco><worldbody><body name="p"><joint name="j"/><geom type="mesh" mesh="x"/>'
+                                "</body></worldbody></mujoco>")  # fmt: skip
+    (hand / "hand.toml").write_text(
+        '[hand]\nname = "broken"\nmodel = "m.xml"\njoints = ["j"]\n[palm]\nbody = "p"\n'
+    )
+    code, out, _ = run(capsys, "hands", "check", str(hand))
+    assert code == 1 and "FAILED" in out and "cannot compile" in out
+
+
 def test_missing_hand_is_exit_2(capsys, ufg_env):
     code, _, err = run(capsys, "hands", "show", "nope")
+    assert code == 2 and "no hand named 'nope'" in err
+    code, _, err = run(capsys, "hands", "check", "nope")
     assert code == 2 and "no hand named 'nope'" in err
 
 

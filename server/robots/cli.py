@@ -138,16 +138,20 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from server.robots.errors import HandValidationError
-    from server.robots.loader import load_hand
+    from server.robots.errors import HandFormatError, HandModelError, HandValidationError, MeshNotFoundError
+    from server.robots.loader import hand_toml_path, load_hand
     from server.robots.model import compile_hand
     from server.robots.validate import Report, check_hand
 
+    if not args.name.endswith(("_left", "_right")):
+        hand_toml_path(args.name)  # an unknown name is bad input (exit 2), not a failed check
     try:
         desc = load_hand(args.name, validate=False)
         report = check_hand(desc, compile_hand(desc))
     except HandValidationError as exc:
         report = Report(errors=exc.problems or [str(exc)])
+    except (HandFormatError, HandModelError, MeshNotFoundError) as exc:
+        report = Report(errors=[str(exc)])
     if getattr(args, "json", False):
         print(
             json.dumps(

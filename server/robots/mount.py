@@ -87,6 +87,8 @@ def mount_on_base(
     for joint in list(hand.joints):
         if joint.type == mujoco.mjtJoint.mjJNT_FREE:
             hand.delete(joint)
+    for key in list(hand.keys):  # the hand's keyframes do not fit the scene's qpos
+        hand.delete(key)
     R_palm, p_palm = palm_pose_in_world(compile_hand(desc), desc.palm)
     parent = spec if spec is not None else _empty_spec_like(hand)
     R0 = np.eye(3) if rest_quat is None else quat_to_matrix(np.asarray(rest_quat, float))

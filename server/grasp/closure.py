@@ -14,8 +14,10 @@ Two exact implementations:
   bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
-  support directions reject most open grasps before any hull is built. Degenerate sets (rank < 6) are never
-  passed to qhull, and qhull is never joggled (``QJ``): a joggled hull reports false closures.
+  support directions reject most open grasps before any hull is built. Subsets are built with qhull's cheapest
+  options (``Q0``: no merging; ``Qx`` if that fails). When qhull finds ``S`` flat, ``S`` is completed along the
+  missing directions, or ``W`` itself is proven flat (rank < 6: no force closure). qhull is never joggled
+  (``QJ``): a joggled hull reports false closures with epsilon ~1e-11.
 
 Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plain_hull_force_closure` give the
 ``(force_closure, epsilon)`` pair of the module contract.
@@ -27,7 +29,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
-from scipy.spatial._qhull import _Qhull
+
+try:  # the bare qhull wrapper behind ConvexHull: no neighbour/simplex arrays we do not need
+    from scipy.spatial._qhull import _Qhull
+except ImportError:  # pragma: no cover - a scipy without the private class: ConvexHull does the same, slower
+    _Qhull = None
 
 from server.grasp.errors import GraspInputError
 
@@ -100,6 +106,9 @@ def _degenerate(W: np.ndarray, scale: float) -> ClosureResult | None:
 
 def _qhull_facets(points: np.ndarray, options: bytes) -> tuple[np.ndarray, np.ndarray]:
     """Unit outward facet normals ``(F, 6)`` and offsets ``(F,)`` (``a . x <= b`` inside) of ``hull(points)``."""
+    if _Qhull is None:  # pragma: no cover
+        equations = ConvexHull(points, qhull_options=options.decode()).equations
+        return equations[:, :6], -equations[:, 6]
     qhull = _Qhull(b"i", np.ascontiguousarray(points), options)
     try:
         _, equations = qhull.get_hull_facets()

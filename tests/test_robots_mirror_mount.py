@@ -145,6 +145,14 @@ def test_bundled_hands_mirror(name):
     tr, tl = tips_in_palm(right, mr, q), tips_in_palm(left, ml, q)
     for f in tr:
         np.testing.assert_allclose(tl[f], tr[f] * [1, -1, 1], atol=1e-9)
+    # the left hand mounts too; at zero base joints its palm frame is the world frame
+    mounted = mount_on_base(left)
+    model = mounted.compile()
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    R, T = mounted.palm_pose(model, data)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-9)
+    np.testing.assert_allclose(T, np.zeros(3), atol=1e-9)
 
 
 def test_mirror_twice_is_refused():

@@ -393,3 +393,57 @@ def test_zip_urdf_with_package_uri_dae_mesh_and_fixed_tip_link(tmp_path, ufg_env
     model = compile_hand(desc)
     assert model.nmesh == 1
     assert check_hand(desc, model).ok
+
+
+def numbered_hand(order: list[int], thumb_number: int, side: str = "right") -> str:
+    """A hand whose fingers are only numbered: finger_<k>; the thumb sits at the radial side, opposed."""
+    bodies = []
+    s = 1.0 if side == "right" else -1.0
+    ys = {0: 0.03 * s, 1: 0.01 * s, 2: -0.01 * s, 3: -0.03 * s}  # index .. little across the palm
+    for slot, k in enumerate(order):
+        bodies.append(f"""
+      <body name="finger_{k}_link1" pos="0 {ys[slot]} 0.09">
+        <joint name="finger_{k}_j1" axis="0 1 0" range="-0.2 1.5"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.04" size="0.007"/>
+        <body name="finger_{k}_link2" pos="0 0 0.04">
+          <joint name="finger_{k}_j2" axis="0 1 0" range="0 1.6"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.03" size="0.007"/>
+          <body name="finger_{k}_end" pos="0 0 0.03"/>
+        </body>
+      </body>""")
+    bodies.append(f"""
+      <body name="finger_{thumb_number}_link1" pos="0.02 {0.045 * s} 0.02" xyaxes="0 {s} 0 {-s} 0 {0.3 * s}">
+        <joint name="finger_{thumb_number}_j1" axis="0 1 0" range="-0.2 1.2"/>
+        <geom type="capsule" fromto="0 0 0 0 0 0.04" size="0.009"/>
+        <body name="finger_{thumb_number}_link2" pos="0 0 0.04">
+          <joint name="finger_{thumb_number}_j2" axis="0 1 0" range="0 1.2"/>
+          <geom type="capsule" fromto="0 0 0 0 0 0.03" size="0.008"/>
+          <body name="finger_{thumb_number}_end" pos="0 0 0.03"/>
+        </body>
+      </body>""")
+    return f"""<mujoco model="numbered"><compiler angle="radian"/><worldbody>
+    <body name="base_link"><geom type="box" size="0.012 0.045 0.05" pos="0 0 0.04"/>{"".join(bodies)}
+    </body></worldbody></mujoco>"""
+
+
+@pytest.mark.parametrize(
+    ("order", "thumb", "side"),
+    [
+        ([0, 1, 2, 3], 4, "right"),
+        ([4, 3, 2, 1], 0, "right"),
+        ([2, 0, 3, 1], 4, "right"),
+        ([0, 1, 2, 3], 4, "left"),
+    ],
+)
+def test_numbered_fingers_are_labelled_by_geometry(tmp_path, ufg_env, order, thumb, side):
+    xml = tmp_path / "numbered.xml"
+    xml.write_text(numbered_hand(order, thumb, side))
+    result = import_hand(xml, "numbered")
+    fingers = result.desc.fingers
+    assert fingers["thumb"].joints == [f"finger_{thumb}_j1", f"finger_{thumb}_j2"]
+    for label, k in zip(["index", "middle", "ring", "little"], order, strict=True):
+        assert fingers[label].joints[0] == f"finger_{k}_j1", label
+        assert fingers[label].tip == f"finger_{k}_end"
+    assert result.desc.handedness == side
+    assert any("by geometry" in n for n in result.notes)
+    assert check_hand(result.desc, compile_hand(result.desc)).ok

@@ -287,3 +287,19 @@ def test_bundled_hand_loads_validates_and_checks(name):
     derived = coupling_from_model(model, desc)
     if desc.coupling_source == "matrix":  # a hand-written J must agree with what the model does
         np.testing.assert_allclose(derived, desc.coupling, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", sorted(d.name for d in BUNDLED_HANDS_DIR.iterdir() if (d / "hand.toml").is_file()))
+def test_detection_reproduces_the_bundled_descriptions(name):
+    """The importer's detector, run on a bundled model, finds the fingers, tips and palm frame written by hand."""
+    from server.robots.description import quat_to_matrix
+    from server.robots.detect import detect_hand
+
+    desc = load_hand(name)
+    det = detect_hand(compile_hand(desc))
+    assert det.handedness == desc.handedness
+    assert det.palm.body == desc.palm.body
+    np.testing.assert_allclose(det.palm.pos, desc.palm.pos, atol=2e-3)
+    R = quat_to_matrix(det.palm.quat_wxyz).T @ desc.palm.rotation()
+    assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 3.0
+    assert det.fingers == desc.fingers

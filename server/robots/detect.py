@@ -238,7 +238,7 @@ def finger_votes(names: list[str]) -> dict[str, int]:
         hit = None
         for tok in _tokens(name):
             for word, finger in _WORDS.items():
-                if word in tok:
+                if tok.startswith(word):
                     hit = finger
                     break
             if hit is None and tok in _EXACT_CODES:

@@ -289,7 +289,9 @@ def test_bundled_hand_loads_validates_and_checks(name):
         np.testing.assert_allclose(derived, desc.coupling, atol=1e-6)
 
 
-@pytest.mark.parametrize("name", sorted(d.name for d in BUNDLED_HANDS_DIR.iterdir() if (d / "hand.toml").is_file()))
+@pytest.mark.parametrize(
+    "name", sorted(d.name for d in BUNDLED_HANDS_DIR.iterdir() if (d / "hand.toml").is_file())
+)
 def test_detection_reproduces_the_bundled_descriptions(name):
     """The importer's detector, run on a bundled model, finds the fingers, tips and palm frame written by hand."""
     from server.robots.description import quat_to_matrix
@@ -303,3 +305,34 @@ def test_detection_reproduces_the_bundled_descriptions(name):
     R = quat_to_matrix(det.palm.quat_wxyz).T @ desc.palm.rotation()
     assert np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))) < 3.0
     assert det.fingers == desc.fingers
+
+
+@pytest.mark.parametrize(
+    ("names", "finger"),
+    [
+        (["rh_ffknuckle", "rh_FFJ4"], "index"),
+        (["lh_lfmetacarpal", "lh_LFJ5"], "little"),
+        (["r_pinky_proximal"], "little"),
+        (["thj0", "th_base"], "thumb"),
+        (["in_ankle_link", "in_pro_joint"], "index"),
+        (["mi_mid_link"], "middle"),
+        (["li_dis_link"], "little"),
+        (["ri_pro_link"], "ring"),
+        (["RightThumbTip"], "thumb"),
+        (["IndexFinger2"], "index"),
+    ],
+)
+def test_finger_names_recognised(names, finger):
+    from server.robots.detect import finger_votes
+
+    votes = finger_votes(names)
+    assert max(votes, key=votes.get) == finger
+
+
+@pytest.mark.parametrize(
+    "names", [["spring_joint"], ["link_3"], ["third_link"], ["mid_link"], ["left_wrist"]]
+)
+def test_non_finger_names_give_no_vote(names):
+    from server.robots.detect import finger_votes
+
+    assert finger_votes(names) == {}

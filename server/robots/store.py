@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import shutil
 import tempfile
+import time
 import uuid
 from pathlib import Path
 
@@ -33,10 +34,20 @@ def is_bundled(name: str) -> bool:
     return (BUNDLED_HANDS_DIR / name / HAND_TOML).is_file()
 
 
+STALE_SECONDS = 3600.0
+
+
 def new_staging_dir() -> Path:
-    """A fresh hidden folder inside the store for building one import."""
+    """A fresh hidden folder inside the store for building one import (stale ones of killed imports are removed)."""
     root = store_dir()
     root.mkdir(parents=True, exist_ok=True)
+    now = time.time()
+    for old in list(root.glob(".import-*")) + list(root.glob(".trash-*")):
+        try:
+            if now - old.stat().st_mtime > STALE_SECONDS:
+                shutil.rmtree(old, ignore_errors=True)
+        except OSError:
+            continue
     return Path(tempfile.mkdtemp(prefix=".import-", dir=root))
 
 
@@ -58,9 +69,11 @@ def install(staging: Path, name: str, force: bool = False) -> Path:
         target.rename(trash)
     try:
         staging.rename(target)
-    except OSError:
+    except OSError as exc:
         if trash is not None:
             trash.rename(target)
+        if target.exists():  # another import of the same name finished first
+            raise HandExistsError(f"a hand named {name!r} was imported meanwhile; use --force to replace it") from exc
         raise
     if trash is not None:
         shutil.rmtree(trash, ignore_errors=True)

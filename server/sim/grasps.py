@@ -5,7 +5,8 @@ a mug's body away from its handle, a drill's or a spray bottle's grip): the palm
 the thumb points along the axis (up), the fingers (palm x, distal) wrap around it, and the actuators close from an
 open to a closed posture. Everything is expressed in the palm convention of docs/contracts.md (x distal, z dorsal,
 y = z x x towards the thumb of a right hand), so the same script works for any hand; what differs per hand is only
-the closing posture (:data:`CLOSING_POSTURES`, actuator space) and the palm geometry read from the model.
+the closing posture (a human open hand and power grasp retargeted by the hand's own JAM + RTJ,
+:func:`closing_posture`) and the palm geometry read from the model.
 
 Used by the tests, ``ufg sim grasp`` and the pipeline's default palm placement (:func:`approach_pose`).
 
@@ -44,18 +45,6 @@ CATEGORY_GRASPS: dict[str, dict[str, Any]] = {
     "drill": {"height": 0.50, "grip": "handle", "face": "trigger", "face_is_obstacle": True},
     "other": {"height": 0.50, "grip": None, "face": None, "face_is_obstacle": False},
 }
-
-#: Per bundled hand: actuator targets ``(open, closed)`` by actuator name (radians of the joint each drive sits on).
-#: Hands not listed close every actuator from the low to the high end of its range (see :func:`closing_posture`).
-CLOSING_POSTURES: dict[str, tuple[dict[str, float], dict[str, float]]] = {
-    "inspire": (
-        {"thumb_yaw_act": 1.3, "thumb_bend_act": 0.0, "index_act": 0.0, "middle_act": 0.0, "ring_act": 0.0,
-         "little_act": 0.0},
-        {"thumb_yaw_act": 1.3, "thumb_bend_act": 0.68, "index_act": 1.62, "middle_act": 1.62, "ring_act": 1.62,
-         "little_act": 1.62},
-    ),
-}
-
 
 @dataclass(frozen=True)
 class GraspTarget:
@@ -204,6 +193,22 @@ def _fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
     return c, r
 
 
+def _robust_circle(xy: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
+    """Circle fit that drops what sticks out (a handle): ``(centre, radius, outlier points)``. The radius is the
+    farthest kept point's distance (the fingers wrap the hull of a non-round section)."""
+    keep = np.ones(len(xy), dtype=bool)
+    centre, r = _fit_circle(xy)
+    for _ in range(3):
+        dist = np.linalg.norm(xy - centre, axis=1)
+        new = np.abs(dist - r) <= max(0.003, 0.1 * r)
+        if new.sum() < 6 or np.array_equal(new, keep):
+            break
+        keep = new
+        centre, r = _fit_circle(xy[keep])
+    radius = float(np.max(np.linalg.norm(xy[keep] - centre, axis=1)))
+    return centre, radius, xy[~keep]
+
+
 def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float | None = None) -> GraspTarget:
     """Where a power grasp of ``scene``'s object closes: the vertical axis of the graspable part at the category's
     grasp height (``height`` overrides, as a fraction of the part's height from its bottom), and the approach.
@@ -236,15 +241,18 @@ def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float |
             pts = pts[keep]
     if len(pts) < 6:
         raise GraspScriptError(f"object {scene.obj.name!r}: no cross-section to grasp at height {z:.3f} m")
-    centre_xy, radius = _fit_circle(pts[:, :2])
-    # the hull of a non-round section (a drill grip) is what the fingers wrap: take the farthest point as radius
-    radius = max(radius, float(np.max(np.linalg.norm(pts[:, :2] - centre_xy, axis=1))))
+    centre_xy, radius, outliers = _robust_circle(pts[:, :2])
+    # the hull of a non-round section (a drill grip) is what the fingers wrap: take the farthest kept point
     if azimuth_deg is None:
         azimuth_deg = 0.0
+        towards = None
         if face is not None:
             towards = face[0][:2] - centre_xy
-            if np.linalg.norm(towards) > 1e-6:
-                azimuth_deg = math.degrees(math.atan2(towards[1], towards[0]))
+        elif rules["face_is_obstacle"] and len(outliers):
+            # no named part (an imported mug): what sticks out of the round body is the part to face
+            towards = np.mean(outliers, axis=0) - centre_xy
+        if towards is not None and np.linalg.norm(towards) > 1e-6:
+            azimuth_deg = math.degrees(math.atan2(towards[1], towards[0]))
     a = math.radians(azimuth_deg)
     approach = np.array([math.cos(a), math.sin(a), 0.0])
     return GraspTarget(
@@ -259,10 +267,13 @@ def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float |
 @dataclass(frozen=True)
 class HandGeometry:
     """Palm-frame facts read from the compiled model at zero hand joints (metres): ``palm_thickness`` from the palm
-    centre to the palm surface (along -z), ``knuckle_x`` the mean x of the non-thumb fingers' first joints."""
+    centre to the palm surface (along -z), ``finger_dir`` the unit direction (palm x-y plane) the straight
+    non-thumb fingers point in (the palm's x on most hands, not on a hand whose palm frame is turned), and
+    ``knuckle_x`` the mean distance of their first joints along it."""
 
     palm_thickness: float
     knuckle_x: float
+    finger_dir: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))
 
 
 def hand_geometry(scene: Scene) -> HandGeometry:
@@ -272,7 +283,7 @@ def hand_geometry(scene: Scene) -> HandGeometry:
     R, p = scene.palm_pose(data)
     lows = []
     for g in np.flatnonzero(scene.hand_geom_mask):
-        if scene.geom_finger[g] != PALM_FINGER:
+        if int(m.geom_bodyid[g]) != scene.palm_body_id:
             continue
         c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
         signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=float)
@@ -281,31 +292,84 @@ def hand_geometry(scene: Scene) -> HandGeometry:
         # only the part of the palm around the palm centre (not a wrist flange far behind)
         lows.append(local[:, 2].min())
     thickness = float(-min(lows)) if lows else 0.01
-    xs = []
+    roots, dirs = [], []
     for finger, joints in scene.hand.fingers.items():
         if finger == "thumb" or not joints:
             continue
         j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, scene.hand.prefix + joints[0])
-        xs.append(((data.xanchor[j] - p) @ R)[0])
-    knuckle = float(np.mean(xs)) if xs else 0.05
-    return HandGeometry(palm_thickness=max(thickness, 0.0), knuckle_x=knuckle)
+        root = (data.xanchor[j] - p) @ R
+        # the finger's farthest geom point from its root, in the palm plane
+        far = None
+        body = int(m.jnt_bodyid[j])
+        for g in np.flatnonzero(scene.hand_geom_mask):
+            if scene.geom_finger[g] != finger:
+                continue
+            b = int(m.geom_bodyid[g])
+            while b > 0 and b != body:
+                b = int(m.body_parentid[b])
+            if b != body:
+                continue
+            q = (data.geom_xpos[g] - p) @ R
+            if far is None or np.linalg.norm(q - root) > np.linalg.norm(far - root):
+                far = q
+        roots.append(root)
+        if far is not None:
+            v = (far - root)[:2]
+            if np.linalg.norm(v) > 1e-6:
+                dirs.append(v / np.linalg.norm(v))
+    f = np.array([1.0, 0.0, 0.0])
+    if dirs:
+        mean = np.mean(dirs, axis=0)
+        if np.linalg.norm(mean) > 1e-6:
+            f = np.array([*(mean / np.linalg.norm(mean)), 0.0])
+    knuckle = float(np.mean([r @ f for r in roots])) if roots else 0.05
+    return HandGeometry(palm_thickness=max(thickness, 0.0), knuckle_x=knuckle, finger_dir=f)
 
 
-def closing_posture(scene: Scene, thumb: dict[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """``(u_open, u_close)`` in the hand's actuator order: :data:`CLOSING_POSTURES` for a bundled hand (also its
-    ``_left`` mirror), otherwise every actuator from the low to the high end of its range. ``thumb``: actuator
-    name -> value held in both postures (a thumb rotation that sets the opposition)."""
-    names = scene.hand.actuator_names
+#: Human hand postures (K2J angles, radians, by ``HUMAN_JOINT_NAMES``) that scripted grasps retarget through a
+#: hand's own JAM and RTJ into its open and closed actuator postures: a flat hand and a cylindrical power grasp.
+#: Names not given are 0. The thumb's CMC abduction is set per try (``thumb_abduction``: the opposition).
+HUMAN_OPEN: dict[str, float] = {"thumb_cmc_flex": 0.15}
+HUMAN_POWER: dict[str, float] = {
+    "thumb_cmc_flex": 0.5, "thumb_mcp_flex": 0.5, "thumb_ip_flex": 0.8,
+    **{f"{f}_{j}": v for f in ("index", "middle", "ring", "little")
+       for j, v in (("mcp_flex", 1.3), ("pip_flex", 1.6), ("dip_flex", 1.0))},
+}
+
+
+def _human_angles(posture: dict[str, float], thumb_abduction: float) -> np.ndarray:
+    from server.human.k2j import HUMAN_JOINT_NAMES
+
+    out = np.array([posture.get(n, 0.0) for n in HUMAN_JOINT_NAMES], dtype=float)
+    out[list(HUMAN_JOINT_NAMES).index("thumb_cmc_abd")] = thumb_abduction
+    return out
+
+
+def closing_posture(
+    scene: Scene, thumb_abduction: float = -0.5, thumb: dict[str, float] | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_open, u_close)`` in the hand's actuator order.
+
+    A hand with a description: :data:`HUMAN_OPEN` and :data:`HUMAN_POWER` (with the thumb's CMC abduction
+    ``thumb_abduction``, radians, K2J's sign: negative opposes) retargeted by the hand's own JAM + RTJ, so every hand,
+    bundled or imported, closes the way a human hand drives it; the power posture is deeper than any contact, the
+    squeeze in :func:`execute_grasp` stops each finger at the object. Otherwise (a bare scene): every actuator from
+    the low to the high end of its range. ``thumb``: actuator name -> value held in both postures."""
+    names = list(scene.hand.actuator_names)
     rng = scene.model.actuator_ctrlrange[scene.hand_actuator_ids]
     lo, hi = rng[:, 0].copy(), rng[:, 1].copy()
     unlimited = ~scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
-    lo[unlimited], hi[unlimited] = 0.0, 1.0
-    table = CLOSING_POSTURES.get(scene.hand.name.removesuffix("_left"))
-    if table is None:
-        return lo, hi
-    open_d, close_d = table
-    u_open = np.array([open_d.get(n, lo[i]) for i, n in enumerate(names)])
-    u_close = np.array([close_d.get(n, hi[i]) for i, n in enumerate(names)])
+    lo[unlimited], hi[unlimited] = -np.inf, np.inf
+    if scene.description is not None:
+        from server.retarget import Retargeter
+
+        rt = Retargeter(scene.description)
+        _, u, _ = rt.from_angles(
+            np.stack([_human_angles(HUMAN_OPEN, thumb_abduction), _human_angles(HUMAN_POWER, thumb_abduction)])
+        )
+        u_open, u_close = u[0].copy(), u[1].copy()
+    else:
+        u_open, u_close = np.where(np.isfinite(lo), lo, 0.0), np.where(np.isfinite(hi), hi, 1.0)
     for n, v in (thumb or {}).items():
         if n in names:
             u_open[names.index(n)] = u_close[names.index(n)] = v
@@ -321,24 +385,32 @@ def power_grasp(
     standoff: float = 0.06,
     thumb_up: bool = True,
     thumb: dict[str, float] | None = None,
+    thumb_abduction: float = -0.5,
 ) -> ScriptedGrasp:
     """The scripted power grasp of ``scene``'s hand on its object.
 
-    The palm's -z (palm side) faces the part's axis from ``azimuth_deg``; its y (thumb) points up along the axis
-    (``thumb_up``); the axis lies ``axis_x`` metres along the palm's x from the palm centre (default: half-way to the
-    knuckles, minus nothing), ``gap`` in front of the palm surface. ``standoff``: how far back the approach starts.
+    The palm's -z (palm side) faces the part's axis from ``azimuth_deg``; the fingers' direction (``finger_dir`` of
+    :func:`hand_geometry`, the palm's x on most hands) lies across the axis and the thumb side points up along it
+    (``thumb_up``); the axis lies ``axis_x`` metres from the palm centre along the fingers (default: at the
+    knuckles), ``gap`` in front of the palm surface. ``standoff``: how far back the approach starts.
     """
     target = grasp_target(scene, azimuth_deg, height)
     geo = hand_geometry(scene)
     d = target.approach
-    y = target.axis if thumb_up else -target.axis
-    z = -d
-    x = np.cross(y, z)
-    R = np.stack([x, y, z], axis=1)
+    # the hand's grasp frame (palm coordinates): fingers f, thumb side a, palm normal n (dorsal) ...
+    n = np.array([0.0, 0.0, 1.0])
+    f = geo.finger_dir
+    a = np.cross(n, f)
+    # ... goes onto the world: fingers across the approach, thumb side along the part's axis, palm facing it
+    a_w = target.axis if thumb_up else -target.axis
+    n_w = -d
+    f_w = np.cross(a_w, n_w)
+    R = np.stack([f_w, a_w, n_w], axis=1) @ np.stack([f, a, n], axis=1).T
     if axis_x is None:
-        axis_x = 0.5 * geo.knuckle_x
-    T = target.center - d * (target.radius + geo.palm_thickness + gap) - x * axis_x
-    u_open, u_close = closing_posture(scene, thumb)
+        axis_x = geo.knuckle_x
+    axis_in_palm = f * axis_x - n * (target.radius + geo.palm_thickness + gap)
+    T = target.center - R @ axis_in_palm
+    u_open, u_close = closing_posture(scene, thumb_abduction, thumb)
     return ScriptedGrasp(
         hand=scene.hand.name,
         object=scene.obj.name,
@@ -351,14 +423,20 @@ def power_grasp(
         target=target,
         params={"azimuth_deg": target.azimuth_deg, "axis_x": float(axis_x), "gap": float(gap),
                 "standoff": float(standoff), "radius": target.radius, "height": float(height or -1.0),
+                "thumb_abduction": float(thumb_abduction),
                 **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()}},
     )
 
 
 def approach_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """The start of the scripted power grasp: palm facing the object, backed off (world ``R (3,3), T (3,)``)."""
-    g = power_grasp(scene)
-    return g.palm_R, g.approach_T
+    """Where a power grasp of the scene's object closes: the palm facing the part at grasping distance, fingers
+    across it (world ``R (3,3), T (3,)``): the tabled pose for the hand and object when there is one. The
+    pipeline anchors a recording's first frame here, so a hand that closes in front of the camera closes around
+    the object."""
+    table = GRASP_TABLE.get(scene.hand.name.removesuffix("_left"), {})
+    params = table.get(scene.obj.name) or table.get(scene.obj.category) or {}
+    g = power_grasp(scene, **params)
+    return g.palm_R, g.palm_T
 
 
 def actuator_fingers(scene: Scene) -> list[str]:
@@ -393,6 +471,21 @@ def actuator_fingers(scene: Scene) -> list[str]:
     return out
 
 
+def _squeeze_offsets(scene: Scene, fraction: float) -> np.ndarray:
+    """Per hand actuator: the position offset past contact that makes a position servo push with ``fraction`` of
+    its force limit (``fraction * fmax / kp``; 0.3 rad-equivalent of the gain when it has no limit)."""
+    m = scene.model
+    out = []
+    for a in scene.hand_actuator_ids:
+        kp = float(m.actuator_gainprm[a, 0]) or 1.0
+        if m.actuator_forcelimited[a]:
+            fmax = float(np.max(np.abs(m.actuator_forcerange[a])))
+            out.append(fraction * fmax / kp)
+        else:
+            out.append(0.5 * fraction)
+    return np.array(out)
+
+
 def execute_grasp(
     scene: Scene,
     grasp: ScriptedGrasp,
@@ -402,16 +495,17 @@ def execute_grasp(
     close_s: float = 0.5,
     settle_s: float = 0.3,
     substeps: int = 10,
-    squeeze: float | None = 0.15,
+    squeeze: float | None = 0.6,
     release: bool = True,
 ) -> GraspRun:
     """Run a scripted grasp: teleport to the approach pose, open the hand there, move the palm in, close the
     actuators along a straight line from ``u_open`` to ``u_close``, let it settle. The object is held by the
     annotation weld (or free, in a validation scene) throughout.
 
-    ``squeeze`` (actuator units, radians for joint drives): an actuator whose finger touches the object stops closing
-    and holds its present position plus ``squeeze`` (a grip force of about ``kp * squeeze``), so every finger presses
-    about equally instead of the strongest drives shoving the object; ``None`` closes all the way to ``u_close``.
+    ``squeeze`` (a fraction of each drive's force limit): an actuator whose finger touches the object stops closing
+    and holds its present position plus ``squeeze * force_limit / kp`` (a grip of about that fraction of its
+    strength), so every finger presses about equally instead of the strongest drives shoving the object; ``None``
+    closes all the way to ``u_close``.
 
     ``release``: after closing, the hold weld is switched off and the object's weight is cancelled (an external
     force at its centre of mass) for the settle phase, so it slides into the balance of the finger forces before
@@ -431,6 +525,7 @@ def execute_grasp(
     fingers = actuator_fingers(scene)
     direction = np.sign(grasp.u_close - grasp.u_open)
     frozen = np.full(len(fingers), np.nan)
+    offsets = _squeeze_offsets(scene, squeeze or 0.0)
     lengths_of = scene.hand_actuator_ids
     u = grasp.u_open.copy()
     for i in range(n_close):
@@ -441,7 +536,7 @@ def execute_grasp(
             length = session.data.actuator_length[lengths_of]
             for k, f in enumerate(fingers):
                 if np.isnan(frozen[k]) and direction[k] != 0 and f in touching:
-                    frozen[k] = length[k] + direction[k] * squeeze
+                    frozen[k] = length[k] + direction[k] * offsets[k]
             u = np.where(np.isnan(frozen), u, frozen)
         session.step(grasp.palm_R, grasp.palm_T, u, substeps)
     d = session.data
@@ -458,10 +553,8 @@ def execute_grasp(
 # ---------------------------------------------------------------------------------------------- search
 
 
-#: Per bundled hand: thumb settings to try (actuator -> value, held while the fingers close).
-THUMB_OPTIONS: dict[str, list[dict[str, float]]] = {
-    "inspire": [{"thumb_yaw_act": 1.3}, {"thumb_yaw_act": 0.7}, {"thumb_yaw_act": 0.2}],
-}
+#: Thumb oppositions to try (the human thumb's CMC abduction, K2J sign: negative = opposed), most opposed first.
+THUMB_ABDUCTIONS: tuple[float, ...] = (-1.3, -0.7, -0.2)
 
 
 @dataclass
@@ -506,12 +599,15 @@ def candidate_grasps(scene: Scene) -> list[dict[str, Any]]:
     first = [dict(table[k]) for k in (scene.obj.name, scene.obj.category) if k in table]
     geo = hand_geometry(scene)
     r = grasp_target(scene).radius
-    thumbs = THUMB_OPTIONS.get(base, [{}])
     out = list(first)
-    for thumb in thumbs:
-        for k in (0.0, -0.5, 0.5, -1.0, 1.0):
-            for gap in (-0.006, 0.002):
-                out.append({"axis_x": geo.knuckle_x + k * r, "gap": gap, "thumb": thumb})
+    for height in (None, 0.65, 0.3):
+        for thumb in THUMB_ABDUCTIONS:
+            for k in (0.0, 0.5, -0.5, 1.0, -1.0, 1.5):
+                for gap in (-0.006, -0.012, 0.002):
+                    c = {"axis_x": round(geo.knuckle_x + k * r, 4), "gap": gap, "thumb_abduction": thumb}
+                    if height is not None:
+                        c["height"] = height
+                    out.append(c)
     return out
 
 

@@ -342,10 +342,23 @@ def assemble(
     base_body = _base_body_name(spec)
     for b in _subtree_bodies(spec.body(base_body)):
         b.gravcomp = 1.0
-    model = spec.compile()
+    model = _compile(spec)
     _tune_base_gains(spec, model)
-    model = spec.compile()
+    model = _compile(spec)
     return _index(model, hand, obj, mode, table)
+
+
+def _compile(spec: mujoco.MjSpec) -> mujoco.MjModel:
+    """Compile, without MuJoCo's warning about attaching with an empty prefix (the hand keeps its own names on
+    purpose, see ``server.robots.mount_on_base``); a compile error names the scene."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
+        try:
+            return spec.compile()
+        except ValueError as exc:
+            raise SceneError(f"the scene does not compile in MuJoCo: {exc}", code="compile") from None
 
 
 def _base_body_name(spec: mujoco.MjSpec) -> str:

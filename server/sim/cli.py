@@ -1,0 +1,248 @@
+"""``ufg sim``: the simulation core from the command line, headless.
+
+    ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
+    ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
+    ufg sim lift GRASP.json                                                the lift test of a stored grasp
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from server.errors import UserError
+
+
+class SimCliError(UserError):
+    code = "sim_cli"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("sim", help="MuJoCo simulation: replay a recording, scripted grasps, lift tests")
+    sub = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
+
+    r = sub.add_parser("replay", help="run K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure on a recording")
+    r.add_argument("keypoints", type=Path, help="keypoint file (.npy (T,21,3), our JSON, MediaPipe Tasks JSON)")
+    r.add_argument("--hand", required=True, help="hand name or path (ufg hands list)")
+    r.add_argument("--object", required=True, dest="obj", help="object name or path (ufg objects list)")
+    r.add_argument("--out", type=Path, help="write one JSON line per frame here")
+    r.add_argument("--handedness", choices=("right", "left"), help="override the file's handedness")
+    r.add_argument("--substeps", type=int, default=8, help="MuJoCo steps per frame (default 8 x 2 ms)")
+    r.add_argument("--table", action="store_true", help="put the object on a table")
+    r.add_argument("--limit", type=int, help="only the first N frames")
+    r.add_argument("--scale", type=float, default=1.0, help="scale of the human palm's travel in the sim")
+    r.add_argument("--offset", type=_vec3, help="sim world position of the first frame's palm: x,y,z metres "
+                   "(default: the scripted approach pose for the hand and object)")
+    r.add_argument("--no-contacts", action="store_true", help="leave the per-contact lists out of --out")
+    r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.set_defaults(func=cmd_replay)
+
+    g = sub.add_parser("grasp", help="run a scripted power grasp, judge force closure and the lift test")
+    g.add_argument("--hand", required=True)
+    g.add_argument("--object", required=True, dest="obj")
+    g.add_argument("--pose", default="", help="power-grasp parameters K=V,...: axis_x (m, along the fingers from "
+                   "the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), thumb_up (0/1)")
+    g.add_argument("--search", action="store_true", help="try the candidate poses until one passes")
+    g.add_argument("--table", action="store_true")
+    g.add_argument("--out", type=Path, help="write the grasp record (JSON) here")
+    g.add_argument("--json", action="store_true", help="print the result as JSON")
+    g.set_defaults(func=cmd_grasp)
+
+    lt = sub.add_parser("lift", help="lift test of a stored grasp record (JSON)")
+    lt.add_argument("grasp", type=Path, help="grasp JSON (ufg sim grasp --out, or a GraspRecord dict)")
+    lt.add_argument("--height", type=float, default=0.10, help="lift height, m (default 0.10)")
+    lt.add_argument("--timestep", type=float, help="simulation timestep, s (default: the scene's 0.002)")
+    lt.add_argument("--json", action="store_true")
+    lt.set_defaults(func=cmd_lift)
+
+    p.set_defaults(func=lambda args: _help(p))
+
+
+def _help(p: argparse.ArgumentParser) -> int:
+    p.print_help()
+    return 2
+
+
+def _vec3(text: str) -> np.ndarray:
+    try:
+        v = np.array([float(x) for x in text.split(",")])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected x,y,z numbers, got {text!r}") from None
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise argparse.ArgumentTypeError(f"expected three finite numbers x,y,z, got {text!r}")
+    return v
+
+
+def _parse_pose(text: str) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    allowed = {"axis_x", "gap", "azimuth_deg", "height", "thumb_abduction", "thumb_up", "standoff"}
+    for item in filter(None, (t.strip() for t in text.split(","))):
+        if "=" not in item:
+            raise SimCliError(f"--pose items are K=V, got {item!r}")
+        k, v = (s.strip() for s in item.split("=", 1))
+        if k not in allowed:
+            raise SimCliError(f"unknown --pose key {k!r}: use {', '.join(sorted(allowed))}")
+        try:
+            out[k] = bool(int(v)) if k == "thumb_up" else float(v)
+        except ValueError:
+            raise SimCliError(f"--pose {k} must be a number, got {v!r}") from None
+    return out
+
+
+def _print(obj: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(obj))
+        return
+    for k, v in obj.items():
+        print(f"{k}: {v}")
+
+
+# ----------------------------------------------------------------------------------------------------- replay
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from server.human.io import read_keypoints
+    from server.pipeline import FramePipeline, PalmPlacement, summarize
+    from server.sim.grasps import approach_pose
+    from server.sim.scene import build_scene
+
+    if args.substeps < 1:
+        raise SimCliError("--substeps must be >= 1")
+    if not (args.scale > 0):
+        raise SimCliError("--scale must be > 0")
+    rec = read_keypoints(args.keypoints, handedness=args.handedness)
+    frames = rec.keypoints if args.limit is None else rec.keypoints[: max(0, args.limit)]
+    scene = build_scene(args.hand, args.obj, table=args.table)
+    pipe = FramePipeline(scene, substeps=args.substeps, handedness=rec.handedness)
+    if args.offset is not None:
+        # anchor the first valid frame at the given position, facing the object like the scripted approach
+        target_R, _ = approach_pose(scene)
+        first = _first_valid(pipe, frames, rec.handedness)
+        if first is not None:
+            hR, hT = first
+            pipe.placement = PalmPlacement.anchored(hR, hT, target_R, args.offset, scale=args.scale)
+    elif args.scale != 1.0:
+        first = _first_valid(pipe, frames, rec.handedness)
+        if first is not None:
+            pipe.anchor(*first, scale=args.scale)
+    out = args.out.open("w", encoding="utf-8") if args.out else None
+    results = []
+    t0 = time.perf_counter()
+    try:
+        for i, kp in enumerate(frames):
+            if i in rec.errors:
+                res = pipe.process(np.full((21, 3), np.nan), index=i)
+                res.error = rec.errors[i]
+            else:
+                res = pipe.process(kp, index=i)
+            results.append(res)
+            if out is not None:
+                out.write(json.dumps(res.to_dict(with_contacts=not args.no_contacts)) + "\n")
+    finally:
+        if out is not None:
+            out.close()
+    summary = summarize(results, time.perf_counter() - t0)
+    d = {"hand": scene.hand.name, "object": scene.obj.name, **summary.to_dict()}
+    if args.json:
+        print(json.dumps(d))
+    else:
+        print(
+            f"{d['frames']} frames ({d['valid_frames']} valid) of {scene.hand.name} on {scene.obj.name}: "
+            f"{d['frames_in_contact']} in contact, {d['frames_in_force_closure']} in force closure, "
+            f"max epsilon {d['max_epsilon']:.4f}, max penetration {d['max_penetration'] * 1000:.1f} mm; "
+            f"{d['wall_time_s']:.2f} s ({d['frame_ms_p50']:.2f} ms/frame p50, {d['frame_ms_p99']:.2f} ms p99)"
+        )
+        if args.out:
+            print(f"per-frame results: {args.out}")
+    return 0
+
+
+def _first_valid(pipe: Any, frames: np.ndarray, handedness: str) -> tuple[np.ndarray, np.ndarray] | None:
+    for kp in frames:
+        try:
+            rr = pipe.retargeter(kp, handedness)
+        except UserError:
+            continue
+        return rr.palm_R[0], rr.palm_T[0]
+    return None
+
+
+# ------------------------------------------------------------------------------------------------------ grasp
+
+
+def cmd_grasp(args: argparse.Namespace) -> int:
+    from server.sim.capture import record_from_state
+    from server.sim.grasps import GraspOutcome, execute_grasp, find_power_grasp, judge, power_grasp
+    from server.sim.scene import build_scene
+
+    params = _parse_pose(args.pose)
+    scene = build_scene(args.hand, args.obj, table=args.table)
+    t0 = time.perf_counter()
+    if args.search and not params:
+        outcome = find_power_grasp(scene)
+    else:
+        grasp = power_grasp(scene, **params)
+        run = execute_grasp(scene, grasp)
+        quality, lift = judge(scene, run)
+        outcome = GraspOutcome(grasp, run, quality, lift)
+    wall = time.perf_counter() - t0
+    q, lift = outcome.quality, outcome.lift
+    result = {
+        "hand": scene.hand.name,
+        "object": scene.obj.name,
+        "pose": outcome.grasp.params,
+        "contacts": len(outcome.run.contacts),
+        "fingers": outcome.run.fingers,
+        "force_closure": bool(q.force_closure),
+        "epsilon": float(q.epsilon),
+        "torque_length": float(q.torque_length),
+        "lift_passed": bool(lift.passed),
+        "lift_translation_m": float(lift.translation_m),
+        "lift_rotation_deg": float(lift.rotation_deg),
+        "lift_reason": lift.reason,
+        "time_s": wall,
+    }
+    if args.out:
+        rec = record_from_state(scene, outcome.run.state, outcome.run.contacts, q, lift, source="scripted",
+                                meta={"scripted_pose": outcome.grasp.params})
+        args.out.write_text(json.dumps(rec.to_dict(), indent=1), encoding="utf-8")
+        result["out"] = str(args.out)
+    _print(result, args.json)
+    return 0 if outcome.ok else 1
+
+
+# ------------------------------------------------------------------------------------------------------- lift
+
+
+def cmd_lift(args: argparse.Namespace) -> int:
+    from server.sim.capture import restore_record
+    from server.sim.lift import LiftParams, lift_test
+    from server.sim.scene import build_scene
+
+    try:
+        doc = json.loads(args.grasp.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SimCliError(f"no grasp file at {args.grasp}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise SimCliError(f"{args.grasp}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or "hand" not in doc or "object_name" not in doc:
+        raise SimCliError(f"{args.grasp}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)")
+    table = bool((doc.get("meta") or {}).get("table", False))
+    scene = build_scene(doc["hand"], doc["object_name"], table=table)
+    _, state = restore_record(scene, doc)
+    result = lift_test(scene, state, LiftParams(height_m=args.height, timestep=args.timestep))
+    out = {"hand": scene.hand.name, "object": scene.obj.name, **result.to_dict()}
+    _print(out, args.json)
+    return 0 if result.passed else 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from server.cli import main
+
+    sys.exit(main(["sim", *sys.argv[1:]]))

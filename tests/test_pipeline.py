@@ -1,0 +1,95 @@
+"""The per-frame pipeline (server.pipeline): K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure, on the 621
+real recorded frames and on bad input; the palm placement."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import require_shared
+from scipy.spatial.transform import Rotation
+
+from server.errors import UserError
+from server.pipeline import FramePipeline, PalmPlacement, PlacementError, summarize
+from server.sim import build_scene
+from server.sim.grasps import approach_pose
+
+
+@pytest.fixture(scope="module")
+def frames() -> np.ndarray:
+    return np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+
+
+@pytest.fixture(scope="module")
+def inspire_bottle():
+    return build_scene("inspire", "bottle_small")
+
+
+def test_replay_621_real_frames_end_to_end(frames, inspire_bottle):
+    pipe = FramePipeline(inspire_bottle)
+    results = list(pipe.run(frames))
+    assert len(results) == 621 and all(r.ok for r in results)
+    for r in results:
+        assert np.all(np.isfinite(r.theta)) and np.all(np.isfinite(r.u))
+        assert np.all(np.isfinite(r.state.qpos))
+        assert np.isfinite(r.epsilon) and r.epsilon >= 0
+        assert r.max_penetration < 0.01
+        for c in r.contacts:
+            assert np.all(np.isfinite(c.pos)) and np.isfinite(c.normal_force)
+    # the recording closes the hand into a fist twice (frames ~260 and ~620): the robot hand closes around the
+    # bottle placed in front of the first frame's palm, so there is contact, and the hand is open elsewhere
+    in_contact = [r.index for r in results if r.contacts]
+    assert in_contact, "the closing hand never touched the bottle"
+    assert len(in_contact) < 621
+    assert any(r.force_closure for r in results)
+    summary = summarize(results, 1.0)
+    assert summary.frames == 621 and summary.valid_frames == 621
+    assert summary.frames_in_force_closure == sum(r.force_closure for r in results)
+    assert 0 < summary.frame_ms_p50 <= summary.frame_ms_p99
+    line = results[260].to_dict()
+    assert set(line) >= {"frame", "force_closure", "epsilon", "contacts", "q", "u", "base_pose", "object_pose"}
+
+
+def test_first_frame_lands_on_the_approach_pose(frames, inspire_bottle):
+    pipe = FramePipeline(inspire_bottle)
+    first = pipe.process(frames[0])
+    R, T = approach_pose(inspire_bottle)
+    np.testing.assert_allclose(first.palm_R, R, atol=1e-9)
+    np.testing.assert_allclose(first.palm_T, T, atol=1e-9)
+    # the palm is there (teleported on the first frame, then tracked)
+    np.testing.assert_allclose(first.state.base_pose[0], T, atol=2e-3)
+
+
+def test_bad_frames_are_rejected_without_stepping(frames, inspire_bottle):
+    pipe = FramePipeline(inspire_bottle)
+    pipe.process(frames[0])
+    t = pipe.session.data.time
+    bad = frames[1].copy()
+    bad[5] = np.nan
+    r = pipe.process(bad)
+    assert not r.ok and "nan" in r.error.lower()
+    assert pipe.session.data.time == t
+    assert r.to_dict() == {"frame": 1, "ok": False, "error": r.error}
+    assert pipe.process(frames[2]).ok
+
+
+def test_placement_maps_rotation_offset_and_scale():
+    R_w = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    p = PalmPlacement(rotation=R_w, offset=np.array([0.1, 0, 0.2]), scale=2.0, reference=np.array([0, 0, 0.5]))
+    R, T = p.apply(np.eye(3), np.array([0.01, 0.0, 0.5]))
+    np.testing.assert_allclose(R, R_w)
+    np.testing.assert_allclose(T, [0.1, 0.02, 0.2], atol=1e-12)
+    anchored = PalmPlacement.anchored(R_w, np.ones(3), np.eye(3), np.zeros(3))
+    R2, T2 = anchored.apply(R_w, np.ones(3))
+    np.testing.assert_allclose(R2, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(T2, 0, atol=1e-12)
+    assert PalmPlacement.from_dict(p.to_dict()).to_dict() == p.to_dict()
+    with pytest.raises(PlacementError):
+        PalmPlacement(scale=0)
+    with pytest.raises(UserError, match="rotation"):
+        PalmPlacement(rotation=np.diag([1.0, 1.0, -1.0]))
+
+
+def test_left_hand_keypoints_on_a_right_hand_is_a_clear_error(frames, inspire_bottle):
+    pipe = FramePipeline(inspire_bottle, handedness="left")
+    r = pipe.process(frames[0])
+    assert not r.ok and "inspire_left" in r.error

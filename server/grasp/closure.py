@@ -171,7 +171,11 @@ def hull_closure(wrenches: object) -> ClosureResult:
     ``wrenches`` ``(k, 6)``. Returns a :class:`ClosureResult`; falls back to the plain hull where qhull rejects
     a subset.
     """
-    W = check_wrenches(wrenches)
+    return closure_of(check_wrenches(wrenches))
+
+
+def closure_of(W: np.ndarray) -> ClosureResult:
+    """:func:`hull_closure` on a wrench matrix already checked (finite float64 ``(k, 6)``)."""
     if W.shape[0] < 7:
         return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
     support = W @ _PROBE_DIRECTIONS.T

@@ -80,24 +80,36 @@ def unit_normals(normals: object) -> np.ndarray:
     return arr / norms[:, None]
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a x b`` over the last axis (length 3), broadcasting; several times faster than ``np.cross`` on small
+    arrays."""
+    a, b = np.broadcast_arrays(a, b)
+    out = np.empty(a.shape)
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
 def tangent_basis(
     normals: np.ndarray, object_rotation: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Right-handed tangent vectors ``(t1, t2)``, each ``(n, 3)``, with ``t1 x t2 = n`` for unit ``normals``.
 
-    Built in the object frame (``object_rotation`` maps object to world; identity = world frame): ``t1`` is the
+    Built in the object frame (``object_rotation`` maps object to world; ``None`` = world frame): ``t1`` is the
     object x axis (or y when the normal is within ~25 deg of x) made orthogonal to ``n``.
     """
-    R = np.eye(3) if object_rotation is None else object_rotation
-    local = normals @ R  # normals in the object frame (R^T n per row)
-    ref = np.zeros_like(local)
-    use_x = np.abs(local[:, 0]) < 0.9
-    ref[use_x, 0] = 1.0
-    ref[~use_x, 1] = 1.0
-    t1 = ref - np.sum(ref * local, axis=1, keepdims=True) * local
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    t2 = np.cross(local, t1)
-    return t1 @ R.T, t2 @ R.T
+    local = normals if object_rotation is None else normals @ object_rotation  # R^T n per row
+    use_y = np.abs(local[:, 0]) >= 0.9
+    # t1 = ref - (ref . n) n with ref = e_x (or e_y), normalised
+    t1 = -local * np.where(use_y, local[:, 1], local[:, 0])[:, None]
+    t1[:, 0] += ~use_y
+    t1[:, 1] += use_y
+    t1 /= np.sqrt(np.einsum("ij,ij->i", t1, t1))[:, None]
+    t2 = cross(local, t1)
+    if object_rotation is None:
+        return t1, t2
+    return t1 @ object_rotation.T, t2 @ object_rotation.T
 
 
 def friction_cone_forces(
@@ -112,8 +124,20 @@ def friction_cone_forces(
     """
     mu_f, m = check_mu_rays(mu, rays)
     n = unit_normals(normals)
-    t1, t2 = tangent_basis(n, check_rotation(object_rotation))
-    theta = np.arctan(mu_f)
-    phi = 2.0 * np.pi * np.arange(m) / m
-    tangential = np.cos(phi)[None, :, None] * t1[:, None, :] + np.sin(phi)[None, :, None] * t2[:, None, :]
-    return np.cos(theta) * n[:, None, :] + np.sin(theta) * tangential
+    R = None if object_rotation is None else check_rotation(object_rotation)
+    return cone_rays(n, mu_f, m, R)
+
+
+def cone_rays(
+    unit_normals: np.ndarray, mu: float, rays: int, object_rotation: np.ndarray | None
+) -> np.ndarray:
+    """:func:`friction_cone_forces` on inputs already checked (unit ``(n, 3)`` normals, a rotation or ``None``)."""
+    t1, t2 = tangent_basis(unit_normals, object_rotation)
+    theta = np.arctan(mu)
+    phi = 2.0 * np.pi * np.arange(rays) / rays
+    c, s = np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi)
+    return (
+        np.cos(theta) * unit_normals[:, None, :]
+        + c[None, :, None] * t1[:, None, :]
+        + s[None, :, None] * t2[:, None, :]
+    )

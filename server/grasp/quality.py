@@ -2,8 +2,7 @@
 
 ``evaluate`` is the one call the per-frame pipeline makes: contacts (world frame, normals into the object) ->
 friction cones (:mod:`~server.grasp.cones`) -> wrenches about the centre of mass (:mod:`~server.grasp.wrenches`)
--> hull test (:mod:`~server.grasp.closure`). Exactly repeated contacts are merged first (they add nothing to the
-hull).
+-> hull test (:mod:`~server.grasp.closure`). Repeated contacts are harmless (they add nothing to the hull).
 """
 
 from __future__ import annotations
@@ -14,10 +13,17 @@ from typing import Any
 
 import numpy as np
 
-from server.grasp.closure import hull_closure
-from server.grasp.cones import DEFAULT_MU, DEFAULT_RAYS, check_mu_rays, check_vectors, unit_normals
+from server.grasp.closure import closure_of
+from server.grasp.cones import (
+    DEFAULT_MU,
+    DEFAULT_RAYS,
+    check_mu_rays,
+    check_rotation,
+    check_vectors,
+    unit_normals,
+)
 from server.grasp.errors import GraspInputError
-from server.grasp.wrenches import check_torque_length, contact_wrenches
+from server.grasp.wrenches import check_center, check_torque_length, wrench_matrix
 
 
 @dataclass(frozen=True)
@@ -73,14 +79,11 @@ def evaluate(
     length = check_torque_length(torque_length)
     p = check_vectors(points, "points")
     nrm = check_vectors(normals, "normals", n=p.shape[0])
+    c = check_center(center)
+    R = None if object_rotation is None else check_rotation(object_rotation)
     n_contacts = int(p.shape[0])
-    if n_contacts:
-        nrm = unit_normals(nrm)
-        _, first = np.unique(np.hstack([p, nrm]), axis=0, return_index=True)
-        keep = np.sort(first)
-        p, nrm = p[keep], nrm[keep]
-    W = contact_wrenches(p, nrm, center, length, mu_f, m, object_rotation)
-    closure = hull_closure(W)
+    W = wrench_matrix(p, unit_normals(nrm) if n_contacts else nrm, c, length, mu_f, m, R)
+    closure = closure_of(W)
     return GraspQuality(
         force_closure=closure.force_closure,
         epsilon=closure.epsilon,

@@ -10,7 +10,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from server.grasp.cones import DEFAULT_MU, DEFAULT_RAYS, check_vectors, friction_cone_forces
+from server.grasp.cones import (
+    DEFAULT_MU,
+    DEFAULT_RAYS,
+    check_mu_rays,
+    check_rotation,
+    check_vectors,
+    cone_rays,
+    cross,
+    unit_normals,
+)
 from server.grasp.errors import GraspInputError
 
 
@@ -46,14 +55,37 @@ def contact_wrenches(
     the object's centre of mass; ``torque_length`` metres.
     """
     p = check_vectors(points, "points")
-    nrm = check_vectors(normals, "normals", n=p.shape[0])
+    nrm = unit_normals(check_vectors(normals, "normals", n=p.shape[0]))
+    c = check_center(center)
+    length = check_torque_length(torque_length)
+    mu_f, m = check_mu_rays(mu, rays)
+    R = None if object_rotation is None else check_rotation(object_rotation)
+    return wrench_matrix(p, nrm, c, length, mu_f, m, R)
+
+
+def check_center(center: object) -> np.ndarray:
+    """The object's centre of mass as a finite ``(3,)`` array."""
     c = np.asarray(center, dtype=np.float64)
     if c.shape != (3,):
         raise GraspInputError(f"center must have shape (3,), got {c.shape}", code="shape")
     if not np.all(np.isfinite(c)):
         raise GraspInputError("center contains NaN or infinite values", code="nan")
-    length = check_torque_length(torque_length)
-    forces = friction_cone_forces(nrm, mu, rays, object_rotation)  # validates mu, rays, normals
-    lever = (p - c)[:, None, :]
-    torques = np.cross(lever, forces) / length
-    return np.concatenate([forces, torques], axis=2).reshape(-1, 6)
+    return c
+
+
+def wrench_matrix(
+    points: np.ndarray,
+    unit_normals: np.ndarray,
+    center: np.ndarray,
+    torque_length: float,
+    mu: float,
+    rays: int,
+    object_rotation: np.ndarray | None,
+) -> np.ndarray:
+    """:func:`contact_wrenches` on inputs already checked."""
+    forces = cone_rays(unit_normals, mu, rays, object_rotation)  # (n, rays, 3)
+    out = np.empty((points.shape[0], rays, 6))
+    out[:, :, :3] = forces
+    out[:, :, 3:] = cross((points - center)[:, None, :], forces)
+    out[:, :, 3:] /= torque_length
+    return out.reshape(-1, 6)

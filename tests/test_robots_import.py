@@ -171,6 +171,25 @@ def test_hnu_urdf_repairs_absolute_paths_and_gets_servos(store):
 
 
 @pytest.mark.shared
+def test_hnu_generated_servos_are_stable_and_track(store):
+    desc = store["hnu_urdf"].desc
+    model = compile_hand(desc)
+    model.opt.disableflags |= (
+        mujoco.mjtDisableBit.mjDSBL_CONTACT
+    )  # servo tracking alone, no finger collisions
+    data = mujoco.MjData(model)
+    rng = np.random.default_rng(3)
+    targets = rng.uniform(-0.8, 0.8, size=model.nu)
+    data.ctrl[:] = targets
+    for _ in range(int(1.0 / model.opt.timestep)):
+        mujoco.mj_step(model, data)
+    assert np.all(np.isfinite(data.qpos))
+    qadr = [model.jnt_qposadr[model.joint(j).id] for j in desc.generated_actuators.joints]
+    np.testing.assert_allclose(data.qpos[qadr], targets, atol=0.02)
+    assert np.max(np.abs(data.qvel)) < 0.05
+
+
+@pytest.mark.shared
 def test_shadow_coupling_from_tendons(store):
     desc = store["shadow_menagerie"].desc
     j1, j2 = desc.joint_index("rh_FFJ1"), desc.joint_index("rh_FFJ2")

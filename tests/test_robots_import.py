@@ -256,6 +256,15 @@ def test_malformed_xml(tmp_path, ufg_env):
     assert_store_empty()
 
 
+def test_malformed_xml_inside_a_zip(tmp_path, ufg_env):
+    archive = tmp_path / "bad.zip"
+    with zipfile.ZipFile(archive, "w") as zf:
+        zf.writestr("hand/robot.xml", "<mujoco><worldbody><body name='a'><geom size='1'/></worldbody>")
+    with pytest.raises(HandModelError, match="robot.xml: malformed XML"):
+        import_hand(archive, "bad")
+    assert_store_empty()
+
+
 def test_missing_mesh(tmp_path, ufg_env):
     xml = tmp_path / "hand.xml"
     xml.write_text(BOX_HAND.replace("{fingers}", """<body name="ff" pos="0 0 0.06"><joint name="j"/>

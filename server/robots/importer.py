@@ -232,8 +232,9 @@ def _find_model(root: Path, model: str | None, handedness: str | None) -> Path:
 def _sniff(path: Path) -> str | None:
     try:
         root = _parse(path)
-    except HandModelError:
-        return "broken" if path.suffix.lower() == ".urdf" else None
+    except HandModelError:  # a broken model is still the model: report its XML error, not "no model found"
+        head = path.read_bytes()[:4096].decode("utf-8", "replace")
+        return "broken" if path.suffix.lower() == ".urdf" or "<mujoco" in head or "<robot" in head else None
     if root.tag == "robot" and root.find("joint") is not None:
         return "urdf"
     if (

@@ -42,7 +42,10 @@ def lp_closure_margin(wrenches: object) -> float:
     # t - lam_k <= 0
     a_ub = np.hstack([-np.eye(k), np.ones((k, 1))])
     bounds = [(0.0, None)] * k + [(None, 1.0)]
-    res = linprog(cost, A_ub=a_ub, b_ub=np.zeros(k), A_eq=a_eq, b_eq=b_eq, bounds=bounds, method="highs")
+    for method in ("highs", "highs-ipm"):  # dual simplex first; interior point when it cannot decide
+        res = linprog(cost, A_ub=a_ub, b_ub=np.zeros(k), A_eq=a_eq, b_eq=b_eq, bounds=bounds, method=method)
+        if res.status in (0, 2):
+            break
     if res.status == 2:  # infeasible: the origin is not a convex combination of the wrenches
         return float("-inf")
     if res.status != 0:

@@ -635,4 +635,37 @@ def find_power_grasp(
 
 #: Tuned scripted power grasps per hand and object (or category): :func:`power_grasp` keyword arguments found
 #: with :func:`find_power_grasp` (``ufg sim grasp --search`` prints them).
-GRASP_TABLE: dict[str, dict[str, dict[str, Any]]] = {}
+GRASP_TABLE: dict[str, dict[str, dict[str, Any]]] = {
+    "inspire": {
+        "bottle_large": {"axis_x": 0.0409, "gap": -0.006, "thumb_abduction": -1.3},
+        "bottle_small": {"axis_x": 0.0209, "gap": -0.006, "thumb_abduction": -1.3},
+        "drill_large": {"axis_x": 0.0358, "gap": -0.012, "thumb_abduction": -1.3},
+        "drill_small": {"axis_x": 0.0209, "gap": 0.002, "thumb_abduction": -1.3},
+        "flashlight_large": {"axis_x": 0.0209, "gap": -0.006, "thumb_abduction": -1.3},
+        "flashlight_small": {"axis_x": 0.0209, "gap": -0.012, "thumb_abduction": -1.3},
+        "mug_large": {"axis_x": 0.044, "gap": -0.006, "thumb_abduction": -1.3},
+        "mug_small": {"axis_x": 0.0409, "gap": -0.006, "thumb_abduction": -1.3},
+        "spray_bottle_large": {"axis_x": 0.0209, "gap": -0.006, "thumb_abduction": -1.3, "height": 0.65},
+        "spray_bottle_small": {"axis_x": 0.0209, "gap": -0.006, "thumb_abduction": -1.3},
+    },
+    "hnu": {
+        "bottle_large": {"axis_x": 0.0828, "gap": -0.006, "thumb_abduction": -1.3},
+        "bottle_small": {"axis_x": 0.0548, "gap": -0.006, "thumb_abduction": -1.3},
+        "drill_large": {"axis_x": 0.0228, "gap": -0.006, "thumb_abduction": -1.3},
+        "drill_small": {"axis_x": 0.0344, "gap": 0.002, "thumb_abduction": -1.3},
+        "flashlight_large": {"axis_x": 0.0228, "gap": -0.012, "thumb_abduction": -1.3},
+        "flashlight_small": {"axis_x": 0.0228, "gap": -0.006, "thumb_abduction": -1.3},
+        "mug_large": {"axis_x": 0.0458, "gap": -0.006, "thumb_abduction": -1.3, "height": 0.3},
+        "mug_small": {"axis_x": 0.0628, "gap": -0.012, "thumb_abduction": -1.3},
+        "spray_bottle_large": {"axis_x": 0.0444, "gap": -0.012, "thumb_abduction": -1.3},
+        "spray_bottle_small": {"axis_x": 0.0408, "gap": -0.012, "thumb_abduction": -1.3},
+    },
+    "shadow": {
+        "bottle_small": {"axis_x": 0.0343, "gap": -0.006, "thumb_abduction": -1.3, "height": 0.65},
+        "drill_small": {"axis_x": 0.037, "gap": 0.002, "thumb_abduction": -0.2},
+        "flashlight_large": {"axis_x": 0.0118, "gap": -0.006, "thumb_abduction": -1.3},
+        "flashlight_small": {"axis_x": 0.0023, "gap": -0.006, "thumb_abduction": -1.3},
+        "mug_small": {"axis_x": 0.0223, "gap": -0.006, "thumb_abduction": -0.2},
+        "spray_bottle_small": {"axis_x": 0.0383, "gap": -0.012, "thumb_abduction": -0.7, "height": 0.65},
+    },
+}

@@ -25,6 +25,8 @@ class Settings(BaseSettings):
     port: int = 8000
     viewer_port: int = 8080
     max_upload_bytes: int = 200 * 1024 * 1024
+    viewer: bool = True  # start the viser viewer with `ufg serve` (UFG_VIEWER=0 turns it off)
+    max_sessions: int = 64  # live annotation sessions one server runs at once
 
     @property
     def resolved_data_dir(self) -> Path:

@@ -1,0 +1,112 @@
+"""The studio's FastAPI application: ``create_app(settings=None)``.
+
+The lifespan opens the database (``server.api.core.prepare_database``: the embedded SQLite is migrated, any other
+database must be), registers the loadable hands and objects and the first admin (``bootstrap``), creates the live
+session registry (``app.state.sessions``), and starts the viser viewer when ``server.viewer.start_viewer(app_state,
+settings)`` exists (viser serves its own port from its own thread). On shutdown every live session is stopped.
+
+``app.state``: ``settings``, ``engine``, ``sessions`` (:class:`server.api.sessions.SessionRegistry`), ``startup``
+(:class:`server.api.core.StartupReport`), ``admin_token`` (the first admin's token on a fresh database, else None),
+``viewer`` (what ``start_viewer`` returned) and ``viewer_url``, ``export_threads``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import importlib.util
+import threading
+from collections.abc import AsyncIterator
+from typing import Any
+
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+
+from server import __version__
+from server.api import errors
+from server.api.core import StartupReport, bootstrap, prepare_database
+from server.api.sessions import SessionRegistry
+from server.core.config import Settings, get_settings
+
+API_DESCRIPTION = """UFG Studio: annotate functional dexterous grasps for many robot hands (UniFucGrasp: K2J -> JAM ->
+RTJ -> MuJoCo -> force closure). Authenticate with `Authorization: Bearer <token>`; roles admin ⊇ reviewer ⊇
+annotator. The live keypoint stream is the WebSocket `/api/sessions/{id}/stream` (see docs/api.md)."""
+
+
+def _start_viewer(app: FastAPI, settings: Settings) -> None:
+    """Call ``server.viewer.start_viewer(app.state, settings)`` in a daemon thread when the viewer provides it."""
+    if importlib.util.find_spec("server.viewer") is None:
+        return
+    module = importlib.import_module("server.viewer")
+    start = getattr(module, "start_viewer", None)
+    if start is None:
+        return
+    ready = threading.Event()
+
+    def run() -> None:
+        try:
+            app.state.viewer = start(app.state, settings)
+            port = getattr(app.state.viewer, "port", None) or getattr(app.state.viewer, "get_port", lambda: None)()
+            if port:
+                app.state.viewer_url = f"http://{settings.host}:{port}"
+        except Exception as exc:  # noqa: BLE001 (the API keeps working without the 3-D viewer)
+            app.state.startup.warnings.append(f"viewer not started: {type(exc).__name__}: {exc}")
+        finally:
+            ready.set()
+
+    threading.Thread(target=run, name="ufg-viewer", daemon=True).start()
+    ready.wait(30)
+
+
+def create_app(settings: Settings | None = None, *, bootstrap_db: bool = True, viewer: bool | None = None) -> FastAPI:
+    """The studio app. ``settings`` default: ``get_settings()``. ``bootstrap_db=False`` skips registering hands,
+    objects and the first admin; ``viewer`` (default ``settings.viewer``) starts the viser viewer if available."""
+    settings = settings or get_settings()
+    start_viewer = settings.viewer if viewer is None else viewer
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        report = StartupReport()
+        app.state.settings = settings
+        app.state.startup = report
+        app.state.engine = await run_in_threadpool(prepare_database, settings, report)
+        if bootstrap_db:
+            await run_in_threadpool(bootstrap, app.state.engine, settings, report)
+        app.state.admin_token = report.admin_token
+        app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
+        app.state.export_threads = {}
+        app.state.viewer = None
+        app.state.viewer_url = None
+        if start_viewer:
+            await run_in_threadpool(_start_viewer, app, settings)
+        try:
+            yield
+        finally:
+            app.state.sessions.close_all()
+            stop: Any = getattr(app.state.viewer, "stop", None)
+            if callable(stop):
+                with contextlib.suppress(Exception):
+                    stop()
+            app.state.engine.dispose()
+
+    app = FastAPI(title="UFG Studio", version=__version__, description=API_DESCRIPTION, lifespan=lifespan,
+                  docs_url="/docs", openapi_url="/openapi.json")
+    errors.install(app)
+    from server.api import stream
+    from server.api.routes import calibrations, exports, grasps, hands, health, objects, sessions, users
+
+    for module in (health, users, hands, calibrations, objects, sessions, grasps, exports, stream):
+        app.include_router(module.router)
+    _mount_web(app)
+    return app
+
+
+def _mount_web(app: FastAPI) -> None:
+    """Serve the browser pages in ``web/`` (issue 6) at ``/`` when they exist."""
+    from server.core.config import REPO_ROOT
+
+    web = REPO_ROOT / "web"
+    if web.is_dir() and any(web.iterdir()):
+        from fastapi.staticfiles import StaticFiles
+
+        app.mount("/", StaticFiles(directory=web, html=True), name="web")

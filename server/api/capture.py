@@ -1,0 +1,66 @@
+"""Capture: the live session's current MuJoCo state -> a pending grasp with its lift test, stored in one transaction.
+
+Steps: (1) under the session lock, snapshot the state of the newest accepted frame (joints, palm pose, actuator
+targets u, contacts, force closure + epsilon, the human keypoints and K2J angles that drove it); (2) off the lock, run
+the lift test (``server.sim.lift_test``: 10 cm lift, 1 s, judged relative to the palm) on a copy, so streaming goes on;
+(3) build the ``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``,
+annotator and session id (``annotation_db.queries.add_grasp``). The reply is sent only after the commit: an
+acknowledged capture is on disk.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from annotation_db.engine import session_scope
+from annotation_db.queries import get_grasp, get_user
+from server.errors import ConflictError
+from server.api.deps import CurrentUser
+from server.api.views import grasp_detail
+
+
+class NoFrameError(ConflictError):
+    code = "no_frame"
+
+
+def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") -> dict[str, Any]:
+    """Store the live session's current grasp as a pending grasp of ``user``; returns the stored grasp (API view)."""
+    from server.human.k2j import HUMAN_JOINT_NAMES
+    from server.sim import lift_test
+    from server.sim.capture import record_from_state
+
+    with live.lock:
+        last = live.last_good
+        if last is None:
+            raise NoFrameError(f"session {live.id} has no accepted keypoint frame yet: stream a hand first")
+        pipeline = live.pipeline
+        state = pipeline.session.state()
+        contacts = pipeline.session.contacts()
+        from server.pipeline import evaluate_contacts
+
+        quality = evaluate_contacts(pipeline.scene, pipeline.session, contacts, pipeline.mu, pipeline.rays)
+        frame, result = last.frame, last.result
+    lift = lift_test(pipeline.scene, state)
+    record = record_from_state(
+        pipeline.scene,
+        state,
+        contacts,
+        quality=quality,
+        lift=lift,
+        source="capture",
+        calibration_version=live.calibration_version,
+        human_keypoints=frame.keypoints.astype(float),
+        human_angles=None if result.angles is None else result.angles.astype(float),
+        human_angle_names=list(HUMAN_JOINT_NAMES) if result.angles is not None else [],
+        handedness=frame.handedness,
+        annotator=user.name,
+        meta={"seq": frame.seq, "keypoint_frame": frame.frame, "note": note, "lift_reason": lift.reason},
+    )
+    from annotation_db.queries import add_grasp
+
+    engine = app_state.engine
+    with session_scope(engine) as s:
+        row = add_grasp(s, record, annotator=get_user(s, user.id), session_id=live.id)
+        grasp_id = row.id
+    with session_scope(engine, readonly=True) as s:
+        return grasp_detail(get_grasp(s, grasp_id))

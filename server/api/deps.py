@@ -1,0 +1,75 @@
+"""FastAPI dependencies: the database engine, the signed-in user and role checks.
+
+Auth is a bearer token (``Authorization: Bearer ufg_...``); only its SHA-256 is in the database
+(``annotation_db.queries.authenticate``). Roles nest: admin ⊇ reviewer ⊇ annotator (:data:`ROLE_RANK`). A missing or
+unknown token is 401, a role too low is 403.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from fastapi import Depends, Request
+from sqlalchemy.engine import Engine
+
+from annotation_db.engine import session_scope
+from annotation_db.queries import AuthError, ForbiddenError, authenticate
+
+ROLE_RANK = {"annotator": 1, "reviewer": 2, "admin": 3}
+
+
+@dataclass(frozen=True)
+class CurrentUser:
+    """The signed-in user, detached from any database session."""
+
+    id: int
+    name: str
+    role: str
+
+    def at_least(self, role: str) -> bool:
+        return ROLE_RANK.get(self.role, 0) >= ROLE_RANK[role]
+
+    def require(self, role: str) -> None:
+        if not self.at_least(role):
+            raise ForbiddenError(f"user {self.name!r} ({self.role}) may not do this: it needs the {role} role")
+
+
+def get_engine(request: Request) -> Engine:
+    return request.app.state.engine
+
+
+def bearer_token(request: Request) -> str | None:
+    header = request.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() == "bearer" and value.strip():
+        return value.strip()
+    return None
+
+
+def user_for_token(engine: Engine, token: str | None) -> CurrentUser:
+    """The user owning ``token``; :class:`AuthError` (401) when missing, unknown, revoked or disabled."""
+    if not token:
+        raise AuthError("an API token is required: send 'Authorization: Bearer <token>'")
+    with session_scope(engine, readonly=True) as s:
+        user = authenticate(s, token)
+        return CurrentUser(user.id, user.name, user.role)
+
+
+def current_user(request: Request, engine: Engine = Depends(get_engine)) -> CurrentUser:
+    return user_for_token(engine, bearer_token(request))
+
+
+def require_role(role: str):
+    """A dependency that returns the current user when their role is at least ``role`` (else 403)."""
+
+    def dependency(user: CurrentUser = Depends(current_user)) -> CurrentUser:
+        user.require(role)
+        return user
+
+    dependency.__name__ = f"require_{role}"
+    return dependency
+
+
+annotator = require_role("annotator")
+reviewer = require_role("reviewer")
+admin = require_role("admin")

@@ -1,0 +1,54 @@
+"""How errors reach HTTP clients: every :class:`server.errors.UserError` becomes a 4xx with
+``{"error": {"code", "message"}}``; request validation errors become 422 in the same shape."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+
+from annotation_db.queries import AuthError, ForbiddenError
+from server.errors import ConflictError, NotFoundError, UserError
+
+
+class PayloadTooLargeError(UserError):
+    code = "too_large"
+
+
+class UnsupportedMediaError(UserError):
+    code = "unsupported_media_type"
+
+
+def status_for(exc: UserError) -> int:
+    """HTTP status of a user error: 401, 403, 404, 409, 413, 415, else 400."""
+    for cls, status in (
+        (AuthError, 401),
+        (ForbiddenError, 403),
+        (NotFoundError, 404),
+        (ConflictError, 409),
+        (PayloadTooLargeError, 413),
+        (UnsupportedMediaError, 415),
+    ):
+        if isinstance(exc, cls):
+            return status
+    return 400
+
+
+def error_body(code: str, message: str) -> dict:
+    return {"error": {"code": code, "message": message}}
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(UserError)
+    async def _user_error(_request: Request, exc: UserError) -> JSONResponse:
+        status = status_for(exc)
+        headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+        return JSONResponse(error_body(exc.code, str(exc)), status_code=status, headers=headers)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:
+        parts = []
+        for err in exc.errors():
+            loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body")
+            parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
+        return JSONResponse(error_body("validation", "; ".join(parts) or "invalid request"), status_code=422)

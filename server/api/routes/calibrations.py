@@ -1,0 +1,172 @@
+"""Calibrations of a hand (JAM's W blocks + b, RTJ's J): list, create from W/J, fit from samples, activate.
+
+The live path reads the calibration store (``server.retarget.calibration``, files under
+``settings.calibration_store``); every calibration is also recorded in the database (``calibrations`` table) so a grasp's
+``calibration_version`` can be traced. A mirrored ``<hand>_left`` shares its source hand's calibrations.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi.concurrency import run_in_threadpool
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.models import User
+from server.api.core import ensure_hand
+from server.api.deps import CurrentUser, admin, annotator
+from server.api.schemas import CalibrationCreate
+from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
+from server.api.views import jsonable
+from server.errors import UserError
+
+router = APIRouter(tags=["calibrations"])
+
+
+def calibration_view(cal) -> dict:
+    d = cal.to_dict()
+    d["joint_rms"] = cal.joint_rms
+    return jsonable(d)
+
+
+def _desc(name: str):
+    from server.robots import load_hand
+
+    if not name or "/" in name or name.startswith("."):
+        raise UserError(f"bad hand name {name!r}", code="bad_name")
+    return load_hand(name)
+
+
+def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
+    """Mirror a saved calibration into the database (same version number as in the store)."""
+    with session_scope(request.app.state.engine) as s:
+        hand = ensure_hand(s, cal.hand)
+        row = queries.add_calibration(
+            s, hand, cal.to_dict(), version=cal.version, sample_count=cal.sample_count, residual=cal.joint_rms,
+            author=s.get(User, actor.id),
+        )
+        if activate:
+            queries.activate_calibration(s, hand, row.version, actor=s.get(User, actor.id))
+
+
+@router.get("/api/hands/{name}/calibrations")
+def list_calibrations(name: str, _: CurrentUser = Depends(annotator)) -> dict:
+    from server.retarget.calibration import active_version, calibration_hand, list_calibrations, load_calibration
+
+    hand = calibration_hand(_desc(name))
+    active = active_version(hand)
+    items = []
+    for v in list_calibrations(hand):
+        cal = load_calibration(hand, v)
+        items.append({"version": v, "active": v == active, "sample_count": cal.sample_count,
+                      "joint_rms": cal.joint_rms, "created_at": cal.created_at, "author": cal.author,
+                      "note": cal.note, "fingers": sorted(cal.blocks)})
+    return {"hand": hand, "active": active, "items": items}
+
+
+@router.get("/api/hands/{name}/calibrations/{version}")
+def get_calibration(name: str, version: int, _: CurrentUser = Depends(annotator)) -> dict:
+    from server.retarget.calibration import calibration_hand, load_calibration
+
+    return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
+
+
+@router.post("/api/hands/{name}/calibrations", status_code=201)
+def create_calibration(name: str, body: CalibrationCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    """A calibration from given W blocks (and J); checked against the hand before it is saved."""
+    from datetime import UTC, datetime
+
+    from server.retarget.calibration import (
+        Calibration,
+        activate_calibration,
+        calibration_hand,
+        check_calibration,
+        save_calibration,
+    )
+    from server.retarget.mapping import FingerBlock
+
+    desc = _desc(name)
+    blocks = {}
+    for finger, b in body.blocks.items():
+        try:
+            W = np.asarray(b["W"], dtype=float)
+            bias = np.asarray(b.get("b", np.zeros(len(b["robot"]))), dtype=float)
+            human, robot = list(b["human"]), list(b["robot"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise UserError(f"block {finger!r}: needs human, robot, W (and b): {exc}", code="bad_block") from None
+        if not (np.all(np.isfinite(W)) and np.all(np.isfinite(bias))):
+            raise UserError(f"block {finger!r}: W and b must be finite", code="nan")
+        blocks[finger] = FingerBlock(human, robot, W, bias)
+    J = None if body.J is None else np.asarray(body.J, dtype=float)
+    if J is not None and not np.all(np.isfinite(J)):
+        raise UserError("J must be finite", code="nan")
+    cal = Calibration(hand=calibration_hand(desc), blocks=blocks, J=J, hand_version=int(desc.version),
+                      handedness=desc.handedness, joint_names=list(desc.joint_names),
+                      actuator_names=list(desc.actuator_names), author=actor.name, note=body.note,
+                      created_at=datetime.now(UTC).isoformat(timespec="seconds"))
+    warnings = check_calibration(cal, desc)
+    save_calibration(cal)
+    if body.activate:
+        activate_calibration(cal.hand, cal.version, by=actor.name)
+    _record(request, cal, actor, body.activate)
+    return {**calibration_view(cal), "active": body.activate, "warnings": warnings}
+
+
+@router.post("/api/hands/{name}/calibrations/fit", status_code=201)
+async def fit_calibration(
+    name: str,
+    request: Request,
+    samples: UploadFile = File(..., description="paired samples, JSON or CSV (docs/calibration.md)"),
+    fingertips: bool = Form(False, description="add the fingertip-alignment term (MuJoCo FK)"),
+    activate: bool = Form(False),
+    note: str = Form(""),
+    actor: CurrentUser = Depends(admin),
+) -> dict:
+    """Fit W from uploaded paired samples; returns the calibration with its per-finger residuals."""
+    settings = request.app.state.settings
+    filename = check_type(samples, SAMPLE_TYPES, SAMPLE_SUFFIXES)
+
+    def work() -> dict:
+        from server.retarget.calibration import activate_calibration, fit_calibration, save_calibration
+        from server.retarget.samples import read_samples
+
+        desc = _desc(name)
+        with saved_upload(samples, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
+            data = read_samples(path)
+        tip_fk = tip_jac = None
+        try:
+            from server.retarget.robot_fk import RobotFK
+
+            fk = RobotFK(desc)
+            tip_fk, tip_jac = fk.tip_fk, fk.tip_fk_jac
+        except UserError:
+            if fingertips:
+                raise
+        cal = fit_calibration(desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac,
+                              author=actor.name, note=note)
+        save_calibration(cal)
+        if activate:
+            activate_calibration(cal.hand, cal.version, by=actor.name)
+        _record(request, cal, actor, activate)
+        return {**calibration_view(cal), "active": activate}
+
+    return await run_in_threadpool(work)
+
+
+@router.post("/api/hands/{name}/calibrations/{version}/activate")
+def activate(name: str, version: int, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
+    from server.retarget.calibration import activate_calibration, calibration_hand
+
+    hand = calibration_hand(_desc(name))
+    activate_calibration(hand, version, by=actor.name)
+    if version > 0:
+        with session_scope(request.app.state.engine) as s:
+            row = ensure_hand(s, hand)
+            if queries.active_calibration(s, row) is None or queries.active_calibration(s, row).version != version:
+                try:
+                    queries.activate_calibration(s, row, version, actor=s.get(User, actor.id))
+                except UserError:
+                    pass  # a calibration saved outside the API (ufg calibrate fit) is not in the database
+    return {"hand": hand, "active": version}

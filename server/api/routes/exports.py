@@ -1,0 +1,98 @@
+"""Training-set exports: create a background job (admin), poll it, download its files (reviewer and up).
+
+A job runs in its own thread (``annotation_db.export.jobs.start_export_job``) with a read-only snapshot, so a big
+export never blocks the server or the annotators; progress is in the job row.
+"""
+
+from __future__ import annotations
+
+import secrets
+import time
+import zipfile
+from pathlib import Path
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+
+from annotation_db.engine import session_scope
+from annotation_db.export import ExportQuery
+from annotation_db.export.jobs import create_export_job, get_export_job, list_export_jobs, start_export_job
+from annotation_db.models import User
+from server.api.deps import CurrentUser, admin, reviewer
+from server.api.schemas import ExportCreate
+from server.api.views import job_view
+from server.errors import ConflictError, NotFoundError
+
+router = APIRouter(tags=["exports"])
+
+
+@router.post("/api/exports", status_code=202)
+def create_export(body: ExportCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    state = request.app.state
+    query = ExportQuery(hand=body.hand, fmt=body.format, category=body.category, statuses=tuple(body.statuses),
+                        ratio=body.train_ratio, seed=body.seed)
+    out_dir = state.settings.export_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(4)}"
+    with session_scope(state.engine) as s:
+        job = create_export_job(s, query, out_dir, s.get(User, actor.id))
+        job_id = job.id
+    state.export_threads[job_id] = start_export_job(state.engine, job_id)
+    with session_scope(state.engine, readonly=True) as s:
+        return {**job_view(get_export_job(s, job_id)), "url": f"/api/exports/{job_id}"}
+
+
+@router.get("/api/exports")
+def list_exports(request: Request, _: CurrentUser = Depends(reviewer)) -> dict:
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        return {"items": [job_view(j) for j in list_export_jobs(s)]}
+
+
+@router.get("/api/exports/{job_id}")
+def get_export(job_id: int, request: Request, _: CurrentUser = Depends(reviewer)) -> dict:
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        job = get_export_job(s, job_id)
+        view = job_view(job)
+        if job.status == "done":
+            view["files"] = [str(p) for p in _files(Path(job.out_dir))]
+            view["download_url"] = f"/api/exports/{job_id}/download"
+        return view
+
+
+def _files(root: Path) -> list[Path]:
+    return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file()) if root.is_dir() else []
+
+
+def _done_dir(request: Request, job_id: int) -> Path:
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        job = get_export_job(s, job_id)
+        if job.status != "done":
+            raise ConflictError(f"export job {job_id} is {job.status}: poll /api/exports/{job_id} until done")
+        return Path(job.out_dir)
+
+
+@router.get("/api/exports/{job_id}/files/{path:path}")
+def download_file(job_id: int, path: str, request: Request, _: CurrentUser = Depends(reviewer)) -> FileResponse:
+    root = _done_dir(request, job_id).resolve()
+    target = (root / path).resolve()
+    if not target.is_relative_to(root) or not target.is_file():
+        raise NotFoundError(f"export {job_id} has no file {path!r}")
+    return FileResponse(target, filename=target.name)
+
+
+@router.get("/api/exports/{job_id}/download")
+async def download_archive(job_id: int, request: Request, _: CurrentUser = Depends(reviewer)) -> FileResponse:
+    """All files of a finished export as one zip (built once, in a worker thread)."""
+    root = await run_in_threadpool(_done_dir, request, job_id)
+    archive = root.with_name(root.name + ".zip")
+
+    def build() -> None:
+        if archive.is_file():
+            return
+        tmp = archive.with_suffix(f".{secrets.token_hex(4)}.tmp")
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for rel in _files(root):
+                zf.write(root / rel, arcname=f"{root.name}/{rel.as_posix()}")
+        tmp.replace(archive)
+
+    await run_in_threadpool(build)
+    return FileResponse(archive, media_type="application/zip", filename=f"ufg-export-{job_id}.zip")

@@ -1,0 +1,65 @@
+"""Grasps: list (filters + paging), get, accept / reject with a note and the row version (stale -> 409)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Query, Request
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from server.api.deps import CurrentUser, annotator
+from server.api.review import grasp_view, review
+from server.api.schemas import ReviewDecision
+from server.api.views import grasp_summary
+
+router = APIRouter(tags=["grasps"])
+
+
+@router.get("/api/grasps")
+def list_grasps(
+    request: Request,
+    status: list[str] | None = Query(None, description="pending, accepted, rejected, imported (repeatable)"),
+    hand: str | None = None,
+    object: str | None = None,
+    category: str | None = None,
+    annotator_name: str | None = Query(None, alias="annotator"),
+    session_id: int | None = None,
+    limit: int = Query(50, ge=1, le=1000),
+    offset: int = Query(0, ge=0),
+    user: CurrentUser = Depends(annotator),
+) -> dict:
+    """Newest first. Annotators see their own grasps only; reviewers and admins see everyone's."""
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        annotator_id = None
+        if not user.at_least("reviewer"):
+            annotator_id = user.id
+            if annotator_name not in (None, user.name):
+                return {"items": [], "total": 0, "offset": offset, "limit": limit, "next_offset": None}
+        elif annotator_name:
+            annotator_id = queries.get_user(s, annotator_name).id
+        page = queries.list_grasps(s, hand=hand, obj=object, category=category, status=status,
+                                   annotator_id=annotator_id, session_id=session_id, limit=limit, offset=offset)
+        return {"items": [grasp_summary(g) for g in page.items], "total": page.total, "offset": page.offset,
+                "limit": page.limit, "next_offset": page.next_offset}
+
+
+@router.get("/api/grasps/{grasp_id}")
+def get_grasp(grasp_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Every stored field (GraspRecord names, metres/radians, contacts in the record's frame) and the reviews."""
+    view = grasp_view(request.app.state.engine, grasp_id)
+    if not user.at_least("reviewer") and view.get("annotator") != user.name:
+        from annotation_db.queries import ForbiddenError
+
+        raise ForbiddenError(f"grasp {grasp_id} is another annotator's")
+    return view
+
+
+@router.post("/api/grasps/{grasp_id}/accept")
+def accept(grasp_id: int, body: ReviewDecision, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Reviewer: accept the grasp at ``version``."""
+    return review(request.app.state, grasp_id, user, "accept", body.version, body.note)
+
+
+@router.post("/api/grasps/{grasp_id}/reject")
+def reject(grasp_id: int, body: ReviewDecision, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Reviewer: reject the grasp at ``version``; an annotator may reject their own pending grasp."""
+    return review(request.app.state, grasp_id, user, "reject", body.version, body.note)

@@ -1,0 +1,28 @@
+"""``GET /api/health``: liveness and what the server runs (no token needed)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Request
+
+from server import __version__
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/api/health")
+def health(request: Request) -> dict:
+    from annotation_db.migrate import current_revision
+
+    state = request.app.state
+    try:
+        revision = current_revision(state.engine)
+        db = "ok"
+    except Exception as exc:  # noqa: BLE001 (health reports the database's state instead of failing)
+        revision, db = None, f"error: {type(exc).__name__}"
+    return {
+        "status": "ok" if db == "ok" else "degraded",
+        "version": __version__,
+        "database": {"status": db, "revision": revision, "backend": state.engine.dialect.name},
+        "live_sessions": len(state.sessions),
+        "viewer_url": getattr(state, "viewer_url", None),
+    }

@@ -1,0 +1,143 @@
+"""Objects: list, get (with its meshes to download), upload (admin: a mesh or MJCF + category)."""
+
+from __future__ import annotations
+
+import mimetypes
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.filestore import FileStore
+from annotation_db.models import GraspObject, User
+from server.api.deps import CurrentUser, admin, annotator
+from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
+from server.errors import NotFoundError, UserError
+
+router = APIRouter(tags=["objects"])
+
+
+def object_view(desc, brief: bool = False) -> dict:
+    out = {
+        "name": desc.name,
+        "category": desc.category,
+        "scale": float(desc.scale),
+        "mass": float(desc.mass),
+        "radius": float(desc.radius),
+        "bounds": [[float(x) for x in row] for row in desc.bounds],
+        "bundled": bool(desc.bundled),
+        "version": int(desc.version),
+        "description": desc.description,
+        "mesh_url": f"/api/objects/{desc.name}/mesh",
+    }
+    if brief:
+        return out
+    out.update(
+        com=[float(x) for x in desc.com],
+        inertia=[[float(x) for x in row] for row in desc.inertia],
+        functional_parts={
+            n: {"center": [float(x) for x in r.center], "half_extents": [float(x) for x in r.half_extents],
+                "kind": r.kind, "description": r.description}
+            for n, r in desc.functional_parts.items()
+        },
+        collision_parts=[f"/api/objects/{desc.name}/collision/{i}" for i in range(len(desc.collision_parts))],
+        mass_source=desc.mass_source,
+        notes=list(desc.notes),
+        units={"length": "m (after scale)", "mass": "kg", "inertia": "kg m^2 about the centre of mass"},
+    )
+    return out
+
+
+def _load(name: str):
+    from server.objects import load_object
+
+    if not name or "/" in name or "\\" in name or name.startswith("."):
+        raise NotFoundError(f"no object {name!r}")
+    return load_object(name)
+
+
+@router.get("/api/objects")
+def list_objects(request: Request, category: str | None = None, _: CurrentUser = Depends(annotator)) -> dict:
+    from server.objects import list_objects
+
+    items = []
+    for name in list_objects():
+        try:
+            view = object_view(_load(name), brief=True)
+        except UserError as exc:
+            items.append({"name": name, "error": str(exc)})
+            continue
+        if category is None or view["category"] == category:
+            items.append(view)
+    return {"items": items}
+
+
+@router.get("/api/objects/{name}")
+def get_object(name: str, _: CurrentUser = Depends(annotator)) -> dict:
+    return object_view(_load(name))
+
+
+def _mesh_response(path, name: str) -> FileResponse:
+    if not path or not path.is_file():
+        raise NotFoundError(f"object {name!r} has no such mesh file")
+    media = mimetypes.guess_type(path.name)[0] or "application/octet-stream"
+    return FileResponse(path, media_type=media, filename=f"{name}{path.suffix.lower()}")
+
+
+@router.get("/api/objects/{name}/mesh")
+def object_mesh(name: str, _: CurrentUser = Depends(annotator)) -> FileResponse:
+    """The visual mesh file (units: the file's; multiply by ``scale`` for metres)."""
+    desc = _load(name)
+    return _mesh_response(desc.visual_mesh, name)
+
+
+@router.get("/api/objects/{name}/collision/{index}")
+def object_collision(name: str, index: int, _: CurrentUser = Depends(annotator)) -> FileResponse:
+    """One convex collision part (units: the file's; multiply by ``scale``)."""
+    desc = _load(name)
+    if not 0 <= index < len(desc.collision_parts):
+        raise NotFoundError(f"object {name!r} has {len(desc.collision_parts)} collision parts, no part {index}")
+    return _mesh_response(desc.collision_parts[index], f"{name}_collision_{index}")
+
+
+@router.post("/api/objects", status_code=201)
+async def upload_object(
+    request: Request,
+    file: UploadFile = File(..., description="a mesh (OBJ, STL, PLY, GLB, OFF) or an MJCF/URDF with one body"),
+    category: str = Form(..., description="bottle, mug, drill, spray_bottle, flashlight or other"),
+    name: str | None = Form(None),
+    scale: float = Form(1.0, gt=0, description="metres per file unit"),
+    mass: float | None = Form(None, gt=0, description="kg (default: density x volume)"),
+    force: bool = Form(False, description="replace an imported object of the same name"),
+    actor: CurrentUser = Depends(admin),
+) -> dict:
+    settings = request.app.state.settings
+    filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
+
+    def work() -> dict:
+        from server.objects import import_object, remove_object
+
+        with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
+            result = import_object(path, category, name=name or None, scale=scale, mass=mass, force=force)
+        desc = result.description
+        try:
+            with session_scope(request.app.state.engine) as s:
+                existing = s.scalar(sa.select(GraspObject).where(GraspObject.name == desc.name))
+                if existing is None:
+                    queries.register_object(
+                        s, desc.name, desc.category, scale=float(desc.scale), mesh=desc.visual_mesh,
+                        mesh_name=desc.visual_mesh.name, store=FileStore(settings.file_store),
+                        meta={"mass": float(desc.mass), "radius": float(desc.radius)}, actor=s.get(User, actor.id),
+                    )
+        except BaseException:
+            if not force:
+                remove_object(desc.name)
+            raise
+        view = object_view(desc)
+        view["notes"] = list(result.notes)
+        return view
+
+    return await run_in_threadpool(work)

@@ -1,0 +1,123 @@
+"""Annotation sessions (create / list / get / close) and captures (``POST /api/sessions/{id}/captures``).
+
+A session belongs to the annotator who created it: only they (or an admin) may stream to it, capture from it or close
+it; reviewers may look at it.
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Depends, Request
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.filestore import FileStore
+from annotation_db.models import AnnotationSession, User
+from server.api.capture import capture_grasp
+from server.api.core import ensure_hand, ensure_object
+from server.api.deps import CurrentUser, annotator
+from server.api.schemas import CaptureCreate, SessionCreate
+from server.api.views import grasp_summary, live_session_view
+from server.errors import NotFoundError
+
+router = APIRouter(tags=["sessions"])
+
+
+def owned_session(request: Request, session_id: int, user: CurrentUser):
+    """The live session ``session_id`` if ``user`` owns it (or is an admin); 404 / 403 otherwise."""
+    live = request.app.state.sessions.get(session_id)
+    if live.owner_id != user.id and not user.at_least("admin"):
+        from annotation_db.queries import ForbiddenError
+
+        raise ForbiddenError(f"session {session_id} belongs to {live.owner_name!r}: only they (or an admin) may use it")
+    return live
+
+
+@router.post("/api/sessions", status_code=201)
+def create_session(body: SessionCreate, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Start a live session of ``hand`` on ``object`` (builds the MuJoCo scene, ~0.3 s); stream to
+    ``/api/sessions/{id}/stream``."""
+    from server.objects import load_object
+    from server.robots import load_hand
+
+    state = request.app.state
+    desc = load_hand(body.hand)  # 404 / 400 before anything is written
+    load_object(body.object)
+    calibration = 0 if body.calibration == "default" else body.calibration
+    store = FileStore(state.settings.file_store)
+    with session_scope(state.engine) as s:
+        hand = ensure_hand(s, desc.name, store)
+        obj = ensure_object(s, body.object, store)
+        row = queries.create_session(s, s.get(User, user.id), hand, obj, mode=body.mode,
+                                     meta={"handedness": body.handedness, "calibration": body.calibration})
+        session_id = row.id
+    try:
+        live = state.sessions.create(session_id, user.id, user.name, desc.name, body.object,
+                                     calibration=calibration, handedness=body.handedness)
+    except BaseException:
+        with session_scope(state.engine) as s:
+            queries.end_session(s, session_id)
+        raise
+    return live_session_view(live)
+
+
+@router.get("/api/sessions")
+def list_sessions(request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Live sessions: your own; reviewers and admins see all."""
+    lives = request.app.state.sessions.list()
+    if not user.at_least("reviewer"):
+        lives = [live for live in lives if live.owner_id == user.id]
+    return {"items": [live_session_view(live) for live in sorted(lives, key=lambda x: x.id)]}
+
+
+@router.get("/api/sessions/{session_id}")
+def get_session(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    state = request.app.state
+    live = state.sessions.find(session_id)
+    with session_scope(state.engine, readonly=True) as s:
+        row = s.get(AnnotationSession, session_id)
+        if row is None:
+            raise NotFoundError(f"no session {session_id}")
+        if row.user_id != user.id and not user.at_least("reviewer"):
+            from annotation_db.queries import ForbiddenError
+
+            raise ForbiddenError(f"session {session_id} is another annotator's")
+        if live is not None:
+            return live_session_view(live, row)
+        return {"id": row.id, "live": False, "owner_id": row.user_id, "started_at": row.started_at.isoformat(),
+                "ended_at": row.ended_at.isoformat() if row.ended_at else None, "mode": row.mode}
+
+
+@router.delete("/api/sessions/{session_id}")
+def close_session(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    """Stop the live session (its stream is closed with code 1001) and mark it ended."""
+    state = request.app.state
+    owned_session(request, session_id, user)
+    state.sessions.close(session_id)
+    with session_scope(state.engine) as s:
+        row = queries.end_session(s, session_id)
+        return {"id": session_id, "live": False, "ended_at": row.ended_at.isoformat()}
+
+
+@router.post("/api/sessions/{session_id}/captures", status_code=201)
+def capture(session_id: int, request: Request, body: CaptureCreate | None = None,
+            user: CurrentUser = Depends(annotator)) -> dict:
+    """Snapshot the session's current grasp into a pending grasp, run the lift test, store it; returns the grasp
+    (force closure, epsilon, penetration, lift result). 409 ``no_frame`` before the first accepted frame."""
+    live = owned_session(request, session_id, user)
+    return capture_grasp(request.app.state, live, user, note=(body.note if body else ""))
+
+
+@router.get("/api/sessions/{session_id}/captures")
+def list_captures(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+    state = request.app.state
+    with session_scope(state.engine, readonly=True) as s:
+        row = s.get(AnnotationSession, session_id)
+        if row is None:
+            raise NotFoundError(f"no session {session_id}")
+        if row.user_id != user.id and not user.at_least("reviewer"):
+            from annotation_db.queries import ForbiddenError
+
+            raise ForbiddenError(f"session {session_id} is another annotator's")
+        page = queries.list_grasps(s, session_id=session_id, limit=1000)
+        return {"items": [grasp_summary(g) for g in page.items], "total": page.total}

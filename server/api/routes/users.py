@@ -1,0 +1,71 @@
+"""Users and tokens (admin), and ``GET /api/me`` (anyone signed in)."""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+from fastapi import APIRouter, Depends, Request
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.models import ApiToken, User
+from server.api.deps import CurrentUser, admin, current_user
+from server.api.schemas import UserCreate, UserUpdate
+from server.api.views import token_view, user_view
+
+router = APIRouter(tags=["users"])
+
+
+@router.get("/api/me")
+def me(user: CurrentUser = Depends(current_user)) -> dict:
+    return {"id": user.id, "name": user.name, "role": user.role}
+
+
+@router.get("/api/users")
+def list_users(request: Request, _: CurrentUser = Depends(admin)) -> dict:
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        return {"items": [user_view(u) for u in s.scalars(sa.select(User).order_by(User.id))]}
+
+
+@router.post("/api/users", status_code=201)
+def create_user(body: UserCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    """Create a user; the reply carries their API token, shown this once."""
+    with session_scope(request.app.state.engine) as s:
+        user, token = queries.create_user(s, body.name, body.role, actor=s.get(User, actor.id))
+        return {**user_view(user), "token": token}
+
+
+@router.get("/api/users/{name}")
+def get_user(name: str, request: Request, _: CurrentUser = Depends(admin)) -> dict:
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        user = queries.get_user(s, name)
+        tokens = s.scalars(sa.select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id))
+        return {**user_view(user), "tokens": [token_view(t) for t in tokens]}
+
+
+@router.patch("/api/users/{name}")
+def update_user(name: str, body: UserUpdate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    with session_scope(request.app.state.engine) as s:
+        user = queries.get_user(s, name)
+        changes = body.model_dump(exclude_none=True)
+        for key, value in changes.items():
+            setattr(user, key, value)
+        queries.audit(s, actor.id, "user.update", "user", user.id, changes)
+        return user_view(user)
+
+
+@router.post("/api/users/{name}/tokens", status_code=201)
+def issue_token(name: str, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    """A new API token for the user (shown this once); ``?revoke_others=true`` revokes their old ones first."""
+    revoke = request.query_params.get("revoke_others", "").lower() in ("1", "true", "yes")
+    with session_scope(request.app.state.engine) as s:
+        user = queries.get_user(s, name)
+        revoked = queries.revoke_tokens(s, user, actor=actor.id) if revoke else 0
+        token = queries.issue_token(s, user, label="api", actor=actor.id)
+        return {"name": user.name, "token": token, "revoked": revoked}
+
+
+@router.delete("/api/users/{name}/tokens")
+def revoke_tokens(name: str, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+    with session_scope(request.app.state.engine) as s:
+        user = queries.get_user(s, name)
+        return {"name": user.name, "revoked": queries.revoke_tokens(s, user, actor=actor.id)}

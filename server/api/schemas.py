@@ -1,0 +1,59 @@
+"""Request bodies of the API (pydantic), apart from the SQLAlchemy models. Units: metres, radians."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class UserCreate(_Body):
+    name: str = Field(min_length=1, max_length=120)
+    role: Literal["admin", "reviewer", "annotator"]
+
+
+class UserUpdate(_Body):
+    role: Literal["admin", "reviewer", "annotator"] | None = None
+    active: bool | None = None
+
+
+class SessionCreate(_Body):
+    hand: str = Field(min_length=1, description="hand name; '<name>_left' for the mirrored left variant")
+    object: str = Field(min_length=1, description="object name")
+    calibration: int | Literal["active", "default"] = Field(
+        "active", description="'active' (the hand's active calibration), 'default' (0) or a version number"
+    )
+    handedness: Literal["right", "left"] = "right"
+    mode: str = Field("webcam", max_length=32, description="webcam | replay | capture | ...")
+
+
+class CaptureCreate(_Body):
+    note: str = Field("", max_length=2000)
+
+
+class ReviewDecision(_Body):
+    version: int = Field(ge=1, description="the grasp's row version you reviewed (a stale one gets 409)")
+    note: str = Field("", max_length=5000)
+
+
+class CalibrationCreate(_Body):
+    """A calibration given directly: JAM's W blocks per finger (``human`` angle names, ``robot`` joint names, ``W``
+    (r, h), ``b`` (r,)) and optionally RTJ's ``J`` (joints x actuators)."""
+
+    blocks: dict[str, dict] = Field(description="finger -> {human: [...], robot: [...], W: [[...]], b: [...]}")
+    J: list[list[float]] | None = None
+    note: str = ""
+    activate: bool = False
+
+
+class ExportCreate(_Body):
+    hand: str
+    format: Literal["parquet", "npz", "jsonl", "unifucgrasp"] = "parquet"
+    category: str | None = None
+    statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
+    train_ratio: float = Field(0.85, gt=0, lt=1)
+    seed: int = 0

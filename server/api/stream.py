@@ -1,0 +1,258 @@
+"""The live keypoint stream: ``WebSocket /api/sessions/{id}/stream`` (protocol in ``docs/api.md``).
+
+Connect with ``?token=ufg_...`` (or an ``Authorization: Bearer`` header, or send ``{"token": "..."}`` as the first
+message within 10 s). The server first sends ``{"hello": {...}}`` (session, hand, joint and actuator names, the
+binary layout), then, per processed frame, the pipeline's reply (``FrameUpdate.to_message``). Client frames:
+
+- JSON ``{"seq": int, "t": float, "keypoints": [[x, y, z] x 21], "frame": "camera"|"world"|"wrist",
+  "handedness": "right"|"left"}`` (metres, MediaPipe order; ``t``, ``frame`` and ``handedness`` optional);
+- binary, little-endian: ``uint32 seq`` + ``63 float32`` (the 21 keypoints' x, y, z): exactly 256 bytes; frame and
+  handedness come from the query (``?frame=camera&handedness=right``) or a ``{"config": {...}}`` message.
+
+Rules: ``seq`` must increase; a frame whose ``seq`` is not above the last accepted one is *rejected* with an error
+(``out_of_order``) and not processed. A bad frame (not JSON, wrong shape, NaN/inf, over 1 MiB, ...) gets
+``{"seq": ..., "error": {"code", "reason"}}`` and the stream goes on. Under load only the newest waiting frame is
+processed (``dropped`` in each reply counts the skipped ones). One owner per session: a second connection is closed
+with code 4409. Close codes: 4401 no/bad token, 4403 not your session, 4404 no such live session, 4409 already
+streamed, 1001 session closed by its owner.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import struct
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi.concurrency import run_in_threadpool
+
+from server.api.deps import user_for_token
+from server.api.sessions import FrameUpdate, KeypointFrame
+from server.errors import UserError
+
+router = APIRouter(tags=["stream"])
+
+MAX_FRAME_BYTES = 1 << 20
+BINARY_FRAME = struct.Struct("<I63f")  # seq + 21 x (x, y, z), 256 bytes
+FRAMES = ("camera", "world", "wrist")
+HANDEDNESS = ("right", "left")
+AUTH_TIMEOUT_S = 10.0
+OUTBOX_LIMIT = 16
+
+CLOSE_UNAUTHORIZED = 4401
+CLOSE_FORBIDDEN = 4403
+CLOSE_NOT_FOUND = 4404
+CLOSE_BUSY = 4409
+CLOSE_GOING_AWAY = 1001
+
+
+class FrameError(UserError):
+    """A keypoint frame the stream cannot use (``code`` in the error reply)."""
+
+
+def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
+    """A decoded JSON message -> :class:`KeypointFrame`; :class:`FrameError` names what is wrong."""
+    if not isinstance(data, dict):
+        raise FrameError("a frame must be a JSON object with seq and keypoints", code="bad_frame")
+    seq = data.get("seq")
+    if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0 or seq > 2**53:
+        raise FrameError(f"seq must be a non-negative integer, got {seq!r}", code="bad_seq")
+    kp = data.get("keypoints")
+    if not isinstance(kp, list) or len(kp) != 21 or not all(isinstance(p, list) and len(p) == 3 for p in kp):
+        raise FrameError("keypoints must be 21 points of [x, y, z] (metres, MediaPipe order)", code="shape")
+    try:
+        arr = np.array(kp, dtype=float)
+    except (TypeError, ValueError):
+        raise FrameError("keypoints must be numbers", code="shape") from None
+    t = data.get("t", 0.0)
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
+        raise FrameError(f"t must be a finite number of seconds, got {t!r}", code="bad_time")
+    frame = data.get("frame", defaults["frame"])
+    handedness = data.get("handedness", defaults["handedness"])
+    return _frame(seq, arr, float(t), frame, handedness)
+
+
+def parse_binary_frame(data: bytes, defaults: dict[str, str]) -> KeypointFrame:
+    if len(data) != BINARY_FRAME.size:
+        raise FrameError(
+            f"a binary frame is {BINARY_FRAME.size} bytes (uint32 seq + 63 float32, little-endian), got {len(data)}",
+            code="shape",
+        )
+    values = BINARY_FRAME.unpack(data)
+    return _frame(values[0], np.array(values[1:], dtype=float).reshape(21, 3), 0.0, defaults["frame"],
+                  defaults["handedness"])
+
+
+def _frame(seq: int, kp: np.ndarray, t: float, frame: Any, handedness: Any) -> KeypointFrame:
+    if not np.all(np.isfinite(kp)):
+        raise FrameError("keypoints contain NaN or infinity", code="nan")
+    if frame not in FRAMES:
+        raise FrameError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}", code="bad_frame_name")
+    if handedness not in HANDEDNESS:
+        raise FrameError(f"handedness must be 'right' or 'left', got {handedness!r}", code="handedness")
+    return KeypointFrame(seq=int(seq), keypoints=kp, t=t, frame=frame, handedness=handedness)
+
+
+def error_message(code: str, reason: str, seq: Any = None) -> dict[str, Any]:
+    return {"seq": seq, "error": {"code": code, "reason": reason}}
+
+
+def hello_message(live: Any) -> dict[str, Any]:
+    scene = live.pipeline.scene
+    return {
+        "hello": {
+            "session": live.id,
+            "hand": live.hand,
+            "object": live.object,
+            "calibration_version": live.calibration_version,
+            "joint_names": list(scene.hand.joint_names),
+            "actuator_names": list(scene.hand.actuator_names),
+            "binary_frame": {"bytes": BINARY_FRAME.size, "layout": "<I63f", "fields": "seq, 21 x (x, y, z) metres"},
+            "units": {"length": "m", "angle": "rad", "force": "N", "latency": "ms", "quaternion": "wxyz"},
+        }
+    }
+
+
+async def _authenticate(ws: WebSocket) -> tuple[Any | None, str]:
+    token = ws.query_params.get("token")
+    if not token:
+        header = ws.headers.get("authorization", "")
+        scheme, _, value = header.partition(" ")
+        token = value.strip() if scheme.lower() == "bearer" else None
+    if not token:
+        try:
+            first = await asyncio.wait_for(ws.receive_text(), AUTH_TIMEOUT_S)
+            token = json.loads(first).get("token")
+        except (TimeoutError, ValueError, AttributeError, KeyError, RuntimeError):
+            token = None
+    try:
+        return await run_in_threadpool(user_for_token, ws.app.state.engine, token), ""
+    except UserError as exc:
+        return None, str(exc)
+
+
+@router.websocket("/api/sessions/{session_id}/stream")
+async def stream(ws: WebSocket, session_id: int) -> None:
+    await ws.accept()
+    user, why = await _authenticate(ws)
+    if user is None:
+        await ws.close(CLOSE_UNAUTHORIZED, why[:120] or "unauthorized")
+        return
+    live = ws.app.state.sessions.find(session_id)
+    if live is None or live.closed:
+        await ws.close(CLOSE_NOT_FOUND, f"no live session {session_id}")
+        return
+    if live.owner_id != user.id and not user.at_least("admin"):
+        await ws.close(CLOSE_FORBIDDEN, f"session {session_id} belongs to another annotator")
+        return
+    if not live.claim_stream(ws):
+        await ws.close(CLOSE_BUSY, f"session {session_id} is already being streamed to by another connection")
+        return
+    try:
+        await _serve(ws, live)
+    finally:
+        live.release_stream(ws)
+
+
+async def _serve(ws: WebSocket, live: Any) -> None:
+    loop = asyncio.get_running_loop()
+    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+
+    def put(message: dict[str, Any]) -> None:
+        if outbox.qsize() >= OUTBOX_LIMIT:  # a client that does not read: drop the oldest reply
+            outbox.get_nowait()
+        outbox.put_nowait(message)
+
+    def on_update(update: FrameUpdate) -> None:
+        loop.call_soon_threadsafe(put, update.to_message())
+
+    unsubscribe = live.subscribe(on_update)
+    sender = asyncio.create_task(_send_loop(ws, outbox, live))
+    defaults = {
+        "frame": ws.query_params.get("frame", "camera"),
+        "handedness": ws.query_params.get("handedness", live.handedness),
+    }
+    last_seq = -1
+    try:
+        put(hello_message(live))
+        while not live.closed:
+            message = await ws.receive()
+            if message["type"] == "websocket.disconnect":
+                break
+            text, data = message.get("text"), message.get("bytes")
+            seq = None
+            try:
+                size = len(text.encode() if text is not None else data or b"")
+                if size > MAX_FRAME_BYTES:
+                    raise FrameError(f"frame of {size} bytes is over the {MAX_FRAME_BYTES} byte limit", code="too_large")
+                if text is not None:
+                    try:
+                        doc = json.loads(text)
+                    except ValueError:
+                        raise FrameError("not JSON: send a JSON object or a 256-byte binary frame", code="bad_json") from None
+                    if isinstance(doc, dict) and "config" in doc and "keypoints" not in doc:
+                        _configure(defaults, doc["config"])
+                        continue
+                    if isinstance(doc, dict) and "token" in doc and "keypoints" not in doc:
+                        continue
+                    seq = doc.get("seq") if isinstance(doc, dict) else None
+                    frame = parse_json_frame(doc, defaults)
+                else:
+                    frame = parse_binary_frame(data or b"", defaults)
+                seq = frame.seq
+                if frame.seq <= last_seq:
+                    raise FrameError(f"seq {frame.seq} is not after the last accepted seq {last_seq}: frame rejected",
+                                     code="out_of_order")
+                last_seq = frame.seq
+                live.submit(frame)
+            except UserError as exc:
+                put(error_message(exc.code, str(exc), seq if isinstance(seq, int) else None))
+    except WebSocketDisconnect:
+        pass
+    finally:
+        unsubscribe()
+        sender.cancel()
+        try:
+            await sender
+        except (asyncio.CancelledError, Exception):  # noqa: BLE001
+            pass
+    if live.closed:
+        try:
+            await ws.close(CLOSE_GOING_AWAY, "session closed")
+        except RuntimeError:
+            pass
+
+
+def _configure(defaults: dict[str, str], config: Any) -> None:
+    if not isinstance(config, dict):
+        raise FrameError("config must be an object {frame, handedness}", code="bad_config")
+    if "frame" in config:
+        if config["frame"] not in FRAMES:
+            raise FrameError(f"frame must be one of {', '.join(FRAMES)}", code="bad_frame_name")
+        defaults["frame"] = config["frame"]
+    if "handedness" in config:
+        if config["handedness"] not in HANDEDNESS:
+            raise FrameError("handedness must be 'right' or 'left'", code="handedness")
+        defaults["handedness"] = config["handedness"]
+
+
+async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
+    while True:
+        try:
+            message = await asyncio.wait_for(outbox.get(), 0.5)
+        except TimeoutError:
+            if live.closed:
+                try:
+                    await ws.close(CLOSE_GOING_AWAY, "session closed")
+                except RuntimeError:
+                    pass
+                return
+            continue
+        try:
+            text = json.dumps(message, allow_nan=False, separators=(",", ":"))
+        except ValueError:
+            text = json.dumps(error_message("non_finite", "the simulation produced a non-finite value",
+                                            message.get("seq")))
+        await ws.send_text(text)

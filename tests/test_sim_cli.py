@@ -1,0 +1,77 @@
+"""``ufg sim grasp / lift / replay`` end to end through ``server.cli.main``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+from conftest import require_shared
+
+from server.cli import main
+
+
+def _json_out(capsys) -> dict:
+    return json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+
+
+def test_grasp_then_lift_the_stored_record(ufg_env, tmp_path, capsys):
+    out = tmp_path / "grasp.json"
+    assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--out", str(out), "--json"]) == 0
+    res = _json_out(capsys)
+    assert res["force_closure"] and res["lift_passed"] and res["epsilon"] > 0
+    assert len(res["fingers"]) >= 3
+    rec = json.loads(out.read_text())
+    assert rec["hand"] == "inspire" and rec["object_name"] == "bottle_small" and rec["source"] == "scripted"
+    assert rec["force_closure"] is True and rec["lift_params"]["height_m"] == 0.10
+    assert len(rec["joint_names"]) == 12 and len(rec["actuator_values"]) == 6
+    assert main(["sim", "lift", str(out), "--json"]) == 0
+    lift = _json_out(capsys)
+    assert lift["passed"] and lift["translation_m"] < 0.05 and lift["params"]["max_rotation_deg"] == 15.0
+    # a lower lift: the parameters travel with the result
+    assert main(["sim", "lift", str(out), "--height", "0.05", "--json"]) == 0
+    assert _json_out(capsys)["params"]["height_m"] == 0.05
+
+
+def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
+    # palm 30 cm from the bottle: nothing to hold
+    code = main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "gap=0.3", "--json"])
+    assert code == 1
+    res = _json_out(capsys)
+    assert res["contacts"] == 0 and not res["force_closure"] and not res["lift_passed"]
+
+
+def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys):
+    kp = require_shared("human", "recorded_keypoints", "human_joint_right.npy")
+    out = tmp_path / "r.jsonl"
+    code = main(["sim", "replay", str(kp), "--hand", "inspire", "--object", "bottle_small", "--out", str(out),
+                 "--limit", "300", "--json"])
+    assert code == 0
+    summary = _json_out(capsys)
+    assert summary["frames"] == 300 and summary["valid_frames"] == 300
+    assert summary["frames_in_contact"] > 0 and summary["frames_in_force_closure"] > 0
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert len(lines) == 300 and [d["frame"] for d in lines] == list(range(300))
+    assert all(np.isfinite(d["epsilon"]) for d in lines)
+    assert sum(d["force_closure"] for d in lines) == summary["frames_in_force_closure"]
+
+
+def test_replay_mediapipe_json_and_offset(ufg_env, tmp_path, capsys):
+    js = require_shared("human", "mediapipe_keypoints", "hand_video_keypoints.json")
+    code = main(["sim", "replay", str(js), "--hand", "hnu", "--object", "mug_small", "--limit", "20",
+                 "--offset", "0,-0.3,0.3"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "20 frames" in text and "hnu on mug_small" in text
+
+
+def test_bad_input_exits_2(ufg_env, tmp_path, capsys):
+    assert main(["sim", "replay", str(tmp_path / "nope.npy"), "--hand", "inspire", "--object", "bottle_small"]) == 2
+    assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "wrist=1"]) == 2
+    assert "unknown --pose key" in capsys.readouterr().err
+    assert main(["sim", "grasp", "--hand", "no_such_hand", "--object", "bottle_small"]) == 2
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert main(["sim", "lift", str(bad)]) == 2
+    bad.write_text(json.dumps({"hand": "inspire"}))
+    assert main(["sim", "lift", str(bad)]) == 2
+    assert "object_name" in capsys.readouterr().err

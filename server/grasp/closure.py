@@ -96,7 +96,8 @@ def _degenerate(W: np.ndarray, scale: float) -> ClosureResult | None:
         return ClosureResult(False, 0.0, direction, "rank")
     _, s, vt = np.linalg.svd(W, full_matrices=W.shape[0] < 6)  # vt is 6x6 either way
     if W.shape[0] < 7 or s[-1] <= CLOSURE_TOL * scale:
-        # The wrenches lie (numerically) in a hyperplane through the origin: push along its normal is free.
+        # Fewer than 7 wrenches cannot surround the origin in 6-D; otherwise they lie (numerically) in a
+        # hyperplane through it. Either way the direction of least support is the last singular vector.
         v = vt[-1]
         if np.max(W @ v) > np.max(-(W @ v)):
             v = -v

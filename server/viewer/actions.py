@@ -1,0 +1,194 @@
+"""What the viewer's buttons do, each one authorised afresh from the signed-in token.
+
+viser has no authentication of its own, so the viewer keeps the token a user typed and every action starts with
+:func:`signed_in` (``server.api.deps.user_for_token``: the same SHA-256 lookup as the REST API), then the role check
+of the API layer: a revoked token or a lowered role stops working on the next click, not at the next sign-in.
+Captures and reviews call the API's own functions (``server.api.capture.capture_grasp``,
+``server.api.review.review``), so the viewer and REST store identical rows under identical rules.
+
+All functions take ``app_state`` (the FastAPI ``app.state``: ``engine``, ``sessions``) and raise
+``server.errors.UserError`` subclasses (``AuthError``, ``ForbiddenError``, ``NotFoundError``, ``ConflictError``)
+with a message the viewer shows as it is.
+
+Public: :func:`signed_in`, :func:`start_session`, :func:`stop_session`, :func:`my_live_sessions`, :func:`capture`,
+:func:`review`, :func:`session_captures`, :func:`pending_grasps`, :func:`grasp_record`, :func:`hand_choices`,
+:func:`object_choices`, :func:`calibration_choices`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Any
+
+from server.errors import NotFoundError, UserError
+
+
+class SignedOutError(UserError):
+    """The viewer client has no token: sign in first."""
+
+    code = "unauthorized"
+
+
+def signed_in(app_state: Any, token: str | None) -> Any:
+    """The ``server.api.deps.CurrentUser`` owning ``token``; raises ``AuthError`` / :class:`SignedOutError`."""
+    if not token:
+        raise SignedOutError("sign in with your API token first")
+    from server.api.deps import user_for_token
+
+    return user_for_token(app_state.engine, token)
+
+
+def hand_choices() -> list[str]:
+    """Every loadable hand, each right hand followed by its mirrored left variant ``<name>_left``."""
+    from server.robots import list_hands
+
+    names = list(list_hands())
+    out: list[str] = []
+    for name in names:
+        out.append(name)
+        if not name.endswith("_left") and f"{name}_left" not in names:
+            out.append(f"{name}_left")
+    return out
+
+
+def object_choices() -> list[str]:
+    from server.objects import list_objects
+
+    return list(list_objects())
+
+
+def calibration_choices(hand: str) -> list[str]:
+    """``"active"``, ``"0"`` (the description's mapping) and every stored calibration version of ``hand``
+    (mirrored variants share their source's calibrations)."""
+    from server.retarget.calibration import list_calibrations
+
+    out = ["active", "0"]
+    # a broken calibration store must not hide the hand: offer what can be listed
+    with contextlib.suppress(OSError, UserError):
+        out += [str(v) for v in list_calibrations(hand.removesuffix("_left")) if str(v) not in out]
+    return out
+
+
+def start_session(
+    app_state: Any, token: str | None, hand: str, obj: str, calibration: str = "active", handedness: str | None = None
+) -> Any:
+    """Open an annotation session (database row + live pipeline) for the signed-in annotator; returns the
+    ``LiveSession``. ``handedness`` defaults to the hand's (``<name>_left`` is a left hand)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.filestore import FileStore
+    from annotation_db.queries import create_session, end_session, get_user
+    from server.api.core import ensure_hand, ensure_object
+    from server.objects import load_object
+    from server.robots import load_hand
+
+    user = signed_in(app_state, token)
+    user.require("annotator")
+    desc = load_hand(hand)  # unknown names fail before anything is written
+    load_object(obj)
+    side = handedness or str(getattr(desc, "handedness", "right") or "right")
+    cal: int | str = "active" if calibration in ("", "active") else int(calibration)
+    store = FileStore(app_state.settings.file_store)
+    with session_scope(app_state.engine) as s:
+        hand_row = ensure_hand(s, desc.name, store)
+        obj_row = ensure_object(s, obj, store)
+        row = create_session(s, get_user(s, user.id), hand_row, obj_row, mode="viewer",
+                             meta={"calibration": str(cal), "handedness": side})
+        session_id = row.id
+    try:
+        return app_state.sessions.create(session_id, user.id, user.name, desc.name, obj, calibration=cal,
+                                         handedness=side)
+    except BaseException:
+        with session_scope(app_state.engine) as s:
+            end_session(s, session_id)
+        raise
+
+
+def _owned_live(app_state: Any, user: Any, session_id: int) -> Any:
+    live = app_state.sessions.get(session_id)
+    if live.owner_id != user.id and not user.at_least("admin"):
+        from annotation_db.queries import ForbiddenError
+
+        raise ForbiddenError(f"session {session_id} belongs to {live.owner_name}")
+    return live
+
+
+def stop_session(app_state: Any, token: str | None, session_id: int) -> None:
+    """Close the live session and mark its database row ended (owner or admin)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import end_session
+
+    user = signed_in(app_state, token)
+    _owned_live(app_state, user, session_id)
+    app_state.sessions.close(session_id)
+    with session_scope(app_state.engine) as s:
+        try:
+            end_session(s, session_id)
+        except NotFoundError:
+            pass
+
+
+def my_live_sessions(app_state: Any, token: str | None) -> list[Any]:
+    """The live sessions the signed-in user may watch (their own; an admin sees all)."""
+    user = signed_in(app_state, token)
+    return [live for live in app_state.sessions.list()
+            if not live.closed and (live.owner_id == user.id or user.at_least("admin"))]
+
+
+def capture(app_state: Any, token: str | None, session_id: int, note: str = "") -> dict[str, Any]:
+    """Capture the live session's current grasp (with its lift test) as a pending grasp; returns the stored grasp."""
+    from server.api.capture import capture_grasp
+
+    user = signed_in(app_state, token)
+    user.require("annotator")
+    live = _owned_live(app_state, user, session_id)
+    return capture_grasp(app_state, live, user, note=note)
+
+
+def review(
+    app_state: Any, token: str | None, grasp_id: int, decision: str, version: int, note: str = ""
+) -> dict[str, Any]:
+    """Accept / reject a grasp at row ``version`` under the API's rules (reviewers; annotators reject their own)."""
+    from server.api.review import review as api_review
+
+    user = signed_in(app_state, token)
+    return api_review(app_state, int(grasp_id), user, decision, int(version), note)
+
+
+def session_captures(app_state: Any, token: str | None, session_id: int) -> list[dict[str, Any]]:
+    """This session's grasps, newest first (API list view)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import list_grasps
+    from server.api.views import grasp_summary
+
+    signed_in(app_state, token)
+    with session_scope(app_state.engine, readonly=True) as s:
+        page = list_grasps(s, session_id=int(session_id), limit=200)
+        return [grasp_summary(g) for g in page.items]
+
+
+def pending_grasps(app_state: Any, token: str | None, limit: int = 200) -> list[dict[str, Any]]:
+    """Pending grasps for the reviewer mode, oldest first (reviewer or admin)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import list_grasps
+    from server.api.views import grasp_summary
+
+    user = signed_in(app_state, token)
+    user.require("reviewer")
+    with session_scope(app_state.engine, readonly=True) as s:
+        page = list_grasps(s, status="pending", limit=limit)
+        return [grasp_summary(g) for g in reversed(page.items)]
+
+
+def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, Any]:
+    """A stored grasp as ``GraspRecord`` fields with numpy arrays (``annotation_db.queries.grasp_to_record``)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_grasp, grasp_to_record
+
+    signed_in(app_state, token)
+    with session_scope(app_state.engine, readonly=True) as s:
+        grasp = get_grasp(s, int(grasp_id))
+        rec = grasp_to_record(grasp)
+        rec["id"] = grasp.id
+        rec["version"] = grasp.version
+        rec["status"] = grasp.status
+        return rec

@@ -1,0 +1,101 @@
+"""The viser server of the studio: one per API process, on its own port, one :class:`StudioClient` per browser tab.
+
+``start_viewer(app_state, settings)`` is what ``ufg serve``'s lifespan calls (in a thread): it starts viser on
+``settings.host:settings.viewer_port`` (viser silently takes the next free port when that one is busy: the port in use
+is ``StudioViewer.port`` / ``app_state.viewer_url``), creates a studio for every tab that connects, and runs one
+render thread that draws each tab's newest frame at most ``fps`` times a second. viser has no authentication: every
+action of a tab is authorised from the token signed in on that tab (:mod:`server.viewer.actions`).
+
+Public: :func:`start_viewer`, :class:`StudioViewer`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from typing import Any
+
+from server.viewer.studio import StudioClient
+
+log = logging.getLogger(__name__)
+
+
+class StudioViewer:
+    """The running viewer: ``server`` (``viser.ViserServer``), ``clients`` (client id -> :class:`StudioClient`),
+    ``port``, ``url``. :meth:`stop` shuts viser and the render thread down."""
+
+    def __init__(self, app_state: Any, host: str = "127.0.0.1", port: int = 8080, api_url: str = "",
+                 fps: float = 30.0) -> None:
+        import viser
+
+        self.app_state = app_state
+        self.fps = float(fps)
+        self.server = viser.ViserServer(host=host, port=int(port), label="UFG Studio", verbose=False)
+        self.host = host
+        self.port = int(self.server.get_port())
+        self.url = f"http://{host}:{self.port}"
+        self.api_url = api_url
+        self.clients: dict[int, StudioClient] = {}
+        self._clients_lock = threading.Lock()
+        self._stop = threading.Event()
+        self.server.on_client_connect(self._connect)
+        self.server.on_client_disconnect(self._disconnect)
+        self._thread = threading.Thread(target=self._render_loop, name="ufg-viewer-render", daemon=True)
+        self._thread.start()
+
+    def _connect(self, client: Any) -> None:
+        studio = StudioClient(self.app_state, client, links={"api": self.api_url, "viewer": self.url})
+        with self._clients_lock:
+            self.clients[client.client_id] = studio
+
+    def _disconnect(self, client: Any) -> None:
+        with self._clients_lock:
+            studio = self.clients.pop(client.client_id, None)
+        if studio is not None:
+            studio.close()
+
+    def _render_loop(self) -> None:
+        period = 1.0 / self.fps
+        while not self._stop.is_set():
+            start = time.perf_counter()
+            with self._clients_lock:
+                studios = list(self.clients.values())
+            for studio in studios:
+                try:
+                    studio.tick()
+                except Exception:
+                    log.exception("viewer: drawing a frame failed")
+            self._stop.wait(max(0.0, period - (time.perf_counter() - start)))
+
+    def wait_for_clients(self, n: int = 1, timeout: float = 30.0) -> list[StudioClient]:
+        """Block until ``n`` tabs are connected (tests, tools); returns them."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            with self._clients_lock:
+                if len(self.clients) >= n:
+                    return list(self.clients.values())
+            time.sleep(0.05)
+        raise TimeoutError(f"{n} viewer client(s) did not connect within {timeout} s")
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        with self._clients_lock:
+            studios = list(self.clients.values())
+            self.clients.clear()
+        for studio in studios:
+            studio.close()
+        self.server.stop()
+
+
+def start_viewer(app_state: Any, settings: Any) -> StudioViewer:
+    """Start the studio's viser server for the API process whose ``app.state`` is ``app_state``; sets
+    ``app_state.viewer`` (the :class:`StudioViewer`) and ``app_state.viewer_url``. Returns at once (viser serves from
+    its own threads); call ``app_state.viewer.stop()`` on shutdown."""
+    host = getattr(settings, "host", "127.0.0.1")
+    api_url = f"http://{host}:{getattr(settings, 'port', 8000)}"
+    viewer = StudioViewer(app_state, host=host, port=int(getattr(settings, "viewer_port", 8080)), api_url=api_url)
+    app_state.viewer = viewer
+    app_state.viewer_url = viewer.url
+    return viewer

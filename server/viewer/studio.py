@@ -1,0 +1,492 @@
+"""The annotator's and reviewer's studio in viser: one :class:`StudioClient` per connected browser tab.
+
+Each tab gets its own GUI and its own scene (``client.gui`` / ``client.scene``): sign in with an API token, choose
+hand (right hands and their mirrored ``<name>_left`` variants), object and calibration, start or attach to a live
+session, watch the robot hand follow the keypoint stream with the live force-closure indicator and stream stats,
+capture (the lift test's result is shown when it returns), accept or reject this session's captures, and, for
+reviewers, walk through every pending grasp posed on its object.
+
+Frames arrive from the session's worker thread (:meth:`LiveSession.subscribe`); the subscriber only stores the newest
+update, and the viewer's render thread (:class:`server.viewer.server.StudioViewer`) draws at most ``fps`` times a
+second, so drawing never slows the stream down.
+
+Keyboard shortcuts (viser's command palette hotkeys): ``C`` capture, ``A`` accept, ``R`` reject (the selected
+capture, or the grasp under review in reviewer mode), ``N`` / ``P`` next / previous grasp in reviewer mode,
+``F`` frame the camera on hand and object.
+
+Public: :class:`StudioClient`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from server.errors import UserError
+from server.viewer import actions
+from server.viewer.indicator import StreamStats, indicator_color, indicator_text
+from server.viewer.scene_view import SceneView, skeleton_in_sim_world
+
+NEW_SESSION = "new session"
+
+
+def _indicator_html(text: str, color: tuple[int, int, int]) -> str:
+    r, g, b = color
+    return (
+        f'<div class="ufg-indicator" style="background: rgb({r},{g},{b}); color: white; font-weight: 700; '
+        f'padding: 8px 10px; border-radius: 6px; font-family: sans-serif; letter-spacing: 0.02em">{text}</div>'
+    )
+
+
+def _lift_text(grasp: dict[str, Any]) -> str:
+    passed = grasp.get("lift_passed")
+    if passed is None:
+        return "lift test: not run"
+    tr = grasp.get("lift_translation_m")
+    rot = grasp.get("lift_rotation_deg")
+    verdict = "PASSED" if passed else "FAILED"
+    detail = []
+    if tr is not None:
+        detail.append(f"slip {1000 * float(tr):.1f} mm")
+    if rot is not None:
+        detail.append(f"rotation {float(rot):.1f}°")
+    return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "")
+
+
+def _grasp_line(g: dict[str, Any]) -> str:
+    fc = "FC" if g.get("force_closure") else "no FC"
+    eps = g.get("epsilon")
+    eps_s = f" ε {float(eps):.3f}" if g.get("force_closure") and eps is not None else ""
+    lift = {True: "lift ok", False: "lift failed", None: "no lift"}[g.get("lift_passed")]
+    return f"#{g['id']} · {g['status']} · {fc}{eps_s} · {lift}"
+
+
+class StudioClient:
+    """The studio for one browser tab. ``app_state``: FastAPI ``app.state`` (``engine``, ``sessions``);
+    ``client``: the viser ``ClientHandle``; ``links``: URLs shown to the user (``api``: the API's base URL)."""
+
+    def __init__(self, app_state: Any, client: Any, links: dict[str, str] | None = None) -> None:
+        self.app_state = app_state
+        self.client = client
+        self.links = dict(links or {})
+        self.token: str | None = None
+        self.user: Any = None
+        self.live: Any = None
+        self.view: SceneView | None = None
+        self.view_scene: Any = None  # the server.sim.Scene the view draws
+        self.stats = StreamStats()
+        self._unsubscribe: Any = None
+        self._pending_update: Any = None
+        self._shown_update: Any = None
+        self._lock = threading.Lock()
+        self._camera_framed = False
+        self.captures: list[dict[str, Any]] = []
+        self.review_items: list[dict[str, Any]] = []
+        self.review_index = 0
+        self.review_record: dict[str, Any] | None = None
+        self.mode = "live"  # "live" | "review": what Accept / Reject act on
+        self.last_indicator = ""
+        self.closed = False
+        self._build_gui()
+
+    # -- GUI ------------------------------------------------------------------------------------------------------
+    def _build_gui(self) -> None:
+        gui = self.client.gui
+        self.client.scene.set_up_direction("+z")
+        gui.configure_theme(control_width="large", show_share_button=False)
+        gui.add_markdown("**UFG Studio** · functional grasps for robot hands")
+
+        with gui.add_folder("Sign in"):
+            self.token_box = gui.add_text("API token", "", hint="paste the token from `ufg users ...` or your admin")
+            self.sign_in_button = gui.add_button("Sign in")
+            self.sign_out_button = gui.add_button("Sign out", visible=False)
+            self.user_text = gui.add_markdown("Not signed in.")
+
+        with gui.add_folder("Session"):
+            hands = actions.hand_choices()
+            objects = actions.object_choices()
+            self.hand_box = gui.add_dropdown("Hand", hands, initial_value=hands[0] if hands else None)
+            self.object_box = gui.add_dropdown("Object", objects, initial_value=objects[0] if objects else None)
+            cals = actions.calibration_choices(self.hand_box.value) if hands else ["active"]
+            self.calibration_box = gui.add_dropdown("Calibration", cals, initial_value="active")
+            self.attach_box = gui.add_dropdown("Live session", [NEW_SESSION], initial_value=NEW_SESSION)
+            self.start_button = gui.add_button("Start", color="green")
+            self.stop_button = gui.add_button("Stop", color="red", disabled=True)
+            self.session_text = gui.add_markdown("No session.")
+
+        with gui.add_folder("Live"):
+            self.indicator = gui.add_html(_indicator_html(indicator_text(None, 0.0, 0), indicator_color(None)))
+            self.stats_text = gui.add_markdown("0.0 frames/s")
+            self.frame_text = gui.add_markdown("")
+            self.show_contacts = gui.add_checkbox("Contacts", True)
+            self.show_cones = gui.add_checkbox("Friction cones", True)
+            self.show_skeleton = gui.add_checkbox("Human skeleton", True)
+            self.show_collision = gui.add_checkbox("Collision geoms", False)
+            self.frame_button = gui.add_button("Frame camera")
+
+        with gui.add_folder("Capture"):
+            self.note_box = gui.add_text("Note", "")
+            self.capture_button = gui.add_button("Capture", color="blue", hint="keyboard: C")
+            self.capture_text = gui.add_markdown("")
+            self.captures_box = gui.add_dropdown("Captures", ["(none)"], initial_value="(none)")
+            self.accept_button = gui.add_button("Accept", color="green", hint="keyboard: A")
+            self.reject_button = gui.add_button("Reject", color="red", hint="keyboard: R")
+
+        with gui.add_folder("Review", visible=True) as self.review_folder:
+            self.review_load = gui.add_button("Load pending grasps")
+            self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
+            self.review_prev = gui.add_button("Previous", hint="keyboard: P")
+            self.review_next = gui.add_button("Next", hint="keyboard: N")
+            self.review_note = gui.add_text("Review note", "")
+            self.review_accept = gui.add_button("Accept grasp", color="green")
+            self.review_reject = gui.add_button("Reject grasp", color="red")
+
+        self.sign_in_button.on_click(lambda _: self._guard(self.sign_in))
+        self.sign_out_button.on_click(lambda _: self._guard(self.sign_out))
+        self.hand_box.on_update(lambda _: self._guard(self._refresh_calibrations))
+        self.start_button.on_click(lambda _: self._guard(self.start))
+        self.stop_button.on_click(lambda _: self._guard(self.stop))
+        self.frame_button.on_click(lambda _: self._guard(self.frame_camera))
+        self.capture_button.on_click(lambda _: self._guard(self.capture))
+        self.accept_button.on_click(lambda _: self._guard(lambda: self.decide_capture("accept")))
+        self.reject_button.on_click(lambda _: self._guard(lambda: self.decide_capture("reject")))
+        self.review_load.on_click(lambda _: self._guard(self.load_review))
+        self.review_prev.on_click(lambda _: self._guard(lambda: self.review_step(-1)))
+        self.review_next.on_click(lambda _: self._guard(lambda: self.review_step(+1)))
+        self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
+        self.review_reject.on_click(lambda _: self._guard(lambda: self.decide_review("reject")))
+        self.show_contacts.on_update(lambda _: self.view and self.view.set_contacts_visible(self.show_contacts.value))
+        self.show_cones.on_update(lambda _: self.view and self.view.set_cones_visible(self.show_cones.value))
+        self.show_skeleton.on_update(lambda _: self.view and self.view.set_skeleton_visible(self.show_skeleton.value))
+        self.show_collision.on_update(
+            lambda _: self.view and self.view.set_collision_visible(self.show_collision.value)
+        )
+        self._add_hotkeys()
+
+    def _add_hotkeys(self) -> None:
+        gui = self.client.gui
+        bindings = [
+            ("Capture grasp", "C", self.capture),
+            ("Accept", "A", lambda: self._decide("accept")),
+            ("Reject", "R", lambda: self._decide("reject")),
+            ("Next grasp (review)", "N", lambda: self.review_step(+1)),
+            ("Previous grasp (review)", "P", lambda: self.review_step(-1)),
+            ("Frame camera", "F", self.frame_camera),
+        ]
+        self.commands = []
+        for label, key, fn in bindings:
+            cmd = gui.add_command(label, hotkey=key)
+            cmd.on_trigger(lambda _e, fn=fn: self._guard(fn))
+            self.commands.append(cmd)
+
+    def _guard(self, fn: Any) -> None:
+        """Run a GUI action; a ``UserError`` (bad token, role, no frame, ...) becomes a red notification."""
+        try:
+            fn()
+        except UserError as exc:
+            self.notify("Not done", str(exc), error=True)
+        except Exception as exc:  # noqa: BLE001 (a bug must not kill the client's GUI thread)
+            self.notify("Error", f"{type(exc).__name__}: {exc}", error=True)
+
+    def notify(self, title: str, body: str, error: bool = False) -> None:
+        self.last_notification = (title, body, error)
+        with contextlib.suppress(Exception):  # the client may be gone
+            self.client.add_notification(
+                title, body, color="red" if error else "green", auto_close_seconds=None if error else 4.0
+            )
+
+    # -- sign in --------------------------------------------------------------------------------------------------
+    def sign_in(self, token: str | None = None) -> None:
+        token = (token if token is not None else self.token_box.value).strip()
+        user = actions.signed_in(self.app_state, token)
+        self.token, self.user = token, user
+        self.token_box.value = ""
+        self.user_text.content = f"Signed in as **{user.name}** ({user.role})."
+        self.sign_in_button.visible = False
+        self.sign_out_button.visible = True
+        self._refresh_attach()
+
+    def sign_out(self) -> None:
+        self._detach()
+        self.token = self.user = None
+        self.user_text.content = "Not signed in."
+        self.sign_in_button.visible = True
+        self.sign_out_button.visible = False
+
+    def _refresh_calibrations(self) -> None:
+        self.calibration_box.options = actions.calibration_choices(self.hand_box.value)
+        self.calibration_box.value = "active"
+
+    def _refresh_attach(self) -> None:
+        lives = actions.my_live_sessions(self.app_state, self.token)
+        options = [NEW_SESSION] + [f"#{lv.id} {lv.hand} + {lv.object} ({lv.owner_name})" for lv in lives]
+        self.attach_box.options = options
+        self.attach_box.value = NEW_SESSION
+
+    # -- sessions -------------------------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Start a new session with the chosen hand, object and calibration, or attach to the chosen live one."""
+        choice = self.attach_box.value
+        if choice != NEW_SESSION:
+            session_id = int(choice.split()[0].lstrip("#"))
+            actions.signed_in(self.app_state, self.token)
+            live = next((lv for lv in actions.my_live_sessions(self.app_state, self.token) if lv.id == session_id),
+                        None)
+            if live is None:
+                raise UserError(f"session {session_id} is not live any more")
+        else:
+            live = actions.start_session(
+                self.app_state, self.token, self.hand_box.value, self.object_box.value, self.calibration_box.value
+            )
+        self.attach(live)
+
+    def attach(self, live: Any) -> None:
+        """Watch ``live``: build the scene drawing for its model and subscribe to its frames."""
+        self._detach()
+        self.live = live
+        scene = live.pipeline.scene
+        with self.client.atomic():
+            if self.view is not None:
+                self.view.remove()
+            self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
+                                  hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
+            self.view_scene = scene
+            with live.lock:
+                self.view.show_qpos(live.pipeline.session.data.qpos)
+        self._apply_toggles()
+        self.stats = StreamStats()
+        self._shown_update = None
+        self._pending_update = live.last_update
+        self._unsubscribe = live.subscribe(self._on_update)
+        self.mode = "live"
+        self.frame_camera()
+        api = self.links.get("api", "")
+        self.session_text.content = (
+            f"Session **#{live.id}** · {live.hand} + {live.object} · calibration v{live.calibration_version} · "
+            f"{live.handedness} hand\n\n"
+            f"Stream keypoints: `ufg replay --session {live.id} FILE` or the "
+            f"[capture page]({api}/capture?session={live.id}) (webcam)."
+        )
+        self.start_button.disabled = True
+        self.stop_button.disabled = False
+        self.refresh_captures()
+
+    def _apply_toggles(self) -> None:
+        if self.view is None:
+            return
+        self.view.set_contacts_visible(self.show_contacts.value)
+        self.view.set_cones_visible(self.show_cones.value)
+        self.view.set_skeleton_visible(self.show_skeleton.value)
+        self.view.set_collision_visible(self.show_collision.value)
+
+    def _detach(self) -> None:
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None
+        self.live = None
+        self.start_button.disabled = False
+        self.stop_button.disabled = True
+
+    def stop(self) -> None:
+        """Stop the session: close the live pipeline and end its database row."""
+        if self.live is None:
+            raise UserError("no session is running")
+        session_id = self.live.id
+        actions.stop_session(self.app_state, self.token, session_id)
+        self._detach()
+        self.session_text.content = f"Session #{session_id} stopped."
+        self._refresh_attach()
+
+    def frame_camera(self) -> None:
+        if self.view is None or self.view_scene is None:
+            return
+        palm = None
+        if self._shown_update is not None and self._shown_update.result.ok:
+            palm = self._shown_update.result.palm_T
+        position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
+        cam = self.client.camera
+        cam.up_direction = (0.0, 0.0, 1.0)
+        cam.position = tuple(float(x) for x in position)
+        cam.look_at = tuple(float(x) for x in look_at)
+
+    # -- frames ---------------------------------------------------------------------------------------------------
+    def _on_update(self, update: Any) -> None:
+        """Called from the session's worker thread: keep only the newest update (drawn by :meth:`tick`)."""
+        self.stats.add(update.latency_ms)
+        with self._lock:
+            self._pending_update = update
+
+    def tick(self) -> bool:
+        """Draw the newest frame if there is one not drawn yet; returns whether it drew. Called by the render
+        thread."""
+        with self._lock:
+            update = self._pending_update
+        if self.mode != "live":
+            return False
+        now = time.perf_counter()
+        if update is not None and update is not self._shown_update and self.view is not None:
+            self.render(update)
+        if self.live is not None and now - getattr(self, "_stats_at", 0.0) > 0.5:
+            self._stats_at = now
+            dropped = self.live.frames_dropped
+            self.stats_text.content = f"{self.stats.text()} · {dropped} dropped"
+        return update is not self._shown_update
+
+    def render(self, update: Any) -> None:
+        """Draw one processed frame: hand and object from its sim state, its contacts, the skeleton, the indicator."""
+        self._shown_update = update
+        result = update.result
+        if not result.ok:
+            self.frame_text.content = f"frame {update.frame.seq} rejected: {result.error}"
+            return
+        assert self.view is not None
+        with self.client.atomic():
+            self.view.show_state(result.state)
+            pts = np.array([c.pos for c in result.contacts]).reshape(-1, 3)
+            nrm = np.array([c.normal for c in result.contacts]).reshape(-1, 3)
+            q = result.quality
+            mu = q.mu if q is not None else 0.5
+            rays = q.rays if q is not None else 6
+            self.view.show_contacts(pts, nrm, mu, rays)
+            if result.human_palm_R is not None and result.palm_R is not None:
+                kp = skeleton_in_sim_world(update.frame.keypoints, result.human_palm_R, result.human_palm_T,
+                                           result.palm_R, result.palm_T)
+                self.view.show_skeleton(kp)
+            text = indicator_text(result.force_closure, result.epsilon, len(result.contacts))
+            if text != self.last_indicator:
+                self.indicator.content = _indicator_html(text, indicator_color(result.force_closure))
+                self.last_indicator = text
+            fingers = ", ".join(result.fingers) if result.fingers else "none"
+            self.frame_text.content = (
+                f"frame {update.frame.seq} · fingers in contact: {fingers} · "
+                f"penetration {1000 * result.max_penetration:.1f} mm"
+            )
+        if not self._camera_framed:
+            self._camera_framed = True
+            self.frame_camera()
+
+    # -- capture and this session's captures ----------------------------------------------------------------------
+    def capture(self) -> dict[str, Any]:
+        if self.live is None:
+            raise UserError("start or attach to a session first")
+        self.capture_text.content = "Capturing… running the lift test."
+        try:
+            grasp = actions.capture(self.app_state, self.token, self.live.id, note=self.note_box.value)
+        except Exception:
+            self.capture_text.content = "Capture failed."
+            raise
+        fc = indicator_text(bool(grasp.get("force_closure")), float(grasp.get("epsilon") or 0.0),
+                            len(grasp.get("contact_bodies") or []))
+        self.capture_text.content = f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp)}"
+        self.note_box.value = ""
+        self.refresh_captures(select=grasp["id"])
+        self.mode = "live"
+        self.notify("Captured", f"grasp #{grasp['id']}: {_lift_text(grasp)}")
+        return grasp
+
+    def refresh_captures(self, select: int | None = None) -> None:
+        if self.live is None:
+            return
+        self.captures = actions.session_captures(self.app_state, self.token, self.live.id)
+        options = [_grasp_line(g) for g in self.captures] or ["(none)"]
+        self.captures_box.options = options
+        if select is not None:
+            for line, g in zip(options, self.captures, strict=False):
+                if g["id"] == select:
+                    self.captures_box.value = line
+                    return
+        self.captures_box.value = options[0]
+
+    def selected_capture(self) -> dict[str, Any]:
+        value = self.captures_box.value
+        for g in self.captures:
+            if _grasp_line(g) == value:
+                return g
+        raise UserError("no capture selected: capture a grasp first")
+
+    def decide_capture(self, decision: str) -> dict[str, Any]:
+        g = self.selected_capture()
+        out = actions.review(self.app_state, self.token, g["id"], decision, g["version"], self.note_box.value)
+        self.note_box.value = ""
+        self.refresh_captures(select=g["id"])
+        self.notify("Reviewed", f"grasp #{g['id']} {out['status']}")
+        return out
+
+    def _decide(self, decision: str) -> dict[str, Any]:
+        return self.decide_review(decision) if self.mode == "review" else self.decide_capture(decision)
+
+    # -- reviewer mode --------------------------------------------------------------------------------------------
+    def load_review(self) -> None:
+        """Load every pending grasp (reviewer or admin) and show the first, posed on its object."""
+        self.review_items = actions.pending_grasps(self.app_state, self.token)
+        self.review_index = 0
+        if not self.review_items:
+            self.review_text.content = "No pending grasps."
+            return
+        self.mode = "review"
+        self.show_review()
+
+    def review_step(self, step: int) -> None:
+        if not self.review_items:
+            raise UserError("load the pending grasps first")
+        self.mode = "review"
+        self.review_index = (self.review_index + step) % len(self.review_items)
+        self.show_review()
+
+    def show_review(self) -> None:
+        """Pose the current pending grasp exactly as stored: palm (base) pose, joint values, object pose; stored
+        contacts and friction cones."""
+        from server.viewer.stored import stored_grasp_scene
+
+        item = self.review_items[self.review_index]
+        rec = actions.grasp_record(self.app_state, self.token, item["id"])
+        scene, qpos = stored_grasp_scene(rec)
+        self.review_record = rec
+        with self.client.atomic():
+            if self.view is not None:
+                self.view.remove()
+            self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
+                                  hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
+            self.view_scene = scene
+            self.view.show_qpos(qpos)
+            self.view.show_contacts(rec["contact_positions"], rec["contact_normals"], float(rec.get("mu") or 0.5),
+                                    int(rec.get("rays") or 6))
+            self.view.show_skeleton(None)
+        self._apply_toggles()
+        fc = indicator_text(bool(rec.get("force_closure")), float(rec.get("epsilon") or 0.0),
+                            len(rec["contact_bodies"]))
+        self.indicator.content = _indicator_html(fc, indicator_color(bool(rec.get("force_closure"))))
+        self.last_indicator = fc
+        self.review_text.content = (
+            f"Grasp **{self.review_index + 1} / {len(self.review_items)}** · #{rec['id']} · {rec['hand']} on "
+            f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec)}"
+        )
+        self.frame_camera()
+
+    def decide_review(self, decision: str) -> dict[str, Any]:
+        if self.review_record is None:
+            raise UserError("load the pending grasps first")
+        rec = self.review_record
+        out = actions.review(self.app_state, self.token, rec["id"], decision, rec["version"], self.review_note.value)
+        self.review_note.value = ""
+        self.notify("Reviewed", f"grasp #{rec['id']} {out['status']}")
+        del self.review_items[self.review_index]
+        self.review_record = None
+        if not self.review_items:
+            self.review_text.content = "All pending grasps reviewed."
+            return out
+        self.review_index %= len(self.review_items)
+        self.show_review()
+        return out
+
+    # -- teardown -------------------------------------------------------------------------------------------------
+    def close(self) -> None:
+        """The tab went away: unsubscribe (the live session keeps running for its stream)."""
+        self.closed = True
+        if self._unsubscribe is not None:
+            self._unsubscribe()
+            self._unsubscribe = None

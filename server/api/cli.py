@@ -1,0 +1,345 @@
+"""``ufg serve``, ``ufg users ...``, ``ufg replay FILE``, ``ufg capture --camera N``.
+
+- ``ufg serve [--host 127.0.0.1] [--port 8000] [--viewer-port 8080] [--no-viewer]``: the studio (API + stream +
+  viewer). The embedded SQLite is migrated on first start (said so); another database must be migrated
+  (``ufg db upgrade``). Bundled hands and objects are registered on first start; on a database with no user, user
+  ``admin`` is created and its token printed once.
+- ``ufg users add NAME --role admin|reviewer|annotator`` (prints the token once), ``ufg users list``,
+  ``ufg users token NAME [--revoke-others]``, ``ufg users revoke NAME``, ``ufg users disable|enable NAME``.
+- ``ufg replay FILE --url URL --token T --hand H --object O [--rate 30]``: stream a recording (``.npy``, our JSON,
+  MediaPipe JSON) to a new session; prints force closure and latency.
+- ``ufg capture --camera N ...``: the same from a webcam (needs the ``capture`` extra: mediapipe 0.10.21).
+
+``--token`` defaults to ``UFG_TOKEN``; ``--url`` to ``UFG_URL`` or ``http://127.0.0.1:8000``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+from server.errors import UserError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("serve", help="run the studio: REST API, live stream and viewer")
+    p.add_argument("--host", default=None, help="interface to listen on (default 127.0.0.1, UFG_HOST)")
+    p.add_argument("--port", type=int, default=None, help="API port (default 8000, UFG_PORT)")
+    p.add_argument("--viewer-port", type=int, default=None, help="viser viewer port (default 8080)")
+    p.add_argument("--no-viewer", action="store_true", help="do not start the 3-D viewer")
+    p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
+    p.set_defaults(func=cmd_serve)
+
+    u = subparsers.add_parser("users", help="manage studio users and API tokens")
+    usub = u.add_subparsers(dest="users_command", metavar="ACTION", required=True)
+    q = usub.add_parser("add", help="add a user and print their API token (shown once)")
+    q.add_argument("name")
+    q.add_argument("--role", required=True, choices=("admin", "reviewer", "annotator"))
+    q.set_defaults(func=cmd_users_add)
+    q = usub.add_parser("list", help="list users")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_users_list)
+    q = usub.add_parser("token", help="issue a new API token for a user (shown once)")
+    q.add_argument("name")
+    q.add_argument("--revoke-others", action="store_true", help="revoke the user's other tokens first")
+    q.set_defaults(func=cmd_users_token)
+    q = usub.add_parser("revoke", help="revoke every token of a user")
+    q.add_argument("name")
+    q.set_defaults(func=cmd_users_revoke)
+    for action, active in (("disable", False), ("enable", True)):
+        q = usub.add_parser(action, help=f"{action} a user (their tokens {'work' if active else 'stop working'})")
+        q.add_argument("name")
+        q.set_defaults(func=cmd_users_active, active=active)
+
+    r = subparsers.add_parser("replay", help="stream a keypoint recording to the studio (live session)")
+    r.add_argument("file", help="keypoints: .npy (T x 21 x 3 m), our JSON or MediaPipe Tasks JSON")
+    _client_options(r)
+    r.add_argument("--rate", type=float, default=30.0, help="frames per second (default 30; 0 = as fast as possible)")
+    r.add_argument("--frame", default=None, choices=("camera", "world", "wrist"), help="override the file's frame")
+    r.add_argument("--binary", action="store_true", help="send the compact binary frames")
+    r.set_defaults(func=cmd_replay)
+
+    c = subparsers.add_parser("capture", help="track a hand on a webcam (MediaPipe) and stream it to the studio")
+    c.add_argument("--camera", type=int, default=0, help="camera index (default 0)")
+    _client_options(c)
+    c.add_argument("--max-frames", type=int, default=0, help="stop after so many frames (0 = until Ctrl-C)")
+    c.set_defaults(func=cmd_capture)
+
+
+def _client_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--url", default=os.environ.get("UFG_URL", "http://127.0.0.1:8000"), help="studio URL")
+    p.add_argument("--token", default=os.environ.get("UFG_TOKEN"), help="API token (default: UFG_TOKEN)")
+    p.add_argument("--hand", required=True, help="robot hand (e.g. inspire, shadow, inspire_left)")
+    p.add_argument("--object", required=True, help="object (e.g. bottle_small)")
+    p.add_argument("--calibration", default="active", help="'active', 'default' or a version number")
+    p.add_argument("--handedness", default=None, choices=("right", "left"), help="override the human hand side")
+    p.add_argument("--keep", action="store_true", help="leave the session open at the end (to capture from it)")
+    p.add_argument("--json", action="store_true", help="print one JSON line per reply and a JSON summary")
+
+
+# -- serve -------------------------------------------------------------------------------------------------------
+def _settings(args: argparse.Namespace):
+    from server.core.config import get_settings
+
+    settings = get_settings()
+    updates = {}
+    for key in ("host", "port", "viewer_port"):
+        value = getattr(args, key, None)
+        if value is not None:
+            updates[key] = value
+    if getattr(args, "no_viewer", False):
+        updates["viewer"] = False
+    return settings.model_copy(update=updates) if updates else settings
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.api.app import create_app
+    from server.api.core import StartupReport, bootstrap, prepare_database
+    from server.api.server import uvicorn_config
+
+    settings = _settings(args)
+    if not 0 < settings.port < 65536 or not 0 < settings.viewer_port < 65536:
+        raise UserError("ports must be between 1 and 65535", code="bad_port")
+    report = StartupReport()
+    engine = prepare_database(settings, report)
+    try:
+        if report.migrated_to:
+            print(f"database: created/migrated the embedded SQLite at {settings.db_url} to revision "
+                  f"{report.migrated_to} (first start)")
+        else:
+            print(f"database: {engine.url.render_as_string(hide_password=True)} at revision {report.revision}")
+        bootstrap(engine, settings, report)
+    finally:
+        engine.dispose()
+    if report.hands:
+        print(f"registered hands: {', '.join(report.hands)}")
+    if report.objects:
+        print(f"registered objects: {', '.join(report.objects)}")
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    if report.admin_token:
+        print("created user 'admin' (role admin). Its API token, shown only this once:")
+        print(f"  {report.admin_token}")
+    base = f"http://{settings.host}:{settings.port}"
+    print(f"studio:  {base}/\nAPI:     {base}/api  (OpenAPI docs: {base}/docs)")
+    if settings.viewer:
+        print(f"viewer:  http://{settings.host}:{settings.viewer_port}/ (if server.viewer is installed)")
+    sys.stdout.flush()
+    app = create_app(settings)
+    server = uvicorn.Server(uvicorn_config(app, settings.host, settings.port, log_level=args.log_level))
+    server.run()
+    return 0
+
+
+# -- users -------------------------------------------------------------------------------------------------------
+def _db():
+    from server.api.core import prepare_database
+    from server.core.config import get_settings
+
+    return prepare_database(get_settings())
+
+
+def cmd_users_add(args: argparse.Namespace) -> int:
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import create_user
+
+    engine = _db()
+    with session_scope(engine) as s:
+        user, token = create_user(s, args.name, args.role)
+        print(f"created user {user.name!r} (role {user.role}). API token, shown only this once:")
+        print(token)
+    engine.dispose()
+    return 0
+
+
+def cmd_users_list(args: argparse.Namespace) -> int:
+    import sqlalchemy as sa
+
+    from annotation_db.engine import session_scope
+    from annotation_db.models import User
+    from server.api.views import user_view
+
+    engine = _db()
+    with session_scope(engine, readonly=True) as s:
+        users = [user_view(u) for u in s.scalars(sa.select(User).order_by(User.id))]
+    engine.dispose()
+    if args.json:
+        print(json.dumps(users, indent=1))
+    else:
+        for u in users:
+            print(f"{u['id']:4d}  {u['name']:24} {u['role']:10} {'active' if u['active'] else 'disabled'}")
+    return 0
+
+
+def cmd_users_token(args: argparse.Namespace) -> int:
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_user, issue_token, revoke_tokens
+
+    engine = _db()
+    with session_scope(engine) as s:
+        user = get_user(s, args.name)
+        if args.revoke_others:
+            print(f"revoked {revoke_tokens(s, user)} token(s) of {user.name!r}")
+        token = issue_token(s, user, label="cli")
+        print(f"new API token for {user.name!r}, shown only this once:")
+        print(token)
+    engine.dispose()
+    return 0
+
+
+def cmd_users_revoke(args: argparse.Namespace) -> int:
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_user, revoke_tokens
+
+    engine = _db()
+    with session_scope(engine) as s:
+        print(f"revoked {revoke_tokens(s, get_user(s, args.name))} token(s) of {args.name!r}")
+    engine.dispose()
+    return 0
+
+
+def cmd_users_active(args: argparse.Namespace) -> int:
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import audit, get_user
+
+    engine = _db()
+    with session_scope(engine) as s:
+        user = get_user(s, args.name)
+        user.active = args.active
+        audit(s, None, "user.update", "user", user.id, {"active": args.active})
+    engine.dispose()
+    print(f"user {args.name!r} {'enabled' if args.active else 'disabled'}")
+    return 0
+
+
+# -- replay / capture --------------------------------------------------------------------------------------------
+def _open_session(args: argparse.Namespace, handedness: str, mode: str):
+    from server.client import StudioClient
+
+    if not args.token:
+        raise UserError("an API token is needed: --token T or UFG_TOKEN", code="no_token")
+    calibration: int | str = args.calibration
+    if isinstance(calibration, str) and calibration.isdigit():
+        calibration = int(calibration)
+    client = StudioClient(args.url, args.token)
+    session = client.create_session(args.hand, args.object, calibration=calibration, handedness=handedness, mode=mode)
+    return client, session
+
+
+def _printer(args: argparse.Namespace, every: int):
+    count = [0]
+
+    def on_reply(msg: dict) -> None:
+        count[0] += 1
+        if args.json:
+            print(json.dumps({k: msg.get(k) for k in ("seq", "force_closure", "epsilon", "latency_ms", "error",
+                                                       "fingers", "penetration") if k in msg}))
+        elif "error" in msg:
+            print(f"frame {msg.get('seq')}: error {msg['error']['code']}: {msg['error']['reason']}")
+        elif count[0] % every == 0:
+            fc = "FORCE CLOSURE" if msg["force_closure"] else "no closure"
+            print(f"frame {msg['seq']:5d}: {fc:13} eps {msg['epsilon']:.4f}  contacts {len(msg['contacts']):2d}  "
+                  f"server {msg['latency_ms']:.2f} ms")
+
+    return on_reply
+
+
+def _finish(args: argparse.Namespace, client, session: dict, stats) -> None:
+    summary = {"session": session["id"], **stats.to_dict()}
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"session {session['id']}: {stats.replies} replies / {stats.sent} frames, {stats.errors} errors, "
+              f"{stats.dropped} dropped, force closure in {stats.force_closure} frames (max eps "
+              f"{stats.max_epsilon:.4f}); round trip p50 {stats.percentile(50):.2f} ms, p99 "
+              f"{stats.percentile(99):.2f} ms; {stats.rate:.1f} frames/s")
+    if args.keep:
+        print(f"session {session['id']} left open: capture with POST /api/sessions/{session['id']}/captures")
+    else:
+        client.close_session(session["id"])
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from server.client import replay
+    from server.human.io import read_keypoints
+
+    recording = read_keypoints(args.file, handedness=args.handedness)
+    valid = [i for i in range(recording.n_frames) if i not in recording.errors]
+    if not valid:
+        raise UserError(f"{args.file}: no frame with a hand in it", code="empty")
+    frames = recording.keypoints[valid]
+    client, session = _open_session(args, recording.handedness, "replay")
+    try:
+        rate = args.rate if args.rate and args.rate > 0 else None
+        print(f"session {session['id']}: {args.hand} on {args.object}, {len(frames)} frames "
+              f"({recording.source}, {recording.frame} frame, {recording.handedness} hand) at "
+              f"{f'{rate:g} frames/s' if rate else 'full speed'}")
+        frame = args.frame or recording.frame
+        with client.stream(session["id"], frame=frame, handedness=recording.handedness) as stream:
+            stats = replay(stream, frames, rate=rate, on_reply=_printer(args, max(1, int(rate or 30))),
+                           binary=args.binary)
+        _finish(args, client, session, stats)
+    finally:
+        client.close()
+    return 0
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    try:
+        import cv2
+        import mediapipe as mp
+    except ImportError:
+        raise UserError(
+            "ufg capture needs the optional 'capture' extra (MediaPipe 0.10.21 with its bundled hand model): "
+            "pip install 'ufg-studio[capture]'",
+            code="missing_extra",
+        ) from None
+    from server.client import ReplayStats
+
+    cam = cv2.VideoCapture(args.camera)
+    if not cam.isOpened():
+        raise UserError(f"cannot open camera {args.camera}", code="no_camera")
+    hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=1, model_complexity=1)
+    client, session = _open_session(args, args.handedness or "right", "capture")
+    stats = ReplayStats()
+    t0 = time.perf_counter()
+    on_reply = _printer(args, 30)
+    try:
+        with client.stream(session["id"], frame="world", handedness=args.handedness or "right") as stream:
+            seq = 0
+            while not args.max_frames or seq < args.max_frames:
+                ok, image = cam.read()
+                if not ok:
+                    break
+                out = hands.process(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
+                if not out.multi_hand_world_landmarks:
+                    continue
+                lm = out.multi_hand_world_landmarks[0].landmark
+                kp = [[p.x, p.y, p.z] for p in lm]
+                sent = time.perf_counter()
+                reply = stream.round_trip(seq, kp)
+                stats.sent += 1
+                if "error" in reply:
+                    stats.errors += 1
+                else:
+                    stats.replies += 1
+                    stats.force_closure += bool(reply["force_closure"])
+                    stats.max_epsilon = max(stats.max_epsilon, reply["epsilon"])
+                    stats.latency_ms.append((time.perf_counter() - sent) * 1e3)
+                    stats.server_ms.append(reply["latency_ms"])
+                on_reply(reply)
+                seq += 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stats.wall_s = time.perf_counter() - t0
+        cam.release()
+        hands.close()
+    _finish(args, client, session, stats)
+    client.close()
+    return 0

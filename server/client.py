@@ -1,0 +1,272 @@
+"""A Python client of the studio: REST calls and the live keypoint stream (``ufg replay``, ``ufg capture``, benches).
+
+    client = StudioClient("http://127.0.0.1:8000", token)
+    session = client.create_session("inspire", "bottle_small")
+    with client.stream(session["id"]) as stream:
+        reply = stream.round_trip(0, keypoints)          # (21, 3) metres -> the server's reply dict
+    stats = replay(client, session["id"], frames, rate=30)
+
+Latency in :class:`ReplayStats` is the client's round trip (send -> reply received, ms); ``server_ms`` is the server's
+own receive -> result time (``latency_ms`` in each reply).
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import httpx
+import numpy as np
+
+from server.errors import UserError
+
+BINARY_FRAME = struct.Struct("<I63f")
+
+
+class StudioError(UserError):
+    """The studio answered with an error (``status`` = HTTP status, ``code`` = the server's error code)."""
+
+    def __init__(self, message: str, code: str = "studio", status: int = 0) -> None:
+        super().__init__(message, code=code)
+        self.status = status
+
+
+class StudioClient:
+    """REST client with a bearer token. Every method returns the decoded JSON or raises :class:`StudioError`."""
+
+    def __init__(self, url: str, token: str, timeout: float = 60.0) -> None:
+        if not url.startswith(("http://", "https://")):
+            raise StudioError(f"--url must start with http:// or https://, got {url!r}", code="bad_url")
+        self.url = url.rstrip("/")
+        self.token = token
+        self.http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
+
+    def close(self) -> None:
+        self.http.close()
+
+    def __enter__(self) -> StudioClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def request(self, method: str, path: str, **kwargs: Any) -> Any:
+        try:
+            response = self.http.request(method, path, **kwargs)
+        except httpx.HTTPError as exc:
+            raise StudioError(f"cannot reach the studio at {self.url}: {exc}", code="unreachable") from None
+        if response.status_code >= 400:
+            try:
+                err = response.json()["error"]
+                code, message = err.get("code", "studio"), err.get("message", response.text)
+            except (ValueError, KeyError, TypeError):
+                code, message = "studio", response.text[:500]
+            raise StudioError(f"{method} {path}: {response.status_code} {message}", code=code,
+                              status=response.status_code)
+        if response.headers.get("content-type", "").startswith("application/json"):
+            return response.json()
+        return response.content
+
+    def create_session(self, hand: str, obj: str, calibration: int | str = "active", handedness: str = "right",
+                       mode: str = "replay") -> dict:
+        return self.request("POST", "/api/sessions", json={"hand": hand, "object": obj, "calibration": calibration,
+                                                           "handedness": handedness, "mode": mode})
+
+    def close_session(self, session_id: int) -> dict:
+        return self.request("DELETE", f"/api/sessions/{session_id}")
+
+    def capture(self, session_id: int, note: str = "") -> dict:
+        return self.request("POST", f"/api/sessions/{session_id}/captures", json={"note": note})
+
+    def stream(self, session_id: int, frame: str = "camera", handedness: str = "right") -> StreamConnection:
+        ws = self.url.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
+        return StreamConnection(f"{ws}/api/sessions/{session_id}/stream?token={self.token}&frame={frame}"
+                                f"&handedness={handedness}")
+
+
+class StreamConnection:
+    """One WebSocket to a session's stream (sync). ``hello`` is the server's first message."""
+
+    def __init__(self, url: str, open_timeout: float = 30.0) -> None:
+        from websockets.exceptions import InvalidStatus
+        from websockets.sync.client import connect
+
+        try:
+            self.ws = connect(url, open_timeout=open_timeout, max_size=16 * 1024 * 1024, compression=None)
+        except (OSError, InvalidStatus) as exc:
+            raise StudioError(f"cannot open the stream: {exc}", code="unreachable") from None
+        first = self.recv(open_timeout)
+        if "hello" not in first:
+            raise StudioError(f"the stream did not say hello: {first}", code="protocol")
+        self.hello: dict = first["hello"]
+
+    def send(self, seq: int, keypoints: np.ndarray, t: float | None = None, frame: str | None = None,
+             handedness: str | None = None, binary: bool = False) -> None:
+        kp = np.asarray(keypoints, dtype=float).reshape(21, 3)
+        if binary:
+            self.ws.send(BINARY_FRAME.pack(int(seq), *kp.astype(np.float32).ravel().tolist()))
+            return
+        msg: dict[str, Any] = {"seq": int(seq), "keypoints": kp.tolist()}
+        if t is not None:
+            msg["t"] = float(t)
+        if frame is not None:
+            msg["frame"] = frame
+        if handedness is not None:
+            msg["handedness"] = handedness
+        self.ws.send(json.dumps(msg))
+
+    def send_raw(self, data: str | bytes) -> None:
+        self.ws.send(data)
+
+    def recv(self, timeout: float | None = 30.0) -> dict:
+        """The next message from the server (a reply, an error or hello). Raises :class:`StudioError` when the
+        server closed the stream (its close code and reason in the message) or nothing came within ``timeout``."""
+        from websockets.exceptions import ConnectionClosed
+
+        try:
+            return json.loads(self.ws.recv(timeout=timeout))
+        except TimeoutError:
+            raise StudioError(f"no message from the stream within {timeout} s", code="timeout") from None
+        except ConnectionClosed as exc:
+            rcvd = exc.rcvd
+            code, reason = (rcvd.code, rcvd.reason) if rcvd else (None, "")
+            raise StudioError(f"stream closed by the server ({code}: {reason})", code=f"closed_{code}") from None
+
+    def round_trip(self, seq: int, keypoints: np.ndarray, timeout: float = 30.0, **kw: Any) -> dict:
+        """Send one frame and return the server's reply (or error) for that ``seq``."""
+        self.send(seq, keypoints, **kw)
+        while True:
+            msg = self.recv(timeout)
+            if msg.get("seq") == seq or (msg.get("seq") is None and "error" in msg):
+                return msg
+
+    @property
+    def close_code(self) -> int | None:
+        return self.ws.close_code
+
+    def close(self) -> None:
+        self.ws.close()
+
+    def __enter__(self) -> StreamConnection:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+@dataclass
+class ReplayStats:
+    """One replay: frames sent, replies, errors, frames in force closure, round-trip latency percentiles (ms)."""
+
+    sent: int = 0
+    replies: int = 0
+    errors: int = 0
+    force_closure: int = 0
+    max_epsilon: float = 0.0
+    dropped: int = 0
+    wall_s: float = 0.0
+    latency_ms: list[float] = field(default_factory=list)
+    server_ms: list[float] = field(default_factory=list)
+
+    def percentile(self, q: float, server: bool = False) -> float:
+        values = self.server_ms if server else self.latency_ms
+        return float(np.percentile(values, q)) if values else float("nan")
+
+    @property
+    def rate(self) -> float:
+        return self.replies / self.wall_s if self.wall_s > 0 else 0.0
+
+    def to_dict(self) -> dict:
+        return {"sent": self.sent, "replies": self.replies, "errors": self.errors,
+                "force_closure_frames": self.force_closure, "max_epsilon": self.max_epsilon, "dropped": self.dropped,
+                "wall_s": round(self.wall_s, 4), "frames_per_s": round(self.rate, 2),
+                "latency_ms_p50": self.percentile(50), "latency_ms_p99": self.percentile(99),
+                "server_ms_p50": self.percentile(50, True), "server_ms_p99": self.percentile(99, True)}
+
+
+def replay(
+    stream: StreamConnection,
+    frames: Iterable[np.ndarray],
+    rate: float | None = 30.0,
+    on_reply: Callable[[dict], None] | None = None,
+    binary: bool = False,
+    start_seq: int = 0,
+) -> ReplayStats:
+    """Stream ``frames`` ((21, 3) metres each). ``rate`` frames/s paces the sender (a thread) while replies are read
+    as they come; ``rate=None`` sends each frame after the previous reply (as fast as the server answers).
+    ``on_reply`` gets every reply or error message."""
+    frames = [np.asarray(f, dtype=float) for f in frames]
+    stats = ReplayStats()
+    sent_at: dict[int, float] = {}
+    t0 = time.perf_counter()
+
+    def account(msg: dict) -> None:
+        seq = msg.get("seq")
+        if "error" in msg:
+            stats.errors += 1
+        elif "q" in msg:
+            stats.replies += 1
+            stats.force_closure += bool(msg.get("force_closure"))
+            stats.max_epsilon = max(stats.max_epsilon, float(msg.get("epsilon") or 0.0))
+            stats.dropped = int(msg.get("dropped", 0))
+            stats.server_ms.append(float(msg.get("latency_ms", 0.0)))
+            if seq in sent_at:
+                stats.latency_ms.append((time.perf_counter() - sent_at.pop(seq)) * 1e3)
+        if on_reply is not None:
+            on_reply(msg)
+
+    if rate is None:
+        for i, kp in enumerate(frames):
+            seq = start_seq + i
+            sent_at[seq] = time.perf_counter()
+            stream.send(seq, kp, binary=binary)
+            stats.sent += 1
+            while True:
+                msg = stream.recv()
+                account(msg)
+                if msg.get("seq") == seq or (msg.get("seq") is None and "error" in msg):
+                    break
+    else:
+        if not rate > 0:
+            raise StudioError(f"--rate must be > 0 frames/s, got {rate}", code="bad_rate")
+        period = 1.0 / rate
+        done = threading.Event()
+        lock = threading.Lock()
+
+        def sender() -> None:
+            try:
+                for i, kp in enumerate(frames):
+                    target = t0 + i * period
+                    delay = target - time.perf_counter()
+                    if delay > 0:
+                        time.sleep(delay)
+                    seq = start_seq + i
+                    with lock:
+                        sent_at[seq] = time.perf_counter()
+                    stream.send(seq, kp, binary=binary)
+                    stats.sent += 1
+            finally:
+                done.set()
+
+        thread = threading.Thread(target=sender, name="ufg-replay-sender", daemon=True)
+        thread.start()
+        last_seq = start_seq + len(frames) - 1
+        while True:
+            try:
+                msg = stream.recv(timeout=2.0 if done.is_set() else 30.0)
+            except StudioError as exc:
+                if exc.code == "timeout" and done.is_set():
+                    break  # the last frames were dropped as stale: nothing more will come
+                raise
+            with lock:
+                account(msg)
+            if msg.get("seq") == last_seq and done.is_set():
+                break
+        thread.join()
+    stats.wall_s = time.perf_counter() - t0
+    return stats

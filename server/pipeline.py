@@ -81,11 +81,18 @@ class PalmPlacement:
 
     @classmethod
     def anchored(
-        cls, human_R: np.ndarray, human_T: np.ndarray, target_R: np.ndarray, target_T: np.ndarray, scale: float = 1.0
+        cls,
+        human_R: np.ndarray,
+        human_T: np.ndarray,
+        target_R: np.ndarray,
+        target_T: np.ndarray,
+        scale: float = 1.0,
     ) -> PalmPlacement:
         """The placement that puts the human palm pose ``(human_R, human_T)`` exactly on ``(target_R, target_T)``."""
         R = np.asarray(target_R, dtype=float) @ np.asarray(human_R, dtype=float).T
-        return cls(rotation=_orthonormal(R), offset=np.asarray(target_T), scale=scale, reference=np.asarray(human_T))
+        return cls(
+            rotation=_orthonormal(R), offset=np.asarray(target_T), scale=scale, reference=np.asarray(human_T)
+        )
 
     def to_dict(self) -> dict:
         return {
@@ -207,7 +214,12 @@ def evaluate_contacts(
     pts, nrm, _ = contact_arrays(contacts)
     q = evaluate(pts, nrm, scene.object_com(session.data), L, mu=mu, rays=rays)
     return GraspQualitySummary(
-        bool(q.force_closure), float(q.epsilon), int(q.n_contacts), float(q.torque_length), float(q.mu), int(q.rays)
+        bool(q.force_closure),
+        float(q.epsilon),
+        int(q.n_contacts),
+        float(q.torque_length),
+        float(q.mu),
+        int(q.rays),
     )
 
 
@@ -259,7 +271,9 @@ class FramePipeline:
         self.placement = PalmPlacement.anchored(human_R, human_T, target_R, target_T, scale=scale)
         return self.placement
 
-    def process(self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None) -> FrameResult:
+    def process(
+        self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None
+    ) -> FrameResult:
         """One frame ``(21, 3)`` metres. Rejected keypoints give ``ok=False`` (no exception, no step)."""
         idx = self._count if index is None else int(index)
         self._count += 1
@@ -282,7 +296,11 @@ class FramePipeline:
         t2 = time.perf_counter()
         contacts = self.session.contacts()
         t3 = time.perf_counter()
-        quality = evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays) if self.quality else None
+        quality = (
+            evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays)
+            if self.quality
+            else None
+        )
         t4 = time.perf_counter()
         return FrameResult(
             index=idx,

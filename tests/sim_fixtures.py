@@ -39,17 +39,36 @@ def gripper_spec() -> tuple[mujoco.MjSpec, SceneHand]:
     fingers: dict[str, tuple[str, ...]] = {}
     for finger, (x, side) in FINGERS.items():
         prox = palm.add_body(name=f"{finger}_proximal", pos=[x, side * 0.045, 0.0])
-        j1 = prox.add_joint(name=f"{finger}_j1", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[-side, 0, 0],
-                            range=[-0.3, 1.4], damping=0.05)
-        prox.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -LINK], size=[0.009], mass=0.03)
+        j1 = prox.add_joint(
+            name=f"{finger}_j1",
+            type=mujoco.mjtJoint.mjJNT_HINGE,
+            axis=[-side, 0, 0],
+            range=[-0.3, 1.4],
+            damping=0.05,
+        )
+        prox.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -LINK], size=[0.009], mass=0.03
+        )
         dist = prox.add_body(name=f"{finger}_distal", pos=[0, 0, -LINK])
-        j2 = dist.add_joint(name=f"{finger}_j2", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[-side, 0, 0],
-                            range=[-0.3, 1.4], damping=0.05)
-        dist.add_geom(type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.04], size=[0.008], mass=0.02)
+        j2 = dist.add_joint(
+            name=f"{finger}_j2",
+            type=mujoco.mjtJoint.mjJNT_HINGE,
+            axis=[-side, 0, 0],
+            range=[-0.3, 1.4],
+            damping=0.05,
+        )
+        dist.add_geom(
+            type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=[0, 0, 0, 0, 0, -0.04], size=[0.008], mass=0.02
+        )
         dist.add_site(name=f"{finger}_tip", pos=[0, 0, -0.045])
         for j in (j1, j2):
-            a = spec.add_actuator(name=j.name + "_act", target=j.name, trntype=mujoco.mjtTrn.mjTRN_JOINT,
-                                  ctrlrange=[-0.3, 1.4], ctrllimited=True)
+            a = spec.add_actuator(
+                name=j.name + "_act",
+                target=j.name,
+                trntype=mujoco.mjtTrn.mjTRN_JOINT,
+                ctrlrange=[-0.3, 1.4],
+                ctrllimited=True,
+            )
             a.set_to_position(kp=0.5)
             joints.append(j.name)
             actuators.append(a.name)
@@ -66,13 +85,26 @@ def gripper_spec() -> tuple[mujoco.MjSpec, SceneHand]:
     return spec, hand
 
 
-def add_cylinder(spec: mujoco.MjSpec, radius: float = 0.025, half_height: float = 0.06, mass: float = 0.15) -> SceneObject:
+def add_cylinder(
+    spec: mujoco.MjSpec, radius: float = 0.025, half_height: float = 0.06, mass: float = 0.15
+) -> SceneObject:
     body = spec.worldbody.add_body(name=OBJECT_BODY, pos=[0, 0, half_height])
     body.add_freejoint(name=OBJECT_JOINT)
-    body.add_geom(type=mujoco.mjtGeom.mjGEOM_CYLINDER, size=[radius, half_height, 0], mass=mass,
-                  friction=[1.0, 0.01, 0.0001], condim=4, solref=[0.005, 1.0])
-    return SceneObject(name="cylinder", category="bottle", com=np.zeros(3), radius=float(np.hypot(radius, half_height)),
-                       mass=mass)
+    body.add_geom(
+        type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+        size=[radius, half_height, 0],
+        mass=mass,
+        friction=[1.0, 0.01, 0.0001],
+        condim=4,
+        solref=[0.005, 1.0],
+    )
+    return SceneObject(
+        name="cylinder",
+        category="bottle",
+        com=np.zeros(3),
+        radius=float(np.hypot(radius, half_height)),
+        mass=mass,
+    )
 
 
 def gripper_scene(mode: str = "annotation", table: bool = False, timestep: float = 0.002):

@@ -35,18 +35,27 @@ def test_replay_621_real_frames_end_to_end(frames, inspire_bottle):
         assert r.max_penetration < 0.01
         for c in r.contacts:
             assert np.all(np.isfinite(c.pos)) and np.isfinite(c.normal_force)
-    # the recording closes the hand into a fist twice (frames ~260 and ~620): the robot hand closes around the
-    # bottle placed in front of the first frame's palm, so there is contact, and the hand is open elsewhere
-    in_contact = [r.index for r in results if r.contacts]
-    assert in_contact, "the closing hand never touched the bottle"
-    assert len(in_contact) < 621
+    # the palm rests on the bottle (first frame on the grasp pose); the recording closes the hand into a fist around
+    # frame 260: the robot's fingers close around the bottle there, and not while the human hand is open (frame 0)
+    fingers_open = {f for f in results[0].fingers if f != "palm"}
+    fingers_fist = set().union(*({f for f in r.fingers if f != "palm"} for r in results[250:280]))
+    assert len(fingers_fist) >= 3 and len(fingers_fist) > len(fingers_open)
     assert any(r.force_closure for r in results)
     summary = summarize(results, 1.0)
     assert summary.frames == 621 and summary.valid_frames == 621
     assert summary.frames_in_force_closure == sum(r.force_closure for r in results)
     assert 0 < summary.frame_ms_p50 <= summary.frame_ms_p99
     line = results[260].to_dict()
-    assert set(line) >= {"frame", "force_closure", "epsilon", "contacts", "q", "u", "base_pose", "object_pose"}
+    assert set(line) >= {
+        "frame",
+        "force_closure",
+        "epsilon",
+        "contacts",
+        "q",
+        "u",
+        "base_pose",
+        "object_pose",
+    }
 
 
 def test_first_frame_lands_on_the_approach_pose(frames, inspire_bottle):
@@ -74,7 +83,9 @@ def test_bad_frames_are_rejected_without_stepping(frames, inspire_bottle):
 
 def test_placement_maps_rotation_offset_and_scale():
     R_w = Rotation.from_euler("z", 90, degrees=True).as_matrix()
-    p = PalmPlacement(rotation=R_w, offset=np.array([0.1, 0, 0.2]), scale=2.0, reference=np.array([0, 0, 0.5]))
+    p = PalmPlacement(
+        rotation=R_w, offset=np.array([0.1, 0, 0.2]), scale=2.0, reference=np.array([0, 0, 0.5])
+    )
     R, T = p.apply(np.eye(3), np.array([0.01, 0.0, 0.5]))
     np.testing.assert_allclose(R, R_w)
     np.testing.assert_allclose(T, [0.1, 0.02, 0.2], atol=1e-12)

@@ -16,7 +16,10 @@ def _json_out(capsys) -> dict:
 
 def test_grasp_then_lift_the_stored_record(ufg_env, tmp_path, capsys):
     out = tmp_path / "grasp.json"
-    assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--out", str(out), "--json"]) == 0
+    assert (
+        main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--out", str(out), "--json"])
+        == 0
+    )
     res = _json_out(capsys)
     assert res["force_closure"] and res["lift_passed"] and res["epsilon"] > 0
     assert len(res["fingers"]) >= 3
@@ -34,7 +37,9 @@ def test_grasp_then_lift_the_stored_record(ufg_env, tmp_path, capsys):
 
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     # palm 30 cm from the bottle: nothing to hold
-    code = main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "gap=0.3", "--json"])
+    code = main(
+        ["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "gap=0.3", "--json"]
+    )
     assert code == 1
     res = _json_out(capsys)
     assert res["contacts"] == 0 and not res["force_closure"] and not res["lift_passed"]
@@ -43,8 +48,22 @@ def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
 def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys):
     kp = require_shared("human", "recorded_keypoints", "human_joint_right.npy")
     out = tmp_path / "r.jsonl"
-    code = main(["sim", "replay", str(kp), "--hand", "inspire", "--object", "bottle_small", "--out", str(out),
-                 "--limit", "300", "--json"])
+    code = main(
+        [
+            "sim",
+            "replay",
+            str(kp),
+            "--hand",
+            "inspire",
+            "--object",
+            "bottle_small",
+            "--out",
+            str(out),
+            "--limit",
+            "300",
+            "--json",
+        ]
+    )
     assert code == 0
     summary = _json_out(capsys)
     assert summary["frames"] == 300 and summary["valid_frames"] == 300
@@ -57,15 +76,31 @@ def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys)
 
 def test_replay_mediapipe_json_and_offset(ufg_env, tmp_path, capsys):
     js = require_shared("human", "mediapipe_keypoints", "hand_video_keypoints.json")
-    code = main(["sim", "replay", str(js), "--hand", "hnu", "--object", "mug_small", "--limit", "20",
-                 "--offset", "0,-0.3,0.3"])
+    code = main(
+        [
+            "sim",
+            "replay",
+            str(js),
+            "--hand",
+            "hnu",
+            "--object",
+            "mug_small",
+            "--limit",
+            "20",
+            "--offset",
+            "0,-0.3,0.3",
+        ]
+    )
     assert code == 0
     text = capsys.readouterr().out
     assert "20 frames" in text and "hnu on mug_small" in text
 
 
 def test_bad_input_exits_2(ufg_env, tmp_path, capsys):
-    assert main(["sim", "replay", str(tmp_path / "nope.npy"), "--hand", "inspire", "--object", "bottle_small"]) == 2
+    assert (
+        main(["sim", "replay", str(tmp_path / "nope.npy"), "--hand", "inspire", "--object", "bottle_small"])
+        == 2
+    )
     assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "wrist=1"]) == 2
     assert "unknown --pose key" in capsys.readouterr().err
     assert main(["sim", "grasp", "--hand", "no_such_hand", "--object", "bottle_small"]) == 2

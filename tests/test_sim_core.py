@@ -44,7 +44,9 @@ def test_base_joints_reach_any_palm_pose(scene):
 
 def test_hinge_targets_unwrap_to_the_nearest_turn(scene):
     current = np.array([0, 0, 0, 0.0, 0.0, 3.1])
-    R = Rotation.from_euler("XYZ", [0, 0, -3.1]).as_matrix()  # the same as +3.18: a small step, not a full swing
+    R = Rotation.from_euler(
+        "XYZ", [0, 0, -3.1]
+    ).as_matrix()  # the same as +3.18: a small step, not a full swing
     q = scene.base_targets(R, np.zeros(3), current)
     assert abs(q[5] - 3.1) < 0.1
 

@@ -44,7 +44,7 @@ def _outcome(hand: str, obj: str):
 @pytest.mark.parametrize("obj", OBJECTS)
 @pytest.mark.parametrize("hand", HANDS)
 def test_scripted_power_grasp(hand, obj):
-    scene, tabled, outcome = _outcome(hand, obj)
+    _scene, tabled, outcome = _outcome(hand, obj)
     contacts = outcome.run.contacts
     assert max((c.penetration for c in contacts), default=0.0) < 0.005
     for c in contacts:

@@ -9,7 +9,13 @@ contacts, the lift test and scripted grasps.
 >>> result = lift_test(scene, state)
 """
 
-from server.sim.contacts import Contact, contact_arrays, fingers_in_contact, hand_object_contacts, max_penetration
+from server.sim.contacts import (
+    Contact,
+    contact_arrays,
+    fingers_in_contact,
+    hand_object_contacts,
+    max_penetration,
+)
 from server.sim.lift import LiftParams, LiftResult, lift_test
 from server.sim.scene import Scene, SceneError, build_scene
 from server.sim.session import SimInputError, SimSession, SimState

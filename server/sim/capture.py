@@ -39,10 +39,13 @@ def record_from_state(
 
     desc = scene.description
     pos, quat = state.object_pose
-    meta = {"object_pose": {"pos": [float(x) for x in pos], "quat_wxyz": [float(x) for x in quat]},
-            "table": bool(scene.table), "sim_time": float(state.time)}
+    meta = {
+        "object_pose": {"pos": [float(x) for x in pos], "quat_wxyz": [float(x) for x in quat]},
+        "table": bool(scene.table),
+        "sim_time": float(state.time),
+    }
     meta.update(extra.pop("meta", {}) or {})
-    kwargs: dict[str, Any] = dict(
+    kwargs: dict[str, Any] = dict(  # noqa: C408 (keyword names = the record fields)
         hand=scene.hand.name,
         hand_version=int(getattr(desc, "version", 1) or 1),
         calibration_version=int(getattr(desc, "calibration_version", 0) or 0),
@@ -65,11 +68,20 @@ def record_from_state(
         meta=meta,
     )
     if quality is not None:
-        kwargs.update(force_closure=bool(quality.force_closure), epsilon=float(quality.epsilon),
-                      torque_length=float(quality.torque_length), mu=float(quality.mu), rays=int(quality.rays))
+        kwargs.update(
+            force_closure=bool(quality.force_closure),
+            epsilon=float(quality.epsilon),
+            torque_length=float(quality.torque_length),
+            mu=float(quality.mu),
+            rays=int(quality.rays),
+        )
     if lift is not None:
-        kwargs.update(lift_passed=bool(lift.passed), lift_translation_m=float(lift.translation_m),
-                      lift_rotation_deg=float(lift.rotation_deg), lift_params=lift.params.to_dict())
+        kwargs.update(
+            lift_passed=bool(lift.passed),
+            lift_translation_m=float(lift.translation_m),
+            lift_rotation_deg=float(lift.rotation_deg),
+            lift_params=lift.params.to_dict(),
+        )
     kwargs.update(extra)
     return GraspRecord(**kwargs)
 
@@ -111,7 +123,7 @@ def restore_record(scene: Scene, record: Any, settle_s: float = 0.05) -> tuple[S
     state = session.teleport(R, np.asarray(rec.base_pos, dtype=float), u if u.size else None)
     d.xfrc_applied[scene.object_body_id, :3] = -m.opt.gravity * m.body_mass[scene.object_body_id]
     dt = m.opt.timestep * 10
-    for _ in range(max(1, int(round(settle_s / dt)))):
+    for _ in range(max(1, round(settle_s / dt))):
         state = session.step(R, np.asarray(rec.base_pos, dtype=float), None, substeps=10)
     d.xfrc_applied[scene.object_body_id] = 0.0
     return session, state

@@ -1,8 +1,8 @@
 """``ufg sim``: the simulation core from the command line, headless.
 
-    ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
-    ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
-    ufg sim lift GRASP.json                                                the lift test of a stored grasp
+ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
+ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
+ufg sim lift GRASP.json                                                the lift test of a stored grasp
 """
 
 from __future__ import annotations
@@ -24,11 +24,17 @@ class SimCliError(UserError):
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("sim", help="MuJoCo simulation: replay a recording, scripted grasps, lift tests")
+    p = subparsers.add_parser(
+        "sim", help="MuJoCo simulation: replay a recording, scripted grasps, lift tests"
+    )
     sub = p.add_subparsers(dest="sim_command", metavar="SIM_COMMAND")
 
-    r = sub.add_parser("replay", help="run K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure on a recording")
-    r.add_argument("keypoints", type=Path, help="keypoint file (.npy (T,21,3), our JSON, MediaPipe Tasks JSON)")
+    r = sub.add_parser(
+        "replay", help="run K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure on a recording"
+    )
+    r.add_argument(
+        "keypoints", type=Path, help="keypoint file (.npy (T,21,3), our JSON, MediaPipe Tasks JSON)"
+    )
     r.add_argument("--hand", required=True, help="hand name or path (ufg hands list)")
     r.add_argument("--object", required=True, dest="obj", help="object name or path (ufg objects list)")
     r.add_argument("--out", type=Path, help="write one JSON line per frame here")
@@ -37,8 +43,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--table", action="store_true", help="put the object on a table")
     r.add_argument("--limit", type=int, help="only the first N frames")
     r.add_argument("--scale", type=float, default=1.0, help="scale of the human palm's travel in the sim")
-    r.add_argument("--offset", type=_vec3, help="sim world position of the first frame's palm: x,y,z metres "
-                   "(default: the scripted approach pose for the hand and object)")
+    r.add_argument(
+        "--offset",
+        type=_vec3,
+        help="sim world position of the first frame's palm: x,y,z metres "
+        "(default: the scripted approach pose for the hand and object)",
+    )
     r.add_argument("--no-contacts", action="store_true", help="leave the per-contact lists out of --out")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.set_defaults(func=cmd_replay)
@@ -46,8 +56,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g = sub.add_parser("grasp", help="run a scripted power grasp, judge force closure and the lift test")
     g.add_argument("--hand", required=True)
     g.add_argument("--object", required=True, dest="obj")
-    g.add_argument("--pose", default="", help="power-grasp parameters K=V,...: axis_x (m, along the fingers from "
-                   "the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), thumb_up (0/1)")
+    g.add_argument(
+        "--pose",
+        default="",
+        help="power-grasp parameters K=V,...: axis_x (m, along the fingers from "
+        "the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), thumb_up (0/1)",
+    )
     g.add_argument("--search", action="store_true", help="try the candidate poses until one passes")
     g.add_argument("--table", action="store_true")
     g.add_argument("--out", type=Path, help="write the grasp record (JSON) here")
@@ -209,8 +223,15 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         "time_s": wall,
     }
     if args.out:
-        rec = record_from_state(scene, outcome.run.state, outcome.run.contacts, q, lift, source="scripted",
-                                meta={"scripted_pose": outcome.grasp.params})
+        rec = record_from_state(
+            scene,
+            outcome.run.state,
+            outcome.run.contacts,
+            q,
+            lift,
+            source="scripted",
+            meta={"scripted_pose": outcome.grasp.params},
+        )
         args.out.write_text(json.dumps(rec.to_dict(), indent=1), encoding="utf-8")
         result["out"] = str(args.out)
     _print(result, args.json)
@@ -232,7 +253,9 @@ def cmd_lift(args: argparse.Namespace) -> int:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise SimCliError(f"{args.grasp}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or "hand" not in doc or "object_name" not in doc:
-        raise SimCliError(f"{args.grasp}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)")
+        raise SimCliError(
+            f"{args.grasp}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)"
+        )
     table = bool((doc.get("meta") or {}).get("table", False))
     scene = build_scene(doc["hand"], doc["object_name"], table=table)
     _, state = restore_record(scene, doc)

@@ -46,6 +46,7 @@ CATEGORY_GRASPS: dict[str, dict[str, Any]] = {
     "other": {"height": 0.50, "grip": None, "face": None, "face_is_obstacle": False},
 }
 
+
 @dataclass(frozen=True)
 class GraspTarget:
     """The part a power grasp closes around, in the world frame (metres): a vertical axis through ``center`` with
@@ -142,8 +143,13 @@ def _primitive_samples(gtype: int, size: np.ndarray) -> np.ndarray:
         return np.array([[x, y, z] for x in g for y in g for z in g]) * s
     if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
         r = size[0]
-        return np.array([[r * math.cos(a) * math.cos(b), r * math.sin(a) * math.cos(b), r * math.sin(b)]
-                         for a in t for b in np.linspace(-1.5, 1.5, 11)])
+        return np.array(
+            [
+                [r * math.cos(a) * math.cos(b), r * math.sin(a) * math.cos(b), r * math.sin(b)]
+                for a in t
+                for b in np.linspace(-1.5, 1.5, 11)
+            ]
+        )
     if gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
         return _primitive_samples(mujoco.mjtGeom.mjGEOM_SPHERE, np.ones(3)) * size[:3]
     return np.zeros((1, 3))
@@ -160,11 +166,14 @@ def _region_world(scene: Scene, name: str) -> tuple[np.ndarray, np.ndarray] | No
     R = np.zeros(9)
     mujoco.mju_quat2Mat(R, home[3:])
     R = R.reshape(3, 3)
-    return R @ np.asarray(region.center, dtype=float) + home[:3], np.abs(R) @ np.asarray(region.half_extents, dtype=float)
+    return R @ np.asarray(region.center, dtype=float) + home[:3], np.abs(R) @ np.asarray(
+        region.half_extents, dtype=float
+    )
 
 
-def _cross_section(scene: Scene, data: mujoco.MjData, centre: np.ndarray, z: float, reach: float,
-                   n_rays: int = 48) -> np.ndarray:
+def _cross_section(
+    scene: Scene, data: mujoco.MjData, centre: np.ndarray, z: float, reach: float, n_rays: int = 48
+) -> np.ndarray:
     """Surface points of the object's collision geoms at height ``z``: horizontal rays from a circle of radius
     ``reach`` around ``centre`` (world) towards it, each keeping its first hit. ``(k, 3)`` world points."""
     m = scene.model
@@ -331,9 +340,14 @@ def hand_geometry(scene: Scene) -> HandGeometry:
 #: Names not given are 0. The thumb's CMC abduction is set per try (``thumb_abduction``: the opposition).
 HUMAN_OPEN: dict[str, float] = {"thumb_cmc_flex": 0.15}
 HUMAN_POWER: dict[str, float] = {
-    "thumb_cmc_flex": 0.5, "thumb_mcp_flex": 0.5, "thumb_ip_flex": 0.8,
-    **{f"{f}_{j}": v for f in ("index", "middle", "ring", "little")
-       for j, v in (("mcp_flex", 1.3), ("pip_flex", 1.6), ("dip_flex", 1.0))},
+    "thumb_cmc_flex": 0.5,
+    "thumb_mcp_flex": 0.5,
+    "thumb_ip_flex": 0.8,
+    **{
+        f"{f}_{j}": v
+        for f in ("index", "middle", "ring", "little")
+        for j, v in (("mcp_flex", 1.3), ("pip_flex", 1.6), ("dip_flex", 1.0))
+    },
 }
 
 
@@ -365,7 +379,9 @@ def closing_posture(
 
         rt = Retargeter(scene.description)
         _, u, _ = rt.from_angles(
-            np.stack([_human_angles(HUMAN_OPEN, thumb_abduction), _human_angles(HUMAN_POWER, thumb_abduction)])
+            np.stack(
+                [_human_angles(HUMAN_OPEN, thumb_abduction), _human_angles(HUMAN_POWER, thumb_abduction)]
+            )
         )
         u_open, u_close = u[0].copy(), u[1].copy()
     else:
@@ -421,10 +437,16 @@ def power_grasp(
         u_open=u_open,
         u_close=u_close,
         target=target,
-        params={"azimuth_deg": target.azimuth_deg, "axis_x": float(axis_x), "gap": float(gap),
-                "standoff": float(standoff), "radius": target.radius, "height": float(height or -1.0),
-                "thumb_abduction": float(thumb_abduction),
-                **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()}},
+        params={
+            "azimuth_deg": target.azimuth_deg,
+            "axis_x": float(axis_x),
+            "gap": float(gap),
+            "standoff": float(standoff),
+            "radius": target.radius,
+            "height": float(height or -1.0),
+            "thumb_abduction": float(thumb_abduction),
+            **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()},
+        },
     )
 
 
@@ -451,7 +473,11 @@ def actuator_fingers(scene: Scene) -> list[str]:
         elif trn == mujoco.mjtTrn.mjTRN_TENDON:
             t = int(m.actuator_trnid[a, 0])
             adr, num = m.tendon_adr[t], m.tendon_num[t]
-            joints = [int(m.wrap_objid[w]) for w in range(adr, adr + num) if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT]
+            joints = [
+                int(m.wrap_objid[w])
+                for w in range(adr, adr + num)
+                if m.wrap_type[w] == mujoco.mjtWrap.mjWRAP_JOINT
+            ]
         finger = PALM_FINGER
         for j in joints:
             geoms = np.flatnonzero(m.geom_bodyid == m.jnt_bodyid[j])
@@ -515,13 +541,15 @@ def execute_grasp(
     session = session or SimSession(scene)
     dt = scene.model.opt.timestep * substeps
     session.teleport(grasp.palm_R, grasp.approach_T, grasp.u_open)
-    for _ in range(max(1, int(round(open_s / dt)))):  # open the hand away from the object
+    for _ in range(max(1, round(open_s / dt))):  # open the hand away from the object
         session.step(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
-    n_app = max(1, int(round(approach_s / dt)))
+    n_app = max(1, round(approach_s / dt))
     for i in range(n_app):
         s = (i + 1) / n_app
-        session.step(grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps)
-    n_close = max(1, int(round(close_s / dt)))
+        session.step(
+            grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps
+        )
+    n_close = max(1, round(close_s / dt))
     fingers = actuator_fingers(scene)
     direction = np.sign(grasp.u_close - grasp.u_open)
     frozen = np.full(len(fingers), np.nan)
@@ -542,9 +570,11 @@ def execute_grasp(
     d = session.data
     if release:
         session.hold_object(False)
-        d.xfrc_applied[scene.object_body_id, :3] = -scene.model.opt.gravity * scene.model.body_mass[scene.object_body_id]
+        d.xfrc_applied[scene.object_body_id, :3] = (
+            -scene.model.opt.gravity * scene.model.body_mass[scene.object_body_id]
+        )
     state = session.state()
-    for _ in range(max(1, int(round(settle_s / dt)))):
+    for _ in range(max(1, round(settle_s / dt))):
         state = session.step(grasp.palm_R, grasp.palm_T, u, substeps)
     d.xfrc_applied[scene.object_body_id] = 0.0
     return GraspRun(grasp=grasp, session=session, state=state, contacts=session.contacts())

@@ -151,24 +151,27 @@ def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -
     delta = np.zeros(6)
     delta[:3] = np.linalg.solve(scene._kin.slide_axes, np.array([0.0, 0.0, params.height_m]))
     dt = model.opt.timestep
-    n_lift = max(1, int(round(params.lift_duration_s / dt)))
-    n_hold = max(0, int(round(params.hold_duration_s / dt)))
+    n_lift = max(1, round(params.lift_duration_s / dt))
+    n_hold = max(0, round(params.hold_duration_s / dt))
     k = params.control_every
     max_tr = 0.0
     step = 0
     base_act = scene.base_actuator_ids
+    check_every = 10
+    ctrl = data.ctrl
     while step < n_lift:
         n = min(k, n_lift - step)
         s = (step + n) / n_lift
-        data.ctrl[base_act] = start + delta * (3 * s * s - 2 * s * s * s)
+        ctrl[base_act] = start + delta * (3 * s * s - 2 * s * s * s)
         mujoco.mj_step(model, data, nstep=n)
         step += n
-        _, p = _relative_pose(scene, data)
-        max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
-    data.ctrl[base_act] = start + delta
+        if step % check_every < n:
+            _, p = _relative_pose(scene, data)
+            max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
+    ctrl[base_act] = start + delta
     held = 0
     while held < n_hold:
-        n = min(k * 5, n_hold - held)
+        n = min(50, n_hold - held)
         mujoco.mj_step(model, data, nstep=n)
         held += n
         _, p = _relative_pose(scene, data)
@@ -181,9 +184,13 @@ def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -
     if not finite:
         reasons.append("simulation diverged")
     if translation >= params.max_translation_m:
-        reasons.append(f"object moved {translation * 100:.1f} cm relative to the palm (limit {params.max_translation_m * 100:.1f} cm)")
+        reasons.append(
+            f"object moved {translation * 100:.1f} cm relative to the palm (limit {params.max_translation_m * 100:.1f} cm)"
+        )
     if rotation >= params.max_rotation_deg:
-        reasons.append(f"object turned {rotation:.1f} deg relative to the palm (limit {params.max_rotation_deg:.1f} deg)")
+        reasons.append(
+            f"object turned {rotation:.1f} deg relative to the palm (limit {params.max_rotation_deg:.1f} deg)"
+        )
     contacts = hand_object_contacts(scene, data) if finite else []
     return LiftResult(
         passed=not reasons,

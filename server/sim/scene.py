@@ -201,7 +201,9 @@ class Scene:
         """The object's centre of mass c in the world (metres): the point the grasp wrenches are taken about."""
         return data.xipos[self.object_body_id].copy()
 
-    def base_targets(self, palm_R: np.ndarray, palm_T: np.ndarray, current: np.ndarray | None = None) -> np.ndarray:
+    def base_targets(
+        self, palm_R: np.ndarray, palm_T: np.ndarray, current: np.ndarray | None = None
+    ) -> np.ndarray:
         """The six base joint values that put the palm frame at ``(palm_R, palm_T)`` (world)."""
         assert self._kin is not None
         return palm_pose_to_base_targets(self._kin, palm_R, palm_T, current)
@@ -288,8 +290,14 @@ def add_object_body(spec: mujoco.MjSpec, odesc: Any, visual: bool = False) -> Sc
         raise SceneError(f"object {odesc.name!r} has no collision parts", code="object_parts")
     zmin = float(np.asarray(odesc.bounds)[0, 2])
     elements = add_object_to_spec(
-        spec, odesc, body_name=OBJECT_BODY, free=True, pos=(0.0, 0.0, -zmin), visual=visual,
-        friction=(1.0, 0.01, 0.0001), condim=4,
+        spec,
+        odesc,
+        body_name=OBJECT_BODY,
+        free=True,
+        pos=(0.0, 0.0, -zmin),
+        visual=visual,
+        friction=(1.0, 0.01, 0.0001),
+        condim=4,
     )
     for name in elements.collision_geoms:
         spec.geom(name).solref = list(OBJECT_SOLREF)
@@ -364,7 +372,9 @@ def _compile(spec: mujoco.MjSpec) -> mujoco.MjModel:
 def _base_body_name(spec: mujoco.MjSpec) -> str:
     joint = spec.joint(BASE_JOINTS[0])
     if joint is None:
-        raise SceneError("the hand is not mounted on the six virtual base joints (no joint 'base_x')", code="mount")
+        raise SceneError(
+            "the hand is not mounted on the six virtual base joints (no joint 'base_x')", code="mount"
+        )
     # the outermost body of the base chain: the parent of base_x's body's subtree root
     return joint.parent.name
 
@@ -431,7 +441,9 @@ def _index(model: mujoco.MjModel, hand: SceneHand, obj: SceneObject, mode: Mode,
     def aid(name: str) -> int:
         i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name)
         if i < 0:
-            raise SceneError(f"hand {hand.name!r}: actuator {name!r} is not in the compiled scene", code="actuator")
+            raise SceneError(
+                f"hand {hand.name!r}: actuator {name!r} is not in the compiled scene", code="actuator"
+            )
         return i
 
     p = hand.prefix
@@ -451,7 +463,7 @@ def _index(model: mujoco.MjModel, hand: SceneHand, obj: SceneObject, mode: Mode,
             for b in hand_bodies:
                 if _is_descendant(model, int(b), jb):
                     body_finger[int(b)] = finger
-    hand_set = set(int(b) for b in hand_bodies)
+    hand_set = {int(b) for b in hand_bodies}
     geom_finger = [""] * model.ngeom
     hand_mask = np.zeros(model.ngeom, dtype=bool)
     obj_mask = np.zeros(model.ngeom, dtype=bool)
@@ -466,7 +478,9 @@ def _index(model: mujoco.MjModel, hand: SceneHand, obj: SceneObject, mode: Mode,
     data = mujoco.MjData(model)
     mujoco.mj_forward(model, data)
     home = np.concatenate([data.xpos[obj_body], data.xquat[obj_body]])
-    bounds = _geom_bounds(model, data, np.flatnonzero(obj_mask & (model.geom_contype | model.geom_conaffinity > 0)))
+    bounds = _geom_bounds(
+        model, data, np.flatnonzero(obj_mask & (model.geom_contype | model.geom_conaffinity > 0))
+    )
     scene = Scene(
         model=model,
         hand=hand,
@@ -549,4 +563,6 @@ def _check_base_kinematics(scene: Scene) -> None:
     mujoco.mj_kinematics(m, data)
     R2, T2 = scene.palm_pose(data)
     if np.max(np.abs(R2 - R)) > 1e-6 or np.max(np.abs(T2 - T)) > 1e-6:
-        raise SceneError("the six base joints do not move the palm frame as expected (mount layout)", code="mount")
+        raise SceneError(
+            "the six base joints do not move the palm frame as expected (mount layout)", code="mount"
+        )

@@ -101,7 +101,9 @@ class SimSession:
         palm_R = np.asarray(palm_R, dtype=float)
         palm_T = np.asarray(palm_T, dtype=float)
         if palm_R.shape != (3, 3) or palm_T.shape != (3,):
-            raise SimInputError(f"palm pose must be R (3,3) and T (3,), got {palm_R.shape} and {palm_T.shape}")
+            raise SimInputError(
+                f"palm pose must be R (3,3) and T (3,), got {palm_R.shape} and {palm_T.shape}"
+            )
         if not (np.all(np.isfinite(palm_R)) and np.all(np.isfinite(palm_T))):
             raise SimInputError("palm pose is not finite")
         d = self.data
@@ -119,7 +121,9 @@ class SimSession:
             self._u = np.clip(u, self._lo, self._hi)
             d.ctrl[sc.hand_actuator_ids] = self._u
 
-    def step(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray | None, substeps: int = 8) -> SimState:
+    def step(
+        self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray | None, substeps: int = 8
+    ) -> SimState:
         """Track ``(palm_R, palm_T)`` (world) with the base and ``u`` with the hand actuators for ``substeps`` steps.
 
         ``u=None`` keeps the previous actuator targets.

@@ -10,6 +10,7 @@ Only numeric dtypes are allowed: ``float64`` (default), ``float32``, ``int64``, 
 
 from __future__ import annotations
 
+import math
 import struct
 from collections.abc import Sequence
 
@@ -37,8 +38,24 @@ class ArrayEncodingError(UserError):
     code = "array"
 
 
+_F8 = np.dtype("<f8")
+_HEADERS: dict[tuple[int, tuple[int, ...]], bytes] = {}
+
+
+def _header(code: int, shape: tuple[int, ...]) -> bytes:
+    key = (code, shape)
+    header = _HEADERS.get(key)
+    if header is None:
+        header = MAGIC + struct.pack("<BB", code, len(shape)) + struct.pack(f"<{len(shape)}I", *shape)
+        if len(_HEADERS) < 4096:
+            _HEADERS[key] = header
+    return header
+
+
 def encode_array(values: np.ndarray | Sequence, dtype: str | np.dtype = "<f8") -> bytes:
     """Encode ``values`` as a self-describing little-endian blob (see the module docstring)."""
+    if isinstance(values, np.ndarray) and values.dtype == _F8 and dtype == "<f8" and values.ndim <= 8:
+        return _header(1, values.shape) + values.tobytes(order="C")  # the hot path: float64 in, float64 out
     want = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
     if want not in _CODES:
         raise ArrayEncodingError(
@@ -50,29 +67,38 @@ def encode_array(values: np.ndarray | Sequence, dtype: str | np.dtype = "<f8") -
     if arr.ndim > 8:
         raise ArrayEncodingError(f"array has {arr.ndim} dimensions; at most 8 are stored")
     arr = np.ascontiguousarray(arr, dtype=want)
-    header = MAGIC + struct.pack("<BB", _CODES[want], arr.ndim) + struct.pack(f"<{arr.ndim}I", *arr.shape)
-    return header + arr.tobytes(order="C")
+    return _header(_CODES[want], arr.shape) + arr.tobytes(order="C")
 
 
-def decode_array(blob: bytes | memoryview | None) -> np.ndarray | None:
-    """Decode a blob written by :func:`encode_array` (``None`` stays ``None``). The result is a fresh writable array."""
+_SHAPE_FORMATS = [struct.Struct(f"<{n}I") for n in range(9)]
+
+
+def decode_array(blob: bytes | memoryview | None, copy: bool = True) -> np.ndarray | None:
+    """Decode a blob written by :func:`encode_array` (``None`` stays ``None``).
+
+    ``copy=True`` gives a fresh writable array; ``copy=False`` a read-only view of the blob (faster, for exports).
+    """
     if blob is None:
         return None
-    blob = bytes(blob)
+    if type(blob) is not bytes:
+        blob = bytes(blob)
     if len(blob) < 6 or blob[:4] != MAGIC:
         raise ArrayEncodingError("stored array is corrupt: bad header")
-    code, ndim = struct.unpack_from("<BB", blob, 4)
-    if code not in _DTYPES:
-        raise ArrayEncodingError(f"stored array is corrupt: unknown dtype code {code}")
-    shape = struct.unpack_from(f"<{ndim}I", blob, 6)
-    dtype = _DTYPES[code]
+    code, ndim = blob[4], blob[5]
+    dtype = _DTYPES.get(code)
+    if dtype is None or ndim > 8:
+        raise ArrayEncodingError(f"stored array is corrupt: unknown dtype code {code} or {ndim} dimensions")
     offset = 6 + 4 * ndim
-    count = int(np.prod(shape, dtype=np.int64)) if ndim else 1
+    if len(blob) < offset:
+        raise ArrayEncodingError("stored array is corrupt: truncated header")
+    shape = _SHAPE_FORMATS[ndim].unpack_from(blob, 6)
+    count = math.prod(shape)
     if len(blob) - offset != count * dtype.itemsize:
         raise ArrayEncodingError(
             f"stored array is corrupt: {len(blob) - offset} data bytes for shape {tuple(shape)} of {dtype}"
         )
-    return np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape).copy()
+    arr = np.frombuffer(blob, dtype=dtype, count=count, offset=offset).reshape(shape)
+    return arr.copy() if copy else arr
 
 
 def _shape_matches(got: tuple[int, ...], want: tuple[int | None, ...]) -> bool:
@@ -94,13 +120,16 @@ def as_float_array(
         if allow_none:
             return None
         raise ArrayEncodingError(f"{name} is required")
-    try:
-        arr = np.asarray(values, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ArrayEncodingError(f"{name} must be numeric: {exc}") from None
+    if isinstance(values, np.ndarray) and values.dtype == _F8:
+        arr = values
+    else:
+        try:
+            arr = np.asarray(values, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ArrayEncodingError(f"{name} must be numeric: {exc}") from None
     if shape is not None and not _shape_matches(arr.shape, shape):
         pretty = tuple("n" if s is None else s for s in shape)
         raise ArrayEncodingError(f"{name} must have shape {pretty}, got {arr.shape}", code="shape")
-    if not allow_nan and not np.all(np.isfinite(arr)):
+    if not allow_nan and not np.isfinite(arr).all():
         raise ArrayEncodingError(f"{name} contains NaN or infinite values", code="nan")
     return arr

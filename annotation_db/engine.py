@@ -10,6 +10,8 @@ start.
 from __future__ import annotations
 
 import contextlib
+import functools
+import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -27,6 +29,37 @@ class DatabaseError(UserError):
     """The database cannot be used as asked (bad URL, not migrated, unreachable)."""
 
     code = "database"
+
+
+@functools.lru_cache(maxsize=4096)
+def _dumps_names(names: tuple[str, ...]) -> str:
+    return json.dumps(list(names))
+
+
+@functools.lru_cache(maxsize=4096)
+def _loads_names(text: str) -> tuple[str, ...] | None:
+    value = json.loads(text)
+    if type(value) is list and all(type(v) is str for v in value):
+        return tuple(value)
+    return None
+
+
+def json_dumps(value) -> str:
+    """JSON for the JSON columns. Name lists (joint names, ...) repeat on every grasp row: their text is cached."""
+    if type(value) is list and len(value) <= 256 and all(type(v) is str for v in value):
+        return _dumps_names(tuple(value))
+    return json.dumps(value)
+
+
+def json_loads(text: str | bytes):
+    """Inverse of :func:`json_dumps`; repeated name lists are parsed once (a fresh list is returned each time)."""
+    if isinstance(text, (bytes, bytearray, memoryview)):
+        text = bytes(text).decode("utf-8")
+    if len(text) <= 8192 and text.startswith('["'):
+        names = _loads_names(text)
+        if names is not None:
+            return list(names)
+    return json.loads(text)
 
 
 def default_url() -> str:
@@ -56,7 +89,9 @@ def make_engine(url: str | None = None, echo: bool = False, **kwargs) -> Engine:
                 f"use the psycopg 3 driver: postgresql+psycopg://... (got {parsed.drivername})"
             )
         kwargs.setdefault("pool_pre_ping", True)
-        return sa.create_engine(parsed, echo=echo, **kwargs)
+        return sa.create_engine(
+            parsed, echo=echo, json_serializer=json_dumps, json_deserializer=json_loads, **kwargs
+        )
     raise DatabaseError(f"unsupported database {backend!r}: use sqlite:///PATH or postgresql+psycopg://...")
 
 
@@ -71,7 +106,14 @@ def _sqlite_engine(parsed: sa.engine.URL, echo: bool, **kwargs) -> Engine:
     connect_args = dict(kwargs.pop("connect_args", {}))
     connect_args.setdefault("timeout", SQLITE_BUSY_TIMEOUT_MS / 1000)
     connect_args.setdefault("check_same_thread", False)
-    engine = sa.create_engine(parsed, echo=echo, connect_args=connect_args, **kwargs)
+    engine = sa.create_engine(
+        parsed,
+        echo=echo,
+        connect_args=connect_args,
+        json_serializer=json_dumps,
+        json_deserializer=json_loads,
+        **kwargs,
+    )
 
     @sa.event.listens_for(engine, "connect")
     def _on_connect(dbapi_conn, _record) -> None:

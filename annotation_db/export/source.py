@@ -204,6 +204,10 @@ def _reorder(values: np.ndarray, names: Sequence[str], target: Sequence[str]) ->
     return values[[index[n] for n in target]]
 
 
+def _view(blob: bytes | None) -> np.ndarray | None:
+    return decode_array(blob, copy=False)
+
+
 def _bytewise(conn: sa.Connection, column):
     """Order names by code point on every backend (PostgreSQL's default collation depends on the locale)."""
     return column.collate("C") if conn.dialect.name == "postgresql" else column
@@ -238,10 +242,10 @@ def stream_rows(
         for m in partition:
             joint_names = list(m["joint_names"])
             target = joint_target or joint_names
-            joints = _reorder(decode_array(m["joint_values"]), joint_names, target)
+            joints = _reorder(_view(m["joint_values"]), joint_names, target)
             act_names = list(m["actuator_names"])
             act_target = plan.actuator_names or act_names
-            acts = _reorder(decode_array(m["actuator_values"]), act_names, act_target)
+            acts = _reorder(_view(m["actuator_values"]), act_names, act_target)
             if joints is None or acts is None:
                 what = "joint" if joints is None else "actuator"
                 plan.skipped.append(
@@ -261,14 +265,14 @@ def stream_rows(
                     hand_version=int(m["hand_version"]),
                     calibration_version=int(m["calibration_version"]),
                     pose_frame=m["pose_frame"],
-                    base_pos=decode_array(m["base_pos"]),
-                    base_quat_wxyz=decode_array(m["base_quat_wxyz"]),
+                    base_pos=_view(m["base_pos"]),
+                    base_quat_wxyz=_view(m["base_quat_wxyz"]),
                     joint_values=joints,
                     actuator_values=acts,
-                    human_keypoints=decode_array(m["human_keypoints"]),
-                    human_angles=decode_array(m["human_angles"]),
+                    human_keypoints=_view(m["human_keypoints"]),
+                    human_angles=_view(m["human_angles"]),
                     handedness=m["handedness"],
-                    contacts=decode_array(m["contacts"]),
+                    contacts=_view(m["contacts"]),
                     contact_bodies=list(m["contact_bodies"]),
                     contact_fingers=list(m["contact_fingers"]),
                     force_closure=m["force_closure"],

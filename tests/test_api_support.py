@@ -1,0 +1,103 @@
+"""The studio harness the API, stream and server tests share (this module holds no tests).
+
+``running_studio(data_dir, db_url=None)`` starts the real app under a real uvicorn server on 127.0.0.1 (a free port,
+its own thread) on a real SQLite file in ``data_dir`` (or on ``db_url``, migrated first), and creates one user per
+role plus a second annotator. ``Studio.http(role)`` is an httpx client with that user's token; ``Studio.feed(id)``
+pushes real recorded keypoint frames through a live session's pipeline (in-process, as the stream would).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from conftest import require_shared
+
+ROLES = ("annotator", "reviewer", "admin")
+RECORDING = ("human", "recorded_keypoints", "human_joint_right.npy")
+
+
+def recorded_frames() -> np.ndarray:
+    """The 621 real recorded right-hand frames (T, 21, 3) metres."""
+    return np.load(require_shared(*RECORDING))
+
+
+@dataclass
+class Studio:
+    url: str
+    ws_url: str
+    app: object
+    tokens: dict[str, str] = field(default_factory=dict)
+    user_ids: dict[str, int] = field(default_factory=dict)
+
+    def http(self, who: str | None = None, token: str | None = None) -> httpx.Client:
+        headers = {}
+        if who is not None:
+            headers["Authorization"] = f"Bearer {self.tokens[who]}"
+        elif token is not None:
+            headers["Authorization"] = f"Bearer {token}"
+        return httpx.Client(base_url=self.url, headers=headers, timeout=120)
+
+    def new_session(self, who: str = "annotator", hand: str = "inspire", obj: str = "bottle_small") -> int:
+        with self.http(who) as c:
+            r = c.post("/api/sessions", json={"hand": hand, "object": obj})
+            assert r.status_code == 201, r.text
+            return r.json()["id"]
+
+    def feed(self, session_id: int, frames: np.ndarray) -> object:
+        """Process ``frames`` through the live session in this thread; returns the last update."""
+        from server.api.sessions import KeypointFrame
+
+        live = self.app.state.sessions.get(session_id)
+        base = live.frames_processed + 1000 * (live.frames_processed + 1)
+        update = None
+        for i, kp in enumerate(frames):
+            update = live.process_now(KeypointFrame(seq=base + i, keypoints=np.asarray(kp, dtype=float)))
+        return update
+
+    def capture(self, session_id: int, who: str = "annotator") -> dict:
+        with self.http(who) as c:
+            r = c.post(f"/api/sessions/{session_id}/captures", json={})
+            assert r.status_code == 201, r.text
+            return r.json()
+
+
+@contextlib.contextmanager
+def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio]:
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.queries import create_user
+    from server.api import create_app
+    from server.api.server import ServerThread
+    from server.core.config import get_settings
+
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("UFG_DATA_DIR", str(data_dir))
+        mp.setenv("UFG_VIEWER", "0")
+        if db_url:
+            mp.setenv("UFG_DATABASE_URL", db_url)
+            from annotation_db.migrate import upgrade
+
+            engine = make_engine(db_url)
+            upgrade(engine)
+            engine.dispose()
+        else:
+            mp.delenv("UFG_DATABASE_URL", raising=False)
+        settings = get_settings(fresh=True)
+        app = create_app(settings, viewer=False)
+        try:
+            with ServerThread(app) as srv:
+                studio = Studio(url=srv.url, ws_url=srv.ws_url, app=app)
+                studio.tokens["admin"] = app.state.admin_token
+                with session_scope(app.state.engine) as s:
+                    for name, role in (("annotator", "annotator"), ("annotator2", "annotator"),
+                                       ("reviewer", "reviewer")):
+                        user, studio.tokens[name] = create_user(s, name, role)
+                        studio.user_ids[name] = user.id
+                yield studio
+        finally:
+            get_settings(fresh=True)

@@ -105,3 +105,14 @@ def test_real_ycb_mug_inspire_power_grasp(ufg_env):
     assert outcome.lift.passed, outcome.lift.reason
     again = lift_test(scene, outcome.run.state)
     assert again.passed == outcome.lift.passed  # deterministic
+
+
+@pytest.mark.parametrize("hand", ["inspire_left", "hnu_left"])
+def test_left_variants_hold_the_bottle_with_the_right_hands_script(hand):
+    """A mirrored hand (server.robots.mirror_hand) is scripted like its right twin (same palm convention, its
+    tabled pose first); the thumb then points down the axis instead of up."""
+    scene = build_scene(hand, "bottle_small")
+    assert scene.hand.name == hand
+    outcome = find_power_grasp(scene, candidate_grasps(scene), max_tries=8)
+    assert outcome.quality.force_closure and outcome.lift.passed, outcome.lift.reason
+    assert "thumb" in outcome.run.fingers

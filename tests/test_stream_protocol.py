@@ -1,0 +1,218 @@
+"""The live keypoint stream on a real server with the real recorded hand: replies, binary frames, fuzzing (every bad
+frame gets an error and the next good frame works), out-of-order rejection, one owner per session, auth close codes,
+newest-frame-wins under load."""
+
+from __future__ import annotations
+
+import json
+import struct
+import time
+
+import numpy as np
+import pytest
+from test_api_support import recorded_frames, running_studio
+
+from server.client import StreamConnection, StudioClient, StudioError, replay
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    with running_studio(tmp_path_factory.mktemp("stream")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return recorded_frames()
+
+
+def _stream(studio, session_id: int, who: str = "annotator", query: str = "") -> StreamConnection:
+    return StreamConnection(f"{studio.ws_url}/api/sessions/{session_id}/stream?token={studio.tokens[who]}{query}")
+
+
+def _closed_with(url: str, first: str | None = None) -> tuple[int | None, str]:
+    from websockets.exceptions import ConnectionClosed
+    from websockets.sync.client import connect
+
+    with connect(url, open_timeout=30) as ws:
+        if first is not None:
+            ws.send(first)
+        try:
+            ws.recv(timeout=30)
+        except ConnectionClosed as exc:
+            return exc.rcvd.code, exc.rcvd.reason
+    return None, ""
+
+
+def test_reply_per_frame_has_the_documented_fields(studio, frames):
+    sid = studio.new_session()
+    with _stream(studio, sid) as st:
+        assert st.hello["session"] == sid and st.hello["hand"] == "inspire"
+        assert st.hello["binary_frame"]["bytes"] == 256
+        joints = st.hello["joint_names"]
+        reply = None
+        for i in range(0, 120, 4):
+            reply = st.round_trip(i, frames[i], t=i / 30)
+            assert "error" not in reply, reply
+        assert set(reply) >= {"seq", "q", "u", "base_pose", "contacts", "force_closure", "epsilon", "latency_ms"}
+        assert reply["seq"] == 116 and list(reply["q"]) == joints
+        assert len(reply["u"]) == len(st.hello["actuator_names"])
+        assert len(reply["base_pose"]["pos"]) == 3 and len(reply["base_pose"]["quat_wxyz"]) == 4
+        assert np.isclose(np.linalg.norm(reply["base_pose"]["quat_wxyz"]), 1.0, atol=1e-6)
+        assert 0 < reply["latency_ms"] < 5000
+        assert isinstance(reply["force_closure"], bool) and reply["epsilon"] >= 0
+        for c in reply["contacts"]:
+            assert np.isclose(np.linalg.norm(c["normal"]), 1.0, atol=1e-6)
+    live = studio.app.state.sessions.get(sid)
+    assert live.frames_processed == 30
+
+
+def test_binary_frames_match_json_frames(studio, frames):
+    """The same frames sent as JSON to one session and as 256-byte binary to another give the same joints."""
+    a, b = studio.new_session(), studio.new_session()
+    with _stream(studio, a) as sa, _stream(studio, b) as sb:
+        for i in range(0, 60, 3):
+            kp = frames[i].astype(np.float32).astype(float)  # what the binary form carries
+            ra = sa.round_trip(i, kp)
+            rb = sb.round_trip(i, frames[i], binary=True)
+        assert ra["seq"] == rb["seq"] == 57
+        assert np.allclose(list(ra["q"].values()), list(rb["q"].values()), atol=1e-9)
+
+
+def test_fuzzed_frames_get_errors_and_the_stream_goes_on(studio, frames):
+    sid = studio.new_session()
+    good = frames[10].tolist()
+    bad_frames = [
+        ("bad_json", "this is not json"),
+        ("bad_json", "{\"seq\": 1, \"keypoints\": [[0,0,0]"),
+        ("bad_frame", json.dumps([1, 2, 3])),
+        ("bad_seq", json.dumps({"seq": "one", "keypoints": good})),
+        ("bad_seq", json.dumps({"seq": -4, "keypoints": good})),
+        ("shape", json.dumps({"seq": 5, "keypoints": good[:20]})),
+        ("shape", json.dumps({"seq": 6, "keypoints": [p + [0.0] for p in good]})),
+        ("shape", json.dumps({"seq": 7, "keypoints": [["a", "b", "c"]] * 21})),
+        ("shape", json.dumps({"seq": 8})),
+        ("nan", json.dumps({"seq": 9, "keypoints": [[float("nan"), 0, 0]] + good[1:]})),
+        ("nan", json.dumps({"seq": 10, "keypoints": [[float("inf"), 0, 0]] + good[1:]})),
+        ("nan", '{"seq": 11, "keypoints": [[1e999, 0, 0]' + "".join(f",[{x},{y},{z}]" for x, y, z in good[1:]) + "]}"),
+        ("bad_time", json.dumps({"seq": 12, "keypoints": good, "t": "now"})),
+        ("handedness", json.dumps({"seq": 13, "keypoints": good, "handedness": "both"})),
+        ("bad_frame_name", json.dumps({"seq": 14, "keypoints": good, "frame": "mars"})),
+        ("too_large", json.dumps({"seq": 15, "keypoints": good, "pad": "x" * (10 * 1024 * 1024)})),
+        ("too_large", b"\x00" * (10 * 1024 * 1024)),
+        ("shape", b"\x01\x02\x03"),
+        ("nan", struct.pack("<I63f", 16, *([float("nan")] * 63))),
+    ]
+    with _stream(studio, sid) as st:
+        assert "error" not in st.round_trip(0, frames[0])
+        for code, payload in bad_frames:
+            st.send_raw(payload)
+            msg = st.recv(60)
+            assert msg.get("error", {}).get("code") == code, (code, msg)
+            assert msg["error"]["reason"]
+            # the next good frame still works
+            seq = 100 + bad_frames.index((code, payload))
+            reply = st.round_trip(seq, frames[seq % len(frames)])
+            assert "error" not in reply and reply["seq"] == seq, reply
+        # keypoints the pipeline rejects (a degenerate hand: all points equal) give a 'keypoints' error frame
+        reply = st.round_trip(500, np.zeros((21, 3)))
+        assert reply["error"]["code"] == "keypoints" and reply["seq"] == 500
+        assert "error" not in st.round_trip(501, frames[200])
+    # the server is still healthy
+    with studio.http() as c:
+        assert c.get("/api/health").json()["status"] == "ok"
+
+
+def test_out_of_order_seq_is_rejected_not_processed(studio, frames):
+    sid = studio.new_session()
+    live = studio.app.state.sessions.get(sid)
+    with _stream(studio, sid) as st:
+        assert st.round_trip(10, frames[10])["seq"] == 10
+        processed = live.frames_processed
+        for old in (10, 3):
+            st.send(old, frames[old])
+            msg = st.recv()
+            assert msg["error"]["code"] == "out_of_order" and msg["seq"] == old
+        assert live.frames_processed == processed
+        assert st.round_trip(11, frames[11])["seq"] == 11
+
+
+def test_one_owner_per_session_and_auth_close_codes(studio, frames):
+    sid = studio.new_session("annotator")
+    base = f"{studio.ws_url}/api/sessions/{sid}/stream"
+    assert _closed_with(base, first=json.dumps({"seq": 0, "keypoints": frames[0].tolist()}))[0] == 4401
+    assert _closed_with(base, first=json.dumps({"token": "ufg_wrong"}))[0] == 4401
+    assert _closed_with(f"{base}?token=ufg_bogus")[0] == 4401
+    assert _closed_with(f"{base}?token={studio.tokens['annotator2']}")[0] == 4403
+    assert _closed_with(f"{base}?token={studio.tokens['reviewer']}")[0] == 4403
+    assert _closed_with(f"{studio.ws_url}/api/sessions/999999/stream?token={studio.tokens['annotator']}")[0] == 4404
+    with _stream(studio, sid) as owner:
+        code, reason = _closed_with(f"{base}?token={studio.tokens['annotator']}")
+        assert code == 4409 and "already" in reason
+        assert "error" not in owner.round_trip(0, frames[0])  # the owner is unaffected
+    # once the owner left, the session can be streamed to again
+    with _stream(studio, sid) as again:
+        assert "error" not in again.round_trip(1, frames[1])
+
+
+def test_token_in_the_first_message(studio, frames):
+    from websockets.sync.client import connect
+
+    sid = studio.new_session()
+    with connect(f"{studio.ws_url}/api/sessions/{sid}/stream", open_timeout=30) as ws:
+        ws.send(json.dumps({"token": studio.tokens["annotator"]}))
+        assert "hello" in json.loads(ws.recv(timeout=30))
+        ws.send(json.dumps({"seq": 0, "keypoints": frames[0].tolist()}))
+        assert json.loads(ws.recv(timeout=30))["seq"] == 0
+
+
+def test_closing_the_session_closes_its_stream(studio, frames):
+    sid = studio.new_session()
+    with _stream(studio, sid) as st:
+        st.round_trip(0, frames[0])
+        with studio.http("annotator") as c:
+            assert c.delete(f"/api/sessions/{sid}").status_code == 200
+        with pytest.raises(StudioError) as info:
+            for _ in range(20):
+                st.recv(10)
+        assert info.value.code == "closed_1001"
+
+
+def test_newest_frame_wins_under_load(studio, frames):
+    """Frames sent much faster than the pipeline runs: stale ones are dropped, the last one is always processed,
+    replies come in increasing seq order and latency stays bounded."""
+    sid = studio.new_session()
+    live = studio.app.state.sessions.get(sid)
+    slow = live.pipeline.process
+
+    def process(*args, **kwargs):  # a slower machine: 5 ms per frame
+        time.sleep(0.005)
+        return slow(*args, **kwargs)
+
+    live.pipeline.process = process
+    with _stream(studio, sid) as st:
+        for i in range(300):
+            st.send(i, frames[i])
+        seqs = []
+        while True:
+            msg = st.recv(30)
+            assert "error" not in msg, msg
+            seqs.append(msg["seq"])
+            if msg["seq"] == 299:
+                break
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
+    assert len(seqs) < 300 and live.frames_dropped == 300 - len(seqs)
+    assert msg["dropped"] == live.frames_dropped
+
+
+def test_replay_client_paced_and_full_speed(studio, frames):
+    client = StudioClient(studio.url, studio.tokens["annotator"])
+    session = client.create_session("inspire", "bottle_small")
+    with client.stream(session["id"]) as st:
+        stats = replay(st, frames[:90], rate=90)
+        assert stats.sent == 90 and stats.replies + stats.dropped == 90 and stats.errors == 0
+        assert 0.9 <= stats.wall_s < 10
+        fast = replay(st, frames[90:180], rate=None, start_seq=90)
+        assert fast.replies == 90 and len(fast.latency_ms) == 90
+    client.close_session(session["id"])
+    client.close()

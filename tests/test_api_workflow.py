@@ -1,0 +1,278 @@
+"""The studio's REST workflow on a real server: capture from a live session on the real recording, review with row
+versions (stale -> 409, an annotator rejecting their own pending grasp), grasp filters and paging, exports in the
+background with downloads, hand and object uploads (a real hand zip; zip-slip, oversize and wrong types refused with
+nothing stored), hand deletion rules, OpenAPI."""
+
+from __future__ import annotations
+
+import io
+import time
+import zipfile
+
+import numpy as np
+import pytest
+import sqlalchemy as sa
+from conftest import require_shared
+from test_api_support import recorded_frames, running_studio
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    with running_studio(tmp_path_factory.mktemp("workflow")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return recorded_frames()
+
+
+def _count(studio, table: str) -> int:
+    from annotation_db.engine import session_scope
+
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        return int(s.scalar(sa.text(f"SELECT count(*) FROM {table}")))
+
+
+def test_capture_stores_the_live_state_with_lift_test(studio, frames):
+    sid = studio.new_session()
+    with studio.http("annotator") as c:
+        r = c.post(f"/api/sessions/{sid}/captures", json={})
+        assert r.status_code == 409 and r.json()["error"]["code"] == "no_frame"
+    update = studio.feed(sid, frames[:200])
+    live = studio.app.state.sessions.get(sid)
+    grasp = studio.capture(sid)
+    assert grasp["status"] == "pending" and grasp["version"] == 1 and grasp["annotator"] == "annotator"
+    assert grasp["session_id"] == sid and grasp["hand"] == "inspire" and grasp["object_name"] == "bottle_small"
+    assert grasp["source"] == "capture" and grasp["calibration_version"] == live.calibration_version
+    assert np.allclose(grasp["human_keypoints"], update.frame.keypoints)
+    assert np.allclose(grasp["human_angles"], update.result.angles)
+    assert grasp["joint_names"] == list(live.pipeline.scene.hand.joint_names)
+    assert len(grasp["joint_values"]) == len(grasp["joint_names"])
+    assert np.allclose(grasp["joint_values"], list(live.pipeline.session.state().q.values()), atol=1e-9)
+    assert isinstance(grasp["force_closure"], bool) and grasp["epsilon"] >= 0
+    assert grasp["torque_length"] > 0 and grasp["penetration"] >= 0
+    assert isinstance(grasp["lift_passed"], bool)
+    assert grasp["lift_params"]["height_m"] == pytest.approx(0.10)
+    assert len(grasp["contact_positions"]) == len(grasp["contact_fingers"])
+    with studio.http("annotator") as c:
+        assert c.get(f"/api/grasps/{grasp['id']}").json() == grasp
+        listed = c.get(f"/api/sessions/{sid}/captures").json()
+        assert [g["id"] for g in listed["items"]] == [grasp["id"]]
+
+
+def test_review_versions_and_own_rejection(studio, frames):
+    sid = studio.new_session("annotator")
+    studio.feed(sid, frames[100:140])
+    g1, g2, g3 = (studio.capture(sid)["id"] for _ in range(3))
+    with studio.http("reviewer") as rev, studio.http("annotator") as ann, studio.http("annotator2") as other:
+        r = rev.post(f"/api/grasps/{g1}/accept", json={"version": 1, "note": "good thumb"})
+        assert r.status_code == 200 and r.json()["status"] == "accepted" and r.json()["version"] == 2
+        assert r.json()["reviewer"] == "reviewer"
+        stale = rev.post(f"/api/grasps/{g1}/reject", json={"version": 1})
+        assert stale.status_code == 409 and stale.json()["error"]["code"] == "conflict"
+        r = rev.post(f"/api/grasps/{g1}/reject", json={"version": 2, "note": "changed my mind"})
+        assert r.status_code == 200 and r.json()["status"] == "rejected"
+        notes = [(x["decision"], x["note"]) for x in r.json()["reviews"]]
+        assert notes == [("accept", "good thumb"), ("reject", "changed my mind")]
+        # an annotator may reject their own pending grasp, nothing more
+        assert ann.post(f"/api/grasps/{g2}/accept", json={"version": 1}).status_code == 403
+        assert other.post(f"/api/grasps/{g2}/reject", json={"version": 1}).status_code == 403
+        assert other.get(f"/api/grasps/{g2}").status_code == 403
+        r = ann.post(f"/api/grasps/{g2}/reject", json={"version": 1, "note": "bad capture"})
+        assert r.status_code == 200 and r.json()["status"] == "rejected"
+        assert ann.post(f"/api/grasps/{g1}/reject", json={"version": 3}).status_code == 409  # not pending
+        assert rev.post(f"/api/grasps/{g3}/accept", json={"version": 0}).status_code == 422
+        assert rev.post("/api/grasps/999999/accept", json={"version": 1}).status_code == 404
+
+
+def test_grasp_filters_and_paging(studio, frames):
+    sid = studio.new_session("annotator2", obj="mug_small")
+    studio.feed(sid, frames[:30])
+    ids = [studio.capture(sid, "annotator2")["id"] for _ in range(3)]
+    with studio.http("reviewer") as c:
+        page = c.get("/api/grasps", params={"annotator": "annotator2", "limit": 2}).json()
+        assert page["total"] == 3 and [g["id"] for g in page["items"]] == ids[::-1][:2]
+        nxt = c.get("/api/grasps", params={"annotator": "annotator2", "limit": 2, "offset": page["next_offset"]})
+        assert [g["id"] for g in nxt.json()["items"]] == [ids[0]] and nxt.json()["next_offset"] is None
+        by_cat = c.get("/api/grasps", params={"category": "mug"}).json()
+        assert {g["id"] for g in by_cat["items"]} == set(ids)
+        assert all(g["object"] == "mug_small" for g in c.get("/api/grasps", params={"object": "mug_small"}).json()["items"])
+        assert c.get("/api/grasps", params={"hand": "shadow"}).json()["total"] == 0
+        assert c.get("/api/grasps", params={"status": "bogus"}).status_code == 400
+        assert c.get("/api/grasps", params={"limit": 0}).status_code == 422
+    with studio.http("annotator") as c:  # annotators only see their own
+        mine = c.get("/api/grasps", params={"limit": 1000}).json()["items"]
+        assert mine and all(g["annotator"] == "annotator" for g in mine)
+
+
+def test_export_job_runs_in_the_background_and_downloads(studio, frames):
+    sid = studio.new_session()
+    studio.feed(sid, frames[:20])
+    gid = studio.capture(sid)["id"]
+    with studio.http("reviewer") as rev:
+        assert rev.post(f"/api/grasps/{gid}/accept", json={"version": 1}).status_code == 200
+    with studio.http("admin") as c:
+        r = c.post("/api/exports", json={"hand": "inspire", "format": "jsonl"})
+        assert r.status_code == 202 and r.json()["status"] in ("queued", "running", "done")
+        job = r.json()["id"]
+        assert c.get("/api/health").status_code == 200  # the server answers while the job runs
+        for _ in range(600):
+            view = c.get(f"/api/exports/{job}").json()
+            if view["status"] in ("done", "failed"):
+                break
+            time.sleep(0.05)
+        assert view["status"] == "done", view
+        assert view["rows_done"] >= 1 and view["progress"] == 1.0 and view["manifest_sha256"]
+        archive = c.get(f"/api/exports/{job}/download")
+        assert archive.status_code == 200 and archive.headers["content-type"] == "application/zip"
+        names = zipfile.ZipFile(io.BytesIO(archive.content)).namelist()
+        assert len(names) == len(view["files"]) and any(n.endswith("manifest.json") for n in names)
+        manifest = next(f for f in view["files"] if f.endswith("manifest.json"))
+        one = c.get(f"/api/exports/{job}/files/{manifest}")
+        assert one.status_code == 200 and one.json()
+        assert c.get(f"/api/exports/{job}/files/..%2F..%2Fufg.sqlite3").status_code == 404
+        assert c.post("/api/exports", json={"hand": "inspire", "format": "csv"}).status_code == 422
+
+
+def _zip(entries: dict[str, bytes]) -> bytes:
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for name, data in entries.items():
+            zf.writestr(name, data)
+    return buf.getvalue()
+
+
+def _stored_state(studio) -> tuple[int, list[str], list[str]]:
+    settings = studio.app.state.settings
+    hands = sorted(p.name for p in settings.hand_store.glob("*")) if settings.hand_store.exists() else []
+    uploads = settings.cache_dir / "uploads"
+    left = sorted(p.name for p in uploads.glob("*")) if uploads.exists() else []
+    return _count(studio, "hands"), hands, left
+
+
+def test_upload_hardening_stores_nothing(studio):
+    before = _stored_state(studio)
+    model = b"<mujoco><worldbody><body name='palm'/></worldbody></mujoco>"
+    with studio.http("admin") as c:
+        slip = _zip({"../../evil.xml": model, "hand/model.xml": model})
+        r = c.post("/api/hands", files={"file": ("hand.zip", slip, "application/zip")})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "zip_slip", r.text
+        absolute = _zip({"/etc/evil.xml": model})
+        r = c.post("/api/hands", files={"file": ("abs.zip", absolute, "application/zip")})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "zip_slip", r.text
+        r = c.post("/api/hands", files={"file": ("hand.png", b"\x89PNG....", "image/png")})
+        assert r.status_code == 415
+        r = c.post("/api/hands", files={"file": ("hand.exe", model, "application/octet-stream")})
+        assert r.status_code == 415
+        r = c.post("/api/hands", files={"file": ("hand.zip", b"PK\x03\x04 not really", "application/zip")})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "bad_zip"
+        r = c.post("/api/objects", files={"file": ("m.obj", b"", "model/obj")}, data={"category": "mug"})
+        assert r.status_code == 400
+        r = c.post("/api/objects", files={"file": ("m.obj", b"v 0 0 0\n", "model/obj")}, data={"category": "car"})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "unknown_category"
+        settings = studio.app.state.settings
+        studio.app.state.settings = settings.model_copy(update={"max_upload_bytes": 4096})
+        try:
+            r = c.post("/api/hands", files={"file": ("big.xml", model + b" " * 10_000, "application/xml")})
+            assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+            r = c.post("/api/objects", files={"file": ("big.obj", b"v 0 0 0\n" * 2000, "model/obj")},
+                       data={"category": "mug"})
+            assert r.status_code == 413
+        finally:
+            studio.app.state.settings = settings
+    assert _stored_state(studio) == before
+
+
+def test_real_hand_zip_upload_then_delete(studio):
+    root = require_shared("hands", "allegro_hand_menagerie")
+    entries = {"right_hand.xml": (root / "right_hand.xml").read_bytes()}
+    entries.update({f"assets/{p.name}": p.read_bytes() for p in (root / "assets").glob("*.stl")})
+    with studio.http("admin") as c:
+        r = c.post("/api/hands", files={"file": ("allegro.zip", _zip(entries), "application/zip")},
+                   data={"name": "allegro_api", "model": "right_hand.xml"})
+        assert r.status_code == 201, r.text
+        hand = r.json()
+        assert hand["name"] == "allegro_api" and hand["dof"] == 16 and len(hand["fingers"]) == 4
+        assert "allegro_api" in [h["name"] for h in c.get("/api/hands").json()["items"]]
+        again = c.post("/api/hands", files={"file": ("allegro.zip", _zip(entries), "application/zip")},
+                       data={"name": "allegro_api", "model": "right_hand.xml"})
+        assert again.status_code == 409  # same name, no force
+        assert c.delete("/api/hands/inspire").status_code == 409  # bundled
+        r = c.delete("/api/hands/allegro_api")
+        assert r.status_code == 200
+        assert c.get("/api/hands/allegro_api").status_code == 404
+
+
+def test_delete_refused_while_a_grasp_uses_the_hand(studio, frames):
+    root = require_shared("hands", "allegro_hand_menagerie")
+    entries = {"right_hand.xml": (root / "right_hand.xml").read_bytes()}
+    entries.update({f"assets/{p.name}": p.read_bytes() for p in (root / "assets").glob("*.stl")})
+    with studio.http("admin") as c:
+        assert c.post("/api/hands", files={"file": ("a.zip", _zip(entries), "application/zip")},
+                      data={"name": "allegro_used", "model": "right_hand.xml"}).status_code == 201
+    sid = studio.new_session("annotator", hand="allegro_used", obj="bottle_small")
+    studio.feed(sid, frames[:10])
+    studio.capture(sid)
+    with studio.http("admin") as c:
+        r = c.delete("/api/hands/allegro_used")
+        assert r.status_code == 409 and "grasp" in r.json()["error"]["message"]
+        assert c.get("/api/hands/allegro_used").status_code == 200
+
+
+def test_object_upload_and_mesh_download(studio, tmp_path):
+    import trimesh
+
+    mesh = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24)
+    data = mesh.export(file_type="stl")
+    with studio.http("admin") as c:
+        r = c.post("/api/objects", files={"file": ("can.stl", data, "model/stl")},
+                   data={"category": "bottle", "name": "can_api", "mass": "0.2"})
+        assert r.status_code == 201, r.text
+        obj = r.json()
+        assert obj["name"] == "can_api" and obj["category"] == "bottle" and obj["mass"] == pytest.approx(0.2)
+        assert obj["radius"] == pytest.approx(np.hypot(0.03, 0.06), rel=0.05)
+    with studio.http("annotator") as c:
+        got = c.get("/api/objects/can_api")
+        assert got.status_code == 200 and got.json()["collision_parts"]
+        dl = c.get("/api/objects/can_api/mesh")
+        assert dl.status_code == 200
+        back = trimesh.load(io.BytesIO(dl.content), file_type=dl.headers["content-disposition"].rsplit(".", 1)[1]
+                            .strip('"'))
+        assert np.allclose(np.sort(back.bounds[1] - back.bounds[0]), np.sort(mesh.bounds[1] - mesh.bounds[0]),
+                           atol=1e-6)
+        assert c.get("/api/objects/can_api/collision/0").status_code == 200
+        assert c.get("/api/objects/can_api/collision/99").status_code == 404
+        assert c.get("/api/objects/..%2Fetc").status_code == 404
+        assert "can_api" in [o["name"] for o in c.get("/api/objects", params={"category": "bottle"}).json()["items"]]
+
+
+def test_calibration_create_activate_and_sessions_use_it(studio, frames):
+    from server.robots import load_hand
+
+    desc = load_hand("inspire")
+    blocks = {f: {"human": b.human, "robot": b.robot, "W": (np.asarray(b.W) * 0.5).tolist(), "b": b.b.tolist()}
+              for f, b in desc.mapping.items()}
+    with studio.http("admin") as c:
+        r = c.post("/api/hands/inspire/calibrations", json={"blocks": blocks, "note": "half", "activate": True})
+        assert r.status_code == 201, r.text
+        version = r.json()["version"]
+        assert c.get("/api/hands/inspire").json()["active_calibration"] == version
+        bad = {"index": {"human": ["index_mcp_flex"], "robot": ["no_such_joint"], "W": [[1.0]], "b": [0.0]}}
+        assert c.post("/api/hands/inspire/calibrations", json={"blocks": bad}).status_code == 400
+        assert c.post("/api/hands/inspire/calibrations/999/activate").status_code == 404
+    sid = studio.new_session()
+    assert studio.app.state.sessions.get(sid).calibration_version == version
+    with studio.http("admin") as c:
+        assert c.post("/api/hands/inspire/calibrations/0/activate").json()["active"] == 0
+        listed = c.get("/api/hands/inspire/calibrations").json()
+        assert listed["active"] == 0 and version in [x["version"] for x in listed["items"]]
+
+
+def test_openapi_and_docs(studio):
+    with studio.http() as c:
+        spec = c.get("/openapi.json").json()
+        for path in ("/api/sessions", "/api/sessions/{session_id}/captures", "/api/grasps/{grasp_id}/accept",
+                     "/api/exports/{job_id}/download", "/api/hands", "/api/users"):
+            assert path in spec["paths"], path
+        assert c.get("/docs").status_code == 200

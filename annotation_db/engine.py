@@ -36,11 +36,22 @@ def _dumps_names(names: tuple[str, ...]) -> str:
     return json.dumps(list(names))
 
 
+_SCALARS = (str, int, float, bool, type(None))
+
+
 @functools.lru_cache(maxsize=4096)
 def _loads_names(text: str) -> tuple[str, ...] | None:
     value = json.loads(text)
     if type(value) is list and all(type(v) is str for v in value):
         return tuple(value)
+    return None
+
+
+@functools.lru_cache(maxsize=4096)
+def _loads_flat(text: str) -> tuple[tuple[str, object], ...] | None:
+    value = json.loads(text)
+    if type(value) is dict and all(type(v) in _SCALARS for v in value.values()):
+        return tuple(value.items())
     return None
 
 
@@ -59,6 +70,10 @@ def json_loads(text: str | bytes):
         names = _loads_names(text)
         if names is not None:
             return list(names)
+    elif len(text) <= 512 and text.startswith("{"):  # small flat objects (quality/lift parameters) repeat too
+        items = _loads_flat(text)
+        if items is not None:
+            return dict(items)
     return json.loads(text)
 
 

@@ -18,6 +18,7 @@ import sqlalchemy as sa
 from sqlalchemy.orm import aliased
 
 from annotation_db.arrays import decode_array
+from annotation_db.engine import json_dumps, json_loads
 from annotation_db.models import GRASP_STATUSES, Category, Grasp, GraspObject, Hand, User
 from annotation_db.queries import grasp_filter, joined_grasps
 from annotation_db.splits import DEFAULT_RATIO, DEFAULT_SEED, ObjectRef, split_objects, validate_ratio
@@ -204,6 +205,22 @@ def _reorder(values: np.ndarray, names: Sequence[str], target: Sequence[str]) ->
     return values[[index[n] for n in target]]
 
 
+_UNUSED_COLUMNS = {
+    "joint_names",
+    "actuator_names",
+    "updated_at",
+    "version",
+    "session_id",
+    "hand_id",
+    "object_id",
+}
+
+
+def _names(value) -> list[str]:
+    """A JSON name list as read raw: text on SQLite, already parsed by psycopg on PostgreSQL."""
+    return json_loads(value) if isinstance(value, (str, bytes)) else list(value)
+
+
 def _view(blob: bytes | None) -> np.ndarray | None:
     return decode_array(blob, copy=False)
 
@@ -220,10 +237,16 @@ def stream_rows(
     annotator = aliased(User)
     reviewer = aliased(User)
     q = plan.query
+    raw_names = [
+        sa.type_coerce(Grasp.joint_names, sa.Text).label("joint_names_text"),
+        sa.type_coerce(Grasp.actuator_names, sa.Text).label("actuator_names_text"),
+    ]
+    columns = [c for c in Grasp.__table__.columns if c.name not in _UNUSED_COLUMNS]
     select = (
         joined_grasps(
             [
-                Grasp.__table__,
+                *columns,
+                *raw_names,
                 GraspObject.name.label("object_name"),
                 Category.name.label("category_name"),
                 annotator.name.label("annotator_name"),
@@ -236,16 +259,21 @@ def stream_rows(
         .order_by(_bytewise(conn, Category.name), _bytewise(conn, GraspObject.name), Grasp.id)
     )
     result = conn.execution_options(stream_results=True, yield_per=batch).execute(select)
-    joint_target = plan.joint_names
+    joint_text = json_dumps(plan.joint_names) if plan.joint_names else None
+    act_text = json_dumps(plan.actuator_names) if plan.actuator_names else None
     for partition in result.mappings().partitions(batch):
         out: list[ExportRow] = []
         for m in partition:
-            joint_names = list(m["joint_names"])
-            target = joint_target or joint_names
-            joints = _reorder(_view(m["joint_values"]), joint_names, target)
-            act_names = list(m["actuator_names"])
-            act_target = plan.actuator_names or act_names
-            acts = _reorder(_view(m["actuator_values"]), act_names, act_target)
+            joints = _view(m["joint_values"])
+            names = m["joint_names_text"]
+            if names != joint_text:  # stored in another order (or the hand lists no joints)
+                names = _names(names)
+                joints = _reorder(joints, names, plan.joint_names or names)
+            acts = _view(m["actuator_values"])
+            names = m["actuator_names_text"]
+            if names != act_text:
+                names = _names(names)
+                acts = _reorder(acts, names, plan.actuator_names or names)
             if joints is None or acts is None:
                 what = "joint" if joints is None else "actuator"
                 plan.skipped.append(

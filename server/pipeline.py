@@ -80,6 +80,23 @@ class PalmPlacement:
         return R, T
 
     @classmethod
+    def for_frame(
+        cls, frame: str, offset: np.ndarray, reference: np.ndarray | None = None, scale: float = 1.0
+    ) -> PalmPlacement:
+        """Absolute orientation: the keypoint frame's axes turned into the sim world by :data:`FRAME_ROTATIONS`
+        (``camera``/``world``: image up = world up; ``wrist``: as is), ``reference`` (the human palm position,
+        default the frame's origin) placed at ``offset``."""
+        if frame not in FRAME_ROTATIONS:
+            raise PlacementError(f"unknown keypoint frame {frame!r}: use one of {', '.join(FRAME_ROTATIONS)}")
+        ref = np.zeros(3) if reference is None else np.asarray(reference, dtype=float)
+        return cls(
+            rotation=FRAME_ROTATIONS[frame],
+            offset=np.asarray(offset, dtype=float),
+            scale=scale,
+            reference=ref,
+        )
+
+    @classmethod
     def anchored(
         cls,
         human_R: np.ndarray,

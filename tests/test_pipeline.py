@@ -94,6 +94,11 @@ def test_placement_maps_rotation_offset_and_scale():
     np.testing.assert_allclose(R2, np.eye(3), atol=1e-12)
     np.testing.assert_allclose(T2, 0, atol=1e-12)
     assert PalmPlacement.from_dict(p.to_dict()).to_dict() == p.to_dict()
+    cam = PalmPlacement.for_frame("camera", offset=np.array([0, 0, 0.3]))
+    _, up = cam.apply(np.eye(3), np.array([0.0, -0.1, 0.0]))  # 10 cm up in the image (y down) ...
+    np.testing.assert_allclose(up, [0, 0, 0.4], atol=1e-12)  # ... is 10 cm up in the world
+    with pytest.raises(PlacementError, match="keypoint frame"):
+        PalmPlacement.for_frame("retina", offset=np.zeros(3))
     with pytest.raises(PlacementError):
         PalmPlacement(scale=0)
     with pytest.raises(UserError, match="rotation"):

@@ -102,20 +102,16 @@ class LiftResult:
         }
 
 
-_model_cache: dict[tuple[int, float], mujoco.MjModel] = {}
-
-
 def _model_for(scene: Scene, timestep: float | None) -> mujoco.MjModel:
+    """The scene's model, or a copy of it at another timestep (kept on the scene, made once)."""
     if timestep is None or abs(timestep - scene.model.opt.timestep) < 1e-12:
         return scene.model
-    key = (id(scene.model), float(timestep))
-    m = _model_cache.get(key)
+    cache = scene.__dict__.setdefault("_timestep_models", {})
+    m = cache.get(float(timestep))
     if m is None:
         m = copy.deepcopy(scene.model)
         m.opt.timestep = float(timestep)
-        if len(_model_cache) > 32:
-            _model_cache.clear()
-        _model_cache[key] = m
+        cache[float(timestep)] = m
     return m
 
 

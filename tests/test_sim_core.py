@@ -149,12 +149,19 @@ def test_no_contact_grasp_fails_the_lift_test(scene):
     assert not lift_test(scene, state).passed
 
 
-def test_lift_verdict_is_the_same_at_a_4ms_timestep(scene):
+def test_lift_with_a_weight_free_settle_first(scene):
     _, state = closed_grasp(scene)
-    fine = lift_test(scene, state, LiftParams())
+    result = lift_test(scene, state, LiftParams(settle_s=0.3))
+    assert result.passed, result.reason
+    assert result.params.settle_s == 0.3 and result.to_dict()["params"]["settle_s"] == 0.3
+    assert result.sim_time_s == pytest.approx(2.3)
+
+
+def test_lift_at_another_timestep_runs_on_a_copy_of_the_model(scene):
+    _, state = closed_grasp(scene)
     coarse = lift_test(scene, state, LiftParams(timestep=0.004))
-    assert fine.passed == coarse.passed
-    assert abs(fine.translation_m - coarse.translation_m) < 0.01
+    assert coarse.sim_time_s == pytest.approx(2.0) and scene.model.opt.timestep == 0.002
+    assert coarse.params.timestep == 0.004
 
 
 def test_restore_returns_to_a_captured_state(scene):

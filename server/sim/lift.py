@@ -35,6 +35,9 @@ class LiftParams:
     """How a lift test is run and judged (metres, seconds, degrees).
 
     ``timestep``: None = the scene's (0.002 s); ``control_every``: base target updates every so many steps.
+    ``settle_s``: before the lift, this long with the hold weld off and the object's weight cancelled, so a grasp
+    captured against the annotation weld first finds the balance of its own finger forces (0 = straight from the
+    captured state, as the issue describes; the judged change still starts at the captured pose).
     """
 
     height_m: float = 0.10
@@ -44,6 +47,7 @@ class LiftParams:
     max_rotation_deg: float = 15.0
     timestep: float | None = None
     control_every: int = 1
+    settle_s: float = 0.0
 
     def validate(self) -> None:
         for name in ("lift_duration_s", "hold_duration_s", "max_translation_m", "max_rotation_deg"):
@@ -55,6 +59,8 @@ class LiftParams:
             raise LiftParamsError(f"lift timestep must be in (0, 0.01] s, got {self.timestep}")
         if self.control_every < 1:
             raise LiftParamsError("control_every must be >= 1")
+        if not (0.0 <= self.settle_s <= 5.0):
+            raise LiftParamsError(f"settle_s must be in [0, 5] s, got {self.settle_s}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -142,6 +148,13 @@ def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -
     mujoco.mj_forward(model, data)
     R0, p0 = _relative_pose(scene, data)
     com0 = data.xipos[scene.object_body_id].copy()
+    n_settle = round(params.settle_s / model.opt.timestep)
+    if n_settle > 0:
+        data.xfrc_applied[scene.object_body_id, :3] = (
+            -model.opt.gravity * model.body_mass[scene.object_body_id]
+        )
+        mujoco.mj_step(model, data, nstep=n_settle)
+        data.xfrc_applied[scene.object_body_id] = 0.0
     assert scene._kin is not None
     start = state.base_target.copy()
     delta = np.zeros(6)
@@ -196,7 +209,7 @@ def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -
         max_translation_m=max_tr,
         lifted_m=float(data.xipos[scene.object_body_id][2] - com0[2]),
         n_contacts_end=len(contacts),
-        sim_time_s=(n_lift + n_hold) * dt,
+        sim_time_s=(n_settle + n_lift + n_hold) * dt,
         wall_time_s=time.perf_counter() - t0,
         reason="; ".join(reasons),
         final_object_pose=scene.object_pose(data),

@@ -1,0 +1,114 @@
+"""Deployment and the server CLI: docker-compose.yml / Dockerfile checked, ``ufg users``, ``ufg serve`` refusing an
+un-migrated database, ``ufg replay`` of the real recording against a real server, ``ufg capture`` without its extra."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import re
+
+import pytest
+import yaml
+from conftest import REPO_ROOT, require_shared
+from test_api_support import RECORDING, running_studio
+
+from server.cli import main
+
+
+def test_docker_compose_is_a_studio_on_a_healthy_postgres():
+    doc = yaml.safe_load((REPO_ROOT / "docker-compose.yml").read_text())
+    services = doc["services"]
+    pg, studio = services["postgres"], services["studio"]
+    assert pg["image"].startswith("postgres:")
+    assert "pg_isready" in " ".join(pg["healthcheck"]["test"])
+    volume = pg["volumes"][0].split(":")
+    assert volume[1] == "/var/lib/postgresql/data" and volume[0] in doc["volumes"]
+    assert studio["depends_on"]["postgres"]["condition"] == "service_healthy"
+    env = studio["environment"]
+    url = env["UFG_DATABASE_URL"]
+    assert url.startswith("postgresql+psycopg://") and "@postgres:5432/" in url
+    assert pg["environment"]["POSTGRES_DB"] == url.rsplit("/", 1)[1]
+    command = " ".join(studio["command"])
+    assert re.search(r"ufg db upgrade\s*&&.*ufg serve", command), command  # migrations on start, then serve
+    assert "--host 0.0.0.0" in command
+    ports = {p.split(":")[-1] for p in studio["ports"]}
+    assert ports == {"8000", "8080"}
+    assert any(v.endswith(":/data") for v in studio["volumes"]) and env["UFG_DATA_DIR"] == "/data"
+    assert studio["build"] == "."
+
+
+def test_dockerfile_installs_the_project_in_place():
+    text = (REPO_ROOT / "Dockerfile").read_text()
+    assert re.search(r"^FROM python:3\.11", text, re.M)
+    assert "pip install -e ." in text  # assets/ are read from the source tree
+    sources = [line.split()[1:-1] for line in text.splitlines() if line.startswith("COPY ")]
+    for names in sources:
+        for name in names:
+            assert name == "." or (REPO_ROOT / name).exists(), name
+    ignored = (REPO_ROOT / ".dockerignore").read_text().split()
+    for private in (".venv", "data", ".git"):
+        assert private in ignored, private  # never bake the venv, the studio's data or history into the image
+    assert re.search(r'^CMD \["ufg", "serve"', text, re.M)
+
+
+def test_users_cli_prints_a_working_token(ufg_env, capsys):
+    assert main(["users", "add", "carol", "--role", "reviewer"]) == 0
+    out = capsys.readouterr().out
+    token = out.strip().splitlines()[-1]
+    assert token.startswith("ufg_") and "shown only this once" in out
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.queries import authenticate
+
+    engine = make_engine()
+    with session_scope(engine) as s:
+        assert authenticate(s, token).name == "carol"
+    engine.dispose()
+    assert main(["users", "add", "carol", "--role", "reviewer"]) == 2  # taken
+    assert "already exists" in capsys.readouterr().err
+    assert main(["users", "list", "--json"]) == 0
+    assert [u["name"] for u in json.loads(capsys.readouterr().out)] == ["carol"]
+    assert main(["users", "token", "carol", "--revoke-others"]) == 0
+    new = capsys.readouterr().out.strip().splitlines()[-1]
+    with session_scope(make_engine()) as s:
+        assert authenticate(s, new).name == "carol"
+        with pytest.raises(Exception, match="revoked"):
+            authenticate(s, token)
+    assert main(["users", "disable", "nobody"]) == 2
+
+
+def test_serve_refuses_an_unmigrated_external_database(ufg_env, monkeypatch, capsys):
+    monkeypatch.setenv("UFG_DATABASE_URL", f"sqlite:///{ufg_env / 'other.sqlite3'}")
+    from server.core.config import get_settings
+
+    get_settings(fresh=True)
+    assert main(["serve", "--no-viewer", "--port", "1"]) == 2
+    assert "ufg db upgrade" in capsys.readouterr().err
+
+
+def test_replay_cli_streams_the_real_recording(tmp_path, capsys):
+    recording = require_shared(*RECORDING)
+    with running_studio(tmp_path / "data") as studio:
+        code = main(["replay", str(recording), "--url", studio.url, "--token", studio.tokens["annotator"],
+                     "--hand", "inspire", "--object", "bottle_small", "--rate", "0", "--json"])
+        out = capsys.readouterr().out.strip().splitlines()
+        assert code == 0
+        summary = json.loads(out[-1])
+        assert summary["sent"] == 621 and summary["replies"] == 621 and summary["errors"] == 0
+        assert summary["latency_ms_p50"] > 0 and summary["frames_per_s"] > 0
+        per_frame = [json.loads(line) for line in out if line.startswith("{\"seq\"")]
+        assert len(per_frame) == 621 and all("force_closure" in x for x in per_frame)
+        assert len(studio.app.state.sessions) == 0  # closed at the end (no --keep)
+        bad = tmp_path / "junk.npy"
+        bad.write_bytes(b"not numpy")
+        assert main(["replay", str(bad), "--url", studio.url, "--token", "t", "--hand", "inspire",
+                     "--object", "bottle_small"]) == 2
+        assert main(["replay", str(recording), "--url", studio.url, "--token", "ufg_wrong", "--hand", "inspire",
+                     "--object", "bottle_small"]) == 2
+        assert "401" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is not None, reason="the capture extra is installed")
+def test_capture_without_the_extra_says_how_to_install_it(capsys):
+    assert main(["capture", "--camera", "0", "--token", "t", "--hand", "inspire", "--object", "bottle_small"]) == 2
+    err = capsys.readouterr().err
+    assert "ufg-studio[capture]" in err and "mediapipe" in err.lower()

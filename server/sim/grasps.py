@@ -110,51 +110,6 @@ class GraspRun:
 # ---------------------------------------------------------------------------------------------- geometry
 
 
-def _object_vertices(scene: Scene, data: mujoco.MjData) -> np.ndarray:
-    """World vertices of the object's collision geoms (mesh vertices, or primitive surface samples)."""
-    m = scene.model
-    pts = []
-    for g in np.flatnonzero(scene.object_geom_mask):
-        if not (m.geom_contype[g] or m.geom_conaffinity[g]):
-            continue
-        R = data.geom_xmat[g].reshape(3, 3)
-        p = data.geom_xpos[g]
-        if m.geom_type[g] == mujoco.mjtGeom.mjGEOM_MESH:
-            mid = m.geom_dataid[g]
-            a, n = m.mesh_vertadr[mid], m.mesh_vertnum[mid]
-            local = m.mesh_vert[a : a + n].astype(float)
-        else:
-            local = _primitive_samples(int(m.geom_type[g]), m.geom_size[g])
-        pts.append(local @ R.T + p)
-    if not pts:
-        raise GraspScriptError(f"object {scene.obj.name!r} has no collision geometry")
-    return np.concatenate(pts)
-
-
-def _primitive_samples(gtype: int, size: np.ndarray) -> np.ndarray:
-    t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
-    if gtype == mujoco.mjtGeom.mjGEOM_CYLINDER or gtype == mujoco.mjtGeom.mjGEOM_CAPSULE:
-        r, h = size[0], size[1]
-        zs = np.linspace(-h, h, 21)
-        return np.array([[r * math.cos(a), r * math.sin(a), z] for z in zs for a in t])
-    if gtype == mujoco.mjtGeom.mjGEOM_BOX:
-        s = size[:3]
-        g = np.linspace(-1, 1, 9)
-        return np.array([[x, y, z] for x in g for y in g for z in g]) * s
-    if gtype == mujoco.mjtGeom.mjGEOM_SPHERE:
-        r = size[0]
-        return np.array(
-            [
-                [r * math.cos(a) * math.cos(b), r * math.sin(a) * math.cos(b), r * math.sin(b)]
-                for a in t
-                for b in np.linspace(-1.5, 1.5, 11)
-            ]
-        )
-    if gtype == mujoco.mjtGeom.mjGEOM_ELLIPSOID:
-        return _primitive_samples(mujoco.mjtGeom.mjGEOM_SPHERE, np.ones(3)) * size[:3]
-    return np.zeros((1, 3))
-
-
 def _region_world(scene: Scene, name: str) -> tuple[np.ndarray, np.ndarray] | None:
     """A functional region's (centre, half extents) in the world at the object's home pose, if the object has it."""
     desc = scene.object_description
@@ -480,7 +435,6 @@ def actuator_fingers(scene: Scene) -> list[str]:
             ]
         finger = PALM_FINGER
         for j in joints:
-            geoms = np.flatnonzero(m.geom_bodyid == m.jnt_bodyid[j])
             body = int(m.jnt_bodyid[j])
             # the finger of the joint's body: from any hand geom on it or below it
             for g in np.flatnonzero(scene.hand_geom_mask):
@@ -490,7 +444,6 @@ def actuator_fingers(scene: Scene) -> list[str]:
                 if b == body and scene.geom_finger[g] != PALM_FINGER:
                     finger = scene.geom_finger[g]
                     break
-            del geoms
             if finger != PALM_FINGER:
                 break
         out.append(finger)

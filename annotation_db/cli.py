@@ -137,6 +137,8 @@ def _statuses(text: str) -> tuple[str, ...]:
 def cmd_export(args: argparse.Namespace) -> int:
     from annotation_db.export import ExportQuery, export_dataset
     from annotation_db.export.jobs import create_export_job, run_export_job
+    from annotation_db.filestore import FileStore
+    from server.core.config import get_settings
 
     engine = _engine(args)
     check_migrated(engine)
@@ -148,16 +150,17 @@ def cmd_export(args: argparse.Namespace) -> int:
         ratio=args.split,
         seed=args.seed,
     )
+    store = FileStore(get_settings().file_store)
     if args.job:
         with session_scope(engine) as s:
             job_id = create_export_job(s, query, args.out.expanduser().resolve()).id
-        job = run_export_job(engine, job_id, overwrite=args.overwrite)
+        job = run_export_job(engine, job_id, overwrite=args.overwrite, store=store)
         if job.status != "done":
             raise UserError(f"export job {job_id} failed: {job.error}", code="export_failed")
         print(f"export job {job_id} done: {job.rows_done} grasps -> {job.out_dir}")
         return 0
     result = export_dataset(
-        engine, args.out, query, progress_bar=not args.no_progress, overwrite=args.overwrite
+        engine, args.out, query, progress_bar=not args.no_progress, overwrite=args.overwrite, store=store
     )
     counts = result.manifest["counts"]["grasps"]
     print(

@@ -472,3 +472,30 @@ def test_cli_export(tmp_path, capsys):
         main(["export", "--hand", "nope", "--format", "npz", "--out", str(tmp_path / "n"), "--db", url]) == 2
     )
     assert "no hand 'nope'" in capsys.readouterr().err
+
+
+def test_unifucgrasp_copies_object_meshes(db_engine, tmp_path):
+    """The real UniFucGrasp bottle mesh (from ../shared) goes to Obj_Data/<obj_class>/<obj_name>.obj."""
+    from conftest import require_shared
+
+    from annotation_db.filestore import FileStore
+
+    mesh = require_shared("objects", "unifucgrasp_objects") / "bottle.obj"
+    store = FileStore(tmp_path / "files")
+    rng = np.random.default_rng(5)
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"cup": 1})
+        q.register_object(s, "bottle_real", "bottle", mesh=mesh, store=store)
+        q.add_grasps(s, synthetic_records(rng, lib, 6, objects=["bottle_real", "cup_00"]))
+    out = export_dataset(
+        db_engine, tmp_path / "u", ExportQuery(hand="shadow", fmt="unifucgrasp"), store=store
+    ).out_dir
+    manifest = read_manifest(out)
+    assert manifest["unifucgrasp"]["meshes_missing"] == ["cup_00"]
+    mesh_root = out / manifest["unifucgrasp"]["mesh_root"]
+    items = load_unifucgrasp(out)
+    bottle = [i for i in items if i["object"] == "bottle_real"]
+    assert len(bottle) == 3
+    assert (mesh_root / bottle[0]["mesh"]).read_bytes() == mesh.read_bytes()
+    assert any(f["path"] == "Obj_Data/bottle/bottle_real.obj" for f in manifest["files"])
+    assert verify_export(out) == []

@@ -38,6 +38,7 @@ from annotation_db.export.source import (
     stream_rows,
 )
 from annotation_db.export.unifucgrasp import UniFucGraspWriter
+from annotation_db.filestore import FileStore
 from server.errors import UserError
 
 __all__ = [
@@ -98,8 +99,12 @@ def export_dataset(
     progress_bar: bool = False,
     on_progress: ProgressCallback | None = None,
     overwrite: bool = False,
+    store: FileStore | None = None,
 ) -> ExportResult:
-    """Export the grasps selected by ``query`` into ``out_dir`` (see the module docstring)."""
+    """Export the grasps selected by ``query`` into ``out_dir`` (see the module docstring).
+
+    ``store``: the file store holding object meshes (the UniFucGrasp format copies OBJ meshes next to the grasps).
+    """
     out_dir = Path(out_dir).expanduser().resolve()
     _prepare_out_dir(out_dir, overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
@@ -110,6 +115,7 @@ def export_dataset(
         with read_connection(engine) as conn:
             plan = plan_export(conn, query)
             writer = WRITERS[query.fmt](staging, plan)
+            writer.store = store
             frames: Counter = Counter()
             done = 0
             bar = None

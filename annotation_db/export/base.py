@@ -27,6 +27,7 @@ class Writer:
     def __init__(self, out_dir: Path, plan: ExportPlan) -> None:
         self.out_dir = out_dir
         self.plan = plan
+        self.store = None  # the file store, for formats that copy object meshes
 
     def write(self, rows: list[ExportRow]) -> None:
         raise NotImplementedError

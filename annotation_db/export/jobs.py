@@ -18,7 +18,7 @@ from sqlalchemy.orm import Session
 
 from annotation_db.engine import session_scope
 from annotation_db.export import MANIFEST_NAME, ExportQuery, export_dataset
-from annotation_db.filestore import sha256_file
+from annotation_db.filestore import FileStore, sha256_file
 from annotation_db.models import ExportJob, User, utcnow
 from annotation_db.queries import audit
 from server.errors import ConflictError, NotFoundError
@@ -63,8 +63,10 @@ def _query_from(params: dict) -> ExportQuery:
     )
 
 
-def run_export_job(engine: Engine, job_id: int, overwrite: bool = False) -> ExportJob:
-    """Run a queued job to completion in this thread; returns the finished job row."""
+def run_export_job(
+    engine: Engine, job_id: int, overwrite: bool = False, store: FileStore | None = None
+) -> ExportJob:
+    """Run a queued job to completion in this thread; returns the finished job row. ``store``: object meshes."""
     with session_scope(engine) as s:
         claimed = s.execute(
             sa.update(ExportJob)
@@ -89,7 +91,12 @@ def run_export_job(engine: Engine, job_id: int, overwrite: bool = False) -> Expo
 
     try:
         result = export_dataset(
-            engine, params["out_dir"], _query_from(params), on_progress=on_progress, overwrite=overwrite
+            engine,
+            params["out_dir"],
+            _query_from(params),
+            on_progress=on_progress,
+            overwrite=overwrite,
+            store=store,
         )
     except Exception as exc:  # noqa: BLE001 (the job records any failure; the caller reads it from the row)
         with session_scope(engine) as s:

@@ -7,7 +7,9 @@ array (``numpy.save`` with ``allow_pickle``)::
      {"rtj": float64 array (N, L)}]
 
 ``HandDataset`` walks a folder for ``*.npy``, reads ``data[0]`` / ``data[1]["rtj"]`` and loads the mesh
-``<mesh_root>/<obj_class>/<obj_name>.obj``. Row layouts per hand (``hand_name``):
+``<mesh_root>/<obj_class>/<obj_name>.obj``: objects whose stored mesh is an OBJ are copied to
+``Obj_Data/<obj_class>/<obj_name>.obj`` (use it as ``mesh_root``); the others are listed in the manifest
+(``unifucgrasp.meshes_missing``). Row layouts per hand (``hand_name``):
 
 - ``shadowhand_motor`` (our ``shadow``), L = 29: ``[quat wxyz (4), position in millimetres (3), 22 joints in the
   order rh_LFJ5 rh_LFJ4 rh_LFJ3 rh_LFJ2 rh_LFJ1 rh_RFJ4..1 rh_MFJ4..1 rh_FFJ4..1 rh_THJ5..1 (rad)]``. The wrist
@@ -76,6 +78,7 @@ INSPIRE_THEIR_NAMES = tuple(
     for finger, n in (("thumb", 4), ("index", 2), ("middle", 2), ("ring", 2), ("little", 2))
     for i in range(1, n + 1)
 )
+MESH_ROOT = "Obj_Data"
 HNU_JOINTS = tuple(
     f"{f}_{p}_joint" for f in ("th", "in", "mi", "ri", "li") for p in ("ankle", "pro", "mid", "dis")
 )
@@ -159,6 +162,8 @@ class UniFucGraspWriter(Writer):
         self._current: tuple[str, str] | None = None
         self._rows: list[ExportRow] = []
         self._files: list[WrittenFile] = []
+        self.store = None  # a FileStore: copy object meshes next to the grasps
+        self.meshes_missing: list[str] = []
 
     def _flush(self) -> None:
         if not self._rows:
@@ -195,7 +200,21 @@ class UniFucGraspWriter(Writer):
 
     def close(self) -> list[WrittenFile]:
         self._flush()
+        self._copy_meshes()
         return list(self._files)
+
+    def _copy_meshes(self) -> None:
+        """Objects whose stored mesh is an OBJ go to ``Obj_Data/<obj_class>/<obj_name>.obj`` (their ``mesh_root``)."""
+        self.meshes_missing: list[str] = []
+        for obj in self.plan.objects.values():
+            name = (obj.mesh_name or "").lower()
+            if self.store is None or obj.mesh_sha256 is None or not name.endswith(".obj"):
+                self.meshes_missing.append(obj.name)
+                continue
+            rel = Path(MESH_ROOT) / obj.category / f"{obj.name}.obj"
+            (self.out_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / rel).write_bytes(self.store.read(obj.mesh_sha256))
+            self._files.append(WrittenFile(rel.as_posix(), None, 0))
 
     def manifest_extra(self) -> dict:
         return {
@@ -210,5 +229,7 @@ class UniFucGraspWriter(Writer):
                 "dropped_joints": self.dropped_joints,
                 "grasps_with_nonzero_dropped_joints": self.dropped_nonzero,
                 "mesh_paths": sorted({f"{o.category}/{o.name}.obj" for o in self.plan.objects.values()}),
+                "mesh_root": MESH_ROOT,
+                "meshes_missing": sorted(self.meshes_missing),
             }
         }

@@ -9,6 +9,7 @@ contacts, the lift test and scripted grasps.
 >>> result = lift_test(scene, state)
 """
 
+from server.sim.capture import record_from_state, restore_record
 from server.sim.contacts import (
     Contact,
     contact_arrays,
@@ -16,11 +17,20 @@ from server.sim.contacts import (
     hand_object_contacts,
     max_penetration,
 )
+from server.sim.grasps import (
+    GRASP_TABLE,
+    approach_pose,
+    execute_grasp,
+    find_power_grasp,
+    judge,
+    power_grasp,
+)
 from server.sim.lift import LiftParams, LiftResult, lift_test
 from server.sim.scene import Scene, SceneError, build_scene
 from server.sim.session import SimInputError, SimSession, SimState
 
 __all__ = [
+    "GRASP_TABLE",
     "Contact",
     "LiftParams",
     "LiftResult",
@@ -29,10 +39,17 @@ __all__ = [
     "SimInputError",
     "SimSession",
     "SimState",
+    "approach_pose",
     "build_scene",
     "contact_arrays",
+    "execute_grasp",
+    "find_power_grasp",
     "fingers_in_contact",
     "hand_object_contacts",
+    "judge",
     "lift_test",
     "max_penetration",
+    "power_grasp",
+    "record_from_state",
+    "restore_record",
 ]

@@ -2,16 +2,19 @@
 
 A *power grasp* here is the hand wrapped around the graspable part of the object (a bottle's or a flashlight's body,
 a mug's body away from its handle, a drill's or a spray bottle's grip): the palm faces the part's axis from the side,
-the thumb points along the axis (up), the fingers (palm x, distal) wrap around it, and the actuators close from an
-open to a closed posture. Everything is expressed in the palm convention of docs/contracts.md (x distal, z dorsal,
-y = z x x towards the thumb of a right hand), so the same script works for any hand; what differs per hand is only
-the closing posture (a human open hand and power grasp retargeted by the hand's own JAM + RTJ,
-:func:`closing_posture`) and the palm geometry read from the model.
+the thumb side points along the axis (up), the fingers (their measured direction in the palm plane) wrap around it,
+and the actuators close from an open to a closed posture, each stopping a little past contact (squeeze). Everything
+is expressed in the palm convention of docs/contracts.md (x distal, z dorsal, y = z x x towards the thumb of a right
+hand), so the same script works for any hand; what differs per hand is the closing posture (a human open hand and
+power grasp retargeted by the hand's own JAM + RTJ, :func:`closing_posture`), the palm geometry read from the model
+(:func:`hand_geometry`) and a few pose numbers (where along the fingers the axis sits, how close to the palm, how
+opposed the thumb): :func:`find_power_grasp` tries candidates, :data:`GRASP_TABLE` keeps the ones that hold.
 
 Used by the tests, ``ufg sim grasp`` and the pipeline's default palm placement (:func:`approach_pose`).
 
 Public: :class:`GraspTarget`, :class:`ScriptedGrasp`, :class:`GraspRun`, :func:`grasp_target`, :func:`power_grasp`,
-:func:`execute_grasp`, :func:`find_power_grasp`, :func:`approach_pose`, :func:`closing_posture`.
+:func:`execute_grasp`, :func:`judge`, :func:`find_power_grasp`, :func:`approach_pose`, :func:`closing_posture`,
+:data:`GRASP_TABLE`.
 """
 
 from __future__ import annotations

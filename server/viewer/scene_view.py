@@ -12,8 +12,11 @@ One :class:`SceneView` per browser client. It owns the scene nodes under ``prefi
 - ``{prefix}/human``: the human keypoint skeleton (MediaPipe 21-point order), placed rigidly so the human palm
   frame coincides with the robot palm's target (the pose the six base joints track).
 
-:meth:`SceneView.show_state` takes the ``qpos`` of a ``server.sim.SimState``: the exact state the contacts and
-the force-closure check of that frame were computed on.
+:meth:`SceneView.show_body_poses` takes ``data.xpos`` / ``data.xquat`` copied right after a frame's step: the
+kinematics MuJoCo computed the contacts from, so the force-closure check of that frame and the picture agree
+exactly. (After ``mj_step`` the kinematics in ``MjData`` belong to the start of the last timestep, one timestep
+before ``data.qpos``: drawing from ``qpos`` would be one timestep off.) :meth:`SceneView.show_qpos` runs forward
+kinematics on a stored ``qpos`` (the reviewer mode).
 
 Public: :class:`SceneView`, :func:`skeleton_in_sim_world`, :data:`HAND_BONES`.
 """
@@ -171,6 +174,15 @@ class SceneView:
         for b, node in self.body_nodes.items():
             node.position = tuple(float(x) for x in self.data.xpos[b])
             node.wxyz = tuple(float(x) for x in self.data.xquat[b])
+        self.frames_shown += 1
+
+    def show_body_poses(self, pos: np.ndarray, quat_wxyz: np.ndarray) -> None:
+        """Pose the body nodes (``body_ids`` order) from world poses ``pos (k,3)`` metres / ``quat_wxyz (k,4)``:
+        ``data.xpos`` / ``data.xquat`` of the simulation step whose contacts were judged."""
+        for b, p, q in zip(self.body_ids, np.asarray(pos), np.asarray(quat_wxyz), strict=True):
+            node = self.body_nodes[int(b)]
+            node.position = tuple(float(x) for x in p)
+            node.wxyz = tuple(float(x) for x in q)
         self.frames_shown += 1
 
     def show_state(self, state: Any) -> None:

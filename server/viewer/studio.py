@@ -81,6 +81,7 @@ class StudioClient:
         self.stats = StreamStats()
         self._unsubscribe: Any = None
         self._pending_update: Any = None
+        self._pending_poses: tuple[np.ndarray, np.ndarray] | None = None
         self._shown_update: Any = None
         self._lock = threading.Lock()
         self._camera_framed = False
@@ -211,8 +212,12 @@ class StudioClient:
         self._refresh_attach()
 
     def sign_out(self) -> None:
+        """Forget the token; the live session keeps running (its stream is not this tab's)."""
         self._detach()
         self.token = self.user = None
+        self.captures, self.review_items, self.review_record = [], [], None
+        self.captures_box.options = ["(none)"]
+        self.captures_box.value = "(none)"
         self.user_text.content = "Not signed in."
         self.sign_in_button.visible = True
         self.sign_out_button.visible = False
@@ -230,6 +235,7 @@ class StudioClient:
     # -- sessions -------------------------------------------------------------------------------------------------
     def start(self) -> None:
         """Start a new session with the chosen hand, object and calibration, or attach to the chosen live one."""
+        actions.signed_in(self.app_state, self.token)
         choice = self.attach_box.value
         if choice != NEW_SESSION:
             session_id = int(choice.split()[0].lstrip("#"))
@@ -260,7 +266,7 @@ class StudioClient:
         self._apply_toggles()
         self.stats = StreamStats()
         self._shown_update = None
-        self._pending_update = live.last_update
+        self._pending_update, self._pending_poses = None, None
         self._unsubscribe = live.subscribe(self._on_update)
         self.mode = "live"
         self.frame_camera()
@@ -315,29 +321,39 @@ class StudioClient:
 
     # -- frames ---------------------------------------------------------------------------------------------------
     def _on_update(self, update: Any) -> None:
-        """Called from the session's worker thread: keep only the newest update (drawn by :meth:`tick`)."""
+        """Called from the session's worker thread right after the frame's step: copy the body poses MuJoCo
+        computed that frame's contacts from (a few microseconds) and keep only the newest update (drawn by
+        :meth:`tick`)."""
         self.stats.add(update.latency_ms)
+        live, view = self.live, self.view
+        poses = None
+        if live is not None and view is not None and update.result.ok:
+            with live.lock:
+                data = live.pipeline.session.data
+                poses = (data.xpos[view.body_ids].copy(), data.xquat[view.body_ids].copy())
         with self._lock:
             self._pending_update = update
+            self._pending_poses = poses
 
     def tick(self) -> bool:
         """Draw the newest frame if there is one not drawn yet; returns whether it drew. Called by the render
         thread."""
         with self._lock:
-            update = self._pending_update
+            update, poses = self._pending_update, self._pending_poses
         if self.mode != "live":
             return False
         now = time.perf_counter()
         if update is not None and update is not self._shown_update and self.view is not None:
-            self.render(update)
+            self.render(update, poses)
         if self.live is not None and now - getattr(self, "_stats_at", 0.0) > 0.5:
             self._stats_at = now
             dropped = self.live.frames_dropped
             self.stats_text.content = f"{self.stats.text()} · {dropped} dropped"
         return update is not self._shown_update
 
-    def render(self, update: Any) -> None:
-        """Draw one processed frame: hand and object from its sim state, its contacts, the skeleton, the indicator."""
+    def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """Draw one processed frame: hand and object posed as when its contacts were computed (``poses``, else its
+        state's qpos), its contacts and friction cones, the skeleton, the indicator."""
         self._shown_update = update
         result = update.result
         if not result.ok:
@@ -345,7 +361,10 @@ class StudioClient:
             return
         assert self.view is not None
         with self.client.atomic():
-            self.view.show_state(result.state)
+            if poses is not None and len(poses[0]) == len(self.view.body_ids):
+                self.view.show_body_poses(*poses)
+            else:
+                self.view.show_state(result.state)
             pts = np.array([c.pos for c in result.contacts]).reshape(-1, 3)
             nrm = np.array([c.normal for c in result.contacts]).reshape(-1, 3)
             q = result.quality
@@ -371,6 +390,7 @@ class StudioClient:
 
     # -- capture and this session's captures ----------------------------------------------------------------------
     def capture(self) -> dict[str, Any]:
+        actions.signed_in(self.app_state, self.token)  # the signed-out message first, whatever else is missing
         if self.live is None:
             raise UserError("start or attach to a session first")
         self.capture_text.content = "Capturing… running the lift test."
@@ -409,6 +429,7 @@ class StudioClient:
         raise UserError("no capture selected: capture a grasp first")
 
     def decide_capture(self, decision: str) -> dict[str, Any]:
+        actions.signed_in(self.app_state, self.token)
         g = self.selected_capture()
         out = actions.review(self.app_state, self.token, g["id"], decision, g["version"], self.note_box.value)
         self.note_box.value = ""
@@ -468,6 +489,7 @@ class StudioClient:
         self.frame_camera()
 
     def decide_review(self, decision: str) -> dict[str, Any]:
+        actions.signed_in(self.app_state, self.token)
         if self.review_record is None:
             raise UserError("load the pending grasps first")
         rec = self.review_record

@@ -1,0 +1,252 @@
+"""Browser tests of the viser studio (real Debian chromium + playwright, real server, real recorded keypoints).
+
+1. Sign in, pick Inspire + mug, stream the real recorded keypoints (then the same hand closing into a power grasp)
+   to the session's WebSocket; the hand's scene nodes move, the indicator goes from "NO FORCE CLOSURE · n contacts"
+   to "FORCE CLOSURE · ε ... · n contacts"; Capture shows the lift test; Accept stores the grasp accepted.
+2. A signed-out tab (or one whose token was revoked) cannot capture or accept.
+
+Screenshots go to test-artifacts/ (gitignored).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+
+import numpy as np
+import pytest
+from browser_fixtures import artifact, closing_keypoints, create_user, launch_chromium, studio_fixture  # noqa: F401
+from conftest import require_shared
+
+pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
+
+HAND, OBJECT = "inspire", "mug_small"
+
+
+def gui_row(page, label: str):
+    """The viser GUI row whose label is ``label`` (viser's labels are not bound to their inputs)."""
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+    )
+
+
+def choose(page, label: str, option: str) -> None:
+    gui_row(page, label).locator("input[role=combobox]").click()
+    page.get_by_role("option", name=option, exact=True).click()
+    assert gui_row(page, label).locator("input[role=combobox]").input_value() == option
+
+
+def sign_in(page, url: str, token: str) -> None:
+    page.goto(url)
+    gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
+    page.get_by_role("button", name="Sign in", exact=True).click()
+    page.get_by_text("Signed in as").wait_for(timeout=15_000)
+
+
+def viewer_client(studio, timeout: float = 20.0):
+    return studio.state.viewer.wait_for_clients(1, timeout)[-1]
+
+
+def stream(ws, frames: np.ndarray, first_seq: int) -> list[dict]:
+    """Send each frame (JSON, camera frame) and wait for its reply; returns the replies."""
+    replies = []
+    for i, kp in enumerate(frames):
+        seq = first_seq + i
+        ws.send(json.dumps({"seq": seq, "keypoints": kp.tolist(), "frame": "camera", "handedness": "right"}))
+        while True:
+            msg = json.loads(ws.recv(timeout=30))
+            if msg.get("seq") == seq:
+                replies.append(msg)
+                break
+        time.sleep(1 / 60)
+    return replies
+
+
+def drawn_matches_sim(client, live, timeout: float = 3.0) -> bool:
+    """Whether every body node's pose equals the live session's ``MjData`` (world, metres) once the newest frame
+    is drawn."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with live.lock:
+            data = live.pipeline.session.data
+            want = {b: (data.xpos[b].copy(), data.xquat[b].copy()) for b in client.view.body_nodes}
+        ok = True
+        for b, (pos, quat) in want.items():
+            got_pos, got_quat = client.view.body_pose(b)
+            if not (np.allclose(got_pos, pos, atol=1e-9) and np.allclose(got_quat, quat, atol=1e-9)):
+                ok = False
+                break
+        if ok:
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def wait_indicator(page, pattern: str, timeout: float = 15_000) -> str:
+    loc = page.locator(".ufg-indicator").filter(has_text=re.compile(pattern))
+    loc.first.wait_for(timeout=timeout)
+    return loc.first.inner_text().strip()
+
+
+def test_viewer_stream_capture_accept(studio, tmp_path):
+    from playwright.sync_api import sync_playwright
+    from websockets.sync.client import connect
+
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_grasp
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    token = create_user(studio, "rita", "reviewer")
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, token)
+            choose(page, "Hand", HAND)
+            choose(page, "Object", OBJECT)
+            page.get_by_role("button", name="Start", exact=True).click()
+            page.get_by_text(re.compile(r"Session #\d+")).first.wait_for(timeout=30_000)
+            (live,) = studio.state.sessions.list()
+            assert (live.hand, live.object, live.owner_name) == (HAND, OBJECT, "rita")
+            client = viewer_client(studio)
+            assert client.live is live and client.view is not None
+            palm_body = live.pipeline.scene.palm_body_id
+            finger_body = int(live.pipeline.scene.model.body("index_intermediate").id)
+            pose0 = client.view.body_pose(palm_body)[0].copy()
+            finger0 = client.view.body_pose(finger_body)[0].copy()
+            page.screenshot(path=artifact("viewer_0_session.png"))
+            shot0 = page.screenshot()
+
+            with connect(studio.ws_url(live.id, token), open_timeout=10) as ws:
+                hello = json.loads(ws.recv(timeout=10))
+                assert hello["hello"]["hand"] == HAND
+                # the real recording: the hand moves, touches the mug here and there, never force closure
+                real = stream(ws, recorded[0:240:4], first_seq=1)
+                assert all("error" not in r for r in real)
+                assert not any(r["force_closure"] for r in real)
+                touching = [r for r in real if r["contacts"]]
+                assert touching, "the recorded hand should touch the mug in some frames"
+                # end on a frame in contact without closure: the indicator reads NO FORCE CLOSURE · n contacts
+                last_touch = next(i for i in range(len(real) - 1, -1, -1) if real[i]["contacts"])
+                stream(ws, recorded[0:240:4][last_touch : last_touch + 1], first_seq=1000)
+                text_open = wait_indicator(page, r"^NO FORCE CLOSURE · \d+ contacts?$")
+                page.screenshot(path=artifact("viewer_1_no_force_closure.png"))
+                pose1 = client.view.body_pose(palm_body)[0].copy()
+                finger1 = client.view.body_pose(finger_body)[0].copy()
+                assert np.linalg.norm(pose1 - pose0) > 0.01, "the palm node must move with the stream"
+                assert np.linalg.norm(finger1 - finger0) > 0.01
+                shot1 = page.screenshot()
+                # the same person's hand closing around the mug (its first frame's palm pose, K2J angles -> power grasp)
+                closing = closing_keypoints(recorded[0], 24)
+                closed = stream(ws, closing, first_seq=2000)
+                assert closed[-1]["force_closure"], closed[-1]
+                text_fc = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
+                n_contacts = len(closed[-1]["contacts"])
+                assert text_fc == f"FORCE CLOSURE · ε {closed[-1]['epsilon']:.3f} · {n_contacts} contacts"
+                assert text_fc != text_open
+                # every drawn body sits where the simulation that judged force closure has it
+                assert drawn_matches_sim(client, live), "the scene nodes must show the session's MuJoCo state"
+                page.screenshot(path=artifact("viewer_2_force_closure.png"))
+                shot2 = page.screenshot()
+                assert shot0 != shot1 != shot2  # the browser's picture changes with the stream
+
+                page.get_by_role("button", name="Capture", exact=True).click()
+                page.get_by_text(re.compile(r"Captured grasp #\d+")).wait_for(timeout=60_000)
+                captured = page.get_by_text(re.compile(r"Captured grasp #\d+")).inner_text()
+                assert re.search(r"lift test (PASSED|FAILED)", captured), captured
+                grasp_id = int(re.search(r"#(\d+)", captured).group(1))
+                page.screenshot(path=artifact("viewer_3_captured.png"))
+
+            page.get_by_role("button", name="Accept", exact=True).click()
+            deadline = time.monotonic() + 20
+            status = None
+            while time.monotonic() < deadline:
+                with session_scope(studio.state.engine, readonly=True) as s:
+                    g = get_grasp(s, grasp_id)
+                    status, reviewer, hand, obj = g.status, g.reviewer.name if g.reviewer else None, g.hand.name, \
+                        g.object.name
+                    fc, session_id = g.force_closure, g.session_id
+                if status == "accepted":
+                    break
+                time.sleep(0.2)
+            assert status == "accepted"
+            assert (reviewer, hand, obj, session_id) == ("rita", HAND, OBJECT, live.id)
+            assert fc is True
+            captures = gui_row(page, "Captures").locator("input[role=combobox]")
+            deadline = time.monotonic() + 10
+            while not captures.input_value().startswith(f"#{grasp_id} · accepted") and time.monotonic() < deadline:
+                time.sleep(0.1)
+            assert captures.input_value().startswith(f"#{grasp_id} · accepted · FC ε"), captures.input_value()
+            page.screenshot(path=artifact("viewer_4_accepted.png"))
+        finally:
+            browser.close()
+
+
+def test_signed_out_client_cannot_capture_or_accept(studio):
+    from playwright.sync_api import sync_playwright
+    from websockets.sync.client import connect
+
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Grasp
+    from annotation_db.queries import get_user, revoke_tokens
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    token = create_user(studio, "sam", "reviewer")
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            page.goto(studio.viewer_url)
+            # never signed in: every action is refused with the sign-in message
+            page.get_by_role("button", name="Start", exact=True).click(timeout=90_000)
+            page.get_by_text("sign in with your API token first").first.wait_for(timeout=10_000)
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_role("button", name="Accept", exact=True).click()
+            client = viewer_client(studio)
+            assert client.last_notification[2] is True and "sign in" in client.last_notification[1]
+            assert len(studio.state.sessions) == 0
+
+            # signed in, streaming, one capture; then signed out: capture and accept are refused
+            sign_in(page, studio.viewer_url, token)
+            choose(page, "Hand", HAND)
+            choose(page, "Object", OBJECT)
+            page.get_by_role("button", name="Start", exact=True).click()
+            page.get_by_text(re.compile(r"Session #\d+")).first.wait_for(timeout=30_000)
+            (live,) = studio.state.sessions.list()
+            client = viewer_client(studio)
+            with connect(studio.ws_url(live.id, token), open_timeout=10) as ws:
+                ws.recv(timeout=10)
+                stream(ws, recorded[0:20:4], first_seq=1)
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_text(re.compile(r"Captured grasp #\d+")).wait_for(timeout=60_000)
+            page.get_by_role("button", name="Sign out", exact=True).click()
+            page.get_by_text("Not signed in.").wait_for(timeout=10_000)
+            client.last_notification = None
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_text("sign in with your API token first").first.wait_for(timeout=10_000)
+            page.get_by_role("button", name="Accept", exact=True).click()
+            time.sleep(0.5)
+            page.screenshot(path=artifact("viewer_signed_out.png"))
+            with session_scope(studio.state.engine, readonly=True) as s:
+                grasps = s.query(Grasp).all()
+                assert [g.status for g in grasps] == ["pending"], "one capture, never accepted"
+                grasp_id = grasps[0].id
+
+            # a revoked token stops working on the next click, without signing out
+            sign_in(page, studio.viewer_url, token)
+            client = viewer_client(studio)
+            client.attach(live)
+            with session_scope(studio.state.engine) as s:
+                revoke_tokens(s, get_user(s, "sam"))
+            client.last_notification = None
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_text("this API token was revoked").first.wait_for(timeout=10_000)
+            with pytest.raises(Exception, match="revoked"):
+                from server.viewer import actions
+
+                actions.review(studio.state, client.token, grasp_id, "accept", 1)
+            with session_scope(studio.state.engine, readonly=True) as s:
+                assert [g.status for g in s.query(Grasp).all()] == ["pending"]
+        finally:
+            browser.close()

@@ -1,0 +1,161 @@
+// Webcam capture: getUserMedia -> MediaPipe Hands (npm @mediapipe/hands, served by the studio at /node_modules/...)
+// -> 21 world landmarks (metres, MediaPipe order) -> the session's WebSocket stream -> force closure shown back.
+"use strict";
+
+const MP_BASE = "/node_modules/@mediapipe/hands/";
+const BONES = [[0,1],[1,2],[2,3],[3,4],[0,5],[5,6],[6,7],[7,8],[5,9],[9,10],[10,11],[11,12],[9,13],[13,14],[14,15],[15,16],[13,17],[0,17],[17,18],[18,19],[19,20]];
+
+// State a test (or a curious user in the console) can read.
+const cap = window.ufgCapture = {
+  detections: 0, framesProcessed: 0, framesSent: 0, replies: 0, errors: [], lastReply: null, hello: null,
+  firstFrameMs: null, streaming: false,
+};
+let hands = null, ws = null, running = false, seq = 0, busy = false, t0 = 0;
+const latencies = [];
+
+function setStatus(id, text, ok) {
+  ufg.el(id + "-status").textContent = text;
+  const dot = ufg.el(id === "connection" ? "ws-dot" : id + "-dot");
+  if (dot) dot.className = "status-dot" + (ok === true ? " on" : ok === false ? " off" : "");
+}
+
+async function loadSessions() {
+  const select = ufg.el("session");
+  const wanted = new URLSearchParams(location.search).get("session");
+  let items = [];
+  try { items = (await ufg.api("/api/sessions")).items; } catch (e) { items = []; }
+  select.innerHTML = items.map(s => `<option value="${s.id}" data-handedness="${s.handedness}">#${s.id} ${ufg.escape(s.hand)} + ${ufg.escape(s.object)}</option>`).join("")
+    || `<option value="">no live session: start one on the dashboard</option>`;
+  if (wanted) select.value = wanted;
+  const opt = select.selectedOptions[0];
+  if (opt && opt.dataset.handedness) ufg.el("handedness").value = opt.dataset.handedness;
+}
+
+function drawResults(results) {
+  const canvas = ufg.el("overlay");
+  const ctx = canvas.getContext("2d");
+  ctx.save();
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  ctx.drawImage(results.image, 0, 0, canvas.width, canvas.height);
+  for (const lm of results.multiHandLandmarks || []) {
+    ctx.strokeStyle = "#e040c0"; ctx.lineWidth = 3;
+    for (const [a, b] of BONES) {
+      ctx.beginPath();
+      ctx.moveTo(lm[a].x * canvas.width, lm[a].y * canvas.height);
+      ctx.lineTo(lm[b].x * canvas.width, lm[b].y * canvas.height);
+      ctx.stroke();
+    }
+    ctx.fillStyle = "#ffd21e";
+    for (const p of lm) { ctx.beginPath(); ctx.arc(p.x * canvas.width, p.y * canvas.height, 4, 0, 2 * Math.PI); ctx.fill(); }
+  }
+  ctx.restore();
+}
+
+function onResults(results) {
+  cap.framesProcessed += 1;
+  if (cap.firstFrameMs === null) cap.firstFrameMs = performance.now() - t0;
+  setStatus("model", "running", true);
+  drawResults(results);
+  const world = (results.multiHandWorldLandmarks || [])[0];
+  if (!world) return;
+  cap.detections += 1;
+  if (ws && ws.readyState === WebSocket.OPEN) {
+    seq += 1;
+    ws.send(JSON.stringify({
+      seq, t: performance.now() / 1000, frame: "world", handedness: ufg.el("handedness").value,
+      keypoints: world.map(p => [p.x, p.y, p.z]),
+    }));
+    cap.framesSent += 1;
+  }
+}
+
+function onReply(msg) {
+  if (msg.hello) { cap.hello = msg.hello; return; }
+  cap.replies += 1;
+  cap.lastReply = msg;
+  if (msg.error) {
+    cap.errors.push(msg.error);
+    ufg.el("frame-error").textContent = `frame ${msg.seq}: ${msg.error.reason || msg.error.code}`;
+    return;
+  }
+  ufg.el("frame-error").textContent = "";
+  const n = (msg.contacts || []).length;
+  const ind = ufg.el("indicator");
+  ind.textContent = ufg.indicatorText(msg.force_closure, msg.epsilon, n);
+  ind.className = "indicator " + (msg.force_closure ? "fc" : "nofc");
+  latencies.push(msg.latency_ms); if (latencies.length > 100) latencies.shift();
+  const sorted = [...latencies].sort((a, b) => a - b);
+  const p50 = sorted[Math.floor(sorted.length / 2)] || 0;
+  ufg.el("stats").textContent = `${cap.replies} frames processed · server latency p50 ${p50.toFixed(2)} ms · dropped ${msg.dropped}`;
+}
+
+function connect(sessionId) {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const url = `${proto}//${location.host}/api/sessions/${sessionId}/stream?token=${encodeURIComponent(ufg.token())}`;
+  ws = new WebSocket(url);
+  setStatus("connection", "connecting…");
+  ws.onopen = () => { cap.streaming = true; setStatus("connection", `streaming to session #${sessionId}`, true); };
+  ws.onmessage = ev => { try { onReply(JSON.parse(ev.data)); } catch (e) { cap.errors.push({ code: "client", reason: String(e) }); } };
+  ws.onclose = ev => {
+    cap.streaming = false;
+    setStatus("connection", `closed (${ev.code}${ev.reason ? ": " + ev.reason : ""})`, false);
+  };
+  ws.onerror = () => setStatus("connection", "error", false);
+}
+
+async function frameLoop(video) {
+  if (!running) return;
+  if (!busy && video.readyState >= 2) {
+    busy = true;
+    try { await hands.send({ image: video }); }
+    catch (e) { cap.errors.push({ code: "mediapipe", reason: String(e) }); setStatus("model", "failed: " + e, false); }
+    busy = false;
+  }
+  if ("requestVideoFrameCallback" in video) video.requestVideoFrameCallback(() => frameLoop(video));
+  else requestAnimationFrame(() => frameLoop(video));
+}
+
+async function start() {
+  const sessionId = ufg.el("session").value;
+  if (!ufg.token()) { ufg.el("frame-error").textContent = "sign in first"; return; }
+  if (!sessionId) { ufg.el("frame-error").textContent = "no live session: start one on the dashboard or in the viewer"; return; }
+  ufg.el("start").disabled = true; ufg.el("stop").disabled = false;
+  const video = ufg.el("video");
+  try {
+    const stream = await navigator.mediaDevices.getUserMedia({ video: { width: 640, height: 360 }, audio: false });
+    video.srcObject = stream;
+    await video.play();
+    setStatus("camera", `${video.videoWidth}×${video.videoHeight}`, true);
+  } catch (e) {
+    setStatus("camera", "not available: " + e.message, false);
+    ufg.el("start").disabled = false; ufg.el("stop").disabled = true;
+    return;
+  }
+  if (!hands) {
+    setStatus("model", "loading the hand model…");
+    hands = new Hands({ locateFile: f => MP_BASE + f });
+    hands.setOptions({ maxNumHands: 1, modelComplexity: 1, minDetectionConfidence: 0.5, minTrackingConfidence: 0.5 });
+    hands.onResults(onResults);
+  }
+  connect(sessionId);
+  running = true; t0 = performance.now();
+  frameLoop(video);
+}
+
+function stop() {
+  running = false;
+  if (ws) ws.close(1000, "stopped");
+  const video = ufg.el("video");
+  if (video.srcObject) { video.srcObject.getTracks().forEach(t => t.stop()); video.srcObject = null; }
+  setStatus("camera", "off");
+  ufg.el("start").disabled = false; ufg.el("stop").disabled = true;
+}
+
+ufg.el("start").onclick = start;
+ufg.el("stop").onclick = stop;
+ufg.el("session").onchange = () => {
+  const opt = ufg.el("session").selectedOptions[0];
+  if (opt && opt.dataset.handedness) ufg.el("handedness").value = opt.dataset.handedness;
+};
+ufg.api("/api/health").then(h => { if (h.viewer_url) { ufg.el("viewer-link").href = h.viewer_url; ufg.el("viewer-link-2").href = h.viewer_url; } }).catch(() => {});
+ufg.signInBox(me => { if (me) loadSessions(); });

@@ -1,0 +1,73 @@
+// Shared helpers of the UFG Studio pages: the API token (kept in this browser's localStorage), authorised fetch,
+// and the force-closure indicator text (the same wording as the 3-D viewer).
+"use strict";
+
+const ufg = {
+  tokenKey: "ufg_token",
+  token() { return localStorage.getItem(this.tokenKey) || ""; },
+  setToken(t) { if (t) localStorage.setItem(this.tokenKey, t.trim()); else localStorage.removeItem(this.tokenKey); },
+
+  async api(path, options = {}) {
+    const headers = Object.assign({}, options.headers || {});
+    const token = this.token();
+    if (token) headers["Authorization"] = "Bearer " + token;
+    if (options.body && typeof options.body !== "string") {
+      headers["Content-Type"] = "application/json";
+      options = Object.assign({}, options, { body: JSON.stringify(options.body) });
+    }
+    const res = await fetch(path, Object.assign({}, options, { headers }));
+    const text = await res.text();
+    let data = null;
+    try { data = text ? JSON.parse(text) : null; } catch (e) { data = { detail: text }; }
+    if (!res.ok) {
+      const err = (data && (data.error || data.detail)) || {};
+      const message = typeof err === "string" ? err : (err.message || err.reason || JSON.stringify(err));
+      const e = new Error(`${res.status}: ${message}`);
+      e.status = res.status;
+      throw e;
+    }
+    return data;
+  },
+
+  contacts(n) { return n === 1 ? "1 contact" : `${n} contacts`; },
+
+  // "FORCE CLOSURE · ε 0.042 · 4 contacts" / "NO FORCE CLOSURE · 1 contact"
+  indicatorText(forceClosure, epsilon, nContacts) {
+    if (forceClosure === null || forceClosure === undefined) return "NO FRAME YET";
+    if (forceClosure) return `FORCE CLOSURE · ε ${Number(epsilon).toFixed(3)} · ${this.contacts(nContacts)}`;
+    return `NO FORCE CLOSURE · ${this.contacts(nContacts)}`;
+  },
+
+  el(id) { return document.getElementById(id); },
+
+  escape(s) {
+    return String(s).replace(/[&<>"']/g, c => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+  },
+
+  // Fill the header's sign-in area: shows the user, or a token box.
+  async signInBox(onChange) {
+    const box = this.el("signin");
+    const render = async () => {
+      let me = null;
+      if (this.token()) {
+        try { me = await this.api("/api/me"); } catch (e) { me = null; }
+      }
+      if (me) {
+        box.innerHTML = `<span id="signed-in-as">Signed in as <b>${this.escape(me.name)}</b> (${this.escape(me.role)})</span>
+          <button class="secondary" id="signout">Sign out</button>`;
+        this.el("signout").onclick = () => { this.setToken(""); render(); };
+      } else {
+        box.innerHTML = `<input id="token" type="password" placeholder="API token" size="28" autocomplete="off">
+          <button id="signin-button">Sign in</button> <span id="signin-error" class="error"></span>`;
+        this.el("signin-button").onclick = async () => {
+          this.setToken(this.el("token").value);
+          try { await this.api("/api/me"); render(); }
+          catch (e) { this.setToken(""); this.el("signin-error").textContent = e.message; }
+        };
+      }
+      if (onChange) onChange(me);
+    };
+    await render();
+  },
+};
+window.ufg = ufg;

@@ -1,0 +1,119 @@
+// Dashboard: counts by status / hand / category, live sessions, recent grasps, new session, exports.
+"use strict";
+
+const STATUSES = ["pending", "accepted", "rejected", "imported"];
+const dash = { hands: [], objects: [], me: null };
+
+async function total(query) {
+  const data = await ufg.api("/api/grasps?limit=1" + (query ? "&" + query : ""));
+  return data.total;
+}
+
+function fillCounts(tableId, rows) {
+  const body = ufg.el(tableId).querySelector("tbody");
+  body.innerHTML = rows.map(([name, n]) =>
+    `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n}</td></tr>`).join("");
+}
+
+function options(select, values) {
+  select.innerHTML = values.map(v => `<option value="${ufg.escape(v)}">${ufg.escape(v)}</option>`).join("");
+}
+
+async function loadCatalogue() {
+  const [hands, objects] = await Promise.all([ufg.api("/api/hands"), ufg.api("/api/objects")]);
+  dash.hands = hands.items.filter(h => !h.error).map(h => h.name);
+  dash.objects = objects.items.filter(o => !o.error);
+  const handChoices = [];
+  for (const h of dash.hands) { handChoices.push(h); if (!h.endsWith("_left") && !dash.hands.includes(h + "_left")) handChoices.push(h + "_left"); }
+  options(ufg.el("new-hand"), handChoices);
+  options(ufg.el("export-hand"), dash.hands);
+  options(ufg.el("new-object"), dash.objects.map(o => o.name));
+}
+
+async function loadCounts() {
+  fillCounts("by-status", await Promise.all(STATUSES.map(async s => [s, await total("status=" + s)])));
+  fillCounts("by-hand", await Promise.all(dash.hands.map(async h => [h, await total("hand=" + encodeURIComponent(h))])));
+  const cats = [...new Set(dash.objects.map(o => o.category))].sort();
+  fillCounts("by-category", await Promise.all(cats.map(async c => [c, await total("category=" + encodeURIComponent(c))])));
+}
+
+async function loadSessions() {
+  const data = await ufg.api("/api/sessions");
+  const body = ufg.el("sessions").querySelector("tbody");
+  body.innerHTML = data.items.map(s => {
+    const lf = s.last_frame ? ufg.indicatorText(s.last_frame.force_closure, s.last_frame.epsilon, s.last_frame.n_contacts) : "—";
+    return `<tr><td>${s.id}</td><td>${ufg.escape(s.owner)}</td><td>${ufg.escape(s.hand)}</td><td>${ufg.escape(s.object)}</td>
+      <td class="num">${s.frames_processed}</td><td>${ufg.escape(lf)}</td>
+      <td><a href="/capture.html?session=${s.id}">webcam</a></td></tr>`;
+  }).join("") || `<tr><td colspan="7" class="muted">no live session</td></tr>`;
+}
+
+async function loadRecent() {
+  const data = await ufg.api("/api/grasps?limit=15");
+  const body = ufg.el("recent").querySelector("tbody");
+  body.innerHTML = data.items.map(g => `<tr><td>${g.id}</td><td>${ufg.escape(g.hand)}</td><td>${ufg.escape(g.object)}</td>
+      <td>${g.status}</td><td>${g.force_closure ? "ε " + Number(g.epsilon).toFixed(3) : "no"}</td>
+      <td>${g.lift_passed === null ? "—" : (g.lift_passed ? "passed" : "failed")}</td>
+      <td>${ufg.escape(g.annotator || "")}</td><td>${ufg.escape((g.created_at || "").slice(0, 19))}</td></tr>`).join("")
+    || `<tr><td colspan="8" class="muted">no grasp yet</td></tr>`;
+}
+
+async function loadExports() {
+  if (!dash.me || !["admin", "reviewer"].includes(dash.me.role)) return;
+  const data = await ufg.api("/api/exports");
+  const body = ufg.el("exports").querySelector("tbody");
+  body.innerHTML = data.items.slice(0, 10).map(j => `<tr><td>${j.id}</td><td>${j.status}</td>
+      <td class="num">${j.rows_done ?? ""}/${j.rows_total ?? ""}</td><td>${ufg.escape(JSON.stringify(j.params))}</td>
+      <td>${j.status === "done" ? `<button class="secondary download" data-id="${j.id}">download</button>` : ufg.escape(j.error || "")}</td></tr>`).join("");
+  body.querySelectorAll("button.download").forEach(b => b.onclick = () => download(b.dataset.id));
+}
+
+async function download(id) {
+  const res = await fetch(`/api/exports/${id}/download`, { headers: { Authorization: "Bearer " + ufg.token() } });
+  if (!res.ok) { ufg.el("export-result").textContent = `download failed: ${res.status}`; return; }
+  const blob = await res.blob();
+  const a = document.createElement("a");
+  a.href = URL.createObjectURL(blob);
+  const cd = res.headers.get("content-disposition") || "";
+  a.download = (cd.match(/filename="?([^";]+)"?/) || [null, `export-${id}.zip`])[1];
+  a.click();
+}
+
+async function startExport(format) {
+  const status = ufg.el("export-status").value;
+  const statuses = status === "all" ? ["accepted", "pending", "imported"] : [status];
+  try {
+    const job = await ufg.api("/api/exports", { method: "POST", body: { hand: ufg.el("export-hand").value, format, statuses } });
+    ufg.el("export-result").textContent = `export #${job.id} ${job.status}`;
+    setTimeout(loadExports, 1000);
+  } catch (e) { ufg.el("export-result").textContent = e.message; }
+}
+
+async function startSession() {
+  const hand = ufg.el("new-hand").value;
+  const cal = ufg.el("new-calibration").value;
+  try {
+    const s = await ufg.api("/api/sessions", { method: "POST", body: {
+      hand, object: ufg.el("new-object").value, calibration: cal,
+      handedness: hand.endsWith("_left") ? "left" : "right", mode: "webcam" } });
+    ufg.el("new-session-result").innerHTML = `session #${s.id} started: <a href="/capture.html?session=${s.id}">open the webcam page</a>`;
+    loadSessions();
+  } catch (e) { ufg.el("new-session-result").textContent = e.message; }
+}
+
+async function refresh() {
+  ufg.el("dashboard-error").textContent = "";
+  try {
+    const health = await ufg.api("/api/health");
+    if (health.viewer_url) ufg.el("viewer-link").href = health.viewer_url;
+    if (!dash.me) { ufg.el("dashboard-error").textContent = "Sign in with your API token to see the studio."; return; }
+    if (!dash.hands.length) await loadCatalogue();
+    await Promise.all([loadCounts(), loadSessions(), loadRecent(), loadExports()]);
+    document.body.dataset.loaded = "1";
+  } catch (e) { ufg.el("dashboard-error").textContent = e.message; }
+}
+
+document.querySelectorAll("button.export").forEach(b => b.onclick = () => startExport(b.dataset.format));
+ufg.el("new-session").onclick = startSession;
+ufg.signInBox(me => { dash.me = me; refresh(); });
+setInterval(() => { if (dash.me) refresh(); }, 10000);

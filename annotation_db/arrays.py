@@ -102,7 +102,9 @@ def decode_array(blob: bytes | memoryview | None, copy: bool = True) -> np.ndarr
 
 
 def _shape_matches(got: tuple[int, ...], want: tuple[int | None, ...]) -> bool:
-    return len(got) == len(want) and all(w is None or g == w for g, w in zip(got, want))
+    if got == want:
+        return True
+    return len(got) == len(want) and None in want and all(w is None or g == w for g, w in zip(got, want))
 
 
 def as_float_array(

@@ -31,9 +31,7 @@ class DatabaseError(UserError):
     code = "database"
 
 
-@functools.lru_cache(maxsize=4096)
-def _dumps_names(names: tuple[str, ...]) -> str:
-    return json.dumps(list(names))
+_NAME_LIST_TEXT: dict[tuple, str] = {}
 
 
 _SCALARS = (str, int, float, bool, type(None))
@@ -56,9 +54,22 @@ def _loads_flat(text: str) -> tuple[tuple[str, object], ...] | None:
 
 
 def json_dumps(value) -> str:
-    """JSON for the JSON columns. Name lists (joint names, ...) repeat on every grasp row: their text is cached."""
-    if type(value) is list and len(value) <= 256 and all(type(v) is str for v in value):
-        return _dumps_names(tuple(value))
+    """JSON for the JSON columns. Name lists (joint names, ...) repeat on every grasp row: their text is cached.
+
+    A cached key only ever holds strings, and a string equals nothing but a string, so a hit is always exact.
+    """
+    if type(value) is list and len(value) <= 256:
+        key = tuple(value)
+        try:
+            return _NAME_LIST_TEXT[key]
+        except KeyError:
+            pass
+        except TypeError:  # unhashable elements
+            return json.dumps(value)
+        text = json.dumps(value)
+        if len(_NAME_LIST_TEXT) < 4096 and all(type(v) is str for v in value):
+            _NAME_LIST_TEXT[key] = text
+        return text
     return json.dumps(value)
 
 

@@ -258,3 +258,19 @@ def test_grasp_record_round_trip_exact(db_engine):
     assert back == replace(record, id=grasp_id, object_id=stored["object_id"], updated_at=back.updated_at)
     assert back.created_at == record.created_at
     assert stored["joint_values"].tobytes() == record.joint_values.tobytes()
+
+
+def test_json_cache_never_confuses_values():
+    from annotation_db.engine import json_dumps, json_loads
+
+    names = ["rh_FFJ4", "rh_FFJ3"]
+    assert json_dumps(names) == json_dumps(list(names)) == '["rh_FFJ4", "rh_FFJ3"]'
+    assert json_dumps([1, 1.0, True]) == "[1, 1.0, true]" and json_dumps([1, 1, 1]) == "[1, 1, 1]"
+    assert json_dumps([{"a": 1}]) == '[{"a": 1}]'
+    first = json_loads('["a", "b"]')
+    first.append("mutated")
+    assert json_loads('["a", "b"]') == ["a", "b"]  # cached values are copied out
+    flat = json_loads('{"mu": 0.5, "rays": 6}')
+    flat["mu"] = 9
+    assert json_loads('{"mu": 0.5, "rays": 6}') == {"mu": 0.5, "rays": 6}
+    assert json_loads(b'{"nested": {"x": [1]}}') == {"nested": {"x": [1]}}

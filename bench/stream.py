@@ -1,0 +1,228 @@
+"""Live stream benchmark: the 621 real recorded frames through a real studio server (uvicorn on 127.0.0.1, real
+SQLite, the WebSocket stream, K2J -> JAM -> RTJ -> 8 MuJoCo steps -> contacts -> force closure), measured by the
+Python stream client (round trip: frame sent -> reply received).
+
+Cases (one JSON line each):
+- ``single, full speed``: one session, each frame sent when the previous reply arrived (frames/s);
+- ``single, 60 Hz``: one session paced at 60 frames/s (p50 and p99 round trip, ms);
+- ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms).
+
+Baseline: ``FramePipeline.process`` on the same frames in this process (no network, no server), so ``ratio`` shows
+what the server adds. Targets: >= 500 frames/s single; p99 <= 5 ms at 60 Hz single; p99 <= 10 ms with 4 sessions.
+
+Extending it (e.g. "with one browser watching the viewer"): write a function ``case(studio) -> list[dict]`` and
+append it to :data:`CASES` (or pass ``--viewer`` to start the viser viewer inside the server for every case);
+``Studio`` gives the URL, a token and ``new_stream()``.
+
+    .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60] [--hand inspire] [--viewer]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+RECORDING = Path(os.environ.get("UFG_SHARED_DATA", ROOT.parent / "shared" / "data")) / "human" / \
+    "recorded_keypoints" / "human_joint_right.npy"
+
+
+@dataclass
+class Studio:
+    url: str
+    token: str
+    app: object  # None: the server runs in its own process
+    hand: str
+    obj: str
+    frames: np.ndarray
+    baseline_fps: float
+    baseline_p50_ms: float
+    baseline_p99_ms: float
+
+    def client(self):
+        from server.client import StudioClient
+
+        return StudioClient(self.url, self.token)
+
+    def new_stream(self):
+        """A fresh session and an open stream to it: ``(client, session_id, stream)``."""
+        client = self.client()
+        sid = client.create_session(self.hand, self.obj)["id"]
+        return client, sid, client.stream(sid)
+
+
+def line(case: str, value: float, unit: str, baseline: float | None, baseline_name: str | None, target: str,
+         rate: bool, **extra) -> dict:
+    ratio = None
+    if baseline:
+        ratio = round(value / baseline if rate else baseline / value, 4) if value else None
+    return {"bench": "stream", "case": case, "value": round(value, 4), "unit": unit,
+            "baseline": None if baseline is None else round(baseline, 4), "baseline_name": baseline_name,
+            "ratio": ratio, "target": target, **extra}
+
+
+BASELINE = "FramePipeline.process in-process, same frames (no server, no network)"
+
+
+def case_single_max(studio: Studio) -> list[dict]:
+    from server.client import replay
+
+    client, sid, stream = studio.new_stream()
+    with stream:
+        replay(stream, studio.frames[:60], rate=None)  # warm-up
+        stats = replay(stream, studio.frames, rate=None, start_seq=1000)
+    client.close_session(sid)
+    return [line("single session, full speed", stats.rate, "frames/s", studio.baseline_fps, BASELINE,
+                 ">= 500 frames/s", rate=True, p50_ms=round(stats.percentile(50), 4),
+                 server_p50_ms=round(stats.percentile(50, server=True), 4), frames=stats.replies)]
+
+
+def case_single_60(studio: Studio) -> list[dict]:
+    from server.client import replay
+
+    client, sid, stream = studio.new_stream()
+    with stream:
+        replay(stream, studio.frames[:30], rate=None)
+        stats = replay(stream, studio.frames, rate=60, start_seq=1000)
+    client.close_session(sid)
+    return [
+        line("single session, 60 Hz, p50", stats.percentile(50), "ms", studio.baseline_p50_ms, BASELINE, "-",
+             rate=False, frames=stats.replies, dropped=stats.dropped),
+        line("single session, 60 Hz, p99", stats.percentile(99), "ms", studio.baseline_p99_ms, BASELINE,
+             "<= 5 ms", rate=False, frames=stats.replies, dropped=stats.dropped,
+             server_p99_ms=round(stats.percentile(99, server=True), 4)),
+    ]
+
+
+def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
+    from server.client import replay
+
+    opened = [studio.new_stream() for _ in range(n)]
+    for _, _, stream in opened:
+        replay(stream, studio.frames[:30], rate=None)
+    results: list = [None] * n
+
+    def run(i: int) -> None:
+        results[i] = replay(opened[i][2], studio.frames, rate=60, start_seq=1000)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for client, sid, stream in opened:
+        stream.close()
+        client.close_session(sid)
+    lat = np.concatenate([r.latency_ms for r in results])
+    dropped = sum(r.dropped for r in results)
+    return [
+        line(f"{n} sessions, 60 Hz each, p50", float(np.percentile(lat, 50)), "ms", studio.baseline_p50_ms,
+             BASELINE, "-", rate=False, frames=int(lat.size), dropped=dropped),
+        line(f"{n} sessions, 60 Hz each, p99", float(np.percentile(lat, 99)), "ms", studio.baseline_p99_ms,
+             BASELINE, "<= 10 ms", rate=False, frames=int(lat.size), dropped=dropped),
+    ]
+
+
+CASES: dict[str, Callable[[Studio], list[dict]]] = {
+    "single_max": case_single_max,
+    "single_60": case_single_60,
+    "multi_60": case_multi_60,
+}
+
+
+def baseline(frames: np.ndarray, hand: str, obj: str) -> tuple[float, float, float]:
+    from server.api.sessions import build_pipeline
+
+    pipe = build_pipeline(hand, obj)
+    for kp in frames[:60]:
+        pipe.process(kp)
+    pipe = build_pipeline(hand, obj)
+    times = []
+    t0 = time.perf_counter()
+    for kp in frames:
+        t = time.perf_counter()
+        pipe.process(kp)
+        times.append((time.perf_counter() - t) * 1e3)
+    wall = time.perf_counter() - t0
+    return len(frames) / wall, float(np.percentile(times, 50)), float(np.percentile(times, 99))
+
+
+@contextlib.contextmanager
+def running_server(data: Path, viewer: bool):
+    """``ufg serve`` in its own process (as deployed: the client's threads do not share its GIL) on a fresh data
+    folder; yields ``(url, admin token)`` and stops it by its pid."""
+    from server.api.server import free_port
+
+    port = free_port()
+    env = {**os.environ, "UFG_DATA_DIR": str(data)}
+    env.pop("UFG_DATABASE_URL", None)
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning"]
+    if not viewer:
+        cmd.append("--no-viewer")
+    log = data / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    try:
+        import httpx
+
+        deadline = time.monotonic() + 120
+        while True:
+            if proc.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError(f"ufg serve did not start:\n{log.read_text()}")
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.1)
+        token = re.search(r"shown only this once:\s+(ufg_\S+)", log.read_text()).group(1)
+        yield f"http://127.0.0.1:{port}", token
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(30)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated: {', '.join(CASES)}")
+    parser.add_argument("--hand", default="inspire")
+    parser.add_argument("--object", default="bottle_small")
+    parser.add_argument("--viewer", action="store_true", help="start the viser viewer inside the server")
+    args = parser.parse_args(argv)
+    if not RECORDING.is_file():
+        print(f"real recording not found at {RECORDING} (set UFG_SHARED_DATA)", file=sys.stderr)
+        return 2
+    frames = np.load(RECORDING)
+    fps, p50, p99 = baseline(frames, args.hand, args.object)
+    with tempfile.TemporaryDirectory(prefix="ufg-bench-stream-") as data, running_server(Path(data), args.viewer) as (
+        url,
+        token,
+    ):
+        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99)
+        for name in args.cases.split(","):
+            for result in CASES[name.strip()](studio):
+                print(json.dumps(result), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -274,3 +274,27 @@ def test_json_cache_never_confuses_values():
     flat["mu"] = 9
     assert json_loads('{"mu": 0.5, "rays": 6}') == {"mu": 0.5, "rays": 6}
     assert json_loads(b'{"nested": {"x": [1]}}') == {"nested": {"x": [1]}}
+
+
+def test_sessions_link_grasps_and_calibration(db_engine):
+    rng = np.random.default_rng(2)
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 1})
+        q.add_calibration(s, "shadow", {"W": "fitted"}, sample_count=12, activate=True)
+        session = q.create_session(
+            s, lib.annotator, "shadow", "mug_00", mode="recording", meta={"file": "a.json"}
+        )
+        for rec in synthetic_records(rng, lib, 3, status="pending"):
+            q.add_grasp(s, rec, annotator=lib.annotator, session_id=session.id)
+        q.add_grasp(s, next(synthetic_records(rng, lib, 1)))
+        sid, cal_id = session.id, q.active_calibration(s, "shadow").id
+    with session_scope(db_engine) as s:
+        row = q.end_session(s, sid)
+        assert row.calibration_id == cal_id and row.ended_at is not None and row.mode == "recording"
+        page = q.list_grasps(s, session_id=sid)
+        assert page.total == 3 and all(g.session_id == sid for g in page.items)
+        assert all(q.grasp_to_record(g)["annotator"] == "ann" for g in page.items)
+        with pytest.raises(NotFoundError):
+            q.end_session(s, 999)
+        with pytest.raises(NotFoundError):
+            q.create_session(s, lib.annotator, "shadow", "no_object")

@@ -59,8 +59,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument(
         "--pose",
         default="",
-        help="power-grasp parameters K=V,...: axis_x (m, along the fingers from "
-        "the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), thumb_up (0/1)",
+        help="power-grasp parameters K=V,... on top of the tabled pose for the hand and object: axis_x (m, along "
+        "the fingers from the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), "
+        "thumb_up (0/1), standoff (m)",
     )
     g.add_argument("--search", action="store_true", help="try the candidate poses until one passes")
     g.add_argument("--table", action="store_true")
@@ -192,7 +193,14 @@ def _first_valid(pipe: Any, frames: np.ndarray, handedness: str) -> tuple[np.nda
 
 def cmd_grasp(args: argparse.Namespace) -> int:
     from server.sim.capture import record_from_state
-    from server.sim.grasps import GraspOutcome, execute_grasp, find_power_grasp, judge, power_grasp
+    from server.sim.grasps import (
+        GraspOutcome,
+        execute_grasp,
+        find_power_grasp,
+        judge,
+        power_grasp,
+        tabled_pose,
+    )
     from server.sim.scene import build_scene
 
     params = _parse_pose(args.pose)
@@ -201,7 +209,7 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     if args.search and not params:
         outcome = find_power_grasp(scene)
     else:
-        grasp = power_grasp(scene, **params)
+        grasp = power_grasp(scene, **{**tabled_pose(scene), **params})
         run = execute_grasp(scene, grasp)
         quality, lift = judge(scene, run)
         outcome = GraspOutcome(grasp, run, quality, lift)

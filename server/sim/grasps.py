@@ -403,6 +403,7 @@ def power_grasp(
             "radius": target.radius,
             "height": float(height or -1.0),
             "thumb_abduction": float(thumb_abduction),
+            "thumb_up": float(bool(thumb_up)),
             **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()},
         },
     )
@@ -413,10 +414,14 @@ def approach_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     across it (world ``R (3,3), T (3,)``): the tabled pose for the hand and object when there is one. The
     pipeline anchors a recording's first frame here, so a hand that closes in front of the camera closes around
     the object."""
-    table = GRASP_TABLE.get(scene.hand.name.removesuffix("_left"), {})
-    params = table.get(scene.obj.name) or table.get(scene.obj.category) or {}
-    g = power_grasp(scene, **params)
+    g = power_grasp(scene, **tabled_pose(scene))
     return g.palm_R, g.palm_T
+
+
+def tabled_pose(scene: Scene) -> dict[str, Any]:
+    """The :data:`GRASP_TABLE` pose for the scene's hand (or its right twin) and object (or category); ``{}`` if none."""
+    table = GRASP_TABLE.get(scene.hand.name.removesuffix("_left"), {})
+    return dict(table.get(scene.obj.name) or table.get(scene.obj.category) or {})
 
 
 def actuator_fingers(scene: Scene) -> list[str]:

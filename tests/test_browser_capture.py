@@ -1,0 +1,134 @@
+"""Browser test of the webcam capture page: chromium's fake camera plays a short clip of the real hand video, the
+page's MediaPipe Hands (npm @mediapipe/hands, served by the studio, no network) finds the hand, and the session's
+WebSocket receives keypoint frames whose K2J angles are valid.
+
+On 2 CPU cores the first MediaPipe frame takes ~3.5-5.5 s, then ~440 ms per frame (STACK_NOTES): the test waits for a
+handful of frames, not for the clip to end.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+from browser_fixtures import (  # noqa: F401
+    artifact,
+    create_user,
+    launch_chromium,
+    mediapipe_package,
+    studio_fixture,
+    video_clip_y4m,
+)
+from conftest import require_shared
+
+pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
+
+FRAMES_WANTED = 4
+
+
+def test_capture_page_streams_valid_keypoints(studio, tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    from server.api.sessions import KeypointFrame
+    from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
+
+    mediapipe_package()
+    video = require_shared("human", "hand_video", "human_hand_video.mp4")
+    clip = video_clip_y4m(video, tmp_path / "hand.y4m", n_frames=40, start=0, size=(640, 360), step=3)
+    assert clip.stat().st_size == 40 * (6 + 640 * 360 * 3 // 2) + len(
+        clip.read_bytes().split(b"\n", 1)[0]
+    ) + 1, "y4m: header + 40 x (FRAME\\n + 4:2:0 planes)"
+
+    token = create_user(studio, "ana", "annotator")
+    reply = httpx.post(f"{studio.url}/api/sessions", headers={"Authorization": f"Bearer {token}"},
+                       json={"hand": "inspire", "object": "mug_small", "handedness": "right"}, timeout=60)
+    assert reply.status_code == 201, reply.text
+    live = studio.state.sessions.get(reply.json()["id"])
+    received: list = []
+    got = threading.Event()
+
+    def on_update(update) -> None:
+        received.append(update)
+        if sum(1 for u in received if u.result.ok) >= FRAMES_WANTED:
+            got.set()
+
+    unsubscribe = live.subscribe(on_update)
+    requests: list[str] = []
+    with sync_playwright() as p:
+        browser = launch_chromium(p, [
+            "--use-fake-device-for-media-stream",
+            "--use-fake-ui-for-media-stream",
+            f"--use-file-for-fake-video-capture={clip}",
+        ])
+        try:
+            context = browser.new_context(viewport={"width": 1280, "height": 800})
+            page = context.new_page()
+            page.on("request", lambda r: requests.append(r.url))
+            console: list[str] = []
+            page.on("console", lambda m: console.append(f"{m.type}: {m.text}"))
+            page.goto(f"{studio.url}/capture.html")
+            page.evaluate("t => localStorage.setItem('ufg_token', t)", token)
+            page.goto(f"{studio.url}/capture.html?session={live.id}")
+            page.locator("#signed-in-as").wait_for(timeout=15_000)
+            page.locator(f"#session option[value='{live.id}']").wait_for(state="attached", timeout=15_000)
+            page.click("#start")
+            t0 = time.monotonic()
+            assert got.wait(120), (
+                f"the server got {len(received)} frames; page state "
+                f"{page.evaluate('() => window.ufgCapture')}; console {console[-10:]}"
+            )
+            elapsed = time.monotonic() - t0
+            page.wait_for_function("() => window.ufgCapture.replies >= 2", timeout=30_000)
+            state = page.evaluate("() => window.ufgCapture")
+            page.screenshot(path=artifact("capture_page.png"))
+            indicator = page.locator("#indicator").inner_text()
+            connection = page.locator("#connection-status").inner_text()
+            # the landmarks are drawn over the video: the overlay has magenta bone pixels
+            magenta = page.evaluate(
+                """() => { const c = document.getElementById('overlay'); const d = c.getContext('2d')
+                    .getImageData(0, 0, c.width, c.height).data; let n = 0;
+                    for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i+1] < 90 && d[i+2] > 170) n++;
+                    return n; }"""
+            )
+        finally:
+            browser.close()
+            unsubscribe()
+
+    # MediaPipe ran in the page, detected the hand, and sent world landmarks
+    assert state["detections"] >= FRAMES_WANTED and state["framesSent"] >= FRAMES_WANTED, state
+    assert state["hello"]["hand"] == "inspire"
+    assert not state["errors"], state["errors"]
+    assert magenta > 200, "hand landmarks drawn on the overlay"
+    assert connection.startswith(f"streaming to session #{live.id}")
+    assert indicator.startswith(("NO FORCE CLOSURE · ", "FORCE CLOSURE · ε ")), indicator
+    # everything the page loaded came from the studio itself (MediaPipe's wasm and models included)
+    assert requests and all(u.startswith((studio.url, "data:", "blob:")) for u in requests), [
+        u for u in requests if not u.startswith(studio.url)
+    ]
+    assert any(u.endswith("hand_landmark_full.tflite") for u in requests)
+
+    # the server received real hand keypoints: K2J accepted them, angles finite and anatomically plausible
+    ok = [u for u in received if u.result.ok]
+    assert len(ok) >= FRAMES_WANTED
+    for u in ok:
+        frame: KeypointFrame = u.frame
+        assert frame.frame == "world" and frame.handedness == "right"
+        kp = frame.keypoints
+        assert kp.shape == (21, 3) and np.all(np.isfinite(kp))
+        wrist_to_middle = np.linalg.norm(kp[9] - kp[0])
+        assert 0.05 < wrist_to_middle < 0.15, f"MediaPipe world landmarks are metres: {wrist_to_middle}"
+        angles = u.result.angles
+        assert angles.shape == (len(HUMAN_JOINT_NAMES),) and np.all(np.isfinite(angles))
+        slack = np.radians(25)
+        assert np.all(angles >= ANATOMICAL_RANGES[:, 0] - slack) and np.all(angles <= ANATOMICAL_RANGES[:, 1] + slack), (
+            dict(zip(HUMAN_JOINT_NAMES, np.degrees(angles).round(1), strict=True))
+        )
+    # the hand moves between frames of the clip (the page streams the video, not a frozen first frame)
+    spread = np.ptp(np.array([u.result.angles for u in ok]), axis=0).max()
+    assert spread > np.radians(1), spread
+    print(f"capture page: {len(ok)} frames in {elapsed:.1f} s, first MediaPipe frame "
+          f"{state['firstFrameMs'] / 1000:.1f} s after start")
+

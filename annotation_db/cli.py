@@ -2,7 +2,8 @@
 
 - ``ufg db upgrade [--revision REV]`` creates or migrates the database at ``UFG_DATABASE_URL`` (default
   ``<UFG_DATA_DIR>/ufg.sqlite3``); ``ufg db downgrade [--revision -1]``; ``ufg db current``; ``ufg db history``;
-  ``ufg db create-user NAME --role admin|reviewer|annotator`` (prints the API token once).
+  ``ufg db create-user NAME --role admin|reviewer|annotator`` (prints the API token once); ``ufg db check-files``
+  (verifies every stored file's SHA-256).
 - ``ufg export --hand H [--category C] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
   --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
 - ``ufg import dexfuncgrasp DIR [--hand shadow]``.
@@ -47,6 +48,9 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_current)
     p = dbsub.add_parser("history", help="list the migrations")
     p.set_defaults(func=cmd_history)
+    p = dbsub.add_parser("check-files", help="verify the SHA-256 of every file in the file store")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_check_files)
     p = dbsub.add_parser("create-user", help="add a user and print their first API token")
     p.add_argument("name")
     p.add_argument("--role", required=True, choices=("admin", "reviewer", "annotator"))
@@ -116,6 +120,25 @@ def cmd_history(args: argparse.Namespace) -> int:
 
     for rev, down, doc in history():
         print(f"{rev} (after {down or 'empty'}): {doc.splitlines()[0] if doc else ''}")
+    return 0
+
+
+def cmd_check_files(args: argparse.Namespace) -> int:
+    from annotation_db.filestore import FileStore
+    from annotation_db.queries import verify_files
+    from server.core.config import get_settings
+
+    engine = _engine(args)
+    check_migrated(engine)
+    store = FileStore(get_settings().file_store)
+    with session_scope(engine, readonly=True) as s:
+        bad = verify_files(s, store)
+    if bad:
+        raise UserError(
+            f"{len(bad)} stored files are missing or corrupt in {store.root}: {', '.join(bad[:5])}",
+            code="checksum",
+        )
+    print(f"all stored files match their SHA-256 ({store.root})")
     return 0
 
 

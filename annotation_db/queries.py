@@ -164,6 +164,10 @@ def get_user(session: Session, name_or_id: str | int) -> User:
     return user
 
 
+def list_users(session: Session) -> list[User]:
+    return list(session.scalars(sa.select(User).order_by(User.name)))
+
+
 def require_role(user: User, *roles: str) -> None:
     if user.role not in roles:
         raise ForbiddenError(
@@ -230,6 +234,15 @@ def store_file(
         session.add(row)
         session.flush()
     return row
+
+
+def verify_files(session: Session, store: FileStore) -> list[str]:
+    """SHA-256 of every registered file that is missing from the store or whose bytes no longer match."""
+    return [
+        sha
+        for sha in session.scalars(sa.select(StoredFile.sha256).order_by(StoredFile.sha256))
+        if not store.verify(sha)
+    ]
 
 
 # --------------------------------------------------------------------------------------------------- hands
@@ -381,6 +394,15 @@ def activate_calibration(
     return cal
 
 
+def list_calibrations(session: Session, hand: Hand | str) -> list[Calibration]:
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    return list(
+        session.scalars(
+            sa.select(Calibration).where(Calibration.hand_id == hand.id).order_by(Calibration.version)
+        )
+    )
+
+
 def active_calibration(session: Session, hand: Hand | str) -> Calibration | None:
     hand = get_hand(session, hand) if isinstance(hand, str) else hand
     return session.scalar(
@@ -445,6 +467,21 @@ def register_object(
     session.flush()
     audit(session, actor, "object.register", "object", obj.id, {"name": name, "category": category})
     return obj
+
+
+def list_objects(session: Session, category: str | None = None) -> list[GraspObject]:
+    query = (
+        sa.select(GraspObject)
+        .join(Category, Category.id == GraspObject.category_id)
+        .order_by(GraspObject.name)
+    )
+    if category:
+        query = query.where(Category.name == category)
+    return list(session.scalars(query.options(selectinload(GraspObject.category))))
+
+
+def list_categories(session: Session) -> list[Category]:
+    return list(session.scalars(sa.select(Category).order_by(Category.name)))
 
 
 def get_object(session: Session, name: str) -> GraspObject:

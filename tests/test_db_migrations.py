@@ -74,7 +74,7 @@ def test_data_survives_a_downgrade_and_upgrade(db_url):
         engine.dispose()
 
 
-def test_cli_db_commands(tmp_path, capsys):
+def test_cli_db_commands(tmp_path, capsys, ufg_env):
     url = f"sqlite:///{tmp_path / 'cli.sqlite3'}"
     assert main(["db", "current", "--db", url]) == 0
     assert "none (empty database)" in capsys.readouterr().out
@@ -103,3 +103,5 @@ def test_cli_db_commands(tmp_path, capsys):
     engine.dispose()
     assert main(["db", "create-user", "root", "--role", "admin", "--db", url]) == 2
     assert "already exists" in capsys.readouterr().err
+    assert main(["db", "check-files", "--db", url]) == 0
+    assert "all stored files match" in capsys.readouterr().out

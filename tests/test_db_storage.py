@@ -298,3 +298,28 @@ def test_sessions_link_grasps_and_calibration(db_engine):
             q.end_session(s, 999)
         with pytest.raises(NotFoundError):
             q.create_session(s, lib.annotator, "shadow", "no_object")
+
+
+def test_listings_and_file_verification(db_engine, tmp_path):
+    store = FileStore(tmp_path / "files")
+    with session_scope(db_engine) as s:
+        q.register_hand(
+            s, "h", joint_names=["a"], files={"h.xml": b"<mujoco/>"}, model_path="h.xml", store=store
+        )
+        q.register_object(s, "cup", "mug", mesh=b"v 0 0 0\n", mesh_name="cup.obj", store=store)
+        q.register_object(s, "blade", "knife")
+        q.add_calibration(s, "h", {}, activate=True)
+        q.add_calibration(s, "h", {})
+        q.create_user(s, "zed", "reviewer")
+        q.create_user(s, "amy", "annotator")
+    with session_scope(db_engine) as s:
+        assert [o.name for o in q.list_objects(s)] == ["blade", "cup"]
+        assert [(o.name, o.category.name) for o in q.list_objects(s, category="mug")] == [("cup", "mug")]
+        assert [c.name for c in q.list_categories(s)] == ["knife", "mug"]
+        assert [(c.version, c.active) for c in q.list_calibrations(s, "h")] == [(1, True), (2, False)]
+        assert [u.name for u in q.list_users(s)] == ["amy", "zed"]
+        assert [h.name for h in q.list_hands(s)] == ["h"]
+        assert q.verify_files(s, store) == []
+        mesh_sha = q.get_object(s, "cup").mesh_sha256
+        store.path_for(mesh_sha).write_bytes(b"corrupted")
+        assert q.verify_files(s, store) == [mesh_sha]

@@ -410,12 +410,20 @@ def power_grasp(
 
 
 def approach_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
-    """Where a power grasp of the scene's object closes: the palm facing the part at grasping distance, fingers
-    across it (world ``R (3,3), T (3,)``): the tabled pose for the hand and object when there is one. The
+    """Where a power grasp of the scene's object closes: the palm facing the part, fingers across it, the palm
+    :data:`APPROACH_CLEARANCE` clear of it (world ``R (3,3), T (3,)``): the tabled pose for the hand and object when
+    there is one. The
     pipeline anchors a recording's first frame here, so a hand that closes in front of the camera closes around
     the object."""
-    g = power_grasp(scene, **tabled_pose(scene))
+    pose = tabled_pose(scene)
+    pose["gap"] = max(float(pose.get("gap", 0.0)), APPROACH_CLEARANCE)
+    g = power_grasp(scene, **pose)
     return g.palm_R, g.palm_T
+
+
+#: Clearance (m) between the palm and the part at :func:`approach_pose`: the palm starts just clear of the object
+#: (no interpenetration on the first frame); closing the fingers still wraps it.
+APPROACH_CLEARANCE = 0.005
 
 
 def tabled_pose(scene: Scene) -> dict[str, Any]:

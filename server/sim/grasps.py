@@ -660,6 +660,7 @@ GRASP_TABLE: dict[str, dict[str, dict[str, Any]]] = {
         "spray_bottle_small": {"axis_x": 0.0408, "gap": -0.012, "thumb_abduction": -1.3},
     },
     "shadow": {
+        "spray_bottle_large": {"axis_x": 0.0239, "gap": -0.012, "height": 0.8, "thumb_abduction": -0.7},
         "bottle_large": {"axis_x": 0.0423, "gap": -0.012, "height": 0.8, "thumb_abduction": -1.3},
         "bottle_small": {"axis_x": 0.0343, "gap": -0.006, "thumb_abduction": -1.3, "height": 0.65},
         "drill_small": {"axis_x": 0.037, "gap": 0.002, "thumb_abduction": -0.2},

@@ -39,8 +39,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-RECORDING = Path(os.environ.get("UFG_SHARED_DATA", ROOT.parent / "shared" / "data")) / "human" / \
-    "recorded_keypoints" / "human_joint_right.npy"
+RECORDING = (
+    Path(os.environ.get("UFG_SHARED_DATA", ROOT.parent / "shared" / "data"))
+    / "human"
+    / "recorded_keypoints"
+    / "human_joint_right.npy"
+)
 
 
 @dataclass
@@ -67,14 +71,30 @@ class Studio:
         return client, sid, client.stream(sid)
 
 
-def line(case: str, value: float, unit: str, baseline: float | None, baseline_name: str | None, target: str,
-         rate: bool, **extra) -> dict:
+def line(
+    case: str,
+    value: float,
+    unit: str,
+    baseline: float | None,
+    baseline_name: str | None,
+    target: str,
+    rate: bool,
+    **extra,
+) -> dict:
     ratio = None
     if baseline:
         ratio = round(value / baseline if rate else baseline / value, 4) if value else None
-    return {"bench": "stream", "case": case, "value": round(value, 4), "unit": unit,
-            "baseline": None if baseline is None else round(baseline, 4), "baseline_name": baseline_name,
-            "ratio": ratio, "target": target, **extra}
+    return {
+        "bench": "stream",
+        "case": case,
+        "value": round(value, 4),
+        "unit": unit,
+        "baseline": None if baseline is None else round(baseline, 4),
+        "baseline_name": baseline_name,
+        "ratio": ratio,
+        "target": target,
+        **extra,
+    }
 
 
 BASELINE = "FramePipeline.process in-process, same frames (no server, no network)"
@@ -88,9 +108,20 @@ def case_single_max(studio: Studio) -> list[dict]:
         replay(stream, studio.frames[:60], rate=None)  # warm-up
         stats = replay(stream, studio.frames, rate=None, start_seq=1000)
     client.close_session(sid)
-    return [line("single session, full speed", stats.rate, "frames/s", studio.baseline_fps, BASELINE,
-                 ">= 500 frames/s", rate=True, p50_ms=round(stats.percentile(50), 4),
-                 server_p50_ms=round(stats.percentile(50, server=True), 4), frames=stats.replies)]
+    return [
+        line(
+            "single session, full speed",
+            stats.rate,
+            "frames/s",
+            studio.baseline_fps,
+            BASELINE,
+            ">= 500 frames/s",
+            rate=True,
+            p50_ms=round(stats.percentile(50), 4),
+            server_p50_ms=round(stats.percentile(50, server=True), 4),
+            frames=stats.replies,
+        )
+    ]
 
 
 def case_single_60(studio: Studio) -> list[dict]:
@@ -102,11 +133,29 @@ def case_single_60(studio: Studio) -> list[dict]:
         stats = replay(stream, studio.frames, rate=60, start_seq=1000)
     client.close_session(sid)
     return [
-        line("single session, 60 Hz, p50", stats.percentile(50), "ms", studio.baseline_p50_ms, BASELINE, "-",
-             rate=False, frames=stats.replies, dropped=stats.dropped),
-        line("single session, 60 Hz, p99", stats.percentile(99), "ms", studio.baseline_p99_ms, BASELINE,
-             "<= 5 ms", rate=False, frames=stats.replies, dropped=stats.dropped,
-             server_p99_ms=round(stats.percentile(99, server=True), 4)),
+        line(
+            "single session, 60 Hz, p50",
+            stats.percentile(50),
+            "ms",
+            studio.baseline_p50_ms,
+            BASELINE,
+            "-",
+            rate=False,
+            frames=stats.replies,
+            dropped=stats.dropped,
+        ),
+        line(
+            "single session, 60 Hz, p99",
+            stats.percentile(99),
+            "ms",
+            studio.baseline_p99_ms,
+            BASELINE,
+            "<= 5 ms",
+            rate=False,
+            frames=stats.replies,
+            dropped=stats.dropped,
+            server_p99_ms=round(stats.percentile(99, server=True), 4),
+        ),
     ]
 
 
@@ -132,10 +181,28 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
     lat = np.concatenate([r.latency_ms for r in results])
     dropped = sum(r.dropped for r in results)
     return [
-        line(f"{n} sessions, 60 Hz each, p50", float(np.percentile(lat, 50)), "ms", studio.baseline_p50_ms,
-             BASELINE, "-", rate=False, frames=int(lat.size), dropped=dropped),
-        line(f"{n} sessions, 60 Hz each, p99", float(np.percentile(lat, 99)), "ms", studio.baseline_p99_ms,
-             BASELINE, "<= 10 ms", rate=False, frames=int(lat.size), dropped=dropped),
+        line(
+            f"{n} sessions, 60 Hz each, p50",
+            float(np.percentile(lat, 50)),
+            "ms",
+            studio.baseline_p50_ms,
+            BASELINE,
+            "-",
+            rate=False,
+            frames=int(lat.size),
+            dropped=dropped,
+        ),
+        line(
+            f"{n} sessions, 60 Hz each, p99",
+            float(np.percentile(lat, 99)),
+            "ms",
+            studio.baseline_p99_ms,
+            BASELINE,
+            "<= 10 ms",
+            rate=False,
+            frames=int(lat.size),
+            dropped=dropped,
+        ),
     ]
 
 
@@ -213,9 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     frames = np.load(RECORDING)
     fps, p50, p99 = baseline(frames, args.hand, args.object)
-    with tempfile.TemporaryDirectory(prefix="ufg-bench-stream-") as data, running_server(Path(data), args.viewer) as (
-        url,
-        token,
+    with (
+        tempfile.TemporaryDirectory(prefix="ufg-bench-stream-") as data,
+        running_server(Path(data), args.viewer) as (
+            url,
+            token,
+        ),
     ):
         studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99)
         for name in args.cases.split(","):

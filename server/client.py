@@ -18,7 +18,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Self
 
 import httpx
 import numpy as np
@@ -44,12 +44,14 @@ class StudioClient:
             raise StudioError(f"--url must start with http:// or https://, got {url!r}", code="bad_url")
         self.url = url.rstrip("/")
         self.token = token
-        self.http = httpx.Client(base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
+        self.http = httpx.Client(
+            base_url=self.url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout
+        )
 
     def close(self) -> None:
         self.http.close()
 
-    def __enter__(self) -> StudioClient:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -66,16 +68,32 @@ class StudioClient:
                 code, message = err.get("code", "studio"), err.get("message", response.text)
             except (ValueError, KeyError, TypeError):
                 code, message = "studio", response.text[:500]
-            raise StudioError(f"{method} {path}: {response.status_code} {message}", code=code,
-                              status=response.status_code)
+            raise StudioError(
+                f"{method} {path}: {response.status_code} {message}", code=code, status=response.status_code
+            )
         if response.headers.get("content-type", "").startswith("application/json"):
             return response.json()
         return response.content
 
-    def create_session(self, hand: str, obj: str, calibration: int | str = "active", handedness: str = "right",
-                       mode: str = "replay") -> dict:
-        return self.request("POST", "/api/sessions", json={"hand": hand, "object": obj, "calibration": calibration,
-                                                           "handedness": handedness, "mode": mode})
+    def create_session(
+        self,
+        hand: str,
+        obj: str,
+        calibration: int | str = "active",
+        handedness: str = "right",
+        mode: str = "replay",
+    ) -> dict:
+        return self.request(
+            "POST",
+            "/api/sessions",
+            json={
+                "hand": hand,
+                "object": obj,
+                "calibration": calibration,
+                "handedness": handedness,
+                "mode": mode,
+            },
+        )
 
     def close_session(self, session_id: int) -> dict:
         return self.request("DELETE", f"/api/sessions/{session_id}")
@@ -85,8 +103,9 @@ class StudioClient:
 
     def stream(self, session_id: int, frame: str = "camera", handedness: str = "right") -> StreamConnection:
         ws = self.url.replace("http://", "ws://", 1).replace("https://", "wss://", 1)
-        return StreamConnection(f"{ws}/api/sessions/{session_id}/stream?token={self.token}&frame={frame}"
-                                f"&handedness={handedness}")
+        return StreamConnection(
+            f"{ws}/api/sessions/{session_id}/stream?token={self.token}&frame={frame}&handedness={handedness}"
+        )
 
 
 class StreamConnection:
@@ -105,8 +124,15 @@ class StreamConnection:
             raise StudioError(f"the stream did not say hello: {first}", code="protocol")
         self.hello: dict = first["hello"]
 
-    def send(self, seq: int, keypoints: np.ndarray, t: float | None = None, frame: str | None = None,
-             handedness: str | None = None, binary: bool = False) -> None:
+    def send(
+        self,
+        seq: int,
+        keypoints: np.ndarray,
+        t: float | None = None,
+        frame: str | None = None,
+        handedness: str | None = None,
+        binary: bool = False,
+    ) -> None:
         kp = np.asarray(keypoints, dtype=float).reshape(21, 3)
         if binary:
             self.ws.send(BINARY_FRAME.pack(int(seq), *kp.astype(np.float32).ravel().tolist()))
@@ -135,7 +161,9 @@ class StreamConnection:
         except ConnectionClosed as exc:
             rcvd = exc.rcvd
             code, reason = (rcvd.code, rcvd.reason) if rcvd else (None, "")
-            raise StudioError(f"stream closed by the server ({code}: {reason})", code=f"closed_{code}") from None
+            raise StudioError(
+                f"stream closed by the server ({code}: {reason})", code=f"closed_{code}"
+            ) from None
 
     def round_trip(self, seq: int, keypoints: np.ndarray, timeout: float = 30.0, **kw: Any) -> dict:
         """Send one frame and return the server's reply (or error) for that ``seq``."""
@@ -152,7 +180,7 @@ class StreamConnection:
     def close(self) -> None:
         self.ws.close()
 
-    def __enter__(self) -> StreamConnection:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -182,11 +210,20 @@ class ReplayStats:
         return self.replies / self.wall_s if self.wall_s > 0 else 0.0
 
     def to_dict(self) -> dict:
-        return {"sent": self.sent, "replies": self.replies, "errors": self.errors,
-                "force_closure_frames": self.force_closure, "max_epsilon": self.max_epsilon, "dropped": self.dropped,
-                "wall_s": round(self.wall_s, 4), "frames_per_s": round(self.rate, 2),
-                "latency_ms_p50": self.percentile(50), "latency_ms_p99": self.percentile(99),
-                "server_ms_p50": self.percentile(50, True), "server_ms_p99": self.percentile(99, True)}
+        return {
+            "sent": self.sent,
+            "replies": self.replies,
+            "errors": self.errors,
+            "force_closure_frames": self.force_closure,
+            "max_epsilon": self.max_epsilon,
+            "dropped": self.dropped,
+            "wall_s": round(self.wall_s, 4),
+            "frames_per_s": round(self.rate, 2),
+            "latency_ms_p50": self.percentile(50),
+            "latency_ms_p99": self.percentile(99),
+            "server_ms_p50": self.percentile(50, True),
+            "server_ms_p99": self.percentile(99, True),
+        }
 
 
 def replay(

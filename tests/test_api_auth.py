@@ -42,8 +42,10 @@ def _calibration_body(ctx: dict, role: str) -> dict:
     from server.robots import load_hand
 
     desc = load_hand("inspire")
-    blocks = {f: {"human": b.human, "robot": b.robot, "W": b.W.tolist(), "b": b.b.tolist()}
-              for f, b in desc.mapping.items()}
+    blocks = {
+        f: {"human": b.human, "robot": b.robot, "W": b.W.tolist(), "b": b.b.tolist()}
+        for f, b in desc.mapping.items()
+    }
     return {"json": {"blocks": blocks, "note": f"matrix {role}"}}
 
 
@@ -62,50 +64,116 @@ ROUTES = [
     Route("openapi", "GET", lambda c: "/openapi.json", None),
     Route("me", "GET", lambda c: "/api/me", "annotator"),
     Route("users.list", "GET", lambda c: "/api/users", "admin"),
-    Route("users.create", "POST", lambda c: "/api/users", "admin",
-          lambda c, r: {"json": {"name": f"new{next(_names)}", "role": "annotator"}}),
+    Route(
+        "users.create",
+        "POST",
+        lambda c: "/api/users",
+        "admin",
+        lambda c, r: {"json": {"name": f"new{next(_names)}", "role": "annotator"}},
+    ),
     Route("users.get", "GET", lambda c: "/api/users/annotator", "admin"),
-    Route("users.update", "PATCH", lambda c: "/api/users/victim", "admin", lambda c, r: {"json": {"active": True}}),
+    Route(
+        "users.update",
+        "PATCH",
+        lambda c: "/api/users/victim",
+        "admin",
+        lambda c, r: {"json": {"active": True}},
+    ),
     Route("users.token", "POST", lambda c: "/api/users/victim/tokens", "admin"),
     Route("users.revoke", "DELETE", lambda c: "/api/users/victim/tokens", "admin"),
     Route("hands.list", "GET", lambda c: "/api/hands", "annotator"),
     Route("hands.get", "GET", lambda c: "/api/hands/inspire", "annotator"),
-    Route("hands.upload", "POST", lambda c: "/api/hands", "admin",
-          lambda c, r: {"files": {"file": ("bad.xml", b"<mujoco><worldbody>", "application/xml")}},
-          {"admin": {400}}),
+    Route(
+        "hands.upload",
+        "POST",
+        lambda c: "/api/hands",
+        "admin",
+        lambda c, r: {"files": {"file": ("bad.xml", b"<mujoco><worldbody>", "application/xml")}},
+        {"admin": {400}},
+    ),
     Route("hands.delete", "DELETE", lambda c: "/api/hands/not_imported", "admin", None, {"admin": {404}}),
     Route("calibrations.list", "GET", lambda c: "/api/hands/inspire/calibrations", "annotator"),
-    Route("calibrations.create", "POST", lambda c: "/api/hands/inspire/calibrations", "admin", _calibration_body),
-    Route("calibrations.fit", "POST", lambda c: "/api/hands/inspire/calibrations/fit", "admin",
-          lambda c, r: {"files": {"samples": ("s.json", b"{\"samples\": 1}", "application/json")}},
-          {"admin": {400}}),
+    Route(
+        "calibrations.create", "POST", lambda c: "/api/hands/inspire/calibrations", "admin", _calibration_body
+    ),
+    Route(
+        "calibrations.fit",
+        "POST",
+        lambda c: "/api/hands/inspire/calibrations/fit",
+        "admin",
+        lambda c, r: {"files": {"samples": ("s.json", b'{"samples": 1}', "application/json")}},
+        {"admin": {400}},
+    ),
     Route("calibrations.get", "GET", lambda c: "/api/hands/inspire/calibrations/1", "annotator"),
     Route("calibrations.activate", "POST", lambda c: "/api/hands/inspire/calibrations/0/activate", "admin"),
     Route("objects.list", "GET", lambda c: "/api/objects", "annotator"),
     Route("objects.get", "GET", lambda c: "/api/objects/bottle_small", "annotator"),
     Route("objects.mesh", "GET", lambda c: "/api/objects/bottle_small/mesh", "annotator"),
-    Route("objects.upload", "POST", lambda c: "/api/objects", "admin",
-          lambda c, r: {"files": {"file": ("junk.obj", b"this is not a mesh\n", "model/obj")},
-                        "data": {"category": "bottle"}}, {"admin": {400}}),
-    Route("sessions.create", "POST", lambda c: "/api/sessions", "annotator",
-          lambda c, r: {"json": {"hand": "inspire", "object": "bottle_small"}}),
+    Route(
+        "objects.upload",
+        "POST",
+        lambda c: "/api/objects",
+        "admin",
+        lambda c, r: {
+            "files": {"file": ("junk.obj", b"this is not a mesh\n", "model/obj")},
+            "data": {"category": "bottle"},
+        },
+        {"admin": {400}},
+    ),
+    Route(
+        "sessions.create",
+        "POST",
+        lambda c: "/api/sessions",
+        "annotator",
+        lambda c, r: {"json": {"hand": "inspire", "object": "bottle_small"}},
+    ),
     Route("sessions.list", "GET", lambda c: "/api/sessions", "annotator"),
     Route("sessions.get", "GET", lambda c: f"/api/sessions/{c['session']}", "annotator"),
-    Route("captures.create", "POST", lambda c: f"/api/sessions/{c['session']}/captures", "annotator",
-          lambda c, r: {"json": {}}, {"annotator": {201}, "reviewer": {403}, "admin": {201}}),
+    Route(
+        "captures.create",
+        "POST",
+        lambda c: f"/api/sessions/{c['session']}/captures",
+        "annotator",
+        lambda c, r: {"json": {}},
+        {"annotator": {201}, "reviewer": {403}, "admin": {201}},
+    ),
     Route("captures.list", "GET", lambda c: f"/api/sessions/{c['session']}/captures", "annotator"),
-    Route("sessions.close", "DELETE", lambda c: f"/api/sessions/{c['session_for_call']}", "annotator",
-          _fresh_session, {"annotator": {200}, "reviewer": {403}, "admin": {200}}),
+    Route(
+        "sessions.close",
+        "DELETE",
+        lambda c: f"/api/sessions/{c['session_for_call']}",
+        "annotator",
+        _fresh_session,
+        {"annotator": {200}, "reviewer": {403}, "admin": {200}},
+    ),
     Route("grasps.list", "GET", lambda c: "/api/grasps", "annotator"),
     Route("grasps.get", "GET", lambda c: f"/api/grasps/{c['grasp']}", "annotator"),
-    Route("grasps.accept", "POST", lambda c: f"/api/grasps/{c['grasp_for_call']}/accept", "reviewer", _fresh_grasp),
-    Route("grasps.reject", "POST", lambda c: f"/api/grasps/{c['grasp_for_call']}/reject", "annotator",
-          _fresh_grasp),
-    Route("exports.create", "POST", lambda c: "/api/exports", "admin",
-          lambda c, r: {"json": {"hand": "inspire", "format": "jsonl", "statuses": ["pending", "accepted"]}}),
+    Route(
+        "grasps.accept",
+        "POST",
+        lambda c: f"/api/grasps/{c['grasp_for_call']}/accept",
+        "reviewer",
+        _fresh_grasp,
+    ),
+    Route(
+        "grasps.reject",
+        "POST",
+        lambda c: f"/api/grasps/{c['grasp_for_call']}/reject",
+        "annotator",
+        _fresh_grasp,
+    ),
+    Route(
+        "exports.create",
+        "POST",
+        lambda c: "/api/exports",
+        "admin",
+        lambda c, r: {"json": {"hand": "inspire", "format": "jsonl", "statuses": ["pending", "accepted"]}},
+    ),
     Route("exports.list", "GET", lambda c: "/api/exports", "reviewer"),
     Route("exports.get", "GET", lambda c: f"/api/exports/{c['export']}", "reviewer"),
-    Route("exports.file", "GET", lambda c: f"/api/exports/{c['export']}/files/{c['export_file']}", "reviewer"),
+    Route(
+        "exports.file", "GET", lambda c: f"/api/exports/{c['export']}/files/{c['export_file']}", "reviewer"
+    ),
     Route("exports.download", "GET", lambda c: f"/api/exports/{c['export']}/download", "reviewer"),
 ]
 
@@ -114,8 +182,10 @@ def _counts(studio: Studio) -> dict[str, int]:
     from annotation_db.engine import session_scope
 
     with session_scope(studio.app.state.engine, readonly=True) as s:
-        return {t: s.scalar(sa.text(f"SELECT count(*) FROM {t}"))
-                for t in ("users", "grasps", "export_jobs", "calibrations", "sessions", "reviews", "api_tokens")}
+        return {
+            t: s.scalar(sa.text(f"SELECT count(*) FROM {t}"))
+            for t in ("users", "grasps", "export_jobs", "calibrations", "sessions", "reviews", "api_tokens")
+        }
 
 
 def _context(studio: Studio) -> dict:
@@ -130,7 +200,9 @@ def _context(studio: Studio) -> dict:
     studio.feed(ctx["session"], recorded_frames()[:40])
     ctx["grasp"] = studio.capture(ctx["session"])["id"]
     with studio.http("admin") as c:
-        job = c.post("/api/exports", json={"hand": "inspire", "format": "jsonl", "statuses": ["pending"]}).json()
+        job = c.post(
+            "/api/exports", json={"hand": "inspire", "format": "jsonl", "statuses": ["pending"]}
+        ).json()
         for _ in range(600):
             if c.get(f"/api/exports/{job['id']}").json()["status"] in ("done", "failed"):
                 break
@@ -155,7 +227,9 @@ def run_matrix(studio: Studio) -> list[str]:
                 kwargs = {"json": {"version": 1, "note": "denied"}} if route.body is _fresh_grasp else {}
             else:
                 kwargs = route.body(ctx, caller) if route.body else {}
-            client = studio.http(token=who) if caller == "bad" else studio.http(who if caller in RANK else None)
+            client = (
+                studio.http(token=who) if caller == "bad" else studio.http(who if caller in RANK else None)
+            )
             before = _counts(studio)
             with client:
                 r = client.request(route.method, route.path(ctx), **kwargs)
@@ -164,7 +238,9 @@ def run_matrix(studio: Studio) -> list[str]:
             else:
                 want = {401} if caller in ("none", "bad") else {403}
             if r.status_code not in want:
-                failures.append(f"{route.name} as {caller}: {r.status_code} (want {sorted(want)}) {r.text[:200]}")
+                failures.append(
+                    f"{route.name} as {caller}: {r.status_code} (want {sorted(want)}) {r.text[:200]}"
+                )
             if not allowed:
                 after = _counts(studio)
                 if after != before:
@@ -191,8 +267,14 @@ def test_every_api_route_is_in_the_matrix(studio):
     """A route added later without an entry here fails this test."""
     from fastapi.routing import APIRoute
 
-    ctx = {"session": 7, "grasp": 7, "export": 7, "grasp_for_call": 7, "session_for_call": 7,
-           "export_file": "x.json"}
+    ctx = {
+        "session": 7,
+        "grasp": 7,
+        "export": 7,
+        "grasp_for_call": 7,
+        "session_for_call": 7,
+        "export_file": "x.json",
+    }
     covered = [(r.method, r.path(ctx)) for r in ROUTES]
     missing = []
     for route in studio.app.routes:

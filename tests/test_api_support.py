@@ -94,8 +94,11 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
                 studio = Studio(url=srv.url, ws_url=srv.ws_url, app=app)
                 studio.tokens["admin"] = app.state.admin_token
                 with session_scope(app.state.engine) as s:
-                    for name, role in (("annotator", "annotator"), ("annotator2", "annotator"),
-                                       ("reviewer", "reviewer")):
+                    for name, role in (
+                        ("annotator", "annotator"),
+                        ("annotator2", "annotator"),
+                        ("reviewer", "reviewer"),
+                    ):
                         user, studio.tokens[name] = create_user(s, name, role)
                         studio.user_ids[name] = user.id
                 yield studio

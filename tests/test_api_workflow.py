@@ -43,7 +43,9 @@ def test_capture_stores_the_live_state_with_lift_test(studio, frames):
     live = studio.app.state.sessions.get(sid)
     grasp = studio.capture(sid)
     assert grasp["status"] == "pending" and grasp["version"] == 1 and grasp["annotator"] == "annotator"
-    assert grasp["session_id"] == sid and grasp["hand"] == "inspire" and grasp["object_name"] == "bottle_small"
+    assert (
+        grasp["session_id"] == sid and grasp["hand"] == "inspire" and grasp["object_name"] == "bottle_small"
+    )
     assert grasp["source"] == "capture" and grasp["calibration_version"] == live.calibration_version
     assert np.allclose(grasp["human_keypoints"], update.frame.keypoints)
     assert np.allclose(grasp["human_angles"], update.result.angles)
@@ -93,11 +95,16 @@ def test_grasp_filters_and_paging(studio, frames):
     with studio.http("reviewer") as c:
         page = c.get("/api/grasps", params={"annotator": "annotator2", "limit": 2}).json()
         assert page["total"] == 3 and [g["id"] for g in page["items"]] == ids[::-1][:2]
-        nxt = c.get("/api/grasps", params={"annotator": "annotator2", "limit": 2, "offset": page["next_offset"]})
+        nxt = c.get(
+            "/api/grasps", params={"annotator": "annotator2", "limit": 2, "offset": page["next_offset"]}
+        )
         assert [g["id"] for g in nxt.json()["items"]] == [ids[0]] and nxt.json()["next_offset"] is None
         by_cat = c.get("/api/grasps", params={"category": "mug"}).json()
         assert {g["id"] for g in by_cat["items"]} == set(ids)
-        assert all(g["object"] == "mug_small" for g in c.get("/api/grasps", params={"object": "mug_small"}).json()["items"])
+        assert all(
+            g["object"] == "mug_small"
+            for g in c.get("/api/grasps", params={"object": "mug_small"}).json()["items"]
+        )
         assert c.get("/api/grasps", params={"hand": "shadow"}).json()["total"] == 0
         assert c.get("/api/grasps", params={"status": "bogus"}).status_code == 400
         assert c.get("/api/grasps", params={"limit": 0}).status_code == 422
@@ -169,15 +176,20 @@ def test_upload_hardening_stores_nothing(studio):
         assert r.status_code == 400 and r.json()["error"]["code"] == "bad_zip"
         r = c.post("/api/objects", files={"file": ("m.obj", b"", "model/obj")}, data={"category": "mug"})
         assert r.status_code == 400
-        r = c.post("/api/objects", files={"file": ("m.obj", b"v 0 0 0\n", "model/obj")}, data={"category": "car"})
+        r = c.post(
+            "/api/objects", files={"file": ("m.obj", b"v 0 0 0\n", "model/obj")}, data={"category": "car"}
+        )
         assert r.status_code == 400 and r.json()["error"]["code"] == "unknown_category"
         settings = studio.app.state.settings
         studio.app.state.settings = settings.model_copy(update={"max_upload_bytes": 4096})
         try:
             r = c.post("/api/hands", files={"file": ("big.xml", model + b" " * 10_000, "application/xml")})
             assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
-            r = c.post("/api/objects", files={"file": ("big.obj", b"v 0 0 0\n" * 2000, "model/obj")},
-                       data={"category": "mug"})
+            r = c.post(
+                "/api/objects",
+                files={"file": ("big.obj", b"v 0 0 0\n" * 2000, "model/obj")},
+                data={"category": "mug"},
+            )
             assert r.status_code == 413
         finally:
             studio.app.state.settings = settings
@@ -189,14 +201,20 @@ def test_real_hand_zip_upload_then_delete(studio):
     entries = {"right_hand.xml": (root / "right_hand.xml").read_bytes()}
     entries.update({f"assets/{p.name}": p.read_bytes() for p in (root / "assets").glob("*.stl")})
     with studio.http("admin") as c:
-        r = c.post("/api/hands", files={"file": ("allegro.zip", _zip(entries), "application/zip")},
-                   data={"name": "allegro_api", "model": "right_hand.xml"})
+        r = c.post(
+            "/api/hands",
+            files={"file": ("allegro.zip", _zip(entries), "application/zip")},
+            data={"name": "allegro_api", "model": "right_hand.xml"},
+        )
         assert r.status_code == 201, r.text
         hand = r.json()
         assert hand["name"] == "allegro_api" and hand["dof"] == 16 and len(hand["fingers"]) == 4
         assert "allegro_api" in [h["name"] for h in c.get("/api/hands").json()["items"]]
-        again = c.post("/api/hands", files={"file": ("allegro.zip", _zip(entries), "application/zip")},
-                       data={"name": "allegro_api", "model": "right_hand.xml"})
+        again = c.post(
+            "/api/hands",
+            files={"file": ("allegro.zip", _zip(entries), "application/zip")},
+            data={"name": "allegro_api", "model": "right_hand.xml"},
+        )
         assert again.status_code == 409  # same name, no force
         assert c.delete("/api/hands/inspire").status_code == 409  # bundled
         r = c.delete("/api/hands/allegro_api")
@@ -209,8 +227,14 @@ def test_delete_refused_while_a_grasp_uses_the_hand(studio, frames):
     entries = {"right_hand.xml": (root / "right_hand.xml").read_bytes()}
     entries.update({f"assets/{p.name}": p.read_bytes() for p in (root / "assets").glob("*.stl")})
     with studio.http("admin") as c:
-        assert c.post("/api/hands", files={"file": ("a.zip", _zip(entries), "application/zip")},
-                      data={"name": "allegro_used", "model": "right_hand.xml"}).status_code == 201
+        assert (
+            c.post(
+                "/api/hands",
+                files={"file": ("a.zip", _zip(entries), "application/zip")},
+                data={"name": "allegro_used", "model": "right_hand.xml"},
+            ).status_code
+            == 201
+        )
     sid = studio.new_session("annotator", hand="allegro_used", obj="bottle_small")
     studio.feed(sid, frames[:10])
     studio.capture(sid)
@@ -226,8 +250,11 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
     mesh = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24)
     data = mesh.export(file_type="stl")
     with studio.http("admin") as c:
-        r = c.post("/api/objects", files={"file": ("can.stl", data, "model/stl")},
-                   data={"category": "bottle", "name": "can_api", "mass": "0.2"})
+        r = c.post(
+            "/api/objects",
+            files={"file": ("can.stl", data, "model/stl")},
+            data={"category": "bottle", "name": "can_api", "mass": "0.2"},
+        )
         assert r.status_code == 201, r.text
         obj = r.json()
         assert obj["name"] == "can_api" and obj["category"] == "bottle" and obj["mass"] == pytest.approx(0.2)
@@ -237,24 +264,32 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
         assert got.status_code == 200 and got.json()["collision_parts"]
         dl = c.get("/api/objects/can_api/mesh")
         assert dl.status_code == 200
-        back = trimesh.load(io.BytesIO(dl.content), file_type=dl.headers["content-disposition"].rsplit(".", 1)[1]
-                            .strip('"'))
-        assert np.allclose(np.sort(back.bounds[1] - back.bounds[0]), np.sort(mesh.bounds[1] - mesh.bounds[0]),
-                           atol=1e-6)
+        back = trimesh.load(
+            io.BytesIO(dl.content), file_type=dl.headers["content-disposition"].rsplit(".", 1)[1].strip('"')
+        )
+        assert np.allclose(
+            np.sort(back.bounds[1] - back.bounds[0]), np.sort(mesh.bounds[1] - mesh.bounds[0]), atol=1e-6
+        )
         assert c.get("/api/objects/can_api/collision/0").status_code == 200
         assert c.get("/api/objects/can_api/collision/99").status_code == 404
         assert c.get("/api/objects/..%2Fetc").status_code == 404
-        assert "can_api" in [o["name"] for o in c.get("/api/objects", params={"category": "bottle"}).json()["items"]]
+        assert "can_api" in [
+            o["name"] for o in c.get("/api/objects", params={"category": "bottle"}).json()["items"]
+        ]
 
 
 def test_calibration_create_activate_and_sessions_use_it(studio, frames):
     from server.robots import load_hand
 
     desc = load_hand("inspire")
-    blocks = {f: {"human": b.human, "robot": b.robot, "W": (np.asarray(b.W) * 0.5).tolist(), "b": b.b.tolist()}
-              for f, b in desc.mapping.items()}
+    blocks = {
+        f: {"human": b.human, "robot": b.robot, "W": (np.asarray(b.W) * 0.5).tolist(), "b": b.b.tolist()}
+        for f, b in desc.mapping.items()
+    }
     with studio.http("admin") as c:
-        r = c.post("/api/hands/inspire/calibrations", json={"blocks": blocks, "note": "half", "activate": True})
+        r = c.post(
+            "/api/hands/inspire/calibrations", json={"blocks": blocks, "note": "half", "activate": True}
+        )
         assert r.status_code == 201, r.text
         version = r.json()["version"]
         assert c.get("/api/hands/inspire").json()["active_calibration"] == version
@@ -272,7 +307,13 @@ def test_calibration_create_activate_and_sessions_use_it(studio, frames):
 def test_openapi_and_docs(studio):
     with studio.http() as c:
         spec = c.get("/openapi.json").json()
-        for path in ("/api/sessions", "/api/sessions/{session_id}/captures", "/api/grasps/{grasp_id}/accept",
-                     "/api/exports/{job_id}/download", "/api/hands", "/api/users"):
+        for path in (
+            "/api/sessions",
+            "/api/sessions/{session_id}/captures",
+            "/api/grasps/{grasp_id}/accept",
+            "/api/exports/{job_id}/download",
+            "/api/hands",
+            "/api/users",
+        ):
             assert path in spec["paths"], path
         assert c.get("/docs").status_code == 200

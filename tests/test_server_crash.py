@@ -28,11 +28,21 @@ pytestmark = pytest.mark.slow
 def _start(data: Path, port: int, log: Path) -> tuple[subprocess.Popen, str | None]:
     env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0"}
     env.pop("UFG_DATABASE_URL", None)
-    out = open(log, "ab")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--no-viewer", "--log-level", "warning"],
-        stdout=out, stderr=subprocess.STDOUT, env=env, cwd=Path(__file__).resolve().parents[1],
-    )
+    cmd = [
+        sys.executable,
+        "-m",
+        "server.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--no-viewer",
+        "--log-level",
+        "warning",
+    ]
+    with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen(
+            cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=Path(__file__).resolve().parents[1]
+        )
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline:
         if proc.poll() is not None:
@@ -59,8 +69,10 @@ def test_sigkill_during_captures_and_reviews_loses_nothing_acknowledged(tmp_path
     url = f"http://127.0.0.1:{port}"
     try:
         admin = StudioClient(url, admin_token)
-        tokens = {n: admin.request("POST", "/api/users", json={"name": n, "role": r})["token"]
-                  for n, r in (("ann1", "annotator"), ("ann2", "annotator"), ("rev", "reviewer"))}
+        tokens = {
+            n: admin.request("POST", "/api/users", json={"name": n, "role": r})["token"]
+            for n, r in (("ann1", "annotator"), ("ann2", "annotator"), ("rev", "reviewer"))
+        }
         sessions = {}
         for name in ("ann1", "ann2"):
             client = StudioClient(url, tokens[name])
@@ -89,12 +101,17 @@ def test_sigkill_during_captures_and_reviews_loses_nothing_acknowledged(tmp_path
             client = StudioClient(url, tokens["rev"])
             while not stop.is_set():
                 try:
-                    pending = client.request("GET", "/api/grasps", params={"status": "pending", "limit": 5})["items"]
+                    pending = client.request("GET", "/api/grasps", params={"status": "pending", "limit": 5})[
+                        "items"
+                    ]
                     for g in pending:
                         decision = "accept" if g["id"] % 2 else "reject"
                         try:
-                            r = client.request("POST", f"/api/grasps/{g['id']}/{decision}",
-                                               json={"version": g["version"], "note": f"crash test {g['id']}"})
+                            r = client.request(
+                                "POST",
+                                f"/api/grasps/{g['id']}/{decision}",
+                                json={"version": g["version"], "note": f"crash test {g['id']}"},
+                            )
                         except StudioError as exc:
                             if exc.status == 409:
                                 continue
@@ -105,7 +122,8 @@ def test_sigkill_during_captures_and_reviews_loses_nothing_acknowledged(tmp_path
                     return
 
         threads = [threading.Thread(target=annotate, args=(n,)) for n in sessions] + [
-            threading.Thread(target=review) for _ in range(2)]
+            threading.Thread(target=review) for _ in range(2)
+        ]
         for t in threads:
             t.start()
         deadline = time.monotonic() + 60

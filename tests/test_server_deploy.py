@@ -39,7 +39,7 @@ def test_docker_compose_is_a_studio_on_a_healthy_postgres():
 
 def test_dockerfile_installs_the_project_in_place():
     text = (REPO_ROOT / "Dockerfile").read_text()
-    assert re.search(r"^FROM python:3\.11", text, re.M)
+    assert re.search(r"^FROM python:3\.11", text, re.MULTILINE)
     assert "pip install -e ." in text  # assets/ are read from the source tree
     sources = [line.split()[1:-1] for line in text.splitlines() if line.startswith("COPY ")]
     for names in sources:
@@ -48,7 +48,7 @@ def test_dockerfile_installs_the_project_in_place():
     ignored = (REPO_ROOT / ".dockerignore").read_text().split()
     for private in (".venv", "data", ".git"):
         assert private in ignored, private  # never bake the venv, the studio's data or history into the image
-    assert re.search(r'^CMD \["ufg", "serve"', text, re.M)
+    assert re.search(r'^CMD \["ufg", "serve"', text, re.MULTILINE)
 
 
 def test_users_cli_prints_a_working_token(ufg_env, capsys):
@@ -88,27 +88,77 @@ def test_serve_refuses_an_unmigrated_external_database(ufg_env, monkeypatch, cap
 def test_replay_cli_streams_the_real_recording(tmp_path, capsys):
     recording = require_shared(*RECORDING)
     with running_studio(tmp_path / "data") as studio:
-        code = main(["replay", str(recording), "--url", studio.url, "--token", studio.tokens["annotator"],
-                     "--hand", "inspire", "--object", "bottle_small", "--rate", "0", "--json"])
+        code = main(
+            [
+                "replay",
+                str(recording),
+                "--url",
+                studio.url,
+                "--token",
+                studio.tokens["annotator"],
+                "--hand",
+                "inspire",
+                "--object",
+                "bottle_small",
+                "--rate",
+                "0",
+                "--json",
+            ]
+        )
         out = capsys.readouterr().out.strip().splitlines()
         assert code == 0
         summary = json.loads(out[-1])
         assert summary["sent"] == 621 and summary["replies"] == 621 and summary["errors"] == 0
         assert summary["latency_ms_p50"] > 0 and summary["frames_per_s"] > 0
-        per_frame = [json.loads(line) for line in out if line.startswith("{\"seq\"")]
+        per_frame = [json.loads(line) for line in out if line.startswith('{"seq"')]
         assert len(per_frame) == 621 and all("force_closure" in x for x in per_frame)
         assert len(studio.app.state.sessions) == 0  # closed at the end (no --keep)
         bad = tmp_path / "junk.npy"
         bad.write_bytes(b"not numpy")
-        assert main(["replay", str(bad), "--url", studio.url, "--token", "t", "--hand", "inspire",
-                     "--object", "bottle_small"]) == 2
-        assert main(["replay", str(recording), "--url", studio.url, "--token", "ufg_wrong", "--hand", "inspire",
-                     "--object", "bottle_small"]) == 2
+        assert (
+            main(
+                [
+                    "replay",
+                    str(bad),
+                    "--url",
+                    studio.url,
+                    "--token",
+                    "t",
+                    "--hand",
+                    "inspire",
+                    "--object",
+                    "bottle_small",
+                ]
+            )
+            == 2
+        )
+        assert (
+            main(
+                [
+                    "replay",
+                    str(recording),
+                    "--url",
+                    studio.url,
+                    "--token",
+                    "ufg_wrong",
+                    "--hand",
+                    "inspire",
+                    "--object",
+                    "bottle_small",
+                ]
+            )
+            == 2
+        )
         assert "401" in capsys.readouterr().err
 
 
-@pytest.mark.skipif(importlib.util.find_spec("mediapipe") is not None, reason="the capture extra is installed")
+@pytest.mark.skipif(
+    importlib.util.find_spec("mediapipe") is not None, reason="the capture extra is installed"
+)
 def test_capture_without_the_extra_says_how_to_install_it(capsys):
-    assert main(["capture", "--camera", "0", "--token", "t", "--hand", "inspire", "--object", "bottle_small"]) == 2
+    assert (
+        main(["capture", "--camera", "0", "--token", "t", "--hand", "inspire", "--object", "bottle_small"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "ufg-studio[capture]" in err and "mediapipe" in err.lower()

@@ -27,7 +27,9 @@ def frames():
 
 
 def _stream(studio, session_id: int, who: str = "annotator", query: str = "") -> StreamConnection:
-    return StreamConnection(f"{studio.ws_url}/api/sessions/{session_id}/stream?token={studio.tokens[who]}{query}")
+    return StreamConnection(
+        f"{studio.ws_url}/api/sessions/{session_id}/stream?token={studio.tokens[who]}{query}"
+    )
 
 
 def _closed_with(url: str, first: str | None = None) -> tuple[int | None, str]:
@@ -54,7 +56,16 @@ def test_reply_per_frame_has_the_documented_fields(studio, frames):
         for i in range(0, 120, 4):
             reply = st.round_trip(i, frames[i], t=i / 30)
             assert "error" not in reply, reply
-        assert set(reply) >= {"seq", "q", "u", "base_pose", "contacts", "force_closure", "epsilon", "latency_ms"}
+        assert set(reply) >= {
+            "seq",
+            "q",
+            "u",
+            "base_pose",
+            "contacts",
+            "force_closure",
+            "epsilon",
+            "latency_ms",
+        }
         assert reply["seq"] == 116 and list(reply["q"]) == joints
         assert len(reply["u"]) == len(st.hello["actuator_names"])
         assert len(reply["base_pose"]["pos"]) == 3 and len(reply["base_pose"]["quat_wxyz"]) == 4
@@ -84,7 +95,7 @@ def test_fuzzed_frames_get_errors_and_the_stream_goes_on(studio, frames):
     good = frames[10].tolist()
     bad_frames = [
         ("bad_json", "this is not json"),
-        ("bad_json", "{\"seq\": 1, \"keypoints\": [[0,0,0]"),
+        ("bad_json", '{"seq": 1, "keypoints": [[0,0,0]'),
         ("bad_frame", json.dumps([1, 2, 3])),
         ("bad_seq", json.dumps({"seq": "one", "keypoints": good})),
         ("bad_seq", json.dumps({"seq": -4, "keypoints": good})),
@@ -94,7 +105,12 @@ def test_fuzzed_frames_get_errors_and_the_stream_goes_on(studio, frames):
         ("shape", json.dumps({"seq": 8})),
         ("nan", json.dumps({"seq": 9, "keypoints": [[float("nan"), 0, 0]] + good[1:]})),
         ("nan", json.dumps({"seq": 10, "keypoints": [[float("inf"), 0, 0]] + good[1:]})),
-        ("nan", '{"seq": 11, "keypoints": [[1e999, 0, 0]' + "".join(f",[{x},{y},{z}]" for x, y, z in good[1:]) + "]}"),
+        (
+            "nan",
+            '{"seq": 11, "keypoints": [[1e999, 0, 0]'
+            + "".join(f",[{x},{y},{z}]" for x, y, z in good[1:])
+            + "]}",
+        ),
         ("bad_time", json.dumps({"seq": 12, "keypoints": good, "t": "now"})),
         ("handedness", json.dumps({"seq": 13, "keypoints": good, "handedness": "both"})),
         ("bad_frame_name", json.dumps({"seq": 14, "keypoints": good, "frame": "mars"})),
@@ -145,7 +161,10 @@ def test_one_owner_per_session_and_auth_close_codes(studio, frames):
     assert _closed_with(f"{base}?token=ufg_bogus")[0] == 4401
     assert _closed_with(f"{base}?token={studio.tokens['annotator2']}")[0] == 4403
     assert _closed_with(f"{base}?token={studio.tokens['reviewer']}")[0] == 4403
-    assert _closed_with(f"{studio.ws_url}/api/sessions/999999/stream?token={studio.tokens['annotator']}")[0] == 4404
+    assert (
+        _closed_with(f"{studio.ws_url}/api/sessions/999999/stream?token={studio.tokens['annotator']}")[0]
+        == 4404
+    )
     with _stream(studio, sid) as owner:
         code, reason = _closed_with(f"{base}?token={studio.tokens['annotator']}")
         assert code == 4409 and "already" in reason

@@ -45,10 +45,12 @@ def _start_viewer(app: FastAPI, settings: Settings) -> None:
 
     def run() -> None:
         try:
-            app.state.viewer = start(app.state, settings)
-            port = getattr(app.state.viewer, "port", None) or getattr(app.state.viewer, "get_port", lambda: None)()
-            if port:
-                app.state.viewer_url = f"http://{settings.host}:{port}"
+            viewer = start(app.state, settings)
+            app.state.viewer = viewer if viewer is not None else getattr(app.state, "viewer", None)
+            if not getattr(app.state, "viewer_url", None):
+                port = getattr(viewer, "port", None)
+                if port:
+                    app.state.viewer_url = f"http://{settings.host}:{port}"
         except Exception as exc:  # noqa: BLE001 (the API keeps working without the 3-D viewer)
             app.state.startup.warnings.append(f"viewer not started: {type(exc).__name__}: {exc}")
         finally:
@@ -58,7 +60,9 @@ def _start_viewer(app: FastAPI, settings: Settings) -> None:
     ready.wait(30)
 
 
-def create_app(settings: Settings | None = None, *, bootstrap_db: bool = True, viewer: bool | None = None) -> FastAPI:
+def create_app(
+    settings: Settings | None = None, *, bootstrap_db: bool = True, viewer: bool | None = None
+) -> FastAPI:
     """The studio app. ``settings`` default: ``get_settings()``. ``bootstrap_db=False`` skips registering hands,
     objects and the first admin; ``viewer`` (default ``settings.viewer``) starts the viser viewer if available."""
     settings = settings or get_settings()
@@ -89,8 +93,14 @@ def create_app(settings: Settings | None = None, *, bootstrap_db: bool = True, v
                     stop()
             app.state.engine.dispose()
 
-    app = FastAPI(title="UFG Studio", version=__version__, description=API_DESCRIPTION, lifespan=lifespan,
-                  docs_url="/docs", openapi_url="/openapi.json")
+    app = FastAPI(
+        title="UFG Studio",
+        version=__version__,
+        description=API_DESCRIPTION,
+        lifespan=lifespan,
+        docs_url="/docs",
+        openapi_url="/openapi.json",
+    )
     errors.install(app)
     from server.api import stream
     from server.api.routes import calibrations, exports, grasps, hands, health, objects, sessions, users

@@ -14,9 +14,9 @@ from typing import Any
 
 from annotation_db.engine import session_scope
 from annotation_db.queries import get_grasp, get_user
-from server.errors import ConflictError
 from server.api.deps import CurrentUser
 from server.api.views import grasp_detail
+from server.errors import ConflictError
 
 
 class NoFrameError(ConflictError):

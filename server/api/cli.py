@@ -50,19 +50,27 @@ def register(subparsers) -> None:
     q.add_argument("name")
     q.set_defaults(func=cmd_users_revoke)
     for action, active in (("disable", False), ("enable", True)):
-        q = usub.add_parser(action, help=f"{action} a user (their tokens {'work' if active else 'stop working'})")
+        q = usub.add_parser(
+            action, help=f"{action} a user (their tokens {'work' if active else 'stop working'})"
+        )
         q.add_argument("name")
         q.set_defaults(func=cmd_users_active, active=active)
 
     r = subparsers.add_parser("replay", help="stream a keypoint recording to the studio (live session)")
     r.add_argument("file", help="keypoints: .npy (T x 21 x 3 m), our JSON or MediaPipe Tasks JSON")
     _client_options(r)
-    r.add_argument("--rate", type=float, default=30.0, help="frames per second (default 30; 0 = as fast as possible)")
-    r.add_argument("--frame", default=None, choices=("camera", "world", "wrist"), help="override the file's frame")
+    r.add_argument(
+        "--rate", type=float, default=30.0, help="frames per second (default 30; 0 = as fast as possible)"
+    )
+    r.add_argument(
+        "--frame", default=None, choices=("camera", "world", "wrist"), help="override the file's frame"
+    )
     r.add_argument("--binary", action="store_true", help="send the compact binary frames")
     r.set_defaults(func=cmd_replay)
 
-    c = subparsers.add_parser("capture", help="track a hand on a webcam (MediaPipe) and stream it to the studio")
+    c = subparsers.add_parser(
+        "capture", help="track a hand on a webcam (MediaPipe) and stream it to the studio"
+    )
     c.add_argument("--camera", type=int, default=0, help="camera index (default 0)")
     _client_options(c)
     c.add_argument("--max-frames", type=int, default=0, help="stop after so many frames (0 = until Ctrl-C)")
@@ -75,8 +83,12 @@ def _client_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hand", required=True, help="robot hand (e.g. inspire, shadow, inspire_left)")
     p.add_argument("--object", required=True, help="object (e.g. bottle_small)")
     p.add_argument("--calibration", default="active", help="'active', 'default' or a version number")
-    p.add_argument("--handedness", default=None, choices=("right", "left"), help="override the human hand side")
-    p.add_argument("--keep", action="store_true", help="leave the session open at the end (to capture from it)")
+    p.add_argument(
+        "--handedness", default=None, choices=("right", "left"), help="override the human hand side"
+    )
+    p.add_argument(
+        "--keep", action="store_true", help="leave the session open at the end (to capture from it)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line per reply and a JSON summary")
 
 
@@ -109,10 +121,14 @@ def cmd_serve(args: argparse.Namespace) -> int:
     engine = prepare_database(settings, report)
     try:
         if report.migrated_to:
-            print(f"database: created/migrated the embedded SQLite at {settings.db_url} to revision "
-                  f"{report.migrated_to} (first start)")
+            print(
+                f"database: created/migrated the embedded SQLite at {settings.db_url} to revision "
+                f"{report.migrated_to} (first start)"
+            )
         else:
-            print(f"database: {engine.url.render_as_string(hide_password=True)} at revision {report.revision}")
+            print(
+                f"database: {engine.url.render_as_string(hide_password=True)} at revision {report.revision}"
+            )
         bootstrap(engine, settings, report)
     finally:
         engine.dispose()
@@ -227,7 +243,9 @@ def _open_session(args: argparse.Namespace, handedness: str, mode: str):
     if isinstance(calibration, str) and calibration.isdigit():
         calibration = int(calibration)
     client = StudioClient(args.url, args.token)
-    session = client.create_session(args.hand, args.object, calibration=calibration, handedness=handedness, mode=mode)
+    session = client.create_session(
+        args.hand, args.object, calibration=calibration, handedness=handedness, mode=mode
+    )
     return client, session
 
 
@@ -237,14 +255,31 @@ def _printer(args: argparse.Namespace, every: int):
     def on_reply(msg: dict) -> None:
         count[0] += 1
         if args.json:
-            print(json.dumps({k: msg.get(k) for k in ("seq", "force_closure", "epsilon", "latency_ms", "error",
-                                                       "fingers", "penetration") if k in msg}))
+            print(
+                json.dumps(
+                    {
+                        k: msg.get(k)
+                        for k in (
+                            "seq",
+                            "force_closure",
+                            "epsilon",
+                            "latency_ms",
+                            "error",
+                            "fingers",
+                            "penetration",
+                        )
+                        if k in msg
+                    }
+                )
+            )
         elif "error" in msg:
             print(f"frame {msg.get('seq')}: error {msg['error']['code']}: {msg['error']['reason']}")
         elif count[0] % every == 0:
             fc = "FORCE CLOSURE" if msg["force_closure"] else "no closure"
-            print(f"frame {msg['seq']:5d}: {fc:13} eps {msg['epsilon']:.4f}  contacts {len(msg['contacts']):2d}  "
-                  f"server {msg['latency_ms']:.2f} ms")
+            print(
+                f"frame {msg['seq']:5d}: {fc:13} eps {msg['epsilon']:.4f}  contacts {len(msg['contacts']):2d}  "
+                f"server {msg['latency_ms']:.2f} ms"
+            )
 
     return on_reply
 
@@ -254,10 +289,12 @@ def _finish(args: argparse.Namespace, client, session: dict, stats) -> None:
     if args.json:
         print(json.dumps(summary))
     else:
-        print(f"session {session['id']}: {stats.replies} replies / {stats.sent} frames, {stats.errors} errors, "
-              f"{stats.dropped} dropped, force closure in {stats.force_closure} frames (max eps "
-              f"{stats.max_epsilon:.4f}); round trip p50 {stats.percentile(50):.2f} ms, p99 "
-              f"{stats.percentile(99):.2f} ms; {stats.rate:.1f} frames/s")
+        print(
+            f"session {session['id']}: {stats.replies} replies / {stats.sent} frames, {stats.errors} errors, "
+            f"{stats.dropped} dropped, force closure in {stats.force_closure} frames (max eps "
+            f"{stats.max_epsilon:.4f}); round trip p50 {stats.percentile(50):.2f} ms, p99 "
+            f"{stats.percentile(99):.2f} ms; {stats.rate:.1f} frames/s"
+        )
     if args.keep:
         print(f"session {session['id']} left open: capture with POST /api/sessions/{session['id']}/captures")
     else:
@@ -276,13 +313,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     client, session = _open_session(args, recording.handedness, "replay")
     try:
         rate = args.rate if args.rate and args.rate > 0 else None
-        print(f"session {session['id']}: {args.hand} on {args.object}, {len(frames)} frames "
-              f"({recording.source}, {recording.frame} frame, {recording.handedness} hand) at "
-              f"{f'{rate:g} frames/s' if rate else 'full speed'}")
+        print(
+            f"session {session['id']}: {args.hand} on {args.object}, {len(frames)} frames "
+            f"({recording.source}, {recording.frame} frame, {recording.handedness} hand) at "
+            f"{f'{rate:g} frames/s' if rate else 'full speed'}"
+        )
         frame = args.frame or recording.frame
         with client.stream(session["id"], frame=frame, handedness=recording.handedness) as stream:
-            stats = replay(stream, frames, rate=rate, on_reply=_printer(args, max(1, int(rate or 30))),
-                           binary=args.binary)
+            stats = replay(
+                stream,
+                frames,
+                rate=rate,
+                on_reply=_printer(args, max(1, int(rate or 30))),
+                binary=args.binary,
+            )
         _finish(args, client, session, stats)
     finally:
         client.close()

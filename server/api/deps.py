@@ -8,6 +8,7 @@ unknown token is 401, a role too low is 403.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
 
 from fastapi import Depends, Request
 from sqlalchemy.engine import Engine
@@ -31,7 +32,9 @@ class CurrentUser:
 
     def require(self, role: str) -> None:
         if not self.at_least(role):
-            raise ForbiddenError(f"user {self.name!r} ({self.role}) may not do this: it needs the {role} role")
+            raise ForbiddenError(
+                f"user {self.name!r} ({self.role}) may not do this: it needs the {role} role"
+            )
 
 
 def get_engine(request: Request) -> Engine:
@@ -55,14 +58,14 @@ def user_for_token(engine: Engine, token: str | None) -> CurrentUser:
         return CurrentUser(user.id, user.name, user.role)
 
 
-def current_user(request: Request, engine: Engine = Depends(get_engine)) -> CurrentUser:
+def current_user(request: Request, engine: Annotated[Engine, Depends(get_engine)]) -> CurrentUser:
     return user_for_token(engine, bearer_token(request))
 
 
 def require_role(role: str):
     """A dependency that returns the current user when their role is at least ``role`` (else 403)."""
 
-    def dependency(user: CurrentUser = Depends(current_user)) -> CurrentUser:
+    def dependency(user: Annotated[CurrentUser, Depends(current_user)]) -> CurrentUser:
         user.require(role)
         return user
 

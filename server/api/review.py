@@ -43,9 +43,13 @@ def review(
             if grasp.annotator_id != user.id:
                 raise ForbiddenError(f"grasp {grasp_id} is not yours: only a reviewer may review it")
             if decision != "reject":
-                raise ForbiddenError("an annotator may only reject their own pending grasp; a reviewer accepts")
+                raise ForbiddenError(
+                    "an annotator may only reject their own pending grasp; a reviewer accepts"
+                )
             if grasp.status != "pending":
-                raise ConflictError(f"grasp {grasp_id} is {grasp.status}, not pending: only a reviewer may change it")
+                raise ConflictError(
+                    f"grasp {grasp_id} is {grasp.status}, not pending: only a reviewer may change it"
+                )
             actor = _OwnRejection(user.id, user.name)
         review_grasp(s, grasp_id, actor, decision, int(version), note=note or "")
     return grasp_view(engine, grasp_id)

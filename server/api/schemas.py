@@ -44,7 +44,9 @@ class CalibrationCreate(_Body):
     """A calibration given directly: JAM's W blocks per finger (``human`` angle names, ``robot`` joint names, ``W``
     (r, h), ``b`` (r,)) and optionally RTJ's ``J`` (joints x actuators)."""
 
-    blocks: dict[str, dict] = Field(description="finger -> {human: [...], robot: [...], W: [[...]], b: [...]}")
+    blocks: dict[str, dict] = Field(
+        description="finger -> {human: [...], robot: [...], W: [[...]], b: [...]}"
+    )
     J: list[list[float]] | None = None
     note: str = ""
     activate: bool = False

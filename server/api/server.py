@@ -9,7 +9,7 @@ from __future__ import annotations
 import socket
 import threading
 import time
-from typing import Any
+from typing import Any, Self
 
 import uvicorn
 
@@ -23,8 +23,17 @@ def free_port(host: str = "127.0.0.1") -> int:
 def uvicorn_config(app: Any, host: str, port: int, log_level: str = "warning") -> uvicorn.Config:
     """The uvicorn settings the studio runs with (WebSocket messages up to 16 MiB reach the stream, which answers
     oversize frames with an error instead of dropping the connection)."""
-    return uvicorn.Config(app, host=host, port=port, log_level=log_level, ws_max_size=16 * 1024 * 1024,
-                          ws_ping_interval=20.0, ws_ping_timeout=20.0, lifespan="on", access_log=False)
+    return uvicorn.Config(
+        app,
+        host=host,
+        port=port,
+        log_level=log_level,
+        ws_max_size=16 * 1024 * 1024,
+        ws_ping_interval=20.0,
+        ws_ping_timeout=20.0,
+        lifespan="on",
+        access_log=False,
+    )
 
 
 class ServerThread:
@@ -61,7 +70,7 @@ class ServerThread:
         self.server.should_exit = True
         self._thread.join(timeout)
 
-    def __enter__(self) -> ServerThread:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

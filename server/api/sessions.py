@@ -18,6 +18,7 @@ Public: :class:`SessionRegistry` (``app.state.sessions``), :class:`LiveSession`,
 from __future__ import annotations
 
 import itertools
+import logging
 import threading
 import time
 from collections.abc import Callable
@@ -29,6 +30,7 @@ import numpy as np
 from server.errors import ConflictError, NotFoundError, UserError
 
 Subscriber = Callable[["FrameUpdate"], None]
+log = logging.getLogger("ufg.sessions")
 
 
 class SessionClosedError(ConflictError):
@@ -192,15 +194,18 @@ class LiveSession:
         for fn in subs:
             try:
                 fn(update)
-            except Exception:  # noqa: BLE001 (a broken subscriber must not stop the others)
-                pass
+            except Exception:
+                log.exception("session %s: a frame subscriber failed", self.id)
 
     def _publish_error(self, frame: KeypointFrame, exc: Exception) -> None:
         from server.pipeline import FrameResult
 
         reason = str(exc) if isinstance(exc, UserError) else f"internal error: {type(exc).__name__}: {exc}"
-        self._publish(FrameUpdate(self.id, frame, FrameResult(index=frame.seq, ok=False, error=reason), 0.0,
-                                  self.frames_dropped))
+        self._publish(
+            FrameUpdate(
+                self.id, frame, FrameResult(index=frame.seq, ok=False, error=reason), 0.0, self.frames_dropped
+            )
+        )
 
     # -- subscribers ----------------------------------------------------------------------------------------------
     def subscribe(self, callback: Subscriber) -> Callable[[], None]:
@@ -323,15 +328,17 @@ class SessionRegistry:
         for hook in hooks:
             try:
                 hook(live)
-            except Exception:  # noqa: BLE001 (a watcher's failure must not fail the session)
-                pass
+            except Exception:
+                log.exception("session %s: an on_create hook failed", session_id)
         return live
 
     def get(self, session_id: int) -> LiveSession:
         with self._lock:
             live = self._sessions.get(int(session_id))
         if live is None:
-            raise NotFoundError(f"no live session {session_id} (closed, or the server restarted: create a new one)")
+            raise NotFoundError(
+                f"no live session {session_id} (closed, or the server restarted: create a new one)"
+            )
         return live
 
     def find(self, session_id: int) -> LiveSession | None:
@@ -353,8 +360,8 @@ class SessionRegistry:
         for hook in hooks:
             try:
                 hook(live)
-            except Exception:  # noqa: BLE001
-                pass
+            except Exception:
+                log.exception("session %s: an on_close hook failed", session_id)
         return True
 
     def subscribe(self, session_id: int, callback: Subscriber) -> Callable[[], None]:

@@ -20,6 +20,7 @@ streamed, 1001 session closed by its owner.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import struct
 from typing import Any
@@ -81,8 +82,13 @@ def parse_binary_frame(data: bytes, defaults: dict[str, str]) -> KeypointFrame:
             code="shape",
         )
     values = BINARY_FRAME.unpack(data)
-    return _frame(values[0], np.array(values[1:], dtype=float).reshape(21, 3), 0.0, defaults["frame"],
-                  defaults["handedness"])
+    return _frame(
+        values[0],
+        np.array(values[1:], dtype=float).reshape(21, 3),
+        0.0,
+        defaults["frame"],
+        defaults["handedness"],
+    )
 
 
 def _frame(seq: int, kp: np.ndarray, t: float, frame: Any, handedness: Any) -> KeypointFrame:
@@ -109,7 +115,11 @@ def hello_message(live: Any) -> dict[str, Any]:
             "calibration_version": live.calibration_version,
             "joint_names": list(scene.hand.joint_names),
             "actuator_names": list(scene.hand.actuator_names),
-            "binary_frame": {"bytes": BINARY_FRAME.size, "layout": "<I63f", "fields": "seq, 21 x (x, y, z) metres"},
+            "binary_frame": {
+                "bytes": BINARY_FRAME.size,
+                "layout": "<I63f",
+                "fields": "seq, 21 x (x, y, z) metres",
+            },
             "units": {"length": "m", "angle": "rad", "force": "N", "latency": "ms", "quaternion": "wxyz"},
         }
     }
@@ -186,12 +196,16 @@ async def _serve(ws: WebSocket, live: Any) -> None:
             try:
                 size = len(text.encode() if text is not None else data or b"")
                 if size > MAX_FRAME_BYTES:
-                    raise FrameError(f"frame of {size} bytes is over the {MAX_FRAME_BYTES} byte limit", code="too_large")
+                    raise FrameError(
+                        f"frame of {size} bytes is over the {MAX_FRAME_BYTES} byte limit", code="too_large"
+                    )
                 if text is not None:
                     try:
                         doc = json.loads(text)
                     except ValueError:
-                        raise FrameError("not JSON: send a JSON object or a 256-byte binary frame", code="bad_json") from None
+                        raise FrameError(
+                            "not JSON: send a JSON object or a 256-byte binary frame", code="bad_json"
+                        ) from None
                     if isinstance(doc, dict) and "config" in doc and "keypoints" not in doc:
                         _configure(defaults, doc["config"])
                         continue
@@ -203,8 +217,10 @@ async def _serve(ws: WebSocket, live: Any) -> None:
                     frame = parse_binary_frame(data or b"", defaults)
                 seq = frame.seq
                 if frame.seq <= last_seq:
-                    raise FrameError(f"seq {frame.seq} is not after the last accepted seq {last_seq}: frame rejected",
-                                     code="out_of_order")
+                    raise FrameError(
+                        f"seq {frame.seq} is not after the last accepted seq {last_seq}: frame rejected",
+                        code="out_of_order",
+                    )
                 last_seq = frame.seq
                 live.submit(frame)
             except UserError as exc:
@@ -214,10 +230,8 @@ async def _serve(ws: WebSocket, live: Any) -> None:
     finally:
         unsubscribe()
         sender.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender
-        except (asyncio.CancelledError, Exception):  # noqa: BLE001
-            pass
     if live.closed:
         try:
             await ws.close(CLOSE_GOING_AWAY, "session closed")
@@ -253,6 +267,7 @@ async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
         try:
             text = json.dumps(message, allow_nan=False, separators=(",", ":"))
         except ValueError:
-            text = json.dumps(error_message("non_finite", "the simulation produced a non-finite value",
-                                            message.get("seq")))
+            text = json.dumps(
+                error_message("non_finite", "the simulation produced a non-finite value", message.get("seq"))
+            )
         await ws.send_text(text)

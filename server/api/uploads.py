@@ -22,12 +22,30 @@ _CHUNK = 1 << 20
 _SAFE = re.compile(r"[^A-Za-z0-9._-]+")
 
 #: content types a browser or client may send for each kind of upload (``application/octet-stream`` always allowed)
-HAND_TYPES = {"application/zip", "application/x-zip-compressed", "application/xml", "text/xml", "text/plain",
-              "application/x-urdf", "application/vnd.mujoco+xml"}
+HAND_TYPES = {
+    "application/zip",
+    "application/x-zip-compressed",
+    "application/xml",
+    "text/xml",
+    "text/plain",
+    "application/x-urdf",
+    "application/vnd.mujoco+xml",
+}
 HAND_SUFFIXES = {".zip", ".xml", ".urdf", ".mjcf"}
-OBJECT_TYPES = {"model/obj", "model/stl", "model/gltf-binary", "application/sla", "application/vnd.ms-pki.stl",
-                "text/plain", "application/xml", "text/xml", "application/x-tgif", "model/x.stl-binary",
-                "application/ply", "model/ply"}
+OBJECT_TYPES = {
+    "model/obj",
+    "model/stl",
+    "model/gltf-binary",
+    "application/sla",
+    "application/vnd.ms-pki.stl",
+    "text/plain",
+    "application/xml",
+    "text/xml",
+    "application/x-tgif",
+    "model/x.stl-binary",
+    "application/ply",
+    "model/ply",
+}
 OBJECT_SUFFIXES = {".obj", ".stl", ".ply", ".glb", ".gltf", ".off", ".xml", ".urdf"}
 SAMPLE_TYPES = {"application/json", "text/csv", "text/plain"}
 SAMPLE_SUFFIXES = {".json", ".csv"}
@@ -50,9 +68,7 @@ def check_type(upload: UploadFile, types: set[str], suffixes: set[str]) -> str:
             "or application/octet-stream"
         )
     if Path(name).suffix.lower() not in suffixes:
-        raise UnsupportedMediaError(
-            f"file {name!r}: expected a file ending in {', '.join(sorted(suffixes))}"
-        )
+        raise UnsupportedMediaError(f"file {name!r}: expected a file ending in {', '.join(sorted(suffixes))}")
     return name
 
 

@@ -7,6 +7,8 @@ The live path reads the calibration store (``server.retarget.calibration``, file
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -43,7 +45,12 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
     with session_scope(request.app.state.engine) as s:
         hand = ensure_hand(s, cal.hand)
         row = queries.add_calibration(
-            s, hand, cal.to_dict(), version=cal.version, sample_count=cal.sample_count, residual=cal.joint_rms,
+            s,
+            hand,
+            cal.to_dict(),
+            version=cal.version,
+            sample_count=cal.sample_count,
+            residual=cal.joint_rms,
             author=s.get(User, actor.id),
         )
         if activate:
@@ -51,29 +58,48 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
 
 
 @router.get("/api/hands/{name}/calibrations")
-def list_calibrations(name: str, _: CurrentUser = Depends(annotator)) -> dict:
-    from server.retarget.calibration import active_version, calibration_hand, list_calibrations, load_calibration
+def list_calibrations(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    from server.retarget.calibration import (
+        active_version,
+        calibration_hand,
+        list_calibrations,
+        load_calibration,
+    )
 
     hand = calibration_hand(_desc(name))
     active = active_version(hand)
     items = []
     for v in list_calibrations(hand):
         cal = load_calibration(hand, v)
-        items.append({"version": v, "active": v == active, "sample_count": cal.sample_count,
-                      "joint_rms": cal.joint_rms, "created_at": cal.created_at, "author": cal.author,
-                      "note": cal.note, "fingers": sorted(cal.blocks)})
+        items.append(
+            {
+                "version": v,
+                "active": v == active,
+                "sample_count": cal.sample_count,
+                "joint_rms": cal.joint_rms,
+                "created_at": cal.created_at,
+                "author": cal.author,
+                "note": cal.note,
+                "fingers": sorted(cal.blocks),
+            }
+        )
     return {"hand": hand, "active": active, "items": items}
 
 
 @router.get("/api/hands/{name}/calibrations/{version}")
-def get_calibration(name: str, version: int, _: CurrentUser = Depends(annotator)) -> dict:
+def get_calibration(name: str, version: int, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand, load_calibration
 
     return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
 
 
 @router.post("/api/hands/{name}/calibrations", status_code=201)
-def create_calibration(name: str, body: CalibrationCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def create_calibration(
+    name: str,
+    body: CalibrationCreate,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
     """A calibration from given W blocks (and J); checked against the hand before it is saved."""
     from datetime import UTC, datetime
 
@@ -94,17 +120,27 @@ def create_calibration(name: str, body: CalibrationCreate, request: Request, act
             bias = np.asarray(b.get("b", np.zeros(len(b["robot"]))), dtype=float)
             human, robot = list(b["human"]), list(b["robot"])
         except (KeyError, TypeError, ValueError) as exc:
-            raise UserError(f"block {finger!r}: needs human, robot, W (and b): {exc}", code="bad_block") from None
+            raise UserError(
+                f"block {finger!r}: needs human, robot, W (and b): {exc}", code="bad_block"
+            ) from None
         if not (np.all(np.isfinite(W)) and np.all(np.isfinite(bias))):
             raise UserError(f"block {finger!r}: W and b must be finite", code="nan")
         blocks[finger] = FingerBlock(human, robot, W, bias)
     J = None if body.J is None else np.asarray(body.J, dtype=float)
     if J is not None and not np.all(np.isfinite(J)):
         raise UserError("J must be finite", code="nan")
-    cal = Calibration(hand=calibration_hand(desc), blocks=blocks, J=J, hand_version=int(desc.version),
-                      handedness=desc.handedness, joint_names=list(desc.joint_names),
-                      actuator_names=list(desc.actuator_names), author=actor.name, note=body.note,
-                      created_at=datetime.now(UTC).isoformat(timespec="seconds"))
+    cal = Calibration(
+        hand=calibration_hand(desc),
+        blocks=blocks,
+        J=J,
+        hand_version=int(desc.version),
+        handedness=desc.handedness,
+        joint_names=list(desc.joint_names),
+        actuator_names=list(desc.actuator_names),
+        author=actor.name,
+        note=body.note,
+        created_at=datetime.now(UTC).isoformat(timespec="seconds"),
+    )
     warnings = check_calibration(cal, desc)
     save_calibration(cal)
     if body.activate:
@@ -117,11 +153,11 @@ def create_calibration(name: str, body: CalibrationCreate, request: Request, act
 async def fit_calibration(
     name: str,
     request: Request,
-    samples: UploadFile = File(..., description="paired samples, JSON or CSV (docs/calibration.md)"),
-    fingertips: bool = Form(False, description="add the fingertip-alignment term (MuJoCo FK)"),
-    activate: bool = Form(False),
-    note: str = Form(""),
-    actor: CurrentUser = Depends(admin),
+    samples: Annotated[UploadFile, File(description="paired samples, JSON or CSV (docs/calibration.md)")],
+    actor: Annotated[CurrentUser, Depends(admin)],
+    fingertips: Annotated[bool, Form(description="add the fingertip-alignment term (MuJoCo FK)")] = False,
+    activate: Annotated[bool, Form()] = False,
+    note: Annotated[str, Form()] = "",
 ) -> dict:
     """Fit W from uploaded paired samples; returns the calibration with its per-finger residuals."""
     settings = request.app.state.settings
@@ -132,7 +168,9 @@ async def fit_calibration(
         from server.retarget.samples import read_samples
 
         desc = _desc(name)
-        with saved_upload(samples, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
+        with saved_upload(
+            samples, settings.cache_dir / "uploads", filename, settings.max_upload_bytes
+        ) as path:
             data = read_samples(path)
         tip_fk = tip_jac = None
         try:
@@ -143,8 +181,9 @@ async def fit_calibration(
         except UserError:
             if fingertips:
                 raise
-        cal = fit_calibration(desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac,
-                              author=actor.name, note=note)
+        cal = fit_calibration(
+            desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac, author=actor.name, note=note
+        )
         save_calibration(cal)
         if activate:
             activate_calibration(cal.hand, cal.version, by=actor.name)
@@ -155,7 +194,12 @@ async def fit_calibration(
 
 
 @router.post("/api/hands/{name}/calibrations/{version}/activate")
-def activate(name: str, version: int, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def activate(
+    name: str,
+    version: int,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
     """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
     from server.retarget.calibration import activate_calibration, calibration_hand
 
@@ -164,7 +208,10 @@ def activate(name: str, version: int, request: Request, actor: CurrentUser = Dep
     if version > 0:
         with session_scope(request.app.state.engine) as s:
             row = ensure_hand(s, hand)
-            if queries.active_calibration(s, row) is None or queries.active_calibration(s, row).version != version:
+            if (
+                queries.active_calibration(s, row) is None
+                or queries.active_calibration(s, row).version != version
+            ):
                 try:
                     queries.activate_calibration(s, row, version, actor=s.get(User, actor.id))
                 except UserError:

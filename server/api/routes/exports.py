@@ -10,6 +10,7 @@ import secrets
 import time
 import zipfile
 from pathlib import Path
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
@@ -28,10 +29,20 @@ router = APIRouter(tags=["exports"])
 
 
 @router.post("/api/exports", status_code=202)
-def create_export(body: ExportCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def create_export(
+    body: ExportCreate,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
     state = request.app.state
-    query = ExportQuery(hand=body.hand, fmt=body.format, category=body.category, statuses=tuple(body.statuses),
-                        ratio=body.train_ratio, seed=body.seed)
+    query = ExportQuery(
+        hand=body.hand,
+        fmt=body.format,
+        category=body.category,
+        statuses=tuple(body.statuses),
+        ratio=body.train_ratio,
+        seed=body.seed,
+    )
     out_dir = state.settings.export_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(4)}"
     with session_scope(state.engine) as s:
         job = create_export_job(s, query, out_dir, s.get(User, actor.id))
@@ -42,13 +53,13 @@ def create_export(body: ExportCreate, request: Request, actor: CurrentUser = Dep
 
 
 @router.get("/api/exports")
-def list_exports(request: Request, _: CurrentUser = Depends(reviewer)) -> dict:
+def list_exports(request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         return {"items": [job_view(j) for j in list_export_jobs(s)]}
 
 
 @router.get("/api/exports/{job_id}")
-def get_export(job_id: int, request: Request, _: CurrentUser = Depends(reviewer)) -> dict:
+def get_export(job_id: int, request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         job = get_export_job(s, job_id)
         view = job_view(job)
@@ -71,7 +82,12 @@ def _done_dir(request: Request, job_id: int) -> Path:
 
 
 @router.get("/api/exports/{job_id}/files/{path:path}")
-def download_file(job_id: int, path: str, request: Request, _: CurrentUser = Depends(reviewer)) -> FileResponse:
+def download_file(
+    job_id: int,
+    path: str,
+    request: Request,
+    _: Annotated[CurrentUser, Depends(reviewer)],
+) -> FileResponse:
     root = _done_dir(request, job_id).resolve()
     target = (root / path).resolve()
     if not target.is_relative_to(root) or not target.is_file():
@@ -80,7 +96,11 @@ def download_file(job_id: int, path: str, request: Request, _: CurrentUser = Dep
 
 
 @router.get("/api/exports/{job_id}/download")
-async def download_archive(job_id: int, request: Request, _: CurrentUser = Depends(reviewer)) -> FileResponse:
+async def download_archive(
+    job_id: int,
+    request: Request,
+    _: Annotated[CurrentUser, Depends(reviewer)],
+) -> FileResponse:
     """All files of a finished export as one zip (built once, in a worker thread)."""
     root = await run_in_threadpool(_done_dir, request, job_id)
     archive = root.with_name(root.name + ".zip")

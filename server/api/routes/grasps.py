@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 from fastapi import APIRouter, Depends, Query, Request
 
 from annotation_db import queries
@@ -17,15 +19,17 @@ router = APIRouter(tags=["grasps"])
 @router.get("/api/grasps")
 def list_grasps(
     request: Request,
-    status: list[str] | None = Query(None, description="pending, accepted, rejected, imported (repeatable)"),
+    user: Annotated[CurrentUser, Depends(annotator)],
+    status: Annotated[
+        list[str] | None, Query(description="pending, accepted, rejected, imported (repeatable)")
+    ] = None,
     hand: str | None = None,
     object: str | None = None,
     category: str | None = None,
-    annotator_name: str | None = Query(None, alias="annotator"),
+    annotator_name: Annotated[str | None, Query(alias="annotator")] = None,
     session_id: int | None = None,
-    limit: int = Query(50, ge=1, le=1000),
-    offset: int = Query(0, ge=0),
-    user: CurrentUser = Depends(annotator),
+    limit: Annotated[int, Query(ge=1, le=1000)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
 ) -> dict:
     """Newest first. Annotators see their own grasps only; reviewers and admins see everyone's."""
     with session_scope(request.app.state.engine, readonly=True) as s:
@@ -36,14 +40,32 @@ def list_grasps(
                 return {"items": [], "total": 0, "offset": offset, "limit": limit, "next_offset": None}
         elif annotator_name:
             annotator_id = queries.get_user(s, annotator_name).id
-        page = queries.list_grasps(s, hand=hand, obj=object, category=category, status=status,
-                                   annotator_id=annotator_id, session_id=session_id, limit=limit, offset=offset)
-        return {"items": [grasp_summary(g) for g in page.items], "total": page.total, "offset": page.offset,
-                "limit": page.limit, "next_offset": page.next_offset}
+        page = queries.list_grasps(
+            s,
+            hand=hand,
+            obj=object,
+            category=category,
+            status=status,
+            annotator_id=annotator_id,
+            session_id=session_id,
+            limit=limit,
+            offset=offset,
+        )
+        return {
+            "items": [grasp_summary(g) for g in page.items],
+            "total": page.total,
+            "offset": page.offset,
+            "limit": page.limit,
+            "next_offset": page.next_offset,
+        }
 
 
 @router.get("/api/grasps/{grasp_id}")
-def get_grasp(grasp_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def get_grasp(
+    grasp_id: int,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     """Every stored field (GraspRecord names, metres/radians, contacts in the record's frame) and the reviews."""
     view = grasp_view(request.app.state.engine, grasp_id)
     if not user.at_least("reviewer") and view.get("annotator") != user.name:
@@ -54,12 +76,22 @@ def get_grasp(grasp_id: int, request: Request, user: CurrentUser = Depends(annot
 
 
 @router.post("/api/grasps/{grasp_id}/accept")
-def accept(grasp_id: int, body: ReviewDecision, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def accept(
+    grasp_id: int,
+    body: ReviewDecision,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     """Reviewer: accept the grasp at ``version``."""
     return review(request.app.state, grasp_id, user, "accept", body.version, body.note)
 
 
 @router.post("/api/grasps/{grasp_id}/reject")
-def reject(grasp_id: int, body: ReviewDecision, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def reject(
+    grasp_id: int,
+    body: ReviewDecision,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     """Reviewer: reject the grasp at ``version``; an annotator may reject their own pending grasp."""
     return review(request.app.state, grasp_id, user, "reject", body.version, body.note)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import sqlalchemy as sa
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -39,7 +41,10 @@ def hand_view(desc, brief: bool = False) -> dict:
         actuator_names=list(desc.actuator_names),
         limits=[[float(a), float(b)] for a, b in desc.limits],
         actuator_ranges=[[float(a), float(b)] for a, b in desc.actuator_ranges],
-        fingers={f: {"joints": list(s.joints), "tip": s.tip, "tip_kind": s.tip_kind} for f, s in desc.fingers.items()},
+        fingers={
+            f: {"joints": list(s.joints), "tip": s.tip, "tip_kind": s.tip_kind}
+            for f, s in desc.fingers.items()
+        },
         coupling=[[float(x) for x in row] for row in desc.coupling],
         calibrations=list_calibrations(cal_hand),
         model_format=desc.model_format,
@@ -49,7 +54,7 @@ def hand_view(desc, brief: bool = False) -> dict:
 
 
 @router.get("/api/hands")
-def list_hands(_: CurrentUser = Depends(annotator)) -> dict:
+def list_hands(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.robots import list_hands, load_hand
 
     items = []
@@ -62,7 +67,7 @@ def list_hands(_: CurrentUser = Depends(annotator)) -> dict:
 
 
 @router.get("/api/hands/{name}")
-def get_hand(name: str, _: CurrentUser = Depends(annotator)) -> dict:
+def get_hand(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.robots import load_hand
 
     return hand_view(load_hand(_hand_name(name)))
@@ -77,12 +82,14 @@ def _hand_name(name: str) -> str:
 @router.post("/api/hands", status_code=201)
 async def upload_hand(
     request: Request,
-    file: UploadFile = File(..., description="MJCF .xml, .urdf or a .zip with the model and its meshes"),
-    name: str | None = Form(None),
-    handedness: str | None = Form(None),
-    model: str | None = Form(None, description="the model file inside a zip, when it holds several"),
-    force: bool = Form(False, description="replace an imported hand of the same name"),
-    actor: CurrentUser = Depends(admin),
+    file: Annotated[UploadFile, File(description="MJCF .xml, .urdf or a .zip with the model and its meshes")],
+    actor: Annotated[CurrentUser, Depends(admin)],
+    name: Annotated[str | None, Form()] = None,
+    handedness: Annotated[str | None, Form()] = None,
+    model: Annotated[
+        str | None, Form(description="the model file inside a zip, when it holds several")
+    ] = None,
+    force: Annotated[bool, Form(description="replace an imported hand of the same name")] = False,
 ) -> dict:
     settings = request.app.state.settings
     filename = check_type(file, HAND_TYPES, HAND_SUFFIXES)
@@ -92,8 +99,14 @@ async def upload_hand(
         from server.robots.store import remove_hand
 
         with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
-            result = import_hand(path, name or None, handedness=handedness or None, force=force, model=model or None,
-                                 max_bytes=settings.max_upload_bytes)
+            result = import_hand(
+                path,
+                name or None,
+                handedness=handedness or None,
+                force=force,
+                model=model or None,
+                max_bytes=settings.max_upload_bytes,
+            )
         desc = result.desc
         try:
             with session_scope(request.app.state.engine) as s:
@@ -119,14 +132,22 @@ def register_imported(s, desc, folder, store: FileStore, actor) -> Hand:
     files = {p.relative_to(folder).as_posix(): p for p in sorted(folder.rglob("*")) if p.is_file()}
     model = desc.model_path.relative_to(folder).as_posix() if desc.model_path.is_relative_to(folder) else None
     return queries.register_hand(
-        s, desc.name, joint_names=desc.joint_names, actuator_names=desc.actuator_names, version=version,
-        handedness=desc.handedness, description=description, files=files,
-        model_path=model if model in files else None, store=store, actor=actor,
+        s,
+        desc.name,
+        joint_names=desc.joint_names,
+        actuator_names=desc.actuator_names,
+        version=version,
+        handedness=desc.handedness,
+        description=description,
+        files=files,
+        model_path=model if model in files else None,
+        store=store,
+        actor=actor,
     )
 
 
 @router.delete("/api/hands/{name}")
-def delete_hand(name: str, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def delete_hand(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Remove an imported hand (bundled hands are read-only); refused while grasps or sessions use it."""
     from server.robots.store import is_bundled, remove_hand, store_dir
 
@@ -139,11 +160,17 @@ def delete_hand(name: str, request: Request, actor: CurrentUser = Depends(admin)
         hand = s.scalar(sa.select(Hand).where(Hand.name == name))
         if hand is not None:
             used = s.scalar(sa.select(sa.func.count(Grasp.id)).where(Grasp.hand_id == hand.id)) or 0
-            sessions = s.scalar(sa.select(sa.func.count(AnnotationSession.id))
-                                .where(AnnotationSession.hand_id == hand.id)) or 0
+            sessions = (
+                s.scalar(
+                    sa.select(sa.func.count(AnnotationSession.id)).where(AnnotationSession.hand_id == hand.id)
+                )
+                or 0
+            )
             if used or sessions:
-                raise ConflictError(f"hand {name!r} is used by {used} grasp(s) and {sessions} session(s): "
-                                    "it cannot be removed")
+                raise ConflictError(
+                    f"hand {name!r} is used by {used} grasp(s) and {sessions} session(s): "
+                    "it cannot be removed"
+                )
             s.delete(hand)
             queries.audit(s, actor.id, "hand.delete", "hand", hand.id, {"name": name})
         remove_hand(name)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import mimetypes
+from typing import Annotated
 
 import sqlalchemy as sa
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
@@ -39,8 +40,12 @@ def object_view(desc, brief: bool = False) -> dict:
         com=[float(x) for x in desc.com],
         inertia=[[float(x) for x in row] for row in desc.inertia],
         functional_parts={
-            n: {"center": [float(x) for x in r.center], "half_extents": [float(x) for x in r.half_extents],
-                "kind": r.kind, "description": r.description}
+            n: {
+                "center": [float(x) for x in r.center],
+                "half_extents": [float(x) for x in r.half_extents],
+                "kind": r.kind,
+                "description": r.description,
+            }
             for n, r in desc.functional_parts.items()
         },
         collision_parts=[f"/api/objects/{desc.name}/collision/{i}" for i in range(len(desc.collision_parts))],
@@ -60,7 +65,11 @@ def _load(name: str):
 
 
 @router.get("/api/objects")
-def list_objects(request: Request, category: str | None = None, _: CurrentUser = Depends(annotator)) -> dict:
+def list_objects(
+    request: Request,
+    _: Annotated[CurrentUser, Depends(annotator)],
+    category: str | None = None,
+) -> dict:
     from server.objects import list_objects
 
     items = []
@@ -76,7 +85,7 @@ def list_objects(request: Request, category: str | None = None, _: CurrentUser =
 
 
 @router.get("/api/objects/{name}")
-def get_object(name: str, _: CurrentUser = Depends(annotator)) -> dict:
+def get_object(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     return object_view(_load(name))
 
 
@@ -88,31 +97,39 @@ def _mesh_response(path, name: str) -> FileResponse:
 
 
 @router.get("/api/objects/{name}/mesh")
-def object_mesh(name: str, _: CurrentUser = Depends(annotator)) -> FileResponse:
+def object_mesh(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> FileResponse:
     """The visual mesh file (units: the file's; multiply by ``scale`` for metres)."""
     desc = _load(name)
     return _mesh_response(desc.visual_mesh, name)
 
 
 @router.get("/api/objects/{name}/collision/{index}")
-def object_collision(name: str, index: int, _: CurrentUser = Depends(annotator)) -> FileResponse:
+def object_collision(
+    name: str,
+    index: int,
+    _: Annotated[CurrentUser, Depends(annotator)],
+) -> FileResponse:
     """One convex collision part (units: the file's; multiply by ``scale``)."""
     desc = _load(name)
     if not 0 <= index < len(desc.collision_parts):
-        raise NotFoundError(f"object {name!r} has {len(desc.collision_parts)} collision parts, no part {index}")
+        raise NotFoundError(
+            f"object {name!r} has {len(desc.collision_parts)} collision parts, no part {index}"
+        )
     return _mesh_response(desc.collision_parts[index], f"{name}_collision_{index}")
 
 
 @router.post("/api/objects", status_code=201)
 async def upload_object(
     request: Request,
-    file: UploadFile = File(..., description="a mesh (OBJ, STL, PLY, GLB, OFF) or an MJCF/URDF with one body"),
-    category: str = Form(..., description="bottle, mug, drill, spray_bottle, flashlight or other"),
-    name: str | None = Form(None),
-    scale: float = Form(1.0, gt=0, description="metres per file unit"),
+    category: Annotated[str, Form(description="bottle, mug, drill, spray_bottle, flashlight or other")],
+    actor: Annotated[CurrentUser, Depends(admin)],
+    file: Annotated[
+        UploadFile, File(description="a mesh (OBJ, STL, PLY, GLB, OFF) or an MJCF/URDF with one body")
+    ],
+    name: Annotated[str | None, Form()] = None,
+    scale: Annotated[float, Form(gt=0, description="metres per file unit")] = 1.0,
     mass: float | None = Form(None, gt=0, description="kg (default: density x volume)"),
-    force: bool = Form(False, description="replace an imported object of the same name"),
-    actor: CurrentUser = Depends(admin),
+    force: Annotated[bool, Form(description="replace an imported object of the same name")] = False,
 ) -> dict:
     settings = request.app.state.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
@@ -128,9 +145,15 @@ async def upload_object(
                 existing = s.scalar(sa.select(GraspObject).where(GraspObject.name == desc.name))
                 if existing is None:
                     queries.register_object(
-                        s, desc.name, desc.category, scale=float(desc.scale), mesh=desc.visual_mesh,
-                        mesh_name=desc.visual_mesh.name, store=FileStore(settings.file_store),
-                        meta={"mass": float(desc.mass), "radius": float(desc.radius)}, actor=s.get(User, actor.id),
+                        s,
+                        desc.name,
+                        desc.category,
+                        scale=float(desc.scale),
+                        mesh=desc.visual_mesh,
+                        mesh_name=desc.visual_mesh.name,
+                        store=FileStore(settings.file_store),
+                        meta={"mass": float(desc.mass), "radius": float(desc.radius)},
+                        actor=s.get(User, actor.id),
                     )
         except BaseException:
             if not force:

@@ -6,7 +6,8 @@ it; reviewers may look at it.
 
 from __future__ import annotations
 
-import sqlalchemy as sa
+from typing import Annotated
+
 from fastapi import APIRouter, Depends, Request
 
 from annotation_db import queries
@@ -29,12 +30,18 @@ def owned_session(request: Request, session_id: int, user: CurrentUser):
     if live.owner_id != user.id and not user.at_least("admin"):
         from annotation_db.queries import ForbiddenError
 
-        raise ForbiddenError(f"session {session_id} belongs to {live.owner_name!r}: only they (or an admin) may use it")
+        raise ForbiddenError(
+            f"session {session_id} belongs to {live.owner_name!r}: only they (or an admin) may use it"
+        )
     return live
 
 
 @router.post("/api/sessions", status_code=201)
-def create_session(body: SessionCreate, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def create_session(
+    body: SessionCreate,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     """Start a live session of ``hand`` on ``object`` (builds the MuJoCo scene, ~0.3 s); stream to
     ``/api/sessions/{id}/stream``."""
     from server.objects import load_object
@@ -48,12 +55,25 @@ def create_session(body: SessionCreate, request: Request, user: CurrentUser = De
     with session_scope(state.engine) as s:
         hand = ensure_hand(s, desc.name, store)
         obj = ensure_object(s, body.object, store)
-        row = queries.create_session(s, s.get(User, user.id), hand, obj, mode=body.mode,
-                                     meta={"handedness": body.handedness, "calibration": body.calibration})
+        row = queries.create_session(
+            s,
+            s.get(User, user.id),
+            hand,
+            obj,
+            mode=body.mode,
+            meta={"handedness": body.handedness, "calibration": body.calibration},
+        )
         session_id = row.id
     try:
-        live = state.sessions.create(session_id, user.id, user.name, desc.name, body.object,
-                                     calibration=calibration, handedness=body.handedness)
+        live = state.sessions.create(
+            session_id,
+            user.id,
+            user.name,
+            desc.name,
+            body.object,
+            calibration=calibration,
+            handedness=body.handedness,
+        )
     except BaseException:
         with session_scope(state.engine) as s:
             queries.end_session(s, session_id)
@@ -62,7 +82,7 @@ def create_session(body: SessionCreate, request: Request, user: CurrentUser = De
 
 
 @router.get("/api/sessions")
-def list_sessions(request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Live sessions: your own; reviewers and admins see all."""
     lives = request.app.state.sessions.list()
     if not user.at_least("reviewer"):
@@ -71,7 +91,11 @@ def list_sessions(request: Request, user: CurrentUser = Depends(annotator)) -> d
 
 
 @router.get("/api/sessions/{session_id}")
-def get_session(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def get_session(
+    session_id: int,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     state = request.app.state
     live = state.sessions.find(session_id)
     with session_scope(state.engine, readonly=True) as s:
@@ -84,12 +108,22 @@ def get_session(session_id: int, request: Request, user: CurrentUser = Depends(a
             raise ForbiddenError(f"session {session_id} is another annotator's")
         if live is not None:
             return live_session_view(live, row)
-        return {"id": row.id, "live": False, "owner_id": row.user_id, "started_at": row.started_at.isoformat(),
-                "ended_at": row.ended_at.isoformat() if row.ended_at else None, "mode": row.mode}
+        return {
+            "id": row.id,
+            "live": False,
+            "owner_id": row.user_id,
+            "started_at": row.started_at.isoformat(),
+            "ended_at": row.ended_at.isoformat() if row.ended_at else None,
+            "mode": row.mode,
+        }
 
 
 @router.delete("/api/sessions/{session_id}")
-def close_session(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def close_session(
+    session_id: int,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     """Stop the live session (its stream is closed with code 1001) and mark it ended."""
     state = request.app.state
     owned_session(request, session_id, user)
@@ -100,8 +134,12 @@ def close_session(session_id: int, request: Request, user: CurrentUser = Depends
 
 
 @router.post("/api/sessions/{session_id}/captures", status_code=201)
-def capture(session_id: int, request: Request, body: CaptureCreate | None = None,
-            user: CurrentUser = Depends(annotator)) -> dict:
+def capture(
+    session_id: int,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+    body: CaptureCreate | None = None,
+) -> dict:
     """Snapshot the session's current grasp into a pending grasp, run the lift test, store it; returns the grasp
     (force closure, epsilon, penetration, lift result). 409 ``no_frame`` before the first accepted frame."""
     live = owned_session(request, session_id, user)
@@ -109,7 +147,11 @@ def capture(session_id: int, request: Request, body: CaptureCreate | None = None
 
 
 @router.get("/api/sessions/{session_id}/captures")
-def list_captures(session_id: int, request: Request, user: CurrentUser = Depends(annotator)) -> dict:
+def list_captures(
+    session_id: int,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(annotator)],
+) -> dict:
     state = request.app.state
     with session_scope(state.engine, readonly=True) as s:
         row = s.get(AnnotationSession, session_id)

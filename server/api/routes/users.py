@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Annotated
+
 import sqlalchemy as sa
 from fastapi import APIRouter, Depends, Request
 
@@ -16,18 +18,22 @@ router = APIRouter(tags=["users"])
 
 
 @router.get("/api/me")
-def me(user: CurrentUser = Depends(current_user)) -> dict:
+def me(user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
     return {"id": user.id, "name": user.name, "role": user.role}
 
 
 @router.get("/api/users")
-def list_users(request: Request, _: CurrentUser = Depends(admin)) -> dict:
+def list_users(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         return {"items": [user_view(u) for u in s.scalars(sa.select(User).order_by(User.id))]}
 
 
 @router.post("/api/users", status_code=201)
-def create_user(body: UserCreate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def create_user(
+    body: UserCreate,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
     """Create a user; the reply carries their API token, shown this once."""
     with session_scope(request.app.state.engine) as s:
         user, token = queries.create_user(s, body.name, body.role, actor=s.get(User, actor.id))
@@ -35,7 +41,7 @@ def create_user(body: UserCreate, request: Request, actor: CurrentUser = Depends
 
 
 @router.get("/api/users/{name}")
-def get_user(name: str, request: Request, _: CurrentUser = Depends(admin)) -> dict:
+def get_user(name: str, request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         user = queries.get_user(s, name)
         tokens = s.scalars(sa.select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id))
@@ -43,7 +49,12 @@ def get_user(name: str, request: Request, _: CurrentUser = Depends(admin)) -> di
 
 
 @router.patch("/api/users/{name}")
-def update_user(name: str, body: UserUpdate, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def update_user(
+    name: str,
+    body: UserUpdate,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
     with session_scope(request.app.state.engine) as s:
         user = queries.get_user(s, name)
         changes = body.model_dump(exclude_none=True)
@@ -54,7 +65,7 @@ def update_user(name: str, body: UserUpdate, request: Request, actor: CurrentUse
 
 
 @router.post("/api/users/{name}/tokens", status_code=201)
-def issue_token(name: str, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def issue_token(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """A new API token for the user (shown this once); ``?revoke_others=true`` revokes their old ones first."""
     revoke = request.query_params.get("revoke_others", "").lower() in ("1", "true", "yes")
     with session_scope(request.app.state.engine) as s:
@@ -65,7 +76,7 @@ def issue_token(name: str, request: Request, actor: CurrentUser = Depends(admin)
 
 
 @router.delete("/api/users/{name}/tokens")
-def revoke_tokens(name: str, request: Request, actor: CurrentUser = Depends(admin)) -> dict:
+def revoke_tokens(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine) as s:
         user = queries.get_user(s, name)
         return {"name": user.name, "revoked": queries.revoke_tokens(s, user, actor=actor.id)}

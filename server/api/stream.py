@@ -61,12 +61,14 @@ def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0 or seq > 2**53:
         raise FrameError(f"seq must be a non-negative integer, got {seq!r}", code="bad_seq")
     kp = data.get("keypoints")
-    if not isinstance(kp, list) or len(kp) != 21 or not all(isinstance(p, list) and len(p) == 3 for p in kp):
-        raise FrameError("keypoints must be 21 points of [x, y, z] (metres, MediaPipe order)", code="shape")
-    try:
-        arr = np.array(kp, dtype=float)
-    except (TypeError, ValueError):
-        raise FrameError("keypoints must be numbers", code="shape") from None
+    arr = None
+    if isinstance(kp, list) and len(kp) == 21:
+        try:
+            arr = np.array(kp, dtype=float)
+        except (TypeError, ValueError):
+            arr = None
+    if arr is None or arr.shape != (21, 3):
+        raise FrameError("keypoints must be 21 points of [x, y, z] numbers (metres, MediaPipe order)", code="shape")
     t = data.get("t", 0.0)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
         raise FrameError(f"t must be a finite number of seconds, got {t!r}", code="bad_time")

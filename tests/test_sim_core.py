@@ -188,3 +188,7 @@ def test_bad_input_is_a_user_error(scene):
         gripper_scene(mode="flying")
     with pytest.raises(UserError, match="lift_duration_s"):
         lift_test(scene, session.state(), LiftParams(lift_duration_s=0))
+    from dataclasses import replace
+
+    with pytest.raises(UserError, match="not of this scene"):
+        lift_test(scene, replace(session.state(), qpos=np.zeros(3)))

@@ -140,6 +140,12 @@ def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -
     params.validate()
     t0 = time.perf_counter()
     model = _model_for(scene, params.timestep)
+    if np.shape(state.qpos) != (model.nq,) or np.shape(state.ctrl) != (model.nu,):
+        raise LiftParamsError(
+            f"the state is not of this scene ({scene.hand.name} on {scene.obj.name}): qpos {np.shape(state.qpos)}, "
+            f"the scene has nq={model.nq}, nu={model.nu}",
+            code="state_mismatch",
+        )
     data = mujoco.MjData(model)
     data.qpos[:] = state.qpos
     data.qvel[:] = state.qvel

@@ -317,3 +317,92 @@ def test_openapi_and_docs(studio):
         ):
             assert path in spec["paths"], path
         assert c.get("/docs").status_code == 200
+
+
+def test_calibration_fit_from_uploaded_samples(studio, frames, tmp_path):
+    """Samples recorded (``ufg calibrate record``) from the real frames with robot targets from a known W, b:
+    the fit over the API recovers W and reports the per-finger residuals."""
+    import json
+
+    from server.cli import main
+    from server.human.k2j import k2j
+    from server.robots import load_hand
+
+    index, middle = ["index_proximal", "index_intermediate"], ["middle_proximal", "middle_intermediate"]
+    W, b = np.array([[0.50, 0.30, 0.10], [0.20, 0.55, 0.15]]), np.array([0.02, 0.01])
+    kp = frames[:200]
+    angles = k2j(kp).angles
+    desc = load_hand("inspire")
+    lim = desc.limits[[desc.joint_names.index(j) for j in index]]
+    idx, mid = angles[:, 5:8] @ W.T + b, angles[:, 9:12] @ W.T + b
+    inside = np.all((idx > lim[:, 0]) & (idx < lim[:, 1]) & (mid > lim[:, 0]) & (mid < lim[:, 1]), axis=1)
+    ok = np.flatnonzero(inside)
+    chosen = ok[np.linspace(0, len(ok) - 1, 14).astype(int)]
+    targets = {
+        "units": "rad",
+        "targets": [
+            {
+                "frame": int(f),
+                "robot": {**dict(zip(index, idx[f].tolist())), **dict(zip(middle, mid[f].tolist()))},
+            }
+            for f in chosen
+        ],
+    }
+    np.save(tmp_path / "rec.npy", kp)
+    (tmp_path / "targets.json").write_text(json.dumps(targets))
+    samples = tmp_path / "samples.json"
+    assert (
+        main(
+            [
+                "calibrate",
+                "record",
+                "--hand",
+                "inspire",
+                "--keypoints",
+                str(tmp_path / "rec.npy"),
+                "--targets",
+                str(tmp_path / "targets.json"),
+                "--out",
+                str(samples),
+            ]
+        )
+        == 0
+    )
+    with studio.http("admin") as c:
+        r = c.post(
+            "/api/hands/inspire/calibrations/fit",
+            files={"samples": ("samples.json", samples.read_bytes(), "application/json")},
+            data={"note": "api fit"},
+        )
+        assert r.status_code == 201, r.text
+        cal = r.json()
+        for finger in ("index", "middle"):
+            np.testing.assert_allclose(cal["blocks"][finger]["W"], W, atol=1e-6)
+            assert cal["residuals"][finger]["joint_rms"] < 1e-7 and cal["residuals"][finger]["samples"] == 14
+        assert cal["author"] == "admin" and cal["active"] is False
+        got = c.get(f"/api/hands/inspire/calibrations/{cal['version']}").json()
+        assert got["blocks"]["index"]["W"] == cal["blocks"]["index"]["W"]
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Calibration
+
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        row = s.scalar(sa.select(Calibration).where(Calibration.version == cal["version"]))
+        assert row is not None and row.sample_count == 14
+
+
+def test_another_annotators_session_is_off_limits(studio, frames):
+    sid = studio.new_session("annotator")
+    studio.feed(sid, frames[:10])
+    before = _count(studio, "grasps")
+    with studio.http("annotator2") as other:
+        for method, path in (
+            ("POST", f"/api/sessions/{sid}/captures"),
+            ("DELETE", f"/api/sessions/{sid}"),
+            ("GET", f"/api/sessions/{sid}"),
+            ("GET", f"/api/sessions/{sid}/captures"),
+        ):
+            r = other.request(method, path, json={} if method == "POST" else None)
+            assert r.status_code == 403, (method, path, r.text)
+        assert sid not in [s["id"] for s in other.get("/api/sessions").json()["items"]]
+    assert _count(studio, "grasps") == before
+    assert studio.app.state.sessions.find(sid) is not None  # still live

@@ -136,6 +136,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"registered hands: {', '.join(report.hands)}")
     if report.objects:
         print(f"registered objects: {', '.join(report.objects)}")
+    if report.ended_sessions:
+        print(f"ended {report.ended_sessions} session(s) left open by the previous run")
     for w in report.warnings:
         print(f"warning: {w}", file=sys.stderr)
     if report.admin_token:

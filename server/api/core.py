@@ -17,7 +17,7 @@ from sqlalchemy.orm import Session
 
 from annotation_db.engine import DatabaseError, check_migrated, make_engine, session_scope
 from annotation_db.filestore import FileStore
-from annotation_db.models import GraspObject, Hand, User
+from annotation_db.models import AnnotationSession, GraspObject, Hand, User, utcnow
 from server.core.config import ASSETS_DIR, Settings
 
 
@@ -31,6 +31,7 @@ class StartupReport:
     hands: list[str] = field(default_factory=list)
     objects: list[str] = field(default_factory=list)
     admin_token: str | None = None
+    ended_sessions: int = 0
     warnings: list[str] = field(default_factory=list)
 
 
@@ -102,7 +103,9 @@ def ensure_object(session: Session, name: str, store: FileStore | None = None) -
 
 
 def bootstrap(engine: Engine, settings: Settings, report: StartupReport | None = None) -> StartupReport:
-    """Register the loadable hands and objects the database lacks; create ``admin`` when there is no user."""
+    """Register the loadable hands and objects the database lacks, end the sessions a previous run left open (live
+    sessions live in one server process's memory: run one studio process per database), create ``admin`` when there
+    is no user."""
     from annotation_db import queries
     from server.objects import list_objects
     from server.robots import list_hands
@@ -131,6 +134,10 @@ def bootstrap(engine: Engine, settings: Settings, report: StartupReport | None =
         except Exception as exc:  # noqa: BLE001
             report.warnings.append(f"object {name!r} not registered: {exc}")
     with session_scope(engine) as s:
+        # live sessions are in memory: the ones a previous run left open cannot be resumed
+        report.ended_sessions = s.execute(
+            sa.update(AnnotationSession).where(AnnotationSession.ended_at.is_(None)).values(ended_at=utcnow())
+        ).rowcount
         if s.scalar(sa.select(sa.func.count(User.id))) == 0:
             _, report.admin_token = queries.create_user(s, "admin", "admin")
     return report

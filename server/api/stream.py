@@ -68,7 +68,9 @@ def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
         except (TypeError, ValueError):
             arr = None
     if arr is None or arr.shape != (21, 3):
-        raise FrameError("keypoints must be 21 points of [x, y, z] numbers (metres, MediaPipe order)", code="shape")
+        raise FrameError(
+            "keypoints must be 21 points of [x, y, z] numbers (metres, MediaPipe order)", code="shape"
+        )
     t = data.get("t", 0.0)
     if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
         raise FrameError(f"t must be a finite number of seconds, got {t!r}", code="bad_time")

@@ -182,6 +182,11 @@ def read_connection(engine: Engine) -> Iterator[sa.Connection]:
     with engine.connect() as conn:
         conn = conn.execution_options(**{READONLY_OPTION: True})
         with conn.begin():
+            if conn.dialect.name == "postgresql":
+                # A consistent snapshot across the plan and the stream, and whole-result plans for the server-side
+                # cursor (PostgreSQL otherwise plans cursors for the first 10 % of rows).
+                conn.exec_driver_sql("SET TRANSACTION ISOLATION LEVEL REPEATABLE READ READ ONLY")
+                conn.exec_driver_sql("SET LOCAL cursor_tuple_fraction = 1.0")
             yield conn
 
 

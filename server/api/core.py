@@ -3,8 +3,8 @@
 ``prepare_database(settings)`` opens the engine. The embedded default SQLite (no ``UFG_DATABASE_URL``) is migrated on
 start (a fresh studio needs no extra step); any other database must already be at the newest migration
 (``ufg db upgrade``), else start-up fails with that instruction. ``bootstrap(engine, settings)`` registers every hand
-and object the studio can load (bundled and imported) that the database does not know yet and creates user
-``admin`` when there is no user at all; it returns what it did.
+and object the studio can load (bundled and imported) that the database does not know yet, ends the sessions a
+previous run left open and creates user ``admin`` when there is no user at all; it returns what it did.
 """
 
 from __future__ import annotations

@@ -172,15 +172,16 @@ async def stream(ws: WebSocket, session_id: int) -> None:
 
 async def _serve(ws: WebSocket, live: Any) -> None:
     loop = asyncio.get_running_loop()
-    outbox: asyncio.Queue[dict[str, Any]] = asyncio.Queue()
+    outbox: asyncio.Queue[str] = asyncio.Queue()
 
-    def put(message: dict[str, Any]) -> None:
+    def put(message: dict[str, Any] | str) -> None:
         if outbox.qsize() >= OUTBOX_LIMIT:  # a client that does not read: drop the oldest reply
             outbox.get_nowait()
-        outbox.put_nowait(message)
+        outbox.put_nowait(message if isinstance(message, str) else encode(message))
 
     def on_update(update: FrameUpdate) -> None:
-        loop.call_soon_threadsafe(put, update.to_message())
+        text = encode(update.to_message())  # in the session's worker thread, off the event loop
+        loop.call_soon_threadsafe(put, text)
 
     unsubscribe = live.subscribe(on_update)
     sender = asyncio.create_task(_send_loop(ws, outbox, live))
@@ -268,10 +269,14 @@ async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
                     pass
                 return
             continue
-        try:
-            text = json.dumps(message, allow_nan=False, separators=(",", ":"))
-        except ValueError:
-            text = json.dumps(
-                error_message("non_finite", "the simulation produced a non-finite value", message.get("seq"))
-            )
-        await ws.send_text(text)
+        await ws.send_text(message)
+
+
+def encode(message: dict[str, Any]) -> str:
+    """Compact JSON; a non-finite number (a diverged simulation) becomes an error reply instead of invalid JSON."""
+    try:
+        return json.dumps(message, allow_nan=False, separators=(",", ":"))
+    except ValueError:
+        return json.dumps(
+            error_message("non_finite", "the simulation produced a non-finite value", message.get("seq"))
+        )

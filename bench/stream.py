@@ -5,7 +5,9 @@ Python stream client (round trip: frame sent -> reply received).
 Cases (one JSON line each):
 - ``single, full speed``: one session, each frame sent when the previous reply arrived (frames/s);
 - ``single, 60 Hz``: one session paced at 60 frames/s (p50 and p99 round trip, ms);
-- ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms).
+- ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms);
+- ``browser_60``: one session at 60 Hz while a headless chromium watches it in the viser viewer (p99, ms; its own
+  server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
 
 Baseline: ``FramePipeline.process`` on the same frames in this process (no network, no server), so ``ratio`` shows
 what the server adds. Targets: >= 500 frames/s single; p99 <= 5 ms at 60 Hz single; p99 <= 10 ms with 4 sessions.
@@ -211,6 +213,76 @@ CASES: dict[str, Callable[[Studio], list[dict]]] = {
     "single_60": case_single_60,
     "multi_60": case_multi_60,
 }
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Browser case (owned by the viewer, issue 6): one headless chromium watching the session in the viser viewer.
+# Its own server with the viewer on (whatever --viewer says); baseline: the same 60 Hz stream on that server
+# before any browser connects.
+
+
+def _viewer_gui_row(page, label: str):
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+    )
+
+
+def case_browser_60(studio: Studio) -> list[dict]:
+    """p99 round trip at 60 Hz while one headless chromium draws the session in the viewer (hand + object + contacts
+    every frame)."""
+    import httpx
+    from playwright.sync_api import sync_playwright
+
+    from server.client import StudioClient, replay
+
+    flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+             "--disable-component-update", "--disable-sync", "--no-first-run"]
+    with (
+        tempfile.TemporaryDirectory(prefix="ufg-bench-viewer-") as data,
+        running_server(Path(data), viewer=True) as (url, token),
+    ):
+        viewer_url = httpx.get(f"{url}/api/health", timeout=10).json()["viewer_url"]
+        client = StudioClient(url, token)
+        sid = client.create_session(studio.hand, studio.obj)["id"]
+        with client.stream(sid) as stream:
+            replay(stream, studio.frames[:30], rate=None)
+            alone = replay(stream, studio.frames, rate=60, start_seq=1000)
+            with sync_playwright() as p:
+                browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=flags)
+                try:
+                    page = browser.new_page(viewport={"width": 1280, "height": 800})
+                    page.goto(viewer_url)
+                    _viewer_gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
+                    page.get_by_role("button", name="Sign in", exact=True).click()
+                    page.get_by_text("Signed in as").wait_for(timeout=15_000)
+                    _viewer_gui_row(page, "Live session").locator("input[role=combobox]").click()
+                    page.get_by_role("option", name=re.compile(rf"^#{sid} ")).click()
+                    page.get_by_role("button", name="Start", exact=True).click()
+                    page.get_by_text(re.compile(rf"Session #{sid}")).first.wait_for(timeout=30_000)
+                    replay(stream, studio.frames[:30], rate=60, start_seq=5000)  # the first frames reach the page
+                    watched = replay(stream, studio.frames, rate=60, start_seq=6000)
+                finally:
+                    browser.close()
+        client.close_session(sid)
+    base = alone.percentile(99)
+    return [
+        line(
+            "single session, 60 Hz, one browser watching the viewer, p99",
+            watched.percentile(99),
+            "ms",
+            base,
+            "same server and stream, no browser connected",
+            "<= 8 ms",
+            rate=False,
+            p50_ms=round(watched.percentile(50), 4),
+            frames=watched.replies,
+            dropped=watched.dropped,
+            server_p99_ms=round(watched.percentile(99, server=True), 4),
+        )
+    ]
+
+
+CASES["browser_60"] = case_browser_60
 
 
 def baseline(frames: np.ndarray, hand: str, obj: str) -> tuple[float, float, float]:

@@ -108,6 +108,8 @@ class SceneView:
         self._cones_visible = True
         self._skeleton_visible = True
         self._build()
+        self._sent = (np.full((len(self.body_ids), 3), np.nan), np.full((len(self.body_ids), 4), np.nan))
+        self._contacts_sent: tuple[np.ndarray, np.ndarray] | None = None
         self.frames_shown = 0
 
     # -- construction ---------------------------------------------------------------------------------------------
@@ -171,18 +173,20 @@ class SceneView:
             raise ValueError(f"qpos has {q.shape[0]} values, the model has nq = {self.model.nq}")
         self.data.qpos[:] = q
         mujoco.mj_kinematics(self.model, self.data)
-        for b, node in self.body_nodes.items():
-            node.position = tuple(float(x) for x in self.data.xpos[b])
-            node.wxyz = tuple(float(x) for x in self.data.xquat[b])
-        self.frames_shown += 1
+        self.show_body_poses(self.data.xpos[self.body_ids], self.data.xquat[self.body_ids])
 
     def show_body_poses(self, pos: np.ndarray, quat_wxyz: np.ndarray) -> None:
         """Pose the body nodes (``body_ids`` order) from world poses ``pos (k,3)`` metres / ``quat_wxyz (k,4)``:
         ``data.xpos`` / ``data.xquat`` of the simulation step whose contacts were judged."""
-        for b, p, q in zip(self.body_ids, np.asarray(pos), np.asarray(quat_wxyz), strict=True):
-            node = self.body_nodes[int(b)]
-            node.position = tuple(float(x) for x in p)
-            node.wxyz = tuple(float(x) for x in q)
+        pos, quat = np.asarray(pos, dtype=float), np.asarray(quat_wxyz, dtype=float)
+        sent_pos, sent_quat = self._sent
+        # only bodies that moved are sent (a held object or a still palm costs nothing)
+        moved = ~(np.all(np.abs(pos - sent_pos) < 1e-7, axis=1) & np.all(np.abs(quat - sent_quat) < 1e-7, axis=1))
+        for i in np.flatnonzero(moved):
+            node = self.body_nodes[int(self.body_ids[i])]
+            node.position = tuple(float(x) for x in pos[i])
+            node.wxyz = tuple(float(x) for x in quat[i])
+        self._sent = (pos.copy(), quat.copy())
         self.frames_shown += 1
 
     def show_state(self, state: Any) -> None:
@@ -198,6 +202,11 @@ class SceneView:
         """Contacts in the world (metres), normals into the object; cones as the force-closure check builds them."""
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         nrm = np.asarray(normals, dtype=float).reshape(-1, 3)
+        last = self._contacts_sent
+        if last is not None and last[0].shape == pts.shape and np.allclose(last[0], pts, atol=1e-7) \
+                and np.allclose(last[1], nrm, atol=1e-7):
+            return
+        self._contacts_sent = (pts.copy(), nrm.copy())
         self.contact_points.points = pts.astype(np.float32)
         segs = np.stack([pts, pts - NORMAL_LENGTH_M * nrm], axis=1) if len(pts) else np.zeros((0, 2, 3))
         self.contact_normals.points = segs.astype(np.float32)

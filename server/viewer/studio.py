@@ -85,6 +85,8 @@ class StudioClient:
         self._shown_update: Any = None
         self._lock = threading.Lock()
         self._camera_framed = False
+        self._stats_at = 0.0
+        self._frame_line = self._frame_line_sent = ""
         self.captures: list[dict[str, Any]] = []
         self.review_items: list[dict[str, Any]] = []
         self.review_index = 0
@@ -345,10 +347,13 @@ class StudioClient:
         now = time.perf_counter()
         if update is not None and update is not self._shown_update and self.view is not None:
             self.render(update, poses)
-        if self.live is not None and now - getattr(self, "_stats_at", 0.0) > 0.5:
+        if self.live is not None and now - self._stats_at > 0.5:
+            # text panels at 2 Hz: readable, and cheap for the stream sharing this process
             self._stats_at = now
             dropped = self.live.frames_dropped
             self.stats_text.content = f"{self.stats.text()} · {dropped} dropped"
+            if self._frame_line != self._frame_line_sent:
+                self.frame_text.content = self._frame_line_sent = self._frame_line
         return update is not self._shown_update
 
     def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
@@ -357,7 +362,7 @@ class StudioClient:
         self._shown_update = update
         result = update.result
         if not result.ok:
-            self.frame_text.content = f"frame {update.frame.seq} rejected: {result.error}"
+            self._frame_line = f"frame {update.frame.seq} rejected: {result.error}"
             return
         assert self.view is not None
         with self.client.atomic():
@@ -380,7 +385,7 @@ class StudioClient:
                 self.indicator.content = _indicator_html(text, indicator_color(result.force_closure))
                 self.last_indicator = text
             fingers = ", ".join(result.fingers) if result.fingers else "none"
-            self.frame_text.content = (
+            self._frame_line = (
                 f"frame {update.frame.seq} · fingers in contact: {fingers} · "
                 f"penetration {1000 * result.max_penetration:.1f} mm"
             )

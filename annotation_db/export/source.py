@@ -213,6 +213,8 @@ _UNUSED_COLUMNS = {
     "session_id",
     "hand_id",
     "object_id",
+    "human_angle_names",
+    "source_ref",
 }
 
 

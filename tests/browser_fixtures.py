@@ -108,6 +108,32 @@ def create_user(studio: Studio, name: str, role: str) -> str:
     return token
 
 
+# -- driving the viser GUI -----------------------------------------------------------------------------------------
+def gui_row(page, label: str):
+    """The viser GUI row whose label is ``label`` (viser's labels are not bound to their inputs)."""
+    return page.locator(
+        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
+    )
+
+
+def choose(page, label: str, option: str) -> None:
+    gui_row(page, label).locator("input[role=combobox]").click()
+    page.get_by_role("option", name=option, exact=True).click()
+    assert gui_row(page, label).locator("input[role=combobox]").input_value() == option
+
+
+def sign_in(page, url: str, token: str) -> None:
+    page.goto(url)
+    gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
+    page.get_by_role("button", name="Sign in", exact=True).click()
+    page.get_by_text("Signed in as").wait_for(timeout=15_000)
+
+
+def viewer_client(studio, timeout: float = 20.0):
+    return studio.state.viewer.wait_for_clients(1, timeout)[-1]
+
+
+
 def write_y4m(frames_bgr: list[np.ndarray], path: Path, fps: int = 30) -> Path:
     """Write BGR uint8 frames (all ``(h, w, 3)``, even ``h`` and ``w``) as YUV4MPEG2 4:2:0 (``C420jpeg``, full
     range BT.601, as opencv converts) for chromium's ``--use-file-for-fake-video-capture``."""

@@ -16,36 +16,22 @@ import time
 
 import numpy as np
 import pytest
-from browser_fixtures import artifact, closing_keypoints, create_user, launch_chromium, studio_fixture  # noqa: F401
+from browser_fixtures import (  # noqa: F401
+    artifact,
+    choose,
+    closing_keypoints,
+    create_user,
+    gui_row,
+    launch_chromium,
+    sign_in,
+    studio_fixture,
+    viewer_client,
+)
 from conftest import require_shared
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 
 HAND, OBJECT = "inspire", "mug_small"
-
-
-def gui_row(page, label: str):
-    """The viser GUI row whose label is ``label`` (viser's labels are not bound to their inputs)."""
-    return page.locator(
-        f"xpath=//label[normalize-space()='{label}']/ancestor::div[contains(@class,'mantine-Flex-root')][1]"
-    )
-
-
-def choose(page, label: str, option: str) -> None:
-    gui_row(page, label).locator("input[role=combobox]").click()
-    page.get_by_role("option", name=option, exact=True).click()
-    assert gui_row(page, label).locator("input[role=combobox]").input_value() == option
-
-
-def sign_in(page, url: str, token: str) -> None:
-    page.goto(url)
-    gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
-    page.get_by_role("button", name="Sign in", exact=True).click()
-    page.get_by_text("Signed in as").wait_for(timeout=15_000)
-
-
-def viewer_client(studio, timeout: float = 20.0):
-    return studio.state.viewer.wait_for_clients(1, timeout)[-1]
 
 
 def stream(ws, frames: np.ndarray, first_seq: int) -> list[dict]:

@@ -1,0 +1,95 @@
+"""Browser test of the reviewer mode: a reviewer walks the pending grasps in the viewer, each posed on its object
+exactly as stored, rejects one with a note (button) and accepts the next (keyboard shortcut A)."""
+
+from __future__ import annotations
+
+import re
+import time
+
+import mujoco
+import numpy as np
+import pytest
+from browser_fixtures import (  # noqa: F401
+    artifact,
+    closing_keypoints,
+    create_user,
+    gui_row,
+    launch_chromium,
+    sign_in,
+    studio_fixture,
+    viewer_client,
+)
+from conftest import require_shared
+
+pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
+
+
+def _wait(predicate, timeout: float = 15.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return False
+
+
+def test_reviewer_walks_pending_grasps(studio):
+    from playwright.sync_api import sync_playwright
+
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_grasp, grasp_reviews
+    from server.api.sessions import KeypointFrame
+    from server.viewer import actions
+    from server.viewer.stored import stored_grasp_qpos
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    annotator = create_user(studio, "ann", "annotator")
+    reviewer = create_user(studio, "rev", "reviewer")
+    live = actions.start_session(studio.state, annotator, "inspire", "mug_small")
+    ids = []
+    for seq, kp in enumerate(closing_keypoints(recorded[0], 16), start=1):
+        live.process_now(KeypointFrame(seq=seq, keypoints=kp))
+        if seq in (12, 16):
+            ids.append(actions.capture(studio.state, annotator, live.id)["id"])
+    actions.stop_session(studio.state, annotator, live.id)
+
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, reviewer)
+            client = viewer_client(studio)
+            page.get_by_role("button", name="Load pending grasps", exact=True).click()
+            page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
+            assert client.review_record["id"] == ids[0]  # oldest first
+            # posed exactly as stored: forward kinematics of the stored palm pose, joints and object pose
+            scene = client.view_scene
+            data = mujoco.MjData(scene.model)
+            data.qpos[:] = stored_grasp_qpos(scene, client.review_record)
+            mujoco.mj_kinematics(scene.model, data)
+            for b in client.view.body_ids:
+                assert np.allclose(client.view.body_pose(b)[0], data.xpos[b], atol=1e-9)
+            assert client.view.contact_points.points.shape[0] == len(client.review_record["contact_bodies"]) > 0
+            indicator = page.locator(".ufg-indicator").inner_text().strip()
+            assert re.fullmatch(r"(NO )?FORCE CLOSURE · .*contacts?", indicator), indicator
+            page.screenshot(path=artifact("review_1.png"))
+
+            gui_row(page, "Review note").locator("input").fill("thumb slips off the rim")
+            page.get_by_role("button", name="Reject grasp", exact=True).click()
+            page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
+            assert client.review_record["id"] == ids[1]
+
+            # keyboard shortcut: A accepts the grasp under review (viser command-palette hotkey)
+            page.mouse.click(300, 400)  # focus the 3-D canvas, not a text box
+            page.keyboard.press("a")
+            assert _wait(lambda: client.review_items == [], 15), "the A hotkey did not accept the grasp"
+            page.get_by_text("All pending grasps reviewed.").wait_for(timeout=10_000)
+            page.screenshot(path=artifact("review_2_done.png"))
+        finally:
+            browser.close()
+
+    with session_scope(studio.state.engine, readonly=True) as s:
+        first, second = get_grasp(s, ids[0]), get_grasp(s, ids[1])
+        assert (first.status, first.reviewer.name) == ("rejected", "rev")
+        assert [r.note for r in grasp_reviews(s, ids[0])] == ["thumb slips off the rim"]
+        assert (second.status, second.reviewer.name) == ("accepted", "rev")

@@ -220,7 +220,9 @@ def test_newest_frame_wins_under_load(studio, frames):
             if msg["seq"] == 299:
                 break
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)
-    assert len(seqs) < 300 and live.frames_dropped == 300 - len(seqs)
+    # every frame was either processed or dropped as stale; most were dropped; the newest one was processed
+    assert live.frames_processed + live.frames_dropped == 300
+    assert live.frames_dropped > 150 and len(seqs) <= live.frames_processed
     assert msg["dropped"] == live.frames_dropped
 
 

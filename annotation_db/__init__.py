@@ -14,29 +14,48 @@ Repository functions live in :mod:`annotation_db.queries`, the file store in :mo
 split rule in :mod:`annotation_db.splits`, background export jobs in :mod:`annotation_db.export.jobs`.
 """
 
-from annotation_db import queries
-from annotation_db.dexfuncgrasp import import_dexfuncgrasp
-from annotation_db.engine import check_migrated, make_engine, read_connection, session_scope
-from annotation_db.export import ExportQuery, ExportResult, export_dataset, read_manifest, verify_export
-from annotation_db.filestore import ChecksumError, FileStore
-from annotation_db.migrate import current_revision, downgrade, head_revision, upgrade
+from __future__ import annotations
 
+import importlib
+
+# Attributes load on first use (PEP 562), so `import annotation_db.engine` or the `ufg` CLI stay light: pyarrow and
+# lxml are only imported by the code that exports or imports.
+_EXPORTS = {
+    "queries": ("annotation_db.queries", None),
+    "import_dexfuncgrasp": ("annotation_db.dexfuncgrasp", "import_dexfuncgrasp"),
+    "check_migrated": ("annotation_db.engine", "check_migrated"),
+    "make_engine": ("annotation_db.engine", "make_engine"),
+    "read_connection": ("annotation_db.engine", "read_connection"),
+    "session_scope": ("annotation_db.engine", "session_scope"),
+    "ExportQuery": ("annotation_db.export", "ExportQuery"),
+    "ExportResult": ("annotation_db.export", "ExportResult"),
+    "export_dataset": ("annotation_db.export", "export_dataset"),
+    "read_manifest": ("annotation_db.export", "read_manifest"),
+    "verify_export": ("annotation_db.export", "verify_export"),
+    "ChecksumError": ("annotation_db.filestore", "ChecksumError"),
+    "FileStore": ("annotation_db.filestore", "FileStore"),
+    "current_revision": ("annotation_db.migrate", "current_revision"),
+    "downgrade": ("annotation_db.migrate", "downgrade"),
+    "head_revision": ("annotation_db.migrate", "head_revision"),
+    "upgrade": ("annotation_db.migrate", "upgrade"),
+}
 __all__ = [
-    "ChecksumError",
-    "ExportQuery",
-    "ExportResult",
-    "FileStore",
-    "check_migrated",
-    "current_revision",
-    "downgrade",
-    "export_dataset",
-    "head_revision",
-    "import_dexfuncgrasp",
-    "make_engine",
-    "queries",
-    "read_connection",
-    "read_manifest",
-    "session_scope",
-    "upgrade",
-    "verify_export",
-]
+    "ChecksumError", "ExportQuery", "ExportResult", "FileStore", "check_migrated", "current_revision", "downgrade",
+    "export_dataset", "head_revision", "import_dexfuncgrasp", "make_engine", "queries", "read_connection",
+    "read_manifest", "session_scope", "upgrade", "verify_export",
+]  # fmt: skip
+
+
+def __getattr__(name: str):
+    try:
+        module_name, attr = _EXPORTS[name]
+    except KeyError:
+        raise AttributeError(f"module 'annotation_db' has no attribute {name!r}") from None
+    module = importlib.import_module(module_name)
+    value = module if attr is None else getattr(module, attr)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

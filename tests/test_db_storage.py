@@ -323,3 +323,22 @@ def test_listings_and_file_verification(db_engine, tmp_path):
         mesh_sha = q.get_object(s, "cup").mesh_sha256
         store.path_for(mesh_sha).write_bytes(b"corrupted")
         assert q.verify_files(s, store) == [mesh_sha]
+
+
+def test_package_knows_nothing_of_mujoco_fastapi_or_grasp():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, pkgutil, importlib, annotation_db\n"
+        "for m in pkgutil.walk_packages(annotation_db.__path__, 'annotation_db.'):\n"
+        "    if '.migrations' not in m.name: importlib.import_module(m.name)\n"
+        "[getattr(annotation_db, n) for n in annotation_db.__all__]\n"
+        "bad = sorted(n for n in sys.modules if n.split('.')[0] in ('mujoco', 'fastapi', 'viser')"
+        " or n.startswith('server.grasp'))\n"
+        "print(bad)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.strip() == "[]", out.stdout

@@ -191,6 +191,22 @@ def test_upload_hardening_stores_nothing(studio):
                 data={"category": "mug"},
             )
             assert r.status_code == 413
+            # far over the limit: refused from Content-Length before the body is read, or while a chunked body
+            # (no Content-Length) streams in
+            huge = b"x" * (3 * 2**20)
+            r = c.post("/api/hands", files={"file": ("huge.xml", huge, "application/xml")})
+            assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
+
+            def chunks():
+                yield b'--b\r\nContent-Disposition: form-data; name="file"; filename="c.xml"\r\n\r\n'
+                for _ in range(3):
+                    yield huge
+                yield b"\r\n--b--\r\n"
+
+            r = c.post(
+                "/api/hands", content=chunks(), headers={"Content-Type": "multipart/form-data; boundary=b"}
+            )
+            assert r.status_code == 413 and r.json()["error"]["code"] == "too_large"
         finally:
             studio.app.state.settings = settings
     assert _stored_state(studio) == before

@@ -102,6 +102,9 @@ def create_app(
         openapi_url="/openapi.json",
     )
     errors.install(app)
+    from server.api.uploads import BodyLimitMiddleware
+
+    app.add_middleware(BodyLimitMiddleware)
     from server.api import stream
     from server.api.routes import calibrations, exports, grasps, hands, health, objects, sessions, users
 

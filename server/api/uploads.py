@@ -97,3 +97,65 @@ def saved_upload(upload: UploadFile, folder: Path, name: str, max_bytes: int) ->
         yield path
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+#: room for the multipart framing and form fields around the file itself
+BODY_SLACK_BYTES = 1 << 20
+
+
+class BodyLimitMiddleware:
+    """Refuse request bodies over ``settings.max_upload_bytes`` (+ 1 MiB for the form around the file) *before* they
+    are parsed or spooled to disk: a too large ``Content-Length`` is answered 413 at once; a chunked body is counted
+    as it arrives and stopped with 413 when it passes the limit. Reads ``scope["app"].state.settings``."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http" or scope["method"] not in ("POST", "PUT", "PATCH"):
+            await self.app(scope, receive, send)
+            return
+        settings = getattr(scope["app"].state, "settings", None)
+        if settings is None:
+            await self.app(scope, receive, send)
+            return
+        limit = int(settings.max_upload_bytes) + BODY_SLACK_BYTES
+        message = (
+            f"request body larger than the {settings.max_upload_bytes / 2**20:.1f} MiB upload limit "
+            "(UFG_MAX_UPLOAD_BYTES)"
+        )
+        length = dict(scope.get("headers") or []).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > limit:
+            await _refuse(scope, receive, send, message)
+            return
+        seen = 0
+        refused = False
+
+        async def limited_receive():
+            nonlocal seen, refused
+            msg = await receive()
+            if msg["type"] == "http.request" and not refused:
+                seen += len(msg.get("body", b""))
+                if seen > limit:
+                    refused = True
+                    await _refuse(scope, receive, send, message)
+                    return {"type": "http.disconnect"}  # the app stops reading; its own reply is swallowed
+            return msg
+
+        async def guarded_send(msg) -> None:
+            if not refused:
+                await send(msg)
+
+        try:
+            await self.app(scope, limited_receive, guarded_send)
+        except Exception:
+            if not refused:  # after a refusal the app only sees a disconnect; its complaint is moot
+                raise
+
+
+async def _refuse(scope, receive, send, message: str) -> None:
+    from fastapi.responses import JSONResponse
+
+    from server.api.errors import error_body
+
+    await JSONResponse(error_body("too_large", message), status_code=413)(scope, receive, send)

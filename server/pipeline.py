@@ -149,13 +149,15 @@ class GraspQualitySummary:
     torque_length: float
     mu: float
     rays: int
+    weakest_direction: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass
 class FrameResult:
     """Everything one frame produced. ``ok=False`` with ``error`` when the keypoints were rejected (the sim was not
     stepped, the previous targets still hold). Angles in radians, poses in metres (palm targets in the sim world),
-    ``timings_ms`` per stage."""
+    ``timings_ms`` per stage. ``calibration_version``: the JAM/RTJ calibration that made ``theta``/``u`` (the
+    retargeter's, 0 = the hand description's own mapping): store it with any grasp captured from this frame."""
 
     index: int
     ok: bool
@@ -174,6 +176,7 @@ class FrameResult:
     max_penetration: float = 0.0
     fingers: list[str] = field(default_factory=list)
     timings_ms: dict[str, float] = field(default_factory=dict)
+    calibration_version: int = 0
 
     @property
     def force_closure(self) -> bool:
@@ -199,6 +202,7 @@ class FrameResult:
                 "fingers": self.fingers,
                 "max_penetration": self.max_penetration,
                 "residual": float(self.residual),
+                "calibration_version": int(self.calibration_version),
                 "theta": self.theta.tolist(),
                 "u": self.u.tolist(),
                 "q": self.state.q,
@@ -216,12 +220,20 @@ class FrameResult:
 
 
 def evaluate_contacts(
-    scene: Scene, session: SimSession, contacts: list[Contact], mu: float = 0.5, rays: int = 6
+    scene: Scene,
+    session: SimSession,
+    contacts: list[Contact],
+    mu: float = 0.5,
+    rays: int = 6,
+    hint: np.ndarray | None = None,
 ) -> GraspQualitySummary:
-    """Force closure + epsilon of ``contacts`` about the object's centre of mass, torques over the object's radius.
+    """Force closure + epsilon of ``contacts`` about the object's centre of mass, torques over the object's radius,
+    friction cones fixed in the object frame (its present orientation), so the value does not change when the whole
+    scene turns.
 
     Uses ``server.grasp.quality.evaluate``; fewer than two contacts can never be force closure and are answered
-    without calling it.
+    without calling it. ``hint``: a wrench direction that may prove "no force closure" with one product (the
+    previous frame's ``weakest_direction``; the answer is the same without it).
     """
     L = float(scene.obj.radius)
     if len(contacts) < 2:
@@ -229,7 +241,17 @@ def evaluate_contacts(
     from server.grasp.quality import evaluate
 
     pts, nrm, _ = contact_arrays(contacts)
-    q = evaluate(pts, nrm, scene.object_com(session.data), L, mu=mu, rays=rays)
+    data = session.data
+    q = evaluate(
+        pts,
+        nrm,
+        scene.object_com(data),
+        L,
+        mu=mu,
+        rays=rays,
+        object_rotation=scene.object_rotation(data),
+        hint=hint,
+    )
     return GraspQualitySummary(
         bool(q.force_closure),
         float(q.epsilon),
@@ -237,6 +259,7 @@ def evaluate_contacts(
         float(q.torque_length),
         float(q.mu),
         int(q.rays),
+        q.weakest_direction,
     )
 
 
@@ -244,7 +267,8 @@ class FramePipeline:
     """K2J -> JAM -> RTJ -> MuJoCo step -> contacts -> force closure, one frame at a time.
 
     ``scene``: a :class:`server.sim.Scene`; ``retargeter``: a ``server.retarget.Retargeter`` for the scene's hand
-    (made from the scene's description when omitted); ``placement``: human palm -> sim world (None = anchor the first
+    (omitted: ``Retargeter.for_hand(scene.description)``, the store's active calibration and measured joint roles
+    for fingers without a mapping block; ``calibration_version`` says which); ``placement``: human palm -> sim world (None = anchor the first
     valid frame on the scripted approach pose, see :meth:`anchor`); ``substeps`` MuJoCo steps per frame;
     ``mu``/``rays`` the friction cone used for force closure; ``quality=False`` skips force closure.
     """
@@ -266,7 +290,7 @@ class FramePipeline:
                 raise PlacementError("a retargeter is needed for a scene built without a hand description")
             from server.retarget import Retargeter
 
-            retargeter = Retargeter(scene.description)
+            retargeter = Retargeter.for_hand(scene.description)
         self.scene = scene
         self.retargeter = retargeter
         self.placement = placement
@@ -278,6 +302,15 @@ class FramePipeline:
         self.session = session if session is not None else SimSession(scene)
         self._count = 0
         self._teleported = False
+        #: the last frame's direction of no support when it was not in force closure (frames are temporally
+        #: coherent, so it often proves the next frame open too: one product instead of a hull; never changes an
+        #: answer, see ``server.grasp.closure.closure_of``)
+        self._separating: np.ndarray | None = None
+
+    @property
+    def calibration_version(self) -> int:
+        """The retargeter's calibration version (0 = the hand description's own mapping)."""
+        return int(getattr(self.retargeter, "calibration_version", 0) or 0)
 
     def anchor(self, human_R: np.ndarray, human_T: np.ndarray, scale: float = 1.0) -> PalmPlacement:
         """Set the placement so this human palm pose lands on the scripted approach pose for the scene's hand and
@@ -298,7 +331,9 @@ class FramePipeline:
         try:
             rr = self.retargeter(keypoints, handedness or self.handedness)
         except UserError as exc:
-            return FrameResult(index=idx, ok=False, error=str(exc))
+            return FrameResult(
+                index=idx, ok=False, error=str(exc), calibration_version=self.calibration_version
+            )
         t1 = time.perf_counter()
         hR, hT = rr.palm_R[0], rr.palm_T[0]
         if self.placement is None:
@@ -314,10 +349,12 @@ class FramePipeline:
         contacts = self.session.contacts()
         t3 = time.perf_counter()
         quality = (
-            evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays)
+            evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays, hint=self._separating)
             if self.quality
             else None
         )
+        if quality is not None and quality.weakest_direction is not None:
+            self._separating = None if quality.force_closure else quality.weakest_direction
         t4 = time.perf_counter()
         return FrameResult(
             index=idx,
@@ -342,6 +379,7 @@ class FramePipeline:
                 "quality": (t4 - t3) * 1e3,
                 "total": (t4 - t0) * 1e3,
             },
+            calibration_version=self.calibration_version,
         )
 
     def run(self, frames: Iterable[np.ndarray]) -> Iterator[FrameResult]:

@@ -175,8 +175,15 @@ def hull_closure(wrenches: object) -> ClosureResult:
     return closure_of(check_wrenches(wrenches))
 
 
-def closure_of(W: np.ndarray) -> ClosureResult:
-    """:func:`hull_closure` on a wrench matrix already checked (finite float64 ``(k, 6)``)."""
+def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
+    """:func:`hull_closure` on a wrench matrix already checked (finite float64 ``(k, 6)``).
+
+    ``hint``: a unit 6-D direction that probably separates (e.g. the previous frame's ``weakest_direction`` of a
+    grasp that was not in force closure: frames are temporally coherent). When no wrench has a component above
+    the closure tolerance along it, the origin is not strictly inside the hull (``epsilon <= h(hint) <= tol``): no
+    force closure, decided with one product (method ``"hint"``). Otherwise it is ignored, so the decision and
+    epsilon never depend on it.
+    """
     if W.shape[0] < 7:
         return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
     support = W @ _PROBE_DIRECTIONS.T
@@ -186,6 +193,11 @@ def closure_of(W: np.ndarray) -> ClosureResult:
         return _degenerate(W, 0.0)  # type: ignore[return-value]
     closure_tol = CLOSURE_TOL * scale
     certify_tol = CERTIFY_TOL * scale
+    if hint is not None:
+        # The support of a unit direction bounds epsilon from above: h(u) <= tol proves "not force closure".
+        hint_norm = float(np.sqrt(hint @ hint))
+        if hint_norm > 0.0 and float(np.max(W @ hint)) <= closure_tol * hint_norm:
+            return ClosureResult(False, 0.0, hint / hint_norm, "hint")
     # Cheap exact rejection first: a direction along which no wrench has a positive component.
     weakest = int(np.argmin(h))
     if h[weakest] <= closure_tol:

@@ -66,6 +66,7 @@ def evaluate(
     mu: float = DEFAULT_MU,
     rays: int = DEFAULT_RAYS,
     object_rotation: object | None = None,
+    hint: object | None = None,
 ) -> GraspQuality:
     """Force closure and epsilon of point contacts with Coulomb friction.
 
@@ -74,6 +75,10 @@ def evaluate(
     about ``center``), ``mu`` > 0, ``rays`` >= 3, ``object_rotation`` the object's orientation (3x3,
     object-to-world) that fixes the cones' tangent directions (identity: world axes). Zero, one or degenerate
     contacts give ``force_closure=False, epsilon=0``; bad input raises :class:`GraspInputError`.
+
+    ``hint`` (optional, 6-vector): a wrench direction that may separate the origin from the wrench hull, e.g. the
+    previous frame's ``weakest_direction`` when that frame was not in force closure. It only makes a "no" cheaper
+    (see :func:`server.grasp.closure.closure_of`); the decision and epsilon are the same with or without it.
     """
     mu_f, m = check_mu_rays(mu, rays)
     length = check_torque_length(torque_length)
@@ -83,7 +88,7 @@ def evaluate(
     R = None if object_rotation is None else check_rotation(object_rotation)
     n_contacts = int(p.shape[0])
     W = wrench_matrix(p, unit_normals(nrm) if n_contacts else nrm, c, length, mu_f, m, R)
-    closure = closure_of(W)
+    closure = closure_of(W, _check_hint(hint))
     return GraspQuality(
         force_closure=closure.force_closure,
         epsilon=closure.epsilon,
@@ -93,6 +98,17 @@ def evaluate(
         rays=m,
         weakest_direction=closure.weakest_direction,
     )
+
+
+def _check_hint(hint: object | None) -> np.ndarray | None:
+    if hint is None:
+        return None
+    u = np.asarray(hint, dtype=np.float64)
+    if u.shape != (6,):
+        raise GraspInputError(f"hint must be a 6-vector wrench direction, got shape {u.shape}", code="shape")
+    if not np.all(np.isfinite(u)):
+        raise GraspInputError("hint contains NaN or infinite values", code="nan")
+    return u
 
 
 def evaluate_contacts(

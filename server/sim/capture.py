@@ -32,12 +32,27 @@ def record_from_state(
     quality: Any | None = None,
     lift: Any | None = None,
     source: str = "capture",
+    retargeter: Any | None = None,
     **extra: Any,
 ) -> Any:
-    """A ``GraspRecord`` of a captured sim state (+ its contacts, grasp quality and lift result, if judged)."""
+    """A ``GraspRecord`` of a captured sim state (+ its contacts, grasp quality and lift result, if judged).
+
+    ``calibration_version`` (the record's): an explicit ``calibration_version=`` keyword, else
+    ``retargeter.calibration_version`` when the retargeter that drove the hand is given (a pipeline's), else the
+    version the scripted grasps use (:func:`server.sim.grasps.scene_retargeter`: the store's active calibration).
+    """
     from server.grasp import GraspRecord
 
     desc = scene.description
+    if "calibration_version" in extra:
+        calibration_version = int(extra.pop("calibration_version") or 0)
+    elif retargeter is not None:
+        calibration_version = int(getattr(retargeter, "calibration_version", 0) or 0)
+    else:
+        from server.sim.grasps import scene_retargeter
+
+        rt = scene_retargeter(scene)
+        calibration_version = int(getattr(rt, "calibration_version", 0) or 0) if rt is not None else 0
     pos, quat = state.object_pose
     meta = {
         "object_pose": {"pos": [float(x) for x in pos], "quat_wxyz": [float(x) for x in quat]},
@@ -48,7 +63,7 @@ def record_from_state(
     kwargs: dict[str, Any] = dict(  # noqa: C408 (keyword names = the record fields)
         hand=scene.hand.name,
         hand_version=int(getattr(desc, "version", 1) or 1),
-        calibration_version=int(getattr(desc, "calibration_version", 0) or 0),
+        calibration_version=calibration_version,
         object_name=scene.obj.name,
         joint_names=list(state.q),
         joint_values=np.array(list(state.q.values())),

@@ -333,9 +333,7 @@ def closing_posture(
     unlimited = ~scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
     lo[unlimited], hi[unlimited] = -np.inf, np.inf
     if scene.description is not None:
-        from server.retarget import Retargeter
-
-        rt = Retargeter(scene.description)
+        rt = scene_retargeter(scene)
         _, u, _ = rt.from_angles(
             np.stack(
                 [_human_angles(HUMAN_OPEN, thumb_abduction), _human_angles(HUMAN_POWER, thumb_abduction)]
@@ -348,6 +346,24 @@ def closing_posture(
         if n in names:
             u_open[names.index(n)] = u_close[names.index(n)] = v
     return np.clip(u_open, lo, hi), np.clip(u_close, lo, hi)
+
+
+def scene_retargeter(scene: Scene) -> Any:
+    """The retargeter the studio uses for the scene's hand (``Retargeter.for_hand``: the store's active calibration,
+    measured joint roles for fingers with no mapping block), kept on the scene per active calibration version, so
+    scripted grasps close the way the live path drives the hand. ``None`` for a scene without a description."""
+    desc = scene.description
+    if desc is None:
+        return None
+    from server.retarget import Retargeter
+    from server.retarget.calibration import active_version, calibration_hand
+
+    version = active_version(calibration_hand(desc))
+    cache = scene.__dict__.setdefault("_retargeters", {})
+    rt = cache.get(version)
+    if rt is None:
+        rt = cache[version] = Retargeter.for_hand(desc)
+    return rt
 
 
 def power_grasp(
@@ -579,13 +595,17 @@ class GraspOutcome:
 
 def judge(scene: Scene, run: GraspRun, lift_params: Any = None) -> tuple[Any, Any]:
     """``(GraspQuality, LiftResult)`` of an executed grasp: force closure + epsilon of its contacts about the
-    object's centre of mass (torques over the object's radius, 6-ray cones, mu 0.5) and the lift test."""
+    object's centre of mass (torques over the object's radius, 6-ray cones fixed in the object frame, mu 0.5) and
+    the lift test."""
     from server.grasp import evaluate
     from server.sim.contacts import contact_arrays
     from server.sim.lift import LiftParams, lift_test
 
     pts, nrm, _ = contact_arrays(run.contacts)
-    quality = evaluate(pts, nrm, scene.object_com(run.session.data), scene.obj.radius)
+    data = run.session.data
+    quality = evaluate(
+        pts, nrm, scene.object_com(data), scene.obj.radius, object_rotation=scene.object_rotation(data)
+    )
     lift = lift_test(scene, run.state, lift_params or LiftParams())
     return quality, lift
 

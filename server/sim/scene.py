@@ -201,6 +201,11 @@ class Scene:
         """The object's centre of mass c in the world (metres): the point the grasp wrenches are taken about."""
         return data.xipos[self.object_body_id].copy()
 
+    def object_rotation(self, data: mujoco.MjData) -> np.ndarray:
+        """The object body's orientation (3x3, object-to-world): what ``server.grasp.evaluate`` takes as
+        ``object_rotation`` so the friction cones turn with the object and epsilon does not depend on its pose."""
+        return data.xmat[self.object_body_id].reshape(3, 3).copy()
+
     def base_targets(
         self, palm_R: np.ndarray, palm_T: np.ndarray, current: np.ndarray | None = None
     ) -> np.ndarray:

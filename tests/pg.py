@@ -66,12 +66,25 @@ class PgServer:
                 ) from None
             os.chown(self.root, pw.pw_uid, pw.pw_gid)
         self.user = "postgres" if self._as_postgres else pwd.getpwuid(os.geteuid()).pw_name
-        self._run("initdb", "-D", str(self.data), "--auth=trust", "-U", self.user, "-E", "UTF8", "--no-sync")
+        _stop_orphans(self._run_as_postgres if self._as_postgres else None)
+        (self.root / OWNER_FILE).write_text(str(os.getpid()))
         opts = (
             f"-c listen_addresses=127.0.0.1 -p {self.port} -k {self.root} -c fsync=off -c max_connections=60"
         )
-        self._run("pg_ctl", "-D", str(self.data), "-o", opts, "-w", "-l", str(self.root / "log.txt"), "start")
+        try:
+            self._run(
+                "initdb", "-D", str(self.data), "--auth=trust", "-U", self.user, "-E", "UTF8", "--no-sync"
+            )
+            self._run(
+                "pg_ctl", "-D", str(self.data), "-o", opts, "-w", "-l", str(self.root / "log.txt"), "start"
+            )
+        except BaseException:
+            shutil.rmtree(self.root, ignore_errors=True)
+            raise
         atexit.register(self.stop)
+
+    def _run_as_postgres(self, cmd: list[str]) -> list[str]:
+        return ["runuser", "-u", "postgres", "--", *cmd]
 
     def _run(self, exe: str, *args: str) -> None:
         cmd = [str(self.bindir / exe), *args]
@@ -101,6 +114,36 @@ class PgServer:
             except (RuntimeError, subprocess.TimeoutExpired):
                 pass
         shutil.rmtree(self.root, ignore_errors=True)
+
+
+OWNER_FILE = "owner.pid"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _stop_orphans(wrap) -> None:
+    """Stop clusters this helper started for test processes that have died (a killed pytest cannot run atexit)."""
+    bindir = _pg_bin()
+    for root in Path(tempfile.gettempdir()).glob("ufg-pg-*"):
+        owner = root / OWNER_FILE
+        try:
+            pid = int(owner.read_text())
+        except (OSError, ValueError):
+            continue
+        if _alive(pid):
+            continue
+        if (root / "data" / "postmaster.pid").exists() and bindir is not None:
+            cmd = [str(bindir / "pg_ctl"), "-D", str(root / "data"), "-m", "immediate", "-w", "stop"]
+            subprocess.run(wrap(cmd) if wrap else cmd, capture_output=True, check=False, timeout=60)
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def pg_server() -> PgServer:

@@ -75,21 +75,21 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
     from server.api.server import ServerThread
     from server.core.config import get_settings
 
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("UFG_DATA_DIR", str(data_dir))
-        mp.setenv("UFG_VIEWER", "0")
-        if db_url:
-            mp.setenv("UFG_DATABASE_URL", db_url)
-            from annotation_db.migrate import upgrade
+    try:
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setenv("UFG_DATA_DIR", str(data_dir))
+            mp.setenv("UFG_VIEWER", "0")
+            if db_url:
+                mp.setenv("UFG_DATABASE_URL", db_url)
+                from annotation_db.migrate import upgrade
 
-            engine = make_engine(db_url)
-            upgrade(engine)
-            engine.dispose()
-        else:
-            mp.delenv("UFG_DATABASE_URL", raising=False)
-        settings = get_settings(fresh=True)
-        app = create_app(settings, viewer=False)
-        try:
+                engine = make_engine(db_url)
+                upgrade(engine)
+                engine.dispose()
+            else:
+                mp.delenv("UFG_DATABASE_URL", raising=False)
+            settings = get_settings(fresh=True)
+            app = create_app(settings, viewer=False)
             with ServerThread(app) as srv:
                 studio = Studio(url=srv.url, ws_url=srv.ws_url, app=app)
                 studio.tokens["admin"] = app.state.admin_token
@@ -102,5 +102,7 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
                         user, studio.tokens[name] = create_user(s, name, role)
                         studio.user_ids[name] = user.id
                 yield studio
-        finally:
-            get_settings(fresh=True)
+    finally:
+        get_settings(
+            fresh=True
+        )  # after the environment is restored: no later test sees this studio's folders

@@ -19,8 +19,6 @@ import pytest
 import sqlalchemy as sa
 from test_api_support import ROLES, Studio, recorded_frames, running_studio
 
-pytest_plugins = ("pg",)
-
 OK = {200, 201, 202}
 _names = itertools.count()
 

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -27,11 +29,35 @@ from browser_fixtures import (  # noqa: F401
     studio_fixture,
     viewer_client,
 )
-from conftest import require_shared
+from conftest import REPO_ROOT, require_shared
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 
 HAND, OBJECT = "inspire", "mug_small"
+
+
+def _wait_for(predicate, timeout: float = 20.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def settled_touching_frame(frames: np.ndarray, repeats: int) -> int:
+    """Index of the last of ``frames`` at which the hand, held still for ``repeats`` frames, touches the object
+    without force closure (the same pipeline the server builds, anchored on ``frames[0]``; deterministic MuJoCo)."""
+    from server.api.sessions import build_pipeline
+
+    for i in range(len(frames) - 1, 0, -1):
+        pipe = build_pipeline(HAND, OBJECT)
+        pipe.process(frames[0])
+        for _ in range(repeats):
+            result = pipe.process(frames[i])
+        if result.contacts and not result.force_closure:
+            return i
+    raise AssertionError("no frame of the recording touches the object")
 
 
 def stream(ws, frames: np.ndarray, first_seq: int) -> list[dict]:
@@ -77,10 +103,10 @@ def wait_indicator(page, pattern: str, timeout: float = 15_000) -> str:
 
 def test_viewer_stream_capture_accept(studio, tmp_path):
     from playwright.sync_api import sync_playwright
-    from websockets.sync.client import connect
 
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp
+    from server.client import StudioClient, replay
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     token = create_user(studio, "rita", "reviewer")
@@ -104,45 +130,60 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             page.screenshot(path=artifact("viewer_0_session.png"))
             shot0 = page.screenshot()
 
-            with connect(studio.ws_url(live.id, token), open_timeout=10) as ws:
-                hello = json.loads(ws.recv(timeout=10))
-                assert hello["hello"]["hand"] == HAND
-                # the real recording: the hand moves, touches the mug here and there, never force closure
-                real = stream(ws, recorded[0:240:4], first_seq=1)
-                assert all("error" not in r for r in real)
-                assert not any(r["force_closure"] for r in real)
-                touching = [r for r in real if r["contacts"]]
-                assert touching, "the recorded hand should touch the mug in some frames"
+            with StudioClient(studio.url, token) as api, api.stream(live.id) as ws:
+                # the real recording through the server's own client: the hand moves, touches the mug here and
+                # there, never force closure
+                real_frames = recorded[0:240:4]
+                stats = replay(ws, real_frames, rate=60.0, start_seq=1)
+                assert stats.replies + stats.dropped == len(real_frames) and stats.errors == 0  # newest frame wins
+                assert stats.force_closure == 0
                 # end on a frame in contact without closure: the indicator reads NO FORCE CLOSURE · n contacts
-                last_touch = next(i for i in range(len(real) - 1, -1, -1) if real[i]["contacts"])
-                stream(ws, recorded[0:240:4][last_touch : last_touch + 1], first_seq=1000)
-                text_open = wait_indicator(page, r"^NO FORCE CLOSURE · \d+ contacts?$")
-                page.screenshot(path=artifact("viewer_1_no_force_closure.png"))
-                pose1 = client.view.body_pose(palm_body)[0].copy()
-                finger1 = client.view.body_pose(finger_body)[0].copy()
-                assert np.linalg.norm(pose1 - pose0) > 0.01, "the palm node must move with the stream"
-                assert np.linalg.norm(finger1 - finger0) > 0.01
-                shot1 = page.screenshot()
-                # the same person's hand closing around the mug (its first frame's palm pose, K2J angles -> power grasp)
-                closing = closing_keypoints(recorded[0], 24)
-                closed = stream(ws, closing, first_seq=2000)
-                assert closed[-1]["force_closure"], closed[-1]
-                text_fc = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
-                n_contacts = len(closed[-1]["contacts"])
-                assert text_fc == f"FORCE CLOSURE · ε {closed[-1]['epsilon']:.3f} · {n_contacts} contacts"
-                assert text_fc != text_open
-                # every drawn body sits where the simulation that judged force closure has it
-                assert drawn_matches_sim(client, live), "the scene nodes must show the session's MuJoCo state"
-                page.screenshot(path=artifact("viewer_2_force_closure.png"))
-                shot2 = page.screenshot()
-                assert shot0 != shot1 != shot2  # the browser's picture changes with the stream
+                touch = settled_touching_frame(real_frames, repeats=12)
+                replay(ws, np.repeat(real_frames[touch : touch + 1], 12, axis=0), rate=None, start_seq=1000)
+                assert live.last_good.result.contacts and not live.last_good.result.force_closure
+            text_open = wait_indicator(page, r"^NO FORCE CLOSURE · \d+ contacts?$")
+            assert text_open == f"NO FORCE CLOSURE · {len(live.last_good.result.contacts)} contacts"
+            page.screenshot(path=artifact("viewer_1_no_force_closure.png"))
+            pose1 = client.view.body_pose(palm_body)[0].copy()
+            finger1 = client.view.body_pose(finger_body)[0].copy()
+            assert np.linalg.norm(pose1 - pose0) > 0.01, "the palm node must move with the stream"
+            assert np.linalg.norm(finger1 - finger0) > 0.01
+            assert drawn_matches_sim(client, live)
+            shot1 = page.screenshot()
 
-                page.get_by_role("button", name="Capture", exact=True).click()
-                page.get_by_text(re.compile(r"Captured grasp #\d+")).wait_for(timeout=60_000)
-                captured = page.get_by_text(re.compile(r"Captured grasp #\d+")).inner_text()
-                assert re.search(r"lift test (PASSED|FAILED)", captured), captured
-                grasp_id = int(re.search(r"#(\d+)", captured).group(1))
-                page.screenshot(path=artifact("viewer_3_captured.png"))
+            # `ufg replay` of the same person's hand closing around the mug (the recording's first palm pose, K2J
+            # angles from open to a power grasp): it opens its own session, which the viewer tab follows
+            closing = tmp_path / "closing.npy"
+            np.save(closing, closing_keypoints(recorded[0], 24))
+            out = subprocess.run(
+                [sys.executable, "-m", "server.cli", "replay", "--url", studio.url, "--token", token,
+                 "--hand", HAND, "--object", OBJECT, "--frame", "camera", "--rate", "0", "--keep", "--json",
+                 str(closing)],
+                check=False, capture_output=True, text=True, timeout=120, cwd=REPO_ROOT,
+            )
+            assert out.returncode == 0, out.stderr
+            summary = json.loads(out.stdout.strip().splitlines()[-2])
+            assert summary["replies"] == 24 and summary["force_closure_frames"] > 0, summary
+            replayed = studio.state.sessions.get(summary["session"])
+            assert _wait_for(lambda: client.live is replayed), "the tab follows the new session"
+            last = replayed.last_good.result
+            assert last.force_closure
+            text_fc = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
+            assert text_fc == f"FORCE CLOSURE · ε {last.epsilon:.3f} · {len(last.contacts)} contacts"
+            assert text_fc != text_open
+            # every drawn body sits where the simulation that judged force closure has it
+            assert drawn_matches_sim(client, replayed), "the scene nodes must show the session's MuJoCo state"
+            page.screenshot(path=artifact("viewer_2_force_closure.png"))
+            shot2 = page.screenshot()
+            assert shot0 != shot1 != shot2  # the browser's picture changes with the stream
+            live = replayed
+
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_text(re.compile(r"Captured grasp #\d+")).wait_for(timeout=60_000)
+            captured = page.get_by_text(re.compile(r"Captured grasp #\d+")).inner_text()
+            assert re.search(r"lift test (PASSED|FAILED)", captured), captured
+            grasp_id = int(re.search(r"#(\d+)", captured).group(1))
+            page.screenshot(path=artifact("viewer_3_captured.png"))
 
             page.get_by_role("button", name="Accept", exact=True).click()
             deadline = time.monotonic() + 20

@@ -41,6 +41,10 @@ class StudioViewer:
         self._stop = threading.Event()
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
+        sessions = getattr(app_state, "sessions", None)
+        if sessions is not None:
+            sessions.on_create(self._session_created)
+            sessions.on_close(self._session_closed)
         self._thread = threading.Thread(target=self._render_loop, name="ufg-viewer-render", daemon=True)
         self._thread.start()
 
@@ -54,6 +58,21 @@ class StudioViewer:
             studio = self.clients.pop(client.client_id, None)
         if studio is not None:
             studio.close()
+
+    def _studios(self) -> list[StudioClient]:
+        with self._clients_lock:
+            return list(self.clients.values())
+
+    def _session_created(self, live: Any) -> None:
+        """A session was opened anywhere (REST, ``ufg replay``, the capture page, another tab): every tab of its
+        owner that follows new sessions switches to it; other signed-in tabs list it."""
+        for studio in self._studios():
+            threading.Thread(target=studio.session_opened, args=(live,), daemon=True,
+                             name="ufg-viewer-follow").start()
+
+    def _session_closed(self, live: Any) -> None:
+        for studio in self._studios():
+            studio.session_closed(live)
 
     def _render_loop(self) -> None:
         period = 1.0 / self.fps

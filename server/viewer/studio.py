@@ -84,7 +84,9 @@ class StudioClient:
         self._pending_poses: tuple[np.ndarray, np.ndarray] | None = None
         self._shown_update: Any = None
         self._lock = threading.Lock()
+        self._attach_lock = threading.RLock()  # the GUI's Start and a followed session may race
         self._camera_framed = False
+        self._starting = False
         self._stats_at = 0.0
         self._frame_line = self._frame_line_sent = ""
         self.captures: list[dict[str, Any]] = []
@@ -117,6 +119,9 @@ class StudioClient:
             cals = actions.calibration_choices(self.hand_box.value) if hands else ["active"]
             self.calibration_box = gui.add_dropdown("Calibration", cals, initial_value="active")
             self.attach_box = gui.add_dropdown("Live session", [NEW_SESSION], initial_value=NEW_SESSION)
+            self.follow_box = gui.add_checkbox("Follow my new sessions", True,
+                                               hint="switch to a session of yours as soon as it opens "
+                                                    "(ufg replay, the webcam page, the dashboard)")
             self.start_button = gui.add_button("Start", color="green")
             self.stop_button = gui.add_button("Stop", color="red", disabled=True)
             self.session_text = gui.add_markdown("No session.")
@@ -235,6 +240,29 @@ class StudioClient:
         self.attach_box.value = NEW_SESSION
 
     # -- sessions -------------------------------------------------------------------------------------------------
+    def session_opened(self, live: Any) -> None:
+        """Called when any session opens: follow it if it is this user's (and the tab follows), else list it."""
+        if self.user is None or self.closed:
+            return
+        try:
+            if self._starting:
+                return  # this tab's own Start attaches to it
+            if live.owner_id == self.user.id and self.follow_box.value and self.live is not live:
+                actions.signed_in(self.app_state, self.token)
+                self.attach(live)
+                self.notify("Session opened", f"watching session #{live.id} ({live.hand} + {live.object})")
+            self._refresh_attach()
+        except Exception as exc:  # noqa: BLE001 (a revoked token or a closed tab: nothing to follow)
+            self.notify("Session not followed", str(exc), error=True)
+
+    def session_closed(self, live: Any) -> None:
+        if self.live is live:
+            self._detach()
+            self.session_text.content = f"Session #{live.id} was closed."
+        if self.user is not None and not self.closed:
+            with contextlib.suppress(Exception):
+                self._refresh_attach()
+
     def start(self) -> None:
         """Start a new session with the chosen hand, object and calibration, or attach to the chosen live one."""
         actions.signed_in(self.app_state, self.token)
@@ -247,13 +275,24 @@ class StudioClient:
             if live is None:
                 raise UserError(f"session {session_id} is not live any more")
         else:
-            live = actions.start_session(
-                self.app_state, self.token, self.hand_box.value, self.object_box.value, self.calibration_box.value
-            )
+            self._starting = True
+            try:
+                live = actions.start_session(
+                    self.app_state, self.token, self.hand_box.value, self.object_box.value,
+                    self.calibration_box.value
+                )
+            finally:
+                self._starting = False
         self.attach(live)
 
     def attach(self, live: Any) -> None:
         """Watch ``live``: build the scene drawing for its model and subscribe to its frames."""
+        with self._attach_lock:
+            if self.live is live and self.mode == "live":
+                return
+            self._attach(live)
+
+    def _attach(self, live: Any) -> None:
         self._detach()
         self.live = live
         scene = live.pipeline.scene
@@ -275,9 +314,10 @@ class StudioClient:
         api = self.links.get("api", "")
         self.session_text.content = (
             f"Session **#{live.id}** · {live.hand} + {live.object} · calibration v{live.calibration_version} · "
-            f"{live.handedness} hand\n\n"
-            f"Stream keypoints: `ufg replay --session {live.id} FILE` or the "
-            f"[capture page]({api}/capture?session={live.id}) (webcam)."
+            f"{live.handedness} hand · by {live.owner_name}\n\n"
+            f"Stream a webcam into it from the [capture page]({api}/capture.html?session={live.id}); "
+            f"`ufg replay --hand {live.hand} --object {live.object} --keep FILE` opens a session of its own, "
+            f"which this tab follows."
         )
         self.start_button.disabled = True
         self.stop_button.disabled = False

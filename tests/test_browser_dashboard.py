@@ -1,0 +1,80 @@
+"""Browser test of the dashboard: sign in, counts by status / hand / category, live sessions, the viewer link,
+starting a session from the form and an export job from the buttons (admin)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from browser_fixtures import artifact, closing_keypoints, create_user, launch_chromium, studio_fixture  # noqa: F401
+from conftest import require_shared
+
+pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
+
+
+def _count(page, table: str, key: str) -> int:
+    return int(page.locator(f"#{table} tr[data-key='{key}'] td.num").inner_text())
+
+
+def test_dashboard_counts_sessions_and_exports(studio):
+    from playwright.sync_api import sync_playwright
+
+    from server.api.sessions import KeypointFrame
+    from server.viewer import actions
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    annotator = create_user(studio, "ann", "annotator")
+    live = actions.start_session(studio.state, annotator, "inspire", "mug_small")
+    for seq, kp in enumerate(closing_keypoints(recorded[0], 12), start=1):
+        live.process_now(KeypointFrame(seq=seq, keypoints=kp))
+    grasp = actions.capture(studio.state, annotator, live.id)
+
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 1000})
+            errors: list[str] = []
+            page.on("pageerror", lambda e: errors.append(str(e)))
+            page.goto(studio.url + "/")
+            page.fill("#token", studio.admin_token)
+            page.click("#signin-button")
+            page.locator("#signed-in-as").wait_for(timeout=15_000)
+            page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            assert _count(page, "by-status", "pending") == 1
+            assert _count(page, "by-status", "accepted") == 0
+            assert _count(page, "by-hand", "inspire") == 1
+            assert _count(page, "by-category", "mug") == 1
+            assert page.locator("#viewer-link").get_attribute("href") == studio.viewer_url
+            row = page.locator("#sessions tbody tr").filter(has_text="mug_small")
+            assert row.count() == 1 and "ann" in row.inner_text()
+            assert page.locator("#recent tbody tr").first.inner_text().startswith(str(grasp["id"]))
+
+            # start a session from the form: a live session of the admin, with a link to the webcam page
+            page.select_option("#new-hand", "inspire_left")
+            page.select_option("#new-object", "bottle_small")
+            page.click("#new-session")
+            page.locator("#new-session-result a").wait_for(timeout=30_000)
+            created = [s for s in studio.state.sessions.list() if s.owner_name == "admin"]
+            assert [(s.hand, s.object, s.handedness) for s in created] == [("inspire_left", "bottle_small", "left")]
+            href = page.locator("#new-session-result a").get_attribute("href")
+            assert href == f"/capture.html?session={created[0].id}"
+
+            # export the pending grasps of the Inspire hand as JSONL
+            page.select_option("#export-hand", "inspire")
+            page.select_option("#export-status", "pending")
+            page.click("button.export[data-format='jsonl']")
+            page.locator("#export-result").filter(has_text="export #").wait_for(timeout=15_000)
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline:
+                page.reload()
+                page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+                if "done" in page.locator("#exports tbody").inner_text():
+                    break
+                time.sleep(0.5)
+            assert "done" in page.locator("#exports tbody").inner_text()
+            assert page.locator("#exports button.download").count() >= 1
+            page.screenshot(path=artifact("dashboard.png"), full_page=True)
+            assert not errors, errors
+        finally:
+            browser.close()

@@ -245,15 +245,24 @@ class SceneView:
     # -- camera ---------------------------------------------------------------------------------------------------
     def framing(self, object_bounds: np.ndarray, palm_pos: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """A camera ``(position, look_at)`` (world, metres) that frames the object's box ``(2,3)`` and the palm:
-        looking at their common centre from the front-right, above, far enough for the whole box to fit."""
+        looking at their common centre from above and from the hand's side, turned 60 degrees about the vertical
+        so hand, object and the contacts between them are all in view, far enough for everything to fit."""
         lo, hi = np.asarray(object_bounds, dtype=float)
         pts = [lo, hi]
+        side = np.array([1.0, -1.2, 0.0])
         if palm_pos is not None:
-            pts.append(np.asarray(palm_pos, dtype=float))
+            palm = np.asarray(palm_pos, dtype=float)
+            pts.append(palm)
+            away = palm - 0.5 * (lo + hi)
+            away[2] = 0.0
+            if np.linalg.norm(away) > 1e-3:
+                c, s = np.cos(np.radians(60)), np.sin(np.radians(60))
+                side = np.array([c * away[0] - s * away[1], s * away[0] + c * away[1], 0.0])
         pts = np.array(pts)
         centre = 0.5 * (pts.min(0) + pts.max(0))
         radius = max(0.5 * float(np.linalg.norm(pts.max(0) - pts.min(0))), 0.05)
-        direction = np.array([1.0, -1.2, 0.8])
+        side /= np.linalg.norm(side)
+        direction = side + np.array([0.0, 0.0, 0.7])
         direction /= np.linalg.norm(direction)
         return centre + 2.6 * radius * direction, centre
 

@@ -294,6 +294,7 @@ class StudioClient:
 
     def _attach(self, live: Any) -> None:
         self._detach()
+        self._camera_framed = False
         self.live = live
         scene = live.pipeline.scene
         with self.client.atomic():

@@ -128,10 +128,11 @@ def stop_session(app_state: Any, token: str | None, session_id: int) -> None:
 
 
 def my_live_sessions(app_state: Any, token: str | None) -> list[Any]:
-    """The live sessions the signed-in user may watch (their own; an admin sees all)."""
+    """The live sessions the signed-in user may watch: their own; reviewers and admins see all (as
+    ``GET /api/sessions``). Capturing stays the owner's (or an admin's)."""
     user = signed_in(app_state, token)
     return [live for live in app_state.sessions.list()
-            if not live.closed and (live.owner_id == user.id or user.at_least("admin"))]
+            if not live.closed and (live.owner_id == user.id or user.at_least("reviewer"))]
 
 
 def capture(app_state: Any, token: str | None, session_id: int, note: str = "") -> dict[str, Any]:

@@ -370,7 +370,7 @@ class StudioClient:
         self.stats.add(update.latency_ms)
         live, view = self.live, self.view
         poses = None
-        if live is not None and view is not None and update.result.ok:
+        if live is not None and view is not None and update.result.ok and view.model is live.pipeline.scene.model:
             with live.lock:
                 data = live.pipeline.session.data
                 poses = (data.xpos[view.body_ids].copy(), data.xquat[view.body_ids].copy())
@@ -546,6 +546,8 @@ class StudioClient:
         self.review_record = None
         if not self.review_items:
             self.review_text.content = "All pending grasps reviewed."
+            if self.live is not None and not self.live.closed:
+                self.attach(self.live)  # back to the live session this tab was watching
             return out
         self.review_index %= len(self.review_items)
         self.show_review()

@@ -4,8 +4,12 @@ A lift test is ~2 s of simulated time (10 cm rise over 1 s, 1 s hold): 1000 MuJo
 timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small``:
 
 * ``mj_step <hand>``: cost of one step of the grasp scene (µs), for scale;
-* ``lift <hand> dt=2ms``: lift tests per second, one thread, the default parameters (the baseline);
-* ``lift <hand> dt=2ms x2 threads``: two lift tests at once (``mj_step`` releases the GIL; 2 cores);
+* ``lift <hand> 1 worker``: lift tests per second, ``lift_tests(..., workers=1)`` (the baseline);
+* ``lift <hand> 2 workers``: ``lift_tests(..., workers=2)``, a thread pool with one ``MjData`` per worker
+  (``mj_step`` releases the GIL; 2 cores), side by side with the single-thread rate;
+* ``lift <hand> mixed batch, early stop``: a batch of half holding, half dropped grasps (the same grasp with the
+  hand opened) with the default early stop once the object has provably fallen, against the same batch run to full
+  length (``stop_when_fallen=False``) as the baseline; 2 workers each;
 * ``lift <hand> dt=4ms``: the same at a 4 ms timestep (500 steps), a candidate cheaper setting;
 * ``verdicts dt=4ms vs 2ms``: over every tabled grasp of every hand, the fraction whose pass/fail is the same at
   4 ms as at 2 ms, and the largest change of the measured translation: whether the cheaper setting judges the
@@ -13,17 +17,22 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
   2 ms, so the lift test keeps the scene's 2 ms timestep. Solver iterations/tolerance and a dense Jacobian change
   neither the verdicts nor, measurably, the time: the cost is collision + constraint assembly.)
 
+Rates are the best of ``--repeats`` batches (other engineers load this machine); every line carries the 1-minute
+load average (``load_avg``) read when it was measured. The machine has 2 cores: with a load above ~2 the second
+worker shares a core with other processes and the 2-worker rate says so.
+
     .venv/bin/python bench/lift.py [--repeats N]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import sys
 import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import mujoco
@@ -31,7 +40,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.sim import LiftParams, build_scene, lift_test
+from server.sim import LiftParams, build_scene, lift_test, lift_tests
 from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
 
 TARGET = ">= 50 lift tests/s on 2 cores"
@@ -60,6 +69,7 @@ def line(
                 "baseline_name": baseline_name,
                 "ratio": ratio,
                 "target": target,
+                "load_avg": os.getloadavg()[0],
             }
         ),
         flush=True,
@@ -68,27 +78,40 @@ def line(
 
 def captured(hand: str, obj: str, params: dict):
     scene = build_scene(hand, obj)
-    run = execute_grasp(scene, power_grasp(scene, **params))
-    return scene, run
+    grasp = power_grasp(scene, **params)
+    run = execute_grasp(scene, grasp)
+    return scene, run, grasp
 
 
-def rate(fn, n: int) -> float:
-    t0 = time.perf_counter()
-    for _ in range(n):
-        fn()
-    return n / (time.perf_counter() - t0)
+def dropped(scene, state, grasp):
+    """The captured state with the hand's targets back at the open posture: the object falls out."""
+    ctrl = state.ctrl.copy()
+    ctrl[scene.hand_actuator_ids] = grasp.u_open
+    return dataclasses.replace(state, ctrl=ctrl)
+
+
+def best_rate(scene, states, params, workers: int, repeats: int) -> float:
+    """Lift tests per second: the best of ``repeats`` batches of ``states`` on ``workers`` threads."""
+    best = 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        lift_tests(scene, states, params, workers=workers)
+        best = max(best, len(states) / (time.perf_counter() - t0))
+    return best
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--repeats", type=int, default=5, help="batches per case; the fastest counts")
+    ap.add_argument("--batch", type=int, default=8, help="lift tests per batch")
+    ap.add_argument("--no-verdicts", action="store_true", help="skip the dt=4ms verdict comparison")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
-    fine, coarse = LiftParams(), LiftParams(timestep=0.004)
+    fine, coarse, full = LiftParams(), LiftParams(timestep=0.004), LiftParams(stop_when_fallen=False)
     for hand, table in GRASP_TABLE.items():
         if "bottle_small" not in table:
             continue
-        scene, run = captured(hand, "bottle_small", table["bottle_small"])
+        scene, run, grasp = captured(hand, "bottle_small", table["bottle_small"])
         data = mujoco.MjData(scene.model)
         mujoco.mj_copyData(data, scene.model, run.session.data)
         t0 = time.perf_counter()
@@ -96,21 +119,31 @@ def main() -> None:
         step_us = (time.perf_counter() - t0) / 2000 * 1e6
         line(f"mj_step {hand}", step_us, "us", None, None, None, rate=False)
         lift_test(scene, run.state, coarse)  # warm the 4 ms model copy
-        base = rate(lambda s=scene, r=run: lift_test(s, r.state, fine), args.repeats)
-        line(f"lift {hand} dt=2ms", base, "lift tests/s", base, "dt=2ms, one thread", TARGET)
-        with ThreadPoolExecutor(2) as pool:
-            t0 = time.perf_counter()
-            list(pool.map(lambda _, s=scene, r=run: lift_test(s, r.state, fine), range(2 * args.repeats)))
-            par = 2 * args.repeats / (time.perf_counter() - t0)
-        line(f"lift {hand} dt=2ms x2 threads", par, "lift tests/s", base, "dt=2ms, one thread", TARGET)
-        fast = rate(lambda s=scene, r=run: lift_test(s, r.state, coarse), args.repeats)
+        held = [run.state] * args.batch
+        one = best_rate(scene, held, fine, 1, args.repeats)
+        line(f"lift {hand} 1 worker", one, "lift tests/s", one, "lift_tests, 1 worker", TARGET)
+        two = best_rate(scene, held, fine, 2, args.repeats)
+        line(f"lift {hand} 2 workers", two, "lift tests/s", one, "lift_tests, 1 worker", TARGET)
+        drop = dropped(scene, run.state, grasp)
+        mixed = [run.state, drop] * (args.batch // 2)
+        slow = best_rate(scene, mixed, full, 2, args.repeats)
+        fast = best_rate(scene, mixed, fine, 2, args.repeats)
         line(
-            f"lift {hand} dt=4ms", fast, "lift tests/s", base, "dt=2ms, one thread", "only if verdicts agree"
+            f"lift {hand} mixed batch, early stop",
+            fast,
+            "lift tests/s",
+            slow,
+            "same batch, full length (stop_when_fallen=False), 2 workers",
+            TARGET,
         )
+        c = best_rate(scene, held, coarse, 1, args.repeats)
+        line(f"lift {hand} dt=4ms", c, "lift tests/s", one, "dt=2ms, 1 worker", "only if verdicts agree")
+    if args.no_verdicts:
+        return
     same, total, worst = 0, 0, 0.0
     for hand, table in GRASP_TABLE.items():
         for obj, params in table.items():
-            scene, run = captured(hand, obj, params)
+            scene, run, _ = captured(hand, obj, params)
             a, b = lift_test(scene, run.state, fine), lift_test(scene, run.state, coarse)
             same += a.passed == b.passed
             total += 1

@@ -25,7 +25,7 @@ from server.sim.grasps import (
     judge,
     power_grasp,
 )
-from server.sim.lift import LiftParams, LiftResult, lift_test
+from server.sim.lift import LiftParams, LiftResult, hand_reach, lift_test, lift_tests
 from server.sim.scene import Scene, SceneError, build_scene
 from server.sim.session import SimInputError, SimSession, SimState
 
@@ -46,8 +46,10 @@ __all__ = [
     "find_power_grasp",
     "fingers_in_contact",
     "hand_object_contacts",
+    "hand_reach",
     "judge",
     "lift_test",
+    "lift_tests",
     "max_penetration",
     "power_grasp",
     "record_from_state",

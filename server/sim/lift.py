@@ -8,13 +8,33 @@ object's pose *relative to the palm* changed by less than ``max_translation_m`` 
 
 The parameters are returned with the result (``LiftResult.params``) so a stored grasp says how it was judged.
 
-Public: :class:`LiftParams`, :class:`LiftResult`, :func:`lift_test`.
+Early stop (``LiftParams.stop_when_fallen``, on by default): the test ends as soon as the object has provably left
+the hand for good, with the verdict the full-length test would give (fail). The proof (:func:`_fallen`): every
+point of every hand geom lies within ``reach`` of the palm centre in any posture (:func:`hand_reach`, a bound from
+the kinematic chain: link offsets, joint anchors, slide travel, geom bounding spheres), every point of the object
+within ``radius`` of its centre of mass. When the object's centre of mass is more than ``reach + radius`` (+1 cm)
+*below* the palm centre, no contact is possible; when that vertical gap is also growing (the object falls faster
+than the palm moves) it keeps growing: the object then only feels gravity (or a table under it), while the palm's
+target rises monotonically or holds and its critically damped servo never pulls it down faster than gravity. And
+when the gap exceeds the object's start distance from the palm plus ``max_translation_m``, the final translation
+relative to the palm is at least that: the test fails whatever happens next. The result says so in ``reason`` and
+``stopped_early``; ``translation_m`` is the value at the stop (already past the limit). There is no early stop for
+a held object: slow slip can fail a grasp late in the hold, so a passing test always runs to the end.
+
+:func:`lift_tests` runs many lift tests on a thread pool, one ``MjData`` per worker (``mj_step`` releases the GIL,
+so two workers use two cores).
+
+Public: :class:`LiftParams`, :class:`LiftResult`, :func:`lift_test`, :func:`lift_tests`, :func:`hand_reach`.
 """
 
 from __future__ import annotations
 
 import copy
+import math
+import threading
 import time
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import mujoco
@@ -38,6 +58,8 @@ class LiftParams:
     ``settle_s``: before the lift, this long with the hold weld off and the object's weight cancelled, so a grasp
     captured against the annotation weld first finds the balance of its own finger forces (0 = straight from the
     captured state, as the issue describes; the judged change still starts at the captured pose).
+    ``stop_when_fallen``: end the test once the object has provably fallen out of the hand (the verdict, fail, can
+    no longer change; see the module docstring).
     """
 
     height_m: float = 0.10
@@ -48,6 +70,7 @@ class LiftParams:
     timestep: float | None = None
     control_every: int = 1
     settle_s: float = 0.0
+    stop_when_fallen: bool = True
 
     def validate(self) -> None:
         for name in ("lift_duration_s", "hold_duration_s", "max_translation_m", "max_rotation_deg"):
@@ -92,6 +115,7 @@ class LiftResult:
     wall_time_s: float = 0.0
     reason: str = ""
     final_object_pose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    stopped_early: bool = False
 
     def to_dict(self) -> dict:
         return {
@@ -104,6 +128,7 @@ class LiftResult:
             "sim_time_s": float(self.sim_time_s),
             "wall_time_s": float(self.wall_time_s),
             "reason": self.reason,
+            "stopped_early": bool(self.stopped_early),
             "params": self.params.to_dict(),
         }
 
@@ -134,89 +159,243 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def hand_reach(scene: Scene) -> float:
+    """An upper bound (metres) on the distance from the palm centre to any point of any hand geom, in any posture.
+
+    Along the kinematic chain from the base body (where the six virtual joints end): a body's origin is at most
+    ``|body_pos| + 2 |anchor|`` (per hinge or ball joint, ``anchor`` its position in the body) ``+ travel`` (per slide)
+    from its parent's; a geom's points at most ``|geom_pos| + rbound`` from its body's origin. The palm centre is
+    bounded the same way, and the two bounds add. ``inf`` when a hand body has a free joint. Kept on the scene."""
+    cached = scene.__dict__.get("_hand_reach")
+    if cached is not None:
+        return cached
+    m = scene.model
+
+    def chain_bounds(root: int) -> dict[int, float]:
+        """Bound on the distance from ``root``'s origin to each descendant body's origin (``inf`` elsewhere)."""
+        bound: dict[int, float] = {root: 0.0}
+        for b in range(m.nbody):  # parents come before children in MuJoCo's body order
+            if b in bound:
+                continue
+            parent = int(m.body_parentid[b])
+            if b == 0 or parent not in bound:
+                continue
+            total = bound[parent] + float(np.linalg.norm(m.body_pos[b]))
+            for j in range(int(m.body_jntadr[b]), int(m.body_jntadr[b] + m.body_jntnum[b])):
+                kind = int(m.jnt_type[j])
+                if kind == mujoco.mjtJoint.mjJNT_FREE:
+                    total = math.inf
+                elif kind == mujoco.mjtJoint.mjJNT_SLIDE:
+                    lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (-math.inf, math.inf)
+                    total += max(abs(float(lo)), abs(float(hi)))
+                total += 2.0 * float(np.linalg.norm(m.jnt_pos[j]))
+            bound[b] = total
+        return bound
+
+    from_base = chain_bounds(int(m.jnt_bodyid[_base_joint(scene)]))
+    from_palm = chain_bounds(scene.palm_body_id)
+    palm_offset = float(np.linalg.norm(scene.palm_pos))
+    # the palm centre from the base origin (for hand geoms outside the palm's subtree, e.g. a wrist)
+    palm_from_base = from_base.get(scene.palm_body_id, math.inf) + palm_offset
+    geoms = []
+    for g in np.flatnonzero(scene.hand_geom_mask):
+        b = int(m.geom_bodyid[g])
+        extent = float(np.linalg.norm(m.geom_pos[g])) + float(m.geom_rbound[g])
+        if b in from_palm:
+            geoms.append(palm_offset + from_palm[b] + extent)
+        else:
+            geoms.append(palm_from_base + from_base.get(b, math.inf) + extent)
+    palm = 0.0
+    reach = palm + max(geoms, default=0.0)
+    scene.__dict__["_hand_reach"] = reach
+    return reach
+
+
+def _base_joint(scene: Scene) -> int:
+    """The last of the six virtual base joints (its body carries the hand)."""
+    m = scene.model
+    adr = int(scene.base_qpos_adr[-1])
+    return int(np.flatnonzero(m.jnt_qposadr == adr)[0])
+
+
+class _LiftRun:
+    """One worker's lift tests: a model (the scene's, or a timestep copy) and one ``MjData`` reused for each test
+    (``mj_resetData`` before each, so a test starts exactly as on a fresh ``MjData``)."""
+
+    def __init__(self, scene: Scene, params: LiftParams) -> None:
+        params.validate()
+        self.scene = scene
+        self.params = params
+        self.model = _model_for(scene, params.timestep)
+        self.data = mujoco.MjData(self.model)
+        self.reach = hand_reach(scene) if params.stop_when_fallen else math.inf
+        self.obj_radius = float(scene.obj.radius)
+        body = scene.object_body_id
+        self.com_offset = float(np.linalg.norm(self.model.body_ipos[body]))
+
+    def check(self, state: SimState) -> None:
+        model = self.model
+        if np.shape(state.qpos) != (model.nq,) or np.shape(state.ctrl) != (model.nu,):
+            raise LiftParamsError(
+                f"the state is not of this scene ({self.scene.hand.name} on {self.scene.obj.name}): qpos "
+                f"{np.shape(state.qpos)}, the scene has nq={model.nq}, nu={model.nu}",
+                code="state_mismatch",
+            )
+
+    def _fallen(self, data: mujoco.MjData, p0_norm: float, last_gap: float) -> tuple[bool, float]:
+        """``(provably fallen, vertical gap)``: see the module docstring. The gap is palm centre z minus the
+        object's centre of mass z (world, metres)."""
+        scene = self.scene
+        _, pp = scene.palm_pose(data)
+        gap = float(pp[2] - data.xipos[scene.object_body_id][2])
+        clear = self.reach + self.obj_radius + FALLEN_MARGIN_M
+        away = p0_norm + self.params.max_translation_m + self.com_offset + FALLEN_MARGIN_M
+        return bool(gap > clear and gap > away and gap > last_gap), gap
+
+    def run(self, state: SimState) -> LiftResult:
+        params, scene, model, data = self.params, self.scene, self.model, self.data
+        t0 = time.perf_counter()
+        self.check(state)
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = state.qpos
+        data.qvel[:] = state.qvel
+        data.ctrl[:] = state.ctrl
+        set_object_hold(scene, data, False)
+        mujoco.mj_forward(model, data)
+        R0, p0 = _relative_pose(scene, data)
+        p0_norm = float(np.linalg.norm(p0))
+        com0 = data.xipos[scene.object_body_id].copy()
+        n_settle = round(params.settle_s / model.opt.timestep)
+        if n_settle > 0:
+            data.xfrc_applied[scene.object_body_id, :3] = (
+                -model.opt.gravity * model.body_mass[scene.object_body_id]
+            )
+            mujoco.mj_step(model, data, nstep=n_settle)
+            data.xfrc_applied[scene.object_body_id] = 0.0
+        assert scene._kin is not None
+        start = state.base_target.copy()
+        delta = np.zeros(6)
+        delta[:3] = np.linalg.solve(scene._kin.slide_axes, np.array([0.0, 0.0, params.height_m]))
+        dt = model.opt.timestep
+        n_lift = max(1, round(params.lift_duration_s / dt))
+        n_hold = max(0, round(params.hold_duration_s / dt))
+        k = params.control_every
+        # the fallen check needs a rising (or level) palm target: a lift with height <= 0 runs to the end
+        watch = params.stop_when_fallen and params.height_m >= 0.0 and math.isfinite(self.reach)
+        max_tr = 0.0
+        step = 0
+        base_act = scene.base_actuator_ids
+        check_every = 10
+        ctrl = data.ctrl
+        gap = -math.inf
+        fallen = False
+        # the base targets of every control update, computed at once (the same float operations as one by one)
+        ends = np.minimum(np.arange(k, n_lift + k, k), n_lift)
+        s_all = ends / n_lift
+        targets = start + delta * (3 * s_all * s_all - 2 * s_all * s_all * s_all)[:, None]
+        update = 0
+        while step < n_lift:
+            n = min(k, n_lift - step)
+            ctrl[base_act] = targets[update]
+            update += 1
+            mujoco.mj_step(model, data, nstep=n)
+            step += n
+            if step % check_every < n:
+                _, p = _relative_pose(scene, data)
+                max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
+                if watch:
+                    fallen, gap = self._fallen(data, p0_norm, gap)
+                    if fallen:
+                        break
+        held = 0
+        if not fallen:
+            ctrl[base_act] = start + delta
+            while held < n_hold:
+                n = min(50, n_hold - held)
+                mujoco.mj_step(model, data, nstep=n)
+                held += n
+                _, p = _relative_pose(scene, data)
+                max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
+                if watch:
+                    fallen, gap = self._fallen(data, p0_norm, gap)
+                    if fallen:
+                        break
+        R1, p1 = _relative_pose(scene, data)
+        finite = bool(np.all(np.isfinite(data.qpos)))
+        translation = float(np.linalg.norm(p1 - p0)) if finite else float("inf")
+        rotation = _rotation_angle_deg(R0, R1) if finite else float("inf")
+        reasons = []
+        if not finite:
+            reasons.append("simulation diverged")
+        if fallen:
+            reasons.append(
+                f"object fell out of the hand ({gap * 100:.1f} cm below the palm after "
+                f"{(n_settle + step + held) * dt:.2f} s: it cannot come back)"
+            )
+        if translation >= params.max_translation_m:
+            reasons.append(
+                f"object moved {translation * 100:.1f} cm relative to the palm (limit {params.max_translation_m * 100:.1f} cm)"
+            )
+        if rotation >= params.max_rotation_deg:
+            reasons.append(
+                f"object turned {rotation:.1f} deg relative to the palm (limit {params.max_rotation_deg:.1f} deg)"
+            )
+        contacts = hand_object_contacts(scene, data) if finite else []
+        return LiftResult(
+            passed=not reasons,
+            translation_m=translation,
+            rotation_deg=rotation,
+            params=params,
+            max_translation_m=max_tr,
+            lifted_m=float(data.xipos[scene.object_body_id][2] - com0[2]),
+            n_contacts_end=len(contacts),
+            sim_time_s=(n_settle + step + held) * dt,
+            wall_time_s=time.perf_counter() - t0,
+            reason="; ".join(reasons),
+            final_object_pose=scene.object_pose(data),
+            stopped_early=fallen,
+        )
+
+
+#: Extra clearance (m) in the fallen test: covers a servo's millimetre of sag and the check interval.
+FALLEN_MARGIN_M = 0.01
+
+
 def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -> LiftResult:
     """Run the lift test from ``state`` (a state of a session on ``scene``); the session is not touched."""
+    return _LiftRun(scene, params or LiftParams()).run(state)
+
+
+def lift_tests(
+    scene: Scene,
+    states: Sequence[SimState],
+    params: LiftParams | None = None,
+    workers: int = 2,
+) -> list[LiftResult]:
+    """Lift tests of many captured states of ``scene`` (results in ``states`` order), on ``workers`` threads, each
+    with its own ``MjData`` (``mj_step`` releases the GIL: two workers use two cores). Each result equals
+    :func:`lift_test`'s for the same state. ``workers=1`` runs them in this thread."""
     params = params or LiftParams()
     params.validate()
-    t0 = time.perf_counter()
-    model = _model_for(scene, params.timestep)
-    if np.shape(state.qpos) != (model.nq,) or np.shape(state.ctrl) != (model.nu,):
-        raise LiftParamsError(
-            f"the state is not of this scene ({scene.hand.name} on {scene.obj.name}): qpos {np.shape(state.qpos)}, "
-            f"the scene has nq={model.nq}, nu={model.nu}",
-            code="state_mismatch",
-        )
-    data = mujoco.MjData(model)
-    data.qpos[:] = state.qpos
-    data.qvel[:] = state.qvel
-    data.ctrl[:] = state.ctrl
-    set_object_hold(scene, data, False)
-    mujoco.mj_forward(model, data)
-    R0, p0 = _relative_pose(scene, data)
-    com0 = data.xipos[scene.object_body_id].copy()
-    n_settle = round(params.settle_s / model.opt.timestep)
-    if n_settle > 0:
-        data.xfrc_applied[scene.object_body_id, :3] = (
-            -model.opt.gravity * model.body_mass[scene.object_body_id]
-        )
-        mujoco.mj_step(model, data, nstep=n_settle)
-        data.xfrc_applied[scene.object_body_id] = 0.0
-    assert scene._kin is not None
-    start = state.base_target.copy()
-    delta = np.zeros(6)
-    delta[:3] = np.linalg.solve(scene._kin.slide_axes, np.array([0.0, 0.0, params.height_m]))
-    dt = model.opt.timestep
-    n_lift = max(1, round(params.lift_duration_s / dt))
-    n_hold = max(0, round(params.hold_duration_s / dt))
-    k = params.control_every
-    max_tr = 0.0
-    step = 0
-    base_act = scene.base_actuator_ids
-    check_every = 10
-    ctrl = data.ctrl
-    while step < n_lift:
-        n = min(k, n_lift - step)
-        s = (step + n) / n_lift
-        ctrl[base_act] = start + delta * (3 * s * s - 2 * s * s * s)
-        mujoco.mj_step(model, data, nstep=n)
-        step += n
-        if step % check_every < n:
-            _, p = _relative_pose(scene, data)
-            max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
-    ctrl[base_act] = start + delta
-    held = 0
-    while held < n_hold:
-        n = min(50, n_hold - held)
-        mujoco.mj_step(model, data, nstep=n)
-        held += n
-        _, p = _relative_pose(scene, data)
-        max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
-    R1, p1 = _relative_pose(scene, data)
-    finite = bool(np.all(np.isfinite(data.qpos)))
-    translation = float(np.linalg.norm(p1 - p0)) if finite else float("inf")
-    rotation = _rotation_angle_deg(R0, R1) if finite else float("inf")
-    reasons = []
-    if not finite:
-        reasons.append("simulation diverged")
-    if translation >= params.max_translation_m:
-        reasons.append(
-            f"object moved {translation * 100:.1f} cm relative to the palm (limit {params.max_translation_m * 100:.1f} cm)"
-        )
-    if rotation >= params.max_rotation_deg:
-        reasons.append(
-            f"object turned {rotation:.1f} deg relative to the palm (limit {params.max_rotation_deg:.1f} deg)"
-        )
-    contacts = hand_object_contacts(scene, data) if finite else []
-    return LiftResult(
-        passed=not reasons,
-        translation_m=translation,
-        rotation_deg=rotation,
-        params=params,
-        max_translation_m=max_tr,
-        lifted_m=float(data.xipos[scene.object_body_id][2] - com0[2]),
-        n_contacts_end=len(contacts),
-        sim_time_s=(n_settle + n_lift + n_hold) * dt,
-        wall_time_s=time.perf_counter() - t0,
-        reason="; ".join(reasons),
-        final_object_pose=scene.object_pose(data),
-    )
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise LiftParamsError(f"workers must be an integer >= 1, got {workers!r}")
+    states = list(states)
+    first = _LiftRun(scene, params)
+    for st in states:
+        first.check(st)  # a bad state is refused before any work starts
+    if workers == 1 or len(states) <= 1:
+        return [first.run(st) for st in states]
+    local = threading.local()
+    spare = [first]
+    lock = threading.Lock()
+
+    def run_one(st: SimState) -> LiftResult:
+        runner = getattr(local, "runner", None)
+        if runner is None:
+            with lock:
+                runner = spare.pop() if spare else None
+            local.runner = runner = runner or _LiftRun(scene, params)
+        return runner.run(st)
+
+    with ThreadPoolExecutor(max_workers=min(workers, len(states)), thread_name_prefix="lift") as pool:
+        return list(pool.map(run_one, states))

@@ -1,0 +1,108 @@
+"""Faster lift tests without changing a verdict: the thread pool (``lift_tests``, one MjData per worker), the early
+stop once the object has provably fallen out of the hand, and the hand-reach bound that proof rests on; checked
+against the full-length single-thread test on every tabled scripted grasp and on the same grasps opened."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+
+from server.sim import LiftParams, build_scene, hand_reach, lift_test, lift_tests
+from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
+from server.sim.lift import LiftParamsError
+
+FULL = LiftParams(stop_when_fallen=False)
+
+
+@pytest.fixture(scope="module")
+def tabled():
+    """Every tabled grasp, executed: ``[(hand, obj, scene, held state, opened state)]``; the opened state is the
+    captured one with the hand's actuator targets set back to the open posture (the object drops)."""
+    out = []
+    for hand, table in GRASP_TABLE.items():
+        for obj, params in table.items():
+            scene = build_scene(hand, obj)
+            grasp = power_grasp(scene, **params)
+            state = execute_grasp(scene, grasp).state
+            ctrl = state.ctrl.copy()
+            ctrl[scene.hand_actuator_ids] = grasp.u_open
+            out.append((hand, obj, scene, state, dataclasses.replace(state, ctrl=ctrl)))
+    return out
+
+
+def _same(a, b) -> bool:
+    return (
+        a.passed == b.passed
+        and a.translation_m == b.translation_m
+        and a.rotation_deg == b.rotation_deg
+        and a.sim_time_s == b.sim_time_s
+    )
+
+
+def test_verdicts_equal_the_full_length_test_on_every_tabled_grasp(tabled):
+    assert len(tabled) >= 20
+    early_stops = 0
+    for hand, obj, scene, held, opened in tabled:
+        full_held, fast_held = lift_test(scene, held, FULL), lift_test(scene, held)
+        # a holding grasp runs to the end: bit for bit the full-length test
+        assert full_held.passed and _same(full_held, fast_held), (hand, obj)
+        assert not fast_held.stopped_early and fast_held.sim_time_s == pytest.approx(2.0)
+        full_drop, fast_drop = lift_test(scene, opened, FULL), lift_test(scene, opened)
+        assert not full_drop.passed and not fast_drop.passed, (hand, obj)
+        if fast_drop.stopped_early:
+            early_stops += 1
+            assert fast_drop.sim_time_s < full_drop.sim_time_s
+            assert "fell out of the hand" in fast_drop.reason
+            # at the stop it is already past the limit, and the full test ends farther still
+            assert fast_drop.translation_m >= FULL.max_translation_m
+            assert full_drop.translation_m >= fast_drop.translation_m
+        else:
+            assert _same(full_drop, fast_drop)
+    assert early_stops >= len(tabled) // 2  # the shortcut does happen for dropped objects
+
+
+def test_thread_pool_gives_the_single_thread_results_in_order(tabled):
+    for _, _, scene, held, opened in tabled[::4]:
+        states = [held, opened, held, opened, held]
+        serial = [lift_test(scene, s) for s in states]
+        for workers in (1, 2, 3):
+            pooled = lift_tests(scene, states, workers=workers)
+            assert len(pooled) == len(states)
+            assert all(_same(a, b) for a, b in zip(serial, pooled, strict=True))
+    assert lift_tests(scene, []) == []
+
+
+def test_lift_tests_refuses_bad_input_before_any_work(tabled):
+    _, _, scene, held, _ = tabled[0]
+    with pytest.raises(LiftParamsError, match="workers"):
+        lift_tests(scene, [held], workers=0)
+    other = build_scene("shadow", "mug_small")
+    with pytest.raises(LiftParamsError, match="not of this scene"):
+        lift_tests(other, [held, held])
+
+
+@pytest.mark.parametrize("hand", ["inspire", "shadow", "hnu"])
+def test_hand_reach_bounds_every_hand_geom_in_random_postures(hand):
+    scene = build_scene(hand, "bottle_small")
+    m = scene.model
+    d = mujoco.MjData(m)
+    reach = hand_reach(scene)
+    assert 0.05 < reach < 1.0
+    rng = np.random.default_rng(1)
+    geoms = np.flatnonzero(scene.hand_geom_mask)
+    lo, hi = m.jnt_range[:, 0], m.jnt_range[:, 1]
+    worst = 0.0
+    for _ in range(200):
+        for j in range(m.njnt):
+            if int(m.jnt_bodyid[j]) in set(scene.hand_body_ids.tolist()) and m.jnt_limited[j]:
+                d.qpos[m.jnt_qposadr[j]] = rng.uniform(lo[j], hi[j])
+        d.qpos[scene.base_qpos_adr] = rng.uniform(-1, 1, 6)
+        mujoco.mj_kinematics(m, d)
+        _, palm = scene.palm_pose(d)
+        far = np.linalg.norm(d.geom_xpos[geoms] - palm, axis=1) + m.geom_rbound[geoms]
+        worst = max(worst, float(far.max()))
+    assert worst <= reach
+    assert worst > 0.3 * reach  # a bound, not a wild one

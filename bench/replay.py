@@ -3,7 +3,10 @@ epsilon) on the 621 real recorded frames, each bundled hand holding ``bottle_sma
 palm (the pipeline's default placement). Per hand: p50 and p99 of the whole frame (ms), and the p99 of each stage.
 The replay is deterministic, so it runs ``--passes`` times on fresh pipelines and each frame keeps its fastest
 pass (as the other benchmarks keep the best of 3): on a shared 2-core machine that filters out the other
-processes' time slices, not the pipeline's own cost.
+processes' time slices, not the pipeline's own cost. The baseline of the frame and quality cases is the same
+replay without the warm start (``FramePipeline(warm_start=False)``: no separating direction carried from frame to
+frame), measured in the same process, passes interleaved with the warm ones. Each line carries the 1-minute load
+average (``load_avg``).
 
     .venv/bin/python bench/replay.py [--keypoints PATH]
 """
@@ -29,7 +32,12 @@ from server.sim import build_scene
 TARGET = "p99 <= 3 ms per frame"
 
 
-def line(case: str, value: float, unit: str = "ms", target: str | None = TARGET) -> None:
+BASELINE = "same replay, warm_start=False"
+
+
+def line(
+    case: str, value: float, unit: str = "ms", target: str | None = TARGET, baseline: float | None = None
+) -> None:
     print(
         json.dumps(
             {
@@ -37,10 +45,11 @@ def line(case: str, value: float, unit: str = "ms", target: str | None = TARGET)
                 "case": case,
                 "value": round(value, 4),
                 "unit": unit,
-                "baseline": None,
-                "baseline_name": None,
-                "ratio": None,
+                "baseline": None if baseline is None else round(baseline, 4),
+                "baseline_name": None if baseline is None else BASELINE,
+                "ratio": None if baseline is None or not value else round(baseline / value, 2),
                 "target": target,
+                "load_avg": os.getloadavg()[0],
             }
         ),
         flush=True,
@@ -63,19 +72,24 @@ def main() -> None:
         for kp in frames[:20]:  # warm-up (first-call costs), then a fresh pipeline
             pipe.process(kp)
         stages = ("total", "retarget", "sim", "contacts", "quality")
-        best = {k: np.full(len(frames), np.inf) for k in stages}
+        best = {w: {k: np.full(len(frames), np.inf) for k in stages} for w in (True, False)}
         for _ in range(max(1, args.passes)):
-            pipe = FramePipeline(scene)
-            results = [pipe.process(kp) for kp in frames]
-            for k in stages:
-                t = np.array([r.timings_ms[k] if r.ok else np.inf for r in results])
-                best[k] = np.minimum(best[k], t)
-        total = best["total"][np.isfinite(best["total"])]
-        line(f"{hand} frame p50", float(np.percentile(total, 50)))
-        line(f"{hand} frame p99", float(np.percentile(total, 99)))
+            for warm in (True, False):
+                pipe = FramePipeline(scene, warm_start=warm)
+                results = [pipe.process(kp) for kp in frames]
+                for k in stages:
+                    t = np.array([r.timings_ms[k] if r.ok else np.inf for r in results])
+                    best[warm][k] = np.minimum(best[warm][k], t)
+
+        def p(warm: bool, stage: str, q: float, best: dict = best) -> float:
+            t = best[warm][stage]
+            return float(np.percentile(t[np.isfinite(t)], q))
+
+        line(f"{hand} frame p50", p(True, "total", 50), baseline=p(False, "total", 50))
+        line(f"{hand} frame p99", p(True, "total", 99), baseline=p(False, "total", 99))
         for stage in stages[1:]:
-            t = best[stage][np.isfinite(best[stage])]
-            line(f"{hand} {stage} p99", float(np.percentile(t, 99)), target=None)
+            base = p(False, stage, 99) if stage == "quality" else None
+            line(f"{hand} {stage} p99", p(True, stage, 99), target=None, baseline=base)
         fc = sum(r.force_closure for r in results)
         line(f"{hand} frames in force closure", float(fc), unit=f"of {len(results)} frames", target=None)
 

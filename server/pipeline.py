@@ -270,7 +270,9 @@ class FramePipeline:
     (omitted: ``Retargeter.for_hand(scene.description)``, the store's active calibration and measured joint roles
     for fingers without a mapping block; ``calibration_version`` says which); ``placement``: human palm -> sim world (None = anchor the first
     valid frame on the scripted approach pose, see :meth:`anchor`); ``substeps`` MuJoCo steps per frame;
-    ``mu``/``rays`` the friction cone used for force closure; ``quality=False`` skips force closure.
+    ``mu``/``rays`` the friction cone used for force closure; ``quality=False`` skips force closure;
+    ``warm_start``: hand each frame's force-closure check the previous frame's separating direction (an open grasp
+    often stays open: one product instead of a hull; the answers are the same either way).
     """
 
     def __init__(
@@ -284,6 +286,7 @@ class FramePipeline:
         quality: bool = True,
         handedness: str = "right",
         session: SimSession | None = None,
+        warm_start: bool = True,
     ) -> None:
         if retargeter is None:
             if scene.description is None:
@@ -306,6 +309,7 @@ class FramePipeline:
         #: coherent, so it often proves the next frame open too: one product instead of a hull; never changes an
         #: answer, see ``server.grasp.closure.closure_of``)
         self._separating: np.ndarray | None = None
+        self.warm_start = bool(warm_start)
 
     @property
     def calibration_version(self) -> int:
@@ -353,7 +357,7 @@ class FramePipeline:
             if self.quality
             else None
         )
-        if quality is not None and quality.weakest_direction is not None:
+        if self.warm_start and quality is not None and quality.weakest_direction is not None:
             self._separating = None if quality.force_closure else quality.weakest_direction
         t4 = time.perf_counter()
         return FrameResult(

@@ -1,0 +1,94 @@
+"""The separating-direction hint of the force-closure test (``closure_of(W, hint)``, ``evaluate(..., hint=)``, the
+pipeline's warm start): it only makes "not force closure" cheaper and never changes a decision or an epsilon, on
+random contact sets with arbitrary hints and on the 621 real recorded frames replayed in the sim."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import require_shared
+
+from server.grasp import contact_wrenches, evaluate, lp_force_closure
+from server.grasp.closure import closure_of
+from server.grasp.errors import GraspInputError
+from server.grasp.samples import KINDS, random_contact_set
+from server.pipeline import FramePipeline
+from server.sim import build_scene
+from server.sim.contacts import contact_arrays
+
+
+def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
+    rng = np.random.default_rng(11)
+    previous = None
+    used = 0
+    for i in range(1000):
+        n = int(rng.choice([3, 4, 5, 6, 8, 10]))
+        points, normals, center, length = random_contact_set(rng, n, KINDS[i % len(KINDS)])
+        W = contact_wrenches(points, normals, center, length)
+        plain = closure_of(W)
+        hints = [rng.normal(size=6), -plain.weakest_direction, plain.weakest_direction]
+        if previous is not None:
+            hints.append(previous)  # another set's separating direction, as a stale cache would give
+        for hint in hints:
+            hinted = closure_of(W, hint)
+            assert hinted.force_closure == plain.force_closure, (i, hint)
+            assert hinted.epsilon == plain.epsilon
+            if hinted.method == "hint":
+                used += 1
+                # the certificate: no wrench has a positive component along the direction
+                assert np.max(W @ hinted.weakest_direction) <= 1e-9 * np.max(np.abs(W))
+        if not plain.force_closure:
+            previous = plain.weakest_direction
+    assert used > 60
+
+
+def test_hinted_no_agrees_with_the_lp():
+    rng = np.random.default_rng(5)
+    checked = 0
+    for i in range(300):
+        points, normals, center, length = random_contact_set(rng, 5, KINDS[i % len(KINDS)])
+        W = contact_wrenches(points, normals, center, length)
+        r = closure_of(W, closure_of(W).weakest_direction)
+        if r.method == "hint":
+            assert not lp_force_closure(W)
+            checked += 1
+    assert checked > 20
+
+
+def test_bad_hints_are_user_errors():
+    rng = np.random.default_rng(0)
+    points, normals, center, length = random_contact_set(rng, 4, "sphere")
+    with pytest.raises(GraspInputError, match="6-vector"):
+        evaluate(points, normals, center, length, hint=np.ones(5))
+    with pytest.raises(GraspInputError, match="NaN"):
+        evaluate(points, normals, center, length, hint=np.full(6, np.nan))
+    # a zero hint proves nothing and is ignored
+    assert evaluate(points, normals, center, length, hint=np.zeros(6)) == evaluate(
+        points, normals, center, length
+    )
+
+
+def test_warm_start_never_changes_an_answer_on_the_real_replay():
+    frames = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    scene = build_scene("inspire", "bottle_small")
+    warm, cold = FramePipeline(scene), FramePipeline(scene, warm_start=False)
+    hits = closed = 0
+    previous = None
+    for kp in frames:
+        a, b = warm.process(kp), cold.process(kp)
+        assert a.ok and b.ok
+        # the two pipelines step identical sims: identical contacts, and the same grasp answers
+        assert len(a.contacts) == len(b.contacts)
+        assert a.force_closure == b.force_closure and a.epsilon == b.epsilon
+        closed += a.force_closure
+        if len(a.contacts) >= 2:
+            d = warm.session.data
+            pts, nrm, _ = contact_arrays(a.contacts)
+            W = contact_wrenches(
+                pts, nrm, scene.object_com(d), scene.obj.radius, object_rotation=scene.object_rotation(d)
+            )
+            r = closure_of(W, previous)
+            assert r.force_closure == a.force_closure and r.epsilon == a.epsilon
+            hits += r.method == "hint"
+            previous = None if r.force_closure else r.weakest_direction
+    assert closed > 0 and hits > 0

@@ -1,6 +1,7 @@
 """The separating-direction hint of the force-closure test (``closure_of(W, hint)``, ``evaluate(..., hint=)``, the
 pipeline's warm start): it only makes "not force closure" cheaper and never changes a decision or an epsilon, on
-random contact sets with arbitrary hints and on the 621 real recorded frames replayed in the sim."""
+random contact sets with arbitrary hints and on the 621 real recorded frames replayed in the sim, where the plain
+hull reference agrees too."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import pytest
 from conftest import require_shared
 
 from server.grasp import contact_wrenches, evaluate, lp_force_closure
-from server.grasp.closure import closure_of
+from server.grasp.closure import closure_of, plain_hull_closure
 from server.grasp.errors import GraspInputError
 from server.grasp.samples import KINDS, random_contact_set
 from server.pipeline import FramePipeline
@@ -72,7 +73,7 @@ def test_warm_start_never_changes_an_answer_on_the_real_replay():
     frames = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     scene = build_scene("inspire", "bottle_small")
     warm, cold = FramePipeline(scene), FramePipeline(scene, warm_start=False)
-    hits = closed = 0
+    hits = closed = checked = 0
     previous = None
     for kp in frames:
         a, b = warm.process(kp), cold.process(kp)
@@ -90,5 +91,12 @@ def test_warm_start_never_changes_an_answer_on_the_real_replay():
             r = closure_of(W, previous)
             assert r.force_closure == a.force_closure and r.epsilon == a.epsilon
             hits += r.method == "hint"
+            if len(a.contacts) >= 8 or a.force_closure:
+                # the plain hull agrees (these real sets repeat MuJoCo contacts ~1e-18 m apart: qhull's
+                # "dupridge" errors, which once read as "flat", are retried with Q12)
+                ref = plain_hull_closure(W)
+                assert ref.force_closure == a.force_closure
+                assert ref.epsilon == pytest.approx(a.epsilon, abs=1e-9)
+                checked += 1
             previous = None if r.force_closure else r.weakest_direction
-    assert closed > 0 and hits > 0
+    assert closed > 0 and hits > 0 and checked >= closed

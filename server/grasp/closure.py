@@ -132,8 +132,12 @@ def plain_hull_closure(wrenches: object) -> ClosureResult:
     try:
         hull = ConvexHull(W)
     except QhullError:
-        # qhull found the input flat within its precision: no interior, so no strict force closure.
-        return ClosureResult(False, 0.0, np.linalg.svd(W, full_matrices=False)[2][-1], "qhull_flat")
+        # Full rank (checked above) yet qhull failed: near-duplicate points make "dupridge" topology errors;
+        # Q12 lets qhull merge across them (exact facets, no joggling). Still failing: flat within its precision.
+        try:
+            hull = ConvexHull(W, qhull_options="Qt Q12")
+        except QhullError:
+            return ClosureResult(False, 0.0, np.linalg.svd(W, full_matrices=False)[2][-1], "qhull_flat")
     offsets = -hull.equations[:, 6]
     nearest = int(np.argmin(offsets))
     eps = float(offsets[nearest])
@@ -225,7 +229,10 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
             try:
                 normals, offsets = _qhull_facets(W[chosen], b"Qx")
             except QhullError:
-                break
+                try:  # near-duplicate wrenches ("dupridge"): allow qhull's wide merges (exact facets, no joggle)
+                    normals, offsets = _qhull_facets(W[chosen], b"Q12")
+                except QhullError:
+                    break
         open_facets = np.flatnonzero(offsets <= closure_tol)
         if open_facets.size:
             # Origin outside (or on) hull(S). A facet no wrench passes is a facet of hull(W): no force closure.

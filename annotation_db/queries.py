@@ -822,15 +822,50 @@ def review_grasp(
     decide again). Every decision is kept in ``reviews``; the grasp's ``status``/``reviewer_id`` show the latest.
     """
     require_role(reviewer, "reviewer", "admin")
+    return _decide(session, grasp_id, reviewer.id, decision, expected_version, note)
+
+
+def reject_own_grasp(
+    session: Session, grasp_id: int, annotator: User, expected_version: int, note: str = ""
+) -> Review:
+    """An annotator withdraws their own *pending* grasp (a rejection with history, like a review).
+
+    Ownership, the pending status and the row version are checked in the same UPDATE, so a reviewer deciding at
+    the same moment and the annotator cannot both win.
+    """
+    where = (Grasp.annotator_id == annotator.id, Grasp.status == "pending")
+    try:
+        return _decide(session, grasp_id, annotator.id, "reject", expected_version, note, where)
+    except ConflictError:
+        grasp = session.get(Grasp, grasp_id)
+        if grasp is not None and grasp.annotator_id != annotator.id:
+            raise ForbiddenError(f"grasp {grasp_id} is not yours: only a reviewer may review it") from None
+        if grasp is not None and grasp.status != "pending":
+            raise ConflictError(
+                f"grasp {grasp_id} is {grasp.status}, not pending: only a reviewer may change it"
+            ) from None
+        raise
+
+
+def _decide(
+    session: Session,
+    grasp_id: int,
+    actor_id: int,
+    decision: str,
+    expected_version: int,
+    note: str,
+    where: tuple = (),
+) -> Review:
+    """Compare-and-set a grasp's status at ``expected_version`` (plus ``where``) and append the review row."""
     if decision not in REVIEW_DECISIONS:
         raise UserError(f"decision must be one of {REVIEW_DECISIONS}, got {decision!r}", code="bad_decision")
     now = utcnow()
     result = session.execute(
         sa.update(Grasp)
-        .where(Grasp.id == grasp_id, Grasp.version == expected_version)
+        .where(Grasp.id == grasp_id, Grasp.version == expected_version, *where)
         .values(
             status="accepted" if decision == "accept" else "rejected",
-            reviewer_id=reviewer.id,
+            reviewer_id=actor_id,
             reviewed_at=now,
             updated_at=now,
             version=Grasp.version + 1,
@@ -846,7 +881,7 @@ def review_grasp(
         )
     review = Review(
         grasp_id=grasp_id,
-        reviewer_id=reviewer.id,
+        reviewer_id=actor_id,
         decision=decision,
         note=note or "",
         grasp_version=expected_version,

@@ -2,30 +2,19 @@
 
 Reviewers and admins may accept or reject any grasp. An annotator may *reject* their own *pending* grasp (taking a
 bad capture back); nothing else. The decision and the status change are one transaction
-(``annotation_db.queries.review_grasp``), committed before the reply.
+(``annotation_db.queries.review_grasp`` / ``reject_own_grasp``), committed before the reply.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 from annotation_db.engine import session_scope
 from annotation_db.models import User
-from annotation_db.queries import ForbiddenError, get_grasp, grasp_reviews, review_grasp
+from annotation_db.queries import ForbiddenError, get_grasp, grasp_reviews, reject_own_grasp, review_grasp
 from server.api.deps import CurrentUser
 from server.api.views import grasp_detail
-from server.errors import ConflictError, UserError
-
-
-@dataclass(frozen=True)
-class _OwnRejection:
-    """The annotator acting on their own pending grasp: ``review_grasp`` checks ``role`` for reviewer rights, which
-    this API grants for exactly this one case (checked in :func:`review` before)."""
-
-    id: int
-    name: str
-    role: str = "reviewer"
+from server.errors import UserError
 
 
 def review(
@@ -36,22 +25,14 @@ def review(
         raise UserError(f"decision must be 'accept' or 'reject', got {decision!r}", code="bad_decision")
     engine = app_state.engine
     with session_scope(engine) as s:
-        grasp = get_grasp(s, grasp_id)
         if user.at_least("reviewer"):
-            actor: Any = s.get(User, user.id)
+            review_grasp(s, grasp_id, s.get(User, user.id), decision, int(version), note=note or "")
+        elif decision != "reject":
+            get_grasp(s, grasp_id)  # 404 before 403 for a grasp that does not exist
+            raise ForbiddenError("an annotator may only reject their own pending grasp; a reviewer accepts")
         else:
-            if grasp.annotator_id != user.id:
-                raise ForbiddenError(f"grasp {grasp_id} is not yours: only a reviewer may review it")
-            if decision != "reject":
-                raise ForbiddenError(
-                    "an annotator may only reject their own pending grasp; a reviewer accepts"
-                )
-            if grasp.status != "pending":
-                raise ConflictError(
-                    f"grasp {grasp_id} is {grasp.status}, not pending: only a reviewer may change it"
-                )
-            actor = _OwnRejection(user.id, user.name)
-        review_grasp(s, grasp_id, actor, decision, int(version), note=note or "")
+            get_grasp(s, grasp_id)
+            reject_own_grasp(s, grasp_id, s.get(User, user.id), int(version), note=note or "")
     return grasp_view(engine, grasp_id)
 
 

@@ -1,0 +1,49 @@
+"""An annotator withdrawing their own pending grasp: ownership, status and version in one compare-and-set."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from annotation_db import queries as q
+from annotation_db.engine import session_scope
+from annotation_db.synthetic import seed_library, synthetic_records
+from server.errors import ConflictError
+
+pytest_plugins = ("pg",)
+
+
+def _pending_grasp(s, lib):
+    rec = next(synthetic_records(np.random.default_rng(1), lib, 1, status="pending"))
+    g = q.add_grasp(s, rec, annotator=lib.annotator)
+    return g.id, g.version
+
+
+def test_annotator_rejects_own_pending_grasp_with_history(db_engine):
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 1})
+        gid, version = _pending_grasp(s, lib)
+    with session_scope(db_engine) as s:
+        q.reject_own_grasp(s, gid, q.get_user(s, "ann"), version, note="bad capture")
+    with session_scope(db_engine, readonly=True) as s:
+        g = q.get_grasp(s, gid)
+        assert (g.status, g.version) == ("rejected", version + 1)
+        assert [(r.decision, r.note) for r in q.grasp_reviews(s, gid)] == [("reject", "bad capture")]
+
+
+def test_reject_own_refuses_others_grasps_decided_grasps_and_stale_versions(db_engine):
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 1})
+        q.create_user(s, "ann2", "annotator")
+        gid, version = _pending_grasp(s, lib)
+    with session_scope(db_engine) as s, pytest.raises(q.ForbiddenError, match="not yours"):
+        q.reject_own_grasp(s, gid, q.get_user(s, "ann2"), version)
+    with session_scope(db_engine) as s, pytest.raises(ConflictError, match="changed since"):
+        q.reject_own_grasp(s, gid, q.get_user(s, "ann"), version + 5)
+    with session_scope(db_engine) as s:
+        q.review_grasp(s, gid, q.get_user(s, "rev"), "accept", version)
+    with session_scope(db_engine) as s, pytest.raises(ConflictError, match="not pending"):
+        q.reject_own_grasp(s, gid, q.get_user(s, "ann"), version + 1)
+    with session_scope(db_engine, readonly=True) as s:
+        g = q.get_grasp(s, gid)
+        assert g.status == "accepted" and [r.decision for r in q.grasp_reviews(s, gid)] == ["accept"]

@@ -287,7 +287,7 @@ class _LiftRun:
         base_act = scene.base_actuator_ids
         check_every = 10
         ctrl = data.ctrl
-        gap = -math.inf
+        gap = math.inf  # no "falling away" before two checks have measured the gap
         fallen = False
         # the base targets of every control update, computed at once (the same float operations as one by one)
         ends = np.minimum(np.arange(k, n_lift + k, k), n_lift)

@@ -162,10 +162,12 @@ def _rotation_angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
 def hand_reach(scene: Scene) -> float:
     """An upper bound (metres) on the distance from the palm centre to any point of any hand geom, in any posture.
 
-    Along the kinematic chain from the base body (where the six virtual joints end): a body's origin is at most
-    ``|body_pos| + 2 |anchor|`` (per hinge or ball joint, ``anchor`` its position in the body) ``+ travel`` (per slide)
-    from its parent's; a geom's points at most ``|geom_pos| + rbound`` from its body's origin. The palm centre is
-    bounded the same way, and the two bounds add. ``inf`` when a hand body has a free joint. Kept on the scene."""
+    Along the kinematic chain down from the palm body: a body's origin is at most ``|body_pos| + 2 |anchor|`` (per
+    hinge or ball joint, ``anchor`` its position in the body) ``+ travel`` (per slide) from its parent's; a geom's
+    points at most ``|geom_pos| + rbound`` from its body's origin; the palm centre is ``|palm offset|`` from the palm
+    body's. Hand geoms outside the palm's subtree (a wrist) are bounded through the base body (where the six virtual
+    joints end), the palm centre too, and the two bounds add. ``inf`` when a hand body has a free joint or an
+    unlimited slide. Kept on the scene."""
     cached = scene.__dict__.get("_hand_reach")
     if cached is not None:
         return cached
@@ -205,8 +207,7 @@ def hand_reach(scene: Scene) -> float:
             geoms.append(palm_offset + from_palm[b] + extent)
         else:
             geoms.append(palm_from_base + from_base.get(b, math.inf) + extent)
-    palm = 0.0
-    reach = palm + max(geoms, default=0.0)
+    reach = max(geoms, default=0.0)
     scene.__dict__["_hand_reach"] = reach
     return reach
 

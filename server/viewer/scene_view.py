@@ -49,6 +49,8 @@ CONTACT_COLOR = (250, 220, 30)
 CONE_COLOR = (60, 200, 240)
 SKELETON_COLOR = (220, 60, 200)
 CONE_LENGTH_M = 0.012
+#: Shadow maps double the browser's rendering work for little help in judging a grasp: off.
+SHADOWS = False
 NORMAL_LENGTH_M = 0.015
 
 
@@ -139,6 +141,8 @@ class SceneView:
                 position=tuple(mesh.pos),
                 wxyz=tuple(mesh.quat_wxyz),
                 visible=not hidden,
+                cast_shadow=SHADOWS,
+                receive_shadow=SHADOWS,
             )
             if hidden:
                 self._collision_geoms.append(mesh.geom_id)

@@ -39,6 +39,7 @@ class StudioViewer:
         self.clients: dict[int, StudioClient] = {}
         self._clients_lock = threading.Lock()
         self._stop = threading.Event()
+        self.render_cpu_s = 0.0  # CPU time the render thread spent drawing (seconds), for benchmarks
         self.server.on_client_connect(self._connect)
         self.server.on_client_disconnect(self._disconnect)
         sessions = getattr(app_state, "sessions", None)
@@ -75,9 +76,10 @@ class StudioViewer:
             studio.session_closed(live)
 
     def _render_loop(self) -> None:
-        period = 1.0 / self.fps
         while not self._stop.is_set():
+            period = 1.0 / max(self.fps, 1e-3)
             start = time.perf_counter()
+            cpu = time.thread_time()
             with self._clients_lock:
                 studios = list(self.clients.values())
             for studio in studios:
@@ -85,6 +87,7 @@ class StudioViewer:
                     studio.tick()
                 except Exception:
                     log.exception("viewer: drawing a frame failed")
+            self.render_cpu_s += time.thread_time() - cpu
             self._stop.wait(max(0.0, period - (time.perf_counter() - start)))
 
     def wait_for_clients(self, n: int = 1, timeout: float = 30.0) -> list[StudioClient]:

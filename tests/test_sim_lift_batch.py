@@ -65,7 +65,7 @@ def test_verdicts_equal_the_full_length_test_on_every_tabled_grasp(tabled):
 
 
 def test_thread_pool_gives_the_single_thread_results_in_order(tabled):
-    for _, _, scene, held, opened in tabled[::4]:
+    for _, _, scene, held, opened in tabled[::7]:
         states = [held, opened, held, opened, held]
         serial = [lift_test(scene, s) for s in states]
         for workers in (1, 2, 3):

@@ -51,4 +51,8 @@ def ufg_env(tmp_path, monkeypatch) -> Path:
 
     get_settings(fresh=True)
     yield data
-    get_settings(fresh=True)
+    # Only drop the cache: monkeypatch restores the environment after this teardown, and the next
+    # get_settings() call must read the restored one, not this test's temp dir.
+    from server.core.config import _cached
+
+    _cached.cache_clear()

@@ -227,6 +227,20 @@ def _viewer_gui_row(page, label: str):
     )
 
 
+def _chromium_cpu_s() -> float:
+    """CPU seconds (user + system) used so far by every chromium process on this machine (/proc)."""
+    total = 0
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        if "chrom" in stat[stat.index("(") + 1 : stat.rindex(")")]:
+            fields = stat[stat.rindex(")") + 2 :].split()
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
+
+
 def case_browser_60(studio: Studio) -> list[dict]:
     """p99 round trip at 60 Hz while one headless chromium draws the session in the viewer (hand + object + contacts
     every frame)."""
@@ -260,7 +274,9 @@ def case_browser_60(studio: Studio) -> list[dict]:
                     page.get_by_role("button", name="Start", exact=True).click()
                     page.get_by_text(re.compile(rf"Session #{sid}")).first.wait_for(timeout=30_000)
                     replay(stream, studio.frames[:30], rate=60, start_seq=5000)  # the first frames reach the page
+                    cpu0, t0 = _chromium_cpu_s(), time.perf_counter()
                     watched = replay(stream, studio.frames, rate=60, start_seq=6000)
+                    chromium_cpu = (_chromium_cpu_s() - cpu0) / (time.perf_counter() - t0)
                 finally:
                     browser.close()
         client.close_session(sid)
@@ -278,6 +294,8 @@ def case_browser_60(studio: Studio) -> list[dict]:
             frames=watched.replies,
             dropped=watched.dropped,
             server_p99_ms=round(watched.percentile(99, server=True), 4),
+            chromium_cpu_cores=round(chromium_cpu, 2),
+            cpu_cores=os.cpu_count(),
         )
     ]
 

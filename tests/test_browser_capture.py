@@ -115,11 +115,13 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     assert len(ok) >= FRAMES_WANTED
     for u in ok:
         frame: KeypointFrame = u.frame
-        assert frame.frame == "world" and frame.handedness == "right"
+        assert frame.frame == "camera" and frame.handedness == "right"
         kp = frame.keypoints
         assert kp.shape == (21, 3) and np.all(np.isfinite(kp))
         wrist_to_middle = np.linalg.norm(kp[9] - kp[0])
         assert 0.05 < wrist_to_middle < 0.15, f"MediaPipe world landmarks are metres: {wrist_to_middle}"
+        # placed in front of the camera by the hand's apparent size: a hand at arm's length or closer
+        assert 0.1 < kp[[0, 5, 9, 13, 17], 2].mean() < 2.0, kp[[0, 5, 9, 13, 17]].mean(0)
         angles = u.result.angles
         assert angles.shape == (len(HUMAN_JOINT_NAMES),) and np.all(np.isfinite(angles))
         slack = np.radians(25)
@@ -129,6 +131,10 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     # the hand moves between frames of the clip (the page streams the video, not a frozen first frame)
     spread = np.ptp(np.array([u.result.angles for u in ok]), axis=0).max()
     assert spread > np.radians(1), spread
+    # ... and so does its estimated position, and the robot palm follows it
+    palms = np.array([u.frame.keypoints[[0, 5, 9, 13, 17]].mean(0) for u in ok])
+    assert np.ptp(palms, axis=0).max() > 0.005, palms
+    assert np.ptp(np.array([u.result.palm_T for u in ok]), axis=0).max() > 0.005
     print(f"capture page: {len(ok)} frames in {elapsed:.1f} s, first MediaPipe frame "
           f"{state['firstFrameMs'] / 1000:.1f} s after start")
 

@@ -51,19 +51,42 @@ function drawResults(results) {
   ctx.restore();
 }
 
+// MediaPipe's world landmarks are metres but centred on the hand, so they carry the hand's shape and orientation
+// and no position. The position comes from the image: the palm's pixel position and its apparent size against its
+// metric size give depth by the pinhole model (focal length ~ image width, a ~53 degree webcam). The keypoints sent
+// are the world landmarks moved to that estimated camera-frame position (x right, y down, z away; metres).
+const PALM = [0, 5, 9, 13, 17];
+const SIZE_BONES = [[0, 5], [0, 17], [5, 17], [0, 9]];
+function cameraKeypoints(world, image, width, height) {
+  const f = width;  // focal length in pixels
+  let metric = 0, pixels = 0;
+  for (const [a, b] of SIZE_BONES) {
+    metric += Math.hypot(world[a].x - world[b].x, world[a].y - world[b].y, world[a].z - world[b].z);
+    pixels += Math.hypot((image[a].x - image[b].x) * width, (image[a].y - image[b].y) * height);
+  }
+  const centre = i => PALM.reduce((s, k) => s + i[k], 0) / PALM.length;
+  const wc = { x: centre(world.map(p => p.x)), y: centre(world.map(p => p.y)), z: centre(world.map(p => p.z)) };
+  const u = centre(image.map(p => p.x)) * width - width / 2, v = centre(image.map(p => p.y)) * height - height / 2;
+  const Z = pixels > 1 ? f * metric / pixels : 0.5;
+  const T = [u * Z / f, v * Z / f, Z];
+  return world.map(p => [p.x - wc.x + T[0], p.y - wc.y + T[1], p.z - wc.z + T[2]]);
+}
+
 function onResults(results) {
   cap.framesProcessed += 1;
   if (cap.firstFrameMs === null) cap.firstFrameMs = performance.now() - t0;
   setStatus("model", "running", true);
   drawResults(results);
   const world = (results.multiHandWorldLandmarks || [])[0];
-  if (!world) return;
+  const image = (results.multiHandLandmarks || [])[0];
+  if (!world || !image) return;
   cap.detections += 1;
   if (ws && ws.readyState === WebSocket.OPEN) {
     seq += 1;
+    const w = results.image.width || 640, h = results.image.height || 360;
     ws.send(JSON.stringify({
-      seq, t: performance.now() / 1000, frame: "world", handedness: ufg.el("handedness").value,
-      keypoints: world.map(p => [p.x, p.y, p.z]),
+      seq, t: performance.now() / 1000, frame: "camera", handedness: ufg.el("handedness").value,
+      keypoints: cameraKeypoints(world, image, w, h),
     }));
     cap.framesSent += 1;
   }

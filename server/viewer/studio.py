@@ -354,7 +354,9 @@ class StudioClient:
         if self.view is None or self.view_scene is None:
             return
         palm = None
-        if self._shown_update is not None and self._shown_update.result.ok:
+        if self.mode == "review" and self.review_record is not None:
+            palm = np.asarray(self.review_record["base_pos"], dtype=float)
+        elif self._shown_update is not None and self._shown_update.result.ok:
             palm = self._shown_update.result.palm_T
         position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
         cam = self.client.camera

@@ -30,6 +30,23 @@ COMMAND_MODULES = (
 )
 
 
+def one_line(message: str) -> str:
+    """``message`` on one line, for ``ufg: error: ...`` (MuJoCo's parser errors, lists of problems span lines).
+
+    Lines are joined with "; " (a plain space after ``:``, ``(`` or ``,``, none before ``)``), blanks squeezed.
+    """
+    out = ""
+    for line in message.splitlines():
+        line = " ".join(line.split())
+        if not line:
+            continue
+        if not out or line.startswith(")"):
+            out += line
+        else:
+            out += (" " if out[-1] in ":(,;" else "; ") + line
+    return out or "unknown error"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="ufg",
@@ -54,7 +71,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return int(handler(args) or 0)
     except UserError as exc:
-        print(f"ufg: error: {exc}", file=sys.stderr)
+        print(f"ufg: error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ufg: interrupted", file=sys.stderr)

@@ -88,11 +88,24 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_import_dexfuncgrasp)
 
 
+def _migrate(step, engine, revision: str) -> str | None:
+    """Run an Alembic step; a revision Alembic cannot resolve (a typo, below the first one) is the user's error."""
+    from alembic.util import CommandError
+
+    try:
+        return step(engine, revision)
+    except CommandError as exc:
+        raise UserError(
+            f"cannot migrate to revision {revision!r}: {exc} (see `ufg db history` and `ufg db current`)",
+            code="bad_revision",
+        ) from None
+
+
 def cmd_upgrade(args: argparse.Namespace) -> int:
     from annotation_db.migrate import upgrade
 
     engine = _engine(args)
-    print(f"database at revision {upgrade(engine, args.revision)}")
+    print(f"database at revision {_migrate(upgrade, engine, args.revision)}")
     return 0
 
 
@@ -100,7 +113,7 @@ def cmd_downgrade(args: argparse.Namespace) -> int:
     from annotation_db.migrate import downgrade
 
     engine = _engine(args)
-    print(f"database at revision {downgrade(engine, args.revision) or 'base (empty)'}")
+    print(f"database at revision {_migrate(downgrade, engine, args.revision) or 'base (empty)'}")
     return 0
 
 
@@ -217,6 +230,8 @@ def cmd_import_dexfuncgrasp(args: argparse.Namespace) -> int:
     from annotation_db.filestore import FileStore
     from server.core.config import get_settings
 
+    if not args.dir.is_dir():  # before the hand is registered (and said so) in a transaction that rolls back
+        raise NotFoundError(f"not a folder: {args.dir} (give the folder that holds the GraspIt .xml files)")
     engine = _engine(args)
     check_migrated(engine)
     with session_scope(engine) as s:

@@ -107,6 +107,22 @@ def _settings(args: argparse.Namespace):
     return settings.model_copy(update=updates) if updates else settings
 
 
+def _viewer_line(host: str, port: int) -> str:
+    """The viewer's address as `ufg serve` prints it; viser silently takes the next free port when ``port`` is busy."""
+    import socket
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host, port))
+        except OSError:
+            return (
+                f"viewer:  port {port} is busy: the viewer takes the next free one (viser's banner below, "
+                f"GET /api/health -> viewer_url)"
+            )
+    return f"viewer:  http://{host}:{port}/"
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -143,10 +159,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if report.admin_token:
         print("created user 'admin' (role admin). Its API token, shown only this once:")
         print(f"  {report.admin_token}")
+    else:
+        print("admin token: printed on the first start only; lost it? `ufg users token admin --revoke-others`")
     base = f"http://{settings.host}:{settings.port}"
     print(f"studio:  {base}/\nAPI:     {base}/api  (OpenAPI docs: {base}/docs)")
     if settings.viewer:
-        print(f"viewer:  http://{settings.host}:{settings.viewer_port}/ (if server.viewer is installed)")
+        print(_viewer_line(settings.host, settings.viewer_port))
     sys.stdout.flush()
     app = create_app(settings)
     server = uvicorn.Server(uvicorn_config(app, settings.host, settings.port, log_level=args.log_level))

@@ -223,3 +223,14 @@ def test_console_script_unknown_hand_subprocess(tmp_path):
     assert proc.stderr.splitlines() == [
         "ufg: error: no hand named 'nosuchhand' (known: hnu, inspire, shadow; a path to a hand folder also works)"
     ]
+
+
+def test_capture_without_mediapipe_points_to_the_capture_page(ufg_env, capsys):
+    import importlib.util
+
+    if importlib.util.find_spec("mediapipe") is not None:
+        pytest.skip("mediapipe is installed here: ufg capture would open a camera")
+    code = main(["capture", "--hand", "inspire", "--object", "mug_small", "--token", "ufg_x"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1, err
+    assert err.startswith("ufg: error: ") and "numpy<2" in err and "/capture.html" in err

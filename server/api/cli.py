@@ -359,9 +359,9 @@ def cmd_capture(args: argparse.Namespace) -> int:
         import mediapipe as mp
     except ImportError:
         raise UserError(
-            "ufg capture needs MediaPipe 0.10.21 (the 'capture' extra), which requires numpy<2 and so cannot be "
-            "installed next to the studio (numpy>=2); track the webcam in the browser instead: "
-            "http://127.0.0.1:8000/capture.html",
+            "ufg capture needs MediaPipe 0.10.21 (pip install 'ufg-studio[capture]'), which requires numpy<2 and "
+            "so cannot be installed next to the studio (numpy>=2) today; track the webcam in the browser "
+            "instead: http://127.0.0.1:8000/capture.html",
             code="missing_extra",
         ) from None
     from server.client import ReplayStats

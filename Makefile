@@ -27,7 +27,9 @@ system-deps:
 web-deps:
 	@if [ -f web/package.json ]; then cd web && { [ -d node_modules ] && [ node_modules -nt package.json ] || npm install --no-audit --no-fund --loglevel=error; }; fi
 
-run: venv web-deps
+# The studio runs without npm; only the webcam page needs MediaPipe Hands from it.
+run: venv
+	@$(MAKE) --no-print-directory web-deps || echo "warning: npm install failed: the webcam page (capture.html) will not track hands" >&2
 	$(BIN)/ufg serve
 
 test: venv system-deps web-deps

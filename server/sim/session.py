@@ -6,6 +6,17 @@ and MuJoCo steps a fixed number of substeps. The returned :class:`SimState` is t
 measured palm (base) pose and the object pose, plus the raw ``qpos/qvel/ctrl`` so a captured state can be restored
 exactly (the lift test starts from it).
 
+One instant per state. ``mj_step`` computes the kinematics (``xpos``), the contacts and their forces
+(``efc_force``) from ``qpos``/``qvel`` at the start of each substep and then integrates: afterwards ``MjData``'s
+``qpos``/``qvel``/``time`` are one timestep ahead of everything derived from them. :meth:`SimSession.step` keeps
+the ``qpos``/``qvel``/``time`` the last substep started from (a copy, no extra MuJoCo call) and its
+:class:`SimState` reports those, so the joint values, the palm and object poses, :meth:`SimSession.contacts` and
+the force closure computed from them describe one instant (``SimState.time``). ``MjData`` itself keeps its
+integrated ``qpos`` (the next substep starts there; the trajectory is plain ``mj_step``'s, bit for bit). The other
+option, an ``mj_forward`` after the last substep, costs ~0.03 ms per frame (p99 ~0.1 ms, against ~0.3 ms for the 8
+substeps) and moves what the scripted grasps read between frames (contacts, actuator lengths) by a timestep,
+which changes tuned grasps.
+
 Public: :class:`SimSession`, :class:`SimState`.
 """
 
@@ -29,7 +40,8 @@ class SimInputError(UserError):
 
 @dataclass(frozen=True)
 class SimState:
-    """The state after a step (world frame, metres, radians, seconds).
+    """The state after a step (world frame, metres, radians, seconds), all of it at one instant ``time``: the
+    ``qpos``/``qvel`` the session's kinematics and contacts were computed from (see the module docstring).
 
     ``q``: hand joint positions by joint name (the description's joint order); ``base_pose``: the palm frame,
     ``(pos (3,), quat_wxyz (4,))``; ``object_pose``: the object body, ``(pos, quat_wxyz)``; ``time``: sim time.
@@ -79,6 +91,10 @@ class SimSession:
         self.scene = scene
         self.model = scene.model
         self.data = data if data is not None else scene.new_data()
+        # after step(): (qpos, qvel, time) the last substep started from = the instant data's xpos/contacts/forces
+        # belong to, and data.qpos/time right after the step (to notice when someone else moved data since)
+        self._instant: tuple[np.ndarray, np.ndarray, float] | None = None
+        self._stepped: tuple[np.ndarray, float] | None = None
         self._u = self.data.ctrl[scene.hand_actuator_ids].copy()
         self._lo = self.model.actuator_ctrlrange[scene.hand_actuator_ids, 0].copy()
         self._hi = self.model.actuator_ctrlrange[scene.hand_actuator_ids, 1].copy()
@@ -92,6 +108,7 @@ class SimSession:
 
     def reset(self) -> SimState:
         """Back to the scene's initial state (palm at its home pose, object at home)."""
+        self._instant = None
         self.data = self.scene.new_data()
         self._u = self.data.ctrl[self.scene.hand_actuator_ids].copy()
         return self.state()
@@ -126,16 +143,24 @@ class SimSession:
     ) -> SimState:
         """Track ``(palm_R, palm_T)`` (world) with the base and ``u`` with the hand actuators for ``substeps`` steps.
 
-        ``u=None`` keeps the previous actuator targets.
+        ``u=None`` keeps the previous actuator targets. The returned state (and :meth:`state` until ``data``
+        changes again) is the instant the last substep started from: the one ``data``'s kinematics, contacts and
+        contact forces belong to; ``data.qpos`` is one timestep further on.
         """
         if substeps < 1:
             raise SimInputError(f"substeps must be >= 1, got {substeps}")
         self.set_targets(palm_R, palm_T, u)
-        mujoco.mj_step(self.model, self.data, nstep=int(substeps))
+        m, d = self.model, self.data
+        if substeps > 1:
+            mujoco.mj_step(m, d, nstep=int(substeps) - 1)
+        self._instant = (d.qpos.copy(), d.qvel.copy(), float(d.time))
+        mujoco.mj_step(m, d)
+        self._stepped = (d.qpos.copy(), float(d.time))
         return self.state()
 
     def teleport(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray | None = None) -> SimState:
         """Put the palm at a pose directly (base joints set, velocities zeroed), targets with it: no transit."""
+        self._instant = None
         self.set_targets(palm_R, palm_T, u)
         d = self.data
         sc = self.scene
@@ -152,19 +177,34 @@ class SimSession:
         """The hand-object contacts of the current state."""
         return hand_object_contacts(self.scene, self.data)
 
+    def _current_instant(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """``(qpos, qvel, time)`` that ``data``'s kinematics and contacts belong to: the start of the last substep
+        after :meth:`step`; ``data``'s own after :meth:`teleport` / :meth:`restore` / :meth:`reset` (which run
+        ``mj_forward``) or when ``data`` was moved since the step (its mover is expected to run ``mj_forward``)."""
+        d = self.data
+        if self._instant is not None and self._stepped is not None:
+            qpos, t = self._stepped
+            if d.time == t and np.array_equal(d.qpos, qpos):
+                return self._instant
+            self._instant = None
+        return d.qpos.copy(), d.qvel.copy(), float(d.time)
+
     def state(self) -> SimState:
+        """The session's state at one instant: joint values, palm and object poses of the kinematics in ``data``
+        (the instant :meth:`contacts` reads)."""
         d, sc = self.data, self.scene
+        qpos, qvel, time = self._current_instant()
         R, p = sc.palm_pose(d)
         quat = np.zeros(4)
         mujoco.mju_mat2Quat(quat, R.reshape(-1).copy())
-        q = {name: float(d.qpos[a]) for name, a in zip(sc.hand.joint_names, sc.hand_qpos_adr, strict=True)}
+        q = {name: float(qpos[a]) for name, a in zip(sc.hand.joint_names, sc.hand_qpos_adr, strict=True)}
         return SimState(
             q=q,
             base_pose=(p.copy(), quat),
             object_pose=sc.object_pose(d),
-            time=float(d.time),
-            qpos=d.qpos.copy(),
-            qvel=d.qvel.copy(),
+            time=time,
+            qpos=qpos.copy(),
+            qvel=qvel.copy(),
             ctrl=d.ctrl.copy(),
             u=self._u.copy(),
             base_target=d.ctrl[sc.base_actuator_ids].copy(),
@@ -173,6 +213,7 @@ class SimSession:
 
     def restore(self, state: SimState) -> None:
         """Return to a state returned by :meth:`state` / :meth:`step` of a session on the same scene."""
+        self._instant = None
         d = self.data
         d.qpos[:] = state.qpos
         d.qvel[:] = state.qvel

@@ -75,6 +75,11 @@ CASES = [
         "nosuchhand",
     ),
     (
+        "sim replay: --limit below 1",
+        ["sim", "replay", "{keypoints}", "--hand", "inspire", "--object", "mug_small", "--limit", "-1"],
+        "--limit",
+    ),
+    (
         "sim grasp: bad pose",
         ["sim", "grasp", "--hand", "inspire", "--object", "mug_small", "--pose", "gap"],
         "K=V",

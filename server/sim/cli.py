@@ -131,8 +131,10 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SimCliError("--substeps must be >= 1")
     if not (args.scale > 0):
         raise SimCliError("--scale must be > 0")
+    if args.limit is not None and args.limit < 1:
+        raise SimCliError(f"--limit must be >= 1 (got {args.limit}); leave it out to replay every frame")
     rec = read_keypoints(args.keypoints, handedness=args.handedness)
-    frames = rec.keypoints if args.limit is None else rec.keypoints[: max(0, args.limit)]
+    frames = rec.keypoints if args.limit is None else rec.keypoints[: args.limit]
     scene = build_scene(args.hand, args.obj, table=args.table)
     pipe = FramePipeline(scene, substeps=args.substeps, handedness=rec.handedness)
     if args.offset is not None:

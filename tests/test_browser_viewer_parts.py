@@ -151,10 +151,15 @@ def test_stored_grasp_is_posed_exactly_as_captured(scene, shared_data):
     data.qpos[:] = qpos
     mujoco.mj_kinematics(scene.model, data)
     R, pos = scene.palm_pose(data)
-    R_rec = np.zeros(9)
+    # the record's base pose is the palm's pose in the object frame; the object's world pose at capture is in meta
+    obj = record["meta"]["object_pose"]
+    R_obj, R_rec = np.zeros(9), np.zeros(9)
+    mujoco.mju_quat2Mat(R_obj, np.asarray(obj["quat_wxyz"]))
     mujoco.mju_quat2Mat(R_rec, np.asarray(record["base_quat_wxyz"]))
-    assert np.allclose(pos, record["base_pos"], atol=1e-6)
-    assert np.allclose(R, R_rec.reshape(3, 3), atol=1e-6)
+    R_obj = R_obj.reshape(3, 3)
+    assert np.allclose(pos, obj["pos"] + R_obj @ record["base_pos"], atol=1e-9)
+    assert np.allclose(R, R_obj @ R_rec.reshape(3, 3), atol=1e-9)
+    assert np.allclose(pos, state.base_pose[0], atol=1e-9)  # where the palm was at capture
     assert np.allclose(qpos[scene.hand_qpos_adr], record["joint_values"])
     a = scene.object_qpos_adr
     assert np.allclose(qpos[a : a + 3], record["meta"]["object_pose"]["pos"])

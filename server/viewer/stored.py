@@ -2,12 +2,15 @@
 the grasp was captured.
 
 A captured record (``server.sim.capture.record_from_state``, ``pose_frame = "palm"``) holds the palm (base) pose
-in the sim world, the hand's joint values by name and the object's world pose in ``meta["object_pose"]``. The
-six base joints come from the palm pose (``Scene.base_targets``, the closed-form inverse of the paper's six virtual
-links), the hand joints from the stored values, the object's free joint from its stored pose (else its home pose).
-No simulation runs: the reviewer sees exactly the stored numbers.
+and the contacts in the object body's frame, the hand's joint values by name and the object's world pose at capture
+in ``meta["object_pose"]`` (a record without it, e.g. an imported grasp, sits on the object's home pose). The world
+palm pose is ``object_pose ∘ stored`` (``server.sim.capture.record_palm_world``); the six base joints come from it
+(``Scene.base_targets``, the closed-form inverse of the paper's six virtual links), the hand joints from the stored
+values, the object's free joint from its world pose. No simulation runs: the reviewer sees exactly the stored
+numbers.
 
-Public: :func:`stored_grasp_scene`, :func:`stored_grasp_qpos`.
+Public: :func:`stored_grasp_scene`, :func:`stored_grasp_qpos`, :func:`stored_grasp_palm`,
+:func:`stored_grasp_contacts`.
 """
 
 from __future__ import annotations
@@ -16,7 +19,6 @@ import threading
 from functools import lru_cache
 from typing import Any
 
-import mujoco
 import numpy as np
 
 from server.errors import UserError
@@ -39,25 +41,45 @@ def _scene(hand: str, obj: str) -> Any:
 
 def stored_grasp_qpos(scene: Any, record: dict[str, Any]) -> np.ndarray:
     """The full ``qpos`` (nq,) of ``scene`` posed as ``record`` (GraspRecord fields; arrays or lists)."""
+    from server.sim.capture import CaptureError, record_object_pose, record_palm_world
+
     qpos = np.array(scene.model.qpos0, dtype=float)
-    quat = np.asarray(record["base_quat_wxyz"], dtype=float).reshape(4)
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, quat / np.linalg.norm(quat))
-    qpos[scene.base_qpos_adr] = scene.base_targets(R.reshape(3, 3), np.asarray(record["base_pos"], dtype=float))
     values = dict(zip(record["joint_names"], np.asarray(record["joint_values"], dtype=float), strict=True))
     missing = [n for n in scene.hand.joint_names if n not in values]
     if missing:
         raise StoredGraspError(f"grasp {record.get('id')} has no value for joints {missing}")
+    try:
+        obj_pos, obj_quat = record_object_pose(scene, record)
+        R, T = record_palm_world(scene, record)
+    except CaptureError as exc:
+        raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
+    qpos[scene.base_qpos_adr] = scene.base_targets(R, T)
     for name, adr in zip(scene.hand.joint_names, scene.hand_qpos_adr, strict=True):
         qpos[adr] = values[name]
-    pose = (record.get("meta") or {}).get("object_pose")
     a = scene.object_qpos_adr
-    if pose is not None:
-        qpos[a : a + 3] = pose["pos"]
-        qpos[a + 3 : a + 7] = pose["quat_wxyz"]
-    else:
-        qpos[a : a + 7] = scene.object_home
+    qpos[a : a + 3] = obj_pos
+    qpos[a + 3 : a + 7] = obj_quat
     return qpos
+
+
+def stored_grasp_palm(scene: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The stored grasp's palm frame in ``scene``'s world: ``(R (3,3), T (3,) m)`` (where the camera looks)."""
+    from server.sim.capture import CaptureError, record_palm_world
+
+    try:
+        return record_palm_world(scene, record)
+    except CaptureError as exc:
+        raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
+
+
+def stored_grasp_contacts(scene: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+    """The stored grasp's contacts in ``scene``'s world: ``(points (k,3) m, normals (k,3) into the object)``."""
+    from server.sim.capture import CaptureError, record_contacts_world
+
+    try:
+        return record_contacts_world(scene, record)
+    except CaptureError as exc:
+        raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
 
 
 def stored_grasp_scene(record: dict[str, Any]) -> tuple[Any, np.ndarray]:

@@ -355,7 +355,10 @@ class StudioClient:
             return
         palm = None
         if self.mode == "review" and self.review_record is not None:
-            palm = np.asarray(self.review_record["base_pos"], dtype=float)
+            from server.viewer.stored import stored_grasp_palm
+
+            # the record's palm pose is in the object frame: its world pose in the review scene
+            palm = stored_grasp_palm(self.view_scene, self.review_record)[1]
         elif self._shown_update is not None and self._shown_update.result.ok:
             palm = self._shown_update.result.palm_T
         position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
@@ -509,7 +512,7 @@ class StudioClient:
     def show_review(self) -> None:
         """Pose the current pending grasp exactly as stored: palm (base) pose, joint values, object pose; stored
         contacts and friction cones."""
-        from server.viewer.stored import stored_grasp_scene
+        from server.viewer.stored import stored_grasp_contacts, stored_grasp_scene
 
         item = self.review_items[self.review_index]
         rec = actions.grasp_record(self.app_state, self.token, item["id"])
@@ -522,8 +525,8 @@ class StudioClient:
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
             self.view.show_qpos(qpos)
-            self.view.show_contacts(rec["contact_positions"], rec["contact_normals"], float(rec.get("mu") or 0.5),
-                                    int(rec.get("rays") or 6))
+            points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
+            self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6))
             self.view.show_skeleton(None)
         self._apply_toggles()
         fc = indicator_text(bool(rec.get("force_closure")), float(rec.get("epsilon") or 0.0),

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: run test bench venv system-deps web-deps lint clean
+.PHONY: run test bench venv capture-venv system-deps web-deps lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -18,6 +18,22 @@ $(STAMP): pyproject.toml | $(BIN)/python
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+# `ufg capture` (webcam / video -> MediaPipe -> the studio) runs in a venv of its own: mediapipe 0.10.21, the last one
+# that bundles its hand model, pins numpy<2 and opencv-contrib-python, which cannot sit next to the studio's numpy>=2
+# and opencv-python-headless. Our package goes on its path with a .pth file (no dependencies: the client imports only
+# server.capture_client, server.client and server.errors). Python 3.11 or 3.12: the studio needs 3.11+, mediapipe
+# 0.10.21 has wheels up to 3.12.
+CAPTURE_VENV := .venv-capture
+CAPTURE_STAMP := $(CAPTURE_VENV)/.installed
+$(CAPTURE_STAMP): Makefile
+	$(PY) -m venv $(CAPTURE_VENV)
+	$(CAPTURE_VENV)/bin/pip install --quiet --disable-pip-version-check 'mediapipe==0.10.21' 'websockets>=12' 'httpx>=0.27'
+	$(CAPTURE_VENV)/bin/python -c 'import sysconfig; open(sysconfig.get_paths()["purelib"] + "/ufg-studio.pth", "w").write("$(CURDIR)\n")'
+	$(CAPTURE_VENV)/bin/python -c 'import mediapipe.python.solutions.hands, cv2, numpy, websockets, httpx, server.capture_client'
+	touch $(CAPTURE_STAMP)
+
+capture-venv: $(CAPTURE_STAMP)
 
 # Debian packages the tests need: PostgreSQL (a throwaway server per test session) and chromium (browser tests).
 system-deps:
@@ -42,4 +58,4 @@ lint: venv
 	$(BIN)/ruff check server annotation_db tests bench
 
 clean:
-	rm -rf $(VENV) .pytest_cache
+	rm -rf $(VENV) $(CAPTURE_VENV) .pytest_cache

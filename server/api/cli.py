@@ -8,7 +8,9 @@
   ``ufg users token NAME [--revoke-others]``, ``ufg users revoke NAME``, ``ufg users disable|enable NAME``.
 - ``ufg replay FILE --url URL --token T --hand H --object O [--rate 30]``: stream a recording (``.npy``, our JSON,
   MediaPipe JSON) to a new session; prints force closure and latency.
-- ``ufg capture --camera N ...``: the same from a webcam (needs the ``capture`` extra: mediapipe 0.10.21).
+- ``ufg capture [--camera N | --video FILE] --url URL --token T --hand H --object O``: the same from a webcam or a
+  video file, tracked by MediaPipe 0.10.21 in ``server.capture_client``. That MediaPipe pins numpy<2, so it runs in
+  ``.venv-capture`` (``make capture-venv``) as a child process; in this process only if MediaPipe imports here.
 
 ``--token`` defaults to ``UFG_TOKEN``; ``--url`` to ``UFG_URL`` or ``http://127.0.0.1:8000``.
 """
@@ -69,11 +71,15 @@ def register(subparsers) -> None:
     r.set_defaults(func=cmd_replay)
 
     c = subparsers.add_parser(
-        "capture", help="track a hand on a webcam (MediaPipe) and stream it to the studio"
+        "capture",
+        help="track a hand on a webcam or in a video (MediaPipe) and stream it to the studio",
+        description="Track a hand with MediaPipe 0.10.21 (legacy Hands, bundled model) and stream it to a new live "
+        "session; prints force closure and latency once a second. MediaPipe runs in .venv-capture (make "
+        "capture-venv): it pins numpy<2, the studio needs numpy>=2.",
     )
-    c.add_argument("--camera", type=int, default=0, help="camera index (default 0)")
-    _client_options(c)
-    c.add_argument("--max-frames", type=int, default=0, help="stop after so many frames (0 = until Ctrl-C)")
+    from server.capture_client import add_capture_options
+
+    add_capture_options(c)
     c.set_defaults(func=cmd_capture)
 
 
@@ -353,58 +359,94 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_capture(args: argparse.Namespace) -> int:
-    try:
-        import cv2
-        import mediapipe as mp
-    except ImportError:
-        raise UserError(
-            "ufg capture needs MediaPipe 0.10.21 (pip install 'ufg-studio[capture]'), which requires numpy<2 and "
-            "so cannot be installed next to the studio (numpy>=2) today; track the webcam in the browser "
-            "instead: http://127.0.0.1:8000/capture.html",
-            code="missing_extra",
-        ) from None
-    from server.client import ReplayStats
+def capture_python() -> str | None:
+    """The interpreter that runs ``server.capture_client``: ``UFG_CAPTURE_PYTHON``, else the repository's
+    ``.venv-capture/bin/python`` (``make capture-venv``); None when neither exists."""
+    import pathlib
 
-    cam = cv2.VideoCapture(args.camera)
-    if not cam.isOpened():
-        raise UserError(f"cannot open camera {args.camera}", code="no_camera")
-    hands = mp.solutions.hands.Hands(static_image_mode=False, max_num_hands=1, model_complexity=1)
-    client, session = _open_session(args, args.handedness or "right", "capture")
-    stats = ReplayStats()
-    t0 = time.perf_counter()
-    on_reply = _printer(args, 30)
+    override = os.environ.get("UFG_CAPTURE_PYTHON")
+    if override:
+        if not os.access(override, os.X_OK):
+            raise UserError(f"UFG_CAPTURE_PYTHON={override} is not an executable", code="missing_extra")
+        return override
+    root = pathlib.Path(__file__).resolve().parents[2]
+    candidate = root / ".venv-capture" / "bin" / "python"
+    return str(candidate) if candidate.exists() else None
+
+
+def _mediapipe_here() -> bool:
+    """True when this interpreter itself can run legacy MediaPipe Hands (never with the studio's numpy>=2)."""
+    import importlib.util
+
+    if importlib.util.find_spec("mediapipe") is None:
+        return False
     try:
-        with client.stream(session["id"], frame="world", handedness=args.handedness or "right") as stream:
-            seq = 0
-            while not args.max_frames or seq < args.max_frames:
-                ok, image = cam.read()
-                if not ok:
-                    break
-                out = hands.process(cv2.cvtColor(image, cv2.COLOR_BGR2RGB))
-                if not out.multi_hand_world_landmarks:
-                    continue
-                lm = out.multi_hand_world_landmarks[0].landmark
-                kp = [[p.x, p.y, p.z] for p in lm]
-                sent = time.perf_counter()
-                reply = stream.round_trip(seq, kp)
-                stats.sent += 1
-                if "error" in reply:
-                    stats.errors += 1
-                else:
-                    stats.replies += 1
-                    stats.force_closure += bool(reply["force_closure"])
-                    stats.max_epsilon = max(stats.max_epsilon, reply["epsilon"])
-                    stats.latency_ms.append((time.perf_counter() - sent) * 1e3)
-                    stats.server_ms.append(reply["latency_ms"])
-                on_reply(reply)
-                seq += 1
-    except KeyboardInterrupt:
-        pass
+        from mediapipe.python.solutions import hands  # noqa: F401
+    except Exception:  # an install next to numpy 2 fails at import with one of many errors
+        return False
+    return True
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    """Run :mod:`server.capture_client`: in this process when MediaPipe imports here, else in ``.venv-capture``
+    as a child process that owns the camera (Ctrl-C here is passed on to it once; it closes the session)."""
+    import signal
+    import subprocess
+
+    from server.capture_client import run_capture
+
+    if _mediapipe_here():
+        return run_capture(args)
+    python = capture_python()
+    if python is None:
+        raise UserError(
+            "ufg capture needs MediaPipe 0.10.21 (the last one with its hand model), which requires numpy<2 and so "
+            "cannot be installed next to the studio (numpy>=2; pip install 'ufg-studio[capture]' does not resolve): "
+            "run `make capture-venv` once (it builds .venv-capture for ufg capture), or track the webcam in the "
+            "browser instead: http://127.0.0.1:8000/capture.html",
+            code="missing_extra",
+        )
+    if not args.token:
+        raise UserError("an API token is needed: --token T or UFG_TOKEN", code="no_token")
+    argv = [python, "-m", "server.capture_client", *_capture_argv(args)]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "UFG_TOKEN": args.token}
+    env.pop("PYTHONPATH", None)  # the main venv's paths would shadow the capture venv's numpy<2
+    sys.stdout.flush()
+    child = subprocess.Popen(argv, env=env, start_new_session=True)
+    forwarded = [0]
+
+    def forward(signum, frame) -> None:
+        forwarded[0] += 1
+        if child.poll() is None:
+            child.send_signal(signal.SIGINT if signum == signal.SIGINT else signal.SIGTERM)
+
+    previous = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        rc = child.wait()
     finally:
-        stats.wall_s = time.perf_counter() - t0
-        cam.release()
-        hands.close()
-    _finish(args, client, session, stats)
-    client.close()
-    return 0
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    return rc
+
+
+def _capture_argv(args: argparse.Namespace) -> list[str]:
+    """``args`` back as ``server.capture_client`` options (the token travels in UFG_TOKEN, not the process list)."""
+    out: list[str] = []
+    if args.video is not None:
+        out += ["--video", os.path.abspath(args.video)]
+    elif args.camera is not None:
+        out += ["--camera", str(args.camera)]
+    out += ["--url", args.url, "--hand", args.hand, "--object", args.object, "--calibration", str(args.calibration)]
+    if args.handedness:
+        out += ["--handedness", args.handedness]
+    for flag in ("keep", "json", "preview"):
+        if getattr(args, flag):
+            out.append(f"--{flag}")
+    out += ["--max-frames", str(args.max_frames), "--model-complexity", str(args.model_complexity)]
+    out += ["--min-detection-confidence", repr(args.min_detection_confidence)]
+    if args.focal_px is not None:
+        out += ["--focal-px", repr(args.focal_px)]
+    return out

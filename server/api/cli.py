@@ -408,6 +408,8 @@ def cmd_capture(args: argparse.Namespace) -> int:
         )
     if not args.token:
         raise UserError("an API token is needed: --token T or UFG_TOKEN", code="no_token")
+    if args.video is not None and not os.path.isfile(args.video):
+        raise UserError(f"--video {args.video}: no such file", code="no_video")
     argv = [python, "-m", "server.capture_client", *_capture_argv(args)]
     env = {**os.environ, "PYTHONUNBUFFERED": "1", "UFG_TOKEN": args.token}
     env.pop("PYTHONPATH", None)  # the main venv's paths would shadow the capture venv's numpy<2

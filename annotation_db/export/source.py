@@ -1,10 +1,11 @@
 """What an export reads: the query, the split plan, and the grasp rows streamed in a fixed order.
 
 Rows come from one read-only transaction (a consistent snapshot), ordered by category, object name and grasp id,
-fetched ``batch`` at a time through a streaming cursor (a server-side cursor on PostgreSQL): memory stays flat
-however many grasps there are. Each row is decoded into an :class:`ExportRow` with numpy arrays, its joints and
-actuators reordered to the hand's registered order (a grasp whose names are not a permutation of the hand's is
-skipped and listed in the manifest).
+fetched ``batch`` at a time through a streaming cursor (a binary-format server-side cursor on PostgreSQL): memory
+stays flat however many grasps there are. Each batch is decoded column by column (the array blobs of one shape in one
+``numpy.frombuffer``, JSON columns read as their stored text and parsed once per distinct value) into
+:class:`ExportRow` objects with numpy arrays, joints and actuators reordered to the hand's registered order (a grasp
+whose names are not a permutation of the hand's is skipped and listed in the manifest).
 """
 
 from __future__ import annotations
@@ -227,9 +228,109 @@ def _view(blob: bytes | None) -> np.ndarray | None:
     return decode_array(blob, copy=False)
 
 
+def _decode_column(blobs: Sequence[bytes | None]) -> list[np.ndarray | None]:
+    """Decode one array column of a batch into read-only arrays, one ``numpy.frombuffer`` per blob size.
+
+    Same values and the same checks as :func:`decode_array` on each blob: blobs of one length are decoded together
+    when they all carry the first one's header bytes (magic, dtype, shape; that first one is checked by
+    ``decode_array``), as one ``(rows, *shape)`` array; otherwise each is decoded alone. ``None`` stays ``None``.
+    """
+    out: list[np.ndarray | None] = [None] * len(blobs)
+    by_size: dict[int, list[int]] = {}
+    for i, blob in enumerate(blobs):
+        if blob is not None:
+            by_size.setdefault(len(blob), []).append(i)
+    for size, rows in by_size.items():
+        head = decode_array(blobs[rows[0]], copy=False)
+        if len(rows) == 1:
+            out[rows[0]] = head
+            continue
+        offset = size - head.nbytes
+        raw = np.frombuffer(b"".join([blobs[i] for i in rows]), dtype=np.uint8).reshape(len(rows), size)
+        if not (raw[:, :offset] == raw[0, :offset]).all():
+            for i in rows:
+                out[i] = _view(blobs[i])
+            continue
+        values = raw[:, offset:].copy().view(head.dtype).reshape((len(rows), *head.shape))
+        values.flags.writeable = False
+        for j, i in enumerate(rows):
+            out[i] = values[j]
+    return out
+
+
+_SCALARS = (str, int, float, bool, type(None))
+
+
+def _json_column(texts: Sequence[str | None]) -> list:
+    """Parse one JSON column of a batch (stored text); a flat list/object repeated in the batch is parsed once.
+
+    Callers copy each value (``list(...)``/``dict(...)``), so a shared flat value is never shared by two rows;
+    nested values are parsed per row.
+    """
+    memo: dict[str, object] = {}
+    out = []
+    for text in texts:
+        if text is None:
+            out.append(None)
+            continue
+        value = memo.get(text)
+        if value is None:
+            value = json_loads(text)
+            items = value.values() if type(value) is dict else value if type(value) is list else ()
+            if all(type(v) in _SCALARS for v in items):
+                memo[text] = value
+        out.append(value)
+    return out
+
+
 def _bytewise(conn: sa.Connection, column):
     """Order names by code point on every backend (PostgreSQL's default collation depends on the locale)."""
     return column.collate("C") if conn.dialect.name == "postgresql" else column
+
+
+def _fetch_batches(
+    conn: sa.Connection, select: sa.Select, batch: int
+) -> Iterator[tuple[dict[str, int], list[tuple]]]:
+    """Run ``select`` and yield ``(column index by name, rows as tuples)`` ``batch`` rows at a time.
+
+    PostgreSQL: a server-side cursor of the transaction's own psycopg connection (same snapshot) in *binary* format
+    (bytea arrives as raw bytes, not hex text; floats and timestamps as binary), ``batch`` rows per FETCH. Values are
+    what SQLAlchemy would give except timestamps, which stay naive UTC (``_iso`` reads both the same). SQLite: a
+    streaming SQLAlchemy result.
+    """
+    if conn.dialect.name == "postgresql":
+        compiled = select.compile(dialect=conn.dialect, compile_kwargs={"render_postcompile": True})
+        raw = conn.connection.driver_connection
+        with raw.cursor(f"ufg_export_{id(select):x}", binary=True) as cur:
+            cur.itersize = batch
+            cur.execute(str(compiled), compiled.params)
+            index = {d.name: i for i, d in enumerate(cur.description)}
+            while rows := cur.fetchmany(batch):
+                yield index, rows
+        return
+    result = conn.execution_options(stream_results=True, yield_per=batch).execute(select)
+    index = {name: i for i, name in enumerate(result.keys())}
+    for rows in result.partitions(batch):
+        yield index, rows
+
+
+def _json_text(conn: sa.Connection, column):
+    """A JSON column as its stored text (name lists are compared with the hand's as text: no parse per row)."""
+    if conn.dialect.name == "postgresql":
+        return sa.cast(column, sa.Text)  # psycopg would parse a json column whatever SQLAlchemy's type says
+    return sa.type_coerce(column, sa.Text)
+
+
+_JSON_COLUMNS = ("contact_bodies", "contact_fingers", "quality_params", "lift_params", "meta")
+_ARRAY_COLUMNS = (
+    "base_pos",
+    "base_quat_wxyz",
+    "joint_values",
+    "actuator_values",
+    "human_keypoints",
+    "human_angles",
+    "contacts",
+)
 
 
 def stream_rows(
@@ -240,10 +341,12 @@ def stream_rows(
     reviewer = aliased(User)
     q = plan.query
     raw_names = [
-        sa.type_coerce(Grasp.joint_names, sa.Text).label("joint_names_text"),
-        sa.type_coerce(Grasp.actuator_names, sa.Text).label("actuator_names_text"),
+        _json_text(conn, Grasp.joint_names).label("joint_names_text"),
+        _json_text(conn, Grasp.actuator_names).label("actuator_names_text"),
+        *(_json_text(conn, Grasp.__table__.c[name]).label(name) for name in _JSON_COLUMNS),
     ]
-    columns = [c for c in Grasp.__table__.columns if c.name not in _UNUSED_COLUMNS]
+    skip = _UNUSED_COLUMNS | set(_JSON_COLUMNS)
+    columns = [c for c in Grasp.__table__.columns if c.name not in skip]
     select = (
         joined_grasps(
             [
@@ -260,68 +363,72 @@ def stream_rows(
         .where(*grasp_filter(hand=q.hand, category=q.category, status=q.statuses))
         .order_by(_bytewise(conn, Category.name), _bytewise(conn, GraspObject.name), Grasp.id)
     )
-    result = conn.execution_options(stream_results=True, yield_per=batch).execute(select)
     joint_text = json_dumps(plan.joint_names) if plan.joint_names else None
     act_text = json_dumps(plan.actuator_names) if plan.actuator_names else None
-    for partition in result.mappings().partitions(batch):
+    for index, partition in _fetch_batches(conn, select, batch):
+        col = list(zip(*partition))
+        c = {name: col[i] for name, i in index.items()}
+        arrays = {name: _decode_column(c[name]) for name in _ARRAY_COLUMNS}
+        c.update({name: _json_column(c[name]) for name in _JSON_COLUMNS})
         out: list[ExportRow] = []
-        for m in partition:
-            joints = _view(m["joint_values"])
-            names = m["joint_names_text"]
+        for i in range(len(partition)):
+            grasp_id = int(c["id"][i])
+            joints = arrays["joint_values"][i]
+            names = c["joint_names_text"][i]
             if names != joint_text:  # stored in another order (or the hand lists no joints)
                 names = _names(names)
                 joints = _reorder(joints, names, plan.joint_names or names)
-            acts = _view(m["actuator_values"])
-            names = m["actuator_names_text"]
+            acts = arrays["actuator_values"][i]
+            names = c["actuator_names_text"][i]
             if names != act_text:
                 names = _names(names)
                 acts = _reorder(acts, names, plan.actuator_names or names)
             if joints is None or acts is None:
                 what = "joint" if joints is None else "actuator"
-                plan.skipped.append(
-                    {"grasp_id": int(m["id"]), "reason": f"{what} names differ from hand {q.hand!r}"}
-                )
+                plan.skipped.append({"grasp_id": grasp_id, "reason": f"{what} names differ from hand {q.hand!r}"})
                 continue
-            params = m["quality_params"] or {}
-            obj = plan.objects[m["object_name"]]
+            params = c["quality_params"][i] or {}
+            object_name = c["object_name"][i]
+            lift_params = c["lift_params"][i]
+            meta = c["meta"][i]
             out.append(
                 ExportRow(
-                    grasp_id=int(m["id"]),
-                    object=m["object_name"],
-                    category=m["category_name"],
-                    split=obj.split,
-                    object_scale=float(m["object_scale"]),
+                    grasp_id=grasp_id,
+                    object=object_name,
+                    category=c["category_name"][i],
+                    split=plan.objects[object_name].split,
+                    object_scale=float(c["object_scale"][i]),
                     hand=q.hand,
-                    hand_version=int(m["hand_version"]),
-                    calibration_version=int(m["calibration_version"]),
-                    pose_frame=m["pose_frame"],
-                    base_pos=_view(m["base_pos"]),
-                    base_quat_wxyz=_view(m["base_quat_wxyz"]),
+                    hand_version=int(c["hand_version"][i]),
+                    calibration_version=int(c["calibration_version"][i]),
+                    pose_frame=c["pose_frame"][i],
+                    base_pos=arrays["base_pos"][i],
+                    base_quat_wxyz=arrays["base_quat_wxyz"][i],
                     joint_values=joints,
                     actuator_values=acts,
-                    human_keypoints=_view(m["human_keypoints"]),
-                    human_angles=_view(m["human_angles"]),
-                    handedness=m["handedness"],
-                    contacts=_view(m["contacts"]),
-                    contact_bodies=list(m["contact_bodies"]),
-                    contact_fingers=list(m["contact_fingers"]),
-                    force_closure=m["force_closure"],
-                    epsilon=m["epsilon"],
-                    torque_length=m["torque_length"],
+                    human_keypoints=arrays["human_keypoints"][i],
+                    human_angles=arrays["human_angles"][i],
+                    handedness=c["handedness"][i],
+                    contacts=arrays["contacts"][i],
+                    contact_bodies=list(c["contact_bodies"][i]),
+                    contact_fingers=list(c["contact_fingers"][i]),
+                    force_closure=c["force_closure"][i],
+                    epsilon=c["epsilon"][i],
+                    torque_length=c["torque_length"][i],
                     mu=params.get("mu"),
                     rays=params.get("rays"),
-                    penetration=m["penetration"],
-                    lift_passed=m["lift_passed"],
-                    lift_translation_m=m["lift_translation_m"],
-                    lift_rotation_deg=m["lift_rotation_deg"],
-                    lift_params=dict(m["lift_params"] or {}),
-                    status=m["status"],
-                    source=m["source"],
-                    annotator=m["annotator_name"],
-                    reviewer=m["reviewer_name"],
-                    created_at=_iso(m["created_at"]),
-                    reviewed_at=_iso(m["reviewed_at"]),
-                    meta=dict(m["meta"] or {}),
+                    penetration=c["penetration"][i],
+                    lift_passed=c["lift_passed"][i],
+                    lift_translation_m=c["lift_translation_m"][i],
+                    lift_rotation_deg=c["lift_rotation_deg"][i],
+                    lift_params=dict(lift_params or {}),
+                    status=c["status"][i],
+                    source=c["source"][i],
+                    annotator=c["annotator_name"][i],
+                    reviewer=c["reviewer_name"][i],
+                    created_at=_iso(c["created_at"][i]),
+                    reviewed_at=_iso(c["reviewed_at"][i]),
+                    meta=dict(meta or {}),
                 )
             )
         if out:

@@ -30,10 +30,17 @@ import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import Self
 
 import numpy as np
 
 from server.errors import UserError
+
+# MediaPipe's C++ side logs through glog/absl and opencv through its own logger: keep warnings about model signatures
+# and V4L probing off the user's terminal (set these variables yourself to see them).
+os.environ.setdefault("GLOG_minloglevel", "2")
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 #: Keypoints of the palm centre (wrist + four MCPs), as in ``server.human.keypoints.palm_frame``.
 PALM_POINTS = (0, 5, 9, 13, 17)
@@ -100,11 +107,18 @@ class Source:
     height: int
     n_frames: int
 
-    def frames(self, max_frames: int = 0) -> Iterator[tuple[int, float, np.ndarray]]:
-        """``(index, t seconds, BGR image)`` until the video ends (no looping) or ``max_frames`` (0 = no limit)."""
+    def frames(
+        self, max_frames: int = 0, rate: float | None = None
+    ) -> Iterator[tuple[int, float, np.ndarray]]:
+        """``(index, t seconds, BGR image)`` until the video ends (no looping) or ``max_frames`` (0 = no limit).
+        ``rate`` (frames/s) paces a video file like a camera; None reads as fast as the caller takes frames."""
         t0 = time.perf_counter()
         index = 0
         while not max_frames or index < max_frames:
+            if rate:
+                delay = t0 + index / rate - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
             ok, image = self.capture.read()
             if not ok or image is None:
                 return
@@ -249,7 +263,7 @@ class _Stop:
         self.requested = False
         self._previous: dict[int, object] = {}
 
-    def __enter__(self) -> _Stop:
+    def __enter__(self) -> Self:
         for sig in (signal.SIGINT, signal.SIGTERM):
             self._previous[sig] = signal.signal(sig, self._handle)
         return self
@@ -287,7 +301,9 @@ def run_capture(args: argparse.Namespace) -> int:
         )
         sid = session["id"]
         size = f"{source.width}x{source.height}"
-        extent = f", {source.n_frames} frames at {source.fps:g} fps" if source.is_video else ""
+        rate = _video_rate(args, source)
+        pace = f", played at {rate:g} frames/s" if rate else ", played as fast as tracking goes"
+        extent = f", {source.n_frames} frames at {source.fps:g} fps{pace}" if source.is_video else ""
         print(
             f"session {sid}: {args.hand} on {args.object}, {handedness} hand from {source.name} ({size}{extent}); "
             f"{'end of video' if source.is_video else 'Ctrl-C'} stops",
@@ -326,7 +342,7 @@ def _stream(args, client, session_id: int, source: Source, tracker, handedness: 
     t0 = last_print = time.perf_counter()
     parent = os.getppid()
     with _Stop() as stop, client.stream(session_id, frame="camera", handedness=handedness) as stream:
-        for index, t, bgr in source.frames(args.max_frames):
+        for index, t, bgr in source.frames(args.max_frames, _video_rate(args, source)):
             if stop.requested or os.getppid() != parent:  # Ctrl-C, or `ufg capture` (our parent) is gone
                 break
             stats.frames += 1
@@ -352,9 +368,8 @@ def _stream(args, client, session_id: int, source: Source, tracker, handedness: 
                     print(json.dumps(_reply_line(reply, rt_ms)), flush=True)
                 elif "error" in reply and window.errors == 1:
                     print(f"frame {index}: error {stats.last_error}", flush=True)
-            if args.preview:
-                if _show_preview(bgr, found):
-                    break
+            if args.preview and _show_preview(bgr, found):
+                break
             now = time.perf_counter()
             if now - last_print >= 1.0:
                 if not args.json:
@@ -366,8 +381,29 @@ def _stream(args, client, session_id: int, source: Source, tracker, handedness: 
     return stats
 
 
+def _video_rate(args, source: Source) -> float | None:
+    """Frames/s to play a video at: ``--rate`` (0 = as fast as tracking goes), default the file's own fps."""
+    if not source.is_video:
+        return None
+    if args.rate is None:
+        return source.fps if source.fps > 0 else None
+    if args.rate < 0:
+        raise CaptureError(f"--rate must be >= 0 frames/s, got {args.rate:g}", code="bad_option")
+    return args.rate or None
+
+
 def _reply_line(reply: dict, round_trip_ms: float) -> dict:
-    keys = ("seq", "t", "force_closure", "epsilon", "latency_ms", "fingers", "penetration", "dropped", "error")
+    keys = (
+        "seq",
+        "t",
+        "force_closure",
+        "epsilon",
+        "latency_ms",
+        "fingers",
+        "penetration",
+        "dropped",
+        "error",
+    )
     line = {k: reply[k] for k in keys if k in reply}
     if "contacts" in reply:
         line["contacts"] = len(reply["contacts"])
@@ -405,9 +441,17 @@ def add_capture_options(p: argparse.ArgumentParser) -> None:
         choices=("right", "left"),
         help="your hand's side (default right; MediaPipe's own label depends on mirroring and is ignored)",
     )
-    p.add_argument("--keep", action="store_true", help="leave the session open at the end (to capture from it)")
+    p.add_argument(
+        "--keep", action="store_true", help="leave the session open at the end (to capture from it)"
+    )
     p.add_argument("--json", action="store_true", help="print one JSON line per reply and a JSON summary")
     p.add_argument("--max-frames", type=int, default=0, help="stop after so many frames (0 = no limit)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="--video only: frames/s to play it at (default the file's fps, like a camera; 0 = as fast as possible)",
+    )
     p.add_argument(
         "--model-complexity", type=int, default=1, choices=(0, 1), help="MediaPipe hand model: 0 lite, 1 full"
     )
@@ -415,14 +459,20 @@ def add_capture_options(p: argparse.ArgumentParser) -> None:
         "--min-detection-confidence", type=float, default=0.5, help="MediaPipe palm detection threshold"
     )
     p.add_argument(
-        "--focal-px", type=float, default=None, help="camera focal length in pixels (default: the image width)"
+        "--focal-px",
+        type=float,
+        default=None,
+        help="camera focal length in pixels (default: the image width)",
     )
-    p.add_argument("--preview", action="store_true", help="show the video with the tracked landmarks (q stops)")
+    p.add_argument(
+        "--preview", action="store_true", help="show the video with the tracked landmarks (q stops)"
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="ufg capture", description="track a hand (webcam or video) with MediaPipe and stream it to the studio"
+        prog="ufg capture",
+        description="track a hand (webcam or video) with MediaPipe and stream it to the studio",
     )
     add_capture_options(parser)
     args = parser.parse_args(argv)

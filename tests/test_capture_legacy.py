@@ -41,7 +41,7 @@ def capture_python() -> str:
     python = REPO_ROOT / ".venv-capture" / "bin" / "python"
     if not (REPO_ROOT / ".venv-capture" / ".installed").exists():
         started = time.perf_counter()
-        proc = subprocess.run(
+        proc = subprocess.run(  # noqa: PLW1510 - the return code is asserted
             ["make", "--no-print-directory", "capture-venv"],
             cwd=REPO_ROOT,
             capture_output=True,
@@ -100,7 +100,11 @@ def reference() -> dict[int, np.ndarray]:
     """MediaPipe world landmarks (metres) of the same video, frame index -> (21, 3) (the shared reference file)."""
     path = require_shared("human", "mediapipe_keypoints", "hand_video_keypoints.json")
     data = json.loads(path.read_text())
-    return {f["frame"]: np.array(f["hands"][0]["world_landmarks_m"], dtype=float) for f in data["frames"] if f["hands"]}
+    return {
+        f["frame"]: np.array(f["hands"][0]["world_landmarks_m"], dtype=float)
+        for f in data["frames"]
+        if f["hands"]
+    }
 
 
 class SessionWatch:
@@ -159,7 +163,7 @@ def test_ufg_capture_streams_the_real_video_and_k2j_angles_are_valid(studio, cli
 
     watch = SessionWatch(studio.app.state.sessions)
     started = time.perf_counter()
-    proc = subprocess.run(
+    proc = subprocess.run(  # noqa: PLW1510 - the return code is asserted
         _ufg_capture(studio, clip),
         capture_output=True,
         text=True,
@@ -198,7 +202,9 @@ def test_ufg_capture_streams_the_real_video_and_k2j_angles_are_valid(studio, cli
         assert update.frame.frame == "camera" and update.frame.handedness == "right"
         angles = np.asarray(result.angles, dtype=float).reshape(-1)
         assert angles.shape == (20,) and np.all(np.isfinite(angles))
-        assert np.all(angles >= ANATOMICAL_RANGES[:, 0] - slack) and np.all(angles <= ANATOMICAL_RANGES[:, 1] + slack)
+        assert np.all(angles >= ANATOMICAL_RANGES[:, 0] - slack) and np.all(
+            angles <= ANATOMICAL_RANGES[:, 1] + slack
+        )
         kp = np.asarray(update.frame.keypoints, dtype=float)
         # placed in front of the camera: 0.2-3 m away, the palm's depth positive
         assert 0.2 < kp[[0, 5, 9, 13, 17], 2].mean() < 3.0, kp
@@ -248,7 +254,11 @@ def test_ctrl_c_closes_the_session_and_exits_0(studio, video, capture_python):
             proc.wait()
     assert proc.returncode == 0, err[-3000:]
     first, live = head[0], head[-1]
-    assert first.startswith("session ") and "inspire on mug_small, right hand from" in first and "621 frames" in first
+    assert (
+        first.startswith("session ")
+        and "inspire on mug_small, right hand from" in first
+        and "621 frames" in first
+    )
     assert "FORCE CLOSURE in" in live or "no closure (" in live, live
     assert "round trip " in live and "tracking " in live, live
     summary = [x for x in out.splitlines() if x.startswith(f"session {watch.session.id}: ")]
@@ -275,9 +285,20 @@ def test_bad_video_and_bad_capture_python_exit_2(capsys, tmp_path, monkeypatch, 
 def test_undecodable_video_exits_2_from_the_capture_venv(tmp_path, capture_python):
     bad = tmp_path / "bad.mp4"
     bad.write_bytes(b"not a video at all" * 100)
-    proc = subprocess.run(
-        [capture_python, "-m", "server.capture_client", "--video", str(bad), "--token", "t", "--hand", "inspire",
-         "--object", "mug_small"],
+    proc = subprocess.run(  # noqa: PLW1510 - the return code is asserted
+        [
+            capture_python,
+            "-m",
+            "server.capture_client",
+            "--video",
+            str(bad),
+            "--token",
+            "t",
+            "--hand",
+            "inspire",
+            "--object",
+            "mug_small",
+        ],
         capture_output=True,
         text=True,
         timeout=60,
@@ -286,3 +307,21 @@ def test_undecodable_video_exits_2_from_the_capture_venv(tmp_path, capture_pytho
     assert proc.returncode == 2, proc.stderr
     last = proc.stderr.strip().splitlines()[-1]  # ffmpeg may log its own complaint first
     assert last.startswith("ufg: error: --video ") and last.endswith("opencv cannot decode it"), proc.stderr
+
+
+def test_capture_venv_is_mediapipe_0_10_21_on_numpy_1_without_the_studio_stack(capture_python):
+    """What `make capture-venv` promises: the legacy MediaPipe, numpy<2, our client importable, and none of the
+    studio's heavy dependencies (they would not be needed, and some could not install next to numpy 1)."""
+    code = (
+        "import importlib.util, json, numpy, mediapipe, server.capture_client; "
+        "print(json.dumps({'numpy': numpy.__version__, 'mediapipe': mediapipe.__version__, "
+        "'absent': [m for m in ('mujoco', 'sqlalchemy', 'fastapi', 'trimesh') "
+        "if importlib.util.find_spec(m) is None]}))"
+    )
+    proc = subprocess.run(
+        [capture_python, "-c", code], check=False, capture_output=True, text=True, timeout=120, cwd="/"
+    )
+    assert proc.returncode == 0, proc.stderr
+    info = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert info["mediapipe"] == "0.10.21" and int(info["numpy"].split(".")[0]) == 1, info
+    assert info["absent"] == ["mujoco", "sqlalchemy", "fastapi", "trimesh"], info

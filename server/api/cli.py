@@ -21,7 +21,6 @@ import argparse
 import json
 import os
 import sys
-import time
 
 from server.errors import UserError
 
@@ -382,7 +381,7 @@ def _mediapipe_here() -> bool:
         return False
     try:
         from mediapipe.python.solutions import hands  # noqa: F401
-    except Exception:  # an install next to numpy 2 fails at import with one of many errors
+    except Exception:  # noqa: BLE001 - an install next to numpy 2 fails at import with one of many errors
         return False
     return True
 
@@ -401,7 +400,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     if python is None:
         raise UserError(
             "ufg capture needs MediaPipe 0.10.21 (the last one with its hand model), which requires numpy<2 and so "
-            "cannot be installed next to the studio (numpy>=2; pip install 'ufg-studio[capture]' does not resolve): "
+            "cannot be installed next to the studio (numpy>=2; so there is no pip install 'ufg-studio[capture]'): "
             "run `make capture-venv` once (it builds .venv-capture for ufg capture), or track the webcam in the "
             "browser instead: http://127.0.0.1:8000/capture.html",
             code="missing_extra",
@@ -441,13 +440,16 @@ def _capture_argv(args: argparse.Namespace) -> list[str]:
         out += ["--video", os.path.abspath(args.video)]
     elif args.camera is not None:
         out += ["--camera", str(args.camera)]
-    out += ["--url", args.url, "--hand", args.hand, "--object", args.object, "--calibration", str(args.calibration)]
+    out += ["--url", args.url, "--hand", args.hand, "--object", args.object]
+    out += ["--calibration", str(args.calibration)]
     if args.handedness:
         out += ["--handedness", args.handedness]
     for flag in ("keep", "json", "preview"):
         if getattr(args, flag):
             out.append(f"--{flag}")
     out += ["--max-frames", str(args.max_frames), "--model-complexity", str(args.model_complexity)]
+    if args.rate is not None:
+        out += ["--rate", repr(args.rate)]
     out += ["--min-detection-confidence", repr(args.min_detection_confidence)]
     if args.focal_px is not None:
         out += ["--focal-px", repr(args.focal_px)]

@@ -40,7 +40,7 @@ from server.errors import UserError
 # and V4L probing off the user's terminal (set these variables yourself to see them).
 os.environ.setdefault("GLOG_minloglevel", "2")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
-os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+os.environ.setdefault("OPENCV_LOG_LEVEL", "OFF")
 
 #: Keypoints of the palm centre (wrist + four MCPs), as in ``server.human.keypoints.palm_frame``.
 PALM_POINTS = (0, 5, 9, 13, 17)
@@ -130,8 +130,9 @@ class Source:
         self.capture.release()
 
 
-def open_source(camera: int | None = None, video: str | None = None) -> Source:
-    """Open ``video`` (a file) or ``camera`` (an index); raises :class:`CaptureError` naming what failed."""
+def open_source(camera: int | None = None, video: str | None = None, studio_url: str = "") -> Source:
+    """Open ``video`` (a file) or ``camera`` (an index); raises :class:`CaptureError` naming what failed (with the
+    studio's webcam page, at ``studio_url``, as the way out when there is no camera)."""
     import cv2
 
     if video is not None:
@@ -149,7 +150,7 @@ def open_source(camera: int | None = None, video: str | None = None) -> Source:
             raise CaptureError(f"--video {video}: opencv cannot decode it", code="bad_video")
         raise CaptureError(
             f"cannot open {name}: no webcam at that index (try another --camera, --video FILE, or the browser "
-            "capture page /capture.html)",
+            f"capture page {studio_url.rstrip('/')}/capture.html)",
             code="no_camera",
         )
     return Source(
@@ -287,7 +288,7 @@ def run_capture(args: argparse.Namespace) -> int:
     if args.max_frames < 0:
         raise CaptureError(f"--max-frames must be >= 0, got {args.max_frames}", code="bad_option")
     handedness = args.handedness or "right"
-    source = open_source(camera=args.camera, video=args.video)
+    source = open_source(camera=args.camera, video=args.video, studio_url=args.url)
     tracker = None
     client = None
     try:

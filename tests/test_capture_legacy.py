@@ -280,6 +280,40 @@ def test_bad_video_and_bad_capture_python_exit_2(capsys, tmp_path, monkeypatch, 
     monkeypatch.setenv("UFG_CAPTURE_PYTHON", str(tmp_path / "python"))
     assert main(args) == 2
     assert "UFG_CAPTURE_PYTHON" in capsys.readouterr().err
+    monkeypatch.setenv("UFG_CAPTURE_PYTHON", "")  # as if .venv-capture had not been built
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ufg: error: ufg capture needs MediaPipe 0.10.21"), err
+    assert "`make capture-venv`" in err and "numpy<2" in err and "/capture.html" in err
+
+
+def test_no_camera_exits_2_pointing_to_video_and_the_webcam_page(capture_python):
+    proc = subprocess.run(  # noqa: PLW1510 - the return code is asserted
+        [
+            capture_python,
+            "-m",
+            "server.capture_client",
+            "--camera",
+            "97",
+            "--url",
+            "http://studio.example:8000",
+            "--token",
+            "t",
+            "--hand",
+            "inspire",
+            "--object",
+            "mug_small",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=REPO_ROOT,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "ufg: error: cannot open camera 97: no webcam at that index (try another --camera, --video FILE, or the "
+        "browser capture page http://studio.example:8000/capture.html)"
+    )
 
 
 def test_undecodable_video_exits_2_from_the_capture_venv(tmp_path, capture_python):

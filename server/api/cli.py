@@ -360,10 +360,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def capture_python() -> str | None:
     """The interpreter that runs ``server.capture_client``: ``UFG_CAPTURE_PYTHON``, else the repository's
-    ``.venv-capture/bin/python`` (``make capture-venv``); None when neither exists."""
+    ``.venv-capture/bin/python`` (``make capture-venv``); None when neither exists or ``UFG_CAPTURE_PYTHON`` is set
+    to the empty string (no capture venv)."""
     import pathlib
 
     override = os.environ.get("UFG_CAPTURE_PYTHON")
+    if override == "":  # set and empty: do not use a capture venv at all
+        return None
     if override:
         if not os.access(override, os.X_OK):
             raise UserError(f"UFG_CAPTURE_PYTHON={override} is not an executable", code="missing_extra")

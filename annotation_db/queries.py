@@ -735,17 +735,21 @@ def _resolve(session: Session, rec: Mapping[str, Any], cache: dict) -> tuple[Han
         raise GraspRecordError(
             "grasp record: 'hand' and 'object' (or 'object_name' / 'object_id') are required"
         )
-    key = (hand_name, obj_name, rec.get("object_id"))
-    if key not in cache:
-        hand = get_hand(session, hand_name)
+    hand_key = ("hand", hand_name)  # hands and objects cached apart: one hand's many objects ask for it once
+    hand = cache.get(hand_key)
+    if hand is None:
+        hand = cache[hand_key] = get_hand(session, hand_name)
+    obj_key = ("object", obj_name) if obj_name else ("object_id", rec.get("object_id"))
+    obj = cache.get(obj_key)
+    if obj is None:
         if obj_name:
             obj = get_object(session, obj_name)
         else:
             obj = session.get(GraspObject, int(rec["object_id"]))
             if obj is None:
                 raise NotFoundError(f"no object with id {rec['object_id']}")
-        cache[key] = (hand, obj)
-    return cache[key]
+        cache[obj_key] = obj
+    return hand, obj
 
 
 def _user_id(session: Session, rec: Mapping[str, Any], key: str, cache: dict) -> int | None:
@@ -784,11 +788,17 @@ def add_grasp(
 def add_grasps(
     session: Session, records: Iterable[Any], annotator: User | None = None, batch: int = 1000
 ) -> int:
-    """Store many grasps with batched INSERTs (executemany) in the caller's transaction; returns how many."""
+    """Store many grasps in the caller's transaction (all or nothing with it); returns how many.
+
+    Every record is validated like :func:`add_grasp`; ``batch`` validated rows at a time are written, on
+    PostgreSQL with one ``COPY grasps FROM STDIN (FORMAT BINARY)`` each (the same constraints, defaults and stored
+    bytes as INSERTs, see :class:`_GraspCopy`), elsewhere with a batched INSERT (executemany).
+    """
     cache: dict = {}
     pending: list[dict[str, Any]] = []
     count = 0
     table = Grasp.__table__
+    copy = _GraspCopy(session) if session.connection().dialect.name == "postgresql" else None
     for record in records:
         rec = _record_mapping(record)
         hand, obj = _resolve(session, rec, cache)
@@ -797,13 +807,66 @@ def add_grasps(
         row.update(version=1, reviewer_id=_user_id(session, rec, "reviewer", cache), reviewed_at=None)
         pending.append(row)
         if len(pending) >= batch:
-            session.execute(table.insert(), pending)
+            copy.write(pending) if copy else session.execute(table.insert(), pending)
             count += len(pending)
             pending = []
     if pending:
-        session.execute(table.insert(), pending)
+        copy.write(pending) if copy else session.execute(table.insert(), pending)
         count += len(pending)
     return count
+
+
+class _GraspCopy:
+    """Write validated ``grasps`` rows with a binary ``COPY grasps (...) FROM STDIN`` in the session's transaction.
+
+    Values pass through the columns' own SQLAlchemy bind processors (UTC timestamps; JSON through the engine's
+    serializer), so the stored bytes equal an INSERT's; the binary wire types are the table's column types read
+    from the catalog (a length, CHECK, foreign key or unique violation fails the COPY as it fails an INSERT). A
+    psycopg error is raised as the ``sqlalchemy.exc.DBAPIError`` subclass an INSERT gives (``IntegrityError``, ...).
+    """
+
+    def __init__(self, session: Session) -> None:
+        import psycopg
+        from psycopg import sql
+
+        session.flush()  # rows the session still holds (an object added just before) go in first
+        self._session = session
+        self._error = psycopg.Error
+        conn = session.connection()
+        table = Grasp.__table__
+        columns = [c for c in table.columns if c.name != "id"]
+        self._keys = [c.name for c in columns]
+        # LargeBinary's processor only wraps bytes in psycopg.Binary, which COPY's bytea type does not need
+        self._processors = [
+            None if isinstance(c.type, sa.LargeBinary) else c.type._cached_bind_processor(conn.dialect)
+            for c in columns
+        ]
+        with conn.connection.driver_connection.cursor() as cur:
+            oids = dict(
+                cur.execute(
+                    "SELECT attname, atttypid::int FROM pg_attribute "
+                    "WHERE attrelid = %s::regclass AND attnum > 0 AND NOT attisdropped",
+                    (table.name,),
+                ).fetchall()
+            )
+            self._statement = (
+                sql.SQL("COPY {} ({}) FROM STDIN (FORMAT BINARY)")
+                .format(sql.Identifier(table.name), sql.SQL(", ").join(map(sql.Identifier, self._keys)))
+                .as_string(cur)
+            )
+        self._oids = [oids[k] for k in self._keys]
+
+    def write(self, rows: list[dict[str, Any]]) -> None:
+        procs = list(zip(self._keys, self._processors))
+        values = [[p(row[k]) if p else row[k] for k, p in procs] for row in rows]
+        raw = self._session.connection().connection.driver_connection
+        try:
+            with raw.cursor() as cur, cur.copy(self._statement) as copy:
+                copy.set_types(self._oids)
+                for row in values:
+                    copy.write_row(row)
+        except self._error as exc:
+            raise sa.exc.DBAPIError.instance(self._statement, None, exc, self._error) from exc
 
 
 def get_grasp(session: Session, grasp_id: int) -> Grasp:

@@ -230,8 +230,10 @@ def test_console_script_unknown_hand_subprocess(tmp_path):
     ]
 
 
-def test_capture_without_mediapipe_points_to_the_capture_page(ufg_env, capsys):
+def test_capture_without_mediapipe_points_to_the_capture_page(ufg_env, capsys, monkeypatch):
     import importlib.util
+
+    monkeypatch.setenv("UFG_CAPTURE_PYTHON", "")  # as if `make capture-venv` was never run
 
     if importlib.util.find_spec("mediapipe") is not None:
         pytest.skip("mediapipe is installed here: ufg capture would open a camera")

@@ -155,10 +155,11 @@ def test_replay_cli_streams_the_real_recording(tmp_path, capsys):
 @pytest.mark.skipif(
     importlib.util.find_spec("mediapipe") is not None, reason="the capture extra is installed"
 )
-def test_capture_without_the_extra_says_how_to_install_it(capsys):
+def test_capture_without_the_extra_says_how_to_install_it(capsys, monkeypatch):
+    monkeypatch.setenv("UFG_CAPTURE_PYTHON", "")  # as if `make capture-venv` was never run
     assert (
         main(["capture", "--camera", "0", "--token", "t", "--hand", "inspire", "--object", "bottle_small"])
         == 2
     )
     err = capsys.readouterr().err
-    assert "ufg-studio[capture]" in err and "mediapipe" in err.lower()
+    assert "make capture-venv" in err and "mediapipe" in err.lower()

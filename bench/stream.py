@@ -10,7 +10,9 @@ Cases (one JSON line each):
   server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
 
 Baseline: ``FramePipeline.process`` on the same frames in this process (no network, no server), so ``ratio`` shows
-what the server adds. Targets: >= 500 frames/s single; p99 <= 5 ms at 60 Hz single; p99 <= 10 ms with 4 sessions.
+what the server adds: back to back for the full-speed case, paced at 60 Hz (one thread per session) for the 60 Hz
+cases (a frame after a 16 ms idle gap runs ~2x slower than back to back on this machine; the back-to-back figures
+are in each line as ``back_to_back_p50_ms`` / ``back_to_back_p99_ms``). Targets: >= 500 frames/s single; p99 <= 5 ms at 60 Hz single; p99 <= 10 ms with 4 sessions.
 
 Extending it (e.g. "with one browser watching the viewer"): write a function ``case(studio) -> list[dict]`` and
 append it to :data:`CASES` (or pass ``--viewer`` to start the viser viewer inside the server for every case);
@@ -60,6 +62,7 @@ class Studio:
     baseline_fps: float
     baseline_p50_ms: float
     baseline_p99_ms: float
+    paced: dict[int, tuple[float, float]] | None = None  # sessions -> (p50, p99) ms of the in-process 60 Hz baseline
 
     def client(self):
         from server.client import StudioClient
@@ -100,6 +103,18 @@ def line(
 
 
 BASELINE = "FramePipeline.process in-process, same frames (no server, no network)"
+PACED_BASELINE = "FramePipeline.process in-process at 60 Hz, same frames and pacing (no server, no network)"
+
+
+def _paced(studio: Studio, sessions: int) -> tuple[tuple[float, float], str, dict]:
+    """The 60 Hz in-process baseline for ``sessions`` sessions: ``(p50, p99)``, its name, and the back-to-back
+    figures as extra keys (the back-to-back baseline itself when no paced one was measured)."""
+    extra = {"back_to_back_p50_ms": round(studio.baseline_p50_ms, 4),
+             "back_to_back_p99_ms": round(studio.baseline_p99_ms, 4)}
+    if not studio.paced or sessions not in studio.paced:
+        return (studio.baseline_p50_ms, studio.baseline_p99_ms), BASELINE, extra
+    name = PACED_BASELINE if sessions == 1 else PACED_BASELINE.replace("at 60 Hz", f"{sessions} threads at 60 Hz")
+    return studio.paced[sessions], name, extra
 
 
 def case_single_max(studio: Studio) -> list[dict]:
@@ -134,29 +149,33 @@ def case_single_60(studio: Studio) -> list[dict]:
         replay(stream, studio.frames[:30], rate=None)
         stats = replay(stream, studio.frames, rate=60, start_seq=1000)
     client.close_session(sid)
+    (p50, p99), name, extra = _paced(studio, 1)
     return [
         line(
             "single session, 60 Hz, p50",
             stats.percentile(50),
             "ms",
-            studio.baseline_p50_ms,
-            BASELINE,
+            p50,
+            name,
             "-",
             rate=False,
             frames=stats.replies,
             dropped=stats.dropped,
+            server_p50_ms=round(stats.percentile(50, server=True), 4),
+            **extra,
         ),
         line(
             "single session, 60 Hz, p99",
             stats.percentile(99),
             "ms",
-            studio.baseline_p99_ms,
-            BASELINE,
+            p99,
+            name,
             "<= 5 ms",
             rate=False,
             frames=stats.replies,
             dropped=stats.dropped,
             server_p99_ms=round(stats.percentile(99, server=True), 4),
+            **extra,
         ),
     ]
 
@@ -181,29 +200,35 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
         stream.close()
         client.close_session(sid)
     lat = np.concatenate([r.latency_ms for r in results])
+    server = np.concatenate([r.server_ms for r in results])
     dropped = sum(r.dropped for r in results)
+    (p50, p99), name, extra = _paced(studio, n)
     return [
         line(
             f"{n} sessions, 60 Hz each, p50",
             float(np.percentile(lat, 50)),
             "ms",
-            studio.baseline_p50_ms,
-            BASELINE,
+            p50,
+            name,
             "-",
             rate=False,
             frames=int(lat.size),
             dropped=dropped,
+            server_p50_ms=round(float(np.percentile(server, 50)), 4),
+            **extra,
         ),
         line(
             f"{n} sessions, 60 Hz each, p99",
             float(np.percentile(lat, 99)),
             "ms",
-            studio.baseline_p99_ms,
-            BASELINE,
+            p99,
+            name,
             "<= 10 ms",
             rate=False,
             frames=int(lat.size),
             dropped=dropped,
+            server_p99_ms=round(float(np.percentile(server, 99)), 4),
+            **extra,
         ),
     ]
 
@@ -320,6 +345,39 @@ def baseline(frames: np.ndarray, hand: str, obj: str) -> tuple[float, float, flo
     return len(frames) / wall, float(np.percentile(times, 50)), float(np.percentile(times, 99))
 
 
+def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, rate: float = 60.0
+                   ) -> tuple[float, float]:
+    """``(p50, p99)`` ms of ``FramePipeline.process`` in this process with the stream's pacing: ``sessions``
+    pipelines (one thread each, like the server's workers) each given a frame every ``1 / rate`` s. A frame after
+    a 16 ms pause runs slower than back to back (caches and CPU clocks go cold on an idle core), so this, not the
+    back-to-back loop, is what the 60 Hz cases' server overhead is measured against."""
+    from server.api.sessions import build_pipeline
+
+    pipes = [build_pipeline(hand, obj) for _ in range(sessions)]
+    for pipe in pipes:
+        for kp in frames[:30]:
+            pipe.process(kp)
+    times: list[list[float]] = [[] for _ in pipes]
+
+    def run(i: int) -> None:
+        t0, period = time.perf_counter(), 1.0 / rate
+        for k, kp in enumerate(frames):
+            delay = t0 + k * period - time.perf_counter()
+            if delay > 0:
+                time.sleep(delay)
+            t = time.perf_counter()
+            pipes[i].process(kp, index=1000 + k)
+            times[i].append((time.perf_counter() - t) * 1e3)
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(sessions)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    flat = np.concatenate(times)
+    return float(np.percentile(flat, 50)), float(np.percentile(flat, 99))
+
+
 @contextlib.contextmanager
 def running_server(data: Path, viewer: bool):
     """``ufg serve`` in its own process (as deployed: the client's threads do not share its GIL) on a fresh data
@@ -370,6 +428,12 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     frames = np.load(RECORDING)
     fps, p50, p99 = baseline(frames, args.hand, args.object)
+    cases = [name.strip() for name in args.cases.split(",")]
+    paced = {}
+    if "single_60" in cases:
+        paced[1] = paced_baseline(frames, args.hand, args.object, 1)
+    if "multi_60" in cases:
+        paced[4] = paced_baseline(frames, args.hand, args.object, 4)
     with (
         tempfile.TemporaryDirectory(prefix="ufg-bench-stream-") as data,
         running_server(Path(data), args.viewer) as (
@@ -377,9 +441,9 @@ def main(argv: list[str] | None = None) -> int:
             token,
         ),
     ):
-        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99)
-        for name in args.cases.split(","):
-            for result in CASES[name.strip()](studio):
+        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99, paced)
+        for name in cases:
+            for result in CASES[name](studio):
                 print(json.dumps(result), flush=True)
     return 0
 

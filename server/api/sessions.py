@@ -68,15 +68,17 @@ class FrameUpdate:
         r = self.result
         if not r.ok:
             return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
-        st = r.state.to_dict()
+        st = r.state
+        # built straight from the arrays (``tolist`` is one C call per array): this runs for every frame, in the
+        # worker thread, holding the GIL
         return {
             "seq": self.frame.seq,
             "t": self.frame.t,
-            "q": st["q"],
-            "u": [float(x) for x in r.u],
-            "base_pose": st["base_pose"],
-            "object_pose": st["object_pose"],
-            "contacts": [c.to_dict() for c in r.contacts],
+            "q": {k: float(v) for k, v in st.q.items()},
+            "u": np.asarray(r.u, dtype=float).tolist(),
+            "base_pose": _pose(st.base_pose),
+            "object_pose": _pose(st.object_pose),
+            "contacts": [_contact(c) for c in r.contacts],
             "fingers": list(r.fingers),
             "force_closure": bool(r.force_closure),
             "epsilon": float(r.epsilon),
@@ -84,6 +86,27 @@ class FrameUpdate:
             "latency_ms": round(self.latency_ms, 4),
             "dropped": self.dropped,
         }
+
+
+def _pose(pose: tuple[np.ndarray, np.ndarray]) -> dict[str, list[float]]:
+    """``(pos (3,), quat_wxyz (4,))`` -> the reply's ``{"pos", "quat_wxyz"}`` (world frame, metres)."""
+    return {
+        "pos": np.asarray(pose[0], dtype=float).ravel().tolist(),
+        "quat_wxyz": np.asarray(pose[1], dtype=float).ravel().tolist(),
+    }
+
+
+def _contact(c: Any) -> dict[str, Any]:
+    """One ``server.sim.contacts.Contact`` as in the reply: the keys and values of ``Contact.to_dict()``."""
+    return {
+        "pos": np.asarray(c.pos, dtype=float).tolist(),
+        "normal": np.asarray(c.normal, dtype=float).tolist(),
+        "normal_force": float(c.normal_force),
+        "tangent_force": np.asarray(c.tangent_force, dtype=float).tolist(),
+        "hand_body": c.hand_body,
+        "finger": c.finger,
+        "penetration": float(c.penetration),
+    }
 
 
 @dataclass(frozen=True)

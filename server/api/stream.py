@@ -25,6 +25,7 @@ import json
 import struct
 from typing import Any
 
+import msgspec
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
@@ -174,10 +175,10 @@ async def _serve(ws: WebSocket, live: Any) -> None:
     loop = asyncio.get_running_loop()
     outbox: asyncio.Queue[str] = asyncio.Queue()
 
-    def put(message: dict[str, Any] | str) -> None:
-        if outbox.qsize() >= OUTBOX_LIMIT:  # a client that does not read: drop the oldest reply
+    def put(message: dict[str, Any] | str | None) -> None:
+        if message is not None and outbox.qsize() >= OUTBOX_LIMIT:  # a client that does not read: drop the oldest
             outbox.get_nowait()
-        outbox.put_nowait(message if isinstance(message, str) else encode(message))
+        outbox.put_nowait(message if message is None or isinstance(message, str) else encode(message))
 
     def on_update(update: FrameUpdate) -> None:
         text = encode(update.to_message())  # in the session's worker thread, off the event loop
@@ -185,6 +186,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
 
     unsubscribe = live.subscribe(on_update)
     sender = asyncio.create_task(_send_loop(ws, outbox, live))
+    watcher = asyncio.create_task(_watch_closed(live, put))
     defaults = {
         "frame": ws.query_params.get("frame", "camera"),
         "handedness": ws.query_params.get("handedness", live.handedness),
@@ -234,9 +236,12 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         pass
     finally:
         unsubscribe()
+        watcher.cancel()
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):
             await sender
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await watcher
     if live.closed:
         try:
             await ws.close(CLOSE_GOING_AWAY, "session closed")
@@ -258,22 +263,43 @@ def _configure(defaults: dict[str, str], config: Any) -> None:
 
 
 async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
+    """Send the outbox in order; ``None`` (put by :func:`_watch_closed`) closes the socket (1001, session closed)."""
     while True:
-        try:
-            message = await asyncio.wait_for(outbox.get(), 0.5)
-        except TimeoutError:
-            if live.closed:
-                try:
-                    await ws.close(CLOSE_GOING_AWAY, "session closed")
-                except RuntimeError:
-                    pass
-                return
-            continue
+        message = await outbox.get()
+        if message is None:
+            try:
+                await ws.close(CLOSE_GOING_AWAY, "session closed")
+            except RuntimeError:
+                pass
+            return
         await ws.send_text(message)
 
 
+async def _watch_closed(live: Any, put: Any, period_s: float = 0.5) -> None:
+    """Tell the send loop (``None``) when the session's owner closes it; polled, so replies never wait on a timer."""
+    while not live.closed:
+        await asyncio.sleep(period_s)
+    put(None)
+
+
+_ENCODER = msgspec.json.Encoder()
+
+
 def encode(message: dict[str, Any]) -> str:
-    """Compact JSON; a non-finite number (a diverged simulation) becomes an error reply instead of invalid JSON."""
+    """Compact JSON; a non-finite number (a diverged simulation) becomes an error reply instead of invalid JSON.
+
+    msgspec writes the same values as ``json.dumps`` (floats bit-exact through ``json.loads``; small ones as
+    ``0.0000149`` rather than ``1.49e-05``, non-ASCII as UTF-8) in a fraction of the time (the worker thread holds
+    the GIL meanwhile), but writes NaN/inf as ``null``: a reply never holds a ``null`` of its own, so any ``null`` in
+    the text sends the message through ``json.dumps(allow_nan=False)``, which decides (an error reply for a
+    non-finite value, else its text).
+    """
+    try:
+        text = _ENCODER.encode(message)
+    except (TypeError, OverflowError, msgspec.EncodeError):
+        text = b"null"
+    if b"null" not in text:
+        return text.decode()
     try:
         return json.dumps(message, allow_nan=False, separators=(",", ":"))
     except ValueError:

@@ -2,8 +2,9 @@
 
 Prints one JSON line per case: {"bench", "case", "value", "unit", "baseline", "baseline_name", "ratio", "target"}.
 
-- insert: N synthetic grasps through ``queries.add_grasps`` (validated, batched executemany, a commit every 5000),
-  rows/s. Baseline: one ORM ``add_grasp`` per transaction on a small sample (the naive capture loop).
+- insert: N synthetic grasps through ``queries.add_grasps`` (validated; batches of 1000, each one binary COPY on
+  PostgreSQL, one executemany on SQLite; a commit every 5000), rows/s. Baseline: one ORM ``add_grasp`` per
+  transaction on a small sample (the naive capture loop).
 - export parquet / npz: the N grasps exported by ``export_dataset`` in a fresh subprocess (seconds and that
   process's peak RSS). Baseline: a whole-table load (all ORM rows in memory, decoded, then ``numpy.savez``), in a
   subprocess too.

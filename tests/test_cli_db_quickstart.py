@@ -1,8 +1,7 @@
 """docs/database.md's "Quick start" block runs as written, in a fresh data dir, on the real DexFuncGrasp samples.
 
-Every command exits 0; the import stores the two real grasps; the export then holds them. The last part is known to
-fail today (see the xfail): the import stores no actuator values, the export compares the grasp's (empty) actuator
-names with the registered Shadow hand's 20 and skips both grasps.
+Every command exits 0; the import stores the two real grasps; the export then holds them. The import stores no
+actuator values (DexFuncGrasp has none): the export writes them as NaN (unknown) instead of skipping the grasps.
 """
 
 from __future__ import annotations
@@ -67,12 +66,13 @@ def test_quickstart_commands_run(ufg_env, tmp_path, capsys, monkeypatch):
     _quickstart(ufg_env, tmp_path, capsys, monkeypatch)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known bug (annotation_db): imported DexFuncGrasp grasps have no actuator values, and the export skips "
-    "them as 'actuator names differ from hand shadow' once the hand is registered with its actuators",
-)
 def test_quickstart_export_holds_the_imported_grasps(ufg_env, tmp_path, capsys, monkeypatch):
-    manifest = json.loads((_quickstart(ufg_env, tmp_path, capsys, monkeypatch) / "manifest.json").read_text())
+    export_dir = _quickstart(ufg_env, tmp_path, capsys, monkeypatch)
+    manifest = json.loads((export_dir / "manifest.json").read_text())
     assert manifest["skipped"] == []
     assert sum(manifest["counts"]["grasps"].values()) == 2
+    import pyarrow.parquet as pq
+
+    tables = [pq.read_table(f) for f in sorted(export_dir.rglob("*.parquet"))]
+    acts = [a for t in tables for a in t.column("actuator_values").to_pylist()]
+    assert len(acts) == 2 and all(len(a) == 20 and all(v != v for v in a) for a in acts)  # NaN = unknown

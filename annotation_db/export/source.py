@@ -382,7 +382,11 @@ def stream_rows(
             names = c["actuator_names_text"][i]
             if names != act_text:
                 names = _names(names)
-                acts = _reorder(acts, names, plan.actuator_names or names)
+                if not names and acts.size == 0 and plan.actuator_names:
+                    # no actuator values recorded (grasps imported from another dataset): unknown, not skipped
+                    acts = np.full(len(plan.actuator_names), np.nan)
+                else:
+                    acts = _reorder(acts, names, plan.actuator_names or names)
             if joints is None or acts is None:
                 what = "joint" if joints is None else "actuator"
                 plan.skipped.append({"grasp_id": grasp_id, "reason": f"{what} names differ from hand {q.hand!r}"})

@@ -1,22 +1,28 @@
-"""The in-memory registry of live annotation sessions (one ``FramePipeline`` each, one worker thread each).
+"""The in-memory registry of live annotation sessions (one ``FramePipeline`` each, run by a shared frame pool).
 
 A live session is the running half of a ``sessions`` database row: the MuJoCo scene of its hand and object, the
-K2J -> JAM -> RTJ -> MuJoCo -> force-closure pipeline (``server.pipeline.FramePipeline``) and a worker thread that
-processes keypoint frames. Frames are *submitted* into a one-slot mailbox: when the worker is busy a newer frame
-replaces the waiting one (the stale frame is dropped and counted), so the annotator always sees the newest hand pose
-and latency never grows under load. ``mj_step`` releases the GIL, so the worker never blocks the event loop.
+K2J -> JAM -> RTJ -> MuJoCo -> force-closure pipeline (``server.pipeline.FramePipeline``) and a one-slot mailbox of
+keypoint frames. Frames are *submitted* into the mailbox: while the session's previous frame is being processed a
+newer frame replaces the waiting one (the stale frame is dropped and counted), so the annotator always sees the
+newest hand pose and latency never grows under load. The frames of all sessions are processed by one
+:class:`FramePool` of worker threads (as many as CPU cores, at most 2), sessions taking turns, one frame each: the
+pipeline is mostly Python under the GIL, so one thread per session only interleaved the sessions' frames (four
+sessions at 60 Hz on 2 cores: p99 ~16.6 ms with 4 threads, ~10.7 ms with 2 workers, ``bench/stream.py``).
+``mj_step`` releases the GIL, so the workers never block the event loop.
 
 Each processed frame is published to the session's subscribers (the stream's owner connection, the viewer, ...) as
-a :class:`FrameUpdate` from the worker thread; subscribers must return quickly (hand the update to their own loop).
+a :class:`FrameUpdate` from the pool worker that processed it; subscribers must return quickly (hand the update to
+their own loop): a slow one delays every session's frames.
 
 One owner per session: :meth:`LiveSession.claim_stream` lets exactly one WebSocket feed a session at a time.
 
 Public: :class:`SessionRegistry` (``app.state.sessions``), :class:`LiveSession`, :class:`FrameUpdate`,
-:class:`KeypointFrame`.
+:class:`KeypointFrame`, :class:`FramePool` / :func:`shared_pool`.
 """
 
 from __future__ import annotations
 
+import collections
 import itertools
 import logging
 import threading
@@ -127,7 +133,8 @@ class SessionInfo:
 
 
 class LiveSession:
-    """A running session: ``pipeline`` (guarded by ``lock``), the newest-frame mailbox and the worker thread.
+    """A running session: ``pipeline`` (guarded by ``lock``) and the newest-frame mailbox, served by ``pool``
+    (default: the process's :func:`shared_pool`).
 
     ``owner_id`` is the annotator who created it (only they, or an admin, may stream to it or capture from it).
     """
@@ -142,6 +149,7 @@ class LiveSession:
         obj: str,
         calibration_version: int,
         handedness: str = "right",
+        pool: FramePool | None = None,
     ) -> None:
         self.id = int(session_id)
         self.owner_id = int(owner_id)
@@ -164,12 +172,13 @@ class LiveSession:
         self._sub_lock = threading.Lock()
         self._closed = False
         self._stream_owner: object | None = None
-        self._thread = threading.Thread(target=self._run, name=f"ufg-session-{self.id}", daemon=True)
-        self._thread.start()
+        self._scheduled = False  # queued in the pool or being processed (never by two workers at once)
+        self._busy_thread: threading.Thread | None = None  # the pool worker processing a frame now
+        self._pool = pool if pool is not None else shared_pool()
 
     # -- frames -------------------------------------------------------------------------------------------------
     def submit(self, frame: KeypointFrame) -> bool:
-        """Queue ``frame`` for the worker. Returns False when it replaced a frame still waiting (that one is
+        """Queue ``frame`` for the worker pool. Returns False when it replaced a frame still waiting (that one is
         dropped: newest wins)."""
         with self._cv:
             if self._closed:
@@ -178,25 +187,36 @@ class LiveSession:
             if replaced:
                 self.frames_dropped += 1
             self._mailbox = frame
-            self._cv.notify()
+            schedule = not self._scheduled
+            self._scheduled = True
+        if schedule:
+            self._pool.schedule(self)
         return not replaced
 
     def process_now(self, frame: KeypointFrame) -> FrameUpdate:
         """Process ``frame`` in the calling thread (tests, benchmarks, ``ufg sim``-like tools); publishes it too."""
         return self._process(frame)
 
-    def _run(self) -> None:
-        while True:
+    def _run_once(self) -> bool:
+        """Process the waiting frame (in a pool worker); True when a newer frame came meanwhile (schedule again)."""
+        with self._cv:
+            frame, self._mailbox = self._mailbox, None
+            if frame is None or self._closed:
+                self._scheduled = False
+                self._cv.notify_all()
+                return False
+            self._busy_thread = threading.current_thread()
+        try:
+            self._process(frame)
+        except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the session or the pool)
+            self._publish_error(frame, exc)
+        finally:
             with self._cv:
-                while self._mailbox is None and not self._closed:
-                    self._cv.wait()
-                if self._closed:
-                    return
-                frame, self._mailbox = self._mailbox, None
-            try:
-                self._process(frame)
-            except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the session's worker)
-                self._publish_error(frame, exc)
+                self._busy_thread = None
+                again = self._mailbox is not None and not self._closed
+                self._scheduled = again
+                self._cv.notify_all()
+        return again
 
     def _process(self, frame: KeypointFrame) -> FrameUpdate:
         with self.lock:
@@ -232,8 +252,8 @@ class LiveSession:
 
     # -- subscribers ----------------------------------------------------------------------------------------------
     def subscribe(self, callback: Subscriber) -> Callable[[], None]:
-        """Call ``callback(FrameUpdate)`` (from the worker thread) for every processed frame; returns the
-        function that unsubscribes."""
+        """Call ``callback(FrameUpdate)`` (from the pool worker that processed it) for every processed frame;
+        returns the function that unsubscribes."""
         with self._sub_lock:
             sid = next(self._sub_ids)
             self._subscribers[sid] = callback
@@ -267,13 +287,16 @@ class LiveSession:
         return self._closed
 
     def close(self, timeout: float = 5.0) -> None:
-        """Stop the worker (a frame in progress finishes first) and drop the subscribers."""
+        """Stop taking frames (a frame in progress finishes first) and drop the subscribers."""
+        deadline = time.monotonic() + timeout
         with self._cv:
             self._closed = True
             self._mailbox = None
-            self._cv.notify_all()
-        if threading.current_thread() is not self._thread:
-            self._thread.join(timeout)
+            while self._busy_thread is not None and self._busy_thread is not threading.current_thread():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._cv.wait(left)
         with self._sub_lock:
             self._subscribers.clear()
 
@@ -291,6 +314,65 @@ class LiveSession:
             streaming=self.streaming,
             created_at=self.created_at,
         )
+
+
+class FramePool:
+    """The worker threads that run every live session's pipeline (``threads`` of them, default: as many as CPU
+    cores, at most 2). Sessions with a waiting frame are served in the order their frames came (one frame per turn,
+    so one busy stream cannot starve the others); a session is never processed by two workers at once.
+
+    Fewer threads than sessions on purpose: the pipeline is mostly Python (the GIL runs one thread at a time), so
+    four session threads on two cores only interleave each other's frames (all four finish late) where two workers
+    finish them in turn; two, not one, so that one session's ``mj_step`` (which releases the GIL) overlaps another's
+    Python. Threads start on first use and sleep when there is no frame.
+    """
+
+    def __init__(self, threads: int | None = None) -> None:
+        import os
+
+        self.threads = int(threads) if threads else max(1, min(2, os.cpu_count() or 1))
+        self._ready: collections.deque[LiveSession] = collections.deque()
+        self._cv = threading.Condition()
+        self._workers: list[threading.Thread] = []
+        self._idle = 0  # workers waiting for a session
+
+    def schedule(self, live: LiveSession) -> None:
+        """``live`` has a frame waiting (called once per turn: :meth:`LiveSession.submit` tracks it)."""
+        with self._cv:
+            self._ready.append(live)
+            if len(self._workers) < self.threads and len(self._ready) > self._idle:
+                worker = threading.Thread(
+                    target=self._run, name=f"ufg-frames-{len(self._workers) + 1}", daemon=True
+                )
+                self._workers.append(worker)
+                worker.start()
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                self._idle += 1
+                while not self._ready:
+                    self._cv.wait()
+                self._idle -= 1
+                live = self._ready.popleft()
+            if live._run_once():
+                with self._cv:
+                    self._ready.append(live)
+                    self._cv.notify()
+
+
+_SHARED_POOL: FramePool | None = None
+_SHARED_POOL_LOCK = threading.Lock()
+
+
+def shared_pool() -> FramePool:
+    """The process's :class:`FramePool` (created on first use)."""
+    global _SHARED_POOL
+    with _SHARED_POOL_LOCK:
+        if _SHARED_POOL is None:
+            _SHARED_POOL = FramePool()
+        return _SHARED_POOL
 
 
 def build_pipeline(hand: str, obj: str, calibration: int | str = "active", handedness: str = "right") -> Any:
@@ -311,7 +393,7 @@ def build_pipeline(hand: str, obj: str, calibration: int | str = "active", hande
 class SessionRegistry:
     """All live sessions of a server process (``app.state.sessions``). Thread-safe.
 
-    ``create`` builds the pipeline (MuJoCo compile, ~0.3 s) and starts its worker; ``get`` / ``close`` by id;
+    ``create`` builds the pipeline (MuJoCo compile, ~0.3 s) and hands its frames to the shared frame pool; ``get`` / ``close`` by id;
     ``subscribe(id, callback)`` for the viewer; ``on_create(callback)`` tells a watcher (the viewer) about new
     sessions. ``max_sessions`` bounds the memory a server can be made to spend.
     """

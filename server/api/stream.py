@@ -181,7 +181,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         outbox.put_nowait(message if message is None or isinstance(message, str) else encode(message))
 
     def on_update(update: FrameUpdate) -> None:
-        text = encode(update.to_message())  # in the session's worker thread, off the event loop
+        text = encode(update.to_message())  # in the pool worker that processed it, off the event loop
         loop.call_soon_threadsafe(put, text)
 
     unsubscribe = live.subscribe(on_update)

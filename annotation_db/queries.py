@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import hashlib
+import re
 import secrets
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -98,11 +99,20 @@ def hash_token(token: str) -> str:
     return hashlib.sha256(token.encode("utf-8")).hexdigest()
 
 
+USER_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
+"""Allowed user names: a letter or digit, then up to 63 of letters, digits, ``.``, ``_``, ``-``."""
+
+
 def create_user(session: Session, name: str, role: str, actor: User | None = None) -> tuple[User, str]:
     """Create a user with a first API token; returns ``(user, token)``. The token is not stored, only its hash."""
     name = (name or "").strip()
     if not name:
         raise UserError("user name must not be empty", code="bad_name")
+    if not USER_NAME.fullmatch(name):
+        raise UserError(
+            f"bad user name {name!r}: use 1-64 letters, digits, '.', '_' or '-' (it appears in logs and URLs)",
+            code="bad_name",
+        )
     if role not in ROLES:
         raise UserError(f"unknown role {role!r}: use one of {', '.join(ROLES)}", code="bad_role")
     if session.scalar(sa.select(User.id).where(User.name == name)) is not None:

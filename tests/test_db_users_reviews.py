@@ -1,4 +1,4 @@
-"""An annotator withdrawing their own pending grasp: ownership, status and version in one compare-and-set."""
+"""Users and reviews: validated user names; an annotator withdrawing their own pending grasp (one compare-and-set)."""
 
 from __future__ import annotations
 
@@ -47,3 +47,9 @@ def test_reject_own_refuses_others_grasps_decided_grasps_and_stale_versions(db_e
     with session_scope(db_engine, readonly=True) as s:
         g = q.get_grasp(s, gid)
         assert g.status == "accepted" and [r.decision for r in q.grasp_reviews(s, gid)] == ["accept"]
+
+
+@pytest.mark.parametrize("name", ["bad name!", "a/b", "-lead", "x" * 65, "émile"])
+def test_user_names_are_validated(db_engine, name):
+    with session_scope(db_engine) as s, pytest.raises(q.UserError, match="bad user name"):
+        q.create_user(s, name, "annotator")

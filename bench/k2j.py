@@ -17,9 +17,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from server.human import forward_kinematics, k2j  # noqa: E402
-from server.human.k2j import _k2j_batch  # noqa: E402
-from server.human.keypoints import validate_keypoints  # noqa: E402
+from server.human import forward_kinematics, k2j
+from server.human.k2j import _k2j_batch
+from server.human.keypoints import validate_keypoints
 
 
 def _data() -> np.ndarray:

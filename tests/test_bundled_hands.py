@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import os
 import tomllib
-import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -505,7 +503,14 @@ def test_loads_and_validates_through_server_robots(name):
     """The loader reads our files as we wrote them: names, limits, J; `check_hand` has nothing to object to; J derived
     from the model's tendons/equalities equals hand.toml's matrix; the hand mounts on the six-DoF base; the mirrored
     left hand compiles with the same DoF."""
-    from server.robots import check_hand, compile_hand, coupling_from_model, load_hand, mirror_hand, mount_on_base
+    from server.robots import (
+        check_hand,
+        compile_hand,
+        coupling_from_model,
+        load_hand,
+        mirror_hand,
+        mount_on_base,
+    )
 
     hand = load(name)
     desc = load_hand(name)

@@ -7,11 +7,11 @@ actuator values (DexFuncGrasp has none): the export writes them as NaN (unknown)
 from __future__ import annotations
 
 import json
+import math
 import re
 import shlex
 from pathlib import Path
 
-import pytest
 from conftest import require_shared
 
 from server.cli import main
@@ -75,4 +75,4 @@ def test_quickstart_export_holds_the_imported_grasps(ufg_env, tmp_path, capsys, 
 
     tables = [pq.read_table(f) for f in sorted(export_dir.rglob("*.parquet"))]
     acts = [a for t in tables for a in t.column("actuator_values").to_pylist()]
-    assert len(acts) == 2 and all(len(a) == 20 and all(v != v for v in a) for a in acts)  # NaN = unknown
+    assert len(acts) == 2 and all(len(a) == 20 and all(math.isnan(v) for v in a) for a in acts)  # unknown

@@ -25,6 +25,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _report import emit
+
 VIDEO = (
     Path(os.environ.get("UFG_SHARED_DATA", ROOT.parent / "shared" / "data"))
     / "human"
@@ -50,22 +52,7 @@ print(n / (time.perf_counter() - t0), found)
 def _line(
     case: str, value, unit: str, baseline=None, baseline_name=None, ratio=None, target=None, **extra
 ) -> None:
-    print(
-        json.dumps(
-            {
-                "bench": "capture",
-                "case": case,
-                "value": value,
-                "unit": unit,
-                "baseline": baseline,
-                "baseline_name": baseline_name,
-                "ratio": ratio,
-                "target": target,
-                **extra,
-            }
-        ),
-        flush=True,
-    )
+    emit("capture", case, value, unit, baseline, baseline_name, target, ratio=ratio, **extra)
 
 
 def _capture(url: str, token: str, args, rate: float) -> dict:

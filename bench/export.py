@@ -28,6 +28,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 import numpy as np
+from _report import emit
 
 from annotation_db import queries
 from annotation_db.engine import make_engine, session_scope
@@ -37,7 +38,7 @@ from annotation_db.synthetic import seed_library, synthetic_records
 CATEGORIES = {"mug": 40, "bottle": 30, "knife": 20, "drill": 10}
 
 
-def emit(
+def emit_case(
     case: str,
     value: float,
     unit: str,
@@ -46,24 +47,7 @@ def emit(
     target: str,
     higher_is_better: bool,
 ) -> None:
-    ratio = None
-    if baseline:
-        ratio = value / baseline if higher_is_better else baseline / value
-    print(
-        json.dumps(
-            {
-                "bench": "export",
-                "case": case,
-                "value": round(value, 4),
-                "unit": unit,
-                "baseline": None if baseline is None else round(baseline, 4),
-                "baseline_name": baseline_name,
-                "ratio": None if ratio is None else round(ratio, 3),
-                "target": target,
-            }
-        ),
-        flush=True,
-    )
+    emit("export", case, value, unit, baseline, baseline_name, target, rate=higher_is_better, ratio_digits=3)
 
 
 def fill(url: str, n: int) -> tuple[float, float]:
@@ -137,7 +121,7 @@ def run_child(url: str, mode: str, out: str) -> dict:
 
 def bench_backend(name: str, url: str, n: int, work: Path) -> None:
     batched, naive = fill(url, n)
-    emit(
+    emit_case(
         f"{name} insert {n} grasps",
         batched,
         "grasps/s",
@@ -150,7 +134,7 @@ def bench_backend(name: str, url: str, n: int, work: Path) -> None:
     for fmt in ("parquet", "npz"):
         r = run_child(url, fmt, str(work / f"{name}_{fmt}"))
         assert r["rows"] == n, r
-        emit(
+        emit_case(
             f"{name} export {fmt} {n} grasps",
             r["seconds"],
             "s",
@@ -159,7 +143,7 @@ def bench_backend(name: str, url: str, n: int, work: Path) -> None:
             "<= 10 s",
             False,
         )
-        emit(
+        emit_case(
             f"{name} export {fmt} peak RSS",
             r["rss_mb"],
             "MB",

@@ -11,12 +11,12 @@ and epsilons of both are checked to agree on every set.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _report import emit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -37,22 +37,7 @@ def best_of(fn, arg, repeats: int = 3) -> tuple[float, object]:
 
 
 def line(case: str, value: float, baseline: float | None, target: str | None, unit: str = "ms") -> None:
-    ratio = None if baseline is None else round(baseline / value, 2)
-    print(
-        json.dumps(
-            {
-                "bench": "force_closure",
-                "case": case,
-                "value": round(value, 4),
-                "unit": unit,
-                "baseline": None if baseline is None else round(baseline, 4),
-                "baseline_name": BASELINE_NAME if baseline is not None else None,
-                "ratio": ratio,
-                "target": target,
-            }
-        ),
-        flush=True,
-    )
+    emit("force_closure", case, value, unit, baseline, BASELINE_NAME, target)
 
 
 def main() -> int:

@@ -8,12 +8,11 @@ machine is shared), so they measure the code rather than the neighbours.
 
 from __future__ import annotations
 
-import json
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+from _report import best_of, emit
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -33,12 +32,7 @@ def _data() -> np.ndarray:
 
 
 def _best(fn, repeats: int = 7) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+    return best_of(fn, repeats)
 
 
 def _numpy_path_one_frame(frame: np.ndarray):
@@ -46,9 +40,7 @@ def _numpy_path_one_frame(frame: np.ndarray):
 
 
 def _emit(case, value, unit, baseline=None, baseline_name=None, ratio=None, target=None) -> None:
-    print(json.dumps({"bench": "k2j", "case": case, "value": round(value, 3), "unit": unit,
-                      "baseline": None if baseline is None else round(baseline, 3), "baseline_name": baseline_name,
-                      "ratio": None if ratio is None else round(ratio, 2), "target": target}))  # fmt: skip
+    emit("k2j", case, value, unit, baseline, baseline_name, target, ratio=ratio, digits=3)
 
 
 def main() -> None:

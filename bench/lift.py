@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import sys
 import time
@@ -39,6 +38,8 @@ import mujoco
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _report import emit
 
 from server.sim import LiftParams, build_scene, lift_test, lift_tests
 from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
@@ -55,24 +56,17 @@ def line(
     target: str | None,
     rate: bool = True,
 ) -> None:
-    ratio = None
-    if baseline is not None and value:
-        ratio = round(value / baseline if rate else baseline / value, 2)
-    print(
-        json.dumps(
-            {
-                "bench": "lift",
-                "case": case,
-                "value": round(value, 3),
-                "unit": unit,
-                "baseline": None if baseline is None else round(baseline, 3),
-                "baseline_name": baseline_name,
-                "ratio": ratio,
-                "target": target,
-                "load_avg": os.getloadavg()[0],
-            }
-        ),
-        flush=True,
+    emit(
+        "lift",
+        case,
+        value,
+        unit,
+        baseline,
+        baseline_name,
+        target,
+        rate=rate,
+        digits=3,
+        load_avg=os.getloadavg()[0],
     )
 
 

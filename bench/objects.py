@@ -7,7 +7,6 @@ Runs in a throw-away UFG_DATA_DIR. Cases that need ../shared/data are left out w
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import sys
@@ -20,6 +19,7 @@ sys.path.insert(0, str(REPO))
 os.environ["UFG_DATA_DIR"] = tempfile.mkdtemp(prefix="ufg-bench-objects-")
 
 import trimesh
+from _report import emit
 
 from server.core.config import get_settings
 
@@ -31,11 +31,8 @@ from server.objects.repair import repair_mesh
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
-def emit(case: str, value: float, unit: str, baseline=None, baseline_name=None, target=None) -> None:
-    ratio = None if baseline is None else round(baseline / value, 2)
-    print(json.dumps({"bench": "objects", "case": case, "value": round(value, 3), "unit": unit,
-                      "baseline": None if baseline is None else round(baseline, 3), "baseline_name": baseline_name,
-                      "ratio": ratio, "target": target}))
+def emit_case(case: str, value: float, unit: str, baseline=None, baseline_name=None, target=None) -> None:
+    emit("objects", case, value, unit, baseline, baseline_name, target, digits=3)
 
 
 def median_ms(fn, repeat: int) -> float:
@@ -56,17 +53,27 @@ def main() -> None:
         convex_decomposition(mesh, params)
         cold = (time.perf_counter() - t0) * 1000
         cached = median_ms(lambda: convex_decomposition(mesh, params), 5)
-        emit("CoACD 048_hammer (20k faces), cached", cached, "ms", cold, "CoACD cold run, same mesh and parameters",
-             "cached << cold; cold a few seconds")
+        emit_case(
+            "CoACD 048_hammer (20k faces), cached",
+            cached,
+            "ms",
+            cold,
+            "CoACD cold run, same mesh and parameters",
+            "cached << cold; cold a few seconds",
+        )
     mug_xml = SHARED / "objects" / "ycb_object_sim" / "objects" / "ycb" / "025_mug.xml"
     if mug_xml.is_file():
         t0 = time.perf_counter()
         import_object(mug_xml, "mug", name="bench_mug")
-        emit("import 025_mug MJCF (16 convex parts)", (time.perf_counter() - t0) * 1000, "ms", target="< 2 s")
+        emit_case(
+            "import 025_mug MJCF (16 convex parts)", (time.perf_counter() - t0) * 1000, "ms", target="< 2 s"
+        )
     for name in ("mug_small", "drill_small", "bottle_small"):
         obj = load_object(name)
         ms = median_ms(lambda obj=obj: object_spec(obj, visual=False).compile(), 10)
-        emit(f"spec + compile {name} ({len(obj.collision_parts)} parts, no visual)", ms, "ms", target="< 20 ms")
+        emit_case(
+            f"spec + compile {name} ({len(obj.collision_parts)} parts, no visual)", ms, "ms", target="< 20 ms"
+        )
 
 
 if __name__ == "__main__":

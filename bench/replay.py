@@ -14,7 +14,6 @@ average (``load_avg``).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import warnings
@@ -24,6 +23,8 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from _report import emit
 
 from server.pipeline import FramePipeline
 from server.robots import list_hands
@@ -38,22 +39,7 @@ BASELINE = "same replay, warm_start=False"
 def line(
     case: str, value: float, unit: str = "ms", target: str | None = TARGET, baseline: float | None = None
 ) -> None:
-    print(
-        json.dumps(
-            {
-                "bench": "replay",
-                "case": case,
-                "value": round(value, 4),
-                "unit": unit,
-                "baseline": None if baseline is None else round(baseline, 4),
-                "baseline_name": None if baseline is None else BASELINE,
-                "ratio": None if baseline is None or not value else round(baseline / value, 2),
-                "target": target,
-                "load_avg": os.getloadavg()[0],
-            }
-        ),
-        flush=True,
-    )
+    emit("replay", case, value, unit, baseline, BASELINE, target, load_avg=os.getloadavg()[0])
 
 
 def main() -> None:

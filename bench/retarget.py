@@ -11,14 +11,13 @@ into a temporary store. Run: ``.venv/bin/python bench/retarget.py``; prints one 
 
 from __future__ import annotations
 
-import json
 import os
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _report import best_of, emit
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -49,23 +48,11 @@ def naive_frame(kp1: np.ndarray, blocks, index, limits, J, J_pinv, ranges):
     return theta, u, float(np.linalg.norm(J @ u - theta))
 
 
-def best_of(fn, repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+NAIVE = "per-frame batched K2J + JAM per finger block + RTJ (naive)"
 
 
-def emit(case: str, value: float, unit: str, baseline: float | None, target: str, rate: bool) -> None:
-    ratio = None if baseline is None else (value / baseline if rate else baseline / value)
-    print(json.dumps({
-        "bench": "retarget", "case": case, "value": round(value, 3), "unit": unit,
-        "baseline": None if baseline is None else round(baseline, 3),
-        "baseline_name": "per-frame batched K2J + JAM per finger block + RTJ (naive)",
-        "ratio": None if ratio is None else round(ratio, 2), "target": target,
-    }), flush=True)
+def emit_case(case: str, value: float, unit: str, baseline: float | None, target: str, rate: bool) -> None:
+    emit("retarget", case, value, unit, baseline, NAIVE, target, rate=rate, digits=3)
 
 
 def bench_hand(desc, kp: np.ndarray) -> None:
@@ -96,9 +83,9 @@ def bench_hand(desc, kp: np.ndarray) -> None:
 
     t_single = best_of(single, 5) / T * 1e6
     t_naive = best_of(naive, 3) / T * 1e6
-    emit(f"{desc.name} single", t_single, "us/frame", t_naive, "<= 50 us per frame", rate=False)
+    emit_case(f"{desc.name} single", t_single, "us/frame", t_naive, "<= 50 us per frame", rate=False)
     t_batch = best_of(lambda: r(kp), 20)
-    emit(f"{desc.name} batched", T / t_batch, "frames/s", 1e6 / t_naive, ">= 100000 frames/s", rate=True)
+    emit_case(f"{desc.name} batched", T / t_batch, "frames/s", 1e6 / t_naive, ">= 100000 frames/s", rate=True)
 
 
 def hands():

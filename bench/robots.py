@@ -7,7 +7,6 @@ Runs in a throw-away UFG_DATA_DIR. The import cases need ../shared/data (left ou
 
 from __future__ import annotations
 
-import json
 import os
 import statistics
 import sys
@@ -21,6 +20,7 @@ os.environ["UFG_DATA_DIR"] = tempfile.mkdtemp(prefix="ufg-bench-robots-")
 
 import mujoco
 import numpy as np
+from _report import emit
 from scipy.spatial.transform import Rotation
 
 from server.core.config import get_settings
@@ -33,11 +33,8 @@ from server.robots.base_pose import pose_to_base_joints
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
 
 
-def emit(case, value, unit, baseline=None, baseline_name=None, target=None) -> None:
-    ratio = None if baseline is None else round(baseline / value, 2)
-    print(json.dumps({"bench": "robots", "case": case, "value": round(value, 4), "unit": unit,
-                      "baseline": None if baseline is None else round(baseline, 4), "baseline_name": baseline_name,
-                      "ratio": ratio, "target": target}))  # fmt: skip
+def emit_case(case, value, unit, baseline=None, baseline_name=None, target=None) -> None:
+    emit("robots", case, value, unit, baseline, baseline_name, target)
 
 
 def timed(fn, repeat: int = 5) -> float:
@@ -57,27 +54,27 @@ def bench_hand(name: str) -> None:
         compile_hand(desc)
 
     raw = timed(lambda: mujoco.MjModel.from_xml_path(str(desc.model_path)))
-    emit(
+    emit_case(
         f"{name}: compile_hand cold",
         timed(cold, 3) * 1e3,
         "ms",
         raw * 1e3,
         "MjModel.from_xml_path of the same file",
     )
-    emit(
+    emit_case(
         f"{name}: load_hand warm (cached model)",
         timed(lambda: load_hand(name), 10) * 1e3,
         "ms",
         target="<= 50 ms",
     )
-    emit(f"{name}: mount_on_base + compile", timed(lambda: mount_on_base(desc).compile(), 3) * 1e3, "ms")
+    emit_case(f"{name}: mount_on_base + compile", timed(lambda: mount_on_base(desc).compile(), 3) * 1e3, "ms")
     left = mirror_hand(desc)
 
     def mirrored() -> None:
         robot_model._MODEL_CACHE.clear()
         compile_hand(left)
 
-    emit(
+    emit_case(
         f"{name}: mirrored left hand compile cold",
         timed(mirrored, 3) * 1e3,
         "ms",
@@ -102,7 +99,7 @@ def main() -> None:
     for R in Rs:
         Rotation.from_matrix(R).as_euler("XYZ")
     theirs = (time.perf_counter() - t) / len(Rs)
-    emit("pose_to_base_joints per frame (continuous solution)", ours * 1e6, "us", theirs * 1e6,
+    emit_case("pose_to_base_joints per frame (continuous solution)", ours * 1e6, "us", theirs * 1e6,
          "scipy Rotation.from_matrix().as_euler('XYZ') (no continuity)", "<= 50 us")  # fmt: skip
 
     hands = SHARED / "hands"
@@ -118,7 +115,7 @@ def main() -> None:
         robot_model._MODEL_CACHE.clear()
         t = time.perf_counter()
         import_hand(path, name)
-        emit(f"import {folder}/{model}", time.perf_counter() - t, "s", target="<= 5 s")
+        emit_case(f"import {folder}/{model}", time.perf_counter() - t, "s", target="<= 5 s")
 
 
 if __name__ == "__main__":

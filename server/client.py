@@ -27,6 +27,24 @@ from server.errors import UserError
 
 BINARY_FRAME = struct.Struct("<I63f")
 
+try:  # msgspec writes/reads the same JSON ~10x faster than json (the capture venv may not have it: json then)
+    import msgspec as _msgspec
+
+    _json_encode = _msgspec.json.Encoder().encode
+    _json_decode = _msgspec.json.Decoder().decode
+
+    def _dumps(msg: dict) -> str:
+        text = _json_encode(msg)
+        # msgspec writes NaN/inf as null; json.dumps writes NaN, which the server answers with its "nan" error
+        return text.decode() if b"null" not in text else json.dumps(msg)
+
+    def _loads(text: str | bytes) -> Any:
+        return _json_decode(text)
+
+except ImportError:  # pragma: no cover (the studio venv has msgspec)
+    _dumps = json.dumps
+    _loads = json.loads
+
 
 class StudioError(UserError):
     """The studio answered with an error (``status`` = HTTP status, ``code`` = the server's error code)."""
@@ -144,7 +162,7 @@ class StreamConnection:
             msg["frame"] = frame
         if handedness is not None:
             msg["handedness"] = handedness
-        self.ws.send(json.dumps(msg))
+        self.ws.send(_dumps(msg))
 
     def send_raw(self, data: str | bytes) -> None:
         self.ws.send(data)
@@ -155,7 +173,7 @@ class StreamConnection:
         from websockets.exceptions import ConnectionClosed
 
         try:
-            return json.loads(self.ws.recv(timeout=timeout))
+            return _loads(self.ws.recv(timeout=timeout))
         except TimeoutError:
             raise StudioError(f"no message from the stream within {timeout} s", code="timeout") from None
         except ConnectionClosed as exc:

@@ -1,7 +1,7 @@
 """The separating-direction hint of the force-closure test (``closure_of(W, hint)``, ``evaluate(..., hint=)``, the
-pipeline's warm start): it only makes "not force closure" cheaper and never changes a decision or an epsilon, on
-random contact sets with arbitrary hints and on the 621 real recorded frames replayed in the sim, where the plain
-hull reference agrees too."""
+pipeline's warm start, and the nearest-point proof a failed hint leads to): it only makes "not force closure" cheaper
+and never changes a decision or an epsilon, on random contact sets with arbitrary hints and on the 621 real recorded
+frames replayed in the sim, where the plain hull reference agrees too."""
 
 from __future__ import annotations
 
@@ -21,7 +21,7 @@ from server.sim.contacts import contact_arrays
 def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
     rng = np.random.default_rng(11)
     previous = None
-    used = 0
+    used = nearest = 0
     for i in range(1000):
         n = int(rng.choice([3, 4, 5, 6, 8, 10]))
         points, normals, center, length = random_contact_set(rng, n, KINDS[i % len(KINDS)])
@@ -34,13 +34,17 @@ def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
             hinted = closure_of(W, hint)
             assert hinted.force_closure == plain.force_closure, (i, hint)
             assert hinted.epsilon == plain.epsilon
-            if hinted.method == "hint":
+            if hinted.method in ("hint", "min_norm"):
                 used += 1
+                nearest += hinted.method == "min_norm"
                 # the certificate: no wrench has a positive component along the direction
                 assert np.max(W @ hinted.weakest_direction) <= 1e-9 * np.max(np.abs(W))
+                assert np.linalg.norm(hinted.weakest_direction) == pytest.approx(1.0)
         if not plain.force_closure:
             previous = plain.weakest_direction
     assert used > 60
+    # a hint that fails on an open set sends it to the nearest-point proof instead of the hull loop
+    assert nearest > 60
 
 
 def test_hinted_no_agrees_with_the_lp():
@@ -49,11 +53,12 @@ def test_hinted_no_agrees_with_the_lp():
     for i in range(300):
         points, normals, center, length = random_contact_set(rng, 5, KINDS[i % len(KINDS)])
         W = contact_wrenches(points, normals, center, length)
-        r = closure_of(W, closure_of(W).weakest_direction)
-        if r.method == "hint":
-            assert not lp_force_closure(W)
-            checked += 1
-    assert checked > 20
+        for hint in (closure_of(W).weakest_direction, rng.normal(size=6)):
+            r = closure_of(W, hint)
+            if r.method in ("hint", "min_norm"):
+                assert not lp_force_closure(W)
+                checked += 1
+    assert checked > 40
 
 
 def test_bad_hints_are_user_errors():

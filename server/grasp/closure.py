@@ -17,7 +17,10 @@ Two exact implementations:
   support directions reject most open grasps before any hull is built. Subsets are built with qhull's cheapest
   options (``Q0``: no merging; ``Qx`` if that fails). When qhull finds ``S`` flat, ``S`` is completed along the
   missing directions, or ``W`` itself is proven flat (rank < 6: no force closure). qhull is never joggled
-  (``QJ``): a joggled hull reports false closures with epsilon ~1e-11.
+  (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. When a ``hint`` (the previous frame's
+  separating direction) fails, the set is probably still open: the hull's point nearest the origin
+  (:mod:`server.grasp.min_norm`, Wolfe) is tried first, a proof in ~0.2 ms where the loop may build hulls of
+  hundreds of facets (up to ~4 ms on the real 9-13-contact frames).
 
 Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plain_hull_force_closure` give the
 ``(force_closure, epsilon)`` pair of the module contract.
@@ -36,6 +39,7 @@ except ImportError:  # pragma: no cover - a scipy without the private class: Con
     _Qhull = None
 
 from server.grasp.errors import GraspInputError
+from server.grasp.min_norm import nearest_point
 
 CLOSURE_TOL = 1e-9
 """Force closure needs epsilon > ``CLOSURE_TOL * s``, ``s`` the largest absolute wrench component (the origin
@@ -211,6 +215,14 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
     norm = float(np.sqrt(mean @ mean))
     if norm > 0.0 and -float(along_mean.min()) <= closure_tol * norm:
         return ClosureResult(False, 0.0, -mean / norm, "probe")
+    if hint is not None:
+        # The previous frame was open and this one probably is too, but not along the same direction: the hull's
+        # point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop below would
+        # grow hulls of hundreds of facets before one certifies. (Without a hint, e.g. the first frame or after
+        # a force-closed one, closure is as likely as not and the loop goes first: it decides both ways.)
+        separating = _separating_direction(W, closure_tol)
+        if separating is not None:
+            return ClosureResult(False, 0.0, separating, "min_norm")
 
     chosen = np.zeros(W.shape[0], dtype=bool)
     chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
@@ -265,6 +277,19 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
     return ClosureResult(
         result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"
     )
+
+
+def _separating_direction(W: np.ndarray, closure_tol: float) -> np.ndarray | None:
+    """A unit direction no wrench has a component above ``closure_tol`` along (so no force closure), from the
+    point of ``hull(W)`` nearest the origin (:func:`server.grasp.min_norm.nearest_point`); ``None`` when that point
+    is (numerically) the origin or its direction does not check out. The check is one product, so the answer does not
+    rest on the iteration."""
+    x = nearest_point(W).x
+    distance = float(np.sqrt(x @ x))
+    if distance <= 0.0:
+        return None
+    u = -x / distance
+    return u if float(np.max(W @ u)) <= closure_tol else None
 
 
 def hull_force_closure(wrenches: object) -> tuple[bool, float]:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import struct
-import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -126,16 +125,20 @@ class StudioClient:
         )
 
 
+def _closed(exc: Any) -> StudioError:
+    return StudioError(f"stream closed by the server ({exc.code}: {exc.reason})", code=f"closed_{exc.code}")
+
+
 class StreamConnection:
-    """One WebSocket to a session's stream (sync). ``hello`` is the server's first message."""
+    """One WebSocket to a session's stream, read in the calling thread (:mod:`server.ws_socket`: no reader thread
+    between the socket and the caller). ``hello`` is the server's first message. Not thread-safe."""
 
     def __init__(self, url: str, open_timeout: float = 30.0) -> None:
-        from websockets.exceptions import InvalidStatus
-        from websockets.sync.client import connect
+        from server.ws_socket import HandshakeError, connect
 
         try:
-            self.ws = connect(url, open_timeout=open_timeout, max_size=16 * 1024 * 1024, compression=None)
-        except (OSError, InvalidStatus) as exc:
+            self.ws = connect(url, open_timeout=open_timeout, max_size=16 * 1024 * 1024)
+        except (OSError, HandshakeError) as exc:
             raise StudioError(f"cannot open the stream: {exc}", code="unreachable") from None
         first = self.recv(open_timeout)
         if "hello" not in first:
@@ -153,7 +156,7 @@ class StreamConnection:
     ) -> None:
         kp = np.asarray(keypoints, dtype=float).reshape(21, 3)
         if binary:
-            self.ws.send(BINARY_FRAME.pack(int(seq), *kp.astype(np.float32).ravel().tolist()))
+            self.send_raw(BINARY_FRAME.pack(int(seq), *kp.astype(np.float32).ravel().tolist()))
             return
         msg: dict[str, Any] = {"seq": int(seq), "keypoints": kp.tolist()}
         if t is not None:
@@ -162,26 +165,36 @@ class StreamConnection:
             msg["frame"] = frame
         if handedness is not None:
             msg["handedness"] = handedness
-        self.ws.send(_dumps(msg))
+        self.send_raw(_dumps(msg))
 
     def send_raw(self, data: str | bytes) -> None:
-        self.ws.send(data)
+        from server.ws_socket import ConnectionClosedError
+
+        try:
+            self.ws.send(data)
+        except ConnectionClosedError as exc:
+            raise _closed(exc) from None
+        except OSError as exc:
+            raise StudioError(f"stream lost: {exc}", code="closed_None") from None
 
     def recv(self, timeout: float | None = 30.0) -> dict:
         """The next message from the server (a reply, an error or hello). Raises :class:`StudioError` when the
         server closed the stream (its close code and reason in the message) or nothing came within ``timeout``."""
-        from websockets.exceptions import ConnectionClosed
+        msg = self.poll(timeout)
+        if msg is None:
+            raise StudioError(f"no message from the stream within {timeout} s", code="timeout")
+        return msg
+
+    def poll(self, timeout: float | None) -> dict | None:
+        """Like :meth:`recv`, but ``None`` when nothing came within ``timeout`` seconds."""
+        from server.ws_socket import ConnectionClosedError
 
         try:
             return _loads(self.ws.recv(timeout=timeout))
         except TimeoutError:
-            raise StudioError(f"no message from the stream within {timeout} s", code="timeout") from None
-        except ConnectionClosed as exc:
-            rcvd = exc.rcvd
-            code, reason = (rcvd.code, rcvd.reason) if rcvd else (None, "")
-            raise StudioError(
-                f"stream closed by the server ({code}: {reason})", code=f"closed_{code}"
-            ) from None
+            return None
+        except ConnectionClosedError as exc:
+            raise _closed(exc) from None
 
     def round_trip(self, seq: int, keypoints: np.ndarray, timeout: float = 30.0, **kw: Any) -> dict:
         """Send one frame and return the server's reply (or error) for that ``seq``."""
@@ -252,8 +265,8 @@ def replay(
     binary: bool = False,
     start_seq: int = 0,
 ) -> ReplayStats:
-    """Stream ``frames`` ((21, 3) metres each). ``rate`` frames/s paces the sender (a thread) while replies are read
-    as they come; ``rate=None`` sends each frame after the previous reply (as fast as the server answers).
+    """Stream ``frames`` ((21, 3) metres each). ``rate`` frames/s paces the frames; replies are read as they come
+    in between (one thread); ``rate=None`` sends each frame after the previous reply (as fast as the server answers).
     ``on_reply`` gets every reply or error message."""
     frames = [np.asarray(f, dtype=float) for f in frames]
     stats = ReplayStats()
@@ -290,38 +303,30 @@ def replay(
         if not rate > 0:
             raise StudioError(f"--rate must be > 0 frames/s, got {rate}", code="bad_rate")
         period = 1.0 / rate
-        done = threading.Event()
-        lock = threading.Lock()
-
-        def sender() -> None:
-            try:
-                for i, kp in enumerate(frames):
-                    target = t0 + i * period
-                    delay = target - time.perf_counter()
-                    if delay > 0:
-                        time.sleep(delay)
-                    seq = start_seq + i
-                    with lock:
-                        sent_at[seq] = time.perf_counter()
-                    stream.send(seq, kp, binary=binary)
-                    stats.sent += 1
-            finally:
-                done.set()
-
-        thread = threading.Thread(target=sender, name="ufg-replay-sender", daemon=True)
-        thread.start()
         last_seq = start_seq + len(frames) - 1
+        i = 0
+        # One thread sends on schedule and reads replies in between (waiting in poll() until the next send is
+        # due), so a reply is read by the thread that measures it, without a hand-off.
         while True:
-            try:
-                msg = stream.recv(timeout=2.0 if done.is_set() else 30.0)
-            except StudioError as exc:
-                if exc.code == "timeout" and done.is_set():
+            now = time.perf_counter()
+            if i < len(frames):
+                due = t0 + i * period
+                if now >= due:
+                    seq = start_seq + i
+                    sent_at[seq] = time.perf_counter()
+                    stream.send(seq, frames[i], binary=binary)
+                    stats.sent += 1
+                    i += 1
+                    continue
+                msg = stream.poll(due - now)
+                if msg is None:
+                    continue
+            else:
+                msg = stream.poll(2.0)
+                if msg is None:
                     break  # the last frames were dropped as stale: nothing more will come
-                raise
-            with lock:
-                account(msg)
-            if msg.get("seq") == last_seq and done.is_set():
+            account(msg)
+            if i >= len(frames) and msg.get("seq") == last_seq:
                 break
-        thread.join()
     stats.wall_s = time.perf_counter() - t0
     return stats

@@ -143,7 +143,7 @@ def settle(hand: Hand, ctrl: np.ndarray, seconds: float = 1.5, contacts: bool = 
     try:
         data = mujoco.MjData(model)
         data.ctrl[hand.actuator_index()] = ctrl
-        for _ in range(int(round(seconds / model.opt.timestep))):
+        for _ in range(round(seconds / model.opt.timestep)):
             mujoco.mj_step(model, data)
     finally:
         model.opt.disableflags = saved

@@ -59,7 +59,7 @@ def settle_on_plane(
     """Drop ``obj`` onto a plane and report whether it comes to rest (see the module docstring)."""
     model = compile_object(obj, free=True, floor=True, height=drop_height, visual=False)
     data = mujoco.MjData(model)
-    steps = int(round(duration / model.opt.timestep))
+    steps = round(duration / model.opt.timestep)
     mujoco.mj_forward(model, data)
     for _ in range(steps):
         mujoco.mj_step(model, data)

@@ -14,6 +14,7 @@ spray bottle, flashlight) mass properties are integrated over the *union* of the
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -127,7 +128,7 @@ def tube_segments(path: np.ndarray, radius: float, segments: int, sides: int = 1
     """Convex parts of a swept tube: the hull of each run of consecutive cross-section rings."""
     rings = _tube_rings(path, radius, sides)
     bounds = np.linspace(0, len(rings) - 1, segments + 1).round().astype(int)
-    return [trimesh.convex.convex_hull(rings[i0:i1 + 1].reshape(-1, 3)) for i0, i1 in zip(bounds[:-1], bounds[1:])]
+    return [trimesh.convex.convex_hull(rings[i0:i1 + 1].reshape(-1, 3)) for i0, i1 in itertools.pairwise(bounds)]
 
 
 def annular_sector(r_in: float, r_out: float, a0: float, a1: float, z0: float, z1: float,
@@ -227,7 +228,7 @@ def mug(name: str, radius: float, height: float, mass: float, wall: float = 0.00
     n_wall = 16
     angles = np.linspace(0.0, 2 * np.pi, n_wall + 1)
     parts = [revolved_hull([(0.0, 0.0), (R, 0.0), (R, tb), (0.0, tb)])]
-    parts += [annular_sector(R - t, R, a0, a1, tb, H) for a0, a1 in zip(angles[:-1], angles[1:])]
+    parts += [annular_sector(R - t, R, a0, a1, tb, H) for a0, a1 in itertools.pairwise(angles)]
     parts += tube_segments(path, rt, segments=6)
     functional = {"handle": region_around("handle", handle, "handle: hook or pinch grasp through the loop")}
     return ProceduralObject(name, "mug", f"mug with handle, {2 * R * 100:.1f} cm x {H * 100:.1f} cm", visual,

@@ -140,3 +140,48 @@ def test_close_waits_for_the_frame_in_progress_and_frees_the_pool(frames, pipeli
         assert done.wait(10), "the pool's worker did not go on to the next session after a close"
     finally:
         reg.close_all()
+
+
+def test_paced_frames_of_a_lone_stream_run_inline_bursts_go_to_the_pool(frames, pipelines):
+    """``submit(inline=True)``: a paced frame (it came well after the previous one finished) runs in the calling
+    thread; frames sent back to back go to the pool, where stale ones are dropped; a second open stream on the
+    pool turns ``alone`` off."""
+    pool = FramePool(threads=1)
+    reg = SessionRegistry()
+    live = reg.create(40, 1, "ann", "inspire", "bottle_small", pipeline=pipelines[0])
+    other = reg.create(41, 1, "ann", "inspire", "bottle_small", pipeline=pipelines[1])
+    live._pool = other._pool = pool
+    where: list[tuple[int, str]] = []
+    live.subscribe(lambda update: where.append((update.frame.seq, threading.current_thread().name)))
+    me = threading.current_thread().name
+    try:
+        assert live.claim_stream("ws-1") and live.alone
+        for seq in range(5):  # paced: each frame long after the last one was processed
+            time.sleep(0.03)
+            live.submit(KeypointFrame(seq=seq, keypoints=frames[seq]), inline=live.alone)
+        assert where == [(seq, me) for seq in range(5)]
+        where.clear()
+        for seq in range(5, 45):  # a burst: faster than the pipeline, so through the pool's mailbox
+            live.submit(KeypointFrame(seq=seq, keypoints=frames[seq]), inline=live.alone)
+        deadline = time.monotonic() + 20
+        while (not where or where[-1][0] != 44) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert where[-1][0] == 44
+        pooled = [name for _, name in where if name != me]
+        assert pooled and set(pooled) == {"ufg-frames-1"}
+        assert live.frames_dropped > 0
+        assert [seq for seq, _ in where] == sorted(seq for seq, _ in where)
+        # a second stream on the same pool: no longer alone, frames go to the pool even when paced
+        assert other.claim_stream("ws-2") and not live.alone and pool.open_streams == 2
+        where.clear()
+        time.sleep(0.05)
+        live.submit(KeypointFrame(seq=100, keypoints=frames[100]), inline=live.alone)
+        deadline = time.monotonic() + 10
+        while not where and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert where and where[0][1] == "ufg-frames-1"
+        other.release_stream("ws-2")
+        live.release_stream("ws-1")
+        assert pool.open_streams == 0
+    finally:
+        reg.close_all()

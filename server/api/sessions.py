@@ -25,6 +25,7 @@ from __future__ import annotations
 import collections
 import itertools
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -174,21 +175,41 @@ class LiveSession:
         self._stream_owner: object | None = None
         self._scheduled = False  # queued in the pool or being processed (never by two workers at once)
         self._busy_thread: threading.Thread | None = None  # the pool worker processing a frame now
+        self._last_arrival = -math.inf  # received time of the last submitted frame (perf_counter s)
+        self._last_cost_s = 0.0  # how long the last frame took to process
         self._pool = pool if pool is not None else shared_pool()
 
     # -- frames -------------------------------------------------------------------------------------------------
-    def submit(self, frame: KeypointFrame) -> bool:
+    def submit(self, frame: KeypointFrame, inline: bool = False) -> bool:
         """Queue ``frame`` for the worker pool. Returns False when it replaced a frame still waiting (that one is
-        dropped: newest wins)."""
+        dropped: newest wins).
+
+        ``inline=True``: process ``frame`` here, in the calling thread, before returning, when none of this
+        session's frames is waiting or in progress and the stream is paced (this frame came more than
+        :data:`INLINE_GAP_FACTOR` times the last frame's processing time after the previous one). The stream's event
+        loop does so for a lone stream at 60 Hz: ~0.2 ms less round trip than the pool's two thread hand-offs
+        (bench/stream.py). A stream sending faster than frames are processed goes to the pool, whose mailbox drops
+        stale frames (frames that came while one ran inline wait in the socket, and arrive back to back)."""
         with self._cv:
             if self._closed:
                 raise SessionClosedError(f"session {self.id} is closed")
-            replaced = self._mailbox is not None
-            if replaced:
-                self.frames_dropped += 1
-            self._mailbox = frame
-            schedule = not self._scheduled
-            self._scheduled = True
+            gap = frame.received - self._last_arrival
+            self._last_arrival = frame.received
+            here = inline and not self._scheduled and gap > INLINE_GAP_FACTOR * self._last_cost_s
+            if here:
+                self._scheduled = True
+                self._busy_thread = threading.current_thread()
+            else:
+                replaced = self._mailbox is not None
+                if replaced:
+                    self.frames_dropped += 1
+                self._mailbox = frame
+                schedule = not self._scheduled
+                self._scheduled = True
+        if here:
+            if self._finish(frame):
+                self._pool.schedule(self)
+            return True
         if schedule:
             self._pool.schedule(self)
         return not replaced
@@ -206,6 +227,11 @@ class LiveSession:
                 self._cv.notify_all()
                 return False
             self._busy_thread = threading.current_thread()
+        return self._finish(frame)
+
+    def _finish(self, frame: KeypointFrame) -> bool:
+        """Process ``frame`` (``_busy_thread`` is this thread); True when a newer frame came meanwhile."""
+        start = time.perf_counter()
         try:
             self._process(frame)
         except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the session or the pool)
@@ -213,6 +239,7 @@ class LiveSession:
         finally:
             with self._cv:
                 self._busy_thread = None
+                self._last_cost_s = time.perf_counter() - start
                 again = self._mailbox is not None and not self._closed
                 self._scheduled = again
                 self._cv.notify_all()
@@ -270,6 +297,8 @@ class LiveSession:
         with self._cv:
             if self._closed or (self._stream_owner is not None and self._stream_owner is not token):
                 return False
+            if self._stream_owner is None:
+                self._pool.stream_opened()
             self._stream_owner = token
             return True
 
@@ -277,6 +306,12 @@ class LiveSession:
         with self._cv:
             if self._stream_owner is token:
                 self._stream_owner = None
+                self._pool.stream_closed()
+
+    @property
+    def alone(self) -> bool:
+        """This session's stream is the only open stream on its frame pool (its frames may run inline)."""
+        return self._pool.open_streams <= 1
 
     @property
     def streaming(self) -> bool:
@@ -316,6 +351,11 @@ class LiveSession:
         )
 
 
+INLINE_GAP_FACTOR = 1.5
+"""A frame runs inline (see :meth:`LiveSession.submit`) only when it came more than this many times the last
+frame's processing time after the previous frame."""
+
+
 class FramePool:
     """The worker threads that run every live session's pipeline (``threads`` of them, default: as many as CPU
     cores, at most 2). Sessions with a waiting frame are served in the order their frames came (one frame per turn,
@@ -335,6 +375,19 @@ class FramePool:
         self._cv = threading.Condition()
         self._workers: list[threading.Thread] = []
         self._idle = 0  # workers waiting for a session
+        self._streams = 0  # open streams of the sessions it serves (see LiveSession.claim_stream)
+
+    @property
+    def open_streams(self) -> int:
+        return self._streams
+
+    def stream_opened(self) -> None:
+        with self._cv:
+            self._streams += 1
+
+    def stream_closed(self) -> None:
+        with self._cv:
+            self._streams = max(0, self._streams - 1)
 
     def schedule(self, live: LiveSession) -> None:
         """``live`` has a frame waiting (called once per turn: :meth:`LiveSession.submit` tracks it)."""

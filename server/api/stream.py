@@ -54,6 +54,23 @@ class FrameError(UserError):
     """A keypoint frame the stream cannot use (``code`` in the error reply)."""
 
 
+_decode = msgspec.json.Decoder().decode
+
+
+def decode_json(text: str) -> Any:
+    """A text message -> its JSON value (msgspec: ~5x faster than ``json.loads`` on a keypoint frame; ``json``
+    for what msgspec refuses, so ``NaN`` / ``Infinity`` literals still reach the frame check and get the ``nan``
+    error); :class:`FrameError` ``bad_json`` when it is not JSON."""
+    try:
+        return _decode(text)
+    except msgspec.DecodeError:
+        pass
+    try:
+        return json.loads(text)
+    except ValueError:
+        raise FrameError("not JSON: send a JSON object or a 256-byte binary frame", code="bad_json") from None
+
+
 def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
     """A decoded JSON message -> :class:`KeypointFrame`; :class:`FrameError` names what is wrong."""
     if not isinstance(data, dict):
@@ -192,6 +209,8 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         "handedness": ws.query_params.get("handedness", live.handedness),
     }
     last_seq = -1
+    settings = getattr(ws.app.state, "settings", None)
+    inline = bool(getattr(settings, "stream_inline", True))
     try:
         put(hello_message(live))
         while not live.closed:
@@ -207,12 +226,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
                         f"frame of {size} bytes is over the {MAX_FRAME_BYTES} byte limit", code="too_large"
                     )
                 if text is not None:
-                    try:
-                        doc = json.loads(text)
-                    except ValueError:
-                        raise FrameError(
-                            "not JSON: send a JSON object or a 256-byte binary frame", code="bad_json"
-                        ) from None
+                    doc = decode_json(text)
                     if isinstance(doc, dict) and "config" in doc and "keypoints" not in doc:
                         _configure(defaults, doc["config"])
                         continue
@@ -229,7 +243,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
                         code="out_of_order",
                     )
                 last_seq = frame.seq
-                live.submit(frame)
+                live.submit(frame, inline=inline and live.alone)
             except UserError as exc:
                 put(error_message(exc.code, str(exc), seq if isinstance(seq, int) else None))
     except WebSocketDisconnect:

@@ -27,6 +27,9 @@ class Settings(BaseSettings):
     max_upload_bytes: int = 200 * 1024 * 1024
     viewer: bool = True  # start the viser viewer with `ufg serve` (UFG_VIEWER=0 turns it off)
     max_sessions: int = 64  # live annotation sessions one server runs at once
+    # a lone stream's frames run in the event loop thread (two thread hand-offs fewer per frame); with several
+    # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
+    stream_inline: bool = True
 
     @property
     def resolved_data_dir(self) -> Path:

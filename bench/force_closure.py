@@ -21,6 +21,7 @@ from _report import emit
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from server.grasp import contact_wrenches, evaluate, hull_closure, plain_hull_closure
+from server.grasp.closure import closure_of
 from server.grasp.samples import random_contact_set
 
 KINDS = ("sphere", "box", "pinch", "one_side")
@@ -73,6 +74,22 @@ def main() -> int:
         line(f"{n} contacts, p90", float(np.percentile(ours, 90)), float(np.percentile(base, 90)), None)
         t_eval = [best_of(lambda c: evaluate(*c), c)[0] for c in contact_sets]
         line(f"{n} contacts, evaluate() incl. cones and wrenches", float(np.median(t_eval)), None, None)
+        if n in (5, 10):
+            # The stream's case: an open set after the previous frame's separating direction failed on it
+            # (here: another set's). Ours goes to the nearest-point proof; baseline: the same call without the
+            # hint (the cutting-plane loop alone).
+            hinted, loop = [], []
+            for i, W in enumerate(wrench_sets):
+                hint = closure_of(wrench_sets[i - 1]).weakest_direction
+                r = closure_of(W, hint)
+                if r.force_closure or r.method != "min_norm":
+                    continue
+                hinted.append(best_of(lambda w, h=hint: closure_of(w, h), W)[0])
+                loop.append(best_of(closure_of, W)[0])
+            if hinted:
+                emit("force_closure", f"{n} contacts, open sets after a failed hint ({len(hinted)}/{sets}), p90",
+                     float(np.percentile(hinted, 90)), "ms", float(np.percentile(loop, 90)),
+                     "cutting-plane loop, no hint", None)  # fmt: skip
     return 0
 
 

@@ -23,6 +23,7 @@ Public: :func:`build_scene`, :class:`Scene`, :func:`palm_pose_to_base_targets`.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -231,7 +232,7 @@ def palm_pose_to_base_targets(
     palm_T = np.asarray(palm_T, dtype=float).reshape(3)
     R_total = palm_R @ kin.palm0_R.T
     H = kin.hinge_frame
-    angles = Rotation.from_matrix(H.T @ R_total @ H).as_euler("XYZ")
+    angles = intrinsic_xyz_angles(H.T @ R_total @ H)
     shift = palm_T - kin.pivot - R_total @ (kin.palm0_pos - kin.pivot)
     slides = np.linalg.solve(kin.slide_axes, shift)
     out = np.concatenate([slides, angles])
@@ -239,6 +240,23 @@ def palm_pose_to_base_targets(
         cur = np.asarray(current, dtype=float)[3:]
         out[3:] = cur + (out[3:] - cur + np.pi) % (2 * np.pi) - np.pi
     return out
+
+
+def intrinsic_xyz_angles(R: np.ndarray) -> np.ndarray:
+    """``(a, b, c)`` radians with ``R = Rx(a) Ry(b) Rz(c)`` (intrinsic x-y-z, scipy's ``as_euler("XYZ")``), in
+    closed form: this runs for every stream frame, where ``Rotation.from_matrix`` cost ~0.15 ms. ``b`` in
+    [-pi/2, pi/2]; at gimbal lock (``|b| = pi/2``) ``c = 0``, as scipy does."""
+    sb = min(1.0, max(-1.0, float(R[0, 2])))
+    b = math.asin(sb)
+    cb = math.hypot(float(R[0, 0]), float(R[0, 1]))
+    if cb > 1e-9:
+        a = math.atan2(-float(R[1, 2]), float(R[2, 2]))
+        c = math.atan2(-float(R[0, 1]), float(R[0, 0]))
+        b = math.atan2(sb, cb)
+    else:
+        a = math.atan2(math.copysign(1.0, sb) * float(R[1, 0]), float(R[1, 1]))
+        c = 0.0
+    return np.array([a, b, c])
 
 
 def _quat_to_mat(q: np.ndarray) -> np.ndarray:

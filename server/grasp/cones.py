@@ -20,6 +20,8 @@ from server.grasp.errors import GraspInputError
 DEFAULT_MU = 0.5
 DEFAULT_RAYS = 6
 MIN_NORMAL_NORM = 1e-9
+_EYE3 = np.eye(3)
+_ORTHO_TOL = 1e-6 + 1e-5 * _EYE3  # np.allclose's atol + rtol * |I|
 
 
 def check_mu_rays(mu: float, rays: int) -> tuple[float, int]:
@@ -60,7 +62,8 @@ def check_rotation(rotation: object | None) -> np.ndarray:
         raise GraspInputError(f"object_rotation must be a 3x3 matrix, got shape {R.shape}", code="shape")
     if not np.all(np.isfinite(R)):
         raise GraspInputError("object_rotation contains NaN or infinite values", code="nan")
-    if not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    # np.allclose(R.T @ R, I, atol=1e-6) written out: 5 us instead of 25 (this runs for every stream frame)
+    if not (np.abs(R.T @ R - _EYE3) <= _ORTHO_TOL).all() or np.linalg.det(R) < 0:
         raise GraspInputError(
             "object_rotation is not a rotation matrix (orthonormal, det +1)", code="rotation"
         )

@@ -23,8 +23,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-_MAX_MAJOR = 60
-"""Major iterations (points added) before giving up; in 6-D it converges in ~5-15 on contact wrenches; a degenerate set can cycle on round-off, so the caller checks what it returns."""
+_MAX_MAJOR = 30
+"""Major iterations (points added) before giving up: on contact wrenches it converges in ~5-15; a set whose hull
+touches the origin can cycle on round-off (each step then costs as much as a useful one), and the caller checks
+what it returns anyway."""
+
+_MAX_SOLVES = 60
+"""Affine sub-problems (8x8 solves, ~20 us each) in all, major and minor cycles together: bounds the worst case."""
 
 _WEIGHT_TOL = 1e-12
 """Barycentric weights at or below this are zero (the point leaves the corral)."""
@@ -78,19 +83,27 @@ def nearest_point(points: np.ndarray, tol: float = 1e-12, start: int | None = No
     weights = np.ones(1)
     x = P[first].copy()
     converged = False
+    last_xx = np.inf
+    solves = 0
     for _ in range(_MAX_MAJOR):
+        if solves > _MAX_SOLVES:
+            break
         along = P @ x
         j = int(np.argmin(along))
         xx = float(x @ x)
         if xx - float(along[j]) <= tol * scale or xx <= tol * scale * 1e-6:
             converged = True
             break
+        if xx >= last_xx * (1.0 - 1e-12):
+            break  # no progress (round-off near the origin): stop rather than cycle
+        last_xx = xx
         if j in corral:
             break  # round-off: the most opposite point is already in the corral
         corral.append(j)
         weights = np.append(weights, 0.0)
         # minor cycle: project onto the corral's affine hull, step back into the simplex when that leaves it
         while True:
+            solves += 1
             Q = P[corral]
             a = _affine_minimiser(Q)
             if np.all(a > _WEIGHT_TOL):

@@ -9,6 +9,10 @@ Cases (one JSON line each):
 - ``browser_60``: one session at 60 Hz while a headless chromium watches it in the viser viewer (p99, ms; its own
   server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
 
+The 60 Hz cases run ``--runs`` rounds (default 3; each round: the stream, then its in-process baseline) and
+report the median over rounds, every round's figure listed in ``rounds_ms`` / ``baseline_rounds_ms``: on this
+shared 2-core machine one round's p99 moves by a millisecond or more between minutes.
+
 Baseline: ``FramePipeline.process`` on the same frames in this process (no network, no server), so ``ratio`` shows
 what the server adds: back to back for the full-speed case, paced at 60 Hz (one thread per session) for the 60 Hz
 cases (a frame after a 16 ms idle gap runs ~2x slower than back to back on this machine; the back-to-back figures
@@ -18,7 +22,7 @@ Extending it (e.g. "with one browser watching the viewer"): write a function ``c
 append it to :data:`CASES` (or pass ``--viewer`` to start the viser viewer inside the server for every case);
 ``Studio`` gives the URL, a token and ``new_stream()``.
 
-    .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60] [--hand inspire] [--viewer]
+    .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60] [--hand inspire] [--viewer] [--runs 3]
 """
 
 from __future__ import annotations
@@ -63,6 +67,7 @@ class Studio:
     baseline_p50_ms: float
     baseline_p99_ms: float
     paced: dict[int, tuple[float, float]] | None = None  # sessions -> (p50, p99) ms of the in-process 60 Hz baseline
+    runs: int = 1  # rounds of each 60 Hz case (stream, then its in-process baseline); medians are reported
 
     def client(self):
         from server.client import StudioClient
@@ -141,43 +146,57 @@ def case_single_max(studio: Studio) -> list[dict]:
     ]
 
 
+def _rounds(studio: Studio, sessions: int, stream_once: Callable[[], tuple[np.ndarray, np.ndarray, int, int]]):
+    """``studio.runs`` rounds of (the stream at 60 Hz, then the in-process paced baseline): on this shared machine
+    one round's p99 moves by a millisecond or more, so each figure is the median over rounds and every round's is
+    listed. Returns ``(stream p50s, p99s, server p50s, p99s, baseline p50s, p99s, frames, dropped)``."""
+    out: dict[str, list[float]] = {k: [] for k in ("p50", "p99", "s50", "s99", "b50", "b99")}
+    frames = dropped = 0
+    for r in range(studio.runs):
+        lat, server, frames, dropped = stream_once()
+        out["p50"].append(float(np.percentile(lat, 50)))
+        out["p99"].append(float(np.percentile(lat, 99)))
+        out["s50"].append(float(np.percentile(server, 50)))
+        out["s99"].append(float(np.percentile(server, 99)))
+        if r == 0 and studio.paced and sessions in studio.paced:
+            b50, b99 = studio.paced[sessions]
+        else:
+            b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions)
+        out["b50"].append(b50)
+        out["b99"].append(b99)
+    return out, frames, dropped
+
+
+def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: dict, frames: int, dropped: int
+                 ) -> list[dict]:
+    (_, _), name, extra = _paced(studio, sessions)
+    med = {k: float(np.median(v)) for k, v in out.items()}
+    rounds = {"rounds": studio.runs, "frames": frames, "dropped": dropped, **extra}
+    return [
+        line(f"{label}, p50", med["p50"], "ms", med["b50"], name, "-", rate=False,
+             server_p50_ms=round(med["s50"], 4), rounds_ms=[round(x, 3) for x in out["p50"]], **rounds),
+        line(f"{label}, p99", med["p99"], "ms", med["b99"], name, target99, rate=False,
+             server_p99_ms=round(med["s99"], 4), rounds_ms=[round(x, 3) for x in out["p99"]],
+             baseline_rounds_ms=[round(x, 3) for x in out["b99"]], **rounds),
+    ]  # fmt: skip
+
+
 def case_single_60(studio: Studio) -> list[dict]:
     from server.client import replay
 
     client, sid, stream = studio.new_stream()
+    seq = [1000]
+
+    def once():
+        stats = replay(stream, studio.frames, rate=60, start_seq=seq[0])
+        seq[0] += 10_000
+        return np.array(stats.latency_ms), np.array(stats.server_ms), stats.replies, stats.dropped
+
     with stream:
         replay(stream, studio.frames[:30], rate=None)
-        stats = replay(stream, studio.frames, rate=60, start_seq=1000)
+        out, frames, dropped = _rounds(studio, 1, once)
     client.close_session(sid)
-    (p50, p99), name, extra = _paced(studio, 1)
-    return [
-        line(
-            "single session, 60 Hz, p50",
-            stats.percentile(50),
-            "ms",
-            p50,
-            name,
-            "-",
-            rate=False,
-            frames=stats.replies,
-            dropped=stats.dropped,
-            server_p50_ms=round(stats.percentile(50, server=True), 4),
-            **extra,
-        ),
-        line(
-            "single session, 60 Hz, p99",
-            stats.percentile(99),
-            "ms",
-            p99,
-            name,
-            "<= 5 ms",
-            rate=False,
-            frames=stats.replies,
-            dropped=stats.dropped,
-            server_p99_ms=round(stats.percentile(99, server=True), 4),
-            **extra,
-        ),
-    ]
+    return _round_lines("single session, 60 Hz", "<= 5 ms", 1, studio, out, frames, dropped)
 
 
 def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
@@ -186,51 +205,29 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
     opened = [studio.new_stream() for _ in range(n)]
     for _, _, stream in opened:
         replay(stream, studio.frames[:30], rate=None)
-    results: list = [None] * n
+    seq = [1000]
 
-    def run(i: int) -> None:
-        results[i] = replay(opened[i][2], studio.frames, rate=60, start_seq=1000)
+    def once():
+        results: list = [None] * n
 
-    threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
+        def run(i: int) -> None:
+            results[i] = replay(opened[i][2], studio.frames, rate=60, start_seq=seq[0])
+
+        threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        seq[0] += 10_000
+        lat = np.concatenate([r.latency_ms for r in results])
+        server = np.concatenate([r.server_ms for r in results])
+        return lat, server, int(lat.size), sum(r.dropped for r in results)
+
+    out, frames, dropped = _rounds(studio, n, once)
     for client, sid, stream in opened:
         stream.close()
         client.close_session(sid)
-    lat = np.concatenate([r.latency_ms for r in results])
-    server = np.concatenate([r.server_ms for r in results])
-    dropped = sum(r.dropped for r in results)
-    (p50, p99), name, extra = _paced(studio, n)
-    return [
-        line(
-            f"{n} sessions, 60 Hz each, p50",
-            float(np.percentile(lat, 50)),
-            "ms",
-            p50,
-            name,
-            "-",
-            rate=False,
-            frames=int(lat.size),
-            dropped=dropped,
-            server_p50_ms=round(float(np.percentile(server, 50)), 4),
-            **extra,
-        ),
-        line(
-            f"{n} sessions, 60 Hz each, p99",
-            float(np.percentile(lat, 99)),
-            "ms",
-            p99,
-            name,
-            "<= 10 ms",
-            rate=False,
-            frames=int(lat.size),
-            dropped=dropped,
-            server_p99_ms=round(float(np.percentile(server, 99)), 4),
-            **extra,
-        ),
-    ]
+    return _round_lines(f"{n} sessions, 60 Hz each", "<= 10 ms", n, studio, out, frames, dropped)
 
 
 CASES: dict[str, Callable[[Studio], list[dict]]] = {
@@ -422,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--hand", default="inspire")
     parser.add_argument("--object", default="bottle_small")
     parser.add_argument("--viewer", action="store_true", help="start the viser viewer inside the server")
+    parser.add_argument("--runs", type=int, default=3,
+                        help="rounds of each 60 Hz case (stream + in-process baseline); medians are reported")
     args = parser.parse_args(argv)
     if not RECORDING.is_file():
         print(f"real recording not found at {RECORDING} (set UFG_SHARED_DATA)", file=sys.stderr)
@@ -441,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
             token,
         ),
     ):
-        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99, paced)
+        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99, paced, max(1, args.runs))
         for name in cases:
             for result in CASES[name](studio):
                 print(json.dumps(result), flush=True)

@@ -150,6 +150,7 @@ class GraspQualitySummary:
     mu: float
     rays: int
     weakest_direction: np.ndarray | None = field(default=None, compare=False, repr=False)
+    support: np.ndarray | None = field(default=None, compare=False, repr=False)  # see GraspQuality.support
 
 
 @dataclass
@@ -226,6 +227,7 @@ def evaluate_contacts(
     mu: float = 0.5,
     rays: int = 6,
     hint: np.ndarray | None = None,
+    seeds: np.ndarray | None = None,
 ) -> GraspQualitySummary:
     """Force closure + epsilon of ``contacts`` about the object's centre of mass, torques over the object's radius,
     friction cones fixed in the object frame (its present orientation), so the value does not change when the whole
@@ -233,7 +235,8 @@ def evaluate_contacts(
 
     Uses ``server.grasp.quality.evaluate``; fewer than two contacts can never be force closure and are answered
     without calling it. ``hint``: a wrench direction that may prove "no force closure" with one product (the
-    previous frame's ``weakest_direction``; the answer is the same without it).
+    previous frame's ``weakest_direction``; the answer is the same without it). ``seeds``: the previous
+    force-closed frame's certifying wrenches, where the hull search starts (same decision, epsilon to round-off).
     """
     L = float(scene.obj.radius)
     if len(contacts) < 2:
@@ -251,6 +254,7 @@ def evaluate_contacts(
         rays=rays,
         object_rotation=scene.object_rotation(data),
         hint=hint,
+        seeds=seeds,
     )
     return GraspQualitySummary(
         bool(q.force_closure),
@@ -260,6 +264,7 @@ def evaluate_contacts(
         float(q.mu),
         int(q.rays),
         q.weakest_direction,
+        q.support,
     )
 
 
@@ -272,7 +277,8 @@ class FramePipeline:
     valid frame on the scripted approach pose, see :meth:`anchor`); ``substeps`` MuJoCo steps per frame;
     ``mu``/``rays`` the friction cone used for force closure; ``quality=False`` skips force closure;
     ``warm_start``: hand each frame's force-closure check the previous frame's separating direction (an open grasp
-    often stays open: one product instead of a hull; the answers are the same either way).
+    often stays open: one product instead of a hull) or, after a force-closed frame, its certifying wrenches (the
+    hull search starts there); the decisions are the same either way, epsilon the same to round-off.
     """
 
     def __init__(
@@ -309,6 +315,8 @@ class FramePipeline:
         #: coherent, so it often proves the next frame open too: one product instead of a hull; never changes an
         #: answer, see ``server.grasp.closure.closure_of``)
         self._separating: np.ndarray | None = None
+        #: the last frame's certifying wrench subset when it was force-closed: the next hull search starts there
+        self._support: np.ndarray | None = None
         self.warm_start = bool(warm_start)
 
     @property
@@ -353,12 +361,21 @@ class FramePipeline:
         contacts = self.session.contacts()
         t3 = time.perf_counter()
         quality = (
-            evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays, hint=self._separating)
+            evaluate_contacts(
+                self.scene,
+                self.session,
+                contacts,
+                self.mu,
+                self.rays,
+                hint=self._separating,
+                seeds=self._support,
+            )
             if self.quality
             else None
         )
         if self.warm_start and quality is not None and quality.weakest_direction is not None:
             self._separating = None if quality.force_closure else quality.weakest_direction
+            self._support = quality.support if quality.force_closure else None
         t4 = time.perf_counter()
         return FrameResult(
             index=idx,

@@ -78,14 +78,16 @@ def test_warm_start_never_changes_an_answer_on_the_real_replay():
     frames = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     scene = build_scene("inspire", "bottle_small")
     warm, cold = FramePipeline(scene), FramePipeline(scene, warm_start=False)
-    hits = closed = checked = 0
+    hits = closed = checked = seeded = 0
     previous = None
     for kp in frames:
         a, b = warm.process(kp), cold.process(kp)
         assert a.ok and b.ok
         # the two pipelines step identical sims: identical contacts, and the same grasp answers
         assert len(a.contacts) == len(b.contacts)
-        assert a.force_closure == b.force_closure and a.epsilon == b.epsilon
+        # (after a force-closed frame the warm pipeline starts its hull search from that frame's certifying
+        # wrenches: the same facet, its plane computed from other points, so epsilon to round-off)
+        assert a.force_closure == b.force_closure and a.epsilon == pytest.approx(b.epsilon, abs=1e-12)
         closed += a.force_closure
         if len(a.contacts) >= 2:
             d = warm.session.data
@@ -94,7 +96,8 @@ def test_warm_start_never_changes_an_answer_on_the_real_replay():
                 pts, nrm, scene.object_com(d), scene.obj.radius, object_rotation=scene.object_rotation(d)
             )
             r = closure_of(W, previous)
-            assert r.force_closure == a.force_closure and r.epsilon == a.epsilon
+            assert r.force_closure == a.force_closure and r.epsilon == pytest.approx(a.epsilon, abs=1e-12)
+            seeded += a.quality.support is not None and warm._support is not None
             hits += r.method == "hint"
             if len(a.contacts) >= 8 or a.force_closure:
                 # the plain hull agrees (these real sets repeat MuJoCo contacts ~1e-18 m apart: qhull's
@@ -104,4 +107,32 @@ def test_warm_start_never_changes_an_answer_on_the_real_replay():
                 assert ref.epsilon == pytest.approx(a.epsilon, abs=1e-9)
                 checked += 1
             previous = None if r.force_closure else r.weakest_direction
-    assert closed > 0 and hits > 0 and checked >= closed
+    assert closed > 0 and hits > 0 and checked >= closed and seeded > 0
+
+
+def test_seeds_leave_decision_and_epsilon_unchanged_on_random_sets():
+    """``closure_of(W, seeds=...)``: the hull search starts from the wrenches nearest a previous certifying subset
+    (the stream's force-closed frames); any seeds, even another set's, give the same decision and epsilon to
+    round-off."""
+    rng = np.random.default_rng(21)
+    previous = None
+    seeded = 0
+    for i in range(600):
+        n = int(rng.choice([4, 5, 6, 8, 10]))
+        points, normals, center, length = random_contact_set(rng, n, KINDS[i % len(KINDS)])
+        W = contact_wrenches(points, normals, center, length)
+        plain = closure_of(W)
+        for seeds in (plain.support, previous, rng.normal(size=(9, 6)), rng.normal(size=(3, 6))):
+            if seeds is None:
+                continue
+            r = closure_of(W, seeds=seeds)
+            assert r.force_closure == plain.force_closure, i
+            assert r.epsilon == pytest.approx(plain.epsilon, abs=1e-12)
+            seeded += 1
+        if plain.force_closure:
+            assert plain.support is not None and plain.support.shape[1] == 6
+            previous = plain.support
+    assert seeded > 1000
+    with pytest.raises(GraspInputError, match="seeds"):
+        points, normals, center, length = random_contact_set(rng, 4, "sphere")
+        evaluate(points, normals, center, length, seeds=np.ones((3, 5)))

@@ -28,7 +28,7 @@ Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plai
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
@@ -65,12 +65,15 @@ class ClosureResult:
     6-D wrench direction ``u`` (world frame, ``[force; torque / L]``) minimising the support ``max_k u . w_k``: the
     outward normal of the nearest hull facet (the direction the contacts push least), or one they cannot push at
     all when there is no force closure (zeros when the set is empty). ``method``: how it was decided.
+    ``support``: for a force-closed set decided by the cutting-plane loop, the subset ``S`` of wrenches whose hull
+    certified epsilon (``(s, 6)``); pass it as ``seeds`` for the next, similar set (the next stream frame).
     """
 
     force_closure: bool
     epsilon: float
     weakest_direction: np.ndarray
     method: str
+    support: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 def check_wrenches(wrenches: object) -> np.ndarray:
@@ -183,7 +186,9 @@ def hull_closure(wrenches: object) -> ClosureResult:
     return closure_of(check_wrenches(wrenches))
 
 
-def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
+def closure_of(
+    W: np.ndarray, hint: np.ndarray | None = None, seeds: np.ndarray | None = None
+) -> ClosureResult:
     """:func:`hull_closure` on a wrench matrix already checked (finite float64 ``(k, 6)``).
 
     ``hint``: a unit 6-D direction that probably separates (e.g. the previous frame's ``weakest_direction`` of a
@@ -191,6 +196,12 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
     the closure tolerance along it, the origin is not strictly inside the hull (``epsilon <= h(hint) <= tol``): no
     force closure, decided with one product (method ``"hint"``). Otherwise it is ignored, so the decision and
     epsilon never depend on it.
+
+    ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset (``ClosureResult.support`` of the previous
+    frame when it was force-closed). The loop then starts from the wrenches of ``W`` nearest to them instead of the
+    extremes along the axes: a frame like the last one certifies with one or two hulls instead of three to five
+    (-40 % on the real replay's force-closed frames). Only the start changes: the decision is the same, epsilon
+    the same to round-off (the nearest facet's plane computed from other points, ~1e-16).
     """
     if W.shape[0] < 7:
         return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
@@ -225,7 +236,12 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
             return ClosureResult(False, 0.0, separating, "min_norm")
 
     chosen = np.zeros(W.shape[0], dtype=bool)
-    chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
+    if seeds is not None and seeds.shape[0] >= 7:
+        # the wrench of W nearest each seed (squared distances by one product)
+        d2 = np.einsum("ij,ij->i", W, W)[:, None] - 2.0 * (W @ seeds.T)
+        chosen[np.argmin(d2, axis=0)] = True
+    if np.count_nonzero(chosen) < 7:
+        chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
     completed = False
     for _ in range(W.shape[0] + 1):
         try:
@@ -265,7 +281,9 @@ def closure_of(W: np.ndarray, hint: np.ndarray | None = None) -> ClosureResult:
         else:
             if worst[0] <= certify_tol:
                 nearest = int(candidates[0])
-                return ClosureResult(True, float(offsets[nearest]), normals[nearest].copy(), "cutting_plane")
+                return ClosureResult(
+                    True, float(offsets[nearest]), normals[nearest].copy(), "cutting_plane", W[chosen]
+                )
             # h_W(a) = offset + worst bounds epsilon from above; facets below that bound need their violators.
             upper = float(np.min(offsets[candidates] + np.maximum(worst, 0.0)))
             grow = (offsets[candidates] < upper) & (worst > certify_tol)

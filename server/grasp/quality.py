@@ -44,6 +44,7 @@ class GraspQuality:
     mu: float = DEFAULT_MU
     rays: int = DEFAULT_RAYS
     weakest_direction: np.ndarray = field(default_factory=lambda: np.zeros(6), compare=False)
+    support: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (floats, ints, bools, lists)."""
@@ -67,6 +68,7 @@ def evaluate(
     rays: int = DEFAULT_RAYS,
     object_rotation: object | None = None,
     hint: object | None = None,
+    seeds: np.ndarray | None = None,
 ) -> GraspQuality:
     """Force closure and epsilon of point contacts with Coulomb friction.
 
@@ -79,6 +81,8 @@ def evaluate(
     ``hint`` (optional, 6-vector): a wrench direction that may separate the origin from the wrench hull, e.g. the
     previous frame's ``weakest_direction`` when that frame was not in force closure. It only makes a "no" cheaper
     (see :func:`server.grasp.closure.closure_of`); the decision and epsilon are the same with or without it.
+    ``seeds`` (optional, ``(s, 6)``): the previous frame's ``GraspQuality.support`` when it was force-closed: where
+    the next hull search starts (same decision, epsilon to round-off).
     """
     mu_f, m = check_mu_rays(mu, rays)
     length = check_torque_length(torque_length)
@@ -88,7 +92,7 @@ def evaluate(
     R = None if object_rotation is None else check_rotation(object_rotation)
     n_contacts = int(p.shape[0])
     W = wrench_matrix(p, unit_normals(nrm) if n_contacts else nrm, c, length, mu_f, m, R)
-    closure = closure_of(W, _check_hint(hint))
+    closure = closure_of(W, _check_hint(hint), _check_seeds(seeds))
     return GraspQuality(
         force_closure=closure.force_closure,
         epsilon=closure.epsilon,
@@ -97,7 +101,19 @@ def evaluate(
         mu=mu_f,
         rays=m,
         weakest_direction=closure.weakest_direction,
+        support=closure.support,
     )
+
+
+def _check_seeds(seeds: object | None) -> np.ndarray | None:
+    if seeds is None:
+        return None
+    S = np.asarray(seeds, dtype=np.float64)
+    if S.ndim != 2 or S.shape[1] != 6:
+        raise GraspInputError(f"seeds must be (s, 6) wrenches, got shape {S.shape}", code="shape")
+    if not np.all(np.isfinite(S)):
+        raise GraspInputError("seeds contain NaN or infinite values", code="nan")
+    return S
 
 
 def _check_hint(hint: object | None) -> np.ndarray | None:

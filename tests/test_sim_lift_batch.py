@@ -1,5 +1,6 @@
-"""Faster lift tests without changing a verdict: the thread pool (``lift_tests``, one MjData per worker), the early
-stop once the object has provably fallen out of the hand, and the hand-reach bound that proof rests on; checked
+"""Faster lift tests without changing a verdict: the thread pool (``lift_tests``, one MjData per worker), the
+rollout chunks (the same trajectory as one mj_step a step), the early stop once the object has provably fallen out of
+the hand, and the hand-reach bound that proof rests on; checked
 against the full-length single-thread test on every tabled scripted grasp and on the same grasps opened."""
 
 from __future__ import annotations
@@ -106,3 +107,35 @@ def test_hand_reach_bounds_every_hand_geom_in_random_postures(hand):
         worst = max(worst, float(far.max()))
     assert worst <= reach
     assert worst > 0.3 * reach  # a bound, not a wild one
+
+
+def test_rollout_chunks_follow_the_step_by_step_trajectory_exactly(tabled):
+    """The lift's steps run in ``mujoco.rollout`` chunks; the object's end pose equals, bit for bit, that of calling
+    ``mj_step`` once a step with the same controls (the chunks hand the solver's warm start on; the lift model has
+    the hold weld off by default because rollout's state does not carry ``eq_active``)."""
+    from server.sim.lift import _model_for, _schedule
+    from server.sim.scene import set_object_hold
+
+    for hand, obj, scene, held, opened in tabled[:: max(1, len(tabled) // 4)]:
+        for state in (held, opened):
+            params = LiftParams(stop_when_fallen=False)
+            result = lift_test(scene, state, params)
+            model = _model_for(scene, None)
+            data = mujoco.MjData(model)
+            data.qpos[:] = state.qpos
+            data.qvel[:] = state.qvel
+            data.ctrl[:] = state.ctrl
+            set_object_hold(scene, data, False)
+            mujoco.mj_forward(model, data)
+            delta = np.zeros(6)
+            delta[:3] = np.linalg.solve(scene._kin.slide_axes, np.array([0.0, 0.0, params.height_m]))
+            n = round(params.lift_duration_s / model.opt.timestep)
+            m = round(params.hold_duration_s / model.opt.timestep)
+            ctrl, _ = _schedule(data.ctrl, scene.base_actuator_ids, state.base_target, delta, n, m, 1)
+            for row in ctrl:
+                data.ctrl[:] = row
+                mujoco.mj_step(model, data)
+            pos, quat = scene.object_pose(data)
+            assert np.array_equal(result.final_object_pose[0], pos), (hand, obj)
+            assert np.array_equal(result.final_object_pose[1], quat), (hand, obj)
+            assert result.sim_time_s == pytest.approx((n + m) * model.opt.timestep)

@@ -68,9 +68,23 @@ class WebSocketConnection:
                     pass
 
     # -- receiving ---------------------------------------------------------------------------------------------
-    def readable(self) -> bool:
-        """A message can be returned by :meth:`recv` without waiting for the network."""
-        return bool(self._pending)
+    def _read(self, timeout: float | None) -> list | None:
+        """Wait up to ``timeout`` s (None: forever) for bytes, feed them (or the end of the stream) to the protocol,
+        send what it answers (pongs, the reply to a close) and return the events it parsed; None on timeout."""
+        ready, _, _ = select.select([self._sock], [], [], timeout)
+        if not ready:
+            return None
+        try:
+            data = self._sock.recv(1 << 16)
+        except (ConnectionResetError, BrokenPipeError):
+            data = b""
+        if data:
+            self._protocol.receive_data(data)
+        else:
+            self._protocol.receive_eof()
+        events = self._protocol.events_received()
+        self._flush()
+        return events
 
     def recv(self, timeout: float | None = None) -> str | bytes:
         """The next message (``str`` for text, ``bytes`` for binary). Raises :class:`TimeoutError` when none came
@@ -82,23 +96,14 @@ class WebSocketConnection:
             left = None if deadline is None else deadline - time.monotonic()
             if left is not None and left <= 0:
                 raise TimeoutError("no message within the timeout")
-            ready, _, _ = select.select([self._sock], [], [], left)
-            if not ready:
-                continue
-            try:
-                data = self._sock.recv(1 << 16)
-            except (ConnectionResetError, BrokenPipeError):
-                data = b""
-            if data:
-                self._protocol.receive_data(data)
-            else:
-                self._protocol.receive_eof()
-            self._collect()
-            self._flush()  # pongs and the reply to a close frame
+            events = self._read(left)
+            if events is not None:
+                self._collect(events)
         return self._pending.pop(0)
 
-    def _collect(self, events: list | None = None) -> None:
-        for event in self._protocol.events_received() if events is None else events:
+    def _collect(self, events: list) -> None:
+        """Whole text / binary messages out of parsed ``events`` into the pending queue (fragments joined)."""
+        for event in events:
             if not isinstance(event, Frame):
                 continue
             if event.opcode in (Opcode.TEXT, Opcode.BINARY):
@@ -132,16 +137,10 @@ class WebSocketConnection:
                 self._flush()
             deadline = time.monotonic() + timeout
             while self._protocol.state is not State.CLOSED and time.monotonic() < deadline:
-                ready, _, _ = select.select([self._sock], [], [], max(0.0, deadline - time.monotonic()))
-                if not ready:
+                events = self._read(max(0.0, deadline - time.monotonic()))
+                if events is None:
                     break
-                data = self._sock.recv(1 << 16)
-                if data:
-                    self._protocol.receive_data(data)
-                else:
-                    self._protocol.receive_eof()
-                self._collect()
-                self._flush()
+                self._collect(events)
         except OSError:
             pass
         finally:
@@ -173,22 +172,15 @@ def connect(
                 raise TimeoutError(
                     f"no WebSocket handshake from {uri.host}:{uri.port} within {open_timeout} s"
                 )
-            ready, _, _ = select.select([sock], [], [], left)
-            if not ready:
+            events = conn._read(left)
+            if events is None:
                 continue
-            data = sock.recv(1 << 16)
-            if data:
-                protocol.receive_data(data)
-            else:
-                protocol.receive_eof()
-            events = protocol.events_received()
-            response = next((e for e in events if isinstance(e, Response)), None)
             if protocol.handshake_exc is not None:
                 raise HandshakeError(str(protocol.handshake_exc)) from None
-            if response is not None:
+            if any(isinstance(e, Response) for e in events):
                 conn._collect(events)  # frames that came in the same packet as the handshake response
                 return conn
-            if not data:
+            if protocol.state is State.CLOSED:
                 raise HandshakeError("the server closed the connection during the WebSocket handshake")
     except BaseException:
         sock.close()

@@ -12,7 +12,7 @@ current ``x``; when the new affine minimiser leaves the simplex, step back to it
 zero weight. In 6-D the corral holds at most 7 points, so each step solves an 8x8 linear system. When the origin is
 inside ``hull(W)`` the iteration ends with ``x`` ~ 0 (a full simplex around the origin): that is *not* a proof of
 strict interiority (the origin may sit on a facet); the caller decides with its exact test
-(:func:`server.grasp.closure.closure_of` runs the cutting-plane loop, seeded with that simplex).
+(:func:`server.grasp.closure.closure_of` then runs its cutting-plane loop).
 
 Public: :func:`nearest_point`, :class:`NearestPoint`.
 """
@@ -69,16 +69,16 @@ def _affine_minimiser(Q: np.ndarray) -> np.ndarray:
     return sol[:m]
 
 
-def nearest_point(points: np.ndarray, tol: float = 1e-12, start: int | None = None) -> NearestPoint:
+def nearest_point(points: np.ndarray, tol: float = 1e-12) -> NearestPoint:
     """The point of the convex hull of ``points`` ``(k, d)`` (float64, finite, ``k >= 1``) nearest the origin.
 
-    ``tol``: relative optimality tolerance, Wolfe's test ``|x|^2 - min_k x . p_k <= tol * max_k |p_k|^2``.
-    ``start``: index of the first corral point (default: the point nearest the origin).
+    ``tol``: relative optimality tolerance, Wolfe's test ``|x|^2 - min_k x . p_k <= tol * max_k |p_k|^2``. The
+    corral starts at the point nearest the origin.
     """
     P = points
     sq = np.einsum("ij,ij->i", P, P)
     scale = float(sq.max())
-    first = int(np.argmin(sq)) if start is None else int(start)
+    first = int(np.argmin(sq))
     corral = [first]
     weights = np.ones(1)
     x = P[first].copy()

@@ -106,25 +106,25 @@ def evaluate(
 
 
 def _check_seeds(seeds: object | None) -> np.ndarray | None:
-    if seeds is None:
-        return None
-    S = np.asarray(seeds, dtype=np.float64)
-    if S.ndim != 2 or S.shape[1] != 6:
-        raise GraspInputError(f"seeds must be (s, 6) wrenches, got shape {S.shape}", code="shape")
-    if not np.all(np.isfinite(S)):
-        raise GraspInputError("seeds contain NaN or infinite values", code="nan")
-    return S
+    return _optional_wrenches(
+        seeds, "seeds", "(s, 6) wrenches", lambda shape: len(shape) == 2 and shape[1] == 6
+    )
 
 
 def _check_hint(hint: object | None) -> np.ndarray | None:
-    if hint is None:
+    return _optional_wrenches(hint, "hint", "a 6-vector wrench direction", lambda shape: shape == (6,))
+
+
+def _optional_wrenches(value: object | None, name: str, expected: str, shape_ok: Any) -> np.ndarray | None:
+    """``value`` as a finite float64 array whose shape passes ``shape_ok`` (None stays None)."""
+    if value is None:
         return None
-    u = np.asarray(hint, dtype=np.float64)
-    if u.shape != (6,):
-        raise GraspInputError(f"hint must be a 6-vector wrench direction, got shape {u.shape}", code="shape")
-    if not np.all(np.isfinite(u)):
-        raise GraspInputError("hint contains NaN or infinite values", code="nan")
-    return u
+    arr = np.asarray(value, dtype=np.float64)
+    if not shape_ok(arr.shape):
+        raise GraspInputError(f"{name} must be {expected}, got shape {arr.shape}", code="shape")
+    if not np.all(np.isfinite(arr)):
+        raise GraspInputError(f"{name} contains NaN or infinite values", code="nan")
+    return arr
 
 
 def evaluate_contacts(

@@ -295,11 +295,10 @@ class _LiftRun:
         total = n_lift + n_hold
         scratch = self.scratch
         spec = _STATE_SPEC
-        x = np.empty(mujoco.mj_stateSize(model, spec))
-        mujoco.mj_getState(model, data, x, spec)
+        last = np.empty(mujoco.mj_stateSize(model, spec))  # the state after the last step run
+        mujoco.mj_getState(model, data, last, spec)
+        before_last = last.copy()  # the state that step started from (its kinematics: what the checks read)
         warm = data.qacc_warmstart.copy()
-        before_last = x.copy()  # the state the last step started from (its kinematics: what the checks read)
-        last = x.copy()
         max_tr = 0.0
         gap = math.inf  # no "falling away" before two checks have measured the gap
         fallen = False
@@ -335,12 +334,11 @@ class _LiftRun:
                 done += n
         # the end state as step-by-step stepping leaves ``data``: positions after the last step, kinematics and
         # contacts of the state it started from
+        mujoco.mj_setState(model, scratch, last, spec)  # positions after the last step
+        finite = bool(np.all(np.isfinite(scratch.qpos)))
         mujoco.mj_setState(model, data, before_last, spec)
         mujoco.mj_forward(model, data)
-        end_qpos = last[1 : 1 + model.nq]
-        steps_run = done
         R1, p1 = _relative_pose(scene, data)
-        finite = bool(np.all(np.isfinite(end_qpos)))
         translation = float(np.linalg.norm(p1 - p0)) if finite else float("inf")
         rotation = _rotation_angle_deg(R0, R1) if finite else float("inf")
         reasons = []
@@ -349,7 +347,7 @@ class _LiftRun:
         if fallen:
             reasons.append(
                 f"object fell out of the hand ({gap * 100:.1f} cm below the palm after "
-                f"{(n_settle + steps_run) * dt:.2f} s: it cannot come back)"
+                f"{(n_settle + done) * dt:.2f} s: it cannot come back)"
             )
         if translation >= params.max_translation_m:
             reasons.append(
@@ -368,7 +366,7 @@ class _LiftRun:
             max_translation_m=max_tr,
             lifted_m=float(data.xipos[scene.object_body_id][2] - com0[2]),
             n_contacts_end=len(contacts),
-            sim_time_s=(n_settle + steps_run) * dt,
+            sim_time_s=(n_settle + done) * dt,
             wall_time_s=time.perf_counter() - t0,
             reason="; ".join(reasons),
             final_object_pose=scene.object_pose(data),

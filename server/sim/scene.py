@@ -247,14 +247,14 @@ def intrinsic_xyz_angles(R: np.ndarray) -> np.ndarray:
     closed form: this runs for every stream frame, where ``Rotation.from_matrix`` cost ~0.15 ms. ``b`` in
     [-pi/2, pi/2]; at gimbal lock (``|b| = pi/2``) ``c = 0``, as scipy does."""
     sb = min(1.0, max(-1.0, float(R[0, 2])))
-    b = math.asin(sb)
     cb = math.hypot(float(R[0, 0]), float(R[0, 1]))
     if cb > 1e-9:
         a = math.atan2(-float(R[1, 2]), float(R[2, 2]))
-        c = math.atan2(-float(R[0, 1]), float(R[0, 0]))
         b = math.atan2(sb, cb)
+        c = math.atan2(-float(R[0, 1]), float(R[0, 0]))
     else:
         a = math.atan2(math.copysign(1.0, sb) * float(R[1, 0]), float(R[1, 1]))
+        b = math.asin(sb)
         c = 0.0
     return np.array([a, b, c])
 

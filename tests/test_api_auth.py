@@ -61,6 +61,7 @@ ROUTES = [
     Route("health", "GET", lambda c: "/api/health", None),
     Route("openapi", "GET", lambda c: "/openapi.json", None),
     Route("me", "GET", lambda c: "/api/me", "annotator"),
+    Route("me.viewer_code", "POST", lambda c: "/api/me/viewer-code", "annotator"),
     Route("users.list", "GET", lambda c: "/api/users", "admin"),
     Route(
         "users.create",

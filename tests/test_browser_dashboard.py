@@ -78,3 +78,46 @@ def test_dashboard_counts_sessions_and_exports(studio):
             assert not errors, errors
         finally:
             browser.close()
+
+
+def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
+    """Dashboard -> *Viewer sign-in code* -> typed into the viewer: the tab is signed in as that user, the token is
+    nowhere on the viewer's page, and the code does not work a second time."""
+    from browser_fixtures import gui_row, viewer_client
+    from playwright.sync_api import sync_playwright
+
+    token = create_user(studio, "vera", "reviewer")
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            dash = browser.new_page(viewport={"width": 1280, "height": 900})
+            dash.goto(studio.url + "/")
+            dash.fill("#token", token)
+            dash.click("#signin-button")
+            dash.locator("#signed-in-as").wait_for(timeout=15_000)
+            dash.click("#viewer-code")
+            dash.locator("#viewer-code-value").wait_for(timeout=15_000)
+            code = dash.locator("#viewer-code-value").inner_text().strip()
+            assert len(code) == 9 and code[4] == "-", code
+            assert "works once" in dash.locator("#viewer-code-result").inner_text()
+
+            viewer = browser.new_page(viewport={"width": 1280, "height": 860})
+            viewer.goto(studio.viewer_url)
+            box = gui_row(viewer, "API token").locator("input")
+            box.fill(code, timeout=90_000)
+            viewer.get_by_role("button", name="Sign in", exact=True).click()
+            viewer.get_by_text("Signed in as").wait_for(timeout=15_000)
+            assert "vera" in viewer.get_by_text("Signed in as").inner_text()
+            assert box.input_value() == ""
+            assert token not in viewer.content(), "the token must never reach the viewer's page"
+            assert viewer_client(studio).token == token  # the tab acts with vera's token from now on
+            viewer.screenshot(path=artifact("viewer_signed_in_by_code.png"))
+
+            again = browser.new_page(viewport={"width": 1280, "height": 860})
+            again.goto(studio.viewer_url)
+            gui_row(again, "API token").locator("input").fill(code, timeout=90_000)
+            again.get_by_role("button", name="Sign in", exact=True).click()
+            again.get_by_text("unknown, used or expired").first.wait_for(timeout=15_000)
+            assert again.get_by_text("Not signed in.").count() == 1
+        finally:
+            browser.close()

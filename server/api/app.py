@@ -7,7 +7,8 @@ settings)`` exists (viser serves its own port from its own thread). On shutdown 
 
 ``app.state``: ``settings``, ``engine``, ``sessions`` (:class:`server.api.sessions.SessionRegistry`), ``startup``
 (:class:`server.api.core.StartupReport`), ``admin_token`` (the first admin's token on a fresh database, else None),
-``viewer`` (what ``start_viewer`` returned) and ``viewer_url``, ``export_threads``.
+``viewer`` (what ``start_viewer`` returned) and ``viewer_url``, ``export_threads``, ``signin_codes`` (the viewer's
+one-time sign-in codes, :class:`server.api.signin_codes.SignInCodes`).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from server import __version__
 from server.api import errors
 from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.sessions import SessionRegistry
+from server.api.signin_codes import SignInCodes
 from server.core.config import Settings, get_settings
 
 API_DESCRIPTION = """UFG Studio: annotate functional dexterous grasps for many robot hands (UniFucGrasp: K2J -> JAM ->
@@ -79,6 +81,7 @@ def create_app(
         app.state.admin_token = report.admin_token
         app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
         app.state.export_threads = {}
+        app.state.signin_codes = SignInCodes()
         app.state.viewer = None
         app.state.viewer_url = None
         if start_viewer:

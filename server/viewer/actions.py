@@ -10,7 +10,7 @@ All functions take ``app_state`` (the FastAPI ``app.state``: ``engine``, ``sessi
 ``server.errors.UserError`` subclasses (``AuthError``, ``ForbiddenError``, ``NotFoundError``, ``ConflictError``)
 with a message the viewer shows as it is.
 
-Public: :func:`signed_in`, :func:`start_session`, :func:`stop_session`, :func:`my_live_sessions`, :func:`capture`,
+Public: :func:`signed_in`, :func:`redeem`, :func:`start_session`, :func:`stop_session`, :func:`my_live_sessions`, :func:`capture`,
 :func:`review`, :func:`session_captures`, :func:`pending_grasps`, :func:`grasp_record`, :func:`hand_choices`,
 :func:`object_choices`, :func:`calibration_choices`.
 """
@@ -36,6 +36,19 @@ def signed_in(app_state: Any, token: str | None) -> Any:
     from server.api.deps import user_for_token
 
     return user_for_token(app_state.engine, token)
+
+
+def redeem(app_state: Any, text: str) -> str:
+    """What the sign-in box holds -> the API token to keep: a one-time sign-in code from the dashboard
+    (``POST /api/me/viewer-code``, :mod:`server.api.signin_codes`) is exchanged for the token that asked for it
+    (``AuthError`` when unknown, used or expired); anything else is taken as the token itself."""
+    from server.api.signin_codes import looks_like_code
+
+    text = (text or "").strip()
+    codes = getattr(app_state, "signin_codes", None)
+    if codes is not None and looks_like_code(text):
+        return codes.redeem(text)
+    return text
 
 
 def hand_choices() -> list[str]:

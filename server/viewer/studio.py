@@ -106,10 +106,16 @@ class StudioClient:
         gui.add_markdown("**UFG Studio** · functional grasps for robot hands")
 
         with gui.add_folder("Sign in"):
-            self.token_box = gui.add_text("API token", "", hint="paste the token from `ufg users ...` or your admin")
+            self.token_box = gui.add_text(
+                "API token", "", hint="your API token, or a one-time sign-in code from the dashboard (ABCD-EFGH)"
+            )
             self.sign_in_button = gui.add_button("Sign in")
             self.sign_out_button = gui.add_button("Sign out", visible=False)
             self.user_text = gui.add_markdown("Not signed in.")
+            self.code_help = gui.add_markdown(
+                "This box shows what you type. Rather than your token, type a one-time **sign-in code**: "
+                "dashboard → *Viewer sign-in code* (valid 2 minutes, once)."
+            )
 
         with gui.add_folder("Session"):
             hands = actions.hand_choices()
@@ -209,13 +215,15 @@ class StudioClient:
 
     # -- sign in --------------------------------------------------------------------------------------------------
     def sign_in(self, token: str | None = None) -> None:
-        token = (token if token is not None else self.token_box.value).strip()
+        typed = token if token is not None else self.token_box.value
+        self.token_box.value = ""  # a failed sign-in must not leave a token on screen either
+        token = actions.redeem(self.app_state, typed)
         user = actions.signed_in(self.app_state, token)
         self.token, self.user = token, user
-        self.token_box.value = ""
         self.user_text.content = f"Signed in as **{user.name}** ({user.role})."
         self.sign_in_button.visible = False
         self.sign_out_button.visible = True
+        self.code_help.visible = False
         self._refresh_attach()
 
     def sign_out(self) -> None:
@@ -228,6 +236,7 @@ class StudioClient:
         self.user_text.content = "Not signed in."
         self.sign_in_button.visible = True
         self.sign_out_button.visible = False
+        self.code_help.visible = True
 
     def _refresh_calibrations(self) -> None:
         self.calibration_box.options = actions.calibration_choices(self.hand_box.value)

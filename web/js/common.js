@@ -54,8 +54,11 @@ const ufg = {
       }
       if (me) {
         box.innerHTML = `<span id="signed-in-as">Signed in as <b>${this.escape(me.name)}</b> (${this.escape(me.role)})</span>
+          <button class="secondary" id="viewer-code" title="a one-time code to sign the 3-D viewer in without typing your token there">Viewer sign-in code</button>
+          <span id="viewer-code-result"></span>
           <button class="secondary" id="signout">Sign out</button>`;
         this.el("signout").onclick = () => { this.setToken(""); render(); };
+        this.el("viewer-code").onclick = () => this.showViewerCode();
       } else {
         box.innerHTML = `<input id="token" type="password" placeholder="API token" size="28" autocomplete="off">
           <button id="signin-button">Sign in</button> <span id="signin-error" class="error"></span>`;
@@ -68,6 +71,17 @@ const ufg = {
       if (onChange) onChange(me);
     };
     await render();
+  },
+
+  // A one-time sign-in code for the 3-D viewer (POST /api/me/viewer-code): viser's text boxes show what is typed,
+  // so the viewer takes this short-lived code instead of the token.
+  async showViewerCode() {
+    const out = this.el("viewer-code-result");
+    try {
+      const r = await this.api("/api/me/viewer-code", { method: "POST" });
+      const minutes = Math.round(r.expires_in_s / 60);
+      out.innerHTML = `<code id="viewer-code-value">${this.escape(r.code)}</code> · type it in the 3-D viewer's sign-in box within ${minutes} min (works once)`;
+    } catch (e) { out.textContent = e.message; }
   },
 };
 window.ufg = ufg;

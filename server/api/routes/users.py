@@ -1,4 +1,4 @@
-"""Users and tokens (admin), and ``GET /api/me`` (anyone signed in)."""
+"""Users and tokens (admin); ``GET /api/me`` and ``POST /api/me/viewer-code`` (anyone signed in)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Request
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import ApiToken, User
-from server.api.deps import CurrentUser, admin, current_user
+from server.api.deps import CurrentUser, admin, bearer_token, current_user
 from server.api.schemas import UserCreate, UserUpdate
 from server.api.views import token_view, user_view
 
@@ -20,6 +20,16 @@ router = APIRouter(tags=["users"])
 @router.get("/api/me")
 def me(user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
     return {"id": user.id, "name": user.name, "role": user.role}
+
+
+@router.post("/api/me/viewer-code", status_code=201)
+def viewer_code(request: Request, user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
+    """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.api.signin_codes`): the
+    token itself is never typed into the viewer, whose text boxes show what is typed."""
+    codes = request.app.state.signin_codes
+    code = codes.issue(bearer_token(request) or "")
+    return {"code": code, "expires_in_s": codes.ttl_s, "user": user.name,
+            "viewer_url": getattr(request.app.state, "viewer_url", None)}
 
 
 @router.get("/api/users")

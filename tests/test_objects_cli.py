@@ -45,9 +45,10 @@ def test_import_check_remove_cycle(ufg_env, tmp_path, capsys):
     trimesh.creation.box(extents=(80.0, 60.0, 120.0)).export(path)  # millimetres
     code, _, err = _run(capsys, "objects", "import", str(path), "--category", "other")
     assert code == 2 and "--scale 0.001" in err
-    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
-                        "--mass", "0.5", "--json")
-    stored = json.loads(out)
+    code, out, err = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
+                          "--mass", "0.5", "--json")
+    stored = json.loads(out)  # progress goes to stderr: stdout stays one JSON document
+    assert "convex decomposition with CoACD" in err and "convex parts" in err
     assert code == 0 and stored["name"] == "crate" and stored["settle"]["at_rest"]
     assert np.allclose(stored["size"], [0.08, 0.06, 0.12]) and stored["mass"] == 0.5
     assert stored["repair"]["watertight"] and stored["mass_source"] == "mesh"

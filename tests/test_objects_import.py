@@ -87,9 +87,14 @@ def test_ycb_hammer_via_coacd_is_cached(ufg_env):
     stl = require_shared("objects", "ycb_knife_hammer", "048_hammer", "nontextured.stl")
     params = FAST
     t0 = time.perf_counter()
-    first = import_object(stl, "other", decomposition=params)
+    said: list[str] = []
+    first = import_object(stl, "other", decomposition=params, progress=said.append)
     t_first = time.perf_counter() - t0
     assert first.collision_source == "coacd"
+    # each stage is announced (a first decomposition of a big mesh can take minutes)
+    assert said[0].startswith("reading nontextured.stl") and any("with CoACD" in m for m in said)
+    assert said[-1].strip().startswith(f"{len(first.description.collision_parts)} convex parts in ")
+    assert said[-1].endswith("s (cached for next time)")
     obj = first.description
     assert 1 <= len(obj.collision_parts) <= 6
     parts = [trimesh.load(p, force="mesh") for p in obj.collision_parts]
@@ -99,8 +104,10 @@ def test_ycb_hammer_via_coacd_is_cached(ufg_env):
     hi = np.max([p.bounds[1] for p in parts], axis=0)
     assert np.allclose(lo, obj.bounds[0], atol=0.01) and np.allclose(hi, obj.bounds[1], atol=0.01)
     _assert_stored_and_settles(obj, len(parts))
-    second = import_object(stl, "other", name="hammer_again", decomposition=params)
+    said.clear()
+    second = import_object(stl, "other", name="hammer_again", decomposition=params, progress=said.append)
     assert second.collision_source == "coacd-cache"
+    assert said[-1].strip().endswith("convex parts from the cache")
     assert len(second.description.collision_parts) == len(parts)
     assert list((ufg_env / "cache" / "coacd").glob("*.npz")), "decompositions are cached under settings.cache_dir"
     assert t_first < 30

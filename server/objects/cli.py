@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from server.errors import UserError
@@ -135,6 +136,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         args.path, args.category, name=args.name, scale=args.scale, mass=args.mass,
         density=DEFAULT_DENSITY if args.density is None else args.density, collision=args.collision,
         force=args.force, decomposition=params, description=args.description,
+        progress=lambda message: print(message, file=sys.stderr, flush=True),
     )
     obj = result.description
     settle = settle_on_plane(obj)

@@ -18,6 +18,8 @@ import hashlib
 import os
 import secrets
 import shutil
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -140,13 +142,17 @@ def import_object(
     force: bool = False,
     decomposition: DecompositionParams | None = None,
     description: str = "",
+    progress: Callable[[str], None] | None = None,
 ) -> ImportResult:
     """Import the mesh or MJCF file ``path`` as object ``name`` (default from the file name) of ``category``.
 
     ``scale``: metres per file unit. ``mass`` kg (default: the MJCF body's mass, else ``density`` kg/m^3 times the
     volume). ``collision``: a mesh file whose objects/components are the convex collision parts (skips CoACD).
-    ``force``: replace an imported object of the same name. Raises an :class:`ObjectError` subclass, storing nothing.
+    ``force``: replace an imported object of the same name. ``progress``: called with one line per stage (the CLI
+    prints them: a first CoACD decomposition takes seconds to minutes). Raises an :class:`ObjectError` subclass,
+    storing nothing.
     """
+    say = progress or (lambda _message: None)
     src = check_file(Path(path))
     kind = file_kind(src)
     category = normalize_category(category)
@@ -156,6 +162,7 @@ def import_object(
     if mass is not None and (not np.isfinite(mass) or mass <= 0):
         raise ObjectError(f"--mass must be > 0 kg, got {mass}", code="bad_mass")
 
+    say(f"reading {src.name} ({src.stat().st_size / 1e6:.1f} MB)")
     if kind == "mesh":
         loaded = SourceGeometry(load_mesh(src), None, None, "mesh", [])
     elif kind == "urdf":
@@ -174,7 +181,12 @@ def import_object(
         parts = _convex_parts(loaded.parts, notes)
         collision_source = loaded.kind
     else:
+        say(f"convex decomposition with CoACD ({len(visual.faces)} faces, threshold {params.threshold:g}; "
+            "a mesh seen before comes from the cache)")
+        started = time.perf_counter()
         pieces, cached = convex_decomposition(visual, params)
+        say(f"  {len(pieces)} convex parts " + ("from the cache" if cached else
+                                                 f"in {time.perf_counter() - started:.1f} s (cached for next time)"))
         parts = pieces
         collision_source = "coacd-cache" if cached else "coacd"
         notes.append(f"convex decomposition (CoACD, threshold {params.threshold:g}): {len(parts)} parts"

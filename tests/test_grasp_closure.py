@@ -73,3 +73,39 @@ def test_row_order_and_duplicates_do_not_change_the_answer():
         shuffled = np.vstack([W, W[:7]])[rng.permutation(W.shape[0] + 7)]
         again = hull_closure(shuffled)
         assert again.force_closure and again.epsilon == pytest.approx(base.epsilon, abs=1e-12)
+
+
+def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
+    """When round-off breaks a Q0 hull (qhull QH6115, concave ridges) the loop builds that set's later subsets with
+    Qx at once instead of failing Q0 again on each (a failed build costs as much as a good one); a flat subset is
+    still completed first. Answers stay the plain hull's."""
+    from scipy.spatial import QhullError
+
+    import server.grasp.closure as closure
+
+    builds: list[tuple[bytes, str]] = []
+    real = closure._qhull_facets
+
+    def logged(points, options):
+        try:
+            out = real(points, options)
+        except QhullError as exc:
+            builds.append((options, "flat" if closure._flat_input(exc) else "round-off"))
+            raise
+        builds.append((options, "ok"))
+        return out
+
+    monkeypatch.setattr(closure, "_qhull_facets", logged)
+    seen = {"round-off": 0, "flat": 0}
+    for _, _, W in random_wrench_sets(2026, 400, (3, 5, 8, 10)):
+        builds.clear()
+        ours = closure.hull_closure(W)
+        ref = plain_hull_closure(W)
+        assert ours.force_closure == ref.force_closure and abs(ours.epsilon - ref.epsilon) <= 1e-9
+        failures = [i for i, (_, what) in enumerate(builds) if what == "round-off"]
+        for what in ("round-off", "flat"):
+            seen[what] += any(w == what for _, w in builds)
+        if failures:
+            after = builds[failures[0] + 1 :]
+            assert all(opt != b"Q0" for opt, _ in after), builds
+    assert seen["round-off"] >= 3 and seen["flat"] >= 1, seen  # both paths were exercised

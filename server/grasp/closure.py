@@ -15,7 +15,8 @@ Two exact implementations:
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
   support directions reject most open grasps before any hull is built. Subsets are built with qhull's cheapest
-  options (``Q0``: no merging; ``Qx`` if that fails). When qhull finds ``S`` flat, ``S`` is completed along the
+  options (``Q0``: no merging); when round-off breaks a ``Q0`` hull, ``Qx`` (merging) builds the rest of that
+  set's subsets, and only a flat subset is completed first. When qhull finds ``S`` flat, ``S`` is completed along the
   missing directions, or ``W`` itself is proven flat (rank < 6: no force closure). qhull is never joggled
   (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. When a ``hint`` (the previous frame's
   separating direction) fails, the set is probably still open: the hull's point nearest the origin
@@ -28,6 +29,7 @@ Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plai
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -243,20 +245,27 @@ def closure_of(
     if np.count_nonzero(chosen) < 7:
         chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
     completed = False
+    options = b"Q0"
     for _ in range(W.shape[0] + 1):
         try:
-            normals, offsets = _qhull_facets(W[chosen], b"Q0")
-        except QhullError:
-            if not completed:
+            normals, offsets = _qhull_facets(W[chosen], options)
+        except QhullError as exc:
+            if not completed and _flat_input(exc):
                 # Seed (or W itself) not full-dimensional: complete it once, or prove W flat.
                 completed = True
                 flat = _complete_affinely(W, chosen, closure_tol)
                 if flat is not None:
                     return ClosureResult(False, 0.0, flat, "rank")
                 continue
-            try:
-                normals, offsets = _qhull_facets(W[chosen], b"Qx")
-            except QhullError:
+            # Round-off broke Q0's topology (concave ridges): merge facets (Qx) for the rest of this set, whose
+            # larger subsets would fail the same way (each failed build costs as much as a good one).
+            built = False
+            if options != b"Qx":
+                options = b"Qx"
+                with contextlib.suppress(QhullError):
+                    normals, offsets = _qhull_facets(W[chosen], options)
+                    built = True
+            if not built:
                 try:  # near-duplicate wrenches ("dupridge"): allow qhull's wide merges (exact facets, no joggle)
                     normals, offsets = _qhull_facets(W[chosen], b"Q12")
                 except QhullError:
@@ -295,6 +304,16 @@ def closure_of(
     return ClosureResult(
         result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"
     )
+
+
+_FLAT_ERRORS = ("QH6154", "QH6214")
+"""qhull's errors for input that is not full-dimensional (initial simplex flat; not enough points): the other errors
+under ``Q0`` are round-off in the topology (e.g. ``QH6115`` concave ridges), which merging (``Qx``) repairs."""
+
+
+def _flat_input(exc: QhullError) -> bool:
+    message = str(exc)
+    return any(code in message for code in _FLAT_ERRORS)
 
 
 def _separating_direction(W: np.ndarray, closure_tol: float) -> np.ndarray | None:

@@ -81,7 +81,7 @@ def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
     still completed first. Answers stay the plain hull's."""
     from scipy.spatial import QhullError
 
-    import server.grasp.closure as closure
+    from server.grasp import closure
 
     builds: list[tuple[bytes, str]] = []
     real = closure._qhull_facets

@@ -65,7 +65,10 @@ def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys)
         ]
     )
     assert code == 0
-    summary = _json_out(capsys)
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)  # the progress bar is on stderr: stdout is the one summary line
+    assert "replay" in captured.err and "300/300" in captured.err
+    assert f"{summary['frames_in_force_closure']} in force closure" in captured.err
     assert summary["frames"] == 300 and summary["valid_frames"] == 300
     assert summary["frames_in_contact"] > 0 and summary["frames_in_force_closure"] > 0
     lines = [json.loads(line) for line in out.read_text().splitlines()]

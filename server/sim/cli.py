@@ -51,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     r.add_argument("--no-contacts", action="store_true", help="leave the per-contact lists out of --out")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
+    r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     r.set_defaults(func=cmd_replay)
 
     g = sub.add_parser("grasp", help="run a scripted power grasp, judge force closure and the lift test")
@@ -150,6 +151,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
             pipe.anchor(*first, scale=args.scale)
     out = args.out.open("w", encoding="utf-8") if args.out else None
     results = []
+    bar, closed = None, 0
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        # stderr: stdout keeps only the summary (one JSON line with --json)
+        bar = tqdm(total=len(frames), unit="frame", file=sys.stderr, desc="replay", mininterval=0.5)
     t0 = time.perf_counter()
     try:
         for i, kp in enumerate(frames):
@@ -161,7 +168,13 @@ def cmd_replay(args: argparse.Namespace) -> int:
             results.append(res)
             if out is not None:
                 out.write(json.dumps(res.to_dict(with_contacts=not args.no_contacts)) + "\n")
+            if bar is not None:
+                closed += bool(res.ok and res.force_closure)
+                bar.set_postfix_str(f"{closed} in force closure", refresh=False)
+                bar.update(1)
     finally:
+        if bar is not None:
+            bar.close()
         if out is not None:
             out.close()
     summary = summarize(results, time.perf_counter() - t0)

@@ -108,10 +108,14 @@ def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
             viewer.get_by_role("button", name="Sign in", exact=True).click()
             viewer.get_by_text("Signed in as").wait_for(timeout=15_000)
             assert "vera" in viewer.get_by_text("Signed in as").inner_text()
-            assert box.input_value() == ""
+            assert not box.is_visible(), "signed in: the sign-in box is put away"
             assert token not in viewer.content(), "the token must never reach the viewer's page"
             assert viewer_client(studio).token == token  # the tab acts with vera's token from now on
             viewer.screenshot(path=artifact("viewer_signed_in_by_code.png"))
+            viewer.get_by_role("button", name="Sign out", exact=True).click()
+            viewer.get_by_text("Not signed in.").wait_for(timeout=10_000)
+            box.wait_for(state="visible", timeout=10_000)
+            assert box.input_value() == ""
 
             again = browser.new_page(viewport={"width": 1280, "height": 860})
             again.goto(studio.viewer_url)

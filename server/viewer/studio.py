@@ -223,7 +223,7 @@ class StudioClient:
         self.user_text.content = f"Signed in as **{user.name}** ({user.role})."
         self.sign_in_button.visible = False
         self.sign_out_button.visible = True
-        self.code_help.visible = False
+        self.code_help.visible = self.token_box.visible = False
         self._refresh_attach()
 
     def sign_out(self) -> None:
@@ -236,7 +236,7 @@ class StudioClient:
         self.user_text.content = "Not signed in."
         self.sign_in_button.visible = True
         self.sign_out_button.visible = False
-        self.code_help.visible = True
+        self.code_help.visible = self.token_box.visible = True
 
     def _refresh_calibrations(self) -> None:
         self.calibration_box.options = actions.calibration_choices(self.hand_box.value)

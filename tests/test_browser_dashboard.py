@@ -99,7 +99,8 @@ def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
             dash.locator("#viewer-code-value").wait_for(timeout=15_000)
             code = dash.locator("#viewer-code-value").inner_text().strip()
             assert len(code) == 9 and code[4] == "-", code
-            assert "works once" in dash.locator("#viewer-code-result").inner_text()
+            assert dash.locator("#viewer-code-result").inner_text().endswith("2 min, once")
+            dash.screenshot(path=artifact("dashboard_viewer_code.png"))
 
             viewer = browser.new_page(viewport={"width": 1280, "height": 860})
             viewer.goto(studio.viewer_url)

@@ -80,7 +80,7 @@ const ufg = {
     try {
       const r = await this.api("/api/me/viewer-code", { method: "POST" });
       const minutes = Math.round(r.expires_in_s / 60);
-      out.innerHTML = `<code id="viewer-code-value">${this.escape(r.code)}</code> · type it in the 3-D viewer's sign-in box within ${minutes} min (works once)`;
+      out.innerHTML = `<code id="viewer-code-value" title="type it in the 3-D viewer's sign-in box">${this.escape(r.code)}</code> <span class="muted">${minutes} min, once</span>`;
     } catch (e) { out.textContent = e.message; }
   },
 };

@@ -101,6 +101,8 @@ def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
             assert len(code) == 9 and code[4] == "-", code
             assert dash.locator("#viewer-code-result").inner_text().endswith("2 min, once")
             dash.screenshot(path=artifact("dashboard_viewer_code.png"))
+            dash.set_viewport_size({"width": 640, "height": 900})  # a narrow window: the header wraps, no sideways scroll
+            assert dash.evaluate("document.documentElement.scrollWidth") <= 640
 
             viewer = browser.new_page(viewport={"width": 1280, "height": 860})
             viewer.goto(studio.viewer_url)

@@ -70,8 +70,7 @@ class SignInCodes:
         with self._lock:
             self._purge()
             while True:
-                raw = "".join(secrets.choice(ALPHABET) for _ in range(8))
-                code = f"{raw[:4]}-{raw[4:]}"
+                code = _normalise("".join(secrets.choice(ALPHABET) for _ in range(8)))
                 if code not in self._codes:
                     break
             self._codes[code] = (token, self._clock() + self.ttl_s)

@@ -4,6 +4,8 @@
   ``<UFG_DATA_DIR>/ufg.sqlite3``); ``ufg db downgrade [--revision -1]``; ``ufg db current``; ``ufg db history``;
   ``ufg db create-user NAME --role admin|reviewer|annotator`` (prints the API token once); ``ufg db check-files``
   (verifies every stored file's SHA-256).
+- ``ufg db backup DEST [--with-exports]`` (a consistent copy while the server runs), ``ufg db check-backup SRC``,
+  ``ufg db restore SRC [--force]`` (``annotation_db.backup``).
 - ``ufg export --hand H [--category C] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
   --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
 - ``ufg import dexfuncgrasp DIR [--hand shadow]``.
@@ -14,6 +16,7 @@ Every command takes ``--db URL`` to override the settings.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -51,6 +54,31 @@ def register(subparsers) -> None:
     p = dbsub.add_parser("check-files", help="verify the SHA-256 of every file in the file store")
     _add_db_option(p)
     p.set_defaults(func=cmd_check_files)
+    p = dbsub.add_parser(
+        "backup", help="copy the database and the data folder's stores into a new folder (safe while serving)"
+    )
+    p.add_argument("dest", type=Path, help="a new (or empty) folder outside the data folder")
+    p.add_argument("--with-exports", action="store_true", help="also copy the data folder's exports/")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.add_argument("--json", action="store_true", help="print the manifest as JSON")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_backup)
+    p = dbsub.add_parser("check-backup", help="re-hash a backup's files against its manifest")
+    p.add_argument("src", type=Path)
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    p.set_defaults(func=cmd_check_backup)
+    p = dbsub.add_parser(
+        "restore", help="restore a backup into an empty data folder and database (stop the server first)"
+    )
+    p.add_argument("src", type=Path)
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="the target holds data: move it into <data>/replaced-<time>/ first",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_restore)
     p = dbsub.add_parser("create-user", help="add a user and print their first API token")
     p.add_argument("name")
     p.add_argument("--role", required=True, choices=("admin", "reviewer", "annotator"))
@@ -152,6 +180,90 @@ def cmd_check_files(args: argparse.Namespace) -> int:
             code="checksum",
         )
     print(f"all stored files match their SHA-256 ({store.root})")
+    return 0
+
+
+@contextlib.contextmanager
+def _byte_progress(enabled: bool, desc: str):
+    """A progress callback ``(done, total, what)`` drawing a tqdm bar in bytes on stderr from the first byte on
+    (None when disabled), so a command refused before any copying prints only its error."""
+    if not enabled:
+        yield None
+        return
+    bars = []
+
+    def update(done: int, total: int, _what: str) -> None:
+        if not bars:
+            from tqdm import tqdm
+
+            bars.append(tqdm(total=total, unit="B", unit_scale=True, file=sys.stderr, desc=desc, leave=False))
+        bar = bars[0]
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        yield update
+    finally:
+        for bar in bars:
+            bar.close()
+
+
+def _summary(manifest: dict) -> str:
+    counts = manifest["counts"]
+    by_status = ", ".join(f"{n} {s}" for s, n in sorted(counts["grasps"].items())) or "none"
+    stores = manifest.get("stores", {})
+    n_files = sum(v["files"] for v in stores.values())
+    n_bytes = sum(v["bytes"] for v in stores.values())
+    return (
+        f"{counts['grasps_total']} grasps ({by_status}), {counts['users']} users, {counts['hands']} hands, "
+        f"{counts['objects']} objects; {n_files} store files ({n_bytes / 1e6:.1f} MB); "
+        f"{manifest['database']['kind']} at schema {manifest['database']['revision']}, "
+        f"taken {manifest['created_at']}"
+    )
+
+
+def cmd_backup(args: argparse.Namespace) -> int:
+    from annotation_db.backup import backup
+    from server.core.config import get_settings
+
+    engine = _engine(args)
+    with _byte_progress(not args.no_progress, "backup") as progress:
+        manifest = backup(
+            engine,
+            get_settings().resolved_data_dir,
+            args.dest,
+            with_exports=args.with_exports,
+            progress=progress,
+        )
+    if args.json:
+        print(json.dumps(manifest, indent=2, sort_keys=True))
+    else:
+        print(f"backup of {_summary(manifest)} -> {args.dest.expanduser().resolve()}")
+    return 0
+
+
+def cmd_check_backup(args: argparse.Namespace) -> int:
+    from annotation_db.backup import check_backup
+
+    with _byte_progress(not args.no_progress, "check") as progress:
+        manifest = check_backup(args.src, progress=progress)
+    print(f"backup intact: {_summary(manifest)} ({len(manifest['sha256'])} files re-hashed)")
+    return 0
+
+
+def cmd_restore(args: argparse.Namespace) -> int:
+    from annotation_db.backup import restore
+    from annotation_db.migrate import head_revision
+    from server.core.config import get_settings
+
+    engine = _engine(args)
+    with _byte_progress(not args.no_progress, "restore") as progress:
+        manifest = restore(
+            args.src, engine, get_settings().resolved_data_dir, force=args.force, progress=progress
+        )
+    print(f"restored {_summary(manifest)}")
+    if manifest["database"]["revision"] != head_revision():
+        print("the backup's schema is older than this ufg's: run `ufg db upgrade` before `ufg serve`")
     return 0
 
 

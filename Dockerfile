@@ -5,6 +5,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
     UFG_DATA_DIR=/data UFG_HOST=0.0.0.0
 
 WORKDIR /app
+# pg_dump / pg_restore for `ufg db backup` / `ufg db restore`, of the compose file's PostgreSQL major version (16):
+# pg_dump refuses a server newer than itself, and Debian's own client is older (PGDG's repository has the match)
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends ca-certificates postgresql-common \
+    && /usr/share/postgresql-common/pgdg/apt.postgresql.org.sh -y \
+    && apt-get install -y --no-install-recommends postgresql-client-16 \
+    && rm -rf /var/lib/apt/lists/*
 # dependencies first (cached while only the code changes)
 COPY pyproject.toml README.md ./
 COPY server/__init__.py server/__init__.py
@@ -14,8 +21,8 @@ RUN pip install -e . && rm -rf /root/.cache
 # .dockerignore keeps the venv, data, caches and git out
 COPY . .
 
-RUN useradd --create-home --uid 1000 ufg && mkdir -p /data && chown ufg /data
+RUN useradd --create-home --uid 1000 ufg && mkdir -p /data /backups && chown ufg /data /backups
 USER ufg
-VOLUME ["/data"]
+VOLUME ["/data", "/backups"]
 EXPOSE 8000 8080
 CMD ["ufg", "serve", "--host", "0.0.0.0", "--port", "8000", "--viewer-port", "8080"]

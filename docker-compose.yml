@@ -41,6 +41,7 @@ services:
       - "${UFG_VIEWER_PORT:-8080}:8080"
     volumes:
       - studio-data:/data
+      - studio-backups:/backups     # docker compose exec studio ufg db backup /backups/$(date +%F)
     healthcheck:
       test: ["CMD", "python", "-c", "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/api/health')"]
       interval: 10s
@@ -51,3 +52,4 @@ services:
 volumes:
   pgdata:
   studio-data:
+  studio-backups:

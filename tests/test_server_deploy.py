@@ -35,6 +35,10 @@ def test_docker_compose_is_a_studio_on_a_healthy_postgres():
     assert ports == {"8000", "8080"}
     assert any(v.endswith(":/data") for v in studio["volumes"]) and env["UFG_DATA_DIR"] == "/data"
     assert studio["build"] == "."
+    assert any(v.endswith(":/backups") for v in studio["volumes"])  # where `ufg db backup` writes in the container
+    major = pg["image"].split(":")[1].split(".")[0]
+    dockerfile = (REPO_ROOT / "Dockerfile").read_text()
+    assert f"postgresql-client-{major}" in dockerfile  # pg_dump refuses a server newer than itself
 
 
 def test_dockerfile_installs_the_project_in_place():

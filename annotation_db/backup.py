@@ -19,7 +19,11 @@ renamed into place at the very end: a backup killed half-way never looks complet
 old SQLite file and stores are moved aside into ``<data>/replaced-<time>/``, never deleted; PostgreSQL is restored
 with ``pg_restore --clean``), and restores a backup only into the same kind of database it came from.
 
-Public: :func:`backup`, :func:`check_backup`, :func:`restore`, :class:`BackupError`, :data:`STORES`.
+:func:`list_backups` / :func:`prune_backups` serve the server's periodic backups (``server.api.backup_schedule``):
+only folders named ``ufg-backup-*`` with a manifest are ever pruned.
+
+Public: :func:`backup`, :func:`check_backup`, :func:`restore`, :func:`list_backups`, :func:`prune_backups`,
+:class:`BackupError`, :data:`STORES`.
 """
 
 from __future__ import annotations
@@ -269,6 +273,41 @@ def read_manifest(src: Path) -> dict:
         if not isinstance(name, str) or name.startswith("/") or ".." in Path(name).parts:
             raise BackupError(f"{path} names a file outside the backup: {name!r}", code="damaged")
     return manifest
+
+
+# -- a folder of backups --------------------------------------------------------------------------------------------
+
+SCHEDULED_PREFIX = "ufg-backup-"
+"""Name prefix of the backups the server takes on its own (the only ones :func:`prune_backups` removes)."""
+
+
+def list_backups(folder: Path) -> list[tuple[Path, dict]]:
+    """The complete backups directly in ``folder`` (a readable manifest), oldest first by their ``created_at``."""
+    found = []
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    for path in folder.iterdir():
+        if path.is_dir() and not path.name.startswith("."):
+            with contextlib.suppress(BackupError):
+                found.append((path, read_manifest(path)))
+    return sorted(found, key=lambda item: (item[1].get("created_at", ""), item[0].name))
+
+
+def prune_backups(folder: Path, keep: int) -> list[Path]:
+    """Remove the oldest complete ``ufg-backup-*`` backups in ``folder`` beyond the newest ``keep``, and partial
+    ones a killed server left (``.ufg-backup-*.partial-*``); returns what it removed. Call it between backups."""
+    if keep < 1:
+        raise BackupError(f"keep at least one backup, got {keep}")
+    ours = [path for path, _ in list_backups(folder) if path.name.startswith(SCHEDULED_PREFIX)]
+    removed = ours[:-keep]
+    for path in removed:
+        shutil.rmtree(path)
+    # what a killed server left half-written (a running backup removes its own on any error)
+    for stale in Path(folder).glob(f".{SCHEDULED_PREFIX}*.partial-*"):
+        shutil.rmtree(stale, ignore_errors=True)
+        removed.append(stale)
+    return removed
 
 
 # -- restore --------------------------------------------------------------------------------------------------------

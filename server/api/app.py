@@ -8,7 +8,8 @@ settings)`` exists (viser serves its own port from its own thread). On shutdown 
 ``app.state``: ``settings``, ``engine``, ``sessions`` (:class:`server.api.sessions.SessionRegistry`), ``startup``
 (:class:`server.api.core.StartupReport`), ``admin_token`` (the first admin's token on a fresh database, else None),
 ``viewer`` (what ``start_viewer`` returned) and ``viewer_url``, ``export_threads``, ``signin_codes`` (the viewer's
-one-time sign-in codes, :class:`server.api.signin_codes.SignInCodes`).
+one-time sign-in codes, :class:`server.api.signin_codes.SignInCodes`), ``backups`` (the periodic backups,
+:class:`server.api.backup_schedule.BackupSchedule`, when ``UFG_BACKUP_DIR`` is set; else None).
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from server import __version__
 from server.api import errors
+from server.api.backup_schedule import schedule_from_settings
 from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.sessions import SessionRegistry
 from server.api.signin_codes import SignInCodes
@@ -82,6 +84,9 @@ def create_app(
         app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
         app.state.export_threads = {}
         app.state.signin_codes = SignInCodes()
+        app.state.backups = schedule_from_settings(app.state.engine, settings)
+        if app.state.backups is not None:
+            app.state.backups.start()
         app.state.viewer = None
         app.state.viewer_url = None
         if start_viewer:
@@ -89,6 +94,8 @@ def create_app(
         try:
             yield
         finally:
+            if app.state.backups is not None:
+                app.state.backups.stop()
             app.state.sessions.close_all()
             stop: Any = getattr(app.state.viewer, "stop", None)
             if callable(stop):

@@ -138,6 +138,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
     settings = _settings(args)
     if not 0 < settings.port < 65536 or not 0 < settings.viewer_port < 65536:
         raise UserError("ports must be between 1 and 65535", code="bad_port")
+    if settings.backup_dir is not None:
+        from server.api.backup_schedule import check_settings
+
+        check_settings(
+            settings.resolved_data_dir,
+            settings.backup_dir,
+            settings.backup_interval_h * 3600.0,
+            settings.backup_keep,
+        )
     report = StartupReport()
     engine = prepare_database(settings, report)
     try:
@@ -165,11 +174,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print("created user 'admin' (role admin). Its API token, shown only this once:")
         print(f"  {report.admin_token}")
     else:
-        print("admin token: printed on the first start only; lost it? `ufg users token admin --revoke-others`")
+        print(
+            "admin token: printed on the first start only; lost it? `ufg users token admin --revoke-others`"
+        )
     base = f"http://{settings.host}:{settings.port}"
     print(f"studio:  {base}/\nAPI:     {base}/api  (OpenAPI docs: {base}/docs)")
     if settings.viewer:
         print(_viewer_line(settings.host, settings.viewer_port))
+    if settings.backup_dir is not None:
+        print(
+            f"backups: every {settings.backup_interval_h:g} h into {settings.backup_dir.expanduser().resolve()}, "
+            f"keeping the newest {settings.backup_keep}"
+        )
+    else:
+        print("backups: off (set UFG_BACKUP_DIR, or run `ufg db backup DEST`)")
     sys.stdout.flush()
     app = create_app(settings)
     server = uvicorn.Server(uvicorn_config(app, settings.host, settings.port, log_level=args.log_level))

@@ -30,6 +30,10 @@ class Settings(BaseSettings):
     # a lone stream's frames run in the event loop thread (two thread hand-offs fewer per frame); with several
     # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
     stream_inline: bool = True
+    # periodic backups by `ufg serve` (server/api/backup_schedule.py): off unless UFG_BACKUP_DIR is set
+    backup_dir: Path | None = None
+    backup_interval_h: float = 24.0
+    backup_keep: int = 7
 
     @property
     def resolved_data_dir(self) -> Path:

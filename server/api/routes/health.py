@@ -25,4 +25,5 @@ def health(request: Request) -> dict:
         "database": {"status": db, "revision": revision, "backend": state.engine.dialect.name},
         "live_sessions": len(state.sessions),
         "viewer_url": getattr(state, "viewer_url", None),
+        "backups": state.backups.status() if getattr(state, "backups", None) else {"enabled": False},
     }

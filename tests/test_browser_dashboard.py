@@ -1,5 +1,5 @@
 """Browser test of the dashboard: sign in, counts by status / hand / category, live sessions, the viewer link,
-starting a session from the form and an export job from the buttons (admin)."""
+starting a session from the form and an export job from the buttons (admin), the backup status line."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ def _count(page, table: str, key: str) -> int:
     return int(page.locator(f"#{table} tr[data-key='{key}'] td.num").inner_text())
 
 
-def test_dashboard_counts_sessions_and_exports(studio):
+def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
     from playwright.sync_api import sync_playwright
 
     from server.api.sessions import KeypointFrame
@@ -46,6 +46,7 @@ def test_dashboard_counts_sessions_and_exports(studio):
             assert _count(page, "by-hand", "inspire") == 1
             assert _count(page, "by-category", "mug") == 1
             assert page.locator("#viewer-link").get_attribute("href") == studio.viewer_url
+            assert page.locator("#backup-status").inner_text().startswith("Backups: off. Set UFG_BACKUP_DIR")
             row = page.locator("#sessions tbody tr").filter(has_text="mug_small")
             assert row.count() == 1 and "ann" in row.inner_text()
             assert page.locator("#recent tbody tr").first.inner_text().startswith(str(grasp["id"]))
@@ -56,7 +57,9 @@ def test_dashboard_counts_sessions_and_exports(studio):
             page.click("#new-session")
             page.locator("#new-session-result a").wait_for(timeout=30_000)
             created = [s for s in studio.state.sessions.list() if s.owner_name == "admin"]
-            assert [(s.hand, s.object, s.handedness) for s in created] == [("inspire_left", "bottle_small", "left")]
+            assert [(s.hand, s.object, s.handedness) for s in created] == [
+                ("inspire_left", "bottle_small", "left")
+            ]
             href = page.locator("#new-session-result a").get_attribute("href")
             assert href == f"/capture.html?session={created[0].id}"
 
@@ -75,6 +78,28 @@ def test_dashboard_counts_sessions_and_exports(studio):
             assert "done" in page.locator("#exports tbody").inner_text()
             assert page.locator("#exports button.download").count() >= 1
             page.screenshot(path=artifact("dashboard.png"), full_page=True)
+
+            # with periodic backups: the last one and, after a failed attempt, a warning
+            from server.api.backup_schedule import BackupSchedule
+
+            studio.state.backups = BackupSchedule(
+                studio.state.engine, studio.state.settings.resolved_data_dir, tmp_path / "backups", 86400, 3
+            )
+            studio.state.backups.run_once()
+            page.reload()
+            page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            line = page.locator("#backup-status")
+            assert line.inner_text().startswith("Backups: every 24 h, the newest 3 kept; last ")
+            assert "FAILED" not in line.inner_text() and line.get_attribute("class") == "muted"
+            blob = next(p for p in (studio.state.settings.file_store).rglob("*") if p.is_file())
+            good = blob.read_bytes()
+            blob.write_bytes(b"damaged")  # a backup now refuses to carry the damage
+            with pytest.raises(Exception, match="SHA-256"):
+                studio.state.backups.run_once()
+            blob.write_bytes(good)
+            page.reload()
+            page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            assert "The last attempt FAILED" in line.inner_text() and line.get_attribute("class") == "error"
             assert not errors, errors
         finally:
             browser.close()
@@ -101,7 +126,9 @@ def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
             assert len(code) == 9 and code[4] == "-", code
             assert dash.locator("#viewer-code-result").inner_text().endswith("2 min, once")
             dash.screenshot(path=artifact("dashboard_viewer_code.png"))
-            dash.set_viewport_size({"width": 640, "height": 900})  # a narrow window: the header wraps, no sideways scroll
+            dash.set_viewport_size(
+                {"width": 640, "height": 900}
+            )  # a narrow window: the header wraps, no sideways scroll
             assert dash.evaluate("document.documentElement.scrollWidth") <= 640
 
             viewer = browser.new_page(viewport={"width": 1280, "height": 860})

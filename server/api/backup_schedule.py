@@ -70,11 +70,16 @@ class BackupSchedule:
             self._thread.join(timeout)
 
     def run_once(self) -> dict:
-        """Back up now (``<folder>/ufg-backup-<UTC time>``), then prune to the newest ``keep``; the manifest."""
+        """Back up now (``<folder>/ufg-backup-<UTC time>``), then prune to the newest ``keep``; the manifest. A
+        failure is recorded for :meth:`status` (``last_ok`` False) and raised."""
         with self._lock:
             stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-            manifest = backup(self.engine, self.data_dir, self.folder / f"{SCHEDULED_PREFIX}{stamp}")
-            removed = prune_backups(self.folder, self.keep)
+            try:
+                manifest = backup(self.engine, self.data_dir, self.folder / f"{SCHEDULED_PREFIX}{stamp}")
+                removed = prune_backups(self.folder, self.keep)
+            except Exception as exc:
+                self.last_ok, self.last_error = False, f"{type(exc).__name__}: {exc}"
+                raise
             self.runs += 1
             self.last_ok, self.last_at, self.last_error = True, manifest["created_at"], None
             log.info(
@@ -99,8 +104,7 @@ class BackupSchedule:
             try:
                 self.run_once()
                 self.next_at = time.time() + self.interval_s
-            except Exception as exc:  # noqa: BLE001 (a failed backup must not stop the server; it says why)
-                self.last_ok, self.last_error = False, f"{type(exc).__name__}: {exc}"
+            except Exception:  # noqa: BLE001 (a failed backup must not stop the server; run_once recorded why)
                 self.next_at = time.time() + min(RETRY_S, self.interval_s)
                 log.error("backup into %s failed (retrying in %.0f s): %s", self.folder,
                           self.next_at - time.time(), self.last_error)  # fmt: skip

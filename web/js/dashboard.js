@@ -101,12 +101,28 @@ async function startSession() {
   } catch (e) { ufg.el("new-session-result").textContent = e.message; }
 }
 
+function showBackups(b) {
+  // health.backups (server/api/backup_schedule.py): off, or the schedule with the last backup and whether it worked
+  const el = ufg.el("backup-status");
+  if (!b || !b.enabled) {
+    el.textContent = "Backups: off. Set UFG_BACKUP_DIR for one a day, or run `ufg db backup DEST`.";
+    el.className = "muted";
+    return;
+  }
+  const last = b.last ? new Date(b.last).toLocaleString() : "none yet";
+  const failed = b.last_ok === false;
+  el.textContent = `Backups: every ${b.every_h} h, the newest ${b.keep} kept; last ${last}` +
+    (failed ? ". The last attempt FAILED: see the server log." : ".");
+  el.className = failed ? "error" : "muted";
+}
+
 async function refresh() {
   ufg.el("dashboard-error").textContent = "";
   try {
     const health = await ufg.api("/api/health");
     if (health.viewer_url) ufg.el("viewer-link").href = health.viewer_url;
     if (!dash.me) { ufg.el("dashboard-error").textContent = "Sign in with your API token to see the studio."; return; }
+    showBackups(health.backups);
     if (!dash.hands.length) await loadCatalogue();
     await Promise.all([loadCounts(), loadSessions(), loadRecent(), loadExports()]);
     document.body.dataset.loaded = "1";

@@ -76,9 +76,15 @@ def backup(
     dest: Path,
     with_exports: bool = False,
     progress: Progress | None = None,
+    link_dest: Path | None = None,
 ) -> dict:
     """Back up ``engine``'s database (migrated to the newest schema) and ``data_dir``'s stores into the new folder
-    ``dest`` (absent or empty). Returns the manifest (also in ``dest/manifest.json``)."""
+    ``dest`` (absent or empty). Returns the manifest (also in ``dest/manifest.json``).
+
+    ``link_dest``: an earlier complete backup (on the same file system). File-store blobs it already holds, same
+    name and size, are hard-linked from it instead of copied (blobs never change: their name is their SHA-256), so
+    a daily backup costs only the new blobs. Linked copies share their bytes on disk: a blob damaged in one backup
+    is damaged in all that link it (:func:`check_backup` finds it)."""
     from annotation_db.engine import check_migrated
 
     dest = Path(dest).expanduser().resolve()
@@ -113,17 +119,26 @@ def backup(
         checksums: dict[str, str] = {db_file.name: _sha256(db_file)}
         store_sizes: dict[str, dict[str, int]] = {}
         corrupt: list[str] = []
+        linkable = _linkable_blobs(link_dest)
         for root, rel in sources:
-            n_files = n_bytes = 0
+            n_files = n_bytes = n_linked = 0
             for path in _walk(root):
                 name = (rel / path.relative_to(root)).as_posix()
-                sha, size = _copy_hashed(path, partial / name, lambda n, w=name: copied(n, w))
-                checksums[name] = sha
+                size = path.stat().st_size
+                if name in linkable and _link(linkable[name], partial / name, size):
+                    sha = path.name
+                    n_linked += 1
+                    copied(size, name)
+                else:
+                    sha, size = _copy_hashed(path, partial / name, lambda n, w=name: copied(n, w))
                 if rel.as_posix() == "files" and path.name != sha:
                     corrupt.append(name)
+                checksums[name] = sha
                 n_files += 1
                 n_bytes += size
             store_sizes[rel.as_posix()] = {"files": n_files, "bytes": n_bytes}
+            if n_linked:
+                store_sizes[rel.as_posix()]["linked"] = n_linked
         if corrupt:
             raise BackupError(
                 f"{len(corrupt)} blobs of the file store no longer match their SHA-256 ({', '.join(corrupt[:3])}): "
@@ -147,6 +162,8 @@ def backup(
             "stores": store_sizes,
             "sha256": checksums,
         }
+        if linkable:
+            manifest["linked_from"] = Path(link_dest).name  # type: ignore[arg-type]
         _write_json(partial / MANIFEST, manifest)
         if dest.exists():
             dest.rmdir()  # empty (checked above)
@@ -155,6 +172,32 @@ def backup(
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return manifest
+
+
+def _linkable_blobs(link_dest: Path | None) -> dict[str, Path]:
+    """The file-store blobs of the complete backup ``link_dest`` whose manifest hash is their name, by path."""
+    if link_dest is None:
+        return {}
+    prev = Path(link_dest).expanduser().resolve()
+    listed = read_manifest(prev)["sha256"]
+    return {
+        name: prev / name
+        for name, sha in listed.items()
+        if name.startswith("files/") and Path(name).name == sha
+    }
+
+
+def _link(src: Path, dst: Path, size: int) -> bool:
+    """Hard-link ``src`` (an earlier backup's blob) at ``dst`` when it is there with ``size`` bytes; False (copy
+    instead) when it is not, or the file system refuses (another device, no hard links)."""
+    try:
+        if src.stat().st_size != size:
+            return False
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.link(src, dst)
+        return True
+    except OSError:
+        return False
 
 
 def _sqlite_snapshot(engine: Engine, target: Path) -> tuple[Path, dict, set[str]]:

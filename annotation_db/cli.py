@@ -59,6 +59,12 @@ def register(subparsers) -> None:
     )
     p.add_argument("dest", type=Path, help="a new (or empty) folder outside the data folder")
     p.add_argument("--with-exports", action="store_true", help="also copy the data folder's exports/")
+    p.add_argument(
+        "--link-dest",
+        type=Path,
+        metavar="PREV",
+        help="an earlier backup on the same disk: hard-link the file-store blobs it holds instead of copying",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.add_argument("--json", action="store_true", help="print the manifest as JSON")
     _add_db_option(p)
@@ -234,6 +240,7 @@ def cmd_backup(args: argparse.Namespace) -> int:
             args.dest,
             with_exports=args.with_exports,
             progress=progress,
+            link_dest=args.link_dest,
         )
     if args.json:
         print(json.dumps(manifest, indent=2, sort_keys=True))

@@ -117,3 +117,56 @@ def test_serve_refuses_backups_inside_the_data_folder(ufg_env, monkeypatch, caps
     get_settings(fresh=True)
     assert main(["serve", "--no-viewer", "--port", "1"]) == 2
     assert "UFG_BACKUP_KEEP must be >= 1" in capsys.readouterr().err
+
+
+def test_scheduled_backups_hard_link_the_blobs_the_previous_one_holds(tmp_path):
+    """The second backup links the first one's blobs (same inode, no second copy), copies only the new blob, and
+    stays intact when the first is pruned."""
+    data = tmp_path / "data"
+    engine = _studio_db(data)
+    store = FileStore(data / "files")
+    with session_scope(engine) as s:
+        old = q.store_file(s, store, b"an object mesh" * 1000, name="a.obj").sha256
+    folder = tmp_path / "backups"
+    schedule = BackupSchedule(engine, data, folder, interval_s=3600, keep=1)
+    first = schedule.run_once()
+    ((first_path, _),) = list_backups(folder)
+    with session_scope(engine) as s:
+        new = q.store_file(s, store, b"a new hand mesh" * 1000, name="b.obj").sha256
+    second = schedule.run_once()
+    ((second_path, _),) = list_backups(folder)  # keep=1: the first was pruned after the second was complete
+    assert second_path != first_path and not first_path.exists()
+    assert second["linked_from"] == first_path.name and "linked_from" not in first
+    assert second["stores"]["files"] == {"files": 2, "bytes": 29000, "linked": 1}
+    blob = second_path / "files" / old[:2] / old
+    assert blob.stat().st_nlink == 1  # its first copy went with the pruned backup; the bytes stayed
+    assert check_backup(second_path)["counts"]["files"] == 2
+    assert (second_path / "files" / new[:2] / new).read_bytes() == b"a new hand mesh" * 1000
+    third = schedule.run_once()
+    ((third_path, _),) = list_backups(folder)
+    assert third["stores"]["files"]["linked"] == 2
+    assert (third_path / "files" / old[:2] / old).stat().st_nlink == 1
+    engine.dispose()
+
+
+def test_link_dest_shares_inodes_and_falls_back_to_copying(ufg_env, tmp_path, capsys):
+    data = ufg_env
+    engine = _studio_db(data)
+    with session_scope(engine) as s:
+        sha = q.store_file(s, FileStore(data / "files"), b"mesh" * 500, name="m.obj").sha256
+    engine.dispose()
+    assert main(["db", "backup", str(tmp_path / "a"), "--no-progress"]) == 0
+    assert (
+        main(["db", "backup", str(tmp_path / "b"), "--no-progress", "--link-dest", str(tmp_path / "a")]) == 0
+    )
+    rel = Path("files") / sha[:2] / sha
+    assert (tmp_path / "a" / rel).stat().st_ino == (tmp_path / "b" / rel).stat().st_ino
+    (tmp_path / "a" / rel).unlink()  # gone from the earlier backup: copied, not linked
+    assert (
+        main(["db", "backup", str(tmp_path / "c"), "--no-progress", "--link-dest", str(tmp_path / "a")]) == 0
+    )
+    assert (tmp_path / "c" / rel).stat().st_nlink == 1 and (
+        tmp_path / "c" / rel
+    ).read_bytes() == b"mesh" * 500
+    assert main(["db", "backup", str(tmp_path / "d"), "--no-progress", "--link-dest", str(tmp_path)]) == 2
+    assert "not a UFG Studio backup" in capsys.readouterr().err

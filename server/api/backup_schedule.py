@@ -1,6 +1,7 @@
 """The server's periodic backups: ``UFG_BACKUP_DIR`` set, ``ufg serve`` backs the studio up every
 ``UFG_BACKUP_INTERVAL_H`` hours (24) into ``<dir>/ufg-backup-<UTC time>/`` and keeps the newest ``UFG_BACKUP_KEEP``
-(7) of them (``annotation_db.backup``: a consistent copy taken while annotators work).
+(7) of them (``annotation_db.backup``: a consistent copy taken while annotators work). File-store blobs the
+newest backup already holds are hard-linked from it (``link_dest``), so each backup costs only the new blobs.
 
 The first backup is due one interval after the newest complete backup already in the folder (at once when there is
 none), so a server restarted every night still backs up daily. A failed backup is logged, shown in
@@ -74,8 +75,14 @@ class BackupSchedule:
         failure is recorded for :meth:`status` (``last_ok`` False) and raised."""
         with self._lock:
             stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-            try:
-                manifest = backup(self.engine, self.data_dir, self.folder / f"{SCHEDULED_PREFIX}{stamp}")
+            ours = [p for p, _ in list_backups(self.folder) if p.name.startswith(SCHEDULED_PREFIX)]
+            try:  # blobs the newest backup holds are hard-linked from it, not copied again
+                manifest = backup(
+                    self.engine,
+                    self.data_dir,
+                    self.folder / f"{SCHEDULED_PREFIX}{stamp}",
+                    link_dest=ours[-1] if ours else None,
+                )
                 removed = prune_backups(self.folder, self.keep)
             except Exception as exc:
                 self.last_ok, self.last_error = False, f"{type(exc).__name__}: {exc}"

@@ -363,9 +363,17 @@ def restore(
 
     Checked first (:func:`check_backup`): a damaged backup restores nothing. The target must hold no data (no
     tables in the database, empty stores) unless ``force``: then the old SQLite file and stores move into
-    ``data_dir/replaced-<UTC time>/`` (PostgreSQL: ``pg_restore --clean`` replaces the tables)."""
+    ``data_dir/replaced-<UTC time>/`` (PostgreSQL: ``pg_restore --clean`` replaces the tables). Refused while a
+    server runs on ``data_dir`` (``annotation_db.datalock``): it would go on writing into the files moved aside."""
+    from annotation_db.datalock import hold
+
     src = Path(src).expanduser().resolve()
     data_dir = Path(data_dir).expanduser().resolve()
+    with hold(data_dir, exclusive=True, what="restore"):
+        return _restore(src, engine, data_dir, force, progress)
+
+
+def _restore(src: Path, engine: Engine, data_dir: Path, force: bool, progress: Progress | None) -> dict:
     manifest = check_backup(src, progress)
     kind = manifest["database"]["kind"]
     if engine.dialect.name != kind:

@@ -289,3 +289,34 @@ def test_restore_needs_the_same_kind_of_database(studio, tmp_path, monkeypatch, 
     _use_data_dir(monkeypatch, tmp_path / "pgdata", pg_server().create_database())
     code, _, err = _run(["db", "restore", str(dest), "--no-progress"], capsys)
     assert code == 2 and "holds a sqlite database and the target is postgresql" in err
+
+
+def test_restore_is_refused_while_a_studio_serves_the_data_folder(tmp_path, monkeypatch, capsys):
+    """A running server holds the data folder's lock: restoring under it would swap the files it writes to. Once
+    it has stopped the restore goes through; while a restore holds the lock no server starts."""
+    from test_api_support import running_studio
+
+    from annotation_db.datalock import DataFolderBusyError, hold
+
+    data = tmp_path / "data"
+    with running_studio(data) as studio:
+        dest = tmp_path / "bk"
+        with monkeypatch.context() as mp:
+            _use_data_dir(mp, data, f"sqlite:///{data / 'ufg.sqlite3'}")
+            assert _run(["db", "backup", str(dest), "--no-progress"], capsys)[0] == 0  # fine while serving
+            code, _, err = _run(["db", "restore", str(dest), "--force", "--no-progress"], capsys)
+            assert code == 2 and "a studio server is running on the data folder" in err
+        with studio.http() as c:
+            assert c.get("/api/health").json()["status"] == "ok"  # untouched
+    assert not list(data.glob("replaced-*"))
+    _use_data_dir(monkeypatch, data, f"sqlite:///{data / 'ufg.sqlite3'}")
+    code, _, err = _run(["db", "restore", str(dest), "--force", "--no-progress"], capsys)
+    assert code == 0, err  # the server has stopped: its lock went with it
+    lock = hold(data, exclusive=True, what="restore")  # as a restore in progress holds it
+    try:
+        with pytest.raises(DataFolderBusyError, match="being restored"):
+            hold(data, exclusive=False, what="start the server")
+        assert main(["serve", "--no-viewer", "--port", "1"]) == 2
+        assert "being restored" in capsys.readouterr().err
+    finally:
+        lock.close()

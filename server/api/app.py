@@ -74,10 +74,18 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from annotation_db.datalock import hold
+
+        # shared while serving: `ufg db restore` (exclusive) refuses to swap the files under a running server
+        data_lock = hold(settings.resolved_data_dir, exclusive=False, what="start the server")
         report = StartupReport()
         app.state.settings = settings
         app.state.startup = report
-        app.state.engine = await run_in_threadpool(prepare_database, settings, report)
+        try:
+            app.state.engine = await run_in_threadpool(prepare_database, settings, report)
+        except BaseException:
+            data_lock.close()
+            raise
         if bootstrap_db:
             await run_in_threadpool(bootstrap, app.state.engine, settings, report)
         app.state.admin_token = report.admin_token
@@ -102,6 +110,7 @@ def create_app(
                 with contextlib.suppress(Exception):
                     stop()
             app.state.engine.dispose()
+            data_lock.close()
 
     app = FastAPI(
         title="UFG Studio",

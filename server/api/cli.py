@@ -21,8 +21,12 @@ import argparse
 import json
 import os
 import sys
+from typing import TYPE_CHECKING
 
 from server.errors import UserError
+
+if TYPE_CHECKING:
+    from server.core.config import Settings
 
 
 def register(subparsers) -> None:
@@ -129,12 +133,6 @@ def _viewer_line(host: str, port: int) -> str:
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from server.api.app import create_app
-    from server.api.core import StartupReport, bootstrap, prepare_database
-    from server.api.server import uvicorn_config
-
     settings = _settings(args)
     if not 0 < settings.port < 65536 or not 0 < settings.viewer_port < 65536:
         raise UserError("ports must be between 1 and 65535", code="bad_port")
@@ -147,6 +145,22 @@ def cmd_serve(args: argparse.Namespace) -> int:
             settings.backup_interval_h * 3600.0,
             settings.backup_keep,
         )
+    from annotation_db.datalock import hold
+
+    data_lock = hold(settings.resolved_data_dir, exclusive=False, what="start the server")  # see datalock
+    try:
+        return _serve(args, settings)
+    finally:
+        data_lock.close()
+
+
+def _serve(args: argparse.Namespace, settings: Settings) -> int:
+    import uvicorn
+
+    from server.api.app import create_app
+    from server.api.core import StartupReport, bootstrap, prepare_database
+    from server.api.server import uvicorn_config
+
     report = StartupReport()
     engine = prepare_database(settings, report)
     try:

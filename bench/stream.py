@@ -3,6 +3,8 @@ SQLite, the WebSocket stream, K2J -> JAM -> RTJ -> 8 MuJoCo steps -> contacts ->
 Python stream client (round trip: frame sent -> reply received).
 
 Cases (one JSON line each):
+- ``fresh server, first frame with 2+ contacts``: the first session's first contact frame (the force-closure path
+  runs for the first time in the server process; warmed up at startup) against the median of its first frames;
 - ``single, full speed``: one session, each frame sent when the previous reply arrived (frames/s);
 - ``single, 60 Hz``: one session paced at 60 frames/s (p50 and p99 round trip, ms);
 - ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms);
@@ -122,6 +124,36 @@ def _paced(studio: Studio, sessions: int) -> tuple[tuple[float, float], str, dic
     return studio.paced[sessions], name, extra
 
 
+def case_first_frames(studio: Studio) -> list[dict]:
+    """The first session of a fresh server: the round trip of its first frame with two or more contacts (where the
+    force-closure path first runs in the process) against the median of its first 60 frames, at 60 Hz. Meaningful
+    only as the first case on the server (the default order)."""
+    from server.client import replay
+
+    client, sid, stream = studio.new_stream()
+    replies: list[dict] = []
+    with stream:
+        stats = replay(stream, studio.frames[:60], rate=60, on_reply=lambda m: "q" in m and replies.append(m))
+    client.close_session(sid)
+    lat = np.asarray(stats.latency_ms)
+    contacts = np.asarray([len(m.get("contacts", [])) for m in replies])
+    first = int(np.argmax(contacts >= 2)) if np.any(contacts >= 2) else -1
+    return [
+        line(
+            "fresh server, first frame with 2+ contacts",
+            float(lat[first]) if first >= 0 else float("nan"),
+            "ms",
+            float(np.median(lat)),
+            "median of the session's first 60 frames",
+            "-",
+            rate=False,
+            frame=first,
+            slowest_ms=round(float(lat.max()), 4),
+            slowest_frame=int(lat.argmax()),
+        )
+    ]
+
+
 def case_single_max(studio: Studio) -> list[dict]:
     from server.client import replay
 
@@ -231,6 +263,7 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
 
 
 CASES: dict[str, Callable[[Studio], list[dict]]] = {
+    "first_frames": case_first_frames,
     "single_max": case_single_max,
     "single_60": case_single_60,
     "multi_60": case_multi_60,

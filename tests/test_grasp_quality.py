@@ -275,3 +275,13 @@ def test_contract_pair_functions_agree_with_the_detailed_results():
     assert closed is True and ref_closed is True
     assert eps == pytest.approx(ref_eps, abs=1e-12) and eps == hull_closure(W).epsilon
     assert hull_force_closure(W[:6]) == (False, 0.0)
+
+
+def test_warm_up_runs_a_force_closed_set_through_the_hull_loop():
+    """The server's startup warm-up (first-use costs out of the first contact frame) evaluates a real closed grasp:
+    four contacts at a regular tetrahedron's vertices, normals to its centre, mu 0.5."""
+    from server.grasp.quality import warm_up
+
+    q = warm_up()
+    assert q.force_closure and q.n_contacts == 4
+    assert 0.1 < q.epsilon < 1.0 and q.support is not None  # decided by the cutting-plane loop, not a probe

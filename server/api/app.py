@@ -31,6 +31,7 @@ from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.sessions import SessionRegistry
 from server.api.signin_codes import SignInCodes
 from server.core.config import Settings, get_settings
+from server.grasp.quality import warm_up
 
 API_DESCRIPTION = """UFG Studio: annotate functional dexterous grasps for many robot hands (UniFucGrasp: K2J -> JAM ->
 RTJ -> MuJoCo -> force closure). Authenticate with `Authorization: Bearer <token>`; roles admin ⊇ reviewer ⊇
@@ -89,6 +90,8 @@ def create_app(
         if bootstrap_db:
             await run_in_threadpool(bootstrap, app.state.engine, settings, report)
         app.state.admin_token = report.admin_token
+        # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
+        await run_in_threadpool(warm_up)
         app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
         app.state.export_threads = {}
         app.state.signin_codes = SignInCodes()

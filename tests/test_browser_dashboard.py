@@ -45,7 +45,10 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert _count(page, "by-status", "accepted") == 0
             assert _count(page, "by-hand", "inspire") == 1
             assert _count(page, "by-category", "mug") == 1
-            assert page.locator("#viewer-link").get_attribute("href") == studio.viewer_url
+            # the viewer on this page's own host name, at the port health reports (so a docker or LAN host works)
+            viewer_port = studio.state.viewer.port
+            assert page.locator("#viewer-link").get_attribute("href") == f"http://127.0.0.1:{viewer_port}"
+            assert studio.viewer_url == f"http://127.0.0.1:{viewer_port}"
             assert page.locator("#backup-status").inner_text().startswith("Backups: off. Set UFG_BACKUP_DIR")
             row = page.locator("#sessions tbody tr").filter(has_text="mug_small")
             assert row.count() == 1 and "ann" in row.inner_text()

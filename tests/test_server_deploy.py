@@ -35,7 +35,9 @@ def test_docker_compose_is_a_studio_on_a_healthy_postgres():
     assert ports == {"8000", "8080"}
     assert any(v.endswith(":/data") for v in studio["volumes"]) and env["UFG_DATA_DIR"] == "/data"
     assert studio["build"] == "."
-    assert any(v.endswith(":/backups") for v in studio["volumes"])  # where `ufg db backup` writes in the container
+    assert any(
+        v.endswith(":/backups") for v in studio["volumes"]
+    )  # where `ufg db backup` writes in the container
     major = pg["image"].split(":")[1].split(".")[0]
     dockerfile = (REPO_ROOT / "Dockerfile").read_text()
     assert f"postgresql-client-{major}" in dockerfile  # pg_dump refuses a server newer than itself
@@ -167,3 +169,26 @@ def test_capture_without_the_extra_says_how_to_install_it(capsys, monkeypatch):
     )
     err = capsys.readouterr().err
     assert "make capture-venv" in err and "mediapipe" in err.lower()
+
+
+def test_links_browsers_follow_are_never_the_wildcard_address(monkeypatch):
+    """``--host 0.0.0.0`` (docker, a LAN) must not put http://0.0.0.0 into the links the pages and the viewer show
+    to browsers on other machines: this machine's name is used, or UFG_PUBLIC_URL / UFG_VIEWER_PUBLIC_URL."""
+    import socket
+
+    from server.core.config import Settings
+    from server.viewer.service import viewer_public_url
+
+    local = Settings(host="127.0.0.1", port=8000)
+    assert local.api_public_url == "http://127.0.0.1:8000"
+    assert viewer_public_url(local, 8081) == "http://127.0.0.1:8081"
+    everywhere = Settings(host="0.0.0.0", port=8000)
+    assert everywhere.browser_host == socket.getfqdn() != "0.0.0.0"
+    assert everywhere.api_public_url == f"http://{socket.getfqdn()}:8000"
+    proxied = Settings(
+        host="0.0.0.0", public_url="https://studio.lab.org/", viewer_public_url="https://viewer.lab.org/"
+    )
+    assert proxied.api_public_url == "https://studio.lab.org"
+    assert viewer_public_url(proxied, 8080) == "https://viewer.lab.org"
+    monkeypatch.setenv("UFG_PUBLIC_URL", "https://ufg.example")
+    assert Settings().api_public_url == "https://ufg.example"

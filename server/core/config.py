@@ -30,6 +30,10 @@ class Settings(BaseSettings):
     # a lone stream's frames run in the event loop thread (two thread hand-offs fewer per frame); with several
     # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
     stream_inline: bool = True
+    # the URLs browsers reach the studio at, when they are not http://<host>:<port> (a reverse proxy, TLS, docker):
+    # the viewer's link to the webcam page and the pages' link to the viewer use them
+    public_url: str | None = None
+    viewer_public_url: str | None = None
     # periodic backups by `ufg serve` (server/api/backup_schedule.py): off unless UFG_BACKUP_DIR is set
     backup_dir: Path | None = None
     backup_interval_h: float = 24.0
@@ -44,6 +48,21 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{self.resolved_data_dir / 'ufg.sqlite3'}"
+
+    @property
+    def browser_host(self) -> str:
+        """The host name a browser can use for this server: ``host``, or this machine's name when the server
+        listens on every interface (``0.0.0.0`` / ``::`` are not addresses a browser elsewhere can open)."""
+        if self.host in ("0.0.0.0", "::", ""):
+            import socket
+
+            return socket.getfqdn() or "localhost"
+        return self.host
+
+    @property
+    def api_public_url(self) -> str:
+        """The API's and pages' URL as browsers reach it: ``UFG_PUBLIC_URL``, else ``http://<browser_host>:<port>``."""
+        return (self.public_url or f"http://{self.browser_host}:{self.port}").rstrip("/")
 
     @property
     def hand_store(self) -> Path:

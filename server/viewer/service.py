@@ -25,8 +25,9 @@ class StudioViewer:
     """The running viewer: ``server`` (``viser.ViserServer``), ``clients`` (client id -> :class:`StudioClient`),
     ``port``, ``url``. :meth:`stop` shuts viser and the render thread down."""
 
-    def __init__(self, app_state: Any, host: str = "127.0.0.1", port: int = 8080, api_url: str = "",
-                 fps: float = 30.0) -> None:
+    def __init__(
+        self, app_state: Any, host: str = "127.0.0.1", port: int = 8080, api_url: str = "", fps: float = 30.0
+    ) -> None:
         import viser
 
         self.app_state = app_state
@@ -68,8 +69,9 @@ class StudioViewer:
         """A session was opened anywhere (REST, ``ufg replay``, the capture page, another tab): every tab of its
         owner that follows new sessions switches to it; other signed-in tabs list it."""
         for studio in self._studios():
-            threading.Thread(target=studio.session_opened, args=(live,), daemon=True,
-                             name="ufg-viewer-follow").start()
+            threading.Thread(
+                target=studio.session_opened, args=(live,), daemon=True, name="ufg-viewer-follow"
+            ).start()
 
     def _session_closed(self, live: Any) -> None:
         for studio in self._studios():
@@ -116,8 +118,20 @@ def start_viewer(app_state: Any, settings: Any) -> StudioViewer:
     ``app_state.viewer`` (the :class:`StudioViewer`) and ``app_state.viewer_url``. Returns at once (viser serves from
     its own threads); call ``app_state.viewer.stop()`` on shutdown."""
     host = getattr(settings, "host", "127.0.0.1")
-    api_url = f"http://{host}:{getattr(settings, 'port', 8000)}"
-    viewer = StudioViewer(app_state, host=host, port=int(getattr(settings, "viewer_port", 8080)), api_url=api_url)
+    viewer = StudioViewer(
+        app_state,
+        host=host,
+        port=int(getattr(settings, "viewer_port", 8080)),
+        api_url=settings.api_public_url,
+    )
     app_state.viewer = viewer
-    app_state.viewer_url = viewer.url
+    app_state.viewer_url = viewer_public_url(settings, viewer.port)
     return viewer
+
+
+def viewer_public_url(settings: Any, port: int) -> str:
+    """The viewer's URL as browsers reach it: ``UFG_VIEWER_PUBLIC_URL``, else ``http://<browser_host>:<port>``
+    (the port viser actually took). The pages prefer their own host name with ``GET /api/health``'s
+    ``viewer_port`` unless the public URL is set (``viewer_public``)."""
+    public = getattr(settings, "viewer_public_url", None)
+    return (public or f"http://{settings.browser_host}:{port}").rstrip("/")

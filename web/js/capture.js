@@ -180,5 +180,8 @@ ufg.el("session").onchange = () => {
   const opt = ufg.el("session").selectedOptions[0];
   if (opt && opt.dataset.handedness) ufg.el("handedness").value = opt.dataset.handedness;
 };
-ufg.api("/api/health").then(h => { if (h.viewer_url) { ufg.el("viewer-link").href = h.viewer_url; ufg.el("viewer-link-2").href = h.viewer_url; } }).catch(() => {});
+ufg.api("/api/health").then(h => {
+  const viewer = ufg.viewerUrl(h);
+  if (viewer) { ufg.el("viewer-link").href = viewer; ufg.el("viewer-link-2").href = viewer; }
+}).catch(() => {});
 ufg.signInBox(me => { if (me) loadSessions(); });

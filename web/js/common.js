@@ -31,6 +31,14 @@ const ufg = {
 
   contacts(n) { return n === 1 ? "1 contact" : `${n} contacts`; },
 
+  // The 3-D viewer's URL from GET /api/health: this page's own host name at the viewer's port (what works on this
+  // machine, across a LAN and from a docker host alike), or the configured UFG_VIEWER_PUBLIC_URL as it is.
+  viewerUrl(health) {
+    if (!health) return "";
+    if (health.viewer_public || !health.viewer_port) return health.viewer_url || "";
+    return `${location.protocol}//${location.hostname}:${health.viewer_port}`;
+  },
+
   // "FORCE CLOSURE · ε 0.042 · 4 contacts" / "NO FORCE CLOSURE · 1 contact"
   indicatorText(forceClosure, epsilon, nContacts) {
     if (forceClosure === null || forceClosure === undefined) return "NO FRAME YET";

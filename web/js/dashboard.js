@@ -120,7 +120,8 @@ async function refresh() {
   ufg.el("dashboard-error").textContent = "";
   try {
     const health = await ufg.api("/api/health");
-    if (health.viewer_url) ufg.el("viewer-link").href = health.viewer_url;
+    const viewer = ufg.viewerUrl(health);
+    if (viewer) ufg.el("viewer-link").href = viewer;
     if (!dash.me) { ufg.el("dashboard-error").textContent = "Sign in with your API token to see the studio."; return; }
     showBackups(health.backups);
     if (!dash.hands.length) await loadCatalogue();

@@ -25,5 +25,8 @@ def health(request: Request) -> dict:
         "database": {"status": db, "revision": revision, "backend": state.engine.dialect.name},
         "live_sessions": len(state.sessions),
         "viewer_url": getattr(state, "viewer_url", None),
+        # the pages link to the viewer on their own host name at this port, unless viewer_public (UFG_VIEWER_PUBLIC_URL)
+        "viewer_port": getattr(getattr(state, "viewer", None), "port", None),
+        "viewer_public": bool(getattr(state.settings, "viewer_public_url", None)),
         "backups": state.backups.status() if getattr(state, "backups", None) else {"enabled": False},
     }

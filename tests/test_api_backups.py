@@ -117,6 +117,13 @@ def test_serve_refuses_backups_inside_the_data_folder(ufg_env, monkeypatch, caps
     get_settings(fresh=True)
     assert main(["serve", "--no-viewer", "--port", "1"]) == 2
     assert "UFG_BACKUP_KEEP must be >= 1" in capsys.readouterr().err
+    blocker = ufg_env.parent / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("UFG_BACKUP_DIR", str(blocker / "backups"))
+    monkeypatch.setenv("UFG_BACKUP_KEEP", "3")
+    get_settings(fresh=True)
+    assert main(["serve", "--no-viewer", "--port", "1"]) == 2
+    assert "is not a folder this server can write to" in capsys.readouterr().err
 
 
 def test_scheduled_backups_hard_link_the_blobs_the_previous_one_holds(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import tempfile
 import threading
 import time
 from pathlib import Path
@@ -129,6 +130,14 @@ def check_settings(data_dir: Path, folder: Path, interval_s: float, keep: int) -
         raise BackupScheduleError(f"UFG_BACKUP_INTERVAL_H must be > 0, got {interval_s / 3600.0:g}")
     if keep < 1:
         raise BackupScheduleError(f"UFG_BACKUP_KEEP must be >= 1, got {keep}")
+    try:  # a folder the server cannot write to should stop `ufg serve` now, not fail quietly every day
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".ufg-write-check-"):
+            pass
+    except OSError as exc:
+        raise BackupScheduleError(
+            f"UFG_BACKUP_DIR {folder} is not a folder this server can write to: {exc}"
+        ) from None
 
 
 def schedule_from_settings(engine: Any, settings: Any) -> BackupSchedule | None:

@@ -78,22 +78,20 @@ def backup(
     progress: Progress | None = None,
     link_dest: Path | None = None,
 ) -> dict:
-    """Back up ``engine``'s database (migrated to the newest schema) and ``data_dir``'s stores into the new folder
-    ``dest`` (absent or empty). Returns the manifest (also in ``dest/manifest.json``).
+    """Back up ``engine``'s database (at any schema revision: back up before ``ufg db upgrade``) and ``data_dir``'s
+    stores into the new folder ``dest`` (absent or empty). Returns the manifest (also in ``dest/manifest.json``).
 
     ``link_dest``: an earlier complete backup (on the same file system). File-store blobs it already holds, same
     name and size, are hard-linked from it instead of copied (blobs never change: their name is their SHA-256), so
     a daily backup costs only the new blobs. Linked copies share their bytes on disk: a blob damaged in one backup
     is damaged in all that link it (:func:`check_backup` finds it)."""
-    from annotation_db.engine import check_migrated
-
     dest = Path(dest).expanduser().resolve()
     data_dir = Path(data_dir).expanduser().resolve()
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         raise BackupError(f"{dest} already exists and is not an empty folder: back up into a new folder")
     if _inside(dest, data_dir):
         raise BackupError(f"{dest} is inside the data folder {data_dir}: back up somewhere else")
-    revision = check_migrated(engine)
+    revision = _backup_revision(engine)
     dest.parent.mkdir(parents=True, exist_ok=True)
     partial = Path(tempfile.mkdtemp(prefix=f".{dest.name}.partial-", dir=dest.parent))
     try:
@@ -172,6 +170,23 @@ def backup(
         shutil.rmtree(partial, ignore_errors=True)
         raise
     return manifest
+
+
+def _backup_revision(engine: Engine) -> str:
+    """The schema revision of the database to back up: any migrated one (a backup *before* `ufg db upgrade` is the
+    point), not an empty or unreachable database."""
+    from annotation_db.engine import DatabaseError
+    from annotation_db.migrate import current_revision
+
+    try:
+        revision = current_revision(engine)
+    except sa.exc.OperationalError as exc:
+        raise DatabaseError(f"cannot open the database {engine.url!r}: {exc.orig}") from None
+    if revision is None:
+        raise BackupError(
+            "the database is empty (no schema revision): nothing to back up", code="not_migrated"
+        )
+    return revision
 
 
 def _linkable_blobs(link_dest: Path | None) -> dict[str, Path]:

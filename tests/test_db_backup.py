@@ -320,3 +320,35 @@ def test_restore_is_refused_while_a_studio_serves_the_data_folder(tmp_path, monk
         assert "being restored" in capsys.readouterr().err
     finally:
         lock.close()
+
+
+def test_a_database_behind_the_code_is_backed_up_before_the_upgrade(tmp_path, monkeypatch, capsys):
+    """The moment for a backup is before `ufg db upgrade`: an older schema is backed up as it is, restored as it
+    is, and the restore says to upgrade; an empty database is refused."""
+    from annotation_db.migrate import current_revision, downgrade, head_revision
+
+    data = tmp_path / "data"
+    url = f"sqlite:///{data / 'ufg.sqlite3'}"
+    _use_data_dir(monkeypatch, data, url)
+    _populate(data, url, capsys)
+    engine = make_engine(url)
+    older = downgrade(engine, "-1")
+    engine.dispose()
+    assert older != head_revision()
+    code, out, err = _run(["db", "backup", str(tmp_path / "bk"), "--no-progress", "--json"], capsys)
+    assert code == 0, err
+    assert json.loads(out)["database"]["revision"] == older
+    restored = tmp_path / "restored"
+    _use_data_dir(monkeypatch, restored, f"sqlite:///{restored / 'ufg.sqlite3'}")
+    code, out, err = _run(["db", "restore", str(tmp_path / "bk"), "--no-progress"], capsys)
+    assert code == 0, err
+    assert "run `ufg db upgrade` before `ufg serve`" in out
+    engine = make_engine(f"sqlite:///{restored / 'ufg.sqlite3'}")
+    assert current_revision(engine) == older
+    engine.dispose()
+    assert _run(["db", "upgrade"], capsys)[0] == 0
+    empty = tmp_path / "empty"
+    _use_data_dir(monkeypatch, empty, f"sqlite:///{empty / 'ufg.sqlite3'}")
+    make_engine(f"sqlite:///{empty / 'ufg.sqlite3'}").connect().close()
+    code, _, err = _run(["db", "backup", str(tmp_path / "bk-empty"), "--no-progress"], capsys)
+    assert code == 2 and "nothing to back up" in err

@@ -221,8 +221,22 @@ def _sqlite_snapshot(engine: Engine, target: Path) -> tuple[Path, dict, set[str]
     source = engine.url.database
     if not source or source == ":memory:" or not Path(source).is_file():
         raise BackupError(f"no SQLite file to back up at {source!r}")
+    sqlite_copy(Path(source).resolve(), target)
+    copy = sa.create_engine(f"sqlite:///{target}")
+    try:
+        with copy.connect() as conn:
+            counts, blobs = _counts(conn)
+    finally:
+        copy.dispose()
+    return target, counts, blobs
+
+
+def sqlite_copy(source: Path, target: Path) -> None:
+    """Copy the SQLite database ``source`` to the new file ``target`` in one read snapshot (the online backup API,
+    all pages in one step: writers go on, no commit is half-seen), as one self-contained file, and check it with
+    ``PRAGMA integrity_check``."""
     # opened read-write but only read: a read-only open of a WAL database fails without its -shm file
-    src = sqlite3.connect(Path(source).resolve(), timeout=30)
+    src = sqlite3.connect(Path(source), timeout=30)
     dst = sqlite3.connect(target)
     try:
         src.backup(dst)
@@ -233,13 +247,6 @@ def _sqlite_snapshot(engine: Engine, target: Path) -> tuple[Path, dict, set[str]
     finally:
         dst.close()
         src.close()
-    copy = sa.create_engine(f"sqlite:///{target}")
-    try:
-        with copy.connect() as conn:
-            counts, blobs = _counts(conn)
-    finally:
-        copy.dispose()
-    return target, counts, blobs
 
 
 def _pg_snapshot(engine: Engine, target: Path) -> tuple[Path, dict, set[str]]:

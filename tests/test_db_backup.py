@@ -352,3 +352,31 @@ def test_a_database_behind_the_code_is_backed_up_before_the_upgrade(tmp_path, mo
     make_engine(f"sqlite:///{empty / 'ufg.sqlite3'}").connect().close()
     code, _, err = _run(["db", "backup", str(tmp_path / "bk-empty"), "--no-progress"], capsys)
     assert code == 2 and "nothing to back up" in err
+
+
+def test_serve_copies_an_older_embedded_database_before_migrating_it(ufg_env, capsys):
+    """`ufg serve` migrates the embedded SQLite by itself; when it holds a studio's data from an earlier ufg (an
+    older revision, not an empty file) the database as it was is copied to <data>/before-upgrade/ first."""
+    from annotation_db.migrate import current_revision, downgrade, head_revision
+    from server.api.core import StartupReport, prepare_database
+    from server.core.config import get_settings
+
+    settings = get_settings()
+    fresh = StartupReport()
+    prepare_database(settings, fresh).dispose()
+    assert fresh.migrated_to == head_revision() and fresh.backed_up_to is None  # a new studio: nothing to keep
+    engine = make_engine(settings.db_url)
+    with session_scope(engine) as s:
+        q.create_user(s, "from-the-old-version", "annotator")
+    older = downgrade(engine, "-1")
+    engine.dispose()
+    report = StartupReport()
+    prepare_database(settings, report).dispose()
+    assert report.migrated_to == head_revision() and report.backed_up_to is not None
+    kept = Path(report.backed_up_to)
+    assert kept.parent == ufg_env / "before-upgrade" and kept.name.startswith(f"ufg-{older}-")
+    copy = make_engine(f"sqlite:///{kept}")
+    assert current_revision(copy) == older
+    with session_scope(copy, readonly=True) as s:
+        assert q.get_user(s, "from-the-old-version").role == "annotator"
+    copy.dispose()

@@ -164,10 +164,14 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     report = StartupReport()
     engine = prepare_database(settings, report)
     try:
+        if report.backed_up_to:
+            print(
+                f"database: copied the embedded SQLite as it was to {report.backed_up_to} before migrating it"
+            )
         if report.migrated_to:
             print(
                 f"database: created/migrated the embedded SQLite at {settings.db_url} to revision "
-                f"{report.migrated_to} (first start)"
+                f"{report.migrated_to}" + ("" if report.backed_up_to else " (first start)")
             )
         else:
             print(

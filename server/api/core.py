@@ -10,6 +10,7 @@ previous run left open and creates user ``admin`` when there is no user at all; 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
@@ -28,6 +29,7 @@ class StartupReport:
 
     revision: str = ""
     migrated_to: str | None = None
+    backed_up_to: str | None = None  # the embedded database's copy taken before migrating it
     hands: list[str] = field(default_factory=list)
     objects: list[str] = field(default_factory=list)
     admin_token: str | None = None
@@ -49,10 +51,28 @@ def prepare_database(settings: Settings, report: StartupReport | None = None) ->
         if exc.code != "not_migrated" or not uses_embedded_db(settings):
             engine.dispose()
             raise
-        from annotation_db.migrate import upgrade
+        from annotation_db.migrate import current_revision, upgrade
 
+        older = current_revision(engine)
+        if older is not None:  # a studio's data from an earlier ufg: keep a copy of it as it was
+            report.backed_up_to = str(_copy_before_migrating(engine, settings, older))
         report.revision = report.migrated_to = upgrade(engine) or ""
     return engine
+
+
+def _copy_before_migrating(engine: Engine, settings: Settings, revision: str) -> Path:
+    """``<data>/before-upgrade/ufg-<revision>-<UTC time>.sqlite3``: the embedded database as it was, before ``ufg
+    serve`` migrates it (restore it with ``ufg db restore`` after a full ``ufg db backup``, or copy it back)."""
+    import datetime as dt
+
+    from annotation_db.backup import sqlite_copy
+
+    folder = settings.resolved_data_dir / "before-upgrade"
+    folder.mkdir(parents=True, exist_ok=True)
+    stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
+    target = folder / f"ufg-{revision}-{stamp}.sqlite3"
+    sqlite_copy(Path(engine.url.database), target)
+    return target
 
 
 def ensure_hand(session: Session, name: str, store: FileStore | None = None) -> Hand:

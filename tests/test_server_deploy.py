@@ -183,8 +183,8 @@ def test_links_browsers_follow_are_never_the_wildcard_address(monkeypatch):
     assert local.api_public_url == "http://127.0.0.1:8000"
     assert viewer_public_url(local, 8081) == "http://127.0.0.1:8081"
     everywhere = Settings(host="0.0.0.0", port=8000)
-    assert everywhere.browser_host == socket.getfqdn() != "0.0.0.0"
-    assert everywhere.api_public_url == f"http://{socket.getfqdn()}:8000"
+    assert everywhere.browser_host == socket.gethostname() != "0.0.0.0"
+    assert everywhere.api_public_url == f"http://{socket.gethostname()}:8000"
     proxied = Settings(
         host="0.0.0.0", public_url="https://studio.lab.org/", viewer_public_url="https://viewer.lab.org/"
     )

@@ -56,7 +56,7 @@ class Settings(BaseSettings):
         if self.host in ("0.0.0.0", "::", ""):
             import socket
 
-            return socket.getfqdn() or "localhost"
+            return socket.gethostname() or "localhost"  # no DNS lookup (getfqdn can stall a start)
         return self.host
 
     @property

@@ -318,6 +318,7 @@ class FramePipeline:
         #: the last frame's certifying wrench subset when it was force-closed: the next hull search starts there
         self._support: np.ndarray | None = None
         self.warm_start = bool(warm_start)
+        self._approach: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def calibration_version(self) -> int:
@@ -327,11 +328,19 @@ class FramePipeline:
     def anchor(self, human_R: np.ndarray, human_T: np.ndarray, scale: float = 1.0) -> PalmPlacement:
         """Set the placement so this human palm pose lands on the scripted approach pose for the scene's hand and
         object category (palm facing the object, fingers open around it)."""
-        from server.sim.grasps import approach_pose
-
-        target_R, target_T = approach_pose(self.scene)
+        target_R, target_T = self.approach()
         self.placement = PalmPlacement.anchored(human_R, human_T, target_R, target_T, scale=scale)
         return self.placement
+
+    def approach(self) -> tuple[np.ndarray, np.ndarray]:
+        """The scripted approach pose ``(R, T)`` (``server.sim.grasps.approach_pose``, ~3 ms: a scripted power
+        grasp), computed once: call it when the session is created so the first frame does not wait for it."""
+        if self._approach is None:
+            from server.sim.grasps import approach_pose
+
+            R, T = approach_pose(self.scene)
+            self._approach = (np.array(R, dtype=float), np.array(T, dtype=float))
+        return self._approach
 
     def process(
         self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None

@@ -66,6 +66,19 @@ def test_first_frame_lands_on_the_approach_pose(frames, inspire_bottle):
     np.testing.assert_allclose(first.palm_T, T, atol=1e-9)
     # the palm is there (teleported on the first frame, then tracked)
     np.testing.assert_allclose(first.state.base_pose[0], T, atol=2e-3)
+    # computed once (a live session computes it when it is created, not in its first frame)
+    assert pipe.approach() is pipe.approach()
+    np.testing.assert_array_equal(pipe.approach()[1], T)
+
+
+def test_a_live_sessions_pipeline_has_its_approach_pose_before_the_first_frame():
+    from server.api.sessions import build_pipeline
+
+    pipe = build_pipeline("inspire", "bottle_small")
+    assert pipe._approach is not None
+    R, T = approach_pose(pipe.scene)
+    np.testing.assert_array_equal(pipe._approach[0], R)
+    np.testing.assert_array_equal(pipe._approach[1], T)
 
 
 def test_bad_frames_are_rejected_without_stepping(frames, inspire_bottle):

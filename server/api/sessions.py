@@ -440,7 +440,9 @@ def build_pipeline(hand: str, obj: str, calibration: int | str = "active", hande
     desc = load_hand(hand)
     scene = build_scene(desc, obj)
     retargeter = Retargeter.for_hand(desc, calibration=calibration)
-    return FramePipeline(scene, retargeter=retargeter, handedness=handedness)
+    pipeline = FramePipeline(scene, retargeter=retargeter, handedness=handedness)
+    pipeline.approach()  # ~3 ms here rather than in the stream's first frame (where the first palm is anchored)
+    return pipeline
 
 
 class SessionRegistry:

@@ -92,8 +92,11 @@ def backup(
     if _inside(dest, data_dir):
         raise BackupError(f"{dest} is inside the data folder {data_dir}: back up somewhere else")
     revision = _backup_revision(engine)
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    partial = Path(tempfile.mkdtemp(prefix=f".{dest.name}.partial-", dir=dest.parent))
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        partial = Path(tempfile.mkdtemp(prefix=f".{dest.name}.partial-", dir=dest.parent))
+    except OSError as exc:
+        raise BackupError(f"cannot write a backup into {dest.parent}: {exc}") from None
     try:
         kind = engine.dialect.name
         if kind == "sqlite":
@@ -166,8 +169,15 @@ def backup(
         if dest.exists():
             dest.rmdir()  # empty (checked above)
         os.replace(partial, dest)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(partial, ignore_errors=True)
+        if isinstance(
+            exc, (OSError, sqlite3.Error)
+        ):  # a full disk, a file removed while copying, a locked database
+            raise BackupError(
+                f"the backup stopped and nothing of it was kept: {exc} (if a file changed while it ran, run it again)",
+                code="backup_failed",
+            ) from exc
         raise
     return manifest
 
@@ -392,7 +402,14 @@ def restore(
     src = Path(src).expanduser().resolve()
     data_dir = Path(data_dir).expanduser().resolve()
     with hold(data_dir, exclusive=True, what="restore"):
-        return _restore(src, engine, data_dir, force, progress)
+        try:
+            return _restore(src, engine, data_dir, force, progress)
+        except (OSError, sqlite3.Error) as exc:
+            raise BackupError(
+                f"the restore stopped: {exc}. What it replaced is in {data_dir}/replaced-*/ (nothing was deleted); "
+                "free what is missing (space, permissions) and restore again with --force",
+                code="restore_failed",
+            ) from exc
 
 
 def _restore(src: Path, engine: Engine, data_dir: Path, force: bool, progress: Progress | None) -> dict:

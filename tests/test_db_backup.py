@@ -218,6 +218,9 @@ def test_backup_refuses_bad_destinations_and_damaged_sources(studio, tmp_path, c
     assert code == 2 and "not an empty folder" in err  # the earlier backup is never overwritten
     code, _, err = _run(["db", "backup", str(data / "bk"), "--no-progress"], capsys)
     assert code == 2 and "inside the data folder" in err
+    (tmp_path / "a-file").write_text("not a folder")
+    code, _, err = _run(["db", "backup", str(tmp_path / "a-file" / "bk"), "--no-progress"], capsys)
+    assert code == 2 and "cannot write a backup into" in err
     blob = next(p for p in (data / "files").rglob("*") if p.is_file() and not p.name.startswith("."))
     good = blob.read_bytes()
     blob.write_bytes(good[:-1] + bytes([good[-1] ^ 1]))

@@ -174,6 +174,9 @@ ROUTES = [
         "exports.file", "GET", lambda c: f"/api/exports/{c['export']}/files/{c['export_file']}", "reviewer"
     ),
     Route("exports.download", "GET", lambda c: f"/api/exports/{c['export']}/download", "reviewer"),
+    Route("backups.list", "GET", lambda c: "/api/backups", "admin"),
+    # the matrix's studio runs without UFG_BACKUP_DIR: the admin is told backups are off (test_api_backups starts one)
+    Route("backups.create", "POST", lambda c: "/api/backups", "admin", expect={"admin": {409}}),
 ]
 
 

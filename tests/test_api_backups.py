@@ -177,3 +177,29 @@ def test_link_dest_shares_inodes_and_falls_back_to_copying(ufg_env, tmp_path, ca
     ).read_bytes() == b"mesh" * 500
     assert main(["db", "backup", str(tmp_path / "d"), "--no-progress", "--link-dest", str(tmp_path)]) == 2
     assert "not a UFG Studio backup" in capsys.readouterr().err
+
+
+def test_an_admin_backs_up_now_and_lists_the_backups_over_rest(tmp_path, monkeypatch):
+    folder = tmp_path / "backups"
+    monkeypatch.setenv("UFG_BACKUP_DIR", str(folder))
+    monkeypatch.setenv("UFG_BACKUP_INTERVAL_H", "24")
+    with running_studio(tmp_path / "data") as studio:
+        schedule = studio.app.state.backups
+        _wait(lambda: schedule.runs >= 1, what="the first backup (due at start)")
+        with studio.http("admin") as c:
+            r = c.post("/api/backups")
+            assert r.status_code == 202 and r.json()["started"] is True
+            _wait(lambda: schedule.runs >= 2 and not schedule.running, what="the backup started over REST")
+            listed = c.get("/api/backups").json()
+            assert listed["schedule"]["enabled"] and listed["schedule"]["last_ok"] is True
+            on_disk = sorted((p.name for p, _ in list_backups(folder)), reverse=True)
+            assert [b["name"] for b in listed["items"]] == on_disk and len(on_disk) == 2
+            newest = listed["items"][0]
+            assert newest["schema"] and newest["store_files"] > 0
+            assert newest["linked_files"] > 0  # the bundled hands' blobs, linked from the first backup
+            assert str(folder) not in str(listed)  # names, not paths
+            with schedule._lock:  # a backup in progress: a second one is refused, not queued
+                r = c.post("/api/backups")
+            assert r.status_code == 409 and "a backup is running" in r.text
+        with studio.http("reviewer") as c:
+            assert c.post("/api/backups").status_code == 403

@@ -94,6 +94,14 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             line = page.locator("#backup-status")
             assert line.inner_text().startswith("Backups: every 24 h, the newest 3 kept; last ")
             assert "FAILED" not in line.inner_text() and line.get_attribute("class") == "muted"
+            # the admin's "Back up now": a second backup, listed over REST
+            page.click("#backup-now")
+            page.locator("#backup-result").filter(has_text="backup started").wait_for(timeout=15_000)
+            deadline = time.monotonic() + 30
+            while studio.state.backups.runs < 2 or studio.state.backups.running:
+                assert time.monotonic() < deadline, "the backup started from the dashboard did not finish"
+                time.sleep(0.1)
+            assert len(list((tmp_path / "backups").glob("ufg-backup-*"))) == 2
             blob = next(p for p in (studio.state.settings.file_store).rglob("*") if p.is_file())
             good = blob.read_bytes()
             blob.write_bytes(b"damaged")  # a backup now refuses to carry the damage
@@ -123,6 +131,8 @@ def test_viewer_signs_in_with_a_dashboard_code_never_the_token(studio):
             dash.fill("#token", token)
             dash.click("#signin-button")
             dash.locator("#signed-in-as").wait_for(timeout=15_000)
+            dash.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            assert dash.locator("#backup-now").is_hidden()  # a reviewer: no "Back up now"
             dash.click("#viewer-code")
             dash.locator("#viewer-code-value").wait_for(timeout=15_000)
             code = dash.locator("#viewer-code-value").inner_text().strip()

@@ -130,9 +130,19 @@ def create_app(
 
     app.add_middleware(BodyLimitMiddleware)
     from server.api import stream
-    from server.api.routes import calibrations, exports, grasps, hands, health, objects, sessions, users
+    from server.api.routes import (
+        backups,
+        calibrations,
+        exports,
+        grasps,
+        hands,
+        health,
+        objects,
+        sessions,
+        users,
+    )
 
-    for module in (health, users, hands, calibrations, objects, sessions, grasps, exports, stream):
+    for module in (health, users, hands, calibrations, objects, sessions, grasps, exports, backups, stream):
         app.include_router(module.router)
     _mount_web(app)
     return app

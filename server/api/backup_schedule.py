@@ -75,26 +75,69 @@ class BackupSchedule:
         """Back up now (``<folder>/ufg-backup-<UTC time>``), then prune to the newest ``keep``; the manifest. A
         failure is recorded for :meth:`status` (``last_ok`` False) and raised."""
         with self._lock:
-            stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-            ours = [p for p, _ in list_backups(self.folder) if p.name.startswith(SCHEDULED_PREFIX)]
-            try:  # blobs the newest backup holds are hard-linked from it, not copied again
-                manifest = backup(
-                    self.engine,
-                    self.data_dir,
-                    self.folder / f"{SCHEDULED_PREFIX}{stamp}",
-                    link_dest=ours[-1] if ours else None,
-                )
-                removed = prune_backups(self.folder, self.keep)
-            except Exception as exc:
-                self.last_ok, self.last_error = False, f"{type(exc).__name__}: {exc}"
-                raise
-            self.runs += 1
-            self.last_ok, self.last_at, self.last_error = True, manifest["created_at"], None
-            log.info(
-                "backup of %d grasps into %s%s", manifest["counts"]["grasps_total"], self.folder,
-                f" (removed {len(removed)} older)" if removed else "",
-            )  # fmt: skip
-            return manifest
+            return self._backup_locked()
+
+    def _backup_locked(self) -> dict:
+        stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%S.%fZ")
+        ours = [p for p, _ in list_backups(self.folder) if p.name.startswith(SCHEDULED_PREFIX)]
+        try:  # blobs the newest backup holds are hard-linked from it, not copied again
+            manifest = backup(
+                self.engine,
+                self.data_dir,
+                self.folder / f"{SCHEDULED_PREFIX}{stamp}",
+                link_dest=ours[-1] if ours else None,
+            )
+            removed = prune_backups(self.folder, self.keep)
+        except Exception as exc:
+            self.last_ok, self.last_error = False, f"{type(exc).__name__}: {exc}"
+            raise
+        self.runs += 1
+        self.last_ok, self.last_at, self.last_error = True, manifest["created_at"], None
+        log.info(
+            "backup of %d grasps into %s%s", manifest["counts"]["grasps_total"], self.folder,
+            f" (removed {len(removed)} older)" if removed else "",
+        )  # fmt: skip
+        return manifest
+
+    def start_now(self) -> bool:
+        """Back up now in a thread of its own (the admin's "Back up now"); False when a backup is already running."""
+        if not self._lock.acquire(blocking=False):
+            return False
+
+        def run() -> None:  # holds the lock taken above until the backup is done
+            try:
+                self._backup_locked()
+                self.next_at = time.time() + self.interval_s
+            except Exception:  # noqa: BLE001 (recorded, shown in the health and backups routes)
+                log.error("backup into %s failed: %s", self.folder, self.last_error)
+            finally:
+                self._lock.release()
+
+        threading.Thread(target=run, name="ufg-backup-now", daemon=True).start()
+        return True
+
+    @property
+    def running(self) -> bool:
+        return self._lock.locked()
+
+    def backups(self) -> list[dict]:
+        """The complete backups in the folder, newest first: name, time, grasp counts, sizes (no paths)."""
+        out = []
+        for path, manifest in reversed(list_backups(self.folder)):
+            stores = manifest.get("stores", {})
+            out.append(
+                {
+                    "name": path.name,
+                    "created_at": manifest.get("created_at"),
+                    "grasps": manifest.get("counts", {}).get("grasps", {}),
+                    "grasps_total": manifest.get("counts", {}).get("grasps_total", 0),
+                    "schema": manifest.get("database", {}).get("revision"),
+                    "store_files": sum(v.get("files", 0) for v in stores.values()),
+                    "store_bytes": sum(v.get("bytes", 0) for v in stores.values()),
+                    "linked_files": sum(v.get("linked", 0) for v in stores.values()),
+                }
+            )
+        return out
 
     def status(self) -> dict:
         """For ``GET /api/health`` (no token needed there: no paths, no error text)."""
@@ -105,6 +148,7 @@ class BackupSchedule:
             "last": self.last_at,
             "last_ok": self.last_ok,
             "next": dt.datetime.fromtimestamp(self.next_at, dt.UTC).isoformat(timespec="seconds"),
+            "running": self.running,
         }
 
     def _run(self) -> None:

@@ -112,8 +112,17 @@ function showBackups(b) {
   const last = b.last ? new Date(b.last).toLocaleString() : "none yet";
   const failed = b.last_ok === false;
   el.textContent = `Backups: every ${b.every_h} h, the newest ${b.keep} kept; last ${last}` +
-    (failed ? ". The last attempt FAILED: see the server log." : ".");
+    (failed ? ". The last attempt FAILED: see the server log." : ".") + (b.running ? " A backup is running." : "");
   el.className = failed ? "error" : "muted";
+  ufg.el("backup-now").hidden = !(dash.me && dash.me.role === "admin");
+}
+
+async function backUpNow() {
+  try {
+    await ufg.api("/api/backups", { method: "POST" });
+    ufg.el("backup-result").textContent = "backup started";
+    setTimeout(refresh, 2000);
+  } catch (e) { ufg.el("backup-result").textContent = e.message; }
 }
 
 async function refresh() {
@@ -132,5 +141,6 @@ async function refresh() {
 
 document.querySelectorAll("button.export").forEach(b => b.onclick = () => startExport(b.dataset.format));
 ufg.el("new-session").onclick = startSession;
+ufg.el("backup-now").onclick = backUpNow;
 ufg.signInBox(me => { dash.me = me; refresh(); });
 setInterval(() => { if (dash.me) refresh(); }, 10000);

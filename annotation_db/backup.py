@@ -44,6 +44,7 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 
+from annotation_db.filestore import sha256_file
 from server.errors import UserError
 
 FORMAT = "ufg-backup"
@@ -89,7 +90,7 @@ def backup(
     data_dir = Path(data_dir).expanduser().resolve()
     if dest.exists() and (not dest.is_dir() or any(dest.iterdir())):
         raise BackupError(f"{dest} already exists and is not an empty folder: back up into a new folder")
-    if _inside(dest, data_dir):
+    if is_inside(dest, data_dir):
         raise BackupError(f"{dest} is inside the data folder {data_dir}: back up somewhere else")
     revision = _backup_revision(engine)
     try:
@@ -117,7 +118,7 @@ def backup(
             if progress is not None:
                 progress(done[0], total, what)
 
-        checksums: dict[str, str] = {db_file.name: _sha256(db_file)}
+        checksums: dict[str, str] = {db_file.name: sha256_file(db_file)}
         store_sizes: dict[str, dict[str, int]] = {}
         corrupt: list[str] = []
         linkable = _linkable_blobs(link_dest)
@@ -305,7 +306,7 @@ def check_backup(src: Path, progress: Progress | None = None) -> dict:
         if not path.is_file():
             missing.append(name)
             continue
-        actual = _sha256(path)
+        actual = sha256_file(path)
         done += path.stat().st_size
         if progress is not None:
             progress(done, total, name)
@@ -481,13 +482,8 @@ def _restore_sqlite(copy: Path, engine: Engine, aside: Path | None) -> None:
     engine.dispose()  # no pooled connection of ours keeps the old file open
     target_path.parent.mkdir(parents=True, exist_ok=True)
     staged = target_path.with_name(f".{target_path.name}.restoring")
-    src = sqlite3.connect(copy)
-    dst = sqlite3.connect(staged)
-    try:
-        src.backup(dst)
-    finally:
-        dst.close()
-        src.close()
+    staged.unlink(missing_ok=True)  # left by a restore that was killed
+    sqlite_copy(copy, staged)
     for suffix in ("", "-wal", "-shm"):
         old = target_path.with_name(target_path.name + suffix)
         if not old.exists():
@@ -539,14 +535,6 @@ def _copy_hashed(src: Path, dst: Path, on_chunk: Callable[[int], None]) -> tuple
     return digest.hexdigest(), size
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(_CHUNK), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
-
-
 def _write_json(path: Path, value: dict) -> None:
     with open(path, "w", encoding="utf-8") as fh:
         json.dump(value, fh, indent=2, sort_keys=True)
@@ -555,7 +543,8 @@ def _write_json(path: Path, value: dict) -> None:
         os.fsync(fh.fileno())
 
 
-def _inside(path: Path, folder: Path) -> bool:
+def is_inside(path: Path, folder: Path) -> bool:
+    """``path`` is ``folder`` or under it (both resolved)."""
     return path == folder or folder in path.parents
 
 

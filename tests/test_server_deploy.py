@@ -177,11 +177,10 @@ def test_links_browsers_follow_are_never_the_wildcard_address(monkeypatch):
     import socket
 
     from server.core.config import Settings
-    from server.viewer.service import viewer_public_url
 
     local = Settings(host="127.0.0.1", port=8000)
     assert local.api_public_url == "http://127.0.0.1:8000"
-    assert viewer_public_url(local, 8081) == "http://127.0.0.1:8081"
+    assert local.viewer_url_for(8081) == "http://127.0.0.1:8081"
     everywhere = Settings(host="0.0.0.0", port=8000)
     assert everywhere.browser_host == socket.gethostname() != "0.0.0.0"
     assert everywhere.api_public_url == f"http://{socket.gethostname()}:8000"
@@ -189,6 +188,6 @@ def test_links_browsers_follow_are_never_the_wildcard_address(monkeypatch):
         host="0.0.0.0", public_url="https://studio.lab.org/", viewer_public_url="https://viewer.lab.org/"
     )
     assert proxied.api_public_url == "https://studio.lab.org"
-    assert viewer_public_url(proxied, 8080) == "https://viewer.lab.org"
+    assert proxied.viewer_url_for(8080) == "https://viewer.lab.org"
     monkeypatch.setenv("UFG_PUBLIC_URL", "https://ufg.example")
     assert Settings().api_public_url == "https://ufg.example"

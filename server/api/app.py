@@ -55,9 +55,7 @@ def _start_viewer(app: FastAPI, settings: Settings) -> None:
             if not getattr(app.state, "viewer_url", None):
                 port = getattr(viewer, "port", None)
                 if port:
-                    app.state.viewer_url = (
-                        settings.viewer_public_url or f"http://{settings.browser_host}:{port}"
-                    )
+                    app.state.viewer_url = settings.viewer_url_for(port)
         except Exception as exc:  # noqa: BLE001 (the API keeps working without the 3-D viewer)
             app.state.startup.warnings.append(f"viewer not started: {type(exc).__name__}: {exc}")
         finally:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from annotation_db.backup import SCHEDULED_PREFIX, backup, list_backups, prune_backups
+from annotation_db.backup import SCHEDULED_PREFIX, backup, is_inside, list_backups, prune_backups
 from server.errors import UserError
 
 log = logging.getLogger("ufg.backups")
@@ -106,10 +106,7 @@ class BackupSchedule:
 
         def run() -> None:  # holds the lock taken above until the backup is done
             try:
-                self._backup_locked()
-                self.next_at = time.time() + self.interval_s
-            except Exception:  # noqa: BLE001 (recorded, shown in the health and backups routes)
-                log.error("backup into %s failed: %s", self.folder, self.last_error)
+                self._backup_and_reschedule()
             finally:
                 self._lock.release()
 
@@ -153,19 +150,25 @@ class BackupSchedule:
 
     def _run(self) -> None:
         while not self._stop.wait(max(0.0, self.next_at - time.time())):
-            try:
-                self.run_once()
-                self.next_at = time.time() + self.interval_s
-            except Exception:  # noqa: BLE001 (a failed backup must not stop the server; run_once recorded why)
-                self.next_at = time.time() + min(RETRY_S, self.interval_s)
-                log.error("backup into %s failed (retrying in %.0f s): %s", self.folder,
-                          self.next_at - time.time(), self.last_error)  # fmt: skip
+            with self._lock:
+                self._backup_and_reschedule()
+
+    def _backup_and_reschedule(self) -> None:
+        """One backup (the lock held), then the next one due an interval later, or a retry after a failure (which
+        must not stop the server: it is recorded for the health and backups routes, and logged)."""
+        try:
+            self._backup_locked()
+            self.next_at = time.time() + self.interval_s
+        except Exception:  # noqa: BLE001
+            self.next_at = time.time() + min(RETRY_S, self.interval_s)
+            log.error("backup into %s failed (retrying in %.0f s): %s", self.folder,
+                      self.next_at - time.time(), self.last_error)  # fmt: skip
 
 
 def check_settings(data_dir: Path, folder: Path, interval_s: float, keep: int) -> None:
     """:class:`BackupScheduleError` for settings a schedule cannot run with (said before the server starts)."""
     data_dir, folder = Path(data_dir).resolve(), Path(folder).resolve()
-    if folder == data_dir or data_dir in folder.parents:
+    if is_inside(folder, data_dir):
         raise BackupScheduleError(
             f"UFG_BACKUP_DIR {folder} is inside the data folder {data_dir}: put backups somewhere else "
             "(another disk, ideally)"

@@ -64,6 +64,12 @@ class Settings(BaseSettings):
         """The API's and pages' URL as browsers reach it: ``UFG_PUBLIC_URL``, else ``http://<browser_host>:<port>``."""
         return (self.public_url or f"http://{self.browser_host}:{self.port}").rstrip("/")
 
+    def viewer_url_for(self, port: int) -> str:
+        """The viewer's URL as browsers reach it: ``UFG_VIEWER_PUBLIC_URL``, else ``http://<browser_host>:<port>``
+        (``port``: the one viser actually took). The pages prefer their own host name with ``GET /api/health``'s
+        ``viewer_port`` unless the public URL is set (``viewer_public``)."""
+        return (self.viewer_public_url or f"http://{self.browser_host}:{port}").rstrip("/")
+
     @property
     def hand_store(self) -> Path:
         return self.resolved_data_dir / "hands"

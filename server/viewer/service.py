@@ -125,13 +125,5 @@ def start_viewer(app_state: Any, settings: Any) -> StudioViewer:
         api_url=settings.api_public_url,
     )
     app_state.viewer = viewer
-    app_state.viewer_url = viewer_public_url(settings, viewer.port)
+    app_state.viewer_url = settings.viewer_url_for(viewer.port)
     return viewer
-
-
-def viewer_public_url(settings: Any, port: int) -> str:
-    """The viewer's URL as browsers reach it: ``UFG_VIEWER_PUBLIC_URL``, else ``http://<browser_host>:<port>``
-    (the port viser actually took). The pages prefer their own host name with ``GET /api/health``'s
-    ``viewer_port`` unless the public URL is set (``viewer_public``)."""
-    public = getattr(settings, "viewer_public_url", None)
-    return (public or f"http://{settings.browser_host}:{port}").rstrip("/")

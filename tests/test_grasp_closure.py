@@ -76,31 +76,35 @@ def test_row_order_and_duplicates_do_not_change_the_answer():
 
 
 def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
-    """When round-off breaks a Q0 hull (qhull QH6115, concave ridges) the loop builds that set's later subsets with
-    Qx at once instead of failing Q0 again on each (a failed build costs as much as a good one); a flat subset is
-    still completed first. Answers stay the plain hull's."""
+    """When round-off breaks a Q0 hull (qhull QH6115, concave ridges) the loop builds that set's hull again with Qx
+    and keeps it for the rest of the set instead of failing Q0 again (a failed build costs as much as a good one);
+    a flat subset is still completed first. Answers stay the plain hull's. Near-duplicate wrenches (two contacts
+    a picometre apart, as MuJoCo reports on a mesh edge) are what breaks Q0: every other set gets a jittered
+    copy of its rows."""
     from scipy.spatial import QhullError
 
     from server.grasp import closure
 
     builds: list[tuple[bytes, str]] = []
-    real = closure._qhull_facets
+    real = closure._GrowingHull._update
 
-    def logged(points, options):
+    def logged(self, chosen):
         try:
-            out = real(points, options)
+            real(self, chosen)
         except QhullError as exc:
-            builds.append((options, "flat" if closure._flat_input(exc) else "round-off"))
+            builds.append((self.options, "flat" if closure._flat_input(exc) else "round-off"))
             raise
-        builds.append((options, "ok"))
-        return out
+        builds.append((self.options, "ok"))
 
-    monkeypatch.setattr(closure, "_qhull_facets", logged)
+    monkeypatch.setattr(closure._GrowingHull, "_update", logged)
     seen = {"round-off": 0, "flat": 0}
-    for _, _, W in random_wrench_sets(2026, 400, (3, 5, 8, 10)):
+    rng = np.random.default_rng(11)
+    for i, (_, _, W) in enumerate(random_wrench_sets(2026, 400, (3, 5, 8, 10))):
+        ref = plain_hull_closure(W)  # of the rows without their copies: qhull's default options fail on those
+        if i % 2:
+            W = np.vstack([W, W + rng.normal(scale=1e-12, size=W.shape)])
         builds.clear()
         ours = closure.hull_closure(W)
-        ref = plain_hull_closure(W)
         assert ours.force_closure == ref.force_closure and abs(ours.epsilon - ref.epsilon) <= 1e-9
         failures = [i for i, (_, what) in enumerate(builds) if what == "round-off"]
         for what in ("round-off", "flat"):
@@ -108,4 +112,4 @@ def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
         if failures:
             after = builds[failures[0] + 1 :]
             assert all(opt != b"Q0" for opt, _ in after), builds
-    assert seen["round-off"] >= 3 and seen["flat"] >= 1, seen  # both paths were exercised
+    assert seen["round-off"] >= 10 and seen["flat"] >= 1, seen  # both paths were exercised

@@ -412,6 +412,14 @@ class FramePipeline:
             calibration_version=self.calibration_version,
         )
 
+    def snapshot(self) -> tuple[SimState, list[Contact], GraspQualitySummary]:
+        """The session's current ``(state, contacts, quality)``: what a capture stores (force closure and epsilon
+        recomputed without the warm start, so they depend on this state alone)."""
+        state = self.session.state()
+        contacts = self.session.contacts()
+        quality = evaluate_contacts(self.scene, self.session, contacts, self.mu, self.rays)
+        return state, contacts, quality
+
     def run(self, frames: Iterable[np.ndarray]) -> Iterator[FrameResult]:
         """Process a sequence of ``(21, 3)`` frames in order."""
         for i, kp in enumerate(frames):

@@ -34,11 +34,7 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
         if last is None:
             raise NoFrameError(f"session {live.id} has no accepted keypoint frame yet: stream a hand first")
         pipeline = live.pipeline
-        state = pipeline.session.state()
-        contacts = pipeline.session.contacts()
-        from server.pipeline import evaluate_contacts
-
-        quality = evaluate_contacts(pipeline.scene, pipeline.session, contacts, pipeline.mu, pipeline.rays)
+        state, contacts, quality = pipeline.snapshot()
         frame, result = last.frame, last.result
     lift = lift_test(pipeline.scene, state)
     record = record_from_state(

@@ -315,3 +315,20 @@ def test_authorisation_matrix_postgresql(tmp_path):
         assert studio.app.state.engine.dialect.name == "postgresql"
         failures = run_matrix(studio)
     assert not failures, "\n".join(failures)
+
+
+def test_unknown_paths_and_methods_get_the_studio_error_shape(studio):
+    """A mistyped route or a wrong method is answered like every other error, ``{"error": {"code", "message"}}``
+    (not the framework's ``{"detail"}``), so a client reads every error one way; 405 keeps its Allow header."""
+    client = studio.http("admin")
+    r = client.get("/api/grasp")  # the route is /api/grasps
+    assert r.status_code == 404
+    assert r.json()["error"]["code"] == "not_found" and "/api/grasp" in r.json()["error"]["message"]
+    r = client.delete("/api/health")
+    assert r.status_code == 405 and "GET" in r.headers["allow"]
+    err = r.json()["error"]
+    assert err["code"] == "method_not_allowed" and "DELETE" in err["message"] and "GET" in err["message"]
+    # a route's own not-found keeps its specific message
+    r = client.get("/api/grasps/999999")
+    assert r.status_code == 404 and r.json()["error"]["message"] == "no grasp 999999"
+    assert studio.http("admin").get("/api/health").status_code == 200  # the server is unharmed

@@ -1,11 +1,14 @@
 """How errors reach HTTP clients: every :class:`server.errors.UserError` becomes a 4xx with
-``{"error": {"code", "message"}}``; request validation errors become 422 in the same shape."""
+``{"error": {"code", "message"}}``; request validation errors become 422 in the same shape, and so do the routing
+errors of the framework itself (an unknown path: 404 ``not_found``, a method the path does not take: 405
+``method_not_allowed`` with its ``Allow`` header), so a client reads every error one way."""
 
 from __future__ import annotations
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from annotation_db.queries import AuthError, ForbiddenError
 from server.errors import ConflictError, NotFoundError, UserError
@@ -52,3 +55,21 @@ def install(app: FastAPI) -> None:
             loc = ".".join(str(x) for x in err.get("loc", ()) if x != "body")
             parts.append(f"{loc}: {err.get('msg')}" if loc else str(err.get("msg")))
         return JSONResponse(error_body("validation", "; ".join(parts) or "invalid request"), status_code=422)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        path = request.url.path
+        if exc.status_code == 404 and exc.detail == "Not Found":
+            code, message = "not_found", f"nothing at {path} (the API's routes are listed at /docs)"
+        elif exc.status_code == 405:
+            headers = exc.headers or {}
+            allowed = headers.get("allow", headers.get("Allow", ""))
+            code, message = "method_not_allowed", f"{request.method} is not allowed on {path}"
+            if allowed:
+                message += f" (allowed: {allowed})"
+        else:
+            code, message = _HTTP_CODES.get(exc.status_code, f"http_{exc.status_code}"), str(exc.detail)
+        return JSONResponse(error_body(code, message), status_code=exc.status_code, headers=exc.headers)
+
+
+_HTTP_CODES = {400: "bad_input", 401: "unauthorized", 403: "forbidden", 404: "not_found", 409: "conflict"}

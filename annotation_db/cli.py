@@ -106,6 +106,11 @@ def register(subparsers) -> None:
     ex.add_argument("--split", type=float, default=0.85, help="train fraction of objects per category")
     ex.add_argument("--seed", type=int, default=0, help="split seed (stored in the manifest)")
     ex.add_argument("--overwrite", action="store_true", help="replace an earlier export in --out")
+    ex.add_argument(
+        "--allow-empty",
+        action="store_true",
+        help="write an empty set when no grasp matches (default: an error)",
+    )
     ex.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     ex.add_argument("--job", action="store_true", help="record the run as an export job (as the API does)")
     _add_db_option(ex)
@@ -304,6 +309,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         statuses=_statuses(args.status),
         ratio=args.split,
         seed=args.seed,
+        allow_empty=args.allow_empty,
     )
     store = FileStore(get_settings().file_store)
     if args.job:

@@ -113,6 +113,31 @@ def test_grasp_filters_and_paging(studio, frames):
         assert mine and all(g["annotator"] == "annotator" for g in mine)
 
 
+def test_an_export_of_nothing_is_refused_at_once(studio):
+    """An unknown hand (404) or a filter no grasp matches (400 ``empty_export``, with what the hand does have) is
+    answered by POST /api/exports itself, not as a failed job to poll; no job is created. ``allow_empty`` starts
+    the job anyway."""
+    with studio.http("admin") as c:
+        before = len(c.get("/api/exports").json()["items"])
+        r = c.post("/api/exports", json={"hand": "nope", "format": "npz"})
+        assert r.status_code == 404 and "no hand 'nope'" in r.json()["error"]["message"]
+        body = {"hand": "inspire", "format": "npz", "statuses": ["imported"]}
+        r = c.post("/api/exports", json=body)
+        assert r.status_code == 400, r.text
+        err = r.json()["error"]
+        assert err["code"] == "empty_export" and "no imported grasps of inspire" in err["message"]
+        assert len(c.get("/api/exports").json()["items"]) == before
+        r = c.post("/api/exports", json={**body, "allow_empty": True})
+        assert r.status_code == 202 and r.json()["params"]["allow_empty"] is True
+        job = r.json()["id"]
+        for _ in range(600):
+            view = c.get(f"/api/exports/{job}").json()
+            if view["status"] in ("done", "failed"):
+                break
+            time.sleep(0.05)
+        assert view["status"] == "done" and view["rows_done"] == 0, view
+
+
 def test_export_job_runs_in_the_background_and_downloads(studio, frames):
     sid = studio.new_session()
     studio.feed(sid, frames[:20])

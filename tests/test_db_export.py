@@ -7,6 +7,7 @@ import hashlib
 import json
 import os
 import re
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -357,6 +358,33 @@ def test_filters_and_bad_requests(db_engine, tmp_path):
     assert not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
 
 
+def test_nothing_to_export_is_an_error_that_says_what_there_is(db_engine, tmp_path):
+    """A filter that matches no grasp (a status the hand has none of, a hand without grasps) is refused with the
+    counts the hand does have, and nothing is written; ``allow_empty`` writes the empty set on purpose."""
+    from annotation_db.export.source import EmptyExportError
+
+    _seed(db_engine)
+    with session_scope(db_engine, readonly=True) as s:
+        counts = Counter(g.status for g in q.list_grasps(s, category="mug", limit=1000).items)
+    assert counts["pending"] and counts["accepted"] and not counts["imported"]
+    out = tmp_path / "mugs"
+    query = {"hand": "shadow", "fmt": "npz", "category": "mug", "statuses": ("imported",)}
+    with pytest.raises(EmptyExportError) as err:
+        export_dataset(db_engine, out, ExportQuery(**query))
+    message = str(err.value)
+    assert err.value.code == "empty_export" and "no imported grasps of shadow in category mug" in message
+    for status in ("accepted", "pending", "rejected"):
+        assert f"{counts[status]} {status}" in message
+    assert "review the pending ones first" in message and "--allow-empty" in message
+    assert not out.exists() and not [p for p in tmp_path.iterdir() if ".partial-" in p.name]
+    empty = export_dataset(db_engine, out, ExportQuery(**query, allow_empty=True))
+    assert empty.rows == 0 and read_manifest(out)["counts"]["grasps"]["train"] == 0
+    with session_scope(db_engine) as s:
+        q.register_hand(s, "inspire", joint_names=["j0"], actuator_names=["a0"], actor=q.get_user(s, "admin"))
+    with pytest.raises(EmptyExportError, match="inspire has no grasps at all yet"):
+        export_dataset(db_engine, tmp_path / "i", ExportQuery(hand="inspire", fmt="npz"))
+
+
 def test_streams_in_batches(db_engine):
     _seed(db_engine, count=50)
     with read_connection(db_engine) as conn:
@@ -401,7 +429,9 @@ def test_unifucgrasp_inspire_and_hnu_layouts(db_engine, tmp_path):
             assert _eq(item["pos"], s["base_pos"]) and _eq(item["quat"], s["base_quat_wxyz"])
             assert _eq(item["joints"], s["joint_values"][order])
     with pytest.raises(UserError, match="UniFucGrasp layout only knows"):
-        export_dataset(db_engine, tmp_path / "allegro", ExportQuery(hand="allegro", fmt="unifucgrasp"))
+        export_dataset(
+            db_engine, tmp_path / "allegro", ExportQuery(hand="allegro", fmt="unifucgrasp", allow_empty=True)
+        )
 
 
 def test_export_jobs_with_progress(db_engine, tmp_path):
@@ -472,6 +502,12 @@ def test_cli_export(tmp_path, capsys):
         main(["export", "--hand", "nope", "--format", "npz", "--out", str(tmp_path / "n"), "--db", url]) == 2
     )
     assert "no hand 'nope'" in capsys.readouterr().err
+    empty = ["export", "--hand", "shadow", "--status", "imported", "--format", "npz", "--db", url]
+    assert main([*empty, "--out", str(tmp_path / "e")]) == 2
+    assert "no imported grasps of shadow to export" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+    assert main([*empty, "--out", str(tmp_path / "e"), "--allow-empty"]) == 0
+    assert "exported 0 grasps" in capsys.readouterr().out
 
 
 def test_unifucgrasp_copies_object_meshes(db_engine, tmp_path):

@@ -31,7 +31,7 @@ def create_export_job(
 ) -> ExportJob:
     job = ExportJob(
         user_id=user.id if user else None,
-        params={**query.as_dict(), "out_dir": str(out_dir)},
+        params={**query.as_dict(), "allow_empty": query.allow_empty, "out_dir": str(out_dir)},
         status="queued",
         out_dir=str(out_dir),
     )
@@ -60,6 +60,7 @@ def _query_from(params: dict) -> ExportQuery:
         statuses=tuple(params.get("statuses") or ("accepted",)),
         ratio=float(params.get("train_ratio", 0.85)),
         seed=int(params.get("seed", 0)),
+        allow_empty=bool(params.get("allow_empty", False)),
     )
 
 

@@ -39,6 +39,8 @@ class ExportQuery:
     statuses: tuple[str, ...] = ("accepted",)
     ratio: float = DEFAULT_RATIO
     seed: int = DEFAULT_SEED
+    # False: no matching grasp is an error (EmptyExportError), not an empty training set
+    allow_empty: bool = False
 
     def __post_init__(self) -> None:
         if not self.hand:
@@ -187,13 +189,49 @@ def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:
         )
         for r in sorted(rows, key=lambda r: (r[1], r[0]))
     }
+    total = sum(o.grasps for o in objects.values())
+    if total == 0 and not query.allow_empty:
+        raise EmptyExportError(_empty_reason(conn, query))
     return ExportPlan(
         query=query,
         hand_version=int(hand[0]),
         joint_names=list(hand[1] or []),
         actuator_names=list(hand[2] or []),
         objects=objects,
-        total=sum(o.grasps for o in objects.values()),
+        total=total,
+    )
+
+
+class EmptyExportError(UserError):
+    """No grasp matches the export's filters (an empty training set is almost always a wrong filter)."""
+
+    code = "empty_export"
+
+
+def _empty_reason(conn: sa.Connection, query: ExportQuery) -> str:
+    """Why nothing matched: what the hand (in the category) does have, by status, and how to go on."""
+    where = grasp_filter(hand=query.hand, category=query.category)
+    counts = dict(
+        conn.execute(
+            joined_grasps([Grasp.status, sa.func.count(Grasp.id)]).where(*where).group_by(Grasp.status)
+        )
+        .tuples()
+        .all()
+    )
+    wanted = "/".join(query.statuses)
+    scope = f"{query.hand} in category {query.category}" if query.category else query.hand
+    if not counts:
+        have = f"{scope} has no grasps at all yet"
+    else:
+        have = f"{scope} has " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
+    hint = (
+        " (review the pending ones first)"
+        if counts.get("pending") and "pending" not in query.statuses
+        else ""
+    )
+    return (
+        f"no {wanted} grasps of {scope} to export: {have}{hint}; choose other statuses, or allow an empty "
+        "export (CLI --allow-empty, REST allow_empty)"
     )
 
 
@@ -389,7 +427,9 @@ def stream_rows(
                     acts = _reorder(acts, names, plan.actuator_names or names)
             if joints is None or acts is None:
                 what = "joint" if joints is None else "actuator"
-                plan.skipped.append({"grasp_id": grasp_id, "reason": f"{what} names differ from hand {q.hand!r}"})
+                plan.skipped.append(
+                    {"grasp_id": grasp_id, "reason": f"{what} names differ from hand {q.hand!r}"}
+                )
                 continue
             params = c["quality_params"][i] or {}
             object_name = c["object_name"][i]

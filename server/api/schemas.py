@@ -59,3 +59,4 @@ class ExportCreate(_Body):
     statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
     train_ratio: float = Field(0.85, gt=0, lt=1)
     seed: int = 0
+    allow_empty: bool = False

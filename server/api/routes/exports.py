@@ -16,9 +16,10 @@ from fastapi import APIRouter, Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
-from annotation_db.engine import session_scope
+from annotation_db.engine import read_connection, session_scope
 from annotation_db.export import ExportQuery
 from annotation_db.export.jobs import create_export_job, get_export_job, list_export_jobs, start_export_job
+from annotation_db.export.source import plan_export
 from annotation_db.models import User
 from server.api.deps import CurrentUser, admin, reviewer
 from server.api.schemas import ExportCreate
@@ -42,7 +43,11 @@ def create_export(
         statuses=tuple(body.statuses),
         ratio=body.train_ratio,
         seed=body.seed,
+        allow_empty=body.allow_empty,
     )
+    # an unknown hand or category, or nothing to export: answered now (404 / 400), not as a failed job to poll
+    with read_connection(state.engine) as conn:
+        plan_export(conn, query)
     out_dir = state.settings.export_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(4)}"
     with session_scope(state.engine) as s:
         job = create_export_job(s, query, out_dir, s.get(User, actor.id))

@@ -33,7 +33,9 @@ def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
         for hint in hints:
             hinted = closure_of(W, hint)
             assert hinted.force_closure == plain.force_closure, (i, hint)
-            assert hinted.epsilon == plain.epsilon
+            # a failed hint may start the hull search from Wolfe's simplex: the same facet, to round-off
+            assert hinted.epsilon == pytest.approx(plain.epsilon, rel=1e-12, abs=1e-15)
+            assert hinted.method != "plain_hull_fallback"
             if hinted.method in ("hint", "min_norm"):
                 used += 1
                 nearest += hinted.method == "min_norm"

@@ -245,8 +245,12 @@ def closure_of(
     ``hint``: a unit 6-D direction that probably separates (e.g. the previous frame's ``weakest_direction`` of a
     grasp that was not in force closure: frames are temporally coherent). When no wrench has a component above
     the closure tolerance along it, the origin is not strictly inside the hull (``epsilon <= h(hint) <= tol``): no
-    force closure, decided with one product (method ``"hint"``). Otherwise it is ignored, so the decision and
-    epsilon never depend on it.
+    force closure, decided with one product (method ``"hint"``). Otherwise the set is probably still open: the
+    hull's point nearest the origin is tried (method ``"min_norm"``), and when the origin turns out inside, the
+    simplex of wrenches around it that Wolfe's iteration ends on starts the loop (the hull holds the origin from its
+    first step; on the real replay, the frames that close after open ones were its slowest: inspire's quality p99
+    1.27 -> 0.63 ms). The decision never depends on the hint, epsilon only to round-off (as with ``seeds``). A zero
+    hint is no hint.
 
     ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset (``ClosureResult.support`` of the previous
     frame when it was force-closed). The loop then starts from the wrenches of ``W`` nearest to them instead of the
@@ -263,11 +267,12 @@ def closure_of(
         return _degenerate(W, 0.0)  # type: ignore[return-value]
     closure_tol = CLOSURE_TOL * scale
     certify_tol = CERTIFY_TOL * scale
-    if hint is not None:
-        # The support of a unit direction bounds epsilon from above: h(u) <= tol proves "not force closure".
-        hint_norm = float(np.sqrt(hint @ hint))
-        if hint_norm > 0.0 and float(np.max(W @ hint)) <= closure_tol * hint_norm:
-            return ClosureResult(False, 0.0, hint / hint_norm, "hint")
+    hint_norm = 0.0 if hint is None else float(np.sqrt(hint @ hint))
+    if hint_norm == 0.0:
+        hint = None
+    # The support of a unit direction bounds epsilon from above: h(u) <= tol proves "not force closure".
+    if hint is not None and float(np.max(W @ hint)) <= closure_tol * hint_norm:
+        return ClosureResult(False, 0.0, hint / hint_norm, "hint")
     # Cheap exact rejection first: a direction along which no wrench has a positive component.
     weakest = int(np.argmin(h))
     if h[weakest] <= closure_tol:
@@ -282,11 +287,16 @@ def closure_of(
         # point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop below would
         # grow hulls of hundreds of facets before one certifies. (Without a hint, e.g. the first frame or after
         # a force-closed one, closure is as likely as not and the loop goes first: it decides both ways.)
-        separating = _separating_direction(W, closure_tol)
+        separating, corral = _separating_direction(W, closure_tol)
         if separating is not None:
             return ClosureResult(False, 0.0, separating, "min_norm")
+    else:
+        corral = None
 
     chosen = np.zeros(W.shape[0], dtype=bool)
+    if corral is not None:
+        # Wolfe ended with a simplex of wrenches around the origin: hull(S) holds the origin from the first step
+        chosen[corral] = True
     if seeds is not None and seeds.shape[0] >= 7:
         # the wrench of W nearest each seed (squared distances by one product)
         d2 = np.einsum("ij,ij->i", W, W)[:, None] - 2.0 * (W @ seeds.T)
@@ -364,17 +374,18 @@ def _flat_input(exc: QhullError) -> bool:
     return any(code in message for code in _FLAT_ERRORS)
 
 
-def _separating_direction(W: np.ndarray, closure_tol: float) -> np.ndarray | None:
+def _separating_direction(W: np.ndarray, closure_tol: float) -> tuple[np.ndarray | None, np.ndarray]:
     """A unit direction no wrench has a component above ``closure_tol`` along (so no force closure), from the
     point of ``hull(W)`` nearest the origin (:func:`server.grasp.min_norm.nearest_point`); ``None`` when that point
     is (numerically) the origin or its direction does not check out. The check is one product, so the answer does not
     rest on the iteration."""
-    x = nearest_point(W).x
+    nearest = nearest_point(W)
+    x = nearest.x
     distance = float(np.sqrt(x @ x))
     if distance <= 0.0:
-        return None
+        return None, nearest.corral
     u = -x / distance
-    return u if float(np.max(W @ u)) <= closure_tol else None
+    return (u if float(np.max(W @ u)) <= closure_tol else None), nearest.corral
 
 
 def hull_force_closure(wrenches: object) -> tuple[bool, float]:

@@ -952,6 +952,11 @@ def _decide(
         raise ConflictError(
             f"grasp {grasp_id} changed since you loaded it (version {expected_version}, now {current}): reload it"
         )
+    # the UPDATE went past the ORM: a Grasp this session already loaded would go on showing the old status and
+    # version (to a caller that reviews, then reads, in one transaction); it reloads on its next access instead
+    loaded = session.identity_map.get(session.identity_key(Grasp, grasp_id))
+    if loaded is not None:
+        session.expire(loaded)
     review = Review(
         grasp_id=grasp_id,
         reviewer_id=actor_id,

@@ -53,3 +53,26 @@ def test_reject_own_refuses_others_grasps_decided_grasps_and_stale_versions(db_e
 def test_user_names_are_validated(db_engine, name):
     with session_scope(db_engine) as s, pytest.raises(q.UserError, match="bad user name"):
         q.create_user(s, name, "annotator")
+
+
+def test_a_review_shows_in_grasps_the_same_transaction_already_loaded(db_engine):
+    """review_grasp is a compare-and-set UPDATE past the ORM: grasps the session had loaded (a listing) must show
+    the new status and version when read again in that transaction, not the ones from before."""
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 3})
+        q.add_grasps(
+            s, synthetic_records(np.random.default_rng(2), lib, 6, status="pending"), annotator=lib.annotator
+        )
+    with session_scope(db_engine) as s:
+        listed = q.list_grasps(s, status="pending", limit=100).items
+        reviewer = q.get_user(s, "rev")
+        for g in listed:
+            q.review_grasp(s, g.id, reviewer, "accept", g.version, note="ok")
+        assert {(g.status, g.version) for g in listed} == {("accepted", 2)}
+        again = q.list_grasps(s, status="accepted", limit=100)
+        assert again.total == len(listed) == 6 and all(g.status == "accepted" for g in again.items)
+        own = q.add_grasp(
+            s, next(synthetic_records(np.random.default_rng(3), lib, 1, status="pending")), lib.annotator
+        )
+        q.reject_own_grasp(s, own.id, q.get_user(s, "ann"), own.version, note="take back")
+        assert (own.status, own.version) == ("rejected", 2)

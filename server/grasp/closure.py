@@ -293,6 +293,22 @@ def closure_of(
     else:
         corral = None
 
+    chosen = _start_set(W, support, corral, seeds)
+    decided = _cutting_plane(W, chosen, closure_tol, certify_tol)
+    if decided is not None:
+        return decided
+    result = plain_hull_closure(W)
+    return ClosureResult(
+        result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"
+    )
+
+
+def _start_set(
+    W: np.ndarray, support: np.ndarray, corral: np.ndarray | None, seeds: np.ndarray | None
+) -> np.ndarray:
+    """The cutting-plane loop's first subset ``S`` (a mask over ``W``'s rows): Wolfe's final simplex when there is
+    one, the wrenches nearest a similar set's ``seeds``, and the extremes along +-each axis (``support``: ``W``
+    times the probe directions) when that makes fewer than 7."""
     chosen = np.zeros(W.shape[0], dtype=bool)
     if corral is not None:
         # Wolfe ended with a simplex of wrenches around the origin: hull(S) holds the origin from the first step
@@ -303,6 +319,14 @@ def closure_of(
         chosen[np.argmin(d2, axis=0)] = True
     if np.count_nonzero(chosen) < 7:
         chosen[np.argmax(support[:, : _AXES.shape[0]], axis=0)] = True  # the extremes along +-each axis
+    return chosen
+
+
+def _cutting_plane(
+    W: np.ndarray, chosen: np.ndarray, closure_tol: float, certify_tol: float
+) -> ClosureResult | None:
+    """The cutting-plane loop from the subset ``chosen`` (grown in place): a certified result, or ``None`` when qhull
+    could not go on (the caller asks the plain hull)."""
     completed = False
     hull = _GrowingHull(W)
     try:
@@ -358,10 +382,7 @@ def closure_of(
             chosen[added] = True
     finally:
         hull.close()
-    result = plain_hull_closure(W)
-    return ClosureResult(
-        result.force_closure, result.epsilon, result.weakest_direction, "plain_hull_fallback"
-    )
+    return None
 
 
 _FLAT_ERRORS = ("QH6154", "QH6214")

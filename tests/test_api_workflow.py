@@ -113,6 +113,23 @@ def test_grasp_filters_and_paging(studio, frames):
         assert mine and all(g["annotator"] == "annotator" for g in mine)
 
 
+def test_a_capture_records_which_fingers_touch_which_functional_part(studio, frames):
+    """Shadow on the small flashlight, in the scripted power grasp's state: the index finger is on the button.
+    The capture stores it in the grasp's meta (exported with it), as ``{part: [fingers]}``."""
+    from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
+
+    sid = studio.new_session(hand="shadow", obj="flashlight_small")
+    studio.feed(sid, frames[:5])  # a frame the capture can point at
+    live = studio.app.state.sessions.get(sid)
+    scene = live.pipeline.scene
+    grasped = execute_grasp(scene, power_grasp(scene, **GRASP_TABLE["shadow"]["flashlight_small"]))
+    with live.lock:
+        live.pipeline.session.restore(grasped.session.state())
+    grasp = studio.capture(sid)
+    assert "index" in grasp["meta"]["functional"]["button"]
+    assert set(grasp["meta"]["functional"]) == {"button"}
+
+
 def test_an_export_of_nothing_is_refused_at_once(studio):
     """An unknown hand (404) or a filter no grasp matches (400 ``empty_export``, with what the hand does have) is
     answered by POST /api/exports itself, not as a failed job to poll; no job is created. ``allow_empty`` starts

@@ -85,6 +85,14 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
             state = page.evaluate("() => window.ufgCapture")
             page.screenshot(path=artifact("capture_page.png"))
             indicator = page.locator("#indicator").inner_text()
+            # read together (one script runs between replies): the line shown and the newest reply's summary
+            functional_shown, functional_last = page.evaluate(
+                """() => [document.getElementById('functional').textContent,
+                          ufg.functionalText(window.ufgCapture.lastReply.functional)]"""
+            )
+            functional_example = page.evaluate(
+                "() => ufg.functionalText({trigger: ['index'], handle: ['middle', 'ring']})"
+            )
             connection = page.locator("#connection-status").inner_text()
             # the landmarks are drawn over the video: the overlay has magenta bone pixels
             magenta = page.evaluate(
@@ -104,6 +112,9 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     assert magenta > 200, "hand landmarks drawn on the overlay"
     assert connection.startswith(f"streaming to session #{live.id}")
     assert indicator.startswith(("NO FORCE CLOSURE · ", "FORCE CLOSURE · ε ")), indicator
+    # fingers on the object's functional parts, as the viewer writes them (usually none for this clip)
+    assert functional_example == "on trigger: index · on handle: middle, ring"
+    assert "functional" in state["lastReply"] and functional_shown == functional_last
     # everything the page loaded came from the studio itself (MediaPipe's wasm and models included)
     assert requests and all(u.startswith((studio.url, "data:", "blob:")) for u in requests), [
         u for u in requests if not u.startswith(studio.url)

@@ -65,6 +65,7 @@ def test_reply_per_frame_has_the_documented_fields(studio, frames):
             "force_closure",
             "epsilon",
             "latency_ms",
+            "functional",
         }
         assert reply["seq"] == 116 and list(reply["q"]) == joints
         assert len(reply["u"]) == len(st.hello["actuator_names"])
@@ -74,6 +75,14 @@ def test_reply_per_frame_has_the_documented_fields(studio, frames):
         assert isinstance(reply["force_closure"], bool) and reply["epsilon"] >= 0
         for c in reply["contacts"]:
             assert np.isclose(np.linalg.norm(c["normal"]), 1.0, atol=1e-6)
+            assert c["part"] in (None, "cap")  # the bottle's one functional part
+        on = {}
+        for c in reply["contacts"]:
+            if c["part"]:
+                on.setdefault(c["part"], []).append(c["finger"])
+        assert {k: sorted(set(v)) for k, v in on.items()} == {
+            k: sorted(v) for k, v in reply["functional"].items()
+        }
     live = studio.app.state.sessions.get(sid)
     assert live.frames_processed == 30
 

@@ -28,6 +28,7 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
     from server.human.k2j import HUMAN_JOINT_NAMES
     from server.sim import lift_test
     from server.sim.capture import record_from_state
+    from server.sim.contacts import functional_contacts
 
     with live.lock:
         last = live.last_good
@@ -50,7 +51,13 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
         human_angle_names=list(HUMAN_JOINT_NAMES) if result.angles is not None else [],
         handedness=frame.handedness,
         annotator=user.name,
-        meta={"seq": frame.seq, "keypoint_frame": frame.frame, "note": note, "lift_reason": lift.reason},
+        meta={
+            "seq": frame.seq,
+            "keypoint_frame": frame.frame,
+            "note": note,
+            "lift_reason": lift.reason,
+            "functional": functional_contacts(contacts),
+        },
     )
     from annotation_db.queries import add_grasp
 

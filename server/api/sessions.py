@@ -72,6 +72,8 @@ class FrameUpdate:
     def to_message(self) -> dict[str, Any]:
         """The stream's reply (``docs/api.md``): seq, joint values by name, actuator targets u, base (palm) pose,
         contacts, force closure, epsilon, latency; or an ``error`` for a frame the pipeline rejected."""
+        from server.sim.contacts import functional_contacts  # loaded with the pipeline already: a dict lookup
+
         r = self.result
         if not r.ok:
             return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
@@ -87,6 +89,7 @@ class FrameUpdate:
             "object_pose": _pose(st.object_pose),
             "contacts": [_contact(c) for c in r.contacts],
             "fingers": list(r.fingers),
+            "functional": functional_contacts(r.contacts),
             "force_closure": bool(r.force_closure),
             "epsilon": float(r.epsilon),
             "penetration": float(r.max_penetration),
@@ -113,6 +116,7 @@ def _contact(c: Any) -> dict[str, Any]:
         "hand_body": c.hand_body,
         "finger": c.finger,
         "penetration": float(c.penetration),
+        "part": c.part,
     }
 
 

@@ -85,10 +85,16 @@ class FunctionalRegion:
     kind: str = "box"
     description: str = ""
 
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """``points (n,3)`` object frame -> ``(n,)`` bool, True inside the box (boundary included)."""
+    def contains(self, points: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """``points (n,3)`` object frame -> ``(n,)`` bool, True inside the box grown by ``margin`` metres on every
+        side (boundary included)."""
         p = np.atleast_2d(np.asarray(points, dtype=float))
-        return np.all(np.abs(p - self.center) <= self.half_extents + 1e-12, axis=1)
+        return np.all(np.abs(p - self.center) <= self.half_extents + (margin + 1e-12), axis=1)
+
+    @property
+    def volume(self) -> float:
+        """Cubic metres (the more specific of two overlapping parts is the smaller one)."""
+        return float(np.prod(2.0 * np.asarray(self.half_extents, dtype=float)))
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -5,7 +5,13 @@ MuJoCo's ``data.contact[i]`` has a frame whose first row is the normal pointing 
 pairs between a hand geom and an object geom are kept, and the normal is flipped where needed so it always points
 *into the object* (from the hand to the object): the convention of ``server.grasp.quality.evaluate``.
 
-Public: :class:`Contact`, :func:`hand_object_contacts`, :func:`contact_arrays`.
+Each contact also names the object's **functional part** it lies on (``part``: the object description's named
+regions, the paper's functional grasp targets: a drill's trigger, a mug's handle, a flashlight's button; ``None``
+elsewhere or for an object without parts). A contact point is on the surface to within its penetration, so a part's
+box counts :data:`PART_MARGIN_M` larger on every side; where two parts overlap (a trigger on a drill's handle) the
+smaller, more specific one wins. :func:`functional_contacts` sums a frame up as ``{part: [fingers]}``.
+
+Public: :class:`Contact`, :func:`hand_object_contacts`, :func:`contact_arrays`, :func:`functional_contacts`.
 """
 
 from __future__ import annotations
@@ -25,7 +31,8 @@ class Contact:
     ``pos``: contact point; ``normal``: unit normal pointing into the object; ``normal_force`` (>= 0) and
     ``tangent_force`` (2,) in the contact frame (tangents ``frame[1]``, ``frame[2]``, oriented with the normal);
     ``hand_body``: the hand link touching; ``finger``: thumb/index/middle/ring/little or ``"palm"``;
-    ``penetration``: depth of interpenetration (>= 0).
+    ``penetration``: depth of interpenetration (>= 0); ``part``: the object's functional part the point lies on
+    (see the module docstring), or ``None``.
     """
 
     pos: np.ndarray
@@ -37,6 +44,7 @@ class Contact:
     penetration: float
     hand_geom: int = -1
     object_geom: int = -1
+    part: str | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -47,47 +55,112 @@ class Contact:
             "hand_body": self.hand_body,
             "finger": self.finger,
             "penetration": float(self.penetration),
+            "part": self.part,
         }
 
 
 def hand_object_contacts(scene: Scene, data: mujoco.MjData, active_only: bool = True) -> list[Contact]:
     """All hand-object contacts of ``data`` (after a step or ``mj_forward``).
 
-    ``active_only`` drops contacts inside the collision margin that are not touching (``dist > 0``).
+    ``active_only`` drops contacts inside the collision margin that are not touching (``dist > 0``). The pairs are
+    picked and their frames, points and functional parts computed on MuJoCo's contact arrays at once; only the
+    contact forces (``mj_contactForce``) are read one by one.
     """
+    n = int(data.ncon)
+    if n == 0:
+        return []
     model = scene.model
-    hand = scene.hand_geom_mask
-    obj = scene.object_geom_mask
+    contact = data.contact
+    geom = contact.geom[:n]
+    hand_first = scene.hand_geom_mask[geom[:, 0]] & scene.object_geom_mask[geom[:, 1]]
+    obj_first = scene.hand_geom_mask[geom[:, 1]] & scene.object_geom_mask[geom[:, 0]]
+    dist = contact.dist[:n]
+    keep = hand_first | obj_first
+    if active_only:
+        keep &= dist <= 0.0
+    rows = np.flatnonzero(keep)
+    if rows.size == 0:
+        return []
+    sign = np.where(hand_first[rows], 1.0, -1.0)
+    hand_geom = np.where(hand_first[rows], geom[rows, 0], geom[rows, 1])
+    obj_geom = np.where(hand_first[rows], geom[rows, 1], geom[rows, 0])
+    pos = contact.pos[rows].copy()
+    normal = contact.frame[rows, :3] * sign[:, None]
+    part = _parts_of(scene, data, pos)
+    body_names = _body_names(scene)
     out: list[Contact] = []
     f6 = np.zeros(6)
-    for i in range(data.ncon):
-        c = data.contact[i]
-        g1, g2 = int(c.geom1), int(c.geom2)
-        if hand[g1] and obj[g2]:
-            hg, og, sign = g1, g2, 1.0
-        elif hand[g2] and obj[g1]:
-            hg, og, sign = g2, g1, -1.0
-        else:
-            continue
-        dist = float(c.dist)
-        if active_only and dist > 0.0:
-            continue
+    for k, i in enumerate(rows.tolist()):
         mujoco.mj_contactForce(model, data, i, f6)
-        frame = c.frame.reshape(3, 3)
-        body = int(model.geom_bodyid[hg])
+        hg = int(hand_geom[k])
         out.append(
             Contact(
-                pos=c.pos.copy(),
-                normal=sign * frame[0].copy(),
+                pos=pos[k],
+                normal=normal[k],
                 normal_force=float(f6[0]),
-                tangent_force=sign * f6[1:3].copy(),
-                hand_body=model.body(body).name,
+                tangent_force=sign[k] * f6[1:3],
+                hand_body=body_names[int(model.geom_bodyid[hg])],
                 finger=scene.geom_finger[hg],
-                penetration=max(0.0, -dist),
+                penetration=max(0.0, -float(dist[i])),
                 hand_geom=hg,
-                object_geom=og,
+                object_geom=int(obj_geom[k]),
+                part=part[k],
             )
         )
+    return out
+
+
+def _body_names(scene: Scene) -> list[str]:
+    """Every body's name, by id (kept on the scene)."""
+    names = scene.__dict__.get("_body_names")
+    if names is None:
+        names = [scene.model.body(b).name for b in range(scene.model.nbody)]
+        scene.__dict__["_body_names"] = names
+    return names
+
+
+def _parts_of(scene: Scene, data: mujoco.MjData, pos: np.ndarray) -> list[str | None]:
+    """The functional part each world point ``pos (k, 3)`` lies on (``None``: none), see the module docstring."""
+    boxes = _part_boxes(scene)
+    if boxes is None:
+        return [None] * pos.shape[0]
+    names, lo, hi = boxes
+    R = data.xmat[scene.object_body_id].reshape(3, 3)
+    local = ((pos - data.xpos[scene.object_body_id]) @ R)[:, None, :]  # R^T (p - o) per row: object frame
+    inside = ((local >= lo) & (local <= hi)).all(axis=2)  # (k, parts), parts smallest first
+    first = inside.argmax(axis=1)
+    return [names[j] if hit else None for j, hit in zip(first.tolist(), inside.any(axis=1).tolist())]
+
+
+PART_MARGIN_M = 0.003
+"""How far outside a functional part's box (metres, every side) a contact still counts as on it."""
+
+
+def _part_boxes(scene: Scene) -> tuple[list[str], np.ndarray, np.ndarray] | None:
+    """The object's functional parts as boxes in the object frame grown by :data:`PART_MARGIN_M`: ``(names,
+    lo (p, 3), hi (p, 3))``, smallest first; ``None`` without parts (kept on the scene)."""
+    if "_part_boxes" in scene.__dict__:
+        return scene.__dict__["_part_boxes"]
+    regions = getattr(scene.object_description, "functional_parts", None) or {}
+    ordered = sorted(regions.values(), key=lambda r: (r.volume, r.name))
+    boxes = None
+    if ordered:
+        c = np.array([r.center for r in ordered], dtype=float)
+        h = np.array([r.half_extents for r in ordered], dtype=float) + PART_MARGIN_M
+        boxes = ([r.name for r in ordered], c - h, c + h)
+    scene.__dict__["_part_boxes"] = boxes
+    return boxes
+
+
+def functional_contacts(contacts: list[Contact]) -> dict[str, list[str]]:
+    """``{part: [fingers touching it, first-contact order]}`` over the contacts that lie on a functional part
+    (``{}`` when none does): e.g. ``{"trigger": ["index"], "handle": ["middle", "ring", "palm"]}``."""
+    out: dict[str, list[str]] = {}
+    for c in contacts:
+        if c.part is not None:
+            fingers = out.setdefault(c.part, [])
+            if c.finger not in fingers:
+                fingers.append(c.finger)
     return out
 
 

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from server.errors import UserError
+from server.sim.contacts import functional_contacts
 from server.viewer import actions
 from server.viewer.indicator import StreamStats, indicator_color, indicator_text
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
@@ -440,8 +441,11 @@ class StudioClient:
                 self.indicator.content = _indicator_html(text, indicator_color(result.force_closure))
                 self.last_indicator = text
             fingers = ", ".join(result.fingers) if result.fingers else "none"
+            on_parts = "".join(
+                f" · on {part}: {', '.join(who)}" for part, who in functional_contacts(result.contacts).items()
+            )
             self._frame_line = (
-                f"frame {update.frame.seq} · fingers in contact: {fingers} · "
+                f"frame {update.frame.seq} · fingers in contact: {fingers}{on_parts} · "
                 f"penetration {1000 * result.max_penetration:.1f} mm"
             )
         if not self._camera_framed:

@@ -106,6 +106,7 @@ function onReply(msg) {
   const ind = ufg.el("indicator");
   ind.textContent = ufg.indicatorText(msg.force_closure, msg.epsilon, n);
   ind.className = "indicator " + (msg.force_closure ? "fc" : "nofc");
+  ufg.el("functional").textContent = ufg.functionalText(msg.functional);
   latencies.push(msg.latency_ms); if (latencies.length > 100) latencies.shift();
   const sorted = [...latencies].sort((a, b) => a - b);
   const p50 = sorted[Math.floor(sorted.length / 2)] || 0;

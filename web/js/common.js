@@ -46,6 +46,11 @@ const ufg = {
     return `NO FORCE CLOSURE · ${this.contacts(nContacts)}`;
   },
 
+  // the stream reply's {part: [fingers]} as the viewer writes it: "on trigger: index · on handle: middle, ring"
+  functionalText(functional) {
+    return Object.entries(functional || {}).map(([part, fingers]) => `on ${part}: ${fingers.join(", ")}`).join(" · ");
+  },
+
   el(id) { return document.getElementById(id); },
 
   escape(s) {

@@ -39,7 +39,7 @@ def test_reviewer_walks_pending_grasps(studio):
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp, grasp_reviews
     from server.api.sessions import KeypointFrame
-    from server.viewer import actions
+    from server.viewer import actions, functional_text
     from server.viewer.stored import stored_grasp_qpos
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
@@ -62,6 +62,9 @@ def test_reviewer_walks_pending_grasps(studio):
             page.get_by_role("button", name="Load pending grasps", exact=True).click()
             page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
             assert client.review_record["id"] == ids[0]  # oldest first
+            # which fingers the capture found on the mug's handle (if any) is part of the reviewer's line
+            on_parts = functional_text(client.review_record["meta"]["functional"])
+            assert "functional" in client.review_record["meta"] and on_parts in client.review_text.content
             # posed exactly as stored: forward kinematics of the stored palm pose, joints and object pose
             scene = client.view_scene
             data = mujoco.MjData(scene.model)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from server.viewer.geometry import geom_meshes, world_vertices
-from server.viewer.indicator import GREEN, RED, StreamStats, indicator_color, indicator_text
+from server.viewer.indicator import GREEN, RED, StreamStats, functional_text, indicator_color, indicator_text
 from server.viewer.scene_view import HAND_BONES, SceneView, cone_segments, skeleton_in_sim_world
 
 
@@ -28,6 +28,11 @@ def test_indicator_text_wording():
     assert indicator_text(False, 0.3, 0) == "NO FORCE CLOSURE · 0 contacts"
     assert indicator_text(None, 0.0, 0) == "NO FRAME YET"
     assert indicator_color(True) == GREEN and indicator_color(False) == RED
+    # the same words as the webcam page's ufg.functionalText (tests/test_browser_capture.py)
+    assert functional_text({"trigger": ["index"], "handle": ["middle", "ring"]}) == (
+        "on trigger: index · on handle: middle, ring"
+    )
+    assert functional_text({}) == functional_text(None) == ""
 
 
 def test_stream_stats_rate_and_latency_percentiles():

@@ -8,7 +8,7 @@ check used, the live force-closure indicator, capture / accept / reject and the 
 >>> view = SceneView(viser_server.scene, scene.model)  # draw any scene; view.show_state(sim_state)
 """
 
-from server.viewer.indicator import StreamStats, indicator_color, indicator_text
+from server.viewer.indicator import StreamStats, functional_text, indicator_color, indicator_text
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
 from server.viewer.service import StudioViewer, start_viewer
 from server.viewer.stored import stored_grasp_qpos, stored_grasp_scene
@@ -19,6 +19,7 @@ __all__ = [
     "StreamStats",
     "StudioClient",
     "StudioViewer",
+    "functional_text",
     "indicator_color",
     "indicator_text",
     "skeleton_in_sim_world",

@@ -7,7 +7,10 @@ inside the hull, torques over the object's radius L):
     FORCE CLOSURE · ε 0.042 · 4 contacts        (green)
     NO FORCE CLOSURE · 1 contact                (red)
 
-Public: :func:`indicator_text`, :func:`indicator_color`, :class:`StreamStats`.
+Below it, which fingers touch the object's functional parts (:func:`functional_text`): ``on trigger: index · on
+handle: middle, ring``.
+
+Public: :func:`indicator_text`, :func:`indicator_color`, :func:`functional_text`, :class:`StreamStats`.
 """
 
 from __future__ import annotations
@@ -35,6 +38,12 @@ def indicator_text(force_closure: bool | None, epsilon: float, n_contacts: int) 
     if force_closure:
         return f"FORCE CLOSURE · ε {epsilon:.3f} · {_contacts(int(n_contacts))}"
     return f"NO FORCE CLOSURE · {_contacts(int(n_contacts))}"
+
+
+def functional_text(functional: dict[str, list[str]] | None) -> str:
+    """``{part: [fingers]}`` (``server.sim.contacts.functional_contacts``, a grasp's ``meta.functional``) ->
+    ``"on trigger: index · on handle: middle, ring"``; ``""`` when no finger is on a part."""
+    return " · ".join(f"on {part}: {', '.join(fingers)}" for part, fingers in (functional or {}).items())
 
 
 def indicator_color(force_closure: bool | None) -> tuple[int, int, int]:

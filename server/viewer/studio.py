@@ -29,7 +29,7 @@ import numpy as np
 from server.errors import UserError
 from server.sim.contacts import functional_contacts
 from server.viewer import actions
-from server.viewer.indicator import StreamStats, indicator_color, indicator_text
+from server.viewer.indicator import StreamStats, functional_text, indicator_color, indicator_text
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
 
 NEW_SESSION = "new session"
@@ -441,9 +441,8 @@ class StudioClient:
                 self.indicator.content = _indicator_html(text, indicator_color(result.force_closure))
                 self.last_indicator = text
             fingers = ", ".join(result.fingers) if result.fingers else "none"
-            on_parts = "".join(
-                f" · on {part}: {', '.join(who)}" for part, who in functional_contacts(result.contacts).items()
-            )
+            on_parts = functional_text(functional_contacts(result.contacts))
+            on_parts = f" · {on_parts}" if on_parts else ""
             self._frame_line = (
                 f"frame {update.frame.seq} · fingers in contact: {fingers}{on_parts} · "
                 f"penetration {1000 * result.max_penetration:.1f} mm"
@@ -546,9 +545,11 @@ class StudioClient:
                             len(rec["contact_bodies"]))
         self.indicator.content = _indicator_html(fc, indicator_color(bool(rec.get("force_closure"))))
         self.last_indicator = fc
+        on_parts = functional_text((rec.get("meta") or {}).get("functional"))
         self.review_text.content = (
             f"Grasp **{self.review_index + 1} / {len(self.review_items)}** · #{rec['id']} · {rec['hand']} on "
             f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec)}"
+            + (f" · {on_parts}" if on_parts else "")
         )
         self.frame_camera()
 

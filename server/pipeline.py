@@ -428,7 +428,8 @@ class FramePipeline:
 
 @dataclass(frozen=True)
 class ReplaySummary:
-    """What ``ufg sim replay`` prints: frame counts, force closure counts, epsilon, per-frame time (ms)."""
+    """What ``ufg sim replay`` prints: frame counts, force closure counts, epsilon, per-frame time (ms), and in how
+    many frames a finger touched each of the object's functional parts (``frames_on_parts``)."""
 
     frames: int
     valid_frames: int
@@ -439,6 +440,7 @@ class ReplaySummary:
     wall_time_s: float
     frame_ms_p50: float
     frame_ms_p99: float
+    frames_on_parts: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
@@ -447,6 +449,10 @@ class ReplaySummary:
 def summarize(results: list[FrameResult], wall_time_s: float) -> ReplaySummary:
     ok = [r for r in results if r.ok]
     totals = np.array([r.timings_ms["total"] for r in ok]) if ok else np.zeros(1)
+    on_parts: dict[str, int] = {}
+    for r in ok:
+        for part in {c.part for c in r.contacts if c.part is not None}:
+            on_parts[part] = on_parts.get(part, 0) + 1
     return ReplaySummary(
         frames=len(results),
         valid_frames=len(ok),
@@ -457,4 +463,5 @@ def summarize(results: list[FrameResult], wall_time_s: float) -> ReplaySummary:
         wall_time_s=float(wall_time_s),
         frame_ms_p50=float(np.percentile(totals, 50)),
         frame_ms_p99=float(np.percentile(totals, 99)),
+        frames_on_parts=dict(sorted(on_parts.items())),
     )

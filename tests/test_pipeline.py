@@ -44,6 +44,8 @@ def test_replay_621_real_frames_end_to_end(frames, inspire_bottle):
     summary = summarize(results, 1.0)
     assert summary.frames == 621 and summary.valid_frames == 621
     assert summary.frames_in_force_closure == sum(r.force_closure for r in results)
+    for part, n in summary.frames_on_parts.items():
+        assert n == sum(any(c.part == part for c in r.contacts) for r in results if r.ok) > 0
     assert 0 < summary.frame_ms_p50 <= summary.frame_ms_p99
     line = results[260].to_dict()
     assert set(line) >= {

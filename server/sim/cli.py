@@ -185,7 +185,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(
             f"{d['frames']} frames ({d['valid_frames']} valid) of {scene.hand.name} on {scene.obj.name}: "
             f"{d['frames_in_contact']} in contact, {d['frames_in_force_closure']} in force closure, "
-            f"max epsilon {d['max_epsilon']:.4f}, max penetration {d['max_penetration'] * 1000:.1f} mm; "
+            + "".join(f"{n} on the {part}, " for part, n in d["frames_on_parts"].items())
+            + f"max epsilon {d['max_epsilon']:.4f}, max penetration {d['max_penetration'] * 1000:.1f} mm; "
             f"{d['wall_time_s']:.2f} s ({d['frame_ms_p50']:.2f} ms/frame p50, {d['frame_ms_p99']:.2f} ms p99)"
         )
         if args.out:

@@ -311,10 +311,22 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
         r = c.post(
             "/api/objects",
             files={"file": ("can.stl", data, "model/stl")},
-            data={"category": "bottle", "name": "can_api", "mass": "0.2"},
+            data={"category": "bottle", "name": "can_api", "mass": "0.2", "part": ["lid=0,0,0.06,0.01,0.01"]},
+        )
+        assert r.status_code == 400 and r.json()["error"]["code"] == "bad_part", r.text
+        r = c.post(
+            "/api/objects",
+            files={"file": ("can.stl", data, "model/stl")},
+            data={
+                "category": "bottle",
+                "name": "can_api",
+                "mass": "0.2",
+                "part": ["lid=0,0,0.06,0.03,0.03,0.005", "label=0.03,0,0,0.005,0.02,0.04"],
+            },
         )
         assert r.status_code == 201, r.text
         obj = r.json()
+        assert sorted(obj["functional_parts"]) == ["label", "lid"]
         assert obj["name"] == "can_api" and obj["category"] == "bottle" and obj["mass"] == pytest.approx(0.2)
         assert obj["radius"] == pytest.approx(np.hypot(0.03, 0.06), rel=0.05)
     with studio.http("annotator") as c:

@@ -112,3 +112,44 @@ def test_cli_imports_the_real_ycb_drill(ufg_env, capsys):
     assert code == 0 and "7 convex parts (mjcf)" in out and "comes to rest" in out
     code, out, _ = _run(capsys, "objects", "show", "ycb_drill", "--json")
     assert json.loads(out)["category"] == "drill" and json.loads(out)["mass_source"] == "convex_hull"
+
+
+def test_functional_parts_of_an_imported_object_from_the_cli(ufg_env, capsys, tmp_path):
+    """An admin gives the real YCB drill its trigger at import (``--part``), then edits its parts in place
+    (``ufg objects part``); typos (a bad spec, millimetres for metres, a part it does not have, a bundled object)
+    are exit-2 errors that leave object.toml as it was."""
+    path = require_shared("objects", "ycb_object_sim", "objects", "ycb", "035_power_drill.xml")
+    trigger = "trigger=-0.02,0.01,0.0,0.01,0.008,0.015"
+    code, _, err = _run(capsys, "objects", "import", str(path), "--category", "drill", "--name", "ycb_drill",
+                        "--part", "trigger=1,2,3")
+    assert code == 2 and "six finite numbers" in err and "ycb_drill" not in list_objects()
+    code, _, err = _run(capsys, "objects", "import", str(path), "--category", "drill", "--name", "ycb_drill",
+                        "--part", "trigger=-20,10,0,10,8,15")
+    assert code == 2 and "outside the object" in err and "millimetres" in err
+    assert "ycb_drill" not in list_objects()
+    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "drill", "--name", "ycb_drill",
+                        "--part", trigger)
+    assert code == 0
+    part = load_object("ycb_drill").functional_parts["trigger"]
+    assert np.allclose(part.center, [-0.02, 0.01, 0.0]) and np.allclose(part.half_extents, [0.01, 0.008, 0.015])
+    version = load_object("ycb_drill").version
+    code, out, _ = _run(capsys, "objects", "part", "ycb_drill", "--set", "grip=-0.06,0.0,0.0,0.03,0.02,0.02",
+                        "--description", "the handle, all four fingers round it")
+    assert code == 0 and "functional grip" in out and "functional trigger" in out
+    obj = load_object("ycb_drill")
+    assert set(obj.functional_parts) == {"trigger", "grip"} and obj.version == version  # parts are not physics
+    assert obj.functional_parts["grip"].description == "the handle, all four fingers round it"
+    toml_before = (obj.root / "object.toml").read_text()
+    for argv, message in (
+        (["--remove", "chuck"], "has no functional part 'chuck'"),
+        (["--set", "grip=0.5,0,0,0.01,0.01,0.01"], "outside the object"),
+        (["--set", "Grip=0,0,0,0.01,0.01,0.01"], "bad functional part"),
+        ([], "nothing to do"),
+    ):
+        code, _, err = _run(capsys, "objects", "part", "ycb_drill", *argv)
+        assert code == 2 and message in err, (argv, err)
+    assert (obj.root / "object.toml").read_text() == toml_before
+    code, _, err = _run(capsys, "objects", "part", "drill_small", "--remove", "trigger")
+    assert code == 2 and "bundled" in err
+    code, out, _ = _run(capsys, "objects", "part", "ycb_drill", "--remove", "grip", "--remove", "trigger")
+    assert code == 0 and "no functional parts" in out and not load_object("ycb_drill").functional_parts

@@ -105,6 +105,20 @@ def test_real_ycb_mug_inspire_power_grasp(ufg_env):
     assert outcome.lift.passed, outcome.lift.reason
     again = lift_test(scene, outcome.run.state)
     assert again.passed == outcome.lift.passed  # deterministic
+    # an admin marks where the thumb holds the real mug (a 1 cm box, ufg objects part): its contacts say so now
+    from server.objects import FunctionalRegion, load_object, set_parts
+    from server.sim.contacts import functional_contacts, hand_object_contacts
+
+    data = outcome.run.session.data
+    thumb = next(c for c in hand_object_contacts(scene, data) if c.finger == "thumb")
+    R, o = data.xmat[scene.object_body_id].reshape(3, 3), data.xpos[scene.object_body_id]
+    set_parts(
+        "ycb_mug",
+        add={"thumb_rest": FunctionalRegion("thumb_rest", R.T @ (thumb.pos - o), np.full(3, 0.005))},
+    )
+    scene.object_description = load_object("ycb_mug")
+    scene.__dict__.pop("_part_boxes", None)
+    assert "thumb" in functional_contacts(hand_object_contacts(scene, data))["thumb_rest"]
 
 
 @pytest.mark.parametrize("hand", ["inspire_left", "hnu_left"])

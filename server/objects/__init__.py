@@ -4,7 +4,9 @@ Public API::
 
     load_object(name_or_path) -> ObjectDescription       # bundled first, then settings.object_store
     list_objects() -> list[str]
-    import_object(path, category, name=None, scale=1.0, ...) -> ImportResult
+    import_object(path, category, name=None, scale=1.0, ..., functional=None) -> ImportResult
+    set_parts(name, add={name: FunctionalRegion}, remove=[...]) -> ObjectDescription   # an imported object's parts
+    parse_part_spec("trigger=cx,cy,cz,hx,hy,hz") -> FunctionalRegion
     add_object_to_spec(spec, obj, body_name="object", free=True, ...) -> ObjectElements
     settle_on_plane(obj) -> SettleResult                   # compile + drop onto a plane
 
@@ -20,9 +22,11 @@ from server.objects.description import (
     list_objects,
     load_object,
     normalize_category,
+    parse_part_spec,
+    parse_part_specs,
 )
 from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFoundError
-from server.objects.importer import ImportResult, import_object, remove_object
+from server.objects.importer import ImportResult, import_object, remove_object, set_parts
 from server.objects.mjcf import ObjectElements, add_object_to_spec, compile_object, object_spec
 
 __all__ = [
@@ -43,6 +47,9 @@ __all__ = [
     "load_object",
     "normalize_category",
     "object_spec",
+    "parse_part_spec",
+    "parse_part_specs",
     "remove_object",
+    "set_parts",
     "settle_on_plane",
 ]

@@ -1,8 +1,10 @@
 """``ufg objects ...``: list, show, import, check, remove objects; rebuild the bundled ones.
 
-``ufg objects import MESH_OR_MJCF --category CAT [--name N] [--scale S] [--mass KG] [--collision PARTS] [--force]``
+``ufg objects import MESH_OR_MJCF --category CAT [--name N] [--scale S] [--mass KG] [--collision PARTS] [--force]
+[--part NAME=CX,CY,CZ,HX,HY,HZ ...]``
 ``ufg objects list [--json]`` / ``ufg objects show NAME [--json]`` / ``ufg objects check NAME`` /
-``ufg objects remove NAME`` / ``ufg objects build-bundled [--out DIR]``.
+``ufg objects part NAME [--set SPEC] [--remove PART]`` / ``ufg objects remove NAME`` /
+``ufg objects build-bundled [--out DIR]``.
 """
 
 from __future__ import annotations
@@ -13,7 +15,16 @@ import sys
 from pathlib import Path
 
 from server.errors import UserError
-from server.objects.description import BUNDLED_DIR, CATEGORIES, ObjectDescription, list_objects, load_object
+from server.objects.description import (
+    BUNDLED_DIR,
+    CATEGORIES,
+    PART_SPEC_HELP,
+    ObjectDescription,
+    list_objects,
+    load_object,
+    parse_part_specs,
+)
+from server.objects.errors import ObjectError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -41,8 +52,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--coacd-threshold", type=float, default=None, help="CoACD concavity threshold (default 0.2)")
     q.add_argument("--force", action="store_true", help="replace an imported object with the same name")
     q.add_argument("--description", default="", help="free text stored with the object")
+    q.add_argument("--part", action="append", default=[], metavar="SPEC",
+                   help=f"a functional part (repeat for more): {PART_SPEC_HELP}")
     q.add_argument("--json", action="store_true", help="print the stored description as JSON")
     q.set_defaults(func=cmd_import)
+
+    q = sub.add_parser("part", help="add, replace or remove an imported object's functional parts")
+    q.add_argument("name", help="imported object name")
+    q.add_argument("--set", action="append", default=[], metavar="SPEC", help=f"add or replace: {PART_SPEC_HELP}")
+    q.add_argument("--description", default="", help="what the part is for (with --set)")
+    q.add_argument("--remove", action="append", default=[], metavar="NAME", help="remove this part")
+    q.set_defaults(func=cmd_part)
 
     q = sub.add_parser("check", help="compile the object in MuJoCo and drop it onto a plane")
     q.add_argument("name")
@@ -132,11 +152,12 @@ def cmd_import(args: argparse.Namespace) -> int:
 
     params = DecompositionParams() if args.coacd_threshold is None else DecompositionParams(
         threshold=args.coacd_threshold)
+    parts = parse_part_specs(args.part)  # before the import's minutes of work: a typo is refused at once
     result = import_object(
         args.path, args.category, name=args.name, scale=args.scale, mass=args.mass,
         density=DEFAULT_DENSITY if args.density is None else args.density, collision=args.collision,
         force=args.force, decomposition=params, description=args.description,
-        progress=lambda message: print(message, file=sys.stderr, flush=True),
+        progress=lambda message: print(message, file=sys.stderr, flush=True), functional=parts,
     )
     obj = result.description
     settle = settle_on_plane(obj)
@@ -151,6 +172,21 @@ def cmd_import(args: argparse.Namespace) -> int:
     state = "comes to rest" if settle.at_rest else (
         f"did NOT come to rest (speed {settle.linear_speed:.3g} m/s): check the collision parts")
     print(f"  drop test: {state} on a plane after {settle.sim_time:.1f} s")
+    return 0
+
+
+def cmd_part(args: argparse.Namespace) -> int:
+    from server.objects.importer import set_parts
+
+    if not args.set and not args.remove:
+        raise ObjectError("nothing to do: give --set SPEC and/or --remove NAME", code="bad_part")
+    obj = set_parts(args.name, add=parse_part_specs(args.set, args.description), remove=args.remove)
+    for name, region in sorted(obj.functional_parts.items()):
+        c = ", ".join(f"{v:.4f}" for v in region.center)
+        h = ", ".join(f"{v:.4f}" for v in region.half_extents)
+        print(f"{obj.name}: functional {name}: box centre ({c}) half-size ({h}) m  {region.description}")
+    if not obj.functional_parts:
+        print(f"{obj.name}: no functional parts")
     return 0
 
 

@@ -244,6 +244,66 @@ def parse_object_toml(path: Path, bundled: bool = False) -> ObjectDescription:
     )
 
 
+PART_SPEC_HELP = "NAME=CX,CY,CZ,HX,HY,HZ: a box in the object frame, centre then half-extents, metres"
+
+
+def parse_part_spec(text: str, description: str = "") -> FunctionalRegion:
+    """``"trigger=-0.045,0,0.152,0.008,0.009,0.016"`` -> a :class:`FunctionalRegion` (a box in the object frame:
+    centre, then half-extents, metres: the units ``ufg objects show`` prints bounds in)."""
+    name, sep, numbers = str(text).partition("=")
+    name = name.strip()
+    if not sep or not _NAME_RE.match(name):
+        raise ObjectError(
+            f"bad functional part {text!r}: use {PART_SPEC_HELP} (NAME: lower-case letters, digits, '_' or '-')",
+            code="bad_part",
+        )
+    try:
+        values = np.array([float(v) for v in numbers.split(",")], dtype=float)
+    except ValueError:
+        values = np.zeros(0)
+    if values.shape != (6,) or not np.all(np.isfinite(values)):
+        raise ObjectError(f"functional part {name!r}: {numbers!r} is not six finite numbers ({PART_SPEC_HELP})",
+                          code="bad_part")
+    if np.any(values[3:] <= 0):
+        raise ObjectError(f"functional part {name!r}: half-extents must be > 0, got {values[3:].tolist()}",
+                          code="bad_part")
+    return FunctionalRegion(name=name, center=values[:3], half_extents=values[3:], description=description)
+
+
+def parse_part_specs(specs: list[str], description: str = "") -> dict[str, FunctionalRegion]:
+    """Several :func:`parse_part_spec` strings (the CLI's repeated ``--part``, the upload's ``part`` fields) by
+    name; a name given twice is an error."""
+    parts: dict[str, FunctionalRegion] = {}
+    for spec in specs:
+        part = parse_part_spec(spec, description)
+        if part.name in parts:
+            raise ObjectError(f"functional part {part.name!r} given twice", code="bad_part")
+        parts[part.name] = part
+    return parts
+
+
+def check_parts_touch(parts: dict[str, FunctionalRegion], bounds: np.ndarray, margin: float = 0.01) -> None:
+    """Every part's box must overlap the object's bounding box (grown by ``margin`` m): a part elsewhere is a typo
+    (millimetres for metres, a sign) that would never label a contact."""
+    lo, hi = np.asarray(bounds, dtype=float) + np.array([[-margin], [margin]])
+    for part in parts.values():
+        p_lo, p_hi = part.center - part.half_extents, part.center + part.half_extents
+        if np.any(p_hi < lo) or np.any(p_lo > hi):
+            raise ObjectError(
+                f"functional part {part.name!r} (centre {np.round(part.center, 4).tolist()} m) lies outside the "
+                f"object (bounds {np.round(bounds, 4).tolist()} m, object frame): metres, not millimetres?",
+                code="bad_part",
+            )
+
+
+def functional_table(parts: dict[str, FunctionalRegion]) -> dict[str, dict[str, Any]]:
+    """The ``[functional.<name>]`` tables of ``object.toml`` for ``parts`` (coordinates rounded to 1e-9 m)."""
+    return {
+        k: {**v.to_dict(), "center": np.round(v.center, 9).tolist(), "half_extents": np.round(v.half_extents, 9).tolist()}
+        for k, v in parts.items()
+    }
+
+
 def object_toml_text(
     *,
     name: str,
@@ -283,11 +343,7 @@ def object_toml_text(
         },
     }
     if functional:
-        data["functional"] = {
-            k: {**v.to_dict(), "center": np.round(v.center, 9).tolist(),
-                "half_extents": np.round(v.half_extents, 9).tolist()}
-            for k, v in functional.items()
-        }
+        data["functional"] = functional_table(functional)
     if notes:
         data = {"notes": list(notes), **data}
     if source:

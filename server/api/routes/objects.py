@@ -17,6 +17,7 @@ from annotation_db.models import GraspObject, User
 from server.api.deps import CurrentUser, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import NotFoundError, UserError
+from server.objects.description import PART_SPEC_HELP
 
 router = APIRouter(tags=["objects"])
 
@@ -130,15 +131,23 @@ async def upload_object(
     scale: Annotated[float, Form(gt=0, description="metres per file unit")] = 1.0,
     mass: float | None = Form(None, gt=0, description="kg (default: density x volume)"),
     force: Annotated[bool, Form(description="replace an imported object of the same name")] = False,
+    part: Annotated[
+        list[str] | None, Form(description=f"functional parts (repeat the field): {PART_SPEC_HELP}")
+    ] = None,
 ) -> dict:
+    from server.objects import parse_part_specs
+
     settings = request.app.state.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
+    functional = parse_part_specs(part or [])  # a typo is a 400 before the upload is read
 
     def work() -> dict:
         from server.objects import import_object, remove_object
 
         with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
-            result = import_object(path, category, name=name or None, scale=scale, mass=mass, force=force)
+            result = import_object(
+                path, category, name=name or None, scale=scale, mass=mass, force=force, functional=functional
+            )
         desc = result.description
         try:
             with session_scope(request.app.state.engine) as s:

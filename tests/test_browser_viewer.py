@@ -123,6 +123,15 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             assert (live.hand, live.object, live.owner_name) == (HAND, OBJECT, "rita")
             client = viewer_client(studio)
             assert client.live is live and client.view is not None
+            # the mug's functional part drawn on it; its toggle hides it in the page's own GUI
+            parts = live.pipeline.scene.object_description.functional_parts
+            assert set(client.view.part_nodes) == set(parts) and "handle" in parts
+            box, _ = client.view.part_nodes["handle"]
+            assert box.visible
+            gui_row(page, "Functional parts").locator("input").click()
+            assert _wait_for(lambda: not box.visible), "the Functional parts toggle hides the boxes"
+            gui_row(page, "Functional parts").locator("input").click()
+            assert _wait_for(lambda: box.visible)
             palm_body = live.pipeline.scene.palm_body_id
             finger_body = int(live.pipeline.scene.model.body("index_intermediate").id)
             pose0 = client.view.body_pose(palm_body)[0].copy()

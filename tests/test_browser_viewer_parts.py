@@ -127,6 +127,17 @@ def test_scene_view_nodes_follow_the_step_kinematics(scene):
         assert view.contact_cones.points.shape == (6, 2, 3)
         view.set_contacts_visible(False)
         assert not view.contact_cones.visible and not view.contact_points.visible
+        # the mug's handle: a translucent box in the object's body frame, moving with it, hidden by its toggle
+        handle = scene.object_description.functional_parts["handle"]
+        view.show_parts(scene.object_body_id, scene.object_description.functional_parts)
+        box, label = view.part_nodes["handle"]
+        assert box.name.startswith(f"/studio/bodies/b{scene.object_body_id}/")
+        assert np.allclose(box.position, handle.center) and np.allclose(box.dimensions, 2 * handle.half_extents)
+        assert label.text == "handle" and box.visible
+        view.set_parts_visible(False)
+        assert not box.visible and not label.visible
+        view.show_parts(scene.object_body_id, {})
+        assert not view.part_nodes
         position, look_at = view.framing(scene.object_bounds, np.array([0.0, 0.1, 0.1]))
         assert np.linalg.norm(position - look_at) > 0.1
         view.remove()

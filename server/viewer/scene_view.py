@@ -48,6 +48,8 @@ OBJECT_COLOR = (235, 150, 60)
 CONTACT_COLOR = (250, 220, 30)
 CONE_COLOR = (60, 200, 240)
 SKELETON_COLOR = (220, 60, 200)
+PART_COLOR = (40, 170, 110)
+PART_OPACITY = 0.3
 CONE_LENGTH_M = 0.012
 #: Shadow maps double the browser's rendering work for little help in judging a grasp: off.
 SHADOWS = False
@@ -109,6 +111,8 @@ class SceneView:
         self._contacts_visible = True
         self._cones_visible = True
         self._skeleton_visible = True
+        self._parts_visible = True
+        self.part_nodes: dict[str, tuple[Any, Any]] = {}  # name -> (box, label)
         self._build()
         self._sent = (np.full((len(self.body_ids), 3), np.nan), np.full((len(self.body_ids), 4), np.nan))
         self._contacts_sent: tuple[np.ndarray, np.ndarray] | None = None
@@ -226,7 +230,37 @@ class SceneView:
         self.skeleton_lines.points = kp[HAND_BONES].astype(np.float32)
         self.skeleton_points.points = kp.astype(np.float32)
 
+    def show_parts(self, body_id: int, parts: dict[str, Any]) -> None:
+        """Draw functional parts (``server.objects.FunctionalRegion`` boxes, in ``body_id``'s frame: the object's)
+        as translucent green boxes with their names, children of that body's node so they move with the object;
+        replaces the parts drawn before."""
+        self._remove_parts()
+        parent = f"{self.prefix}/bodies/b{body_id}" if int(body_id) in self.body_nodes else f"{self.prefix}/world"
+        for name, region in parts.items():
+            half = np.asarray(region.half_extents, dtype=float)
+            path = f"{parent}/parts/{name}"
+            box = self.api.add_box(
+                path, color=PART_COLOR, dimensions=tuple(2.0 * half), opacity=PART_OPACITY,
+                position=tuple(np.asarray(region.center, dtype=float)), cast_shadow=False, receive_shadow=False,
+                visible=self._parts_visible,
+            )
+            label = self.api.add_label(f"{path}/name", name, position=(0.0, 0.0, float(half[2])),
+                                       visible=self._parts_visible, anchor="bottom-center")
+            self.part_nodes[name] = (box, label)
+
+    def _remove_parts(self) -> None:
+        for box, label in self.part_nodes.values():
+            for node in (label, box):
+                with contextlib.suppress(Exception):  # the client may be gone already
+                    node.remove()
+        self.part_nodes.clear()
+
     # -- toggles --------------------------------------------------------------------------------------------------
+    def set_parts_visible(self, visible: bool) -> None:
+        self._parts_visible = bool(visible)
+        for box, label in self.part_nodes.values():
+            box.visible = label.visible = self._parts_visible
+
     def set_contacts_visible(self, visible: bool) -> None:
         self._contacts_visible = bool(visible)
         self.contact_points.visible = self._contacts_visible
@@ -272,6 +306,7 @@ class SceneView:
 
     def remove(self) -> None:
         """Remove every node of this view."""
+        self._remove_parts()
         nodes = [*self.geom_nodes.values(), *self.body_nodes.values(), self.contact_points, self.contact_normals,
                  self.contact_cones, self.skeleton_lines, self.skeleton_points]
         for node in nodes:

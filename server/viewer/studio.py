@@ -58,6 +58,11 @@ def _lift_text(grasp: dict[str, Any]) -> str:
     return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "")
 
 
+def _parts_of(scene: Any) -> dict[str, Any]:
+    """The scene object's functional parts (``{}`` for an object without a description or parts)."""
+    return dict(getattr(scene.object_description, "functional_parts", None) or {})
+
+
 def _grasp_line(g: dict[str, Any]) -> str:
     fc = "FC" if g.get("force_closure") else "no FC"
     eps = g.get("epsilon")
@@ -141,6 +146,9 @@ class StudioClient:
             self.show_cones = gui.add_checkbox("Friction cones", True)
             self.show_skeleton = gui.add_checkbox("Human skeleton", True)
             self.show_collision = gui.add_checkbox("Collision geoms", False)
+            self.show_parts = gui.add_checkbox(
+                "Functional parts", True, hint="the object's trigger, handle, button...: green boxes"
+            )
             self.frame_button = gui.add_button("Frame camera")
 
         with gui.add_folder("Capture"):
@@ -175,6 +183,7 @@ class StudioClient:
         self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
         self.review_reject.on_click(lambda _: self._guard(lambda: self.decide_review("reject")))
         self.show_contacts.on_update(lambda _: self.view and self.view.set_contacts_visible(self.show_contacts.value))
+        self.show_parts.on_update(lambda _: self.view and self.view.set_parts_visible(self.show_parts.value))
         self.show_cones.on_update(lambda _: self.view and self.view.set_cones_visible(self.show_cones.value))
         self.show_skeleton.on_update(lambda _: self.view and self.view.set_skeleton_visible(self.show_skeleton.value))
         self.show_collision.on_update(
@@ -313,6 +322,7 @@ class StudioClient:
             self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
+            self.view.show_parts(scene.object_body_id, _parts_of(scene))
             with live.lock:
                 self.view.show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
@@ -341,6 +351,7 @@ class StudioClient:
         self.view.set_cones_visible(self.show_cones.value)
         self.view.set_skeleton_visible(self.show_skeleton.value)
         self.view.set_collision_visible(self.show_collision.value)
+        self.view.set_parts_visible(self.show_parts.value)
 
     def _detach(self) -> None:
         if self._unsubscribe is not None:
@@ -536,6 +547,7 @@ class StudioClient:
             self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
+            self.view.show_parts(scene.object_body_id, _parts_of(scene))
             self.view.show_qpos(qpos)
             points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
             self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6))

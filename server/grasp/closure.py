@@ -140,6 +140,9 @@ class _GrowingHull:
             self._update(chosen)
             if _Qhull is None:  # pragma: no cover
                 equations = self._qhull.equations
+            elif self.options == b"Q0":
+                # no merging: every facet is a simplex, and the C-built arrays cost half the Python facet lists
+                equations = self._qhull.get_simplex_facet_array()[2]
             else:
                 equations = np.asarray(self._qhull.get_hull_facets()[1])
         except QhullError:

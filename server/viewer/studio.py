@@ -58,7 +58,7 @@ def _lift_text(grasp: dict[str, Any]) -> str:
     return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "")
 
 
-def _parts_of(scene: Any) -> dict[str, Any]:
+def _object_parts(scene: Any) -> dict[str, Any]:
     """The scene object's functional parts (``{}`` for an object without a description or parts)."""
     return dict(getattr(scene.object_description, "functional_parts", None) or {})
 
@@ -322,7 +322,7 @@ class StudioClient:
             self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
-            self.view.show_parts(scene.object_body_id, _parts_of(scene))
+            self.view.show_parts(scene.object_body_id, _object_parts(scene))
             with live.lock:
                 self.view.show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
@@ -547,7 +547,7 @@ class StudioClient:
             self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
-            self.view.show_parts(scene.object_body_id, _parts_of(scene))
+            self.view.show_parts(scene.object_body_id, _object_parts(scene))
             self.view.show_qpos(qpos)
             points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
             self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6))

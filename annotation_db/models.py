@@ -240,7 +240,9 @@ class Grasp(Base):
     - ``source`` / ``source_ref``: where the grasp came from (``capture``, ``dexfuncgrasp`` + file and checksum);
       an imported file is imported once (unique per source).
     - ``contacts`` (k, 10): ``[pos xyz (m, object frame), normal xyz (unit, into the object), normal_force (N),
-      tangent_force (2, N), penetration (m)]``; ``contact_bodies`` / ``contact_fingers`` name each row.
+      tangent_force (2, N), penetration (m)]``; ``contact_bodies`` / ``contact_fingers`` name each row, and
+      ``contact_parts`` the object's functional part each lies on (``""``: none; empty list: a row stored before
+      parts were stored, migration 0004).
     """
 
     __tablename__ = "grasps"
@@ -283,6 +285,7 @@ class Grasp(Base):
     contacts: Mapped[bytes] = mapped_column(sa.LargeBinary)
     contact_bodies: Mapped[list[Any]] = mapped_column(default=list)
     contact_fingers: Mapped[list[Any]] = mapped_column(default=list)
+    contact_parts: Mapped[list[Any]] = mapped_column(default=list)
     force_closure: Mapped[bool | None] = mapped_column(default=None)
     epsilon: Mapped[float | None] = mapped_column(sa.Float(53), default=None)
     torque_length: Mapped[float | None] = mapped_column(sa.Float(53), default=None)

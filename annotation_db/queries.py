@@ -11,8 +11,9 @@ never imports it). Keys (units: m, rad, N; quaternions wxyz):
 ``base_quat_wxyz`` (4,), ``pose_frame`` (default ``"palm"``), ``joint_names`` + ``joint_values`` (n,),
 ``actuator_names`` + ``actuator_values`` (m,), ``human_keypoints`` (21, 3) and ``human_angles`` (20,) (optional),
 ``handedness``, ``contacts`` (a (k, 10) array ``[pos 3, normal 3, normal_force, tangent_force 2, penetration]`` with
-``contact_bodies`` / ``contact_fingers``, or a list of contact mappings/objects with ``pos, normal, normal_force,
-tangent_force, penetration, hand_body, finger``), ``force_closure``, ``epsilon``, ``torque_length``, ``mu``, ``rays``
+``contact_bodies`` / ``contact_fingers`` / ``contact_parts`` (the object's functional part per contact, ``""`` on
+none; optional), or a list of contact mappings/objects with ``pos, normal, normal_force, tangent_force, penetration,
+hand_body, finger`` and optionally ``part``), ``force_closure``, ``epsilon``, ``torque_length``, ``mu``, ``rays``
 (or a nested ``quality`` mapping with those names), ``penetration`` (max depth, m), ``lift_passed``,
 ``lift_translation_m``, ``lift_rotation_deg``, ``lift_params`` (or a nested ``lift`` mapping ``passed,
 translation_m, rotation_deg, params``), ``status`` (default ``pending``), ``annotator`` / ``annotator_id``,
@@ -564,12 +565,13 @@ _SPLIT_CONTACTS = (
 )
 
 
-def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]:
-    """Contacts as the stored (k, 10) matrix + body and finger names, from any of the accepted spellings."""
+def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str], list[str]]:
+    """Contacts as the stored (k, 10) matrix + body, finger and functional part names, from any of the accepted
+    spellings (no parts given: ``""`` for every contact)."""
     contacts = rec.get("contacts")
     if contacts is None and rec.get("contact_positions") is not None:
         k = len(np.asarray(rec["contact_positions"]).reshape(-1, 3))
-        parts = [
+        columns = [
             as_float_array(rec.get("contact_positions"), "contact_positions", shape=(k, 3)),
             as_float_array(rec.get("contact_normals"), "contact_normals", shape=(k, 3)),
             as_float_array(
@@ -582,15 +584,16 @@ def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]
                 :, None
             ],
         ]
-        contacts = np.concatenate(parts, axis=1)
+        contacts = np.concatenate(columns, axis=1)
     if contacts is None:
-        return np.zeros((0, len(CONTACT_COLUMNS))), [], []
+        return np.zeros((0, len(CONTACT_COLUMNS))), [], [], []
     if isinstance(contacts, np.ndarray):
         arr = as_float_array(contacts, "contacts", shape=(None, len(CONTACT_COLUMNS)))
         bodies = [str(b) for b in rec.get("contact_bodies") or [""] * len(arr)]
         fingers = [str(f) if f is not None else "" for f in rec.get("contact_fingers") or [""] * len(arr)]
+        parts = [str(p) if p is not None else "" for p in rec.get("contact_parts") or [""] * len(arr)]
     else:
-        rows, bodies, fingers = [], [], []
+        rows, bodies, fingers, parts = [], [], [], []
         for c in contacts:
             tangent = _field(c, "tangent_force", (0.0, 0.0))
             values = [
@@ -603,12 +606,14 @@ def _contacts(rec: Mapping[str, Any]) -> tuple[np.ndarray, list[str], list[str]]
             rows.append(values)
             bodies.append(str(_field(c, "hand_body", "")))
             fingers.append(str(_field(c, "finger", "") or ""))
+            parts.append(str(_field(c, "part", "") or ""))
         arr = as_float_array(np.array(rows).reshape(-1, len(CONTACT_COLUMNS)), "contacts")
-    if len(bodies) != len(arr) or len(fingers) != len(arr):
+    if len(bodies) != len(arr) or len(fingers) != len(arr) or len(parts) != len(arr):
         raise GraspRecordError(
-            f"{len(arr)} contacts but {len(bodies)} body names and {len(fingers)} finger names"
+            f"{len(arr)} contacts but {len(bodies)} body names, {len(fingers)} finger names and {len(parts)} "
+            "part names"
         )
-    return arr, bodies, fingers
+    return arr, bodies, fingers, parts
 
 
 def _timestamp(value: Any) -> dt.datetime | None:
@@ -657,7 +662,7 @@ def grasp_row(
             rec.get("human_keypoints"), "human_keypoints", shape=(21, 3), allow_none=True
         )
         angles = as_float_array(rec.get("human_angles"), "human_angles", shape=(20,), allow_none=True)
-        contacts, bodies, fingers = _contacts(rec)
+        contacts, bodies, fingers, contact_parts = _contacts(rec)
     except ArrayEncodingError as exc:
         raise GraspRecordError(f"grasp record: {exc}") from None
     if not joint_names:
@@ -719,6 +724,7 @@ def grasp_row(
         "contacts": encode_array(contacts),
         "contact_bodies": bodies,
         "contact_fingers": fingers,
+        "contact_parts": contact_parts,
         "force_closure": None if force_closure is None else bool(force_closure),
         "epsilon": _opt_float(q("epsilon"), "epsilon"),
         "torque_length": _opt_float(q("torque_length"), "torque_length"),
@@ -1056,6 +1062,12 @@ def list_grasps(
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
 
 
+def _stored_parts(parts: list[Any] | None, k: int) -> list[str]:
+    """A stored row's contact part names, one per contact (a row written before parts were stored has none)."""
+    parts = list(parts or [])
+    return parts if len(parts) == k else [""] * k
+
+
 def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
     """Decode a stored grasp into a dict with numpy arrays whose keys are ``server.grasp.record.GraspRecord``'s
     field names (``GraspRecord(**grasp_to_record(g))`` rebuilds the record), plus ``session_id``, ``source_ref``,
@@ -1088,6 +1100,7 @@ def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
         "contact_penetrations": contacts[:, 9].copy(),
         "contact_bodies": list(grasp.contact_bodies),
         "contact_fingers": list(grasp.contact_fingers),
+        "contact_parts": _stored_parts(grasp.contact_parts, len(contacts)),
         "force_closure": grasp.force_closure,
         "epsilon": grasp.epsilon,
         "torque_length": grasp.torque_length,

@@ -94,6 +94,7 @@ def synthetic_records(
             "contacts": contacts,
             "contact_bodies": [f"rh_body{j}" for j in range(k)],
             "contact_fingers": [("thumb", "index", "middle", "ring", "little", "")[j % 6] for j in range(k)],
+            "contact_parts": [("handle", "", "trigger")[(i + j) % 3] for j in range(k)],
             "force_closure": bool(i % 2),
             "epsilon": float(rng.uniform(0, 0.3)),
             "torque_length": 0.05,

@@ -6,6 +6,7 @@ nothing stored), hand deletion rules, OpenAPI."""
 from __future__ import annotations
 
 import io
+import json
 import time
 import zipfile
 
@@ -128,6 +129,32 @@ def test_a_capture_records_which_fingers_touch_which_functional_part(studio, fra
     grasp = studio.capture(sid)
     assert "index" in grasp["meta"]["functional"]["button"]
     assert set(grasp["meta"]["functional"]) == {"button"}
+    # each contact names its part too; the summary is those labels grouped by part
+    parts, fingers = grasp["contact_parts"], grasp["contact_fingers"]
+    assert len(parts) == len(fingers) == len(grasp["contact_positions"])
+    by_part = {
+        p: sorted({f for q, f in zip(parts, fingers, strict=True) if q == p}) for p in set(parts) - {""}
+    }
+    assert by_part == {p: sorted(f) for p, f in grasp["meta"]["functional"].items()}
+    # and the accepted grasp's training-set row carries them
+    with studio.http("reviewer") as rev:
+        assert rev.post(f"/api/grasps/{grasp['id']}/accept", json={"version": 1}).status_code == 200
+    with studio.http("admin") as c:
+        job = c.post("/api/exports", json={"hand": "shadow", "format": "jsonl"}).json()["id"]
+        for _ in range(600):
+            view = c.get(f"/api/exports/{job}").json()
+            if view["status"] in ("done", "failed"):
+                break
+            time.sleep(0.05)
+        assert view["status"] == "done", view
+        rows = [
+            json.loads(line)
+            for name in view["files"]
+            if name.endswith(".jsonl")
+            for line in c.get(f"/api/exports/{job}/files/{name}").text.splitlines()
+        ]
+    row = next(r for r in rows if r["grasp_id"] == grasp["id"])
+    assert row["contact_parts"] == parts and "button" in parts
 
 
 def test_an_export_of_nothing_is_refused_at_once(studio):

@@ -105,6 +105,9 @@ def read_npz(out: Path) -> list[dict]:
                     "contact_fingers": [
                         str(d["contact_finger_names"][j]) for j in d["contact_finger_index"][lo:hi]
                     ],
+                    "contact_parts": [
+                        str(d["contact_part_names"][j]) for j in d["contact_part_index"][lo:hi]
+                    ],
                     "force_closure": tri[int(d["force_closure"][i])],
                     "lift_passed": tri[int(d["lift_passed"][i])],
                     "epsilon": float(d["epsilon"][i]),
@@ -177,6 +180,7 @@ def _check_rows(rows: list[dict], stored: dict[int, dict], manifest: dict, joint
         assert _eq(r["human_keypoints"], s["human_keypoints"]) and _eq(r["human_angles"], s["human_angles"])
         assert _eq(np.asarray(r["contacts"], dtype=float).reshape(-1, 10), s["contacts"])
         assert r["contact_bodies"] == s["contact_bodies"] and r["contact_fingers"] == s["contact_fingers"]
+        assert r["contact_parts"] == s["contact_parts"] and len(r["contact_parts"]) == len(s["contacts"])
         assert r["force_closure"] == s["force_closure"] and r["lift_passed"] == s["lift_passed"]
         assert r["epsilon"] == s["epsilon"] and r["torque_length"] == s["torque_length"]
         assert r["status"] == "accepted"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import sqlalchemy as sa
 from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
@@ -29,7 +30,7 @@ def test_upgrade_downgrade_upgrade(db_url):
     try:
         assert migrate.current_revision(engine) is None
         revisions = [r for r, _, _ in migrate.history()]
-        assert len(revisions) >= 3 and revisions[-1] == migrate.head_revision()
+        assert revisions[-4:] == ["0001", "0002", "0003", "0004"] and revisions[-1] == migrate.head_revision()
         assert migrate.upgrade(engine) == migrate.head_revision()
         assert set(migrate.table_names(engine)) == EXPECTED_TABLES
         assert _diff(engine) == [], "the migrations must build exactly the models' schema"
@@ -38,7 +39,7 @@ def test_upgrade_downgrade_upgrade(db_url):
         # One step down removes what the newest migration added, and the server refuses to start.
         assert migrate.downgrade(engine) == revisions[-2]
         columns = {c["name"] for c in sa.inspect(engine).get_columns("grasps")}
-        assert "source_ref" not in columns and "human_angle_names" not in columns
+        assert "contact_parts" not in columns and "source_ref" in columns
         try:
             check_migrated(engine)
         except Exception as exc:  # noqa: BLE001
@@ -48,8 +49,11 @@ def test_upgrade_downgrade_upgrade(db_url):
 
         assert migrate.upgrade(engine) == migrate.head_revision()
         assert _diff(engine) == []
-        # Down two more steps: export_jobs (0002) goes too.
-        migrate.downgrade(engine, revisions[-3])
+        migrate.downgrade(engine, "0002")
+        columns = {c["name"] for c in sa.inspect(engine).get_columns("grasps")}
+        assert "source_ref" not in columns and "human_angle_names" not in columns
+        # Down one more step: export_jobs (0002) goes too.
+        migrate.downgrade(engine, "0001")
         assert "export_jobs" not in migrate.table_names(engine)
         migrate.downgrade(engine, "base")
         assert migrate.table_names(engine) == ["alembic_version"]
@@ -70,6 +74,37 @@ def test_data_survives_a_downgrade_and_upgrade(db_url):
         migrate.upgrade(engine)
         with session_scope(engine) as s:
             assert q.get_user(s, "kept").role == "admin"
+    finally:
+        engine.dispose()
+
+
+def test_grasps_stored_before_contact_parts_read_as_on_no_part(db_url):
+    """Rows written before 0004 (no contact_parts) read and export with "" per contact, not a short list."""
+    from annotation_db import queries as q
+    from annotation_db.export import ExportQuery
+    from annotation_db.export.source import plan_export, stream_rows
+    from annotation_db.synthetic import seed_library, synthetic_records
+
+    engine = make_engine(db_url)
+    try:
+        migrate.upgrade(engine)
+        with session_scope(engine) as s:
+            lib = seed_library(s, categories={"mug": 1})
+            records = synthetic_records(np.random.default_rng(3), lib, 12)
+            record = next(r for r in records if len(r["contact_fingers"]) >= 2)
+            k = len(record["contact_fingers"])
+            record["contact_parts"] = ["handle"] * k
+            grasp_id = q.add_grasp(s, record).id
+        with session_scope(engine) as s:
+            assert q.grasp_to_record(q.get_grasp(s, grasp_id))["contact_parts"] == ["handle"] * k
+        migrate.downgrade(engine, "0003")  # the column goes: as if stored by an older studio
+        migrate.upgrade(engine)
+        with session_scope(engine) as s:
+            assert q.grasp_to_record(q.get_grasp(s, grasp_id))["contact_parts"] == [""] * k
+        with engine.connect() as conn:
+            plan = plan_export(conn, ExportQuery(hand=lib.hand))
+            rows = [r for batch in stream_rows(conn, plan) for r in batch]
+        assert [r.contact_parts for r in rows] == [[""] * k]
     finally:
         engine.dispose()
 

@@ -246,9 +246,10 @@ def test_grasp_record_round_trip_exact(db_engine):
             contact_normals=np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
             contact_normal_forces=np.array([1.5, 2.5]), contact_tangent_forces=np.array([[0.1, 0.2], [0.0, -0.3]]),
             contact_penetrations=np.array([0.0005, 0.002]), contact_bodies=["rh_ffdistal", "rh_thdistal"],
-            contact_fingers=["index", "thumb"], force_closure=True, epsilon=0.123, torque_length=0.05, mu=0.5,
-            rays=6, penetration=0.002, lift_passed=True, lift_translation_m=0.004, lift_rotation_deg=2.5,
-            lift_params={"height_m": 0.1}, annotator="ann", status="pending", review_note="first", meta={"k": [1]},
+            contact_fingers=["index", "thumb"], contact_parts=["handle", ""], force_closure=True, epsilon=0.123,
+            torque_length=0.05, mu=0.5, rays=6, penetration=0.002, lift_passed=True, lift_translation_m=0.004,
+            lift_rotation_deg=2.5, lift_params={"height_m": 0.1}, annotator="ann", status="pending",
+            review_note="first", meta={"k": [1]},
         )  # fmt: skip
         grasp_id = q.add_grasp(s, record).id
     with session_scope(db_engine) as s:
@@ -258,6 +259,7 @@ def test_grasp_record_round_trip_exact(db_engine):
     assert back == replace(record, id=grasp_id, object_id=stored["object_id"], updated_at=back.updated_at)
     assert back.created_at == record.created_at
     assert stored["joint_values"].tobytes() == record.joint_values.tobytes()
+    assert stored["contact_parts"] == ["handle", ""]
 
 
 def test_json_cache_never_confuses_values():

@@ -45,6 +45,7 @@ def full_record(rng: np.random.Generator) -> GraspRecord:
         contact_penetrations=rng.uniform(0, 1e-3, size=k),
         contact_bodies=["thumb_distal", "index_distal", "middle_distal", "palm"],
         contact_fingers=["thumb", "index", "middle", "palm"],
+        contact_parts=["handle", "trigger", "", "handle"],
         force_closure=True,
         epsilon=0.1234567890123,
         torque_length=0.05,
@@ -105,7 +106,7 @@ def test_the_dict_has_every_design_field():
         "hand", "hand_version", "calibration_version", "object_name", "object_id", "object_scale", "base_pos",
         "base_quat_wxyz", "joint_names", "joint_values", "actuator_names", "actuator_values", "human_keypoints",
         "human_angles", "human_angle_names", "contact_positions", "contact_normals", "contact_normal_forces",
-        "contact_tangent_forces", "contact_bodies", "contact_fingers", "force_closure", "epsilon", "torque_length",
+        "contact_tangent_forces", "contact_bodies", "contact_fingers", "contact_parts", "force_closure", "epsilon", "torque_length",
         "mu", "rays", "penetration", "lift_passed", "lift_translation_m", "lift_rotation_deg", "lift_params",
         "annotator", "reviewer", "status", "created_at", "updated_at", "reviewed_at",
     }  # fmt: skip
@@ -118,8 +119,9 @@ def test_builders_from_quality_contacts_and_lift():
     d = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]]) / np.sqrt(3)
     contacts = [
         SimpleNamespace(pos=0.04 * v, normal=-v, normal_force=1.5 + i, tangent_force=np.array([0.1, -0.2]),
-                        hand_body=f"link{i}", finger=f, penetration=1e-4 * i)
-        for i, (v, f) in enumerate(zip(d, ["thumb", "index", "middle", "ring"], strict=True))
+                        hand_body=f"link{i}", finger=f, penetration=1e-4 * i, part=p)
+        for i, (v, f, p) in enumerate(zip(d, ["thumb", "index", "middle", "ring"], ["cap", None, "", "cap"],
+                                          strict=True))
     ]  # fmt: skip
     quality = evaluate(np.array([c.pos for c in contacts]), -d, np.zeros(3), 0.04)
     lift = SimpleNamespace(passed=False, translation_m=0.07, rotation_deg=20.0,
@@ -127,12 +129,23 @@ def test_builders_from_quality_contacts_and_lift():
     rec = GraspRecord(hand="h", hand_version=1, object_name="o", joint_names=[], joint_values=[])
     rec = rec.with_contacts(contacts).with_quality(quality).with_lift(lift)
     assert rec.n_contacts == 4 and rec.contact_fingers == ["thumb", "index", "middle", "ring"]
+    assert rec.contact_parts == ["cap", "", "", "cap"]  # None (on no part) is stored as ""
     assert rec.penetration == pytest.approx(3e-4)
     assert rec.force_closure is True and rec.epsilon == quality.epsilon and rec.torque_length == 0.04
     assert rec.lift_passed is False and rec.lift_params == {"height_m": 0.1}
     m = rec.contacts_matrix()
     assert m.shape == (4, 10)
     assert np.allclose(m[:, 6], [1.5, 2.5, 3.5, 4.5]) and np.allclose(m[2, 7:9], [0.1, -0.2])
+
+
+def test_a_record_without_part_labels_reads_as_on_no_part():
+    """Records written before contacts named their functional part (or imported) have no ``contact_parts``: each
+    contact reads as on no part, so the list always has one name per contact."""
+    d = full_record(np.random.default_rng(2)).to_dict()
+    del d["contact_parts"]
+    rec = GraspRecord.from_dict(d)
+    assert rec.contact_parts == [""] * rec.n_contacts == [""] * 4
+    assert GraspRecord.from_dict(rec.to_dict()) == rec
 
 
 def test_naive_timestamps_are_taken_as_utc():
@@ -162,6 +175,8 @@ BASE = {
         ({"human_keypoints": np.zeros((20, 3))}, "shape"),
         ({"human_angles": np.zeros(20)}, "shape"),  # no names
         ({"contact_positions": np.zeros((2, 3))}, "shape"),  # normals etc. missing
+        ({"contact_parts": ["handle"]}, "shape"),  # a part for a contact that is not there
+        ({"contact_parts": [None]}, "type"),
         ({"status": "approved"}, "status"),
         ({"hand": ""}, "missing"),
         ({"hand_version": "1"}, "type"),

@@ -36,6 +36,7 @@ def row_to_json(row: ExportRow) -> dict:
         "contacts": row.contacts.tolist(),
         "contact_bodies": row.contact_bodies,
         "contact_fingers": row.contact_fingers,
+        "contact_parts": row.contact_parts,
         "force_closure": row.force_closure,
         "epsilon": row.epsilon,
         "torque_length": row.torque_length,

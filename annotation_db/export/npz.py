@@ -8,8 +8,9 @@ Arrays (N grasps, C contacts in all; units: m, rad, N):
 - ``joint_values`` (N, n) rad with ``joint_names`` (n,); ``actuator_values`` (N, m) with ``actuator_names`` (m,).
 - ``human_keypoints`` (N, 21, 3) m and ``human_angles`` (N, 20) rad, NaN where ``has_human`` (N,) is false.
 - ``contacts`` (C, 10) ``[pos 3, normal 3, normal_force, tangent_force 2, penetration]``; the contacts of grasp i
-  are rows ``contact_offsets[i]:contact_offsets[i+1]``; ``contact_body_index`` / ``contact_finger_index`` (C,) into
-  ``contact_body_names`` / ``contact_finger_names``.
+  are rows ``contact_offsets[i]:contact_offsets[i+1]``; ``contact_body_index`` / ``contact_finger_index`` /
+  ``contact_part_index`` (C,) into ``contact_body_names`` / ``contact_finger_names`` / ``contact_part_names`` (the
+  object's functional part each contact lies on; ``""`` none).
 - ``force_closure`` and ``lift_passed`` (N,) int8: 1 true, 0 false, -1 unknown; ``epsilon``, ``torque_length``,
   ``mu``, ``penetration``, ``lift_translation_m``, ``lift_rotation_deg`` (N,) float64, NaN unknown; ``rays`` (N,)
   int64 (-1 unknown); ``status`` (N,) str.
@@ -101,6 +102,7 @@ class _SplitFile:
             "contact_offsets": ("<i8", ()),
             "contact_body_index": ("<i4", ()),
             "contact_finger_index": ("<i4", ()),
+            "contact_part_index": ("<i4", ()),
             "force_closure": ("|i1", ()),
             "lift_passed": ("|i1", ()),
             "epsilon": ("<f8", ()),
@@ -137,10 +139,7 @@ class NpzWriter(Writer):
             folder.mkdir()
             self._splits[split] = _SplitFile(folder, n, m)
         # Object/category indices are per file, in order of appearance in that file.
-        self._vocab = {
-            s: (_Vocabulary(), _Vocabulary(), _Vocabulary(), _Vocabulary(), _Vocabulary())
-            for s in self._splits
-        }
+        self._vocab = {s: tuple(_Vocabulary() for _ in range(6)) for s in self._splits}
 
     def write(self, rows: list[ExportRow]) -> None:
         groups: dict[str, list[ExportRow]] = {"train": [], "test": []}
@@ -152,7 +151,7 @@ class NpzWriter(Writer):
 
     def _append(self, split: str, rows: list[ExportRow]) -> None:
         f = self._splits[split]
-        objects, categories, frames, bodies, fingers = self._vocab[split]
+        objects, categories, frames, bodies, fingers, parts = self._vocab[split]
         c = f.columns
         count = len(rows)
         c["grasp_id"].append(np.array([r.grasp_id for r in rows]))
@@ -182,6 +181,9 @@ class NpzWriter(Writer):
         c["contact_finger_index"].append(
             np.array([fingers(x) for r in rows for x in r.contact_fingers], dtype=np.int32)
         )
+        c["contact_part_index"].append(
+            np.array([parts(x) for r in rows for x in r.contact_parts], dtype=np.int32)
+        )
         c["force_closure"].append(np.array([_tri(r.force_closure) for r in rows]))
         c["lift_passed"].append(np.array([_tri(r.lift_passed) for r in rows]))
         for name in (
@@ -201,7 +203,7 @@ class NpzWriter(Writer):
         out = []
         try:
             for split, f in self._splits.items():
-                objects, categories, frames, bodies, fingers = self._vocab[split]
+                objects, categories, frames, bodies, fingers, parts = self._vocab[split]
                 name = f"{self.file_stem(split)}.npz"
                 small = {
                     "objects": objects.array(),
@@ -209,6 +211,7 @@ class NpzWriter(Writer):
                     "pose_frames": frames.array(),
                     "contact_body_names": bodies.array(),
                     "contact_finger_names": fingers.array(),
+                    "contact_part_names": parts.array(),
                     "joint_names": np.array(self.plan.joint_names, dtype=str),
                     "actuator_names": np.array(self.plan.actuator_names, dtype=str),
                 }

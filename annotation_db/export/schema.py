@@ -81,6 +81,13 @@ COLUMNS: tuple[Column, ...] = (
     Column("contact_bodies", "string", "(k,)", "", "robot body of each contact"),
     Column("contact_fingers", "string", "(k,)", "", "finger of each contact (empty if the palm)"),
     Column(
+        "contact_parts",
+        "string",
+        "(k,)",
+        "",
+        "functional part of the object each contact lies on (trigger, handle, ...; empty if none or not labelled)",
+    ),
+    Column(
         "force_closure",
         "bool",
         "()",

@@ -115,6 +115,7 @@ class ExportRow:
     contacts: np.ndarray
     contact_bodies: list[str]
     contact_fingers: list[str]
+    contact_parts: list[str]
     force_closure: bool | None
     epsilon: float | None
     torque_length: float | None
@@ -262,6 +263,11 @@ def _names(value) -> list[str]:
     return json_loads(value) if isinstance(value, (str, bytes)) else list(value)
 
 
+def _parts(value: list | None, k: int) -> list[str]:
+    """A row's contact part names, one per contact: ``""`` each for a row stored before parts were (``[]``)."""
+    return list(value) if value and len(value) == k else [""] * k
+
+
 def _view(blob: bytes | None) -> np.ndarray | None:
     return decode_array(blob, copy=False)
 
@@ -359,7 +365,14 @@ def _json_text(conn: sa.Connection, column):
     return sa.type_coerce(column, sa.Text)
 
 
-_JSON_COLUMNS = ("contact_bodies", "contact_fingers", "quality_params", "lift_params", "meta")
+_JSON_COLUMNS = (
+    "contact_bodies",
+    "contact_fingers",
+    "contact_parts",
+    "quality_params",
+    "lift_params",
+    "meta",
+)
 _ARRAY_COLUMNS = (
     "base_pos",
     "base_quat_wxyz",
@@ -456,6 +469,7 @@ def stream_rows(
                     contacts=arrays["contacts"][i],
                     contact_bodies=list(c["contact_bodies"][i]),
                     contact_fingers=list(c["contact_fingers"][i]),
+                    contact_parts=_parts(c["contact_parts"][i], len(arrays["contacts"][i])),
                     force_closure=c["force_closure"][i],
                     epsilon=c["epsilon"][i],
                     torque_length=c["torque_length"][i],

@@ -74,7 +74,10 @@ class GraspRecord:
 
     Contacts (k of them, ``pose_frame`` frame): ``contact_positions`` (k, 3) m, ``contact_normals`` (k, 3) unit
     into the object, ``contact_normal_forces`` (k,) N, ``contact_tangent_forces`` (k, 2) N (contact frame),
-    ``contact_penetrations`` (k,) m, ``contact_bodies`` (hand link) and ``contact_fingers`` per contact.
+    ``contact_penetrations`` (k,) m, ``contact_bodies`` (hand link) and ``contact_fingers`` per contact, and
+    ``contact_parts``: the object's functional part each contact lies on (the paper's functional regions: trigger,
+    handle, cap, ...), ``""`` on none of them; a record that never had parts (stored before they were labelled,
+    imported) reads as all ``""``.
 
     Quality: ``force_closure``, ``epsilon`` (Ferrari-Canny L1, torques / ``torque_length`` m), ``mu``, ``rays``
     (the friction cones), ``penetration`` (max depth, m). Lift test: ``lift_passed``, ``lift_translation_m``,
@@ -111,6 +114,7 @@ class GraspRecord:
     contact_penetrations: np.ndarray = field(default_factory=lambda: np.zeros((0,)))
     contact_bodies: list[str] = field(default_factory=list)
     contact_fingers: list[str] = field(default_factory=list)
+    contact_parts: list[str] = field(default_factory=list)
     force_closure: bool | None = None
     epsilon: float | None = None
     torque_length: float | None = None
@@ -144,6 +148,7 @@ class GraspRecord:
             "human_angle_names",
             "contact_bodies",
             "contact_fingers",
+            "contact_parts",
         ):
             setattr(self, name, _check_names(name, getattr(self, name)))
         for name in ("hand", "object_name", "pose_frame", "status", "source"):
@@ -219,7 +224,9 @@ class GraspRecord:
                     f"{name} has {getattr(self, name).shape[0]} rows but there are {k} contact positions",
                     code="shape",
                 )
-        for name in ("contact_bodies", "contact_fingers"):
+        if not self.contact_parts:
+            self.contact_parts = [""] * k  # not labelled: on no known part
+        for name in ("contact_bodies", "contact_fingers", "contact_parts"):
             if len(getattr(self, name)) != k:
                 raise GraspRecordError(f"{name} needs one name per contact ({k})", code="shape")
         if len(set(self.joint_names)) != len(self.joint_names):
@@ -250,8 +257,8 @@ class GraspRecord:
 
     def with_contacts(self, contacts: Iterable[Any]) -> GraspRecord:
         """A copy with the contacts of objects shaped like ``server.sim.contacts.Contact`` (``pos``, ``normal``,
-        ``normal_force``, ``tangent_force``, ``penetration``, ``hand_body``, ``finger``); ``penetration`` becomes the
-        deepest one."""
+        ``normal_force``, ``tangent_force``, ``penetration``, ``hand_body``, ``finger``, optionally ``part``: the
+        functional part, None or ``""`` for none); ``penetration`` becomes the deepest one."""
         items = list(contacts)
         try:
             pos = np.array([np.asarray(c.pos, float) for c in items]).reshape(-1, 3)
@@ -261,6 +268,7 @@ class GraspRecord:
             pen = np.array([float(c.penetration) for c in items])
             bodies = [str(c.hand_body) for c in items]
             fingers = [str(c.finger) for c in items]
+            parts = [str(getattr(c, "part", None) or "") for c in items]
         except (AttributeError, ValueError, TypeError) as exc:
             raise GraspRecordError(f"contacts are not shaped like sim contacts: {exc}", code="type") from None
         return dataclasses.replace(
@@ -272,6 +280,7 @@ class GraspRecord:
             contact_penetrations=pen,
             contact_bodies=bodies,
             contact_fingers=fingers,
+            contact_parts=parts,
             penetration=float(pen.max()) if pen.size else 0.0,
         )
 

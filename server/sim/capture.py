@@ -196,6 +196,7 @@ def record_from_state(
         contact_penetrations=np.array([c.penetration for c in contacts]),
         contact_bodies=[c.hand_body for c in contacts],
         contact_fingers=[c.finger for c in contacts],
+        contact_parts=[c.part or "" for c in contacts],
         penetration=float(max_penetration(contacts)),
         source=source,
         meta=meta,

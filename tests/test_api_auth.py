@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import pytest
 import sqlalchemy as sa
-from test_api_support import ROLES, Studio, recorded_frames, running_studio
+from test_api_support import ROLES, Studio, recorded_frames, running_studio, wait_export
 
 OK = {200, 201, 202}
 _names = itertools.count()
@@ -191,8 +191,6 @@ def _counts(studio: Studio) -> dict[str, int]:
 
 
 def _context(studio: Studio) -> dict:
-    import time
-
     from annotation_db.engine import session_scope
     from annotation_db.queries import create_user
 
@@ -205,12 +203,9 @@ def _context(studio: Studio) -> dict:
         job = c.post(
             "/api/exports", json={"hand": "inspire", "format": "jsonl", "statuses": ["pending"]}
         ).json()
-        for _ in range(600):
-            if c.get(f"/api/exports/{job['id']}").json()["status"] in ("done", "failed"):
-                break
-            time.sleep(0.05)
-        assert c.get(f"/api/exports/{job['id']}").json()["status"] == "done"
-        ctx["export_file"] = c.get(f"/api/exports/{job['id']}").json()["files"][0]
+        view = wait_export(c, job["id"])
+        assert view["status"] == "done", view
+        ctx["export_file"] = view["files"][0]
     ctx["export"] = job["id"]
     return ctx
 

@@ -9,6 +9,7 @@ pushes real recorded keypoint frames through a live session's pipeline (in-proce
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,16 @@ class Studio:
             r = c.post(f"/api/sessions/{session_id}/captures", json={})
             assert r.status_code == 201, r.text
             return r.json()
+
+
+def wait_export(client: httpx.Client, job: int, timeout_s: float = 30.0) -> dict:
+    """Poll ``GET /api/exports/{job}`` until the job is done or failed (or ``timeout_s``); its last view."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        view = client.get(f"/api/exports/{job}").json()
+        if view["status"] in ("done", "failed") or time.monotonic() > deadline:
+            return view
+        time.sleep(0.05)
 
 
 @contextlib.contextmanager

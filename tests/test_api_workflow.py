@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import io
 import json
-import time
 import zipfile
 
 import numpy as np
 import pytest
 import sqlalchemy as sa
 from conftest import require_shared
-from test_api_support import recorded_frames, running_studio
+from test_api_support import recorded_frames, running_studio, wait_export
 
 
 @pytest.fixture(scope="module")
@@ -141,11 +140,7 @@ def test_a_capture_records_which_fingers_touch_which_functional_part(studio, fra
         assert rev.post(f"/api/grasps/{grasp['id']}/accept", json={"version": 1}).status_code == 200
     with studio.http("admin") as c:
         job = c.post("/api/exports", json={"hand": "shadow", "format": "jsonl"}).json()["id"]
-        for _ in range(600):
-            view = c.get(f"/api/exports/{job}").json()
-            if view["status"] in ("done", "failed"):
-                break
-            time.sleep(0.05)
+        view = wait_export(c, job)
         assert view["status"] == "done", view
         rows = [
             json.loads(line)
@@ -174,11 +169,7 @@ def test_an_export_of_nothing_is_refused_at_once(studio):
         r = c.post("/api/exports", json={**body, "allow_empty": True})
         assert r.status_code == 202 and r.json()["params"]["allow_empty"] is True
         job = r.json()["id"]
-        for _ in range(600):
-            view = c.get(f"/api/exports/{job}").json()
-            if view["status"] in ("done", "failed"):
-                break
-            time.sleep(0.05)
+        view = wait_export(c, job)
         assert view["status"] == "done" and view["rows_done"] == 0, view
 
 
@@ -193,11 +184,7 @@ def test_export_job_runs_in_the_background_and_downloads(studio, frames):
         assert r.status_code == 202 and r.json()["status"] in ("queued", "running", "done")
         job = r.json()["id"]
         assert c.get("/api/health").status_code == 200  # the server answers while the job runs
-        for _ in range(600):
-            view = c.get(f"/api/exports/{job}").json()
-            if view["status"] in ("done", "failed"):
-                break
-            time.sleep(0.05)
+        view = wait_export(c, job)
         assert view["status"] == "done", view
         assert view["rows_done"] >= 1 and view["progress"] == 1.0 and view["manifest_sha256"]
         archive = c.get(f"/api/exports/{job}/download")

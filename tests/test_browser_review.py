@@ -39,16 +39,23 @@ def test_reviewer_walks_pending_grasps(studio):
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp, grasp_reviews
     from server.api.sessions import KeypointFrame
+    from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
     from server.viewer import actions, functional_text
+    from server.viewer.scene_view import CONTACT_COLOR, ON_PART_COLOR
     from server.viewer.stored import stored_grasp_qpos
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     annotator = create_user(studio, "ann", "annotator")
     reviewer = create_user(studio, "rev", "reviewer")
-    live = actions.start_session(studio.state, annotator, "inspire", "mug_small")
+    live = actions.start_session(studio.state, annotator, "hnu", "mug_small")
     ids = []
     for seq, kp in enumerate(closing_keypoints(recorded[0], 16), start=1):
         live.process_now(KeypointFrame(seq=seq, keypoints=kp))
+        if seq == 12:  # the first grasp: the scripted power grasp, its index finger on the mug's handle
+            scene = live.pipeline.scene
+            held = execute_grasp(scene, power_grasp(scene, **GRASP_TABLE["hnu"]["mug_small"]))
+            with live.lock:
+                live.pipeline.session.restore(held.session.state())
         if seq in (12, 16):
             ids.append(actions.capture(studio.state, annotator, live.id)["id"])
     actions.stop_session(studio.state, annotator, live.id)
@@ -73,6 +80,11 @@ def test_reviewer_walks_pending_grasps(studio):
             for b in client.view.body_ids:
                 assert np.allclose(client.view.body_pose(b)[0], data.xpos[b], atol=1e-9)
             assert client.view.contact_points.points.shape[0] == len(client.review_record["contact_bodies"]) > 0
+            # contacts on the handle green, the others yellow: as the stored contact_parts say
+            parts = client.review_record["contact_parts"]
+            want = [list(ON_PART_COLOR) if p else list(CONTACT_COLOR) for p in parts]
+            assert client.view.contact_points.colors.tolist() == want
+            assert {p for p in parts if p} == set(client.review_record["meta"]["functional"]) == {"handle"}
             indicator = page.locator(".ufg-indicator").inner_text().strip()
             assert re.fullmatch(r"(NO )?FORCE CLOSURE · .*contacts?", indicator), indicator
             page.screenshot(path=artifact("review_1.png"))

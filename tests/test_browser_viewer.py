@@ -31,6 +31,8 @@ from browser_fixtures import (  # noqa: F401
 )
 from conftest import REPO_ROOT, require_shared
 
+from server.viewer.scene_view import CONTACT_COLOR, ON_PART_COLOR
+
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 
 HAND, OBJECT = "inspire", "mug_small"
@@ -182,6 +184,9 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             assert text_fc != text_open
             # every drawn body sits where the simulation that judged force closure has it
             assert drawn_matches_sim(client, replayed), "the scene nodes must show the session's MuJoCo state"
+            # its contacts drawn green where they lie on the mug's handle, yellow elsewhere
+            want = [list(ON_PART_COLOR if c.part else CONTACT_COLOR) for c in last.contacts]
+            assert _wait_for(lambda: client.view.contact_points.colors.tolist() == want), want
             page.screenshot(path=artifact("viewer_2_force_closure.png"))
             shot2 = page.screenshot()
             assert shot0 != shot1 != shot2  # the browser's picture changes with the stream

@@ -11,7 +11,14 @@ import pytest
 
 from server.viewer.geometry import geom_meshes, world_vertices
 from server.viewer.indicator import GREEN, RED, StreamStats, functional_text, indicator_color, indicator_text
-from server.viewer.scene_view import HAND_BONES, SceneView, cone_segments, skeleton_in_sim_world
+from server.viewer.scene_view import (
+    CONTACT_COLOR,
+    HAND_BONES,
+    ON_PART_COLOR,
+    SceneView,
+    cone_segments,
+    skeleton_in_sim_world,
+)
 
 
 @pytest.fixture(scope="module")
@@ -125,6 +132,15 @@ def test_scene_view_nodes_follow_the_step_kinematics(scene):
             view.show_qpos(qpos[:-1])
         view.show_contacts(np.array([[0.0, 0.0, 0.05]]), np.array([[1.0, 0.0, 0.0]]))
         assert view.contact_cones.points.shape == (6, 2, 3)
+        # a contact on a functional part is green, the others yellow (points and their normals)
+        two = np.array([[0.0, 0.0, 0.05], [0.01, 0.0, 0.05]])
+        view.show_contacts(two, np.array([[1.0, 0.0, 0.0]] * 2), on_part=[True, False])
+        assert view.contact_points.colors.tolist() == [list(ON_PART_COLOR), list(CONTACT_COLOR)]
+        assert view.contact_normals.colors.tolist() == [[list(ON_PART_COLOR)] * 2, [list(CONTACT_COLOR)] * 2]
+        view.show_contacts(two, np.array([[1.0, 0.0, 0.0]] * 2))  # same points, no part: redrawn yellow
+        assert view.contact_points.colors.tolist() == [list(CONTACT_COLOR)] * 2
+        with pytest.raises(ValueError, match="one flag per contact"):
+            view.show_contacts(two, np.array([[1.0, 0.0, 0.0]] * 2), on_part=[True])
         view.set_contacts_visible(False)
         assert not view.contact_cones.visible and not view.contact_points.visible
         # the mug's handle: a translucent box in the object's body frame, moving with it, hidden by its toggle

@@ -8,7 +8,8 @@ One :class:`SceneView` per browser client. It owns the scene nodes under ``prefi
   compiled ``model.mesh_vert`` / ``mesh_face``, so it sits where MuJoCo (re-centred meshes) has it.
 - ``{prefix}/contacts/*``: contact points (world), normals into the object and, when toggled, the friction cones
   of the force-closure check (the paper's 6-ray linearised cones, half-angle ``arctan(mu)``), drawn opening out of
-  the object from each contact.
+  the object from each contact. A contact on one of the object's functional parts (trigger, handle, ...) is drawn
+  green, the others yellow: the annotator sees which fingers are on the part.
 - ``{prefix}/human``: the human keypoint skeleton (MediaPipe 21-point order), placed rigidly so the human palm
   frame coincides with the robot palm's target (the pose the six base joints track).
 
@@ -46,6 +47,8 @@ HAND_BONES = np.array(
 HAND_COLOR = (200, 205, 215)
 OBJECT_COLOR = (235, 150, 60)
 CONTACT_COLOR = (250, 220, 30)
+#: A contact on a functional part: the green of the part boxes, brighter.
+ON_PART_COLOR = (40, 230, 120)
 CONE_COLOR = (60, 200, 240)
 SKELETON_COLOR = (220, 60, 200)
 PART_COLOR = (40, 170, 110)
@@ -115,7 +118,7 @@ class SceneView:
         self.part_nodes: dict[str, tuple[Any, Any]] = {}  # name -> (box, label)
         self._build()
         self._sent = (np.full((len(self.body_ids), 3), np.nan), np.full((len(self.body_ids), 4), np.nan))
-        self._contacts_sent: tuple[np.ndarray, np.ndarray] | None = None
+        self._contacts_sent: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self.frames_shown = 0
 
     # -- construction ---------------------------------------------------------------------------------------------
@@ -206,18 +209,27 @@ class SceneView:
         node = self.body_nodes[int(body_id)]
         return np.asarray(node.position, dtype=float), np.asarray(node.wxyz, dtype=float)
 
-    def show_contacts(self, points: np.ndarray, normals: np.ndarray, mu: float = 0.5, rays: int = 6) -> None:
-        """Contacts in the world (metres), normals into the object; cones as the force-closure check builds them."""
+    def show_contacts(
+        self, points: np.ndarray, normals: np.ndarray, mu: float = 0.5, rays: int = 6, on_part: Any = None
+    ) -> None:
+        """Contacts in the world (metres), normals into the object; cones as the force-closure check builds them.
+        ``on_part`` (k,) bools: the contacts on a functional part, drawn in :data:`ON_PART_COLOR` (None: none)."""
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
         nrm = np.asarray(normals, dtype=float).reshape(-1, 3)
+        mask = np.zeros(len(pts), bool) if on_part is None else np.asarray(on_part, dtype=bool).reshape(-1)
+        if mask.shape != (len(pts),):
+            raise ValueError(f"on_part needs one flag per contact ({len(pts)}), got {mask.shape}")
         last = self._contacts_sent
         if last is not None and last[0].shape == pts.shape and np.allclose(last[0], pts, atol=1e-7) \
-                and np.allclose(last[1], nrm, atol=1e-7):
+                and np.allclose(last[1], nrm, atol=1e-7) and np.array_equal(last[2], mask):
             return
-        self._contacts_sent = (pts.copy(), nrm.copy())
+        self._contacts_sent = (pts.copy(), nrm.copy(), mask.copy())
+        colors = np.where(mask[:, None], np.array(ON_PART_COLOR, np.uint8), np.array(CONTACT_COLOR, np.uint8))
         self.contact_points.points = pts.astype(np.float32)
+        self.contact_points.colors = colors.astype(np.uint8).reshape(-1, 3)
         segs = np.stack([pts, pts - NORMAL_LENGTH_M * nrm], axis=1) if len(pts) else np.zeros((0, 2, 3))
         self.contact_normals.points = segs.astype(np.float32)
+        self.contact_normals.colors = np.repeat(colors[:, None, :], 2, axis=1).astype(np.uint8).reshape(-1, 2, 3)
         self.contact_cones.points = cone_segments(pts, nrm, mu, rays, CONE_LENGTH_M).astype(np.float32)
 
     def show_skeleton(self, keypoints_world: np.ndarray | None) -> None:

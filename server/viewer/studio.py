@@ -442,7 +442,7 @@ class StudioClient:
             q = result.quality
             mu = q.mu if q is not None else 0.5
             rays = q.rays if q is not None else 6
-            self.view.show_contacts(pts, nrm, mu, rays)
+            self.view.show_contacts(pts, nrm, mu, rays, on_part=[c.part is not None for c in result.contacts])
             if result.human_palm_R is not None and result.palm_R is not None:
                 kp = skeleton_in_sim_world(update.frame.keypoints, result.human_palm_R, result.human_palm_T,
                                            result.palm_R, result.palm_T)
@@ -550,7 +550,9 @@ class StudioClient:
             self.view.show_parts(scene.object_body_id, _object_parts(scene))
             self.view.show_qpos(qpos)
             points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
-            self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6))
+            on_part = [bool(p) for p in rec.get("contact_parts") or [""] * len(points)]
+            self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6),
+                                    on_part=on_part)
             self.view.show_skeleton(None)
         self._apply_toggles()
         fc = indicator_text(bool(rec.get("force_closure")), float(rec.get("epsilon") or 0.0),

@@ -120,6 +120,22 @@ ROUTES = [
         {"admin": {400}},
     ),
     Route(
+        "objects.part_put",
+        "PUT",
+        lambda c: "/api/objects/bottle_small/parts/cap",
+        "admin",
+        lambda c, r: {"json": {"center": [0, 0, 0.1], "half_extents": [0.01, 0.01, 0.01]}},
+        {"admin": {400}},  # bundled: refused, nothing written
+    ),
+    Route(
+        "objects.part_delete",
+        "DELETE",
+        lambda c: "/api/objects/bottle_small/parts/cap",
+        "admin",
+        None,
+        {"admin": {400}},
+    ),
+    Route(
         "sessions.create",
         "POST",
         lambda c: "/api/sessions",

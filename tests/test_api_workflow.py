@@ -362,6 +362,68 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
         ]
 
 
+def test_admin_edits_functional_parts_and_live_sessions_use_them_at_once(studio):
+    """PUT / DELETE /api/objects/{name}/parts/{part}: the object's parts change on disk, a live session on it labels
+    contacts with the new part from its next frame (no restart), the edit is audited; bad boxes, bundled objects,
+    unknown objects and parts are refused with nothing changed."""
+    import trimesh
+
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import list_audit
+    from server.sim.contacts import _parts_of
+
+    data = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24).export(file_type="stl")
+    with studio.http("admin") as c:
+        r = c.post("/api/objects", files={"file": ("can.stl", data, "model/stl")},
+                   data={"category": "bottle", "name": "can_parts"})  # fmt: skip
+        assert r.status_code == 201 and r.json()["functional_parts"] == {}, r.text
+    sid = studio.new_session(hand="inspire", obj="can_parts")
+    live = studio.app.state.sessions.get(sid)
+    scene, sim = live.pipeline.scene, live.pipeline.session.data
+
+    def label(local):  # the part the live session gives a point on the can (object frame, metres)
+        R, o = sim.xmat[scene.object_body_id].reshape(3, 3), sim.xpos[scene.object_body_id]
+        with live.lock:
+            return _parts_of(scene, sim, (R @ np.asarray(local, float) + o)[None])[0]
+
+    lid = {"center": [0.0, 0.0, 0.06], "half_extents": [0.03, 0.03, 0.005], "description": "the lid"}
+    with studio.http("admin") as c:
+        assert label([0.0, 0.0, 0.06]) is None
+        r = c.put("/api/objects/can_parts/parts/lid", json=lid)
+        assert r.status_code == 200, r.text
+        assert r.json()["functional_parts"]["lid"]["description"] == "the lid"
+        assert r.json()["live_sessions_updated"] == 1
+        assert label([0.0, 0.0, 0.06]) == "lid" and label([0.0, 0.0, -0.06]) is None
+        assert c.get("/api/objects/can_parts").json()["functional_parts"]["lid"]["center"] == [0.0, 0.0, 0.06]
+        # refused, nothing changed: a box off the can, a flat box, NaN, a missing field, a bundled or unknown object
+        off = c.put("/api/objects/can_parts/parts/lid", json={**lid, "center": [0.0, 0.0, 60.0]})
+        assert off.status_code == 400 and off.json()["error"]["code"] == "bad_part", off.text
+        flat = c.put("/api/objects/can_parts/parts/lid", json={**lid, "half_extents": [0.03, 0.03, 0.0]})
+        assert flat.status_code == 400 and "half-extents" in flat.json()["error"]["message"]
+        nan = c.put("/api/objects/can_parts/parts/lid", content='{"center": [NaN, 0, 0], "half_extents": [1, 1, 1]}',
+                    headers={"Content-Type": "application/json"})  # fmt: skip
+        assert nan.status_code in (400, 422), nan.text
+        assert c.put("/api/objects/can_parts/parts/lid", json={"center": [0, 0, 0]}).status_code == 422
+        assert c.put("/api/objects/can_parts/parts/Bad%20Name", json=lid).status_code == 400
+        bundled = c.put("/api/objects/bottle_small/parts/cap", json=lid)
+        assert bundled.status_code == 400 and bundled.json()["error"]["code"] == "bundled_object"
+        assert c.put("/api/objects/no_such_can/parts/lid", json=lid).status_code == 404
+        assert c.get("/api/objects/can_parts").json()["functional_parts"]["lid"]["half_extents"][2] == 0.005
+        assert label([0.0, 0.0, 0.06]) == "lid"
+        # removed: the live session stops labelling it; removing it again is a 404
+        r = c.delete("/api/objects/can_parts/parts/lid")
+        assert r.status_code == 200 and r.json()["functional_parts"] == {}, r.text
+        assert label([0.0, 0.0, 0.06]) is None
+        gone = c.delete("/api/objects/can_parts/parts/lid")
+        assert gone.status_code == 404 and "no functional part 'lid'" in gone.json()["error"]["message"]
+    with studio.http("annotator") as c:
+        assert c.put("/api/objects/can_parts/parts/lid", json=lid).status_code == 403
+    with session_scope(studio.app.state.engine) as s:
+        edits = [e.detail for e in list_audit(s, action="object.parts") if e.target_id == "can_parts"]
+    assert {"set": [], "removed": ["lid"], "live_sessions": 1} in edits
+    assert {"set": ["lid"], "removed": [], "live_sessions": 1} in edits
+
+
 def test_calibration_create_activate_and_sessions_use_it(studio, frames):
     from server.robots import load_hand
 

@@ -10,6 +10,7 @@ Screenshots go to test-artifacts/ (gitignored).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import subprocess
@@ -31,6 +32,7 @@ from browser_fixtures import (  # noqa: F401
 )
 from conftest import REPO_ROOT, require_shared
 
+from server.objects import make_part
 from server.viewer.scene_view import CONTACT_COLOR, ON_PART_COLOR
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
@@ -134,6 +136,14 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             assert _wait_for(lambda: not box.visible), "the Functional parts toggle hides the boxes"
             gui_row(page, "Functional parts").locator("input").click()
             assert _wait_for(lambda: box.visible)
+            # an admin's edit of the object's parts (PUT /api/objects/{name}/parts/{part}) reaches the open view
+            desc = live.pipeline.scene.object_description
+            rim = {"rim": make_part("rim", [0.0, 0.0, 0.08], [0.04, 0.04, 0.004])}
+            assert studio.state.sessions.refresh_object_parts(dataclasses.replace(desc, functional_parts=rim)) == 1
+            assert _wait_for(lambda: set(client.view.part_nodes) == {"rim"}), "the view redraws the edited parts"
+            studio.state.sessions.refresh_object_parts(desc)
+            assert _wait_for(lambda: set(client.view.part_nodes) == set(parts))
+            box, _ = client.view.part_nodes["handle"]
             palm_body = live.pipeline.scene.palm_body_id
             finger_body = int(live.pipeline.scene.model.body("index_intermediate").id)
             pose0 = client.view.body_pose(palm_body)[0].copy()

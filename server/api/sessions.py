@@ -513,6 +513,20 @@ class SessionRegistry:
         with self._lock:
             return list(self._sessions.values())
 
+    def refresh_object_parts(self, description: Any) -> int:
+        """An admin edited the functional parts of object ``description.name``: every live session on it labels
+        its contacts with the new parts from its next frame on (the viewer redraws the boxes). Returns how many
+        sessions were told."""
+        from server.sim.contacts import refresh_parts
+
+        told = 0
+        for live in self.list():
+            if live.object == description.name:
+                with live.lock:
+                    refresh_parts(live.pipeline.scene, description)
+                told += 1
+        return told
+
     def close(self, session_id: int) -> bool:
         """Stop and forget a live session; False when it was not live."""
         with self._lock:

@@ -7,6 +7,7 @@ Public API::
     import_object(path, category, name=None, scale=1.0, ..., functional=None) -> ImportResult
     set_parts(name, add={name: FunctionalRegion}, remove=[...]) -> ObjectDescription   # an imported object's parts
     parse_part_spec("trigger=cx,cy,cz,hx,hy,hz") -> FunctionalRegion
+    make_part("trigger", center, half_extents, description="") -> FunctionalRegion   # checked box, metres
     add_object_to_spec(spec, obj, body_name="object", free=True, ...) -> ObjectElements
     settle_on_plane(obj) -> SettleResult                   # compile + drop onto a plane
 
@@ -21,6 +22,7 @@ from server.objects.description import (
     ObjectDescription,
     list_objects,
     load_object,
+    make_part,
     normalize_category,
     parse_part_spec,
     parse_part_specs,
@@ -45,6 +47,7 @@ __all__ = [
     "import_object",
     "list_objects",
     "load_object",
+    "make_part",
     "normalize_category",
     "object_spec",
     "parse_part_spec",

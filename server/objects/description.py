@@ -264,10 +264,31 @@ def parse_part_spec(text: str, description: str = "") -> FunctionalRegion:
     if values.shape != (6,) or not np.all(np.isfinite(values)):
         raise ObjectError(f"functional part {name!r}: {numbers!r} is not six finite numbers ({PART_SPEC_HELP})",
                           code="bad_part")
-    if np.any(values[3:] <= 0):
-        raise ObjectError(f"functional part {name!r}: half-extents must be > 0, got {values[3:].tolist()}",
-                          code="bad_part")
-    return FunctionalRegion(name=name, center=values[:3], half_extents=values[3:], description=description)
+    return make_part(name, values[:3], values[3:], description)
+
+
+def make_part(name: str, center: Any, half_extents: Any, description: str = "") -> FunctionalRegion:
+    """A checked :class:`FunctionalRegion` box: ``center (3,)`` and ``half_extents (3,)`` in the object frame,
+    metres (half-extents > 0); :class:`ObjectError` ``bad_part`` names what is wrong."""
+    if not isinstance(name, str) or not _NAME_RE.match(name):
+        raise ObjectError(
+            f"bad functional part name {name!r}: lower-case letters, digits, '_' or '-'", code="bad_part"
+        )
+    try:
+        c = np.array(center, dtype=float).reshape(-1)
+        h = np.array(half_extents, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        c = h = np.zeros(0)
+    if c.shape != (3,) or h.shape != (3,) or not np.all(np.isfinite(np.r_[c, h])):
+        raise ObjectError(
+            f"functional part {name!r}: centre and half-extents must be three finite numbers each (metres)",
+            code="bad_part",
+        )
+    if np.any(h <= 0):
+        raise ObjectError(f"functional part {name!r}: half-extents must be > 0, got {h.tolist()}", code="bad_part")
+    if not isinstance(description, str):
+        raise ObjectError(f"functional part {name!r}: the description must be text", code="bad_part")
+    return FunctionalRegion(name=name, center=c, half_extents=h, description=description)
 
 
 def parse_part_specs(specs: list[str], description: str = "") -> dict[str, FunctionalRegion]:

@@ -17,6 +17,7 @@ Public: :class:`Contact`, :func:`hand_object_contacts`, :func:`contact_arrays`, 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -134,6 +135,14 @@ def _parts_of(scene: Scene, data: mujoco.MjData, pos: np.ndarray) -> list[str | 
 
 PART_MARGIN_M = 0.003
 """How far outside a functional part's box (metres, every side) a contact still counts as on it."""
+
+
+def refresh_parts(scene: Scene, description: Any) -> None:
+    """Give ``scene`` its object's edited functional parts (``description``: the same object, re-read after an
+    admin changed its parts): contacts are labelled with them from the next call on. Parts are labels, not physics:
+    the compiled model stays as it is."""
+    scene.object_description = description
+    scene.__dict__.pop("_part_boxes", None)
 
 
 def _part_boxes(scene: Scene) -> tuple[list[str], np.ndarray, np.ndarray] | None:

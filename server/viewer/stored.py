@@ -10,7 +10,7 @@ values, the object's free joint from its world pose. No simulation runs: the rev
 numbers.
 
 Public: :func:`stored_grasp_scene`, :func:`stored_grasp_qpos`, :func:`stored_grasp_palm`,
-:func:`stored_grasp_contacts`.
+:func:`stored_grasp_contacts`, :func:`forget_scenes`.
 """
 
 from __future__ import annotations
@@ -37,6 +37,13 @@ def _scene(hand: str, obj: str) -> Any:
     from server.sim import build_scene
 
     return build_scene(load_hand(hand), obj)
+
+
+def forget_scenes() -> None:
+    """Drop the cached review scenes (an object's functional parts were edited: the next review builds its scene
+    with them)."""
+    with _scene_lock:
+        _scene.cache_clear()
 
 
 def stored_grasp_qpos(scene: Any, record: dict[str, Any]) -> np.ndarray:

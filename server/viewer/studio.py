@@ -84,6 +84,7 @@ class StudioClient:
         self.live: Any = None
         self.view: SceneView | None = None
         self.view_scene: Any = None  # the server.sim.Scene the view draws
+        self._parts_of: Any = None  # the object description whose functional parts the live view shows
         self.stats = StreamStats()
         self._unsubscribe: Any = None
         self._pending_update: Any = None
@@ -323,6 +324,7 @@ class StudioClient:
                                   hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
             self.view_scene = scene
             self.view.show_parts(scene.object_body_id, _object_parts(scene))
+            self._parts_of = scene.object_description
             with live.lock:
                 self.view.show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
@@ -412,6 +414,10 @@ class StudioClient:
         if self.mode != "live":
             return False
         now = time.perf_counter()
+        if self.view is not None and self.view_scene is not None and \
+                self.view_scene.object_description is not self._parts_of:  # an admin edited the object's parts
+            self._parts_of = self.view_scene.object_description
+            self.view.show_parts(self.view_scene.object_body_id, _object_parts(self.view_scene))
         if update is not None and update is not self._shown_update and self.view is not None:
             self.render(update, poses)
         if self.live is not None and now - self._stats_at > 0.5:

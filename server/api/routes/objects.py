@@ -1,14 +1,17 @@
-"""Objects: list, get (with its meshes to download), upload (admin: a mesh or MJCF + category)."""
+"""Objects: list, get (with its meshes to download), upload (admin: a mesh or MJCF + category), functional parts
+(admin: set or remove one part of an imported object; live sessions on it use the new parts at once)."""
 
 from __future__ import annotations
 
 import mimetypes
+import threading
 from typing import Annotated
 
 import sqlalchemy as sa
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
@@ -171,5 +174,59 @@ async def upload_object(
         view = object_view(desc)
         view["notes"] = list(result.notes)
         return view
+
+    return await run_in_threadpool(work)
+
+
+class PartBody(BaseModel):
+    """A functional part: an axis-aligned box in the object frame (metres), as ``ufg objects part --set``."""
+
+    center: list[float] = Field(description="box centre x, y, z (m, object frame)")
+    half_extents: list[float] = Field(description="half sizes x, y, z (m, > 0)")
+    description: str = Field("", max_length=500)
+
+
+_parts_lock = threading.Lock()  # object.toml is rewritten whole: one edit at a time in this process
+
+
+def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | None, remove: list[str]) -> dict:
+    from server.objects import set_parts
+    from server.viewer.stored import forget_scenes
+
+    _load(name)  # 404 for an unknown object
+    with _parts_lock:
+        desc = set_parts(name, add=add, remove=remove)
+    told = request.app.state.sessions.refresh_object_parts(desc)
+    forget_scenes()
+    with session_scope(request.app.state.engine) as s:
+        detail = {"set": sorted(add or {}), "removed": remove, "live_sessions": told}
+        queries.audit(s, actor.id, "object.parts", "object", name, detail)
+    view = object_view(desc)
+    view["live_sessions_updated"] = told
+    return view
+
+
+@router.put("/api/objects/{name}/parts/{part}")
+async def put_part(
+    name: str, part: str, body: PartBody, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+) -> dict:
+    """Add or replace functional part ``part`` of an imported object (bundled objects are refused); the box must
+    touch the object. Live sessions on the object label their contacts with it from their next frame."""
+    from server.objects import make_part
+
+    region = make_part(part, body.center, body.half_extents, body.description)
+    return await run_in_threadpool(_edit_parts, request, actor, name, {part: region}, [])
+
+
+@router.delete("/api/objects/{name}/parts/{part}")
+async def delete_part(
+    name: str, part: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+) -> dict:
+    """Remove functional part ``part`` of an imported object (404 when it has no such part)."""
+
+    def work() -> dict:
+        if part not in _load(name).functional_parts:
+            raise NotFoundError(f"object {name!r} has no functional part {part!r}")
+        return _edit_parts(request, actor, name, None, [part])
 
     return await run_in_threadpool(work)

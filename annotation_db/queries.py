@@ -1062,8 +1062,9 @@ def list_grasps(
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
 
 
-def _stored_parts(parts: list[Any] | None, k: int) -> list[str]:
-    """A stored row's contact part names, one per contact (a row written before parts were stored has none)."""
+def stored_contact_parts(parts: list[Any] | None, k: int) -> list[str]:
+    """A stored row's contact part names, one per contact: ``""`` each for a row written before parts were stored
+    (``[]``, migration 0004)."""
     parts = list(parts or [])
     return parts if len(parts) == k else [""] * k
 
@@ -1100,7 +1101,7 @@ def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
         "contact_penetrations": contacts[:, 9].copy(),
         "contact_bodies": list(grasp.contact_bodies),
         "contact_fingers": list(grasp.contact_fingers),
-        "contact_parts": _stored_parts(grasp.contact_parts, len(contacts)),
+        "contact_parts": stored_contact_parts(grasp.contact_parts, len(contacts)),
         "force_closure": grasp.force_closure,
         "epsilon": grasp.epsilon,
         "torque_length": grasp.torque_length,

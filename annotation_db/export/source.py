@@ -21,7 +21,7 @@ from sqlalchemy.orm import aliased
 from annotation_db.arrays import decode_array
 from annotation_db.engine import json_dumps, json_loads
 from annotation_db.models import GRASP_STATUSES, Category, Grasp, GraspObject, Hand, User
-from annotation_db.queries import grasp_filter, joined_grasps
+from annotation_db.queries import grasp_filter, joined_grasps, stored_contact_parts
 from annotation_db.splits import DEFAULT_RATIO, DEFAULT_SEED, ObjectRef, split_objects, validate_ratio
 from server.errors import NotFoundError, UserError
 
@@ -263,11 +263,6 @@ def _names(value) -> list[str]:
     return json_loads(value) if isinstance(value, (str, bytes)) else list(value)
 
 
-def _parts(value: list | None, k: int) -> list[str]:
-    """A row's contact part names, one per contact: ``""`` each for a row stored before parts were (``[]``)."""
-    return list(value) if value and len(value) == k else [""] * k
-
-
 def _view(blob: bytes | None) -> np.ndarray | None:
     return decode_array(blob, copy=False)
 
@@ -469,7 +464,7 @@ def stream_rows(
                     contacts=arrays["contacts"][i],
                     contact_bodies=list(c["contact_bodies"][i]),
                     contact_fingers=list(c["contact_fingers"][i]),
-                    contact_parts=_parts(c["contact_parts"][i], len(arrays["contacts"][i])),
+                    contact_parts=stored_contact_parts(c["contact_parts"][i], len(arrays["contacts"][i])),
                     force_closure=c["force_closure"][i],
                     epsilon=c["epsilon"][i],
                     torque_length=c["torque_length"][i],

@@ -256,6 +256,44 @@ def verify_files(session: Session, store: FileStore) -> list[str]:
     ]
 
 
+# --------------------------------------------------------------------------------------------------- usage
+
+
+@dataclass(frozen=True)
+class LibraryUsage:
+    """What in the database uses a hand or an object: ``grasps``, ``sessions`` (all, also ended ones: their rows
+    reference it) and ``open_sessions`` (not ended: a live session may still be simulating it)."""
+
+    grasps: int = 0
+    sessions: int = 0
+    open_sessions: int = 0
+
+    def __bool__(self) -> bool:
+        return bool(self.grasps or self.sessions)
+
+    def text(self) -> str:
+        return f"{self.grasps} grasp(s) and {self.sessions} session(s) ({self.open_sessions} not ended)"
+
+
+def library_usage(session: Session, *, hand: str | None = None, obj: str | None = None) -> LibraryUsage:
+    """The grasps and sessions of hand ``hand`` or of object ``obj`` (exactly one; nothing when it was never
+    registered in the database)."""
+    if (hand is None) == (obj is None):
+        raise ValueError("library_usage: give hand or obj")
+    model, column = (Hand, "hand_id") if hand is not None else (GraspObject, "object_id")
+    row_id = session.scalar(sa.select(model.id).where(model.name == (hand if hand is not None else obj)))
+    if row_id is None:
+        return LibraryUsage()
+    count = sa.func.count()
+    grasps = session.scalar(sa.select(count).select_from(Grasp).where(getattr(Grasp, column) == row_id))
+    sessions = session.execute(
+        sa.select(count, sa.func.count(AnnotationSession.id).filter(AnnotationSession.ended_at.is_(None)))
+        .select_from(AnnotationSession)
+        .where(getattr(AnnotationSession, column) == row_id)
+    ).one()
+    return LibraryUsage(int(grasps or 0), int(sessions[0] or 0), int(sessions[1] or 0))
+
+
 # --------------------------------------------------------------------------------------------------- hands
 
 

@@ -69,8 +69,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--json", action="store_true")
     q.set_defaults(func=cmd_check)
 
-    q = sub.add_parser("remove", help="delete an imported object")
+    q = sub.add_parser("remove", help="delete an imported object (refused while the database's grasps use it)")
     q.add_argument("name")
+    q.add_argument("--force", action="store_true", help="remove it even though grasps or sessions use it")
     q.set_defaults(func=cmd_remove)
 
     q = sub.add_parser("build-bundled", help="regenerate the bundled procedural objects (deterministic)")
@@ -205,10 +206,16 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_remove(args: argparse.Namespace) -> int:
+    from server.core.config import get_settings
+    from server.core.usage import check_removable
+    from server.objects.description import OBJECT_TOML
     from server.objects.importer import remove_object
 
+    usage = None
+    if (get_settings().object_store / args.name / OBJECT_TOML).is_file():  # else remove_object says what is wrong
+        usage = check_removable("object", args.name, force=args.force)
     path = remove_object(args.name)
-    print(f"removed {args.name} ({path})")
+    print(f"removed {args.name} ({path})" + (f"; it was used by {usage.text()}" if usage else ""))
     return 0
 
 

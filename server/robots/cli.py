@@ -51,8 +51,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_import)
 
-    p = sub.add_parser("remove", help="delete an imported hand")
+    p = sub.add_parser("remove", help="delete an imported hand (refused while the database's grasps use it)")
     p.add_argument("name")
+    p.add_argument("--force", action="store_true", help="remove it even though grasps or sessions use it")
     p.set_defaults(func=cmd_remove)
 
 
@@ -217,8 +218,13 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_remove(args: argparse.Namespace) -> int:
-    from server.robots.store import remove_hand
+    from server.core.usage import check_removable
+    from server.robots.description import HAND_TOML
+    from server.robots.store import remove_hand, store_dir
 
+    usage = None
+    if (store_dir() / args.name / HAND_TOML).is_file():  # else remove_hand says what is wrong
+        usage = check_removable("hand", args.name, force=args.force)
     remove_hand(args.name)
-    print(f"removed {args.name}")
+    print(f"removed {args.name}" + (f"; it was used by {usage.text()}" if usage else ""))
     return 0

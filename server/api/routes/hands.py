@@ -11,7 +11,7 @@ from fastapi.concurrency import run_in_threadpool
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
-from annotation_db.models import AnnotationSession, Grasp, Hand, User
+from annotation_db.models import Hand, User
 from server.api.deps import CurrentUser, admin, annotator
 from server.api.uploads import HAND_SUFFIXES, HAND_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
@@ -159,18 +159,9 @@ def delete_hand(name: str, request: Request, actor: Annotated[CurrentUser, Depen
     with session_scope(request.app.state.engine) as s:
         hand = s.scalar(sa.select(Hand).where(Hand.name == name))
         if hand is not None:
-            used = s.scalar(sa.select(sa.func.count(Grasp.id)).where(Grasp.hand_id == hand.id)) or 0
-            sessions = (
-                s.scalar(
-                    sa.select(sa.func.count(AnnotationSession.id)).where(AnnotationSession.hand_id == hand.id)
-                )
-                or 0
-            )
-            if used or sessions:
-                raise ConflictError(
-                    f"hand {name!r} is used by {used} grasp(s) and {sessions} session(s): "
-                    "it cannot be removed"
-                )
+            usage = queries.library_usage(s, hand=name)
+            if usage:
+                raise ConflictError(f"hand {name!r} is used by {usage.text()}: it cannot be removed")
             s.delete(hand)
             queries.audit(s, actor.id, "hand.delete", "hand", hand.id, {"name": name})
         remove_hand(name)

@@ -268,8 +268,11 @@ class LibraryUsage:
     sessions: int = 0
     open_sessions: int = 0
 
-    def __bool__(self) -> bool:
-        return bool(self.grasps or self.sessions)
+    @property
+    def needs_model(self) -> bool:
+        """Whether removing the hand's/object's files would break something: stored grasps (the reviewer poses
+        them from the model) or sessions not ended. Ended sessions only keep a row that names it."""
+        return bool(self.grasps or self.open_sessions)
 
     def text(self) -> str:
         return f"{self.grasps} grasp(s) and {self.sessions} session(s) ({self.open_sessions} not ended)"

@@ -119,6 +119,7 @@ ROUTES = [
         },
         {"admin": {400}},
     ),
+    Route("objects.delete", "DELETE", lambda c: "/api/objects/not_imported", "admin", None, {"admin": {404}}),
     Route(
         "objects.part_put",
         "PUT",

@@ -422,6 +422,18 @@ def test_admin_edits_functional_parts_and_live_sessions_use_them_at_once(studio)
         edits = [e.detail for e in list_audit(s, action="object.parts") if e.target_id == "can_parts"]
     assert {"set": [], "removed": ["lid"], "live_sessions": 1} in edits
     assert {"set": ["lid"], "removed": [], "live_sessions": 1} in edits
+    # DELETE /api/objects/{name}: refused while the live session simulates it, done once it is closed
+    with studio.http("admin") as c:
+        busy = c.delete("/api/objects/can_parts")
+        assert busy.status_code == 409 and "1 not ended" in busy.json()["error"]["message"], busy.text
+        assert c.delete("/api/objects/bottle_small").status_code == 409  # bundled
+        assert c.delete("/api/objects/no_such_can").status_code == 404
+    with studio.http("annotator") as c:
+        assert c.delete(f"/api/sessions/{sid}").status_code in (200, 204)
+    with studio.http("admin") as c:
+        r = c.delete("/api/objects/can_parts")
+        assert r.status_code == 200 and r.json() == {"deleted": "can_parts"}, r.text
+        assert c.get("/api/objects/can_parts").status_code == 404
 
 
 def test_calibration_create_activate_and_sessions_use_it(studio, frames):

@@ -42,8 +42,9 @@ def test_removing_what_grasps_use_is_refused_until_forced(ufg_env, tmp_path, cap
             )
         with session_scope(engine) as s:
             usage = queries.library_usage(s, obj="other_00")
-            assert (usage.grasps, usage.sessions) == (1, 0) and queries.library_usage(s, hand="hnu_used")
-            assert not queries.library_usage(s, obj="never_registered")
+            assert (usage.grasps, usage.sessions) == (1, 0) and usage.needs_model
+            assert queries.library_usage(s, hand="hnu_used").needs_model
+            assert not queries.library_usage(s, obj="never_registered").needs_model
     finally:
         engine.dispose()
     capsys.readouterr()

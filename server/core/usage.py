@@ -22,7 +22,8 @@ def check_removable(
     kind: Literal["hand", "object"], name: str, force: bool = False, db_url: str | None = None
 ):
     """Raise :class:`ConflictError` (code ``in_use``) when the studio database (``db_url``, default the settings')
-    has grasps or sessions of hand/object ``name``, unless ``force``; returns the usage found (None: no database).
+    has grasps or sessions not ended of hand/object ``name``, unless ``force``; returns the usage found (None: no
+    database).
     """
     from annotation_db.engine import DatabaseError, check_migrated, make_engine, session_scope
     from annotation_db.queries import library_usage
@@ -43,10 +44,10 @@ def check_removable(
         raise
     finally:
         engine.dispose()
-    if usage and not force:
+    if usage.needs_model and not force:
         raise ConflictError(
-            f"{kind} {name!r} is used by {usage.text()} in the studio database: without it the reviewer cannot "
-            f"pose those grasps nor the lift test re-run them. Remove it anyway with --force",
+            f"{kind} {name!r} is used by {usage.text()} in the studio database: the reviewer poses stored grasps "
+            f"and live sessions simulate with its model. Remove it anyway with --force",
             code="in_use",
         )
     return usage

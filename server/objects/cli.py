@@ -215,7 +215,7 @@ def cmd_remove(args: argparse.Namespace) -> int:
     if (get_settings().object_store / args.name / OBJECT_TOML).is_file():  # else remove_object says what is wrong
         usage = check_removable("object", args.name, force=args.force)
     path = remove_object(args.name)
-    print(f"removed {args.name} ({path})" + (f"; it was used by {usage.text()}" if usage else ""))
+    print(f"removed {args.name} ({path})" + (f"; it was used by {usage.text()}" if usage and usage.needs_model else ""))
     return 0
 
 

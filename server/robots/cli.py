@@ -226,5 +226,5 @@ def cmd_remove(args: argparse.Namespace) -> int:
     if (store_dir() / args.name / HAND_TOML).is_file():  # else remove_hand says what is wrong
         usage = check_removable("hand", args.name, force=args.force)
     remove_hand(args.name)
-    print(f"removed {args.name}" + (f"; it was used by {usage.text()}" if usage else ""))
+    print(f"removed {args.name}" + (f"; it was used by {usage.text()}" if usage and usage.needs_model else ""))
     return 0

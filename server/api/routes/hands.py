@@ -160,7 +160,7 @@ def delete_hand(name: str, request: Request, actor: Annotated[CurrentUser, Depen
         hand = s.scalar(sa.select(Hand).where(Hand.name == name))
         if hand is not None:
             usage = queries.library_usage(s, hand=name)
-            if usage:
+            if usage.grasps or usage.sessions:  # the hand's row goes too: nothing may reference it
                 raise ConflictError(f"hand {name!r} is used by {usage.text()}: it cannot be removed")
             s.delete(hand)
             queries.audit(s, actor.id, "hand.delete", "hand", hand.id, {"name": name})

@@ -19,7 +19,7 @@ from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
 from server.api.deps import CurrentUser, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
-from server.errors import NotFoundError, UserError
+from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
 
 router = APIRouter(tags=["objects"])
@@ -176,6 +176,27 @@ async def upload_object(
         return view
 
     return await run_in_threadpool(work)
+
+
+@router.delete("/api/objects/{name}")
+def delete_object(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+    """Remove an imported object (bundled objects are generated and read-only: 409); refused (409) while grasps or
+    sessions not ended use it, as ``ufg objects remove`` without ``--force``. Its database row stays while ended
+    sessions name it."""
+    from server.objects import remove_object
+
+    if _load(name).bundled:
+        raise ConflictError(f"{name!r} is a bundled object and cannot be removed")
+    with session_scope(request.app.state.engine) as s:
+        usage = queries.library_usage(s, obj=name)
+        if usage.needs_model:
+            raise ConflictError(f"object {name!r} is used by {usage.text()}: it cannot be removed")
+        row = s.scalar(sa.select(GraspObject).where(GraspObject.name == name))
+        if row is not None and not usage.sessions:
+            s.delete(row)
+        queries.audit(s, actor.id, "object.delete", "object", name, {"registered": row is not None})
+        remove_object(name)  # last: if it fails, the row and the audit entry roll back
+    return {"deleted": name}
 
 
 class PartBody(BaseModel):

@@ -6,7 +6,7 @@
   (verifies every stored file's SHA-256).
 - ``ufg db backup DEST [--with-exports]`` (a consistent copy while the server runs), ``ufg db check-backup SRC``,
   ``ufg db restore SRC [--force]`` (``annotation_db.backup``).
-- ``ufg export --hand H [--category C] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
+- ``ufg export --hand H [--category C] [--part P] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
   --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
 - ``ufg import dexfuncgrasp DIR [--hand shadow]``.
 
@@ -96,6 +96,9 @@ def register(subparsers) -> None:
     )
     ex.add_argument("--hand", required=True, help="robot hand name")
     ex.add_argument("--category", help="only this object category")
+    ex.add_argument(
+        "--part", help="only grasps with a contact on this functional part (e.g. trigger, handle)"
+    )
     ex.add_argument(
         "--status", default="accepted", help="grasp statuses, comma-separated (default: accepted)"
     )
@@ -310,6 +313,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         ratio=args.split,
         seed=args.seed,
         allow_empty=args.allow_empty,
+        part=args.part,
     )
     store = FileStore(get_settings().file_store)
     if args.job:

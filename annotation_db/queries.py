@@ -1044,9 +1044,13 @@ def grasp_filter(
     status: str | Sequence[str] | None = None,
     annotator_id: int | None = None,
     session_id: int | None = None,
+    part: str | None = None,
 ) -> list[sa.ColumnElement[bool]]:
-    """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports)."""
+    """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports).
+    ``part``: only grasps with a contact on that functional part of the object (``contact_parts``)."""
     where: list[sa.ColumnElement[bool]] = []
+    if part is not None:
+        where.append(_has_part(part))
     if hand:
         where.append(Hand.name == hand)
     if category:
@@ -1064,6 +1068,21 @@ def grasp_filter(
     if session_id is not None:
         where.append(Grasp.session_id == session_id)
     return where
+
+
+_PART_NAME = re.compile(r"[a-z0-9][a-z0-9_-]*")
+
+
+def _has_part(part: str) -> sa.ColumnElement[bool]:
+    """``contact_parts`` (a JSON list of names) holds ``part``: its text contains ``"part"`` (names are plain
+    lower-case words, so the quoted name cannot be part of another; LIKE's ``_`` is escaped)."""
+    if not isinstance(part, str) or not _PART_NAME.fullmatch(part):
+        raise UserError(
+            f"bad functional part {part!r}: a part name is lower-case letters, digits, '_' or '-'",
+            code="bad_part",
+        )
+    pattern = '%"' + part.replace("_", "\\_") + '"%'
+    return sa.cast(Grasp.contact_parts, sa.Text).like(pattern, escape="\\")
 
 
 def joined_grasps(columns: Sequence[Any]) -> sa.Select:
@@ -1087,6 +1106,7 @@ def list_grasps(
     session_id: int | None = None,
     limit: int = 50,
     offset: int = 0,
+    part: str | None = None,
 ) -> Page:
     """Grasps matching the filters, newest first, one page at a time (``limit`` 1..1000)."""
     if not 1 <= limit <= 1000:
@@ -1094,7 +1114,13 @@ def list_grasps(
     if offset < 0:
         raise UserError(f"offset must be >= 0, got {offset}", code="bad_offset")
     where = grasp_filter(
-        hand=hand, category=category, obj=obj, status=status, annotator_id=annotator_id, session_id=session_id
+        hand=hand,
+        category=category,
+        obj=obj,
+        status=status,
+        annotator_id=annotator_id,
+        session_id=session_id,
+        part=part,
     )
     total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
     query = joined_grasps([Grasp]).where(*where).order_by(Grasp.id.desc()).limit(limit).offset(offset)

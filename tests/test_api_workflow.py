@@ -139,7 +139,19 @@ def test_a_capture_records_which_fingers_touch_which_functional_part(studio, fra
     with studio.http("reviewer") as rev:
         assert rev.post(f"/api/grasps/{grasp['id']}/accept", json={"version": 1}).status_code == 200
     with studio.http("admin") as c:
-        job = c.post("/api/exports", json={"hand": "shadow", "format": "jsonl"}).json()["id"]
+        # reviewers find the grasps on a part; the export can hold only those
+        ids = {
+            g["id"] for g in c.get("/api/grasps", params={"part": "button", "limit": 1000}).json()["items"]
+        }
+        assert grasp["id"] in ids
+        assert grasp["id"] not in {
+            g["id"] for g in c.get("/api/grasps", params={"part": "head"}).json()["items"]
+        }
+        bad = c.get("/api/grasps", params={"part": "Button!"})
+        assert bad.status_code == 400 and bad.json()["error"]["code"] == "bad_part"
+        job = c.post("/api/exports", json={"hand": "shadow", "format": "jsonl", "part": "button"}).json()[
+            "id"
+        ]
         view = wait_export(c, job)
         assert view["status"] == "done", view
         rows = [
@@ -150,6 +162,7 @@ def test_a_capture_records_which_fingers_touch_which_functional_part(studio, fra
         ]
     row = next(r for r in rows if r["grasp_id"] == grasp["id"])
     assert row["contact_parts"] == parts and "button" in parts
+    assert all("button" in r["contact_parts"] for r in rows)
 
 
 def test_an_export_of_nothing_is_refused_at_once(studio):

@@ -389,6 +389,32 @@ def test_nothing_to_export_is_an_error_that_says_what_there_is(db_engine, tmp_pa
         export_dataset(db_engine, tmp_path / "i", ExportQuery(hand="inspire", fmt="npz"))
 
 
+def test_export_of_the_grasps_on_one_functional_part(db_engine, tmp_path):
+    """``part``: only grasps with a contact on that functional part, in the grasp list and in every export
+    format; a part no grasp touches is an empty export that says so; a malformed part name is refused."""
+    from annotation_db.export.source import EmptyExportError
+
+    _seed(db_engine, count=60)
+    stored = _stored(db_engine)
+    on_trigger = {i for i, r in stored.items() if "trigger" in r["contact_parts"]}
+    assert 0 < len(on_trigger) < len(stored)  # the synthetic grasps: some on the trigger, some not
+    with session_scope(db_engine, readonly=True) as s:
+        page = q.list_grasps(s, status="accepted", part="trigger", limit=1000)
+    assert {g.id for g in page.items} == on_trigger and page.total == len(on_trigger)
+    for fmt, read in (("jsonl", read_jsonl), ("npz", read_npz), ("parquet", read_parquet)):
+        out = tmp_path / fmt
+        export_dataset(db_engine, out, ExportQuery(hand="shadow", fmt=fmt, part="trigger"))
+        rows = read(out)
+        assert {r["grasp_id"] for r in rows} == on_trigger, fmt
+        assert all("trigger" in r["contact_parts"] for r in rows)
+        assert read_manifest(out)["query"]["part"] == "trigger"
+    with pytest.raises(EmptyExportError, match="with a contact on a 'thumb_rest' part: there are none"):
+        export_dataset(db_engine, tmp_path / "none", ExportQuery(hand="shadow", fmt="npz", part="thumb_rest"))
+    with pytest.raises(UserError, match="bad functional part") as bad:
+        export_dataset(db_engine, tmp_path / "bad", ExportQuery(hand="shadow", fmt="npz", part='x"%'))
+    assert bad.value.code == "bad_part"
+
+
 def test_streams_in_batches(db_engine):
     _seed(db_engine, count=50)
     with read_connection(db_engine) as conn:
@@ -500,6 +526,9 @@ def test_cli_export(tmp_path, capsys):
     assert main(args) == 2 and "not empty" in capsys.readouterr().err
     assert main([*args, "--overwrite", "--job", "--status", "accepted,pending"]) == 0
     assert "export job 1 done: 45 grasps" in capsys.readouterr().out
+    assert main([*args, "--overwrite", "--job", "--part", "handle"]) == 0  # the job keeps the part filter
+    done = int(capsys.readouterr().out.split("done: ")[1].split(" grasps")[0])
+    assert 0 < done < 30 and read_manifest(out)["query"]["part"] == "handle"
     with pytest.raises(SystemExit):
         main(["export", "--hand", "shadow", "--format", "csv", "--out", str(out), "--db", url])
     assert (

@@ -61,6 +61,7 @@ def _query_from(params: dict) -> ExportQuery:
         ratio=float(params.get("train_ratio", 0.85)),
         seed=int(params.get("seed", 0)),
         allow_empty=bool(params.get("allow_empty", False)),
+        part=params.get("part"),
     )
 
 

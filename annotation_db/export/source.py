@@ -31,7 +31,8 @@ DEFAULT_BATCH = 2000
 
 @dataclass(frozen=True)
 class ExportQuery:
-    """Which grasps to export and how: one hand, optional category, statuses, split ratio and seed, format."""
+    """Which grasps to export and how: one hand, optional category, statuses, split ratio and seed, format;
+    ``part``: only grasps with a contact on that functional part (e.g. the trigger)."""
 
     hand: str
     fmt: str = "parquet"
@@ -41,6 +42,7 @@ class ExportQuery:
     seed: int = DEFAULT_SEED
     # False: no matching grasp is an error (EmptyExportError), not an empty training set
     allow_empty: bool = False
+    part: str | None = None
 
     def __post_init__(self) -> None:
         if not self.hand:
@@ -62,6 +64,7 @@ class ExportQuery:
             "hand": self.hand,
             "format": self.fmt,
             "category": self.category,
+            "part": self.part,
             "statuses": list(self.statuses),
             "train_ratio": self.ratio,
             "seed": self.seed,
@@ -152,7 +155,7 @@ def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:
         raise NotFoundError(f"no hand {query.hand!r} in the database")
     if query.category and conn.scalar(sa.select(Category.id).where(Category.name == query.category)) is None:
         raise NotFoundError(f"no category {query.category!r} in the database")
-    where = grasp_filter(hand=query.hand, category=query.category, status=query.statuses)
+    where = grasp_filter(hand=query.hand, category=query.category, status=query.statuses, part=query.part)
     rows = conn.execute(
         joined_grasps(
             [
@@ -211,7 +214,7 @@ class EmptyExportError(UserError):
 
 def _empty_reason(conn: sa.Connection, query: ExportQuery) -> str:
     """Why nothing matched: what the hand (in the category) does have, by status, and how to go on."""
-    where = grasp_filter(hand=query.hand, category=query.category)
+    where = grasp_filter(hand=query.hand, category=query.category, part=query.part)
     counts = dict(
         conn.execute(
             joined_grasps([Grasp.status, sa.func.count(Grasp.id)]).where(*where).group_by(Grasp.status)
@@ -221,8 +224,10 @@ def _empty_reason(conn: sa.Connection, query: ExportQuery) -> str:
     )
     wanted = "/".join(query.statuses)
     scope = f"{query.hand} in category {query.category}" if query.category else query.hand
+    if query.part:
+        scope += f" with a contact on a {query.part!r} part"
     if not counts:
-        have = f"{scope} has no grasps at all yet"
+        have = f"{scope}: there are none" if query.part else f"{scope} has no grasps at all yet"
     else:
         have = f"{scope} has " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
     hint = (
@@ -406,7 +411,7 @@ def stream_rows(
         )
         .outerjoin(annotator, annotator.id == Grasp.annotator_id)
         .outerjoin(reviewer, reviewer.id == Grasp.reviewer_id)
-        .where(*grasp_filter(hand=q.hand, category=q.category, status=q.statuses))
+        .where(*grasp_filter(hand=q.hand, category=q.category, status=q.statuses, part=q.part))
         .order_by(_bytewise(conn, Category.name), _bytewise(conn, GraspObject.name), Grasp.id)
     )
     joint_text = json_dumps(plan.joint_names) if plan.joint_names else None

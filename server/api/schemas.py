@@ -56,6 +56,9 @@ class ExportCreate(_Body):
     hand: str
     format: Literal["parquet", "npz", "jsonl", "unifucgrasp"] = "parquet"
     category: str | None = None
+    part: str | None = Field(
+        None, description="only grasps with a contact on this functional part (e.g. trigger)"
+    )
     statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
     train_ratio: float = Field(0.85, gt=0, lt=1)
     seed: int = 0

@@ -44,6 +44,7 @@ def create_export(
         ratio=body.train_ratio,
         seed=body.seed,
         allow_empty=body.allow_empty,
+        part=body.part,
     )
     # an unknown hand or category, or nothing to export: answered now (404 / 400), not as a failed job to poll
     with read_connection(state.engine) as conn:

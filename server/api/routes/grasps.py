@@ -28,6 +28,9 @@ def list_grasps(
     category: str | None = None,
     annotator_name: Annotated[str | None, Query(alias="annotator")] = None,
     session_id: int | None = None,
+    part: Annotated[
+        str | None, Query(description="only grasps with a contact on this functional part")
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> dict:
@@ -48,6 +51,7 @@ def list_grasps(
             status=status,
             annotator_id=annotator_id,
             session_id=session_id,
+            part=part,
             limit=limit,
             offset=offset,
         )

@@ -287,6 +287,7 @@ def test_split_properties_and_manifest(db_engine, tmp_path):
         "hand": "shadow",
         "format": "jsonl",
         "category": None,
+        "part": None,
         "statuses": ["accepted"],
         "train_ratio": 0.85,
         "seed": 11,

@@ -234,6 +234,43 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             browser.close()
 
 
+def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame(studio):
+    """A session streamed while no tab watched it (the tab's Follow box off, or ``ufg replay`` done before the tab
+    followed): attaching to it draws its newest frame at once, with no further frame coming."""
+    from playwright.sync_api import sync_playwright
+
+    from server.client import StudioClient, replay
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    token = create_user(studio, "tom", "annotator")
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, token)
+            gui_row(page, "Follow my new sessions").locator("input").click()
+            client = viewer_client(studio)
+            assert _wait_for(lambda: client.follow_box.value is False)
+            with StudioClient(studio.url, token) as api:
+                session_id = int(api.create_session(HAND, OBJECT)["id"])
+                with api.stream(session_id) as ws:
+                    stats = replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
+            assert stats.replies == 24 and stats.force_closure > 0, stats.to_dict()
+            live = studio.state.sessions.get(session_id)
+            last = live.last_good.result
+            assert last.force_closure and client.live is None, "the tab did not follow: Follow is off"
+            choose(page, "Live session", f"#{session_id} {HAND} + {OBJECT} (tom)")
+            page.get_by_role("button", name="Start", exact=True).click()
+            page.get_by_text(f"Session #{session_id}").first.wait_for(timeout=30_000)
+            text = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
+            assert text == f"FORCE CLOSURE · ε {last.epsilon:.3f} · {len(last.contacts)} contacts"
+            assert drawn_matches_sim(client, live), "the hand drawn where the session's last frame left it"
+            assert live.frames_processed == 24, "no frame was sent after the tab attached"
+            page.screenshot(path=artifact("viewer_attached_after_stream.png"))
+        finally:
+            browser.close()
+
+
 def test_signed_out_client_cannot_capture_or_accept(studio):
     from playwright.sync_api import sync_playwright
     from websockets.sync.client import connect

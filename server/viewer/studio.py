@@ -331,7 +331,10 @@ class StudioClient:
         self.stats = StreamStats()
         self._shown_update = None
         self._pending_update, self._pending_poses = None, None
+        self.indicator.content = _indicator_html(indicator_text(None, 0.0, 0), indicator_color(None))
+        self.last_indicator = ""
         self._unsubscribe = live.subscribe(self._on_update)
+        self._seed_last_frame(live)
         self.mode = "live"
         self.frame_camera()
         api = self.links.get("api", "")
@@ -345,6 +348,20 @@ class StudioClient:
         self.start_button.disabled = True
         self.stop_button.disabled = False
         self.refresh_captures()
+
+    def _seed_last_frame(self, live: Any) -> None:
+        """Queue the newest frame ``live`` accepted before this tab subscribed, so that a tab attaching to a
+        session that already streamed (``ufg replay`` finishing before the tab followed it, or a paused stream)
+        shows that frame's hand, contacts and indicator instead of waiting for a frame that may never come."""
+        with live.lock:
+            last = live.last_good
+            if last is None or self.view is None:
+                return
+            data = live.pipeline.session.data  # holds the state of ``last``: frames are processed under this lock
+            poses = (data.xpos[self.view.body_ids].copy(), data.xquat[self.view.body_ids].copy())
+        with self._lock:
+            if self._pending_update is None:  # a frame published since subscribing is newer: keep it
+                self._pending_update, self._pending_poses = last, poses
 
     def _apply_toggles(self) -> None:
         if self.view is None:

@@ -230,6 +230,27 @@ def test_console_script_unknown_hand_subprocess(tmp_path):
     ]
 
 
+@pytest.mark.parametrize(
+    ("variable", "value", "needle"),
+    [
+        ("UFG_MAX_SESSIONS", "lots", "valid integer"),
+        ("UFG_PARTS_WATCH_S", "-1", "greater than or equal to 0"),
+        ("UFG_PORT", "80a", "valid integer"),
+    ],
+)
+def test_a_bad_setting_in_the_environment_is_named_not_a_traceback(tmp_path, variable, value, needle):
+    """A typo'd ``UFG_*`` variable: exit 2 and one line naming the variable, its value and what it must be (the
+    server does not start, no command runs)."""
+    env = {**os.environ, "UFG_DATA_DIR": str(tmp_path / "data"), variable: value}
+    env.pop("UFG_DATABASE_URL", None)
+    proc = subprocess.run([*_console_script(), "serve", "--port", "0"], check=False, cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert proc.returncode == 2, proc.stderr
+    (line,) = proc.stderr.splitlines()
+    assert line.startswith(f"ufg: error: bad setting {variable}={value!r}: ") and needle in line, line
+    assert not (tmp_path / "data").exists(), "nothing was created"
+
+
 def test_capture_without_mediapipe_points_to_the_capture_page(ufg_env, capsys, monkeypatch):
     import importlib.util
 

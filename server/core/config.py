@@ -9,7 +9,10 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
+from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from server.errors import UserError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 ASSETS_DIR = REPO_ROOT / "assets"
@@ -30,6 +33,9 @@ class Settings(BaseSettings):
     # a lone stream's frames run in the event loop thread (two thread hand-offs fewer per frame); with several
     # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
     stream_inline: bool = True
+    # seconds between checks of the object.toml of the imported objects live sessions use: a `ufg objects part`
+    # edit (another process) reaches those sessions within this time (server/api/parts_watch.py; 0 = off)
+    parts_watch_s: float = Field(2.0, ge=0.0)
     # the URLs browsers reach the studio at, when they are not http://<host>:<port> (a reverse proxy, TLS, docker):
     # the viewer's link to the webcam page and the pages' link to the viewer use them
     public_url: str | None = None
@@ -95,9 +101,29 @@ class Settings(BaseSettings):
         return self.resolved_data_dir / "cache"
 
 
+class SettingsError(UserError):
+    """A ``UFG_*`` environment variable (or ``.env`` entry) that does not parse: the message names it."""
+
+    code = "bad_setting"
+
+
+def load_settings() -> Settings:
+    """``Settings()`` from the environment; a value that does not parse is a :class:`SettingsError` naming the
+    variable (``ufg`` prints it and exits 2) instead of pydantic's traceback."""
+    try:
+        return Settings()
+    except ValidationError as exc:
+        problems = []
+        for err in exc.errors():
+            field = ".".join(str(part) for part in err.get("loc", ())) or "?"
+            got = err.get("input")
+            problems.append(f"UFG_{field.upper()}={got!r}: {err.get('msg', 'invalid')}")
+        raise SettingsError("bad setting " + "; ".join(problems)) from None
+
+
 @lru_cache(maxsize=1)
 def _cached() -> Settings:
-    return Settings()
+    return load_settings()
 
 
 def get_settings(fresh: bool = False) -> Settings:

@@ -449,6 +449,68 @@ def test_admin_edits_functional_parts_and_live_sessions_use_them_at_once(studio)
         assert c.get("/api/objects/can_parts").status_code == 404
 
 
+def test_a_cli_edit_of_parts_reaches_the_live_sessions_of_a_running_server(studio):
+    """``ufg objects part`` (another process) rewrites object.toml; the server's parts watcher hands the new parts to
+    the live sessions on that object within its period (UFG_PARTS_WATCH_S, 2 s), no restart. A broken file or a
+    re-imported object (another version: other meshes) is not applied: the sessions keep the parts they have."""
+    import os
+    import subprocess
+    import sys
+    import time
+    import tomllib
+
+    import trimesh
+    from conftest import REPO_ROOT
+
+    from server.objects import _toml, load_object
+    from server.sim.contacts import _parts_of
+
+    data = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24).export(file_type="stl")
+    with studio.http("admin") as c:
+        r = c.post("/api/objects", files={"file": ("can.stl", data, "model/stl")},
+                   data={"category": "bottle", "name": "can_watch"})  # fmt: skip
+        assert r.status_code == 201, r.text
+    live = studio.app.state.sessions.get(studio.new_session(hand="inspire", obj="can_watch"))
+    scene, sim = live.pipeline.scene, live.pipeline.session.data
+    watcher = studio.app.state.parts_watch
+    assert watcher.period_s == 2.0 and watcher._thread is not None  # the default, running
+
+    def label(local):  # the part the live session gives a point on the can (object frame, metres)
+        R, o = sim.xmat[scene.object_body_id].reshape(3, 3), sim.xpos[scene.object_body_id]
+        with live.lock:
+            return _parts_of(scene, sim, (R @ np.asarray(local, float) + o)[None])[0]
+
+    assert label([0.0, 0.0, 0.06]) is None
+    env = {**os.environ, "UFG_DATA_DIR": str(studio.app.state.settings.resolved_data_dir)}
+    out = subprocess.run([sys.executable, "-m", "server.cli", "objects", "part", "can_watch", "--set",
+                          "lid=0,0,0.06,0.03,0.03,0.005"], check=False, capture_output=True, text=True, env=env,
+                         cwd=REPO_ROOT, timeout=120)  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    deadline = time.monotonic() + 15
+    while label([0.0, 0.0, 0.06]) != "lid" and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert label([0.0, 0.0, 0.06]) == "lid", "the CLI's new part reached the live session"
+    assert watcher.check() == [], "nothing changed since: nothing refreshed"
+
+    # what is not applied: a broken object.toml, then a re-imported object (other version) with other parts
+    path = load_object("can_watch").root / "object.toml"
+    good = path.read_text(encoding="utf-8")
+    try:
+        path.write_text(good.replace("[functional", "[[[functional"), encoding="utf-8")
+        assert watcher.check() == [] and label([0.0, 0.0, 0.06]) == "lid"
+        doc = tomllib.loads(good)
+        doc["object"]["version"] = scene.object_description.version + 1
+        doc["functional"]["lid"]["center"] = [0.0, 0.0, -0.06]
+        path.write_text(_toml.dumps(doc), encoding="utf-8")
+        assert load_object("can_watch").version == scene.object_description.version + 1
+        assert load_object("can_watch").version == scene.object_description.version + 1
+        assert watcher.check() == [] and label([0.0, 0.0, 0.06]) == "lid" and label([0.0, 0.0, -0.06]) is None
+    finally:
+        path.write_text(good, encoding="utf-8")
+    with studio.http("annotator") as c:
+        assert c.delete(f"/api/sessions/{live.id}").status_code in (200, 204)
+
+
 def test_calibration_create_activate_and_sessions_use_it(studio, frames):
     from server.robots import load_hand
 

@@ -28,6 +28,7 @@ from server import __version__
 from server.api import errors
 from server.api.backup_schedule import schedule_from_settings
 from server.api.core import StartupReport, bootstrap, prepare_database
+from server.api.parts_watch import PartsWatcher
 from server.api.sessions import SessionRegistry
 from server.api.signin_codes import SignInCodes
 from server.core.config import Settings, get_settings
@@ -93,6 +94,7 @@ def create_app(
         # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
         await run_in_threadpool(warm_up)
         app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
+        app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
         app.state.export_threads = {}
         app.state.signin_codes = SignInCodes()
         app.state.backups = schedule_from_settings(app.state.engine, settings)
@@ -107,6 +109,7 @@ def create_app(
         finally:
             if app.state.backups is not None:
                 app.state.backups.stop()
+            app.state.parts_watch.stop()
             app.state.sessions.close_all()
             stop: Any = getattr(app.state.viewer, "stop", None)
             if callable(stop):

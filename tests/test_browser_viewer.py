@@ -259,6 +259,7 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
             live = studio.state.sessions.get(session_id)
             last = live.last_good.result
             assert last.force_closure and client.live is None, "the tab did not follow: Follow is off"
+            assert gui_row(page, "Hand").locator("input[role=combobox]").input_value() != HAND  # the list's first
             choose(page, "Live session", f"#{session_id} {HAND} + {OBJECT} (tom)")
             page.get_by_role("button", name="Start", exact=True).click()
             page.get_by_text(f"Session #{session_id}").first.wait_for(timeout=30_000)
@@ -266,6 +267,10 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
             assert text == f"FORCE CLOSURE · ε {last.epsilon:.3f} · {len(last.contacts)} contacts"
             assert drawn_matches_sim(client, live), "the hand drawn where the session's last frame left it"
             assert live.frames_processed == 24, "no frame was sent after the tab attached"
+            # the Session folder names the watched session's hand and object, not the lists' first entries
+            for label, want in (("Hand", HAND), ("Object", OBJECT)):
+                box = gui_row(page, label).locator("input[role=combobox]")
+                assert _wait_for(lambda box=box, want=want: box.input_value() == want), (label, box.input_value())
             page.screenshot(path=artifact("viewer_attached_after_stream.png"))
         finally:
             browser.close()

@@ -335,6 +335,7 @@ class StudioClient:
         self.last_indicator = ""
         self._unsubscribe = live.subscribe(self._on_update)
         self._seed_last_frame(live)
+        self._show_choices(live)
         self.mode = "live"
         self.frame_camera()
         api = self.links.get("api", "")
@@ -348,6 +349,15 @@ class StudioClient:
         self.start_button.disabled = True
         self.stop_button.disabled = False
         self.refresh_captures()
+
+    def _show_choices(self, live: Any) -> None:
+        """The Session folder's Hand and Object name the watched session's (not whatever was picked before), so
+        Start after Stop makes another session like it."""
+        for box, value in ((self.hand_box, live.hand), (self.object_box, live.object)):
+            if value not in box.options:  # imported after this tab drew its lists
+                box.options = [*box.options, value]
+            if box.value != value:
+                box.value = value
 
     def _seed_last_frame(self, live: Any) -> None:
         """Queue the newest frame ``live`` accepted before this tab subscribed, so that a tab attaching to a

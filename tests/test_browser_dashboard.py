@@ -80,6 +80,33 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
                 time.sleep(0.5)
             assert "done" in page.locator("#exports tbody").inner_text()
             assert page.locator("#exports button.download").count() >= 1
+            # filters: the lists offer every object's categories and part names ("any" first); a part no grasp
+            # touches is refused with its name (the form sent it), a category alone is exported (its params say so)
+            offered = page.locator("#export-part option").all_inner_texts()
+            assert offered[0] == "any" and {"handle", "trigger", "button"} <= set(offered), offered
+            assert page.locator("#export-category option").all_inner_texts()[0] == "any"
+            assert "mug" in page.locator("#export-category option").all_inner_texts()
+            untouched = next(p for p in offered[1:] if p not in grasp["contact_parts"])
+            page.select_option("#export-hand", "inspire")  # the reloads above reset the form
+            page.select_option("#export-status", "pending")
+            page.select_option("#export-category", "mug")
+            page.select_option("#export-part", untouched)
+            page.click("button.export[data-format='jsonl']")
+            page.locator("#export-result").filter(has_text=f"'{untouched}'").wait_for(timeout=15_000)
+            assert "export #" not in page.locator("#export-result").inner_text()
+            page.select_option("#export-part", "")
+            page.click("button.export[data-format='jsonl']")
+            page.locator("#export-result").filter(has_text="export #").wait_for(timeout=15_000)
+            deadline = time.monotonic() + 30
+            newest = ""
+            while time.monotonic() < deadline:
+                page.reload()
+                page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+                newest = page.locator("#exports tbody tr").first.inner_text()
+                if page.locator("#exports tbody tr").count() >= 2 and "done" in newest:
+                    break
+                time.sleep(0.5)
+            assert '"category":"mug"' in newest and '"part":null' in newest and "done" in newest, newest
             page.screenshot(path=artifact("dashboard.png"), full_page=True)
 
             # with periodic backups: the last one and, after a failed attempt, a warning

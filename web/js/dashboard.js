@@ -15,8 +15,9 @@ function fillCounts(tableId, rows) {
     `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n}</td></tr>`).join("");
 }
 
-function options(select, values) {
-  select.innerHTML = values.map(v => `<option value="${ufg.escape(v)}">${ufg.escape(v)}</option>`).join("");
+function options(select, values, any) {
+  const all = any ? [["", any], ...values.map(v => [v, v])] : values.map(v => [v, v]);
+  select.innerHTML = all.map(([v, text]) => `<option value="${ufg.escape(v)}">${ufg.escape(text)}</option>`).join("");
 }
 
 async function loadCatalogue() {
@@ -27,6 +28,8 @@ async function loadCatalogue() {
   for (const h of dash.hands) { handChoices.push(h); if (!h.endsWith("_left") && !dash.hands.includes(h + "_left")) handChoices.push(h + "_left"); }
   options(ufg.el("new-hand"), handChoices);
   options(ufg.el("export-hand"), dash.hands);
+  options(ufg.el("export-category"), [...new Set(dash.objects.map(o => o.category))].sort(), "any");
+  options(ufg.el("export-part"), [...new Set(dash.objects.flatMap(o => o.part_names || []))].sort(), "any");
   options(ufg.el("new-object"), dash.objects.map(o => o.name));
 }
 
@@ -83,7 +86,10 @@ async function startExport(format) {
   const status = ufg.el("export-status").value;
   const statuses = status === "all" ? ["accepted", "pending", "imported"] : [status];
   try {
-    const job = await ufg.api("/api/exports", { method: "POST", body: { hand: ufg.el("export-hand").value, format, statuses } });
+    const body = { hand: ufg.el("export-hand").value, format, statuses };
+    if (ufg.el("export-category").value) body.category = ufg.el("export-category").value;
+    if (ufg.el("export-part").value) body.part = ufg.el("export-part").value;
+    const job = await ufg.api("/api/exports", { method: "POST", body });
     ufg.el("export-result").textContent = `export #${job.id} ${job.status}`;
     setTimeout(loadExports, 1000);
   } catch (e) { ufg.el("export-result").textContent = e.message; }

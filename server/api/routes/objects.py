@@ -37,6 +37,7 @@ def object_view(desc, brief: bool = False) -> dict:
         "version": int(desc.version),
         "description": desc.description,
         "mesh_url": f"/api/objects/{desc.name}/mesh",
+        "part_names": sorted(desc.functional_parts),
     }
     if brief:
         return out

@@ -29,6 +29,18 @@ pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 FRAMES_WANTED = 4
 
 
+def drop_stream_connections(studio) -> int:
+    """Reset every open WebSocket of the studio's uvicorn server (``transport.abort()``, in its event loop): what a
+    dropped network looks like to the browser (close code 1006). Returns how many were reset."""
+    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+
+    conns = [c for c in list(studio.server.server.server_state.connections)
+             if isinstance(c, WebSocketsSansIOProtocol) and c.transport is not None]  # fmt: skip
+    for c in conns:
+        c.loop.call_soon_threadsafe(c.transport.abort)
+    return len(conns)
+
+
 def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     from playwright.sync_api import sync_playwright
 
@@ -101,6 +113,29 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
                     for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i+1] < 90 && d[i+2] > 170) n++;
                     return n; }"""
             )
+
+            # the network drops (the stream's TCP connection reset: the page sees 1006): the page says so,
+            # reconnects by itself and streams on into the same session
+            assert drop_stream_connections(studio) == 1
+            page.locator("#connection-status").filter(has_text="reconnecting").wait_for(timeout=15_000)
+            page.wait_for_function("() => window.ufgCapture.reconnects >= 1 && window.ufgCapture.streaming",
+                                   timeout=30_000)  # fmt: skip
+            processed = live.frames_processed
+            deadline = time.monotonic() + 60
+            while live.frames_processed <= processed and time.monotonic() < deadline:
+                time.sleep(0.2)
+            assert live.frames_processed > processed, "frames reach the session again after the reconnect"
+            assert page.locator("#connection-status").inner_text().startswith(f"streaming to session #{live.id}")
+            # the session closed by its owner (1001): final, no reconnect
+            closed = httpx.delete(f"{studio.url}/api/sessions/{live.id}",
+                                  headers={"Authorization": f"Bearer {token}"}, timeout=60)  # fmt: skip
+            assert closed.status_code in (200, 204), closed.text
+            page.wait_for_function("() => window.ufgCapture.closed === 1001", timeout=15_000)
+            reconnects = page.evaluate("() => window.ufgCapture.reconnects")
+            time.sleep(2.5)
+            assert page.evaluate("() => window.ufgCapture.reconnects") == reconnects
+            final = page.locator("#connection-status").inner_text()
+            assert "the session was closed" in final and "reconnecting" not in final, final
         finally:
             browser.close()
             unsubscribe()

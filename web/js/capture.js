@@ -8,9 +8,9 @@ const BONES = [[0,1],[1,2],[2,3],[3,4],[0,5],[5,6],[6,7],[7,8],[5,9],[9,10],[10,
 // State a test (or a curious user in the console) can read.
 const cap = window.ufgCapture = {
   detections: 0, framesProcessed: 0, framesSent: 0, replies: 0, errors: [], lastReply: null, hello: null,
-  firstFrameMs: null, streaming: false,
+  firstFrameMs: null, streaming: false, reconnects: 0, closed: null,
 };
-let hands = null, ws = null, running = false, seq = 0, busy = false, t0 = 0;
+let hands = null, ws = null, running = false, seq = 0, busy = false, t0 = 0, retryTimer = null, attempt = 0;
 const latencies = [];
 
 function setStatus(id, text, ok) {
@@ -113,18 +113,51 @@ function onReply(msg) {
   ufg.el("stats").textContent = `${cap.replies} frames processed · server latency p50 ${p50.toFixed(2)} ms · dropped ${msg.dropped}`;
 }
 
+// Close codes after which connecting again cannot help (the server's, server/api/stream.py): the session was
+// closed (1001), is not live (4404: closed, or the server restarted), is someone else's (4403), or the token is
+// not accepted (4401). Any other close (a network drop, 1006; a restarting proxy, 1012) reconnects with backoff;
+// 4409 (another connection still streams it) too: after a drop the server frees the stale connection within its
+// ping timeout (~40 s).
+const FINAL_CLOSES = {
+  1000: "stopped",
+  1001: "the session was closed",
+  4401: "the token was not accepted: sign in again",
+  4403: "this session belongs to another annotator",
+  4404: "the session is not live any more (closed, or the server restarted): start a new one on the dashboard",
+};
+const RETRY_S = [1, 2, 4, 8, 10];
+
 function connect(sessionId) {
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   const url = `${proto}//${location.host}/api/sessions/${sessionId}/stream?token=${encodeURIComponent(ufg.token())}`;
-  ws = new WebSocket(url);
-  setStatus("connection", "connecting…");
-  ws.onopen = () => { cap.streaming = true; setStatus("connection", `streaming to session #${sessionId}`, true); };
-  ws.onmessage = ev => { try { onReply(JSON.parse(ev.data)); } catch (e) { cap.errors.push({ code: "client", reason: String(e) }); } };
-  ws.onclose = ev => {
-    cap.streaming = false;
-    setStatus("connection", `closed (${ev.code}${ev.reason ? ": " + ev.reason : ""})`, false);
+  const sock = ws = new WebSocket(url);
+  if (!attempt) setStatus("connection", "connecting…");
+  sock.onopen = () => {
+    attempt = 0;
+    cap.streaming = true; cap.closed = null;
+    setStatus("connection", `streaming to session #${sessionId}`, true);
   };
-  ws.onerror = () => setStatus("connection", "error", false);
+  sock.onmessage = ev => { try { onReply(JSON.parse(ev.data)); } catch (e) { cap.errors.push({ code: "client", reason: String(e) }); } };
+  sock.onclose = ev => {
+    if (sock !== ws) return;  // an old socket of this page (Stop, then Start)
+    cap.streaming = false;
+    const why = `${ev.code}${ev.reason ? ": " + ev.reason : ""}`;
+    if (!running || ev.code in FINAL_CLOSES) {
+      cap.closed = ev.code;
+      setStatus("connection", `closed (${why})${ev.code in FINAL_CLOSES ? " · " + FINAL_CLOSES[ev.code] : ""}`, false);
+      return;
+    }
+    const wait = RETRY_S[Math.min(attempt, RETRY_S.length - 1)];
+    attempt += 1;
+    setStatus("connection", `connection lost (${why}): reconnecting in ${wait} s (attempt ${attempt})`, false);
+    retryTimer = setTimeout(() => {
+      retryTimer = null;
+      if (!running) return;
+      cap.reconnects += 1;
+      connect(sessionId);
+    }, wait * 1000);
+  };
+  sock.onerror = () => { if (!attempt) setStatus("connection", "error", false); };
 }
 
 async function frameLoop(video) {
@@ -168,6 +201,8 @@ async function start() {
 
 function stop() {
   running = false;
+  if (retryTimer) { clearTimeout(retryTimer); retryTimer = null; }
+  attempt = 0;
   if (ws) ws.close(1000, "stopped");
   const video = ufg.el("video");
   if (video.srcObject) { video.srcObject.getTracks().forEach(t => t.stop()); video.srcObject = null; }

@@ -503,7 +503,6 @@ def test_a_cli_edit_of_parts_reaches_the_live_sessions_of_a_running_server(studi
         doc["functional"]["lid"]["center"] = [0.0, 0.0, -0.06]
         path.write_text(_toml.dumps(doc), encoding="utf-8")
         assert load_object("can_watch").version == scene.object_description.version + 1
-        assert load_object("can_watch").version == scene.object_description.version + 1
         assert watcher.check() == [] and label([0.0, 0.0, 0.06]) == "lid" and label([0.0, 0.0, -0.06]) is None
     finally:
         path.write_text(good, encoding="utf-8")

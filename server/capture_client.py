@@ -17,12 +17,15 @@ prints force closure and latency once a second. ``seq`` is the video/camera fram
 Handedness comes from ``--handedness`` (default right), not MediaPipe's label, which depends on whether the image
 is mirrored. Ctrl-C (SIGINT) or the end of the video stops it cleanly: the session is closed (unless ``--keep``) and a
 summary printed; exit code 0. Bad input (no camera, unreadable video, no token, the studio refusing) prints
-``ufg: error: ...`` and exits 2.
+``ufg: error: ...`` and exits 2. A stream that drops (the network, a restarting proxy) is reopened with backoff
+(:class:`_Link`, 1, 2, 4, 8 then every 10 s) while tracking goes on; the frames seen meanwhile are not sent
+(``unsent`` in the summary). A closed or no longer live session ends the capture (exit 2, the server's reason).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -200,6 +203,8 @@ class CaptureStats:
     track_ms: list[float] = field(default_factory=list)
     wall_s: float = 0.0
     last_error: str = ""
+    reconnects: int = 0
+    unsent: int = 0  # frames with a hand tracked while the stream was down
 
     def add_reply(self, reply: dict, round_trip_ms: float) -> None:
         if "error" in reply:
@@ -232,6 +237,8 @@ class CaptureStats:
             "track_ms_p50": pct(self.track_ms, 50),
             "wall_s": round(self.wall_s, 3),
             "frames_per_s": round(self.frames / self.wall_s, 2) if self.wall_s > 0 else 0.0,
+            "reconnects": self.reconnects,
+            "unsent": self.unsent,
         }
 
 
@@ -253,6 +260,71 @@ def live_line(window: CaptureStats, seconds: float, elapsed: float) -> str:
     if window.errors:
         line += f"; {window.errors} error(s), last {window.last_error}"
     return line
+
+
+# -- the stream, reopened after a drop ---------------------------------------------------------------------------
+FINAL_CLOSES = ("closed_1000", "closed_1001", "closed_4401", "closed_4403", "closed_4404")
+"""Stream errors after which connecting again cannot help (``server/api/stream.py``'s close codes: the session was
+closed, is not live, is someone else's, the token is refused): they end the capture."""
+
+RETRY_S = (1.0, 2.0, 4.0, 8.0, 10.0)
+"""Seconds before each new try after the stream dropped (then every 10 s), as the webcam page does."""
+
+
+class _Link:
+    """The session's stream for the capture loop: a dropped connection (network, a proxy restart; 4409 while the
+    server still holds the dropped one) is reopened with backoff while tracking goes on, and the frames seen
+    meanwhile are not sent (``unsent``). The first open and the :data:`FINAL_CLOSES` raise."""
+
+    def __init__(self, client, session_id: int, handedness: str, stats: CaptureStats) -> None:
+        self.client, self.session_id, self.handedness, self.stats = client, session_id, handedness, stats
+        self.stream = self._open()
+        self.attempt = 0
+        self.retry_at = 0.0
+
+    def _open(self):
+        return self.client.stream(self.session_id, frame="camera", handedness=self.handedness)
+
+    def _lost(self, exc: Exception) -> None:
+        if self.stream is not None:
+            with contextlib.suppress(Exception):
+                self.stream.close()
+        self.stream = None
+        wait = RETRY_S[min(self.attempt, len(RETRY_S) - 1)]
+        self.attempt += 1
+        self.retry_at = time.perf_counter() + wait
+        print(f"stream lost ({exc}): reconnecting in {wait:g} s (attempt {self.attempt})", file=sys.stderr,
+              flush=True)  # fmt: skip
+
+    def round_trip(self, index: int, kp: np.ndarray, t: float) -> dict | None:
+        """The reply to this frame, or None when the stream is down (the frame is not sent)."""
+        from server.client import StudioError
+
+        if self.stream is None:
+            if time.perf_counter() < self.retry_at:
+                return None
+            try:
+                self.stream = self._open()
+            except StudioError as exc:
+                if exc.code in FINAL_CLOSES:
+                    raise
+                self._lost(exc)
+                return None
+            self.attempt = 0
+            self.stats.reconnects += 1
+            print(f"stream to session {self.session_id} open again", file=sys.stderr, flush=True)
+        try:
+            return self.stream.round_trip(index, kp, t=t)
+        except StudioError as exc:
+            if exc.code in FINAL_CLOSES:
+                raise
+            self._lost(exc)
+            return None
+
+    def close(self) -> None:
+        if self.stream is not None:
+            self.stream.close()
+            self.stream = None
 
 
 # -- the capture loop --------------------------------------------------------------------------------------------
@@ -320,7 +392,9 @@ def run_capture(args: argparse.Namespace) -> int:
                 f"session {sid}: {stats.frames} frames, hand in {stats.hands}, {stats.replies} replies, "
                 f"{stats.errors} errors, force closure in {stats.force_closure} (max eps {stats.max_epsilon:.4f}); "
                 f"round trip p50 {d['round_trip_ms_p50']} ms, p99 {d['round_trip_ms_p99']} ms; tracking p50 "
-                f"{d['track_ms_p50']} ms; {d['frames_per_s']} frames/s",
+                f"{d['track_ms_p50']} ms; {d['frames_per_s']} frames/s"
+                + (f"; stream reopened {stats.reconnects} time(s), {stats.unsent} frame(s) not sent while it was "
+                   "down" if stats.reconnects or stats.unsent else ""),
                 flush=True,
             )
         if args.keep:
@@ -342,7 +416,8 @@ def _stream(args, client, session_id: int, source: Source, tracker, handedness: 
     stats, window = CaptureStats(), CaptureStats()
     t0 = last_print = time.perf_counter()
     parent = os.getppid()
-    with _Stop() as stop, client.stream(session_id, frame="camera", handedness=handedness) as stream:
+    link = _Link(client, session_id, handedness, stats)
+    with _Stop() as stop, contextlib.closing(link):
         for index, t, bgr in source.frames(args.max_frames, _video_rate(args, source)):
             if stop.requested or os.getppid() != parent:  # Ctrl-C, or `ufg capture` (our parent) is gone
                 break
@@ -360,15 +435,18 @@ def _stream(args, client, session_id: int, source: Source, tracker, handedness: 
                 window.hands += 1
                 kp = camera_keypoints(found[0], found[1], bgr.shape[1], bgr.shape[0], args.focal_px)
                 sent = time.perf_counter()
-                reply = stream.round_trip(index, kp, t=t)
+                reply = link.round_trip(index, kp, t=t)
                 rt_ms = (time.perf_counter() - sent) * 1e3
-                stats.sent += 1
-                stats.add_reply(reply, rt_ms)
-                window.add_reply(reply, rt_ms)
-                if args.json:
-                    print(json.dumps(_reply_line(reply, rt_ms)), flush=True)
-                elif "error" in reply and window.errors == 1:
-                    print(f"frame {index}: error {stats.last_error}", flush=True)
+                if reply is None:  # the stream is down: reconnecting
+                    stats.unsent += 1
+                else:
+                    stats.sent += 1
+                    stats.add_reply(reply, rt_ms)
+                    window.add_reply(reply, rt_ms)
+                    if args.json:
+                        print(json.dumps(_reply_line(reply, rt_ms)), flush=True)
+                    elif "error" in reply and window.errors == 1:
+                        print(f"frame {index}: error {stats.last_error}", flush=True)
             if args.preview and _show_preview(bgr, found):
                 break
             now = time.perf_counter()

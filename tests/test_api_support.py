@@ -33,6 +33,7 @@ class Studio:
     url: str
     ws_url: str
     app: object
+    server: object = None  # the ServerThread (uvicorn) serving ``app``
     tokens: dict[str, str] = field(default_factory=dict)
     user_ids: dict[str, int] = field(default_factory=dict)
 
@@ -102,7 +103,7 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
             settings = get_settings(fresh=True)
             app = create_app(settings, viewer=False)
             with ServerThread(app) as srv:
-                studio = Studio(url=srv.url, ws_url=srv.ws_url, app=app)
+                studio = Studio(url=srv.url, ws_url=srv.ws_url, app=app, server=srv)
                 studio.tokens["admin"] = app.state.admin_token
                 with session_scope(app.state.engine) as s:
                     for name, role in (
@@ -117,3 +118,16 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
         get_settings(
             fresh=True
         )  # after the environment is restored: no later test sees this studio's folders
+
+
+def drop_stream_connections(server) -> int:
+    """Reset every open WebSocket of ``server`` (a ``server.api.server.ServerThread``; ``transport.abort()`` in its
+    event loop): what a dropped network looks like to a client (close code 1006, no close frame). Returns how many
+    were reset."""
+    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
+
+    conns = [c for c in list(server.server.server_state.connections)
+             if isinstance(c, WebSocketsSansIOProtocol) and c.transport is not None]  # fmt: skip
+    for c in conns:
+        c.loop.call_soon_threadsafe(c.transport.abort)
+    return len(conns)

@@ -23,22 +23,11 @@ from browser_fixtures import (  # noqa: F401
     video_clip_y4m,
 )
 from conftest import require_shared
+from test_api_support import drop_stream_connections
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 
 FRAMES_WANTED = 4
-
-
-def drop_stream_connections(studio) -> int:
-    """Reset every open WebSocket of the studio's uvicorn server (``transport.abort()``, in its event loop): what a
-    dropped network looks like to the browser (close code 1006). Returns how many were reset."""
-    from uvicorn.protocols.websockets.websockets_sansio_impl import WebSocketsSansIOProtocol
-
-    conns = [c for c in list(studio.server.server.server_state.connections)
-             if isinstance(c, WebSocketsSansIOProtocol) and c.transport is not None]  # fmt: skip
-    for c in conns:
-        c.loop.call_soon_threadsafe(c.transport.abort)
-    return len(conns)
 
 
 def test_capture_page_streams_valid_keypoints(studio, tmp_path):
@@ -116,7 +105,7 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
 
             # the network drops (the stream's TCP connection reset: the page sees 1006): the page says so,
             # reconnects by itself and streams on into the same session
-            assert drop_stream_connections(studio) == 1
+            assert drop_stream_connections(studio.server) == 1
             page.locator("#connection-status").filter(has_text="reconnecting").wait_for(timeout=15_000)
             page.wait_for_function("() => window.ufgCapture.reconnects >= 1 && window.ufgCapture.streaming",
                                    timeout=30_000)  # fmt: skip

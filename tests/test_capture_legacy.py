@@ -269,6 +269,45 @@ def test_ctrl_c_closes_the_session_and_exits_0(studio, video, capture_python):
     assert watch.session.closed and studio.app.state.sessions.find(watch.session.id) is None
 
 
+def test_a_dropped_stream_is_reopened_and_the_capture_goes_on(studio, video, capture_python):
+    """The network drops mid-capture (the server resets the stream's TCP connection): ``ufg capture`` says so,
+    reopens the stream after a second while MediaPipe keeps tracking, and the frames after the drop reach the same
+    session; the summary counts the reconnect and the frames not sent meanwhile; exit 0."""
+    from test_api_support import drop_stream_connections
+
+    watch = SessionWatch(studio.app.state.sessions)
+    proc = subprocess.Popen(
+        _ufg_capture(studio, video, "--max-frames", "150"),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=_env(capture_python),
+        cwd=REPO_ROOT,
+    )
+    try:
+        assert watch.created.wait(120), "no session was created"
+        deadline = time.monotonic() + 120
+        while len(watch.updates) < 10 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert len(watch.updates) >= 10, proc.stderr.read()[-3000:] if proc.poll() is not None else watch.updates
+        assert drop_stream_connections(studio.server) == 1
+        dropped_after = max(u.frame.seq for u in watch.updates)
+        out, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err[-3000:]
+    assert "stream lost (" in err and "reconnecting in 1 s (attempt 1)" in err, err[-3000:]
+    assert f"stream to session {watch.session.id} open again" in err, err[-3000:]
+    summary = next(json.loads(x)["summary"] for x in out.splitlines() if x.startswith('{"summary"'))
+    assert summary["frames"] == 150 and summary["reconnects"] >= 1 and summary["unsent"] >= 1, summary
+    assert summary["sent"] + summary["unsent"] == summary["frames_with_hand"], summary
+    after = [u.frame.seq for u in watch.updates if u.frame.seq > dropped_after + 1]
+    assert after and max(after) > dropped_after + 20, "frames after the drop reached the same session"
+    assert watch.session.closed  # closed at the end as usual (no --keep)
+
+
 def test_bad_video_and_bad_capture_python_exit_2(capsys, tmp_path, monkeypatch, capture_python):
     from server.cli import main
 

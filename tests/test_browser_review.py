@@ -85,8 +85,9 @@ def test_reviewer_walks_pending_grasps(studio):
             want = [list(ON_PART_COLOR) if p else list(CONTACT_COLOR) for p in parts]
             assert client.view.contact_points.colors.tolist() == want
             assert {p for p in parts if p} == set(client.review_record["meta"]["functional"]) == {"handle"}
-            indicator = page.locator(".ufg-indicator").inner_text().strip()
-            assert re.fullmatch(r"(NO )?FORCE CLOSURE · .*contacts?", indicator), indicator
+            # the stored grasp's verdict (the browser may draw it a moment after the scene)
+            shown = page.locator(".ufg-indicator").filter(has_text=re.compile(r"^(NO )?FORCE CLOSURE · .*contacts?$"))
+            shown.first.wait_for(timeout=15_000)
             page.screenshot(path=artifact("review_1.png"))
 
             gui_row(page, "Review note").locator("input").fill("thumb slips off the rim")

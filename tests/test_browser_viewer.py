@@ -33,6 +33,7 @@ from browser_fixtures import (  # noqa: F401
 from conftest import REPO_ROOT, require_shared
 
 from server.objects import make_part
+from server.viewer import indicator_text
 from server.viewer.scene_view import CONTACT_COLOR, ON_PART_COLOR
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
@@ -99,9 +100,20 @@ def drawn_matches_sim(client, live, timeout: float = 3.0) -> bool:
     return False
 
 
-def wait_indicator(page, pattern: str, timeout: float = 15_000) -> str:
-    loc = page.locator(".ufg-indicator").filter(has_text=re.compile(pattern))
-    loc.first.wait_for(timeout=timeout)
+OPEN_TEXT = r"NO FORCE CLOSURE · \d+ contacts?"
+CLOSED_TEXT = r"FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts"
+
+
+def wait_indicator(page, want: str, form: str, timeout: float = 15_000) -> str:
+    """Wait until the page's indicator reads exactly ``want`` (the text of the session's newest frame: the page may
+    still show an earlier frame for a moment) and check it has the indicator's ``form`` (a regex)."""
+    assert re.fullmatch(form, want), (want, form)
+    loc = page.locator(".ufg-indicator").filter(has_text=re.compile(f"^{re.escape(want)}$"))
+    try:
+        loc.first.wait_for(timeout=timeout)
+    except Exception as exc:
+        shown = page.locator(".ufg-indicator").first.inner_text().strip()
+        raise AssertionError(f"the indicator reads {shown!r}, not {want!r}") from exc
     return loc.first.inner_text().strip()
 
 
@@ -162,8 +174,7 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
                 touch = settled_touching_frame(real_frames, repeats=12)
                 replay(ws, np.repeat(real_frames[touch : touch + 1], 12, axis=0), rate=None, start_seq=1000)
                 assert live.last_good.result.contacts and not live.last_good.result.force_closure
-            text_open = wait_indicator(page, r"^NO FORCE CLOSURE · \d+ contacts?$")
-            assert text_open == f"NO FORCE CLOSURE · {len(live.last_good.result.contacts)} contacts"
+            text_open = wait_indicator(page, indicator_text(False, 0.0, len(live.last_good.result.contacts)), OPEN_TEXT)
             page.screenshot(path=artifact("viewer_1_no_force_closure.png"))
             pose1 = client.view.body_pose(palm_body)[0].copy()
             finger1 = client.view.body_pose(finger_body)[0].copy()
@@ -189,8 +200,7 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             assert _wait_for(lambda: client.live is replayed), "the tab follows the new session"
             last = replayed.last_good.result
             assert last.force_closure
-            text_fc = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
-            assert text_fc == f"FORCE CLOSURE · ε {last.epsilon:.3f} · {len(last.contacts)} contacts"
+            text_fc = wait_indicator(page, indicator_text(True, last.epsilon, len(last.contacts)), CLOSED_TEXT)
             assert text_fc != text_open
             # every drawn body sits where the simulation that judged force closure has it
             assert drawn_matches_sim(client, replayed), "the scene nodes must show the session's MuJoCo state"
@@ -263,8 +273,7 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
             choose(page, "Live session", f"#{session_id} {HAND} + {OBJECT} (tom)")
             page.get_by_role("button", name="Start", exact=True).click()
             page.get_by_text(f"Session #{session_id}").first.wait_for(timeout=30_000)
-            text = wait_indicator(page, r"^FORCE CLOSURE · ε \d\.\d{3} · \d+ contacts$")
-            assert text == f"FORCE CLOSURE · ε {last.epsilon:.3f} · {len(last.contacts)} contacts"
+            wait_indicator(page, indicator_text(True, last.epsilon, len(last.contacts)), CLOSED_TEXT)
             assert drawn_matches_sim(client, live), "the hand drawn where the session's last frame left it"
             assert live.frames_processed == 24, "no frame was sent after the tab attached"
             # the Session folder names the watched session's hand and object, not the lists' first entries

@@ -7,7 +7,10 @@ Cases (one JSON line each):
   runs for the first time in the server process; warmed up at startup) against the median of its first frames;
 - ``single, full speed``: one session, each frame sent when the previous reply arrived (frames/s);
 - ``single, 60 Hz``: one session paced at 60 frames/s (p50 and p99 round trip, ms);
-- ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms);
+- ``4 sessions, 60 Hz``: four sessions at once, each at 60 frames/s (p99 over all frames, ms); their clients start
+  together, so the four frames of each period arrive in step (the worst case, the target's figure);
+- ``4 sessions, 60 Hz, staggered``: the same with client ``i`` a quarter period after client ``i - 1``, as
+  independent webcams would be (informative; its baseline is staggered the same way);
 - ``browser_60``: one session at 60 Hz while a headless chromium watches it in the viser viewer (p99, ms; its own
   server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
 
@@ -178,7 +181,8 @@ def case_single_max(studio: Studio) -> list[dict]:
     ]
 
 
-def _rounds(studio: Studio, sessions: int, stream_once: Callable[[], tuple[np.ndarray, np.ndarray, int, int]]):
+def _rounds(studio: Studio, sessions: int, stream_once: Callable[[], tuple[np.ndarray, np.ndarray, int, int]],
+            stagger: bool = False):
     """``studio.runs`` rounds of (the stream at 60 Hz, then the in-process paced baseline): on this shared machine
     one round's p99 moves by a millisecond or more, so each figure is the median over rounds and every round's is
     listed. Returns ``(stream p50s, p99s, server p50s, p99s, baseline p50s, p99s, frames, dropped)``."""
@@ -190,18 +194,20 @@ def _rounds(studio: Studio, sessions: int, stream_once: Callable[[], tuple[np.nd
         out["p99"].append(float(np.percentile(lat, 99)))
         out["s50"].append(float(np.percentile(server, 50)))
         out["s99"].append(float(np.percentile(server, 99)))
-        if r == 0 and studio.paced and sessions in studio.paced:
+        if r == 0 and not stagger and studio.paced and sessions in studio.paced:
             b50, b99 = studio.paced[sessions]
         else:
-            b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions)
+            b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions, stagger=stagger)
         out["b50"].append(b50)
         out["b99"].append(b99)
     return out, frames, dropped
 
 
-def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: dict, frames: int, dropped: int
-                 ) -> list[dict]:
+def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: dict, frames: int, dropped: int,
+                 stagger: bool = False) -> list[dict]:
     (_, _), name, extra = _paced(studio, sessions)
+    if stagger:
+        name = name.replace("at 60 Hz", "at 60 Hz, staggered")
     med = {k: float(np.median(v)) for k, v in out.items()}
     rounds = {"rounds": studio.runs, "frames": frames, "dropped": dropped, **extra}
     return [
@@ -231,7 +237,10 @@ def case_single_60(studio: Studio) -> list[dict]:
     return _round_lines("single session, 60 Hz", "<= 5 ms", 1, studio, out, frames, dropped)
 
 
-def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
+def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dict]:
+    """``n`` sessions streaming at 60 Hz at once, one client thread each (of this process). All start together:
+    their frames arrive in step, the worst case for the server's queue (the target's figure). ``stagger``: client
+    ``i`` starts ``i / n`` of a frame period later, as independent webcams would be (an informative figure)."""
     from server.client import replay
 
     opened = [studio.new_stream() for _ in range(n)]
@@ -243,6 +252,8 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
         results: list = [None] * n
 
         def run(i: int) -> None:
+            if stagger:
+                time.sleep(i / (60.0 * n))
             results[i] = replay(opened[i][2], studio.frames, rate=60, start_seq=seq[0])
 
         threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
@@ -255,11 +266,18 @@ def case_multi_60(studio: Studio, n: int = 4) -> list[dict]:
         server = np.concatenate([r.server_ms for r in results])
         return lat, server, int(lat.size), sum(r.dropped for r in results)
 
-    out, frames, dropped = _rounds(studio, n, once)
+    out, frames, dropped = _rounds(studio, n, once, stagger=stagger)
     for client, sid, stream in opened:
         stream.close()
         client.close_session(sid)
+    if stagger:
+        return _round_lines(f"{n} sessions, 60 Hz each, staggered by 1/{n} frame", "-", n, studio, out, frames,
+                            dropped, stagger=True)  # fmt: skip
     return _round_lines(f"{n} sessions, 60 Hz each", "<= 10 ms", n, studio, out, frames, dropped)
+
+
+def case_multi_60_staggered(studio: Studio) -> list[dict]:
+    return case_multi_60(studio, stagger=True)
 
 
 CASES: dict[str, Callable[[Studio], list[dict]]] = {
@@ -267,6 +285,7 @@ CASES: dict[str, Callable[[Studio], list[dict]]] = {
     "single_max": case_single_max,
     "single_60": case_single_60,
     "multi_60": case_multi_60,
+    "multi_60_staggered": case_multi_60_staggered,
 }
 
 
@@ -375,12 +394,13 @@ def baseline(frames: np.ndarray, hand: str, obj: str) -> tuple[float, float, flo
     return len(frames) / wall, float(np.percentile(times, 50)), float(np.percentile(times, 99))
 
 
-def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, rate: float = 60.0
-                   ) -> tuple[float, float]:
+def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, rate: float = 60.0,
+                   stagger: bool = False) -> tuple[float, float]:
     """``(p50, p99)`` ms of ``FramePipeline.process`` in this process with the stream's pacing: ``sessions``
     pipelines (one thread each, like the server's workers) each given a frame every ``1 / rate`` s. A frame after
     a 16 ms pause runs slower than back to back (caches and CPU clocks go cold on an idle core), so this, not the
-    back-to-back loop, is what the 60 Hz cases' server overhead is measured against."""
+    back-to-back loop, is what the 60 Hz cases' server overhead is measured against. ``stagger``: thread ``i``
+    starts ``i / sessions`` of a period later."""
     from server.api.sessions import build_pipeline
 
     pipes = [build_pipeline(hand, obj) for _ in range(sessions)]
@@ -390,7 +410,8 @@ def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, r
     times: list[list[float]] = [[] for _ in pipes]
 
     def run(i: int) -> None:
-        t0, period = time.perf_counter(), 1.0 / rate
+        period = 1.0 / rate
+        t0 = time.perf_counter() + (i * period / sessions if stagger else 0.0)
         for k, kp in enumerate(frames):
             delay = t0 + k * period - time.perf_counter()
             if delay > 0:

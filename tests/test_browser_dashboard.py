@@ -86,10 +86,16 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert offered[0] == "any" and {"handle", "trigger", "button"} <= set(offered), offered
             assert page.locator("#export-category option").all_inner_texts()[0] == "any"
             assert "mug" in page.locator("#export-category option").all_inner_texts()
-            untouched = next(p for p in offered[1:] if p not in grasp["contact_parts"])
+            untouched = "handle"  # the scripted power grasp holds the mug's body
+            assert untouched not in grasp["contact_parts"], grasp["contact_parts"]
             page.select_option("#export-hand", "inspire")  # the reloads above reset the form
             page.select_option("#export-status", "pending")
+            page.select_option("#export-category", "drill")  # the part list follows the category
+            drill_parts = page.locator("#export-part option").all_inner_texts()
+            assert "trigger" in drill_parts and "button" not in drill_parts, drill_parts
             page.select_option("#export-category", "mug")
+            mug_parts = page.locator("#export-part option").all_inner_texts()
+            assert "handle" in mug_parts and "trigger" not in mug_parts, mug_parts
             page.select_option("#export-part", untouched)
             page.click("button.export[data-format='jsonl']")
             page.locator("#export-result").filter(has_text=f"'{untouched}'").wait_for(timeout=15_000)

@@ -29,8 +29,17 @@ async function loadCatalogue() {
   options(ufg.el("new-hand"), handChoices);
   options(ufg.el("export-hand"), dash.hands);
   options(ufg.el("export-category"), [...new Set(dash.objects.map(o => o.category))].sort(), "any");
-  options(ufg.el("export-part"), [...new Set(dash.objects.flatMap(o => o.part_names || []))].sort(), "any");
+  exportParts();
   options(ufg.el("new-object"), dash.objects.map(o => o.name));
+}
+
+// The Part list offers the functional parts of the objects of the chosen category (of every object for "any").
+function exportParts() {
+  const cat = ufg.el("export-category").value;
+  const objs = dash.objects.filter(o => !cat || o.category === cat);
+  const select = ufg.el("export-part"), was = select.value;
+  options(select, [...new Set(objs.flatMap(o => o.part_names || []))].sort(), "any");
+  if ([...select.options].some(o => o.value === was)) select.value = was;
 }
 
 async function loadCounts() {
@@ -146,6 +155,7 @@ async function refresh() {
 }
 
 document.querySelectorAll("button.export").forEach(b => b.onclick = () => startExport(b.dataset.format));
+ufg.el("export-category").onchange = exportParts;
 ufg.el("new-session").onclick = startSession;
 ufg.el("backup-now").onclick = backUpNow;
 ufg.signInBox(me => { dash.me = me; refresh(); });

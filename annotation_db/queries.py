@@ -1107,8 +1107,10 @@ def list_grasps(
     limit: int = 50,
     offset: int = 0,
     part: str | None = None,
+    oldest_first: bool = False,
 ) -> Page:
-    """Grasps matching the filters, newest first, one page at a time (``limit`` 1..1000)."""
+    """Grasps matching the filters, newest first (``oldest_first``: in the order they were stored, as a review
+    queue takes them), one page at a time (``limit`` 1..1000)."""
     if not 1 <= limit <= 1000:
         raise UserError(f"limit must be between 1 and 1000, got {limit}", code="bad_limit")
     if offset < 0:
@@ -1123,7 +1125,8 @@ def list_grasps(
         part=part,
     )
     total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
-    query = joined_grasps([Grasp]).where(*where).order_by(Grasp.id.desc()).limit(limit).offset(offset)
+    order = Grasp.id.asc() if oldest_first else Grasp.id.desc()
+    query = joined_grasps([Grasp]).where(*where).order_by(order).limit(limit).offset(offset)
     loads = [selectinload(rel) for rel in (Grasp.hand, Grasp.object, Grasp.annotator, Grasp.reviewer)]
     items = list(session.scalars(query.options(*loads)))
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from browser_fixtures import (  # noqa: F401
     artifact,
+    choose,
     closing_keypoints,
     create_user,
     gui_row,
@@ -59,6 +60,9 @@ def test_reviewer_walks_pending_grasps(studio):
         if seq in (12, 16):
             ids.append(actions.capture(studio.state, annotator, live.id)["id"])
     actions.stop_session(studio.state, annotator, live.id)
+    # the queue takes the oldest pending grasps first and says how many match in all
+    first, total = actions.pending_grasps(studio.state, reviewer, limit=1)
+    assert [g["id"] for g in first] == ids[:1] and total == 2
 
     with sync_playwright() as p:
         browser = launch_chromium(p)
@@ -66,6 +70,12 @@ def test_reviewer_walks_pending_grasps(studio):
             page = browser.new_page(viewport={"width": 1280, "height": 860})
             sign_in(page, studio.viewer_url, reviewer)
             client = viewer_client(studio)
+            # filtered by object: none of them is on the bottle; by hand and object: both
+            choose(page, "Review object", "bottle_small")
+            page.get_by_role("button", name="Load pending grasps", exact=True).click()
+            page.get_by_text("No pending grasps (object bottle_small).").wait_for(timeout=30_000)
+            choose(page, "Review object", "mug_small")
+            choose(page, "Review hand", "hnu")
             page.get_by_role("button", name="Load pending grasps", exact=True).click()
             page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
             assert client.review_record["id"] == ids[0]  # oldest first

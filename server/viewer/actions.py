@@ -180,8 +180,11 @@ def session_captures(app_state: Any, token: str | None, session_id: int) -> list
         return [grasp_summary(g) for g in page.items]
 
 
-def pending_grasps(app_state: Any, token: str | None, limit: int = 200) -> list[dict[str, Any]]:
-    """Pending grasps for the reviewer mode, oldest first (reviewer or admin)."""
+def pending_grasps(
+    app_state: Any, token: str | None, limit: int = 200, hand: str | None = None, obj: str | None = None
+) -> tuple[list[dict[str, Any]], int]:
+    """The review queue (reviewer or admin): the ``limit`` oldest pending grasps, of ``hand`` / on ``obj`` when
+    given, and how many pending grasps match in all."""
     from annotation_db.engine import session_scope
     from annotation_db.queries import list_grasps
     from server.api.views import grasp_summary
@@ -189,8 +192,8 @@ def pending_grasps(app_state: Any, token: str | None, limit: int = 200) -> list[
     user = signed_in(app_state, token)
     user.require("reviewer")
     with session_scope(app_state.engine, readonly=True) as s:
-        page = list_grasps(s, status="pending", limit=limit)
-        return [grasp_summary(g) for g in reversed(page.items)]
+        page = list_grasps(s, status="pending", hand=hand, obj=obj, limit=limit, oldest_first=True)
+        return [grasp_summary(g) for g in page.items], page.total
 
 
 def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, Any]:

@@ -33,6 +33,7 @@ from server.viewer.indicator import StreamStats, functional_text, indicator_colo
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
 
 NEW_SESSION = "new session"
+ANY = "any"  # the review filters' "no filter" choice
 
 
 def _indicator_html(text: str, color: tuple[int, int, int]) -> str:
@@ -98,6 +99,7 @@ class StudioClient:
         self._frame_line = self._frame_line_sent = ""
         self.captures: list[dict[str, Any]] = []
         self.review_items: list[dict[str, Any]] = []
+        self.review_total = 0  # pending grasps matching the review filters (the queue holds the oldest 200)
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
         self.mode = "live"  # "live" | "review": what Accept / Reject act on
@@ -161,6 +163,8 @@ class StudioClient:
             self.reject_button = gui.add_button("Reject", color="red", hint="keyboard: R")
 
         with gui.add_folder("Review", visible=True) as self.review_folder:
+            self.review_hand = gui.add_dropdown("Review hand", [ANY, *hands], initial_value=ANY)
+            self.review_object = gui.add_dropdown("Review object", [ANY, *objects], initial_value=ANY)
             self.review_load = gui.add_button("Load pending grasps")
             self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
             self.review_prev = gui.add_button("Previous", hint="keyboard: P")
@@ -549,11 +553,15 @@ class StudioClient:
 
     # -- reviewer mode --------------------------------------------------------------------------------------------
     def load_review(self) -> None:
-        """Load every pending grasp (reviewer or admin) and show the first, posed on its object."""
-        self.review_items = actions.pending_grasps(self.app_state, self.token)
+        """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand and object (any
+        by default), and show the first, posed on its object."""
+        hand = None if self.review_hand.value == ANY else self.review_hand.value
+        obj = None if self.review_object.value == ANY else self.review_object.value
+        self.review_items, self.review_total = actions.pending_grasps(self.app_state, self.token, hand=hand, obj=obj)
         self.review_index = 0
         if not self.review_items:
-            self.review_text.content = "No pending grasps."
+            which = " of ".join(x for x in (f"hand {hand}" if hand else "", f"object {obj}" if obj else "") if x)
+            self.review_text.content = f"No pending grasps{' (' + which + ')' if which else ''}."
             return
         self.mode = "review"
         self.show_review()
@@ -594,7 +602,9 @@ class StudioClient:
         self.last_indicator = fc
         on_parts = functional_text((rec.get("meta") or {}).get("functional"))
         self.review_text.content = (
-            f"Grasp **{self.review_index + 1} / {len(self.review_items)}** · #{rec['id']} · {rec['hand']} on "
+            f"Grasp **{self.review_index + 1} / {len(self.review_items)}**"
+            + (f" (of {self.review_total} pending)" if self.review_total > len(self.review_items) else "")
+            + f" · #{rec['id']} · {rec['hand']} on "
             f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec)}"
             + (f" · {on_parts}" if on_parts else "")
         )
@@ -609,9 +619,13 @@ class StudioClient:
         self.review_note.value = ""
         self.notify("Reviewed", f"grasp #{rec['id']} {out['status']}")
         del self.review_items[self.review_index]
+        self.review_total = max(self.review_total - 1, len(self.review_items))
         self.review_record = None
         if not self.review_items:
-            self.review_text.content = "All pending grasps reviewed."
+            self.review_text.content = (
+                "All pending grasps reviewed." if not self.review_total
+                else f"This batch is reviewed; {self.review_total} more pending: load them."
+            )
             if self.live is not None and not self.live.closed:
                 self.attach(self.live)  # back to the live session this tab was watching
             return out

@@ -25,13 +25,9 @@ log = logging.getLogger("ufg.parts")
 Stamp = tuple[int, int]  # (st_mtime_ns, st_size) of an object.toml
 
 
-def parts_key(description: Any) -> tuple:
-    """A comparable summary of an object description's functional parts (name, box centre, half sizes, text)."""
-    parts = getattr(description, "functional_parts", None) or {}
-    return tuple(
-        (name, tuple(map(float, r.center)), tuple(map(float, r.half_extents)), str(r.description))
-        for name, r in sorted(parts.items())
-    )
+def parts_key(description: Any) -> dict[str, dict]:
+    """An object description's functional parts, comparable (``FunctionalRegion.to_dict`` by name)."""
+    return {name: r.to_dict() for name, r in (getattr(description, "functional_parts", None) or {}).items()}
 
 
 def _stamp(path: Path) -> Stamp | None:
@@ -106,8 +102,4 @@ class PartsWatcher:
             refreshed.append(name)
             log.info("object %s: new functional parts %s given to %d live session(s)", name,
                      sorted(fresh.functional_parts), told)
-        if refreshed:
-            from server.viewer.stored import forget_scenes
-
-            forget_scenes()
         return refreshed

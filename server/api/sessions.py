@@ -515,9 +515,11 @@ class SessionRegistry:
 
     def refresh_object_parts(self, description: Any) -> int:
         """An admin edited the functional parts of object ``description.name``: every live session on it labels
-        its contacts with the new parts from its next frame on (the viewer redraws the boxes). Returns how many
-        sessions were told."""
+        its contacts with the new parts from its next frame on (the viewer redraws the boxes), and the viewer's
+        cached review scenes are dropped (the next review builds its scene with them). Returns how many sessions
+        were told."""
         from server.sim.contacts import refresh_parts
+        from server.viewer.stored import forget_scenes
 
         told = 0
         for live in self.list():
@@ -525,6 +527,7 @@ class SessionRegistry:
                 with live.lock:
                     refresh_parts(live.pipeline.scene, description)
                 told += 1
+        forget_scenes()
         return told
 
     def close(self, session_id: int) -> bool:

@@ -64,6 +64,13 @@ def _object_parts(scene: Any) -> dict[str, Any]:
     return dict(getattr(scene.object_description, "functional_parts", None) or {})
 
 
+def _body_poses(live: Any, view: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Copies of the world poses (``xpos``, ``xquat``) of ``view``'s bodies in ``live``'s ``MjData`` (call with
+    ``live.lock`` held: the state of the newest processed frame)."""
+    data = live.pipeline.session.data
+    return data.xpos[view.body_ids].copy(), data.xquat[view.body_ids].copy()
+
+
 def _grasp_line(g: dict[str, Any]) -> str:
     fc = "FC" if g.get("force_closure") else "no FC"
     eps = g.get("epsilon")
@@ -371,8 +378,7 @@ class StudioClient:
             last = live.last_good
             if last is None or self.view is None:
                 return
-            data = live.pipeline.session.data  # holds the state of ``last``: frames are processed under this lock
-            poses = (data.xpos[self.view.body_ids].copy(), data.xquat[self.view.body_ids].copy())
+            poses = _body_poses(live, self.view)  # the state of ``last``: frames are processed under this lock
         with self._lock:
             if self._pending_update is None:  # a frame published since subscribing is newer: keep it
                 self._pending_update, self._pending_poses = last, poses
@@ -431,8 +437,7 @@ class StudioClient:
         poses = None
         if live is not None and view is not None and update.result.ok and view.model is live.pipeline.scene.model:
             with live.lock:
-                data = live.pipeline.session.data
-                poses = (data.xpos[view.body_ids].copy(), data.xquat[view.body_ids].copy())
+                poses = _body_poses(live, view)
         with self._lock:
             self._pending_update = update
             self._pending_poses = poses

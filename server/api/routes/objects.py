@@ -213,13 +213,11 @@ _parts_lock = threading.Lock()  # object.toml is rewritten whole: one edit at a 
 
 def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | None, remove: list[str]) -> dict:
     from server.objects import set_parts
-    from server.viewer.stored import forget_scenes
 
     _load(name)  # 404 for an unknown object
     with _parts_lock:
         desc = set_parts(name, add=add, remove=remove)
     told = request.app.state.sessions.refresh_object_parts(desc)
-    forget_scenes()
     with session_scope(request.app.state.engine) as s:
         detail = {"set": sorted(add or {}), "removed": remove, "live_sessions": told}
         queries.audit(s, actor.id, "object.parts", "object", name, detail)

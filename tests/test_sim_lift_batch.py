@@ -139,3 +139,29 @@ def test_rollout_chunks_follow_the_step_by_step_trajectory_exactly(tabled):
             assert np.array_equal(result.final_object_pose[0], pos), (hand, obj)
             assert np.array_equal(result.final_object_pose[1], quat), (hand, obj)
             assert result.sim_time_s == pytest.approx((n + m) * model.opt.timestep)
+
+
+def test_islands_off_judges_every_grasp_as_the_island_split_does(tabled):
+    """The scene solves one constraint problem per step (MuJoCo's island split off, for speed). On the tabled grasps
+    the lift test of a held grasp (one island: hand and object joined by contacts) is the split solve's bit for bit;
+    of a dropped one (hand and object apart: two islands) it differs in rounding only."""
+    from server.sim.lift import _model_for
+
+    island = int(mujoco.mjtDisableBit.mjDSBL_ISLAND)
+    for hand, obj, scene, held, opened in tabled[:: max(1, len(tabled) // 6)]:
+        model = _model_for(scene, None)
+        assert model.opt.disableflags & island and scene.model.opt.disableflags & island
+        for state in (held, opened):
+            one = lift_test(scene, state, FULL)
+            model.opt.disableflags &= ~island
+            try:
+                split = lift_test(scene, state, FULL)
+            finally:
+                model.opt.disableflags |= island
+            if state is held:
+                assert _same(one, split), (hand, obj)
+                assert np.array_equal(one.final_object_pose[0], split.final_object_pose[0]), (hand, obj)
+            else:
+                assert one.passed == split.passed, (hand, obj)
+                assert one.translation_m == pytest.approx(split.translation_m, rel=1e-9, abs=1e-12), (hand, obj)
+                assert one.rotation_deg == pytest.approx(split.rotation_deg, rel=1e-9, abs=1e-9), (hand, obj)

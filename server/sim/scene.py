@@ -348,6 +348,10 @@ def assemble(
     spec.compiler.degree = False
     spec.option.timestep = float(timestep)
     spec.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    # one constraint problem per step, not one per island: a grasp is a single island (hand and object joined by
+    # their contacts), where MuJoCo's island split finds nothing to split and only costs time (lift tests -4 %, the
+    # per-frame sim p99 -3 to -6 %; a held grasp's trajectory bit for bit the split solve's, apart ones to rounding)
+    spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_ISLAND
     spec.option.gravity = [0.0, 0.0, -9.81]
     if table:
         spec.worldbody.add_geom(

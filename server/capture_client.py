@@ -37,6 +37,7 @@ from typing import Self
 
 import numpy as np
 
+from server.client import FINAL_CLOSES, RETRY_S
 from server.errors import UserError
 
 # MediaPipe's C++ side logs through glog/absl and opencv through its own logger: keep warnings about model signatures
@@ -263,12 +264,6 @@ def live_line(window: CaptureStats, seconds: float, elapsed: float) -> str:
 
 
 # -- the stream, reopened after a drop ---------------------------------------------------------------------------
-FINAL_CLOSES = ("closed_1000", "closed_1001", "closed_4401", "closed_4403", "closed_4404")
-"""Stream errors after which connecting again cannot help (``server/api/stream.py``'s close codes: the session was
-closed, is not live, is someone else's, the token is refused): they end the capture."""
-
-RETRY_S = (1.0, 2.0, 4.0, 8.0, 10.0)
-"""Seconds before each new try after the stream dropped (then every 10 s), as the webcam page does."""
 
 
 class _Link:

@@ -4,7 +4,8 @@
     session = client.create_session("inspire", "bottle_small")
     with client.stream(session["id"]) as stream:
         reply = stream.round_trip(0, keypoints)          # (21, 3) metres -> the server's reply dict
-    stats = replay(client, session["id"], frames, rate=30)
+        stats = replay(stream, frames[1:], rate=30, start_seq=1,
+                       reopen=lambda: client.stream(session["id"]))   # reopened after a network drop
 
 Latency in :class:`ReplayStats` is the client's round trip (send -> reply received, ms); ``server_ms`` is the server's
 own receive -> result time (``latency_ms`` in each reply).
@@ -12,6 +13,7 @@ own receive -> result time (``latency_ms`` in each reply).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import struct
 import time
@@ -218,9 +220,54 @@ class StreamConnection:
         self.close()
 
 
+# -- a dropped stream, reopened ---------------------------------------------------------------------------------
+FINAL_CLOSES = ("closed_1000", "closed_1001", "closed_4401", "closed_4403", "closed_4404")
+"""Stream errors after which connecting again cannot help (``server/api/stream.py``'s close codes: the session was
+closed, is not live, is someone else's, the token is refused). Any other loss (a network drop, 1006; 4409 while the
+server still holds the dropped connection; no reply within the timeout) is worth reopening the stream for."""
+
+RETRY_S = (1.0, 2.0, 4.0, 8.0, 10.0)
+"""Seconds before each new try after the stream dropped (then every 10 s), as the webcam page does."""
+
+
+def reopen_after_loss(
+    exc: StudioError,
+    reopen: Callable[[], StreamConnection],
+    give_up_s: float,
+    log: Callable[[str], None],
+    sleep: Callable[[float], None] = time.sleep,
+) -> StreamConnection:
+    """A new stream after ``exc`` ended the last one: tries ``reopen`` after 1, 2, 4, 8, then every 10 s
+    (:data:`RETRY_S`), saying so through ``log``. Raises ``exc`` at once when it is final (:data:`FINAL_CLOSES`),
+    and the last error once the stream has been down for ``give_up_s`` seconds."""
+    if exc.code in FINAL_CLOSES:
+        raise exc
+    down_since = time.monotonic()
+    attempt, waited = 0, 0.0
+    while True:
+        wait = RETRY_S[min(attempt, len(RETRY_S) - 1)]
+        attempt += 1
+        down = max(time.monotonic() - down_since, waited)
+        if down + wait > give_up_s:
+            raise StudioError(
+                f"the stream has been down for {down:.0f} s, giving up (last error: {exc})", code=exc.code
+            )
+        log(f"stream lost ({exc}): reconnecting in {wait:g} s (attempt {attempt})")
+        sleep(wait)
+        waited += wait
+        try:
+            return reopen()
+        except StudioError as again:
+            if again.code in FINAL_CLOSES:
+                raise
+            exc = again
+
+
 @dataclass
 class ReplayStats:
-    """One replay: frames sent, replies, errors, frames in force closure, round-trip latency percentiles (ms)."""
+    """One replay: frames sent, replies, errors, frames in force closure, round-trip latency percentiles (ms);
+    ``reconnects``: how often a dropped stream was reopened, ``resent``: frames sent again after a reopen (sent
+    before the drop, no reply yet)."""
 
     sent: int = 0
     replies: int = 0
@@ -229,6 +276,8 @@ class ReplayStats:
     max_epsilon: float = 0.0
     dropped: int = 0
     wall_s: float = 0.0
+    reconnects: int = 0
+    resent: int = 0
     latency_ms: list[float] = field(default_factory=list)
     server_ms: list[float] = field(default_factory=list)
 
@@ -248,6 +297,8 @@ class ReplayStats:
             "force_closure_frames": self.force_closure,
             "max_epsilon": self.max_epsilon,
             "dropped": self.dropped,
+            "reconnects": self.reconnects,
+            "resent": self.resent,
             "wall_s": round(self.wall_s, 4),
             "frames_per_s": round(self.rate, 2),
             "latency_ms_p50": self.percentile(50),
@@ -264,17 +315,31 @@ def replay(
     on_reply: Callable[[dict], None] | None = None,
     binary: bool = False,
     start_seq: int = 0,
+    reopen: Callable[[], StreamConnection] | None = None,
+    give_up_s: float = 60.0,
+    log: Callable[[str], None] = lambda line: None,
 ) -> ReplayStats:
     """Stream ``frames`` ((21, 3) metres each). ``rate`` frames/s paces the frames; replies are read as they come
     in between (one thread); ``rate=None`` sends each frame after the previous reply (as fast as the server answers).
-    ``on_reply`` gets every reply or error message."""
+    ``on_reply`` gets every reply or error message.
+
+    With ``reopen`` (a function that opens a new stream to the same session), a stream that drops is reopened
+    (:func:`reopen_after_loss`: backoff, ``log`` says so, :data:`FINAL_CLOSES` and ``give_up_s`` seconds down
+    raise) and the replay goes on from the first frame after the last one answered: a recording is data, so the
+    frames in flight at the drop are sent again (``resent``) and the pacing restarts from there. The streams it
+    opens itself it closes; ``stream`` stays the caller's."""
+    if rate is not None and not rate > 0:
+        raise StudioError(f"--rate must be > 0 frames/s, got {rate}", code="bad_rate")
     frames = [np.asarray(f, dtype=float) for f in frames]
     stats = ReplayStats()
     sent_at: dict[int, float] = {}
-    t0 = time.perf_counter()
+    answered = [start_seq - 1]  # the highest seq with a reply or an error of its own
+    t_start = time.perf_counter()
 
     def account(msg: dict) -> None:
         seq = msg.get("seq")
+        if isinstance(seq, int):
+            answered[0] = max(answered[0], seq)
         if "error" in msg:
             stats.errors += 1
         elif "q" in msg:
@@ -288,23 +353,28 @@ def replay(
         if on_reply is not None:
             on_reply(msg)
 
-    if rate is None:
-        for i, kp in enumerate(frames):
-            seq = start_seq + i
-            sent_at[seq] = time.perf_counter()
-            stream.send(seq, kp, binary=binary)
-            stats.sent += 1
-            while True:
-                msg = stream.recv()
-                account(msg)
-                if msg.get("seq") == seq or (msg.get("seq") is None and "error" in msg):
-                    break
-    else:
-        if not rate > 0:
-            raise StudioError(f"--rate must be > 0 frames/s, got {rate}", code="bad_rate")
+    def send(st: StreamConnection, i: int) -> None:
+        seq = start_seq + i
+        sent_at[seq] = time.perf_counter()
+        st.send(seq, frames[i], binary=binary)
+        stats.sent += 1
+
+    def run(st: StreamConnection, first: int) -> None:
+        """Frames ``first`` on, to the last reply (raises :class:`StudioError` when the stream is lost)."""
+        if rate is None:
+            for i in range(first, len(frames)):
+                seq = start_seq + i
+                send(st, i)
+                while True:
+                    msg = st.recv()
+                    account(msg)
+                    if msg.get("seq") == seq or (msg.get("seq") is None and "error" in msg):
+                        break
+            return
         period = 1.0 / rate
         last_seq = start_seq + len(frames) - 1
-        i = 0
+        t0 = time.perf_counter() - first * period
+        i = first
         # One thread sends on schedule and reads replies in between (waiting in poll() until the next send is
         # due), so a reply is read by the thread that measures it, without a hand-off.
         while True:
@@ -312,21 +382,42 @@ def replay(
             if i < len(frames):
                 due = t0 + i * period
                 if now >= due:
-                    seq = start_seq + i
-                    sent_at[seq] = time.perf_counter()
-                    stream.send(seq, frames[i], binary=binary)
-                    stats.sent += 1
+                    send(st, i)
                     i += 1
                     continue
-                msg = stream.poll(due - now)
+                msg = st.poll(due - now)
                 if msg is None:
                     continue
             else:
-                msg = stream.poll(2.0)
+                msg = st.poll(2.0)
                 if msg is None:
-                    break  # the last frames were dropped as stale: nothing more will come
+                    return  # the last frames were dropped as stale: nothing more will come
             account(msg)
             if i >= len(frames) and msg.get("seq") == last_seq:
+                return
+
+    current, own = stream, None
+    try:
+        while True:
+            first = answered[0] - start_seq + 1
+            try:
+                run(current, max(0, first))
                 break
-    stats.wall_s = time.perf_counter() - t0
+            except StudioError as exc:
+                if reopen is None:
+                    raise
+                if own is not None:
+                    with contextlib.suppress(Exception):
+                        own.close()
+                current = own = None
+                current = own = reopen_after_loss(exc, reopen, give_up_s, log)
+                stats.reconnects += 1
+                resume = answered[0] - start_seq + 1
+                stats.resent += sum(1 for seq in sent_at if seq >= start_seq + resume)
+                sent_at.clear()
+                log(f"stream open again: replaying from frame {resume} of {len(frames)}")
+    finally:
+        if own is not None:
+            own.close()
+    stats.wall_s = time.perf_counter() - t_start
     return stats

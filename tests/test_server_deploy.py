@@ -82,6 +82,45 @@ def test_users_cli_prints_a_working_token(ufg_env, capsys):
     assert main(["users", "disable", "nobody"]) == 2
 
 
+def test_replay_cli_goes_on_after_the_network_drops(tmp_path, capsys):
+    """``ufg replay`` of the real recording; the server resets the stream's connection a second in: the CLI says it
+    lost the stream, reopens it and replays on from the first frame after the last one answered, into the same
+    session, to the end; the summary counts the reopen; exit 0."""
+    import threading
+    import time
+
+    from test_api_support import drop_stream_connections
+
+    recording = require_shared(*RECORDING)
+    with running_studio(tmp_path / "data") as studio:
+        registry = studio.app.state.sessions
+        args = ["replay", str(recording), "--url", studio.url, "--token", studio.tokens["annotator"], "--hand",
+                "inspire", "--object", "bottle_small", "--rate", "120", "--json"]  # fmt: skip
+        result: list[int] = []
+        runner = threading.Thread(target=lambda: result.append(main(args)))
+        runner.start()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not any(s.frames_processed >= 100 for s in registry.list()):
+            time.sleep(0.02)
+        (live,) = registry.list()
+        assert drop_stream_connections(studio.server) == 1
+        runner.join(120)
+        assert result == [0]
+        captured = capsys.readouterr()
+        assert "stream lost (" in captured.err and "reconnecting in 1 s (attempt 1)" in captured.err, (
+            captured.err
+        )
+        assert "stream open again: replaying from frame " in captured.err, captured.err
+        out = captured.out.strip().splitlines()
+        summary = json.loads(out[-1])
+        assert summary["session"] == live.id and summary["reconnects"] == 1 and summary["errors"] == 0
+        assert summary["sent"] == 621 + summary["resent"], summary
+        seqs = [json.loads(line)["seq"] for line in out if line.startswith('{"seq"')]
+        assert seqs == sorted(set(seqs)) and seqs[-1] == 620
+        assert len(seqs) + live.frames_dropped >= 621
+        assert live.closed and len(registry) == 0  # closed at the end as usual
+
+
 def test_serve_refuses_an_unmigrated_external_database(ufg_env, monkeypatch, capsys):
     monkeypatch.setenv("UFG_DATABASE_URL", f"sqlite:///{ufg_env / 'other.sqlite3'}")
     from server.core.config import get_settings

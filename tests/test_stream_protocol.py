@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from test_api_support import recorded_frames, running_studio
 
-from server.client import StreamConnection, StudioClient, StudioError, replay
+from server.client import RETRY_S, StreamConnection, StudioClient, StudioError, reopen_after_loss, replay
 
 
 @pytest.fixture(scope="module")
@@ -246,3 +246,84 @@ def test_replay_client_paced_and_full_speed(studio, frames):
         assert fast.replies == 90 and len(fast.latency_ms) == 90
     client.close_session(session["id"])
     client.close()
+
+
+def test_replay_reopens_a_dropped_stream_and_resumes_after_the_last_answer(studio, frames):
+    """The network drops mid-replay (the server resets the stream's TCP connection): ``replay`` with ``reopen`` says
+    so, reopens after a second and goes on from the first frame after the last one answered, into the same session;
+    every frame is answered (or dropped as stale by the server) and the pacing goes on after the gap."""
+    from test_api_support import drop_stream_connections
+
+    client = StudioClient(studio.url, studio.tokens["annotator"])
+    session = client.create_session("inspire", "bottle_small")
+    live = studio.app.state.sessions.get(session["id"])
+    seqs: list[int] = []
+    lines: list[str] = []
+
+    def on_reply(msg: dict) -> None:
+        if "q" in msg:
+            seqs.append(msg["seq"])
+            if len(seqs) == 30:
+                assert drop_stream_connections(studio.server) == 1
+
+    with client.stream(session["id"]) as st:
+        stats = replay(st, frames[:90], rate=60, on_reply=on_reply, reopen=lambda: client.stream(session["id"]),
+                       log=lines.append)  # fmt: skip
+    assert stats.reconnects == 1 and stats.errors == 0, lines
+    assert lines[0].startswith("stream lost (") and lines[0].endswith("reconnecting in 1 s (attempt 1)"), (
+        lines
+    )
+    assert lines[1].startswith("stream open again: replaying from frame "), lines
+    resumed = int(lines[1].split("frame ")[1].split()[0])
+    assert 30 <= resumed < 90 and seqs[29] < resumed and max(seqs) == 89
+    # answered in order, none twice, none skipped (but the stale ones the server dropped)
+    assert seqs == sorted(set(seqs)) and len(seqs) + live.frames_dropped >= 90
+    assert stats.sent == 90 + stats.resent and stats.wall_s >= RETRY_S[0] + 89 / 60 * 0.9
+    client.close_session(session["id"])
+    client.close()
+
+
+def test_replay_stops_when_the_session_is_closed_under_it(studio, frames):
+    """A close that reopening cannot mend (the session was closed: 1001) ends the replay at once, no retries."""
+    client = StudioClient(studio.url, studio.tokens["annotator"])
+    session = client.create_session("inspire", "bottle_small")
+    lines: list[str] = []
+
+    def on_reply(msg: dict) -> None:
+        if msg.get("seq") == 10:
+            client.close_session(session["id"])
+
+    with client.stream(session["id"]) as st, pytest.raises(StudioError) as info:
+        replay(st, frames[:90], rate=60, on_reply=on_reply, reopen=lambda: client.stream(session["id"]),
+               log=lines.append)  # fmt: skip
+    assert info.value.code == "closed_1001" and lines == []
+    client.close()
+
+
+def test_reopen_gives_up_after_the_time_allowed():
+    """Every try fails (the studio unreachable): 1, 2, 4, 8, 10, 10 ... s between tries, then the last error, saying
+    how long the stream was down; a final error from a try (the token refused) ends it at once."""
+    waits: list[float] = []
+    lines: list[str] = []
+
+    def unreachable():
+        raise StudioError("cannot open the stream: refused", code="unreachable")
+
+    lost = StudioError("stream lost: reset", code="closed_None")
+    with pytest.raises(StudioError) as info:
+        reopen_after_loss(lost, unreachable, give_up_s=40, log=lines.append, sleep=waits.append)
+    assert waits == [1.0, 2.0, 4.0, 8.0, 10.0, 10.0] and len(lines) == 6
+    assert info.value.code == "unreachable" and "down for 35 s, giving up" in str(info.value)
+    assert "refused" in str(info.value) and lines[-1].endswith("reconnecting in 10 s (attempt 6)")
+
+    def refused():
+        raise StudioError("stream closed by the server (4401: bad token)", code="closed_4401")
+
+    with pytest.raises(StudioError) as info:
+        reopen_after_loss(lost, refused, give_up_s=40, log=lines.append, sleep=waits.append)
+    assert info.value.code == "closed_4401" and waits[-1] == 1.0 and len(waits) == 7
+    with pytest.raises(StudioError) as info:  # a final loss is not retried at all
+        reopen_after_loss(
+            StudioError("closed", code="closed_1001"), unreachable, 40, lines.append, waits.append
+        )
+    assert info.value.code == "closed_1001" and len(waits) == 7

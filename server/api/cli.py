@@ -350,11 +350,12 @@ def _finish(args: argparse.Namespace, client, session: dict, stats) -> None:
     if args.json:
         print(json.dumps(summary))
     else:
+        reopened = f"; stream reopened {stats.reconnects} time(s), {stats.resent} frame(s) sent again"
         print(
             f"session {session['id']}: {stats.replies} replies / {stats.sent} frames, {stats.errors} errors, "
             f"{stats.dropped} dropped, force closure in {stats.force_closure} frames (max eps "
             f"{stats.max_epsilon:.4f}); round trip p50 {stats.percentile(50):.2f} ms, p99 "
-            f"{stats.percentile(99):.2f} ms; {stats.rate:.1f} frames/s"
+            f"{stats.percentile(99):.2f} ms; {stats.rate:.1f} frames/s{reopened if stats.reconnects else ''}"
         )
     if args.keep:
         print(f"session {session['id']} left open: capture with POST /api/sessions/{session['id']}/captures")
@@ -380,13 +381,19 @@ def cmd_replay(args: argparse.Namespace) -> int:
             f"{f'{rate:g} frames/s' if rate else 'full speed'}"
         )
         frame = args.frame or recording.frame
-        with client.stream(session["id"], frame=frame, handedness=recording.handedness) as stream:
+
+        def open_stream():
+            return client.stream(session["id"], frame=frame, handedness=recording.handedness)
+
+        with open_stream() as stream:
             stats = replay(
                 stream,
                 frames,
                 rate=rate,
                 on_reply=_printer(args, max(1, int(rate or 30))),
                 binary=args.binary,
+                reopen=open_stream,
+                log=lambda line: print(line, file=sys.stderr, flush=True),
             )
         _finish(args, client, session, stats)
     finally:

@@ -80,6 +80,10 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
                 time.sleep(0.5)
             assert "done" in page.locator("#exports tbody").inner_text()
             assert page.locator("#exports button.download").count() >= 1
+            # the reloads kept both forms' choices (this browser's localStorage)
+            kept = {k: page.input_value(f"#{k}") for k in ("new-hand", "new-object", "export-hand", "export-status")}
+            assert kept == {"new-hand": "inspire_left", "new-object": "bottle_small", "export-hand": "inspire",
+                            "export-status": "pending"}, kept  # fmt: skip
             # filters: the lists offer every object's categories and part names ("any" first); a part no grasp
             # touches is refused with its name (the form sent it), a category alone is exported (its params say so)
             offered = page.locator("#export-part option").all_inner_texts()
@@ -88,8 +92,6 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert "mug" in page.locator("#export-category option").all_inner_texts()
             untouched = "handle"  # the scripted power grasp holds the mug's body
             assert untouched not in grasp["contact_parts"], grasp["contact_parts"]
-            page.select_option("#export-hand", "inspire")  # the reloads above reset the form
-            page.select_option("#export-status", "pending")
             page.select_option("#export-category", "drill")  # the part list follows the category
             drill_parts = page.locator("#export-part option").all_inner_texts()
             assert "trigger" in drill_parts and "button" not in drill_parts, drill_parts
@@ -100,6 +102,10 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             page.click("button.export[data-format='jsonl']")
             page.locator("#export-result").filter(has_text=f"'{untouched}'").wait_for(timeout=15_000)
             assert "export #" not in page.locator("#export-result").inner_text()
+            page.reload()  # the category and the part it offers come back
+            page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            assert page.input_value("#export-category") == "mug" and page.input_value("#export-part") == untouched
+            assert "trigger" not in page.locator("#export-part option").all_inner_texts()
             page.select_option("#export-part", "")
             page.click("button.export[data-format='jsonl']")
             page.locator("#export-result").filter(has_text="export #").wait_for(timeout=15_000)

@@ -31,6 +31,23 @@ const ufg = {
 
   contacts(n) { return n === 1 ? "1 contact" : `${n} contacts`; },
 
+  // A form's choices kept in this browser (localStorage under `key`, a {select id: value} object): each select in
+  // `ids` gets its saved value back if it still offers it, and saves every change the user makes. Call it once
+  // the selects hold their options.
+  rememberChoices(key, ids) {
+    const read = () => { try { return JSON.parse(localStorage.getItem(key) || "{}") || {}; } catch (e) { return {}; } };
+    const saved = read();
+    for (const id of ids) {
+      const select = this.el(id);
+      if (id in saved && [...select.options].some(o => o.value === saved[id])) select.value = saved[id];
+      select.addEventListener("change", () => {
+        const now = read();
+        now[id] = select.value;
+        localStorage.setItem(key, JSON.stringify(now));
+      });
+    }
+  },
+
   // The 3-D viewer's URL from GET /api/health: this page's own host name at the viewer's port (what works on this
   // machine, across a LAN and from a docker host alike), or the configured UFG_VIEWER_PUBLIC_URL as it is.
   viewerUrl(health) {

@@ -3,6 +3,7 @@
 
 const STATUSES = ["pending", "accepted", "rejected", "imported"];
 const dash = { hands: [], objects: [], me: null };
+const CHOICES_KEY = "ufg_dashboard_choices";
 
 async function total(query) {
   const data = await ufg.api("/api/grasps?limit=1" + (query ? "&" + query : ""));
@@ -29,8 +30,12 @@ async function loadCatalogue() {
   options(ufg.el("new-hand"), handChoices);
   options(ufg.el("export-hand"), dash.hands);
   options(ufg.el("export-category"), [...new Set(dash.objects.map(o => o.category))].sort(), "any");
-  exportParts();
   options(ufg.el("new-object"), dash.objects.map(o => o.name));
+  // the last choices of both forms come back after a reload (the Part list once it follows the category)
+  ufg.rememberChoices(CHOICES_KEY, ["new-hand", "new-object", "new-calibration", "export-hand", "export-status",
+    "export-category"]);
+  exportParts();
+  ufg.rememberChoices(CHOICES_KEY, ["export-part"]);
 }
 
 // The Part list offers the functional parts of the objects of the chosen category (of every object for "any").

@@ -407,9 +407,9 @@ def replay(
                 if reopen is None:
                     raise
                 if own is not None:
-                    with contextlib.suppress(Exception):
+                    with contextlib.suppress(Exception):  # already broken
                         own.close()
-                current = own = None
+                    own = None
                 current = own = reopen_after_loss(exc, reopen, give_up_s, log)
                 stats.reconnects += 1
                 resume = answered[0] - start_seq + 1

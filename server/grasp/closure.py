@@ -190,15 +190,19 @@ def plain_hull_closure(wrenches: object) -> ClosureResult:
     degenerate = _degenerate(W, scale)
     if degenerate is not None:
         return degenerate
-    try:
-        hull = ConvexHull(W)
-    except QhullError:
-        # Full rank (checked above) yet qhull failed: near-duplicate points make "dupridge" topology errors;
-        # Q12 lets qhull merge across them (exact facets, no joggling). Still failing: flat within its precision.
+    hull = None
+    # Full rank (checked above) yet qhull may fail: near-duplicate points make "dupridge" topology errors; Q12 lets
+    # qhull merge across them, Q14 also merges the pinched vertices of such a ridge (exact facets, no joggling: a
+    # real replay's 11 contacts, 66 wrenches, fail with Q12 alone and give ours and the LP's answer with Q14).
+    # Still failing: flat within its precision.
+    for options in (None, "Qt Q12", "Qt Q12 Q14"):
         try:
-            hull = ConvexHull(W, qhull_options="Qt Q12")
+            hull = ConvexHull(W, qhull_options=options)
+            break
         except QhullError:
-            return ClosureResult(False, 0.0, np.linalg.svd(W, full_matrices=False)[2][-1], "qhull_flat")
+            continue
+    if hull is None:
+        return ClosureResult(False, 0.0, np.linalg.svd(W, full_matrices=False)[2][-1], "qhull_flat")
     offsets = -hull.equations[:, 6]
     nearest = int(np.argmin(offsets))
     eps = float(offsets[nearest])

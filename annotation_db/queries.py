@@ -1132,6 +1132,39 @@ def list_grasps(
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
 
 
+def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[str, Any]:
+    """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
+    ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
+    "by_annotator": {name: {status: n}}}``. Every status is a key of ``by_status`` and of each annotator's counts
+    (zeros included); hands and categories without grasps are left out; grasps without an annotator (imported from
+    another dataset) count everywhere but in ``by_annotator``."""
+    query = (
+        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, sa.func.count(Grasp.id)])
+        .outerjoin(User, User.id == Grasp.annotator_id)
+        .group_by(Grasp.status, Hand.name, Category.name, User.name)
+    )
+    if annotator_id is not None:
+        query = query.where(Grasp.annotator_id == annotator_id)
+    by_status = dict.fromkeys(GRASP_STATUSES, 0)
+    by_hand: dict[str, int] = {}
+    by_category: dict[str, int] = {}
+    by_annotator: dict[str, dict[str, int]] = {}
+    for status, hand, category, annotator, n in session.execute(query):
+        n = int(n)
+        by_status[status] += n
+        by_hand[hand] = by_hand.get(hand, 0) + n
+        by_category[category] = by_category.get(category, 0) + n
+        if annotator is not None:
+            by_annotator.setdefault(annotator, dict.fromkeys(GRASP_STATUSES, 0))[status] += n
+    return {
+        "total": sum(by_status.values()),
+        "by_status": by_status,
+        "by_hand": dict(sorted(by_hand.items())),
+        "by_category": dict(sorted(by_category.items())),
+        "by_annotator": dict(sorted(by_annotator.items())),
+    }
+
+
 def stored_contact_parts(parts: list[Any] | None, k: int) -> list[str]:
     """A stored row's contact part names, one per contact: ``""`` each for a row written before parts were stored
     (``[]``, migration 0004)."""

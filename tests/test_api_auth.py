@@ -163,6 +163,7 @@ ROUTES = [
         {"annotator": {200}, "reviewer": {403}, "admin": {200}},
     ),
     Route("grasps.list", "GET", lambda c: "/api/grasps", "annotator"),
+    Route("grasps.stats", "GET", lambda c: "/api/grasps/stats", "annotator"),
     Route("grasps.get", "GET", lambda c: f"/api/grasps/{c['grasp']}", "annotator"),
     Route(
         "grasps.accept",

@@ -111,6 +111,15 @@ def test_grasp_filters_and_paging(studio, frames):
     with studio.http("annotator") as c:  # annotators only see their own
         mine = c.get("/api/grasps", params={"limit": 1000}).json()["items"]
         assert mine and all(g["annotator"] == "annotator" for g in mine)
+        own = c.get("/api/grasps/stats").json()  # their counts too
+        assert own["total"] == len(mine) and list(own["by_annotator"]) == ["annotator"]
+    with studio.http("reviewer") as c:  # the dashboard's counts: everyone's, as the lists count them
+        stats = c.get("/api/grasps/stats").json()
+        assert stats["total"] == c.get("/api/grasps").json()["total"]
+        assert stats["by_annotator"]["annotator2"]["pending"] == c.get(
+            "/api/grasps", params={"annotator": "annotator2", "status": "pending"}
+        ).json()["total"] >= 3
+        assert stats["by_category"]["mug"] == by_cat["total"] and "shadow" not in stats["by_hand"]
 
 
 def test_a_capture_records_which_fingers_touch_which_functional_part(studio, frames):

@@ -45,6 +45,9 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert _count(page, "by-status", "accepted") == 0
             assert _count(page, "by-hand", "inspire") == 1
             assert _count(page, "by-category", "mug") == 1
+            assert _count(page, "by-hand", "shadow") == 0  # a hand without grasps is listed with its zero
+            ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
+            assert ann_row == ["ann", "1", "0", "0", "—"], ann_row
             # the viewer on this page's own host name, at the port health reports (so a docker or LAN host works)
             viewer_port = studio.state.viewer.port
             assert page.locator("#viewer-link").get_attribute("href") == f"http://127.0.0.1:{viewer_port}"
@@ -150,6 +153,13 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             page.reload()
             page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
             assert "The last attempt FAILED" in line.inner_text() and line.get_attribute("class") == "error"
+            # a review moves the annotator's grasp from pending to accepted: 100 % of the reviewed ones accepted
+            actions.review(studio.state, studio.admin_token, grasp["id"], "accept", grasp["version"])
+            page.reload()
+            page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+            ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
+            assert ann_row == ["ann", "0", "1", "0", "100 %"], ann_row
+            assert _count(page, "by-status", "accepted") == 1
             assert not errors, errors
         finally:
             browser.close()

@@ -76,3 +76,32 @@ def test_a_review_shows_in_grasps_the_same_transaction_already_loaded(db_engine)
         )
         q.reject_own_grasp(s, own.id, q.get_user(s, "ann"), own.version, note="take back")
         assert (own.status, own.version) == ("rejected", 2)
+
+
+def test_grasp_counts_agree_with_the_filtered_lists(db_engine):
+    """``grasp_counts`` (one grouped query, the dashboard's) against ``list_grasps``' totals for every status, hand,
+    category and annotator, on grasps of two annotators and none (imported); and for one annotator alone."""
+    rng = np.random.default_rng(5)
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 2, "bottle": 1})
+        other, _ = q.create_user(s, "ann2", "annotator")
+        for status, who, n in (("pending", lib.annotator, 3), ("accepted", lib.annotator, 2),
+                               ("rejected", other, 2), ("pending", other, 1), ("imported", None, 2)):  # fmt: skip
+            for rec in synthetic_records(rng, lib, n, status=status):
+                q.add_grasp(s, rec, annotator=who)
+    with session_scope(db_engine, readonly=True) as s:
+        counts = q.grasp_counts(s)
+        assert counts["total"] == q.list_grasps(s, limit=1).total == 10
+        for status in ("pending", "accepted", "rejected", "imported"):
+            assert counts["by_status"][status] == q.list_grasps(s, status=status, limit=1).total
+        assert counts["by_hand"] == {lib.hand: 10}
+        assert set(counts["by_category"]) == {"mug", "bottle"}
+        for cat, n in counts["by_category"].items():
+            assert n == q.list_grasps(s, category=cat, limit=1).total
+        assert counts["by_annotator"] == {
+            "ann": {"pending": 3, "accepted": 2, "rejected": 0, "imported": 0},
+            "ann2": {"pending": 1, "accepted": 0, "rejected": 2, "imported": 0},
+        }  # the imported grasps have no annotator
+        own = q.grasp_counts(s, annotator_id=other.id)
+        assert own["total"] == 3 and list(own["by_annotator"]) == ["ann2"]
+        assert own["by_status"] == {"pending": 1, "accepted": 0, "rejected": 2, "imported": 0}

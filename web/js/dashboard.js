@@ -5,11 +5,6 @@ const STATUSES = ["pending", "accepted", "rejected", "imported"];
 const dash = { hands: [], objects: [], me: null };
 const CHOICES_KEY = "ufg_dashboard_choices";
 
-async function total(query) {
-  const data = await ufg.api("/api/grasps?limit=1" + (query ? "&" + query : ""));
-  return data.total;
-}
-
 function fillCounts(tableId, rows) {
   const body = ufg.el(tableId).querySelector("tbody");
   body.innerHTML = rows.map(([name, n]) =>
@@ -47,11 +42,25 @@ function exportParts() {
   if ([...select.options].some(o => o.value === was)) select.value = was;
 }
 
+// Every count from one request (GET /api/grasps/stats: one grouped query); the known hands and categories are
+// listed with their zeros, and any other name the grasps carry (a hand removed since) too.
 async function loadCounts() {
-  fillCounts("by-status", await Promise.all(STATUSES.map(async s => [s, await total("status=" + s)])));
-  fillCounts("by-hand", await Promise.all(dash.hands.map(async h => [h, await total("hand=" + encodeURIComponent(h))])));
-  const cats = [...new Set(dash.objects.map(o => o.category))].sort();
-  fillCounts("by-category", await Promise.all(cats.map(async c => [c, await total("category=" + encodeURIComponent(c))])));
+  const stats = await ufg.api("/api/grasps/stats");
+  const named = (known, counts) => [...new Set([...known, ...Object.keys(counts)])].sort().map(k => [k, counts[k] || 0]);
+  fillCounts("by-status", STATUSES.map(s => [s, stats.by_status[s] || 0]));
+  fillCounts("by-hand", named(dash.hands, stats.by_hand));
+  fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
+  fillAnnotators(stats.by_annotator);
+}
+
+function fillAnnotators(byAnnotator) {
+  const body = ufg.el("by-annotator").querySelector("tbody");
+  body.innerHTML = Object.entries(byAnnotator).map(([name, n]) => {
+    const reviewed = n.accepted + n.rejected;
+    const share = reviewed ? `${Math.round(100 * n.accepted / reviewed)} %` : "—";
+    return `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n.pending}</td>
+      <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td></tr>`;
+  }).join("") || `<tr><td colspan="5" class="muted">no grasp captured yet</td></tr>`;
 }
 
 async function loadSessions() {

@@ -1,4 +1,4 @@
-"""Grasps: list (filters + paging), get, accept / reject with a note and the row version (stale -> 409)."""
+"""Grasps: list (filters + paging), counts, get, accept / reject with a note and the row version (stale -> 409)."""
 
 from __future__ import annotations
 
@@ -62,6 +62,14 @@ def list_grasps(
             "limit": page.limit,
             "next_offset": page.next_offset,
         }
+
+
+@router.get("/api/grasps/stats")
+def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """Grasp counts by status, hand, category and annotator (one grouped query: what the dashboard shows).
+    Annotators count their own grasps only; reviewers and admins everyone's."""
+    with session_scope(request.app.state.engine, readonly=True) as s:
+        return queries.grasp_counts(s, annotator_id=None if user.at_least("reviewer") else user.id)
 
 
 @router.get("/api/grasps/{grasp_id}")

@@ -92,6 +92,9 @@ def test_grasp_filters_and_paging(studio, frames):
     sid = studio.new_session("annotator2", obj="mug_small")
     studio.feed(sid, frames[:30])
     ids = [studio.capture(sid, "annotator2")["id"] for _ in range(3)]
+    own = studio.new_session("annotator")  # a grasp of the other annotator too (the test may run alone)
+    studio.feed(own, frames[:30])
+    studio.capture(own, "annotator")
     with studio.http("reviewer") as c:
         page = c.get("/api/grasps", params={"annotator": "annotator2", "limit": 2}).json()
         assert page["total"] == 3 and [g["id"] for g in page["items"]] == ids[::-1][:2]

@@ -103,6 +103,16 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
                     return n; }"""
             )
 
+            # capture from this page: the button, then key C (a pending grasp of this annotator each, with its
+            # lift test, said on the page as the viewer says it)
+            page.click("#capture")
+            result = page.locator("#capture-result")
+            result.filter(has_text="captured grasp #").wait_for(timeout=60_000)
+            first_capture = result.inner_text()
+            page.keyboard.press("c")
+            page.wait_for_function("() => window.ufgCapture.captures.length === 2", timeout=60_000)
+            captured_ids = page.evaluate("() => window.ufgCapture.captures")
+
             # the network drops (the stream's TCP connection reset: the page sees 1006): the page says so,
             # reconnects by itself and streams on into the same session
             assert drop_stream_connections(studio.server) == 1
@@ -125,9 +135,24 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
             assert page.evaluate("() => window.ufgCapture.reconnects") == reconnects
             final = page.locator("#connection-status").inner_text()
             assert "the session was closed" in final and "reconnecting" not in final, final
+            page.keyboard.press("c")  # nothing live to capture from: said, nothing stored
+            page.locator("#capture-result.error").wait_for(timeout=15_000)
+            refused = page.locator("#capture-result").inner_text()
         finally:
             browser.close()
             unsubscribe()
+
+    # the page's captures are the session's pending grasps, of this annotator, with their lift tests
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import get_grasp
+
+    with session_scope(studio.state.engine, readonly=True) as s:
+        stored = [get_grasp(s, gid) for gid in captured_ids]
+        rows = [(g.status, g.session_id, g.annotator.name, g.lift_passed is not None) for g in stored]
+    assert rows == [("pending", live.id, "ana", True)] * 2, rows
+    assert first_capture.startswith(f"captured grasp #{captured_ids[0]} (pending) · "), first_capture
+    assert " · lift test PASSED" in first_capture or " · lift test FAILED" in first_capture, first_capture
+    assert refused.startswith("capture failed: 40"), refused
 
     # MediaPipe ran in the page, detected the hand, and sent world landmarks
     assert state["detections"] >= FRAMES_WANTED and state["framesSent"] >= FRAMES_WANTED, state

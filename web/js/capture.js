@@ -8,7 +8,7 @@ const BONES = [[0,1],[1,2],[2,3],[3,4],[0,5],[5,6],[6,7],[7,8],[5,9],[9,10],[10,
 // State a test (or a curious user in the console) can read.
 const cap = window.ufgCapture = {
   detections: 0, framesProcessed: 0, framesSent: 0, replies: 0, errors: [], lastReply: null, hello: null,
-  firstFrameMs: null, streaming: false, reconnects: 0, closed: null,
+  firstFrameMs: null, streaming: false, reconnects: 0, closed: null, captures: [],
 };
 let hands = null, ws = null, running = false, seq = 0, busy = false, t0 = 0, retryTimer = null, attempt = 0;
 const latencies = [];
@@ -19,6 +19,36 @@ function setStatus(id, text, ok) {
   if (dot) dot.className = "status-dot" + (ok === true ? " on" : ok === false ? " off" : "");
 }
 
+// The lift test's verdict as the viewer words it (server/viewer/studio.py _lift_text).
+function liftText(g) {
+  if (g.lift_passed === null || g.lift_passed === undefined) return "lift test: not run";
+  const detail = [];
+  if (g.lift_translation_m != null) detail.push(`slip ${(1000 * g.lift_translation_m).toFixed(1)} mm`);
+  if (g.lift_rotation_deg != null) detail.push(`rotation ${Number(g.lift_rotation_deg).toFixed(1)}°`);
+  return `lift test ${g.lift_passed ? "PASSED" : "FAILED"}` + (detail.length ? ` (${detail.join(", ")})` : "");
+}
+
+// Capture from this page (button or key C): the session's current grasp becomes a pending grasp with its lift test,
+// as the viewer's Capture does, so the annotator need not switch windows with a hand in front of the camera.
+async function captureGrasp() {
+  const sessionId = ufg.el("session").value;
+  const out = ufg.el("capture-result"), button = ufg.el("capture");
+  if (!sessionId) { out.className = "error"; out.textContent = "no live session to capture from"; return; }
+  if (button.dataset.busy) return;
+  button.dataset.busy = "1"; button.disabled = true;
+  out.className = "muted"; out.textContent = "capturing… running the lift test";
+  try {
+    const g = await ufg.api(`/api/sessions/${sessionId}/captures`, { method: "POST", body: {} });
+    cap.captures.push(g.id);
+    const fc = ufg.indicatorText(g.force_closure, g.epsilon, (g.contact_bodies || []).length);
+    out.className = ""; out.textContent = `captured grasp #${g.id} (pending) · ${fc} · ${liftText(g)}`;
+  } catch (e) {
+    out.className = "error"; out.textContent = "capture failed: " + e.message;
+  } finally {
+    delete button.dataset.busy; button.disabled = !ufg.el("session").value;
+  }
+}
+
 async function loadSessions() {
   const select = ufg.el("session");
   const wanted = new URLSearchParams(location.search).get("session");
@@ -27,6 +57,7 @@ async function loadSessions() {
   select.innerHTML = items.map(s => `<option value="${s.id}" data-handedness="${s.handedness}">#${s.id} ${ufg.escape(s.hand)} + ${ufg.escape(s.object)}</option>`).join("")
     || `<option value="">no live session: start one on the dashboard</option>`;
   if (wanted) select.value = wanted;
+  ufg.el("capture").disabled = !select.value;
   const opt = select.selectedOptions[0];
   if (opt && opt.dataset.handedness) ufg.el("handedness").value = opt.dataset.handedness;
 }
@@ -212,7 +243,13 @@ function stop() {
 
 ufg.el("start").onclick = start;
 ufg.el("stop").onclick = stop;
+ufg.el("capture").onclick = captureGrasp;
+document.addEventListener("keydown", ev => {
+  const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName);
+  if ((ev.key === "c" || ev.key === "C") && !typing && !ev.ctrlKey && !ev.metaKey && !ev.altKey) captureGrasp();
+});
 ufg.el("session").onchange = () => {
+  ufg.el("capture").disabled = !ufg.el("session").value;
   const opt = ufg.el("session").selectedOptions[0];
   if (opt && opt.dataset.handedness) ufg.el("handedness").value = opt.dataset.handedness;
 };

@@ -3,6 +3,7 @@ starting a session from the form and an export job from the buttons (admin), the
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -55,6 +56,7 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert page.locator("#backup-status").inner_text().startswith("Backups: off. Set UFG_BACKUP_DIR")
             row = page.locator("#sessions tbody tr").filter(has_text="mug_small")
             assert row.count() == 1 and "ann" in row.inner_text()
+            assert re.fullmatch(r"idle \d+ s", row.locator("td").nth(6).inner_text()), row.inner_text()
             assert page.locator("#recent tbody tr").first.inner_text().startswith(str(grasp["id"]))
 
             # start a session from the form: a live session of the admin, with a link to the webcam page

@@ -29,6 +29,7 @@ from server.api import errors
 from server.api.backup_schedule import schedule_from_settings
 from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.parts_watch import PartsWatcher
+from server.api.session_reaper import SessionReaper
 from server.api.sessions import SessionRegistry
 from server.api.signin_codes import SignInCodes
 from server.core.config import Settings, get_settings
@@ -95,6 +96,9 @@ def create_app(
         await run_in_threadpool(warm_up)
         app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
         app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
+        app.state.session_reaper = SessionReaper(
+            app.state.sessions, app.state.engine, settings.session_idle_min * 60.0
+        ).start()
         app.state.export_threads = {}
         app.state.signin_codes = SignInCodes()
         app.state.backups = schedule_from_settings(app.state.engine, settings)
@@ -110,6 +114,7 @@ def create_app(
             if app.state.backups is not None:
                 app.state.backups.stop()
             app.state.parts_watch.stop()
+            app.state.session_reaper.stop()
             app.state.sessions.close_all()
             stop: Any = getattr(app.state.viewer, "stop", None)
             if callable(stop):

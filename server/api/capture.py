@@ -30,6 +30,7 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
     from server.sim.capture import record_from_state
     from server.sim.contacts import functional_contacts
 
+    live.touch()
     with live.lock:
         last = live.last_good
         if last is None:

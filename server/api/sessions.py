@@ -135,6 +135,7 @@ class SessionInfo:
     frames_dropped: int
     streaming: bool
     created_at: float
+    idle_s: float = 0.0
 
 
 class LiveSession:
@@ -180,6 +181,7 @@ class LiveSession:
         self._scheduled = False  # queued in the pool or being processed (never by two workers at once)
         self._busy_thread: threading.Thread | None = None  # the pool worker processing a frame now
         self._last_arrival = -math.inf  # received time of the last submitted frame (perf_counter s)
+        self._active_at = time.monotonic()  # the last frame, capture, or stream opened or closed (see idle_s)
         self._last_cost_s = 0.0  # how long the last frame took to process
         self._pool = pool if pool is not None else shared_pool()
 
@@ -253,6 +255,7 @@ class LiveSession:
         with self.lock:
             result = self.pipeline.process(frame.keypoints, index=frame.seq, handedness=frame.handedness)
             self.frames_processed += 1
+            self._active_at = time.monotonic()
             update = FrameUpdate(
                 self.id, frame, result, (time.perf_counter() - frame.received) * 1e3, self.frames_dropped
             )
@@ -304,6 +307,7 @@ class LiveSession:
             if self._stream_owner is None:
                 self._pool.stream_opened()
             self._stream_owner = token
+            self._active_at = time.monotonic()
             return True
 
     def release_stream(self, token: object) -> None:
@@ -311,6 +315,28 @@ class LiveSession:
             if self._stream_owner is token:
                 self._stream_owner = None
                 self._pool.stream_closed()
+                self._active_at = time.monotonic()
+
+    # -- idle sessions ------------------------------------------------------------------------------------------
+    def touch(self) -> None:
+        """Count now as use of the session (a capture does; frames and streams count by themselves)."""
+        self._active_at = time.monotonic()
+
+    @property
+    def idle_s(self) -> float:
+        """Seconds since the last frame, capture, or stream opened or closed; 0 while a stream is open."""
+        return 0.0 if self._stream_owner is not None else max(0.0, time.monotonic() - self._active_at)
+
+    def expire(self, idle_s: float) -> bool:
+        """Mark the session closed if it has been idle (:attr:`idle_s`) for ``idle_s`` seconds or more (True);
+        checked and marked under the stream lock, so a stream opening at that moment either keeps it alive or is
+        refused. :meth:`SessionRegistry.close_idle` then closes it as any other."""
+        with self._cv:
+            if self._closed or self._stream_owner is not None or time.monotonic() - self._active_at < idle_s:
+                return False
+            self._closed = True
+            self._mailbox = None
+            return True
 
     @property
     def alone(self) -> bool:
@@ -352,6 +378,7 @@ class LiveSession:
             frames_dropped=self.frames_dropped,
             streaming=self.streaming,
             created_at=self.created_at,
+            idle_s=self.idle_s,
         )
 
 
@@ -555,6 +582,14 @@ class SessionRegistry:
     def on_close(self, callback: Callable[[LiveSession], None]) -> None:
         with self._lock:
             self._close_hooks.append(callback)
+
+    def close_idle(self, idle_s: float) -> list[LiveSession]:
+        """Close every live session idle for ``idle_s`` seconds or more (:meth:`LiveSession.expire`: no stream open,
+        no frame or capture meanwhile), as :meth:`close` does (the close hooks run); returns them."""
+        expired = [live for live in self.list() if live.expire(idle_s)]
+        for live in expired:
+            self.close(live.id)
+        return expired
 
     def close_all(self) -> None:
         for live in self.list():

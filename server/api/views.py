@@ -123,6 +123,7 @@ def live_session_view(live: Any, row: Any | None = None) -> dict[str, Any]:
         "handedness": info.handedness,
         "live": not live.closed,
         "streaming": info.streaming,
+        "idle_s": round(info.idle_s, 1),
         "frames_processed": info.frames_processed,
         "frames_dropped": info.frames_dropped,
         "stream_url": f"/api/sessions/{info.id}/stream",

@@ -36,6 +36,9 @@ class Settings(BaseSettings):
     # seconds between checks of the object.toml of the imported objects live sessions use: a `ufg objects part`
     # edit (another process) reaches those sessions within this time (server/api/parts_watch.py; 0 = off)
     parts_watch_s: float = Field(2.0, ge=0.0)
+    # minutes a live session may go without a stream, a frame or a capture before the server closes it (a tab closed
+    # without Stop would otherwise hold its MuJoCo scene and a place of max_sessions for good; 0 = never)
+    session_idle_min: float = Field(120.0, ge=0.0)
     # the URLs browsers reach the studio at, when they are not http://<host>:<port> (a reverse proxy, TLS, docker):
     # the viewer's link to the webcam page and the pages' link to the viewer use them
     public_url: str | None = None

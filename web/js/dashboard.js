@@ -63,15 +63,22 @@ function fillAnnotators(byAnnotator) {
   }).join("") || `<tr><td colspan="5" class="muted">no grasp captured yet</td></tr>`;
 }
 
+function activity(s) {
+  if (s.streaming) return "streaming";
+  const idle = s.idle_s || 0;
+  return idle < 60 ? `idle ${Math.round(idle)} s` : idle < 3600 ? `idle ${Math.round(idle / 60)} min`
+    : `idle ${(idle / 3600).toFixed(1)} h`;
+}
+
 async function loadSessions() {
   const data = await ufg.api("/api/sessions");
   const body = ufg.el("sessions").querySelector("tbody");
   body.innerHTML = data.items.map(s => {
     const lf = s.last_frame ? ufg.indicatorText(s.last_frame.force_closure, s.last_frame.epsilon, s.last_frame.n_contacts) : "—";
     return `<tr><td>${s.id}</td><td>${ufg.escape(s.owner)}</td><td>${ufg.escape(s.hand)}</td><td>${ufg.escape(s.object)}</td>
-      <td class="num">${s.frames_processed}</td><td>${ufg.escape(lf)}</td>
+      <td class="num">${s.frames_processed}</td><td>${ufg.escape(lf)}</td><td>${activity(s)}</td>
       <td><a href="/capture.html?session=${s.id}">webcam</a></td></tr>`;
-  }).join("") || `<tr><td colspan="7" class="muted">no live session</td></tr>`;
+  }).join("") || `<tr><td colspan="8" class="muted">no live session</td></tr>`;
 }
 
 async function loadRecent() {

@@ -1,0 +1,69 @@
+"""Live sessions nobody uses any more are closed by the server.
+
+An annotator who closes the browser tab (or whose laptop sleeps) without **Stop** leaves a live session behind: its
+MuJoCo scene stays in memory and it keeps one of the server's ``UFG_MAX_SESSIONS`` places, and only its owner or an
+admin may close it. Every ``period_s`` the reaper closes each live session that has had no stream open and no frame
+or capture for ``idle_s`` seconds (``UFG_SESSION_IDLE_MIN`` minutes, 120 by default; 0 = never): as
+``DELETE /api/sessions/{id}`` does (the scene freed, viewers watching it told, its row ended), with an audit entry
+``session.expired``. An open stream keeps a session alive however long nothing moves; the idle time is in
+``GET /api/sessions`` (``idle_s``). Grasps captured in an expired session stay as they are.
+
+Public: :class:`SessionReaper`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from typing import Any
+
+log = logging.getLogger("ufg.sessions")
+
+
+class SessionReaper:
+    """Close the idle sessions of ``sessions`` (a ``SessionRegistry``) and end their rows in ``engine``;
+    ``start()`` / ``stop()``; :meth:`check` runs one pass now and returns the ids it closed."""
+
+    def __init__(self, sessions: Any, engine: Any, idle_s: float) -> None:
+        self.sessions = sessions
+        self.engine = engine
+        self.idle_s = float(idle_s)
+        # often enough that a session outlives its limit by a tenth at most, at least once a minute
+        self.period_s = min(60.0, max(0.5, self.idle_s / 10.0))
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> SessionReaper:
+        if self.idle_s > 0 and self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="ufg-session-reaper", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=10)
+            self._thread = None
+
+    def _run(self) -> None:
+        while not self._stop.wait(self.period_s):
+            try:
+                self.check()
+            except Exception:
+                log.exception("closing idle sessions failed")
+
+    def check(self) -> list[int]:
+        from annotation_db.engine import session_scope
+        from annotation_db.queries import audit, end_session
+
+        if self.idle_s <= 0:
+            return []  # 0 = never (not: everything idle for 0 s)
+        expired = self.sessions.close_idle(self.idle_s)
+        for live in expired:
+            minutes = self.idle_s / 60.0
+            log.info("session %s of %s closed: idle for %.0f min", live.id, live.owner_name, minutes)
+            with session_scope(self.engine) as s:
+                end_session(s, live.id)
+                audit(s, None, "session.expired", "session", live.id,
+                      {"owner": live.owner_name, "idle_min": round(minutes, 2), "frames": live.frames_processed})  # fmt: skip
+        return [live.id for live in expired]

@@ -66,7 +66,7 @@ def test_zero_means_never(tmp_path, monkeypatch):
         reaper = studio.app.state.session_reaper
         sid = studio.new_session("annotator")
         time.sleep(0.2)
-        assert reaper._thread is None  # no thread runs
+        assert not reaper.running  # no thread runs
         assert reaper.check() == [] and _live(studio, sid)  # and a pass by hand closes nothing
 
 

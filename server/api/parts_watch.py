@@ -16,9 +16,10 @@ Public: :class:`PartsWatcher`.
 from __future__ import annotations
 
 import logging
-import threading
 from pathlib import Path
 from typing import Any
+
+from server.api.periodic import Periodic
 
 log = logging.getLogger("ufg.parts")
 
@@ -38,35 +39,17 @@ def _stamp(path: Path) -> Stamp | None:
     return st.st_mtime_ns, st.st_size
 
 
-class PartsWatcher:
+class PartsWatcher(Periodic):
     """Poll the ``object.toml`` of the objects ``sessions`` (a ``SessionRegistry``) use; ``start()`` / ``stop()``;
     :meth:`check` runs one pass now (what the thread does each period) and returns the objects it refreshed."""
 
+    thread_name = "ufg-parts-watch"
+    failure = "checking the objects' functional parts failed"
+
     def __init__(self, sessions: Any, period_s: float = 2.0) -> None:
+        super().__init__(period_s)
         self.sessions = sessions
-        self.period_s = float(period_s)
         self._seen: dict[str, Stamp | None] = {}  # object name -> stamp of the file last compared
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> PartsWatcher:
-        if self.period_s > 0 and self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="ufg-parts-watch", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            self._thread = None
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
-            try:
-                self.check()
-            except Exception:
-                log.exception("checking the objects' functional parts failed")
 
     def check(self) -> list[str]:
         """Compare each used imported object's ``object.toml`` with its live sessions' parts; refresh those that

@@ -14,43 +14,26 @@ Public: :class:`SessionReaper`.
 from __future__ import annotations
 
 import logging
-import threading
 from typing import Any
+
+from server.api.periodic import Periodic
 
 log = logging.getLogger("ufg.sessions")
 
 
-class SessionReaper:
+class SessionReaper(Periodic):
     """Close the idle sessions of ``sessions`` (a ``SessionRegistry``) and end their rows in ``engine``;
     ``start()`` / ``stop()``; :meth:`check` runs one pass now and returns the ids it closed."""
 
+    thread_name = "ufg-session-reaper"
+    failure = "closing idle sessions failed"
+
     def __init__(self, sessions: Any, engine: Any, idle_s: float) -> None:
+        # often enough that a session outlives its limit by a tenth at most, at least once a minute
+        super().__init__(min(60.0, max(0.5, float(idle_s) / 10.0)), enabled=idle_s > 0)
         self.sessions = sessions
         self.engine = engine
         self.idle_s = float(idle_s)
-        # often enough that a session outlives its limit by a tenth at most, at least once a minute
-        self.period_s = min(60.0, max(0.5, self.idle_s / 10.0))
-        self._stop = threading.Event()
-        self._thread: threading.Thread | None = None
-
-    def start(self) -> SessionReaper:
-        if self.idle_s > 0 and self._thread is None:
-            self._thread = threading.Thread(target=self._run, name="ufg-session-reaper", daemon=True)
-            self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            self._thread = None
-
-    def _run(self) -> None:
-        while not self._stop.wait(self.period_s):
-            try:
-                self.check()
-            except Exception:
-                log.exception("closing idle sessions failed")
 
     def check(self) -> list[int]:
         from annotation_db.engine import session_scope

@@ -63,6 +63,9 @@ def test_reviewer_walks_pending_grasps(studio):
     # the queue takes the oldest pending grasps first and says how many match in all
     first, total = actions.pending_grasps(studio.state, reviewer, limit=1)
     assert [g["id"] for g in first] == ids[:1] and total == 2
+    # and by who captured them: the annotators with pending grasps are the choices
+    assert actions.pending_annotators(studio.state, reviewer) == ["ann"]
+    assert actions.pending_grasps(studio.state, reviewer, annotator="rev") == ([], 0)
 
     with sync_playwright() as p:
         browser = launch_chromium(p)
@@ -76,8 +79,11 @@ def test_reviewer_walks_pending_grasps(studio):
             page.get_by_text("No pending grasps (object bottle_small).").wait_for(timeout=30_000)
             choose(page, "Review object", "mug_small")
             choose(page, "Review hand", "hnu")
+            assert client.review_annotator.options == ("any", "ann")
+            choose(page, "Review annotator", "ann")
             page.get_by_role("button", name="Load pending grasps", exact=True).click()
             page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
+            assert client.review_annotator.value == "ann" and client.review_total == 2
             assert client.review_record["id"] == ids[0]  # oldest first
             # which fingers the capture found on the mug's handle (if any) is part of the reviewer's line
             on_parts = functional_text(client.review_record["meta"]["functional"])

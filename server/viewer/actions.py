@@ -11,7 +11,7 @@ All functions take ``app_state`` (the FastAPI ``app.state``: ``engine``, ``sessi
 with a message the viewer shows as it is.
 
 Public: :func:`signed_in`, :func:`redeem`, :func:`start_session`, :func:`stop_session`, :func:`my_live_sessions`, :func:`capture`,
-:func:`review`, :func:`session_captures`, :func:`pending_grasps`, :func:`grasp_record`, :func:`hand_choices`,
+:func:`review`, :func:`session_captures`, :func:`pending_grasps`, :func:`pending_annotators`, :func:`grasp_record`, :func:`hand_choices`,
 :func:`object_choices`, :func:`calibration_choices`.
 """
 
@@ -181,19 +181,37 @@ def session_captures(app_state: Any, token: str | None, session_id: int) -> list
 
 
 def pending_grasps(
-    app_state: Any, token: str | None, limit: int = 200, hand: str | None = None, obj: str | None = None
+    app_state: Any,
+    token: str | None,
+    limit: int = 200,
+    hand: str | None = None,
+    obj: str | None = None,
+    annotator: str | None = None,
 ) -> tuple[list[dict[str, Any]], int]:
-    """The review queue (reviewer or admin): the ``limit`` oldest pending grasps, of ``hand`` / on ``obj`` when
-    given, and how many pending grasps match in all."""
+    """The review queue (reviewer or admin): the ``limit`` oldest pending grasps, of ``hand`` / on ``obj`` / by
+    ``annotator`` (a user name) when given, and how many pending grasps match in all."""
     from annotation_db.engine import session_scope
-    from annotation_db.queries import list_grasps
+    from annotation_db.queries import get_user, list_grasps
     from server.api.views import grasp_summary
 
     user = signed_in(app_state, token)
     user.require("reviewer")
     with session_scope(app_state.engine, readonly=True) as s:
-        page = list_grasps(s, status="pending", hand=hand, obj=obj, limit=limit, oldest_first=True)
+        annotator_id = get_user(s, annotator).id if annotator else None
+        page = list_grasps(
+            s, status="pending", hand=hand, obj=obj, annotator_id=annotator_id, limit=limit, oldest_first=True
+        )
         return [grasp_summary(g) for g in page.items], page.total
+
+
+def pending_annotators(app_state: Any, token: str | None) -> list[str]:
+    """The annotators with pending grasps, by name (reviewer or admin): the review queue's annotator choices."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import grasp_counts
+
+    signed_in(app_state, token).require("reviewer")
+    with session_scope(app_state.engine, readonly=True) as s:
+        return [name for name, n in grasp_counts(s)["by_annotator"].items() if n["pending"]]
 
 
 def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, Any]:

@@ -172,6 +172,9 @@ class StudioClient:
         with gui.add_folder("Review", visible=True) as self.review_folder:
             self.review_hand = gui.add_dropdown("Review hand", [ANY, *hands], initial_value=ANY)
             self.review_object = gui.add_dropdown("Review object", [ANY, *objects], initial_value=ANY)
+            self.review_annotator = gui.add_dropdown(
+                "Review annotator", [ANY], initial_value=ANY, hint="who captured them (those with pending grasps)"
+            )
             self.review_load = gui.add_button("Load pending grasps")
             self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
             self.review_prev = gui.add_button("Previous", hint="keyboard: P")
@@ -247,6 +250,14 @@ class StudioClient:
         self.sign_out_button.visible = True
         self.code_help.visible = self.token_box.visible = False
         self._refresh_attach()
+        self._refresh_review_annotators()
+
+    def _refresh_review_annotators(self) -> None:
+        """The Review annotator choices: any, then the annotators with pending grasps (reviewers and admins)."""
+        names = actions.pending_annotators(self.app_state, self.token) if self.user.at_least("reviewer") else []
+        keep = self.review_annotator.value
+        self.review_annotator.options = [ANY, *names]
+        self.review_annotator.value = keep if keep in names else ANY
 
     def sign_out(self) -> None:
         """Forget the token; the live session keeps running (its stream is not this tab's)."""
@@ -562,10 +573,16 @@ class StudioClient:
         by default), and show the first, posed on its object."""
         hand = None if self.review_hand.value == ANY else self.review_hand.value
         obj = None if self.review_object.value == ANY else self.review_object.value
-        self.review_items, self.review_total = actions.pending_grasps(self.app_state, self.token, hand=hand, obj=obj)
+        who = None if self.review_annotator.value == ANY else self.review_annotator.value
+        self.review_items, self.review_total = actions.pending_grasps(
+            self.app_state, self.token, hand=hand, obj=obj, annotator=who
+        )
         self.review_index = 0
+        self._refresh_review_annotators()  # who has pending grasps now (the choice made stays while it has)
         if not self.review_items:
-            which = " of ".join(x for x in (f"hand {hand}" if hand else "", f"object {obj}" if obj else "") if x)
+            which = ", ".join(
+                x for x in (f"hand {hand}" if hand else "", f"object {obj}" if obj else "", f"by {who}" if who else "") if x
+            )
             self.review_text.content = f"No pending grasps{' (' + which + ')' if which else ''}."
             return
         self.mode = "review"

@@ -460,6 +460,11 @@ class StudioClient:
             update, poses = self._pending_update, self._pending_poses
         if self.mode != "live":
             return False
+        live = self.live
+        if live is not None and (update is None or update is self._shown_update):
+            missed = self._missed_update(live)
+            if missed is not None:
+                update, poses = missed
         now = time.perf_counter()
         if self.view is not None and self.view_scene is not None and \
                 self.view_scene.object_description is not self._parts_of:  # an admin edited the object's parts
@@ -475,6 +480,19 @@ class StudioClient:
             if self._frame_line != self._frame_line_sent:
                 self.frame_text.content = self._frame_line_sent = self._frame_line
         return update is not self._shown_update
+
+    def _missed_update(self, live: Any) -> tuple[Any, tuple[np.ndarray, np.ndarray] | None] | None:
+        """The session's newest processed frame with its body poses, when this tab has not drawn it and no newer
+        update waits: one this tab was not subscribed for yet (published while it switched sessions, e.g. to a
+        ``ufg replay`` session that streamed all its frames meanwhile). Drawing what the session holds, not only
+        what was announced, lets a tab never stay on an older frame."""
+        newest = live.last_update
+        if newest is None or newest is self._shown_update:
+            return None
+        with live.lock:
+            newest, view = live.last_update, self.view
+            ok = newest.result.ok and view is not None and view.model is live.pipeline.scene.model
+            return newest, (_body_poses(live, view) if ok else None)
 
     def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Draw one processed frame: hand and object posed as when its contacts were computed (``poses``, else its
@@ -569,8 +587,8 @@ class StudioClient:
 
     # -- reviewer mode --------------------------------------------------------------------------------------------
     def load_review(self) -> None:
-        """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand and object (any
-        by default), and show the first, posed on its object."""
+        """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand, object and
+        annotator (any by default), and show the first, posed on its object."""
         hand = None if self.review_hand.value == ANY else self.review_hand.value
         obj = None if self.review_object.value == ANY else self.review_object.value
         who = None if self.review_annotator.value == ANY else self.review_annotator.value

@@ -42,8 +42,8 @@ class SessionReaper(Periodic):
         if self.idle_s <= 0:
             return []  # 0 = never (not: everything idle for 0 s)
         expired = self.sessions.close_idle(self.idle_s)
+        minutes = self.idle_s / 60.0
         for live in expired:
-            minutes = self.idle_s / 60.0
             log.info("session %s of %s closed: idle for %.0f min", live.id, live.owner_name, minutes)
             with session_scope(self.engine) as s:
                 end_session(s, live.id)

@@ -246,7 +246,8 @@ ufg.el("stop").onclick = stop;
 ufg.el("capture").onclick = captureGrasp;
 document.addEventListener("keydown", ev => {
   const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName);
-  if ((ev.key === "c" || ev.key === "C") && !typing && !ev.ctrlKey && !ev.metaKey && !ev.altKey) captureGrasp();
+  const plain = !ev.ctrlKey && !ev.metaKey && !ev.altKey && !ev.repeat;  // a held key captures once
+  if ((ev.key === "c" || ev.key === "C") && !typing && plain) captureGrasp();
 });
 ufg.el("session").onchange = () => {
   ufg.el("capture").disabled = !ufg.el("session").value;

@@ -295,7 +295,9 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
                     break
             assert want != shown, "opening the hand changes the indicator"
             wait_indicator(page, want, CLOSED_TEXT if newest.force_closure else OPEN_TEXT)
-            assert client._shown_update is live.last_update
+            for _ in range(12):  # over ~12 ticks it stays on that frame (never back to the one the tab last queued)
+                assert client._shown_update is live.last_update and client.last_indicator == want
+                time.sleep(0.033)
         finally:
             browser.close()
 

@@ -389,7 +389,7 @@ class StudioClient:
             last = live.last_good
             if last is None or self.view is None:
                 return
-            poses = _body_poses(live, self.view)  # the state of ``last``: frames are processed under this lock
+            poses = self._poses_now(live, last)  # the state of ``last``: frames are processed under this lock
         with self._lock:
             if self._pending_update is None:  # a frame published since subscribing is newer: keep it
                 self._pending_update, self._pending_poses = last, poses
@@ -444,11 +444,8 @@ class StudioClient:
         computed that frame's contacts from (a few microseconds) and keep only the newest update (drawn by
         :meth:`tick`)."""
         self.stats.add(update.latency_ms)
-        live, view = self.live, self.view
-        poses = None
-        if live is not None and view is not None and update.result.ok and view.model is live.pipeline.scene.model:
-            with live.lock:
-                poses = _body_poses(live, view)
+        live = self.live
+        poses = self._poses_now(live, update) if live is not None else None
         with self._lock:
             self._pending_update = update
             self._pending_poses = poses
@@ -464,6 +461,9 @@ class StudioClient:
         if live is not None and (update is None or update is self._shown_update):
             missed = self._missed_update(live)
             if missed is not None:
+                with self._lock:  # it is the newest now (unless a frame came meanwhile): never back to the older
+                    if self._pending_update is update:
+                        self._pending_update, self._pending_poses = missed
                 update, poses = missed
         now = time.perf_counter()
         if self.view is not None and self.view_scene is not None and \
@@ -490,9 +490,18 @@ class StudioClient:
         if newest is None or newest is self._shown_update:
             return None
         with live.lock:
-            newest, view = live.last_update, self.view
-            ok = newest.result.ok and view is not None and view.model is live.pipeline.scene.model
-            return newest, (_body_poses(live, view) if ok else None)
+            newest = live.last_update
+            return newest, self._poses_now(live, newest)
+
+    def _poses_now(self, live: Any, update: Any) -> tuple[np.ndarray, np.ndarray] | None:
+        """The drawn bodies' poses in ``live``'s ``MjData`` now, taken under ``live.lock`` (the state of its newest
+        processed frame), to draw ``update`` with; None when ``update`` was rejected or the view is not of
+        ``live``'s model (a tab switching sessions)."""
+        view = self.view
+        if view is None or not update.result.ok or view.model is not live.pipeline.scene.model:
+            return None
+        with live.lock:
+            return _body_poses(live, view)
 
     def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Draw one processed frame: hand and object posed as when its contacts were computed (``poses``, else its

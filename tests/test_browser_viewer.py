@@ -249,7 +249,6 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
     followed): attaching to it draws its newest frame at once, with no further frame coming."""
     from playwright.sync_api import sync_playwright
 
-    from server.api.sessions import KeypointFrame
     from server.client import StudioClient, replay
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
@@ -282,22 +281,6 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
                 box = gui_row(page, label).locator("input[role=combobox]")
                 assert _wait_for(lambda box=box, want=want: box.input_value() == want), (label, box.input_value())
             page.screenshot(path=artifact("viewer_attached_after_stream.png"))
-            # a frame the tab is not told about (processed while its subscription is gone, as in a switch between
-            # sessions) is drawn all the same: the tab draws what the session holds, not only what it was sent
-            client._unsubscribe()
-            client._unsubscribe = None
-            shown = indicator_text(True, last.epsilon, len(last.contacts))
-            open_kp = closing_keypoints(recorded[0], 24)[0]
-            for seq in range(100, 124):  # the hand opens until the verdict's text changes
-                newest = live.process_now(KeypointFrame(seq=seq, keypoints=open_kp)).result
-                want = indicator_text(newest.force_closure, newest.epsilon, len(newest.contacts))
-                if want != shown:
-                    break
-            assert want != shown, "opening the hand changes the indicator"
-            wait_indicator(page, want, CLOSED_TEXT if newest.force_closure else OPEN_TEXT)
-            for _ in range(12):  # over ~12 ticks it stays on that frame (never back to the one the tab last queued)
-                assert client._shown_update is live.last_update and client.last_indicator == want
-                time.sleep(0.033)
         finally:
             browser.close()
 

@@ -389,7 +389,7 @@ class StudioClient:
             last = live.last_good
             if last is None or self.view is None:
                 return
-            poses = self._poses_now(live, last)  # the state of ``last``: frames are processed under this lock
+            poses = _body_poses(live, self.view)  # the state of ``last``: frames are processed under this lock
         with self._lock:
             if self._pending_update is None:  # a frame published since subscribing is newer: keep it
                 self._pending_update, self._pending_poses = last, poses
@@ -444,8 +444,11 @@ class StudioClient:
         computed that frame's contacts from (a few microseconds) and keep only the newest update (drawn by
         :meth:`tick`)."""
         self.stats.add(update.latency_ms)
-        live = self.live
-        poses = self._poses_now(live, update) if live is not None else None
+        live, view = self.live, self.view
+        poses = None
+        if live is not None and view is not None and update.result.ok and view.model is live.pipeline.scene.model:
+            with live.lock:
+                poses = _body_poses(live, view)
         with self._lock:
             self._pending_update = update
             self._pending_poses = poses
@@ -457,14 +460,6 @@ class StudioClient:
             update, poses = self._pending_update, self._pending_poses
         if self.mode != "live":
             return False
-        live = self.live
-        if live is not None and (update is None or update is self._shown_update):
-            missed = self._missed_update(live)
-            if missed is not None:
-                with self._lock:  # it is the newest now (unless a frame came meanwhile): never back to the older
-                    if self._pending_update is update:
-                        self._pending_update, self._pending_poses = missed
-                update, poses = missed
         now = time.perf_counter()
         if self.view is not None and self.view_scene is not None and \
                 self.view_scene.object_description is not self._parts_of:  # an admin edited the object's parts
@@ -480,28 +475,6 @@ class StudioClient:
             if self._frame_line != self._frame_line_sent:
                 self.frame_text.content = self._frame_line_sent = self._frame_line
         return update is not self._shown_update
-
-    def _missed_update(self, live: Any) -> tuple[Any, tuple[np.ndarray, np.ndarray] | None] | None:
-        """The session's newest processed frame with its body poses, when this tab has not drawn it and no newer
-        update waits: one this tab was not subscribed for yet (published while it switched sessions, e.g. to a
-        ``ufg replay`` session that streamed all its frames meanwhile). Drawing what the session holds, not only
-        what was announced, lets a tab never stay on an older frame."""
-        newest = live.last_update
-        if newest is None or newest is self._shown_update:
-            return None
-        with live.lock:
-            newest = live.last_update
-            return newest, self._poses_now(live, newest)
-
-    def _poses_now(self, live: Any, update: Any) -> tuple[np.ndarray, np.ndarray] | None:
-        """The drawn bodies' poses in ``live``'s ``MjData`` now, taken under ``live.lock`` (the state of its newest
-        processed frame), to draw ``update`` with; None when ``update`` was rejected or the view is not of
-        ``live``'s model (a tab switching sessions)."""
-        view = self.view
-        if view is None or not update.result.ok or view.model is not live.pipeline.scene.model:
-            return None
-        with live.lock:
-            return _body_poses(live, view)
 
     def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Draw one processed frame: hand and object posed as when its contacts were computed (``poses``, else its
@@ -596,8 +569,8 @@ class StudioClient:
 
     # -- reviewer mode --------------------------------------------------------------------------------------------
     def load_review(self) -> None:
-        """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand, object and
-        annotator (any by default), and show the first, posed on its object."""
+        """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand and object (any
+        by default), and show the first, posed on its object."""
         hand = None if self.review_hand.value == ANY else self.review_hand.value
         obj = None if self.review_object.value == ANY else self.review_object.value
         who = None if self.review_annotator.value == ANY else self.review_annotator.value

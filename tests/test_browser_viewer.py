@@ -285,6 +285,77 @@ def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame
             browser.close()
 
 
+def test_switching_between_two_streaming_sessions_draws_only_the_watched_one(studio, caplog):
+    """A tab switched back and forth between two live sessions while one of them streams (the GUI's Start, a
+    followed session and the render thread all touch the drawing): no draw fails on a view being replaced, and once
+    on the quiet session B the indicator shows B's newest frame, never the streaming A's, also when A's frame in
+    flight at the switch reaches the tab after it (replayed below by handing the tab A's newest frame)."""
+    import logging
+    import threading
+
+    from playwright.sync_api import sync_playwright
+
+    from server.client import StudioClient, replay
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    token = create_user(studio, "uma", "annotator")
+    caplog.set_level(logging.ERROR)
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, token)
+            gui_row(page, "Follow my new sessions").locator("input").click()
+            client = viewer_client(studio)
+            assert _wait_for(lambda: client.follow_box.value is False)
+            with StudioClient(studio.url, token) as api:
+                id_a = int(api.create_session(HAND, OBJECT)["id"])
+                id_b = int(api.create_session(HAND, OBJECT)["id"])
+                with api.stream(id_b) as ws:
+                    replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
+                live_a, live_b = studio.state.sessions.get(id_a), studio.state.sessions.get(id_b)
+                last_b = live_b.last_good.result
+                assert last_b.force_closure, "B ends in force closure, unlike A's open hand"
+                want_b = indicator_text(True, last_b.epsilon, len(last_b.contacts))
+
+                stop, errors = threading.Event(), []
+                ws_a = api.stream(id_a)
+
+                def stream_a() -> None:
+                    seq = 1
+                    try:
+                        while not stop.is_set():
+                            replay(ws_a, recorded[:40], rate=None, start_seq=seq)
+                            seq += 40
+                    except Exception as exc:  # noqa: BLE001 (reported below)
+                        errors.append(exc)
+
+                streamer = threading.Thread(target=stream_a, daemon=True)
+                streamer.start()
+                try:
+                    assert _wait_for(lambda: live_a.frames_processed > 20)
+                    rng = np.random.default_rng(0)
+                    for i in range(24):
+                        client.attach(live_a if i % 2 == 0 else live_b)
+                        time.sleep(float(rng.uniform(0.0, 0.04)))
+                    assert client.live is live_b
+                    client._on_update(live_a, live_a.last_update)  # A's frame in flight at the switch
+                    wait_indicator(page, want_b, CLOSED_TEXT)
+                    time.sleep(1.0)  # A streams on: ~30 render ticks
+                    assert client.last_indicator == want_b
+                    assert client._shown_update.session_id == id_b
+                    assert live_a.frames_processed > 100, "A streamed all along"
+                finally:
+                    stop.set()
+                    streamer.join(timeout=30)
+                    ws_a.close()
+                assert not errors, errors
+            failed = [r.getMessage() for r in caplog.records if "failed" in r.getMessage()]
+            assert not failed, failed  # "viewer: drawing a frame failed", "a frame subscriber failed"
+        finally:
+            browser.close()
+
+
 def test_signed_out_client_cannot_capture_or_accept(studio):
     from playwright.sync_api import sync_playwright
     from websockets.sync.client import connect

@@ -98,8 +98,12 @@ class StudioClient:
         self._pending_update: Any = None
         self._pending_poses: tuple[np.ndarray, np.ndarray] | None = None
         self._shown_update: Any = None
-        self._lock = threading.Lock()
-        self._attach_lock = threading.RLock()  # the GUI's Start and a followed session may race
+        self._lock = threading.Lock()  # the newest frame a session worker handed over (``_pending_*``)
+        # The view lock: the drawing (``view``, ``view_scene``, ``live``, ``mode``, what is shown) changes in one
+        # thread at a time: the render thread's tick, an attach (the GUI's Start, a followed session, the end of a
+        # review), a review, a toggle. Taken before ``_lock`` and a session's ``lock``; a session's worker never
+        # takes it.
+        self._view_lock = threading.RLock()
         self._camera_framed = False
         self._starting = False
         self._stats_at = 0.0
@@ -197,13 +201,8 @@ class StudioClient:
         self.review_next.on_click(lambda _: self._guard(lambda: self.review_step(+1)))
         self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
         self.review_reject.on_click(lambda _: self._guard(lambda: self.decide_review("reject")))
-        self.show_contacts.on_update(lambda _: self.view and self.view.set_contacts_visible(self.show_contacts.value))
-        self.show_parts.on_update(lambda _: self.view and self.view.set_parts_visible(self.show_parts.value))
-        self.show_cones.on_update(lambda _: self.view and self.view.set_cones_visible(self.show_cones.value))
-        self.show_skeleton.on_update(lambda _: self.view and self.view.set_skeleton_visible(self.show_skeleton.value))
-        self.show_collision.on_update(
-            lambda _: self.view and self.view.set_collision_visible(self.show_collision.value)
-        )
+        for box in (self.show_contacts, self.show_parts, self.show_cones, self.show_skeleton, self.show_collision):
+            box.on_update(lambda _: self._guard(self._apply_toggles))
         self._add_hotkeys()
 
     def _add_hotkeys(self) -> None:
@@ -298,9 +297,10 @@ class StudioClient:
             self.notify("Session not followed", str(exc), error=True)
 
     def session_closed(self, live: Any) -> None:
-        if self.live is live:
-            self._detach()
-            self.session_text.content = f"Session #{live.id} was closed."
+        with self._view_lock:
+            if self.live is live:
+                self._detach()
+                self.session_text.content = f"Session #{live.id} was closed."
         if self.user is not None and not self.closed:
             with contextlib.suppress(Exception):
                 self._refresh_attach()
@@ -329,15 +329,19 @@ class StudioClient:
 
     def attach(self, live: Any) -> None:
         """Watch ``live``: build the scene drawing for its model and subscribe to its frames."""
-        with self._attach_lock:
+        with self._view_lock:
             if self.live is live and self.mode == "live":
                 return
             self._attach(live)
 
     def _attach(self, live: Any) -> None:
+        """Under the view lock: no tick draws into the view this replaces, nor an older frame into the new one."""
         self._detach()
         self._camera_framed = False
-        self.live = live
+        with self._lock:  # from here on, frames of the session this tab watched before are dropped
+            self.live = live
+            self._shown_update = None
+            self._pending_update, self._pending_poses = None, None
         scene = live.pipeline.scene
         with self.client.atomic():
             if self.view is not None:
@@ -351,11 +355,9 @@ class StudioClient:
                 self.view.show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
         self.stats = StreamStats()
-        self._shown_update = None
-        self._pending_update, self._pending_poses = None, None
         self.indicator.content = _indicator_html(indicator_text(None, 0.0, 0), indicator_color(None))
         self.last_indicator = ""
-        self._unsubscribe = live.subscribe(self._on_update)
+        self._unsubscribe = live.subscribe(lambda update: self._on_update(live, update))
         self._seed_last_frame(live)
         self._show_choices(live)
         self.mode = "live"
@@ -395,19 +397,23 @@ class StudioClient:
                 self._pending_update, self._pending_poses = last, poses
 
     def _apply_toggles(self) -> None:
-        if self.view is None:
-            return
-        self.view.set_contacts_visible(self.show_contacts.value)
-        self.view.set_cones_visible(self.show_cones.value)
-        self.view.set_skeleton_visible(self.show_skeleton.value)
-        self.view.set_collision_visible(self.show_collision.value)
-        self.view.set_parts_visible(self.show_parts.value)
+        """Show or hide the contacts, cones, skeleton, collision geoms and parts as the Live folder's boxes say."""
+        with self._view_lock:
+            if self.view is None:
+                return
+            self.view.set_contacts_visible(self.show_contacts.value)
+            self.view.set_cones_visible(self.show_cones.value)
+            self.view.set_skeleton_visible(self.show_skeleton.value)
+            self.view.set_collision_visible(self.show_collision.value)
+            self.view.set_parts_visible(self.show_parts.value)
 
     def _detach(self) -> None:
-        if self._unsubscribe is not None:
-            self._unsubscribe()
-            self._unsubscribe = None
-        self.live = None
+        with self._view_lock:
+            if self._unsubscribe is not None:
+                self._unsubscribe()
+                self._unsubscribe = None
+            with self._lock:
+                self.live = None
         self.start_button.disabled = False
         self.stop_button.disabled = True
 
@@ -422,40 +428,54 @@ class StudioClient:
         self._refresh_attach()
 
     def frame_camera(self) -> None:
-        if self.view is None or self.view_scene is None:
-            return
-        palm = None
-        if self.mode == "review" and self.review_record is not None:
-            from server.viewer.stored import stored_grasp_palm
+        """Point the tab's camera at the object and the shown palm."""
+        with self._view_lock:
+            if self.view is None or self.view_scene is None:
+                return
+            palm = None
+            if self.mode == "review" and self.review_record is not None:
+                from server.viewer.stored import stored_grasp_palm
 
-            # the record's palm pose is in the object frame: its world pose in the review scene
-            palm = stored_grasp_palm(self.view_scene, self.review_record)[1]
-        elif self._shown_update is not None and self._shown_update.result.ok:
-            palm = self._shown_update.result.palm_T
-        position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
+                # the record's palm pose is in the object frame: its world pose in the review scene
+                palm = stored_grasp_palm(self.view_scene, self.review_record)[1]
+            elif self._shown_update is not None and self._shown_update.result.ok:
+                palm = self._shown_update.result.palm_T
+            position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
         cam.position = tuple(float(x) for x in position)
         cam.look_at = tuple(float(x) for x in look_at)
 
     # -- frames ---------------------------------------------------------------------------------------------------
-    def _on_update(self, update: Any) -> None:
-        """Called from the session's worker thread right after the frame's step: copy the body poses MuJoCo
+    def _on_update(self, live: Any, update: Any) -> None:
+        """Called from ``live``'s worker thread right after the frame's step: copy the body poses MuJoCo
         computed that frame's contacts from (a few microseconds) and keep only the newest update (drawn by
-        :meth:`tick`)."""
+        :meth:`tick`). A frame of a session this tab no longer watches (one in flight while the tab switched) is
+        dropped: drawn, it would stand in the new session's indicator until that session's next frame."""
+        if live is not self.live:
+            return
         self.stats.add(update.latency_ms)
-        live, view = self.live, self.view
+        view = self.view  # read without the view lock (a worker never waits on a drawing): checked below
         poses = None
-        if live is not None and view is not None and update.result.ok and view.model is live.pipeline.scene.model:
+        if view is not None and update.result.ok and view.model is live.pipeline.scene.model:
             with live.lock:
                 poses = _body_poses(live, view)
         with self._lock:
-            self._pending_update = update
-            self._pending_poses = poses
+            if live is self.live:
+                self._pending_update = update
+                self._pending_poses = poses
 
     def tick(self) -> bool:
         """Draw the newest frame if there is one not drawn yet; returns whether it drew. Called by the render
-        thread."""
+        thread; a tab busy switching its view (attach, review) is skipped this tick, not waited for."""
+        if not self._view_lock.acquire(blocking=False):
+            return False
+        try:
+            return self._tick()
+        finally:
+            self._view_lock.release()
+
+    def _tick(self) -> bool:
         with self._lock:
             update, poses = self._pending_update, self._pending_poses
         if self.mode != "live":
@@ -531,7 +551,8 @@ class StudioClient:
         self.capture_text.content = f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp)}"
         self.note_box.value = ""
         self.refresh_captures(select=grasp["id"])
-        self.mode = "live"
+        if self.mode != "live":
+            self.attach(self.live)  # a capture during a review shows the live session again, not the review's scene
         self.notify("Captured", f"grasp #{grasp['id']}: {_lift_text(grasp)}")
         return grasp
 
@@ -598,11 +619,18 @@ class StudioClient:
     def show_review(self) -> None:
         """Pose the current pending grasp exactly as stored: palm (base) pose, joint values, object pose; stored
         contacts and friction cones."""
-        from server.viewer.stored import stored_grasp_contacts, stored_grasp_scene
+        from server.viewer.stored import stored_grasp_scene
 
         item = self.review_items[self.review_index]
         rec = actions.grasp_record(self.app_state, self.token, item["id"])
         scene, qpos = stored_grasp_scene(rec)
+        with self._view_lock:
+            self._show_review(rec, scene, qpos)
+
+    def _show_review(self, rec: dict[str, Any], scene: Any, qpos: np.ndarray) -> None:
+        """Under the view lock: replace the view with ``scene``'s, posed at ``qpos``, and say what ``rec`` is."""
+        from server.viewer.stored import stored_grasp_contacts
+
         self.review_record = rec
         with self.client.atomic():
             if self.view is not None:

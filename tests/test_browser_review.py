@@ -125,3 +125,50 @@ def test_reviewer_walks_pending_grasps(studio):
         assert (first.status, first.reviewer.name) == ("rejected", "rev")
         assert [r.note for r in grasp_reviews(s, ids[0])] == ["thumb slips off the rim"]
         assert (second.status, second.reviewer.name) == ("accepted", "rev")
+
+
+def test_a_capture_during_a_review_shows_the_live_session_again(studio):
+    """A reviewer with a live session of their own loads the review queue (the view shows a stored grasp), then
+    captures: the capture is of the live session, and the view goes back to it (its scene, its frames), rather than
+    drawing live frames into the stored grasp's scene."""
+    from playwright.sync_api import sync_playwright
+
+    from server.api.sessions import KeypointFrame
+    from server.viewer import actions, indicator_text
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    frames = closing_keypoints(recorded[0], 12)
+    annotator = create_user(studio, "ann", "annotator")
+    reviewer = create_user(studio, "rev", "reviewer")
+    live = actions.start_session(studio.state, annotator, "hnu", "mug_small")
+    for seq, kp in enumerate(frames, start=1):
+        live.process_now(KeypointFrame(seq=seq, keypoints=kp))
+    pending = actions.capture(studio.state, annotator, live.id)["id"]
+    actions.stop_session(studio.state, annotator, live.id)
+
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, reviewer)
+            client = viewer_client(studio)
+            mine = actions.start_session(studio.state, reviewer, "inspire", "bottle_small")
+            assert _wait(lambda: client.live is mine), "the tab follows the reviewer's new session"
+            for seq, kp in enumerate(frames, start=1):
+                mine.process_now(KeypointFrame(seq=seq, keypoints=kp))
+            page.get_by_role("button", name="Load pending grasps", exact=True).click()
+            page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
+            assert client.mode == "review" and client.review_record["id"] == pending
+            assert client.view_scene is not mine.pipeline.scene
+
+            page.get_by_role("button", name="Capture", exact=True).click()
+            page.get_by_text(re.compile(r"Captured grasp #\d+ \(pending\)")).first.wait_for(timeout=60_000)
+            assert client.mode == "live" and client.view_scene is mine.pipeline.scene
+            last = mine.last_good.result
+            want = indicator_text(last.force_closure, last.epsilon, len(last.contacts))
+            page.locator(".ufg-indicator").filter(has_text=re.compile(f"^{re.escape(want)}$")).first.wait_for(
+                timeout=15_000
+            )
+            assert client.captures and client.captures[0]["hand"] == "inspire"
+        finally:
+            browser.close()

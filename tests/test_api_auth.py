@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import pytest
 import sqlalchemy as sa
-from test_api_support import ROLES, Studio, recorded_frames, running_studio, wait_export
+from api_harness import ROLES, Studio, recorded_frames, running_studio, wait_export
 
 OK = {200, 201, 202}
 _names = itertools.count()

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from test_api_support import recorded_frames, running_studio
+from api_harness import recorded_frames, running_studio
 
 from annotation_db import queries as q
 from annotation_db.backup import check_backup, list_backups

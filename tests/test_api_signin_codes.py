@@ -5,7 +5,7 @@ never outlives what its token may do (a revoked token's code signs nobody in).""
 from __future__ import annotations
 
 import pytest
-from test_api_support import running_studio
+from api_harness import running_studio
 
 from annotation_db.queries import AuthError
 from server.api.signin_codes import ALPHABET, SignInCodes, looks_like_code

@@ -12,8 +12,8 @@ import zipfile
 import numpy as np
 import pytest
 import sqlalchemy as sa
+from api_harness import recorded_frames, running_studio, wait_export
 from conftest import require_shared
-from test_api_support import recorded_frames, running_studio, wait_export
 
 
 @pytest.fixture(scope="module")

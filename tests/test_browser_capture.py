@@ -14,6 +14,7 @@ import time
 import httpx
 import numpy as np
 import pytest
+from api_harness import drop_stream_connections
 from browser_fixtures import (  # noqa: F401
     artifact,
     create_user,
@@ -23,7 +24,6 @@ from browser_fixtures import (  # noqa: F401
     video_clip_y4m,
 )
 from conftest import require_shared
-from test_api_support import drop_stream_connections
 
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from api_harness import running_studio
 from conftest import REPO_ROOT, in_ci, require_shared
-from test_api_support import running_studio
 
 pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
@@ -273,7 +273,7 @@ def test_a_dropped_stream_is_reopened_and_the_capture_goes_on(studio, video, cap
     """The network drops mid-capture (the server resets the stream's TCP connection): ``ufg capture`` says so,
     reopens the stream after a second while MediaPipe keeps tracking, and the frames after the drop reach the same
     session; the summary counts the reconnect and the frames not sent meanwhile; exit 0."""
-    from test_api_support import drop_stream_connections
+    from api_harness import drop_stream_connections
 
     watch = SessionWatch(studio.app.state.sessions)
     proc = subprocess.Popen(

@@ -297,7 +297,7 @@ def test_restore_needs_the_same_kind_of_database(studio, tmp_path, monkeypatch, 
 def test_restore_is_refused_while_a_studio_serves_the_data_folder(tmp_path, monkeypatch, capsys):
     """A running server holds the data folder's lock: restoring under it would swap the files it writes to. Once
     it has stopped the restore goes through; while a restore holds the lock no server starts."""
-    from test_api_support import running_studio
+    from api_harness import running_studio
 
     from annotation_db.datalock import DataFolderBusyError, hold
 

@@ -17,7 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
-from test_api_support import recorded_frames
+from api_harness import recorded_frames
 
 from server.api.server import free_port
 from server.client import StudioClient, StudioError

@@ -9,8 +9,8 @@ import re
 
 import pytest
 import yaml
+from api_harness import RECORDING, running_studio
 from conftest import REPO_ROOT, require_shared
-from test_api_support import RECORDING, running_studio
 
 from server.cli import main
 
@@ -89,7 +89,7 @@ def test_replay_cli_goes_on_after_the_network_drops(tmp_path, capsys):
     import threading
     import time
 
-    from test_api_support import drop_stream_connections
+    from api_harness import drop_stream_connections
 
     recording = require_shared(*RECORDING)
     with running_studio(tmp_path / "data") as studio:

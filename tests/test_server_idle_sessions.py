@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 import pytest
-from test_api_support import recorded_frames, running_studio
+from api_harness import recorded_frames, running_studio
 
 from server.client import StreamConnection, StudioError
 

@@ -7,7 +7,7 @@ import threading
 
 import numpy as np
 import pytest
-from test_api_support import recorded_frames
+from api_harness import recorded_frames
 
 from server.api.sessions import KeypointFrame, SessionClosedError, SessionRegistry
 from server.errors import ConflictError, NotFoundError

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 import pytest
-from test_api_support import recorded_frames
+from api_harness import recorded_frames
 
 from server.api.sessions import FramePool, KeypointFrame, SessionRegistry, build_pipeline
 

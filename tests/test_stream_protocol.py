@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 import pytest
-from test_api_support import recorded_frames, running_studio
+from api_harness import recorded_frames, running_studio
 
 from server.client import RETRY_S, StreamConnection, StudioClient, StudioError, reopen_after_loss, replay
 
@@ -252,7 +252,7 @@ def test_replay_reopens_a_dropped_stream_and_resumes_after_the_last_answer(studi
     """The network drops mid-replay (the server resets the stream's TCP connection): ``replay`` with ``reopen`` says
     so, reopens after a second and goes on from the first frame after the last one answered, into the same session;
     every frame is answered (or dropped as stale by the server) and the pacing goes on after the gap."""
-    from test_api_support import drop_stream_connections
+    from api_harness import drop_stream_connections
 
     client = StudioClient(studio.url, studio.tokens["annotator"])
     session = client.create_session("inspire", "bottle_small")

@@ -352,6 +352,13 @@ def test_switching_between_two_streaming_sessions_draws_only_the_watched_one(stu
                 assert not errors, errors
             failed = [r.getMessage() for r in caplog.records if "failed" in r.getMessage()]
             assert not failed, failed  # "viewer: drawing a frame failed", "a frame subscriber failed"
+            # the tab goes away (viser's disconnect) as a followed session's attach comes: the closed tab is not
+            # subscribed again (it would be called for every frame of that session, for good)
+            subscribed_a, subscribed_b = len(live_a._subscribers), len(live_b._subscribers)
+            client.close()
+            client.attach(live_a)
+            assert len(live_b._subscribers) == subscribed_b - 1 and len(live_a._subscribers) == subscribed_a
+            assert client.live is live_b
         finally:
             browser.close()
 

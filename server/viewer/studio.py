@@ -330,7 +330,7 @@ class StudioClient:
     def attach(self, live: Any) -> None:
         """Watch ``live``: build the scene drawing for its model and subscribe to its frames."""
         with self._view_lock:
-            if self.live is live and self.mode == "live":
+            if self.closed or (self.live is live and self.mode == "live"):
                 return
             self._attach(live)
 
@@ -685,8 +685,11 @@ class StudioClient:
 
     # -- teardown -------------------------------------------------------------------------------------------------
     def close(self) -> None:
-        """The tab went away: unsubscribe (the live session keeps running for its stream)."""
-        self.closed = True
-        if self._unsubscribe is not None:
-            self._unsubscribe()
-            self._unsubscribe = None
+        """The tab went away: unsubscribe (the live session keeps running for its stream). Under the view lock, so
+        an attach in progress (a followed session) finishes first and a later one does nothing: a closed tab never
+        stays subscribed."""
+        with self._view_lock:
+            self.closed = True
+            if self._unsubscribe is not None:
+                self._unsubscribe()
+                self._unsubscribe = None

@@ -5,13 +5,16 @@
 - ``studio``: the real FastAPI app (``server.api.create_app``) under uvicorn in a thread, on free ports, with the
   viser viewer started by its lifespan, on a fresh ``UFG_DATA_DIR`` (embedded SQLite) and its first admin's token.
 - ``write_y4m``: a YUV4MPEG2 4:2:0 file from BGR frames (chromium's fake webcam reads it, looping from frame 0).
+- ``viewer_tab``: a chromium tab signed in to the viewer, with its server-side ``StudioClient``.
 - ``closing_keypoints``: keypoints of the real recording's first frame with its fingers closed towards a power
   grasp (human FK of K2J angles), the way a person closes their hand around the object.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -131,6 +134,29 @@ def sign_in(page, url: str, token: str) -> None:
 
 def viewer_client(studio, timeout: float = 20.0):
     return studio.state.viewer.wait_for_clients(1, timeout)[-1]
+
+
+@contextlib.contextmanager
+def viewer_tab(studio, token: str, follow: bool = True) -> Iterator[tuple[Any, Any]]:
+    """A headless chromium tab on the viewer signed in with ``token``: yields ``(page, client)``, ``client`` the
+    tab's ``server.viewer.StudioClient``. ``follow=False`` unticks "Follow my new sessions" first."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = launch_chromium(p)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 860})
+            sign_in(page, studio.viewer_url, token)
+            client = viewer_client(studio)
+            if not follow:
+                gui_row(page, "Follow my new sessions").locator("input").click()
+                deadline = time.monotonic() + 20.0
+                while client.follow_box.value is not False:
+                    assert time.monotonic() < deadline, "the Follow box did not untick"
+                    time.sleep(0.05)
+            yield page, client
+        finally:
+            browser.close()
 
 
 

@@ -19,6 +19,7 @@ from browser_fixtures import (  # noqa: F401
     sign_in,
     studio_fixture,
     viewer_client,
+    viewer_tab,
 )
 from conftest import require_shared
 
@@ -35,8 +36,6 @@ def _wait(predicate, timeout: float = 15.0) -> bool:
 
 
 def test_reviewer_walks_pending_grasps(studio):
-    from playwright.sync_api import sync_playwright
-
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp, grasp_reviews
     from server.api.sessions import KeypointFrame
@@ -67,58 +66,51 @@ def test_reviewer_walks_pending_grasps(studio):
     assert actions.pending_annotators(studio.state, reviewer) == ["ann"]
     assert actions.pending_grasps(studio.state, reviewer, annotator="rev") == ([], 0)
 
-    with sync_playwright() as p:
-        browser = launch_chromium(p)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 860})
-            sign_in(page, studio.viewer_url, reviewer)
-            client = viewer_client(studio)
-            # filtered by object: none of them is on the bottle; by hand and object: both
-            choose(page, "Review object", "bottle_small")
-            page.get_by_role("button", name="Load pending grasps", exact=True).click()
-            page.get_by_text("No pending grasps (object bottle_small).").wait_for(timeout=30_000)
-            choose(page, "Review object", "mug_small")
-            choose(page, "Review hand", "hnu")
-            assert client.review_annotator.options == ("any", "ann")
-            choose(page, "Review annotator", "ann")
-            page.get_by_role("button", name="Load pending grasps", exact=True).click()
-            page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
-            assert client.review_annotator.value == "ann" and client.review_total == 2
-            assert client.review_record["id"] == ids[0]  # oldest first
-            # which fingers the capture found on the mug's handle (if any) is part of the reviewer's line
-            on_parts = functional_text(client.review_record["meta"]["functional"])
-            assert "functional" in client.review_record["meta"] and on_parts in client.review_text.content
-            # posed exactly as stored: forward kinematics of the stored palm pose, joints and object pose
-            scene = client.view_scene
-            data = mujoco.MjData(scene.model)
-            data.qpos[:] = stored_grasp_qpos(scene, client.review_record)
-            mujoco.mj_kinematics(scene.model, data)
-            for b in client.view.body_ids:
-                assert np.allclose(client.view.body_pose(b)[0], data.xpos[b], atol=1e-9)
-            assert client.view.contact_points.points.shape[0] == len(client.review_record["contact_bodies"]) > 0
-            # contacts on the handle green, the others yellow: as the stored contact_parts say
-            parts = client.review_record["contact_parts"]
-            want = [list(ON_PART_COLOR) if p else list(CONTACT_COLOR) for p in parts]
-            assert client.view.contact_points.colors.tolist() == want
-            assert {p for p in parts if p} == set(client.review_record["meta"]["functional"]) == {"handle"}
-            # the stored grasp's verdict (the browser may draw it a moment after the scene)
-            shown = page.locator(".ufg-indicator").filter(has_text=re.compile(r"^(NO )?FORCE CLOSURE · .*contacts?$"))
-            shown.first.wait_for(timeout=15_000)
-            page.screenshot(path=artifact("review_1.png"))
+    with viewer_tab(studio, reviewer) as (page, client):
+        # filtered by object: none of them is on the bottle; by hand and object: both
+        choose(page, "Review object", "bottle_small")
+        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        page.get_by_text("No pending grasps (object bottle_small).").wait_for(timeout=30_000)
+        choose(page, "Review object", "mug_small")
+        choose(page, "Review hand", "hnu")
+        assert client.review_annotator.options == ("any", "ann")
+        choose(page, "Review annotator", "ann")
+        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        page.get_by_text(re.compile(r"Grasp 1 / 2")).wait_for(timeout=30_000)
+        assert client.review_annotator.value == "ann" and client.review_total == 2
+        assert client.review_record["id"] == ids[0]  # oldest first
+        # which fingers the capture found on the mug's handle (if any) is part of the reviewer's line
+        on_parts = functional_text(client.review_record["meta"]["functional"])
+        assert "functional" in client.review_record["meta"] and on_parts in client.review_text.content
+        # posed exactly as stored: forward kinematics of the stored palm pose, joints and object pose
+        scene = client.view_scene
+        data = mujoco.MjData(scene.model)
+        data.qpos[:] = stored_grasp_qpos(scene, client.review_record)
+        mujoco.mj_kinematics(scene.model, data)
+        for b in client.view.body_ids:
+            assert np.allclose(client.view.body_pose(b)[0], data.xpos[b], atol=1e-9)
+        assert client.view.contact_points.points.shape[0] == len(client.review_record["contact_bodies"]) > 0
+        # contacts on the handle green, the others yellow: as the stored contact_parts say
+        parts = client.review_record["contact_parts"]
+        want = [list(ON_PART_COLOR) if p else list(CONTACT_COLOR) for p in parts]
+        assert client.view.contact_points.colors.tolist() == want
+        assert {p for p in parts if p} == set(client.review_record["meta"]["functional"]) == {"handle"}
+        # the stored grasp's verdict (the browser may draw it a moment after the scene)
+        shown = page.locator(".ufg-indicator").filter(has_text=re.compile(r"^(NO )?FORCE CLOSURE · .*contacts?$"))
+        shown.first.wait_for(timeout=15_000)
+        page.screenshot(path=artifact("review_1.png"))
 
-            gui_row(page, "Review note").locator("input").fill("thumb slips off the rim")
-            page.get_by_role("button", name="Reject grasp", exact=True).click()
-            page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
-            assert client.review_record["id"] == ids[1]
+        gui_row(page, "Review note").locator("input").fill("thumb slips off the rim")
+        page.get_by_role("button", name="Reject grasp", exact=True).click()
+        page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
+        assert client.review_record["id"] == ids[1]
 
-            # keyboard shortcut: A accepts the grasp under review (viser command-palette hotkey)
-            page.mouse.click(300, 400)  # focus the 3-D canvas, not a text box
-            page.keyboard.press("a")
-            assert _wait(lambda: client.review_items == [], 15), "the A hotkey did not accept the grasp"
-            page.get_by_text("All pending grasps reviewed.").wait_for(timeout=10_000)
-            page.screenshot(path=artifact("review_2_done.png"))
-        finally:
-            browser.close()
+        # keyboard shortcut: A accepts the grasp under review (viser command-palette hotkey)
+        page.mouse.click(300, 400)  # focus the 3-D canvas, not a text box
+        page.keyboard.press("a")
+        assert _wait(lambda: client.review_items == [], 15), "the A hotkey did not accept the grasp"
+        page.get_by_text("All pending grasps reviewed.").wait_for(timeout=10_000)
+        page.screenshot(path=artifact("review_2_done.png"))
 
     with session_scope(studio.state.engine, readonly=True) as s:
         first, second = get_grasp(s, ids[0]), get_grasp(s, ids[1])
@@ -131,8 +123,6 @@ def test_a_capture_during_a_review_shows_the_live_session_again(studio):
     """A reviewer with a live session of their own loads the review queue (the view shows a stored grasp), then
     captures: the capture is of the live session, and the view goes back to it (its scene, its frames), rather than
     drawing live frames into the stored grasp's scene."""
-    from playwright.sync_api import sync_playwright
-
     from server.api.sessions import KeypointFrame
     from server.viewer import actions, indicator_text
 
@@ -146,29 +136,22 @@ def test_a_capture_during_a_review_shows_the_live_session_again(studio):
     pending = actions.capture(studio.state, annotator, live.id)["id"]
     actions.stop_session(studio.state, annotator, live.id)
 
-    with sync_playwright() as p:
-        browser = launch_chromium(p)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 860})
-            sign_in(page, studio.viewer_url, reviewer)
-            client = viewer_client(studio)
-            mine = actions.start_session(studio.state, reviewer, "inspire", "bottle_small")
-            assert _wait(lambda: client.live is mine), "the tab follows the reviewer's new session"
-            for seq, kp in enumerate(frames, start=1):
-                mine.process_now(KeypointFrame(seq=seq, keypoints=kp))
-            page.get_by_role("button", name="Load pending grasps", exact=True).click()
-            page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
-            assert client.mode == "review" and client.review_record["id"] == pending
-            assert client.view_scene is not mine.pipeline.scene
+    with viewer_tab(studio, reviewer) as (page, client):
+        mine = actions.start_session(studio.state, reviewer, "inspire", "bottle_small")
+        assert _wait(lambda: client.live is mine), "the tab follows the reviewer's new session"
+        for seq, kp in enumerate(frames, start=1):
+            mine.process_now(KeypointFrame(seq=seq, keypoints=kp))
+        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
+        assert client.mode == "review" and client.review_record["id"] == pending
+        assert client.view_scene is not mine.pipeline.scene
 
-            page.get_by_role("button", name="Capture", exact=True).click()
-            page.get_by_text(re.compile(r"Captured grasp #\d+ \(pending\)")).first.wait_for(timeout=60_000)
-            assert client.mode == "live" and client.view_scene is mine.pipeline.scene
-            last = mine.last_good.result
-            want = indicator_text(last.force_closure, last.epsilon, len(last.contacts))
-            page.locator(".ufg-indicator").filter(has_text=re.compile(f"^{re.escape(want)}$")).first.wait_for(
-                timeout=15_000
-            )
-            assert client.captures and client.captures[0]["hand"] == "inspire"
-        finally:
-            browser.close()
+        page.get_by_role("button", name="Capture", exact=True).click()
+        page.get_by_text(re.compile(r"Captured grasp #\d+ \(pending\)")).first.wait_for(timeout=60_000)
+        assert client.mode == "live" and client.view_scene is mine.pipeline.scene
+        last = mine.last_good.result
+        want = indicator_text(last.force_closure, last.epsilon, len(last.contacts))
+        page.locator(".ufg-indicator").filter(has_text=re.compile(f"^{re.escape(want)}$")).first.wait_for(
+            timeout=15_000
+        )
+        assert client.captures and client.captures[0]["hand"] == "inspire"

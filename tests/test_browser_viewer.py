@@ -29,6 +29,7 @@ from browser_fixtures import (  # noqa: F401
     sign_in,
     studio_fixture,
     viewer_client,
+    viewer_tab,
 )
 from conftest import REPO_ROOT, require_shared
 
@@ -247,42 +248,31 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
 def test_a_tab_attaching_to_a_session_that_already_streamed_shows_its_last_frame(studio):
     """A session streamed while no tab watched it (the tab's Follow box off, or ``ufg replay`` done before the tab
     followed): attaching to it draws its newest frame at once, with no further frame coming."""
-    from playwright.sync_api import sync_playwright
-
     from server.client import StudioClient, replay
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     token = create_user(studio, "tom", "annotator")
-    with sync_playwright() as p:
-        browser = launch_chromium(p)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 860})
-            sign_in(page, studio.viewer_url, token)
-            gui_row(page, "Follow my new sessions").locator("input").click()
-            client = viewer_client(studio)
-            assert _wait_for(lambda: client.follow_box.value is False)
-            with StudioClient(studio.url, token) as api:
-                session_id = int(api.create_session(HAND, OBJECT)["id"])
-                with api.stream(session_id) as ws:
-                    stats = replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
-            assert stats.replies == 24 and stats.force_closure > 0, stats.to_dict()
-            live = studio.state.sessions.get(session_id)
-            last = live.last_good.result
-            assert last.force_closure and client.live is None, "the tab did not follow: Follow is off"
-            assert gui_row(page, "Hand").locator("input[role=combobox]").input_value() != HAND  # the list's first
-            choose(page, "Live session", f"#{session_id} {HAND} + {OBJECT} (tom)")
-            page.get_by_role("button", name="Start", exact=True).click()
-            page.get_by_text(f"Session #{session_id}").first.wait_for(timeout=30_000)
-            wait_indicator(page, indicator_text(True, last.epsilon, len(last.contacts)), CLOSED_TEXT)
-            assert drawn_matches_sim(client, live), "the hand drawn where the session's last frame left it"
-            assert live.frames_processed == 24, "no frame was sent after the tab attached"
-            # the Session folder names the watched session's hand and object, not the lists' first entries
-            for label, want in (("Hand", HAND), ("Object", OBJECT)):
-                box = gui_row(page, label).locator("input[role=combobox]")
-                assert _wait_for(lambda box=box, want=want: box.input_value() == want), (label, box.input_value())
-            page.screenshot(path=artifact("viewer_attached_after_stream.png"))
-        finally:
-            browser.close()
+    with viewer_tab(studio, token, follow=False) as (page, client):
+        with StudioClient(studio.url, token) as api:
+            session_id = int(api.create_session(HAND, OBJECT)["id"])
+            with api.stream(session_id) as ws:
+                stats = replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
+        assert stats.replies == 24 and stats.force_closure > 0, stats.to_dict()
+        live = studio.state.sessions.get(session_id)
+        last = live.last_good.result
+        assert last.force_closure and client.live is None, "the tab did not follow: Follow is off"
+        assert gui_row(page, "Hand").locator("input[role=combobox]").input_value() != HAND  # the list's first
+        choose(page, "Live session", f"#{session_id} {HAND} + {OBJECT} (tom)")
+        page.get_by_role("button", name="Start", exact=True).click()
+        page.get_by_text(f"Session #{session_id}").first.wait_for(timeout=30_000)
+        wait_indicator(page, indicator_text(True, last.epsilon, len(last.contacts)), CLOSED_TEXT)
+        assert drawn_matches_sim(client, live), "the hand drawn where the session's last frame left it"
+        assert live.frames_processed == 24, "no frame was sent after the tab attached"
+        # the Session folder names the watched session's hand and object, not the lists' first entries
+        for label, want in (("Hand", HAND), ("Object", OBJECT)):
+            box = gui_row(page, label).locator("input[role=combobox]")
+            assert _wait_for(lambda box=box, want=want: box.input_value() == want), (label, box.input_value())
+        page.screenshot(path=artifact("viewer_attached_after_stream.png"))
 
 
 def test_switching_between_two_streaming_sessions_draws_only_the_watched_one(studio, caplog):
@@ -293,74 +283,63 @@ def test_switching_between_two_streaming_sessions_draws_only_the_watched_one(stu
     import logging
     import threading
 
-    from playwright.sync_api import sync_playwright
-
     from server.client import StudioClient, replay
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
     token = create_user(studio, "uma", "annotator")
     caplog.set_level(logging.ERROR)
-    with sync_playwright() as p:
-        browser = launch_chromium(p)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 860})
-            sign_in(page, studio.viewer_url, token)
-            gui_row(page, "Follow my new sessions").locator("input").click()
-            client = viewer_client(studio)
-            assert _wait_for(lambda: client.follow_box.value is False)
-            with StudioClient(studio.url, token) as api:
-                id_a = int(api.create_session(HAND, OBJECT)["id"])
-                id_b = int(api.create_session(HAND, OBJECT)["id"])
-                with api.stream(id_b) as ws:
-                    replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
-                live_a, live_b = studio.state.sessions.get(id_a), studio.state.sessions.get(id_b)
-                last_b = live_b.last_good.result
-                assert last_b.force_closure, "B ends in force closure, unlike A's open hand"
-                want_b = indicator_text(True, last_b.epsilon, len(last_b.contacts))
+    with viewer_tab(studio, token, follow=False) as (page, client):
+        with StudioClient(studio.url, token) as api:
+            id_a = int(api.create_session(HAND, OBJECT)["id"])
+            id_b = int(api.create_session(HAND, OBJECT)["id"])
+            with api.stream(id_b) as ws:
+                replay(ws, closing_keypoints(recorded[0], 24), rate=None, start_seq=1)
+            live_a, live_b = studio.state.sessions.get(id_a), studio.state.sessions.get(id_b)
+            last_b = live_b.last_good.result
+            assert last_b.force_closure, "B ends in force closure, unlike A's open hand"
+            want_b = indicator_text(True, last_b.epsilon, len(last_b.contacts))
 
-                stop, errors = threading.Event(), []
-                ws_a = api.stream(id_a)
+            stop, errors = threading.Event(), []
+            ws_a = api.stream(id_a)
 
-                def stream_a() -> None:
-                    seq = 1
-                    try:
-                        while not stop.is_set():
-                            replay(ws_a, recorded[:40], rate=None, start_seq=seq)
-                            seq += 40
-                    except Exception as exc:  # noqa: BLE001 (reported below)
-                        errors.append(exc)
-
-                streamer = threading.Thread(target=stream_a, daemon=True)
-                streamer.start()
+            def stream_a() -> None:
+                seq = 1
                 try:
-                    assert _wait_for(lambda: live_a.frames_processed > 20)
-                    rng = np.random.default_rng(0)
-                    for i in range(24):
-                        client.attach(live_a if i % 2 == 0 else live_b)
-                        time.sleep(float(rng.uniform(0.0, 0.04)))
-                    assert client.live is live_b
-                    client._on_update(live_a, live_a.last_update)  # A's frame in flight at the switch
-                    wait_indicator(page, want_b, CLOSED_TEXT)
-                    time.sleep(1.0)  # A streams on: ~30 render ticks
-                    assert client.last_indicator == want_b
-                    assert client._shown_update.session_id == id_b
-                    assert live_a.frames_processed > 100, "A streamed all along"
-                finally:
-                    stop.set()
-                    streamer.join(timeout=30)
-                    ws_a.close()
-                assert not errors, errors
-            failed = [r.getMessage() for r in caplog.records if "failed" in r.getMessage()]
-            assert not failed, failed  # "viewer: drawing a frame failed", "a frame subscriber failed"
-            # the tab goes away (viser's disconnect) as a followed session's attach comes: the closed tab is not
-            # subscribed again (it would be called for every frame of that session, for good)
-            subscribed_a, subscribed_b = len(live_a._subscribers), len(live_b._subscribers)
-            client.close()
-            client.attach(live_a)
-            assert len(live_b._subscribers) == subscribed_b - 1 and len(live_a._subscribers) == subscribed_a
-            assert client.live is live_b
-        finally:
-            browser.close()
+                    while not stop.is_set():
+                        replay(ws_a, recorded[:40], rate=None, start_seq=seq)
+                        seq += 40
+                except Exception as exc:  # noqa: BLE001 (reported below)
+                    errors.append(exc)
+
+            streamer = threading.Thread(target=stream_a, daemon=True)
+            streamer.start()
+            try:
+                assert _wait_for(lambda: live_a.frames_processed > 20)
+                rng = np.random.default_rng(0)
+                for i in range(24):
+                    client.attach(live_a if i % 2 == 0 else live_b)
+                    time.sleep(float(rng.uniform(0.0, 0.04)))
+                assert client.live is live_b
+                client._on_update(live_a, live_a.last_update)  # A's frame in flight at the switch
+                wait_indicator(page, want_b, CLOSED_TEXT)
+                time.sleep(1.0)  # A streams on: ~30 render ticks
+                assert client.last_indicator == want_b
+                assert client._shown_update.session_id == id_b
+                assert live_a.frames_processed > 100, "A streamed all along"
+            finally:
+                stop.set()
+                streamer.join(timeout=30)
+                ws_a.close()
+            assert not errors, errors
+        failed = [r.getMessage() for r in caplog.records if "failed" in r.getMessage()]
+        assert not failed, failed  # "viewer: drawing a frame failed", "a frame subscriber failed"
+        # the tab goes away (viser's disconnect) as a followed session's attach comes: the closed tab is not
+        # subscribed again (it would be called for every frame of that session, for good)
+        subscribed_a, subscribed_b = len(live_a._subscribers), len(live_b._subscribers)
+        client.close()
+        client.attach(live_a)
+        assert len(live_b._subscribers) == subscribed_b - 1 and len(live_a._subscribers) == subscribed_a
+        assert client.live is live_b
 
 
 def test_signed_out_client_cannot_capture_or_accept(studio):

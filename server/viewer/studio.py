@@ -551,8 +551,9 @@ class StudioClient:
         self.capture_text.content = f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp)}"
         self.note_box.value = ""
         self.refresh_captures(select=grasp["id"])
-        if self.mode != "live":
-            self.attach(self.live)  # a capture during a review shows the live session again, not the review's scene
+        live = self.live  # read once: the session may have been closed during the lift test
+        if self.mode != "live" and live is not None and not live.closed:
+            self.attach(live)  # a capture during a review shows the live session again, not the review's scene
         self.notify("Captured", f"grasp #{grasp['id']}: {_lift_text(grasp)}")
         return grasp
 
@@ -676,8 +677,9 @@ class StudioClient:
                 "All pending grasps reviewed." if not self.review_total
                 else f"This batch is reviewed; {self.review_total} more pending: load them."
             )
-            if self.live is not None and not self.live.closed:
-                self.attach(self.live)  # back to the live session this tab was watching
+            live = self.live
+            if live is not None and not live.closed:
+                self.attach(live)  # back to the live session this tab was watching
             return out
         self.review_index %= len(self.review_items)
         self.show_review()

@@ -255,7 +255,7 @@ class LiveSession:
         with self.lock:
             result = self.pipeline.process(frame.keypoints, index=frame.seq, handedness=frame.handedness)
             self.frames_processed += 1
-            self._active_at = time.monotonic()
+            self.touch()
             update = FrameUpdate(
                 self.id, frame, result, (time.perf_counter() - frame.received) * 1e3, self.frames_dropped
             )
@@ -307,7 +307,7 @@ class LiveSession:
             if self._stream_owner is None:
                 self._pool.stream_opened()
             self._stream_owner = token
-            self._active_at = time.monotonic()
+            self.touch()
             return True
 
     def release_stream(self, token: object) -> None:
@@ -315,11 +315,11 @@ class LiveSession:
             if self._stream_owner is token:
                 self._stream_owner = None
                 self._pool.stream_closed()
-                self._active_at = time.monotonic()
+                self.touch()
 
     # -- idle sessions ------------------------------------------------------------------------------------------
     def touch(self) -> None:
-        """Count now as use of the session (a capture does; frames and streams count by themselves)."""
+        """Count now as use of the session (a frame, a capture, a stream opened or closed): see :attr:`idle_s`."""
         self._active_at = time.monotonic()
 
     @property

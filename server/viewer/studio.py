@@ -344,13 +344,7 @@ class StudioClient:
             self._pending_update, self._pending_poses = None, None
         scene = live.pipeline.scene
         with self.client.atomic():
-            if self.view is not None:
-                self.view.remove()
-            self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
-                                  hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
-            self.view_scene = scene
-            self.view.show_parts(scene.object_body_id, _object_parts(scene))
-            self._parts_of = scene.object_description
+            self._replace_view(scene)
             with live.lock:
                 self.view.show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
@@ -373,6 +367,17 @@ class StudioClient:
         self.start_button.disabled = True
         self.stop_button.disabled = False
         self.refresh_captures()
+
+    def _replace_view(self, scene: Any) -> None:
+        """Under the view lock: drop the drawn scene and draw ``scene`` (a ``server.sim.Scene``), functional parts
+        included."""
+        if self.view is not None:
+            self.view.remove()
+        self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
+                              hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
+        self.view_scene = scene
+        self.view.show_parts(scene.object_body_id, _object_parts(scene))
+        self._parts_of = scene.object_description
 
     def _show_choices(self, live: Any) -> None:
         """The Session folder's Hand and Object name the watched session's (not whatever was picked before), so
@@ -634,12 +639,7 @@ class StudioClient:
 
         self.review_record = rec
         with self.client.atomic():
-            if self.view is not None:
-                self.view.remove()
-            self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
-                                  hand_geom_mask=scene.hand_geom_mask, object_geom_mask=scene.object_geom_mask)
-            self.view_scene = scene
-            self.view.show_parts(scene.object_body_id, _object_parts(scene))
+            self._replace_view(scene)
             self.view.show_qpos(qpos)
             points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
             on_part = [bool(p) for p in rec.get("contact_parts") or [""] * len(points)]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from api_harness import recorded_frames
 
-from server.api.sessions import FramePool, KeypointFrame, SessionRegistry, build_pipeline
+from server.api.sessions import INLINE_IDLE_S, FramePool, KeypointFrame, SessionRegistry, build_pipeline
 
 
 @pytest.fixture(scope="module")
@@ -144,8 +144,8 @@ def test_close_waits_for_the_frame_in_progress_and_frees_the_pool(frames, pipeli
 
 def test_paced_frames_of_a_lone_stream_run_inline_bursts_go_to_the_pool(frames, pipelines):
     """``submit(inline=True)``: a paced frame (it came well after the previous one finished) runs in the calling
-    thread; frames sent back to back go to the pool, where stale ones are dropped; a second open stream on the
-    pool turns ``alone`` off."""
+    thread, and so does the frame of a client that waits for each reply; frames sent back to back go to the pool,
+    where stale ones are dropped; a second open stream on the pool turns ``alone`` off."""
     pool = FramePool(threads=1)
     reg = SessionRegistry()
     live = reg.create(40, 1, "ann", "inspire", "bottle_small", pipeline=pipelines[0])
@@ -160,6 +160,14 @@ def test_paced_frames_of_a_lone_stream_run_inline_bursts_go_to_the_pool(frames, 
             time.sleep(0.03)
             live.submit(KeypointFrame(seq=seq, keypoints=frames[seq]), inline=live.alone)
         assert where == [(seq, me) for seq in range(5)]
+        where.clear()
+        # a client that sends each frame as soon as the reply to the last one came (full speed): the frame comes
+        # a reply's round trip after the last one was done, well past the idle bar, so it runs inline too
+        for seq in range(50, 60):
+            time.sleep(3 * INLINE_IDLE_S)  # the reply's send, the client's wake-up and send
+            live.submit(KeypointFrame(seq=seq, keypoints=frames[seq]), inline=live.alone)
+        assert where == [(seq, me) for seq in range(50, 60)]
+        assert live.frames_dropped == 0
         where.clear()
         for seq in range(5, 45):  # a burst: faster than the pipeline, so through the pool's mailbox
             live.submit(KeypointFrame(seq=seq, keypoints=frames[seq]), inline=live.alone)

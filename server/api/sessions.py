@@ -180,9 +180,8 @@ class LiveSession:
         self._stream_owner: object | None = None
         self._scheduled = False  # queued in the pool or being processed (never by two workers at once)
         self._busy_thread: threading.Thread | None = None  # the pool worker processing a frame now
-        self._last_arrival = -math.inf  # received time of the last submitted frame (perf_counter s)
+        self._finished_at = -math.inf  # when the last frame's processing ended (perf_counter s)
         self._active_at = time.monotonic()  # the last frame, capture, or stream opened or closed (see idle_s)
-        self._last_cost_s = 0.0  # how long the last frame took to process
         self._pool = pool if pool is not None else shared_pool()
 
     # -- frames -------------------------------------------------------------------------------------------------
@@ -191,17 +190,18 @@ class LiveSession:
         dropped: newest wins).
 
         ``inline=True``: process ``frame`` here, in the calling thread, before returning, when none of this
-        session's frames is waiting or in progress and the stream is paced (this frame came more than
-        :data:`INLINE_GAP_FACTOR` times the last frame's processing time after the previous one). The stream's event
-        loop does so for a lone stream at 60 Hz: ~0.2 ms less round trip than the pool's two thread hand-offs
-        (bench/stream.py). A stream sending faster than frames are processed goes to the pool, whose mailbox drops
-        stale frames (frames that came while one ran inline wait in the socket, and arrive back to back)."""
+        session's frames is waiting or in progress and the session was idle before it came (it came more than
+        :data:`INLINE_IDLE_S` after the last frame was done). The stream's
+        event loop does so for a lone stream: ~0.2 ms less round trip than the pool's two thread hand-offs
+        (bench/stream.py), for a paced stream (60 Hz) and for a client that sends each frame when the reply to the
+        last one came (full speed). A stream sending faster than frames are processed goes to the pool, whose
+        mailbox drops stale frames: the frames that came while one ran inline waited in the socket, so the event
+        loop reads the next one right after that frame is done, with no idle time before it."""
         with self._cv:
             if self._closed:
                 raise SessionClosedError(f"session {self.id} is closed")
-            gap = frame.received - self._last_arrival
-            self._last_arrival = frame.received
-            here = inline and not self._scheduled and gap > INLINE_GAP_FACTOR * self._last_cost_s
+            idle = frame.received - self._finished_at
+            here = inline and not self._scheduled and idle > INLINE_IDLE_S
             if here:
                 self._scheduled = True
                 self._busy_thread = threading.current_thread()
@@ -237,7 +237,6 @@ class LiveSession:
 
     def _finish(self, frame: KeypointFrame) -> bool:
         """Process ``frame`` (``_busy_thread`` is this thread); True when a newer frame came meanwhile."""
-        start = time.perf_counter()
         try:
             self._process(frame)
         except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the session or the pool)
@@ -245,7 +244,7 @@ class LiveSession:
         finally:
             with self._cv:
                 self._busy_thread = None
-                self._last_cost_s = time.perf_counter() - start
+                self._finished_at = time.perf_counter()
                 again = self._mailbox is not None and not self._closed
                 self._scheduled = again
                 self._cv.notify_all()
@@ -382,9 +381,14 @@ class LiveSession:
         )
 
 
-INLINE_GAP_FACTOR = 1.5
-"""A frame runs inline (see :meth:`LiveSession.submit`) only when it came more than this many times the last
-frame's processing time after the previous frame."""
+INLINE_IDLE_S = 0.2e-3
+"""A frame runs inline (see :meth:`LiveSession.submit`) only when it came more than this many seconds after the
+session's last frame was done. Measured in the real server (bench/stream.py's frames, a frame ~1.2-1.5 ms): a
+client that sends each frame when the reply to the last one came, 0.26-0.34 ms after (1st percentile; the reply's
+send, the client's wake-up and its send); a frame read from the socket's backlog of a client sending faster than
+that, 0.05-0.07 ms after (5th percentile; one event-loop turn). Before, the rule compared the gap between two
+frames' arrivals with 1.5x the last frame's cost, and a full-speed client's frames often went through the pool
+(py-spy on the server at full speed: 45 % of its samples in the pool's worker, 7 % with this rule)."""
 
 
 class FramePool:

@@ -297,6 +297,7 @@ async def _watch_closed(live: Any, put: Any, period_s: float = 0.5) -> None:
 
 
 _ENCODER = msgspec.json.Encoder()
+_PART_NULL = b'"part":null'
 
 
 def encode(message: dict[str, Any]) -> str:
@@ -304,15 +305,18 @@ def encode(message: dict[str, Any]) -> str:
 
     msgspec writes the same values as ``json.dumps`` (floats bit-exact through ``json.loads``; small ones as
     ``0.0000149`` rather than ``1.49e-05``, non-ASCII as UTF-8) in a fraction of the time (the worker thread holds
-    the GIL meanwhile), but writes NaN/inf as ``null``: a reply never holds a ``null`` of its own, so any ``null`` in
+    the GIL meanwhile), but writes NaN/inf as ``null``. A reply's own nulls are a contact's ``"part":null`` (a
+    contact off the object's functional parts; ``part`` is a name or None, never a number); any other ``null`` in
     the text sends the message through ``json.dumps(allow_nan=False)``, which decides (an error reply for a
-    non-finite value, else its text).
+    non-finite value, else its text). Before, every ``null`` did: half the frames of the real recording (a contact
+    off the parts) were written twice.
     """
     try:
         text = _ENCODER.encode(message)
     except (TypeError, OverflowError, msgspec.EncodeError):
         text = b"null"
-    if b"null" not in text:
+    nulls = text.count(b"null")
+    if nulls == 0 or nulls == text.count(_PART_NULL):
         return text.decode()
     try:
         return json.dumps(message, allow_nan=False, separators=(",", ":"))

@@ -14,9 +14,10 @@ Cases (one JSON line each):
 - ``browser_60``: one session at 60 Hz while a headless chromium watches it in the viser viewer (p99, ms; its own
   server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
 
-The 60 Hz cases run ``--runs`` rounds (default 3; each round: the stream, then its in-process baseline) and
-report the median over rounds, every round's figure listed in ``rounds_ms`` / ``baseline_rounds_ms``: on this
-shared 2-core machine one round's p99 moves by a millisecond or more between minutes.
+The full-speed and 60 Hz cases run ``--runs`` rounds (default 3; each round: the stream, then its in-process
+baseline) and report the median over rounds, every round's figure listed in ``rounds_ms`` / ``baseline_rounds_ms``
+(``rounds_fps`` / ``baseline_rounds_fps`` at full speed): on this shared 2-core machine one round's p99 moves by a
+millisecond or more, a full-speed rate by 30 % or more, between minutes.
 
 Baseline: ``FramePipeline.process`` on the same frames in this process (no network, no server), so ``ratio`` shows
 what the server adds: back to back for the full-speed case, paced at 60 Hz (one thread per session) for the 60 Hz
@@ -158,24 +159,36 @@ def case_first_frames(studio: Studio) -> list[dict]:
 
 
 def case_single_max(studio: Studio) -> list[dict]:
+    """One session, each frame sent when the previous reply came: ``studio.runs`` rounds of (the 621 frames through
+    the server, then the same frames in process), the median rate of each; one round's rate moves by 30 % or more
+    between minutes here."""
     from server.client import replay
 
     client, sid, stream = studio.new_stream()
+    rates, base, p50, s50 = [], [], [], []
     with stream:
         replay(stream, studio.frames[:60], rate=None)  # warm-up
-        stats = replay(stream, studio.frames, rate=None, start_seq=1000)
+        for r in range(studio.runs):
+            stats = replay(stream, studio.frames, rate=None, start_seq=1000 + 10_000 * r)
+            rates.append(stats.rate)
+            p50.append(stats.percentile(50))
+            s50.append(stats.percentile(50, server=True))
+            base.append(studio.baseline_fps if r == 0 else baseline(studio.frames, studio.hand, studio.obj)[0])
     client.close_session(sid)
     return [
         line(
             "single session, full speed",
-            stats.rate,
+            float(np.median(rates)),
             "frames/s",
-            studio.baseline_fps,
+            float(np.median(base)),
             BASELINE,
             ">= 500 frames/s",
             rate=True,
-            p50_ms=round(stats.percentile(50), 4),
-            server_p50_ms=round(stats.percentile(50, server=True), 4),
+            p50_ms=round(float(np.median(p50)), 4),
+            server_p50_ms=round(float(np.median(s50)), 4),
+            rounds=studio.runs,
+            rounds_fps=[round(x, 1) for x in rates],
+            baseline_rounds_fps=[round(x, 1) for x in base],
             frames=stats.replies,
         )
     ]
@@ -474,7 +487,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--object", default="bottle_small")
     parser.add_argument("--viewer", action="store_true", help="start the viser viewer inside the server")
     parser.add_argument("--runs", type=int, default=3,
-                        help="rounds of each 60 Hz case (stream + in-process baseline); medians are reported")
+                        help="rounds of the full-speed and 60 Hz cases (stream + in-process baseline); medians are reported")
     args = parser.parse_args(argv)
     if not RECORDING.is_file():
         print(f"real recording not found at {RECORDING} (set UFG_SHARED_DATA)", file=sys.stderr)

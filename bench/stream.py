@@ -487,7 +487,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--object", default="bottle_small")
     parser.add_argument("--viewer", action="store_true", help="start the viser viewer inside the server")
     parser.add_argument("--runs", type=int, default=3,
-                        help="rounds of the full-speed and 60 Hz cases (stream + in-process baseline); medians are reported")
+                        help="rounds of the full-speed and 60 Hz cases (stream + in-process baseline); "
+                        "medians are reported")
     args = parser.parse_args(argv)
     if not RECORDING.is_file():
         print(f"real recording not found at {RECORDING} (set UFG_SHARED_DATA)", file=sys.stderr)

@@ -191,12 +191,12 @@ class LiveSession:
 
         ``inline=True``: process ``frame`` here, in the calling thread, before returning, when none of this
         session's frames is waiting or in progress and the session was idle before it came (it came more than
-        :data:`INLINE_IDLE_S` after the last frame was done). The stream's
-        event loop does so for a lone stream: ~0.2 ms less round trip than the pool's two thread hand-offs
-        (bench/stream.py), for a paced stream (60 Hz) and for a client that sends each frame when the reply to the
-        last one came (full speed). A stream sending faster than frames are processed goes to the pool, whose
-        mailbox drops stale frames: the frames that came while one ran inline waited in the socket, so the event
-        loop reads the next one right after that frame is done, with no idle time before it."""
+        :data:`INLINE_IDLE_S` after the last frame was done). The stream's event loop does so for a lone stream,
+        paced (60 Hz) or from a client that sends each frame when the reply to the last one came (full speed):
+        ~0.2 ms less round trip than the pool's two thread hand-offs (bench/stream.py). A stream sending faster
+        than frames are processed goes to the pool, whose mailbox drops stale frames: the frames that came while
+        one ran inline waited in the socket, so the event loop reads the next one right after that frame is done,
+        with no idle time before it."""
         with self._cv:
             if self._closed:
                 raise SessionClosedError(f"session {self.id} is closed")

@@ -398,3 +398,12 @@ def test_capture_venv_is_mediapipe_0_10_21_on_numpy_1_without_the_studio_stack(c
     info = json.loads(proc.stdout.strip().splitlines()[-1])
     assert info["mediapipe"] == "0.10.21" and int(info["numpy"].split(".")[0]) == 1, info
     assert info["absent"] == ["mujoco", "sqlalchemy", "fastapi", "trimesh"], info
+
+
+def test_capture_benchmark_runs_and_prints_its_lines(capture_python, video):
+    """``bench/capture.py`` (the other benchmarks run in ``test_benchmarks.py``) on a few frames of the real video:
+    it runs in the capture venv built above and prints the benchmark format."""
+    from bench_lines import run_bench
+
+    rows = run_bench("capture", "--frames", "10", env={"UFG_CAPTURE_PYTHON": capture_python})
+    assert {row["case"] for row in rows} >= {"video, full speed", "video, 30 Hz round trip p99"}

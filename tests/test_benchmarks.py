@@ -1,0 +1,48 @@
+"""Every benchmark in ``bench/`` still runs and prints the benchmark format, on small inputs: a refactor that
+breaks one (its import, a renamed function, a case's arithmetic) fails here rather than in the next closing note.
+The figures are not judged. ``bench/capture.py`` needs the capture venv: it runs in ``test_capture_legacy.py``;
+``bench/export.py`` runs on SQLite here (its PostgreSQL half needs a server: left to ``make bench``).
+About 90 s in all."""
+
+from __future__ import annotations
+
+import pytest
+from bench_lines import run_bench
+from conftest import REPO_ROOT, require_shared
+
+pytestmark = [pytest.mark.shared, pytest.mark.slow]
+
+RECORDING = ("human", "recorded_keypoints", "human_joint_right.npy")
+
+SMALL = {
+    "force_closure": ("--sets", "4"),
+    "k2j": (),
+    "retarget": (),
+    "robots": (),
+    "objects": (),
+    "replay": ("--passes", "1"),
+    "lift": ("--repeats", "1", "--batch", "2", "--no-verdicts"),
+    "export": ("--n", "100", "--backends", "sqlite"),
+    "backup": ("--grasps", "100", "--store-mb", "1"),
+    "stream": ("--cases", "single_max,single_60", "--runs", "1"),
+}
+"""Each script's smallest honest run (what ``make bench`` runs at full size)."""
+
+
+def test_every_benchmark_is_covered():
+    scripts = {p.stem for p in (REPO_ROOT / "bench").glob("*.py") if not p.stem.startswith("_")}
+    assert scripts == set(SMALL) | {"capture"}, "a bench/ script without a smoke test (or one that is gone)"
+
+
+@pytest.mark.parametrize("script", sorted(SMALL))
+def test_benchmark_runs_and_prints_its_lines(script):
+    require_shared(*RECORDING)  # the replay, stream and K2J benchmarks read the real recording
+    rows = run_bench(script, *SMALL[script])
+    cases = [row["case"] for row in rows]
+    assert len(cases) == len(set(cases)), f"bench/{script}.py printed a case twice: {cases}"
+    if script == "force_closure":
+        assert {"3 contacts", "5 contacts", "10 contacts", "20 contacts"} <= set(cases)
+    if script == "stream":
+        assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
+        full = next(row for row in rows if row["case"] == "single session, full speed")
+        assert full["rounds"] == 1 and len(full["rounds_fps"]) == 1 and len(full["baseline_rounds_fps"]) == 1

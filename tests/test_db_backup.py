@@ -22,7 +22,14 @@ import sqlalchemy as sa
 from conftest import require_shared
 
 from annotation_db import queries as q
-from annotation_db.backup import BackupError, backup, check_backup
+from annotation_db.backup import (
+    BackupError,
+    backup,
+    check_backup,
+    list_backups,
+    read_manifest,
+    read_manifest_summary,
+)
 from annotation_db.engine import make_engine, session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.migrate import upgrade
@@ -251,6 +258,38 @@ def test_check_backup_names_damage(studio, tmp_path, capsys):
     (dest / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(BackupError, match="outside the backup"):
         check_backup(dest)
+
+
+def test_listing_reads_manifests_without_their_file_lists(studio, tmp_path):
+    """``list_backups`` (the server's listing and pruning) reads each manifest's summary: every field but the file
+    list, the same format checks; a manifest that is damaged, of another version or without its file list is not a
+    complete backup and is left out of the listing."""
+    _, _, dest = studio
+    full = read_manifest(dest)
+    summary = read_manifest_summary(dest)
+    assert "sha256" not in summary and full["sha256"]
+    assert summary == {k: v for k, v in full.items() if k != "sha256"}
+    folder = tmp_path / "kept"
+    folder.mkdir()
+    shutil.copytree(dest, folder / "ufg-backup-good")
+    text = (dest / "manifest.json").read_text()
+    manifest = json.loads(text)
+    damaged = {
+        "malformed": text[: len(text) // 2],
+        "no-file-list": json.dumps({k: v for k, v in manifest.items() if k != "sha256"}),
+        "file-list-not-an-object": json.dumps({**manifest, "sha256": ["files/aa/x"]}),
+        "other-version": json.dumps({**manifest, "version": 99}),
+        "not-ours": json.dumps({**manifest, "format": "something-else"}),
+    }
+    for name, body in damaged.items():
+        (folder / f"ufg-backup-{name}").mkdir()
+        (folder / f"ufg-backup-{name}" / "manifest.json").write_text(body)
+        with pytest.raises(BackupError) as summary_error:
+            read_manifest_summary(folder / f"ufg-backup-{name}")
+        with pytest.raises(BackupError) as full_error:
+            read_manifest(folder / f"ufg-backup-{name}")
+        assert summary_error.value.code == full_error.value.code, name  # the same verdict as the full read
+    assert [(p.name, m) for p, m in list_backups(folder)] == [("ufg-backup-good", summary)]
 
 
 def test_restore_refuses_an_occupied_target_and_force_keeps_what_it_replaces(

@@ -369,7 +369,8 @@ def read_manifest_summary(src: Path) -> dict:
         head = msgspec.json.decode(path.read_bytes(), type=_ManifestHead)
     except (OSError, msgspec.DecodeError) as exc:
         raise BackupError(f"{path} is not readable JSON: {exc}", code="damaged") from None
-    summary = {f: getattr(head, f) for f in head.__struct_fields__ if f != "sha256" and getattr(head, f) is not None}
+    fields = (f for f in head.__struct_fields__ if f != "sha256")
+    summary = {f: getattr(head, f) for f in fields if getattr(head, f) is not None}
     _check_manifest(path, summary, bytes(memoryview(head.sha256)[:1]) == b"{")
     return summary
 
@@ -394,6 +395,8 @@ def _check_manifest(path: Path, manifest: dict, has_file_list: bool) -> None:
     if not has_file_list or not isinstance(manifest.get("database"), dict):
         raise BackupError(f"{path} lacks its file list or database entry", code="damaged")
 
+
+# -- a folder of backups --------------------------------------------------------------------------------------------
 
 SCHEDULED_PREFIX = "ufg-backup-"
 """Name prefix of the backups the server takes on its own (the only ones :func:`prune_backups` removes)."""

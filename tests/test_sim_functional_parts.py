@@ -1,6 +1,7 @@
 """Contacts name the functional part of the object they lie on (a flashlight's button, a mug's handle, a drill's
 trigger): checked on scripted grasps of the bundled hands against the object descriptions' boxes, and the
-vectorised contact extraction against MuJoCo's contacts read one by one."""
+vectorised contact extraction against MuJoCo's contacts read one by one, a contact MuJoCo reports twice counted
+once with the forces of both."""
 
 from __future__ import annotations
 
@@ -13,6 +14,8 @@ import pytest
 from server.sim import build_scene
 from server.sim.contacts import (
     PART_MARGIN_M,
+    REPEAT_FRAME_TOL,
+    REPEAT_POINT_TOL_M,
     _parts_of,
     functional_contacts,
     hand_object_contacts,
@@ -67,20 +70,46 @@ def _contacts_one_by_one(scene, data) -> list[dict]:
                 "body": scene.model.body(int(scene.model.geom_bodyid[hg])).name,
                 "finger": scene.geom_finger[hg],
                 "penetration": max(0.0, -float(c.dist)),
+                "geoms": (hg, g1 + g2 - hg),
+                "frame": c.frame.copy(),
             }
         )
     return out
+
+
+def _merge_repeats(raw: list[dict]) -> list[dict]:
+    """The reference merge: a contact of the same geom pair at the same point with the same frame as an earlier one
+    is that contact reported again; its forces go to the earlier one."""
+    kept: list[dict] = []
+    for r in raw:
+        same = next(
+            (
+                k
+                for k in kept
+                if k["geoms"] == r["geoms"]
+                and np.abs(k["pos"] - r["pos"]).max() <= REPEAT_POINT_TOL_M
+                and np.abs(k["frame"] - r["frame"]).max() <= REPEAT_FRAME_TOL
+            ),
+            None,
+        )
+        if same is None:
+            kept.append(dict(r))
+        else:
+            same["normal_force"] = same["normal_force"] + r["normal_force"]
+            same["tangent_force"] = same["tangent_force"] + r["tangent_force"]
+    return kept
 
 
 @pytest.mark.parametrize(("hand", "obj"), CASES)
 def test_contacts_equal_mujoco_read_one_by_one_and_name_their_part(hand, obj):
     scene, data = _grasped(hand, obj)
     contacts = hand_object_contacts(scene, data)
-    ref = _contacts_one_by_one(scene, data)
+    ref = _merge_repeats(_contacts_one_by_one(scene, data))
     assert len(contacts) == len(ref) >= 4
     for c, r in zip(contacts, ref, strict=True):
         assert np.array_equal(c.pos, r["pos"]) and np.array_equal(c.normal, r["normal"])
-        assert c.normal_force == r["normal_force"] and np.array_equal(c.tangent_force, r["tangent_force"])
+        assert np.isclose(c.normal_force, r["normal_force"], rtol=1e-12, atol=0.0)
+        np.testing.assert_allclose(c.tangent_force, r["tangent_force"], rtol=1e-12, atol=1e-15)
         assert (c.hand_body, c.finger, c.penetration) == (r["body"], r["finger"], r["penetration"])
         assert c.part == _expected_part(scene, data, c.pos)
         assert c.to_dict()["part"] == c.part
@@ -124,3 +153,32 @@ def test_an_object_without_parts_labels_nothing():
     scene.__dict__.pop("_part_boxes", None)
     contacts = hand_object_contacts(scene, data)
     assert contacts and all(c.part is None for c in contacts) and functional_contacts(contacts) == {}
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("hand", ["inspire", "hnu", "shadow"])
+def test_repeated_contacts_on_the_real_recording_count_once_and_change_no_force_closure(hand):
+    """On the 621 real frames MuJoCo reports some contacts twice: each is counted once, with the total force at its
+    point, and force closure and epsilon are those of MuJoCo's raw contacts."""
+    from api_harness import recorded_frames
+
+    from server.pipeline import FramePipeline, evaluate_contacts
+    from server.sim.contacts import Contact
+
+    pipe = FramePipeline(build_scene(hand, "bottle_small"))
+    repeated = 0
+    for kp in recorded_frames():
+        result = pipe.process(kp)
+        data = pipe.session.data
+        raw = _contacts_one_by_one(pipe.scene, data)
+        ours = result.contacts
+        assert len(ours) == len(_merge_repeats(raw)) <= len(raw)
+        repeated += len(raw) - len(ours)
+        assert np.isclose(sum(c.normal_force for c in ours), sum(r["normal_force"] for r in raw), rtol=1e-12)
+        if len(raw) > len(ours) >= 2:
+            fields = ("pos", "normal", "normal_force", "tangent_force", "body", "finger", "penetration")
+            as_reported = [Contact(*(r[f] for f in fields)) for r in raw]
+            unmerged = evaluate_contacts(pipe.scene, pipe.session, as_reported)
+            assert unmerged.force_closure == result.force_closure
+            assert abs(unmerged.epsilon - result.epsilon) <= 1e-12  # the warm start moves it by round-off only
+    assert repeated > 0, "no repeated contact on the recording: the merge is not exercised"

@@ -11,6 +11,13 @@ elsewhere or for an object without parts). A contact point is on the surface to 
 box counts :data:`PART_MARGIN_M` larger on every side; where two parts overlap (a trigger on a drill's handle) the
 smaller, more specific one wins. :func:`functional_contacts` sums a frame up as ``{part: [fingers]}``.
 
+MuJoCo's multi-point collision (multiccd) sometimes reports one contact of a geom pair twice: the same point, the
+same frame, the force shared equally between the two (on the real recording, 10-21 % of the hand-object contacts
+of the bundled hands, in 76-167 of the 621 frames). They are one contact: :func:`hand_object_contacts` keeps the
+first and gives it the forces of both (the total force at that point), so the studio's contact count, the viewer's
+cones and the captured and exported contacts count it once. Force closure is unchanged (a repeat's wrenches equal
+the first's to round-off: they add no point to the hull).
+
 Public: :class:`Contact`, :func:`hand_object_contacts`, :func:`contact_arrays`, :func:`functional_contacts`.
 """
 
@@ -86,20 +93,28 @@ def hand_object_contacts(scene: Scene, data: mujoco.MjData, active_only: bool = 
     hand_geom = np.where(hand_first[rows], geom[rows, 0], geom[rows, 1])
     obj_geom = np.where(hand_first[rows], geom[rows, 1], geom[rows, 0])
     pos = contact.pos[rows].copy()
-    normal = contact.frame[rows, :3] * sign[:, None]
+    frame = contact.frame[rows]
+    normal = frame[:, :3] * sign[:, None]
+    first = _first_of_same(hand_geom, obj_geom, pos, frame)
     part = _parts_of(scene, data, pos)
     body_names = _body_names(scene)
-    out: list[Contact] = []
-    f6 = np.zeros(6)
+    forces = np.zeros((rows.size, 6))
     for k, i in enumerate(rows.tolist()):
-        mujoco.mj_contactForce(model, data, i, f6)
+        mujoco.mj_contactForce(model, data, i, forces[k])
+    if first is not None:  # a repeated contact's forces go to its first report
+        repeat = first != np.arange(rows.size)
+        np.add.at(forces, first[repeat], forces[repeat])
+    out: list[Contact] = []
+    for k, i in enumerate(rows.tolist()):
+        if first is not None and first[k] != k:
+            continue
         hg = int(hand_geom[k])
         out.append(
             Contact(
                 pos=pos[k],
                 normal=normal[k],
-                normal_force=float(f6[0]),
-                tangent_force=sign[k] * f6[1:3],
+                normal_force=float(forces[k, 0]),
+                tangent_force=sign[k] * forces[k, 1:3],
                 hand_body=body_names[int(model.geom_bodyid[hg])],
                 finger=scene.geom_finger[hg],
                 penetration=max(0.0, -float(dist[i])),
@@ -109,6 +124,36 @@ def hand_object_contacts(scene: Scene, data: mujoco.MjData, active_only: bool = 
             )
         )
     return out
+
+
+REPEAT_POINT_TOL_M = 1e-12
+"""Two contacts of the same geom pair whose points agree to this (metres) and frames to :data:`REPEAT_FRAME_TOL`
+are one contact reported twice: MuJoCo's own repeats agree to ~1e-15 m (a nanometre apart is two points)."""
+
+REPEAT_FRAME_TOL = 1e-9
+"""... and whose contact frames (unit vectors) agree to this: a repeat's frame is computed again, ~1e-12 apart."""
+
+
+def _first_of_same(
+    hand_geom: np.ndarray, obj_geom: np.ndarray, pos: np.ndarray, frame: np.ndarray
+) -> np.ndarray | None:
+    """For each contact the index of the first one it repeats (itself when it is the first), or ``None`` when no
+    contact repeats another: same geom pair, point and frame (:data:`REPEAT_POINT_TOL_M`, :data:`REPEAT_FRAME_TOL`)."""
+    n = pos.shape[0]
+    if n < 2:
+        return None
+    same = (
+        (hand_geom[:, None] == hand_geom[None, :])
+        & (obj_geom[:, None] == obj_geom[None, :])
+        & (np.abs(pos[:, None, :] - pos[None, :, :]).max(axis=2) <= REPEAT_POINT_TOL_M)
+        & (np.abs(frame[:, None, :] - frame[None, :, :]).max(axis=2) <= REPEAT_FRAME_TOL)
+    )
+    first = same.argmax(axis=1)  # the diagonal is True: the first True is at or before k
+    if np.all(first == np.arange(n)):
+        return None
+    while np.any(first[first] != first):  # a chain of near-equal points: all go to its first
+        first = first[first]
+    return first
 
 
 def _body_names(scene: Scene) -> list[str]:

@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.linalg import lapack
 
 _MAX_MAJOR = 30
 """Major iterations (points added) before giving up: on contact wrenches it converges in ~5-15; a set whose hull
@@ -29,10 +30,12 @@ touches the origin can cycle on round-off (each step then costs as much as a use
 what it returns anyway."""
 
 _MAX_SOLVES = 60
-"""Affine sub-problems (8x8 solves, ~20 us each) in all, major and minor cycles together: bounds the worst case."""
+"""Affine sub-problems (8x8 solves, ~10 us each) in all, major and minor cycles together: bounds the worst case."""
 
 _WEIGHT_TOL = 1e-12
 """Barycentric weights at or below this are zero (the point leaves the corral)."""
+
+_ZERO = np.zeros(1)
 
 
 @dataclass(frozen=True)
@@ -55,16 +58,15 @@ def _affine_minimiser(Q: np.ndarray) -> np.ndarray:
 
     Solves ``[Q Q^T 1; 1^T 0] [a; mu] = [0; 1]`` (least squares when the rows are affinely dependent)."""
     m = Q.shape[0]
-    K = np.empty((m + 1, m + 1))
+    K = np.ones((m + 1, m + 1))
     K[:m, :m] = Q @ Q.T
-    K[:m, m] = 1.0
-    K[m, :m] = 1.0
     K[m, m] = 0.0
     rhs = np.zeros(m + 1)
     rhs[m] = 1.0
-    try:
-        sol = np.linalg.solve(K, rhs)
-    except np.linalg.LinAlgError:
+    # LAPACK's gesv, as np.linalg.solve calls it, without numpy's wrapper (~3 us instead of ~13 at this size:
+    # a call runs 10-60 of these)
+    _, _, sol, info = lapack.dgesv(K, rhs)
+    if info != 0:  # singular: the rows are affinely dependent
         sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
     return sol[:m]
 
@@ -89,7 +91,7 @@ def nearest_point(points: np.ndarray, tol: float = 1e-12) -> NearestPoint:
         if solves > _MAX_SOLVES:
             break
         along = P @ x
-        j = int(np.argmin(along))
+        j = int(along.argmin())
         xx = float(x @ x)
         if xx - float(along[j]) <= tol * scale or xx <= tol * scale * 1e-6:
             converged = True
@@ -100,13 +102,13 @@ def nearest_point(points: np.ndarray, tol: float = 1e-12) -> NearestPoint:
         if j in corral:
             break  # round-off: the most opposite point is already in the corral
         corral.append(j)
-        weights = np.append(weights, 0.0)
+        weights = np.concatenate((weights, _ZERO))
         # minor cycle: project onto the corral's affine hull, step back into the simplex when that leaves it
         while True:
             solves += 1
             Q = P[corral]
             a = _affine_minimiser(Q)
-            if np.all(a > _WEIGHT_TOL):
+            if (a > _WEIGHT_TOL).all():
                 weights = a
                 break
             # the segment from the current weights to a leaves the simplex: stop where a weight reaches zero
@@ -115,7 +117,7 @@ def nearest_point(points: np.ndarray, tol: float = 1e-12) -> NearestPoint:
             theta = float(min(1.0, ratio.min()))
             weights = weights + theta * (a - weights)
             keep = weights > _WEIGHT_TOL
-            if not np.any(keep):  # pragma: no cover - round-off; keep the newest point
+            if not keep.any():  # pragma: no cover - round-off; keep the newest point
                 keep[-1] = True
             corral = [c for c, k in zip(corral, keep) if k]
             weights = weights[keep]

@@ -48,7 +48,7 @@ def check_vectors(values: object, name: str, n: int | None = None) -> np.ndarray
         raise GraspInputError(f"{name} must have shape (n, 3), got {arr.shape}", code="shape")
     if n is not None and arr.shape[0] != n:
         raise GraspInputError(f"{name} has {arr.shape[0]} rows, expected {n} (one per contact)", code="shape")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise GraspInputError(f"{name} contains NaN or infinite values", code="nan")
     return arr
 
@@ -60,7 +60,7 @@ def check_rotation(rotation: object | None) -> np.ndarray:
     R = np.asarray(rotation, dtype=np.float64)
     if R.shape != (3, 3):
         raise GraspInputError(f"object_rotation must be a 3x3 matrix, got shape {R.shape}", code="shape")
-    if not np.all(np.isfinite(R)):
+    if not np.isfinite(R).all():
         raise GraspInputError("object_rotation contains NaN or infinite values", code="nan")
     # np.allclose(R.T @ R, I, atol=1e-6) written out: 5 us instead of 25 (this runs for every stream frame)
     if not (np.abs(R.T @ R - _EYE3) <= _ORTHO_TOL).all() or np.linalg.det(R) < 0:

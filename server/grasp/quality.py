@@ -122,7 +122,7 @@ def _optional_wrenches(value: object | None, name: str, expected: str, shape_ok:
     arr = np.asarray(value, dtype=np.float64)
     if not shape_ok(arr.shape):
         raise GraspInputError(f"{name} must be {expected}, got shape {arr.shape}", code="shape")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise GraspInputError(f"{name} contains NaN or infinite values", code="nan")
     return arr
 

@@ -68,7 +68,7 @@ def check_center(center: object) -> np.ndarray:
     c = np.asarray(center, dtype=np.float64)
     if c.shape != (3,):
         raise GraspInputError(f"center must have shape (3,), got {c.shape}", code="shape")
-    if not np.all(np.isfinite(c)):
+    if not np.isfinite(c).all():
         raise GraspInputError("center contains NaN or infinite values", code="nan")
     return c
 

@@ -30,6 +30,7 @@ from typing import Any, Literal
 
 import mujoco
 import numpy as np
+from scipy.linalg import lapack
 from scipy.spatial.transform import Rotation
 
 from server.errors import UserError
@@ -234,12 +235,21 @@ def palm_pose_to_base_targets(
     H = kin.hinge_frame
     angles = intrinsic_xyz_angles(H.T @ R_total @ H)
     shift = palm_T - kin.pivot - R_total @ (kin.palm0_pos - kin.pivot)
-    slides = np.linalg.solve(kin.slide_axes, shift)
+    slides = _solve(kin.slide_axes, shift)
     out = np.concatenate([slides, angles])
     if current is not None:
         cur = np.asarray(current, dtype=float)[3:]
         out[3:] = cur + (out[3:] - cur + np.pi) % (2 * np.pi) - np.pi
     return out
+
+
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``A x = b`` for the base's 3x3 slide axes: LAPACK's gesv, as ``np.linalg.solve`` calls it, without numpy's
+    wrapper (~3 us instead of ~13; this runs for every stream frame). A singular ``A`` raises as numpy does."""
+    _, _, x, info = lapack.dgesv(A, b)
+    if info != 0:
+        raise np.linalg.LinAlgError("Singular matrix")
+    return x
 
 
 def intrinsic_xyz_angles(R: np.ndarray) -> np.ndarray:

@@ -121,7 +121,7 @@ class SimSession:
             raise SimInputError(
                 f"palm pose must be R (3,3) and T (3,), got {palm_R.shape} and {palm_T.shape}"
             )
-        if not (np.all(np.isfinite(palm_R)) and np.all(np.isfinite(palm_T))):
+        if not (np.isfinite(palm_R).all() and np.isfinite(palm_T).all()):
             raise SimInputError("palm pose is not finite")
         d = self.data
         sc = self.scene
@@ -133,7 +133,7 @@ class SimSession:
                 raise SimInputError(
                     f"u must have one value per actuator of hand {sc.hand.name!r} ({self.n_actuators}), got {u.shape}"
                 )
-            if not np.all(np.isfinite(u)):
+            if not np.isfinite(u).all():
                 raise SimInputError("u is not finite")
             self._u = np.clip(u, self._lo, self._hi)
             d.ctrl[sc.hand_actuator_ids] = self._u

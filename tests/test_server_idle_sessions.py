@@ -38,9 +38,10 @@ def test_idle_sessions_are_closed_and_an_open_stream_keeps_its_own(tmp_path, mon
         stream_url = f"{studio.ws_url}/api/sessions/{{}}/stream?token={studio.tokens['annotator']}"
         with studio.http("annotator") as c, StreamConnection(stream_url.format(kept)) as stream:
             assert "q" in stream.round_trip(0, frames[0])
+            time.sleep(0.2)  # the API gives idle_s to 0.1 s: on a fast machine all of the above takes < 0.05 s
             views = {s["id"]: s for s in c.get("/api/sessions").json()["items"]}
             assert views[kept]["streaming"] and views[kept]["idle_s"] == 0.0
-            assert not views[idle]["streaming"] and 0.0 < views[idle]["idle_s"] < 1.8
+            assert not views[idle]["streaming"] and 0.2 <= views[idle]["idle_s"] < 1.8
             _wait_closed(studio, idle)
             assert time.monotonic() - fed >= 1.8  # not before its time
             row = c.get(f"/api/sessions/{idle}").json()

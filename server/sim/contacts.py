@@ -101,13 +101,14 @@ def hand_object_contacts(scene: Scene, data: mujoco.MjData, active_only: bool = 
     forces = np.zeros((rows.size, 6))
     for k, i in enumerate(rows.tolist()):
         mujoco.mj_contactForce(model, data, i, forces[k])
-    if first is not None:  # a repeated contact's forces go to its first report
+    kept = range(rows.size)
+    if first is not None:  # a repeated contact's forces go to its first report, which alone is kept
         repeat = first != np.arange(rows.size)
         np.add.at(forces, first[repeat], forces[repeat])
+        kept = np.flatnonzero(~repeat).tolist()
     out: list[Contact] = []
-    for k, i in enumerate(rows.tolist()):
-        if first is not None and first[k] != k:
-            continue
+    for k in kept:
+        i = int(rows[k])
         hg = int(hand_geom[k])
         out.append(
             Contact(

@@ -31,6 +31,7 @@ Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plai
 from __future__ import annotations
 
 import contextlib
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,7 +87,7 @@ def check_wrenches(wrenches: object) -> np.ndarray:
         W = W.reshape(0, 6)
     if W.ndim != 2 or W.shape[1] != 6:
         raise GraspInputError(f"wrenches must have shape (k, 6), got {W.shape}", code="shape")
-    if not np.all(np.isfinite(W)):
+    if not np.isfinite(W).all():
         raise GraspInputError("wrenches contain NaN or infinite values", code="nan")
     return W
 
@@ -133,22 +134,21 @@ class _GrowingHull:
         self._qhull = None
         self._inside = np.zeros(W.shape[0], dtype=bool)
 
-    def facets(self, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Unit outward facet normals ``(F, 6)`` and offsets ``(F,)`` (``a . x <= b`` inside) of
-        ``hull(W[chosen])``. Raises ``QhullError`` (the hull is then dropped: the next call builds afresh)."""
+    def equations(self, chosen: np.ndarray) -> np.ndarray:
+        """The facets of ``hull(W[chosen])`` as qhull's ``(F, 7)`` equations: unit outward normal ``a`` (the first
+        six columns) and ``-b`` (the last), ``a . x <= b`` inside. Raises ``QhullError`` (the hull is then dropped:
+        the next call builds afresh)."""
         try:
             self._update(chosen)
             if _Qhull is None:  # pragma: no cover
-                equations = self._qhull.equations
-            elif self.options == b"Q0":
+                return self._qhull.equations
+            if self.options == b"Q0":
                 # no merging: every facet is a simplex, and the C-built arrays cost half the Python facet lists
-                equations = self._qhull.get_simplex_facet_array()[2]
-            else:
-                equations = np.asarray(self._qhull.get_hull_facets()[1])
+                return self._qhull.get_simplex_facet_array()[2]
+            return np.asarray(self._qhull.get_hull_facets()[1])
         except QhullError:
             self.close()
             raise
-        return equations[:, :6], -equations[:, 6]
 
     def _update(self, chosen: np.ndarray) -> None:
         if self._qhull is None:
@@ -164,15 +164,16 @@ class _GrowingHull:
             self._qhull.add_points(np.ascontiguousarray(self.W[new]))
             self._inside |= new
 
-    def merged(self, chosen: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """After a round-off failure: ``hull(W[chosen])`` built again with the next merging option."""
+    def merged(self, chosen: np.ndarray) -> np.ndarray:
+        """After a round-off failure: the equations of ``hull(W[chosen])`` built again with the next merging
+        option."""
         self.close()
         if self.options == b"Q0":
             self.options = b"Qx"
             with contextlib.suppress(QhullError):
-                return self.facets(chosen)
+                return self.equations(chosen)
         self.options = b"Q12"
-        return self.facets(chosen)
+        return self.equations(chosen)
 
     def close(self) -> None:
         if self._qhull is not None:
@@ -269,7 +270,7 @@ def closure_of(
         return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
     support = W @ _PROBE_DIRECTIONS.T
     h = support.max(axis=0)
-    scale = float(h[: _AXES.shape[0]].max())  # max |W_ij|: the +-axis supports
+    scale = max(h[: _AXES.shape[0]].tolist())  # max |W_ij|: the +-axis supports
     if scale <= 0.0:
         return _degenerate(W, 0.0)  # type: ignore[return-value]
     closure_tol = CLOSURE_TOL * scale
@@ -281,14 +282,13 @@ def closure_of(
     if hint is not None and float(np.max(W @ hint)) <= closure_tol * hint_norm:
         return ClosureResult(False, 0.0, hint / hint_norm, "hint")
     # Cheap exact rejection first: a direction along which no wrench has a positive component.
-    weakest = int(np.argmin(h))
+    weakest = int(h.argmin())
     if h[weakest] <= closure_tol:
         return ClosureResult(False, 0.0, _PROBE_DIRECTIONS[weakest].copy(), "probe")
-    mean = W.mean(axis=0)
-    along_mean = W @ mean
-    norm = float(np.sqrt(mean @ mean))
-    if norm > 0.0 and -float(along_mean.min()) <= closure_tol * norm:
-        return ClosureResult(False, 0.0, -mean / norm, "probe")
+    total = np.add.reduce(W, axis=0)  # along the mean wrench (its length does not matter)
+    norm = math.sqrt(total @ total)
+    if norm > 0.0 and -float((W @ total).min()) <= closure_tol * norm:
+        return ClosureResult(False, 0.0, -total / norm, "probe")
     if hint is not None:
         # The previous frame was open and this one probably is too, but not along the same direction: the hull's
         # point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop below would
@@ -339,7 +339,7 @@ def _cutting_plane(
     try:
         for _ in range(W.shape[0] + 1):
             try:
-                normals, offsets = hull.facets(chosen)
+                equations = hull.equations(chosen)
             except QhullError as exc:
                 if not completed and _flat_input(exc):
                     # Seed (or W itself) not full-dimensional: complete it once, or prove W flat.
@@ -351,40 +351,39 @@ def _cutting_plane(
                 # Round-off broke Q0's topology (concave ridges): merge facets (Qx) for the rest of this set, whose
                 # larger subsets would fail the same way (each failed build costs as much as a good one).
                 try:
-                    normals, offsets = hull.merged(chosen)
+                    equations = hull.merged(chosen)
                 except QhullError:
                     break
-            open_facets = np.flatnonzero(offsets <= closure_tol)
-            if open_facets.size:
+            # the facets nearest the origin first (offset b = -equations[:, 6]); one array call per step: the
+            # arrays are small, and numpy's per-call cost is most of the loop's own time
+            order = (-equations[:, 6]).argsort()
+            if -equations[order[0], 6] <= closure_tol:
                 # Origin outside (or on) hull(S). A facet no wrench passes is a facet of hull(W): no force closure.
-                candidates = open_facets
-            elif offsets.size > _FACETS_PER_STEP:
-                # Only the facets nearest the origin can bound epsilon; look at those first.
-                candidates = np.argpartition(offsets, _FACETS_PER_STEP)[:_FACETS_PER_STEP]
-                candidates = candidates[np.argsort(offsets[candidates])]
+                nearest = equations[order[: np.count_nonzero(equations[:, 6] >= -closure_tol)]]
             else:
-                candidates = np.argsort(offsets)
-            # > 0 where a wrench is outside the facet
-            beyond = W @ normals[candidates].T - offsets[candidates]
+                # Only the facets nearest the origin can bound epsilon; look at those first.
+                nearest = equations[order[:_FACETS_PER_STEP]]
+            # > 0 where a wrench is outside the facet: a . w - b
+            beyond = W @ nearest[:, :6].T
+            beyond += nearest[:, 6]
             worst = beyond.max(axis=0)
-            if open_facets.size:
+            if nearest[0, 6] >= -closure_tol:
                 certified = np.flatnonzero(worst <= certify_tol)
                 if certified.size:
-                    return ClosureResult(
-                        False, 0.0, normals[candidates[certified[0]]].copy(), "cutting_plane"
-                    )
-                grow = slice(None)
+                    return ClosureResult(False, 0.0, nearest[certified[0], :6].copy(), "cutting_plane")
+                added = beyond.argmax(axis=0)
             else:
                 if worst[0] <= certify_tol:
-                    nearest = int(candidates[0])
                     return ClosureResult(
-                        True, float(offsets[nearest]), normals[nearest].copy(), "cutting_plane", W[chosen]
+                        True, float(-nearest[0, 6]), nearest[0, :6].copy(), "cutting_plane", W[chosen]
                     )
-                # h_W(a) = offset + worst bounds epsilon from above; facets below that bound need their violators.
-                upper = float(np.min(offsets[candidates] + np.maximum(worst, 0.0)))
-                grow = (offsets[candidates] < upper) & (worst > certify_tol)
-            added = np.argmax(beyond[:, grow], axis=0)
-            if np.all(chosen[added]):
+                # h_W(a) = b + worst bounds epsilon from above; facets below that bound need their violators.
+                bound = np.maximum(worst, 0.0)
+                bound -= nearest[:, 6]
+                upper = bound.min()
+                grow = (nearest[:, 6] > -upper) & (worst > certify_tol)
+                added = beyond[:, grow].argmax(axis=0)
+            if chosen[added].all():
                 break
             chosen[added] = True
     finally:

@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 PYTEST_ARGS ?=
 
-.PHONY: run test bench venv capture-venv system-deps web-deps lint clean
+.PHONY: run test bench venv capture-venv system-deps web-deps polar lint clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -39,19 +39,32 @@ capture-venv: $(CAPTURE_STAMP)
 system-deps:
 	@bash scripts/system-deps.sh
 
+# The force-closure test's polar start search (server/grasp/polar.py), plain C called through ctypes. Without a C
+# compiler the studio still runs: the same answers, slower (system-deps installs gcc for the tests).
+POLAR := server/grasp/_polar.so
+CC ?= cc
+$(POLAR): server/grasp/_polar.c
+	@if command -v $(CC) >/dev/null 2>&1; then \
+		$(CC) -O2 -std=c99 -Wall -Wextra -shared -fPIC -o $@ $< -lm; \
+	else \
+		echo "warning: no C compiler ($(CC)): $@ not built; force closure runs without its polar start (slower)" >&2; \
+	fi
+
+polar: $(POLAR)
+
 # npm packages served by the web pages (MediaPipe Hands runs in the browser, no CDN).
 web-deps:
 	@if [ -f web/package.json ]; then cd web && { [ -d node_modules ] && [ node_modules -nt package.json ] || npm install --no-audit --no-fund --loglevel=error; }; fi
 
 # The studio runs without npm; only the webcam page needs MediaPipe Hands from it.
-run: venv
+run: venv polar
 	@$(MAKE) --no-print-directory web-deps || echo "warning: npm install failed: the webcam page (capture.html) will not track hands" >&2
 	$(BIN)/ufg serve
 
-test: venv system-deps web-deps
+test: venv system-deps web-deps polar
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-bench: venv
+bench: venv polar
 	@for b in bench/*.py; do echo "# $$b" >&2; $(BIN)/python $$b || exit $$?; done
 
 lint: venv

@@ -76,13 +76,13 @@ def main() -> int:
         line(f"{n} contacts, evaluate() incl. cones and wrenches", float(np.median(t_eval)), None, None)
         if n in (5, 10):
             # The stream's case: an open set after the previous frame's separating direction failed on it
-            # (here: another set's). Ours goes to the nearest-point proof; baseline: the same call without the
-            # hint (the cutting-plane loop alone).
+            # (here: another set's). Ours goes to the polar search's proof, then the nearest-point proof;
+            # baseline: the same call without the hint (the polar search and the cutting-plane loop).
             hinted, loop = [], []
             for i, W in enumerate(wrench_sets):
                 hint = closure_of(wrench_sets[i - 1]).weakest_direction
                 r = closure_of(W, hint)
-                if r.force_closure or r.method != "min_norm":
+                if r.force_closure or r.method in ("hint", "probe"):
                     continue
                 hinted.append(best_of(lambda w, h=hint: closure_of(w, h), W)[0])
                 loop.append(best_of(closure_of, W)[0])

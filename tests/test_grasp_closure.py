@@ -3,6 +3,7 @@ on a few hundred (same decision, same epsilon to 1e-9)."""
 
 from __future__ import annotations
 
+import os
 from collections import Counter
 
 import numpy as np
@@ -22,21 +23,47 @@ def random_wrench_sets(seed: int, count: int, sizes: tuple[int, ...]):
         yield kind, n, contact_wrenches(points, normals, center, length, mu=mu, rays=6)
 
 
-@pytest.mark.slow
-def test_decisions_equal_the_lp_on_10k_random_contact_sets():
+def _decisions_against_the_lp(count: int) -> Counter[str]:
     mismatches = []
     methods: Counter[str] = Counter()
     closed = 0
-    for i, (kind, n, W) in enumerate(random_wrench_sets(2026, 10_000, (2, 3, 4, 5, 6))):
+    for i, (kind, n, W) in enumerate(random_wrench_sets(2026, count, (2, 3, 4, 5, 6))):
         ours = hull_closure(W)
         methods[ours.method] += 1
         closed += ours.force_closure
         if ours.force_closure != lp_force_closure(W):
             mismatches.append((i, kind, n, ours.epsilon))
     assert not mismatches, mismatches[:10]
-    # a real mix: both answers common, and every early exit exercised
-    assert 2000 < closed < 8000
+    # a real mix: both answers common
+    assert 0.2 * count < closed < 0.8 * count
+    return methods
+
+
+@pytest.mark.slow
+def test_decisions_equal_the_lp_on_10k_random_contact_sets():
+    methods = _decisions_against_the_lp(10_000)
+    # every early exit exercised: the polar search's unbounded direction among them
+    assert {"probe", "polar", "cutting_plane"} <= set(methods), methods
+
+
+def test_without_the_compiled_polar_search_decisions_still_equal_the_lp(monkeypatch):
+    """A checkout not built by ``make`` has no ``_polar.so``: the loop starts from the axis extremes and proves flat
+    sets by their rank, with the same answers."""
+    from server.grasp import closure
+
+    monkeypatch.setattr(closure, "polar_start", lambda *args: None)
+    methods = _decisions_against_the_lp(1500)
     assert {"rank", "probe", "cutting_plane"} <= set(methods), methods
+    assert "polar" not in methods
+
+
+def test_the_compiled_polar_search_is_built_in_ci():
+    from server.grasp import polar
+
+    if not polar.AVAILABLE:
+        if os.environ.get("CI") == "true":
+            pytest.fail(f"{polar.LIBRARY} is not built: `make` compiles it (server/grasp/_polar.c)")
+        pytest.skip(f"{polar.LIBRARY} not built (run make)")
 
 
 def test_epsilon_equals_the_plain_hull_on_300_random_contact_sets():
@@ -75,7 +102,8 @@ def test_row_order_and_duplicates_do_not_change_the_answer():
         assert again.force_closure and again.epsilon == pytest.approx(base.epsilon, abs=1e-12)
 
 
-def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
+@pytest.mark.parametrize("polar_search", [True, False], ids=["polar start", "axis start"])
+def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch, polar_search):
     """When round-off breaks a Q0 hull (qhull QH6115, concave ridges) the loop builds that set's hull again with Qx
     and keeps it for the rest of the set instead of failing Q0 again (a failed build costs as much as a good one);
     a flat subset is still completed first. Answers stay the plain hull's. Near-duplicate wrenches (two contacts
@@ -97,6 +125,8 @@ def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
         builds.append((self.options, "ok"))
 
     monkeypatch.setattr(closure._GrowingHull, "_update", logged)
+    if not polar_search:  # the axis extremes' start sets are flat now and then: the completion path
+        monkeypatch.setattr(closure, "polar_start", lambda *args: None)
     seen = {"round-off": 0, "flat": 0}
     rng = np.random.default_rng(11)
     for i, (_, _, W) in enumerate(random_wrench_sets(2026, 400, (3, 5, 8, 10))):
@@ -112,4 +142,5 @@ def test_a_q0_round_off_failure_switches_the_set_to_merged_hulls(monkeypatch):
         if failures:
             after = builds[failures[0] + 1 :]
             assert all(opt != b"Q0" for opt, _ in after), builds
-    assert seen["round-off"] >= 10 and seen["flat"] >= 1, seen  # both paths were exercised
+    assert seen["round-off"] >= 10, seen
+    assert seen["flat"] >= (0 if polar_search else 1), seen  # the completion path too

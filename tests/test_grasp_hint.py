@@ -18,7 +18,13 @@ from server.sim import build_scene
 from server.sim.contacts import contact_arrays
 
 
-def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
+@pytest.mark.parametrize("polar_search", [True, False], ids=["polar search", "no compiled search"])
+def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets(monkeypatch, polar_search):
+    from server.grasp import closure
+
+    if not polar_search:
+        monkeypatch.setattr(closure, "polar_start", lambda *args: None)
+    proofs = ("hint", "polar", "min_norm") if polar_search else ("hint", "min_norm")
     rng = np.random.default_rng(11)
     previous = None
     used = nearest = 0
@@ -36,16 +42,17 @@ def test_any_hint_leaves_decision_and_epsilon_unchanged_on_random_sets():
             # a failed hint may start the hull search from Wolfe's simplex: the same facet, to round-off
             assert hinted.epsilon == pytest.approx(plain.epsilon, rel=1e-12, abs=1e-15)
             assert hinted.method != "plain_hull_fallback"
-            if hinted.method in ("hint", "min_norm"):
+            if hinted.method in proofs:
                 used += 1
-                nearest += hinted.method == "min_norm"
+                nearest += hinted.method != "hint"
                 # the certificate: no wrench has a positive component along the direction
                 assert np.max(W @ hinted.weakest_direction) <= 1e-9 * np.max(np.abs(W))
                 assert np.linalg.norm(hinted.weakest_direction) == pytest.approx(1.0)
         if not plain.force_closure:
             previous = plain.weakest_direction
     assert used > 60
-    # a hint that fails on an open set sends it to the nearest-point proof instead of the hull loop
+    # a hint that fails on an open set sends it to the polar search's or the nearest-point proof instead of the
+    # hull loop
     assert nearest > 60
 
 
@@ -57,7 +64,7 @@ def test_hinted_no_agrees_with_the_lp():
         W = contact_wrenches(points, normals, center, length)
         for hint in (closure_of(W).weakest_direction, rng.normal(size=6)):
             r = closure_of(W, hint)
-            if r.method in ("hint", "min_norm"):
+            if r.method in ("hint", "polar", "min_norm"):
                 assert not lp_force_closure(W)
                 checked += 1
     assert checked > 40

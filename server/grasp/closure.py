@@ -14,7 +14,12 @@ Two exact implementations:
   bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
-  support directions reject most open grasps before any hull is built. ``hull(S)`` is grown in place (qhull's
+  support directions reject most open grasps before any hull is built. Without a better start (a hint or seeds,
+  below), ``S`` starts from a facet of ``hull(W)`` locally nearest the origin, found by a local search in the polar
+  (:mod:`server.grasp.polar`, compiled C, microseconds): the loop's hulls then stay small (5 contacts: ~0.25
+  instead of ~0.6 ms); that search also proves some open sets (a direction no wrench supports, method
+  ``"polar"``). Without the compiled search ``S`` starts from the extremes along the axes. ``hull(S)`` is grown in
+  place (qhull's
   incremental mode: each step adds its new wrenches to the hull built so far) with qhull's cheapest options
   (``Q0``: no merging); when round-off breaks a ``Q0`` hull, it is built again with ``Qx`` (merging) for the
   rest of that set, and only a flat subset is completed first. When qhull finds ``S`` flat, ``S`` is completed
@@ -44,6 +49,7 @@ except ImportError:  # pragma: no cover - a scipy without the private class: Con
 
 from server.grasp.errors import GraspInputError
 from server.grasp.min_norm import nearest_point
+from server.grasp.polar import polar_start
 
 CLOSURE_TOL = 1e-9
 """Force closure needs epsilon > ``CLOSURE_TOL * s``, ``s`` the largest absolute wrench component (the origin
@@ -56,6 +62,10 @@ _AXES = np.vstack([np.eye(6), -np.eye(6)])
 _RANDOM_DIRECTIONS = np.random.default_rng(20260101).normal(size=(20, 6))
 _FACETS_PER_STEP = 16
 """Facets of hull(S), nearest first, whose outside wrenches join S in one step of the cutting-plane loop."""
+_POLAR_STARTS = 3
+"""Start directions of the polar local search (the probe directions the wrenches support least): 1 finds the
+nearest facet on ~60 % of the benchmark's force-closed 5-contact sets, 3 on ~90 %, 6 on ~96 % with larger start
+sets (no faster)."""
 _PROBE_DIRECTIONS = np.vstack(
     [_AXES, _RANDOM_DIRECTIONS / np.linalg.norm(_RANDOM_DIRECTIONS, axis=1)[:, None]]
 )
@@ -260,6 +270,9 @@ def closure_of(
     1.27 -> 0.63 ms). The decision never depends on the hint, epsilon only to round-off (as with ``seeds``). A zero
     hint is no hint.
 
+    With neither, the loop starts from the polar local search's facet (:mod:`server.grasp.polar`), or from the
+    extremes along the axes without the compiled search.
+
     ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset (``ClosureResult.support`` of the previous
     frame when it was force-closed). The loop then starts from the wrenches of ``W`` nearest to them instead of the
     extremes along the axes: a frame like the last one certifies with one or two hulls instead of three to five
@@ -289,6 +302,14 @@ def closure_of(
     norm = math.sqrt(total @ total)
     if norm > 0.0 and -float((W @ total).min()) <= closure_tol * norm:
         return ClosureResult(False, 0.0, -total / norm, "probe")
+    polar = None
+    if hint is not None or seeds is None:
+        # A local search in the polar (server.grasp.polar, microseconds): a direction no wrench supports proves an
+        # open set, and otherwise its facet, locally nearest the origin, starts the loop with small hulls.
+        polar = polar_start(W, _PROBE_DIRECTIONS[h.argsort()[:_POLAR_STARTS]], certify_tol)
+        if polar is not None and polar.ray is not None and float((W @ polar.ray).max()) <= closure_tol:
+            return ClosureResult(False, 0.0, polar.ray, "polar")
+    corral = None
     if hint is not None:
         # The previous frame was open and this one probably is too, but not along the same direction: the hull's
         # point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop below would
@@ -297,10 +318,10 @@ def closure_of(
         separating, corral = _separating_direction(W, closure_tol)
         if separating is not None:
             return ClosureResult(False, 0.0, separating, "min_norm")
+    if seeds is None and polar is not None and np.count_nonzero(polar.chosen) >= 7:
+        chosen = polar.chosen
     else:
-        corral = None
-
-    chosen = _start_set(W, support, corral, seeds)
+        chosen = _start_set(W, support, corral, seeds)
     decided = _cutting_plane(W, chosen, closure_tol, certify_tol)
     if decided is not None:
         return decided

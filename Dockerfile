@@ -1,4 +1,13 @@
 # UFG Studio image: Python 3.11, MuJoCo (headless: no GL needed to simulate), the project installed in /app.
+
+# The force-closure test's polar search (server/grasp/_polar.c, plain C for ctypes), built where a compiler is: the
+# slim image below has none
+FROM python:3.11 AS polar
+WORKDIR /src
+COPY Makefile ./
+COPY server/grasp/_polar.c server/grasp/_polar.c
+RUN make polar && test -f server/grasp/_polar.so
+
 FROM python:3.11-slim
 
 ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 PIP_NO_CACHE_DIR=1 \
@@ -20,6 +29,7 @@ RUN pip install -e . && rm -rf /root/.cache
 # the code, the bundled assets and the web pages (assets/ is read from the source tree: installed in place);
 # .dockerignore keeps the venv, data, caches and git out
 COPY . .
+COPY --from=polar /src/server/grasp/_polar.so server/grasp/_polar.so
 
 RUN useradd --create-home --uid 1000 ufg && mkdir -p /data /backups && chown ufg /data /backups
 USER ufg

@@ -47,7 +47,8 @@ def test_dockerfile_installs_the_project_in_place():
     text = (REPO_ROOT / "Dockerfile").read_text()
     assert re.search(r"^FROM python:3\.11", text, re.MULTILINE)
     assert "pip install -e ." in text  # assets/ are read from the source tree
-    sources = [line.split()[1:-1] for line in text.splitlines() if line.startswith("COPY ")]
+    copies = [line.split()[1:-1] for line in text.splitlines() if line.startswith("COPY ")]
+    sources = [names for names in copies if not names[0].startswith("--from=")]
     for names in sources:
         for name in names:
             assert name == "." or (REPO_ROOT / name).exists(), name
@@ -55,6 +56,11 @@ def test_dockerfile_installs_the_project_in_place():
     for private in (".venv", "data", ".git"):
         assert private in ignored, private  # never bake the venv, the studio's data or history into the image
     assert re.search(r'^CMD \["ufg", "serve"', text, re.MULTILINE)
+    # the polar search's C library is built in a stage with a compiler and copied in, never the host's build
+    assert re.search(r"^FROM python:3\.11 AS polar$", text, re.MULTILINE)
+    assert "RUN make polar" in text
+    assert ["--from=polar", "/src/server/grasp/_polar.so"] in copies
+    assert "server/grasp/_polar.so" in ignored
 
 
 def test_users_cli_prints_a_working_token(ufg_env, capsys):

@@ -160,6 +160,7 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     from server.api.app import create_app
     from server.api.core import StartupReport, bootstrap, prepare_database
     from server.api.server import uvicorn_config
+    from server.grasp import polar
 
     report = StartupReport()
     engine = prepare_database(settings, report)
@@ -188,6 +189,12 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
         print(f"ended {report.ended_sessions} session(s) left open by the previous run")
     for w in report.warnings:
         print(f"warning: {w}", file=sys.stderr)
+    if not polar.AVAILABLE:
+        print(
+            f"note: {polar.LIBRARY.name} is not built (`make polar` with a C compiler): force closure gives the "
+            "same answers, ~2.5x slower",
+            file=sys.stderr,
+        )
     if report.admin_token:
         print("created user 'admin' (role admin). Its API token, shown only this once:")
         print(f"  {report.admin_token}")

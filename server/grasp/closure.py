@@ -14,20 +14,19 @@ Two exact implementations:
   bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
-  support directions reject most open grasps before any hull is built. Without a better start (a hint or seeds,
-  below), ``S`` starts from a facet of ``hull(W)`` locally nearest the origin, found by a local search in the polar
-  (:mod:`server.grasp.polar`, compiled C, microseconds): the loop's hulls then stay small (5 contacts: ~0.25
-  instead of ~0.6 ms); that search also proves some open sets (a direction no wrench supports, method
-  ``"polar"``). Without the compiled search ``S`` starts from the extremes along the axes. ``hull(S)`` is grown in
-  place (qhull's
-  incremental mode: each step adds its new wrenches to the hull built so far) with qhull's cheapest options
-  (``Q0``: no merging); when round-off breaks a ``Q0`` hull, it is built again with ``Qx`` (merging) for the
-  rest of that set, and only a flat subset is completed first. When qhull finds ``S`` flat, ``S`` is completed
-  along the missing directions, or ``W`` itself is proven flat (rank < 6: no force closure). qhull is never joggled
-  (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. When a ``hint`` (the previous frame's
-  separating direction) fails, the set is probably still open: the hull's point nearest the origin
-  (:mod:`server.grasp.min_norm`, Wolfe) is tried first, a proof in ~0.2 ms where the loop may build hulls of
-  hundreds of facets (up to ~4 ms on the real 9-13-contact frames).
+  support directions reject most open grasps before any hull is built. Unless a similar set's ``seeds`` say
+  where to start, ``S`` starts from a facet of ``hull(W)`` locally nearest the origin, found by a local search in
+  the polar (:mod:`server.grasp.polar`, compiled C, microseconds): the loop's hulls then stay small (5 contacts:
+  ~0.25 instead of ~0.6 ms); that search also proves most of the open sets the probes leave (a direction no
+  wrench supports, method ``"polar"``). Without the compiled search ``S`` starts from the extremes along the axes.
+  ``hull(S)`` is grown in place (qhull's incremental mode: each step adds its new wrenches to the hull built so
+  far) with qhull's cheapest options (``Q0``: no merging); when round-off breaks a ``Q0`` hull, it is built again
+  with ``Qx`` (merging) for the rest of that set, and only a flat subset is completed first. When qhull finds
+  ``S`` flat, ``S`` is completed along the missing directions, or ``W`` itself is proven flat (rank < 6: no force
+  closure). qhull is never joggled (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. When a
+  ``hint`` (the previous frame's separating direction) fails, the set is probably still open: after the polar
+  search, the hull's point nearest the origin (:mod:`server.grasp.min_norm`, Wolfe) is tried, a proof in ~0.2 ms
+  where the loop may build hulls of hundreds of facets (up to ~4 ms on the real 9-13-contact frames).
 
 Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plain_hull_force_closure` give the
 ``(force_closure, epsilon)`` pair of the module contract.
@@ -263,15 +262,15 @@ def closure_of(
     ``hint``: a unit 6-D direction that probably separates (e.g. the previous frame's ``weakest_direction`` of a
     grasp that was not in force closure: frames are temporally coherent). When no wrench has a component above
     the closure tolerance along it, the origin is not strictly inside the hull (``epsilon <= h(hint) <= tol``): no
-    force closure, decided with one product (method ``"hint"``). Otherwise the set is probably still open: the
-    hull's point nearest the origin is tried (method ``"min_norm"``), and when the origin turns out inside, the
-    simplex of wrenches around it that Wolfe's iteration ends on starts the loop (the hull holds the origin from its
-    first step; on the real replay, the frames that close after open ones were its slowest: inspire's quality p99
-    1.27 -> 0.63 ms). The decision never depends on the hint, epsilon only to round-off (as with ``seeds``). A zero
-    hint is no hint.
+    force closure, decided with one product (method ``"hint"``). Otherwise the set is probably still open: the polar
+    local search (:mod:`server.grasp.polar`) may find a direction no wrench supports (method ``"polar"``), then the
+    hull's point nearest the origin is tried (method ``"min_norm"``); when the origin turns out inside, the loop
+    starts from the polar search's facet, or (without the compiled search) from the simplex of wrenches around the
+    origin that Wolfe's iteration ends on. The decision never depends on the hint, epsilon only to round-off (as
+    with ``seeds``). A zero hint is no hint.
 
-    With neither, the loop starts from the polar local search's facet (:mod:`server.grasp.polar`), or from the
-    extremes along the axes without the compiled search.
+    With neither a hint nor seeds, the polar search runs the same way (its proof, or its facet as the loop's
+    start); without the compiled search the loop starts from the extremes along the axes.
 
     ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset (``ClosureResult.support`` of the previous
     frame when it was force-closed). The loop then starts from the wrenches of ``W`` nearest to them instead of the
@@ -311,10 +310,10 @@ def closure_of(
             return ClosureResult(False, 0.0, polar.ray, "polar")
     corral = None
     if hint is not None:
-        # The previous frame was open and this one probably is too, but not along the same direction: the hull's
-        # point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop below would
-        # grow hulls of hundreds of facets before one certifies. (Without a hint, e.g. the first frame or after
-        # a force-closed one, closure is as likely as not and the loop goes first: it decides both ways.)
+        # The previous frame was open and this one probably is too, but not along the same direction, and the polar
+        # search found no proof: the hull's point nearest the origin (Wolfe, ~10 small solves) may, where the
+        # cutting-plane loop below could grow hulls of hundreds of facets before one certifies. (Without a hint,
+        # closure is as likely as not and the loop goes straight on: it decides both ways.)
         separating, corral = _separating_direction(W, closure_tol)
         if separating is not None:
             return ClosureResult(False, 0.0, separating, "min_norm")

@@ -75,56 +75,60 @@ static int ratio_test(const double *W, int k, const double *y, const double *dir
     return best;
 }
 
+/* v minus its components along the nb orthonormal rows of q (Gram-Schmidt, twice for round-off). */
+static void project_off(double q[D][D], int nb, double *v) {
+    for (int pass = 0; pass < 2; pass++) {
+        for (int b = 0; b < nb; b++) {
+            double s = dot6(q[b], v);
+            for (int i = 0; i < D; i++) v[i] -= s * q[b][i];
+        }
+    }
+}
+
+/* Move y along the unit direction dir to the first row it meets (returned); -1 when none blocks: dir is then an
+ * unbounded direction of P*, copied to ray. */
+static int advance(const double *W, int k, double *y, const double *dir, const unsigned char *in_basis, double tol,
+                   double *ray) {
+    double step;
+    int r = ratio_test(W, k, y, dir, in_basis, tol, &step);
+    if (r < 0) {
+        for (int i = 0; i < D; i++) ray[i] = dir[i];
+        return -1;
+    }
+    for (int i = 0; i < D; i++) y[i] += step * dir[i];
+    return r;
+}
+
 /* One local search from direction c (unit). Returns 1 at a vertex (y, basis[6] filled), 0 when P* is unbounded
  * along a unit direction (written to ray), -1 when it could not go on (a singular basis). */
 static int local_search(const double *W, int k, const double *c0, int max_pivots, double tol, double *y,
                         int *basis, double *ray, unsigned char *in_basis) {
     double q[D][D]; /* orthonormal basis of the tight rows (phase 1) */
-    double dir[D], c[D], step;
+    double dir[D], c[D];
     int nb = 0;
     memset(in_basis, 0, (size_t)k);
     for (int i = 0; i < D; i++) y[i] = 0.0;
     /* phase 1: from the origin to a vertex, moving along c projected off the tight rows */
     while (nb < D) {
         for (int i = 0; i < D; i++) dir[i] = c0[i];
-        for (int pass = 0; pass < 2; pass++) {
-            for (int b = 0; b < nb; b++) {
-                double s = dot6(q[b], dir);
-                for (int i = 0; i < D; i++) dir[i] -= s * q[b][i];
-            }
-        }
+        project_off(q, nb, dir);
         double n = sqrt(dot6(dir, dir));
         if (n < 1e-9) { /* c lies in the tight rows' span: any direction off them will do */
             for (int axis = 0; axis < D && n < 0.1; axis++) {
                 for (int i = 0; i < D; i++) dir[i] = (i == axis) ? 1.0 : 0.0;
-                for (int pass = 0; pass < 2; pass++) {
-                    for (int b = 0; b < nb; b++) {
-                        double s = dot6(q[b], dir);
-                        for (int i = 0; i < D; i++) dir[i] -= s * q[b][i];
-                    }
-                }
+                project_off(q, nb, dir);
                 n = sqrt(dot6(dir, dir));
             }
             if (n < 0.1) return -1;
         }
         for (int i = 0; i < D; i++) dir[i] /= n;
-        int r = ratio_test(W, k, y, dir, in_basis, tol, &step);
-        if (r < 0) {
-            for (int i = 0; i < D; i++) ray[i] = dir[i];
-            return 0;
-        }
-        for (int i = 0; i < D; i++) y[i] += step * dir[i];
+        int r = advance(W, k, y, dir, in_basis, tol, ray);
+        if (r < 0) return 0;
         basis[nb] = r;
         in_basis[r] = 1;
         /* the new row, orthonormalised against the others (it is off their span: it blocked a move along it) */
-        const double *w = W + r * D;
-        for (int i = 0; i < D; i++) q[nb][i] = w[i];
-        for (int pass = 0; pass < 2; pass++) {
-            for (int b = 0; b < nb; b++) {
-                double s = dot6(q[b], q[nb]);
-                for (int i = 0; i < D; i++) q[nb][i] -= s * q[b][i];
-            }
-        }
+        for (int i = 0; i < D; i++) q[nb][i] = W[r * D + i];
+        project_off(q, nb, q[nb]);
         double qn = sqrt(dot6(q[nb], q[nb]));
         if (!(qn > 1e-12)) return -1;
         for (int i = 0; i < D; i++) q[nb][i] /= qn;
@@ -156,12 +160,8 @@ static int local_search(const double *W, int k, const double *c0, int max_pivots
         for (int i = 0; i < D; i++) dir[i] = -inv[i * D + leave];
         double dn = sqrt(dot6(dir, dir));
         for (int i = 0; i < D; i++) dir[i] /= dn;
-        int r = ratio_test(W, k, y, dir, in_basis, tol, &step);
-        if (r < 0) {
-            for (int i = 0; i < D; i++) ray[i] = dir[i];
-            return 0;
-        }
-        for (int i = 0; i < D; i++) y[i] += step * dir[i];
+        int r = advance(W, k, y, dir, in_basis, tol, ray);
+        if (r < 0) return 0;
         in_basis[basis[leave]] = 0;
         basis[leave] = r;
         in_basis[r] = 1;

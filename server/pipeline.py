@@ -236,7 +236,8 @@ def evaluate_contacts(
     Uses ``server.grasp.quality.evaluate``; fewer than two contacts can never be force closure and are answered
     without calling it. ``hint``: a wrench direction that may prove "no force closure" with one product (the
     previous frame's ``weakest_direction``; the answer is the same without it). ``seeds``: the previous
-    force-closed frame's certifying wrenches, where the hull search starts (same decision, epsilon to round-off).
+    force-closed frame's certifying wrenches, where the hull search starts without the compiled polar search
+    (same decision, epsilon to round-off).
     """
     L = float(scene.obj.radius)
     if len(contacts) < 2:

@@ -14,19 +14,20 @@ Two exact implementations:
   bound on epsilon, and when no wrench of ``W`` lies beyond that facet it is a facet of ``hull(W)`` too: the bound
   is the answer. Otherwise the wrenches beyond the nearest facets join ``S`` and the loop repeats. The same test
   certifies "not force closure" (a facet of ``hull(W)`` with the origin on its outer side), and a few fixed
-  support directions reject most open grasps before any hull is built. Unless a similar set's ``seeds`` say
-  where to start, ``S`` starts from a facet of ``hull(W)`` locally nearest the origin, found by a local search in
-  the polar (:mod:`server.grasp.polar`, compiled C, microseconds): the loop's hulls then stay small (5 contacts:
-  ~0.25 instead of ~0.6 ms); that search also proves most of the open sets the probes leave (a direction no
-  wrench supports, method ``"polar"``). Without the compiled search ``S`` starts from the extremes along the axes.
+  support directions reject most open grasps before any hull is built. ``S`` starts from a facet of ``hull(W)``
+  locally nearest the origin, found by a local search in the polar (:mod:`server.grasp.polar`, compiled C,
+  microseconds): the loop's hulls then stay small (5 contacts: ~0.25 instead of ~0.6 ms); that search also proves
+  most of the open sets the probes leave (a direction no wrench supports, method ``"polar"``). Without the
+  compiled search ``S`` starts from the extremes along the axes (or a hint's or seeds' start, see
+  :func:`closure_of`).
   ``hull(S)`` is grown in place (qhull's incremental mode: each step adds its new wrenches to the hull built so
   far) with qhull's cheapest options (``Q0``: no merging); when round-off breaks a ``Q0`` hull, it is built again
   with ``Qx`` (merging) for the rest of that set, and only a flat subset is completed first. When qhull finds
   ``S`` flat, ``S`` is completed along the missing directions, or ``W`` itself is proven flat (rank < 6: no force
-  closure). qhull is never joggled (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. When a
-  ``hint`` (the previous frame's separating direction) fails, the set is probably still open: after the polar
-  search, the hull's point nearest the origin (:mod:`server.grasp.min_norm`, Wolfe) is tried, a proof in ~0.2 ms
-  where the loop may build hulls of hundreds of facets (up to ~4 ms on the real 9-13-contact frames).
+  closure). qhull is never joggled (``QJ``): a joggled hull reports false closures with epsilon ~1e-11. Without
+  the compiled search, when a ``hint`` (the previous frame's separating direction) fails, the set is probably
+  still open: the hull's point nearest the origin (:mod:`server.grasp.min_norm`, Wolfe) is tried first, a proof in
+  ~0.2 ms where the loop may build hulls of hundreds of facets (up to ~4 ms on the real 9-13-contact frames).
 
 Both return a :class:`ClosureResult`; :func:`hull_force_closure` and :func:`plain_hull_force_closure` give the
 ``(force_closure, epsilon)`` pair of the module contract.
@@ -262,21 +263,19 @@ def closure_of(
     ``hint``: a unit 6-D direction that probably separates (e.g. the previous frame's ``weakest_direction`` of a
     grasp that was not in force closure: frames are temporally coherent). When no wrench has a component above
     the closure tolerance along it, the origin is not strictly inside the hull (``epsilon <= h(hint) <= tol``): no
-    force closure, decided with one product (method ``"hint"``). Otherwise the set is probably still open: the polar
-    local search (:mod:`server.grasp.polar`) may find a direction no wrench supports (method ``"polar"``), then the
-    hull's point nearest the origin is tried (method ``"min_norm"``); when the origin turns out inside, the loop
-    starts from the polar search's facet, or (without the compiled search) from the simplex of wrenches around the
-    origin that Wolfe's iteration ends on. The decision never depends on the hint, epsilon only to round-off (as
-    with ``seeds``). A zero hint is no hint.
+    force closure, decided with one product (method ``"hint"``). Then the polar local search
+    (:mod:`server.grasp.polar`) either finds a direction no wrench supports (method ``"polar"``) or gives the loop
+    its start: a facet of the hull locally nearest the origin.
 
-    With neither a hint nor seeds, the polar search runs the same way (its proof, or its facet as the loop's
-    start); without the compiled search the loop starts from the extremes along the axes.
+    Without the compiled search, a failed hint sends the set, probably still open, to the hull's point nearest the
+    origin (method ``"min_norm"``), and when the origin turns out inside, the simplex of wrenches around it that
+    Wolfe's iteration ends on starts the loop. ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset
+    (``ClosureResult.support`` of the previous frame when it was force-closed); the loop then starts from the
+    wrenches of ``W`` nearest to them instead of the extremes along the axes (-40 % on the real replay's
+    force-closed frames). With the compiled search both are unused: its start does as well or better.
 
-    ``seeds`` ``(s, 6)``: wrenches of a similar set's certifying subset (``ClosureResult.support`` of the previous
-    frame when it was force-closed). The loop then starts from the wrenches of ``W`` nearest to them instead of the
-    extremes along the axes: a frame like the last one certifies with one or two hulls instead of three to five
-    (-40 % on the real replay's force-closed frames). Only the start changes: the decision is the same, epsilon
-    the same to round-off (the nearest facet's plane computed from other points, ~1e-16).
+    The decision never depends on the hint, the seeds or the start, epsilon only to round-off (the nearest facet's
+    plane computed from other points, ~1e-16). A zero hint is no hint.
     """
     if W.shape[0] < 7:
         return _degenerate(W, _scale(W))  # type: ignore[return-value]  # always a result below 7 wrenches
@@ -301,25 +300,25 @@ def closure_of(
     norm = math.sqrt(total @ total)
     if norm > 0.0 and -float((W @ total).min()) <= closure_tol * norm:
         return ClosureResult(False, 0.0, -total / norm, "probe")
-    polar = None
-    if hint is not None or seeds is None:
-        # A local search in the polar (server.grasp.polar, microseconds): a direction no wrench supports proves an
-        # open set, and otherwise its facet, locally nearest the origin, starts the loop with small hulls.
-        polar = polar_start(W, _PROBE_DIRECTIONS[h.argsort()[:_POLAR_STARTS]], certify_tol)
-        if polar is not None and polar.ray is not None and float((W @ polar.ray).max()) <= closure_tol:
-            return ClosureResult(False, 0.0, polar.ray, "polar")
-    corral = None
-    if hint is not None:
-        # The previous frame was open and this one probably is too, but not along the same direction, and the polar
-        # search found no proof: the hull's point nearest the origin (Wolfe, ~10 small solves) may, where the
-        # cutting-plane loop below could grow hulls of hundreds of facets before one certifies. (Without a hint,
-        # closure is as likely as not and the loop goes straight on: it decides both ways.)
-        separating, corral = _separating_direction(W, closure_tol)
-        if separating is not None:
-            return ClosureResult(False, 0.0, separating, "min_norm")
-    if seeds is None and polar is not None and np.count_nonzero(polar.chosen) >= 7:
+    # A local search in the polar (server.grasp.polar, microseconds; None without the compiled library): a direction
+    # no wrench supports proves an open set, and otherwise its facet, locally nearest the origin, starts the loop
+    # with small hulls. On the real replay it does better than the hint's and the seeds' starts below (inspire's
+    # quality p99 0.70 -> 0.60 ms), which only a checkout without the library uses.
+    polar = polar_start(W, _PROBE_DIRECTIONS[h.argsort()[:_POLAR_STARTS]], certify_tol)
+    if polar is not None and polar.ray is not None and float((W @ polar.ray).max()) <= closure_tol:
+        return ClosureResult(False, 0.0, polar.ray, "polar")
+    if polar is not None and np.count_nonzero(polar.chosen) >= 7:
         chosen = polar.chosen
     else:
+        corral = None
+        if hint is not None:
+            # The previous frame was open and this one probably is too, but not along the same direction: the
+            # hull's point nearest the origin (Wolfe, ~10 small solves) proves it where the cutting-plane loop
+            # below would grow hulls of hundreds of facets before one certifies. (Without a hint, closure is as
+            # likely as not and the loop goes first: it decides both ways.)
+            separating, corral = _separating_direction(W, closure_tol)
+            if separating is not None:
+                return ClosureResult(False, 0.0, separating, "min_norm")
         chosen = _start_set(W, support, corral, seeds)
     decided = _cutting_plane(W, chosen, closure_tol, certify_tol)
     if decided is not None:

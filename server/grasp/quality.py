@@ -82,7 +82,7 @@ def evaluate(
     previous frame's ``weakest_direction`` when that frame was not in force closure. It only makes a "no" cheaper
     (see :func:`server.grasp.closure.closure_of`); the decision and epsilon are the same with or without it.
     ``seeds`` (optional, ``(s, 6)``): the previous frame's ``GraspQuality.support`` when it was force-closed: where
-    the next hull search starts (same decision, epsilon to round-off).
+    the next hull search starts when the compiled polar search is not built (same decision, epsilon to round-off).
     """
     mu_f, m = check_mu_rays(mu, rays)
     length = check_torque_length(torque_length)

@@ -76,8 +76,8 @@ def main() -> int:
         line(f"{n} contacts, evaluate() incl. cones and wrenches", float(np.median(t_eval)), None, None)
         if n in (5, 10):
             # The stream's case: an open set after the previous frame's separating direction failed on it
-            # (here: another set's). Ours goes to the polar search's proof, then the nearest-point proof;
-            # baseline: the same call without the hint (the polar search and the cutting-plane loop).
+            # (here: another set's). Ours: the hint's product, then the polar search's proof (the nearest-point
+            # proof without the compiled search); baseline: the same call without the hint.
             hinted, loop = [], []
             for i, W in enumerate(wrench_sets):
                 hint = closure_of(wrench_sets[i - 1]).weakest_direction

@@ -42,7 +42,6 @@ system-deps:
 # The force-closure test's polar start search (server/grasp/polar.py), plain C called through ctypes. Without a C
 # compiler the studio still runs: the same answers, slower (system-deps installs gcc for the tests).
 POLAR := server/grasp/_polar.so
-CC ?= cc
 $(POLAR): server/grasp/_polar.c
 	@if command -v $(CC) >/dev/null 2>&1; then \
 		$(CC) -O2 -std=c99 -Wall -Wextra -shared -fPIC -o $@ $< -lm; \
@@ -71,4 +70,4 @@ lint: venv
 	$(BIN)/ruff check server annotation_db tests bench
 
 clean:
-	rm -rf $(VENV) $(CAPTURE_VENV) .pytest_cache
+	rm -rf $(VENV) $(CAPTURE_VENV) .pytest_cache $(POLAR)

@@ -92,3 +92,28 @@ def test_searches_on_threads_give_the_same_masks():
     for a, b in zip(alone, threaded, strict=True):
         assert np.array_equal(a.chosen, b.chosen)
         assert (a.ray is None) == (b.ray is None)
+
+
+def test_when_qhull_gives_up_on_the_polar_start_the_axis_start_is_tried_before_the_plain_hull(monkeypatch):
+    """A subset grown from the polar start on which qhull fails under every option (seen with exactly repeated
+    wrenches) is not the end: the loop runs again from the axis extremes, whose subsets are other hulls."""
+    from server.grasp import closure
+
+    W = next(W for W in _sets(12, 50, (6,)) if plain_hull_closure(W).force_closure)  # one the loop decides
+    reference = plain_hull_closure(W)
+    real = closure._cutting_plane
+    starts: list[np.ndarray] = []
+
+    def first_gives_up(W, chosen, closure_tol, certify_tol):
+        starts.append(chosen.copy())
+        return None if len(starts) == 1 else real(W, chosen, closure_tol, certify_tol)
+
+    monkeypatch.setattr(closure, "_cutting_plane", first_gives_up)
+    result = closure.hull_closure(W)
+    assert len(starts) == 2
+    assert result.method == "cutting_plane"
+    axes = np.zeros(W.shape[0], dtype=bool)
+    axes[np.argmax(W @ closure._AXES.T, axis=0)] = True
+    assert np.array_equal(starts[1], axes)
+    assert result.force_closure == reference.force_closure
+    assert result.epsilon == pytest.approx(reference.epsilon, abs=1e-12)

@@ -321,6 +321,10 @@ def closure_of(
                 return ClosureResult(False, 0.0, separating, "min_norm")
         chosen = _start_set(W, support, corral, seeds)
     decided = _cutting_plane(W, chosen, closure_tol, certify_tol)
+    if decided is None and polar is not None:
+        # qhull gave up on every option for a subset grown from the polar start (seen once in 1500 stress sets with
+        # exactly repeated wrenches): the axis extremes' subsets are other hulls, ~1 ms against the plain hull's 4-40
+        decided = _cutting_plane(W, _start_set(W, support, None, None), closure_tol, certify_tol)
     if decided is not None:
         return decided
     result = plain_hull_closure(W)

@@ -3,7 +3,6 @@ on a few hundred (same decision, same epsilon to 1e-9)."""
 
 from __future__ import annotations
 
-import os
 from collections import Counter
 
 import numpy as np
@@ -56,21 +55,6 @@ def test_without_the_compiled_polar_search_decisions_still_equal_the_lp(monkeypa
     assert {"rank", "probe", "cutting_plane"} <= set(methods), methods
     assert "polar" not in methods
 
-
-def test_the_compiled_polar_search_is_built_and_current():
-    """CI runs the fast path: the library is there, built from the present source, and answers."""
-    from server.grasp import polar
-
-    if not polar.AVAILABLE:
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{polar.LIBRARY} is not built: `make` compiles it (server/grasp/_polar.c)")
-        pytest.skip(f"{polar.LIBRARY} not built (run make)")
-    source = polar.LIBRARY.with_name("_polar.c")
-    assert polar.LIBRARY.stat().st_mtime >= source.stat().st_mtime, "the library is older than _polar.c: run make"
-    W = next(random_wrench_sets(3, 1, (5,)))[2]
-    start = polar.polar_start(W, np.eye(6)[:3], 1e-12)
-    assert start is not None and start.chosen.shape == (W.shape[0],)
-    assert start.ray is not None or np.count_nonzero(start.chosen) >= 6
 
 
 def test_epsilon_equals_the_plain_hull_on_300_random_contact_sets():

@@ -117,3 +117,14 @@ def test_when_qhull_gives_up_on_the_polar_start_the_axis_start_is_tried_before_t
     assert np.array_equal(starts[1], axes)
     assert result.force_closure == reference.force_closure
     assert result.epsilon == pytest.approx(reference.epsilon, abs=1e-12)
+
+
+def test_the_library_is_built_from_the_present_source_and_answers():
+    """CI runs the fast path (the module fails there when the library is missing): built from the present
+    source, not a stale build, and answering."""
+    source = LIBRARY.with_name("_polar.c")
+    assert LIBRARY.stat().st_mtime >= source.stat().st_mtime, "the library is older than _polar.c: run make"
+    W = next(iter(_sets(3, 1, (5,))))
+    start = polar_start(W, np.eye(6)[:3], 1e-12)
+    assert start is not None and start.chosen.shape == (W.shape[0],)
+    assert start.ray is not None or np.count_nonzero(start.chosen) >= 6

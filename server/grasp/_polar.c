@@ -101,8 +101,8 @@ static int advance(const double *W, int k, double *y, const double *dir, const u
 
 /* One local search from direction c (unit). Returns 1 at a vertex (y, basis[6] filled), 0 when P* is unbounded
  * along a unit direction (written to ray), -1 when it could not go on (a singular basis). */
-static int local_search(const double *W, int k, const double *c0, int max_pivots, double tol, double *y,
-                        int *basis, double *ray, unsigned char *in_basis) {
+static int local_search(const double *W, int k, double scale, const double *c0, int max_pivots, double tol,
+                        double *y, int *basis, double *ray, unsigned char *in_basis) {
     double q[D][D]; /* orthonormal basis of the tight rows (phase 1) */
     double dir[D], c[D];
     int nb = 0;
@@ -136,8 +136,6 @@ static int local_search(const double *W, int k, const double *c0, int max_pivots
     }
     /* phase 2: simplex pivots on max c . y, c = y / |y| */
     double a[D * D], inv[D * D];
-    double scale = 0.0;
-    for (int r = 0; r < k * D; r++) scale = fmax(scale, fabs(W[r]));
     for (int pivot = 0; pivot <= max_pivots; pivot++) {
         for (int b = 0; b < D; b++) memcpy(a + b * D, W + basis[b] * D, D * sizeof(double));
         if (!invert6(a, inv, 1e-12 * scale)) return -1;
@@ -179,9 +177,11 @@ int ufg_polar_start(const double *W, int k, const double *dirs, int m, int max_p
     double y[D];
     int basis[D];
     int found = 0;
+    double scale = 0.0; /* the largest |W_ij|: a basis pivot below 1e-12 of it counts as singular */
+    for (int r = 0; r < k * D; r++) scale = fmax(scale, fabs(W[r]));
     memset(mask, 0, (size_t)k);
     for (int s = 0; s < m; s++) {
-        int status = local_search(W, k, dirs + s * D, max_pivots, tol, y, basis, ray, scratch);
+        int status = local_search(W, k, scale, dirs + s * D, max_pivots, tol, y, basis, ray, scratch);
         if (status == 0) return -1;
         if (status < 0) continue;
         found++;

@@ -307,7 +307,8 @@ def closure_of(
     polar = polar_start(W, _PROBE_DIRECTIONS[h.argsort()[:_POLAR_STARTS]], certify_tol)
     if polar is not None and polar.ray is not None and float((W @ polar.ray).max()) <= closure_tol:
         return ClosureResult(False, 0.0, polar.ray, "polar")
-    if polar is not None and np.count_nonzero(polar.chosen) >= 7:
+    from_polar = polar is not None and np.count_nonzero(polar.chosen) >= 7
+    if from_polar:
         chosen = polar.chosen
     else:
         corral = None
@@ -321,7 +322,7 @@ def closure_of(
                 return ClosureResult(False, 0.0, separating, "min_norm")
         chosen = _start_set(W, support, corral, seeds)
     decided = _cutting_plane(W, chosen, closure_tol, certify_tol)
-    if decided is None and polar is not None:
+    if decided is None and from_polar:
         # qhull gave up on every option for a subset grown from the polar start (seen once in 1500 stress sets with
         # exactly repeated wrenches): the axis extremes' subsets are other hulls, ~1 ms against the plain hull's 4-40
         decided = _cutting_plane(W, _start_set(W, support, None, None), closure_tol, certify_tol)

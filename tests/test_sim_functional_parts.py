@@ -157,23 +157,24 @@ def test_an_object_without_parts_labels_nothing():
 
 @pytest.mark.shared
 @pytest.mark.parametrize("hand", ["inspire", "hnu", "shadow"])
-def test_repeated_contacts_on_the_real_recording_count_once_and_change_no_force_closure(hand):
-    """On the 621 real frames MuJoCo reports some contacts twice: each is counted once, with the total force at its
-    point, and force closure and epsilon are those of MuJoCo's raw contacts."""
+def test_contacts_on_the_real_recording_are_mujocos_counted_once_with_their_total_force(hand):
+    """On the 621 real frames the contacts are MuJoCo's raw hand-object contacts, a contact reported twice counted
+    once (MuJoCo 4.0 did so for 10-21 % of them; 4.2 reports none twice here: the merge is exercised below), with
+    the same total normal force; where repeats were merged, force closure and epsilon are those of the raw ones."""
     from api_harness import recorded_frames
 
     from server.pipeline import FramePipeline, evaluate_contacts
     from server.sim.contacts import Contact
 
     pipe = FramePipeline(build_scene(hand, "bottle_small"))
-    repeated = 0
+    touching = 0
     for kp in recorded_frames():
         result = pipe.process(kp)
         data = pipe.session.data
         raw = _contacts_one_by_one(pipe.scene, data)
         ours = result.contacts
         assert len(ours) == len(_merge_repeats(raw)) <= len(raw)
-        repeated += len(raw) - len(ours)
+        touching += len(ours) > 0
         assert np.isclose(sum(c.normal_force for c in ours), sum(r["normal_force"] for r in raw), rtol=1e-12)
         if len(raw) > len(ours) >= 2:
             fields = ("pos", "normal", "normal_force", "tangent_force", "body", "finger", "penetration")
@@ -181,4 +182,36 @@ def test_repeated_contacts_on_the_real_recording_count_once_and_change_no_force_
             unmerged = evaluate_contacts(pipe.scene, pipe.session, as_reported)
             assert unmerged.force_closure == result.force_closure
             assert abs(unmerged.epsilon - result.epsilon) <= 1e-12  # the warm start moves it by round-off only
-    assert repeated > 0, "no repeated contact on the recording: the merge is not exercised"
+    assert touching > 100, "the recording should bring the hand onto the bottle"
+
+
+def test_a_contact_reported_twice_counts_once_with_the_forces_of_both():
+    """MuJoCo's own way of repeating a contact (4.0's multiccd): the same geom pair, the point again to ~1e-15 m, the
+    frame to ~1e-12, the force split between the two; built on the arrays of a real grasp's contacts."""
+    from server.sim.contacts import _first_of_same, _fold_repeats
+
+    scene, data = _grasped("inspire", "bottle_small")
+    n = int(data.ncon)
+    g, pos, frame = data.contact.geom[:n].copy(), data.contact.pos[:n].copy(), data.contact.frame[:n].copy()
+    assert n >= 4 and _first_of_same(g[:, 0], g[:, 1], pos, frame) is None  # no repeats of its own
+    forces = np.zeros((n, 6))
+    for i in range(n):
+        mujoco.mj_contactForce(scene.model, data, i, forces[i])
+    # contact 0 again (twice: a chain), contact 1 a nanometre off (a second point), contact 2 on another geom pair
+    extra = [0, 0, 1, 2]
+    g2 = np.concatenate([g, g[extra]])
+    g2[-1, 0] = g2[-1, 0] + 1
+    pos2 = np.concatenate([pos, pos[extra]])
+    pos2[n] += 1e-15
+    pos2[n + 2] += 1e-9
+    frame2 = np.concatenate([frame, frame[extra]])
+    frame2[n + 1] += 1e-12
+    split = np.concatenate([forces, forces[extra]])
+    split[[0, n, n + 1]] = forces[0] / 3  # the force shared between the three reports
+    first = _first_of_same(g2[:, 0], g2[:, 1], pos2, frame2)
+    assert first is not None and first.tolist() == [*range(n), 0, 0, n + 2, n + 3]
+    kept = _fold_repeats(first, split)
+    assert kept == [*range(n), n + 2, n + 3]
+    np.testing.assert_allclose(split[0], forces[0], rtol=1e-12)  # the total force at that point
+    assert np.array_equal(split[1:n], forces[1:n])
+    assert _fold_repeats(None, forces.copy()) == list(range(n))

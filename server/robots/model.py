@@ -5,7 +5,7 @@
 
 - URDF: MuJoCo's URDF defaults would fuse fixed-joint fingertip links and drop visual geoms; a
   ``<mujoco><compiler fusestatic="false" discardvisual="false"/></mujoco>`` extension is injected before parsing.
-  URDF ``<mimic>`` joints become joint equality constraints ``q = multiplier q_leader + offset`` (MuJoCo 4.0.1's
+  URDF ``<mimic>`` joints become joint equality constraints ``q = multiplier q_leader + offset`` (MuJoCo 4's
   URDF parser already makes them; older ones dropped them, so any that is missing is added).
 - Meshes and textures are found by their path relative to the model (and ``meshdir``), or, for absolute,
   ``package://`` and ``file://`` paths from another machine, by basename inside the model's folder, and passed to

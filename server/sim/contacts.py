@@ -11,12 +11,13 @@ elsewhere or for an object without parts). A contact point is on the surface to 
 box counts :data:`PART_MARGIN_M` larger on every side; where two parts overlap (a trigger on a drill's handle) the
 smaller, more specific one wins. :func:`functional_contacts` sums a frame up as ``{part: [fingers]}``.
 
-MuJoCo's multi-point collision (multiccd) sometimes reports one contact of a geom pair twice: the same point, the
-same frame, the force shared equally between the two (on the real recording, 10-21 % of the hand-object contacts
-of the bundled hands, in 76-167 of the 621 frames). They are one contact: :func:`hand_object_contacts` keeps the
-first and gives it the forces of both (the total force at that point), so the studio's contact count, the viewer's
-cones and the captured and exported contacts count it once. Force closure is unchanged (a repeat's wrenches equal
-the first's to round-off: they add no point to the hull).
+MuJoCo 4.0's multi-point collision (multiccd) sometimes reported one contact of a geom pair twice: the same point,
+the same frame, the force shared equally between the two (on the real recording, 10-21 % of the hand-object contacts
+of the bundled hands). MuJoCo 4.2 reports none on the bundled hands and objects or the recording, but a model may
+still bring them, and they are one contact: :func:`hand_object_contacts` keeps the first and gives it the forces of
+both (the total force at that point), so the studio's contact count, the viewer's cones and the captured and
+exported contacts count it once. Force closure is unchanged (a repeat's wrenches equal the first's to round-off:
+they add no point to the hull).
 
 Public: :class:`Contact`, :func:`hand_object_contacts`, :func:`contact_arrays`, :func:`functional_contacts`.
 """
@@ -101,11 +102,7 @@ def hand_object_contacts(scene: Scene, data: mujoco.MjData, active_only: bool = 
     forces = np.zeros((rows.size, 6))
     for k, i in enumerate(rows.tolist()):
         mujoco.mj_contactForce(model, data, i, forces[k])
-    kept = range(rows.size)
-    if first is not None:  # a repeated contact's forces go to its first report, which alone is kept
-        repeat = first != np.arange(rows.size)
-        np.add.at(forces, first[repeat], forces[repeat])
-        kept = np.flatnonzero(~repeat).tolist()
+    kept = _fold_repeats(first, forces)
     out: list[Contact] = []
     for k in kept:
         i = int(rows[k])
@@ -155,6 +152,16 @@ def _first_of_same(
     while np.any(first[first] != first):  # a chain of near-equal points: all go to its first
         first = first[first]
     return first
+
+
+def _fold_repeats(first: np.ndarray | None, forces: np.ndarray) -> list[int]:
+    """The rows to keep of contacts whose first reports are ``first`` (:func:`_first_of_same`): each repeat's
+    forces ``(n, 6)`` are added, in place, to its first report's, which alone is kept."""
+    if first is None:
+        return list(range(forces.shape[0]))
+    repeat = first != np.arange(first.size)
+    np.add.at(forces, first[repeat], forces[repeat])
+    return np.flatnonzero(~repeat).tolist()
 
 
 def _body_names(scene: Scene) -> list[str]:

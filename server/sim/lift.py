@@ -9,7 +9,7 @@ object's pose *relative to the palm* changed by less than ``max_translation_m`` 
 The parameters are returned with the result (``LiftResult.params``) so a stored grasp says how it was judged.
 
 Early stop (``LiftParams.stop_when_fallen``, on by default): the test ends as soon as the object has provably left
-the hand for good, with the verdict the full-length test would give (fail). The proof (:func:`_fallen`): every
+the hand for good, with the verdict the full-length test would give (fail). The proof (:meth:`_LiftRun._fallen_at`): every
 point of every hand geom lies within ``reach`` of the palm centre in any posture (:func:`hand_reach`, a bound from
 the kinematic chain: link offsets, joint anchors, slide travel, geom bounding spheres), every point of the object
 within ``radius`` of its centre of mass. When the object's centre of mass is more than ``reach + radius`` (+1 cm)
@@ -241,6 +241,35 @@ class _LiftRun:
         self.obj_radius = float(scene.obj.radius)
         body = scene.object_body_id
         self.com_offset = float(np.linalg.norm(self.model.body_ipos[body]))
+        # one rollout object and its output buffers per worker: the module's ``rollout.rollout`` checks and
+        # allocates on every call (~60 us, 10 calls a test); the shapes here are fixed, so the checks are skipped
+        self._rollout = rollout.Rollout(nthread=0)
+        self._palm_R_in_body = np.empty(9)  # the palm frame in its body's (scene.palm_pose)
+        mujoco.mju_quat2Mat(self._palm_R_in_body, scene.palm_quat)
+        self._palm_R_in_body = self._palm_R_in_body.reshape(3, 3)
+        nstate = mujoco.mj_stateSize(self.model, _STATE_SPEC)
+        self._states = np.empty((1, _CHUNK, nstate))
+        self._sensordata = np.empty((1, _CHUNK, self.model.nsensordata))
+
+    def _roll(self, data: mujoco.MjData, start: np.ndarray, ctrl: np.ndarray, warm: np.ndarray) -> np.ndarray:
+        """``len(ctrl)`` (<= :data:`_CHUNK`) steps of ``mujoco.rollout`` from the full-physics state ``start`` with
+        the warm start ``warm``: the states after each step ``(n, nstate)``, a view of this worker's buffer."""
+        n = ctrl.shape[0]
+        states, sensordata = self._states, self._sensordata
+        if n < _CHUNK:  # a shorter last chunk: the C side takes whole contiguous arrays
+            states, sensordata = np.empty((1, n, states.shape[2])), np.empty((1, n, sensordata.shape[2]))
+        self._rollout.rollout(
+            [self.model],
+            [data],
+            np.ascontiguousarray(start[None], dtype=np.float64),
+            np.ascontiguousarray(ctrl[None], dtype=np.float64),
+            initial_warmstart=np.ascontiguousarray(warm[None], dtype=np.float64),
+            state=states,
+            sensordata=sensordata,
+            nstep=n,
+            skip_checks=True,
+        )
+        return states[0]
 
     def check(self, state: SimState) -> None:
         model = self.model
@@ -251,15 +280,34 @@ class _LiftRun:
                 code="state_mismatch",
             )
 
-    def _fallen(self, data: mujoco.MjData, p0_norm: float, last_gap: float) -> tuple[bool, float]:
-        """``(provably fallen, vertical gap)``: see the module docstring. The gap is palm centre z minus the
-        object's centre of mass z (world, metres)."""
-        scene = self.scene
-        _, pp = scene.palm_pose(data)
-        gap = float(pp[2] - data.xipos[scene.object_body_id][2])
+    def _check_poses(self, states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For each full-physics state its kinematics' palm centre ``(k, 3)``, palm frame ``(k, 3, 3)`` and the
+        object's ``xpos`` / ``xipos`` ``(k, 2, 3)`` (world, metres): one ``mj_kinematics`` each, the rest at once."""
+        model, scratch, scene = self.model, self.scratch, self.scene
+        k = len(states)
+        palm_xmat, palm_xpos, obj = np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((k, 2, 3))
+        pb, ob = scene.palm_body_id, scene.object_body_id
+        for i, st in enumerate(states):
+            mujoco.mj_setState(model, scratch, st, _STATE_SPEC)
+            mujoco.mj_kinematics(model, scratch)
+            palm_xmat[i] = scratch.xmat[pb].reshape(3, 3)
+            palm_xpos[i] = scratch.xpos[pb]
+            obj[i, 0] = scratch.xpos[ob]
+            obj[i, 1] = scratch.xipos[ob]
+        # scene.palm_pose, for k states at once
+        palm_pos = palm_xpos + palm_xmat @ scene.palm_pos
+        palm_R = palm_xmat @ self._palm_R_in_body
+        return palm_pos, palm_R, obj
+
+    def _fallen_at(self, gaps: np.ndarray, last_gap: float, p0_norm: float) -> int | None:
+        """The first check (index into ``gaps``) at which the object has provably fallen, or None: see the module
+        docstring. ``gaps``: palm centre z minus the object's centre of mass z (world, metres) at the checks,
+        ``last_gap`` the one before them (inf: none yet)."""
         clear = self.reach + self.obj_radius + FALLEN_MARGIN_M
         away = p0_norm + self.params.max_translation_m + self.com_offset + FALLEN_MARGIN_M
-        return bool(gap > clear and gap > away and gap > last_gap), gap
+        before = np.concatenate([[last_gap], gaps[:-1]])
+        hit = np.flatnonzero((gaps > clear) & (gaps > away) & (gaps > before))
+        return int(hit[0]) if hit.size else None
 
     def run(self, state: SimState) -> LiftResult:
         params, scene, model, data = self.params, self.scene, self.model, self.data
@@ -308,26 +356,30 @@ class _LiftRun:
             n = min(_CHUNK, total - done)
             # the steps run in C with the GIL released (two workers use two cores); ``data`` keeps the last step's
             # warm start, handed to the next chunk, so the trajectory is the one step-by-step mj_step gives
-            states, _ = rollout.rollout(
-                model, [data], last[None], ctrl_all[None, done : done + n], initial_warmstart=warm[None]
-            )
+            traj = self._roll(data, last, ctrl_all[done : done + n], warm)
             warm = data.qacc_warmstart.copy()
-            traj = states[0]
+            # the checks in this chunk, on the kinematics of the state each check's step started from
+            first_check = check_i
             while check_i < len(checks) and checks[check_i] <= done + n:
-                at = checks[check_i]
                 check_i += 1
-                prior = traj[at - done - 2] if at - done >= 2 else last
-                mujoco.mj_setState(model, scratch, prior, spec)
-                mujoco.mj_kinematics(model, scratch)
-                _, p = _relative_pose(scene, scratch)
-                max_tr = max(max_tr, float(np.linalg.norm(p - p0)))
+            ats = checks[first_check:check_i]
+            if ats:
+                priors = [traj[at - done - 2] if at - done >= 2 else last for at in ats]
+                palm_pos, palm_R, obj = self._check_poses(priors)
+                rel = np.einsum("kji,kj->ki", palm_R, obj[:, 0] - palm_pos)  # object position in the palm frame
+                shift = np.linalg.norm(rel - p0, axis=1)
+                stop = None
                 if watch:
-                    fallen, gap = self._fallen(scratch, p0_norm, gap)
-                    if fallen:
-                        before_last = prior.copy()
-                        last = traj[at - done - 1].copy()
-                        done = at
-                        break
+                    gaps = palm_pos[:, 2] - obj[:, 1, 2]
+                    stop = self._fallen_at(gaps, gap, p0_norm)
+                    gap = float(gaps[-1] if stop is None else gaps[stop])
+                max_tr = max(max_tr, float(shift[: None if stop is None else stop + 1].max()))
+                if stop is not None:
+                    fallen = True
+                    at = ats[stop]
+                    before_last = priors[stop].copy()
+                    last = traj[at - done - 1].copy()
+                    done = at
             if not fallen:
                 before_last = (traj[n - 2] if n >= 2 else last).copy()
                 last = traj[n - 1].copy()

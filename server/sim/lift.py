@@ -452,18 +452,10 @@ def _schedule(
     targets = start + delta * (3 * s_all * s_all - 2 * s_all * s_all * s_all)[:, None]
     ctrl[:n_lift, base_act] = np.repeat(targets, k, axis=0)[:n_lift]
     ctrl[n_lift:, base_act] = start + delta
-    checks = []
-    step = 0
-    while step < n_lift:
-        n = min(k, n_lift - step)
-        step += n
-        if step % 10 < n:
-            checks.append(step)
-    held = 0
-    while held < n_hold:
-        held += min(50, n_hold - held)
-        checks.append(n_lift + held)
-    return ctrl, checks
+    sizes = np.diff(ends, prepend=0)  # steps in each update block; ``ends``: the step count after it
+    lift_checks = ends[ends % 10 < sizes]
+    hold_checks = n_lift + np.minimum(np.arange(50, n_hold + 50, 50), n_hold)
+    return ctrl, np.concatenate([lift_checks, hold_checks]).astype(int).tolist()
 
 
 #: Extra clearance (m) in the fallen test: covers a servo's millimetre of sag and the check interval.

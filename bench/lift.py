@@ -13,9 +13,10 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
 * ``lift <hand> dt=4ms``: the same at a 4 ms timestep (500 steps), a candidate cheaper setting;
 * ``verdicts dt=4ms vs 2ms``: over every tabled grasp of every hand, the fraction whose pass/fail is the same at
   4 ms as at 2 ms, and the largest change of the measured translation: whether the cheaper setting judges the
-  same. (Measured: it does not, ~40 % agreement: the stiff contacts, solref 4-5 ms, and the base servo need
-  2 ms, so the lift test keeps the scene's 2 ms timestep. Solver iterations/tolerance and a dense Jacobian change
-  neither the verdicts nor, measurably, the time: the cost is collision + constraint assembly.)
+  same. (Measured: it does not, 36-40 % agreement on MuJoCo 4.0 and 4.2: the stiff contacts, solref 4-5 ms, and
+  the base servo need 2 ms, so the lift test keeps the scene's 2 ms timestep. Solver iterations/tolerance and a
+  dense Jacobian change neither the verdicts nor, measurably, the time: the cost is collision (the narrow phase
+  alone ~40 % of a step) + constraint assembly and solve.)
 
 Rates are the best of ``--repeats`` batches (other engineers load this machine); every line carries the 1-minute
 load average (``load_avg``) read when it was measured. The machine has 2 cores: with a load above ~2 the second

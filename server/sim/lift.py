@@ -9,8 +9,8 @@ object's pose *relative to the palm* changed by less than ``max_translation_m`` 
 The parameters are returned with the result (``LiftResult.params``) so a stored grasp says how it was judged.
 
 Early stop (``LiftParams.stop_when_fallen``, on by default): the test ends as soon as the object has provably left
-the hand for good, with the verdict the full-length test would give (fail). The proof (:meth:`_LiftRun._fallen_at`): every
-point of every hand geom lies within ``reach`` of the palm centre in any posture (:func:`hand_reach`, a bound from
+the hand for good, with the verdict the full-length test would give (fail). The proof (:meth:`_LiftRun._fallen_at`):
+every point of every hand geom lies within ``reach`` of the palm centre in any posture (:func:`hand_reach`, a bound from
 the kinematic chain: link offsets, joint anchors, slide travel, geom bounding spheres), every point of the object
 within ``radius`` of its centre of mass. When the object's centre of mass is more than ``reach + radius`` (+1 cm)
 *below* the palm centre, no contact is possible; when that vertical gap is also growing (the object falls faster

@@ -244,9 +244,6 @@ class _LiftRun:
         # one rollout object and its output buffers per worker: the module's ``rollout.rollout`` checks and
         # allocates on every call (~60 us, 10 calls a test); the shapes here are fixed, so the checks are skipped
         self._rollout = rollout.Rollout(nthread=0)
-        self._palm_R_in_body = np.empty(9)  # the palm frame in its body's (scene.palm_pose)
-        mujoco.mju_quat2Mat(self._palm_R_in_body, scene.palm_quat)
-        self._palm_R_in_body = self._palm_R_in_body.reshape(3, 3)
         nstate = mujoco.mj_stateSize(self.model, _STATE_SPEC)
         self._states = np.empty((1, _CHUNK, nstate))
         self._sensordata = np.empty((1, _CHUNK, self.model.nsensordata))
@@ -294,9 +291,7 @@ class _LiftRun:
             palm_xpos[i] = scratch.xpos[pb]
             obj[i, 0] = scratch.xpos[ob]
             obj[i, 1] = scratch.xipos[ob]
-        # scene.palm_pose, for k states at once
-        palm_pos = palm_xpos + palm_xmat @ scene.palm_pos
-        palm_R = palm_xmat @ self._palm_R_in_body
+        palm_R, palm_pos = scene.palm_frame(palm_xmat, palm_xpos)
         return palm_pos, palm_R, obj
 
     def _fallen_at(self, gaps: np.ndarray, last_gap: float, p0_norm: float) -> int | None:

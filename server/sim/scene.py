@@ -190,10 +190,12 @@ class Scene:
 
     def palm_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """The palm frame in the world: ``(R (3,3), pos (3,))`` (metres), from ``data``'s kinematics."""
-        body_R = data.xmat[self.palm_body_id].reshape(3, 3)
-        pos = data.xpos[self.palm_body_id] + body_R @ self.palm_pos
-        R = body_R @ _quat_to_mat(self.palm_quat)
-        return R, pos
+        return self.palm_frame(data.xmat[self.palm_body_id].reshape(3, 3), data.xpos[self.palm_body_id])
+
+    def palm_frame(self, body_R: np.ndarray, body_pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The palm frame ``(R, pos)`` in the world from its body's world frame: ``body_R (3,3)`` and
+        ``body_pos (3,)`` (metres), or ``(k, 3, 3)`` and ``(k, 3)`` for k states at once."""
+        return body_R @ _quat_to_mat(self.palm_quat), body_pos + body_R @ self.palm_pos
 
     def object_pose(self, data: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
         """The object body frame in the world: ``(pos (3,), quat_wxyz (4,))``."""

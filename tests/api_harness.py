@@ -4,11 +4,15 @@
 its own thread) on a real SQLite file in ``data_dir`` (or on ``db_url``, migrated first), and creates one user per
 role plus a second annotator. ``Studio.http(role)`` is an httpx client with that user's token; ``Studio.feed(id)``
 pushes real recorded keypoint frames through a live session's pipeline (in-process, as the stream would).
+``start_serve(data, port, log)`` runs ``ufg serve`` itself as a subprocess and waits until it answers.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -67,6 +71,29 @@ class Studio:
             r = c.post(f"/api/sessions/{session_id}/captures", json={})
             assert r.status_code == 201, r.text
             return r.json()
+
+
+def start_serve(data: Path, port: int, log: Path, launcher: list[str] | None = None) -> subprocess.Popen:
+    """``ufg serve --port PORT --no-viewer --log-level warning`` as a subprocess on the embedded database in ``data``,
+    its output appended to ``log``; returns once ``/api/health`` answers (AssertionError with the log when it exits
+    or is not up within 120 s). ``launcher``: the command before ``serve`` (default ``python -m server.cli``)."""
+    env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0"}
+    env.pop("UFG_DATABASE_URL", None)
+    cmd = [*(launcher or [sys.executable, "-m", "server.cli"]), "serve", "--port", str(port), "--no-viewer",
+           "--log-level", "warning"]  # fmt: skip
+    with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=Path(__file__).parents[1])
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"ufg serve exited with {proc.returncode}:\n{log.read_text()}")
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2).status_code == 200:
+                return proc
+        except httpx.HTTPError:
+            time.sleep(0.1)
+    proc.kill()
+    raise AssertionError(f"ufg serve did not come up:\n{log.read_text()}")
 
 
 def wait_export(client: httpx.Client, job: int, timeout_s: float = 30.0) -> dict:

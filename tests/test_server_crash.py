@@ -9,15 +9,13 @@ import re
 import signal
 import sqlite3
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
 
-import httpx
 import numpy as np
 import pytest
-from api_harness import recorded_frames
+from api_harness import recorded_frames, start_serve
 
 from server.api.server import free_port
 from server.client import StudioClient, StudioError
@@ -26,35 +24,7 @@ pytestmark = pytest.mark.slow
 
 
 def _start(data: Path, port: int, log: Path) -> tuple[subprocess.Popen, str | None]:
-    env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0"}
-    env.pop("UFG_DATABASE_URL", None)
-    cmd = [
-        sys.executable,
-        "-m",
-        "server.cli",
-        "serve",
-        "--port",
-        str(port),
-        "--no-viewer",
-        "--log-level",
-        "warning",
-    ]
-    with open(log, "ab") as out:  # the child keeps its own copy of the descriptor
-        proc = subprocess.Popen(
-            cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=Path(__file__).resolve().parents[1]
-        )
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise AssertionError(f"ufg serve exited with {proc.returncode}:\n{log.read_text()}")
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2).status_code == 200:
-                break
-        except httpx.HTTPError:
-            time.sleep(0.1)
-    else:
-        proc.kill()
-        raise AssertionError(f"ufg serve did not come up:\n{log.read_text()}")
+    proc = start_serve(data, port, log)
     match = re.search(r"shown only this once:\s+(ufg_\S+)", log.read_text())
     return proc, match.group(1) if match else None
 

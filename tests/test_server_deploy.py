@@ -9,7 +9,7 @@ import re
 
 import pytest
 import yaml
-from api_harness import RECORDING, running_studio
+from api_harness import RECORDING, running_studio, start_serve
 from conftest import REPO_ROOT, require_shared
 
 from server.cli import main
@@ -242,12 +242,7 @@ def test_links_browsers_follow_are_never_the_wildcard_address(monkeypatch):
 def test_serve_says_when_force_closure_runs_without_the_polar_library(tmp_path, built):
     """``ufg serve`` prints one note when the compiled polar search (``make polar``) is not loaded, and none when it
     is: a real server, started as the console script would, the library hidden from it in the second case."""
-    import os
-    import subprocess
     import sys
-    import time
-
-    import httpx
 
     from server.api.server import free_port
     from server.grasp import polar
@@ -256,33 +251,16 @@ def test_serve_says_when_force_closure_runs_without_the_polar_library(tmp_path, 
         pytest.skip(f"{polar.LIBRARY.name} is not built here (CI builds it: see tests/test_grasp_polar.py)")
     hide = "" if built else "polar.AVAILABLE = False; "
     code = f"import sys; from server.grasp import polar; {hide}from server.cli import main; sys.exit(main(sys.argv[1:]))"
-    port = free_port()
-    env = {**os.environ, "UFG_DATA_DIR": str(tmp_path / "data"), "UFG_VIEWER": "0"}
-    env.pop("UFG_DATABASE_URL", None)
     log = tmp_path / "serve.log"
-    with open(log, "wb") as out:
-        proc = subprocess.Popen([sys.executable, "-c", code, "serve", "--port", str(port), "--no-viewer",
-                                 "--log-level", "warning"], stdout=out, stderr=subprocess.STDOUT, env=env,
-                                cwd=REPO_ROOT)  # fmt: skip
-    try:
-        deadline = time.monotonic() + 120
-        while time.monotonic() < deadline:
-            assert proc.poll() is None, log.read_text()
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/api/health", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        else:
-            raise AssertionError(f"ufg serve did not come up:\n{log.read_text()}")
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+    proc = start_serve(tmp_path / "data", free_port(), log, launcher=[sys.executable, "-c", code])
+    proc.terminate()
+    proc.wait(timeout=30)
     notes = [line for line in log.read_text().splitlines() if line.startswith("note: ") and "make polar" in line]
     if built:
         assert notes == [], log.read_text()
     else:
-        assert notes == [
+        want = (
             f"note: {polar.LIBRARY.name} is not built (`make polar` with a C compiler): force closure gives the "
             "same answers, ~2.5x slower"
-        ], log.read_text()
+        )
+        assert notes == [want], log.read_text()

@@ -1,14 +1,14 @@
 """Every benchmark in ``bench/`` still runs and prints the benchmark format, on small inputs: a refactor that
 breaks one (its import, a renamed function, a case's arithmetic) fails here rather than in the next closing note.
-The figures are not judged. ``bench/capture.py`` needs the capture venv: it runs in ``test_capture_legacy.py``;
-``bench/export.py`` runs on SQLite here (its PostgreSQL half needs a server: left to ``make bench``).
-About 90 s in all."""
+The figures are not judged. ``bench/capture.py`` needs the capture venv: it runs in ``test_capture_legacy.py``.
+``bench/export.py`` runs both halves, SQLite and PostgreSQL (its own throwaway server from ``tests/pg.py``; in CI a
+missing PostgreSQL half fails, elsewhere it skips with the reason). About 95 s in all."""
 
 from __future__ import annotations
 
 import pytest
 from bench_lines import run_bench
-from conftest import REPO_ROOT, require_shared
+from conftest import REPO_ROOT, in_ci, require_shared
 
 pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
@@ -22,7 +22,7 @@ SMALL = {
     "objects": (),
     "replay": ("--passes", "1"),
     "lift": ("--repeats", "1", "--batch", "2", "--no-verdicts"),
-    "export": ("--n", "100", "--backends", "sqlite"),
+    "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
 }
@@ -42,6 +42,12 @@ def test_benchmark_runs_and_prints_its_lines(script):
     assert len(cases) == len(set(cases)), f"bench/{script}.py printed a case twice: {cases}"
     if script == "force_closure":
         assert {"3 contacts", "5 contacts", "10 contacts", "20 contacts"} <= set(cases)
+    if script == "export":
+        per_backend = {"insert 100 grasps", "export parquet 100 grasps", "export npz 100 grasps"}
+        assert {f"sqlite {case}" for case in per_backend} <= set(cases), cases
+        if not any(case.startswith("postgresql ") for case in cases) and not in_ci():
+            pytest.skip("bench/export.py's PostgreSQL half did not run: no PostgreSQL server here (`make test`)")
+        assert {f"postgresql {case}" for case in per_backend} <= set(cases), cases
     if script == "stream":
         assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
         full = next(row for row in rows if row["case"] == "single session, full speed")

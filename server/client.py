@@ -24,6 +24,7 @@ from typing import Any, Self
 import httpx
 import numpy as np
 
+from server import stream_codes
 from server.errors import UserError
 
 BINARY_FRAME = struct.Struct("<I63f")
@@ -221,10 +222,10 @@ class StreamConnection:
 
 
 # -- a dropped stream, reopened ---------------------------------------------------------------------------------
-FINAL_CLOSES = ("closed_1000", "closed_1001", "closed_4401", "closed_4403", "closed_4404")
-"""Stream errors after which connecting again cannot help (``server/api/stream.py``'s close codes: the session was
-closed, is not live, is someone else's, the token is refused). Any other loss (a network drop, 1006; 4409 while the
-server still holds the dropped connection; no reply within the timeout) is worth reopening the stream for."""
+FINAL_CLOSES = tuple(f"closed_{code}" for code in stream_codes.FINAL)
+"""Stream errors after which connecting again cannot help (:data:`server.stream_codes.FINAL`: stopped, the session
+was closed, is not live, is someone else's, the token is refused). Any other loss (a network drop, 1006; 4409 while
+the server still holds the dropped connection; no reply within the timeout) is worth reopening the stream for."""
 
 RETRY_S = (1.0, 2.0, 4.0, 8.0, 10.0)
 """Seconds before each new try after the stream dropped (then every 10 s), as the webcam page does."""

@@ -5,14 +5,25 @@ newest-frame-wins under load."""
 from __future__ import annotations
 
 import json
+import re
 import struct
 import time
 
 import numpy as np
 import pytest
 from api_harness import recorded_frames, running_studio
+from conftest import REPO_ROOT
 
-from server.client import RETRY_S, StreamConnection, StudioClient, StudioError, reopen_after_loss, replay
+from server import stream_codes
+from server.client import (
+    FINAL_CLOSES,
+    RETRY_S,
+    StreamConnection,
+    StudioClient,
+    StudioError,
+    reopen_after_loss,
+    replay,
+)
 
 
 @pytest.fixture(scope="module")
@@ -327,3 +338,17 @@ def test_reopen_gives_up_after_the_time_allowed():
             StudioError("closed", code="closed_1001"), unreachable, 40, lines.append, waits.append
         )
     assert info.value.code == "closed_1001" and len(waits) == 7
+
+
+def test_the_webcam_page_and_the_python_clients_give_up_on_the_same_close_codes():
+    """``web/js/capture.js`` keeps its own table of final close codes (the page is plain JS): it must say what
+    ``server/stream_codes.py`` says, or the page and ``ufg replay`` / ``ufg capture`` part ways on when to retry."""
+    js = (REPO_ROOT / "web" / "js" / "capture.js").read_text()
+    table = re.search(r"const FINAL_CLOSES = \{(.*?)\};", js, re.DOTALL)
+    assert table, "capture.js has no FINAL_CLOSES table"
+    entries = {int(code): text for code, text in re.findall(r'(\d+): "([^"]*)"', table.group(1))}
+    assert entries == stream_codes.FINAL
+    assert FINAL_CLOSES == tuple(f"closed_{code}" for code in entries)
+    retry = re.search(r"const RETRY_S = \[([^\]]*)\];", js)
+    assert retry and tuple(float(x) for x in retry.group(1).split(",")) == RETRY_S
+    assert stream_codes.CLOSE_BUSY not in entries  # a busy session is worth retrying

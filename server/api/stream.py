@@ -33,6 +33,13 @@ from fastapi.concurrency import run_in_threadpool
 from server.api.deps import user_for_token
 from server.api.sessions import FrameUpdate, KeypointFrame
 from server.errors import UserError
+from server.stream_codes import (
+    CLOSE_BUSY,
+    CLOSE_FORBIDDEN,
+    CLOSE_GOING_AWAY,
+    CLOSE_NOT_FOUND,
+    CLOSE_UNAUTHORIZED,
+)
 
 router = APIRouter(tags=["stream"])
 
@@ -43,11 +50,6 @@ HANDEDNESS = ("right", "left")
 AUTH_TIMEOUT_S = 10.0
 OUTBOX_LIMIT = 16
 
-CLOSE_UNAUTHORIZED = 4401
-CLOSE_FORBIDDEN = 4403
-CLOSE_NOT_FOUND = 4404
-CLOSE_BUSY = 4409
-CLOSE_GOING_AWAY = 1001
 
 
 class FrameError(UserError):

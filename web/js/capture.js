@@ -144,11 +144,10 @@ function onReply(msg) {
   ufg.el("stats").textContent = `${cap.replies} frames processed · server latency p50 ${p50.toFixed(2)} ms · dropped ${msg.dropped}`;
 }
 
-// Close codes after which connecting again cannot help (the server's, server/api/stream.py): the session was
-// closed (1001), is not live (4404: closed, or the server restarted), is someone else's (4403), or the token is
-// not accepted (4401). Any other close (a network drop, 1006; a restarting proxy, 1012) reconnects with backoff;
-// 4409 (another connection still streams it) too: after a drop the server frees the stale connection within its
-// ping timeout (~40 s).
+// Close codes after which connecting again cannot help, with what the page says: server/stream_codes.py's FINAL
+// (the server's and the Python clients' list; tests/test_stream_protocol.py keeps the two equal). Any other close
+// (a network drop, 1006; a restarting proxy, 1012) reconnects with backoff; 4409 (another connection still streams
+// it) too: after a drop the server frees the stale connection within its ping timeout (~40 s).
 const FINAL_CLOSES = {
   1000: "stopped",
   1001: "the session was closed",

@@ -261,6 +261,13 @@ def test_upload_hardening_stores_nothing(studio):
             "/api/objects", files={"file": ("m.obj", b"v 0 0 0\n", "model/obj")}, data={"category": "car"}
         )
         assert r.status_code == 400 and r.json()["error"]["code"] == "unknown_category"
+        r = c.post(
+            "/api/objects",
+            files={"file": ("m.obj", b"v 0 0 0\n", "model/obj")},
+            data={"category": "mug", "up_axis": "up"},
+        )
+        assert r.status_code == 400 and r.json()["error"]["code"] == "bad_up_axis", r.text
+        assert "z, y, x, -z, -y, -x" in r.json()["error"]["message"]
         settings = studio.app.state.settings
         studio.app.state.settings = settings.model_copy(update={"max_upload_bytes": 4096})
         try:
@@ -344,6 +351,8 @@ def test_delete_refused_while_a_grasp_uses_the_hand(studio, frames):
 def test_object_upload_and_mesh_download(studio, tmp_path):
     import trimesh
 
+    from server.objects.orientation import up_rotation
+
     mesh = trimesh.creation.cylinder(radius=0.03, height=0.12, sections=24)
     data = mesh.export(file_type="stl")
     with studio.http("admin") as c:
@@ -368,6 +377,15 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
         assert sorted(obj["functional_parts"]) == ["label", "lid"]
         assert obj["name"] == "can_api" and obj["category"] == "bottle" and obj["mass"] == pytest.approx(0.2)
         assert obj["radius"] == pytest.approx(np.hypot(0.03, 0.06), rel=0.05)
+        # the same can in a Y-up file (as glTF writes it): lying unless its up axis is given
+        lying = trimesh.Trimesh(mesh.vertices @ up_rotation("y"), mesh.faces).export(file_type="stl")
+        for up_axis, name in ((None, "can_lying"), ("y", "can_yup")):
+            form = {"category": "bottle", "name": name, "mass": "0.2"} | ({"up_axis": up_axis} if up_axis else {})
+            r = c.post("/api/objects", files={"file": ("can.stl", lying, "model/stl")}, data=form)
+            assert r.status_code == 201, r.text
+            hinted = any("--up-axis y" in note and "longest side" in note for note in r.json()["notes"])
+            size = np.subtract(*r.json()["bounds"][::-1])
+            assert hinted == (up_axis is None) and np.argmax(size) == (2 if up_axis else 1), r.json()
     with studio.http("annotator") as c:
         got = c.get("/api/objects/can_api")
         assert got.status_code == 200 and got.json()["collision_parts"]

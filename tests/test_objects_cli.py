@@ -61,6 +61,14 @@ def test_import_check_remove_cycle(ufg_env, tmp_path, capsys):
     code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
                         "--force")
     assert code == 0 and "imported crate" in out and "drop test: comes to rest" in out
+    code, _, err = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
+                        "--force", "--up-axis", "sideways")
+    assert code == 2 and "--up-axis must be one of z, y, x, -z, -y, -x" in err
+    code, out, _ = _run(capsys, "objects", "import", str(path), "--category", "other", "--scale", "0.001",
+                        "--force", "--up-axis=-x", "--json")
+    turned = json.loads(out)  # the file's -x side (80 mm) is now the height; y stays, z lies along x
+    assert code == 0 and np.allclose(turned["size"], [0.12, 0.06, 0.08]) and turned["source"]["up_axis"] == "-x"
+    assert turned["settle"]["at_rest"] and turned["version"] == 3
     code, out, _ = _run(capsys, "objects", "remove", "crate")
     assert code == 0 and "crate" not in list_objects()
     code, _, err = _run(capsys, "objects", "remove", "mug_small")
@@ -84,6 +92,8 @@ def test_mesh_formats(ufg_env, tmp_path, ext):
     fast = DecompositionParams(threshold=0.3, max_convex_hull=8, mcts_iterations=20, mcts_nodes=6, resolution=500)
     result = import_object(path, "mug", mass=0.3, decomposition=fast)
     obj = result.description
+    # glTF is Y-up by its specification (trimesh writes and reads it as it is): the import says what to try
+    assert any("Y-up" in n and "--up-axis y" in n for n in result.notes) == (ext == "glb"), result.notes
     visual = trimesh.load(obj.visual_mesh, force="mesh")
     assert np.allclose(visual.bounds, generated.visual.bounds, atol=1e-6)
     assert np.all(obj.bounds[0] <= visual.bounds[0] + 1e-6) and np.all(obj.bounds[1] >= visual.bounds[1] - 1e-6)

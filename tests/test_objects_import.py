@@ -17,6 +17,7 @@ from server.objects.decompose import DecompositionParams
 from server.objects.errors import ObjectError, ObjectNameTakenError
 from server.objects.massprops import satisfies_triangle_inequality
 from server.objects.mjcf import compile_object
+from server.objects.orientation import up_rotation
 
 pytestmark = pytest.mark.shared
 
@@ -148,6 +149,35 @@ def test_units_check_on_a_real_mesh_in_millimetres(ufg_env, tmp_path):
     fixed = import_object(mm, "bottle", scale=0.001, decomposition=FAST).description
     assert np.isclose(fixed.scale, 0.001) and np.allclose(fixed.size, mesh.extents, rtol=1e-4)
     assert compile_object(fixed).body("object").mass[0] == pytest.approx(fixed.mass)
+
+
+def test_a_y_up_file_with_up_axis_y_stands_like_the_z_up_original(ufg_env, tmp_path):
+    """The real bottle written Y-up (as glTF and Blender's OBJ export write it) lies on its side when read as Z-up,
+    and the import says which --up-axis stands it up; with it, the stored object is the original one."""
+    path = require_shared("objects", "unifucgrasp_objects", "bottle.obj")
+    mesh = trimesh.load(path, process=False, force="mesh")
+    yup = tmp_path / "bottle_yup.obj"
+    trimesh.Trimesh(mesh.vertices @ up_rotation("y"), mesh.faces, process=False).export(yup)  # its +z is now +y
+    lying = import_object(yup, "bottle", name="bottle_lying", mass=0.4, decomposition=FAST)
+    assert np.argmax(lying.description.size) == 1
+    assert any("longest side is along y" in n and "--up-axis y" in n for n in lying.notes), lying.notes
+    original = import_object(path, "bottle", name="bottle_z", mass=0.4, decomposition=FAST)
+    assert not any("longest side" in n for n in original.notes) and original.description.source["up_axis"] == "z"
+    upright = import_object(yup, "bottle", name="bottle_up", mass=0.4, up_axis="y", decomposition=FAST)
+    assert any("turned so that the file's +y axis points up" in n for n in upright.notes), upright.notes
+    assert not any("longest side" in n for n in upright.notes)
+    obj = upright.description
+    assert obj.source["up_axis"] == "y"
+    # quarter turns are exact: the same centre of mass and inertia (from the turned mesh), the same bounds (the
+    # collision parts, decomposed afresh from the turned mesh, stay inside the mesh's)
+    assert np.allclose(obj.bounds, original.description.bounds, rtol=0, atol=1e-9)
+    assert np.array_equal(obj.com, original.description.com)
+    assert np.array_equal(obj.inertia, original.description.inertia)
+    _assert_stored_and_settles(obj, len(obj.collision_parts))
+    with pytest.raises(ObjectError) as bad:
+        import_object(yup, "bottle", name="bottle_w", up_axis="w")
+    assert bad.value.code == "bad_up_axis" and "z, y, x, -z, -y, -x" in str(bad.value)
+    assert "bottle_w" not in list_objects() and _store_is_clean(ufg_env)
 
 
 def test_name_taken_and_force(ufg_env):

@@ -1,7 +1,7 @@
 """``ufg objects ...``: list, show, import, check, remove objects; rebuild the bundled ones.
 
-``ufg objects import MESH_OR_MJCF --category CAT [--name N] [--scale S] [--mass KG] [--collision PARTS] [--force]
-[--part NAME=CX,CY,CZ,HX,HY,HZ ...]``
+``ufg objects import MESH_OR_MJCF --category CAT [--name N] [--scale S] [--up-axis AXIS] [--mass KG] [--collision PARTS]
+[--force] [--part NAME=CX,CY,CZ,HX,HY,HZ ...]``
 ``ufg objects list [--json]`` / ``ufg objects show NAME [--json]`` / ``ufg objects check NAME`` /
 ``ufg objects part NAME [--set SPEC] [--remove PART]`` / ``ufg objects remove NAME`` /
 ``ufg objects build-bundled [--out DIR]``.
@@ -46,6 +46,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--category", required=True, help=f"one of: {', '.join(CATEGORIES)}")
     q.add_argument("--name", help="object name (default: from the file or folder name)")
     q.add_argument("--scale", type=float, default=1.0, help="metres per file unit (0.001 for millimetres)")
+    q.add_argument("--up-axis", default="z", metavar="AXIS",
+                   help="the file's axis that points up: z (default), y (glTF/GLB, many OBJ exports), x, or a negative "
+                   "one written with '=': --up-axis=-y")
     q.add_argument("--mass", type=float, help="mass in kg (default: the MJCF body's, else density x volume)")
     q.add_argument("--density", type=float, default=None, help="kg/m^3 when no mass is known (default 500)")
     q.add_argument("--collision", help="mesh file whose objects/components are the convex collision parts")
@@ -155,7 +158,7 @@ def cmd_import(args: argparse.Namespace) -> int:
         threshold=args.coacd_threshold)
     parts = parse_part_specs(args.part)  # before the import's minutes of work: a typo is refused at once
     result = import_object(
-        args.path, args.category, name=args.name, scale=args.scale, mass=args.mass,
+        args.path, args.category, name=args.name, scale=args.scale, up_axis=args.up_axis, mass=args.mass,
         density=DEFAULT_DENSITY if args.density is None else args.density, collision=args.collision,
         force=args.force, decomposition=params, description=args.description,
         progress=lambda message: print(message, file=sys.stderr, flush=True), functional=parts,

@@ -1,15 +1,15 @@
 """Import a real object (OBJ/STL/PLY/GLB mesh, MJCF or URDF model) into ``settings.object_store/<name>/``.
 
 Steps: size cap (before reading), format, category and name checks; read the mesh (or, for MJCF, compile the model
-and take the object body's geoms: geoms with ``contype = conaffinity = 0`` are visual, the rest collision); unit check
-(:mod:`units`); repair (:mod:`repair`); collision parts: the convex parts the file brings (MJCF collision geoms, or a
+and take the object body's geoms: geoms with ``contype = conaffinity = 0`` are visual, the rest collision); turn it
+Z-up when the file's up axis is another (``up_axis``, :mod:`orientation`); unit check (:mod:`units`); repair (:mod:`repair`); collision parts: the convex parts the file brings (MJCF collision geoms, or a
 ``collision=`` file with one convex piece per OBJ object / connected component) or else a CoACD decomposition
 (:mod:`decompose`, cached by mesh hash); mass properties from the mesh (watertight) or its convex hull (not watertight:
 noted); a MuJoCo compile check; then the folder is written to a temporary directory in the store and renamed into
 place, so an error leaves nothing behind and a reader never sees half an object.
 
 The stored meshes stay in the file's units; ``scale`` in ``object.toml`` converts them to metres. The object frame is
-the file's frame (for MJCF: the object body's frame).
+the file's frame (for MJCF: the object body's frame), turned by ``up_axis`` (``source.up_axis`` in ``object.toml``).
 """
 
 from __future__ import annotations
@@ -48,6 +48,7 @@ from server.objects.description import (
 from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFoundError
 from server.objects.massprops import DEFAULT_DENSITY, mass_properties
 from server.objects.meshfiles import check_file, file_kind, load_mesh, load_parts, write_obj
+from server.objects.orientation import lying_hint, parse_up_axis, up_transform
 from server.objects.repair import RepairReport, repair_mesh
 from server.objects.sources import SourceGeometry, read_mjcf, read_urdf
 from server.objects.units import check_units
@@ -150,6 +151,7 @@ def import_object(
     description: str = "",
     progress: Callable[[str], None] | None = None,
     functional: dict[str, FunctionalRegion] | None = None,
+    up_axis: str = "z",
 ) -> ImportResult:
     """Import the mesh or MJCF file ``path`` as object ``name`` (default from the file name) of ``category``.
 
@@ -157,6 +159,8 @@ def import_object(
     volume). ``collision``: a mesh file whose objects/components are the convex collision parts (skips CoACD).
     ``force``: replace an imported object of the same name. ``functional``: its functional parts (boxes in the object
     frame, metres, :func:`~server.objects.description.parse_part_spec`; each must touch the object's bounds).
+    ``up_axis``: the file's axis that points up (``x, y, z, -x, -y, -z``, :mod:`orientation`): the meshes are
+    turned so that it is the object frame's +z (the functional parts are boxes in that turned frame).
     ``progress``: called with one line per stage (the CLI
     prints them: a first CoACD decomposition takes seconds to minutes). Raises an :class:`ObjectError` subclass,
     storing nothing.
@@ -168,6 +172,7 @@ def import_object(
     name = validate_name(name if name is not None else name_from_filename(src))
     target = _check_name(name, force)
     scale = float(scale)
+    up_axis = parse_up_axis(up_axis)
     if mass is not None and (not np.isfinite(mass) or mass <= 0):
         raise ObjectError(f"--mass must be > 0 kg, got {mass}", code="bad_mass")
 
@@ -179,15 +184,23 @@ def import_object(
     else:
         loaded = read_mjcf(src)
     notes = list(loaded.notes)
+    turn = up_transform(up_axis)
+    if up_axis != "z":
+        loaded.visual.apply_transform(turn)
+        notes.append(f"turned so that the file's {'+' if len(up_axis) == 1 else ''}{up_axis} axis points up "
+                     f"(--up-axis {up_axis})")
+    elif src.suffix.lower() == ".glb":
+        notes.append("glTF (.glb) files are Y-up by their specification and are read with their axes as they are: "
+                     "if the object lies on its side, import it again with --up-axis y --force")
     check_units(loaded.visual.extents, scale, what=str(src))
     visual, report = repair_mesh(loaded.visual, what=str(src))
 
     params = decomposition or DecompositionParams()
     if collision is not None:
-        parts = _convex_parts(load_parts(Path(collision)), notes)
+        parts = _convex_parts([p.apply_transform(turn) for p in load_parts(Path(collision))], notes)
         collision_source = "file"
     elif loaded.parts is not None:
-        parts = _convex_parts(loaded.parts, notes)
+        parts = _convex_parts([p.apply_transform(turn) for p in loaded.parts], notes)
         collision_source = loaded.kind
     else:
         say(f"convex decomposition with CoACD ({len(visual.faces)} faces, threshold {params.threshold:g}; "
@@ -206,6 +219,9 @@ def import_object(
     bounds = np.vstack([scaled.bounds, *[p.bounds * scale for p in parts]])
     bounds = np.array([bounds[0::2].min(axis=0), bounds[1::2].max(axis=0)])
     check_parts_touch(functional or {}, bounds)
+    hint = lying_hint(category, bounds[1] - bounds[0]) if up_axis == "z" else None
+    if hint:
+        notes.append(hint)
     props = mass_properties(scaled, mass=mass if mass is not None else loaded.mass, density=density)
     if props.source == "convex_hull":
         notes.append("the mesh is not watertight: centre of mass and inertia come from its convex hull")
@@ -231,7 +247,7 @@ def import_object(
             write_obj(tmp / fname, part, f"{name}: convex collision part {i} ({collision_source})")
             files.append(fname)
         source = {"file": str(src.resolve()), "sha256": _sha256(src), "format": kind,
-                  "collision": collision_source, "repair": report.summary()}
+                  "collision": collision_source, "repair": report.summary(), "up_axis": up_axis}
         if collision is not None:
             source["collision_file"] = str(Path(collision).resolve())
         text = object_toml_text(

@@ -21,6 +21,7 @@ from server.api.deps import CurrentUser, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
+from server.objects.orientation import parse_up_axis
 
 router = APIRouter(tags=["objects"])
 
@@ -133,6 +134,9 @@ async def upload_object(
     ],
     name: Annotated[str | None, Form()] = None,
     scale: Annotated[float, Form(gt=0, description="metres per file unit")] = 1.0,
+    up_axis: Annotated[
+        str, Form(description="the file's axis that points up: z, y (glTF/GLB, many OBJ exports), x, -x, -y, -z")
+    ] = "z",
     mass: float | None = Form(None, gt=0, description="kg (default: density x volume)"),
     force: Annotated[bool, Form(description="replace an imported object of the same name")] = False,
     part: Annotated[
@@ -144,13 +148,21 @@ async def upload_object(
     settings = request.app.state.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
     functional = parse_part_specs(part or [])  # a typo is a 400 before the upload is read
+    up_axis = parse_up_axis(up_axis)
 
     def work() -> dict:
         from server.objects import import_object, remove_object
 
         with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
             result = import_object(
-                path, category, name=name or None, scale=scale, mass=mass, force=force, functional=functional
+                path,
+                category,
+                name=name or None,
+                scale=scale,
+                up_axis=up_axis,
+                mass=mass,
+                force=force,
+                functional=functional,
             )
         desc = result.description
         try:

@@ -43,6 +43,9 @@ def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     assert code == 1
     res = _json_out(capsys)
     assert res["contacts"] == 0 and not res["force_closure"] and not res["lift_passed"]
+    assert "no finger touched bottle_small" in res["note"] and "gap +0.300 m" in res["note"]
+    assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--json"]) == 0
+    assert "note" not in _json_out(capsys)  # the tabled grasp holds
 
 
 def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys):

@@ -246,6 +246,15 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         "lift_reason": lift.reason,
         "time_s": wall,
     }
+    if not outcome.run.contacts:
+        pose = outcome.grasp.params
+        result["note"] = (
+            f"no finger touched {scene.obj.name}: the scripted power grasp closes around a vertical axis through the "
+            f"object's cross-section at the grasp height (radius {pose['radius']:.3f} m here, gap {pose['gap']:+.3f} "
+            "m); it suits an upright part a hand can wrap (the bundled bottles, mugs, drills, spray bottles, "
+            "flashlights). An object lying on its side may need `ufg objects import --up-axis`; any other grasp is "
+            "recorded by hand (`ufg replay`, the webcam page)"
+        )
     if args.out:
         rec = record_from_state(
             scene,

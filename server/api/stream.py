@@ -51,7 +51,6 @@ AUTH_TIMEOUT_S = 10.0
 OUTBOX_LIMIT = 16
 
 
-
 class FrameError(UserError):
     """A keypoint frame the stream cannot use (``code`` in the error reply)."""
 

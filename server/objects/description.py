@@ -2,8 +2,8 @@
 
 Object frame: metres (after ``scale``), z up. Bundled objects have their origin at the *bottom centre* (x, y at the
 centre of the footprint, z = 0 on the supporting surface); imported objects keep the frame of the source file (so
-poses match other datasets that use the same mesh), turned Z-up when imported with ``--up-axis`` (``source.up_axis``). ``com`` and ``inertia`` are in that frame; ``inertia`` is about the
-centre of mass, object-frame axes, kg m^2. ``radius`` is the characteristic length the grasp module normalises torques
+poses match other datasets that use the same mesh), turned Z-up when imported with ``--up-axis`` (``source.up_axis``).
+``com`` and ``inertia`` are in that frame; ``inertia`` is about the centre of mass, object-frame axes, kg m^2. ``radius`` is the characteristic length the grasp module normalises torques
 by (the paper's wrench ``[w; (p - c) x w / L]``): the largest distance from the centre of mass to the surface, metres.
 
 Bundled objects live in ``assets/objects/<name>/``, imported ones in ``settings.object_store/<name>/``; a name resolves

@@ -2,7 +2,8 @@
 
 Steps: size cap (before reading), format, category and name checks; read the mesh (or, for MJCF, compile the model
 and take the object body's geoms: geoms with ``contype = conaffinity = 0`` are visual, the rest collision); turn it
-Z-up when the file's up axis is another (``up_axis``, :mod:`orientation`); unit check (:mod:`units`); repair (:mod:`repair`); collision parts: the convex parts the file brings (MJCF collision geoms, or a
+Z-up when the file's up axis is another (``up_axis``, :mod:`orientation`); unit check (:mod:`units`); repair
+(:mod:`repair`); collision parts: the convex parts the file brings (MJCF collision geoms, or a
 ``collision=`` file with one convex piece per OBJ object / connected component) or else a CoACD decomposition
 (:mod:`decompose`, cached by mesh hash); mass properties from the mesh (watertight) or its convex hull (not watertight:
 noted); a MuJoCo compile check; then the folder is written to a temporary directory in the store and renamed into

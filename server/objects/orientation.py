@@ -31,13 +31,14 @@ _ROTATIONS: dict[str, np.ndarray] = {
 }
 
 
-def parse_up_axis(text: str) -> str:
-    """``text`` as one of :data:`UP_AXES` (case and a leading ``+`` ignored); ``bad_up_axis`` otherwise."""
+def parse_up_axis(text: str, field: str = "--up-axis") -> str:
+    """``text`` as one of :data:`UP_AXES` (case and a leading ``+`` ignored); ``bad_up_axis`` otherwise, naming
+    ``field`` (the CLI option, or the upload's form field)."""
     axis = str(text).strip().lower().removeprefix("+")
     if axis not in _ROTATIONS:
+        how = " (a negative one with '=': --up-axis=-y)" if field.startswith("--") else ""
         raise ObjectError(
-            f"--up-axis must be one of {', '.join(UP_AXES)} (the file's axis that points up; a negative one "
-            f"with '=': --up-axis=-y), got {text!r}",
+            f"{field} must be one of {', '.join(UP_AXES)}: the file's axis that points up{how}; got {text!r}",
             code="bad_up_axis",
         )
     return axis

@@ -148,7 +148,7 @@ async def upload_object(
     settings = request.app.state.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
     functional = parse_part_specs(part or [])  # a typo is a 400 before the upload is read
-    up_axis = parse_up_axis(up_axis)
+    up_axis = parse_up_axis(up_axis, field="up_axis")
 
     def work() -> dict:
         from server.objects import import_object, remove_object

@@ -3,12 +3,14 @@
 ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
 ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
 ufg sim lift GRASP.json                                                the lift test of a stored grasp
+ufg sim relift [--hand H] [--status accepted] [--out report.jsonl]     the database's grasps judged again
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -76,6 +78,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lt.add_argument("--timestep", type=float, help="simulation timestep, s (default: the scene's 0.002)")
     lt.add_argument("--json", action="store_true")
     lt.set_defaults(func=cmd_lift)
+
+    rl = sub.add_parser(
+        "relift",
+        help="judge the database's stored grasps again with the lift test (after a simulator upgrade, or to audit "
+        "a dataset); reports verdicts that changed, writes nothing",
+    )
+    rl.add_argument("--hand", help="only this hand's grasps")
+    rl.add_argument("--object", dest="obj", help="only grasps on this object")
+    rl.add_argument("--status", help="only these statuses, comma-separated (default: all)")
+    rl.add_argument("--id", type=int, action="append", default=[], dest="ids", help="only this grasp (repeat)")
+    rl.add_argument("--limit", type=int, help="at most this many grasps (the oldest first)")
+    rl.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
+                    help="lift tests run in parallel (default: the CPU count, at most 8)")
+    rl.add_argument("--height", type=float, help="judge with this lift height (m) instead of each grasp's own")
+    rl.add_argument("--timestep", type=float, help="judge at this timestep (s) instead of each grasp's own")
+    rl.add_argument("--out", type=Path, help="write one JSON line per grasp here")
+    rl.add_argument("--json", action="store_true", help="print the summary as JSON")
+    rl.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    rl.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
+    rl.set_defaults(func=cmd_relift)
 
     p.set_defaults(func=lambda args: _help(p))
 
@@ -296,6 +318,106 @@ def cmd_lift(args: argparse.Namespace) -> int:
     out = {"hand": scene.hand.name, "object": scene.obj.name, **result.to_dict()}
     _print(out, args.json)
     return 0 if result.passed else 1
+
+
+# ----------------------------------------------------------------------------------------------------- relift
+
+
+def _stored_records(args: argparse.Namespace) -> list[dict]:
+    """The grasp records the filters select, oldest first (decoded inside one read-only transaction)."""
+    from annotation_db import queries
+    from annotation_db.engine import check_migrated, make_engine, session_scope
+
+    if args.limit is not None and args.limit < 1:
+        raise SimCliError(f"--limit must be >= 1, got {args.limit}")
+    statuses = [s.strip() for s in args.status.split(",") if s.strip()] if args.status else None
+    engine = make_engine(args.db)
+    check_migrated(engine)
+    records: list[dict] = []
+    if args.ids and (args.hand or args.obj or args.status):
+        raise SimCliError("--id picks grasps by id: leave out --hand, --object and --status")
+    with session_scope(engine, readonly=True) as s:
+        if args.ids:
+            for gid in dict.fromkeys(args.ids):
+                records.append(queries.grasp_to_record(queries.get_grasp(s, gid)))
+        else:
+            offset = 0
+            while args.limit is None or len(records) < args.limit:
+                page = queries.list_grasps(s, hand=args.hand, obj=args.obj, status=statuses, limit=1000,
+                                           offset=offset, oldest_first=True)  # fmt: skip
+                records += [queries.grasp_to_record(g) for g in page.items]
+                if page.next_offset is None:
+                    break
+                offset = page.next_offset
+    if args.limit is not None:
+        records = records[: args.limit]
+    if not records:
+        what = ", ".join(f"{k} {v}" for k, v in (("hand", args.hand), ("object", args.obj),
+                                                  ("status", args.status)) if v)  # fmt: skip
+        raise SimCliError(f"no stored grasps match{' (' + what + ')' if what else ''}: nothing to judge",
+                          code="no_grasps")  # fmt: skip
+    return records
+
+
+def cmd_relift(args: argparse.Namespace) -> int:
+    from collections import Counter
+
+    from server.sim.relift import rejudge
+
+    if args.workers < 1:
+        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    override = {k: v for k, v in (("height_m", args.height), ("timestep", args.timestep)) if v is not None}
+    records = _stored_records(args)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(records), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
+    t0 = time.perf_counter()
+    try:
+        judged = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None)
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    if args.out:
+        with args.out.open("w", encoding="utf-8") as f:
+            for r in judged:
+                f.write(json.dumps(r.to_dict()) + "\n")
+    tested = [r for r in judged if r.result is not None]
+    changed = [r for r in judged if r.changed]
+    failed = [r for r in judged if r.result is None]
+    summary = {
+        "grasps": len(judged),
+        "hands": dict(Counter(r.hand for r in judged)),
+        "passed": sum(r.result.passed for r in tested),
+        "failed": sum(not r.result.passed for r in tested),
+        "never_judged_before": sum(r.stored_passed is None for r in tested),
+        "changed": [r.grasp_id for r in changed],
+        "not_rebuilt": [r.grasp_id for r in failed],
+        "workers": args.workers,
+        "time_s": round(wall, 3),
+        "lift_tests_per_s": round(len(tested) / wall, 2) if wall > 0 else None,
+        "override": override,
+    }
+    if args.out:
+        summary["out"] = str(args.out)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        hands = ", ".join(f"{h} {n}" for h, n in summary["hands"].items())
+        print(f"re-judged {len(judged)} stored grasps ({hands}) in {wall:.1f} s ({summary['lift_tests_per_s']} lift "
+              f"tests/s on {args.workers} workers): {summary['passed']} pass, {summary['failed']} fail; "
+              f"{len(changed)} verdicts changed, {len(failed)} could not be rebuilt")
+        for r in changed[:20]:
+            before, now = ("passed", "FAILS") if r.stored_passed else ("failed", "passes")
+            why = f" ({r.result.reason})" if r.result.reason else ""
+            print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {before}, now {now}{why}")
+        for r in failed[:20]:
+            print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {r.error}")
+        if len(changed) > 20 or len(failed) > 20:
+            print("  ... the whole list: --out FILE (one JSON line per grasp)")
+    return 1 if changed or failed else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

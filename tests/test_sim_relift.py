@@ -1,0 +1,136 @@
+"""``ufg sim relift`` / :func:`server.sim.relift.rejudge`: stored grasps of a real SQLite database judged again.
+
+The database holds real captures of scripted grasps (the session's state after closing on the object, recorded with
+its force closure and lift test, as the studio stores a capture): two holding grasps, the same Inspire grasp with
+the hand opened (it drops the object), one whose stored verdict says the opposite of what it is (as a grasp judged
+by an older simulator would), and one on an object removed from the store since.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from server.cli import main
+from server.sim.relift import rejudge
+
+
+def _capture(hand: str, obj: str, opened: bool = False) -> dict:
+    from server.sim.capture import record_from_state
+    from server.sim.grasps import GRASP_TABLE, execute_grasp, judge, power_grasp
+    from server.sim.scene import build_scene
+
+    scene = build_scene(hand, obj)
+    grasp = power_grasp(scene, **GRASP_TABLE[hand].get(obj, {}))
+    run = execute_grasp(scene, grasp)
+    if opened:
+        ctrl = run.state.ctrl.copy()
+        ctrl[scene.hand_actuator_ids] = grasp.u_open
+        opened_state = dataclasses.replace(run.state, ctrl=ctrl, u=np.asarray(grasp.u_open, dtype=float))
+        run = dataclasses.replace(run, state=opened_state)
+    quality, lift = judge(scene, run)
+    return record_from_state(scene, run.state, run.contacts, quality, lift, source="scripted").to_dict()
+
+
+@pytest.fixture(scope="module")
+def captures() -> dict[str, dict]:
+    return {
+        "held": _capture("inspire", "bottle_small"),
+        "hnu": _capture("hnu", "mug_small"),
+        "opened": _capture("inspire", "bottle_small", opened=True),
+    }
+
+
+@pytest.fixture
+def stored(ufg_env, captures):
+    """A migrated SQLite database in the data dir with the captures (and the two doctored ones); their ids."""
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+    from server.api.core import ensure_hand, ensure_object
+    from server.objects import import_object, load_object, remove_object
+
+    # an imported copy of a bundled bottle, removed after its grasp is stored
+    import_object(load_object("bottle_small").visual_mesh, "bottle", name="gone_bottle", mass=0.2,
+                  collision=load_object("bottle_small").collision_parts[0])  # fmt: skip
+    gone = {**captures["held"], "object_name": "gone_bottle"}
+    wrong = {**captures["held"], "lift_passed": not captures["held"]["lift_passed"]}
+    engine = make_engine()
+    upgrade(engine)
+    ids = {}
+    with session_scope(engine) as s:
+        queries.create_user(s, "alice", "annotator")
+        for key, rec in (("held", captures["held"]), ("hnu", captures["hnu"]), ("opened", captures["opened"]),
+                         ("wrong", wrong), ("gone", gone)):  # fmt: skip
+            ensure_hand(s, rec["hand"])
+            ensure_object(s, rec["object_name"])
+            ids[key] = queries.add_grasp(s, {**rec, "annotator": "alice", "status": "pending"}).id
+    remove_object("gone_bottle")
+    return ids
+
+
+def test_rejudged_grasps_keep_their_verdicts_and_a_wrong_one_is_found(stored, captures, capsys, tmp_path):
+    assert captures["held"]["lift_passed"] and captures["hnu"]["lift_passed"]
+    assert not captures["opened"]["lift_passed"]
+    out = tmp_path / "relift.jsonl"
+    code = main(["sim", "relift", "--workers", "2", "--out", str(out), "--no-progress"])
+    text = capsys.readouterr().out
+    assert code == 1, text  # a verdict changed and a grasp could not be rebuilt
+    assert "re-judged 5 stored grasps (inspire 4, hnu 1)" in text
+    assert "3 pass, 1 fail; 1 verdicts changed, 1 could not be rebuilt" in text
+    assert f"#{stored['wrong']} inspire on bottle_small (pending): failed, now passes" in text
+    assert f"#{stored['gone']} inspire on gone_bottle" in text and "cannot build the scene" in text
+    lines = {row["id"]: row for row in map(json.loads, out.read_text().splitlines())}
+    assert sorted(lines) == sorted(stored.values())
+    for key in ("held", "hnu", "opened"):
+        row = lines[stored[key]]
+        assert row["passed"] == row["stored_passed"] == captures[key]["lift_passed"] and not row["changed"], row
+        assert row["lift"]["params"] == captures[key]["lift_params"]
+    for key in ("held", "hnu"):  # the rebuilt holding grasps measure as their captures did, to a few millimetres
+        row = lines[stored[key]]
+        assert abs(row["lift"]["translation_m"] - captures[key]["lift_translation_m"]) < 0.005, row
+        assert abs(row["lift"]["rotation_deg"] - captures[key]["lift_rotation_deg"]) < 2.5, row
+    assert lines[stored["opened"]]["lift"]["stopped_early"]  # the dropped object ends its test early
+    assert lines[stored["wrong"]]["changed"] and lines[stored["wrong"]]["passed"]
+    assert lines[stored["gone"]]["passed"] is None and "gone_bottle" in lines[stored["gone"]]["error"]
+
+
+def test_filters_parameters_and_bad_input(stored, captures, capsys):
+    assert main(["sim", "relift", "--hand", "hnu", "--json", "--no-progress"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["grasps"] == 1 and summary["hands"] == {"hnu": 1} and summary["changed"] == []
+    assert summary["passed"] == 1 and summary["lift_tests_per_s"] > 0
+    # judged with other parameters: a 2 cm lift still holds, and the override is reported
+    ids = [str(stored["held"]), str(stored["opened"])]
+    code = main(["sim", "relift", "--id", ids[0], "--id", ids[1], "--height", "0.02", "--json", "--no-progress"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["grasps"] == 2 and summary["override"] == {"height_m": 0.02}
+    assert summary["passed"] == 1 and summary["failed"] == 1
+    for argv, message in (
+        (["--hand", "shadow"], "no stored grasps match (hand shadow)"),
+        (["--status", "accepted"], "no stored grasps match (status accepted)"),
+        (["--status", "approved"], "unknown status"),
+        (["--workers", "0"], "--workers must be >= 1"),
+        (["--limit", "0"], "--limit must be >= 1"),
+        (["--height", "nan"], "lift height must be finite"),
+        (["--timestep", "0.5"], "lift timestep must be in (0, 0.01]"),
+        (["--id", "99999"], "99999"),
+        (["--id", "1", "--hand", "hnu"], "--id picks grasps by id"),
+    ):
+        assert main(["sim", "relift", "--no-progress", *argv]) == 2, argv
+        assert message in capsys.readouterr().err, argv
+
+
+def test_rejudge_takes_records_from_files_too(captures):
+    """``ufg sim grasp --out`` files (no database id) judge the same, one worker or two."""
+    records = [json.loads(json.dumps(captures[k], default=str)) for k in ("held", "opened")]
+    one, two = rejudge(records, workers=1), rejudge(records, workers=2)
+    assert [r.result.passed for r in one] == [True, False] == [r.result.passed for r in two]
+    assert [r.result.translation_m for r in one] == [r.result.translation_m for r in two]
+    assert all(r.grasp_id is None and not r.changed for r in one)
+    with pytest.raises(Exception, match="unknown lift parameters"):
+        rejudge(records, {"lift_height": 0.2})
+    assert np.isfinite(one[0].stored_translation_m)

@@ -124,6 +124,23 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
         assert message in capsys.readouterr().err, argv
 
 
+def test_a_large_set_is_judged_window_by_window_with_the_same_result(stored, capsys, monkeypatch):
+    import server.sim.cli as sim_cli
+    import server.sim.scene as scene_module
+
+    assert main(["sim", "relift", "--json", "--no-progress"]) == 1
+    whole = json.loads(capsys.readouterr().out)
+    built = []
+    real_build = scene_module.build_scene
+    monkeypatch.setattr(scene_module, "build_scene", lambda *a, **k: built.append(a) or real_build(*a, **k))
+    monkeypatch.setattr(sim_cli, "RELIFT_WINDOW", 2)  # 5 grasps: three windows, one transaction each
+    assert main(["sim", "relift", "--json", "--no-progress"]) == 1
+    windowed = json.loads(capsys.readouterr().out)
+    keys = ("grasps", "hands", "passed", "failed", "changed", "not_rebuilt")
+    assert {k: windowed[k] for k in keys} == {k: whole[k] for k in keys}
+    assert sorted(built) == [("hnu", "mug_small"), ("inspire", "bottle_small"), ("inspire", "gone_bottle")]
+
+
 def test_rejudge_takes_records_from_files_too(captures):
     """``ufg sim grasp --out`` files (no database id) judge the same, one worker or two."""
     records = [json.loads(json.dumps(captures[k], default=str)) for k in ("held", "opened")]

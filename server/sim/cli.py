@@ -9,6 +9,7 @@ ufg sim relift [--hand H] [--status accepted] [--out report.jsonl]     the datab
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -323,40 +324,48 @@ def cmd_lift(args: argparse.Namespace) -> int:
 # ----------------------------------------------------------------------------------------------------- relift
 
 
-def _stored_records(args: argparse.Namespace) -> list[dict]:
-    """The grasp records the filters select, oldest first (decoded inside one read-only transaction)."""
+def _stored_grasps(args: argparse.Namespace) -> tuple[Any, list[int]]:
+    """The database engine and the ids of the grasps the filters select, oldest first."""
+
     from annotation_db import queries
     from annotation_db.engine import check_migrated, make_engine, session_scope
+    from annotation_db.models import Grasp
 
     if args.limit is not None and args.limit < 1:
         raise SimCliError(f"--limit must be >= 1, got {args.limit}")
+    if args.ids and (args.hand or args.obj or args.status):
+        raise SimCliError("--id picks grasps by id: leave out --hand, --object and --status")
     statuses = [s.strip() for s in args.status.split(",") if s.strip()] if args.status else None
     engine = make_engine(args.db)
     check_migrated(engine)
-    records: list[dict] = []
-    if args.ids and (args.hand or args.obj or args.status):
-        raise SimCliError("--id picks grasps by id: leave out --hand, --object and --status")
     with session_scope(engine, readonly=True) as s:
         if args.ids:
-            for gid in dict.fromkeys(args.ids):
-                records.append(queries.grasp_to_record(queries.get_grasp(s, gid)))
+            ids = [queries.get_grasp(s, gid).id for gid in dict.fromkeys(args.ids)]
         else:
-            offset = 0
-            while args.limit is None or len(records) < args.limit:
-                page = queries.list_grasps(s, hand=args.hand, obj=args.obj, status=statuses, limit=1000,
-                                           offset=offset, oldest_first=True)  # fmt: skip
-                records += [queries.grasp_to_record(g) for g in page.items]
-                if page.next_offset is None:
-                    break
-                offset = page.next_offset
-    if args.limit is not None:
-        records = records[: args.limit]
-    if not records:
+            where = queries.grasp_filter(hand=args.hand, obj=args.obj, status=statuses)
+            query = queries.joined_grasps([Grasp.id]).where(*where).order_by(Grasp.id.asc())
+            ids = list(s.scalars(query.limit(args.limit) if args.limit else query))
+    if not ids:
         what = ", ".join(f"{k} {v}" for k, v in (("hand", args.hand), ("object", args.obj),
                                                   ("status", args.status)) if v)  # fmt: skip
         raise SimCliError(f"no stored grasps match{' (' + what + ')' if what else ''}: nothing to judge",
                           code="no_grasps")  # fmt: skip
-    return records
+    return engine, ids
+
+
+RELIFT_WINDOW = 500
+"""Grasps read from the database (one short read-only transaction) and judged at a time: a large database is judged
+in constant memory."""
+
+
+def _windows(engine: Any, ids: list[int]):
+    """The grasp records of ``ids``, :data:`RELIFT_WINDOW` at a time (in ``ids`` order)."""
+    from annotation_db import queries
+    from annotation_db.engine import session_scope
+
+    for start in range(0, len(ids), RELIFT_WINDOW):
+        with session_scope(engine, readonly=True) as s:
+            yield [queries.grasp_to_record(queries.get_grasp(s, gid)) for gid in ids[start : start + RELIFT_WINDOW]]
 
 
 def cmd_relift(args: argparse.Namespace) -> int:
@@ -367,23 +376,26 @@ def cmd_relift(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise SimCliError(f"--workers must be >= 1, got {args.workers}")
     override = {k: v for k, v in (("height_m", args.height), ("timestep", args.timestep)) if v is not None}
-    records = _stored_records(args)
+    engine, ids = _stored_grasps(args)
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(records), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
+        bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
+    judged, scenes = [], {}
     t0 = time.perf_counter()
-    try:
-        judged = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None)
-    finally:
+    with contextlib.ExitStack() as stack:
+        out = stack.enter_context(args.out.open("w", encoding="utf-8")) if args.out else None
         if bar is not None:
-            bar.close()
+            stack.callback(bar.close)
+        for records in _windows(engine, ids):
+            window = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None,
+                             scenes=scenes)  # fmt: skip
+            for r in window:
+                if out is not None:
+                    out.write(json.dumps(r.to_dict()) + "\n")
+            judged += window
     wall = time.perf_counter() - t0
-    if args.out:
-        with args.out.open("w", encoding="utf-8") as f:
-            for r in judged:
-                f.write(json.dumps(r.to_dict()) + "\n")
     tested = [r for r in judged if r.result is not None]
     changed = [r for r in judged if r.changed]
     failed = [r for r in judged if r.result is None]

@@ -77,18 +77,21 @@ def rejudge(
     override: Mapping[str, Any] | None = None,
     workers: int = 2,
     progress: Callable[[int], None] | None = None,
+    scenes: dict[tuple[str, str, bool], Any] | None = None,
 ) -> list[Rejudged]:
     """Lift-test every grasp record again (results in ``records`` order; see the module docstring).
 
     ``records``: ``GraspRecord`` dicts (``annotation_db.queries.grasp_to_record`` rows, or ``ufg sim grasp --out``
     files; extra keys are ignored). ``override``: :class:`LiftParams` fields to judge with instead of each grasp's
     own (e.g. ``{"height_m": 0.2}``); a bad value is refused before any work. ``progress(n)``: called after each
-    batch with the number of grasps it finished."""
+    batch with the number of grasps it finished. ``scenes``: a cache of built scenes (or the error that building
+    one gave) by ``(hand, object, table)``, for a caller that judges a large set window by window."""
     from server.grasp import GraspRecord
     from server.sim.capture import restore_record
     from server.sim.scene import build_scene
 
     override = dict(override or {})
+    scenes = {} if scenes is None else scenes
     unknown = sorted(set(override) - set(LiftParams.__dataclass_fields__))
     if unknown:
         raise UserError(f"unknown lift parameters {unknown}", code="lift_params")
@@ -115,11 +118,15 @@ def rejudge(
         table = bool((rec.get("meta") or {}).get("table", False))
         groups.setdefault((str(rec.get("hand")), str(rec.get("object_name")), table), []).append(i)
     for (hand, obj, table), members in groups.items():
-        try:
-            scene = build_scene(hand, obj, table=table)
-        except UserError as exc:
+        if (hand, obj, table) not in scenes:
+            try:
+                scenes[hand, obj, table] = build_scene(hand, obj, table=table)
+            except UserError as exc:
+                scenes[hand, obj, table] = f"cannot build the scene of {hand} on {obj}: {exc}"
+        scene = scenes[hand, obj, table]
+        if isinstance(scene, str):
             for i in members:
-                out[i] = verdict(i, records[i], None, f"cannot build the scene of {hand} on {obj}: {exc}")
+                out[i] = verdict(i, records[i], None, scene)
             done(len(members))
             continue
         batches: dict[LiftParams, list[tuple[int, Any]]] = {}

@@ -119,6 +119,7 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
         (["--timestep", "0.5"], "lift timestep must be in (0, 0.01]"),
         (["--id", "99999"], "99999"),
         (["--id", "1", "--hand", "hnu"], "--id picks grasps by id"),
+        (["--out", "/no/such/folder/r.jsonl"], "no folder /no/such/folder"),
     ):
         assert main(["sim", "relift", "--no-progress", *argv]) == 2, argv
         assert message in capsys.readouterr().err, argv

@@ -326,7 +326,6 @@ def cmd_lift(args: argparse.Namespace) -> int:
 
 def _stored_grasps(args: argparse.Namespace) -> tuple[Any, list[int]]:
     """The database engine and the ids of the grasps the filters select, oldest first."""
-
     from annotation_db import queries
     from annotation_db.engine import check_migrated, make_engine, session_scope
     from annotation_db.models import Grasp
@@ -375,6 +374,8 @@ def cmd_relift(args: argparse.Namespace) -> int:
 
     if args.workers < 1:
         raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    if args.out and not args.out.parent.is_dir():
+        raise SimCliError(f"--out {args.out}: no folder {args.out.parent}")
     override = {k: v for k, v in (("height_m", args.height), ("timestep", args.timestep)) if v is not None}
     engine, ids = _stored_grasps(args)
     bar = None
@@ -382,7 +383,8 @@ def cmd_relift(args: argparse.Namespace) -> int:
         from tqdm import tqdm
 
         bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
-    judged, scenes = [], {}
+    # counts only, and the grasps to name: a large database is judged in constant memory
+    hands, passed, failed, fresh, changed, broken, scenes = Counter(), 0, 0, 0, [], [], {}
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         out = stack.enter_context(args.out.open("w", encoding="utf-8")) if args.out else None
@@ -394,22 +396,28 @@ def cmd_relift(args: argparse.Namespace) -> int:
             for r in window:
                 if out is not None:
                     out.write(json.dumps(r.to_dict()) + "\n")
-            judged += window
+                hands[r.hand] += 1
+                if r.result is None:
+                    broken.append(r)
+                    continue
+                passed += bool(r.result.passed)
+                failed += not r.result.passed
+                fresh += r.stored_passed is None
+                if r.changed:
+                    changed.append(r)
     wall = time.perf_counter() - t0
-    tested = [r for r in judged if r.result is not None]
-    changed = [r for r in judged if r.changed]
-    failed = [r for r in judged if r.result is None]
+    tested = passed + failed
     summary = {
-        "grasps": len(judged),
-        "hands": dict(Counter(r.hand for r in judged)),
-        "passed": sum(r.result.passed for r in tested),
-        "failed": sum(not r.result.passed for r in tested),
-        "never_judged_before": sum(r.stored_passed is None for r in tested),
+        "grasps": len(ids),
+        "hands": dict(hands),
+        "passed": passed,
+        "failed": failed,
+        "never_judged_before": fresh,
         "changed": [r.grasp_id for r in changed],
-        "not_rebuilt": [r.grasp_id for r in failed],
+        "not_rebuilt": [r.grasp_id for r in broken],
         "workers": args.workers,
         "time_s": round(wall, 3),
-        "lift_tests_per_s": round(len(tested) / wall, 2) if wall > 0 else None,
+        "lift_tests_per_s": round(tested / wall, 2) if wall > 0 else None,
         "override": override,
     }
     if args.out:
@@ -417,19 +425,19 @@ def cmd_relift(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        hands = ", ".join(f"{h} {n}" for h, n in summary["hands"].items())
-        print(f"re-judged {len(judged)} stored grasps ({hands}) in {wall:.1f} s ({summary['lift_tests_per_s']} lift "
-              f"tests/s on {args.workers} workers): {summary['passed']} pass, {summary['failed']} fail; "
-              f"{len(changed)} verdicts changed, {len(failed)} could not be rebuilt")
+        per_hand = ", ".join(f"{h} {n}" for h, n in hands.items())
+        print(f"re-judged {len(ids)} stored grasps ({per_hand}) in {wall:.1f} s ({summary['lift_tests_per_s']} lift "
+              f"tests/s on {args.workers} workers): {passed} pass, {failed} fail; "
+              f"{len(changed)} verdicts changed, {len(broken)} could not be rebuilt")
         for r in changed[:20]:
             before, now = ("passed", "FAILS") if r.stored_passed else ("failed", "passes")
             why = f" ({r.result.reason})" if r.result.reason else ""
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {before}, now {now}{why}")
-        for r in failed[:20]:
+        for r in broken[:20]:
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {r.error}")
-        if len(changed) > 20 or len(failed) > 20:
+        if len(changed) > 20 or len(broken) > 20:
             print("  ... the whole list: --out FILE (one JSON line per grasp)")
-    return 1 if changed or failed else 0
+    return 1 if changed or broken else 0
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -99,7 +99,7 @@ def rejudge(
     done = progress or (lambda _n: None)
     out: list[Rejudged | None] = [None] * len(records)
 
-    def verdict(i: int, rec: Mapping[str, Any], result: LiftResult | None, error: str = "") -> Rejudged:
+    def verdict(rec: Mapping[str, Any], result: LiftResult | None, error: str = "") -> Rejudged:
         return Rejudged(
             grasp_id=rec.get("id"),
             hand=str(rec.get("hand", "")),
@@ -126,7 +126,7 @@ def rejudge(
         scene = scenes[hand, obj, table]
         if isinstance(scene, str):
             for i in members:
-                out[i] = verdict(i, records[i], None, scene)
+                out[i] = verdict(records[i], None, scene)
             done(len(members))
             continue
         batches: dict[LiftParams, list[tuple[int, Any]]] = {}
@@ -137,7 +137,7 @@ def rejudge(
                 record = GraspRecord.from_dict(records[i], strict=False)
                 _, state = restore_record(scene, record)
             except (UserError, TypeError, ValueError) as exc:
-                out[i] = verdict(i, records[i], None, f"cannot rebuild the grasp: {exc}")
+                out[i] = verdict(records[i], None, f"cannot rebuild the grasp: {exc}")
                 done(1)
                 continue
             batches.setdefault(params, []).append((i, state))
@@ -147,6 +147,6 @@ def rejudge(
                 chunk = items[start : start + step]
                 results = lift_tests(scene, [st for _, st in chunk], params, workers=workers)
                 for (i, _), result in zip(chunk, results, strict=True):
-                    out[i] = verdict(i, records[i], result)
+                    out[i] = verdict(records[i], result)
                 done(len(chunk))
     return [r for r in out if r is not None]

@@ -933,6 +933,22 @@ def get_grasp(session: Session, grasp_id: int) -> Grasp:
     return grasp
 
 
+def _grasp_loads() -> list[Any]:
+    """The relationships a listed grasp is shown with (``grasp_to_record`` reads them), loaded with the grasps."""
+    return [selectinload(rel) for rel in (Grasp.hand, Grasp.object, Grasp.annotator, Grasp.reviewer)]
+
+
+def grasps_by_id(session: Session, ids: Sequence[int]) -> list[Grasp]:
+    """The grasps ``ids`` in that order, in one query (their hand, object and people with them); a missing id is
+    :class:`NotFoundError`."""
+    query = sa.select(Grasp).where(Grasp.id.in_(list(ids))).options(*_grasp_loads())
+    found = {g.id: g for g in session.scalars(query)}
+    missing = [i for i in ids if i not in found]
+    if missing:
+        raise NotFoundError(f"no grasp {missing[0]}" if len(missing) == 1 else f"no grasps {missing}")
+    return [found[i] for i in ids]
+
+
 def review_grasp(
     session: Session, grasp_id: int, reviewer: User, decision: str, expected_version: int, note: str = ""
 ) -> Review:
@@ -1127,8 +1143,7 @@ def list_grasps(
     total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
     order = Grasp.id.asc() if oldest_first else Grasp.id.desc()
     query = joined_grasps([Grasp]).where(*where).order_by(order).limit(limit).offset(offset)
-    loads = [selectinload(rel) for rel in (Grasp.hand, Grasp.object, Grasp.annotator, Grasp.reviewer)]
-    items = list(session.scalars(query.options(*loads)))
+    items = list(session.scalars(query.options(*_grasp_loads())))
     return Page(items=items, total=int(total or 0), offset=offset, limit=limit)
 
 

@@ -339,7 +339,7 @@ def _stored_grasps(args: argparse.Namespace) -> tuple[Any, list[int]]:
     check_migrated(engine)
     with session_scope(engine, readonly=True) as s:
         if args.ids:
-            ids = [queries.get_grasp(s, gid).id for gid in dict.fromkeys(args.ids)]
+            ids = [g.id for g in queries.grasps_by_id(s, list(dict.fromkeys(args.ids)))]
         else:
             where = queries.grasp_filter(hand=args.hand, obj=args.obj, status=statuses)
             query = queries.joined_grasps([Grasp.id]).where(*where).order_by(Grasp.id.asc())
@@ -358,13 +358,14 @@ in constant memory."""
 
 
 def _windows(engine: Any, ids: list[int]):
-    """The grasp records of ``ids``, :data:`RELIFT_WINDOW` at a time (in ``ids`` order)."""
+    """The grasp records of ``ids``, :data:`RELIFT_WINDOW` at a time (in ``ids`` order; one query a window)."""
     from annotation_db import queries
     from annotation_db.engine import session_scope
 
     for start in range(0, len(ids), RELIFT_WINDOW):
         with session_scope(engine, readonly=True) as s:
-            yield [queries.grasp_to_record(queries.get_grasp(s, gid)) for gid in ids[start : start + RELIFT_WINDOW]]
+            window = queries.grasps_by_id(s, ids[start : start + RELIFT_WINDOW])
+            yield [queries.grasp_to_record(g) for g in window]
 
 
 def cmd_relift(args: argparse.Namespace) -> int:

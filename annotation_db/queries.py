@@ -983,6 +983,70 @@ def reject_own_grasp(
         raise
 
 
+def _compare_and_set(
+    session: Session,
+    grasp_id: int,
+    expected_version: int,
+    values: Mapping[str, Any],
+    now: dt.datetime,
+    where: tuple = (),
+) -> None:
+    """Update a grasp's ``values`` only if its row is still at ``expected_version`` (plus ``where``), bumping the
+    version and ``updated_at``; :class:`NotFoundError` / :class:`ConflictError` otherwise."""
+    result = session.execute(
+        sa.update(Grasp)
+        .where(Grasp.id == grasp_id, Grasp.version == expected_version, *where)
+        .values(**values, updated_at=now, version=Grasp.version + 1)
+        .execution_options(synchronize_session=False)
+    )
+    if result.rowcount != 1:
+        current = session.scalar(sa.select(Grasp.version).where(Grasp.id == grasp_id))
+        if current is None:
+            raise NotFoundError(f"no grasp {grasp_id}")
+        raise ConflictError(
+            f"grasp {grasp_id} changed since you loaded it (version {expected_version}, now {current}): reload it"
+        )
+    # the UPDATE went past the ORM: a Grasp this session already loaded would go on showing the old values and
+    # version (to a caller that updates, then reads, in one transaction); it reloads on its next access instead
+    loaded = session.identity_map.get(session.identity_key(Grasp, grasp_id))
+    if loaded is not None:
+        session.expire(loaded)
+
+
+def store_lift_result(
+    session: Session,
+    grasp_id: int,
+    expected_version: int,
+    lift: Mapping[str, Any],
+    actor: User | int | None = None,
+    detail: Mapping[str, Any] | None = None,
+) -> None:
+    """Replace a grasp's lift-test result (a judged-again verdict, ``ufg sim relift --apply``), compare-and-set on
+    its row ``version`` like a review, with an audit entry ``grasp.relift`` holding the stored and the new result.
+
+    ``lift``: ``passed``, ``translation_m`` (m), ``rotation_deg`` and ``params`` (the lift parameters it was judged
+    with), as ``server.sim.lift.LiftResult.to_dict()`` gives them; ``detail``: more for the audit entry (e.g. the
+    simulator version). The status stays: a reviewer's decision is theirs to revise. A grasp changed since it was
+    read (``expected_version``) raises :class:`ConflictError` and nothing is written."""
+    translation, rotation = float(lift["translation_m"]), float(lift["rotation_deg"])
+    new = {
+        "lift_passed": bool(lift["passed"]),
+        # a diverged simulation measures inf, which JSON and the database cannot hold: stored as unknown
+        "lift_translation_m": translation if np.isfinite(translation) else None,
+        "lift_rotation_deg": rotation if np.isfinite(rotation) else None,
+        "lift_params": dict(lift.get("params") or {}),
+    }
+    old = session.execute(
+        sa.select(Grasp.lift_passed, Grasp.lift_translation_m, Grasp.lift_rotation_deg).where(Grasp.id == grasp_id)
+    ).first()
+    _compare_and_set(session, grasp_id, expected_version, new, utcnow())
+    before = None if old is None else dict(zip(("passed", "translation_m", "rotation_deg"), old, strict=True))
+    after = {"passed": new["lift_passed"], "translation_m": new["lift_translation_m"],
+             "rotation_deg": new["lift_rotation_deg"]}  # fmt: skip
+    audit(session, actor, "grasp.relift", "grasp", grasp_id,
+          {"before": before, "after": after, "params": new["lift_params"], **dict(detail or {})})  # fmt: skip
+
+
 def _decide(
     session: Session,
     grasp_id: int,
@@ -996,30 +1060,8 @@ def _decide(
     if decision not in REVIEW_DECISIONS:
         raise UserError(f"decision must be one of {REVIEW_DECISIONS}, got {decision!r}", code="bad_decision")
     now = utcnow()
-    result = session.execute(
-        sa.update(Grasp)
-        .where(Grasp.id == grasp_id, Grasp.version == expected_version, *where)
-        .values(
-            status="accepted" if decision == "accept" else "rejected",
-            reviewer_id=actor_id,
-            reviewed_at=now,
-            updated_at=now,
-            version=Grasp.version + 1,
-        )
-        .execution_options(synchronize_session=False)
-    )
-    if result.rowcount != 1:
-        current = session.scalar(sa.select(Grasp.version).where(Grasp.id == grasp_id))
-        if current is None:
-            raise NotFoundError(f"no grasp {grasp_id}")
-        raise ConflictError(
-            f"grasp {grasp_id} changed since you loaded it (version {expected_version}, now {current}): reload it"
-        )
-    # the UPDATE went past the ORM: a Grasp this session already loaded would go on showing the old status and
-    # version (to a caller that reviews, then reads, in one transaction); it reloads on its next access instead
-    loaded = session.identity_map.get(session.identity_key(Grasp, grasp_id))
-    if loaded is not None:
-        session.expire(loaded)
+    values = {"status": "accepted" if decision == "accept" else "rejected", "reviewer_id": actor_id, "reviewed_at": now}
+    _compare_and_set(session, grasp_id, expected_version, values, now, where)
     review = Review(
         grasp_id=grasp_id,
         reviewer_id=actor_id,

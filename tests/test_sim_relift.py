@@ -17,6 +17,8 @@ import pytest
 from server.cli import main
 from server.sim.relift import rejudge
 
+pytest_plugins = ("pg",)  # db_url: a fresh database on SQLite and on PostgreSQL
+
 
 def _capture(hand: str, obj: str, opened: bool = False) -> dict:
     from server.sim.capture import record_from_state
@@ -44,12 +46,11 @@ def captures() -> dict[str, dict]:
     }
 
 
-@pytest.fixture
-def stored(ufg_env, captures):
-    """A migrated SQLite database in the data dir with the captures (and the two doctored ones); their ids."""
+def _fill(engine, captures) -> dict[str, int]:
+    """The captures (and the two doctored ones) stored as pending grasps of alice in a migrated ``engine``; their
+    ids. The grasp on ``gone_bottle`` is stored while that object exists, then the object is removed."""
     from annotation_db import queries
-    from annotation_db.engine import make_engine, session_scope
-    from annotation_db.migrate import upgrade
+    from annotation_db.engine import session_scope
     from server.api.core import ensure_hand, ensure_object
     from server.objects import import_object, load_object, remove_object
 
@@ -58,8 +59,6 @@ def stored(ufg_env, captures):
                   collision=load_object("bottle_small").collision_parts[0])  # fmt: skip
     gone = {**captures["held"], "object_name": "gone_bottle"}
     wrong = {**captures["held"], "lift_passed": not captures["held"]["lift_passed"]}
-    engine = make_engine()
-    upgrade(engine)
     ids = {}
     with session_scope(engine) as s:
         queries.create_user(s, "alice", "annotator")
@@ -70,6 +69,18 @@ def stored(ufg_env, captures):
             ids[key] = queries.add_grasp(s, {**rec, "annotator": "alice", "status": "pending"}).id
     remove_object("gone_bottle")
     return ids
+
+
+@pytest.fixture
+def stored(ufg_env, captures):
+    """A migrated SQLite database in the data dir with the captures (and the two doctored ones); their ids."""
+    from annotation_db.engine import make_engine
+    from annotation_db.migrate import upgrade
+
+    engine = make_engine()
+    upgrade(engine)
+    yield _fill(engine, captures)
+    engine.dispose()
 
 
 def test_rejudged_grasps_keep_their_verdicts_and_a_wrong_one_is_found(stored, captures, capsys, tmp_path):
@@ -83,6 +94,7 @@ def test_rejudged_grasps_keep_their_verdicts_and_a_wrong_one_is_found(stored, ca
     assert "3 pass, 1 fail; 1 verdicts changed, 1 could not be rebuilt" in text
     assert f"#{stored['wrong']} inspire on bottle_small (pending): failed, now passes" in text
     assert f"#{stored['gone']} inspire on gone_bottle" in text and "cannot build the scene" in text
+    assert "nothing was stored: --apply stores the changed verdicts" in text
     lines = {row["id"]: row for row in map(json.loads, out.read_text().splitlines())}
     assert sorted(lines) == sorted(stored.values())
     for key in ("held", "hnu", "opened"):
@@ -152,3 +164,100 @@ def test_rejudge_takes_records_from_files_too(captures):
     with pytest.raises(Exception, match="unknown lift parameters"):
         rejudge(records, {"lift_height": 0.2})
     assert np.isfinite(one[0].stored_translation_m)
+
+
+def _row(engine, grasp_id: int):
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Grasp
+
+    with session_scope(engine, readonly=True) as s:
+        g = s.get(Grasp, grasp_id)
+        return {k: getattr(g, k) for k in ("lift_passed", "lift_translation_m", "lift_rotation_deg", "lift_params",
+                                           "status", "version", "reviewer_id")}  # fmt: skip
+
+
+def test_apply_stores_the_changed_and_the_missing_verdicts(ufg_env, db_url, captures, capsys):
+    """``--apply`` on both backends: the wrong verdict and a grasp never judged get the new result (version bumped,
+    an audit entry with both results, the reviewer's status kept); the others are not touched; a second run finds
+    nothing to store."""
+    import mujoco
+
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+
+    engine = make_engine(db_url)
+    upgrade(engine)
+    ids = _fill(engine, captures)
+    unjudged = {**captures["hnu"], "lift_passed": None, "lift_translation_m": None, "lift_rotation_deg": None,
+                "lift_params": {}}  # fmt: skip
+    with session_scope(engine) as s:
+        ids["unjudged"] = queries.add_grasp(s, {**unjudged, "annotator": "alice", "status": "pending"}).id
+        queries.create_user(s, "rita", "reviewer")
+        g = queries.get_grasp(s, ids["wrong"])
+        queries.review_grasp(s, g.id, queries.get_user(s, "rita"), "accept", g.version)  # accepted on a wrong verdict
+    before = {k: _row(engine, i) for k, i in ids.items() if k != "gone"}
+
+    code = main(["sim", "relift", "--db", db_url, "--apply", "--json", "--no-progress"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 1, summary  # a verdict changed, the removed object's grasp is not rebuilt
+    assert summary["changed"] == [ids["wrong"]] and summary["not_rebuilt"] == [ids["gone"]]
+    assert summary["never_judged_before"] == 1
+    assert sorted(summary["stored"]) == sorted([ids["wrong"], ids["unjudged"]]) and summary["changed_meanwhile"] == []
+    after = {k: _row(engine, i) for k, i in ids.items() if k != "gone"}
+    for key in ("held", "hnu", "opened"):
+        assert after[key] == before[key], key  # a verdict that stands is left as stored, version and all
+    for key in ("wrong", "unjudged"):
+        assert after[key]["version"] == before[key]["version"] + 1, key
+        assert after[key]["lift_passed"] is True
+        assert after[key]["lift_params"] == captures["held"]["lift_params"]  # what it was judged with now
+    assert after["wrong"]["status"] == "accepted" and after["wrong"]["reviewer_id"] == before["wrong"]["reviewer_id"]
+    assert abs(after["wrong"]["lift_translation_m"] - captures["held"]["lift_translation_m"]) < 0.005
+    assert abs(after["unjudged"]["lift_translation_m"] - captures["hnu"]["lift_translation_m"]) < 0.005
+    with session_scope(engine, readonly=True) as s:
+        entries = {int(e.target_id): e.detail for e in queries.list_audit(s, action="grasp.relift")}
+    assert sorted(entries) == sorted([ids["wrong"], ids["unjudged"]])
+    assert entries[ids["wrong"]]["before"]["passed"] is False and entries[ids["wrong"]]["after"]["passed"] is True
+    assert entries[ids["unjudged"]]["before"] == {"passed": None, "translation_m": None, "rotation_deg": None}
+    assert entries[ids["wrong"]]["mujoco"] == mujoco.__version__
+
+    again = [arg for k in ("held", "wrong", "unjudged") for arg in ("--id", str(ids[k]))]
+    code = main(["sim", "relift", "--db", db_url, "--apply", "--no-progress", *again])
+    text = capsys.readouterr().out
+    assert code == 0, text
+    assert "0 verdicts changed" in text and "stored the new lift result of 0 grasps" in text
+    assert _row(engine, ids["wrong"]) == after["wrong"]
+    engine.dispose()
+
+
+def test_apply_leaves_a_grasp_reviewed_meanwhile(stored, capsys, monkeypatch):
+    """A reviewer decides on a grasp while relift is judging it: the decision wins, the new verdict is not stored
+    (the row version moved), relift says so and exits 1; the next run stores it."""
+    import server.sim.relift as relift_module
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+
+    engine = make_engine()
+    with session_scope(engine) as s:
+        queries.create_user(s, "rita", "reviewer")
+    real = relift_module.rejudge
+
+    def judged_while_reviewed(records, *args, **kwargs):
+        out = real(records, *args, **kwargs)
+        with session_scope(engine) as s:  # the reviewer's request, between the read and the write
+            g = queries.get_grasp(s, stored["wrong"])
+            queries.review_grasp(s, g.id, queries.get_user(s, "rita"), "reject", g.version, note="looks off")
+        return out
+
+    monkeypatch.setattr(relift_module, "rejudge", judged_while_reviewed)
+    code = main(["sim", "relift", "--id", str(stored["wrong"]), "--apply", "--no-progress"])
+    text = capsys.readouterr().out
+    assert code == 1 and f"changed while being judged (reviewed or edited meanwhile): #{stored['wrong']}" in text
+    row = _row(engine, stored["wrong"])
+    assert row["status"] == "rejected" and row["lift_passed"] is False  # the review stands, nothing else written
+    monkeypatch.setattr(relift_module, "rejudge", real)
+    assert main(["sim", "relift", "--id", str(stored["wrong"]), "--apply", "--json", "--no-progress"]) == 1
+    assert json.loads(capsys.readouterr().out)["stored"] == [stored["wrong"]]
+    row = _row(engine, stored["wrong"])
+    assert row["status"] == "rejected" and row["lift_passed"] is True
+    engine.dispose()

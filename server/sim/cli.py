@@ -3,7 +3,7 @@
 ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
 ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
 ufg sim lift GRASP.json                                                the lift test of a stored grasp
-ufg sim relift [--hand H] [--status accepted] [--out report.jsonl]     the database's grasps judged again
+ufg sim relift [--hand H] [--status accepted] [--out report.jsonl] [--apply]   the database's grasps judged again
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl = sub.add_parser(
         "relift",
         help="judge the database's stored grasps again with the lift test (after a simulator upgrade, or to audit "
-        "a dataset); reports verdicts that changed, writes nothing",
+        "a dataset); reports verdicts that changed, and stores them with --apply",
     )
     rl.add_argument("--hand", help="only this hand's grasps")
     rl.add_argument("--object", dest="obj", help="only grasps on this object")
@@ -95,6 +95,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl.add_argument("--height", type=float, help="judge with this lift height (m) instead of each grasp's own")
     rl.add_argument("--timestep", type=float, help="judge at this timestep (s) instead of each grasp's own")
     rl.add_argument("--out", type=Path, help="write one JSON line per grasp here")
+    rl.add_argument("--apply", action="store_true",
+                    help="store the new lift result of every grasp whose verdict changed or that had none (audit "
+                         "log: grasp.relift; statuses stay); default: report only")  # fmt: skip
     rl.add_argument("--json", action="store_true", help="print the summary as JSON")
     rl.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rl.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
@@ -386,6 +389,8 @@ def cmd_relift(args: argparse.Namespace) -> int:
         bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
     # counts only, and the grasps to name: a large database is judged in constant memory
     hands, passed, failed, fresh, changed, broken, scenes = Counter(), 0, 0, 0, [], [], {}
+    applied: list[int] = []  # --apply: the grasps whose new result was stored, and those changed meanwhile
+    conflicts: list[int] = []
     t0 = time.perf_counter()
     with contextlib.ExitStack() as stack:
         out = stack.enter_context(args.out.open("w", encoding="utf-8")) if args.out else None
@@ -394,6 +399,10 @@ def cmd_relift(args: argparse.Namespace) -> int:
         for records in _windows(engine, ids):
             window = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None,
                              scenes=scenes)  # fmt: skip
+            if args.apply:
+                stored, stale = _store_verdicts(engine, window, override)
+                applied += stored
+                conflicts += stale
             for r in window:
                 if out is not None:
                     out.write(json.dumps(r.to_dict()) + "\n")
@@ -421,6 +430,9 @@ def cmd_relift(args: argparse.Namespace) -> int:
         "lift_tests_per_s": round(tested / wall, 2) if wall > 0 else None,
         "override": override,
     }
+    if args.apply:
+        summary["stored"] = applied
+        summary["changed_meanwhile"] = conflicts
     if args.out:
         summary["out"] = str(args.out)
     if args.json:
@@ -438,7 +450,43 @@ def cmd_relift(args: argparse.Namespace) -> int:
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {r.error}")
         if len(changed) > 20 or len(broken) > 20:
             print("  ... the whole list: --out FILE (one JSON line per grasp)")
-    return 1 if changed or broken else 0
+        if args.apply:
+            print(f"stored the new lift result of {len(applied)} grasps (audit log: grasp.relift; statuses unchanged)")
+            if conflicts:
+                shown = ", ".join(f"#{i}" for i in conflicts[:20]) + (" ..." if len(conflicts) > 20 else "")
+                print(f"  not stored, changed while being judged (reviewed or edited meanwhile): {shown}; run relift "
+                      "again for them")
+        elif changed:
+            print("nothing was stored: --apply stores the changed verdicts")
+    return 1 if changed or broken or conflicts else 0
+
+
+def _store_verdicts(engine: Any, window: list[Any], override: dict) -> tuple[list[int], list[int]]:
+    """``--apply``: write back the new lift result of each judged grasp that has one worth storing
+    (:attr:`server.sim.relift.Rejudged.to_store`), in one transaction, each compare-and-set on the row version it
+    was read at. Returns the ids stored and those changed since they were read (left as they are)."""
+    import mujoco
+
+    from annotation_db import queries
+    from annotation_db.engine import session_scope
+    from server import __version__
+    from server.errors import ConflictError, NotFoundError
+
+    todo = [r for r in window if r.to_store and r.grasp_id is not None and r.version is not None]
+    stored: list[int] = []
+    stale: list[int] = []
+    if not todo:
+        return stored, stale
+    detail = {"by": "ufg sim relift --apply", "ufg": __version__, "mujoco": mujoco.__version__, "override": override}
+    with session_scope(engine) as s:
+        for r in todo:
+            try:
+                queries.store_lift_result(s, r.grasp_id, r.version, r.result.to_dict(), detail=detail)
+            except (ConflictError, NotFoundError):
+                stale.append(r.grasp_id)
+                continue
+            stored.append(r.grasp_id)
+    return stored, stale
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -11,7 +11,9 @@ tabled scripted grasps, captured, stored as records and rebuilt, keep their verd
 rotation within 2.1 deg of the capture's), so a changed verdict means the physics or the parameters judge the grasp
 differently, or it sat on a limit.
 
-Nothing is written: the result lists, per grasp, the stored verdict and the new one (:class:`Rejudged`).
+Nothing is written here: the result lists, per grasp, the stored verdict and the new one (:class:`Rejudged`);
+``ufg sim relift --apply`` stores the new ones that matter (:attr:`Rejudged.to_store`) with
+``annotation_db.queries.store_lift_result``.
 
 Public: :class:`Rejudged`, :func:`rejudge`.
 """
@@ -31,7 +33,8 @@ from server.sim.lift import LiftParams, LiftResult, lift_tests
 class Rejudged:
     """One stored grasp judged again. ``stored_*``: the verdict and measures stored with it (None: never judged, e.g.
     an imported grasp); ``result``: the new lift test, None when the grasp could not be put back into a scene
-    (``error`` says why: its hand or object is gone, or its joints no longer match)."""
+    (``error`` says why: its hand or object is gone, or its joints no longer match); ``version``: the stored row's
+    version it was read at (a database grasp), for writing the new verdict back compare-and-set."""
 
     grasp_id: int | None
     hand: str
@@ -42,11 +45,17 @@ class Rejudged:
     stored_rotation_deg: float | None
     result: LiftResult | None
     error: str = ""
+    version: int | None = None
 
     @property
     def changed(self) -> bool:
         """The new verdict differs from a stored one."""
         return self.result is not None and self.stored_passed is not None and self.result.passed != self.stored_passed
+
+    @property
+    def to_store(self) -> bool:
+        """Worth writing back: the verdict changed, or the grasp had none (never judged, e.g. imported)."""
+        return self.result is not None and (self.changed or self.stored_passed is None)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -61,6 +70,7 @@ class Rejudged:
             "changed": self.changed,
             "lift": None if self.result is None else self.result.to_dict(),
             "error": self.error,
+            "version": self.version,
         }
 
 
@@ -110,6 +120,7 @@ def rejudge(
             stored_rotation_deg=_opt(rec.get("lift_rotation_deg")),
             result=result,
             error=error,
+            version=None if rec.get("version") is None else int(rec["version"]),
         )
 
     # one scene per hand, object and table; one batch per scene and lift parameters

@@ -123,7 +123,7 @@ def _vec3(text: str) -> np.ndarray:
 
 def _parse_pose(text: str) -> dict[str, Any]:
     out: dict[str, Any] = {}
-    allowed = {"axis_x", "gap", "azimuth_deg", "height", "thumb_abduction", "thumb_up", "standoff"}
+    allowed = {"axis_x", "gap", "azimuth_deg", "height", "thumb_abduction", "thumb_up", "standoff", "overhead"}
     for item in filter(None, (t.strip() for t in text.split(","))):
         if "=" not in item:
             raise SimCliError(f"--pose items are K=V, got {item!r}")
@@ -131,7 +131,7 @@ def _parse_pose(text: str) -> dict[str, Any]:
         if k not in allowed:
             raise SimCliError(f"unknown --pose key {k!r}: use {', '.join(sorted(allowed))}")
         try:
-            out[k] = bool(int(v)) if k == "thumb_up" else float(v)
+            out[k] = bool(int(float(v))) if k in ("thumb_up", "overhead") else float(v)
         except ValueError:
             raise SimCliError(f"--pose {k} must be a number, got {v!r}") from None
     return out
@@ -275,11 +275,12 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     if not outcome.run.contacts:
         pose = outcome.grasp.params
         result["note"] = (
-            f"no finger touched {scene.obj.name}: the scripted power grasp closes around a vertical axis through the "
-            f"object's cross-section at the grasp height (radius {pose['radius']:.3f} m here, gap {pose['gap']:+.3f} "
-            "m); it suits an upright part a hand can wrap (the bundled bottles, mugs, drills, spray bottles, "
-            "flashlights). An object lying on its side may need `ufg objects import --up-axis`; any other grasp is "
-            "recorded by hand (`ufg replay`, the webcam page)"
+            f"no finger touched {scene.obj.name}: the scripted power grasp closes around the axis of the object's "
+            f"cross-section ({'its long horizontal axis, from above' if pose.get('overhead') else 'vertical'}; "
+            f"radius {pose['radius']:.3f} m here, gap {pose['gap']:+.3f} m); it suits a part a hand can wrap (the "
+            "bundled bottles, mugs, drills, spray bottles, flashlights; a lying handle). `--search` tries other "
+            "poses; an upright object read lying on its side may need `ufg objects import --up-axis`; any other grasp "
+            "is recorded by hand (`ufg replay`, the webcam page)"
         )
     if args.out:
         rec = record_from_state(

@@ -1,9 +1,10 @@
 """Scripted grasps: a palm pose and a closing posture per hand and object category, executed in the sim.
 
 A *power grasp* here is the hand wrapped around the graspable part of the object (a bottle's or a flashlight's body,
-a mug's body away from its handle, a drill's or a spray bottle's grip): the palm faces the part's axis from the side,
-the thumb side points along the axis (up), the fingers (their measured direction in the palm plane) wrap around it,
-and the actuators close from an open to a closed posture, each stopping a little past contact (squeeze). Everything
+a mug's body away from its handle, a drill's or a spray bottle's grip; a lying hammer's handle): the palm faces the
+part's axis (from the side for an upright part, from above for a lying one: :func:`grasp_target`), the thumb side
+points along the axis (up an upright part's), the fingers (their measured direction in the palm plane) wrap around
+it, and the actuators close from an open to a closed posture, each stopping a little past contact (squeeze). Everything
 is expressed in the palm convention of docs/contracts.md (x distal, z dorsal, y = z x x towards the thumb of a right
 hand), so the same script works for any hand; what differs per hand is the closing posture (a human open hand and
 power grasp retargeted by the hand's own JAM + RTJ, :func:`closing_posture`), the palm geometry read from the model
@@ -52,14 +53,17 @@ CATEGORY_GRASPS: dict[str, dict[str, Any]] = {
 
 @dataclass(frozen=True)
 class GraspTarget:
-    """The part a power grasp closes around, in the world frame (metres): a vertical axis through ``center`` with
-    ``radius``; ``approach`` is the horizontal unit direction from the palm towards the axis."""
+    """The part a power grasp closes around, in the world frame (metres): an axis through ``center`` with
+    ``radius``; ``approach`` is the unit direction from the palm towards the axis. An upright part: a vertical axis
+    approached from the side (``azimuth_deg``); a lying one (``overhead``): its long horizontal axis approached from
+    above (``approach`` = -z)."""
 
     center: np.ndarray
     axis: np.ndarray
     radius: float
     approach: np.ndarray
     azimuth_deg: float
+    overhead: bool = False
 
 
 @dataclass(frozen=True)
@@ -133,11 +137,11 @@ def _cross_section(
     scene: Scene, data: mujoco.MjData, centre: np.ndarray, z: float, reach: float, n_rays: int = 48
 ) -> np.ndarray:
     """Surface points of the object's collision geoms at height ``z``: horizontal rays from a circle of radius
-    ``reach`` around ``centre`` (world) towards it, each keeping its first hit. ``(k, 3)`` world points."""
+    ``reach`` around ``centre`` (world) towards it, each keeping its first hit. ``(k, 3)`` world points. A thin
+    section that these converging rays mostly miss (a knife's blade beside the centre) is swept with parallel rays
+    instead (:func:`_swept_section`)."""
     m = scene.model
-    group = np.zeros(6, dtype=np.uint8)
-    for g in np.flatnonzero(scene.object_geom_mask):
-        group[int(m.geom_group[g])] = 1
+    group = _object_groups(scene)
     geomid = np.zeros(1, dtype=np.int32)
     hits = []
     for k in range(n_rays):
@@ -147,7 +151,59 @@ def _cross_section(
         dist = mujoco.mj_ray(m, data, start, vec, group, 1, -1, geomid)
         if dist >= 0 and scene.object_geom_mask[geomid[0]] and dist < 2 * reach:
             hits.append(start + dist * vec)
+    if len(hits) < MIN_SECTION_HITS:
+        e1, e2 = np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0])
+        return _swept_section(scene, data, np.array([centre[0], centre[1], z]), e1, e2, reach)
     return np.array(hits).reshape(-1, 3)
+
+
+def _object_groups(scene: Scene) -> np.ndarray:
+    """The geom-group filter for ``mj_ray`` that sees the object's collision geoms."""
+    group = np.zeros(6, dtype=np.uint8)
+    for g in np.flatnonzero(scene.object_geom_mask):
+        group[int(scene.model.geom_group[g])] = 1
+    return group
+
+
+def _swept_section(
+    scene: Scene,
+    data: mujoco.MjData,
+    centre: np.ndarray,
+    e1: np.ndarray,
+    e2: np.ndarray,
+    reach: float,
+    n_dirs: int = 24,
+    n_offsets: int = 25,
+) -> np.ndarray:
+    """Surface points of the object's collision geoms in the plane through ``centre`` spanned by the unit vectors
+    ``e1``, ``e2`` (world): from each of ``n_dirs`` directions in the plane, ``n_offsets`` parallel rays across the
+    object's width, each keeping its first hit. ``(k, 3)`` world points; thin or off-centre sections are hit too."""
+    m = scene.model
+    group = _object_groups(scene)
+    geomid = np.zeros(1, dtype=np.int32)
+    half = 0.5 * max(reach - 0.05, 0.01)  # reach = the object's bounding-box diagonal + 5 cm
+    hits = []
+    for k in range(n_dirs):
+        a = 2 * math.pi * k / n_dirs
+        towards = -(math.cos(a) * e1 + math.sin(a) * e2)
+        across = -math.sin(a) * e1 + math.cos(a) * e2
+        for offset in np.linspace(-half, half, n_offsets):
+            start = centre - reach * towards + offset * across
+            dist = mujoco.mj_ray(m, data, start, towards, group, 1, -1, geomid)
+            if dist >= 0 and scene.object_geom_mask[geomid[0]] and dist < 2 * reach:
+                hits.append(start + dist * towards)
+    return np.array(hits).reshape(-1, 3)
+
+
+#: Fewer surface points than this in a cross-section: nothing to fit a circle to.
+MIN_SECTION_HITS = 6
+
+#: Where else to look (fractions of the part's height, nearest first) when the grasp height has no section.
+SECTION_SHIFTS: tuple[float, ...] = (0.02, -0.02, 0.05, -0.05, 0.1, -0.1)
+
+#: The largest part radius (m) a hand closes around from the side; a wider section of an object lying down (a
+#: hammer's outline seen from above, a camera) is grasped from above instead (:func:`grasp_target`).
+WRAP_RADIUS_M = 0.06
 
 
 def _fit_circle(xy: np.ndarray) -> tuple[np.ndarray, float]:
@@ -176,16 +232,40 @@ def _robust_circle(xy: np.ndarray) -> tuple[np.ndarray, float, np.ndarray]:
     return centre, radius, xy[~keep]
 
 
-def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float | None = None) -> GraspTarget:
-    """Where a power grasp of ``scene``'s object closes: the vertical axis of the graspable part at the category's
-    grasp height (``height`` overrides, as a fraction of the part's height from its bottom), and the approach.
+def grasp_target(
+    scene: Scene,
+    azimuth_deg: float | None = None,
+    height: float | None = None,
+    overhead: bool | None = None,
+) -> GraspTarget:
+    """Where a power grasp of ``scene``'s object closes: the axis of the graspable part, its radius, the approach.
 
-    The part's cross-section is found by casting horizontal rays at the object (so hollow or coarse convex parts
-    work) and fitting a circle, leaving out hits inside the functional part the category avoids (a mug's handle).
-    The approach is the azimuth ``azimuth_deg`` (world, about +z; 0 = the palm on the -x side facing +x) or, by
-    default, facing the category's functional part (the palm opposite a mug's handle, behind a drill's or a spray
-    bottle's trigger, opposite a flashlight's button).
+    An upright part (the default): the vertical axis at the category's grasp height (``height`` overrides, as a
+    fraction of the part's height from its bottom). The part's cross-section is found by casting horizontal rays at
+    the object (so hollow or coarse convex parts work) and fitting a circle, leaving out hits inside the functional
+    part the category avoids (a mug's handle). The approach is the azimuth ``azimuth_deg`` (world, about +z; 0 =
+    the palm on the -x side facing +x) or, by default, facing the category's functional part (the palm opposite a
+    mug's handle, behind a drill's or a spray bottle's trigger, opposite a flashlight's button).
+
+    An object lying down (lower than it is long: a hammer, a camera) whose horizontal section is wider than a hand
+    wraps (:data:`WRAP_RADIUS_M`), or has none: its long horizontal axis (:func:`_overhead_target`), approached
+    from above. ``overhead`` True / False forces one or the other (None: as just said).
     """
+    if overhead:
+        return _overhead_target(scene, height)
+    try:
+        target = _upright_target(scene, azimuth_deg, height)
+    except GraspScriptError:
+        if overhead is None and _lies(scene):
+            return _overhead_target(scene, height)
+        raise
+    if overhead is None and target.radius > WRAP_RADIUS_M and _lies(scene):
+        return _overhead_target(scene, height)
+    return target
+
+
+def _upright_target(scene: Scene, azimuth_deg: float | None, height: float | None) -> GraspTarget:
+    """:func:`grasp_target` for an upright part: a vertical axis approached from the side."""
     data = mujoco.MjData(scene.model)
     mujoco.mj_forward(scene.model, data)
     rules = CATEGORY_GRASPS.get(scene.obj.category, CATEGORY_GRASPS["other"])
@@ -195,18 +275,32 @@ def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float |
     if grip is not None:
         lo, hi = grip[0] - grip[1], grip[0] + grip[1]
     frac = rules["height"] if height is None else float(height)
-    z = float(lo[2] + frac * (hi[2] - lo[2]))
     centre0 = 0.5 * (lo + hi)
     reach = float(np.linalg.norm(scene.object_bounds[1] - scene.object_bounds[0])) + 0.05
-    pts = _cross_section(scene, data, centre0, z, reach)
-    if face is not None and rules["face_is_obstacle"] and len(pts):
-        keep = ~np.all(np.abs(pts - face[0]) <= face[1] + 2e-3, axis=1)
-        pts = pts[keep]
-    if grip is not None and len(pts):
-        keep = np.all(np.abs(pts[:, :2] - grip[0][:2]) <= grip[1][:2] + 5e-3, axis=1)
-        if keep.sum() >= 6:
+
+    def section(z: float) -> np.ndarray:
+        pts = _cross_section(scene, data, centre0, z, reach)
+        if face is not None and rules["face_is_obstacle"] and len(pts):
+            keep = ~np.all(np.abs(pts - face[0]) <= face[1] + 2e-3, axis=1)
             pts = pts[keep]
-    if len(pts) < 6:
+        if grip is not None and len(pts):
+            keep = np.all(np.abs(pts[:, :2] - grip[0][:2]) <= grip[1][:2] + 5e-3, axis=1)
+            if keep.sum() >= 6:
+                pts = pts[keep]
+        return pts
+
+    z = float(lo[2] + frac * (hi[2] - lo[2]))
+    pts = section(z)
+    # a gap between an imported object's convex parts at exactly that height (a real knife's blade meets its
+    # handle there): the nearest height a little above or below that has a section
+    for shift in SECTION_SHIFTS:
+        if len(pts) >= MIN_SECTION_HITS:
+            break
+        z_try = float(lo[2] + min(max(frac + shift, 0.0), 1.0) * (hi[2] - lo[2]))
+        pts_try = section(z_try)
+        if len(pts_try) >= MIN_SECTION_HITS:
+            z, pts = z_try, pts_try
+    if len(pts) < MIN_SECTION_HITS:
         raise GraspScriptError(f"object {scene.obj.name!r}: no cross-section to grasp at height {z:.3f} m")
     centre_xy, radius, outliers = _robust_circle(pts[:, :2])
     # the hull of a non-round section (a drill grip) is what the fingers wrap: take the farthest kept point
@@ -228,6 +322,65 @@ def grasp_target(scene: Scene, azimuth_deg: float | None = None, height: float |
         radius=radius,
         approach=approach,
         azimuth_deg=float(azimuth_deg),
+    )
+
+
+def _object_points(scene: Scene, data: mujoco.MjData) -> np.ndarray:
+    """The vertices of the object's collision meshes (world, metres; the object at its home pose); ``(k, 3)``."""
+    m = scene.model
+    pts = []
+    for g in np.flatnonzero(scene.object_geom_mask):
+        if m.geom_type[g] != mujoco.mjtGeom.mjGEOM_MESH:
+            continue
+        mesh = int(m.geom_dataid[g])
+        v = m.mesh_vert[m.mesh_vertadr[mesh] : m.mesh_vertadr[mesh] + m.mesh_vertnum[mesh]]
+        pts.append(v @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g])
+    return np.vstack(pts) if pts else np.zeros((0, 3))
+
+
+def _lies(scene: Scene) -> bool:
+    """The object is lower than its longest horizontal extent (a hammer, a knife on its side, a camera)."""
+    ext = scene.object_bounds[1] - scene.object_bounds[0]
+    return bool(ext[2] < max(ext[0], ext[1]))
+
+
+def _overhead_target(scene: Scene, height: float | None) -> GraspTarget:
+    """:func:`grasp_target` for a lying object: the axis is its long horizontal direction (the principal axis of
+    its collision vertices seen from above), the section the vertical plane across it at ``height`` (a fraction
+    of the object's length along the axis, default the middle), the approach from above (palm facing down)."""
+    data = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, data)
+    pts = _object_points(scene, data)
+    lo, hi = scene.object_bounds
+    if len(pts) >= 3:
+        xy = pts[:, :2] - pts[:, :2].mean(axis=0)
+        _, vecs = np.linalg.eigh(xy.T @ xy)
+        v = vecs[:, -1]  # the largest spread
+    else:  # primitives only: the longer side of the bounding box
+        v = np.array([1.0, 0.0]) if hi[0] - lo[0] >= hi[1] - lo[1] else np.array([0.0, 1.0])
+    if v[np.argmax(np.abs(v))] < 0:
+        v = -v  # one sign, so the same object always gives the same axis
+    axis = np.array([v[0], v[1], 0.0])
+    along = (pts if len(pts) else np.array([lo, hi])) @ axis
+    frac = 0.5 if height is None else float(height)
+    centre = 0.5 * (lo + hi)
+    centre = centre + (along.min() + frac * (along.max() - along.min()) - centre @ axis) * axis
+    e1, e2 = np.cross([0.0, 0.0, 1.0], axis), np.array([0.0, 0.0, 1.0])
+    reach = float(np.linalg.norm(hi - lo)) + 0.05
+    hits = _swept_section(scene, data, centre, e1, e2, reach)
+    if len(hits) < MIN_SECTION_HITS:
+        raise GraspScriptError(
+            f"object {scene.obj.name!r}: no cross-section to grasp from above at {frac:.2f} of its length"
+        )
+    uv = np.column_stack([(hits - centre) @ e1, (hits - centre) @ e2])
+    c, radius, _ = _robust_circle(uv)
+    return GraspTarget(
+        center=centre + c[0] * e1 + c[1] * e2,
+        axis=axis,
+        radius=radius,
+        approach=np.array([0.0, 0.0, -1.0]),
+        azimuth_deg=math.degrees(math.atan2(axis[1], axis[0])),
+        overhead=True,
     )
 
 
@@ -376,15 +529,17 @@ def power_grasp(
     thumb_up: bool = True,
     thumb: dict[str, float] | None = None,
     thumb_abduction: float = -0.5,
+    overhead: bool | None = None,
 ) -> ScriptedGrasp:
     """The scripted power grasp of ``scene``'s hand on its object.
 
-    The palm's -z (palm side) faces the part's axis from ``azimuth_deg``; the fingers' direction (``finger_dir`` of
-    :func:`hand_geometry`, the palm's x on most hands) lies across the axis and the thumb side points up along it
-    (``thumb_up``); the axis lies ``axis_x`` metres from the palm centre along the fingers (default: at the
-    knuckles), ``gap`` in front of the palm surface. ``standoff``: how far back the approach starts.
+    The palm's -z (palm side) faces the part's axis (:func:`grasp_target`: from ``azimuth_deg`` for an upright
+    part, from above for a lying one or with ``overhead``); the fingers' direction (``finger_dir`` of
+    :func:`hand_geometry`, the palm's x on most hands) lies across the axis and the thumb side points along it (up
+    an upright part's; ``thumb_up``); the axis lies ``axis_x`` metres from the palm centre along the fingers
+    (default: at the knuckles), ``gap`` in front of the palm surface. ``standoff``: how far back the approach starts.
     """
-    target = grasp_target(scene, azimuth_deg, height)
+    target = grasp_target(scene, azimuth_deg, height, overhead)
     geo = hand_geometry(scene)
     d = target.approach
     # the hand's grasp frame (palm coordinates): fingers f, thumb side a, palm normal n (dorsal) ...
@@ -420,6 +575,7 @@ def power_grasp(
             "height": float(height or -1.0),
             "thumb_abduction": float(thumb_abduction),
             "thumb_up": float(bool(thumb_up)),
+            "overhead": float(target.overhead),
             **{f"thumb:{k}": float(v) for k, v in (thumb or {}).items()},
         },
     )
@@ -430,10 +586,19 @@ def approach_pose(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     :data:`APPROACH_CLEARANCE` clear of it (world ``R (3,3), T (3,)``): the tabled pose for the hand and object when
     there is one. The
     pipeline anchors a recording's first frame here, so a hand that closes in front of the camera closes around
-    the object."""
+    the object.
+
+    It never fails: an object with no section to grasp (:func:`grasp_target` finds none) gets the palm facing down
+    :data:`APPROACH_CLEARANCE` above the middle of its top, so a live session on any imported object starts."""
     pose = tabled_pose(scene)
     pose["gap"] = max(float(pose.get("gap", 0.0)), APPROACH_CLEARANCE)
-    g = power_grasp(scene, **pose)
+    try:
+        g = power_grasp(scene, **pose)
+    except GraspScriptError:
+        lo, hi = scene.object_bounds
+        thickness = hand_geometry(scene).palm_thickness
+        top = np.array([0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), hi[2] + thickness + APPROACH_CLEARANCE])
+        return np.eye(3), top  # the home orientation: palm z (dorsal) up, the palm facing the object below
     return g.palm_R, g.palm_T
 
 

@@ -247,9 +247,9 @@ def grasp_target(
     the palm on the -x side facing +x) or, by default, facing the category's functional part (the palm opposite a
     mug's handle, behind a drill's or a spray bottle's trigger, opposite a flashlight's button).
 
-    An object lying down (lower than it is long: a hammer, a camera) whose horizontal section is wider than a hand
-    wraps (:data:`WRAP_RADIUS_M`), or has none: its long horizontal axis (:func:`_overhead_target`), approached
-    from above. ``overhead`` True / False forces one or the other (None: as just said).
+    An object lying down (:data:`LYING_RATIO`: a hammer, scissors, a camera) whose horizontal section is wider than
+    a hand wraps (:data:`WRAP_RADIUS_M`), or has none: its long horizontal axis (:func:`_overhead_target`),
+    approached from above. ``overhead`` True / False forces one or the other (None: as just said).
     """
     if overhead:
         return _overhead_target(scene, height)
@@ -339,9 +339,14 @@ def _object_points(scene: Scene, data: mujoco.MjData) -> np.ndarray:
 
 
 def _lies(scene: Scene) -> bool:
-    """The object is lower than its longest horizontal extent (a hammer, a knife on its side, a camera)."""
+    """The object lies: its height is under :data:`LYING_RATIO` of its longest horizontal extent (a hammer, a knife
+    on its side, scissors, a camera; not a pistol drill, about as high as it is long)."""
     ext = scene.object_bounds[1] - scene.object_bounds[0]
-    return bool(ext[2] < max(ext[0], ext[1]))
+    return bool(ext[2] < LYING_RATIO * max(ext[0], ext[1]))
+
+
+#: Height over longest horizontal extent below which an object counts as lying (:func:`grasp_target`).
+LYING_RATIO = 0.6
 
 
 def _overhead_target(scene: Scene, height: float | None) -> GraspTarget:

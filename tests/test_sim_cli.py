@@ -48,6 +48,19 @@ def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     assert "note" not in _json_out(capsys)  # the tabled grasp holds
 
 
+def test_search_keeps_the_given_pose_keys_and_shows_progress(ufg_env, capsys):
+    """``--search --pose K=V``: every candidate keeps K (before, --pose silently turned the search off); the
+    tries are counted on stderr, and ``--no-progress`` leaves stderr empty."""
+    argv = ["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--search", "--json"]
+    assert main([*argv, "--pose", "thumb_abduction=-0.7"]) == 0
+    captured = capsys.readouterr()
+    res = json.loads(captured.out)
+    assert res["pose"]["thumb_abduction"] == -0.7 and res["lift_passed"] and res["force_closure"]
+    assert "search:" in captured.err and "pose/s" in captured.err
+    assert main([*argv, "--no-progress"]) == 0
+    assert capsys.readouterr().err == ""
+
+
 def test_replay_real_frames_writes_one_line_per_frame(ufg_env, tmp_path, capsys):
     kp = require_shared("human", "recorded_keypoints", "human_joint_right.npy")
     out = tmp_path / "r.jsonl"

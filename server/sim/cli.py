@@ -65,9 +65,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="",
         help="power-grasp parameters K=V,... on top of the tabled pose for the hand and object: axis_x (m, along "
         "the fingers from the palm centre), gap (m), azimuth_deg, height (0-1), thumb_abduction (rad), "
-        "thumb_up (0/1), standoff (m)",
+        "thumb_up (0/1), standoff (m), overhead (0/1: around the long axis from above, as for a lying object)",
     )
-    g.add_argument("--search", action="store_true", help="try the candidate poses until one passes")
+    g.add_argument("--search", action="store_true",
+                   help="try the candidate poses until one passes (with --pose: those keys fixed in every candidate)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr during --search")
     g.add_argument("--table", action="store_true")
     g.add_argument("--out", type=Path, help="write the grasp record (JSON) here")
     g.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -248,8 +250,15 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     params = _parse_pose(args.pose)
     scene = build_scene(args.hand, args.obj, table=args.table)
     t0 = time.perf_counter()
-    if args.search and not params:
-        outcome = find_power_grasp(scene)
+    if args.search:
+        from tqdm import tqdm
+
+        from server.sim.grasps import candidate_grasps
+
+        candidates = [{**c, **params} for c in candidate_grasps(scene)]
+        with tqdm(total=len(candidates), unit="pose", file=sys.stderr, desc="search", mininterval=0.5,
+                  disable=args.no_progress) as bar:  # fmt: skip
+            outcome = find_power_grasp(scene, candidates, progress=lambda n: bar.update(n - bar.n))
     else:
         grasp = power_grasp(scene, **{**tabled_pose(scene), **params})
         run = execute_grasp(scene, grasp)

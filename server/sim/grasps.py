@@ -21,6 +21,7 @@ Public: :class:`GraspTarget`, :class:`ScriptedGrasp`, :class:`GraspRun`, :func:`
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -801,10 +802,14 @@ def candidate_grasps(scene: Scene) -> list[dict[str, Any]]:
 
 
 def find_power_grasp(
-    scene: Scene, candidates: list[dict[str, Any]] | None = None, max_tries: int | None = None
+    scene: Scene,
+    candidates: list[dict[str, Any]] | None = None,
+    max_tries: int | None = None,
+    progress: Callable[[int], None] | None = None,
 ) -> GraspOutcome:
     """Try scripted power grasps (:func:`candidate_grasps`) until one is in force closure and passes the lift test;
-    return that one, or the best tried (lift passed, then force closure, then least slip)."""
+    return that one, or the best tried (lift passed, then force closure, then least slip). ``progress(n)``: called
+    after each try with the number tried so far (a search over every candidate takes a minute or two)."""
     best: GraspOutcome | None = None
     cands = candidates if candidates is not None else candidate_grasps(scene)
     for i, params in enumerate(cands):
@@ -814,6 +819,8 @@ def find_power_grasp(
         run = execute_grasp(scene, grasp)
         quality, lift = judge(scene, run)
         outcome = GraspOutcome(grasp, run, quality, lift)
+        if progress is not None:
+            progress(i + 1)
         if best is None or outcome.score() > best.score():
             best = outcome
         if outcome.ok:

@@ -6,7 +6,7 @@
   (verifies every stored file's SHA-256).
 - ``ufg db backup DEST [--with-exports]`` (a consistent copy while the server runs), ``ufg db check-backup SRC``,
   ``ufg db restore SRC [--force]`` (``annotation_db.backup``).
-- ``ufg export --hand H [--category C] [--part P] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
+- ``ufg export --hand H [--category C] [--part P] [--lift-passed] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
   --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
 - ``ufg import dexfuncgrasp DIR [--hand shadow]``.
 
@@ -99,6 +99,10 @@ def register(subparsers) -> None:
     ex.add_argument(
         "--part", help="only grasps with a contact on this functional part (e.g. trigger, handle)"
     )
+    ex.add_argument(
+        "--lift-passed", action="store_true",
+        help="only grasps whose stored lift test passed (`ufg sim relift --apply` brings old verdicts up to date)",
+    )  # fmt: skip
     ex.add_argument(
         "--status", default="accepted", help="grasp statuses, comma-separated (default: accepted)"
     )
@@ -314,6 +318,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         seed=args.seed,
         allow_empty=args.allow_empty,
         part=args.part,
+        lift_passed=True if args.lift_passed else None,
     )
     store = FileStore(get_settings().file_store)
     if args.job:

@@ -1103,12 +1103,16 @@ def grasp_filter(
     annotator_id: int | None = None,
     session_id: int | None = None,
     part: str | None = None,
+    lift_passed: bool | None = None,
 ) -> list[sa.ColumnElement[bool]]:
     """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports).
-    ``part``: only grasps with a contact on that functional part of the object (``contact_parts``)."""
+    ``part``: only grasps with a contact on that functional part of the object (``contact_parts``);
+    ``lift_passed``: only grasps whose stored lift test passed (True) or failed (False; never judged: neither)."""
     where: list[sa.ColumnElement[bool]] = []
     if part is not None:
         where.append(_has_part(part))
+    if lift_passed is not None:
+        where.append(Grasp.lift_passed.is_(bool(lift_passed)))
     if hand:
         where.append(Hand.name == hand)
     if category:

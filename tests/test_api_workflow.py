@@ -190,6 +190,9 @@ def test_an_export_of_nothing_is_refused_at_once(studio):
         assert r.status_code == 400, r.text
         err = r.json()["error"]
         assert err["code"] == "empty_export" and "no imported grasps of inspire" in err["message"]
+        r = c.post("/api/exports", json={"hand": "inspire", "format": "npz", "lift_passed": True})
+        assert r.status_code == 400 and "inspire whose lift test passed" in r.json()["error"]["message"], r.text
+        assert c.post("/api/exports", json={"hand": "inspire", "format": "npz", "lift_passed": "maybe"}).status_code == 422
         assert len(c.get("/api/exports").json()["items"]) == before
         r = c.post("/api/exports", json={**body, "allow_empty": True})
         assert r.status_code == 202 and r.json()["params"]["allow_empty"] is True

@@ -288,6 +288,7 @@ def test_split_properties_and_manifest(db_engine, tmp_path):
         "format": "jsonl",
         "category": None,
         "part": None,
+        "lift_passed": None,
         "statuses": ["accepted"],
         "train_ratio": 0.85,
         "seed": 11,
@@ -416,6 +417,34 @@ def test_export_of_the_grasps_on_one_functional_part(db_engine, tmp_path):
     assert bad.value.code == "bad_part"
 
 
+def test_export_of_the_grasps_whose_lift_test_passed(db_engine, tmp_path):
+    """``lift_passed``: only grasps whose stored lift test passed (or failed); never-judged grasps are in neither.
+    The filter is in the manifest, survives a stored job, and an empty result says which filter emptied it."""
+    from annotation_db.export.jobs import create_export_job, run_export_job
+    from annotation_db.export.source import EmptyExportError
+
+    _seed(db_engine, count=60)
+    stored = _stored(db_engine)
+    by_verdict = {v: {i for i, r in stored.items() if r["lift_passed"] is v} for v in (True, False, None)}
+    assert all(by_verdict.values())  # the synthetic grasps: passed, failed and never judged
+    for verdict in (True, False):
+        for fmt, read in (("jsonl", read_jsonl), ("parquet", read_parquet)):
+            out = tmp_path / f"{fmt}-{verdict}"
+            export_dataset(db_engine, out, ExportQuery(hand="shadow", fmt=fmt, lift_passed=verdict))
+            rows = read(out)
+            assert {r["grasp_id"] for r in rows} == by_verdict[verdict], (fmt, verdict)
+            assert all(r["lift_passed"] is verdict for r in rows)
+            assert read_manifest(out)["query"]["lift_passed"] is verdict
+    with session_scope(db_engine) as s:
+        job = create_export_job(s, ExportQuery(hand="shadow", fmt="npz", lift_passed=True), tmp_path / "job")
+        job_id = job.id
+    assert run_export_job(db_engine, job_id).rows_done == len(by_verdict[True])
+    with pytest.raises(EmptyExportError, match="shadow in category knife whose lift test passed"):
+        export_dataset(db_engine, tmp_path / "none",
+                       ExportQuery(hand="shadow", fmt="npz", category="knife", lift_passed=True,
+                                   statuses=("imported",)))  # fmt: skip
+
+
 def test_streams_in_batches(db_engine):
     _seed(db_engine, count=50)
     with read_connection(db_engine) as conn:
@@ -530,6 +559,9 @@ def test_cli_export(tmp_path, capsys):
     assert main([*args, "--overwrite", "--job", "--part", "handle"]) == 0  # the job keeps the part filter
     done = int(capsys.readouterr().out.split("done: ")[1].split(" grasps")[0])
     assert 0 < done < 30 and read_manifest(out)["query"]["part"] == "handle"
+    assert main([*args, "--overwrite", "--lift-passed"]) == 0
+    passed = int(capsys.readouterr().out.split("exported ")[1].split(" grasps")[0])
+    assert 0 < passed < 30 and read_manifest(out)["query"]["lift_passed"] is True
     with pytest.raises(SystemExit):
         main(["export", "--hand", "shadow", "--format", "csv", "--out", str(out), "--db", url])
     assert (

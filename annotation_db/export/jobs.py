@@ -53,16 +53,7 @@ def list_export_jobs(session: Session, limit: int = 50) -> list[ExportJob]:
 
 
 def _query_from(params: dict) -> ExportQuery:
-    return ExportQuery(
-        hand=params["hand"],
-        fmt=params["format"],
-        category=params.get("category"),
-        statuses=tuple(params.get("statuses") or ("accepted",)),
-        ratio=float(params.get("train_ratio", 0.85)),
-        seed=int(params.get("seed", 0)),
-        allow_empty=bool(params.get("allow_empty", False)),
-        part=params.get("part"),
-    )
+    return ExportQuery.from_dict(params)
 
 
 def run_export_job(

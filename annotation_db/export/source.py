@@ -32,7 +32,8 @@ DEFAULT_BATCH = 2000
 @dataclass(frozen=True)
 class ExportQuery:
     """Which grasps to export and how: one hand, optional category, statuses, split ratio and seed, format;
-    ``part``: only grasps with a contact on that functional part (e.g. the trigger)."""
+    ``part``: only grasps with a contact on that functional part (e.g. the trigger); ``lift_passed``: only grasps
+    whose stored lift test passed (True) or failed (False); None: any, including those never judged."""
 
     hand: str
     fmt: str = "parquet"
@@ -43,6 +44,7 @@ class ExportQuery:
     # False: no matching grasp is an error (EmptyExportError), not an empty training set
     allow_empty: bool = False
     part: str | None = None
+    lift_passed: bool | None = None
 
     def __post_init__(self) -> None:
         if not self.hand:
@@ -65,10 +67,27 @@ class ExportQuery:
             "format": self.fmt,
             "category": self.category,
             "part": self.part,
+            "lift_passed": self.lift_passed,
             "statuses": list(self.statuses),
             "train_ratio": self.ratio,
             "seed": self.seed,
         }
+
+    @classmethod
+    def from_dict(cls, params: dict) -> ExportQuery:
+        """The query of :meth:`as_dict`'s keys (a stored job's parameters, the REST body), plus ``allow_empty``."""
+        lift = params.get("lift_passed")
+        return cls(
+            hand=params["hand"],
+            fmt=params["format"],
+            category=params.get("category"),
+            statuses=tuple(params.get("statuses") or ("accepted",)),
+            ratio=float(params.get("train_ratio", DEFAULT_RATIO)),
+            seed=int(params.get("seed", DEFAULT_SEED)),
+            allow_empty=bool(params.get("allow_empty", False)),
+            part=params.get("part"),
+            lift_passed=None if lift is None else bool(lift),
+        )
 
 
 @dataclass(frozen=True)
@@ -146,6 +165,12 @@ def _iso(value: dt.datetime | None) -> str | None:
     return value.isoformat(timespec="microseconds") + "Z"
 
 
+def _filters(query: ExportQuery, statuses: bool = True) -> list[sa.ColumnElement[bool]]:
+    """The WHERE clauses of the grasps ``query`` selects (``statuses=False``: in any status)."""
+    return grasp_filter(hand=query.hand, category=query.category, status=query.statuses if statuses else None,
+                        part=query.part, lift_passed=query.lift_passed)  # fmt: skip
+
+
 def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:
     """Look up the hand, the matching objects (with grasp counts) and assign each object its split."""
     hand = conn.execute(
@@ -155,7 +180,7 @@ def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:
         raise NotFoundError(f"no hand {query.hand!r} in the database")
     if query.category and conn.scalar(sa.select(Category.id).where(Category.name == query.category)) is None:
         raise NotFoundError(f"no category {query.category!r} in the database")
-    where = grasp_filter(hand=query.hand, category=query.category, status=query.statuses, part=query.part)
+    where = _filters(query)
     rows = conn.execute(
         joined_grasps(
             [
@@ -214,20 +239,18 @@ class EmptyExportError(UserError):
 
 def _empty_reason(conn: sa.Connection, query: ExportQuery) -> str:
     """Why nothing matched: what the hand (in the category) does have, by status, and how to go on."""
-    where = grasp_filter(hand=query.hand, category=query.category, part=query.part)
-    counts = dict(
-        conn.execute(
-            joined_grasps([Grasp.status, sa.func.count(Grasp.id)]).where(*where).group_by(Grasp.status)
-        )
-        .tuples()
-        .all()
-    )
+    where = _filters(query, statuses=False)
+    query_counts = joined_grasps([Grasp.status, sa.func.count(Grasp.id)]).where(*where).group_by(Grasp.status)
+    counts = {status: n for status, n in conn.execute(query_counts)}
     wanted = "/".join(query.statuses)
     scope = f"{query.hand} in category {query.category}" if query.category else query.hand
     if query.part:
         scope += f" with a contact on a {query.part!r} part"
+    if query.lift_passed is not None:
+        scope += f" whose lift test {'passed' if query.lift_passed else 'failed'}"
+    filtered = query.part is not None or query.lift_passed is not None
     if not counts:
-        have = f"{scope}: there are none" if query.part else f"{scope} has no grasps at all yet"
+        have = f"{scope}: there are none" if filtered else f"{scope} has no grasps at all yet"
     else:
         have = f"{scope} has " + ", ".join(f"{n} {status}" for status, n in sorted(counts.items()))
     hint = (
@@ -411,7 +434,7 @@ def stream_rows(
         )
         .outerjoin(annotator, annotator.id == Grasp.annotator_id)
         .outerjoin(reviewer, reviewer.id == Grasp.reviewer_id)
-        .where(*grasp_filter(hand=q.hand, category=q.category, status=q.statuses, part=q.part))
+        .where(*_filters(q))
         .order_by(_bytewise(conn, Category.name), _bytewise(conn, GraspObject.name), Grasp.id)
     )
     joint_text = json_dumps(plan.joint_names) if plan.joint_names else None

@@ -59,6 +59,9 @@ class ExportCreate(_Body):
     part: str | None = Field(
         None, description="only grasps with a contact on this functional part (e.g. trigger)"
     )
+    lift_passed: bool | None = Field(
+        None, description="only grasps whose stored lift test passed (true) or failed (false); null: any"
+    )
     statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
     train_ratio: float = Field(0.85, gt=0, lt=1)
     seed: int = 0

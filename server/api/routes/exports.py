@@ -36,16 +36,7 @@ def create_export(
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:
     state = request.app.state
-    query = ExportQuery(
-        hand=body.hand,
-        fmt=body.format,
-        category=body.category,
-        statuses=tuple(body.statuses),
-        ratio=body.train_ratio,
-        seed=body.seed,
-        allow_empty=body.allow_empty,
-        part=body.part,
-    )
+    query = ExportQuery.from_dict(body.model_dump())
     # an unknown hand or category, or nothing to export: answered now (404 / 400), not as a failed job to poll
     with read_connection(state.engine) as conn:
         plan_export(conn, query)

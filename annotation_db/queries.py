@@ -1170,9 +1170,10 @@ def list_grasps(
     offset: int = 0,
     part: str | None = None,
     oldest_first: bool = False,
+    lift_passed: bool | None = None,
 ) -> Page:
-    """Grasps matching the filters, newest first (``oldest_first``: in the order they were stored, as a review
-    queue takes them), one page at a time (``limit`` 1..1000)."""
+    """Grasps matching the filters (:func:`grasp_filter`), newest first (``oldest_first``: in the order they were
+    stored, as a review queue takes them), one page at a time (``limit`` 1..1000)."""
     if not 1 <= limit <= 1000:
         raise UserError(f"limit must be between 1 and 1000, got {limit}", code="bad_limit")
     if offset < 0:
@@ -1185,6 +1186,7 @@ def list_grasps(
         annotator_id=annotator_id,
         session_id=session_id,
         part=part,
+        lift_passed=lift_passed,
     )
     total = session.scalar(joined_grasps([sa.func.count(Grasp.id)]).where(*where))
     order = Grasp.id.asc() if oldest_first else Grasp.id.desc()

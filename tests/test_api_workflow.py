@@ -109,6 +109,11 @@ def test_grasp_filters_and_paging(studio, frames):
             for g in c.get("/api/grasps", params={"object": "mug_small"}).json()["items"]
         )
         assert c.get("/api/grasps", params={"hand": "shadow"}).json()["total"] == 0
+        mine = {g["id"]: g["lift_passed"] for g in c.get("/api/grasps", params={"annotator": "annotator2"}).json()["items"]}
+        for verdict in (True, False):  # the stored lift verdicts split the list
+            got = c.get("/api/grasps", params={"annotator": "annotator2", "lift_passed": verdict}).json()["items"]
+            assert {g["id"] for g in got} == {i for i, v in mine.items() if v is verdict}
+        assert c.get("/api/grasps", params={"lift_passed": "maybe"}).status_code == 422
         assert c.get("/api/grasps", params={"status": "bogus"}).status_code == 400
         assert c.get("/api/grasps", params={"limit": 0}).status_code == 422
     with studio.http("annotator") as c:  # annotators only see their own

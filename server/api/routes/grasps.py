@@ -31,6 +31,9 @@ def list_grasps(
     part: Annotated[
         str | None, Query(description="only grasps with a contact on this functional part")
     ] = None,
+    lift_passed: Annotated[
+        bool | None, Query(description="only grasps whose stored lift test passed (true) or failed (false)")
+    ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> dict:
@@ -52,6 +55,7 @@ def list_grasps(
             annotator_id=annotator_id,
             session_id=session_id,
             part=part,
+            lift_passed=lift_passed,
             limit=limit,
             offset=offset,
         )

@@ -155,3 +155,56 @@ def test_a_capture_during_a_review_shows_the_live_session_again(studio):
             timeout=15_000
         )
         assert client.captures and client.captures[0]["hand"] == "inspire"
+
+
+def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
+    """After ``ufg sim relift --apply`` stored a failing verdict on an accepted grasp, the Review queue "accepted,
+    lift failed" loads it (and not the accepted grasps that still hold); rejecting it there revises the decision."""
+    from annotation_db import queries
+    from annotation_db.engine import session_scope
+    from server.api.sessions import KeypointFrame
+    from server.errors import UserError
+    from server.viewer import actions
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    annotator = create_user(studio, "ann", "annotator")
+    reviewer = create_user(studio, "rev", "reviewer")
+    live = actions.start_session(studio.state, annotator, "hnu", "mug_small")
+    for seq, kp in enumerate(closing_keypoints(recorded[0], 12), start=1):
+        live.process_now(KeypointFrame(seq=seq, keypoints=kp))
+    ids = [actions.capture(studio.state, annotator, live.id)["id"] for _ in range(2)]
+    actions.stop_session(studio.state, annotator, live.id)
+    with session_scope(studio.state.engine) as s:
+        rev = queries.get_user(s, "rev")
+        for gid in ids:
+            g = queries.get_grasp(s, gid)
+            queries.review_grasp(s, gid, rev, "accept", g.version)
+        g = queries.get_grasp(s, ids[1])  # judged again: it now fails (as relift --apply stores it)
+        failing = {"passed": False, "translation_m": 0.08, "rotation_deg": 3.0, "params": dict(g.lift_params)}
+        queries.store_lift_result(s, ids[1], g.version, failing)
+        g = queries.get_grasp(s, ids[0])
+        holding = {"passed": True, "translation_m": 0.01, "rotation_deg": 2.0, "params": dict(g.lift_params)}
+        queries.store_lift_result(s, ids[0], g.version, holding)
+    assert [x["id"] for x in actions.pending_grasps(studio.state, reviewer, queue="accepted, lift failed")[0]] == [
+        ids[1]
+    ]
+    assert actions.pending_grasps(studio.state, reviewer) == ([], 0)  # nothing pending
+    with pytest.raises(UserError, match="unknown review queue"):
+        actions.pending_grasps(studio.state, reviewer, queue="rejected")
+
+    with viewer_tab(studio, reviewer) as (page, client):
+        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        page.get_by_text("No pending grasps.").wait_for(timeout=30_000)
+        choose(page, "Review queue", "accepted, lift failed")
+        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
+        assert client.review_record["id"] == ids[1] and "lift test FAILED (slip 80.0 mm" in client.review_text.content
+        gui_row(page, "Review note").locator("input").fill("slips out when lifted (relift)")
+        page.get_by_role("button", name="Reject grasp", exact=True).click()
+        page.get_by_text("All accepted grasps whose lift test failed reviewed.").wait_for(timeout=30_000)
+        page.screenshot(path=artifact("review_lift_failed.png"))
+
+    with session_scope(studio.state.engine, readonly=True) as s:
+        assert queries.get_grasp(s, ids[1]).status == "rejected"
+        assert queries.get_grasp(s, ids[0]).status == "accepted"
+        assert [r.decision for r in queries.grasp_reviews(s, ids[1])] == ["accept", "reject"]

@@ -180,6 +180,15 @@ def session_captures(app_state: Any, token: str | None, session_id: int) -> list
         return [grasp_summary(g) for g in page.items]
 
 
+#: The review queues a reviewer can load: name -> (status, stored lift verdict or None for any, what it holds).
+#: ``accepted, lift failed``: accepted grasps whose lift test failed when judged again (``ufg sim relift
+#: --apply``), for a second look (a decision can always be revised).
+REVIEW_QUEUES: dict[str, tuple[str, bool | None, str]] = {
+    "pending": ("pending", None, "pending grasps"),
+    "accepted, lift failed": ("accepted", False, "accepted grasps whose lift test failed"),
+}
+
+
 def pending_grasps(
     app_state: Any,
     token: str | None,
@@ -187,20 +196,24 @@ def pending_grasps(
     hand: str | None = None,
     obj: str | None = None,
     annotator: str | None = None,
+    queue: str = "pending",
 ) -> tuple[list[dict[str, Any]], int]:
-    """The review queue (reviewer or admin): the ``limit`` oldest pending grasps, of ``hand`` / on ``obj`` / by
-    ``annotator`` (a user name) when given, and how many pending grasps match in all."""
+    """The review queue (reviewer or admin): the ``limit`` oldest grasps of ``queue`` (:data:`REVIEW_QUEUES`; the
+    pending ones by default), of ``hand`` / on ``obj`` / by ``annotator`` (a user name) when given, and how many
+    match in all."""
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_user, list_grasps
     from server.api.views import grasp_summary
 
     user = signed_in(app_state, token)
     user.require("reviewer")
+    if queue not in REVIEW_QUEUES:
+        raise UserError(f"unknown review queue {queue!r}: use {', '.join(REVIEW_QUEUES)}")
+    status, lift_passed, _ = REVIEW_QUEUES[queue]
     with session_scope(app_state.engine, readonly=True) as s:
         annotator_id = get_user(s, annotator).id if annotator else None
-        page = list_grasps(
-            s, status="pending", hand=hand, obj=obj, annotator_id=annotator_id, limit=limit, oldest_first=True
-        )
+        page = list_grasps(s, status=status, hand=hand, obj=obj, annotator_id=annotator_id, limit=limit,
+                           oldest_first=True, lift_passed=lift_passed)  # fmt: skip
         return [grasp_summary(g) for g in page.items], page.total
 
 

@@ -111,6 +111,7 @@ class StudioClient:
         self.captures: list[dict[str, Any]] = []
         self.review_items: list[dict[str, Any]] = []
         self.review_total = 0  # pending grasps matching the review filters (the queue holds the oldest 200)
+        self._review_label = "pending grasps"  # what the loaded queue holds (actions.REVIEW_QUEUES)
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
         self.mode = "live"  # "live" | "review": what Accept / Reject act on
@@ -179,6 +180,10 @@ class StudioClient:
             self.review_annotator = gui.add_dropdown(
                 "Review annotator", [ANY], initial_value=ANY, hint="who captured them (those with pending grasps)"
             )
+            self.review_queue = gui.add_dropdown(
+                "Review queue", list(actions.REVIEW_QUEUES), initial_value="pending",
+                hint="accepted, lift failed: accepted grasps a re-run lift test (ufg sim relift --apply) failed",
+            )  # fmt: skip
             self.review_load = gui.add_button("Load pending grasps")
             self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
             self.review_prev = gui.add_button("Previous", hint="keyboard: P")
@@ -601,16 +606,18 @@ class StudioClient:
         hand = None if self.review_hand.value == ANY else self.review_hand.value
         obj = None if self.review_object.value == ANY else self.review_object.value
         who = None if self.review_annotator.value == ANY else self.review_annotator.value
+        queue = self.review_queue.value
         self.review_items, self.review_total = actions.pending_grasps(
-            self.app_state, self.token, hand=hand, obj=obj, annotator=who
+            self.app_state, self.token, hand=hand, obj=obj, annotator=who, queue=queue
         )
         self.review_index = 0
+        self._review_label = actions.REVIEW_QUEUES[queue][2]
         self._refresh_review_annotators()  # who has pending grasps now (the choice made stays while it has)
         if not self.review_items:
             which = ", ".join(
                 x for x in (f"hand {hand}" if hand else "", f"object {obj}" if obj else "", f"by {who}" if who else "") if x
             )
-            self.review_text.content = f"No pending grasps{' (' + which + ')' if which else ''}."
+            self.review_text.content = f"No {self._review_label}{' (' + which + ')' if which else ''}."
             return
         self.mode = "review"
         self.show_review()
@@ -654,7 +661,7 @@ class StudioClient:
         on_parts = functional_text((rec.get("meta") or {}).get("functional"))
         self.review_text.content = (
             f"Grasp **{self.review_index + 1} / {len(self.review_items)}**"
-            + (f" (of {self.review_total} pending)" if self.review_total > len(self.review_items) else "")
+            + (f" (of {self.review_total} {self._review_label})" if self.review_total > len(self.review_items) else "")
             + f" · #{rec['id']} · {rec['hand']} on "
             f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec)}"
             + (f" · {on_parts}" if on_parts else "")
@@ -674,8 +681,8 @@ class StudioClient:
         self.review_record = None
         if not self.review_items:
             self.review_text.content = (
-                "All pending grasps reviewed." if not self.review_total
-                else f"This batch is reviewed; {self.review_total} more pending: load them."
+                f"All {self._review_label} reviewed." if not self.review_total
+                else f"This batch is reviewed; {self.review_total} more {self._review_label}: load them."
             )
             live = self.live
             if live is not None and not live.closed:

@@ -22,6 +22,7 @@ SMALL = {
     "objects": (),
     "replay": ("--passes", "1"),
     "lift": ("--repeats", "1", "--batch", "2", "--no-verdicts"),
+    "relift": ("--grasps", "4", "--hands", "inspire", "--repeats", "1"),
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),

@@ -137,3 +137,28 @@ def test_the_cli_forces_a_grasp_from_above(ufg_env, capsys):
     assert code in (0, 1) and out["pose"]["overhead"] == 1.0
     assert main(["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--pose", "overhead=yes"]) == 2
     assert "--pose overhead must be a number" in capsys.readouterr().err
+
+
+def test_a_gap_at_the_grasp_height_is_stepped_over(ufg_env):
+    """Two 4 cm cylinders stacked with a 1 cm gap at half height (where an "other" object is grasped): the section
+    comes from the nearest height with one, 5 % above (2 % is still in the gap); the knife's case without real data.
+    The STL collision file's two parts are found (before, its unshared triangle corners made "no collision part")."""
+    import trimesh
+
+    from server.objects import import_object
+    from server.sim import build_scene
+    from server.sim.grasps import grasp_target
+
+    parts = [trimesh.creation.cylinder(radius=0.02, segment=[[0, 0, z0], [0, 0, z1]]) for z0, z1 in
+             ((0.0, 0.095), (0.105, 0.2))]  # fmt: skip
+    path = ufg_env / "stack.stl"
+    trimesh.util.concatenate(parts).export(path)
+    # its two convex parts, the gap kept (an STL repeats each triangle's corners: they are merged to find the parts)
+    desc = import_object(path, "other", name="stack", mass=0.1, collision=path).description
+    assert len(desc.collision_parts) == 2
+    scene = build_scene("inspire", "stack")
+    lo, hi = scene.object_bounds
+    target = grasp_target(scene)
+    assert not target.overhead
+    assert np.isclose(target.center[2], lo[2] + 0.55 * (hi[2] - lo[2]))
+    assert abs(target.radius - 0.02) < 0.002

@@ -95,7 +95,11 @@ def load_parts(path: Path, max_bytes: int | None = None) -> list[trimesh.Trimesh
     if isinstance(loaded, trimesh.Scene):
         parts = [g for g in loaded.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     else:
-        parts = _as_trimesh(loaded, path).split(only_watertight=False)
+        # connected components need shared vertices: an STL repeats each triangle's corners (and an OBJ may), so
+        # coincident ones are merged first, else every triangle would be a "part" of its own
+        whole = _as_trimesh(loaded, path)
+        whole.merge_vertices()
+        parts = whole.split(only_watertight=False)
     parts = [trimesh.Trimesh(vertices=np.asarray(p.vertices, float), faces=np.asarray(p.faces), process=False)
              for p in parts if len(p.faces) >= 4]
     if not parts:

@@ -1198,13 +1198,15 @@ def list_grasps(
 def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[str, Any]:
     """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
     ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
-    "by_annotator": {name: {status: n}}}``. Every status is a key of ``by_status`` and of each annotator's counts
-    (zeros included); hands and categories without grasps are left out; grasps without an annotator (imported from
-    another dataset) count everywhere but in ``by_annotator``."""
+    "by_annotator": {name: {status: n}}, "accepted_lift_failed": n}``. Every status is a key of ``by_status`` and of
+    each annotator's counts (zeros included); hands and categories without grasps are left out; grasps without an
+    annotator (imported from another dataset) count everywhere but in ``by_annotator``. ``accepted_lift_failed``:
+    accepted grasps whose stored lift test failed (e.g. judged again by ``ufg sim relift --apply``), to look at
+    again."""
     query = (
-        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, sa.func.count(Grasp.id)])
+        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, sa.func.count(Grasp.id)])
         .outerjoin(User, User.id == Grasp.annotator_id)
-        .group_by(Grasp.status, Hand.name, Category.name, User.name)
+        .group_by(Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed)
     )
     if annotator_id is not None:
         query = query.where(Grasp.annotator_id == annotator_id)
@@ -1212,9 +1214,12 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     by_hand: dict[str, int] = {}
     by_category: dict[str, int] = {}
     by_annotator: dict[str, dict[str, int]] = {}
-    for status, hand, category, annotator, n in session.execute(query):
+    accepted_lift_failed = 0
+    for status, hand, category, annotator, lift_passed, n in session.execute(query):
         n = int(n)
         by_status[status] += n
+        if status == "accepted" and lift_passed is False:
+            accepted_lift_failed += n
         by_hand[hand] = by_hand.get(hand, 0) + n
         by_category[category] = by_category.get(category, 0) + n
         if annotator is not None:
@@ -1225,6 +1230,7 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         "by_hand": dict(sorted(by_hand.items())),
         "by_category": dict(sorted(by_category.items())),
         "by_annotator": dict(sorted(by_annotator.items())),
+        "accepted_lift_failed": accepted_lift_failed,
     }
 
 

@@ -162,6 +162,35 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
             assert ann_row == ["ann", "0", "1", "0", "100 %"], ann_row
             assert _count(page, "by-status", "accepted") == 1
+            # its lift verdict judged again (as ufg sim relift --apply stores it): passing, the dashboard is quiet;
+            # failing, it says so, and an export of the accepted grasps whose lift test passed has nothing to export
+            from annotation_db import queries
+            from annotation_db.engine import session_scope
+
+            def judged_again(passed: bool) -> None:
+                with session_scope(studio.state.engine) as s:
+                    g = queries.get_grasp(s, grasp["id"])
+                    verdict = {"passed": passed, "translation_m": 0.01 if passed else 0.08, "rotation_deg": 4.0,
+                               "params": dict(g.lift_params)}  # fmt: skip
+                    queries.store_lift_result(s, g.id, g.version, verdict)
+                page.reload()
+                page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+
+            judged_again(True)
+            assert page.locator("#lift-failed").is_hidden()
+            judged_again(False)
+            assert page.locator("#lift-failed").inner_text() == (
+                '1 accepted grasp failed the lift test when judged again: in the viewer, Review queue "accepted, '
+                'lift failed"'
+            )
+            page.select_option("#export-status", "accepted")
+            page.select_option("#export-category", "")
+            page.select_option("#export-lift", "passed")
+            page.click("button.export[data-format='npz']")
+            page.locator("#export-result").filter(has_text="whose lift test passed").wait_for(timeout=15_000)
+            page.select_option("#export-lift", "")  # any verdict: the accepted grasp is exported
+            page.click("button.export[data-format='npz']")
+            page.locator("#export-result").filter(has_text="export #").wait_for(timeout=15_000)
             assert not errors, errors
         finally:
             browser.close()

@@ -28,7 +28,7 @@ async function loadCatalogue() {
   options(ufg.el("new-object"), dash.objects.map(o => o.name));
   // the last choices of both forms come back after a reload (the Part list once it follows the category)
   ufg.rememberChoices(CHOICES_KEY, ["new-hand", "new-object", "new-calibration", "export-hand", "export-status",
-    "export-category"]);
+    "export-category", "export-lift"]);
   exportParts();
   ufg.rememberChoices(CHOICES_KEY, ["export-part"]);
 }
@@ -51,6 +51,11 @@ async function loadCounts() {
   fillCounts("by-hand", named(dash.hands, stats.by_hand));
   fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
   fillAnnotators(stats.by_annotator);
+  // accepted grasps a re-run lift test (ufg sim relift --apply) found failing: the viewer's review queue for them
+  const failed = stats.accepted_lift_failed || 0, line = ufg.el("lift-failed");
+  line.hidden = !failed;
+  line.textContent = failed ? `${failed} accepted grasp${failed === 1 ? "" : "s"} failed the lift test when judged ` +
+    "again: in the viewer, Review queue \"accepted, lift failed\"" : "";
 }
 
 function fillAnnotators(byAnnotator) {
@@ -119,6 +124,7 @@ async function startExport(format) {
     const body = { hand: ufg.el("export-hand").value, format, statuses };
     if (ufg.el("export-category").value) body.category = ufg.el("export-category").value;
     if (ufg.el("export-part").value) body.part = ufg.el("export-part").value;
+    if (ufg.el("export-lift").value === "passed") body.lift_passed = true;
     const job = await ufg.api("/api/exports", { method: "POST", body });
     ufg.el("export-result").textContent = `export #${job.id} ${job.status}`;
     setTimeout(loadExports, 1000);

@@ -302,7 +302,11 @@ def _upright_target(scene: Scene, azimuth_deg: float | None, height: float | Non
         if len(pts_try) >= MIN_SECTION_HITS:
             z, pts = z_try, pts_try
     if len(pts) < MIN_SECTION_HITS:
-        raise GraspScriptError(f"object {scene.obj.name!r}: no cross-section to grasp at height {z:.3f} m")
+        raise GraspScriptError(
+            f"object {scene.obj.name!r}: no cross-section to grasp at height {z:.3f} m (nor within 10 % of its height "
+            "above or below): choose another height (`--pose height=F`, a fraction from its bottom) or record the "
+            "grasp by hand"
+        )
     centre_xy, radius, outliers = _robust_circle(pts[:, :2])
     # the hull of a non-round section (a drill grip) is what the fingers wrap: take the farthest kept point
     if azimuth_deg is None:

@@ -1234,6 +1234,17 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     }
 
 
+def annotators_with(session: Session, *, status: str | None = None, lift_passed: bool | None = None) -> list[str]:
+    """The names of the annotators who captured grasps matching the filters (:func:`grasp_filter`), sorted."""
+    query = (
+        joined_grasps([User.name])
+        .join(User, User.id == Grasp.annotator_id)
+        .where(*grasp_filter(status=status, lift_passed=lift_passed))
+        .distinct()
+    )
+    return sorted(session.scalars(query))
+
+
 def stored_contact_parts(parts: list[Any] | None, k: int) -> list[str]:
     """A stored row's contact part names, one per contact: ``""`` each for a row written before parts were stored
     (``[]``, migration 0004)."""

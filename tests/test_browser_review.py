@@ -191,11 +191,17 @@ def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
     assert actions.pending_grasps(studio.state, reviewer) == ([], 0)  # nothing pending
     with pytest.raises(UserError, match="unknown review queue"):
         actions.pending_grasps(studio.state, reviewer, queue="rejected")
+    # who has grasps in each queue: nobody pending, ann's in the other
+    assert actions.pending_annotators(studio.state, reviewer) == []
+    assert actions.pending_annotators(studio.state, reviewer, "accepted, lift failed") == ["ann"]
 
     with viewer_tab(studio, reviewer) as (page, client):
         page.get_by_role("button", name="Load pending grasps", exact=True).click()
         page.get_by_text("No pending grasps.").wait_for(timeout=30_000)
+        assert client.review_annotator.options == ("any",)
         choose(page, "Review queue", "accepted, lift failed")
+        assert _wait(lambda: client.review_annotator.options == ("any", "ann")), client.review_annotator.options
+        choose(page, "Review annotator", "ann")
         page.get_by_role("button", name="Load pending grasps", exact=True).click()
         page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
         assert client.review_record["id"] == ids[1] and "lift test FAILED (slip 80.0 mm" in client.review_text.content

@@ -217,14 +217,18 @@ def pending_grasps(
         return [grasp_summary(g) for g in page.items], page.total
 
 
-def pending_annotators(app_state: Any, token: str | None) -> list[str]:
-    """The annotators with pending grasps, by name (reviewer or admin): the review queue's annotator choices."""
+def pending_annotators(app_state: Any, token: str | None, queue: str = "pending") -> list[str]:
+    """The annotators with grasps in the review ``queue`` (:data:`REVIEW_QUEUES`; pending by default), by name
+    (reviewer or admin): the review queue's annotator choices."""
     from annotation_db.engine import session_scope
-    from annotation_db.queries import grasp_counts
+    from annotation_db.queries import annotators_with
 
     signed_in(app_state, token).require("reviewer")
+    if queue not in REVIEW_QUEUES:
+        raise UserError(f"unknown review queue {queue!r}: use {', '.join(REVIEW_QUEUES)}")
+    status, lift_passed, _ = REVIEW_QUEUES[queue]
     with session_scope(app_state.engine, readonly=True) as s:
-        return [name for name, n in grasp_counts(s)["by_annotator"].items() if n["pending"]]
+        return annotators_with(s, status=status, lift_passed=lift_passed)
 
 
 def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, Any]:

@@ -175,15 +175,15 @@ class StudioClient:
             self.reject_button = gui.add_button("Reject", color="red", hint="keyboard: R")
 
         with gui.add_folder("Review", visible=True) as self.review_folder:
-            self.review_hand = gui.add_dropdown("Review hand", [ANY, *hands], initial_value=ANY)
-            self.review_object = gui.add_dropdown("Review object", [ANY, *objects], initial_value=ANY)
-            self.review_annotator = gui.add_dropdown(
-                "Review annotator", [ANY], initial_value=ANY, hint="who captured them (those with pending grasps)"
-            )
             self.review_queue = gui.add_dropdown(
                 "Review queue", list(actions.REVIEW_QUEUES), initial_value="pending",
                 hint="accepted, lift failed: accepted grasps a re-run lift test (ufg sim relift --apply) failed",
             )  # fmt: skip
+            self.review_hand = gui.add_dropdown("Review hand", [ANY, *hands], initial_value=ANY)
+            self.review_object = gui.add_dropdown("Review object", [ANY, *objects], initial_value=ANY)
+            self.review_annotator = gui.add_dropdown(
+                "Review annotator", [ANY], initial_value=ANY, hint="who captured them (those with grasps in the queue)"
+            )
             self.review_load = gui.add_button("Load pending grasps")
             self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
             self.review_prev = gui.add_button("Previous", hint="keyboard: P")
@@ -202,6 +202,7 @@ class StudioClient:
         self.accept_button.on_click(lambda _: self._guard(lambda: self.decide_capture("accept")))
         self.reject_button.on_click(lambda _: self._guard(lambda: self.decide_capture("reject")))
         self.review_load.on_click(lambda _: self._guard(self.load_review))
+        self.review_queue.on_update(lambda _: self._guard(self._refresh_review_annotators))
         self.review_prev.on_click(lambda _: self._guard(lambda: self.review_step(-1)))
         self.review_next.on_click(lambda _: self._guard(lambda: self.review_step(+1)))
         self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
@@ -257,8 +258,10 @@ class StudioClient:
         self._refresh_review_annotators()
 
     def _refresh_review_annotators(self) -> None:
-        """The Review annotator choices: any, then the annotators with pending grasps (reviewers and admins)."""
-        names = actions.pending_annotators(self.app_state, self.token) if self.user.at_least("reviewer") else []
+        """The Review annotator choices: any, then the annotators with grasps in the chosen Review queue (pending by
+        default; reviewers and admins)."""
+        queue = self.review_queue.value
+        names = actions.pending_annotators(self.app_state, self.token, queue) if self.user.at_least("reviewer") else []
         keep = self.review_annotator.value
         self.review_annotator.options = [ANY, *names]
         self.review_annotator.value = keep if keep in names else ANY

@@ -105,3 +105,31 @@ def test_grasp_counts_agree_with_the_filtered_lists(db_engine):
         own = q.grasp_counts(s, annotator_id=other.id)
         assert own["total"] == 3 and list(own["by_annotator"]) == ["ann2"]
         assert own["by_status"] == {"pending": 1, "accepted": 0, "rejected": 2, "imported": 0}
+
+
+def test_a_relift_verdict_is_stored_compare_and_set_and_counted(db_engine):
+    """``store_lift_result`` (what ``ufg sim relift --apply`` writes) on both backends: a version bump and an audit
+    entry, refused on a stale version; the accepted grasps whose lift test failed are counted for the dashboard and
+    name their annotators for the viewer's review queue."""
+    with session_scope(db_engine) as s:
+        lib = seed_library(s, categories={"mug": 1})
+        q.create_user(s, "ann2", "annotator")
+        gid, version = _pending_grasp(s, lib)
+        q.review_grasp(s, gid, lib.reviewer, "accept", version)
+        other = next(synthetic_records(np.random.default_rng(2), lib, 1, status="accepted"))
+        q.add_grasp(s, {**other, "lift_passed": True, "annotator": "ann2"})
+    failing = {"passed": False, "translation_m": 0.07, "rotation_deg": 2.0, "params": {"height_m": 0.1}}
+    with session_scope(db_engine) as s:
+        with pytest.raises(ConflictError, match="changed since"):
+            q.store_lift_result(s, gid, version, failing)  # the review moved it on
+        q.store_lift_result(s, gid, version + 1, failing, detail={"mujoco": "x"})
+    with session_scope(db_engine, readonly=True) as s:
+        g = q.get_grasp(s, gid)
+        assert (g.lift_passed, g.lift_translation_m, g.version, g.status) == (False, 0.07, version + 2, "accepted")
+        entry = q.list_audit(s, action="grasp.relift")[0]
+        assert entry.target_id == str(gid) and entry.detail["after"]["passed"] is False
+        assert entry.detail["mujoco"] == "x" and entry.detail["params"] == {"height_m": 0.1}
+        assert q.grasp_counts(s)["accepted_lift_failed"] == 1
+        assert q.annotators_with(s, status="accepted", lift_passed=False) == ["ann"]
+        assert q.annotators_with(s, status="accepted") == ["ann", "ann2"]
+        assert q.annotators_with(s, status="pending") == []

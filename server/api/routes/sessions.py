@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
+from sqlalchemy.orm import Session
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
@@ -99,13 +100,7 @@ def get_session(
     state = request.app.state
     live = state.sessions.find(session_id)
     with session_scope(state.engine, readonly=True) as s:
-        row = s.get(AnnotationSession, session_id)
-        if row is None:
-            raise NotFoundError(f"no session {session_id}")
-        if row.user_id != user.id and not user.at_least("reviewer"):
-            from annotation_db.queries import ForbiddenError
-
-            raise ForbiddenError(f"session {session_id} is another annotator's")
+        row = _visible_session(s, session_id, user)
         if live is not None:
             return live_session_view(live, row)
         return {
@@ -116,6 +111,19 @@ def get_session(
             "ended_at": row.ended_at.isoformat() if row.ended_at else None,
             "mode": row.mode,
         }
+
+
+def _visible_session(s: Session, session_id: int, user: CurrentUser) -> AnnotationSession:
+    """The session's row for a user who may see it (its annotator, or a reviewer or admin): 404 when there is none,
+    403 when it is another annotator's."""
+    row = s.get(AnnotationSession, session_id)
+    if row is None:
+        raise NotFoundError(f"no session {session_id}")
+    if row.user_id != user.id and not user.at_least("reviewer"):
+        from annotation_db.queries import ForbiddenError
+
+        raise ForbiddenError(f"session {session_id} is another annotator's")
+    return row
 
 
 @router.delete("/api/sessions/{session_id}")
@@ -154,12 +162,6 @@ def list_captures(
 ) -> dict:
     state = request.app.state
     with session_scope(state.engine, readonly=True) as s:
-        row = s.get(AnnotationSession, session_id)
-        if row is None:
-            raise NotFoundError(f"no session {session_id}")
-        if row.user_id != user.id and not user.at_least("reviewer"):
-            from annotation_db.queries import ForbiddenError
-
-            raise ForbiddenError(f"session {session_id} is another annotator's")
+        _visible_session(s, session_id, user)
         page = queries.list_grasps(s, session_id=session_id, limit=1000)
         return {"items": [grasp_summary(g) for g in page.items], "total": page.total}

@@ -180,29 +180,11 @@ def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:
         raise NotFoundError(f"no hand {query.hand!r} in the database")
     if query.category and conn.scalar(sa.select(Category.id).where(Category.name == query.category)) is None:
         raise NotFoundError(f"no category {query.category!r} in the database")
-    where = _filters(query)
+    # per object (its id groups them; the other columns are its own, grouped so every backend accepts them)
+    columns = [GraspObject.name, Category.name, GraspObject.split, GraspObject.scale, GraspObject.mesh_name,
+               GraspObject.mesh_sha256]  # fmt: skip
     rows = conn.execute(
-        joined_grasps(
-            [
-                GraspObject.name,
-                Category.name,
-                GraspObject.split,
-                GraspObject.scale,
-                GraspObject.mesh_name,
-                GraspObject.mesh_sha256,
-                sa.func.count(Grasp.id),
-            ]
-        )
-        .where(*where)
-        .group_by(
-            GraspObject.id,
-            GraspObject.name,
-            Category.name,
-            GraspObject.split,
-            GraspObject.scale,
-            GraspObject.mesh_name,
-            GraspObject.mesh_sha256,
-        )
+        joined_grasps([*columns, sa.func.count(Grasp.id)]).where(*_filters(query)).group_by(GraspObject.id, *columns)
     ).all()
     refs = [ObjectRef(name=r[0], category=r[1], pinned=r[2]) for r in rows]
     sides = split_objects(refs, ratio=query.ratio, seed=query.seed)

@@ -52,10 +52,6 @@ def list_export_jobs(session: Session, limit: int = 50) -> list[ExportJob]:
     return list(session.scalars(sa.select(ExportJob).order_by(ExportJob.id.desc()).limit(limit)))
 
 
-def _query_from(params: dict) -> ExportQuery:
-    return ExportQuery.from_dict(params)
-
-
 def run_export_job(
     engine: Engine, job_id: int, overwrite: bool = False, store: FileStore | None = None
 ) -> ExportJob:
@@ -86,7 +82,7 @@ def run_export_job(
         result = export_dataset(
             engine,
             params["out_dir"],
-            _query_from(params),
+            ExportQuery.from_dict(params),
             on_progress=on_progress,
             overwrite=overwrite,
             store=store,

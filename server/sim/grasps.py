@@ -178,11 +178,12 @@ def _swept_section(
 ) -> np.ndarray:
     """Surface points of the object's collision geoms in the plane through ``centre`` spanned by the unit vectors
     ``e1``, ``e2`` (world): from each of ``n_dirs`` directions in the plane, ``n_offsets`` parallel rays across the
-    object's width, each keeping its first hit. ``(k, 3)`` world points; thin or off-centre sections are hit too."""
+    object's width (its bounding-box diagonal), each keeping its first hit. ``(k, 3)`` world points; thin or
+    off-centre sections are hit too. ``reach``: how far out the rays start."""
     m = scene.model
     group = _object_groups(scene)
     geomid = np.zeros(1, dtype=np.int32)
-    half = 0.5 * max(reach - 0.05, 0.01)  # reach = the object's bounding-box diagonal + 5 cm
+    half = 0.5 * max(float(np.linalg.norm(scene.object_bounds[1] - scene.object_bounds[0])), 0.01)
     hits = []
     for k in range(n_dirs):
         a = 2 * math.pi * k / n_dirs
@@ -252,23 +253,25 @@ def grasp_target(
     a hand wraps (:data:`WRAP_RADIUS_M`), or has none: its long horizontal axis (:func:`_overhead_target`),
     approached from above. ``overhead`` True / False forces one or the other (None: as just said).
     """
+    data = mujoco.MjData(scene.model)  # the object at its home pose, for the rays
+    mujoco.mj_forward(scene.model, data)
     if overhead:
-        return _overhead_target(scene, height)
+        return _overhead_target(scene, data, height)
     try:
-        target = _upright_target(scene, azimuth_deg, height)
+        target = _upright_target(scene, data, azimuth_deg, height)
     except GraspScriptError:
         if overhead is None and _lies(scene):
-            return _overhead_target(scene, height)
+            return _overhead_target(scene, data, height)
         raise
     if overhead is None and target.radius > WRAP_RADIUS_M and _lies(scene):
-        return _overhead_target(scene, height)
+        return _overhead_target(scene, data, height)
     return target
 
 
-def _upright_target(scene: Scene, azimuth_deg: float | None, height: float | None) -> GraspTarget:
+def _upright_target(
+    scene: Scene, data: mujoco.MjData, azimuth_deg: float | None, height: float | None
+) -> GraspTarget:
     """:func:`grasp_target` for an upright part: a vertical axis approached from the side."""
-    data = mujoco.MjData(scene.model)
-    mujoco.mj_forward(scene.model, data)
     rules = CATEGORY_GRASPS.get(scene.obj.category, CATEGORY_GRASPS["other"])
     grip = _region_world(scene, rules["grip"]) if rules["grip"] else None
     face = _region_world(scene, rules["face"]) if rules["face"] else None
@@ -354,12 +357,10 @@ def _lies(scene: Scene) -> bool:
 LYING_RATIO = 0.6
 
 
-def _overhead_target(scene: Scene, height: float | None) -> GraspTarget:
+def _overhead_target(scene: Scene, data: mujoco.MjData, height: float | None) -> GraspTarget:
     """:func:`grasp_target` for a lying object: the axis is its long horizontal direction (the principal axis of
     its collision vertices seen from above), the section the vertical plane across it at ``height`` (a fraction
     of the object's length along the axis, default the middle), the approach from above (palm facing down)."""
-    data = mujoco.MjData(scene.model)
-    mujoco.mj_forward(scene.model, data)
     pts = _object_points(scene, data)
     lo, hi = scene.object_bounds
     if len(pts) >= 3:

@@ -189,6 +189,14 @@ REVIEW_QUEUES: dict[str, tuple[str, bool | None, str]] = {
 }
 
 
+def _queue_filter(queue: str) -> tuple[str, bool | None]:
+    """The status and lift verdict a review ``queue`` (:data:`REVIEW_QUEUES`) selects; an unknown one is refused."""
+    if queue not in REVIEW_QUEUES:
+        raise UserError(f"unknown review queue {queue!r}: use {', '.join(REVIEW_QUEUES)}")
+    status, lift_passed, _ = REVIEW_QUEUES[queue]
+    return status, lift_passed
+
+
 def pending_grasps(
     app_state: Any,
     token: str | None,
@@ -207,9 +215,7 @@ def pending_grasps(
 
     user = signed_in(app_state, token)
     user.require("reviewer")
-    if queue not in REVIEW_QUEUES:
-        raise UserError(f"unknown review queue {queue!r}: use {', '.join(REVIEW_QUEUES)}")
-    status, lift_passed, _ = REVIEW_QUEUES[queue]
+    status, lift_passed = _queue_filter(queue)
     with session_scope(app_state.engine, readonly=True) as s:
         annotator_id = get_user(s, annotator).id if annotator else None
         page = list_grasps(s, status=status, hand=hand, obj=obj, annotator_id=annotator_id, limit=limit,
@@ -224,9 +230,7 @@ def pending_annotators(app_state: Any, token: str | None, queue: str = "pending"
     from annotation_db.queries import annotators_with
 
     signed_in(app_state, token).require("reviewer")
-    if queue not in REVIEW_QUEUES:
-        raise UserError(f"unknown review queue {queue!r}: use {', '.join(REVIEW_QUEUES)}")
-    status, lift_passed, _ = REVIEW_QUEUES[queue]
+    status, lift_passed = _queue_filter(queue)
     with session_scope(app_state.engine, readonly=True) as s:
         return annotators_with(s, status=status, lift_passed=lift_passed)
 

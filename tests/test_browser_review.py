@@ -202,7 +202,8 @@ def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
         choose(page, "Review queue", "accepted, lift failed")
         assert _wait(lambda: client.review_annotator.options == ("any", "ann")), client.review_annotator.options
         choose(page, "Review annotator", "ann")
-        page.get_by_role("button", name="Load pending grasps", exact=True).click()
+        # the button names the queue it loads
+        page.get_by_role("button", name="Load accepted grasps whose lift test failed", exact=True).click()
         page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
         assert client.review_record["id"] == ids[1] and "lift test FAILED (slip 80.0 mm" in client.review_text.content
         gui_row(page, "Review note").locator("input").fill("slips out when lifted (relift)")

@@ -36,6 +36,12 @@ NEW_SESSION = "new session"
 ANY = "any"  # the review filters' "no filter" choice
 
 
+def _load_label(queue: str) -> str:
+    """The Review panel's load button for a review ``queue``: "Load pending grasps", "Load accepted grasps whose lift
+    test failed"."""
+    return f"Load {actions.REVIEW_QUEUES[queue][2]}"
+
+
 def _indicator_html(text: str, color: tuple[int, int, int]) -> str:
     r, g, b = color
     return (
@@ -184,7 +190,7 @@ class StudioClient:
             self.review_annotator = gui.add_dropdown(
                 "Review annotator", [ANY], initial_value=ANY, hint="who captured them (those with grasps in the queue)"
             )
-            self.review_load = gui.add_button("Load pending grasps")
+            self.review_load = gui.add_button(_load_label("pending"))
             self.review_text = gui.add_markdown("Reviewers and admins: load the pending grasps.")
             self.review_prev = gui.add_button("Previous", hint="keyboard: P")
             self.review_next = gui.add_button("Next", hint="keyboard: N")
@@ -259,8 +265,9 @@ class StudioClient:
 
     def _refresh_review_annotators(self) -> None:
         """The Review annotator choices: any, then the annotators with grasps in the chosen Review queue (pending by
-        default; reviewers and admins)."""
+        default; reviewers and admins); the load button names the queue it loads."""
         queue = self.review_queue.value
+        self.review_load.label = _load_label(queue)
         names = actions.pending_annotators(self.app_state, self.token, queue) if self.user.at_least("reviewer") else []
         keep = self.review_annotator.value
         self.review_annotator.options = [ANY, *names]

@@ -63,6 +63,23 @@ def test_capture_stores_the_live_state_with_lift_test(studio, frames):
         assert [g["id"] for g in listed["items"]] == [grasp["id"]]
 
 
+def test_a_capture_runs_the_studios_lift_test(studio, frames):
+    """The lift test a capture runs is the server's ``UFG_LIFT_*`` settings, stored with the grasp."""
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    settings = studio.app.state.settings
+    strict = settings.model_copy(update={"lift_height_m": 0.04, "lift_hold_s": 0.5, "lift_max_rotation_deg": 0.001})
+    studio.app.state.settings = strict  # (pytest's monkeypatch does not restore a starlette State's attribute)
+    try:
+        grasp = studio.capture(sid)
+    finally:
+        studio.app.state.settings = settings
+    params = grasp["lift_params"]
+    assert (params["height_m"], params["hold_duration_s"], params["max_rotation_deg"]) == (0.04, 0.5, 0.001)
+    assert params["max_translation_m"] == settings.lift_max_translation_m == 0.05
+    assert grasp["lift_passed"] is False and "(limit 0.0 deg)" in grasp["meta"]["lift_reason"]
+
+
 def test_review_versions_and_own_rejection(studio, frames):
     sid = studio.new_session("annotator")
     studio.feed(sid, frames[100:140])

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from conftest import require_shared
 
 from server.cli import main
@@ -33,6 +34,47 @@ def test_grasp_then_lift_the_stored_record(ufg_env, tmp_path, capsys):
     # a lower lift: the parameters travel with the result
     assert main(["sim", "lift", str(out), "--height", "0.05", "--json"]) == 0
     assert _json_out(capsys)["params"]["height_m"] == 0.05
+
+
+def test_lift_criteria_come_from_the_record_the_options_and_the_settings(ufg_env, tmp_path, capsys, monkeypatch):
+    """``ufg sim lift`` judges a grasp with the parameters it was judged with (its ``lift_params``), the studio's
+    ``UFG_LIFT_*`` settings when it has none; ``--max-translation`` etc. replace them; bad values exit 2."""
+    from server.core.config import _cached, get_settings
+
+    out = tmp_path / "grasp.json"
+    # ufg sim grasp takes the options too: a limit no real grasp meets fails the lift test, and says so
+    argv = ["sim", "grasp", "--hand", "inspire", "--object", "bottle_small", "--json", "--out", str(out)]
+    assert main([*argv, "--max-translation", "0.0001"]) == 1
+    res = _json_out(capsys)
+    assert res["force_closure"] and not res["lift_passed"] and "(limit 0.0 cm)" in res["lift_reason"]
+    rec = json.loads(out.read_text())
+    assert rec["lift_params"]["max_translation_m"] == 0.0001 and rec["lift_passed"] is False
+    # the record's own strict limit is used again, an option replaces it
+    assert main(["sim", "lift", str(out), "--json"]) == 1
+    assert _json_out(capsys)["params"]["max_translation_m"] == 0.0001
+    assert main(["sim", "lift", str(out), "--max-translation", "0.05", "--hold-duration", "0.5", "--json"]) == 0
+    lift = _json_out(capsys)
+    assert lift["passed"] and lift["params"]["max_translation_m"] == 0.05 and lift["params"]["hold_duration_s"] == 0.5
+    assert lift["sim_time_s"] == pytest.approx(1.5)
+    # a record without lift parameters (an imported grasp) gets the studio's settings
+    del rec["lift_params"]
+    out.write_text(json.dumps(rec))
+    monkeypatch.setenv("UFG_LIFT_MAX_ROTATION_DEG", "0.001")
+    get_settings(fresh=True)
+    assert main(["sim", "lift", str(out), "--json"]) == 1
+    lift = _json_out(capsys)
+    assert lift["params"]["max_rotation_deg"] == 0.001 and "(limit 0.0 deg)" in lift["reason"]
+    # bad values: a clear message, exit 2, nothing run
+    assert main(["sim", "lift", str(out), "--hold-duration", "0"]) == 2
+    assert "hold_duration_s must be > 0" in capsys.readouterr().err
+    rec["lift_params"] = "strict"
+    out.write_text(json.dumps(rec))
+    assert main(["sim", "lift", str(out)]) == 2
+    assert "lift_params must be an object" in capsys.readouterr().err
+    monkeypatch.setenv("UFG_LIFT_HOLD_S", "0")
+    _cached.cache_clear()  # read again by the command
+    assert main(argv) == 2
+    assert "bad setting UFG_LIFT_HOLD_S='0'" in capsys.readouterr().err
 
 
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 from server.cli import main
+from server.sim.lift import LiftParams
 from server.sim.relift import rejudge
 
 pytest_plugins = ("pg",)  # db_url: a fresh database on SQLite and on PostgreSQL
@@ -121,6 +122,10 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["grasps"] == 2 and summary["override"] == {"height_m": 0.02}
     assert summary["passed"] == 1 and summary["failed"] == 1
+    # stricter criteria: the held grasp fails too, its verdict changed
+    code = main(["sim", "relift", "--id", ids[0], "--max-rotation", "0.001", "--json", "--no-progress"])
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 1 and summary["override"] == {"max_rotation_deg": 0.001} and summary["changed"] == [int(ids[0])]
     for argv, message in (
         (["--hand", "shadow"], "no stored grasps match (hand shadow)"),
         (["--status", "accepted"], "no stored grasps match (status accepted)"),
@@ -129,6 +134,7 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
         (["--limit", "0"], "--limit must be >= 1"),
         (["--height", "nan"], "lift height must be finite"),
         (["--timestep", "0.5"], "lift timestep must be in (0, 0.01]"),
+        (["--lift-duration", "-1"], "lift_duration_s must be > 0"),
         (["--id", "99999"], "99999"),
         (["--id", "1", "--hand", "hnu"], "--id picks grasps by id"),
         (["--out", "/no/such/folder/r.jsonl"], "no folder /no/such/folder"),
@@ -164,6 +170,10 @@ def test_rejudge_takes_records_from_files_too(captures):
     with pytest.raises(Exception, match="unknown lift parameters"):
         rejudge(records, {"lift_height": 0.2})
     assert np.isfinite(one[0].stored_translation_m)
+    # a record judged with its own parameters; one without (imported) with the ``unjudged`` ones
+    bare = {k: v for k, v in records[0].items() if k != "lift_params"}
+    own, other = rejudge([records[0], bare], unjudged=LiftParams(height_m=0.03), workers=1)
+    assert own.result.params.height_m == 0.10 and other.result.params.height_m == 0.03
 
 
 def _row(engine, grasp_id: int):

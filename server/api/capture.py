@@ -2,7 +2,8 @@
 
 Steps: (1) under the session lock, snapshot the state of the newest accepted frame (joints, palm pose, actuator
 targets u, contacts, force closure + epsilon, the human keypoints and K2J angles that drove it); (2) off the lock, run
-the lift test (``server.sim.lift_test``: 10 cm lift, 1 s, judged relative to the palm) on a copy, so streaming goes on;
+the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*`` settings: by default a 10 cm lift over 1 s,
+1 s hold, judged relative to the palm) on a copy, so streaming goes on;
 (3) build the ``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``,
 annotator and session id (``annotation_db.queries.add_grasp``). The reply is sent only after the commit: an
 acknowledged capture is on disk.
@@ -38,7 +39,7 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
         pipeline = live.pipeline
         state, contacts, quality = pipeline.snapshot()
         frame, result = last.frame, last.result
-    lift = lift_test(pipeline.scene, state)
+    lift = lift_test(pipeline.scene, state, app_state.settings.lift_params())
     record = record_from_state(
         pipeline.scene,
         state,

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -47,6 +48,27 @@ class Settings(BaseSettings):
     backup_dir: Path | None = None
     backup_interval_h: float = 24.0
     backup_keep: int = 7
+    # the lift test a capture runs (server/sim/lift.py; DexGraspBench's criteria by default): the palm rises
+    # lift_height_m over lift_duration_s, holds lift_hold_s; the grasp passes when the object moved less than
+    # lift_max_translation_m and turned less than lift_max_rotation_deg relative to the palm. Each stored grasp
+    # keeps the parameters it was judged with; `ufg sim grasp` / `ufg sim lift` use these too
+    lift_height_m: float = Field(0.10, ge=0.0, le=1.0)
+    lift_duration_s: float = Field(1.0, gt=0.0, le=10.0)
+    lift_hold_s: float = Field(1.0, gt=0.0, le=10.0)
+    lift_max_translation_m: float = Field(0.05, gt=0.0, le=1.0)
+    lift_max_rotation_deg: float = Field(15.0, gt=0.0, le=180.0)
+
+    def lift_params(self) -> Any:
+        """The lift test these settings ask for (a ``server.sim.lift.LiftParams``; the scene's timestep)."""
+        from server.sim.lift import LiftParams
+
+        return LiftParams(
+            height_m=self.lift_height_m,
+            lift_duration_s=self.lift_duration_s,
+            hold_duration_s=self.lift_hold_s,
+            max_translation_m=self.lift_max_translation_m,
+            max_rotation_deg=self.lift_max_rotation_deg,
+        )
 
     @property
     def resolved_data_dir(self) -> Path:

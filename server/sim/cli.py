@@ -58,8 +58,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.set_defaults(func=cmd_replay)
 
     g = sub.add_parser("grasp", help="run a scripted power grasp, judge force closure and the lift test")
-    g.add_argument("--hand", required=True)
-    g.add_argument("--object", required=True, dest="obj")
+    g.add_argument("--hand", required=True, help="hand name or path (ufg hands list)")
+    g.add_argument("--object", required=True, dest="obj", help="object name or path (ufg objects list)")
     g.add_argument(
         "--pose",
         default="",
@@ -70,16 +70,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--search", action="store_true",
                    help="try the candidate poses until one passes (with --pose: those keys fixed in every candidate)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr during --search")
-    g.add_argument("--table", action="store_true")
+    g.add_argument("--table", action="store_true", help="put the object on a table")
     g.add_argument("--out", type=Path, help="write the grasp record (JSON) here")
     g.add_argument("--json", action="store_true", help="print the result as JSON")
+    _add_lift_options(g, "default: the studio's UFG_LIFT_* settings (10 cm over 1 s, 1 s hold, < 5 cm, < 15 deg)")
     g.set_defaults(func=cmd_grasp)
 
     lt = sub.add_parser("lift", help="lift test of a stored grasp record (JSON)")
     lt.add_argument("grasp", type=Path, help="grasp JSON (ufg sim grasp --out, or a GraspRecord dict)")
-    lt.add_argument("--height", type=float, default=0.10, help="lift height, m (default 0.10)")
-    lt.add_argument("--timestep", type=float, help="simulation timestep, s (default: the scene's 0.002)")
-    lt.add_argument("--json", action="store_true")
+    lt.add_argument("--json", action="store_true", help="print the result as JSON")
+    _add_lift_options(lt, "default: the parameters the grasp was judged with (its lift_params), else the studio's "
+                          "UFG_LIFT_* settings")  # fmt: skip
     lt.set_defaults(func=cmd_lift)
 
     rl = sub.add_parser(
@@ -94,8 +95,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl.add_argument("--limit", type=int, help="at most this many grasps (the oldest first)")
     rl.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
                     help="lift tests run in parallel (default: the CPU count, at most 8)")
-    rl.add_argument("--height", type=float, help="judge with this lift height (m) instead of each grasp's own")
-    rl.add_argument("--timestep", type=float, help="judge at this timestep (s) instead of each grasp's own")
     rl.add_argument("--out", type=Path, help="write one JSON line per grasp here")
     rl.add_argument("--apply", action="store_true",
                     help="store the new lift result of every grasp whose verdict changed or that had none (audit "
@@ -103,9 +102,44 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl.add_argument("--json", action="store_true", help="print the summary as JSON")
     rl.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     rl.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
+    _add_lift_options(rl, "default: each grasp's own (the parameters it was judged with); a value given here "
+                          "replaces it for every grasp")  # fmt: skip
     rl.set_defaults(func=cmd_relift)
 
     p.set_defaults(func=lambda args: _help(p))
+
+
+#: The lift test's options (``ufg sim grasp``, ``lift``, ``relift``): flag, :class:`server.sim.lift.LiftParams` field,
+#: help. Each given one replaces that field of the parameters the command starts from.
+_LIFT_OPTIONS = (
+    ("--height", "height_m", "lift height, m (0.10)"),
+    ("--lift-duration", "lift_duration_s", "time the palm takes to rise, s (1)"),
+    ("--hold-duration", "hold_duration_s", "time it then holds still, s (1)"),
+    ("--max-translation", "max_translation_m", "pass limit: the object's translation relative to the palm, m (0.05)"),
+    ("--max-rotation", "max_rotation_deg", "pass limit: the object's rotation relative to the palm, deg (15)"),
+    ("--timestep", "timestep", "simulation timestep, s (the scene's, 0.002)"),
+)
+
+
+def _add_lift_options(p: argparse.ArgumentParser, defaults: str) -> None:
+    group = p.add_argument_group("lift test", defaults)
+    for flag, name, text in _LIFT_OPTIONS:
+        group.add_argument(flag, type=float, dest=f"lift_{name}", metavar="X", help=text)
+
+
+def _lift_override(args: argparse.Namespace) -> dict[str, float]:
+    """The lift parameters given on the command line, by :class:`server.sim.lift.LiftParams` field."""
+    given = {name: getattr(args, f"lift_{name}") for _, name, _ in _LIFT_OPTIONS}
+    return {name: value for name, value in given.items() if value is not None}
+
+
+def _lift_params(args: argparse.Namespace, base: Any) -> Any:
+    """``base`` (a ``LiftParams``) with the command line's lift options; a bad value is a clear error (exit 2)."""
+    import dataclasses
+
+    params = dataclasses.replace(base, **_lift_override(args))
+    params.validate()
+    return params
 
 
 def _help(p: argparse.ArgumentParser) -> int:
@@ -236,6 +270,7 @@ def _first_valid(pipe: Any, frames: np.ndarray, handedness: str) -> tuple[np.nda
 
 
 def cmd_grasp(args: argparse.Namespace) -> int:
+    from server.core.config import get_settings
     from server.sim.capture import record_from_state
     from server.sim.grasps import (
         GraspOutcome,
@@ -248,6 +283,7 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     from server.sim.scene import build_scene
 
     params = _parse_pose(args.pose)
+    lift_params = _lift_params(args, get_settings().lift_params())
     scene = build_scene(args.hand, args.obj, table=args.table)
     t0 = time.perf_counter()
     if args.search:
@@ -258,11 +294,12 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         candidates = [{**c, **params} for c in candidate_grasps(scene)]
         with tqdm(total=len(candidates), unit="pose", file=sys.stderr, desc="search", mininterval=0.5,
                   disable=args.no_progress) as bar:  # fmt: skip
-            outcome = find_power_grasp(scene, candidates, progress=lambda n: bar.update(n - bar.n))
+            outcome = find_power_grasp(scene, candidates, progress=lambda n: bar.update(n - bar.n),
+                                       lift_params=lift_params)  # fmt: skip
     else:
         grasp = power_grasp(scene, **{**tabled_pose(scene), **params})
         run = execute_grasp(scene, grasp)
-        quality, lift = judge(scene, run)
+        quality, lift = judge(scene, run, lift_params)
         outcome = GraspOutcome(grasp, run, quality, lift)
     wall = time.perf_counter() - t0
     q, lift = outcome.quality, outcome.lift
@@ -311,6 +348,7 @@ def cmd_grasp(args: argparse.Namespace) -> int:
 
 
 def cmd_lift(args: argparse.Namespace) -> int:
+    from server.core.config import get_settings
     from server.sim.capture import restore_record
     from server.sim.lift import LiftParams, lift_test
     from server.sim.scene import build_scene
@@ -325,10 +363,14 @@ def cmd_lift(args: argparse.Namespace) -> int:
         raise SimCliError(
             f"{args.grasp}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)"
         )
+    own = doc.get("lift_params")
+    if own is not None and not isinstance(own, dict):
+        raise SimCliError(f"{args.grasp}: lift_params must be an object of lift parameters, got {own!r}")
+    params = _lift_params(args, LiftParams.from_dict(own) if own else get_settings().lift_params())
     table = bool((doc.get("meta") or {}).get("table", False))
     scene = build_scene(doc["hand"], doc["object_name"], table=table)
     _, state = restore_record(scene, doc)
-    result = lift_test(scene, state, LiftParams(height_m=args.height, timestep=args.timestep))
+    result = lift_test(scene, state, params)
     out = {"hand": scene.hand.name, "object": scene.obj.name, **result.to_dict()}
     _print(out, args.json)
     return 0 if result.passed else 1
@@ -384,13 +426,15 @@ def _windows(engine: Any, ids: list[int]):
 def cmd_relift(args: argparse.Namespace) -> int:
     from collections import Counter
 
+    from server.core.config import get_settings
     from server.sim.relift import rejudge
 
     if args.workers < 1:
         raise SimCliError(f"--workers must be >= 1, got {args.workers}")
     if args.out and not args.out.parent.is_dir():
         raise SimCliError(f"--out {args.out}: no folder {args.out.parent}")
-    override = {k: v for k, v in (("height_m", args.height), ("timestep", args.timestep)) if v is not None}
+    override = _lift_override(args)
+    unjudged = get_settings().lift_params()  # a grasp never judged (imported) gets the studio's lift test
     engine, ids = _stored_grasps(args)
     bar = None
     if not args.no_progress:
@@ -408,7 +452,7 @@ def cmd_relift(args: argparse.Namespace) -> int:
             stack.callback(bar.close)
         for records in _windows(engine, ids):
             window = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None,
-                             scenes=scenes)  # fmt: skip
+                             scenes=scenes, unjudged=unjudged)  # fmt: skip
             if args.apply:
                 stored, stale = _store_verdicts(engine, window, override)
                 applied += stored

@@ -811,10 +811,12 @@ def find_power_grasp(
     candidates: list[dict[str, Any]] | None = None,
     max_tries: int | None = None,
     progress: Callable[[int], None] | None = None,
+    lift_params: Any = None,
 ) -> GraspOutcome:
-    """Try scripted power grasps (:func:`candidate_grasps`) until one is in force closure and passes the lift test;
-    return that one, or the best tried (lift passed, then force closure, then least slip). ``progress(n)``: called
-    after each try with the number tried so far (a search over every candidate takes a minute or two)."""
+    """Try scripted power grasps (:func:`candidate_grasps`) until one is in force closure and passes the lift test
+    (``lift_params``, a :class:`server.sim.lift.LiftParams`; None = the defaults); return that one, or the best tried
+    (lift passed, then force closure, then least slip). ``progress(n)``: called after each try with the number tried
+    so far (a search over every candidate takes a minute or two)."""
     best: GraspOutcome | None = None
     cands = candidates if candidates is not None else candidate_grasps(scene)
     for i, params in enumerate(cands):
@@ -822,7 +824,7 @@ def find_power_grasp(
             break
         grasp = power_grasp(scene, **params)
         run = execute_grasp(scene, grasp)
-        quality, lift = judge(scene, run)
+        quality, lift = judge(scene, run, lift_params)
         outcome = GraspOutcome(grasp, run, quality, lift)
         if progress is not None:
             progress(i + 1)

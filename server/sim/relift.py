@@ -74,8 +74,9 @@ class Rejudged:
         }
 
 
-def _params(record: Mapping[str, Any], override: Mapping[str, Any]) -> LiftParams:
-    return replace(LiftParams.from_dict(dict(record.get("lift_params") or {})), **override)
+def _params(record: Mapping[str, Any], override: Mapping[str, Any], unjudged: LiftParams) -> LiftParams:
+    own = record.get("lift_params")
+    return replace(LiftParams.from_dict(dict(own)) if own else unjudged, **override)
 
 
 def _opt(value: Any) -> float | None:
@@ -88,6 +89,7 @@ def rejudge(
     workers: int = 2,
     progress: Callable[[int], None] | None = None,
     scenes: dict[tuple[str, str, bool], Any] | None = None,
+    unjudged: LiftParams | None = None,
 ) -> list[Rejudged]:
     """Lift-test every grasp record again (results in ``records`` order; see the module docstring).
 
@@ -95,7 +97,9 @@ def rejudge(
     files; extra keys are ignored). ``override``: :class:`LiftParams` fields to judge with instead of each grasp's
     own (e.g. ``{"height_m": 0.2}``); a bad value is refused before any work. ``progress(n)``: called after each
     batch with the number of grasps it finished. ``scenes``: a cache of built scenes (or the error that building
-    one gave) by ``(hand, object, table)``, for a caller that judges a large set window by window."""
+    one gave) by ``(hand, object, table)``, for a caller that judges a large set window by window. ``unjudged``:
+    the parameters for a record that has none (an imported grasp; default :class:`LiftParams`'s), before
+    ``override``."""
     from server.grasp import GraspRecord
     from server.sim.capture import restore_record
     from server.sim.scene import build_scene
@@ -143,7 +147,7 @@ def rejudge(
         batches: dict[LiftParams, list[tuple[int, Any]]] = {}
         for i in members:
             try:
-                params = _params(records[i], override)
+                params = _params(records[i], override, unjudged or LiftParams())
                 params.validate()
                 record = GraspRecord.from_dict(records[i], strict=False)
                 _, state = restore_record(scene, record)

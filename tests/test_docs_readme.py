@@ -8,29 +8,16 @@ fresh ``UFG_DATA_DIR``.
 from __future__ import annotations
 
 import json
-import re
-import shlex
 from pathlib import Path
 
 from conftest import require_shared
+from doc_blocks import ufg_commands
 
 from server.cli import main
 
-REPO = Path(__file__).resolve().parents[1]
-
 
 def tour_commands() -> list[list[str]]:
-    text = (REPO / "README.md").read_text(encoding="utf-8")
-    section = text.split("## A first tour", 1)[1]
-    block = re.search(r"```[^\n]*\n(.*?)```", section, re.DOTALL).group(1)
-    commands = []
-    for line in block.splitlines():
-        line = line.split(" # ")[0].strip()
-        if line:
-            argv = shlex.split(line)
-            assert Path(argv[0]).name == "ufg", line
-            commands.append(argv[1:])
-    return commands
+    return [argv for argv, _ in ufg_commands("README.md", "## A first tour")]
 
 
 def test_tour_block_is_found():

@@ -16,7 +16,11 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
   same. (Measured: it does not, 36-40 % agreement on MuJoCo 4.0 and 4.2: the stiff contacts, solref 4-5 ms, and
   the base servo need 2 ms, so the lift test keeps the scene's 2 ms timestep. Solver iterations/tolerance and a
   dense Jacobian change neither the verdicts nor, measurably, the time: the cost is collision (the narrow phase
-  alone ~40 % of a step) + constraint assembly and solve.)
+  alone ~40 % of a step) + constraint assembly and solve. Cheaper contact models, measured on MuJoCo 4.2 over the
+  28 tabled grasps (all passing) with 2 workers: no joint frictionloss (the hands' 0.002 N m; 12-24 solver rows)
+  1.06-1.15x, verdicts 28/28; condim 3 instead of 4 (no torsional friction) 1.03-1.11x, 28/28, translations moved
+  up to 0.67 cm; both 1.05-1.16x; multiccd off ~1.1x, 26/28; object geom margins 0.5-1 mm, none. None reaches
+  50/s for HNU or Shadow, and each changes the physics a capture was judged by, so the lift test keeps the scene's.)
 
 Rates are the best of ``--repeats`` batches (other engineers load this machine); every line carries the 1-minute
 load average (``load_avg``) read when it was measured. The machine has 2 cores: with a load above ~2 the second

@@ -143,6 +143,15 @@ async function startSession() {
   } catch (e) { ufg.el("new-session-result").textContent = e.message; }
 }
 
+function showLiftCriteria(c) {
+  // health.lift_test (UFG_LIFT_*): the lift test every capture runs, so annotators and reviewers know the bar
+  if (!c) return;
+  const cm = m => `${+(m * 100).toFixed(1)} cm`;
+  ufg.el("lift-criteria").textContent = `Lift test: the palm rises ${cm(c.height_m)} in ${c.lift_duration_s} s and ` +
+    `holds ${c.hold_duration_s} s; a grasp passes when the object moved less than ${cm(c.max_translation_m)} and ` +
+    `turned less than ${c.max_rotation_deg}° relative to the palm.`;
+}
+
 function showBackups(b) {
   // health.backups (server/api/backup_schedule.py): off, or the schedule with the last backup and whether it worked
   const el = ufg.el("backup-status");
@@ -175,6 +184,7 @@ async function refresh() {
     if (viewer) ufg.el("viewer-link").href = viewer;
     if (!dash.me) { ufg.el("dashboard-error").textContent = "Sign in with your API token to see the studio."; return; }
     showBackups(health.backups);
+    showLiftCriteria(health.lift_test);
     if (!dash.hands.length) await loadCatalogue();
     await Promise.all([loadCounts(), loadSessions(), loadRecent(), loadExports()]);
     document.body.dataset.loaded = "1";

@@ -271,3 +271,29 @@ def test_apply_leaves_a_grasp_reviewed_meanwhile(stored, capsys, monkeypatch):
     row = _row(engine, stored["wrong"])
     assert row["status"] == "rejected" and row["lift_passed"] is True
     engine.dispose()
+
+
+def test_apply_with_other_criteria_stores_every_verdict_with_them(stored, capsys, tmp_path):
+    """Judged by other criteria (``--max-translation``), a grasp whose verdict stands is stored too: its stored
+    result says how it was judged; the same run again finds nothing to store."""
+    from annotation_db.engine import make_engine
+
+    engine = make_engine()
+    keys = ("held", "hnu", "opened")
+    before = {k: _row(engine, stored[k]) for k in keys}
+    read = ["sim", "relift", "--json", "--no-progress", *(a for k in keys for a in ("--id", str(stored[k])))]
+    argv = [*read, "--max-translation", "0.06", "--apply"]
+    assert main(argv) == 0  # no verdict changed
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["changed"] == [] and sorted(summary["stored"]) == sorted(stored[k] for k in keys)
+    for k in keys:
+        row = _row(engine, stored[k])
+        assert row["lift_params"]["max_translation_m"] == 0.06 and row["version"] == before[k]["version"] + 1, k
+        assert row["lift_passed"] == before[k]["lift_passed"] and row["status"] == before[k]["status"], k
+    assert main(argv) == 0
+    assert json.loads(capsys.readouterr().out)["stored"] == []
+    # without --apply the report says which were judged by other criteria
+    assert main([*read, "--max-translation", "0.07", "--out", str(tmp_path / "r.jsonl")]) == 0
+    lines = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert [x["params_changed"] for x in lines] == [True] * 3 and not any(x["changed"] for x in lines)
+    engine.dispose()

@@ -34,7 +34,9 @@ class Rejudged:
     """One stored grasp judged again. ``stored_*``: the verdict and measures stored with it (None: never judged, e.g.
     an imported grasp); ``result``: the new lift test, None when the grasp could not be put back into a scene
     (``error`` says why: its hand or object is gone, or its joints no longer match); ``version``: the stored row's
-    version it was read at (a database grasp), for writing the new verdict back compare-and-set."""
+    version it was read at (a database grasp), for writing the new verdict back compare-and-set; ``stored_params``:
+    the lift parameters it was judged with (None: never judged), to tell whether ``override`` judged it by other
+    criteria."""
 
     grasp_id: int | None
     hand: str
@@ -46,6 +48,7 @@ class Rejudged:
     result: LiftResult | None
     error: str = ""
     version: int | None = None
+    stored_params: LiftParams | None = None
 
     @property
     def changed(self) -> bool:
@@ -53,9 +56,15 @@ class Rejudged:
         return self.result is not None and self.stored_passed is not None and self.result.passed != self.stored_passed
 
     @property
+    def params_changed(self) -> bool:
+        """Judged by other lift parameters than the stored verdict was (an ``override``, e.g. stricter criteria)."""
+        return self.result is not None and self.stored_params is not None and self.result.params != self.stored_params
+
+    @property
     def to_store(self) -> bool:
-        """Worth writing back: the verdict changed, or the grasp had none (never judged, e.g. imported)."""
-        return self.result is not None and (self.changed or self.stored_passed is None)
+        """Worth writing back: the verdict changed, the grasp had none (never judged, e.g. imported), or it was judged
+        by other parameters (its stored result must say how it was judged, even when the verdict stands)."""
+        return self.result is not None and (self.changed or self.stored_passed is None or self.params_changed)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -68,6 +77,7 @@ class Rejudged:
             "stored_rotation_deg": self.stored_rotation_deg,
             "passed": None if self.result is None else bool(self.result.passed),
             "changed": self.changed,
+            "params_changed": self.params_changed,
             "lift": None if self.result is None else self.result.to_dict(),
             "error": self.error,
             "version": self.version,
@@ -77,6 +87,17 @@ class Rejudged:
 def _params(record: Mapping[str, Any], override: Mapping[str, Any], unjudged: LiftParams) -> LiftParams:
     own = record.get("lift_params")
     return replace(LiftParams.from_dict(dict(own)) if own else unjudged, **override)
+
+
+def _stored_params(record: Mapping[str, Any]) -> LiftParams | None:
+    """The parameters a record's stored verdict was judged with (None: no verdict, or none recorded)."""
+    own = record.get("lift_params")
+    if record.get("lift_passed") is None or not isinstance(own, Mapping) or not own:
+        return None
+    try:
+        return LiftParams.from_dict(dict(own))
+    except TypeError:
+        return None
 
 
 def _opt(value: Any) -> float | None:
@@ -125,6 +146,7 @@ def rejudge(
             result=result,
             error=error,
             version=None if rec.get("version") is None else int(rec["version"]),
+            stored_params=_stored_params(rec),
         )
 
     # one scene per hand, object and table; one batch per scene and lift parameters

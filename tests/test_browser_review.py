@@ -23,6 +23,8 @@ from browser_fixtures import (  # noqa: F401
 )
 from conftest import require_shared
 
+from server.errors import UserError
+
 pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 
 
@@ -67,6 +69,8 @@ def test_reviewer_walks_pending_grasps(studio):
     assert actions.pending_grasps(studio.state, reviewer, annotator="rev") == ([], 0)
 
     with viewer_tab(studio, reviewer) as (page, client):
+        with pytest.raises(UserError, match="load the pending grasps first"):
+            client.watch_lift()  # nothing under review yet
         # filtered by object: none of them is on the bottle; by hand and object: both
         choose(page, "Review object", "bottle_small")
         page.get_by_role("button", name="Load pending grasps", exact=True).click()
@@ -99,11 +103,29 @@ def test_reviewer_walks_pending_grasps(studio):
         shown = page.locator(".ufg-indicator").filter(has_text=re.compile(r"^(NO )?FORCE CLOSURE · .*contacts?$"))
         shown.first.wait_for(timeout=15_000)
         page.screenshot(path=artifact("review_1.png"))
+        # Watch lift test: the grasp's lift test run again and played in the view: the palm rises 10 cm, the mug
+        # with it; the stored contacts are hidden meanwhile
+        palm, mug = scene.palm_body_id, scene.object_body_id
+        palm0, mug0 = client.view.body_pose(palm)[0], client.view.body_pose(mug)[0]
+        assert client.review_record["lift_passed"] is True
+        page.get_by_role("button", name="Watch lift test", exact=True).click()
+        page.get_by_text(re.compile(r"Run again: lift test PASSED .*played")).wait_for(timeout=30_000)
+        assert client.view.contact_points.points.shape[0] == 0
+        rose = client.view.body_pose(palm)[0] - palm0
+        assert abs(rose[2] - 0.10) < 0.01 and np.linalg.norm(rose[:2]) < 0.01, rose
+        assert client.view.body_pose(mug)[0][2] - mug0[2] > 0.08
+        page.screenshot(path=artifact("review_1_lifted.png"))
+        shown = client.view.frames_shown  # and again with the L hotkey: the whole test played once more
+        page.mouse.click(300, 400)
+        page.keyboard.press("l")
+        assert _wait(lambda: client.view.frames_shown >= shown + 51 and "played" in client.lift_text.content, 30)
 
         gui_row(page, "Review note").locator("input").fill("thumb slips off the rim")
         page.get_by_role("button", name="Reject grasp", exact=True).click()
         page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
         assert client.review_record["id"] == ids[1]
+        # the next grasp is shown as stored, the playback's line gone
+        assert client.lift_text.content == "" and client.view.contact_points.points.shape[0] > 0
 
         # keyboard shortcut: A accepts the grasp under review (viser command-palette hotkey)
         page.mouse.click(300, 400)  # focus the 3-D canvas, not a text box

@@ -112,14 +112,15 @@ def test_hand_reach_bounds_every_hand_geom_in_random_postures(hand):
 def test_rollout_chunks_follow_the_step_by_step_trajectory_exactly(tabled):
     """The lift's steps run in ``mujoco.rollout`` chunks; the object's end pose equals, bit for bit, that of calling
     ``mj_step`` once a step with the same controls (the chunks hand the solver's warm start on; the lift model has
-    the hold weld off by default because rollout's state does not carry ``eq_active``)."""
+    the hold weld off by default because rollout's state does not carry ``eq_active``). So does the recorded
+    trajectory (``record_every``): row k is the ``qpos`` after k x 50 steps."""
     from server.sim.lift import _model_for, _schedule
     from server.sim.scene import set_object_hold
 
     for hand, obj, scene, held, opened in tabled[:: max(1, len(tabled) // 4)]:
         for state in (held, opened):
             params = LiftParams(stop_when_fallen=False)
-            result = lift_test(scene, state, params)
+            result = lift_test(scene, state, params, record_every=50)
             model = _model_for(scene, None)
             data = mujoco.MjData(model)
             data.qpos[:] = state.qpos
@@ -132,13 +133,33 @@ def test_rollout_chunks_follow_the_step_by_step_trajectory_exactly(tabled):
             n = round(params.lift_duration_s / model.opt.timestep)
             m = round(params.hold_duration_s / model.opt.timestep)
             ctrl, _ = _schedule(data.ctrl, scene.base_actuator_ids, state.base_target, delta, n, m, 1)
-            for row in ctrl:
+            path = [data.qpos.copy()]
+            for i, row in enumerate(ctrl):
                 data.ctrl[:] = row
                 mujoco.mj_step(model, data)
+                if (i + 1) % 50 == 0:
+                    path.append(data.qpos.copy())
+            assert np.array_equal(result.trajectory, np.array(path)), (hand, obj)
+            assert result.trajectory_dt_s == pytest.approx(50 * model.opt.timestep)
             pos, quat = scene.object_pose(data)
             assert np.array_equal(result.final_object_pose[0], pos), (hand, obj)
             assert np.array_equal(result.final_object_pose[1], quat), (hand, obj)
             assert result.sim_time_s == pytest.approx((n + m) * model.opt.timestep)
+
+
+def test_a_recorded_lift_judges_the_same_and_stops_where_it_stops(tabled):
+    """Recording the trajectory changes no result; a dropped object's early stop ends the recording there."""
+    hand, obj, scene, held, opened = tabled[0]
+    for state in (held, opened):
+        plain, recorded = lift_test(scene, state), lift_test(scene, state, record_every=20)
+        assert _same(plain, recorded) and plain.trajectory is None
+        steps = round(recorded.sim_time_s / scene.model.opt.timestep)
+        assert recorded.trajectory.shape == (1 + steps // 20, scene.model.nq)
+        assert np.array_equal(recorded.trajectory[0], state.qpos)  # row 0: the start
+    assert recorded.stopped_early and recorded.trajectory.shape[0] < 51  # the opened hand drops it early
+    for bad in (-1, 1.5, True):
+        with pytest.raises(LiftParamsError, match="record_every"):
+            lift_test(scene, held, record_every=bad)
 
 
 def test_islands_off_judges_every_grasp_as_the_island_split_does(tabled):

@@ -105,7 +105,9 @@ class LiftResult:
     ``translation_m`` / ``rotation_deg``: change of the object's pose relative to the palm between the start and
     the end of the test; ``max_translation_m``: the largest translation seen during the test; ``lifted_m``: how far
     the object's centre of mass rose in the world; ``n_contacts_end``: hand-object contacts at the end;
-    ``reason``: why it failed ("" when passed).
+    ``reason``: why it failed ("" when passed). ``trajectory``: when asked for (``record_every``), the scene's
+    ``qpos`` ``(k, nq)`` at the start and after every ``record_every`` steps (``trajectory_dt_s`` apart), for
+    watching the test; not part of :meth:`to_dict`.
     """
 
     passed: bool
@@ -120,6 +122,8 @@ class LiftResult:
     reason: str = ""
     final_object_pose: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
     stopped_early: bool = False
+    trajectory: np.ndarray | None = field(default=None, repr=False)
+    trajectory_dt_s: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -304,7 +308,7 @@ class _LiftRun:
         hit = np.flatnonzero((gaps > clear) & (gaps > away) & (gaps > before))
         return int(hit[0]) if hit.size else None
 
-    def run(self, state: SimState) -> LiftResult:
+    def run(self, state: SimState, record_every: int = 0) -> LiftResult:
         params, scene, model, data = self.params, self.scene, self.model, self.data
         t0 = time.perf_counter()
         self.check(state)
@@ -342,6 +346,8 @@ class _LiftRun:
         mujoco.mj_getState(model, data, last, spec)
         before_last = last.copy()  # the state that step started from (its kinematics: what the checks read)
         warm = data.qacc_warmstart.copy()
+        frames = [data.qpos.copy()] if record_every > 0 else None  # the trajectory, when asked for
+        qpos_at = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)  # qpos follows the time in the state
         max_tr = 0.0
         gap = math.inf  # no "falling away" before two checks have measured the gap
         fallen = False
@@ -352,6 +358,7 @@ class _LiftRun:
             # the steps run in C with the GIL released (two workers use two cores); ``data`` keeps the last step's
             # warm start, handed to the next chunk, so the trajectory is the one step-by-step mj_step gives
             traj = self._roll(data, last, ctrl_all[done : done + n], warm)
+            chunk_start = done
             warm = data.qacc_warmstart.copy()
             # the checks in this chunk, on the kinematics of the state each check's step started from
             first_check = check_i
@@ -375,6 +382,10 @@ class _LiftRun:
                     before_last = priors[stop].copy()
                     last = traj[at - done - 1].copy()
                     done = at
+            if frames is not None:  # the states after steps k * record_every of this chunk (up to a stop)
+                ran = (done if fallen else done + n) - chunk_start
+                picks = np.arange(record_every - 1 - chunk_start % record_every, ran, record_every)
+                frames.extend(traj[picks, qpos_at : qpos_at + model.nq].copy())
             if not fallen:
                 before_last = (traj[n - 2] if n >= 2 else last).copy()
                 last = traj[n - 1].copy()
@@ -418,6 +429,8 @@ class _LiftRun:
             reason="; ".join(reasons),
             final_object_pose=scene.object_pose(data),
             stopped_early=fallen,
+            trajectory=None if frames is None else np.array(frames),
+            trajectory_dt_s=record_every * dt,
         )
 
 
@@ -457,9 +470,15 @@ def _schedule(
 FALLEN_MARGIN_M = 0.01
 
 
-def lift_test(scene: Scene, state: SimState, params: LiftParams | None = None) -> LiftResult:
-    """Run the lift test from ``state`` (a state of a session on ``scene``); the session is not touched."""
-    return _LiftRun(scene, params or LiftParams()).run(state)
+def lift_test(
+    scene: Scene, state: SimState, params: LiftParams | None = None, record_every: int = 0
+) -> LiftResult:
+    """Run the lift test from ``state`` (a state of a session on ``scene``); the session is not touched.
+    ``record_every`` > 0 keeps the trajectory (``LiftResult.trajectory``: ``qpos`` every so many steps), to watch
+    the test; the result is the same either way."""
+    if isinstance(record_every, bool) or not isinstance(record_every, int) or record_every < 0:
+        raise LiftParamsError(f"record_every must be an integer >= 0, got {record_every!r}")
+    return _LiftRun(scene, params or LiftParams()).run(state, record_every)
 
 
 def lift_tests(

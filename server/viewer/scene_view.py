@@ -205,9 +205,10 @@ class SceneView:
         self.show_qpos(state.qpos)
 
     def body_pose(self, body_id: int) -> tuple[np.ndarray, np.ndarray]:
-        """The pose last sent for a body node: ``(position (3,), wxyz (4,))``."""
+        """The pose last sent for a body node: ``(position (3,), wxyz (4,))``, copies (viser updates its own arrays
+        in place when the node moves)."""
         node = self.body_nodes[int(body_id)]
-        return np.asarray(node.position, dtype=float), np.asarray(node.wxyz, dtype=float)
+        return np.array(node.position, dtype=float), np.array(node.wxyz, dtype=float)
 
     def show_contacts(
         self, points: np.ndarray, normals: np.ndarray, mu: float = 0.5, rays: int = 6, on_part: Any = None

@@ -9,8 +9,11 @@ palm pose is ``object_pose ∘ stored`` (``server.sim.capture.record_palm_world`
 values, the object's free joint from its world pose. No simulation runs: the reviewer sees exactly the stored
 numbers.
 
+:func:`stored_grasp_lift` is the exception, on request: the grasp's lift test run again from the stored state (as
+``ufg sim lift`` does), its trajectory kept so the reviewer can watch the object held or dropped.
+
 Public: :func:`stored_grasp_scene`, :func:`stored_grasp_qpos`, :func:`stored_grasp_palm`,
-:func:`stored_grasp_contacts`, :func:`forget_scenes`.
+:func:`stored_grasp_contacts`, :func:`stored_grasp_lift`, :func:`forget_scenes`.
 """
 
 from __future__ import annotations
@@ -94,3 +97,21 @@ def stored_grasp_scene(record: dict[str, Any]) -> tuple[Any, np.ndarray]:
     with _scene_lock:
         scene = _scene(str(record["hand"]), str(record["object_name"]))
     return scene, stored_grasp_qpos(scene, record)
+
+
+def stored_grasp_lift(scene: Any, record: dict[str, Any], frame_s: float = 0.04) -> Any:
+    """The stored grasp's lift test run again in ``scene`` with the parameters it was judged with (its
+    ``lift_params``; the defaults when it has none), as ``ufg sim lift`` runs it: a ``server.sim.LiftResult`` whose
+    ``trajectory`` holds ``scene``'s ``qpos`` every ``frame_s`` seconds of simulated time (at least one step)."""
+    from server.grasp import GraspRecord, GraspRecordError
+    from server.sim.capture import CaptureError, restore_record
+    from server.sim.lift import LiftParams, lift_test
+
+    own = record.get("lift_params")
+    params = LiftParams.from_dict(dict(own)) if isinstance(own, dict) and own else LiftParams()
+    try:
+        _, state = restore_record(scene, GraspRecord.from_dict(record, strict=False))
+    except (CaptureError, GraspRecordError) as exc:
+        raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
+    dt = float(params.timestep or scene.model.opt.timestep)
+    return lift_test(scene, state, params, record_every=max(1, round(frame_s / dt)))

@@ -121,6 +121,7 @@ class StudioClient:
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
         self.mode = "live"  # "live" | "review": what Accept / Reject act on
+        self._playback: object | None = None  # the lift test playing in the view (watch_lift); None: none
         self.last_indicator = ""
         self.closed = False
         self._build_gui()
@@ -197,6 +198,10 @@ class StudioClient:
             self.review_note = gui.add_text("Review note", "")
             self.review_accept = gui.add_button("Accept grasp", color="green")
             self.review_reject = gui.add_button("Reject grasp", color="red")
+            self.review_watch = gui.add_button(
+                "Watch lift test", hint="keyboard: L; the grasp's lift test run again and played in the view"
+            )
+            self.lift_text = gui.add_markdown("")
 
         self.sign_in_button.on_click(lambda _: self._guard(self.sign_in))
         self.sign_out_button.on_click(lambda _: self._guard(self.sign_out))
@@ -213,6 +218,7 @@ class StudioClient:
         self.review_next.on_click(lambda _: self._guard(lambda: self.review_step(+1)))
         self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
         self.review_reject.on_click(lambda _: self._guard(lambda: self.decide_review("reject")))
+        self.review_watch.on_click(lambda _: self._guard(self.watch_lift))
         for box in (self.show_contacts, self.show_parts, self.show_cones, self.show_skeleton, self.show_collision):
             box.on_update(lambda _: self._guard(self._apply_toggles))
         self._add_hotkeys()
@@ -226,6 +232,7 @@ class StudioClient:
             ("Next grasp (review)", "N", lambda: self.review_step(+1)),
             ("Previous grasp (review)", "P", lambda: self.review_step(-1)),
             ("Frame camera", "F", self.frame_camera),
+            ("Watch lift test (review)", "L", self.watch_lift),
         ]
         self.commands = []
         for label, key, fn in bindings:
@@ -385,7 +392,8 @@ class StudioClient:
 
     def _replace_view(self, scene: Any) -> None:
         """Under the view lock: drop the drawn scene and draw ``scene`` (a ``server.sim.Scene``), functional parts
-        included."""
+        included. A lift test playing in the old view stops."""
+        self._playback = None
         if self.view is not None:
             self.view.remove()
         self.view = SceneView(self.client.scene, scene.model, prefix="/studio",
@@ -655,6 +663,7 @@ class StudioClient:
         from server.viewer.stored import stored_grasp_contacts
 
         self.review_record = rec
+        self.lift_text.content = ""
         with self.client.atomic():
             self._replace_view(scene)
             self.view.show_qpos(qpos)
@@ -677,6 +686,49 @@ class StudioClient:
             + (f" · {on_parts}" if on_parts else "")
         )
         self.frame_camera()
+
+    def watch_lift(self) -> threading.Thread:
+        """Review: run the shown grasp's lift test again (its stored parameters, :func:`stored_grasp_lift`) and play
+        it in the view in real time, the object held or dropped as the palm rises; the stored contacts are hidden
+        meanwhile. Another grasp shown (Next, Previous, a decision) stops the playback. Returns the playing thread."""
+        from server.viewer.stored import stored_grasp_lift
+
+        actions.signed_in(self.app_state, self.token)
+        rec, scene = self.review_record, self.view_scene
+        if rec is None or self.mode != "review":
+            raise UserError("load the pending grasps first: the lift test is watched on a grasp under review")
+        self.lift_text.content = "Running the lift test again ..."
+        result = stored_grasp_lift(scene, rec)
+        again = _lift_text({"lift_passed": result.passed, "lift_translation_m": result.translation_m,
+                            "lift_rotation_deg": result.rotation_deg})  # fmt: skip
+        why = f": {result.reason}" if result.reason else ""
+        line = f"Run again: {again}{why} · {result.sim_time_s:.1f} s simulated"
+        token = object()
+        with self._view_lock:
+            if self.review_record is not rec or self.view_scene is not scene:
+                raise UserError("the grasp under review changed meanwhile: press Watch lift test again")
+            self._playback = token
+            self.view.show_contacts(np.zeros((0, 3)), np.zeros((0, 3)), 0.5, 6, on_part=[])
+            self.lift_text.content = f"{line} · playing"
+
+        def play() -> None:
+            start = time.perf_counter()
+            for k, qpos in enumerate(result.trajectory):
+                delay = start + k * result.trajectory_dt_s - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                with self._view_lock:  # the view this playback drew on may be gone: another grasp, the live one
+                    if self._playback is not token or self.closed or self.view_scene is not scene:
+                        return
+                    self.view.show_qpos(qpos)
+            with self._view_lock:
+                if self._playback is token:
+                    self._playback = None
+                    self.lift_text.content = f"{line} · played (Next / Previous: back to the stored grasp)"
+
+        thread = threading.Thread(target=play, name="lift-playback", daemon=True)
+        thread.start()
+        return thread
 
     def decide_review(self, decision: str) -> dict[str, Any]:
         actions.signed_in(self.app_state, self.token)

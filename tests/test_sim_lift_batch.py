@@ -149,7 +149,7 @@ def test_rollout_chunks_follow_the_step_by_step_trajectory_exactly(tabled):
 
 def test_a_recorded_lift_judges_the_same_and_stops_where_it_stops(tabled):
     """Recording the trajectory changes no result; a dropped object's early stop ends the recording there."""
-    hand, obj, scene, held, opened = tabled[0]
+    _, _, scene, held, opened = tabled[0]
     for state in (held, opened):
         plain, recorded = lift_test(scene, state), lift_test(scene, state, record_every=20)
         assert _same(plain, recorded) and plain.trajectory is None

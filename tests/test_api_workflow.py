@@ -72,10 +72,8 @@ def test_a_capture_runs_the_studios_lift_test(studio, frames):
     studio.app.state.settings = strict  # (pytest's monkeypatch does not restore a starlette State's attribute)
     try:
         grasp = studio.capture(sid)
-        with studio.http() as c:  # what the dashboard states
-            criteria = c.get("/api/health").json()["lift_test"]
-        assert criteria == {"height_m": 0.04, "lift_duration_s": 1.0, "hold_duration_s": 0.5,
-                            "max_translation_m": 0.05, "max_rotation_deg": 0.001}  # fmt: skip
+        with studio.http() as c:  # what the dashboard states: the parameters the grasp was judged with
+            assert c.get("/api/health").json()["lift_test"] == grasp["lift_params"]
     finally:
         studio.app.state.settings = settings
     params = grasp["lift_params"]

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import sys
@@ -135,8 +136,6 @@ def _lift_override(args: argparse.Namespace) -> dict[str, float]:
 
 def _lift_params(args: argparse.Namespace, base: Any) -> Any:
     """``base`` (a ``LiftParams``) with the command line's lift options; a bad value is a clear error (exit 2)."""
-    import dataclasses
-
     params = dataclasses.replace(base, **_lift_override(args))
     params.validate()
     return params

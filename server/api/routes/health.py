@@ -29,16 +29,6 @@ def health(request: Request) -> dict:
         "viewer_port": getattr(getattr(state, "viewer", None), "port", None),
         "viewer_public": bool(getattr(state.settings, "viewer_public_url", None)),
         "backups": state.backups.status() if getattr(state, "backups", None) else {"enabled": False},
-        "lift_test": lift_criteria(state.settings),
-    }
-
-
-def lift_criteria(settings) -> dict:
-    """The lift test every capture runs (``UFG_LIFT_*``), as the dashboard states it: metres, seconds, degrees."""
-    return {
-        "height_m": settings.lift_height_m,
-        "lift_duration_s": settings.lift_duration_s,
-        "hold_duration_s": settings.lift_hold_s,
-        "max_translation_m": settings.lift_max_translation_m,
-        "max_rotation_deg": settings.lift_max_rotation_deg,
+        # the lift test every capture runs (UFG_LIFT_*; LiftParams fields: metres, seconds, degrees)
+        "lift_test": state.settings.lift_params().to_dict(),
     }

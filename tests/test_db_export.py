@@ -435,6 +435,14 @@ def test_export_of_the_grasps_whose_lift_test_passed(db_engine, tmp_path):
             assert {r["grasp_id"] for r in rows} == by_verdict[verdict], (fmt, verdict)
             assert all(r["lift_passed"] is verdict for r in rows)
             assert read_manifest(out)["query"]["lift_passed"] is verdict
+    # the manifest says by which lift parameters the exported verdicts were reached, and how many never were
+    out = tmp_path / "all"
+    export_dataset(db_engine, out, ExportQuery(hand="shadow", fmt="npz"))
+    judged = len(by_verdict[True]) + len(by_verdict[False])
+    assert read_manifest(out)["lift_tests"] == {
+        "not_judged": len(by_verdict[None]),
+        "judged_by": [{"params": {"duration_s": 1.0, "height_m": 0.1}, "grasps": judged}],
+    }
     with session_scope(db_engine) as s:
         job = create_export_job(s, ExportQuery(hand="shadow", fmt="npz", lift_passed=True), tmp_path / "job")
         job_id = job.id

@@ -24,6 +24,7 @@ from annotation_db.export.jsonl import JsonlWriter
 from annotation_db.export.manifest import (
     MANIFEST_NAME,
     build_manifest,
+    lift_test_key,
     read_manifest,
     verify_export,
     write_manifest,
@@ -117,6 +118,7 @@ def export_dataset(
             writer = WRITERS[query.fmt](staging, plan)
             writer.store = store
             frames: Counter = Counter()
+            lift_tests: Counter = Counter()
             done = 0
             bar = None
             if progress_bar:
@@ -129,6 +131,7 @@ def export_dataset(
                 for rows in stream_rows(conn, plan, batch=batch):
                     writer.write(rows)
                     frames.update(r.pose_frame for r in rows)
+                    lift_tests.update(lift_test_key(r.lift_passed, r.lift_params) for r in rows)
                     done += len(rows)
                     if bar is not None:
                         bar.update(len(rows))
@@ -139,7 +142,7 @@ def export_dataset(
                     bar.close()
             files = writer.close()
         extra = writer.manifest_extra() if hasattr(writer, "manifest_extra") else {}
-        manifest = build_manifest(staging, plan, files, frames, extra)
+        manifest = build_manifest(staging, plan, files, frames, extra, lift_tests)
         write_manifest(staging, manifest)
         if out_dir.exists():
             shutil.rmtree(out_dir)

@@ -3,7 +3,8 @@
 Keys: ``format``, ``code_version``, ``query`` (hand, category, statuses, train ratio, seed), ``counts`` (grasps per
 split, and per category objects + grasps per split), ``splits`` (object names per split), ``schema`` (columns with
 dtype, shape, unit, description), ``hands`` (version, joint and actuator names in array order), ``frames``
-(conventions), ``pose_frames`` (how many grasps per base-pose frame), ``files`` (path, split, rows, bytes,
+(conventions), ``pose_frames`` (how many grasps per base-pose frame), ``lift_tests`` (how many grasps were never
+lift-tested, and how many were judged by each set of lift parameters), ``files`` (path, split, rows, bytes,
 sha256), ``skipped`` (grasps left out, with the reason) and format extras. No timestamps: the same database and
 parameters give the same manifest.
 """
@@ -54,9 +55,23 @@ def code_version() -> str:
     return version
 
 
+def lift_test_key(lift_passed: bool | None, lift_params: dict | None) -> str:
+    """How one grasp's lift verdict was reached, for counting in ``lift_tests``: its parameters as canonical JSON,
+    "" when it was never judged."""
+    return "" if lift_passed is None else json.dumps(dict(lift_params or {}), sort_keys=True)
+
+
 def build_manifest(
-    out_dir: Path, plan: ExportPlan, files: list[WrittenFile], pose_frames: Counter, extra: dict | None = None
+    out_dir: Path,
+    plan: ExportPlan,
+    files: list[WrittenFile],
+    pose_frames: Counter,
+    extra: dict | None = None,
+    lift_tests: Counter | None = None,
 ) -> dict:
+    """The manifest of an export written to ``out_dir``; ``lift_tests`` counts the grasps by
+    :func:`lift_test_key` (a training set filtered on ``lift_passed`` says by which criteria it was judged)."""
+    lift_tests = lift_tests or Counter()
     counts: dict = {"grasps": {"train": 0, "test": 0}, "objects": {"train": 0, "test": 0}, "per_category": {}}
     splits: dict[str, list[str]] = {"train": [], "test": []}
     for obj in plan.objects.values():
@@ -101,6 +116,10 @@ def build_manifest(
         },
         "frames": CONVENTIONS,
         "pose_frames": dict(sorted(pose_frames.items())),
+        "lift_tests": {
+            "not_judged": lift_tests.get("", 0),
+            "judged_by": [{"params": json.loads(k), "grasps": n} for k, n in sorted(lift_tests.items()) if k],
+        },
         "objects": {
             o.name: {
                 "category": o.category,

@@ -69,8 +69,8 @@ def test_reviewer_walks_pending_grasps(studio):
     assert actions.pending_grasps(studio.state, reviewer, annotator="rev") == ([], 0)
 
     with viewer_tab(studio, reviewer) as (page, client):
-        with pytest.raises(UserError, match="load the pending grasps first"):
-            client.watch_lift()  # nothing under review yet
+        with pytest.raises(UserError, match="load the pending grasps, or join a session and capture a grasp"):
+            client.watch_lift()  # nothing under review, no session
         # filtered by object: none of them is on the bottle; by hand and object: both
         choose(page, "Review object", "bottle_small")
         page.get_by_role("button", name="Load pending grasps", exact=True).click()
@@ -109,7 +109,7 @@ def test_reviewer_walks_pending_grasps(studio):
         palm0, mug0 = client.view.body_pose(palm)[0], client.view.body_pose(mug)[0]
         assert client.review_record["lift_passed"] is True
         page.get_by_role("button", name="Watch lift test", exact=True).click()
-        page.get_by_text(re.compile(r"Run again: lift test PASSED .*played")).wait_for(timeout=30_000)
+        page.get_by_text(re.compile(r"run again: lift test PASSED .*played")).wait_for(timeout=30_000)
         assert client.view.contact_points.points.shape[0] == 0
         rose = client.view.body_pose(palm)[0] - palm0
         assert abs(rose[2] - 0.10) < 0.01 and np.linalg.norm(rose[:2]) < 0.01, rose

@@ -219,6 +219,15 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             assert re.search(r"lift test (PASSED|FAILED)", captured), captured
             grasp_id = int(re.search(r"#(\d+)", captured).group(1))
             page.screenshot(path=artifact("viewer_3_captured.png"))
+            # the capture's lift test, run again and played in the view; then the live session is drawn again
+            shown = client.view.frames_shown
+            page.get_by_role("button", name="Watch capture's lift test", exact=True).click()
+            played = page.get_by_text(re.compile(rf"#{grasp_id} run again: lift test (PASSED|FAILED).* played"))
+            played.wait_for(timeout=30_000)
+            simulated = float(re.search(r"([\d.]+) s simulated", played.inner_text()).group(1))
+            # a frame each 40 ms of the test (it ends early when the object provably fell)
+            assert client.view.frames_shown >= shown + round(simulated / 0.04) and client.mode == "live"
+            assert drawn_matches_sim(client, replayed), "after the playback the view shows the live session again"
 
             page.get_by_role("button", name="Accept", exact=True).click()
             deadline = time.monotonic() + 20

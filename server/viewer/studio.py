@@ -120,7 +120,7 @@ class StudioClient:
         self._review_label = "pending grasps"  # what the loaded queue holds (actions.REVIEW_QUEUES)
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
-        self.mode = "live"  # "live" | "review": what Accept / Reject act on
+        self.mode = "live"  # "live" | "review": what Accept / Reject act on; "lift": a capture's lift test playing
         self._playback: object | None = None  # the lift test playing in the view (watch_lift); None: none
         self.last_indicator = ""
         self.closed = False
@@ -180,6 +180,10 @@ class StudioClient:
             self.captures_box = gui.add_dropdown("Captures", ["(none)"], initial_value="(none)")
             self.accept_button = gui.add_button("Accept", color="green", hint="keyboard: A")
             self.reject_button = gui.add_button("Reject", color="red", hint="keyboard: R")
+            self.capture_watch = gui.add_button(
+                "Watch capture's lift test", hint="keyboard: L; the selected capture's lift test run again and played"
+            )
+            self.capture_lift_text = gui.add_markdown("")
 
         with gui.add_folder("Review", visible=True) as self.review_folder:
             self.review_queue = gui.add_dropdown(
@@ -219,6 +223,7 @@ class StudioClient:
         self.review_accept.on_click(lambda _: self._guard(lambda: self.decide_review("accept")))
         self.review_reject.on_click(lambda _: self._guard(lambda: self.decide_review("reject")))
         self.review_watch.on_click(lambda _: self._guard(self.watch_lift))
+        self.capture_watch.on_click(lambda _: self._guard(self.watch_lift))
         for box in (self.show_contacts, self.show_parts, self.show_cones, self.show_skeleton, self.show_collision):
             box.on_update(lambda _: self._guard(self._apply_toggles))
         self._add_hotkeys()
@@ -232,7 +237,7 @@ class StudioClient:
             ("Next grasp (review)", "N", lambda: self.review_step(+1)),
             ("Previous grasp (review)", "P", lambda: self.review_step(-1)),
             ("Frame camera", "F", self.frame_camera),
-            ("Watch lift test (review)", "L", self.watch_lift),
+            ("Watch lift test", "L", self.watch_lift),
         ]
         self.commands = []
         for label, key, fn in bindings:
@@ -688,28 +693,38 @@ class StudioClient:
         self.frame_camera()
 
     def watch_lift(self) -> threading.Thread:
-        """Review: run the shown grasp's lift test again (its stored parameters, :func:`stored_grasp_lift`) and play
-        it in the view in real time, the object held or dropped as the palm rises; the stored contacts are hidden
-        meanwhile. Another grasp shown (Next, Previous, a decision) stops the playback. Returns the playing thread."""
+        """Run a grasp's lift test again (its stored parameters, :func:`stored_grasp_lift`) and play it in the view
+        in real time, the object held or dropped as the palm rises; contacts are hidden meanwhile. In review mode the
+        grasp under review (another grasp shown stops it); else the selected capture of the live session, whose
+        frames are not drawn while it plays (mode ``"lift"``), the live view back at the end. Returns the thread."""
         from server.viewer.stored import stored_grasp_lift
 
         actions.signed_in(self.app_state, self.token)
-        rec, scene = self.review_record, self.view_scene
-        if rec is None or self.mode != "review":
-            raise UserError("load the pending grasps first: the lift test is watched on a grasp under review")
-        self.lift_text.content = "Running the lift test again ..."
+        scene = self.view_scene
+        if self.mode == "review":
+            rec, text = self.review_record, self.lift_text
+            if rec is None:
+                raise UserError("load the pending grasps first")
+        else:
+            if self.live is None or scene is None:
+                raise UserError("load the pending grasps, or join a session and capture a grasp, first")
+            rec, text = actions.grasp_record(self.app_state, self.token, self.selected_capture()["id"]), \
+                self.capture_lift_text
+        text.content = "Running the lift test again ..."
         result = stored_grasp_lift(scene, rec)
         again = _lift_text({"lift_passed": result.passed, "lift_translation_m": result.translation_m,
                             "lift_rotation_deg": result.rotation_deg})  # fmt: skip
         why = f": {result.reason}" if result.reason else ""
-        line = f"Run again: {again}{why} · {result.sim_time_s:.1f} s simulated"
+        line = f"#{rec['id']} run again: {again}{why} · {result.sim_time_s:.1f} s simulated"
         token = object()
         with self._view_lock:
-            if self.review_record is not rec or self.view_scene is not scene:
-                raise UserError("the grasp under review changed meanwhile: press Watch lift test again")
+            if self.view_scene is not scene or (self.mode == "review" and self.review_record is not rec):
+                raise UserError("the view changed meanwhile: press Watch lift test again")
             self._playback = token
+            if self.mode != "review":
+                self.mode = "lift"  # the live frames wait
             self.view.show_contacts(np.zeros((0, 3)), np.zeros((0, 3)), 0.5, 6, on_part=[])
-            self.lift_text.content = f"{line} · playing"
+            text.content = f"{line} · playing"
 
         def play() -> None:
             start = time.perf_counter()
@@ -722,9 +737,16 @@ class StudioClient:
                         return
                     self.view.show_qpos(qpos)
             with self._view_lock:
-                if self._playback is token:
-                    self._playback = None
-                    self.lift_text.content = f"{line} · played (Next / Previous: back to the stored grasp)"
+                if self._playback is not token:
+                    return
+                self._playback = None
+                if self.mode == "lift":  # back to the live session: its newest frame drawn again by the next tick
+                    self.mode = "live"
+                    with self._lock:
+                        self._shown_update = None
+                    text.content = f"{line} · played"
+                else:
+                    text.content = f"{line} · played (Next / Previous: back to the stored grasp)"
 
         thread = threading.Thread(target=play, name="lift-playback", daemon=True)
         thread.start()

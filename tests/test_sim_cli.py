@@ -77,6 +77,33 @@ def test_lift_criteria_come_from_the_record_the_options_and_the_settings(ufg_env
     assert "bad setting UFG_LIFT_HOLD_S='0'" in capsys.readouterr().err
 
 
+def test_lift_judges_several_files_in_parallel(ufg_env, tmp_path, capsys):
+    """``ufg sim lift A.json B.json``: one line per file and a summary, exit 1 when one fails; each judged as alone;
+    a bad file among them is refused before any work."""
+    held = tmp_path / "held.json"
+    assert main(["sim", "grasp", "--hand", "hnu", "--object", "mug_small", "--out", str(held)]) == 0
+    capsys.readouterr()
+    strict = tmp_path / "strict.json"
+    rec = json.loads(held.read_text())
+    strict.write_text(json.dumps({**rec, "lift_params": {**rec["lift_params"], "max_rotation_deg": 0.001}}))
+    assert main(["sim", "lift", str(held), str(strict), "--workers", "2"]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith(f"{held}: hnu on mug_small: PASSED; moved ")
+    assert lines[1].startswith(f"{strict}: hnu on mug_small: FAILED (object turned ") and lines[2] == (
+        "2 grasps: 1 pass, 1 fail"
+    )
+    assert main(["sim", "lift", str(held), str(strict), "--json"]) == 1
+    first, second = (json.loads(line) for line in capsys.readouterr().out.splitlines())
+    assert (first["file"], first["passed"], second["passed"]) == (str(held), True, False)
+    assert main(["sim", "lift", str(held), "--json"]) == 0  # alone: the same measures
+    alone = _json_out(capsys)
+    assert (alone["translation_m"], alone["rotation_deg"]) == (first["translation_m"], first["rotation_deg"])
+    assert main(["sim", "lift", str(held), str(tmp_path / "nope.json")]) == 2
+    assert "no grasp file at" in capsys.readouterr().err
+    assert main(["sim", "lift", str(held), "--workers", "0"]) == 2
+    assert "--workers must be >= 1" in capsys.readouterr().err
+
+
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     # palm 30 cm from the bottle: nothing to hold
     code = main(

@@ -2,7 +2,7 @@
 
 ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
 ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
-ufg sim lift GRASP.json                                                the lift test of a stored grasp
+ufg sim lift GRASP.json [...]                                          the lift test of stored grasps
 ufg sim relift [--hand H] [--status accepted] [--out report.jsonl] [--apply]   the database's grasps judged again
 """
 
@@ -77,9 +77,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _add_lift_options(g, "default: the studio's UFG_LIFT_* settings (10 cm over 1 s, 1 s hold, < 5 cm, < 15 deg)")
     g.set_defaults(func=cmd_grasp)
 
-    lt = sub.add_parser("lift", help="lift test of a stored grasp record (JSON)")
-    lt.add_argument("grasp", type=Path, help="grasp JSON (ufg sim grasp --out, or a GraspRecord dict)")
-    lt.add_argument("--json", action="store_true", help="print the result as JSON")
+    lt = sub.add_parser("lift", help="lift test of stored grasp records (JSON files)")
+    lt.add_argument("grasp", type=Path, nargs="+",
+                    help="grasp JSON files (ufg sim grasp --out, or GraspRecord dicts); several are judged in parallel")
+    lt.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
+                    help="lift tests run in parallel for several files (default: the CPU count, at most 8)")
+    lt.add_argument("--json", action="store_true", help="print the result as JSON (one line per file for several)")
     _add_lift_options(lt, "default: the parameters the grasp was judged with (its lift_params), else the studio's "
                           "UFG_LIFT_* settings")  # fmt: skip
     lt.set_defaults(func=cmd_lift)
@@ -346,33 +349,61 @@ def cmd_grasp(args: argparse.Namespace) -> int:
 # ------------------------------------------------------------------------------------------------------- lift
 
 
-def cmd_lift(args: argparse.Namespace) -> int:
-    from server.core.config import get_settings
-    from server.sim.capture import restore_record
-    from server.sim.lift import LiftParams, lift_test
-    from server.sim.scene import build_scene
-
+def _grasp_file(path: Path) -> dict[str, Any]:
+    """A grasp record read from ``path`` for ``ufg sim lift``; a missing file, bad JSON or bad lift parameters are
+    a clear error."""
     try:
-        doc = json.loads(args.grasp.read_text(encoding="utf-8"))
+        doc = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
-        raise SimCliError(f"no grasp file at {args.grasp}") from None
+        raise SimCliError(f"no grasp file at {path}") from None
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise SimCliError(f"{args.grasp}: not valid JSON ({exc})") from None
+        raise SimCliError(f"{path}: not valid JSON ({exc})") from None
     if not isinstance(doc, dict) or "hand" not in doc or "object_name" not in doc:
-        raise SimCliError(
-            f"{args.grasp}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)"
-        )
+        raise SimCliError(f"{path}: a grasp record needs 'hand' and 'object_name' (see ufg sim grasp --out)")
     own = doc.get("lift_params")
     if own is not None and not isinstance(own, dict):
-        raise SimCliError(f"{args.grasp}: lift_params must be an object of lift parameters, got {own!r}")
-    params = _lift_params(args, LiftParams.from_dict(own) if own else get_settings().lift_params())
-    table = bool((doc.get("meta") or {}).get("table", False))
-    scene = build_scene(doc["hand"], doc["object_name"], table=table)
-    _, state = restore_record(scene, doc)
-    result = lift_test(scene, state, params)
-    out = {"hand": scene.hand.name, "object": scene.obj.name, **result.to_dict()}
-    _print(out, args.json)
-    return 0 if result.passed else 1
+        raise SimCliError(f"{path}: lift_params must be an object of lift parameters, got {own!r}")
+    return doc
+
+
+def cmd_lift(args: argparse.Namespace) -> int:
+    """Each file's grasp put back into its scene and lift-tested with its own parameters (the settings' when it has
+    none), the options replacing some; several files on ``--workers`` threads (:func:`server.sim.relift.rejudge`)."""
+    from server.core.config import get_settings
+    from server.sim.lift import LiftParams
+    from server.sim.relift import rejudge
+
+    if args.workers < 1:
+        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    docs = [_grasp_file(path) for path in args.grasp]  # every file checked before any work
+    override = _lift_override(args)
+    unjudged = get_settings().lift_params()
+    for path, doc in zip(args.grasp, docs, strict=True):
+        try:
+            _lift_params(args, LiftParams.from_dict(doc["lift_params"]) if doc.get("lift_params") else unjudged)
+        except UserError as exc:
+            raise SimCliError(f"{path}: {exc}") from None
+    records = [{**doc, "id": None} for doc in docs]  # a file is not a database grasp
+    judged = rejudge(records, override, workers=args.workers, unjudged=unjudged)
+    for path, r in zip(args.grasp, judged, strict=True):
+        if r.result is None:
+            raise SimCliError(f"{path}: {r.error}")
+    if len(docs) == 1:
+        r = judged[0]
+        _print({"hand": r.hand, "object": r.object_name, **r.result.to_dict()}, args.json)
+        return 0 if r.result.passed else 1
+    for path, r in zip(args.grasp, judged, strict=True):
+        if args.json:
+            print(json.dumps({"file": str(path), "hand": r.hand, "object": r.object_name, **r.result.to_dict()}))
+        else:
+            res = r.result
+            verdict = "PASSED" if res.passed else f"FAILED ({res.reason})"
+            print(f"{path}: {r.hand} on {r.object_name}: {verdict}; moved {res.translation_m * 100:.2f} cm, "
+                  f"turned {res.rotation_deg:.1f} deg")  # fmt: skip
+    passed = sum(r.result.passed for r in judged)
+    if not args.json:
+        print(f"{len(judged)} grasps: {passed} pass, {len(judged) - passed} fail")
+    return 0 if passed == len(judged) else 1
 
 
 # ----------------------------------------------------------------------------------------------------- relift

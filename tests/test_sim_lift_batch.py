@@ -162,6 +162,24 @@ def test_a_recorded_lift_judges_the_same_and_stops_where_it_stops(tabled):
             lift_test(scene, held, record_every=bad)
 
 
+def test_a_failed_limit_says_when_it_was_passed(tabled):
+    """A failing measure's reason says from when it was beyond its limit and in which phase: a dropped object at
+    once while rising; a held one against a limit it reaches only late, while held still."""
+    import re
+
+    _, _, scene, held, opened = next(t for t in tabled if t[:2] == ("inspire", "bottle_small"))
+    dropped = lift_test(scene, opened, FULL)
+    assert re.search(r"moved .* \(limit 5\.0 cm\), beyond it from 0\.\d\d s \(rising\)", dropped.reason), dropped.reason
+    plain = lift_test(scene, held)
+    assert plain.passed and "beyond" not in plain.reason
+    strict = lift_test(scene, held, LiftParams(max_translation_m=0.6 * plain.translation_m))
+    when = re.search(r"beyond it from (\d\.\d\d) s \((rising|held still)\)", strict.reason)
+    assert not strict.passed and when and 0.0 < float(when.group(1)) <= strict.sim_time_s, strict.reason
+    turned = lift_test(scene, held, LiftParams(max_rotation_deg=0.5 * plain.rotation_deg))
+    assert "turned" in turned.reason and "beyond it from" in turned.reason
+    assert (strict.translation_m, turned.rotation_deg) == (plain.translation_m, plain.rotation_deg)
+
+
 def test_islands_off_judges_every_grasp_as_the_island_split_does(tabled):
     """The scene solves one constraint problem per step (MuJoCo's island split off, for speed). On the tabled grasps
     the lift test of a held grasp (one island: hand and object joined by contacts) is the split solve's bit for bit;

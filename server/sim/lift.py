@@ -281,12 +281,14 @@ class _LiftRun:
                 code="state_mismatch",
             )
 
-    def _check_poses(self, states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For each full-physics state its kinematics' palm centre ``(k, 3)``, palm frame ``(k, 3, 3)`` and the
-        object's ``xpos`` / ``xipos`` ``(k, 2, 3)`` (world, metres): one ``mj_kinematics`` each, the rest at once."""
+    def _check_poses(self, states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For each full-physics state its kinematics' palm centre ``(k, 3)``, palm frame ``(k, 3, 3)``, the
+        object's ``xpos`` / ``xipos`` ``(k, 2, 3)`` (world, metres) and orientation ``(k, 3, 3)``: one
+        ``mj_kinematics`` each, the rest at once."""
         model, scratch, scene = self.model, self.scratch, self.scene
         k = len(states)
         palm_xmat, palm_xpos, obj = np.empty((k, 3, 3)), np.empty((k, 3)), np.empty((k, 2, 3))
+        obj_R = np.empty((k, 3, 3))
         pb, ob = scene.palm_body_id, scene.object_body_id
         for i, st in enumerate(states):
             mujoco.mj_setState(model, scratch, st, _STATE_SPEC)
@@ -295,8 +297,9 @@ class _LiftRun:
             palm_xpos[i] = scratch.xpos[pb]
             obj[i, 0] = scratch.xpos[ob]
             obj[i, 1] = scratch.xipos[ob]
+            obj_R[i] = scratch.xmat[ob].reshape(3, 3)
         palm_R, palm_pos = scene.palm_frame(palm_xmat, palm_xpos)
-        return palm_pos, palm_R, obj
+        return palm_pos, palm_R, obj, obj_R
 
     def _fallen_at(self, gaps: np.ndarray, last_gap: float, p0_norm: float) -> int | None:
         """The first check (index into ``gaps``) at which the object has provably fallen, or None: see the module
@@ -350,6 +353,7 @@ class _LiftRun:
         qpos_at = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)  # qpos follows the time in the state
         max_tr = 0.0
         gap = math.inf  # no "falling away" before two checks have measured the gap
+        beyond: dict[str, int] = {}  # the first check (step) at which the translation / rotation passed its limit
         fallen = False
         done = 0
         check_i = 0
@@ -367,15 +371,24 @@ class _LiftRun:
             ats = checks[first_check:check_i]
             if ats:
                 priors = [traj[at - done - 2] if at - done >= 2 else last for at in ats]
-                palm_pos, palm_R, obj = self._check_poses(priors)
+                palm_pos, palm_R, obj, obj_R = self._check_poses(priors)
                 rel = np.einsum("kji,kj->ki", palm_R, obj[:, 0] - palm_pos)  # object position in the palm frame
                 shift = np.linalg.norm(rel - p0, axis=1)
+                # the object's turn relative to the palm: the angle of R0^T (palm_R^T obj_R)
+                cos = (np.einsum("ij,kli,klj->k", R0, palm_R, obj_R) - 1.0) / 2.0
+                turn = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
                 stop = None
                 if watch:
                     gaps = palm_pos[:, 2] - obj[:, 1, 2]
                     stop = self._fallen_at(gaps, gap, p0_norm)
                     gap = float(gaps[-1] if stop is None else gaps[stop])
-                max_tr = max(max_tr, float(shift[: None if stop is None else stop + 1].max()))
+                seen = slice(None if stop is None else stop + 1)
+                max_tr = max(max_tr, float(shift[seen].max()))
+                for measure, limit, key in ((shift, params.max_translation_m, "tr"),
+                                            (turn, params.max_rotation_deg, "rot")):  # fmt: skip
+                    over = np.flatnonzero(measure[seen] >= limit)
+                    if key not in beyond and over.size:
+                        beyond[key] = int(ats[over[0]])
                 if stop is not None:
                     fallen = True
                     at = ats[stop]
@@ -407,13 +420,22 @@ class _LiftRun:
                 f"object fell out of the hand ({gap * 100:.1f} cm below the palm after "
                 f"{(n_settle + done) * dt:.2f} s: it cannot come back)"
             )
+        def since(key: str) -> str:
+            """When the measure first passed its limit, and in which phase (the checks' resolution)."""
+            if key not in beyond:
+                return ""
+            at = beyond[key]
+            return f", beyond it from {(n_settle + at) * dt:.2f} s ({'rising' if at <= n_lift else 'held still'})"
+
         if translation >= params.max_translation_m:
             reasons.append(
-                f"object moved {translation * 100:.1f} cm relative to the palm (limit {params.max_translation_m * 100:.1f} cm)"
+                f"object moved {translation * 100:.1f} cm relative to the palm "
+                f"(limit {params.max_translation_m * 100:.1f} cm){since('tr')}"
             )
         if rotation >= params.max_rotation_deg:
             reasons.append(
                 f"object turned {rotation:.1f} deg relative to the palm (limit {params.max_rotation_deg:.1f} deg)"
+                f"{since('rot')}"
             )
         contacts = hand_object_contacts(scene, data) if finite else []
         return LiftResult(

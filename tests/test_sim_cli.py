@@ -104,6 +104,44 @@ def test_lift_judges_several_files_in_parallel(ufg_env, tmp_path, capsys):
     assert "--workers must be >= 1" in capsys.readouterr().err
 
 
+def test_a_searched_pose_is_kept_with_an_imported_object(ufg_env, tmp_path, capsys):
+    """``--search --save`` keeps the holding pose in the imported object's ``object.toml``; a later ``ufg sim
+    grasp`` (no search) and a live session's approach start from it; a bundled object, or a pose that does not
+    hold, keeps nothing."""
+    import tomllib
+
+    import trimesh
+
+    from server.objects import import_object, load_object
+    from server.sim.grasps import approach_pose, power_grasp
+    from server.sim.scene import build_scene
+
+    bundled = load_object("bottle_small")
+    parts = tmp_path / "parts.obj"
+    trimesh.util.concatenate([trimesh.load(p, force="mesh") for p in bundled.collision_parts]).export(parts)
+    import_object(bundled.visual_mesh, "bottle", name="my_bottle", mass=bundled.mass, collision=parts)
+    argv = ["sim", "grasp", "--hand", "hnu", "--object", "my_bottle", "--json"]
+    assert main([*argv, "--pose", "gap=0.3", "--save"]) == 1  # misses: nothing kept
+    assert "nothing kept" in _json_out(capsys)["saved"]
+    assert load_object("my_bottle").scripted_grasps == {}
+    assert main([*argv, "--search", "--save", "--no-progress"]) == 0
+    found = _json_out(capsys)
+    assert found["lift_passed"] and found["force_closure"] and "pose kept with my_bottle for hnu" in found["saved"]
+    kept = tomllib.loads((ufg_env / "objects" / "my_bottle" / "object.toml").read_text())["scripted_grasp"]["hnu"]
+    assert {k: found["pose"][k] for k in kept} == kept and {"axis_x", "gap", "azimuth_deg"} <= set(kept)
+    # the next plain run starts from the kept pose, and so does a live session's approach
+    assert main(argv) == 0
+    again = _json_out(capsys)["pose"]
+    assert {k: again[k] for k in kept} == kept
+    scene = build_scene("hnu", "my_bottle")
+    approach = power_grasp(scene, **{**kept, "gap": max(kept["gap"], 0.005), "thumb_up": bool(kept["thumb_up"]),
+                                     "overhead": bool(kept["overhead"])})  # fmt: skip
+    R, T = approach_pose(scene)
+    assert np.allclose(R, approach.palm_R) and np.allclose(T, approach.palm_T)
+    assert main(["sim", "grasp", "--hand", "hnu", "--object", "bottle_small", "--save"]) == 2
+    assert "bundled object" in capsys.readouterr().err
+
+
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     # palm 30 cm from the bottle: nothing to hold
     code = main(

@@ -6,6 +6,7 @@ Public API::
     list_objects() -> list[str]
     import_object(path, category, name=None, scale=1.0, ..., functional=None) -> ImportResult
     set_parts(name, add={name: FunctionalRegion}, remove=[...]) -> ObjectDescription   # an imported object's parts
+    set_scripted_grasp(name, hand, pose) -> ObjectDescription   # keep a scripted grasp pose found for it
     parse_part_spec("trigger=cx,cy,cz,hx,hy,hz") -> FunctionalRegion
     make_part("trigger", center, half_extents, description="") -> FunctionalRegion   # checked box, metres
     add_object_to_spec(spec, obj, body_name="object", free=True, ...) -> ObjectElements
@@ -28,7 +29,7 @@ from server.objects.description import (
     parse_part_specs,
 )
 from server.objects.errors import ObjectError, ObjectNameTakenError, ObjectNotFoundError
-from server.objects.importer import ImportResult, import_object, remove_object, set_parts
+from server.objects.importer import ImportResult, import_object, remove_object, set_parts, set_scripted_grasp
 from server.objects.mjcf import ObjectElements, add_object_to_spec, compile_object, object_spec
 
 __all__ = [
@@ -54,5 +55,6 @@ __all__ = [
     "parse_part_specs",
     "remove_object",
     "set_parts",
+    "set_scripted_grasp",
     "settle_on_plane",
 ]

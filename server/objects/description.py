@@ -115,7 +115,10 @@ class ObjectDescription:
     ``bounds (2,3)`` is the axis-aligned box ``[min, max]`` around the visual mesh and the collision parts (object
     frame, metres): ``-bounds[0, 2]`` lifts the object's lowest point onto z = 0. ``mass_source`` says where the
     inertia came from: ``mesh`` (watertight), ``convex_hull`` (mesh not watertight), ``collision_parts`` (the union
-    of the convex parts). ``notes`` are the importer's remarks (repairs, assumptions).
+    of the convex parts). ``notes`` are the importer's remarks (repairs, assumptions). ``scripted_grasps``: per hand
+    (the right-hand name), a scripted power-grasp pose found for this object (``ufg sim grasp --search --save``;
+    ``[scripted_grasp.<hand>]`` in ``object.toml``: numbers by pose key), which ``ufg sim grasp`` and a live
+    session's approach use instead of the built-in table.
     """
 
     name: str
@@ -136,6 +139,7 @@ class ObjectDescription:
     bundled: bool = False
     notes: tuple[str, ...] = ()
     source: dict[str, Any] = field(default_factory=dict)
+    scripted_grasps: dict[str, dict[str, float]] = field(default_factory=dict)
 
     @property
     def size(self) -> np.ndarray:
@@ -164,6 +168,7 @@ class ObjectDescription:
             "functional_parts": {k: v.to_dict() for k, v in self.functional_parts.items()},
             "notes": list(self.notes),
             "source": dict(self.source),
+            "scripted_grasps": {k: dict(v) for k, v in self.scripted_grasps.items()},
         }
 
 
@@ -240,8 +245,22 @@ def parse_object_toml(path: Path, bundled: bool = False) -> ObjectDescription:
         com=com, inertia=inertia, radius=radius, functional_parts=regions, bounds=bounds, root=root,
         version=int(obj.get("version", 1)), description=str(obj.get("description", "")),
         mass_source=mass_source, bundled=bundled, notes=tuple(str(n) for n in data.get("notes", [])),
-        source=dict(data.get("source", {})),
+        source=dict(data.get("source", {})), scripted_grasps=_scripted_grasps(data, path),
     )
+
+
+def _scripted_grasps(data: dict[str, Any], where: Path) -> dict[str, dict[str, float]]:
+    """The ``[scripted_grasp.<hand>]`` tables: finite numbers by pose key (which keys a pose takes is the scripted
+    grasp's business, ``server.sim.grasps.power_grasp``)."""
+    out: dict[str, dict[str, float]] = {}
+    for hand, table in data.get("scripted_grasp", {}).items():
+        if not isinstance(table, dict) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) and np.isfinite(v) for v in table.values()
+        ):
+            raise ObjectError(f"{where}: [scripted_grasp.{hand}] must hold finite numbers by pose key",
+                              code="bad_description")  # fmt: skip
+        out[str(hand)] = {str(k): float(v) for k, v in table.items()}
+    return out
 
 
 PART_SPEC_HELP = "NAME=CX,CY,CZ,HX,HY,HZ: a box in the object frame, centre then half-extents, metres"

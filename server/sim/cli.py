@@ -71,6 +71,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--search", action="store_true",
                    help="try the candidate poses until one passes (with --pose: those keys fixed in every candidate)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr during --search")
+    g.add_argument("--save", action="store_true",
+                   help="keep the pose with the (imported) object when the grasp holds: later `ufg sim grasp` runs and "
+                        "live sessions on it start from it")  # fmt: skip
     g.add_argument("--table", action="store_true", help="put the object on a table")
     g.add_argument("--out", type=Path, help="write the grasp record (JSON) here")
     g.add_argument("--json", action="store_true", help="print the result as JSON")
@@ -160,8 +163,10 @@ def _vec3(text: str) -> np.ndarray:
 
 
 def _parse_pose(text: str) -> dict[str, Any]:
+    from server.sim.grasps import BOOL_POSE_KEYS, POSE_KEYS
+
     out: dict[str, Any] = {}
-    allowed = {"axis_x", "gap", "azimuth_deg", "height", "thumb_abduction", "thumb_up", "standoff", "overhead"}
+    allowed = set(POSE_KEYS)
     for item in filter(None, (t.strip() for t in text.split(","))):
         if "=" not in item:
             raise SimCliError(f"--pose items are K=V, got {item!r}")
@@ -169,7 +174,7 @@ def _parse_pose(text: str) -> dict[str, Any]:
         if k not in allowed:
             raise SimCliError(f"unknown --pose key {k!r}: use {', '.join(sorted(allowed))}")
         try:
-            out[k] = bool(int(float(v))) if k in ("thumb_up", "overhead") else float(v)
+            out[k] = bool(int(float(v))) if k in BOOL_POSE_KEYS else float(v)
         except ValueError:
             raise SimCliError(f"--pose {k} must be a number, got {v!r}") from None
     return out
@@ -287,6 +292,11 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     params = _parse_pose(args.pose)
     lift_params = _lift_params(args, get_settings().lift_params())
     scene = build_scene(args.hand, args.obj, table=args.table)
+    if args.save and scene.object_description.bundled:
+        raise SimCliError(
+            f"--save: {scene.obj.name} is a bundled object (its poses are in server/sim/grasps.py GRASP_TABLE); "
+            "import a copy of it to keep a pose of its own"
+        )
     t0 = time.perf_counter()
     if args.search:
         from tqdm import tqdm
@@ -342,6 +352,17 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         )
         args.out.write_text(json.dumps(rec.to_dict(), indent=1), encoding="utf-8")
         result["out"] = str(args.out)
+    if args.save:
+        if outcome.ok:
+            from server.objects import set_scripted_grasp
+            from server.sim.grasps import pose_to_keep
+
+            hand = scene.hand.name.removesuffix("_left")
+            kept = pose_to_keep(outcome.grasp.params)
+            set_scripted_grasp(scene.obj.name, hand, kept)
+            result["saved"] = f"pose kept with {scene.obj.name} for {hand}: {kept}"
+        else:
+            result["saved"] = "nothing kept: the grasp does not hold (force closure and the lift test are needed)"
     _print(result, args.json)
     return 0 if outcome.ok else 1
 

@@ -619,9 +619,27 @@ APPROACH_CLEARANCE = 0.005
 
 
 def tabled_pose(scene: Scene) -> dict[str, Any]:
-    """The :data:`GRASP_TABLE` pose for the scene's hand (or its right twin) and object (or category); ``{}`` if none."""
-    table = GRASP_TABLE.get(scene.hand.name.removesuffix("_left"), {})
+    """The pose to start from for the scene's hand (or its right twin) and object: the one kept with the object
+    (``ObjectDescription.scripted_grasps``, ``ufg sim grasp --search --save``), else the :data:`GRASP_TABLE` pose for
+    the object (or its category); ``{}`` if none."""
+    hand = scene.hand.name.removesuffix("_left")
+    kept = getattr(getattr(scene, "object_description", None), "scripted_grasps", None) or {}
+    if hand in kept:
+        return {k: bool(v) if k in BOOL_POSE_KEYS else v for k, v in kept[hand].items()}
+    table = GRASP_TABLE.get(hand, {})
     return dict(table.get(scene.obj.name) or table.get(scene.obj.category) or {})
+
+
+#: The :func:`power_grasp` pose keys a caller may set (``ufg sim grasp --pose``, a pose kept with an object); the
+#: others in ``ScriptedGrasp.params`` (``radius``) are derived.
+POSE_KEYS = ("axis_x", "gap", "azimuth_deg", "height", "thumb_abduction", "thumb_up", "standoff", "overhead")
+BOOL_POSE_KEYS = ("thumb_up", "overhead")
+
+
+def pose_to_keep(params: dict[str, Any]) -> dict[str, float]:
+    """The :data:`POSE_KEYS` of a grasp's ``ScriptedGrasp.params`` (the resolved azimuth and approach included; the
+    height only when one was given): what reproduces the grasp, to keep with the object."""
+    return {k: float(params[k]) for k in POSE_KEYS if k in params and not (k == "height" and params[k] < 0)}
 
 
 def actuator_fingers(scene: Scene) -> list[str]:

@@ -140,6 +140,11 @@ def test_a_searched_pose_is_kept_with_an_imported_object(ufg_env, tmp_path, caps
     assert np.allclose(R, approach.palm_R) and np.allclose(T, approach.palm_T)
     assert main(["sim", "grasp", "--hand", "hnu", "--object", "bottle_small", "--save"]) == 2
     assert "bundled object" in capsys.readouterr().err
+    # a kept pose edited by hand with a key the scripted grasp does not take: said so, not silently ignored
+    toml = ufg_env / "objects" / "my_bottle" / "object.toml"
+    toml.write_text(toml.read_text().replace("axis_x =", "axis_y ="))
+    assert main(argv) == 2
+    assert "[scripted_grasp.hnu]: unknown pose keys ['axis_y']" in capsys.readouterr().err
 
 
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):

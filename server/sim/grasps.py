@@ -625,6 +625,12 @@ def tabled_pose(scene: Scene) -> dict[str, Any]:
     hand = scene.hand.name.removesuffix("_left")
     kept = getattr(getattr(scene, "object_description", None), "scripted_grasps", None) or {}
     if hand in kept:
+        unknown = sorted(set(kept[hand]) - set(POSE_KEYS))
+        if unknown:
+            raise GraspScriptError(
+                f"{scene.obj.name}'s object.toml [scripted_grasp.{hand}]: unknown pose keys {unknown} (use "
+                f"{', '.join(POSE_KEYS)})"
+            )
         return {k: bool(v) if k in BOOL_POSE_KEYS else v for k, v in kept[hand].items()}
     table = GRASP_TABLE.get(hand, {})
     return dict(table.get(scene.obj.name) or table.get(scene.obj.category) or {})

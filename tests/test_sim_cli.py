@@ -138,6 +138,8 @@ def test_a_searched_pose_is_kept_with_an_imported_object(ufg_env, tmp_path, caps
                                      "overhead": bool(kept["overhead"])})  # fmt: skip
     R, T = approach_pose(scene)
     assert np.allclose(R, approach.palm_R) and np.allclose(T, approach.palm_T)
+    assert main(["objects", "show", "my_bottle"]) == 0
+    assert f"  grasp       hnu: axis_x={kept['axis_x']:g}, " in capsys.readouterr().out
     assert main(["sim", "grasp", "--hand", "hnu", "--object", "bottle_small", "--save"]) == 2
     assert "bundled object" in capsys.readouterr().err
     # a kept pose edited by hand with a key the scripted grasp does not take: said so, not silently ignored

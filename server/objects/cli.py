@@ -135,6 +135,8 @@ def _print_description(obj: ObjectDescription) -> None:
         c = ", ".join(f"{v:+.3f}" for v in region.center)
         h = ", ".join(f"{v:.3f}" for v in region.half_extents)
         print(f"  functional  {name}: box centre ({c}) half-size ({h}) m  {region.description}")
+    for hand, pose in obj.scripted_grasps.items():
+        print(f"  grasp       {hand}: {', '.join(f'{k}={v:g}' for k, v in pose.items())} (ufg sim grasp --save)")
     for note in d["notes"]:
         print(f"  note        {note}")
 

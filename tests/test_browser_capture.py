@@ -152,6 +152,8 @@ def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     assert rows == [("pending", live.id, "ana", True)] * 2, rows
     assert first_capture.startswith(f"captured grasp #{captured_ids[0]} (pending) · "), first_capture
     assert " · lift test PASSED" in first_capture or " · lift test FAILED" in first_capture, first_capture
+    if stored[0].lift_passed is False:  # a failure says why, as stored
+        assert first_capture.endswith(f": {stored[0].meta['lift_reason']}"), first_capture
     assert refused.startswith("capture failed: 40"), refused
 
     # MediaPipe ran in the page, detected the hand, and sent world landmarks

@@ -217,6 +217,7 @@ def test_viewer_stream_capture_accept(studio, tmp_path):
             page.get_by_text(re.compile(r"Captured grasp #\d+")).wait_for(timeout=60_000)
             captured = page.get_by_text(re.compile(r"Captured grasp #\d+")).inner_text()
             assert re.search(r"lift test (PASSED|FAILED)", captured), captured
+            assert "PASSED" in captured or re.search(r"FAILED \(.*\): object (moved|turned|fell)", captured), captured
             grasp_id = int(re.search(r"#(\d+)", captured).group(1))
             page.screenshot(path=artifact("viewer_3_captured.png"))
             # the capture's lift test, run again and played in the view; then the live session is drawn again

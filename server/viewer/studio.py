@@ -50,7 +50,9 @@ def _indicator_html(text: str, color: tuple[int, int, int]) -> str:
     )
 
 
-def _lift_text(grasp: dict[str, Any]) -> str:
+def _lift_text(grasp: dict[str, Any], why: bool = False) -> str:
+    """A grasp's lift verdict in a line (``lift test PASSED (slip 1.2 mm, rotation 0.8°)``); ``why``: a failed one
+    with its stored reason (``meta.lift_reason``: what went beyond its limit, from when)."""
     passed = grasp.get("lift_passed")
     if passed is None:
         return "lift test: not run"
@@ -62,7 +64,8 @@ def _lift_text(grasp: dict[str, Any]) -> str:
         detail.append(f"slip {1000 * float(tr):.1f} mm")
     if rot is not None:
         detail.append(f"rotation {float(rot):.1f}°")
-    return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "")
+    reason = (grasp.get("meta") or {}).get("lift_reason") if why and not passed else ""
+    return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "") + (f": {reason}" if reason else "")
 
 
 def _object_parts(scene: Any) -> dict[str, Any]:
@@ -581,7 +584,9 @@ class StudioClient:
             raise
         fc = indicator_text(bool(grasp.get("force_closure")), float(grasp.get("epsilon") or 0.0),
                             len(grasp.get("contact_bodies") or []))
-        self.capture_text.content = f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp)}"
+        self.capture_text.content = (
+            f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp, why=True)}"
+        )
         self.note_box.value = ""
         self.refresh_captures(select=grasp["id"])
         live = self.live  # read once: the session may have been closed during the lift test

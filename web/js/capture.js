@@ -19,13 +19,15 @@ function setStatus(id, text, ok) {
   if (dot) dot.className = "status-dot" + (ok === true ? " on" : ok === false ? " off" : "");
 }
 
-// The lift test's verdict as the viewer words it (server/viewer/studio.py _lift_text).
+// The lift test's verdict as the viewer words it (server/viewer/studio.py _lift_text, why=True: a failed one with
+// its stored reason, what went beyond its limit and from when).
 function liftText(g) {
   if (g.lift_passed === null || g.lift_passed === undefined) return "lift test: not run";
   const detail = [];
   if (g.lift_translation_m != null) detail.push(`slip ${(1000 * g.lift_translation_m).toFixed(1)} mm`);
   if (g.lift_rotation_deg != null) detail.push(`rotation ${Number(g.lift_rotation_deg).toFixed(1)}°`);
-  return `lift test ${g.lift_passed ? "PASSED" : "FAILED"}` + (detail.length ? ` (${detail.join(", ")})` : "");
+  const reason = !g.lift_passed && g.meta && g.meta.lift_reason ? `: ${g.meta.lift_reason}` : "";
+  return `lift test ${g.lift_passed ? "PASSED" : "FAILED"}` + (detail.length ? ` (${detail.join(", ")})` : "") + reason;
 }
 
 // Capture from this page (button or key C): the session's current grasp becomes a pending grasp with its lift test,

@@ -71,6 +71,10 @@ def test_lift_criteria_come_from_the_record_the_options_and_the_settings(ufg_env
     out.write_text(json.dumps(rec))
     assert main(["sim", "lift", str(out)]) == 2
     assert "lift_params must be an object" in capsys.readouterr().err
+    rec["lift_params"] = {"height_m": "high"}
+    out.write_text(json.dumps(rec))
+    assert main(["sim", "lift", str(out)]) == 2
+    assert "lift_params must be numbers by lift parameter" in capsys.readouterr().err
     monkeypatch.setenv("UFG_LIFT_HOLD_S", "0")
     _cached.cache_clear()  # read again by the command
     assert main(argv) == 2

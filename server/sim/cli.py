@@ -404,6 +404,9 @@ def cmd_lift(args: argparse.Namespace) -> int:
             _lift_params(args, LiftParams.from_dict(doc["lift_params"]) if doc.get("lift_params") else unjudged)
         except UserError as exc:
             raise SimCliError(f"{path}: {exc}") from None
+        except (TypeError, ValueError):
+            raise SimCliError(f"{path}: lift_params must be numbers by lift parameter, got {doc['lift_params']!r}") \
+                from None
     records = [{**doc, "id": None} for doc in docs]  # a file is not a database grasp
     judged = rejudge(records, override, workers=args.workers, unjudged=unjudged)
     for path, r in zip(args.grasp, judged, strict=True):

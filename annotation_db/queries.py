@@ -1024,10 +1024,11 @@ def store_lift_result(
     """Replace a grasp's lift-test result (a judged-again verdict, ``ufg sim relift --apply``), compare-and-set on
     its row ``version`` like a review, with an audit entry ``grasp.relift`` holding the stored and the new result.
 
-    ``lift``: ``passed``, ``translation_m`` (m), ``rotation_deg`` and ``params`` (the lift parameters it was judged
-    with), as ``server.sim.lift.LiftResult.to_dict()`` gives them; ``detail``: more for the audit entry (e.g. the
-    simulator version). The status stays: a reviewer's decision is theirs to revise. A grasp changed since it was
-    read (``expected_version``) raises :class:`ConflictError` and nothing is written."""
+    ``lift``: ``passed``, ``translation_m`` (m), ``rotation_deg``, ``params`` (the lift parameters it was judged
+    with) and ``reason`` (why it failed; kept in ``meta["lift_reason"]``, where a capture keeps its own), as
+    ``server.sim.lift.LiftResult.to_dict()`` gives them; ``detail``: more for the audit entry (e.g. the simulator
+    version). The status stays: a reviewer's decision is theirs to revise. A grasp changed since it was read
+    (``expected_version``) raises :class:`ConflictError` and nothing is written."""
     translation, rotation = float(lift["translation_m"]), float(lift["rotation_deg"])
     new = {
         "lift_passed": bool(lift["passed"]),
@@ -1037,10 +1038,13 @@ def store_lift_result(
         "lift_params": dict(lift.get("params") or {}),
     }
     old = session.execute(
-        sa.select(Grasp.lift_passed, Grasp.lift_translation_m, Grasp.lift_rotation_deg).where(Grasp.id == grasp_id)
+        sa.select(Grasp.lift_passed, Grasp.lift_translation_m, Grasp.lift_rotation_deg, Grasp.meta)
+        .where(Grasp.id == grasp_id)
     ).first()
+    if old is not None:  # the stored reason goes with the verdict (a missing grasp fails the compare-and-set below)
+        new["meta"] = {**dict(old[3] or {}), "lift_reason": str(lift.get("reason") or "")}
     _compare_and_set(session, grasp_id, expected_version, new, utcnow())
-    before = None if old is None else dict(zip(("passed", "translation_m", "rotation_deg"), old, strict=True))
+    before = None if old is None else dict(zip(("passed", "translation_m", "rotation_deg"), old[:3], strict=True))
     after = {"passed": new["lift_passed"], "translation_m": new["lift_translation_m"],
              "rotation_deg": new["lift_rotation_deg"]}  # fmt: skip
     audit(session, actor, "grasp.relift", "grasp", grasp_id,

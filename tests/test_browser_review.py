@@ -202,7 +202,8 @@ def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
             g = queries.get_grasp(s, gid)
             queries.review_grasp(s, gid, rev, "accept", g.version)
         g = queries.get_grasp(s, ids[1])  # judged again: it now fails (as relift --apply stores it)
-        failing = {"passed": False, "translation_m": 0.08, "rotation_deg": 3.0, "params": dict(g.lift_params)}
+        failing = {"passed": False, "translation_m": 0.08, "rotation_deg": 3.0, "params": dict(g.lift_params),
+                   "reason": "object moved 8.0 cm relative to the palm (limit 5.0 cm), beyond it from 1.40 s (held still)"}
         queries.store_lift_result(s, ids[1], g.version, failing)
         g = queries.get_grasp(s, ids[0])
         holding = {"passed": True, "translation_m": 0.01, "rotation_deg": 2.0, "params": dict(g.lift_params)}
@@ -228,6 +229,9 @@ def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
         page.get_by_role("button", name="Load accepted grasps whose lift test failed", exact=True).click()
         page.get_by_text(re.compile(r"Grasp 1 / 1")).wait_for(timeout=30_000)
         assert client.review_record["id"] == ids[1] and "lift test FAILED (slip 80.0 mm" in client.review_text.content
+        assert "°): object moved 8.0 cm relative to the palm (limit 5.0 cm), beyond it from 1.40 s (held still)" in (
+            client.review_text.content
+        )  # the reason stored with the new verdict
         gui_row(page, "Review note").locator("input").fill("slips out when lifted (relift)")
         page.get_by_role("button", name="Reject grasp", exact=True).click()
         page.get_by_text("All accepted grasps whose lift test failed reviewed.").wait_for(timeout=30_000)

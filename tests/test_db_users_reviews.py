@@ -118,7 +118,10 @@ def test_a_relift_verdict_is_stored_compare_and_set_and_counted(db_engine):
         q.review_grasp(s, gid, lib.reviewer, "accept", version)
         other = next(synthetic_records(np.random.default_rng(2), lib, 1, status="accepted"))
         q.add_grasp(s, {**other, "lift_passed": True, "annotator": "ann2"})
-    failing = {"passed": False, "translation_m": 0.07, "rotation_deg": 2.0, "params": {"height_m": 0.1}}
+    failing = {"passed": False, "translation_m": 0.07, "rotation_deg": 2.0, "params": {"height_m": 0.1},
+               "reason": "object moved 7.0 cm relative to the palm (limit 5.0 cm)"}  # fmt: skip
+    with session_scope(db_engine, readonly=True) as s:
+        meta_before = dict(q.get_grasp(s, gid).meta)
     with session_scope(db_engine) as s:
         with pytest.raises(ConflictError, match="changed since"):
             q.store_lift_result(s, gid, version, failing)  # the review moved it on
@@ -126,6 +129,8 @@ def test_a_relift_verdict_is_stored_compare_and_set_and_counted(db_engine):
     with session_scope(db_engine, readonly=True) as s:
         g = q.get_grasp(s, gid)
         assert (g.lift_passed, g.lift_translation_m, g.version, g.status) == (False, 0.07, version + 2, "accepted")
+        # the reason goes with the verdict, the rest of meta stays
+        assert g.meta == {**meta_before, "lift_reason": failing["reason"]}
         entry = q.list_audit(s, action="grasp.relift")[0]
         assert entry.target_id == str(gid) and entry.detail["after"]["passed"] is False
         assert entry.detail["mujoco"] == "x" and entry.detail["params"] == {"height_m": 0.1}

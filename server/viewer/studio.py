@@ -692,7 +692,7 @@ class StudioClient:
             f"Grasp **{self.review_index + 1} / {len(self.review_items)}**"
             + (f" (of {self.review_total} {self._review_label})" if self.review_total > len(self.review_items) else "")
             + f" · #{rec['id']} · {rec['hand']} on "
-            f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec)}"
+            f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec, why=True)}"
             + (f" · {on_parts}" if on_parts else "")
         )
         self.frame_camera()

@@ -1202,7 +1202,8 @@ def list_grasps(
 def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[str, Any]:
     """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
     ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
-    "by_annotator": {name: {status: n}}, "accepted_lift_failed": n}``. Every status is a key of ``by_status`` and of
+    "by_annotator": {name: {status: n}}, "accepted_lift_failed": n, "lift_by_hand": {hand: {"passed": n, "failed": n,
+    "not_run": n}}}``. Every status is a key of ``by_status`` and of
     each annotator's counts (zeros included); hands and categories without grasps are left out; grasps without an
     annotator (imported from another dataset) count everywhere but in ``by_annotator``. ``accepted_lift_failed``:
     accepted grasps whose stored lift test failed (e.g. judged again by ``ufg sim relift --apply``), to look at
@@ -1219,9 +1220,12 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     by_category: dict[str, int] = {}
     by_annotator: dict[str, dict[str, int]] = {}
     accepted_lift_failed = 0
+    lift_by_hand: dict[str, dict[str, int]] = {}
     for status, hand, category, annotator, lift_passed, n in session.execute(query):
         n = int(n)
         by_status[status] += n
+        verdict = "not_run" if lift_passed is None else "passed" if lift_passed else "failed"
+        lift_by_hand.setdefault(hand, {"passed": 0, "failed": 0, "not_run": 0})[verdict] += n
         if status == "accepted" and lift_passed is False:
             accepted_lift_failed += n
         by_hand[hand] = by_hand.get(hand, 0) + n
@@ -1235,6 +1239,7 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         "by_category": dict(sorted(by_category.items())),
         "by_annotator": dict(sorted(by_annotator.items())),
         "accepted_lift_failed": accepted_lift_failed,
+        "lift_by_hand": dict(sorted(lift_by_hand.items())),
     }
 
 

@@ -178,11 +178,16 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
 
             judged_again(True)
             assert page.locator("#lift-failed").is_hidden()
+            # per hand, the share of its lift-tested grasps that held; "—" for a hand with none
+            held = page.locator("#by-hand tr[data-key='inspire'] td.share")
+            assert held.inner_text() == "100 % held"
+            assert page.locator("#by-hand tr[data-key='shadow'] td.share").inner_text() == "—"
             assert page.locator("#lift-criteria").inner_text() == (
                 "Lift test: the palm rises 10 cm in 1 s and holds 1 s; a grasp passes when the object moved less "
                 "than 5 cm and turned less than 15° relative to the palm."
             )
             judged_again(False)
+            assert held.inner_text() == "0 % held"
             assert page.locator("#lift-failed").inner_text() == (
                 '1 accepted grasp failed the lift test when judged again: in the viewer, Review queue "accepted, '
                 'lift failed"'

@@ -95,6 +95,10 @@ def test_grasp_counts_agree_with_the_filtered_lists(db_engine):
         for status in ("pending", "accepted", "rejected", "imported"):
             assert counts["by_status"][status] == q.list_grasps(s, status=status, limit=1).total
         assert counts["by_hand"] == {lib.hand: 10}
+        # the hand's lift verdicts, as the filtered lists count them
+        want = {name: q.list_grasps(s, lift_passed=v, limit=1).total for name, v in (("passed", True), ("failed", False))}
+        want["not_run"] = 10 - want["passed"] - want["failed"]
+        assert counts["lift_by_hand"] == {lib.hand: want} and want["passed"] > 0 and want["not_run"] > 0
         assert set(counts["by_category"]) == {"mug", "bottle"}
         for cat, n in counts["by_category"].items():
             assert n == q.list_grasps(s, category=cat, limit=1).total

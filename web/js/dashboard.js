@@ -49,6 +49,7 @@ async function loadCounts() {
   const named = (known, counts) => [...new Set([...known, ...Object.keys(counts)])].sort().map(k => [k, counts[k] || 0]);
   fillCounts("by-status", STATUSES.map(s => [s, stats.by_status[s] || 0]));
   fillCounts("by-hand", named(dash.hands, stats.by_hand));
+  fillLiftShares(stats.lift_by_hand || {});
   fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
   fillAnnotators(stats.by_annotator);
   // accepted grasps a re-run lift test (ufg sim relift --apply) found failing: the viewer's review queue for them
@@ -56,6 +57,19 @@ async function loadCounts() {
   line.hidden = !failed;
   line.textContent = failed ? `${failed} accepted grasp${failed === 1 ? "" : "s"} failed the lift test when judged ` +
     "again: in the viewer, Review queue \"accepted, lift failed\"" : "";
+}
+
+// Per hand, the share of its lift-tested grasps that held: a hand whose captures keep failing needs a look (its
+// calibration, or the annotators' grip).
+function fillLiftShares(liftByHand) {
+  ufg.el("by-hand").querySelectorAll("tr[data-key]").forEach(row => {
+    const c = liftByHand[row.dataset.key], tested = c ? c.passed + c.failed : 0;
+    const cell = document.createElement("td");
+    cell.className = "share";
+    cell.title = "grasps whose lift test passed, of those tested";
+    cell.textContent = tested ? `${Math.round(100 * c.passed / tested)} % held` : "—";
+    row.appendChild(cell);
+  });
 }
 
 function fillAnnotators(byAnnotator) {

@@ -80,8 +80,11 @@ class LiftParams:
         for name in ("lift_duration_s", "hold_duration_s", "max_translation_m", "max_rotation_deg"):
             if not getattr(self, name) > 0:
                 raise LiftParamsError(f"lift parameter {name} must be > 0, got {getattr(self, name)}")
-        if not np.isfinite(self.height_m):
-            raise LiftParamsError("lift height must be finite")
+        if not np.isfinite(self.height_m) or abs(self.height_m) > 1.0:
+            raise LiftParamsError(f"lift height must be a finite number of metres within +-1, got {self.height_m}")
+        for name in ("lift_duration_s", "hold_duration_s"):  # 10 s = 5000 steps a phase: a typo, not a test
+            if getattr(self, name) > 10.0:
+                raise LiftParamsError(f"lift parameter {name} must be <= 10 s, got {getattr(self, name)}")
         if self.timestep is not None and not (0 < self.timestep <= 0.01):
             raise LiftParamsError(f"lift timestep must be in (0, 0.01] s, got {self.timestep}")
         if self.control_every < 1:

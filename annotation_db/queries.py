@@ -1203,7 +1203,7 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
     ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
     "by_annotator": {name: {status: n}}, "accepted_lift_failed": n, "lift_by_hand": {hand: {"passed": n, "failed": n,
-    "not_run": n}}}``. Every status is a key of ``by_status`` and of
+    "not_run": n}}, "lift_by_annotator": {name: {...}}}``. Every status is a key of ``by_status`` and of
     each annotator's counts (zeros included); hands and categories without grasps are left out; grasps without an
     annotator (imported from another dataset) count everywhere but in ``by_annotator``. ``accepted_lift_failed``:
     accepted grasps whose stored lift test failed (e.g. judged again by ``ufg sim relift --apply``), to look at
@@ -1221,17 +1221,23 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     by_annotator: dict[str, dict[str, int]] = {}
     accepted_lift_failed = 0
     lift_by_hand: dict[str, dict[str, int]] = {}
+    lift_by_annotator: dict[str, dict[str, int]] = {}
+
+    def count_lift(table: dict[str, dict[str, int]], key: str, lift_passed: bool | None, n: int) -> None:
+        verdict = "not_run" if lift_passed is None else "passed" if lift_passed else "failed"
+        table.setdefault(key, {"passed": 0, "failed": 0, "not_run": 0})[verdict] += n
+
     for status, hand, category, annotator, lift_passed, n in session.execute(query):
         n = int(n)
         by_status[status] += n
-        verdict = "not_run" if lift_passed is None else "passed" if lift_passed else "failed"
-        lift_by_hand.setdefault(hand, {"passed": 0, "failed": 0, "not_run": 0})[verdict] += n
+        count_lift(lift_by_hand, hand, lift_passed, n)
         if status == "accepted" and lift_passed is False:
             accepted_lift_failed += n
         by_hand[hand] = by_hand.get(hand, 0) + n
         by_category[category] = by_category.get(category, 0) + n
         if annotator is not None:
             by_annotator.setdefault(annotator, dict.fromkeys(GRASP_STATUSES, 0))[status] += n
+            count_lift(lift_by_annotator, annotator, lift_passed, n)
     return {
         "total": sum(by_status.values()),
         "by_status": by_status,
@@ -1240,6 +1246,7 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         "by_annotator": dict(sorted(by_annotator.items())),
         "accepted_lift_failed": accepted_lift_failed,
         "lift_by_hand": dict(sorted(lift_by_hand.items())),
+        "lift_by_annotator": dict(sorted(lift_by_annotator.items())),
     }
 
 

@@ -48,7 +48,8 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert _count(page, "by-category", "mug") == 1
             assert _count(page, "by-hand", "shadow") == 0  # a hand without grasps is listed with its zero
             ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
-            assert ann_row == ["ann", "1", "0", "0", "—"], ann_row
+            held_share = "100 %" if grasp["lift_passed"] else "0 %"  # the capture's own lift test
+            assert ann_row == ["ann", "1", "0", "0", "—", held_share], ann_row
             # the viewer on this page's own host name, at the port health reports (so a docker or LAN host works)
             viewer_port = studio.state.viewer.port
             assert page.locator("#viewer-link").get_attribute("href") == f"http://127.0.0.1:{viewer_port}"
@@ -160,7 +161,7 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             page.reload()
             page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
             ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
-            assert ann_row == ["ann", "0", "1", "0", "100 %"], ann_row
+            assert ann_row == ["ann", "0", "1", "0", "100 %", held_share], ann_row
             assert _count(page, "by-status", "accepted") == 1
             # its lift verdict judged again (as ufg sim relift --apply stores it): passing, the dashboard is quiet;
             # failing, it says so, and an export of the accepted grasps whose lift test passed has nothing to export
@@ -188,6 +189,7 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             )
             judged_again(False)
             assert held.inner_text() == "0 % held"
+            assert page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()[-1] == "0 %"
             assert page.locator("#lift-failed").inner_text() == (
                 '1 accepted grasp failed the lift test when judged again: in the viewer, Review queue "accepted, '
                 'lift failed"'

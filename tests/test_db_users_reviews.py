@@ -99,6 +99,11 @@ def test_grasp_counts_agree_with_the_filtered_lists(db_engine):
         want = {name: q.list_grasps(s, lift_passed=v, limit=1).total for name, v in (("passed", True), ("failed", False))}
         want["not_run"] = 10 - want["passed"] - want["failed"]
         assert counts["lift_by_hand"] == {lib.hand: want} and want["passed"] > 0 and want["not_run"] > 0
+        for name, by in counts["lift_by_annotator"].items():  # and each annotator's
+            uid = q.get_user(s, name).id
+            mine = {v: q.list_grasps(s, annotator_id=uid, lift_passed=v, limit=1).total for v in (True, False)}
+            assert (by["passed"], by["failed"]) == (mine[True], mine[False]), name
+            assert sum(by.values()) == sum(counts["by_annotator"][name].values())
         assert set(counts["by_category"]) == {"mug", "bottle"}
         for cat, n in counts["by_category"].items():
             assert n == q.list_grasps(s, category=cat, limit=1).total

@@ -51,7 +51,7 @@ async function loadCounts() {
   fillCounts("by-hand", named(dash.hands, stats.by_hand));
   fillLiftShares(stats.lift_by_hand || {});
   fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
-  fillAnnotators(stats.by_annotator);
+  fillAnnotators(stats.by_annotator, stats.lift_by_annotator || {});
   // accepted grasps a re-run lift test (ufg sim relift --apply) found failing: the viewer's review queue for them
   const failed = stats.accepted_lift_failed || 0, line = ufg.el("lift-failed");
   line.hidden = !failed;
@@ -59,27 +59,33 @@ async function loadCounts() {
     "again: in the viewer, Review queue \"accepted, lift failed\"" : "";
 }
 
-// Per hand, the share of its lift-tested grasps that held: a hand whose captures keep failing needs a look (its
-// calibration, or the annotators' grip).
+// The share of lift-tested grasps that held ({passed, failed, not_run} from GET /api/grasps/stats), "—" if none was
+// tested: a hand (its calibration) or an annotator (their grip) whose captures keep failing stands out.
+function heldShare(c) {
+  const tested = c ? c.passed + c.failed : 0;
+  return tested ? `${Math.round(100 * c.passed / tested)} %` : "—";
+}
+
 function fillLiftShares(liftByHand) {
   ufg.el("by-hand").querySelectorAll("tr[data-key]").forEach(row => {
-    const c = liftByHand[row.dataset.key], tested = c ? c.passed + c.failed : 0;
     const cell = document.createElement("td");
     cell.className = "share";
     cell.title = "grasps whose lift test passed, of those tested";
-    cell.textContent = tested ? `${Math.round(100 * c.passed / tested)} % held` : "—";
+    const share = heldShare(liftByHand[row.dataset.key]);
+    cell.textContent = share === "—" ? share : `${share} held`;
     row.appendChild(cell);
   });
 }
 
-function fillAnnotators(byAnnotator) {
+function fillAnnotators(byAnnotator, liftByAnnotator) {
   const body = ufg.el("by-annotator").querySelector("tbody");
   body.innerHTML = Object.entries(byAnnotator).map(([name, n]) => {
     const reviewed = n.accepted + n.rejected;
     const share = reviewed ? `${Math.round(100 * n.accepted / reviewed)} %` : "—";
     return `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n.pending}</td>
-      <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td></tr>`;
-  }).join("") || `<tr><td colspan="5" class="muted">no grasp captured yet</td></tr>`;
+      <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td>
+      <td class="num">${heldShare(liftByAnnotator[name])}</td></tr>`;
+  }).join("") || `<tr><td colspan="6" class="muted">no grasp captured yet</td></tr>`;
 }
 
 function activity(s) {

@@ -153,6 +153,34 @@ def test_a_searched_pose_is_kept_with_an_imported_object(ufg_env, tmp_path, caps
     assert "[scripted_grasp.hnu]: unknown pose keys ['axis_y']" in capsys.readouterr().err
 
 
+def test_replay_lift_tests_the_frames_in_force_closure(ufg_env, tmp_path, capsys):
+    """``ufg sim replay --lift``: every frame in force closure is lift-tested as a capture there would be; the summary
+    says how many held and which, each such frame's ``--out`` line carries its lift result; the criteria options
+    apply. A hand closing on the mug (the real recording's first palm pose and size) holds it for some frames only."""
+    from browser_fixtures import closing_keypoints
+
+    recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
+    closing = closing_keypoints(recorded[0], 40)
+    path = tmp_path / "closing.npy"
+    np.save(path, np.concatenate([closing, np.repeat(closing[-1:], 20, axis=0)]))
+    out = tmp_path / "frames.jsonl"
+    argv = ["sim", "replay", str(path), "--hand", "inspire", "--object", "mug_small", "--no-progress", "--lift"]
+    assert main([*argv, "--json", "--out", str(out)]) == 0
+    lift = json.loads(capsys.readouterr().out)["lift"]
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    closed = [x["frame"] for x in lines if x["ok"] and x["force_closure"]]
+    assert lift["tested"] == len(closed) > lift["held"] > 0, lift
+    assert [x["frame"] for x in lines if "lift" in x] == closed
+    assert [x["frame"] for x in lines if x.get("lift", {}).get("passed")] == lift["frames_held"]
+    assert lift["params"]["max_rotation_deg"] == 15.0
+    assert main([*argv]) == 0  # the text summary names the frames
+    text = capsys.readouterr().out
+    assert f"lift test: {lift['held']} of the {lift['tested']} frames in force closure hold (frames " in text
+    assert main([*argv, "--json", "--max-rotation", "0.001"]) == 0  # no frame holds that still
+    assert json.loads(capsys.readouterr().out)["lift"]["held"] == 0
+    assert main([*argv, "--workers", "0"]) == 2
+
+
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):
     # palm 30 cm from the bottle: nothing to hold
     code = main(

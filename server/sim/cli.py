@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from server.core.config import get_settings
 from server.errors import UserError
 
 
@@ -56,6 +57,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--no-contacts", action="store_true", help="leave the per-contact lists out of --out")
     r.add_argument("--json", action="store_true", help="print the summary as JSON")
     r.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    r.add_argument("--lift", action="store_true",
+                   help="lift-test every frame in force closure (as a capture there would be judged): which moments "
+                        "of the recording make grasps that hold")  # fmt: skip
+    r.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
+                   help="lift tests run in parallel with --lift (default: the CPU count, at most 8)")
+    _add_lift_options(r, "with --lift; default: the studio's UFG_LIFT_* settings, as a capture is judged")
     r.set_defaults(func=cmd_replay)
 
     g = sub.add_parser("grasp", help="run a scripted power grasp, judge force closure and the lift test")
@@ -203,6 +210,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SimCliError("--scale must be > 0")
     if args.limit is not None and args.limit < 1:
         raise SimCliError(f"--limit must be >= 1 (got {args.limit}); leave it out to replay every frame")
+    if args.workers < 1:
+        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
     rec = read_keypoints(args.keypoints, handedness=args.handedness)
     frames = rec.keypoints if args.limit is None else rec.keypoints[: args.limit]
     scene = build_scene(args.hand, args.obj, table=args.table)
@@ -235,19 +244,35 @@ def cmd_replay(args: argparse.Namespace) -> int:
             else:
                 res = pipe.process(kp, index=i)
             results.append(res)
-            if out is not None:
+            if out is not None and not args.lift:  # with --lift, written once the lift verdicts are in
                 out.write(json.dumps(res.to_dict(with_contacts=not args.no_contacts)) + "\n")
             if bar is not None:
                 closed += bool(res.ok and res.force_closure)
                 bar.set_postfix_str(f"{closed} in force closure", refresh=False)
                 bar.update(1)
+        if bar is not None:
+            bar.close()
+            bar = None
+        replay_s = time.perf_counter() - t0  # the per-frame pipeline's time; lift tests come on top
+        lifted = _lift_frames(scene, results, args) if args.lift else {}
+        if out is not None and args.lift:
+            for res in results:
+                line = res.to_dict(with_contacts=not args.no_contacts)
+                if res.index in lifted:
+                    line["lift"] = lifted[res.index].to_dict()
+                out.write(json.dumps(line) + "\n")
     finally:
         if bar is not None:
             bar.close()
         if out is not None:
             out.close()
-    summary = summarize(results, time.perf_counter() - t0)
+    summary = summarize(results, replay_s)
     d = {"hand": scene.hand.name, "object": scene.obj.name, **summary.to_dict()}
+    if args.lift:
+        held = sorted(i for i, r in lifted.items() if r.passed)
+        d["lift"] = {"tested": len(lifted), "held": len(held), "frames_held": held,
+                     "params": _lift_params(args, get_settings().lift_params()).to_dict(),
+                     "time_s": round(time.perf_counter() - t0 - replay_s, 3)}  # fmt: skip
     if args.json:
         print(json.dumps(d))
     else:
@@ -258,9 +283,52 @@ def cmd_replay(args: argparse.Namespace) -> int:
             + f"max epsilon {d['max_epsilon']:.4f}, max penetration {d['max_penetration'] * 1000:.1f} mm; "
             f"{d['wall_time_s']:.2f} s ({d['frame_ms_p50']:.2f} ms/frame p50, {d['frame_ms_p99']:.2f} ms p99)"
         )
+        if args.lift:
+            spans = _spans(d["lift"]["frames_held"])
+            print(f"lift test: {d['lift']['held']} of the {d['lift']['tested']} frames in force closure hold"
+                  + (f" (frames {spans})" if spans else "") + f"; {d['lift']['time_s']:.2f} s")  # fmt: skip
         if args.out:
             print(f"per-frame results: {args.out}")
     return 0
+
+
+def _lift_frames(scene: Any, results: list[Any], args: argparse.Namespace) -> dict[int, Any]:
+    """``--lift``: the lift test (the settings' criteria and the lift options) of every frame in force closure, from
+    its state (annotation mode, as a capture there), on ``--workers`` threads with a progress bar; by frame index."""
+    from server.sim.lift import lift_tests
+
+    params = _lift_params(args, get_settings().lift_params())
+    frames = [r for r in results if r.ok and r.force_closure and r.state is not None]
+    out: dict[int, Any] = {}
+    bar = None
+    if not args.no_progress and frames:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(frames), unit="lift", file=sys.stderr, desc="lift tests", mininterval=0.5)
+    try:
+        step = max(16, 4 * args.workers)
+        for start in range(0, len(frames), step):
+            chunk = frames[start : start + step]
+            for r, lift in zip(chunk, lift_tests(scene, [r.state for r in chunk], params, workers=args.workers),
+                               strict=True):  # fmt: skip
+                out[r.index] = lift
+            if bar is not None:
+                bar.update(len(chunk))
+    finally:
+        if bar is not None:
+            bar.close()
+    return out
+
+
+def _spans(indices: list[int]) -> str:
+    """``[3, 4, 5, 9]`` -> ``"3-5, 9"``."""
+    spans: list[list[int]] = []
+    for i in indices:
+        if spans and i == spans[-1][1] + 1:
+            spans[-1][1] = i
+        else:
+            spans.append([i, i])
+    return ", ".join(f"{a}-{b}" if b > a else f"{a}" for a, b in spans)
 
 
 def _first_valid(pipe: Any, frames: np.ndarray, handedness: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -277,7 +345,6 @@ def _first_valid(pipe: Any, frames: np.ndarray, handedness: str) -> tuple[np.nda
 
 
 def cmd_grasp(args: argparse.Namespace) -> int:
-    from server.core.config import get_settings
     from server.sim.capture import record_from_state
     from server.sim.grasps import (
         GraspOutcome,
@@ -390,7 +457,6 @@ def _grasp_file(path: Path) -> dict[str, Any]:
 def cmd_lift(args: argparse.Namespace) -> int:
     """Each file's grasp put back into its scene and lift-tested with its own parameters (the settings' when it has
     none), the options replacing some; several files on ``--workers`` threads (:func:`server.sim.relift.rejudge`)."""
-    from server.core.config import get_settings
     from server.sim.lift import LiftParams
     from server.sim.relift import rejudge
 
@@ -480,7 +546,6 @@ def _windows(engine: Any, ids: list[int]):
 def cmd_relift(args: argparse.Namespace) -> int:
     from collections import Counter
 
-    from server.core.config import get_settings
     from server.sim.relift import rejudge
 
     if args.workers < 1:

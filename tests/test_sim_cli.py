@@ -179,6 +179,10 @@ def test_replay_lift_tests_the_frames_in_force_closure(ufg_env, tmp_path, capsys
     assert main([*argv, "--json", "--max-rotation", "0.001"]) == 0  # no frame holds that still
     assert json.loads(capsys.readouterr().out)["lift"]["held"] == 0
     assert main([*argv, "--workers", "0"]) == 2
+    assert main([*argv, "--hold-duration", "0", "--out", str(tmp_path / "none.jsonl")]) == 2  # before any work
+    assert "hold_duration_s must be > 0" in capsys.readouterr().err and not (tmp_path / "none.jsonl").exists()
+    assert main([*argv[:-1], "--max-rotation", "10"]) == 2  # without --lift
+    assert "the lift options (max_rotation_deg) need --lift" in capsys.readouterr().err
 
 
 def test_grasp_with_a_pose_that_misses_exits_1(ufg_env, capsys):

@@ -212,6 +212,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SimCliError(f"--limit must be >= 1 (got {args.limit}); leave it out to replay every frame")
     if args.workers < 1:
         raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    if not args.lift and _lift_override(args):
+        raise SimCliError(f"the lift options ({', '.join(_lift_override(args))}) need --lift")
+    lift_params = _lift_params(args, get_settings().lift_params()) if args.lift else None  # refused before any work
     rec = read_keypoints(args.keypoints, handedness=args.handedness)
     frames = rec.keypoints if args.limit is None else rec.keypoints[: args.limit]
     scene = build_scene(args.hand, args.obj, table=args.table)
@@ -254,7 +257,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
             bar.close()
             bar = None
         replay_s = time.perf_counter() - t0  # the per-frame pipeline's time; lift tests come on top
-        lifted = _lift_frames(scene, results, args) if args.lift else {}
+        lifted = _lift_frames(scene, results, lift_params, args) if lift_params is not None else {}
         if out is not None and args.lift:
             for res in results:
                 line = res.to_dict(with_contacts=not args.no_contacts)
@@ -268,10 +271,9 @@ def cmd_replay(args: argparse.Namespace) -> int:
             out.close()
     summary = summarize(results, replay_s)
     d = {"hand": scene.hand.name, "object": scene.obj.name, **summary.to_dict()}
-    if args.lift:
+    if lift_params is not None:
         held = sorted(i for i, r in lifted.items() if r.passed)
-        d["lift"] = {"tested": len(lifted), "held": len(held), "frames_held": held,
-                     "params": _lift_params(args, get_settings().lift_params()).to_dict(),
+        d["lift"] = {"tested": len(lifted), "held": len(held), "frames_held": held, "params": lift_params.to_dict(),
                      "time_s": round(time.perf_counter() - t0 - replay_s, 3)}  # fmt: skip
     if args.json:
         print(json.dumps(d))
@@ -292,12 +294,12 @@ def cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
-def _lift_frames(scene: Any, results: list[Any], args: argparse.Namespace) -> dict[int, Any]:
-    """``--lift``: the lift test (the settings' criteria and the lift options) of every frame in force closure, from
-    its state (annotation mode, as a capture there), on ``--workers`` threads with a progress bar; by frame index."""
+def _lift_frames(scene: Any, results: list[Any], params: Any, args: argparse.Namespace) -> dict[int, Any]:
+    """``--lift``: the lift test (``params``: the settings' criteria with the lift options) of every frame in force
+    closure, from its state (annotation mode, as a capture there), on ``--workers`` threads with a progress bar; by
+    frame index."""
     from server.sim.lift import lift_tests
 
-    params = _lift_params(args, get_settings().lift_params())
     frames = [r for r in results if r.ok and r.force_closure and r.state is not None]
     out: dict[int, Any] = {}
     bar = None

@@ -60,8 +60,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     r.add_argument("--lift", action="store_true",
                    help="lift-test every frame in force closure (as a capture there would be judged): which moments "
                         "of the recording make grasps that hold")  # fmt: skip
-    r.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
-                   help="lift tests run in parallel with --lift (default: the CPU count, at most 8)")
+    _add_workers(r, "with --lift")
     _add_lift_options(r, "with --lift; default: the studio's UFG_LIFT_* settings, as a capture is judged")
     r.set_defaults(func=cmd_replay)
 
@@ -90,8 +89,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lt = sub.add_parser("lift", help="lift test of stored grasp records (JSON files)")
     lt.add_argument("grasp", type=Path, nargs="+",
                     help="grasp JSON files (ufg sim grasp --out, or GraspRecord dicts); several are judged in parallel")
-    lt.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
-                    help="lift tests run in parallel for several files (default: the CPU count, at most 8)")
+    _add_workers(lt, "for several files")
     lt.add_argument("--json", action="store_true", help="print the result as JSON (one line per file for several)")
     _add_lift_options(lt, "default: the parameters the grasp was judged with (its lift_params), else the studio's "
                           "UFG_LIFT_* settings")  # fmt: skip
@@ -107,8 +105,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl.add_argument("--status", help="only these statuses, comma-separated (default: all)")
     rl.add_argument("--id", type=int, action="append", default=[], dest="ids", help="only this grasp (repeat)")
     rl.add_argument("--limit", type=int, help="at most this many grasps (the oldest first)")
-    rl.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
-                    help="lift tests run in parallel (default: the CPU count, at most 8)")
+    _add_workers(rl, "")
     rl.add_argument("--out", type=Path, help="write one JSON line per grasp here")
     rl.add_argument("--apply", action="store_true",
                     help="store the new lift result of every grasp whose verdict changed or that had none (audit "
@@ -133,6 +130,18 @@ _LIFT_OPTIONS = (
     ("--max-rotation", "max_rotation_deg", "pass limit: the object's rotation relative to the palm, deg (15)"),
     ("--timestep", "timestep", "simulation timestep, s (the scene's, 0.002)"),
 )
+
+
+def _add_workers(p: argparse.ArgumentParser, when: str) -> None:
+    """``--workers N``: lift tests run in parallel (checked by :func:`_workers`)."""
+    p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
+                   help=f"lift tests run in parallel{' ' + when if when else ''} (default: the CPU count, at most 8)")
+
+
+def _workers(args: argparse.Namespace) -> None:
+    """A ``--workers`` below 1 is a clear error (exit 2)."""
+    if args.workers < 1:
+        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
 
 
 def _add_lift_options(p: argparse.ArgumentParser, defaults: str) -> None:
@@ -210,8 +219,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise SimCliError("--scale must be > 0")
     if args.limit is not None and args.limit < 1:
         raise SimCliError(f"--limit must be >= 1 (got {args.limit}); leave it out to replay every frame")
-    if args.workers < 1:
-        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    _workers(args)
     if not args.lift and _lift_override(args):
         raise SimCliError(f"the lift options ({', '.join(_lift_override(args))}) need --lift")
     lift_params = _lift_params(args, get_settings().lift_params()) if args.lift else None  # refused before any work
@@ -462,14 +470,13 @@ def cmd_lift(args: argparse.Namespace) -> int:
     from server.sim.lift import LiftParams
     from server.sim.relift import rejudge
 
-    if args.workers < 1:
-        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    _workers(args)
     docs = [_grasp_file(path) for path in args.grasp]  # every file checked before any work
     override = _lift_override(args)
     unjudged = get_settings().lift_params()
     for path, doc in zip(args.grasp, docs, strict=True):
         try:
-            _lift_params(args, LiftParams.from_dict(doc["lift_params"]) if doc.get("lift_params") else unjudged)
+            _lift_params(args, LiftParams.of_record(doc, unjudged))
         except UserError as exc:
             raise SimCliError(f"{path}: {exc}") from None
         except (TypeError, ValueError):
@@ -550,8 +557,7 @@ def cmd_relift(args: argparse.Namespace) -> int:
 
     from server.sim.relift import rejudge
 
-    if args.workers < 1:
-        raise SimCliError(f"--workers must be >= 1, got {args.workers}")
+    _workers(args)
     if args.out and not args.out.parent.is_dir():
         raise SimCliError(f"--out {args.out}: no folder {args.out.parent}")
     override = _lift_override(args)

@@ -39,6 +39,7 @@ import time
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -99,6 +100,13 @@ class LiftParams:
     def from_dict(cls, d: dict) -> LiftParams:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         return cls(**known)
+
+    @classmethod
+    def of_record(cls, record: Any, default: LiftParams | None = None) -> LiftParams | None:
+        """The parameters a grasp record (a ``GraspRecord`` dict) was judged with, its ``lift_params``; ``default``
+        when it has none (an empty or missing table)."""
+        own = record.get("lift_params")
+        return cls.from_dict(dict(own)) if isinstance(own, dict) and own else default
 
 
 @dataclass(frozen=True)

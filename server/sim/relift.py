@@ -85,17 +85,15 @@ class Rejudged:
 
 
 def _params(record: Mapping[str, Any], override: Mapping[str, Any], unjudged: LiftParams) -> LiftParams:
-    own = record.get("lift_params")
-    return replace(LiftParams.from_dict(dict(own)) if own else unjudged, **override)
+    return replace(LiftParams.of_record(record, unjudged), **override)
 
 
 def _stored_params(record: Mapping[str, Any]) -> LiftParams | None:
     """The parameters a record's stored verdict was judged with (None: no verdict, or none recorded)."""
-    own = record.get("lift_params")
-    if record.get("lift_passed") is None or not isinstance(own, Mapping) or not own:
+    if record.get("lift_passed") is None:
         return None
     try:
-        return LiftParams.from_dict(dict(own))
+        return LiftParams.of_record(record)
     except TypeError:
         return None
 

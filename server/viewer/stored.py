@@ -107,8 +107,7 @@ def stored_grasp_lift(scene: Any, record: dict[str, Any], frame_s: float = 0.04)
     from server.sim.capture import CaptureError, restore_record
     from server.sim.lift import LiftParams, lift_test
 
-    own = record.get("lift_params")
-    params = LiftParams.from_dict(dict(own)) if isinstance(own, dict) and own else LiftParams()
+    params = LiftParams.of_record(record, LiftParams())
     try:
         _, state = restore_record(scene, GraspRecord.from_dict(record, strict=False))
     except (CaptureError, GraspRecordError) as exc:

@@ -7,6 +7,9 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
 * ``lift <hand> 1 worker``: lift tests per second, ``lift_tests(..., workers=1)`` (the baseline);
 * ``lift <hand> 2 workers``: ``lift_tests(..., workers=2)``, a thread pool with one ``MjData`` per worker
   (``mj_step`` releases the GIL; 2 cores), side by side with the single-thread rate;
+* ``lift <hand> ceiling, 2 workers``: the rate two workers would reach if a lift test cost nothing but its MuJoCo
+  steps (``mjData.timer``'s step time over a whole lift test, times its 1000 steps) and scaled perfectly: the most
+  this physics allows on this machine, beside the measured 2-worker rate (ratio = the headroom left);
 * ``lift <hand> mixed batch, early stop``: a batch of half holding, half dropped grasps (the same grasp with the
   hand opened) with the default early stop once the object has provably fallen, against the same batch run to full
   length (``stop_when_fallen=False``) as the baseline; 2 workers each;
@@ -19,8 +22,14 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
   alone ~40 % of a step) + constraint assembly and solve. Cheaper contact models, measured on MuJoCo 4.2 over the
   28 tabled grasps (all passing) with 2 workers: no joint frictionloss (the hands' 0.002 N m; 12-24 solver rows)
   1.06-1.15x, verdicts 28/28; condim 3 instead of 4 (no torsional friction) 1.03-1.11x, 28/28, translations moved
-  up to 0.67 cm; both 1.05-1.16x; multiccd off ~1.1x, 26/28; object geom margins 0.5-1 mm, none. None reaches
-  50/s for HNU or Shadow, and each changes the physics a capture was judged by, so the lift test keeps the scene's.)
+  up to 0.67 cm; both 1.05-1.16x; multiccd off ~1.1x, 26/28; object geom margins 0.5-1 mm, none. Also measured
+  (MuJoCo 4.2, the 28 tabled grasps and each with the hand 30/50/70/100 % opened, 140 tests): a 2.5 ms timestep
+  agrees on 135 of 140 (3 of the 28 tabled grasps then fail: Shadow on bottle_small turns 19 deg, not 10);
+  libccd instead of the native CCD 2.7x slower; speculative contacts, ccd_iterations 10, ccd_tolerance 1e-4, 4
+  solver iterations: within noise; coarser collision hulls (12 or 8 sections instead of 24): no steady gain and
+  Shadow's bottle grasp turns up to 14 deg instead of 10. None reaches 50/s for HNU or Shadow, and each changes the physics
+  a capture was judged by, so the lift test keeps the scene's. The ceiling lines show why: at 44 us a step, 1000
+  steps a test and a perfect 2.0x, HNU and Shadow top out at ~45 lift tests/s.)
 
 Rates are the best of ``--repeats`` batches (other engineers load this machine); every line carries the 1-minute
 load average (``load_avg``) read when it was measured. The machine has 2 cores: with a load above ~2 the second
@@ -48,6 +57,7 @@ from _report import emit
 
 from server.sim import LiftParams, build_scene, lift_test, lift_tests
 from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
+from server.sim.lift import _LiftRun
 
 TARGET = ">= 50 lift tests/s on 2 cores"
 
@@ -99,6 +109,19 @@ def best_rate(scene, states, params, workers: int, repeats: int) -> float:
     return best
 
 
+def step_time(scene, state, params, repeats: int) -> tuple[float, int]:
+    """The MuJoCo step time (s, the fastest of ``repeats`` whole lift tests, by ``mjData.timer``) and the steps a
+    lift test takes."""
+    runner = _LiftRun(scene, params)
+    timer = runner.data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+    best, steps = float("inf"), 0
+    for _ in range(repeats):
+        timer.duration, timer.number = 0.0, 0
+        runner.run(state)
+        best, steps = min(best, timer.duration / timer.number), timer.number
+    return best, steps
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5, help="batches per case; the fastest counts")
@@ -123,6 +146,21 @@ def main() -> None:
         line(f"lift {hand} 1 worker", one, "lift tests/s", one, "lift_tests, 1 worker", TARGET)
         two = best_rate(scene, held, fine, 2, args.repeats)
         line(f"lift {hand} 2 workers", two, "lift tests/s", one, "lift_tests, 1 worker", TARGET)
+        step_s, steps = step_time(scene, run.state, fine, args.repeats)
+        emit(
+            "lift",
+            f"lift {hand} ceiling, 2 workers",
+            2.0 / (steps * step_s),
+            "lift tests/s",
+            two,
+            "measured, 2 workers",
+            TARGET,
+            rate=True,
+            digits=3,
+            load_avg=os.getloadavg()[0],
+            step_us=round(step_s * 1e6, 2),
+            steps=steps,
+        )
         drop = dropped(scene, run.state, grasp)
         mixed = [run.state, drop] * (args.batch // 2)
         slow = best_rate(scene, mixed, full, 2, args.repeats)

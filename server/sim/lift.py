@@ -471,8 +471,8 @@ _STATE_SPEC = mujoco.mjtState.mjSTATE_FULLPHYSICS
 _CHUNK = 200
 """Steps per ``mujoco.rollout`` call: checks inside a chunk are read from its recorded states afterwards, so a fallen
 object is still caught at its 10-step check; at most this many steps past the stop are wasted. 200 (five calls for
-the default 1000 steps) rather than 100: a held grasp's test is 4-6 % faster (each call's checks cost ~0.3 ms of
-Python, holding the GIL), the mixed batch's early stops are no slower (measured on Inspire, bench/lift.py)."""
+the default 1000 steps) rather than 100: a held grasp's test is ~4 % faster on Inspire, 1-2 % on HNU and Shadow
+(each call's checks cost Python time under the GIL), the mixed batch's early stops no slower (bench/lift.py)."""
 
 
 def _schedule(

@@ -27,9 +27,9 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
   agrees on 135 of 140 (3 of the 28 tabled grasps then fail: Shadow on bottle_small turns 19 deg, not 10);
   libccd instead of the native CCD 2.7x slower; speculative contacts, ccd_iterations 10, ccd_tolerance 1e-4, 4
   solver iterations: within noise; coarser collision hulls (12 or 8 sections instead of 24): no steady gain and
-  Shadow's bottle grasp turns up to 14 deg instead of 10. None reaches 50/s for HNU or Shadow, and each changes the physics
-  a capture was judged by, so the lift test keeps the scene's. The ceiling lines show why: at 44 us a step, 1000
-  steps a test and a perfect 2.0x, HNU and Shadow top out at ~45 lift tests/s.)
+  Shadow's bottle grasp turns up to 14 deg instead of 10. None reaches 50/s for HNU or Shadow, and each changes
+  the physics a capture was judged by, so the lift test keeps the scene's. The ceiling lines show why: at 44 us a
+  step, 1000 steps a test and a perfect 2.0x, HNU and Shadow top out at ~45 lift tests/s.)
 
 Rates are the best of ``--repeats`` batches (other engineers load this machine); every line carries the 1-minute
 load average (``load_avg``) read when it was measured. The machine has 2 cores: with a load above ~2 the second
@@ -70,6 +70,7 @@ def line(
     baseline_name: str | None,
     target: str | None,
     rate: bool = True,
+    **extra: float,
 ) -> None:
     emit(
         "lift",
@@ -82,6 +83,7 @@ def line(
         rate=rate,
         digits=3,
         load_avg=os.getloadavg()[0],
+        **extra,
     )
 
 
@@ -147,20 +149,8 @@ def main() -> None:
         two = best_rate(scene, held, fine, 2, args.repeats)
         line(f"lift {hand} 2 workers", two, "lift tests/s", one, "lift_tests, 1 worker", TARGET)
         step_s, steps = step_time(scene, run.state, fine, args.repeats)
-        emit(
-            "lift",
-            f"lift {hand} ceiling, 2 workers",
-            2.0 / (steps * step_s),
-            "lift tests/s",
-            two,
-            "measured, 2 workers",
-            TARGET,
-            rate=True,
-            digits=3,
-            load_avg=os.getloadavg()[0],
-            step_us=round(step_s * 1e6, 2),
-            steps=steps,
-        )
+        line(f"lift {hand} ceiling, 2 workers", 2.0 / (steps * step_s), "lift tests/s", two, "measured, 2 workers",
+             TARGET, step_us=round(step_s * 1e6, 2), steps=steps)  # fmt: skip
         drop = dropped(scene, run.state, grasp)
         mixed = [run.state, drop] * (args.batch // 2)
         slow = best_rate(scene, mixed, full, 2, args.repeats)

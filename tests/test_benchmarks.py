@@ -49,6 +49,12 @@ def test_benchmark_runs_and_prints_its_lines(script):
         if not any(case.startswith("postgresql ") for case in cases) and not in_ci():
             pytest.skip("bench/export.py's PostgreSQL half did not run: no PostgreSQL server here (`make test`)")
         assert {f"postgresql {case}" for case in per_backend} <= set(cases), cases
+    if script == "lift":  # each hand's ceiling says from what it was computed (its step time and step count)
+        ceilings = [row for row in rows if row["case"].endswith("ceiling, 2 workers")]
+        assert {row["case"].split()[1] for row in ceilings} == {"inspire", "hnu", "shadow"}, cases
+        for row in ceilings:
+            assert row["steps"] == 1000 and row["step_us"] > 0, row
+            assert row["value"] == pytest.approx(2e6 / (row["steps"] * row["step_us"]), rel=1e-3), row
     if script == "stream":
         assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
         full = next(row for row in rows if row["case"] == "single session, full speed")

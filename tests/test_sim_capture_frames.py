@@ -361,3 +361,25 @@ def test_frame_helpers_invert_each_other_and_refuse_bad_poses():
     doc["meta"]["object_pose"] = {"pos": [0, 0, float("nan")], "quat_wxyz": [1, 0, 0, 0]}
     with pytest.raises(StoredGraspError, match="3 finite numbers"):
         stored_grasp_contacts(scene, doc)
+
+
+def test_watching_a_stored_lift_judges_by_its_own_parameters_else_the_studios():
+    """``stored_grasp_lift`` (the viewer's Watch lift test) runs a grasp with the parameters stored with it; one never
+    judged (imported: no ``lift_params``) by the ``unjudged`` ones the viewer passes, the studio's settings."""
+    from server.sim.grasps import execute_grasp, judge
+    from server.sim.lift import LiftParams
+    from server.viewer.stored import stored_grasp_lift
+
+    scene = build_scene("inspire", "bottle_small")
+    run = execute_grasp(scene, power_grasp(scene, **tabled_pose(scene)))
+    quality, lift = judge(scene, run)
+    assert lift.passed, lift.reason
+    session = run.session
+    doc = record_from_state(scene, session.state(), session.contacts(), quality, lift, source="scripted").to_dict()
+    strict = LiftParams(max_rotation_deg=0.01)
+    own = stored_grasp_lift(scene, doc, unjudged=strict)
+    assert own.params == lift.params and own.passed and own.trajectory is not None
+    imported = {**doc, "lift_params": {}, "lift_passed": None}
+    watched = stored_grasp_lift(scene, imported, unjudged=strict)
+    assert watched.params == strict and not watched.passed and "(limit 0.0 deg)" in watched.reason
+    assert stored_grasp_lift(scene, imported).params == LiftParams()

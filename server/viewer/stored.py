@@ -99,15 +99,16 @@ def stored_grasp_scene(record: dict[str, Any]) -> tuple[Any, np.ndarray]:
     return scene, stored_grasp_qpos(scene, record)
 
 
-def stored_grasp_lift(scene: Any, record: dict[str, Any], frame_s: float = 0.04) -> Any:
+def stored_grasp_lift(scene: Any, record: dict[str, Any], frame_s: float = 0.04, unjudged: Any = None) -> Any:
     """The stored grasp's lift test run again in ``scene`` with the parameters it was judged with (its
-    ``lift_params``; the defaults when it has none), as ``ufg sim lift`` runs it: a ``server.sim.LiftResult`` whose
-    ``trajectory`` holds ``scene``'s ``qpos`` every ``frame_s`` seconds of simulated time (at least one step)."""
+    ``lift_params``; ``unjudged``, a ``LiftParams``, when it has none: the studio's ``UFG_LIFT_*`` settings, else the
+    defaults), as ``ufg sim lift`` runs it: a ``server.sim.LiftResult`` whose ``trajectory`` holds ``scene``'s
+    ``qpos`` every ``frame_s`` seconds of simulated time (at least one step)."""
     from server.grasp import GraspRecord, GraspRecordError
     from server.sim.capture import CaptureError, restore_record
     from server.sim.lift import LiftParams, lift_test
 
-    params = LiftParams.of_record(record, LiftParams())
+    params = LiftParams.of_record(record, unjudged or LiftParams())
     try:
         _, state = restore_record(scene, GraspRecord.from_dict(record, strict=False))
     except (CaptureError, GraspRecordError) as exc:

@@ -716,7 +716,7 @@ class StudioClient:
             rec, text = actions.grasp_record(self.app_state, self.token, self.selected_capture()["id"]), \
                 self.capture_lift_text
         text.content = "Running the lift test again ..."
-        result = stored_grasp_lift(scene, rec)
+        result = stored_grasp_lift(scene, rec, unjudged=self.app_state.settings.lift_params())
         again = _lift_text({"lift_passed": result.passed, "lift_translation_m": result.translation_m,
                             "lift_rotation_deg": result.rotation_deg})  # fmt: skip
         why = f": {result.reason}" if result.reason else ""

@@ -584,14 +584,15 @@ class StudioClient:
             raise
         fc = indicator_text(bool(grasp.get("force_closure")), float(grasp.get("epsilon") or 0.0),
                             len(grasp.get("contact_bodies") or []))
-        self.capture_text.content = (
-            f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp, why=True)}"
-        )
         self.note_box.value = ""
-        self.refresh_captures(select=grasp["id"])
         live = self.live  # read once: the session may have been closed during the lift test
         if self.mode != "live" and live is not None and not live.closed:
             self.attach(live)  # a capture during a review shows the live session again, not the review's scene
+        self.refresh_captures(select=grasp["id"])
+        # the line last: once it says "Captured", the view and the captures list already show the live session
+        self.capture_text.content = (
+            f"Captured grasp **#{grasp['id']}** (pending) · {fc} · {_lift_text(grasp, why=True)}"
+        )
         self.notify("Captured", f"grasp #{grasp['id']}: {_lift_text(grasp)}")
         return grasp
 

@@ -14,7 +14,7 @@ $(BIN)/python:
 
 # Re-install when the project's dependency list changes.
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,learn,cluster]'
 	touch $(STAMP)
 
 venv: $(STAMP)

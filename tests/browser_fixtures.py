@@ -46,7 +46,7 @@ def require_chromium() -> str:
     try:
         import playwright.sync_api  # noqa: F401
     except ImportError:
-        pytest.fail("python playwright is missing: it is a dev dependency (pip install -e '.[dev]')")
+        pytest.fail("python playwright is missing: it is a dev dependency (pip install -e '.[dev,learn,cluster]')")
     return CHROMIUM
 
 

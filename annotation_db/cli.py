@@ -9,6 +9,7 @@
 - ``ufg export --hand H [--category C] [--part P] [--lift-passed] [--status accepted[,imported...]] --format parquet|npz|jsonl|unifucgrasp
   --out DIR [--split 0.85] [--seed N] [--overwrite] [--job]``.
 - ``ufg import dexfuncgrasp DIR [--hand shadow]``.
+- ``ufg import unifucgrasp DIR [--hand shadow|inspire|hnu]``.
 
 Every command takes ``--db URL`` to override the settings.
 """
@@ -132,6 +133,13 @@ def register(subparsers) -> None:
     p.add_argument("--hand", default="shadow", help="our Shadow hand's name (default: shadow)")
     _add_db_option(p)
     p.set_defaults(func=cmd_import_dexfuncgrasp)
+    p = imsub.add_parser(
+        "unifucgrasp", help="UniFucGrasp .npy grasps (their training layout, 3 hands) -> status imported"
+    )
+    p.add_argument("dir", type=Path)
+    p.add_argument("--hand", choices=("shadow", "inspire", "hnu"), help="only this hand's files (default: all)")
+    _add_db_option(p)
+    p.set_defaults(func=cmd_import_unifucgrasp)
 
 
 def _migrate(step, engine, revision: str) -> str | None:
@@ -377,6 +385,34 @@ def cmd_import_dexfuncgrasp(args: argparse.Namespace) -> int:
                 "imported": result.imported,
                 "objects_created": result.objects_created,
                 "skipped": result.skipped,
+            },
+            indent=2,
+        )
+    )
+    return 0
+
+
+def cmd_import_unifucgrasp(args: argparse.Namespace) -> int:
+    from annotation_db.filestore import FileStore
+    from annotation_db.unifucgrasp import hands_in_folder, import_unifucgrasp
+    from server.core.config import get_settings
+
+    if not args.dir.is_dir():
+        raise NotFoundError(f"not a folder: {args.dir} (give the folder that holds the UniFucGrasp .npy files)")
+    engine = _engine(args)
+    check_migrated(engine)
+    store = FileStore(get_settings().file_store)
+    with session_scope(engine) as s:
+        for hand in [args.hand] if args.hand else hands_in_folder(args.dir):
+            _ensure_hand(s, hand, store)
+        result = import_unifucgrasp(s, args.dir, hand=args.hand, store=store)
+    print(
+        json.dumps(
+            {
+                "imported": result.imported,
+                "objects_created": result.objects_created,
+                "skipped": result.skipped,
+                "max_tip_residual_mm": round(result.max_tip_residual_mm, 3),
             },
             indent=2,
         )

@@ -1,0 +1,546 @@
+"""UniFucGrasp's three hands next to ours: their URDF kinematics, the frame between our palm and their root link,
+and the conversion of joint values both ways (by name where the models share joints, else by matching fingertips).
+
+The UniFucGrasp release (cxcAxxy/UniFucGrasp) trains on three URDFs: ``shadowhand_motor.urdf`` (hand name
+``shadowhand_motor``), ``urdf_right_with_force_sensor_no_xml.urdf`` (``inspire``) and ``hunan_hand.urdf``
+(``hnu_hand``). Their hand model builds a ``pytorch_kinematics`` chain from the URDF and places it with the first
+7 numbers of a grasp vector: translation ``q[:3]`` (m) and rotation ``R(q[3:7])`` (quaternion wxyz) of the URDF's
+root link, except for ``shadowhand_motor`` whose root is rotated by a fixed matrix ``V`` first (``R(q) V``: the
+quaternion is GraspIt's Shadow base frame, the pose DexFuncGrasp stores). The joint part is the chain's joint
+parameters (every non-fixed joint; ``<mimic>`` tags are ignored by ``pytorch_kinematics``, so mimic joints are free).
+
+:class:`UrdfChain` is that chain in numpy (URDF origins ``xyz``/``rpy``, revolute axes), read from their files
+(``settings.shared_data/hands/<folder>``; nothing of theirs is in this repository). :class:`HandBridge` ties one of
+our bundled hands to their chain:
+
+- ``root_in_palm``: their root link's pose in our palm frame (``[palm]`` of ``hand.toml``), the rigid fit (Kabsch)
+  of their joint origins onto our joint anchors at q = 0 (joints paired by name, for Inspire by finger and order);
+- fingertips: ours are the ``*_tip`` sites; theirs is the point of their last finger link that coincides with our
+  tip site at q = 0 once the root is aligned, so both models' fingertips are compared on the same physical point;
+- ``to_theirs`` / ``to_ours``: joint vectors between the two models; shared names copy values exactly, otherwise
+  each finger's joints are fitted (bounded least squares, within the target model's limits) so that its fingertip
+  lands where the other model puts it. Both return the fingertip residual (mm, per finger) measured through both FKs.
+
+Pure numpy/scipy plus MuJoCo for our side (no database, no torch).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from lxml import etree
+from scipy.optimize import least_squares
+
+from server.errors import UserError
+
+__all__ = [
+    "SHADOW_VIEW",
+    "THEIR_HANDS",
+    "HandBridge",
+    "TheirHand",
+    "UniFucGraspHandError",
+    "UrdfChain",
+    "bridge_for",
+    "their_hands_dir",
+]
+
+SHADOW_VIEW = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+"""``V``: their ``shadowhand_motor`` root rotation is ``R(quat) @ V`` (GraspIt's Shadow base -> URDF ``rh_palm``)."""
+
+
+class UniFucGraspHandError(UserError):
+    code = "unifucgrasp_hand"
+
+
+@dataclass(frozen=True)
+class TheirHand:
+    """One UniFucGrasp hand: their name, the URDF (folder under ``shared_data/hands`` + file), row layout facts,
+    the paths their ``hand_assert.json`` gives (relative to their repository root) and how joints pair with ours."""
+
+    hand_name: str
+    ours: str
+    folder: str
+    urdf: str
+    quat_first_mm: bool  # shadowhand_motor rows: [quat wxyz, position mm, joints]; the others [position m, quat]
+    file_joint_order: tuple[str, ...]  # the joint order of a file row (their loader reorders shadow's by suffix)
+    assert_urdf: str
+    assert_meshes: str
+    assert_points: str
+    remove_links: tuple[str, ...]
+    train_dir: str
+    test_dir: str
+    # our joint name -> their joint name (identity where omitted and the name is theirs too)
+    joint_pairs: Mapping[str, str] = field(default_factory=dict)
+    by_name: bool = True  # the models share their joints: values are copied, not fitted
+
+    @property
+    def rtj_length(self) -> int:
+        return 7 + len(self.file_joint_order)
+
+    def dataset_dir(self, split: str) -> str:
+        return self.train_dir if split == "train" else self.test_dir
+
+
+_SHADOW_FILE_ORDER = (
+    ["rh_LFJ5", "rh_LFJ4", "rh_LFJ3", "rh_LFJ2", "rh_LFJ1"]
+    + [f"rh_{f}J{i}" for f in ("RF", "MF", "FF") for i in (4, 3, 2, 1)]
+    + ["rh_THJ5", "rh_THJ4", "rh_THJ3", "rh_THJ2", "rh_THJ1"]
+)
+_INSPIRE_OURS = (
+    "thumb_yaw", "thumb_pitch", "thumb_intermediate", "thumb_distal",
+    "index_proximal", "index_intermediate", "middle_proximal", "middle_intermediate",
+    "ring_proximal", "ring_intermediate", "little_proximal", "little_intermediate",
+)  # fmt: skip
+_INSPIRE_THEIRS = tuple(
+    f"right_{finger}_{i}_joint"
+    for finger, n in (("thumb", 4), ("index", 2), ("middle", 2), ("ring", 2), ("little", 2))
+    for i in range(1, n + 1)
+)
+_HNU_ORDER = tuple(f"{f}_{p}_joint" for f in ("th", "in", "mi", "ri", "li") for p in ("ankle", "pro", "mid", "dis"))
+
+THEIR_HANDS: dict[str, TheirHand] = {
+    "shadow": TheirHand(
+        hand_name="shadowhand_motor",
+        ours="shadow",
+        folder="shadowhand_motor_unifucgrasp",
+        urdf="shadowhand_motor.urdf",
+        quat_first_mm=True,
+        file_joint_order=tuple(_SHADOW_FILE_ORDER),
+        assert_urdf="data/data_hand/shadowhand/shadowhand_motor.urdf",
+        assert_meshes="data/data_hand/shadowhand/meshes",
+        assert_points="data/Pointhand_down/shadowhand_motor.pth",
+        remove_links=("rh_thhub", "rh_thproximal", "rh_thbase"),
+        train_dir="shadowhand_train",
+        test_dir="shadowhand_test",
+    ),
+    "inspire": TheirHand(
+        hand_name="inspire",
+        ours="inspire",
+        folder="inspire_hand_unifucgrasp",
+        urdf="urdf_right_with_force_sensor_no_xml.urdf",
+        quat_first_mm=False,
+        file_joint_order=_INSPIRE_THEIRS,
+        assert_urdf="data/data_hand/inspire/urdf_right_with_force_sensor_no_xml.urdf",
+        assert_meshes="data/data_hand/inspire/meshes",
+        assert_points="data/Pointhand_down/inspire.pth",
+        remove_links=(),
+        train_dir="inspire_train",
+        test_dir="inspire_test",
+        joint_pairs=dict(zip(_INSPIRE_OURS, _INSPIRE_THEIRS)),
+        by_name=False,
+    ),
+    "hnu": TheirHand(
+        hand_name="hnu_hand",
+        ours="hnu",
+        folder="hnu_hand_unifucgrasp",
+        urdf="hunan_hand.urdf",
+        quat_first_mm=False,
+        file_joint_order=_HNU_ORDER,
+        assert_urdf="data/data_hand/hunan_hand/hunan_hand.urdf",
+        assert_meshes="data/data_hand/hunan_hand/meshes",
+        assert_points="data/Pointhand_down/hnu_hand.pth",
+        remove_links=(),
+        train_dir="hunand_train",  # sic: their loader's train folder; the test folder is spelled hnuhand_test
+        test_dir="hnuhand_test",
+    ),
+}
+"""Our bundled hand name -> their hand. Folder names are those ``HandDataset`` opens (typos included)."""
+
+
+def their_hands_dir() -> Path:
+    """Where their URDF folders are read from: ``settings.shared_data / "hands"`` (``UFG_SHARED_DATA``)."""
+    from server.core.config import get_settings
+
+    return Path(get_settings().shared_data) / "hands"
+
+
+# ------------------------------------------------------------------------------------------------ URDF chain
+
+
+def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
+    x, y, z = axis
+    c, s = np.cos(angle), np.sin(angle)
+    C = 1.0 - c
+    return np.array(
+        [
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ]
+    )
+
+
+def _floats(text: str | None, n: int, default: float = 0.0) -> np.ndarray:
+    if not text:
+        return np.full(n, default)
+    values = np.array([float(v) for v in text.split()])
+    if values.shape != (n,):
+        raise UniFucGraspHandError(f"expected {n} numbers, got {text!r}")
+    return values
+
+
+@dataclass(frozen=True)
+class _Joint:
+    name: str
+    kind: str
+    parent: str
+    child: str
+    origin: np.ndarray  # (4, 4)
+    axis: np.ndarray  # (3,)
+    lower: float
+    upper: float
+
+
+class UrdfChain:
+    """A URDF's kinematic tree in numpy: ``fk(q)`` -> link name -> (4, 4) pose in the root link's frame.
+
+    ``joint_names`` are the movable joints in depth-first order from the root (children in file order), the order
+    ``pytorch_kinematics.Chain.get_joint_parameter_names()`` gives; ``limits`` (n, 2) from ``<limit>``.
+    """
+
+    def __init__(self, path: Path) -> None:
+        parser = etree.XMLParser(resolve_entities=False, no_network=True)
+        try:
+            root = etree.parse(str(path), parser).getroot()
+        except (OSError, etree.XMLSyntaxError) as exc:
+            raise UniFucGraspHandError(f"cannot read the UniFucGrasp URDF {path}: {exc}") from None
+        joints = []
+        for j in root.findall("joint"):
+            origin = j.find("origin")
+            T = np.eye(4)
+            if origin is not None:
+                T[:3, :3] = _rpy_matrix(_floats(origin.get("rpy"), 3))
+                T[:3, 3] = _floats(origin.get("xyz"), 3)
+            axis_el = j.find("axis")
+            axis = _floats(axis_el.get("xyz") if axis_el is not None else None, 3)
+            if not np.any(axis):
+                axis = np.array([1.0, 0.0, 0.0])
+            limit = j.find("limit")
+            lower = float(limit.get("lower", 0)) if limit is not None else -np.pi
+            upper = float(limit.get("upper", 0)) if limit is not None else np.pi
+            joints.append(
+                _Joint(
+                    j.get("name"), j.get("type"), j.find("parent").get("link"), j.find("child").get("link"),
+                    T, axis / np.linalg.norm(axis), lower, upper,
+                )
+            )  # fmt: skip
+        children = {j.child for j in joints}
+        links = [link.get("name") for link in root.findall("link")]
+        roots = [name for name in links if name not in children]
+        if len(roots) != 1:
+            raise UniFucGraspHandError(f"{path}: expected one root link, found {roots}")
+        self.path = Path(path)
+        self.root = roots[0]
+        by_parent: dict[str, list[_Joint]] = {}
+        for j in joints:
+            by_parent.setdefault(j.parent, []).append(j)
+        self._order: list[_Joint] = []  # every joint, depth first
+
+        def visit(link: str) -> None:
+            for j in by_parent.get(link, []):
+                self._order.append(j)
+                visit(j.child)
+
+        visit(self.root)
+        movable = [j for j in self._order if j.kind in ("revolute", "continuous", "prismatic")]
+        self.joint_names: list[str] = [j.name for j in movable]
+        self._index = {j.name: i for i, j in enumerate(movable)}
+        self.limits = np.array([[j.lower, j.upper] for j in movable])
+        self.links = [self.root] + [j.child for j in self._order]
+        self.parent_joint = {j.child: j for j in self._order}
+        self._paths: dict[str, list[_Joint]] = {}
+
+    def fk(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """Link poses (4, 4) in the root frame for joint values ``q`` (``joint_names`` order)."""
+        q = np.asarray(q, dtype=float)
+        poses = {self.root: np.eye(4)}
+        for j in self._order:
+            T = poses[j.parent] @ j.origin
+            if j.kind in ("revolute", "continuous"):
+                M = np.eye(4)
+                M[:3, :3] = _axis_angle(j.axis, q[self._index[j.name]])
+                T = T @ M
+            elif j.kind == "prismatic":
+                M = np.eye(4)
+                M[:3, 3] = j.axis * q[self._index[j.name]]
+                T = T @ M
+            poses[j.child] = T
+        return poses
+
+    def link_pose(self, q: np.ndarray, link: str) -> np.ndarray:
+        """The pose (4, 4) of one link in the root frame (only the joints on its path are evaluated)."""
+        path = self._paths.get(link)
+        if path is None:
+            path, at = [], link
+            while at in self.parent_joint:
+                path.append(self.parent_joint[at])
+                at = path[-1].parent
+            path = self._paths[link] = list(reversed(path))
+        T = np.eye(4)
+        for j in path:
+            T = T @ j.origin
+            if j.kind in ("revolute", "continuous"):
+                M = np.eye(4)
+                M[:3, :3] = _axis_angle(j.axis, q[self._index[j.name]])
+                T = T @ M
+            elif j.kind == "prismatic":
+                M = np.eye(4)
+                M[:3, 3] = j.axis * q[self._index[j.name]]
+                T = T @ M
+        return T
+
+    def joint_origin(self, poses: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+        """Where joint ``name`` sits (its child link's origin) in the root frame, from ``fk`` poses."""
+        return poses[next(j.child for j in self._order if j.name == name)][:3, 3]
+
+    def chain_links(self, joint_names: Sequence[str]) -> list[str]:
+        """The child links of the given joints, in the given order."""
+        child = {j.name: j.child for j in self._order}
+        return [child[n] for n in joint_names]
+
+    def last_link(self, joint: str) -> str:
+        """The deepest link below ``joint`` following the first child each time (the finger's last link)."""
+        child = next(j.child for j in self._order if j.name == joint)
+        by_parent: dict[str, list[_Joint]] = {}
+        for j in self._order:
+            by_parent.setdefault(j.parent, []).append(j)
+        while True:
+            movable = [j for j in by_parent.get(child, []) if j.kind != "fixed"]
+            if not movable:
+                return child
+            child = movable[0].child
+
+
+@lru_cache(maxsize=8)
+def _chain(path: str, mtime: float) -> UrdfChain:
+    return UrdfChain(Path(path))
+
+
+def load_chain(their: TheirHand, hands_dir: Path | None = None) -> UrdfChain:
+    path = (hands_dir or their_hands_dir()) / their.folder / their.urdf
+    if not path.is_file():
+        raise UniFucGraspHandError(
+            f"the UniFucGrasp export needs their {their.hand_name} URDF at {path} (their release's "
+            f"{their.assert_urdf}); set UFG_SHARED_DATA to the folder whose hands/{their.folder}/ holds it"
+        )
+    return _chain(str(path.resolve()), path.stat().st_mtime)
+
+
+# ------------------------------------------------------------------------------------------------ frames
+
+
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising |R src + t - dst| (rows are points)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    H = (src - cs).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T))
+    D = np.diag([1.0, 1.0, d])
+    R = Vt.T @ D @ U.T
+    return R, cd - R @ cs
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+def _inv(T: np.ndarray) -> np.ndarray:
+    R, t = T[:3, :3], T[:3, 3]
+    return _pose(R.T, -R.T @ t)
+
+
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    q = np.asarray(q, dtype=float)
+    q = q / np.linalg.norm(q)
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, q)
+    return R.reshape(3, 3)
+
+
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    q = np.zeros(4)
+    mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+# ------------------------------------------------------------------------------------------------ bridge
+
+
+@dataclass(frozen=True)
+class Conversion:
+    """Joint values in the target model's order, and the fingertip residual (mm) per finger."""
+
+    values: np.ndarray
+    residual_mm: dict[str, float]
+
+    @property
+    def max_residual_mm(self) -> float:
+        return max(self.residual_mm.values()) if self.residual_mm else 0.0
+
+
+class HandBridge:
+    """One of our bundled hands (MuJoCo) and their URDF for it: frames, fingertips, joint conversion."""
+
+    def __init__(self, their: TheirHand, hands_dir: Path | None = None) -> None:
+        from server.robots import compile_hand, load_hand
+
+        self.their = their
+        self.chain = load_chain(their, hands_dir)
+        self.desc = load_hand(their.ours)
+        self.model = compile_hand(self.desc)
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.our_joints = list(self.desc.joint_names)
+        self._qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in self.our_joints])
+        self.our_limits = np.asarray(self.desc.limits, dtype=float)
+        pairs = dict(their.joint_pairs) or {n: n for n in self.our_joints if n in self.chain.joint_names}
+        self.pairs = {o: t for o, t in pairs.items() if t in self.chain.joint_names and o in self.our_joints}
+        missing = [n for n in their.file_joint_order if n not in self.chain.joint_names]
+        if missing:
+            raise UniFucGraspHandError(f"{self.chain.path}: no joints {missing[:4]} (not their {their.hand_name}?)")
+        self.fingers = list(self.desc.fingers)
+        self._our_finger_joints = {f: list(s.joints) for f, s in self.desc.fingers.items()}
+        self._their_finger_joints = {
+            f: [self.pairs[j] for j in js if j in self.pairs] for f, js in self._our_finger_joints.items()
+        }
+        # their root in our palm frame: their joint origins fitted onto our joint anchors at q = 0
+        q0 = np.zeros(len(self.chain.joint_names))
+        poses0 = self.chain.fk(q0)
+        self._set_ours(np.zeros(len(self.our_joints)))
+        ours, theirs = [], []
+        for o, t in self.pairs.items():
+            ours.append(self._palm_inv(self.data.xanchor[m.joint(o).id]))
+            theirs.append(self.chain.joint_origin(poses0, t))
+        R, t = _kabsch(np.array(theirs), np.array(ours))
+        self.root_in_palm = _pose(R, t)
+        self.alignment_rms_mm = float(
+            1000 * np.sqrt(np.mean(np.sum((np.array(theirs) @ R.T + t - np.array(ours)) ** 2, axis=1)))
+        )
+        # their fingertip point: our tip site at q = 0, fixed in their finger's last link
+        tips0 = self.our_tips(np.zeros(len(self.our_joints)))
+        self.tip_links: dict[str, str] = {}
+        self.tip_points: dict[str, np.ndarray] = {}
+        for f in self.fingers:
+            link = self.chain.last_link(self._their_finger_joints[f][0])
+            T_link = self.root_in_palm @ poses0[link]
+            self.tip_links[f] = link
+            self.tip_points[f] = (_inv(T_link) @ np.append(tips0[f], 1.0))[:3]
+
+    # -- our model ---------------------------------------------------------------------------------------------
+    def _set_ours(self, q: np.ndarray) -> None:
+        self.data.qpos[:] = self.model.qpos0
+        self.data.qpos[self._qadr] = q
+        mujoco.mj_kinematics(self.model, self.data)
+        bid = self.model.body(self.desc.palm.body).id
+        Rb = self.data.xmat[bid].reshape(3, 3)
+        self._palm_R = Rb @ self.desc.palm.rotation()
+        self._palm_t = self.data.xpos[bid] + Rb @ self.desc.palm.pos
+
+    def _palm_inv(self, p: np.ndarray) -> np.ndarray:
+        return self._palm_R.T @ (np.asarray(p) - self._palm_t)
+
+    def our_tips(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """Our fingertip sites in our palm frame (m) for our joint values ``q`` (``desc.joint_names`` order)."""
+        self._set_ours(np.asarray(q, dtype=float))
+        out = {}
+        for f, spec in self.desc.fingers.items():
+            x = self.data.site(spec.tip).xpos if spec.tip_kind == "site" else self.data.body(spec.tip).xpos
+            out[f] = self._palm_inv(x)
+        return out
+
+    # -- their model -------------------------------------------------------------------------------------------
+    def their_tips(self, q: np.ndarray) -> dict[str, np.ndarray]:
+        """Their fingertip points in our palm frame (m) for their joint values (``chain.joint_names`` order)."""
+        poses = self.chain.fk(q)
+        return {
+            f: (self.root_in_palm @ poses[self.tip_links[f]] @ np.append(self.tip_points[f], 1.0))[:3]
+            for f in self.fingers
+        }
+
+    def their_tip(self, q: np.ndarray, finger: str) -> np.ndarray:
+        """One finger's fingertip point of their model in our palm frame (m)."""
+        T = self.root_in_palm @ self.chain.link_pose(q, self.tip_links[finger])
+        return T[:3, :3] @ self.tip_points[finger] + T[:3, 3]
+
+    # -- conversion --------------------------------------------------------------------------------------------
+    def _residual(self, a: Mapping[str, np.ndarray], b: Mapping[str, np.ndarray]) -> dict[str, float]:
+        return {f: float(1000 * np.linalg.norm(a[f] - b[f])) for f in self.fingers}
+
+    def to_theirs(self, q_ours: np.ndarray) -> Conversion:
+        """Our joint values (``desc.joint_names`` order) -> theirs (``chain.joint_names`` order)."""
+        q_ours = np.asarray(q_ours, dtype=float)
+        target = self.our_tips(q_ours)
+        q = np.zeros(len(self.chain.joint_names))
+        idx = {n: i for i, n in enumerate(self.chain.joint_names)}
+        for o, t in self.pairs.items():
+            q[idx[t]] = q_ours[self.our_joints.index(o)]
+        if not self.their.by_name:
+            for f in self.fingers:
+                cols = [idx[t] for t in self._their_finger_joints[f]]
+                q[cols] = self._fit(
+                    cols, q, target[f], self.chain.limits[cols], lambda x, f=f: self.their_tip(x, f)
+                )
+        return Conversion(q, self._residual(self.their_tips(q), target))
+
+    def to_ours(self, q_theirs: np.ndarray) -> Conversion:
+        """Their joint values (``chain.joint_names`` order) -> ours (``desc.joint_names`` order)."""
+        q_theirs = np.asarray(q_theirs, dtype=float)
+        target = self.their_tips(q_theirs)
+        q = np.zeros(len(self.our_joints))
+        idx = {n: i for i, n in enumerate(self.chain.joint_names)}
+        for o, t in self.pairs.items():
+            q[self.our_joints.index(o)] = q_theirs[idx[t]]
+        if not self.their.by_name:
+            for f in self.fingers:
+                cols = [self.our_joints.index(j) for j in self._our_finger_joints[f]]
+                q[cols] = self._fit(
+                    cols, q, target[f], self.our_limits[cols], lambda x, f=f: self.our_tips(x)[f]
+                )
+        return Conversion(q, self._residual(self.our_tips(q), target))
+
+    @staticmethod
+    def _fit(cols, q, target, limits, tip) -> np.ndarray:
+        """Bounded least squares of one finger's joints (``cols`` of ``q``) so ``tip(q)`` reaches ``target``; a
+        weak pull towards the name-paired start keeps redundant joints (the thumb) near the paired values."""
+        lo, hi = limits[:, 0], limits[:, 1]
+        start = np.clip(q[cols], lo, hi)
+
+        def residual(x: np.ndarray) -> np.ndarray:
+            full = q.copy()
+            full[cols] = x
+            return np.concatenate([1000.0 * (tip(full) - target), 0.5 * (x - start)])
+
+        sol = least_squares(residual, start, bounds=(lo, hi + 1e-12), xtol=1e-8, ftol=1e-8)
+        return sol.x
+
+
+@lru_cache(maxsize=4)
+def _bridge(ours: str, hands_dir: str) -> HandBridge:
+    return HandBridge(THEIR_HANDS[ours], Path(hands_dir))
+
+
+def bridge_for(ours: str, hands_dir: Path | None = None) -> HandBridge:
+    """The (cached) bridge between our bundled hand ``ours`` (inspire, shadow, hnu) and their URDF for it."""
+    if ours not in THEIR_HANDS:
+        raise UniFucGraspHandError(
+            f"UniFucGrasp knows the hands {', '.join(sorted(THEIR_HANDS))} (their shadowhand_motor, inspire, "
+            f"hnu_hand); {ours!r} has no UniFucGrasp counterpart"
+        )
+    return _bridge(ours, str((hands_dir or their_hands_dir()).resolve()))

@@ -137,7 +137,9 @@ def register(subparsers) -> None:
         "unifucgrasp", help="UniFucGrasp .npy grasps (their training layout, 3 hands) -> status imported"
     )
     p.add_argument("dir", type=Path)
-    p.add_argument("--hand", choices=("shadow", "inspire", "hnu"), help="only this hand's files (default: all)")
+    p.add_argument(
+        "--hand", choices=("shadow", "inspire", "hnu"), help="only this hand's files (default: all)"
+    )
     _add_db_option(p)
     p.set_defaults(func=cmd_import_unifucgrasp)
 
@@ -398,7 +400,9 @@ def cmd_import_unifucgrasp(args: argparse.Namespace) -> int:
     from server.core.config import get_settings
 
     if not args.dir.is_dir():
-        raise NotFoundError(f"not a folder: {args.dir} (give the folder that holds the UniFucGrasp .npy files)")
+        raise NotFoundError(
+            f"not a folder: {args.dir} (give the folder that holds the UniFucGrasp .npy files)"
+        )
     engine = _engine(args)
     check_migrated(engine)
     store = FileStore(get_settings().file_store)

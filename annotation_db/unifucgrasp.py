@@ -113,7 +113,9 @@ def read_ufg_file(path: str | Path) -> UfgFile:
         )
     stated = header.get("rtj_length", length)
     if int(stated) != length:
-        raise UniFucGraspImportError(f"{path}: rtj_length {stated} for {hand_name} (their layout says {length})")
+        raise UniFucGraspImportError(
+            f"{path}: rtj_length {stated} for {hand_name} (their layout says {length})"
+        )
     return UfgFile(path, str(header["obj_class"]), str(header["obj_name"]), hand_name, rows[:, :length])
 
 
@@ -190,7 +192,9 @@ def import_unifucgrasp(
         _ensure_object(session, folder, parsed, actor, store, result)
         for i, row in enumerate(parsed.rows):
             ref = f"{rel}#{i}@{sha}"
-            exists = session.scalar(sa.select(Grasp.id).where(Grasp.source == SOURCE, Grasp.source_ref == ref))
+            exists = session.scalar(
+                sa.select(Grasp.id).where(Grasp.source == SOURCE, Grasp.source_ref == ref)
+            )
             if exists is not None:
                 result.skipped.append((f"{rel}#{i}", f"already imported as grasp {exists}"))
                 continue
@@ -230,7 +234,12 @@ def import_unifucgrasp(
         "import.unifucgrasp",
         "hand",
         "" if hand is None or hand not in hand_rows else hand_rows[hand].id,
-        {"folder": str(folder), "hand": hand, "imported": len(result.imported), "skipped": len(result.skipped)},
+        {
+            "folder": str(folder),
+            "hand": hand,
+            "imported": len(result.imported),
+            "skipped": len(result.skipped),
+        },
     )
     return result
 

@@ -19,7 +19,7 @@ from annotation_db.engine import read_connection, session_scope
 from annotation_db.export import ExportQuery, export_dataset, read_manifest, verify_export
 from annotation_db.export.jobs import create_export_job, get_export_job, run_export_job, start_export_job
 from annotation_db.export.source import plan_export, stream_rows
-from annotation_db.export.unifucgrasp import INSPIRE_JOINTS, SHADOW_JOINTS
+from annotation_db.export.unifucgrasp import INSPIRE_JOINTS, MAX_TIP_RESIDUAL_MM, SHADOW_JOINTS
 from annotation_db.splits import ObjectRef, n_train_objects, split_objects
 from annotation_db.synthetic import Library, seed_library, synthetic_records
 from server.errors import NotFoundError, UserError
@@ -140,8 +140,8 @@ def load_unifucgrasp(root: Path) -> list[dict]:
             header, body = data[0], data[1]
             length = header["rtj_length"]
             mesh = os.path.join(header["obj_class"], header["obj_name"] + ".obj")
-            for grasp in body["rtj"]:
-                grasp = grasp[:length]
+            for row in body["rtj"]:
+                grasp = row[:length]
                 if header["hand_name"] == "shadowhand_motor":
                     quat, pos, joints = grasp[:4], grasp[4:7] * 0.001, grasp[7:]
                 else:
@@ -155,9 +155,26 @@ def load_unifucgrasp(root: Path) -> list[dict]:
                         "pos": pos,
                         "quat": quat,
                         "joints": joints,
+                        "row_length": len(row),
+                        "padding": row[length:],
                     }
                 )
     return items
+
+
+def their_root_pose(hand: str, pos, quat) -> tuple[np.ndarray, np.ndarray]:
+    """The pose a UniFucGrasp row holds for a grasp stored in our palm frame: their URDF root link in the object
+    frame (for Shadow GraspIt's base, whose rotation is the root's times V^T), via our model's palm -> root."""
+    from scipy.spatial.transform import Rotation
+
+    from server.robots.unifucgrasp import SHADOW_VIEW, bridge_for
+
+    T = bridge_for(hand).root_in_palm
+    R_s = Rotation.from_quat(np.roll(quat, -1)).as_matrix()
+    R_root, t_root = R_s @ T[:3, :3], R_s @ T[:3, 3] + np.asarray(pos)
+    if hand == "shadow":
+        R_root = R_root @ SHADOW_VIEW.T
+    return t_root, np.roll(Rotation.from_matrix(R_root).as_quat(), 1)
 
 
 def _eq(a, b) -> bool:
@@ -239,10 +256,10 @@ def test_round_trip_every_format(db_engine, tmp_path, fmt):
             assert len(loaded[name]) == len(grasps)
             for item, s in zip(loaded[name], grasps):
                 order = [s["joint_names"].index(j) for j in SHADOW_JOINTS]
-                assert _eq(item["joints"], s["joint_values"][order]) and _eq(
-                    item["quat"], s["base_quat_wxyz"]
-                )
-                np.testing.assert_allclose(item["pos"], s["base_pos"], rtol=0, atol=1e-12)
+                assert _eq(item["joints"], s["joint_values"][order])  # Shadow joints: by name, exact
+                pos, quat = their_root_pose("shadow", s["base_pos"], s["base_quat_wxyz"])
+                np.testing.assert_allclose(item["pos"], pos, rtol=0, atol=1e-12)
+                assert abs(abs(float(np.dot(item["quat"], quat))) - 1.0) < 1e-12
         extra = manifest["unifucgrasp"]
         assert extra["rtj_length"] == 29 and extra["dropped_joints"] == ["rh_WRJ2", "rh_WRJ1"]
         assert extra["grasps_with_nonzero_dropped_joints"] == 120
@@ -462,10 +479,17 @@ def test_streams_in_batches(db_engine):
 
 
 def test_unifucgrasp_inspire_and_hnu_layouts(db_engine, tmp_path):
+    """Inspire and HNU rows: [position m, quat, joints] zero-padded to 30. HNU joints by name (exact); Inspire's
+    fitted onto their URDF's joints within its limits (synthetic postures in our coupling, J u); the pose is their
+    root link's. (Their FK on their URDF: tests/test_unifucgrasp_interop.py.)"""
+    from server.robots import load_hand
+
     rng = np.random.default_rng(3)
     hnu_joints = [
         f"{f}_{p}_joint" for f in ("th", "in", "mi", "ri", "li") for p in ("ankle", "pro", "mid", "dis")
     ]
+    inspire = load_hand("inspire")
+    J, ranges = np.asarray(inspire.coupling), np.asarray(inspire.actuator_ranges)
     with session_scope(db_engine) as s:
         lib = seed_library(
             s,
@@ -474,28 +498,41 @@ def test_unifucgrasp_inspire_and_hnu_layouts(db_engine, tmp_path):
             categories={"mug": 2},
             n_actuators=6,
         )
-        q.add_grasps(s, synthetic_records(rng, lib, 6))
+        records = []
+        for rec in synthetic_records(rng, lib, 6):
+            u = ranges[:, 0] + rng.uniform(0.05, 0.6, 6) * (ranges[:, 1] - ranges[:, 0])
+            rec["joint_values"] = (J @ u)[::-1]  # in the registered (reversed) order
+            records.append(rec)
+        q.add_grasps(s, records)
         q.register_hand(s, "hnu", joint_names=hnu_joints)
         hnu = Library("hnu", hnu_joints, [], lib.objects, lib.annotator, lib.reviewer, lib.admin)
         q.add_grasps(s, synthetic_records(rng, hnu, 4))
         q.register_hand(s, "allegro", joint_names=["a"])
     stored = _stored(db_engine)
-    for hand, name, length, joints in (
-        ("inspire", "inspire", 19, INSPIRE_JOINTS),
-        ("hnu", "hnu_hand", 27, hnu_joints),
-    ):
+    for hand, name, length in (("inspire", "inspire", 19), ("hnu", "hnu_hand", 27)):
         out = export_dataset(db_engine, tmp_path / hand, ExportQuery(hand=hand, fmt="unifucgrasp")).out_dir
+        manifest = read_manifest(out)
         items = load_unifucgrasp(out)
         mine = sorted(
             (g for g in stored.values() if g["hand"] == hand), key=lambda g: (g["object_name"], g["id"])
         )
         assert len(items) == len(mine) and {i["hand_name"] for i in items} == {name}
-        assert read_manifest(out)["unifucgrasp"]["rtj_length"] == length
+        assert manifest["unifucgrasp"]["rtj_length"] == length and manifest["skipped"] == []
+        assert {i["row_length"] for i in items} == {30} and all(np.all(i["padding"] == 0) for i in items)
         items.sort(key=lambda i: i["object"])  # stable: keeps id order within an object
         for item, s in zip(items, mine):
-            order = [s["joint_names"].index(j) for j in joints]
-            assert _eq(item["pos"], s["base_pos"]) and _eq(item["quat"], s["base_quat_wxyz"])
-            assert _eq(item["joints"], s["joint_values"][order])
+            pos, quat = their_root_pose(hand, s["base_pos"], s["base_quat_wxyz"])
+            np.testing.assert_allclose(item["pos"], pos, rtol=0, atol=1e-12)
+            assert abs(abs(float(np.dot(item["quat"], quat))) - 1.0) < 1e-12
+            if hand == "hnu":
+                order = [s["joint_names"].index(j) for j in hnu_joints]
+                assert _eq(item["joints"], s["joint_values"][order])
+            else:  # fitted: inside their URDF's limits (thumb_1 0..1.1641, thumb_2 0..0.5864, *_1 0..1.4381)
+                lim = np.array([[0, 1.1641], [0, 0.5864], [0, 0.5], [0, 3.14]] + [[0, 1.4381], [0, 3.14]] * 4)
+                assert np.all(item["joints"] >= lim[:, 0] - 1e-12) and np.all(
+                    item["joints"] <= lim[:, 1] + 1e-12
+                )
+                assert manifest["unifucgrasp"]["tip_residual_mm"][str(s["id"])] <= MAX_TIP_RESIDUAL_MM
     with pytest.raises(UserError, match="UniFucGrasp layout only knows"):
         export_dataset(
             db_engine, tmp_path / "allegro", ExportQuery(hand="allegro", fmt="unifucgrasp", allow_empty=True)
@@ -585,7 +622,9 @@ def test_cli_export(tmp_path, capsys):
 
 
 def test_unifucgrasp_copies_object_meshes(db_engine, tmp_path):
-    """The real UniFucGrasp bottle mesh (from ../shared) goes to Obj_Data/<obj_class>/<obj_name>.obj."""
+    """The real UniFucGrasp bottle mesh (from ../shared) goes to Obj_Data/<obj_class>/<obj_name>.obj, as OBJ in
+    metres with the object's scale applied (their loader samples it as it is)."""
+    import trimesh
     from conftest import require_shared
 
     from annotation_db.filestore import FileStore
@@ -595,7 +634,7 @@ def test_unifucgrasp_copies_object_meshes(db_engine, tmp_path):
     rng = np.random.default_rng(5)
     with session_scope(db_engine) as s:
         lib = seed_library(s, categories={"cup": 1})
-        q.register_object(s, "bottle_real", "bottle", mesh=mesh, store=store)
+        q.register_object(s, "bottle_real", "bottle", scale=0.5, mesh=mesh, store=store)
         q.add_grasps(s, synthetic_records(rng, lib, 6, objects=["bottle_real", "cup_00"]))
     out = export_dataset(
         db_engine, tmp_path / "u", ExportQuery(hand="shadow", fmt="unifucgrasp"), store=store
@@ -606,6 +645,9 @@ def test_unifucgrasp_copies_object_meshes(db_engine, tmp_path):
     items = load_unifucgrasp(out)
     bottle = [i for i in items if i["object"] == "bottle_real"]
     assert len(bottle) == 3
-    assert (mesh_root / bottle[0]["mesh"]).read_bytes() == mesh.read_bytes()
+    exported = trimesh.load(mesh_root / bottle[0]["mesh"], force="mesh", process=False)
+    source = trimesh.load(mesh, force="mesh", process=False)
+    np.testing.assert_allclose(exported.vertices, source.vertices * 0.5, rtol=0, atol=1e-7)
+    assert len(exported.faces) == len(source.faces)
     assert any(f["path"] == "Obj_Data/bottle/bottle_real.obj" for f in manifest["files"])
     assert verify_export(out) == []

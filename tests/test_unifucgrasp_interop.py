@@ -25,6 +25,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+import pytorch_kinematics as pk
 import torch
 from conftest import require_shared
 
@@ -35,8 +36,6 @@ from annotation_db.export.unifucgrasp import MAX_TIP_RESIDUAL_MM, ROW_LENGTH
 from annotation_db.filestore import FileStore
 from annotation_db.migrate import upgrade
 from annotation_db.unifucgrasp import UniFucGraspImportError, import_unifucgrasp, read_ufg_file
-
-import pytorch_kinematics as pk  # noqa: E402 - the library their hand model builds its chain with
 
 HANDS = ("shadow", "inspire", "hnu")
 THEIR = {"shadow": "shadowhand_motor", "inspire": "inspire", "hnu": "hnu_hand"}
@@ -55,7 +54,11 @@ THEIR_DIRS = {
     ("inspire", False): "test/inspire_test",
     ("hnu_hand", False): "test/hnuhand_test",
 }
-THEIR_LENGTH = {"shadowhand_motor": 29, "inspire": 19, "hnu_hand": 27}  # target_q[:n] in __getitem__ / the loss
+THEIR_LENGTH = {
+    "shadowhand_motor": 29,
+    "inspire": 19,
+    "hnu_hand": 27,
+}  # target_q[:n] in __getitem__ / the loss
 THEIR_MLP_OUT = {"shadowhand_motor": 29, "inspire": 19, "hnu_hand": 20}  # their MLP heads (model/mlp.py)
 DFG_ORDER = (  # the order of a shadowhand_motor row's joints in their data (their shadowhand_motor_joints_name)
     ["rh_LFJ5", "rh_LFJ4", "rh_LFJ3", "rh_LFJ2", "rh_LFJ1"]
@@ -106,7 +109,9 @@ def their_walk(root: Path, robot_name: str, is_train: bool, chains) -> list[dict
     return items
 
 
-def their_points(chain, q: torch.Tensor, hand_name: str, points: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+def their_points(
+    chain, q: torch.Tensor, hand_name: str, points: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
     """Their update_kinematics + a point fixed in a link: R(q[3:7]) (@ V for shadowhand_motor) (FK p) + q[:3]."""
     q = q.to(torch.float64)
     w, x, y, z = (q[3:7] / torch.linalg.norm(q[3:7])).tolist()
@@ -175,7 +180,9 @@ def _captured(hand: str, frames: np.ndarray, every: int = 20) -> list:
         r = pipe.process(frames[i])
         if r.ok and i % every == 0:
             state, contacts, quality = pipe.snapshot()
-            records.append(record_from_state(scene, state, contacts, quality=quality, retargeter=pipe.retargeter))
+            records.append(
+                record_from_state(scene, state, contacts, quality=quality, retargeter=pipe.retargeter)
+            )
     return records
 
 
@@ -196,9 +203,17 @@ def studio(tmp_path_factory):
         admin, _ = q.create_user(s, "admin", "admin")
         for hand in HANDS:
             desc = load_hand(hand)
-            q.register_hand(s, hand, joint_names=list(desc.joint_names), actuator_names=list(desc.actuator_names))
+            q.register_hand(
+                s, hand, joint_names=list(desc.joint_names), actuator_names=list(desc.actuator_names)
+            )
         q.register_object(
-            s, "mug_small", "mug", scale=0.9, mesh=mug.visual_mesh, mesh_name=mug.visual_mesh.name, store=store
+            s,
+            "mug_small",
+            "mug",
+            scale=0.9,
+            mesh=mug.visual_mesh,
+            mesh_name=mug.visual_mesh.name,
+            store=store,
         )
         for hand in HANDS:
             for rec in _captured(hand, frames):
@@ -220,7 +235,9 @@ def exports(studio):
     out = {}
     for hand in HANDS:
         # ratio 0.5 with one object per category: the mug lands in train
-        out[hand] = export_dataset(engine, root / f"export_{hand}", ExportQuery(hand=hand, fmt="unifucgrasp"), store=store)
+        out[hand] = export_dataset(
+            engine, root / f"export_{hand}", ExportQuery(hand=hand, fmt="unifucgrasp"), store=store
+        )
     return out
 
 
@@ -247,9 +264,13 @@ def test_their_loader_and_loss_read_our_files(exports, chains, tmp_path):
             assert tq.shape == (ROW_LENGTH,) and tq.dtype == torch.float32  # every hand: 30 values
             n = THEIR_LENGTH[name]
             assert torch.all(tq[n:] == 0)  # the padding is zeros, so their L1 on it is 0
-            assert len(chain.get_joint_parameter_names()) == n - 7  # target_q[7:n] is exactly their FK's input
+            assert (
+                len(chain.get_joint_parameter_names()) == n - 7
+            )  # target_q[7:n] is exactly their FK's input
             chain.forward_kinematics(tq[7:n].to(torch.float64)[None])  # does not raise
-            assert abs(float(torch.linalg.norm(tq[3:7])) - 1.0) < 1e-6  # a unit quaternion where they read one
+            assert (
+                abs(float(torch.linalg.norm(tq[3:7])) - 1.0) < 1e-6
+            )  # a unit quaternion where they read one
             mesh = out / "Obj_Data" / item["mesh"]
             assert mesh.is_file(), item["mesh"]
         (mixed / "train" / "all").mkdir(parents=True, exist_ok=True)
@@ -263,7 +284,10 @@ def test_their_loader_and_loss_read_our_files(exports, chains, tmp_path):
     assert target_q.shape == (9, ROW_LENGTH)
     # their network: each hand's MLP head, pad_to_30, re-ordered to the batch; the trj loss slices :3, 3:7, 7:
     trj = torch.stack(
-        [torch.nn.functional.pad(torch.zeros(THEIR_MLP_OUT[n]), (0, ROW_LENGTH - THEIR_MLP_OUT[n])) for n in names]
+        [
+            torch.nn.functional.pad(torch.zeros(THEIR_MLP_OUT[n]), (0, ROW_LENGTH - THEIR_MLP_OUT[n]))
+            for n in names
+        ]
     )
     for lo, hi, width in ((0, 3, 3), (3, 7, 4), (7, None, 23)):
         loss = torch.nn.L1Loss(reduction="sum")(target_q[:, lo:hi], trj[:, lo:hi])
@@ -275,8 +299,9 @@ def test_their_loader_and_loss_read_our_files(exports, chains, tmp_path):
 
 def test_hand_assert_and_meshes(exports):
     shared = json.loads(require_shared("hands", "unifucgrasp_hand_assert.json").read_text())
-    from server.objects import load_object
     import trimesh
+
+    from server.objects import load_object
 
     mug = trimesh.load(load_object("mug_small").visual_mesh, force="mesh", process=False)
     for hand in HANDS:
@@ -291,7 +316,9 @@ def test_hand_assert_and_meshes(exports):
                     assert not Path(table[key][name]).is_absolute()
                     assert value.endswith("/cxc_hand/" + table[key][name])
         exported = trimesh.load(out / "Obj_Data" / "mug" / "mug_small.obj", force="mesh", process=False)
-        np.testing.assert_allclose(exported.extents, mug.extents * 0.9, rtol=0, atol=1e-6)  # our scale, metres
+        np.testing.assert_allclose(
+            exported.extents, mug.extents * 0.9, rtol=0, atol=1e-6
+        )  # our scale, metres
         assert exports[hand].manifest["unifucgrasp"]["meshes_missing"] == []
 
 
@@ -315,7 +342,9 @@ def test_their_fk_puts_fingertips_where_our_model_does(studio, exports, chains, 
     errors = []
     for gid, item in zip(written, items):
         s = stored[gid]
-        ours = our_tips_in_object(hand, s["base_pos"], s["base_quat_wxyz"], s["joint_names"], s["joint_values"])
+        ours = our_tips_in_object(
+            hand, s["base_pos"], s["base_quat_wxyz"], s["joint_names"], s["joint_values"]
+        )
         theirs = their_points(chains[name], item["target_q"][: THEIR_LENGTH[name]].double(), name, points)
         errors += [1000 * np.linalg.norm(ours[f] - theirs[f]) for f in ours]
     # float32 rows (their loader's dtype) cost ~0.01 mm; the rest is the kinematic difference between the models
@@ -339,7 +368,9 @@ def test_dexfuncgrasp_shadow_grasps_through_their_fk(chains, tmp_path):
         q.register_hand(s, "shadow", joint_names=list(load_hand("shadow").joint_names))
         import_dexfuncgrasp(s, samples, hand="shadow")
     out = export_dataset(
-        engine, tmp_path / "dfg", ExportQuery(hand="shadow", fmt="unifucgrasp", statuses=("imported",), ratio=0.5)
+        engine,
+        tmp_path / "dfg",
+        ExportQuery(hand="shadow", fmt="unifucgrasp", statuses=("imported",), ratio=0.5),
     )
     stored = {r["object_name"]: r for r in _records(engine, "shadow", status=("imported",))}
     bridge = bridge_for("shadow")
@@ -356,10 +387,10 @@ def test_dexfuncgrasp_shadow_grasps_through_their_fk(chains, tmp_path):
         T = bridge.root_in_palm
         R_palm = R_g @ VIEW.numpy() @ T[:3, :3].T
         t_palm = s["base_pos"] - R_palm @ T[:3, 3]
-        ours = our_tips_in_object(
-            "shadow", t_palm, _matrix_quat(R_palm), s["joint_names"], s["joint_values"]
+        ours = our_tips_in_object("shadow", t_palm, _matrix_quat(R_palm), s["joint_names"], s["joint_values"])
+        theirs = their_points(
+            chains["shadowhand_motor"], item["target_q"][:29].double(), "shadowhand_motor", points
         )
-        theirs = their_points(chains["shadowhand_motor"], item["target_q"][:29].double(), "shadowhand_motor", points)
         errors += [1000 * np.linalg.norm(ours[f] - theirs[f]) for f in ours]
         # the row is DexFuncGrasp's own numbers: quaternion and millimetres as stored
         np.testing.assert_allclose(item["target_q"][:3].double().numpy(), s["base_pos"], atol=1e-6)
@@ -387,7 +418,7 @@ def _angle(qa, qb) -> float:
 
 @pytest.mark.parametrize("hand", HANDS)
 def test_round_trip_export_import(studio, exports, hand, tmp_path):
-    engine, store, _ = studio
+    engine = studio[0]
     original = {r["id"]: r for r in _records(engine, hand)}
     residuals = exports[hand].manifest["unifucgrasp"]["tip_residual_mm"]
     written = [original[g] for g in sorted(original) if str(g) in residuals]
@@ -421,7 +452,7 @@ def test_refusals(studio, tmp_path):
     with a reason; the files never hold them."""
     from server.errors import UserError
 
-    engine, store, _ = studio
+    engine = studio[0]
     with session_scope(engine) as s:
         q.register_hand(s, "allegro", joint_names=["a"])
         admin = q.get_user(s, "admin")
@@ -436,9 +467,13 @@ def test_refusals(studio, tmp_path):
                 rec["joint_values"] = np.array([values[n] for n in base["joint_names"]])
             q.add_grasp(s, rec, annotator=admin)
     with pytest.raises(UserError, match="only knows the hands"):
-        export_dataset(engine, tmp_path / "allegro", ExportQuery(hand="allegro", fmt="unifucgrasp", allow_empty=True))
+        export_dataset(
+            engine, tmp_path / "allegro", ExportQuery(hand="allegro", fmt="unifucgrasp", allow_empty=True)
+        )
     result = export_dataset(
-        engine, tmp_path / "p", ExportQuery(hand="inspire", fmt="unifucgrasp", statuses=("pending",), allow_empty=True)
+        engine,
+        tmp_path / "p",
+        ExportQuery(hand="inspire", fmt="unifucgrasp", statuses=("pending",), allow_empty=True),
     )
     reasons = [s["reason"] for s in result.manifest["skipped"]]
     assert len(reasons) == 2 and result.rows == 0
@@ -503,7 +538,9 @@ def test_manifest_reports_residuals(exports):
     for hand in HANDS:
         extra = exports[hand].manifest["unifucgrasp"]
         assert extra["joint_conversion"] == ("fingertip_fit" if hand == "inspire" else "by_name")
-        assert extra["pose_frames_in"] == {"palm": exports[hand].rows + len(exports[hand].manifest["skipped"])}
+        assert extra["pose_frames_in"] == {
+            "palm": exports[hand].rows + len(exports[hand].manifest["skipped"])
+        }
         summary = extra["tip_residual_summary_mm"]
         assert 0 <= summary["mean"] <= summary["max"] < 3.0
         assert read_manifest(exports[hand].out_dir)["unifucgrasp"]["rtj_length"] == THEIR_LENGTH[THEIR[hand]]

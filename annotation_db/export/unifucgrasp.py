@@ -91,7 +91,9 @@ def hand_assert() -> dict:
     ``create_hand`` opens them from the folder ``train.py`` runs in)."""
     from server.robots.unifucgrasp import THEIR_HANDS
 
-    hands = sorted(THEIR_HANDS.values(), key=lambda t: ("shadowhand_motor", "inspire", "hnu_hand").index(t.hand_name))
+    hands = sorted(
+        THEIR_HANDS.values(), key=lambda t: ("shadowhand_motor", "inspire", "hnu_hand").index(t.hand_name)
+    )
     return {
         "urdf_path": {t.hand_name: t.assert_urdf for t in hands},
         "meshes_path": {t.hand_name: t.assert_meshes for t in hands},
@@ -159,15 +161,21 @@ class UniFucGraspWriter(Writer):
         elif r.pose_frame == GRASPIT_FRAME and self.their.quat_first_mm:
             R_root, t_root = R_s @ self.view, t_s
         else:
-            return None, float("nan"), (
-                f"pose_frame {r.pose_frame!r} cannot be converted to {self.their.hand_name}'s root link"
+            return (
+                None,
+                float("nan"),
+                (f"pose_frame {r.pose_frame!r} cannot be converted to {self.their.hand_name}'s root link"),
             )
         conv = self.bridge.to_theirs(q_ours)
         residual = conv.max_residual_mm
         if not residual <= MAX_TIP_RESIDUAL_MM:
-            return None, residual, (
-                f"fingertip residual {residual:.1f} mm on their {self.their.hand_name} URDF exceeds "
-                f"{MAX_TIP_RESIDUAL_MM} mm (joint values beyond their limits?)"
+            return (
+                None,
+                residual,
+                (
+                    f"fingertip residual {residual:.1f} mm on their {self.their.hand_name} URDF exceeds "
+                    f"{MAX_TIP_RESIDUAL_MM} mm (joint values beyond their limits?)"
+                ),
             )
         lim = self.bridge.chain.limits
         if np.any(conv.values < lim[:, 0] - 1e-9) or np.any(conv.values > lim[:, 1] + 1e-9):
@@ -239,7 +247,10 @@ class UniFucGraspWriter(Writer):
             suffix = Path(obj.mesh_name or "mesh.obj").suffix.lstrip(".").lower() or "obj"
             try:
                 mesh = trimesh.load(
-                    io.BytesIO(self.store.read(obj.mesh_sha256)), file_type=suffix, force="mesh", process=False
+                    io.BytesIO(self.store.read(obj.mesh_sha256)),
+                    file_type=suffix,
+                    force="mesh",
+                    process=False,
                 )
             except Exception as exc:  # noqa: BLE001 - a mesh trimesh cannot read is reported, not fatal
                 self.meshes_missing.append(obj.name)

@@ -66,8 +66,12 @@ class TheirHand:
     ours: str
     folder: str
     urdf: str
-    quat_first_mm: bool  # shadowhand_motor rows: [quat wxyz, position mm, joints]; the others [position m, quat]
-    file_joint_order: tuple[str, ...]  # the joint order of a file row (their loader reorders shadow's by suffix)
+    quat_first_mm: (
+        bool  # shadowhand_motor rows: [quat wxyz, position mm, joints]; the others [position m, quat]
+    )
+    file_joint_order: tuple[
+        str, ...
+    ]  # the joint order of a file row (their loader reorders shadow's by suffix)
     assert_urdf: str
     assert_meshes: str
     assert_points: str
@@ -101,7 +105,9 @@ _INSPIRE_THEIRS = tuple(
     for finger, n in (("thumb", 4), ("index", 2), ("middle", 2), ("ring", 2), ("little", 2))
     for i in range(1, n + 1)
 )
-_HNU_ORDER = tuple(f"{f}_{p}_joint" for f in ("th", "in", "mi", "ri", "li") for p in ("ankle", "pro", "mid", "dis"))
+_HNU_ORDER = tuple(
+    f"{f}_{p}_joint" for f in ("th", "in", "mi", "ri", "li") for p in ("ankle", "pro", "mid", "dis")
+)
 
 THEIR_HANDS: dict[str, TheirHand] = {
     "shadow": TheirHand(
@@ -414,7 +420,9 @@ class HandBridge:
         self.pairs = {o: t for o, t in pairs.items() if t in self.chain.joint_names and o in self.our_joints}
         missing = [n for n in their.file_joint_order if n not in self.chain.joint_names]
         if missing:
-            raise UniFucGraspHandError(f"{self.chain.path}: no joints {missing[:4]} (not their {their.hand_name}?)")
+            raise UniFucGraspHandError(
+                f"{self.chain.path}: no joints {missing[:4]} (not their {their.hand_name}?)"
+            )
         self.fingers = list(self.desc.fingers)
         self._our_finger_joints = {f: list(s.joints) for f, s in self.desc.fingers.items()}
         self._their_finger_joints = {

@@ -544,3 +544,27 @@ def test_manifest_reports_residuals(exports):
         summary = extra["tip_residual_summary_mm"]
         assert 0 <= summary["mean"] <= summary["max"] < 3.0
         assert read_manifest(exports[hand].out_dir)["unifucgrasp"]["rtj_length"] == THEIR_LENGTH[THEIR[hand]]
+
+
+def test_frames_between_our_models_and_theirs():
+    """Shadow and HNU: our models are their kinematics (joint anchors within 0.1 mm RMS once the root is placed).
+    Inspire: their URDF is another build, so the stored fingertip calibration places their root; on postures it
+    was not fitted on it keeps the fingertips far closer than the joint-anchor fit alone, and re-running the
+    calibration from the joint anchors improves the fingertips the same way."""
+    from dataclasses import replace
+
+    from server.robots.unifucgrasp import THEIR_HANDS, HandBridge, bridge_for
+
+    for hand in ("shadow", "hnu"):
+        assert bridge_for(hand).alignment_rms_mm < 0.1 and not bridge_for(hand).calibrated
+    stored = bridge_for("inspire")
+    anchors = HandBridge(replace(THEIR_HANDS["inspire"], calibration=None))
+    assert stored.calibrated and not anchors.calibrated
+    held_out = stored.sample_postures(12, seed=7, at_rest=0.3)
+    mean = {
+        name: float(np.mean([b.to_theirs(p).max_residual_mm for p in held_out]))
+        for name, b in (("stored", stored), ("anchors", anchors))
+    }
+    assert mean["stored"] < 1.5 and mean["anchors"] > 3 * mean["stored"], mean
+    before, after = anchors.calibrate(anchors.sample_postures(6, seed=3, at_rest=0.3), iterations=2)
+    assert after < 0.6 * before

@@ -27,7 +27,7 @@ Pure numpy/scipy plus MuJoCo for our side (no database, no torch).
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -81,6 +81,8 @@ class TheirHand:
     # our joint name -> their joint name (identity where omitted and the name is theirs too)
     joint_pairs: Mapping[str, str] = field(default_factory=dict)
     by_name: bool = True  # the models share their joints: values are copied, not fitted
+    # a stored fingertip calibration (see HandBridge.calibrate): root pose in our palm frame + tip points per finger
+    calibration: Mapping[str, object] | None = None
 
     @property
     def rtj_length(self) -> int:
@@ -139,6 +141,22 @@ THEIR_HANDS: dict[str, TheirHand] = {
         test_dir="inspire_test",
         joint_pairs=dict(zip(_INSPIRE_OURS, _INSPIRE_THEIRS)),
         by_name=False,
+        # HandBridge.calibrate over sample_postures(40, seed=0, at_rest=0.3), 10 iterations, from the joint-anchor
+        # alignment (`python -m server.robots.unifucgrasp inspire` recomputes it): their URDF is another build of
+        # the hand than our model (joint origins 3-17 mm apart), so their root goes where their fingertips follow
+        # ours (held-out postures: 0.56 mm mean, 3.9 mm max, against 7.5 / 13 mm from the joint anchors alone;
+        # open hand 1.4 mm; their joint origins sit 9.7 mm RMS from our anchors instead of 8.1).
+        calibration={
+            "pos": [-0.1243201, 0.0518946, -0.0059574],
+            "quat_wxyz": [0.3904814, -0.3655908, 0.5834184, -0.6111387],
+            "tip_points": {
+                "thumb": [0.0210745, 0.0227903, -0.0011225],
+                "index": [-0.0152437, 0.0317189, -0.0035253],
+                "middle": [-0.0141877, 0.0357425, -0.0014124],
+                "ring": [-0.0128928, 0.03184, 0.0008073],
+                "little": [-0.0120418, 0.0256941, 0.0030721],
+            },
+        },
     ),
     "hnu": TheirHand(
         hand_name="hnu_hand",
@@ -438,6 +456,7 @@ class HandBridge:
             theirs.append(self.chain.joint_origin(poses0, t))
         R, t = _kabsch(np.array(theirs), np.array(ours))
         self.root_in_palm = _pose(R, t)
+        self._anchor_pairs = (np.array(theirs), np.array(ours))
         self.alignment_rms_mm = float(
             1000 * np.sqrt(np.mean(np.sum((np.array(theirs) @ R.T + t - np.array(ours)) ** 2, axis=1)))
         )
@@ -450,6 +469,75 @@ class HandBridge:
             T_link = self.root_in_palm @ poses0[link]
             self.tip_links[f] = link
             self.tip_points[f] = (_inv(T_link) @ np.append(tips0[f], 1.0))[:3]
+        self.calibrated = False
+        if their.calibration:
+            cal = their.calibration
+            self.root_in_palm = _pose(quat_to_matrix(np.asarray(cal["quat_wxyz"])), np.asarray(cal["pos"]))
+            self.tip_points = {f: np.asarray(p, dtype=float) for f, p in cal["tip_points"].items()}
+            self.calibrated = True
+
+    # -- calibration -------------------------------------------------------------------------------------------
+    def sample_postures(self, n: int, seed: int = 0, at_rest: float = 0.0) -> list[np.ndarray]:
+        """``n`` postures of our hand as its drives make them (``q = J u``, each drive uniform over 0..90 % of its
+        range, or at its lower stop with probability ``at_rest``, as a thumb that does not swing in sits), the
+        open hand first."""
+        rng = np.random.default_rng(seed)
+        J = np.asarray(self.desc.coupling, dtype=float)
+        r = np.asarray(self.desc.actuator_ranges, dtype=float)
+        out = [np.zeros(len(self.our_joints))]
+        for _ in range(n - 1):
+            x = 0.9 * rng.uniform(0.0, 1.0, len(r)) * (rng.uniform(0.0, 1.0, len(r)) >= at_rest)
+            out.append(J @ (r[:, 0] + x * (r[:, 1] - r[:, 0])))
+        return out
+
+    def calibrate(
+        self, postures: Sequence[np.ndarray], iterations: int = 8, anchor_weight: float = 0.0
+    ) -> tuple[float, float]:
+        """Fit the root pose and the fingertip points of their model to our fingertips over ``postures``
+        (alternating: their joints fitted per posture; each tip point the mean over the postures of where our tip
+        sits in their last link; the root the rigid fit of their tips onto ours). For two builds of one hand
+        whose links differ (Inspire), this places their hand where its fingertips follow ours. Returns the mean
+        fingertip residual (mm) over the postures before and after."""
+
+        def mean_residual() -> float:
+            return float(np.mean([self.to_theirs(q).max_residual_mm for q in postures]))
+
+        before = mean_residual()
+        for _ in range(iterations):
+            fits = [(self.to_theirs(q).values, self.our_tips(q)) for q in postures]
+            per: dict[str, list[np.ndarray]] = {f: [] for f in self.fingers}
+            for values, ours in fits:
+                for f in self.fingers:
+                    T = self.root_in_palm @ self.chain.link_pose(values, self.tip_links[f])
+                    per[f].append(T[:3, :3].T @ (ours[f] - T[:3, 3]))
+            self.tip_points = {f: np.mean(v, axis=0) for f, v in per.items()}
+            src, dst = [], []
+            for values, ours in fits:
+                for f in self.fingers:
+                    T = self.chain.link_pose(values, self.tip_links[f])
+                    src.append(T[:3, :3] @ self.tip_points[f] + T[:3, 3])
+                    dst.append(ours[f])
+            if anchor_weight > 0:  # the joint anchors at q = 0 keep the palm near where the joints are
+                reps = max(1, round(anchor_weight * len(src) / len(self._anchor_pairs[0])))
+                src += list(self._anchor_pairs[0]) * reps
+                dst += list(self._anchor_pairs[1]) * reps
+            self.root_in_palm = _pose(*_kabsch(np.array(src), np.array(dst)))
+        self.calibrated = True
+        return before, mean_residual()
+
+    def anchor_rms_mm(self) -> float:
+        """RMS distance (mm) between their joint origins and our joint anchors at q = 0 under ``root_in_palm``."""
+        theirs, ours = self._anchor_pairs
+        T = self.root_in_palm
+        return float(1000 * np.sqrt(np.mean(np.sum((theirs @ T[:3, :3].T + T[:3, 3] - ours) ** 2, axis=1))))
+
+    def calibration_dict(self) -> dict[str, object]:
+        """The current root pose and tip points, as ``TheirHand.calibration`` stores them."""
+        return {
+            "pos": [round(float(v), 7) for v in self.root_in_palm[:3, 3]],
+            "quat_wxyz": [round(float(v), 7) for v in matrix_to_quat(self.root_in_palm[:3, :3])],
+            "tip_points": {f: [round(float(v), 7) for v in p] for f, p in self.tip_points.items()},
+        }
 
     # -- our model ---------------------------------------------------------------------------------------------
     def _set_ours(self, q: np.ndarray) -> None:
@@ -482,6 +570,52 @@ class HandBridge:
             for f in self.fingers
         }
 
+    def their_tip_jac(self, q: np.ndarray, finger: str, cols: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """One finger's fingertip point of their model (our palm frame, m) and its Jacobian (3, len(cols)) with
+        respect to their joints ``cols`` (revolute: ``axis x (tip - origin)``)."""
+        chain, link = self.chain, self.tip_links[finger]
+        if link not in chain._paths:
+            chain.link_pose(q, link)  # fills the path cache
+        T = self.root_in_palm.copy()
+        frames = {}
+        for j in chain._paths[link]:
+            T = T @ j.origin
+            k = chain._index.get(j.name)
+            if k is not None:
+                frames[k] = (T[:3, :3] @ j.axis, T[:3, 3].copy())
+                if j.kind in ("revolute", "continuous"):
+                    M = np.eye(4)
+                    M[:3, :3] = _axis_angle(j.axis, q[k])
+                    T = T @ M
+        tip = T[:3, :3] @ self.tip_points[finger] + T[:3, 3]
+        jac = np.zeros((3, len(cols)))
+        for c, k in enumerate(cols):
+            if k in frames:
+                axis, origin = frames[k]
+                r = tip - origin
+                jac[:, c] = (
+                    axis[1] * r[2] - axis[2] * r[1],
+                    axis[2] * r[0] - axis[0] * r[2],
+                    axis[0] * r[1] - axis[1] * r[0],
+                )
+        return tip, jac
+
+    def our_tip_jac(self, q: np.ndarray, finger: str, cols: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """One finger's tip site (our palm frame, m) and its Jacobian (3, len(cols)) w.r.t. our joints ``cols``."""
+        m, d = self.model, self.data
+        self._set_ours(np.asarray(q, dtype=float))
+        mujoco.mj_comPos(m, d)
+        spec = self.desc.fingers[finger]
+        jacp = np.zeros((3, m.nv))
+        if spec.tip_kind == "site":
+            x = d.site(spec.tip).xpos.copy()
+            mujoco.mj_jacSite(m, d, jacp, None, m.site(spec.tip).id)
+        else:
+            x = d.body(spec.tip).xpos.copy()
+            mujoco.mj_jacBody(m, d, jacp, None, m.body(spec.tip).id)
+        dofs = [m.jnt_dofadr[m.joint(self.our_joints[c]).id] for c in cols]
+        return self._palm_inv(x), self._palm_R.T @ jacp[:, dofs]
+
     def their_tip(self, q: np.ndarray, finger: str) -> np.ndarray:
         """One finger's fingertip point of their model in our palm frame (m)."""
         T = self.root_in_palm @ self.chain.link_pose(q, self.tip_links[finger])
@@ -503,8 +637,9 @@ class HandBridge:
             for f in self.fingers:
                 cols = [idx[t] for t in self._their_finger_joints[f]]
                 q[cols] = self._fit(
-                    cols, q, target[f], self.chain.limits[cols], lambda x, f=f: self.their_tip(x, f)
-                )
+                    cols, q, target[f], self.chain.limits[cols],
+                    lambda x, f=f, cols=cols: self.their_tip_jac(x, f, cols),
+                )  # fmt: skip
         return Conversion(q, self._residual(self.their_tips(q), target))
 
     def to_ours(self, q_theirs: np.ndarray) -> Conversion:
@@ -519,23 +654,36 @@ class HandBridge:
             for f in self.fingers:
                 cols = [self.our_joints.index(j) for j in self._our_finger_joints[f]]
                 q[cols] = self._fit(
-                    cols, q, target[f], self.our_limits[cols], lambda x, f=f: self.our_tips(x)[f]
-                )
+                    cols, q, target[f], self.our_limits[cols],
+                    lambda x, f=f, cols=cols: self.our_tip_jac(x, f, cols),
+                )  # fmt: skip
         return Conversion(q, self._residual(self.our_tips(q), target))
 
     @staticmethod
-    def _fit(cols, q, target, limits, tip) -> np.ndarray:
-        """Bounded least squares of one finger's joints (``cols`` of ``q``) so ``tip(q)`` reaches ``target``; a
-        weak pull towards the name-paired start keeps redundant joints (the thumb) near the paired values."""
+    def _fit(cols, q, target, limits, tip_jac) -> np.ndarray:
+        """Bounded least squares of one finger's joints (``cols`` of ``q``) so that its tip (``tip_jac(q)`` ->
+        tip, Jacobian) reaches ``target``; a weak pull towards the name-paired start (0.5 mm per rad) keeps
+        redundant joints (the thumb) near the paired values."""
         lo, hi = limits[:, 0], limits[:, 1]
         start = np.clip(q[cols], lo, hi)
+        cache: dict = {}
+
+        def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            key = x.tobytes()
+            if key not in cache:
+                full = q.copy()
+                full[cols] = x
+                cache.clear()
+                cache[key] = tip_jac(full)
+            return cache[key]
 
         def residual(x: np.ndarray) -> np.ndarray:
-            full = q.copy()
-            full[cols] = x
-            return np.concatenate([1000.0 * (tip(full) - target), 0.5 * (x - start)])
+            return np.concatenate([1000.0 * (evaluate(x)[0] - target), 0.5 * (x - start)])
 
-        sol = least_squares(residual, start, bounds=(lo, hi + 1e-12), xtol=1e-8, ftol=1e-8)
+        def jacobian(x: np.ndarray) -> np.ndarray:
+            return np.vstack([1000.0 * evaluate(x)[1], 0.5 * np.eye(len(x))])
+
+        sol = least_squares(residual, start, jac=jacobian, bounds=(lo, hi + 1e-12), xtol=1e-8, ftol=1e-8)
         return sol.x
 
 
@@ -552,3 +700,16 @@ def bridge_for(ours: str, hands_dir: Path | None = None) -> HandBridge:
             f"hnu_hand); {ours!r} has no UniFucGrasp counterpart"
         )
     return _bridge(ours, str((hands_dir or their_hands_dir()).resolve()))
+
+
+if __name__ == "__main__":  # recompute a stored calibration: python -m server.robots.unifucgrasp inspire
+    import json
+    import sys
+
+    hand = sys.argv[1] if len(sys.argv) > 1 else "inspire"
+    bridge = HandBridge(replace(THEIR_HANDS[hand], calibration=None))
+    before, after = bridge.calibrate(bridge.sample_postures(40, seed=0, at_rest=0.3), iterations=10)
+    held = [bridge.to_theirs(q).max_residual_mm for q in bridge.sample_postures(40, seed=1)]
+    print(f"mean residual {before:.2f} -> {after:.2f} mm; held-out mean {np.mean(held):.2f} max {np.max(held):.2f} mm; "
+          f"joint anchors {bridge.anchor_rms_mm():.1f} mm RMS", file=sys.stderr)  # fmt: skip
+    print(json.dumps(bridge.calibration_dict(), indent=2))

@@ -140,6 +140,7 @@ def register(subparsers) -> None:
     p.add_argument(
         "--hand", choices=("shadow", "inspire", "hnu"), help="only this hand's files (default: all)"
     )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     _add_db_option(p)
     p.set_defaults(func=cmd_import_unifucgrasp)
 
@@ -409,7 +410,9 @@ def cmd_import_unifucgrasp(args: argparse.Namespace) -> int:
     with session_scope(engine) as s:
         for hand in [args.hand] if args.hand else hands_in_folder(args.dir):
             _ensure_hand(s, hand, store)
-        result = import_unifucgrasp(s, args.dir, hand=args.hand, store=store)
+        result = import_unifucgrasp(
+            s, args.dir, hand=args.hand, store=store, progress_bar=not args.no_progress
+        )
     print(
         json.dumps(
             {

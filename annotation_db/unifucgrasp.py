@@ -162,9 +162,11 @@ def import_unifucgrasp(
     hand: str | None = None,
     actor: User | None = None,
     store: FileStore | None = None,
+    progress_bar: bool = False,
 ) -> ImportResult:
     """Import every UniFucGrasp ``.npy`` under ``folder`` (only ``hand``'s, ours: shadow/inspire/hnu, when given)
-    in the caller's one transaction. Rows already imported (same file checksum and row) are skipped."""
+    in the caller's one transaction. Rows already imported (same file checksum and row) are skipped.
+    ``progress_bar``: a tqdm bar over the files on stderr (Inspire rows are fitted, ~10-50 ms each)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise NotFoundError(f"not a folder: {folder}")
@@ -178,6 +180,12 @@ def import_unifucgrasp(
         raise UniFucGraspImportError(f"no .npy files under {folder}")
     result = ImportResult()
     hand_rows: dict[str, Any] = {}
+    if progress_bar:
+        import sys
+
+        from tqdm import tqdm
+
+        files = tqdm(files, unit="file", file=sys.stderr, desc="import unifucgrasp")
     for path in files:
         rel = path.relative_to(folder).as_posix()
         parsed = read_ufg_file(path)

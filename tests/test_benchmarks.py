@@ -26,6 +26,7 @@ SMALL = {
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
+    "unifucgrasp": ("--n", "3"),
 }
 """Each script's smallest honest run (what ``make bench`` runs at full size)."""
 

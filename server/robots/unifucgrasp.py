@@ -26,6 +26,7 @@ Pure numpy/scipy plus MuJoCo for our side (no database, no torch).
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
@@ -34,7 +35,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 from lxml import etree
-from scipy.optimize import least_squares
 
 from server.errors import UserError
 
@@ -426,6 +426,7 @@ class HandBridge:
         from server.robots import compile_hand, load_hand
 
         self.their = their
+        self._lock = threading.RLock()  # one MjData: a bridge is shared (cached) by export jobs in threads
         self.chain = load_chain(their, hands_dir)
         self.desc = load_hand(their.ours)
         self.model = compile_hand(self.desc)
@@ -554,6 +555,10 @@ class HandBridge:
 
     def our_tips(self, q: np.ndarray) -> dict[str, np.ndarray]:
         """Our fingertip sites in our palm frame (m) for our joint values ``q`` (``desc.joint_names`` order)."""
+        with self._lock:
+            return self._our_tips(q)
+
+    def _our_tips(self, q: np.ndarray) -> dict[str, np.ndarray]:
         self._set_ours(np.asarray(q, dtype=float))
         out = {}
         for f, spec in self.desc.fingers.items():
@@ -627,7 +632,10 @@ class HandBridge:
 
     def to_theirs(self, q_ours: np.ndarray) -> Conversion:
         """Our joint values (``desc.joint_names`` order) -> theirs (``chain.joint_names`` order)."""
-        q_ours = np.asarray(q_ours, dtype=float)
+        with self._lock:
+            return self._to_theirs(np.asarray(q_ours, dtype=float))
+
+    def _to_theirs(self, q_ours: np.ndarray) -> Conversion:
         target = self.our_tips(q_ours)
         q = np.zeros(len(self.chain.joint_names))
         idx = {n: i for i, n in enumerate(self.chain.joint_names)}
@@ -644,7 +652,10 @@ class HandBridge:
 
     def to_ours(self, q_theirs: np.ndarray) -> Conversion:
         """Their joint values (``chain.joint_names`` order) -> ours (``desc.joint_names`` order)."""
-        q_theirs = np.asarray(q_theirs, dtype=float)
+        with self._lock:
+            return self._to_ours(np.asarray(q_theirs, dtype=float))
+
+    def _to_ours(self, q_theirs: np.ndarray) -> Conversion:
         target = self.their_tips(q_theirs)
         q = np.zeros(len(self.our_joints))
         idx = {n: i for i, n in enumerate(self.chain.joint_names)}
@@ -660,31 +671,53 @@ class HandBridge:
         return Conversion(q, self._residual(self.our_tips(q), target))
 
     @staticmethod
-    def _fit(cols, q, target, limits, tip_jac) -> np.ndarray:
+    def _fit(cols, q, target, limits, tip_jac, iterations: int = 60) -> np.ndarray:
         """Bounded least squares of one finger's joints (``cols`` of ``q``) so that its tip (``tip_jac(q)`` ->
-        tip, Jacobian) reaches ``target``; a weak pull towards the name-paired start (0.5 mm per rad) keeps
-        redundant joints (the thumb) near the paired values."""
+        tip, Jacobian) reaches ``target``: Levenberg-Marquardt steps projected onto the joint limits; a weak pull
+        towards the name-paired start (0.5 mm per rad) keeps redundant joints (the thumb) near the paired
+        values. Residuals in millimetres."""
         lo, hi = limits[:, 0], limits[:, 1]
         start = np.clip(q[cols], lo, hi)
-        cache: dict = {}
+        n = len(cols)
+        reg = 0.5 * np.eye(n)
+        full = q.copy()
 
         def evaluate(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            key = x.tobytes()
-            if key not in cache:
-                full = q.copy()
-                full[cols] = x
-                cache.clear()
-                cache[key] = tip_jac(full)
-            return cache[key]
+            full[cols] = x
+            tip, jac = tip_jac(full)
+            return np.concatenate([1000.0 * (tip - target), 0.5 * (x - start)]), np.vstack(
+                [1000.0 * jac, reg]
+            )
 
-        def residual(x: np.ndarray) -> np.ndarray:
-            return np.concatenate([1000.0 * (evaluate(x)[0] - target), 0.5 * (x - start)])
-
-        def jacobian(x: np.ndarray) -> np.ndarray:
-            return np.vstack([1000.0 * evaluate(x)[1], 0.5 * np.eye(len(x))])
-
-        sol = least_squares(residual, start, jac=jacobian, bounds=(lo, hi + 1e-12), xtol=1e-8, ftol=1e-8)
-        return sol.x
+        x = start
+        r, J = evaluate(x)
+        cost, lam = float(r @ r), 1e-6
+        for _ in range(iterations):
+            g, H = J.T @ r, J.T @ J
+            # joints at a limit that the gradient pushes further out stay there (active set)
+            free = ~(((x <= lo) & (g > 0)) | ((x >= hi) & (g < 0)))
+            if not free.any():
+                break
+            step = np.zeros(n)
+            Hf = H[np.ix_(free, free)]
+            step[free] = -np.linalg.solve(
+                Hf + lam * (np.diag(np.diag(Hf)) + 1e-9 * np.eye(int(free.sum()))), g[free]
+            )
+            x_new = np.clip(x + step, lo, hi)
+            if np.max(np.abs(x_new - x)) < 1e-10:
+                break
+            r_new, J_new = evaluate(x_new)
+            cost_new = float(r_new @ r_new)
+            if cost_new < cost:
+                done = cost - cost_new < 1e-10 or np.max(np.abs(x_new - x)) < 1e-8  # mm^2, rad
+                x, r, J, cost, lam = x_new, r_new, J_new, cost_new, max(lam / 3.0, 1e-9)
+                if done:
+                    break
+            else:
+                lam *= 5.0
+                if lam > 1e9:
+                    break
+        return x
 
 
 @lru_cache(maxsize=4)

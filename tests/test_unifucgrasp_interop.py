@@ -500,6 +500,15 @@ def test_bad_files_are_refused_clearly(tmp_path):
     np.save(bad / "other.npy", data, allow_pickle=True)
     with pytest.raises(UniFucGraspImportError, match="not one of UniFucGrasp"):
         read_ufg_file(bad / "other.npy")
+    class Boom:
+        def __reduce__(self):
+            return (os.system, ("echo pwned",))
+
+    evil = np.empty(2, dtype=object)
+    evil[0], evil[1] = Boom(), {"rtj": np.zeros((1, 30))}
+    np.save(bad / "evil.npy", evil, allow_pickle=True)
+    with pytest.raises(UniFucGraspImportError, match="refusing"):
+        read_ufg_file(bad / "evil.npy")
     (bad / "text.npy").write_text("hello")
     with pytest.raises(UniFucGraspImportError, match="not a .npy"):
         read_ufg_file(bad / "text.npy")

@@ -144,7 +144,8 @@ THEIR_HANDS: dict[str, TheirHand] = {
         # HandBridge.calibrate over sample_postures(40, seed=0, at_rest=0.3), 10 iterations, from the joint-anchor
         # alignment (`python -m server.robots.unifucgrasp inspire` recomputes it): their URDF is another build of
         # the hand than our model (joint origins 3-17 mm apart), so their root goes where their fingertips follow
-        # ours (held-out postures: 0.56 mm mean, 3.9 mm max, against 7.5 / 13 mm from the joint anchors alone;
+        # ours (held-out uniform postures: 0.56 mm mean, 3.9 mm max, 0.95 / 4.3 mm with 30 % of the drives at rest,
+        # against 7.5 / 13 mm from the joint anchors alone;
         # open hand 1.4 mm; their joint origins sit 9.7 mm RMS from our anchors instead of 8.1).
         calibration={
             "pos": [-0.1243201, 0.0518946, -0.0059574],

@@ -135,6 +135,7 @@ def create_app(
     from server.api.uploads import BodyLimitMiddleware
 
     app.add_middleware(BodyLimitMiddleware)
+    app.add_middleware(errors.LastResortMiddleware)  # outermost of ours: a bug answers 500, the connection lives
     from server.api import stream
     from server.api.routes import (
         backups,

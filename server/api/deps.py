@@ -10,13 +10,30 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
 
 from annotation_db.engine import session_scope
 from annotation_db.queries import AuthError, ForbiddenError, authenticate
 
 ROLE_RANK = {"annotator": 1, "reviewer": 2, "admin": 3}
+
+SQL_INT_MAX = 2**63 - 1
+"""The largest integer SQLite (and PostgreSQL's BIGINT) stores: an id or offset above it can name no row, and handing
+it to the driver is an ``OverflowError``, so every integer path and query parameter is bounded by it (422)."""
+
+RowId = Annotated[int, Path(ge=1, le=SQL_INT_MAX, description="a row id (1 .. 2^63-1)")]
+"""A path parameter naming a database row (grasp, session, export job): out of range is a 422, never a 500."""
+
+OptionalRowId = Annotated[int | None, Query(ge=1, le=SQL_INT_MAX, description="a row id (1 .. 2^63-1)")]
+"""A query filter naming a row (``?session_id=``)."""
+
+Offset = Annotated[int, Query(ge=0, le=SQL_INT_MAX, description="rows to skip")]
+
+Version = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a version number (0 .. 2^63-1)")]
+"""A path parameter numbering a version (a calibration's; 0 = the description's own mapping)."""
+
+Index = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a position in a list (0 .. 2^63-1)")]
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,15 @@
 """How errors reach HTTP clients: every :class:`server.errors.UserError` becomes a 4xx with
 ``{"error": {"code", "message"}}``; request validation errors become 422 in the same shape, and so do the routing
 errors of the framework itself (an unknown path: 404 ``not_found``, a method the path does not take: 405
-``method_not_allowed`` with its ``Allow`` header), so a client reads every error one way."""
+``method_not_allowed`` with its ``Allow`` header), so a client reads every error one way.
+
+A bug (any other exception) is a 500 ``internal`` whose message names no server path, logged with its traceback by
+:class:`LastResortMiddleware`, which answers it itself: Starlette's own error middleware re-raises to the server,
+and uvicorn then resets the client's keep-alive connection, so one bad request would break the next one too."""
 
 from __future__ import annotations
+
+import logging
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -73,3 +79,35 @@ def install(app: FastAPI) -> None:
 
 
 _HTTP_CODES = {400: "bad_input", 401: "unauthorized", 403: "forbidden", 404: "not_found", 409: "conflict"}
+
+
+log = logging.getLogger("ufg.api")
+
+
+class LastResortMiddleware:
+    """An exception no handler took becomes a plain 500 ``{"error": {"code": "internal", ...}}`` sent here (and
+    logged with its traceback), so the connection stays usable; once a reply has started it can only be cut."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def watch(message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        except Exception as exc:
+            log.exception("%s %s failed", scope.get("method"), scope.get("path"))
+            if started:
+                raise
+            body = error_body("internal", f"internal error ({type(exc).__name__}): this is a bug, please report it")
+            await JSONResponse(body, status_code=500)(scope, receive, send)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+SQL_INT_MAX = 2**63 - 1  # = server.api.deps.SQL_INT_MAX (the largest integer the database stores)
 
 
 class _Body(BaseModel):
@@ -24,7 +26,7 @@ class UserUpdate(_Body):
 class SessionCreate(_Body):
     hand: str = Field(min_length=1, description="hand name; '<name>_left' for the mirrored left variant")
     object: str = Field(min_length=1, description="object name")
-    calibration: int | Literal["active", "default"] = Field(
+    calibration: Annotated[int, Field(ge=0, le=SQL_INT_MAX)] | Literal["active", "default"] = Field(
         "active", description="'active' (the hand's active calibration), 'default' (0) or a version number"
     )
     handedness: Literal["right", "left"] = "right"
@@ -36,7 +38,7 @@ class CaptureCreate(_Body):
 
 
 class ReviewDecision(_Body):
-    version: int = Field(ge=1, description="the grasp's row version you reviewed (a stale one gets 409)")
+    version: int = Field(ge=1, le=SQL_INT_MAX, description="the grasp's row version you reviewed (a stale one gets 409)")
     note: str = Field("", max_length=5000)
 
 
@@ -64,5 +66,5 @@ class ExportCreate(_Body):
     )
     statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
     train_ratio: float = Field(0.85, gt=0, lt=1)
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=SQL_INT_MAX)
     allow_empty: bool = False

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import struct
 from typing import Any
 
@@ -42,6 +43,7 @@ from server.stream_codes import (
 )
 
 router = APIRouter(tags=["stream"])
+log = logging.getLogger("ufg.stream")
 
 MAX_FRAME_BYTES = 1 << 20
 BINARY_FRAME = struct.Struct("<I63f")  # seq + 21 x (x, y, z), 256 bytes
@@ -63,13 +65,18 @@ def decode_json(text: str) -> Any:
     for what msgspec refuses, so ``NaN`` / ``Infinity`` literals still reach the frame check and get the ``nan``
     error); :class:`FrameError` ``bad_json`` when it is not JSON."""
     try:
-        return _decode(text)
-    except msgspec.DecodeError:
-        pass
-    try:
-        return json.loads(text)
-    except ValueError:
-        raise FrameError("not JSON: send a JSON object or a 256-byte binary frame", code="bad_json") from None
+        try:
+            return _decode(text)
+        except msgspec.DecodeError:
+            pass
+        try:
+            return json.loads(text)
+        except ValueError:
+            raise FrameError("not JSON: send a JSON object or a 256-byte binary frame", code="bad_json") from None
+    except RecursionError:  # "[" * 1000 + "]" * 1000: 2 KB nested past both decoders' stack
+        raise FrameError(
+            "JSON nested too deeply: a frame is an object of seq, t and 21 [x, y, z] points", code="bad_json"
+        ) from None
 
 
 def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
@@ -78,24 +85,48 @@ def parse_json_frame(data: Any, defaults: dict[str, str]) -> KeypointFrame:
         raise FrameError("a frame must be a JSON object with seq and keypoints", code="bad_frame")
     seq = data.get("seq")
     if isinstance(seq, bool) or not isinstance(seq, int) or seq < 0 or seq > 2**53:
-        raise FrameError(f"seq must be a non-negative integer, got {seq!r}", code="bad_seq")
+        raise FrameError(f"seq must be a non-negative integer up to 2^53, got {_short(seq)}", code="bad_seq")
     kp = data.get("keypoints")
     arr = None
     if isinstance(kp, list) and len(kp) == 21:
         try:
             arr = np.array(kp, dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, RecursionError):
             arr = None
+        except OverflowError:  # an integer of hundreds of digits: no float holds it
+            raise FrameError("keypoints hold a number too large for a float (metres)", code="nan") from None
     if arr is None or arr.shape != (21, 3):
         raise FrameError(
             "keypoints must be 21 points of [x, y, z] numbers (metres, MediaPipe order)", code="shape"
         )
     t = data.get("t", 0.0)
-    if isinstance(t, bool) or not isinstance(t, (int, float)) or not np.isfinite(t):
-        raise FrameError(f"t must be a finite number of seconds, got {t!r}", code="bad_time")
+    if isinstance(t, bool) or not isinstance(t, (int, float)) or not _finite(t):
+        raise FrameError(f"t must be a finite number of seconds, got {_short(t)}", code="bad_time")
     frame = data.get("frame", defaults["frame"])
     handedness = data.get("handedness", defaults["handedness"])
     return _frame(seq, arr, float(t), frame, handedness)
+
+
+def _finite(x: float) -> bool:
+    """Whether ``x`` is a finite float (an int of 400 digits is not: ``float()`` overflows)."""
+    try:
+        return bool(np.isfinite(float(x)))
+    except OverflowError:
+        return False
+
+
+def _echoable(seq: Any) -> bool:
+    """Whether an error reply may carry ``seq`` back (a plain integer in the stream's range)."""
+    return isinstance(seq, int) and not isinstance(seq, bool) and 0 <= seq <= 2**53
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters: an error reply never echoes a client's megabyte back."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int past Python's 4300-digit str limit
+        return f"an integer of more than {limit} digits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def parse_binary_frame(data: bytes, defaults: dict[str, str]) -> KeypointFrame:
@@ -158,7 +189,9 @@ async def _authenticate(ws: WebSocket) -> tuple[Any | None, str]:
         try:
             first = await asyncio.wait_for(ws.receive_text(), AUTH_TIMEOUT_S)
             token = json.loads(first).get("token")
-        except (TimeoutError, ValueError, AttributeError, KeyError, RuntimeError):
+        except (TimeoutError, ValueError, AttributeError, KeyError, RuntimeError):  # RecursionError included
+            token = None
+        if not isinstance(token, str):
             token = None
     try:
         return await run_in_threadpool(user_for_token, ws.app.state.engine, token), ""
@@ -232,7 +265,11 @@ async def _serve(ws: WebSocket, live: Any) -> None:
                         _configure(defaults, doc["config"])
                         continue
                     if isinstance(doc, dict) and "token" in doc and "keypoints" not in doc:
-                        continue
+                        raise FrameError(
+                            "this stream is already signed in: a {\"token\"} message is read only as the first "
+                            "message of a connection (to sign in as someone else, connect again)",
+                            code="already_signed_in",
+                        )
                     seq = doc.get("seq") if isinstance(doc, dict) else None
                     frame = parse_json_frame(doc, defaults)
                 else:
@@ -246,7 +283,10 @@ async def _serve(ws: WebSocket, live: Any) -> None:
                 last_seq = frame.seq
                 live.submit(frame, inline=inline and live.alone)
             except UserError as exc:
-                put(error_message(exc.code, str(exc), seq if isinstance(seq, int) else None))
+                put(error_message(exc.code, str(exc), seq if _echoable(seq) else None))
+            except Exception as exc:  # a bug: answered and logged, the stream goes on (a drop would lose the session's feed)
+                log.exception("session %s: a frame failed", live.id)
+                put(error_message("internal", f"the frame could not be processed ({type(exc).__name__}): a bug"))
     except WebSocketDisconnect:
         pass
     finally:

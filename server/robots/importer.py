@@ -26,6 +26,7 @@ import shutil
 import stat
 import tempfile
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 
@@ -59,6 +60,8 @@ from server.robots.validate import MOVABLE, check_hand
 
 MESH_DIR = "meshes"
 MAX_ZIP_ENTRIES = 5000
+MAX_NAME_CHARS = 64
+"""A hand name is a folder name and appears in URLs and logs: 1-64 of ``[a-z0-9_.-]``."""
 _MJCF_FILE_TAGS = {"mesh": "mesh", "skin": "mesh", "hfield": "mesh", "texture": "texture"}
 
 
@@ -175,6 +178,7 @@ def _safe_extract(archive: Path, dest: Path, cap: int) -> Path:
                     code="too_large",
                 )
         dest = dest.resolve()
+        unpacked = 0
         for info in infos:
             target = (dest / info.filename).resolve()
             if dest not in target.parents and target != dest:
@@ -185,9 +189,31 @@ def _safe_extract(archive: Path, dest: Path, cap: int) -> Path:
                 target.mkdir(parents=True, exist_ok=True)
                 continue
             target.parent.mkdir(parents=True, exist_ok=True)
-            with zf.open(info) as fin, open(target, "wb") as fout:
-                shutil.copyfileobj(fin, fout)
+            written = _extract_entry(zf, info, target, archive.name, cap - unpacked)
+            unpacked += written
     return dest
+
+
+def _extract_entry(zf: zipfile.ZipFile, info: zipfile.ZipInfo, target: Path, archive: str, room: int) -> int:
+    """Unpack one entry, counting what it really holds (its header may lie: says 10 bytes, holds 300 MiB): past
+    ``room`` bytes, a bad CRC or a broken stream it is an :class:`ImportRejectedError`; returns the bytes written."""
+    written = 0
+    try:
+        with zf.open(info) as fin, open(target, "wb") as fout:
+            while chunk := fin.read(1 << 20):
+                written += len(chunk)
+                if written > room:
+                    raise ImportRejectedError(
+                        f"{archive}: entry {info.filename!r} unpacks to more than its stated size and the "
+                        "upload limit (settings.max_upload_bytes)",
+                        code="too_large",
+                    )
+                fout.write(chunk)
+    except (zipfile.BadZipFile, zlib.error, EOFError, NotImplementedError, RuntimeError) as exc:
+        raise ImportRejectedError(
+            f"{archive}: entry {info.filename!r} is damaged or not what its header says ({exc})", code="bad_zip"
+        ) from None
+    return written
 
 
 def _find_model(root: Path, model: str | None, handedness: str | None) -> Path:
@@ -274,10 +300,13 @@ def _hand_name(name: str | None, model_file: Path, fmt: str) -> str:
         raw = raw or model_file.stem
     clean = re.sub(r"[^A-Za-z0-9_.-]+", "_", raw).strip("._-").lower()
     if not clean:
-        raise ImportRejectedError(f"cannot make a hand name from {raw!r}; pass --name", code="bad_name")
-    if name and clean != name:
+        raise ImportRejectedError(f"cannot make a hand name from {raw[:80]!r}; pass --name", code="bad_name")
+    if (name and clean != name) or len(clean) > MAX_NAME_CHARS:
+        shown = (name or clean)[:40] + ("..." if len(name or clean) > 40 else "")
         raise ImportRejectedError(
-            f"hand name {name!r}: use lower-case letters, digits, '_', '-', '.'", code="bad_name"
+            f"hand name {shown!r}: use 1-{MAX_NAME_CHARS} lower-case letters, digits, '_', '-', '.'"
+            + ("" if name else " (made from the file; pass --name)"),
+            code="bad_name",
         )
     return clean
 

@@ -51,10 +51,28 @@ def new_staging_dir() -> Path:
     return Path(tempfile.mkdtemp(prefix=".import-", dir=root))
 
 
+def reserved_for(name: str) -> str | None:
+    """The bundled hand ``name`` belongs to: itself, or the hand whose mirrored variant it names (``inspire_left``,
+    ``inspire_right``: :func:`server.robots.loader.load_hand` makes those); None when the name is free."""
+    if is_bundled(name):
+        return name
+    for side in ("_left", "_right"):
+        if name.endswith(side) and is_bundled(name[: -len(side)]):
+            return name[: -len(side)]
+    return None
+
+
 def check_name_free(name: str, force: bool = False) -> None:
-    """Raise :class:`HandExistsError` when ``name`` is a bundled hand, or an imported one and not ``force``."""
+    """Raise :class:`HandExistsError` when ``name`` is a bundled hand or one of its mirrored variants (reserved:
+    an imported ``inspire_left`` would shadow the mirrored bundled one), or an imported one and not ``force``."""
     if is_bundled(name):
         raise HandExistsError(f"{name!r} is a bundled hand; choose another --name")
+    base = reserved_for(name)
+    if base is not None:
+        raise HandExistsError(
+            f"{name!r} is reserved: it names the mirrored variant of the bundled hand {base!r}; choose another --name",
+            code="reserved_name",
+        )
     if (store_dir() / name).exists() and not force:
         raise HandExistsError(f"a hand named {name!r} is already imported; use --force to replace it")
 

@@ -17,7 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from server.api.core import ensure_hand
-from server.api.deps import CurrentUser, admin, annotator
+from server.api.deps import CurrentUser, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.api.views import jsonable
@@ -87,7 +87,7 @@ def list_calibrations(name: str, _: Annotated[CurrentUser, Depends(annotator)]) 
 
 
 @router.get("/api/hands/{name}/calibrations/{version}")
-def get_calibration(name: str, version: int, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_calibration(name: str, version: Version, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand, load_calibration
 
     return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
@@ -196,7 +196,7 @@ async def fit_calibration(
 @router.post("/api/hands/{name}/calibrations/{version}/activate")
 def activate(
     name: str,
-    version: int,
+    version: Version,
     request: Request,
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:

@@ -21,7 +21,7 @@ from annotation_db.export import ExportQuery
 from annotation_db.export.jobs import create_export_job, get_export_job, list_export_jobs, start_export_job
 from annotation_db.export.source import plan_export
 from annotation_db.models import User
-from server.api.deps import CurrentUser, admin, reviewer
+from server.api.deps import CurrentUser, RowId, admin, reviewer
 from server.api.schemas import ExportCreate
 from server.api.views import job_view
 from server.errors import ConflictError, NotFoundError
@@ -56,7 +56,7 @@ def list_exports(request: Request, _: Annotated[CurrentUser, Depends(reviewer)])
 
 
 @router.get("/api/exports/{job_id}")
-def get_export(job_id: int, request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
+def get_export(job_id: RowId, request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         job = get_export_job(s, job_id)
         view = job_view(job)
@@ -80,12 +80,14 @@ def _done_dir(request: Request, job_id: int) -> Path:
 
 @router.get("/api/exports/{job_id}/files/{path:path}")
 def download_file(
-    job_id: int,
+    job_id: RowId,
     path: str,
     request: Request,
     _: Annotated[CurrentUser, Depends(reviewer)],
 ) -> FileResponse:
     root = _done_dir(request, job_id).resolve()
+    if "\x00" in path or len(path) > 1024:  # no file has such a name (and the OS refuses it: ValueError, OSError)
+        raise NotFoundError(f"export {job_id} has no file {path[:80]!r}")
     target = (root / path).resolve()
     if not target.is_relative_to(root) or not target.is_file():
         raise NotFoundError(f"export {job_id} has no file {path!r}")
@@ -94,7 +96,7 @@ def download_file(
 
 @router.get("/api/exports/{job_id}/download")
 async def download_archive(
-    job_id: int,
+    job_id: RowId,
     request: Request,
     _: Annotated[CurrentUser, Depends(reviewer)],
 ) -> FileResponse:

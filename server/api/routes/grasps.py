@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query, Request
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
-from server.api.deps import CurrentUser, annotator
+from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator
 from server.api.review import grasp_view, review
 from server.api.schemas import ReviewDecision
 from server.api.views import grasp_summary
@@ -27,7 +27,7 @@ def list_grasps(
     object: str | None = None,
     category: str | None = None,
     annotator_name: Annotated[str | None, Query(alias="annotator")] = None,
-    session_id: int | None = None,
+    session_id: OptionalRowId = None,
     part: Annotated[
         str | None, Query(description="only grasps with a contact on this functional part")
     ] = None,
@@ -35,7 +35,7 @@ def list_grasps(
         bool | None, Query(description="only grasps whose stored lift test passed (true) or failed (false)")
     ] = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> dict:
     """Newest first. Annotators see their own grasps only; reviewers and admins see everyone's."""
     with session_scope(request.app.state.engine, readonly=True) as s:
@@ -78,7 +78,7 @@ def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator
 
 @router.get("/api/grasps/{grasp_id}")
 def get_grasp(
-    grasp_id: int,
+    grasp_id: RowId,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
 ) -> dict:
@@ -93,7 +93,7 @@ def get_grasp(
 
 @router.post("/api/grasps/{grasp_id}/accept")
 def accept(
-    grasp_id: int,
+    grasp_id: RowId,
     body: ReviewDecision,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
@@ -104,7 +104,7 @@ def accept(
 
 @router.post("/api/grasps/{grasp_id}/reject")
 def reject(
-    grasp_id: int,
+    grasp_id: RowId,
     body: ReviewDecision,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],

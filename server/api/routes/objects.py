@@ -17,7 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
-from server.api.deps import CurrentUser, admin, annotator
+from server.api.deps import CurrentUser, Index, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
@@ -112,7 +112,7 @@ def object_mesh(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> Fil
 @router.get("/api/objects/{name}/collision/{index}")
 def object_collision(
     name: str,
-    index: int,
+    index: Index,
     _: Annotated[CurrentUser, Depends(annotator)],
 ) -> FileResponse:
     """One convex collision part (units: the file's; multiply by ``scale``)."""

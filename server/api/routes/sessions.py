@@ -17,7 +17,7 @@ from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, User
 from server.api.capture import capture_grasp
 from server.api.core import ensure_hand, ensure_object
-from server.api.deps import CurrentUser, annotator
+from server.api.deps import CurrentUser, RowId, annotator
 from server.api.schemas import CaptureCreate, SessionCreate
 from server.api.views import grasp_summary, live_session_view
 from server.errors import NotFoundError
@@ -93,7 +93,7 @@ def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotat
 
 @router.get("/api/sessions/{session_id}")
 def get_session(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
 ) -> dict:
@@ -128,7 +128,7 @@ def _visible_session(s: Session, session_id: int, user: CurrentUser) -> Annotati
 
 @router.delete("/api/sessions/{session_id}")
 def close_session(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
 ) -> dict:
@@ -143,7 +143,7 @@ def close_session(
 
 @router.post("/api/sessions/{session_id}/captures", status_code=201)
 def capture(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
     body: CaptureCreate | None = None,
@@ -156,7 +156,7 @@ def capture(
 
 @router.get("/api/sessions/{session_id}/captures")
 def list_captures(
-    session_id: int,
+    session_id: RowId,
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
 ) -> dict:

@@ -25,7 +25,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 
 from server import __version__
-from server.api import errors
+from server.api import errors, logredact
 from server.api.backup_schedule import schedule_from_settings
 from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.parts_watch import PartsWatcher
@@ -74,6 +74,7 @@ def create_app(
     objects and the first admin; ``viewer`` (default ``settings.viewer``) starts the viser viewer if available."""
     settings = settings or get_settings()
     start_viewer = settings.viewer if viewer is None else viewer
+    logredact.install()  # no API token in any log line (uvicorn logs a stream's ?token= query)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:

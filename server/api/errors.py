@@ -10,6 +10,7 @@ and uvicorn then resets the client's keep-alive connection, so one bad request w
 from __future__ import annotations
 
 import logging
+import re
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -43,16 +44,37 @@ def status_for(exc: UserError) -> int:
     return 400
 
 
+def scrub_paths(message: str, settings=None) -> str:
+    """``message`` without the server's own paths, for a client: an upload's temporary folder goes (the file name
+    stays), the data folder becomes ``<data>``, the studio's install ``<studio>``, the temp folder ``<tmp>``.
+    Importers name the files they read, and those are the server's paths, not the client's."""
+    import tempfile
+
+    from server.core.config import REPO_ROOT
+
+    rules: list[tuple[str, str]] = []
+    if settings is not None:
+        data = str(settings.resolved_data_dir)
+        rules.append((re.escape(str(settings.cache_dir / "uploads")) + r"/upload-[^/\s'\"]*/?", ""))
+        rules.append((re.escape(data), "<data>"))
+    rules.append((r"(?:/private)?" + re.escape(tempfile.gettempdir()) + r"/[^/\s'\"]+/?", ""))
+    rules.append((re.escape(str(REPO_ROOT)), "<studio>"))
+    for pattern, replacement in rules:
+        message = re.sub(pattern, replacement, message)
+    return message
+
+
 def error_body(code: str, message: str) -> dict:
     return {"error": {"code": code, "message": message}}
 
 
 def install(app: FastAPI) -> None:
     @app.exception_handler(UserError)
-    async def _user_error(_request: Request, exc: UserError) -> JSONResponse:
+    async def _user_error(request: Request, exc: UserError) -> JSONResponse:
         status = status_for(exc)
         headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-        return JSONResponse(error_body(exc.code, str(exc)), status_code=status, headers=headers)
+        message = scrub_paths(str(exc), getattr(request.app.state, "settings", None))
+        return JSONResponse(error_body(exc.code, message), status_code=status, headers=headers)
 
     @app.exception_handler(RequestValidationError)
     async def _validation(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -154,6 +154,7 @@ def import_object(
     progress: Callable[[str], None] | None = None,
     functional: dict[str, FunctionalRegion] | None = None,
     up_axis: str = "z",
+    confine: str | Path | None = None,
 ) -> ImportResult:
     """Import the mesh or MJCF file ``path`` as object ``name`` (default from the file name) of ``category``.
 
@@ -163,6 +164,8 @@ def import_object(
     frame, metres, :func:`~server.objects.description.parse_part_spec`; each must touch the object's bounds).
     ``up_axis``: the file's axis that points up (``x, y, z, -x, -y, -z``, :mod:`orientation`): the meshes are
     turned so that it is the object frame's +z (the functional parts are boxes in that turned frame).
+    ``confine``: the folder of an upload: a URDF/MJCF may then reference only files inside it (absolute paths,
+    ``file://``, ``..`` and links out are an ``outside_upload`` error, :mod:`server.core.references`).
     ``progress``: called with one line per stage (the CLI
     prints them: a first CoACD decomposition takes seconds to minutes). Raises an :class:`ObjectError` subclass,
     storing nothing.
@@ -180,11 +183,12 @@ def import_object(
 
     say(f"reading {src.name} ({src.stat().st_size / 1e6:.1f} MB)")
     if kind == "mesh":
-        loaded = SourceGeometry(load_mesh(src), None, None, "mesh", [])
+        loaded = SourceGeometry(load_mesh(src, root=Path(confine) if confine is not None else None), None, None,
+                                "mesh", [])
     elif kind == "urdf":
-        loaded = read_urdf(src)
+        loaded = read_urdf(src, root=Path(confine) if confine is not None else None)
     else:
-        loaded = read_mjcf(src)
+        loaded = read_mjcf(src, root=Path(confine) if confine is not None else None)
     notes = list(loaded.notes)
     turn = up_transform(up_axis)
     if up_axis != "z":

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 from server.core.config import get_settings
+from server.errors import UserError
 from server.objects.errors import ObjectError
 
 MESH_EXTENSIONS: tuple[str, ...] = (".obj", ".stl", ".ply", ".glb")
@@ -68,12 +69,20 @@ def _as_trimesh(loaded: object, path: Path) -> trimesh.Trimesh:
     return loaded
 
 
-def load_mesh(path: Path, max_bytes: int | None = None) -> trimesh.Trimesh:
-    """One triangle mesh from a mesh file (a multi-mesh GLB/OBJ is concatenated), *unprocessed* (as in the file)."""
+def load_mesh(path: Path, max_bytes: int | None = None, root: Path | None = None) -> trimesh.Trimesh:
+    """One triangle mesh from a mesh file (a multi-mesh GLB/OBJ is concatenated), *unprocessed* (as in the file).
+    ``root``: an upload's folder, the only place files the mesh names (glTF buffers, OBJ materials) may come from."""
     path = check_file(path, max_bytes)
     file_kind(path)
     try:
-        loaded = trimesh.load(str(path), process=False, force=None)
+        extra = {}
+        if root is not None:
+            from server.core.references import confined_resolver
+
+            extra["resolver"] = confined_resolver(path, root)
+        loaded = trimesh.load(str(path), process=False, force=None, **extra)
+    except UserError:
+        raise
     except Exception as exc:  # noqa: BLE001 - trimesh raises many types on malformed files
         raise ObjectError(f"{path}: cannot read the mesh ({type(exc).__name__}: {exc})", code="unreadable") from None
     mesh = _as_trimesh(loaded, path)

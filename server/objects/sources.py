@@ -65,8 +65,14 @@ def mjcf_geom_mesh(model: mujoco.MjModel, g: int) -> trimesh.Trimesh | None:
     return mesh
 
 
-def read_mjcf(path: Path) -> SourceGeometry:
-    """Compile an MJCF model and take its one object body: visual geoms (no contacts) and collision geoms."""
+def read_mjcf(path: Path, root: Path | None = None) -> SourceGeometry:
+    """Compile an MJCF model and take its one object body: visual geoms (no contacts) and collision geoms.
+    ``root``: an upload's folder; every file the MJCF names must lie inside it (checked before MuJoCo opens any,
+    :func:`server.core.references.check_mjcf_references`)."""
+    if root is not None:
+        from server.core.references import check_mjcf_references
+
+        check_mjcf_references(path, root)
     try:
         spec = mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
@@ -137,9 +143,17 @@ def _origin_matrix(element: ET.Element | None, where: str) -> np.ndarray:
     return transform
 
 
-def resolve_urdf_path(filename: str, urdf_dir: Path) -> Path:
+def resolve_urdf_path(filename: str, urdf_dir: Path, root: Path | None = None) -> Path:
     """A URDF mesh reference as a local file: ``package://pkg/...`` and ``file://`` are stripped, then the path is
-    tried relative to the URDF, then by basename next to it (absolute paths from another machine are common)."""
+    tried relative to the URDF, then by basename next to it (absolute paths from another machine are common).
+    ``root``: an upload's folder: absolute, ``file://`` and escaping references are refused (``outside_upload``)."""
+    if root is not None:
+        from server.core.references import confined_reference
+
+        target = confined_reference(filename, urdf_dir, root, "URDF mesh")
+        if target.is_file():
+            return target
+        raise ObjectError(f"URDF mesh {filename!r} not found in the upload", code="not_found")
     name = re.sub(r"^(package://[^/]+/|file://)", "", filename.strip())
     candidates = [Path(name)] if Path(name).is_absolute() else []
     candidates += [urdf_dir / name, urdf_dir / Path(name).name]
@@ -149,12 +163,14 @@ def resolve_urdf_path(filename: str, urdf_dir: Path) -> Path:
     raise ObjectError(f"URDF mesh {filename!r} not found (looked in {urdf_dir})", code="not_found")
 
 
-def _urdf_geometry(geometry: ET.Element | None, urdf_dir: Path, where: str) -> tuple[trimesh.Trimesh, str] | None:
+def _urdf_geometry(
+    geometry: ET.Element | None, urdf_dir: Path, where: str, root: Path | None = None
+) -> tuple[trimesh.Trimesh, str] | None:
     if geometry is None or len(geometry) == 0:
         return None
     shape = geometry[0]
     if shape.tag == "mesh":
-        path = resolve_urdf_path(shape.get("filename", ""), urdf_dir)
+        path = resolve_urdf_path(shape.get("filename", ""), urdf_dir, root)
         mesh = load_mesh(path)
         mesh.apply_scale(_floats(shape.get("scale"), 3, 1.0, where))
         return mesh, f"{path.resolve()}|{shape.get('scale', '1 1 1')}"
@@ -168,8 +184,9 @@ def _urdf_geometry(geometry: ET.Element | None, urdf_dir: Path, where: str) -> t
     return None
 
 
-def read_urdf(path: Path) -> SourceGeometry:
+def read_urdf(path: Path, root: Path | None = None) -> SourceGeometry:
     """The one link of a URDF that carries geometry: visual meshes and collision geometry in the link frame.
+    ``root``: an upload's folder, the only place its meshes may come from (:func:`resolve_urdf_path`).
 
     A collision element that is the visual mesh itself (same file, scale and origin: the UniFucGrasp ``bottle.urdf``)
     brings no convex parts: the importer decomposes the mesh instead.
@@ -191,7 +208,7 @@ def read_urdf(path: Path) -> SourceGeometry:
     visual, visual_keys, parts, same_as_visual = [], set(), [], 0
     for element in link.findall("visual"):
         where = f"{path} link {link.get('name')}"
-        got = _urdf_geometry(element.find("geometry"), urdf_dir, where)
+        got = _urdf_geometry(element.find("geometry"), urdf_dir, where, root)
         if got is not None:
             transform = _origin_matrix(element.find("origin"), where)
             got[0].apply_transform(transform)
@@ -199,7 +216,7 @@ def read_urdf(path: Path) -> SourceGeometry:
             visual_keys.add((got[1], transform.tobytes()))
     for element in link.findall("collision"):
         where = f"{path} link {link.get('name')}"
-        got = _urdf_geometry(element.find("geometry"), urdf_dir, where)
+        got = _urdf_geometry(element.find("geometry"), urdf_dir, where, root)
         if got is None:
             continue
         transform = _origin_matrix(element.find("origin"), where)

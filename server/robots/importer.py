@@ -86,8 +86,11 @@ def import_hand(
     force: bool = False,
     model: str | None = None,
     max_bytes: int | None = None,
+    confine: bool = False,
 ) -> ImportResult:
-    """Import a hand into the store (see the module docstring); ``fingers``/``tips`` override the detection."""
+    """Import a hand into the store (see the module docstring); ``fingers``/``tips`` override the detection.
+    ``confine``: ``path`` is an upload (the API): a lone model file may then reference only files next to it in
+    its own folder, as a zip or folder only its own files (an ``outside_upload`` error names the reference)."""
     src = Path(path).expanduser()
     if not src.exists():
         raise ImportRejectedError(f"{src}: no such file or folder", code="not_found")
@@ -114,7 +117,7 @@ def import_hand(
         elif src.suffix.lower() in (".xml", ".urdf", ".mjcf"):
             root = src.resolve().parent
             model_file = src.resolve()
-            confined = None
+            confined = root if confine else None
         else:
             raise ImportRejectedError(
                 f"{src.name}: expected an MJCF .xml, a .urdf, a folder or a .zip", code="unknown_type"
@@ -531,6 +534,14 @@ class _MeshCopier:
         if found is not None and self.confined is not None and self.confined not in found.parents:
             found = None
         if found is None:
+            if self.confined is not None:  # what is not in the upload: refused by its form, absolute or escaping
+                from server.core.references import OutsideUploadError, confined_reference
+
+                try:
+                    confined_reference(ref, self.model_dir / subdir, self.confined, "model file reference")
+                    confined_reference(ref, self.model_dir, self.confined, "model file reference")
+                except OutsideUploadError as exc:
+                    raise ImportRejectedError(str(exc), code="outside_upload") from None
             self.missing.append(ref)
             return None
         if found in self.copied:
@@ -560,8 +571,9 @@ class _MeshCopier:
 
     def raise_missing(self) -> None:
         if self.missing:
+            where = "the upload" if self.confined is not None else str(self.search_root)
             raise MeshNotFoundError(
-                f"{len(set(self.missing))} referenced file(s) not found in {self.search_root}: "
+                f"{len(set(self.missing))} referenced file(s) not found in {where}: "
                 + ", ".join(sorted(set(self.missing))[:8])
             )
 

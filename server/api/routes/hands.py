@@ -106,6 +106,7 @@ async def upload_hand(
                 force=force,
                 model=model or None,
                 max_bytes=settings.max_upload_bytes,
+                confine=True,  # an upload references only its own files
             )
         desc = result.desc
         try:

@@ -163,6 +163,7 @@ async def upload_object(
                 mass=mass,
                 force=force,
                 functional=functional,
+                confine=path.parent,  # the upload's own folder: its only files
             )
         desc = result.description
         try:

@@ -95,7 +95,9 @@ def create_app(
         app.state.admin_token = report.admin_token
         # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
         await run_in_threadpool(warm_up)
-        app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
+        app.state.sessions = SessionRegistry(
+            max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
+        )
         app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
         app.state.session_reaper = SessionReaper(
             app.state.sessions, app.state.engine, settings.session_idle_min * 60.0

@@ -485,11 +485,15 @@ class SessionRegistry:
 
     ``create`` builds the pipeline (MuJoCo compile, ~0.3 s) and hands its frames to the shared frame pool; ``get`` / ``close`` by id;
     ``subscribe(id, callback)`` for the viewer; ``on_create(callback)`` tells a watcher (the viewer) about new
-    sessions. ``max_sessions`` bounds the memory a server can be made to spend.
+    sessions. ``max_sessions`` bounds the memory a server can be made to spend; ``max_per_user`` (None: no bound)
+    how much of it one user may take, so one annotator cannot lock everyone out; an admin (``create(...,
+    admin=True)``) is never refused by the server-wide cap, only by the per-user one.
     """
 
-    def __init__(self, max_sessions: int = 64) -> None:
+    def __init__(self, max_sessions: int = 64, max_per_user: int | None = None) -> None:
         self.max_sessions = int(max_sessions)
+        self.max_per_user = None if max_per_user is None else int(max_per_user)
+        self._building: list[tuple[int, int]] = []  # (session id, owner id) of sessions being built: they count
         self._sessions: dict[int, LiveSession] = {}
         self._lock = threading.Lock()
         self._create_hooks: list[Callable[[LiveSession], None]] = []
@@ -505,19 +509,35 @@ class SessionRegistry:
         calibration: int | str = "active",
         handedness: str = "right",
         pipeline: Any | None = None,
+        admin: bool = False,
     ) -> LiveSession:
         with self._lock:
-            if session_id in self._sessions:
+            if session_id in self._sessions or any(sid == session_id for sid, _ in self._building):
                 raise ConflictError(f"session {session_id} is already live")
-            if len(self._sessions) >= self.max_sessions:
+            owned = sum(1 for live in self._sessions.values() if live.owner_id == owner_id)
+            owned += sum(1 for _, owner in self._building if owner == owner_id)
+            if self.max_per_user is not None and owned >= self.max_per_user:
+                raise ConflictError(
+                    f"{owner_name} already runs {owned} live sessions, the most one user may "
+                    f"(UFG_MAX_SESSIONS_PER_USER={self.max_per_user}): stop one first",
+                    code="too_many_sessions_per_user",
+                )
+            if not admin and len(self._sessions) + len(self._building) >= self.max_sessions:
                 raise ConflictError(
                     f"the server already runs {self.max_sessions} live sessions: close one first",
                     code="too_many_sessions",
                 )
-        pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness)
-        cal_version = int(getattr(pipe.retargeter, "calibration_version", 0) or 0)
-        live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness)
+            self._building.append((session_id, owner_id))  # held while the scene compiles (~0.3 s, lock free)
+        try:
+            pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness)
+            cal_version = int(getattr(pipe.retargeter, "calibration_version", 0) or 0)
+            live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness)
+        except BaseException:
+            with self._lock:
+                self._building.remove((session_id, owner_id))
+            raise
         with self._lock:
+            self._building.remove((session_id, owner_id))
             self._sessions[session_id] = live
             hooks = list(self._create_hooks)
         for hook in hooks:

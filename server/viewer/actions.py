@@ -38,16 +38,17 @@ def signed_in(app_state: Any, token: str | None) -> Any:
     return user_for_token(app_state.engine, token)
 
 
-def redeem(app_state: Any, text: str) -> str:
+def redeem(app_state: Any, text: str, client: object = None) -> str:
     """What the sign-in box holds -> the API token to keep: a one-time sign-in code from the dashboard
     (``POST /api/me/viewer-code``, :mod:`server.api.signin_codes`) is exchanged for the token that asked for it
-    (``AuthError`` when unknown, used or expired); anything else is taken as the token itself."""
+    (``AuthError`` when unknown, used or expired; ``TooManyAttemptsError`` after too many wrong codes from
+    ``client``, the viewer connection's key); anything else is taken as the token itself."""
     from server.api.signin_codes import looks_like_code
 
     text = (text or "").strip()
     codes = getattr(app_state, "signin_codes", None)
     if codes is not None and looks_like_code(text):
-        return codes.redeem(text)
+        return codes.redeem(text, client=client)
     return text
 
 
@@ -109,7 +110,7 @@ def start_session(
         session_id = row.id
     try:
         return app_state.sessions.create(session_id, user.id, user.name, desc.name, obj, calibration=cal,
-                                         handedness=side)
+                                         handedness=side, admin=user.at_least("admin"))
     except BaseException:
         with session_scope(app_state.engine) as s:
             end_session(s, session_id)

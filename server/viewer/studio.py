@@ -268,7 +268,7 @@ class StudioClient:
     def sign_in(self, token: str | None = None) -> None:
         typed = token if token is not None else self.token_box.value
         self.token_box.value = ""  # a failed sign-in must not leave a token on screen either
-        token = actions.redeem(self.app_state, typed)
+        token = actions.redeem(self.app_state, typed, client=("viewer", getattr(self.client, "client_id", id(self.client))))
         user = actions.signed_in(self.app_state, token)
         self.token, self.user = token, user
         self.user_text.content = f"Signed in as **{user.name}** ({user.role})."

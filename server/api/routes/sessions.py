@@ -74,6 +74,7 @@ def create_session(
             body.object,
             calibration=calibration,
             handedness=body.handedness,
+            admin=user.at_least("admin"),
         )
     except BaseException:
         with session_scope(state.engine) as s:

@@ -13,6 +13,7 @@ from annotation_db.models import ApiToken, User
 from server.api.deps import CurrentUser, admin, bearer_token, current_user
 from server.api.schemas import UserCreate, UserUpdate
 from server.api.views import token_view, user_view
+from server.errors import ConflictError
 
 router = APIRouter(tags=["users"])
 
@@ -68,6 +69,8 @@ def update_user(
     with session_scope(request.app.state.engine) as s:
         user = queries.get_user(s, name)
         changes = body.model_dump(exclude_none=True)
+        if changes.get("role", "admin") != "admin" or changes.get("active", True) is False:
+            _keep_an_admin(s, user, "demoted" if changes.get("role", "admin") != "admin" else "disabled")
         for key, value in changes.items():
             setattr(user, key, value)
         queries.audit(s, actor.id, "user.update", "user", user.id, changes)
@@ -87,6 +90,25 @@ def issue_token(name: str, request: Request, actor: Annotated[CurrentUser, Depen
 
 @router.delete("/api/users/{name}/tokens")
 def revoke_tokens(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+    """Revoke every token of the user; refused (409 ``last_admin``) for the last active admin, who would be
+    locked out with no one left to issue a token (``POST .../tokens?revoke_others=true`` replaces them)."""
     with session_scope(request.app.state.engine) as s:
         user = queries.get_user(s, name)
+        _keep_an_admin(s, user, "left without a token")
         return {"name": user.name, "revoked": queries.revoke_tokens(s, user, actor=actor.id)}
+
+
+def _keep_an_admin(s, user: User, change: str) -> None:
+    """409 ``last_admin`` when ``user`` is the only active admin: demoted, disabled or without tokens, the studio
+    would have no one left to manage it over the API (``ufg users`` on the server is the way back)."""
+    if user.role != "admin" or not user.active:
+        return
+    others = s.scalar(
+        sa.select(sa.func.count()).select_from(User)
+        .where(User.role == "admin", User.active.is_(True), User.id != user.id)
+    )  # fmt: skip
+    if not others:
+        raise ConflictError(
+            f"{user.name!r} is the last active admin and cannot be {change}: make another user admin first",
+            code="last_admin",
+        )

@@ -138,7 +138,10 @@ def create_app(
     from server.api.uploads import BodyLimitMiddleware
 
     app.add_middleware(BodyLimitMiddleware)
-    app.add_middleware(errors.LastResortMiddleware)  # outermost of ours: a bug answers 500, the connection lives
+    app.add_middleware(errors.LastResortMiddleware)  # a bug answers 500, the connection lives
+    from server.api.headers import SecurityHeadersMiddleware
+
+    app.add_middleware(SecurityHeadersMiddleware)  # outermost of ours: every reply, the 500s too
     from server.api import stream
     from server.api.routes import (
         backups,

@@ -35,6 +35,13 @@ Version = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a version numbe
 
 Index = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a position in a list (0 .. 2^63-1)")]
 
+MAX_NAME_CHARS = 128
+"""Longer than any name the studio gives (hands and objects 64, users 120): a longer one names nothing (and as a
+file name the OS would refuse it, ``File name too long``)."""
+
+Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description="a name (1-128 characters)")]
+"""A path parameter naming a hand, object, part or user."""
+
 
 @dataclass(frozen=True)
 class CurrentUser:

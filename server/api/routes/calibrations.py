@@ -17,7 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from server.api.core import ensure_hand
-from server.api.deps import CurrentUser, Version, admin, annotator
+from server.api.deps import CurrentUser, Name, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.api.views import jsonable
@@ -58,7 +58,7 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
 
 
 @router.get("/api/hands/{name}/calibrations")
-def list_calibrations(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_calibrations(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import (
         active_version,
         calibration_hand,
@@ -87,7 +87,7 @@ def list_calibrations(name: str, _: Annotated[CurrentUser, Depends(annotator)]) 
 
 
 @router.get("/api/hands/{name}/calibrations/{version}")
-def get_calibration(name: str, version: Version, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_calibration(name: Name, version: Version, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand, load_calibration
 
     return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
@@ -95,7 +95,7 @@ def get_calibration(name: str, version: Version, _: Annotated[CurrentUser, Depen
 
 @router.post("/api/hands/{name}/calibrations", status_code=201)
 def create_calibration(
-    name: str,
+    name: Name,
     body: CalibrationCreate,
     request: Request,
     actor: Annotated[CurrentUser, Depends(admin)],
@@ -151,7 +151,7 @@ def create_calibration(
 
 @router.post("/api/hands/{name}/calibrations/fit", status_code=201)
 async def fit_calibration(
-    name: str,
+    name: Name,
     request: Request,
     samples: Annotated[UploadFile, File(description="paired samples, JSON or CSV (docs/calibration.md)")],
     actor: Annotated[CurrentUser, Depends(admin)],
@@ -195,7 +195,7 @@ async def fit_calibration(
 
 @router.post("/api/hands/{name}/calibrations/{version}/activate")
 def activate(
-    name: str,
+    name: Name,
     version: Version,
     request: Request,
     actor: Annotated[CurrentUser, Depends(admin)],

@@ -86,7 +86,8 @@ def download_file(
     _: Annotated[CurrentUser, Depends(reviewer)],
 ) -> FileResponse:
     root = _done_dir(request, job_id).resolve()
-    if "\x00" in path or len(path) > 1024:  # no file has such a name (and the OS refuses it: ValueError, OSError)
+    if "\x00" in path or len(path) > 1024 or any(len(part) > 255 for part in path.split("/")):
+        # no file has such a name (and the OS refuses it: ValueError, OSError "File name too long")
         raise NotFoundError(f"export {job_id} has no file {path[:80]!r}")
     target = (root / path).resolve()
     if not target.is_relative_to(root) or not target.is_file():

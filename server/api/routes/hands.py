@@ -12,7 +12,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import Hand, User
-from server.api.deps import CurrentUser, admin, annotator
+from server.api.deps import CurrentUser, Name, admin, annotator
 from server.api.uploads import HAND_SUFFIXES, HAND_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 
@@ -67,7 +67,7 @@ def list_hands(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
 
 
 @router.get("/api/hands/{name}")
-def get_hand(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_hand(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.robots import load_hand
 
     return hand_view(load_hand(_hand_name(name)))
@@ -148,7 +148,7 @@ def register_imported(s, desc, folder, store: FileStore, actor) -> Hand:
 
 
 @router.delete("/api/hands/{name}")
-def delete_hand(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def delete_hand(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Remove an imported hand (bundled hands are read-only); refused while grasps or sessions use it."""
     from server.robots.store import is_bundled, remove_hand, store_dir
 

@@ -17,7 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
-from server.api.deps import CurrentUser, Index, admin, annotator
+from server.api.deps import CurrentUser, Index, Name, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
@@ -91,7 +91,7 @@ def list_objects(
 
 
 @router.get("/api/objects/{name}")
-def get_object(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_object(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     return object_view(_load(name))
 
 
@@ -103,7 +103,7 @@ def _mesh_response(path, name: str) -> FileResponse:
 
 
 @router.get("/api/objects/{name}/mesh")
-def object_mesh(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> FileResponse:
+def object_mesh(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> FileResponse:
     """The visual mesh file (units: the file's; multiply by ``scale`` for metres)."""
     desc = _load(name)
     return _mesh_response(desc.visual_mesh, name)
@@ -111,7 +111,7 @@ def object_mesh(name: str, _: Annotated[CurrentUser, Depends(annotator)]) -> Fil
 
 @router.get("/api/objects/{name}/collision/{index}")
 def object_collision(
-    name: str,
+    name: Name,
     index: Index,
     _: Annotated[CurrentUser, Depends(annotator)],
 ) -> FileResponse:
@@ -193,7 +193,7 @@ async def upload_object(
 
 
 @router.delete("/api/objects/{name}")
-def delete_object(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def delete_object(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Remove an imported object (bundled objects are generated and read-only: 409); refused (409) while grasps or
     sessions not ended use it, as ``ufg objects remove`` without ``--force``. Its database row stays while ended
     sessions name it."""
@@ -241,7 +241,7 @@ def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | Non
 
 @router.put("/api/objects/{name}/parts/{part}")
 async def put_part(
-    name: str, part: str, body: PartBody, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+    name: Name, part: Name, body: PartBody, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
 ) -> dict:
     """Add or replace functional part ``part`` of an imported object (bundled objects are refused); the box must
     touch the object. Live sessions on the object label their contacts with it from their next frame."""
@@ -253,7 +253,7 @@ async def put_part(
 
 @router.delete("/api/objects/{name}/parts/{part}")
 async def delete_part(
-    name: str, part: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+    name: Name, part: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
 ) -> dict:
     """Remove functional part ``part`` of an imported object (404 when it has no such part)."""
 

@@ -10,7 +10,7 @@ from fastapi import APIRouter, Depends, Request
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import ApiToken, User
-from server.api.deps import CurrentUser, admin, bearer_token, current_user
+from server.api.deps import CurrentUser, Name, admin, bearer_token, current_user
 from server.api.schemas import UserCreate, UserUpdate
 from server.api.views import token_view, user_view
 from server.errors import ConflictError
@@ -52,7 +52,7 @@ def create_user(
 
 
 @router.get("/api/users/{name}")
-def get_user(name: str, request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def get_user(name: Name, request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         user = queries.get_user(s, name)
         tokens = s.scalars(sa.select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id))
@@ -61,7 +61,7 @@ def get_user(name: str, request: Request, _: Annotated[CurrentUser, Depends(admi
 
 @router.patch("/api/users/{name}")
 def update_user(
-    name: str,
+    name: Name,
     body: UserUpdate,
     request: Request,
     actor: Annotated[CurrentUser, Depends(admin)],
@@ -78,7 +78,7 @@ def update_user(
 
 
 @router.post("/api/users/{name}/tokens", status_code=201)
-def issue_token(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def issue_token(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """A new API token for the user (shown this once); ``?revoke_others=true`` revokes their old ones first."""
     revoke = request.query_params.get("revoke_others", "").lower() in ("1", "true", "yes")
     with session_scope(request.app.state.engine) as s:
@@ -89,7 +89,7 @@ def issue_token(name: str, request: Request, actor: Annotated[CurrentUser, Depen
 
 
 @router.delete("/api/users/{name}/tokens")
-def revoke_tokens(name: str, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def revoke_tokens(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Revoke every token of the user; refused (409 ``last_admin``) for the last active admin, who would be
     locked out with no one left to issue a token (``POST .../tokens?revoke_others=true`` replaces them)."""
     with session_scope(request.app.state.engine) as s:

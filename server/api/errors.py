@@ -45,8 +45,8 @@ def status_for(exc: UserError) -> int:
 
 
 def scrub_paths(message: str, settings=None) -> str:
-    """``message`` without the server's own paths, for a client: an upload's temporary folder goes (the file name
-    stays), the data folder becomes ``<data>``, the studio's install ``<studio>``, the temp folder ``<tmp>``.
+    """``message`` without the server's own paths, for a client: an upload's and an importer's temporary folders go
+    (the file name stays), the data folder becomes ``<data>``, the studio's install ``<studio>``.
     Importers name the files they read, and those are the server's paths, not the client's."""
     import tempfile
 
@@ -57,7 +57,10 @@ def scrub_paths(message: str, settings=None) -> str:
         data = str(settings.resolved_data_dir)
         rules.append((re.escape(str(settings.cache_dir / "uploads")) + r"/upload-[^/\s'\"]*/?", ""))
         rules.append((re.escape(data), "<data>"))
-    rules.append((r"(?:/private)?" + re.escape(tempfile.gettempdir()) + r"/[^/\s'\"]+/?", ""))
+    # the importers' own temporary folders (tempfile's "ufg-hand-xxxx", "tmpxxxxxxxx"): a client's text naming
+    # some other path (a reference it wrote itself) is left as it wrote it
+    tmp = r"(?:/private)?" + re.escape(tempfile.gettempdir())
+    rules.append((tmp + r"/(?:ufg-[A-Za-z0-9_-]+|tmp[A-Za-z0-9_]{8})/", ""))
     rules.append((re.escape(str(REPO_ROOT)), "<studio>"))
     for pattern, replacement in rules:
         message = re.sub(pattern, replacement, message)

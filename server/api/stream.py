@@ -149,9 +149,9 @@ def _frame(seq: int, kp: np.ndarray, t: float, frame: Any, handedness: Any) -> K
     if not np.all(np.isfinite(kp)):
         raise FrameError("keypoints contain NaN or infinity", code="nan")
     if frame not in FRAMES:
-        raise FrameError(f"frame must be one of {', '.join(FRAMES)}, got {frame!r}", code="bad_frame_name")
+        raise FrameError(f"frame must be one of {', '.join(FRAMES)}, got {_short(frame)}", code="bad_frame_name")
     if handedness not in HANDEDNESS:
-        raise FrameError(f"handedness must be 'right' or 'left', got {handedness!r}", code="handedness")
+        raise FrameError(f"handedness must be 'right' or 'left', got {_short(handedness)}", code="handedness")
     return KeypointFrame(seq=int(seq), keypoints=kp, t=t, frame=frame, handedness=handedness)
 
 

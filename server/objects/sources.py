@@ -192,12 +192,12 @@ def read_urdf(path: Path, root: Path | None = None) -> SourceGeometry:
     brings no convex parts: the importer decomposes the mesh instead.
     """
     try:
-        root = ET.parse(path).getroot()
+        robot = ET.parse(path).getroot()
     except ET.ParseError as exc:
         raise ObjectError(f"{path}: not valid URDF XML ({exc})", code="bad_urdf") from None
-    if root.tag != "robot":
-        raise ObjectError(f"{path}: the root element is <{root.tag}>, not <robot>", code="bad_urdf")
-    links = [link for link in root.findall("link") if link.find("visual") is not None or link.find("collision") is not None]
+    if robot.tag != "robot":
+        raise ObjectError(f"{path}: the root element is <{robot.tag}>, not <robot>", code="bad_urdf")
+    links = [link for link in robot.findall("link") if link.find("visual") is not None or link.find("collision") is not None]
     if not links:
         raise ObjectError(f"{path}: no link with visual or collision geometry", code="bad_urdf")
     if len(links) > 1:

@@ -537,9 +537,12 @@ class _MeshCopier:
             if self.confined is not None:  # what is not in the upload: refused by its form, absolute or escaping
                 from server.core.references import OutsideUploadError, confined_reference
 
+                what = "model file reference" + (f" (in the <compiler> folder {subdir!r})" if subdir else "")
                 try:
-                    confined_reference(ref, self.model_dir / subdir, self.confined, "model file reference")
-                    confined_reference(ref, self.model_dir, self.confined, "model file reference")
+                    if subdir:
+                        confined_reference(subdir, self.model_dir, self.confined, "<compiler> folder")
+                    confined_reference(ref, self.model_dir / subdir, self.confined, what)
+                    confined_reference(ref, self.model_dir, self.confined, what)
                 except OutsideUploadError as exc:
                     raise ImportRejectedError(str(exc), code="outside_upload") from None
             self.missing.append(ref)

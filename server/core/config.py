@@ -32,7 +32,7 @@ class Settings(BaseSettings):
     viewer: bool = True  # start the viser viewer with `ufg serve` (UFG_VIEWER=0 turns it off)
     max_sessions: int = 64  # live annotation sessions one server runs at once (admins are never refused by it)
     # live sessions one user may run at once, so one annotator cannot fill max_sessions for everyone (0 = no limit)
-    max_sessions_per_user: int = Field(8, ge=0)
+    max_sessions_per_user: int = Field(16, ge=0)
     # a lone stream's frames run in the event loop thread (two thread hand-offs fewer per frame); with several
     # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
     stream_inline: bool = True

@@ -25,7 +25,7 @@ from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 
 from server import __version__
-from server.api import errors
+from server.api import errors, logredact
 from server.api.backup_schedule import schedule_from_settings
 from server.api.core import StartupReport, bootstrap, prepare_database
 from server.api.parts_watch import PartsWatcher
@@ -74,6 +74,7 @@ def create_app(
     objects and the first admin; ``viewer`` (default ``settings.viewer``) starts the viser viewer if available."""
     settings = settings or get_settings()
     start_viewer = settings.viewer if viewer is None else viewer
+    logredact.install()  # no API token in any log line (uvicorn logs a stream's ?token= query)
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -94,7 +95,9 @@ def create_app(
         app.state.admin_token = report.admin_token
         # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
         await run_in_threadpool(warm_up)
-        app.state.sessions = SessionRegistry(max_sessions=settings.max_sessions)
+        app.state.sessions = SessionRegistry(
+            max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
+        )
         app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
         app.state.session_reaper = SessionReaper(
             app.state.sessions, app.state.engine, settings.session_idle_min * 60.0
@@ -135,6 +138,10 @@ def create_app(
     from server.api.uploads import BodyLimitMiddleware
 
     app.add_middleware(BodyLimitMiddleware)
+    app.add_middleware(errors.LastResortMiddleware)  # a bug answers 500, the connection lives
+    from server.api.headers import SecurityHeadersMiddleware
+
+    app.add_middleware(SecurityHeadersMiddleware)  # outermost of ours: every reply, the 500s too
     from server.api import stream
     from server.api.routes import (
         backups,

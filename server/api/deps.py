@@ -10,13 +10,37 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
 
 from annotation_db.engine import session_scope
 from annotation_db.queries import AuthError, ForbiddenError, authenticate
 
 ROLE_RANK = {"annotator": 1, "reviewer": 2, "admin": 3}
+
+SQL_INT_MAX = 2**63 - 1
+"""The largest integer SQLite (and PostgreSQL's BIGINT) stores: an id or offset above it can name no row, and handing
+it to the driver is an ``OverflowError``, so every integer path and query parameter is bounded by it (422)."""
+
+RowId = Annotated[int, Path(ge=1, le=SQL_INT_MAX, description="a row id (1 .. 2^63-1)")]
+"""A path parameter naming a database row (grasp, session, export job): out of range is a 422, never a 500."""
+
+OptionalRowId = Annotated[int | None, Query(ge=1, le=SQL_INT_MAX, description="a row id (1 .. 2^63-1)")]
+"""A query filter naming a row (``?session_id=``)."""
+
+Offset = Annotated[int, Query(ge=0, le=SQL_INT_MAX, description="rows to skip")]
+
+Version = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a version number (0 .. 2^63-1)")]
+"""A path parameter numbering a version (a calibration's; 0 = the description's own mapping)."""
+
+Index = Annotated[int, Path(ge=0, le=SQL_INT_MAX, description="a position in a list (0 .. 2^63-1)")]
+
+MAX_NAME_CHARS = 128
+"""Longer than any name the studio gives (hands and objects 64, users 120): a longer one names nothing (and as a
+file name the OS would refuse it, ``File name too long``)."""
+
+Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description="a name (1-128 characters)")]
+"""A path parameter naming a hand, object, part or user."""
 
 
 @dataclass(frozen=True)

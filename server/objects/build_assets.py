@@ -42,25 +42,26 @@ def recentred(obj: ProceduralObject) -> ProceduralObject:
     )
 
 
-def write_object(obj: ProceduralObject, out_dir: Path) -> Path:
-    """Write one object's meshes and ``object.toml`` into ``out_dir/<name>/`` (replaced if present)."""
+def write_object(obj: ProceduralObject, out_dir: Path, source: dict | None = None, header: str = HEADER) -> Path:
+    """Write one object's meshes and ``object.toml`` into ``out_dir/<name>/`` (replaced if present); ``source``
+    replaces the ``[source]`` table, ``header`` the OBJ files' comment (a generated family's, not a bundled one)."""
     obj = recentred(obj)
     folder = Path(out_dir) / obj.name
     if folder.exists():
         shutil.rmtree(folder)
     folder.mkdir(parents=True)
-    write_obj(folder / "visual.obj", obj.visual, HEADER.format(name=obj.name, part="visual"))
+    write_obj(folder / "visual.obj", obj.visual, header.format(name=obj.name, part="visual"))
     names = []
     for i, part in enumerate(obj.parts):
         fname = f"collision_{i:02d}.obj"
-        write_obj(folder / fname, part, HEADER.format(name=obj.name, part=f"convex collision part {i}"))
+        write_obj(folder / fname, part, header.format(name=obj.name, part=f"convex collision part {i}"))
         names.append(fname)
     mp = obj.mass_properties()
     text = object_toml_text(
         name=obj.name, category=obj.category, visual="visual.obj", collision=names, mass=obj.mass,
         com=mp.com, inertia=np.round(mp.inertia, 12), radius=mp.radius, bounds=obj.visual.bounds,
         description=obj.description, mass_source=mp.source, functional=obj.functional,
-        source={"generator": "server/objects/procedural.py", "origin": "bottom_centre"},
+        source=source or {"generator": "server/objects/procedural.py", "origin": "bottom_centre"},
     )
     (folder / OBJECT_TOML).write_text(text, encoding="utf-8")
     return folder

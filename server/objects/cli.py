@@ -22,6 +22,7 @@ from server.objects.description import (
     ObjectDescription,
     list_objects,
     load_object,
+    normalize_category,
     parse_part_specs,
 )
 from server.objects.errors import ObjectError
@@ -34,6 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     q = sub.add_parser("list", help="list bundled and imported objects")
     q.add_argument("--json", action="store_true", help="one JSON array of object summaries")
+    q.add_argument("--category", help="only objects of this category")
     q.set_defaults(func=cmd_list)
 
     q = sub.add_parser("show", help="show one object's description")
@@ -77,6 +79,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--force", action="store_true", help="remove it even though grasps or sessions use it")
     q.set_defaults(func=cmd_remove)
 
+    q = sub.add_parser("generate", help="generate procedural family instances into the object store")
+    q.add_argument("--category", action="append", default=[], help="a family's category (repeatable)")
+    q.add_argument("--all", action="store_true", help="every family (server/objects/categories.py)")
+    q.add_argument("--count", type=int, default=10, help="instances per category (default 10)")
+    q.add_argument("--seed", type=int, default=0, help="first instance seed (names <category>_s<seed>)")
+    q.add_argument("--out", type=Path, default=None, help="output folder (default: the object store)")
+    q.add_argument("--force", action="store_true", help="replace an instance folder with other contents")
+    q.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    q.set_defaults(func=cmd_generate)
+
     q = sub.add_parser("build-bundled", help="regenerate the bundled procedural objects (deterministic)")
     q.add_argument("names", nargs="*", help="only these objects (default: all)")
     q.add_argument("--out", type=Path, default=BUNDLED_DIR, help=f"output folder (default {BUNDLED_DIR})")
@@ -97,11 +109,14 @@ def _summary(obj: ObjectDescription) -> dict:
 
 def cmd_list(args: argparse.Namespace) -> int:
     rows, broken = [], []
+    category = normalize_category(args.category) if getattr(args, "category", None) else None
     for name in list_objects():
         try:
             rows.append(_summary(load_object(name)))
         except UserError as exc:  # one bad object.toml must not hide the others
             broken.append({"name": name, "error": str(exc)})
+    if category:
+        rows, broken = [r for r in rows if r["category"] == category], []
     if args.json:
         print(json.dumps(rows + broken, indent=2))
         return 0
@@ -221,6 +236,25 @@ def cmd_remove(args: argparse.Namespace) -> int:
         usage = check_removable("object", args.name, force=args.force)
     path = remove_object(args.name)
     print(f"removed {args.name} ({path})" + (f"; it was used by {usage.text()}" if usage and usage.needs_model else ""))
+    return 0
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from server.objects.categories import family_categories
+    from server.objects.families import check_count, generate_family
+
+    cats = list(family_categories()) if args.all else [normalize_category(c) for c in args.category]
+    if not cats:
+        raise ObjectError("give --category CAT (repeatable) or --all", code="no_category")
+    check_count(args.count, args.seed)
+    with tqdm(total=len(cats) * args.count, unit="object", file=sys.stderr, desc="generate", mininterval=0.5,
+              disable=args.no_progress) as bar:  # fmt: skip
+        report = generate_family(cats, args.count, args.seed, out_dir=args.out, force=args.force,
+                                 progress=lambda name: (bar.update(1), bar.set_postfix_str(name)))  # fmt: skip
+    print(f"{len(report.written)} written, {len(report.unchanged)} already there (same bytes), "
+          f"{len(cats)} categories: {', '.join(cats)}")
     return 0
 
 

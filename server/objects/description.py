@@ -22,13 +22,15 @@ import numpy as np
 
 from server.core.config import ASSETS_DIR, get_settings
 from server.objects import _toml
+from server.objects.categories import CATEGORY_TABLE
 from server.objects.errors import ObjectError, ObjectNotFoundError
 
 OBJECT_TOML = "object.toml"
 BUNDLED_DIR = ASSETS_DIR / "objects"
 
-#: The paper's functional-grasp categories, plus ``other`` for anything else (a knife, a hammer, a camera ...).
-CATEGORIES: tuple[str, ...] = ("bottle", "mug", "drill", "spray_bottle", "flashlight", "other")
+#: The categories of :data:`server.objects.categories.CATEGORY_TABLE` (the paper's functional-grasp categories and
+#: the everyday tools with a family: knife, hammer, spatula), plus ``other`` for anything else (a camera ...).
+CATEGORIES: tuple[str, ...] = (*CATEGORY_TABLE, "other")
 
 #: How mass properties were obtained (``[mass].source``).
 MASS_SOURCES: tuple[str, ...] = ("mesh", "convex_hull", "collision_parts")

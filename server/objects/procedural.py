@@ -307,6 +307,72 @@ def flashlight(name: str, radius: float, length: float, head_radius: float, mass
                             parts, mass, functional, mass_from="collision_parts")
 
 
+def _ellipse_prism_x(x0: float, x1: float, ry: float, rz: float, z: float, sections: int = 16) -> trimesh.Trimesh:
+    """Convex part: a prism along +x from ``x0`` to ``x1`` with an elliptical cross-section (half-axes ``ry``,
+    ``rz``) centred at height ``z``."""
+    a = np.linspace(0.0, 2 * np.pi, sections, endpoint=False)
+    ring = np.column_stack([np.zeros(sections), ry * np.cos(a), z + rz * np.sin(a)])
+    return trimesh.convex.convex_hull(np.vstack([ring + [x0, 0, 0], ring + [x1, 0, 0]]))
+
+
+def knife(name: str, handle_length: float, handle_width: float, blade_length: float, blade_width: float,
+          mass: float, blade_thickness: float = 0.002) -> ProceduralObject:
+    """A kitchen knife lying flat: an elliptical handle along x ending at x = 0 (``handle``), a flat blade along +x
+    (``blade``) with a straight spine at +y and the edge curving up to the tip."""
+    hl, hw = handle_length, handle_width
+    hz = 0.8 * hw / 2  # handle half-height: flatter than wide
+    zc = hz
+    handle = _ellipse_prism_x(-hl, 0.0, hw / 2, hz, zc)
+    t = np.linspace(0.0, 1.0, 7)
+    spine_y = hw / 2 - 0.002
+    edge = np.column_stack([blade_length * t, spine_y - blade_width * (1.0 - t**2)])
+    outline = np.vstack([edge, [[0.0, spine_y]], [[blade_length, spine_y]]])
+    pts = [np.column_stack([outline, np.full(len(outline), zc + s * blade_thickness / 2)]) for s in (-1, 1)]
+    blade = trimesh.convex.convex_hull(np.vstack(pts))
+    parts = [handle, blade]
+    functional = {
+        "handle": region_around("handle", handle, "handle: power grasp, the blade pointing away", pad=0.001),
+        "blade": region_around("blade", blade, "blade: keep fingers off the edge", pad=0.001),
+    }
+    return ProceduralObject(name, "knife", f"kitchen knife, {100 * (hl + blade_length):.0f} cm long",
+                            _concat(parts), parts, mass, functional, mass_from="collision_parts")
+
+
+def hammer(name: str, handle_length: float, handle_radius: float, head_length: float, head_size: float,
+           mass: float) -> ProceduralObject:
+    """A hammer lying on its side: a round handle along +x (``handle``) and a square head across it (along y) at
+    the +x end (``head``)."""
+    r, hs = handle_radius, head_size
+    zc = max(r, hs / 2)
+    handle = cylinder_x(0.0, handle_length - 0.5 * hs, r, 0.0, zc, sections=16)
+    head = box((handle_length - hs / 2, 0.0, zc), (hs, head_length, hs))
+    parts = [handle, head]
+    functional = {
+        "handle": region_around("handle", handle, "handle: power grasp near its end", pad=0.001),
+        "head": region_around("head", head, "head: strikes; keep fingers off", pad=0.001),
+    }
+    return ProceduralObject(name, "hammer", f"hammer, {100 * handle_length:.0f} cm long", _concat(parts), parts,
+                            mass, functional, mass_from="collision_parts")
+
+
+def spatula(name: str, handle_length: float, handle_radius: float, blade_length: float, blade_width: float,
+            mass: float, blade_thickness: float = 0.003) -> ProceduralObject:
+    """A kitchen spatula (turner) lying flat: a round handle along x ending at x = 0 (``handle``), a flat blade at +x
+    (``blade``) at the handle's height."""
+    r = handle_radius
+    zc = r
+    handle = cylinder_x(-handle_length, 0.0, r, 0.0, zc, sections=16)
+    neck = box((0.01, 0.0, zc), (0.02, 0.012, blade_thickness))
+    blade = box((0.02 + blade_length / 2, 0.0, zc), (blade_length, blade_width, blade_thickness))
+    parts = [handle, neck, blade]
+    functional = {
+        "handle": region_around("handle", handle, "handle: power grasp, the blade pointing away", pad=0.001),
+        "blade": region_around("blade", blade, "blade: turns food; keep fingers off", pad=0.001),
+    }
+    return ProceduralObject(name, "spatula", f"spatula, {100 * (handle_length + 0.02 + blade_length):.0f} cm long",
+                            _concat(parts), parts, mass, functional, mass_from="collision_parts")
+
+
 def bundled_catalog() -> list[ProceduralObject]:
     """Every bundled object: two or more sizes per category (sizes from real objects)."""
     return [

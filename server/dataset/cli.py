@@ -1,0 +1,111 @@
+"""``ufg dataset ...``: seed the database with generated functional grasps.
+
+``ufg dataset generate --hands inspire,shadow,hnu --objects 'mug_*' --per-object 70 [--seed S] [--engine local|ray]
+[--workers N] [--ray-address ADDR] [--template NAME ...] [--preset seed] [--db URL] [--json]``
+``ufg dataset templates [--category CAT]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from server.errors import UserError
+
+#: ``--preset seed``: the default seed set (every family, the three bundled hands). The objects come from
+#: ``ufg objects generate --all --count 38`` (304 instances in 8 categories).
+PRESETS = {
+    "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s[0-9][0-9][0-9][0-9]", "per_object": 70, "seed": 0},
+}
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("dataset", help="seed dataset: generated functional grasps for every hand")
+    sub = p.add_subparsers(dest="dataset_command", metavar="SUBCOMMAND")
+    p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
+
+    g = sub.add_parser("generate", help="generate, judge and store functional grasps (source=generated, pending)")
+    g.add_argument("--hands", help="comma-separated hand names (e.g. inspire,shadow,hnu)")
+    g.add_argument("--objects", action="append", default=None, metavar="PATTERN",
+                   help="object name or glob, repeatable (e.g. 'mug_*')")
+    g.add_argument("--per-object", type=int, default=None, help="validated grasps to keep per (hand, object)")
+    g.add_argument("--seed", type=int, default=None, help="seed (same seed, same grasps; default 0)")
+    g.add_argument("--template", action="append", default=None, metavar="NAME", help="only these templates")
+    g.add_argument("--preset", choices=sorted(PRESETS), help="a named set: seed = every family, the bundled hands")
+    g.add_argument("--engine", default=None, help="local (default; UFG_ENGINE) or ray")
+    g.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    g.add_argument("--ray-address", default=None, help="Ray cluster (default UFG_RAY_ADDRESS or auto)")
+    g.add_argument("--min-epsilon", type=float, default=0.0, help="least epsilon of a kept grasp (default 0)")
+    g.add_argument("--max-penetration", type=float, default=0.005, help="metres (default 0.005)")
+    g.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
+    g.add_argument("--json", action="store_true", help="print the summary as JSON")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    g.set_defaults(func=cmd_generate)
+
+    t = sub.add_parser("templates", help="list the functional grasp templates")
+    t.add_argument("--category", help="only this category")
+    t.set_defaults(func=cmd_templates)
+
+
+def _options(args: argparse.Namespace) -> dict:
+    preset = PRESETS.get(args.preset or "", {})
+    hands = args.hands or preset.get("hands")
+    objects = args.objects or ([preset["objects"]] if preset else None)
+    per = args.per_object if args.per_object is not None else preset.get("per_object")
+    if not hands or not objects or per is None:
+        raise UserError("give --hands, --objects and --per-object (or --preset seed)", code="missing_option")
+    return {"hands": [h.strip() for h in hands.split(",") if h.strip()], "patterns": objects, "per_object": per,
+            "seed": args.seed if args.seed is not None else preset.get("seed", 0)}
+
+
+def cmd_generate(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from annotation_db.engine import check_migrated, make_engine
+    from server.dataset.engine import make_engine as make_batch_engine
+    from server.dataset.generate import generate, plan
+    from server.dataset.judge import JudgeParams
+
+    opts = _options(args)
+    plan(opts["hands"], opts["patterns"], opts["per_object"], opts["seed"], args.template)  # errors before any work
+    if not (0.0 <= args.max_penetration <= 0.05) or args.min_epsilon < 0:
+        raise UserError("--max-penetration must be in 0..0.05 m and --min-epsilon >= 0", code="bad_judge")
+    db = make_engine(args.db)
+    check_migrated(db)
+    batch = make_batch_engine(args.engine, workers=args.workers, address=args.ray_address)
+    judge = JudgeParams(min_epsilon=args.min_epsilon, max_penetration_m=args.max_penetration)
+    bar = tqdm(unit="try", file=sys.stderr, desc="generate", mininterval=0.5, disable=args.no_progress)
+
+    def progress(s) -> None:
+        bar.update(s.tried - bar.n)
+        rate = s.validated / s.seconds * 3600 if s.seconds else 0.0
+        bar.set_postfix_str(f"tried {s.tried} validated {s.validated} ({rate:.0f}/h)")
+
+    try:
+        summary = generate(db, judge=judge, engine=batch, templates=args.template, progress=progress, **opts)
+    finally:
+        bar.close()
+        batch.close()
+    out = {"engine": batch.name, "workers": batch.workers, **summary.to_dict()}
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(f"tried {summary.tried}, validated {summary.validated} (stored, pending review), duplicates dropped "
+          f"{summary.duplicates}, already stored {summary.already}, {summary.seconds:.1f} s on {batch.name}")
+    print(f"{'category/hand':<28} {'tried':>7} {'validated':>9} {'rate':>6}")
+    for key, row in sorted(summary.by_group.items()):
+        rate = row["validated"] / row["tried"] if row["tried"] else 0.0
+        print(f"{key:<28} {row['tried']:>7} {row['validated']:>9} {rate:>6.0%}")
+    return 0
+
+
+def cmd_templates(args: argparse.Namespace) -> int:
+    from server.dataset.templates import TEMPLATES, templates_for
+
+    groups = templates_for(args.category) if args.category else [t for g in TEMPLATES.values() for t in g]
+    for t in groups:
+        need = f"{'/'.join(t.fingers)} on {t.part}" if t.part else "no part"
+        avoid = f", clear of {', '.join(t.avoid)}" if t.avoid else ""
+        print(f"{t.name:<20} {t.category:<13} {need}{avoid}: {t.description}")
+    return 0

@@ -1,0 +1,191 @@
+"""One candidate grasp of a template, executed and judged: force closure + epsilon, penetration, the lift test and the
+functional criterion.
+
+:func:`run_candidate` is the unit of batch work (what an engine runs): a plain dict in (hand, object, template,
+seed, candidate index, judge parameters), a plain dict out (the verdict, and the grasp record when it passed), so a
+process pool or a Ray worker runs it unchanged. Each worker process keeps its compiled scenes per (hand, object).
+
+The candidate: the template's pose drawn by :func:`server.dataset.templates.sample_pose` from a generator seeded with
+``(seed, hand, object, index)``, placed by the scripted power grasp (:func:`server.sim.grasps.power_grasp`), its
+open and closed postures the template's human postures retargeted by the hand's JAM + RTJ, closed with the squeeze of
+:func:`server.sim.grasps.execute_grasp`, judged by :func:`server.sim.grasps.judge` (force closure, epsilon, lift).
+
+Public: :class:`JudgeParams`, :func:`functional_verdict`, :func:`run_candidate`, :func:`candidate_rng`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from server.dataset.templates import HUMAN_OPEN, GraspTemplate, get_template, human_posture, sample_pose
+
+
+@dataclass(frozen=True)
+class JudgeParams:
+    """How candidates are judged (stored with every generated grasp): ``min_epsilon`` (the Ferrari-Canny epsilon a
+    grasp in force closure must reach), ``max_penetration_m`` (deepest hand-object interpenetration allowed),
+    ``lift`` (:class:`server.sim.lift.LiftParams` as a dict; empty = the defaults), ``part_margin_m`` (unused by the
+    contacts' own part labelling, kept for the record)."""
+
+    min_epsilon: float = 0.0
+    max_penetration_m: float = 0.005
+    lift: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"min_epsilon": self.min_epsilon, "max_penetration_m": self.max_penetration_m, "lift": dict(self.lift)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> JudgeParams:
+        return cls(float(d.get("min_epsilon", 0.0)), float(d.get("max_penetration_m", 0.005)), dict(d.get("lift") or {}))
+
+
+def candidate_rng(seed: int, hand: str, obj: str, index: int) -> np.random.Generator:
+    """The generator candidate ``index`` of ``hand`` on ``obj`` is drawn with: the same on every machine."""
+    return np.random.default_rng([int(seed), zlib.crc32(hand.encode()), zlib.crc32(obj.encode()), int(index)])
+
+
+def functional_verdict(template: GraspTemplate, contacts: list[Any]) -> tuple[bool, str]:
+    """The functional criterion on a grasp's contacts (each with ``finger`` and ``part``): one of the template's
+    ``fingers`` touches its ``part``, nothing touches an ``avoid`` part, at least ``min_fingers`` fingers touch.
+    ``(passed, reason)``; the reason says what failed."""
+    reasons = []
+    fingers = {c.finger for c in contacts if c.finger != "palm"}
+    if len(fingers) < template.min_fingers:
+        reasons.append(f"{len(fingers)} fingers touch the object (at least {template.min_fingers})")
+    if template.part is not None:
+        on_part = {c.finger for c in contacts if c.part == template.part}
+        if not on_part & set(template.fingers):
+            reasons.append(f"no {'/'.join(template.fingers)} on the {template.part}"
+                           + (f" (there: {', '.join(sorted(on_part))})" if on_part else ""))  # fmt: skip
+    for part in template.avoid:
+        bad = sorted({c.finger for c in contacts if c.part == part})
+        if bad:
+            reasons.append(f"{', '.join(bad)} on the {part} (to keep clear)")
+    return not reasons, "; ".join(reasons)
+
+
+_SCENES: dict[tuple[str, str], Any] = {}
+
+
+def _scene(hand: str, obj: str) -> Any:
+    from server.sim.scene import build_scene
+
+    key = (hand, obj)
+    if key not in _SCENES:
+        if len(_SCENES) > 64:  # a long batch over many objects: keep memory bounded
+            _SCENES.clear()
+        _SCENES[key] = build_scene(hand, obj)
+    return _SCENES[key]
+
+
+def _overhead_height(scene: Any, part: str, offset: float) -> float:
+    """The along-axis fraction (as ``power_grasp(height=...)`` reads it for a lying object) of ``part``'s centre,
+    shifted by ``offset`` half-lengths of the part."""
+    import mujoco
+
+    from server.sim.grasps import _object_points, _region_world, grasp_target
+
+    target = grasp_target(scene, overhead=True)
+    data = mujoco.MjData(scene.model)
+    mujoco.mj_forward(scene.model, data)
+    along = _object_points(scene, data) @ target.axis
+    region = _region_world(scene, part)
+    if region is None:
+        return 0.5
+    centre, half = region
+    c = float(centre @ target.axis) + offset * float(np.abs(half) @ np.abs(target.axis))
+    return float(np.clip((c - along.min()) / max(along.max() - along.min(), 1e-6), 0.02, 0.98))
+
+
+def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generator) -> tuple[Any, dict[str, Any]]:
+    """The scripted grasp of one candidate and the numbers it was drawn with."""
+    from server.sim.grasps import grasp_target, hand_geometry, power_grasp, scene_retargeter
+
+    s = sample_pose(template, rng)
+    cache = scene.__dict__.setdefault("_dataset_cache", {})
+    if "geo" not in cache:
+        cache["geo"] = hand_geometry(scene)
+    geo = cache["geo"]
+    if template.overhead:
+        key = ("overhead", template.at_part)
+        if key not in cache:
+            cache[key] = grasp_target(scene, overhead=True)
+        target = cache[key]
+        height = _overhead_height(scene, template.at_part, s["height"]) if template.at_part else s["height"]
+        pose = {"overhead": True, "height": height}
+    else:
+        if "target" not in cache:
+            cache["target"] = grasp_target(scene)
+        target = cache["target"]
+        pose = {"azimuth_deg": target.azimuth_deg + s["azimuth"], "height": s["height"]}
+    pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
+                thumb_abduction=s["thumb_abduction"])  # fmt: skip
+    grasp = power_grasp(scene, **pose)
+    rt = scene_retargeter(scene)
+    closed = human_posture(template.posture, s["thumb_abduction"], s["jitter"])
+    _, u, _ = rt.from_angles(np.stack([human_posture(HUMAN_OPEN, s["thumb_abduction"]), closed]))
+    rng_u = scene.model.actuator_ctrlrange[scene.hand_actuator_ids]
+    limited = scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
+    lo = np.where(limited, rng_u[:, 0], -np.inf)
+    hi = np.where(limited, rng_u[:, 1], np.inf)
+    grasp = dataclasses.replace(grasp, u_open=np.clip(u[0], lo, hi), u_close=np.clip(u[1], lo, hi))
+    drawn = {k: float(v) for k, v in s.items() if k != "jitter"}
+    return grasp, {"drawn": drawn, "pose": {k: float(v) for k, v in pose.items()}, "human_angles": closed}
+
+
+def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
+    """Execute and judge candidate ``task["index"]`` of ``task["template"]`` for ``task["hand"]`` on
+    ``task["object"]`` (seed ``task["seed"]``, judge ``task["judge"]``). Returns ``{"index", "ok", "reason",
+    "force_closure", "epsilon", "penetration", "lift_passed", "functional", "record"}`` (``record``: the grasp
+    record as a JSON-safe dict when it passed, else None)."""
+    from server.human.k2j import HUMAN_JOINT_NAMES
+    from server.sim.capture import record_from_state
+    from server.sim.contacts import max_penetration
+    from server.sim.grasps import execute_grasp, judge
+    from server.sim.lift import LiftParams
+
+    hand, obj, index = task["hand"], task["object"], int(task["index"])
+    template = get_template(task["template"])
+    params = JudgeParams.from_dict(task.get("judge") or {})
+    scene = _scene(hand, obj)
+    rng = candidate_rng(task["seed"], hand, obj, index)
+    out: dict[str, Any] = {"index": index, "template": template.name, "record": None}
+    try:
+        grasp, drawn = build_candidate(scene, template, rng)
+    except Exception as exc:  # noqa: BLE001 - a pose with no section to grasp is a failed candidate
+        return {**out, "ok": False, "reason": f"no pose: {exc}", "force_closure": False, "epsilon": 0.0,
+                "penetration": 0.0, "lift_passed": False, "functional": False}  # fmt: skip
+    run = execute_grasp(scene, grasp)
+    lift_params = LiftParams.from_dict(params.lift) if params.lift else LiftParams()
+    quality, lift = judge(scene, run, lift_params)
+    penetration = float(max_penetration(run.contacts))
+    functional, why = functional_verdict(template, run.contacts)
+    reasons = []
+    if not quality.force_closure:
+        reasons.append("no force closure")
+    elif float(quality.epsilon) < params.min_epsilon:
+        reasons.append(f"epsilon {float(quality.epsilon):.4f} < {params.min_epsilon}")
+    if penetration > params.max_penetration_m:
+        reasons.append(f"penetration {penetration * 1000:.1f} mm > {params.max_penetration_m * 1000:.1f} mm")
+    if not lift.passed:
+        reasons.append(f"lift: {lift.reason}")
+    if not functional:
+        reasons.append(f"functional: {why}")
+    out.update(ok=not reasons, reason="; ".join(reasons), force_closure=bool(quality.force_closure),
+               epsilon=float(quality.epsilon), penetration=penetration, lift_passed=bool(lift.passed),
+               functional=bool(functional))  # fmt: skip
+    if out["ok"]:
+        rec = record_from_state(
+            scene, run.state, run.contacts, quality, lift, source="generated",
+            human_angles=np.asarray(drawn["human_angles"]), human_angle_names=list(HUMAN_JOINT_NAMES),
+            meta={"generated": {"template": template.name, "seed": int(task["seed"]), "index": index,
+                                "drawn": drawn["drawn"], "pose": drawn["pose"], "judge": params.to_dict(),
+                                "template_def": template.to_dict(), "functional_part": template.part}},
+        )
+        out["record"] = rec.to_dict()
+    return out

@@ -49,6 +49,35 @@ services:
       retries: 6
       start_period: 30s
 
+  # A Ray cluster for batch work (ufg dataset generate --engine ray): docker compose --profile cluster up -d
+  # --scale ray-worker=N; the studio reaches it with UFG_RAY_ADDRESS=ray-head:6379. See docs/deployment.md.
+  ray-head:
+    image: ufg-studio:latest
+    profiles: ["cluster"]
+    restart: unless-stopped
+    environment:
+      UFG_DATA_DIR: /data
+      UFG_DATABASE_URL: postgresql+psycopg://ufg:${UFG_DB_PASSWORD:-change-me}@postgres:5432/ufg
+      RAY_AUTH_MODE: disabled
+    command: ["ray", "start", "--head", "--port=6379", "--dashboard-host=0.0.0.0", "--num-cpus=${UFG_RAY_HEAD_CPUS:-1}",
+              "--block"]
+    shm_size: 2gb
+    volumes:
+      - studio-data:/data
+
+  ray-worker:
+    image: ufg-studio:latest
+    profiles: ["cluster"]
+    restart: unless-stopped
+    depends_on: [ray-head]
+    environment:
+      UFG_DATA_DIR: /data
+      RAY_AUTH_MODE: disabled
+    command: ["ray", "start", "--address=ray-head:6379", "--block"]
+    shm_size: 2gb
+    volumes:
+      - studio-data:/data
+
 volumes:
   pgdata:
   studio-data:

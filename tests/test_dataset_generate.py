@@ -1,0 +1,129 @@
+"""``ufg dataset generate`` (server/dataset): real candidates in real MuJoCo on real SQLite; the functional
+criterion; stored grasps (source generated, pending, provenance); idempotent, resumable after a real kill; bad input
+writes nothing."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+import sqlalchemy as sa
+
+from annotation_db.engine import make_engine, session_scope
+from annotation_db.migrate import upgrade
+from annotation_db.models import Grasp
+from server.cli import main
+from server.dataset.generate import DatasetError, generate, plan
+from server.dataset.judge import build_candidate, candidate_rng, functional_verdict, run_candidate
+from server.dataset.templates import TemplateError, check_hand_fingers, get_template
+from server.sim.grasps import execute_grasp
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture()
+def db(ufg_env):
+    engine = make_engine()
+    upgrade(engine)
+    return engine
+
+
+def _generated(engine) -> list[Grasp]:
+    with session_scope(engine, readonly=True) as s:
+        rows = list(s.scalars(sa.select(Grasp).where(Grasp.source == "generated").order_by(Grasp.id)))
+        s.expunge_all()
+    return rows
+
+
+def test_functional_criterion_rejects_a_grasp_whose_template_finger_is_off_its_part(ufg_env):
+    """A real HNU grasp on the bundled drill: its middle, ring and little fingers hold the grip (drill_grip passes);
+    the same contacts judged by a template that needs the thumb on the trigger fail, saying why."""
+    from server.dataset.judge import _scene
+
+    scene = _scene("hnu", "drill_small")
+    grip = get_template("drill_grip")
+    for k in range(12):
+        grasp, _ = build_candidate(scene, grip, candidate_rng(0, "hnu", "drill_small", k))
+        run = execute_grasp(scene, grasp)
+        ok, _ = functional_verdict(grip, run.contacts)
+        if ok:
+            break
+    assert ok, "no candidate of drill_grip put a finger of the template on the handle"
+    on_trigger = {c.finger for c in run.contacts if c.part == "trigger"}
+    off = dataclasses.replace(grip, part="trigger", fingers=tuple(sorted({"thumb", "index"} - on_trigger)))
+    bad, why = functional_verdict(off, run.contacts)
+    assert not bad and "on the trigger" in why
+    avoid = dataclasses.replace(grip, avoid=("handle",))
+    bad, why = functional_verdict(avoid, run.contacts)
+    assert not bad and "to keep clear" in why
+
+
+def test_a_candidate_is_a_pure_function_of_its_task(ufg_env):
+    task = {"hand": "inspire", "object": "bottle_small", "template": "bottle_wrap", "seed": 4, "index": 1}
+    a, b = run_candidate(task), run_candidate(dict(task))
+    assert a["ok"] == b["ok"] and a["reason"] == b["reason"] and a["epsilon"] == b["epsilon"]
+    other = run_candidate({**task, "index": 2})
+    assert (other["epsilon"], other["penetration"]) != (a["epsilon"], a["penetration"])
+
+
+def test_generate_stores_pending_generated_grasps_with_provenance_and_is_idempotent(db):
+    summary = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0)
+    rows = _generated(db)
+    assert summary.validated == len(rows) == 2 and summary.tried >= 2
+    assert all(g.status == "pending" and g.force_closure and g.lift_passed for g in rows)
+    assert all(g.source_ref.startswith("gen:inspire:bottle_small:s0:k") for g in rows)
+    gen = rows[0].meta["generated"]
+    assert gen["template"] == "bottle_wrap" and gen["seed"] == 0 and "judge" in gen and "drawn" in gen
+    assert rows[0].lift_params and rows[0].human_angles is not None
+    assert not any(p == "cap" for g in rows for p in g.contact_parts)
+    assert summary.by_group["bottle/inspire"]["validated"] == 2
+    again = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0)
+    assert again.tried == 0 and again.already == 2 and len(_generated(db)) == 2
+
+
+def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
+    argv = [sys.executable, "-m", "server.cli", "dataset", "generate", "--hands", "inspire", "--objects",
+            "bottle_small", "--objects", "bottle_large", "--per-object", "5", "--workers", "1", "--no-progress"]
+    env = {**os.environ, "PYTHONPATH": REPO}
+    proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None and not _generated(db):
+        time.sleep(0.2)
+    assert proc.poll() is None, f"generate ended before it could be killed: {proc.stderr.read().decode()[-500:]}"
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    first = {g.source_ref for g in _generated(db)}
+    assert 0 < len(first) < 10
+    done = subprocess.run(argv, check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-800:]
+    rows = _generated(db)
+    refs = [g.source_ref for g in rows]
+    assert len(refs) == len(set(refs)) == 10 and first <= set(refs)
+    assert {g.object_id for g in rows} and "already stored" in done.stdout
+
+
+def test_bad_input_is_a_clear_error_and_writes_nothing(db, capsys):
+    base = ["dataset", "generate", "--hands", "inspire", "--objects", "bottle_small", "--no-progress"]
+    cases = [
+        (["--per-object", "0"], "--per-object"),
+        (["--per-object", str(10**9)], "--per-object"),
+        (["--per-object", "2", "--hands", "nohand"], "nohand"),
+        (["--per-object", "2", "--objects", "car_*"], "no object matches"),
+        (["--per-object", "2", "--template", "mug_handle"], "has grasp templates"),
+        (["--per-object", "2", "--engine", "spark"], "unknown engine"),
+    ]
+    for extra, message in cases:
+        argv = base + extra
+        assert main(argv) == 2, extra
+        assert message in capsys.readouterr().err, extra
+    assert _generated(db) == []
+    with pytest.raises(DatasetError):
+        plan(["inspire"], ["bottle_small"], 0, 0)
+    needs_little = dataclasses.replace(get_template("knife_handle"), fingers=("little",))
+    with pytest.raises(TemplateError, match="needs the little finger"):
+        check_hand_fingers(needs_little, {"thumb", "index", "middle", "ring"}, "allegro")

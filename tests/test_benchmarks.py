@@ -23,6 +23,7 @@ SMALL = {
     "replay": ("--passes", "1"),
     "lift": ("--repeats", "1", "--batch", "2", "--no-verdicts"),
     "relift": ("--grasps", "4", "--hands", "inspire", "--repeats", "1"),
+    "generate": ("--hands", "inspire", "--categories", "bottle", "--per-object", "1", "--tasks", "4", "--no-ray"),
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),

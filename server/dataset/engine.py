@@ -104,6 +104,7 @@ class RayEngine:
         env = {k: v for k, v in os.environ.items() if k.startswith("UFG_")}
         env["PYTHONPATH"] = os.pathsep.join(p for p in (str(REPO_ROOT), os.environ.get("PYTHONPATH", "")) if p)
         if not ray.is_initialized():
+            _check_reachable(address)
             try:
                 if address == "local":
                     ray.init(runtime_env={"env_vars": env}, include_dashboard=False, **init)
@@ -130,11 +131,30 @@ class RayEngine:
         pass
 
 
+def _check_reachable(address: str) -> None:
+    """A ``host:port`` or ``ray://host:port`` address must accept a TCP connection within 3 s: ``ray.init`` would
+    otherwise wait minutes for a head that is not there."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        raise EngineError(f"bad Ray address {address!r}: use auto, host:port or ray://host:port", code="bad_address")
+    try:
+        socket.create_connection((host, int(port)), timeout=3.0).close()
+    except OSError as exc:
+        raise EngineError(
+            f"--engine ray: no Ray cluster reachable at {address!r} ({exc.strerror or exc}); start one (docker "
+            "compose --profile cluster up, or `ray start --head`) or set UFG_RAY_ADDRESS", code="no_cluster",
+        ) from None
+
+
 def make_engine(name: str | None = None, workers: int = 2, address: str | None = None) -> Engine:
     """The engine ``name`` (default ``UFG_ENGINE`` or ``local``)."""
     name = (name or os.environ.get("UFG_ENGINE") or "local").strip().lower()
     if name == "local":
         return LocalEngine(workers)
     if name == "ray":
-        return RayEngine(address, workers=None if address is None and workers == 2 else workers)
+        return RayEngine(address)
     raise EngineError(f"unknown engine {name!r}: use one of {', '.join(ENGINES)}", code="unknown_engine")

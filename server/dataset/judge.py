@@ -102,6 +102,17 @@ def _overhead_height(scene: Any, part: str, offset: float) -> float:
     return float(np.clip((c - along.min()) / max(along.max() - along.min(), 1e-6), 0.02, 0.98))
 
 
+def table_pose(hand: str, category: str) -> dict[str, Any]:
+    """The hand's tuned scripted power grasp for the category (``GRASP_TABLE``: an entry named for the category or
+    for one of its bundled objects, the smallest name first), or ``{}``."""
+    from server.sim.grasps import GRASP_TABLE
+
+    table = GRASP_TABLE.get(hand, {})
+    keys = sorted(k for k in table if k == category or k.startswith(category + "_"))
+    keys = [k for k in keys if "axis_x" in table[k] and "height" not in table[k]] or keys
+    return dict(table[keys[0]]) if keys else {}
+
+
 def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generator) -> tuple[Any, dict[str, Any]]:
     """The scripted grasp of one candidate and the numbers it was drawn with."""
     from server.sim.grasps import grasp_target, hand_geometry, power_grasp, scene_retargeter
@@ -123,12 +134,18 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
             cache["target"] = grasp_target(scene)
         target = cache["target"]
         pose = {"azimuth_deg": target.azimuth_deg + s["azimuth"], "height": s["height"]}
-    pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
-                thumb_abduction=s["thumb_abduction"])  # fmt: skip
+    table = table_pose(scene.hand.name.removesuffix("_left"), template.category)
+    if table:
+        thumb = float(np.clip(table.get("thumb_abduction", -1.0) + s["table_thumb"], -1.4, 0.0))
+        pose.update(axis_x=table["axis_x"] + s["table_axis_x"] * target.radius,
+                    gap=table.get("gap", -0.006) + s["table_gap"], thumb_abduction=thumb)  # fmt: skip
+    else:
+        pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
+                    thumb_abduction=s["thumb_abduction"])  # fmt: skip
     grasp = power_grasp(scene, **pose)
     rt = scene_retargeter(scene)
-    closed = human_posture(template.posture, s["thumb_abduction"], s["jitter"])
-    _, u, _ = rt.from_angles(np.stack([human_posture(HUMAN_OPEN, s["thumb_abduction"]), closed]))
+    closed = human_posture(template.posture, pose["thumb_abduction"], s["jitter"])
+    _, u, _ = rt.from_angles(np.stack([human_posture(HUMAN_OPEN, pose["thumb_abduction"]), closed]))
     rng_u = scene.model.actuator_ctrlrange[scene.hand_actuator_ids]
     limited = scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
     lo = np.where(limited, rng_u[:, 0], -np.inf)

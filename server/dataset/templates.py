@@ -11,7 +11,9 @@ A :class:`GraspTemplate` of a category holds
   an object lying down), the approach's azimuth relative to the functional part (``azimuth``, degrees: 0 = the
   palm opposite the part, as ``grasp_target`` faces it), the axis's distance along the fingers (``axis_x``, in
   part radii from the knuckles) and the gap in front of the palm; ``at_part``: the part whose centre fixes the
-  height instead (a knife's handle);
+  height instead (a knife's handle). Where the hand has a tuned scripted power grasp for the category
+  (``server.sim.grasps.GRASP_TABLE``, found by ``ufg sim grasp --search``), the axis, gap and thumb opposition are
+  drawn close to it instead (a quarter radius, 3 mm, 0.2 rad): the templates build on those grasps;
 - the **functional criterion**: one of ``fingers`` must touch ``part`` (the index on a spray bottle's trigger, the
   thumb on a flashlight's button), no contact may lie on an ``avoid`` part (a knife's blade, a bottle's cap), and at
   least ``min_fingers`` fingers touch the object.
@@ -73,7 +75,7 @@ class GraspTemplate:
     axis_x: tuple[float, float] = (-0.5, 1.0)
     gap: tuple[float, float] = (-0.012, 0.002)
     thumb_abduction: tuple[float, float] = (-1.3, -0.6)
-    posture_jitter: float = 0.08
+    posture_jitter: float = 0.05
     at_part: str | None = None
     overhead: bool | None = None
     extra: dict[str, Any] = field(default_factory=dict)
@@ -198,4 +200,8 @@ def sample_pose(template: GraspTemplate, rng: np.random.Generator) -> dict[str, 
         "thumb_abduction": u(template.thumb_abduction),
     }
     out["jitter"] = rng.normal(0.0, template.posture_jitter, 20) if template.posture_jitter > 0 else np.zeros(20)
+    # around a tuned scripted pose of the hand, when it has one for the category (GRASP_TABLE): small offsets
+    out["table_axis_x"] = float(rng.uniform(-0.25, 0.25))
+    out["table_gap"] = float(rng.uniform(-0.003, 0.003))
+    out["table_thumb"] = float(rng.uniform(-0.2, 0.2))
     return out

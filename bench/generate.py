@@ -1,0 +1,106 @@
+"""Benchmark: the seed dataset's generator (``ufg dataset generate``): validated functional grasps per hour.
+
+Cases (a fresh data folder and SQLite database in a temporary directory; one generated instance of every family,
+seed 0, plus what ``--categories`` leaves in):
+
+* ``generate <hand>``: ``server.dataset.generate.generate`` on every instance for ``<hand>`` (``--per-object``
+  grasps kept per object, 2 local worker processes): validated (stored) grasps per hour, with the candidates tried
+  per hour as the baseline (ratio = the pass rate) and the counts beside;
+* ``engine local 1 vs 2 workers``: one fixed batch of ``--tasks`` candidates (Inspire on the bundled bottle and
+  drill) on 1 and on 2 local processes, candidates per second; ratio = the speed-up (target >= 1.8x);
+* ``engine ray vs local, 2 workers``: the same batch on a local Ray (``ray.init(num_cpus=2)``, started and warmed
+  before timing) against the 2 local processes; ratio = local time / Ray time (1.0 = no overhead; target >= 0.9).
+
+Every line carries the 1-minute load average (``load_avg``): the machine has 2 cores shared with other work.
+
+    .venv/bin/python bench/generate.py [--hands inspire,shadow,hnu] [--per-object 3] [--tasks 24] [--no-ray]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from _report import emit  # noqa: E402
+
+BENCH = "generate"
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _tasks(n: int) -> list[dict]:
+    objs = [("bottle_small", "bottle_wrap"), ("drill_small", "drill_grip")]
+    return [{"hand": "inspire", "object": objs[i % 2][0], "template": objs[i % 2][1], "seed": 1, "index": i}
+            for i in range(n)]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--hands", default="inspire,shadow,hnu")
+    ap.add_argument("--categories", default="", help="comma-separated families (default: all)")
+    ap.add_argument("--per-object", type=int, default=3)
+    ap.add_argument("--tasks", type=int, default=24, help="candidates in the engine comparison batch")
+    ap.add_argument("--no-ray", action="store_true", help="leave out the Ray line")
+    args = ap.parse_args()
+
+    tmp = tempfile.mkdtemp(prefix="ufg-bench-generate-")
+    os.environ["UFG_DATA_DIR"] = tmp
+    os.environ.pop("UFG_DATABASE_URL", None)
+    from annotation_db.engine import make_engine
+    from annotation_db.migrate import upgrade
+    from server.dataset.engine import LocalEngine, RayEngine
+    from server.dataset.generate import generate
+    from server.objects.categories import family_categories
+    from server.objects.families import generate_family
+
+    cats = [c for c in args.categories.split(",") if c] or list(family_categories())
+    generate_family(cats, 1, seed=0)
+    db = make_engine()
+    upgrade(db)
+    local2 = LocalEngine(2)
+    for hand in [h for h in args.hands.split(",") if h]:
+        s = generate(db, [hand], [f"{c}_s0000" for c in cats], per_object=args.per_object, seed=0, engine=local2)
+        hours = s.seconds / 3600
+        emit(BENCH, f"generate {hand}", s.validated / hours, "validated/h", s.tried / hours, "tried/h",
+             ">= 20000 validated/h (Inspire)", rate=True, tried=s.tried, validated=s.validated,
+             objects=len(cats), per_object=args.per_object, seconds=round(s.seconds, 1), load_avg=_load())
+
+    tasks = _tasks(args.tasks)
+    one = LocalEngine(1)
+    one.map(tasks[:2])  # scenes built, imports done
+    t0 = time.perf_counter()
+    ref = one.map(tasks)
+    t1 = time.perf_counter() - t0
+    local2.map(tasks[:4])
+    t0 = time.perf_counter()
+    two = local2.map(tasks)
+    t2 = time.perf_counter() - t0
+    emit(BENCH, "engine local 1 vs 2 workers", len(tasks) / t2, "candidates/s", len(tasks) / t1, "1 worker",
+         ">= 1.8x", rate=True, same_verdicts=[r["ok"] for r in ref] == [r["ok"] for r in two], load_avg=_load())
+    local2.close()
+    if not args.no_ray:
+        import ray
+
+        engine = RayEngine("local", num_cpus=2)
+        engine.map(tasks[:4])  # workers started and their scenes built
+        t0 = time.perf_counter()
+        remote = engine.map(tasks)
+        tr = time.perf_counter() - t0
+        emit(BENCH, "engine ray vs local, 2 workers", len(tasks) / tr, "candidates/s", len(tasks) / t2,
+             "local 2 workers", "overhead <= 10 % (ratio >= 0.9)", rate=True,
+             same_verdicts=[r["ok"] for r in ref] == [r["ok"] for r in remote], load_avg=_load())
+        ray.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

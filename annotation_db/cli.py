@@ -106,6 +106,8 @@ def register(subparsers) -> None:
     ex.add_argument(
         "--status", default="accepted", help="grasp statuses, comma-separated (default: accepted)"
     )
+    ex.add_argument("--source", choices=("human", "generated", "imported", "model"),
+                    help="only grasps from this source (default: any)")  # fmt: skip
     ex.add_argument("--format", required=True, choices=("parquet", "npz", "jsonl", "unifucgrasp"))
     ex.add_argument(
         "--out", required=True, type=Path, help="output folder (must be empty or an earlier export)"
@@ -319,6 +321,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         allow_empty=args.allow_empty,
         part=args.part,
         lift_passed=True if args.lift_passed else None,
+        source=args.source,
     )
     store = FileStore(get_settings().file_store)
     if args.job:

@@ -1098,6 +1098,16 @@ class Page:
         return nxt if nxt < self.total else None
 
 
+#: Where a grasp came from, by the ``grasps.source`` values of each group: a person's capture; the simulator's
+#: (``ufg dataset generate``, a scripted grasp); another dataset's; a synthesis model's.
+SOURCE_GROUPS: dict[str, tuple[str, ...]] = {
+    "human": ("capture",),
+    "generated": ("generated", "scripted"),
+    "imported": ("dexfuncgrasp", "imported"),
+    "model": ("model",),
+}
+
+
 def grasp_filter(
     *,
     hand: str | None = None,
@@ -1108,11 +1118,17 @@ def grasp_filter(
     session_id: int | None = None,
     part: str | None = None,
     lift_passed: bool | None = None,
+    source: str | None = None,
 ) -> list[sa.ColumnElement[bool]]:
     """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports).
     ``part``: only grasps with a contact on that functional part of the object (``contact_parts``);
-    ``lift_passed``: only grasps whose stored lift test passed (True) or failed (False; never judged: neither)."""
+    ``lift_passed``: only grasps whose stored lift test passed (True) or failed (False; never judged: neither);
+    ``source``: one of :data:`SOURCE_GROUPS` (``human``, ``generated``, ``imported``, ``model``)."""
     where: list[sa.ColumnElement[bool]] = []
+    if source is not None:
+        if source not in SOURCE_GROUPS:
+            raise UserError(f"unknown source {source!r}: use {', '.join(SOURCE_GROUPS)}", code="bad_source")
+        where.append(Grasp.source.in_(SOURCE_GROUPS[source]))
     if part is not None:
         where.append(_has_part(part))
     if lift_passed is not None:

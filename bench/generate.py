@@ -28,7 +28,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from _report import emit  # noqa: E402
+from _report import emit
 
 BENCH = "generate"
 
@@ -67,6 +67,7 @@ def main() -> int:
     db = make_engine()
     upgrade(db)
     local2 = LocalEngine(2)
+    local2.map(_tasks(4))  # the worker processes started and their imports done before any timing
     for hand in [h for h in args.hands.split(",") if h]:
         s = generate(db, [hand], [f"{c}_s0000" for c in cats], per_object=args.per_object, seed=0, engine=local2)
         hours = s.seconds / 3600

@@ -86,6 +86,21 @@ def test_generate_stores_pending_generated_grasps_with_provenance_and_is_idempot
     assert again.tried == 0 and again.already == 2 and len(_generated(db)) == 2
 
 
+def test_exports_take_a_source(db, tmp_path, capsys):
+    import json
+
+    generate(db, ["inspire"], ["bottle_small"], per_object=1, seed=1)
+    base = ["export", "--hand", "inspire", "--format", "jsonl", "--status", "pending"]
+    assert main([*base, "--out", str(tmp_path / "gen"), "--source", "generated", "--no-progress"]) == 0
+    manifest = json.loads((tmp_path / "gen" / "manifest.json").read_text())
+    assert manifest["query"]["source"] == "generated"
+    rows = [json.loads(line) for p in (tmp_path / "gen").rglob("*.jsonl") for line in p.read_text().splitlines()]
+    assert len(rows) == 1
+    capsys.readouterr()
+    assert main([*base, "--out", str(tmp_path / "human"), "--source", "human", "--no-progress"]) == 2
+    assert "no" in capsys.readouterr().err.lower()
+
+
 def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     argv = [sys.executable, "-m", "server.cli", "dataset", "generate", "--hands", "inspire", "--objects",
             "bottle_small", "--objects", "bottle_large", "--per-object", "5", "--workers", "1", "--no-progress"]

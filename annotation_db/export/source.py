@@ -45,6 +45,7 @@ class ExportQuery:
     allow_empty: bool = False
     part: str | None = None
     lift_passed: bool | None = None
+    source: str | None = None  # a SOURCE_GROUPS name: human, generated, imported, model; None: any
 
     def __post_init__(self) -> None:
         if not self.hand:
@@ -68,6 +69,7 @@ class ExportQuery:
             "category": self.category,
             "part": self.part,
             "lift_passed": self.lift_passed,
+            **({"source": self.source} if self.source else {}),  # only when chosen: older manifests unchanged
             "statuses": list(self.statuses),
             "train_ratio": self.ratio,
             "seed": self.seed,
@@ -87,6 +89,7 @@ class ExportQuery:
             allow_empty=bool(params.get("allow_empty", False)),
             part=params.get("part"),
             lift_passed=None if lift is None else bool(lift),
+            source=params.get("source"),
         )
 
 
@@ -168,7 +171,7 @@ def _iso(value: dt.datetime | None) -> str | None:
 def _filters(query: ExportQuery, statuses: bool = True) -> list[sa.ColumnElement[bool]]:
     """The WHERE clauses of the grasps ``query`` selects (``statuses=False``: in any status)."""
     return grasp_filter(hand=query.hand, category=query.category, status=query.statuses if statuses else None,
-                        part=query.part, lift_passed=query.lift_passed)  # fmt: skip
+                        part=query.part, lift_passed=query.lift_passed, source=query.source)  # fmt: skip
 
 
 def plan_export(conn: sa.Connection, query: ExportQuery) -> ExportPlan:

@@ -109,7 +109,7 @@ def table_pose(hand: str, category: str) -> dict[str, Any]:
 
     table = GRASP_TABLE.get(hand, {})
     keys = sorted(k for k in table if k == category or k.startswith(category + "_"))
-    keys = [k for k in keys if "axis_x" in table[k] and "height" not in table[k]] or keys
+    keys = [k for k in keys if "height" not in table[k]] or keys
     return dict(table[keys[0]]) if keys else {}
 
 
@@ -139,6 +139,8 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
         thumb = float(np.clip(table.get("thumb_abduction", -1.0) + s["table_thumb"], -1.4, 0.0))
         pose.update(axis_x=table["axis_x"] + s["table_axis_x"] * target.radius,
                     gap=table.get("gap", -0.006) + s["table_gap"], thumb_abduction=thumb)  # fmt: skip
+        if "height" in table and not template.overhead:
+            pose["height"] = float(np.clip(table["height"] + s["table_height"], 0.05, 0.95))
     else:
         pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
                     thumb_abduction=s["thumb_abduction"])  # fmt: skip

@@ -13,7 +13,8 @@ A :class:`GraspTemplate` of a category holds
   part radii from the knuckles) and the gap in front of the palm; ``at_part``: the part whose centre fixes the
   height instead (a knife's handle). Where the hand has a tuned scripted power grasp for the category
   (``server.sim.grasps.GRASP_TABLE``, found by ``ufg sim grasp --search``), the axis, gap and thumb opposition are
-  drawn close to it instead (a quarter radius, 3 mm, 0.2 rad): the templates build on those grasps;
+  drawn close to it instead (a quarter radius, 3 mm, 0.2 rad, and its height within 0.08 when it has one): the
+  templates build on those grasps;
 - the **functional criterion**: one of ``fingers`` must touch ``part`` (the index on a spray bottle's trigger, the
   thumb on a flashlight's button), no contact may lie on an ``avoid`` part (a knife's blade, a bottle's cap), and at
   least ``min_fingers`` fingers touch the object.
@@ -204,4 +205,5 @@ def sample_pose(template: GraspTemplate, rng: np.random.Generator) -> dict[str, 
     out["table_axis_x"] = float(rng.uniform(-0.25, 0.25))
     out["table_gap"] = float(rng.uniform(-0.003, 0.003))
     out["table_thumb"] = float(rng.uniform(-0.2, 0.2))
+    out["table_height"] = float(rng.uniform(-0.08, 0.08))
     return out

@@ -101,6 +101,23 @@ def test_exports_take_a_source(db, tmp_path, capsys):
     assert "no" in capsys.readouterr().err.lower()
 
 
+def test_stats_count_sources_and_measure_diversity(db, tmp_path, capsys):
+    import json
+
+    assert main(["dataset", "generate", "--hands", "inspire", "--objects", "bottle_small", "--per-object", "3",
+                 "--workers", "1", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert main(["dataset", "stats", "--json", "--plot", str(tmp_path / "stats.png")]) == 0
+    stats = json.loads(capsys.readouterr().out)
+    assert stats["grasps"] == 3 and stats["by"]["source"] == {"generated": 3}
+    assert stats["by"]["category_hand"] == {"bottle/inspire": 3} and stats["by"]["status"] == {"pending": 3}
+    row = stats["pass_rate_per_template"]["bottle_wrap"]
+    assert row["validated"] == 3 and row["tried"] >= 3
+    d = stats["diversity"]["inspire"]
+    assert len(d["entropy_bits"]) == len(d["joints"]) and d["mean_entropy_bits"] > 0 and len(d["pca_std_rad"]) == 3
+    assert (tmp_path / "stats.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     argv = [sys.executable, "-m", "server.cli", "dataset", "generate", "--hands", "inspire", "--objects",
             "bottle_small", "--objects", "bottle_large", "--per-object", "5", "--workers", "1", "--no-progress"]

@@ -2,7 +2,7 @@
 
 ``ufg dataset generate --hands inspire,shadow,hnu --objects 'mug_*' --per-object 70 [--seed S] [--engine local|ray]
 [--workers N] [--ray-address ADDR] [--template NAME ...] [--preset seed] [--db URL] [--json]``
-``ufg dataset templates [--category CAT]``
+``ufg dataset stats [--plot PNG] [--json]`` / ``ufg dataset templates [--category CAT]``
 """
 
 from __future__ import annotations
@@ -42,6 +42,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--json", action="store_true", help="print the summary as JSON")
     g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     g.set_defaults(func=cmd_generate)
+
+    st = sub.add_parser("stats", help="grasps per category/hand/source/status, template pass rates, diversity")
+    st.add_argument("--plot", metavar="PNG", help="also draw grasps per category and hand and per-joint entropy")
+    st.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
+    st.add_argument("--json", action="store_true", help="print the statistics as JSON")
+    st.set_defaults(func=cmd_stats)
 
     t = sub.add_parser("templates", help="list the functional grasp templates")
     t.add_argument("--category", help="only this category")
@@ -88,6 +94,9 @@ def cmd_generate(args: argparse.Namespace) -> int:
         bar.close()
         batch.close()
     out = {"engine": batch.name, "workers": batch.workers, **summary.to_dict()}
+    from server.dataset.stats import log_run
+
+    log_run(summary.to_dict(), hands=opts["hands"], patterns=opts["patterns"], seed=opts["seed"], engine=batch.name)
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
@@ -97,6 +106,35 @@ def cmd_generate(args: argparse.Namespace) -> int:
     for key, row in sorted(summary.by_group.items()):
         rate = row["validated"] / row["tried"] if row["tried"] else 0.0
         print(f"{key:<28} {row['tried']:>7} {row['validated']:>9} {rate:>6.0%}")
+    return 0
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from annotation_db.engine import check_migrated, make_engine
+    from server.dataset.stats import collect, plot
+
+    db = make_engine(args.db)
+    check_migrated(db)
+    stats = collect(db)
+    if args.plot:
+        stats["plot"] = str(plot(stats, Path(args.plot)))
+    if args.json:
+        print(json.dumps(stats, indent=2))
+        return 0
+    print(f"{stats['grasps']} grasps; functional-part hit rate "
+          f"{'-' if stats['functional_hit_rate'] is None else format(stats['functional_hit_rate'], '.0%')}")
+    for key in ("category", "hand", "source", "status"):
+        print(f"  by {key:<9} " + ", ".join(f"{k} {v}" for k, v in stats["by"][key].items()))
+    for name, row in stats["pass_rate_per_template"].items():
+        rate = "-" if row["rate"] is None else f"{row['rate']:.0%}"
+        print(f"  template {name:<20} tried {row['tried']:>6}  validated {row['validated']:>6}  pass {rate}")
+    for hand, d in stats["diversity"].items():
+        print(f"  diversity {hand:<10} {d['grasps']} grasps, mean joint entropy {d['mean_entropy_bits']:.2f} bits, "
+              f"PCA std {', '.join(f'{v:.3f}' for v in d['pca_std_rad'])} rad")
+    if args.plot:
+        print(f"  plot: {stats['plot']}")
     return 0
 
 

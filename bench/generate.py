@@ -5,7 +5,8 @@ seed 0, plus what ``--categories`` leaves in):
 
 * ``generate <hand>``: ``server.dataset.generate.generate`` on every instance for ``<hand>`` (``--per-object``
   grasps kept per object, 2 local worker processes): validated (stored) grasps per hour, with the candidates tried
-  per hour as the baseline (ratio = the pass rate) and the counts beside;
+  (executed, the last round's surplus included) per hour as the baseline (ratio = the pass rate) and the counts
+  beside;
 * ``engine local 1 vs 2 workers``: one fixed batch of ``--tasks`` candidates (Inspire on the bundled bottle and
   drill) on 1 and on 2 local processes, candidates per second; ratio = the speed-up (target >= 1.8x);
 * ``engine ray vs local, 2 workers``: the same batch on a local Ray (``ray.init(num_cpus=2)``, started and warmed
@@ -71,8 +72,8 @@ def main() -> int:
     for hand in [h for h in args.hands.split(",") if h]:
         s = generate(db, [hand], [f"{c}_s0000" for c in cats], per_object=args.per_object, seed=0, engine=local2)
         hours = s.seconds / 3600
-        emit(BENCH, f"generate {hand}", s.validated / hours, "validated/h", s.tried / hours, "tried/h",
-             ">= 20000 validated/h (Inspire)", rate=True, tried=s.tried, validated=s.validated,
+        emit(BENCH, f"generate {hand}", s.validated / hours, "validated/h", s.executed / hours, "tried/h",
+             ">= 20000 validated/h (Inspire)", rate=True, tried=s.executed, validated=s.validated,
              objects=len(cats), per_object=args.per_object, seconds=round(s.seconds, 1), load_avg=_load())
 
     tasks = _tasks(args.tasks)

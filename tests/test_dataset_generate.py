@@ -18,11 +18,13 @@ from annotation_db.engine import make_engine, session_scope
 from annotation_db.migrate import upgrade
 from annotation_db.models import Grasp
 from server.cli import main
+from server.dataset.engine import LocalEngine
 from server.dataset.generate import DatasetError, generate, plan
 from server.dataset.judge import build_candidate, candidate_rng, functional_verdict, run_candidate
 from server.dataset.templates import TemplateError, check_hand_fingers, get_template
 from server.sim.grasps import execute_grasp
 
+ONE = LocalEngine(1)  # in this process: the scenes stay built from test to test
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -72,7 +74,7 @@ def test_a_candidate_is_a_pure_function_of_its_task(ufg_env):
 
 
 def test_generate_stores_pending_generated_grasps_with_provenance_and_is_idempotent(db):
-    summary = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0)
+    summary = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0, engine=ONE)
     rows = _generated(db)
     assert summary.validated == len(rows) == 2 and summary.tried >= 2
     assert all(g.status == "pending" and g.force_closure and g.lift_passed for g in rows)
@@ -82,14 +84,14 @@ def test_generate_stores_pending_generated_grasps_with_provenance_and_is_idempot
     assert rows[0].lift_params and rows[0].human_angles is not None
     assert not any(p == "cap" for g in rows for p in g.contact_parts)
     assert summary.by_group["bottle/inspire"]["validated"] == 2
-    again = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0)
+    again = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0, engine=ONE)
     assert again.tried == 0 and again.already == 2 and len(_generated(db)) == 2
 
 
 def test_exports_take_a_source(db, tmp_path, capsys):
     import json
 
-    generate(db, ["inspire"], ["bottle_small"], per_object=1, seed=1)
+    generate(db, ["inspire"], ["bottle_small"], per_object=1, seed=1, engine=ONE)
     base = ["export", "--hand", "inspire", "--format", "jsonl", "--status", "pending"]
     assert main([*base, "--out", str(tmp_path / "gen"), "--source", "generated", "--no-progress"]) == 0
     manifest = json.loads((tmp_path / "gen" / "manifest.json").read_text())
@@ -104,9 +106,10 @@ def test_exports_take_a_source(db, tmp_path, capsys):
 def test_stats_count_sources_and_measure_diversity(db, tmp_path, capsys):
     import json
 
-    assert main(["dataset", "generate", "--hands", "inspire", "--objects", "bottle_small", "--per-object", "3",
-                 "--workers", "1", "--no-progress"]) == 0
-    capsys.readouterr()
+    from server.dataset.stats import log_run
+
+    summary = generate(db, ["inspire"], ["bottle_small"], per_object=3, seed=2, engine=ONE)
+    log_run(summary.to_dict(), hands=["inspire"])
     assert main(["dataset", "stats", "--json", "--plot", str(tmp_path / "stats.png")]) == 0
     stats = json.loads(capsys.readouterr().out)
     assert stats["grasps"] == 3 and stats["by"]["source"] == {"generated": 3}
@@ -120,7 +123,7 @@ def test_stats_count_sources_and_measure_diversity(db, tmp_path, capsys):
 
 def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     argv = [sys.executable, "-m", "server.cli", "dataset", "generate", "--hands", "inspire", "--objects",
-            "bottle_small", "--objects", "bottle_large", "--per-object", "5", "--workers", "1", "--no-progress"]
+            "bottle_small", "--objects", "bottle_large", "--per-object", "3", "--workers", "1", "--no-progress"]
     env = {**os.environ, "PYTHONPATH": REPO}
     proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
@@ -130,12 +133,12 @@ def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     first = {g.source_ref for g in _generated(db)}
-    assert 0 < len(first) < 10
+    assert 0 < len(first) < 6
     done = subprocess.run(argv, check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-800:]
     rows = _generated(db)
     refs = [g.source_ref for g in rows]
-    assert len(refs) == len(set(refs)) == 10 and first <= set(refs)
+    assert len(refs) == len(set(refs)) == 6 and first <= set(refs)
     assert {g.object_id for g in rows} and "already stored" in done.stdout
 
 

@@ -16,6 +16,7 @@ Public: :func:`plan`, :func:`generate`, :class:`Summary`, :data:`MAX_PER_OBJECT`
 from __future__ import annotations
 
 import fnmatch
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -51,6 +52,7 @@ class Summary:
     """Counts of one run: tried / validated (stored) / duplicates, per (category, hand), per template."""
 
     tried: int = 0
+    executed: int = 0
     validated: int = 0
     duplicates: int = 0
     already: int = 0
@@ -70,7 +72,7 @@ class Summary:
             self.validated += 1
 
     def to_dict(self) -> dict[str, Any]:
-        return {"tried": self.tried, "validated": self.validated, "duplicates": self.duplicates,
+        return {"tried": self.tried, "executed": self.executed, "validated": self.validated, "duplicates": self.duplicates,
                 "already_stored": self.already, "seconds": round(self.seconds, 2),
                 "per_category_hand": self.by_group, "per_template": self.by_template}  # fmt: skip
 
@@ -209,15 +211,23 @@ def generate(
         last, kept = _stored(db, pair, seed)
         summary.already += len(kept)
         k = last + 1
+        pair_tried = pair_ok = 0
         while len(kept) < per_object and k < max_tries:
             if max_rounds is not None and rounds >= max_rounds:
                 summary.seconds = time.perf_counter() - t0
                 return summary
-            ks = range(k, min(k + round_size, max_tries))
+            # about as many candidates as the pair still needs at its pass rate so far (30 % before any), at least
+            # one per worker: a pair that is nearly done does not run a whole round for one grasp
+            est = max(0.1, pair_ok / pair_tried) if pair_tried else 0.3
+            want = max(int(getattr(engine, "workers", 1)), math.ceil(1.2 * (per_object - len(kept)) / est))
+            ks = range(k, min(k + min(round_size, want), max_tries))
             tasks = [{"hand": pair.hand, "object": pair.object, "seed": seed, "index": i,
                       "template": pair.templates[i % len(pair.templates)].name, "judge": judge.to_dict()}
                      for i in ks]  # fmt: skip
             results = engine.map(tasks)
+            summary.executed += len(results)
+            pair_tried += len(results)
+            pair_ok += sum(bool(r["ok"]) for r in results)
             new = []
             for r in sorted(results, key=lambda r: r["index"]):
                 if len(kept) >= per_object:

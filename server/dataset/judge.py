@@ -8,7 +8,8 @@ process pool or a Ray worker runs it unchanged. Each worker process keeps its co
 The candidate: the template's pose drawn by :func:`server.dataset.templates.sample_pose` from a generator seeded with
 ``(seed, hand, object, index)``, placed by the scripted power grasp (:func:`server.sim.grasps.power_grasp`), its
 open and closed postures the template's human postures retargeted by the hand's JAM + RTJ, closed with the squeeze of
-:func:`server.sim.grasps.execute_grasp`, judged by :func:`server.sim.grasps.judge` (force closure, epsilon, lift).
+:func:`server.sim.grasps.execute_grasp`, judged as :func:`server.sim.grasps.judge` judges (force closure, epsilon,
+then the lift test for a candidate that meets the other criteria).
 
 Public: :class:`JudgeParams`, :func:`functional_verdict`, :func:`run_candidate`, :func:`candidate_rng`.
 """
@@ -157,16 +158,27 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
     return grasp, {"drawn": drawn, "pose": {k: float(v) for k, v in pose.items()}, "human_angles": closed}
 
 
+def _quality(scene: Any, run: Any) -> Any:
+    """Force closure and epsilon of an executed grasp, as :func:`server.sim.grasps.judge` computes them."""
+    from server.grasp import evaluate
+    from server.sim.contacts import contact_arrays
+
+    pts, nrm, _ = contact_arrays(run.contacts)
+    data = run.session.data
+    return evaluate(pts, nrm, scene.object_com(data), scene.obj.radius, object_rotation=scene.object_rotation(data))
+
+
 def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     """Execute and judge candidate ``task["index"]`` of ``task["template"]`` for ``task["hand"]`` on
     ``task["object"]`` (seed ``task["seed"]``, judge ``task["judge"]``). Returns ``{"index", "ok", "reason",
     "force_closure", "epsilon", "penetration", "lift_passed", "functional", "record"}`` (``record``: the grasp
-    record as a JSON-safe dict when it passed, else None)."""
+    record as a JSON-safe dict when it passed, else None). The lift test runs only for a candidate that passed
+    the other criteria (``lift_passed`` None otherwise): the verdict is the same, at about half the cost."""
     from server.human.k2j import HUMAN_JOINT_NAMES
     from server.sim.capture import record_from_state
     from server.sim.contacts import max_penetration
-    from server.sim.grasps import execute_grasp, judge
-    from server.sim.lift import LiftParams
+    from server.sim.grasps import execute_grasp
+    from server.sim.lift import LiftParams, lift_test
 
     hand, obj, index = task["hand"], task["object"], int(task["index"])
     template = get_template(task["template"])
@@ -180,8 +192,7 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
         return {**out, "ok": False, "reason": f"no pose: {exc}", "force_closure": False, "epsilon": 0.0,
                 "penetration": 0.0, "lift_passed": False, "functional": False}  # fmt: skip
     run = execute_grasp(scene, grasp)
-    lift_params = LiftParams.from_dict(params.lift) if params.lift else LiftParams()
-    quality, lift = judge(scene, run, lift_params)
+    quality = _quality(scene, run)
     penetration = float(max_penetration(run.contacts))
     functional, why = functional_verdict(template, run.contacts)
     reasons = []
@@ -191,13 +202,16 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
         reasons.append(f"epsilon {float(quality.epsilon):.4f} < {params.min_epsilon}")
     if penetration > params.max_penetration_m:
         reasons.append(f"penetration {penetration * 1000:.1f} mm > {params.max_penetration_m * 1000:.1f} mm")
-    if not lift.passed:
-        reasons.append(f"lift: {lift.reason}")
     if not functional:
         reasons.append(f"functional: {why}")
+    lift = None
+    if not reasons:  # the lift test (most of a candidate's cost) only for a grasp that can still pass
+        lift = lift_test(scene, run.state, LiftParams.from_dict(params.lift) if params.lift else LiftParams())
+        if not lift.passed:
+            reasons.append(f"lift: {lift.reason}")
     out.update(ok=not reasons, reason="; ".join(reasons), force_closure=bool(quality.force_closure),
-               epsilon=float(quality.epsilon), penetration=penetration, lift_passed=bool(lift.passed),
-               functional=bool(functional))  # fmt: skip
+               epsilon=float(quality.epsilon), penetration=penetration,
+               lift_passed=None if lift is None else bool(lift.passed), functional=bool(functional))  # fmt: skip
     if out["ok"]:
         rec = record_from_state(
             scene, run.state, run.contacts, quality, lift, source="generated",

@@ -72,3 +72,18 @@ def test_cli_generate_list_and_bad_input(ufg_env, capsys):
         assert message in capsys.readouterr().err
     after = sorted(p.name for p in store.iterdir()) if store.exists() else []
     assert after == before
+
+
+def test_the_real_ycb_mug_imports_with_its_handle_found_on_its_mesh(ufg_env, capsys):
+    from conftest import require_shared
+
+    shared = require_shared("objects", "ycb_object_sim", "objects", "ycb", "025_mug.xml").parents[4]
+    assert main(["objects", "import-ycb", "ycb_025_mug", "--shared", str(shared)]) == 0
+    assert "ycb_025_mug (mug): parts handle" in capsys.readouterr().out
+    obj = load_object("ycb_025_mug")
+    handle = obj.functional_parts["handle"]
+    lo, hi = obj.bounds
+    # the YCB mug's handle points along +x: the box spans the far +x end, not the cup's axis
+    assert abs(handle.center[0] + handle.half_extents[0] - hi[0]) < 0.004
+    assert handle.center[0] - handle.half_extents[0] > 0.03 and not handle.contains([[0.0, 0.0, 0.0]]).any()
+    assert 0.01 < 2 * handle.half_extents[2] < hi[2] - lo[2]

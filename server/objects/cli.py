@@ -89,6 +89,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     q.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     q.set_defaults(func=cmd_generate)
 
+    q = sub.add_parser("import-ycb", help="import the real YCB objects of the shared data folder, parts marked")
+    q.add_argument("names", nargs="*", help="only these (default: all known, server/objects/ycb.py)")
+    q.add_argument("--shared", type=Path, default=None, help="shared data folder (default UFG_SHARED_DATA or ../shared/data)")
+    q.add_argument("--force", action="store_true", help="replace an earlier import")
+    q.set_defaults(func=cmd_import_ycb)
+
     q = sub.add_parser("build-bundled", help="regenerate the bundled procedural objects (deterministic)")
     q.add_argument("names", nargs="*", help="only these objects (default: all)")
     q.add_argument("--out", type=Path, default=BUNDLED_DIR, help=f"output folder (default {BUNDLED_DIR})")
@@ -255,6 +261,19 @@ def cmd_generate(args: argparse.Namespace) -> int:
                                  progress=lambda name: (bar.update(1), bar.set_postfix_str(name)))  # fmt: skip
     print(f"{len(report.written)} written, {len(report.unchanged)} already there (same bytes), "
           f"{len(cats)} categories: {', '.join(cats)}")
+    return 0
+
+
+def cmd_import_ycb(args: argparse.Namespace) -> int:
+    import os
+
+    from server.objects.ycb import YCB_OBJECTS, import_ycb
+
+    shared = args.shared or Path(os.environ.get("UFG_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared"
+                                                / "data"))  # fmt: skip
+    for name in args.names or list(YCB_OBJECTS):
+        obj = import_ycb(name, shared, force=args.force)
+        print(f"{obj.name} ({obj.category}): parts {', '.join(sorted(obj.functional_parts))}")
     return 0
 
 

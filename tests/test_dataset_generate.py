@@ -73,6 +73,18 @@ def test_a_candidate_is_a_pure_function_of_its_task(ufg_env):
     assert (other["epsilon"], other["penetration"]) != (a["epsilon"], a["penetration"])
 
 
+def test_the_optional_disturbance_test_pushes_from_six_directions(ufg_env):
+    base = {"hand": "inspire", "object": "bottle_small", "template": "bottle_wrap", "seed": 0}
+    task = next(t for t in ({**base, "index": k} for k in range(8)) if run_candidate(t)["ok"])
+    assert run_candidate(task)["disturbance"] is None  # off unless asked for
+    gentle = run_candidate({**task, "judge": {"disturbance": {"force_x_weight": 0.3}}})
+    assert gentle["ok"] and gentle["disturbance"]["passed"]
+    assert set(gentle["disturbance"]["translation_m"]) == {"+x", "-x", "+y", "-y", "+z", "-z"}
+    assert gentle["record"]["meta"]["generated"]["disturbance"]["params"]["force_x_weight"] == 0.3
+    hard = run_candidate({**task, "judge": {"disturbance": {"force_x_weight": 10.0}}})
+    assert not hard["ok"] and hard["reason"].startswith("disturbance:") and hard["record"] is None
+
+
 def test_generate_stores_pending_generated_grasps_with_provenance_and_is_idempotent(db):
     summary = generate(db, ["inspire"], ["bottle_small"], per_object=2, seed=0, engine=ONE)
     rows = _generated(db)
@@ -151,6 +163,7 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(db, capsys):
         (["--per-object", "2", "--objects", "car_*"], "no object matches"),
         (["--per-object", "2", "--template", "mug_handle"], "has grasp templates"),
         (["--per-object", "2", "--engine", "spark"], "unknown engine"),
+        (["--per-object", "2", "--disturbance", "0"], "force_x_weight"),
     ]
     for extra, message in cases:
         argv = base + extra

@@ -13,10 +13,11 @@ import sys
 
 from server.errors import UserError
 
-#: ``--preset seed``: the default seed set (every family, the three bundled hands). The objects come from
-#: ``ufg objects generate --all --count 38`` (304 instances in 8 categories).
+#: ``--preset seed``: the default seed set: every family's instances 0..39 (320 objects in 8 categories, generated
+#: first when missing: the same bytes for everyone), the three bundled hands, 70 grasps kept per object.
 PRESETS = {
-    "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s[0-9][0-9][0-9][0-9]", "per_object": 70, "seed": 0},
+    "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s00[0-3][0-9]", "per_object": 70, "seed": 0,
+             "family_count": 40},
 }
 
 
@@ -38,6 +39,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     g.add_argument("--ray-address", default=None, help="Ray cluster (default UFG_RAY_ADDRESS or auto)")
     g.add_argument("--min-epsilon", type=float, default=0.0, help="least epsilon of a kept grasp (default 0)")
     g.add_argument("--max-penetration", type=float, default=0.005, help="metres (default 0.005)")
+    g.add_argument("--disturbance", type=float, default=None, metavar="K",
+                   help="also run the disturbance test: pushes of K x the object's weight from six directions")
     g.add_argument("--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)")
     g.add_argument("--json", action="store_true", help="print the summary as JSON")
     g.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
@@ -74,13 +77,32 @@ def cmd_generate(args: argparse.Namespace) -> int:
     from server.dataset.judge import JudgeParams
 
     opts = _options(args)
-    plan(opts["hands"], opts["patterns"], opts["per_object"], opts["seed"], args.template)  # errors before any work
     if not (0.0 <= args.max_penetration <= 0.05) or args.min_epsilon < 0:
         raise UserError("--max-penetration must be in 0..0.05 m and --min-epsilon >= 0", code="bad_judge")
+    if args.disturbance is not None:
+        from server.sim.disturb import DisturbParams
+
+        DisturbParams(force_x_weight=args.disturbance).validate()  # before any work
+    if args.preset and PRESETS[args.preset].get("family_count"):
+        from server.objects.categories import family_categories
+        from server.objects.families import generate_family
+
+        cats = list(family_categories())
+        count = PRESETS[args.preset]["family_count"]
+        with tqdm(total=len(cats) * count, unit="object", file=sys.stderr, desc="objects", mininterval=0.5,
+                  disable=args.no_progress) as bar:  # fmt: skip
+            generate_family(cats, count, 0, progress=lambda name: bar.update(1))
+    plan(opts["hands"], opts["patterns"], opts["per_object"], opts["seed"], args.template)  # errors before any work
     db = make_engine(args.db)
     check_migrated(db)
     batch = make_batch_engine(args.engine, workers=args.workers, address=args.ray_address)
-    judge = JudgeParams(min_epsilon=args.min_epsilon, max_penetration_m=args.max_penetration)
+    disturbance = None
+    if args.disturbance is not None:
+        from server.sim.disturb import DisturbParams
+
+        DisturbParams(force_x_weight=args.disturbance).validate()
+        disturbance = {"force_x_weight": args.disturbance}
+    judge = JudgeParams(min_epsilon=args.min_epsilon, max_penetration_m=args.max_penetration, disturbance=disturbance)
     bar = tqdm(unit="try", file=sys.stderr, desc="generate", mininterval=0.5, disable=args.no_progress)
 
     def progress(s) -> None:

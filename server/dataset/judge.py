@@ -30,19 +30,23 @@ from server.dataset.templates import HUMAN_OPEN, GraspTemplate, get_template, hu
 class JudgeParams:
     """How candidates are judged (stored with every generated grasp): ``min_epsilon`` (the Ferrari-Canny epsilon a
     grasp in force closure must reach), ``max_penetration_m`` (deepest hand-object interpenetration allowed),
-    ``lift`` (:class:`server.sim.lift.LiftParams` as a dict; empty = the defaults), ``part_margin_m`` (unused by the
-    contacts' own part labelling, kept for the record)."""
+    ``lift`` (:class:`server.sim.lift.LiftParams` as a dict; empty = the defaults), ``disturbance`` (the optional
+    disturbance test, :class:`server.sim.disturb.DisturbParams` as a dict; None = not run)."""
 
     min_epsilon: float = 0.0
     max_penetration_m: float = 0.005
     lift: dict[str, Any] = dataclasses.field(default_factory=dict)
+    disturbance: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"min_epsilon": self.min_epsilon, "max_penetration_m": self.max_penetration_m, "lift": dict(self.lift)}
+        return {"min_epsilon": self.min_epsilon, "max_penetration_m": self.max_penetration_m, "lift": dict(self.lift),
+                "disturbance": None if self.disturbance is None else dict(self.disturbance)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> JudgeParams:
-        return cls(float(d.get("min_epsilon", 0.0)), float(d.get("max_penetration_m", 0.005)), dict(d.get("lift") or {}))
+        dist = d.get("disturbance")
+        return cls(float(d.get("min_epsilon", 0.0)), float(d.get("max_penetration_m", 0.005)),
+                   dict(d.get("lift") or {}), None if dist is None else dict(dist))
 
 
 def candidate_rng(seed: int, hand: str, obj: str, index: int) -> np.random.Generator:
@@ -209,6 +213,14 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
         lift = lift_test(scene, run.state, LiftParams.from_dict(params.lift) if params.lift else LiftParams())
         if not lift.passed:
             reasons.append(f"lift: {lift.reason}")
+    disturbance = None
+    if not reasons and params.disturbance is not None:
+        from server.sim.disturb import DisturbParams, disturbance_test
+
+        disturbance = disturbance_test(scene, run.state, DisturbParams(**params.disturbance))
+        if not disturbance.passed:
+            reasons.append(f"disturbance: {disturbance.reason}")
+    out["disturbance"] = None if disturbance is None else disturbance.to_dict()
     out.update(ok=not reasons, reason="; ".join(reasons), force_closure=bool(quality.force_closure),
                epsilon=float(quality.epsilon), penetration=penetration,
                lift_passed=None if lift is None else bool(lift.passed), functional=bool(functional))  # fmt: skip
@@ -218,7 +230,8 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
             human_angles=np.asarray(drawn["human_angles"]), human_angle_names=list(HUMAN_JOINT_NAMES),
             meta={"generated": {"template": template.name, "seed": int(task["seed"]), "index": index,
                                 "drawn": drawn["drawn"], "pose": drawn["pose"], "judge": params.to_dict(),
-                                "template_def": template.to_dict(), "functional_part": template.part}},
+                                "template_def": template.to_dict(), "functional_part": template.part,
+                                "disturbance": out["disturbance"]}},
         )
         out["record"] = rec.to_dict()
     return out

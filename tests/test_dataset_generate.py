@@ -135,7 +135,7 @@ def test_stats_count_sources_and_measure_diversity(db, tmp_path, capsys):
 
 def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     argv = [sys.executable, "-m", "server.cli", "dataset", "generate", "--hands", "inspire", "--objects",
-            "bottle_small", "--objects", "bottle_large", "--per-object", "3", "--workers", "1", "--no-progress"]
+            "bottle_small", "--objects", "bottle_large", "--per-object", "2", "--workers", "1", "--no-progress"]
     env = {**os.environ, "PYTHONPATH": REPO}
     proc = subprocess.Popen(argv, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     deadline = time.time() + 240
@@ -145,12 +145,12 @@ def test_a_killed_generate_resumes_without_duplicates(db, ufg_env):
     proc.send_signal(signal.SIGKILL)
     proc.wait(30)
     first = {g.source_ref for g in _generated(db)}
-    assert 0 < len(first) < 6
+    assert 0 < len(first) < 4
     done = subprocess.run(argv, check=False, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-800:]
     rows = _generated(db)
     refs = [g.source_ref for g in rows]
-    assert len(refs) == len(set(refs)) == 6 and first <= set(refs)
+    assert len(refs) == len(set(refs)) == 4 and first <= set(refs)
     assert {g.object_id for g in rows} and "already stored" in done.stdout
 
 

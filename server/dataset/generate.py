@@ -167,18 +167,41 @@ def is_duplicate(rec: dict[str, Any], kept: list[tuple[np.ndarray, np.ndarray, n
     return False
 
 
+def _ensure_rows(s: Any, hands: set[str], objects: set[str]) -> None:
+    """Register the hands and objects the database does not know yet (as the studio does at start-up,
+    ``server.api.core.ensure_hand`` / ``ensure_object``, without their mesh files)."""
+    import sqlalchemy as sa
+
+    from annotation_db import queries
+    from annotation_db.models import GraspObject, Hand
+    from server.core.config import ASSETS_DIR
+    from server.objects import load_object
+    from server.robots import load_hand
+
+    known = set(s.scalars(sa.select(Hand.name).where(Hand.name.in_(sorted(hands)))))
+    for name in sorted(hands - known):
+        folder = ASSETS_DIR / "hands" / name
+        if (folder / "hand.toml").is_file():
+            queries.register_hand_folder(s, folder)
+            continue
+        d = load_hand(name)
+        queries.register_hand(s, d.name, joint_names=d.joint_names, actuator_names=d.actuator_names,
+                              version=int(d.version), handedness=d.handedness, description=d.to_dict())  # fmt: skip
+    known = set(s.scalars(sa.select(GraspObject.name).where(GraspObject.name.in_(sorted(objects)))))
+    for name in sorted(objects - known):
+        o = load_object(name)
+        queries.register_object(s, o.name, o.category, scale=float(o.scale),
+                                meta={"mass": float(o.mass), "radius": float(o.radius)})  # fmt: skip
+
+
 def _store(engine: Any, records: list[dict[str, Any]]) -> None:
     from annotation_db import queries
     from annotation_db.engine import session_scope
-    from server.api.core import ensure_hand, ensure_object
 
     if not records:
         return
     with session_scope(engine) as s:
-        for h in {r["hand"] for r in records}:
-            ensure_hand(s, h)
-        for o in {r["object_name"] for r in records}:
-            ensure_object(s, o)
+        _ensure_rows(s, {r["hand"] for r in records}, {r["object_name"] for r in records})
         queries.add_grasps(s, records)
 
 

@@ -144,8 +144,8 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
         thumb = float(np.clip(table.get("thumb_abduction", -1.0) + s["table_thumb"], -1.4, 0.0))
         pose.update(axis_x=table["axis_x"] + s["table_axis_x"] * target.radius,
                     gap=table.get("gap", -0.006) + s["table_gap"], thumb_abduction=thumb)  # fmt: skip
-        if "height" in table and not template.overhead:
-            pose["height"] = float(np.clip(table["height"] + s["table_height"], 0.05, 0.95))
+        if "height" in table and not template.overhead:  # a hint, kept inside the template's functional range
+            pose["height"] = float(np.clip(table["height"] + s["table_height"], *template.height))
     else:
         pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
                     thumb_abduction=s["thumb_abduction"])  # fmt: skip

@@ -6,11 +6,19 @@ The UniFucGrasp per-frame path after K2J::
     u        = clip(J+ theta_RH, actuator ranges)     # RTJ, J: joints = J @ actuators (actuation.Actuation)
 
 ``Retargeter(desc)`` runs K2J -> JAM -> RTJ for one frame or a batch. ``fit_calibration`` fits the JAM blocks from
-paired postures (``read_samples``); calibrations are versioned files with one active per hand. Pure numpy/scipy:
+paired postures (``read_samples``), ``auto_calibrate`` from fingertip geometry with no person (``server.retarget.auto``);
+calibrations are versioned files with one active per hand; ``fidelity`` measures fingertip geometry against the human. Pure numpy/scipy:
 ``server.retarget.robot_fk`` (MuJoCo fingertip FK for the fingertip-consistency term) is imported only when asked for.
 """
 
 from server.retarget.actuation import Actuation
+from server.retarget.auto import (
+    AutoOptions,
+    AutoReport,
+    FingertipRefiner,
+    ThumbCannotOpposeError,
+    auto_calibrate,
+)
 from server.retarget.calibration import (
     Calibration,
     FingerFit,
@@ -25,6 +33,7 @@ from server.retarget.calibration import (
     save_calibration,
 )
 from server.retarget.errors import CalibrationNotFoundError, HandednessMismatchError, RetargetError
+from server.retarget.fidelity import Fidelity, fidelity, human_tips
 from server.retarget.mapping import FINGERS, FingerBlock, JointMapping, JointRole, default_mapping
 from server.retarget.retargeter import Retargeter, RetargetResult
 from server.retarget.samples import CalibrationSamples, SamplesError, read_samples
@@ -32,11 +41,15 @@ from server.retarget.samples import CalibrationSamples, SamplesError, read_sampl
 __all__ = [
     "FINGERS",
     "Actuation",
+    "AutoOptions",
+    "AutoReport",
     "Calibration",
     "CalibrationNotFoundError",
     "CalibrationSamples",
+    "Fidelity",
     "FingerBlock",
     "FingerFit",
+    "FingertipRefiner",
     "HandednessMismatchError",
     "JointMapping",
     "JointRole",
@@ -44,13 +57,17 @@ __all__ = [
     "RetargetResult",
     "Retargeter",
     "SamplesError",
+    "ThumbCannotOpposeError",
     "activate_calibration",
     "active_calibration",
     "active_version",
+    "auto_calibrate",
     "check_calibration",
     "default_mapping",
     "evaluate_calibration",
+    "fidelity",
     "fit_calibration",
+    "human_tips",
     "list_calibrations",
     "load_calibration",
     "read_samples",

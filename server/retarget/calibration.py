@@ -623,9 +623,22 @@ def active_calibration(hand: str, store: str | Path | None = None) -> Calibratio
     return load_calibration(hand, version, store) if version > 0 else None
 
 
+def refuse_other_hand(calibration: Any, desc: Any) -> None:
+    """Raise (code ``wrong_hand``) when ``calibration`` was fitted for another hand than ``desc`` (a mirrored
+    ``<hand>_left`` shares its source hand's calibrations)."""
+    fitted_for = str(getattr(calibration, "hand", "") or "")
+    if fitted_for and fitted_for != calibration_hand(desc):
+        raise RetargetError(
+            f"calibration v{getattr(calibration, 'version', 0)} was fitted for hand {fitted_for!r}, not "
+            f"{calibration_hand(desc)!r}: fit one for this hand (ufg calibrate auto {desc.name})",
+            code="wrong_hand",
+        )
+
+
 def check_calibration(calibration: Calibration, desc: Any) -> list[str]:
-    """Problems applying ``calibration`` to ``desc``: raises on unknown joints; returns warnings (e.g. the hand
-    description changed since the fit)."""
+    """Problems applying ``calibration`` to ``desc``: raises on another hand's calibration and on unknown joints;
+    returns warnings (e.g. the hand description changed since the fit)."""
+    refuse_other_hand(calibration, desc)
     JointMapping.from_blocks(desc.joint_names, desc.limits, calibration.blocks)
     warnings = []
     if calibration.hand_version is not None and calibration.hand_version != getattr(desc, "version", None):
@@ -656,5 +669,6 @@ __all__ = [
     "human_fingertips",
     "list_calibrations",
     "load_calibration",
+    "refuse_other_hand",
     "save_calibration",
 ]

@@ -158,6 +158,79 @@ def cmd_fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _print_auto_report(report, out=None) -> None:
+    out = out or sys.stdout
+    print(f"auto-calibration of {report.hand}: {report.model_postures} model postures + {report.recording_frames} "
+          f"recorded frames (seed {report.seed}); {report.heldout_frames} held-out frames", file=out)
+    print("thumb reach on the model's pinches (hand sizes): "
+          + ", ".join(f"{f} {d:.3f}" for f, d in report.thumb_reach.items()), file=out)
+    if report.baseline is None or report.fitted is None:
+        print("(no recording: give --keypoints FILE to measure the fit on held-out real frames)", file=out)
+        return
+    b, a = report.baseline, report.fitted
+    print("held-out fidelity, default -> auto (hand sizes):", file=out)
+    print(f"  {'finger':8} {'thumb-finger error':>20}", file=out)
+    for f in a.per_finger_error:
+        print(f"  {f:8} {b.per_finger_error[f]:9.3f} -> {a.per_finger_error[f]:.3f}", file=out)
+    print(f"  mean {b.thumb_finger_error:.3f} -> {a.thumb_finger_error:.3f}, p90 {b.thumb_finger_error_p90:.3f} -> "
+          f"{a.thumb_finger_error_p90:.3f}; inter-finger angle {b.inter_finger_angle_error:.1f} -> "
+          f"{a.inter_finger_angle_error:.1f} deg; closure correlation {_fmt(b.closure_correlation, '', 3)}-> "
+          f"{_fmt(a.closure_correlation, '', 3)}", file=out)
+    if a.pinch_frames:
+        print(f"  pinch frames ({a.pinch_frames}): human thumb-index {a.pinch_human:.3f}, robot "
+              f"{b.pinch_robot:.3f} -> {a.pinch_robot:.3f}; closest approach {b.min_thumb_index:.3f} -> "
+              f"{a.min_thumb_index:.3f}", file=out)
+
+
+def cmd_auto(args: argparse.Namespace) -> int:
+    from server.retarget.auto import AutoOptions, auto_calibrate
+    from server.retarget.calibration import activate_calibration, save_calibration
+    from server.retarget.robot_fk import RobotFK
+
+    if args.seed < 0:
+        raise RetargetError(f"--seed must be >= 0, got {args.seed}", code="bad_option")
+    if not 0.0 <= args.heldout < 1.0:
+        raise RetargetError(f"--heldout must be in [0, 1), got {args.heldout}", code="bad_option")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise RetargetError(f"--max-frames must be >= 1, got {args.max_frames}", code="bad_option")
+    desc = _load_hand(args.hand)
+    kp = None
+    handedness = "right"
+    if args.keypoints:
+        kp, handedness, _ = load_keypoint_file(args.keypoints, args.handedness)
+    options = AutoOptions(seed=args.seed, heldout=args.heldout, max_frames=args.max_frames)
+    bar = None
+    progress = None
+    if not args.no_progress:
+        from tqdm import tqdm
+
+        bar = tqdm(unit="posture", file=sys.stderr, desc=f"auto {desc.name}", mininterval=0.5)
+
+        def progress(done: int, total: int, what: str) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+
+    try:
+        calib, report = auto_calibrate(desc, RobotFK(desc), kp, handedness, options, progress,
+                                       author=args.author, note=args.note)
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.no_save:
+        save_calibration(calib)
+        if args.activate:
+            activate_calibration(calib.hand, calib.version, by=args.author)
+    if args.json:
+        print(json.dumps({"calibration": calib.to_dict(), "report": report.to_dict()}, indent=1))
+        return 0
+    _print_calibration(calib)
+    _print_auto_report(report)
+    if not args.no_save:
+        state = "active" if args.activate else f"not active (ufg calibrate activate {calib.hand} {calib.version})"
+        print(f"saved as {calib.hand} v{calib.version}, {state}")
+    return 0
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     from server.retarget.calibration import FingerFit, evaluate_calibration
     from server.retarget.samples import read_samples
@@ -309,6 +382,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     fit.add_argument("--no-save", action="store_true", help="do not add a version to the calibration store")
     fit.add_argument("--json", action="store_true", help="print the calibration as JSON")
     fit.set_defaults(func=cmd_fit)
+
+    auto = csub.add_parser("auto", help="fit W and b from fingertip geometry, no person needed (model postures + "
+                                        "an optional recording)")
+    auto.add_argument("hand")
+    auto.add_argument("--keypoints", help="a real recording (.npy, keypoint JSON, MediaPipe JSON): its training split "
+                                          "joins the model's postures, the held-out split measures the fit")
+    auto.add_argument("--seed", type=int, default=0, help="seed of the posture jitter and the frame split (default 0)")
+    auto.add_argument("--heldout", type=float, default=0.3, help="share of recorded frames held out (default 0.3)")
+    auto.add_argument("--max-frames", type=int, default=None, help="use at most this many recorded training frames")
+    auto.add_argument("--handedness", choices=("right", "left"), default=None)
+    auto.add_argument("--author", default="")
+    auto.add_argument("--note", default="")
+    auto.add_argument("--activate", action="store_true", help="make the new version the active one")
+    auto.add_argument("--no-save", action="store_true", help="do not add a version to the calibration store")
+    auto.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    auto.add_argument("--json", action="store_true", help="print the calibration and the report as JSON")
+    auto.set_defaults(func=cmd_auto)
 
     chk = csub.add_parser("check", help="evaluate a calibration on a samples file (e.g. held-out postures)")
     chk.add_argument("hand")

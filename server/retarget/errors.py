@@ -7,7 +7,8 @@ from server.errors import NotFoundError, UserError
 
 class RetargetError(UserError):
     """Bad retargeting input. Codes: ``shape``, ``unknown_joint``, ``duplicate_joint``, ``nan``, ``limits``,
-    ``coupling``, ``too_few_samples``, ``singular``, ``samples_format``, ``handedness``, ``calibration``."""
+    ``coupling``, ``too_few_samples``, ``singular``, ``samples_format``, ``handedness``, ``calibration``,
+    ``wrong_hand`` (another hand's calibration), ``thumb_cannot_oppose`` (auto-calibration), ``bad_option``."""
 
     code = "retarget"
 

@@ -79,6 +79,10 @@ class Retargeter:
     ) -> None:
         if on_mismatch not in MISMATCH_POLICIES:
             raise RetargetError(f"on_mismatch must be one of {MISMATCH_POLICIES}, got {on_mismatch!r}", code="handedness")
+        if calibration is not None:
+            from server.retarget.calibration import refuse_other_hand
+
+            refuse_other_hand(calibration, desc)
         self.desc = desc
         self.calibration = calibration
         self.on_mismatch = on_mismatch

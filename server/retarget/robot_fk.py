@@ -115,6 +115,48 @@ class RobotFK:
             jac[s] = local
         return pos, jac
 
+    @property
+    def hand_size(self) -> float:
+        """The robot hand size, metres: palm base -> middle base, i.e. the palm body's origin to the anchor of the
+        middle finger's first joint at the rest pose (the index finger's when there is no middle finger): the
+        robot's counterpart of the human wrist -> middle MCP (``server.retarget.fidelity``)."""
+        finger = "middle" if "middle" in self.desc.fingers else "index"
+        spec = self.desc.fingers.get(finger)
+        joints = [j for j in (spec.joints if spec else []) if j in self.qpos_adr]
+        self._set_rest()
+        mujoco.mj_kinematics(self.model, self.data)
+        if not joints:
+            return float(np.linalg.norm(self._tip_in_palm(finger) if finger in self.tips else np.ones(3)))
+        anchor = self.data.xanchor[self.model.joint(joints[0]).id]
+        return float(np.linalg.norm(anchor - self.data.xpos[self.palm_body]))
+
+    def tips_jac(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every fingertip ``(k, 3)`` metres (robot palm frame, ``self.tips`` order) and their Jacobians
+        ``(k, 3, n)`` w.r.t. the full joint vector ``theta`` ``(n,)`` (``desc.joint_names`` order); one
+        ``mj_kinematics`` for all fingers (the fingertip solver of ``server.retarget.auto``)."""
+        m, d = self.model, self.data
+        if not hasattr(self, "_adr_all"):
+            self._adr_all = np.array([self.qpos_adr[n] for n in self.joint_names])
+            self._dof_all = np.array([int(m.jnt_dofadr[m.joint(n).id]) for n in self.joint_names])
+            self._jacp = np.zeros((3, m.nv))
+        d.qpos[:] = m.qpos0
+        d.qpos[self._adr_all] = theta
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        R = d.xmat[self.palm_body].reshape(3, 3) @ self.palm_rot
+        pos = np.empty((len(self.tips), 3))
+        jac = np.empty((len(self.tips), 3, len(self.joint_names)))
+        for k, (finger, (kind, i)) in enumerate(self.tips.items()):
+            if kind == "site":
+                mujoco.mj_jacSite(m, d, self._jacp, None, i)
+            else:
+                mujoco.mj_jacBody(m, d, self._jacp, None, i)
+            pos[k] = self._tip_in_palm(finger)
+            jac[k] = R.T @ self._jacp[:, self._dof_all]
+        if self.flip_y:
+            jac[:, 1] *= -1.0
+        return pos, jac
+
     def fingertips(self, theta: np.ndarray) -> dict[str, np.ndarray]:
         """All fingertips ``finger -> (T, 3)`` metres (robot palm frame) for full joint vectors ``theta`` ``(T, n)``."""
         theta = np.atleast_2d(np.asarray(theta, dtype=float))

@@ -7,11 +7,12 @@ The live path reads the calibration store (``server.retarget.calibration``, file
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel, ConfigDict, Field
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
@@ -191,6 +192,49 @@ async def fit_calibration(
         return {**calibration_view(cal), "active": activate}
 
     return await run_in_threadpool(work)
+
+
+class AutoCalibrationRequest(BaseModel):
+    """``POST /api/hands/{name}/calibrations/auto``: the model's postures, plus an optional recording
+    ``keypoints`` ``(T, 21, 3)`` metres whose training split joins them (its held-out split is measured)."""
+
+    model_config = ConfigDict(extra="forbid")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    heldout: float = Field(0.3, ge=0.0, lt=1.0)
+    max_frames: int | None = Field(None, ge=1)
+    handedness: Literal["right", "left"] = "right"
+    keypoints: list[list[list[float]]] | None = None
+    activate: bool = False
+    note: str = Field("", max_length=2000)
+
+
+@router.post("/api/hands/{name}/calibrations/auto", status_code=201)
+def auto_calibration(
+    name: str,
+    body: AutoCalibrationRequest,
+    request: Request,
+    actor: Annotated[CurrentUser, Depends(admin)],
+) -> dict:
+    """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
+    calibration, with the per-finger residuals and the held-out fidelity report."""
+    from server.retarget.auto import AutoOptions, auto_calibrate
+    from server.retarget.calibration import activate_calibration, save_calibration
+    from server.retarget.robot_fk import RobotFK
+
+    desc = _desc(name)
+    kp = None
+    if body.keypoints is not None:
+        kp = np.asarray(body.keypoints, dtype=float) if body.keypoints else np.zeros((0, 21, 3))
+        if kp.ndim != 3 or kp.shape[1:] != (21, 3) or kp.shape[0] < 2:
+            raise UserError(f"keypoints must be (T >= 2, 21, 3) metres, got shape {kp.shape}", code="shape")
+    options = AutoOptions(seed=body.seed, heldout=body.heldout, max_frames=body.max_frames)
+    cal, report = auto_calibrate(desc, RobotFK(desc), kp, body.handedness, options, author=actor.name,
+                                 note=body.note)
+    save_calibration(cal)
+    if body.activate:
+        activate_calibration(cal.hand, cal.version, by=actor.name)
+    _record(request, cal, actor, body.activate)
+    return {**calibration_view(cal), "active": body.activate, "report": jsonable(report.to_dict())}
 
 
 @router.post("/api/hands/{name}/calibrations/{version}/activate")

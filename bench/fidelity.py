@@ -1,0 +1,193 @@
+"""Benchmark: retargeting fidelity (fingertip geometry against the human) and time per frame, per hand.
+
+For each bundled hand (inspire, shadow, hnu) and one imported real hand (``../shared/data/hands``, the Allegro by
+default), on the 621 recorded frames: the hand is auto-calibrated (``server.retarget.auto``: the model's postures
+plus the recording's training split) and three mappings are measured on the same frames, the default mapping being
+the baseline of every line:
+
+* ``default``: the hand's own JAM (the baseline);
+* ``auto``: JAM with the auto-calibrated ``W``, ``b``;
+* ``auto+refine``: the same followed by the per-frame fingertip refinement (a few damped least-squares steps).
+
+Lines per hand and mapping: ``thumb-finger error`` mean and p90, ``pinch thumb-index gap`` (the human's pinch
+frames), ``min thumb-index``, ``inter-finger angle error``, ``closure correlation``, and ``time per frame`` (JAM +
+RTJ on single frames from K2J angles; the refinement's time on top). Held-out figures (frames the fit did not see)
+ride along as ``heldout``. The fingertips are computed here with the hand's MuJoCo model and its fingertip sites
+(``mj_kinematics`` on ``J u``, the joints the actuators really command), independently of the retargeter's solver.
+
+Run: ``.venv/bin/python bench/fidelity.py [--hands inspire,shadow] [--frames N] [--imported allegro_hand_menagerie]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import mujoco
+import numpy as np
+from _report import emit
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from server.human.k2j import k2j
+from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
+from server.retarget.auto import split_frames
+from server.retarget.robot_fk import RobotFK
+
+SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
+FRAMES = SHARED / "human" / "recorded_keypoints" / "human_joint_right.npy"
+IMPORTED = {"allegro_hand_menagerie": "right_hand.xml", "shadow_hand_menagerie": "right_hand.xml"}
+TARGETS = {
+    "shadow": {"mean": 0.10, "pinch": 0.05},
+    "inspire": {"mean": 0.15, "pinch": 0.08},
+    "hnu": {"mean": 0.15, "pinch": 0.08},
+}
+BASELINE = "default mapping (hand description / derived), same frames"
+
+
+class ModelTips:
+    """Fingertips in the palm frame, hand sizes, straight from MuJoCo (not ``server.retarget``'s FK)."""
+
+    def __init__(self, desc) -> None:
+        from server.robots import compile_hand
+
+        self.m = compile_hand(desc)
+        self.d = mujoco.MjData(self.m)
+        self.adr = [int(self.m.jnt_qposadr[self.m.joint(n).id]) for n in desc.joint_names]
+        self.fingers = list(desc.fingers)
+        self.tips = [(s.tip_kind, self.m.site(s.tip).id if s.tip_kind == "site" else self.m.body(s.tip).id)
+                     for s in desc.fingers.values()]
+        self.palm = self.m.body(desc.palm.body).id
+        self.off = np.asarray(desc.palm.pos, dtype=float)
+        q = np.asarray(desc.palm.quat_wxyz, dtype=float)
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, q / np.linalg.norm(q))
+        self.rot = R.reshape(3, 3)
+        self.flip = desc.handedness == "left"
+        mujoco.mj_kinematics(self.m, self.d)
+        middle = desc.fingers.get("middle") or desc.fingers.get("index")
+        anchor = self.d.xanchor[self.m.joint(middle.joints[0]).id]
+        self.size = float(np.linalg.norm(anchor - self.d.xpos[self.palm]))  # palm base -> middle base
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        out = np.empty((theta.shape[0], len(self.tips), 3))
+        for t, row in enumerate(theta):
+            self.d.qpos[:] = self.m.qpos0
+            self.d.qpos[self.adr] = row
+            mujoco.mj_kinematics(self.m, self.d)
+            Rb = self.d.xmat[self.palm].reshape(3, 3)
+            origin = self.d.xpos[self.palm] + Rb @ self.off
+            R = Rb @ self.rot
+            for k, (kind, i) in enumerate(self.tips):
+                p = self.d.site_xpos[i] if kind == "site" else self.d.xpos[i]
+                out[t, k] = R.T @ (p - origin)
+        if self.flip:
+            out[..., 1] *= -1.0
+        return out / self.size
+
+
+def per_frame_us(fn, items, repeats: int = 3) -> float:
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for x in items:
+            fn(x)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(items) * 1e6
+
+
+def bench_hand(desc, kp: np.ndarray, refine_frames: int) -> None:
+    tips_of = ModelTips(desc)
+    human = human_tips(kp)
+    angles = k2j(kp).angles
+    J = np.asarray(desc.coupling, dtype=float)
+    t0 = time.perf_counter()
+    calib, _ = auto_calibrate(desc, RobotFK(desc), kp, options=AutoOptions())
+    fit_s = time.perf_counter() - t0
+    _, test = split_frames(kp.shape[0])
+    default = Retargeter.for_hand(desc, calibration=None)
+    auto = Retargeter.for_hand(desc, calibration=calib)
+    u_def = default.from_angles(angles)[1]
+    u_auto = auto.from_angles(angles)[1]
+    refiner = FingertipRefiner(desc, RobotFK(desc))
+    _, u_ref = refiner.refine_frames(u_auto, human)
+    results = {name: u @ J.T for name, u in (("default", u_def), ("auto", u_auto), ("auto+refine", u_ref))}
+    fids = {name: fidelity(human, tips_of(theta), tips_of.fingers) for name, theta in results.items()}
+    held = {name: fidelity(human[test], tips_of(theta[test]), tips_of.fingers) for name, theta in results.items()}
+    single = [angles[t : t + 1] for t in range(0, angles.shape[0], 3)]
+    t_jam = per_frame_us(auto.from_angles, single)
+    t_def = per_frame_us(default.from_angles, single)
+    picks = list(range(0, angles.shape[0], max(1, angles.shape[0] // refine_frames)))[:refine_frames]
+    t_ref = per_frame_us(lambda t: refiner.refine(u_auto[t], human[t]), picks, repeats=1)
+    target = TARGETS.get(desc.name, {"mean": 0.15, "pinch": 0.08})
+    base = fids["default"]
+    line = f"{desc.name}"
+    for name in ("auto", "auto+refine"):
+        f, h = fids[name], held[name]
+        common = {"hand": desc.name, "mapping": name, "frames": f.frames}
+        emit("fidelity", f"{line} {name} thumb-finger error mean", f.thumb_finger_error, "hand sizes",
+             base.thumb_finger_error, BASELINE, f"<= {target['mean']}", heldout=round(h.thumb_finger_error, 4),
+             heldout_baseline=round(held["default"].thumb_finger_error, 4), **common)
+        emit("fidelity", f"{line} {name} thumb-finger error p90", f.thumb_finger_error_p90, "hand sizes",
+             base.thumb_finger_error_p90, BASELINE, None, heldout=round(h.thumb_finger_error_p90, 4), **common)
+        emit("fidelity", f"{line} {name} pinch thumb-index gap", f.pinch_gap or 0.0, "hand sizes",
+             base.pinch_gap, BASELINE, f"<= {target['pinch']}", pinch_frames=f.pinch_frames,
+             human=f.pinch_human, robot=f.pinch_robot, baseline_robot=base.pinch_robot, **common)
+        emit("fidelity", f"{line} {name} min thumb-index", f.min_thumb_index or 0.0, "hand sizes",
+             base.min_thumb_index, BASELINE, "<= 0.10" if desc.name == "shadow" else None, **common)
+        emit("fidelity", f"{line} {name} inter-finger angle error", f.inter_finger_angle_error, "deg",
+             base.inter_finger_angle_error, BASELINE, None, **common)
+        emit("fidelity", f"{line} {name} closure correlation", f.closure_correlation or 0.0, "r",
+             base.closure_correlation, BASELINE, ">= 0.95", rate=True, **common)
+    emit("fidelity", f"{line} auto JAM time per frame", t_jam, "us/frame", t_def, "default JAM + RTJ, same frames",
+         "<= 50 us per frame", hand=desc.name, fit_s=round(fit_s, 2))
+    emit("fidelity", f"{line} refinement time per frame", t_ref + t_jam, "us/frame", t_jam,
+         "JAM + RTJ alone (auto calibration)", "<= 300 us per frame", hand=desc.name, steps=refiner.steps)
+
+
+def hands(names: list[str], imported: str):
+    from server.robots import load_hand
+
+    for name in names:
+        yield load_hand(name)
+    if not imported:
+        return
+    from server.robots import import_hand
+
+    with tempfile.TemporaryDirectory() as tmp:
+        os.environ["UFG_DATA_DIR"] = tmp
+        from server.core.config import get_settings
+
+        get_settings(fresh=True)
+        path = SHARED / "hands" / imported / IMPORTED.get(imported, "right_hand.xml")
+        if path.exists():
+            yield import_hand(path, name=imported).desc
+        else:
+            print(f"# no imported hand at {path}", file=sys.stderr)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--hands", default="inspire,shadow,hnu")
+    parser.add_argument("--imported", default="allegro_hand_menagerie", help="a folder of ../shared/data/hands, or ''")
+    parser.add_argument("--frames", type=int, default=0, help="use every k-th recorded frame to reach ~N (0: all)")
+    parser.add_argument("--refine-frames", type=int, default=60, help="frames timed for the refinement")
+    args = parser.parse_args()
+    if not FRAMES.exists():
+        print(f"# no real frames at {FRAMES}", file=sys.stderr)
+        return 1
+    kp = np.load(FRAMES)
+    if args.frames and args.frames < kp.shape[0]:
+        kp = kp[:: max(1, kp.shape[0] // args.frames)]
+    for desc in hands([h for h in args.hands.split(",") if h], args.imported):
+        bench_hand(desc, kp, args.refine_frames)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,491 @@
+"""Auto-calibration: JAM's ``W`` and ``b`` for any hand from fingertip geometry, with no person holding postures.
+
+The paper calibrates JAM from paired postures (the person and the robot hold the same fingertip contact), fitted by
+least squares under the joint limits (:func:`server.retarget.calibration.fit_calibration`). Here the pairs are made
+offline:
+
+1. **Human postures**: named postures of the biomimetic hand model (``server.human.model``): open, spread, fist, the
+   pinches of the thumb with each finger, tripod, lateral pinch, hook, power wrap (the pinches are closed by a small
+   least-squares solve on the model so the tips really meet), each also on the way there from the open hand and
+   jittered a little (seeded); plus the frames of real recordings (keypoints; fit on a training split, keep the
+   held-out split for testing: :func:`split_frames`).
+2. **Robot postures**: for each human posture, the robot joint vector whose fingertips best match the human's
+   fingertip geometry, normalised by hand size (``server.retarget.fidelity``): the thumb-finger distances (weighted
+   up as the human's close, so pinches close), the thumb-to-finger vectors and the fingertip directions from the palm
+   centre. Solved by damped least squares (Levenberg-Marquardt) with the model's own fingertip FK and Jacobians,
+   projected onto the joint limits, warm-started from the current JAM's answer and held near it by a small ridge
+   (:func:`solve_fingertips`).
+3. **Fit**: ``W`` (+ ``b``) per finger block by the paper's constrained least squares on those pairs, stored as a
+   calibration version with its residuals like a recorded one; the report adds the fingertip fidelity of the default
+   and of the new mapping on the held-out frames, per finger (:class:`AutoReport`).
+
+A hand whose thumb cannot oppose (a gripper-like import) is refused with :class:`ThumbCannotOpposeError` naming the
+closest approach it reached. :class:`FingertipRefiner` is the optional per-frame step (a few damped least-squares
+iterations from JAM's answer on the same objective, inside the limits), off by default.
+
+Pure numpy: the robot FK is any object with ``tips`` (finger -> ...), ``hand_size`` (metres) and ``tips_jac(theta)
+-> ((k, 3), (k, 3, n))`` in the robot palm frame, e.g. ``server.retarget.robot_fk.RobotFK`` (MuJoCo).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
+from server.human.model import forward_kinematics
+from server.retarget.errors import RetargetError
+from server.retarget.fidelity import PINCH_DISTANCE, Fidelity, fidelity, human_tips
+from server.retarget.mapping import FINGERS
+
+Progress = Callable[[int, int, str], None]
+"""``progress(done, total, what)``: called as the postures are solved."""
+
+OPPOSE_LIMIT = 0.30
+"""Closest thumb-fingertip approach, in hand sizes, that the robot must reach on the human's pinch postures for its
+thumb to count as opposable (a human pinch sits at ~0.1-0.3)."""
+
+NAMED_POSTURES: dict[str, dict[str, float]] = {
+    # degrees; per finger abd, mcp, pip, dip; thumb cmc_abd, cmc_flex, mcp_flex, ip_flex. Unnamed angles are 0.
+    "open": {},
+    "spread": {"thumb_cmc_abd": 35, "index_mcp_abd": 15, "ring_mcp_abd": 12, "little_mcp_abd": 25},
+    "fist": {"thumb_cmc_abd": -25, "thumb_cmc_flex": 40, "thumb_mcp_flex": 50, "thumb_ip_flex": 40,
+             **{f"{f}_{j}": v for f in FINGERS[1:] for j, v in (("mcp_flex", 85), ("pip_flex", 100),
+                                                                 ("dip_flex", 60))}},
+    "hook": {"thumb_cmc_abd": 20, **{f"{f}_{j}": v for f in FINGERS[1:] for j, v in (("pip_flex", 90),
+                                                                                    ("dip_flex", 60))}},
+    "power_wrap": {"thumb_cmc_abd": -30, "thumb_cmc_flex": 40, "thumb_mcp_flex": 20, "thumb_ip_flex": 10,
+                   **{f"{f}_{j}": v for f in FINGERS[1:] for j, v in (("mcp_flex", 50), ("pip_flex", 60),
+                                                                       ("dip_flex", 30))}},
+    "lateral_pinch": {"thumb_cmc_abd": 0, "thumb_cmc_flex": 10, "thumb_mcp_flex": 20, "thumb_ip_flex": 10,
+                      **{f"{f}_{j}": v for f in FINGERS[1:] for j, v in (("mcp_flex", 60), ("pip_flex", 90),
+                                                                          ("dip_flex", 40))}},
+    "tripod": {"thumb_cmc_abd": -25, "thumb_cmc_flex": 35, "thumb_mcp_flex": 20, "thumb_ip_flex": 20,
+               "index_mcp_flex": 45, "index_pip_flex": 45, "index_dip_flex": 20,
+               "middle_mcp_flex": 45, "middle_pip_flex": 50, "middle_dip_flex": 20,
+               "ring_mcp_flex": 60, "ring_pip_flex": 70, "little_mcp_flex": 60, "little_pip_flex": 70},
+    **{f"pinch_{f}": {"thumb_cmc_abd": -20 - 8 * k, "thumb_cmc_flex": 30 + 10 * k, "thumb_mcp_flex": 20 + 5 * k,
+                      "thumb_ip_flex": 20, f"{f}_mcp_flex": 40 + 10 * k, f"{f}_pip_flex": 50, f"{f}_dip_flex": 20}
+       for k, f in enumerate(FINGERS[1:])},
+}
+"""The named human postures, degrees, before the contacts are closed (:func:`human_postures`)."""
+
+_CONTACT = {  # posture -> (thumb tip meets: keypoint index or a pair averaged, the tip distance in hand sizes)
+    **{f"pinch_{f}": ((4 + 4 * (k + 1),), 0.12) for k, f in enumerate(FINGERS[1:])},
+    "tripod": ((8, 12), 0.10),
+    "lateral_pinch": ((7,), 0.12),
+}
+
+
+@dataclass(frozen=True)
+class AutoOptions:
+    """Knobs of :func:`auto_calibrate`. Weights are per residual in hand sizes (distances, vectors) or unit vectors
+    (directions); ``ridge`` per radian towards the warm start. ``heldout`` the share of real frames kept out of the
+    fit (in blocks of ``block`` consecutive frames), ``jitter_deg`` / ``jitter_copies`` the seeded jitter of the
+    named postures, ``iterations`` / ``damping`` the Levenberg-Marquardt solve."""
+
+    seed: int = 0
+    heldout: float = 0.3
+    block: int = 20
+    jitter_deg: float = 6.0
+    jitter_copies: int = 3
+    iterations: int = 25
+    damping: float = 1e-3
+    w_distance: float = 1.0
+    w_pinch: float = 3.0
+    w_vector: float = 0.5
+    w_direction: float = 0.3
+    ridge: float = 0.03
+    rounds: int = 1
+    tip_weight: float = 0.01
+    pinch_repeat: int = 4
+    max_frames: int | None = None
+
+
+# -- human postures --------------------------------------------------------------------------------------------------
+def _angles(spec: dict[str, float]) -> np.ndarray:
+    a = np.zeros(20)
+    for name, deg in spec.items():
+        a[HUMAN_JOINT_NAMES.index(name)] = np.radians(deg)
+    return np.clip(a, ANATOMICAL_RANGES[:, 0], ANATOMICAL_RANGES[:, 1])
+
+
+def model_tips(angles: np.ndarray) -> np.ndarray:
+    """Fingertips ``(S, 5, 3)`` of the biomimetic model in its palm frame, hand sizes (= palm units)."""
+    angles = np.atleast_2d(angles)
+    S = angles.shape[0]
+    kp = forward_kinematics(angles, np.eye(3), np.zeros(3), np.ones(S))
+    return kp[:, [4, 8, 12, 16, 20]]
+
+
+def _close_contact(a: np.ndarray, meets: tuple[int, ...], distance: float) -> np.ndarray:
+    """Move the thumb (and a pinched finger) of posture ``a`` until the thumb tip is ``distance`` hand sizes from
+    the keypoint(s) ``meets``: a damped least-squares solve on the model, inside the anatomical ranges."""
+    free = list(range(4))
+    for kp in meets:
+        ray = (kp - 1) // 4
+        if kp % 4 == 0 and ray > 0:
+            free += list(range(4 * ray + 1, 4 * ray + 4))
+    lo, hi = ANATOMICAL_RANGES[free, 0], ANATOMICAL_RANGES[free, 1]
+    x = a.copy()
+
+    def residual(v: np.ndarray) -> np.ndarray:
+        y = x.copy()
+        y[free] = v
+        kp = forward_kinematics(y, np.eye(3), np.zeros(3), 1.0)[0]
+        target = kp[list(meets)].mean(axis=0)
+        gap = np.linalg.norm(kp[4] - target) - distance
+        return np.concatenate([[gap * 10.0], 0.05 * (v - a[free])])
+
+    v = x[free].copy()
+    for _ in range(30):
+        r = residual(v)
+        J = np.empty((r.size, v.size))
+        for k in range(v.size):
+            dv = v.copy()
+            dv[k] += 1e-6
+            J[:, k] = (residual(dv) - r) / 1e-6
+        step = np.linalg.solve(J.T @ J + 1e-4 * np.eye(v.size), -J.T @ r)
+        v = np.clip(v + step, lo, hi)
+        if np.linalg.norm(step) < 1e-7:
+            break
+    x[free] = v
+    return x
+
+
+def human_postures(rng: np.random.Generator, jitter_deg: float = 6.0, copies: int = 3) -> tuple[np.ndarray, list[str]]:
+    """The named postures (contacts closed on the model), the way to each from the open hand (1/3, 2/3) and
+    ``copies`` seeded jitters of each (``jitter_deg`` degrees, inside the ranges): ``(angles (S, 20), names)``."""
+    rows, names = [], []
+    for name, spec in NAMED_POSTURES.items():
+        a = _angles(spec)
+        if name in _CONTACT:
+            a = _close_contact(a, *_CONTACT[name])
+        for t in (1 / 3, 2 / 3):
+            rows.append(t * a)
+            names.append(f"{name}@{t:.2f}")
+        rows.append(a)
+        names.append(name)
+        for c in range(copies):
+            j = a + rng.normal(0.0, np.radians(jitter_deg), 20)
+            rows.append(np.clip(j, ANATOMICAL_RANGES[:, 0], ANATOMICAL_RANGES[:, 1]))
+            names.append(f"{name}~{c}")
+    return np.asarray(rows), names
+
+
+def split_frames(count: int, seed: int = 0, heldout: float = 0.3, block: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """``(train, test)`` frame indices: blocks of ``block`` consecutive frames (neighbours are nearly the same
+    posture), a seeded share ``heldout`` of the blocks held out for testing."""
+    blocks = np.arange(count) // max(1, int(block))
+    n_blocks = int(blocks.max()) + 1 if count else 0
+    rng = np.random.default_rng(seed)
+    n_test = round(heldout * n_blocks)
+    test_blocks = set(rng.permutation(n_blocks)[:n_test].tolist())
+    is_test = np.array([b in test_blocks for b in blocks], dtype=bool)
+    return np.flatnonzero(~is_test), np.flatnonzero(is_test)
+
+
+# -- the fingertip objective ------------------------------------------------------------------------------------------
+class ThumbCannotOpposeError(RetargetError):
+    """The hand's thumb cannot reach the fingertips (no thumb, or a gripper-like layout): no pinch to calibrate."""
+
+    code = "thumb_cannot_oppose"
+
+
+@dataclass
+class TipObjective:
+    """The fingertip-geometry residual of one robot configuration against one human posture (hand sizes).
+
+    ``fingers`` the robot's tip order (``fk.tips``); ``size`` the robot hand size, metres."""
+
+    fk: Any
+    fingers: list[str]
+    size: float
+    options: AutoOptions = field(default_factory=AutoOptions)
+
+    def __post_init__(self) -> None:
+        self.thumb = self.fingers.index("thumb") if "thumb" in self.fingers else None
+        self.others = [k for k, f in enumerate(self.fingers) if f != "thumb"]
+        self.rows = [FINGERS.index(f) for f in self.fingers]
+
+    def residual(self, theta: np.ndarray, target: np.ndarray, anchor: np.ndarray | None = None,
+                 ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Residual vector and its Jacobian w.r.t. ``theta`` ``(n,)``; ``target`` human tips ``(5, 3)``."""
+        o = self.options
+        pos, jac = self.fk.tips_jac(theta)
+        P = pos / self.size
+        JP = jac / self.size
+        H = target[self.rows]
+        res, rows = [], []
+        if self.thumb is not None:
+            t = self.thumb
+            for k in self.others:
+                a = P[t] - P[k]
+                d = float(np.linalg.norm(a)) + 1e-9
+                dh = float(np.linalg.norm(H[t] - H[k]))
+                w = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
+                res.append(np.array([w * (d - dh)]))
+                rows.append((w * (a / d) @ (JP[t] - JP[k]))[None])
+                res.append(o.w_vector * (a - (H[t] - H[k])))
+                rows.append(o.w_vector * (JP[t] - JP[k]))
+        for k in range(len(self.fingers)):
+            p = P[k]
+            n = float(np.linalg.norm(p)) + 1e-9
+            u = p / n
+            uh = H[k] / (np.linalg.norm(H[k]) + 1e-9)
+            res.append(o.w_direction * (u - uh))
+            rows.append(o.w_direction * ((np.eye(3) - np.outer(u, u)) / n) @ JP[k])
+        if ridge > 0 and anchor is not None:
+            res.append(ridge * (theta - anchor))
+            rows.append(ridge * np.eye(theta.size))
+        return np.concatenate(res), np.vstack(rows)
+
+
+def solve_fingertips(objective: TipObjective, target: np.ndarray, u0: np.ndarray, J: np.ndarray,
+                     ranges: np.ndarray, movable: np.ndarray, iterations: int = 25, damping: float = 1e-3,
+                     ridge: float = 0.0) -> np.ndarray:
+    """The actuator vector ``u``, inside its ``ranges`` ``(m, 2)``, whose joints ``theta = J u`` (RTJ's coupling,
+    so a coupled hand is only asked what its linkage can do) put the fingertips closest to ``target`` (human tips
+    ``(5, 3)``, hand sizes): projected Levenberg-Marquardt from ``u0``; only the ``movable`` actuators (bool
+    ``(m,)``) move; a ``ridge`` per radian of joint motion holds it near ``u0``."""
+    lo, hi = ranges[:, 0], ranges[:, 1]
+    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    anchor = J @ u
+    idx = np.flatnonzero(movable)
+    Jm_map = J[:, idx]
+    lam = damping
+
+    def evaluate(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        r, Jt = objective.residual(J @ v, target, anchor, ridge)
+        return r, Jt @ Jm_map, float(r @ r)
+
+    r, Ju, cost = evaluate(u)
+    for _ in range(iterations):
+        A = Ju.T @ Ju
+        g = Ju.T @ r
+        step = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-6 * np.eye(idx.size)), -g)
+        cand = u.copy()
+        cand[idx] = np.clip(u[idx] + step, lo[idx], hi[idx])
+        r2, J2, c2 = evaluate(cand)
+        if c2 < cost:
+            done = cost - c2 < 1e-10 * max(1.0, cost)
+            u, r, Ju, cost, lam = cand, r2, J2, c2, max(lam / 3.0, 1e-7)
+            if done:
+                break
+        else:
+            lam *= 4.0
+            if lam > 1e6:
+                break
+    return u
+
+
+class FingertipRefiner:
+    """Optional per-frame refinement after JAM + RTJ: ``steps`` damped least-squares iterations of the same
+    fingertip objective from RTJ's actuator commands, inside the actuator ranges (off by default; chosen per
+    session). ``fk`` as for :func:`auto_calibrate`; only the finger actuators move."""
+
+    def __init__(self, desc: Any, fk: Any, steps: int = 3, damping: float = 1e-2, ridge: float = 0.05,
+                 options: AutoOptions | None = None) -> None:
+        self.objective = TipObjective(fk, list(fk.tips), float(fk.hand_size), options or AutoOptions())
+        self.J = np.asarray(desc.coupling, dtype=float)
+        self.ranges = np.asarray(desc.actuator_ranges, dtype=float)
+        self.movable = _finger_actuators(desc)
+        self.steps, self.damping, self.ridge = int(steps), float(damping), float(ridge)
+
+    def refine(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``u`` ``(m,)`` RTJ's commands, ``human`` the human tips ``(5, 3)`` in hand sizes -> refined
+        ``(theta (n,), u (m,))``."""
+        v = solve_fingertips(self.objective, human, u, self.J, self.ranges, self.movable, self.steps,
+                             self.damping, self.ridge)
+        return self.J @ v, v
+
+    def refine_frames(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Refine ``(T, m)`` frames against human tips ``(T, 5, 3)``: ``(theta (T, n), u (T, m))``."""
+        out = [self.refine(a, h) for a, h in zip(u, human)]
+        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
+
+
+def _finger_actuators(desc: Any) -> np.ndarray:
+    """Actuators that move a finger joint (not the wrist), bool ``(m,)``."""
+    names = {j for spec in desc.fingers.values() for j in spec.joints}
+    J = np.asarray(desc.coupling, dtype=float)
+    finger_rows = np.array([n in names for n in desc.joint_names])
+    rng = np.asarray(desc.actuator_ranges, dtype=float)
+    return (np.abs(J[finger_rows]).sum(axis=0) > 1e-12) & (rng[:, 1] - rng[:, 0] > 1e-9)
+
+
+# -- the calibration ---------------------------------------------------------------------------------------------------
+@dataclass
+class AutoReport:
+    """What :func:`auto_calibrate` did: the postures it solved, the per-finger fit (``Calibration.residuals``), and
+    the fidelity of the mapping before (``baseline``) and after (``fitted``) on the held-out real frames (None
+    without a recording), plus the thumb's closest approach to each fingertip on the model's pinch postures."""
+
+    hand: str
+    model_postures: int
+    recording_frames: int
+    heldout_frames: int
+    seed: int
+    thumb_reach: dict[str, float]
+    baseline: Fidelity | None = None
+    fitted: Fidelity | None = None
+    train_baseline: Fidelity | None = None
+    train_fitted: Fidelity | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        for k in ("baseline", "fitted", "train_baseline", "train_fitted"):
+            v = getattr(self, k)
+            d[k] = None if v is None else v.to_dict()
+        return d
+
+
+def robot_tips(fk: Any, theta: np.ndarray) -> np.ndarray:
+    """Robot tips ``(T, k, 3)`` in hand sizes for joint vectors ``(T, n)`` (``fk.tips`` order)."""
+    return np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+
+
+def auto_calibrate(
+    desc: Any,
+    fk: Any,
+    keypoints: np.ndarray | None = None,
+    handedness: str = "right",
+    options: AutoOptions | None = None,
+    progress: Progress | None = None,
+    author: str = "",
+    note: str = "",
+) -> tuple[Any, AutoReport]:
+    """Fit a calibration of ``desc`` from fingertip geometry (module docstring): ``(Calibration, AutoReport)``.
+
+    ``fk`` the robot fingertip FK (``RobotFK(desc)``); ``keypoints`` ``(T, 21, 3)`` metres, a real recording whose
+    training split joins the model's postures (its held-out split is what the report measures); ``options`` the
+    knobs (:class:`AutoOptions`, the seed among them: the same seed gives the same calibration).
+    """
+    from server.retarget.calibration import calibration_hand, fit_calibration
+    from server.retarget.retargeter import Retargeter
+    from server.retarget.samples import CalibrationSamples
+
+    o = options or AutoOptions()
+    fingers = list(fk.tips)
+    if "thumb" not in fingers or len(fingers) < 2:
+        raise ThumbCannotOpposeError(
+            f"hand {desc.name!r} has no thumb opposite other fingers (fingers: {fingers}): auto-calibration matches "
+            f"thumb-finger geometry; give it a mapping by hand (docs/calibration.md)"
+        )
+    rng = np.random.default_rng(o.seed)
+    angles, names = human_postures(rng, o.jitter_deg, o.jitter_copies)
+    targets = model_tips(angles)
+    n_model = angles.shape[0]
+    train = test = np.zeros(0, dtype=int)
+    kp_valid = None
+    if keypoints is not None:
+        from server.human.k2j import k2j_frames
+
+        kp = np.asarray(keypoints, dtype=float)
+        res, valid, _ = k2j_frames(kp, handedness)
+        if valid.size < 2:
+            raise RetargetError("the recording has fewer than 2 frames with a usable hand", code="too_few_samples")
+        kp_valid = kp[valid]
+        train, test = split_frames(valid.size, o.seed, o.heldout, o.block)
+        if o.max_frames is not None and train.size > o.max_frames:
+            train = train[np.linspace(0, train.size - 1, o.max_frames).round().astype(int)]
+        rec_tips = human_tips(kp_valid, handedness)
+        angles = np.vstack([angles, res.angles[train]])
+        targets = np.concatenate([targets, rec_tips[train]])
+        names += [f"frame {int(valid[t])}" for t in train]
+    J = np.asarray(desc.coupling, dtype=float)
+    ranges = np.asarray(desc.actuator_ranges, dtype=float)
+    movable = _finger_actuators(desc)
+    finger_joint = np.abs(J[:, movable]).sum(axis=1) > 1e-12
+    objective = TipObjective(fk, fingers, float(fk.hand_size), o)
+    S = angles.shape[0]
+    rounds = max(1, int(o.rounds))
+    calib = None
+    for rnd in range(rounds):
+        # round 1 starts from the current JAM; later rounds from the previous fit, so that among a redundant
+        # hand's many fingertip solutions the ones a linear W can follow are chosen
+        start = Retargeter.for_hand(desc, calibration=calib).from_angles(angles)[1]
+        solved_u = np.empty_like(start)
+        for s in range(S):
+            solved_u[s] = solve_fingertips(objective, targets[s], start[s], J, ranges, movable, o.iterations,
+                                           o.damping, o.ridge)
+            if progress is not None:
+                progress(rnd * S + s + 1, rounds * S, names[s])
+        solved = solved_u @ J.T
+        if rnd == 0:
+            reach = _thumb_reach(fk, solved[:n_model], names[:n_model], fingers)
+            if not reach or min(reach.values()) > OPPOSE_LIMIT:
+                closest = ", ".join(f"{f} {d:.2f}" for f, d in reach.items())
+                raise ThumbCannotOpposeError(
+                    f"hand {desc.name!r}: its thumb cannot oppose the fingers; on the human pinch postures its thumb "
+                    f"tip comes no closer than ({closest}) hand sizes to the fingertips (an opposable thumb reaches "
+                    f"below {OPPOSE_LIMIT}); auto-calibration cannot match pinches on this hand, keep its default "
+                    f"mapping or record a calibration (ufg calibrate record/fit)"
+                )
+        # pinches weigh more in the fit: a posture whose human thumb is near a fingertip counts pinch_repeat times
+        t = FINGERS.index("thumb")
+        near = np.min(np.linalg.norm(targets[:, 1:] - targets[:, t : t + 1], axis=-1), axis=1) < PINCH_DISTANCE
+        rows = np.concatenate([np.arange(S)] + [np.flatnonzero(near)] * max(0, int(o.pinch_repeat) - 1))
+        robot = solved[rows].copy()
+        robot[:, ~finger_joint] = np.nan
+        tips = {}
+        if o.tip_weight > 0:
+            pos = np.stack([fk.tips_jac(q)[0] for q in solved])[rows]
+            tips = {f: pos[:, k] for k, f in enumerate(fingers)}
+        samples = CalibrationSamples(human=angles[rows], robot=robot, robot_joint_names=list(desc.joint_names),
+                                     fingertips=tips, notes=[names[r] for r in rows], hand=calibration_hand(desc),
+                                     handedness="right")
+        kw: dict[str, Any] = {}
+        if o.tip_weight > 0:
+            kw = {"fingertips": True, "weight": o.tip_weight, "tip_fk": fk.tip_fk, "tip_jac": fk.tip_fk_jac}
+        calib = fit_calibration(desc, samples, author=author,
+                                note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
+    report = AutoReport(hand=calib.hand, model_postures=n_model, recording_frames=int(train.size),
+                        heldout_frames=int(test.size), seed=o.seed, thumb_reach=reach)
+    if kp_valid is not None and test.size:
+        report.baseline, report.fitted = _compare(desc, fk, calib, kp_valid[test], handedness)
+        report.train_baseline, report.train_fitted = _compare(desc, fk, calib, kp_valid[train], handedness)
+    return calib, report
+
+
+def _thumb_reach(fk: Any, solved: np.ndarray, names: list[str], fingers: list[str]) -> dict[str, float]:
+    """Per finger the closest thumb-tip approach (hand sizes) on that finger's pinch postures."""
+    tips = robot_tips(fk, solved)
+    t = fingers.index("thumb")
+    out = {}
+    for k, f in enumerate(fingers):
+        rows = [s for s, n in enumerate(names) if n.split("@")[0].split("~")[0] == f"pinch_{f}"]
+        if f != "thumb" and rows:
+            out[f] = float(np.min(np.linalg.norm(tips[rows, t] - tips[rows, k], axis=-1)))
+    return out
+
+
+def _compare(desc: Any, fk: Any, calib: Any, kp: np.ndarray, handedness: str) -> tuple[Fidelity, Fidelity]:
+    from server.retarget.retargeter import Retargeter
+
+    human = human_tips(kp, handedness)
+    out = []
+    for c in (None, calib):
+        u = Retargeter.for_hand(desc, calibration=c, on_mismatch="mirror")(kp, handedness=handedness).u
+        out.append(fidelity(human, robot_tips(fk, u @ np.asarray(desc.coupling, dtype=float).T), list(fk.tips)))
+    return out[0], out[1]
+
+
+__all__ = [
+    "NAMED_POSTURES",
+    "OPPOSE_LIMIT",
+    "AutoOptions",
+    "AutoReport",
+    "FingertipRefiner",
+    "ThumbCannotOpposeError",
+    "TipObjective",
+    "auto_calibrate",
+    "human_postures",
+    "model_tips",
+    "robot_tips",
+    "solve_fingertips",
+    "split_frames",
+]

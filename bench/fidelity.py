@@ -35,8 +35,10 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from server.human.k2j import k2j
+from server.human.model import SEGMENT_LENGTHS
 from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
 from server.retarget.auto import split_frames
+from server.retarget.mapping import FINGERS
 from server.retarget.robot_fk import RobotFK
 
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
@@ -70,9 +72,13 @@ class ModelTips:
         self.rot = R.reshape(3, 3)
         self.flip = desc.handedness == "left"
         mujoco.mj_kinematics(self.m, self.d)
-        middle = desc.fingers.get("middle") or desc.fingers.get("index")
-        anchor = self.d.xanchor[self.m.joint(middle.joints[0]).id]
+        finger = "middle" if "middle" in desc.fingers else "index"
+        anchor = self.d.xanchor[self.m.joint(desc.fingers[finger].joints[0]).id]
         self.size = float(np.linalg.norm(anchor - self.d.xpos[self.palm]))  # palm base -> middle base
+        kind, i = self.tips[self.fingers.index(finger)]
+        length = float(np.linalg.norm((self.d.site_xpos[i] if kind == "site" else self.d.xpos[i]) - anchor))
+        if self.size < 0.3 * length:  # a palm body at the knuckles (Allegro): a human hand with this middle finger
+            self.size = length / float(np.sum(SEGMENT_LENGTHS[FINGERS.index(finger)]))
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
         out = np.empty((theta.shape[0], len(self.tips), 3))

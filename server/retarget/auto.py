@@ -44,9 +44,9 @@ from server.retarget.mapping import FINGERS
 Progress = Callable[[int, int, str], None]
 """``progress(done, total, what)``: called as the postures are solved."""
 
-OPPOSE_LIMIT = 0.30
+OPPOSE_LIMIT = 0.20
 """Closest thumb-fingertip approach, in hand sizes, that the robot must reach on the human's pinch postures for its
-thumb to count as opposable (a human pinch sits at ~0.1-0.3)."""
+thumb to count as opposable (the model's pinches close to 0.12; a gripper's side-by-side thumb stays at its spacing)."""
 
 NAMED_POSTURES: dict[str, dict[str, float]] = {
     # degrees; per finger abd, mcp, pip, dip; thumb cmc_abd, cmc_flex, mcp_flex, ip_flex. Unnamed angles are 0.
@@ -85,23 +85,30 @@ class AutoOptions:
     """Knobs of :func:`auto_calibrate`. Weights are per residual in hand sizes (distances, vectors) or unit vectors
     (directions); ``ridge`` per radian towards the warm start. ``heldout`` the share of real frames kept out of the
     fit (in blocks of ``block`` consecutive frames), ``jitter_deg`` / ``jitter_copies`` the seeded jitter of the
-    named postures, ``iterations`` / ``damping`` the Levenberg-Marquardt solve."""
+    named postures, ``iterations`` / ``damping`` the Levenberg-Marquardt solve; ``rounds`` re-solves from the
+    previous fit, ``pinch_repeat`` counts a pinch posture that many times in the fit, ``tip_weight`` the fit's
+    fingertip-consistency term at the solved fingertips (rad^2/mm^2, 0 = off), ``regularization`` a tiny ridge
+    towards the current block for angles the postures barely move."""
 
     seed: int = 0
     heldout: float = 0.3
     block: int = 20
     jitter_deg: float = 6.0
-    jitter_copies: int = 3
+    jitter_copies: int = 2
     iterations: int = 25
     damping: float = 1e-3
     w_distance: float = 1.0
     w_pinch: float = 3.0
     w_vector: float = 0.5
     w_direction: float = 0.3
+    w_closure: float = 0.5
     ridge: float = 0.03
     rounds: int = 1
-    tip_weight: float = 0.01
+    tip_weight: float = 0.0
     pinch_repeat: int = 4
+    regularization: float = 1e-4
+    geometry_steps: int = 12
+    geometry_ridge: float = 1e-3
     max_frames: int | None = None
 
 
@@ -208,36 +215,51 @@ class TipObjective:
 
     def __post_init__(self) -> None:
         self.thumb = self.fingers.index("thumb") if "thumb" in self.fingers else None
-        self.others = [k for k, f in enumerate(self.fingers) if f != "thumb"]
+        self.others = np.array([k for k, f in enumerate(self.fingers) if f != "thumb"], dtype=int)
         self.rows = [FINGERS.index(f) for f in self.fingers]
 
-    def residual(self, theta: np.ndarray, target: np.ndarray, anchor: np.ndarray | None = None,
-                 ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
-        """Residual vector and its Jacobian w.r.t. ``theta`` ``(n,)``; ``target`` human tips ``(5, 3)``."""
+    def prepare(self, target: np.ndarray) -> tuple[np.ndarray, ...]:
+        """What the residual needs of one human posture ``target`` ``(5, 3)``: thumb-finger vectors and
+        distances, their weights, fingertip directions and closures (distances from the palm centre)."""
         o = self.options
+        H = np.asarray(target, dtype=float)[self.rows]
+        closure = np.linalg.norm(H, axis=-1)
+        uh = H / (closure[:, None] + 1e-9)
+        if self.thumb is None:
+            empty = np.zeros((0, 3))
+            return empty, np.zeros(0), np.zeros(0), uh, closure
+        vh = H[self.thumb] - H[self.others]
+        dh = np.linalg.norm(vh, axis=-1)
+        w = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
+        return vh, dh, w, uh, closure
+
+    def residual(self, theta: np.ndarray, target: np.ndarray | tuple, anchor: np.ndarray | None = None,
+                 ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Residual vector and its Jacobian w.r.t. ``theta`` ``(n,)``; ``target`` human tips ``(5, 3)`` (or
+        :meth:`prepare`'s tuple of them). Terms: the thumb-finger distances (weighted up as the human's close),
+        the thumb-finger vectors, the fingertip directions and closures from the palm centre; a ridge."""
+        o = self.options
+        vh, dh, w, uh, closure = target if isinstance(target, tuple) else self.prepare(target)
         pos, jac = self.fk.tips_jac(theta)
-        P = pos / self.size
-        JP = jac / self.size
-        H = target[self.rows]
+        P = pos * (1.0 / self.size)
+        JP = jac * (1.0 / self.size)
         res, rows = [], []
         if self.thumb is not None:
-            t = self.thumb
-            for k in self.others:
-                a = P[t] - P[k]
-                d = float(np.linalg.norm(a)) + 1e-9
-                dh = float(np.linalg.norm(H[t] - H[k]))
-                w = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
-                res.append(np.array([w * (d - dh)]))
-                rows.append((w * (a / d) @ (JP[t] - JP[k]))[None])
-                res.append(o.w_vector * (a - (H[t] - H[k])))
-                rows.append(o.w_vector * (JP[t] - JP[k]))
-        for k in range(len(self.fingers)):
-            p = P[k]
-            n = float(np.linalg.norm(p)) + 1e-9
-            u = p / n
-            uh = H[k] / (np.linalg.norm(H[k]) + 1e-9)
-            res.append(o.w_direction * (u - uh))
-            rows.append(o.w_direction * ((np.eye(3) - np.outer(u, u)) / n) @ JP[k])
+            A = P[self.thumb] - P[self.others]  # (K, 3)
+            JA = JP[self.thumb] - JP[self.others]  # (K, 3, n)
+            d = np.sqrt(np.sum(A * A, axis=1)) + 1e-9
+            res.append(w * (d - dh))
+            rows.append(w[:, None] * np.matmul((A / d[:, None])[:, None, :], JA)[:, 0])
+            res.append(o.w_vector * (A - vh).ravel())
+            rows.append(o.w_vector * JA.reshape(-1, JA.shape[-1]))
+        n = np.sqrt(np.sum(P * P, axis=1)) + 1e-9
+        U = P / n[:, None]
+        UJ = np.matmul(U[:, None, :], JP)[:, 0]  # d|p|/dtheta, (k, n)
+        res.append(o.w_direction * (U - uh).ravel())
+        rows.append(((o.w_direction / n)[:, None, None] * (JP - U[:, :, None] * UJ[:, None, :])).reshape(-1, JP.shape[-1]))
+        if o.w_closure > 0:
+            res.append(o.w_closure * (n - closure))
+            rows.append(o.w_closure * UJ)
         if ridge > 0 and anchor is not None:
             res.append(ridge * (theta - anchor))
             rows.append(ridge * np.eye(theta.size))
@@ -258,8 +280,10 @@ def solve_fingertips(objective: TipObjective, target: np.ndarray, u0: np.ndarray
     Jm_map = J[:, idx]
     lam = damping
 
+    prepared = objective.prepare(target)
+
     def evaluate(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        r, Jt = objective.residual(J @ v, target, anchor, ridge)
+        r, Jt = objective.residual(J @ v, prepared, anchor, ridge)
         return r, Jt @ Jm_map, float(r @ r)
 
     r, Ju, cost = evaluate(u)
@@ -282,6 +306,27 @@ def solve_fingertips(objective: TipObjective, target: np.ndarray, u0: np.ndarray
     return u
 
 
+def damped_steps(objective: TipObjective, target: np.ndarray, u0: np.ndarray, J: np.ndarray, ranges: np.ndarray,
+                 movable: np.ndarray, steps: int = 3, damping: float = 1e-2, ridge: float = 0.05) -> np.ndarray:
+    """``steps`` plain damped least-squares (Gauss-Newton with a Levenberg damping, no line search) steps of the
+    fingertip objective from ``u0``, each clipped into the actuator ``ranges``: the per-frame refinement's budget
+    version of :func:`solve_fingertips` (one FK + Jacobian per step)."""
+    lo, hi = ranges[:, 0], ranges[:, 1]
+    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    anchor = J @ u
+    idx = np.flatnonzero(movable)
+    Jm_map = J[:, idx]
+    prepared = objective.prepare(target)
+    eye = 1e-6 * np.eye(idx.size)
+    for _ in range(int(steps)):
+        r, Jt = objective.residual(J @ u, prepared, anchor, ridge)
+        Ju = Jt @ Jm_map
+        A = Ju.T @ Ju
+        step = np.linalg.solve(A + damping * (np.diag(np.diag(A)) + eye), -(Ju.T @ r))
+        u[idx] = np.clip(u[idx] + step, lo[idx], hi[idx])
+    return u
+
+
 class FingertipRefiner:
     """Optional per-frame refinement after JAM + RTJ: ``steps`` damped least-squares iterations of the same
     fingertip objective from RTJ's actuator commands, inside the actuator ranges (off by default; chosen per
@@ -298,8 +343,8 @@ class FingertipRefiner:
     def refine(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``u`` ``(m,)`` RTJ's commands, ``human`` the human tips ``(5, 3)`` in hand sizes -> refined
         ``(theta (n,), u (m,))``."""
-        v = solve_fingertips(self.objective, human, u, self.J, self.ranges, self.movable, self.steps,
-                             self.damping, self.ridge)
+        v = damped_steps(self.objective, human, u, self.J, self.ranges, self.movable, self.steps, self.damping,
+                         self.ridge)
         return self.J @ v, v
 
     def refine_frames(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -334,6 +379,8 @@ class AutoReport:
     fitted: Fidelity | None = None
     train_baseline: Fidelity | None = None
     train_fitted: Fidelity | None = None
+    least_squares_cost: float | None = None
+    geometry_cost: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -441,14 +488,112 @@ def auto_calibrate(
         kw: dict[str, Any] = {}
         if o.tip_weight > 0:
             kw = {"fingertips": True, "weight": o.tip_weight, "tip_fk": fk.tip_fk, "tip_jac": fk.tip_fk_jac}
-        calib = fit_calibration(desc, samples, author=author,
+        calib = fit_calibration(desc, samples, author=author, regularization=o.regularization,
                                 note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
+    ls_cost = geometry_cost = None
+    if o.geometry_steps > 0:
+        from server.retarget.calibration import evaluate_calibration
+
+        blocks, ls_cost, geometry_cost = geometry_fit(desc, calib.blocks, angles, targets, objective,
+                                                      o.geometry_steps, o.geometry_ridge)
+        calib.blocks = blocks
+        fitted = evaluate_calibration(desc, samples, calib, fk.tip_fk if o.tip_weight > 0 else None)
+        for f, fit in fitted.items():
+            if f in calib.residuals:
+                fit.limits_active = fit.limits_active or calib.residuals[f].limits_active
+                calib.residuals[f] = fit
     report = AutoReport(hand=calib.hand, model_postures=n_model, recording_frames=int(train.size),
-                        heldout_frames=int(test.size), seed=o.seed, thumb_reach=reach)
+                        heldout_frames=int(test.size), seed=o.seed, thumb_reach=reach,
+                        least_squares_cost=ls_cost, geometry_cost=geometry_cost)
     if kp_valid is not None and test.size:
         report.baseline, report.fitted = _compare(desc, fk, calib, kp_valid[test], handedness)
         report.train_baseline, report.train_fitted = _compare(desc, fk, calib, kp_valid[train], handedness)
     return calib, report
+
+
+def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets: np.ndarray,
+                 objective: TipObjective, steps: int = 6, ridge: float = 1e-3) -> tuple[dict[str, Any], float, float]:
+    """The fingertip-consistency stage after the least squares: ``W``, ``b`` of every block moved (Levenberg-
+    Marquardt, ``steps`` accepted-or-damped steps) to lower the mean fingertip-geometry cost of the whole JAM + RTJ
+    chain, ``J clip(J+ clip(W x + b))``, over the postures ``angles`` ``(S, 20)`` / ``targets`` ``(S, 5, 3)``, with
+    a ``ridge`` towards the least-squares blocks. Returns ``(blocks, cost before, cost after)``; never worse than
+    the start on these postures."""
+    from server.retarget.mapping import FingerBlock
+
+    names = list(blocks)
+    index = {n: i for i, n in enumerate(desc.joint_names)}
+    from server.human.k2j import HUMAN_JOINT_NAMES as HJ
+
+    hidx = {n: i for i, n in enumerate(HJ)}
+    layout = []  # (finger, robot rows, human cols, offset, size)
+    offset = 0
+    for f in names:
+        b = blocks[f]
+        rows = np.array([index[r] for r in b.robot])
+        cols = np.array([hidx[h] for h in b.human])
+        size = len(rows) * (len(cols) + 1)
+        layout.append((f, rows, cols, offset, size))
+        offset += size
+    p0 = np.concatenate([np.hstack([blocks[f].W, blocks[f].b[:, None]]).ravel() for f in names])
+    J = np.asarray(desc.coupling, dtype=float)
+    Jp = np.linalg.pinv(J)
+    lim = np.asarray(desc.limits, dtype=float)
+    rng = np.asarray(desc.actuator_ranges, dtype=float)
+    prepared = [objective.prepare(t) for t in targets]
+    S = angles.shape[0]
+    X = np.hstack([angles, np.ones((S, 1))])
+
+    def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        W = np.zeros((len(desc.joint_names), 20))
+        bias = np.zeros(len(desc.joint_names))
+        for _, rows, cols, off, size in layout:
+            P = p[off : off + size].reshape(len(rows), len(cols) + 1)
+            W[np.ix_(rows, cols)] = P[:, :-1]
+            bias[rows] = P[:, -1]
+        return W, bias
+
+    def evaluate(p: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+        W, bias = unpack(p)
+        raw = angles @ W.T + bias
+        theta = np.clip(raw, lim[:, 0], lim[:, 1])
+        uraw = theta @ Jp.T
+        u = np.clip(uraw, rng[:, 0], rng[:, 1])
+        real = u @ J.T
+        in_t = (raw > lim[:, 0]) & (raw < lim[:, 1])
+        in_u = (uraw > rng[:, 0]) & (uraw < rng[:, 1])
+        A = np.zeros((p.size, p.size))
+        g = np.zeros(p.size)
+        cost = 0.0
+        for s in range(S):
+            r, Jt = objective.residual(real[s], prepared[s])
+            M = (J * in_u[s]) @ (Jp * in_t[s])  # d theta_real / d theta_jam
+            G = Jt @ M
+            Jrow = np.empty((r.size, p.size))
+            for _, rows, cols, off, size in layout:
+                x = X[s, np.append(cols, 20)]
+                Jrow[:, off : off + size] = (G[:, rows][:, :, None] * x[None, None, :]).reshape(r.size, size)
+            A += Jrow.T @ Jrow
+            g += Jrow.T @ r
+            cost += float(r @ r)
+        d = p - p0
+        return cost / S + ridge * float(d @ d), A / S + ridge * np.eye(p.size), g / S + ridge * d
+
+    p = p0.copy()
+    cost, A, g = evaluate(p)
+    start_cost = cost
+    lam = 1e-3
+    for _ in range(int(steps)):
+        step = np.linalg.solve(A + lam * (np.diag(np.diag(A)) + 1e-9 * np.eye(p.size)), -g)
+        c2, A2, g2 = evaluate(p + step)
+        if c2 < cost:
+            p, cost, A, g, lam = p + step, c2, A2, g2, max(lam / 3.0, 1e-7)
+        else:
+            lam *= 10.0
+    out = {}
+    for f, rows, cols, off, size in layout:
+        P = p[off : off + size].reshape(len(rows), len(cols) + 1)
+        out[f] = FingerBlock(human=blocks[f].human, robot=blocks[f].robot, W=P[:, :-1], b=P[:, -1])
+    return out, float(start_cost), float(cost)
 
 
 def _thumb_reach(fk: Any, solved: np.ndarray, names: list[str], fingers: list[str]) -> dict[str, float]:
@@ -483,6 +628,8 @@ __all__ = [
     "ThumbCannotOpposeError",
     "TipObjective",
     "auto_calibrate",
+    "damped_steps",
+    "geometry_fit",
     "human_postures",
     "model_tips",
     "robot_tips",

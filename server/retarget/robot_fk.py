@@ -119,16 +119,26 @@ class RobotFK:
     def hand_size(self) -> float:
         """The robot hand size, metres: palm base -> middle base, i.e. the palm body's origin to the anchor of the
         middle finger's first joint at the rest pose (the index finger's when there is no middle finger): the
-        robot's counterpart of the human wrist -> middle MCP (``server.retarget.fidelity``)."""
+        robot's counterpart of the human wrist -> middle MCP (``server.retarget.fidelity``). A model whose palm body
+        sits at the knuckles (the Allegro's: palm base -> middle base under 30% of the finger) gets the size a human
+        hand with that middle finger would have (finger base -> tip at rest / the human's 0.96 hand sizes)."""
+        from server.human.model import SEGMENT_LENGTHS
+
         finger = "middle" if "middle" in self.desc.fingers else "index"
         spec = self.desc.fingers.get(finger)
         joints = [j for j in (spec.joints if spec else []) if j in self.qpos_adr]
         self._set_rest()
         mujoco.mj_kinematics(self.model, self.data)
-        if not joints:
-            return float(np.linalg.norm(self._tip_in_palm(finger) if finger in self.tips else np.ones(3)))
+        if not joints or finger not in self.tips:
+            return 0.1
         anchor = self.data.xanchor[self.model.joint(joints[0]).id]
-        return float(np.linalg.norm(anchor - self.data.xpos[self.palm_body]))
+        base = float(np.linalg.norm(anchor - self.data.xpos[self.palm_body]))
+        kind, i = self.tips[finger]
+        tip = self.data.site_xpos[i] if kind == "site" else self.data.xpos[i]
+        length = float(np.linalg.norm(tip - anchor))
+        if base < 0.3 * length:
+            return length / float(np.sum(SEGMENT_LENGTHS[FINGERS.index(finger)]))
+        return base
 
     def tips_jac(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Every fingertip ``(k, 3)`` metres (robot palm frame, ``self.tips`` order) and their Jacobians
@@ -138,22 +148,32 @@ class RobotFK:
         if not hasattr(self, "_adr_all"):
             self._adr_all = np.array([self.qpos_adr[n] for n in self.joint_names])
             self._dof_all = np.array([int(m.jnt_dofadr[m.joint(n).id]) for n in self.joint_names])
-            self._jacp = np.zeros((3, m.nv))
+            self._jacs = np.zeros((len(self.tips), 3, m.nv))
+            self._tip_list = list(self.tips.values())
+            self._sites = all(kind == "site" for kind, _ in self._tip_list)
+            self._site_ids = np.array([i for _, i in self._tip_list])
+            dof = self._dof_all
+            contiguous = dof.size and np.array_equal(dof, np.arange(dof[0], dof[0] + dof.size))
+            self._dof_sel = slice(int(dof[0]), int(dof[0]) + dof.size) if contiguous else dof
         d.qpos[:] = m.qpos0
         d.qpos[self._adr_all] = theta
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
-        R = d.xmat[self.palm_body].reshape(3, 3) @ self.palm_rot
-        pos = np.empty((len(self.tips), 3))
-        jac = np.empty((len(self.tips), 3, len(self.joint_names)))
-        for k, (finger, (kind, i)) in enumerate(self.tips.items()):
+        jacs = self._jacs
+        for k, (kind, i) in enumerate(self._tip_list):
             if kind == "site":
-                mujoco.mj_jacSite(m, d, self._jacp, None, i)
+                mujoco.mj_jacSite(m, d, jacs[k], None, i)
             else:
-                mujoco.mj_jacBody(m, d, self._jacp, None, i)
-            pos[k] = self._tip_in_palm(finger)
-            jac[k] = R.T @ self._jacp[:, self._dof_all]
+                mujoco.mj_jacBody(m, d, jacs[k], None, i)
+        Rb = d.xmat[self.palm_body].reshape(3, 3)
+        R = Rb @ self.palm_rot
+        origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
+        world = d.site_xpos[self._site_ids] if self._sites else np.array(
+            [d.site_xpos[i] if kind == "site" else d.xpos[i] for kind, i in self._tip_list])
+        pos = (world - origin) @ R
+        jac = np.matmul(R.T, jacs[:, :, self._dof_sel])
         if self.flip_y:
+            pos[:, 1] *= -1.0
             jac[:, 1] *= -1.0
         return pos, jac
 

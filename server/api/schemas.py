@@ -29,6 +29,7 @@ class SessionCreate(_Body):
     )
     handedness: Literal["right", "left"] = "right"
     mode: str = Field("webcam", max_length=32, description="webcam | replay | capture | ...")
+    refine: bool = Field(False, description="per-frame fingertip refinement after JAM (docs/calibration.md)")
 
 
 class CaptureCreate(_Body):

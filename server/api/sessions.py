@@ -463,10 +463,13 @@ def shared_pool() -> FramePool:
         return _SHARED_POOL
 
 
-def build_pipeline(hand: str, obj: str, calibration: int | str = "active", handedness: str = "right") -> Any:
+def build_pipeline(
+    hand: str, obj: str, calibration: int | str = "active", handedness: str = "right", refine: bool = False
+) -> Any:
     """The live pipeline for ``hand`` (name; ``<name>_left`` for the mirrored variant) on ``obj`` (name):
     scene in annotation mode (object held by the weld until the lift test), the store's active calibration
-    (or version ``calibration``; 0 = the description's mapping), 8 MuJoCo substeps per frame."""
+    (or version ``calibration``; 0 = the description's mapping), 8 MuJoCo substeps per frame; ``refine`` adds the
+    per-frame fingertip refinement after JAM (off by default)."""
     from server.pipeline import FramePipeline
     from server.retarget import Retargeter
     from server.robots import load_hand
@@ -474,7 +477,7 @@ def build_pipeline(hand: str, obj: str, calibration: int | str = "active", hande
 
     desc = load_hand(hand)
     scene = build_scene(desc, obj)
-    retargeter = Retargeter.for_hand(desc, calibration=calibration)
+    retargeter = Retargeter.for_hand(desc, calibration=calibration, refine=refine)
     pipeline = FramePipeline(scene, retargeter=retargeter, handedness=handedness)
     pipeline.approach()  # ~3 ms here rather than in the stream's first frame (where the first palm is anchored)
     return pipeline
@@ -505,6 +508,7 @@ class SessionRegistry:
         calibration: int | str = "active",
         handedness: str = "right",
         pipeline: Any | None = None,
+        refine: bool = False,
     ) -> LiveSession:
         with self._lock:
             if session_id in self._sessions:
@@ -514,7 +518,7 @@ class SessionRegistry:
                     f"the server already runs {self.max_sessions} live sessions: close one first",
                     code="too_many_sessions",
                 )
-        pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness)
+        pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness, refine)
         cal_version = int(getattr(pipe.retargeter, "calibration_version", 0) or 0)
         live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness)
         with self._lock:

@@ -62,7 +62,11 @@ class Fidelity:
 def human_tips(keypoints: np.ndarray, handedness: str = "right") -> np.ndarray:
     """Human fingertips ``(T, 5, 3)`` in the human palm frame, in hand sizes, from keypoints ``(T, 21, 3)`` metres
     (a left hand is mirrored into the right-hand convention, as K2J does)."""
-    res = k2j(keypoints, handedness=handedness)
+    return tips_in_palm(keypoints, k2j(keypoints, handedness=handedness))
+
+
+def tips_in_palm(keypoints: Any, res: Any) -> np.ndarray:
+    """:func:`human_tips` from keypoints and their K2J result ``res`` (no second K2J)."""
     kp = np.asarray(keypoints, dtype=float).reshape(-1, 21, 3)
     if res.mirrored:
         kp = mirror_keypoints(kp)
@@ -133,4 +137,4 @@ def fidelity(human: np.ndarray, robot: np.ndarray, fingers: list[str] | tuple[st
     )
 
 
-__all__ = ["PINCH_DISTANCE", "Fidelity", "fidelity", "human_tips"]
+__all__ = ["PINCH_DISTANCE", "Fidelity", "fidelity", "human_tips", "tips_in_palm"]

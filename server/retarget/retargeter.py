@@ -76,6 +76,7 @@ class Retargeter:
         calibration: Any | None = None,
         on_mismatch: str = "error",
         roles: Any | None = None,
+        refiner: Any | None = None,
     ) -> None:
         if on_mismatch not in MISMATCH_POLICIES:
             raise RetargetError(f"on_mismatch must be one of {MISMATCH_POLICIES}, got {on_mismatch!r}", code="handedness")
@@ -107,6 +108,7 @@ class Retargeter:
         self._ulo = np.ascontiguousarray(self.actuation.actuator_ranges[:, 0])
         self._uhi = np.ascontiguousarray(self.actuation.actuator_ranges[:, 1])
         self._warned = False
+        self.refiner = refiner  # optional per-frame fingertip refinement (server.retarget.auto.FingertipRefiner)
 
     @property
     def calibration_version(self) -> int:
@@ -114,11 +116,13 @@ class Retargeter:
         return int(getattr(self.calibration, "version", 0) or 0) if self.calibration is not None else 0
 
     @classmethod
-    def for_hand(cls, desc: Any, calibration: Any = "active", on_mismatch: str = "error") -> Retargeter:
+    def for_hand(cls, desc: Any, calibration: Any = "active", on_mismatch: str = "error",
+                 refine: bool = False) -> Retargeter:
         """The retargeter the studio uses for ``desc``: its active calibration from the store (``"active"``), none
         (``None``/``"default"``), a version number or a :class:`Calibration`; fingers without a mapping block (an
         imported hand) get the default mapping with joint roles measured on the model (``robot_fk.joint_roles``,
-        which imports MuJoCo only in that case)."""
+        which imports MuJoCo only in that case). ``refine=True`` adds the per-frame fingertip refinement after
+        JAM + RTJ (``server.retarget.auto.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
         from server.retarget.calibration import active_calibration, calibration_hand, load_calibration
 
         if calibration == "active":
@@ -133,7 +137,13 @@ class Retargeter:
             from server.retarget.robot_fk import joint_roles
 
             roles = joint_roles(desc)
-        return cls(desc, calibration=calibration, on_mismatch=on_mismatch, roles=roles)
+        refiner = None
+        if refine:
+            from server.retarget.auto import FingertipRefiner
+            from server.retarget.robot_fk import RobotFK
+
+            refiner = FingertipRefiner(desc, RobotFK(desc))
+        return cls(desc, calibration=calibration, on_mismatch=on_mismatch, roles=roles, refiner=refiner)
 
     # -- JAM + RTJ on angles -------------------------------------------------------------------------------------
     def from_angles(self, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,7 +203,7 @@ class Retargeter:
         """Retarget keypoints ``(21, 3)`` or ``(T, 21, 3)`` (metres, MediaPipe order). Raises on any invalid frame."""
         mismatch = self._check_handedness(handedness)
         human = k2j(keypoints, handedness=handedness)
-        return self._result(human, mismatch)
+        return self._result(human, mismatch, keypoints)
 
     def retarget_frames(
         self, keypoints: np.ndarray, handedness: str = "right"
@@ -201,10 +211,16 @@ class Retargeter:
         """Like ``__call__`` but skips invalid frames: ``(result over valid frames, valid_index (K,), errors)``."""
         mismatch = self._check_handedness(handedness)
         human, valid, errors = k2j_frames(keypoints, handedness)
-        return self._result(human, mismatch), np.asarray(valid), errors
+        kp = np.asarray(keypoints, dtype=float).reshape(-1, 21, 3)[np.asarray(valid, dtype=int)]
+        return self._result(human, mismatch, kp), np.asarray(valid), errors
 
-    def _result(self, human: Any, mismatch: bool) -> RetargetResult:
+    def _result(self, human: Any, mismatch: bool, keypoints: Any = None) -> RetargetResult:
         theta, u, residual = self.from_angles(human.angles)
+        if self.refiner is not None and keypoints is not None and len(theta):
+            from server.retarget.fidelity import tips_in_palm
+
+            theta, u = self.refiner.refine_frames(u, tips_in_palm(keypoints, human))
+            residual = np.zeros(theta.shape[0])  # theta = J u exactly
         return RetargetResult(
             angles=human.angles,
             theta=theta,

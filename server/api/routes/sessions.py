@@ -74,6 +74,7 @@ def create_session(
             body.object,
             calibration=calibration,
             handedness=body.handedness,
+            refine=body.refine,
         )
     except BaseException:
         with session_scope(state.engine) as s:

@@ -18,6 +18,7 @@ SMALL = {
     "force_closure": ("--sets", "4"),
     "k2j": (),
     "retarget": (),
+    "fidelity": ("--hands", "inspire", "--imported", "", "--frames", "120", "--refine-frames", "5"),
     "robots": (),
     "objects": (),
     "replay": ("--passes", "1"),

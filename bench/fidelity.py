@@ -21,6 +21,7 @@ Run: ``.venv/bin/python bench/fidelity.py [--hands inspire,shadow] [--frames N] 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -107,15 +108,15 @@ def per_frame_us(fn, items, repeats: int = 3) -> float:
     return best / len(items) * 1e6
 
 
-def bench_hand(desc, kp: np.ndarray, refine_frames: int) -> None:
+def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions) -> None:
     tips_of = ModelTips(desc)
     human = human_tips(kp)
     angles = k2j(kp).angles
     J = np.asarray(desc.coupling, dtype=float)
     t0 = time.perf_counter()
-    calib, _ = auto_calibrate(desc, RobotFK(desc), kp, options=AutoOptions())
+    calib, _ = auto_calibrate(desc, RobotFK(desc), kp, options=options)
     fit_s = time.perf_counter() - t0
-    _, test = split_frames(kp.shape[0])
+    _, test = split_frames(kp.shape[0], options.seed, options.heldout, options.block)
     default = Retargeter.for_hand(desc, calibration=None)
     auto = Retargeter.for_hand(desc, calibration=calib)
     u_def = default.from_angles(angles)[1]
@@ -126,8 +127,8 @@ def bench_hand(desc, kp: np.ndarray, refine_frames: int) -> None:
     fids = {name: fidelity(human, tips_of(theta), tips_of.fingers) for name, theta in results.items()}
     held = {name: fidelity(human[test], tips_of(theta[test]), tips_of.fingers) for name, theta in results.items()}
     single = [angles[t : t + 1] for t in range(0, angles.shape[0], 3)]
-    t_jam = per_frame_us(auto.from_angles, single)
-    t_def = per_frame_us(default.from_angles, single)
+    t_jam = per_frame_us(auto.from_angles, single, repeats=9)
+    t_def = per_frame_us(default.from_angles, single, repeats=9)
     picks = list(range(0, angles.shape[0], max(1, angles.shape[0] // refine_frames)))[:refine_frames]
     t_ref = per_frame_us(lambda t: refiner.refine(u_auto[t], human[t]), picks, repeats=1)
     target = TARGETS.get(desc.name, {"mean": 0.15, "pinch": 0.08})
@@ -183,6 +184,7 @@ def main() -> int:
     parser.add_argument("--imported", default="allegro_hand_menagerie", help="a folder of ../shared/data/hands, or ''")
     parser.add_argument("--frames", type=int, default=0, help="use every k-th recorded frame to reach ~N (0: all)")
     parser.add_argument("--refine-frames", type=int, default=60, help="frames timed for the refinement")
+    parser.add_argument("--options", default="{}", help='AutoOptions as JSON, e.g. \'{"seed": 1}\' (default: the defaults)')
     args = parser.parse_args()
     if not FRAMES.exists():
         print(f"# no real frames at {FRAMES}", file=sys.stderr)
@@ -191,7 +193,7 @@ def main() -> int:
     if args.frames and args.frames < kp.shape[0]:
         kp = kp[:: max(1, kp.shape[0] // args.frames)]
     for desc in hands([h for h in args.hands.split(",") if h], args.imported):
-        bench_hand(desc, kp, args.refine_frames)
+        bench_hand(desc, kp, args.refine_frames, AutoOptions(**json.loads(args.options)))
     return 0
 
 

@@ -12,16 +12,21 @@ offline:
 2. **Robot postures**: for each human posture, the robot joint vector whose fingertips best match the human's
    fingertip geometry, normalised by hand size (``server.retarget.fidelity``): the thumb-finger distances (weighted
    up as the human's close, so pinches close), the thumb-to-finger vectors and the fingertip directions from the palm
-   centre. Solved by damped least squares (Levenberg-Marquardt) with the model's own fingertip FK and Jacobians,
-   projected onto the joint limits, warm-started from the current JAM's answer and held near it by a small ridge
-   (:func:`solve_fingertips`).
-3. **Fit**: ``W`` (+ ``b``) per finger block by the paper's constrained least squares on those pairs, stored as a
-   calibration version with its residuals like a recorded one; the report adds the fingertip fidelity of the default
-   and of the new mapping on the held-out frames, per finger (:class:`AutoReport`).
+   centre and their closures (distance from it). Solved by damped least squares (Levenberg-Marquardt) with the
+   model's own fingertip FK and Jacobians, in actuator space (``theta = J u``: a coupled hand is asked only what its
+   linkage can do), inside the actuator ranges and joint limits, warm-started from the current JAM + RTJ answer and
+   held near it by a small ridge (:func:`solve_fingertips`).
+3. **Fit**: ``W`` (+ ``b``) per finger block by the paper's constrained least squares on those pairs (pinch
+   postures counted ``pinch_repeat`` times), then the fingertip-consistency stage (:func:`geometry_fit`): a few
+   Levenberg-Marquardt steps on the blocks lowering the same fingertip-geometry cost through the whole JAM + RTJ
+   chain, never raising it. Stored as a calibration version with its residuals like a recorded one; the report adds
+   the fingertip fidelity of the default and of the new mapping on the held-out frames, per finger
+   (:class:`AutoReport`).
 
 A hand whose thumb cannot oppose (a gripper-like import) is refused with :class:`ThumbCannotOpposeError` naming the
 closest approach it reached. :class:`FingertipRefiner` is the optional per-frame step (a few damped least-squares
-iterations from JAM's answer on the same objective, inside the limits), off by default.
+iterations from JAM + RTJ's answer on the same objective, inside the actuator ranges), off by default
+(``Retargeter.for_hand(desc, refine=True)``, a session's ``refine``).
 
 Pure numpy: the robot FK is any object with ``tips`` (finger -> ...), ``hand_size`` (metres) and ``tips_jac(theta)
 -> ((k, 3), (k, 3, n))`` in the robot palm frame, e.g. ``server.retarget.robot_fk.RobotFK`` (MuJoCo).
@@ -98,10 +103,10 @@ class AutoOptions:
     iterations: int = 25
     damping: float = 1e-3
     w_distance: float = 1.0
-    w_pinch: float = 3.0
-    w_vector: float = 0.5
-    w_direction: float = 0.3
-    w_closure: float = 0.5
+    w_pinch: float = 4.0
+    w_vector: float = 0.4
+    w_direction: float = 0.2
+    w_closure: float = 1.0
     ridge: float = 0.03
     rounds: int = 1
     tip_weight: float = 0.0
@@ -494,8 +499,9 @@ def auto_calibrate(
     if o.geometry_steps > 0:
         from server.retarget.calibration import evaluate_calibration
 
+        weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)
         blocks, ls_cost, geometry_cost = geometry_fit(desc, calib.blocks, angles, targets, objective,
-                                                      o.geometry_steps, o.geometry_ridge)
+                                                      o.geometry_steps, o.geometry_ridge, weights)
         calib.blocks = blocks
         fitted = evaluate_calibration(desc, samples, calib, fk.tip_fk if o.tip_weight > 0 else None)
         for f, fit in fitted.items():
@@ -512,12 +518,13 @@ def auto_calibrate(
 
 
 def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets: np.ndarray,
-                 objective: TipObjective, steps: int = 6, ridge: float = 1e-3) -> tuple[dict[str, Any], float, float]:
+                 objective: TipObjective, steps: int = 6, ridge: float = 1e-3,
+                 weights: np.ndarray | None = None) -> tuple[dict[str, Any], float, float]:
     """The fingertip-consistency stage after the least squares: ``W``, ``b`` of every block moved (Levenberg-
     Marquardt, ``steps`` accepted-or-damped steps) to lower the mean fingertip-geometry cost of the whole JAM + RTJ
     chain, ``J clip(J+ clip(W x + b))``, over the postures ``angles`` ``(S, 20)`` / ``targets`` ``(S, 5, 3)``, with
-    a ``ridge`` towards the least-squares blocks. Returns ``(blocks, cost before, cost after)``; never worse than
-    the start on these postures."""
+    a ``ridge`` towards the least-squares blocks; ``weights`` ``(S,)`` per posture (default 1). Returns ``(blocks,
+    cost before, cost after)``; never worse than the start on these postures."""
     from server.retarget.mapping import FingerBlock
 
     names = list(blocks)
@@ -541,6 +548,8 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
     rng = np.asarray(desc.actuator_ranges, dtype=float)
     prepared = [objective.prepare(t) for t in targets]
     S = angles.shape[0]
+    omega = np.ones(S) if weights is None else np.asarray(weights, dtype=float)
+    total = float(omega.sum())
     X = np.hstack([angles, np.ones((S, 1))])
 
     def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -572,11 +581,11 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
             for _, rows, cols, off, size in layout:
                 x = X[s, np.append(cols, 20)]
                 Jrow[:, off : off + size] = (G[:, rows][:, :, None] * x[None, None, :]).reshape(r.size, size)
-            A += Jrow.T @ Jrow
-            g += Jrow.T @ r
-            cost += float(r @ r)
+            A += omega[s] * (Jrow.T @ Jrow)
+            g += omega[s] * (Jrow.T @ r)
+            cost += omega[s] * float(r @ r)
         d = p - p0
-        return cost / S + ridge * float(d @ d), A / S + ridge * np.eye(p.size), g / S + ridge * d
+        return cost / total + ridge * float(d @ d), A / total + ridge * np.eye(p.size), g / total + ridge * d
 
     p = p0.copy()
     cost, A, g = evaluate(p)

@@ -31,27 +31,27 @@ def recording(tmp_path):
 
 
 def test_cli_auto_calibrates_saves_and_reports(recording, capsys, ufg_env):
-    code, out, err = run(capsys, "calibrate", "auto", "shadow", "--keypoints", recording, "--max-frames", "20",
+    code, out, err = run(capsys, "calibrate", "auto", "inspire", "--keypoints", recording, "--max-frames", "30",
                          "--seed", "2", "--author", "ada")
     assert code == 0, err
-    assert "saved as shadow v1, not active" in out
+    assert "saved as inspire v1, not active" in out
     assert "held-out fidelity, default -> auto" in out and "pinch frames" in out
     for finger in ("thumb", "index", "middle", "ring", "little"):
         assert f"\n{finger} " in out  # the per-finger fit table
-    assert "auto shadow" in err  # the progress bar
-    stored = json.loads((ufg_env / "calibrations" / "shadow" / "v1.json").read_text())
+    assert "auto inspire" in err  # the progress bar
+    stored = json.loads((ufg_env / "calibrations" / "inspire" / "v1.json").read_text())
     assert stored["author"] == "ada" and "seed 2" in stored["note"]
     assert set(stored["residuals"]) == {"thumb", "index", "middle", "ring", "little"}
     # JSON report; --no-save adds no version; --activate makes the next one active and retarget uses it
-    code, out, _ = run(capsys, "calibrate", "auto", "shadow", "--no-save", "--json", "--no-progress",
-                       "--keypoints", recording, "--max-frames", "20", "--seed", "2")
+    code, out, _ = run(capsys, "calibrate", "auto", "inspire", "--no-save", "--json", "--no-progress",
+                       "--keypoints", recording, "--max-frames", "30", "--seed", "2")
     assert code == 0
     payload = json.loads(out)
     assert payload["report"]["fitted"]["thumb_finger_error"] < payload["report"]["baseline"]["thumb_finger_error"]
     assert payload["calibration"]["blocks"]["thumb"]["W"] == stored["blocks"]["thumb"]["W"]  # same seed, same fit
-    assert sorted(p.name for p in (ufg_env / "calibrations" / "shadow").glob("v*.json")) == ["v1.json"]
-    assert run(capsys, "calibrate", "activate", "shadow", "1")[0] == 0
-    code, _, err = run(capsys, "retarget", recording, "--hand", "shadow", "--out", ufg_env / "q.jsonl")
+    assert sorted(p.name for p in (ufg_env / "calibrations" / "inspire").glob("v*.json")) == ["v1.json"]
+    assert run(capsys, "calibrate", "activate", "inspire", "1")[0] == 0
+    code, _, err = run(capsys, "retarget", recording, "--hand", "inspire", "--out", ufg_env / "q.jsonl")
     assert code == 0 and "calibration v1" in err
 
 

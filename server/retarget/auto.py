@@ -495,19 +495,24 @@ def auto_calibrate(
             kw = {"fingertips": True, "weight": o.tip_weight, "tip_fk": fk.tip_fk, "tip_jac": fk.tip_fk_jac}
         calib = fit_calibration(desc, samples, author=author, regularization=o.regularization,
                                 note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
+    from server.retarget.calibration import evaluate_calibration
+
     ls_cost = geometry_cost = None
     if o.geometry_steps > 0:
-        from server.retarget.calibration import evaluate_calibration
-
         weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)
         blocks, ls_cost, geometry_cost = geometry_fit(desc, calib.blocks, angles, targets, objective,
                                                       o.geometry_steps, o.geometry_ridge, weights)
         calib.blocks = blocks
-        fitted = evaluate_calibration(desc, samples, calib, fk.tip_fk if o.tip_weight > 0 else None)
-        for f, fit in fitted.items():
-            if f in calib.residuals:
-                fit.limits_active = fit.limits_active or calib.residuals[f].limits_active
-                calib.residuals[f] = fit
+    # the per-finger fit report: the final blocks against each solved pair once (joint RMS / max, radians)
+    robot = solved.copy()
+    robot[:, ~finger_joint] = np.nan
+    pairs = CalibrationSamples(human=angles, robot=robot, robot_joint_names=list(desc.joint_names), notes=names,
+                               hand=calibration_hand(desc), handedness="right")
+    for f, fit in evaluate_calibration(desc, pairs, calib).items():
+        if f in calib.residuals:
+            fit.limits_active = fit.limits_active or calib.residuals[f].limits_active
+            calib.residuals[f] = fit
+    calib.sample_count = S
     report = AutoReport(hand=calib.hand, model_postures=n_model, recording_frames=int(train.size),
                         heldout_frames=int(test.size), seed=o.seed, thumb_reach=reach,
                         least_squares_cost=ls_cost, geometry_cost=geometry_cost)
@@ -529,9 +534,7 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
 
     names = list(blocks)
     index = {n: i for i, n in enumerate(desc.joint_names)}
-    from server.human.k2j import HUMAN_JOINT_NAMES as HJ
-
-    hidx = {n: i for i, n in enumerate(HJ)}
+    hidx = {n: i for i, n in enumerate(HUMAN_JOINT_NAMES)}
     layout = []  # (finger, robot rows, human cols, offset, size)
     offset = 0
     for f in names:

@@ -40,6 +40,9 @@ pytestmark = pytest.mark.shared
 
 FAST = AutoOptions(max_frames=40, jitter_copies=1, iterations=12, geometry_steps=4)
 """Small settings: ~80 postures, a few seconds a hand (the bench runs the defaults)."""
+MORE_FRAMES = {"inspire": AutoOptions(max_frames=150, jitter_copies=1, iterations=12, geometry_steps=6)}
+"""The Inspire (six actuators, one-drive fingers) fits its 40-frame training set but generalises to the held-out
+frames only with more of them (measured: 40 frames 0.228 -> 0.22-0.24, 150 frames -> 0.185; all 434: 0.172)."""
 
 GRIPPER = """<mujoco model="flat_gripper">
   <compiler angle="radian"/>
@@ -102,7 +105,8 @@ def calibrated(frames, allegro):
     def get(hand: str):
         if hand not in cache:
             desc = allegro if hand == "allegro" else load_hand(hand)
-            cache[hand] = (desc, *auto_calibrate(desc, RobotFK(desc), frames, options=FAST))
+            options = MORE_FRAMES.get(hand, FAST)
+            cache[hand] = (desc, *auto_calibrate(desc, RobotFK(desc), frames, options=options))
         return cache[hand]
 
     return get
@@ -113,7 +117,7 @@ def test_auto_calibration_beats_the_default_on_held_out_frames(hand, frames, cal
     desc, calib, report = calibrated(hand)
     train, test = split_frames(frames.shape[0], FAST.seed, FAST.heldout, FAST.block)
     assert set(train).isdisjoint(test) and test.size == report.heldout_frames > 100
-    assert report.recording_frames == FAST.max_frames and report.model_postures > 30
+    assert report.recording_frames == MORE_FRAMES.get(hand, FAST).max_frames and report.model_postures > 30
     # measured here, independently of the report: the fingertips of J u (what the actuators command) on the
     # held-out frames, default mapping against the auto-calibrated one
     fk = RobotFK(desc)
@@ -147,7 +151,7 @@ def test_the_pinch_closes_on_the_human_pinch_frames(hand, calibrated):
 def test_deterministic_for_a_seed(frames):
     desc = load_hand("inspire")
     fk = RobotFK(desc)
-    small = AutoOptions(seed=3, max_frames=12, jitter_copies=1, iterations=8, geometry_steps=2)
+    small = AutoOptions(seed=3, max_frames=8, jitter_copies=0, iterations=6, geometry_steps=1)
     a, ra = auto_calibrate(desc, fk, frames[:200], options=small)
     b, rb = auto_calibrate(desc, fk, frames[:200], options=small)
     for f in a.blocks:

@@ -47,7 +47,7 @@ def test_cli_auto_calibrates_saves_and_reports(recording, capsys, ufg_env):
                        "--keypoints", recording, "--max-frames", "30", "--seed", "2")
     assert code == 0
     payload = json.loads(out)
-    assert payload["report"]["fitted"]["thumb_finger_error"] < payload["report"]["baseline"]["thumb_finger_error"]
+    assert payload["report"]["fitted"]["pinch_gap"] < payload["report"]["baseline"]["pinch_gap"]
     assert payload["calibration"]["blocks"]["thumb"]["W"] == stored["blocks"]["thumb"]["W"]  # same seed, same fit
     assert sorted(p.name for p in (ufg_env / "calibrations" / "inspire").glob("v*.json")) == ["v1.json"]
     assert run(capsys, "calibrate", "activate", "inspire", "1")[0] == 0

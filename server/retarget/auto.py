@@ -34,6 +34,7 @@ Pure numpy: the robot FK is any object with ``tips`` (finger -> ...), ``hand_siz
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -168,14 +169,22 @@ def _close_contact(a: np.ndarray, meets: tuple[int, ...], distance: float) -> np
     return x
 
 
+@functools.cache
+def _named_postures() -> dict[str, np.ndarray]:
+    """The named postures as angle vectors, contacts closed (computed once; they depend on nothing else)."""
+    out = {}
+    for name, spec in NAMED_POSTURES.items():
+        a = _angles(spec)
+        out[name] = _close_contact(a, *_CONTACT[name]) if name in _CONTACT else a
+        out[name].setflags(write=False)
+    return out
+
+
 def human_postures(rng: np.random.Generator, jitter_deg: float = 6.0, copies: int = 3) -> tuple[np.ndarray, list[str]]:
     """The named postures (contacts closed on the model), the way to each from the open hand (1/3, 2/3) and
     ``copies`` seeded jitters of each (``jitter_deg`` degrees, inside the ranges): ``(angles (S, 20), names)``."""
     rows, names = [], []
-    for name, spec in NAMED_POSTURES.items():
-        a = _angles(spec)
-        if name in _CONTACT:
-            a = _close_contact(a, *_CONTACT[name])
+    for name, a in _named_postures().items():
         for t in (1 / 3, 2 / 3):
             rows.append(t * a)
             names.append(f"{name}@{t:.2f}")

@@ -429,7 +429,7 @@ def fit_calibration(
         block = current.blocks[f]
         cols = [HUMAN_INDEX[h] for h in block.human]
         X_all_raw = samples.human[:, cols]
-        X_all = X_all_raw[np.all(np.isfinite(X_all_raw), axis=1)]
+        X_all = np.unique(X_all_raw[np.all(np.isfinite(X_all_raw), axis=1)], axis=0)  # a repeated posture: one limit row
         rows = rows_fit[f]
         X, Y = samples.human[np.ix_(rows, cols)], samples.robot_columns(block.robot)[rows]
         _check_rank(f, block, X, regularization)

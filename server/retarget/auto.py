@@ -113,7 +113,7 @@ class AutoOptions:
     tip_weight: float = 0.0
     pinch_repeat: int = 4
     regularization: float = 1e-4
-    geometry_steps: int = 12
+    geometry_steps: int = 20
     geometry_ridge: float = 1e-3
     max_frames: int | None = None
 

@@ -75,6 +75,7 @@ def create_session(
             calibration=calibration,
             handedness=body.handedness,
             admin=user.at_least("admin"),
+            refine=body.refine,
         )
     except BaseException:
         with session_scope(state.engine) as s:

@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "server.retarget.cli",
     "server.objects.cli",
     "server.sim.cli",
+    "server.learn.cli",
     "annotation_db.cli",
 )
 

@@ -53,12 +53,18 @@ def _quat_matrix_t(q: torch.Tensor) -> torch.Tensor:
     w, x, y, z = q.unbind(-1)
     return torch.stack(
         [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - w * z),
+            2 * (x * z + w * y),
+            2 * (x * y + w * z),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - w * x),
+            2 * (x * z - w * y),
+            2 * (y * z + w * x),
+            1 - 2 * (x * x + y * y),
         ],
         dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)  # fmt: skip
+    ).reshape(*q.shape[:-1], 3, 3)
 
 
 @dataclass(frozen=True)
@@ -89,10 +95,19 @@ class TorchFK(torch.nn.Module):
         self.joints: list[list[_Joint]] = []
         for b in range(self.nbody):
             adr, num = int(model.body_jntadr[b]), int(model.body_jntnum[b])
-            js = [
-                _Joint(int(model.jnt_type[j]), int(model.jnt_qposadr[j]), model.jnt_axis[j].copy(), model.jnt_pos[j].copy())
-                for j in range(adr, adr + num)
-            ] if adr >= 0 else []  # fmt: skip
+            js = (
+                [
+                    _Joint(
+                        int(model.jnt_type[j]),
+                        int(model.jnt_qposadr[j]),
+                        model.jnt_axis[j].copy(),
+                        model.jnt_pos[j].copy(),
+                    )
+                    for j in range(adr, adr + num)
+                ]
+                if adr >= 0
+                else []
+            )
             self.joints.append(js)
         axes = [j.axis for js in self.joints for j in js] or [np.zeros(3)]
         poss = [j.pos for js in self.joints for j in js] or [np.zeros(3)]
@@ -204,7 +219,12 @@ class HandFK(torch.nn.Module):
         return out_pos, out_mat
 
     def transform_points(
-        self, palm_R: torch.Tensor, palm_T: torch.Tensor, theta: torch.Tensor, body: torch.Tensor, local: torch.Tensor
+        self,
+        palm_R: torch.Tensor,
+        palm_T: torch.Tensor,
+        theta: torch.Tensor,
+        body: torch.Tensor,
+        local: torch.Tensor,
     ) -> torch.Tensor:
         """Points fixed in hand bodies (``body`` (P,) ids, ``local`` (P, 3) in those bodies' frames) posed at the
         grasp -> (B, P, 3) in the palm pose's frame."""

@@ -1,0 +1,371 @@
+"""``ufg learn``: the grasp synthesis CVAE from the command line (needs torch: ``pip install 'ufg-studio[learn]'``).
+
+ufg learn seed --hand H --out EXPORT_DIR                 a small real training set: scripted grasps, stored + exported
+ufg learn train --data EXPORT_DIR [...] --preset cpu --out NAME   train (resumable), store the model
+ufg learn list | ufg learn show NAME                     the stored models
+ufg learn sample --model NAME --hand H --object O -n 64 [--validate] [--out FILE.jsonl|.npz]
+ufg learn eval --model NAME --split test --seeds 41 42 43 [--out DIR]   lift success vs nearest-neighbour retrieval
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+import json
+import sys
+import time
+from pathlib import Path
+
+from server.errors import UserError
+
+TORCH_COMMANDS = ("train", "list", "show", "sample", "eval")
+
+
+class LearnCliError(UserError):
+    code = "learn_cli"
+
+
+def _need_torch(command: str) -> None:
+    if importlib.util.find_spec("torch") is None:
+        raise LearnCliError(
+            f"`ufg learn {command}` needs torch, which is not installed: pip install 'ufg-studio[learn]' (the "
+            f"commands that need it: {', '.join('ufg learn ' + c for c in TORCH_COMMANDS)}; the rest of the "
+            "studio runs without it)",
+            code="torch_missing",
+        )
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "learn", help="grasp synthesis CVAE: train on exports, sample, evaluate (needs torch)"
+    )
+    sub = p.add_subparsers(dest="learn_command", metavar="LEARN_COMMAND")
+
+    s = sub.add_parser(
+        "seed",
+        help="a small real training set: scripted grasps on the bundled objects, judged in "
+        "MuJoCo, stored in the database and exported (npz)",
+    )
+    s.add_argument("--hand", required=True, help="hand name (ufg hands list)")
+    s.add_argument("--objects", nargs="*", help="object names (default: every bundled object)")
+    s.add_argument(
+        "--azimuths", nargs="*", type=float, help="azimuths (deg) to turn each grasp about the object"
+    )
+    s.add_argument("--out", type=Path, required=True, help="export folder to write")
+    s.add_argument("--format", default="npz", choices=("npz", "parquet"))
+    s.add_argument(
+        "--db", metavar="URL", help="database URL (default: UFG_DATABASE_URL or the data dir's SQLite)"
+    )
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(func=cmd_seed)
+
+    t = sub.add_parser("train", help="train the CVAE on one or more exports (one per hand); resumable")
+    t.add_argument(
+        "--data", type=Path, nargs="+", required=True, help="export folders (ufg export --format npz)"
+    )
+    t.add_argument("--preset", default="cpu", help="tiny, cpu (default) or paper")
+    t.add_argument("--out", required=True, help="model name (stored under the data dir's models/)")
+    t.add_argument("--epochs", type=int, help="override the preset's epochs")
+    t.add_argument("--max-steps", type=int, help="stop after this many steps in all")
+    t.add_argument("--seed", type=int, help="override the preset's seed")
+    t.add_argument("--conditioning", choices=("pointcloud", "none", "onehot"), help="the paper's ablations")
+    t.add_argument("--json", action="store_true")
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(func=cmd_train)
+
+    ls = sub.add_parser("list", help="the stored models")
+    ls.add_argument("--json", action="store_true")
+    ls.set_defaults(func=cmd_list)
+    sh = sub.add_parser("show", help="one stored model: config, data, metrics")
+    sh.add_argument("name")
+    sh.set_defaults(func=cmd_show)
+
+    sa = sub.add_parser("sample", help="propose grasps for a hand on an object")
+    sa.add_argument("--model", required=True)
+    sa.add_argument("--hand", required=True)
+    sa.add_argument("--object", required=True, dest="obj")
+    sa.add_argument("-n", type=int, default=64, help="how many grasps (default 64)")
+    sa.add_argument("--seed", type=int, default=0)
+    sa.add_argument(
+        "--validate",
+        action="store_true",
+        help="execute and judge each in MuJoCo (force closure, epsilon, penetration, parts, lift test)",
+    )
+    sa.add_argument("--out", type=Path, help=".jsonl (default: stdout) or .npz")
+    sa.add_argument(
+        "--records",
+        type=Path,
+        help="with --validate: write each judged grasp's record here "
+        "(<folder>/grasp_<i>.json, for ufg sim lift)",
+    )
+    sa.set_defaults(func=cmd_sample)
+
+    ev = sub.add_parser(
+        "eval", help="lift success on the unseen test objects, with the nearest-neighbour baseline"
+    )
+    ev.add_argument("--model", required=True)
+    ev.add_argument("--split", default="test", choices=("test", "train"))
+    ev.add_argument("--seeds", type=int, nargs="+", default=[41, 42, 43])
+    ev.add_argument("-n", type=int, default=8, help="grasps per object and seed (default 8)")
+    ev.add_argument("--objects", nargs="*", help="only these objects")
+    ev.add_argument("--hands", nargs="*", help="only these hands")
+    ev.add_argument("--out", type=Path, help="report folder (default: the model's folder/eval)")
+    ev.add_argument("--no-progress", action="store_true")
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
+
+    p.set_defaults(func=lambda args: (p.print_help(), 0)[1])
+
+
+# --------------------------------------------------------------------------------------------------------- seed
+
+
+def seed_export(
+    hand: str,
+    out: Path,
+    objects=None,
+    azimuths=None,
+    db: str | None = None,
+    fmt: str = "npz",
+    progress: bool = True,
+) -> dict:
+    """Scripted grasps of ``hand`` on ``objects`` judged in MuJoCo, stored in the database (held: accepted, else
+    rejected; source ``scripted``) and exported with the studio's exporter. Returns a summary."""
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.export import ExportQuery, export_dataset
+    from annotation_db.migrate import upgrade
+    from server.learn.scripted import DEFAULT_AZIMUTHS, scripted_records
+    from server.objects import list_objects, load_object
+    from server.robots import load_hand
+
+    desc = load_hand(hand)
+    objects = list(objects or list_objects())
+    engine = make_engine(db)
+    upgrade(engine)
+    with session_scope(engine) as s:
+        try:
+            queries.get_hand(s, hand)
+        except UserError:
+            queries.register_hand(
+                s, hand, joint_names=list(desc.joint_names), actuator_names=list(desc.actuator_names)
+            )
+        for o in objects:
+            try:
+                queries.get_object(s, o)
+            except UserError:
+                queries.register_object(s, o, load_object(o).category)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(unit="grasp", file=sys.stderr, desc=f"scripted {hand}", mininterval=0.5)
+    held = tried = 0
+    recs = []
+    for rec, ok in scripted_records(
+        hand, objects, azimuths or DEFAULT_AZIMUTHS, progress=(lambda n: bar.update(1)) if bar else None
+    ):
+        recs.append(dataclasses.replace(rec, status="accepted" if ok else "rejected"))
+        held += ok
+        tried += 1
+    if bar is not None:
+        bar.close()
+    with session_scope(engine) as s:
+        queries.add_grasps(s, recs)
+    result = export_dataset(engine, out, ExportQuery(hand=hand, fmt=fmt), overwrite=True)
+    engine.dispose()
+    return {
+        "hand": hand,
+        "tried": tried,
+        "held": held,
+        "out": str(out),
+        "exported": result.rows,
+        "splits": result.manifest["splits"],
+    }
+
+
+def cmd_seed(args: argparse.Namespace) -> int:
+    summary = seed_export(
+        args.hand, args.out, args.objects, args.azimuths, args.db, args.format, not args.no_progress
+    )
+    print(json.dumps(summary))
+    return 0
+
+
+# -------------------------------------------------------------------------------------------------------- train
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    _need_torch("train")
+    from server.learn.data import read_export
+    from server.learn.presets import preset
+    from server.learn.train import train
+    from server.robots import load_hand
+
+    _check_name(args.out)
+    cfg = preset(args.preset, epochs=args.epochs, seed=args.seed, conditioning=args.conditioning)
+    tables = []
+    for folder in args.data:
+        manifest_hand = _export_hand(folder)
+        desc = load_hand(manifest_hand)
+        tables.append(read_export(folder, expect_joint_names=list(desc.joint_names)))
+    hands = [t.hand for t in tables]
+    if len(set(hands)) != len(hands):
+        raise LearnCliError(f"--data: two exports of one hand ({hands}); give one export per hand")
+    trained = train(tables, cfg, args.out, progress=not args.no_progress, max_steps=args.max_steps)
+    info = trained.info
+    if args.json:
+        print(json.dumps(info))
+    else:
+        m = info["metrics"]
+        print(
+            f"model {args.out}: {info['params']} parameters, hands {', '.join(info['hands'])}, {info['steps']} "
+            f"steps in {info['train_time_s']:.1f} s; loss {m.get('first_loss', float('nan')):.3f} -> "
+            f"{m.get('loss', float('nan')):.3f} (translation {m.get('trans_m', 0) * 100:.2f} cm, joints "
+            f"{m.get('joint_rad', 0):.3f} rad); stored in {trained.folder} (loss curve: loss.png)"
+        )
+    return 0
+
+
+def _check_name(name: str) -> None:
+    import re
+
+    if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", name or ""):
+        raise LearnCliError(
+            f"--out {name!r}: a model name is letters, digits, '_', '-', '.' (at most 64)", code="bad_name"
+        )
+
+
+def _export_hand(folder: Path) -> str:
+    from server.learn.data import _manifest
+
+    manifest, _ = _manifest(Path(folder))
+    hands = list(manifest.get("hands") or {})
+    if len(hands) != 1:
+        raise LearnCliError(
+            f"{folder}: manifest.json names {len(hands)} hands, expected one", code="bad_manifest"
+        )
+    return hands[0]
+
+
+# --------------------------------------------------------------------------------------------------- list / show
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    _need_torch("list")
+    from server.learn.train import list_models, read_info
+
+    rows = []
+    for name in list_models():
+        info = read_info(name)
+        rows.append(
+            {
+                "name": name,
+                "preset": info["config"].get("preset"),
+                "hands": list(info["hands"]),
+                "params": info["params"],
+                "steps": info["steps"],
+                "loss": info["metrics"].get("loss"),
+                "created": info["created"],
+            }
+        )
+    if args.json:
+        print(json.dumps(rows))
+    elif not rows:
+        print("no models yet: ufg learn train --data EXPORT_DIR --out NAME")
+    else:
+        for r in rows:
+            print(
+                f"{r['name']:24s} {r['preset'] or '':6s} {','.join(r['hands']):24s} {r['params']:>9d} params "
+                f"{r['steps']:>6d} steps  loss {r['loss']:.3f}  {r['created']}"
+            )
+    return 0
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    _need_torch("show")
+    from server.learn.train import read_info
+
+    print(json.dumps(read_info(args.name), indent=1))
+    return 0
+
+
+# ------------------------------------------------------------------------------------------------------- sample
+
+
+def cmd_sample(args: argparse.Namespace) -> int:
+    _need_torch("sample")
+    import numpy as np
+
+    from server.learn.sample import grasp_scene, sample_grasps, validate
+    from server.learn.train import load_model
+
+    if args.n < 1:
+        raise LearnCliError(f"-n must be >= 1, got {args.n}")
+    loaded = load_model(args.model)
+    assets: dict = {}
+    prop = sample_grasps(loaded, args.hand, args.obj, args.n, args.seed, assets)
+    rows = prop.rows()
+    if args.validate:
+        scene = grasp_scene(args.hand, args.obj)
+        ha = assets[("hand", args.hand)]
+        if args.records:
+            args.records.mkdir(parents=True, exist_ok=True)
+        for i, row in enumerate(rows):
+            v = validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i])
+            row.update(v.to_dict())
+            if args.records:
+                path = args.records / f"grasp_{i:03d}.json"
+                path.write_text(json.dumps(v.record.to_dict()), encoding="utf-8")
+                row["record"] = str(path)
+    if args.out and args.out.suffix == ".npz":
+        np.savez(
+            args.out,
+            base_pos=prop.pos,
+            rotation=prop.R,
+            joint_values=prop.theta,
+            joint_names=np.array(prop.joint_names),
+            **({"lift_passed": np.array([r["lift_passed"] for r in rows])} if args.validate else {}),
+        )
+    else:
+        text = "".join(json.dumps(r) + "\n" for r in rows)
+        if args.out:
+            args.out.write_text(text, encoding="utf-8")
+        else:
+            sys.stdout.write(text)
+    msg = f"{len(rows)} grasps of {args.hand} on {args.obj} sampled in {prop.time_s * 1000:.1f} ms"
+    if args.validate:
+        msg += f"; lift test passed {sum(r['lift_passed'] for r in rows)}/{len(rows)}"
+    print(msg, file=sys.stderr)
+    return 0
+
+
+# --------------------------------------------------------------------------------------------------------- eval
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    _need_torch("eval")
+    from server.learn.evaluate import evaluate, write_report
+    from server.learn.train import load_model, models_dir
+
+    loaded = load_model(args.model)
+    t0 = time.perf_counter()
+    report = evaluate(
+        loaded,
+        split=args.split,
+        seeds=args.seeds,
+        n=args.n,
+        objects=args.objects,
+        hands=args.hands,
+        progress=not args.no_progress,
+    )
+    out = args.out or (models_dir() / args.model / "eval")
+    paths = write_report(report, out)
+    if args.json:
+        print(json.dumps(report["summary"]))
+    else:
+        for line in report["lines"]:
+            print(line)
+        print(f"report: {paths['md']} ({time.perf_counter() - t0:.0f} s)")
+    return 0

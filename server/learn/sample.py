@@ -1,0 +1,216 @@
+"""Sampling grasps from a trained CVAE and validating them in MuJoCo.
+
+:func:`sample_grasps`: z ~ N(0, I) from a seeded generator -> ``n`` grasps of one hand on one object, in the object
+frame (palm translation metres, rotation matrix, theta_RH radians within the joint limits). Same model, seed and
+object: the same grasps.
+
+:func:`validate`: each grasp is executed like a scripted one (:func:`server.sim.grasps.execute_grasp`): the hand opens
+behind the palm pose, moves in, closes towards the predicted joint values (past them until each finger touches, then
+squeezes), and is judged with force closure + epsilon, penetration, functional-part contacts and the lift test
+(:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+
+from server.learn.model import rotation_6d_to_matrix
+from server.learn.train import HandAssets, LoadedModel, ObjectAssets, object_input
+
+__all__ = ["Proposal", "Verdict", "grasp_scene", "sample_grasps", "validate"]
+
+
+@dataclass
+class Proposal:
+    """``n`` grasps: ``pos`` (n, 3) m, ``R`` (n, 3, 3), ``theta`` (n, j) rad (``joint_names`` order), object frame."""
+
+    hand: str
+    object: str
+    joint_names: list[str]
+    pos: np.ndarray
+    R: np.ndarray
+    theta: np.ndarray
+    time_s: float = 0.0
+
+    def __len__(self) -> int:
+        return len(self.pos)
+
+    def rows(self) -> list[dict]:
+        from server.robots.description import matrix_to_quat
+
+        return [
+            {
+                "hand": self.hand,
+                "object": self.object,
+                "index": i,
+                "pose_frame": "palm",
+                "base_pos": self.pos[i].tolist(),
+                "base_quat_wxyz": matrix_to_quat(self.R[i]).tolist(),
+                "joint_names": self.joint_names,
+                "joint_values": self.theta[i].tolist(),
+            }
+            for i in range(len(self))
+        ]
+
+
+def sample_grasps(
+    loaded: LoadedModel, hand: str, obj: str, n: int = 64, seed: int = 0, assets: dict | None = None
+) -> Proposal:
+    """``n`` grasps of ``hand`` on ``obj`` from ``loaded``'s prior (see module docstring). ``assets``: a cache
+    ``{("hand"|"object", name): HandAssets|ObjectAssets}`` shared between calls."""
+    model = loaded.model
+    model.head(hand)  # refuses a hand the model was not trained for
+    cfg = model.cfg
+    assets = assets if assets is not None else {}
+    ha = assets.get(("hand", hand)) or HandAssets.build(
+        hand, cfg["n_hand"], cfg["n_keypoints"], int(cfg["seed"])
+    )
+    oa = assets.get(("object", obj)) or ObjectAssets.build(obj, cfg["n_obj"], int(cfg["seed"]))
+    assets[("hand", hand)], assets[("object", obj)] = ha, oa
+    t0 = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(int(seed))
+    with torch.no_grad():
+        obj_pts, c, _ = object_input(oa, int(cfg["n_obj"]), rng, 0.0)
+        fh, fo = model.encode(ha.rest[None], obj_pts, category=oa.category)
+        z = torch.randn((n, model.latent), generator=gen)
+        t, r6, theta = model.decode(hand, fh, fo, z)
+        R = rotation_6d_to_matrix(r6)
+    lim = ha.limits.numpy()
+    theta_np = np.clip(theta.double().numpy(), lim[:, 0], lim[:, 1])
+    return Proposal(
+        hand,
+        obj,
+        list(ha.desc.joint_names),
+        t.double().numpy() + c,
+        R.double().numpy(),
+        theta_np,
+        time.perf_counter() - t0,
+    )
+
+
+def grasp_scene(hand: str, obj: str, cache: dict | None = None):
+    from server.sim.scene import build_scene
+
+    key = ("scene", hand, obj)
+    if cache is not None and key in cache:
+        return cache[key]
+    scene = build_scene(hand, obj)
+    if cache is not None:
+        cache[key] = scene
+    return scene
+
+
+@dataclass
+class Verdict:
+    """One grasp judged in MuJoCo."""
+
+    force_closure: bool
+    epsilon: float
+    penetration_m: float
+    lift_passed: bool
+    lift_translation_m: float
+    lift_rotation_deg: float
+    contacts: int
+    fingers: list[str]
+    parts: list[str]
+    record: Any
+
+    def to_dict(self) -> dict:
+        return {
+            "force_closure": self.force_closure,
+            "epsilon": self.epsilon,
+            "penetration_m": self.penetration_m,
+            "lift_passed": self.lift_passed,
+            "lift_translation_m": self.lift_translation_m,
+            "lift_rotation_deg": self.lift_rotation_deg,
+            "contacts": self.contacts,
+            "fingers": self.fingers,
+            "parts": self.parts,
+        }
+
+
+def _commanded_palm(
+    ha: HandAssets, R: np.ndarray, T: np.ndarray, theta: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The palm pose to command through the six base joints (their map assumes the hand's joints between root and
+    palm, a wrist, at ``qpos0``) so that the palm lands at ``(R, T)`` with joints ``theta``."""
+    fk = ha.fk
+    with torch.no_grad():
+        eye = torch.eye(3, dtype=torch.float64)[None]
+        zero = torch.zeros(1, 3, dtype=torch.float64)
+        xp, xm = fk.fk(fk.qpos(torch.tensor(theta[None])).double())
+        q0 = fk.fk.qpos0[None].double()
+        xp0, xm0 = fk.fk(q0)
+    del eye, zero
+    pb = fk.palm_body
+    Rp = fk.palm_R.double().numpy()
+    pp = fk.palm_pos.double().numpy()
+
+    def palm(xpos, xmat):
+        Rb = xmat[0, pb].numpy()
+        return Rb @ Rp, xpos[0, pb].numpy() + Rb @ pp
+
+    Ra, ta = palm(xp, xm)
+    R0, t0 = palm(xp0, xm0)
+    # root pose W with W * (Ra, ta) = (R, T); commanded = W * (R0, t0)
+    RW = R @ Ra.T
+    tW = T - RW @ ta
+    return RW @ R0, RW @ t0 + tW
+
+
+def validate(
+    scene,
+    ha: HandAssets,
+    pos: np.ndarray,
+    R: np.ndarray,
+    theta: np.ndarray,
+    overshoot: float = 1.0,
+    lift_params: Any = None,
+) -> Verdict:
+    """Execute and judge one grasp (object frame) in ``scene`` (see the module docstring)."""
+    from server.learn.fk import quat_to_matrix_np
+    from server.retarget.actuation import Actuation
+    from server.sim.capture import record_from_state
+    from server.sim.contacts import max_penetration
+    from server.sim.grasps import ScriptedGrasp, closing_posture, execute_grasp, judge
+    from server.sim.session import SimSession
+
+    home = scene.object_home
+    Ro = quat_to_matrix_np(home[3:])
+    Rw, Tw = Ro @ R, Ro @ pos + home[:3]
+    Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
+    act = Actuation.from_description(scene.description)
+    u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    u_open, _ = closing_posture(scene)
+    u_close = np.clip(u + overshoot * (u - u_open), act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    grasp = ScriptedGrasp(
+        hand=scene.hand.name,
+        object=scene.obj.name,
+        kind="learned",
+        palm_R=Rc,
+        palm_T=Tc,
+        approach_T=Tc + Rc[:, 2] * 0.05,
+        u_open=u_open,
+        u_close=u_close,
+    )
+    run = execute_grasp(scene, grasp, session=SimSession(scene))
+    quality, lift = judge(scene, run, lift_params)
+    rec = record_from_state(scene, run.state, run.contacts, quality, lift, source="learned")
+    return Verdict(
+        bool(quality.force_closure),
+        float(quality.epsilon),
+        float(max_penetration(run.contacts)),
+        bool(lift.passed),
+        float(lift.translation_m),
+        float(lift.rotation_deg),
+        len(run.contacts),
+        run.fingers,
+        sorted({c.part for c in run.contacts if c.part}),
+        rec,
+    )

@@ -26,6 +26,8 @@ SMALL = {
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
+    "learn": ("--hands", "inspire", "--preset", "tiny", "--minutes", "0.1", "--seeds", "41", "-n", "1",
+              "--objects", "bottle_small", "bottle_large", "--azimuths", "0", "180"),
 }
 """Each script's smallest honest run (what ``make bench`` runs at full size)."""
 

@@ -259,8 +259,12 @@ def train(
     progress: bool = True,
     max_steps: int | None = None,
     checkpoint_every: int = 50,
+    max_seconds: float | None = None,
 ) -> Trained:
-    """Train (or resume: a ``checkpoint.pt`` of the same config and data in the model's folder) and store."""
+    """Train (or resume: a ``checkpoint.pt`` of the same config and data in the model's folder) and store.
+
+    ``max_steps`` (all steps, resumed ones included) overrides the config's epochs; ``max_seconds`` stops this run
+    after that much wall time (a budget; the checkpoint keeps the rest resumable)."""
     from server.core.config import get_settings
 
     folder = models_dir() / name
@@ -343,7 +347,7 @@ def train(
                     _save_checkpoint(
                         folder, _state(model, opt, cfg, data_key, step, epoch, history, rng, gen)
                     )
-                if step >= total:
+                if step >= total or (max_seconds is not None and time.perf_counter() - t0 > max_seconds):
                     done = True
                     break
             if done:

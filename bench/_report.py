@@ -32,7 +32,7 @@ def emit(
     **extra: Any,
 ) -> dict[str, Any]:
     """Print (and return) one benchmark line. ``ratio`` given explicitly wins over the computed one."""
-    if ratio is None and baseline is not None and value:
+    if ratio is None and baseline and value:  # a zero baseline (a rate of 0 %) has no ratio
         ratio = value / baseline if rate else baseline / value
     row = {
         "bench": bench,

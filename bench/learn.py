@@ -134,6 +134,34 @@ def main() -> None:
             seeds=args.seeds,
             digits=1,
         )
+    # the judge's ceiling: the exports' own test-split grasps re-executed from their palm pose and joints on their
+    # own objects (a model that reproduced them exactly would lift this often)
+    from server.learn.sample import grasp_scene, validate
+    from server.learn.train import HandAssets, quat_to_mats
+
+    scenes: dict = {}
+    for t in tables:
+        ha = HandAssets.build(t.hand, 64, 16)
+        rows = [i for i in range(len(t)) if t.splits[i] == "test"][:12]
+        ok = [
+            validate(
+                grasp_scene(t.hand, t.objects[i], scenes),
+                ha,
+                t.pos[i],
+                quat_to_mats(t.quat[i : i + 1])[0],
+                t.theta[i],
+            ).lift_passed
+            for i in rows
+        ]
+        emit(
+            BENCH,
+            f"ceiling {t.hand}",
+            100 * sum(ok) / max(1, len(ok)),
+            "%",
+            grasps=len(ok),
+            digits=1,
+            note="stored test grasps (all held when captured) re-executed from pose + joints: the judge's ceiling",
+        )
     a = loaded.info["data"][0]
     obj = next(o for o, s in a["splits"].items() if s == "test")
     cache: dict = {}

@@ -69,6 +69,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     t.add_argument("--epochs", type=int, help="override the preset's epochs")
     t.add_argument("--max-steps", type=int, help="stop after this many steps in all")
     t.add_argument("--seed", type=int, help="override the preset's seed")
+    t.add_argument("--lr", type=float, help="override the preset's learning rate (Adam)")
+    t.add_argument(
+        "--no-augment",
+        action="store_true",
+        help="no random turn of object and grasps about the vertical per batch (the preset turns them)",
+    )
     t.add_argument("--conditioning", choices=("pointcloud", "none", "onehot"), help="the paper's ablations")
     t.add_argument("--json", action="store_true")
     t.add_argument("--no-progress", action="store_true")
@@ -110,6 +116,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     ev.add_argument("-n", type=int, default=8, help="grasps per object and seed (default 8)")
     ev.add_argument("--objects", nargs="*", help="only these objects")
     ev.add_argument("--hands", nargs="*", help="only these hands")
+    ev.add_argument(
+        "--compare",
+        nargs="*",
+        default=[],
+        help="other models judged on the same objects and seeds (e.g. trained with --conditioning none / onehot)",
+    )
     ev.add_argument("--out", type=Path, help="report folder (default: the model's folder/eval)")
     ev.add_argument("--no-progress", action="store_true")
     ev.add_argument("--json", action="store_true")
@@ -204,7 +216,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     from server.robots import load_hand
 
     _check_name(args.out)
-    cfg = preset(args.preset, epochs=args.epochs, seed=args.seed, conditioning=args.conditioning)
+    cfg = preset(
+        args.preset,
+        epochs=args.epochs,
+        seed=args.seed,
+        conditioning=args.conditioning,
+        lr=args.lr,
+        augment_z=False if args.no_augment else None,
+    )
     tables = []
     for folder in args.data:
         manifest_hand = _export_hand(folder)
@@ -350,6 +369,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from server.learn.train import load_model, models_dir
 
     loaded = load_model(args.model)
+    compare = [load_model(name) for name in args.compare]
     t0 = time.perf_counter()
     report = evaluate(
         loaded,
@@ -359,6 +379,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         objects=args.objects,
         hands=args.hands,
         progress=not args.no_progress,
+        compare=compare,
     )
     out = args.out or (models_dir() / args.model / "eval")
     paths = write_report(report, out)

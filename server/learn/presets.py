@@ -46,7 +46,7 @@ PRESETS: dict[str, dict] = {
         "ff": 256,
         "latent": 4,
         "posterior_hidden": 128,
-        "head_hidden": 512,
+        "head_hidden": 256,
         "dynamic": False,
         "batch": 32,
         "lr": 3e-4,

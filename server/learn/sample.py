@@ -172,6 +172,8 @@ def validate(
     theta: np.ndarray,
     overshoot: float = 1.0,
     lift_params: Any = None,
+    past: str = "travel",
+    thumb_abduction: float = -1.3,
 ) -> Verdict:
     """Execute and judge one grasp (object frame) in ``scene`` (see the module docstring)."""
     from server.learn.fk import quat_to_matrix_np
@@ -187,8 +189,9 @@ def validate(
     Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
     act = Actuation.from_description(scene.description)
     u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
-    u_open, _ = closing_posture(scene)
-    u_close = np.clip(u + overshoot * (u - u_open), act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    u_open, u_power = closing_posture(scene, thumb_abduction)
+    push = (u - u_open) if past == "travel" else (u_power - u_open)
+    u_close = np.clip(u + overshoot * push, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
     grasp = ScriptedGrasp(
         hand=scene.hand.name,
         object=scene.obj.name,

@@ -374,3 +374,35 @@ def test_the_cli_starts_without_importing_torch():
         [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, check=True
     )
     assert out.stdout.strip() == "False"
+
+
+def test_the_ablations_train_and_sample(studio):
+    from server.learn.sample import sample_grasps
+
+    for cond in ("none", "onehot"):
+        name = f"tiny_{cond}"
+        assert (
+            main(
+                [
+                    "learn",
+                    "train",
+                    "--data",
+                    str(studio["root"] / "export"),
+                    "--preset",
+                    "tiny",
+                    "--out",
+                    name,
+                    "--max-steps",
+                    "2",
+                    "--conditioning",
+                    cond,
+                    "--no-progress",
+                ]
+            )
+            == 0
+        )
+        loaded = load_model(name)
+        assert loaded.model.conditioning == cond and loaded.info["config"]["conditioning"] == cond
+        g = sample_grasps(loaded, "inspire", "mug_small", 4, seed=2)
+        assert g.theta.shape[0] == 4 and np.all(np.isfinite(g.pos))
+    assert load_model("tiny_onehot").model.categories == ["bottle", "mug"]

@@ -3,7 +3,9 @@
 ``tiny``: the tests' (seconds on a CPU). ``cpu``: about 1 M parameters, 1024 object / 512 hand points, sized so the
 seed set trains on a 2-core machine. ``paper``: the paper's sizes (2500 / 2000 points, k = 32, embedding 128, the
 code's feed-forward width 512, Adam 1e-5, 15 epochs), for a GPU. Loss weights are the paper code's: KL 0.01, the grasp
-vector's L1 with translation 100, rotation 1.5, joints 10, and the keypoint L1 through the torch FK.
+vector's L1 with translation 100, rotation 1.5, joints 10, and the keypoint L1 through the torch FK. ``augment_z``
+turns each batch's object and grasps by a random angle about the vertical (``cpu`` leaves it off: on a few minutes of
+CPU the model learns the objects' canonical frames first; the functional parts of a category sit alike in them).
 """
 
 from __future__ import annotations
@@ -49,9 +51,9 @@ PRESETS: dict[str, dict] = {
         "head_hidden": 256,
         "dynamic": False,
         "batch": 32,
-        "lr": 3e-4,
+        "lr": 1e-3,
         "epochs": 60,
-        "augment_z": True,
+        "augment_z": False,
         "seed": 0,
         **_LOSS,
     },

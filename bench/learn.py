@@ -163,21 +163,25 @@ def main() -> None:
             note="stored test grasps (all held when captured) re-executed from pose + joints: the judge's ceiling",
         )
     a = loaded.info["data"][0]
-    obj = next(o for o, s in a["splits"].items() if s == "test")
+    tests = [o for o, s in a["splits"].items() if s == "test"]
     cache: dict = {}
-    sample_grasps(loaded, a["hand"], obj, 64, 0, cache)  # warm-up: assets, first torch call
-    times = []
-    for seed in range(5):
-        times.append(sample_grasps(loaded, a["hand"], obj, 64, seed, cache).time_s)
+    sample_grasps(loaded, a["hand"], tests[-1], 64, 0, {})  # warm-up: the first torch calls
+    cold = sample_grasps(loaded, a["hand"], tests[0], 64, 0, cache).time_s  # encoders + 64 decodes
+    warm = statistics.median(
+        sample_grasps(loaded, a["hand"], tests[0], 64, s, cache).time_s for s in range(1, 6)
+    )
     emit(
         BENCH,
         "sample 64 grasps",
-        1000 * statistics.median(times),
+        1000 * cold,
         "ms",
         target="<= 200 ms on CPU before validation",
         hand=a["hand"],
-        object=obj,
+        object=tests[0],
+        warm_ms=round(1000 * warm, 2),
         eval_s=round(eval_s, 1),
+        note="value: a new object (hand and object encoded, 64 latent draws decoded); warm_ms: the same object again "
+        "(its features kept, decoding only)",
     )
 
 

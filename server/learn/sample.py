@@ -62,7 +62,8 @@ def sample_grasps(
     loaded: LoadedModel, hand: str, obj: str, n: int = 64, seed: int = 0, assets: dict | None = None
 ) -> Proposal:
     """``n`` grasps of ``hand`` on ``obj`` from ``loaded``'s prior (see module docstring). ``assets``: a cache
-    ``{("hand"|"object", name): HandAssets|ObjectAssets}`` shared between calls."""
+    ``{("hand"|"object", name): HandAssets|ObjectAssets}`` shared between calls; it also keeps the encoded hand and
+    object features, so a second call for the same hand and object only decodes (``time_s`` says what each took)."""
     model = loaded.model
     model.head(hand)  # refuses a hand the model was not trained for
     cfg = model.cfg
@@ -73,11 +74,15 @@ def sample_grasps(
     oa = assets.get(("object", obj)) or ObjectAssets.build(obj, cfg["n_obj"], int(cfg["seed"]))
     assets[("hand", hand)], assets[("object", obj)] = ha, oa
     t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(int(seed))
+    key = ("features", id(model), hand, obj)
     with torch.no_grad():
-        obj_pts, c, _ = object_input(oa, int(cfg["n_obj"]), rng, 0.0)
-        fh, fo = model.encode(ha.rest[None], obj_pts, category=oa.category)
+        if key not in assets:
+            # the conditioning: one fixed draw of the object's points (the seed only picks the latent draws), so
+            # the encoders' output is kept for further samples of this hand on this object
+            obj_pts, c, _ = object_input(oa, int(cfg["n_obj"]), np.random.default_rng(0), 0.0)
+            assets[key] = (*model.encode(ha.rest[None], obj_pts, category=oa.category), c)
+        fh, fo, c = assets[key]
         z = torch.randn((n, model.latent), generator=gen)
         t, r6, theta = model.decode(hand, fh, fo, z)
         R = rotation_6d_to_matrix(r6)

@@ -27,6 +27,7 @@ COMMAND_MODULES = (
     "server.objects.cli",
     "server.sim.cli",
     "server.dataset.cli",
+    "server.learn.cli",
     "annotation_db.cli",
 )
 

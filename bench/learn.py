@@ -73,6 +73,7 @@ def main() -> None:
         s = seed_export(h, work / f"export_{h}", args.objects, args.azimuths, db=db, progress=False)
         print(
             json.dumps({"bench": BENCH, "note": "data", **{k: s[k] for k in ("hand", "tried", "held")}}),
+            file=sys.stderr,  # the data behind the figures, not a figure: stdout holds only benchmark lines
             flush=True,
         )
         if s["held"]:

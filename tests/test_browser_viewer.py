@@ -331,7 +331,9 @@ def test_switching_between_two_streaming_sessions_draws_only_the_watched_one(stu
                     time.sleep(float(rng.uniform(0.0, 0.04)))
                 assert client.live is live_b
                 client._on_update(live_a, live_a.last_update)  # A's frame in flight at the switch
-                wait_indicator(page, want_b, CLOSED_TEXT)
+                # the tab first works through the 24 switches' scene updates while A streams at full speed: on a
+                # loaded 2-core machine (load 8) that took over 15 s twice, so the wait is longer than the default
+                wait_indicator(page, want_b, CLOSED_TEXT, timeout=45_000)
                 time.sleep(1.0)  # A streams on: ~30 render ticks
                 assert client.last_indicator == want_b
                 assert client._shown_update.session_id == id_b

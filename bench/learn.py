@@ -138,7 +138,8 @@ def main() -> None:
     # the judge's ceiling: the exports' own test-split grasps re-executed from their palm pose and joints on their
     # own objects (a model that reproduced them exactly would lift this often)
     from server.learn.sample import grasp_scene, validate
-    from server.learn.train import HandAssets, quat_to_mats
+    from server.learn.train import HandAssets
+    from server.robots.description import quat_to_matrix
 
     scenes: dict = {}
     for t in tables:
@@ -149,7 +150,7 @@ def main() -> None:
                 grasp_scene(t.hand, t.objects[i], scenes),
                 ha,
                 t.pos[i],
-                quat_to_mats(t.quat[i : i + 1])[0],
+                quat_to_matrix(t.quat[i : i + 1])[0],
                 t.theta[i],
             ).lift_passed
             for i in rows

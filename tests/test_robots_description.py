@@ -336,3 +336,18 @@ def test_non_finger_names_give_no_vote(names):
     from server.robots.detect import finger_votes
 
     assert finger_votes(names) == {}
+
+
+def test_quat_to_matrix_matches_mujoco_one_at_a_time_and_batched():
+    """The one numpy quaternion -> matrix helper (the learn, interop and fingertip-FK code use it) against
+    MuJoCo's ``mju_quat2Mat``, for unnormalised quaternions, singly and as a batch."""
+    from server.robots.description import quat_to_matrix
+
+    q = np.random.default_rng(0).normal(size=(64, 4))
+    batch = quat_to_matrix(q)
+    assert batch.shape == (64, 3, 3)
+    for qi, Ri in zip(q, batch):
+        want = np.zeros(9)
+        mujoco.mju_quat2Mat(want, qi / np.linalg.norm(qi))
+        assert np.allclose(Ri, want.reshape(3, 3), atol=1e-12)
+        assert np.allclose(quat_to_matrix(qi), Ri, atol=1e-15)

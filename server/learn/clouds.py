@@ -100,7 +100,7 @@ def hand_cloud(
 ) -> HandCloud:
     """``n`` points on a hand-alone model's collision geoms (every geom when none collides), area-weighted across
     geoms, each kept in its body's frame; ``rest`` is the cloud at ``qpos0`` in the palm frame."""
-    from server.learn.fk import quat_to_matrix_np
+    from server.robots.description import quat_to_matrix
 
     rng = np.random.default_rng(seed)
     colliding = [
@@ -116,7 +116,7 @@ def hand_cloud(
         if vf is None:
             continue
         v, f = vf
-        R = quat_to_matrix_np(model.geom_quat[g])
+        R = quat_to_matrix(model.geom_quat[g])
         verts.append(v @ R.T + model.geom_pos[g])
         faces.append(f + offset)
         owner.append(np.full(len(f), int(model.geom_bodyid[g])))
@@ -136,7 +136,7 @@ def hand_cloud(
     world = np.einsum("pij,pj->pi", data.xmat[body].reshape(-1, 3, 3), local) + data.xpos[body]
     pb = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, palm_body)
     Rb = data.xmat[pb].reshape(3, 3)
-    Rp = Rb @ quat_to_matrix_np(palm_quat)
+    Rp = Rb @ quat_to_matrix(palm_quat)
     tp = data.xpos[pb] + Rb @ np.asarray(palm_pos, float)
     rest = (world - tp) @ Rp
     return HandCloud(body=body.astype(np.int64), local=local, rest=rest)

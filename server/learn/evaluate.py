@@ -23,7 +23,8 @@ import numpy as np
 
 from server.learn.data import read_export
 from server.learn.sample import grasp_scene, sample_grasps, validate
-from server.learn.train import LoadedModel, ObjectAssets, quat_to_mats
+from server.learn.train import LoadedModel, ObjectAssets
+from server.robots.description import quat_to_matrix
 
 __all__ = ["evaluate", "nearest_neighbour", "write_report"]
 
@@ -49,7 +50,7 @@ def nearest_neighbour(table, test_obj: ObjectAssets, train_objs: dict[str, Objec
     shrink = 0.25 * float(np.sum(src.extent[:2] - test_obj.extent[:2]))
     dxy = d[:, :2] * np.maximum(r - shrink, 0.0) / np.maximum(r, 1e-9)
     pos = c_test + np.column_stack([dxy, dz])
-    return src.name, pos, quat_to_mats(table.quat[pick]), table.theta[pick]
+    return src.name, pos, quat_to_matrix(table.quat[pick]), table.theta[pick]
 
 
 def _judge_all(scene, ha, pos, R, theta) -> list[dict]:

@@ -21,14 +21,9 @@ import mujoco
 import numpy as np
 import torch
 
-__all__ = ["HandFK", "TorchFK", "axis_angle_matrix", "quat_to_matrix_np"]
+from server.robots.description import quat_to_matrix
 
-
-def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
-    """A unit quaternion (w, x, y, z) -> 3x3 rotation matrix (numpy, float64)."""
-    m = np.zeros(9)
-    mujoco.mju_quat2Mat(m, np.asarray(q, dtype=float) / np.linalg.norm(q))
-    return m.reshape(3, 3)
+__all__ = ["HandFK", "TorchFK", "axis_angle_matrix"]
 
 
 def axis_angle_matrix(axis: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
@@ -89,7 +84,7 @@ class TorchFK(torch.nn.Module):
         self.dtype = dtype
         self.register_buffer("body_pos", torch.tensor(model.body_pos, dtype=dtype))
         self.register_buffer(
-            "body_R", torch.tensor(np.stack([quat_to_matrix_np(q) for q in model.body_quat]), dtype=dtype)
+            "body_R", torch.tensor(np.stack([quat_to_matrix(q) for q in model.body_quat]), dtype=dtype)
         )
         self.register_buffer("qpos0", torch.tensor(model.qpos0, dtype=dtype))
         self.joints: list[list[_Joint]] = []
@@ -192,7 +187,7 @@ class HandFK(torch.nn.Module):
         if self.palm_body < 0:
             raise KeyError(f"palm body {palm_body!r} is not in the hand's model")
         self.register_buffer("palm_pos", torch.tensor(np.asarray(palm_pos, float), dtype=dtype))
-        self.register_buffer("palm_R", torch.tensor(quat_to_matrix_np(palm_quat), dtype=dtype))
+        self.register_buffer("palm_R", torch.tensor(quat_to_matrix(palm_quat), dtype=dtype))
         self.nbody = self.fk.nbody
 
     def qpos(self, theta: torch.Tensor) -> torch.Tensor:

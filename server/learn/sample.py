@@ -181,15 +181,15 @@ def validate(
     thumb_abduction: float = -1.3,
 ) -> Verdict:
     """Execute and judge one grasp (object frame) in ``scene`` (see the module docstring)."""
-    from server.learn.fk import quat_to_matrix_np
     from server.retarget.actuation import Actuation
+    from server.robots.description import quat_to_matrix
     from server.sim.capture import record_from_state
     from server.sim.contacts import max_penetration
     from server.sim.grasps import ScriptedGrasp, closing_posture, execute_grasp, judge
     from server.sim.session import SimSession
 
     home = scene.object_home
-    Ro = quat_to_matrix_np(home[3:])
+    Ro = quat_to_matrix(home[3:])
     Rw, Tw = Ro @ R, Ro @ pos + home[:3]
     Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
     act = Actuation.from_description(scene.description)

@@ -25,6 +25,7 @@ from server.learn.clouds import hand_cloud, object_cloud
 from server.learn.data import GraspTable
 from server.learn.fk import HandFK
 from server.learn.model import CVAE, rotation_6d_to_matrix
+from server.robots.description import quat_to_matrix
 
 __all__ = [
     "HandAssets",
@@ -124,25 +125,6 @@ def _rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def quat_to_mats(q: np.ndarray) -> np.ndarray:
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    w, x, y, z = q.T
-    return np.stack(
-        [
-            1 - 2 * (y * y + z * z),
-            2 * (x * y - w * z),
-            2 * (x * z + w * y),
-            2 * (x * y + w * z),
-            1 - 2 * (x * x + z * z),
-            2 * (y * z - w * x),
-            2 * (x * z - w * y),
-            2 * (y * z + w * x),
-            1 - 2 * (x * x + y * y),
-        ],
-        axis=1,
-    ).reshape(-1, 3, 3)
-
-
 def object_input(obj: ObjectAssets, n: int, rng: np.random.Generator, angle: float = 0.0):
     """``(points (1, n, 3) centred, centroid (3,), Rz (3,3))``: n of the object's points turned by ``angle`` about
     the object's z axis (the vertical: gravity stays where it was), centred on their centroid."""
@@ -161,7 +143,7 @@ def batch_loss(
 ):
     """The paper's loss on one batch of one hand on one object (grasps ``pos`` (B,3), ``quat`` (B,4), ``theta``
     (B,n), object frame): KL + grasp-vector L1 + keypoint L1 through the FK. Returns ``(total, parts dict)``."""
-    R = torch.tensor(Rz @ quat_to_mats(quat), dtype=torch.float32)
+    R = torch.tensor(Rz @ quat_to_matrix(quat), dtype=torch.float32)
     T = torch.tensor(pos @ Rz.T - c, dtype=torch.float32)
     th = torch.tensor(theta, dtype=torch.float32)
     fh, fo = model.encode(hand.rest[None], obj_pts)

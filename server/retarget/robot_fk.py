@@ -17,12 +17,7 @@ import mujoco
 import numpy as np
 
 from server.retarget.mapping import FINGERS, JointRole
-
-
-def _quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, np.asarray(q, dtype=float) / np.linalg.norm(q))
-    return R.reshape(3, 3)
+from server.robots.description import quat_to_matrix
 
 
 class RobotFK:
@@ -46,7 +41,7 @@ class RobotFK:
         self.rest = np.clip(0.0, limits[:, 0], limits[:, 1])
         self.palm_body = model.body(desc.palm.body).id
         self.palm_pos = np.asarray(desc.palm.pos, dtype=float)
-        self.palm_rot = _quat_to_matrix(np.asarray(desc.palm.quat_wxyz, dtype=float))
+        self.palm_rot = quat_to_matrix(np.asarray(desc.palm.quat_wxyz, dtype=float))
         self.flip_y = str(getattr(desc, "handedness", "right")) == "left"
         self.tips: dict[str, tuple[str, int]] = {}
         for finger, spec in desc.fingers.items():

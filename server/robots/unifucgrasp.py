@@ -37,6 +37,7 @@ import numpy as np
 from lxml import etree
 
 from server.errors import UserError
+from server.robots.description import quat_to_matrix
 
 __all__ = [
     "SHADOW_VIEW",
@@ -388,14 +389,6 @@ def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
 def _inv(T: np.ndarray) -> np.ndarray:
     R, t = T[:3, :3], T[:3, 3]
     return _pose(R.T, -R.T @ t)
-
-
-def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    q = np.asarray(q, dtype=float)
-    q = q / np.linalg.norm(q)
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, q)
-    return R.reshape(3, 3)
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -432,6 +432,28 @@ def test_object_upload_and_mesh_download(studio, tmp_path):
         ]
 
 
+def test_the_object_library_pages_by_name(studio):
+    """GET /api/objects a page at a time: pages of 3 walk the whole library by name once each (``next_offset``
+    null on the last), the category filter pages its own ``total``, a bad page size is a 422."""
+    with studio.http("annotator") as c:
+        whole = c.get("/api/objects").json()
+        assert whole["next_offset"] is None and whole["total"] == len(whole["items"]) >= 10
+        names, offset, pages = [], 0, 0
+        while offset is not None:
+            page = c.get("/api/objects", params={"limit": 3, "offset": offset}).json()
+            assert page["total"] == whole["total"] and len(page["items"]) <= 3
+            names += [o["name"] for o in page["items"]]
+            offset, pages = page["next_offset"], pages + 1
+        assert names == [o["name"] for o in whole["items"]] and pages == -(-whole["total"] // 3)
+        mugs = c.get("/api/objects", params={"category": "mug", "limit": 1}).json()
+        assert mugs["total"] == sum(o.get("category") == "mug" for o in whole["items"]) >= 2
+        assert len(mugs["items"]) == 1 and mugs["next_offset"] == 1
+        assert c.get("/api/objects", params={"offset": mugs["total"], "category": "mug"}).json()["items"] == []
+        for bad in ({"limit": 0}, {"limit": 1001}, {"offset": -1}):
+            r = c.get("/api/objects", params=bad)
+            assert r.status_code == 422, (bad, r.text)
+
+
 def test_admin_edits_functional_parts_and_live_sessions_use_them_at_once(studio):
     """PUT / DELETE /api/objects/{name}/parts/{part}: the object's parts change on disk, a live session on it labels
     contacts with the new part from its next frame (no restart), the edit is audited; bad boxes, bundled objects,

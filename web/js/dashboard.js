@@ -16,8 +16,20 @@ function options(select, values, any) {
   select.innerHTML = all.map(([v, text]) => `<option value="${ufg.escape(v)}">${ufg.escape(text)}</option>`).join("");
 }
 
+// Every page of the object library (a generated library holds hundreds; the API pages them).
+async function allObjects() {
+  const items = [];
+  let offset = 0;
+  while (offset !== null) {
+    const page = await ufg.api(`/api/objects?offset=${offset}`);
+    items.push(...page.items);
+    offset = page.next_offset;
+  }
+  return { items };
+}
+
 async function loadCatalogue() {
-  const [hands, objects] = await Promise.all([ufg.api("/api/hands"), ufg.api("/api/objects")]);
+  const [hands, objects] = await Promise.all([ufg.api("/api/hands"), allObjects()]);
   dash.hands = hands.items.filter(h => !h.error).map(h => h.name);
   dash.objects = objects.items.filter(o => !o.error);
   const handChoices = [];

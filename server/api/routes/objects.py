@@ -8,7 +8,7 @@ import threading
 from typing import Annotated
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
@@ -17,7 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
-from server.api.deps import CurrentUser, Index, Name, admin, annotator
+from server.api.deps import CurrentUser, Index, Name, Offset, admin, annotator
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
@@ -75,7 +75,12 @@ def list_objects(
     request: Request,
     _: Annotated[CurrentUser, Depends(annotator)],
     category: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000, description="objects per page")] = 500,
+    offset: Offset = 0,
 ) -> dict:
+    """The library by name, a page at a time (``next_offset``: the next page's ``offset``, null on the last), as
+    ``GET /api/grasps`` pages: a generated library holds hundreds. ``category`` filters before paging; an object
+    whose description cannot be read is listed with its ``error``, so it is not silently missing."""
     from server.objects import list_objects
 
     items = []
@@ -87,7 +92,14 @@ def list_objects(
             continue
         if category is None or view["category"] == category:
             items.append(view)
-    return {"items": items}
+    end = offset + limit
+    return {
+        "items": items[offset:end],
+        "total": len(items),
+        "offset": offset,
+        "limit": limit,
+        "next_offset": end if end < len(items) else None,
+    }
 
 
 @router.get("/api/objects/{name}")

@@ -103,11 +103,20 @@ ROUTES = [
         lambda c, r: {"files": {"samples": ("s.json", b'{"samples": 1}', "application/json")}},
         {"admin": {400}},
     ),
+    Route(
+        "calibrations.auto",
+        "POST",
+        lambda c: "/api/hands/inspire/calibrations/auto",
+        "admin",
+        lambda c, r: {"json": {"heldout": 2.0}},  # refused before any fit: the roles are what is checked here
+        {"admin": {422}},
+    ),
     Route("calibrations.get", "GET", lambda c: "/api/hands/inspire/calibrations/1", "annotator"),
     Route("calibrations.activate", "POST", lambda c: "/api/hands/inspire/calibrations/0/activate", "admin"),
     Route("objects.list", "GET", lambda c: "/api/objects", "annotator"),
     Route("objects.get", "GET", lambda c: "/api/objects/bottle_small", "annotator"),
     Route("objects.mesh", "GET", lambda c: "/api/objects/bottle_small/mesh", "annotator"),
+    Route("objects.collision", "GET", lambda c: "/api/objects/bottle_small/collision/0", "annotator"),
     Route(
         "objects.upload",
         "POST",
@@ -165,6 +174,13 @@ ROUTES = [
     Route("grasps.list", "GET", lambda c: "/api/grasps", "annotator"),
     Route("grasps.stats", "GET", lambda c: "/api/grasps/stats", "annotator"),
     Route("grasps.get", "GET", lambda c: f"/api/grasps/{c['grasp']}", "annotator"),
+    Route(
+        "grasps.accept_template",
+        "POST",
+        lambda c: "/api/grasps/accept-template",
+        "reviewer",
+        lambda c, r: {"json": {"template": "bottle_wrap", "note": f"by {r}"}},
+    ),
     Route(
         "grasps.accept",
         "POST",
@@ -279,9 +295,9 @@ def test_authorisation_matrix_sqlite(studio):
 
 
 def test_every_api_route_is_in_the_matrix(studio):
-    """A route added later without an entry here fails this test."""
-    from fastapi.routing import APIRoute
-
+    """A route added later without an entry here fails this test. The routes come from the app's OpenAPI document:
+    FastAPI 0.16x keeps included routers as one entry each in ``app.routes``, so walking that list found no
+    route at all and this test passed whatever was added."""
     ctx = {
         "session": 7,
         "grasp": 7,
@@ -291,14 +307,18 @@ def test_every_api_route_is_in_the_matrix(studio):
         "export_file": "x.json",
     }
     covered = [(r.method, r.path(ctx)) for r in ROUTES]
+    served = [
+        (method.upper(), path)
+        for path, item in studio.app.openapi()["paths"].items()
+        for method in item
+        if method in {"get", "post", "put", "patch", "delete"}
+    ]
+    assert len(served) > 40, f"the OpenAPI document lists only {len(served)} routes"
     missing = []
-    for route in studio.app.routes:
-        if not isinstance(route, APIRoute) or route.path.startswith("/docs"):
-            continue
-        pattern = "^" + re.sub(r"\{[^}]+\}", "[^/]+", route.path) + "$"
-        for method in route.methods - {"HEAD", "OPTIONS"}:
-            if not any(m == method and re.match(pattern, p) for m, p in covered):
-                missing.append(f"{method} {route.path}")
+    for method, path in served:
+        pattern = "^" + re.sub(r"\{[^}]+\}", "[^/]+", path) + "$"
+        if not any(m == method and re.match(pattern, p) for m, p in covered):
+            missing.append(f"{method} {path}")
     assert not missing, f"routes without an authorisation entry: {missing}"
 
 

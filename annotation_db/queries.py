@@ -961,6 +961,34 @@ def review_grasp(
     return _decide(session, grasp_id, reviewer.id, decision, expected_version, note)
 
 
+def accept_template(
+    session: Session,
+    reviewer: User,
+    template: str,
+    *,
+    hand: str | None = None,
+    obj: str | None = None,
+    note: str = "",
+) -> list[int]:
+    """Accept, in one transaction, every *pending* generated grasp of the grasp template ``template`` (its
+    ``meta["generated"]["template"]``; ``hand`` / ``obj``: only those), each compare-and-set at the version read
+    here and reviewed like a single accept (a review row each), with one audit entry ``grasp.accept_template``.
+    A grasp decided meanwhile by someone else fails the whole batch with :class:`ConflictError` (nothing is
+    written: load again and repeat). Returns the accepted ids (none is not an error)."""
+    require_role(reviewer, "reviewer", "admin")
+    where = grasp_filter(hand=hand, obj=obj, status="pending", source="generated")
+    rows = session.execute(joined_grasps([Grasp.id, Grasp.version, Grasp.meta]).where(*where).order_by(Grasp.id))
+    ids = []
+    for grasp_id, version, meta in rows.all():
+        if ((meta or {}).get("generated") or {}).get("template") == template:
+            _decide(session, grasp_id, reviewer.id, "accept", int(version), note)
+            ids.append(int(grasp_id))
+    audit(session, reviewer, "grasp.accept_template", "template", template,
+          {"hand": hand, "object": obj, "accepted": len(ids), "first_id": ids[0] if ids else None,
+           "last_id": ids[-1] if ids else None})  # fmt: skip
+    return ids
+
+
 def reject_own_grasp(
     session: Session, grasp_id: int, annotator: User, expected_version: int, note: str = ""
 ) -> Review:

@@ -43,6 +43,15 @@ class ReviewDecision(_Body):
     note: str = Field("", max_length=5000)
 
 
+class TemplateAccept(_Body):
+    """Accept every pending generated grasp of one grasp template (``ufg dataset templates`` lists them)."""
+
+    template: str = Field(min_length=1, max_length=200)
+    hand: str | None = Field(None, max_length=200, description="only this hand's grasps")
+    object: str | None = Field(None, max_length=200, description="only grasps on this object")
+    note: str = Field("", max_length=5000)
+
+
 class CalibrationCreate(_Body):
     """A calibration given directly: JAM's W blocks per finger (``human`` angle names, ``robot`` joint names, ``W``
     (r, h), ``b`` (r,)) and optionally RTJ's ``J`` (joints x actuators)."""

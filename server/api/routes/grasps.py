@@ -8,10 +8,12 @@ from fastapi import APIRouter, Depends, Query, Request
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
-from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator
+from annotation_db.models import User
+from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator, reviewer
 from server.api.review import grasp_view, review
-from server.api.schemas import ReviewDecision
+from server.api.schemas import ReviewDecision, TemplateAccept
 from server.api.views import grasp_summary
+from server.errors import NotFoundError
 
 router = APIRouter(tags=["grasps"])
 
@@ -89,6 +91,32 @@ def get_grasp(
 
         raise ForbiddenError(f"grasp {grasp_id} is another annotator's")
     return view
+
+
+@router.post("/api/grasps/accept-template")
+def accept_template(
+    body: TemplateAccept,
+    request: Request,
+    user: Annotated[CurrentUser, Depends(reviewer)],
+) -> dict:
+    """Reviewer: accept every pending generated grasp of a grasp template (``hand`` / ``object``: only those) in one
+    transaction; 404 for an unknown template, hand or object; 409 if one of them was decided meanwhile (nothing
+    accepted: repeat)."""
+    from server.dataset.templates import TemplateError, get_template
+
+    try:
+        get_template(body.template)
+    except TemplateError as exc:  # the message lists the known templates
+        raise NotFoundError(str(exc), code="unknown_template") from None
+    with session_scope(request.app.state.engine) as s:
+        if body.hand is not None:
+            queries.get_hand(s, body.hand)
+        if body.object is not None:
+            queries.get_object(s, body.object)
+        ids = queries.accept_template(
+            s, s.get(User, user.id), body.template, hand=body.hand, obj=body.object, note=body.note
+        )
+    return {"template": body.template, "accepted": len(ids), "ids": ids}
 
 
 @router.post("/api/grasps/{grasp_id}/accept")

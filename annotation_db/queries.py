@@ -1131,7 +1131,7 @@ class Page:
 SOURCE_GROUPS: dict[str, tuple[str, ...]] = {
     "human": ("capture",),
     "generated": ("generated", "scripted"),
-    "imported": ("dexfuncgrasp", "imported"),
+    "imported": ("dexfuncgrasp", "unifucgrasp", "imported"),
     "model": ("model",),
 }
 

@@ -80,3 +80,26 @@ def test_bulk_accept_refuses_annotators_and_unknown_names(studio):
                 assert r.json()["error"]["code"] == code, r.text
         assert "bottle_wrap" in c.post("/api/grasps/accept-template", json={"template": "x"}).json()["error"]["message"]
     assert _generated(studio) == pending_before
+
+
+def test_a_rest_export_takes_the_accepted_generated_grasps_by_source(studio):
+    """After the bulk accept: ``POST /api/exports`` with ``source`` generated holds the three generated grasps (each
+    row saying so), with ``source`` human there is nothing to export (400 at once), an unknown source is a 422."""
+    import json
+
+    from api_harness import wait_export
+
+    with studio.http("admin") as c:
+        r = c.post("/api/exports", json={"hand": "inspire", "format": "jsonl", "source": "generated"})
+        assert r.status_code == 202, r.text
+        view = wait_export(c, r.json()["id"])
+        assert view["status"] == "done" and view["rows_done"] == 3, view
+        rows = []
+        for name in view["files"]:
+            if name.endswith(".jsonl"):
+                text = c.get(f"/api/exports/{view['id']}/files/{name}").text
+                rows += [json.loads(line) for line in text.splitlines() if line.strip()]
+        assert len(rows) == 3 and {row["source"] for row in rows} == {"generated"}
+        human = c.post("/api/exports", json={"hand": "inspire", "format": "jsonl", "source": "human"})
+        assert human.status_code == 400 and human.json()["error"]["code"] == "empty_export", human.text
+        assert c.post("/api/exports", json={"hand": "inspire", "format": "jsonl", "source": "robot"}).status_code == 422

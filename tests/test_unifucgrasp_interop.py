@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 import pytest
 import pytorch_kinematics as pk
+import sqlalchemy as sa
 import torch
 from conftest import require_shared
 
@@ -35,6 +36,7 @@ from annotation_db.export import ExportQuery, export_dataset, read_manifest, ver
 from annotation_db.export.unifucgrasp import MAX_TIP_RESIDUAL_MM, ROW_LENGTH
 from annotation_db.filestore import FileStore
 from annotation_db.migrate import upgrade
+from annotation_db.models import Grasp
 from annotation_db.unifucgrasp import UniFucGraspImportError, import_unifucgrasp, read_ufg_file
 
 HANDS = ("shadow", "inspire", "hnu")
@@ -536,6 +538,9 @@ def test_cli_import(exports, tmp_path, capsys, monkeypatch):
         with session_scope(engine, readonly=True) as s:
             for hand in HANDS:
                 assert q.list_grasps(s, hand=hand, status="imported").total == exports[hand].rows
+                imported = q.grasp_filter(hand=hand, source="imported")  # what `ufg export --source imported` takes
+                n = s.scalar(q.joined_grasps([sa.func.count(Grasp.id)]).where(*imported))
+                assert n == exports[hand].rows, "their grasps count as imported for exports and stats"
         assert main(["import", "unifucgrasp", str(tmp_path / "missing"), "--db", url]) == 2
         assert "not a folder" in capsys.readouterr().err
         engine.dispose()

@@ -116,7 +116,7 @@ COLUMNS: tuple[Column, ...] = (
     ),
     Column("lift_params", "json", "()", "", "lift-test parameters"),
     Column("status", "string", "()", "", "pending | accepted | rejected | imported"),
-    Column("source", "string", "()", "", "capture | import | synthesis ..."),
+    Column("source", "string", "()", "", "capture | generated | scripted | dexfuncgrasp | unifucgrasp | imported | model"),
     Column("annotator", "string", "()", "", "annotator user name"),
     Column("reviewer", "string", "()", "", "last reviewer user name"),
     Column(

@@ -75,6 +75,9 @@ class ExportCreate(_Body):
         None, description="only grasps whose stored lift test passed (true) or failed (false); null: any"
     )
     statuses: list[Literal["pending", "accepted", "rejected", "imported"]] = ["accepted"]
+    source: Literal["human", "generated", "imported", "model"] | None = Field(
+        None, description="only grasps of this origin (as `ufg export --source`); null: any"
+    )
     train_ratio: float = Field(0.85, gt=0, lt=1)
     seed: int = Field(0, ge=0, le=SQL_INT_MAX)
     allow_empty: bool = False

@@ -32,3 +32,10 @@ class ConflictError(UserError):
     """The request conflicts with the current state (stale row version, name taken, still in use)."""
 
     code = "conflict"
+
+
+class UnavailableError(UserError):
+    """A part of the studio this request needs is not installed or not running here (e.g. torch for the
+    synthesis model): HTTP 503, the message says how to get it."""
+
+    code = "unavailable"

@@ -150,12 +150,14 @@ def create_app(
         grasps,
         hands,
         health,
+        models,
         objects,
         sessions,
         users,
     )
 
-    for module in (health, users, hands, calibrations, objects, sessions, grasps, exports, backups, stream):
+    routers = (health, users, hands, calibrations, objects, sessions, grasps, models, exports, backups, stream)
+    for module in routers:
         app.include_router(module.router)
     _mount_web(app)
     return app

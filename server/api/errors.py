@@ -18,7 +18,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from annotation_db.queries import AuthError, ForbiddenError
-from server.errors import ConflictError, NotFoundError, UserError
+from server.errors import ConflictError, NotFoundError, UnavailableError, UserError
 
 
 class PayloadTooLargeError(UserError):
@@ -30,7 +30,7 @@ class UnsupportedMediaError(UserError):
 
 
 def status_for(exc: UserError) -> int:
-    """HTTP status of a user error: 401, 403, 404, 409, 413, 415, else 400."""
+    """HTTP status of a user error: 401, 403, 404, 409, 413, 415, 503, else 400."""
     for cls, status in (
         (AuthError, 401),
         (ForbiddenError, 403),
@@ -38,6 +38,7 @@ def status_for(exc: UserError) -> int:
         (ConflictError, 409),
         (PayloadTooLargeError, 413),
         (UnsupportedMediaError, 415),
+        (UnavailableError, 503),
     ):
         if isinstance(exc, cls):
             return status

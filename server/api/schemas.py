@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from server.learn.proposals import MAX_PROPOSALS  # torch-free: imports nothing heavy
 
 SQL_INT_MAX = 2**63 - 1  # = server.api.deps.SQL_INT_MAX (the largest integer the database stores)
 
@@ -69,3 +71,66 @@ class ExportCreate(_Body):
     train_ratio: float = Field(0.85, gt=0, lt=1)
     seed: int = Field(0, ge=0, le=SQL_INT_MAX)
     allow_empty: bool = False
+
+
+# ------------------------------------------------------------------------------------------------ model proposals
+
+
+class ProposalCreate(_Body):
+    """``POST /api/proposals``: ``n`` grasps of ``hand`` on ``object`` from the active model (or ``model``)."""
+
+    hand: str = Field(min_length=1, max_length=128, description="a hand the model was trained for")
+    object: str = Field(min_length=1, max_length=128, description="object name")
+    n: int = Field(8, description=f"how many grasps to propose, 1..{MAX_PROPOSALS} per request")
+    model: str | None = Field(None, max_length=64, description="a stored model's name; default: the active model")
+    seed: int | None = Field(None, ge=0, le=2**31 - 1, description="the latent draws' seed; default: a fresh one")
+
+    @field_validator("n")
+    @classmethod
+    def _n_in_range(cls, n: int) -> int:
+        if not 1 <= n <= MAX_PROPOSALS:
+            raise ValueError(
+                f"n is how many grasps to propose, 1..{MAX_PROPOSALS} per request (each is executed and "
+                f"lift-tested in MuJoCo), got {n}"
+            )
+        return n
+
+
+class ProposalItem(BaseModel):
+    """One judged proposal, stored as a pending grasp (``grasp_id``). ``base_pos`` / ``base_quat_wxyz`` /
+    ``joint_values``: the palm pose (object frame, m) and joints (rad) of the judged MuJoCo state, the record's;
+    ``proposed``: what the model said before the hand closed on the object."""
+
+    grasp_id: int
+    rank: int
+    index: int
+    latent: list[float]
+    force_closure: bool
+    epsilon: float
+    penetration_m: float
+    lift_passed: bool
+    lift_translation_m: float
+    lift_rotation_deg: float
+    contacts: int
+    fingers: list[str]
+    parts: list[str]
+    base_pos: list[float]
+    base_quat_wxyz: list[float]
+    joint_names: list[str]
+    joint_values: list[float]
+    proposed: dict[str, list[float]]
+
+
+class ProposalReply(BaseModel):
+    """The ranked proposals (held first, then force closure, then epsilon), all stored as pending grasps."""
+
+    model: str
+    weights_sha256: str
+    seed: int
+    hand: str
+    object: str
+    n: int
+    held: int
+    sample_s: float
+    judge_s: float
+    items: list[ProposalItem]

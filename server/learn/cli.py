@@ -2,7 +2,8 @@
 
 ufg learn seed --hand H --out EXPORT_DIR                 a small real training set: scripted grasps, stored + exported
 ufg learn train --data EXPORT_DIR [...] --preset cpu --out NAME   train (resumable), store the model
-ufg learn list | ufg learn show NAME                     the stored models
+ufg learn list | ufg learn show NAME                     the stored models (no torch needed)
+ufg learn activate NAME                                  the model POST /api/proposals samples from
 ufg learn sample --model NAME --hand H --object O -n 64 [--validate] [--out FILE.jsonl|.npz]
 ufg learn eval --model NAME --split test --seeds 41 42 43 [--out DIR]   lift success vs nearest-neighbour retrieval
 """
@@ -19,7 +20,7 @@ from pathlib import Path
 
 from server.errors import UserError
 
-TORCH_COMMANDS = ("train", "list", "show", "sample", "eval")
+TORCH_COMMANDS = ("train", "sample", "eval")
 
 
 class LearnCliError(UserError):
@@ -86,6 +87,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     sh = sub.add_parser("show", help="one stored model: config, data, metrics")
     sh.add_argument("name")
     sh.set_defaults(func=cmd_show)
+    ac = sub.add_parser(
+        "activate", help="make a stored model the active one: the studio's proposals sample from it"
+    )
+    ac.add_argument("name")
+    ac.add_argument(
+        "--db", metavar="URL", help="database URL for the audit log (default: UFG_DATABASE_URL or the data dir's)"
+    )
+    ac.add_argument("--by", default="", help="who activates it (recorded beside it)")
+    ac.set_defaults(func=cmd_activate)
 
     sa = sub.add_parser("sample", help="propose grasps for a hand on an object")
     sa.add_argument("--model", required=True)
@@ -272,21 +282,22 @@ def _export_hand(folder: Path) -> str:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    _need_torch("list")
-    from server.learn.train import list_models, read_info
+    from server.learn.store import active_model, list_models, model_summary
 
+    active = active_model()
     rows = []
     for name in list_models():
-        info = read_info(name)
+        m = model_summary(name, active)
         rows.append(
             {
                 "name": name,
-                "preset": info["config"].get("preset"),
-                "hands": list(info["hands"]),
-                "params": info["params"],
-                "steps": info["steps"],
-                "loss": info["metrics"].get("loss"),
-                "created": info["created"],
+                "active": m["active"],
+                "preset": m["preset"],
+                "hands": m["hands"],
+                "params": m["params"],
+                "steps": m["steps"],
+                "loss": m["metrics"].get("loss"),
+                "created": m["created"],
             }
         )
     if args.json:
@@ -295,18 +306,39 @@ def cmd_list(args: argparse.Namespace) -> int:
         print("no models yet: ufg learn train --data EXPORT_DIR --out NAME")
     else:
         for r in rows:
+            loss = "-" if r["loss"] is None else f"{r['loss']:.3f}"
             print(
-                f"{r['name']:24s} {r['preset'] or '':6s} {','.join(r['hands']):24s} {r['params']:>9d} params "
-                f"{r['steps']:>6d} steps  loss {r['loss']:.3f}  {r['created']}"
+                f"{'*' if r['active'] else ' '} {r['name']:24s} {r['preset'] or '':6s} {','.join(r['hands']):24s} "
+                f"{r['params'] or 0:>9d} params {r['steps'] or 0:>6d} steps  loss {loss}  {r['created']}"
             )
+        if active:
+            print(f"(* active: {active})")
     return 0
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    _need_torch("show")
-    from server.learn.train import read_info
+    from server.learn.store import active_model, model_summary
 
-    print(json.dumps(read_info(args.name), indent=1))
+    print(json.dumps(model_summary(args.name, active_model(), full=True), indent=1))
+    return 0
+
+
+def cmd_activate(args: argparse.Namespace) -> int:
+    """Record the model as active (``models/active.json``) and the act in the database's audit log."""
+    from annotation_db import queries
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+    from server.learn.store import activate_model
+
+    record = activate_model(args.name, by=args.by)
+    engine = make_engine(args.db)
+    try:
+        upgrade(engine)
+        with session_scope(engine) as s:
+            queries.audit(s, None, "model.activate", "model", args.name, record)
+    finally:
+        engine.dispose()
+    print(f"active model: {args.name} (weights {record['weights_sha256'][:12]}...); POST /api/proposals samples from it")
     return 0
 
 

@@ -27,7 +27,8 @@ __all__ = ["Proposal", "Verdict", "grasp_scene", "sample_grasps", "validate"]
 
 @dataclass
 class Proposal:
-    """``n`` grasps: ``pos`` (n, 3) m, ``R`` (n, 3, 3), ``theta`` (n, j) rad (``joint_names`` order), object frame."""
+    """``n`` grasps: ``pos`` (n, 3) m, ``R`` (n, 3, 3), ``theta`` (n, j) rad (``joint_names`` order), object frame;
+    ``latent`` (n, latent size): the prior draws z they were decoded from."""
 
     hand: str
     object: str
@@ -36,6 +37,7 @@ class Proposal:
     R: np.ndarray
     theta: np.ndarray
     time_s: float = 0.0
+    latent: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.pos)
@@ -96,6 +98,7 @@ def sample_grasps(
         R.double().numpy(),
         theta_np,
         time.perf_counter() - t0,
+        z.double().numpy(),
     )
 
 

@@ -20,11 +20,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from server.errors import UserError
 from server.learn.clouds import hand_cloud, object_cloud
 from server.learn.data import GraspTable
 from server.learn.fk import HandFK
 from server.learn.model import CVAE, rotation_6d_to_matrix
+from server.learn.store import MODEL_FILE, ModelError, check_weights, list_models, models_dir, read_info
 
 __all__ = [
     "HandAssets",
@@ -32,23 +32,14 @@ __all__ = [
     "ObjectAssets",
     "Trained",
     "batch_loss",
+    "list_models",
     "load_model",
     "models_dir",
+    "read_info",
     "train",
 ]
 
-MODEL_FILE = "model.json"
 CHECKPOINT = "checkpoint.pt"
-
-
-class ModelError(UserError):
-    code = "learn_model"
-
-
-def models_dir() -> Path:
-    from server.core.config import get_settings
-
-    return get_settings().resolved_data_dir / "models"
 
 
 # ------------------------------------------------------------------------------------------------------ assets
@@ -480,41 +471,10 @@ class LoadedModel:
     model: CVAE
 
 
-def read_info(name: str) -> dict:
-    path = models_dir() / name / MODEL_FILE
-    if not path.is_file():
-        from server.errors import NotFoundError
-
-        have = ", ".join(list_models()) or "none yet"
-        raise NotFoundError(f"no model {name!r} (models: {have}); train one with ufg learn train")
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelError(f"{path}: corrupt model description ({exc})", code="checkpoint") from None
-
-
-def list_models() -> list[str]:
-    root = models_dir()
-    return sorted(p.name for p in root.iterdir() if (p / MODEL_FILE).is_file()) if root.is_dir() else []
-
-
 def load_model(name: str) -> LoadedModel:
     """A stored model, weights read from the file store and checked against ``model.json``'s SHA-256."""
-    from annotation_db.filestore import FileStore, sha256_file
-    from server.core.config import get_settings
-
     info = read_info(name)
-    path = FileStore(get_settings().file_store).path_for(info["weights_sha256"])
-    if not path.is_file():
-        raise ModelError(
-            f"model {name!r}: its weights ({info['weights_sha256'][:12]}...) are not in the file store",
-            code="checkpoint",
-        )
-    if sha256_file(path) != info["weights_sha256"]:
-        raise ModelError(
-            f"model {name!r}: its weights file {path} is corrupt (SHA-256 differs)", code="checkpoint"
-        )
-    state = read_checkpoint(path)
+    state = read_checkpoint(check_weights(info))
     limits = {h: torch.tensor(v["limits"], dtype=torch.float32) for h, v in info["hands"].items()}
     model = CVAE(state["cfg"], limits, state.get("categories"))
     model.load_state_dict(state["model"])

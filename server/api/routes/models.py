@@ -1,0 +1,68 @@
+"""Synthesis models and their proposals: list the stored models (metrics, the exports they were trained on), activate
+one (admin), propose judged grasps from it (annotator; ``server.learn.proposals``). Listing and activating need no
+torch; proposing does (503 ``torch_missing`` without it)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.filestore import FileStore
+from annotation_db.models import User
+from server.api.deps import CurrentUser, Name, admin, annotator
+from server.api.schemas import ProposalCreate, ProposalReply
+
+router = APIRouter(tags=["models"])
+
+
+@router.get("/api/models")
+def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name."""
+    from server.learn.store import active_model, list_models, model_summary
+
+    active = active_model()
+    return {"active": active, "items": [model_summary(name, active) for name in list_models()]}
+
+
+@router.get("/api/models/{name}")
+def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """One model's ``model.json`` (config, hands with joint names and limits, data manifests, metrics)."""
+    from server.learn.store import active_model, model_summary
+
+    return model_summary(name, active_model(), full=True)
+
+
+@router.post("/api/models/{name}/activate")
+def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+    """Make it the model proposals sample from (its weights checked first)."""
+    from server.learn.store import activate_model, active_model, model_summary
+
+    record = activate_model(name, by=actor.name)
+    with session_scope(request.app.state.engine) as s:
+        queries.audit(s, s.get(User, actor.id), "model.activate", "model", name, record)
+    return model_summary(name, active_model())
+
+
+@router.post("/api/proposals", status_code=201)
+def propose(
+    body: ProposalCreate, request: Request, user: Annotated[CurrentUser, Depends(annotator)]
+) -> ProposalReply:
+    """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``)."""
+    from server.learn.proposals import propose
+
+    settings = request.app.state.settings
+    reply = propose(
+        request.app.state.engine,
+        body.hand,
+        body.object,
+        body.n,
+        model=body.model,
+        seed=body.seed,
+        annotator_id=user.id,
+        lift_params=settings.lift_params(),
+        file_store=FileStore(settings.file_store),
+    )
+    return ProposalReply(**reply)

@@ -1,0 +1,240 @@
+"""Model proposals: the active (or a named) synthesis model proposes grasps, MuJoCo judges them, people review them.
+
+:func:`propose` checks everything before any work (the count, the hand and object, the model and that it was
+trained for this hand and its joints, torch, that this seed was not proposed already), then samples ``n`` grasps
+(:func:`server.learn.sample.sample_grasps`), executes and judges each exactly as ``ufg learn sample --validate`` and
+``ufg learn eval`` do (:func:`server.learn.sample.validate`: close and squeeze, force closure + epsilon, penetration,
+the functional parts touched, the lift test with the studio's criteria), ranks them (held first, then force closure,
+then epsilon) and stores them in one transaction as **pending** grasps of the annotator who asked, ``source =
+"model"``: reviewers accept or reject them like any grasp (``POST /api/grasps/{id}/accept``).
+
+Provenance, in each grasp's ``meta["proposal"]``: the model's name and weights SHA-256, the seed, ``n``, the grasp's
+index in the draw, its latent z, its rank and the time sampling and judging took. ``source_ref`` is
+``model:<model>:<weights sha 12>:<hand>:<object>:s<seed>:n<n>:i<index>`` (unique per source): the same model, seed
+and count give the same grasps, so a repeat is refused (409 ``already_proposed``) instead of stored twice; without a
+seed a fresh one is drawn.
+
+Imports neither torch nor MuJoCo until a request needs them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import secrets
+import threading
+import time
+from typing import Any
+
+from server.errors import ConflictError, NotFoundError, UnavailableError, UserError
+
+__all__ = ["MAX_PROPOSALS", "ProposalError", "propose", "resolve_model"]
+
+MAX_PROPOSALS = 64
+"""At most this many proposals per request: each is executed and lift-tested in MuJoCo (a fraction of a second each
+on a CPU core), so a larger ``n`` would hold a server thread for minutes."""
+
+SEED_MAX = 2**31 - 1
+
+
+class ProposalError(UserError):
+    code = "proposal"
+
+
+_LOCK = threading.Lock()
+_MODELS: dict[tuple[str, str], tuple[Any, dict]] = {}
+
+
+def torch_available() -> bool:
+    """Whether torch can be imported here (without importing it)."""
+    try:
+        return importlib.util.find_spec("torch") is not None
+    except (ImportError, ValueError):
+        return False
+
+
+def check_n(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or not 1 <= n <= MAX_PROPOSALS:
+        raise ProposalError(
+            f"n is how many grasps to propose, 1..{MAX_PROPOSALS} per request (each is judged in MuJoCo), got {n!r}",
+            code="bad_n",
+        )
+    return n
+
+
+def _check_name(kind: str, name: Any) -> str:
+    if not isinstance(name, str) or not name or "/" in name or "\\" in name or name.startswith("."):
+        raise NotFoundError(f"no {kind} named {name!r}")
+    return name
+
+
+def resolve_model(name: str | None) -> dict:
+    """``model.json`` of the named model (404 when there is none) or of the active one (409 ``no_model`` /
+    ``no_active_model``)."""
+    from server.learn.store import active_model, read_info
+
+    if name is None:
+        name = active_model(required=True)
+    return read_info(_check_name("model", name))
+
+
+def _loaded(info: dict) -> tuple[Any, dict]:
+    """The model (weights checked) and its sampling cache, kept per name and weights."""
+    from server.learn.train import load_model
+
+    key = (info["name"], info["weights_sha256"])
+    if key not in _MODELS:
+        for old in [k for k in _MODELS if k[0] == key[0]]:
+            del _MODELS[old]  # retrained under the same name
+        _MODELS[key] = (load_model(info["name"]), {})
+    return _MODELS[key]
+
+
+def source_prefix(info: dict, hand: str, obj: str, seed: int, n: int) -> str:
+    return f"model:{info['name']}:{info['weights_sha256'][:12]}:{hand}:{obj}:s{seed}:n{n}:i"
+
+
+def propose(
+    engine: Any,
+    hand: str,
+    obj: str,
+    n: int,
+    *,
+    model: str | None = None,
+    seed: int | None = None,
+    annotator_id: int | None = None,
+    lift_params: Any = None,
+    file_store: Any = None,
+) -> dict[str, Any]:
+    """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
+    weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
+    ``grasp_id`` and its verdict."""
+    import sqlalchemy as sa
+
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Grasp
+    from server.objects import load_object
+    from server.robots import load_hand
+
+    n = check_n(n)
+    desc = load_hand(_check_name("hand", hand))
+    load_object(_check_name("object", obj))
+    if not torch_available():
+        raise UnavailableError(
+            "model proposals need torch, which is not installed on this server: pip install 'ufg-studio[learn]' "
+            "(make run installs it); the rest of the studio runs without it",
+            code="torch_missing",
+        )
+    info = resolve_model(model)
+    trained = info.get("hands") or {}
+    if hand not in trained:
+        raise ConflictError(
+            f"model {info['name']!r} was trained for {', '.join(sorted(trained)) or 'no hand'}, not {hand!r}: "
+            f"name another model (GET /api/models lists them) or train one on {hand}'s grasps",
+            code="model_hand",
+        )
+    if list(trained[hand].get("joint_names") or []) != list(desc.joint_names):
+        raise ConflictError(
+            f"model {info['name']!r} was trained on another version of {hand}'s joints "
+            f"({len(trained[hand].get('joint_names') or [])} joints, the hand has {len(desc.joint_names)} now): "
+            "train it again on a fresh export",
+            code="model_hand",
+        )
+    if seed is None:
+        seed = secrets.randbelow(SEED_MAX + 1)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
+        raise ProposalError(f"seed must be an integer in 0..{SEED_MAX}, got {seed!r}", code="bad_seed")
+    prefix = source_prefix(info, hand, obj, seed, n)
+    with session_scope(engine, readonly=True) as s:
+        done = s.scalar(
+            sa.select(sa.func.count()).select_from(Grasp).where(Grasp.source == "model",
+                                                                Grasp.source_ref.like(prefix + "%"))
+        )  # fmt: skip
+    if done:
+        raise ConflictError(
+            f"model {info['name']!r} already proposed these grasps ({n} of {hand} on {obj}, seed {seed}): they are "
+            "stored (GET /api/grasps); leave the seed out (a fresh one is drawn) or pick another",
+            code="already_proposed",
+        )
+    with _LOCK:  # one proposal run at a time: the model's caches and the MuJoCo scenes are shared
+        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params)
+    from annotation_db import queries
+    from annotation_db.models import User
+    from server.api.core import ensure_hand, ensure_object
+
+    with session_scope(engine) as s:
+        ensure_hand(s, hand, file_store)
+        ensure_object(s, obj, file_store)
+        user = s.get(User, annotator_id) if annotator_id is not None else None
+        for item, rec in zip(items, records, strict=True):
+            item["grasp_id"] = queries.add_grasp(s, rec, annotator=user).id
+    return {
+        "model": info["name"],
+        "weights_sha256": info["weights_sha256"],
+        "seed": seed,
+        "hand": hand,
+        "object": obj,
+        "n": n,
+        "held": sum(bool(i["lift_passed"]) for i in items),
+        "sample_s": round(sample_s, 4),
+        "judge_s": round(judge_s, 3),
+        "items": items,
+    }
+
+
+def _judge(info, hand, obj, n, seed, prefix, lift_params):
+    from server.learn.sample import grasp_scene, sample_grasps, validate
+
+    loaded, cache = _loaded(info)
+    prop = sample_grasps(loaded, hand, obj, n, seed, cache)
+    scene = grasp_scene(hand, obj, cache)
+    ha = cache[("hand", hand)]
+    t0 = time.perf_counter()
+    judged = []
+    for i in range(n):
+        v = validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i], lift_params=lift_params)
+        judged.append((i, v))
+    judge_s = time.perf_counter() - t0
+    judged.sort(key=lambda iv: (not iv[1].lift_passed, not iv[1].force_closure, -iv[1].epsilon, iv[0]))
+    items, records = [], []
+    for rank, (i, v) in enumerate(judged):
+        latent = [float(x) for x in prop.latent[i]]
+        meta = dict(v.record.meta)
+        meta["proposal"] = {
+            "model": info["name"],
+            "weights_sha256": info["weights_sha256"],
+            "seed": seed,
+            "n": n,
+            "index": i,
+            "latent": latent,
+            "rank": rank,
+            "sample_s": round(prop.time_s, 4),
+            "judge_s": round(judge_s / n, 4),
+        }
+        records.append(
+            dataclasses.replace(
+                v.record,
+                source="model",
+                source_ref=f"{prefix}{i}",
+                status="pending",
+                annotator=None,
+                meta=meta,
+            )
+        )
+        items.append(
+            {
+                "rank": rank,
+                "index": i,
+                "latent": latent,
+                **v.to_dict(),
+                "base_pos": [float(x) for x in v.record.base_pos],
+                "base_quat_wxyz": [float(x) for x in v.record.base_quat_wxyz],
+                "joint_names": list(v.record.joint_names),
+                "joint_values": [float(x) for x in v.record.joint_values],
+                "proposed": {
+                    "base_pos": [float(x) for x in prop.pos[i]],
+                    "joint_values": [float(x) for x in prop.theta[i]],
+                },
+            }
+        )
+    return items, records, prop.time_s, judge_s

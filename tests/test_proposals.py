@@ -1,0 +1,210 @@
+"""Model proposals on a real studio (uvicorn, SQLite): a tiny CVAE trained on scripted grasps judged in MuJoCo (the
+tiny preset, a few real torch steps), activated by an admin, proposing judged grasps on a bundled object that are
+stored as pending ``source = model`` grasps with their provenance and reviewed like any grasp; every bad request is
+a clear 4xx/503 with nothing stored."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+import sqlalchemy as sa
+from api_harness import running_studio
+from conftest import REPO_ROOT
+
+from server.cli import main
+
+TRAIN_OBJECTS = ["mug_small", "mug_large", "bottle_small"]
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    with running_studio(tmp_path_factory.mktemp("proposals")) as s:
+        yield s
+
+
+@pytest.fixture(scope="module")
+def trained(studio, tmp_path_factory):
+    """Scripted inspire grasps stored in the studio's own database and exported (``ufg learn seed``), a tiny model
+    trained on them (``ufg learn train``), not yet active."""
+    from server.learn.cli import seed_export
+
+    export = tmp_path_factory.mktemp("export") / "inspire"
+    summary = seed_export("inspire", export, TRAIN_OBJECTS, [0.0, 180.0], progress=False)
+    assert summary["exported"] >= 2, summary
+    args = ["learn", "train", "--data", str(export), "--preset", "tiny", "--out", "tiny_p", "--max-steps", "4"]
+    assert main([*args, "--no-progress"]) == 0
+    return {"export": export, "summary": summary}
+
+
+@pytest.fixture(scope="module")
+def active(studio, trained):
+    with studio.http("admin") as c:
+        r = c.post("/api/models/tiny_p/activate")
+        assert r.status_code == 200, r.text
+    return "tiny_p"
+
+
+def _grasps(studio) -> int:
+    from annotation_db.engine import session_scope
+
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        return int(s.scalar(sa.text("SELECT count(*) FROM grasps")))
+
+
+def _refused(studio, body: dict, status: int, code: str, who: str = "annotator") -> str:
+    before = _grasps(studio)
+    with studio.http(who) as c:
+        r = c.post("/api/proposals", json=body)
+    assert r.status_code == status, r.text
+    err = r.json()["error"]
+    assert err["code"] == code, err
+    assert _grasps(studio) == before, "a refused proposal stored grasps"
+    return err["message"]
+
+
+def test_without_any_model_a_proposal_is_409_no_model(studio):
+    msg = _refused(studio, {"hand": "inspire", "object": "mug_small", "n": 2}, 409, "no_model")
+    assert "ufg learn train" in msg
+    with studio.http("annotator") as c:
+        assert c.get("/api/models").json() == {"active": None, "items": []}
+
+
+def test_an_admin_activates_a_trained_model_and_the_list_shows_metrics_and_data(studio, trained, capsys):
+    msg = _refused(studio, {"hand": "inspire", "object": "mug_small", "n": 2}, 409, "no_active_model")
+    assert "tiny_p" in msg and "activate" in msg
+    for who in ("annotator", "reviewer"):
+        with studio.http(who) as c:
+            assert c.post("/api/models/tiny_p/activate").status_code == 403
+    with studio.http("admin") as c:
+        r = c.post("/api/models/nope/activate")
+        assert r.status_code == 404 and "tiny_p" in r.json()["error"]["message"]
+        r = c.post("/api/models/tiny_p/activate")
+        assert r.status_code == 200, r.text
+        assert r.json()["active"] is True
+    with studio.http("annotator") as c:
+        listing = c.get("/api/models").json()
+        one = c.get("/api/models/tiny_p").json()
+    assert listing["active"] == "tiny_p"
+    [m] = listing["items"]
+    assert m["name"] == "tiny_p" and m["active"] and m["hands"] == ["inspire"] and m["steps"] == 4
+    assert m["metrics"]["loss"] > 0 and m["preset"] == "tiny"
+    manifest = (trained["export"] / "manifest.json").read_bytes()
+    [d] = m["data"]
+    assert d["manifest_sha256"] == __import__("hashlib").sha256(manifest).hexdigest()
+    assert d["train_grasps"] + d["test_grasps"] == trained["summary"]["exported"]
+    assert one["weights_sha256"] == m["weights_sha256"] and one["hands"]["inspire"]["joint_names"]
+    from annotation_db.engine import session_scope
+    from annotation_db.models import AuditEntry
+
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        entry = s.scalars(sa.select(AuditEntry).where(AuditEntry.action == "model.activate")).all()[-1]
+        assert entry.target_id == "tiny_p" and entry.detail["by"] == "admin"
+    # the CLI sees and sets the same thing
+    assert main(["learn", "list"]) == 0
+    assert "* tiny_p" in capsys.readouterr().out
+    assert main(["learn", "activate", "tiny_p", "--by", "cli"]) == 0
+    assert main(["learn", "activate", "nope"]) == 2
+
+
+def test_proposals_are_judged_ranked_and_stored_pending_with_their_provenance(studio, active):
+    before = _grasps(studio)
+    with studio.http("annotator") as c:
+        r = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_small", "n": 3, "seed": 7})
+        assert r.status_code == 201, r.text
+        reply = r.json()
+        assert _grasps(studio) == before + 3
+        assert reply["model"] == "tiny_p" and reply["seed"] == 7 and reply["n"] == 3
+        items = reply["items"]
+        assert [i["rank"] for i in items] == [0, 1, 2] and sorted(i["index"] for i in items) == [0, 1, 2]
+        keys = [(not i["lift_passed"], not i["force_closure"], -i["epsilon"]) for i in items]
+        assert keys == sorted(keys), "held first, then force closure, then epsilon"
+        assert reply["held"] == sum(i["lift_passed"] for i in items)
+        for item in items:
+            g = c.get(f"/api/grasps/{item['grasp_id']}").json()
+            assert g["status"] == "pending" and g["source"] == "model" and g["annotator"] == "annotator"
+            assert g["hand"] == "inspire" and g["object_name"] == "mug_small" and g["version"] == 1
+            p = g["meta"]["proposal"]
+            assert p["model"] == "tiny_p" and p["seed"] == 7 and p["n"] == 3 and p["index"] == item["index"]
+            assert p["weights_sha256"] == reply["weights_sha256"] and p["rank"] == item["rank"]
+            assert len(p["latent"]) == 4 and p["latent"] == item["latent"]
+            assert g["source_ref"].startswith("model:tiny_p:") and g["source_ref"].endswith(f":i{item['index']}")
+            assert g["lift_passed"] == item["lift_passed"] and g["force_closure"] == item["force_closure"]
+            assert g["lift_params"]["height_m"] == pytest.approx(0.10)
+            assert g["joint_values"] == pytest.approx(item["joint_values"])
+        # the same model, seed and count are the same grasps: refused, not stored twice
+        again = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_small", "n": 3, "seed": 7})
+        assert again.status_code == 409 and again.json()["error"]["code"] == "already_proposed"
+        listed = c.get("/api/grasps", params={"status": "pending", "hand": "inspire"}).json()
+        assert {i["grasp_id"] for i in items} <= {g["id"] for g in listed["items"]}
+    assert _grasps(studio) == before + 3
+
+
+def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
+    with studio.http("annotator") as c:
+        reply = c.post("/api/proposals", json={"hand": "inspire", "object": "bottle_small", "n": 2}).json()
+        gid = reply["items"][0]["grasp_id"]
+        assert 0 <= reply["seed"] < 2**31  # drawn fresh
+        r = c.post(f"/api/grasps/{gid}/accept", json={"version": 1, "note": "mine"})
+        assert r.status_code == 403
+    with studio.http("annotator2") as c:
+        assert c.get(f"/api/grasps/{gid}").status_code == 403  # another annotator's proposal
+    with studio.http("reviewer") as c:
+        r = c.post(f"/api/grasps/{gid}/accept", json={"version": 1, "note": "good proposal"})
+        assert r.status_code == 200, r.text
+        g = r.json()
+        assert g["status"] == "accepted" and g["reviewer"] == "reviewer" and g["source"] == "model"
+        other = reply["items"][1]["grasp_id"]
+        assert c.post(f"/api/grasps/{other}/reject", json={"version": 1, "note": "no"}).json()["status"] == "rejected"
+
+
+def test_bad_proposals_are_clear_errors_with_nothing_stored(studio, active):
+    base = {"hand": "inspire", "object": "mug_small"}
+    for n in (0, 10**6, -1):
+        msg = _refused(studio, {**base, "n": n}, 422, "validation")
+        assert "1..64" in msg
+    assert "hand" in _refused(studio, {**base, "hand": "no_such_hand", "n": 2}, 404, "not_found")
+    assert "object" in _refused(studio, {**base, "object": "no_such_object", "n": 2}, 404, "not_found")
+    assert "tiny_p" in _refused(studio, {**base, "n": 2, "model": "no_such_model"}, 404, "not_found")
+    msg = _refused(studio, {**base, "hand": "shadow", "n": 2}, 409, "model_hand")
+    assert "trained for inspire" in msg
+    _refused(studio, {**base, "n": 2, "seed": -1}, 422, "validation")
+    _refused(studio, {**base, "n": 2, "extra": 1}, 422, "validation")
+    with studio.http() as c:
+        assert c.post("/api/proposals", json={**base, "n": 2}).status_code == 401
+
+
+def test_without_torch_a_proposal_is_503_and_the_models_still_list(tmp_path):
+    """A server where torch cannot be imported (an import hook refuses it, as an install without the learn extra
+    would): proposals answer 503 ``torch_missing``, nothing stored; listing models needs no torch."""
+    code = f"""
+import importlib.abc, json, os, sys
+class NoTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {{name!r}}", name=name)
+sys.meta_path.insert(0, NoTorch())
+os.environ["UFG_DATA_DIR"] = {str(tmp_path)!r}
+os.environ["UFG_VIEWER"] = "0"
+os.environ.pop("UFG_DATABASE_URL", None)
+from fastapi.testclient import TestClient
+from server.api import create_app
+app = create_app(viewer=False)
+with TestClient(app) as c:
+    h = {{"Authorization": "Bearer " + app.state.admin_token}}
+    r = c.post("/api/proposals", json={{"hand": "inspire", "object": "mug_small", "n": 2}}, headers=h)
+    m = c.get("/api/models", headers=h)
+    n = c.get("/api/grasps/stats", headers=h).json()["total"]
+print(json.dumps({{"status": r.status_code, "body": r.json(), "models": m.status_code, "grasps": n,
+                  "torch": "torch" in sys.modules}}))
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO_ROOT, capture_output=True, text=True, timeout=120, check=False
+    )
+    assert out.returncode == 0, out.stderr[-3000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["status"] == 503 and res["body"]["error"]["code"] == "torch_missing", res
+    assert "pip install" in res["body"]["error"]["message"]
+    assert res["models"] == 200 and res["grasps"] == 0 and res["torch"] is False

@@ -1108,6 +1108,18 @@ SOURCE_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 
+def source_groups(source: str | Sequence[str]) -> list[str]:
+    """The :data:`SOURCE_GROUPS` names in ``source`` (one name, names joined by commas, or a sequence of names),
+    each checked (``bad_source``)."""
+    names = source.split(",") if isinstance(source, str) else list(source)
+    groups = [str(g).strip() for g in names if str(g).strip()]
+    bad = [g for g in groups if g not in SOURCE_GROUPS]
+    if bad or not groups:
+        raise UserError(f"unknown source {', '.join(bad) or repr(source)}: use {', '.join(SOURCE_GROUPS)}",
+                        code="bad_source")  # fmt: skip
+    return groups
+
+
 def grasp_filter(
     *,
     hand: str | None = None,
@@ -1123,12 +1135,12 @@ def grasp_filter(
     """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports).
     ``part``: only grasps with a contact on that functional part of the object (``contact_parts``);
     ``lift_passed``: only grasps whose stored lift test passed (True) or failed (False; never judged: neither);
-    ``source``: one of :data:`SOURCE_GROUPS` (``human``, ``generated``, ``imported``, ``model``)."""
+    ``source``: one of :data:`SOURCE_GROUPS` (``human``, ``generated``, ``imported``, ``model``), or several
+    joined by commas (``human,generated,model``)."""
     where: list[sa.ColumnElement[bool]] = []
     if source is not None:
-        if source not in SOURCE_GROUPS:
-            raise UserError(f"unknown source {source!r}: use {', '.join(SOURCE_GROUPS)}", code="bad_source")
-        where.append(Grasp.source.in_(SOURCE_GROUPS[source]))
+        groups = source_groups(source)
+        where.append(Grasp.source.in_([v for g in groups for v in SOURCE_GROUPS[g]]))
     if part is not None:
         where.append(_has_part(part))
     if lift_passed is not None:

@@ -160,6 +160,45 @@ def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
         assert c.post(f"/api/grasps/{other}/reject", json={"version": 1, "note": "no"}).json()["status"] == "rejected"
 
 
+def test_train_from_studio_learns_from_the_accepted_grasps_of_the_chosen_sources(studio, active, tmp_path, capsys):
+    with studio.http("annotator") as c:
+        gid = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_large", "n": 1}).json()["items"][0][
+            "grasp_id"
+        ]
+    with studio.http("reviewer") as c:
+        assert c.post(f"/api/grasps/{gid}/accept", json={"version": 1}).status_code == 200
+    from annotation_db.engine import session_scope
+
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        by_source = dict(
+            s.execute(sa.text("SELECT source, count(*) FROM grasps WHERE status = 'accepted' GROUP BY source")).all()
+        )
+    assert by_source.get("model", 0) >= 1 and by_source.get("scripted", 0) >= 2 and "capture" not in by_source
+    args = ["learn", "train", "--from-studio", "--hands", "inspire", "--preset", "tiny", "--max-steps", "2"]
+    assert main([*args, "--sources", "generated", "model", "--out", "tiny_loop", "--no-progress", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    [d] = info["data"]
+    assert d["source"].endswith("models/tiny_loop/data/inspire")
+    assert d["train_grasps"] + d["test_grasps"] == by_source["model"] + by_source["scripted"]
+    manifest = json.loads((__import__("pathlib").Path(d["source"]) / "manifest.json").read_text())
+    assert manifest["query"]["source"] == "generated,model" and manifest["query"]["statuses"] == ["accepted"]
+    # the new model judged beside the active one on one of its unseen objects
+    test_obj = min(o for o, split in d["splits"].items() if split == "test")
+    ev = ["learn", "eval", "--model", "tiny_loop", "--compare", "@active", "--seeds", "41", "-n", "1"]
+    out = tmp_path / "eval"
+    assert main([*ev, "--objects", test_obj, "--out", str(out), "--no-progress", "--json"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert {r["method"] for r in report["rows"]} >= {"tiny_loop", "tiny_p"}
+    capsys.readouterr()
+    # resuming trains on the same export; nothing human to learn from is a clear error
+    assert main([*args[:-1], "3", "--sources", "generated", "model", "--out", "tiny_loop", "--no-progress"]) == 0
+    assert main([*args, "--sources", "human", "--out", "tiny_human", "--no-progress"]) == 2
+    assert "no accepted grasps from human" in capsys.readouterr().err
+    with studio.http("annotator") as c:
+        names = [m["name"] for m in c.get("/api/models").json()["items"]]
+    assert "tiny_loop" in names and "tiny_human" not in names
+
+
 def test_bad_proposals_are_clear_errors_with_nothing_stored(studio, active):
     base = {"hand": "inspire", "object": "mug_small"}
     for n in (0, 10**6, -1):

@@ -21,6 +21,7 @@ from pathlib import Path
 from server.errors import UserError
 
 TORCH_COMMANDS = ("train", "sample", "eval")
+STUDIO_SOURCES = ("human", "generated", "model")
 
 
 class LearnCliError(UserError):
@@ -61,10 +62,28 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(func=cmd_seed)
 
-    t = sub.add_parser("train", help="train the CVAE on one or more exports (one per hand); resumable")
-    t.add_argument(
-        "--data", type=Path, nargs="+", required=True, help="export folders (ufg export --format npz)"
+    t = sub.add_parser(
+        "train", help="train the CVAE on one or more exports (one per hand) or the studio's grasps; resumable"
     )
+    src = t.add_mutually_exclusive_group(required=True)
+    src.add_argument("--data", type=Path, nargs="+", help="export folders (ufg export --format npz)")
+    src.add_argument(
+        "--from-studio",
+        action="store_true",
+        help="export the studio's accepted grasps of --sources for --hands first (into the model's folder, "
+        "data/<hand>) and train on them",
+    )
+    t.add_argument(
+        "--hands", nargs="+", help="with --from-studio: these hands (default: every hand with such grasps)"
+    )
+    t.add_argument(
+        "--sources",
+        nargs="+",
+        default=list(STUDIO_SOURCES),
+        choices=("human", "generated", "imported", "model"),
+        help="with --from-studio: the grasps' sources (default: human generated model)",
+    )
+    t.add_argument("--db", metavar="URL", help="with --from-studio: database URL (default: the studio's)")
     t.add_argument("--preset", default="cpu", help="tiny, cpu (default) or paper")
     t.add_argument("--out", required=True, help="model name (stored under the data dir's models/)")
     t.add_argument("--epochs", type=int, help="override the preset's epochs")
@@ -130,7 +149,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--compare",
         nargs="*",
         default=[],
-        help="other models judged on the same objects and seeds (e.g. trained with --conditioning none / onehot)",
+        help="other models judged on the same objects and seeds (e.g. trained with --conditioning none / onehot; "
+        "@active: the active model)",
     )
     ev.add_argument("--out", type=Path, help="report folder (default: the model's folder/eval)")
     ev.add_argument("--no-progress", action="store_true")
@@ -234,6 +254,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         lr=args.lr,
         augment_z=False if args.no_augment else None,
     )
+    if args.from_studio:
+        args.data = studio_exports(args.out, args.hands, args.sources, args.db)
+    elif args.hands or args.db:
+        raise LearnCliError("--hands and --db go with --from-studio; --data names the exports to train on")
     tables = []
     for folder in args.data:
         manifest_hand = _export_hand(folder)
@@ -255,6 +279,79 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"{m.get('joint_rad', 0):.3f} rad); stored in {trained.folder} (loss curve: loss.png)"
         )
     return 0
+
+
+def studio_exports(name: str, hands, sources, db: str | None = None) -> list[Path]:
+    """Export the accepted grasps of ``sources`` (:data:`annotation_db.queries.SOURCE_GROUPS` names) of each hand
+    (default: every hand with such grasps) with the studio's exporter (NPZ) into ``models/<name>/data/<hand>``;
+    the folders. A model's folder that holds an export already keeps it when the studio's grasps are the same
+    (same manifest: a resumed run trains on what it started on) and refuses to mix in a new one."""
+    import shutil
+
+    import sqlalchemy as sa
+
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.export import ExportQuery, export_dataset
+    from annotation_db.export.source import EmptyExportError
+    from annotation_db.migrate import upgrade
+    from annotation_db.models import Grasp, Hand
+    from annotation_db.queries import SOURCE_GROUPS, source_groups
+    from server.learn.store import models_dir
+
+    _check_name(name)
+    groups = source_groups(list(sources or STUDIO_SOURCES))
+    values = [v for g in groups for v in SOURCE_GROUPS[g]]
+    engine = make_engine(db)
+    try:
+        upgrade(engine)
+        with session_scope(engine, readonly=True) as s:
+            have = set(
+                s.scalars(
+                    sa.select(Hand.name).join(Grasp, Grasp.hand_id == Hand.id)
+                    .where(Grasp.status == "accepted", Grasp.source.in_(values)).distinct()
+                )
+            )  # fmt: skip
+        chosen = list(hands) if hands else sorted(have)
+        if not chosen or not set(chosen) & have:
+            raise LearnCliError(
+                f"the studio has no accepted grasps from {', '.join(groups)}"
+                + (f" of {', '.join(chosen)}" if chosen else "")
+                + ": review some (or ufg learn seed / ufg dataset generate), or choose other --sources",
+                code="empty_export",
+            )
+        missing = [h for h in chosen if h not in have]
+        if missing:
+            raise LearnCliError(
+                f"no accepted grasps of {', '.join(missing)} from {', '.join(groups)} (hands with some: "
+                f"{', '.join(sorted(have)) or 'none'})",
+                code="empty_export",
+            )
+        folders = []
+        root = models_dir() / name / "data"
+        for hand in chosen:
+            out = root / hand
+            query = ExportQuery(hand=hand, fmt="npz", source=",".join(groups))
+            if not (out / "manifest.json").is_file():
+                export_dataset(engine, out, query)
+            else:
+                fresh = root / f".fresh-{hand}"
+                try:
+                    export_dataset(engine, fresh, query, overwrite=True)
+                    same = (fresh / "manifest.json").read_bytes() == (out / "manifest.json").read_bytes()
+                finally:
+                    shutil.rmtree(fresh, ignore_errors=True)
+                if not same:
+                    raise LearnCliError(
+                        f"model {name!r} was started on the studio's grasps of {hand} as they were ({out}); "
+                        "they have changed since: train a new model (--out ANOTHER_NAME)",
+                        code="checkpoint_mismatch",
+                    )
+            folders.append(out)
+    except EmptyExportError as exc:
+        raise LearnCliError(str(exc), code="empty_export") from None
+    finally:
+        engine.dispose()
+    return folders
 
 
 def _check_name(name: str) -> None:
@@ -398,10 +495,12 @@ def cmd_sample(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     _need_torch("eval")
     from server.learn.evaluate import evaluate, write_report
+    from server.learn.store import active_model
     from server.learn.train import load_model, models_dir
 
+    names = [active_model(required=True) if c == "@active" else c for c in args.compare]
     loaded = load_model(args.model)
-    compare = [load_model(name) for name in args.compare]
+    compare = [load_model(name) for name in names if name != args.model]
     t0 = time.perf_counter()
     report = evaluate(
         loaded,

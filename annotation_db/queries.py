@@ -1231,16 +1231,19 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
     ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
     "by_annotator": {name: {status: n}}, "accepted_lift_failed": n, "lift_by_hand": {hand: {"passed": n, "failed": n,
-    "not_run": n}}, "lift_by_annotator": {name: {...}}}``. Every status is a key of ``by_status`` and of
+    "not_run": n}}, "lift_by_annotator": {name: {...}}, "by_source": {group: {status: n}}}`` (``by_source``: by
+    :data:`SOURCE_GROUPS` name, human / generated / imported / model; a source outside them under its own name).
+    Every status is a key of ``by_status`` and of
     each annotator's counts (zeros included); hands and categories without grasps are left out; grasps without an
     annotator (imported from another dataset) count everywhere but in ``by_annotator``. ``accepted_lift_failed``:
     accepted grasps whose stored lift test failed (e.g. judged again by ``ufg sim relift --apply``), to look at
     again."""
     query = (
-        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, sa.func.count(Grasp.id)])
+        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, Grasp.source,
+                       sa.func.count(Grasp.id)])
         .outerjoin(User, User.id == Grasp.annotator_id)
-        .group_by(Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed)
-    )
+        .group_by(Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, Grasp.source)
+    )  # fmt: skip
     if annotator_id is not None:
         query = query.where(Grasp.annotator_id == annotator_id)
     by_status = dict.fromkeys(GRASP_STATUSES, 0)
@@ -1255,9 +1258,12 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         verdict = "not_run" if lift_passed is None else "passed" if lift_passed else "failed"
         table.setdefault(key, {"passed": 0, "failed": 0, "not_run": 0})[verdict] += n
 
-    for status, hand, category, annotator, lift_passed, n in session.execute(query):
+    by_source: dict[str, dict[str, int]] = {}
+    group_of = {v: g for g, values in SOURCE_GROUPS.items() for v in values}
+    for status, hand, category, annotator, lift_passed, source, n in session.execute(query):
         n = int(n)
         by_status[status] += n
+        by_source.setdefault(group_of.get(source, source), dict.fromkeys(GRASP_STATUSES, 0))[status] += n
         count_lift(lift_by_hand, hand, lift_passed, n)
         if status == "accepted" and lift_passed is False:
             accepted_lift_failed += n
@@ -1275,6 +1281,7 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         "accepted_lift_failed": accepted_lift_failed,
         "lift_by_hand": dict(sorted(lift_by_hand.items())),
         "lift_by_annotator": dict(sorted(lift_by_annotator.items())),
+        "by_source": dict(sorted(by_source.items())),
     }
 
 

@@ -192,6 +192,18 @@ ROUTES = [
         "exports.file", "GET", lambda c: f"/api/exports/{c['export']}/files/{c['export_file']}", "reviewer"
     ),
     Route("exports.download", "GET", lambda c: f"/api/exports/{c['export']}/download", "reviewer"),
+    # the matrix's studio has no trained model (test_proposals trains one): proposals are a 409 no_model
+    Route("models.list", "GET", lambda c: "/api/models", "annotator"),
+    Route("models.get", "GET", lambda c: "/api/models/nope", "annotator", None, {r: {404} for r in ROLES}),
+    Route("models.activate", "POST", lambda c: "/api/models/nope/activate", "admin", None, {"admin": {404}}),
+    Route(
+        "proposals.create",
+        "POST",
+        lambda c: "/api/proposals",
+        "annotator",
+        lambda c, r: {"json": {"hand": "inspire", "object": "mug_small", "n": 2}},
+        {r: {409} for r in ROLES},
+    ),
     Route("backups.list", "GET", lambda c: "/api/backups", "admin"),
     # the matrix's studio runs without UFG_BACKUP_DIR: the admin is told backups are off (test_api_backups starts one)
     Route("backups.create", "POST", lambda c: "/api/backups", "admin", expect={"admin": {409}}),

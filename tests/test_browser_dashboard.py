@@ -50,6 +50,8 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             ann_row = page.locator("#by-annotator tr[data-key='ann'] td").all_inner_texts()
             held_share = "100 %" if grasp["lift_passed"] else "0 %"  # the capture's own lift test
             assert ann_row == ["ann", "1", "0", "0", "—", held_share], ann_row
+            src_row = page.locator("#by-source tr[data-key='human'] td").all_inner_texts()
+            assert src_row == ["human", "1", "0", "0", "—"], src_row
             # the viewer on this page's own host name, at the port health reports (so a docker or LAN host works)
             viewer_port = studio.state.viewer.port
             assert page.locator("#viewer-link").get_attribute("href") == f"http://127.0.0.1:{viewer_port}"

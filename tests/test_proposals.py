@@ -158,6 +158,9 @@ def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
         assert g["status"] == "accepted" and g["reviewer"] == "reviewer" and g["source"] == "model"
         other = reply["items"][1]["grasp_id"]
         assert c.post(f"/api/grasps/{other}/reject", json={"version": 1, "note": "no"}).json()["status"] == "rejected"
+        by_source = c.get("/api/grasps/stats").json()["by_source"]  # the dashboard's acceptance rate per source
+    assert by_source["model"]["accepted"] >= 1 and by_source["model"]["rejected"] >= 1
+    assert by_source["generated"]["accepted"] >= 2 and "human" not in by_source  # the scripted grasps
 
 
 def test_train_from_studio_learns_from_the_accepted_grasps_of_the_chosen_sources(studio, active, tmp_path, capsys):

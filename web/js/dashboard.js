@@ -52,6 +52,7 @@ async function loadCounts() {
   fillLiftShares(stats.lift_by_hand || {});
   fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
   fillAnnotators(stats.by_annotator, stats.lift_by_annotator || {});
+  fillSources(stats.by_source || {});
   // accepted grasps a re-run lift test (ufg sim relift --apply) found failing: the viewer's review queue for them
   const failed = stats.accepted_lift_failed || 0, line = ufg.el("lift-failed");
   line.hidden = !failed;
@@ -86,6 +87,18 @@ function fillAnnotators(byAnnotator, liftByAnnotator) {
       <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td>
       <td class="num">${heldShare(liftByAnnotator[name])}</td></tr>`;
   }).join("") || `<tr><td colspan="6" class="muted">no grasp captured yet</td></tr>`;
+}
+
+// The acceptance rate per source (human captures, generated, model proposals, imported): are the model's proposals
+// worth a reviewer's time?
+function fillSources(bySource) {
+  const body = ufg.el("by-source").querySelector("tbody");
+  body.innerHTML = Object.entries(bySource).map(([name, n]) => {
+    const reviewed = n.accepted + n.rejected;
+    const share = reviewed ? `${Math.round(100 * n.accepted / reviewed)} %` : "—";
+    return `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n.pending}</td>
+      <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td></tr>`;
+  }).join("") || `<tr><td colspan="5" class="muted">no grasp yet</td></tr>`;
 }
 
 function activity(s) {

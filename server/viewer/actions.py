@@ -249,3 +249,28 @@ def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, 
         rec["version"] = grasp.version
         rec["status"] = grasp.status
         return rec
+
+
+def proposals_available() -> bool:
+    """Whether this studio can propose grasps: torch importable and at least one stored model (the viewer shows its
+    Proposals panel only then)."""
+    from server.learn.proposals import torch_available
+    from server.learn.store import list_models
+
+    return torch_available() and bool(list_models())
+
+
+def propose(
+    app_state: Any, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
+    seed: int | None = None,
+) -> dict[str, Any]:  # fmt: skip
+    """The active model (or ``model``) proposes ``n`` grasps of ``hand`` on ``obj``, judged in MuJoCo and stored as
+    pending grasps of the signed-in annotator (``POST /api/proposals``'s rules and reply)."""
+    from annotation_db.filestore import FileStore
+    from server.learn.proposals import propose as learn_propose
+
+    user = signed_in(app_state, token)
+    user.require("annotator")
+    settings = app_state.settings
+    return learn_propose(app_state.engine, hand, obj, int(n), model=model, seed=seed, annotator_id=user.id,
+                         lift_params=settings.lift_params(), file_store=FileStore(settings.file_store))  # fmt: skip

@@ -12,7 +12,8 @@ second, so drawing never slows the stream down.
 
 Keyboard shortcuts (viser's command palette hotkeys): ``C`` capture, ``A`` accept, ``R`` reject (the selected
 capture, or the grasp under review in reviewer mode), ``N`` / ``P`` next / previous grasp in reviewer mode,
-``F`` frame the camera on hand and object.
+``F`` frame the camera on hand and object, ``Shift+P`` propose grasps from the active synthesis model (the
+Proposals panel, shown when torch and a model are there; the proposals are walked like a review queue).
 
 Public: :class:`StudioClient`.
 """
@@ -188,6 +189,22 @@ class StudioClient:
             )
             self.capture_lift_text = gui.add_markdown("")
 
+        with gui.add_folder("Proposals", visible=False) as self.proposals_folder:
+            from server.learn.proposals import MAX_PROPOSALS
+
+            self.proposal_count = gui.add_slider(
+                "How many", min=1, max=MAX_PROPOSALS, step=1, initial_value=8,
+                hint="grasps to propose; each is closed, squeezed and lift-tested in MuJoCo",
+            )  # fmt: skip
+            self.propose_button = gui.add_button(
+                "Propose", color="violet",
+                hint="keyboard: Shift+P; the active model proposes grasps of the Session folder's hand on its object",
+            )  # fmt: skip
+            self.proposal_text = gui.add_markdown(
+                "The active model proposes judged grasps (stored pending, ranked: held first); browse them with "
+                "Next / Previous, reviewers Accept / Reject in Review."
+            )
+
         with gui.add_folder("Review", visible=True) as self.review_folder:
             self.review_queue = gui.add_dropdown(
                 "Review queue", list(actions.REVIEW_QUEUES), initial_value="pending",
@@ -219,6 +236,7 @@ class StudioClient:
         self.capture_button.on_click(lambda _: self._guard(self.capture))
         self.accept_button.on_click(lambda _: self._guard(lambda: self.decide_capture("accept")))
         self.reject_button.on_click(lambda _: self._guard(lambda: self.decide_capture("reject")))
+        self.propose_button.on_click(lambda _: self._guard(self.propose))
         self.review_load.on_click(lambda _: self._guard(self.load_review))
         self.review_queue.on_update(lambda _: self._guard(self._refresh_review_annotators))
         self.review_prev.on_click(lambda _: self._guard(lambda: self.review_step(-1)))
@@ -247,6 +265,9 @@ class StudioClient:
             cmd = gui.add_command(label, hotkey=key)
             cmd.on_trigger(lambda _e, fn=fn: self._guard(fn))
             self.commands.append(cmd)
+        cmd = gui.add_command("Propose grasps", hotkey="P", modifier="shift")  # P alone: previous grasp
+        cmd.on_trigger(lambda _e: self._guard(self.propose))
+        self.commands.append(cmd)
 
     def _guard(self, fn: Any) -> None:
         """Run a GUI action; a ``UserError`` (bad token, role, no frame, ...) becomes a red notification."""
@@ -277,6 +298,7 @@ class StudioClient:
         self.code_help.visible = self.token_box.visible = False
         self._refresh_attach()
         self._refresh_review_annotators()
+        self.proposals_folder.visible = actions.proposals_available()  # hidden without torch or a model
 
     def _refresh_review_annotators(self) -> None:
         """The Review annotator choices: any, then the annotators with grasps in the chosen Review queue (pending by
@@ -628,6 +650,30 @@ class StudioClient:
     def _decide(self, decision: str) -> dict[str, Any]:
         return self.decide_review(decision) if self.mode == "review" else self.decide_capture(decision)
 
+    # -- proposals ------------------------------------------------------------------------------------------------
+    def propose(self) -> dict[str, Any]:
+        """The active model proposes grasps of the Session folder's hand on its object (judged in MuJoCo, stored
+        pending); they are walked like a review queue, best first, each posed as the MuJoCo state that was judged."""
+        actions.signed_in(self.app_state, self.token)
+        hand, obj = self.hand_box.value, self.object_box.value
+        self.proposal_text.content = f"Proposing {int(self.proposal_count.value)} grasps of {hand} on {obj} ..."
+        try:
+            reply = actions.propose(self.app_state, self.token, hand, obj, int(self.proposal_count.value))
+        except UserError as exc:
+            self.proposal_text.content = f"Not proposed: {exc}"
+            raise
+        self.proposal_text.content = (
+            f"**{reply['n']}** proposals from **{reply['model']}** (seed {reply['seed']}): **{reply['held']}** held · "
+            f"judged in {reply['judge_s']:.1f} s · stored pending"
+        )
+        self.review_items = [{"id": item["grasp_id"]} for item in reply["items"]]
+        self.review_total = len(self.review_items)
+        self.review_index = 0
+        self._review_label = f"proposals from {reply['model']}"
+        self.mode = "review"
+        self.show_review()
+        return reply
+
     # -- reviewer mode --------------------------------------------------------------------------------------------
     def load_review(self) -> None:
         """Load the review queue (reviewer or admin): the oldest pending grasps of the chosen hand and object (any
@@ -689,6 +735,11 @@ class StudioClient:
         self.indicator.content = _indicator_html(fc, indicator_color(bool(rec.get("force_closure"))))
         self.last_indicator = fc
         on_parts = functional_text((rec.get("meta") or {}).get("functional"))
+        proposal = (rec.get("meta") or {}).get("proposal")
+        if proposal:
+            on_parts = (f"{on_parts} · " if on_parts else "") + (
+                f"proposal #{int(proposal.get('rank', 0)) + 1} of model {proposal.get('model')}"
+            )
         self.review_text.content = (
             f"Grasp **{self.review_index + 1} / {len(self.review_items)}**"
             + (f" (of {self.review_total} {self._review_label})" if self.review_total > len(self.review_items) else "")

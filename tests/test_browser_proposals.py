@@ -1,6 +1,6 @@
 """Browser test of the viewer's Proposals panel: hidden while no model is stored; with a tiny model trained on
 scripted grasps and activated, an annotator proposes grasps, walks them posed on the object as the MuJoCo state that
-was judged, and cannot accept one; a reviewer proposes with the Shift+P hotkey and accepts one."""
+was judged, cannot accept one and fixes one in a live session of theirs; a reviewer proposes with the Shift+P hotkey and accepts one."""
 
 from __future__ import annotations
 
@@ -71,6 +71,13 @@ def test_proposals_panel_proposes_shows_and_reviews(studio, tmp_path):
         assert "a reviewer accepts" in client.last_notification[1]
         with session_scope(studio.state.engine, readonly=True) as s:
             assert get_grasp(s, first).status == "pending"
+        # fix the one shown in a live session of the annotator: it starts at that grasp's joints
+        shown = client.review_record
+        page.get_by_role("button", name="Fix in a live session", exact=True).click()
+        assert _wait(lambda: client.live is not None and client.mode == "live", 30)
+        assert client.live.fixes == shown["id"] and client.live.owner_name == "ann"
+        assert np.allclose(client.live.pipeline.session.state().joint_values, shown["joint_values"], atol=1e-9)
+        page.get_by_text(re.compile(rf"starts at grasp #{shown['id']}")).wait_for(timeout=15_000)
 
     with viewer_tab(studio, reviewer) as (page, client):
         choose(page, "Hand", "inspire")

@@ -163,6 +163,45 @@ def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
     assert by_source["generated"]["accepted"] >= 2 and "human" not in by_source  # the scripted grasps
 
 
+def test_a_proposal_fixed_in_a_live_session_links_the_capture_to_it(studio, active):
+    import numpy as np
+    from api_harness import recorded_frames
+
+    with studio.http("annotator") as c:
+        pid = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_small", "n": 1}).json()["items"][0][
+            "grasp_id"
+        ]
+        proposal = c.get(f"/api/grasps/{pid}").json()
+        sessions = len(studio.app.state.sessions.list())
+        r = c.post("/api/sessions", json={"hand": "inspire", "object": "bottle_small", "fix": pid})
+        assert r.status_code == 409 and r.json()["error"]["code"] == "fix_mismatch"
+        r = c.post("/api/sessions", json={"hand": "inspire", "object": "mug_small", "fix": 10**9})
+        assert r.status_code == 404
+        assert len(studio.app.state.sessions.list()) == sessions  # nothing started
+        r = c.post("/api/sessions", json={"hand": "inspire", "object": "mug_small", "fix": pid})
+        assert r.status_code == 201, r.text
+        sid = r.json()["id"]
+        assert r.json()["fixes"] == pid
+    with studio.http("annotator2") as c:  # not theirs to correct
+        assert c.post("/api/sessions", json={"hand": "inspire", "object": "mug_small", "fix": pid}).status_code == 403
+    live = studio.app.state.sessions.get(sid)
+    # the session starts at the proposal's joints, its palm where the proposal put it relative to the object
+    state = live.pipeline.session.state()
+    assert np.allclose(state.joint_values, proposal["joint_values"], atol=1e-9)
+    from server.sim.capture import record_palm_world
+
+    R, T = record_palm_world(live.pipeline.scene, {**proposal, "meta": {}})
+    Rs = np.zeros(9)
+    __import__("mujoco").mju_quat2Mat(Rs, state.base_pose[1])
+    assert np.allclose(state.base_pose[0], T, atol=2e-3) and np.allclose(Rs.reshape(3, 3), R, atol=1e-3)
+    # the annotator's own hand takes over; the capture names the proposal it corrects
+    studio.feed(sid, recorded_frames()[:40])
+    grasp = studio.capture(sid)
+    assert grasp["source"] == "capture" and grasp["session_id"] == sid and grasp["meta"]["fixes"] == pid
+    with studio.http("annotator") as c:
+        assert c.delete(f"/api/sessions/{sid}").status_code == 200
+
+
 def test_train_from_studio_learns_from_the_accepted_grasps_of_the_chosen_sources(studio, active, tmp_path, capsys):
     with studio.http("annotator") as c:
         gid = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_large", "n": 1}).json()["items"][0][

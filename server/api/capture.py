@@ -59,6 +59,7 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
             "note": note,
             "lift_reason": lift.reason,
             "functional": functional_contacts(contacts),
+            **({"fixes": live.fixes} if getattr(live, "fixes", None) else {}),
         },
     )
     from annotation_db.queries import add_grasp
@@ -69,3 +70,45 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
         grasp_id = row.id
     with session_scope(engine, readonly=True) as s:
         return grasp_detail(get_grasp(s, grasp_id))
+
+
+class FixMismatchError(ConflictError):
+    code = "fix_mismatch"
+
+
+def grasp_to_fix(engine: Any, user: CurrentUser, grasp_id: int, hand: str, obj: str) -> dict[str, Any]:
+    """The stored grasp (typically a model proposal) a new live session of ``hand`` on ``obj`` corrects: one the
+    user may see (their own, or any for a reviewer; else 403), of that hand and object (else 409 ``fix_mismatch``).
+    Its record (``GraspRecord`` fields) with ``id``."""
+    from annotation_db.queries import ForbiddenError, grasp_to_record
+
+    with session_scope(engine, readonly=True) as s:
+        grasp = get_grasp(s, int(grasp_id))
+        if not user.at_least("reviewer") and grasp.annotator_id != user.id:
+            raise ForbiddenError(f"grasp {grasp_id} is another annotator's")
+        if grasp.hand.name != hand or grasp.object.name != obj:
+            raise FixMismatchError(
+                f"grasp {grasp_id} is of {grasp.hand.name} on {grasp.object.name}: start the session with that hand "
+                f"and object to correct it (not {hand} on {obj})"
+            )
+        rec = grasp_to_record(grasp)
+        rec["id"] = grasp.id
+        return rec
+
+
+def start_from_grasp(live: Any, record: dict[str, Any]) -> None:
+    """Put ``live``'s simulation at the stored grasp (``record``): its palm pose relative to the object (at its home
+    pose, held by the annotation weld as in every live session), joints and actuator targets. The annotator's own
+    hand takes over with the first keypoint frame; every capture of the session names the grasp it corrects
+    (``meta.fixes``)."""
+    import dataclasses
+
+    from server.grasp import GraspRecord
+    from server.sim.capture import restore_record
+
+    rec = dict(record)
+    rec["meta"] = {k: v for k, v in (rec.get("meta") or {}).items() if k != "object_pose"}  # the object at home
+    with live.lock:
+        _, state = restore_record(live.pipeline.scene, GraspRecord.from_dict(rec, strict=False), settle_s=0.0)
+        live.pipeline.session.restore(dataclasses.replace(state, object_held=True))
+        live.fixes = int(record["id"])

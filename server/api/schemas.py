@@ -34,6 +34,11 @@ class SessionCreate(_Body):
     handedness: Literal["right", "left"] = "right"
     mode: str = Field("webcam", max_length=32, description="webcam | replay | capture | ...")
     refine: bool = Field(False, description="per-frame fingertip refinement after JAM (docs/calibration.md)")
+    fix: int | None = Field(
+        None, ge=1, le=SQL_INT_MAX,
+        description="a stored grasp of this hand and object (a model proposal) to correct: the session starts at its "
+        "pose and each capture names it (meta.fixes)",
+    )  # fmt: skip
 
 
 class CaptureCreate(_Body):

@@ -165,6 +165,7 @@ class LiveSession:
         self.object = obj
         self.calibration_version = int(calibration_version)
         self.handedness = handedness
+        self.fixes: int | None = None  # the stored grasp (a model proposal) this session corrects, if any
         self.created_at = time.time()
         self.lock = threading.RLock()  # held while the pipeline steps or a capture snapshots it
         self.last_update: FrameUpdate | None = None  # the newest processed frame (ok or not)

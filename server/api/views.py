@@ -127,6 +127,7 @@ def live_session_view(live: Any, row: Any | None = None) -> dict[str, Any]:
         "frames_processed": info.frames_processed,
         "frames_dropped": info.frames_dropped,
         "stream_url": f"/api/sessions/{info.id}/stream",
+        "fixes": getattr(live, "fixes", None),
     }
     last = live.last_good
     if last is not None:

@@ -84,13 +84,16 @@ def calibration_choices(hand: str) -> list[str]:
 
 
 def start_session(
-    app_state: Any, token: str | None, hand: str, obj: str, calibration: str = "active", handedness: str | None = None
-) -> Any:
+    app_state: Any, token: str | None, hand: str, obj: str, calibration: str = "active", handedness: str | None = None,
+    fix: int | None = None,
+) -> Any:  # fmt: skip
     """Open an annotation session (database row + live pipeline) for the signed-in annotator; returns the
-    ``LiveSession``. ``handedness`` defaults to the hand's (``<name>_left`` is a left hand)."""
+    ``LiveSession``. ``handedness`` defaults to the hand's (``<name>_left`` is a left hand). ``fix``: a stored grasp
+    of this hand and object (a model proposal) the session corrects (``POST /api/sessions``'s ``fix``)."""
     from annotation_db.engine import session_scope
     from annotation_db.filestore import FileStore
     from annotation_db.queries import create_session, end_session, get_user
+    from server.api.capture import grasp_to_fix, start_from_grasp
     from server.api.core import ensure_hand, ensure_object
     from server.objects import load_object
     from server.robots import load_hand
@@ -101,16 +104,25 @@ def start_session(
     load_object(obj)
     side = handedness or str(getattr(desc, "handedness", "right") or "right")
     cal: int | str = "active" if calibration in ("", "active") else int(calibration)
+    fixed = None if fix is None else grasp_to_fix(app_state.engine, user, int(fix), desc.name, obj)
     store = FileStore(app_state.settings.file_store)
     with session_scope(app_state.engine) as s:
         hand_row = ensure_hand(s, desc.name, store)
         obj_row = ensure_object(s, obj, store)
         row = create_session(s, get_user(s, user.id), hand_row, obj_row, mode="viewer",
-                             meta={"calibration": str(cal), "handedness": side})
+                             meta={"calibration": str(cal), "handedness": side,
+                                   **({"fixes": int(fix)} if fixed else {})})
         session_id = row.id
     try:
-        return app_state.sessions.create(session_id, user.id, user.name, desc.name, obj, calibration=cal,
+        live = app_state.sessions.create(session_id, user.id, user.name, desc.name, obj, calibration=cal,
                                          handedness=side, admin=user.at_least("admin"))
+        if fixed is not None:
+            try:
+                start_from_grasp(live, fixed)
+            except BaseException:
+                app_state.sessions.close(session_id)
+                raise
+        return live
     except BaseException:
         with session_scope(app_state.engine) as s:
             end_session(s, session_id)

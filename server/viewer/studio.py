@@ -204,6 +204,11 @@ class StudioClient:
                 "The active model proposes judged grasps (stored pending, ranked: held first); browse them with "
                 "Next / Previous, reviewers Accept / Reject in Review."
             )
+            self.fix_button = gui.add_button(
+                "Fix in a live session",
+                hint="start a live session at the shown proposal's pose: your hand takes over, and a capture is "
+                "stored linked to the proposal",
+            )
 
         with gui.add_folder("Review", visible=True) as self.review_folder:
             self.review_queue = gui.add_dropdown(
@@ -237,6 +242,7 @@ class StudioClient:
         self.accept_button.on_click(lambda _: self._guard(lambda: self.decide_capture("accept")))
         self.reject_button.on_click(lambda _: self._guard(lambda: self.decide_capture("reject")))
         self.propose_button.on_click(lambda _: self._guard(self.propose))
+        self.fix_button.on_click(lambda _: self._guard(self.fix_in_session))
         self.review_load.on_click(lambda _: self._guard(self.load_review))
         self.review_queue.on_update(lambda _: self._guard(self._refresh_review_annotators))
         self.review_prev.on_click(lambda _: self._guard(lambda: self.review_step(-1)))
@@ -673,6 +679,21 @@ class StudioClient:
         self.mode = "review"
         self.show_review()
         return reply
+
+    def fix_in_session(self) -> Any:
+        """Start a live session of yours at the grasp shown (a proposal): posed as stored, then driven by your hand
+        from its first keypoint frame; each capture names the grasp it corrects (``meta.fixes``)."""
+        actions.signed_in(self.app_state, self.token)
+        rec = self.review_record if self.mode == "review" else None
+        if rec is None:
+            raise UserError("propose grasps (or load the pending ones) first: the one shown is the one fixed")
+        live = actions.start_session(self.app_state, self.token, rec["hand"], rec["object_name"], fix=rec["id"])
+        self.attach(live)
+        self.proposal_text.content = (
+            f"Session #{live.id} starts at grasp #{rec['id']}: stream your hand (webcam page or ufg replay), then "
+            "Capture: the capture is linked to it."
+        )
+        return live
 
     # -- reviewer mode --------------------------------------------------------------------------------------------
     def load_review(self) -> None:

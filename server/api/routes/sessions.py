@@ -15,7 +15,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, User
-from server.api.capture import capture_grasp
+from server.api.capture import capture_grasp, grasp_to_fix, start_from_grasp
 from server.api.core import ensure_hand, ensure_object
 from server.api.deps import CurrentUser, RowId, annotator
 from server.api.schemas import CaptureCreate, SessionCreate
@@ -52,6 +52,7 @@ def create_session(
     desc = load_hand(body.hand)  # 404 / 400 before anything is written
     load_object(body.object)
     calibration = 0 if body.calibration == "default" else body.calibration
+    fix = None if body.fix is None else grasp_to_fix(state.engine, user, body.fix, desc.name, body.object)
     store = FileStore(state.settings.file_store)
     with session_scope(state.engine) as s:
         hand = ensure_hand(s, desc.name, store)
@@ -62,8 +63,9 @@ def create_session(
             hand,
             obj,
             mode=body.mode,
-            meta={"handedness": body.handedness, "calibration": body.calibration},
-        )
+            meta={"handedness": body.handedness, "calibration": body.calibration,
+                  **({"fixes": body.fix} if fix else {})},
+        )  # fmt: skip
         session_id = row.id
     try:
         live = state.sessions.create(
@@ -77,6 +79,12 @@ def create_session(
             admin=user.at_least("admin"),
             refine=body.refine,
         )
+        if fix is not None:
+            try:
+                start_from_grasp(live, fix)
+            except BaseException:
+                state.sessions.close(session_id)
+                raise
     except BaseException:
         with session_scope(state.engine) as s:
             queries.end_session(s, session_id)

@@ -29,6 +29,7 @@ SMALL = {
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
     "unifucgrasp": ("--n", "3"),
+    "proposals": ("-n", "2", "--steps", "2", "--repeats", "1"),
     "learn": ("--hands", "inspire", "--preset", "tiny", "--minutes", "0.1", "--seeds", "41", "-n", "1",
               "--objects", "bottle_small", "bottle_large", "--azimuths", "0", "180"),
 }

@@ -1285,6 +1285,31 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     }
 
 
+def proposal_counts(session: Session, *, annotator_id: int | None = None) -> dict[str, dict[str, Any]]:
+    """Model proposals (``source`` ``model``; ``annotator_id``: only that annotator's) by the model that proposed
+    them (the name in their ``source_ref``, ``model:<name>:...``): ``{model: {status: n, ...,
+    "median_decision_s": s}}``, ``median_decision_s`` the median time from a proposal to its review decision
+    (None while none is reviewed). Reads one row per proposal."""
+    import statistics
+
+    query = sa.select(Grasp.source_ref, Grasp.status, Grasp.created_at, Grasp.reviewed_at).where(
+        Grasp.source == "model"
+    )
+    if annotator_id is not None:
+        query = query.where(Grasp.annotator_id == annotator_id)
+    out: dict[str, dict[str, Any]] = {}
+    waits: dict[str, list[float]] = {}
+    for ref, status, created, reviewed in session.execute(query):
+        parts = (ref or "").split(":")
+        name = parts[1] if len(parts) > 2 and parts[0] == "model" else "?"
+        out.setdefault(name, dict.fromkeys(GRASP_STATUSES, 0))[status] += 1
+        if reviewed is not None and created is not None and status in ("accepted", "rejected"):
+            waits.setdefault(name, []).append((reviewed - created).total_seconds())
+    for name, row in out.items():
+        row["median_decision_s"] = statistics.median(waits[name]) if name in waits else None
+    return dict(sorted(out.items()))
+
+
 def annotators_with(session: Session, *, status: str | None = None, lift_passed: bool | None = None) -> list[str]:
     """The names of the annotators who captured grasps matching the filters (:func:`grasp_filter`), sorted."""
     query = (

@@ -93,3 +93,12 @@ def test_proposals_panel_proposes_shows_and_reviews(studio, tmp_path):
         with session_scope(studio.state.engine, readonly=True) as s:
             g = get_grasp(s, gid)
             assert g.status == "accepted" and g.source == "model"
+        # the dashboard: the model's proposals, the share accepted, the time to a decision; the source's share
+        page.goto(studio.url + "/")
+        page.fill("#token", reviewer)
+        page.click("#signin-button")
+        page.wait_for_selector("body[data-loaded='1']", timeout=30_000)
+        row = page.locator("#by-model tr[data-key='tiny_v'] td").all_inner_texts()
+        assert row[:5] == ["tiny_v", "4", "1", "0", "100 %"], row  # 3 + 2 proposed, one accepted
+        assert re.fullmatch(r"\d+ s", row[5]), row
+        assert page.locator("#by-source tr[data-key='model'] td").all_inner_texts()[:4] == ["model", "4", "1", "0"]

@@ -161,6 +161,14 @@ def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
         by_source = c.get("/api/grasps/stats").json()["by_source"]  # the dashboard's acceptance rate per source
     assert by_source["model"]["accepted"] >= 1 and by_source["model"]["rejected"] >= 1
     assert by_source["generated"]["accepted"] >= 2 and "human" not in by_source  # the scripted grasps
+    with studio.http("reviewer") as c:
+        by_model = c.get("/api/grasps/stats").json()["by_model"]
+    assert list(by_model) == ["tiny_p"]
+    m = by_model["tiny_p"]
+    assert m["accepted"] >= 1 and m["rejected"] >= 1 and m["accepted"] + m["rejected"] + m["pending"] >= 5
+    assert 0 <= m["median_decision_s"] < 120
+    with studio.http("annotator2") as c:  # an annotator counts their own proposals only
+        assert c.get("/api/grasps/stats").json()["by_model"] == {}
 
 
 def test_a_proposal_fixed_in_a_live_session_links_the_capture_to_it(studio, active):

@@ -53,6 +53,7 @@ async function loadCounts() {
   fillCounts("by-category", named(dash.objects.map(o => o.category), stats.by_category));
   fillAnnotators(stats.by_annotator, stats.lift_by_annotator || {});
   fillSources(stats.by_source || {});
+  fillModels(stats.by_model || {});
   // accepted grasps a re-run lift test (ufg sim relift --apply) found failing: the viewer's review queue for them
   const failed = stats.accepted_lift_failed || 0, line = ufg.el("lift-failed");
   line.hidden = !failed;
@@ -99,6 +100,23 @@ function fillSources(bySource) {
     return `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n.pending}</td>
       <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td></tr>`;
   }).join("") || `<tr><td colspan="5" class="muted">no grasp yet</td></tr>`;
+}
+
+// Each synthesis model's proposals: how many reviewers accepted, and how long a proposal waited for its decision.
+function duration(s) {
+  if (s === null || s === undefined) return "—";
+  return s < 60 ? `${Math.round(s)} s` : s < 3600 ? `${Math.round(s / 60)} min` : `${(s / 3600).toFixed(1)} h`;
+}
+
+function fillModels(byModel) {
+  const body = ufg.el("by-model").querySelector("tbody");
+  body.innerHTML = Object.entries(byModel).map(([name, n]) => {
+    const reviewed = n.accepted + n.rejected;
+    const share = reviewed ? `${Math.round(100 * n.accepted / reviewed)} %` : "—";
+    return `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${n.pending}</td>
+      <td class="num">${n.accepted}</td><td class="num">${n.rejected}</td><td class="num">${share}</td>
+      <td class="num">${duration(n.median_decision_s)}</td></tr>`;
+  }).join("") || `<tr><td colspan="6" class="muted">no model proposal yet</td></tr>`;
 }
 
 function activity(s) {

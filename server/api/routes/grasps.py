@@ -70,10 +70,11 @@ def list_grasps(
 
 @router.get("/api/grasps/stats")
 def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
-    """Grasp counts by status, hand, category and annotator (one grouped query: what the dashboard shows).
-    Annotators count their own grasps only; reviewers and admins everyone's."""
+    """Grasp counts by status, hand, category, annotator and source (one grouped query: what the dashboard shows),
+    and model proposals by model. Annotators count their own grasps only; reviewers and admins everyone's."""
+    own = None if user.at_least("reviewer") else user.id
     with session_scope(request.app.state.engine, readonly=True) as s:
-        return queries.grasp_counts(s, annotator_id=None if user.at_least("reviewer") else user.id)
+        return {**queries.grasp_counts(s, annotator_id=own), "by_model": queries.proposal_counts(s, annotator_id=own)}
 
 
 @router.get("/api/grasps/{grasp_id}")

@@ -265,6 +265,35 @@ def test_bad_proposals_are_clear_errors_with_nothing_stored(studio, active):
         assert c.post("/api/proposals", json={**base, "n": 2}).status_code == 401
 
 
+@pytest.mark.postgres
+def test_proposals_are_stored_the_same_on_postgresql(studio, active):
+    """The same proposal work against a PostgreSQL database (hand and object registered there, grasps written in
+    one transaction, the repeat refused)."""
+    from pg import pg_server
+
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+    from annotation_db.models import Grasp
+    from server.errors import ConflictError
+    from server.learn.proposals import propose
+
+    engine = make_engine(pg_server().create_database())
+    try:
+        upgrade(engine)
+        reply = propose(engine, "inspire", "mug_small", 2, seed=3)
+        assert reply["model"] == "tiny_p" and len(reply["items"]) == 2
+        with session_scope(engine, readonly=True) as s:
+            rows = s.scalars(sa.select(Grasp).order_by(Grasp.id)).all()
+            assert [g.source for g in rows] == ["model", "model"] and {g.status for g in rows} == {"pending"}
+            assert sorted(g.meta["proposal"]["index"] for g in rows) == [0, 1]
+            assert {g.id for g in rows} == {i["grasp_id"] for i in reply["items"]}
+        with pytest.raises(ConflictError) as e:
+            propose(engine, "inspire", "mug_small", 2, seed=3)
+        assert e.value.code == "already_proposed"
+    finally:
+        engine.dispose()
+
+
 def test_without_torch_a_proposal_is_503_and_the_models_still_list(tmp_path):
     """A server where torch cannot be imported (an import hook refuses it, as an install without the learn extra
     would): proposals answer 503 ``torch_missing``, nothing stored; listing models needs no torch."""

@@ -35,6 +35,8 @@ MAX_PROPOSALS = 64
 on a CPU core), so a larger ``n`` would hold a server thread for minutes."""
 
 SEED_MAX = 2**31 - 1
+MODELS_KEPT = 4
+"""Models kept loaded (with their encoded hands and objects and MuJoCo scenes) between requests."""
 
 
 class ProposalError(UserError):
@@ -86,6 +88,8 @@ def _loaded(info: dict) -> tuple[Any, dict]:
     if key not in _MODELS:
         for old in [k for k in _MODELS if k[0] == key[0]]:
             del _MODELS[old]  # retrained under the same name
+        while len(_MODELS) >= MODELS_KEPT:
+            del _MODELS[next(iter(_MODELS))]  # the longest kept
         _MODELS[key] = (load_model(info["name"]), {})
     return _MODELS[key]
 
@@ -148,7 +152,7 @@ def propose(
     with session_scope(engine, readonly=True) as s:
         done = s.scalar(
             sa.select(sa.func.count()).select_from(Grasp).where(Grasp.source == "model",
-                                                                Grasp.source_ref.like(prefix + "%"))
+                                                                Grasp.source_ref.startswith(prefix, autoescape=True))
         )  # fmt: skip
     if done:
         raise ConflictError(

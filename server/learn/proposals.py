@@ -109,10 +109,12 @@ def propose(
     annotator_id: int | None = None,
     lift_params: Any = None,
     file_store: Any = None,
+    progress: Any = None,
 ) -> dict[str, Any]:
     """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
     weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
-    ``grasp_id`` and its verdict."""
+    ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
+    progress line)."""
     import sqlalchemy as sa
 
     from annotation_db.engine import session_scope
@@ -161,7 +163,7 @@ def propose(
             code="already_proposed",
         )
     with _LOCK:  # one proposal run at a time: the model's caches and the MuJoCo scenes are shared
-        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params)
+        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress)
     from annotation_db import queries
     from annotation_db.models import User
     from server.api.core import ensure_hand, ensure_object
@@ -186,7 +188,7 @@ def propose(
     }
 
 
-def _judge(info, hand, obj, n, seed, prefix, lift_params):
+def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None):
     from server.learn.sample import grasp_scene, sample_grasps, validate
 
     loaded, cache = _loaded(info)
@@ -198,6 +200,8 @@ def _judge(info, hand, obj, n, seed, prefix, lift_params):
     for i in range(n):
         v = validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i], lift_params=lift_params)
         judged.append((i, v))
+        if progress is not None:
+            progress(i + 1, n)
     judge_s = time.perf_counter() - t0
     judged.sort(key=lambda iv: (not iv[1].lift_passed, not iv[1].force_closure, -iv[1].epsilon, iv[0]))
     items, records = [], []

@@ -274,7 +274,7 @@ def proposals_available() -> bool:
 
 def propose(
     app_state: Any, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
-    seed: int | None = None,
+    seed: int | None = None, progress: Any = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The active model (or ``model``) proposes ``n`` grasps of ``hand`` on ``obj``, judged in MuJoCo and stored as
     pending grasps of the signed-in annotator (``POST /api/proposals``'s rules and reply)."""
@@ -285,4 +285,5 @@ def propose(
     user.require("annotator")
     settings = app_state.settings
     return learn_propose(app_state.engine, hand, obj, int(n), model=model, seed=seed, annotator_id=user.id,
-                         lift_params=settings.lift_params(), file_store=FileStore(settings.file_store))  # fmt: skip
+                         lift_params=settings.lift_params(), file_store=FileStore(settings.file_store),
+                         progress=progress)  # fmt: skip

@@ -124,6 +124,7 @@ class StudioClient:
         self._review_label = "pending grasps"  # what the loaded queue holds (actions.REVIEW_QUEUES)
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
+        self.proposal_progress: list[int] = []  # the proposals judged so far in the Propose running (its line)
         self.mode = "live"  # "live" | "review": what Accept / Reject act on; "lift": a capture's lift test playing
         self._playback: object | None = None  # the lift test playing in the view (watch_lift); None: none
         self.last_indicator = ""
@@ -662,9 +663,16 @@ class StudioClient:
         pending); they are walked like a review queue, best first, each posed as the MuJoCo state that was judged."""
         actions.signed_in(self.app_state, self.token)
         hand, obj = self.hand_box.value, self.object_box.value
-        self.proposal_text.content = f"Proposing {int(self.proposal_count.value)} grasps of {hand} on {obj} ..."
+        n = int(self.proposal_count.value)
+        self.proposal_text.content = f"Proposing {n} grasps of {hand} on {obj} ..."
+        self.proposal_progress = []
+
+        def judged(done: int, total: int) -> None:
+            self.proposal_progress.append(done)
+            self.proposal_text.content = f"Judging the proposals in MuJoCo: {done} / {total} ..."
+
         try:
-            reply = actions.propose(self.app_state, self.token, hand, obj, int(self.proposal_count.value))
+            reply = actions.propose(self.app_state, self.token, hand, obj, n, progress=judged)
         except UserError as exc:
             self.proposal_text.content = f"Not proposed: {exc}"
             raise

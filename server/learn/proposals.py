@@ -151,29 +151,35 @@ def propose(
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
         raise ProposalError(f"seed must be an integer in 0..{SEED_MAX}, got {seed!r}", code="bad_seed")
     prefix = source_prefix(info, hand, obj, seed, n)
-    with session_scope(engine, readonly=True) as s:
-        done = s.scalar(
-            sa.select(sa.func.count()).select_from(Grasp).where(Grasp.source == "model",
-                                                                Grasp.source_ref.startswith(prefix, autoescape=True))
-        )  # fmt: skip
-    if done:
-        raise ConflictError(
-            f"model {info['name']!r} already proposed these grasps ({n} of {hand} on {obj}, seed {seed}): they are "
-            "stored (GET /api/grasps); leave the seed out (a fresh one is drawn) or pick another",
-            code="already_proposed",
-        )
-    with _LOCK:  # one proposal run at a time: the model's caches and the MuJoCo scenes are shared
-        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress)
+    already = ConflictError(
+        f"model {info['name']!r} already proposed these grasps ({n} of {hand} on {obj}, seed {seed}): they are "
+        "stored (GET /api/grasps); leave the seed out (a fresh one is drawn) or pick another",
+        code="already_proposed",
+    )
     from annotation_db import queries
     from annotation_db.models import User
     from server.api.core import ensure_hand, ensure_object
 
-    with session_scope(engine) as s:
-        ensure_hand(s, hand, file_store)
-        ensure_object(s, obj, file_store)
-        user = s.get(User, annotator_id) if annotator_id is not None else None
-        for item, rec in zip(items, records, strict=True):
-            item["grasp_id"] = queries.add_grasp(s, rec, annotator=user).id
+    # one proposal run at a time in this process: the model's caches and the MuJoCo scenes are shared, and the
+    # repeat check and the write see each other (another process's repeat fails on the unique source_ref)
+    with _LOCK:
+        with session_scope(engine, readonly=True) as s:
+            done = s.scalar(
+                sa.select(sa.func.count()).select_from(Grasp).where(
+                    Grasp.source == "model", Grasp.source_ref.startswith(prefix, autoescape=True))
+            )  # fmt: skip
+        if done:
+            raise already
+        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress)
+        try:
+            with session_scope(engine) as s:
+                ensure_hand(s, hand, file_store)
+                ensure_object(s, obj, file_store)
+                user = s.get(User, annotator_id) if annotator_id is not None else None
+                for item, rec in zip(items, records, strict=True):
+                    item["grasp_id"] = queries.add_grasp(s, rec, annotator=user).id
+        except sa.exc.IntegrityError:
+            raise already from None
     return {
         "model": info["name"],
         "weights_sha256": info["weights_sha256"],

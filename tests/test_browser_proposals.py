@@ -10,7 +10,7 @@ import time
 import mujoco
 import numpy as np
 import pytest
-from browser_fixtures import choose, create_user, studio_fixture, viewer_tab  # noqa: F401
+from browser_fixtures import choose, create_user, gui_row, studio_fixture, viewer_tab  # noqa: F401
 
 from server.cli import main
 
@@ -80,7 +80,13 @@ def test_proposals_panel_proposes_shows_and_reviews(studio, tmp_path):
         assert np.allclose(client.live.pipeline.session.state().joint_values, shown["joint_values"], atol=1e-9)
         page.get_by_text(re.compile(rf"starts at grasp #{shown['id']}")).wait_for(timeout=15_000)
 
-    with viewer_tab(studio, reviewer) as (page, client):
+        # the same tab signed in again as a reviewer (signing out leaves the live session running)
+        page.get_by_role("button", name="Sign out", exact=True).click()
+        page.get_by_text("Not signed in.").wait_for(timeout=15_000)
+        gui_row(page, "API token").locator("input").fill(reviewer)
+        page.get_by_role("button", name="Sign in", exact=True).click()
+        page.get_by_text("Signed in as").wait_for(timeout=15_000)
+        assert client.user.name == "rev"
         choose(page, "Hand", "inspire")
         choose(page, "Object", "bottle_small")
         client.proposal_count.value = 2

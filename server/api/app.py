@@ -139,9 +139,11 @@ def create_app(
 
     app.add_middleware(BodyLimitMiddleware)
     app.add_middleware(errors.LastResortMiddleware)  # a bug answers 500, the connection lives
-    from server.api.headers import SecurityHeadersMiddleware
+    from server.api.headers import SecurityHeadersMiddleware, page_csp
 
-    app.add_middleware(SecurityHeadersMiddleware)  # outermost of ours: every reply, the 500s too
+    # outermost of ours: every reply, the 500s too; the pages may frame the viewer (the one-screen page)
+    csp = page_csp(settings.viewer_port if start_viewer else None, settings.viewer_public_url)
+    app.add_middleware(SecurityHeadersMiddleware, csp=csp)
     from server.api import stream
     from server.api.routes import (
         backups,

@@ -27,6 +27,22 @@ _DIRECTIVES = (
 PAGE_CSP = "; ".join(_DIRECTIVES)
 """The Content-Security-Policy of the studio's own pages."""
 
+
+def page_csp(viewer_port: int | None = None, viewer_public_url: str | None = None) -> str:
+    """:data:`PAGE_CSP`, plus ``frame-src`` for the 3-D viewer when its port is given: the one-screen page
+    (``web/studio.html``) embeds it, at this page's host name and the viewer's port (any host: a LAN or a docker
+    host reaches the studio by another name), or at the public URL the admin configured."""
+    if not viewer_port:
+        return PAGE_CSP
+    sources = ["'self'", f"http://*:{int(viewer_port)}", f"https://*:{int(viewer_port)}"]
+    if viewer_public_url:
+        from urllib.parse import urlsplit
+
+        u = urlsplit(viewer_public_url)
+        if u.scheme in ("http", "https") and u.netloc and all(c not in u.netloc for c in " ;,'\""):
+            sources.append(f"{u.scheme}://{u.netloc}")
+    return PAGE_CSP + "; frame-src " + " ".join(sources)
+
 COMMON = [
     (b"x-content-type-options", b"nosniff"),
     (b"referrer-policy", b"no-referrer"),
@@ -36,10 +52,11 @@ NO_CSP_PREFIXES = ("/docs", "/redoc")
 
 
 class SecurityHeadersMiddleware:
-    """Adds :data:`COMMON` to every HTTP reply and :data:`PAGE_CSP` to HTML ones (outside ``/docs``)."""
+    """Adds :data:`COMMON` to every HTTP reply and ``csp`` (:func:`page_csp`) to HTML ones (outside ``/docs``)."""
 
-    def __init__(self, app) -> None:
+    def __init__(self, app, csp: str = PAGE_CSP) -> None:
         self.app = app
+        self.csp = csp.encode()
 
     async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
@@ -54,7 +71,7 @@ class SecurityHeadersMiddleware:
                 headers += [(k, v) for k, v in COMMON if k not in present]
                 ctype = next((v for k, v in headers if k.lower() == b"content-type"), b"")
                 if page and ctype.startswith(b"text/html") and b"content-security-policy" not in present:
-                    headers.append((b"content-security-policy", PAGE_CSP.encode()))
+                    headers.append((b"content-security-policy", self.csp))
                 message = {**message, "headers": headers}
             await send(message)
 

@@ -259,4 +259,8 @@ ufg.api("/api/health").then(h => {
   const viewer = ufg.viewerUrl(h);
   if (viewer) { ufg.el("viewer-link").href = viewer; ufg.el("viewer-link-2").href = viewer; }
 }).catch(() => {});
-ufg.signInBox(me => { if (me) loadSessions(); });
+ufg.signInBox(me => {
+  if (!me) return;
+  loadSessions();
+  if (window.ufgOneScreen) window.ufgOneScreen.signedIn(me);  // the one-screen page (studio.js) builds on this one
+});

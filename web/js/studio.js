@@ -1,0 +1,106 @@
+// The annotator's one screen (web/studio.html): start a session here, stream the webcam into it (capture.js, the
+// webcam page's script, runs on this page's elements), watch it in the embedded 3-D viewer, capture, propose grasps
+// from the active model, and accept or reject the session's captures and the proposals (reviewers accept).
+"use strict";
+
+const one = window.ufgOneScreen = { proposals: [], captures: [], decided: [], me: null };
+
+function verdictText(g) {
+  const fc = ufg.indicatorText(g.force_closure, g.epsilon, g.contacts !== undefined ? g.contacts : (g.contact_bodies || []).length);
+  const lift = g.lift_passed === null || g.lift_passed === undefined ? "lift not run" : g.lift_passed ? "held" : "dropped";
+  return `${fc} · ${lift}`;
+}
+
+function decisionButtons(id) {
+  return `<button class="secondary" data-decide="accept" data-id="${id}">Accept</button>
+    <button class="secondary" data-decide="reject" data-id="${id}">Reject</button>`;
+}
+
+async function decide(id, decision) {
+  const out = ufg.el("decision-result");
+  try {
+    const g = await ufg.api(`/api/grasps/${id}`);
+    const r = await ufg.api(`/api/grasps/${id}/${decision}`, { method: "POST", body: { version: g.version, note: ufg.el("decision-note").value } });
+    one.decided.push([id, r.status]);
+    out.className = ""; out.textContent = `grasp #${id} ${r.status}`;
+    ufg.el("decision-note").value = "";
+  } catch (e) {
+    out.className = "error"; out.textContent = `grasp #${id}: ${e.message}`;
+  }
+  await Promise.all([refreshProposals(), refreshCaptures()]);
+}
+
+document.addEventListener("click", ev => {
+  const b = ev.target.closest("button[data-decide]");
+  if (b) decide(Number(b.dataset.id), b.dataset.decide);
+});
+
+async function refreshProposals() {
+  const body = ufg.el("proposals").querySelector("tbody");
+  const rows = [];
+  for (const p of one.proposals) {
+    let status = "?";
+    try { status = (await ufg.api(`/api/grasps/${p.grasp_id}`)).status; } catch (e) { status = "gone"; }
+    rows.push(`<tr data-key="${p.grasp_id}"><td>${p.rank + 1}</td><td>#${p.grasp_id}</td><td>${ufg.escape(verdictText(p))}</td>
+      <td class="status">${ufg.escape(status)}</td><td>${status === "pending" ? decisionButtons(p.grasp_id) : ""}</td></tr>`);
+  }
+  body.innerHTML = rows.join("") || `<tr><td colspan="5" class="muted">no proposal yet</td></tr>`;
+}
+
+async function refreshCaptures() {
+  const sid = ufg.el("session").value, body = ufg.el("captures").querySelector("tbody");
+  if (!sid) { body.innerHTML = `<tr><td colspan="4" class="muted">no session</td></tr>`; return; }
+  let items = [];
+  try { items = (await ufg.api(`/api/sessions/${sid}/captures`)).items; } catch (e) { items = []; }
+  one.captures = items.map(g => g.id);
+  body.innerHTML = items.map(g => `<tr data-key="${g.id}"><td>#${g.id}</td><td>${ufg.escape(verdictText(g))}</td>
+    <td class="status">${ufg.escape(g.status)}</td><td>${g.status === "pending" ? decisionButtons(g.id) : ""}</td></tr>`).join("")
+    || `<tr><td colspan="4" class="muted">no capture yet</td></tr>`;
+}
+
+async function startSession() {
+  const out = ufg.el("one-session-result");
+  try {
+    const s = await ufg.api("/api/sessions", { method: "POST", body: {
+      hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, handedness: ufg.el("handedness").value } });
+    await loadSessions();  // capture.js: the session list, this one in it
+    ufg.el("session").value = String(s.id);
+    ufg.el("session").onchange();
+    out.className = ""; out.textContent = `session #${s.id} started: Start camera`;
+    refreshCaptures();
+  } catch (e) { out.className = "error"; out.textContent = e.message; }
+}
+
+async function propose() {
+  const out = ufg.el("proposal-result"), button = ufg.el("propose");
+  if (button.disabled) return;
+  button.disabled = true;
+  out.className = "muted"; out.textContent = "proposing… each grasp is judged in MuJoCo";
+  try {
+    const r = await ufg.api("/api/proposals", { method: "POST", body: {
+      hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value) } });
+    one.proposals = r.items;
+    out.className = ""; out.textContent = `${r.n} proposals from ${r.model} (seed ${r.seed}): ${r.held} held · judged in ${r.judge_s.toFixed(1)} s`;
+    await refreshProposals();
+  } catch (e) { out.className = "error"; out.textContent = e.message; }
+  finally { button.disabled = false; }
+}
+
+one.signedIn = async me => {
+  one.me = me;
+  const [hands, objects] = await Promise.all([ufg.api("/api/hands"), ufg.api("/api/objects")]);
+  ufg.el("one-hand").innerHTML = hands.items.map(h => `<option>${ufg.escape(h.name)}</option>`).join("");
+  ufg.el("one-object").innerHTML = objects.items.map(o => `<option>${ufg.escape(o.name)}</option>`).join("");
+  ufg.rememberChoices("ufg_one_screen", ["one-hand", "one-object"]);
+  refreshCaptures();
+  document.body.dataset.loaded = "1";
+};
+
+ufg.el("one-start-session").onclick = startSession;
+ufg.el("propose").onclick = propose;
+document.addEventListener("keydown", ev => {
+  const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName);
+  if ((ev.key === "p" || ev.key === "P") && !typing && !ev.ctrlKey && !ev.metaKey && !ev.altKey && !ev.repeat) propose();
+});
+ufg.api("/api/health").then(h => { const v = ufg.viewerUrl(h); if (v) ufg.el("viewer-frame").src = v; }).catch(() => {});
+setInterval(() => { if (ufg.token()) refreshCaptures(); }, 3000);

@@ -204,6 +204,7 @@ ROUTES = [
         lambda c, r: {"json": {"hand": "inspire", "object": "mug_small", "n": 2}},
         {r: {409} for r in ROLES},
     ),
+    Route("proposals.job", "GET", lambda c: "/api/proposals/jobs/7", "annotator", None, {r: {404} for r in ROLES}),
     Route("backups.list", "GET", lambda c: "/api/backups", "admin"),
     # the matrix's studio runs without UFG_BACKUP_DIR: the admin is told backups are off (test_api_backups starts one)
     Route("backups.create", "POST", lambda c: "/api/backups", "admin", expect={"admin": {409}}),

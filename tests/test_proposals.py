@@ -142,6 +142,36 @@ def test_proposals_are_judged_ranked_and_stored_pending_with_their_provenance(st
     assert _grasps(studio) == before + 3
 
 
+def test_a_background_proposal_run_is_polled_for_its_progress(studio, active):
+    import time
+
+    before = _grasps(studio)
+    with studio.http("annotator") as c:
+        body = {"hand": "inspire", "object": "mug_small", "n": 3, "seed": 11, "background": True}
+        r = c.post("/api/proposals", json=body)
+        assert r.status_code == 202, r.text
+        job = r.json()
+        assert job["status"] in ("running", "done") and job["n"] == 3
+        deadline = time.monotonic() + 60
+        while job["status"] == "running" and time.monotonic() < deadline:
+            time.sleep(0.05)
+            job = c.get(f"/api/proposals/jobs/{job['id']}").json()
+            assert 0 <= job["judged"] <= 3
+        assert job["status"] == "done" and job["judged"] == 3, job
+        assert job["reply"]["seed"] == 11 and len(job["reply"]["items"]) == 3
+        assert _grasps(studio) == before + 3
+        # its errors are answered at once, nothing started: the same seed again, an unknown object
+        again = c.post("/api/proposals", json=body)
+        assert again.status_code == 409 and again.json()["error"]["code"] == "already_proposed"
+        bad = c.post("/api/proposals", json={**body, "object": "nope"})
+        assert bad.status_code == 404
+    with studio.http("annotator2") as c:  # not theirs
+        assert c.get(f"/api/proposals/jobs/{job['id']}").status_code == 404
+    with studio.http("admin") as c:
+        assert c.get(f"/api/proposals/jobs/{job['id']}").json()["status"] == "done"
+    assert _grasps(studio) == before + 3
+
+
 def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
     with studio.http("annotator") as c:
         reply = c.post("/api/proposals", json={"hand": "inspire", "object": "bottle_small", "n": 2}).json()

@@ -103,6 +103,9 @@ def create_app(
             app.state.sessions, app.state.engine, settings.session_idle_min * 60.0
         ).start()
         app.state.export_threads = {}
+        from server.api.proposal_jobs import ProposalJobs
+
+        app.state.proposal_jobs = ProposalJobs()
         app.state.signin_codes = SignInCodes()
         app.state.backups = schedule_from_settings(app.state.engine, settings)
         if app.state.backups is not None:

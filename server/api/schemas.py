@@ -89,6 +89,9 @@ class ProposalCreate(_Body):
     n: int = Field(8, description=f"how many grasps to propose, 1..{MAX_PROPOSALS} per request")
     model: str | None = Field(None, max_length=64, description="a stored model's name; default: the active model")
     seed: int | None = Field(None, ge=0, le=2**31 - 1, description="the latent draws' seed; default: a fresh one")
+    background: bool = Field(
+        False, description="checked at once, then judged in the background: 202 {id, ...}, poll GET /api/proposals/jobs/{id}"
+    )
 
     @field_validator("n")
     @classmethod

@@ -28,7 +28,7 @@ from typing import Any
 
 from server.errors import ConflictError, NotFoundError, UnavailableError, UserError
 
-__all__ = ["MAX_PROPOSALS", "ProposalError", "propose", "resolve_model"]
+__all__ = ["MAX_PROPOSALS", "ProposalError", "check_request", "propose", "resolve_model"]
 
 MAX_PROPOSALS = 64
 """At most this many proposals per request: each is executed and lift-tested in MuJoCo (a fraction of a second each
@@ -98,27 +98,9 @@ def source_prefix(info: dict, hand: str, obj: str, seed: int, n: int) -> str:
     return f"model:{info['name']}:{info['weights_sha256'][:12]}:{hand}:{obj}:s{seed}:n{n}:i"
 
 
-def propose(
-    engine: Any,
-    hand: str,
-    obj: str,
-    n: int,
-    *,
-    model: str | None = None,
-    seed: int | None = None,
-    annotator_id: int | None = None,
-    lift_params: Any = None,
-    file_store: Any = None,
-    progress: Any = None,
-) -> dict[str, Any]:
-    """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
-    weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
-    ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
-    progress line)."""
-    import sqlalchemy as sa
-
-    from annotation_db.engine import session_scope
-    from annotation_db.models import Grasp
+def check_request(hand: str, obj: str, n: Any, model: str | None = None, seed: Any = None) -> tuple[dict, int]:
+    """Every check :func:`propose` makes before any work (the count, hand, object, torch, the model and its hands,
+    the seed): the model's ``model.json`` and the seed (drawn when None). Raises the request's error."""
     from server.objects import load_object
     from server.robots import load_hand
 
@@ -150,12 +132,58 @@ def propose(
         seed = secrets.randbelow(SEED_MAX + 1)
     if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= SEED_MAX:
         raise ProposalError(f"seed must be an integer in 0..{SEED_MAX}, got {seed!r}", code="bad_seed")
-    prefix = source_prefix(info, hand, obj, seed, n)
-    already = ConflictError(
+    return info, seed
+
+
+def _already(info: dict, hand: str, obj: str, seed: int, n: int) -> ConflictError:
+    return ConflictError(
         f"model {info['name']!r} already proposed these grasps ({n} of {hand} on {obj}, seed {seed}): they are "
         "stored (GET /api/grasps); leave the seed out (a fresh one is drawn) or pick another",
         code="already_proposed",
     )
+
+
+def check_new(engine: Any, info: dict, hand: str, obj: str, seed: int, n: int) -> None:
+    """409 ``already_proposed`` when this model, hand, object, seed and ``n`` are stored already (the same
+    grasps)."""
+    import sqlalchemy as sa
+
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Grasp
+
+    prefix = source_prefix(info, hand, obj, seed, n)
+    with session_scope(engine, readonly=True) as s:
+        done = s.scalar(
+            sa.select(sa.func.count()).select_from(Grasp).where(
+                Grasp.source == "model", Grasp.source_ref.startswith(prefix, autoescape=True))
+        )  # fmt: skip
+    if done:
+        raise _already(info, hand, obj, seed, n)
+
+
+def propose(
+    engine: Any,
+    hand: str,
+    obj: str,
+    n: int,
+    *,
+    model: str | None = None,
+    seed: int | None = None,
+    annotator_id: int | None = None,
+    lift_params: Any = None,
+    file_store: Any = None,
+    progress: Any = None,
+) -> dict[str, Any]:
+    """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
+    weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
+    ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
+    progress line)."""
+    import sqlalchemy as sa
+
+    from annotation_db.engine import session_scope
+
+    info, seed = check_request(hand, obj, n, model, seed)
+    prefix = source_prefix(info, hand, obj, seed, n)
     from annotation_db import queries
     from annotation_db.models import User
     from server.api.core import ensure_hand, ensure_object
@@ -163,13 +191,7 @@ def propose(
     # one proposal run at a time in this process: the model's caches and the MuJoCo scenes are shared, and the
     # repeat check and the write see each other (another process's repeat fails on the unique source_ref)
     with _LOCK:
-        with session_scope(engine, readonly=True) as s:
-            done = s.scalar(
-                sa.select(sa.func.count()).select_from(Grasp).where(
-                    Grasp.source == "model", Grasp.source_ref.startswith(prefix, autoescape=True))
-            )  # fmt: skip
-        if done:
-            raise already
+        check_new(engine, info, hand, obj, seed, n)
         items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress)
         try:
             with session_scope(engine) as s:
@@ -179,7 +201,7 @@ def propose(
                 for item, rec in zip(items, records, strict=True):
                     item["grasp_id"] = queries.add_grasp(s, rec, annotator=user).id
         except sa.exc.IntegrityError:
-            raise already from None
+            raise _already(info, hand, obj, seed, n) from None
     return {
         "model": info["name"],
         "weights_sha256": info["weights_sha256"],

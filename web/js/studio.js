@@ -77,8 +77,17 @@ async function propose() {
   button.disabled = true;
   out.className = "muted"; out.textContent = "proposing… each grasp is judged in MuJoCo";
   try {
-    const r = await ufg.api("/api/proposals", { method: "POST", body: {
-      hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value) } });
+    // checked at once, judged in the background: the line counts the judged proposals until the reply is there
+    let job = await ufg.api("/api/proposals", { method: "POST", body: {
+      hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value),
+      background: true } });
+    while (job.status === "running") {
+      out.textContent = `judging the proposals in MuJoCo: ${job.judged} / ${job.n}…`;
+      await new Promise(resolve => setTimeout(resolve, 300));
+      job = await ufg.api(`/api/proposals/jobs/${job.id}`);
+    }
+    if (job.status !== "done") throw new Error(`${job.error.status}: ${job.error.message}`);
+    const r = job.reply;
     one.proposals = r.items;
     out.className = ""; out.textContent = `${r.n} proposals from ${r.model} (seed ${r.seed}): ${r.held} held · judged in ${r.judge_s.toFixed(1)} s`;
     await refreshProposals();

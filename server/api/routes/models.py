@@ -7,12 +7,13 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import User
-from server.api.deps import CurrentUser, Name, admin, annotator
+from server.api.deps import CurrentUser, Name, RowId, admin, annotator
 from server.api.schemas import ProposalCreate, ProposalReply
 
 router = APIRouter(tags=["models"])
@@ -46,23 +47,39 @@ def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, D
     return model_summary(name, active_model())
 
 
-@router.post("/api/proposals", status_code=201)
+@router.post("/api/proposals", status_code=201, response_model=None)
 def propose(
     body: ProposalCreate, request: Request, user: Annotated[CurrentUser, Depends(annotator)]
-) -> ProposalReply:
-    """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``)."""
-    from server.learn.proposals import propose
+) -> ProposalReply | JSONResponse:
+    """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
+    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
+    from server.learn.proposals import check_new, check_request, propose
 
-    settings = request.app.state.settings
-    reply = propose(
-        request.app.state.engine,
-        body.hand,
-        body.object,
-        body.n,
-        model=body.model,
-        seed=body.seed,
-        annotator_id=user.id,
-        lift_params=settings.lift_params(),
-        file_store=FileStore(settings.file_store),
-    )
-    return ProposalReply(**reply)
+    state = request.app.state
+    settings = state.settings
+
+    def run(progress=None) -> dict:
+        return propose(
+            state.engine,
+            body.hand,
+            body.object,
+            body.n,
+            model=body.model,
+            seed=seed,
+            annotator_id=user.id,
+            lift_params=settings.lift_params(),
+            file_store=FileStore(settings.file_store),
+            progress=progress,
+        )
+
+    info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
+    check_new(state.engine, info, body.hand, body.object, seed, body.n)
+    if body.background:
+        return JSONResponse(state.proposal_jobs.start(user.id, body.n, run), status_code=202)
+    return ProposalReply(**run())
+
+
+@router.get("/api/proposals/jobs/{job_id}")
+def proposal_job(job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """A background proposal run: ``{id, status, judged, n, reply, error}`` (yours; admins: any)."""
+    return request.app.state.proposal_jobs.get(job_id, user)

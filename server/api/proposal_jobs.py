@@ -1,0 +1,69 @@
+"""Proposal runs in the background (``POST /api/proposals`` with ``background: true``), polled for their progress.
+
+A run's request is checked first, in the request (its errors answer at once, nothing started); then a thread runs
+:func:`server.learn.proposals.propose` with a progress callback, and ``GET /api/proposals/jobs/{id}`` reports
+``{id, status: running|done|failed, judged, n, reply, error}``. Jobs live in this server process's memory (the
+newest :data:`KEEP` are kept): the proposals themselves are stored grasps, the job only their progress.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections import OrderedDict
+from typing import Any
+
+from server.errors import NotFoundError, UserError
+
+KEEP = 200
+
+
+class ProposalJobs:
+    def __init__(self) -> None:
+        self._jobs: OrderedDict[int, dict[str, Any]] = OrderedDict()
+        self._ids = itertools.count(1)
+        self._lock = threading.Lock()
+
+    def start(self, owner_id: int, n: int, run: Any) -> dict[str, Any]:
+        """Run ``run(progress)`` (which returns the reply) in a thread; the new job's view."""
+        job = {"id": next(self._ids), "owner_id": owner_id, "status": "running", "judged": 0, "n": n,
+               "reply": None, "error": None, "started_at": time.time(), "finished_at": None}  # fmt: skip
+
+        def progress(done: int, _total: int) -> None:
+            job["judged"] = done
+
+        def work() -> None:
+            try:
+                job["reply"] = run(progress)
+                job["status"] = "done"
+            except UserError as exc:
+                from server.api.errors import status_for
+
+                job["error"] = {"code": exc.code, "message": str(exc), "status": status_for(exc)}
+                job["status"] = "failed"
+            except Exception as exc:  # noqa: BLE001 (a bug: the job says so rather than hanging as running)
+                job["error"] = {"code": "internal", "message": f"internal error ({type(exc).__name__})",
+                                "status": 500}  # fmt: skip
+                job["status"] = "failed"
+            finally:
+                job["finished_at"] = time.time()
+
+        with self._lock:
+            self._jobs[job["id"]] = job
+            while len(self._jobs) > KEEP:
+                self._jobs.popitem(last=False)
+        threading.Thread(target=work, name=f"proposals-{job['id']}", daemon=True).start()
+        return self.view(job)
+
+    def get(self, job_id: int, user: Any) -> dict[str, Any]:
+        """A job's view: its owner's or an admin's (another user's job is a 404, as one that does not exist)."""
+        with self._lock:
+            job = self._jobs.get(int(job_id))
+        if job is None or (job["owner_id"] != user.id and not user.at_least("admin")):
+            raise NotFoundError(f"no proposal job {job_id} of yours (jobs live until the server restarts)")
+        return self.view(job)
+
+    @staticmethod
+    def view(job: dict[str, Any]) -> dict[str, Any]:
+        return {k: v for k, v in job.items() if k != "owner_id"}

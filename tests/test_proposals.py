@@ -69,7 +69,7 @@ def test_without_any_model_a_proposal_is_409_no_model(studio):
     msg = _refused(studio, {"hand": "inspire", "object": "mug_small", "n": 2}, 409, "no_model")
     assert "ufg learn train" in msg
     with studio.http("annotator") as c:
-        assert c.get("/api/models").json() == {"active": None, "items": []}
+        assert c.get("/api/models").json() == {"active": None, "torch": True, "items": []}
 
 
 def test_an_admin_activates_a_trained_model_and_the_list_shows_metrics_and_data(studio, trained, capsys):
@@ -344,8 +344,9 @@ with TestClient(app) as c:
     h = {{"Authorization": "Bearer " + app.state.admin_token}}
     r = c.post("/api/proposals", json={{"hand": "inspire", "object": "mug_small", "n": 2}}, headers=h)
     m = c.get("/api/models", headers=h)
+    torch_listed = m.json()["torch"]
     n = c.get("/api/grasps/stats", headers=h).json()["total"]
-print(json.dumps({{"status": r.status_code, "body": r.json(), "models": m.status_code, "grasps": n,
+print(json.dumps({{"status": r.status_code, "body": r.json(), "models": m.status_code, "grasps": n, "listed": torch_listed,
                   "torch": "torch" in sys.modules}}))
 """
     out = subprocess.run(
@@ -355,4 +356,4 @@ print(json.dumps({{"status": r.status_code, "body": r.json(), "models": m.status
     res = json.loads(out.stdout.strip().splitlines()[-1])
     assert res["status"] == 503 and res["body"]["error"]["code"] == "torch_missing", res
     assert "pip install" in res["body"]["error"]["message"]
-    assert res["models"] == 200 and res["grasps"] == 0 and res["torch"] is False
+    assert res["models"] == 200 and res["grasps"] == 0 and res["torch"] is False and res["listed"] is False

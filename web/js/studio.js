@@ -101,6 +101,10 @@ one.signedIn = async me => {
   ufg.el("one-hand").innerHTML = hands.items.map(h => `<option>${ufg.escape(h.name)}</option>`).join("");
   ufg.el("one-object").innerHTML = objects.items.map(o => `<option>${ufg.escape(o.name)}</option>`).join("");
   ufg.rememberChoices("ufg_one_screen", ["one-hand", "one-object"]);
+  // Propose only where the server has torch and a model (GET /api/models), as the viewer's panel
+  let models = { torch: false, items: [] };
+  try { models = await ufg.api("/api/models"); } catch (e) { /* an old server: no models */ }
+  ufg.el("proposals-card").hidden = !(models.torch && models.items.length);
   refreshCaptures();
   document.body.dataset.loaded = "1";
 };

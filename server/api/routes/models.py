@@ -21,11 +21,14 @@ router = APIRouter(tags=["models"])
 
 @router.get("/api/models")
 def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
-    """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name."""
+    """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
+    ``torch``: whether this server can sample from them (the pages hide Propose otherwise)."""
+    from server.learn.proposals import torch_available
     from server.learn.store import active_model, list_models, model_summary
 
     active = active_model()
-    return {"active": active, "items": [model_summary(name, active) for name in list_models()]}
+    items = [model_summary(name, active) for name in list_models()]
+    return {"active": active, "torch": torch_available(), "items": items}
 
 
 @router.get("/api/models/{name}")

@@ -1136,6 +1136,18 @@ SOURCE_GROUPS: dict[str, tuple[str, ...]] = {
 }
 
 
+def source_groups(source: str | Sequence[str]) -> list[str]:
+    """The :data:`SOURCE_GROUPS` names in ``source`` (one name, names joined by commas, or a sequence of names),
+    each checked (``bad_source``)."""
+    names = source.split(",") if isinstance(source, str) else list(source)
+    groups = [str(g).strip() for g in names if str(g).strip()]
+    bad = [g for g in groups if g not in SOURCE_GROUPS]
+    if bad or not groups:
+        raise UserError(f"unknown source {', '.join(bad) or repr(source)}: use {', '.join(SOURCE_GROUPS)}",
+                        code="bad_source")  # fmt: skip
+    return groups
+
+
 def grasp_filter(
     *,
     hand: str | None = None,
@@ -1151,12 +1163,12 @@ def grasp_filter(
     """WHERE clauses on ``grasps`` joined with ``hands``, ``objects``, ``categories`` (used by lists and exports).
     ``part``: only grasps with a contact on that functional part of the object (``contact_parts``);
     ``lift_passed``: only grasps whose stored lift test passed (True) or failed (False; never judged: neither);
-    ``source``: one of :data:`SOURCE_GROUPS` (``human``, ``generated``, ``imported``, ``model``)."""
+    ``source``: one of :data:`SOURCE_GROUPS` (``human``, ``generated``, ``imported``, ``model``), or several
+    joined by commas (``human,generated,model``)."""
     where: list[sa.ColumnElement[bool]] = []
     if source is not None:
-        if source not in SOURCE_GROUPS:
-            raise UserError(f"unknown source {source!r}: use {', '.join(SOURCE_GROUPS)}", code="bad_source")
-        where.append(Grasp.source.in_(SOURCE_GROUPS[source]))
+        groups = source_groups(source)
+        where.append(Grasp.source.in_([v for g in groups for v in SOURCE_GROUPS[g]]))
     if part is not None:
         where.append(_has_part(part))
     if lift_passed is not None:
@@ -1247,16 +1259,19 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
     """How many grasps there are, in one grouped query (``annotator_id``: only that annotator's):
     ``{"total", "by_status": {status: n}, "by_hand": {hand: n}, "by_category": {category: n},
     "by_annotator": {name: {status: n}}, "accepted_lift_failed": n, "lift_by_hand": {hand: {"passed": n, "failed": n,
-    "not_run": n}}, "lift_by_annotator": {name: {...}}}``. Every status is a key of ``by_status`` and of
+    "not_run": n}}, "lift_by_annotator": {name: {...}}, "by_source": {group: {status: n}}}`` (``by_source``: by
+    :data:`SOURCE_GROUPS` name, human / generated / imported / model; a source outside them under its own name).
+    Every status is a key of ``by_status`` and of
     each annotator's counts (zeros included); hands and categories without grasps are left out; grasps without an
     annotator (imported from another dataset) count everywhere but in ``by_annotator``. ``accepted_lift_failed``:
     accepted grasps whose stored lift test failed (e.g. judged again by ``ufg sim relift --apply``), to look at
     again."""
     query = (
-        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, sa.func.count(Grasp.id)])
+        joined_grasps([Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, Grasp.source,
+                       sa.func.count(Grasp.id)])
         .outerjoin(User, User.id == Grasp.annotator_id)
-        .group_by(Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed)
-    )
+        .group_by(Grasp.status, Hand.name, Category.name, User.name, Grasp.lift_passed, Grasp.source)
+    )  # fmt: skip
     if annotator_id is not None:
         query = query.where(Grasp.annotator_id == annotator_id)
     by_status = dict.fromkeys(GRASP_STATUSES, 0)
@@ -1271,9 +1286,12 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         verdict = "not_run" if lift_passed is None else "passed" if lift_passed else "failed"
         table.setdefault(key, {"passed": 0, "failed": 0, "not_run": 0})[verdict] += n
 
-    for status, hand, category, annotator, lift_passed, n in session.execute(query):
+    by_source: dict[str, dict[str, int]] = {}
+    group_of = {v: g for g, values in SOURCE_GROUPS.items() for v in values}
+    for status, hand, category, annotator, lift_passed, source, n in session.execute(query):
         n = int(n)
         by_status[status] += n
+        by_source.setdefault(group_of.get(source, source), dict.fromkeys(GRASP_STATUSES, 0))[status] += n
         count_lift(lift_by_hand, hand, lift_passed, n)
         if status == "accepted" and lift_passed is False:
             accepted_lift_failed += n
@@ -1291,7 +1309,33 @@ def grasp_counts(session: Session, *, annotator_id: int | None = None) -> dict[s
         "accepted_lift_failed": accepted_lift_failed,
         "lift_by_hand": dict(sorted(lift_by_hand.items())),
         "lift_by_annotator": dict(sorted(lift_by_annotator.items())),
+        "by_source": dict(sorted(by_source.items())),
     }
+
+
+def proposal_counts(session: Session, *, annotator_id: int | None = None) -> dict[str, dict[str, Any]]:
+    """Model proposals (``source`` ``model``; ``annotator_id``: only that annotator's) by the model that proposed
+    them (the name in their ``source_ref``, ``model:<name>:...``): ``{model: {status: n, ...,
+    "median_decision_s": s}}``, ``median_decision_s`` the median time from a proposal to its review decision
+    (None while none is reviewed). Reads one row per proposal."""
+    import statistics
+
+    query = sa.select(Grasp.source_ref, Grasp.status, Grasp.created_at, Grasp.reviewed_at).where(
+        Grasp.source == "model"
+    )
+    if annotator_id is not None:
+        query = query.where(Grasp.annotator_id == annotator_id)
+    out: dict[str, dict[str, Any]] = {}
+    waits: dict[str, list[float]] = {}
+    for ref, status, created, reviewed in session.execute(query):
+        parts = (ref or "").split(":")
+        name = parts[1] if len(parts) > 2 and parts[0] == "model" else "?"
+        out.setdefault(name, dict.fromkeys(GRASP_STATUSES, 0))[status] += 1
+        if reviewed is not None and created is not None and status in ("accepted", "rejected"):
+            waits.setdefault(name, []).append((reviewed - created).total_seconds())
+    for name, row in out.items():
+        row["median_decision_s"] = statistics.median(waits[name]) if name in waits else None
+    return dict(sorted(out.items()))
 
 
 def annotators_with(session: Session, *, status: str | None = None, lift_passed: bool | None = None) -> list[str]:

@@ -103,6 +103,9 @@ def create_app(
             app.state.sessions, app.state.engine, settings.session_idle_min * 60.0
         ).start()
         app.state.export_threads = {}
+        from server.api.proposal_jobs import ProposalJobs
+
+        app.state.proposal_jobs = ProposalJobs()
         app.state.signin_codes = SignInCodes()
         app.state.backups = schedule_from_settings(app.state.engine, settings)
         if app.state.backups is not None:
@@ -139,9 +142,11 @@ def create_app(
 
     app.add_middleware(BodyLimitMiddleware)
     app.add_middleware(errors.LastResortMiddleware)  # a bug answers 500, the connection lives
-    from server.api.headers import SecurityHeadersMiddleware
+    from server.api.headers import SecurityHeadersMiddleware, page_csp
 
-    app.add_middleware(SecurityHeadersMiddleware)  # outermost of ours: every reply, the 500s too
+    # outermost of ours: every reply, the 500s too; the pages may frame the viewer (the one-screen page)
+    csp = page_csp(settings.viewer_port if start_viewer else None, settings.viewer_public_url)
+    app.add_middleware(SecurityHeadersMiddleware, csp=csp)
     from server.api import stream
     from server.api.routes import (
         backups,
@@ -150,12 +155,14 @@ def create_app(
         grasps,
         hands,
         health,
+        models,
         objects,
         sessions,
         users,
     )
 
-    for module in (health, users, hands, calibrations, objects, sessions, grasps, exports, backups, stream):
+    routers = (health, users, hands, calibrations, objects, sessions, grasps, models, exports, backups, stream)
+    for module in routers:
         app.include_router(module.router)
     _mount_web(app)
     return app

@@ -1,0 +1,88 @@
+"""Synthesis models and their proposals: list the stored models (metrics, the exports they were trained on), activate
+one (admin), propose judged grasps from it (annotator; ``server.learn.proposals``). Listing and activating need no
+torch; proposing does (503 ``torch_missing`` without it)."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import JSONResponse
+
+from annotation_db import queries
+from annotation_db.engine import session_scope
+from annotation_db.filestore import FileStore
+from annotation_db.models import User
+from server.api.deps import CurrentUser, Name, RowId, admin, annotator
+from server.api.schemas import ProposalCreate, ProposalReply
+
+router = APIRouter(tags=["models"])
+
+
+@router.get("/api/models")
+def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
+    ``torch``: whether this server can sample from them (the pages hide Propose otherwise)."""
+    from server.learn.proposals import torch_available
+    from server.learn.store import active_model, list_models, model_summary
+
+    active = active_model()
+    items = [model_summary(name, active) for name in list_models()]
+    return {"active": active, "torch": torch_available(), "items": items}
+
+
+@router.get("/api/models/{name}")
+def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """One model's ``model.json`` (config, hands with joint names and limits, data manifests, metrics)."""
+    from server.learn.store import active_model, model_summary
+
+    return model_summary(name, active_model(), full=True)
+
+
+@router.post("/api/models/{name}/activate")
+def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+    """Make it the model proposals sample from (its weights checked first)."""
+    from server.learn.store import activate_model, active_model, model_summary
+
+    record = activate_model(name, by=actor.name)
+    with session_scope(request.app.state.engine) as s:
+        queries.audit(s, s.get(User, actor.id), "model.activate", "model", name, record)
+    return model_summary(name, active_model())
+
+
+@router.post("/api/proposals", status_code=201, response_model=None)
+def propose(
+    body: ProposalCreate, request: Request, user: Annotated[CurrentUser, Depends(annotator)]
+) -> ProposalReply | JSONResponse:
+    """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
+    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
+    from server.learn.proposals import check_new, check_request, propose
+
+    state = request.app.state
+    settings = state.settings
+
+    def run(progress=None) -> dict:
+        return propose(
+            state.engine,
+            body.hand,
+            body.object,
+            body.n,
+            model=body.model,
+            seed=seed,
+            annotator_id=user.id,
+            lift_params=settings.lift_params(),
+            file_store=FileStore(settings.file_store),
+            progress=progress,
+        )
+
+    info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
+    check_new(state.engine, info, body.hand, body.object, seed, body.n)
+    if body.background:
+        return JSONResponse(state.proposal_jobs.start(user.id, body.n, run), status_code=202)
+    return ProposalReply(**run())
+
+
+@router.get("/api/proposals/jobs/{job_id}")
+def proposal_job(job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    """A background proposal run: ``{id, status, judged, n, reply, error}`` (yours; admins: any)."""
+    return request.app.state.proposal_jobs.get(job_id, user)

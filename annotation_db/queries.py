@@ -1042,13 +1042,52 @@ def store_lift_result(
         .where(Grasp.id == grasp_id)
     ).first()
     if old is not None:  # the stored reason goes with the verdict (a missing grasp fails the compare-and-set below)
-        new["meta"] = {**dict(old[3] or {}), "lift_reason": str(lift.get("reason") or "")}
+        meta = {**dict(old[3] or {}), "lift_reason": str(lift.get("reason") or "")}
+        if "lift_state" in meta:  # a capture whose own verdict was pending or failed (server.api.lifts) has one now
+            meta["lift_state"] = "done"
+            meta.pop("lift_error", None)
+        new["meta"] = meta
     _compare_and_set(session, grasp_id, expected_version, new, utcnow())
     before = None if old is None else dict(zip(("passed", "translation_m", "rotation_deg"), old[:3], strict=True))
     after = {"passed": new["lift_passed"], "translation_m": new["lift_translation_m"],
              "rotation_deg": new["lift_rotation_deg"]}  # fmt: skip
     audit(session, actor, "grasp.relift", "grasp", grasp_id,
           {"before": before, "after": after, "params": new["lift_params"], **dict(detail or {})})  # fmt: skip
+
+
+def store_capture_verdict(
+    session: Session, grasp_id: int, lift: Mapping[str, Any] | None, error: str = ""
+) -> int:
+    """Write a capture's own lift verdict, which came after the capture was committed (``server.api.lifts``):
+    ``lift`` as ``LiftResult.to_dict()`` gives it, and ``meta.lift_state`` ``done``; or, with ``lift`` None,
+    ``lift_state`` ``error`` and ``meta.lift_error`` = ``error`` (the lift columns stay empty). The row's version is
+    bumped (a reviewer who loaded it before the verdict reloads it, 409, as after any change); a review that came
+    in between is kept (compare-and-set on the version just read, retried). Returns the new version."""
+    for _ in range(20):
+        old = session.execute(sa.select(Grasp.version, Grasp.meta).where(Grasp.id == grasp_id)).first()
+        if old is None:
+            raise NotFoundError(f"no grasp {grasp_id}")
+        meta = dict(old[1] or {})
+        values: dict[str, Any] = {}
+        if lift is not None:
+            translation, rotation = float(lift["translation_m"]), float(lift["rotation_deg"])
+            values.update(
+                lift_passed=bool(lift["passed"]),
+                lift_translation_m=translation if np.isfinite(translation) else None,
+                lift_rotation_deg=rotation if np.isfinite(rotation) else None,
+                lift_params=dict(lift.get("params") or {}),
+            )
+            meta.update(lift_state="done", lift_reason=str(lift.get("reason") or ""))
+            meta.pop("lift_error", None)
+        else:
+            meta.update(lift_state="error", lift_error=str(error or "no verdict"))
+        values["meta"] = meta
+        try:
+            _compare_and_set(session, grasp_id, int(old[0]), values, utcnow())
+        except ConflictError:
+            continue
+        return int(old[0]) + 1
+    raise ConflictError(f"grasp {grasp_id} kept changing: its lift verdict could not be stored")
 
 
 def _decide(

@@ -118,8 +118,10 @@ class StudioClient:
     def close_session(self, session_id: int) -> dict:
         return self.request("DELETE", f"/api/sessions/{session_id}")
 
-    def capture(self, session_id: int, note: str = "") -> dict:
-        return self.request("POST", f"/api/sessions/{session_id}/captures", json={"note": note})
+    def capture(self, session_id: int, note: str = "", wait: bool = False) -> dict:
+        """Capture the session's grasp: the stored grasp, its lift verdict still ``pending`` unless ``wait``."""
+        params = {"wait": "true"} if wait else None
+        return self.request("POST", f"/api/sessions/{session_id}/captures", json={"note": note}, params=params)
 
     def stream(self, session_id: int, frame: str = "camera", handedness: str = "right") -> StreamConnection:
         ws = self.url.replace("http://", "ws://", 1).replace("https://", "wss://", 1)

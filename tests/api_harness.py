@@ -66,9 +66,12 @@ class Studio:
             update = live.process_now(KeypointFrame(seq=base + i, keypoints=np.asarray(kp, dtype=float)))
         return update
 
-    def capture(self, session_id: int, who: str = "annotator") -> dict:
+    def capture(self, session_id: int, who: str = "annotator", wait: bool = True) -> dict:
+        """Capture from the session; ``wait`` (default): the reply once the lift verdict is stored, as the tests
+        that check it want (``wait=False``: the acknowledged capture, its verdict pending)."""
         with self.http(who) as c:
-            r = c.post(f"/api/sessions/{session_id}/captures", json={})
+            params = {"wait": "true"} if wait else None
+            r = c.post(f"/api/sessions/{session_id}/captures", json={}, params=params)
             assert r.status_code == 201, r.text
             return r.json()
 

@@ -98,6 +98,14 @@ def create_app(
         app.state.sessions = SessionRegistry(
             max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
         )
+        from server.api.lifts import runner_from_settings
+
+        app.state.lifts = runner_from_settings(app.state.engine, app.state.sessions, settings)
+        await run_in_threadpool(app.state.lifts.recover)  # captures a server that died left without a verdict
+        await run_in_threadpool(app.state.lifts.start)  # the lift workers spawned and warmed (~1-2 s each)
+        app.state.sessions.on_create(
+            lambda live: app.state.lifts.warm_scene(live.hand, live.object, bool(live.pipeline.scene.table))
+        )
         app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
         app.state.session_reaper = SessionReaper(
             app.state.sessions, app.state.engine, settings.session_idle_min * 60.0
@@ -119,6 +127,7 @@ def create_app(
             app.state.parts_watch.stop()
             app.state.session_reaper.stop()
             app.state.sessions.close_all()
+            await run_in_threadpool(app.state.lifts.close)  # pending verdicts finished, or marked error
             stop: Any = getattr(app.state.viewer, "stop", None)
             if callable(stop):
                 with contextlib.suppress(Exception):

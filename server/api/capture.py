@@ -1,16 +1,20 @@
 """Capture: the live session's current MuJoCo state -> a pending grasp with its lift test, stored in one transaction.
 
 Steps: (1) under the session lock, snapshot the state of the newest accepted frame (joints, palm pose, actuator
-targets u, contacts, force closure + epsilon, the human keypoints and K2J angles that drove it); (2) off the lock, run
-the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*`` settings: by default a 10 cm lift over 1 s,
-1 s hold, judged relative to the palm) on a copy, so streaming goes on;
-(3) build the ``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``,
-annotator and session id (``annotation_db.queries.add_grasp``). The reply is sent only after the commit: an
-acknowledged capture is on disk.
+targets u, contacts, force closure + epsilon, the human keypoints and K2J angles that drove it); (2) build the
+``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``, annotator and session id
+(``annotation_db.queries.add_grasp``); (3) the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*``
+settings: by default a 10 cm lift over 1 s, 1 s hold, judged relative to the palm) of the captured state runs in a
+lift worker process (``server.api.lifts``, ``UFG_LIFT_WORKERS``), off the process that serves the streams; its
+verdict is written to the row and sent on the session's stream when it comes. The reply is sent only after the
+commit (an acknowledged capture is on disk), before the verdict (``lift_state`` ``pending``) unless the caller
+asks to wait. ``UFG_LIFT_WORKERS=0``: the lift test runs here, before the commit, as it used to.
 """
 
 from __future__ import annotations
 
+import copy
+import time
 from typing import Any
 
 from annotation_db.engine import session_scope
@@ -24,13 +28,23 @@ class NoFrameError(ConflictError):
     code = "no_frame"
 
 
-def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") -> dict[str, Any]:
-    """Store the live session's current grasp as a pending grasp of ``user``; returns the stored grasp (API view)."""
+def capture_grasp(
+    app_state: Any, live: Any, user: CurrentUser, note: str = "", wait: bool = False
+) -> dict[str, Any]:
+    """Store the live session's current grasp as a pending grasp of ``user``; returns the stored grasp (API view).
+
+    With lift workers (``app_state.lifts``, ``UFG_LIFT_WORKERS`` > 0) the grasp is committed with ``lift_state``
+    ``pending`` and its lift test sent to a worker; ``wait=True`` returns only once the verdict is stored (the
+    reply then holds it, as inline). Without (0, or an app state without a runner), the lift test runs here,
+    before the commit."""
+    from server.api.lifts import LiftJob, publish, verdict_message
     from server.human.k2j import HUMAN_JOINT_NAMES
     from server.sim import lift_test
     from server.sim.capture import record_from_state
     from server.sim.contacts import functional_contacts
 
+    runner = getattr(app_state, "lifts", None)
+    inline = runner is None or runner.inline
     live.touch()
     with live.lock:
         last = live.last_good
@@ -39,7 +53,9 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
         pipeline = live.pipeline
         state, contacts, quality = pipeline.snapshot()
         frame, result = last.frame, last.result
-    lift = lift_test(pipeline.scene, state, app_state.settings.lift_params())
+    params = app_state.settings.lift_params()
+    started = time.perf_counter()
+    lift = lift_test(pipeline.scene, state, params) if inline else None
     record = record_from_state(
         pipeline.scene,
         state,
@@ -57,7 +73,8 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
             "seq": frame.seq,
             "keypoint_frame": frame.frame,
             "note": note,
-            "lift_reason": lift.reason,
+            "lift_reason": "" if lift is None else lift.reason,
+            "lift_state": "done" if inline else "pending",
             "functional": functional_contacts(contacts),
         },
     )
@@ -67,5 +84,25 @@ def capture_grasp(app_state: Any, live: Any, user: CurrentUser, note: str = "") 
     with session_scope(engine) as s:
         row = add_grasp(s, record, annotator=get_user(s, user.id), session_id=live.id)
         grasp_id = row.id
+    if inline:
+        if lift is not None:
+            message = verdict_message(grasp_id, 1, lift.to_dict(), "", time.perf_counter() - started)
+            publish(getattr(app_state, "sessions", None), live.id, message)
+        with session_scope(engine, readonly=True) as s:
+            return grasp_detail(get_grasp(s, grasp_id))
+    task = {"hand": live.hand, "object": live.object, "table": bool(pipeline.scene.table), "state": copy.deepcopy(state),
+            "params": params}  # fmt: skip
+    job = LiftJob(grasp_id=grasp_id, session_id=live.id, task=task)
+    if not wait:
+        with session_scope(engine, readonly=True) as s:  # the acknowledged capture, as committed: pending
+            view = grasp_detail(get_grasp(s, grasp_id))
+        runner.submit(job)
+        return view
+    runner.submit(job)
+    job.done.wait(WAIT_S)
     with session_scope(engine, readonly=True) as s:
         return grasp_detail(get_grasp(s, grasp_id))
+
+
+WAIT_S = 120.0
+"""The longest a ``wait=true`` capture waits for its verdict before it replies with the grasp as it is then."""

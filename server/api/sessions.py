@@ -176,6 +176,7 @@ class LiveSession:
         self._subscribers: dict[int, Subscriber] = {}
         self._sub_ids = itertools.count(1)
         self._sub_lock = threading.Lock()
+        self._event_subs: dict[int, Callable[[dict[str, Any]], None]] = {}
         self._closed = False
         self._stream_owner: object | None = None
         self._scheduled = False  # queued in the pool or being processed (never by two workers at once)
@@ -297,6 +298,28 @@ class LiveSession:
 
         return unsubscribe
 
+    def subscribe_events(self, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
+        """Call ``callback(message)`` for every message the session publishes besides its frames (a capture's lift
+        verdict, ``server.api.lifts``; from the thread that publishes it); returns the function that unsubscribes."""
+        with self._sub_lock:
+            sid = next(self._sub_ids)
+            self._event_subs[sid] = callback
+
+        def unsubscribe() -> None:
+            with self._sub_lock:
+                self._event_subs.pop(sid, None)
+
+        return unsubscribe
+
+    def publish_event(self, message: dict[str, Any]) -> None:
+        with self._sub_lock:
+            subs = list(self._event_subs.values())
+        for fn in subs:
+            try:
+                fn(message)
+            except Exception:
+                log.exception("session %s: an event subscriber failed", self.id)
+
     # -- the one stream owner -----------------------------------------------------------------------------------
     def claim_stream(self, token: object) -> bool:
         """Make ``token`` (any object identifying a connection) the stream owner; False if another one holds it."""
@@ -363,6 +386,7 @@ class LiveSession:
                 self._cv.wait(left)
         with self._sub_lock:
             self._subscribers.clear()
+            self._event_subs.clear()
 
     def info(self) -> SessionInfo:
         return SessionInfo(

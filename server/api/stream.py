@@ -235,7 +235,11 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         text = encode(update.to_message())  # in the pool worker that processed it, off the event loop
         loop.call_soon_threadsafe(put, text)
 
+    def on_event(message: dict[str, Any]) -> None:  # a capture's lift verdict (server/api/lifts.py)
+        loop.call_soon_threadsafe(put, encode(message))
+
     unsubscribe = live.subscribe(on_update)
+    unsubscribe_events = live.subscribe_events(on_event)
     sender = asyncio.create_task(_send_loop(ws, outbox, live))
     watcher = asyncio.create_task(_watch_closed(live, put))
     defaults = {
@@ -291,6 +295,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         pass
     finally:
         unsubscribe()
+        unsubscribe_events()
         watcher.cancel()
         sender.cancel()
         with contextlib.suppress(asyncio.CancelledError, Exception):

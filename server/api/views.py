@@ -8,6 +8,7 @@ from typing import Any
 import numpy as np
 
 from annotation_db.models import ApiToken, ExportJob, Grasp, Review, User
+from server.api.lifts import lift_state
 
 
 def jsonable(value: Any) -> Any:
@@ -64,6 +65,7 @@ def grasp_summary(grasp: Grasp) -> dict[str, Any]:
         "epsilon": grasp.epsilon,
         "penetration": grasp.penetration,
         "lift_passed": grasp.lift_passed,
+        "lift_state": lift_state(grasp.meta, grasp.lift_passed),
         "annotator": grasp.annotator.name if grasp.annotator else None,
         "reviewer": grasp.reviewer.name if grasp.reviewer else None,
         "created_at": grasp.created_at.isoformat(),
@@ -91,6 +93,8 @@ def grasp_detail(grasp: Grasp, reviews: list[tuple[Review, str | None]] | None =
     record.pop("contacts", None)
     out = jsonable(record)
     out["category"] = grasp.object.category.name if grasp.object.category else None
+    out["lift_state"] = lift_state(grasp.meta, grasp.lift_passed)  # pending until a lift worker's verdict
+    out["lift_error"] = str((grasp.meta or {}).get("lift_error") or "")
     out["reviews"] = [review_view(r, name) for r, name in (reviews or [])]
     return out
 

@@ -59,6 +59,17 @@ class Settings(BaseSettings):
     lift_hold_s: float = Field(1.0, gt=0.0, le=10.0)
     lift_max_translation_m: float = Field(0.05, gt=0.0, le=1.0)
     lift_max_rotation_deg: float = Field(15.0, gt=0.0, le=180.0)
+    # seconds the object settles into the grasp (weight cancelled, annotation weld off) before the lift; 0 = lift
+    # straight from the captured state (LiftParams.settle_s)
+    lift_settle_s: float = Field(0.0, ge=0.0, le=5.0)
+    # where a capture's lift test runs (server/api/lifts.py): in this many worker processes, off the process that
+    # serves the streams (the capture is acknowledged first, its verdict follows on the stream and in GET
+    # /api/grasps/{id}); 0 = inline in the capture request, before its commit (for debugging: it stalls every
+    # live stream while it runs). The workers run at this much lower CPU priority than the streams (nice), and a
+    # shutdown waits this long for the verdicts still pending before it marks them error
+    lift_workers: int = Field(1, ge=0, le=32)
+    lift_worker_nice: int = Field(5, ge=0, le=19)
+    lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
 
     def lift_params(self) -> Any:
         """The lift test these settings ask for (a ``server.sim.lift.LiftParams``; the scene's timestep)."""
@@ -70,6 +81,7 @@ class Settings(BaseSettings):
             hold_duration_s=self.lift_hold_s,
             max_translation_m=self.lift_max_translation_m,
             max_rotation_deg=self.lift_max_rotation_deg,
+            settle_s=self.lift_settle_s,
         )
 
     @property

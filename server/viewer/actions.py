@@ -156,7 +156,7 @@ def capture(app_state: Any, token: str | None, session_id: int, note: str = "") 
     user = signed_in(app_state, token)
     user.require("annotator")
     live = _owned_live(app_state, user, session_id)
-    return capture_grasp(app_state, live, user, note=note)
+    return capture_grasp(app_state, live, user, note=note, wait=True)  # the viewer shows the verdict
 
 
 def review(

@@ -40,7 +40,8 @@ async function captureGrasp() {
   button.dataset.busy = "1"; button.disabled = true;
   out.className = "muted"; out.textContent = "capturing… running the lift test";
   try {
-    const g = await ufg.api(`/api/sessions/${sessionId}/captures`, { method: "POST", body: {} });
+    // ?wait=true: the reply once the lift verdict (run in a lift worker, off the streams) is stored
+    const g = await ufg.api(`/api/sessions/${sessionId}/captures?wait=true`, { method: "POST", body: {} });
     cap.captures.push(g.id);
     const fc = ufg.indicatorText(g.force_closure, g.epsilon, (g.contact_bodies || []).length);
     out.className = ""; out.textContent = `captured grasp #${g.id} (pending) · ${fc} · ${liftText(g)}`;
@@ -127,6 +128,7 @@ function onResults(results) {
 
 function onReply(msg) {
   if (msg.hello) { cap.hello = msg.hello; return; }
+  if (msg.verdict) { cap.verdicts = (cap.verdicts || 0) + 1; return; }  // a capture's lift verdict, not a frame
   cap.replies += 1;
   cap.lastReply = msg;
   if (msg.error) {

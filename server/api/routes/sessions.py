@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from sqlalchemy.orm import Session
 
 from annotation_db import queries
@@ -149,11 +149,15 @@ def capture(
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
     body: CaptureCreate | None = None,
+    wait: Annotated[bool, Query(description="reply only once the lift verdict is stored")] = False,
 ) -> dict:
-    """Snapshot the session's current grasp into a pending grasp, run the lift test, store it; returns the grasp
-    (force closure, epsilon, penetration, lift result). 409 ``no_frame`` before the first accepted frame."""
+    """Snapshot the session's current grasp into a pending grasp and store it; returns the grasp (force closure,
+    epsilon, penetration) once committed, its lift test then running in a lift worker: ``lift_state`` ``pending``
+    until the verdict, which comes as a ``verdict`` message on the session's stream and in ``GET
+    /api/grasps/{id}``. ``?wait=true``: reply once the verdict is stored (it is in the reply). 409 ``no_frame``
+    before the first accepted frame."""
     live = owned_session(request, session_id, user)
-    return capture_grasp(request.app.state, live, user, note=(body.note if body else ""))
+    return capture_grasp(request.app.state, live, user, note=(body.note if body else ""), wait=wait)
 
 
 @router.get("/api/sessions/{session_id}/captures")

@@ -1,0 +1,90 @@
+"""The worker side of a capture's lift test run off the serving process (``server.api.lifts``).
+
+A task is a plain picklable dict: the hand and object names of the live session's scene (and its ``table``), the
+captured :class:`server.sim.session.SimState` and the :class:`server.sim.lift.LiftParams` to judge it with. The
+worker builds that scene once (``build_scene`` of the same description and object the session was built from, so
+the same compiled model) and keeps it, then runs :func:`server.sim.lift.lift_test` on the state: the same function
+on the same model and state as a capture run inline, so the verdict is the same, bit for bit (MuJoCo is
+deterministic on one thread; ``tests/test_capture_lift_async.py`` checks it).
+
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import OrderedDict
+from typing import Any
+
+_SCENES: OrderedDict[tuple[str, str, bool], Any] = OrderedDict()
+SCENES_KEPT = 16  # compiled scenes a worker keeps (a few MB each), the least recently used one dropped first
+
+
+def init_worker(env: dict[str, str], nice: int = 0) -> None:
+    """Run once in each new worker: the server's ``UFG_*`` settings (its data folder: imported hands and objects),
+    one math thread, and a lower CPU priority than the streams' (``nice``, 0 = the same)."""
+    os.environ.update(env)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    if nice > 0:
+        try:
+            os.nice(int(nice))
+        except OSError:
+            pass
+    from server.core.config import get_settings
+
+    get_settings(fresh=True)
+    _exit_with_parent()
+
+
+def _exit_with_parent(period_s: float = 0.5) -> None:
+    """A worker whose server died (SIGKILL: no shutdown ran) ends within ``period_s`` instead of living on: it
+    holds both ends of the pool's queues, so it would wait on them for good."""
+    import threading
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period_s)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="ufg-lift-parent-watch", daemon=True).start()
+
+
+def warm(scene: tuple[str, str, bool] | None = None) -> int:
+    """Import the simulator (and build ``scene``, ``(hand, object, table)``, when given) ahead of the first task;
+    returns this worker's pid."""
+    import server.sim.lift  # noqa: F401 (the imports a first lift test would pay for)
+
+    if scene is not None:
+        _scene(*scene)
+    return os.getpid()
+
+
+def _scene(hand: str, obj: str, table: bool) -> Any:
+    key = (hand, obj, bool(table))
+    scene = _SCENES.get(key)
+    if scene is None:
+        from server.robots import load_hand
+        from server.sim import build_scene
+
+        scene = build_scene(load_hand(hand), obj, table=bool(table))
+        _SCENES[key] = scene
+        while len(_SCENES) > SCENES_KEPT:
+            _SCENES.popitem(last=False)
+    else:
+        _SCENES.move_to_end(key)
+    return scene
+
+
+def judge(task: dict[str, Any]) -> dict[str, Any]:
+    """The lift test of one captured state: ``LiftResult.to_dict()`` plus ``pid`` (the worker that ran it)."""
+    from server.sim.lift import lift_test
+
+    scene = _scene(task["hand"], task["object"], task.get("table", False))
+    result = lift_test(scene, task["state"], task["params"])
+    out = result.to_dict()
+    out["pid"] = os.getpid()
+    return out

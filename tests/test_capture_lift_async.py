@@ -1,0 +1,195 @@
+"""A capture's lift test runs in a lift worker process, off the server that serves the streams (issue 33): the real
+server on SQLite, the real recording streamed over the real WebSocket, real MuJoCo in a real spawned worker.
+
+The capture is acknowledged once committed, its verdict ``pending``; the verdict then comes as a ``verdict``
+message on the session's stream and in ``GET /api/grasps/{id}``; the inline mode (``UFG_LIFT_WORKERS=0``) gives
+the same verdict for the same grasp; a worker killed with SIGKILL mid-verdict gives an ``error`` verdict, the server
+stays up with the grasp stored and the next capture is judged by a fresh worker; a shutdown marks what is left."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from api_harness import recorded_frames, running_studio
+
+from server.client import StreamConnection
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("UFG_LIFT_WORKERS", "1")
+        with running_studio(tmp_path_factory.mktemp("lift_async")) as s:
+            yield s
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return recorded_frames()
+
+
+def _stream(studio, sid: int) -> StreamConnection:
+    return StreamConnection(f"{studio.ws_url}/api/sessions/{sid}/stream?token={studio.tokens['annotator']}")
+
+
+def _verdict(stream: StreamConnection, grasp_id: int, timeout_s: float = 60.0) -> dict:
+    """Read the stream until the verdict of ``grasp_id`` comes (frames' replies are skipped)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = stream.recv(deadline - time.monotonic())
+        if "verdict" in msg and msg["verdict"]["grasp_id"] == grasp_id:
+            return msg["verdict"]
+    raise AssertionError(f"no verdict for grasp {grasp_id} within {timeout_s} s")
+
+
+def _capture(studio, sid: int, wait: bool = False) -> tuple[dict, float]:
+    with studio.http("annotator") as c:
+        t0 = time.perf_counter()
+        r = c.post(f"/api/sessions/{sid}/captures", json={}, params={"wait": "true"} if wait else None)
+        assert r.status_code == 201, r.text
+        return r.json(), time.perf_counter() - t0
+
+
+def _get(studio, gid: int) -> dict:
+    with studio.http("annotator") as c:
+        r = c.get(f"/api/grasps/{gid}")
+        assert r.status_code == 200, r.text
+        return r.json()
+
+
+def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_and_in_get(studio, frames):
+    runner = studio.app.state.lifts
+    assert not runner.inline and len(runner.pids()) == 1 and os.getpid() not in runner.pids()
+    sid = studio.new_session()
+    with _stream(studio, sid) as stream:
+        for i, kp in enumerate(frames[:150]):
+            assert "error" not in stream.round_trip(i, kp)
+        grasp, _ = _capture(studio, sid)
+        # acknowledged: committed (status pending, version 1), its lift verdict not in yet
+        assert grasp["status"] == "pending" and grasp["version"] == 1 and grasp["source"] == "capture"
+        assert grasp["lift_state"] == "pending" and grasp["lift_passed"] is None and grasp["lift_error"] == ""
+        assert grasp["force_closure"] is not None and len(grasp["joint_values"]) == len(grasp["joint_names"])
+        verdict = _verdict(stream, grasp["id"])
+        # the stream goes on after the verdict
+        assert "error" not in stream.round_trip(1000, frames[150])
+    assert verdict["lift_state"] == "done" and isinstance(verdict["lift_passed"], bool)
+    assert verdict["lift_error"] == "" and verdict["version"] == 2 and verdict["wait_ms"] > 0
+    stored = _get(studio, grasp["id"])
+    assert stored["lift_state"] == "done" and stored["version"] == 2 and stored["status"] == "pending"
+    assert stored["lift_passed"] is verdict["lift_passed"]
+    assert stored["lift_translation_m"] == verdict["lift_translation_m"]
+    assert stored["lift_rotation_deg"] == verdict["lift_rotation_deg"]
+    assert stored["meta"]["lift_reason"] == verdict["lift_reason"]
+    assert stored["lift_params"]["height_m"] == pytest.approx(studio.app.state.settings.lift_height_m)
+    # the list views show the state too
+    with studio.http("annotator") as c:
+        items = c.get(f"/api/sessions/{sid}/captures").json()["items"]
+    assert [(g["id"], g["lift_state"]) for g in items] == [(grasp["id"], "done")]
+
+
+def test_inline_mode_gives_the_same_verdict_for_the_same_grasp(studio, frames):
+    """The same frames through two fresh sessions give the same captured state; judged by the worker and inline
+    (``UFG_LIFT_WORKERS=0``'s path), the same verdict, to the bit."""
+    from server.api.lifts import runner_from_settings
+
+    app = studio.app
+    got = {}
+    for mode in ("worker", "inline"):
+        sid = studio.new_session()
+        studio.feed(sid, frames[:240])
+        if mode == "worker":
+            got[mode] = studio.capture(sid, wait=True)
+        else:
+            pool_runner = app.state.lifts
+            settings = app.state.settings.model_copy(update={"lift_workers": 0})
+            app.state.lifts = runner_from_settings(app.state.engine, app.state.sessions, settings).start()
+            try:
+                got[mode], _ = _capture(studio, sid)  # no wait: inline replies with the verdict
+            finally:
+                app.state.lifts = pool_runner
+    worker, inline = got["worker"], got["inline"]
+    assert worker["lift_state"] == inline["lift_state"] == "done"
+    assert inline["version"] == 1 and worker["version"] == 2  # inline: judged before the one commit
+    assert np.array_equal(worker["joint_values"], inline["joint_values"])  # the same captured grasp
+    for key in ("lift_passed", "lift_translation_m", "lift_rotation_deg", "lift_params"):
+        assert worker[key] == inline[key], key
+    assert worker["meta"]["lift_reason"] == inline["meta"]["lift_reason"]
+
+
+def test_a_worker_killed_mid_verdict_gives_an_error_verdict_and_the_server_goes_on(studio, frames):
+    app = studio.app
+    runner = app.state.lifts
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    studio.capture(sid, wait=True)  # the worker has this scene built
+    settings = app.state.settings
+    # a long lift test (5 s of settling first, ~0.13 s of MuJoCo here), so the kill lands while it runs
+    app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0})
+    try:
+        with _stream(studio, sid) as stream:
+            (victim,) = runner.pids()
+            grasp, _ = _capture(studio, sid)
+            assert grasp["lift_state"] == "pending"
+            time.sleep(0.02)
+            os.kill(victim, signal.SIGKILL)
+            verdict = _verdict(stream, grasp["id"])
+    finally:
+        app.state.settings = settings
+    assert verdict["lift_state"] == "error" and verdict["lift_passed"] is None
+    assert "lift worker died" in verdict["lift_error"] and "ufg sim relift --apply" in verdict["lift_error"]
+    with studio.http() as c:
+        assert c.get("/api/health").status_code == 200  # the server is up
+    stored = _get(studio, grasp["id"])  # the grasp is stored, with the error
+    assert stored["lift_state"] == "error" and stored["lift_error"] == verdict["lift_error"]
+    assert stored["status"] == "pending" and len(stored["joint_values"]) == len(stored["joint_names"])
+    # a fresh worker judges the next capture
+    after = studio.capture(sid, wait=True)
+    assert after["lift_state"] == "done" and isinstance(after["lift_passed"], bool)
+    assert runner.restarts >= 1 and victim not in runner.pids()
+
+
+def test_a_shutdown_marks_the_verdicts_still_pending(studio, frames):
+    from server.api.lifts import runner_from_settings
+
+    app = studio.app
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    settings = app.state.settings
+    pool_runner = app.state.lifts
+    long = settings.model_copy(update={"lift_settle_s": 5.0, "lift_drain_s": 0.0})
+    app.state.settings = long
+    app.state.lifts = runner_from_settings(app.state.engine, app.state.sessions, long).start()
+    try:
+        grasp, _ = _capture(studio, sid)
+        assert grasp["lift_state"] == "pending"
+        assert app.state.lifts.close() == 1  # no drain time: marked at once
+    finally:
+        app.state.settings = settings
+        app.state.lifts = pool_runner
+    stored = _get(studio, grasp["id"])
+    assert stored["lift_state"] == "error" and "shut down" in stored["lift_error"]
+
+
+def test_a_capture_left_pending_by_a_server_that_died_is_marked_at_the_next_start(studio, frames):
+    """A SIGKILLed server leaves its pending verdicts pending; the next start (``LiftRunner.recover``, run by the
+    lifespan before any capture) marks them error. Here: a row left as that server left it, then recover()."""
+    import sqlalchemy as sa
+
+    from annotation_db.engine import session_scope
+    from annotation_db.models import Grasp
+
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    grasp = studio.capture(sid, wait=True)
+    with session_scope(studio.app.state.engine) as s:  # as committed by a capture whose server then died
+        meta = {**grasp["meta"], "lift_state": "pending"}
+        s.execute(sa.update(Grasp).where(Grasp.id == grasp["id"]).values(
+            meta=meta, lift_passed=None, lift_translation_m=None, lift_rotation_deg=None))  # fmt: skip
+    assert _get(studio, grasp["id"])["lift_state"] == "pending"
+    assert studio.app.state.lifts.recover() == 1
+    stored = _get(studio, grasp["id"])
+    assert stored["lift_state"] == "error" and "server stopped before" in stored["lift_error"]

@@ -1060,34 +1060,36 @@ def store_capture_verdict(
 ) -> int:
     """Write a capture's own lift verdict, which came after the capture was committed (``server.api.lifts``):
     ``lift`` as ``LiftResult.to_dict()`` gives it, and ``meta.lift_state`` ``done``; or, with ``lift`` None,
-    ``lift_state`` ``error`` and ``meta.lift_error`` = ``error`` (the lift columns stay empty). The row's version is
-    bumped (a reviewer who loaded it before the verdict reloads it, 409, as after any change); a review that came
-    in between is kept (compare-and-set on the version just read, retried). Returns the new version."""
-    for _ in range(20):
-        old = session.execute(sa.select(Grasp.version, Grasp.meta).where(Grasp.id == grasp_id)).first()
-        if old is None:
-            raise NotFoundError(f"no grasp {grasp_id}")
-        meta = dict(old[1] or {})
-        values: dict[str, Any] = {}
-        if lift is not None:
-            translation, rotation = float(lift["translation_m"]), float(lift["rotation_deg"])
-            values.update(
-                lift_passed=bool(lift["passed"]),
-                lift_translation_m=translation if np.isfinite(translation) else None,
-                lift_rotation_deg=rotation if np.isfinite(rotation) else None,
-                lift_params=dict(lift.get("params") or {}),
-            )
-            meta.update(lift_state="done", lift_reason=str(lift.get("reason") or ""))
-            meta.pop("lift_error", None)
-        else:
-            meta.update(lift_state="error", lift_error=str(error or "no verdict"))
-        values["meta"] = meta
-        try:
-            _compare_and_set(session, grasp_id, int(old[0]), values, utcnow())
-        except ConflictError:
-            continue
-        return int(old[0]) + 1
-    raise ConflictError(f"grasp {grasp_id} kept changing: its lift verdict could not be stored")
+    ``lift_state`` ``error`` and ``meta.lift_error`` = ``error`` (the lift columns stay empty).
+
+    The row's ``version`` stays: the verdict completes the capture (version 1 is the grasp as captured, with its
+    own lift test, as when the test ran before the commit), so a review made meanwhile, or one about to be made on
+    the version just read, stands; the status is the reviewer's and is not touched. Returns the row's version."""
+    old = session.execute(sa.select(Grasp.version, Grasp.meta).where(Grasp.id == grasp_id)).first()
+    if old is None:
+        raise NotFoundError(f"no grasp {grasp_id}")
+    meta = dict(old[1] or {})
+    values: dict[str, Any] = {}
+    if lift is not None:
+        translation, rotation = float(lift["translation_m"]), float(lift["rotation_deg"])
+        values.update(
+            lift_passed=bool(lift["passed"]),
+            lift_translation_m=translation if np.isfinite(translation) else None,
+            lift_rotation_deg=rotation if np.isfinite(rotation) else None,
+            lift_params=dict(lift.get("params") or {}),
+        )
+        meta.update(lift_state="done", lift_reason=str(lift.get("reason") or ""))
+        meta.pop("lift_error", None)
+    else:
+        meta.update(lift_state="error", lift_error=str(error or "no verdict"))
+    values["meta"] = meta
+    session.execute(
+        sa.update(Grasp).where(Grasp.id == grasp_id).values(**values).execution_options(synchronize_session=False)
+    )
+    loaded = session.identity_map.get(session.identity_key(Grasp, grasp_id))
+    if loaded is not None:
+        session.expire(loaded)
+    return int(old[0])
 
 
 def _decide(

@@ -61,6 +61,17 @@ def _get(studio, gid: int) -> dict:
         return r.json()
 
 
+def _wait_done(studio, gid: int, timeout_s: float = 60.0) -> dict:
+    """``GET /api/grasps/{gid}`` until its lift state is no longer ``pending``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        g = _get(studio, gid)
+        if g["lift_state"] != "pending":
+            return g
+        time.sleep(0.05)
+    raise AssertionError(f"grasp {gid} still pending after {timeout_s} s")
+
+
 def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_and_in_get(studio, frames):
     runner = studio.app.state.lifts
     assert not runner.inline and len(runner.pids()) == 1 and os.getpid() not in runner.pids()
@@ -77,9 +88,10 @@ def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_an
         # the stream goes on after the verdict
         assert "error" not in stream.round_trip(1000, frames[150])
     assert verdict["lift_state"] == "done" and isinstance(verdict["lift_passed"], bool)
-    assert verdict["lift_error"] == "" and verdict["version"] == 2 and verdict["wait_ms"] > 0
+    # the verdict completes the capture: the row's version stays (a review of version 1 stands)
+    assert verdict["lift_error"] == "" and verdict["version"] == 1 and verdict["wait_ms"] > 0
     stored = _get(studio, grasp["id"])
-    assert stored["lift_state"] == "done" and stored["version"] == 2 and stored["status"] == "pending"
+    assert stored["lift_state"] == "done" and stored["version"] == 1 and stored["status"] == "pending"
     assert stored["lift_passed"] is verdict["lift_passed"]
     assert stored["lift_translation_m"] == verdict["lift_translation_m"]
     assert stored["lift_rotation_deg"] == verdict["lift_rotation_deg"]
@@ -89,6 +101,24 @@ def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_an
     with studio.http("annotator") as c:
         items = c.get(f"/api/sessions/{sid}/captures").json()["items"]
     assert [(g["id"], g["lift_state"]) for g in items] == [(grasp["id"], "done")]
+
+
+def test_a_review_made_before_the_verdict_stands(studio, frames):
+    app = studio.app
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    settings = app.state.settings
+    app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0})  # a verdict ~0.13 s after the reply
+    try:
+        grasp, _ = _capture(studio, sid)
+        with studio.http("reviewer") as c:
+            r = c.post(f"/api/grasps/{grasp['id']}/accept", json={"version": grasp["version"], "note": "early"})
+            assert r.status_code == 200, r.text
+            assert r.json()["lift_state"] == "pending"  # accepted before its verdict
+    finally:
+        app.state.settings = settings
+    done = _wait_done(studio, grasp["id"])
+    assert done["status"] == "accepted" and done["version"] == 2 and done["lift_state"] == "done"
 
 
 def test_inline_mode_gives_the_same_verdict_for_the_same_grasp(studio, frames):
@@ -113,7 +143,7 @@ def test_inline_mode_gives_the_same_verdict_for_the_same_grasp(studio, frames):
                 app.state.lifts = pool_runner
     worker, inline = got["worker"], got["inline"]
     assert worker["lift_state"] == inline["lift_state"] == "done"
-    assert inline["version"] == 1 and worker["version"] == 2  # inline: judged before the one commit
+    assert inline["version"] == worker["version"] == 1
     assert np.array_equal(worker["joint_values"], inline["joint_values"])  # the same captured grasp
     for key in ("lift_passed", "lift_translation_m", "lift_rotation_deg", "lift_params"):
         assert worker[key] == inline[key], key

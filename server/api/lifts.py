@@ -7,7 +7,7 @@ with its lift state ``pending``, acknowledged, and its captured state sent to on
 ``spawn`` :class:`~concurrent.futures.ProcessPoolExecutor`, as the batch engine's local workers,
 ``server.dataset.engine``; started and warmed when the server starts, niced by ``UFG_LIFT_WORKER_NICE`` so the
 streams win the CPU). The verdict then is written to the grasp row (its lift columns, ``meta.lift_state``
-``done``, version + 1) by one writer thread, and published on the session's stream as a ``{"verdict": {...}}``
+``done``; the row's version stays, so a review made meanwhile stands) by one writer thread, and published on the session's stream as a ``{"verdict": {...}}``
 message (``docs/api.md``); ``GET /api/grasps/{id}`` shows it from then on (``lift_state`` ``pending`` until then).
 
 Failures: a worker that dies (killed, out of memory, a crash in MuJoCo) breaks the pool; every verdict it held

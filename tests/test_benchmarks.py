@@ -29,6 +29,8 @@ SMALL = {
     "backup": ("--grasps", "100", "--store-mb", "1"),
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
     "unifucgrasp": ("--n", "3"),
+    "team_load": ("--annotators", "2", "--captures-every", "1", "--reviewers", "1", "--frames", "90",
+                  "--warmup-frames", "45", "--backends", "sqlite"),
     "learn": ("--hands", "inspire", "--preset", "tiny", "--minutes", "0.1", "--seeds", "41", "-n", "1",
               "--objects", "bottle_small", "bottle_large", "--azimuths", "0", "180"),
 }
@@ -60,6 +62,12 @@ def test_benchmark_runs_and_prints_its_lines(script):
         for row in ceilings:
             assert row["steps"] == 1000 and row["step_us"] > 0, row
             assert row["value"] == pytest.approx(2e6 / (row["steps"] * row["step_us"]), rel=1e-3), row
+    if script == "team_load":  # both lift modes side by side; nothing acknowledged is missing from the database
+        for mode in ("worker", "inline"):
+            verdict = next(r for r in rows if r["case"].startswith(f"sqlite lift {mode} 2 annotators, a capture")
+                           and r["case"].endswith("capture-to-verdict p99"))  # fmt: skip
+            assert verdict["captures_acknowledged"] == verdict["captures_stored"] > 0, verdict
+            assert verdict["lost"] == 0 and verdict["verdict_errors"] == 0, verdict
     if script == "stream":
         assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
         full = next(row for row in rows if row["case"] == "single session, full speed")

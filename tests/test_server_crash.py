@@ -1,6 +1,7 @@
 """Crash safety: ``ufg serve`` killed with SIGKILL in the middle of concurrent captures and reviews. After a restart
 on the same data folder every acknowledged capture and review is there, complete, and no grasp is half-written
-(status, version and review history agree; SQLite's integrity check passes)."""
+(status, version and review history agree; SQLite's integrity check passes); a capture whose lift verdict had not
+come is marked so at the restart, and the lift worker ends with the server."""
 
 from __future__ import annotations
 
@@ -102,8 +103,14 @@ def test_sigkill_during_captures_and_reviews_loses_nothing_acknowledged(tmp_path
                 if len(captured) >= 12 and len(reviewed) >= 6:
                     break
             time.sleep(0.05)
+        workers = [int(p) for t in Path(f"/proc/{proc.pid}/task").glob("*/children") for p in t.read_text().split()]
+        assert workers, "the server has its lift worker process"
         os.kill(proc.pid, signal.SIGKILL)  # in the middle of requests
         proc.wait(30)
+        deadline = time.monotonic() + 10  # its lift workers end with it (they watch their parent)
+        while any(Path(f"/proc/{w}").exists() for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(Path(f"/proc/{w}").exists() for w in workers), "a lift worker outlived its server"
         stop.set()
         for t in threads:
             t.join(60)
@@ -130,7 +137,13 @@ def test_sigkill_during_captures_and_reviews_loses_nothing_acknowledged(tmp_path
             g = admin.request("GET", f"/api/grasps/{gid}")
             assert g["hand"] == "inspire" and len(g["joint_values"]) == len(g["joint_names"]) > 0
             assert np.asarray(g["human_keypoints"]).shape == (21, 3)
-            assert g["lift_passed"] is not None and g["force_closure"] is not None
+            assert g["force_closure"] is not None
+            # its lift verdict came before the kill, or the restart marked it as never come (never left pending)
+            assert g["lift_state"] in ("done", "error"), g["lift_state"]
+            if g["lift_state"] == "done":
+                assert g["lift_passed"] is not None
+            else:
+                assert g["lift_passed"] is None and "server stopped before" in g["lift_error"], g["lift_error"]
             assert len(g["contact_positions"]) == len(g["contact_bodies"])
         for gid, version, status in acked_reviews:
             g = admin.request("GET", f"/api/grasps/{gid}")

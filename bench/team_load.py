@@ -1,0 +1,341 @@
+"""A team's load on one studio server (issue 33): N annotators streaming the 621 real recorded frames at 30 Hz, each
+over its own session (hands and objects mixed), a capture from each every k seconds, M reviewers accepting or
+rejecting the pending grasps as they come, on SQLite and on the real PostgreSQL ``tests/pg.py`` starts.
+
+The server is ``ufg serve`` in its own process (the load client's GIL and CPU are apart from the server's); the load
+client is this process, one thread per annotator stream (``server.client.replay``, binary frames), one per
+annotator's captures (``POST /api/sessions/{id}/captures``, not waiting for the verdict), one per reviewer. Each
+server runs twice: lift tests in a lift worker (``UFG_LIFT_WORKERS=1``, the default) and inline in the request
+(``UFG_LIFT_WORKERS=0``, as before issue 33), side by side.
+
+Cases (per backend and lift mode, one JSON line per figure): ``<backend> <mode> <N> annotators, <captures>``:
+``stream p99`` (client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
+streams without captures on the same server in the same run, so ``ratio`` = baseline / value; target: value at most
+1.5x the baseline), ``stream p50``, and with captures ``capture-to-verdict p99`` (POST sent -> the ``verdict``
+message on that annotator's stream; target <= 0.5 s). Each line carries ``captures_acknowledged`` /
+``captures_stored`` (grasps of the case's sessions in the database; must be equal), ``reviews_acknowledged`` /
+``reviews_stored`` (decisions whose row kept them), ``review_conflicts`` (409: someone decided first),
+``verdicts_on_stream``, ``verdict_errors``, ``errors`` (stream errors and non-2xx replies other than a review's
+409), ``lost`` (acknowledged but not stored), the load client's CPU (``client_cpu_cores``: its CPU seconds / wall
+seconds) and the server's with its lift workers (``server_cpu_cores``), and ``uptime_load`` at the start.
+
+    .venv/bin/python bench/team_load.py [--annotators 6,12] [--captures-every 1,2] [--reviewers 2] [--frames 621]
+        [--backends sqlite,postgresql] [--modes worker,inline]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from _report import emit
+
+RECORDING = (
+    Path(os.environ.get("UFG_SHARED_DATA", ROOT.parent / "shared" / "data"))
+    / "human"
+    / "recorded_keypoints"
+    / "human_joint_right.npy"
+)
+SCENES = [("inspire", "bottle_small"), ("inspire", "mug_small"), ("inspire", "bottle_large"),
+          ("inspire", "spray_bottle_small"), ("inspire", "flashlight_small"), ("inspire", "mug_large")]  # fmt: skip
+MODES = {"worker": "1", "inline": "0"}
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) of ``pid`` and its children (the lift workers), from /proc."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    pids = [pid]
+    for task in Path(f"/proc/{pid}/task").glob("*/children"):
+        pids += [int(p) for p in task.read_text().split()]
+    for p in pids:
+        try:
+            fields = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / tick
+        except (OSError, IndexError, ValueError):
+            pass
+    return total
+
+
+class Server:
+    """``ufg serve`` on ``data`` (and ``db_url``), lift workers ``workers``; admin token from its log."""
+
+    def __init__(self, data: Path, db_url: str | None, workers: str) -> None:
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = data / f"serve-{self.port}.log"
+        data.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0", "UFG_LIFT_WORKERS": workers,
+               "UFG_MAX_SESSIONS_PER_USER": "0"}  # fmt: skip
+        env.pop("UFG_DATABASE_URL", None)
+        if db_url:
+            env["UFG_DATABASE_URL"] = db_url
+        cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--no-viewer",
+               "--log-level", "warning"]  # fmt: skip
+        with open(self.log, "ab") as out:
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+        import httpx
+
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"ufg serve exited:\n{self.log.read_text()}")
+            try:
+                if httpx.get(f"{self.url}/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            self.stop()
+            raise RuntimeError(f"ufg serve did not come up:\n{self.log.read_text()}")
+        match = re.search(r"shown only this once:\s+(ufg_\S+)", self.log.read_text())
+        if not match:
+            self.stop()
+            raise RuntimeError(f"no admin token in the log:\n{self.log.read_text()}")
+        self.admin = match.group(1)
+
+    def user(self, name: str, role: str) -> str:
+        from server.client import StudioClient
+
+        return StudioClient(self.url, self.admin).request("POST", "/api/users", json={"name": name, "role": role})[
+            "token"
+        ]
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(60)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(30)
+
+
+def run_case(server: Server, tokens: list[str], reviewer_tokens: list[str], frames: np.ndarray, n: int,
+             every_s: float | None, tag: str) -> dict:  # fmt: skip
+    """One case: ``n`` annotators (``tokens[i]``) stream ``frames`` at 30 Hz; a capture each every ``every_s`` s
+    (None: none); the reviewers review while there are captures. Returns its figures."""
+    from server.client import StudioClient, StudioError, replay
+
+    clients = [StudioClient(server.url, tokens[i]) for i in range(n)]
+    sessions = []
+    for i, c in enumerate(clients):
+        hand, obj = SCENES[i % len(SCENES)]
+        sessions.append(c.create_session(hand, obj)["id"])
+    lock = threading.Lock()
+    verdict_at: dict[int, float] = {}
+    verdict_state: dict[int, str] = {}
+    posted: list[tuple[int, float]] = []  # (grasp id, POST sent at)
+    reviews: list[tuple[int, int, str]] = []  # (grasp, version after, status)
+    counts = {"http_errors": 0, "conflicts": 0}
+    stats: list = [None] * n
+    stop = threading.Event()
+    duration = len(frames) / 30.0
+
+    def stream(i: int) -> None:
+        def on_reply(msg: dict) -> None:
+            v = msg.get("verdict")
+            if v is not None:
+                with lock:
+                    verdict_at[v["grasp_id"]] = time.perf_counter()
+                    verdict_state[v["grasp_id"]] = v["lift_state"]
+
+        with clients[i].stream(sessions[i]) as s:
+            stats[i] = replay(s, frames, rate=30.0, on_reply=on_reply, binary=True)
+
+    def capture(i: int) -> None:
+        c = StudioClient(server.url, tokens[i])
+        next_at = time.perf_counter() + 0.5 + every_s * (i / n)  # spread the annotators' captures
+        end = time.perf_counter() + duration - 1.0  # the last verdicts still come on the open streams
+        while not stop.is_set():
+            wait = next_at - time.perf_counter()
+            if wait > 0:
+                time.sleep(wait)
+            if time.perf_counter() > end:
+                return
+            t0 = time.perf_counter()
+            try:
+                g = c.capture(sessions[i])
+            except StudioError:
+                with lock:
+                    counts["http_errors"] += 1
+            else:
+                with lock:
+                    posted.append((g["id"], t0))
+            next_at += every_s
+
+    def review(j: int) -> None:
+        c = StudioClient(server.url, reviewer_tokens[j])
+        seen: set[int] = set()
+        while not stop.is_set():
+            try:
+                items = c.request("GET", "/api/grasps", params={"status": "pending", "limit": 10})["items"]
+            except StudioError:
+                with lock:
+                    counts["http_errors"] += 1
+                time.sleep(0.2)
+                continue
+            fresh = [g for g in items if g["id"] not in seen and g["session_id"] in sessions]
+            for g in fresh[j::2] if len(reviewer_tokens) > 1 else fresh:
+                seen.add(g["id"])
+                decision = "accept" if g["id"] % 3 else "reject"
+                try:
+                    r = c.request("POST", f"/api/grasps/{g['id']}/{decision}",
+                                  json={"version": g["version"], "note": f"team load {tag}"})  # fmt: skip
+                except StudioError as exc:
+                    with lock:
+                        counts["conflicts" if exc.status == 409 else "http_errors"] += 1
+                    continue
+                with lock:
+                    reviews.append((g["id"], r["version"], r["status"]))
+            time.sleep(0.25)
+
+    threads = [threading.Thread(target=stream, args=(i,)) for i in range(n)]
+    if every_s:
+        threads += [threading.Thread(target=capture, args=(i,)) for i in range(n)]
+        threads += [threading.Thread(target=review, args=(j,)) for j in range(len(reviewer_tokens))]
+    cpu0, srv0, t0 = time.process_time(), _cpu_s(server.proc.pid), time.perf_counter()
+    for t in threads:
+        t.start()
+    for t in threads[:n]:
+        t.join()
+    stop.set()
+    for t in threads[n:]:
+        t.join(60)
+    wall = time.perf_counter() - t0
+    cpu, srv = time.process_time() - cpu0, _cpu_s(server.proc.pid) - srv0
+    admin = StudioClient(server.url, server.admin)
+    for sid, c in zip(sessions, clients, strict=True):
+        c.close_session(sid)
+    # what is stored: every grasp of these sessions, and whether each acknowledged review is there
+    stored_ids, states = set(), {}
+    for sid in sessions:
+        for g in admin.request("GET", f"/api/sessions/{sid}/captures")["items"]:
+            stored_ids.add(g["id"])
+            states[g["id"]] = g
+    reviews_stored = 0
+    for gid, version, status in reviews:
+        g = admin.request("GET", f"/api/grasps/{gid}")
+        reviews_stored += int(g["version"] >= version and (g["version"] > version or g["status"] == status))
+    lat = np.concatenate([np.asarray(s.latency_ms, dtype=float) for s in stats])
+    waits = [verdict_at[gid] - t for gid, t in posted if gid in verdict_at]
+    acked = {gid for gid, _ in posted}
+    return {
+        "p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)), "frames": int(lat.size),
+        "dropped": int(sum(s.dropped for s in stats)),
+        "verdict_p50": float(np.percentile(waits, 50)) if waits else None,
+        "verdict_p99": float(np.percentile(waits, 99)) if waits else None,
+        "captures_acknowledged": len(acked), "captures_stored": len(stored_ids),
+        "lost": len(acked - stored_ids),
+        "verdicts_on_stream": len(waits),
+        "verdict_errors": sum(1 for gid in acked if verdict_state.get(gid) == "error"),
+        "verdicts_pending_at_end": sum(1 for g in states.values() if g["lift_state"] == "pending"),
+        "reviews_acknowledged": len(reviews), "reviews_stored": reviews_stored,
+        "review_conflicts": counts["conflicts"],
+        "errors": int(sum(s.errors for s in stats)) + counts["http_errors"],
+        "client_cpu_cores": round(cpu / wall, 3), "server_cpu_cores": round(srv / wall, 3),
+    }  # fmt: skip
+
+
+def bench_server(backend: str, mode: str, db_url: str | None, work: Path, args, frames: np.ndarray) -> None:
+    server = Server(work / f"{backend}-{mode}", db_url, MODES[mode])
+    try:
+        n_max = max(args.annotators)
+        tokens = [server.user(f"annotator{i}", "annotator") for i in range(n_max)]
+        reviewers = [server.user(f"reviewer{j}", "reviewer") for j in range(args.reviewers)]
+        # a fresh server's first frames and captures pay one-time costs (imports, first contact frames, the
+        # worker's first scene): a short unmeasured round of the largest case first
+        run_case(server, tokens, reviewers, frames[: args.warmup_frames], n_max, 1.0, "warm-up")
+        for n, every in zip(args.annotators, args.captures_every, strict=True):
+            tag = f"{backend} {mode}"
+            load = os.getloadavg()[0]
+            base = run_case(server, tokens, reviewers, frames, n, None, tag)
+            loaded = run_case(server, tokens, reviewers, frames, n, every, tag)
+            label = f"{backend} lift {mode} {n} annotators"
+            common = {"frames_per_stream": len(frames), "reviewers": args.reviewers, "uptime_load": round(load, 2)}
+            emit("team_load", f"{label}, no captures: stream p99", base["p99"], "ms", None, None,
+                 "p99 <= 10 ms at 6 annotators", **common, **{k: v for k, v in base.items() if k != "p99"})  # fmt: skip
+            name = f"the same {n} streams without captures, same server, same run"
+            extra = {k: v for k, v in loaded.items() if k not in ("p99",)}
+            emit("team_load", f"{label}, a capture each every {every:g} s: stream p99", loaded["p99"], "ms",
+                 base["p99"], name, "<= 1.5x without captures; <= 10 ms at 6 annotators", **common, **extra)  # fmt: skip
+            emit("team_load", f"{label}, a capture each every {every:g} s: stream p50", loaded["p50"], "ms",
+                 base["p50"], name, None, **common)  # fmt: skip
+            if loaded["verdict_p99"] is not None:
+                emit("team_load", f"{label}, a capture each every {every:g} s: capture-to-verdict p99",
+                     loaded["verdict_p99"], "s", None, None, "<= 0.5 s; stored = acknowledged, 0 errors, 0 lost",
+                     verdict_p50_s=round(loaded["verdict_p50"], 4), **common,
+                     **{k: loaded[k] for k in ("captures_acknowledged", "captures_stored", "lost", "verdicts_on_stream",
+                                               "verdict_errors", "errors")})  # fmt: skip
+    finally:
+        server.stop()
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--annotators", default="6,12", help="comma-separated N per case")
+    parser.add_argument("--captures-every", default="1,2", help="seconds between one annotator's captures, per case")
+    parser.add_argument("--reviewers", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=621, help="frames of the recording each annotator streams")
+    parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
+    parser.add_argument("--backends", default="sqlite,postgresql")
+    parser.add_argument("--modes", default="worker,inline")
+    args = parser.parse_args()
+    args.annotators = [int(x) for x in args.annotators.split(",")]
+    args.captures_every = [float(x) for x in args.captures_every.split(",")]
+    if len(args.captures_every) != len(args.annotators):
+        parser.error("--captures-every needs one value per --annotators case")
+    frames = np.load(RECORDING)[: args.frames]
+    modes = [m for m in args.modes.split(",") if m]
+    with tempfile.TemporaryDirectory(prefix="ufg-team-") as tmp:
+        work = Path(tmp)
+        for backend in args.backends.split(","):
+            if backend == "sqlite":
+                for mode in modes:
+                    bench_server("sqlite", mode, None, work, args, frames)
+            elif backend == "postgresql":
+                sys.path.insert(0, str(ROOT / "tests"))
+                try:
+                    from pg import PgServer
+
+                    pg = PgServer()
+                except Exception as exc:  # noqa: BLE001
+                    print(f"# postgresql skipped: {exc}", file=sys.stderr)
+                    continue
+                try:
+                    from annotation_db.engine import make_engine
+                    from annotation_db.migrate import upgrade
+
+                    for mode in modes:
+                        url = pg.create_database()
+                        engine = make_engine(url)
+                        upgrade(engine)
+                        engine.dispose()
+                        bench_server("postgresql", mode, url, work, args, frames)
+                finally:
+                    pg.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -6,10 +6,12 @@ The server is ``ufg serve`` in its own process (the load client's GIL and CPU ar
 client is this process, one thread per annotator stream (``server.client.replay``, binary frames), one per
 annotator's captures (``POST /api/sessions/{id}/captures``, not waiting for the verdict), one per reviewer. Each
 server runs twice: lift tests in a lift worker (``UFG_LIFT_WORKERS=1``, the default) and inline in the request
-(``UFG_LIFT_WORKERS=0``, as before issue 33), side by side.
+(``UFG_LIFT_WORKERS=0``, as before issue 33), side by side: both servers up at once, their rounds interleaved
+(``--rounds``, default 2; medians reported, every round's figure listed), so a neighbour's load on this shared
+machine falls on both alike.
 
 Cases (per backend and lift mode, one JSON line per figure): ``<backend> <mode> <N> annotators, <captures>``:
-``stream p99`` (client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
+``stream p99`` (median over rounds of the client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
 streams without captures on the same server in the same run, so ``ratio`` = baseline / value; target: value at most
 1.5x the baseline), ``stream p50``, and with captures ``capture-to-verdict p99`` (POST sent -> the ``verdict``
 message on that annotator's stream; target <= 0.5 s). Each line carries ``captures_acknowledged`` /
@@ -257,38 +259,75 @@ def run_case(server: Server, tokens: list[str], reviewer_tokens: list[str], fram
     }  # fmt: skip
 
 
-def bench_server(backend: str, mode: str, db_url: str | None, work: Path, args, frames: np.ndarray) -> None:
-    server = Server(work / f"{backend}-{mode}", db_url, MODES[mode])
+def _median(rounds: list[dict], key: str) -> float | None:
+    values = [r[key] for r in rounds if r[key] is not None]
+    return float(np.median(values)) if values else None
+
+
+SUMMED = ("captures_acknowledged", "captures_stored", "lost", "verdicts_on_stream", "verdict_errors",
+          "verdicts_pending_at_end", "reviews_acknowledged", "reviews_stored", "review_conflicts", "errors", "frames",
+          "dropped")  # fmt: skip
+
+
+def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, frames: np.ndarray) -> None:
+    """Both lift modes' servers on ``backend`` at once (an idle one costs nothing), their rounds interleaved so a
+    neighbour's load on this shared machine falls on both alike: per case and round, each mode's streams without
+    captures, then with."""
+    servers: dict[str, Server] = {}
     try:
+        for mode, url in urls.items():
+            servers[mode] = Server(work / f"{backend}-{mode}", url, MODES[mode])
         n_max = max(args.annotators)
-        tokens = [server.user(f"annotator{i}", "annotator") for i in range(n_max)]
-        reviewers = [server.user(f"reviewer{j}", "reviewer") for j in range(args.reviewers)]
-        # a fresh server's first frames and captures pay one-time costs (imports, first contact frames, the
-        # worker's first scene): a short unmeasured round of the largest case first
-        run_case(server, tokens, reviewers, frames[: args.warmup_frames], n_max, 1.0, "warm-up")
+        users = {}
+        for mode, server in servers.items():
+            users[mode] = ([server.user(f"annotator{i}", "annotator") for i in range(n_max)],
+                           [server.user(f"reviewer{j}", "reviewer") for j in range(args.reviewers)])  # fmt: skip
+            # a fresh server's first frames and captures pay one-time costs (imports, first contact frames, the
+            # worker's first scene): a short unmeasured round of the largest case first
+            run_case(server, *users[mode], frames[: args.warmup_frames], n_max, 1.0, "warm-up")
         for n, every in zip(args.annotators, args.captures_every, strict=True):
-            tag = f"{backend} {mode}"
             load = os.getloadavg()[0]
-            base = run_case(server, tokens, reviewers, frames, n, None, tag)
-            loaded = run_case(server, tokens, reviewers, frames, n, every, tag)
-            label = f"{backend} lift {mode} {n} annotators"
-            common = {"frames_per_stream": len(frames), "reviewers": args.reviewers, "uptime_load": round(load, 2)}
-            emit("team_load", f"{label}, no captures: stream p99", base["p99"], "ms", None, None,
-                 "p99 <= 10 ms at 6 annotators", **common, **{k: v for k, v in base.items() if k != "p99"})  # fmt: skip
-            name = f"the same {n} streams without captures, same server, same run"
-            extra = {k: v for k, v in loaded.items() if k not in ("p99",)}
-            emit("team_load", f"{label}, a capture each every {every:g} s: stream p99", loaded["p99"], "ms",
-                 base["p99"], name, "<= 1.5x without captures; <= 10 ms at 6 annotators", **common, **extra)  # fmt: skip
-            emit("team_load", f"{label}, a capture each every {every:g} s: stream p50", loaded["p50"], "ms",
-                 base["p50"], name, None, **common)  # fmt: skip
-            if loaded["verdict_p99"] is not None:
-                emit("team_load", f"{label}, a capture each every {every:g} s: capture-to-verdict p99",
-                     loaded["verdict_p99"], "s", None, None, "<= 0.5 s; stored = acknowledged, 0 errors, 0 lost",
-                     verdict_p50_s=round(loaded["verdict_p50"], 4), **common,
-                     **{k: loaded[k] for k in ("captures_acknowledged", "captures_stored", "lost", "verdicts_on_stream",
-                                               "verdict_errors", "errors")})  # fmt: skip
+            got: dict[str, dict[str, list[dict]]] = {m: {"base": [], "loaded": []} for m in servers}
+            for _ in range(args.rounds):
+                for mode, server in servers.items():
+                    tag = f"{backend} {mode}"
+                    got[mode]["base"].append(run_case(server, *users[mode], frames, n, None, tag))
+                    got[mode]["loaded"].append(run_case(server, *users[mode], frames, n, every, tag))
+            inline = got.get("inline")
+            for mode in servers:
+                base, loaded = got[mode]["base"], got[mode]["loaded"]
+                label = f"{backend} lift {mode} {n} annotators"
+                common = {"frames_per_stream": len(frames), "reviewers": args.reviewers, "rounds": args.rounds,
+                          "uptime_load": round(load, 2)}  # fmt: skip
+                b99, l99 = _median(base, "p99"), _median(loaded, "p99")
+                emit("team_load", f"{label}, no captures: stream p99", b99, "ms", None, None,
+                     "p99 <= 10 ms at 6 annotators", p50_ms=round(_median(base, "p50"), 4),
+                     rounds_ms=[round(r["p99"], 3) for r in base], **common,
+                     client_cpu_cores=_median(base, "client_cpu_cores"),
+                     server_cpu_cores=_median(base, "server_cpu_cores"),
+                     **{k: sum(r[k] for r in base) for k in ("frames", "dropped", "errors")})  # fmt: skip
+                name = f"the same {n} streams without captures, same server, same run"
+                extra = {k: sum(r[k] for r in loaded) for k in SUMMED}
+                if inline is not None and mode != "inline":
+                    extra["inline_p99_ms"] = round(_median(inline["loaded"], "p99"), 4)
+                    extra["inline_p50_ms"] = round(_median(inline["loaded"], "p50"), 4)
+                emit("team_load", f"{label}, a capture each every {every:g} s: stream p99", l99, "ms", b99, name,
+                     "<= 1.5x without captures; <= 10 ms at 6 annotators", p50_ms=round(_median(loaded, "p50"), 4),
+                     rounds_ms=[round(r["p99"], 3) for r in loaded], **common,
+                     client_cpu_cores=_median(loaded, "client_cpu_cores"),
+                     server_cpu_cores=_median(loaded, "server_cpu_cores"), **extra)  # fmt: skip
+                emit("team_load", f"{label}, a capture each every {every:g} s: stream p50", _median(loaded, "p50"),
+                     "ms", _median(base, "p50"), name, None, **common)  # fmt: skip
+                v99 = _median(loaded, "verdict_p99")
+                if v99 is not None:
+                    emit("team_load", f"{label}, a capture each every {every:g} s: capture-to-verdict p99", v99, "s",
+                         None, None, "<= 0.5 s; stored = acknowledged, 0 errors, 0 lost",
+                         verdict_p50_s=round(_median(loaded, "verdict_p50"), 4),
+                         rounds_s=[None if r["verdict_p99"] is None else round(r["verdict_p99"], 4) for r in loaded],
+                         **common, **extra)  # fmt: skip
     finally:
-        server.stop()
+        for server in servers.values():
+            server.stop()
 
 
 def main() -> int:
@@ -297,6 +336,7 @@ def main() -> int:
     parser.add_argument("--captures-every", default="1,2", help="seconds between one annotator's captures, per case")
     parser.add_argument("--reviewers", type=int, default=2)
     parser.add_argument("--frames", type=int, default=621, help="frames of the recording each annotator streams")
+    parser.add_argument("--rounds", type=int, default=2, help="rounds of each case (medians are reported)")
     parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
     parser.add_argument("--backends", default="sqlite,postgresql")
     parser.add_argument("--modes", default="worker,inline")
@@ -311,8 +351,7 @@ def main() -> int:
         work = Path(tmp)
         for backend in args.backends.split(","):
             if backend == "sqlite":
-                for mode in modes:
-                    bench_server("sqlite", mode, None, work, args, frames)
+                bench_backend("sqlite", dict.fromkeys(modes), work, args, frames)
             elif backend == "postgresql":
                 sys.path.insert(0, str(ROOT / "tests"))
                 try:
@@ -326,12 +365,13 @@ def main() -> int:
                     from annotation_db.engine import make_engine
                     from annotation_db.migrate import upgrade
 
+                    urls = {}
                     for mode in modes:
-                        url = pg.create_database()
-                        engine = make_engine(url)
+                        urls[mode] = pg.create_database()
+                        engine = make_engine(urls[mode])
                         upgrade(engine)
                         engine.dispose()
-                        bench_server("postgresql", mode, url, work, args, frames)
+                    bench_backend("postgresql", urls, work, args, frames)
                 finally:
                     pg.stop()
     return 0

@@ -330,6 +330,65 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
             server.stop()
 
 
+def gil_case(frames: np.ndarray, n: int, rounds: int) -> None:
+    """The GIL convoy in one process, apart from this machine's neighbours and the network: one live pipeline's
+    frames at 30 Hz beside a thread running 10 ms of pure Python every 60 ms (a capture's or a review's database
+    and JSON work in the server), at Python's default switch interval (5 ms) and the server's
+    (``UFG_GIL_SWITCH_MS``); rounds interleaved, medians reported."""
+    from server.api.sessions import build_pipeline
+    from server.core.config import Settings
+
+    pipe = build_pipeline("inspire", "bottle_small")
+    for i, kp in enumerate(frames[:60]):
+        pipe.process(kp, index=i)
+    seq = [1000]
+
+    def run(switch_s: float, busy: bool) -> float:
+        before = sys.getswitchinterval()
+        sys.setswitchinterval(switch_s)
+        stop = threading.Event()
+
+        def hog() -> None:
+            while not stop.is_set():
+                t = time.perf_counter()
+                x = 0
+                while time.perf_counter() - t < 0.010:
+                    x += 1
+                time.sleep(0.05)
+
+        th = threading.Thread(target=hog) if busy else None
+        if th is not None:
+            th.start()
+        lat = []
+        try:
+            for j in range(n):
+                kp = frames[60 + j % max(1, len(frames) - 60)]
+                t0 = time.perf_counter()
+                seq[0] += 1
+                pipe.process(kp, index=seq[0])
+                lat.append((time.perf_counter() - t0) * 1e3)
+                time.sleep(max(0.0, 1 / 30 - (time.perf_counter() - t0)))
+        finally:
+            stop.set()
+            if th is not None:
+                th.join()
+            sys.setswitchinterval(before)
+        return float(np.percentile(lat, 99))
+
+    ours = Settings().gil_switch_ms / 1e3
+    got: dict[tuple[float, bool], list[float]] = {}
+    for _ in range(rounds):
+        for switch in (0.005, ours):
+            for busy in (False, True):
+                got.setdefault((switch, busy), []).append(run(switch, busy))
+    for switch in (0.005, ours):
+        alone, busy = float(np.median(got[switch, False])), float(np.median(got[switch, True]))
+        emit("team_load", f"GIL: frame p99 beside 10 ms Python bursts, switch interval {switch * 1e3:g} ms", busy,
+             "ms", alone, "the same frames without the bursts", None, frames=n, rounds=rounds,
+             rounds_ms=[round(x, 3) for x in got[switch, True]],
+             alone_rounds_ms=[round(x, 3) for x in got[switch, False]])  # fmt: skip
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--annotators", default="6,12", help="comma-separated N per case")
@@ -338,6 +397,7 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=621, help="frames of the recording each annotator streams")
     parser.add_argument("--rounds", type=int, default=2, help="rounds of each case (medians are reported)")
     parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
+    parser.add_argument("--gil-frames", type=int, default=240, help="frames per run of the GIL case (0: skip it)")
     parser.add_argument("--backends", default="sqlite,postgresql")
     parser.add_argument("--modes", default="worker,inline")
     args = parser.parse_args()
@@ -347,6 +407,8 @@ def main() -> int:
         parser.error("--captures-every needs one value per --annotators case")
     frames = np.load(RECORDING)[: args.frames]
     modes = [m for m in args.modes.split(",") if m]
+    if args.gil_frames:
+        gil_case(frames, args.gil_frames, args.rounds)
     with tempfile.TemporaryDirectory(prefix="ufg-team-") as tmp:
         work = Path(tmp)
         for backend in args.backends.split(","):

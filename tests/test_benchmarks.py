@@ -30,7 +30,7 @@ SMALL = {
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
     "unifucgrasp": ("--n", "3"),
     "team_load": ("--annotators", "2", "--captures-every", "1", "--reviewers", "1", "--frames", "90",
-                  "--warmup-frames", "45", "--rounds", "1", "--backends", "sqlite"),
+                  "--warmup-frames", "45", "--rounds", "1", "--gil-frames", "30", "--backends", "sqlite"),
     "learn": ("--hands", "inspire", "--preset", "tiny", "--minutes", "0.1", "--seeds", "41", "-n", "1",
               "--objects", "bottle_small", "bottle_large", "--azimuths", "0", "180"),
 }

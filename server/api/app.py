@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import importlib.util
+import sys
 import threading
 from collections.abc import AsyncIterator
 from typing import Any
@@ -85,6 +86,8 @@ def create_app(
         report = StartupReport()
         app.state.settings = settings
         app.state.startup = report
+        switch_before = sys.getswitchinterval()
+        sys.setswitchinterval(settings.gil_switch_ms / 1e3)  # frames get the GIL back sooner from request threads
         try:
             app.state.engine = await run_in_threadpool(prepare_database, settings, report)
         except BaseException:
@@ -134,6 +137,7 @@ def create_app(
                     stop()
             app.state.engine.dispose()
             data_lock.close()
+            sys.setswitchinterval(switch_before)
 
     app = FastAPI(
         title="UFG Studio",

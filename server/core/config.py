@@ -68,6 +68,11 @@ class Settings(BaseSettings):
     # live stream while it runs). The workers run at this much lower CPU priority than the streams (nice), and a
     # shutdown waits this long for the verdicts still pending before it marks them error
     lift_workers: int = Field(1, ge=0, le=32)
+    # the server process's GIL switch interval (ms; Python's default is 5): a frame thread that released the GIL
+    # (in mj_step) waits up to this long to get it back from a thread running Python (a capture's or a review's
+    # database and JSON work), once per release. bench/team_load.py's "GIL" case: one stream's frames beside a
+    # 10 ms burst of Python every 60 ms, p99 ~11 ms at 5 ms, ~6-8 ms at 0.5 ms; alone, about the same either way
+    gil_switch_ms: float = Field(0.5, ge=0.05, le=100.0)
     lift_worker_nice: int = Field(5, ge=0, le=19)
     lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
 

@@ -223,3 +223,20 @@ def test_a_capture_left_pending_by_a_server_that_died_is_marked_at_the_next_star
     assert studio.app.state.lifts.recover() == 1
     stored = _get(studio, grasp["id"])
     assert stored["lift_state"] == "error" and "server stopped before" in stored["lift_error"]
+
+
+def test_a_worker_refuses_a_scene_that_is_not_the_sessions(studio, frames):
+    """The worker judges only on the live session's own scene (a hand or object imported again under its name since
+    the session started would be another model): the verdict is then an error, never a verdict on the wrong scene."""
+    from server.sim import lift_jobs
+
+    sid = studio.new_session()
+    studio.feed(sid, frames[:200])
+    live = studio.app.state.sessions.get(sid)
+    state, _, _ = live.pipeline.snapshot()
+    task = {"hand": live.hand, "object": live.object, "table": False, "state": state,
+            "params": studio.app.state.settings.lift_params()}  # fmt: skip
+    good = lift_jobs.judge({**task, "fingerprint": lift_jobs.fingerprint(live.pipeline.scene.model)})
+    assert isinstance(good["passed"], bool)
+    with pytest.raises(lift_jobs.SceneMismatchError, match="differs from the live session's"):
+        lift_jobs.judge({**task, "fingerprint": "0" * 16})

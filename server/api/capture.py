@@ -90,8 +90,14 @@ def capture_grasp(
             publish(getattr(app_state, "sessions", None), live.id, message)
         with session_scope(engine, readonly=True) as s:
             return grasp_detail(get_grasp(s, grasp_id))
-    task = {"hand": live.hand, "object": live.object, "table": bool(pipeline.scene.table), "state": copy.deepcopy(state),
-            "params": params}  # fmt: skip
+    from server.sim.lift_jobs import fingerprint
+
+    scene = pipeline.scene
+    prints = scene.__dict__.setdefault("_lift_fingerprint", [])  # once per session scene
+    if not prints:
+        prints.append(fingerprint(scene.model))
+    task = {"hand": live.hand, "object": live.object, "table": bool(scene.table), "state": copy.deepcopy(state),
+            "params": params, "fingerprint": prints[0]}  # fmt: skip
     job = LiftJob(grasp_id=grasp_id, session_id=live.id, task=task)
     if not wait:
         with session_scope(engine, readonly=True) as s:  # the acknowledged capture, as committed: pending

@@ -189,6 +189,13 @@ class LiftRunner:
                 return
             self._pool = self._new_pool()
             self.restarts += 1
+            fresh = self._pool
+        from server.sim import lift_jobs
+
+        try:
+            fresh.submit(lift_jobs.warm)  # the new worker starts now, not at the next capture
+        except (BrokenProcessPool, RuntimeError):
+            pass
         log.warning("a lift worker died: the lift pool was restarted (%d so far)", self.restarts)
         broken.shutdown(wait=False, cancel_futures=True)
 

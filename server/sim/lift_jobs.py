@@ -63,9 +63,31 @@ def warm(scene: tuple[str, str, bool] | None = None) -> int:
     return os.getpid()
 
 
-def _scene(hand: str, obj: str, table: bool) -> Any:
+def fingerprint(model: Any) -> str:
+    """A short digest of a compiled model's sizes, masses and geom sizes: the worker's scene must be the live
+    session's (a hand or object removed and imported again under its name would otherwise be judged on the old
+    one)."""
+    import hashlib
+
+    import numpy as np
+
+    h = hashlib.sha1()
+    h.update(np.array([model.nq, model.nv, model.nu, model.nbody, model.ngeom, model.nmesh], dtype=np.int64).tobytes())
+    for arr in (model.body_mass, model.geom_size, model.geom_pos, model.opt.gravity):
+        h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+    return h.hexdigest()[:16]
+
+
+class SceneMismatchError(RuntimeError):
+    """The scene a worker builds is not the live session's (see :func:`fingerprint`)."""
+
+
+def _scene(hand: str, obj: str, table: bool, want: str | None = None) -> Any:
     key = (hand, obj, bool(table))
     scene = _SCENES.get(key)
+    if scene is not None and want is not None and fingerprint(scene.model) != want:
+        _SCENES.pop(key)  # the store changed since it was built: build it again
+        scene = None
     if scene is None:
         from server.robots import load_hand
         from server.sim import build_scene
@@ -76,6 +98,11 @@ def _scene(hand: str, obj: str, table: bool) -> Any:
             _SCENES.popitem(last=False)
     else:
         _SCENES.move_to_end(key)
+    if want is not None and fingerprint(scene.model) != want:
+        raise SceneMismatchError(
+            f"the lift worker's scene of {hand} on {obj} differs from the live session's (the hand or the object "
+            "changed in the store since the session started): start a new session"
+        )
     return scene
 
 
@@ -83,7 +110,7 @@ def judge(task: dict[str, Any]) -> dict[str, Any]:
     """The lift test of one captured state: ``LiftResult.to_dict()`` plus ``pid`` (the worker that ran it)."""
     from server.sim.lift import lift_test
 
-    scene = _scene(task["hand"], task["object"], task.get("table", False))
+    scene = _scene(task["hand"], task["object"], task.get("table", False), task.get("fingerprint"))
     result = lift_test(scene, task["state"], task["params"])
     out = result.to_dict()
     out["pid"] = os.getpid()

@@ -180,6 +180,9 @@ def test_a_worker_killed_mid_verdict_gives_an_error_verdict_and_the_server_goes_
     after = studio.capture(sid, wait=True)
     assert after["lift_state"] == "done" and isinstance(after["lift_passed"], bool)
     assert runner.restarts >= 1 and victim not in runner.pids()
+    with studio.http() as c:
+        workers = c.get("/api/health").json()["lift_workers"]
+    assert workers["workers"] == 1 and workers["pending"] == 0 and workers["restarts"] == runner.restarts
 
 
 def test_a_shutdown_marks_the_verdicts_still_pending(studio, frames):

@@ -31,4 +31,12 @@ def health(request: Request) -> dict:
         "backups": state.backups.status() if getattr(state, "backups", None) else {"enabled": False},
         # the lift test every capture runs (UFG_LIFT_*; LiftParams fields: metres, seconds, degrees)
         "lift_test": state.settings.lift_params().to_dict(),
+        # where captures' lift tests run (UFG_LIFT_WORKERS; 0 = inline) and how many verdicts are still to come
+        "lift_workers": _lift_workers(getattr(state, "lifts", None)),
     }
+
+
+def _lift_workers(runner) -> dict:
+    if runner is None:
+        return {"workers": 0, "pending": 0, "restarts": 0}
+    return {"workers": runner.workers, "pending": runner.pending, "restarts": runner.restarts}

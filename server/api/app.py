@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import importlib
 import importlib.util
+import sys
 import threading
 from collections.abc import AsyncIterator
 from typing import Any
@@ -85,6 +86,8 @@ def create_app(
         report = StartupReport()
         app.state.settings = settings
         app.state.startup = report
+        switch_before = sys.getswitchinterval()
+        sys.setswitchinterval(settings.gil_switch_ms / 1e3)  # frames get the GIL back sooner from request threads
         try:
             app.state.engine = await run_in_threadpool(prepare_database, settings, report)
         except BaseException:
@@ -97,6 +100,14 @@ def create_app(
         await run_in_threadpool(warm_up)
         app.state.sessions = SessionRegistry(
             max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
+        )
+        from server.api.lifts import runner_from_settings
+
+        app.state.lifts = runner_from_settings(app.state.engine, app.state.sessions, settings)
+        await run_in_threadpool(app.state.lifts.recover)  # captures a server that died left without a verdict
+        await run_in_threadpool(app.state.lifts.start)  # the lift workers spawned and warmed (~1-2 s each)
+        app.state.sessions.on_create(
+            lambda live: app.state.lifts.warm_scene(live.hand, live.object, bool(live.pipeline.scene.table))
         )
         app.state.parts_watch = PartsWatcher(app.state.sessions, settings.parts_watch_s).start()
         app.state.session_reaper = SessionReaper(
@@ -122,12 +133,14 @@ def create_app(
             app.state.parts_watch.stop()
             app.state.session_reaper.stop()
             app.state.sessions.close_all()
+            await run_in_threadpool(app.state.lifts.close)  # pending verdicts finished, or marked error
             stop: Any = getattr(app.state.viewer, "stop", None)
             if callable(stop):
                 with contextlib.suppress(Exception):
                     stop()
             app.state.engine.dispose()
             data_lock.close()
+            sys.setswitchinterval(switch_before)
 
     app = FastAPI(
         title="UFG Studio",

@@ -37,8 +37,11 @@ def test_the_guides_commands_run(ufg_env, tmp_path, capsys):
 
 
 def test_the_lift_settings_named_in_the_docs_are_the_servers():
+    """docs/deployment.md names every lift setting; docs/simulation.md the test's criteria (what
+    ``Settings.lift_params`` reads: all but where the test runs, the lift workers)."""
     fields = {f"UFG_{name.upper()}" for name in Settings.model_fields if name.startswith("lift_")}
-    assert len(fields) == 5
-    for doc in ("docs/simulation.md", "docs/deployment.md"):
+    workers = {"UFG_LIFT_WORKERS", "UFG_LIFT_WORKER_NICE", "UFG_LIFT_DRAIN_S"}
+    assert workers < fields and len(fields - workers) == 6
+    for doc, want in (("docs/simulation.md", fields - workers), ("docs/deployment.md", fields)):
         named = set(re.findall(r"UFG_LIFT_[A-Z_]+", (REPO / doc).read_text(encoding="utf-8"))) - {"UFG_LIFT_"}
-        assert named == fields, (doc, named ^ fields)
+        assert named == want, (doc, named ^ want)

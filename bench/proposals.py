@@ -11,8 +11,15 @@ exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``
   streamed reply could show first (the target: at most 1 s). The reply is not streamed yet: it comes after all N.
 * ``held of N proposals``: the share that held in the lift test (a tiny, briefly trained model: expect few).
 
-Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine). Not measured
-here: a live session's stream p99 while proposals are judged (bench/stream.py runs the stream alone).
+* ``stream p99 at 60 Hz while proposals are judged, lift <mode>``: one live session on a real server (``ufg serve``
+  in its own process on this data dir, as bench/stream.py's ``running_server``) streaming the real recording
+  (``../shared/data/human/recorded_keypoints``, ``--stream-frames`` of it) at 60 Hz; its round-trip p99 while a
+  client keeps asking for ``--stream-n`` proposals (``POST /api/proposals``) in a loop, against the same stream on
+  the same server with no proposals (the baseline, measured just before): ``ratio`` = alone / with, so < 1 is the
+  stall proposals cause. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
+  the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process).
+
+Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine).
 
     .venv/bin/python bench/proposals.py [--hand inspire] [--object mug_small] [-n 16] [--preset tiny] [--steps 20]
 """
@@ -25,6 +32,7 @@ import io
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +52,10 @@ def main() -> int:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--stream-modes", default="worker,inline",
+                    help="comma-separated lift modes of the stream case (worker, inline); empty: no stream case")
+    ap.add_argument("--stream-n", type=int, default=16, help="proposals per request in the stream case")
+    ap.add_argument("--stream-frames", type=int, default=621, help="frames of the recording per stream phase")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ufg-bench-proposals-") as tmp:
@@ -88,6 +100,7 @@ def main() -> int:
                     first = min(first, time.perf_counter() - t0)
             judge_only = min(judge_only, time.perf_counter() - t0)
         engine.dispose()
+        streamed = [stream_case(args, Path(tmp) / "data", m.strip()) for m in args.stream_modes.split(",") if m.strip()]
 
     what = f"{args.hand} on {args.obj}, {args.preset} preset, {args.steps} steps"
     emit("proposals", f"propose {args.n} {what}", best, "s", judge_only, "sample + judge, no ranking or storing",
@@ -95,7 +108,78 @@ def main() -> int:
     emit("proposals", f"first of {args.n} proposals judged, {what}", first, "s", None, None,
          "first proposal visible in <= 1 s (the reply is not streamed yet: it comes after all of them)")  # fmt: skip
     emit("proposals", f"held of {args.n} proposals, {what}", held / args.n, "fraction", None, None, None, rate=True)
+    for row in streamed:
+        emit("proposals", **row)
     return 0
+
+
+def stream_case(args, data: Path, mode: str) -> dict:
+    """One live session at 60 Hz on a fresh ``ufg serve`` of ``data`` (lift ``mode``): alone, then while a client
+    asks for proposals in a loop (module docstring). Returns :func:`emit`'s keyword arguments."""
+    import numpy as np
+    from stream import RECORDING, running_server
+
+    from server.client import StudioClient, replay
+
+    if mode not in ("worker", "inline"):
+        raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
+    frames = np.load(RECORDING)[: args.stream_frames]
+    old = os.environ.get("UFG_LIFT_WORKERS")
+    os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"
+    try:
+        with running_server(data, viewer=False) as (url, token):
+            client = StudioClient(url, token, timeout=300)
+            body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
+            client.request("POST", "/api/proposals", json=body)  # warm: torch, the model, the scene
+            sid = client.create_session(args.hand, args.obj)["id"]
+            with client.stream(sid) as stream:
+                replay(stream, frames[:30], rate=None)
+                alone = replay(stream, frames, rate=60, start_seq=1000)
+                stop, done, errors = threading.Event(), [0], []
+
+                def ask() -> None:
+                    with StudioClient(url, token, timeout=300) as other:
+                        while not stop.is_set():
+                            try:
+                                other.request("POST", "/api/proposals", json=body)
+                                done[0] += 1
+                            except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
+                                errors.append(str(exc)[:200])
+                                return
+
+                asker = threading.Thread(target=ask, daemon=True)
+                asker.start()
+                time.sleep(0.2)  # the first request is being judged when the stream starts
+                busy = replay(stream, frames, rate=60, start_seq=5000)
+                stop.set()
+                asker.join(300)
+            client.close_session(sid)
+            client.close()
+    finally:
+        if old is None:
+            os.environ.pop("UFG_LIFT_WORKERS", None)
+        else:
+            os.environ["UFG_LIFT_WORKERS"] = old
+    return {
+        "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
+                f"lift {mode}, {args.hand} on {args.obj}",
+        "value": busy.percentile(99),
+        "unit": "ms",
+        "baseline": alone.percentile(99),
+        "baseline_name": "the same session and server just before, no proposals",
+        "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
+        "p50_ms": round(busy.percentile(50), 4),
+        "alone_p50_ms": round(alone.percentile(50), 4),
+        "server_p99_ms": round(busy.percentile(99, server=True), 4),
+        "alone_server_p99_ms": round(alone.percentile(99, server=True), 4),
+        "max_ms": round(max(busy.latency_ms), 3),
+        "alone_max_ms": round(max(alone.latency_ms), 3),
+        "frames": busy.replies,
+        "dropped": busy.dropped,
+        "proposal_requests": done[0],
+        "proposal_errors": errors,
+        "lift_workers": 1 if mode == "worker" else 0,
+    }
 
 
 if __name__ == "__main__":

@@ -123,6 +123,12 @@ def stream_case(args, data: Path, mode: str) -> dict:
 
     if mode not in ("worker", "inline"):
         raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
+    import shutil
+
+    # each mode its own copy of the data dir (the trained model, no users yet): a fresh server prints its admin token
+    fresh = data.parent / f"data-{mode}"
+    shutil.copytree(data, fresh)
+    data = fresh
     frames = np.load(RECORDING)[: args.stream_frames]
     old = os.environ.get("UFG_LIFT_WORKERS")
     os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"

@@ -172,6 +172,74 @@ def test_a_background_proposal_run_is_polled_for_its_progress(studio, active):
     assert _grasps(studio) == before + 3
 
 
+def _inline_items(seed: int, n: int) -> dict[int, dict]:
+    """The same proposals judged in this process (``UFG_LIFT_WORKERS=0``'s path), by their index."""
+    from server.core.config import get_settings
+    from server.learn.proposals import _judge, resolve_model
+
+    items, _, _, _ = _judge(resolve_model(None), "inspire", "mug_small", n, seed, "x:", get_settings().lift_params())
+    return {i["index"]: i for i in items}
+
+
+VERDICT_KEYS = ("force_closure", "epsilon", "penetration_m", "lift_passed", "lift_translation_m", "lift_rotation_deg",
+                "contacts", "fingers", "parts", "base_pos", "base_quat_wxyz", "joint_values", "rank")  # fmt: skip
+
+
+def test_proposals_are_judged_in_the_lift_worker_with_the_inline_verdicts(studio, active):
+    lifts = studio.app.state.lifts
+    assert not lifts.inline and lifts.pids(), "the studio runs a lift worker (UFG_LIFT_WORKERS default 1)"
+    judged = lifts.proposals_judged
+    with studio.http("annotator") as c:
+        r = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_small", "n": 4, "seed": 23})
+        assert r.status_code == 201, r.text
+    assert lifts.proposals_judged == judged + 4, "the 4 proposals were judged in the worker, not in the server"
+    worker = {i["index"]: i for i in r.json()["items"]}
+    inline = _inline_items(23, 4)
+    assert set(worker) == set(inline) == {0, 1, 2, 3}
+    for i in range(4):
+        assert {k: worker[i][k] for k in VERDICT_KEYS} == {k: inline[i][k] for k in VERDICT_KEYS}, i
+
+
+def test_a_lift_runner_judges_a_planned_proposal_as_inline(studio, active):
+    """One proposal planned here, judged by a fresh worker pool and by ``execute_and_judge`` in this process: the
+    same verdict and record, bit for bit; a scene that is not the worker's is a 409, not a wrong verdict."""
+    import os
+
+    import numpy as np
+
+    from server.api.lifts import LiftRunner
+    from server.core.config import get_settings
+    from server.errors import ConflictError
+    from server.learn.proposals import _loaded, proposal_tasks, resolve_model
+    from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
+    from server.sim.verdict import execute_and_judge
+
+    loaded, cache = _loaded(resolve_model(None))
+    prop = sample_grasps(loaded, "inspire", "mug_small", 2, 5, cache)
+    scene = grasp_scene("inspire", "mug_small", cache)
+    grasps = [plan_grasp(scene, cache[("hand", "inspire")], prop.pos[i], prop.R[i], prop.theta[i]) for i in (0, 1)]
+    params = get_settings().lift_params()
+    env = {k: v for k, v in os.environ.items() if k.startswith("UFG_")}
+    runner = LiftRunner(None, None, workers=1, env=env).start()
+    try:
+        seen = []
+        out = runner.judge_proposals(proposal_tasks("inspire", "mug_small", scene, grasps, params),
+                                     progress=lambda done, n: seen.append((done, n)))  # fmt: skip
+        assert seen == [(1, 2), (2, 2)]
+        for g, v in zip(grasps, out, strict=True):
+            here = execute_and_judge(scene, g, params)
+            assert v.to_dict() == here.to_dict()
+            assert np.array_equal(v.record.joint_values, here.record.joint_values)
+            assert np.array_equal(v.record.base_pos, here.record.base_pos)
+        bad = proposal_tasks("inspire", "mug_small", scene, grasps[:1], params, fingerprint="0" * 16)
+        with pytest.raises(ConflictError) as err:
+            runner.judge_proposals(bad)
+        assert err.value.code == "scene_changed"
+        assert runner.proposals_judged == 2
+    finally:
+        runner.close()
+
+
 def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
     with studio.http("annotator") as c:
         reply = c.post("/api/proposals", json={"hand": "inspire", "object": "bottle_small", "n": 2}).json()

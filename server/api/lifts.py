@@ -78,6 +78,7 @@ class LiftRunner:
         self._writer: ThreadPoolExecutor | None = None
         self._closed = False
         self.restarts = 0  # pools replaced after a worker died
+        self.proposals_judged = 0  # model proposals judged in the workers (judge_proposals)
 
     @property
     def inline(self) -> bool:
@@ -220,6 +221,46 @@ class LiftRunner:
     def pending(self) -> int:
         with self._lock:
             return len(self._pending)
+
+    # -- proposals --------------------------------------------------------------------------------------------
+    def judge_proposals(self, tasks: list[dict[str, Any]], progress: Any = None, timeout_s: float = 600.0) -> list:
+        """Judge model proposals in the workers (``server.sim.lift_jobs.judge_proposal``, one task each, beside
+        the captures' lift tests): their verdicts in the tasks' order; ``progress(done, n)`` as each comes. A
+        worker that dies or a pool that is down: 503 ``lift_worker`` (nothing stored; ask again)."""
+        from server.errors import UnavailableError
+        from server.sim import lift_jobs
+
+        with self._lock:
+            if self._closed:
+                raise UnavailableError("the server is shutting down: ask for proposals again later",
+                                       code="lift_worker")  # fmt: skip
+            if self._pool is None:
+                self._pool = self._new_pool()
+            pool = self._pool
+        try:
+            futures = [pool.submit(lift_jobs.judge_proposal, task) for task in tasks]
+            index = {f: i for i, f in enumerate(futures)}
+            out: list = [None] * len(tasks)
+            from concurrent.futures import as_completed
+
+            for done, f in enumerate(as_completed(futures, timeout=timeout_s), 1):
+                out[index[f]] = f.result()
+                if progress is not None:
+                    progress(done, len(tasks))
+            with self._lock:
+                self.proposals_judged += len(tasks)
+            return out
+        except lift_jobs.SceneMismatchError as exc:
+            from server.errors import ConflictError
+
+            raise ConflictError(str(exc), code="scene_changed") from None
+        except TimeoutError:
+            raise UnavailableError(f"the lift workers did not judge the proposals within {timeout_s:.0f} s: nothing "
+                                   "was stored; ask again", code="lift_worker") from None  # fmt: skip
+        except (BrokenProcessPool, RuntimeError) as exc:
+            self._replace(pool)
+            raise UnavailableError(f"the lift worker judging the proposals died or was down ({exc}): nothing was "
+                                   "stored; ask again", code="lift_worker") from None  # fmt: skip
 
     # -- start and stop ---------------------------------------------------------------------------------------
     def recover(self) -> int:

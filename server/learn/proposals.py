@@ -173,11 +173,13 @@ def propose(
     lift_params: Any = None,
     file_store: Any = None,
     progress: Any = None,
+    lifts: Any = None,
 ) -> dict[str, Any]:
     """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
     weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
     ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
-    progress line)."""
+    progress line). ``lifts``: a ``server.api.lifts.LiftRunner`` with workers judges the proposals in its worker
+    processes, off the serving process (the same verdicts); None or one with no workers: here, inline."""
     import sqlalchemy as sa
 
     from annotation_db.engine import session_scope
@@ -192,7 +194,7 @@ def propose(
     # repeat check and the write see each other (another process's repeat fails on the unique source_ref)
     with _LOCK:
         check_new(engine, info, hand, obj, seed, n)
-        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress)
+        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress, lifts)
         try:
             with session_scope(engine) as s:
                 ensure_hand(s, hand, file_store)
@@ -216,20 +218,41 @@ def propose(
     }
 
 
-def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None):
-    from server.learn.sample import grasp_scene, sample_grasps, validate
+def proposal_tasks(hand: str, obj: str, scene: Any, grasps: list, lift_params: Any,
+                   fingerprint: str | None = None) -> list[dict]:  # fmt: skip
+    """The lift workers' tasks (``server.sim.lift_jobs.judge_proposal``) of grasps planned in ``scene``
+    (``grasp_scene(hand, obj)``)."""
+    from server.sim.lift_jobs import fingerprint as model_fingerprint
+
+    fp = fingerprint or model_fingerprint(scene.model)
+    fields = ("hand", "object", "kind", "palm_R", "palm_T", "approach_T", "u_open", "u_close")
+    return [{"hand": hand, "object": obj, "fingerprint": fp, "params": lift_params,
+             "grasp": {k: getattr(g, k) for k in fields}} for g in grasps]  # fmt: skip
+
+
+def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None, lifts=None):
+    from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
+    from server.sim.verdict import execute_and_judge
 
     loaded, cache = _loaded(info)
     prop = sample_grasps(loaded, hand, obj, n, seed, cache)
     scene = grasp_scene(hand, obj, cache)
     ha = cache[("hand", hand)]
     t0 = time.perf_counter()
-    judged = []
-    for i in range(n):
-        v = validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i], lift_params=lift_params)
-        judged.append((i, v))
-        if progress is not None:
-            progress(i + 1, n)
+    grasps = [plan_grasp(scene, ha, prop.pos[i], prop.R[i], prop.theta[i]) for i in range(n)]
+    if lifts is not None and not lifts.inline:
+        if ("fingerprint", hand, obj) not in cache:
+            from server.sim.lift_jobs import fingerprint
+
+            cache[("fingerprint", hand, obj)] = fingerprint(scene.model)
+        tasks = proposal_tasks(hand, obj, scene, grasps, lift_params, cache[("fingerprint", hand, obj)])
+        judged = list(enumerate(lifts.judge_proposals(tasks, progress)))
+    else:
+        judged = []
+        for i, g in enumerate(grasps):
+            judged.append((i, execute_and_judge(scene, g, lift_params)))
+            if progress is not None:
+                progress(i + 1, n)
     judge_s = time.perf_counter() - t0
     judged.sort(key=lambda iv: (not iv[1].lift_passed, not iv[1].force_closure, -iv[1].epsilon, iv[0]))
     items, records = [], []

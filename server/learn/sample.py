@@ -21,8 +21,9 @@ import torch
 
 from server.learn.model import rotation_6d_to_matrix
 from server.learn.train import HandAssets, LoadedModel, ObjectAssets, object_input
+from server.sim.verdict import Verdict, execute_and_judge
 
-__all__ = ["Proposal", "Verdict", "grasp_scene", "sample_grasps", "validate"]
+__all__ = ["Proposal", "Verdict", "grasp_scene", "plan_grasp", "sample_grasps", "validate"]
 
 
 @dataclass
@@ -114,35 +115,6 @@ def grasp_scene(hand: str, obj: str, cache: dict | None = None):
     return scene
 
 
-@dataclass
-class Verdict:
-    """One grasp judged in MuJoCo."""
-
-    force_closure: bool
-    epsilon: float
-    penetration_m: float
-    lift_passed: bool
-    lift_translation_m: float
-    lift_rotation_deg: float
-    contacts: int
-    fingers: list[str]
-    parts: list[str]
-    record: Any
-
-    def to_dict(self) -> dict:
-        return {
-            "force_closure": self.force_closure,
-            "epsilon": self.epsilon,
-            "penetration_m": self.penetration_m,
-            "lift_passed": self.lift_passed,
-            "lift_translation_m": self.lift_translation_m,
-            "lift_rotation_deg": self.lift_rotation_deg,
-            "contacts": self.contacts,
-            "fingers": self.fingers,
-            "parts": self.parts,
-        }
-
-
 def _commanded_palm(
     ha: HandAssets, R: np.ndarray, T: np.ndarray, theta: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -172,6 +144,44 @@ def _commanded_palm(
     return RW @ R0, RW @ t0 + tW
 
 
+def plan_grasp(
+    scene,
+    ha: HandAssets,
+    pos: np.ndarray,
+    R: np.ndarray,
+    theta: np.ndarray,
+    overshoot: float = 1.0,
+    past: str = "travel",
+    thumb_abduction: float = -1.3,
+):
+    """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one proposed grasp (object frame) in ``scene``:
+    the commanded palm pose, the approach and the open and closing actuator targets (plain numpy: a lift worker
+    executes it, ``server.sim.lift_jobs.judge_proposal``)."""
+    from server.retarget.actuation import Actuation
+    from server.robots.description import quat_to_matrix
+    from server.sim.grasps import ScriptedGrasp, closing_posture
+
+    home = scene.object_home
+    Ro = quat_to_matrix(home[3:])
+    Rw, Tw = Ro @ R, Ro @ pos + home[:3]
+    Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
+    act = Actuation.from_description(scene.description)
+    u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    u_open, u_power = closing_posture(scene, thumb_abduction)
+    push = (u - u_open) if past == "travel" else (u_power - u_open)
+    u_close = np.clip(u + overshoot * push, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    return ScriptedGrasp(
+        hand=scene.hand.name,
+        object=scene.obj.name,
+        kind="learned",
+        palm_R=Rc,
+        palm_T=Tc,
+        approach_T=Tc + Rc[:, 2] * 0.05,
+        u_open=u_open,
+        u_close=u_close,
+    )
+
+
 def validate(
     scene,
     ha: HandAssets,
@@ -183,45 +193,7 @@ def validate(
     past: str = "travel",
     thumb_abduction: float = -1.3,
 ) -> Verdict:
-    """Execute and judge one grasp (object frame) in ``scene`` (see the module docstring)."""
-    from server.retarget.actuation import Actuation
-    from server.robots.description import quat_to_matrix
-    from server.sim.capture import record_from_state
-    from server.sim.contacts import max_penetration
-    from server.sim.grasps import ScriptedGrasp, closing_posture, execute_grasp, judge
-    from server.sim.session import SimSession
-
-    home = scene.object_home
-    Ro = quat_to_matrix(home[3:])
-    Rw, Tw = Ro @ R, Ro @ pos + home[:3]
-    Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
-    act = Actuation.from_description(scene.description)
-    u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
-    u_open, u_power = closing_posture(scene, thumb_abduction)
-    push = (u - u_open) if past == "travel" else (u_power - u_open)
-    u_close = np.clip(u + overshoot * push, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
-    grasp = ScriptedGrasp(
-        hand=scene.hand.name,
-        object=scene.obj.name,
-        kind="learned",
-        palm_R=Rc,
-        palm_T=Tc,
-        approach_T=Tc + Rc[:, 2] * 0.05,
-        u_open=u_open,
-        u_close=u_close,
-    )
-    run = execute_grasp(scene, grasp, session=SimSession(scene))
-    quality, lift = judge(scene, run, lift_params)
-    rec = record_from_state(scene, run.state, run.contacts, quality, lift, source="learned")
-    return Verdict(
-        bool(quality.force_closure),
-        float(quality.epsilon),
-        float(max_penetration(run.contacts)),
-        bool(lift.passed),
-        float(lift.translation_m),
-        float(lift.rotation_deg),
-        len(run.contacts),
-        run.fingers,
-        sorted({c.part for c in run.contacts if c.part}),
-        rec,
-    )
+    """Execute and judge one grasp (object frame) in ``scene`` (see the module docstring): :func:`plan_grasp`, then
+    :func:`server.sim.verdict.execute_and_judge`."""
+    grasp = plan_grasp(scene, ha, pos, R, theta, overshoot, past, thumb_abduction)
+    return execute_and_judge(scene, grasp, lift_params)

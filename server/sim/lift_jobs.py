@@ -7,7 +7,13 @@ the same compiled model) and keeps it, then runs :func:`server.sim.lift.lift_tes
 on the same model and state as a capture run inline, so the verdict is the same, bit for bit (MuJoCo is
 deterministic on one thread; ``tests/test_capture_lift_async.py`` checks it).
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`.
+A model proposal's judging (issue 29: ``POST /api/proposals``) runs here too, :func:`judge_proposal`: the task holds
+the hand and object names, the server's scene fingerprint, the planned grasp (``ScriptedGrasp`` fields, plain
+numpy, planned in the server by ``server.learn.sample.plan_grasp``: no torch here) and the lift params; the worker
+runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and object (no table, as
+``server.learn.sample.grasp_scene``), the same function the server runs inline.
+
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`.
 """
 
 from __future__ import annotations
@@ -115,3 +121,12 @@ def judge(task: dict[str, Any]) -> dict[str, Any]:
     out = result.to_dict()
     out["pid"] = os.getpid()
     return out
+
+
+def judge_proposal(task: dict[str, Any]) -> Any:
+    """Execute and judge one planned proposal: a :class:`server.sim.verdict.Verdict` (its record included)."""
+    from server.sim.grasps import ScriptedGrasp
+    from server.sim.verdict import execute_and_judge
+
+    scene = _scene(task["hand"], task["object"], False, task.get("fingerprint"))
+    return execute_and_judge(scene, ScriptedGrasp(**task["grasp"]), task["params"])

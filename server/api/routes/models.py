@@ -73,6 +73,7 @@ def propose(
             lift_params=settings.lift_params(),
             file_store=FileStore(settings.file_store),
             progress=progress,
+            lifts=getattr(state, "lifts", None),
         )
 
     info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work

@@ -136,7 +136,7 @@ def stream_case(args, data: Path, mode: str) -> dict:
         with running_server(data, viewer=False) as (url, token):
             client = StudioClient(url, token, timeout=300)
             body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
-            client.request("POST", "/api/proposals", json=body)  # warm: torch, the model, the scene
+            client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
             sid = client.create_session(args.hand, args.obj)["id"]
             with client.stream(sid) as stream:
                 replay(stream, frames[:30], rate=None)

@@ -30,7 +30,7 @@ SMALL = {
     "stream": ("--cases", "single_max,single_60", "--runs", "1"),
     "unifucgrasp": ("--n", "3"),
     "proposals": ("-n", "2", "--steps", "2", "--repeats", "1", "--stream-modes", "worker", "--stream-n", "2",
-                  "--stream-frames", "60"),
+                  "--stream-frames", "30"),
     "team_load": ("--annotators", "2", "--captures-every", "1", "--reviewers", "1", "--frames", "90",
                   "--warmup-frames", "45", "--rounds", "1", "--gil-frames", "30", "--backends", "sqlite"),
     "learn": ("--hands", "inspire", "--preset", "tiny", "--minutes", "0.1", "--seeds", "41", "-n", "1",
@@ -70,6 +70,11 @@ def test_benchmark_runs_and_prints_its_lines(script):
                            and r["case"].endswith("capture-to-verdict p99"))  # fmt: skip
             assert verdict["captures_acknowledged"] == verdict["captures_stored"] > 0, verdict
             assert verdict["lost"] == 0 and verdict["verdict_errors"] == 0, verdict
+    if script == "proposals":  # the stream beside proposals judged in the lift worker: they came, none failed
+        beside = next(r for r in rows if r["case"].startswith("stream p99 at 60 Hz while proposals are judged"))
+        assert beside["lift_workers"] == 1 and "lift worker" in beside["case"], beside
+        assert beside["proposal_requests"] >= 1 and beside["proposal_errors"] == [], beside
+        assert beside["frames"] == 30 and beside["value"] > 0 and beside["baseline"] > 0, beside
     if script == "stream":
         assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
         full = next(row for row in rows if row["case"] == "single session, full speed")

@@ -16,7 +16,9 @@ exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``
   (``../shared/data/human/recorded_keypoints``, ``--stream-frames`` of it) at 60 Hz; its round-trip p99 while a
   client keeps asking for ``--stream-n`` proposals (``POST /api/proposals``) in a loop, against the same stream on
   the same server with no proposals (the baseline, measured just before): ``ratio`` = alone / with, so < 1 is the
-  stall proposals cause. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
+  stall proposals cause. ``--stream-rounds`` rounds of (alone, with) on each server, the medians reported and every
+  round's p99 listed (``rounds_ms``, ``baseline_rounds_ms``): on this shared 2-core machine one round's p99 moves by
+  milliseconds. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
   the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process).
 
 Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine).
@@ -56,6 +58,8 @@ def main() -> int:
                     help="comma-separated lift modes of the stream case (worker, inline); empty: no stream case")
     ap.add_argument("--stream-n", type=int, default=16, help="proposals per request in the stream case")
     ap.add_argument("--stream-frames", type=int, default=621, help="frames of the recording per stream phase")
+    ap.add_argument("--stream-rounds", type=int, default=3,
+                    help="rounds of (alone, beside proposals) per mode; one round's p99 moves by milliseconds here")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ufg-bench-proposals-") as tmp:
@@ -138,27 +142,30 @@ def stream_case(args, data: Path, mode: str) -> dict:
             body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
             client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
             sid = client.create_session(args.hand, args.obj)["id"]
+            stop, done, errors = threading.Event(), [0], []
+
+            def ask() -> None:
+                with StudioClient(url, token, timeout=300) as other:
+                    while not stop.is_set():
+                        try:
+                            other.request("POST", "/api/proposals", json=body)
+                            done[0] += 1
+                        except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
+                            errors.append(str(exc)[:200])
+                            return
+
+            alone, busy = [], []
             with client.stream(sid) as stream:
                 replay(stream, frames[:30], rate=None)
-                alone = replay(stream, frames, rate=60, start_seq=1000)
-                stop, done, errors = threading.Event(), [0], []
-
-                def ask() -> None:
-                    with StudioClient(url, token, timeout=300) as other:
-                        while not stop.is_set():
-                            try:
-                                other.request("POST", "/api/proposals", json=body)
-                                done[0] += 1
-                            except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
-                                errors.append(str(exc)[:200])
-                                return
-
-                asker = threading.Thread(target=ask, daemon=True)
-                asker.start()
-                time.sleep(0.2)  # the first request is being judged when the stream starts
-                busy = replay(stream, frames, rate=60, start_seq=5000)
-                stop.set()
-                asker.join(300)
+                for r in range(args.stream_rounds):  # alone, then beside proposals; the medians are reported
+                    alone.append(replay(stream, frames, rate=60, start_seq=1000 + 20_000 * r))
+                    stop.clear()
+                    asker = threading.Thread(target=ask, daemon=True)
+                    asker.start()
+                    time.sleep(0.2)  # the first request is being judged when the stream starts
+                    busy.append(replay(stream, frames, rate=60, start_seq=11_000 + 20_000 * r))
+                    stop.set()
+                    asker.join(300)
             client.close_session(sid)
             client.close()
     finally:
@@ -166,22 +173,28 @@ def stream_case(args, data: Path, mode: str) -> dict:
             os.environ.pop("UFG_LIFT_WORKERS", None)
         else:
             os.environ["UFG_LIFT_WORKERS"] = old
+    def med(stats: list, q: float, server: bool = False) -> float:
+        return float(np.median([st.percentile(q, server) for st in stats]))
+
     return {
         "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
                 f"lift {mode}, {args.hand} on {args.obj}",
-        "value": busy.percentile(99),
+        "value": med(busy, 99),
         "unit": "ms",
-        "baseline": alone.percentile(99),
-        "baseline_name": "the same session and server just before, no proposals",
+        "baseline": med(alone, 99),
+        "baseline_name": "the same session and server just before, no proposals (median over rounds)",
         "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
-        "p50_ms": round(busy.percentile(50), 4),
-        "alone_p50_ms": round(alone.percentile(50), 4),
-        "server_p99_ms": round(busy.percentile(99, server=True), 4),
-        "alone_server_p99_ms": round(alone.percentile(99, server=True), 4),
-        "max_ms": round(max(busy.latency_ms), 3),
-        "alone_max_ms": round(max(alone.latency_ms), 3),
-        "frames": busy.replies,
-        "dropped": busy.dropped,
+        "rounds": len(busy),
+        "rounds_ms": [round(st.percentile(99), 3) for st in busy],
+        "baseline_rounds_ms": [round(st.percentile(99), 3) for st in alone],
+        "p50_ms": round(med(busy, 50), 4),
+        "alone_p50_ms": round(med(alone, 50), 4),
+        "server_p99_ms": round(med(busy, 99, True), 4),
+        "alone_server_p99_ms": round(med(alone, 99, True), 4),
+        "max_ms": round(max(max(st.latency_ms) for st in busy), 3),
+        "alone_max_ms": round(max(max(st.latency_ms) for st in alone), 3),
+        "frames": busy[-1].replies,
+        "dropped": max(st.dropped for st in busy),
         "proposal_requests": done[0],
         "proposal_errors": errors,
         "lift_workers": 1 if mode == "worker" else 0,

@@ -240,6 +240,37 @@ def test_a_lift_runner_judges_a_planned_proposal_as_inline(studio, active):
         runner.close()
 
 
+def test_a_lift_worker_killed_while_judging_proposals_is_a_503_and_the_next_run_judges(studio, active):
+    import os
+    import signal
+    import threading
+
+    from server.api.lifts import LiftRunner
+    from server.core.config import get_settings
+    from server.errors import UnavailableError
+    from server.learn.proposals import _loaded, proposal_tasks, resolve_model
+    from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
+
+    loaded, cache = _loaded(resolve_model(None))
+    prop = sample_grasps(loaded, "inspire", "mug_small", 12, 9, cache)
+    scene = grasp_scene("inspire", "mug_small", cache)
+    grasps = [plan_grasp(scene, cache[("hand", "inspire")], prop.pos[i], prop.R[i], prop.theta[i]) for i in range(12)]
+    tasks = proposal_tasks("inspire", "mug_small", scene, grasps, get_settings().lift_params())
+    env = {k: v for k, v in os.environ.items() if k.startswith("UFG_")}
+    runner = LiftRunner(None, None, workers=1, env=env).start()
+    try:
+        (pid,) = runner.pids()
+        started = threading.Event()
+        threading.Thread(target=lambda: (started.wait(30), os.kill(pid, signal.SIGKILL))).start()
+        with pytest.raises(UnavailableError) as err:
+            runner.judge_proposals(tasks, progress=lambda done, n: started.set())
+        assert err.value.code == "lift_worker" and "ask again" in str(err.value)
+        assert runner.restarts == 1
+        assert len(runner.judge_proposals(tasks[:2])) == 2 and runner.pids() != [pid]
+    finally:
+        runner.close()
+
+
 def test_a_reviewer_accepts_a_proposal_and_an_annotator_cannot(studio, active):
     with studio.http("annotator") as c:
         reply = c.post("/api/proposals", json={"hand": "inspire", "object": "bottle_small", "n": 2}).json()

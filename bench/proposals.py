@@ -142,13 +142,15 @@ def stream_case(args, data: Path, mode: str) -> dict:
             body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
             client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
             sid = client.create_session(args.hand, args.obj)["id"]
-            stop, done, errors = threading.Event(), [0], []
+            stop, done, errors, took = threading.Event(), [0], [], []
 
             def ask() -> None:
                 with StudioClient(url, token, timeout=300) as other:
                     while not stop.is_set():
                         try:
+                            t0 = time.perf_counter()
                             other.request("POST", "/api/proposals", json=body)
+                            took.append(time.perf_counter() - t0)
                             done[0] += 1
                         except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
                             errors.append(str(exc)[:200])
@@ -196,6 +198,7 @@ def stream_case(args, data: Path, mode: str) -> dict:
         "frames": busy[-1].replies,
         "dropped": max(st.dropped for st in busy),
         "proposal_requests": done[0],
+        "proposal_request_s_p50": round(float(np.median(took)), 3) if took else None,
         "proposal_errors": errors,
         "lift_workers": 1 if mode == "worker" else 0,
     }

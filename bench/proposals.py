@@ -16,7 +16,9 @@ exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``
   (``../shared/data/human/recorded_keypoints``, ``--stream-frames`` of it) at 60 Hz; its round-trip p99 while a
   client keeps asking for ``--stream-n`` proposals (``POST /api/proposals``) in a loop, against the same stream on
   the same server with no proposals (the baseline, measured just before): ``ratio`` = alone / with, so < 1 is the
-  stall proposals cause. ``--stream-rounds`` rounds of (alone, with) on each server, the medians reported and every
+  stall proposals cause. The servers of both modes are up at once and their rounds interleaved (as
+  bench/team_load.py), so both see the same load drift. ``--stream-rounds`` rounds of (alone, with) on each server,
+  the medians reported and every
   round's p99 listed (``rounds_ms``, ``baseline_rounds_ms``): on this shared 2-core machine one round's p99 moves by
   milliseconds. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
   the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process).
@@ -104,7 +106,8 @@ def main() -> int:
                     first = min(first, time.perf_counter() - t0)
             judge_only = min(judge_only, time.perf_counter() - t0)
         engine.dispose()
-        streamed = [stream_case(args, Path(tmp) / "data", m.strip()) for m in args.stream_modes.split(",") if m.strip()]
+        modes = [m.strip() for m in args.stream_modes.split(",") if m.strip()]
+        streamed = stream_cases(args, Path(tmp) / "data", modes) if modes else []
 
     what = f"{args.hand} on {args.obj}, {args.preset} preset, {args.steps} steps"
     emit("proposals", f"propose {args.n} {what}", best, "s", judge_only, "sample + judge, no ranking or storing",
@@ -117,91 +120,104 @@ def main() -> int:
     return 0
 
 
-def stream_case(args, data: Path, mode: str) -> dict:
-    """One live session at 60 Hz on a fresh ``ufg serve`` of ``data`` (lift ``mode``): alone, then while a client
-    asks for proposals in a loop (module docstring). Returns :func:`emit`'s keyword arguments."""
+def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
+    """One live session at 60 Hz on a fresh ``ufg serve`` of a copy of ``data`` per lift mode, all the servers up at
+    once: each round, for each mode in turn, the stream alone, then while a client asks for proposals in a loop
+    (module docstring), so the modes see the same load drift. Returns :func:`emit`'s keyword arguments, one per
+    mode."""
+    import shutil
+
     import numpy as np
     from stream import RECORDING, running_server
 
     from server.client import StudioClient, replay
 
-    if mode not in ("worker", "inline"):
-        raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
-    import shutil
-
-    # each mode its own copy of the data dir (the trained model, no users yet): a fresh server prints its admin token
-    fresh = data.parent / f"data-{mode}"
-    shutil.copytree(data, fresh)
-    data = fresh
+    for mode in modes:
+        if mode not in ("worker", "inline"):
+            raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
     frames = np.load(RECORDING)[: args.stream_frames]
+    body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
     old = os.environ.get("UFG_LIFT_WORKERS")
-    os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"
+    live: dict[str, dict] = {}
     try:
-        with running_server(data, viewer=False) as (url, token):
-            client = StudioClient(url, token, timeout=300)
-            body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
-            client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
-            sid = client.create_session(args.hand, args.obj)["id"]
-            stop, done, errors, took = threading.Event(), [0], [], []
+        with contextlib.ExitStack() as stack:
+            for mode in modes:
+                # each mode its own copy of the data dir (the trained model, no users yet): a fresh server prints
+                # its admin token
+                fresh = data.parent / f"data-{mode}"
+                shutil.copytree(data, fresh)
+                os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"
+                url, token = stack.enter_context(running_server(fresh, viewer=False))
+                client = stack.enter_context(StudioClient(url, token, timeout=300))
+                client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
+                sid = client.create_session(args.hand, args.obj)["id"]
+                stream = stack.enter_context(client.stream(sid))
+                replay(stream, frames[:30], rate=None)
+                live[mode] = {"url": url, "token": token, "stream": stream, "alone": [], "busy": [], "took": [],
+                              "done": 0, "errors": []}  # fmt: skip
 
-            def ask() -> None:
-                with StudioClient(url, token, timeout=300) as other:
+            def ask(m: dict, stop: threading.Event) -> None:
+                with StudioClient(m["url"], m["token"], timeout=300) as other:
                     while not stop.is_set():
                         try:
                             t0 = time.perf_counter()
                             other.request("POST", "/api/proposals", json=body)
-                            took.append(time.perf_counter() - t0)
-                            done[0] += 1
+                            m["took"].append(time.perf_counter() - t0)
+                            m["done"] += 1
                         except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
-                            errors.append(str(exc)[:200])
+                            m["errors"].append(str(exc)[:200])
                             return
 
-            alone, busy = [], []
-            with client.stream(sid) as stream:
-                replay(stream, frames[:30], rate=None)
-                for r in range(args.stream_rounds):  # alone, then beside proposals; the medians are reported
-                    alone.append(replay(stream, frames, rate=60, start_seq=1000 + 20_000 * r))
-                    stop.clear()
-                    asker = threading.Thread(target=ask, daemon=True)
+            for r in range(args.stream_rounds):  # alone, then beside proposals; the medians are reported
+                for mode in modes:
+                    m = live[mode]
+                    m["alone"].append(replay(m["stream"], frames, rate=60, start_seq=1000 + 20_000 * r))
+                    stop = threading.Event()
+                    asker = threading.Thread(target=ask, args=(m, stop), daemon=True)
                     asker.start()
                     time.sleep(0.2)  # the first request is being judged when the stream starts
-                    busy.append(replay(stream, frames, rate=60, start_seq=11_000 + 20_000 * r))
+                    m["busy"].append(replay(m["stream"], frames, rate=60, start_seq=11_000 + 20_000 * r))
                     stop.set()
                     asker.join(300)
-            client.close_session(sid)
-            client.close()
     finally:
         if old is None:
             os.environ.pop("UFG_LIFT_WORKERS", None)
         else:
             os.environ["UFG_LIFT_WORKERS"] = old
+
     def med(stats: list, q: float, server: bool = False) -> float:
         return float(np.median([st.percentile(q, server) for st in stats]))
 
-    return {
-        "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
-                f"lift {mode}, {args.hand} on {args.obj}",
-        "value": med(busy, 99),
-        "unit": "ms",
-        "baseline": med(alone, 99),
-        "baseline_name": "the same session and server just before, no proposals (median over rounds)",
-        "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
-        "rounds": len(busy),
-        "rounds_ms": [round(st.percentile(99), 3) for st in busy],
-        "baseline_rounds_ms": [round(st.percentile(99), 3) for st in alone],
-        "p50_ms": round(med(busy, 50), 4),
-        "alone_p50_ms": round(med(alone, 50), 4),
-        "server_p99_ms": round(med(busy, 99, True), 4),
-        "alone_server_p99_ms": round(med(alone, 99, True), 4),
-        "max_ms": round(max(max(st.latency_ms) for st in busy), 3),
-        "alone_max_ms": round(max(max(st.latency_ms) for st in alone), 3),
-        "frames": busy[-1].replies,
-        "dropped": max(st.dropped for st in busy),
-        "proposal_requests": done[0],
-        "proposal_request_s_p50": round(float(np.median(took)), 3) if took else None,
-        "proposal_errors": errors,
-        "lift_workers": 1 if mode == "worker" else 0,
-    }
+    rows = []
+    for mode in modes:
+        m = live[mode]
+        busy, alone = m["busy"], m["alone"]
+        rows.append({
+            "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
+                    f"lift {mode}, {args.hand} on {args.obj}",
+            "value": med(busy, 99),
+            "unit": "ms",
+            "baseline": med(alone, 99),
+            "baseline_name": "the same session and server just before, no proposals (median over rounds)",
+            "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
+            "rounds": len(busy),
+            "rounds_ms": [round(st.percentile(99), 3) for st in busy],
+            "baseline_rounds_ms": [round(st.percentile(99), 3) for st in alone],
+            "p50_ms": round(med(busy, 50), 4),
+            "alone_p50_ms": round(med(alone, 50), 4),
+            "server_p99_ms": round(med(busy, 99, True), 4),
+            "alone_server_p99_ms": round(med(alone, 99, True), 4),
+            "max_ms": round(max(max(st.latency_ms) for st in busy), 3),
+            "alone_max_ms": round(max(max(st.latency_ms) for st in alone), 3),
+            "frames": busy[-1].replies,
+            "dropped": max(st.dropped for st in busy),
+            "proposal_requests": m["done"],
+            "proposal_request_s_p50": round(float(np.median(m["took"])), 3) if m["took"] else None,
+            "proposal_errors": m["errors"],
+            "lift_workers": 1 if mode == "worker" else 0,
+            "servers_up": len(modes),
+        })  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":

@@ -11,8 +11,19 @@ exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``
   streamed reply could show first (the target: at most 1 s). The reply is not streamed yet: it comes after all N.
 * ``held of N proposals``: the share that held in the lift test (a tiny, briefly trained model: expect few).
 
-Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine). Not measured
-here: a live session's stream p99 while proposals are judged (bench/stream.py runs the stream alone).
+* ``stream p99 at 60 Hz while proposals are judged, lift <mode>``: one live session on a real server (``ufg serve``
+  in its own process on this data dir, as bench/stream.py's ``running_server``) streaming the real recording
+  (``../shared/data/human/recorded_keypoints``, ``--stream-frames`` of it) at 60 Hz; its round-trip p99 while a
+  client keeps asking for ``--stream-n`` proposals (``POST /api/proposals``) in a loop, against the same stream on
+  the same server with no proposals (the baseline, measured just before): ``ratio`` = alone / with, so < 1 is the
+  stall proposals cause. The servers of both modes are up at once and their rounds interleaved (as
+  bench/team_load.py), so both see the same load drift. ``--stream-rounds`` rounds of (alone, with) on each server,
+  the medians reported and every
+  round's p99 listed (``rounds_ms``, ``baseline_rounds_ms``): on this shared 2-core machine one round's p99 moves by
+  milliseconds. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
+  the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process).
+
+Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine).
 
     .venv/bin/python bench/proposals.py [--hand inspire] [--object mug_small] [-n 16] [--preset tiny] [--steps 20]
 """
@@ -25,6 +36,7 @@ import io
 import os
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -44,6 +56,12 @@ def main() -> int:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--stream-modes", default="worker,inline",
+                    help="comma-separated lift modes of the stream case (worker, inline); empty: no stream case")
+    ap.add_argument("--stream-n", type=int, default=16, help="proposals per request in the stream case")
+    ap.add_argument("--stream-frames", type=int, default=621, help="frames of the recording per stream phase")
+    ap.add_argument("--stream-rounds", type=int, default=3,
+                    help="rounds of (alone, beside proposals) per mode; one round's p99 moves by milliseconds here")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory(prefix="ufg-bench-proposals-") as tmp:
@@ -88,6 +106,8 @@ def main() -> int:
                     first = min(first, time.perf_counter() - t0)
             judge_only = min(judge_only, time.perf_counter() - t0)
         engine.dispose()
+        modes = [m.strip() for m in args.stream_modes.split(",") if m.strip()]
+        streamed = stream_cases(args, Path(tmp) / "data", modes) if modes else []
 
     what = f"{args.hand} on {args.obj}, {args.preset} preset, {args.steps} steps"
     emit("proposals", f"propose {args.n} {what}", best, "s", judge_only, "sample + judge, no ranking or storing",
@@ -95,7 +115,109 @@ def main() -> int:
     emit("proposals", f"first of {args.n} proposals judged, {what}", first, "s", None, None,
          "first proposal visible in <= 1 s (the reply is not streamed yet: it comes after all of them)")  # fmt: skip
     emit("proposals", f"held of {args.n} proposals, {what}", held / args.n, "fraction", None, None, None, rate=True)
+    for row in streamed:
+        emit("proposals", **row)
     return 0
+
+
+def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
+    """One live session at 60 Hz on a fresh ``ufg serve`` of a copy of ``data`` per lift mode, all the servers up at
+    once: each round, for each mode in turn, the stream alone, then while a client asks for proposals in a loop
+    (module docstring), so the modes see the same load drift. Returns :func:`emit`'s keyword arguments, one per
+    mode."""
+    import shutil
+
+    import numpy as np
+    from stream import RECORDING, running_server
+
+    from server.client import StudioClient, replay
+
+    for mode in modes:
+        if mode not in ("worker", "inline"):
+            raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
+    frames = np.load(RECORDING)[: args.stream_frames]
+    body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
+    old = os.environ.get("UFG_LIFT_WORKERS")
+    live: dict[str, dict] = {}
+    try:
+        with contextlib.ExitStack() as stack:
+            for mode in modes:
+                # each mode its own copy of the data dir (the trained model, no users yet): a fresh server prints
+                # its admin token
+                fresh = data.parent / f"data-{mode}"
+                shutil.copytree(data, fresh)
+                os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"
+                url, token = stack.enter_context(running_server(fresh, viewer=False))
+                client = stack.enter_context(StudioClient(url, token, timeout=300))
+                client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
+                sid = client.create_session(args.hand, args.obj)["id"]
+                stream = stack.enter_context(client.stream(sid))
+                replay(stream, frames[:30], rate=None)
+                live[mode] = {"url": url, "token": token, "stream": stream, "alone": [], "busy": [], "took": [],
+                              "done": 0, "errors": []}  # fmt: skip
+
+            def ask(m: dict, stop: threading.Event) -> None:
+                with StudioClient(m["url"], m["token"], timeout=300) as other:
+                    while not stop.is_set():
+                        try:
+                            t0 = time.perf_counter()
+                            other.request("POST", "/api/proposals", json=body)
+                            m["took"].append(time.perf_counter() - t0)
+                            m["done"] += 1
+                        except Exception as exc:  # noqa: BLE001 (counted and shown in the line)
+                            m["errors"].append(str(exc)[:200])
+                            return
+
+            for r in range(args.stream_rounds):  # alone, then beside proposals; the medians are reported
+                for mode in modes:
+                    m = live[mode]
+                    m["alone"].append(replay(m["stream"], frames, rate=60, start_seq=1000 + 20_000 * r))
+                    stop = threading.Event()
+                    asker = threading.Thread(target=ask, args=(m, stop), daemon=True)
+                    asker.start()
+                    time.sleep(0.2)  # the first request is being judged when the stream starts
+                    m["busy"].append(replay(m["stream"], frames, rate=60, start_seq=11_000 + 20_000 * r))
+                    stop.set()
+                    asker.join(300)
+    finally:
+        if old is None:
+            os.environ.pop("UFG_LIFT_WORKERS", None)
+        else:
+            os.environ["UFG_LIFT_WORKERS"] = old
+
+    def med(stats: list, q: float, server: bool = False) -> float:
+        return float(np.median([st.percentile(q, server) for st in stats]))
+
+    rows = []
+    for mode in modes:
+        m = live[mode]
+        busy, alone = m["busy"], m["alone"]
+        rows.append({
+            "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
+                    f"lift {mode}, {args.hand} on {args.obj}",
+            "value": med(busy, 99),
+            "unit": "ms",
+            "baseline": med(alone, 99),
+            "baseline_name": "the same session and server just before, no proposals (median over rounds)",
+            "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
+            "rounds": len(busy),
+            "rounds_ms": [round(st.percentile(99), 3) for st in busy],
+            "baseline_rounds_ms": [round(st.percentile(99), 3) for st in alone],
+            "p50_ms": round(med(busy, 50), 4),
+            "alone_p50_ms": round(med(alone, 50), 4),
+            "server_p99_ms": round(med(busy, 99, True), 4),
+            "alone_server_p99_ms": round(med(alone, 99, True), 4),
+            "max_ms": round(max(max(st.latency_ms) for st in busy), 3),
+            "alone_max_ms": round(max(max(st.latency_ms) for st in alone), 3),
+            "frames": busy[-1].replies,
+            "dropped": max(st.dropped for st in busy),
+            "proposal_requests": m["done"],
+            "proposal_request_s_p50": round(float(np.median(m["took"])), 3) if m["took"] else None,
+            "proposal_errors": m["errors"],
+            "lift_workers": 1 if mode == "worker" else 0,
+            "servers_up": len(modes),
+        })  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":

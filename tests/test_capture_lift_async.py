@@ -104,11 +104,16 @@ def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_an
 
 
 def test_a_review_made_before_the_verdict_stands(studio, frames):
+    """A reviewer accepts the capture while its verdict is still to be written; the verdict then keeps the
+    review. The verdict writer (one thread) is held busy until the accept is in, so the order does not depend on
+    how fast this machine runs the lift test (a 0.13 s window once raced on a quiet CI machine)."""
+    import threading
+
     app = studio.app
     sid = studio.new_session()
     studio.feed(sid, frames[:200])
-    settings = app.state.settings
-    app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0})  # a verdict ~0.13 s after the reply
+    release = threading.Event()
+    app.state.lifts._writer.submit(release.wait, 60)  # the verdict's write queues behind this
     try:
         grasp, _ = _capture(studio, sid)
         with studio.http("reviewer") as c:
@@ -116,7 +121,7 @@ def test_a_review_made_before_the_verdict_stands(studio, frames):
             assert r.status_code == 200, r.text
             assert r.json()["lift_state"] == "pending"  # accepted before its verdict
     finally:
-        app.state.settings = settings
+        release.set()
     done = _wait_done(studio, grasp["id"])
     assert done["status"] == "accepted" and done["version"] == 2 and done["lift_state"] == "done"
 
@@ -157,8 +162,9 @@ def test_a_worker_killed_mid_verdict_gives_an_error_verdict_and_the_server_goes_
     studio.feed(sid, frames[:200])
     studio.capture(sid, wait=True)  # the worker has this scene built
     settings = app.state.settings
-    # a long lift test (5 s of settling first, ~0.13 s of MuJoCo here), so the kill lands while it runs
-    app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0})
+    # a long lift test (5 s of settling first, ~0.13 s of MuJoCo here; a longer rise and hold for a faster
+    # machine), so the kill lands while it runs
+    app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0, "lift_duration_s": 5.0, "lift_hold_s": 5.0})
     try:
         with _stream(studio, sid) as stream:
             (victim,) = runner.pids()
@@ -193,7 +199,8 @@ def test_a_shutdown_marks_the_verdicts_still_pending(studio, frames):
     studio.feed(sid, frames[:200])
     settings = app.state.settings
     pool_runner = app.state.lifts
-    long = settings.model_copy(update={"lift_settle_s": 5.0, "lift_drain_s": 0.0})
+    long = settings.model_copy(update={"lift_settle_s": 5.0, "lift_duration_s": 5.0, "lift_hold_s": 5.0,
+                                       "lift_drain_s": 0.0})
     app.state.settings = long
     app.state.lifts = runner_from_settings(app.state.engine, app.state.sessions, long).start()
     try:

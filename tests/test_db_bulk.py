@@ -94,9 +94,14 @@ def test_add_grasps_constraint_violation_is_an_integrity_error_and_writes_nothin
     with pytest.raises(sa.exc.IntegrityError, match="uq_grasps_source_ref|UNIQUE"), session_scope(db_engine) as s:
         q.add_grasps(s, records, batch=4)
     assert _count(db_engine) == 0
-    bad_scale = _records(lib, 3)
-    bad_scale[2]["object_scale"] = -1.0  # CHECK (object_scale > 0), enforced by the database
-    with pytest.raises(sa.exc.IntegrityError, match="object_scale_positive|CHECK"), session_scope(db_engine) as s:
+    bad_session = _records(lib, 3)
+    bad_session[2]["session_id"] = 999_999  # a FOREIGN KEY to annotation_sessions, enforced by the database
+    with pytest.raises(sa.exc.IntegrityError, match="fk_grasps_session_id|FOREIGN KEY"), session_scope(db_engine) as s:
+        q.add_grasps(s, bad_session)
+    assert _count(db_engine) == 0
+    bad_scale = _records(lib, 3)  # CHECK (object_scale > 0) is the database's too, but GraspRecord refuses it first
+    bad_scale[2]["object_scale"] = -1.0
+    with pytest.raises(q.GraspRecordError, match="object_scale"), session_scope(db_engine) as s:
         q.add_grasps(s, bad_scale)
     assert _count(db_engine) == 0
 

@@ -328,6 +328,8 @@ def test_listings_and_file_verification(db_engine, tmp_path):
 
 
 def test_package_knows_nothing_of_mujoco_fastapi_or_grasp():
+    """The database layer imports the grasp schema it stores (``server.grasp.record``, issue 26: one schema per
+    concept) and nothing else of ``server.grasp``: none of the quality math, no scipy."""
     import subprocess
     import sys
 
@@ -336,8 +338,9 @@ def test_package_knows_nothing_of_mujoco_fastapi_or_grasp():
         "for m in pkgutil.walk_packages(annotation_db.__path__, 'annotation_db.'):\n"
         "    if '.migrations' not in m.name: importlib.import_module(m.name)\n"
         "[getattr(annotation_db, n) for n in annotation_db.__all__]\n"
-        "bad = sorted(n for n in sys.modules if n.split('.')[0] in ('mujoco', 'fastapi', 'viser')"
-        " or n.startswith('server.grasp'))\n"
+        "schema = ('server.grasp', 'server.grasp.errors', 'server.grasp.record')\n"
+        "bad = sorted(n for n in sys.modules if n.split('.')[0] in ('mujoco', 'fastapi', 'viser', 'scipy')"
+        " or (n.startswith('server.grasp') and n not in schema))\n"
         "print(bad)\n"
     )
     out = subprocess.run(

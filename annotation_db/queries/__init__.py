@@ -29,7 +29,14 @@ from annotation_db.queries.calibrations import (
     list_calibrations,
 )
 from annotation_db.queries.files import store_file, verify_files
-from annotation_db.queries.grasps import CONTACT_COLUMNS, GraspRecordError, add_grasp, add_grasps, grasp_row
+from annotation_db.queries.grasps import (
+    CONTACT_COLUMNS,
+    GraspRecordError,
+    add_grasp,
+    add_grasps,
+    as_grasp_record,
+    grasp_row,
+)
 from annotation_db.queries.hands import (
     LibraryUsage,
     get_hand,
@@ -45,6 +52,7 @@ from annotation_db.queries.listing import (
     get_grasp,
     grasp_counts,
     grasp_filter,
+    grasp_record,
     grasp_to_record,
     grasps_by_id,
     joined_grasps,
@@ -89,12 +97,12 @@ __all__ = [
     "CONTACT_COLUMNS", "SOURCE_GROUPS", "TOKEN_BYTES", "USER_NAME", "AuthError", "ConflictError",
     "ForbiddenError", "GraspRecordError", "LibraryUsage", "NotFoundError", "Page", "UserError",
     "accept_template", "activate_calibration", "active_calibration", "add_calibration", "add_grasp",
-    "add_grasps", "annotators_with", "audit", "authenticate", "create_session", "create_user", "end_session",
-    "get_grasp", "get_hand", "get_object", "get_or_create_category", "get_user", "grasp_counts",
-    "grasp_filter", "grasp_reviews", "grasp_row", "grasp_to_record", "grasps_by_id", "hash_token",
-    "issue_token", "joined_grasps", "library_usage", "list_audit", "list_calibrations", "list_categories",
-    "list_grasps", "list_hands", "list_objects", "list_users", "proposal_counts", "register_hand",
-    "register_hand_folder", "register_object", "reject_own_grasp", "require_role", "review_grasp",
-    "revoke_tokens", "source_groups", "store_capture_verdict", "store_file", "store_lift_result",
-    "stored_contact_parts", "verify_files",
+    "add_grasps", "annotators_with", "as_grasp_record", "audit", "authenticate", "create_session",
+    "create_user", "end_session", "get_grasp", "get_hand", "get_object", "get_or_create_category", "get_user",
+    "grasp_counts", "grasp_filter", "grasp_record", "grasp_reviews", "grasp_row", "grasp_to_record",
+    "grasps_by_id", "hash_token", "issue_token", "joined_grasps", "library_usage", "list_audit",
+    "list_calibrations", "list_categories", "list_grasps", "list_hands", "list_objects", "list_users",
+    "proposal_counts", "register_hand", "register_hand_folder", "register_object", "reject_own_grasp",
+    "require_role", "review_grasp", "revoke_tokens", "source_groups", "store_capture_verdict", "store_file",
+    "store_lift_result", "stored_contact_parts", "verify_files",
 ]  # fmt: skip

@@ -5,11 +5,13 @@ Part of :mod:`annotation_db.queries` (import from there).
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session, selectinload
 
@@ -23,6 +25,7 @@ from annotation_db.models import (
     User,
 )
 from server.errors import NotFoundError, UserError
+from server.grasp.record import GraspRecord
 
 
 def get_grasp(session: Session, grasp_id: int) -> Grasp:
@@ -293,11 +296,24 @@ def stored_contact_parts(parts: list[Any] | None, k: int) -> list[str]:
     return parts if len(parts) == k else [""] * k
 
 
+def grasp_record(grasp: Grasp) -> GraspRecord:
+    """A stored grasp as the :class:`server.grasp.record.GraspRecord` it was stored from: the names of its hand,
+    object and people, the row's ``id``, ``version`` and timestamps (read with :meth:`GraspRecord.from_mapping`,
+    so a row stored before a field existed reads as that field's default: parts ``""``, K2J angle names)."""
+    return GraspRecord.from_mapping(_stored_fields(grasp, decode_array(grasp.contacts)))
+
+
 def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
-    """Decode a stored grasp into a dict with numpy arrays whose keys are ``server.grasp.record.GraspRecord``'s
-    field names (``GraspRecord(**grasp_to_record(g))`` rebuilds the record), plus ``session_id``, ``source_ref``,
-    ``quality_params`` and the stored ``contacts`` matrix."""
+    """A stored grasp as a dict: :func:`grasp_record`'s fields (numpy arrays; ``GraspRecord(**d)`` without the
+    extras rebuilds it) plus ``quality_params`` and the stored ``(k, 10)`` ``contacts`` matrix."""
     contacts = decode_array(grasp.contacts)
+    rec = GraspRecord.from_mapping(_stored_fields(grasp, contacts))
+    out = {f.name: getattr(rec, f.name) for f in dataclasses.fields(rec)}
+    out.update(quality_params=dict(grasp.quality_params or {}), contacts=contacts)
+    return out
+
+
+def _stored_fields(grasp: Grasp, contacts: np.ndarray) -> dict[str, Any]:
     meta = dict(grasp.meta or {})
     return {
         "id": grasp.id,
@@ -348,6 +364,4 @@ def grasp_to_record(grasp: Grasp) -> dict[str, Any]:
         "reviewed_at": grasp.reviewed_at,
         "session_id": grasp.session_id,
         "source_ref": grasp.source_ref,
-        "quality_params": dict(grasp.quality_params or {}),
-        "contacts": contacts,
     }

@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -358,6 +358,42 @@ class GraspRecord:
             kwargs[name] = value
         return cls(**kwargs)
 
+    @classmethod
+    def from_mapping(
+        cls, data: Any, defaults: Mapping[str, Any] | Callable[[Mapping[str, Any]], Mapping[str, Any]] | None = None
+    ) -> GraspRecord:
+        """A record from a grasp as outside data spells it: the one reader of the older spellings (an importer's
+        dict, a stored row, ``ufg`` JSON), so every other layer, the database included, sees only this schema.
+
+        ``data``: a :class:`GraspRecord` (returned as it is), another dataclass, or a mapping with the field names
+        or these older spellings: ``object`` for ``object_name``; ``contacts`` as the ``(k, 10)`` matrix
+        (:data:`CONTACT_COLUMNS`, with ``contact_bodies`` / ``contact_fingers`` / ``contact_parts``) or as a list
+        of contact mappings or objects (``pos, normal, normal_force, tangent_force, penetration, hand_body,
+        finger``, optionally ``part``); a nested ``quality`` mapping (``force_closure, epsilon, torque_length, mu,
+        rays``) and a nested ``lift`` mapping (``passed, translation_m, rotation_deg, params``; ``params`` may be a
+        dataclass). None means "not given" for every field with a default; ``human_angles`` without names are in
+        K2J order (:data:`server.human.k2j.HUMAN_JOINT_NAMES`); a missing ``penetration`` is the deepest
+        contact's. Keys that are no field (``annotator_id``, ``quality_params``, ...) are ignored. ``defaults``:
+        values for fields ``data`` does not give, or a function of the translated fields that returns them (the
+        database looks up the hand and object they name and passes the hand's version and the object's scale).
+        """
+        if isinstance(data, GraspRecord):
+            return data
+        fields = _outside_fields(data)
+        if callable(defaults):
+            defaults = defaults(fields)
+        for name, value in (defaults or {}).items():
+            if fields.get(name) is None:
+                fields[name] = value
+        missing = [n for n in ("hand", "hand_version", "object_name", "joint_names", "joint_values")
+                   if fields.get(n) is None]  # fmt: skip
+        if missing:
+            raise GraspRecordError(f"grasp record is missing {', '.join(missing)}", code="missing")
+        for name in _TIMESTAMPS:
+            if fields.get(name) is not None:
+                fields[name] = _parse_time(name, fields[name])
+        return cls(**fields)
+
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, GraspRecord):
             return NotImplemented
@@ -475,3 +511,97 @@ def _same_length(names_field: str, names: list[str], values_field: str, values: 
             f"{names_field} has {len(names)} names but {values_field} has {values.shape[0]} values",
             code="shape",
         )
+
+
+# ---------------------------------------------------------------------- the older spellings (from_mapping only)
+
+_FIELDS = frozenset(f.name for f in dataclasses.fields(GraspRecord))
+_QUALITY = ("force_closure", "epsilon", "torque_length", "mu", "rays")
+_LIFT = {"lift_passed": "passed", "lift_translation_m": "translation_m", "lift_rotation_deg": "rotation_deg",
+         "lift_params": "params"}  # fmt: skip
+_CONTACT_ARRAYS = ("contact_positions", "contact_normals", "contact_normal_forces", "contact_tangent_forces",
+                   "contact_penetrations")  # fmt: skip
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    return obj.get(name, default) if isinstance(obj, Mapping) else getattr(obj, name, default)
+
+
+def _names(values: Any, k: int) -> list[str]:
+    """One name per contact (None: ``""``; none given: ``""`` each)."""
+    return [str(v) if v is not None else "" for v in values] if values else [""] * k
+
+
+def _outside_fields(data: Any) -> dict[str, Any]:
+    """:meth:`GraspRecord.from_mapping`'s translation of the older spellings to field names (checks come after,
+    in ``GraspRecord.__post_init__``)."""
+    if dataclasses.is_dataclass(data) and not isinstance(data, type):
+        data = {f.name: getattr(data, f.name) for f in dataclasses.fields(data)}
+    if not isinstance(data, Mapping):
+        raise GraspRecordError(f"a grasp record must be a mapping or a dataclass, got {type(data).__name__}",
+                               code="type")  # fmt: skip
+    rec = dict(data)
+    out = {k: v for k, v in rec.items() if k in _FIELDS and v is not None}
+    if "object_name" not in out and rec.get("object"):
+        out["object_name"] = rec["object"]
+    quality, lift = rec.get("quality") or {}, rec.get("lift") or {}
+    for name in _QUALITY:
+        if name not in out and _get(quality, name) is not None:
+            out[name] = _get(quality, name)
+    for name, nested in _LIFT.items():
+        if name not in out and _get(lift, nested) is not None:
+            out[name] = _get(lift, nested)
+    params = out.get("lift_params", {})
+    if dataclasses.is_dataclass(params) and not isinstance(params, type):
+        params = dataclasses.asdict(params)
+    out["lift_params"] = {str(k): v for k, v in dict(params).items()}
+    if isinstance(out.get("rays"), (float, np.floating)) and float(out["rays"]).is_integer():
+        out["rays"] = int(out["rays"])
+    for name in ("hand_version", "calibration_version"):  # 0 / "" = not given (the hand's own / the default)
+        if not out.get(name):
+            out.pop(name, None)
+    if not out.get("status"):
+        out.pop("status", None)
+    if "actuator_values" not in out:
+        out["actuator_values"] = np.zeros(len(out.get("actuator_names") or []))
+    if out.get("human_angles") is not None and not out.get("human_angle_names"):
+        from server.human.k2j import HUMAN_JOINT_NAMES
+
+        out["human_angle_names"] = list(HUMAN_JOINT_NAMES)
+    _outside_contacts(rec, out)
+    if out.get("penetration") is None and len(out.get("contact_penetrations", ())):
+        out["penetration"] = float(np.max(out["contact_penetrations"]))
+    return out
+
+
+def _outside_contacts(rec: Mapping[str, Any], out: dict[str, Any]) -> None:
+    """Contacts given as the ``(k, 10)`` matrix, as a list of contacts, or as split columns with defaults."""
+    contacts = rec.get("contacts")
+    if out.get("contact_positions") is not None:
+        k = len(np.asarray(out["contact_positions"]).reshape(-1, 3))
+        out.setdefault("contact_normal_forces", np.zeros(k))
+        out.setdefault("contact_tangent_forces", np.zeros((k, 2)))
+        out.setdefault("contact_penetrations", np.zeros(k))
+    elif contacts is not None:
+        if isinstance(contacts, np.ndarray):
+            arr = _check_array("contacts", contacts, (-1, len(CONTACT_COLUMNS)), False)
+        else:
+            items = list(contacts)
+            try:
+                arr = np.array([[*np.asarray(_get(c, "pos"), float).reshape(3),
+                                 *np.asarray(_get(c, "normal"), float).reshape(3),
+                                 float(_get(c, "normal_force", 0.0)),
+                                 *np.asarray(_get(c, "tangent_force", (0.0, 0.0)), float).reshape(2),
+                                 float(_get(c, "penetration", 0.0))] for c in items]).reshape(-1, 10)  # fmt: skip
+            except (TypeError, ValueError) as exc:
+                raise GraspRecordError(f"contacts are not shaped like sim contacts: {exc}", code="type") from None
+            out.setdefault("contact_bodies", [str(_get(c, "hand_body", "")) for c in items])
+            out.setdefault("contact_fingers", [str(_get(c, "finger", "") or "") for c in items])
+            out.setdefault("contact_parts", [str(_get(c, "part", "") or "") for c in items])
+        k = len(arr)
+        out.update(contact_positions=arr[:, 0:3], contact_normals=arr[:, 3:6], contact_normal_forces=arr[:, 6],
+                   contact_tangent_forces=arr[:, 7:9], contact_penetrations=arr[:, 9])  # fmt: skip
+    else:
+        return
+    for name in ("contact_bodies", "contact_fingers", "contact_parts"):
+        out[name] = _names(out.get(name), k)

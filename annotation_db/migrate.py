@@ -41,8 +41,13 @@ def current_revision(engine: Engine) -> str | None:
         return MigrationContext.configure(conn).get_current_revision()
 
 
-def upgrade(engine: Engine, revision: str = "head") -> str | None:
-    command.upgrade(alembic_config(engine), revision)
+def upgrade(engine: Engine, revision: str = "head", calibration_store: str | Path | None = None) -> str | None:
+    """Migrate to ``revision``. ``calibration_store``: the calibration files migration 0005 copies into the
+    database (default: the settings' ``<data>/calibrations``)."""
+    cfg = alembic_config(engine)
+    if calibration_store is not None:
+        cfg.attributes["calibration_store"] = Path(calibration_store)
+    command.upgrade(cfg, revision)
     return current_revision(engine)
 
 

@@ -30,14 +30,16 @@ def test_upgrade_downgrade_upgrade(db_url):
     try:
         assert migrate.current_revision(engine) is None
         revisions = [r for r, _, _ in migrate.history()]
-        assert revisions[-4:] == ["0001", "0002", "0003", "0004"] and revisions[-1] == migrate.head_revision()
+        assert revisions[-5:] == ["0001", "0002", "0003", "0004", "0005"] and revisions[-1] == migrate.head_revision()
         assert migrate.upgrade(engine) == migrate.head_revision()
         assert set(migrate.table_names(engine)) == EXPECTED_TABLES
         assert _diff(engine) == [], "the migrations must build exactly the models' schema"
         assert check_migrated(engine) == migrate.head_revision()
 
-        # One step down removes what the newest migration added, and the server refuses to start.
+        # One step down (0005 only copies calibration files in) and the server refuses to start; one more
+        # removes what 0004 added.
         assert migrate.downgrade(engine) == revisions[-2]
+        assert migrate.downgrade(engine) == revisions[-3]
         columns = {c["name"] for c in sa.inspect(engine).get_columns("grasps")}
         assert "contact_parts" not in columns and "source_ref" in columns
         try:

@@ -26,7 +26,11 @@ from annotation_db.queries.calibrations import (
     activate_calibration,
     active_calibration,
     add_calibration,
+    calibration_of,
+    get_calibration,
+    import_calibration_files,
     list_calibrations,
+    save_calibration,
 )
 from annotation_db.queries.files import store_file, verify_files
 from annotation_db.queries.grasps import (
@@ -97,12 +101,13 @@ __all__ = [
     "CONTACT_COLUMNS", "SOURCE_GROUPS", "TOKEN_BYTES", "USER_NAME", "AuthError", "ConflictError",
     "ForbiddenError", "GraspRecordError", "LibraryUsage", "NotFoundError", "Page", "UserError",
     "accept_template", "activate_calibration", "active_calibration", "add_calibration", "add_grasp",
-    "add_grasps", "annotators_with", "as_grasp_record", "audit", "authenticate", "create_session",
-    "create_user", "end_session", "get_grasp", "get_hand", "get_object", "get_or_create_category", "get_user",
-    "grasp_counts", "grasp_filter", "grasp_record", "grasp_reviews", "grasp_row", "grasp_to_record",
-    "grasps_by_id", "hash_token", "issue_token", "joined_grasps", "library_usage", "list_audit",
-    "list_calibrations", "list_categories", "list_grasps", "list_hands", "list_objects", "list_users",
-    "proposal_counts", "register_hand", "register_hand_folder", "register_object", "reject_own_grasp",
-    "require_role", "review_grasp", "revoke_tokens", "source_groups", "store_capture_verdict", "store_file",
-    "store_lift_result", "stored_contact_parts", "verify_files",
+    "add_grasps", "annotators_with", "as_grasp_record", "audit", "authenticate", "calibration_of",
+    "create_session", "create_user", "end_session", "get_calibration", "get_grasp", "get_hand", "get_object",
+    "get_or_create_category", "get_user", "grasp_counts", "grasp_filter", "grasp_record", "grasp_reviews",
+    "grasp_row", "grasp_to_record", "grasps_by_id", "hash_token", "import_calibration_files", "issue_token",
+    "joined_grasps", "library_usage", "list_audit", "list_calibrations", "list_categories", "list_grasps",
+    "list_hands", "list_objects", "list_users", "proposal_counts", "register_hand", "register_hand_folder",
+    "register_object", "reject_own_grasp", "require_role", "review_grasp", "revoke_tokens",
+    "save_calibration", "source_groups", "store_capture_verdict", "store_file", "store_lift_result",
+    "stored_contact_parts", "verify_files",
 ]  # fmt: skip

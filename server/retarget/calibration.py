@@ -535,6 +535,11 @@ def calibration_hand(desc: Any) -> str:
 
 
 # -- the calibration store -------------------------------------------------------------------------------------------
+# The database (``annotation_db.queries.calibrations``) is where calibrations live: versioned rows, one active per
+# hand. These files are their export and import form and the live path's cache (the retargeter reads
+# ``active.json`` and ``v<N>.json`` without a database): the database writes them with :func:`write_calibration`
+# and :func:`activate_calibration`, and reads a store that predates it (migration 0005) with
+# :func:`list_calibrations` / :func:`load_calibration`. Nothing here imports the database.
 def _store(store: str | Path | None) -> Path:
     if store is not None:
         return Path(store)
@@ -576,6 +581,28 @@ def save_calibration(calibration: Calibration, store: str | Path | None = None) 
             return calibration
         except FileExistsError:
             version += 1
+
+
+def write_calibration(calibration: Calibration, store: str | Path | None = None) -> Path:
+    """Write ``calibration`` as exactly ``v<version>.json`` of its hand (the version the database gave it; >= 1).
+    The same calibration again is a no-op; another one already under that version is refused (code
+    ``calibration``), so a file is never overwritten."""
+    version = int(calibration.version)
+    if version < 1:
+        raise RetargetError("a calibration file needs a version >= 1", code="calibration")
+    folder = _hand_dir(calibration.hand, store)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"v{version}.json"
+    try:
+        with open(path, "x") as fh:
+            fh.write(calibration.to_json())
+    except FileExistsError:
+        there = Calibration.from_json(path.read_text())
+        there.version = version
+        if there.to_dict() != calibration.to_dict():
+            raise RetargetError(f"{path} holds another calibration of {calibration.hand!r} version {version}",
+                                code="calibration") from None  # fmt: skip
+    return path
 
 
 def load_calibration(hand: str, version: int, store: str | Path | None = None) -> Calibration:

@@ -1,8 +1,10 @@
 """Calibrations of a hand (JAM's W blocks + b, RTJ's J): list, create from W/J, fit from samples, activate.
 
-The live path reads the calibration store (``server.retarget.calibration``, files under
-``settings.calibration_store``); every calibration is also recorded in the database (``calibrations`` table) so a grasp's
-``calibration_version`` can be traced. A mirrored ``<hand>_left`` shares its source hand's calibrations.
+The database is where calibrations live (``annotation_db.queries.calibrations``: a row per version, one active per
+hand); these routes read and write the rows, and the database layer writes the file cache the live path reads
+(``server.retarget.calibration``, files under ``settings.calibration_store``) in the same transaction. Calibration
+files written outside the API (``ufg calibrate``) are imported into the rows when a route first sees their hand
+(``queries.import_calibration_files``). A mirrored ``<hand>_left`` shares its source hand's calibrations.
 """
 
 from __future__ import annotations
@@ -41,57 +43,61 @@ def _desc(name: str):
     return load_hand(name)
 
 
+def _cache():
+    """The calibration files the live path reads (``server.retarget.calibration``'s default store)."""
+    from server.core.config import get_settings
+
+    return get_settings().calibration_store
+
+
+def _hand_row(s, hand: str):
+    """The hand's database row (registered when missing), with any calibration file it lacks imported."""
+    row = ensure_hand(s, hand)
+    queries.import_calibration_files(s, row, _cache())
+    return row
+
+
 def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
-    """Mirror a saved calibration into the database (same version number as in the store)."""
+    """Keep a new calibration: its row (the next free version, set on ``cal``), then its file in the cache."""
     with session_scope(request.app.state.engine) as s:
-        hand = ensure_hand(s, cal.hand)
-        row = queries.add_calibration(
-            s,
-            hand,
-            cal.to_dict(),
-            version=cal.version,
-            sample_count=cal.sample_count,
-            residual=cal.joint_rms,
-            author=s.get(User, actor.id),
-        )
-        if activate:
-            queries.activate_calibration(s, hand, row.version, actor=s.get(User, actor.id))
+        author = s.get(User, actor.id)
+        queries.save_calibration(s, _hand_row(s, cal.hand), cal, author=author, activate=activate, cache=_cache())
 
 
 @router.get("/api/hands/{name}/calibrations")
-def list_calibrations(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
-    from server.retarget.calibration import (
-        active_version,
-        calibration_hand,
-        list_calibrations,
-        load_calibration,
-    )
+def list_calibrations(name: Name, request: Request, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+    from server.retarget.calibration import calibration_hand
 
     hand = calibration_hand(_desc(name))
-    active = active_version(hand)
     items = []
-    for v in list_calibrations(hand):
-        cal = load_calibration(hand, v)
-        items.append(
-            {
-                "version": v,
-                "active": v == active,
-                "sample_count": cal.sample_count,
-                "joint_rms": cal.joint_rms,
-                "created_at": cal.created_at,
-                "author": cal.author,
-                "note": cal.note,
-                "fingers": sorted(cal.blocks),
-            }
-        )
+    with session_scope(request.app.state.engine) as s:
+        for row in queries.list_calibrations(s, _hand_row(s, hand)):
+            cal = queries.calibration_of(row)
+            items.append(
+                {
+                    "version": row.version,
+                    "active": row.active,
+                    "sample_count": cal.sample_count,
+                    "joint_rms": cal.joint_rms,
+                    "created_at": cal.created_at,
+                    "author": cal.author,
+                    "note": cal.note,
+                    "fingers": sorted(cal.blocks),
+                }
+            )
+    active = next((x["version"] for x in items if x["active"]), 0)
     return {"hand": hand, "active": active, "items": items}
 
 
 @router.get("/api/hands/{name}/calibrations/{version}")
-def get_calibration(name: Name, version: Version, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
-    from server.retarget.calibration import calibration_hand, load_calibration
+def get_calibration(
+    name: Name, version: Version, request: Request, _: Annotated[CurrentUser, Depends(annotator)]
+) -> dict:
+    from server.retarget.calibration import calibration_hand
 
-    return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
+    with session_scope(request.app.state.engine) as s:
+        row = queries.get_calibration(s, _hand_row(s, calibration_hand(_desc(name))), version)
+        return calibration_view(queries.calibration_of(row))
 
 
 @router.post("/api/hands/{name}/calibrations", status_code=201)
@@ -104,13 +110,7 @@ def create_calibration(
     """A calibration from given W blocks (and J); checked against the hand before it is saved."""
     from datetime import UTC, datetime
 
-    from server.retarget.calibration import (
-        Calibration,
-        activate_calibration,
-        calibration_hand,
-        check_calibration,
-        save_calibration,
-    )
+    from server.retarget.calibration import Calibration, calibration_hand, check_calibration
     from server.retarget.mapping import FingerBlock
 
     desc = _desc(name)
@@ -143,9 +143,6 @@ def create_calibration(
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
     warnings = check_calibration(cal, desc)
-    save_calibration(cal)
-    if body.activate:
-        activate_calibration(cal.hand, cal.version, by=actor.name)
     _record(request, cal, actor, body.activate)
     return {**calibration_view(cal), "active": body.activate, "warnings": warnings}
 
@@ -165,7 +162,7 @@ async def fit_calibration(
     filename = check_type(samples, SAMPLE_TYPES, SAMPLE_SUFFIXES)
 
     def work() -> dict:
-        from server.retarget.calibration import activate_calibration, fit_calibration, save_calibration
+        from server.retarget.calibration import fit_calibration
         from server.retarget.samples import read_samples
 
         desc = _desc(name)
@@ -185,9 +182,6 @@ async def fit_calibration(
         cal = fit_calibration(
             desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac, author=actor.name, note=note
         )
-        save_calibration(cal)
-        if activate:
-            activate_calibration(cal.hand, cal.version, by=actor.name)
         _record(request, cal, actor, activate)
         return {**calibration_view(cal), "active": activate}
 
@@ -218,7 +212,6 @@ def auto_calibration(
     """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
     calibration, with the per-finger residuals and the held-out fidelity report."""
     from server.retarget.auto import AutoOptions, auto_calibrate
-    from server.retarget.calibration import activate_calibration, save_calibration
     from server.retarget.robot_fk import RobotFK
 
     desc = _desc(name)
@@ -230,9 +223,6 @@ def auto_calibration(
     options = AutoOptions(seed=body.seed, heldout=body.heldout, max_frames=body.max_frames)
     cal, report = auto_calibrate(desc, RobotFK(desc), kp, body.handedness, options, author=actor.name,
                                  note=body.note)
-    save_calibration(cal)
-    if body.activate:
-        activate_calibration(cal.hand, cal.version, by=actor.name)
     _record(request, cal, actor, body.activate)
     return {**calibration_view(cal), "active": body.activate, "report": jsonable(report.to_dict())}
 
@@ -245,19 +235,10 @@ def activate(
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:
     """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
-    from server.retarget.calibration import activate_calibration, calibration_hand
+    from server.retarget.calibration import calibration_hand
 
     hand = calibration_hand(_desc(name))
-    activate_calibration(hand, version, by=actor.name)
-    if version > 0:
-        with session_scope(request.app.state.engine) as s:
-            row = ensure_hand(s, hand)
-            if (
-                queries.active_calibration(s, row) is None
-                or queries.active_calibration(s, row).version != version
-            ):
-                try:
-                    queries.activate_calibration(s, row, version, actor=s.get(User, actor.id))
-                except UserError:
-                    pass  # a calibration saved outside the API (ufg calibrate fit) is not in the database
+    with session_scope(request.app.state.engine) as s:
+        row = _hand_row(s, hand)
+        queries.activate_calibration(s, row, version, actor=s.get(User, actor.id), cache=_cache())
     return {"hand": hand, "active": version}

@@ -52,7 +52,7 @@ def test_migration_0005_moves_file_calibrations_into_the_database(db_url, tmp_pa
         migrate.upgrade(engine, "0004", calibration_store=store)  # an older studio's database
         with session_scope(engine) as s:
             seed_library(s, categories={"mug": 1})  # registers shadow (ghost stays unregistered)
-            q.add_calibration(s, "shadow", v1.to_dict(), version=1, sample_count=7)  # the API mirrored v1
+            q.add_calibration(s, "shadow", v1.to_dict(), version=1, sample_count=7, activate=True)  # the API made v1
         assert migrate.upgrade(engine, calibration_store=store) == "0005"
         rows = _rows(engine, "shadow")
         assert [(v, active) for v, active, _ in rows] == [(1, False), (2, True)]
@@ -111,6 +111,23 @@ def test_saved_calibration_is_a_row_first_and_a_cache_file_second(db_engine, tmp
     other.version = 2
     with pytest.raises(UserError, match="holds another calibration"):
         files.write_calibration(other, cache)
+    # `ufg calibrate activate` chose in the files: the next import follows it, 0 included
+    files.activate_calibration("shadow", 1, cache)
+    with session_scope(db_engine) as s:
+        assert q.import_calibration_files(s, "shadow", cache) == [1]  # the file the database did not hold
+        assert q.active_calibration(s, "shadow").version == 1
+    files.activate_calibration("shadow", 0, cache)
+    with session_scope(db_engine) as s:
+        q.import_calibration_files(s, "shadow", cache)
+        assert q.active_calibration(s, "shadow") is None
+        q.activate_calibration(s, "shadow", 2)  # the database alone: the cache is rebuilt from it below
+    # a lost cache (new machine, restored database) is written again from the rows, nothing is read from it
+    fresh = tmp_path / "fresh"
+    with session_scope(db_engine) as s:
+        assert q.import_calibration_files(s, "shadow", fresh) == []
+        assert q.refresh_calibration_cache(s, "shadow", fresh) == [1, 2]
+        assert q.active_calibration(s, "shadow").version == 2
+    assert files.active_version("shadow", fresh) == 2 and files.load_calibration("shadow", 1, fresh).note == "cli"
     # a file and a row that disagree on a version are a conflict, not a silent pick
     (cache / "shadow" / "v2.json").write_text(other.to_json())
     with session_scope(db_engine) as s, pytest.raises(ConflictError, match="differ"):

@@ -190,7 +190,8 @@ def import_calibration_files(
 ) -> list[int]:
     """Read the calibration files of ``hand`` in ``store`` (the import form) into rows: every version the database
     does not hold yet, under the same number, and the files' active one made active. Returns the versions added
-    (audit ``calibration.import``). A version the database holds with another payload is :class:`ConflictError`."""
+    (audit ``calibration.import``); the version the files' ``active.json`` names (0 included) becomes the active
+    one. A version the database holds with another payload is :class:`ConflictError`."""
     hand = get_hand(session, hand) if isinstance(hand, str) else hand
     held = {c.version: c for c in list_calibrations(session, hand)}
     added = []
@@ -206,8 +207,25 @@ def import_calibration_files(
     session.flush()
     if added:
         audit(session, actor, "calibration.import", "hand", hand.id, {"hand": hand.name, "versions": added})
-    active = _files().active_version(hand.name, store)
+    chosen = _files().chosen_version(hand.name, store)  # None: the files never chose one
     current = active_calibration(session, hand)
-    if active > 0 and (current is None or current.version != active):
-        activate_calibration(session, hand, active, actor=actor)
+    if chosen is not None and chosen != (current.version if current else 0):
+        activate_calibration(session, hand, chosen, actor=actor)
     return added
+
+
+def refresh_calibration_cache(session: Session, hand: Hand | str, cache: str | Path) -> list[int]:
+    """Write the file cache's missing pieces from the rows (a new machine, a restored database): every row's
+    ``v<N>.json`` the cache lacks, and ``active.json`` when the cache has none. Returns the versions written."""
+    hand = get_hand(session, hand) if isinstance(hand, str) else hand
+    files = _files()
+    have = set(files.list_calibrations(hand.name, cache))
+    written = []
+    for row in list_calibrations(session, hand):
+        if row.version not in have:
+            files.write_calibration(calibration_of(row), cache)
+            written.append(row.version)
+    if files.chosen_version(hand.name, cache) is None:
+        current = active_calibration(session, hand)
+        files.activate_calibration(hand.name, current.version if current else 0, cache)
+    return written

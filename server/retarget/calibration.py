@@ -617,6 +617,14 @@ def load_calibration(hand: str, version: int, store: str | Path | None = None) -
     return calibration
 
 
+def chosen_version(hand: str, store: str | Path | None = None) -> int | None:
+    """The version ``active.json`` names (0 included), or None when none was ever written: the database tells a
+    cache that never chose from one that chose the description's own mapping by it."""
+    if not (_hand_dir(hand, store) / "active.json").is_file():
+        return None
+    return active_version(hand, store)
+
+
 def active_version(hand: str, store: str | Path | None = None) -> int:
     """The active calibration version of ``hand`` (0 = the description's own mapping)."""
     path = _hand_dir(hand, store) / "active.json"

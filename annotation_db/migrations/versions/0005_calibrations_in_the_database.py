@@ -5,8 +5,8 @@ made through the API, also a row; ``ufg calibrate`` made files only, and the han
 ``active.json``. From here on the rows are the calibrations (``annotation_db.queries.calibrations``) and the files
 their export form and the live path's cache. This revision adds no column: for every hand the database holds, each
 file version it lacks becomes a row under the same version (``payload``: the file's JSON, ``sample_count`` and
-``residual`` from it, an audit entry ``calibration.import``), and the version ``active.json`` names becomes the
-hand's active row. Files stay where they are (the cache); a hand the database does not hold yet keeps its files
+``residual`` from it, an audit entry ``calibration.import``), and the version ``active.json`` names (what the live
+path used; 0: none) becomes the hand's active row. Files stay where they are (the cache); a hand the database does not hold yet keeps its files
 until the calibration routes first register it (``queries.import_calibration_files``).
 
 The store is ``config.attributes["calibration_store"]`` (``annotation_db.migrate.upgrade(engine,
@@ -84,7 +84,7 @@ def upgrade() -> None:
     store = _store() if held_hands else None  # a new database holds no hand: nothing to copy, no settings read
     if store is None or not store.is_dir():
         return
-    from server.retarget.calibration import active_version, list_calibrations, load_calibration
+    from server.retarget.calibration import chosen_version, list_calibrations, load_calibration
 
     for folder in sorted(p for p in store.iterdir() if p.is_dir()):
         versions = list_calibrations(folder.name, store)
@@ -111,12 +111,12 @@ def upgrade() -> None:
                 actor_id=None, action="calibration.import", target_type="hand", target_id=str(hand_id),
                 detail={"hand": folder.name, "versions": added, "migration": revision}, created_at=now,
             ))  # fmt: skip
-        active = active_version(folder.name, store)
-        if active > 0:
+        active = chosen_version(folder.name, store)  # what the live path used; None: active.json never written
+        if active is not None:
             mine = calibrations.c.hand_id == hand_id
             conn.execute(calibrations.update().where(mine, calibrations.c.version != active).values(active=False))
             conn.execute(calibrations.update().where(mine, calibrations.c.version == active).values(active=True))
-        log.info("calibrations of %s: %d file version(s) copied in, active %d", folder.name, len(added), active)
+        log.info("calibrations of %s: %d file version(s) copied in, active %s", folder.name, len(added), active)
 
 
 def downgrade() -> None:

@@ -51,9 +51,11 @@ def _cache():
 
 
 def _hand_row(s, hand: str):
-    """The hand's database row (registered when missing), with any calibration file it lacks imported."""
+    """The hand's database row (registered when missing), with any calibration file it lacks imported and the
+    file cache given what it lacks."""
     row = ensure_hand(s, hand)
     queries.import_calibration_files(s, row, _cache())
+    queries.refresh_calibration_cache(s, row, _cache())
     return row
 
 

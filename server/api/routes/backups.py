@@ -9,6 +9,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Request
 
 from server.api.deps import CurrentUser, admin
+from server.api.replies import BackupList, BackupStarted
 from server.errors import ConflictError
 
 router = APIRouter(tags=["backups"])
@@ -18,7 +19,7 @@ def _schedule(request: Request) -> Any:
     return getattr(request.app.state, "backups", None)
 
 
-@router.get("/api/backups")
+@router.get("/api/backups", response_model=BackupList, response_model_exclude_unset=True)
 def list_backups(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     schedule = _schedule(request)
     if schedule is None:
@@ -26,7 +27,7 @@ def list_backups(request: Request, _: Annotated[CurrentUser, Depends(admin)]) ->
     return {"schedule": schedule.status(), "items": schedule.backups()}
 
 
-@router.post("/api/backups", status_code=202)
+@router.post("/api/backups", status_code=202, response_model=BackupStarted, response_model_exclude_unset=True)
 def back_up_now(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     schedule = _schedule(request)
     if schedule is None:

@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
+from server.api import replies
 from server.api.core import ensure_hand
 from server.api.deps import CurrentUser, Name, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
@@ -58,7 +59,11 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
             queries.activate_calibration(s, hand, row.version, actor=s.get(User, actor.id))
 
 
-@router.get("/api/hands/{name}/calibrations")
+@router.get(
+    "/api/hands/{name}/calibrations",
+    response_model=replies.CalibrationList,
+    response_model_exclude_unset=True,
+)
 def list_calibrations(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import (
         active_version,
@@ -87,14 +92,23 @@ def list_calibrations(name: Name, _: Annotated[CurrentUser, Depends(annotator)])
     return {"hand": hand, "active": active, "items": items}
 
 
-@router.get("/api/hands/{name}/calibrations/{version}")
+@router.get(
+    "/api/hands/{name}/calibrations/{version}",
+    response_model=replies.CalibrationView,
+    response_model_exclude_unset=True,
+)
 def get_calibration(name: Name, version: Version, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand, load_calibration
 
     return calibration_view(load_calibration(calibration_hand(_desc(name)), version))
 
 
-@router.post("/api/hands/{name}/calibrations", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations",
+    status_code=201,
+    response_model=replies.CalibrationCreated,
+    response_model_exclude_unset=True,
+)
 def create_calibration(
     name: Name,
     body: CalibrationCreate,
@@ -150,7 +164,12 @@ def create_calibration(
     return {**calibration_view(cal), "active": body.activate, "warnings": warnings}
 
 
-@router.post("/api/hands/{name}/calibrations/fit", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations/fit",
+    status_code=201,
+    response_model=replies.CalibrationFitted,
+    response_model_exclude_unset=True,
+)
 async def fit_calibration(
     name: Name,
     request: Request,
@@ -208,7 +227,12 @@ class AutoCalibrationRequest(BaseModel):
     note: str = Field("", max_length=2000)
 
 
-@router.post("/api/hands/{name}/calibrations/auto", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations/auto",
+    status_code=201,
+    response_model=replies.CalibrationAuto,
+    response_model_exclude_unset=True,
+)
 def auto_calibration(
     name: str,
     body: AutoCalibrationRequest,
@@ -237,7 +261,11 @@ def auto_calibration(
     return {**calibration_view(cal), "active": body.activate, "report": jsonable(report.to_dict())}
 
 
-@router.post("/api/hands/{name}/calibrations/{version}/activate")
+@router.post(
+    "/api/hands/{name}/calibrations/{version}/activate",
+    response_model=replies.CalibrationActivated,
+    response_model_exclude_unset=True,
+)
 def activate(
     name: Name,
     version: Version,

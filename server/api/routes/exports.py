@@ -22,6 +22,7 @@ from annotation_db.export.jobs import create_export_job, get_export_job, list_ex
 from annotation_db.export.source import plan_export
 from annotation_db.models import User
 from server.api.deps import CurrentUser, RowId, admin, reviewer
+from server.api.replies import ExportCreated, ExportJob, ExportList, binary
 from server.api.schemas import ExportCreate
 from server.api.views import job_view
 from server.errors import ConflictError, NotFoundError
@@ -29,7 +30,7 @@ from server.errors import ConflictError, NotFoundError
 router = APIRouter(tags=["exports"])
 
 
-@router.post("/api/exports", status_code=202)
+@router.post("/api/exports", status_code=202, response_model=ExportCreated, response_model_exclude_unset=True)
 def create_export(
     body: ExportCreate,
     request: Request,
@@ -49,13 +50,13 @@ def create_export(
         return {**job_view(get_export_job(s, job_id)), "url": f"/api/exports/{job_id}"}
 
 
-@router.get("/api/exports")
+@router.get("/api/exports", response_model=ExportList, response_model_exclude_unset=True)
 def list_exports(request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         return {"items": [job_view(j) for j in list_export_jobs(s)]}
 
 
-@router.get("/api/exports/{job_id}")
+@router.get("/api/exports/{job_id}", response_model=ExportJob, response_model_exclude_unset=True)
 def get_export(job_id: RowId, request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         job = get_export_job(s, job_id)
@@ -78,7 +79,11 @@ def _done_dir(request: Request, job_id: int) -> Path:
         return Path(job.out_dir)
 
 
-@router.get("/api/exports/{job_id}/files/{path:path}")
+@router.get(
+    "/api/exports/{job_id}/files/{path:path}",
+    response_class=FileResponse,
+    responses=binary("application/octet-stream", "one file of the export"),
+)
 def download_file(
     job_id: RowId,
     path: str,
@@ -95,7 +100,11 @@ def download_file(
     return FileResponse(target, filename=target.name)
 
 
-@router.get("/api/exports/{job_id}/download")
+@router.get(
+    "/api/exports/{job_id}/download",
+    response_class=FileResponse,
+    responses=binary("application/zip", "every file of the export, zipped"),
+)
 async def download_archive(
     job_id: RowId,
     request: Request,

@@ -10,6 +10,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator, reviewer
+from server.api.replies import GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.review import grasp_view, review
 from server.api.schemas import ReviewDecision, TemplateAccept
 from server.api.views import grasp_summary
@@ -18,7 +19,7 @@ from server.errors import NotFoundError
 router = APIRouter(tags=["grasps"])
 
 
-@router.get("/api/grasps")
+@router.get("/api/grasps", response_model=GraspPage, response_model_exclude_unset=True)
 def list_grasps(
     request: Request,
     user: Annotated[CurrentUser, Depends(annotator)],
@@ -70,7 +71,7 @@ def list_grasps(
         }
 
 
-@router.get("/api/grasps/stats")
+@router.get("/api/grasps/stats", response_model=GraspStats, response_model_exclude_unset=True)
 def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Grasp counts by status, hand, category, annotator and source (one grouped query: what the dashboard shows),
     and model proposals by model. Annotators count their own grasps only; reviewers and admins everyone's."""
@@ -79,7 +80,7 @@ def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator
         return {**queries.grasp_counts(s, annotator_id=own), "by_model": queries.proposal_counts(s, annotator_id=own)}
 
 
-@router.get("/api/grasps/{grasp_id}")
+@router.get("/api/grasps/{grasp_id}", response_model=GraspDetail, response_model_exclude_unset=True)
 def get_grasp(
     grasp_id: RowId,
     request: Request,
@@ -94,7 +95,11 @@ def get_grasp(
     return view
 
 
-@router.post("/api/grasps/accept-template")
+@router.post(
+    "/api/grasps/accept-template",
+    response_model=TemplateAccepted,
+    response_model_exclude_unset=True,
+)
 def accept_template(
     body: TemplateAccept,
     request: Request,
@@ -120,7 +125,7 @@ def accept_template(
     return {"template": body.template, "accepted": len(ids), "ids": ids}
 
 
-@router.post("/api/grasps/{grasp_id}/accept")
+@router.post("/api/grasps/{grasp_id}/accept", response_model=GraspDetail, response_model_exclude_unset=True)
 def accept(
     grasp_id: RowId,
     body: ReviewDecision,
@@ -131,7 +136,7 @@ def accept(
     return review(request.app.state, grasp_id, user, "accept", body.version, body.note)
 
 
-@router.post("/api/grasps/{grasp_id}/reject")
+@router.post("/api/grasps/{grasp_id}/reject", response_model=GraspDetail, response_model_exclude_unset=True)
 def reject(
     grasp_id: RowId,
     body: ReviewDecision,

@@ -13,6 +13,7 @@ from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import Hand, User
 from server.api.deps import CurrentUser, Name, admin, annotator
+from server.api.replies import Deleted, HandDetail, HandImported, HandList
 from server.api.uploads import HAND_SUFFIXES, HAND_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 
@@ -53,7 +54,7 @@ def hand_view(desc, brief: bool = False) -> dict:
     return out
 
 
-@router.get("/api/hands")
+@router.get("/api/hands", response_model=HandList, response_model_exclude_unset=True)
 def list_hands(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.robots import list_hands, load_hand
 
@@ -66,7 +67,7 @@ def list_hands(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     return {"items": items}
 
 
-@router.get("/api/hands/{name}")
+@router.get("/api/hands/{name}", response_model=HandDetail, response_model_exclude_unset=True)
 def get_hand(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.robots import load_hand
 
@@ -79,7 +80,7 @@ def _hand_name(name: str) -> str:
     return name
 
 
-@router.post("/api/hands", status_code=201)
+@router.post("/api/hands", status_code=201, response_model=HandImported, response_model_exclude_unset=True)
 async def upload_hand(
     request: Request,
     file: Annotated[UploadFile, File(description="MJCF .xml, .urdf or a .zip with the model and its meshes")],
@@ -147,7 +148,7 @@ def register_imported(s, desc, folder, store: FileStore, actor) -> Hand:
     )
 
 
-@router.delete("/api/hands/{name}")
+@router.delete("/api/hands/{name}", response_model=Deleted, response_model_exclude_unset=True)
 def delete_hand(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Remove an imported hand (bundled hands are read-only); refused while grasps or sessions use it."""
     from server.robots.store import is_bundled, remove_hand, store_dir

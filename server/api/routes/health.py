@@ -5,11 +5,12 @@ from __future__ import annotations
 from fastapi import APIRouter, Request
 
 from server import __version__
+from server.api.replies import Health
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/api/health")
+@router.get("/api/health", response_model=Health, response_model_exclude_unset=True)
 def health(request: Request) -> dict:
     from annotation_db.migrate import current_revision
 

@@ -14,12 +14,13 @@ from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import User
 from server.api.deps import CurrentUser, Name, RowId, admin, annotator
-from server.api.schemas import ProposalCreate, ProposalReply
+from server.api.replies import ModelInfo, ModelList, ModelSummary, ProposalJob, ProposalReply
+from server.api.schemas import ProposalCreate
 
 router = APIRouter(tags=["models"])
 
 
-@router.get("/api/models")
+@router.get("/api/models", response_model=ModelList, response_model_exclude_unset=True)
 def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
     ``torch``: whether this server can sample from them (the pages hide Propose otherwise)."""
@@ -31,7 +32,7 @@ def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     return {"active": active, "torch": torch_available(), "items": items}
 
 
-@router.get("/api/models/{name}")
+@router.get("/api/models/{name}", response_model=ModelInfo, response_model_exclude_unset=True)
 def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """One model's ``model.json`` (config, hands with joint names and limits, data manifests, metrics)."""
     from server.learn.store import active_model, model_summary
@@ -39,7 +40,7 @@ def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict
     return model_summary(name, active_model(), full=True)
 
 
-@router.post("/api/models/{name}/activate")
+@router.post("/api/models/{name}/activate", response_model=ModelSummary, response_model_exclude_unset=True)
 def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Make it the model proposals sample from (its weights checked first)."""
     from server.learn.store import activate_model, active_model, model_summary
@@ -50,10 +51,16 @@ def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, D
     return model_summary(name, active_model())
 
 
-@router.post("/api/proposals", status_code=201, response_model=None)
+@router.post(
+    "/api/proposals",
+    status_code=201,
+    response_model=ProposalReply,
+    response_model_exclude_unset=True,
+    responses={202: {"model": ProposalJob, "description": "background: the job to poll"}},
+)
 def propose(
     body: ProposalCreate, request: Request, user: Annotated[CurrentUser, Depends(annotator)]
-) -> ProposalReply | JSONResponse:
+) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
     ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
     from server.learn.proposals import check_new, check_request, propose
@@ -80,10 +87,10 @@ def propose(
     check_new(state.engine, info, body.hand, body.object, seed, body.n)
     if body.background:
         return JSONResponse(state.proposal_jobs.start(user.id, body.n, run), status_code=202)
-    return ProposalReply(**run())
+    return run()
 
 
-@router.get("/api/proposals/jobs/{job_id}")
+@router.get("/api/proposals/jobs/{job_id}", response_model=ProposalJob, response_model_exclude_unset=True)
 def proposal_job(job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """A background proposal run: ``{id, status, judged, n, reply, error}`` (yours; admins: any)."""
     return request.app.state.proposal_jobs.get(job_id, user)

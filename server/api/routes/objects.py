@@ -18,12 +18,14 @@ from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
 from server.api.deps import CurrentUser, Index, Name, Offset, admin, annotator
+from server.api.replies import Deleted, ObjectDetail, ObjectPage, ObjectPartsEdited, binary
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
 from server.objects.description import PART_SPEC_HELP
 from server.objects.orientation import parse_up_axis
 
 router = APIRouter(tags=["objects"])
+_MESH = binary("application/octet-stream", "the mesh file, in its own type (model/obj, model/stl, ...)")
 
 
 def object_view(desc, brief: bool = False) -> dict:
@@ -70,7 +72,7 @@ def _load(name: str):
     return load_object(name)
 
 
-@router.get("/api/objects")
+@router.get("/api/objects", response_model=ObjectPage, response_model_exclude_unset=True)
 def list_objects(
     request: Request,
     _: Annotated[CurrentUser, Depends(annotator)],
@@ -102,7 +104,7 @@ def list_objects(
     }
 
 
-@router.get("/api/objects/{name}")
+@router.get("/api/objects/{name}", response_model=ObjectDetail, response_model_exclude_unset=True)
 def get_object(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     return object_view(_load(name))
 
@@ -114,14 +116,14 @@ def _mesh_response(path, name: str) -> FileResponse:
     return FileResponse(path, media_type=media, filename=f"{name}{path.suffix.lower()}")
 
 
-@router.get("/api/objects/{name}/mesh")
+@router.get("/api/objects/{name}/mesh", response_class=FileResponse, responses=_MESH)
 def object_mesh(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> FileResponse:
     """The visual mesh file (units: the file's; multiply by ``scale`` for metres)."""
     desc = _load(name)
     return _mesh_response(desc.visual_mesh, name)
 
 
-@router.get("/api/objects/{name}/collision/{index}")
+@router.get("/api/objects/{name}/collision/{index}", response_class=FileResponse, responses=_MESH)
 def object_collision(
     name: Name,
     index: Index,
@@ -136,7 +138,7 @@ def object_collision(
     return _mesh_response(desc.collision_parts[index], f"{name}_collision_{index}")
 
 
-@router.post("/api/objects", status_code=201)
+@router.post("/api/objects", status_code=201, response_model=ObjectDetail, response_model_exclude_unset=True)
 async def upload_object(
     request: Request,
     category: Annotated[str, Form(description="bottle, mug, drill, spray_bottle, flashlight or other")],
@@ -204,7 +206,7 @@ async def upload_object(
     return await run_in_threadpool(work)
 
 
-@router.delete("/api/objects/{name}")
+@router.delete("/api/objects/{name}", response_model=Deleted, response_model_exclude_unset=True)
 def delete_object(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Remove an imported object (bundled objects are generated and read-only: 409); refused (409) while grasps or
     sessions not ended use it, as ``ufg objects remove`` without ``--force``. Its database row stays while ended
@@ -251,7 +253,11 @@ def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | Non
     return view
 
 
-@router.put("/api/objects/{name}/parts/{part}")
+@router.put(
+    "/api/objects/{name}/parts/{part}",
+    response_model=ObjectPartsEdited,
+    response_model_exclude_unset=True,
+)
 async def put_part(
     name: Name, part: Name, body: PartBody, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
 ) -> dict:
@@ -263,7 +269,11 @@ async def put_part(
     return await run_in_threadpool(_edit_parts, request, actor, name, {part: region}, [])
 
 
-@router.delete("/api/objects/{name}/parts/{part}")
+@router.delete(
+    "/api/objects/{name}/parts/{part}",
+    response_model=ObjectPartsEdited,
+    response_model_exclude_unset=True,
+)
 async def delete_part(
     name: Name, part: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
 ) -> dict:

@@ -18,6 +18,14 @@ from annotation_db.models import AnnotationSession, User
 from server.api.capture import capture_grasp, grasp_to_fix, start_from_grasp
 from server.api.core import ensure_hand, ensure_object
 from server.api.deps import CurrentUser, RowId, annotator
+from server.api.replies import (
+    CaptureList,
+    GraspDetail,
+    LiveSession,
+    LiveSessionList,
+    SessionClosed,
+    SessionRecord,
+)
 from server.api.schemas import CaptureCreate, SessionCreate
 from server.api.views import grasp_summary, live_session_view
 from server.errors import NotFoundError
@@ -37,7 +45,7 @@ def owned_session(request: Request, session_id: int, user: CurrentUser):
     return live
 
 
-@router.post("/api/sessions", status_code=201)
+@router.post("/api/sessions", status_code=201, response_model=LiveSession, response_model_exclude_unset=True)
 def create_session(
     body: SessionCreate,
     request: Request,
@@ -92,7 +100,7 @@ def create_session(
     return live_session_view(live)
 
 
-@router.get("/api/sessions")
+@router.get("/api/sessions", response_model=LiveSessionList, response_model_exclude_unset=True)
 def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Live sessions: your own; reviewers and admins see all."""
     lives = request.app.state.sessions.list()
@@ -101,7 +109,11 @@ def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotat
     return {"items": [live_session_view(live) for live in sorted(lives, key=lambda x: x.id)]}
 
 
-@router.get("/api/sessions/{session_id}")
+@router.get(
+    "/api/sessions/{session_id}",
+    response_model=LiveSession | SessionRecord,
+    response_model_exclude_unset=True,
+)
 def get_session(
     session_id: RowId,
     request: Request,
@@ -136,7 +148,7 @@ def _visible_session(s: Session, session_id: int, user: CurrentUser) -> Annotati
     return row
 
 
-@router.delete("/api/sessions/{session_id}")
+@router.delete("/api/sessions/{session_id}", response_model=SessionClosed, response_model_exclude_unset=True)
 def close_session(
     session_id: RowId,
     request: Request,
@@ -151,7 +163,12 @@ def close_session(
         return {"id": session_id, "live": False, "ended_at": row.ended_at.isoformat()}
 
 
-@router.post("/api/sessions/{session_id}/captures", status_code=201)
+@router.post(
+    "/api/sessions/{session_id}/captures",
+    status_code=201,
+    response_model=GraspDetail,
+    response_model_exclude_unset=True,
+)
 def capture(
     session_id: RowId,
     request: Request,
@@ -168,7 +185,11 @@ def capture(
     return capture_grasp(request.app.state, live, user, note=(body.note if body else ""), wait=wait)
 
 
-@router.get("/api/sessions/{session_id}/captures")
+@router.get(
+    "/api/sessions/{session_id}/captures",
+    response_model=CaptureList,
+    response_model_exclude_unset=True,
+)
 def list_captures(
     session_id: RowId,
     request: Request,

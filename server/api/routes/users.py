@@ -11,6 +11,16 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import ApiToken, User
 from server.api.deps import CurrentUser, Name, admin, bearer_token, current_user
+from server.api.replies import (
+    Me,
+    TokenIssued,
+    TokensRevoked,
+    UserCreated,
+    UserDetail,
+    UserList,
+    UserView,
+    ViewerCode,
+)
 from server.api.schemas import UserCreate, UserUpdate
 from server.api.views import token_view, user_view
 from server.errors import ConflictError
@@ -18,12 +28,17 @@ from server.errors import ConflictError
 router = APIRouter(tags=["users"])
 
 
-@router.get("/api/me")
+@router.get("/api/me", response_model=Me, response_model_exclude_unset=True)
 def me(user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
     return {"id": user.id, "name": user.name, "role": user.role}
 
 
-@router.post("/api/me/viewer-code", status_code=201)
+@router.post(
+    "/api/me/viewer-code",
+    status_code=201,
+    response_model=ViewerCode,
+    response_model_exclude_unset=True,
+)
 def viewer_code(request: Request, user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
     """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.api.signin_codes`): the
     token itself is never typed into the viewer, whose text boxes show what is typed."""
@@ -33,13 +48,13 @@ def viewer_code(request: Request, user: Annotated[CurrentUser, Depends(current_u
             "viewer_url": getattr(request.app.state, "viewer_url", None)}
 
 
-@router.get("/api/users")
+@router.get("/api/users", response_model=UserList, response_model_exclude_unset=True)
 def list_users(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         return {"items": [user_view(u) for u in s.scalars(sa.select(User).order_by(User.id))]}
 
 
-@router.post("/api/users", status_code=201)
+@router.post("/api/users", status_code=201, response_model=UserCreated, response_model_exclude_unset=True)
 def create_user(
     body: UserCreate,
     request: Request,
@@ -51,7 +66,7 @@ def create_user(
         return {**user_view(user), "token": token}
 
 
-@router.get("/api/users/{name}")
+@router.get("/api/users/{name}", response_model=UserDetail, response_model_exclude_unset=True)
 def get_user(name: Name, request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
     with session_scope(request.app.state.engine, readonly=True) as s:
         user = queries.get_user(s, name)
@@ -59,7 +74,7 @@ def get_user(name: Name, request: Request, _: Annotated[CurrentUser, Depends(adm
         return {**user_view(user), "tokens": [token_view(t) for t in tokens]}
 
 
-@router.patch("/api/users/{name}")
+@router.patch("/api/users/{name}", response_model=UserView, response_model_exclude_unset=True)
 def update_user(
     name: Name,
     body: UserUpdate,
@@ -77,7 +92,12 @@ def update_user(
         return user_view(user)
 
 
-@router.post("/api/users/{name}/tokens", status_code=201)
+@router.post(
+    "/api/users/{name}/tokens",
+    status_code=201,
+    response_model=TokenIssued,
+    response_model_exclude_unset=True,
+)
 def issue_token(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """A new API token for the user (shown this once); ``?revoke_others=true`` revokes their old ones first."""
     revoke = request.query_params.get("revoke_others", "").lower() in ("1", "true", "yes")
@@ -88,7 +108,7 @@ def issue_token(name: Name, request: Request, actor: Annotated[CurrentUser, Depe
         return {"name": user.name, "token": token, "revoked": revoked}
 
 
-@router.delete("/api/users/{name}/tokens")
+@router.delete("/api/users/{name}/tokens", response_model=TokensRevoked, response_model_exclude_unset=True)
 def revoke_tokens(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
     """Revoke every token of the user; refused (409 ``last_admin``) for the last active admin, who would be
     locked out with no one left to issue a token (``POST .../tokens?revoke_others=true`` replaces them)."""

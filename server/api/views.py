@@ -1,4 +1,8 @@
-"""Database rows and live objects -> the JSON the API returns (numpy arrays as lists, times as ISO 8601 UTC)."""
+"""Database rows and live objects -> the JSON the API returns (numpy arrays as lists, times as ISO 8601 UTC).
+
+Each view's keys are described by a reply model in :mod:`server.api.replies` (named below), which the routes
+declare as their ``response_model``: a key added here must be added there too (a closed model refuses it).
+"""
 
 from __future__ import annotations
 
@@ -32,6 +36,7 @@ def jsonable(value: Any) -> Any:
 
 
 def user_view(user: User) -> dict[str, Any]:
+    """``replies.UserView``."""
     return {
         "id": user.id,
         "name": user.name,
@@ -42,6 +47,7 @@ def user_view(user: User) -> dict[str, Any]:
 
 
 def token_view(token: ApiToken) -> dict[str, Any]:
+    """``replies.TokenView``."""
     return {
         "id": token.id,
         "label": token.label,
@@ -51,7 +57,7 @@ def token_view(token: ApiToken) -> dict[str, Any]:
 
 
 def grasp_summary(grasp: Grasp) -> dict[str, Any]:
-    """The list view of a grasp (no arrays)."""
+    """The list view of a grasp (no arrays): ``replies.GraspSummary``."""
     return {
         "id": grasp.id,
         "hand": grasp.hand.name,
@@ -74,6 +80,7 @@ def grasp_summary(grasp: Grasp) -> dict[str, Any]:
 
 
 def review_view(review: Review, reviewer_name: str | None = None) -> dict[str, Any]:
+    """``replies.ReviewView``."""
     return {
         "id": review.id,
         "decision": review.decision,
@@ -86,7 +93,7 @@ def review_view(review: Review, reviewer_name: str | None = None) -> dict[str, A
 
 
 def grasp_detail(grasp: Grasp, reviews: list[tuple[Review, str | None]] | None = None) -> dict[str, Any]:
-    """Every stored field of a grasp (``annotation_db.queries.grasp_to_record``, GraspRecord names) + its reviews."""
+    """Every stored field of a grasp (``annotation_db.queries.grasp_to_record``, GraspRecord names) + its reviews: ``replies.GraspDetail``."""
     from annotation_db.queries import grasp_to_record
 
     record = grasp_to_record(grasp)
@@ -100,6 +107,7 @@ def grasp_detail(grasp: Grasp, reviews: list[tuple[Review, str | None]] | None =
 
 
 def job_view(job: ExportJob) -> dict[str, Any]:
+    """An export job: ``replies.ExportJob``."""
     return {
         "id": job.id,
         "status": job.status,
@@ -116,6 +124,8 @@ def job_view(job: ExportJob) -> dict[str, Any]:
 
 
 def live_session_view(live: Any, row: Any | None = None) -> dict[str, Any]:
+    """A live session: ``replies.LiveSession`` (``last_frame`` once a frame was accepted, ``started_at`` / ``ended_at``
+    with its ``row``)."""
     info = live.info()
     out = {
         "id": info.id,

@@ -21,6 +21,7 @@ router = APIRouter(tags=["hands"])
 
 
 def hand_view(desc, brief: bool = False) -> dict:
+    """``replies.HandDetail`` (``brief``: ``replies.HandBrief``, the finger names only)."""
     from server.retarget.calibration import active_version, calibration_hand, list_calibrations
 
     cal_hand = calibration_hand(desc)

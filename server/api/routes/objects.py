@@ -29,6 +29,7 @@ _MESH = binary("application/octet-stream", "the mesh file, in its own type (mode
 
 
 def object_view(desc, brief: bool = False) -> dict:
+    """``replies.ObjectDetail`` (``brief``: ``replies.ObjectBrief``)."""
     out = {
         "name": desc.name,
         "category": desc.category,

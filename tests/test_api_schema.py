@@ -87,7 +87,7 @@ def test_a_key_a_model_does_not_name_fails_instead_of_vanishing():
     with pytest.raises(ValidationError, match="extra"):
         replies.ReviewView.model_validate({**row, "new_key": 1})
     opened = replies.ModelInfo.model_validate({"active": True, "config": {"preset": "cpu"}})
-    assert opened.model_dump() == {"active": True, "config": {"preset": "cpu"}}
+    assert opened.model_dump(exclude_unset=True) == {"active": True, "config": {"preset": "cpu"}}  # as the route
 
 
 # ------------------------------------------------------------------------------------ replies vs the OpenAPI

@@ -572,6 +572,14 @@ class ModelInfo(OpenReply):
     plus ``active``. Open-ended: ``server.learn`` owns that document and adds to it."""
 
     active: bool
+    name: str | None = None
+    config: dict[str, Any] | None = Field(None, description="the training config (preset, sizes, conditioning)")
+    hands: dict[str, Any] | None = Field(None, description="hand -> {joint_names, limits, version}")
+    params: int | None = None
+    data: list[dict[str, Any]] | None = Field(None, description="the exports it was trained on")
+    metrics: dict[str, Any] | None = None
+    weights_sha256: str | None = None
+    created: str | None = None
 
 
 class Verdict(Reply):

@@ -127,6 +127,7 @@ def studio(tmp_path_factory):
 
 def test_a_real_workflows_replies_validate_against_the_openapi_schema(studio):
     from server.client import StudioClient
+    from server.robots import load_hand
 
     with httpx.Client(base_url=studio.url) as anon:
         check = Checker(anon.get("/openapi.json").json())
@@ -173,11 +174,17 @@ def test_a_real_workflows_replies_validate_against_the_openapi_schema(studio):
     assert done["files"] and done["download_url"]
     check(admin.get("/api/exports"))
     check(admin.get("/api/backups"))
+    desc = load_hand("inspire")  # a calibration given as JAM's W blocks: the description's own, saved as version 1
+    blocks = {f: {"human": b.human, "robot": b.robot, "W": np.asarray(b.W).tolist(), "b": np.asarray(b.b).tolist()}
+              for f, b in desc.mapping.items()}  # fmt: skip
+    cal = check(admin.post("/api/hands/inspire/calibrations", json={"blocks": blocks, "note": "schema"}))
+    assert check(admin.get(f"/api/hands/inspire/calibrations/{cal['version']}"))["blocks"] == cal["blocks"]
+    assert check(admin.post("/api/hands/inspire/calibrations/0/activate"))["active"] == 0
     check(admin.post("/api/users/schema_annotator/tokens"))
     check(admin.delete("/api/users/schema_annotator/tokens"))
     for client in (admin, reviewer, me):
         client.close()
-    assert len(check.seen) == 29, sorted(check.seen)  # every operation called above, each validated
+    assert len(check.seen) == 32, sorted(check.seen)  # every operation called above, each validated
 
 
 # ------------------------------------------------------------------------------------- a generated client

@@ -19,6 +19,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
+from server.api import replies
 from server.api.core import ensure_hand
 from server.api.deps import CurrentUser, Name, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
@@ -66,7 +67,11 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
         queries.save_calibration(s, _hand_row(s, cal.hand), cal, author=author, activate=activate, cache=_cache())
 
 
-@router.get("/api/hands/{name}/calibrations")
+@router.get(
+    "/api/hands/{name}/calibrations",
+    response_model=replies.CalibrationList,
+    response_model_exclude_unset=True,
+)
 def list_calibrations(name: Name, request: Request, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand
 
@@ -91,7 +96,11 @@ def list_calibrations(name: Name, request: Request, _: Annotated[CurrentUser, De
     return {"hand": hand, "active": active, "items": items}
 
 
-@router.get("/api/hands/{name}/calibrations/{version}")
+@router.get(
+    "/api/hands/{name}/calibrations/{version}",
+    response_model=replies.CalibrationView,
+    response_model_exclude_unset=True,
+)
 def get_calibration(
     name: Name, version: Version, request: Request, _: Annotated[CurrentUser, Depends(annotator)]
 ) -> dict:
@@ -102,7 +111,12 @@ def get_calibration(
         return calibration_view(queries.calibration_of(row))
 
 
-@router.post("/api/hands/{name}/calibrations", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations",
+    status_code=201,
+    response_model=replies.CalibrationCreated,
+    response_model_exclude_unset=True,
+)
 def create_calibration(
     name: Name,
     body: CalibrationCreate,
@@ -149,7 +163,12 @@ def create_calibration(
     return {**calibration_view(cal), "active": body.activate, "warnings": warnings}
 
 
-@router.post("/api/hands/{name}/calibrations/fit", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations/fit",
+    status_code=201,
+    response_model=replies.CalibrationFitted,
+    response_model_exclude_unset=True,
+)
 async def fit_calibration(
     name: Name,
     request: Request,
@@ -204,7 +223,12 @@ class AutoCalibrationRequest(BaseModel):
     note: str = Field("", max_length=2000)
 
 
-@router.post("/api/hands/{name}/calibrations/auto", status_code=201)
+@router.post(
+    "/api/hands/{name}/calibrations/auto",
+    status_code=201,
+    response_model=replies.CalibrationAuto,
+    response_model_exclude_unset=True,
+)
 def auto_calibration(
     name: str,
     body: AutoCalibrationRequest,
@@ -229,7 +253,11 @@ def auto_calibration(
     return {**calibration_view(cal), "active": body.activate, "report": jsonable(report.to_dict())}
 
 
-@router.post("/api/hands/{name}/calibrations/{version}/activate")
+@router.post(
+    "/api/hands/{name}/calibrations/{version}/activate",
+    response_model=replies.CalibrationActivated,
+    response_model_exclude_unset=True,
+)
 def activate(
     name: Name,
     version: Version,

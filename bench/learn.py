@@ -51,7 +51,7 @@ def main() -> None:
     get_settings(fresh=True)
     import torch
 
-    from server.learn.cli import seed_export
+    from server.cli.learn import seed_export
     from server.learn.data import read_export
     from server.learn.evaluate import NN, evaluate, write_report
     from server.learn.presets import preset

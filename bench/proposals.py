@@ -70,8 +70,8 @@ def main() -> int:
         from annotation_db.engine import make_engine
         from annotation_db.migrate import upgrade
         from server.cli import main as ufg
+        from server.cli.learn import seed_export
         from server.core.config import get_settings
-        from server.learn.cli import seed_export
 
         settings = get_settings(fresh=True)
         seed_export(args.hand, Path(tmp) / "export", TRAIN_OBJECTS, [0.0, 180.0], progress=False)

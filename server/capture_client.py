@@ -500,7 +500,7 @@ def _show_preview(bgr: np.ndarray, found: tuple[np.ndarray, np.ndarray] | None) 
 
 # -- command line ------------------------------------------------------------------------------------------------
 def add_capture_options(p: argparse.ArgumentParser) -> None:
-    """The options of ``ufg capture`` (shared by ``server.api.cli`` and this module's own ``main``)."""
+    """The options of ``ufg capture`` (shared by ``server.cli.api`` and this module's own ``main``)."""
     src = p.add_mutually_exclusive_group()
     src.add_argument("--camera", type=int, default=None, help="camera index (default 0)")
     src.add_argument("--video", default=None, help="a video file instead of a camera (played once, no loop)")

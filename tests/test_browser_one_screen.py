@@ -27,7 +27,7 @@ pytestmark = [pytest.mark.browser, pytest.mark.shared, pytest.mark.slow]
 def test_one_screen_session_stream_capture_propose_and_review(studio, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    from server.learn.cli import seed_export
+    from server.cli.learn import seed_export
 
     mediapipe_package()
     video = require_shared("human", "hand_video", "human_hand_video.mp4")

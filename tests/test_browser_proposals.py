@@ -29,7 +29,7 @@ def _wait(predicate, timeout: float = 15.0) -> bool:
 def test_proposals_panel_proposes_shows_and_reviews(studio, tmp_path):
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp
-    from server.learn.cli import seed_export
+    from server.cli.learn import seed_export
     from server.viewer import actions
     from server.viewer.stored import stored_grasp_qpos
 

@@ -14,7 +14,7 @@ from server import human
 
 def test_pure_numpy_imports():
     code = (
-        "import sys, server.human, server.human.io, server.human.cli, server.human.metrics; "
+        "import sys, server.human, server.human.io, server.cli.human, server.human.metrics; "
         "bad = [m for m in ('mujoco', 'fastapi', 'sqlalchemy', 'annotation_db', 'trimesh', 'viser') if m in sys.modules]; "
         "print(','.join(bad))"
     )

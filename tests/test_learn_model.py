@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from server.cli import main
-from server.learn.cli import seed_export
+from server.cli.learn import seed_export
 from server.learn.data import LearnDataError, read_export
 from server.learn.model import CVAE, UnknownHandError
 from server.learn.presets import preset

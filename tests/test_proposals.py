@@ -29,7 +29,7 @@ def studio(tmp_path_factory):
 def trained(studio, tmp_path_factory):
     """Scripted inspire grasps stored in the studio's own database and exported (``ufg learn seed``), a tiny model
     trained on them (``ufg learn train``), not yet active."""
-    from server.learn.cli import seed_export
+    from server.cli.learn import seed_export
 
     export = tmp_path_factory.mktemp("export") / "inspire"
     summary = seed_export("inspire", export, TRAIN_OBJECTS, [0.0, 180.0], progress=False)

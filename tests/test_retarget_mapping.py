@@ -195,7 +195,7 @@ def test_retarget_package_stays_pure_numpy():
     import sys
 
     code = (
-        "import sys, server.retarget, server.retarget.cli, server.retarget.record\n"
+        "import sys, server.retarget, server.cli.retarget, server.retarget.record\n"
         "bad = [m for m in ('mujoco', 'fastapi', 'sqlalchemy', 'annotation_db', 'trimesh', 'viser', 'server.robots')"
         " if m in sys.modules]\n"
         "assert not bad, bad\n"

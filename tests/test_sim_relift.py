@@ -146,7 +146,7 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
 
 
 def test_a_large_set_is_judged_window_by_window_with_the_same_result(stored, capsys, monkeypatch):
-    import server.sim.cli as sim_cli
+    import server.cli.sim as sim_cli
     import server.sim.scene as scene_module
 
     assert main(["sim", "relift", "--json", "--no-progress"]) == 1

@@ -11,7 +11,7 @@ Modules (import them directly; importing this package imports neither torch nor 
     server.learn.train     train, load_model, list_models: checkpoints, resume, stored models           [torch]
     server.learn.sample    sample_grasps, validate (execute + judge in MuJoCo)                          [torch]
     server.learn.evaluate  evaluate, write_report: lift success vs nearest-neighbour retrieval          [torch]
-    server.learn.cli       ufg learn seed | train | list | show | sample | eval
+    server.cli.learn       ufg learn seed | train | list | show | sample | eval
 """
 
 __all__: list[str] = []

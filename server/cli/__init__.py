@@ -1,8 +1,9 @@
 """The ``ufg`` command line.
 
-Each area registers its own subcommands from a ``cli`` module (``server/human/cli.py`` and so on) with a
-``register(subparsers)`` function; a command's handler gets the parsed ``argparse.Namespace`` and returns an exit
-code. A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
+The CLI is one layer on top of the domain packages: each area registers its subcommands from a module of this
+package (``server/cli/human.py`` and so on) with a ``register(subparsers)`` function, so the domain packages
+(``server.human``, ``server.robots``, ...) import neither the database nor the app. A command's handler gets the
+parsed ``argparse.Namespace`` and returns an exit code. A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
 """
 
 from __future__ import annotations
@@ -20,15 +21,15 @@ from server.errors import UserError
 # Modules that contribute subcommands, in --help order. A module that does not exist yet is skipped; one that
 # exists but fails to import is a real error and is not hidden.
 COMMAND_MODULES = (
-    "server.api.cli",
-    "server.human.cli",
-    "server.robots.cli",
-    "server.retarget.cli",
-    "server.objects.cli",
-    "server.sim.cli",
-    "server.dataset.cli",
-    "server.learn.cli",
-    "annotation_db.cli",
+    "server.cli.api",
+    "server.cli.human",
+    "server.cli.robots",
+    "server.cli.retarget",
+    "server.cli.objects",
+    "server.cli.sim",
+    "server.cli.dataset",
+    "server.cli.learn",
+    "server.cli.db",
 )
 
 
@@ -83,6 +84,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout = open(os.devnull, "w")  # noqa: SIM115
         return 0
 
-
-if __name__ == "__main__":
-    sys.exit(main())

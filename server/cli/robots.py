@@ -218,7 +218,7 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_remove(args: argparse.Namespace) -> int:
-    from server.core.usage import check_removable
+    from server.cli.usage import check_removable
     from server.robots.description import HAND_TOML
     from server.robots.store import remove_hand, store_dir
 

@@ -232,8 +232,8 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_remove(args: argparse.Namespace) -> int:
+    from server.cli.usage import check_removable
     from server.core.config import get_settings
-    from server.core.usage import check_removable
     from server.objects.description import OBJECT_TOML
     from server.objects.importer import remove_object
 

@@ -8,11 +8,11 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
-from typing import Any
 
 from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from server.core.lift_params import LiftParams
 from server.errors import UserError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -76,10 +76,8 @@ class Settings(BaseSettings):
     lift_worker_nice: int = Field(5, ge=0, le=19)
     lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
 
-    def lift_params(self) -> Any:
-        """The lift test these settings ask for (a ``server.sim.lift.LiftParams``; the scene's timestep)."""
-        from server.sim.lift import LiftParams
-
+    def lift_params(self) -> LiftParams:
+        """The lift test these settings ask for (the scene's timestep); ``server.sim.lift`` runs it."""
         return LiftParams(
             height_m=self.lift_height_m,
             lift_duration_s=self.lift_duration_s,

@@ -38,8 +38,10 @@ from __future__ import annotations
 import contextlib
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.spatial import ConvexHull, QhullError
 
 try:  # the bare qhull wrapper behind ConvexHull: no neighbour/simplex arrays we do not need
@@ -141,21 +143,24 @@ class _GrowingHull:
     def __init__(self, W: np.ndarray) -> None:
         self.W = W
         self.options = b"Q0"
-        self._qhull = None
+        self._qhull: Any = None  # scipy's Qhull wrapper (scipy ships no type information)
         self._inside = np.zeros(W.shape[0], dtype=bool)
 
-    def equations(self, chosen: np.ndarray) -> np.ndarray:
+    def equations(self, chosen: np.ndarray) -> NDArray[np.float64]:
         """The facets of ``hull(W[chosen])`` as qhull's ``(F, 7)`` equations: unit outward normal ``a`` (the first
         six columns) and ``-b`` (the last), ``a . x <= b`` inside. Raises ``QhullError`` (the hull is then dropped:
         the next call builds afresh)."""
+        eq: NDArray[np.float64]
         try:
             self._update(chosen)
             if _Qhull is None:  # pragma: no cover
-                return self._qhull.equations
-            if self.options == b"Q0":
+                eq = self._qhull.equations
+            elif self.options == b"Q0":
                 # no merging: every facet is a simplex, and the C-built arrays cost half the Python facet lists
-                return self._qhull.get_simplex_facet_array()[2]
-            return np.asarray(self._qhull.get_hull_facets()[1])
+                eq = self._qhull.get_simplex_facet_array()[2]
+            else:
+                eq = np.asarray(self._qhull.get_hull_facets()[1])
+            return eq
         except QhullError:
             self.close()
             raise
@@ -239,7 +244,7 @@ def _complete_affinely(W: np.ndarray, chosen: np.ndarray, tol: float) -> np.ndar
         spread = along.max(axis=0) - along.min(axis=0)
         flat = np.flatnonzero(spread <= 2.0 * tol)
         if flat.size:
-            v = null[flat[0]]
+            v: NDArray[np.float64] = null[flat[0]]
             return -v if float(np.mean(W @ v)) > 0.0 else v
         chosen[np.argmax(along, axis=0)] = True
         chosen[np.argmin(along, axis=0)] = True
@@ -308,7 +313,7 @@ def closure_of(
     if polar is not None and polar.ray is not None and float((W @ polar.ray).max()) <= closure_tol:
         return ClosureResult(False, 0.0, polar.ray, "polar")
     from_polar = polar is not None and np.count_nonzero(polar.chosen) >= 7
-    if from_polar:
+    if from_polar and polar is not None:
         chosen = polar.chosen
     else:
         corral = None

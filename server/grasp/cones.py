@@ -14,6 +14,7 @@ the object, which makes the grasp quality invariant to moving the object.
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.grasp.errors import GraspInputError
 
@@ -80,7 +81,8 @@ def unit_normals(normals: object) -> np.ndarray:
             f"contact normal {int(bad[0])} has zero length: every contact needs a direction into the object",
             code="zero_normal",
         )
-    return arr / norms[:, None]
+    unit: NDArray[np.float64] = arr / norms[:, None]
+    return unit
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -139,8 +141,9 @@ def cone_rays(
     theta = np.arctan(mu)
     phi = 2.0 * np.pi * np.arange(rays) / rays
     c, s = np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi)
-    return (
+    forces: NDArray[np.float64] = (
         np.cos(theta) * unit_normals[:, None, :]
         + c[None, :, None] * t1[:, None, :]
         + s[None, :, None] * t2[:, None, :]
     )
+    return forces

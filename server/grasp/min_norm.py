@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.linalg import lapack
 
 _MAX_MAJOR = 30
@@ -68,7 +69,8 @@ def _affine_minimiser(Q: np.ndarray) -> np.ndarray:
     _, _, sol, info = lapack.dgesv(K, rhs)
     if info != 0:  # singular: the rows are affinely dependent
         sol = np.linalg.lstsq(K, rhs, rcond=None)[0]
-    return sol[:m]
+    weights: NDArray[np.float64] = sol[:m]
+    return weights
 
 
 def nearest_point(points: np.ndarray, tol: float = 1e-12) -> NearestPoint:

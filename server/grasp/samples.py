@@ -13,14 +13,16 @@ touches it, and returns ``(points (n,3), normals (n,3), center (3,), torque_leng
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.grasp.errors import GraspInputError
 
 KINDS = ("sphere", "box", "one_side", "pinch", "random")
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+def _unit(v: np.ndarray) -> NDArray[np.float64]:
+    out: NDArray[np.float64] = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    return out
 
 
 def random_contact_set(
@@ -43,15 +45,15 @@ def random_contact_set(
     if kind in ("box", "pinch"):
         half = rng.uniform(0.01, 0.06, size=3)
         if kind == "box":
-            axis = rng.integers(0, 3, size=n)
+            face = rng.integers(0, 3, size=n)
             sign = rng.choice([-1.0, 1.0], size=n)
         else:
-            axis = np.full(n, int(rng.integers(0, 3)))
+            face = np.full(n, int(rng.integers(0, 3)))
             sign = np.where(np.arange(n) == 0, -1.0, 1.0)
         points = rng.uniform(-1.0, 1.0, size=(n, 3)) * half
         normals = np.zeros((n, 3))
-        points[np.arange(n), axis] = sign * half[axis]
-        normals[np.arange(n), axis] = -sign
+        points[np.arange(n), face] = sign * half[face]
+        normals[np.arange(n), face] = -sign
         center = rng.uniform(-0.1, 0.1, size=3) * half
         return points, normals, center, float(np.linalg.norm(half))
     if kind == "random":

@@ -26,6 +26,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -185,7 +186,7 @@ def _points(value: object) -> np.ndarray | None:
     return arr if arr.shape == (21, 3) else None
 
 
-def _from_ours(p: Path, doc: dict, override: str | None) -> KeypointRecording:
+def _from_ours(p: Path, doc: dict[str, Any], override: str | None) -> KeypointRecording:
     kind = doc.get("frame", "world")
     if kind not in FRAME_KINDS:
         raise KeypointFileError(f'{p}: "frame" must be one of {", ".join(FRAME_KINDS)}, got {kind!r}')
@@ -217,7 +218,7 @@ def _from_ours(p: Path, doc: dict, override: str | None) -> KeypointRecording:
     return KeypointRecording(kp, hand, kind, errors, "json", _fps(doc.get("fps")), p)
 
 
-def _from_mediapipe(p: Path, doc: dict, override: str | None) -> KeypointRecording:
+def _from_mediapipe(p: Path, doc: dict[str, Any], override: str | None) -> KeypointRecording:
     frames = doc["frames"]
     labels: Counter[str] = Counter()
     for f in frames:
@@ -241,14 +242,14 @@ def _from_mediapipe(p: Path, doc: dict, override: str | None) -> KeypointRecordi
         matching = [h for h in hands if str(h.get("handedness", "")).strip().lower() == hand]
         pick = max(
             matching or hands,
-            key=lambda h: h.get("score") if isinstance(h.get("score"), (int, float)) else 0.0,
+            key=lambda h: score if isinstance(score := h.get("score"), (int, float)) else 0.0,
         )
         pts = _points(pick.get("world_landmarks_m", pick.get("world_landmarks")))
         if pts is None:
             errors[i] = f"frame {i}: the hand has no world_landmarks_m (21 points of [x, y, z] metres)"
         else:
             kp[i] = pts
-    meta = doc.get("meta") if isinstance(doc.get("meta"), dict) else {}
+    meta = given if isinstance(given := doc.get("meta"), dict) else {}
     return KeypointRecording(kp, hand, "world", errors, "mediapipe", _fps(meta.get("fps")), p)
 
 

@@ -157,10 +157,10 @@ def k2j(kp: object, handedness: str = "right") -> K2JResult:
             return K2JResult(angles, R, T, np.array([size]), hand, mirrored)
         # invalid (or an overflowing sum): the full validation gives the precise error, or the batch path the answer
     arr = as_keypoint_array(arr)
-    angles, R, T, size, ok = _k2j_batch(mirror_keypoints(arr) if mirrored else arr)
+    angles, R, T, sizes, ok = _k2j_batch(mirror_keypoints(arr) if mirrored else arr)
     if not ok.all():
         validate_keypoints(arr)  # raises with the first bad frame (the quick check is only a filter)
-    return K2JResult(angles, R, T, size, hand, mirrored)
+    return K2JResult(angles, R, T, sizes, hand, mirrored)
 
 
 def k2j_frames(kp: object, handedness: str = "right") -> tuple[K2JResult, np.ndarray, dict[int, str]]:

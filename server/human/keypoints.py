@@ -25,6 +25,7 @@ A point ``p`` in the input frame has palm-frame coordinates ``palm_R.T @ (p - pa
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.errors import UserError
 
@@ -150,8 +151,8 @@ def _geometry_errors(kp: np.ndarray, chunk: int = 1024) -> dict[int, tuple[str, 
         in_plane = middle - np.sum(middle * z, axis=-1, keepdims=True) * z
         in_plane_frac = np.linalg.norm(in_plane, axis=-1) / size
     flat = ~(sine >= MIN_PALM_SINE) | ~(in_plane_frac >= 0.1)
-    for i in np.flatnonzero((size < lo) | (size > hi) | short.any(axis=1) | flat):
-        i = int(i)
+    for frame in np.flatnonzero((size < lo) | (size > hi) | short.any(axis=1) | flat):
+        i = int(frame)
         if not lo <= size[i] <= hi:
             msg = (
                 f"frame {i}: wrist to middle-finger MCP is {size[i] * 100:.1f} cm, outside "
@@ -223,7 +224,8 @@ def palm_frame(kp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def palm_size(kp: np.ndarray) -> np.ndarray:
     """Palm size ``(T,)`` in metres: the wrist -> middle-finger-MCP length (keypoints 0 -> 9)."""
-    return np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
+    sizes: NDArray[np.float64] = np.linalg.norm(kp[:, 9] - kp[:, 0], axis=-1)
+    return sizes
 
 
 def handedness_score(kp: np.ndarray) -> np.ndarray:

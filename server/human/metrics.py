@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 
 def joint_angle_error(pred: np.ndarray, true: np.ndarray) -> float:
@@ -29,7 +30,8 @@ def per_joint_error(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     if p.shape != t.shape:
         raise ValueError(f"pred and true must have the same shape, got {p.shape} and {t.shape}")
     d = (p - t + np.pi) % (2.0 * np.pi) - np.pi
-    return np.sqrt(np.mean(d.reshape(-1, p.shape[-1]) ** 2, axis=0))
+    rms: NDArray[np.float64] = np.sqrt(np.mean(d.reshape(-1, p.shape[-1]) ** 2, axis=0))
+    return rms
 
 
 __all__ = ["joint_angle_error", "per_joint_error"]

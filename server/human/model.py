@@ -24,6 +24,7 @@ size (the paper's "human proportions"):
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.human.k2j import ABDUCTION_SIGN, ANATOMICAL_RANGES
 from server.human.keypoints import FINGERTIPS
@@ -61,7 +62,8 @@ _LAYOUT_ROW = {0: 0, 1: 1, 5: 2, 9: 3, 13: 4, 17: 5}
 def _reference_directions() -> np.ndarray:
     """``(5, 2)`` palm-plane unit references (wrist -> ray base) of the model, rays thumb..little."""
     ref = PALM_LAYOUT[1:, :2] - PALM_LAYOUT[0, :2]
-    return ref / np.linalg.norm(ref, axis=-1, keepdims=True)
+    unit: NDArray[np.float64] = ref / np.linalg.norm(ref, axis=-1, keepdims=True)
+    return unit
 
 
 _REFS = _reference_directions()
@@ -83,7 +85,8 @@ def forward_kinematics(
     origin = np.broadcast_to(np.asarray(palm_T, dtype=np.float64), (T, 3))
     size = np.broadcast_to(np.asarray(palm_size, dtype=np.float64), (T,))
     local = _local_keypoints(angles)
-    return origin[:, None, :] + size[:, None, None] * np.matmul(local, np.swapaxes(R, -1, -2))
+    keypoints: NDArray[np.float64] = origin[:, None, :] + size[:, None, None] * np.matmul(local, np.swapaxes(R, -1, -2))
+    return keypoints
 
 
 def _local_keypoints(angles: np.ndarray) -> np.ndarray:

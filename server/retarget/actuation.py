@@ -10,8 +10,10 @@ what the actuators can produce (zero when ``theta`` lies in the range of ``J`` a
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.retarget.errors import RetargetError
 
@@ -48,18 +50,18 @@ class Actuation:
         object.__setattr__(self, "J_pinv", np.linalg.pinv(J))
 
     @classmethod
-    def from_description(cls, desc, calibration=None) -> Actuation:
+    def from_description(cls, desc: Any, calibration: Any = None) -> Actuation:
         """RTJ from ``desc.coupling`` and ``desc.actuator_ranges``; a calibration's ``J`` wins when it has one."""
         J = getattr(calibration, "J", None) if calibration is not None else None
         return cls(np.asarray(desc.coupling if J is None else J, dtype=float), np.asarray(desc.actuator_ranges))
 
     @property
     def n_joints(self) -> int:
-        return self.J.shape[0]
+        return int(self.J.shape[0])
 
     @property
     def n_actuators(self) -> int:
-        return self.J.shape[1]
+        return int(self.J.shape[1])
 
     def command(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Actuator commands ``u`` ``(T, m)`` and residuals ``||J u - theta||`` ``(T,)`` for ``theta`` ``(T, n)``.
@@ -80,4 +82,5 @@ class Actuation:
 
     def joints(self, u: np.ndarray) -> np.ndarray:
         """The joint angles the actuators produce: ``theta = J @ u``, ``(T, n)`` for ``u`` ``(T, m)``."""
-        return np.asarray(u, dtype=float) @ self.J.T
+        theta: NDArray[np.float64] = np.asarray(u, dtype=float) @ self.J.T
+        return theta

@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
 from server.human.model import forward_kinematics
@@ -247,7 +248,7 @@ class TipObjective:
         w = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
         return vh, dh, w, uh, closure
 
-    def residual(self, theta: np.ndarray, target: np.ndarray | tuple, anchor: np.ndarray | None = None,
+    def residual(self, theta: np.ndarray, target: np.ndarray | tuple[Any, ...], anchor: np.ndarray | None = None,
                  ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Residual vector and its Jacobian w.r.t. ``theta`` ``(n,)``; ``target`` human tips ``(5, 3)`` (or
         :meth:`prepare`'s tuple of them). Terms: the thumb-finger distances (weighted up as the human's close),
@@ -288,7 +289,7 @@ def solve_fingertips(objective: TipObjective, target: np.ndarray, u0: np.ndarray
     ``(5, 3)``, hand sizes): projected Levenberg-Marquardt from ``u0``; only the ``movable`` actuators (bool
     ``(m,)``) move; a ``ridge`` per radian of joint motion holds it near ``u0``."""
     lo, hi = ranges[:, 0], ranges[:, 1]
-    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    u: NDArray[np.float64] = np.clip(np.asarray(u0, dtype=float), lo, hi)
     anchor = J @ u
     idx = np.flatnonzero(movable)
     Jm_map = J[:, idx]
@@ -326,7 +327,7 @@ def damped_steps(objective: TipObjective, target: np.ndarray, u0: np.ndarray, J:
     fingertip objective from ``u0``, each clipped into the actuator ``ranges``: the per-frame refinement's budget
     version of :func:`solve_fingertips` (one FK + Jacobian per step)."""
     lo, hi = ranges[:, 0], ranges[:, 1]
-    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    u: NDArray[np.float64] = np.clip(np.asarray(u0, dtype=float), lo, hi)
     anchor = J @ u
     idx = np.flatnonzero(movable)
     Jm_map = J[:, idx]
@@ -373,7 +374,8 @@ def _finger_actuators(desc: Any) -> np.ndarray:
     J = np.asarray(desc.coupling, dtype=float)
     finger_rows = np.array([n in names for n in desc.joint_names])
     rng = np.asarray(desc.actuator_ranges, dtype=float)
-    return (np.abs(J[finger_rows]).sum(axis=0) > 1e-12) & (rng[:, 1] - rng[:, 0] > 1e-9)
+    moving: NDArray[np.bool_] = (np.abs(J[finger_rows]).sum(axis=0) > 1e-12) & (rng[:, 1] - rng[:, 0] > 1e-9)
+    return moving
 
 
 # -- the calibration ---------------------------------------------------------------------------------------------------
@@ -406,7 +408,8 @@ class AutoReport:
 
 def robot_tips(fk: Any, theta: np.ndarray) -> np.ndarray:
     """Robot tips ``(T, k, 3)`` in hand sizes for joint vectors ``(T, n)`` (``fk.tips`` order)."""
-    return np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+    tips: NDArray[np.float64] = np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+    return tips
 
 
 def auto_calibrate(
@@ -506,6 +509,7 @@ def auto_calibrate(
                                 note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
     from server.retarget.calibration import evaluate_calibration
 
+    assert calib is not None  # rounds >= 1: the loop above fitted one
     ls_cost = geometry_cost = None
     if o.geometry_steps > 0:
         weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)

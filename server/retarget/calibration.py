@@ -33,6 +33,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from server.retarget.errors import CalibrationNotFoundError, RetargetError
@@ -239,12 +240,17 @@ def _solve_block(
             value, grad = joint_cost(p)
             raw = A_tip @ p.reshape(r, h + 1).T
             theta = np.clip(raw, lo, hi)
-            pos, jac = tip_jac(finger, block.robot, theta)  # (St, 3), (St, 3, r)
+            # tip_jac is not None: cost_and_grad is used only in its branch below (a closure loses the narrowing)
+            pos, jac = tip_jac(finger, block.robot, theta)  # type: ignore[misc]  # (St, 3), (St, 3, r)
             d = pos * 1000.0 - targets_mm
             g_theta = 2.0 * weight / St * 1000.0 * np.einsum("sc,scj->sj", d, jac)
             g_theta *= (raw > lo) & (raw < hi)  # a clipped output does not move
             return value + weight * float(np.sum(d * d)) / St, grad + (g_theta.T @ A_tip).ravel()
 
+        # scipy's minimize: fun -> value with jac a gradient function or None, or fun -> (value, gradient) with
+        # jac=True
+        fun: Callable[[np.ndarray], float | tuple[float, np.ndarray]]
+        jac: Callable[[np.ndarray], np.ndarray] | bool | None
         if tip_jac is None:
             fun, jac = cost, None  # finite differences through the FK
         else:
@@ -287,7 +293,7 @@ def _feasible_start(P: np.ndarray, A_all: np.ndarray, lo: np.ndarray, hi: np.nda
     P_mid = np.zeros_like(P)
     P_mid[:, -1] = mid
     for t in np.linspace(1.0, 0.0, 41):
-        Pt = t * P + (1 - t) * P_mid
+        Pt: NDArray[np.float64] = t * P + (1 - t) * P_mid
         out = A_all @ Pt.T
         if np.all(out >= lo - 1e-12) and np.all(out <= hi + 1e-12):
             return Pt
@@ -431,7 +437,8 @@ def fit_calibration(
         X_all_raw = samples.human[:, cols]
         X_all = np.unique(X_all_raw[np.all(np.isfinite(X_all_raw), axis=1)], axis=0)  # a repeated posture: one limit row
         rows = rows_fit[f]
-        X, Y = samples.human[np.ix_(rows, cols)], samples.robot_columns(block.robot)[rows]
+        # numpy's ix_ stub wants index arrays of one dtype; a list of ints is fine
+        X, Y = samples.human[np.ix_(rows, cols)], samples.robot_columns(block.robot)[rows]  # type: ignore[arg-type]
         _check_rank(f, block, X, regularization)
         limits = limits_all[[index[r] for r in block.robot]]
         tip_term = None
@@ -510,7 +517,8 @@ def evaluate_calibration(
         block = jam.blocks[f]
         cols = [HUMAN_INDEX[h] for h in block.human]
         limits = np.asarray(desc.limits, dtype=float)[[index[r] for r in block.robot]]
-        raw = samples.human[np.ix_(rows, cols)] @ block.W.T + block.b
+        # numpy's ix_ stub wants index arrays of one dtype; a list of ints is fine
+        raw = samples.human[np.ix_(rows, cols)] @ block.W.T + block.b  # type: ignore[arg-type]
         pred = np.clip(raw, limits[:, 0], limits[:, 1])
         err = pred - samples.robot_columns(block.robot)[rows]
         fit = FingerFit(
@@ -522,7 +530,8 @@ def evaluate_calibration(
         if f in targets:
             ok = np.all(np.isfinite(targets[f][rows]), axis=1)
             if ok.any():
-                d = np.linalg.norm(tip_fk(f, block.robot, pred[ok]) - targets[f][rows][ok], axis=1) * 1000.0
+                # tip_fk is not None here: targets has entries only when it was given
+                d = np.linalg.norm(tip_fk(f, block.robot, pred[ok]) - targets[f][rows][ok], axis=1) * 1000.0  # type: ignore[misc]
                 fit.fingertip_mm, fit.fingertip_max_mm = float(np.mean(d)), float(np.max(d))
         report[f] = fit
     return report

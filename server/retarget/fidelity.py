@@ -29,6 +29,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.human.k2j import k2j
 from server.human.keypoints import FINGERTIPS, mirror_keypoints
@@ -72,7 +73,8 @@ def tips_in_palm(keypoints: Any, res: Any) -> np.ndarray:
         kp = mirror_keypoints(kp)
     tips = kp[:, list(FINGERTIPS)] - res.palm_T[:, None, :]
     local = np.einsum("tkc,tcj->tkj", tips, res.palm_R)
-    return local / res.palm_size[:, None, None]
+    scaled: NDArray[np.float64] = local / res.palm_size[:, None, None]
+    return scaled
 
 
 def _pearson(a: np.ndarray, b: np.ndarray) -> float | None:

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from server.human.k2j import HUMAN_JOINT_NAMES
 from server.retarget.errors import RetargetError
@@ -287,8 +288,10 @@ class JointMapping:
             )
         theta = angles @ self.W.T
         theta += self.b
-        return np.clip(theta, self.limits[:, 0], self.limits[:, 1], out=theta)
+        clipped: NDArray[np.float64] = np.clip(theta, self.limits[:, 0], self.limits[:, 1], out=theta)
+        return clipped
 
     def unclipped(self, angles: np.ndarray) -> np.ndarray:
         """``W @ angles + b`` before the limit clip (for diagnostics and calibration reports)."""
-        return np.asarray(angles, dtype=float) @ self.W.T + self.b
+        theta: NDArray[np.float64] = np.asarray(angles, dtype=float) @ self.W.T + self.b
+        return theta

@@ -137,7 +137,7 @@ def prompt_targets(
     write = write or print
     scale = math.pi / 180.0 if degrees else 1.0
     known = set(joint_names)
-    targets = []
+    targets: list[Target] = []
     write(f"robot joints: {' '.join(joint_names)}  (values in {'degrees' if degrees else 'radians'})")
     for frame in frames:
         while True:

@@ -51,7 +51,7 @@ class RetargetResult:
     handedness_mismatch: bool = False
 
     def __len__(self) -> int:
-        return self.theta.shape[0]
+        return int(self.theta.shape[0])
 
     def frame(self, t: int) -> dict[str, Any]:
         """Frame ``t`` as plain named values (JSON-ready): joints, actuators, residual."""

@@ -15,6 +15,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from numpy.typing import NDArray
 
 from server.retarget.mapping import FINGERS, JointRole
 from server.robots.description import quat_to_matrix
@@ -62,7 +63,7 @@ class RobotFK:
         Rb = d.xmat[self.palm_body].reshape(3, 3)
         origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
         R = Rb @ self.palm_rot
-        local = R.T @ (p - origin)
+        local: NDArray[np.float64] = R.T @ (p - origin)
         if self.flip_y:
             local[1] = -local[1]
         return local
@@ -214,7 +215,8 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
         h = step if q0 + step <= desc.limits[i][1] else -step
         rows = np.array([[q0, *base.values()], [q0 + h, *base.values()]])
         p = fk.tip_fk(finger, names, rows)
-        return (p[1] - p[0]) / h
+        v: NDArray[np.float64] = (p[1] - p[0]) / h
+        return v
 
     fk._set_rest()
     mujoco.mj_kinematics(m, d)

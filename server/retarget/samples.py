@@ -100,7 +100,7 @@ class CalibrationSamples:
             raise SamplesError("samples contain inf", code="nan")
 
     def __len__(self) -> int:
-        return self.human.shape[0]
+        return int(self.human.shape[0])
 
     def robot_columns(self, names: Sequence[str]) -> np.ndarray:
         """Robot values ``(S, len(names))`` for the named joints (NaN where a sample does not set them)."""
@@ -137,8 +137,9 @@ class CalibrationSamples:
     # -- writing ---------------------------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
         rows = []
+        frames = self.frames if self.frames is not None else np.full(len(self), -1)  # __post_init__ set it
         for s in range(len(self)):
-            row: dict[str, Any] = {"frame": int(self.frames[s])}
+            row: dict[str, Any] = {"frame": int(frames[s])}
             if self.notes[s]:
                 row["note"] = self.notes[s]
             row["human"] = {n: float(v) for n, v in zip(HUMAN_JOINT_NAMES, self.human[s]) if np.isfinite(v)}
@@ -243,7 +244,7 @@ def _assemble(
     have_kp = [k is not None for k in keypoints]
     if any(have_kp) and not all(have_kp):
         raise SamplesError("either every sample or no sample gives keypoints", code="shape")
-    kp = np.stack(keypoints) if all(have_kp) else None
+    kp = np.stack([k for k in keypoints if k is not None]) if all(have_kp) else None
     need_k2j = [s for s in range(S) if human_rows[s] is None]
     if need_k2j:
         if kp is None:
@@ -292,7 +293,12 @@ def parse_samples_json(data: Any) -> CalibrationSamples:
     handedness = str(data.get("handedness", "right"))
     if handedness not in ("right", "left"):
         raise SamplesError(f"handedness must be 'right' or 'left', got {handedness!r}")
-    human_rows, robot, keypoints, tips, frames, notes = [], [], [], [], [], []
+    human_rows: list[np.ndarray | None] = []
+    robot: list[np.ndarray] = []
+    keypoints: list[np.ndarray | None] = []
+    tips: list[dict[str, np.ndarray]] = []
+    frames: list[int] = []
+    notes: list[str] = []
     for s, row in enumerate(rows):
         where = f"samples[{s}]"
         if not isinstance(row, Mapping):
@@ -318,7 +324,10 @@ def parse_samples_csv(text: str, handedness: str = "right") -> CalibrationSample
     header = reader.fieldnames or []
     if not header:
         raise SamplesError("the CSV file has no header row")
-    human_names, robot_names, kp_cols, tip_cols = [], [], {}, {}
+    human_names: list[str] = []
+    robot_names: list[str] = []
+    kp_cols: dict[str, tuple[int, int]] = {}
+    tip_cols: dict[str, tuple[str, int]] = {}
     for col in header:
         kind, _, rest = col.strip().partition(".")
         if col in ("frame", "note"):
@@ -348,7 +357,12 @@ def parse_samples_csv(text: str, handedness: str = "right") -> CalibrationSample
         raise SamplesError("the CSV file has no robot.<joint> columns")
     if kp_cols and len(kp_cols) != 63:
         raise SamplesError(f"keypoint columns: {len(kp_cols)} found, 63 (kp.0.x ... kp.20.z) needed", code="shape")
-    human_rows, robot, keypoints, tips, frames, notes = [], [], [], [], [], []
+    human_rows: list[np.ndarray | None] = []
+    robot: list[np.ndarray] = []
+    keypoints: list[np.ndarray | None] = []
+    tips: list[dict[str, np.ndarray]] = []
+    frames: list[int] = []
+    notes: list[str] = []
     for s, row in enumerate(reader):
         where = f"CSV row {s + 2}"
         if None in row:
@@ -360,8 +374,8 @@ def parse_samples_csv(text: str, handedness: str = "right") -> CalibrationSample
         robot.append(np.array([_number(row[f"robot.{n}"], f"{where} robot.{n}") for n in robot_names]))
         if kp_cols:
             kp = np.full((21, 3), np.nan)
-            for col, (i, a) in kp_cols.items():
-                kp[i, a] = _number(row[col], f"{where} {col}")
+            for col, (point, a) in kp_cols.items():
+                kp[point, a] = _number(row[col], f"{where} {col}")
             if not np.all(np.isfinite(kp)):
                 raise SamplesError(f"{where}: keypoint cells are empty", code="nan")
             keypoints.append(kp)

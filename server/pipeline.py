@@ -194,6 +194,7 @@ class FrameResult:
             d["error"] = self.error
             return d
         assert self.state is not None and self.u is not None and self.theta is not None
+        assert self.palm_T is not None and self.palm_R is not None
         d.update(
             {
                 "time": self.state.time,

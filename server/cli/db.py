@@ -21,6 +21,7 @@ import contextlib
 import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from annotation_db.engine import check_migrated, make_engine, session_scope
 from server.errors import NotFoundError, UserError
@@ -221,7 +222,7 @@ def _byte_progress(enabled: bool, desc: str):
     if not enabled:
         yield None
         return
-    bars = []
+    bars: list[Any] = []  # tqdm bars
 
     def update(done: int, total: int, _what: str) -> None:
         if not bars:

@@ -257,8 +257,12 @@ def cmd_generate(args: argparse.Namespace) -> int:
     check_count(args.count, args.seed)
     with tqdm(total=len(cats) * args.count, unit="object", file=sys.stderr, desc="generate", mininterval=0.5,
               disable=args.no_progress) as bar:  # fmt: skip
-        report = generate_family(cats, args.count, args.seed, out_dir=args.out, force=args.force,
-                                 progress=lambda name: (bar.update(1), bar.set_postfix_str(name)))  # fmt: skip
+
+        def progress(name: str) -> None:
+            bar.update(1)
+            bar.set_postfix_str(name)
+
+        report = generate_family(cats, args.count, args.seed, out_dir=args.out, force=args.force, progress=progress)
     print(f"{len(report.written)} written, {len(report.unchanged)} already there (same bytes), "
           f"{len(cats)} categories: {', '.join(cats)}")
     return 0

@@ -487,19 +487,19 @@ def cmd_lift(args: argparse.Namespace) -> int:
     for path, r in zip(args.grasp, judged, strict=True):
         if r.result is None:
             raise SimCliError(f"{path}: {r.error}")
+    results = [r.result for r in judged if r.result is not None]  # all of them (checked above)
     if len(docs) == 1:
-        r = judged[0]
-        _print({"hand": r.hand, "object": r.object_name, **r.result.to_dict()}, args.json)
-        return 0 if r.result.passed else 1
-    for path, r in zip(args.grasp, judged, strict=True):
+        r, res = judged[0], results[0]
+        _print({"hand": r.hand, "object": r.object_name, **res.to_dict()}, args.json)
+        return 0 if res.passed else 1
+    for path, r, res in zip(args.grasp, judged, results, strict=True):
         if args.json:
-            print(json.dumps({"file": str(path), "hand": r.hand, "object": r.object_name, **r.result.to_dict()}))
+            print(json.dumps({"file": str(path), "hand": r.hand, "object": r.object_name, **res.to_dict()}))
         else:
-            res = r.result
             verdict = "PASSED" if res.passed else f"FAILED ({res.reason})"
             print(f"{path}: {r.hand} on {r.object_name}: {verdict}; moved {res.translation_m * 100:.2f} cm, "
                   f"turned {res.rotation_deg:.1f} deg")  # fmt: skip
-    passed = sum(r.result.passed for r in judged)
+    passed = sum(res.passed for res in results)
     if not args.json:
         print(f"{len(judged)} grasps: {passed} pass, {len(judged) - passed} fail")
     return 0 if passed == len(judged) else 1
@@ -555,7 +555,7 @@ def _windows(engine: Any, ids: list[int]):
 def cmd_relift(args: argparse.Namespace) -> int:
     from collections import Counter
 
-    from server.sim.relift import rejudge
+    from server.sim.relift import Rejudged, rejudge
 
     _workers(args)
     if args.out and not args.out.parent.is_dir():
@@ -569,7 +569,11 @@ def cmd_relift(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
     # counts only, and the grasps to name: a large database is judged in constant memory
-    hands, passed, failed, fresh, changed, broken, scenes = Counter(), 0, 0, 0, [], [], {}
+    hands: Counter[str] = Counter()
+    passed, failed, fresh = 0, 0, 0
+    changed: list[Rejudged] = []
+    broken: list[Rejudged] = []
+    scenes: dict[tuple[str, str, bool], Any] = {}
     applied: list[int] = []  # --apply: the grasps whose new result was stored, and those changed meanwhile
     conflicts: list[int] = []
     t0 = time.perf_counter()
@@ -625,7 +629,7 @@ def cmd_relift(args: argparse.Namespace) -> int:
               f"{len(changed)} verdicts changed, {len(broken)} could not be rebuilt")
         for r in changed[:20]:
             before, now = ("passed", "FAILS") if r.stored_passed else ("failed", "passes")
-            why = f" ({r.result.reason})" if r.result.reason else ""
+            why = f" ({r.result.reason})" if r.result is not None and r.result.reason else ""
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {before}, now {now}{why}")
         for r in broken[:20]:
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {r.error}")

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Any
+from typing import Any, overload
 
 from server.errors import UserError
 
@@ -56,14 +56,20 @@ class LiftParams:
         if not (0.0 <= self.settle_s <= 5.0):
             raise LiftParamsError(f"settle_s must be in [0, 5] s, got {self.settle_s}")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> LiftParams:
+    def from_dict(cls, d: dict[str, Any]) -> LiftParams:
         known = {k: d[k] for k in cls.__dataclass_fields__ if k in d}
         return cls(**known)
 
+    @overload
+    @classmethod
+    def of_record(cls, record: Any, default: LiftParams) -> LiftParams: ...
+    @overload
+    @classmethod
+    def of_record(cls, record: Any, default: None = None) -> LiftParams | None: ...
     @classmethod
     def of_record(cls, record: Any, default: LiftParams | None = None) -> LiftParams | None:
         """The parameters a grasp record (a ``GraspRecord`` dict) was judged with, its ``lift_params``; ``default``

@@ -15,16 +15,18 @@ Joints no actuator reaches keep a zero row (passive); an actuator name the model
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import mujoco
 import numpy as np
 
+from server.robots.description import HandDescription
 from server.robots.model import Mimic
 
 
 def coupling_from_model(
     model: mujoco.MjModel,
-    desc_or_joint_names: object,
+    desc_or_joint_names: HandDescription | Sequence[str],
     actuator_names: Sequence[str] | None = None,
     mimic: Sequence[Mimic] = (),
 ) -> np.ndarray:
@@ -38,7 +40,7 @@ def coupling_from_model(
         if actuator_names is None:
             raise TypeError("actuator_names is required when joint names are given")
     else:
-        desc = desc_or_joint_names
+        desc = cast(HandDescription, desc_or_joint_names)  # not a sequence of names: a description
         joint_names = list(desc.joint_names)
         actuator_names = list(actuator_names if actuator_names is not None else desc.actuator_names)
         if getattr(desc, "model_format", None) == "urdf" and not mimic:

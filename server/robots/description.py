@@ -373,7 +373,7 @@ def parse_hand_table(data: dict[str, Any], path: Path) -> HandSource:
         raise HandFormatError(f"{where} [hand] handedness must be 'right' or 'left', got {handedness!r}")
     model_rel = _str(hand, "model", where + " [hand]")
     model_path = (path.parent / model_rel).resolve()
-    fmt = hand.get("format") or ("urdf" if model_rel.lower().endswith(".urdf") else "mjcf")
+    fmt: ModelFormat = hand.get("format") or ("urdf" if model_rel.lower().endswith(".urdf") else "mjcf")
     if fmt not in ("mjcf", "urdf"):
         raise HandFormatError(f"{where} [hand] format must be 'mjcf' or 'urdf', got {fmt!r}")
     joints = _str_list(hand, "joints", where + " [hand]")
@@ -432,6 +432,7 @@ def parse_hand_table(data: dict[str, Any], path: Path) -> HandSource:
 
     coupling = _table(data, "coupling", where, default=None)
     matrix = None
+    source: Literal["matrix", "model", "identity"]
     if coupling is None:
         source = "identity"
     elif coupling.get("source") == "model":
@@ -666,7 +667,8 @@ def _matrix(value: Any, shape: tuple[int, int], where: str) -> np.ndarray:
 
 def _dupes(names: list[str]) -> list[str]:
     seen: set[str] = set()
-    return sorted({n for n in names if n in seen or seen.add(n)})
+    # set.add returns None: `or seen.add(n)` records a first sighting and keeps it out
+    return sorted({n for n in names if n in seen or seen.add(n)})  # type: ignore[func-returns-value]
 
 
 def _floats(a: Any) -> Any:

@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass, field
+from typing import cast
 
 import mujoco
 import numpy as np
 
-from server.robots.description import FINGER_NAMES, FingerSpec, PalmFrame, matrix_to_quat
+from server.robots.description import FINGER_NAMES, FingerSpec, Handedness, PalmFrame, TipKind, matrix_to_quat
 from server.robots.validate import MOVABLE, is_placeholder_limit
 
 _WORDS = {
@@ -54,7 +55,7 @@ class Chain:
     bodies: list[int]
     joints: list[int]
     tip: str
-    tip_kind: str
+    tip_kind: TipKind
     tip_pos: np.ndarray
     anchors: list[np.ndarray]
     finger: str | None = None
@@ -86,7 +87,7 @@ class Detection:
     palm_body: str
     palm: PalmFrame
     fingers: dict[str, FingerSpec]
-    handedness: str
+    handedness: Handedness
     joints: list[str]
     notes: list[str]
 
@@ -127,7 +128,8 @@ def detect_hand(
             mcp[f] = data.xanchor[model.joint(spec.joints[0]).id].copy()
     dirs = [c.direction for c in chains if c.finger and c.finger != "thumb"] or [c.direction for c in chains]
     distal = np.mean(dirs, axis=0)
-    side = handedness or _handedness(model, data, fingers, mcp, distal, name_hint, notes)
+    # detect_hand's caller checked an explicit handedness is "right" or "left"
+    side = cast(Handedness, handedness) or _handedness(model, data, fingers, mcp, distal, name_hint, notes)
     palm_R, palm_c, wrist_note = _palm_frame(model, data, palm_id, mcp, side)
     notes.append(wrist_note)
     Rb = data.xmat[palm_id].reshape(3, 3)
@@ -217,7 +219,7 @@ def _finger_chains(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[int, lis
     return lca, chains
 
 
-def _tip_of(model: mujoco.MjModel, data: mujoco.MjData, bodies: list[int]) -> tuple[str, str, np.ndarray]:
+def _tip_of(model: mujoco.MjModel, data: mujoco.MjData, bodies: list[int]) -> tuple[str, TipKind, np.ndarray]:
     for b in reversed(bodies[-2:]):
         for s in range(model.nsite):
             if model.site_bodyid[s] == b and "tip" in (model.site(s).name or "").lower():
@@ -260,7 +262,7 @@ def _assign_by_name(model: mujoco.MjModel, chains: list[Chain], notes: list[str]
         names = [model.body(b).name for b in c.bodies] + [model.joint(j).name for j in c.joints] + [c.tip]
         c.votes = finger_votes([n for n in names if n])
         if c.votes:
-            best = max(c.votes, key=c.votes.get)
+            best = max(c.votes, key=c.votes.__getitem__)
             if c.votes[best] >= 0.6 * sum(c.votes.values()):
                 c.finger = best
     for f in FINGER_NAMES:
@@ -303,8 +305,8 @@ def _assign_by_geometry(chains: list[Chain], notes: list[str]) -> None:
     bases = np.array([c.mcp for c in non_thumb])
     centred = bases - bases.mean(axis=0)
     axis = np.linalg.svd(centred)[2][0] if len(non_thumb) >= 2 else np.array([1.0, 0.0, 0.0])
-    thumb = next((c for c in chains if c.finger == "thumb"), None)
-    if thumb is not None and (thumb.base - bases.mean(axis=0)) @ axis < 0:
+    thumb_chain = next((c for c in chains if c.finger == "thumb"), None)
+    if thumb_chain is not None and (thumb_chain.base - bases.mean(axis=0)) @ axis < 0:
         axis = -axis
     ordered = sorted(non_thumb, key=lambda c: -float((c.mcp - bases.mean(axis=0)) @ axis))
     labels = [f for f in FINGER_NAMES[1:] if f not in used]
@@ -314,7 +316,7 @@ def _assign_by_geometry(chains: list[Chain], notes: list[str]) -> None:
             notes.append(f"{c.finger}: by geometry, position across the palm ({c.tip})")
 
 
-def _handedness(model, data, fingers, mcp, distal: np.ndarray, name_hint: str, notes: list[str]) -> str:
+def _handedness(model, data, fingers, mcp, distal: np.ndarray, name_hint: str, notes: list[str]) -> Handedness:
     z_right = _palm_normal_right(mcp, distal)
     if z_right is not None:
         votes = 0
@@ -325,7 +327,7 @@ def _handedness(model, data, fingers, mcp, distal: np.ndarray, name_hint: str, n
             if d is not None:
                 votes += -1 if d @ z_right > 0 else 1
         if votes:
-            side = "right" if votes > 0 else "left"
+            side: Handedness = "right" if votes > 0 else "left"
             notes.append(f"handedness: {side}, from the direction the fingers flex")
             return side
         if "thumb" in fingers:

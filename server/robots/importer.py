@@ -44,6 +44,7 @@ from server.robots.description import (
     GeneratedActuators,
     HandDescription,
     PalmFrame,
+    TipKind,
 )
 from server.robots.detect import Detection, detect_hand, fingertip_pads
 from server.robots.errors import HandModelError, HandValidationError, ImportRejectedError, MeshNotFoundError
@@ -109,7 +110,7 @@ def import_hand(
         if src.is_file() and src.suffix.lower() == ".zip":
             root = _safe_extract(src, Path(unpack), cap)
             model_file = _find_model(root, model, handedness)
-            confined = root
+            confined: Path | None = root
         elif src.is_dir():
             root = src.resolve()
             model_file = _find_model(root, model, handedness)
@@ -453,10 +454,10 @@ def _element_names(model) -> set[str]:
 
 def _add_tip_markers(
     out: Path, fmt: str, pads: dict[str, tuple[str, np.ndarray]], taken: set[str]
-) -> dict[str, tuple[str, str]]:
+) -> dict[str, tuple[str, TipKind]]:
     """Write a site (MJCF) or a fixed child link (URDF) named ``<finger>_tip`` at each pad; returns finger -> (name, kind)."""
     root = _parse(out)
-    result = {}
+    result: dict[str, tuple[str, TipKind]] = {}
     for f, (body, pos) in pads.items():
         name = f"{f}_tip"
         while name in taken:
@@ -506,7 +507,7 @@ def _finger_overrides(model, fingers: dict[str, list[str]], tips: dict[str, str]
     return out
 
 
-def _tip_kind(model, tip: str) -> str:
+def _tip_kind(model: mujoco.MjModel, tip: str) -> TipKind:
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tip) >= 0:
         return "site"
     if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tip) >= 0:

@@ -8,6 +8,7 @@ actuator ctrlranges, ``J`` when ``[coupling]`` is absent or ``source = "model"``
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import mujoco
 import numpy as np
@@ -84,6 +85,7 @@ def describe(source: HandSource, model: mujoco.MjModel) -> HandDescription:
     limits = joint_limits(model, source.joint_names, source.limit_overrides)
     ranges = actuator_ranges(model, source.actuator_names, source.joint_names, limits, source.range_overrides)
     warnings: list[str] = []
+    source_kind: Literal["matrix", "model"]
     if source.coupling_source == "matrix":
         J = np.asarray(source.coupling_matrix, float)
         source_kind = "matrix"

@@ -27,7 +27,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, ClassVar, Protocol
 
 import mujoco
 import numpy as np
@@ -43,14 +43,26 @@ _URI = re.compile(r"^(package|file|model)://", re.IGNORECASE)
 
 
 class ModelRef(Protocol):
-    """What the spec builder needs from a description (``HandDescription`` and ``HandSource`` both qualify)."""
+    """What the spec builder needs from a description (``HandDescription`` and ``HandSource`` both qualify).
 
-    model_path: Path
-    model_format: str
-    actuator_names: list[str]
-    generated_actuators: GeneratedActuators | None
-    mirrored_from: str | None
-    palm: PalmFrame
+    Read-only members (the descriptions are frozen dataclasses) and a dataclass (``dataclasses.replace`` makes the
+    unmirrored variant).
+    """
+
+    __dataclass_fields__: ClassVar[dict[str, Any]]
+
+    @property
+    def model_path(self) -> Path: ...
+    @property
+    def model_format(self) -> str: ...
+    @property
+    def actuator_names(self) -> list[str]: ...
+    @property
+    def generated_actuators(self) -> GeneratedActuators | None: ...
+    @property
+    def mirrored_from(self) -> str | None: ...
+    @property
+    def palm(self) -> PalmFrame: ...
 
 
 @dataclass(frozen=True)

@@ -31,6 +31,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -83,7 +84,7 @@ class TheirHand:
     joint_pairs: Mapping[str, str] = field(default_factory=dict)
     by_name: bool = True  # the models share their joints: values are copied, not fitted
     # a stored fingertip calibration (see HandBridge.calibrate): root pose in our palm frame + tip points per finger
-    calibration: Mapping[str, object] | None = None
+    calibration: Mapping[str, Any] | None = None
 
     @property
     def rtj_length(self) -> int:
@@ -188,7 +189,7 @@ def their_hands_dir() -> Path:
 # ------------------------------------------------------------------------------------------------ URDF chain
 
 
-def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
+def _rpy_matrix(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -446,9 +447,9 @@ class HandBridge:
         poses0 = self.chain.fk(q0)
         self._set_ours(np.zeros(len(self.our_joints)))
         ours, theirs = [], []
-        for o, t in self.pairs.items():
+        for o, their_joint in self.pairs.items():
             ours.append(self._palm_inv(self.data.xanchor[m.joint(o).id]))
-            theirs.append(self.chain.joint_origin(poses0, t))
+            theirs.append(self.chain.joint_origin(poses0, their_joint))
         R, t = _kabsch(np.array(theirs), np.array(ours))
         self.root_in_palm = _pose(R, t)
         self._anchor_pairs = (np.array(theirs), np.array(ours))

@@ -126,9 +126,9 @@ def _region_world(scene: Scene, name: str) -> tuple[np.ndarray, np.ndarray] | No
     if region is None:
         return None
     home = scene.object_home
-    R = np.zeros(9)
-    mujoco.mju_quat2Mat(R, home[3:])
-    R = R.reshape(3, 3)
+    flat = np.zeros(9)
+    mujoco.mju_quat2Mat(flat, home[3:])
+    R = flat.reshape(3, 3)
     return R @ np.asarray(region.center, dtype=float) + home[:3], np.abs(R) @ np.asarray(
         region.half_extents, dtype=float
     )

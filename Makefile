@@ -60,14 +60,18 @@ run: venv polar
 	@$(MAKE) --no-print-directory web-deps || echo "warning: npm install failed: the webcam page (capture.html) will not track hands" >&2
 	$(BIN)/ufg serve
 
-test: venv system-deps web-deps polar
+# The lint and type check run first, so CI (.ci/run -> make test) enforces both.
+test: venv system-deps web-deps polar lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: venv polar
 	@for b in bench/*.py; do echo "# $$b" >&2; $(BIN)/python $$b || exit $$?; done
 
+# ruff, then mypy on the packages [tool.mypy] in pyproject.toml lists (strict on server/human, retarget, grasp);
+# its cache (.mypy_cache/) makes a second run a few seconds.
 lint: venv
 	$(BIN)/ruff check server annotation_db tests bench
+	$(BIN)/mypy
 
 clean:
 	rm -rf $(VENV) $(CAPTURE_VENV) .pytest_cache $(POLAR)

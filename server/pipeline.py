@@ -27,7 +27,10 @@ from typing import Any
 import numpy as np
 
 from server.errors import UserError
+from server.grasp.quality import evaluate
+from server.retarget import Retargeter
 from server.sim.contacts import Contact, contact_arrays, fingers_in_contact, max_penetration
+from server.sim.grasps import approach_pose
 from server.sim.scene import Scene
 from server.sim.session import SimSession, SimState
 
@@ -243,7 +246,6 @@ def evaluate_contacts(
     L = float(scene.obj.radius)
     if len(contacts) < 2:
         return GraspQualitySummary(False, 0.0, len(contacts), L, mu, rays)
-    from server.grasp.quality import evaluate
 
     pts, nrm, _ = contact_arrays(contacts)
     data = session.data
@@ -299,7 +301,6 @@ class FramePipeline:
         if retargeter is None:
             if scene.description is None:
                 raise PlacementError("a retargeter is needed for a scene built without a hand description")
-            from server.retarget import Retargeter
 
             retargeter = Retargeter.for_hand(scene.description)
         self.scene = scene
@@ -338,8 +339,6 @@ class FramePipeline:
         """The scripted approach pose ``(R, T)`` (``server.sim.grasps.approach_pose``, ~3 ms: a scripted power
         grasp), computed once: call it when the session is created so the first frame does not wait for it."""
         if self._approach is None:
-            from server.sim.grasps import approach_pose
-
             R, T = approach_pose(self.scene)
             self._approach = (np.array(R, dtype=float), np.array(T, dtype=float))
         return self._approach

@@ -6,6 +6,7 @@ the content-addressed file store and exports. Bundled assets (``assets/``) are r
 
 from __future__ import annotations
 
+import socket
 from functools import lru_cache
 from pathlib import Path
 
@@ -102,8 +103,6 @@ class Settings(BaseSettings):
         """The host name a browser can use for this server: ``host``, or this machine's name when the server
         listens on every interface (``0.0.0.0`` / ``::`` are not addresses a browser elsewhere can open)."""
         if self.host in ("0.0.0.0", "::", ""):
-            import socket
-
             return socket.gethostname() or "localhost"  # no DNS lookup (getfqdn can stall a start)
         return self.host
 

@@ -22,6 +22,9 @@ import os
 import re
 from pathlib import Path
 
+from lxml import etree
+from trimesh.resolvers import FilePathResolver
+
 from server.errors import UserError
 
 _SCHEME = re.compile(r"^([A-Za-z][A-Za-z0-9+.-]*):(//)?")
@@ -74,8 +77,6 @@ def check_mjcf_references(path: Path, root: Path, depth: int = 0) -> None:
     """Every ``file=`` of the MJCF ``path`` (meshes, textures, height fields, skins, ``<include>``, ``<model>``),
     alone and joined with the ``<compiler>`` folders, and those folders themselves, stay inside ``root``;
     included files inside ``root`` are checked the same way. Parsed without entities or network (XXE)."""
-    from lxml import etree
-
     parser = etree.XMLParser(resolve_entities=False, no_network=True, huge_tree=False)
     try:
         tree = etree.parse(str(path), parser)
@@ -104,8 +105,6 @@ def check_mjcf_references(path: Path, root: Path, depth: int = 0) -> None:
 def confined_resolver(path: Path, root: Path):
     """A trimesh resolver for the mesh file ``path`` that opens only files inside ``root`` (a glTF's buffer
     ``"uri": "/etc/..."`` or an OBJ's ``mtllib ../../x`` is an :class:`OutsideUploadError`)."""
-    from trimesh.resolvers import FilePathResolver
-
     class _Confined(FilePathResolver):
         def get(self, name: str) -> bytes:
             target = confined_reference(name, Path(self.parent), root, "mesh file reference")

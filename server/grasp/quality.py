@@ -23,6 +23,7 @@ from server.grasp.cones import (
     unit_normals,
 )
 from server.grasp.errors import GraspInputError
+from server.grasp.min_norm import nearest_point
 from server.grasp.wrenches import check_center, check_torque_length, wrench_matrix
 
 
@@ -157,8 +158,6 @@ def warm_up() -> GraspQuality:
     at the vertices of a regular tetrahedron on the unit sphere, normals to its centre (force closure with
     mu = 0.5: the hull loop), then the same set with a hint that fails (the nearest-point path). Returns the first
     result (``force_closure`` True)."""
-    from server.grasp.min_norm import nearest_point
-
     tetra = np.array([[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]]) / np.sqrt(3.0)
     closed = evaluate(tetra, -tetra, np.zeros(3), 1.0)
     nearest_point(np.vstack([np.eye(6), -np.eye(6)])[:7] + 2.0)

@@ -42,11 +42,14 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
+from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES, k2j_frames
 from server.human.model import forward_kinematics
+from server.retarget.calibration import calibration_hand, evaluate_calibration, fit_calibration
 from server.retarget.errors import RetargetError
 from server.retarget.fidelity import PINCH_DISTANCE, Fidelity, fidelity, human_tips
-from server.retarget.mapping import FINGERS
+from server.retarget.mapping import FINGERS, FingerBlock
+from server.retarget.retargeter import Retargeter
+from server.retarget.samples import CalibrationSamples
 
 Progress = Callable[[int, int, str], None]
 """``progress(done, total, what)``: called as the postures are solved."""
@@ -428,10 +431,6 @@ def auto_calibrate(
     training split joins the model's postures (its held-out split is what the report measures); ``options`` the
     knobs (:class:`AutoOptions`, the seed among them: the same seed gives the same calibration).
     """
-    from server.retarget.calibration import calibration_hand, fit_calibration
-    from server.retarget.retargeter import Retargeter
-    from server.retarget.samples import CalibrationSamples
-
     o = options or AutoOptions()
     fingers = list(fk.tips)
     if "thumb" not in fingers or len(fingers) < 2:
@@ -446,8 +445,6 @@ def auto_calibrate(
     train = test = np.zeros(0, dtype=int)
     kp_valid = None
     if keypoints is not None:
-        from server.human.k2j import k2j_frames
-
         kp = np.asarray(keypoints, dtype=float)
         res, valid, _ = k2j_frames(kp, handedness)
         if valid.size < 2:
@@ -507,7 +504,6 @@ def auto_calibrate(
             kw = {"fingertips": True, "weight": o.tip_weight, "tip_fk": fk.tip_fk, "tip_jac": fk.tip_fk_jac}
         calib = fit_calibration(desc, samples, author=author, regularization=o.regularization,
                                 note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
-    from server.retarget.calibration import evaluate_calibration
 
     assert calib is not None  # rounds >= 1: the loop above fitted one
     ls_cost = geometry_cost = None
@@ -543,8 +539,6 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
     chain, ``J clip(J+ clip(W x + b))``, over the postures ``angles`` ``(S, 20)`` / ``targets`` ``(S, 5, 3)``, with
     a ``ridge`` towards the least-squares blocks; ``weights`` ``(S,)`` per posture (default 1). Returns ``(blocks,
     cost before, cost after)``; never worse than the start on these postures."""
-    from server.retarget.mapping import FingerBlock
-
     names = list(blocks)
     index = {n: i for i, n in enumerate(desc.joint_names)}
     hidx = {n: i for i, n in enumerate(HUMAN_JOINT_NAMES)}
@@ -634,8 +628,6 @@ def _thumb_reach(fk: Any, solved: np.ndarray, names: list[str], fingers: list[st
 
 
 def _compare(desc: Any, fk: Any, calib: Any, kp: np.ndarray, handedness: str) -> tuple[Fidelity, Fidelity]:
-    from server.retarget.retargeter import Retargeter
-
     human = human_tips(kp, handedness)
     out = []
     for c in (None, calib):

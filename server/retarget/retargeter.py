@@ -23,7 +23,14 @@ import numpy as np
 
 from server.human.k2j import k2j, k2j_frames
 from server.retarget.actuation import Actuation
+from server.retarget.calibration import (
+    active_calibration,
+    calibration_hand,
+    load_calibration,
+    refuse_other_hand,
+)
 from server.retarget.errors import HandednessMismatchError, RetargetError
+from server.retarget.fidelity import tips_in_palm
 from server.retarget.mapping import JointMapping
 
 MISMATCH_POLICIES = ("error", "mirror")
@@ -81,8 +88,6 @@ class Retargeter:
         if on_mismatch not in MISMATCH_POLICIES:
             raise RetargetError(f"on_mismatch must be one of {MISMATCH_POLICIES}, got {on_mismatch!r}", code="handedness")
         if calibration is not None:
-            from server.retarget.calibration import refuse_other_hand
-
             refuse_other_hand(calibration, desc)
         self.desc = desc
         self.calibration = calibration
@@ -123,8 +128,6 @@ class Retargeter:
         imported hand) get the default mapping with joint roles measured on the model (``robot_fk.joint_roles``,
         which imports MuJoCo only in that case). ``refine=True`` adds the per-frame fingertip refinement after
         JAM + RTJ (``server.retarget.auto.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
-        from server.retarget.calibration import active_calibration, calibration_hand, load_calibration
-
         if calibration == "active":
             calibration = active_calibration(calibration_hand(desc))
         elif calibration == "default":
@@ -134,11 +137,13 @@ class Retargeter:
         covered = set(desc.mapping or {}) | set(getattr(calibration, "blocks", {}) or {})
         roles = None
         if any(f not in covered for f in (desc.fingers or {})):
+            # lazy: robot_fk is server.retarget's one MuJoCo module, imported only for a hand that needs it
             from server.retarget.robot_fk import joint_roles
 
             roles = joint_roles(desc)
         refiner = None
         if refine:
+            # lazy: auto imports this module at its top; robot_fk is MuJoCo (as above)
             from server.retarget.auto import FingertipRefiner
             from server.retarget.robot_fk import RobotFK
 
@@ -217,8 +222,6 @@ class Retargeter:
     def _result(self, human: Any, mismatch: bool, keypoints: Any = None) -> RetargetResult:
         theta, u, residual = self.from_angles(human.angles)
         if self.refiner is not None and keypoints is not None and len(theta):
-            from server.retarget.fidelity import tips_in_palm
-
             theta, u = self.refiner.refine_frames(u, tips_in_palm(keypoints, human))
             residual = np.zeros(theta.shape[0])  # theta = J u exactly
         return RetargetResult(

@@ -17,7 +17,10 @@ import mujoco
 import numpy as np
 from numpy.typing import NDArray
 
-from server.retarget.mapping import FINGERS, JointRole
+from server.human.k2j import ABDUCTION_SIGN
+from server.human.model import SEGMENT_LENGTHS
+from server.retarget.mapping import FINGERS, JointRole, default_mapping
+from server.robots import compile_hand
 from server.robots.description import quat_to_matrix
 
 
@@ -30,8 +33,6 @@ class RobotFK:
 
     def __init__(self, desc: Any, model: mujoco.MjModel | None = None) -> None:
         if model is None:
-            from server.robots import compile_hand
-
             model = compile_hand(desc)
         self.desc = desc
         self.model = model
@@ -118,8 +119,6 @@ class RobotFK:
         robot's counterpart of the human wrist -> middle MCP (``server.retarget.fidelity``). A model whose palm body
         sits at the knuckles (the Allegro's: palm base -> middle base under 30% of the finger) gets the size a human
         hand with that middle finger would have (finger base -> tip at rest / the human's 0.96 hand sizes)."""
-        from server.human.model import SEGMENT_LENGTHS
-
         finger = "middle" if "middle" in self.desc.fingers else "index"
         spec = self.desc.fingers.get(finger)
         joints = [j for j in (spec.joints if spec else []) if j in self.qpos_adr]
@@ -202,8 +201,6 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
     Thumb: the first joint of four or more is its CMC abduction (rotation), positive when the fingertip moves
     radially (``+y``); the others flex, positive when the tip sweeps palmar and across the palm (``-z`` and ``-y``).
     """
-    from server.human.k2j import ABDUCTION_SIGN
-
     fk = RobotFK(desc, model)
     m, d = fk.model, fk.data
     roles: dict[str, JointRole] = {}
@@ -257,6 +254,4 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
 def default_mapping_from_model(desc: Any, model: mujoco.MjModel | None = None) -> dict[str, Any]:
     """:func:`server.retarget.mapping.default_mapping` with the joint roles measured on the model: the blocks an
     importer can write into a new hand's ``[mapping.*]`` tables (``FingerBlock.to_dict()`` per finger)."""
-    from server.retarget.mapping import default_mapping
-
     return default_mapping(desc, joint_roles(desc, model))

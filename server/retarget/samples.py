@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from server.human.k2j import HUMAN_JOINT_NAMES
+from server.human.k2j import HUMAN_JOINT_NAMES, k2j
 from server.retarget.errors import RetargetError
 from server.retarget.mapping import FINGERS, HUMAN_INDEX
 
@@ -249,7 +249,6 @@ def _assemble(
     if need_k2j:
         if kp is None:
             raise SamplesError(f"sample {need_k2j[0]} gives neither human angles nor keypoints", code="shape")
-        from server.human.k2j import k2j
 
         angles = k2j(kp[need_k2j], handedness=handedness).angles
         human[need_k2j] = angles

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 
 from server.robots.description import HandDescription
-from server.robots.model import Mimic
+from server.robots.model import Mimic, urdf_mimic_joints
 
 
 def coupling_from_model(
@@ -44,8 +44,6 @@ def coupling_from_model(
         joint_names = list(desc.joint_names)
         actuator_names = list(actuator_names if actuator_names is not None else desc.actuator_names)
         if getattr(desc, "model_format", None) == "urdf" and not mimic:
-            from server.robots.model import urdf_mimic_joints
-
             mimic = urdf_mimic_joints(desc.model_path)
     actuator_names = list(actuator_names)
     n, m = len(joint_names), len(actuator_names)

@@ -35,6 +35,7 @@ import numpy as np
 from lxml import etree
 
 from server.core.config import get_settings
+from server.core.references import OutsideUploadError, confined_reference
 from server.robots import store
 from server.robots.coupling import coupling_from_model
 from server.robots.description import (
@@ -536,7 +537,6 @@ class _MeshCopier:
             found = None
         if found is None:
             if self.confined is not None:  # what is not in the upload: refused by its form, absolute or escaping
-                from server.core.references import OutsideUploadError, confined_reference
 
                 what = "model file reference" + (f" (in the <compiler> folder {subdir!r})" if subdir else "")
                 try:

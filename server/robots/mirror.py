@@ -17,6 +17,7 @@ across the palm's own sagittal plane. Consequences:
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from server.robots.description import HandDescription, PalmFrame, matrix_to_quat, quat_to_matrix
@@ -46,8 +47,6 @@ def mirror_pose_local(pos: np.ndarray, quat_wxyz: np.ndarray) -> tuple[np.ndarra
 
 def mirror_spec_across_palm(spec, palm_point: np.ndarray, palm_normal: np.ndarray) -> None:
     """Mirror a spec in place across the plane through ``palm_point`` with normal ``palm_normal`` (world frame)."""
-    import mujoco
-
     def orient(el, alt_attr: str = "alt", quat_attr: str = "quat") -> None:
         alt = getattr(el, alt_attr)
         q = np.asarray(getattr(el, quat_attr), float)

@@ -35,6 +35,7 @@ from lxml import etree
 
 from server.robots.description import GeneratedActuators, PalmFrame, quat_to_matrix
 from server.robots.errors import HandModelError, MeshNotFoundError
+from server.robots.mirror import mirror_pose_local, mirror_spec_across_palm
 
 NATIVE_MESH_SUFFIXES = {".stl", ".obj", ".msh"}
 CONVERTIBLE_MESH_SUFFIXES = {".glb", ".gltf", ".dae", ".ply", ".off"}
@@ -85,8 +86,6 @@ def hand_spec(desc: ModelRef) -> mujoco.MjSpec:
     spec = _source_spec(Path(desc.model_path), desc.model_format)
     _add_generated_actuators(spec, desc)
     if desc.mirrored_from:
-        from server.robots.mirror import mirror_spec_across_palm
-
         source_palm = _unmirrored_palm(desc.palm)
         model = compile_hand(dataclasses.replace(desc, mirrored_from=None, palm=source_palm))
         R, p = palm_pose_in_world(model, source_palm)
@@ -199,6 +198,8 @@ def file_index(folder: Path, max_files: int = 20000) -> dict[str, list[Path]]:
 
 def convert_mesh_to_obj(path: Path) -> bytes:
     """Read any mesh trimesh understands (GLB, glTF, DAE, PLY ...) and return it as OBJ bytes (one mesh)."""
+    # lazy: only importing a hand converts meshes, and `import trimesh` alone costs more than all of
+    # `import server.robots` (3.7 s against 1.6 s of import time, measured on the loaded 2-core dev machine)
     import trimesh
 
     try:
@@ -413,8 +414,6 @@ def _compile(spec: mujoco.MjSpec, where: Any) -> mujoco.MjModel:
 
 
 def _unmirrored_palm(palm: PalmFrame) -> PalmFrame:
-    from server.robots.mirror import mirror_pose_local
-
     pos, quat = mirror_pose_local(palm.pos, palm.quat_wxyz)
     return PalmFrame(palm.body, pos, quat)
 

@@ -37,7 +37,9 @@ import mujoco
 import numpy as np
 from lxml import etree
 
+from server.core.config import get_settings
 from server.errors import UserError
+from server.robots import compile_hand, load_hand
 from server.robots.description import quat_to_matrix
 
 __all__ = [
@@ -181,8 +183,6 @@ THEIR_HANDS: dict[str, TheirHand] = {
 
 def their_hands_dir() -> Path:
     """Where their URDF folders are read from: ``settings.shared_data / "hands"`` (``UFG_SHARED_DATA``)."""
-    from server.core.config import get_settings
-
     return Path(get_settings().shared_data) / "hands"
 
 
@@ -418,8 +418,6 @@ class HandBridge:
     """One of our bundled hands (MuJoCo) and their URDF for it: frames, fingertips, joint conversion."""
 
     def __init__(self, their: TheirHand, hands_dir: Path | None = None) -> None:
-        from server.robots import compile_hand, load_hand
-
         self.their = their
         self._lock = threading.RLock()  # one MjData: a bridge is shared (cached) by export jobs in threads
         self.chain = load_chain(their, hands_dir)

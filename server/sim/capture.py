@@ -26,7 +26,9 @@ import mujoco
 import numpy as np
 
 from server.errors import UserError
+from server.grasp import GraspRecord
 from server.sim.contacts import Contact, max_penetration
+from server.sim.grasps import scene_retargeter
 from server.sim.scene import Scene
 from server.sim.session import SimSession, SimState
 
@@ -153,16 +155,12 @@ def record_from_state(
     ``retargeter.calibration_version`` when the retargeter that drove the hand is given (a pipeline's), else the
     version the scripted grasps use (:func:`server.sim.grasps.scene_retargeter`: the store's active calibration).
     """
-    from server.grasp import GraspRecord
-
     desc = scene.description
     if "calibration_version" in extra:
         calibration_version = int(extra.pop("calibration_version") or 0)
     elif retargeter is not None:
         calibration_version = int(getattr(retargeter, "calibration_version", 0) or 0)
     else:
-        from server.sim.grasps import scene_retargeter
-
         rt = scene_retargeter(scene)
         calibration_version = int(getattr(rt, "calibration_version", 0) or 0) if rt is not None else 0
     obj_pos = _position(state.object_pose[0], "object position")
@@ -226,8 +224,6 @@ def restore_record(scene: Scene, record: Any, settle_s: float = 0.05) -> tuple[S
     values, actuators at the stored targets, the object free with its weight cancelled; then ``settle_s`` seconds
     of simulation (0: none, the state as placed) so the contact forces build up again. Returns the session and its
     state (ready for :func:`server.sim.lift.lift_test`)."""
-    from server.grasp import GraspRecord
-
     rec = record if isinstance(record, GraspRecord) else GraspRecord.from_dict(record)
     if rec.hand != scene.hand.name:
         raise CaptureError(f"the grasp is for hand {rec.hand!r}, the scene has {scene.hand.name!r}")

@@ -29,7 +29,12 @@ import mujoco
 import numpy as np
 
 from server.errors import UserError
-from server.sim.contacts import Contact
+from server.grasp import evaluate
+from server.human.k2j import HUMAN_JOINT_NAMES
+from server.retarget import Retargeter
+from server.retarget.calibration import active_version, calibration_hand
+from server.sim.contacts import Contact, contact_arrays
+from server.sim.lift import LiftParams, lift_test
 from server.sim.scene import PALM_FINGER, Scene
 from server.sim.session import SimSession, SimState
 
@@ -474,8 +479,6 @@ HUMAN_POWER: dict[str, float] = {
 
 
 def _human_angles(posture: dict[str, float], thumb_abduction: float) -> np.ndarray:
-    from server.human.k2j import HUMAN_JOINT_NAMES
-
     out = np.array([posture.get(n, 0.0) for n in HUMAN_JOINT_NAMES], dtype=float)
     out[list(HUMAN_JOINT_NAMES).index("thumb_cmc_abd")] = thumb_abduction
     return out
@@ -519,8 +522,6 @@ def scene_retargeter(scene: Scene) -> Any:
     desc = scene.description
     if desc is None:
         return None
-    from server.retarget import Retargeter
-    from server.retarget.calibration import active_version, calibration_hand
 
     version = active_version(calibration_hand(desc))
     cache = scene.__dict__.setdefault("_retargeters", {})
@@ -797,10 +798,6 @@ def judge(scene: Scene, run: GraspRun, lift_params: Any = None) -> tuple[Any, An
     """``(GraspQuality, LiftResult)`` of an executed grasp: force closure + epsilon of its contacts about the
     object's centre of mass (torques over the object's radius, 6-ray cones fixed in the object frame, mu 0.5) and
     the lift test."""
-    from server.grasp import evaluate
-    from server.sim.contacts import contact_arrays
-    from server.sim.lift import LiftParams, lift_test
-
     pts, nrm, _ = contact_arrays(run.contacts)
     data = run.session.data
     quality = evaluate(

@@ -26,6 +26,8 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from server.errors import UserError
+from server.grasp import GraspRecord
+from server.sim.capture import restore_record
 from server.sim.lift import LiftParams, LiftResult, lift_tests
 
 
@@ -119,8 +121,7 @@ def rejudge(
     one gave) by ``(hand, object, table)``, for a caller that judges a large set window by window. ``unjudged``:
     the parameters for a record that has none (an imported grasp; default :class:`LiftParams`'s), before
     ``override``."""
-    from server.grasp import GraspRecord
-    from server.sim.capture import restore_record
+    # looked up at each call, not at import: tests/test_sim_relift.py counts the scenes built through it
     from server.sim.scene import build_scene
 
     override = dict(override or {})

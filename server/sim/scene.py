@@ -24,6 +24,7 @@ Public: :func:`build_scene`, :class:`Scene`, :func:`palm_pose_to_base_targets`.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -33,7 +34,10 @@ import numpy as np
 from scipy.linalg import lapack
 from scipy.spatial.transform import Rotation
 
+from server import objects as objects_pkg
+from server import robots as robots_pkg
 from server.errors import UserError
+from server.objects.mjcf import add_object_to_spec
 
 Mode = Literal["annotation", "validation"]
 
@@ -295,9 +299,6 @@ def build_scene(
     (:meth:`Scene.home_palm_pose`). ``timestep`` in seconds; ``visual`` adds the object's visual mesh (headless
     sessions leave it out: it never collides and only costs compile time).
     """
-    from server import objects as objects_pkg
-    from server import robots as robots_pkg
-
     desc = robots_pkg.load_hand(hand) if isinstance(hand, str | Path) else hand
     odesc = objects_pkg.load_object(obj) if isinstance(obj, str | Path) else obj
     mounted = robots_pkg.mount_on_base(desc, rest_quat=BASE_REST_QUAT)
@@ -319,8 +320,6 @@ def add_object_body(spec: mujoco.MjSpec, odesc: Any, visual: bool = False) -> Sc
     :data:`OBJECT_SOLREF`; mass, centre of mass and inertia are the description's. ``visual`` adds the visual mesh
     (no contacts; for viewers).
     """
-    from server.objects.mjcf import add_object_to_spec
-
     if not list(odesc.collision_parts):
         raise SceneError(f"object {odesc.name!r} has no collision parts", code="object_parts")
     zmin = float(np.asarray(odesc.bounds)[0, 2])
@@ -398,8 +397,6 @@ def assemble(
 def _compile(spec: mujoco.MjSpec) -> mujoco.MjModel:
     """Compile, without MuJoCo's warning about attaching with an empty prefix (the hand keeps its own names on
     purpose, see ``server.robots.mount_on_base``); a compile error names the scene."""
-    import warnings
-
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Attaching a spec with an empty prefix")
         try:

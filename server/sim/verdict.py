@@ -13,6 +13,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from server.sim.capture import record_from_state
+from server.sim.contacts import max_penetration
+from server.sim.grasps import execute_grasp, judge
+from server.sim.session import SimSession
+
 __all__ = ["Verdict", "execute_and_judge"]
 
 
@@ -47,11 +52,6 @@ class Verdict:
 
 def execute_and_judge(scene: Any, grasp: Any, lift_params: Any = None) -> Verdict:
     """Execute ``grasp`` (a ``ScriptedGrasp``) in ``scene`` from a fresh session and judge it."""
-    from server.sim.capture import record_from_state
-    from server.sim.contacts import max_penetration
-    from server.sim.grasps import execute_grasp, judge
-    from server.sim.session import SimSession
-
     run = execute_grasp(scene, grasp, session=SimSession(scene))
     quality, lift = judge(scene, run, lift_params)
     rec = record_from_state(scene, run.state, run.contacts, quality, lift, source="learned")

@@ -3,7 +3,19 @@
 The CLI is one layer on top of the domain packages: each area registers its subcommands from a module of this
 package (``server/cli/human.py`` and so on) with a ``register(subparsers)`` function, so the domain packages
 (``server.human``, ``server.robots``, ...) import neither the database nor the app. A command's handler gets the
-parsed ``argparse.Namespace`` and returns an exit code. A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
+parsed ``argparse.Namespace`` and returns an exit code.
+
+Start-up: :func:`build_parser` imports every command module, so whatever they import at module level every ``ufg``
+command pays, ``--help`` included. They import there what that already loads (numpy, the hand and object
+libraries with MuJoCo and trimesh, SQLAlchemy's engine, the settings); a handler imports inside itself the heavy
+modules only it needs. Import times measured with ``python -X importtime`` on the 2-core dev machine under load
+(about 10), best of 3: all of ``ufg --help`` 3.1 s (4.7 s before the commands left ``server.api``, whose package
+imports the FastAPI app); kept lazy: torch 4.4 s (``ufg learn``), the app ``server.api.app`` 4.3 s (``ufg
+serve``), ``annotation_db.queries`` and its models 2.5 s, ``server.sim`` 2.7 s (``ufg sim``), ray 1.2 s
+(``--engine ray``), tqdm 0.4 s. ``tests/test_learn_model.py`` checks that parsing ``ufg learn list`` imports no
+torch.
+
+A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
 """
 
 from __future__ import annotations

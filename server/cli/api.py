@@ -18,12 +18,27 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
+import pathlib
+import signal
+import socket
+import subprocess
 import sys
 from typing import TYPE_CHECKING
 
+import sqlalchemy as sa
+
+from annotation_db.engine import session_scope
+from server.capture_client import add_capture_options, run_capture
+from server.client import StudioClient, replay
+from server.core.config import get_settings
 from server.errors import UserError
+from server.human.io import read_keypoints
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 if TYPE_CHECKING:
     from server.core.config import Settings
@@ -80,7 +95,6 @@ def register(subparsers) -> None:
         "session; prints force closure and latency once a second. MediaPipe runs in .venv-capture (make "
         "capture-venv): it pins numpy<2, the studio needs numpy>=2.",
     )
-    from server.capture_client import add_capture_options
 
     add_capture_options(c)
     c.set_defaults(func=cmd_capture)
@@ -103,8 +117,6 @@ def _client_options(p: argparse.ArgumentParser) -> None:
 
 # -- serve -------------------------------------------------------------------------------------------------------
 def _settings(args: argparse.Namespace):
-    from server.core.config import get_settings
-
     settings = get_settings()
     updates = {}
     for key in ("host", "port", "viewer_port"):
@@ -118,8 +130,6 @@ def _settings(args: argparse.Namespace):
 
 def _viewer_line(host: str, port: int) -> str:
     """The viewer's address as `ufg serve` prints it; viser silently takes the next free port when ``port`` is busy."""
-    import socket
-
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
         probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -223,13 +233,11 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
 # -- users -------------------------------------------------------------------------------------------------------
 def _db():
     from server.api.core import prepare_database
-    from server.core.config import get_settings
 
     return prepare_database(get_settings())
 
 
 def cmd_users_add(args: argparse.Namespace) -> int:
-    from annotation_db.engine import session_scope
     from annotation_db.queries import create_user
 
     engine = _db()
@@ -242,9 +250,6 @@ def cmd_users_add(args: argparse.Namespace) -> int:
 
 
 def cmd_users_list(args: argparse.Namespace) -> int:
-    import sqlalchemy as sa
-
-    from annotation_db.engine import session_scope
     from annotation_db.models import User
     from server.api.views import user_view
 
@@ -261,7 +266,6 @@ def cmd_users_list(args: argparse.Namespace) -> int:
 
 
 def cmd_users_token(args: argparse.Namespace) -> int:
-    from annotation_db.engine import session_scope
     from annotation_db.queries import get_user, issue_token, revoke_tokens
 
     engine = _db()
@@ -277,7 +281,6 @@ def cmd_users_token(args: argparse.Namespace) -> int:
 
 
 def cmd_users_revoke(args: argparse.Namespace) -> int:
-    from annotation_db.engine import session_scope
     from annotation_db.queries import get_user, revoke_tokens
 
     engine = _db()
@@ -288,7 +291,6 @@ def cmd_users_revoke(args: argparse.Namespace) -> int:
 
 
 def cmd_users_active(args: argparse.Namespace) -> int:
-    from annotation_db.engine import session_scope
     from annotation_db.queries import audit, get_user
 
     engine = _db()
@@ -303,8 +305,6 @@ def cmd_users_active(args: argparse.Namespace) -> int:
 
 # -- replay / capture --------------------------------------------------------------------------------------------
 def _open_session(args: argparse.Namespace, handedness: str, mode: str):
-    from server.client import StudioClient
-
     if not args.token:
         raise UserError("an API token is needed: --token T or UFG_TOKEN", code="no_token")
     calibration: int | str = args.calibration
@@ -371,9 +371,6 @@ def _finish(args: argparse.Namespace, client, session: dict, stats) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from server.client import replay
-    from server.human.io import read_keypoints
-
     recording = read_keypoints(args.file, handedness=args.handedness)
     valid = [i for i in range(recording.n_frames) if i not in recording.errors]
     if not valid:
@@ -412,8 +409,6 @@ def capture_python() -> str | None:
     """The interpreter that runs ``server.capture_client``: ``UFG_CAPTURE_PYTHON``, else the repository's
     ``.venv-capture/bin/python`` (``make capture-venv``); None when neither exists or ``UFG_CAPTURE_PYTHON`` is set
     to the empty string (no capture venv)."""
-    import pathlib
-
     override = os.environ.get("UFG_CAPTURE_PYTHON")
     if override == "":  # set and empty: do not use a capture venv at all
         return None
@@ -428,8 +423,6 @@ def capture_python() -> str | None:
 
 def _mediapipe_here() -> bool:
     """True when this interpreter itself can run legacy MediaPipe Hands (never with the studio's numpy>=2)."""
-    import importlib.util
-
     if importlib.util.find_spec("mediapipe") is None:
         return False
     try:
@@ -442,11 +435,6 @@ def _mediapipe_here() -> bool:
 def cmd_capture(args: argparse.Namespace) -> int:
     """Run :mod:`server.capture_client`: in this process when MediaPipe imports here, else in ``.venv-capture``
     as a child process that owns the camera (Ctrl-C here is passed on to it once; it closes the session)."""
-    import signal
-    import subprocess
-
-    from server.capture_client import run_capture
-
     if _mediapipe_here():
         return run_capture(args)
     python = capture_python()

@@ -24,7 +24,11 @@ from pathlib import Path
 from typing import Any
 
 from annotation_db.engine import check_migrated, make_engine, session_scope
+from server.core.config import ASSETS_DIR, get_settings
 from server.errors import NotFoundError, UserError
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 def _engine(args: argparse.Namespace):
@@ -199,7 +203,6 @@ def cmd_history(args: argparse.Namespace) -> int:
 def cmd_check_files(args: argparse.Namespace) -> int:
     from annotation_db.filestore import FileStore
     from annotation_db.queries import verify_files
-    from server.core.config import get_settings
 
     engine = _engine(args)
     check_migrated(engine)
@@ -256,7 +259,6 @@ def _summary(manifest: dict) -> str:
 
 def cmd_backup(args: argparse.Namespace) -> int:
     from annotation_db.backup import backup
-    from server.core.config import get_settings
 
     engine = _engine(args)
     with _byte_progress(not args.no_progress, "backup") as progress:
@@ -287,7 +289,6 @@ def cmd_check_backup(args: argparse.Namespace) -> int:
 def cmd_restore(args: argparse.Namespace) -> int:
     from annotation_db.backup import restore
     from annotation_db.migrate import head_revision
-    from server.core.config import get_settings
 
     engine = _engine(args)
     with _byte_progress(not args.no_progress, "restore") as progress:
@@ -319,7 +320,6 @@ def cmd_export(args: argparse.Namespace) -> int:
     from annotation_db.export import ExportQuery, export_dataset
     from annotation_db.export.jobs import create_export_job, run_export_job
     from annotation_db.filestore import FileStore
-    from server.core.config import get_settings
 
     engine = _engine(args)
     check_migrated(engine)
@@ -357,7 +357,6 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def _ensure_hand(session, name: str, store) -> None:
     from annotation_db.queries import get_hand, register_hand_folder
-    from server.core.config import ASSETS_DIR, get_settings
 
     try:
         get_hand(session, name)
@@ -377,7 +376,6 @@ def _ensure_hand(session, name: str, store) -> None:
 def cmd_import_dexfuncgrasp(args: argparse.Namespace) -> int:
     from annotation_db.dexfuncgrasp import import_dexfuncgrasp
     from annotation_db.filestore import FileStore
-    from server.core.config import get_settings
 
     if not args.dir.is_dir():  # before the hand is registered (and said so) in a transaction that rolls back
         raise NotFoundError(f"not a folder: {args.dir} (give the folder that holds the GraspIt .xml files)")
@@ -402,7 +400,6 @@ def cmd_import_dexfuncgrasp(args: argparse.Namespace) -> int:
 def cmd_import_unifucgrasp(args: argparse.Namespace) -> int:
     from annotation_db.filestore import FileStore
     from annotation_db.unifucgrasp import hands_in_folder, import_unifucgrasp
-    from server.core.config import get_settings
 
     if not args.dir.is_dir():
         raise NotFoundError(

@@ -11,13 +11,19 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
+from server.core.config import get_settings
 from server.errors import UserError
+from server.objects.categories import family_categories
+from server.objects.check import settle_on_plane
+from server.objects.decompose import DecompositionParams
 from server.objects.description import (
     BUNDLED_DIR,
     CATEGORIES,
+    OBJECT_TOML,
     PART_SPEC_HELP,
     ObjectDescription,
     list_objects,
@@ -26,6 +32,11 @@ from server.objects.description import (
     parse_part_specs,
 )
 from server.objects.errors import ObjectError
+from server.objects.importer import import_object, remove_object, set_parts
+from server.objects.massprops import DEFAULT_DENSITY
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -172,11 +183,6 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_import(args: argparse.Namespace) -> int:
-    from server.objects.check import settle_on_plane
-    from server.objects.decompose import DecompositionParams
-    from server.objects.importer import import_object
-    from server.objects.massprops import DEFAULT_DENSITY
-
     params = DecompositionParams() if args.coacd_threshold is None else DecompositionParams(
         threshold=args.coacd_threshold)
     parts = parse_part_specs(args.part)  # before the import's minutes of work: a typo is refused at once
@@ -203,8 +209,6 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 
 def cmd_part(args: argparse.Namespace) -> int:
-    from server.objects.importer import set_parts
-
     if not args.set and not args.remove:
         raise ObjectError("nothing to do: give --set SPEC and/or --remove NAME", code="bad_part")
     obj = set_parts(args.name, add=parse_part_specs(args.set, args.description), remove=args.remove)
@@ -218,8 +222,6 @@ def cmd_part(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from server.objects.check import settle_on_plane
-
     obj = load_object(args.name)
     result = settle_on_plane(obj)
     if args.json:
@@ -233,9 +235,6 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def cmd_remove(args: argparse.Namespace) -> int:
     from server.cli.usage import check_removable
-    from server.core.config import get_settings
-    from server.objects.description import OBJECT_TOML
-    from server.objects.importer import remove_object
 
     usage = None
     if (get_settings().object_store / args.name / OBJECT_TOML).is_file():  # else remove_object says what is wrong
@@ -248,7 +247,6 @@ def cmd_remove(args: argparse.Namespace) -> int:
 def cmd_generate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from server.objects.categories import family_categories
     from server.objects.families import check_count, generate_family
 
     cats = list(family_categories()) if args.all else [normalize_category(c) for c in args.category]
@@ -269,8 +267,6 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_import_ycb(args: argparse.Namespace) -> int:
-    import os
-
     from server.objects.ycb import YCB_OBJECTS, import_ycb
 
     shared = args.shared or Path(os.environ.get("UFG_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared"

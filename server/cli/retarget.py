@@ -14,13 +14,37 @@ import contextlib
 import json
 import os
 import sys
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from server.errors import UserError
+from server.human.io import read_keypoints
+from server.human.k2j import rotation_to_quat_wxyz
+from server.retarget.auto import AutoOptions, auto_calibrate
+from server.retarget.calibration import (
+    Calibration,
+    FingerFit,
+    activate_calibration,
+    active_calibration,
+    active_version,
+    calibration_hand,
+    check_calibration,
+    evaluate_calibration,
+    fit_calibration,
+    list_calibrations,
+    load_calibration,
+    save_calibration,
+)
 from server.retarget.errors import RetargetError
+from server.retarget.mapping import JointMapping
+from server.retarget.retargeter import Retargeter
+from server.retarget.samples import read_samples
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 # -- helpers ---------------------------------------------------------------------------------------------------------
@@ -36,22 +60,12 @@ def load_keypoint_file(path: str | Path, handedness: str | None = None) -> tuple
     Any format ``server.human.io.read_keypoints`` reads (``.npy``, keypoint JSON, MediaPipe Tasks JSON);
     ``handedness`` overrides the file's.
     """
-    from server.human.io import read_keypoints
-
     recording = read_keypoints(path, handedness=handedness)
     return recording.keypoints, recording.handedness, dict(recording.errors)
 
 
 def _calibration_for(desc: Any, which: str):
     """``"active"`` (default): the store's active one; ``"default"``/``"0"``: none; ``N``: that version; a path."""
-    from server.retarget.calibration import (
-        Calibration,
-        active_calibration,
-        calibration_hand,
-        check_calibration,
-        load_calibration,
-    )
-
     if which in ("default", "0", "none"):
         return None
     if which == "active":
@@ -72,8 +86,6 @@ def _calibration_for(desc: Any, which: str):
 
 def _store_name(hand: str) -> str:
     """The calibration store name for a hand name: a mirrored variant shares its source hand's calibrations."""
-    from server.retarget.calibration import calibration_hand
-
     try:
         return calibration_hand(_load_hand(hand))
     except UserError:
@@ -118,9 +130,6 @@ def _print_calibration(calib, out=None) -> None:
 
 # -- handlers --------------------------------------------------------------------------------------------------------
 def cmd_fit(args: argparse.Namespace) -> int:
-    from server.retarget.calibration import activate_calibration, fit_calibration, save_calibration
-    from server.retarget.samples import read_samples
-
     desc = _load_hand(args.hand)
     samples = read_samples(args.samples, handedness=args.handedness)
     if samples.hand and samples.hand != desc.name:
@@ -183,8 +192,6 @@ def _print_auto_report(report, out=None) -> None:
 
 
 def cmd_auto(args: argparse.Namespace) -> int:
-    from server.retarget.auto import AutoOptions, auto_calibrate
-    from server.retarget.calibration import activate_calibration, save_calibration
     from server.retarget.robot_fk import RobotFK
 
     if args.seed < 0:
@@ -232,9 +239,6 @@ def cmd_auto(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from server.retarget.calibration import FingerFit, evaluate_calibration
-    from server.retarget.samples import read_samples
-
     desc = _load_hand(args.hand)
     samples = read_samples(args.samples, handedness=args.handedness)
     calib = _calibration_for(desc, args.calibration)
@@ -248,8 +252,6 @@ def cmd_check(args: argparse.Namespace) -> int:
     report: dict[str, FingerFit] = evaluate_calibration(desc, samples, calib, tip_fk, args.human_palm_size)
     version = calib.version if calib is not None else 0
     if args.json:
-        from dataclasses import asdict
-
         print(json.dumps({"hand": desc.name, "calibration_version": version, "samples": len(samples),
                           "residuals": {f: asdict(r) for f, r in report.items()}}, indent=1))
         return 0
@@ -263,9 +265,6 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    from server.retarget.calibration import active_version, list_calibrations, load_calibration
-    from server.retarget.mapping import JointMapping
-
     hand = _store_name(args.hand)
     versions = list_calibrations(hand)
     active = active_version(hand)
@@ -291,8 +290,6 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_activate(args: argparse.Namespace) -> int:
-    from server.retarget.calibration import activate_calibration
-
     hand = _store_name(args.hand)
     version = activate_calibration(hand, args.version)
     print(f"{hand}: active calibration is now " + (f"v{version}" if version else "the default mapping (v0)"))
@@ -326,9 +323,6 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def cmd_retarget(args: argparse.Namespace) -> int:
-    from server.human.k2j import rotation_to_quat_wxyz
-    from server.retarget.retargeter import Retargeter
-
     desc = _load_hand(args.hand)
     kp, handedness, file_errors = load_keypoint_file(args.file, args.handedness)
     calib = _calibration_for(desc, args.calibration)

@@ -16,7 +16,20 @@ import sys
 
 import numpy as np
 
-from server.robots.errors import ImportRejectedError
+from server.robots.description import HAND_TOML
+from server.robots.errors import (
+    HandFormatError,
+    HandModelError,
+    HandValidationError,
+    ImportRejectedError,
+    MeshNotFoundError,
+)
+from server.robots.loader import hand_toml_path, list_hands, load_hand
+from server.robots.model import compile_hand
+from server.robots.validate import Report, check_hand
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -58,7 +71,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_list(args: argparse.Namespace) -> int:
-    from server.robots.loader import hand_toml_path, list_hands
     from server.robots.store import is_bundled
 
     rows = []
@@ -82,8 +94,6 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 def describe_json(name: str) -> dict:
     """The ``hands show --json`` document of a hand."""
-    from server.robots.loader import load_hand
-
     desc = load_hand(name)
     return {
         "name": desc.name,
@@ -139,11 +149,6 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from server.robots.errors import HandFormatError, HandModelError, HandValidationError, MeshNotFoundError
-    from server.robots.loader import hand_toml_path, load_hand
-    from server.robots.model import compile_hand
-    from server.robots.validate import Report, check_hand
-
     if not args.name.endswith(("_left", "_right")):
         hand_toml_path(args.name)  # an unknown name is bad input (exit 2), not a failed check
     try:
@@ -219,7 +224,6 @@ def cmd_import(args: argparse.Namespace) -> int:
 
 def cmd_remove(args: argparse.Namespace) -> int:
     from server.cli.usage import check_removable
-    from server.robots.description import HAND_TOML
     from server.robots.store import remove_hand, store_dir
 
     usage = None

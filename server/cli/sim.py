@@ -15,13 +15,22 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 
+from annotation_db.engine import check_migrated, make_engine, session_scope
+from server import __version__
 from server.core.config import get_settings
-from server.errors import UserError
+from server.errors import ConflictError, NotFoundError, UserError
+from server.human.io import read_keypoints
+from server.objects import set_scripted_grasp
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 class SimCliError(UserError):
@@ -208,7 +217,6 @@ def _print(obj: dict, as_json: bool) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from server.human.io import read_keypoints
     from server.pipeline import FramePipeline, PalmPlacement, summarize
     from server.sim.grasps import approach_pose
     from server.sim.scene import build_scene
@@ -431,7 +439,6 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         result["out"] = str(args.out)
     if args.save:
         if outcome.ok:
-            from server.objects import set_scripted_grasp
             from server.sim.grasps import pose_to_keep
 
             hand = scene.hand.name.removesuffix("_left")
@@ -511,7 +518,6 @@ def cmd_lift(args: argparse.Namespace) -> int:
 def _stored_grasps(args: argparse.Namespace) -> tuple[Any, list[int]]:
     """The database engine and the ids of the grasps the filters select, oldest first."""
     from annotation_db import queries
-    from annotation_db.engine import check_migrated, make_engine, session_scope
     from annotation_db.models import Grasp
 
     if args.limit is not None and args.limit < 1:
@@ -544,7 +550,6 @@ in constant memory."""
 def _windows(engine: Any, ids: list[int]):
     """The grasp records of ``ids``, :data:`RELIFT_WINDOW` at a time (in ``ids`` order; one query a window)."""
     from annotation_db import queries
-    from annotation_db.engine import session_scope
 
     for start in range(0, len(ids), RELIFT_WINDOW):
         with session_scope(engine, readonly=True) as s:
@@ -553,8 +558,6 @@ def _windows(engine: Any, ids: list[int]):
 
 
 def cmd_relift(args: argparse.Namespace) -> int:
-    from collections import Counter
-
     from server.sim.relift import Rejudged, rejudge
 
     _workers(args)
@@ -650,12 +653,7 @@ def _store_verdicts(engine: Any, window: list[Any], override: dict) -> tuple[lis
     """``--apply``: write back the new lift result of each judged grasp that has one worth storing
     (:attr:`server.sim.relift.Rejudged.to_store`), in one transaction, each compare-and-set on the row version it
     was read at. Returns the ids stored and those changed since they were read (left as they are)."""
-    import mujoco
-
     from annotation_db import queries
-    from annotation_db.engine import session_scope
-    from server import __version__
-    from server.errors import ConflictError, NotFoundError
 
     todo = [r for r in window if r.to_store and r.grasp_id is not None and r.version is not None]
     stored: list[int] = []

@@ -40,12 +40,16 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
-from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
+from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES, k2j_frames
 from server.human.model import forward_kinematics
+from server.retarget.calibration import calibration_hand, evaluate_calibration, fit_calibration
 from server.retarget.errors import RetargetError
 from server.retarget.fidelity import PINCH_DISTANCE, Fidelity, fidelity, human_tips
-from server.retarget.mapping import FINGERS
+from server.retarget.mapping import FINGERS, FingerBlock
+from server.retarget.retargeter import Retargeter
+from server.retarget.samples import CalibrationSamples
 
 Progress = Callable[[int, int, str], None]
 """``progress(done, total, what)``: called as the postures are solved."""
@@ -247,7 +251,7 @@ class TipObjective:
         w = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
         return vh, dh, w, uh, closure
 
-    def residual(self, theta: np.ndarray, target: np.ndarray | tuple, anchor: np.ndarray | None = None,
+    def residual(self, theta: np.ndarray, target: np.ndarray | tuple[Any, ...], anchor: np.ndarray | None = None,
                  ridge: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Residual vector and its Jacobian w.r.t. ``theta`` ``(n,)``; ``target`` human tips ``(5, 3)`` (or
         :meth:`prepare`'s tuple of them). Terms: the thumb-finger distances (weighted up as the human's close),
@@ -288,7 +292,7 @@ def solve_fingertips(objective: TipObjective, target: np.ndarray, u0: np.ndarray
     ``(5, 3)``, hand sizes): projected Levenberg-Marquardt from ``u0``; only the ``movable`` actuators (bool
     ``(m,)``) move; a ``ridge`` per radian of joint motion holds it near ``u0``."""
     lo, hi = ranges[:, 0], ranges[:, 1]
-    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    u: NDArray[np.float64] = np.clip(np.asarray(u0, dtype=float), lo, hi)
     anchor = J @ u
     idx = np.flatnonzero(movable)
     Jm_map = J[:, idx]
@@ -326,7 +330,7 @@ def damped_steps(objective: TipObjective, target: np.ndarray, u0: np.ndarray, J:
     fingertip objective from ``u0``, each clipped into the actuator ``ranges``: the per-frame refinement's budget
     version of :func:`solve_fingertips` (one FK + Jacobian per step)."""
     lo, hi = ranges[:, 0], ranges[:, 1]
-    u = np.clip(np.asarray(u0, dtype=float), lo, hi)
+    u: NDArray[np.float64] = np.clip(np.asarray(u0, dtype=float), lo, hi)
     anchor = J @ u
     idx = np.flatnonzero(movable)
     Jm_map = J[:, idx]
@@ -373,7 +377,8 @@ def _finger_actuators(desc: Any) -> np.ndarray:
     J = np.asarray(desc.coupling, dtype=float)
     finger_rows = np.array([n in names for n in desc.joint_names])
     rng = np.asarray(desc.actuator_ranges, dtype=float)
-    return (np.abs(J[finger_rows]).sum(axis=0) > 1e-12) & (rng[:, 1] - rng[:, 0] > 1e-9)
+    moving: NDArray[np.bool_] = (np.abs(J[finger_rows]).sum(axis=0) > 1e-12) & (rng[:, 1] - rng[:, 0] > 1e-9)
+    return moving
 
 
 # -- the calibration ---------------------------------------------------------------------------------------------------
@@ -406,7 +411,8 @@ class AutoReport:
 
 def robot_tips(fk: Any, theta: np.ndarray) -> np.ndarray:
     """Robot tips ``(T, k, 3)`` in hand sizes for joint vectors ``(T, n)`` (``fk.tips`` order)."""
-    return np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+    tips: NDArray[np.float64] = np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+    return tips
 
 
 def auto_calibrate(
@@ -425,10 +431,6 @@ def auto_calibrate(
     training split joins the model's postures (its held-out split is what the report measures); ``options`` the
     knobs (:class:`AutoOptions`, the seed among them: the same seed gives the same calibration).
     """
-    from server.retarget.calibration import calibration_hand, fit_calibration
-    from server.retarget.retargeter import Retargeter
-    from server.retarget.samples import CalibrationSamples
-
     o = options or AutoOptions()
     fingers = list(fk.tips)
     if "thumb" not in fingers or len(fingers) < 2:
@@ -443,8 +445,6 @@ def auto_calibrate(
     train = test = np.zeros(0, dtype=int)
     kp_valid = None
     if keypoints is not None:
-        from server.human.k2j import k2j_frames
-
         kp = np.asarray(keypoints, dtype=float)
         res, valid, _ = k2j_frames(kp, handedness)
         if valid.size < 2:
@@ -504,8 +504,8 @@ def auto_calibrate(
             kw = {"fingertips": True, "weight": o.tip_weight, "tip_fk": fk.tip_fk, "tip_jac": fk.tip_fk_jac}
         calib = fit_calibration(desc, samples, author=author, regularization=o.regularization,
                                 note=note or f"auto: fingertip geometry, seed {o.seed}, {S} postures", **kw)
-    from server.retarget.calibration import evaluate_calibration
 
+    assert calib is not None  # rounds >= 1: the loop above fitted one
     ls_cost = geometry_cost = None
     if o.geometry_steps > 0:
         weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)
@@ -539,8 +539,6 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
     chain, ``J clip(J+ clip(W x + b))``, over the postures ``angles`` ``(S, 20)`` / ``targets`` ``(S, 5, 3)``, with
     a ``ridge`` towards the least-squares blocks; ``weights`` ``(S,)`` per posture (default 1). Returns ``(blocks,
     cost before, cost after)``; never worse than the start on these postures."""
-    from server.retarget.mapping import FingerBlock
-
     names = list(blocks)
     index = {n: i for i, n in enumerate(desc.joint_names)}
     hidx = {n: i for i, n in enumerate(HUMAN_JOINT_NAMES)}
@@ -630,8 +628,6 @@ def _thumb_reach(fk: Any, solved: np.ndarray, names: list[str], fingers: list[st
 
 
 def _compare(desc: Any, fk: Any, calib: Any, kp: np.ndarray, handedness: str) -> tuple[Fidelity, Fidelity]:
-    from server.retarget.retargeter import Retargeter
-
     human = human_tips(kp, handedness)
     out = []
     for c in (None, calib):

@@ -15,8 +15,12 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from numpy.typing import NDArray
 
-from server.retarget.mapping import FINGERS, JointRole
+from server.human.k2j import ABDUCTION_SIGN
+from server.human.model import SEGMENT_LENGTHS
+from server.retarget.mapping import FINGERS, JointRole, default_mapping
+from server.robots import compile_hand
 from server.robots.description import quat_to_matrix
 
 
@@ -29,8 +33,6 @@ class RobotFK:
 
     def __init__(self, desc: Any, model: mujoco.MjModel | None = None) -> None:
         if model is None:
-            from server.robots import compile_hand
-
             model = compile_hand(desc)
         self.desc = desc
         self.model = model
@@ -62,7 +64,7 @@ class RobotFK:
         Rb = d.xmat[self.palm_body].reshape(3, 3)
         origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
         R = Rb @ self.palm_rot
-        local = R.T @ (p - origin)
+        local: NDArray[np.float64] = R.T @ (p - origin)
         if self.flip_y:
             local[1] = -local[1]
         return local
@@ -117,8 +119,6 @@ class RobotFK:
         robot's counterpart of the human wrist -> middle MCP (``server.retarget.fidelity``). A model whose palm body
         sits at the knuckles (the Allegro's: palm base -> middle base under 30% of the finger) gets the size a human
         hand with that middle finger would have (finger base -> tip at rest / the human's 0.96 hand sizes)."""
-        from server.human.model import SEGMENT_LENGTHS
-
         finger = "middle" if "middle" in self.desc.fingers else "index"
         spec = self.desc.fingers.get(finger)
         joints = [j for j in (spec.joints if spec else []) if j in self.qpos_adr]
@@ -201,8 +201,6 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
     Thumb: the first joint of four or more is its CMC abduction (rotation), positive when the fingertip moves
     radially (``+y``); the others flex, positive when the tip sweeps palmar and across the palm (``-z`` and ``-y``).
     """
-    from server.human.k2j import ABDUCTION_SIGN
-
     fk = RobotFK(desc, model)
     m, d = fk.model, fk.data
     roles: dict[str, JointRole] = {}
@@ -214,7 +212,8 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
         h = step if q0 + step <= desc.limits[i][1] else -step
         rows = np.array([[q0, *base.values()], [q0 + h, *base.values()]])
         p = fk.tip_fk(finger, names, rows)
-        return (p[1] - p[0]) / h
+        v: NDArray[np.float64] = (p[1] - p[0]) / h
+        return v
 
     fk._set_rest()
     mujoco.mj_kinematics(m, d)
@@ -255,6 +254,4 @@ def joint_roles(desc: Any, model: mujoco.MjModel | None = None, step: float = 0.
 def default_mapping_from_model(desc: Any, model: mujoco.MjModel | None = None) -> dict[str, Any]:
     """:func:`server.retarget.mapping.default_mapping` with the joint roles measured on the model: the blocks an
     importer can write into a new hand's ``[mapping.*]`` tables (``FingerBlock.to_dict()`` per finger)."""
-    from server.retarget.mapping import default_mapping
-
     return default_mapping(desc, joint_roles(desc, model))

@@ -31,12 +31,15 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import numpy as np
 from lxml import etree
 
+from server.core.config import get_settings
 from server.errors import UserError
+from server.robots import compile_hand, load_hand
 from server.robots.description import quat_to_matrix
 
 __all__ = [
@@ -83,7 +86,7 @@ class TheirHand:
     joint_pairs: Mapping[str, str] = field(default_factory=dict)
     by_name: bool = True  # the models share their joints: values are copied, not fitted
     # a stored fingertip calibration (see HandBridge.calibrate): root pose in our palm frame + tip points per finger
-    calibration: Mapping[str, object] | None = None
+    calibration: Mapping[str, Any] | None = None
 
     @property
     def rtj_length(self) -> int:
@@ -180,15 +183,13 @@ THEIR_HANDS: dict[str, TheirHand] = {
 
 def their_hands_dir() -> Path:
     """Where their URDF folders are read from: ``settings.shared_data / "hands"`` (``UFG_SHARED_DATA``)."""
-    from server.core.config import get_settings
-
     return Path(get_settings().shared_data) / "hands"
 
 
 # ------------------------------------------------------------------------------------------------ URDF chain
 
 
-def _rpy_matrix(rpy: Sequence[float]) -> np.ndarray:
+def _rpy_matrix(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     r, p, y = rpy
     cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
     rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
@@ -417,8 +418,6 @@ class HandBridge:
     """One of our bundled hands (MuJoCo) and their URDF for it: frames, fingertips, joint conversion."""
 
     def __init__(self, their: TheirHand, hands_dir: Path | None = None) -> None:
-        from server.robots import compile_hand, load_hand
-
         self.their = their
         self._lock = threading.RLock()  # one MjData: a bridge is shared (cached) by export jobs in threads
         self.chain = load_chain(their, hands_dir)
@@ -446,9 +445,9 @@ class HandBridge:
         poses0 = self.chain.fk(q0)
         self._set_ours(np.zeros(len(self.our_joints)))
         ours, theirs = [], []
-        for o, t in self.pairs.items():
+        for o, their_joint in self.pairs.items():
             ours.append(self._palm_inv(self.data.xanchor[m.joint(o).id]))
-            theirs.append(self.chain.joint_origin(poses0, t))
+            theirs.append(self.chain.joint_origin(poses0, their_joint))
         R, t = _kabsch(np.array(theirs), np.array(ours))
         self.root_in_palm = _pose(R, t)
         self._anchor_pairs = (np.array(theirs), np.array(ours))

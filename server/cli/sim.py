@@ -15,13 +15,22 @@ import json
 import os
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 
+from annotation_db.engine import check_migrated, make_engine, session_scope
+from server import __version__
 from server.core.config import get_settings
-from server.errors import UserError
+from server.errors import ConflictError, NotFoundError, UserError
+from server.human.io import read_keypoints
+from server.objects import set_scripted_grasp
+
+# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
+# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
 
 
 class SimCliError(UserError):
@@ -208,7 +217,6 @@ def _print(obj: dict, as_json: bool) -> None:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from server.human.io import read_keypoints
     from server.pipeline import FramePipeline, PalmPlacement, summarize
     from server.sim.grasps import approach_pose
     from server.sim.scene import build_scene
@@ -431,7 +439,6 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         result["out"] = str(args.out)
     if args.save:
         if outcome.ok:
-            from server.objects import set_scripted_grasp
             from server.sim.grasps import pose_to_keep
 
             hand = scene.hand.name.removesuffix("_left")
@@ -487,19 +494,19 @@ def cmd_lift(args: argparse.Namespace) -> int:
     for path, r in zip(args.grasp, judged, strict=True):
         if r.result is None:
             raise SimCliError(f"{path}: {r.error}")
+    results = [r.result for r in judged if r.result is not None]  # all of them (checked above)
     if len(docs) == 1:
-        r = judged[0]
-        _print({"hand": r.hand, "object": r.object_name, **r.result.to_dict()}, args.json)
-        return 0 if r.result.passed else 1
-    for path, r in zip(args.grasp, judged, strict=True):
+        r, res = judged[0], results[0]
+        _print({"hand": r.hand, "object": r.object_name, **res.to_dict()}, args.json)
+        return 0 if res.passed else 1
+    for path, r, res in zip(args.grasp, judged, results, strict=True):
         if args.json:
-            print(json.dumps({"file": str(path), "hand": r.hand, "object": r.object_name, **r.result.to_dict()}))
+            print(json.dumps({"file": str(path), "hand": r.hand, "object": r.object_name, **res.to_dict()}))
         else:
-            res = r.result
             verdict = "PASSED" if res.passed else f"FAILED ({res.reason})"
             print(f"{path}: {r.hand} on {r.object_name}: {verdict}; moved {res.translation_m * 100:.2f} cm, "
                   f"turned {res.rotation_deg:.1f} deg")  # fmt: skip
-    passed = sum(r.result.passed for r in judged)
+    passed = sum(res.passed for res in results)
     if not args.json:
         print(f"{len(judged)} grasps: {passed} pass, {len(judged) - passed} fail")
     return 0 if passed == len(judged) else 1
@@ -511,7 +518,6 @@ def cmd_lift(args: argparse.Namespace) -> int:
 def _stored_grasps(args: argparse.Namespace) -> tuple[Any, list[int]]:
     """The database engine and the ids of the grasps the filters select, oldest first."""
     from annotation_db import queries
-    from annotation_db.engine import check_migrated, make_engine, session_scope
     from annotation_db.models import Grasp
 
     if args.limit is not None and args.limit < 1:
@@ -544,7 +550,6 @@ in constant memory."""
 def _windows(engine: Any, ids: list[int]):
     """The grasp records of ``ids``, :data:`RELIFT_WINDOW` at a time (in ``ids`` order; one query a window)."""
     from annotation_db import queries
-    from annotation_db.engine import session_scope
 
     for start in range(0, len(ids), RELIFT_WINDOW):
         with session_scope(engine, readonly=True) as s:
@@ -553,9 +558,7 @@ def _windows(engine: Any, ids: list[int]):
 
 
 def cmd_relift(args: argparse.Namespace) -> int:
-    from collections import Counter
-
-    from server.sim.relift import rejudge
+    from server.sim.relift import Rejudged, rejudge
 
     _workers(args)
     if args.out and not args.out.parent.is_dir():
@@ -569,7 +572,11 @@ def cmd_relift(args: argparse.Namespace) -> int:
 
         bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
     # counts only, and the grasps to name: a large database is judged in constant memory
-    hands, passed, failed, fresh, changed, broken, scenes = Counter(), 0, 0, 0, [], [], {}
+    hands: Counter[str] = Counter()
+    passed, failed, fresh = 0, 0, 0
+    changed: list[Rejudged] = []
+    broken: list[Rejudged] = []
+    scenes: dict[tuple[str, str, bool], Any] = {}
     applied: list[int] = []  # --apply: the grasps whose new result was stored, and those changed meanwhile
     conflicts: list[int] = []
     t0 = time.perf_counter()
@@ -625,7 +632,7 @@ def cmd_relift(args: argparse.Namespace) -> int:
               f"{len(changed)} verdicts changed, {len(broken)} could not be rebuilt")
         for r in changed[:20]:
             before, now = ("passed", "FAILS") if r.stored_passed else ("failed", "passes")
-            why = f" ({r.result.reason})" if r.result.reason else ""
+            why = f" ({r.result.reason})" if r.result is not None and r.result.reason else ""
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {before}, now {now}{why}")
         for r in broken[:20]:
             print(f"  #{r.grasp_id} {r.hand} on {r.object_name} ({r.status}): {r.error}")
@@ -646,12 +653,7 @@ def _store_verdicts(engine: Any, window: list[Any], override: dict) -> tuple[lis
     """``--apply``: write back the new lift result of each judged grasp that has one worth storing
     (:attr:`server.sim.relift.Rejudged.to_store`), in one transaction, each compare-and-set on the row version it
     was read at. Returns the ids stored and those changed since they were read (left as they are)."""
-    import mujoco
-
     from annotation_db import queries
-    from annotation_db.engine import session_scope
-    from server import __version__
-    from server.errors import ConflictError, NotFoundError
 
     todo = [r for r in window if r.to_store and r.grasp_id is not None and r.version is not None]
     stored: list[int] = []

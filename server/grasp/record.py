@@ -584,7 +584,9 @@ def _outside_contacts(rec: Mapping[str, Any], out: dict[str, Any]) -> None:
         out.setdefault("contact_penetrations", np.zeros(k))
     elif contacts is not None:
         if isinstance(contacts, np.ndarray):
-            arr = _check_array("contacts", contacts, (-1, len(CONTACT_COLUMNS)), False)
+            checked = _check_array("contacts", contacts, (-1, len(CONTACT_COLUMNS)), False)
+            assert checked is not None  # not optional: a given array is checked, never dropped
+            arr = checked
         else:
             items = list(contacts)
             try:

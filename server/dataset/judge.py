@@ -107,13 +107,22 @@ def _overhead_height(scene: Any, part: str, offset: float) -> float:
     return float(np.clip((c - along.min()) / max(along.max() - along.min(), 1e-6), 0.02, 0.98))
 
 
-def table_pose(hand: str, category: str) -> dict[str, Any]:
+def table_pose(hand: str, category: str, height: tuple[float, float] | None = None) -> dict[str, Any]:
     """The hand's tuned scripted power grasp for the category (``GRASP_TABLE``: an entry named for the category or
-    for one of its bundled objects, the smallest name first), or ``{}``."""
+    for one of its bundled objects, the smallest name first, one without a height preferred), or ``{}``.
+
+    ``height``: the template's functional range of heights. The table's entries were tuned to hold the object, not
+    for the function: when one of the category's entries was tuned at a height outside the range, the hand's tuned
+    grasps of the category hold it elsewhere (Shadow's spray bottle grasps at 0.8 of the body hold the sprayer head,
+    above the trigger; its bottle grasps hold the neck, the thumb on the cap) and none is a hint: ``{}``, the
+    template's own placement ranges are drawn (measured on Shadow's spray bottles, 4 instances x 40 candidates: 16
+    validated from the template's ranges, 7 from the in-range entry)."""
     from server.sim.grasps import GRASP_TABLE
 
     table = GRASP_TABLE.get(hand, {})
     keys = sorted(k for k in table if k == category or k.startswith(category + "_"))
+    if height is not None and any(not height[0] <= table[k].get("height", height[0]) <= height[1] for k in keys):
+        return {}
     keys = [k for k in keys if "height" not in table[k]] or keys
     return dict(table[keys[0]]) if keys else {}
 
@@ -139,7 +148,8 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
             cache["target"] = grasp_target(scene)
         target = cache["target"]
         pose = {"azimuth_deg": target.azimuth_deg + s["azimuth"], "height": s["height"]}
-    table = table_pose(scene.hand.name.removesuffix("_left"), template.category)
+    table = table_pose(scene.hand.name.removesuffix("_left"), template.category,
+                       None if template.overhead else template.height)
     if table:
         thumb = float(np.clip(table.get("thumb_abduction", -1.0) + s["table_thumb"], -1.4, 0.0))
         pose.update(axis_x=table["axis_x"] + s["table_axis_x"] * target.radius,

@@ -1,0 +1,79 @@
+"""The seed generator on the real YCB mug and drill (``../shared/data/objects``, imported with their parts found on
+their meshes) and on Shadow beyond its drill and flashlight: real candidates judged in real MuJoCo."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from server.dataset.judge import run_candidate, table_pose
+from server.dataset.templates import get_template, templates_for
+
+
+def _shared_root():
+    from conftest import require_shared
+
+    return require_shared("objects", "ycb_object_sim", "objects", "ycb", "035_power_drill.xml").parents[4]
+
+
+def _first_valid(hand: str, obj: str, tries: int, template: str | None = None) -> tuple[dict | None, int]:
+    """The first validated candidate of ``hand`` on ``obj`` (seed 0, the category's templates in turn) and the
+    number tried."""
+    from server.objects import load_object
+
+    names = [template] if template else [t.name for t in templates_for(load_object(obj).category)]
+    for k in range(tries):
+        r = run_candidate({"hand": hand, "object": obj, "seed": 0, "index": k, "template": names[k % len(names)]})
+        if r["ok"]:
+            return r, k + 1
+    return None, tries
+
+
+def _on_part(found: dict, template) -> bool:
+    rec = found["record"]
+    return any(p == template.part and f in template.fingers
+               for f, p in zip(rec["contact_fingers"], rec["contact_parts"], strict=True))
+
+
+def test_the_real_ycb_drill_imports_upright_with_its_grip_and_trigger_found_on_its_mesh(ufg_env):
+    from server.objects import load_object
+    from server.objects.ycb import import_ycb
+
+    obj = import_ycb("ycb_035_power_drill", _shared_root())
+    assert obj.category == "drill" and abs(obj.mass - 0.895) < 1e-9
+    lo, hi = (np.asarray(b) for b in obj.bounds)
+    assert hi[2] - lo[2] > 0.17  # stood on its battery: the grip vertical (the file lies on its side, 6 cm tall)
+    grip, trigger = obj.functional_parts["handle"], obj.functional_parts["trigger"]
+    # the grip is the middle band, below the motor body and above the battery
+    assert lo[2] + 0.02 < grip.center[2] - grip.half_extents[2] and grip.center[2] + grip.half_extents[2] < hi[2] - 0.05
+    # the trigger sticks out of the grip's front (the chuck's side, -x in this file) at the top of the grip
+    assert trigger.center[0] < grip.center[0] and trigger.center[2] > grip.center[2]
+    assert trigger.center[0] - trigger.half_extents[0] > lo[0] + 0.05  # under the body, not at the chuck
+    assert load_object("ycb_035_power_drill").functional_parts.keys() == {"handle", "trigger"}
+
+
+def test_inspire_validates_functional_grasps_on_the_real_ycb_mug_and_drill(ufg_env):
+    from server.objects.ycb import import_ycb
+
+    root = _shared_root()
+    mug = import_ycb("ycb_025_mug", root)
+    assert abs(mug.mass - 0.118) < 1e-9  # YCB's published mass, not the hollow cup's convex hull at 1000 kg/m^3
+    import_ycb("ycb_035_power_drill", root)
+    for obj in ("ycb_025_mug", "ycb_035_power_drill"):
+        found, tried = _first_valid("inspire", obj, 16)
+        assert found is not None, f"no validated Inspire grasp on {obj} in {tried} candidates"
+        assert _on_part(found, get_template(found["template"]))
+
+
+def test_a_hand_tuned_grasp_held_outside_the_templates_heights_is_no_hint():
+    # Shadow's tuned spray bottle grasps hold the sprayer head (0.8 of the body), above the trigger: its templates
+    # draw their own placement; Inspire's tuned spray bottle grasps (0.65) stay a hint
+    spray = get_template("spray_trigger")
+    assert table_pose("shadow", "spray_bottle") and table_pose("shadow", "spray_bottle", spray.height) == {}
+    assert table_pose("inspire", "spray_bottle", spray.height) == table_pose("inspire", "spray_bottle")
+    assert table_pose("shadow", "flashlight", get_template("flashlight_button").height)
+
+
+def test_shadow_validates_a_functional_grasp_on_a_spray_bottle(ufg_env):
+    found, tried = _first_valid("shadow", "spray_bottle_small", 40)
+    assert found is not None, f"no validated Shadow spray_trigger grasp in {tried} candidates"
+    assert _on_part(found, get_template("spray_trigger"))

@@ -77,3 +77,50 @@ def test_shadow_validates_a_functional_grasp_on_a_spray_bottle(ufg_env):
     found, tried = _first_valid("shadow", "spray_bottle_small", 40)
     assert found is not None, f"no validated Shadow spray_trigger grasp in {tried} candidates"
     assert _on_part(found, get_template("spray_trigger"))
+
+
+def test_the_disturbance_test_is_a_column_of_every_export_and_in_the_dataset_stats(ufg_env, tmp_path, capsys):
+    import json
+
+    import pyarrow.parquet as pq
+
+    from annotation_db.engine import make_engine
+    from annotation_db.migrate import upgrade
+    from server.cli import main
+    from server.dataset.engine import LocalEngine
+    from server.dataset.generate import generate
+    from server.dataset.judge import JudgeParams
+
+    db = make_engine()
+    upgrade(db)
+    one = LocalEngine(1)
+    generate(db, ["inspire"], ["bottle_small"], per_object=1, seed=1, engine=one)  # lift test only
+    pushed = JudgeParams(disturbance={"force_x_weight": 0.3})
+    generate(db, ["inspire"], ["bottle_small"], per_object=1, seed=2, engine=one, judge=pushed)
+    base = ["export", "--hand", "inspire", "--status", "pending", "--source", "generated", "--no-progress"]
+    rows = {}
+    key = lambda pair: (str(pair[0]), pair[1])  # None sorts beside the booleans
+    for fmt in ("jsonl", "parquet", "npz"):
+        out = tmp_path / fmt
+        assert main([*base, "--format", fmt, "--out", str(out)]) == 0
+        manifest = json.loads((out / "manifest.json").read_text())
+        assert {"disturbance_passed", "disturbance_translation_m"} <= {c["name"] for c in manifest["schema"]}
+        if fmt == "jsonl":
+            got = [json.loads(line) for p in out.rglob("*.jsonl") for line in p.read_text().splitlines()]
+            rows[fmt] = sorted(((r["disturbance_passed"], r["disturbance_translation_m"] is None) for r in got), key=key)
+        elif fmt == "parquet":
+            got = [pq.read_table(p).to_pylist() for p in out.rglob("*.parquet")]
+            rows[fmt] = sorted(((r["disturbance_passed"], r["disturbance_translation_m"] is None)
+                                for t in got for r in t), key=key)  # fmt: skip
+        else:
+            import numpy as np
+
+            got = [np.load(p) for p in out.rglob("*.npz")]
+            rows[fmt] = sorted((({1: True, 0: False, -1: None}[int(v)], bool(np.isnan(t)))
+                                for z in got for v, t in zip(z["disturbance_passed"], z["disturbance_translation_m"],
+                                                              strict=True)), key=key)  # fmt: skip
+    # one grasp pushed from six directions (held), one never pushed: the same in every format
+    assert rows["jsonl"] == rows["parquet"] == rows["npz"] == [(None, True), (True, False)]
+    capsys.readouterr()
+    assert main(["dataset", "stats"]) == 0
+    assert "disturbance inspire  passed 1, failed 0, not run 1" in capsys.readouterr().out

@@ -11,8 +11,9 @@ Arrays (N grasps, C contacts in all; units: m, rad, N):
   are rows ``contact_offsets[i]:contact_offsets[i+1]``; ``contact_body_index`` / ``contact_finger_index`` /
   ``contact_part_index`` (C,) into ``contact_body_names`` / ``contact_finger_names`` / ``contact_part_names`` (the
   object's functional part each contact lies on; ``""`` none).
-- ``force_closure`` and ``lift_passed`` (N,) int8: 1 true, 0 false, -1 unknown; ``epsilon``, ``torque_length``,
-  ``mu``, ``penetration``, ``lift_translation_m``, ``lift_rotation_deg`` (N,) float64, NaN unknown; ``rays`` (N,)
+- ``force_closure``, ``lift_passed`` and ``disturbance_passed`` (N,) int8: 1 true, 0 false, -1 unknown; ``epsilon``,
+  ``torque_length``, ``mu``, ``penetration``, ``lift_translation_m``, ``lift_rotation_deg``,
+  ``disturbance_translation_m``, ``disturbance_rotation_deg`` (N,) float64, NaN unknown; ``rays`` (N,)
   int64 (-1 unknown); ``status`` (N,) str.
 
 Columns are streamed to temporary files while rows arrive, then packed; zip entries carry a fixed date
@@ -112,6 +113,9 @@ class _SplitFile:
             "penetration": ("<f8", ()),
             "lift_translation_m": ("<f8", ()),
             "lift_rotation_deg": ("<f8", ()),
+            "disturbance_passed": ("|i1", ()),
+            "disturbance_translation_m": ("<f8", ()),
+            "disturbance_rotation_deg": ("<f8", ()),
             "status": ("<U8", ()),
         }
         self.columns = {name: _Column(folder, name, dt, shape) for name, (dt, shape) in spec.items()}
@@ -186,6 +190,7 @@ class NpzWriter(Writer):
         )
         c["force_closure"].append(np.array([_tri(r.force_closure) for r in rows]))
         c["lift_passed"].append(np.array([_tri(r.lift_passed) for r in rows]))
+        c["disturbance_passed"].append(np.array([_tri(r.disturbance_passed) for r in rows]))
         for name in (
             "epsilon",
             "torque_length",
@@ -193,6 +198,8 @@ class NpzWriter(Writer):
             "penetration",
             "lift_translation_m",
             "lift_rotation_deg",
+            "disturbance_translation_m",
+            "disturbance_rotation_deg",
         ):
             c[name].append(np.array([_num(getattr(r, name)) for r in rows]))
         c["rays"].append(np.array([-1 if r.rays is None else int(r.rays) for r in rows]))

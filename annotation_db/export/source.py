@@ -13,6 +13,7 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import sqlalchemy as sa
@@ -117,6 +118,17 @@ class ExportPlan:
     skipped: list[dict] = field(default_factory=list)
 
 
+def disturbance_of(meta: Any) -> dict | None:
+    """The optional disturbance test's result stored in a grasp's ``meta`` (``meta.generated.disturbance`` for a
+    generated grasp, ``meta.disturbance`` for another: ``{passed, params, translation_m, rotation_deg, reason}``),
+    or None when it was not run."""
+    meta = meta if isinstance(meta, dict) else {}
+    gen = meta.get("generated")
+    found = gen.get("disturbance") if isinstance(gen, dict) else None
+    found = found if found is not None else meta.get("disturbance")
+    return found if isinstance(found, dict) and "passed" in found else None
+
+
 @dataclass
 class ExportRow:
     """One decoded grasp, arrays in the plan's joint/actuator order. Units: m, rad, N; quaternions wxyz."""
@@ -158,6 +170,31 @@ class ExportRow:
     created_at: str
     reviewed_at: str | None
     meta: dict
+
+    @property
+    def disturbance(self) -> dict | None:
+        """The optional disturbance test's result stored with the grasp (:func:`disturbance_of`)."""
+        return disturbance_of(self.meta)
+
+    @property
+    def disturbance_passed(self) -> bool | None:
+        d = self.disturbance
+        return None if d is None else bool(d["passed"])
+
+    def _disturbance_max(self, key: str) -> float | None:
+        d = self.disturbance
+        values = [float(v) for v in (d or {}).get(key, {}).values()]
+        return max(values) if values else None
+
+    @property
+    def disturbance_translation_m(self) -> float | None:
+        """The largest object translation relative to the palm over the six pushes (m)."""
+        return self._disturbance_max("translation_m")
+
+    @property
+    def disturbance_rotation_deg(self) -> float | None:
+        """The largest object rotation relative to the palm over the six pushes (deg)."""
+        return self._disturbance_max("rotation_deg")
 
 
 def _iso(value: dt.datetime | None) -> str | None:

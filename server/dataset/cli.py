@@ -152,6 +152,8 @@ def cmd_stats(args: argparse.Namespace) -> int:
     for name, row in stats["pass_rate_per_template"].items():
         rate = "-" if row["rate"] is None else f"{row['rate']:.0%}"
         print(f"  template {name:<20} tried {row['tried']:>6}  validated {row['validated']:>6}  pass {rate}")
+    for hand, row in stats["disturbance_by_hand"].items():
+        print(f"  disturbance {hand:<8} passed {row['passed']}, failed {row['failed']}, not run {row['not_run']}")
     for hand, d in stats["diversity"].items():
         print(f"  diversity {hand:<10} {d['grasps']} grasps, mean joint entropy {d['mean_entropy_bits']:.2f} bits, "
               f"PCA std {', '.join(f'{v:.3f}' for v in d['pca_std_rad'])} rad")

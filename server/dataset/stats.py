@@ -4,6 +4,7 @@
 - functional-part hit rate: the fraction of grasps with at least one contact on a functional part;
 - pass rates per template, from the generator's run log (``<data dir>/dataset/runs.jsonl``: one line per
   ``ufg dataset generate`` run with its tried / validated counts per template);
+- the optional disturbance test per hand: grasps that passed, failed, or were not pushed;
 - diversity as DexGraspNet and DexGraspBench report it, per hand: the entropy (bits) of each joint's values over
   :data:`ENTROPY_BINS` bins spanning the values seen (the mean over joints), and the spread (standard deviation,
   radians) of the joint values along their first principal components.
@@ -62,6 +63,15 @@ def pca_spread(values: np.ndarray, k: int = 3) -> list[float]:
     return [float(v) for v in (s[:k] / np.sqrt(len(values) - 1))]
 
 
+def _disturbance_verdict(meta: Any) -> str:
+    """``passed`` / ``failed`` / ``not_run``: the optional disturbance test stored with a grasp, as the exports'
+    ``disturbance_passed`` reads it."""
+    from annotation_db.export.source import disturbance_of
+
+    found = disturbance_of(meta)
+    return "not_run" if found is None else "passed" if found["passed"] else "failed"
+
+
 def collect(engine: Any) -> dict[str, Any]:
     """The statistics of the database behind ``engine`` (see the module docstring)."""
     import sqlalchemy as sa
@@ -74,16 +84,18 @@ def collect(engine: Any) -> dict[str, Any]:
     joints: dict[str, list[np.ndarray]] = defaultdict(list)
     names: dict[str, list[str]] = {}
     hits = total = 0
+    disturbance: dict[str, Counter] = defaultdict(Counter)
     with session_scope(engine, readonly=True) as s:
         rows = s.execute(
             sa.select(Category.name, Hand.name, Grasp.source, Grasp.status, Grasp.contact_parts, Grasp.joint_names,
-                      Grasp.joint_values)
+                      Grasp.joint_values, Grasp.meta)
             .join(GraspObject, GraspObject.id == Grasp.object_id)
             .join(Category, Category.id == GraspObject.category_id)
             .join(Hand, Hand.id == Grasp.hand_id)
         )
-        for cat, hand, source, status, parts, jnames, jvalues in rows:
+        for cat, hand, source, status, parts, jnames, jvalues, meta in rows:
             total += 1
+            disturbance[hand][_disturbance_verdict(meta)] += 1
             for key, value in (("category", cat), ("hand", hand), ("source", source), ("status", status),
                                ("category_hand", f"{cat}/{hand}")):  # fmt: skip
                 counts[key][value] += 1
@@ -112,6 +124,9 @@ def collect(engine: Any) -> dict[str, Any]:
         "by": {k: dict(sorted(v.items())) for k, v in counts.items()},
         "functional_hit_rate": round(hits / total, 4) if total else None,
         "pass_rate_per_template": pass_rates,
+        "disturbance_by_hand": {
+            h: {k: int(c[k]) for k in ("passed", "failed", "not_run")} for h, c in sorted(disturbance.items())
+        },
         "diversity": diversity,
     }
 

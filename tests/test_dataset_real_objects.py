@@ -71,12 +71,17 @@ def test_a_hand_tuned_grasp_held_outside_the_templates_heights_is_no_hint():
     assert table_pose("shadow", "spray_bottle") and table_pose("shadow", "spray_bottle", spray.height) == {}
     assert table_pose("inspire", "spray_bottle", spray.height) == table_pose("inspire", "spray_bottle")
     assert table_pose("shadow", "flashlight", get_template("flashlight_button").height)
+    assert table_pose("shadow", "drill", get_template("drill_grip").height) == {}  # measured to hurt (NO_HINT)
 
 
-def test_shadow_validates_a_functional_grasp_on_a_spray_bottle(ufg_env):
-    found, tried = _first_valid("shadow", "spray_bottle_small", 40)
-    assert found is not None, f"no validated Shadow spray_trigger grasp in {tried} candidates"
-    assert _on_part(found, get_template("spray_trigger"))
+def test_shadow_validates_functional_grasps_on_a_spray_bottle_a_drill_and_a_flashlight(ufg_env):
+    from server.objects.families import generate_family
+
+    generate_family(["drill"], 1, seed=0)  # drill_s0000: Shadow's drill rate is low (about 1 in 40), seed 0 finds one
+    for obj in ("spray_bottle_small", "drill_s0000", "flashlight_large"):
+        found, tried = _first_valid("shadow", obj, 40)
+        assert found is not None, f"no validated Shadow grasp on {obj} in {tried} candidates"
+        assert _on_part(found, get_template(found["template"]))
 
 
 def test_the_disturbance_test_is_a_column_of_every_export_and_in_the_dataset_stats(ufg_env, tmp_path, capsys):

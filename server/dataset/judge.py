@@ -107,6 +107,12 @@ def _overhead_height(scene: Any, part: str, offset: float) -> float:
     return float(np.clip((c - along.min()) / max(along.max() - along.min(), 1e-6), 0.02, 0.98))
 
 
+#: (hand, category) pairs whose tuned scripted grasps are no hint for the templates, measured: Shadow's drill entry
+#: (tuned on drill_small, its grip 4.9 cm out along the fingers, the thumb barely opposed) validated 1 drill_grip
+#: grasp of 80 candidates on four drills (two bundled, two generated), the template's own ranges 6 of the same 80.
+NO_HINT: frozenset[tuple[str, str]] = frozenset({("shadow", "drill")})
+
+
 def table_pose(hand: str, category: str, height: tuple[float, float] | None = None) -> dict[str, Any]:
     """The hand's tuned scripted power grasp for the category (``GRASP_TABLE``: an entry named for the category or
     for one of its bundled objects, the smallest name first, one without a height preferred), or ``{}``.
@@ -116,9 +122,12 @@ def table_pose(hand: str, category: str, height: tuple[float, float] | None = No
     grasps of the category hold it elsewhere (Shadow's spray bottle grasps at 0.8 of the body hold the sprayer head,
     above the trigger; its bottle grasps hold the neck, the thumb on the cap) and none is a hint: ``{}``, the
     template's own placement ranges are drawn (measured on Shadow's spray bottles, 4 instances x 40 candidates: 16
-    validated from the template's ranges, 7 from the in-range entry)."""
+    validated from the template's ranges, 7 from the in-range entry). :data:`NO_HINT`: pairs measured to validate
+    fewer functional grasps with the hint than without."""
     from server.sim.grasps import GRASP_TABLE
 
+    if (hand, category) in NO_HINT:
+        return {}
     table = GRASP_TABLE.get(hand, {})
     keys = sorted(k for k in table if k == category or k.startswith(category + "_"))
     if height is not None and any(not height[0] <= table[k].get("height", height[0]) <= height[1] for k in keys):

@@ -51,6 +51,19 @@ def test_the_real_ycb_drill_imports_upright_with_its_grip_and_trigger_found_on_i
     assert load_object("ycb_035_power_drill").functional_parts.keys() == {"handle", "trigger"}
 
 
+def test_a_mesh_without_a_pistol_grip_is_a_clear_error():
+    import pytest
+
+    from server.objects.errors import ObjectError
+    from server.objects.ycb import find_drill_parts
+
+    rng = np.random.default_rng(0)
+    box = rng.uniform([-0.03, -0.02, 0.0], [0.03, 0.02, 0.2], (2000, 3))  # every slice as long as the next
+    with pytest.raises(ObjectError) as err:
+        find_drill_parts(box)
+    assert err.value.code == "no_part"
+
+
 def test_inspire_validates_functional_grasps_on_the_real_ycb_mug_and_drill(ufg_env):
     from server.objects.ycb import import_ycb
 

@@ -142,3 +142,30 @@ def test_the_disturbance_test_is_a_column_of_every_export_and_in_the_dataset_sta
     capsys.readouterr()
     assert main(["dataset", "stats"]) == 0
     assert "disturbance inspire  passed 1, failed 0, not run 1" in capsys.readouterr().out
+
+
+def test_round_sizes_follow_the_pass_rate_and_never_change_what_is_stored(ufg_env, tmp_path):
+    import sqlalchemy as sa
+
+    from annotation_db.engine import make_engine, session_scope
+    from annotation_db.migrate import upgrade
+    from annotation_db.models import Grasp
+    from server.dataset.engine import LocalEngine
+    from server.dataset.generate import generate
+
+    def refs(db):
+        with session_scope(db, readonly=True) as s:
+            return sorted(s.scalars(sa.select(Grasp.source_ref).where(Grasp.source == "generated")))
+
+    one = LocalEngine(1)
+    db = make_engine()
+    upgrade(db)
+    # Inspire nearly always wraps the bundled bottles: a round of one to measure the rate, then about what is
+    # still needed (before: a first round of 12 for 3 grasps, 9 validated grasps thrown away)
+    summary = generate(db, ["inspire"], ["bottle_small", "bottle_large"], per_object=3, seed=0, engine=one)
+    assert summary.validated == 6 and summary.executed <= 10, summary.to_dict()
+    # the same grasps whatever the round sizes: the first 3 validated in candidate order of each pair
+    other = make_engine(f"sqlite:///{tmp_path / 'other.sqlite'}")
+    upgrade(other)
+    generate(other, ["inspire"], ["bottle_small", "bottle_large"], per_object=3, seed=0, engine=one, round_size=1)
+    assert refs(db) == refs(other)

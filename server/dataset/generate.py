@@ -239,10 +239,20 @@ def generate(
             if max_rounds is not None and rounds >= max_rounds:
                 summary.seconds = time.perf_counter() - t0
                 return summary
-            # about as many candidates as the pair still needs at its pass rate so far (30 % before any), at least
-            # one per worker: a pair that is nearly done does not run a whole round for one grasp
-            est = max(0.1, pair_ok / pair_tried) if pair_tried else 0.3
-            want = max(int(getattr(engine, "workers", 1)), math.ceil(1.2 * (per_object - len(kept)) / est))
+            # about as many candidates as the pair still needs at the pass rate seen so far (the pair's, else its
+            # category and hand's in this run), at least one per worker; with no rate yet, one per worker to
+            # measure it. Candidates validated past --per-object are dropped: a pair that nearly always passes
+            # must not run a round of 12 for 3 grasps (the stored grasps are the same whatever the round sizes:
+            # the first --per-object validated in candidate order)
+            workers = int(getattr(engine, "workers", 1))
+            group = summary.by_group.get(f"{pair.category}/{pair.hand}")
+            if pair_tried:
+                est: float | None = max(0.1, pair_ok / pair_tried)
+            elif group and group["tried"] >= 4:
+                est = max(0.1, group["validated"] / group["tried"])
+            else:
+                est = None
+            want = workers if est is None else max(workers, math.ceil(1.2 * (per_object - len(kept)) / est))
             ks = range(k, min(k + min(round_size, want), max_tries))
             tasks = [{"hand": pair.hand, "object": pair.object, "seed": seed, "index": i,
                       "template": pair.templates[i % len(pair.templates)].name, "judge": judge.to_dict()}

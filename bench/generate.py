@@ -6,7 +6,7 @@ seed 0, plus what ``--categories`` leaves in):
 * ``generate <hand>``: ``server.dataset.generate.generate`` on every instance for ``<hand>`` (``--per-object``
   grasps kept per object, 2 local worker processes): validated (stored) grasps per hour, with the candidates tried
   (executed, the last round's surplus included) per hour as the baseline (ratio = the pass rate) and the counts
-  beside;
+  beside, ``per_category``: tried / validated per category and hand;
 * ``engine local 1 vs 2 workers``: one fixed batch of ``--tasks`` candidates (Inspire on the bundled bottle and
   drill) on 1 and on 2 local processes, candidates per second; ratio = the speed-up (target >= 1.8x);
 * ``engine ray vs local, 2 workers``: the same batch on a local Ray (``ray.init(num_cpus=2)``, started and warmed
@@ -74,7 +74,8 @@ def main() -> int:
         hours = s.seconds / 3600
         emit(BENCH, f"generate {hand}", s.validated / hours, "validated/h", s.executed / hours, "tried/h",
              ">= 20000 validated/h (Inspire)", rate=True, tried=s.executed, validated=s.validated,
-             objects=len(cats), per_object=args.per_object, seconds=round(s.seconds, 1), load_avg=_load())
+             objects=len(cats), per_object=args.per_object, seconds=round(s.seconds, 1), load_avg=_load(),
+             per_category=s.by_group)
 
     tasks = _tasks(args.tasks)
     one = LocalEngine(1)

@@ -62,7 +62,13 @@ class Proposal:
 
 
 def sample_grasps(
-    loaded: LoadedModel, hand: str, obj: str, n: int = 64, seed: int = 0, assets: dict | None = None
+    loaded: LoadedModel,
+    hand: str,
+    obj: str,
+    n: int = 64,
+    seed: int = 0,
+    assets: dict | None = None,
+    z_scale: float | None = None,
 ) -> Proposal:
     """``n`` grasps of ``hand`` on ``obj`` from ``loaded``'s prior (see module docstring). ``assets``: a cache
     ``{("hand"|"object", name): HandAssets|ObjectAssets}`` shared between calls; it also keeps the encoded hand and
@@ -86,7 +92,8 @@ def sample_grasps(
             obj_pts, c, _ = object_input(oa, int(cfg["n_obj"]), np.random.default_rng(0), 0.0)
             assets[key] = (*model.encode(ha.rest[None], obj_pts, category=oa.category), c)
         fh, fo, c = assets[key]
-        z = torch.randn((n, model.latent), generator=gen)
+        scale = float(cfg.get("z_scale", 1.0) if z_scale is None else z_scale)
+        z = scale * torch.randn((n, model.latent), generator=gen)
         t, r6, theta = model.decode(hand, fh, fo, z)
         R = rotation_6d_to_matrix(r6)
     lim = ha.limits.numpy()

@@ -406,3 +406,17 @@ def test_the_ablations_train_and_sample(studio):
         g = sample_grasps(loaded, "inspire", "mug_small", 4, seed=2)
         assert g.theta.shape[0] == 4 and np.all(np.isfinite(g.pos))
     assert load_model("tiny_onehot").model.categories == ["bottle", "mug"]
+
+
+
+def test_sampling_at_z_zero_gives_the_prior_mean_grasp_for_every_seed(studio):
+    """``z_scale`` 0 (the bench's diagnosis: the decoder at the prior's mean) decodes one grasp, whatever the seed;
+    the default draws differ between seeds."""
+    from server.learn.sample import sample_grasps
+
+    loaded = load_model("tiny1")
+    obj = str(read_export(studio["root"] / "export").objects[0])
+    a = sample_grasps(loaded, "inspire", obj, 3, seed=1, z_scale=0.0)
+    b = sample_grasps(loaded, "inspire", obj, 3, seed=2, z_scale=0.0)
+    assert np.allclose(a.pos, b.pos) and np.allclose(a.theta, b.theta) and np.allclose(a.pos[0], a.pos[2])
+    assert not np.allclose(a.latent, sample_grasps(loaded, "inspire", obj, 3, seed=1).latent)

@@ -94,17 +94,23 @@ class CrossBlock(nn.Module):
 
 
 class Posterior(nn.Module):
-    """q(z | posed hand cloud, object cloud, their features): shared MLP + max pool -> (mu, logvar)."""
+    """q(z | posed hand cloud, object cloud, their features): shared MLP + max pool -> (mu, logvar).
 
-    def __init__(self, emb: int, hidden: int, latent: int) -> None:
+    ``pos_scale`` multiplies the points' coordinates (metres) before the MLP, so the few-centimetre differences
+    between grasps are not small beside the 128 feature values next to them (the features of the hand at rest, the
+    same for every grasp of a batch). Measured (docs/learn.md, Figures): it does not by itself keep KL from falling
+    to ~0 (posterior collapse: z carries no grasp and the decoder learns each object's mean grasp)."""
+
+    def __init__(self, emb: int, hidden: int, latent: int, pos_scale: float = 1.0) -> None:
         super().__init__()
+        self.pos_scale = float(pos_scale)
         self.point = nn.Sequential(nn.Linear(3 + emb, hidden), nn.LeakyReLU(0.2), nn.Linear(hidden, hidden))
         self.head = nn.Sequential(
             nn.Linear(hidden, 4 * latent), nn.LeakyReLU(0.2), nn.Linear(4 * latent, 2 * latent)
         )
 
     def forward(self, pts: torch.Tensor, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        h = self.point(torch.cat([pts, feats], dim=-1)).max(dim=1).values
+        h = self.point(torch.cat([pts * self.pos_scale, feats], dim=-1)).max(dim=1).values
         mu, logvar = self.head(h).chunk(2, dim=-1)
         return mu, logvar.clamp(-10, 10)
 
@@ -162,7 +168,9 @@ class CVAE(nn.Module):
         self.tf_hand = CrossBlock(emb, int(cfg["heads"]), int(cfg["ff"]))
         self.tf_obj = CrossBlock(emb, int(cfg["heads"]), int(cfg["ff"]))
         self.onehot = nn.Linear(max(1, len(self.categories)), emb)
-        self.posterior = Posterior(emb, int(cfg["posterior_hidden"]), latent)
+        self.posterior = Posterior(
+            emb, int(cfg["posterior_hidden"]), latent, float(cfg.get("posterior_pos_scale", 1.0))
+        )
         self.heads = nn.ModuleDict(
             {h: GraspHead(2 * emb + latent, int(cfg["head_hidden"]), lim) for h, lim in limits.items()}
         )

@@ -6,6 +6,9 @@ code's feed-forward width 512, Adam 1e-5, 15 epochs), for a GPU. Loss weights ar
 vector's L1 with translation 100, rotation 1.5, joints 10, and the keypoint L1 through the torch FK. ``augment_z``
 turns each batch's object and grasps by a random angle about the vertical (``cpu`` leaves it off: on a few minutes of
 CPU the model learns the objects' canonical frames first; the functional parts of a category sit alike in them).
+``posterior_pos_scale``: the CVAE posterior's point coordinates times this (:class:`server.learn.model.Posterior`;
+models stored without it read 1). An optional ``z_scale`` (default 1) scales the prior's draws when sampling: 0 decodes
+the prior's mean (``bench/learn.py --diagnose``).
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ PRESETS: dict[str, dict] = {
         "ff": 64,
         "latent": 4,
         "posterior_hidden": 32,
+        "posterior_pos_scale": 10.0,
         "head_hidden": 64,
         "dynamic": False,
         "batch": 16,
@@ -48,6 +52,7 @@ PRESETS: dict[str, dict] = {
         "ff": 256,
         "latent": 4,
         "posterior_hidden": 128,
+        "posterior_pos_scale": 10.0,
         "head_hidden": 256,
         "dynamic": False,
         "batch": 32,
@@ -68,6 +73,7 @@ PRESETS: dict[str, dict] = {
         "ff": 512,
         "latent": 4,
         "posterior_hidden": 256,
+        "posterior_pos_scale": 10.0,
         "head_hidden": 512,
         "dynamic": True,
         "batch": 64,

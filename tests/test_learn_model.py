@@ -420,3 +420,33 @@ def test_sampling_at_z_zero_gives_the_prior_mean_grasp_for_every_seed(studio):
     b = sample_grasps(loaded, "inspire", obj, 3, seed=2, z_scale=0.0)
     assert np.allclose(a.pos, b.pos) and np.allclose(a.theta, b.theta) and np.allclose(a.pos[0], a.pos[2])
     assert not np.allclose(a.latent, sample_grasps(loaded, "inspire", obj, 3, seed=1).latent)
+
+
+def test_the_posterior_tells_the_grasps_of_one_object_apart(studio):
+    """The CVAE's z carries the grasp: after 100 steps on one object's grasps (azimuths about it) the posterior's
+    KL is well above 0 with its coordinates scaled (the presets' ``posterior_pos_scale``); at scale 1 the grasps'
+    few-centimetre differences are lost beside the features, KL stays ~0 and the decoder learns the mean grasp."""
+    table = read_export(studio["root"] / "export")
+    obj_name = table.objects[0]
+    rows = np.flatnonzero(table.objects == obj_name)
+    got = {}
+    for scale in (1.0, 10.0):
+        torch.manual_seed(0)
+        cfg = preset("tiny", posterior_pos_scale=scale)
+        hand = HandAssets.build("inspire", cfg["n_hand"], cfg["n_keypoints"])
+        obj = ObjectAssets.build(obj_name, cfg["n_obj"])
+        model = CVAE(cfg, {"inspire": hand.limits}, ["bottle", "mug"])
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        pts, c, Rz = object_input(obj, cfg["n_obj"], np.random.default_rng(0), 0.0)
+        for i in range(100):
+            loss, parts = batch_loss(
+                model, cfg, hand, pts, c, Rz, table.pos[rows], table.quat[rows], table.theta[rows],
+                torch.Generator().manual_seed(100 + i),
+            )  # fmt: skip
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        got[scale] = parts
+    print({s: (round(p["kl"], 3), round(p["trans_m"], 4)) for s, p in got.items()})
+    assert got[10.0]["kl"] > 3 * max(got[1.0]["kl"], 0.3), got
+    assert got[10.0]["trans_m"] < got[1.0]["trans_m"], got

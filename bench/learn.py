@@ -91,6 +91,7 @@ def main() -> None:
     ap.add_argument(
         "--diagnose", action="store_true", help="also: training objects, and z at the prior's mean"
     )
+    ap.add_argument("--model-name", help="the stored model's name (default bench-PRESET; replaced each run)")
     ap.add_argument("--workdir", type=Path, help="keep the data dir here (default: a temporary one)")
     args = ap.parse_args()
     work = args.workdir or Path(tempfile.mkdtemp(prefix="ufg-bench-learn-"))
@@ -139,7 +140,7 @@ def main() -> None:
     data_s = time.perf_counter() - t0
     overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     cfg = preset(args.preset, **overrides)
-    name = f"bench-{args.preset}"
+    name = args.model_name or f"bench-{args.preset}"
     shutil.rmtree(models_dir() / name, ignore_errors=True)  # a fresh model: never resume an earlier run's
     trained = train(
         tables, cfg, name, progress=False, max_seconds=args.minutes * 60, max_steps=args.max_steps

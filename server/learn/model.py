@@ -100,8 +100,8 @@ class Posterior(nn.Module):
     between grasps are not small beside the 128 feature values next to them (the features of the hand at rest, the
     same for every grasp of a batch). Measured (tests/test_learn_model.py, docs/learn.md): 100 steps on one object's
     grasps give KL 6.7 and 1.8 cm translation error at scale 10, KL 0.2 and 2.8 cm at scale 1 (posterior collapse:
-    z carries no grasp and the decoder learns the object's mean grasp). It is not enough on the seed set's cpu run:
-    there KL was still ~0.02 after 435 steps."""
+    z carries no grasp and the decoder learns the object's mean grasp). On the seed set's ``cpu`` run z still wakes
+    up only after 550-600 steps."""
 
     def __init__(self, emb: int, hidden: int, latent: int, pos_scale: float = 1.0) -> None:
         super().__init__()

@@ -19,7 +19,7 @@ renamed into place at the very end: a backup killed half-way never looks complet
 old SQLite file and stores are moved aside into ``<data>/replaced-<time>/``, never deleted; PostgreSQL is restored
 with ``pg_restore --clean``), and restores a backup only into the same kind of database it came from.
 
-:func:`list_backups` / :func:`prune_backups` serve the server's periodic backups (``server.api.backup_schedule``):
+:func:`list_backups` / :func:`prune_backups` serve the server's periodic backups (``server.studio.backup_schedule``):
 only folders named ``ufg-backup-*`` with a manifest are ever pruned.
 
 Public: :func:`backup`, :func:`check_backup`, :func:`restore`, :func:`list_backups`, :func:`prune_backups`,

@@ -38,7 +38,7 @@ def _fill(url: str, record: dict, n: int) -> None:
     from annotation_db import queries
     from annotation_db.engine import make_engine, session_scope
     from annotation_db.migrate import upgrade
-    from server.api.core import ensure_hand, ensure_object
+    from server.studio.core import ensure_hand, ensure_object
 
     engine = make_engine(url)
     upgrade(engine)

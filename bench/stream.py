@@ -391,7 +391,7 @@ CASES["browser_60"] = case_browser_60
 
 
 def baseline(frames: np.ndarray, hand: str, obj: str) -> tuple[float, float, float]:
-    from server.api.sessions import build_pipeline
+    from server.studio.sessions import build_pipeline
 
     pipe = build_pipeline(hand, obj)
     for kp in frames[:60]:
@@ -414,7 +414,7 @@ def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, r
     a 16 ms pause runs slower than back to back (caches and CPU clocks go cold on an idle core), so this, not the
     back-to-back loop, is what the 60 Hz cases' server overhead is measured against. ``stagger``: thread ``i``
     starts ``i / sessions`` of a period later."""
-    from server.api.sessions import build_pipeline
+    from server.studio.sessions import build_pipeline
 
     pipes = [build_pipeline(hand, obj) for _ in range(sessions)]
     for pipe in pipes:

@@ -335,8 +335,8 @@ def gil_case(frames: np.ndarray, n: int, rounds: int) -> None:
     frames at 30 Hz beside a thread running 10 ms of pure Python every 60 ms (a capture's or a review's database
     and JSON work in the server), at Python's default switch interval (5 ms) and the server's
     (``UFG_GIL_SWITCH_MS``); rounds interleaved, medians reported."""
-    from server.api.sessions import build_pipeline
     from server.core.config import Settings
+    from server.studio.sessions import build_pipeline
 
     pipe = build_pipeline("inspire", "bottle_small")
     for i, kp in enumerate(frames[:60]):

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from server.errors import UserError
+from server.retarget import Retargeter
 from server.sim.contacts import Contact, contact_arrays, fingers_in_contact, max_penetration
 from server.sim.scene import Scene
 from server.sim.session import SimSession, SimState
@@ -285,7 +286,7 @@ class FramePipeline:
     def __init__(
         self,
         scene: Scene,
-        retargeter: Any | None = None,
+        retargeter: Retargeter | None = None,
         placement: PalmPlacement | None = None,
         substeps: int = 8,
         mu: float = 0.5,
@@ -298,8 +299,6 @@ class FramePipeline:
         if retargeter is None:
             if scene.description is None:
                 raise PlacementError("a retargeter is needed for a scene built without a hand description")
-            from server.retarget import Retargeter
-
             retargeter = Retargeter.for_hand(scene.description)
         self.scene = scene
         self.retargeter = retargeter
@@ -324,7 +323,7 @@ class FramePipeline:
     @property
     def calibration_version(self) -> int:
         """The retargeter's calibration version (0 = the hand description's own mapping)."""
-        return int(getattr(self.retargeter, "calibration_version", 0) or 0)
+        return int(self.retargeter.calibration_version or 0)
 
     def anchor(self, human_R: np.ndarray, human_T: np.ndarray, scale: float = 1.0) -> PalmPlacement:
         """Set the placement so this human palm pose lands on the scripted approach pose for the scene's hand and

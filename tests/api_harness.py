@@ -57,7 +57,7 @@ class Studio:
 
     def feed(self, session_id: int, frames: np.ndarray) -> object:
         """Process ``frames`` through the live session in this thread; returns the last update."""
-        from server.api.sessions import KeypointFrame
+        from server.studio.sessions import KeypointFrame
 
         live = self.app.state.sessions.get(session_id)
         base = live.frames_processed + 1000 * (live.frames_processed + 1)

@@ -5,7 +5,7 @@
 - ``studio``: the real FastAPI app (``server.api.create_app``) under uvicorn in a thread, on free ports, with the
   viser viewer started by its lifespan, on a fresh ``UFG_DATA_DIR`` (embedded SQLite) and its first admin's token.
 - ``write_y4m``: a YUV4MPEG2 4:2:0 file from BGR frames (chromium's fake webcam reads it, looping from frame 0).
-- ``viewer_tab``: a chromium tab signed in to the viewer, with its server-side ``StudioClient``.
+- ``viewer_tab``: a chromium tab signed in to the viewer, with its server-side ``ViewerClient``.
 - ``closing_keypoints``: keypoints of the real recording's first frame with its fingers closed towards a power
   grasp (human FK of K2J angles), the way a person closes their hand around the object.
 """
@@ -139,7 +139,7 @@ def viewer_client(studio, timeout: float = 20.0):
 @contextlib.contextmanager
 def viewer_tab(studio, token: str, follow: bool = True) -> Iterator[tuple[Any, Any]]:
     """A headless chromium tab on the viewer signed in with ``token``: yields ``(page, client)``, ``client`` the
-    tab's ``server.viewer.StudioClient``. ``follow=False`` unticks "Follow my new sessions" first."""
+    tab's ``server.viewer.ViewerClient``. ``follow=False`` unticks "Follow my new sessions" first."""
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:

@@ -1,4 +1,4 @@
-"""The server's periodic backups (``server.api.backup_schedule``): a real studio on real data backs itself up on
+"""The server's periodic backups (``server.studio.backup_schedule``): a real studio on real data backs itself up on
 schedule while it serves (the grasp captured from the real recording is in the next backup), keeps the newest
 ``UFG_BACKUP_KEEP`` (and clears what a killed server half-wrote), waits for the newest existing backup's interval after a restart, reports a failed backup in
 ``/api/health`` and recovers, and ``ufg serve`` refuses a backup folder inside the data folder."""
@@ -17,8 +17,8 @@ from annotation_db.engine import make_engine, session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.migrate import upgrade
 from annotation_db.synthetic import seed_library, synthetic_records
-from server.api.backup_schedule import BackupSchedule
 from server.cli import main
+from server.studio.backup_schedule import BackupSchedule
 
 
 def _wait(predicate, timeout: float = 60.0, what: str = "") -> None:

@@ -1,4 +1,4 @@
-"""One-time sign-in codes for the 3-D viewer (``POST /api/me/viewer-code``, ``server.api.signin_codes``): issued to a
+"""One-time sign-in codes for the 3-D viewer (``POST /api/me/viewer-code``, ``server.studio.signin_codes``): issued to a
 signed-in token, redeemed once by the viewer for that token, expired after their time, bounded in number; a code
 never outlives what its token may do (a revoked token's code signs nobody in)."""
 
@@ -8,7 +8,7 @@ import pytest
 from api_harness import running_studio
 
 from annotation_db.queries import AuthError
-from server.api.signin_codes import ALPHABET, SignInCodes, looks_like_code
+from server.studio.signin_codes import ALPHABET, SignInCodes, looks_like_code
 
 
 class FakeClock:

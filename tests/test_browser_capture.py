@@ -33,8 +33,8 @@ FRAMES_WANTED = 4
 def test_capture_page_streams_valid_keypoints(studio, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    from server.api.sessions import KeypointFrame
     from server.human.k2j import ANATOMICAL_RANGES, HUMAN_JOINT_NAMES
+    from server.studio.sessions import KeypointFrame
 
     mediapipe_package()
     video = require_shared("human", "hand_video", "human_hand_video.mp4")

@@ -21,7 +21,7 @@ def _count(page, table: str, key: str) -> int:
 def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
     from playwright.sync_api import sync_playwright
 
-    from server.api.sessions import KeypointFrame
+    from server.studio.sessions import KeypointFrame
     from server.viewer import actions
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
@@ -130,7 +130,7 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             page.screenshot(path=artifact("dashboard.png"), full_page=True)
 
             # with periodic backups: the last one and, after a failed attempt, a warning
-            from server.api.backup_schedule import BackupSchedule
+            from server.studio.backup_schedule import BackupSchedule
 
             studio.state.backups = BackupSchedule(
                 studio.state.engine, studio.state.settings.resolved_data_dir, tmp_path / "backups", 86400, 3

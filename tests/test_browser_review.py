@@ -40,8 +40,8 @@ def _wait(predicate, timeout: float = 15.0) -> bool:
 def test_reviewer_walks_pending_grasps(studio):
     from annotation_db.engine import session_scope
     from annotation_db.queries import get_grasp, grasp_reviews
-    from server.api.sessions import KeypointFrame
     from server.sim.grasps import GRASP_TABLE, execute_grasp, power_grasp
+    from server.studio.sessions import KeypointFrame
     from server.viewer import actions, functional_text
     from server.viewer.scene_view import CONTACT_COLOR, ON_PART_COLOR
     from server.viewer.stored import stored_grasp_qpos
@@ -145,7 +145,7 @@ def test_a_capture_during_a_review_shows_the_live_session_again(studio):
     """A reviewer with a live session of their own loads the review queue (the view shows a stored grasp), then
     captures: the capture is of the live session, and the view goes back to it (its scene, its frames), rather than
     drawing live frames into the stored grasp's scene."""
-    from server.api.sessions import KeypointFrame
+    from server.studio.sessions import KeypointFrame
     from server.viewer import actions, indicator_text
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))
@@ -184,8 +184,8 @@ def test_a_reviewer_looks_again_at_accepted_grasps_whose_lift_failed(studio):
     lift failed" loads it (and not the accepted grasps that still hold); rejecting it there revises the decision."""
     from annotation_db import queries
     from annotation_db.engine import session_scope
-    from server.api.sessions import KeypointFrame
     from server.errors import UserError
+    from server.studio.sessions import KeypointFrame
     from server.viewer import actions
 
     recorded = np.load(require_shared("human", "recorded_keypoints", "human_joint_right.npy"))

@@ -54,7 +54,7 @@ def _wait_for(predicate, timeout: float = 20.0) -> bool:
 def settled_touching_frame(frames: np.ndarray, repeats: int) -> int:
     """Index of the last of ``frames`` at which the hand, held still for ``repeats`` frames, touches the object
     without force closure (the same pipeline the server builds, anchored on ``frames[0]``; deterministic MuJoCo)."""
-    from server.api.sessions import build_pipeline
+    from server.studio.sessions import build_pipeline
 
     for i in range(len(frames) - 1, 0, -1):
         pipe = build_pipeline(HAND, OBJECT)

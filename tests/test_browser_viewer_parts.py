@@ -204,9 +204,9 @@ def test_stored_grasp_is_posed_exactly_as_captured(scene, shared_data):
 
 @pytest.fixture()
 def app_state(ufg_env):
-    from server.api.core import bootstrap, prepare_database
-    from server.api.sessions import SessionRegistry
     from server.core.config import get_settings
+    from server.studio.core import bootstrap, prepare_database
+    from server.studio.sessions import SessionRegistry
 
     settings = get_settings()
     engine = prepare_database(settings)
@@ -235,7 +235,7 @@ def test_every_action_checks_the_token_and_role(app_state):
     assert (live.hand, live.handedness, live.owner_name) == ("inspire_left", "left", "ann")
     assert [lv.id for lv in actions.my_live_sessions(app_state, annotator)] == [live.id]
     assert actions.my_live_sessions(app_state, app_state.admin_token)  # an admin sees every session
-    from server.api.capture import NoFrameError
+    from server.studio.capture import NoFrameError
 
     with pytest.raises(NoFrameError):
         actions.capture(app_state, annotator, live.id)

@@ -129,7 +129,7 @@ def test_a_review_made_before_the_verdict_stands(studio, frames):
 def test_inline_mode_gives_the_same_verdict_for_the_same_grasp(studio, frames):
     """The same frames through two fresh sessions give the same captured state; judged by the worker and inline
     (``UFG_LIFT_WORKERS=0``'s path), the same verdict, to the bit."""
-    from server.api.lifts import runner_from_settings
+    from server.studio.lifts import runner_from_settings
 
     app = studio.app
     got = {}
@@ -192,7 +192,7 @@ def test_a_worker_killed_mid_verdict_gives_an_error_verdict_and_the_server_goes_
 
 
 def test_a_shutdown_marks_the_verdicts_still_pending(studio, frames):
-    from server.api.lifts import runner_from_settings
+    from server.studio.lifts import runner_from_settings
 
     app = studio.app
     sid = studio.new_session()

@@ -400,8 +400,8 @@ def test_serve_copies_an_older_embedded_database_before_migrating_it(ufg_env, ca
     """`ufg serve` migrates the embedded SQLite by itself; when it holds a studio's data from an earlier ufg (an
     older revision, not an empty file) the database as it was is copied to <data>/before-upgrade/ first."""
     from annotation_db.migrate import current_revision, downgrade, head_revision
-    from server.api.core import StartupReport, prepare_database
     from server.core.config import get_settings
+    from server.studio.core import StartupReport, prepare_database
 
     settings = get_settings()
     fresh = StartupReport()

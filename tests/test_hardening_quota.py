@@ -1,7 +1,7 @@
 """Quotas and lockouts (issue 25, findings 7-9), on a real server: one annotator cannot take every live session
 (``UFG_MAX_SESSIONS_PER_USER``) and admins are never refused by the server-wide cap; the last active admin cannot be
 demoted, disabled or left without tokens (409 ``last_admin``); viewer sign-in codes are limited per connection and
-per code (:class:`server.api.signin_codes.SignInCodes`, and through the viewer's own sign-in action)."""
+per code (:class:`server.studio.signin_codes.SignInCodes`, and through the viewer's own sign-in action)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from api_harness import running_studio
 
 from annotation_db.queries import AuthError
-from server.api.signin_codes import (
+from server.studio.signin_codes import (
     FAILURE_WINDOW_S,
     MAX_CLIENT_FAILURES,
     MAX_CODE_FAILURES,

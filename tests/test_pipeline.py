@@ -74,7 +74,7 @@ def test_first_frame_lands_on_the_approach_pose(frames, inspire_bottle):
 
 
 def test_a_live_sessions_pipeline_has_its_approach_pose_before_the_first_frame():
-    from server.api.sessions import build_pipeline
+    from server.studio.sessions import build_pipeline
 
     pipe = build_pipeline("inspire", "bottle_small")
     assert pipe._approach is not None

@@ -207,12 +207,12 @@ def test_a_lift_runner_judges_a_planned_proposal_as_inline(studio, active):
 
     import numpy as np
 
-    from server.api.lifts import LiftRunner
     from server.core.config import get_settings
     from server.errors import ConflictError
     from server.learn.proposals import _loaded, proposal_tasks, resolve_model
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
     from server.sim.verdict import execute_and_judge
+    from server.studio.lifts import LiftRunner
 
     loaded, cache = _loaded(resolve_model(None))
     prop = sample_grasps(loaded, "inspire", "mug_small", 2, 5, cache)
@@ -245,11 +245,11 @@ def test_a_lift_worker_killed_while_judging_proposals_is_a_503_and_the_next_run_
     import signal
     import threading
 
-    from server.api.lifts import LiftRunner
     from server.core.config import get_settings
     from server.errors import UnavailableError
     from server.learn.proposals import _loaded, proposal_tasks, resolve_model
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
+    from server.studio.lifts import LiftRunner
 
     loaded, cache = _loaded(resolve_model(None))
     prop = sample_grasps(loaded, "inspire", "mug_small", 12, 9, cache)

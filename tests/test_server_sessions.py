@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from api_harness import recorded_frames
 
-from server.api.sessions import KeypointFrame, SessionClosedError, SessionRegistry
 from server.errors import ConflictError, NotFoundError
+from server.studio.sessions import KeypointFrame, SessionClosedError, SessionRegistry
 
 
 @pytest.fixture(scope="module")

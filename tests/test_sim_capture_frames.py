@@ -125,7 +125,7 @@ def test_one_instant_leaves_the_trajectory_unchanged(inspire_bottle):
 
 
 def test_state_is_the_same_instant_when_read_later(inspire_bottle):
-    """A capture reads ``session.state()`` after the frame (``server.api.capture``): the same instant as the step's
+    """A capture reads ``session.state()`` after the frame (``server.studio.capture``): the same instant as the step's
     state; once someone moves ``data`` (and runs ``mj_forward``) the state follows ``data``."""
     scene = inspire_bottle
     session, grasp, stepped = closing_session(scene, frames=4)

@@ -68,9 +68,9 @@ def test_every_hand_holds_the_lying_hammer_from_above(hammer, hand):
 def test_the_knife_is_grasped_where_its_parts_meet_and_a_session_on_it_starts(knife, shared_data, capsys):
     """The knife's convex parts leave a gap at half its height: the section comes from just above it (before, the
     scripted grasp, `ufg sim replay` and a live session on the knife all failed with "no cross-section")."""
-    from server.api.sessions import build_pipeline
     from server.sim import build_scene
     from server.sim.grasps import CATEGORY_GRASPS, execute_grasp, grasp_target, judge, power_grasp
+    from server.studio.sessions import build_pipeline
 
     scene = build_scene("hnu", knife)
     lo, hi = scene.object_bounds
@@ -96,7 +96,6 @@ def test_an_object_with_nothing_to_grasp_still_gets_a_session(ufg_env, shared_da
     down. The scripted grasp says so; the live session's first palm goes above the object, facing down."""
     import trimesh
 
-    from server.api.sessions import build_pipeline
     from server.objects import import_object
     from server.sim import build_scene
     from server.sim.grasps import (
@@ -106,6 +105,7 @@ def test_an_object_with_nothing_to_grasp_still_gets_a_session(ufg_env, shared_da
         grasp_target,
         hand_geometry,
     )
+    from server.studio.sessions import build_pipeline
 
     balls = trimesh.util.concatenate(
         [trimesh.creation.icosphere(radius=0.02).apply_translation([0, 0, z]) for z in (0.02, 0.18)]

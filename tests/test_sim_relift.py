@@ -52,8 +52,8 @@ def _fill(engine, captures) -> dict[str, int]:
     ids. The grasp on ``gone_bottle`` is stored while that object exists, then the object is removed."""
     from annotation_db import queries
     from annotation_db.engine import session_scope
-    from server.api.core import ensure_hand, ensure_object
     from server.objects import import_object, load_object, remove_object
+    from server.studio.core import ensure_hand, ensure_object
 
     # an imported copy of a bundled bottle, removed after its grasp is stored
     import_object(load_object("bottle_small").visual_mesh, "bottle", name="gone_bottle", mass=0.2,

@@ -8,8 +8,8 @@ import json
 import pytest
 from api_harness import recorded_frames
 
-from server.api.sessions import FrameUpdate, KeypointFrame, build_pipeline
 from server.api.stream import encode
+from server.studio.sessions import FrameUpdate, KeypointFrame, build_pipeline
 
 
 @pytest.fixture(scope="module")

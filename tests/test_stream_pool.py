@@ -1,4 +1,4 @@
-"""The shared frame pool behind live sessions (``server.api.sessions.FramePool``): more sessions than worker threads,
+"""The shared frame pool behind live sessions (``server.studio.sessions.FramePool``): more sessions than worker threads,
 every session's newest frame is processed, a session is never processed by two workers at once, frames are taken
 in turn, and closing a session waits for its frame in progress (real pipelines on the real recording)."""
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from api_harness import recorded_frames
 
-from server.api.sessions import INLINE_IDLE_S, FramePool, KeypointFrame, SessionRegistry, build_pipeline
+from server.studio.sessions import INLINE_IDLE_S, FramePool, KeypointFrame, SessionRegistry, build_pipeline
 
 
 @pytest.fixture(scope="module")

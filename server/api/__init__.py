@@ -1,12 +1,13 @@
-"""The studio server: REST API, roles, the live keypoint stream, review and exports (FastAPI).
+"""The studio's HTTP and WebSocket adapter (FastAPI) on the application layer ``server.studio``: REST routes, roles,
+the live keypoint stream, uploads, error replies.
 
-    from server.api import create_app, SessionRegistry
+    from server.api import create_app
     app = create_app()            # uvicorn server.api.app:app_factory --factory
 
-Routes and the stream protocol: ``docs/api.md``; deployment: ``docs/deployment.md``.
+Routes and the stream protocol: ``docs/api.md``; the layers: ``docs/architecture.md``; deployment:
+``docs/deployment.md``.
 """
 
 from server.api.app import create_app
-from server.api.sessions import FrameUpdate, KeypointFrame, LiveSession, SessionRegistry
 
-__all__ = ["FrameUpdate", "KeypointFrame", "LiveSession", "SessionRegistry", "create_app"]
+__all__ = ["create_app"]

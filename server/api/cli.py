@@ -137,7 +137,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if not 0 < settings.port < 65536 or not 0 < settings.viewer_port < 65536:
         raise UserError("ports must be between 1 and 65535", code="bad_port")
     if settings.backup_dir is not None:
-        from server.api.backup_schedule import check_settings
+        from server.studio.backup_schedule import check_settings
 
         check_settings(
             settings.resolved_data_dir,
@@ -158,9 +158,9 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     import uvicorn
 
     from server.api.app import create_app
-    from server.api.core import StartupReport, bootstrap, prepare_database
     from server.api.server import uvicorn_config
     from server.grasp import polar
+    from server.studio.core import StartupReport, bootstrap, prepare_database
 
     report = StartupReport()
     engine = prepare_database(settings, report)
@@ -222,8 +222,8 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
 
 # -- users -------------------------------------------------------------------------------------------------------
 def _db():
-    from server.api.core import prepare_database
     from server.core.config import get_settings
+    from server.studio.core import prepare_database
 
     return prepare_database(get_settings())
 
@@ -246,7 +246,7 @@ def cmd_users_list(args: argparse.Namespace) -> int:
 
     from annotation_db.engine import session_scope
     from annotation_db.models import User
-    from server.api.views import user_view
+    from server.studio.views import user_view
 
     engine = _db()
     with session_scope(engine, readonly=True) as s:

@@ -7,16 +7,14 @@ unknown token is 401, a role too low is 403.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
 
-from annotation_db.engine import session_scope
-from annotation_db.queries import AuthError, ForbiddenError, authenticate
+from server.studio.auth import ROLE_RANK, CurrentUser, user_for_token
 
-ROLE_RANK = {"annotator": 1, "reviewer": 2, "admin": 3}
+__all__ = ["ROLE_RANK", "CurrentUser", "user_for_token"]  # re-exported: the studio layer's, used by every route
 
 SQL_INT_MAX = 2**63 - 1
 """The largest integer SQLite (and PostgreSQL's BIGINT) stores: an id or offset above it can name no row, and handing
@@ -43,24 +41,6 @@ Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description=
 """A path parameter naming a hand, object, part or user."""
 
 
-@dataclass(frozen=True)
-class CurrentUser:
-    """The signed-in user, detached from any database session."""
-
-    id: int
-    name: str
-    role: str
-
-    def at_least(self, role: str) -> bool:
-        return ROLE_RANK.get(self.role, 0) >= ROLE_RANK[role]
-
-    def require(self, role: str) -> None:
-        if not self.at_least(role):
-            raise ForbiddenError(
-                f"user {self.name!r} ({self.role}) may not do this: it needs the {role} role"
-            )
-
-
 def get_engine(request: Request) -> Engine:
     return request.app.state.engine
 
@@ -71,15 +51,6 @@ def bearer_token(request: Request) -> str | None:
     if scheme.lower() == "bearer" and value.strip():
         return value.strip()
     return None
-
-
-def user_for_token(engine: Engine, token: str | None) -> CurrentUser:
-    """The user owning ``token``; :class:`AuthError` (401) when missing, unknown, revoked or disabled."""
-    if not token:
-        raise AuthError("an API token is required: send 'Authorization: Bearer <token>'")
-    with session_scope(engine, readonly=True) as s:
-        user = authenticate(s, token)
-        return CurrentUser(user.id, user.name, user.role)
 
 
 def current_user(request: Request, engine: Annotated[Engine, Depends(get_engine)]) -> CurrentUser:

@@ -24,6 +24,7 @@ import contextlib
 import json
 import logging
 import struct
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
@@ -32,7 +33,6 @@ from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
 from server.api.deps import user_for_token
-from server.api.sessions import FrameUpdate, KeypointFrame
 from server.errors import UserError
 from server.stream_codes import (
     CLOSE_BUSY,
@@ -41,6 +41,7 @@ from server.stream_codes import (
     CLOSE_NOT_FOUND,
     CLOSE_UNAUTHORIZED,
 )
+from server.studio.sessions import FrameUpdate, KeypointFrame, LiveSession
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("ufg.stream")
@@ -222,7 +223,7 @@ async def stream(ws: WebSocket, session_id: int) -> None:
         live.release_stream(ws)
 
 
-async def _serve(ws: WebSocket, live: Any) -> None:
+async def _serve(ws: WebSocket, live: LiveSession) -> None:
     loop = asyncio.get_running_loop()
     outbox: asyncio.Queue[str] = asyncio.Queue()
 
@@ -235,7 +236,7 @@ async def _serve(ws: WebSocket, live: Any) -> None:
         text = encode(update.to_message())  # in the pool worker that processed it, off the event loop
         loop.call_soon_threadsafe(put, text)
 
-    def on_event(message: dict[str, Any]) -> None:  # a capture's lift verdict (server/api/lifts.py)
+    def on_event(message: dict[str, Any]) -> None:  # a capture's lift verdict (server/studio/lifts.py)
         loop.call_soon_threadsafe(put, encode(message))
 
     unsubscribe = live.subscribe(on_update)
@@ -322,7 +323,7 @@ def _configure(defaults: dict[str, str], config: Any) -> None:
         defaults["handedness"] = config["handedness"]
 
 
-async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
+async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: LiveSession) -> None:
     """Send the outbox in order; ``None`` (put by :func:`_watch_closed`) closes the socket (1001, session closed)."""
     while True:
         message = await outbox.get()
@@ -335,7 +336,7 @@ async def _send_loop(ws: WebSocket, outbox: asyncio.Queue, live: Any) -> None:
         await ws.send_text(message)
 
 
-async def _watch_closed(live: Any, put: Any, period_s: float = 0.5) -> None:
+async def _watch_closed(live: LiveSession, put: Callable[[Any], None], period_s: float = 0.5) -> None:
     """Tell the send loop (``None``) when the session's owner closes it; polled, so replies never wait on a timer."""
     while not live.closed:
         await asyncio.sleep(period_s)

@@ -37,7 +37,7 @@ class Settings(BaseSettings):
     # streams they go to the shared frame pool (UFG_STREAM_INLINE=0: always the pool)
     stream_inline: bool = True
     # seconds between checks of the object.toml of the imported objects live sessions use: a `ufg objects part`
-    # edit (another process) reaches those sessions within this time (server/api/parts_watch.py; 0 = off)
+    # edit (another process) reaches those sessions within this time (server/studio/parts_watch.py; 0 = off)
     parts_watch_s: float = Field(2.0, ge=0.0)
     # minutes a live session may go without a stream, a frame or a capture before the server closes it (a tab closed
     # without Stop would otherwise hold its MuJoCo scene and a place of max_sessions for good; 0 = never)
@@ -46,7 +46,7 @@ class Settings(BaseSettings):
     # the viewer's link to the webcam page and the pages' link to the viewer use them
     public_url: str | None = None
     viewer_public_url: str | None = None
-    # periodic backups by `ufg serve` (server/api/backup_schedule.py): off unless UFG_BACKUP_DIR is set
+    # periodic backups by `ufg serve` (server/studio/backup_schedule.py): off unless UFG_BACKUP_DIR is set
     backup_dir: Path | None = None
     backup_interval_h: float = 24.0
     backup_keep: int = 7
@@ -62,7 +62,7 @@ class Settings(BaseSettings):
     # seconds the object settles into the grasp (weight cancelled, annotation weld off) before the lift; 0 = lift
     # straight from the captured state (LiftParams.settle_s)
     lift_settle_s: float = Field(0.0, ge=0.0, le=5.0)
-    # where a capture's lift test runs (server/api/lifts.py): in this many worker processes, off the process that
+    # where a capture's lift test runs (server/studio/lifts.py): in this many worker processes, off the process that
     # serves the streams (the capture is acknowledged first, its verdict follows on the stream and in GET
     # /api/grasps/{id}); 0 = inline in the capture request, before its commit (for debugging: it stalls every
     # live stream while it runs). The workers run at this much lower CPU priority than the streams (nice), and a

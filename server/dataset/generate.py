@@ -169,7 +169,7 @@ def is_duplicate(rec: dict[str, Any], kept: list[tuple[np.ndarray, np.ndarray, n
 
 def _ensure_rows(s: Any, hands: set[str], objects: set[str]) -> None:
     """Register the hands and objects the database does not know yet (as the studio does at start-up,
-    ``server.api.core.ensure_hand`` / ``ensure_object``, without their mesh files)."""
+    ``server.studio.core.ensure_hand`` / ``ensure_object``, without their mesh files)."""
     import sqlalchemy as sa
 
     from annotation_db import queries

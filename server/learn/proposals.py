@@ -178,7 +178,7 @@ def propose(
     """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
     weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
     ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
-    progress line). ``lifts``: a ``server.api.lifts.LiftRunner`` with workers judges the proposals in its worker
+    progress line). ``lifts``: a ``server.studio.lifts.LiftRunner`` with workers judges the proposals in its worker
     processes, off the serving process (the same verdicts); None or one with no workers: here, inline."""
     import sqlalchemy as sa
 
@@ -188,7 +188,7 @@ def propose(
     prefix = source_prefix(info, hand, obj, seed, n)
     from annotation_db import queries
     from annotation_db.models import User
-    from server.api.core import ensure_hand, ensure_object
+    from server.studio.core import ensure_hand, ensure_object
 
     # one proposal run at a time in this process: the model's caches and the MuJoCo scenes are shared, and the
     # repeat check and the write see each other (another process's repeat fails on the unique source_ref)

@@ -1,4 +1,4 @@
-"""The worker side of a capture's lift test run off the serving process (``server.api.lifts``).
+"""The worker side of a capture's lift test run off the serving process (``server.studio.lifts``).
 
 A task is a plain picklable dict: the hand and object names of the live session's scene (and its ``table``), the
 captured :class:`server.sim.session.SimState` and the :class:`server.sim.lift.LiftParams` to judge it with. The

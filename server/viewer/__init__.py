@@ -8,17 +8,17 @@ check used, the live force-closure indicator, capture / accept / reject and the 
 >>> view = SceneView(viser_server.scene, scene.model)  # draw any scene; view.show_state(sim_state)
 """
 
+from server.viewer.client import ViewerClient
 from server.viewer.indicator import StreamStats, functional_text, indicator_color, indicator_text
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
 from server.viewer.service import StudioViewer, start_viewer
 from server.viewer.stored import stored_grasp_qpos, stored_grasp_scene
-from server.viewer.studio import StudioClient
 
 __all__ = [
     "SceneView",
     "StreamStats",
-    "StudioClient",
     "StudioViewer",
+    "ViewerClient",
     "functional_text",
     "indicator_color",
     "indicator_text",

@@ -3,8 +3,8 @@
 viser has no authentication of its own, so the viewer keeps the token a user typed and every action starts with
 :func:`signed_in` (``server.api.deps.user_for_token``: the same SHA-256 lookup as the REST API), then the role check
 of the API layer: a revoked token or a lowered role stops working on the next click, not at the next sign-in.
-Captures and reviews call the API's own functions (``server.api.capture.capture_grasp``,
-``server.api.review.review``), so the viewer and REST store identical rows under identical rules.
+Captures and reviews call the API's own functions (``server.studio.capture.capture_grasp``,
+``server.studio.review.review``), so the viewer and REST store identical rows under identical rules.
 
 All functions take ``app_state`` (the FastAPI ``app.state``: ``engine``, ``sessions``) and raise
 ``server.errors.UserError`` subclasses (``AuthError``, ``ForbiddenError``, ``NotFoundError``, ``ConflictError``)
@@ -18,9 +18,36 @@ Public: :func:`signed_in`, :func:`redeem`, :func:`start_session`, :func:`stop_se
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from typing import Any
 
+from annotation_db.engine import session_scope
+from annotation_db.filestore import FileStore
+from annotation_db.queries import (
+    ForbiddenError,
+    annotators_with,
+    create_session,
+    end_session,
+    get_grasp,
+    get_user,
+    grasp_to_record,
+    list_grasps,
+)
 from server.errors import NotFoundError, UserError
+from server.learn.proposals import propose as learn_propose
+from server.learn.proposals import torch_available
+from server.learn.store import list_models
+from server.objects import list_objects, load_object
+from server.retarget.calibration import list_calibrations
+from server.robots import list_hands, load_hand
+from server.studio.auth import CurrentUser, user_for_token
+from server.studio.capture import capture_grasp, grasp_to_fix, start_from_grasp
+from server.studio.core import ensure_hand, ensure_object
+from server.studio.review import review as studio_review
+from server.studio.sessions import LiveSession
+from server.studio.signin_codes import looks_like_code
+from server.studio.state import StudioState
+from server.studio.views import grasp_summary
 
 
 class SignedOutError(UserError):
@@ -29,21 +56,19 @@ class SignedOutError(UserError):
     code = "unauthorized"
 
 
-def signed_in(app_state: Any, token: str | None) -> Any:
+def signed_in(app_state: StudioState, token: str | None) -> CurrentUser:
     """The ``server.api.deps.CurrentUser`` owning ``token``; raises ``AuthError`` / :class:`SignedOutError`."""
     if not token:
         raise SignedOutError("sign in with your API token first")
-    from server.api.deps import user_for_token
 
     return user_for_token(app_state.engine, token)
 
 
-def redeem(app_state: Any, text: str, client: object = None) -> str:
+def redeem(app_state: StudioState, text: str, client: object = None) -> str:
     """What the sign-in box holds -> the API token to keep: a one-time sign-in code from the dashboard
-    (``POST /api/me/viewer-code``, :mod:`server.api.signin_codes`) is exchanged for the token that asked for it
+    (``POST /api/me/viewer-code``, :mod:`server.studio.signin_codes`) is exchanged for the token that asked for it
     (``AuthError`` when unknown, used or expired; ``TooManyAttemptsError`` after too many wrong codes from
     ``client``, the viewer connection's key); anything else is taken as the token itself."""
-    from server.api.signin_codes import looks_like_code
 
     text = (text or "").strip()
     codes = getattr(app_state, "signin_codes", None)
@@ -54,7 +79,6 @@ def redeem(app_state: Any, text: str, client: object = None) -> str:
 
 def hand_choices() -> list[str]:
     """Every loadable hand, each right hand followed by its mirrored left variant ``<name>_left``."""
-    from server.robots import list_hands
 
     names = list(list_hands())
     out: list[str] = []
@@ -66,7 +90,6 @@ def hand_choices() -> list[str]:
 
 
 def object_choices() -> list[str]:
-    from server.objects import list_objects
 
     return list(list_objects())
 
@@ -74,7 +97,6 @@ def object_choices() -> list[str]:
 def calibration_choices(hand: str) -> list[str]:
     """``"active"``, ``"0"`` (the description's mapping) and every stored calibration version of ``hand``
     (mirrored variants share their source's calibrations)."""
-    from server.retarget.calibration import list_calibrations
 
     out = ["active", "0"]
     # a broken calibration store must not hide the hand: offer what can be listed
@@ -84,19 +106,12 @@ def calibration_choices(hand: str) -> list[str]:
 
 
 def start_session(
-    app_state: Any, token: str | None, hand: str, obj: str, calibration: str = "active", handedness: str | None = None,
+    app_state: StudioState, token: str | None, hand: str, obj: str, calibration: str = "active", handedness: str | None = None,
     fix: int | None = None,
-) -> Any:  # fmt: skip
+) -> LiveSession:  # fmt: skip
     """Open an annotation session (database row + live pipeline) for the signed-in annotator; returns the
     ``LiveSession``. ``handedness`` defaults to the hand's (``<name>_left`` is a left hand). ``fix``: a stored grasp
     of this hand and object (a model proposal) the session corrects (``POST /api/sessions``'s ``fix``)."""
-    from annotation_db.engine import session_scope
-    from annotation_db.filestore import FileStore
-    from annotation_db.queries import create_session, end_session, get_user
-    from server.api.capture import grasp_to_fix, start_from_grasp
-    from server.api.core import ensure_hand, ensure_object
-    from server.objects import load_object
-    from server.robots import load_hand
 
     user = signed_in(app_state, token)
     user.require("annotator")
@@ -129,19 +144,15 @@ def start_session(
         raise
 
 
-def _owned_live(app_state: Any, user: Any, session_id: int) -> Any:
+def _owned_live(app_state: StudioState, user: CurrentUser, session_id: int) -> LiveSession:
     live = app_state.sessions.get(session_id)
     if live.owner_id != user.id and not user.at_least("admin"):
-        from annotation_db.queries import ForbiddenError
-
         raise ForbiddenError(f"session {session_id} belongs to {live.owner_name}")
     return live
 
 
-def stop_session(app_state: Any, token: str | None, session_id: int) -> None:
+def stop_session(app_state: StudioState, token: str | None, session_id: int) -> None:
     """Close the live session and mark its database row ended (owner or admin)."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import end_session
 
     user = signed_in(app_state, token)
     _owned_live(app_state, user, session_id)
@@ -153,7 +164,7 @@ def stop_session(app_state: Any, token: str | None, session_id: int) -> None:
             pass
 
 
-def my_live_sessions(app_state: Any, token: str | None) -> list[Any]:
+def my_live_sessions(app_state: StudioState, token: str | None) -> list[LiveSession]:
     """The live sessions the signed-in user may watch: their own; reviewers and admins see all (as
     ``GET /api/sessions``). Capturing stays the owner's (or an admin's)."""
     user = signed_in(app_state, token)
@@ -161,9 +172,8 @@ def my_live_sessions(app_state: Any, token: str | None) -> list[Any]:
             if not live.closed and (live.owner_id == user.id or user.at_least("reviewer"))]
 
 
-def capture(app_state: Any, token: str | None, session_id: int, note: str = "") -> dict[str, Any]:
+def capture(app_state: StudioState, token: str | None, session_id: int, note: str = "") -> dict[str, Any]:
     """Capture the live session's current grasp (with its lift test) as a pending grasp; returns the stored grasp."""
-    from server.api.capture import capture_grasp
 
     user = signed_in(app_state, token)
     user.require("annotator")
@@ -172,20 +182,16 @@ def capture(app_state: Any, token: str | None, session_id: int, note: str = "") 
 
 
 def review(
-    app_state: Any, token: str | None, grasp_id: int, decision: str, version: int, note: str = ""
+    app_state: StudioState, token: str | None, grasp_id: int, decision: str, version: int, note: str = ""
 ) -> dict[str, Any]:
     """Accept / reject a grasp at row ``version`` under the API's rules (reviewers; annotators reject their own)."""
-    from server.api.review import review as api_review
 
     user = signed_in(app_state, token)
-    return api_review(app_state, int(grasp_id), user, decision, int(version), note)
+    return studio_review(app_state, int(grasp_id), user, decision, int(version), note)
 
 
-def session_captures(app_state: Any, token: str | None, session_id: int) -> list[dict[str, Any]]:
+def session_captures(app_state: StudioState, token: str | None, session_id: int) -> list[dict[str, Any]]:
     """This session's grasps, newest first (API list view)."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import list_grasps
-    from server.api.views import grasp_summary
 
     signed_in(app_state, token)
     with session_scope(app_state.engine, readonly=True) as s:
@@ -211,7 +217,7 @@ def _queue_filter(queue: str) -> tuple[str, bool | None]:
 
 
 def pending_grasps(
-    app_state: Any,
+    app_state: StudioState,
     token: str | None,
     limit: int = 200,
     hand: str | None = None,
@@ -222,9 +228,6 @@ def pending_grasps(
     """The review queue (reviewer or admin): the ``limit`` oldest grasps of ``queue`` (:data:`REVIEW_QUEUES`; the
     pending ones by default), of ``hand`` / on ``obj`` / by ``annotator`` (a user name) when given, and how many
     match in all."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import get_user, list_grasps
-    from server.api.views import grasp_summary
 
     user = signed_in(app_state, token)
     user.require("reviewer")
@@ -236,11 +239,9 @@ def pending_grasps(
         return [grasp_summary(g) for g in page.items], page.total
 
 
-def pending_annotators(app_state: Any, token: str | None, queue: str = "pending") -> list[str]:
+def pending_annotators(app_state: StudioState, token: str | None, queue: str = "pending") -> list[str]:
     """The annotators with grasps in the review ``queue`` (:data:`REVIEW_QUEUES`; pending by default), by name
     (reviewer or admin): the review queue's annotator choices."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import annotators_with
 
     signed_in(app_state, token).require("reviewer")
     status, lift_passed = _queue_filter(queue)
@@ -248,10 +249,8 @@ def pending_annotators(app_state: Any, token: str | None, queue: str = "pending"
         return annotators_with(s, status=status, lift_passed=lift_passed)
 
 
-def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, Any]:
+def grasp_record(app_state: StudioState, token: str | None, grasp_id: int) -> dict[str, Any]:
     """A stored grasp as ``GraspRecord`` fields with numpy arrays (``annotation_db.queries.grasp_to_record``)."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import get_grasp, grasp_to_record
 
     signed_in(app_state, token)
     with session_scope(app_state.engine, readonly=True) as s:
@@ -266,20 +265,16 @@ def grasp_record(app_state: Any, token: str | None, grasp_id: int) -> dict[str, 
 def proposals_available() -> bool:
     """Whether this studio can propose grasps: torch importable and at least one stored model (the viewer shows its
     Proposals panel only then)."""
-    from server.learn.proposals import torch_available
-    from server.learn.store import list_models
 
     return torch_available() and bool(list_models())
 
 
 def propose(
-    app_state: Any, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
-    seed: int | None = None, progress: Any = None,
+    app_state: StudioState, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
+    seed: int | None = None, progress: Callable[[int, int], None] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
     """The active model (or ``model``) proposes ``n`` grasps of ``hand`` on ``obj``, judged in MuJoCo and stored as
     pending grasps of the signed-in annotator (``POST /api/proposals``'s rules and reply)."""
-    from annotation_db.filestore import FileStore
-    from server.learn.proposals import propose as learn_propose
 
     user = signed_in(app_state, token)
     user.require("annotator")

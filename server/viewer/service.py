@@ -1,4 +1,4 @@
-"""The viser server of the studio: one per API process, on its own port, one :class:`StudioClient` per browser tab.
+"""The viser server of the studio: one per API process, on its own port, one :class:`ViewerClient` per browser tab.
 
 ``start_viewer(app_state, settings)`` is what ``ufg serve``'s lifespan calls (in a thread): it starts viser on
 ``settings.host:settings.viewer_port`` (viser silently takes the next free port when that one is busy: the port in use
@@ -14,22 +14,25 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import Any
 
-from server.viewer.studio import StudioClient
+import viser
+
+from server.core.config import Settings
+from server.studio.sessions import LiveSession
+from server.studio.state import StudioState
+from server.viewer.client import ViewerClient
+from server.viewer.stored import forget_scenes
 
 log = logging.getLogger(__name__)
 
 
 class StudioViewer:
-    """The running viewer: ``server`` (``viser.ViserServer``), ``clients`` (client id -> :class:`StudioClient`),
+    """The running viewer: ``server`` (``viser.ViserServer``), ``clients`` (client id -> :class:`ViewerClient`),
     ``port``, ``url``. :meth:`stop` shuts viser and the render thread down."""
 
     def __init__(
-        self, app_state: Any, host: str = "127.0.0.1", port: int = 8080, api_url: str = "", fps: float = 30.0
+        self, app_state: StudioState, host: str = "127.0.0.1", port: int = 8080, api_url: str = "", fps: float = 30.0
     ) -> None:
-        import viser
-
         self.app_state = app_state
         self.fps = float(fps)
         self.server = viser.ViserServer(host=host, port=int(port), label="UFG Studio", verbose=False)
@@ -37,7 +40,7 @@ class StudioViewer:
         self.port = int(self.server.get_port())
         self.url = f"http://{host}:{self.port}"
         self.api_url = api_url
-        self.clients: dict[int, StudioClient] = {}
+        self.clients: dict[int, ViewerClient] = {}
         self._clients_lock = threading.Lock()
         self._stop = threading.Event()
         self.render_cpu_s = 0.0  # CPU time the render thread spent drawing (seconds), for benchmarks
@@ -47,25 +50,26 @@ class StudioViewer:
         if sessions is not None:
             sessions.on_create(self._session_created)
             sessions.on_close(self._session_closed)
+            sessions.on_parts_changed(self._parts_changed)
         self._thread = threading.Thread(target=self._render_loop, name="ufg-viewer-render", daemon=True)
         self._thread.start()
 
-    def _connect(self, client: Any) -> None:
-        studio = StudioClient(self.app_state, client, links={"api": self.api_url, "viewer": self.url})
+    def _connect(self, client: viser.ClientHandle) -> None:
+        studio = ViewerClient(self.app_state, client, links={"api": self.api_url, "viewer": self.url})
         with self._clients_lock:
             self.clients[client.client_id] = studio
 
-    def _disconnect(self, client: Any) -> None:
+    def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._clients_lock:
             studio = self.clients.pop(client.client_id, None)
         if studio is not None:
             studio.close()
 
-    def _studios(self) -> list[StudioClient]:
+    def _studios(self) -> list[ViewerClient]:
         with self._clients_lock:
             return list(self.clients.values())
 
-    def _session_created(self, live: Any) -> None:
+    def _session_created(self, live: LiveSession) -> None:
         """A session was opened anywhere (REST, ``ufg replay``, the capture page, another tab): every tab of its
         owner that follows new sessions switches to it; other signed-in tabs list it."""
         for studio in self._studios():
@@ -73,9 +77,14 @@ class StudioViewer:
                 target=studio.session_opened, args=(live,), daemon=True, name="ufg-viewer-follow"
             ).start()
 
-    def _session_closed(self, live: Any) -> None:
+    def _session_closed(self, live: LiveSession) -> None:
         for studio in self._studios():
             studio.session_closed(live)
+
+    def _parts_changed(self, _object_name: str) -> None:
+        """An object's functional parts were edited: the cached review scenes are dropped (the next review builds
+        its scene with the new parts); live sessions redraw their boxes from their next frame on."""
+        forget_scenes()
 
     def _render_loop(self) -> None:
         while not self._stop.is_set():
@@ -92,7 +101,7 @@ class StudioViewer:
             self.render_cpu_s += time.thread_time() - cpu
             self._stop.wait(max(0.0, period - (time.perf_counter() - start)))
 
-    def wait_for_clients(self, n: int = 1, timeout: float = 30.0) -> list[StudioClient]:
+    def wait_for_clients(self, n: int = 1, timeout: float = 30.0) -> list[ViewerClient]:
         """Block until ``n`` tabs are connected (tests, tools); returns them."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
@@ -113,15 +122,16 @@ class StudioViewer:
         self.server.stop()
 
 
-def start_viewer(app_state: Any, settings: Any) -> StudioViewer:
-    """Start the studio's viser server for the API process whose ``app.state`` is ``app_state``; sets
+def start_viewer(app_state: StudioState, settings: Settings) -> StudioViewer:
+    """Start the studio's viser server on ``app_state`` (the :class:`~server.studio.StudioState` the API serves as
+    ``app.state``); it learns of sessions and part edits from the registry's events (``on_create``, ``on_close``,
+    ``on_parts_changed``), never from a call by the API. Sets
     ``app_state.viewer`` (the :class:`StudioViewer`) and ``app_state.viewer_url``. Returns at once (viser serves from
     its own threads); call ``app_state.viewer.stop()`` on shutdown."""
-    host = getattr(settings, "host", "127.0.0.1")
     viewer = StudioViewer(
         app_state,
-        host=host,
-        port=int(getattr(settings, "viewer_port", 8080)),
+        host=settings.host,
+        port=int(settings.viewer_port),
         api_url=settings.api_public_url,
     )
     app_state.viewer = viewer

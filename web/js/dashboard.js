@@ -216,7 +216,7 @@ function showLiftCriteria(c) {
 }
 
 function showBackups(b) {
-  // health.backups (server/api/backup_schedule.py): off, or the schedule with the last backup and whether it worked
+  // health.backups (server/studio/backup_schedule.py): off, or the schedule with the last backup and whether it worked
   const el = ufg.el("backup-status");
   if (!b || !b.enabled) {
     el.textContent = "Backups: off. Set UFG_BACKUP_DIR for one a day, or run `ufg db backup DEST`.";

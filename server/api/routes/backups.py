@@ -1,6 +1,6 @@
 """Backups over REST (admin): ``GET /api/backups`` lists the periodic backups and the schedule, ``POST /api/backups``
 starts one now (202; 409 while one runs, or when ``UFG_BACKUP_DIR`` is not set). The work is
-``server.api.backup_schedule.BackupSchedule``; ``ufg db backup DEST`` works without any of this."""
+``server.studio.backup_schedule.BackupSchedule``; ``ufg db backup DEST`` works without any of this."""
 
 from __future__ import annotations
 

@@ -17,12 +17,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
-from server.api.core import ensure_hand
 from server.api.deps import CurrentUser, Name, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
-from server.api.views import jsonable
 from server.errors import UserError
+from server.studio.core import ensure_hand
+from server.studio.views import jsonable
 
 router = APIRouter(tags=["calibrations"])
 

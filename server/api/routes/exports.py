@@ -23,8 +23,8 @@ from annotation_db.export.source import plan_export
 from annotation_db.models import User
 from server.api.deps import CurrentUser, RowId, admin, reviewer
 from server.api.schemas import ExportCreate
-from server.api.views import job_view
 from server.errors import ConflictError, NotFoundError
+from server.studio.views import job_view
 
 router = APIRouter(tags=["exports"])
 

@@ -10,10 +10,10 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator, reviewer
-from server.api.review import grasp_view, review
 from server.api.schemas import ReviewDecision, TemplateAccept
-from server.api.views import grasp_summary
 from server.errors import NotFoundError
+from server.studio.review import grasp_view, review
+from server.studio.views import grasp_summary
 
 router = APIRouter(tags=["grasps"])
 

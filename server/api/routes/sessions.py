@@ -15,12 +15,12 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, User
-from server.api.capture import capture_grasp, grasp_to_fix, start_from_grasp
-from server.api.core import ensure_hand, ensure_object
 from server.api.deps import CurrentUser, RowId, annotator
 from server.api.schemas import CaptureCreate, SessionCreate
-from server.api.views import grasp_summary, live_session_view
 from server.errors import NotFoundError
+from server.studio.capture import capture_grasp, grasp_to_fix, start_from_grasp
+from server.studio.core import ensure_hand, ensure_object
+from server.studio.views import grasp_summary, live_session_view
 
 router = APIRouter(tags=["sessions"])
 

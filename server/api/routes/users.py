@@ -12,8 +12,8 @@ from annotation_db.engine import session_scope
 from annotation_db.models import ApiToken, User
 from server.api.deps import CurrentUser, Name, admin, bearer_token, current_user
 from server.api.schemas import UserCreate, UserUpdate
-from server.api.views import token_view, user_view
 from server.errors import ConflictError
+from server.studio.views import token_view, user_view
 
 router = APIRouter(tags=["users"])
 
@@ -25,7 +25,7 @@ def me(user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
 
 @router.post("/api/me/viewer-code", status_code=201)
 def viewer_code(request: Request, user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
-    """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.api.signin_codes`): the
+    """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.studio.signin_codes`): the
     token itself is never typed into the viewer, whose text boxes show what is typed."""
     codes = request.app.state.signin_codes
     code = codes.issue(bearer_token(request) or "")

@@ -12,20 +12,29 @@ import itertools
 import threading
 import time
 from collections import OrderedDict
+from collections.abc import Callable
 from typing import Any
 
 from server.errors import NotFoundError, UserError
+from server.studio.auth import CurrentUser
 
 KEEP = 200
 
+StatusFor = Callable[[UserError], int]
+"""What a failed run reports as its ``status`` (an HTTP status, chosen by the adapter)."""
+
 
 class ProposalJobs:
-    def __init__(self) -> None:
+    """The background proposal runs of this process. ``status_for``: the status a failed run's ``UserError``
+    reports (the HTTP adapter passes ``server.api.errors.status_for``; 400 without one)."""
+
+    def __init__(self, status_for: StatusFor | None = None) -> None:
+        self._status_for = status_for or (lambda _exc: 400)
         self._jobs: OrderedDict[int, dict[str, Any]] = OrderedDict()
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
 
-    def start(self, owner_id: int, n: int, run: Any) -> dict[str, Any]:
+    def start(self, owner_id: int, n: int, run: Callable[[Callable[[int, int], None]], dict[str, Any]]) -> dict[str, Any]:
         """Run ``run(progress)`` (which returns the reply) in a thread; the new job's view."""
         job = {"id": next(self._ids), "owner_id": owner_id, "status": "running", "judged": 0, "n": n,
                "reply": None, "error": None, "started_at": time.time(), "finished_at": None}  # fmt: skip
@@ -38,9 +47,7 @@ class ProposalJobs:
                 job["reply"] = run(progress)
                 job["status"] = "done"
             except UserError as exc:
-                from server.api.errors import status_for
-
-                job["error"] = {"code": exc.code, "message": str(exc), "status": status_for(exc)}
+                job["error"] = {"code": exc.code, "message": str(exc), "status": self._status_for(exc)}
                 job["status"] = "failed"
             except Exception as exc:  # noqa: BLE001 (a bug: the job says so rather than hanging as running)
                 job["error"] = {"code": "internal", "message": f"internal error ({type(exc).__name__})",
@@ -56,7 +63,7 @@ class ProposalJobs:
         threading.Thread(target=work, name=f"proposals-{job['id']}", daemon=True).start()
         return self.view(job)
 
-    def get(self, job_id: int, user: Any) -> dict[str, Any]:
+    def get(self, job_id: int, user: CurrentUser) -> dict[str, Any]:
         """A job's view: its owner's or an admin's (another user's job is a 404, as one that does not exist)."""
         with self._lock:
             job = self._jobs.get(int(job_id))

@@ -5,7 +5,7 @@ another process and rewrites ``object.toml`` on disk; without this watcher, sess
 labelled their contacts with the old parts until they were restarted. Every ``period_s`` seconds (``UFG_PARTS_WATCH_S``,
 2 by default, 0 = off) the watcher stats the ``object.toml`` of each imported object a live session uses (one
 ``stat`` per object: nothing is read while nothing changed) and, when the file changed, re-reads it and hands the
-sessions its parts (:meth:`server.api.sessions.SessionRegistry.refresh_object_parts`: labels, not physics; the
+sessions its parts (:meth:`server.studio.sessions.SessionRegistry.refresh_object_parts`: labels, not physics; the
 viewer redraws the boxes; cached review scenes are dropped). A file whose object ``version`` differs from the one
 the sessions compiled (the object was re-imported: other meshes) is not applied to them: its parts may not fit the
 old geometry; those sessions keep theirs until they restart. Bundled objects are generated, never edited in place.
@@ -17,16 +17,20 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
-from server.api.periodic import Periodic
+from server.studio.periodic import Periodic
+
+if TYPE_CHECKING:
+    from server.objects.description import ObjectDescription
+    from server.studio.sessions import SessionRegistry
 
 log = logging.getLogger("ufg.parts")
 
 Stamp = tuple[int, int]  # (st_mtime_ns, st_size) of an object.toml
 
 
-def parts_key(description: Any) -> dict[str, dict]:
+def parts_key(description: ObjectDescription) -> dict[str, dict]:
     """An object description's functional parts, comparable (``FunctionalRegion.to_dict`` by name)."""
     return {name: r.to_dict() for name, r in (getattr(description, "functional_parts", None) or {}).items()}
 
@@ -46,7 +50,7 @@ class PartsWatcher(Periodic):
     thread_name = "ufg-parts-watch"
     failure = "checking the objects' functional parts failed"
 
-    def __init__(self, sessions: Any, period_s: float = 2.0) -> None:
+    def __init__(self, sessions: SessionRegistry, period_s: float = 2.0) -> None:
         super().__init__(period_s)
         self.sessions = sessions
         self._seen: dict[str, Stamp | None] = {}  # object name -> stamp of the file last compared
@@ -56,7 +60,7 @@ class PartsWatcher(Periodic):
         differ. Returns the names of the objects whose sessions got new parts."""
         from server.objects import load_object
 
-        in_use: dict[str, Any] = {}
+        in_use: dict[str, ObjectDescription] = {}
         for live in self.sessions.list():
             desc = live.pipeline.scene.object_description
             if desc is not None and not getattr(desc, "bundled", False) and getattr(desc, "root", None):

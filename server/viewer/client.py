@@ -1,4 +1,4 @@
-"""The annotator's and reviewer's studio in viser: one :class:`StudioClient` per connected browser tab.
+"""The annotator's and reviewer's studio in viser: one :class:`ViewerClient` per connected browser tab.
 
 Each tab gets its own GUI and its own scene (``client.gui`` / ``client.scene``): sign in with an API token, choose
 hand (right hands and their mirrored ``<name>_left`` variants), object and calibration, start or attach to a live
@@ -15,7 +15,7 @@ capture, or the grasp under review in reviewer mode), ``N`` / ``P`` next / previ
 ``F`` frame the camera on hand and object, ``Shift+P`` propose grasps from the active synthesis model (the
 Proposals panel, shown when torch and a model are there; the proposals are walked like a review queue).
 
-Public: :class:`StudioClient`.
+Public: :class:`ViewerClient`.
 """
 
 from __future__ import annotations
@@ -23,15 +23,29 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+import viser
 
 from server.errors import UserError
+from server.learn.proposals import MAX_PROPOSALS
+from server.objects.description import ObjectDescription
 from server.sim.contacts import functional_contacts
+from server.sim.scene import Scene
+from server.studio.auth import CurrentUser
+from server.studio.sessions import FrameUpdate, LiveSession
+from server.studio.state import StudioState
 from server.viewer import actions
 from server.viewer.indicator import StreamStats, functional_text, indicator_color, indicator_text
 from server.viewer.scene_view import SceneView, skeleton_in_sim_world
+from server.viewer.stored import (
+    stored_grasp_contacts,
+    stored_grasp_lift,
+    stored_grasp_palm,
+    stored_grasp_scene,
+)
 
 NEW_SESSION = "new session"
 ANY = "any"  # the review filters' "no filter" choice
@@ -69,12 +83,12 @@ def _lift_text(grasp: dict[str, Any], why: bool = False) -> str:
     return f"lift test {verdict}" + (f" ({', '.join(detail)})" if detail else "") + (f": {reason}" if reason else "")
 
 
-def _object_parts(scene: Any) -> dict[str, Any]:
+def _object_parts(scene: Scene) -> dict[str, Any]:
     """The scene object's functional parts (``{}`` for an object without a description or parts)."""
     return dict(getattr(scene.object_description, "functional_parts", None) or {})
 
 
-def _body_poses(live: Any, view: Any) -> tuple[np.ndarray, np.ndarray]:
+def _body_poses(live: LiveSession, view: SceneView) -> tuple[np.ndarray, np.ndarray]:
     """Copies of the world poses (``xpos``, ``xquat``) of ``view``'s bodies in ``live``'s ``MjData`` (call with
     ``live.lock`` held: the state of the newest processed frame)."""
     data = live.pipeline.session.data
@@ -89,25 +103,26 @@ def _grasp_line(g: dict[str, Any]) -> str:
     return f"#{g['id']} · {g['status']} · {fc}{eps_s} · {lift}"
 
 
-class StudioClient:
-    """The studio for one browser tab. ``app_state``: FastAPI ``app.state`` (``engine``, ``sessions``);
+class ViewerClient:
+    """The studio for one browser tab. ``app_state``: the :class:`~server.studio.StudioState` (``engine``,
+    ``sessions``; the API serves the same one as ``app.state``);
     ``client``: the viser ``ClientHandle``; ``links``: URLs shown to the user (``api``: the API's base URL)."""
 
-    def __init__(self, app_state: Any, client: Any, links: dict[str, str] | None = None) -> None:
+    def __init__(self, app_state: StudioState, client: viser.ClientHandle, links: dict[str, str] | None = None) -> None:
         self.app_state = app_state
         self.client = client
         self.links = dict(links or {})
         self.token: str | None = None
-        self.user: Any = None
-        self.live: Any = None
+        self.user: CurrentUser | None = None
+        self.live: LiveSession | None = None
         self.view: SceneView | None = None
-        self.view_scene: Any = None  # the server.sim.Scene the view draws
-        self._parts_of: Any = None  # the object description whose functional parts the live view shows
+        self.view_scene: Scene | None = None  # the scene the view draws
+        self._parts_of: ObjectDescription | None = None  # the object description whose functional parts the live view shows
         self.stats = StreamStats()
-        self._unsubscribe: Any = None
-        self._pending_update: Any = None
+        self._unsubscribe: Callable[[], None] | None = None
+        self._pending_update: FrameUpdate | None = None
         self._pending_poses: tuple[np.ndarray, np.ndarray] | None = None
-        self._shown_update: Any = None
+        self._shown_update: FrameUpdate | None = None
         self._lock = threading.Lock()  # the newest frame a session worker handed over (``_pending_*``)
         # The view lock: the drawing (``view``, ``view_scene``, ``live``, ``mode``, what is shown) changes in one
         # thread at a time: the render thread's tick, an attach (the GUI's Start, a followed session, the end of a
@@ -191,8 +206,6 @@ class StudioClient:
             self.capture_lift_text = gui.add_markdown("")
 
         with gui.add_folder("Proposals", visible=False) as self.proposals_folder:
-            from server.learn.proposals import MAX_PROPOSALS
-
             self.proposal_count = gui.add_slider(
                 "How many", min=1, max=MAX_PROPOSALS, step=1, initial_value=8,
                 hint="grasps to propose; each is closed, squeezed and lift-tested in MuJoCo",
@@ -340,7 +353,7 @@ class StudioClient:
         self.attach_box.value = NEW_SESSION
 
     # -- sessions -------------------------------------------------------------------------------------------------
-    def session_opened(self, live: Any) -> None:
+    def session_opened(self, live: LiveSession) -> None:
         """Called when any session opens: follow it if it is this user's (and the tab follows), else list it."""
         if self.user is None or self.closed:
             return
@@ -355,7 +368,7 @@ class StudioClient:
         except Exception as exc:  # noqa: BLE001 (a revoked token or a closed tab: nothing to follow)
             self.notify("Session not followed", str(exc), error=True)
 
-    def session_closed(self, live: Any) -> None:
+    def session_closed(self, live: LiveSession) -> None:
         with self._view_lock:
             if self.live is live:
                 self._detach()
@@ -386,14 +399,14 @@ class StudioClient:
                 self._starting = False
         self.attach(live)
 
-    def attach(self, live: Any) -> None:
+    def attach(self, live: LiveSession) -> None:
         """Watch ``live``: build the scene drawing for its model and subscribe to its frames."""
         with self._view_lock:
             if self.closed or (self.live is live and self.mode == "live"):
                 return
             self._attach(live)
 
-    def _attach(self, live: Any) -> None:
+    def _attach(self, live: LiveSession) -> None:
         """Under the view lock: no tick draws into the view this replaces, nor an older frame into the new one."""
         self._detach()
         self._camera_framed = False
@@ -427,7 +440,7 @@ class StudioClient:
         self.stop_button.disabled = False
         self.refresh_captures()
 
-    def _replace_view(self, scene: Any) -> None:
+    def _replace_view(self, scene: Scene) -> None:
         """Under the view lock: drop the drawn scene and draw ``scene`` (a ``server.sim.Scene``), functional parts
         included. A lift test playing in the old view stops."""
         self._playback = None
@@ -439,7 +452,7 @@ class StudioClient:
         self.view.show_parts(scene.object_body_id, _object_parts(scene))
         self._parts_of = scene.object_description
 
-    def _show_choices(self, live: Any) -> None:
+    def _show_choices(self, live: LiveSession) -> None:
         """The Session folder's Hand and Object name the watched session's (not whatever was picked before), so
         Start after Stop makes another session like it."""
         for box, value in ((self.hand_box, live.hand), (self.object_box, live.object)):
@@ -448,7 +461,7 @@ class StudioClient:
             if box.value != value:
                 box.value = value
 
-    def _seed_last_frame(self, live: Any) -> None:
+    def _seed_last_frame(self, live: LiveSession) -> None:
         """Queue the newest frame ``live`` accepted before this tab subscribed, so that a tab attaching to a
         session that already streamed (``ufg replay`` finishing before the tab followed it, or a paused stream)
         shows that frame's hand, contacts and indicator instead of waiting for a frame that may never come."""
@@ -499,8 +512,6 @@ class StudioClient:
                 return
             palm = None
             if self.mode == "review" and self.review_record is not None:
-                from server.viewer.stored import stored_grasp_palm
-
                 # the record's palm pose is in the object frame: its world pose in the review scene
                 palm = stored_grasp_palm(self.view_scene, self.review_record)[1]
             elif self._shown_update is not None and self._shown_update.result.ok:
@@ -512,7 +523,7 @@ class StudioClient:
         cam.look_at = tuple(float(x) for x in look_at)
 
     # -- frames ---------------------------------------------------------------------------------------------------
-    def _on_update(self, live: Any, update: Any) -> None:
+    def _on_update(self, live: LiveSession, update: FrameUpdate) -> None:
         """Called from ``live``'s worker thread right after the frame's step: copy the body poses MuJoCo
         computed that frame's contacts from (a few microseconds) and keep only the newest update (drawn by
         :meth:`tick`). A frame of a session this tab no longer watches (one in flight while the tab switched) is
@@ -561,7 +572,7 @@ class StudioClient:
                 self.frame_text.content = self._frame_line_sent = self._frame_line
         return update is not self._shown_update
 
-    def render(self, update: Any, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+    def render(self, update: FrameUpdate, poses: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         """Draw one processed frame: hand and object posed as when its contacts were computed (``poses``, else its
         state's qpos), its contacts and friction cones, the skeleton, the indicator."""
         self._shown_update = update
@@ -688,7 +699,7 @@ class StudioClient:
         self.show_review()
         return reply
 
-    def fix_in_session(self) -> Any:
+    def fix_in_session(self) -> LiveSession:
         """Start a live session of yours at the grasp shown (a proposal): posed as stored, then driven by your hand
         from its first keypoint frame; each capture names the grasp it corrects (``meta.fixes``)."""
         actions.signed_in(self.app_state, self.token)
@@ -736,18 +747,14 @@ class StudioClient:
     def show_review(self) -> None:
         """Pose the current pending grasp exactly as stored: palm (base) pose, joint values, object pose; stored
         contacts and friction cones."""
-        from server.viewer.stored import stored_grasp_scene
-
         item = self.review_items[self.review_index]
         rec = actions.grasp_record(self.app_state, self.token, item["id"])
         scene, qpos = stored_grasp_scene(rec)
         with self._view_lock:
             self._show_review(rec, scene, qpos)
 
-    def _show_review(self, rec: dict[str, Any], scene: Any, qpos: np.ndarray) -> None:
+    def _show_review(self, rec: dict[str, Any], scene: Scene, qpos: np.ndarray) -> None:
         """Under the view lock: replace the view with ``scene``'s, posed at ``qpos``, and say what ``rec`` is."""
-        from server.viewer.stored import stored_grasp_contacts
-
         self.review_record = rec
         self.lift_text.content = ""
         with self.client.atomic():
@@ -783,8 +790,6 @@ class StudioClient:
         in real time, the object held or dropped as the palm rises; contacts are hidden meanwhile. In review mode the
         grasp under review (another grasp shown stops it); else the selected capture of the live session, whose
         frames are not drawn while it plays (mode ``"lift"``), the live view back at the end. Returns the thread."""
-        from server.viewer.stored import stored_grasp_lift
-
         actions.signed_in(self.app_state, self.token)
         scene = self.view_scene
         if self.mode == "review":

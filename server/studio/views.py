@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from annotation_db.models import ApiToken, ExportJob, Grasp, Review, User
-from server.api.lifts import lift_state
+from server.studio.lifts import lift_state
 
 
 def jsonable(value: Any) -> Any:

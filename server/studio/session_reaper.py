@@ -14,9 +14,14 @@ Public: :class:`SessionReaper`.
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING
 
-from server.api.periodic import Periodic
+from sqlalchemy.engine import Engine
+
+from server.studio.periodic import Periodic
+
+if TYPE_CHECKING:
+    from server.studio.sessions import SessionRegistry
 
 log = logging.getLogger("ufg.sessions")
 
@@ -28,7 +33,7 @@ class SessionReaper(Periodic):
     thread_name = "ufg-session-reaper"
     failure = "closing idle sessions failed"
 
-    def __init__(self, sessions: Any, engine: Any, idle_s: float) -> None:
+    def __init__(self, sessions: SessionRegistry, engine: Engine, idle_s: float) -> None:
         # often enough that a session outlives its limit by a tenth at most, at least once a minute
         super().__init__(min(60.0, max(0.5, float(idle_s) / 10.0)), enabled=idle_s > 0)
         self.sessions = sessions

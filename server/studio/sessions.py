@@ -30,11 +30,19 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from server.errors import ConflictError, NotFoundError, UserError
+from server.pipeline import FramePipeline, FrameResult
+from server.retarget import Retargeter
+from server.robots import load_hand
+from server.sim import build_scene
+from server.sim.contacts import Contact, functional_contacts, refresh_parts
+
+if TYPE_CHECKING:
+    from server.objects.description import ObjectDescription
 
 Subscriber = Callable[["FrameUpdate"], None]
 log = logging.getLogger("ufg.sessions")
@@ -65,15 +73,13 @@ class FrameUpdate:
 
     session_id: int
     frame: KeypointFrame
-    result: Any
+    result: FrameResult
     latency_ms: float
     dropped: int
 
     def to_message(self) -> dict[str, Any]:
         """The stream's reply (``docs/api.md``): seq, joint values by name, actuator targets u, base (palm) pose,
         contacts, force closure, epsilon, latency; or an ``error`` for a frame the pipeline rejected."""
-        from server.sim.contacts import functional_contacts  # loaded with the pipeline already: a dict lookup
-
         r = self.result
         if not r.ok:
             return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
@@ -106,7 +112,7 @@ def _pose(pose: tuple[np.ndarray, np.ndarray]) -> dict[str, list[float]]:
     }
 
 
-def _contact(c: Any) -> dict[str, Any]:
+def _contact(c: Contact) -> dict[str, Any]:
     """One ``server.sim.contacts.Contact`` as in the reply: the keys and values of ``Contact.to_dict()``."""
     return {
         "pos": np.asarray(c.pos, dtype=float).tolist(),
@@ -150,7 +156,7 @@ class LiveSession:
         session_id: int,
         owner_id: int,
         owner_name: str,
-        pipeline: Any,
+        pipeline: FramePipeline,
         hand: str,
         obj: str,
         calibration_version: int,
@@ -276,8 +282,6 @@ class LiveSession:
                 log.exception("session %s: a frame subscriber failed", self.id)
 
     def _publish_error(self, frame: KeypointFrame, exc: Exception) -> None:
-        from server.pipeline import FrameResult
-
         reason = str(exc) if isinstance(exc, UserError) else f"internal error: {type(exc).__name__}: {exc}"
         self._publish(
             FrameUpdate(
@@ -301,7 +305,7 @@ class LiveSession:
 
     def subscribe_events(self, callback: Callable[[dict[str, Any]], None]) -> Callable[[], None]:
         """Call ``callback(message)`` for every message the session publishes besides its frames (a capture's lift
-        verdict, ``server.api.lifts``; from the thread that publishes it); returns the function that unsubscribes."""
+        verdict, ``server.studio.lifts``; from the thread that publishes it); returns the function that unsubscribes."""
         with self._sub_lock:
             sid = next(self._sub_ids)
             self._event_subs[sid] = callback
@@ -490,16 +494,11 @@ def shared_pool() -> FramePool:
 
 def build_pipeline(
     hand: str, obj: str, calibration: int | str = "active", handedness: str = "right", refine: bool = False
-) -> Any:
+) -> FramePipeline:
     """The live pipeline for ``hand`` (name; ``<name>_left`` for the mirrored variant) on ``obj`` (name):
     scene in annotation mode (object held by the weld until the lift test), the store's active calibration
     (or version ``calibration``; 0 = the description's mapping), 8 MuJoCo substeps per frame; ``refine`` adds the
     per-frame fingertip refinement after JAM (off by default)."""
-    from server.pipeline import FramePipeline
-    from server.retarget import Retargeter
-    from server.robots import load_hand
-    from server.sim import build_scene
-
     desc = load_hand(hand)
     scene = build_scene(desc, obj)
     retargeter = Retargeter.for_hand(desc, calibration=calibration, refine=refine)
@@ -512,8 +511,9 @@ class SessionRegistry:
     """All live sessions of a server process (``app.state.sessions``). Thread-safe.
 
     ``create`` builds the pipeline (MuJoCo compile, ~0.3 s) and hands its frames to the shared frame pool; ``get`` / ``close`` by id;
-    ``subscribe(id, callback)`` for the viewer; ``on_create(callback)`` tells a watcher (the viewer) about new
-    sessions. ``max_sessions`` bounds the memory a server can be made to spend; ``max_per_user`` (None: no bound)
+    ``subscribe(id, callback)`` for the viewer; its events tell a watcher (the viewer, the lift workers) what
+    happened without the caller knowing who listens: ``on_create(callback)`` / ``on_close(callback)`` (a
+    :class:`LiveSession`), ``on_parts_changed(callback)`` (an object's name). ``max_sessions`` bounds the memory a server can be made to spend; ``max_per_user`` (None: no bound)
     how much of it one user may take, so one annotator cannot lock everyone out; an admin (``create(...,
     admin=True)``) is never refused by the server-wide cap, only by the per-user one.
     """
@@ -526,6 +526,7 @@ class SessionRegistry:
         self._lock = threading.Lock()
         self._create_hooks: list[Callable[[LiveSession], None]] = []
         self._close_hooks: list[Callable[[LiveSession], None]] = []
+        self._parts_hooks: list[Callable[[str], None]] = []
 
     def create(
         self,
@@ -536,7 +537,7 @@ class SessionRegistry:
         obj: str,
         calibration: int | str = "active",
         handedness: str = "right",
-        pipeline: Any | None = None,
+        pipeline: FramePipeline | None = None,
         admin: bool = False,
         refine: bool = False,
     ) -> LiveSession:
@@ -593,21 +594,24 @@ class SessionRegistry:
         with self._lock:
             return list(self._sessions.values())
 
-    def refresh_object_parts(self, description: Any) -> int:
+    def refresh_object_parts(self, description: ObjectDescription) -> int:
         """An admin edited the functional parts of object ``description.name``: every live session on it labels
-        its contacts with the new parts from its next frame on (the viewer redraws the boxes), and the viewer's
-        cached review scenes are dropped (the next review builds its scene with them). Returns how many sessions
-        were told."""
-        from server.sim.contacts import refresh_parts
-        from server.viewer.stored import forget_scenes
-
+        its contacts with the new parts from its next frame on (the viewer redraws the boxes), then the
+        :meth:`on_parts_changed` hooks hear the object's name (the viewer drops its cached review scenes: the next
+        review builds its scene with them). Returns how many sessions were told."""
         told = 0
         for live in self.list():
             if live.object == description.name:
                 with live.lock:
                     refresh_parts(live.pipeline.scene, description)
                 told += 1
-        forget_scenes()
+        with self._lock:
+            hooks = list(self._parts_hooks)
+        for hook in hooks:
+            try:
+                hook(description.name)
+            except Exception:
+                log.exception("object %s: an on_parts_changed hook failed", description.name)
         return told
 
     def close(self, session_id: int) -> bool:
@@ -635,6 +639,12 @@ class SessionRegistry:
     def on_close(self, callback: Callable[[LiveSession], None]) -> None:
         with self._lock:
             self._close_hooks.append(callback)
+
+    def on_parts_changed(self, callback: Callable[[str], None]) -> None:
+        """``callback(object_name)`` after :meth:`refresh_object_parts` gave an object's sessions new parts (from
+        ``PUT /api/objects/{name}/parts/{part}`` or the parts watcher), whether or not a session uses it."""
+        with self._lock:
+            self._parts_hooks.append(callback)
 
     def close_idle(self, idle_s: float) -> list[LiveSession]:
         """Close every live session idle for ``idle_s`` seconds or more (:meth:`LiveSession.expire`: no stream open,

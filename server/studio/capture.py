@@ -5,7 +5,7 @@ targets u, contacts, force closure + epsilon, the human keypoints and K2J angles
 ``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``, annotator and session id
 (``annotation_db.queries.add_grasp``); (3) the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*``
 settings: by default a 10 cm lift over 1 s, 1 s hold, judged relative to the palm) of the captured state runs in a
-lift worker process (``server.api.lifts``, ``UFG_LIFT_WORKERS``), off the process that serves the streams; its
+lift worker process (``server.studio.lifts``, ``UFG_LIFT_WORKERS``), off the process that serves the streams; its
 verdict is written to the row and sent on the session's stream when it comes. The reply is sent only after the
 commit (an acknowledged capture is on disk), before the verdict (``lift_state`` ``pending``) unless the caller
 asks to wait. ``UFG_LIFT_WORKERS=0``: the lift test runs here, before the commit, as it used to.
@@ -15,13 +15,19 @@ from __future__ import annotations
 
 import copy
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy.engine import Engine
 
 from annotation_db.engine import session_scope
 from annotation_db.queries import get_grasp, get_user
-from server.api.deps import CurrentUser
-from server.api.views import grasp_detail
 from server.errors import ConflictError
+from server.studio.auth import CurrentUser
+from server.studio.views import grasp_detail
+
+if TYPE_CHECKING:
+    from server.studio.sessions import LiveSession
+    from server.studio.state import StudioState
 
 
 class NoFrameError(ConflictError):
@@ -29,7 +35,7 @@ class NoFrameError(ConflictError):
 
 
 def capture_grasp(
-    app_state: Any, live: Any, user: CurrentUser, note: str = "", wait: bool = False
+    app_state: StudioState, live: LiveSession, user: CurrentUser, note: str = "", wait: bool = False
 ) -> dict[str, Any]:
     """Store the live session's current grasp as a pending grasp of ``user``; returns the stored grasp (API view).
 
@@ -37,11 +43,11 @@ def capture_grasp(
     ``pending`` and its lift test sent to a worker; ``wait=True`` returns only once the verdict is stored (the
     reply then holds it, as inline). Without (0, or an app state without a runner), the lift test runs here,
     before the commit."""
-    from server.api.lifts import LiftJob, publish, verdict_message
     from server.human.k2j import HUMAN_JOINT_NAMES
     from server.sim import lift_test
     from server.sim.capture import record_from_state
     from server.sim.contacts import functional_contacts
+    from server.studio.lifts import LiftJob, publish, verdict_message
 
     runner = getattr(app_state, "lifts", None)
     inline = runner is None or runner.inline
@@ -115,7 +121,7 @@ class FixMismatchError(ConflictError):
     code = "fix_mismatch"
 
 
-def grasp_to_fix(engine: Any, user: CurrentUser, grasp_id: int, hand: str, obj: str) -> dict[str, Any]:
+def grasp_to_fix(engine: Engine, user: CurrentUser, grasp_id: int, hand: str, obj: str) -> dict[str, Any]:
     """The stored grasp (typically a model proposal) a new live session of ``hand`` on ``obj`` corrects: one the
     user may see (their own, or any for a reviewer; else 403), of that hand and object (else 409 ``fix_mismatch``).
     Its record (``GraspRecord`` fields) with ``id``."""
@@ -135,7 +141,7 @@ def grasp_to_fix(engine: Any, user: CurrentUser, grasp_id: int, hand: str, obj: 
         return rec
 
 
-def start_from_grasp(live: Any, record: dict[str, Any]) -> None:
+def start_from_grasp(live: LiveSession, record: dict[str, Any]) -> None:
     """Put ``live``'s simulation at the stored grasp (``record``): its palm pose relative to the object (at its home
     pose, held by the annotation weld as in every live session), joints and actuator targets. The annotator's own
     hand takes over with the first keypoint frame; every capture of the session names the grasp it corrects

@@ -19,10 +19,15 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
+
+from sqlalchemy.engine import Engine
 
 from annotation_db.backup import SCHEDULED_PREFIX, backup, is_inside, list_backups, prune_backups
 from server.errors import UserError
+
+if TYPE_CHECKING:
+    from server.core.config import Settings
 
 log = logging.getLogger("ufg.backups")
 
@@ -38,7 +43,7 @@ class BackupSchedule:
     """Back up ``engine``'s database and ``data_dir``'s stores into ``folder`` every ``interval_s`` seconds, keeping
     the newest ``keep``. ``start()`` / ``stop()``; ``status()`` for the health route; ``run_once()`` backs up now."""
 
-    def __init__(self, engine: Any, data_dir: Path, folder: Path, interval_s: float, keep: int) -> None:
+    def __init__(self, engine: Engine, data_dir: Path, folder: Path, interval_s: float, keep: int) -> None:
         self.engine = engine
         self.data_dir = Path(data_dir).expanduser().resolve()
         self.folder = Path(folder).expanduser().resolve()
@@ -187,7 +192,7 @@ def check_settings(data_dir: Path, folder: Path, interval_s: float, keep: int) -
         ) from None
 
 
-def schedule_from_settings(engine: Any, settings: Any) -> BackupSchedule | None:
+def schedule_from_settings(engine: Engine, settings: Settings) -> BackupSchedule | None:
     """The schedule ``settings`` ask for (``backup_dir`` set), not started; None when backups are off."""
     if settings.backup_dir is None:
         return None

@@ -33,7 +33,13 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy.engine import Engine
+
+if TYPE_CHECKING:
+    from server.core.config import Settings
+    from server.studio.sessions import SessionRegistry
 
 log = logging.getLogger("ufg.lifts")
 
@@ -64,7 +70,7 @@ class LiftRunner:
     """``workers`` lift-test processes (0: none, inline). ``start()`` spawns and warms them; ``submit(job)`` after
     the capture's commit; ``close()`` at shutdown (see the module docstring)."""
 
-    def __init__(self, engine: Any, sessions: Any, workers: int = 1, nice: int = 5, drain_s: float = 10.0,
+    def __init__(self, engine: Engine, sessions: SessionRegistry | None, workers: int = 1, nice: int = 5, drain_s: float = 10.0,
                  env: dict[str, str] | None = None) -> None:  # fmt: skip
         self.engine = engine
         self.sessions = sessions
@@ -347,7 +353,7 @@ def publish(sessions: Any, session_id: int, message: dict[str, Any]) -> None:
         live.publish_event(message)
 
 
-def runner_from_settings(engine: Any, sessions: Any, settings: Any) -> LiftRunner:
+def runner_from_settings(engine: Engine, sessions: SessionRegistry, settings: Settings) -> LiftRunner:
     """The runner ``UFG_LIFT_WORKERS`` asks for; its workers get the server's ``UFG_*`` environment and data folder."""
     env = {k: v for k, v in os.environ.items() if k.startswith("UFG_")}
     env["UFG_DATA_DIR"] = str(settings.resolved_data_dir)

@@ -7,18 +7,23 @@ bad capture back); nothing else. The decision and the status change are one tran
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from sqlalchemy.engine import Engine
 
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from annotation_db.queries import ForbiddenError, get_grasp, grasp_reviews, reject_own_grasp, review_grasp
-from server.api.deps import CurrentUser
-from server.api.views import grasp_detail
 from server.errors import UserError
+from server.studio.auth import CurrentUser
+from server.studio.views import grasp_detail
+
+if TYPE_CHECKING:
+    from server.studio.state import StudioState
 
 
 def review(
-    app_state: Any, grasp_id: int, user: CurrentUser, decision: str, version: int, note: str = ""
+    app_state: StudioState, grasp_id: int, user: CurrentUser, decision: str, version: int, note: str = ""
 ) -> dict[str, Any]:
     """Accept/reject grasp ``grasp_id`` at row ``version``; returns the updated grasp (API view)."""
     if decision not in ("accept", "reject"):
@@ -36,7 +41,7 @@ def review(
     return grasp_view(engine, grasp_id)
 
 
-def grasp_view(engine: Any, grasp_id: int) -> dict[str, Any]:
+def grasp_view(engine: Engine, grasp_id: int) -> dict[str, Any]:
     with session_scope(engine, readonly=True) as s:
         grasp = get_grasp(s, grasp_id)
         names = {u.id: u.name for u in s.query(User).all()}

@@ -1,4 +1,8 @@
-"""FastAPI dependencies: the database engine, the signed-in user and role checks.
+"""FastAPI dependencies: the running studio, the database engine, the signed-in user and role checks.
+
+``Studio`` (``Annotated[StudioState, Depends(get_studio)]``) hands a route the application layer's state
+(``server.studio.StudioState``, which the lifespan made ``app.state``): ``def route(studio: Studio)`` then
+``studio.sessions``, ``studio.settings``, typed, instead of ``request.app.state.sessions``.
 
 Auth is a bearer token (``Authorization: Bearer ufg_...``); only its SHA-256 is in the database
 (``annotation_db.queries.authenticate``). Roles nest: admin ⊇ reviewer ⊇ annotator (:data:`ROLE_RANK`). A missing or
@@ -13,6 +17,7 @@ from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
 
 from server.studio.auth import ROLE_RANK, CurrentUser, user_for_token
+from server.studio.state import StudioState
 
 __all__ = ["ROLE_RANK", "CurrentUser", "user_for_token"]  # re-exported: the studio layer's, used by every route
 
@@ -41,8 +46,17 @@ Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description=
 """A path parameter naming a hand, object, part or user."""
 
 
-def get_engine(request: Request) -> Engine:
-    return request.app.state.engine
+def get_studio(request: Request) -> StudioState:
+    """The running studio (``app.state``, set by the lifespan)."""
+    return request.app.state
+
+
+Studio = Annotated[StudioState, Depends(get_studio)]
+"""A route parameter ``studio: Studio``: the :class:`~server.studio.StudioState` the API serves."""
+
+
+def get_engine(studio: Studio) -> Engine:
+    return studio.engine
 
 
 def bearer_token(request: Request) -> str | None:

@@ -32,7 +32,7 @@ import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
-from server.api.deps import user_for_token
+from server.api.deps import CurrentUser, user_for_token
 from server.errors import UserError
 from server.stream_codes import (
     CLOSE_BUSY,
@@ -160,7 +160,7 @@ def error_message(code: str, reason: str, seq: Any = None) -> dict[str, Any]:
     return {"seq": seq, "error": {"code": code, "reason": reason}}
 
 
-def hello_message(live: Any) -> dict[str, Any]:
+def hello_message(live: LiveSession) -> dict[str, Any]:
     scene = live.pipeline.scene
     return {
         "hello": {
@@ -180,7 +180,7 @@ def hello_message(live: Any) -> dict[str, Any]:
     }
 
 
-async def _authenticate(ws: WebSocket) -> tuple[Any | None, str]:
+async def _authenticate(ws: WebSocket) -> tuple[CurrentUser | None, str]:
     token = ws.query_params.get("token")
     if not token:
         header = ws.headers.get("authorization", "")

@@ -26,7 +26,7 @@ import re
 import secrets
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 
 from annotation_db.queries import AuthError
 
@@ -87,7 +87,7 @@ class SignInCodes:
         self._clock = clock
         self._codes: dict[str, tuple[str, float]] = {}  # code -> (token, expiry), insertion (= expiry) order
         self._code_failures: dict[str, int] = {}  # outstanding code -> wrong codes seen during its life
-        self._client_failures: dict[object, list[float]] = {}  # connection -> times of its recent wrong codes
+        self._client_failures: dict[Hashable, list[float]] = {}  # connection -> times of its recent wrong codes
         self._lock = threading.Lock()
 
     def issue(self, token: str) -> str:
@@ -105,7 +105,7 @@ class SignInCodes:
                 del self._codes[next(iter(self._codes))]
         return code
 
-    def redeem(self, code: str, client: object = None) -> str:
+    def redeem(self, code: str, client: Hashable | None = None) -> str:
         """The token ``code`` stands for; the code is used up. :class:`AuthError` when it is unknown, already used
         or expired; :class:`TooManyAttemptsError` when ``client`` (a connection's key; None: not limited per
         connection) got :data:`MAX_CLIENT_FAILURES` codes wrong within :data:`FAILURE_WINDOW_S` seconds."""
@@ -132,7 +132,7 @@ class SignInCodes:
             )
         return entry[0]
 
-    def _recent_failures(self, client: object, now: float) -> list[float]:
+    def _recent_failures(self, client: Hashable | None, now: float) -> list[float]:
         if client is None:
             return []
         times = [t for t in self._client_failures.get(client, []) if t > now - FAILURE_WINDOW_S]
@@ -142,7 +142,7 @@ class SignInCodes:
             self._client_failures.pop(client, None)
         return times
 
-    def _count_failure(self, client: object, now: float) -> None:
+    def _count_failure(self, client: Hashable | None, now: float) -> None:
         """A wrong code: counted for ``client`` and against every outstanding code (dropped past the limit)."""
         if client is not None:
             self._client_failures.setdefault(client, []).append(now)

@@ -18,7 +18,7 @@ Public: :func:`signed_in`, :func:`redeem`, :func:`start_session`, :func:`stop_se
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable
+from collections.abc import Callable, Hashable
 from typing import Any
 
 from annotation_db.engine import session_scope
@@ -64,7 +64,7 @@ def signed_in(app_state: StudioState, token: str | None) -> CurrentUser:
     return user_for_token(app_state.engine, token)
 
 
-def redeem(app_state: StudioState, text: str, client: object = None) -> str:
+def redeem(app_state: StudioState, text: str, client: Hashable | None = None) -> str:
     """What the sign-in box holds -> the API token to keep: a one-time sign-in code from the dashboard
     (``POST /api/me/viewer-code``, :mod:`server.studio.signin_codes`) is exchanged for the token that asked for it
     (``AuthError`` when unknown, used or expired; ``TooManyAttemptsError`` after too many wrong codes from

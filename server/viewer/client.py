@@ -24,10 +24,9 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import viser
 
 from server.errors import UserError
 from server.learn.proposals import MAX_PROPOSALS
@@ -46,6 +45,9 @@ from server.viewer.stored import (
     stored_grasp_palm,
     stored_grasp_scene,
 )
+
+if TYPE_CHECKING:  # viser is imported when the viewer starts (StudioViewer), not by every importer
+    import viser
 
 NEW_SESSION = "new session"
 ANY = "any"  # the review filters' "no filter" choice

@@ -25,12 +25,17 @@ Public: :class:`SceneView`, :func:`skeleton_in_sim_world`, :data:`HAND_BONES`.
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
 from server.viewer.geometry import GeomMesh, geom_meshes
+
+if TYPE_CHECKING:  # viser costs ~0.5-1.4 s to import: only a process that starts the viewer pays it
+    import viser
+
+    from server.sim.session import SimState
 
 #: MediaPipe hand bones (index pairs into the 21 keypoints).
 HAND_BONES = np.array(
@@ -93,7 +98,7 @@ class SceneView:
 
     def __init__(
         self,
-        scene_api: Any,
+        scene_api: viser.SceneApi,
         model: mujoco.MjModel,
         prefix: str = "/studio",
         hand_geom_mask: np.ndarray | None = None,
@@ -200,7 +205,7 @@ class SceneView:
         self._sent = (pos.copy(), quat.copy())
         self.frames_shown += 1
 
-    def show_state(self, state: Any) -> None:
+    def show_state(self, state: SimState) -> None:
         """Pose the scene from a ``server.sim.SimState`` (its ``qpos``)."""
         self.show_qpos(state.qpos)
 

@@ -14,14 +14,16 @@ from __future__ import annotations
 import logging
 import threading
 import time
-
-import viser
+from typing import TYPE_CHECKING
 
 from server.core.config import Settings
 from server.studio.sessions import LiveSession
 from server.studio.state import StudioState
 from server.viewer.client import ViewerClient
 from server.viewer.stored import forget_scenes
+
+if TYPE_CHECKING:
+    import viser
 
 log = logging.getLogger(__name__)
 
@@ -33,6 +35,8 @@ class StudioViewer:
     def __init__(
         self, app_state: StudioState, host: str = "127.0.0.1", port: int = 8080, api_url: str = "", fps: float = 30.0
     ) -> None:
+        import viser  # lazily: ~0.5-1.4 s, paid only by a process that starts the viewer
+
         self.app_state = app_state
         self.fps = float(fps)
         self.server = viser.ViserServer(host=host, port=int(port), label="UFG Studio", verbose=False)

@@ -2,7 +2,7 @@
 the live keypoint stream, uploads, error replies.
 
     from server.api import create_app
-    app = create_app()            # uvicorn server.api.app:app_factory --factory
+    app = create_app()            # uvicorn --factory server.api:create_app  (`ufg serve` runs it)
 
 Routes and the stream protocol: ``docs/api.md``; the layers: ``docs/architecture.md``; deployment:
 ``docs/deployment.md``.

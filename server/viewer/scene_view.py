@@ -30,6 +30,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
+from server.grasp.cones import friction_cone_forces
 from server.viewer.geometry import GeomMesh, geom_meshes
 
 if TYPE_CHECKING:  # viser costs ~0.5-1.4 s to import: only a process that starts the viewer pays it
@@ -77,8 +78,6 @@ def skeleton_in_sim_world(
 def cone_segments(points: np.ndarray, normals: np.ndarray, mu: float, rays: int, length: float) -> np.ndarray:
     """Line segments ``(n*rays, 2, 3)`` of the linearised friction cones: from each contact point outwards along
     minus each edge force direction (forces push into the object, so the cone opens out of it)."""
-    from server.grasp.cones import friction_cone_forces
-
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) == 0:
         return np.zeros((0, 2, 3))

@@ -25,6 +25,17 @@ from typing import Any
 import numpy as np
 
 from server.errors import UserError
+from server.grasp import GraspRecord, GraspRecordError
+from server.robots import load_hand
+from server.sim import Scene, build_scene
+from server.sim.capture import (
+    CaptureError,
+    record_contacts_world,
+    record_object_pose,
+    record_palm_world,
+    restore_record,
+)
+from server.sim.lift import LiftParams, LiftResult, lift_test
 
 
 class StoredGraspError(UserError):
@@ -35,10 +46,7 @@ _scene_lock = threading.Lock()
 
 
 @lru_cache(maxsize=16)
-def _scene(hand: str, obj: str) -> Any:
-    from server.robots import load_hand
-    from server.sim import build_scene
-
+def _scene(hand: str, obj: str) -> Scene:
     return build_scene(load_hand(hand), obj)
 
 
@@ -49,10 +57,8 @@ def forget_scenes() -> None:
         _scene.cache_clear()
 
 
-def stored_grasp_qpos(scene: Any, record: dict[str, Any]) -> np.ndarray:
+def stored_grasp_qpos(scene: Scene, record: dict[str, Any]) -> np.ndarray:
     """The full ``qpos`` (nq,) of ``scene`` posed as ``record`` (GraspRecord fields; arrays or lists)."""
-    from server.sim.capture import CaptureError, record_object_pose, record_palm_world
-
     qpos = np.array(scene.model.qpos0, dtype=float)
     values = dict(zip(record["joint_names"], np.asarray(record["joint_values"], dtype=float), strict=True))
     missing = [n for n in scene.hand.joint_names if n not in values]
@@ -72,42 +78,36 @@ def stored_grasp_qpos(scene: Any, record: dict[str, Any]) -> np.ndarray:
     return qpos
 
 
-def stored_grasp_palm(scene: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def stored_grasp_palm(scene: Scene, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """The stored grasp's palm frame in ``scene``'s world: ``(R (3,3), T (3,) m)`` (where the camera looks)."""
-    from server.sim.capture import CaptureError, record_palm_world
-
     try:
         return record_palm_world(scene, record)
     except CaptureError as exc:
         raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
 
 
-def stored_grasp_contacts(scene: Any, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+def stored_grasp_contacts(scene: Scene, record: dict[str, Any]) -> tuple[np.ndarray, np.ndarray]:
     """The stored grasp's contacts in ``scene``'s world: ``(points (k,3) m, normals (k,3) into the object)``."""
-    from server.sim.capture import CaptureError, record_contacts_world
-
     try:
         return record_contacts_world(scene, record)
     except CaptureError as exc:
         raise StoredGraspError(f"grasp {record.get('id')}: {exc}") from None
 
 
-def stored_grasp_scene(record: dict[str, Any]) -> tuple[Any, np.ndarray]:
+def stored_grasp_scene(record: dict[str, Any]) -> tuple[Scene, np.ndarray]:
     """``(scene, qpos)`` for a stored grasp: the annotation scene of its hand and object (cached) and its pose."""
     with _scene_lock:
         scene = _scene(str(record["hand"]), str(record["object_name"]))
     return scene, stored_grasp_qpos(scene, record)
 
 
-def stored_grasp_lift(scene: Any, record: dict[str, Any], frame_s: float = 0.04, unjudged: Any = None) -> Any:
+def stored_grasp_lift(
+    scene: Scene, record: dict[str, Any], frame_s: float = 0.04, unjudged: LiftParams | None = None
+) -> LiftResult:
     """The stored grasp's lift test run again in ``scene`` with the parameters it was judged with (its
     ``lift_params``; ``unjudged``, a ``LiftParams``, when it has none: the studio's ``UFG_LIFT_*`` settings, else the
     defaults), as ``ufg sim lift`` runs it: a ``server.sim.LiftResult`` whose ``trajectory`` holds ``scene``'s
     ``qpos`` every ``frame_s`` seconds of simulated time (at least one step)."""
-    from server.grasp import GraspRecord, GraspRecordError
-    from server.sim.capture import CaptureError, restore_record
-    from server.sim.lift import LiftParams, lift_test
-
     params = LiftParams.of_record(record, unjudged or LiftParams())
     try:
         _, state = restore_record(scene, GraspRecord.from_dict(record, strict=False))

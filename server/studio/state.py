@@ -21,6 +21,7 @@ from typing import Protocol
 from sqlalchemy.engine import Engine
 
 from server.core.config import Settings
+from server.grasp.quality import warm_up
 from server.studio.backup_schedule import BackupSchedule, schedule_from_settings
 from server.studio.core import StartupReport, bootstrap, prepare_database
 from server.studio.lifts import LiftRunner, runner_from_settings
@@ -66,23 +67,19 @@ def open_studio(
     """Start a studio for ``settings`` (see the module docstring). ``bootstrap_db=False`` skips registering hands,
     objects and the first admin; ``status_for`` is what a failed background proposal run reports as its status
     (the HTTP adapter's ``server.api.errors.status_for``)."""
-    from server.grasp.quality import warm_up
-
     report = StartupReport()
     engine = prepare_database(settings, report)
     if bootstrap_db:
         bootstrap(engine, settings, report)
     # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
     warm_up()
-    sessions = SessionRegistry(max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None)
+    sessions = SessionRegistry(
+        max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
+    )
     lifts = runner_from_settings(engine, sessions, settings)
     lifts.recover()  # captures a server that died left without a verdict
     lifts.start()  # the lift workers spawned and warmed (~1-2 s each)
 
-    def warm(live: LiveSession) -> None:
-        lifts.warm_scene(live.hand, live.object, bool(live.pipeline.scene.table))
-
-    sessions.on_create(warm)
     state = StudioState(
         settings=settings,
         engine=engine,
@@ -96,6 +93,11 @@ def open_studio(
         backups=schedule_from_settings(engine, settings),
         admin_token=report.admin_token,
     )
+
+    def warm(live: LiveSession) -> None:  # the runner of the moment (a test may swap state.lifts)
+        state.lifts.warm_scene(live.hand, live.object, bool(live.pipeline.scene.table))
+
+    sessions.on_create(warm)
     if state.backups is not None:
         state.backups.start()
     return state

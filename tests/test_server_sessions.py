@@ -3,6 +3,7 @@ limits, and a worker that survives a failing frame (real pipeline on the real re
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 
 import numpy as np
@@ -10,6 +11,7 @@ import pytest
 from api_harness import recorded_frames
 
 from server.errors import ConflictError, NotFoundError
+from server.objects import load_object
 from server.studio.sessions import KeypointFrame, SessionClosedError, SessionRegistry
 
 
@@ -95,3 +97,25 @@ def test_worker_survives_a_failing_frame_and_keeps_the_newest(frames):
     assert np.isfinite(got[1].latency_ms) and got[1].dropped == 8
     reg.close_all()
     assert len(reg) == 0
+
+
+def test_parts_changed_event_tells_the_watchers_not_the_caller():
+    """``refresh_object_parts`` gives the object's live sessions new parts and then tells every
+    ``on_parts_changed`` watcher (the viewer drops its cached review scenes) the object's name; a failing watcher
+    does not stop the others or the caller. The registry knows no watcher by name (docs/architecture.md)."""
+    reg = SessionRegistry()
+    heard: list[str] = []
+    reg.on_parts_changed(lambda name: 1 / 0)
+    reg.on_parts_changed(heard.append)
+    live = reg.create(1, 7, "ann", "inspire", "mug_small")
+    try:
+        desc = load_object("mug_small")
+        assert desc.functional_parts, "mug_small has functional parts"
+        name, region = next(iter(desc.functional_parts.items()))
+        edited = dataclasses.replace(desc, functional_parts={name: region})
+        assert reg.refresh_object_parts(edited) == 1
+        assert reg.refresh_object_parts(load_object("bottle_small")) == 0  # no session on it: still told
+        assert heard == ["mug_small", "bottle_small"]
+        assert set(live.pipeline.scene.object_description.functional_parts) == {name}
+    finally:
+        reg.close_all()

@@ -14,15 +14,23 @@ asks to wait. ``UFG_LIFT_WORKERS=0``: the lift test runs here, before the commit
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from typing import TYPE_CHECKING, Any
 
 from sqlalchemy.engine import Engine
 
 from annotation_db.engine import session_scope
-from annotation_db.queries import get_grasp, get_user
+from annotation_db.queries import ForbiddenError, add_grasp, get_grasp, get_user, grasp_to_record
 from server.errors import ConflictError
+from server.grasp import GraspRecord
+from server.human.k2j import HUMAN_JOINT_NAMES
+from server.sim import lift_test
+from server.sim.capture import record_from_state, restore_record
+from server.sim.contacts import functional_contacts
+from server.sim.lift_jobs import fingerprint
 from server.studio.auth import CurrentUser
+from server.studio.lifts import LiftJob, publish, verdict_message
 from server.studio.views import grasp_detail
 
 if TYPE_CHECKING:
@@ -43,12 +51,6 @@ def capture_grasp(
     ``pending`` and its lift test sent to a worker; ``wait=True`` returns only once the verdict is stored (the
     reply then holds it, as inline). Without (0, or an app state without a runner), the lift test runs here,
     before the commit."""
-    from server.human.k2j import HUMAN_JOINT_NAMES
-    from server.sim import lift_test
-    from server.sim.capture import record_from_state
-    from server.sim.contacts import functional_contacts
-    from server.studio.lifts import LiftJob, publish, verdict_message
-
     runner = getattr(app_state, "lifts", None)
     inline = runner is None or runner.inline
     live.touch()
@@ -85,8 +87,6 @@ def capture_grasp(
             **({"fixes": live.fixes} if getattr(live, "fixes", None) else {}),
         },
     )
-    from annotation_db.queries import add_grasp
-
     engine = app_state.engine
     with session_scope(engine) as s:
         row = add_grasp(s, record, annotator=get_user(s, user.id), session_id=live.id)
@@ -97,8 +97,6 @@ def capture_grasp(
             publish(getattr(app_state, "sessions", None), live.id, message)
         with session_scope(engine, readonly=True) as s:
             return grasp_detail(get_grasp(s, grasp_id))
-    from server.sim.lift_jobs import fingerprint
-
     scene = pipeline.scene
     prints = scene.__dict__.setdefault("_lift_fingerprint", [])  # once per session scene
     if not prints:
@@ -125,8 +123,6 @@ def grasp_to_fix(engine: Engine, user: CurrentUser, grasp_id: int, hand: str, ob
     """The stored grasp (typically a model proposal) a new live session of ``hand`` on ``obj`` corrects: one the
     user may see (their own, or any for a reviewer; else 403), of that hand and object (else 409 ``fix_mismatch``).
     Its record (``GraspRecord`` fields) with ``id``."""
-    from annotation_db.queries import ForbiddenError, grasp_to_record
-
     with session_scope(engine, readonly=True) as s:
         grasp = get_grasp(s, int(grasp_id))
         if not user.at_least("reviewer") and grasp.annotator_id != user.id:
@@ -146,11 +142,6 @@ def start_from_grasp(live: LiveSession, record: dict[str, Any]) -> None:
     pose, held by the annotation weld as in every live session), joints and actuator targets. The annotator's own
     hand takes over with the first keypoint frame; every capture of the session names the grasp it corrects
     (``meta.fixes``)."""
-    import dataclasses
-
-    from server.grasp import GraspRecord
-    from server.sim.capture import restore_record
-
     rec = dict(record)
     rec["meta"] = {k: v for k, v in (rec.get("meta") or {}).items() if k != "object_pose"}  # the object at home
     with live.lock:

@@ -26,16 +26,24 @@ Public: :class:`LiftRunner`, :func:`lift_state`.
 from __future__ import annotations
 
 import logging
+import math
 import multiprocessing
 import os
 import threading
 import time
-from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import sqlalchemy as sa
 from sqlalchemy.engine import Engine
+
+from annotation_db.engine import session_scope
+from annotation_db.models import Grasp
+from annotation_db.queries import store_capture_verdict
+from server.errors import ConflictError, UnavailableError
+from server.sim import lift_jobs
 
 if TYPE_CHECKING:
     from server.core.config import Settings
@@ -92,7 +100,6 @@ class LiftRunner:
 
     # -- pool -------------------------------------------------------------------------------------------------
     def _new_pool(self) -> ProcessPoolExecutor:
-        from server.sim import lift_jobs
 
         return ProcessPoolExecutor(
             self.workers,
@@ -105,7 +112,6 @@ class LiftRunner:
         """Spawn the workers and wait until each has imported the simulator (so the first capture pays no start)."""
         if self.inline:
             return self
-        from server.sim import lift_jobs
 
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="ufg-lift-verdict")
         self._pool = self._new_pool()
@@ -129,7 +135,6 @@ class LiftRunner:
         several workers, one of them)."""
         if self.inline or self._closed:
             return
-        from server.sim import lift_jobs
 
         with self._lock:
             pool = self._pool
@@ -143,7 +148,6 @@ class LiftRunner:
     # -- jobs -------------------------------------------------------------------------------------------------
     def submit(self, job: LiftJob) -> LiftJob:
         """Send a committed capture's lift test to a worker; its verdict is stored and published when it comes."""
-        from server.sim import lift_jobs
 
         with self._lock:
             self._pending[job.grasp_id] = job
@@ -197,7 +201,6 @@ class LiftRunner:
             self._pool = self._new_pool()
             self.restarts += 1
             fresh = self._pool
-        from server.sim import lift_jobs
 
         try:
             fresh.submit(lift_jobs.warm)  # the new worker starts now, not at the next capture
@@ -233,8 +236,6 @@ class LiftRunner:
         """Judge model proposals in the workers (``server.sim.lift_jobs.judge_proposal``, one task each, beside
         the captures' lift tests): their verdicts in the tasks' order; ``progress(done, n)`` as each comes. A
         worker that dies or a pool that is down: 503 ``lift_worker`` (nothing stored; ask again)."""
-        from server.errors import UnavailableError
-        from server.sim import lift_jobs
 
         with self._lock:
             if self._closed:
@@ -247,7 +248,6 @@ class LiftRunner:
             futures = [pool.submit(lift_jobs.judge_proposal, task) for task in tasks]
             index = {f: i for i, f in enumerate(futures)}
             out: list = [None] * len(tasks)
-            from concurrent.futures import as_completed
 
             for done, f in enumerate(as_completed(futures, timeout=timeout_s), 1):
                 out[index[f]] = f.result()
@@ -257,7 +257,6 @@ class LiftRunner:
                 self.proposals_judged += len(tasks)
             return out
         except lift_jobs.SceneMismatchError as exc:
-            from server.errors import ConflictError
 
             raise ConflictError(str(exc), code="scene_changed") from None
         except TimeoutError:
@@ -272,10 +271,7 @@ class LiftRunner:
     def recover(self) -> int:
         """Mark the captures a server that died left ``pending`` as ``error`` (at start, before any capture);
         returns how many."""
-        import sqlalchemy as sa
 
-        from annotation_db.engine import session_scope
-        from annotation_db.models import Grasp
 
         with session_scope(self.engine, readonly=True) as s:
             rows = s.execute(
@@ -315,8 +311,6 @@ class LiftRunner:
 def store_verdict(engine: Any, grasp_id: int, lift: dict[str, Any] | None, error: str = "",
                   wait_s: float | None = None) -> dict[str, Any]:  # fmt: skip
     """Write a capture's lift verdict (or ``error``) to its row; returns the stream's ``verdict`` message."""
-    from annotation_db.engine import session_scope
-    from annotation_db.queries import store_capture_verdict
 
     with session_scope(engine) as s:
         version = store_capture_verdict(s, grasp_id, lift, error)
@@ -326,7 +320,6 @@ def store_verdict(engine: Any, grasp_id: int, lift: dict[str, Any] | None, error
 def verdict_message(grasp_id: int, version: int, lift: dict[str, Any] | None, error: str = "",
                     wait_s: float | None = None) -> dict[str, Any]:  # fmt: skip
     """``{"verdict": {...}}``: the fields ``GET /api/grasps/{id}`` shows for the lift test (docs/api.md)."""
-    import math
 
     def finite(x: Any) -> float | None:
         return None if x is None or not math.isfinite(float(x)) else float(x)

@@ -19,6 +19,7 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from server.objects import load_object
 from server.studio.periodic import Periodic
 
 if TYPE_CHECKING:
@@ -58,8 +59,6 @@ class PartsWatcher(Periodic):
     def check(self) -> list[str]:
         """Compare each used imported object's ``object.toml`` with its live sessions' parts; refresh those that
         differ. Returns the names of the objects whose sessions got new parts."""
-        from server.objects import load_object
-
         in_use: dict[str, ObjectDescription] = {}
         for live in self.sessions.list():
             desc = live.pipeline.scene.object_description

@@ -18,6 +18,8 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy.engine import Engine
 
+from annotation_db.engine import session_scope
+from annotation_db.queries import audit, end_session
 from server.studio.periodic import Periodic
 
 if TYPE_CHECKING:
@@ -41,9 +43,6 @@ class SessionReaper(Periodic):
         self.idle_s = float(idle_s)
 
     def check(self) -> list[int]:
-        from annotation_db.engine import session_scope
-        from annotation_db.queries import audit, end_session
-
         if self.idle_s <= 0:
             return []  # 0 = never (not: everything idle for 0 s)
         expired = self.sessions.close_idle(self.idle_s)

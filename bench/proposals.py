@@ -1,4 +1,4 @@
-"""Benchmark: model proposals (``POST /api/proposals``'s work, ``server.learn.proposals.propose``), end to end.
+"""Benchmark: model proposals (``POST /api/proposals``'s work, ``server.studio.proposals.propose``), end to end.
 
 A fresh data dir: scripted grasps of ``--hand`` on three bundled objects judged in MuJoCo, stored in SQLite and
 exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``--preset``), activated. Cases:
@@ -82,8 +82,8 @@ def main() -> int:
         engine = make_engine(settings.database_url)
         upgrade(engine)
 
-        from server.learn.proposals import _loaded, propose, resolve_model
         from server.learn.sample import grasp_scene, sample_grasps, validate
+        from server.studio.proposals import _loaded, propose, resolve_model
 
         lift = settings.lift_params()
         info = resolve_model(None)

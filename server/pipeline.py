@@ -288,7 +288,7 @@ class FramePipeline:
     def __init__(
         self,
         scene: Scene,
-        retargeter: Any | None = None,
+        retargeter: Retargeter | None = None,
         placement: PalmPlacement | None = None,
         substeps: int = 8,
         mu: float = 0.5,
@@ -301,7 +301,6 @@ class FramePipeline:
         if retargeter is None:
             if scene.description is None:
                 raise PlacementError("a retargeter is needed for a scene built without a hand description")
-
             retargeter = Retargeter.for_hand(scene.description)
         self.scene = scene
         self.retargeter = retargeter
@@ -326,7 +325,7 @@ class FramePipeline:
     @property
     def calibration_version(self) -> int:
         """The retargeter's calibration version (0 = the hand description's own mapping)."""
-        return int(getattr(self.retargeter, "calibration_version", 0) or 0)
+        return int(self.retargeter.calibration_version or 0)
 
     def anchor(self, human_R: np.ndarray, human_T: np.ndarray, scale: float = 1.0) -> PalmPlacement:
         """Set the placement so this human palm pose lands on the scripted approach pose for the scene's hand and

@@ -29,16 +29,7 @@ ROOTS = ("server", "annotation_db")
 # Package edges that close a cycle today and go away with work in flight this round, each with who removes it.
 # The test drops them from the graph before looking for cycles; an entry that no longer exists fails the test,
 # so the list cannot outlive the fix.
-CYCLE_EDGES_ALLOWED = {
-    # server/api/sessions.py calls server.viewer.stored.forget_scenes when a session closes, while the viewer
-    # imports the live sessions, capture and review from server.api (server/viewer/actions.py): w26a moves those
-    # into server/studio/ and lets the viewer hear of closed sessions through the registry's events.
-    ("server.api", "server.viewer"),
-    # server/learn/proposals.py stores proposals through server.api.core.ensure_hand / ensure_object, while the
-    # models routes import server.learn: the storing side belongs in the application layer (w26a's server/studio/;
-    # server/learn is w28's this round).
-    ("server.learn", "server.api"),
-}
+CYCLE_EDGES_ALLOWED: set[tuple[str, str]] = set()
 
 PURE = ("server.human", "server.retarget", "server.grasp")
 DOMAIN = ("server.robots", "server.objects", "server.sim", "server.dataset", "server.learn")
@@ -63,13 +54,10 @@ PURITY_ALLOWED = {
     ("server/dataset/stats.py", "annotation_db"),
     ("server/dataset/stats.py", "sqlalchemy"),
     # The CVAE reads exports and keeps checkpoints in the content-addressed file store, and proposals are stored
-    # through the app (w28 owns server/learn this round).
+    # (server.learn's storing of proposals moved to server/studio/proposals.py).
     ("server/learn/data.py", "annotation_db"),
     ("server/learn/store.py", "annotation_db"),
     ("server/learn/train.py", "annotation_db"),
-    ("server/learn/proposals.py", "annotation_db"),
-    ("server/learn/proposals.py", "sqlalchemy"),
-    ("server/learn/proposals.py", "server.api"),
 }
 
 

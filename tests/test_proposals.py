@@ -175,7 +175,7 @@ def test_a_background_proposal_run_is_polled_for_its_progress(studio, active):
 def _inline_items(seed: int, n: int) -> dict[int, dict]:
     """The same proposals judged in this process (``UFG_LIFT_WORKERS=0``'s path), by their index."""
     from server.core.config import get_settings
-    from server.learn.proposals import _judge, resolve_model
+    from server.studio.proposals import _judge, resolve_model
 
     items, _, _, _ = _judge(resolve_model(None), "inspire", "mug_small", n, seed, "x:", get_settings().lift_params())
     return {i["index"]: i for i in items}
@@ -207,12 +207,12 @@ def test_a_lift_runner_judges_a_planned_proposal_as_inline(studio, active):
 
     import numpy as np
 
-    from server.api.lifts import LiftRunner
     from server.core.config import get_settings
     from server.errors import ConflictError
-    from server.learn.proposals import _loaded, proposal_tasks, resolve_model
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
     from server.sim.verdict import execute_and_judge
+    from server.studio.lifts import LiftRunner
+    from server.studio.proposals import _loaded, proposal_tasks, resolve_model
 
     loaded, cache = _loaded(resolve_model(None))
     prop = sample_grasps(loaded, "inspire", "mug_small", 2, 5, cache)
@@ -245,11 +245,11 @@ def test_a_lift_worker_killed_while_judging_proposals_is_a_503_and_the_next_run_
     import signal
     import threading
 
-    from server.api.lifts import LiftRunner
     from server.core.config import get_settings
     from server.errors import UnavailableError
-    from server.learn.proposals import _loaded, proposal_tasks, resolve_model
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
+    from server.studio.lifts import LiftRunner
+    from server.studio.proposals import _loaded, proposal_tasks, resolve_model
 
     loaded, cache = _loaded(resolve_model(None))
     prop = sample_grasps(loaded, "inspire", "mug_small", 12, 9, cache)
@@ -404,7 +404,7 @@ def test_proposals_are_stored_the_same_on_postgresql(studio, active):
     from annotation_db.migrate import upgrade
     from annotation_db.models import Grasp
     from server.errors import ConflictError
-    from server.learn.proposals import propose
+    from server.studio.proposals import propose
 
     engine = make_engine(pg_server().create_database())
     try:

@@ -148,7 +148,7 @@ def store_lift_result(
     ).first()
     if old is not None:  # the stored reason goes with the verdict (a missing grasp fails the compare-and-set below)
         meta = {**dict(old[3] or {}), "lift_reason": str(lift.get("reason") or "")}
-        if "lift_state" in meta:  # a capture whose own verdict was pending or failed (server.api.lifts) has one now
+        if "lift_state" in meta:  # a capture whose own verdict was pending or failed (server.studio.lifts) has one now
             meta["lift_state"] = "done"
             meta.pop("lift_error", None)
         new["meta"] = meta
@@ -163,7 +163,7 @@ def store_lift_result(
 def store_capture_verdict(
     session: Session, grasp_id: int, lift: Mapping[str, Any] | None, error: str = ""
 ) -> int:
-    """Write a capture's own lift verdict, which came after the capture was committed (``server.api.lifts``):
+    """Write a capture's own lift verdict, which came after the capture was committed (``server.studio.lifts``):
     ``lift`` as ``LiftResult.to_dict()`` gives it, and ``meta.lift_state`` ``done``; or, with ``lift`` None,
     ``lift_state`` ``error`` and ``meta.lift_error`` = ``error`` (the lift columns stay empty).
 

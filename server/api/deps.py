@@ -1,4 +1,8 @@
-"""FastAPI dependencies: the database engine, the signed-in user and role checks.
+"""FastAPI dependencies: the running studio, the database engine, the signed-in user and role checks.
+
+``Studio`` (``Annotated[StudioState, Depends(get_studio)]``) hands a route the application layer's state
+(``server.studio.StudioState``, which the lifespan made ``app.state``): ``def route(studio: Studio)`` then
+``studio.sessions``, ``studio.settings``, typed, instead of ``request.app.state.sessions``.
 
 Auth is a bearer token (``Authorization: Bearer ufg_...``); only its SHA-256 is in the database
 (``annotation_db.queries.authenticate``). Roles nest: admin ⊇ reviewer ⊇ annotator (:data:`ROLE_RANK`). A missing or
@@ -7,16 +11,15 @@ unknown token is 401, a role too low is 403.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
 
-from annotation_db.engine import session_scope
-from annotation_db.queries import AuthError, ForbiddenError, authenticate
+from server.studio.auth import ROLE_RANK, CurrentUser, user_for_token
+from server.studio.state import StudioState
 
-ROLE_RANK = {"annotator": 1, "reviewer": 2, "admin": 3}
+__all__ = ["ROLE_RANK", "CurrentUser", "user_for_token"]  # re-exported: the studio layer's, used by every route
 
 SQL_INT_MAX = 2**63 - 1
 """The largest integer SQLite (and PostgreSQL's BIGINT) stores: an id or offset above it can name no row, and handing
@@ -43,26 +46,17 @@ Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description=
 """A path parameter naming a hand, object, part or user."""
 
 
-@dataclass(frozen=True)
-class CurrentUser:
-    """The signed-in user, detached from any database session."""
-
-    id: int
-    name: str
-    role: str
-
-    def at_least(self, role: str) -> bool:
-        return ROLE_RANK.get(self.role, 0) >= ROLE_RANK[role]
-
-    def require(self, role: str) -> None:
-        if not self.at_least(role):
-            raise ForbiddenError(
-                f"user {self.name!r} ({self.role}) may not do this: it needs the {role} role"
-            )
+def get_studio(request: Request) -> StudioState:
+    """The running studio (``app.state``, set by the lifespan)."""
+    return request.app.state
 
 
-def get_engine(request: Request) -> Engine:
-    return request.app.state.engine
+Studio = Annotated[StudioState, Depends(get_studio)]
+"""A route parameter ``studio: Studio``: the :class:`~server.studio.StudioState` the API serves."""
+
+
+def get_engine(studio: Studio) -> Engine:
+    return studio.engine
 
 
 def bearer_token(request: Request) -> str | None:
@@ -71,15 +65,6 @@ def bearer_token(request: Request) -> str | None:
     if scheme.lower() == "bearer" and value.strip():
         return value.strip()
     return None
-
-
-def user_for_token(engine: Engine, token: str | None) -> CurrentUser:
-    """The user owning ``token``; :class:`AuthError` (401) when missing, unknown, revoked or disabled."""
-    if not token:
-        raise AuthError("an API token is required: send 'Authorization: Bearer <token>'")
-    with session_scope(engine, readonly=True) as s:
-        user = authenticate(s, token)
-        return CurrentUser(user.id, user.name, user.role)
 
 
 def current_user(request: Request, engine: Annotated[Engine, Depends(get_engine)]) -> CurrentUser:

@@ -1,7 +1,7 @@
 """Reply models of the API (pydantic): what every JSON route answers, so ``/docs`` and ``/openapi.json`` show each
 reply's schema and a client can be generated from it. Request bodies are in :mod:`server.api.schemas`.
 
-The routes still build their replies as dicts (:mod:`server.api.views`, the route modules); these models *describe*
+The routes still build their replies as dicts (:mod:`server.studio.views`, the route modules); these models *describe*
 those dicts. Each route declares ``response_model=`` with ``response_model_exclude_unset=True``, so a key a view
 leaves out (``last_frame`` before a session's first frame, ``files`` of an export not done yet) stays out of the
 reply instead of coming back as ``null``.
@@ -14,7 +14,7 @@ model's whole ``model.json`` (its config and manifests grow with ``server.learn`
 models.
 
 Units as everywhere in the API: metres, radians, seconds, newtons; quaternions ``wxyz``; times ISO 8601 UTC strings
-(proposal jobs: epoch seconds). A float that is not finite is sent as ``null`` (:func:`server.api.views.jsonable`).
+(proposal jobs: epoch seconds). A float that is not finite is sent as ``null`` (:func:`server.studio.views.jsonable`).
 """
 
 from __future__ import annotations
@@ -347,7 +347,7 @@ class LastFrame(Reply):
 
 
 class LiveSession(Reply):
-    """A live session (``server.api.views.live_session_view``); ``started_at`` / ``ended_at`` from its row in
+    """A live session (``server.studio.views.live_session_view``); ``started_at`` / ``ended_at`` from its row in
     ``GET /api/sessions/{id}``, ``last_frame`` once a frame was accepted."""
 
     id: int
@@ -635,7 +635,7 @@ class JobError(Reply):
 
 
 class ProposalJob(Reply):
-    """A background proposal run (``server.api.proposal_jobs``)."""
+    """A background proposal run (``server.studio.proposal_jobs``)."""
 
     id: int
     status: Literal["running", "done", "failed"]
@@ -651,7 +651,7 @@ class ProposalJob(Reply):
 
 
 class ExportJob(Reply):
-    """An export job (``server.api.views.job_view``); ``files`` and ``download_url`` once it is done."""
+    """An export job (``server.studio.views.job_view``); ``files`` and ``download_url`` once it is done."""
 
     id: int
     status: str = Field(description="queued, running, done, failed")

@@ -6,7 +6,7 @@ from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
-from server.learn.proposals import MAX_PROPOSALS  # torch-free: imports nothing heavy
+from server.studio.proposals import MAX_PROPOSALS  # torch-free: imports nothing heavy
 
 SQL_INT_MAX = 2**63 - 1  # = server.api.deps.SQL_INT_MAX (the largest integer the database stores)
 

@@ -25,12 +25,18 @@ Public: :class:`SceneView`, :func:`skeleton_in_sim_world`, :data:`HAND_BONES`.
 from __future__ import annotations
 
 import contextlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
 
+from server.grasp.cones import friction_cone_forces
 from server.viewer.geometry import GeomMesh, geom_meshes
+
+if TYPE_CHECKING:  # viser costs ~0.5-1.4 s to import: only a process that starts the viewer pays it
+    import viser
+
+    from server.sim.session import SimState
 
 #: MediaPipe hand bones (index pairs into the 21 keypoints).
 HAND_BONES = np.array(
@@ -72,8 +78,6 @@ def skeleton_in_sim_world(
 def cone_segments(points: np.ndarray, normals: np.ndarray, mu: float, rays: int, length: float) -> np.ndarray:
     """Line segments ``(n*rays, 2, 3)`` of the linearised friction cones: from each contact point outwards along
     minus each edge force direction (forces push into the object, so the cone opens out of it)."""
-    from server.grasp.cones import friction_cone_forces
-
     pts = np.asarray(points, dtype=float).reshape(-1, 3)
     if len(pts) == 0:
         return np.zeros((0, 2, 3))
@@ -93,7 +97,7 @@ class SceneView:
 
     def __init__(
         self,
-        scene_api: Any,
+        scene_api: viser.SceneApi,
         model: mujoco.MjModel,
         prefix: str = "/studio",
         hand_geom_mask: np.ndarray | None = None,
@@ -200,7 +204,7 @@ class SceneView:
         self._sent = (pos.copy(), quat.copy())
         self.frames_shown += 1
 
-    def show_state(self, state: Any) -> None:
+    def show_state(self, state: SimState) -> None:
         """Pose the scene from a ``server.sim.SimState`` (its ``qpos``)."""
         self.show_qpos(state.qpos)
 

@@ -1,5 +1,5 @@
 """Synthesis models and their proposals: list the stored models (metrics, the exports they were trained on), activate
-one (admin), propose judged grasps from it (annotator; ``server.learn.proposals``). Listing and activating need no
+one (admin), propose judged grasps from it (annotator; ``server.studio.proposals``). Listing and activating need no
 torch; proposing does (503 ``torch_missing`` without it)."""
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ router = APIRouter(tags=["models"])
 def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
     ``torch``: whether this server can sample from them (the pages hide Propose otherwise)."""
-    from server.learn.proposals import torch_available
     from server.learn.store import active_model, list_models, model_summary
+    from server.studio.proposals import torch_available
 
     active = active_model()
     items = [model_summary(name, active) for name in list_models()]
@@ -63,7 +63,7 @@ def propose(
 ) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
     ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
-    from server.learn.proposals import check_new, check_request, propose
+    from server.studio.proposals import check_new, check_request, propose
 
     state = request.app.state
     settings = state.settings

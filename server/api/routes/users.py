@@ -22,8 +22,8 @@ from server.api.replies import (
     ViewerCode,
 )
 from server.api.schemas import UserCreate, UserUpdate
-from server.api.views import token_view, user_view
 from server.errors import ConflictError
+from server.studio.views import token_view, user_view
 
 router = APIRouter(tags=["users"])
 
@@ -40,7 +40,7 @@ def me(user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
     response_model_exclude_unset=True,
 )
 def viewer_code(request: Request, user: Annotated[CurrentUser, Depends(current_user)]) -> dict:
-    """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.api.signin_codes`): the
+    """A one-time code that signs the 3-D viewer in as this token's user (:mod:`server.studio.signin_codes`): the
     token itself is never typed into the viewer, whose text boxes show what is typed."""
     codes = request.app.state.signin_codes
     code = codes.issue(bearer_token(request) or "")

@@ -14,9 +14,16 @@ Public: :class:`SessionReaper`.
 from __future__ import annotations
 
 import logging
-from typing import Any
+from typing import TYPE_CHECKING
 
-from server.api.periodic import Periodic
+from sqlalchemy.engine import Engine
+
+from annotation_db.engine import session_scope
+from annotation_db.queries import audit, end_session
+from server.studio.periodic import Periodic
+
+if TYPE_CHECKING:
+    from server.studio.sessions import SessionRegistry
 
 log = logging.getLogger("ufg.sessions")
 
@@ -28,7 +35,7 @@ class SessionReaper(Periodic):
     thread_name = "ufg-session-reaper"
     failure = "closing idle sessions failed"
 
-    def __init__(self, sessions: Any, engine: Any, idle_s: float) -> None:
+    def __init__(self, sessions: SessionRegistry, engine: Engine, idle_s: float) -> None:
         # often enough that a session outlives its limit by a tenth at most, at least once a minute
         super().__init__(min(60.0, max(0.5, float(idle_s) / 10.0)), enabled=idle_s > 0)
         self.sessions = sessions
@@ -36,9 +43,6 @@ class SessionReaper(Periodic):
         self.idle_s = float(idle_s)
 
     def check(self) -> list[int]:
-        from annotation_db.engine import session_scope
-        from annotation_db.queries import audit, end_session
-
         if self.idle_s <= 0:
             return []  # 0 = never (not: everything idle for 0 s)
         expired = self.sessions.close_idle(self.idle_s)

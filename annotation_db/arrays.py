@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Sequence
+from typing import overload
 
 import numpy as np
 
@@ -73,6 +74,12 @@ def encode_array(values: np.ndarray | Sequence, dtype: str | np.dtype = "<f8") -
 _SHAPE_FORMATS = [struct.Struct(f"<{n}I") for n in range(9)]
 
 
+@overload
+def decode_array(blob: bytes | memoryview, copy: bool = True) -> np.ndarray: ...
+@overload
+def decode_array(blob: None, copy: bool = True) -> None: ...
+@overload
+def decode_array(blob: bytes | memoryview | None, copy: bool = True) -> np.ndarray | None: ...
 def decode_array(blob: bytes | memoryview | None, copy: bool = True) -> np.ndarray | None:
     """Decode a blob written by :func:`encode_array` (``None`` stays ``None``).
 

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import functools
 import glob
 import hashlib
 import json
@@ -134,7 +135,7 @@ def backup(
                     n_linked += 1
                     copied(size, name)
                 else:
-                    sha, size = _copy_hashed(path, partial / name, lambda n, w=name: copied(n, w))
+                    sha, size = _copy_hashed(path, partial / name, functools.partial(copied, what=name))
                 if rel.as_posix() == "files" and path.name != sha:
                     corrupt.append(name)
                 checksums[name] = sha

@@ -7,6 +7,7 @@ creates or migrates the schema; ``downgrade(engine, "-1")`` steps back; ``curren
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import sqlalchemy as sa
@@ -33,7 +34,10 @@ def alembic_config(engine: Engine | None = None) -> Config:
 
 
 def head_revision() -> str:
-    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+    head = ScriptDirectory.from_config(alembic_config()).get_current_head()
+    if head is None:
+        raise RuntimeError("annotation_db: no alembic migrations found")
+    return head
 
 
 def current_revision(engine: Engine) -> str | None:
@@ -56,7 +60,7 @@ def downgrade(engine: Engine, revision: str = "-1") -> str | None:
     return current_revision(engine)
 
 
-def history() -> list[tuple[str, str | None, str]]:
+def history() -> list[tuple[str, str | Sequence[str] | None, str]]:
     """``(revision, down_revision, message)`` from the first migration to the newest."""
     script = ScriptDirectory.from_config(alembic_config())
     revs = list(script.walk_revisions(base="base", head="heads"))

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from typing import cast
 
 from server.errors import UserError
 
@@ -59,7 +60,7 @@ def split_objects(
         free = sorted((o for o in members if o.pinned is None), key=lambda o: (_rank(seed, o.name), o.name))
         pinned = [o for o in members if o.pinned is not None]
         for o in pinned:
-            out[o.name] = o.pinned
+            out[o.name] = cast(str, o.pinned)
         pinned_train = sum(1 for o in pinned if o.pinned == "train")
         want_train = n_train_objects(len(members), ratio) - pinned_train
         want_train = min(max(want_train, 0), len(free))

@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from annotation_db.export.source import ExportPlan, ExportRow
+
+if TYPE_CHECKING:
+    from annotation_db.filestore import FileStore
 
 
 @dataclass(frozen=True)
@@ -27,7 +31,7 @@ class Writer:
     def __init__(self, out_dir: Path, plan: ExportPlan) -> None:
         self.out_dir = out_dir
         self.plan = plan
-        self.store = None  # the file store, for formats that copy object meshes
+        self.store: FileStore | None = None  # the file store, for formats that copy object meshes
 
     def write(self, rows: list[ExportRow]) -> None:
         raise NotImplementedError

@@ -57,7 +57,7 @@ def run_export_job(
 ) -> ExportJob:
     """Run a queued job to completion in this thread; returns the finished job row. ``store``: object meshes."""
     with session_scope(engine) as s:
-        claimed = s.execute(
+        claimed = s.execute(  # type: ignore[attr-defined]  # sqlalchemy: an UPDATE gives a CursorResult
             sa.update(ExportJob)
             .where(ExportJob.id == job_id, ExportJob.status == "queued")
             .values(status="running", started_at=utcnow())

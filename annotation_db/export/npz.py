@@ -79,6 +79,8 @@ def _write_npy_entry(
             np.lib.format.write_array(out, np.ascontiguousarray(array), allow_pickle=False)
             return
         np.lib.format.write_array_header_1_0(out, header)
+        if source is None:
+            raise RuntimeError(f"npz entry {name!r}: neither an array nor a spooled file")
         with open(source, "rb") as fh:
             shutil.copyfileobj(fh, out, 1 << 20)
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import datetime as dt
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast, overload
 
 import numpy as np
 import sqlalchemy as sa
@@ -197,6 +197,12 @@ class ExportRow:
         return self._disturbance_max("rotation_deg")
 
 
+@overload
+def _iso(value: dt.datetime) -> str: ...
+@overload
+def _iso(value: None) -> None: ...
+@overload
+def _iso(value: dt.datetime | None) -> str | None: ...
 def _iso(value: dt.datetime | None) -> str | None:
     if value is None:
         return None
@@ -330,12 +336,12 @@ def _decode_column(blobs: Sequence[bytes | None]) -> list[np.ndarray | None]:
         if blob is not None:
             by_size.setdefault(len(blob), []).append(i)
     for size, rows in by_size.items():
-        head = decode_array(blobs[rows[0]], copy=False)
+        head = decode_array(cast(bytes, blobs[rows[0]]), copy=False)  # rows index non-None blobs only
         if len(rows) == 1:
             out[rows[0]] = head
             continue
         offset = size - head.nbytes
-        raw = np.frombuffer(b"".join([blobs[i] for i in rows]), dtype=np.uint8).reshape(len(rows), size)
+        raw = np.frombuffer(b"".join([cast(bytes, blobs[i]) for i in rows]), dtype=np.uint8).reshape(len(rows), size)
         if not (raw[:, :offset] == raw[0, :offset]).all():
             for i in rows:
                 out[i] = _view(blobs[i])
@@ -357,7 +363,7 @@ def _json_column(texts: Sequence[str | None]) -> list:
     nested values are parsed per row.
     """
     memo: dict[str, object] = {}
-    out = []
+    out: list[Any] = []
     for text in texts:
         if text is None:
             out.append(None)
@@ -379,7 +385,7 @@ def _bytewise(conn: sa.Connection, column):
 
 def _fetch_batches(
     conn: sa.Connection, select: sa.Select, batch: int
-) -> Iterator[tuple[dict[str, int], list[tuple]]]:
+) -> Iterator[tuple[dict[str, int], Sequence[Sequence[Any]]]]:
     """Run ``select`` and yield ``(column index by name, rows as tuples)`` ``batch`` rows at a time.
 
     PostgreSQL: a server-side cursor of the transaction's own psycopg connection (same snapshot) in *binary* format
@@ -390,6 +396,8 @@ def _fetch_batches(
     if conn.dialect.name == "postgresql":
         compiled = select.compile(dialect=conn.dialect, compile_kwargs={"render_postcompile": True})
         raw = conn.connection.driver_connection
+        if raw is None:
+            raise RuntimeError("export: the PostgreSQL connection has no driver connection")
         with raw.cursor(f"ufg_export_{id(select):x}", binary=True) as cur:
             cur.itersize = batch
             cur.execute(str(compiled), compiled.params)
@@ -463,8 +471,9 @@ def stream_rows(
     act_text = json_dumps(plan.actuator_names) if plan.actuator_names else None
     for index, partition in _fetch_batches(conn, select, batch):
         col = list(zip(*partition))
-        c = {name: col[i] for name, i in index.items()}
-        arrays = {name: _decode_column(c[name]) for name in _ARRAY_COLUMNS}
+        c: dict[str, Sequence[Any]] = {name: col[i] for name, i in index.items()}
+        # Any: the NOT NULL columns decode to arrays, the nullable ones to an array or None
+        arrays: dict[str, list[Any]] = {name: _decode_column(c[name]) for name in _ARRAY_COLUMNS}
         c.update({name: _json_column(c[name]) for name in _JSON_COLUMNS})
         out: list[ExportRow] = []
         for i in range(len(partition)):

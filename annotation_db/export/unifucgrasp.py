@@ -39,6 +39,7 @@ from __future__ import annotations
 import io
 import json
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -225,7 +226,7 @@ class UniFucGraspWriter(Writer):
             if self._drop_index and np.any(r.joint_values[self._drop_index] != 0.0):
                 self.dropped_nonzero += 1
             self.residuals[str(r.grasp_id)] = round(residual, 4)
-            self._rows.append(row)
+            self._rows.append(cast(np.ndarray, row))  # not refused: row() gave an array
 
     def close(self) -> list[WrittenFile]:
         self._flush()

@@ -5,7 +5,7 @@ Part of :mod:`annotation_db.queries` (import from there).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
@@ -32,7 +32,7 @@ class _GraspCopy:
         self._session = session
         self._error = psycopg.Error
         conn = session.connection()
-        table = Grasp.__table__
+        table = cast(sa.Table, Grasp.__table__)
         columns = [c for c in table.columns if c.name != "id"]
         self._keys = [c.name for c in columns]
         # LargeBinary's processor only wraps bytes in psycopg.Binary, which COPY's bytea type does not need
@@ -40,7 +40,7 @@ class _GraspCopy:
             None if isinstance(c.type, sa.LargeBinary) else c.type._cached_bind_processor(conn.dialect)
             for c in columns
         ]
-        with conn.connection.driver_connection.cursor() as cur:
+        with conn.connection.driver_connection.cursor() as cur:  # type: ignore[union-attr]  # sqlalchemy: checked out, never None
             oids = dict(
                 cur.execute(
                     "SELECT attname, atttypid::int FROM pg_attribute "
@@ -60,7 +60,7 @@ class _GraspCopy:
         values = [[p(row[k]) if p else row[k] for k, p in procs] for row in rows]
         raw = self._session.connection().connection.driver_connection
         try:
-            with raw.cursor() as cur, cur.copy(self._statement) as copy:
+            with raw.cursor() as cur, cur.copy(self._statement) as copy:  # type: ignore[union-attr]  # as above
                 copy.set_types(self._oids)
                 for row in values:
                     copy.write_row(row)

@@ -14,7 +14,7 @@ Part of :mod:`annotation_db.queries` (import from there).
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import sqlalchemy as sa
@@ -185,7 +185,7 @@ def add_grasps(
     cache: dict = {}
     pending: list[dict[str, Any]] = []
     count = 0
-    table = Grasp.__table__
+    table = cast(sa.Table, Grasp.__table__)
     copy = _GraspCopy(session) if session.connection().dialect.name == "postgresql" else None
     for record in records:
         row = _row(session, record, annotator, None, cache)

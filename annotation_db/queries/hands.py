@@ -126,6 +126,8 @@ def register_hand(
     hand.updated_at = utcnow()
     model_sha = None
     for rel, data in sorted((files or {}).items()):
+        if store is None:
+            raise RuntimeError(f"hand {name!r}: files given without a FileStore to keep them in")
         stored = store_file(session, store, data, name=Path(rel).name)
         hand.files.append(HandFile(path=rel, sha256=stored.sha256))
         if rel == model_path:

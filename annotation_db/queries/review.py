@@ -104,7 +104,7 @@ def _compare_and_set(
         .values(**values, updated_at=now, version=Grasp.version + 1)
         .execution_options(synchronize_session=False)
     )
-    if result.rowcount != 1:
+    if result.rowcount != 1:  # type: ignore[attr-defined]  # sqlalchemy: an UPDATE gives a CursorResult
         current = session.scalar(sa.select(Grasp.version).where(Grasp.id == grasp_id))
         if current is None:
             raise NotFoundError(f"no grasp {grasp_id}")

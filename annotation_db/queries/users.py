@@ -71,7 +71,7 @@ def create_user(session: Session, name: str, role: str, actor: User | None = Non
 
 
 def issue_token(
-    session: Session, user: User, label: str = "", actor: User | None = None, _audit: bool = True
+    session: Session, user: User, label: str = "", actor: User | int | None = None, _audit: bool = True
 ) -> str:
     token = "ufg_" + secrets.token_urlsafe(TOKEN_BYTES)
     session.add(ApiToken(user_id=user.id, token_hash=hash_token(token), label=label))
@@ -81,15 +81,15 @@ def issue_token(
     return token
 
 
-def revoke_tokens(session: Session, user: User, actor: User | None = None) -> int:
+def revoke_tokens(session: Session, user: User, actor: User | int | None = None) -> int:
     """Revoke every live token of ``user``; returns how many."""
     result = session.execute(
         sa.update(ApiToken)
         .where(ApiToken.user_id == user.id, ApiToken.revoked_at.is_(None))
         .values(revoked_at=utcnow())
     )
-    audit(session, actor, "token.revoke", "user", user.id, {"count": result.rowcount})
-    return result.rowcount
+    audit(session, actor, "token.revoke", "user", user.id, {"count": result.rowcount})  # type: ignore[attr-defined]  # sqlalchemy: an UPDATE gives a CursorResult
+    return result.rowcount  # type: ignore[attr-defined]  # as above
 
 
 def authenticate(session: Session, token: str | None) -> User:

@@ -44,7 +44,7 @@ class ServerThread:
         self.host = host
         self.port = port or free_port(host)
         self.server = uvicorn.Server(uvicorn_config(app, host, self.port, log_level))
-        self.server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
+        self.server.install_signal_handlers = lambda: None  # type: ignore[attr-defined]  # uvicorn: a method of Server in some versions
         self._thread = threading.Thread(target=self.server.run, name="ufg-uvicorn", daemon=True)
 
     @property
@@ -55,7 +55,7 @@ class ServerThread:
     def ws_url(self) -> str:
         return f"ws://{self.host}:{self.port}"
 
-    def start(self, timeout: float = 60.0) -> ServerThread:
+    def start(self, timeout: float = 60.0) -> Self:
         self._thread.start()
         deadline = time.monotonic() + timeout
         while not self.server.started:

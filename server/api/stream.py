@@ -225,7 +225,7 @@ async def stream(ws: WebSocket, session_id: int) -> None:
 
 async def _serve(ws: WebSocket, live: LiveSession) -> None:
     loop = asyncio.get_running_loop()
-    outbox: asyncio.Queue[str] = asyncio.Queue()
+    outbox: asyncio.Queue[str | None] = asyncio.Queue()  # None: the end of the stream
 
     def put(message: dict[str, Any] | str | None) -> None:
         if message is not None and outbox.qsize() >= OUTBOX_LIMIT:  # a client that does not read: drop the oldest

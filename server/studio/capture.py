@@ -104,6 +104,8 @@ def capture_grasp(
     task = {"hand": live.hand, "object": live.object, "table": bool(scene.table), "state": copy.deepcopy(state),
             "params": params, "fingerprint": prints[0]}  # fmt: skip
     job = LiftJob(grasp_id=grasp_id, session_id=live.id, task=task)
+    if runner is None:  # not inline: there is a runner
+        raise RuntimeError("a queued lift test without a lift runner")
     if not wait:
         with session_scope(engine, readonly=True) as s:  # the acknowledged capture, as committed: pending
             view = grasp_detail(get_grasp(s, grasp_id))

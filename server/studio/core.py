@@ -71,6 +71,8 @@ def _copy_before_migrating(engine: Engine, settings: Settings, revision: str) ->
     folder.mkdir(parents=True, exist_ok=True)
     stamp = dt.datetime.now(dt.UTC).strftime("%Y%m%dT%H%M%SZ")
     target = folder / f"ufg-{revision}-{stamp}.sqlite3"
+    if engine.url.database is None:
+        raise RuntimeError(f"{engine.url!r}: an embedded database without a file")
     sqlite_copy(Path(engine.url.database), target)
     return target
 
@@ -155,7 +157,7 @@ def bootstrap(engine: Engine, settings: Settings, report: StartupReport | None =
             report.warnings.append(f"object {name!r} not registered: {exc}")
     with session_scope(engine) as s:
         # live sessions are in memory: the ones a previous run left open cannot be resumed
-        report.ended_sessions = s.execute(
+        report.ended_sessions = s.execute(  # type: ignore[attr-defined]  # sqlalchemy: an UPDATE gives a CursorResult
             sa.update(AnnotationSession).where(AnnotationSession.ended_at.is_(None)).values(ended_at=utcnow())
         ).rowcount
         if s.scalar(sa.select(sa.func.count(User.id))) == 0:

@@ -36,7 +36,7 @@ class ProposalJobs:
 
     def start(self, owner_id: int, n: int, run: Callable[[Callable[[int, int], None]], dict[str, Any]]) -> dict[str, Any]:
         """Run ``run(progress)`` (which returns the reply) in a thread; the new job's view."""
-        job = {"id": next(self._ids), "owner_id": owner_id, "status": "running", "judged": 0, "n": n,
+        job: dict[str, Any] = {"id": next(self._ids), "owner_id": owner_id, "status": "running", "judged": 0, "n": n,
                "reply": None, "error": None, "started_at": time.time(), "finished_at": None}  # fmt: skip
 
         def progress(done: int, _total: int) -> None:

@@ -7,7 +7,7 @@ bad capture back); nothing else. The decision and the status change are one tran
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy.engine import Engine
 
@@ -31,13 +31,13 @@ def review(
     engine = app_state.engine
     with session_scope(engine) as s:
         if user.at_least("reviewer"):
-            review_grasp(s, grasp_id, s.get(User, user.id), decision, int(version), note=note or "")
+            review_grasp(s, grasp_id, cast(User, s.get(User, user.id)), decision, int(version), note=note or "")
         elif decision != "reject":
             get_grasp(s, grasp_id)  # 404 before 403 for a grasp that does not exist
             raise ForbiddenError("an annotator may only reject their own pending grasp; a reviewer accepts")
         else:
             get_grasp(s, grasp_id)
-            reject_own_grasp(s, grasp_id, s.get(User, user.id), int(version), note=note or "")
+            reject_own_grasp(s, grasp_id, cast(User, s.get(User, user.id)), int(version), note=note or "")
     return grasp_view(engine, grasp_id)
 
 

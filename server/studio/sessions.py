@@ -22,6 +22,7 @@ Public: :class:`SessionRegistry` (``app.state.sessions``), :class:`LiveSession`,
 
 from __future__ import annotations
 
+import builtins
 import collections
 import itertools
 import logging
@@ -84,6 +85,8 @@ class FrameUpdate:
         if not r.ok:
             return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
         st = r.state
+        if st is None:
+            raise RuntimeError(f"frame {self.frame.seq}: an ok pipeline result without a state")
         # built straight from the arrays (``tolist`` is one C call per array): this runs for every frame, in the
         # worker thread, holding the GIL
         return {
@@ -646,7 +649,7 @@ class SessionRegistry:
         with self._lock:
             self._parts_hooks.append(callback)
 
-    def close_idle(self, idle_s: float) -> list[LiveSession]:
+    def close_idle(self, idle_s: float) -> builtins.list[LiveSession]:  # `list` here is the method above
         """Close every live session idle for ``idle_s`` seconds or more (:meth:`LiveSession.expire`: no stream open,
         no frame or capture meanwhile), as :meth:`close` does (the close hooks run); returns them."""
         expired = [live for live in self.list() if live.expire(idle_s)]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, cast
 
 from fastapi import APIRouter, Depends, Query, Request
 
@@ -120,7 +120,7 @@ def accept_template(
         if body.object is not None:
             queries.get_object(s, body.object)
         ids = queries.accept_template(
-            s, s.get(User, user.id), body.template, hand=body.hand, obj=body.object, note=body.note
+            s, cast(User, s.get(User, user.id)), body.template, hand=body.hand, obj=body.object, note=body.note
         )
     return {"template": body.template, "accepted": len(ids), "ids": ids}
 

@@ -6,7 +6,7 @@ it; reviewers may look at it.
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, cast
 
 from fastapi import APIRouter, Depends, Query, Request
 from sqlalchemy.orm import Session
@@ -67,7 +67,7 @@ def create_session(
         obj = ensure_object(s, body.object, store)
         row = queries.create_session(
             s,
-            s.get(User, user.id),
+            cast(User, s.get(User, user.id)),  # the authenticated user's row
             hand,
             obj,
             mode=body.mode,
@@ -160,6 +160,8 @@ def close_session(
     state.sessions.close(session_id)
     with session_scope(state.engine) as s:
         row = queries.end_session(s, session_id)
+        if row.ended_at is None:
+            raise RuntimeError(f"session {session_id}: end_session left ended_at unset")
         return {"id": session_id, "live": False, "ended_at": row.ended_at.isoformat()}
 
 

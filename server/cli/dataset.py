@@ -10,12 +10,13 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 from server.errors import UserError
 
 #: ``--preset seed``: the default seed set: every family's instances 0..39 (320 objects in 8 categories, generated
 #: first when missing: the same bytes for everyone), the three bundled hands, 70 grasps kept per object.
-PRESETS = {
+PRESETS: dict[str, dict[str, Any]] = {
     "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s00[0-3][0-9]", "per_object": 70, "seed": 0,
              "family_count": 40},
 }

@@ -474,7 +474,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
             rotation=prop.R,
             joint_values=prop.theta,
             joint_names=np.array(prop.joint_names),
-            **({"lift_passed": np.array([r["lift_passed"] for r in rows])} if args.validate else {}),
+            **({"lift_passed": np.array([r["lift_passed"] for r in rows])} if args.validate else {}),  # type: ignore[arg-type]  # numpy stubs
         )
     else:
         text = "".join(json.dumps(r) + "\n" for r in rows)

@@ -8,6 +8,7 @@ Nothing here needs torch.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -37,12 +38,12 @@ def object_cloud(odesc, n: int, seed: int = 0) -> np.ndarray:
 
     rng = np.random.default_rng(seed)
     scale = float(getattr(odesc, "scale", 1.0) or 1.0)
-    meshes = []
+    meshes: list[trimesh.Trimesh] = []
     paths = [odesc.visual_mesh] if getattr(odesc, "visual_mesh", None) else []
     paths += list(odesc.collision_parts)
     for path in paths:
         try:
-            mesh = trimesh.load(str(path), force="mesh", process=False)
+            mesh = cast(trimesh.Trimesh, trimesh.load(str(path), force="mesh", process=False))  # force="mesh"
         except Exception:  # noqa: BLE001, S112 (a broken visual mesh: fall back to the collision parts)
             continue
         if len(getattr(mesh, "faces", [])):
@@ -53,7 +54,7 @@ def object_cloud(odesc, n: int, seed: int = 0) -> np.ndarray:
         from server.errors import UserError
 
         raise UserError(f"object {odesc.name!r}: no mesh to sample points from", code="object_mesh")
-    mesh = trimesh.util.concatenate(meshes) if len(meshes) > 1 else meshes[0]
+    mesh = cast(trimesh.Trimesh, trimesh.util.concatenate(meshes)) if len(meshes) > 1 else meshes[0]
     return sample_triangles(np.asarray(mesh.vertices, float) * scale, np.asarray(mesh.faces), n, rng)
 
 

@@ -76,6 +76,13 @@ class TorchFK(torch.nn.Module):
 
     Mocap bodies are placed at their model pose (``body_pos``/``body_quat``), as at ``MjData``'s default."""
 
+    # buffers (register_buffer), declared for the type checker: Module.__getattr__ types them Tensor | Module
+    body_pos: torch.Tensor
+    body_R: torch.Tensor
+    qpos0: torch.Tensor
+    jnt_axis: torch.Tensor
+    jnt_pos: torch.Tensor
+
     def __init__(self, model: mujoco.MjModel, dtype: torch.dtype = torch.float64) -> None:
         super().__init__()
         self.nbody = int(model.nbody)
@@ -150,6 +157,11 @@ class HandFK(torch.nn.Module):
     (theta_RH); ``palm_body``/``palm_pos``/``palm_quat`` the palm frame in its body (``HandDescription.palm``). The
     frame the palm pose is given in (world of a scene, or the object frame of a record) is the frame of the output.
     """
+
+    # buffers (register_buffer), declared for the type checker
+    theta_adr: torch.Tensor
+    palm_pos: torch.Tensor
+    palm_R: torch.Tensor
 
     def __init__(
         self,

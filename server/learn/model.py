@@ -15,6 +15,8 @@ head once per grasp. A hand the model was not built for is refused (:class:`Unkn
 
 from __future__ import annotations
 
+from typing import cast
+
 import torch
 from torch import nn
 
@@ -129,6 +131,9 @@ def rotation_6d_to_matrix(r6: torch.Tensor) -> torch.Tensor:
 class GraspHead(nn.Module):
     """One hand's output head: 260-value representation -> translation (3), 6-D rotation, joints in limits."""
 
+    lo: torch.Tensor  # buffers (register_buffer), declared for the type checker
+    hi: torch.Tensor
+
     def __init__(self, in_dim: int, hidden: int, limits: torch.Tensor) -> None:
         super().__init__()
         n = limits.shape[0]
@@ -187,7 +192,7 @@ class CVAE(nn.Module):
                 f"the model was trained for {', '.join(self.hands)}, not {hand!r}: train one "
                 f"with {hand}'s export (ufg learn train --data ...)"
             )
-        return self.heads[hand]
+        return cast(GraspHead, self.heads[hand])  # nn.ModuleDict of GraspHead
 
     def encode(self, hand_pts: torch.Tensor, obj_pts: torch.Tensor, category: str | None = None):
         """Per-point features of one hand cloud (1, Nh, 3; centred) and one object cloud (1, No, 3; centred)

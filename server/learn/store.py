@@ -15,6 +15,7 @@ import os
 import re
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Literal, overload
 
 from server.errors import ConflictError, NotFoundError, UserError
 
@@ -109,6 +110,10 @@ def _read_active() -> dict | None:
     return data
 
 
+@overload
+def active_model(required: Literal[True]) -> str: ...
+@overload
+def active_model(required: bool = False) -> str | None: ...
 def active_model(required: bool = False) -> str | None:
     """The active model's name (None: none, or the active one was removed). ``required``: a
     :class:`NoActiveModelError` instead of None, its code ``no_model`` when no model is stored at all."""

@@ -25,7 +25,7 @@ from server.learn.data import GraspTable
 from server.learn.fk import HandFK
 from server.learn.model import CVAE, rotation_6d_to_matrix
 from server.learn.store import MODEL_FILE, ModelError, check_weights, list_models, models_dir, read_info
-from server.robots.description import quat_to_matrix
+from server.robots.description import HandDescription, quat_to_matrix
 
 __all__ = [
     "HandAssets",
@@ -52,7 +52,7 @@ class HandAssets:
     keypoints the reconstruction loss poses (a subset of the cloud)."""
 
     name: str
-    desc: object
+    desc: HandDescription
     fk: HandFK
     body: torch.Tensor
     local: torch.Tensor

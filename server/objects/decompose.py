@@ -77,7 +77,7 @@ def _store(path: Path, parts: list[trimesh.Trimesh]) -> None:
     os.close(fd)
     try:
         with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+            np.savez_compressed(fh, **arrays)  # type: ignore[arg-type]  # numpy stubs: **arrays read as allow_pickle
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -16,6 +16,7 @@ import os
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -42,7 +43,7 @@ class ObjectElements:
 def _mesh_arrays_cached(path: str, mtime_ns: int, size: int) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
-    mesh = trimesh.load(path, process=False, force="mesh")
+    mesh = cast(trimesh.Trimesh, trimesh.load(path, process=False, force="mesh"))  # force="mesh": a Trimesh
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int32)
     v.setflags(write=False)

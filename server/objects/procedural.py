@@ -16,9 +16,11 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 import trimesh
+from numpy.typing import ArrayLike
 
 from server.objects.description import FunctionalRegion
 from server.objects.massprops import MassProperties, mass_properties
@@ -142,10 +144,11 @@ def annular_sector(r_in: float, r_out: float, a0: float, a1: float, z0: float, z
     return trimesh.convex.convex_hull(np.vstack(pts))
 
 
-def region(name: str, lo: np.ndarray, hi: np.ndarray, description: str) -> FunctionalRegion:
+def region(name: str, lo: ArrayLike, hi: ArrayLike, description: str) -> FunctionalRegion:
     """A functional box from its corners ``lo``/``hi`` (object frame, metres)."""
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    return FunctionalRegion(name=name, center=(lo + hi) / 2, half_extents=(hi - lo) / 2, description=description)
+    lo_a, hi_a = np.asarray(lo, float), np.asarray(hi, float)
+    return FunctionalRegion(name=name, center=(lo_a + hi_a) / 2, half_extents=(hi_a - lo_a) / 2,
+                            description=description)
 
 
 def region_around(name: str, mesh: trimesh.Trimesh, description: str, pad: float = 0.002) -> FunctionalRegion:
@@ -188,7 +191,7 @@ def union_mass_properties(parts: list[trimesh.Trimesh], mass: float, spacing: fl
 
 
 def _concat(meshes: list[trimesh.Trimesh]) -> trimesh.Trimesh:
-    return trimesh.util.concatenate(meshes)
+    return cast(trimesh.Trimesh, trimesh.util.concatenate(meshes))  # Trimesh in, Trimesh out
 
 
 # ----------------------------------------------------------------------------------------------- categories

@@ -10,6 +10,7 @@ import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 import mujoco
 import numpy as np
@@ -108,10 +109,10 @@ def read_mjcf(path: Path, root: Path | None = None) -> SourceGeometry:
     if not parts:
         raise ObjectError(f"{path}: the object body has no collision geom", code="bad_mjcf")
     if not visual:
-        visual = [trimesh.util.concatenate(parts)]
+        visual = [cast(trimesh.Trimesh, trimesh.util.concatenate(parts))]  # Trimesh parts in, a Trimesh out
         notes.append("the MJCF has no visual geom: the collision parts are the visual mesh")
     mass = float(model.body_mass[body])
-    return SourceGeometry(trimesh.util.concatenate(visual), parts, mass if mass > 0 else None, "mjcf", notes)
+    return SourceGeometry(cast(trimesh.Trimesh, trimesh.util.concatenate(visual)), parts, mass if mass > 0 else None, "mjcf", notes)
 
 
 # ----------------------------------------------------------------------------------------------- URDF
@@ -138,7 +139,7 @@ def _origin_matrix(element: ET.Element | None, where: str) -> np.ndarray:
         return transform
     xyz = _floats(element.get("xyz"), 3, 0.0, where)
     rpy = _floats(element.get("rpy"), 3, 0.0, where)
-    transform[:3, :3] = trimesh.transformations.euler_matrix(*rpy, axes="sxyz")[:3, :3]
+    transform[:3, :3] = trimesh.transformations.euler_matrix(rpy[0], rpy[1], rpy[2], axes="sxyz")[:3, :3]
     transform[:3, 3] = xyz
     return transform
 
@@ -228,7 +229,7 @@ def read_urdf(path: Path, root: Path | None = None) -> SourceGeometry:
     if not visual:
         if not parts:
             raise ObjectError(f"{path}: no readable visual or collision geometry", code="bad_urdf")
-        visual = [trimesh.util.concatenate(parts)]
+        visual = [cast(trimesh.Trimesh, trimesh.util.concatenate(parts))]  # Trimesh parts in, a Trimesh out
         notes.append("the URDF has no visual geometry: the collision geometry is the visual mesh")
     if same_as_visual and not parts:
         notes.append("the URDF collides with its visual mesh itself: convex parts come from a decomposition")
@@ -237,4 +238,4 @@ def read_urdf(path: Path, root: Path | None = None) -> SourceGeometry:
     if mass_el is not None:
         value = float(mass_el.get("value", "nan"))
         mass = value if np.isfinite(value) and value > 0 else None
-    return SourceGeometry(trimesh.util.concatenate(visual), parts or None, mass, "urdf", notes)
+    return SourceGeometry(cast(trimesh.Trimesh, trimesh.util.concatenate(visual)), parts or None, mass, "urdf", notes)

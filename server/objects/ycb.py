@@ -18,7 +18,7 @@ Public: :data:`YCB_OBJECTS`, :class:`YcbObject`, :func:`find_handle`, :func:`fin
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 
@@ -126,7 +126,7 @@ def import_ycb(name: str, shared: Path, force: bool = False) -> Any:
         raise ObjectError(f"{path} not found (the shared data folder: UFG_SHARED_DATA)", code="not_found")
     desc = import_object(path, known.category, name=name, force=force, mass=known.mass,
                          up_axis=known.up_axis).description  # fmt: skip
-    mesh = trimesh.load(desc.visual_mesh, force="mesh")
+    mesh = cast(trimesh.Trimesh, trimesh.load(desc.visual_mesh, force="mesh"))  # force="mesh": a Trimesh
     vertices = np.asarray(mesh.vertices) * desc.scale
     parts: dict[str, FunctionalRegion] = {}
     for finder in known.finders:

@@ -42,7 +42,7 @@ class WebSocketConnection:
     def __init__(self, sock: socket.socket, protocol: ClientProtocol) -> None:
         self._sock = sock
         self._protocol = protocol
-        self._fragments: list[bytes] = []
+        self._fragments: list[bytes | bytearray | memoryview] = []  # wsproto's Message.data
         self._fragment_opcode: Opcode | None = None
         self._pending: list[str | bytes] = []  # whole messages already read off the socket
 

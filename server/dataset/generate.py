@@ -20,7 +20,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -152,7 +152,7 @@ def _stored(engine: Any, pair: Pair, seed: int) -> tuple[int, list[tuple[np.ndar
             sa.select(Grasp.source_ref, Grasp.base_pos, Grasp.base_quat_wxyz, Grasp.joint_values)
             .where(Grasp.source == "generated", Grasp.source_ref.like(prefix + "%"))
         ).all()
-    last = max((int(r[0][len(prefix):]) for r in rows), default=-1)
+    last = max((int(cast(str, r[0])[len(prefix):]) for r in rows), default=-1)  # LIKE: source_ref is set
     return last, [(decode_array(r[1]), decode_array(r[2]), decode_array(r[3])) for r in rows]
 
 
@@ -273,8 +273,9 @@ def generate(
                            "source_ref": source_prefix(pair.hand, pair.object, seed) + str(r["index"])}
                     rec.pop("id", None)
                     new.append(rec)
-                    kept.append(tuple(np.asarray(rec[x], dtype=float)
-                                      for x in ("base_pos", "base_quat_wxyz", "joint_values")))  # fmt: skip
+                    kept.append(cast(tuple[np.ndarray, np.ndarray, np.ndarray],
+                                     tuple(np.asarray(rec[x], dtype=float)
+                                           for x in ("base_pos", "base_quat_wxyz", "joint_values"))))  # fmt: skip
             _store(db, new)
             rounds += 1
             k = ks[-1] + 1

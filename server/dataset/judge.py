@@ -151,7 +151,7 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
             cache[key] = grasp_target(scene, overhead=True)
         target = cache[key]
         height = _overhead_height(scene, template.at_part, s["height"]) if template.at_part else s["height"]
-        pose = {"overhead": True, "height": height}
+        pose: dict[str, Any] = {"overhead": True, "height": height}
     else:
         if "target" not in cache:
             cache["target"] = grasp_target(scene)

@@ -193,7 +193,7 @@ def sample_pose(template: GraspTemplate, rng: np.random.Generator) -> dict[str, 
     ``thumb_abduction``) and the posture jitter (20,), in a fixed draw order (same generator state, same
     candidate)."""
     u = lambda r: float(rng.uniform(r[0], r[1])) if r[1] > r[0] else float(r[0])
-    out = {
+    out: dict[str, Any] = {
         "height": u(template.height),
         "azimuth": u(template.azimuth),
         "axis_x": u(template.axis_x),

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Callable, Hashable
-from typing import Any
+from typing import Any, cast
 
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
@@ -126,7 +126,7 @@ def start_session(
         obj_row = ensure_object(s, obj, store)
         row = create_session(s, get_user(s, user.id), hand_row, obj_row, mode="viewer",
                              meta={"calibration": str(cal), "handedness": side,
-                                   **({"fixes": int(fix)} if fixed else {})})
+                                   **({"fixes": int(cast(int, fix))} if fixed else {})})
         session_id = row.id
     try:
         live = app_state.sessions.create(session_id, user.id, user.name, desc.name, obj, calibration=cal,

@@ -113,9 +113,9 @@ def body_poses(data: mujoco.MjData, body_ids: np.ndarray) -> tuple[np.ndarray, n
 
 def world_vertices(mesh: GeomMesh, body_pos: np.ndarray, body_quat: np.ndarray) -> np.ndarray:
     """``mesh``'s vertices in the world (metres) for its body at ``body_pos`` / ``body_quat`` (wxyz)."""
-    Rb = np.zeros(9)
+    Rb: np.ndarray = np.zeros(9)  # filled flat, then seen as 3 x 3
     mujoco.mju_quat2Mat(Rb, np.asarray(body_quat, dtype=np.float64))
-    Rg = np.zeros(9)
+    Rg: np.ndarray = np.zeros(9)
     mujoco.mju_quat2Mat(Rg, mesh.quat_wxyz)
     Rb, Rg = Rb.reshape(3, 3), Rg.reshape(3, 3)
     return (mesh.vertices @ Rg.T + mesh.pos) @ Rb.T + np.asarray(body_pos, dtype=np.float64)

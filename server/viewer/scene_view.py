@@ -25,7 +25,7 @@ Public: :class:`SceneView`, :func:`skeleton_in_sim_world`, :data:`HAND_BONES`.
 from __future__ import annotations
 
 import contextlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import mujoco
 import numpy as np
@@ -131,7 +131,7 @@ class SceneView:
             return OBJECT_COLOR, 1.0
         if self.hand_mask[mesh.geom_id]:
             return HAND_COLOR, 1.0
-        rgb = tuple(round(255 * float(c)) for c in mesh.rgba[:3])
+        rgb = cast(tuple[int, int, int], tuple(round(255 * float(c)) for c in mesh.rgba[:3]))  # rgba: 4 values
         return rgb, float(max(mesh.rgba[3], 0.3))
 
     def _build(self) -> None:
@@ -313,9 +313,9 @@ class SceneView:
             if np.linalg.norm(away) > 1e-3:
                 c, s = np.cos(np.radians(60)), np.sin(np.radians(60))
                 side = np.array([c * away[0] - s * away[1], s * away[0] + c * away[1], 0.0])
-        pts = np.array(pts)
-        centre = 0.5 * (pts.min(0) + pts.max(0))
-        radius = max(0.5 * float(np.linalg.norm(pts.max(0) - pts.min(0))), 0.05)
+        cloud = np.array(pts)
+        centre = 0.5 * (cloud.min(0) + cloud.max(0))
+        radius = max(0.5 * float(np.linalg.norm(cloud.max(0) - cloud.min(0))), 0.05)
         side /= np.linalg.norm(side)
         direction = side + np.array([0.0, 0.0, 0.7])
         direction /= np.linalg.norm(direction)

@@ -31,9 +31,10 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Self
+from types import FrameType
+from typing import Any, Self
 
 import numpy as np
 
@@ -103,7 +104,7 @@ def landmarks(result) -> tuple[np.ndarray, np.ndarray] | None:
 class Source:
     """An opened camera or video file (``cv2.VideoCapture``); ``fps`` is the file's (or 0 when unknown)."""
 
-    capture: object
+    capture: Any  # a cv2.VideoCapture (cv2 is in the capture venv only, and ships no types)
     name: str
     is_video: bool
     fps: float
@@ -329,7 +330,7 @@ class _Stop:
 
     def __init__(self) -> None:
         self.requested = False
-        self._previous: dict[int, object] = {}
+        self._previous: dict[int, Callable[[int, FrameType | None], Any] | int | signal.Handlers | None] = {}
 
     def __enter__(self) -> Self:
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -44,8 +44,8 @@ try:  # msgspec writes/reads the same JSON ~10x faster than json (the capture ve
         return _json_decode(text)
 
 except ImportError:  # pragma: no cover (the studio venv has msgspec)
-    _dumps = json.dumps
-    _loads = json.loads
+    _dumps = json.dumps  # type: ignore[assignment]  # the same call; json names its argument obj
+    _loads = json.loads  # type: ignore[assignment]  # the same call; json names its argument s
 
 
 class StudioError(UserError):
@@ -364,6 +364,7 @@ def replay(
 
     def run(st: StreamConnection, first: int) -> None:
         """Frames ``first`` on, to the last reply (raises :class:`StudioError` when the stream is lost)."""
+        msg: dict | None  # a reply; st.poll gives None when none came in time
         if rate is None:
             for i in range(first, len(frames)):
                 seq = start_seq + i

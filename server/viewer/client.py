@@ -24,7 +24,7 @@ import contextlib
 import threading
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
@@ -48,6 +48,9 @@ from server.viewer.stored import (
 
 if TYPE_CHECKING:  # viser is imported when the viewer starts (StudioViewer), not by every importer
     import viser
+
+# Type checking: viser 1.1 defines a helper method between GuiInputHandle.value's getter and its setter, so mypy
+# reads the property as read-only; each `handle.value = ...` below carries `# type: ignore[misc]` for that alone.
 
 NEW_SESSION = "new session"
 ANY = "any"  # the review filters' "no filter" choice
@@ -284,8 +287,8 @@ class ViewerClient:
         ]
         self.commands = []
         for label, key, fn in bindings:
-            cmd = gui.add_command(label, hotkey=key)
-            cmd.on_trigger(lambda _e, fn=fn: self._guard(fn))
+            cmd = gui.add_command(label, hotkey=key)  # type: ignore[arg-type]  # viser: a Literal of key names
+            cmd.on_trigger(lambda _e, fn=fn: self._guard(fn))  # type: ignore[misc]  # fn bound by a default
             self.commands.append(cmd)
         cmd = gui.add_command("Propose grasps", hotkey="P", modifier="shift")  # P alone: previous grasp
         cmd.on_trigger(lambda _e: self._guard(self.propose))
@@ -310,7 +313,7 @@ class ViewerClient:
     # -- sign in --------------------------------------------------------------------------------------------------
     def sign_in(self, token: str | None = None) -> None:
         typed = token if token is not None else self.token_box.value
-        self.token_box.value = ""  # a failed sign-in must not leave a token on screen either
+        self.token_box.value = ""  # type: ignore[misc]  # viser: value has a setter. A failed sign-in leaves no token on screen
         token = actions.redeem(self.app_state, typed, client=("viewer", getattr(self.client, "client_id", id(self.client))))
         user = actions.signed_in(self.app_state, token)
         self.token, self.user = token, user
@@ -327,10 +330,12 @@ class ViewerClient:
         default; reviewers and admins); the load button names the queue it loads."""
         queue = self.review_queue.value
         self.review_load.label = _load_label(queue)
+        if self.user is None:
+            raise actions.SignedOutError("sign in with your API token first")
         names = actions.pending_annotators(self.app_state, self.token, queue) if self.user.at_least("reviewer") else []
         keep = self.review_annotator.value
         self.review_annotator.options = [ANY, *names]
-        self.review_annotator.value = keep if keep in names else ANY
+        self.review_annotator.value = keep if keep in names else ANY  # type: ignore[misc]  # viser: value has a setter
 
     def sign_out(self) -> None:
         """Forget the token; the live session keeps running (its stream is not this tab's)."""
@@ -338,7 +343,7 @@ class ViewerClient:
         self.token = self.user = None
         self.captures, self.review_items, self.review_record = [], [], None
         self.captures_box.options = ["(none)"]
-        self.captures_box.value = "(none)"
+        self.captures_box.value = "(none)"  # type: ignore[misc]  # viser: value has a setter
         self.user_text.content = "Not signed in."
         self.sign_in_button.visible = True
         self.sign_out_button.visible = False
@@ -346,13 +351,13 @@ class ViewerClient:
 
     def _refresh_calibrations(self) -> None:
         self.calibration_box.options = actions.calibration_choices(self.hand_box.value)
-        self.calibration_box.value = "active"
+        self.calibration_box.value = "active"  # type: ignore[misc]  # viser: value has a setter
 
     def _refresh_attach(self) -> None:
         lives = actions.my_live_sessions(self.app_state, self.token)
         options = [NEW_SESSION] + [f"#{lv.id} {lv.hand} + {lv.object} ({lv.owner_name})" for lv in lives]
         self.attach_box.options = options
-        self.attach_box.value = NEW_SESSION
+        self.attach_box.value = NEW_SESSION  # type: ignore[misc]  # viser: value has a setter
 
     # -- sessions -------------------------------------------------------------------------------------------------
     def session_opened(self, live: LiveSession) -> None:
@@ -420,7 +425,7 @@ class ViewerClient:
         with self.client.atomic():
             self._replace_view(scene)
             with live.lock:
-                self.view.show_qpos(live.pipeline.session.data.qpos)
+                self._current_view().show_qpos(live.pipeline.session.data.qpos)
         self._apply_toggles()
         self.stats = StreamStats()
         self.indicator.content = _indicator_html(indicator_text(None, 0.0, 0), indicator_color(None))
@@ -442,6 +447,12 @@ class ViewerClient:
         self.stop_button.disabled = False
         self.refresh_captures()
 
+    def _current_view(self) -> SceneView:
+        """The scene view, where the code has just made one (or checked that the view is the one it drew on)."""
+        if self.view is None:
+            raise RuntimeError("viewer: no scene view to draw on")
+        return self.view
+
     def _replace_view(self, scene: Scene) -> None:
         """Under the view lock: drop the drawn scene and draw ``scene`` (a ``server.sim.Scene``), functional parts
         included. A lift test playing in the old view stops."""
@@ -461,7 +472,7 @@ class ViewerClient:
             if value not in box.options:  # imported after this tab drew its lists
                 box.options = [*box.options, value]
             if box.value != value:
-                box.value = value
+                box.value = value  # type: ignore[misc]  # viser: value has a setter
 
     def _seed_last_frame(self, live: LiveSession) -> None:
         """Queue the newest frame ``live`` accepted before this tab subscribed, so that a tab attaching to a
@@ -521,8 +532,8 @@ class ViewerClient:
             position, look_at = self.view.framing(self.view_scene.object_bounds, palm)
         cam = self.client.camera
         cam.up_direction = (0.0, 0.0, 1.0)
-        cam.position = tuple(float(x) for x in position)
-        cam.look_at = tuple(float(x) for x in look_at)
+        cam.position = cast(tuple[float, float, float], tuple(float(x) for x in position))  # 3 values
+        cam.look_at = cast(tuple[float, float, float], tuple(float(x) for x in look_at))
 
     # -- frames ---------------------------------------------------------------------------------------------------
     def _on_update(self, live: LiveSession, update: FrameUpdate) -> None:
@@ -587,6 +598,8 @@ class ViewerClient:
             if poses is not None and len(poses[0]) == len(self.view.body_ids):
                 self.view.show_body_poses(*poses)
             else:
+                if result.state is None:
+                    raise RuntimeError(f"frame {update.frame.seq}: an ok pipeline result without a state")
                 self.view.show_state(result.state)
             pts = np.array([c.pos for c in result.contacts]).reshape(-1, 3)
             nrm = np.array([c.normal for c in result.contacts]).reshape(-1, 3)
@@ -595,8 +608,9 @@ class ViewerClient:
             rays = q.rays if q is not None else 6
             self.view.show_contacts(pts, nrm, mu, rays, on_part=[c.part is not None for c in result.contacts])
             if result.human_palm_R is not None and result.palm_R is not None:
-                kp = skeleton_in_sim_world(update.frame.keypoints, result.human_palm_R, result.human_palm_T,
-                                           result.palm_R, result.palm_T)
+                kp = skeleton_in_sim_world(update.frame.keypoints, result.human_palm_R,
+                                           cast(np.ndarray, result.human_palm_T),  # set with human_palm_R
+                                           result.palm_R, cast(np.ndarray, result.palm_T))  # set with palm_R
                 self.view.show_skeleton(kp)
             text = indicator_text(result.force_closure, result.epsilon, len(result.contacts))
             if text != self.last_indicator:
@@ -626,7 +640,7 @@ class ViewerClient:
             raise
         fc = indicator_text(bool(grasp.get("force_closure")), float(grasp.get("epsilon") or 0.0),
                             len(grasp.get("contact_bodies") or []))
-        self.note_box.value = ""
+        self.note_box.value = ""  # type: ignore[misc]  # viser: value has a setter
         live = self.live  # read once: the session may have been closed during the lift test
         if self.mode != "live" and live is not None and not live.closed:
             self.attach(live)  # a capture during a review shows the live session again, not the review's scene
@@ -647,9 +661,9 @@ class ViewerClient:
         if select is not None:
             for line, g in zip(options, self.captures, strict=False):
                 if g["id"] == select:
-                    self.captures_box.value = line
+                    self.captures_box.value = line  # type: ignore[misc]  # viser: value has a setter
                     return
-        self.captures_box.value = options[0]
+        self.captures_box.value = options[0]  # type: ignore[misc]  # viser: value has a setter
 
     def selected_capture(self) -> dict[str, Any]:
         value = self.captures_box.value
@@ -662,7 +676,7 @@ class ViewerClient:
         actions.signed_in(self.app_state, self.token)
         g = self.selected_capture()
         out = actions.review(self.app_state, self.token, g["id"], decision, g["version"], self.note_box.value)
-        self.note_box.value = ""
+        self.note_box.value = ""  # type: ignore[misc]  # viser: value has a setter
         self.refresh_captures(select=g["id"])
         self.notify("Reviewed", f"grasp #{g['id']} {out['status']}")
         return out
@@ -761,12 +775,13 @@ class ViewerClient:
         self.lift_text.content = ""
         with self.client.atomic():
             self._replace_view(scene)
-            self.view.show_qpos(qpos)
+            view = self._current_view()
+            view.show_qpos(qpos)
             points, normals = stored_grasp_contacts(scene, rec)  # stored in the object frame
             on_part = [bool(p) for p in rec.get("contact_parts") or [""] * len(points)]
-            self.view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6),
-                                    on_part=on_part)
-            self.view.show_skeleton(None)
+            view.show_contacts(points, normals, float(rec.get("mu") or 0.5), int(rec.get("rays") or 6),
+                               on_part=on_part)
+            view.show_skeleton(None)
         self._apply_toggles()
         fc = indicator_text(bool(rec.get("force_closure")), float(rec.get("epsilon") or 0.0),
                             len(rec["contact_bodies"]))
@@ -804,6 +819,8 @@ class ViewerClient:
             rec, text = actions.grasp_record(self.app_state, self.token, self.selected_capture()["id"]), \
                 self.capture_lift_text
         text.content = "Running the lift test again ..."
+        if scene is None:
+            raise RuntimeError("watch_lift: no scene in the view")
         result = stored_grasp_lift(scene, rec, unjudged=self.app_state.settings.lift_params())
         again = _lift_text({"lift_passed": result.passed, "lift_translation_m": result.translation_m,
                             "lift_rotation_deg": result.rotation_deg})  # fmt: skip
@@ -816,11 +833,13 @@ class ViewerClient:
             self._playback = token
             if self.mode != "review":
                 self.mode = "lift"  # the live frames wait
-            self.view.show_contacts(np.zeros((0, 3)), np.zeros((0, 3)), 0.5, 6, on_part=[])
+            self._current_view().show_contacts(np.zeros((0, 3)), np.zeros((0, 3)), 0.5, 6, on_part=[])
             text.content = f"{line} · playing"
 
         def play() -> None:
             start = time.perf_counter()
+            if result.trajectory is None:
+                raise RuntimeError("watch_lift: the lift test recorded no trajectory")
             for k, qpos in enumerate(result.trajectory):
                 delay = start + k * result.trajectory_dt_s - time.perf_counter()
                 if delay > 0:
@@ -828,7 +847,7 @@ class ViewerClient:
                 with self._view_lock:  # the view this playback drew on may be gone: another grasp, the live one
                     if self._playback is not token or self.closed or self.view_scene is not scene:
                         return
-                    self.view.show_qpos(qpos)
+                    self._current_view().show_qpos(qpos)
             with self._view_lock:
                 if self._playback is not token:
                     return
@@ -851,7 +870,7 @@ class ViewerClient:
             raise UserError("load the pending grasps first")
         rec = self.review_record
         out = actions.review(self.app_state, self.token, rec["id"], decision, rec["version"], self.review_note.value)
-        self.review_note.value = ""
+        self.review_note.value = ""  # type: ignore[misc]  # viser: value has a setter
         self.notify("Reviewed", f"grasp #{rec['id']} {out['status']}")
         del self.review_items[self.review_index]
         self.review_total = max(self.review_total - 1, len(self.review_items))

@@ -67,8 +67,8 @@ test: venv system-deps web-deps polar lint
 bench: venv polar
 	@for b in bench/*.py; do echo "# $$b" >&2; $(BIN)/python $$b || exit $$?; done
 
-# ruff, then mypy on the packages [tool.mypy] in pyproject.toml lists (strict on server/human, retarget, grasp);
-# its cache (.mypy_cache/) makes a second run a few seconds.
+# ruff, then mypy on what [tool.mypy] in pyproject.toml lists (all of server/ and annotation_db; strict on server/human,
+# retarget, grasp); its cache (.mypy_cache/) makes a second run a few seconds.
 lint: venv
 	$(BIN)/ruff check server annotation_db tests bench
 	$(BIN)/mypy

@@ -701,6 +701,54 @@ def test_calibration_fit_from_uploaded_samples(studio, frames, tmp_path):
         assert row is not None and row.sample_count == 14
 
 
+def test_a_cli_fit_is_listed_over_rest_with_no_file_import(studio, tmp_path):
+    """``ufg calibrate fit`` writes through the studio's calibrations (``server.studio.calibrations``): the REST
+    listing and the live path see the new version at once, no calibration file is imported, and the file store
+    holds its arrays."""
+    from annotation_db.engine import session_scope
+    from annotation_db.filestore import FileStore
+    from annotation_db.models import AuditEntry, Calibration
+    from server.cli import main
+    from server.retarget.retargeter import Retargeter
+    from server.retarget.samples import HUMAN_JOINT_NAMES, CalibrationSamples
+    from server.robots import load_hand
+
+    desc = load_hand("inspire")
+    block = desc.mapping["index"]
+    rng = np.random.default_rng(3)
+    human = np.full((12, len(HUMAN_JOINT_NAMES)), np.nan)
+    cols = [HUMAN_JOINT_NAMES.index(n) for n in block.human]
+    human[:, cols] = rng.uniform(0.1, 0.7, (12, len(cols)))
+    W = np.full((len(block.robot), len(cols)), 0.3)
+    samples = CalibrationSamples(human=human, robot=human[:, cols] @ W.T + 0.02, robot_joint_names=list(block.robot),
+                                 hand="inspire")  # fmt: skip
+    path = samples.write(tmp_path / "cli_samples.json")
+
+    def imports() -> int:
+        with session_scope(studio.app.state.engine, readonly=True) as s:
+            return s.scalar(sa.select(sa.func.count(AuditEntry.id)).where(AuditEntry.action == "calibration.import"))
+
+    before = imports()
+    assert main(["calibrate", "fit", "inspire", str(path), "--note", "from the cli", "--activate"]) == 0
+    with studio.http("annotator") as c:
+        listed = c.get("/api/hands/inspire/calibrations").json()
+        mine = [x for x in listed["items"] if x["note"] == "from the cli"]
+        assert len(mine) == 1 and mine[0]["active"] and listed["active"] == mine[0]["version"]
+        version = mine[0]["version"]
+        got = c.get(f"/api/hands/inspire/calibrations/{version}").json()
+        np.testing.assert_allclose(got["blocks"]["index"]["W"], W, atol=1e-6)
+        assert c.get("/api/hands/inspire").json()["active_calibration"] == version
+    assert imports() == before
+    assert Retargeter.for_hand(desc).calibration_version == version  # what a new live session would use
+    with session_scope(studio.app.state.engine, readonly=True) as s:
+        payload = s.scalar(sa.select(Calibration.payload).where(Calibration.version == version))
+    assert "W" not in payload["blocks"]["index"]
+    assert FileStore(studio.app.state.settings.file_store).verify(payload["arrays"]["sha256"])
+    assert main(["calibrate", "activate", "inspire", "0"]) == 0
+    with studio.http("annotator") as c:
+        assert c.get("/api/hands/inspire/calibrations").json()["active"] == 0
+
+
 def test_another_annotators_session_is_off_limits(studio, frames):
     sid = studio.new_session("annotator")
     studio.feed(sid, frames[:10])

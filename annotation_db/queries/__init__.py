@@ -30,6 +30,7 @@ from annotation_db.queries.calibrations import (
     get_calibration,
     import_calibration_files,
     list_calibrations,
+    move_calibration_arrays,
     refresh_calibration_cache,
     save_calibration,
 )
@@ -107,7 +108,8 @@ __all__ = [
     "get_or_create_category", "get_user", "grasp_counts", "grasp_filter", "grasp_record", "grasp_reviews",
     "grasp_row", "grasp_to_record", "grasps_by_id", "hash_token", "import_calibration_files", "issue_token",
     "joined_grasps", "library_usage", "list_audit", "list_calibrations", "list_categories", "list_grasps",
-    "list_hands", "list_objects", "list_users", "proposal_counts", "refresh_calibration_cache",
+    "list_hands", "list_objects", "list_users", "move_calibration_arrays", "proposal_counts",
+    "refresh_calibration_cache",
     "register_hand", "register_hand_folder", "register_object", "reject_own_grasp", "require_role",
     "review_grasp", "revoke_tokens", "save_calibration", "source_groups", "store_capture_verdict",
     "store_file", "store_lift_result", "stored_contact_parts", "verify_files",

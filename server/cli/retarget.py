@@ -27,16 +27,10 @@ from server.retarget.auto import AutoOptions, auto_calibrate
 from server.retarget.calibration import (
     Calibration,
     FingerFit,
-    activate_calibration,
-    active_calibration,
-    active_version,
     calibration_hand,
     check_calibration,
     evaluate_calibration,
     fit_calibration,
-    list_calibrations,
-    load_calibration,
-    save_calibration,
 )
 from server.retarget.errors import RetargetError
 from server.retarget.mapping import JointMapping
@@ -48,6 +42,25 @@ from server.retarget.samples import read_samples
 
 
 # -- helpers ---------------------------------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _calibrations():
+    """The studio's calibrations (``server.studio.calibrations.CalibrationBook`` on the settings' database, the
+    arrays in its file store), legacy calibration files adopted first (once): what ``ufg calibrate`` reads and
+    writes, the same rows the REST API and the live sessions use."""
+    from server.core.config import get_settings
+    from server.studio.calibrations import CalibrationBook, adopt_legacy_files
+    from server.studio.core import prepare_database
+
+    settings = get_settings()
+    engine = prepare_database(settings)
+    try:
+        book = CalibrationBook.for_settings(engine, settings)
+        adopt_legacy_files(book)
+        yield book
+    finally:
+        engine.dispose()
+
+
 def _load_hand(name: str):
     from server.robots import load_hand
 
@@ -65,13 +78,13 @@ def load_keypoint_file(path: str | Path, handedness: str | None = None) -> tuple
 
 
 def _calibration_for(desc: Any, which: str):
-    """``"active"`` (default): the store's active one; ``"default"``/``"0"``: none; ``N``: that version; a path."""
+    """``"active"`` (default): the database's active one; ``"default"``/``"0"``: none; ``N``: that version; a path."""
     if which in ("default", "0", "none"):
         return None
-    if which == "active":
-        calib = active_calibration(calibration_hand(desc))
-    elif which.isdigit():
-        calib = load_calibration(calibration_hand(desc), int(which))
+    if which == "active" or which.isdigit():
+        with _calibrations() as book:
+            hand = calibration_hand(desc)
+            calib = book.active(hand) if which == "active" else book.load(hand, int(which))
     else:
         path = Path(which)
         if not path.is_file():
@@ -151,9 +164,8 @@ def cmd_fit(args: argparse.Namespace) -> int:
         author=args.author, note=args.note,
     )
     if not args.no_save:
-        save_calibration(calib)
-        if args.activate:
-            activate_calibration(calib.hand, calib.version, by=args.author)
+        with _calibrations() as book:
+            book.save(calib, activate=args.activate)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.out).write_text(calib.to_json())
@@ -224,9 +236,8 @@ def cmd_auto(args: argparse.Namespace) -> int:
         if bar is not None:
             bar.close()
     if not args.no_save:
-        save_calibration(calib)
-        if args.activate:
-            activate_calibration(calib.hand, calib.version, by=args.author)
+        with _calibrations() as book:
+            book.save(calib, activate=args.activate)
     if args.json:
         print(json.dumps({"calibration": calib.to_dict(), "report": report.to_dict()}, indent=1))
         return 0
@@ -266,18 +277,20 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 def cmd_show(args: argparse.Namespace) -> int:
     hand = _store_name(args.hand)
-    versions = list_calibrations(hand)
-    active = active_version(hand)
-    version = active if args.version is None else args.version
+    with _calibrations() as book:
+        versions = book.versions(hand)
+        active = book.active_version(hand)
+        version = active if args.version is None else args.version
+        shown = book.load(hand, version) if version else None
     if args.json:
         payload: dict[str, Any] = {"hand": hand, "versions": versions, "active": active}
-        if version:
-            payload["calibration"] = load_calibration(hand, version).to_dict()
+        if shown is not None:
+            payload["calibration"] = shown.to_dict()
         print(json.dumps(payload, indent=1))
         return 0
     print(f"hand {hand}: versions {versions or 'none'}; active: {'v' + str(active) if active else 'default (v0)'}")
-    if version:
-        _print_calibration(load_calibration(hand, version))
+    if shown is not None:
+        _print_calibration(shown)
     else:
         desc = _load_hand(args.hand)
         jam = JointMapping.from_description(desc, roles=_roles_if_unmapped(desc))
@@ -291,7 +304,10 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 def cmd_activate(args: argparse.Namespace) -> int:
     hand = _store_name(args.hand)
-    version = activate_calibration(hand, args.version)
+    if args.version < 0:
+        raise RetargetError("calibration versions are >= 0", code="calibration")
+    with _calibrations() as book:
+        version = book.activate(hand, args.version)
     print(f"{hand}: active calibration is now " + (f"v{version}" if version else "the default mapping (v0)"))
     return 0
 

@@ -30,7 +30,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -544,11 +544,39 @@ def calibration_hand(desc: Any) -> str:
 
 
 # -- the calibration store -------------------------------------------------------------------------------------------
-# The database (``annotation_db.queries.calibrations``) is where calibrations live: versioned rows, one active per
-# hand. These files are their export and import form and the live path's cache (the retargeter reads
-# ``active.json`` and ``v<N>.json`` without a database): the database writes them with :func:`write_calibration`
-# and :func:`activate_calibration`, and reads a store that predates it (migration 0005) with
-# :func:`list_calibrations` / :func:`load_calibration`. Nothing here imports the database.
+# The database (``annotation_db.queries.calibrations``, the arrays in its file store) is where calibrations live:
+# versioned rows, one active per hand. A process that has it open installs it here as the calibration source
+# (:func:`use_calibration_source`: ``server.studio.open_studio`` and the ``ufg`` commands do), and every reader
+# below that is given no ``store`` folder asks it: the live sessions' ``Retargeter.for_hand(desc)``, the scripted
+# grasps of the generator and the lift test, the viewer. Without a source (a process with no database: the
+# generator's spawned workers, a bare library call) they read the files: the export/import form, and the snapshot
+# the studio writes from the database for such processes (``server.studio.calibrations``). Nothing here imports
+# the database: the source is passed in.
+class CalibrationSource(Protocol):
+    """Where the calibrations of a process come from (``server.studio.calibrations.CalibrationBook``)."""
+
+    def versions(self, hand: str) -> list[int]: ...
+
+    def active_version(self, hand: str) -> int: ...
+
+    def load(self, hand: str, version: int) -> Calibration: ...
+
+
+_SOURCE: CalibrationSource | None = None
+
+
+def use_calibration_source(source: CalibrationSource | None) -> CalibrationSource | None:
+    """Make ``source`` this process's calibrations (None: back to the files); returns the previous one."""
+    global _SOURCE
+    previous, _SOURCE = _SOURCE, source
+    return previous
+
+
+def calibration_source() -> CalibrationSource | None:
+    """The installed source (None: the files)."""
+    return _SOURCE
+
+
 def _store(store: str | Path | None) -> Path:
     if store is not None:
         return Path(store)
@@ -564,7 +592,9 @@ def _hand_dir(hand: str, store: str | Path | None) -> Path:
 
 
 def list_calibrations(hand: str, store: str | Path | None = None) -> list[int]:
-    """Saved calibration versions of ``hand``, ascending."""
+    """Saved calibration versions of ``hand``, ascending (the installed source's when no ``store`` is given)."""
+    if store is None and _SOURCE is not None:
+        return _SOURCE.versions(hand)
     folder = _hand_dir(hand, store)
     if not folder.is_dir():
         return []
@@ -615,6 +645,9 @@ def write_calibration(calibration: Calibration, store: str | Path | None = None)
 
 
 def load_calibration(hand: str, version: int, store: str | Path | None = None) -> Calibration:
+    """Version ``version`` of ``hand`` (the installed source's when no ``store`` is given)."""
+    if store is None and _SOURCE is not None:
+        return _SOURCE.load(hand, int(version))
     path = _hand_dir(hand, store) / f"v{int(version)}.json"
     if not path.is_file():
         have = list_calibrations(hand, store)
@@ -635,7 +668,10 @@ def chosen_version(hand: str, store: str | Path | None = None) -> int | None:
 
 
 def active_version(hand: str, store: str | Path | None = None) -> int:
-    """The active calibration version of ``hand`` (0 = the description's own mapping)."""
+    """The active calibration version of ``hand`` (0 = the description's own mapping; the installed source's when
+    no ``store`` is given)."""
+    if store is None and _SOURCE is not None:
+        return _SOURCE.active_version(hand)
     path = _hand_dir(hand, store) / "active.json"
     if not path.is_file():
         return 0
@@ -702,11 +738,13 @@ def check_calibration(calibration: Calibration, desc: Any) -> list[str]:
 __all__ = [
     "FINGERS",
     "Calibration",
+    "CalibrationSource",
     "FingerFit",
     "activate_calibration",
     "active_calibration",
     "active_version",
     "calibration_hand",
+    "calibration_source",
     "check_calibration",
     "evaluate_calibration",
     "fit_calibration",
@@ -715,4 +753,5 @@ __all__ = [
     "load_calibration",
     "refuse_other_hand",
     "save_calibration",
+    "use_calibration_source",
 ]

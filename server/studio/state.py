@@ -6,7 +6,9 @@ The HTTP API (``server.api.app``: its lifespan makes the state ``app.state``, so
 (``server.viewer.start_viewer(state, settings)``) are two adapters on the same state: neither calls the other.
 
 ``open_studio`` opens the database (``server.studio.core.prepare_database``: the embedded SQLite is migrated, any
-other database must be), registers the loadable hands and objects and the first admin (``bootstrap``), warms the
+other database must be), registers the loadable hands and objects and the first admin (``bootstrap``), adopts
+legacy calibration files once and makes the database the process's calibration source
+(``server.studio.calibrations``), warms the
 force-closure path, creates the live-session registry, starts the lift workers, the parts watcher, the idle-session
 reaper and the periodic backups. ``close_studio`` stops them in the reverse order, every live session included.
 """
@@ -23,6 +25,7 @@ from sqlalchemy.engine import Engine
 from server.core.config import Settings
 from server.grasp.quality import warm_up
 from server.studio.backup_schedule import BackupSchedule, schedule_from_settings
+from server.studio.calibrations import CalibrationBook, adopt_legacy_files, install, uninstall
 from server.studio.core import StartupReport, bootstrap, prepare_database
 from server.studio.lifts import LiftRunner, runner_from_settings
 from server.studio.parts_watch import PartsWatcher
@@ -48,6 +51,7 @@ class StudioState:
     settings: Settings
     engine: Engine
     startup: StartupReport
+    calibrations: CalibrationBook
     sessions: SessionRegistry
     lifts: LiftRunner
     parts_watch: PartsWatcher
@@ -71,6 +75,9 @@ def open_studio(
     engine = prepare_database(settings, report)
     if bootstrap_db:
         bootstrap(engine, settings, report)
+    calibrations = CalibrationBook.for_settings(engine, settings)
+    adopt_legacy_files(calibrations)  # once: legacy calibration files and inline arrays into the database
+    install(calibrations)  # the live path's Retargeter.for_hand and the scripted grasps read the same rows
     # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
     warm_up()
     sessions = SessionRegistry(
@@ -84,6 +91,7 @@ def open_studio(
         settings=settings,
         engine=engine,
         startup=report,
+        calibrations=calibrations,
         sessions=sessions,
         lifts=lifts,
         parts_watch=PartsWatcher(sessions, settings.parts_watch_s).start(),
@@ -116,4 +124,5 @@ def close_studio(state: StudioState) -> None:
     if callable(stop):
         with contextlib.suppress(Exception):
             stop()
+    uninstall(state.calibrations)
     state.engine.dispose()

@@ -1,10 +1,9 @@
 """Calibrations of a hand (JAM's W blocks + b, RTJ's J): list, create from W/J, fit from samples, activate.
 
-The database is where calibrations live (``annotation_db.queries.calibrations``: a row per version, one active per
-hand); these routes read and write the rows, and the database layer writes the file cache the live path reads
-(``server.retarget.calibration``, files under ``settings.calibration_store``) in the same transaction. Calibration
-files written outside the API (``ufg calibrate``) are imported into the rows when a route first sees their hand
-(``queries.import_calibration_files``). A mirrored ``<hand>_left`` shares its source hand's calibrations.
+The database is where calibrations live (a row per version, one active per hand, the arrays in the file store):
+these routes read and write it through the studio's ``server.studio.calibrations.CalibrationBook``
+(``studio.calibrations``), as ``ufg calibrate`` does, so a version fitted on the command line is listed here with
+no file import. A mirrored ``<hand>_left`` shares its source hand's calibrations.
 """
 
 from __future__ import annotations
@@ -12,19 +11,15 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
-from annotation_db import queries
-from annotation_db.engine import session_scope
-from annotation_db.models import User
 from server.api import replies
-from server.api.deps import CurrentUser, Name, Version, admin, annotator
+from server.api.deps import CurrentUser, Name, Studio, Version, admin, annotator
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.errors import UserError
-from server.studio.core import ensure_hand
 from server.studio.views import jsonable
 
 router = APIRouter(tags=["calibrations"])
@@ -44,27 +39,9 @@ def _desc(name: str):
     return load_hand(name)
 
 
-def _cache():
-    """The calibration files the live path reads (``server.retarget.calibration``'s default store)."""
-    from server.core.config import get_settings
-
-    return get_settings().calibration_store
-
-
-def _hand_row(s, hand: str):
-    """The hand's database row (registered when missing), with any calibration file it lacks imported and the
-    file cache given what it lacks."""
-    row = ensure_hand(s, hand)
-    queries.import_calibration_files(s, row, _cache())
-    queries.refresh_calibration_cache(s, row, _cache())
-    return row
-
-
-def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
-    """Keep a new calibration: its row (the next free version, set on ``cal``), then its file in the cache."""
-    with session_scope(request.app.state.engine) as s:
-        author = s.get(User, actor.id)
-        queries.save_calibration(s, _hand_row(s, cal.hand), cal, author=author, activate=activate, cache=_cache())
+def _record(studio: Studio, cal, actor: CurrentUser, activate: bool) -> None:
+    """Keep a new calibration: its row under the next free version (set on ``cal``), its arrays in the file store."""
+    studio.calibrations.save(cal, actor_id=actor.id, activate=activate)
 
 
 @router.get(
@@ -72,26 +49,23 @@ def _record(request: Request, cal, actor: CurrentUser, activate: bool) -> None:
     response_model=replies.CalibrationList,
     response_model_exclude_unset=True,
 )
-def list_calibrations(name: Name, request: Request, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_calibrations(name: Name, studio: Studio, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     from server.retarget.calibration import calibration_hand
 
     hand = calibration_hand(_desc(name))
-    items = []
-    with session_scope(request.app.state.engine) as s:
-        for row in queries.list_calibrations(s, _hand_row(s, hand)):
-            cal = queries.calibration_of(row)
-            items.append(
-                {
-                    "version": row.version,
-                    "active": row.active,
-                    "sample_count": cal.sample_count,
-                    "joint_rms": cal.joint_rms,
-                    "created_at": cal.created_at,
-                    "author": cal.author,
-                    "note": cal.note,
-                    "fingers": sorted(cal.blocks),
-                }
-            )
+    items = [
+        {
+            "version": version,
+            "active": active,
+            "sample_count": cal.sample_count,
+            "joint_rms": cal.joint_rms,
+            "created_at": cal.created_at,
+            "author": cal.author,
+            "note": cal.note,
+            "fingers": sorted(cal.blocks),
+        }
+        for version, active, cal in studio.calibrations.listing(hand)
+    ]
     active = next((x["version"] for x in items if x["active"]), 0)
     return {"hand": hand, "active": active, "items": items}
 
@@ -102,13 +76,11 @@ def list_calibrations(name: Name, request: Request, _: Annotated[CurrentUser, De
     response_model_exclude_unset=True,
 )
 def get_calibration(
-    name: Name, version: Version, request: Request, _: Annotated[CurrentUser, Depends(annotator)]
+    name: Name, version: Version, studio: Studio, _: Annotated[CurrentUser, Depends(annotator)]
 ) -> dict:
     from server.retarget.calibration import calibration_hand
 
-    with session_scope(request.app.state.engine) as s:
-        row = queries.get_calibration(s, _hand_row(s, calibration_hand(_desc(name))), version)
-        return calibration_view(queries.calibration_of(row))
+    return calibration_view(studio.calibrations.load(calibration_hand(_desc(name)), version))
 
 
 @router.post(
@@ -120,7 +92,7 @@ def get_calibration(
 def create_calibration(
     name: Name,
     body: CalibrationCreate,
-    request: Request,
+    studio: Studio,
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:
     """A calibration from given W blocks (and J); checked against the hand before it is saved."""
@@ -159,7 +131,7 @@ def create_calibration(
         created_at=datetime.now(UTC).isoformat(timespec="seconds"),
     )
     warnings = check_calibration(cal, desc)
-    _record(request, cal, actor, body.activate)
+    _record(studio, cal, actor, body.activate)
     return {**calibration_view(cal), "active": body.activate, "warnings": warnings}
 
 
@@ -171,7 +143,7 @@ def create_calibration(
 )
 async def fit_calibration(
     name: Name,
-    request: Request,
+    studio: Studio,
     samples: Annotated[UploadFile, File(description="paired samples, JSON or CSV (docs/calibration.md)")],
     actor: Annotated[CurrentUser, Depends(admin)],
     fingertips: Annotated[bool, Form(description="add the fingertip-alignment term (MuJoCo FK)")] = False,
@@ -179,7 +151,7 @@ async def fit_calibration(
     note: Annotated[str, Form()] = "",
 ) -> dict:
     """Fit W from uploaded paired samples; returns the calibration with its per-finger residuals."""
-    settings = request.app.state.settings
+    settings = studio.settings
     filename = check_type(samples, SAMPLE_TYPES, SAMPLE_SUFFIXES)
 
     def work() -> dict:
@@ -203,7 +175,7 @@ async def fit_calibration(
         cal = fit_calibration(
             desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac, author=actor.name, note=note
         )
-        _record(request, cal, actor, activate)
+        _record(studio, cal, actor, activate)
         return {**calibration_view(cal), "active": activate}
 
     return await run_in_threadpool(work)
@@ -232,7 +204,7 @@ class AutoCalibrationRequest(BaseModel):
 def auto_calibration(
     name: str,
     body: AutoCalibrationRequest,
-    request: Request,
+    studio: Studio,
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:
     """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
@@ -249,7 +221,7 @@ def auto_calibration(
     options = AutoOptions(seed=body.seed, heldout=body.heldout, max_frames=body.max_frames)
     cal, report = auto_calibrate(desc, RobotFK(desc), kp, body.handedness, options, author=actor.name,
                                  note=body.note)
-    _record(request, cal, actor, body.activate)
+    _record(studio, cal, actor, body.activate)
     return {**calibration_view(cal), "active": body.activate, "report": jsonable(report.to_dict())}
 
 
@@ -261,14 +233,12 @@ def auto_calibration(
 def activate(
     name: Name,
     version: Version,
-    request: Request,
+    studio: Studio,
     actor: Annotated[CurrentUser, Depends(admin)],
 ) -> dict:
     """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
     from server.retarget.calibration import calibration_hand
 
     hand = calibration_hand(_desc(name))
-    with session_scope(request.app.state.engine) as s:
-        row = _hand_row(s, hand)
-        queries.activate_calibration(s, row, version, actor=s.get(User, actor.id), cache=_cache())
+    studio.calibrations.activate(hand, version, actor_id=actor.id)
     return {"hand": hand, "active": version}

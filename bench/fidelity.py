@@ -40,7 +40,7 @@ from server.human.model import SEGMENT_LENGTHS
 from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
 from server.retarget.auto import split_frames
 from server.retarget.mapping import FINGERS
-from server.retarget.robot_fk import RobotFK
+from server.sim.fk import RobotFK
 
 SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data"))
 FRAMES = SHARED / "human" / "recorded_keypoints" / "human_joint_right.npy"

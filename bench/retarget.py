@@ -58,7 +58,7 @@ def emit_case(case: str, value: float, unit: str, baseline: float | None, target
 def bench_hand(desc, kp: np.ndarray) -> None:
     roles = None
     if not desc.mapping:  # an imported hand: the default mapping with the roles measured on its model
-        from server.retarget.robot_fk import joint_roles
+        from server.sim.fk import joint_roles
 
         roles = joint_roles(desc)
     r = Retargeter(desc, roles=roles)

@@ -43,10 +43,6 @@ FORBIDDEN = {
 # Files of those packages that still break the rule, each with what it imports and who removes it. An entry that
 # no longer imports what it is listed for fails the test.
 PURITY_ALLOWED = {
-    # The one MuJoCo module of server.retarget (fingertip FK and joint roles on the compiled hand), imported only
-    # when a calibration asks for it; its home is server.robots once the mapping's FINGERS / JointRole move too
-    # (the retargeter imports it lazily, so moving it alone would make server.retarget <-> server.robots a cycle).
-    ("server/retarget/robot_fk.py", "mujoco"),
     # Seed-dataset generation reads and writes grasps (w27 owns server/dataset this round): the reading and storing
     # moves behind the CLI layer or the application layer.
     ("server/dataset/generate.py", "annotation_db"),

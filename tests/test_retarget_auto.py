@@ -33,8 +33,8 @@ from server.retarget.auto import (
     solve_fingertips,
     split_frames,
 )
-from server.retarget.robot_fk import RobotFK
 from server.robots import load_hand, mirror_hand
+from server.sim.fk import RobotFK
 
 pytestmark = pytest.mark.shared
 

@@ -127,7 +127,7 @@ def _import_real(folder: str, model: str, name: str):
 @pytest.mark.shared
 @pytest.mark.parametrize("folder,model", REAL_HANDS)
 def test_real_hand_imported_and_retargeted(folder, model, frames, ufg_env):
-    from server.retarget.robot_fk import default_mapping_from_model
+    from server.sim.fk import default_mapping_from_model
 
     desc = _import_real(folder, model, name=folder.split("_")[0] + "_real")
     retargeter = Retargeter.for_hand(desc)  # no calibration in the fresh store, measured roles for the defaults
@@ -140,7 +140,7 @@ def test_real_hand_imported_and_retargeted(folder, model, frames, ufg_env):
     assert finger_joints and all(mapped[j] for j in finger_joints)
     check_retargeted(desc, retargeter, frames)
     # the derived signs are physical: when the person closes the hand the robot's fingertips come towards the palm
-    from server.retarget.robot_fk import RobotFK
+    from server.sim.fk import RobotFK
 
     res = retargeter(frames)
     flex = res.angles[:, [5, 6, 7, 9, 10, 11, 13, 14, 15, 17, 18, 19]].sum(axis=1)
@@ -156,7 +156,7 @@ def test_real_hand_imported_and_retargeted(folder, model, frames, ufg_env):
 def test_fingertip_term_with_real_fk(frames):
     """Inspire (bundled, MuJoCo FK): joint targets with a systematic distal error, fingertip targets of the true
     posture; the fingertip term brings the fitted fingertips much closer."""
-    from server.retarget.robot_fk import RobotFK
+    from server.sim.fk import RobotFK
 
     desc = load_hand("inspire")
     fk = RobotFK(desc)
@@ -212,7 +212,7 @@ def test_left_hand_needs_a_left_robot_hand(frames):
 
 @pytest.mark.shared
 def test_measured_roles_on_the_bundled_inspire():
-    from server.retarget.robot_fk import joint_roles
+    from server.sim.fk import joint_roles
 
     roles = joint_roles(load_hand("inspire"))
     assert roles["thumb_yaw"].kind == "abduction"

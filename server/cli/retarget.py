@@ -111,7 +111,7 @@ def _roles_if_unmapped(desc: Any):
     if not missing:
         return None
     try:
-        from server.retarget.robot_fk import joint_roles
+        from server.sim.fk import joint_roles
 
         return joint_roles(desc)
     except UserError:
@@ -149,7 +149,7 @@ def cmd_fit(args: argparse.Namespace) -> int:
         print(f"ufg: warning: samples were recorded for {samples.hand!r}, fitting {desc.name!r}", file=sys.stderr)
     tip_fk = tip_jac = None
     try:
-        from server.retarget.robot_fk import RobotFK
+        from server.sim.fk import RobotFK
 
         robot_fk = RobotFK(desc)
         tip_fk, tip_jac = robot_fk.tip_fk, robot_fk.tip_fk_jac
@@ -204,7 +204,7 @@ def _print_auto_report(report, out=None) -> None:
 
 
 def cmd_auto(args: argparse.Namespace) -> int:
-    from server.retarget.robot_fk import RobotFK
+    from server.sim.fk import RobotFK
 
     if args.seed < 0:
         raise RetargetError(f"--seed must be >= 0, got {args.seed}", code="bad_option")
@@ -255,7 +255,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     calib = _calibration_for(desc, args.calibration)
     tip_fk = None
     try:
-        from server.retarget.robot_fk import RobotFK
+        from server.sim.fk import RobotFK
 
         tip_fk = RobotFK(desc).tip_fk
     except UserError as exc:
@@ -342,7 +342,9 @@ def cmd_retarget(args: argparse.Namespace) -> int:
     desc = _load_hand(args.hand)
     kp, handedness, file_errors = load_keypoint_file(args.file, args.handedness)
     calib = _calibration_for(desc, args.calibration)
-    retargeter = Retargeter.for_hand(desc, calibration=calib, on_mismatch=args.on_mismatch)
+    from server.sim import fk  # the MuJoCo joint roles an imported hand's unmapped fingers need
+
+    retargeter = Retargeter.for_hand(desc, calibration=calib, on_mismatch=args.on_mismatch, kinematics=fk)
     result, valid, errors = retargeter.retarget_frames(kp, handedness)
     quats = rotation_to_quat_wxyz(result.palm_R) if args.palm else None
     row_of = {int(t): k for k, t in enumerate(valid)}

@@ -8,7 +8,7 @@ The UniFucGrasp per-frame path after K2J::
 ``Retargeter(desc)`` runs K2J -> JAM -> RTJ for one frame or a batch. ``fit_calibration`` fits the JAM blocks from
 paired postures (``read_samples``), ``auto_calibrate`` from fingertip geometry with no person (``server.retarget.auto``);
 calibrations are versioned files with one active per hand; ``fidelity`` measures fingertip geometry against the human. Pure numpy/scipy:
-``server.retarget.robot_fk`` (MuJoCo fingertip FK for the fingertip-consistency term) is imported only when asked for.
+``server.sim.fk`` (MuJoCo fingertip FK for the fingertip-consistency term, joint roles) lives in the sim layer and is passed in.
 """
 
 from server.retarget.actuation import Actuation

@@ -16,7 +16,7 @@ Fitting (:func:`fit_calibration`), per finger block ``theta_RH[f] = W_f theta_HH
   not move every human angle.
 
 The fingertip FK is a callable ``tip_fk(finger, robot_joint_names, theta (S, r)) -> (S, 3)`` metres, robot palm frame;
-``server.retarget.robot_fk.RobotFK(desc).tip_fk`` is the MuJoCo one. The fit stays pure numpy/scipy.
+``server.sim.fk.RobotFK(desc).tip_fk`` is the MuJoCo one. The fit stays pure numpy/scipy.
 
 Files: ``settings.calibration_store/<hand>/v<N>.json`` (one per fitted version, never overwritten) and
 ``active.json`` (the active version; 0 or absent = the description's own mapping).
@@ -390,7 +390,7 @@ def fit_calibration(
     gradients instead of finite differences.
     """
     if fingertips and tip_fk is None:
-        raise RetargetError("fingertips=True needs a robot fingertip FK (server.retarget.robot_fk)", code="calibration")
+        raise RetargetError("fingertips=True needs a robot fingertip FK (server.sim.fk)", code="calibration")
     if weight < 0 or regularization < 0:
         raise RetargetError("weight and regularization must be >= 0", code="calibration")
     samples.check_against(desc.joint_names, desc.limits, getattr(desc, "name", ""))

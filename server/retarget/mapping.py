@@ -13,7 +13,7 @@ A hand description carries the blocks (``[mapping.<finger>]`` in ``hand.toml``, 
 :func:`default_mapping` derives blocks for a hand that has none (an imported hand): each finger's three human flexions
 are spread over the finger's robot flexion joints (total flexion preserved) and the human abduction goes to the
 finger's abduction joint when it has one. Which robot joint is the abduction joint, and the sign of each joint, come
-from ``roles`` when given (``server.retarget.robot_fk.joint_roles`` measures them on the MuJoCo model), otherwise from
+from ``roles`` when given (``server.sim.fk.joint_roles`` measures them on the MuJoCo model), otherwise from
 the joint names and limits.
 """
 
@@ -179,7 +179,7 @@ def default_mapping(desc: Any, roles: Mapping[str, JointRole] | None = None) -> 
     """Default JAM blocks for every finger of ``desc`` (a ``HandDescription``) that has robot joints.
 
     ``roles`` (joint name -> :class:`JointRole`) overrides the name/limit heuristics; get it from the model with
-    ``server.retarget.robot_fk.joint_roles(desc)``.
+    ``server.sim.fk.joint_roles(desc)``.
     """
     index = {name: i for i, name in enumerate(desc.joint_names)}
     limits = np.asarray(desc.limits, dtype=float)

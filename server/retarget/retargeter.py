@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -34,6 +34,36 @@ from server.retarget.fidelity import tips_in_palm
 from server.retarget.mapping import JointMapping
 
 MISMATCH_POLICIES = ("error", "mirror")
+
+
+class HandKinematics(Protocol):
+    """The hand's MuJoCo kinematics the retargeter needs for two optional things: joint roles measured on the model
+    (fingers with no mapping block: an imported hand) and the fingertip FK of the per-frame refinement. The sim
+    layer provides it (``server.sim.fk``, a module that satisfies this protocol and registers itself with
+    :func:`use_hand_kinematics` when imported); ``server.retarget`` never imports MuJoCo or the sim layer."""
+
+    def joint_roles(self, desc: Any) -> dict[str, Any]: ...
+
+    def RobotFK(self, desc: Any) -> Any: ...  # named after the class server.sim.fk provides
+
+
+_KINEMATICS: HandKinematics | None = None
+
+
+def use_hand_kinematics(kinematics: HandKinematics | None) -> HandKinematics | None:
+    """Make ``kinematics`` what :meth:`Retargeter.for_hand` measures joint roles and builds refiners with (the sim
+    layer registers ``server.sim.fk``); returns the previous one."""
+    global _KINEMATICS
+    previous, _KINEMATICS = _KINEMATICS, kinematics
+    return previous
+
+
+def _kinematics(given: HandKinematics | None, why: str) -> HandKinematics:
+    kin = given if given is not None else _KINEMATICS
+    if kin is None:
+        raise RetargetError(f"{why} needs the hand's MuJoCo kinematics: pass kinematics=server.sim.fk (importing "
+                            "server.sim registers it)", code="kinematics")  # fmt: skip
+    return kin
 
 
 @dataclass(slots=True)
@@ -122,11 +152,11 @@ class Retargeter:
 
     @classmethod
     def for_hand(cls, desc: Any, calibration: Any = "active", on_mismatch: str = "error",
-                 refine: bool = False) -> Retargeter:
+                 refine: bool = False, kinematics: HandKinematics | None = None) -> Retargeter:
         """The retargeter the studio uses for ``desc``: its active calibration from the store (``"active"``), none
         (``None``/``"default"``), a version number or a :class:`Calibration`; fingers without a mapping block (an
-        imported hand) get the default mapping with joint roles measured on the model (``robot_fk.joint_roles``,
-        which imports MuJoCo only in that case). ``refine=True`` adds the per-frame fingertip refinement after
+        imported hand) get the default mapping with joint roles measured on the model (``kinematics``, default the
+        registered :class:`HandKinematics`: ``server.sim.fk.joint_roles``, MuJoCo, used only in that case). ``refine=True`` adds the per-frame fingertip refinement after
         JAM + RTJ (``server.retarget.auto.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
         if calibration == "active":
             calibration = active_calibration(calibration_hand(desc))
@@ -137,17 +167,13 @@ class Retargeter:
         covered = set(desc.mapping or {}) | set(getattr(calibration, "blocks", {}) or {})
         roles = None
         if any(f not in covered for f in (desc.fingers or {})):
-            # lazy: robot_fk is server.retarget's one MuJoCo module, imported only for a hand that needs it
-            from server.retarget.robot_fk import joint_roles
-
-            roles = joint_roles(desc)
+            roles = _kinematics(kinematics, f"hand {desc.name!r} (fingers without a mapping block)").joint_roles(desc)
         refiner = None
         if refine:
-            # lazy: auto imports this module at its top; robot_fk is MuJoCo (as above)
+            # lazy: auto imports this module at its top
             from server.retarget.auto import FingertipRefiner
-            from server.retarget.robot_fk import RobotFK
 
-            refiner = FingertipRefiner(desc, RobotFK(desc))
+            refiner = FingertipRefiner(desc, _kinematics(kinematics, "the fingertip refinement").RobotFK(desc))
         return cls(desc, calibration=calibration, on_mismatch=on_mismatch, roles=roles, refiner=refiner)
 
     # -- JAM + RTJ on angles -------------------------------------------------------------------------------------

@@ -9,6 +9,7 @@ contacts, the lift test and scripted grasps.
 >>> result = lift_test(scene, state)
 """
 
+from server.sim import fk as fk  # registers the hand kinematics the retargeter measures joint roles with
 from server.sim.capture import record_from_state, restore_record
 from server.sim.contacts import (
     Contact,

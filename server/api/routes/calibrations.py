@@ -165,7 +165,7 @@ async def fit_calibration(
             data = read_samples(path)
         tip_fk = tip_jac = None
         try:
-            from server.retarget.robot_fk import RobotFK
+            from server.sim.fk import RobotFK
 
             fk = RobotFK(desc)
             tip_fk, tip_jac = fk.tip_fk, fk.tip_fk_jac
@@ -210,7 +210,7 @@ def auto_calibration(
     """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
     calibration, with the per-finger residuals and the held-out fidelity report."""
     from server.retarget.auto import AutoOptions, auto_calibrate
-    from server.retarget.robot_fk import RobotFK
+    from server.sim.fk import RobotFK
 
     desc = _desc(name)
     kp = None

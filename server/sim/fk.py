@@ -1,7 +1,9 @@
-"""Robot forward kinematics for calibration (MuJoCo): fingertips in the robot palm frame, and joint roles.
+"""Robot forward kinematics for retargeting and calibration (MuJoCo): fingertips in the robot palm frame, joint roles.
 
-This is the only retargeting module that imports MuJoCo; nothing in ``server.retarget`` imports it unless asked
-(``fit_calibration(..., tip_fk=RobotFK(desc).tip_fk)``, ``joint_roles(desc)``).
+The MuJoCo side of ``server.retarget``, which stays pure and is handed these: ``fit_calibration(...,
+tip_fk=RobotFK(desc).tip_fk)``, ``auto_calibrate(desc, RobotFK(desc), ...)``, and the retargeter's joint roles and
+fingertip refinement (this module satisfies ``server.retarget.retargeter.HandKinematics`` and registers itself
+with ``use_hand_kinematics`` when imported; ``server.sim`` imports it).
 
 Frames: the robot palm frame of the description (``desc.palm``: an offset ``pos``, ``quat_wxyz`` in the palm body's
 frame; origin at the palm centre, ``x`` distal, ``z`` dorsal, ``y = z x x``), metres. For a left hand the positions
@@ -11,6 +13,7 @@ gives the human angles and fingertips in: one calibration target means the same 
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import mujoco
@@ -20,6 +23,7 @@ from numpy.typing import NDArray
 from server.human.k2j import ABDUCTION_SIGN
 from server.human.model import SEGMENT_LENGTHS
 from server.retarget.mapping import FINGERS, JointRole, default_mapping
+from server.retarget.retargeter import use_hand_kinematics
 from server.robots import compile_hand
 from server.robots.description import quat_to_matrix
 
@@ -255,3 +259,6 @@ def default_mapping_from_model(desc: Any, model: mujoco.MjModel | None = None) -
     """:func:`server.retarget.mapping.default_mapping` with the joint roles measured on the model: the blocks an
     importer can write into a new hand's ``[mapping.*]`` tables (``FingerBlock.to_dict()`` per finger)."""
     return default_mapping(desc, joint_roles(desc, model))
+
+
+use_hand_kinematics(sys.modules[__name__])  # this module is the HandKinematics

@@ -85,3 +85,12 @@ def require_role(role: str):
 annotator = require_role("annotator")
 reviewer = require_role("reviewer")
 admin = require_role("admin")
+
+AnnotatorUser = Annotated[CurrentUser, Depends(annotator)]
+"""A route parameter ``user: AnnotatorUser``: the signed-in user, at least an annotator (else 401 / 403)."""
+ReviewerUser = Annotated[CurrentUser, Depends(reviewer)]
+"""At least a reviewer."""
+AdminUser = Annotated[CurrentUser, Depends(admin)]
+"""An admin."""
+SignedInUser = Annotated[CurrentUser, Depends(current_user)]
+"""Any signed-in user (a valid token, whatever the role)."""

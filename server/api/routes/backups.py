@@ -4,32 +4,32 @@ starts one now (202; 409 while one runs, or when ``UFG_BACKUP_DIR`` is not set).
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter
 
-from server.api.deps import CurrentUser, admin
+from server.api.deps import AdminUser, Studio
 from server.api.replies import BackupList, BackupStarted
 from server.errors import ConflictError
 
 router = APIRouter(tags=["backups"])
 
 
-def _schedule(request: Request) -> Any:
-    return getattr(request.app.state, "backups", None)
+def _schedule(studio: Studio) -> Any:
+    return getattr(studio, "backups", None)
 
 
 @router.get("/api/backups", response_model=BackupList, response_model_exclude_unset=True)
-def list_backups(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
-    schedule = _schedule(request)
+def list_backups(studio: Studio, _: AdminUser) -> dict:
+    schedule = _schedule(studio)
     if schedule is None:
         return {"schedule": {"enabled": False}, "items": []}
     return {"schedule": schedule.status(), "items": schedule.backups()}
 
 
 @router.post("/api/backups", status_code=202, response_model=BackupStarted, response_model_exclude_unset=True)
-def back_up_now(request: Request, _: Annotated[CurrentUser, Depends(admin)]) -> dict:
-    schedule = _schedule(request)
+def back_up_now(studio: Studio, _: AdminUser) -> dict:
+    schedule = _schedule(studio)
     if schedule is None:
         raise ConflictError(
             "backups are off on this server: start it with UFG_BACKUP_DIR set to back up from here "

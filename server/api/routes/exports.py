@@ -10,9 +10,8 @@ import secrets
 import time
 import zipfile
 from pathlib import Path
-from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 
@@ -21,7 +20,7 @@ from annotation_db.export import ExportQuery
 from annotation_db.export.jobs import create_export_job, get_export_job, list_export_jobs, start_export_job
 from annotation_db.export.source import plan_export
 from annotation_db.models import User
-from server.api.deps import CurrentUser, RowId, admin, reviewer
+from server.api.deps import AdminUser, ReviewerUser, RowId, Studio
 from server.api.replies import ExportCreated, ExportJob, ExportList, binary
 from server.api.schemas import ExportCreate
 from server.errors import ConflictError, NotFoundError
@@ -33,32 +32,31 @@ router = APIRouter(tags=["exports"])
 @router.post("/api/exports", status_code=202, response_model=ExportCreated, response_model_exclude_unset=True)
 def create_export(
     body: ExportCreate,
-    request: Request,
-    actor: Annotated[CurrentUser, Depends(admin)],
+    studio: Studio,
+    actor: AdminUser,
 ) -> dict:
-    state = request.app.state
     query = ExportQuery.from_dict(body.model_dump())
     # an unknown hand or category, or nothing to export: answered now (404 / 400), not as a failed job to poll
-    with read_connection(state.engine) as conn:
+    with read_connection(studio.engine) as conn:
         plan_export(conn, query)
-    out_dir = state.settings.export_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(4)}"
-    with session_scope(state.engine) as s:
+    out_dir = studio.settings.export_dir / f"{time.strftime('%Y%m%d-%H%M%S')}-{secrets.token_hex(4)}"
+    with session_scope(studio.engine) as s:
         job = create_export_job(s, query, out_dir, s.get(User, actor.id))
         job_id = job.id
-    state.export_threads[job_id] = start_export_job(state.engine, job_id)
-    with session_scope(state.engine, readonly=True) as s:
+    studio.export_threads[job_id] = start_export_job(studio.engine, job_id)
+    with session_scope(studio.engine, readonly=True) as s:
         return {**job_view(get_export_job(s, job_id)), "url": f"/api/exports/{job_id}"}
 
 
 @router.get("/api/exports", response_model=ExportList, response_model_exclude_unset=True)
-def list_exports(request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
-    with session_scope(request.app.state.engine, readonly=True) as s:
+def list_exports(studio: Studio, _: ReviewerUser) -> dict:
+    with session_scope(studio.engine, readonly=True) as s:
         return {"items": [job_view(j) for j in list_export_jobs(s)]}
 
 
 @router.get("/api/exports/{job_id}", response_model=ExportJob, response_model_exclude_unset=True)
-def get_export(job_id: RowId, request: Request, _: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
-    with session_scope(request.app.state.engine, readonly=True) as s:
+def get_export(job_id: RowId, studio: Studio, _: ReviewerUser) -> dict:
+    with session_scope(studio.engine, readonly=True) as s:
         job = get_export_job(s, job_id)
         view = job_view(job)
         if job.status == "done":
@@ -71,8 +69,8 @@ def _files(root: Path) -> list[Path]:
     return sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file()) if root.is_dir() else []
 
 
-def _done_dir(request: Request, job_id: int) -> Path:
-    with session_scope(request.app.state.engine, readonly=True) as s:
+def _done_dir(studio: Studio, job_id: int) -> Path:
+    with session_scope(studio.engine, readonly=True) as s:
         job = get_export_job(s, job_id)
         if job.status != "done":
             raise ConflictError(f"export job {job_id} is {job.status}: poll /api/exports/{job_id} until done")
@@ -87,10 +85,10 @@ def _done_dir(request: Request, job_id: int) -> Path:
 def download_file(
     job_id: RowId,
     path: str,
-    request: Request,
-    _: Annotated[CurrentUser, Depends(reviewer)],
+    studio: Studio,
+    _: ReviewerUser,
 ) -> FileResponse:
-    root = _done_dir(request, job_id).resolve()
+    root = _done_dir(studio, job_id).resolve()
     if "\x00" in path or len(path) > 1024 or any(len(part) > 255 for part in path.split("/")):
         # no file has such a name (and the OS refuses it: ValueError, OSError "File name too long")
         raise NotFoundError(f"export {job_id} has no file {path[:80]!r}")
@@ -107,11 +105,11 @@ def download_file(
 )
 async def download_archive(
     job_id: RowId,
-    request: Request,
-    _: Annotated[CurrentUser, Depends(reviewer)],
+    studio: Studio,
+    _: ReviewerUser,
 ) -> FileResponse:
     """All files of a finished export as one zip (built once, in a worker thread)."""
-    root = await run_in_threadpool(_done_dir, request, job_id)
+    root = await run_in_threadpool(_done_dir, studio, job_id)
     archive = root.with_name(root.name + ".zip")
 
     def build() -> None:

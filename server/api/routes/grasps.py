@@ -4,12 +4,19 @@ from __future__ import annotations
 
 from typing import Annotated, cast
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
-from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator, reviewer
+from server.api.deps import (
+    AnnotatorUser,
+    Offset,
+    OptionalRowId,
+    ReviewerUser,
+    RowId,
+    Studio,
+)
 from server.api.replies import GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.schemas import ReviewDecision, TemplateAccept
 from server.errors import NotFoundError
@@ -21,8 +28,8 @@ router = APIRouter(tags=["grasps"])
 
 @router.get("/api/grasps", response_model=GraspPage, response_model_exclude_unset=True)
 def list_grasps(
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
     status: Annotated[
         list[str] | None, Query(description="pending, accepted, rejected, imported (repeatable)")
     ] = None,
@@ -41,7 +48,7 @@ def list_grasps(
     offset: Offset = 0,
 ) -> dict:
     """Newest first. Annotators see their own grasps only; reviewers and admins see everyone's."""
-    with session_scope(request.app.state.engine, readonly=True) as s:
+    with session_scope(studio.engine, readonly=True) as s:
         annotator_id = None
         if not user.at_least("reviewer"):
             annotator_id = user.id
@@ -72,22 +79,22 @@ def list_grasps(
 
 
 @router.get("/api/grasps/stats", response_model=GraspStats, response_model_exclude_unset=True)
-def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def grasp_stats(studio: Studio, user: AnnotatorUser) -> dict:
     """Grasp counts by status, hand, category, annotator and source (one grouped query: what the dashboard shows),
     and model proposals by model. Annotators count their own grasps only; reviewers and admins everyone's."""
     own = None if user.at_least("reviewer") else user.id
-    with session_scope(request.app.state.engine, readonly=True) as s:
+    with session_scope(studio.engine, readonly=True) as s:
         return {**queries.grasp_counts(s, annotator_id=own), "by_model": queries.proposal_counts(s, annotator_id=own)}
 
 
 @router.get("/api/grasps/{grasp_id}", response_model=GraspDetail, response_model_exclude_unset=True)
 def get_grasp(
     grasp_id: RowId,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
     """Every stored field (GraspRecord names, metres/radians, contacts in the record's frame) and the reviews."""
-    view = grasp_view(request.app.state.engine, grasp_id)
+    view = grasp_view(studio.engine, grasp_id)
     if not user.at_least("reviewer") and view.get("annotator") != user.name:
         from annotation_db.queries import ForbiddenError
 
@@ -102,8 +109,8 @@ def get_grasp(
 )
 def accept_template(
     body: TemplateAccept,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(reviewer)],
+    studio: Studio,
+    user: ReviewerUser,
 ) -> dict:
     """Reviewer: accept every pending generated grasp of a grasp template (``hand`` / ``object``: only those) in one
     transaction; 404 for an unknown template, hand or object; 409 if one of them was decided meanwhile (nothing
@@ -114,7 +121,7 @@ def accept_template(
         get_template(body.template)
     except TemplateError as exc:  # the message lists the known templates
         raise NotFoundError(str(exc), code="unknown_template") from None
-    with session_scope(request.app.state.engine) as s:
+    with session_scope(studio.engine) as s:
         if body.hand is not None:
             queries.get_hand(s, body.hand)
         if body.object is not None:
@@ -129,19 +136,19 @@ def accept_template(
 def accept(
     grasp_id: RowId,
     body: ReviewDecision,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
     """Reviewer: accept the grasp at ``version``."""
-    return review(request.app.state, grasp_id, user, "accept", body.version, body.note)
+    return review(studio, grasp_id, user, "accept", body.version, body.note)
 
 
 @router.post("/api/grasps/{grasp_id}/reject", response_model=GraspDetail, response_model_exclude_unset=True)
 def reject(
     grasp_id: RowId,
     body: ReviewDecision,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
     """Reviewer: reject the grasp at ``version``; an annotator may reject their own pending grasp."""
-    return review(request.app.state, grasp_id, user, "reject", body.version, body.note)
+    return review(studio, grasp_id, user, "reject", body.version, body.note)

@@ -5,24 +5,26 @@ from __future__ import annotations
 from typing import Annotated
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Depends, File, Form, Request, UploadFile
+from fastapi import APIRouter, File, Form, UploadFile
 from fastapi.concurrency import run_in_threadpool
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import Hand, User
-from server.api.deps import CurrentUser, Name, admin, annotator
+from server.api.deps import AdminUser, AnnotatorUser, Name, Studio
 from server.api.replies import Deleted, HandDetail, HandImported, HandList
 from server.api.uploads import HAND_SUFFIXES, HAND_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
+from server.studio.calibrations import CalibrationBook
 
 router = APIRouter(tags=["hands"])
 
 
-def hand_view(desc, brief: bool = False) -> dict:
-    """``replies.HandDetail`` (``brief``: ``replies.HandBrief``, the finger names only)."""
-    from server.retarget.calibration import active_version, calibration_hand, list_calibrations
+def hand_view(desc, calibrations: CalibrationBook, brief: bool = False) -> dict:
+    """``replies.HandDetail`` (``brief``: ``replies.HandBrief``, the finger names only); the calibrations from the
+    studio's database (``studio.calibrations``)."""
+    from server.retarget.calibration import calibration_hand
 
     cal_hand = calibration_hand(desc)
     out = {
@@ -33,7 +35,7 @@ def hand_view(desc, brief: bool = False) -> dict:
         "dof": len(desc.joint_names),
         "n_actuators": len(desc.actuator_names),
         "fingers": sorted(desc.fingers),
-        "active_calibration": active_version(cal_hand),
+        "active_calibration": calibrations.active_version(cal_hand),
         "description": desc.description,
     }
     if brief:
@@ -48,7 +50,7 @@ def hand_view(desc, brief: bool = False) -> dict:
             for f, s in desc.fingers.items()
         },
         coupling=[[float(x) for x in row] for row in desc.coupling],
-        calibrations=list_calibrations(cal_hand),
+        calibrations=calibrations.versions(cal_hand),
         model_format=desc.model_format,
         warnings=list(desc.warnings or []),
     )
@@ -56,23 +58,23 @@ def hand_view(desc, brief: bool = False) -> dict:
 
 
 @router.get("/api/hands", response_model=HandList, response_model_exclude_unset=True)
-def list_hands(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_hands(studio: Studio, _: AnnotatorUser) -> dict:
     from server.robots import list_hands, load_hand
 
     items = []
     for name in list_hands():
         try:
-            items.append(hand_view(load_hand(name), brief=True))
+            items.append(hand_view(load_hand(name), studio.calibrations, brief=True))
         except UserError as exc:
             items.append({"name": name, "error": str(exc)})
     return {"items": items}
 
 
 @router.get("/api/hands/{name}", response_model=HandDetail, response_model_exclude_unset=True)
-def get_hand(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_hand(name: Name, studio: Studio, _: AnnotatorUser) -> dict:
     from server.robots import load_hand
 
-    return hand_view(load_hand(_hand_name(name)))
+    return hand_view(load_hand(_hand_name(name)), studio.calibrations)
 
 
 def _hand_name(name: str) -> str:
@@ -83,9 +85,9 @@ def _hand_name(name: str) -> str:
 
 @router.post("/api/hands", status_code=201, response_model=HandImported, response_model_exclude_unset=True)
 async def upload_hand(
-    request: Request,
+    studio: Studio,
     file: Annotated[UploadFile, File(description="MJCF .xml, .urdf or a .zip with the model and its meshes")],
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
     name: Annotated[str | None, Form()] = None,
     handedness: Annotated[str | None, Form()] = None,
     model: Annotated[
@@ -93,7 +95,7 @@ async def upload_hand(
     ] = None,
     force: Annotated[bool, Form(description="replace an imported hand of the same name")] = False,
 ) -> dict:
-    settings = request.app.state.settings
+    settings = studio.settings
     filename = check_type(file, HAND_TYPES, HAND_SUFFIXES)
 
     def work() -> dict:
@@ -112,13 +114,13 @@ async def upload_hand(
             )
         desc = result.desc
         try:
-            with session_scope(request.app.state.engine) as s:
+            with session_scope(studio.engine) as s:
                 register_imported(s, desc, result.path, FileStore(settings.file_store), s.get(User, actor.id))
         except BaseException:
             if not force:
                 remove_hand(desc.name)
             raise
-        view = hand_view(desc)
+        view = hand_view(desc, studio.calibrations)
         view.update(notes=result.notes, repairs=result.repairs, import_warnings=result.warnings)
         return view
 
@@ -150,7 +152,7 @@ def register_imported(s, desc, folder, store: FileStore, actor) -> Hand:
 
 
 @router.delete("/api/hands/{name}", response_model=Deleted, response_model_exclude_unset=True)
-def delete_hand(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def delete_hand(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Remove an imported hand (bundled hands are read-only); refused while grasps or sessions use it."""
     from server.robots.store import is_bundled, remove_hand, store_dir
 
@@ -159,7 +161,7 @@ def delete_hand(name: Name, request: Request, actor: Annotated[CurrentUser, Depe
         raise ConflictError(f"{name!r} is a bundled hand and cannot be removed")
     if not (store_dir() / name / "hand.toml").is_file():
         raise NotFoundError(f"no imported hand named {name!r}")
-    with session_scope(request.app.state.engine) as s:
+    with session_scope(studio.engine) as s:
         hand = s.scalar(sa.select(Hand).where(Hand.name == name))
         if hand is not None:
             usage = queries.library_usage(s, hand=name)

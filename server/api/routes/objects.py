@@ -8,7 +8,7 @@ import threading
 from typing import Annotated
 
 import sqlalchemy as sa
-from fastapi import APIRouter, Depends, File, Form, Query, Request, UploadFile
+from fastapi import APIRouter, File, Form, Query, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from pydantic import BaseModel, Field
@@ -17,7 +17,15 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
-from server.api.deps import CurrentUser, Index, Name, Offset, admin, annotator
+from server.api.deps import (
+    AdminUser,
+    AnnotatorUser,
+    CurrentUser,
+    Index,
+    Name,
+    Offset,
+    Studio,
+)
 from server.api.replies import Deleted, ObjectDetail, ObjectPage, ObjectPartsEdited, binary
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
@@ -75,8 +83,8 @@ def _load(name: str):
 
 @router.get("/api/objects", response_model=ObjectPage, response_model_exclude_unset=True)
 def list_objects(
-    request: Request,
-    _: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    _: AnnotatorUser,
     category: str | None = None,
     limit: Annotated[int, Query(ge=1, le=1000, description="objects per page")] = 500,
     offset: Offset = 0,
@@ -106,7 +114,7 @@ def list_objects(
 
 
 @router.get("/api/objects/{name}", response_model=ObjectDetail, response_model_exclude_unset=True)
-def get_object(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_object(name: Name, _: AnnotatorUser) -> dict:
     return object_view(_load(name))
 
 
@@ -118,7 +126,7 @@ def _mesh_response(path, name: str) -> FileResponse:
 
 
 @router.get("/api/objects/{name}/mesh", response_class=FileResponse, responses=_MESH)
-def object_mesh(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> FileResponse:
+def object_mesh(name: Name, _: AnnotatorUser) -> FileResponse:
     """The visual mesh file (units: the file's; multiply by ``scale`` for metres)."""
     desc = _load(name)
     return _mesh_response(desc.visual_mesh, name)
@@ -128,7 +136,7 @@ def object_mesh(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> Fi
 def object_collision(
     name: Name,
     index: Index,
-    _: Annotated[CurrentUser, Depends(annotator)],
+    _: AnnotatorUser,
 ) -> FileResponse:
     """One convex collision part (units: the file's; multiply by ``scale``)."""
     desc = _load(name)
@@ -141,9 +149,9 @@ def object_collision(
 
 @router.post("/api/objects", status_code=201, response_model=ObjectDetail, response_model_exclude_unset=True)
 async def upload_object(
-    request: Request,
+    studio: Studio,
     category: Annotated[str, Form(description="bottle, mug, drill, spray_bottle, flashlight or other")],
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
     file: Annotated[
         UploadFile, File(description="a mesh (OBJ, STL, PLY, GLB, OFF) or an MJCF/URDF with one body")
     ],
@@ -160,7 +168,7 @@ async def upload_object(
 ) -> dict:
     from server.objects import parse_part_specs
 
-    settings = request.app.state.settings
+    settings = studio.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
     functional = parse_part_specs(part or [])  # a typo is a 400 before the upload is read
     up_axis = parse_up_axis(up_axis, field="up_axis")
@@ -182,7 +190,7 @@ async def upload_object(
             )
         desc = result.description
         try:
-            with session_scope(request.app.state.engine) as s:
+            with session_scope(studio.engine) as s:
                 existing = s.scalar(sa.select(GraspObject).where(GraspObject.name == desc.name))
                 if existing is None:
                     queries.register_object(
@@ -208,7 +216,7 @@ async def upload_object(
 
 
 @router.delete("/api/objects/{name}", response_model=Deleted, response_model_exclude_unset=True)
-def delete_object(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def delete_object(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Remove an imported object (bundled objects are generated and read-only: 409); refused (409) while grasps or
     sessions not ended use it, as ``ufg objects remove`` without ``--force``. Its database row stays while ended
     sessions name it."""
@@ -216,7 +224,7 @@ def delete_object(name: Name, request: Request, actor: Annotated[CurrentUser, De
 
     if _load(name).bundled:
         raise ConflictError(f"{name!r} is a bundled object and cannot be removed")
-    with session_scope(request.app.state.engine) as s:
+    with session_scope(studio.engine) as s:
         usage = queries.library_usage(s, obj=name)
         if usage.needs_model:
             raise ConflictError(f"object {name!r} is used by {usage.text()}: it cannot be removed")
@@ -239,14 +247,14 @@ class PartBody(BaseModel):
 _parts_lock = threading.Lock()  # object.toml is rewritten whole: one edit at a time in this process
 
 
-def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | None, remove: list[str]) -> dict:
+def _edit_parts(studio: Studio, actor: CurrentUser, name: str, add: dict | None, remove: list[str]) -> dict:
     from server.objects import set_parts
 
     _load(name)  # 404 for an unknown object
     with _parts_lock:
         desc = set_parts(name, add=add, remove=remove)
-    told = request.app.state.sessions.refresh_object_parts(desc)
-    with session_scope(request.app.state.engine) as s:
+    told = studio.sessions.refresh_object_parts(desc)
+    with session_scope(studio.engine) as s:
         detail = {"set": sorted(add or {}), "removed": remove, "live_sessions": told}
         queries.audit(s, actor.id, "object.parts", "object", name, detail)
     view = object_view(desc)
@@ -260,14 +268,14 @@ def _edit_parts(request: Request, actor: CurrentUser, name: str, add: dict | Non
     response_model_exclude_unset=True,
 )
 async def put_part(
-    name: Name, part: Name, body: PartBody, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+    name: Name, part: Name, body: PartBody, studio: Studio, actor: AdminUser
 ) -> dict:
     """Add or replace functional part ``part`` of an imported object (bundled objects are refused); the box must
     touch the object. Live sessions on the object label their contacts with it from their next frame."""
     from server.objects import make_part
 
     region = make_part(part, body.center, body.half_extents, body.description)
-    return await run_in_threadpool(_edit_parts, request, actor, name, {part: region}, [])
+    return await run_in_threadpool(_edit_parts, studio, actor, name, {part: region}, [])
 
 
 @router.delete(
@@ -276,13 +284,13 @@ async def put_part(
     response_model_exclude_unset=True,
 )
 async def delete_part(
-    name: Name, part: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]
+    name: Name, part: Name, studio: Studio, actor: AdminUser
 ) -> dict:
     """Remove functional part ``part`` of an imported object (404 when it has no such part)."""
 
     def work() -> dict:
         if part not in _load(name).functional_parts:
             raise NotFoundError(f"object {name!r} has no functional part {part!r}")
-        return _edit_parts(request, actor, name, None, [part])
+        return _edit_parts(studio, actor, name, None, [part])
 
     return await run_in_threadpool(work)

@@ -11,12 +11,12 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, File, Form, UploadFile
+from fastapi import APIRouter, File, Form, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 from server.api import replies
-from server.api.deps import CurrentUser, Name, Studio, Version, admin, annotator
+from server.api.deps import AdminUser, AnnotatorUser, CurrentUser, Name, Studio, Version
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.errors import UserError
@@ -49,7 +49,7 @@ def _record(studio: Studio, cal, actor: CurrentUser, activate: bool) -> None:
     response_model=replies.CalibrationList,
     response_model_exclude_unset=True,
 )
-def list_calibrations(name: Name, studio: Studio, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_calibrations(name: Name, studio: Studio, _: AnnotatorUser) -> dict:
     from server.retarget.calibration import calibration_hand
 
     hand = calibration_hand(_desc(name))
@@ -76,7 +76,7 @@ def list_calibrations(name: Name, studio: Studio, _: Annotated[CurrentUser, Depe
     response_model_exclude_unset=True,
 )
 def get_calibration(
-    name: Name, version: Version, studio: Studio, _: Annotated[CurrentUser, Depends(annotator)]
+    name: Name, version: Version, studio: Studio, _: AnnotatorUser
 ) -> dict:
     from server.retarget.calibration import calibration_hand
 
@@ -93,7 +93,7 @@ def create_calibration(
     name: Name,
     body: CalibrationCreate,
     studio: Studio,
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
 ) -> dict:
     """A calibration from given W blocks (and J); checked against the hand before it is saved."""
     from datetime import UTC, datetime
@@ -145,7 +145,7 @@ async def fit_calibration(
     name: Name,
     studio: Studio,
     samples: Annotated[UploadFile, File(description="paired samples, JSON or CSV (docs/calibration.md)")],
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
     fingertips: Annotated[bool, Form(description="add the fingertip-alignment term (MuJoCo FK)")] = False,
     activate: Annotated[bool, Form()] = False,
     note: Annotated[str, Form()] = "",
@@ -205,7 +205,7 @@ def auto_calibration(
     name: str,
     body: AutoCalibrationRequest,
     studio: Studio,
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
 ) -> dict:
     """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
     calibration, with the per-finger residuals and the held-out fidelity report."""
@@ -234,7 +234,7 @@ def activate(
     name: Name,
     version: Version,
     studio: Studio,
-    actor: Annotated[CurrentUser, Depends(admin)],
+    actor: AdminUser,
 ) -> dict:
     """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
     from server.retarget.calibration import calibration_hand

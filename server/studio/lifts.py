@@ -34,6 +34,7 @@ import time
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import TYPE_CHECKING, Any
 
 import sqlalchemy as sa
@@ -43,7 +44,6 @@ from annotation_db.engine import session_scope
 from annotation_db.models import Grasp
 from annotation_db.queries import store_capture_verdict
 from server.errors import ConflictError, UnavailableError
-from server.sim import lift_jobs
 
 if TYPE_CHECKING:
     from server.core.config import Settings
@@ -52,6 +52,15 @@ if TYPE_CHECKING:
 log = logging.getLogger("ufg.lifts")
 
 RELIFT_HINT = "judge it again from its stored record with `ufg sim relift --apply`"
+
+
+def _lift_jobs() -> ModuleType:
+    """``server.sim.lift_jobs`` (the workers' side), imported when a pool first needs it: importing ``server.sim``
+    loads MuJoCo, which the light modules of the layer that import this one for :func:`lift_state`
+    (``server.studio.views``, ``review``) do without (``tests/test_studio_imports.py``)."""
+    from server.sim import lift_jobs
+
+    return lift_jobs
 
 
 def lift_state(meta: dict[str, Any] | None, lift_passed: bool | None) -> str:
@@ -104,7 +113,7 @@ class LiftRunner:
         return ProcessPoolExecutor(
             self.workers,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=lift_jobs.init_worker,
+            initializer=_lift_jobs().init_worker,
             initargs=(self.env, self.nice),
         )
 
@@ -115,7 +124,7 @@ class LiftRunner:
 
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="ufg-lift-verdict")
         self._pool = self._new_pool()
-        futures = [self._pool.submit(lift_jobs.warm) for _ in range(self.workers)]
+        futures = [self._pool.submit(_lift_jobs().warm) for _ in range(self.workers)]
         for f in futures:
             try:
                 f.result(timeout=warm_timeout_s)
@@ -141,7 +150,7 @@ class LiftRunner:
         if pool is None:
             return
         try:
-            pool.submit(lift_jobs.warm, (hand, obj, bool(table)))
+            pool.submit(_lift_jobs().warm, (hand, obj, bool(table)))
         except (BrokenProcessPool, RuntimeError):
             pass
 
@@ -161,7 +170,7 @@ class LiftRunner:
             self._finish(job, None, "the server is shutting down: no lift test was run; " + RELIFT_HINT)
             return job
         try:
-            future = pool.submit(lift_jobs.judge, job.task)
+            future = pool.submit(_lift_jobs().judge, job.task)
         except (BrokenProcessPool, RuntimeError) as exc:
             self._replace(pool)
             self._finish(job, None, f"the lift worker pool was down ({exc}); " + RELIFT_HINT)
@@ -203,7 +212,7 @@ class LiftRunner:
             fresh = self._pool
 
         try:
-            fresh.submit(lift_jobs.warm)  # the new worker starts now, not at the next capture
+            fresh.submit(_lift_jobs().warm)  # the new worker starts now, not at the next capture
         except (BrokenProcessPool, RuntimeError):
             pass
         log.warning("a lift worker died: the lift pool was restarted (%d so far)", self.restarts)
@@ -245,7 +254,7 @@ class LiftRunner:
                 self._pool = self._new_pool()
             pool = self._pool
         try:
-            futures = [pool.submit(lift_jobs.judge_proposal, task) for task in tasks]
+            futures = [pool.submit(_lift_jobs().judge_proposal, task) for task in tasks]
             index = {f: i for i, f in enumerate(futures)}
             out: list = [None] * len(tasks)
 
@@ -256,7 +265,7 @@ class LiftRunner:
             with self._lock:
                 self.proposals_judged += len(tasks)
             return out
-        except lift_jobs.SceneMismatchError as exc:
+        except _lift_jobs().SceneMismatchError as exc:
 
             raise ConflictError(str(exc), code="scene_changed") from None
         except TimeoutError:

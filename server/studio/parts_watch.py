@@ -19,7 +19,6 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from server.objects import load_object
 from server.studio.periodic import Periodic
 
 if TYPE_CHECKING:
@@ -74,6 +73,9 @@ class PartsWatcher(Periodic):
                 continue
             self._seen[name] = stamp
             try:
+                # lazy: importing server.objects loads MuJoCo (its mjcf module), which only a changed object needs
+                from server.objects import load_object
+
                 fresh = load_object(name)
             except Exception as exc:  # noqa: BLE001 (half-written or broken by hand: keep the parts in use)
                 log.warning("object %s: object.toml not re-read (%s); its sessions keep their parts", name, exc)

@@ -8,6 +8,7 @@ no file import. A mirrored ``<hand>_left`` shares its source hand's calibrations
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 import numpy as np
@@ -20,6 +21,13 @@ from server.api.deps import AdminUser, AnnotatorUser, CurrentUser, Name, Studio,
 from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.errors import UserError
+from server.retarget import calibration as calib
+from server.retarget.auto import AutoOptions, auto_calibrate
+from server.retarget.calibration import Calibration, calibration_hand, check_calibration
+from server.retarget.mapping import FingerBlock
+from server.retarget.samples import read_samples
+from server.robots import load_hand
+from server.sim.fk import RobotFK
 from server.studio.views import jsonable
 
 router = APIRouter(tags=["calibrations"])
@@ -32,8 +40,6 @@ def calibration_view(cal) -> dict:
 
 
 def _desc(name: str):
-    from server.robots import load_hand
-
     if not name or "/" in name or name.startswith("."):
         raise UserError(f"bad hand name {name!r}", code="bad_name")
     return load_hand(name)
@@ -50,8 +56,6 @@ def _record(studio: Studio, cal, actor: CurrentUser, activate: bool) -> None:
     response_model_exclude_unset=True,
 )
 def list_calibrations(name: Name, studio: Studio, _: AnnotatorUser) -> dict:
-    from server.retarget.calibration import calibration_hand
-
     hand = calibration_hand(_desc(name))
     items = [
         {
@@ -78,8 +82,6 @@ def list_calibrations(name: Name, studio: Studio, _: AnnotatorUser) -> dict:
 def get_calibration(
     name: Name, version: Version, studio: Studio, _: AnnotatorUser
 ) -> dict:
-    from server.retarget.calibration import calibration_hand
-
     return calibration_view(studio.calibrations.load(calibration_hand(_desc(name)), version))
 
 
@@ -96,11 +98,6 @@ def create_calibration(
     actor: AdminUser,
 ) -> dict:
     """A calibration from given W blocks (and J); checked against the hand before it is saved."""
-    from datetime import UTC, datetime
-
-    from server.retarget.calibration import Calibration, calibration_hand, check_calibration
-    from server.retarget.mapping import FingerBlock
-
     desc = _desc(name)
     blocks = {}
     for finger, b in body.blocks.items():
@@ -155,9 +152,6 @@ async def fit_calibration(
     filename = check_type(samples, SAMPLE_TYPES, SAMPLE_SUFFIXES)
 
     def work() -> dict:
-        from server.retarget.calibration import fit_calibration
-        from server.retarget.samples import read_samples
-
         desc = _desc(name)
         with saved_upload(
             samples, settings.cache_dir / "uploads", filename, settings.max_upload_bytes
@@ -165,14 +159,12 @@ async def fit_calibration(
             data = read_samples(path)
         tip_fk = tip_jac = None
         try:
-            from server.sim.fk import RobotFK
-
             fk = RobotFK(desc)
             tip_fk, tip_jac = fk.tip_fk, fk.tip_fk_jac
         except UserError:
             if fingertips:
                 raise
-        cal = fit_calibration(
+        cal = calib.fit_calibration(
             desc, data, fingertips=fingertips, tip_fk=tip_fk, tip_jac=tip_jac, author=actor.name, note=note
         )
         _record(studio, cal, actor, activate)
@@ -209,9 +201,6 @@ def auto_calibration(
 ) -> dict:
     """Fit W from fingertip geometry, no person needed (``ufg calibrate auto``); stored like a recorded
     calibration, with the per-finger residuals and the held-out fidelity report."""
-    from server.retarget.auto import AutoOptions, auto_calibrate
-    from server.sim.fk import RobotFK
-
     desc = _desc(name)
     kp = None
     if body.keypoints is not None:
@@ -237,8 +226,6 @@ def activate(
     actor: AdminUser,
 ) -> dict:
     """Make ``version`` the hand's active calibration (0 = back to the description's mapping). New sessions use it."""
-    from server.retarget.calibration import calibration_hand
-
     hand = calibration_hand(_desc(name))
     studio.calibrations.activate(hand, version, actor_id=actor.id)
     return {"hand": hand, "active": version}

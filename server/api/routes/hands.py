@@ -12,10 +12,14 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import Hand, User
+from server import robots
 from server.api.deps import AdminUser, AnnotatorUser, Name, Studio
 from server.api.replies import Deleted, HandDetail, HandImported, HandList
 from server.api.uploads import HAND_SUFFIXES, HAND_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
+from server.retarget.calibration import calibration_hand
+from server.robots import import_hand, load_hand
+from server.robots.store import is_bundled, remove_hand, store_dir
 from server.studio.calibrations import CalibrationBook
 
 router = APIRouter(tags=["hands"])
@@ -24,8 +28,6 @@ router = APIRouter(tags=["hands"])
 def hand_view(desc, calibrations: CalibrationBook, brief: bool = False) -> dict:
     """``replies.HandDetail`` (``brief``: ``replies.HandBrief``, the finger names only); the calibrations from the
     studio's database (``studio.calibrations``)."""
-    from server.retarget.calibration import calibration_hand
-
     cal_hand = calibration_hand(desc)
     out = {
         "name": desc.name,
@@ -59,10 +61,8 @@ def hand_view(desc, calibrations: CalibrationBook, brief: bool = False) -> dict:
 
 @router.get("/api/hands", response_model=HandList, response_model_exclude_unset=True)
 def list_hands(studio: Studio, _: AnnotatorUser) -> dict:
-    from server.robots import list_hands, load_hand
-
     items = []
-    for name in list_hands():
+    for name in robots.list_hands():
         try:
             items.append(hand_view(load_hand(name), studio.calibrations, brief=True))
         except UserError as exc:
@@ -72,8 +72,6 @@ def list_hands(studio: Studio, _: AnnotatorUser) -> dict:
 
 @router.get("/api/hands/{name}", response_model=HandDetail, response_model_exclude_unset=True)
 def get_hand(name: Name, studio: Studio, _: AnnotatorUser) -> dict:
-    from server.robots import load_hand
-
     return hand_view(load_hand(_hand_name(name)), studio.calibrations)
 
 
@@ -99,9 +97,6 @@ async def upload_hand(
     filename = check_type(file, HAND_TYPES, HAND_SUFFIXES)
 
     def work() -> dict:
-        from server.robots import import_hand
-        from server.robots.store import remove_hand
-
         with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
             result = import_hand(
                 path,
@@ -154,8 +149,6 @@ def register_imported(s, desc, folder, store: FileStore, actor) -> Hand:
 @router.delete("/api/hands/{name}", response_model=Deleted, response_model_exclude_unset=True)
 def delete_hand(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Remove an imported hand (bundled hands are read-only); refused while grasps or sessions use it."""
-    from server.robots.store import is_bundled, remove_hand, store_dir
-
     name = _hand_name(name)
     if is_bundled(name) and not (store_dir() / name).exists():
         raise ConflictError(f"{name!r} is a bundled hand and cannot be removed")

@@ -17,6 +17,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import GraspObject, User
+from server import objects as library
 from server.api.deps import (
     AdminUser,
     AnnotatorUser,
@@ -29,6 +30,7 @@ from server.api.deps import (
 from server.api.replies import Deleted, ObjectDetail, ObjectPage, ObjectPartsEdited, binary
 from server.api.uploads import OBJECT_SUFFIXES, OBJECT_TYPES, check_type, saved_upload
 from server.errors import ConflictError, NotFoundError, UserError
+from server.objects import import_object, load_object, make_part, parse_part_specs, remove_object, set_parts
 from server.objects.description import PART_SPEC_HELP
 from server.objects.orientation import parse_up_axis
 
@@ -74,8 +76,6 @@ def object_view(desc, brief: bool = False) -> dict:
 
 
 def _load(name: str):
-    from server.objects import load_object
-
     if not name or "/" in name or "\\" in name or name.startswith("."):
         raise NotFoundError(f"no object {name!r}")
     return load_object(name)
@@ -92,10 +92,8 @@ def list_objects(
     """The library by name, a page at a time (``next_offset``: the next page's ``offset``, null on the last), as
     ``GET /api/grasps`` pages: a generated library holds hundreds. ``category`` filters before paging; an object
     whose description cannot be read is listed with its ``error``, so it is not silently missing."""
-    from server.objects import list_objects
-
     items = []
-    for name in list_objects():
+    for name in library.list_objects():
         try:
             view = object_view(_load(name), brief=True)
         except UserError as exc:
@@ -166,16 +164,12 @@ async def upload_object(
         list[str] | None, Form(description=f"functional parts (repeat the field): {PART_SPEC_HELP}")
     ] = None,
 ) -> dict:
-    from server.objects import parse_part_specs
-
     settings = studio.settings
     filename = check_type(file, OBJECT_TYPES, OBJECT_SUFFIXES)
     functional = parse_part_specs(part or [])  # a typo is a 400 before the upload is read
     up_axis = parse_up_axis(up_axis, field="up_axis")
 
     def work() -> dict:
-        from server.objects import import_object, remove_object
-
         with saved_upload(file, settings.cache_dir / "uploads", filename, settings.max_upload_bytes) as path:
             result = import_object(
                 path,
@@ -220,8 +214,6 @@ def delete_object(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Remove an imported object (bundled objects are generated and read-only: 409); refused (409) while grasps or
     sessions not ended use it, as ``ufg objects remove`` without ``--force``. Its database row stays while ended
     sessions name it."""
-    from server.objects import remove_object
-
     if _load(name).bundled:
         raise ConflictError(f"{name!r} is a bundled object and cannot be removed")
     with session_scope(studio.engine) as s:
@@ -248,8 +240,6 @@ _parts_lock = threading.Lock()  # object.toml is rewritten whole: one edit at a 
 
 
 def _edit_parts(studio: Studio, actor: CurrentUser, name: str, add: dict | None, remove: list[str]) -> dict:
-    from server.objects import set_parts
-
     _load(name)  # 404 for an unknown object
     with _parts_lock:
         desc = set_parts(name, add=add, remove=remove)
@@ -272,8 +262,6 @@ async def put_part(
 ) -> dict:
     """Add or replace functional part ``part`` of an imported object (bundled objects are refused); the box must
     touch the object. Live sessions on the object label their contacts with it from their next frame."""
-    from server.objects import make_part
-
     region = make_part(part, body.center, body.half_extents, body.description)
     return await run_in_threadpool(_edit_parts, studio, actor, name, {part: region}, [])
 

@@ -19,6 +19,7 @@ from server.api.deps import (
 )
 from server.api.replies import GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.schemas import ReviewDecision, TemplateAccept
+from server.dataset.templates import TemplateError, get_template
 from server.errors import NotFoundError
 from server.studio.review import grasp_view, review
 from server.studio.views import grasp_summary
@@ -96,9 +97,7 @@ def get_grasp(
     """Every stored field (GraspRecord names, metres/radians, contacts in the record's frame) and the reviews."""
     view = grasp_view(studio.engine, grasp_id)
     if not user.at_least("reviewer") and view.get("annotator") != user.name:
-        from annotation_db.queries import ForbiddenError
-
-        raise ForbiddenError(f"grasp {grasp_id} is another annotator's")
+        raise queries.ForbiddenError(f"grasp {grasp_id} is another annotator's")
     return view
 
 
@@ -115,8 +114,6 @@ def accept_template(
     """Reviewer: accept every pending generated grasp of a grasp template (``hand`` / ``object``: only those) in one
     transaction; 404 for an unknown template, hand or object; 409 if one of them was decided meanwhile (nothing
     accepted: repeat)."""
-    from server.dataset.templates import TemplateError, get_template
-
     try:
         get_template(body.template)
     except TemplateError as exc:  # the message lists the known templates

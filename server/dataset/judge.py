@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from server.dataset.templates import HUMAN_OPEN, GraspTemplate, get_template, human_posture, sample_pose
+from server.dataset.templates import GraspTemplate, for_hand, get_template, human_posture, sample_pose
 
 
 @dataclass(frozen=True)
@@ -158,7 +158,7 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
         target = cache["target"]
         pose = {"azimuth_deg": target.azimuth_deg + s["azimuth"], "height": s["height"]}
     table = table_pose(scene.hand.name.removesuffix("_left"), template.category,
-                       None if template.overhead else template.height)
+                       None if template.overhead else template.height) if template.hint else {}
     if table:
         thumb = float(np.clip(table.get("thumb_abduction", -1.0) + s["table_thumb"], -1.4, 0.0))
         pose.update(axis_x=table["axis_x"] + s["table_axis_x"] * target.radius,
@@ -168,10 +168,12 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
     else:
         pose.update(axis_x=geo.knuckle_x + s["axis_x"] * target.radius, gap=s["gap"],
                     thumb_abduction=s["thumb_abduction"])  # fmt: skip
+    if not template.thumb_up:  # the thumb pointing down the part (a hand's tuning)
+        pose["thumb_up"] = False
     grasp = power_grasp(scene, **pose)
     rt = scene_retargeter(scene)
     closed = human_posture(template.posture, pose["thumb_abduction"], s["jitter"])
-    _, u, _ = rt.from_angles(np.stack([human_posture(HUMAN_OPEN, pose["thumb_abduction"]), closed]))
+    _, u, _ = rt.from_angles(np.stack([human_posture(template.open_posture, pose["thumb_abduction"]), closed]))
     rng_u = scene.model.actuator_ctrlrange[scene.hand_actuator_ids]
     limited = scene.model.actuator_ctrllimited[scene.hand_actuator_ids].astype(bool)
     lo = np.where(limited, rng_u[:, 0], -np.inf)
@@ -204,7 +206,7 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     from server.sim.lift import LiftParams, lift_test
 
     hand, obj, index = task["hand"], task["object"], int(task["index"])
-    template = get_template(task["template"])
+    template = for_hand(get_template(task["template"]), hand)
     params = JudgeParams.from_dict(task.get("judge") or {})
     scene = _scene(hand, obj)
     rng = candidate_rng(task["seed"], hand, obj, index)
@@ -214,7 +216,7 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     except Exception as exc:  # noqa: BLE001 - a pose with no section to grasp is a failed candidate
         return {**out, "ok": False, "reason": f"no pose: {exc}", "force_closure": False, "epsilon": 0.0,
                 "penetration": 0.0, "lift_passed": False, "functional": False}  # fmt: skip
-    run = execute_grasp(scene, grasp)
+    run = execute_grasp(scene, grasp, squeeze=template.squeeze)
     quality = _quality(scene, run)
     penetration = float(max_penetration(run.contacts))
     functional, why = functional_verdict(template, run.contacts)

@@ -29,6 +29,7 @@ Public: :class:`GraspTemplate`, :data:`TEMPLATES`, :func:`templates_for`, :func:
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -80,6 +81,11 @@ class GraspTemplate:
     at_part: str | None = None
     overhead: bool | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    squeeze: float = 0.6
+    hint: bool = True
+    thumb_up: bool = True
+    open_posture: dict[str, float] = field(default_factory=lambda: dict(HUMAN_OPEN))
+    tuned_for: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The template as stored with every grasp it made (provenance)."""
@@ -88,7 +94,9 @@ class GraspTemplate:
             "avoid": list(self.avoid), "min_fingers": self.min_fingers, "height": list(self.height),
             "azimuth": list(self.azimuth), "axis_x": list(self.axis_x), "gap": list(self.gap),
             "thumb_abduction": list(self.thumb_abduction), "posture_jitter": self.posture_jitter,
-            "at_part": self.at_part, "posture": dict(self.posture),
+            "at_part": self.at_part, "posture": dict(self.posture), "squeeze": self.squeeze, "hint": self.hint, "thumb_up": self.thumb_up,
+            "open_posture": dict(self.open_posture),
+            "tuned_for": self.tuned_for,
         }
 
 
@@ -142,6 +150,53 @@ TEMPLATES: dict[str, tuple[GraspTemplate, ...]] = {
            azimuth=(0.0, 0.0), overhead=True),
     ),
 }
+
+
+#: Per-hand data of a template (template name -> hand -> values), the way a lab adding a hand tunes it: the template
+#: stays one human posture and one functional criterion; a hand may carry its own placement ranges (any of
+#: ``height``, ``azimuth``, ``axis_x``, ``gap``, ``thumb_abduction``, as the template's fields), ``squeeze`` (the
+#: closing's push past contact, a fraction of each drive's force limit, :func:`server.sim.grasps.execute_grasp`),
+#: ``hint`` (False: ignore the hand's tuned scripted grasp of the category) and ``posture`` (small deltas, radians,
+#: added to the template's K2J angles). Read by :func:`for_hand`; every value says what it was measured to fix
+#: (docs/dataset.md, "Tuning a template for a hand").
+HAND_TUNING: dict[str, dict[str, dict[str, Any]]] = {
+    "bottle_wrap": {
+        # Shadow (seed 0, 4 bottles x 12 candidates, load ~10): the template's own placement 0/48 (its wraps
+        # close on the fingertips against the thumb's base and slip out; placed higher the long thumb lands on
+        # the cap); the thumb pointing down the body (a pouring grip), the body's upper half, the axis 0.8-1.5
+        # radii beyond the knuckles and pressed 1-2 cm into the palm: 8/48
+        "shadow": {"hint": False, "thumb_up": False, "height": (0.5, 0.72), "axis_x": (0.8, 1.5),
+                   "gap": (-0.02, -0.01), "thumb_abduction": (-1.4, -0.8)},
+    },
+}
+
+_TUNABLE = ("height", "azimuth", "axis_x", "gap", "thumb_abduction", "squeeze", "hint", "thumb_up", "posture", "open")
+
+
+def for_hand(template: GraspTemplate, hand: str) -> GraspTemplate:
+    """``template`` with ``hand``'s data from :data:`HAND_TUNING` applied (a left twin reads its right hand's), or
+    ``template`` itself when the hand has none."""
+    base = hand.removesuffix("_left")
+    tuning = HAND_TUNING.get(template.name, {}).get(base)
+    if not tuning:
+        return template
+    unknown = sorted(set(tuning) - set(_TUNABLE))
+    if unknown:
+        raise TemplateError(f"HAND_TUNING[{template.name!r}][{base!r}]: unknown keys {unknown} (use "
+                            f"{', '.join(_TUNABLE)})", code="bad_tuning")  # fmt: skip
+    kw: dict[str, Any] = {k: tuple(v) for k, v in tuning.items() if k in _TUNABLE[:5]}
+    if "squeeze" in tuning:
+        kw["squeeze"] = float(tuning["squeeze"])
+    for key in ("hint", "thumb_up"):
+        if key in tuning:
+            kw[key] = bool(tuning[key])
+    if "posture" in tuning:
+        kw["posture"] = {**template.posture,
+                         **{k: template.posture.get(k, 0.0) + float(v) for k, v in tuning["posture"].items()}}
+    if "open" in tuning:
+        kw["open_posture"] = {**template.open_posture, **{k: template.open_posture.get(k, 0.0) + float(v)
+                                                          for k, v in tuning["open"].items()}}  # fmt: skip
+    return dataclasses.replace(template, tuned_for=base, **kw)
 
 
 def templates_for(category: str) -> tuple[GraspTemplate, ...]:

@@ -173,6 +173,7 @@ ROUTES = [
     ),
     Route("grasps.list", "GET", lambda c: "/api/grasps", "annotator"),
     Route("grasps.stats", "GET", lambda c: "/api/grasps/stats", "annotator"),
+    Route("dataset.stats", "GET", lambda c: "/api/dataset/stats", "reviewer"),
     Route("grasps.get", "GET", lambda c: f"/api/grasps/{c['grasp']}", "annotator"),
     Route(
         "grasps.accept_template",

@@ -18,9 +18,11 @@ from server.dataset.generate import generate
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
     with running_studio(tmp_path_factory.mktemp("bulk")) as s:
+        from server.dataset.stats import log_run
+
         one = LocalEngine(1)
-        generate(s.app.state.engine, ["inspire"], ["bottle_small"], per_object=2, seed=0, engine=one)
-        generate(s.app.state.engine, ["inspire"], ["bottle_large"], per_object=1, seed=0, engine=one)
+        for obj, n in (("bottle_small", 2), ("bottle_large", 1)):  # logged as `ufg dataset generate` logs its runs
+            log_run(generate(s.app.state.engine, ["inspire"], [obj], per_object=n, seed=0, engine=one).to_dict())
         yield s
 
 
@@ -35,6 +37,22 @@ def _generated(studio) -> dict[int, tuple[str, str]]:
             .where(Grasp.source == "generated")
         ).all()
     return {int(i): (o, st) for i, o, st in rows}
+
+
+def test_the_dataset_stats_route_shows_sources_template_rates_and_the_disturbance_test(studio):
+    """``GET /api/dataset/stats`` (what the dashboard's dataset panel draws): reviewers and admins only."""
+    with studio.http("annotator") as c:
+        assert c.get("/api/dataset/stats").status_code == 403
+    with studio.http("reviewer") as c:
+        r = c.get("/api/dataset/stats")
+        assert r.status_code == 200, r.text
+        st = r.json()
+    assert st["grasps"] == 3 and st["by"]["source"] == {"generated": 3}
+    assert st["by"]["category_hand"] == {"bottle/inspire": 3}
+    rate = st["pass_rate_per_template"]["bottle_wrap"]
+    assert rate["validated"] == 3 and rate["tried"] >= 3 and rate["rate"] == round(3 / rate["tried"], 4)
+    assert st["disturbance_by_hand"] == {"inspire": {"passed": 0, "failed": 0, "not_run": 3}}  # not asked for
+    assert st["diversity"]["inspire"]["grasps"] == 3
 
 
 def test_a_reviewer_accepts_a_templates_grasps_in_bulk(studio):

@@ -538,6 +538,37 @@ class TemplateAccepted(Reply):
     ids: list[int]
 
 
+class TemplateRate(Reply):
+    tried: int
+    validated: int
+    rate: float | None
+
+
+class HandDiversity(Reply):
+    grasps: int
+    joints: list[str]
+    entropy_bits: list[float]
+    mean_entropy_bits: float
+    pca_std_rad: list[float]
+
+
+class DatasetStats(Reply):
+    """``server.dataset.stats.collect`` (``ufg dataset stats --json``): what the dashboard's dataset panel draws."""
+
+    grasps: int
+    by: dict[str, dict[str, int]] = Field(
+        description="category | hand | source | status | category_hand ('mug/inspire') -> n"
+    )
+    functional_hit_rate: float | None
+    pass_rate_per_template: dict[str, TemplateRate] = Field(
+        description="from the generator's run log: tried, validated and their ratio per template"
+    )
+    disturbance_by_hand: dict[str, LiftCounts] = Field(
+        description="the optional disturbance test: passed, failed, not_run per hand"
+    )
+    diversity: dict[str, HandDiversity]
+
+
 # ------------------------------------------------------------------------------------------ models and proposals
 
 

@@ -1,4 +1,4 @@
-// Dashboard: counts by status / hand / category, live sessions, recent grasps, new session, exports.
+// Dashboard: counts by status / hand / category, live sessions, recent grasps, new session, exports, the seed dataset.
 "use strict";
 
 const STATUSES = ["pending", "accepted", "rejected", "imported"];
@@ -159,6 +159,55 @@ async function loadRecent() {
     || `<tr><td colspan="8" class="muted">no grasp yet</td></tr>`;
 }
 
+// The seed dataset (GET /api/dataset/stats, reviewers and admins): stacked bars of grasps per category and hand
+// (an inline SVG, no library), each template's pass rate and the disturbance test per hand.
+const BAR_COLOURS = ["#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1"];
+
+function datasetPlot(byCategoryHand) {
+  const keys = Object.keys(byCategoryHand);
+  const cats = [...new Set(keys.map(k => k.split("/")[0]))].sort();
+  const hands = [...new Set(keys.map(k => k.split("/")[1]))].sort();
+  if (!cats.length) return `<p class="muted">no grasp yet</p>`;
+  const total = c => hands.reduce((n, h) => n + (byCategoryHand[`${c}/${h}`] || 0), 0);
+  const top = Math.max(1, ...cats.map(total));
+  const w = 56, h = 160, left = 40, width = left + cats.length * w + 110;
+  let bars = "";
+  cats.forEach((c, i) => {
+    let y = h;
+    hands.forEach((hand, j) => {
+      const n = byCategoryHand[`${c}/${hand}`] || 0;
+      const bh = h * n / top;
+      y -= bh;
+      if (n) bars += `<rect x="${left + i * w + 6}" y="${y.toFixed(1)}" width="${w - 12}" height="${bh.toFixed(1)}"
+        fill="${BAR_COLOURS[j % BAR_COLOURS.length]}" data-key="${ufg.escape(c)}/${ufg.escape(hand)}"><title>${ufg.escape(c)}, ${ufg.escape(hand)}: ${n}</title></rect>`;
+    });
+    bars += `<text x="${left + i * w + w / 2}" y="${h + 14}" text-anchor="middle" font-size="10">${ufg.escape(c.replace("_", " "))}</text>
+      <text x="${left + i * w + w / 2}" y="${(y - 3).toFixed(1)}" text-anchor="middle" font-size="10">${total(c)}</text>`;
+  });
+  const legend = hands.map((hand, j) => `<rect x="${width - 100}" y="${10 + j * 16}" width="10" height="10"
+    fill="${BAR_COLOURS[j % BAR_COLOURS.length]}"/><text x="${width - 85}" y="${19 + j * 16}" font-size="11">${ufg.escape(hand)}</text>`).join("");
+  return `<svg id="dataset-bars" role="img" aria-label="grasps per category and hand" width="${width}" height="${h + 22}"
+    viewBox="0 0 ${width} ${h + 22}"><text x="2" y="10" font-size="10">${top}</text>
+    <line x1="${left}" y1="${h}" x2="${left + cats.length * w}" y2="${h}" stroke="currentColor"/>${bars}${legend}</svg>`;
+}
+
+async function loadDataset() {
+  if (!dash.me || !["admin", "reviewer"].includes(dash.me.role)) return;
+  const stats = await ufg.api("/api/dataset/stats");
+  ufg.el("dataset-card").hidden = false;
+  ufg.el("dataset-plot").innerHTML = datasetPlot(stats.by.category_hand || {});
+  ufg.el("dataset-templates").querySelector("tbody").innerHTML = Object.entries(stats.pass_rate_per_template)
+    .map(([name, r]) => `<tr data-key="${ufg.escape(name)}"><td>${ufg.escape(name)}</td><td class="num">${r.tried}</td>
+      <td class="num">${r.validated}</td><td class="num">${r.rate === null ? "—" : `${(100 * r.rate).toFixed(1)} %`}</td></tr>`)
+    .join("") || `<tr><td colspan="4" class="muted">no generator run yet (ufg dataset generate)</td></tr>`;
+  ufg.el("dataset-disturbance").querySelector("tbody").innerHTML = Object.entries(stats.disturbance_by_hand)
+    .map(([hand, d]) => `<tr data-key="${ufg.escape(hand)}"><td>${ufg.escape(hand)}</td><td class="num">${d.passed}</td>
+      <td class="num">${d.failed}</td><td class="num">${d.not_run}</td></tr>`).join("");
+  const src = Object.entries(stats.by.source || {}).map(([k, n]) => `${k} ${n}`).join(", ");
+  const hit = stats.functional_hit_rate === null ? "—" : `${Math.round(100 * stats.functional_hit_rate)} %`;
+  ufg.el("dataset-summary").textContent = `${stats.grasps} grasps (${src || "none"}); a contact on a functional part: ${hit}`;
+}
+
 async function loadExports() {
   if (!dash.me || !["admin", "reviewer"].includes(dash.me.role)) return;
   const data = await ufg.api("/api/exports");
@@ -249,7 +298,7 @@ async function refresh() {
     showBackups(health.backups);
     showLiftCriteria(health.lift_test);
     if (!dash.hands.length) await loadCatalogue();
-    await Promise.all([loadCounts(), loadSessions(), loadRecent(), loadExports()]);
+    await Promise.all([loadCounts(), loadSessions(), loadRecent(), loadExports(), loadDataset()]);
     document.body.dataset.loaded = "1";
   } catch (e) { ufg.el("dashboard-error").textContent = e.message; }
 }

@@ -10,7 +10,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.models import User
 from server.api.deps import CurrentUser, Offset, OptionalRowId, RowId, annotator, reviewer
-from server.api.replies import GraspDetail, GraspPage, GraspStats, TemplateAccepted
+from server.api.replies import DatasetStats, GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.schemas import ReviewDecision, TemplateAccept
 from server.errors import NotFoundError
 from server.studio.review import grasp_view, review
@@ -78,6 +78,15 @@ def grasp_stats(request: Request, user: Annotated[CurrentUser, Depends(annotator
     own = None if user.at_least("reviewer") else user.id
     with session_scope(request.app.state.engine, readonly=True) as s:
         return {**queries.grasp_counts(s, annotator_id=own), "by_model": queries.proposal_counts(s, annotator_id=own)}
+
+
+@router.get("/api/dataset/stats", response_model=DatasetStats, response_model_exclude_unset=True)
+def dataset_stats(request: Request, user: Annotated[CurrentUser, Depends(reviewer)]) -> dict:
+    """Reviewer: ``ufg dataset stats`` over every grasp (all annotators, all sources): counts per category, hand,
+    source and status, template pass rates from the generator's runs, the disturbance test per hand, diversity."""
+    from server.dataset.stats import collect
+
+    return collect(request.app.state.engine)
 
 
 @router.get("/api/grasps/{grasp_id}", response_model=GraspDetail, response_model_exclude_unset=True)

@@ -1,5 +1,6 @@
 """Browser test of the dashboard: sign in, counts by status / hand / category, live sessions, the viewer link,
-starting a session from the form and an export job from the buttons (admin), the backup status line."""
+starting a session from the form and an export job from the buttons (admin), the backup status line, the
+dataset panel."""
 
 from __future__ import annotations
 
@@ -52,6 +53,11 @@ def test_dashboard_counts_sessions_and_exports(studio, tmp_path):
             assert ann_row == ["ann", "1", "0", "0", "—", held_share], ann_row
             src_row = page.locator("#by-source tr[data-key='human'] td").all_inner_texts()
             assert src_row == ["human", "1", "0", "0", "—"], src_row
+            # the dataset panel (admin): the capture as a bar of mug/inspire, never pushed by the disturbance test
+            assert page.locator("#dataset-card").is_visible()
+            assert page.locator("#dataset-bars rect[data-key='mug/inspire']").count() == 1
+            dist_row = page.locator("#dataset-disturbance tr[data-key='inspire'] td").all_inner_texts()
+            assert dist_row == ["inspire", "0", "0", "1"], dist_row
             # the viewer on this page's own host name, at the port health reports (so a docker or LAN host works)
             viewer_port = studio.state.viewer.port
             assert page.locator("#viewer-link").get_attribute("href") == f"http://127.0.0.1:{viewer_port}"

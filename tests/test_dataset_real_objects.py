@@ -1,5 +1,6 @@
 """The seed generator on the real YCB mug and drill (``../shared/data/objects``, imported with their parts found on
-their meshes) and on Shadow beyond its drill and flashlight: real candidates judged in real MuJoCo."""
+their meshes): real candidates judged in real MuJoCo (every hand on the generated families:
+``test_dataset_every_hand.py``)."""
 
 from __future__ import annotations
 
@@ -64,16 +65,26 @@ def test_a_mesh_without_a_pistol_grip_is_a_clear_error():
     assert err.value.code == "no_part"
 
 
-def test_inspire_validates_functional_grasps_on_the_real_ycb_mug_and_drill(ufg_env):
+#: The first validated candidate index (seed 0) of each hand on the real YCB objects; the pairs with none yet, with
+#: what was measured (docs/dataset.md, "Real objects"). Every bundled hand is in one of them for both objects.
+YCB_KNOWN = {("inspire", "ycb_025_mug"): 5, ("inspire", "ycb_035_power_drill"): 7, ("hnu", "ycb_035_power_drill"): 0}
+YCB_GAPS = {("hnu", "ycb_025_mug"): "0/40", ("shadow", "ycb_025_mug"): "0/40",
+            ("shadow", "ycb_035_power_drill"): "0/40"}  # fmt: skip
+
+
+def test_bundled_hands_validate_functional_grasps_on_the_real_ycb_mug_and_drill(ufg_env):
     from server.objects.ycb import import_ycb
 
     root = _shared_root()
     mug = import_ycb("ycb_025_mug", root)
     assert abs(mug.mass - 0.118) < 1e-9  # YCB's published mass, not the hollow cup's convex hull at 1000 kg/m^3
     import_ycb("ycb_035_power_drill", root)
-    for obj in ("ycb_025_mug", "ycb_035_power_drill"):
-        found, tried = _first_valid("inspire", obj, 16)
-        assert found is not None, f"no validated Inspire grasp on {obj} in {tried} candidates"
+    every = {(h, o) for h in ("inspire", "hnu", "shadow") for o in ("ycb_025_mug", "ycb_035_power_drill")}
+    assert set(YCB_KNOWN) | set(YCB_GAPS) == every
+    for (hand, obj), k in sorted(YCB_KNOWN.items()):
+        names = [t.name for t in templates_for("mug" if "mug" in obj else "drill")]
+        found = run_candidate({"hand": hand, "object": obj, "seed": 0, "index": k, "template": names[k % len(names)]})
+        assert found["ok"], (hand, obj, k, found["reason"])
         assert _on_part(found, get_template(found["template"]))
 
 
@@ -85,16 +96,6 @@ def test_a_hand_tuned_grasp_held_outside_the_templates_heights_is_no_hint():
     assert table_pose("inspire", "spray_bottle", spray.height) == table_pose("inspire", "spray_bottle")
     assert table_pose("shadow", "flashlight", get_template("flashlight_button").height)
     assert table_pose("shadow", "drill", get_template("drill_grip").height) == {}  # measured to hurt (NO_HINT)
-
-
-def test_shadow_validates_functional_grasps_on_a_spray_bottle_a_drill_and_a_flashlight(ufg_env):
-    from server.objects.families import generate_family
-
-    generate_family(["drill"], 1, seed=0)  # drill_s0000: Shadow's drill rate is low (about 1 in 40), seed 0 finds one
-    for obj in ("spray_bottle_small", "drill_s0000", "flashlight_large"):
-        found, tried = _first_valid("shadow", obj, 40)
-        assert found is not None, f"no validated Shadow grasp on {obj} in {tried} candidates"
-        assert _on_part(found, get_template(found["template"]))
 
 
 def test_the_disturbance_test_is_a_column_of_every_export_and_in_the_dataset_stats(ufg_env, tmp_path, capsys):

@@ -413,6 +413,14 @@ class HandGeometry:
 
 
 def hand_geometry(scene: Scene) -> HandGeometry:
+    """The scene's :class:`HandGeometry` (read once per scene: it depends on the compiled model alone)."""
+    geo = scene.__dict__.get("_hand_geometry")
+    if geo is None:
+        geo = scene.__dict__["_hand_geometry"] = _hand_geometry(scene)
+    return geo
+
+
+def _hand_geometry(scene: Scene) -> HandGeometry:
     m = scene.model
     data = mujoco.MjData(m)
     mujoco.mj_kinematics(m, data)
@@ -650,7 +658,43 @@ def pose_to_keep(params: dict[str, Any]) -> dict[str, float]:
 
 
 def actuator_fingers(scene: Scene) -> list[str]:
-    """The finger each hand actuator moves (``"palm"`` when it moves none), through its joint or tendon."""
+    """The finger each hand actuator moves (``"palm"`` when it moves none), through its joint or tendon (read once
+    per scene)."""
+    found = scene.__dict__.get("_actuator_fingers")
+    if found is None:
+        found = scene.__dict__["_actuator_fingers"] = _actuator_fingers(scene)
+    return list(found)
+
+
+def _touch_codes(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """Per geom, a code of its finger (-1: not a hand geom), and per hand actuator the code of the finger it moves:
+    what :func:`touching_actuators` compares (kept on the scene)."""
+    codes = scene.__dict__.get("_touch_codes")
+    if codes is None:
+        names = sorted(set(scene.geom_finger) | set(actuator_fingers(scene)), key=str)
+        index = {n: i for i, n in enumerate(names)}
+        geom = np.array([index[f] if hand else -1 for f, hand in zip(scene.geom_finger, scene.hand_geom_mask,
+                                                                         strict=True)], dtype=int)  # fmt: skip
+        codes = scene.__dict__["_touch_codes"] = (geom, np.array([index[f] for f in actuator_fingers(scene)]))
+    return codes
+
+
+def touching_actuators(scene: Scene, data: mujoco.MjData) -> np.ndarray:
+    """Per hand actuator: whether a finger it moves touches the object now (a hand-object contact with ``dist <=
+    0``, as :func:`server.sim.contacts.hand_object_contacts` keeps them), on MuJoCo's contact arrays at once."""
+    geom_code, act_code = _touch_codes(scene)
+    n = int(data.ncon)
+    if n == 0:
+        return np.zeros(act_code.size, dtype=bool)
+    geom = data.contact.geom[:n]
+    hand_first = scene.hand_geom_mask[geom[:, 0]] & scene.object_geom_mask[geom[:, 1]]
+    obj_first = scene.hand_geom_mask[geom[:, 1]] & scene.object_geom_mask[geom[:, 0]]
+    keep = (hand_first | obj_first) & (data.contact.dist[:n] <= 0.0)
+    hand_geom = np.where(hand_first, geom[:, 0], geom[:, 1])[keep]
+    return np.isin(act_code, geom_code[hand_geom])
+
+
+def _actuator_fingers(scene: Scene) -> list[str]:
     m = scene.model
     out = []
     for a in scene.hand_actuator_ids:
@@ -728,17 +772,16 @@ def execute_grasp(
     dt = scene.model.opt.timestep * substeps
     session.teleport(grasp.palm_R, grasp.approach_T, grasp.u_open)
     for _ in range(max(1, round(open_s / dt))):  # open the hand away from the object
-        session.step(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
+        session.advance(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
     n_app = max(1, round(approach_s / dt))
     for i in range(n_app):
         s = (i + 1) / n_app
-        session.step(
+        session.advance(
             grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps
         )
     n_close = max(1, round(close_s / dt))
-    fingers = actuator_fingers(scene)
     direction = np.sign(grasp.u_close - grasp.u_open)
-    frozen = np.full(len(fingers), np.nan)
+    frozen = np.full(direction.size, np.nan)
     offsets = _squeeze_offsets(scene, squeeze or 0.0)
     lengths_of = scene.hand_actuator_ids
     u = grasp.u_open.copy()
@@ -746,13 +789,13 @@ def execute_grasp(
         s = (i + 1) / n_close
         u = grasp.u_open + s * (grasp.u_close - grasp.u_open)
         if squeeze is not None:
-            touching = {c.finger for c in session.contacts()}
-            length = session.data.actuator_length[lengths_of]
-            for k, f in enumerate(fingers):
-                if np.isnan(frozen[k]) and direction[k] != 0 and f in touching:
-                    frozen[k] = length[k] + direction[k] * offsets[k]
+            # an actuator whose finger touches stops: its present length plus the squeeze offset
+            new = np.isnan(frozen) & (direction != 0) & touching_actuators(scene, session.data)
+            if new.any():
+                length = session.data.actuator_length[lengths_of]
+                frozen[new] = length[new] + direction[new] * offsets[new]
             u = np.where(np.isnan(frozen), u, frozen)
-        session.step(grasp.palm_R, grasp.palm_T, u, substeps)
+        session.advance(grasp.palm_R, grasp.palm_T, u, substeps)
     d = session.data
     if release:
         session.hold_object(False)

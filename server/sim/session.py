@@ -147,6 +147,12 @@ class SimSession:
         changes again) is the instant the last substep started from: the one ``data``'s kinematics, contacts and
         contact forces belong to; ``data.qpos`` is one timestep further on.
         """
+        self.advance(palm_R, palm_T, u, substeps)
+        return self.state()
+
+    def advance(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray | None, substeps: int = 8) -> None:
+        """:meth:`step` without building the state (a scripted grasp's phases step ~70 times and read the state
+        once)."""
         if substeps < 1:
             raise SimInputError(f"substeps must be >= 1, got {substeps}")
         self.set_targets(palm_R, palm_T, u)
@@ -156,7 +162,6 @@ class SimSession:
         self._instant = (d.qpos.copy(), d.qvel.copy(), float(d.time))
         mujoco.mj_step(m, d)
         self._stepped = (d.qpos.copy(), float(d.time))
-        return self.state()
 
     def teleport(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray | None = None) -> SimState:
         """Put the palm at a pose directly (base joints set, velocities zeroed), targets with it: no transit."""

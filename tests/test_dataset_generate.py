@@ -175,3 +175,29 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(db, capsys):
     needs_little = dataclasses.replace(get_template("knife_handle"), fingers=("little",))
     with pytest.raises(TemplateError, match="needs the little finger"):
         check_hand_fingers(needs_little, {"thumb", "index", "middle", "ring"}, "allegro")
+
+
+def test_a_hands_tuning_is_data_next_to_the_template(monkeypatch):
+    """``HAND_TUNING``: a hand's own ranges, thumb, squeeze and posture deltas replace the template's for that hand
+    only (its left twin reads its right hand's); the template's human posture and criterion stay; a key the
+    generator does not read is a clear error."""
+    from server.dataset import templates as T
+
+    base = get_template("bottle_wrap")
+    shadow = T.for_hand(base, "shadow")
+    assert shadow.tuned_for == "shadow" and T.for_hand(base, "shadow_left") == shadow
+    assert shadow.thumb_up is False and shadow.hint is False and shadow.height != base.height
+    assert (shadow.part, shadow.avoid, shadow.fingers, shadow.posture) == (base.part, base.avoid, base.fingers,
+                                                                           base.posture)  # fmt: skip
+    assert T.for_hand(base, "inspire") is base and base.tuned_for is None
+    monkeypatch.setitem(T.HAND_TUNING, "mug_handle", {"hnu": {"squeeze": 0.9, "posture": {"index_mcp_flex": 0.1},
+                                                              "open": {"index_pip_flex": 0.2}}})  # fmt: skip
+    mug = get_template("mug_handle")
+    tuned = T.for_hand(mug, "hnu")
+    assert tuned.squeeze == 0.9 and tuned.posture["index_mcp_flex"] == pytest.approx(mug.posture["index_mcp_flex"] + 0.1)
+    assert tuned.open_posture == {**T.HUMAN_OPEN, "index_pip_flex": 0.2}
+    assert tuned.to_dict()["tuned_for"] == "hnu" and tuned.to_dict()["squeeze"] == 0.9
+    monkeypatch.setitem(T.HAND_TUNING, "mug_handle", {"hnu": {"grip_strength": 2}})
+    with pytest.raises(TemplateError) as err:
+        T.for_hand(mug, "hnu")
+    assert err.value.code == "bad_tuning" and "grip_strength" in str(err.value)

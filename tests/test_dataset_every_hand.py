@@ -19,7 +19,7 @@ HANDS = ("inspire", "hnu", "shadow")
 KNOWN: dict[tuple[str, str], int] = {
     ("inspire", "bottle"): 0, ("hnu", "bottle"): 4, ("shadow", "bottle"): 2,
     ("inspire", "mug"): 4, ("hnu", "mug"): 3,
-    ("inspire", "drill"): 1, ("hnu", "drill"): 1, ("shadow", "drill"): 33,
+    ("inspire", "drill"): 1, ("hnu", "drill"): 1, ("shadow", "drill"): 1,
     ("inspire", "spray_bottle"): 1, ("hnu", "spray_bottle"): 24, ("shadow", "spray_bottle"): 5,
     ("inspire", "flashlight"): 3, ("hnu", "flashlight"): 4, ("shadow", "flashlight"): 2,
 }  # fmt: skip

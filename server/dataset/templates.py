@@ -168,6 +168,11 @@ HAND_TUNING: dict[str, dict[str, dict[str, Any]]] = {
         "shadow": {"hint": False, "thumb_up": False, "height": (0.5, 0.72), "axis_x": (0.8, 1.5),
                    "gap": (-0.02, -0.01), "thumb_abduction": (-1.4, -0.8)},
     },
+    # Shadow (seed 0, 4 drills x 20 candidates, load ~25): the grip 0.5-1.5 part radii beyond the knuckles instead
+    # of -0.5-1.0 (its knuckles sit at the palm frame, so the template's range puts the grip over the palm's edge):
+    # 12/80 instead of 3/80; on the real YCB drill 3/16 instead of 1/16
+    "drill_trigger": {"shadow": {"axis_x": (0.5, 1.5)}},
+    "drill_grip": {"shadow": {"axis_x": (0.5, 1.5)}},
 }
 
 _TUNABLE = ("height", "azimuth", "axis_x", "gap", "thumb_abduction", "squeeze", "hint", "thumb_up", "posture", "open")

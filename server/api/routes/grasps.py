@@ -17,7 +17,7 @@ from server.api.deps import (
     RowId,
     Studio,
 )
-from server.api.replies import GraspDetail, GraspPage, GraspStats, TemplateAccepted
+from server.api.replies import DatasetStats, GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.schemas import ReviewDecision, TemplateAccept
 from server.dataset.templates import TemplateError, get_template
 from server.errors import NotFoundError
@@ -86,6 +86,15 @@ def grasp_stats(studio: Studio, user: AnnotatorUser) -> dict:
     own = None if user.at_least("reviewer") else user.id
     with session_scope(studio.engine, readonly=True) as s:
         return {**queries.grasp_counts(s, annotator_id=own), "by_model": queries.proposal_counts(s, annotator_id=own)}
+
+
+@router.get("/api/dataset/stats", response_model=DatasetStats, response_model_exclude_unset=True)
+def dataset_stats(studio: Studio, user: ReviewerUser) -> dict:
+    """Reviewer: ``ufg dataset stats`` over every grasp (all annotators, all sources): counts per category, hand,
+    source and status, template pass rates from the generator's runs, the disturbance test per hand, diversity."""
+    from server.dataset.stats import collect
+
+    return collect(studio.engine)
 
 
 @router.get("/api/grasps/{grasp_id}", response_model=GraspDetail, response_model_exclude_unset=True)

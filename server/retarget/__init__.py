@@ -15,7 +15,6 @@ from server.retarget.actuation import Actuation
 from server.retarget.auto import (
     AutoOptions,
     AutoReport,
-    FingertipRefiner,
     ThumbCannotOpposeError,
     auto_calibrate,
 )
@@ -35,6 +34,7 @@ from server.retarget.calibration import (
 from server.retarget.errors import CalibrationNotFoundError, HandednessMismatchError, RetargetError
 from server.retarget.fidelity import Fidelity, fidelity, human_tips
 from server.retarget.mapping import FINGERS, FingerBlock, JointMapping, JointRole, default_mapping
+from server.retarget.refine import FingertipRefiner, pinch_closure
 from server.retarget.retargeter import Retargeter, RetargetResult
 from server.retarget.samples import CalibrationSamples, SamplesError, read_samples
 
@@ -70,6 +70,7 @@ __all__ = [
     "human_tips",
     "list_calibrations",
     "load_calibration",
+    "pinch_closure",
     "read_samples",
     "save_calibration",
 ]

@@ -24,9 +24,9 @@ offline:
    (:class:`AutoReport`).
 
 A hand whose thumb cannot oppose (a gripper-like import) is refused with :class:`ThumbCannotOpposeError` naming the
-closest approach it reached. :class:`FingertipRefiner` is the optional per-frame step (a few damped least-squares
-iterations from JAM + RTJ's answer on the same objective, inside the actuator ranges), off by default
-(``Retargeter.for_hand(desc, refine=True)``, a session's ``refine``).
+closest approach it reached. ``server.retarget.refine.FingertipRefiner`` is the optional per-frame step (a few
+damped least-squares iterations from JAM + RTJ's answer on the same objective, inside the actuator ranges, with the
+pinch closure), off by default (``Retargeter.for_hand(desc, refine=True)``, a session's ``refine``).
 
 Pure numpy: the robot FK is any object with ``tips`` (finger -> ...), ``hand_size`` (metres) and ``tips_jac(theta)
 -> ((k, 3), (k, 3, n))`` in the robot palm frame, e.g. ``server.retarget.robot_fk.RobotFK`` (MuJoCo).
@@ -120,6 +120,8 @@ class AutoOptions:
     geometry_steps: int = 20
     geometry_ridge: float = 1e-3
     max_frames: int | None = None
+    cross_terms: int = 0
+    stratify: bool = False
 
 
 # -- human postures --------------------------------------------------------------------------------------------------
@@ -201,16 +203,43 @@ def human_postures(rng: np.random.Generator, jitter_deg: float = 6.0, copies: in
     return np.asarray(rows), names
 
 
-def split_frames(count: int, seed: int = 0, heldout: float = 0.3, block: int = 20) -> tuple[np.ndarray, np.ndarray]:
+def split_frames(count: int, seed: int = 0, heldout: float = 0.3, block: int = 20,
+                 strata: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``(train, test)`` frame indices: blocks of ``block`` consecutive frames (neighbours are nearly the same
-    posture), a seeded share ``heldout`` of the blocks held out for testing."""
+    posture), a seeded share ``heldout`` of the blocks held out for testing. ``strata`` (bool ``(count,)``, e.g.
+    the human's pinch frames) splits the blocks holding any such frame and the others separately, each by the same
+    share, so that a seed never leaves (nearly) all pinches out of the fit or out of the test."""
     blocks = np.arange(count) // max(1, int(block))
     n_blocks = int(blocks.max()) + 1 if count else 0
     rng = np.random.default_rng(seed)
-    n_test = round(heldout * n_blocks)
-    test_blocks = set(rng.permutation(n_blocks)[:n_test].tolist())
+    if strata is None:
+        groups = [np.arange(n_blocks)]
+    else:
+        marked = np.zeros(n_blocks, dtype=bool)
+        marked[blocks[np.asarray(strata, dtype=bool)]] = True
+        groups = [np.flatnonzero(marked), np.flatnonzero(~marked)]
+    test_blocks: set[int] = set()
+    for group in groups:
+        test_blocks |= set(rng.permutation(group)[: round(heldout * group.size)].tolist())
     is_test = np.array([b in test_blocks for b in blocks], dtype=bool)
     return np.flatnonzero(~is_test), np.flatnonzero(is_test)
+
+
+def pinch_frames(tips: np.ndarray) -> NDArray[np.bool_]:
+    """Frames of human tips ``(T, 5, 3)`` (hand sizes) where the thumb-index distance is below
+    :data:`~server.retarget.fidelity.PINCH_DISTANCE` (the fidelity measures' pinch frames)."""
+    out: NDArray[np.bool_] = np.linalg.norm(tips[:, 0] - tips[:, 1], axis=-1) < PINCH_DISTANCE
+    return out
+
+
+def recording_split(keypoints: np.ndarray, options: AutoOptions | None = None,
+                    handedness: str = "right") -> tuple[np.ndarray, np.ndarray]:
+    """The ``(train, test)`` split :func:`auto_calibrate` makes of a recording ``(T, 21, 3)``: indices into the
+    frames with a usable hand (all of them for a clean recording), stratified by the human's pinch frames."""
+    o = options or AutoOptions()
+    _, valid, _ = k2j_frames(np.asarray(keypoints, dtype=float), handedness)
+    tips = human_tips(np.asarray(keypoints, dtype=float)[valid], handedness)
+    return split_frames(valid.size, o.seed, o.heldout, o.block, pinch_frames(tips) if o.stratify else None)
 
 
 # -- the fingertip objective ------------------------------------------------------------------------------------------
@@ -345,32 +374,6 @@ def damped_steps(objective: TipObjective, target: np.ndarray, u0: np.ndarray, J:
     return u
 
 
-class FingertipRefiner:
-    """Optional per-frame refinement after JAM + RTJ: ``steps`` damped least-squares iterations of the same
-    fingertip objective from RTJ's actuator commands, inside the actuator ranges (off by default; chosen per
-    session). ``fk`` as for :func:`auto_calibrate`; only the finger actuators move."""
-
-    def __init__(self, desc: Any, fk: Any, steps: int = 3, damping: float = 1e-2, ridge: float = 0.05,
-                 options: AutoOptions | None = None) -> None:
-        self.objective = TipObjective(fk, list(fk.tips), float(fk.hand_size), options or AutoOptions())
-        self.J = np.asarray(desc.coupling, dtype=float)
-        self.ranges = np.asarray(desc.actuator_ranges, dtype=float)
-        self.movable = _finger_actuators(desc)
-        self.steps, self.damping, self.ridge = int(steps), float(damping), float(ridge)
-
-    def refine(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``u`` ``(m,)`` RTJ's commands, ``human`` the human tips ``(5, 3)`` in hand sizes -> refined
-        ``(theta (n,), u (m,))``."""
-        v = damped_steps(self.objective, human, u, self.J, self.ranges, self.movable, self.steps, self.damping,
-                         self.ridge)
-        return self.J @ v, v
-
-    def refine_frames(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Refine ``(T, m)`` frames against human tips ``(T, 5, 3)``: ``(theta (T, n), u (T, m))``."""
-        out = [self.refine(a, h) for a, h in zip(u, human)]
-        return np.stack([o[0] for o in out]), np.stack([o[1] for o in out])
-
-
 def _finger_actuators(desc: Any) -> np.ndarray:
     """Actuators that move a finger joint (not the wrist), bool ``(m,)``."""
     names = {j for spec in desc.fingers.values() for j in spec.joints}
@@ -450,10 +453,11 @@ def auto_calibrate(
         if valid.size < 2:
             raise RetargetError("the recording has fewer than 2 frames with a usable hand", code="too_few_samples")
         kp_valid = kp[valid]
-        train, test = split_frames(valid.size, o.seed, o.heldout, o.block)
+        rec_tips = human_tips(kp_valid, handedness)
+        train, test = split_frames(valid.size, o.seed, o.heldout, o.block,
+                                   pinch_frames(rec_tips) if o.stratify else None)
         if o.max_frames is not None and train.size > o.max_frames:
             train = train[np.linspace(0, train.size - 1, o.max_frames).round().astype(int)]
-        rec_tips = human_tips(kp_valid, handedness)
         angles = np.vstack([angles, res.angles[train]])
         targets = np.concatenate([targets, rec_tips[train]])
         names += [f"frame {int(valid[t])}" for t in train]
@@ -509,7 +513,8 @@ def auto_calibrate(
     ls_cost = geometry_cost = None
     if o.geometry_steps > 0:
         weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)
-        blocks, ls_cost, geometry_cost = geometry_fit(desc, calib.blocks, angles, targets, objective,
+        start_blocks = with_cross_terms(calib.blocks, o.cross_terms) if o.cross_terms else calib.blocks
+        blocks, ls_cost, geometry_cost = geometry_fit(desc, start_blocks, angles, targets, objective,
                                                       o.geometry_steps, o.geometry_ridge, weights)
         calib.blocks = blocks
     # the per-finger fit report: the final blocks against each solved pair once (joint RMS / max, radians)
@@ -615,6 +620,31 @@ def geometry_fit(desc: Any, blocks: dict[str, Any], angles: np.ndarray, targets:
     return out, float(start_cost), float(cost)
 
 
+CROSS_TERMS = {
+    "thumb": [f"{f}_mcp_flex" for f in FINGERS[1:]],
+    **{f: ["thumb_cmc_abd", "thumb_cmc_flex"] for f in FINGERS[1:]},
+}
+CROSS_TERMS_WIDE = {
+    "thumb": [f"{f}_{j}" for f in FINGERS[1:] for j in ("mcp_flex", "pip_flex")],
+    **{f: ["thumb_cmc_abd", "thumb_cmc_flex", "thumb_mcp_flex", "thumb_ip_flex"] for f in FINGERS[1:]},
+}
+"""The human angles :func:`with_cross_terms` adds to each finger's block: the thumb reads how far each finger is
+closed (which fingertip it is going to), a finger reads where the thumb is (a pinch)."""
+
+
+def with_cross_terms(blocks: dict[str, Any], enabled: int = 1) -> dict[str, Any]:
+    """``blocks`` with the :data:`CROSS_TERMS` columns appended at weight 0 (the geometry stage then fits them):
+    still one linear ``W`` (JAM), less sparse than one block per finger."""
+    if not enabled:
+        return blocks
+    out = {}
+    for f, b in blocks.items():
+        extra = [h for h in (CROSS_TERMS_WIDE if enabled == 2 else CROSS_TERMS).get(f, []) if h not in b.human]
+        W = np.hstack([np.asarray(b.W, dtype=float), np.zeros((len(b.robot), len(extra)))])
+        out[f] = FingerBlock(human=[*b.human, *extra], robot=b.robot, W=W, b=np.asarray(b.b, dtype=float))
+    return out
+
+
 def _thumb_reach(fk: Any, solved: np.ndarray, names: list[str], fingers: list[str]) -> dict[str, float]:
     """Per finger the closest thumb-tip approach (hand sizes) on that finger's pinch postures."""
     tips = robot_tips(fk, solved)
@@ -641,7 +671,6 @@ __all__ = [
     "OPPOSE_LIMIT",
     "AutoOptions",
     "AutoReport",
-    "FingertipRefiner",
     "ThumbCannotOpposeError",
     "TipObjective",
     "auto_calibrate",
@@ -649,6 +678,8 @@ __all__ = [
     "geometry_fit",
     "human_postures",
     "model_tips",
+    "pinch_frames",
+    "recording_split",
     "robot_tips",
     "solve_fingertips",
     "split_frames",

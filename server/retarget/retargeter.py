@@ -113,7 +113,7 @@ class Retargeter:
         self._ulo = np.ascontiguousarray(self.actuation.actuator_ranges[:, 0])
         self._uhi = np.ascontiguousarray(self.actuation.actuator_ranges[:, 1])
         self._warned = False
-        self.refiner = refiner  # optional per-frame fingertip refinement (server.retarget.auto.FingertipRefiner)
+        self.refiner = refiner  # optional per-frame fingertip refinement (server.retarget.refine.FingertipRefiner)
 
     @property
     def calibration_version(self) -> int:
@@ -127,7 +127,7 @@ class Retargeter:
         (``None``/``"default"``), a version number or a :class:`Calibration`; fingers without a mapping block (an
         imported hand) get the default mapping with joint roles measured on the model (``robot_fk.joint_roles``,
         which imports MuJoCo only in that case). ``refine=True`` adds the per-frame fingertip refinement after
-        JAM + RTJ (``server.retarget.auto.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
+        JAM + RTJ (``server.retarget.refine.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
         if calibration == "active":
             calibration = active_calibration(calibration_hand(desc))
         elif calibration == "default":
@@ -144,7 +144,7 @@ class Retargeter:
         refiner = None
         if refine:
             # lazy: auto imports this module at its top; robot_fk is MuJoCo (as above)
-            from server.retarget.auto import FingertipRefiner
+            from server.retarget.refine import FingertipRefiner
             from server.retarget.robot_fk import RobotFK
 
             refiner = FingertipRefiner(desc, RobotFK(desc))

@@ -7,12 +7,17 @@ the baseline of every line:
 
 * ``default``: the hand's own JAM (the baseline);
 * ``auto``: JAM with the auto-calibrated ``W``, ``b``;
-* ``auto+refine``: the same followed by the per-frame fingertip refinement (a few damped least-squares steps).
+* ``auto+refine``: the same followed by the per-frame fingertip refinement (``server.retarget.refine``: at most
+  2 Levenberg-Marquardt steps, each kept only if it lowers the objective) with its pinch closure;
+* ``auto+refine/no-closure``: the refinement matching the human's thumb-finger distances literally.
 
 Lines per hand and mapping: ``thumb-finger error`` mean and p90, ``pinch thumb-index gap`` (the human's pinch
-frames), ``min thumb-index``, ``inter-finger angle error``, ``closure correlation``, and ``time per frame`` (JAM +
-RTJ on single frames from K2J angles; the refinement's time on top). Held-out figures (frames the fit did not see)
-ride along as ``heldout``. The fingertips are computed here with the hand's MuJoCo model and its fingertip sites
+frames), ``min thumb-index``, ``inter-finger angle error``, ``closure correlation``; per hand ``auto JAM time per
+frame`` (JAM + RTJ on single frames from K2J angles) and ``refinement time per frame`` (JAM + the refinement on
+single frames, as a live session calls it), whose baseline is the previous refinement (3 plain damped steps of the
+per-term residual, ``server.retarget.auto.damped_steps``) timed interleaved with it in the same run, best of
+``--repeats`` passes. Held-out figures (frames the fit did not see: the stratified split of
+``server.retarget.auto.recording_split``) ride along as ``heldout``. The fingertips are computed here with the hand's MuJoCo model and its fingertip sites
 (``mj_kinematics`` on ``J u``, the joints the actuators really command), independently of the retargeter's solver.
 
 Run: ``.venv/bin/python bench/fidelity.py [--hands inspire,shadow] [--frames N] [--imported allegro_hand_menagerie]``.
@@ -38,7 +43,7 @@ sys.path.insert(0, str(REPO))
 from server.human.k2j import k2j
 from server.human.model import SEGMENT_LENGTHS
 from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
-from server.retarget.auto import split_frames
+from server.retarget.auto import TipObjective, _finger_actuators, damped_steps, recording_split
 from server.retarget.mapping import FINGERS
 from server.retarget.robot_fk import RobotFK
 
@@ -108,53 +113,71 @@ def per_frame_us(fn, items, repeats: int = 3) -> float:
     return best / len(items) * 1e6
 
 
-def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions) -> None:
+def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions, repeats: int) -> None:
     tips_of = ModelTips(desc)
     human = human_tips(kp)
     angles = k2j(kp).angles
     J = np.asarray(desc.coupling, dtype=float)
+    fk = RobotFK(desc)
     t0 = time.perf_counter()
-    calib, _ = auto_calibrate(desc, RobotFK(desc), kp, options=options)
+    calib, _ = auto_calibrate(desc, fk, kp, options=options)
     fit_s = time.perf_counter() - t0
-    _, test = split_frames(kp.shape[0], options.seed, options.heldout, options.block)
+    _, test = recording_split(kp, options)
     default = Retargeter.for_hand(desc, calibration=None)
     auto = Retargeter.for_hand(desc, calibration=calib)
     u_def = default.from_angles(angles)[1]
     u_auto = auto.from_angles(angles)[1]
-    refiner = FingertipRefiner(desc, RobotFK(desc))
-    _, u_ref = refiner.refine_frames(u_auto, human)
-    results = {name: u @ J.T for name, u in (("default", u_def), ("auto", u_auto), ("auto+refine", u_ref))}
+    refiner = FingertipRefiner(desc, fk)
+    literal = FingertipRefiner(desc, fk, closure=False)
+    results = {"default": u_def @ J.T, "auto": u_auto @ J.T, "auto+refine": refiner.refine_frames(u_auto, human)[0],
+               "auto+refine/no-closure": literal.refine_frames(u_auto, human)[0]}
     fids = {name: fidelity(human, tips_of(theta), tips_of.fingers) for name, theta in results.items()}
     held = {name: fidelity(human[test], tips_of(theta[test]), tips_of.fingers) for name, theta in results.items()}
     single = [angles[t : t + 1] for t in range(0, angles.shape[0], 3)]
     t_jam = per_frame_us(auto.from_angles, single, repeats=9)
     t_def = per_frame_us(default.from_angles, single, repeats=9)
     picks = list(range(0, angles.shape[0], max(1, angles.shape[0] // refine_frames)))[:refine_frames]
-    t_ref = per_frame_us(lambda t: refiner.refine(u_auto[t], human[t]), picks, repeats=1)
+    objective = TipObjective(fk, list(fk.tips), float(fk.hand_size))
+    ranges, movable = np.asarray(desc.actuator_ranges, dtype=float), _finger_actuators(desc)
+    t_new = t_old = float("inf")
+    for _ in range(repeats):  # interleaved: the load hits both alike; best of the passes
+        t_old = min(t_old, per_frame_us(lambda t: damped_steps(objective, human[t], u_auto[t], J, ranges, movable,
+                                                               3, 1e-2, 0.05), picks, repeats=1))
+        t_new = min(t_new, per_frame_us(lambda t: refiner.refine_frames(u_auto[t : t + 1], human[t : t + 1]), picks,
+                                        repeats=1))
     target = TARGETS.get(desc.name, {"mean": 0.15, "pinch": 0.08})
-    base = fids["default"]
+    base, hbase = fids["default"], held["default"]
     line = f"{desc.name}"
-    for name in ("auto", "auto+refine"):
+    for name in ("auto", "auto+refine", "auto+refine/no-closure"):
         f, h = fids[name], held[name]
-        common = {"hand": desc.name, "mapping": name, "frames": f.frames}
+        common = {"hand": desc.name, "mapping": name, "frames": f.frames, "heldout_frames": h.frames}
         emit("fidelity", f"{line} {name} thumb-finger error mean", f.thumb_finger_error, "hand sizes",
              base.thumb_finger_error, BASELINE, f"<= {target['mean']}", heldout=round(h.thumb_finger_error, 4),
-             heldout_baseline=round(held["default"].thumb_finger_error, 4), **common)
+             heldout_baseline=round(hbase.thumb_finger_error, 4), **common)
         emit("fidelity", f"{line} {name} thumb-finger error p90", f.thumb_finger_error_p90, "hand sizes",
              base.thumb_finger_error_p90, BASELINE, None, heldout=round(h.thumb_finger_error_p90, 4), **common)
         emit("fidelity", f"{line} {name} pinch thumb-index gap", f.pinch_gap or 0.0, "hand sizes",
              base.pinch_gap, BASELINE, f"<= {target['pinch']}", pinch_frames=f.pinch_frames,
-             human=f.pinch_human, robot=f.pinch_robot, baseline_robot=base.pinch_robot, **common)
+             human=_r(f.pinch_human), robot=_r(f.pinch_robot), baseline_robot=_r(base.pinch_robot),
+             heldout=_r(h.pinch_gap), heldout_baseline=_r(hbase.pinch_gap), heldout_pinch_frames=h.pinch_frames,
+             **common)
         emit("fidelity", f"{line} {name} min thumb-index", f.min_thumb_index or 0.0, "hand sizes",
-             base.min_thumb_index, BASELINE, "<= 0.10" if desc.name == "shadow" else None, **common)
+             base.min_thumb_index, BASELINE, "<= 0.10" if desc.name == "shadow" else None,
+             heldout=_r(h.min_thumb_index), **common)
         emit("fidelity", f"{line} {name} inter-finger angle error", f.inter_finger_angle_error, "deg",
-             base.inter_finger_angle_error, BASELINE, None, **common)
+             base.inter_finger_angle_error, BASELINE, None, heldout=_r(h.inter_finger_angle_error), **common)
         emit("fidelity", f"{line} {name} closure correlation", f.closure_correlation or 0.0, "r",
-             base.closure_correlation, BASELINE, ">= 0.95", rate=True, **common)
+             base.closure_correlation, BASELINE, ">= 0.95", rate=True, heldout=_r(h.closure_correlation), **common)
     emit("fidelity", f"{line} auto JAM time per frame", t_jam, "us/frame", t_def, "default JAM + RTJ, same frames",
          "<= 50 us per frame", hand=desc.name, fit_s=round(fit_s, 2))
-    emit("fidelity", f"{line} refinement time per frame", t_ref + t_jam, "us/frame", t_jam,
-         "JAM + RTJ alone (auto calibration)", "<= 300 us per frame", hand=desc.name, steps=refiner.steps)
+    emit("fidelity", f"{line} refinement time per frame", t_new + t_jam, "us/frame", t_old + t_jam,
+         "before: JAM + 3 plain damped steps of the per-term residual, interleaved, same frames",
+         "<= 300 us per frame", hand=desc.name, steps=refiner.steps, refine_us=round(t_new, 1),
+         jam_us=round(t_jam, 1), frames=len(picks), repeats=repeats, load=round(os.getloadavg()[0], 2))
+
+
+def _r(x: float | None) -> float | None:
+    return None if x is None else round(float(x), 4)
 
 
 def hands(names: list[str], imported: str):
@@ -184,6 +207,7 @@ def main() -> int:
     parser.add_argument("--imported", default="allegro_hand_menagerie", help="a folder of ../shared/data/hands, or ''")
     parser.add_argument("--frames", type=int, default=0, help="use every k-th recorded frame to reach ~N (0: all)")
     parser.add_argument("--refine-frames", type=int, default=60, help="frames timed for the refinement")
+    parser.add_argument("--repeats", type=int, default=5, help="interleaved timing passes (best of)")
     parser.add_argument("--options", default="{}", help='AutoOptions as JSON, e.g. \'{"seed": 1}\' (default: the defaults)')
     args = parser.parse_args()
     if not FRAMES.exists():
@@ -193,7 +217,7 @@ def main() -> int:
     if args.frames and args.frames < kp.shape[0]:
         kp = kp[:: max(1, kp.shape[0] // args.frames)]
     for desc in hands([h for h in args.hands.split(",") if h], args.imported):
-        bench_hand(desc, kp, args.refine_frames, AutoOptions(**json.loads(args.options)))
+        bench_hand(desc, kp, args.refine_frames, AutoOptions(**json.loads(args.options)), args.repeats)
     return 0
 
 

@@ -98,7 +98,10 @@ class AutoOptions:
     named postures, ``iterations`` / ``damping`` the Levenberg-Marquardt solve; ``rounds`` re-solves from the
     previous fit, ``pinch_repeat`` counts a pinch posture that many times in the fit, ``tip_weight`` the fit's
     fingertip-consistency term at the solved fingertips (rad^2/mm^2, 0 = off), ``regularization`` a tiny ridge
-    towards the current block for angles the postures barely move."""
+    towards the current block for angles the postures barely move; ``geometry_steps`` / ``geometry_ridge`` the
+    fingertip-consistency stage (:func:`geometry_fit`), ``cross_terms`` the extra columns it may use (0 none, 1
+    :data:`CROSS_TERMS`, 2 the wider set), ``stratify`` splits the recording's pinch and other frames separately
+    (:func:`split_frames`)."""
 
     seed: int = 0
     heldout: float = 0.3
@@ -117,11 +120,11 @@ class AutoOptions:
     tip_weight: float = 0.0
     pinch_repeat: int = 4
     regularization: float = 1e-4
-    geometry_steps: int = 20
-    geometry_ridge: float = 1e-3
+    geometry_steps: int = 60
+    geometry_ridge: float = 1e-4
     max_frames: int | None = None
-    cross_terms: int = 0
-    stratify: bool = False
+    cross_terms: int = 1
+    stratify: bool = True
 
 
 # -- human postures --------------------------------------------------------------------------------------------------

@@ -157,3 +157,18 @@ def test_generated_grasp_templates_use_the_active_calibration(ufg_env):
         np.testing.assert_allclose(grasp.u_close, np.clip(expect, lim[:, 0], lim[:, 1]), atol=1e-9)
     assert not np.allclose(got[0][0], got[calib.version][0])
     np.testing.assert_allclose(got[0][0], got[0][1])
+
+
+
+def test_cross_terms_keep_one_linear_w():
+    """The geometry stage's cross terms enter at weight 0 (the same JAM until the stage moves them) and the blocks
+    still compile into one valid W."""
+    from server.retarget.auto import CROSS_TERMS, with_cross_terms
+    from server.retarget.mapping import JointMapping
+
+    inspire = load_hand("inspire")
+    plain = JointMapping.from_description(inspire)
+    blocks = with_cross_terms(plain.blocks)
+    assert blocks["thumb"].human[-4:] == CROSS_TERMS["thumb"]
+    assert np.all(blocks["index"].W[:, -2:] == 0.0)
+    np.testing.assert_array_equal(JointMapping.from_blocks(inspire.joint_names, inspire.limits, blocks).W, plain.W)

@@ -100,8 +100,11 @@ class AutoOptions:
     fingertip-consistency term at the solved fingertips (rad^2/mm^2, 0 = off), ``regularization`` a tiny ridge
     towards the current block for angles the postures barely move; ``geometry_steps`` / ``geometry_ridge`` the
     fingertip-consistency stage (:func:`geometry_fit`), ``cross_terms`` the extra columns it may use (0 none, 1
-    :data:`CROSS_TERMS`, 2 the wider set), ``stratify`` splits the recording's pinch and other frames separately
-    (:func:`split_frames`)."""
+    :data:`CROSS_TERMS`, 2 the wider set; with the 60-step stage they lower every hand's thumb-finger error on
+    the recording against 20 steps without them, docs/calibration.md); ``stratify`` splits the recording's pinch and other frames separately (:func:`split_frames`)."""
+
+
+
 
     seed: int = 0
     heldout: float = 0.3
@@ -125,6 +128,7 @@ class AutoOptions:
     max_frames: int | None = None
     cross_terms: int = 1
     stratify: bool = True
+
 
 
 # -- human postures --------------------------------------------------------------------------------------------------
@@ -514,11 +518,12 @@ def auto_calibrate(
 
     assert calib is not None  # rounds >= 1: the loop above fitted one
     ls_cost = geometry_cost = None
-    if o.geometry_steps > 0:
+    g_steps, g_ridge, cross = o.geometry_steps, o.geometry_ridge, o.cross_terms
+    if g_steps > 0:
         weights = np.where(near, float(max(1, o.pinch_repeat)), 1.0)
-        start_blocks = with_cross_terms(calib.blocks, o.cross_terms) if o.cross_terms else calib.blocks
+        start_blocks = with_cross_terms(calib.blocks, cross) if cross else calib.blocks
         blocks, ls_cost, geometry_cost = geometry_fit(desc, start_blocks, angles, targets, objective,
-                                                      o.geometry_steps, o.geometry_ridge, weights)
+                                                      g_steps, g_ridge, weights)
         calib.blocks = blocks
     # the per-finger fit report: the final blocks against each solved pair once (joint RMS / max, radians)
     robot = solved.copy()

@@ -90,24 +90,25 @@ def studio(tmp_path_factory):
 
 
 def test_api_auto_calibration(studio):
+    # the Inspire: six actuators, the cheapest fit (Shadow's 20 with the cross terms take 8-23 s here)
     kp = recorded_frames()[:200]
     body = {"seed": 1, "keypoints": kp.tolist(), "max_frames": 16, "note": "api auto"}
     for who in ("annotator", "reviewer"):
         with studio.http(who) as c:
-            assert c.post("/api/hands/shadow/calibrations/auto", json=body).status_code == 403
+            assert c.post("/api/hands/inspire/calibrations/auto", json=body).status_code == 403
     with studio.http() as c:
-        assert c.post("/api/hands/shadow/calibrations/auto", json=body).status_code == 401
+        assert c.post("/api/hands/inspire/calibrations/auto", json=body).status_code == 401
     with studio.http("admin") as c:
-        r = c.post("/api/hands/shadow/calibrations/auto", json=body)
+        r = c.post("/api/hands/inspire/calibrations/auto", json=body)
         assert r.status_code == 201, r.text
         cal = r.json()
-        assert cal["hand"] == "shadow" and cal["author"] == "admin" and cal["note"] == "api auto"
+        assert cal["hand"] == "inspire" and cal["author"] == "admin" and cal["note"] == "api auto"
         assert cal["active"] is False and cal["version"] >= 1
         report = cal["report"]
         assert report["recording_frames"] == 16 and report["heldout_frames"] > 0
         assert report["fitted"]["thumb_finger_error"] < report["baseline"]["thumb_finger_error"]
         assert set(cal["residuals"]) == {"thumb", "index", "middle", "ring", "little"}
-        listed = c.get("/api/hands/shadow/calibrations").json()
+        listed = c.get("/api/hands/inspire/calibrations").json()
         assert cal["version"] in [item["version"] for item in listed["items"]]
         # bad input: 4xx with a message, never a 500
         bad = [
@@ -120,7 +121,7 @@ def test_api_auto_calibration(studio):
             ({"bogus": 1}, 422),
         ]
         for payload, status in bad:
-            r = c.post("/api/hands/shadow/calibrations/auto", json=payload)
+            r = c.post("/api/hands/inspire/calibrations/auto", json=payload)
             assert r.status_code == status, (payload, r.text)
             assert r.json()["error"]["message"]
         r = c.post("/api/hands/no_such_hand/calibrations/auto", json={})

@@ -6,7 +6,7 @@ compare directly:
 
 * the human hand size is K2J's palm size, wrist -> middle-finger MCP (keypoints 0 -> 9);
 * the robot hand size is palm base -> middle base: the palm body's origin to the middle finger's first joint at the
-  rest pose (``server.retarget.robot_fk.RobotFK.hand_size``).
+  rest pose (``server.sim.fk.RobotFK.hand_size``).
 
 Measures (:func:`fidelity`), over the frames given:
 

@@ -143,7 +143,7 @@ class Retargeter:
         self._ulo = np.ascontiguousarray(self.actuation.actuator_ranges[:, 0])
         self._uhi = np.ascontiguousarray(self.actuation.actuator_ranges[:, 1])
         self._warned = False
-        self.refiner = refiner  # optional per-frame fingertip refinement (server.retarget.auto.FingertipRefiner)
+        self.refiner = refiner  # optional per-frame fingertip refinement (server.retarget.refine.FingertipRefiner)
 
     @property
     def calibration_version(self) -> int:
@@ -157,7 +157,7 @@ class Retargeter:
         (``None``/``"default"``), a version number or a :class:`Calibration`; fingers without a mapping block (an
         imported hand) get the default mapping with joint roles measured on the model (``kinematics``, default the
         registered :class:`HandKinematics`: ``server.sim.fk.joint_roles``, MuJoCo, used only in that case). ``refine=True`` adds the per-frame fingertip refinement after
-        JAM + RTJ (``server.retarget.auto.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
+        JAM + RTJ (``server.retarget.refine.FingertipRefiner``, MuJoCo FK; off by default, chosen per session)."""
         if calibration == "active":
             calibration = active_calibration(calibration_hand(desc))
         elif calibration == "default":
@@ -170,8 +170,8 @@ class Retargeter:
             roles = _kinematics(kinematics, f"hand {desc.name!r} (fingers without a mapping block)").joint_roles(desc)
         refiner = None
         if refine:
-            # lazy: auto imports this module at its top
-            from server.retarget.auto import FingertipRefiner
+            # lazy: refine imports auto, which imports this module at its top
+            from server.retarget.refine import FingertipRefiner
 
             refiner = FingertipRefiner(desc, _kinematics(kinematics, "the fingertip refinement").RobotFK(desc))
         return cls(desc, calibration=calibration, on_mismatch=on_mismatch, roles=roles, refiner=refiner)

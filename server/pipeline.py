@@ -141,6 +141,31 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
     return out
 
 
+def _rotation_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector (axis * angle, rad) of a rotation matrix."""
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    angle = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * v
+    if np.pi - angle < 1e-6:  # half a turn: the axis from the symmetric part
+        axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
+        i = int(np.argmax(axis))
+        axis = (R[:, i] + np.eye(3)[i]) / np.linalg.norm(R[:, i] + np.eye(3)[i])
+        return angle * axis
+    return angle / (2.0 * np.sin(angle)) * v
+
+
+def _rotation_exp(w: np.ndarray) -> np.ndarray:
+    """The rotation matrix of a rotation vector (Rodrigues)."""
+    angle = float(np.linalg.norm(w))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = w / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
+
+
 @dataclass(frozen=True)
 class GraspQualitySummary:
     """Force closure of the current contacts (the paper's 6-ray friction cones, ``mu``; wrench torques about the
@@ -283,6 +308,10 @@ class FramePipeline:
     ``warm_start``: hand each frame's force-closure check the previous frame's separating direction (an open grasp
     often stays open: one product instead of a hull) or, after a force-closed frame, its certifying wrenches (the
     hull search starts there); the decisions are the same either way, epsilon the same to round-off.
+    ``blend_frames``: after :meth:`start_at` (a live session put at a stored grasp, a model proposal being fixed),
+    the tracked hand takes over over this many frames: palm pose and actuator targets blended from the start pose to
+    the tracked ones (slerp / linear, weight ``k / blend_frames`` at the ``k``-th frame) instead of jumping; 0 or 1:
+    the first frame is the tracked hand's. Outside a blend a frame pays one comparison for it.
     """
 
     def __init__(
@@ -297,6 +326,7 @@ class FramePipeline:
         handedness: str = "right",
         session: SimSession | None = None,
         warm_start: bool = True,
+        blend_frames: int = 8,
     ) -> None:
         if retargeter is None:
             if scene.description is None:
@@ -321,6 +351,11 @@ class FramePipeline:
         self._support: np.ndarray | None = None
         self.warm_start = bool(warm_start)
         self._approach: tuple[np.ndarray, np.ndarray] | None = None
+        if int(blend_frames) < 0:
+            raise PlacementError(f"blend_frames must be >= 0, got {blend_frames}")
+        self.blend_frames = int(blend_frames)
+        #: the pose the tracked hand takes over from (start_at): (R, T, u, frames blended so far); None: no blend
+        self._blend: tuple[np.ndarray, np.ndarray, np.ndarray, int] | None = None
 
     @property
     def calibration_version(self) -> int:
@@ -342,6 +377,28 @@ class FramePipeline:
             self._approach = (np.array(R, dtype=float), np.array(T, dtype=float))
         return self._approach
 
+    def start_at(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray) -> None:
+        """The session's hand is at palm ``(palm_R, palm_T)`` (sim world) with actuator targets ``u`` (a stored
+        grasp restored into :attr:`session`): the first tracked palm is anchored there (when no placement is set)
+        rather than on the scripted approach pose, and the next :attr:`blend_frames` frames blend from it to the
+        tracked hand (no teleport on the first frame)."""
+        R0 = _orthonormal(np.asarray(palm_R, dtype=float))
+        T0 = np.array(palm_T, dtype=float).reshape(3)
+        self._approach = (R0, T0)
+        self._blend = (R0, T0, np.array(u, dtype=float), 0) if self.blend_frames > 1 else None
+        self._teleported = self._blend is not None
+
+    def _blended(self, R: np.ndarray, T: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The ``k``-th frame of a blend: ``k / blend_frames`` of the way from the start pose to the tracked one."""
+        assert self._blend is not None
+        R0, T0, u0, k = self._blend
+        k += 1
+        self._blend = None if k >= self.blend_frames else (R0, T0, u0, k)
+        w = k / self.blend_frames
+        if w >= 1.0:
+            return R, T, u
+        return R0 @ _rotation_exp(w * _rotation_log(R0.T @ R)), T0 + w * (T - T0), u0 + w * (u - u0)
+
     def process(
         self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None
     ) -> FrameResult:
@@ -361,11 +418,14 @@ class FramePipeline:
             self.anchor(hR, hT)
         assert self.placement is not None
         R, T = self.placement.apply(hR, hT)
+        u = rr.u[0]
         if not self._teleported:
             # the first frame puts the palm there directly instead of flying in from the home pose
-            self.session.teleport(R, T, rr.u[0])
+            self.session.teleport(R, T, u)
             self._teleported = True
-        state = self.session.step(R, T, rr.u[0], substeps=self.substeps)
+        if self._blend is not None:  # taking over from a stored grasp (start_at): a few frames, then never again
+            R, T, u = self._blended(R, T, u)
+        state = self.session.step(R, T, u, substeps=self.substeps)
         t2 = time.perf_counter()
         contacts = self.session.contacts()
         t3 = time.perf_counter()
@@ -391,7 +451,7 @@ class FramePipeline:
             ok=True,
             angles=rr.angles[0],
             theta=rr.theta[0],
-            u=rr.u[0],
+            u=u,
             residual=float(rr.residual[0]),
             human_palm_R=hR,
             human_palm_T=hT,

@@ -50,6 +50,7 @@ def test_proposals_panel_proposes_shows_and_reviews(studio, tmp_path):
         page.get_by_role("button", name="Propose", exact=True).click()
         page.get_by_text(re.compile(r"Grasp 1 / 3")).wait_for(timeout=60_000)
         assert client.proposal_progress == [1, 2, 3]  # the progress line counted each judged proposal
+        assert sorted(client.proposal_seen) == [0, 1, 2]  # each one posed in the view as soon as it was judged
         rec = client.review_record
         assert rec["source"] == "model" and rec["status"] == "pending" and rec["hand"] == "inspire"
         assert rec["meta"]["proposal"]["model"] == "tiny_v" and rec["meta"]["proposal"]["rank"] == 0

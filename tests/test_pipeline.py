@@ -124,3 +124,38 @@ def test_left_hand_keypoints_on_a_right_hand_is_a_clear_error(frames, inspire_bo
     pipe = FramePipeline(inspire_bottle, handedness="left")
     r = pipe.process(frames[0])
     assert not r.ok and "inspire_left" in r.error
+
+
+def test_a_hand_taking_over_a_stored_pose_blends_from_it_over_a_few_frames(frames, inspire_bottle):
+    """``start_at`` (a proposal being fixed): the first tracked palm is anchored on the start pose, and the commanded
+    palm and actuator targets go ``k / blend_frames`` of the way from the start to the tracked hand at the ``k``-th
+    frame, the tracked hand's own from then on; no teleport. A pipeline with ``blend_frames=0`` jumps."""
+    from server.pipeline import _rotation_exp, _rotation_log
+
+    R0, T0 = approach_pose(inspire_bottle)
+    R0 = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix() @ np.asarray(R0)
+    T0 = np.asarray(T0) + np.array([0.0, 0.0, 0.02])
+    u0 = np.zeros(len(inspire_bottle.hand_actuator_ids))
+    n = 6
+    pipe = FramePipeline(inspire_bottle, blend_frames=n)
+    pipe.session.teleport(R0, T0, u0)
+    pipe.start_at(R0, T0, u0)
+    plain = FramePipeline(inspire_bottle, placement=None, blend_frames=0)  # the tracked hand alone, same anchor
+    plain.start_at(R0, T0, u0)
+    for k in range(1, n + 3):
+        r, t = pipe.process(frames[k - 1]), plain.process(frames[k - 1])
+        w = min(1.0, k / n)
+        assert np.allclose(r.theta, t.theta)  # the same tracking: only what is commanded blends
+        assert np.allclose(r.u, u0 + w * (t.u - u0), atol=1e-12), k
+        assert np.allclose(r.palm_T, T0 + w * (t.palm_T - T0), atol=1e-12), k
+        assert np.allclose(r.palm_R, R0 @ _rotation_exp(w * _rotation_log(R0.T @ t.palm_R)), atol=1e-9), k
+        if k == 1:  # the first tracked palm is anchored on the start pose
+            assert np.allclose(t.palm_T, T0, atol=1e-12) and np.allclose(t.palm_R, R0, atol=1e-9)
+    assert pipe._blend is None
+    rng = np.random.default_rng(0)
+    for _ in range(50):  # the rotation helpers invert each other up to half a turn
+        v = rng.normal(size=3)
+        v *= rng.uniform(0.0, 3.1) / np.linalg.norm(v)
+        assert np.allclose(_rotation_log(_rotation_exp(v)), v, atol=1e-6)
+    with pytest.raises(PlacementError):
+        FramePipeline(inspire_bottle, blend_frames=-1)

@@ -153,12 +153,22 @@ def test_a_background_proposal_run_is_polled_for_its_progress(studio, active):
         job = r.json()
         assert job["status"] in ("running", "done") and job["n"] == 3
         deadline = time.monotonic() + 60
+        seen = list(job["items"])  # each judged proposal listed as soon as it is judged, before the ranked reply
         while job["status"] == "running" and time.monotonic() < deadline:
-            time.sleep(0.05)
-            job = c.get(f"/api/proposals/jobs/{job['id']}").json()
-            assert 0 <= job["judged"] <= 3
+            time.sleep(0.02)
+            job = c.get(f"/api/proposals/jobs/{job['id']}", params={"since": len(seen)}).json()
+            assert 0 <= job["judged"] <= 3 and job["since"] == len(seen)
+            if job["status"] == "running":
+                assert job["reply"] is None and len(seen) + len(job["items"]) <= 3
+            seen += job["items"]
         assert job["status"] == "done" and job["judged"] == 3, job
         assert job["reply"]["seed"] == 11 and len(job["reply"]["items"]) == 3
+        assert sorted(i["index"] for i in seen) == [0, 1, 2] and all("grasp_id" not in i for i in seen)
+        ranked = {i["index"]: i for i in job["reply"]["items"]}
+        for i in seen:  # what was shown while judging is what was stored, only ranked
+            assert {k: v for k, v in ranked[i["index"]].items() if k not in ("rank", "grasp_id")} == i
+        whole = c.get(f"/api/proposals/jobs/{job['id']}").json()
+        assert [i["index"] for i in whole["items"]] == [i["index"] for i in seen]
         assert _grasps(studio) == before + 3
         # its errors are answered at once, nothing started: the same seed again, an unknown object
         again = c.post("/api/proposals", json=body)
@@ -182,17 +192,19 @@ def _inline_items(seed: int, n: int) -> dict[int, dict]:
 
 
 VERDICT_KEYS = ("force_closure", "epsilon", "penetration_m", "lift_passed", "lift_translation_m", "lift_rotation_deg",
-                "contacts", "fingers", "parts", "base_pos", "base_quat_wxyz", "joint_values", "rank")  # fmt: skip
+                "contacts", "fingers", "parts", "base_pos", "base_quat_wxyz", "joint_values", "rank", "latent",
+                "proposed")  # fmt: skip
 
 
 def test_proposals_are_judged_in_the_lift_worker_with_the_inline_verdicts(studio, active):
     lifts = studio.app.state.lifts
     assert not lifts.inline and lifts.pids(), "the studio runs a lift worker (UFG_LIFT_WORKERS default 1)"
-    judged = lifts.proposals_judged
+    judged, sampled = lifts.proposals_judged, lifts.proposals_sampled
     with studio.http("annotator") as c:
         r = c.post("/api/proposals", json={"hand": "inspire", "object": "mug_small", "n": 4, "seed": 23})
         assert r.status_code == 201, r.text
     assert lifts.proposals_judged == judged + 4, "the 4 proposals were judged in the worker, not in the server"
+    assert lifts.proposals_sampled == sampled + 1, "sampled (torch) and planned in the worker too, in one call"
     worker = {i["index"]: i for i in r.json()["items"]}
     inline = _inline_items(23, 4)
     assert set(worker) == set(inline) == {0, 1, 2, 3}
@@ -319,8 +331,11 @@ def test_a_proposal_fixed_in_a_live_session_links_the_capture_to_it(studio, acti
         assert r.status_code == 201, r.text
         sid = r.json()["id"]
         assert r.json()["fixes"] == pid
-    with studio.http("annotator2") as c:  # not theirs to correct
+    with studio.http("annotator2") as c:  # not theirs to correct, nor to see
         assert c.post("/api/sessions", json={"hand": "inspire", "object": "mug_small", "fix": pid}).status_code == 403
+        assert c.get(f"/api/sessions/{sid}").status_code in (403, 404)
+        assert c.get(f"/api/sessions/{sid}/captures").status_code in (403, 404)
+        assert sid not in [x["id"] for x in c.get("/api/sessions").json()["items"]]
     live = studio.app.state.sessions.get(sid)
     # the session starts at the proposal's joints, its palm where the proposal put it relative to the object
     state = live.pipeline.session.state()

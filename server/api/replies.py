@@ -597,13 +597,12 @@ class Verdict(Reply):
     parts: list[str] = Field(description="the object's functional parts touched")
 
 
-class ProposalItem(Verdict):
-    """One judged proposal, stored as a pending grasp (``grasp_id``): its :class:`Verdict`, then ``base_pos`` /
-    ``base_quat_wxyz`` / ``joint_values``: the palm pose (object frame, m) and joints (rad) of the judged MuJoCo
-    state, the record's; ``proposed``: what the model said before the hand closed on the object."""
+class JudgedProposal(Verdict):
+    """One judged proposal as soon as it is judged (a background job's ``items``: unranked, not stored yet): its
+    :class:`Verdict`, then ``base_pos`` / ``base_quat_wxyz`` / ``joint_values``: the palm pose (object frame, m) and
+    joints (rad) of the judged MuJoCo state, the record's; ``proposed``: what the model said before the hand closed
+    on the object."""
 
-    grasp_id: int
-    rank: int
     index: int
     latent: list[float] = Field(description="the CVAE's latent z of this draw")
     base_pos: list[float]
@@ -611,6 +610,13 @@ class ProposalItem(Verdict):
     joint_names: list[str]
     joint_values: list[float]
     proposed: dict[str, list[float]]
+
+
+class ProposalItem(JudgedProposal):
+    """One judged proposal, ranked and stored as a pending grasp (``grasp_id``)."""
+
+    grasp_id: int
+    rank: int
 
 
 class ProposalReply(Reply):
@@ -641,6 +647,10 @@ class ProposalJob(Reply):
     status: Literal["running", "done", "failed"]
     judged: int
     n: int
+    items: list[JudgedProposal] = Field(
+        description="the proposals judged so far, in the order judged, each as soon as it is (from the since-th)"
+    )
+    since: int = Field(0, description="how many judged items this reply skips (the ?since= asked for)")
     reply: ProposalReply | None = Field(description="the 201's body, once done")
     error: JobError | None
     started_at: float = Field(description="epoch seconds")

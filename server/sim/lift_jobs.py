@@ -11,9 +11,13 @@ A model proposal's judging (issue 29: ``POST /api/proposals``) runs here too, :f
 the hand and object names, the server's scene fingerprint, the planned grasp (``ScriptedGrasp`` fields, plain
 numpy, planned in the server by ``server.learn.sample.plan_grasp``: no torch here) and the lift params; the worker
 runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and object (no table, as
-``server.learn.sample.grasp_scene``), the same function the server runs inline.
+``server.learn.sample.grasp_scene``), the same function the server runs inline. The sampling before it runs here
+too, :func:`sample_proposals`: the CVAE (torch, one thread, this niced process) draws the ``n`` latents in one call
+and each is planned into a ``ScriptedGrasp`` (the torch forward kinematics of ``plan_grasp``), so the serving
+process runs neither torch nor the planning beside its live streams. The worker keeps the models it loaded (weights
+checked against the request's ``weights_sha256``: a model retrained meanwhile is refused, not used).
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`.
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`sample_proposals`.
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ from typing import Any
 
 _SCENES: OrderedDict[tuple[str, str, bool], Any] = OrderedDict()
 SCENES_KEPT = 16  # compiled scenes a worker keeps (a few MB each), the least recently used one dropped first
+_MODELS: OrderedDict[tuple[str, str], tuple[Any, dict]] = OrderedDict()
+MODELS_KEPT = 2  # synthesis models a worker keeps loaded (with their encoded hands and objects)
 
 
 def init_worker(env: dict[str, str], nice: int = 0) -> None:
@@ -130,3 +136,52 @@ def judge_proposal(task: dict[str, Any]) -> Any:
 
     scene = _scene(task["hand"], task["object"], False, task.get("fingerprint"))
     return execute_and_judge(scene, ScriptedGrasp(**task["grasp"]), task["params"])
+
+
+class ModelChangedError(RuntimeError):
+    """The stored model's weights are not the ones the request was checked against (retrained meanwhile)."""
+
+
+def _model(name: str, weights_sha256: str) -> tuple[Any, dict]:
+    key = (name, weights_sha256)
+    if key not in _MODELS:
+        import torch
+
+        from server.learn.train import load_model
+
+        torch.set_num_threads(1)  # this worker's one core: the streams keep the others
+        loaded = load_model(name)
+        if loaded.info.get("weights_sha256") != weights_sha256:
+            raise ModelChangedError(f"model {name!r} was retrained while the proposals were asked for: ask again")
+        for old in [k for k in _MODELS if k[0] == name]:
+            del _MODELS[old]
+        _MODELS[key] = (loaded, {})
+        while len(_MODELS) > MODELS_KEPT:
+            _MODELS.popitem(last=False)
+    _MODELS.move_to_end(key)
+    return _MODELS[key]
+
+
+def sample_proposals(task: dict[str, Any]) -> dict[str, Any]:
+    """Sample ``task["n"]`` grasps of ``hand`` on ``object`` from the model (``model``, ``weights_sha256``) with
+    ``seed`` (one CVAE call, :func:`server.learn.sample.sample_grasps`) and plan each in this worker's scene of that
+    hand and object (no table): ``{grasps: [ScriptedGrasp fields], pos, theta, latent, sample_s, plan_s,
+    fingerprint}`` (plain numpy; the judging tasks carry the fingerprint, so a worker with another build of the
+    scene refuses them)."""
+    import time
+
+    from server.learn.sample import plan_grasp, sample_grasps
+
+    loaded, cache = _model(task["model"], task["weights_sha256"])
+    hand, obj, n = task["hand"], task["object"], int(task["n"])
+    prop = sample_grasps(loaded, hand, obj, n, int(task["seed"]), cache)
+    scene = _scene(hand, obj, False)
+    ha = cache[("hand", hand)]
+    t0 = time.perf_counter()
+    fields = ("hand", "object", "kind", "palm_R", "palm_T", "approach_T", "u_open", "u_close")
+    grasps = []
+    for i in range(n):
+        g = plan_grasp(scene, ha, prop.pos[i], prop.R[i], prop.theta[i])
+        grasps.append({k: getattr(g, k) for k in fields})
+    return {"grasps": grasps, "pos": prop.pos, "theta": prop.theta, "latent": prop.latent, "sample_s": prop.time_s,
+            "plan_s": time.perf_counter() - t0, "fingerprint": fingerprint(scene.model), "pid": os.getpid()}  # fmt: skip

@@ -26,7 +26,7 @@ from server.errors import ConflictError
 from server.grasp import GraspRecord
 from server.human.k2j import HUMAN_JOINT_NAMES
 from server.sim import lift_test
-from server.sim.capture import record_from_state, restore_record
+from server.sim.capture import record_from_state, record_palm_world, restore_record
 from server.sim.contacts import functional_contacts
 from server.sim.lift_jobs import fingerprint
 from server.studio.auth import CurrentUser
@@ -147,8 +147,12 @@ def start_from_grasp(live: LiveSession, record: dict[str, Any]) -> None:
     rec = dict(record)
     rec["meta"] = {k: v for k, v in (rec.get("meta") or {}).items() if k != "object_pose"}  # the object at home
     with live.lock:
-        _, state = restore_record(live.pipeline.scene, GraspRecord.from_dict(rec, strict=False), settle_s=0.0)
+        scene = live.pipeline.scene
+        _, state = restore_record(scene, GraspRecord.from_dict(rec, strict=False), settle_s=0.0)
         live.pipeline.session.restore(dataclasses.replace(state, object_held=True))
+        # the tracked hand takes over from the grasp: its first palm anchored there, a few frames blended
+        R, T = record_palm_world(scene, rec)
+        live.pipeline.start_at(R, T, state.u)
         live.fixes = int(record["id"])
 
 

@@ -31,6 +31,7 @@ import multiprocessing
 import os
 import threading
 import time
+from collections.abc import Iterator
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -42,7 +43,7 @@ from sqlalchemy.engine import Engine
 from annotation_db.engine import session_scope
 from annotation_db.models import Grasp
 from annotation_db.queries import store_capture_verdict
-from server.errors import ConflictError, UnavailableError
+from server.errors import ConflictError, UnavailableError, UserError
 from server.sim import lift_jobs
 
 if TYPE_CHECKING:
@@ -93,6 +94,7 @@ class LiftRunner:
         self._closed = False
         self.restarts = 0  # pools replaced after a worker died
         self.proposals_judged = 0  # model proposals judged in the workers (judge_proposals)
+        self.proposals_sampled = 0  # proposal runs sampled and planned in the workers (sample_proposals)
 
     @property
     def inline(self) -> bool:
@@ -232,40 +234,68 @@ class LiftRunner:
             return len(self._pending)
 
     # -- proposals --------------------------------------------------------------------------------------------
-    def judge_proposals(self, tasks: list[dict[str, Any]], progress: Any = None, timeout_s: float = 600.0) -> list:
-        """Judge model proposals in the workers (``server.sim.lift_jobs.judge_proposal``, one task each, beside
-        the captures' lift tests): their verdicts in the tasks' order; ``progress(done, n)`` as each comes. A
-        worker that dies or a pool that is down: 503 ``lift_worker`` (nothing stored; ask again)."""
-
+    def _proposal_pool(self) -> ProcessPoolExecutor:
         with self._lock:
             if self._closed:
                 raise UnavailableError("the server is shutting down: ask for proposals again later",
                                        code="lift_worker")  # fmt: skip
             if self._pool is None:
                 self._pool = self._new_pool()
-            pool = self._pool
+            return self._pool
+
+    def _proposal_error(self, exc: BaseException, pool: ProcessPoolExecutor, timeout_s: float) -> UserError:
+        if isinstance(exc, lift_jobs.SceneMismatchError):
+            return ConflictError(str(exc), code="scene_changed")
+        if isinstance(exc, lift_jobs.ModelChangedError):
+            return ConflictError(str(exc), code="model_changed")
+        if isinstance(exc, TimeoutError):
+            return UnavailableError(f"the lift workers did not judge the proposals within {timeout_s:.0f} s: nothing "
+                                    "was stored; ask again", code="lift_worker")  # fmt: skip
+        self._replace(pool)
+        return UnavailableError(f"the lift worker judging the proposals died or was down ({exc}): nothing was "
+                                "stored; ask again", code="lift_worker")  # fmt: skip
+
+    def sample_proposals(self, task: dict[str, Any], timeout_s: float = 600.0) -> dict[str, Any]:
+        """Sample and plan model proposals in a worker (``server.sim.lift_jobs.sample_proposals``: torch and the
+        planning off the serving process). Errors as :meth:`judge_proposals`'."""
+        pool = self._proposal_pool()
+        try:
+            plan = pool.submit(lift_jobs.sample_proposals, task).result(timeout=timeout_s)
+            with self._lock:
+                self.proposals_sampled += 1
+            return plan
+        except (lift_jobs.SceneMismatchError, lift_jobs.ModelChangedError, TimeoutError, BrokenProcessPool,
+                RuntimeError) as exc:  # fmt: skip
+            raise self._proposal_error(exc, pool, timeout_s) from None
+
+    def judge_proposals_each(self, tasks: list[dict[str, Any]], timeout_s: float = 600.0) -> Iterator[tuple[int, Any]]:
+        """Judge model proposals in the workers (``server.sim.lift_jobs.judge_proposal``, one task each, beside
+        the captures' lift tests): ``(index, verdict)`` as each comes, the first as soon as it is judged. A worker
+        that dies or a pool that is down: 503 ``lift_worker`` (nothing stored; ask again)."""
+        pool = self._proposal_pool()
+        futures: list[Future] = []
         try:
             futures = [pool.submit(lift_jobs.judge_proposal, task) for task in tasks]
             index = {f: i for i, f in enumerate(futures)}
-            out: list = [None] * len(tasks)
-
-            for done, f in enumerate(as_completed(futures, timeout=timeout_s), 1):
-                out[index[f]] = f.result()
-                if progress is not None:
-                    progress(done, len(tasks))
+            for f in as_completed(futures, timeout=timeout_s):
+                yield index[f], f.result()
             with self._lock:
                 self.proposals_judged += len(tasks)
-            return out
-        except lift_jobs.SceneMismatchError as exc:
+        except (lift_jobs.SceneMismatchError, TimeoutError, BrokenProcessPool, RuntimeError) as exc:
+            raise self._proposal_error(exc, pool, timeout_s) from None
+        finally:
+            for f in futures:
+                f.cancel()  # an abandoned run (an error, a stopped caller) leaves no work queued
 
-            raise ConflictError(str(exc), code="scene_changed") from None
-        except TimeoutError:
-            raise UnavailableError(f"the lift workers did not judge the proposals within {timeout_s:.0f} s: nothing "
-                                   "was stored; ask again", code="lift_worker") from None  # fmt: skip
-        except (BrokenProcessPool, RuntimeError) as exc:
-            self._replace(pool)
-            raise UnavailableError(f"the lift worker judging the proposals died or was down ({exc}): nothing was "
-                                   "stored; ask again", code="lift_worker") from None  # fmt: skip
+    def judge_proposals(self, tasks: list[dict[str, Any]], progress: Any = None, timeout_s: float = 600.0) -> list:
+        """:meth:`judge_proposals_each` collected: the verdicts in the tasks' order; ``progress(done, n)`` as each
+        comes."""
+        out: list = [None] * len(tasks)
+        for done, (i, verdict) in enumerate(self.judge_proposals_each(tasks, timeout_s), 1):
+            out[i] = verdict
+            if progress is not None:
+                progress(done, len(tasks))
+        return out
 
     # -- start and stop ---------------------------------------------------------------------------------------
     def recover(self) -> int:

@@ -82,10 +82,15 @@ def resolve_model(name: str | None) -> dict:
 
 def _loaded(info: dict) -> tuple[Any, dict]:
     """The model (weights checked) and its sampling cache, kept per name and weights."""
+    import torch
+
     from server.learn.train import load_model
 
     key = (info["name"], info["weights_sha256"])
     if key not in _MODELS:
+        # sampling here (inline: no lift workers) runs beside the live streams: one math thread at most, so torch's
+        # thread pool does not take the cores their pipelines need
+        torch.set_num_threads(1)
         for old in [k for k in _MODELS if k[0] == key[0]]:
             del _MODELS[old]  # retrained under the same name
         while len(_MODELS) >= MODELS_KEPT:
@@ -174,12 +179,16 @@ def propose(
     file_store: Any = None,
     progress: Any = None,
     lifts: Any = None,
+    on_item: Any = None,
 ) -> dict[str, Any]:
     """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
     weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
     ``grasp_id`` and its verdict. ``progress(judged, n)``: called after each proposal is judged (the viewer's
     progress line). ``lifts``: a ``server.studio.lifts.LiftRunner`` with workers judges the proposals in its worker
-    processes, off the serving process (the same verdicts); None or one with no workers: here, inline."""
+    processes, off the serving process (the same verdicts), and samples them there too (torch); None or one with no
+    workers: here, inline. ``on_item(item, verdict)``: each proposal as soon as it is judged (unranked, not stored
+    yet: the reply's item without ``rank`` and ``grasp_id``; ``verdict.record`` its judged record), so a page shows
+    the first long before the last."""
     import sqlalchemy as sa
 
     from annotation_db.engine import session_scope
@@ -194,7 +203,8 @@ def propose(
     # repeat check and the write see each other (another process's repeat fails on the unique source_ref)
     with _LOCK:
         check_new(engine, info, hand, obj, seed, n)
-        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress, lifts)
+        items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress, lifts,
+                                                   on_item)
         try:
             with session_scope(engine) as s:
                 ensure_hand(s, hand, file_store)
@@ -230,34 +240,62 @@ def proposal_tasks(hand: str, obj: str, scene: Any, grasps: list, lift_params: A
              "grasp": {k: getattr(g, k) for k in fields}} for g in grasps]  # fmt: skip
 
 
-def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None, lifts=None):
+def _judged_each(info, hand, obj, n, seed, lift_params, lifts, timing):
+    """``(index, verdict)`` of each proposal as it is judged, and ``timing`` filled (``sample_s``, ``latent``,
+    ``pos``, ``theta``). In the lift workers (``lifts`` with workers): one task samples all ``n`` (one CVAE call)
+    and plans them, then one task per proposal judges it; inline: here, each planned just before it is judged."""
+    if lifts is not None and not lifts.inline:
+        plan = lifts.sample_proposals({"model": info["name"], "weights_sha256": info["weights_sha256"], "hand": hand,
+                                       "object": obj, "n": n, "seed": seed})  # fmt: skip
+        timing.update(sample_s=plan["sample_s"], latent=plan["latent"], pos=plan["pos"], theta=plan["theta"])
+        tasks = [{"hand": hand, "object": obj, "fingerprint": plan["fingerprint"], "params": lift_params, "grasp": g}
+                 for g in plan["grasps"]]  # fmt: skip
+        yield from lifts.judge_proposals_each(tasks)
+        return
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
     from server.sim.verdict import execute_and_judge
 
     loaded, cache = _loaded(info)
     prop = sample_grasps(loaded, hand, obj, n, seed, cache)
+    timing.update(sample_s=prop.time_s, latent=prop.latent, pos=prop.pos, theta=prop.theta)
     scene = grasp_scene(hand, obj, cache)
     ha = cache[("hand", hand)]
-    t0 = time.perf_counter()
-    grasps = [plan_grasp(scene, ha, prop.pos[i], prop.R[i], prop.theta[i]) for i in range(n)]
-    if lifts is not None and not lifts.inline:
-        if ("fingerprint", hand, obj) not in cache:
-            from server.sim.lift_jobs import fingerprint
+    for i in range(n):
+        yield i, execute_and_judge(scene, plan_grasp(scene, ha, prop.pos[i], prop.R[i], prop.theta[i]), lift_params)
 
-            cache[("fingerprint", hand, obj)] = fingerprint(scene.model)
-        tasks = proposal_tasks(hand, obj, scene, grasps, lift_params, cache[("fingerprint", hand, obj)])
-        judged = list(enumerate(lifts.judge_proposals(tasks, progress)))
-    else:
-        judged = []
-        for i, g in enumerate(grasps):
-            judged.append((i, execute_and_judge(scene, g, lift_params)))
-            if progress is not None:
-                progress(i + 1, n)
-    judge_s = time.perf_counter() - t0
+
+def _item(i: int, v: Any, timing: dict) -> dict[str, Any]:
+    """One judged proposal's view (unranked, not stored yet): its verdict, the judged pose, what the model said."""
+    return {
+        "index": i,
+        "latent": [float(x) for x in timing["latent"][i]],
+        **v.to_dict(),
+        "base_pos": [float(x) for x in v.record.base_pos],
+        "base_quat_wxyz": [float(x) for x in v.record.base_quat_wxyz],
+        "joint_names": list(v.record.joint_names),
+        "joint_values": [float(x) for x in v.record.joint_values],
+        "proposed": {
+            "base_pos": [float(x) for x in timing["pos"][i]],
+            "joint_values": [float(x) for x in timing["theta"][i]],
+        },
+    }
+
+
+def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None, lifts=None, on_item=None):
+    t0 = time.perf_counter()
+    timing: dict[str, Any] = {}
+    judged = []
+    for i, v in _judged_each(info, hand, obj, n, seed, lift_params, lifts, timing):
+        judged.append((i, v))
+        if on_item is not None:
+            on_item(_item(i, v, timing), v)
+        if progress is not None:
+            progress(len(judged), n)
+    judge_s = time.perf_counter() - t0 - timing["sample_s"]
     judged.sort(key=lambda iv: (not iv[1].lift_passed, not iv[1].force_closure, -iv[1].epsilon, iv[0]))
     items, records = [], []
     for rank, (i, v) in enumerate(judged):
-        latent = [float(x) for x in prop.latent[i]]
+        item = _item(i, v, timing)
         meta = dict(v.record.meta)
         meta["proposal"] = {
             "model": info["name"],
@@ -265,9 +303,9 @@ def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None, lifts=N
             "seed": seed,
             "n": n,
             "index": i,
-            "latent": latent,
+            "latent": item["latent"],
             "rank": rank,
-            "sample_s": round(prop.time_s, 4),
+            "sample_s": round(timing["sample_s"], 4),
             "judge_s": round(judge_s / n, 4),
         }
         records.append(
@@ -280,20 +318,5 @@ def _judge(info, hand, obj, n, seed, prefix, lift_params, progress=None, lifts=N
                 meta=meta,
             )
         )
-        items.append(
-            {
-                "rank": rank,
-                "index": i,
-                "latent": latent,
-                **v.to_dict(),
-                "base_pos": [float(x) for x in v.record.base_pos],
-                "base_quat_wxyz": [float(x) for x in v.record.base_quat_wxyz],
-                "joint_names": list(v.record.joint_names),
-                "joint_values": [float(x) for x in v.record.joint_values],
-                "proposed": {
-                    "base_pos": [float(x) for x in prop.pos[i]],
-                    "joint_values": [float(x) for x in prop.theta[i]],
-                },
-            }
-        )
-    return items, records, prop.time_s, judge_s
+        items.append({"rank": rank, **item})
+    return items, records, timing["sample_s"], judge_s

@@ -272,13 +272,15 @@ def proposals_available() -> bool:
 def propose(
     app_state: StudioState, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
     seed: int | None = None, progress: Callable[[int, int], None] | None = None,
+    on_item: Callable[..., None] | None = None,
 ) -> dict[str, Any]:  # fmt: skip
-    """The active model (or ``model``) proposes ``n`` grasps of ``hand`` on ``obj``, judged in MuJoCo and stored as
-    pending grasps of the signed-in annotator (``POST /api/proposals``'s rules and reply)."""
+    """The active model (or ``model``) proposes ``n`` grasps of ``hand`` on ``obj``, judged in MuJoCo (in the lift
+    workers, as ``POST /api/proposals``) and stored as pending grasps of the signed-in annotator (its rules and
+    reply). ``on_item(item, verdict)``: each proposal as soon as it is judged."""
 
     user = signed_in(app_state, token)
     user.require("annotator")
     settings = app_state.settings
     return learn_propose(app_state.engine, hand, obj, int(n), model=model, seed=seed, annotator_id=user.id,
                          lift_params=settings.lift_params(), file_store=FileStore(settings.file_store),
-                         progress=progress)  # fmt: skip
+                         progress=progress, lifts=getattr(app_state, "lifts", None), on_item=on_item)  # fmt: skip

@@ -21,6 +21,7 @@ Public: :class:`ViewerClient`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import threading
 import time
 from collections.abc import Callable
@@ -53,6 +54,7 @@ if TYPE_CHECKING:  # viser is imported when the viewer starts (StudioViewer), no
 # reads the property as read-only; each `handle.value = ...` below carries `# type: ignore[misc]` for that alone.
 
 NEW_SESSION = "new session"
+_JUDGING = "the proposals are still being judged: they are stored, ranked, in a moment (then browse, accept or fix)"
 ANY = "any"  # the review filters' "no filter" choice
 
 
@@ -145,6 +147,7 @@ class ViewerClient:
         self.review_index = 0
         self.review_record: dict[str, Any] | None = None
         self.proposal_progress: list[int] = []  # the proposals judged so far in the Propose running (its line)
+        self.proposal_seen: list[int] = []  # their draw indices, in the order each was shown as it was judged
         self.mode = "live"  # "live" | "review": what Accept / Reject act on; "lift": a capture's lift test playing
         self._playback: object | None = None  # the lift test playing in the view (watch_lift); None: none
         self.last_indicator = ""
@@ -698,8 +701,25 @@ class ViewerClient:
             self.proposal_progress.append(done)
             self.proposal_text.content = f"Judging the proposals in MuJoCo: {done} / {total} ..."
 
+        def arrived(item: dict[str, Any], verdict: Any) -> None:
+            # each proposal posed as soon as it is judged (not stored yet: Accept / Reject wait for the ranked list)
+            self.proposal_seen.append(item["index"])
+            rec = verdict.record
+            shown = {f.name: getattr(rec, f.name) for f in dataclasses.fields(rec)}
+            shown.update(id=None, contacts=rec.contacts_matrix(), meta={**dict(rec.meta), "proposal": {
+                "rank": len(self.proposal_seen) - 1, "model": "(judging)"}})  # fmt: skip
+            scene, qpos = stored_grasp_scene(shown)
+            with self._view_lock:
+                self.review_items = [{"id": None}] * len(self.proposal_seen)
+                self.review_total = n
+                self.review_index = len(self.proposal_seen) - 1
+                self._review_label = "proposals, the others being judged"
+                self.mode = "review"
+                self._show_review(shown, scene, qpos)
+
+        self.proposal_seen = []
         try:
-            reply = actions.propose(self.app_state, self.token, hand, obj, n, progress=judged)
+            reply = actions.propose(self.app_state, self.token, hand, obj, n, progress=judged, on_item=arrived)
         except UserError as exc:
             self.proposal_text.content = f"Not proposed: {exc}"
             raise
@@ -722,6 +742,8 @@ class ViewerClient:
         rec = self.review_record if self.mode == "review" else None
         if rec is None:
             raise UserError("propose grasps (or load the pending ones) first: the one shown is the one fixed")
+        if rec.get("id") is None:
+            raise UserError(_JUDGING)
         live = actions.start_session(self.app_state, self.token, rec["hand"], rec["object_name"], fix=rec["id"])
         self.attach(live)
         self.proposal_text.content = (
@@ -764,6 +786,8 @@ class ViewerClient:
         """Pose the current pending grasp exactly as stored: palm (base) pose, joint values, object pose; stored
         contacts and friction cones."""
         item = self.review_items[self.review_index]
+        if item["id"] is None:
+            raise UserError(_JUDGING)
         rec = actions.grasp_record(self.app_state, self.token, item["id"])
         scene, qpos = stored_grasp_scene(rec)
         with self._view_lock:
@@ -796,7 +820,7 @@ class ViewerClient:
         self.review_text.content = (
             f"Grasp **{self.review_index + 1} / {len(self.review_items)}**"
             + (f" (of {self.review_total} {self._review_label})" if self.review_total > len(self.review_items) else "")
-            + f" · #{rec['id']} · {rec['hand']} on "
+            + f" · {'#' + str(rec['id']) if rec.get('id') is not None else 'being judged'} · {rec['hand']} on "
             f"{rec['object_name']} · by {rec.get('annotator') or '?'} · {_lift_text(rec, why=True)}"
             + (f" · {on_parts}" if on_parts else "")
         )
@@ -869,6 +893,8 @@ class ViewerClient:
         if self.review_record is None:
             raise UserError("load the pending grasps first")
         rec = self.review_record
+        if rec.get("id") is None:
+            raise UserError(_JUDGING)
         out = actions.review(self.app_state, self.token, rec["id"], decision, rec["version"], self.review_note.value)
         self.review_note.value = ""  # type: ignore[misc]  # viser: value has a setter
         self.notify("Reviewed", f"grasp #{rec['id']} {out['status']}")

@@ -3,7 +3,7 @@
 // from the active model, and accept or reject the session's captures and the proposals (reviewers accept).
 "use strict";
 
-const one = window.ufgOneScreen = { proposals: [], captures: [], decided: [], me: null };
+const one = window.ufgOneScreen = { proposals: [], judged: [], firstShownMs: null, captures: [], decided: [], me: null };
 
 function verdictText(g) {
   const fc = ufg.indicatorText(g.force_closure, g.epsilon, g.contacts !== undefined ? g.contacts : (g.contact_bodies || []).length);
@@ -71,20 +71,35 @@ async function startSession() {
   } catch (e) { out.className = "error"; out.textContent = e.message; }
 }
 
+function showJudged() {
+  // the proposals judged so far, each shown as soon as its verdict is in (stored and ranked when all are judged)
+  const body = ufg.el("proposals").querySelector("tbody");
+  body.innerHTML = one.judged.map((p, k) => `<tr data-index="${p.index}" class="judged"><td>${k + 1}</td><td class="muted">judged</td>
+    <td>${ufg.escape(verdictText(p))}</td><td class="status">judging the rest…</td><td></td></tr>`).join("");
+}
+
 async function propose() {
   const out = ufg.el("proposal-result"), button = ufg.el("propose");
   if (button.disabled) return;
   button.disabled = true;
   out.className = "muted"; out.textContent = "proposing… each grasp is judged in MuJoCo";
+  one.judged = []; one.proposals = []; one.firstShownMs = null;
+  const t0 = performance.now();
   try {
-    // checked at once, judged in the background: the line counts the judged proposals until the reply is there
+    // checked at once, judged in the background: each judged proposal is listed as soon as its verdict is in
     let job = await ufg.api("/api/proposals", { method: "POST", body: {
       hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value),
       background: true } });
-    while (job.status === "running") {
+    for (;;) {
+      if (job.items.length) {
+        one.judged.push(...job.items);
+        if (one.firstShownMs === null) one.firstShownMs = performance.now() - t0;
+        showJudged();
+      }
+      if (job.status !== "running") break;
       out.textContent = `judging the proposals in MuJoCo: ${job.judged} / ${job.n}…`;
-      await new Promise(resolve => setTimeout(resolve, 300));
-      job = await ufg.api(`/api/proposals/jobs/${job.id}`);
+      await new Promise(resolve => setTimeout(resolve, 100));
+      job = await ufg.api(`/api/proposals/jobs/${job.id}?since=${one.judged.length}`);
     }
     if (job.status !== "done") throw new Error(`${job.error.status}: ${job.error.message}`);
     const r = job.reply;

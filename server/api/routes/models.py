@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse
 
 from annotation_db import queries
@@ -16,6 +16,7 @@ from annotation_db.models import User
 from server.api.deps import CurrentUser, Name, RowId, admin, annotator
 from server.api.replies import ModelInfo, ModelList, ModelSummary, ProposalJob, ProposalReply
 from server.api.schemas import ProposalCreate
+from server.studio.proposals import MAX_PROPOSALS
 
 router = APIRouter(tags=["models"])
 
@@ -68,7 +69,7 @@ def propose(
     state = request.app.state
     settings = state.settings
 
-    def run(progress=None) -> dict:
+    def run(progress=None, on_item=None) -> dict:
         return propose(
             state.engine,
             body.hand,
@@ -81,6 +82,7 @@ def propose(
             file_store=FileStore(settings.file_store),
             progress=progress,
             lifts=getattr(state, "lifts", None),
+            on_item=on_item,
         )
 
     info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
@@ -91,6 +93,10 @@ def propose(
 
 
 @router.get("/api/proposals/jobs/{job_id}", response_model=ProposalJob, response_model_exclude_unset=True)
-def proposal_job(job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
-    """A background proposal run: ``{id, status, judged, n, reply, error}`` (yours; admins: any)."""
-    return request.app.state.proposal_jobs.get(job_id, user)
+def proposal_job(
+    job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)],
+    since: Annotated[int, Query(ge=0, le=MAX_PROPOSALS, description="skip the first judged items (seen already)")] = 0,
+) -> dict:  # fmt: skip
+    """A background proposal run: ``{id, status, judged, n, items, since, reply, error}`` (yours; admins: any):
+    ``items`` the proposals judged so far (from the ``since``-th), each as soon as it is judged."""
+    return request.app.state.proposal_jobs.get(job_id, user, since)

@@ -12,12 +12,14 @@ the hand and object names, the server's scene fingerprint, the planned grasp (``
 numpy, planned in the server by ``server.learn.sample.plan_grasp``: no torch here) and the lift params; the worker
 runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and object (no table, as
 ``server.learn.sample.grasp_scene``), the same function the server runs inline. The sampling before it runs here
-too, :func:`sample_proposals`: the CVAE (torch, one thread, this niced process) draws the ``n`` latents in one call
-and each is planned into a ``ScriptedGrasp`` (the torch forward kinematics of ``plan_grasp``), so the serving
-process runs neither torch nor the planning beside its live streams. The worker keeps the models it loaded (weights
+too, :func:`sample_proposals`: the CVAE (torch, one thread, this niced process) draws the ``n`` latents in one call,
+then each is planned into a ``ScriptedGrasp`` (the torch forward kinematics of ``plan_grasp``) and judged by its own
+:func:`plan_and_judge` task, so the serving process runs neither torch nor the planning beside its live streams,
+and the first verdict is in after one plan. The worker keeps the models it loaded (weights
 checked against the request's ``weights_sha256``: a model retrained meanwhile is refused, not used).
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`sample_proposals`.
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`sample_proposals`,
+:func:`plan_and_judge`.
 """
 
 from __future__ import annotations
@@ -162,26 +164,39 @@ def _model(name: str, weights_sha256: str) -> tuple[Any, dict]:
     return _MODELS[key]
 
 
+def warm_model(name: str, weights_sha256: str) -> int:
+    """Import torch and load the model ahead of a first proposal (a page that shows Propose asks for it)."""
+    _model(name, weights_sha256)
+    return os.getpid()
+
+
 def sample_proposals(task: dict[str, Any]) -> dict[str, Any]:
     """Sample ``task["n"]`` grasps of ``hand`` on ``object`` from the model (``model``, ``weights_sha256``) with
-    ``seed`` (one CVAE call, :func:`server.learn.sample.sample_grasps`) and plan each in this worker's scene of that
-    hand and object (no table): ``{grasps: [ScriptedGrasp fields], pos, theta, latent, sample_s, plan_s,
-    fingerprint}`` (plain numpy; the judging tasks carry the fingerprint, so a worker with another build of the
-    scene refuses them)."""
-    import time
-
-    from server.learn.sample import plan_grasp, sample_grasps
+    ``seed``: one CVAE call (:func:`server.learn.sample.sample_grasps`). ``{pos, R, theta, latent, sample_s,
+    fingerprint}`` (plain numpy, the object frame; ``fingerprint``: this worker's scene of the hand and object, which
+    the judging tasks carry so a worker with another build of it refuses them). Each is planned and judged by its
+    own :func:`plan_and_judge` task, so the first verdict comes after one plan and one judging, not ``n`` plans."""
+    from server.learn.sample import sample_grasps
 
     loaded, cache = _model(task["model"], task["weights_sha256"])
-    hand, obj, n = task["hand"], task["object"], int(task["n"])
-    prop = sample_grasps(loaded, hand, obj, n, int(task["seed"]), cache)
+    hand, obj = task["hand"], task["object"]
+    prop = sample_grasps(loaded, hand, obj, int(task["n"]), int(task["seed"]), cache)
     scene = _scene(hand, obj, False)
-    ha = cache[("hand", hand)]
-    t0 = time.perf_counter()
-    fields = ("hand", "object", "kind", "palm_R", "palm_T", "approach_T", "u_open", "u_close")
-    grasps = []
-    for i in range(n):
-        g = plan_grasp(scene, ha, prop.pos[i], prop.R[i], prop.theta[i])
-        grasps.append({k: getattr(g, k) for k in fields})
-    return {"grasps": grasps, "pos": prop.pos, "theta": prop.theta, "latent": prop.latent, "sample_s": prop.time_s,
-            "plan_s": time.perf_counter() - t0, "fingerprint": fingerprint(scene.model), "pid": os.getpid()}  # fmt: skip
+    return {"pos": prop.pos, "R": prop.R, "theta": prop.theta, "latent": prop.latent, "sample_s": prop.time_s,
+            "fingerprint": fingerprint(scene.model), "pid": os.getpid()}  # fmt: skip
+
+
+def plan_and_judge(task: dict[str, Any]) -> Any:
+    """Plan one sampled proposal (``pos``, ``R``, ``theta`` of :func:`sample_proposals`; the model's forward
+    kinematics, :func:`server.learn.sample.plan_grasp`) in this worker's scene and judge it as
+    :func:`judge_proposal`: its :class:`server.sim.verdict.Verdict`."""
+    from server.learn.sample import plan_grasp, sample_grasps
+    from server.sim.verdict import execute_and_judge
+
+    loaded, cache = _model(task["model"], task["weights_sha256"])
+    hand, obj = task["hand"], task["object"]
+    if ("hand", hand) not in cache:  # sampled by another worker: this one builds the hand's assets
+        sample_grasps(loaded, hand, obj, 1, 0, cache)
+    scene = _scene(hand, obj, False, task.get("fingerprint"))
+    grasp = plan_grasp(scene, cache[("hand", hand)], task["pos"], task["R"], task["theta"])
+    return execute_and_judge(scene, grasp, task["params"])

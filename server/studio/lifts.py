@@ -94,6 +94,7 @@ class LiftRunner:
         self._closed = False
         self.restarts = 0  # pools replaced after a worker died
         self.proposals_judged = 0  # model proposals judged in the workers (judge_proposals)
+        self._warmed_models: set[tuple[str, str]] = set()
         self.proposals_sampled = 0  # proposal runs sampled and planned in the workers (sample_proposals)
 
     @property
@@ -146,6 +147,22 @@ class LiftRunner:
             pool.submit(lift_jobs.warm, (hand, obj, bool(table)))
         except (BrokenProcessPool, RuntimeError):
             pass
+
+    def warm_model(self, name: str, weights_sha256: str) -> None:
+        """Have a worker import torch and load model ``name`` now (a page showing Propose), not at the first
+        proposal: that costs seconds. Best effort, once per model; nothing inline."""
+        key = (name, weights_sha256)
+        if self.inline or self._closed or key in self._warmed_models:
+            return
+        with self._lock:
+            pool = self._pool
+        if pool is None:
+            return
+        self._warmed_models.add(key)
+        try:
+            pool.submit(lift_jobs.warm_model, name, weights_sha256)
+        except (BrokenProcessPool, RuntimeError):
+            self._warmed_models.discard(key)
 
     # -- jobs -------------------------------------------------------------------------------------------------
     def submit(self, job: LiftJob) -> LiftJob:
@@ -268,20 +285,24 @@ class LiftRunner:
                 RuntimeError) as exc:  # fmt: skip
             raise self._proposal_error(exc, pool, timeout_s) from None
 
-    def judge_proposals_each(self, tasks: list[dict[str, Any]], timeout_s: float = 600.0) -> Iterator[tuple[int, Any]]:
+    def judge_proposals_each(self, tasks: list[dict[str, Any]], timeout_s: float = 600.0,
+                             planned: bool = True) -> Iterator[tuple[int, Any]]:  # fmt: skip
         """Judge model proposals in the workers (``server.sim.lift_jobs.judge_proposal``, one task each, beside
-        the captures' lift tests): ``(index, verdict)`` as each comes, the first as soon as it is judged. A worker
-        that dies or a pool that is down: 503 ``lift_worker`` (nothing stored; ask again)."""
+        the captures' lift tests; ``planned=False``: ``plan_and_judge``, sampled ones planned there first):
+        ``(index, verdict)`` as each comes, the first as soon as it is judged. A worker that dies or a pool that is
+        down: 503 ``lift_worker`` (nothing stored; ask again)."""
         pool = self._proposal_pool()
         futures: list[Future] = []
+        fn = lift_jobs.judge_proposal if planned else lift_jobs.plan_and_judge
         try:
-            futures = [pool.submit(lift_jobs.judge_proposal, task) for task in tasks]
+            futures = [pool.submit(fn, task) for task in tasks]
             index = {f: i for i, f in enumerate(futures)}
             for f in as_completed(futures, timeout=timeout_s):
                 yield index[f], f.result()
             with self._lock:
                 self.proposals_judged += len(tasks)
-        except (lift_jobs.SceneMismatchError, TimeoutError, BrokenProcessPool, RuntimeError) as exc:
+        except (lift_jobs.SceneMismatchError, lift_jobs.ModelChangedError, TimeoutError, BrokenProcessPool,
+                RuntimeError) as exc:  # fmt: skip
             raise self._proposal_error(exc, pool, timeout_s) from None
         finally:
             for f in futures:

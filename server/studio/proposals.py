@@ -243,14 +243,14 @@ def proposal_tasks(hand: str, obj: str, scene: Any, grasps: list, lift_params: A
 def _judged_each(info, hand, obj, n, seed, lift_params, lifts, timing):
     """``(index, verdict)`` of each proposal as it is judged, and ``timing`` filled (``sample_s``, ``latent``,
     ``pos``, ``theta``). In the lift workers (``lifts`` with workers): one task samples all ``n`` (one CVAE call)
-    and plans them, then one task per proposal judges it; inline: here, each planned just before it is judged."""
+    (torch), then one task per proposal plans and judges it; inline: here, each planned just before it is judged."""
     if lifts is not None and not lifts.inline:
-        plan = lifts.sample_proposals({"model": info["name"], "weights_sha256": info["weights_sha256"], "hand": hand,
-                                       "object": obj, "n": n, "seed": seed})  # fmt: skip
+        model = {"model": info["name"], "weights_sha256": info["weights_sha256"]}
+        plan = lifts.sample_proposals({**model, "hand": hand, "object": obj, "n": n, "seed": seed})
         timing.update(sample_s=plan["sample_s"], latent=plan["latent"], pos=plan["pos"], theta=plan["theta"])
-        tasks = [{"hand": hand, "object": obj, "fingerprint": plan["fingerprint"], "params": lift_params, "grasp": g}
-                 for g in plan["grasps"]]  # fmt: skip
-        yield from lifts.judge_proposals_each(tasks)
+        tasks = [{**model, "hand": hand, "object": obj, "fingerprint": plan["fingerprint"], "params": lift_params,
+                  "pos": plan["pos"][i], "R": plan["R"][i], "theta": plan["theta"][i]} for i in range(n)]  # fmt: skip
+        yield from lifts.judge_proposals_each(tasks, planned=False)
         return
     from server.learn.sample import grasp_scene, plan_grasp, sample_grasps
     from server.sim.verdict import execute_and_judge

@@ -327,6 +327,8 @@ class ViewerClient:
         self._refresh_attach()
         self._refresh_review_annotators()
         self.proposals_folder.visible = actions.proposals_available()  # hidden without torch or a model
+        if self.proposals_folder.visible:
+            actions.warm_proposals(self.app_state)
 
     def _refresh_review_annotators(self) -> None:
         """The Review annotator choices: any, then the annotators with grasps in the chosen Review queue (pending by

@@ -22,15 +22,21 @@ router = APIRouter(tags=["models"])
 
 
 @router.get("/api/models", response_model=ModelList, response_model_exclude_unset=True)
-def list_models(_: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_models(request: Request, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
     """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
-    ``torch``: whether this server can sample from them (the pages hide Propose otherwise)."""
+    ``torch``: whether this server can sample from them (the pages hide Propose otherwise). A page that asks is
+    about to show Propose: the lift worker loads the active model now (torch's import takes seconds)."""
     from server.learn.store import active_model, list_models, model_summary
     from server.studio.proposals import torch_available
 
     active = active_model()
     items = [model_summary(name, active) for name in list_models()]
-    return {"active": active, "torch": torch_available(), "items": items}
+    torch = torch_available()
+    lifts = getattr(request.app.state, "lifts", None)
+    sha = next((m.get("weights_sha256") for m in items if m.get("name") == active), None)
+    if torch and lifts is not None and active and sha:
+        lifts.warm_model(active, sha)
+    return {"active": active, "torch": torch, "items": items}
 
 
 @router.get("/api/models/{name}", response_model=ModelInfo, response_model_exclude_unset=True)

@@ -3,12 +3,13 @@
 A fresh data dir: scripted grasps of ``--hand`` on three bundled objects judged in MuJoCo, stored in SQLite and
 exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``--preset``), activated. Cases:
 
-* ``propose N <hand> on <object>``: seconds for ``N`` proposals sampled, each closed, squeezed and judged in MuJoCo
-  (force closure, penetration, parts, lift test), ranked and stored as pending grasps (the target: 16 in at most
-  2 s on CPU). The baseline: the same sampling and judging without ranking and storing (``ufg learn sample
-  --validate``'s loop, what ``ufg learn eval`` runs): the ratio is what ranking and the database cost on top.
-* ``first of N proposals judged``: seconds until the first proposal is judged (sampling + one judge): what a
-  streamed reply could show first (the target: at most 1 s). The reply is not streamed yet: it comes after all N.
+* ``propose N <hand> on <object>, lift worker``: seconds for ``N`` proposals sampled and each planned, closed,
+  squeezed and judged in MuJoCo (force closure, penetration, parts, lift test) in a lift worker process (the
+  server's path: ``UFG_LIFT_WORKERS=1``), ranked and stored as pending grasps (the target: 16 in at most 2 s on
+  CPU); ``inline_s`` the same judged in this process. The baseline: the sampling and judging here without ranking
+  and storing (``ufg learn sample --validate``'s loop, what ``ufg learn eval`` runs).
+* ``first of N proposals visible``: seconds until the first judged proposal is handed on (``propose``'s
+  ``on_item``: what the job's poll and the viewer show; the target: at most 1 s); the baseline the same inline.
 * ``held of N proposals``: the share that held in the lift test (a tiny, briefly trained model: expect few).
 
 * ``stream p99 at 60 Hz while proposals are judged, lift <mode>``: one live session on a real server (``ufg serve``
@@ -83,37 +84,55 @@ def main() -> int:
         upgrade(engine)
 
         from server.learn.sample import grasp_scene, sample_grasps, validate
+        from server.studio.lifts import LiftRunner
         from server.studio.proposals import _loaded, propose, resolve_model
 
         lift = settings.lift_params()
         info = resolve_model(None)
-        propose(engine, args.hand, args.obj, 1, seed=10**6, lift_params=lift)  # warm: model, scene, encoders
-        best = first = judge_only = float("inf")
-        held = 0
-        for r in range(args.repeats):
-            t0 = time.perf_counter()
-            reply = propose(engine, args.hand, args.obj, args.n, seed=r, lift_params=lift)
-            best = min(best, time.perf_counter() - t0)
-            held = reply["held"]
-            loaded, cache = _loaded(info)
-            t0 = time.perf_counter()
-            prop = sample_grasps(loaded, args.hand, args.obj, args.n, r, cache)
-            scene = grasp_scene(args.hand, args.obj, cache)
-            ha = cache[("hand", args.hand)]
-            for i in range(args.n):
-                validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i], lift_params=lift)
-                if i == 0:
-                    first = min(first, time.perf_counter() - t0)
-            judge_only = min(judge_only, time.perf_counter() - t0)
+        env = {k: v for k, v in os.environ.items() if k.startswith("UFG_")}
+        runner = LiftRunner(engine, None, workers=1, nice=settings.lift_worker_nice, env=env).start()
+        try:
+            # warm: the model, scenes and encoders, here and in the worker
+            propose(engine, args.hand, args.obj, 1, seed=10**6, lift_params=lift)
+            propose(engine, args.hand, args.obj, 1, seed=10**6 + 1, lift_params=lift, lifts=runner)
+            best = first = judge_only = inline_best = inline_first = float("inf")
+            held = 0
+            for r in range(args.repeats):
+                for mode, lifts in (("worker", runner), ("inline", None)):
+                    seen: list[float] = []
+                    t0 = time.perf_counter()
+                    reply = propose(engine, args.hand, args.obj, args.n, seed=2 * r + (mode == "inline"),
+                                    lift_params=lift, lifts=lifts,
+                                    on_item=lambda _i, _v, seen=seen, t0=t0: seen.append(time.perf_counter() - t0))  # fmt: skip
+                    took = time.perf_counter() - t0
+                    if mode == "worker":
+                        best, first, held = min(best, took), min(first, seen[0]), reply["held"]
+                    else:
+                        inline_best, inline_first = min(inline_best, took), min(inline_first, seen[0])
+                loaded, cache = _loaded(info)
+                t0 = time.perf_counter()
+                prop = sample_grasps(loaded, args.hand, args.obj, args.n, r, cache)
+                scene = grasp_scene(args.hand, args.obj, cache)
+                ha = cache[("hand", args.hand)]
+                for i in range(args.n):
+                    validate(scene, ha, prop.pos[i], prop.R[i], prop.theta[i], lift_params=lift)
+                judge_only = min(judge_only, time.perf_counter() - t0)
+        finally:
+            runner.close()
         engine.dispose()
         modes = [m.strip() for m in args.stream_modes.split(",") if m.strip()]
         streamed = stream_cases(args, Path(tmp) / "data", modes) if modes else []
 
     what = f"{args.hand} on {args.obj}, {args.preset} preset, {args.steps} steps"
-    emit("proposals", f"propose {args.n} {what}", best, "s", judge_only, "sample + judge, no ranking or storing",
-         f"{args.n} judged proposals in <= 2 s on CPU" if args.n == 16 else None)  # fmt: skip
-    emit("proposals", f"first of {args.n} proposals judged, {what}", first, "s", None, None,
-         "first proposal visible in <= 1 s (the reply is not streamed yet: it comes after all of them)")  # fmt: skip
+    load = os.getloadavg()[0]
+    emit("proposals", f"propose {args.n} {what}, lift worker", best, "s", judge_only,
+         "sample + judge in this process, no ranking or storing",
+         f"{args.n} judged proposals in <= 2 s on CPU" if args.n == 16 else None, load_1min=round(load, 2),
+         inline_s=round(inline_best, 4))  # fmt: skip
+    emit("proposals", f"first of {args.n} proposals visible, {what}, lift worker", first, "s", inline_first,
+         "the same, judged inline in this process",
+         "first proposal visible in <= 1 s (each is handed on as soon as it is judged: the job's items, the viewer)",
+         load_1min=round(load, 2))  # fmt: skip
     emit("proposals", f"held of {args.n} proposals, {what}", held / args.n, "fraction", None, None, None, rate=True)
     for row in streamed:
         emit("proposals", **row)
@@ -150,11 +169,13 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
                 url, token = stack.enter_context(running_server(fresh, viewer=False))
                 client = stack.enter_context(StudioClient(url, token, timeout=300))
                 client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
-                sid = client.create_session(args.hand, args.obj)["id"]
-                stream = stack.enter_context(client.stream(sid))
-                replay(stream, frames[:30], rate=None)
-                live[mode] = {"url": url, "token": token, "stream": stream, "alone": [], "busy": [], "took": [],
+                live[mode] = {"url": url, "token": token, "client": client, "alone": [], "busy": [], "took": [],
                               "done": 0, "errors": []}  # fmt: skip
+            for mode in modes:  # the streams open once every server is up (an idle stream would miss its pings)
+                m = live[mode]
+                sid = m["client"].create_session(args.hand, args.obj)["id"]
+                m["stream"] = stack.enter_context(m["client"].stream(sid))
+                replay(m["stream"], frames[:30], rate=None)
 
             def ask(m: dict, stop: threading.Event) -> None:
                 with StudioClient(m["url"], m["token"], timeout=300) as other:
@@ -200,6 +221,7 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
             "baseline": med(alone, 99),
             "baseline_name": "the same session and server just before, no proposals (median over rounds)",
             "target": "stream p99 within its target (<= 5 ms at 60 Hz single, bench/stream.py) while proposals run",
+            "load_1min": round(os.getloadavg()[0], 2),
             "rounds": len(busy),
             "rounds_ms": [round(st.percentile(99), 3) for st in busy],
             "baseline_rounds_ms": [round(st.percentile(99), 3) for st in alone],

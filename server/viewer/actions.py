@@ -269,17 +269,6 @@ def proposals_available() -> bool:
     return torch_available() and bool(list_models())
 
 
-def warm_proposals(app_state: StudioState) -> None:
-    """The lift worker loads the active model now (the Proposals panel is shown), not at the first Propose."""
-    from server.learn.store import active_model, read_info
-
-    lifts = getattr(app_state, "lifts", None)
-    with contextlib.suppress(UserError, OSError, KeyError):
-        name = active_model()
-        if lifts is not None and name:
-            lifts.warm_model(name, read_info(name)["weights_sha256"])
-
-
 def propose(
     app_state: StudioState, token: str | None, hand: str, obj: str, n: int, model: str | None = None,
     seed: int | None = None, progress: Callable[[int, int], None] | None = None,

@@ -327,8 +327,15 @@ class ViewerClient:
         self._refresh_attach()
         self._refresh_review_annotators()
         self.proposals_folder.visible = actions.proposals_available()  # hidden without torch or a model
-        if self.proposals_folder.visible:
-            actions.warm_proposals(self.app_state)
+
+    def sign_in_with_code(self, code: str) -> None:
+        """Sign in with the one-time code of the page that embeds this tab (``server.viewer.service.SIGNIN_PATH``):
+        a failed code (used: the tab reconnected; expired) leaves the sign-in box, with the reason shown."""
+        try:
+            self.sign_in(code)
+        except UserError as exc:
+            self.user_text.content = f"Not signed in: {exc} (reload the page for a new code)"
+            self.notify("Not signed in", str(exc), error=True)
 
     def _refresh_review_annotators(self) -> None:
         """The Review annotator choices: any, then the annotators with grasps in the chosen Review queue (pending by

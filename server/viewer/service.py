@@ -4,9 +4,10 @@
 ``settings.host:settings.viewer_port`` (viser silently takes the next free port when that one is busy: the port in use
 is ``StudioViewer.port`` / ``app_state.viewer_url``), creates a studio for every tab that connects, and runs one
 render thread that draws each tab's newest frame at most ``fps`` times a second. viser has no authentication: every
-action of a tab is authorised from the token signed in on that tab (:mod:`server.viewer.actions`).
+action of a tab is authorised from the token signed in on that tab (:mod:`server.viewer.actions`). A page embedding
+the viewer signs its tab in with a one-time code in the websocket's path (:data:`SIGNIN_PATH`).
 
-Public: :func:`start_viewer`, :class:`StudioViewer`.
+Public: :func:`start_viewer`, :class:`StudioViewer`, :func:`signin_code_of`, :data:`SIGNIN_PATH`.
 """
 
 from __future__ import annotations
@@ -14,10 +15,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from typing import TYPE_CHECKING
+import urllib.parse
+from typing import TYPE_CHECKING, Any
 
 from server.core.config import Settings
 from server.studio.sessions import LiveSession
+from server.studio.signin_codes import looks_like_code
 from server.studio.state import StudioState
 from server.viewer.client import ViewerClient
 from server.viewer.stored import forget_scenes
@@ -26,6 +29,28 @@ if TYPE_CHECKING:
     import viser
 
 log = logging.getLogger(__name__)
+
+
+SIGNIN_PATH = "/signin/"
+"""A viewer tab opened at ``?websocket=ws://<viewer>/signin/<code>`` connects its websocket to that path: the
+one-time sign-in code (``POST /api/me/viewer-code``) of the page that embeds it, which signs the tab in as that
+page's user without a token ever typed or shown (``web/studio.html``)."""
+
+
+def signin_code_of(server: Any, client_id: int) -> str:
+    """The sign-in code in a connection's websocket path (:data:`SIGNIN_PATH`), or ``""``. viser keeps the
+    websocket connections by client id (``_websock_server._live_connections``, set before the connect callbacks run);
+    without them (another viser) nothing is read and the tab signs in by hand as before."""
+    try:
+        conn = server._websock_server._live_connections[client_id]
+        path = str(conn.request.path)
+    except (AttributeError, KeyError, TypeError):
+        return ""
+    path = path.split("?", 1)[0]
+    if not path.startswith(SIGNIN_PATH):
+        return ""
+    code = urllib.parse.unquote(path[len(SIGNIN_PATH):]).strip("/")
+    return code if looks_like_code(code) else ""
 
 
 class StudioViewer:
@@ -62,6 +87,9 @@ class StudioViewer:
         studio = ViewerClient(self.app_state, client, links={"api": self.api_url, "viewer": self.url})
         with self._clients_lock:
             self.clients[client.client_id] = studio
+        code = signin_code_of(self.server, client.client_id)
+        if code:  # a page that embeds the viewer signed it in with its own session (the one-screen page)
+            studio.sign_in_with_code(code)
 
     def _disconnect(self, client: viser.ClientHandle) -> None:
         with self._clients_lock:

@@ -110,17 +110,22 @@ async function propose() {
   finally { button.disabled = false; }
 }
 
+one.refreshModels = async () => {
+  // Propose only where the server has torch and a model (GET /api/models), as the viewer's panel
+  let models = { torch: false, items: [] };
+  try { models = await ufg.api("/api/models"); } catch (e) { /* an old server: no models */ }
+  ufg.el("proposals-card").hidden = !(models.torch && models.items.length);
+};
+
 one.signedIn = async me => {
   one.me = me;
   const [hands, objects] = await Promise.all([ufg.api("/api/hands"), ufg.api("/api/objects")]);
   ufg.el("one-hand").innerHTML = hands.items.map(h => `<option>${ufg.escape(h.name)}</option>`).join("");
   ufg.el("one-object").innerHTML = objects.items.map(o => `<option>${ufg.escape(o.name)}</option>`).join("");
   ufg.rememberChoices("ufg_one_screen", ["one-hand", "one-object"]);
-  // Propose only where the server has torch and a model (GET /api/models), as the viewer's panel
-  let models = { torch: false, items: [] };
-  try { models = await ufg.api("/api/models"); } catch (e) { /* an old server: no models */ }
-  ufg.el("proposals-card").hidden = !(models.torch && models.items.length);
+  await one.refreshModels();
   refreshCaptures();
+  await embedViewer();
   document.body.dataset.loaded = "1";
 };
 
@@ -130,5 +135,20 @@ document.addEventListener("keydown", ev => {
   const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName);
   if ((ev.key === "p" || ev.key === "P") && !typing && !ev.ctrlKey && !ev.metaKey && !ev.altKey && !ev.repeat) propose();
 });
-ufg.api("/api/health").then(h => { const v = ufg.viewerUrl(h); if (v) ufg.el("viewer-frame").src = v; }).catch(() => {});
+async function embedViewer() {
+  // the embedded 3-D viewer signs in as this page's user: a one-time code (POST /api/me/viewer-code) in the path of
+  // its websocket (viser's ?websocket= parameter), never a token typed or shown; without a code, its sign-in box
+  const frame = ufg.el("viewer-frame");
+  let viewer = "";
+  try { viewer = ufg.viewerUrl(await ufg.api("/api/health")).replace(/\/$/, ""); } catch (e) { return; }
+  if (!viewer) return;
+  let src = viewer;
+  try {
+    const r = await ufg.api("/api/me/viewer-code", { method: "POST" });
+    const ws = `${viewer.replace(/^http/, "ws")}/signin/${encodeURIComponent(r.code)}`;
+    src = `${viewer}/?websocket=${encodeURIComponent(ws)}`;
+  } catch (e) { /* signed out: the viewer's own sign-in box */ }
+  frame.dataset.viewer = viewer;
+  frame.src = src;
+}
 setInterval(() => { if (ufg.token()) refreshCaptures(); }, 3000);

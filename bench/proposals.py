@@ -171,11 +171,8 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
                 client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
                 live[mode] = {"url": url, "token": token, "client": client, "alone": [], "busy": [], "took": [],
                               "done": 0, "errors": []}  # fmt: skip
-            for mode in modes:  # the streams open once every server is up (an idle stream would miss its pings)
-                m = live[mode]
-                sid = m["client"].create_session(args.hand, args.obj)["id"]
-                m["stream"] = stack.enter_context(m["client"].stream(sid))
-                replay(m["stream"], frames[:30], rate=None)
+            for mode in modes:
+                live[mode]["sid"] = live[mode]["client"].create_session(args.hand, args.obj)["id"]
 
             def ask(m: dict, stop: threading.Event) -> None:
                 with StudioClient(m["url"], m["token"], timeout=300) as other:
@@ -192,13 +189,17 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
             for r in range(args.stream_rounds):  # alone, then beside proposals; the medians are reported
                 for mode in modes:
                     m = live[mode]
-                    m["alone"].append(replay(m["stream"], frames, rate=60, start_seq=1000 + 20_000 * r))
-                    stop = threading.Event()
-                    asker = threading.Thread(target=ask, args=(m, stop), daemon=True)
-                    asker.start()
-                    time.sleep(0.2)  # the first request is being judged when the stream starts
-                    m["busy"].append(replay(m["stream"], frames, rate=60, start_seq=11_000 + 20_000 * r))
-                    stop.set()
+                    # the stream opened for this round only: one left idle while the other server's phases run
+                    # (and its last proposal request finishes) would miss its pings and be closed
+                    with m["client"].stream(m["sid"]) as stream:
+                        replay(stream, frames[:30], rate=None, start_seq=20_000 * r)
+                        m["alone"].append(replay(stream, frames, rate=60, start_seq=1000 + 20_000 * r))
+                        stop = threading.Event()
+                        asker = threading.Thread(target=ask, args=(m, stop), daemon=True)
+                        asker.start()
+                        time.sleep(0.2)  # the first request is being judged when the stream starts
+                        m["busy"].append(replay(stream, frames, rate=60, start_seq=11_000 + 20_000 * r))
+                        stop.set()
                     asker.join(300)
     finally:
         if old is None:

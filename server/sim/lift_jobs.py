@@ -12,14 +12,10 @@ the hand and object names, the server's scene fingerprint, the planned grasp (``
 numpy, planned in the server by ``server.learn.sample.plan_grasp``: no torch here) and the lift params; the worker
 runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and object (no table, as
 ``server.learn.sample.grasp_scene``), the same function the server runs inline. The sampling before it runs here
-too, :func:`sample_proposals`: the CVAE (torch, one thread, this niced process) draws the ``n`` latents in one call,
-then each is planned into a ``ScriptedGrasp`` (the torch forward kinematics of ``plan_grasp``) and judged by its own
-:func:`plan_and_judge` task, so the serving process runs neither torch nor the planning beside its live streams,
-and the first verdict is in after one plan. The worker keeps the models it loaded (weights
-checked against the request's ``weights_sha256``: a model retrained meanwhile is refused, not used).
+too, ``server.learn.worker.sample_proposals`` (the CVAE's part, in server/learn: the simulator imports no learning
+code) and ``plan_and_judge``, in these same worker processes and on the scenes kept here.
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`sample_proposals`,
-:func:`plan_and_judge`.
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`scene_for`.
 """
 
 from __future__ import annotations
@@ -30,8 +26,6 @@ from typing import Any
 
 _SCENES: OrderedDict[tuple[str, str, bool], Any] = OrderedDict()
 SCENES_KEPT = 16  # compiled scenes a worker keeps (a few MB each), the least recently used one dropped first
-_MODELS: OrderedDict[tuple[str, str], tuple[Any, dict]] = OrderedDict()
-MODELS_KEPT = 2  # synthesis models a worker keeps loaded (with their encoded hands and objects)
 
 
 def init_worker(env: dict[str, str], nice: int = 0) -> None:
@@ -92,6 +86,11 @@ def fingerprint(model: Any) -> str:
     return h.hexdigest()[:16]
 
 
+def scene_for(hand: str, obj: str, want: str | None = None) -> Any:
+    """This worker's kept scene of ``hand`` on ``obj`` (no table), checked against fingerprint ``want``."""
+    return _scene(hand, obj, False, want)
+
+
 class SceneMismatchError(RuntimeError):
     """The scene a worker builds is not the live session's (see :func:`fingerprint`)."""
 
@@ -138,65 +137,3 @@ def judge_proposal(task: dict[str, Any]) -> Any:
 
     scene = _scene(task["hand"], task["object"], False, task.get("fingerprint"))
     return execute_and_judge(scene, ScriptedGrasp(**task["grasp"]), task["params"])
-
-
-class ModelChangedError(RuntimeError):
-    """The stored model's weights are not the ones the request was checked against (retrained meanwhile)."""
-
-
-def _model(name: str, weights_sha256: str) -> tuple[Any, dict]:
-    key = (name, weights_sha256)
-    if key not in _MODELS:
-        import torch
-
-        from server.learn.train import load_model
-
-        torch.set_num_threads(1)  # this worker's one core: the streams keep the others
-        loaded = load_model(name)
-        if loaded.info.get("weights_sha256") != weights_sha256:
-            raise ModelChangedError(f"model {name!r} was retrained while the proposals were asked for: ask again")
-        for old in [k for k in _MODELS if k[0] == name]:
-            del _MODELS[old]
-        _MODELS[key] = (loaded, {})
-        while len(_MODELS) > MODELS_KEPT:
-            _MODELS.popitem(last=False)
-    _MODELS.move_to_end(key)
-    return _MODELS[key]
-
-
-def warm_model(name: str, weights_sha256: str) -> int:
-    """Import torch and load the model ahead of a first proposal (a page that shows Propose asks for it)."""
-    _model(name, weights_sha256)
-    return os.getpid()
-
-
-def sample_proposals(task: dict[str, Any]) -> dict[str, Any]:
-    """Sample ``task["n"]`` grasps of ``hand`` on ``object`` from the model (``model``, ``weights_sha256``) with
-    ``seed``: one CVAE call (:func:`server.learn.sample.sample_grasps`). ``{pos, R, theta, latent, sample_s,
-    fingerprint}`` (plain numpy, the object frame; ``fingerprint``: this worker's scene of the hand and object, which
-    the judging tasks carry so a worker with another build of it refuses them). Each is planned and judged by its
-    own :func:`plan_and_judge` task, so the first verdict comes after one plan and one judging, not ``n`` plans."""
-    from server.learn.sample import sample_grasps
-
-    loaded, cache = _model(task["model"], task["weights_sha256"])
-    hand, obj = task["hand"], task["object"]
-    prop = sample_grasps(loaded, hand, obj, int(task["n"]), int(task["seed"]), cache)
-    scene = _scene(hand, obj, False)
-    return {"pos": prop.pos, "R": prop.R, "theta": prop.theta, "latent": prop.latent, "sample_s": prop.time_s,
-            "fingerprint": fingerprint(scene.model), "pid": os.getpid()}  # fmt: skip
-
-
-def plan_and_judge(task: dict[str, Any]) -> Any:
-    """Plan one sampled proposal (``pos``, ``R``, ``theta`` of :func:`sample_proposals`; the model's forward
-    kinematics, :func:`server.learn.sample.plan_grasp`) in this worker's scene and judge it as
-    :func:`judge_proposal`: its :class:`server.sim.verdict.Verdict`."""
-    from server.learn.sample import plan_grasp, sample_grasps
-    from server.sim.verdict import execute_and_judge
-
-    loaded, cache = _model(task["model"], task["weights_sha256"])
-    hand, obj = task["hand"], task["object"]
-    if ("hand", hand) not in cache:  # sampled by another worker: this one builds the hand's assets
-        sample_grasps(loaded, hand, obj, 1, 0, cache)
-    scene = _scene(hand, obj, False, task.get("fingerprint"))
-    grasp = plan_grasp(scene, cache[("hand", hand)], task["pos"], task["R"], task["theta"])
-    return execute_and_judge(scene, grasp, task["params"])

@@ -44,6 +44,7 @@ from annotation_db.engine import session_scope
 from annotation_db.models import Grasp
 from annotation_db.queries import store_capture_verdict
 from server.errors import ConflictError, UnavailableError, UserError
+from server.learn import worker as learn_worker
 from server.sim import lift_jobs
 
 if TYPE_CHECKING:
@@ -160,7 +161,7 @@ class LiftRunner:
             return
         self._warmed_models.add(key)
         try:
-            pool.submit(lift_jobs.warm_model, name, weights_sha256)
+            pool.submit(learn_worker.warm_model, name, weights_sha256)
         except (BrokenProcessPool, RuntimeError):
             self._warmed_models.discard(key)
 
@@ -263,7 +264,7 @@ class LiftRunner:
     def _proposal_error(self, exc: BaseException, pool: ProcessPoolExecutor, timeout_s: float) -> UserError:
         if isinstance(exc, lift_jobs.SceneMismatchError):
             return ConflictError(str(exc), code="scene_changed")
-        if isinstance(exc, lift_jobs.ModelChangedError):
+        if isinstance(exc, learn_worker.ModelChangedError):
             return ConflictError(str(exc), code="model_changed")
         if isinstance(exc, TimeoutError):
             return UnavailableError(f"the lift workers did not judge the proposals within {timeout_s:.0f} s: nothing "
@@ -273,15 +274,15 @@ class LiftRunner:
                                 "stored; ask again", code="lift_worker")  # fmt: skip
 
     def sample_proposals(self, task: dict[str, Any], timeout_s: float = 600.0) -> dict[str, Any]:
-        """Sample and plan model proposals in a worker (``server.sim.lift_jobs.sample_proposals``: torch and the
+        """Sample and plan model proposals in a worker (``server.learn.worker.sample_proposals``: torch and the
         planning off the serving process). Errors as :meth:`judge_proposals`'."""
         pool = self._proposal_pool()
         try:
-            plan = pool.submit(lift_jobs.sample_proposals, task).result(timeout=timeout_s)
+            plan = pool.submit(learn_worker.sample_proposals, task).result(timeout=timeout_s)
             with self._lock:
                 self.proposals_sampled += 1
             return plan
-        except (lift_jobs.SceneMismatchError, lift_jobs.ModelChangedError, TimeoutError, BrokenProcessPool,
+        except (lift_jobs.SceneMismatchError, learn_worker.ModelChangedError, TimeoutError, BrokenProcessPool,
                 RuntimeError) as exc:  # fmt: skip
             raise self._proposal_error(exc, pool, timeout_s) from None
 
@@ -293,7 +294,7 @@ class LiftRunner:
         down: 503 ``lift_worker`` (nothing stored; ask again)."""
         pool = self._proposal_pool()
         futures: list[Future] = []
-        fn = lift_jobs.judge_proposal if planned else lift_jobs.plan_and_judge
+        fn = lift_jobs.judge_proposal if planned else learn_worker.plan_and_judge
         try:
             futures = [pool.submit(fn, task) for task in tasks]
             index = {f: i for i, f in enumerate(futures)}
@@ -301,7 +302,7 @@ class LiftRunner:
                 yield index[f], f.result()
             with self._lock:
                 self.proposals_judged += len(tasks)
-        except (lift_jobs.SceneMismatchError, lift_jobs.ModelChangedError, TimeoutError, BrokenProcessPool,
+        except (lift_jobs.SceneMismatchError, learn_worker.ModelChangedError, TimeoutError, BrokenProcessPool,
                 RuntimeError) as exc:  # fmt: skip
             raise self._proposal_error(exc, pool, timeout_s) from None
         finally:

@@ -97,6 +97,10 @@ def test_one_screen_session_stream_capture_propose_and_review(studio, tmp_path):
             assert (live.hand, live.object) == ("inspire", "mug_small")
             assert page.locator("#session").input_value() == str(live.id)
             assert _wait_for(lambda: viewer.live is live, 30), "the embedded viewer did not follow the new session"
+            # from here on the page alone: the viewer's tab closed, so its software WebGL stops taking the CPU that
+            # MediaPipe and the stream need on this machine (what follows does not use it)
+            page.evaluate("() => { document.getElementById('viewer-frame').src = 'about:blank'; }")
+            assert _wait_for(lambda: viewer.closed, 30), "the viewer's tab did not close"
             # the webcam streams into the session
             got = threading.Event()
             unsubscribe = live.subscribe(lambda u: got.set() if u.result.ok else None)

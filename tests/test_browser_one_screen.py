@@ -58,6 +58,9 @@ def test_one_screen_session_stream_capture_propose_and_review(studio, tmp_path):
                     progress=False)  # fmt: skip
         args = ["learn", "train", "--data", str(tmp_path / "export"), "--preset", "tiny", "--out", "tiny_o"]
         trained.append(main([*args, "--max-steps", "2", "--no-progress"]) == 0 and main(["learn", "activate", "tiny_o"]) == 0)
+        from server.learn.store import read_info
+
+        studio.state.lifts.warm_model("tiny_o", read_info("tiny_o")["weights_sha256"])  # torch in the worker now
 
     trained: list[bool] = []
     trainer = threading.Thread(target=train, name="one-screen-train")
@@ -116,6 +119,7 @@ def test_one_screen_session_stream_capture_propose_and_review(studio, tmp_path):
             row = page.locator(f"#captures tr[data-key='{gid}']")
             row.wait_for(timeout=30_000)
             assert row.locator("td.status").inner_text() == "pending"
+            press(page, "#stop")  # the camera off: proposing needs no stream (MediaPipe would take the CPU)
             # propose from the active model; each proposal is listed as soon as it is judged; an annotator cannot
             # accept one
             trainer.join(120)
@@ -132,7 +136,6 @@ def test_one_screen_session_stream_capture_propose_and_review(studio, tmp_path):
             page.locator(f"#proposals tr[data-key='{proposals[0]}'] button[data-decide='accept']").dispatch_event("click")
             page.locator("#decision-result").filter(has_text="403").wait_for(timeout=30_000)
             page.screenshot(path=artifact("one_screen.png"))
-            press(page, "#stop")
 
             # a reviewer on the same page (another token) accepts the capture from the session's list
             context.add_init_script(f"localStorage.setItem('ufg_token', {reviewer!r})")

@@ -11,9 +11,11 @@ A model proposal's judging (issue 29: ``POST /api/proposals``) runs here too, :f
 the hand and object names, the server's scene fingerprint, the planned grasp (``ScriptedGrasp`` fields, plain
 numpy, planned in the server by ``server.learn.sample.plan_grasp``: no torch here) and the lift params; the worker
 runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and object (no table, as
-``server.learn.sample.grasp_scene``), the same function the server runs inline.
+``server.learn.sample.grasp_scene``), the same function the server runs inline. The sampling before it runs here
+too, ``server.learn.worker.sample_proposals`` (the CVAE's part, in server/learn: the simulator imports no learning
+code) and ``plan_and_judge``, in these same worker processes and on the scenes kept here.
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`.
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`scene_for`.
 """
 
 from __future__ import annotations
@@ -82,6 +84,11 @@ def fingerprint(model: Any) -> str:
     for arr in (model.body_mass, model.geom_size, model.geom_pos, model.opt.gravity):
         h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
     return h.hexdigest()[:16]
+
+
+def scene_for(hand: str, obj: str, want: str | None = None) -> Any:
+    """This worker's kept scene of ``hand`` on ``obj`` (no table), checked against fingerprint ``want``."""
+    return _scene(hand, obj, False, want)
 
 
 class SceneMismatchError(RuntimeError):

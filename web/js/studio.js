@@ -3,7 +3,7 @@
 // from the active model, and accept or reject the session's captures and the proposals (reviewers accept).
 "use strict";
 
-const one = window.ufgOneScreen = { proposals: [], captures: [], decided: [], me: null };
+const one = window.ufgOneScreen = { proposals: [], judged: [], firstShownMs: null, captures: [], decided: [], me: null };
 
 function verdictText(g) {
   const fc = ufg.indicatorText(g.force_closure, g.epsilon, g.contacts !== undefined ? g.contacts : (g.contact_bodies || []).length);
@@ -71,20 +71,35 @@ async function startSession() {
   } catch (e) { out.className = "error"; out.textContent = e.message; }
 }
 
+function showJudged() {
+  // the proposals judged so far, each shown as soon as its verdict is in (stored and ranked when all are judged)
+  const body = ufg.el("proposals").querySelector("tbody");
+  body.innerHTML = one.judged.map((p, k) => `<tr data-index="${p.index}" class="judged"><td>${k + 1}</td><td class="muted">judged</td>
+    <td>${ufg.escape(verdictText(p))}</td><td class="status">judging the rest…</td><td></td></tr>`).join("");
+}
+
 async function propose() {
   const out = ufg.el("proposal-result"), button = ufg.el("propose");
   if (button.disabled) return;
   button.disabled = true;
   out.className = "muted"; out.textContent = "proposing… each grasp is judged in MuJoCo";
+  one.judged = []; one.proposals = []; one.firstShownMs = null;
+  const t0 = performance.now();
   try {
-    // checked at once, judged in the background: the line counts the judged proposals until the reply is there
+    // checked at once, judged in the background: each judged proposal is listed as soon as its verdict is in
     let job = await ufg.api("/api/proposals", { method: "POST", body: {
       hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value),
       background: true } });
-    while (job.status === "running") {
+    for (;;) {
+      if (job.items.length) {
+        one.judged.push(...job.items);
+        if (one.firstShownMs === null) one.firstShownMs = performance.now() - t0;
+        showJudged();
+      }
+      if (job.status !== "running") break;
       out.textContent = `judging the proposals in MuJoCo: ${job.judged} / ${job.n}…`;
-      await new Promise(resolve => setTimeout(resolve, 300));
-      job = await ufg.api(`/api/proposals/jobs/${job.id}`);
+      await new Promise(resolve => setTimeout(resolve, 100));
+      job = await ufg.api(`/api/proposals/jobs/${job.id}?since=${one.judged.length}`);
     }
     if (job.status !== "done") throw new Error(`${job.error.status}: ${job.error.message}`);
     const r = job.reply;
@@ -95,17 +110,22 @@ async function propose() {
   finally { button.disabled = false; }
 }
 
+one.refreshModels = async () => {
+  // Propose only where the server has torch and a model (GET /api/models), as the viewer's panel
+  let models = { torch: false, items: [] };
+  try { models = await ufg.api("/api/models"); } catch (e) { /* an old server: no models */ }
+  ufg.el("proposals-card").hidden = !(models.torch && models.items.length);
+};
+
 one.signedIn = async me => {
   one.me = me;
   const [hands, objects] = await Promise.all([ufg.api("/api/hands"), ufg.api("/api/objects")]);
   ufg.el("one-hand").innerHTML = hands.items.map(h => `<option>${ufg.escape(h.name)}</option>`).join("");
   ufg.el("one-object").innerHTML = objects.items.map(o => `<option>${ufg.escape(o.name)}</option>`).join("");
   ufg.rememberChoices("ufg_one_screen", ["one-hand", "one-object"]);
-  // Propose only where the server has torch and a model (GET /api/models), as the viewer's panel
-  let models = { torch: false, items: [] };
-  try { models = await ufg.api("/api/models"); } catch (e) { /* an old server: no models */ }
-  ufg.el("proposals-card").hidden = !(models.torch && models.items.length);
+  await one.refreshModels();
   refreshCaptures();
+  await embedViewer();
   document.body.dataset.loaded = "1";
 };
 
@@ -115,5 +135,20 @@ document.addEventListener("keydown", ev => {
   const typing = ["INPUT", "SELECT", "TEXTAREA"].includes(ev.target.tagName);
   if ((ev.key === "p" || ev.key === "P") && !typing && !ev.ctrlKey && !ev.metaKey && !ev.altKey && !ev.repeat) propose();
 });
-ufg.api("/api/health").then(h => { const v = ufg.viewerUrl(h); if (v) ufg.el("viewer-frame").src = v; }).catch(() => {});
+async function embedViewer() {
+  // the embedded 3-D viewer signs in as this page's user: a one-time code (POST /api/me/viewer-code) in the path of
+  // its websocket (viser's ?websocket= parameter), never a token typed or shown; without a code, its sign-in box
+  const frame = ufg.el("viewer-frame");
+  let viewer = "";
+  try { viewer = ufg.viewerUrl(await ufg.api("/api/health")).replace(/\/$/, ""); } catch (e) { return; }
+  if (!viewer) return;
+  let src = viewer;
+  try {
+    const r = await ufg.api("/api/me/viewer-code", { method: "POST" });
+    const ws = `${viewer.replace(/^http/, "ws")}/signin/${encodeURIComponent(r.code)}`;
+    src = `${viewer}/?websocket=${encodeURIComponent(ws)}`;
+  } catch (e) { /* signed out: the viewer's own sign-in box */ }
+  frame.dataset.viewer = viewer;
+  frame.src = src;
+}
 setInterval(() => { if (ufg.token()) refreshCaptures(); }, 3000);

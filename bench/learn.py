@@ -91,6 +91,20 @@ def main() -> None:
     ap.add_argument(
         "--diagnose", action="store_true", help="also: training objects, and z at the prior's mean"
     )
+    ap.add_argument(
+        "--rank",
+        type=int,
+        default=4,
+        metavar="K",
+        help="also rank K draws per grasp by the pre-check, for the model and retrieval alike (0: off)",
+    )
+    ap.add_argument(
+        "--priors",
+        nargs="*",
+        default=["normal"],
+        help="also judge the model's raw samples with these priors beside the config's (normal, aggregate)",
+    )
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument("--model-name", help="the stored model's name (default bench-PRESET; replaced each run)")
     ap.add_argument("--workdir", type=Path, help="keep the data dir here (default: a temporary one)")
     args = ap.parse_args()
@@ -106,6 +120,9 @@ def main() -> None:
 
     get_settings(fresh=True)
     import torch
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
 
     from server.learn.data import read_export
     from server.learn.presets import preset
@@ -199,21 +216,23 @@ def _data_note(t) -> None:
     )
 
 
-def _emit_table(args, report, label: str = "") -> None:
-    from server.learn.evaluate import NN
+def _emit_table(args, report, label: str = "", extra: dict | None = None) -> None:
+    from server.learn.evaluate import NN, RANKED
 
     table = {(t["hand"], t["category"], t["method"]): t for t in report["table"]}
     for (hand, cat, method), t in sorted(table.items()):
-        if method == NN:
+        if method.startswith(NN):
             continue
-        base = table.get((hand, cat, NN))
+        ranked = method.endswith(RANKED)
+        base = table.get((hand, cat, NN + RANKED if ranked else NN))
         emit(
             BENCH,
-            f"lift success {hand} {cat}{label}",
+            f"lift success {hand} {cat}{label}" + (f" ranked (best of {args.rank})" if ranked else ""),
             100 * t["lift_success_mean"],
             "%",
             baseline=None if base is None else 100 * base["lift_success_mean"],
-            baseline_name="nearest-neighbour retrieval (same objects, seeds)",
+            baseline_name="nearest-neighbour retrieval (same objects, seeds"
+            + (f", the same best-of-{args.rank} pre-check)" if ranked else ")"),
             rate=True,
             ratio=None
             if not base or not base["lift_success_mean"]
@@ -227,8 +246,11 @@ def _emit_table(args, report, label: str = "") -> None:
             ),
             grasps=t["grasps"],
             seeds=args.seeds,
+            prior=report.get("prior"),
+            sample_s=round(t["time_s"], 3),
             load=round(os.getloadavg()[0], 1),
             digits=1,
+            **(extra or {}),
         )
 
 
@@ -240,12 +262,25 @@ def evaluate_and_emit(args, name: str, tables) -> None:
 
     work = args.workdir
     loaded = load_model(name)
+    prior = str(loaded.model.cfg.get("prior", "normal"))
     t0 = time.perf_counter()
-    report = evaluate(loaded, seeds=args.seeds, n=args.n, objects=args.eval_objects, progress=False)
+    report = evaluate(
+        loaded, seeds=args.seeds, n=args.n, objects=args.eval_objects, progress=False, rank_k=args.rank
+    )
+    report["prior"] = prior
     eval_s = time.perf_counter() - t0
     if work is not None:
         write_report(report, work / "eval")
-    _emit_table(args, report)
+    _emit_table(args, report, extra={"steps": loaded.info["steps"]})
+    for other in args.priors:
+        if other == prior:
+            continue
+        # the same model, z drawn from another prior (raw samples only): what the prior alone changes
+        loaded.model.cfg["prior"] = other
+        rep = evaluate(loaded, seeds=args.seeds, n=args.n, objects=args.eval_objects, progress=False)
+        rep["prior"] = other
+        _emit_table(args, rep, f" (prior {other})", extra={"steps": loaded.info["steps"]})
+        loaded.model.cfg["prior"] = prior
     if args.diagnose:
         # memorisation: the same model on (a few of) its own training objects; and z at the prior's mean
         train_objs = sorted({o for d in loaded.info["data"] for o, s in d["splits"].items() if s == "train"})

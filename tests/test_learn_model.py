@@ -408,7 +408,6 @@ def test_the_ablations_train_and_sample(studio):
     assert load_model("tiny_onehot").model.categories == ["bottle", "mug"]
 
 
-
 def test_sampling_at_z_zero_gives_the_prior_mean_grasp_for_every_seed(studio):
     """``z_scale`` 0 (the bench's diagnosis: the decoder at the prior's mean) decodes one grasp, whatever the seed;
     the default draws differ between seeds."""
@@ -450,3 +449,98 @@ def test_the_posterior_tells_the_grasps_of_one_object_apart(studio):
     print({s: (round(p["kl"], 3), round(p["trans_m"], 4)) for s, p in got.items()})
     assert got[10.0]["kl"] > 3 * max(got[1.0]["kl"], 0.3), got
     assert got[10.0]["trans_m"] < got[1.0]["trans_m"], got
+
+
+def test_the_kl_weight_warms_up_and_free_bits_floor_each_dimension():
+    """``kl_warmup``: the KL weight ramps linearly from 0 to ``w_kl``; without it the weight is ``w_kl`` from the
+    first step. ``free_bits``: a latent dimension whose batch-mean KL is below the floor counts as the floor in the
+    loss term (no gradient pulls it lower), the KL reported stays the true one."""
+    from server.learn.train import kl_term, kl_weight
+
+    cfg = preset("tiny", w_kl=0.5, kl_warmup=100)
+    assert [kl_weight(cfg, s) for s in (0, 50, 100, 400)] == [0.0, 0.25, 0.5, 0.5]
+    assert kl_weight(preset("tiny", w_kl=0.5), 0) == 0.5
+    mu = torch.tensor([[2.0, 0.0], [0.0, 0.0]], requires_grad=True)
+    logvar = torch.zeros(2, 2)
+    loss, kl = kl_term(mu, logvar)
+    assert torch.isclose(kl, torch.tensor(1.0)) and torch.isclose(loss, kl)  # 0.5 * mean(4, 0) on dimension 0
+    loss, kl = kl_term(mu, logvar, free_bits=0.5)
+    assert torch.isclose(kl, torch.tensor(1.0)) and torch.isclose(loss, torch.tensor(1.5))  # dim 1 floored
+    loss.backward()
+    assert mu.grad is not None and mu.grad[:, 1].abs().sum() == 0 and mu.grad[0, 0] > 0
+
+
+def test_training_keeps_the_aggregate_posterior_and_sampling_draws_from_it(studio):
+    """A trained model keeps its training grasps' posteriors (one per train-split grasp, with their category);
+    the ``aggregate`` prior (the presets') draws each z from one of them, of the object's category; ``normal``
+    draws N(0, I) as the paper's code; a model stored without them samples N(0, I); an unknown prior is refused."""
+    from server.errors import UserError
+    from server.learn.sample import sample_grasps
+
+    loaded = load_model("tiny1")
+    bank = loaded.model.z_bank
+    table = read_export(studio["root"] / "export")
+    n_train = int((table.splits == "train").sum())
+    assert bank is not None and len(bank["mu"]) == len(bank["std"]) == len(bank["category"]) == n_train
+    assert set(bank["category"]) == {"bottle", "mug"} and bool((bank["std"] > 0).all())
+    assert loaded.model.cfg["prior"] == "aggregate"
+    # a bank whose categories sit far apart, with narrow posteriors: each draw lands on its category's side
+    mug = torch.tensor([c == "mug" for c in bank["category"]], dtype=torch.float32)[:, None]
+    loaded.model.z_bank = {
+        **bank,
+        "mu": 10 * (2 * mug - 1).expand(-1, 4),
+        "std": torch.full((n_train, 4), 1e-3),
+    }
+    try:
+        g = sample_grasps(loaded, "inspire", "mug_small", 32, seed=4)
+        b = sample_grasps(loaded, "inspire", "bottle_small", 32, seed=4)
+        assert np.allclose(g.latent, 10, atol=0.01) and np.allclose(b.latent, -10, atol=0.01)
+        assert np.array_equal(sample_grasps(loaded, "inspire", "mug_small", 32, seed=4).pos, g.pos)
+        n = sample_grasps(loaded, "inspire", "mug_small", 32, seed=4, prior="normal")
+        assert abs(float(n.latent.mean())) < 0.5 and 0.5 < float(n.latent.std()) < 1.5
+        loaded.model.z_bank = None  # a model stored before the bank: N(0, I)
+        assert np.array_equal(sample_grasps(loaded, "inspire", "mug_small", 32, seed=4).latent, n.latent)
+    finally:
+        loaded.model.z_bank = bank
+    with pytest.raises(UserError) as err:
+        sample_grasps(loaded, "inspire", "mug_small", 2, seed=4, prior="uniform")
+    assert err.value.code == "prior"
+
+
+def test_ranking_keeps_the_best_judged_draw_of_each_group(studio):
+    """Sampling-time selection: of each ``k`` consecutive draws, the one the pre-check (close and squeeze in MuJoCo,
+    force closure + epsilon, no lift) judges best is kept. A held scripted grasp beats the same grasp with the palm
+    moved 30 cm away, in either order; ``k`` 1 keeps every draw unjudged."""
+    from server.learn.sample import grasp_scene, precheck, rank_draws
+    from server.robots.description import quat_to_matrix
+
+    table = read_export(studio["root"] / "export")
+    i = int(np.flatnonzero(table.objects == "bottle_small")[0])
+    cfg = preset("tiny")
+    ha = HandAssets.build("inspire", cfg["n_hand"], cfg["n_keypoints"])
+    scene = grasp_scene("inspire", "bottle_small")
+    R = quat_to_matrix(table.quat[[i, i, i, i]])
+    good = table.pos[i]
+    pos = np.stack([good + [0.3, 0.0, 0.0], good, good, good + [0.3, 0.0, 0.0]])
+    theta = table.theta[[i, i, i, i]]
+    keep, scores = rank_draws(scene, ha, pos, R, theta, 2)
+    assert keep.tolist() == [1, 2]
+    assert scores[0] == precheck(scene, ha, pos[1], R[1], theta[1]) and scores[0][0] is True
+    assert precheck(scene, ha, pos[0], R[0], theta[0]) < scores[0]
+    assert rank_draws(scene, ha, pos, R, theta, 1)[0].tolist() == [0, 1, 2, 3]
+
+
+def test_ranked_sampling_is_deterministic_by_seed_and_returns_some_of_the_draws(studio):
+    """``sample_ranked``: n grasps, each the best of k prior draws; the same seed gives the same grasps, and every
+    kept grasp is one of ``sample_grasps``' n * k draws with that seed (whose signature is unchanged)."""
+    from server.learn.sample import sample_grasps, sample_ranked
+
+    loaded = load_model("tiny1")
+    a = sample_ranked(loaded, "inspire", "bottle_small", n=2, seed=7, k=2)
+    b = sample_ranked(loaded, "inspire", "bottle_small", n=2, seed=7, k=2)
+    draws = sample_grasps(loaded, "inspire", "bottle_small", 4, 7)
+    assert len(a) == 2 and np.array_equal(a.pos, b.pos) and np.array_equal(a.theta, b.theta)
+    assert a.scores is not None and len(a.scores) == 2 and a.precheck_s > 0
+    for g in range(2):
+        match = np.flatnonzero(np.all(np.isclose(draws.pos, a.pos[g]), axis=1))
+        assert len(match) and match[0] // 2 == g

@@ -7,7 +7,10 @@ baseline (retrieval): the training object of the same category closest in size (
 grasps moved onto the test object (palm positions about the clouds' centroids;
 rotations and joints kept: the height scaled by the heights' ratio, the
 sideways offset shortened by the change of radius so the palm keeps its distance to the surface). Models given with ``compare`` (e.g. the no-condition and one-hot ablations) are judged on
-the same objects and seeds. Per category and method: lift success mean and std over the seeds, force-closure rate,
+the same objects and seeds. ``rank_k`` > 1 adds sampling-time selection beside the raw samples: every method
+(retrieval included, with the same budget) draws ``k`` grasps per requested one, ranks them by the cheap pre-check
+(:func:`server.learn.sample.precheck`: close and squeeze, force closure + epsilon, no lift) and keeps the best; those
+rows are the method's name plus :data:`RANKED`. Per category and method: lift success mean and std over the seeds, force-closure rate,
 mean epsilon, mean penetration, functional-part hit rate, diversity (the mean per-joint standard deviation of the
 proposals, rad) and sampling time.
 """
@@ -22,13 +25,15 @@ from pathlib import Path
 import numpy as np
 
 from server.learn.data import read_export
-from server.learn.sample import grasp_scene, sample_grasps, validate
+from server.learn.sample import grasp_scene, rank_draws, sample_grasps, sample_ranked, validate
 from server.learn.train import LoadedModel, ObjectAssets
 from server.robots.description import quat_to_matrix
 
-__all__ = ["evaluate", "nearest_neighbour", "write_report"]
+__all__ = ["NN", "RANKED", "evaluate", "nearest_neighbour", "write_report"]
 
 NN = "nearest-neighbour"
+#: the suffix of a method's rows with sampling-time selection (best of ``rank_k`` draws by the pre-check)
+RANKED = " ranked"
 
 
 def nearest_neighbour(table, test_obj: ObjectAssets, train_objs: dict[str, ObjectAssets], n: int, seed: int):
@@ -66,8 +71,10 @@ def evaluate(
     hands=None,
     progress: bool = True,
     compare: list[LoadedModel] | None = None,
+    rank_k: int = 0,
 ) -> dict:
-    """Judge the model, the nearest-neighbour baseline and ``compare`` models; returns the report dict."""
+    """Judge the model, the nearest-neighbour baseline and ``compare`` models (raw, and with ``rank_k`` > 1 also
+    ranked: see the module docstring); returns the report dict."""
     info = loaded.info
     methods = {info["name"]: loaded, **{m.info["name"]: m for m in (compare or [])}}
     jobs = []
@@ -84,7 +91,8 @@ def evaluate(
             f"no {split} objects to evaluate on (hands {hands or 'all'}, objects {objects or 'all'})",
             code="nothing_to_eval",
         )
-    total = len(jobs) * len(seeds) * n * (len(methods) + 1)
+    ranked = int(rank_k) > 1
+    total = len(jobs) * len(seeds) * n * (len(methods) + 1) * (2 if ranked else 1)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -105,8 +113,23 @@ def evaluate(
                 ha = assets[("hand", hand)]
                 verdicts = _judge_all(scene, ha, prop.pos, prop.R, prop.theta)
                 rows.append(_row(hand, obj, d, seed, mname, verdicts, prop.theta, prop.time_s))
+                if ranked:
+                    best = sample_ranked(m, hand, obj, n, seed, int(rank_k), assets)
+                    verdicts = _judge_all(scene, ha, best.pos, best.R, best.theta)
+                    rows.append(
+                        _row(
+                            hand,
+                            obj,
+                            d,
+                            seed,
+                            mname + RANKED,
+                            verdicts,
+                            best.theta,
+                            best.time_s + best.precheck_s,
+                        )
+                    )
                 if bar is not None:
-                    bar.update(n)
+                    bar.update(n * (2 if ranked else 1))
             test_obj = assets[("object", obj)]
             train_objs = {
                 o: assets.get(("object", o)) or ObjectAssets.build(o, cfg["n_obj"], int(cfg["seed"]))
@@ -123,8 +146,20 @@ def evaluate(
                 rows.append(
                     _row(hand, obj, d, seed, NN, verdicts, theta, time.perf_counter() - t0, source=src)
                 )
+            if ranked:
+                t0 = time.perf_counter()
+                nn_ = nearest_neighbour(table, test_obj, train_objs, n * int(rank_k), seed)
+                if nn_ is not None:
+                    src, pos, R, theta = nn_
+                    ha = assets[("hand", hand)]
+                    keep, _ = rank_draws(scene, ha, pos, R, theta, int(rank_k))
+                    verdicts = _judge_all(scene, ha, pos[keep], R[keep], theta[keep])
+                    rows.append(
+                        _row(hand, obj, d, seed, NN + RANKED, verdicts, theta[keep], time.perf_counter() - t0,
+                             source=src)
+                    )  # fmt: skip
             if bar is not None:
-                bar.update(n)
+                bar.update(n * (2 if ranked else 1))
     if bar is not None:
         bar.close()
     return _summarise(rows, split, seeds, n, list(methods))

@@ -181,6 +181,9 @@ class CVAE(nn.Module):
         self.heads = nn.ModuleDict(
             {h: GraspHead(2 * emb + latent, int(cfg["head_hidden"]), lim) for h, lim in limits.items()}
         )
+        #: the training grasps' posteriors (:func:`server.learn.train.posterior_bank`), set after training and on
+        #: loading; None for a model stored before it (sampling then draws from N(0, I) only)
+        self.z_bank: dict | None = None
 
     @property
     def hands(self) -> list[str]:

@@ -8,7 +8,12 @@ turns each batch's object and grasps by a random angle about the vertical (``cpu
 CPU the model learns the objects' canonical frames first; the functional parts of a category sit alike in them).
 ``posterior_pos_scale``: the CVAE posterior's point coordinates times this (:class:`server.learn.model.Posterior`;
 models stored without it read 1). An optional ``z_scale`` (default 1) scales the prior's draws when sampling: 0 decodes
-the prior's mean (``bench/learn.py --diagnose``).
+the prior's mean (``bench/learn.py --diagnose``). ``prior``: where sampling draws z from
+(:func:`server.learn.sample.sample_grasps`): ``"aggregate"`` (every preset) the training grasps' posteriors of the
+object's category, kept with the model (:func:`server.learn.train.posterior_bank`), or ``"normal"``, N(0, I) as the
+paper's code does; on the seed set the same model lifts 57.5 % with the first and 31.7 % with the second
+(docs/learn.md). ``kl_warmup`` (steps; default 0) ramps the KL weight up from 0 (:func:`server.learn.train.kl_weight`),
+``free_bits`` (nats per latent dimension; default 0) floors each dimension's KL in the loss.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ PRESETS: dict[str, dict] = {
         "latent": 4,
         "posterior_hidden": 32,
         "posterior_pos_scale": 10.0,
+        "prior": "aggregate",
         "head_hidden": 64,
         "dynamic": False,
         "batch": 16,
@@ -53,6 +59,7 @@ PRESETS: dict[str, dict] = {
         "latent": 4,
         "posterior_hidden": 128,
         "posterior_pos_scale": 10.0,
+        "prior": "aggregate",
         "head_hidden": 256,
         "dynamic": False,
         "batch": 32,
@@ -74,6 +81,7 @@ PRESETS: dict[str, dict] = {
         "latent": 4,
         "posterior_hidden": 256,
         "posterior_pos_scale": 10.0,
+        "prior": "aggregate",
         "head_hidden": 512,
         "dynamic": True,
         "batch": 64,

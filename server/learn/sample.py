@@ -8,6 +8,11 @@ object: the same grasps.
 behind the palm pose, moves in, closes towards the predicted joint values (past them until each finger touches, then
 squeezes), and is judged with force closure + epsilon, penetration, functional-part contacts and the lift test
 (:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
+
+:func:`sample_ranked`: sampling-time selection. ``k`` latent draws per requested grasp, each given a cheap physics
+pre-check (:func:`precheck`: the same close and squeeze in MuJoCo, then force closure + epsilon of the contacts, and
+no lift test), the best-judged draw of each ``k`` kept. :func:`rank_draws` is the selection alone, so a baseline
+(e.g. retrieval's ``k`` retrieved grasps per request, :mod:`server.learn.evaluate`) gets the same budget.
 """
 
 from __future__ import annotations
@@ -23,7 +28,17 @@ from server.learn.model import rotation_6d_to_matrix
 from server.learn.train import HandAssets, LoadedModel, ObjectAssets, object_input
 from server.sim.verdict import Verdict, execute_and_judge
 
-__all__ = ["Proposal", "Verdict", "grasp_scene", "plan_grasp", "sample_grasps", "validate"]
+__all__ = [
+    "Proposal",
+    "Verdict",
+    "grasp_scene",
+    "plan_grasp",
+    "precheck",
+    "rank_draws",
+    "sample_grasps",
+    "sample_ranked",
+    "validate",
+]
 
 
 @dataclass
@@ -39,6 +54,9 @@ class Proposal:
     theta: np.ndarray
     time_s: float = 0.0
     latent: np.ndarray | None = None
+    #: :func:`sample_ranked` only: the kept draws' pre-check scores (:func:`precheck`) and the seconds spent on them
+    scores: list[tuple] | None = None
+    precheck_s: float = 0.0
 
     def __len__(self) -> int:
         return len(self.pos)
@@ -69,8 +87,13 @@ def sample_grasps(
     seed: int = 0,
     assets: dict | None = None,
     z_scale: float | None = None,
+    prior: str | None = None,
 ) -> Proposal:
-    """``n`` grasps of ``hand`` on ``obj`` from ``loaded``'s prior (see module docstring). ``assets``: a cache
+    """``n`` grasps of ``hand`` on ``obj`` from ``loaded``'s prior (see module docstring). ``prior`` (default the
+    config's ``prior``, else ``"normal"``): ``"normal"`` draws z from N(0, I) (the paper's CVAE); ``"aggregate"``
+    from the training grasps' posteriors (:func:`server.learn.train.posterior_bank`): a training grasp of the
+    object's category (of any category where the model saw none) picked at random, z from its q(z | grasp); a model
+    stored without them falls back to N(0, I). ``assets``: a cache
     ``{("hand"|"object", name): HandAssets|ObjectAssets}`` shared between calls; it also keeps the encoded hand and
     object features, so a second call for the same hand and object only decodes (``time_s`` says what each took)."""
     model = loaded.model
@@ -93,7 +116,7 @@ def sample_grasps(
             assets[key] = (*model.encode(ha.rest[None], obj_pts, category=oa.category), c)
         fh, fo, c = assets[key]
         scale = float(cfg.get("z_scale", 1.0) if z_scale is None else z_scale)
-        z = scale * torch.randn((n, model.latent), generator=gen)
+        z = scale * _draw_z(model, hand, oa.category, n, gen, prior or str(cfg.get("prior", "normal")))
         t, r6, theta = model.decode(hand, fh, fo, z)
         R = rotation_6d_to_matrix(r6)
     lim = ha.limits.numpy()
@@ -108,6 +131,22 @@ def sample_grasps(
         time.perf_counter() - t0,
         z.double().numpy(),
     )
+
+
+def _draw_z(model, hand: str, category: str, n: int, gen: torch.Generator, prior: str) -> torch.Tensor:
+    eps = torch.randn((n, model.latent), generator=gen)
+    bank = model.z_bank
+    if prior == "normal" or bank is None:
+        return eps
+    if prior != "aggregate":
+        from server.errors import UserError
+
+        raise UserError(f"unknown prior {prior!r}: use normal or aggregate", code="prior")
+    rows = [i for i, (h, c) in enumerate(zip(bank["hand"], bank["category"], strict=True)) if h == hand]
+    same = [i for i in rows if bank["category"][i] == category]
+    pool = torch.tensor(same or rows or list(range(len(bank["hand"]))))
+    pick = pool[torch.randint(len(pool), (n,), generator=gen)]
+    return bank["mu"][pick] + bank["std"][pick] * eps
 
 
 def grasp_scene(hand: str, obj: str, cache: dict | None = None):
@@ -204,3 +243,74 @@ def validate(
     :func:`server.sim.verdict.execute_and_judge`."""
     grasp = plan_grasp(scene, ha, pos, R, theta, overshoot, past, thumb_abduction)
     return execute_and_judge(scene, grasp, lift_params)
+
+
+def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.ndarray) -> tuple:
+    """The cheap pre-check a draw is ranked by: the grasp planned (:func:`plan_grasp`) and closed and squeezed in
+    ``scene`` (:func:`server.sim.grasps.execute_grasp`), then the force closure and epsilon of its contacts; no lift
+    test. The score, larger is better: ``(force closure, fingers touching, epsilon, -penetration m)``."""
+    from server.grasp import evaluate
+    from server.sim.contacts import contact_arrays, max_penetration
+    from server.sim.grasps import execute_grasp
+    from server.sim.session import SimSession
+
+    run = execute_grasp(scene, plan_grasp(scene, ha, pos, R, theta), session=SimSession(scene))
+    pts, nrm, _ = contact_arrays(run.contacts)
+    data = run.session.data
+    q = evaluate(
+        pts, nrm, scene.object_com(data), scene.obj.radius, object_rotation=scene.object_rotation(data)
+    )
+    fingers = len({c.finger for c in run.contacts})
+    return (bool(q.force_closure), fingers, round(float(q.epsilon), 6), -float(max_penetration(run.contacts)))
+
+
+def rank_draws(
+    scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.ndarray, k: int
+) -> tuple[np.ndarray, list[tuple]]:
+    """Sampling-time selection over ``len(pos) // k`` groups of ``k`` consecutive draws: ``(the index of each
+    group's best draw by :func:`precheck` (the first on a tie), its score)``."""
+    k = max(1, int(k))
+    keep, scores = [], []
+    for g in range(len(pos) // k):
+        best, best_score = g * k, None
+        for i in range(g * k, (g + 1) * k):
+            sc = precheck(scene, ha, pos[i], R[i], theta[i]) if k > 1 else ()
+            if best_score is None or sc > best_score:
+                best, best_score = i, sc
+        keep.append(best)
+        scores.append(best_score or ())
+    return np.asarray(keep, dtype=int), scores
+
+
+def sample_ranked(
+    loaded: LoadedModel,
+    hand: str,
+    obj: str,
+    n: int = 8,
+    seed: int = 0,
+    k: int = 8,
+    assets: dict | None = None,
+    z_scale: float | None = None,
+    prior: str | None = None,
+) -> Proposal:
+    """``n`` grasps, each the best of ``k`` prior draws by :func:`precheck` (``n * k`` draws with ``seed`` from
+    :func:`sample_grasps`, group i = draws ``i k .. i k + k - 1``). Same model, seed, ``k`` and object: the same
+    grasps. ``time_s`` is the sampling's, ``precheck_s`` the pre-checks'."""
+    assets = assets if assets is not None else {}
+    draws = sample_grasps(loaded, hand, obj, n * max(1, int(k)), seed, assets, z_scale, prior)
+    t0 = time.perf_counter()
+    keep, scores = rank_draws(
+        grasp_scene(hand, obj, assets), assets[("hand", hand)], draws.pos, draws.R, draws.theta, k
+    )
+    return Proposal(
+        hand,
+        obj,
+        draws.joint_names,
+        draws.pos[keep],
+        draws.R[keep],
+        draws.theta[keep],
+        draws.time_s,
+        None if draws.latent is None else draws.latent[keep],
+        scores,
+        time.perf_counter() - t0,
+    )

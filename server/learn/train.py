@@ -33,9 +33,12 @@ __all__ = [
     "ObjectAssets",
     "Trained",
     "batch_loss",
+    "kl_term",
+    "kl_weight",
     "list_models",
     "load_model",
     "models_dir",
+    "posterior_bank",
     "read_info",
     "train",
 ]
@@ -129,20 +132,89 @@ def object_input(obj: ObjectAssets, n: int, rng: np.random.Generator, angle: flo
 # ------------------------------------------------------------------------------------------------------ losses
 
 
+def kl_weight(cfg: dict, step: int) -> float:
+    """The CVAE's KL weight at training step ``step`` (0-based): ``w_kl``, ramped linearly from 0 over the first
+    ``kl_warmup`` steps when the config has them (a KL warm-up: the posterior learns to carry the grasp before the
+    KL term pulls it onto the prior N(0, I) that sampling draws from)."""
+    w, n = float(cfg["w_kl"]), int(cfg.get("kl_warmup", 0) or 0)
+    return w if n <= 0 else w * min(1.0, step / n)
+
+
+def kl_term(
+    mu: torch.Tensor, logvar: torch.Tensor, free_bits: float = 0.0
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(the KL loss term, the KL itself)``, both the batch mean of KL(q(z | grasp) || N(0, I)) summed over the
+    latent dimensions; with ``free_bits`` > 0 each dimension's batch-mean KL counts at least that much (nats) in
+    the loss term, so the optimiser gains nothing by collapsing a dimension below it."""
+    per_dim = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp())).mean(dim=0)
+    kl = per_dim.sum()
+    return (per_dim.clamp(min=float(free_bits)).sum() if free_bits > 0 else kl), kl
+
+
+def _posterior(model: CVAE, hand: HandAssets, fh, fo, obj_pts, kp_true):
+    # the posterior sees the hand's keypoints at the true grasp and as many object points (the first ones of the
+    # already shuffled draw), with their features
+    q = min(obj_pts.shape[1], 2 * kp_true.shape[1])
+    return model.posterior_z(fh[:, hand.kp_index], fo[:, :q], kp_true, obj_pts[:, :q])
+
+
+def posterior_bank(
+    model: CVAE, cfg: dict, tables: list[GraspTable], hands: dict, objects: dict, categories: dict[str, str]
+) -> dict:
+    """The aggregate posterior of the training grasps, for sampling (``prior: "aggregate"``,
+    :func:`server.learn.sample.sample_grasps`): every train-split grasp's ``q(z | grasp)`` mean and standard
+    deviation, with its hand and its object's category (``{"mu", "std", "hand", "category"}``). Drawing z from
+    it instead of N(0, I) closes the gap between the posterior the decoder was trained on and the prior (a
+    density fitted to the latents after training: the posteriors' mixture, per category)."""
+    mus, stds, hand_of, cat_of = [], [], [], []
+    was = model.training
+    model.eval()
+    with torch.no_grad():
+        for ti, oname, ix in _groups(tables, "train"):
+            tab = tables[ti]
+            hand = hands[tab.hand]
+            obj_pts, c, Rz = object_input(objects[oname], int(cfg["n_obj"]), np.random.default_rng(0), 0.0)
+            R = torch.tensor(Rz @ quat_to_matrix(tab.quat[ix]), dtype=torch.float32)
+            T = torch.tensor(tab.pos[ix] @ Rz.T - c, dtype=torch.float32)
+            fh, fo = model.encode(hand.rest[None], obj_pts)
+            mu, logvar = _posterior(
+                model,
+                hand,
+                fh,
+                fo,
+                obj_pts,
+                hand.pose(R, T, torch.tensor(tab.theta[ix], dtype=torch.float32)),
+            )
+            mus.append(mu)
+            stds.append(torch.exp(0.5 * logvar))
+            hand_of += [tab.hand] * len(ix)
+            cat_of += [categories.get(oname, "")] * len(ix)
+    model.train(was)
+    return {"mu": torch.cat(mus), "std": torch.cat(stds), "hand": hand_of, "category": cat_of}
+
+
 def batch_loss(
-    model: CVAE, cfg: dict, hand: HandAssets, obj_pts, c, Rz, pos, quat, theta, gen: torch.Generator
+    model: CVAE,
+    cfg: dict,
+    hand: HandAssets,
+    obj_pts,
+    c,
+    Rz,
+    pos,
+    quat,
+    theta,
+    gen: torch.Generator,
+    w_kl: float | None = None,
 ):
     """The paper's loss on one batch of one hand on one object (grasps ``pos`` (B,3), ``quat`` (B,4), ``theta``
-    (B,n), object frame): KL + grasp-vector L1 + keypoint L1 through the FK. Returns ``(total, parts dict)``."""
+    (B,n), object frame): KL + grasp-vector L1 + keypoint L1 through the FK. ``w_kl``: the KL weight of this step
+    (:func:`kl_weight`; default the config's ``w_kl``). Returns ``(total, parts dict)``."""
     R = torch.tensor(Rz @ quat_to_matrix(quat), dtype=torch.float32)
     T = torch.tensor(pos @ Rz.T - c, dtype=torch.float32)
     th = torch.tensor(theta, dtype=torch.float32)
     fh, fo = model.encode(hand.rest[None], obj_pts)
     kp_true = hand.pose(R, T, th)
-    # the posterior sees the hand's keypoints at the true grasp and as many object points (the first ones of the
-    # already shuffled draw), with their features
-    q = min(obj_pts.shape[1], 2 * kp_true.shape[1])
-    mu, logvar = model.posterior_z(fh[:, hand.kp_index], fo[:, :q], kp_true, obj_pts[:, :q])
+    mu, logvar = _posterior(model, hand, fh, fo, obj_pts, kp_true)
     eps = torch.randn(mu.shape, generator=gen)
     z = mu + eps * torch.exp(0.5 * logvar)
     t, r6, th_hat = model.decode(hand.name, fh, fo, z)
@@ -153,13 +225,13 @@ def batch_loss(
     R_hat = rotation_6d_to_matrix(r6)
     kp_hat = hand.pose(R_hat, t, th_hat)
     l_kp = (kp_hat - kp_true).abs().mean()
-    kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(dim=-1)).mean()
+    kl_loss, kl = kl_term(mu, logvar, float(cfg.get("free_bits", 0.0) or 0.0))
     total = (
         cfg["w_trans"] * l_t
         + cfg["w_rot"] * l_r
         + cfg["w_joint"] * l_j
         + cfg["w_keypoint"] * l_kp
-        + cfg["w_kl"] * kl
+        + (float(cfg["w_kl"]) if w_kl is None else w_kl) * kl_loss
     )
     parts = {
         k: float(v.detach())
@@ -300,7 +372,17 @@ def train(
                 angle = float(rng.uniform(0, 2 * math.pi)) if cfg.get("augment_z", True) else 0.0
                 obj_pts, c, Rz = object_input(objects[oname], int(cfg["n_obj"]), rng, angle)
                 loss, parts = batch_loss(
-                    model, cfg, hands[tab.hand], obj_pts, c, Rz, tab.pos[bi], tab.quat[bi], tab.theta[bi], gen
+                    model,
+                    cfg,
+                    hands[tab.hand],
+                    obj_pts,
+                    c,
+                    Rz,
+                    tab.pos[bi],
+                    tab.quat[bi],
+                    tab.theta[bi],
+                    gen,
+                    w_kl=kl_weight(cfg, step),
                 )
                 opt.zero_grad()
                 loss.backward()
@@ -331,6 +413,8 @@ def train(
         bar.close()
     wall = time.perf_counter() - t0
     _save_checkpoint(folder, _state(model, opt, cfg, data_key, step, epoch, history, rng, gen))
+    obj_cats = {o: c for t in tables for o, c in t.object_categories.items()}
+    model.z_bank = posterior_bank(model, cfg, tables, hands, objects, obj_cats)
     info = _store(folder, name, model, cfg, tables, hands, history, wall, step, get_settings().file_store)
     return Trained(name, folder, info)
 
@@ -362,6 +446,7 @@ def _store(folder, name, model, cfg, tables, hands, history, wall, steps, file_s
             "cfg": dict(cfg),
             "hands": list(model.hands),
             "categories": model.categories,
+            "z_bank": model.z_bank,
         },
         buf,
     )
@@ -460,5 +545,6 @@ def load_model(name: str) -> LoadedModel:
     limits = {h: torch.tensor(v["limits"], dtype=torch.float32) for h, v in info["hands"].items()}
     model = CVAE(state["cfg"], limits, state.get("categories"))
     model.load_state_dict(state["model"])
+    model.z_bank = state.get("z_bank")  # models stored before it have none: they sample N(0, I) only
     model.eval()
     return LoadedModel(name, info, model)

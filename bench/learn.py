@@ -105,6 +105,11 @@ def main() -> None:
         help="also judge the model's raw samples with these priors beside the config's (normal, aggregate)",
     )
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    ap.add_argument(
+        "--eval-only",
+        action="store_true",
+        help="judge the stored --model-name again (its training line from model.json) instead of training one",
+    )
     ap.add_argument("--model-name", help="the stored model's name (default bench-PRESET; replaced each run)")
     ap.add_argument("--workdir", type=Path, help="keep the data dir here (default: a temporary one)")
     args = ap.parse_args()
@@ -158,11 +163,16 @@ def main() -> None:
     overrides = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.set)}
     cfg = preset(args.preset, **overrides)
     name = args.model_name or f"bench-{args.preset}"
-    shutil.rmtree(models_dir() / name, ignore_errors=True)  # a fresh model: never resume an earlier run's
-    trained = train(
-        tables, cfg, name, progress=False, max_seconds=args.minutes * 60, max_steps=args.max_steps
-    )
-    info = trained.info
+    if args.eval_only:
+        from server.learn.train import read_info
+
+        info = read_info(name)
+        cfg = dict(info["config"])
+    else:
+        shutil.rmtree(models_dir() / name, ignore_errors=True)  # a fresh model: never resume an earlier run's
+        info = train(
+            tables, cfg, name, progress=False, max_seconds=args.minutes * 60, max_steps=args.max_steps
+        ).info
     per_step = info["train_time_s"] / max(1, info["steps"])
     per_epoch = sum(
         -(-int(((t.splits == "train") & (t.objects == o)).sum()) // int(cfg["batch"]))
@@ -190,6 +200,7 @@ def main() -> None:
         data_s=round(data_s, 1),
         threads=torch.get_num_threads(),
         load=round(os.getloadavg()[0], 1),
+        stored=info["created"] if args.eval_only else None,
     )
     evaluate_and_emit(args, name, tables)
 

@@ -544,3 +544,16 @@ def test_ranked_sampling_is_deterministic_by_seed_and_returns_some_of_the_draws(
     for g in range(2):
         match = np.flatnonzero(np.all(np.isclose(draws.pos, a.pos[g]), axis=1))
         assert len(match) and match[0] // 2 == g
+
+
+def test_a_model_stored_without_the_posterior_bank_gets_it_back(studio):
+    """``add_posterior_bank`` recomputes a stored model's training posteriors from its exports (the same ones
+    training kept: the posterior is deterministic) and stores them with its weights, checked on the next load."""
+    from server.learn.train import add_posterior_bank
+
+    before = load_model("tiny1").model.z_bank
+    assert before is not None
+    info = add_posterior_bank("tiny1")
+    after = load_model("tiny1").model.z_bank
+    assert after is not None and info["posterior_bank"] == len(before["mu"])
+    assert torch.allclose(after["mu"], before["mu"], atol=1e-5) and after["category"] == before["category"]

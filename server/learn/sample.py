@@ -146,7 +146,7 @@ def _draw_z(model, hand: str, category: str, n: int, gen: torch.Generator, prior
     same = [i for i in rows if bank["category"][i] == category]
     pool = torch.tensor(same or rows or list(range(len(bank["hand"]))))
     pick = pool[torch.randint(len(pool), (n,), generator=gen)]
-    return bank["mu"][pick] + bank["std"][pick] * eps
+    return bank["mu"][pick] + float(model.cfg.get("prior_std_scale", 1.0)) * bank["std"][pick] * eps
 
 
 def grasp_scene(hand: str, obj: str, cache: dict | None = None):
@@ -245,6 +245,9 @@ def validate(
     return execute_and_judge(scene, grasp, lift_params)
 
 
+PRECHECK_PARTS = True
+
+
 def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.ndarray) -> tuple:
     """The cheap pre-check a draw is ranked by: the grasp planned (:func:`plan_grasp`) and closed and squeezed in
     ``scene`` (:func:`server.sim.grasps.execute_grasp`), then the force closure and epsilon of its contacts; no lift
@@ -261,7 +264,14 @@ def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.nd
         pts, nrm, scene.object_com(data), scene.obj.radius, object_rotation=scene.object_rotation(data)
     )
     fingers = len({c.finger for c in run.contacts})
-    return (bool(q.force_closure), fingers, round(float(q.epsilon), 6), -float(max_penetration(run.contacts)))
+    parts = len({c.part for c in run.contacts if c.part}) if PRECHECK_PARTS else 0
+    return (
+        bool(q.force_closure),
+        parts,
+        fingers,
+        round(float(q.epsilon), 6),
+        -float(max_penetration(run.contacts)),
+    )
 
 
 def rank_draws(

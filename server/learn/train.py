@@ -32,6 +32,7 @@ __all__ = [
     "ModelError",
     "ObjectAssets",
     "Trained",
+    "add_posterior_bank",
     "batch_loss",
     "kl_term",
     "kl_weight",
@@ -548,3 +549,35 @@ def load_model(name: str) -> LoadedModel:
     model.z_bank = state.get("z_bank")  # models stored before it have none: they sample N(0, I) only
     model.eval()
     return LoadedModel(name, info, model)
+
+
+def add_posterior_bank(name: str) -> dict:
+    """Give a model stored before :func:`posterior_bank` existed its training grasps' posteriors (computed from its
+    exports, ``model.json``'s data sources), so it samples with the ``aggregate`` prior: the weights file is stored
+    again with them (a new SHA-256 in ``model.json``; activate it again if it was the active model). Returns the
+    new ``model.json`` content."""
+    from annotation_db.filestore import FileStore
+    from server.core.config import get_settings
+    from server.learn.data import read_export
+
+    loaded = load_model(name)
+    model, info = loaded.model, loaded.info
+    cfg = model.cfg
+    seed = int(cfg.get("seed", 0))
+    tables = [
+        read_export(d["source"], expect_joint_names=info["hands"][d["hand"]]["joint_names"])
+        for d in info["data"]
+    ]
+    hands = {t.hand: HandAssets.build(t.hand, cfg["n_hand"], cfg["n_keypoints"], seed) for t in tables}
+    names = sorted({g[1] for g in _groups(tables, "train")})
+    objects = {o: ObjectAssets.build(o, cfg["n_obj"], seed) for o in names}
+    obj_cats = {o: c for t in tables for o, c in t.object_categories.items()}
+    bank = posterior_bank(model, cfg, tables, hands, objects, obj_cats)
+    state = read_checkpoint(check_weights(info))
+    state["z_bank"] = bank
+    buf = io.BytesIO()
+    torch.save(state, buf)
+    info["weights_sha256"] = FileStore(get_settings().file_store).put_bytes(buf.getvalue())
+    info["posterior_bank"] = len(bank["mu"])
+    _atomic_bytes(models_dir() / name / MODEL_FILE, json.dumps(info, indent=1).encode())
+    return info

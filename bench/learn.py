@@ -104,6 +104,7 @@ def main() -> None:
         default=["normal"],
         help="also judge the model's raw samples with these priors beside the config's (normal, aggregate)",
     )
+    ap.add_argument("--prior", help="the prior the main figures sample from (default: the model's config)")
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     ap.add_argument(
         "--eval-only",
@@ -273,6 +274,8 @@ def evaluate_and_emit(args, name: str, tables) -> None:
 
     work = args.workdir
     loaded = load_model(name)
+    if args.prior:
+        loaded.model.cfg["prior"] = args.prior
     prior = str(loaded.model.cfg.get("prior", "normal"))
     t0 = time.perf_counter()
     report = evaluate(

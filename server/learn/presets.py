@@ -11,7 +11,7 @@ models stored without it read 1). An optional ``z_scale`` (default 1) scales the
 the prior's mean (``bench/learn.py --diagnose``). ``prior``: where sampling draws z from
 (:func:`server.learn.sample.sample_grasps`): ``"aggregate"`` (every preset) the training grasps' posteriors of the
 object's category, kept with the model (:func:`server.learn.train.posterior_bank`), or ``"normal"``, N(0, I) as the
-paper's code does; on the seed set the same model lifts 57.5 % with the first and 31.7 % with the second
+paper's code does; on the seed set one model lifts 68.3 % with the first and 33.3 % with the second
 (docs/learn.md). ``kl_warmup`` (steps; default 0) ramps the KL weight up from 0 (:func:`server.learn.train.kl_weight`),
 ``free_bits`` (nats per latent dimension; default 0) floors each dimension's KL in the loss.
 """

@@ -60,9 +60,13 @@ run: venv polar
 	@$(MAKE) --no-print-directory web-deps || echo "warning: npm install failed: the webcam page (capture.html) will not track hands" >&2
 	$(BIN)/ufg serve
 
-# The lint and type check run first, so CI (.ci/run -> make test) enforces both.
-test: venv system-deps web-deps polar lint
-	$(BIN)/python -m pytest $(PYTEST_ARGS)
+# The lint and type check run first, so CI (.ci/run -> make test) enforces both. The installs run side by side (pip,
+# apt and npm wait on the network and the disk), then the lint beside the capture venv's pip install; the suite runs
+# in two phases (scripts/run-tests.sh: most of it on two workers, then the browser and timed tests alone).
+test:
+	$(MAKE) --no-print-directory -j3 --output-sync=target venv system-deps web-deps
+	$(MAKE) --no-print-directory -j3 --output-sync=target polar lint capture-venv
+	PY=$(BIN)/python bash scripts/run-tests.sh $(PYTEST_ARGS)
 
 bench: venv polar
 	@for b in bench/*.py; do echo "# $$b" >&2; $(BIN)/python $$b || exit $$?; done

@@ -56,3 +56,23 @@ def ufg_env(tmp_path, monkeypatch) -> Path:
     from server.core.config import _cached
 
     _cached.cache_clear()
+
+
+SERIAL_FILES = frozenset({
+    "test_benchmarks.py",  # bench smokes that count frames against a clock
+    "test_capture_legacy.py",  # streams a video at its frame rate
+    "test_server_deploy.py",
+    "test_server_crash.py",
+    "test_server_idle_sessions.py",
+    "test_capture_lift_async.py",
+    "test_session_workers.py",
+})
+"""Test files that time things against a wall clock: ``make test`` runs them (and every ``browser`` test) in its
+second, one-process phase, after the rest has run on two workers (scripts/run-tests.sh)."""
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    serial = pytest.mark.serial
+    for item in items:
+        if item.path.name in SERIAL_FILES or item.get_closest_marker("browser") is not None:
+            item.add_marker(serial)

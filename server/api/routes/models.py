@@ -6,14 +6,14 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query
 from fastapi.responses import JSONResponse
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import User
-from server.api.deps import CurrentUser, Name, RowId, admin, annotator
+from server.api.deps import AdminUser, AnnotatorUser, Name, RowId, Studio
 from server.api.replies import ModelInfo, ModelList, ModelSummary, ProposalJob, ProposalReply
 from server.api.schemas import ProposalCreate
 from server.studio.proposals import MAX_PROPOSALS
@@ -22,7 +22,7 @@ router = APIRouter(tags=["models"])
 
 
 @router.get("/api/models", response_model=ModelList, response_model_exclude_unset=True)
-def list_models(request: Request, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_models(studio: Studio, _: AnnotatorUser) -> dict:
     """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
     ``torch``: whether this server can sample from them (the pages hide Propose otherwise). A page that asks is
     about to show Propose: the lift worker loads the active model now (torch's import takes seconds)."""
@@ -32,7 +32,7 @@ def list_models(request: Request, _: Annotated[CurrentUser, Depends(annotator)])
     active = active_model()
     items = [model_summary(name, active) for name in list_models()]
     torch = torch_available()
-    lifts = getattr(request.app.state, "lifts", None)
+    lifts = studio.lifts
     sha = next((m.get("weights_sha256") for m in items if m.get("name") == active), None)
     if torch and lifts is not None and active and sha:
         lifts.warm_model(active, sha)
@@ -40,7 +40,7 @@ def list_models(request: Request, _: Annotated[CurrentUser, Depends(annotator)])
 
 
 @router.get("/api/models/{name}", response_model=ModelInfo, response_model_exclude_unset=True)
-def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def get_model(name: Name, _: AnnotatorUser) -> dict:
     """One model's ``model.json`` (config, hands with joint names and limits, data manifests, metrics)."""
     from server.learn.store import active_model, model_summary
 
@@ -48,12 +48,12 @@ def get_model(name: Name, _: Annotated[CurrentUser, Depends(annotator)]) -> dict
 
 
 @router.post("/api/models/{name}/activate", response_model=ModelSummary, response_model_exclude_unset=True)
-def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, Depends(admin)]) -> dict:
+def activate_model(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Make it the model proposals sample from (its weights checked first)."""
     from server.learn.store import activate_model, active_model, model_summary
 
     record = activate_model(name, by=actor.name)
-    with session_scope(request.app.state.engine) as s:
+    with session_scope(studio.engine) as s:
         queries.audit(s, s.get(User, actor.id), "model.activate", "model", name, record)
     return model_summary(name, active_model())
 
@@ -66,18 +66,17 @@ def activate_model(name: Name, request: Request, actor: Annotated[CurrentUser, D
     responses={202: {"model": ProposalJob, "description": "background: the job to poll"}},
 )
 def propose(
-    body: ProposalCreate, request: Request, user: Annotated[CurrentUser, Depends(annotator)]
+    body: ProposalCreate, studio: Studio, user: AnnotatorUser
 ) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
     ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
     from server.studio.proposals import check_new, check_request, propose
 
-    state = request.app.state
-    settings = state.settings
+    settings = studio.settings
 
     def run(progress=None, on_item=None) -> dict:
         return propose(
-            state.engine,
+            studio.engine,
             body.hand,
             body.object,
             body.n,
@@ -87,22 +86,22 @@ def propose(
             lift_params=settings.lift_params(),
             file_store=FileStore(settings.file_store),
             progress=progress,
-            lifts=getattr(state, "lifts", None),
+            lifts=studio.lifts,
             on_item=on_item,
         )
 
     info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
-    check_new(state.engine, info, body.hand, body.object, seed, body.n)
+    check_new(studio.engine, info, body.hand, body.object, seed, body.n)
     if body.background:
-        return JSONResponse(state.proposal_jobs.start(user.id, body.n, run), status_code=202)
+        return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run), status_code=202)
     return run()
 
 
 @router.get("/api/proposals/jobs/{job_id}", response_model=ProposalJob, response_model_exclude_unset=True)
 def proposal_job(
-    job_id: RowId, request: Request, user: Annotated[CurrentUser, Depends(annotator)],
+    job_id: RowId, studio: Studio, user: AnnotatorUser,
     since: Annotated[int, Query(ge=0, le=MAX_PROPOSALS, description="skip the first judged items (seen already)")] = 0,
 ) -> dict:  # fmt: skip
     """A background proposal run: ``{id, status, judged, n, items, since, reply, error}`` (yours; admins: any):
     ``items`` the proposals judged so far (from the ``since``-th), each as soon as it is judged."""
-    return request.app.state.proposal_jobs.get(job_id, user, since)
+    return studio.proposal_jobs.get(job_id, user, since)

@@ -42,6 +42,7 @@ from server.stream_codes import (
     CLOSE_UNAUTHORIZED,
 )
 from server.studio.sessions import FrameUpdate, KeypointFrame, LiveSession
+from server.studio.stream_text import encode, error_message
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("ufg.stream")
@@ -156,10 +157,6 @@ def _frame(seq: int, kp: np.ndarray, t: float, frame: Any, handedness: Any) -> K
     return KeypointFrame(seq=int(seq), keypoints=kp, t=t, frame=frame, handedness=handedness)
 
 
-def error_message(code: str, reason: str, seq: Any = None) -> dict[str, Any]:
-    return {"seq": seq, "error": {"code": code, "reason": reason}}
-
-
 def hello_message(live: LiveSession) -> dict[str, Any]:
     scene = live.pipeline.scene
     return {
@@ -233,7 +230,7 @@ async def _serve(ws: WebSocket, live: LiveSession) -> None:
         outbox.put_nowait(message if message is None or isinstance(message, str) else encode(message))
 
     def on_update(update: FrameUpdate) -> None:
-        text = encode(update.to_message())  # in the pool worker that processed it, off the event loop
+        text = update.encoded()  # in the thread that processed it (or got it from a session worker), off the loop
         loop.call_soon_threadsafe(put, text)
 
     def on_event(message: dict[str, Any]) -> None:  # a capture's lift verdict (server/studio/lifts.py)
@@ -341,33 +338,3 @@ async def _watch_closed(live: LiveSession, put: Callable[[Any], None], period_s:
     while not live.closed:
         await asyncio.sleep(period_s)
     put(None)
-
-
-_ENCODER = msgspec.json.Encoder()
-_PART_NULL = b'"part":null'
-
-
-def encode(message: dict[str, Any]) -> str:
-    """Compact JSON; a non-finite number (a diverged simulation) becomes an error reply instead of invalid JSON.
-
-    msgspec writes the same values as ``json.dumps`` (floats bit-exact through ``json.loads``; small ones as
-    ``0.0000149`` rather than ``1.49e-05``, non-ASCII as UTF-8) in a fraction of the time (the worker thread holds
-    the GIL meanwhile), but writes NaN/inf as ``null``. A reply's own nulls are a contact's ``"part":null`` (a
-    contact off the object's functional parts; ``part`` is a name or None, never a number); any other ``null`` in
-    the text sends the message through ``json.dumps(allow_nan=False)``, which decides (an error reply for a
-    non-finite value, else its text). Before, every ``null`` did: half the frames of the real recording (a contact
-    off the parts) were written twice.
-    """
-    try:
-        text = _ENCODER.encode(message)
-    except (TypeError, OverflowError, msgspec.EncodeError):
-        text = b"null"
-    nulls = text.count(b"null")
-    if nulls == 0 or nulls == text.count(_PART_NULL):
-        return text.decode()
-    try:
-        return json.dumps(message, allow_nan=False, separators=(",", ":"))
-    except ValueError:
-        return json.dumps(
-            error_message("non_finite", "the simulation produced a non-finite value", message.get("seq"))
-        )

@@ -1,7 +1,7 @@
 """``ufg serve``, ``ufg users ...``, ``ufg replay FILE``, ``ufg capture --camera N``.
 
-- ``ufg serve [--host 127.0.0.1] [--port 8000] [--viewer-port 8080] [--no-viewer]``: the studio (API + stream +
-  viewer). The embedded SQLite is migrated on first start (said so); another database must be migrated
+- ``ufg serve [--host 127.0.0.1] [--port 8000] [--viewer-port 8080] [--no-viewer] [--workers N]``: the studio (API +
+  stream + viewer; ``--workers N``: live sessions' pipelines in N worker processes, ``UFG_SESSION_WORKERS``). The embedded SQLite is migrated on first start (said so); another database must be migrated
   (``ufg db upgrade``). Bundled hands and objects are registered on first start; on a database with no user, user
   ``admin`` is created and its token printed once.
 - ``ufg users add NAME --role admin|reviewer|annotator`` (prints the token once), ``ufg users list``,
@@ -50,6 +50,9 @@ def register(subparsers) -> None:
     p.add_argument("--port", type=int, default=None, help="API port (default 8000, UFG_PORT)")
     p.add_argument("--viewer-port", type=int, default=None, help="viser viewer port (default 8080)")
     p.add_argument("--no-viewer", action="store_true", help="do not start the 3-D viewer")
+    p.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="live sessions' pipelines in N worker processes (0 = in the server process; default "
+                   "UFG_SESSION_WORKERS, 0)")  # fmt: skip
     p.add_argument("--log-level", default="info", choices=("critical", "error", "warning", "info", "debug"))
     p.set_defaults(func=cmd_serve)
 
@@ -119,6 +122,10 @@ def _client_options(p: argparse.ArgumentParser) -> None:
 def _settings(args: argparse.Namespace):
     settings = get_settings()
     updates = {}
+    if getattr(args, "workers", None) is not None:
+        if args.workers < 0:
+            raise UserError("--workers must be 0 (in process) or more", code="bad_workers")
+        updates["session_workers"] = args.workers
     for key in ("host", "port", "viewer_port"):
         value = getattr(args, key, None)
         if value is not None:

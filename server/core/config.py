@@ -75,6 +75,11 @@ class Settings(BaseSettings):
     # 10 ms burst of Python every 60 ms, p99 ~11 ms at 5 ms, ~6-8 ms at 0.5 ms; alone, about the same either way
     gil_switch_ms: float = Field(0.5, ge=0.05, le=100.0)
     lift_worker_nice: int = Field(5, ge=0, le=19)
+    # where live sessions' pipelines run (server/studio/session_workers.py): in this many worker processes (frames
+    # and results cross a pipe; the viewer and captures read each frame's state snapshot), sessions placed on the
+    # least loaded one, a dead one's sessions rebuilt on another from their last frame; 0 = in the server process,
+    # on its frame threads (the default for now: see docs/deployment.md for why and when to turn it on)
+    session_workers: int = Field(0, ge=0, le=64)
     lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
 
     def lift_params(self) -> LiftParams:

@@ -41,6 +41,7 @@ from server.retarget import Retargeter
 from server.robots import load_hand
 from server.sim import build_scene
 from server.sim.contacts import Contact, functional_contacts, refresh_parts
+from server.studio.stream_text import encode
 
 if TYPE_CHECKING:
     from server.objects.description import ObjectDescription
@@ -77,13 +78,19 @@ class FrameUpdate:
     result: FrameResult
     latency_ms: float
     dropped: int
+    error_code: str = "keypoints"  # the code of the error reply when ``result`` is not ok
+
+    def encoded(self) -> str:
+        """:meth:`to_message` as the stream's JSON text (``server.studio.stream_text.encode``); a frame run in a
+        session worker (``server.studio.session_workers``) comes with its text, written there."""
+        return encode(self.to_message())
 
     def to_message(self) -> dict[str, Any]:
         """The stream's reply (``docs/api.md``): seq, joint values by name, actuator targets u, base (palm) pose,
         contacts, force closure, epsilon, latency; or an ``error`` for a frame the pipeline rejected."""
         r = self.result
         if not r.ok:
-            return {"seq": self.frame.seq, "error": {"code": "keypoints", "reason": r.error}}
+            return {"seq": self.frame.seq, "error": {"code": self.error_code, "reason": r.error}}
         st = r.state
         if st is None:
             raise RuntimeError(f"frame {self.frame.seq}: an ok pipeline result without a state")
@@ -212,7 +219,7 @@ class LiveSession:
             if self._closed:
                 raise SessionClosedError(f"session {self.id} is closed")
             idle = frame.received - self._finished_at
-            here = inline and not self._scheduled and idle > INLINE_IDLE_S
+            here = inline and self._pool.inline and not self._scheduled and idle > INLINE_IDLE_S
             if here:
                 self._scheduled = True
                 self._busy_thread = threading.current_thread()
@@ -232,7 +239,10 @@ class LiveSession:
         return not replaced
 
     def process_now(self, frame: KeypointFrame) -> FrameUpdate:
-        """Process ``frame`` in the calling thread (tests, benchmarks, ``ufg sim``-like tools); publishes it too."""
+        """Process ``frame`` in the calling thread (tests, benchmarks, ``ufg sim``-like tools); publishes it too.
+        A session in a worker process (``server.studio.session_workers``): sent there, and waited for."""
+        if not self._pool.inline:
+            return self._pool.process_now(self, frame)
         return self._process(frame)
 
     def _run_once(self) -> bool:
@@ -395,6 +405,7 @@ class LiveSession:
         with self._sub_lock:
             self._subscribers.clear()
             self._event_subs.clear()
+        self._pool.forget(self)
 
     def info(self) -> SessionInfo:
         return SessionInfo(
@@ -434,6 +445,9 @@ class FramePool:
     Python. Threads start on first use and sleep when there is no frame.
     """
 
+    #: frames may run in the thread that submits them (a lone stream's, see :meth:`LiveSession.submit`)
+    inline = True
+
     def __init__(self, threads: int | None = None) -> None:
         import os
 
@@ -455,6 +469,21 @@ class FramePool:
     def stream_closed(self) -> None:
         with self._cv:
             self._streams = max(0, self._streams - 1)
+
+    def forget(self, live: LiveSession) -> None:
+        """``live`` was closed (nothing to do here: its pipeline is its own)."""
+
+    def process_now(self, live: LiveSession, frame: KeypointFrame) -> FrameUpdate:
+        return live._process(frame)
+
+    def create_pipeline(
+        self, session_id: int, hand: str, obj: str, calibration: int | str, handedness: str, refine: bool
+    ) -> FramePipeline:
+        """The pipeline of a new session (a worker pool's runs in one of its processes)."""
+        return build_pipeline(hand, obj, calibration, handedness, refine)
+
+    def bind(self, live: LiveSession) -> None:
+        """``live`` (built by :meth:`create_pipeline`) is served by this pool from now on."""
 
     def schedule(self, live: LiveSession) -> None:
         """``live`` has a frame waiting (called once per turn: :meth:`LiveSession.submit` tracks it)."""
@@ -521,8 +550,13 @@ class SessionRegistry:
     admin=True)``) is never refused by the server-wide cap, only by the per-user one.
     """
 
-    def __init__(self, max_sessions: int = 64, max_per_user: int | None = None) -> None:
+    def __init__(
+        self, max_sessions: int = 64, max_per_user: int | None = None, workers: FramePool | None = None
+    ) -> None:
         self.max_sessions = int(max_sessions)
+        #: the session worker pool (``server.studio.session_workers``, ``UFG_SESSION_WORKERS`` > 0): new sessions'
+        #: pipelines run in its processes; None: in this process, on the shared frame pool
+        self.workers = workers
         self.max_per_user = None if max_per_user is None else int(max_per_user)
         self._building: list[tuple[int, int]] = []  # (session id, owner id) of sessions being built: they count
         self._sessions: dict[int, LiveSession] = {}
@@ -562,9 +596,18 @@ class SessionRegistry:
                 )
             self._building.append((session_id, owner_id))  # held while the scene compiles (~0.3 s, lock free)
         try:
-            pipe = pipeline if pipeline is not None else build_pipeline(hand, obj, calibration, handedness, refine)
-            cal_version = int(getattr(pipe.retargeter, "calibration_version", 0) or 0)
-            live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness)
+            remote = self.workers is not None and pipeline is None
+            if pipeline is not None:
+                pipe = pipeline
+            elif self.workers is not None:  # built in a worker process; this process keeps the scene only
+                pipe = self.workers.create_pipeline(session_id, hand, obj, calibration, handedness, refine)
+            else:
+                pipe = build_pipeline(hand, obj, calibration, handedness, refine)
+            cal_version = int(getattr(pipe, "calibration_version", 0) or 0)
+            live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness,
+                               pool=self.workers if remote else None)  # fmt: skip
+            if remote and self.workers is not None:
+                self.workers.bind(live)
         except BaseException:
             with self._lock:
                 self._building.remove((session_id, owner_id))
@@ -607,6 +650,9 @@ class SessionRegistry:
             if live.object == description.name:
                 with live.lock:
                     refresh_parts(live.pipeline.scene, description)
+                forward = getattr(live.pipeline, "refresh_parts", None)  # a worker's pipeline: tell it too
+                if callable(forward):
+                    forward(description)
                 told += 1
         with self._lock:
             hooks = list(self._parts_hooks)

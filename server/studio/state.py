@@ -28,6 +28,7 @@ from server.studio.lifts import LiftRunner, runner_from_settings
 from server.studio.parts_watch import PartsWatcher
 from server.studio.proposal_jobs import ProposalJobs, StatusFor
 from server.studio.session_reaper import SessionReaper
+from server.studio.session_workers import SessionWorkerPool, pool_from_settings
 from server.studio.sessions import LiveSession, SessionRegistry
 from server.studio.signin_codes import SignInCodes
 
@@ -55,6 +56,7 @@ class StudioState:
     proposal_jobs: ProposalJobs
     signin_codes: SignInCodes
     backups: BackupSchedule | None = None
+    session_workers: SessionWorkerPool | None = None  # UFG_SESSION_WORKERS > 0: where the live pipelines run
     admin_token: str | None = None
     export_threads: dict[int, threading.Thread] = field(default_factory=dict)
     viewer: Adapter | None = None
@@ -73,8 +75,9 @@ def open_studio(
         bootstrap(engine, settings, report)
     # the force-closure path's first-use costs (~15 ms) at startup, not in an annotator's first contact frame
     warm_up()
+    workers = pool_from_settings(settings)  # spawned now, warming in the background (None: in process)
     sessions = SessionRegistry(
-        max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None
+        max_sessions=settings.max_sessions, max_per_user=settings.max_sessions_per_user or None, workers=workers
     )
     lifts = runner_from_settings(engine, sessions, settings)
     lifts.recover()  # captures a server that died left without a verdict
@@ -91,6 +94,7 @@ def open_studio(
         proposal_jobs=ProposalJobs(status_for),
         signin_codes=SignInCodes(),
         backups=schedule_from_settings(engine, settings),
+        session_workers=workers,
         admin_token=report.admin_token,
     )
 
@@ -111,6 +115,8 @@ def close_studio(state: StudioState) -> None:
     state.parts_watch.stop()
     state.session_reaper.stop()
     state.sessions.close_all()
+    if state.session_workers is not None:
+        state.session_workers.close()
     state.lifts.close()
     stop = getattr(state.viewer, "stop", None)
     if callable(stop):

@@ -93,9 +93,13 @@ def _object_parts(scene: Scene) -> dict[str, Any]:
     return dict(getattr(scene.object_description, "functional_parts", None) or {})
 
 
-def _body_poses(live: LiveSession, view: SceneView) -> tuple[np.ndarray, np.ndarray]:
+def _body_poses(live: LiveSession, view: SceneView) -> tuple[np.ndarray, np.ndarray] | None:
     """Copies of the world poses (``xpos``, ``xquat``) of ``view``'s bodies in ``live``'s ``MjData`` (call with
-    ``live.lock`` held: the state of the newest processed frame)."""
+    ``live.lock`` held: the state of the newest processed frame). None for a session run in a worker process
+    (``server.studio.session_workers``): its ``MjData`` is there; the view poses its bodies from the frame's
+    state snapshot instead (``SceneView.show_state``: ``mj_kinematics`` of its ``qpos`` on the view's own data)."""
+    if getattr(live.pipeline, "remote", False):
+        return None
     data = live.pipeline.session.data
     return data.xpos[view.body_ids].copy(), data.xquat[view.body_ids].copy()
 

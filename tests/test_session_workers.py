@@ -1,0 +1,163 @@
+"""Live sessions in worker processes (issue 31): the real server on SQLite with ``UFG_SESSION_WORKERS=2``, the real
+recording over the real WebSocket, real MuJoCo in two real spawned session workers.
+
+A worker's frames are the in-process pipeline's, bit for bit (the same reply but for latency); sessions go to the
+least loaded worker; a capture and its lift test read the frame's state snapshot; a worker killed with SIGKILL
+loses only its in-flight frame: its sessions' streams get one ``worker_lost`` error and go on, rebuilt on the other
+worker from their last snapshot, and what was stored stays; ``--workers`` / ``UFG_SESSION_WORKERS`` set it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from api_harness import recorded_frames, running_studio
+
+from server.client import StreamConnection
+from server.studio.sessions import FrameUpdate, build_pipeline
+
+
+@pytest.fixture(scope="module")
+def studio(tmp_path_factory):
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("UFG_SESSION_WORKERS", "2")
+        mp.setenv("UFG_LIFT_WORKERS", "0")  # the lift test inline, on the snapshot (no third process)
+        with running_studio(tmp_path_factory.mktemp("session_workers")) as s:
+            s.app.state.session_workers.start(wait=True)
+            yield s
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return recorded_frames()
+
+
+def _stream(studio, sid: int) -> StreamConnection:
+    return StreamConnection(f"{studio.ws_url}/api/sessions/{sid}/stream?token={studio.tokens['annotator']}")
+
+
+def _close(studio, *sids: int) -> None:
+    with studio.http("annotator") as c:
+        for sid in sids:
+            assert c.delete(f"/api/sessions/{sid}").status_code in (200, 204)
+
+
+def test_a_worker_session_gives_the_in_process_frames_bit_for_bit(studio, frames):
+    pool = studio.app.state.session_workers
+    assert len(pool.pids()) == 2 and os.getpid() not in pool.pids()
+    sid = studio.new_session()
+    live = studio.app.state.sessions.get(sid)
+    assert pool.worker_of(sid) in pool.pids()
+    ref = build_pipeline("inspire", "bottle_small")
+    got: list[FrameUpdate] = []
+    live.subscribe(got.append)
+    studio.feed(sid, frames[:80])
+    assert len(got) == 80
+    for i, update in enumerate(got):
+        mine = ref.process(frames[i], index=update.frame.seq)
+        assert update.result.ok == mine.ok
+        if not mine.ok:
+            continue
+        r = update.result
+        assert np.array_equal(r.state.qpos, mine.state.qpos) and np.array_equal(r.u, mine.u)
+        assert r.epsilon == mine.epsilon and r.force_closure == mine.force_closure
+        assert [(c.finger, c.part) for c in r.contacts] == [(c.finger, c.part) for c in mine.contacts]
+        sent = json.loads(update.encoded())
+        here = FrameUpdate(sid, update.frame, mine, 0.0, 0).to_message()
+        assert sent.pop("latency_ms") >= 0 and sent.pop("dropped") == 0
+        here.pop("latency_ms"), here.pop("dropped")
+        assert sent == here
+    # what a capture reads: the newest accepted frame's snapshot, as the worker's force-closure check had it
+    state, contacts, quality = live.pipeline.snapshot()
+    last = live.last_good.result
+    assert np.array_equal(state.qpos, last.state.qpos) and quality.epsilon == last.epsilon
+    assert len(contacts) == len(last.contacts)
+    _close(studio, sid)
+    assert pool.worker_of(sid) is None
+
+
+def test_sessions_go_to_the_least_loaded_worker(studio):
+    pool = studio.app.state.session_workers
+    a, b = studio.new_session(), studio.new_session()
+    assert {pool.worker_of(a), pool.worker_of(b)} == set(pool.pids())
+    _close(studio, a, b)
+
+
+def test_stream_and_capture_read_the_snapshot(studio, frames):
+    sid = studio.new_session()
+    live = studio.app.state.sessions.get(sid)
+    with _stream(studio, sid) as stream:
+        replies = [stream.round_trip(i, kp) for i, kp in enumerate(frames[:150])]
+        assert all("error" not in m for m in replies) and replies[-1]["latency_ms"] > 0
+        with studio.http("annotator") as c:
+            r = c.post(f"/api/sessions/{sid}/captures", json={})
+        assert r.status_code == 201, r.text
+        grasp = r.json()
+        assert "error" not in stream.round_trip(1000, frames[150])  # the stream goes on
+    assert grasp["lift_state"] == "done" and isinstance(grasp["lift_passed"], bool)  # inline, on the snapshot
+    last = replies[-1]
+    assert grasp["joint_values"] == pytest.approx([last["q"][n] for n in grasp["joint_names"]], abs=1e-12)
+    assert grasp["force_closure"] == last["force_closure"]
+    assert live.last_good.frame.seq == 1000
+    _close(studio, sid)
+
+
+def test_a_killed_worker_loses_only_its_frame_in_flight(studio, frames):
+    pool = studio.app.state.session_workers
+    sid = studio.new_session()
+    with _stream(studio, sid) as stream:
+        for i, kp in enumerate(frames[:120]):
+            assert "error" not in stream.round_trip(i, kp)
+        with studio.http("annotator") as c:
+            kept = c.post(f"/api/sessions/{sid}/captures", json={}).json()
+        before = stream.round_trip(200, frames[120])
+        victim = pool.worker_of(sid)
+        stream.send(201, frames[121])  # in flight (or just done) when the kill lands
+        os.kill(victim, signal.SIGKILL)
+        lost, seen = None, []
+        deadline = time.monotonic() + 30
+        while lost is None and time.monotonic() < deadline:
+            msg = stream.recv(30)
+            seen.append(msg)
+            if msg.get("error", {}).get("code") == "worker_lost":
+                lost = msg
+        assert lost is not None, seen
+        assert lost["seq"] in (201, None)
+        # rebuilt on the other worker from its last snapshot: the next frames go on from there
+        after = [stream.round_trip(300 + i, kp) for i, kp in enumerate(frames[122:130])]
+        assert all("error" not in m for m in after), after
+        assert pool.worker_of(sid) not in (None, victim) and victim not in pool.pids()
+        palm_before = np.array(before["base_pose"]["pos"])
+        palm_after = np.array(after[0]["base_pose"]["pos"])
+        assert np.linalg.norm(palm_after - palm_before) < 0.02  # no jump back to the approach pose
+    with studio.http("annotator") as c:
+        assert c.get(f"/api/grasps/{kept['id']}").status_code == 200  # nothing stored is lost
+        assert c.get("/api/health").status_code == 200
+    assert pool.rebuilt >= 1
+    deadline = time.monotonic() + 60
+    while len(pool.pids()) < 2 and time.monotonic() < deadline:  # a fresh worker took the dead one's place
+        time.sleep(0.1)
+    assert len(pool.pids()) == 2
+    _close(studio, sid)
+
+
+def test_workers_flag_and_setting(monkeypatch):
+    from server.cli.api import _settings
+    from server.core.config import Settings
+    from server.errors import UserError
+
+    monkeypatch.setenv("UFG_SESSION_WORKERS", "3")
+    assert Settings().session_workers == 3
+    monkeypatch.delenv("UFG_SESSION_WORKERS")
+    assert Settings().session_workers == 0  # the default: in process
+    args = argparse.Namespace(workers=2, host=None, port=None, viewer_port=None, no_viewer=True)
+    assert _settings(args).session_workers == 2
+    args.workers = 0
+    assert _settings(args).session_workers == 0
+    with pytest.raises(UserError):
+        _settings(argparse.Namespace(workers=-1))

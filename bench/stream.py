@@ -74,6 +74,9 @@ class Studio:
     baseline_p99_ms: float
     paced: dict[int, tuple[float, float]] | None = None  # sessions -> (p50, p99) ms of the in-process 60 Hz baseline
     runs: int = 1  # rounds of each 60 Hz case (stream, then its in-process baseline); medians are reported
+    workers: Studio | None = None  # the same run's server with --workers (its lines beside the in-process ones)
+    n_workers: int = 0  # this server's --workers
+    pin_browser: bool = True  # browser_60 runs pinned (taskset) as well as unpinned
 
     def client(self):
         from server.client import StudioClient
@@ -158,96 +161,158 @@ def case_first_frames(studio: Studio) -> list[dict]:
     ]
 
 
+WORKERS_BASELINE = ("the same case on the in-process server (--workers 0) of the same run, rounds interleaved "
+                    "with this one's")
+
+
+def _load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def _modes(studio: Studio, r: int) -> list[Studio]:
+    """The servers a round runs on, in-process first on even rounds, the worker-mode one first on odd ones (so
+    neither always runs right after the in-process baseline)."""
+    both = [studio] + ([studio.workers] if studio.workers is not None else [])
+    return both if r % 2 == 0 else both[::-1]
+
+
 def case_single_max(studio: Studio) -> list[dict]:
     """One session, each frame sent when the previous reply came: ``studio.runs`` rounds of (the 621 frames through
-    the server, then the same frames in process), the median rate of each; one round's rate moves by 30 % or more
-    between minutes here."""
+    the server(s), then the same frames in process), the median rate of each; one round's rate moves by 30 % or
+    more between minutes here. With a worker-mode server (``--workers``), its line beside: same frames, same
+    rounds, interleaved."""
     from server.client import replay
 
-    client, sid, stream = studio.new_stream()
-    rates, base, p50, s50 = [], [], [], []
-    with stream:
+    opened = {id(st): st.new_stream() for st in _modes(studio, 0)}
+    rates: dict[int, list[float]] = {k: [] for k in opened}
+    p50: dict[int, list[float]] = {k: [] for k in opened}
+    s50: dict[int, list[float]] = {k: [] for k in opened}
+    base, loads = [], []
+    for _, _, stream in opened.values():
         replay(stream, studio.frames[:60], rate=None)  # warm-up
-        for r in range(studio.runs):
-            stats = replay(stream, studio.frames, rate=None, start_seq=1000 + 10_000 * r)
-            rates.append(stats.rate)
-            p50.append(stats.percentile(50))
-            s50.append(stats.percentile(50, server=True))
-            base.append(studio.baseline_fps if r == 0 else baseline(studio.frames, studio.hand, studio.obj)[0])
-    client.close_session(sid)
-    return [
+    for r in range(studio.runs):
+        loads.append(_load())
+        for st in _modes(studio, r):
+            stats = replay(opened[id(st)][2], studio.frames, rate=None, start_seq=1000 + 10_000 * r)
+            rates[id(st)].append(stats.rate)
+            p50[id(st)].append(stats.percentile(50))
+            s50[id(st)].append(stats.percentile(50, server=True))
+        base.append(studio.baseline_fps if r == 0 else baseline(studio.frames, studio.hand, studio.obj)[0])
+    for client, sid, stream in opened.values():
+        stream.close()
+        client.close_session(sid)
+    me = id(studio)
+    out = [
         line(
             "single session, full speed",
-            float(np.median(rates)),
+            float(np.median(rates[me])),
             "frames/s",
             float(np.median(base)),
             BASELINE,
             ">= 500 frames/s",
             rate=True,
-            p50_ms=round(float(np.median(p50)), 4),
-            server_p50_ms=round(float(np.median(s50)), 4),
+            p50_ms=round(float(np.median(p50[me])), 4),
+            server_p50_ms=round(float(np.median(s50[me])), 4),
             rounds=studio.runs,
-            rounds_fps=[round(x, 1) for x in rates],
+            rounds_fps=[round(x, 1) for x in rates[me]],
             baseline_rounds_fps=[round(x, 1) for x in base],
+            load_rounds=loads,
             frames=stats.replies,
         )
     ]
+    if studio.workers is not None:
+        w = id(studio.workers)
+        out.append(line(
+            "single session, full speed, session workers", float(np.median(rates[w])), "frames/s",
+            float(np.median(rates[me])), WORKERS_BASELINE, "no slower than in process (ratio >= 1)", rate=True,
+            p50_ms=round(float(np.median(p50[w])), 4), server_p50_ms=round(float(np.median(s50[w])), 4),
+            rounds=studio.runs, rounds_fps=[round(x, 1) for x in rates[w]],
+            baseline_rounds_fps=[round(x, 1) for x in rates[me]], load_rounds=loads,
+            workers=studio.workers.n_workers, frames=stats.replies,
+        ))  # fmt: skip
+    return out
 
 
-def _rounds(studio: Studio, sessions: int, stream_once: Callable[[], tuple[np.ndarray, np.ndarray, int, int]],
+def _rounds(studio: Studio, sessions: int, stream_once: Callable[[Studio], tuple[np.ndarray, np.ndarray, int, int]],
             stagger: bool = False):
-    """``studio.runs`` rounds of (the stream at 60 Hz, then the in-process paced baseline): on this shared machine
-    one round's p99 moves by a millisecond or more, so each figure is the median over rounds and every round's is
-    listed. Returns ``(stream p50s, p99s, server p50s, p99s, baseline p50s, p99s, frames, dropped)``."""
-    out: dict[str, list[float]] = {k: [] for k in ("p50", "p99", "s50", "s99", "b50", "b99")}
-    frames = dropped = 0
+    """``studio.runs`` rounds of (the stream at 60 Hz on each server, then the in-process paced baseline): on this
+    shared machine one round's p99 moves by a millisecond or more, so each figure is the median over rounds and
+    every round's is listed. Returns ``({server id: {p50, p99, s50, s99: [...]}, "base": {b50, b99}}, frames,
+    dropped, loads)``."""
+    keys = ("p50", "p99", "s50", "s99")
+    out: dict = {id(st): {k: [] for k in keys} for st in _modes(studio, 0)}
+    out["base"] = {"b50": [], "b99": []}
+    frames: dict[int, int] = {}
+    dropped: dict[int, int] = {}
+    loads = []
     for r in range(studio.runs):
-        lat, server, frames, dropped = stream_once()
-        out["p50"].append(float(np.percentile(lat, 50)))
-        out["p99"].append(float(np.percentile(lat, 99)))
-        out["s50"].append(float(np.percentile(server, 50)))
-        out["s99"].append(float(np.percentile(server, 99)))
+        loads.append(_load())
+        for st in _modes(studio, r):
+            lat, server, frames[id(st)], dropped[id(st)] = stream_once(st)
+            mine = out[id(st)]
+            mine["p50"].append(float(np.percentile(lat, 50)))
+            mine["p99"].append(float(np.percentile(lat, 99)))
+            mine["s50"].append(float(np.percentile(server, 50)))
+            mine["s99"].append(float(np.percentile(server, 99)))
         if r == 0 and not stagger and studio.paced and sessions in studio.paced:
             b50, b99 = studio.paced[sessions]
         else:
             b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions, stagger=stagger)
-        out["b50"].append(b50)
-        out["b99"].append(b99)
-    return out, frames, dropped
+        out["base"]["b50"].append(b50)
+        out["base"]["b99"].append(b99)
+    return out, frames, dropped, loads
 
 
-def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: dict, frames: int, dropped: int,
-                 stagger: bool = False) -> list[dict]:
+def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: dict, frames: dict, dropped: dict,
+                 loads: list[float], stagger: bool = False, workers_target99: str = "-") -> list[dict]:
     (_, _), name, extra = _paced(studio, sessions)
     if stagger:
         name = name.replace("at 60 Hz", "at 60 Hz, staggered")
-    med = {k: float(np.median(v)) for k, v in out.items()}
-    rounds = {"rounds": studio.runs, "frames": frames, "dropped": dropped, **extra}
-    return [
-        line(f"{label}, p50", med["p50"], "ms", med["b50"], name, "-", rate=False,
-             server_p50_ms=round(med["s50"], 4), rounds_ms=[round(x, 3) for x in out["p50"]], **rounds),
-        line(f"{label}, p99", med["p99"], "ms", med["b99"], name, target99, rate=False,
-             server_p99_ms=round(med["s99"], 4), rounds_ms=[round(x, 3) for x in out["p99"]],
-             baseline_rounds_ms=[round(x, 3) for x in out["b99"]], **rounds),
+    me = id(studio)
+    med = {k: float(np.median(v)) for k, v in out[me].items()}
+    base = {k: float(np.median(v)) for k, v in out["base"].items()}
+    rounds = {"rounds": studio.runs, "frames": frames[me], "dropped": dropped[me], "load_rounds": loads, **extra}
+    lines = [
+        line(f"{label}, p50", med["p50"], "ms", base["b50"], name, "-", rate=False,
+             server_p50_ms=round(med["s50"], 4), rounds_ms=[round(x, 3) for x in out[me]["p50"]], **rounds),
+        line(f"{label}, p99", med["p99"], "ms", base["b99"], name, target99, rate=False,
+             server_p99_ms=round(med["s99"], 4), rounds_ms=[round(x, 3) for x in out[me]["p99"]],
+             baseline_rounds_ms=[round(x, 3) for x in out["base"]["b99"]], **rounds),
     ]  # fmt: skip
+    if studio.workers is not None:
+        w = id(studio.workers)
+        wm = {k: float(np.median(v)) for k, v in out[w].items()}
+        wr = {"rounds": studio.runs, "frames": frames[w], "dropped": dropped[w], "load_rounds": loads,
+              "workers": studio.workers.n_workers}  # fmt: skip
+        for q, target in (("p50", "-"), ("p99", workers_target99)):
+            lines.append(line(
+                f"{label}, {q}, session workers", wm[q], "ms", med[q], WORKERS_BASELINE, target, rate=False,
+                **{f"server_{q}_ms": round(wm["s" + q[1:]], 4)}, rounds_ms=[round(x, 3) for x in out[w][q]],
+                baseline_rounds_ms=[round(x, 3) for x in out[me][q]], in_process_pipeline_ms=round(base["b" + q[1:]], 4),
+                **wr,
+            ))  # fmt: skip
+    return lines
 
 
 def case_single_60(studio: Studio) -> list[dict]:
     from server.client import replay
 
-    client, sid, stream = studio.new_stream()
+    opened = {id(st): st.new_stream() for st in _modes(studio, 0)}
     seq = [1000]
 
-    def once():
-        stats = replay(stream, studio.frames, rate=60, start_seq=seq[0])
+    def once(st: Studio):
+        stats = replay(opened[id(st)][2], studio.frames, rate=60, start_seq=seq[0])
         seq[0] += 10_000
         return np.array(stats.latency_ms), np.array(stats.server_ms), stats.replies, stats.dropped
 
-    with stream:
+    for _, _, stream in opened.values():
         replay(stream, studio.frames[:30], rate=None)
-        out, frames, dropped = _rounds(studio, 1, once)
-    client.close_session(sid)
-    return _round_lines("single session, 60 Hz", "<= 5 ms", 1, studio, out, frames, dropped)
+    out, frames, dropped, loads = _rounds(studio, 1, once)
+    for client, sid, stream in opened.values():
+        stream.close()
+        client.close_session(sid)
+    return _round_lines("single session, 60 Hz", "<= 5 ms", 1, studio, out, frames, dropped, loads,
+                        workers_target99="<= 4 ms")  # fmt: skip
 
 
 def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dict]:
@@ -256,18 +321,20 @@ def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dic
     ``i`` starts ``i / n`` of a frame period later, as independent webcams would be (an informative figure)."""
     from server.client import replay
 
-    opened = [studio.new_stream() for _ in range(n)]
-    for _, _, stream in opened:
-        replay(stream, studio.frames[:30], rate=None)
+    opened = {id(st): [st.new_stream() for _ in range(n)] for st in _modes(studio, 0)}
+    for streams in opened.values():
+        for _, _, stream in streams:
+            replay(stream, studio.frames[:30], rate=None)
     seq = [1000]
 
-    def once():
+    def once(st: Studio):
         results: list = [None] * n
+        mine = opened[id(st)]
 
         def run(i: int) -> None:
             if stagger:
                 time.sleep(i / (60.0 * n))
-            results[i] = replay(opened[i][2], studio.frames, rate=60, start_seq=seq[0])
+            results[i] = replay(mine[i][2], studio.frames, rate=60, start_seq=seq[0])
 
         threads = [threading.Thread(target=run, args=(i,)) for i in range(n)]
         for t in threads:
@@ -279,14 +346,22 @@ def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dic
         server = np.concatenate([r.server_ms for r in results])
         return lat, server, int(lat.size), sum(r.dropped for r in results)
 
-    out, frames, dropped = _rounds(studio, n, once, stagger=stagger)
-    for client, sid, stream in opened:
-        stream.close()
-        client.close_session(sid)
+    out, frames, dropped, loads = _rounds(studio, n, once, stagger=stagger)
+    for streams in opened.values():
+        for client, sid, stream in streams:
+            stream.close()
+            client.close_session(sid)
     if stagger:
         return _round_lines(f"{n} sessions, 60 Hz each, staggered by 1/{n} frame", "-", n, studio, out, frames,
-                            dropped, stagger=True)  # fmt: skip
-    return _round_lines(f"{n} sessions, 60 Hz each", "<= 10 ms", n, studio, out, frames, dropped)
+                            dropped, loads, stagger=True)  # fmt: skip
+    target = {4: "<= 10 ms"}.get(n, "-")
+    workers_target = {4: "<= 6 ms", 8: "<= 12 ms"}.get(n, "-")
+    return _round_lines(f"{n} sessions, 60 Hz each", target, n, studio, out, frames, dropped, loads,
+                        workers_target99=workers_target)  # fmt: skip
+
+
+def case_multi8_60(studio: Studio) -> list[dict]:
+    return case_multi_60(studio, n=8)
 
 
 def case_multi_60_staggered(studio: Studio) -> list[dict]:
@@ -298,6 +373,7 @@ CASES: dict[str, Callable[[Studio], list[dict]]] = {
     "single_max": case_single_max,
     "single_60": case_single_60,
     "multi_60": case_multi_60,
+    "multi8_60": case_multi8_60,
     "multi_60_staggered": case_multi_60_staggered,
 }
 
@@ -330,7 +406,19 @@ def _chromium_cpu_s() -> float:
 
 def case_browser_60(studio: Studio) -> list[dict]:
     """p99 round trip at 60 Hz while one headless chromium draws the session in the viewer (hand + object + contacts
-    every frame)."""
+    every frame): on the in-process server and (with ``--workers``) a worker-mode one, each unpinned and pinned
+    (``taskset``: chromium on one core, the server's processes and this client on the other; its baseline, the
+    same stream before the browser connects, pinned the same way). Chromium's software WebGL takes 1.3-1.6 of
+    two cores while the view moves: unpinned, the figure judges that more than the studio."""
+    out = []
+    pins = [False, True] if (os.cpu_count() or 1) >= 2 and studio.pin_browser else [False]
+    for workers in [0] + ([studio.workers.n_workers] if studio.workers is not None else []):
+        for pinned in pins:
+            out.append(_browser_once(studio, workers, pinned))
+    return out
+
+
+def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
     import httpx
     from playwright.sync_api import sync_playwright
 
@@ -338,53 +426,74 @@ def case_browser_60(studio: Studio) -> list[dict]:
 
     flags = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
              "--disable-component-update", "--disable-sync", "--no-first-run"]
+    cpus = sorted(os.sched_getaffinity(0))
+    browser_cpu, server_cpu = (str(cpus[0]), str(cpus[-1])) if pinned else (None, None)
+    before = os.sched_getaffinity(0)
     with (
         tempfile.TemporaryDirectory(prefix="ufg-bench-viewer-") as data,
-        running_server(Path(data), viewer=True) as (url, token),
+        running_server(Path(data), viewer=True, workers=workers, cpus=server_cpu) as (url, token),
     ):
-        viewer_url = httpx.get(f"{url}/api/health", timeout=10).json()["viewer_url"]
-        client = StudioClient(url, token)
-        sid = client.create_session(studio.hand, studio.obj)["id"]
-        with client.stream(sid) as stream:
-            replay(stream, studio.frames[:30], rate=None)
-            alone = replay(stream, studio.frames, rate=60, start_seq=1000)
-            with sync_playwright() as p:
-                browser = p.chromium.launch(executable_path="/usr/bin/chromium", headless=True, args=flags)
-                try:
-                    page = browser.new_page(viewport={"width": 1280, "height": 800})
-                    page.goto(viewer_url)
-                    _viewer_gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
-                    page.get_by_role("button", name="Sign in", exact=True).click()
-                    page.get_by_text("Signed in as").wait_for(timeout=15_000)
-                    _viewer_gui_row(page, "Live session").locator("input[role=combobox]").click()
-                    page.get_by_role("option", name=re.compile(rf"^#{sid} ")).click()
-                    page.get_by_role("button", name="Start", exact=True).click()
-                    page.get_by_text(re.compile(rf"Session #{sid}")).first.wait_for(timeout=30_000)
-                    replay(stream, studio.frames[:30], rate=60, start_seq=5000)  # the first frames reach the page
-                    cpu0, t0 = _chromium_cpu_s(), time.perf_counter()
-                    watched = replay(stream, studio.frames, rate=60, start_seq=6000)
-                    chromium_cpu = (_chromium_cpu_s() - cpu0) / (time.perf_counter() - t0)
-                finally:
-                    browser.close()
-        client.close_session(sid)
+        chromium = "/usr/bin/chromium"
+        if pinned:
+            wrapper = Path(data) / "chromium-pinned"
+            wrapper.write_text(f'#!/bin/sh\nexec taskset -c {browser_cpu} {chromium} "$@"\n')
+            wrapper.chmod(0o755)
+            chromium = str(wrapper)
+            os.sched_setaffinity(0, {int(server_cpu)})  # this client beside the server, off chromium's core
+        try:
+            viewer_url = httpx.get(f"{url}/api/health", timeout=10).json()["viewer_url"]
+            client = StudioClient(url, token)
+            sid = client.create_session(studio.hand, studio.obj)["id"]
+            with client.stream(sid) as stream:
+                replay(stream, studio.frames[:30], rate=None)
+                load_alone = _load()
+                alone = replay(stream, studio.frames, rate=60, start_seq=1000)
+                with sync_playwright() as p:
+                    browser = p.chromium.launch(executable_path=chromium, headless=True, args=flags)
+                    try:
+                        page = browser.new_page(viewport={"width": 1280, "height": 800})
+                        page.goto(viewer_url)
+                        _viewer_gui_row(page, "API token").locator("input").fill(token, timeout=90_000)
+                        page.get_by_role("button", name="Sign in", exact=True).click()
+                        page.get_by_text("Signed in as").wait_for(timeout=15_000)
+                        _viewer_gui_row(page, "Live session").locator("input[role=combobox]").click()
+                        page.get_by_role("option", name=re.compile(rf"^#{sid} ")).click()
+                        page.get_by_role("button", name="Start", exact=True).click()
+                        page.get_by_text(re.compile(rf"Session #{sid}")).first.wait_for(timeout=30_000)
+                        replay(stream, studio.frames[:30], rate=60, start_seq=5000)  # the first frames reach the page
+                        load_watched = _load()
+                        cpu0, t0 = _chromium_cpu_s(), time.perf_counter()
+                        watched = replay(stream, studio.frames, rate=60, start_seq=6000)
+                        chromium_cpu = (_chromium_cpu_s() - cpu0) / (time.perf_counter() - t0)
+                    finally:
+                        browser.close()
+            client.close_session(sid)
+        finally:
+            os.sched_setaffinity(0, before)
     base = alone.percentile(99)
-    return [
-        line(
-            "single session, 60 Hz, one browser watching the viewer, p99",
-            watched.percentile(99),
-            "ms",
-            base,
-            "same server and stream, no browser connected",
-            "<= 8 ms",
-            rate=False,
-            p50_ms=round(watched.percentile(50), 4),
-            frames=watched.replies,
-            dropped=watched.dropped,
-            server_p99_ms=round(watched.percentile(99, server=True), 4),
-            chromium_cpu_cores=round(chromium_cpu, 2),
-            cpu_cores=os.cpu_count(),
-        )
-    ]
+    label = "single session, 60 Hz, one browser watching the viewer"
+    if workers:
+        label += ", session workers"
+    if pinned:
+        label += f", pinned (chromium on cpu {browser_cpu}, server and client on cpu {server_cpu})"
+    return line(
+        label + ", p99",
+        watched.percentile(99),
+        "ms",
+        base,
+        "same server and stream, no browser connected" + (", pinned the same" if pinned else ""),
+        "<= 8 ms" if pinned else "-",
+        rate=False,
+        p50_ms=round(watched.percentile(50), 4),
+        frames=watched.replies,
+        dropped=watched.dropped,
+        server_p99_ms=round(watched.percentile(99, server=True), 4),
+        chromium_cpu_cores=round(chromium_cpu, 2),
+        cpu_cores=os.cpu_count(),
+        workers=workers,
+        load=load_watched,
+        baseline_load=load_alone,
+    )
 
 
 CASES["browser_60"] = case_browser_60
@@ -443,20 +552,38 @@ def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, r
 
 
 @contextlib.contextmanager
-def running_server(data: Path, viewer: bool):
-    """``ufg serve`` in its own process (as deployed: the client's threads do not share its GIL) on a fresh data
-    folder; yields ``(url, admin token)`` and stops it by its pid."""
+def running_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None):
+    """``ufg serve --workers N`` in its own process (as deployed: the client's threads do not share its GIL) on a
+    fresh data folder (``cpus``: under ``taskset -c``, its workers too); yields ``(url, admin token)`` and stops it
+    by its pid."""
+    proc, port, log = start_server(data, viewer, workers, cpus)
+    with serving(proc, port, log) as got:
+        yield got
+
+
+def start_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None):
+    """Start ``ufg serve`` (see :func:`running_server`); ``(process, port, log)``: :func:`serving` waits for it."""
     from server.api.server import free_port
 
     port = free_port()
     env = {**os.environ, "UFG_DATA_DIR": str(data)}
     env.pop("UFG_DATABASE_URL", None)
-    cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning"]
+    env.pop("UFG_SESSION_WORKERS", None)
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning",
+           "--workers", str(workers)]  # fmt: skip
+    if cpus is not None:
+        cmd = ["taskset", "-c", cpus, *cmd]
     if not viewer:
         cmd.append("--no-viewer")
     log = data / "serve.log"
     with open(log, "wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    return proc, port, log
+
+
+@contextlib.contextmanager
+def serving(proc: subprocess.Popen, port: int, log: Path):
+    """Wait until the server ``proc`` answers; yields ``(url, admin token)``; stops it by its pid."""
     try:
         import httpx
 
@@ -480,12 +607,28 @@ def running_server(data: Path, viewer: bool):
             proc.wait(30)
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(30)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", default=",".join(CASES), help=f"comma-separated: {', '.join(CASES)}")
     parser.add_argument("--hand", default="inspire")
     parser.add_argument("--object", default="bottle_small")
     parser.add_argument("--viewer", action="store_true", help="start the viser viewer inside the server")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="a second server with this many session workers, measured beside the in-process one "
+                        "in every case (0: the in-process server only; default: the cores)")
+    parser.add_argument("--frames", type=int, default=0,
+                        help="the first N frames of the recording per round (default: all 621; the smoke test's short run)")
+    parser.add_argument("--no-pin", action="store_true", help="browser_60: unpinned only (no taskset runs)")
     parser.add_argument("--runs", type=int, default=3,
                         help="rounds of the full-speed and 60 Hz cases (stream + in-process baseline); "
                         "medians are reported")
@@ -494,6 +637,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"real recording not found at {RECORDING} (set UFG_SHARED_DATA)", file=sys.stderr)
         return 2
     frames = np.load(RECORDING)
+    if args.frames > 0:
+        frames = frames[: max(60, args.frames)]
     fps, p50, p99 = baseline(frames, args.hand, args.object)
     cases = [name.strip() for name in args.cases.split(",")]
     paced = {}
@@ -501,14 +646,24 @@ def main(argv: list[str] | None = None) -> int:
         paced[1] = paced_baseline(frames, args.hand, args.object, 1)
     if "multi_60" in cases:
         paced[4] = paced_baseline(frames, args.hand, args.object, 4)
-    with (
-        tempfile.TemporaryDirectory(prefix="ufg-bench-stream-") as data,
-        running_server(Path(data), args.viewer) as (
-            url,
-            token,
-        ),
-    ):
-        studio = Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99, paced, max(1, args.runs))
+    if "multi8_60" in cases:
+        paced[8] = paced_baseline(frames, args.hand, args.object, 8)
+    with contextlib.ExitStack() as stack:
+        data = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ufg-bench-stream-")))
+        (data / "inproc").mkdir()
+        started = [start_server(data / "inproc", args.viewer, 0)]  # both start at once: their starts overlap
+        if args.workers > 0:
+            (data / "workers").mkdir()
+            started.append(start_server(data / "workers", args.viewer, args.workers))
+        for proc, _, _ in started:  # stopped even when the other one fails to start
+            stack.callback(_stop, proc)
+        served = [stack.enter_context(serving(*s)) for s in started]
+        runs = max(1, args.runs)
+        studio = Studio(served[0][0], served[0][1], None, args.hand, args.object, frames, fps, p50, p99, paced, runs)
+        studio.pin_browser = not args.no_pin
+        if len(served) > 1:
+            studio.workers = Studio(served[1][0], served[1][1], None, args.hand, args.object, frames, fps, p50, p99,
+                                    paced, runs, n_workers=args.workers)  # fmt: skip
         for name in cases:
             for result in CASES[name](studio):
                 print(json.dumps(result), flush=True)

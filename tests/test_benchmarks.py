@@ -27,7 +27,7 @@ SMALL = {
     "generate": ("--hands", "inspire", "--categories", "bottle", "--per-object", "1", "--tasks", "4", "--no-ray"),
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
-    "stream": ("--cases", "single_max,single_60", "--runs", "1"),
+    "stream": ("--cases", "single_max,single_60", "--runs", "1", "--workers", "1", "--frames", "150"),
     "unifucgrasp": ("--n", "3"),
     "proposals": ("-n", "2", "--steps", "2", "--repeats", "1", "--stream-modes", "worker", "--stream-n", "2",
                   "--stream-frames", "30",
@@ -80,3 +80,5 @@ def test_benchmark_runs_and_prints_its_lines(script):
         assert {"single session, full speed", "single session, 60 Hz, p99"} <= set(cases)
         full = next(row for row in rows if row["case"] == "single session, full speed")
         assert full["rounds"] == 1 and len(full["rounds_fps"]) == 1 and len(full["baseline_rounds_fps"]) == 1
+        workers = next(row for row in rows if row["case"] == "single session, 60 Hz, p99, session workers")
+        assert workers["workers"] == 1 and workers["frames"] > 0  # the worker mode beside it, same run

@@ -199,7 +199,7 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
         try:
             msg = conn.recv_bytes()
         except (EOFError, OSError):
-            return
+            os._exit(0)  # the server went away: nothing here to flush or keep
         kind = msg[:1]
         if kind == b"F":
             _, sid, seq, t, hd = FRAME_HEAD.unpack_from(msg)
@@ -257,7 +257,7 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
         elif kind == b"X":
             pipes.pop(struct.unpack_from("<I", msg, 1)[0], None)
         elif kind == b"Q":
-            return
+            os._exit(0)  # a worker holds no state worth an interpreter shutdown (seconds under load)
 
 
 # -- the server side ----------------------------------------------------------------------------------------------

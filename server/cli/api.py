@@ -223,6 +223,8 @@ def _serve(args: argparse.Namespace, settings: Settings) -> int:
     print(f"studio:  {base}/\nAPI:     {base}/api  (OpenAPI docs: {base}/docs)")
     if settings.viewer:
         print(_viewer_line(settings.host, settings.viewer_port))
+    if settings.session_workers:
+        print(f"live sessions: in {settings.session_workers} session worker processes (--workers)")
     if settings.backup_dir is not None:
         print(
             f"backups: every {settings.backup_interval_h:g} h into {settings.backup_dir.expanduser().resolve()}, "

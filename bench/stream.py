@@ -169,6 +169,19 @@ def _load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
+_IDLE: list = []  # the open streams of the case running: read between segments (see _keepalive)
+
+
+def _keepalive() -> None:
+    """Read what waits on every open stream (the server's pings are answered while reading): a stream left idle
+    while the other server's round and the in-process baseline run (tens of seconds on a loaded machine) would
+    otherwise miss uvicorn's 20 s ping timeout and be closed."""
+    for stream in _IDLE:
+        with contextlib.suppress(Exception):  # a closed stream fails its own round, with its error
+            while stream.poll(0.001) is not None:
+                continue
+
+
 def _modes(studio: Studio, r: int) -> list[Studio]:
     """The servers a round runs on, in-process first on even rounds, the worker-mode one first on odd ones (so
     neither always runs right after the in-process baseline)."""
@@ -190,9 +203,11 @@ def case_single_max(studio: Studio) -> list[dict]:
     base, loads = [], []
     for _, _, stream in opened.values():
         replay(stream, studio.frames[:60], rate=None)  # warm-up
+    _IDLE[:] = [stream for _, _, stream in opened.values()]
     for r in range(studio.runs):
         loads.append(_load())
         for st in _modes(studio, r):
+            _keepalive()
             stats = replay(opened[id(st)][2], studio.frames, rate=None, start_seq=1000 + 10_000 * r)
             rates[id(st)].append(stats.rate)
             p50[id(st)].append(stats.percentile(50))
@@ -248,6 +263,7 @@ def _rounds(studio: Studio, sessions: int, stream_once: Callable[[Studio], tuple
     for r in range(studio.runs):
         loads.append(_load())
         for st in _modes(studio, r):
+            _keepalive()
             lat, server, frames[id(st)], dropped[id(st)] = stream_once(st)
             mine = out[id(st)]
             mine["p50"].append(float(np.percentile(lat, 50)))
@@ -260,6 +276,7 @@ def _rounds(studio: Studio, sessions: int, stream_once: Callable[[Studio], tuple
             b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions, stagger=stagger)
         out["base"]["b50"].append(b50)
         out["base"]["b99"].append(b99)
+        _keepalive()
     return out, frames, dropped, loads
 
 
@@ -307,6 +324,7 @@ def case_single_60(studio: Studio) -> list[dict]:
 
     for _, _, stream in opened.values():
         replay(stream, studio.frames[:30], rate=None)
+    _IDLE[:] = [stream for _, _, stream in opened.values()]
     out, frames, dropped, loads = _rounds(studio, 1, once)
     for client, sid, stream in opened.values():
         stream.close()
@@ -325,6 +343,7 @@ def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dic
     for streams in opened.values():
         for _, _, stream in streams:
             replay(stream, studio.frames[:30], rate=None)
+    _IDLE[:] = [stream for streams in opened.values() for _, _, stream in streams]
     seq = [1000]
 
     def once(st: Studio):
@@ -597,7 +616,11 @@ def serving(proc: subprocess.Popen, port: int, log: Path):
             except httpx.HTTPError:
                 time.sleep(0.1)
         token = re.search(r"shown only this once:\s+(ufg_\S+)", log.read_text()).group(1)
-        yield f"http://127.0.0.1:{port}", token
+        try:
+            yield f"http://127.0.0.1:{port}", token
+        except BaseException:  # what the server said, before its folder goes
+            print(f"--- {log} (tail) ---\n{log.read_text()[-3000:]}", file=sys.stderr)
+            raise
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

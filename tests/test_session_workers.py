@@ -169,8 +169,10 @@ def test_parts_edits_reach_the_worker_and_idle_sessions_are_closed_there(studio,
     pool = studio.app.state.session_workers
     sid = studio.new_session()
     studio.feed(sid, frames[:20])
+    rebuilt, worker = pool.rebuilt, pool.worker_of(sid)
     assert studio.app.state.sessions.refresh_object_parts(load_object("bottle_small")) >= 1
     assert studio.feed(sid, frames[20:25]).result.ok  # the worker took the parts and goes on
+    assert pool.rebuilt == rebuilt and pool.worker_of(sid) == worker  # on the same worker, not rebuilt
     live = studio.app.state.sessions.get(sid)
     assert live in studio.app.state.sessions.close_idle(0.0)  # as the idle reaper does
     assert pool.worker_of(sid) is None and all(sid not in w.sessions for w in pool._slots if w is not None)

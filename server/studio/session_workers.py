@@ -243,21 +243,31 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
             except Exception as exc:  # noqa: BLE001 (answered: the server raises it in the request)
                 reply["error"] = str(exc) if isinstance(exc, UserError) else f"{type(exc).__name__}: {exc}"
             conn.send_bytes(b"c" + pickle.dumps(reply))
-        elif kind == b"S":  # restore a state (a session started from a stored grasp)
-            sid, state = pickle.loads(msg[1:])
-            if sid in pipes:
-                pipes[sid].session.restore(state)
-        elif kind == b"P":  # an object's functional parts were edited
-            from server.sim.contacts import refresh_parts
-
-            name, description = pickle.loads(msg[1:])
-            for pipe in pipes.values():
-                if pipe.scene.obj.name == name:
-                    refresh_parts(pipe.scene, description)
-        elif kind == b"X":
-            pipes.pop(struct.unpack_from("<I", msg, 1)[0], None)
+        elif kind in (b"S", b"P", b"X"):
+            try:
+                _control(pipes, kind, msg)
+            except Exception:  # a bad control message must not end the worker (and every session on it)
+                logging.getLogger("ufg.session_worker").exception("session worker: %r failed", kind)
         elif kind == b"Q":
             os._exit(0)  # a worker holds no state worth an interpreter shutdown (seconds under load)
+
+
+def _control(pipes: dict[int, FramePipeline], kind: bytes, msg: bytes) -> None:
+    """A worker's rare messages: ``S`` restore a session's state (started from a stored grasp), ``P`` an object's
+    edited functional parts, ``X`` forget a closed session."""
+    from server.sim.contacts import refresh_parts
+
+    if kind == b"S":
+        sid, state = pickle.loads(msg[1:])
+        if sid in pipes:
+            pipes[sid].session.restore(state)
+    elif kind == b"P":
+        name, description = pickle.loads(msg[1:])
+        for pipe in pipes.values():
+            if pipe.scene.obj.name == name:
+                refresh_parts(pipe.scene, description)
+    elif kind == b"X":
+        pipes.pop(struct.unpack_from("<I", msg, 1)[0], None)
 
 
 # -- the server side ----------------------------------------------------------------------------------------------

@@ -169,17 +169,37 @@ def _load() -> float:
     return round(os.getloadavg()[0], 2)
 
 
-_IDLE: list = []  # the open streams of the case running: read between segments (see _keepalive)
+_BUSY: dict[int, list] = {}  # server id -> its streams of the case running
+_IDLE: list = []  # the open streams of the case running: read while idle (see _keepalive, _kept_alive)
 
 
-def _keepalive() -> None:
-    """Read what waits on every open stream (the server's pings are answered while reading): a stream left idle
+def _keepalive(streams: list | None = None) -> None:
+    """Read what waits on the open streams (the server's pings are answered while reading): a stream left idle
     while the other server's round and the in-process baseline run (tens of seconds on a loaded machine) would
     otherwise miss uvicorn's 20 s ping timeout and be closed."""
-    for stream in _IDLE:
+    for stream in _IDLE if streams is None else streams:
         with contextlib.suppress(Exception):  # a closed stream fails its own round, with its error
             while stream.poll(0.001) is not None:
                 continue
+
+
+@contextlib.contextmanager
+def _kept_alive(busy: list | None = None):
+    """While the block runs, read the open streams but ``busy`` (those the block itself reads) once a second."""
+    idle = [st for st in _IDLE if not any(st is b for b in (busy or []))]
+    stop = threading.Event()
+
+    def run() -> None:
+        while not stop.wait(1.0):
+            _keepalive(idle)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join()
 
 
 def _modes(studio: Studio, r: int) -> list[Studio]:
@@ -263,8 +283,8 @@ def _rounds(studio: Studio, sessions: int, stream_once: Callable[[Studio], tuple
     for r in range(studio.runs):
         loads.append(_load())
         for st in _modes(studio, r):
-            _keepalive()
-            lat, server, frames[id(st)], dropped[id(st)] = stream_once(st)
+            with _kept_alive(_BUSY.get(id(st))):
+                lat, server, frames[id(st)], dropped[id(st)] = stream_once(st)
             mine = out[id(st)]
             mine["p50"].append(float(np.percentile(lat, 50)))
             mine["p99"].append(float(np.percentile(lat, 99)))
@@ -273,7 +293,8 @@ def _rounds(studio: Studio, sessions: int, stream_once: Callable[[Studio], tuple
         if r == 0 and not stagger and studio.paced and sessions in studio.paced:
             b50, b99 = studio.paced[sessions]
         else:
-            b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions, stagger=stagger)
+            with _kept_alive():
+                b50, b99 = paced_baseline(studio.frames, studio.hand, studio.obj, sessions, stagger=stagger)
         out["base"]["b50"].append(b50)
         out["base"]["b99"].append(b99)
         _keepalive()
@@ -325,6 +346,8 @@ def case_single_60(studio: Studio) -> list[dict]:
     for _, _, stream in opened.values():
         replay(stream, studio.frames[:30], rate=None)
     _IDLE[:] = [stream for _, _, stream in opened.values()]
+    _BUSY.clear()
+    _BUSY.update({k: [v[2]] for k, v in opened.items()})
     out, frames, dropped, loads = _rounds(studio, 1, once)
     for client, sid, stream in opened.values():
         stream.close()
@@ -339,11 +362,16 @@ def case_multi_60(studio: Studio, n: int = 4, stagger: bool = False) -> list[dic
     ``i`` starts ``i / n`` of a frame period later, as independent webcams would be (an informative figure)."""
     from server.client import replay
 
-    opened = {id(st): [st.new_stream() for _ in range(n)] for st in _modes(studio, 0)}
-    for streams in opened.values():
-        for _, _, stream in streams:
-            replay(stream, studio.frames[:30], rate=None)
-    _IDLE[:] = [stream for streams in opened.values() for _, _, stream in streams]
+    opened: dict[int, list] = {id(st): [] for st in _modes(studio, 0)}
+    _IDLE.clear()
+    for st in _modes(studio, 0):
+        for _ in range(n):  # opened one by one, the ones open read meanwhile (16 take a while on a loaded machine)
+            _keepalive()
+            opened[id(st)].append(st.new_stream())
+            replay(opened[id(st)][-1][2], studio.frames[:30], rate=None)
+            _IDLE.append(opened[id(st)][-1][2])
+    _BUSY.clear()
+    _BUSY.update({k: [o[2] for o in v] for k, v in opened.items()})
     seq = [1000]
 
     def once(st: Studio):

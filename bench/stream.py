@@ -11,8 +11,17 @@ Cases (one JSON line each):
   together, so the four frames of each period arrive in step (the worst case, the target's figure);
 - ``4 sessions, 60 Hz, staggered``: the same with client ``i`` a quarter period after client ``i - 1``, as
   independent webcams would be (informative; its baseline is staggered the same way);
+- ``8 sessions, 60 Hz`` (``multi8_60``): eight sessions in step;
 - ``browser_60``: one session at 60 Hz while a headless chromium watches it in the viser viewer (p99, ms; its own
-  server with the viewer; baseline = the same stream before the browser connects; target <= 8 ms).
+  server with the viewer; baseline = the same stream before the browser connects), unpinned and pinned with
+  ``taskset`` (chromium on one core, the server's processes and this client on the other, the baseline too;
+  target <= 8 ms pinned).
+
+Session workers (issue 31): ``--workers N`` (default: the cores; 0 = off) starts a second server with
+``ufg serve --workers N`` beside the in-process one; every case then also prints its ``..., session workers`` line,
+whose baseline is the in-process server's figure of the same run (rounds interleaved, their order alternating),
+with the machine's load at each round (``load_rounds``). Worker-mode targets: 4 sessions p99 <= 6 ms, 8 sessions
+<= 12 ms, single 60 Hz <= 4 ms, full speed no slower than in process.
 
 The full-speed and 60 Hz cases run ``--runs`` rounds (default 3; each round: the stream, then its in-process
 baseline) and report the median over rounds, every round's figure listed in ``rounds_ms`` / ``baseline_rounds_ms``
@@ -28,7 +37,8 @@ Extending it (e.g. "with one browser watching the viewer"): write a function ``c
 append it to :data:`CASES` (or pass ``--viewer`` to start the viser viewer inside the server for every case);
 ``Studio`` gives the URL, a token and ``new_stream()``.
 
-    .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60] [--hand inspire] [--viewer] [--runs 3]
+    .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60,multi8_60] [--hand inspire] [--viewer]
+        [--runs 3] [--workers N] [--frames N] [--no-pin]
 """
 
 from __future__ import annotations

@@ -54,7 +54,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -196,12 +196,11 @@ def _keepalive(streams: list | None = None) -> None:
 @contextlib.contextmanager
 def _kept_alive(busy: list | None = None):
     """While the block runs, read the open streams but ``busy`` (those the block itself reads) once a second."""
-    idle = [st for st in _IDLE if not any(st is b for b in (busy or []))]
     stop = threading.Event()
 
     def run() -> None:
         while not stop.wait(1.0):
-            _keepalive(idle)
+            _keepalive([st for st in _IDLE if not any(st is b for b in (busy or []))])
 
     thread = threading.Thread(target=run, daemon=True)
     thread.start()
@@ -461,18 +460,16 @@ def _chromium_cpu_s() -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def case_browser_60(studio: Studio) -> list[dict]:
+def case_browser_60(studio: Studio) -> Iterator[dict]:
     """p99 round trip at 60 Hz while one headless chromium draws the session in the viewer (hand + object + contacts
     every frame): on the in-process server and (with ``--workers``) a worker-mode one, each unpinned and pinned
     (``taskset``: chromium on one core, the server's processes and this client on the other; its baseline, the
     same stream before the browser connects, pinned the same way). Chromium's software WebGL takes 1.3-1.6 of
     two cores while the view moves: unpinned, the figure judges that more than the studio."""
-    out = []
-    pins = [False, True] if (os.cpu_count() or 1) >= 2 and studio.pin_browser else [False]
-    for workers in [0] + ([studio.workers.n_workers] if studio.workers is not None else []):
-        for pinned in pins:
-            out.append(_browser_once(studio, workers, pinned))
-    return out
+    pins = [True, False] if (os.cpu_count() or 1) >= 2 and studio.pin_browser else [False]
+    for pinned in pins:
+        for workers in [0] + ([studio.workers.n_workers] if studio.workers is not None else []):
+            yield _browser_once(studio, workers, pinned)  # each line as it comes (a run takes minutes)
 
 
 def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
@@ -505,7 +502,8 @@ def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
                 replay(stream, studio.frames[:30], rate=None)
                 load_alone = _load()
                 alone = replay(stream, studio.frames, rate=60, start_seq=1000)
-                with sync_playwright() as p:
+                _IDLE[:] = [stream]
+                with _kept_alive(), sync_playwright() as p:  # the stream idles while chromium starts and signs in
                     browser = p.chromium.launch(executable_path=chromium, headless=True, args=flags)
                     try:
                         page = browser.new_page(viewport={"width": 1280, "height": 800})
@@ -517,6 +515,8 @@ def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
                         page.get_by_role("option", name=re.compile(rf"^#{sid} ")).click()
                         page.get_by_role("button", name="Start", exact=True).click()
                         page.get_by_text(re.compile(rf"Session #{sid}")).first.wait_for(timeout=30_000)
+                        _IDLE.clear()  # the keep-alive leaves the stream alone from here (it stops at the block's end)
+                        time.sleep(1.1)
                         replay(stream, studio.frames[:30], rate=60, start_seq=5000)  # the first frames reach the page
                         load_watched = _load()
                         cpu0, t0 = _chromium_cpu_s(), time.perf_counter()

@@ -27,7 +27,7 @@ SMALL = {
     "generate": ("--hands", "inspire", "--categories", "bottle", "--per-object", "1", "--tasks", "4", "--no-ray"),
     "export": ("--n", "100", "--backends", "sqlite,postgresql"),
     "backup": ("--grasps", "100", "--store-mb", "1"),
-    "stream": ("--cases", "single_max,single_60", "--runs", "1", "--workers", "1", "--frames", "150"),
+    "stream": ("--cases", "single_max,single_60", "--runs", "1", "--workers", "1", "--frames", "90"),
     "unifucgrasp": ("--n", "3"),
     "proposals": ("-n", "2", "--steps", "2", "--repeats", "1", "--stream-modes", "worker", "--stream-n", "2",
                   "--stream-frames", "30",

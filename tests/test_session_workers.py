@@ -176,3 +176,37 @@ def test_parts_edits_reach_the_worker_and_idle_sessions_are_closed_there(studio,
     live = studio.app.state.sessions.get(sid)
     assert live in studio.app.state.sessions.close_idle(0.0)  # as the idle reaper does
     assert pool.worker_of(sid) is None and all(sid not in w.sessions for w in pool._slots if w is not None)
+
+
+def test_a_worker_session_started_from_a_stored_grasp_blends_as_in_process(studio, frames):
+    """Fix in a live session (issue 29) with the pipeline in a worker: the restored state and the palm anchor reach
+    the worker, so its first frames blend from the stored grasp exactly as an in-process pipeline does."""
+    import threading
+    from types import SimpleNamespace
+
+    from server.studio.auth import CurrentUser
+    from server.studio.capture import grasp_to_fix, start_from_grasp
+
+    first = studio.new_session()
+    studio.feed(first, frames[:60])
+    gid = studio.capture(first)["id"]
+    _close(studio, first)
+    user = CurrentUser(id=0, name="reviewer", role="reviewer")
+    record = grasp_to_fix(studio.app.state.engine, user, gid, "inspire", "bottle_small")
+
+    sid = studio.new_session()
+    live = studio.app.state.sessions.get(sid)
+    start_from_grasp(live, record)
+    ref = build_pipeline("inspire", "bottle_small")
+    start_from_grasp(SimpleNamespace(lock=threading.Lock(), pipeline=ref, fixes=None), record)  # type: ignore[arg-type]
+    got: list[FrameUpdate] = []
+    live.subscribe(got.append)
+    studio.feed(sid, frames[100:110])
+    assert len(got) == 10
+    for i, update in enumerate(got):
+        mine = ref.process(frames[100 + i], index=update.frame.seq)
+        assert update.result.ok == mine.ok
+        if mine.ok:
+            assert np.array_equal(update.result.state.qpos, mine.state.qpos), i
+            assert np.array_equal(update.result.palm_T, mine.palm_T), i
+    _close(studio, sid)

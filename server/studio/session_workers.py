@@ -243,7 +243,7 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
             except Exception as exc:  # noqa: BLE001 (answered: the server raises it in the request)
                 reply["error"] = str(exc) if isinstance(exc, UserError) else f"{type(exc).__name__}: {exc}"
             conn.send_bytes(b"c" + pickle.dumps(reply))
-        elif kind in (b"S", b"P", b"X"):
+        elif kind in (b"S", b"A", b"P", b"X"):
             try:
                 _control(pipes, kind, msg)
             except Exception:  # a bad control message must not end the worker (and every session on it)
@@ -253,14 +253,19 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
 
 
 def _control(pipes: dict[int, FramePipeline], kind: bytes, msg: bytes) -> None:
-    """A worker's rare messages: ``S`` restore a session's state (started from a stored grasp), ``P`` an object's
-    edited functional parts, ``X`` forget a closed session."""
+    """A worker's rare messages: ``S`` restore a session's state (started from a stored grasp), ``A`` anchor its
+    tracked palm there (``FramePipeline.start_at``: the fix blend), ``P`` an object's edited functional parts, ``X``
+    forget a closed session."""
     from server.sim.contacts import refresh_parts
 
     if kind == b"S":
         sid, state = pickle.loads(msg[1:])
         if sid in pipes:
             pipes[sid].session.restore(state)
+    elif kind == b"A":
+        sid, palm_R, palm_T, u = pickle.loads(msg[1:])
+        if sid in pipes:
+            pipes[sid].start_at(palm_R, palm_T, u)
     elif kind == b"P":
         name, description = pickle.loads(msg[1:])
         for pipe in pipes.values():
@@ -310,6 +315,11 @@ class RemotePipeline(FramePipeline):
         if self.restored is not None or last is None or last.state is None or last.quality is None:
             return super().snapshot()  # the shadow session holds the restored state
         return last.state, list(last.contacts), last.quality
+
+    def start_at(self, palm_R: np.ndarray, palm_T: np.ndarray, u: np.ndarray) -> None:
+        super().start_at(palm_R, palm_T, u)
+        self.pool._send_to(self.sid, b"A" + pickle.dumps((self.sid, np.asarray(palm_R), np.asarray(palm_T),
+                                                          np.asarray(u))))  # fmt: skip
 
     def refresh_parts(self, description: Any) -> None:
         self.spec["parts"] = description

@@ -2,7 +2,7 @@
 
 The lifespan starts the application layer (``server.studio.open_studio``: the database, hands and objects, the first
 admin, the live-session registry, lift workers, watchers, backups) and makes its :class:`server.studio.StudioState`
-``app.state``, so a route reads ``request.app.state.sessions`` (or takes ``server.api.deps.Studio``). It then starts
+``app.state``, which routes and the stream take as ``studio: server.api.deps.Studio``. It then starts
 the viser viewer, the other adapter on the same state (``server.viewer.start_viewer(state, settings)``; viser serves
 its own port from its own thread). On shutdown ``server.studio.close_studio`` stops every live session and worker.
 

@@ -15,6 +15,7 @@ from typing import Annotated
 
 from fastapi import Depends, Path, Query, Request
 from sqlalchemy.engine import Engine
+from starlette.requests import HTTPConnection
 
 from server.studio.auth import ROLE_RANK, CurrentUser, user_for_token
 from server.studio.state import StudioState
@@ -46,9 +47,9 @@ Name = Annotated[str, Path(min_length=1, max_length=MAX_NAME_CHARS, description=
 """A path parameter naming a hand, object, part or user."""
 
 
-def get_studio(request: Request) -> StudioState:
-    """The running studio (``app.state``, set by the lifespan)."""
-    return request.app.state
+def get_studio(conn: HTTPConnection) -> StudioState:
+    """The running studio (``app.state``, set by the lifespan), for an HTTP route and a WebSocket alike."""
+    return conn.app.state
 
 
 Studio = Annotated[StudioState, Depends(get_studio)]

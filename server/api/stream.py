@@ -25,14 +25,14 @@ import json
 import logging
 import struct
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 from fastapi.concurrency import run_in_threadpool
 
-from server.api.deps import CurrentUser, user_for_token
+from server.api.deps import CurrentUser, Studio, user_for_token
 from server.errors import UserError
 from server.stream_codes import (
     CLOSE_BUSY,
@@ -43,6 +43,11 @@ from server.stream_codes import (
 )
 from server.studio.sessions import FrameUpdate, KeypointFrame, LiveSession
 from server.studio.stream_text import encode, error_message
+
+if TYPE_CHECKING:
+    from sqlalchemy.engine import Engine
+
+    from server.core.config import Settings
 
 router = APIRouter(tags=["stream"])
 log = logging.getLogger("ufg.stream")
@@ -177,7 +182,7 @@ def hello_message(live: LiveSession) -> dict[str, Any]:
     }
 
 
-async def _authenticate(ws: WebSocket) -> tuple[CurrentUser | None, str]:
+async def _authenticate(ws: WebSocket, engine: Engine) -> tuple[CurrentUser | None, str]:
     token = ws.query_params.get("token")
     if not token:
         header = ws.headers.get("authorization", "")
@@ -192,19 +197,19 @@ async def _authenticate(ws: WebSocket) -> tuple[CurrentUser | None, str]:
         if not isinstance(token, str):
             token = None
     try:
-        return await run_in_threadpool(user_for_token, ws.app.state.engine, token), ""
+        return await run_in_threadpool(user_for_token, engine, token), ""
     except UserError as exc:
         return None, str(exc)
 
 
 @router.websocket("/api/sessions/{session_id}/stream")
-async def stream(ws: WebSocket, session_id: int) -> None:
+async def stream(ws: WebSocket, session_id: int, studio: Studio) -> None:
     await ws.accept()
-    user, why = await _authenticate(ws)
+    user, why = await _authenticate(ws, studio.engine)
     if user is None:
         await ws.close(CLOSE_UNAUTHORIZED, why[:120] or "unauthorized")
         return
-    live = ws.app.state.sessions.find(session_id)
+    live = studio.sessions.find(session_id)
     if live is None or live.closed:
         await ws.close(CLOSE_NOT_FOUND, f"no live session {session_id}")
         return
@@ -215,12 +220,12 @@ async def stream(ws: WebSocket, session_id: int) -> None:
         await ws.close(CLOSE_BUSY, f"session {session_id} is already being streamed to by another connection")
         return
     try:
-        await _serve(ws, live)
+        await _serve(ws, live, studio.settings)
     finally:
         live.release_stream(ws)
 
 
-async def _serve(ws: WebSocket, live: LiveSession) -> None:
+async def _serve(ws: WebSocket, live: LiveSession, settings: Settings | None) -> None:
     loop = asyncio.get_running_loop()
     outbox: asyncio.Queue[str | None] = asyncio.Queue()  # None: the end of the stream
 
@@ -245,7 +250,6 @@ async def _serve(ws: WebSocket, live: LiveSession) -> None:
         "handedness": ws.query_params.get("handedness", live.handedness),
     }
     last_seq = -1
-    settings = getattr(ws.app.state, "settings", None)
     inline = bool(getattr(settings, "stream_inline", True))
     try:
         put(hello_message(live))

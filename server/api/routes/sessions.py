@@ -8,14 +8,14 @@ from __future__ import annotations
 
 from typing import Annotated, cast
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Query
 from sqlalchemy.orm import Session
 
 from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, User
-from server.api.deps import CurrentUser, RowId, annotator
+from server.api.deps import AnnotatorUser, CurrentUser, RowId, Studio
 from server.api.replies import (
     CaptureList,
     GraspDetail,
@@ -28,14 +28,15 @@ from server.api.schemas import CaptureCreate, SessionCreate
 from server.errors import NotFoundError
 from server.studio.capture import capture_grasp, grasp_to_fix, start_from_grasp
 from server.studio.core import ensure_hand, ensure_object
+from server.studio.state import StudioState
 from server.studio.views import grasp_summary, live_session_view
 
 router = APIRouter(tags=["sessions"])
 
 
-def owned_session(request: Request, session_id: int, user: CurrentUser):
+def owned_session(studio: StudioState, session_id: int, user: CurrentUser):
     """The live session ``session_id`` if ``user`` owns it (or is an admin); 404 / 403 otherwise."""
-    live = request.app.state.sessions.get(session_id)
+    live = studio.sessions.get(session_id)
     if live.owner_id != user.id and not user.at_least("admin"):
         from annotation_db.queries import ForbiddenError
 
@@ -48,21 +49,20 @@ def owned_session(request: Request, session_id: int, user: CurrentUser):
 @router.post("/api/sessions", status_code=201, response_model=LiveSession, response_model_exclude_unset=True)
 def create_session(
     body: SessionCreate,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
     """Start a live session of ``hand`` on ``object`` (builds the MuJoCo scene, ~0.3 s); stream to
     ``/api/sessions/{id}/stream``."""
     from server.objects import load_object
     from server.robots import load_hand
 
-    state = request.app.state
     desc = load_hand(body.hand)  # 404 / 400 before anything is written
     load_object(body.object)
     calibration = 0 if body.calibration == "default" else body.calibration
-    fix = None if body.fix is None else grasp_to_fix(state.engine, user, body.fix, desc.name, body.object)
-    store = FileStore(state.settings.file_store)
-    with session_scope(state.engine) as s:
+    fix = None if body.fix is None else grasp_to_fix(studio.engine, user, body.fix, desc.name, body.object)
+    store = FileStore(studio.settings.file_store)
+    with session_scope(studio.engine) as s:
         hand = ensure_hand(s, desc.name, store)
         obj = ensure_object(s, body.object, store)
         row = queries.create_session(
@@ -76,7 +76,7 @@ def create_session(
         )  # fmt: skip
         session_id = row.id
     try:
-        live = state.sessions.create(
+        live = studio.sessions.create(
             session_id,
             user.id,
             user.name,
@@ -91,19 +91,19 @@ def create_session(
             try:
                 start_from_grasp(live, fix)
             except BaseException:
-                state.sessions.close(session_id)
+                studio.sessions.close(session_id)
                 raise
     except BaseException:
-        with session_scope(state.engine) as s:
+        with session_scope(studio.engine) as s:
             queries.end_session(s, session_id)
         raise
     return live_session_view(live)
 
 
 @router.get("/api/sessions", response_model=LiveSessionList, response_model_exclude_unset=True)
-def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotator)]) -> dict:
+def list_sessions(studio: Studio, user: AnnotatorUser) -> dict:
     """Live sessions: your own; reviewers and admins see all."""
-    lives = request.app.state.sessions.list()
+    lives = studio.sessions.list()
     if not user.at_least("reviewer"):
         lives = [live for live in lives if live.owner_id == user.id]
     return {"items": [live_session_view(live) for live in sorted(lives, key=lambda x: x.id)]}
@@ -116,12 +116,11 @@ def list_sessions(request: Request, user: Annotated[CurrentUser, Depends(annotat
 )
 def get_session(
     session_id: RowId,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
-    state = request.app.state
-    live = state.sessions.find(session_id)
-    with session_scope(state.engine, readonly=True) as s:
+    live = studio.sessions.find(session_id)
+    with session_scope(studio.engine, readonly=True) as s:
         row = _visible_session(s, session_id, user)
         if live is not None:
             return live_session_view(live, row)
@@ -151,14 +150,13 @@ def _visible_session(s: Session, session_id: int, user: CurrentUser) -> Annotati
 @router.delete("/api/sessions/{session_id}", response_model=SessionClosed, response_model_exclude_unset=True)
 def close_session(
     session_id: RowId,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
     """Stop the live session (its stream is closed with code 1001) and mark it ended."""
-    state = request.app.state
-    owned_session(request, session_id, user)
-    state.sessions.close(session_id)
-    with session_scope(state.engine) as s:
+    owned_session(studio, session_id, user)
+    studio.sessions.close(session_id)
+    with session_scope(studio.engine) as s:
         row = queries.end_session(s, session_id)
         if row.ended_at is None:
             raise RuntimeError(f"session {session_id}: end_session left ended_at unset")
@@ -173,8 +171,8 @@ def close_session(
 )
 def capture(
     session_id: RowId,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
     body: CaptureCreate | None = None,
     wait: Annotated[bool, Query(description="reply only once the lift verdict is stored")] = False,
 ) -> dict:
@@ -183,8 +181,8 @@ def capture(
     until the verdict, which comes as a ``verdict`` message on the session's stream and in ``GET
     /api/grasps/{id}``. ``?wait=true``: reply once the verdict is stored (it is in the reply). 409 ``no_frame``
     before the first accepted frame."""
-    live = owned_session(request, session_id, user)
-    return capture_grasp(request.app.state, live, user, note=(body.note if body else ""), wait=wait)
+    live = owned_session(studio, session_id, user)
+    return capture_grasp(studio, live, user, note=(body.note if body else ""), wait=wait)
 
 
 @router.get(
@@ -194,11 +192,10 @@ def capture(
 )
 def list_captures(
     session_id: RowId,
-    request: Request,
-    user: Annotated[CurrentUser, Depends(annotator)],
+    studio: Studio,
+    user: AnnotatorUser,
 ) -> dict:
-    state = request.app.state
-    with session_scope(state.engine, readonly=True) as s:
+    with session_scope(studio.engine, readonly=True) as s:
         _visible_session(s, session_id, user)
         page = queries.list_grasps(s, session_id=session_id, limit=1000)
         return {"items": [grasp_summary(g) for g in page.items], "total": page.total}

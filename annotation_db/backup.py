@@ -40,6 +40,7 @@ import sqlite3
 import subprocess
 import tempfile
 from collections.abc import Callable, Iterator
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +48,8 @@ import msgspec
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 
+from annotation_db.datalock import hold
+from annotation_db.engine import DatabaseError
 from annotation_db.filestore import sha256_file
 from server.errors import UserError
 
@@ -189,7 +192,6 @@ def backup(
 def _backup_revision(engine: Engine) -> str:
     """The schema revision of the database to back up: any migrated one (a backup *before* `ufg db upgrade` is the
     point), not an empty or unreachable database."""
-    from annotation_db.engine import DatabaseError
     from annotation_db.migrate import current_revision
 
     try:
@@ -445,7 +447,6 @@ def restore(
     tables in the database, empty stores) unless ``force``: then the old SQLite file and stores move into
     ``data_dir/replaced-<UTC time>/`` (PostgreSQL: ``pg_restore --clean`` replaces the tables). Refused while a
     server runs on ``data_dir`` (``annotation_db.datalock``): it would go on writing into the files moved aside."""
-    from annotation_db.datalock import hold
 
     src = Path(src).expanduser().resolve()
     data_dir = Path(data_dir).expanduser().resolve()
@@ -597,8 +598,6 @@ def is_inside(path: Path, folder: Path) -> bool:
 
 def _ufg_version() -> str:
     with contextlib.suppress(Exception):
-        from importlib.metadata import version
-
         return version("ufg")
     return "unknown"
 

@@ -18,7 +18,9 @@ from pathlib import Path
 import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session, sessionmaker
+from sqlalchemy.pool import StaticPool
 
+from server.core.config import get_settings
 from server.errors import UserError
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
@@ -89,8 +91,6 @@ def json_loads(text: str | bytes):
 
 
 def default_url() -> str:
-    from server.core.config import get_settings
-
     return get_settings().db_url
 
 
@@ -126,8 +126,6 @@ def _sqlite_engine(parsed: sa.engine.URL, echo: bool, **kwargs) -> Engine:
     if database and database != ":memory:" and not database.startswith("file:"):
         Path(database).expanduser().parent.mkdir(parents=True, exist_ok=True)
     else:
-        from sqlalchemy.pool import StaticPool
-
         kwargs.setdefault("poolclass", StaticPool)
     connect_args = dict(kwargs.pop("connect_args", {}))
     connect_args.setdefault("timeout", SQLITE_BUSY_TIMEOUT_MS / 1000)

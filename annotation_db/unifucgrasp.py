@@ -17,6 +17,7 @@ Objects not in the database are registered with their ``obj_class`` as category 
 from __future__ import annotations
 
 import io
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from typing import Any
 import numpy as np
 import sqlalchemy as sa
 from sqlalchemy.orm import Session
+from tqdm import tqdm
 
 from annotation_db import queries
 from annotation_db.dexfuncgrasp import _NumpyOnlyUnpickler
@@ -181,10 +183,6 @@ def import_unifucgrasp(
     result = ImportResult()
     hand_rows: dict[str, Any] = {}
     if progress_bar:
-        import sys
-
-        from tqdm import tqdm
-
         files = tqdm(files, unit="file", file=sys.stderr, desc="import unifucgrasp")
     for path in files:
         rel = path.relative_to(folder).as_posix()

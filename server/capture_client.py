@@ -38,7 +38,7 @@ from typing import Any, Self
 
 import numpy as np
 
-from server.client import FINAL_CLOSES, RETRY_S
+from server.client import FINAL_CLOSES, RETRY_S, StudioClient, StudioError
 from server.errors import UserError
 
 # MediaPipe's C++ side logs through glog/absl and opencv through its own logger: keep warnings about model signatures
@@ -294,7 +294,6 @@ class _Link:
 
     def round_trip(self, index: int, kp: np.ndarray, t: float) -> dict | None:
         """The reply to this frame, or None when the stream is down (the frame is not sent)."""
-        from server.client import StudioError
 
         if self.stream is None:
             if time.perf_counter() < self.retry_at:
@@ -349,7 +348,6 @@ class _Stop:
 
 def run_capture(args: argparse.Namespace) -> int:
     """Open the source, a session and its stream; track, send, print; close. Returns the exit code (0)."""
-    from server.client import StudioClient
 
     if not args.token:
         raise CaptureError("an API token is needed: --token T or UFG_TOKEN", code="no_token")

@@ -28,6 +28,7 @@ import numpy as np
 
 from server.errors import UserError
 from server.grasp.quality import evaluate
+from server.grasp.rotations import rotation_exp, rotation_log
 from server.retarget import Retargeter
 from server.sim.contacts import Contact, contact_arrays, fingers_in_contact, max_penetration
 from server.sim.grasps import approach_pose
@@ -139,31 +140,6 @@ def _orthonormal(R: np.ndarray) -> np.ndarray:
         u[:, -1] *= -1
         out = u @ vt
     return out
-
-
-def _rotation_log(R: np.ndarray) -> np.ndarray:
-    """The rotation vector (axis * angle, rad) of a rotation matrix."""
-    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
-    angle = float(np.arccos(c))
-    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    if angle < 1e-9:
-        return 0.5 * v
-    if np.pi - angle < 1e-6:  # half a turn: the axis from the symmetric part
-        axis = np.sqrt(np.clip((np.diag(R) + 1.0) / 2.0, 0.0, None))
-        i = int(np.argmax(axis))
-        axis = (R[:, i] + np.eye(3)[i]) / np.linalg.norm(R[:, i] + np.eye(3)[i])
-        return angle * axis
-    return angle / (2.0 * np.sin(angle)) * v
-
-
-def _rotation_exp(w: np.ndarray) -> np.ndarray:
-    """The rotation matrix of a rotation vector (Rodrigues)."""
-    angle = float(np.linalg.norm(w))
-    if angle < 1e-12:
-        return np.eye(3)
-    k = w / angle
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)
 
 
 @dataclass(frozen=True)
@@ -397,7 +373,7 @@ class FramePipeline:
         w = k / self.blend_frames
         if w >= 1.0:
             return R, T, u
-        return R0 @ _rotation_exp(w * _rotation_log(R0.T @ R)), T0 + w * (T - T0), u0 + w * (u - u0)
+        return R0 @ rotation_exp(w * rotation_log(R0.T @ R)), T0 + w * (T - T0), u0 + w * (u - u0)
 
     def process(
         self, keypoints: np.ndarray, index: int | None = None, handedness: str | None = None

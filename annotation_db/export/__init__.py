@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sqlalchemy.engine import Engine
+from tqdm import tqdm
 
 from annotation_db.engine import read_connection
 from annotation_db.export.base import Writer, WrittenFile
@@ -122,8 +123,6 @@ def export_dataset(
             done = 0
             bar = None
             if progress_bar:
-                from tqdm import tqdm
-
                 bar = tqdm(total=plan.total, unit="grasp", file=sys.stderr, desc=f"export {query.fmt}")
             try:
                 if on_progress:

@@ -21,6 +21,8 @@ from annotation_db.export.base import WrittenFile
 from annotation_db.export.schema import schema_json
 from annotation_db.export.source import ExportPlan
 from annotation_db.filestore import sha256_file
+from server import __version__
+from server.core.config import REPO_ROOT
 
 MANIFEST_NAME = "manifest.json"
 CONVENTIONS = {
@@ -35,8 +37,6 @@ CONVENTIONS = {
 @functools.lru_cache(maxsize=1)
 def code_version() -> str:
     """``ufg-studio <version>`` plus the git commit when run from a checkout (fixed for the process)."""
-    from server import __version__
-    from server.core.config import REPO_ROOT
 
     version = f"ufg-studio {__version__}"
     if (REPO_ROOT / ".git").exists():

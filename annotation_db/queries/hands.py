@@ -5,6 +5,7 @@ Part of :mod:`annotation_db.queries` (import from there).
 
 from __future__ import annotations
 
+import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -159,7 +160,6 @@ def register_hand_folder(
     The description JSON is the parsed hand.toml; joint order from ``[hand].joints``, actuators from
     ``[actuators].names``. With a ``store``, every file of the folder is kept in the content-addressed store.
     """
-    import tomllib
 
     folder = Path(folder)
     toml_path = folder / "hand.toml" if folder.is_dir() else folder

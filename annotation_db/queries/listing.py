@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import statistics
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -258,7 +259,6 @@ def proposal_counts(session: Session, *, annotator_id: int | None = None) -> dic
     them (the name in their ``source_ref``, ``model:<name>:...``): ``{model: {status: n, ...,
     "median_decision_s": s}}``, ``median_decision_s`` the median time from a proposal to its review decision
     (None while none is reviewed). Reads one row per proposal."""
-    import statistics
 
     query = sa.select(Grasp.source_ref, Grasp.status, Grasp.created_at, Grasp.reviewed_at).where(
         Grasp.source == "model"

@@ -24,7 +24,9 @@ from collections.abc import AsyncIterator
 
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
+from fastapi.staticfiles import StaticFiles
 
+from annotation_db.datalock import hold
 from server import __version__
 from server.api import errors, logredact, stream
 from server.api.headers import SecurityHeadersMiddleware, page_csp
@@ -83,8 +85,6 @@ def create_app(
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        from annotation_db.datalock import hold
-
         # shared while serving: `ufg db restore` (exclusive) refuses to swap the files under a running server
         data_lock = hold(settings.resolved_data_dir, exclusive=False, what="start the server")
         switch_before = sys.getswitchinterval()
@@ -132,6 +132,4 @@ def _mount_web(app: FastAPI) -> None:
     """Serve the browser pages in ``web/`` (issue 6) at ``/`` when they exist."""
     web = REPO_ROOT / "web"
     if web.is_dir() and any(web.iterdir()):
-        from fastapi.staticfiles import StaticFiles
-
         app.mount("/", StaticFiles(directory=web, html=True), name="web")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import re
+import tempfile
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -18,6 +19,7 @@ from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from annotation_db.queries import AuthError, ForbiddenError
+from server.core.config import REPO_ROOT
 from server.errors import ConflictError, NotFoundError, UnavailableError, UserError
 
 
@@ -49,9 +51,7 @@ def scrub_paths(message: str, settings=None) -> str:
     """``message`` without the server's own paths, for a client: an upload's and an importer's temporary folders go
     (the file name stays), the data folder becomes ``<data>``, the studio's install ``<studio>``.
     Importers name the files they read, and those are the server's paths, not the client's."""
-    import tempfile
 
-    from server.core.config import REPO_ROOT
 
     rules: list[tuple[str, str]] = []
     if settings is not None:

@@ -11,6 +11,8 @@ server on its own port and sends its own headers.
 
 from __future__ import annotations
 
+from urllib.parse import urlsplit
+
 _DIRECTIVES = (
     "default-src 'self'",
     "script-src 'self' 'wasm-unsafe-eval'",
@@ -36,8 +38,6 @@ def page_csp(viewer_port: int | None = None, viewer_public_url: str | None = Non
         return PAGE_CSP
     sources = ["'self'", f"http://*:{int(viewer_port)}", f"https://*:{int(viewer_port)}"]
     if viewer_public_url:
-        from urllib.parse import urlsplit
-
         u = urlsplit(viewer_public_url)
         if u.scheme in ("http", "https") and u.netloc and all(c not in u.netloc for c in " ;,'\""):
             sources.append(f"{u.scheme}://{u.netloc}")

@@ -14,6 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from fastapi import UploadFile
+from fastapi.responses import JSONResponse
 
 from server.api.errors import PayloadTooLargeError, UnsupportedMediaError
 from server.errors import UserError
@@ -154,8 +155,6 @@ class BodyLimitMiddleware:
 
 
 async def _refuse(scope, receive, send, message: str) -> None:
-    from fastapi.responses import JSONResponse
-
     from server.api.errors import error_body
 
     await JSONResponse(error_body("too_large", message), status_code=413)(scope, receive, send)

@@ -6,14 +6,14 @@ package (``server/cli/human.py`` and so on) with a ``register(subparsers)`` func
 parsed ``argparse.Namespace`` and returns an exit code.
 
 Start-up: :func:`build_parser` imports every command module, so whatever they import at module level every ``ufg``
-command pays, ``--help`` included. They import there what that already loads (numpy, the hand and object
-libraries with MuJoCo and trimesh, SQLAlchemy's engine, the settings); a handler imports inside itself the heavy
-modules only it needs. Import times measured with ``python -X importtime`` on the 2-core dev machine under load
-(about 10), best of 3: all of ``ufg --help`` 3.1 s (4.7 s before the commands left ``server.api``, whose package
-imports the FastAPI app); kept lazy: torch 4.4 s (``ufg learn``), the app ``server.api.app`` 4.3 s (``ufg
-serve``), ``annotation_db.queries`` and its models 2.5 s, ``server.sim`` 2.7 s (``ufg sim``), ray 1.2 s
-(``--engine ray``), tqdm 0.4 s. ``tests/test_learn_model.py`` checks that parsing ``ufg learn list`` imports no
-torch.
+command pays, ``--help`` included: today numpy, SciPy, MuJoCo, trimesh, SQLAlchemy and the database queries, the
+hand and object libraries and the settings (about 1,600 modules). A handler imports inside itself what its command
+module does not load at its top: torch for ``ufg learn``, the FastAPI app for ``ufg serve``, ray for ``--engine
+ray``, the pipeline, the generator, exports ... Moving all of those to the top loads 139 more modules and made
+``ufg --help`` 21 % slower (medians of 5 interleaved runs at load 21-24: 7.8 s against 6.4 s).
+``tests/test_lazy_imports.py`` holds every module to that rule; docs/architecture.md lists the slow modules with
+their import times. ``tests/test_learn_model.py`` checks that parsing ``ufg learn list`` imports no torch, and
+``tests/test_retarget_mapping.py`` that ``server.cli.retarget`` loads no MuJoCo.
 
 A :class:`server.errors.UserError` anywhere becomes ``ufg: error: ...`` on stderr and exit code 2.
 """

@@ -37,8 +37,8 @@ from server.core.config import get_settings
 from server.errors import UserError
 from server.human.io import read_keypoints
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 if TYPE_CHECKING:
     from server.core.config import Settings

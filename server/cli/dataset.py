@@ -10,7 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 from typing import Any
+
+from tqdm import tqdm
 
 from server.errors import UserError
 
@@ -70,8 +73,6 @@ def _options(args: argparse.Namespace) -> dict:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from annotation_db.engine import check_migrated, make_engine
     from server.dataset.engine import make_engine as make_batch_engine
     from server.dataset.generate import generate, plan
@@ -133,8 +134,6 @@ def cmd_generate(args: argparse.Namespace) -> int:
 
 
 def cmd_stats(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from annotation_db.engine import check_migrated, make_engine
     from server.dataset.stats import collect, plot
 

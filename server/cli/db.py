@@ -23,12 +23,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from tqdm import tqdm
+
 from annotation_db.engine import check_migrated, make_engine, session_scope
 from server.core.config import ASSETS_DIR, get_settings
 from server.errors import NotFoundError, UserError
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 
 def _engine(args: argparse.Namespace):
@@ -229,8 +231,6 @@ def _byte_progress(enabled: bool, desc: str):
 
     def update(done: int, total: int, _what: str) -> None:
         if not bars:
-            from tqdm import tqdm
-
             bars.append(tqdm(total=total, unit="B", unit_scale=True, file=sys.stderr, desc=desc, leave=False))
         bar = bars[0]
         bar.total = total

@@ -14,9 +14,14 @@ import argparse
 import dataclasses
 import importlib.util
 import json
+import re
+import shutil
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
 
 from server.errors import UserError
 
@@ -200,8 +205,6 @@ def seed_export(
                 queries.register_object(s, o, load_object(o).category)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(unit="grasp", file=sys.stderr, desc=f"scripted {hand}", mininterval=0.5)
     held = tried = 0
     recs = []
@@ -286,7 +289,6 @@ def studio_exports(name: str, hands, sources, db: str | None = None) -> list[Pat
     (default: every hand with such grasps) with the studio's exporter (NPZ) into ``models/<name>/data/<hand>``;
     the folders. A model's folder that holds an export already keeps it when the studio's grasps are the same
     (same manifest: a resumed run trains on what it started on) and refuses to mix in a new one."""
-    import shutil
 
     import sqlalchemy as sa
 
@@ -355,8 +357,6 @@ def studio_exports(name: str, hands, sources, db: str | None = None) -> list[Pat
 
 
 def _check_name(name: str) -> None:
-    import re
-
     if not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}", name or ""):
         raise LearnCliError(
             f"--out {name!r}: a model name is letters, digits, '_', '-', '.' (at most 64)", code="bad_name"
@@ -444,7 +444,6 @@ def cmd_activate(args: argparse.Namespace) -> int:
 
 def cmd_sample(args: argparse.Namespace) -> int:
     _need_torch("sample")
-    import numpy as np
 
     from server.learn.sample import grasp_scene, sample_grasps, validate
     from server.learn.train import load_model

@@ -15,6 +15,8 @@ import os
 import sys
 from pathlib import Path
 
+from tqdm import tqdm
+
 from server.core.config import get_settings
 from server.errors import UserError
 from server.objects.categories import family_categories
@@ -35,8 +37,8 @@ from server.objects.errors import ObjectError
 from server.objects.importer import import_object, remove_object, set_parts
 from server.objects.massprops import DEFAULT_DENSITY
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -245,8 +247,6 @@ def cmd_remove(args: argparse.Namespace) -> int:
 
 
 def cmd_generate(args: argparse.Namespace) -> int:
-    from tqdm import tqdm
-
     from server.objects.families import check_count, generate_family
 
     cats = list(family_categories()) if args.all else [normalize_category(c) for c in args.category]

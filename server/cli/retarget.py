@@ -19,7 +19,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from server.core.config import get_settings
 from server.errors import UserError
 from server.human.io import read_keypoints
 from server.human.k2j import rotation_to_quat_wxyz
@@ -37,8 +39,8 @@ from server.retarget.mapping import JointMapping
 from server.retarget.retargeter import Retargeter
 from server.retarget.samples import read_samples
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 
 # -- helpers ---------------------------------------------------------------------------------------------------------
@@ -47,7 +49,6 @@ def _calibrations():
     """The studio's calibrations (``server.studio.calibrations.CalibrationBook`` on the settings' database, the
     arrays in its file store), legacy calibration files adopted first (once): what ``ufg calibrate`` reads and
     writes, the same rows the REST API and the live sessions use."""
-    from server.core.config import get_settings
     from server.studio.calibrations import CalibrationBook, adopt_legacy_files
     from server.studio.core import prepare_database
 
@@ -221,8 +222,6 @@ def cmd_auto(args: argparse.Namespace) -> int:
     bar = None
     progress = None
     if not args.no_progress:
-        from tqdm import tqdm
-
         bar = tqdm(unit="posture", file=sys.stderr, desc=f"auto {desc.name}", mininterval=0.5)
 
         def progress(done: int, total: int, what: str) -> None:

@@ -28,8 +28,8 @@ from server.robots.loader import hand_toml_path, list_hands, load_hand
 from server.robots.model import compile_hand
 from server.robots.validate import Report, check_hand
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -21,6 +21,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from tqdm import tqdm
 
 from annotation_db.engine import check_migrated, make_engine, session_scope
 from server import __version__
@@ -29,8 +30,8 @@ from server.errors import ConflictError, NotFoundError, UserError
 from server.human.io import read_keypoints
 from server.objects import set_scripted_grasp
 
-# Heavy modules only some commands need (the app, the database models, the simulation, tqdm) are imported inside
-# those commands' handlers: `ufg --help` imports every command module (see server/cli/__init__.py, start-up).
+# `ufg --help` imports every command module (server/cli/__init__.py, start-up): a handler imports inside itself
+# what this module does not load at its top (tests/test_lazy_imports.py).
 
 
 class SimCliError(UserError):
@@ -250,8 +251,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
     results = []
     bar, closed = None, 0
     if not args.no_progress:
-        from tqdm import tqdm
-
         # stderr: stdout keeps only the summary (one JSON line with --json)
         bar = tqdm(total=len(frames), unit="frame", file=sys.stderr, desc="replay", mininterval=0.5)
     t0 = time.perf_counter()
@@ -320,8 +319,6 @@ def _lift_frames(scene: Any, results: list[Any], params: Any, args: argparse.Nam
     out: dict[int, Any] = {}
     bar = None
     if not args.no_progress and frames:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(frames), unit="lift", file=sys.stderr, desc="lift tests", mininterval=0.5)
     try:
         step = max(16, 4 * args.workers)
@@ -384,8 +381,6 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         )
     t0 = time.perf_counter()
     if args.search:
-        from tqdm import tqdm
-
         from server.sim.grasps import candidate_grasps
 
         candidates = [{**c, **params} for c in candidate_grasps(scene)]
@@ -568,8 +563,6 @@ def cmd_relift(args: argparse.Namespace) -> int:
     engine, ids = _stored_grasps(args)
     bar = None
     if not args.no_progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=len(ids), unit="grasp", file=sys.stderr, desc="relift", mininterval=0.5)
     # counts only, and the grasps to name: a large database is judged in constant memory
     hands: Counter[str] = Counter()

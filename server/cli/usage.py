@@ -16,6 +16,7 @@ from typing import Literal
 import sqlalchemy as sa
 
 from annotation_db.engine import DatabaseError, check_migrated, make_engine, session_scope
+from annotation_db.queries import library_usage
 from server.core.config import get_settings
 from server.errors import ConflictError
 
@@ -27,7 +28,6 @@ def check_removable(
     has grasps or sessions not ended of hand/object ``name``, unless ``force``; returns the usage found (None: no
     database).
     """
-    from annotation_db.queries import library_usage
 
     url = db_url or get_settings().db_url
     parsed = sa.engine.make_url(url)

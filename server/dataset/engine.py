@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import socket
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, Protocol
 
+from server.dataset.judge import run_candidate
 from server.errors import UserError
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -38,7 +40,6 @@ class EngineError(UserError):
 
 def run_chunk(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Run tasks one after the other in this process (the unit an engine sends to a worker)."""
-    from server.dataset.judge import run_candidate
 
     return [run_candidate(t) for t in tasks]
 
@@ -134,7 +135,6 @@ class RayEngine:
 def _check_reachable(address: str) -> None:
     """A ``host:port`` or ``ray://host:port`` address must accept a TCP connection within 3 s: ``ray.init`` would
     otherwise wait minutes for a head that is not there."""
-    import socket
 
     if address in ("auto", "local"):
         return

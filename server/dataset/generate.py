@@ -24,6 +24,9 @@ from typing import Any, cast
 
 import numpy as np
 
+from annotation_db.arrays import decode_array
+from server.core.config import ASSETS_DIR
+from server.dataset.engine import LocalEngine
 from server.dataset.judge import JudgeParams
 from server.dataset.templates import GraspTemplate, check_hand_fingers, templates_for
 from server.errors import UserError
@@ -142,7 +145,6 @@ def _stored(engine: Any, pair: Pair, seed: int) -> tuple[int, list[tuple[np.ndar
     grasps of this seed."""
     import sqlalchemy as sa
 
-    from annotation_db.arrays import decode_array
     from annotation_db.engine import session_scope
     from annotation_db.models import Grasp
 
@@ -174,7 +176,6 @@ def _ensure_rows(s: Any, hands: set[str], objects: set[str]) -> None:
 
     from annotation_db import queries
     from annotation_db.models import GraspObject, Hand
-    from server.core.config import ASSETS_DIR
     from server.objects import load_object
     from server.robots import load_hand
 
@@ -221,7 +222,6 @@ def generate(
     """Generate into the database ``db`` (an SQLAlchemy engine). See the module docstring. ``engine``: a
     :mod:`server.dataset.engine` engine (default local, 2 workers). ``max_rounds``: stop after so many rounds (a
     test's way of stopping half way)."""
-    from server.dataset.engine import LocalEngine
 
     pairs = plan(hands, patterns, per_object, seed, templates)
     engine = engine or LocalEngine(2)

@@ -24,6 +24,8 @@ from typing import Any
 import numpy as np
 
 from server.dataset.templates import GraspTemplate, for_hand, get_template, human_posture, sample_pose
+from server.grasp import evaluate
+from server.human.k2j import HUMAN_JOINT_NAMES
 
 
 @dataclass(frozen=True)
@@ -185,7 +187,6 @@ def build_candidate(scene: Any, template: GraspTemplate, rng: np.random.Generato
 
 def _quality(scene: Any, run: Any) -> Any:
     """Force closure and epsilon of an executed grasp, as :func:`server.sim.grasps.judge` computes them."""
-    from server.grasp import evaluate
     from server.sim.contacts import contact_arrays
 
     pts, nrm, _ = contact_arrays(run.contacts)
@@ -199,7 +200,6 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     "force_closure", "epsilon", "penetration", "lift_passed", "functional", "record"}`` (``record``: the grasp
     record as a JSON-safe dict when it passed, else None). The lift test runs only for a candidate that passed
     the other criteria (``lift_passed`` None otherwise): the verdict is the same, at about half the cost."""
-    from server.human.k2j import HUMAN_JOINT_NAMES
     from server.sim.capture import record_from_state
     from server.sim.contacts import max_penetration
     from server.sim.grasps import execute_grasp

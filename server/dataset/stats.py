@@ -23,12 +23,13 @@ from typing import Any
 
 import numpy as np
 
+from annotation_db.arrays import decode_array
+from server.core.config import get_settings
+
 ENTROPY_BINS = 20
 
 
 def runs_log() -> Path:
-    from server.core.config import get_settings
-
     return get_settings().resolved_data_dir / "dataset" / "runs.jsonl"
 
 
@@ -76,7 +77,6 @@ def collect(engine: Any) -> dict[str, Any]:
     """The statistics of the database behind ``engine`` (see the module docstring)."""
     import sqlalchemy as sa
 
-    from annotation_db.arrays import decode_array
     from annotation_db.engine import session_scope
     from annotation_db.models import Category, Grasp, GraspObject, Hand
 

@@ -36,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from server.errors import UserError
+from server.human.k2j import HUMAN_JOINT_NAMES
 
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 
@@ -238,7 +239,6 @@ def check_hand_fingers(template: GraspTemplate, hand_fingers: set[str] | list[st
 def human_posture(posture: dict[str, float], thumb_abduction: float, jitter: np.ndarray | None = None) -> np.ndarray:
     """The K2J angle vector (20,) of ``posture`` with the thumb's CMC abduction set, plus ``jitter`` (20,) on the
     named flexions."""
-    from server.human.k2j import HUMAN_JOINT_NAMES
 
     names = list(HUMAN_JOINT_NAMES)
     out = np.array([posture.get(n, 0.0) for n in names], dtype=float)

@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from server.grasp.errors import GraspRecordError
+from server.human.k2j import HUMAN_JOINT_NAMES
 
 RECORD_SCHEMA = 1
 """Version of the ``to_dict`` layout (key ``"schema"``)."""
@@ -565,8 +566,6 @@ def _outside_fields(data: Any) -> dict[str, Any]:
     if "actuator_values" not in out:
         out["actuator_values"] = np.zeros(len(out.get("actuator_names") or []))
     if out.get("human_angles") is not None and not out.get("human_angle_names"):
-        from server.human.k2j import HUMAN_JOINT_NAMES
-
         out["human_angle_names"] = list(HUMAN_JOINT_NAMES)
     _outside_contacts(rec, out)
     if out.get("penetration") is None and len(out.get("contact_penetrations", ())):

@@ -13,6 +13,9 @@ from typing import cast
 import mujoco
 import numpy as np
 
+from server.errors import UserError
+from server.robots.description import quat_to_matrix
+
 __all__ = ["HandCloud", "hand_cloud", "object_cloud", "sample_triangles"]
 
 
@@ -51,8 +54,6 @@ def object_cloud(odesc, n: int, seed: int = 0) -> np.ndarray:
             if path == paths[0] and getattr(odesc, "visual_mesh", None):
                 break
     if not meshes:
-        from server.errors import UserError
-
         raise UserError(f"object {odesc.name!r}: no mesh to sample points from", code="object_mesh")
     mesh = cast(trimesh.Trimesh, trimesh.util.concatenate(meshes)) if len(meshes) > 1 else meshes[0]
     return sample_triangles(np.asarray(mesh.vertices, float) * scale, np.asarray(mesh.faces), n, rng)
@@ -101,7 +102,6 @@ def hand_cloud(
 ) -> HandCloud:
     """``n`` points on a hand-alone model's collision geoms (every geom when none collides), area-weighted across
     geoms, each kept in its body's frame; ``rest`` is the cloud at ``qpos0`` in the palm frame."""
-    from server.robots.description import quat_to_matrix
 
     rng = np.random.default_rng(seed)
     colliding = [

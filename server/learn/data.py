@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from annotation_db.filestore import sha256_file
 from server.errors import UserError
 
 __all__ = ["GraspTable", "LearnDataError", "read_export"]
@@ -85,8 +86,6 @@ def _manifest(folder: Path) -> tuple[dict, str]:
 
 
 def _check_files(folder: Path, manifest: dict) -> None:
-    from annotation_db.filestore import sha256_file
-
     for entry in manifest.get("files", []):
         p = folder / entry["path"]
         if not p.is_file():

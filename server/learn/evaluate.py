@@ -23,7 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
+from server.errors import UserError
 from server.learn.data import read_export
 from server.learn.sample import grasp_scene, rank_draws, sample_grasps, sample_ranked, validate
 from server.learn.train import LoadedModel, ObjectAssets
@@ -85,8 +87,6 @@ def evaluate(
         chosen = [o for o, s in d["splits"].items() if s == split and (not objects or o in objects)]
         jobs += [(d, hand, o) for o in chosen]
     if not jobs:
-        from server.errors import UserError
-
         raise UserError(
             f"no {split} objects to evaluate on (hands {hands or 'all'}, objects {objects or 'all'})",
             code="nothing_to_eval",
@@ -95,8 +95,6 @@ def evaluate(
     total = len(jobs) * len(seeds) * n * (len(methods) + 1) * (2 if ranked else 1)
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(total=total, unit="grasp", file=sys.stderr, desc="eval", mininterval=0.5)
     cfg = loaded.model.cfg
     assets: dict = {}

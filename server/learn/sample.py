@@ -24,8 +24,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from server.errors import UserError
+from server.grasp import evaluate
 from server.learn.model import rotation_6d_to_matrix
 from server.learn.train import HandAssets, LoadedModel, ObjectAssets, object_input
+from server.retarget.actuation import Actuation
+from server.robots.description import matrix_to_quat, quat_to_matrix
+from server.sim.contacts import contact_arrays, max_penetration
+from server.sim.grasps import ScriptedGrasp, closing_posture, execute_grasp
+from server.sim.scene import build_scene
+from server.sim.session import SimSession
 from server.sim.verdict import Verdict, execute_and_judge
 
 __all__ = [
@@ -62,8 +70,6 @@ class Proposal:
         return len(self.pos)
 
     def rows(self) -> list[dict]:
-        from server.robots.description import matrix_to_quat
-
         return [
             {
                 "hand": self.hand,
@@ -139,8 +145,6 @@ def _draw_z(model, hand: str, category: str, n: int, gen: torch.Generator, prior
     if prior == "normal" or bank is None:
         return eps
     if prior != "aggregate":
-        from server.errors import UserError
-
         raise UserError(f"unknown prior {prior!r}: use normal or aggregate", code="prior")
     rows = [i for i, (h, c) in enumerate(zip(bank["hand"], bank["category"], strict=True)) if h == hand]
     same = [i for i in rows if bank["category"][i] == category]
@@ -150,8 +154,6 @@ def _draw_z(model, hand: str, category: str, n: int, gen: torch.Generator, prior
 
 
 def grasp_scene(hand: str, obj: str, cache: dict | None = None):
-    from server.sim.scene import build_scene
-
     key = ("scene", hand, obj)
     if cache is not None and key in cache:
         return cache[key]
@@ -203,9 +205,6 @@ def plan_grasp(
     """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one proposed grasp (object frame) in ``scene``:
     the commanded palm pose, the approach and the open and closing actuator targets (plain numpy: a lift worker
     executes it, ``server.sim.lift_jobs.judge_proposal``)."""
-    from server.retarget.actuation import Actuation
-    from server.robots.description import quat_to_matrix
-    from server.sim.grasps import ScriptedGrasp, closing_posture
 
     home = scene.object_home
     Ro = quat_to_matrix(home[3:])
@@ -252,10 +251,6 @@ def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.nd
     """The cheap pre-check a draw is ranked by: the grasp planned (:func:`plan_grasp`) and closed and squeezed in
     ``scene`` (:func:`server.sim.grasps.execute_grasp`), then the force closure and epsilon of its contacts; no lift
     test. The score, larger is better: ``(force closure, fingers touching, epsilon, -penetration m)``."""
-    from server.grasp import evaluate
-    from server.sim.contacts import contact_arrays, max_penetration
-    from server.sim.grasps import execute_grasp
-    from server.sim.session import SimSession
 
     run = execute_grasp(scene, plan_grasp(scene, ha, pos, R, theta), session=SimSession(scene))
     pts, nrm, _ = contact_arrays(run.contacts)

@@ -17,6 +17,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Literal, overload
 
+from annotation_db.filestore import FileStore, sha256_file
+from server.core.config import get_settings
 from server.errors import ConflictError, NotFoundError, UserError
 
 __all__ = [
@@ -51,8 +53,6 @@ class NoActiveModelError(ConflictError):
 
 
 def models_dir() -> Path:
-    from server.core.config import get_settings
-
     return get_settings().resolved_data_dir / "models"
 
 
@@ -77,8 +77,6 @@ def read_info(name: str) -> dict:
 
 def check_weights(info: dict) -> Path:
     """The model's weights file in the file store, checked against ``model.json``'s SHA-256 (``checkpoint``)."""
-    from annotation_db.filestore import FileStore, sha256_file
-    from server.core.config import get_settings
 
     name = info.get("name", "?")
     sha = str(info.get("weights_sha256") or "")

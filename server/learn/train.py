@@ -19,12 +19,16 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
+from annotation_db.filestore import FileStore
+from server.core.config import get_settings
 from server.learn.clouds import hand_cloud, object_cloud
-from server.learn.data import GraspTable
+from server.learn.data import GraspTable, read_export
 from server.learn.fk import HandFK
 from server.learn.model import CVAE, rotation_6d_to_matrix
 from server.learn.store import MODEL_FILE, ModelError, check_weights, list_models, models_dir, read_info
+from server.robots import compile_hand, load_hand
 from server.robots.description import HandDescription, quat_to_matrix
 
 __all__ = [
@@ -68,8 +72,6 @@ class HandAssets:
 
     @classmethod
     def build(cls, name: str, n_points: int, n_keypoints: int, seed: int = 0) -> HandAssets:
-        from server.robots import compile_hand, load_hand
-
         desc = load_hand(name)
         model = compile_hand(desc)
         fk = HandFK(
@@ -311,7 +313,6 @@ def train(
 
     ``max_steps`` (all steps, resumed ones included) overrides the config's epochs; ``max_seconds`` stops this run
     after that much wall time (a budget; the checkpoint keeps the rest resumable)."""
-    from server.core.config import get_settings
 
     folder = models_dir() / name
     folder.mkdir(parents=True, exist_ok=True)
@@ -353,8 +354,6 @@ def train(
     total = epochs * per_epoch if max_steps is None else int(max_steps)  # --max-steps overrides the epochs
     bar = None
     if progress:
-        from tqdm import tqdm
-
         bar = tqdm(
             total=total, initial=step, unit="step", file=sys.stderr, desc=f"train {name}", mininterval=0.5
         )
@@ -438,7 +437,6 @@ def _state(model, opt, cfg, data_key, step, epoch, history, rng, gen) -> dict:
 
 def _store(folder, name, model, cfg, tables, hands, history, wall, steps, file_store) -> dict:
     from annotation_db.export.manifest import code_version
-    from annotation_db.filestore import FileStore
 
     buf = io.BytesIO()
     torch.save(
@@ -556,9 +554,6 @@ def add_posterior_bank(name: str) -> dict:
     exports, ``model.json``'s data sources), so it samples with the ``aggregate`` prior: the weights file is stored
     again with them (a new SHA-256 in ``model.json``; activate it again if it was the active model). Returns the
     new ``model.json`` content."""
-    from annotation_db.filestore import FileStore
-    from server.core.config import get_settings
-    from server.learn.data import read_export
 
     loaded = load_model(name)
     model, info = loaded.model, loaded.info

@@ -17,6 +17,7 @@ from collections import OrderedDict
 from typing import Any
 
 from server.sim.lift_jobs import fingerprint, scene_for
+from server.sim.verdict import execute_and_judge
 
 _MODELS: OrderedDict[tuple[str, str], tuple[Any, dict]] = OrderedDict()
 MODELS_KEPT = 2  # synthesis models a worker keeps loaded (with their encoded hands and objects)
@@ -73,7 +74,6 @@ def plan_and_judge(task: dict[str, Any]) -> Any:
     kinematics, :func:`server.learn.sample.plan_grasp`) in this worker's scene and judge it as
     :func:`judge_proposal`: its :class:`server.sim.verdict.Verdict`."""
     from server.learn.sample import plan_grasp, sample_grasps
-    from server.sim.verdict import execute_and_judge
 
     loaded, cache = _model(task["model"], task["weights_sha256"])
     hand, obj = task["hand"], task["object"]

@@ -29,7 +29,9 @@ from typing import Any
 
 import numpy as np
 
+from server.core.config import get_settings
 from server.objects import procedural as proc
+from server.objects.build_assets import write_object
 from server.objects.categories import category_spec
 from server.objects.errors import ObjectError
 
@@ -143,8 +145,6 @@ def generate_family(
     differs (another generator version, an import of the same name) is an error unless ``force``. Each instance is
     built in a temporary folder and moved into place, so a killed run leaves no half-written object.
     ``progress(name)`` is called after each instance."""
-    from server.core.config import get_settings
-    from server.objects.build_assets import write_object
 
     for c in categories:
         category_spec(c)

@@ -14,6 +14,7 @@ import numpy as np
 import trimesh
 
 from server.core.config import get_settings
+from server.core.references import confined_resolver
 from server.errors import UserError
 from server.objects.errors import ObjectError
 
@@ -77,8 +78,6 @@ def load_mesh(path: Path, max_bytes: int | None = None, root: Path | None = None
     try:
         extra = {}
         if root is not None:
-            from server.core.references import confined_resolver
-
             extra["resolver"] = confined_resolver(path, root)
         loaded = trimesh.load(str(path), process=False, force=None, **extra)
     except UserError:

@@ -20,6 +20,7 @@ from typing import cast
 
 import mujoco
 import numpy as np
+import trimesh
 
 from server.objects.description import ObjectDescription
 from server.objects.errors import ObjectError
@@ -41,8 +42,6 @@ class ObjectElements:
 
 @lru_cache(maxsize=256)
 def _mesh_arrays_cached(path: str, mtime_ns: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    import trimesh
-
     mesh = cast(trimesh.Trimesh, trimesh.load(path, process=False, force="mesh"))  # force="mesh": a Trimesh
     v = np.asarray(mesh.vertices, dtype=np.float64)
     f = np.asarray(mesh.faces, dtype=np.int32)

@@ -16,6 +16,7 @@ import mujoco
 import numpy as np
 import trimesh
 
+from server.core.references import check_mjcf_references, confined_reference
 from server.objects.errors import ObjectError
 from server.objects.meshfiles import check_file, load_mesh
 
@@ -71,8 +72,6 @@ def read_mjcf(path: Path, root: Path | None = None) -> SourceGeometry:
     ``root``: an upload's folder; every file the MJCF names must lie inside it (checked before MuJoCo opens any,
     :func:`server.core.references.check_mjcf_references`)."""
     if root is not None:
-        from server.core.references import check_mjcf_references
-
         check_mjcf_references(path, root)
     try:
         spec = mujoco.MjSpec.from_file(str(path))
@@ -149,8 +148,6 @@ def resolve_urdf_path(filename: str, urdf_dir: Path, root: Path | None = None) -
     tried relative to the URDF, then by basename next to it (absolute paths from another machine are common).
     ``root``: an upload's folder: absolute, ``file://`` and escaping references are refused (``outside_upload``)."""
     if root is not None:
-        from server.core.references import confined_reference
-
         target = confined_reference(filename, urdf_dir, root, "URDF mesh")
         if target.is_file():
             return target

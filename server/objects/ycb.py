@@ -21,9 +21,11 @@ from pathlib import Path
 from typing import Any, NamedTuple, cast
 
 import numpy as np
+import trimesh
 
 from server.objects.description import FunctionalRegion, make_part
 from server.objects.errors import ObjectError
+from server.objects.importer import import_object, set_parts
 
 
 class YcbObject(NamedTuple):
@@ -114,9 +116,7 @@ def find_drill_parts(vertices: np.ndarray, slices: int = 25, pad: float = 0.002)
 def import_ycb(name: str, shared: Path, force: bool = False) -> Any:
     """Import YCB object ``name`` (:data:`YCB_OBJECTS`) from the ``shared`` data folder with its parts marked;
     the stored :class:`~server.objects.ObjectDescription`."""
-    import trimesh
 
-    from server.objects.importer import import_object, set_parts
 
     if name not in YCB_OBJECTS:
         raise ObjectError(f"no YCB object {name!r} (known: {', '.join(YCB_OBJECTS)})", code="not_found")

@@ -36,6 +36,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
+from server.core.config import get_settings
+from server.human import model as human_model
+from server.human.k2j import k2j
 from server.retarget.errors import CalibrationNotFoundError, RetargetError
 from server.retarget.mapping import FINGERS, HUMAN_INDEX, FingerBlock, JointMapping
 from server.retarget.samples import CalibrationSamples
@@ -305,13 +308,10 @@ def human_fingertips(samples: CalibrationSamples, palm_size: float | None = None
 
     The palm size is the K2J one of each sample's keypoints when the samples have keypoints, else ``palm_size``.
     """
-    from server.human import model as human_model
 
     S = len(samples)
     angles = np.nan_to_num(samples.human)
     if samples.keypoints is not None:
-        from server.human.k2j import k2j
-
         sizes = k2j(samples.keypoints, handedness=samples.handedness).palm_size
     else:
         if palm_size is None:
@@ -580,7 +580,6 @@ def calibration_source() -> CalibrationSource | None:
 def _store(store: str | Path | None) -> Path:
     if store is not None:
         return Path(store)
-    from server.core.config import get_settings
 
     return get_settings().calibration_store
 

@@ -39,6 +39,7 @@ from lxml import etree
 
 from server.core.config import get_settings
 from server.errors import UserError
+from server.grasp.rotations import axis_angle_matrix
 from server.robots import compile_hand, load_hand
 from server.robots.description import quat_to_matrix
 
@@ -198,19 +199,6 @@ def _rpy_matrix(rpy: Sequence[float] | np.ndarray) -> np.ndarray:
     return rz @ ry @ rx
 
 
-def _axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
-    x, y, z = axis
-    c, s = np.cos(angle), np.sin(angle)
-    C = 1.0 - c
-    return np.array(
-        [
-            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-        ]
-    )
-
-
 def _floats(text: str | None, n: int, default: float = 0.0) -> np.ndarray:
     if not text:
         return np.full(n, default)
@@ -299,7 +287,7 @@ class UrdfChain:
             T = poses[j.parent] @ j.origin
             if j.kind in ("revolute", "continuous"):
                 M = np.eye(4)
-                M[:3, :3] = _axis_angle(j.axis, q[self._index[j.name]])
+                M[:3, :3] = axis_angle_matrix(j.axis, q[self._index[j.name]])
                 T = T @ M
             elif j.kind == "prismatic":
                 M = np.eye(4)
@@ -322,7 +310,7 @@ class UrdfChain:
             T = T @ j.origin
             if j.kind in ("revolute", "continuous"):
                 M = np.eye(4)
-                M[:3, :3] = _axis_angle(j.axis, q[self._index[j.name]])
+                M[:3, :3] = axis_angle_matrix(j.axis, q[self._index[j.name]])
                 T = T @ M
             elif j.kind == "prismatic":
                 M = np.eye(4)
@@ -583,7 +571,7 @@ class HandBridge:
                 frames[k] = (T[:3, :3] @ j.axis, T[:3, 3].copy())
                 if j.kind in ("revolute", "continuous"):
                     M = np.eye(4)
-                    M[:3, :3] = _axis_angle(j.axis, q[k])
+                    M[:3, :3] = axis_angle_matrix(j.axis, q[k])
                     T = T @ M
         tip = T[:3, :3] @ self.tip_points[finger] + T[:3, 3]
         jac = np.zeros((3, len(cols)))

@@ -20,7 +20,7 @@ Public: :func:`record_from_state`, :func:`restore_record`, :func:`record_object_
 from __future__ import annotations
 
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import mujoco
 import numpy as np
@@ -31,6 +31,30 @@ from server.sim.contacts import Contact, max_penetration
 from server.sim.grasps import scene_retargeter
 from server.sim.scene import Scene
 from server.sim.session import SimSession, SimState
+
+if TYPE_CHECKING:
+    from server.retarget.retargeter import Retargeter
+    from server.sim.lift import LiftResult
+
+
+class QualityFields(Protocol):
+    """What a capture stores of a grasp's quality: :class:`server.grasp.GraspQuality` and the pipeline's
+    ``GraspQualitySummary`` both have it."""
+
+    @property
+    def force_closure(self) -> bool: ...
+
+    @property
+    def epsilon(self) -> float: ...
+
+    @property
+    def torque_length(self) -> float: ...
+
+    @property
+    def mu(self) -> float: ...
+
+    @property
+    def rays(self) -> int: ...
 
 
 class CaptureError(UserError):
@@ -139,12 +163,12 @@ def record_from_state(
     scene: Scene,
     state: SimState,
     contacts: list[Contact],
-    quality: Any | None = None,
-    lift: Any | None = None,
+    quality: QualityFields | None = None,
+    lift: LiftResult | None = None,
     source: str = "capture",
-    retargeter: Any | None = None,
+    retargeter: Retargeter | None = None,
     **extra: Any,
-) -> Any:
+) -> GraspRecord:
     """A ``GraspRecord`` of a captured sim state (+ its contacts, grasp quality and lift result, if judged).
 
     ``state`` and ``contacts`` (world frame) must be of one instant (``SimSession.state()`` / ``.contacts()``); the

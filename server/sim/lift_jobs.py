@@ -20,9 +20,21 @@ Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`
 
 from __future__ import annotations
 
+import hashlib
 import os
+import threading
+import time
 from collections import OrderedDict
 from typing import Any
+
+import numpy as np
+
+from server.core.config import get_settings
+from server.robots import load_hand
+from server.sim import build_scene
+from server.sim.grasps import ScriptedGrasp
+from server.sim.lift import lift_test
+from server.sim.verdict import execute_and_judge
 
 _SCENES: OrderedDict[tuple[str, str, bool], Any] = OrderedDict()
 SCENES_KEPT = 16  # compiled scenes a worker keeps (a few MB each), the least recently used one dropped first
@@ -39,7 +51,6 @@ def init_worker(env: dict[str, str], nice: int = 0) -> None:
             os.nice(int(nice))
         except OSError:
             pass
-    from server.core.config import get_settings
 
     get_settings(fresh=True)
     _exit_with_parent()
@@ -48,8 +59,6 @@ def init_worker(env: dict[str, str], nice: int = 0) -> None:
 def _exit_with_parent(period_s: float = 0.5) -> None:
     """A worker whose server died (SIGKILL: no shutdown ran) ends within ``period_s`` instead of living on: it
     holds both ends of the pool's queues, so it would wait on them for good."""
-    import threading
-    import time
 
     parent = os.getppid()
 
@@ -62,9 +71,9 @@ def _exit_with_parent(period_s: float = 0.5) -> None:
 
 
 def warm(scene: tuple[str, str, bool] | None = None) -> int:
-    """Import the simulator (and build ``scene``, ``(hand, object, table)``, when given) ahead of the first task;
+    """Build ``scene``, ``(hand, object, table)``, when given, ahead of the first task (the simulator is imported
+    with this module, by the pool's initializer);
     returns this worker's pid."""
-    import server.sim.lift  # noqa: F401 (the imports a first lift test would pay for)
 
     if scene is not None:
         _scene(*scene)
@@ -75,9 +84,7 @@ def fingerprint(model: Any) -> str:
     """A short digest of a compiled model's sizes, masses and geom sizes: the worker's scene must be the live
     session's (a hand or object removed and imported again under its name would otherwise be judged on the old
     one)."""
-    import hashlib
 
-    import numpy as np
 
     h = hashlib.sha1()
     h.update(np.array([model.nq, model.nv, model.nu, model.nbody, model.ngeom, model.nmesh], dtype=np.int64).tobytes())
@@ -102,9 +109,6 @@ def _scene(hand: str, obj: str, table: bool, want: str | None = None) -> Any:
         _SCENES.pop(key)  # the store changed since it was built: build it again
         scene = None
     if scene is None:
-        from server.robots import load_hand
-        from server.sim import build_scene
-
         scene = build_scene(load_hand(hand), obj, table=bool(table))
         _SCENES[key] = scene
         while len(_SCENES) > SCENES_KEPT:
@@ -121,7 +125,6 @@ def _scene(hand: str, obj: str, table: bool, want: str | None = None) -> Any:
 
 def judge(task: dict[str, Any]) -> dict[str, Any]:
     """The lift test of one captured state: ``LiftResult.to_dict()`` plus ``pid`` (the worker that ran it)."""
-    from server.sim.lift import lift_test
 
     scene = _scene(task["hand"], task["object"], task.get("table", False), task.get("fingerprint"))
     result = lift_test(scene, task["state"], task["params"])
@@ -132,8 +135,6 @@ def judge(task: dict[str, Any]) -> dict[str, Any]:
 
 def judge_proposal(task: dict[str, Any]) -> Any:
     """Execute and judge one planned proposal: a :class:`server.sim.verdict.Verdict` (its record included)."""
-    from server.sim.grasps import ScriptedGrasp
-    from server.sim.verdict import execute_and_judge
 
     scene = _scene(task["hand"], task["object"], False, task.get("fingerprint"))
     return execute_and_judge(scene, ScriptedGrasp(**task["grasp"]), task["params"])

@@ -29,6 +29,7 @@ from server.errors import UserError
 from server.grasp import GraspRecord
 from server.sim.capture import restore_record
 from server.sim.lift import LiftParams, LiftResult, lift_tests
+from server.sim.scene import build_scene
 
 
 @dataclass(frozen=True)
@@ -122,7 +123,6 @@ def rejudge(
     the parameters for a record that has none (an imported grasp; default :class:`LiftParams`'s), before
     ``override``."""
     # looked up at each call, not at import: tests/test_sim_relift.py counts the scenes built through it
-    from server.sim.scene import build_scene
 
     override = dict(override or {})
     scenes = {} if scenes is None else scenes

@@ -9,6 +9,7 @@ previous run left open and creates user ``admin`` when there is no user at all; 
 
 from __future__ import annotations
 
+import datetime as dt
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,6 +17,8 @@ import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 from sqlalchemy.orm import Session
 
+from annotation_db import queries
+from annotation_db.backup import sqlite_copy
 from annotation_db.engine import DatabaseError, check_migrated, make_engine, session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, GraspObject, Hand, User, utcnow
@@ -63,9 +66,7 @@ def prepare_database(settings: Settings, report: StartupReport | None = None) ->
 def _copy_before_migrating(engine: Engine, settings: Settings, revision: str) -> Path:
     """``<data>/before-upgrade/ufg-<revision>-<UTC time>.sqlite3``: the embedded database as it was, before ``ufg
     serve`` migrates it (restore it with ``ufg db restore`` after a full ``ufg db backup``, or copy it back)."""
-    import datetime as dt
 
-    from annotation_db.backup import sqlite_copy
 
     folder = settings.resolved_data_dir / "before-upgrade"
     folder.mkdir(parents=True, exist_ok=True)
@@ -83,7 +84,6 @@ def ensure_hand(session: Session, name: str, store: FileStore | None = None) -> 
     hand = session.scalar(sa.select(Hand).where(Hand.name == name))
     if hand is not None:
         return hand
-    from annotation_db import queries
 
     folder = ASSETS_DIR / "hands" / name
     if (folder / "hand.toml").is_file():
@@ -107,7 +107,6 @@ def ensure_object(session: Session, name: str, store: FileStore | None = None) -
     obj = session.scalar(sa.select(GraspObject).where(GraspObject.name == name))
     if obj is not None:
         return obj
-    from annotation_db import queries
     from server.objects import load_object
 
     desc = load_object(name)
@@ -128,7 +127,6 @@ def bootstrap(engine: Engine, settings: Settings, report: StartupReport | None =
     """Register the loadable hands and objects the database lacks, end the sessions a previous run left open (live
     sessions live in one server process's memory: run one studio process per database), create ``admin`` when there
     is no user."""
-    from annotation_db import queries
     from server.objects import list_objects
     from server.robots import list_hands
 

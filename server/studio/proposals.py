@@ -27,6 +27,7 @@ import time
 from typing import Any
 
 from server.errors import ConflictError, NotFoundError, UnavailableError, UserError
+from server.learn.store import active_model, read_info
 
 __all__ = ["MAX_PROPOSALS", "ProposalError", "check_request", "propose", "resolve_model"]
 
@@ -73,7 +74,6 @@ def _check_name(kind: str, name: Any) -> str:
 def resolve_model(name: str | None) -> dict:
     """``model.json`` of the named model (404 when there is none) or of the active one (409 ``no_model`` /
     ``no_active_model``)."""
-    from server.learn.store import active_model, read_info
 
     if name is None:
         name = active_model(required=True)

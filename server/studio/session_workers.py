@@ -41,6 +41,7 @@ Public: :class:`SessionWorkerPool`, :class:`RemotePipeline`, :class:`RemoteFrame
 
 from __future__ import annotations
 
+import json
 import logging
 import multiprocessing
 import os
@@ -51,16 +52,18 @@ import time
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING, Any
 
+import msgspec
 import numpy as np
 
 from server.errors import UnavailableError, UserError
+from server.grasp.quality import warm_up
 from server.pipeline import FramePipeline, FrameResult, GraspQualitySummary, PalmPlacement
 from server.retarget import Retargeter
 from server.robots import load_hand
-from server.sim import build_scene
-from server.sim.contacts import Contact
+from server.sim import build_scene, lift_jobs
+from server.sim.contacts import Contact, refresh_parts
 from server.sim.session import SimSession, SimState
-from server.studio.sessions import FramePool, FrameUpdate, KeypointFrame, LiveSession
+from server.studio.sessions import FramePool, FrameUpdate, KeypointFrame, LiveSession, build_pipeline
 from server.studio.stream_text import encode, error_message
 
 if TYPE_CHECKING:
@@ -136,7 +139,6 @@ def unpack_result(payload: bytes, kind: int, index: int, joint_names: list[str])
         q=dict(zip(joint_names, qv.tolist(), strict=True)), base_pose=(bp, bq), object_pose=(op, oq),
         time=float(sc[3]), qpos=qpos, qvel=qvel, ctrl=ctrl, u=su, base_target=bt, object_held=bool(sc[4]),
     )  # fmt: skip
-    import msgspec
 
     meta = msgspec.json.decode(names)
     contacts = []
@@ -184,13 +186,8 @@ def _split(payload: bytes) -> tuple[list[np.ndarray], bytes]:
 # -- the worker process -------------------------------------------------------------------------------------------
 def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
     """A session worker: serves ``conn`` until it closes (the server went away) or a ``Q`` message."""
-    from server.sim import lift_jobs
 
     lift_jobs.init_worker(env, nice)  # the server's UFG_* settings, one math thread, exit with the server
-    from server.grasp.quality import warm_up
-    from server.studio.sessions import FrameUpdate as Update
-    from server.studio.sessions import KeypointFrame as Frame
-    from server.studio.sessions import build_pipeline
 
     warm_up()
     pipes: dict[int, FramePipeline] = {}
@@ -214,7 +211,7 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
             except Exception as exc:  # noqa: BLE001 (a bug in one frame must not kill the worker)
                 reason = str(exc) if isinstance(exc, UserError) else f"internal error: {type(exc).__name__}: {exc}"
                 result, status = FrameResult(index=seq, ok=False, error=reason), FAILED
-            message = Update(sid, Frame(seq=seq, keypoints=kp, t=t, handedness=handedness), result, 0.0, 0).to_message()
+            message = FrameUpdate(sid, KeypointFrame(seq=seq, keypoints=kp, t=t, handedness=handedness), result, 0.0, 0).to_message()
             if status == OK:
                 message.pop("latency_ms", None)
                 message.pop("dropped", None)
@@ -235,8 +232,6 @@ def worker_main(conn: Connection, env: dict[str, str], nice: int = 0) -> None:
                 if spec.get("placement") is not None:
                     pipe.placement = spec["placement"]
                 if spec.get("parts") is not None:
-                    from server.sim.contacts import refresh_parts
-
                     refresh_parts(pipe.scene, spec["parts"])
                 pipes[spec["sid"]] = pipe
                 reply["calibration_version"] = pipe.calibration_version
@@ -256,7 +251,6 @@ def _control(pipes: dict[int, FramePipeline], kind: bytes, msg: bytes) -> None:
     """A worker's rare messages: ``S`` restore a session's state (started from a stored grasp), ``A`` anchor its
     tracked palm there (``FramePipeline.start_at``: the fix blend), ``P`` an object's edited functional parts, ``X``
     forget a closed session."""
-    from server.sim.contacts import refresh_parts
 
     if kind == b"S":
         sid, state = pickle.loads(msg[1:])
@@ -376,8 +370,6 @@ class RemoteFrameUpdate(FrameUpdate):
         return f'{self._text[:-1]},"latency_ms":{round(self.latency_ms, 4)},"dropped":{self.dropped}}}'
 
     def to_message(self) -> dict[str, Any]:
-        import json
-
         return json.loads(self.encoded())
 
 

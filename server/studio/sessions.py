@@ -27,6 +27,7 @@ import collections
 import itertools
 import logging
 import math
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -449,8 +450,6 @@ class FramePool:
     inline = True
 
     def __init__(self, threads: int | None = None) -> None:
-        import os
-
         self.threads = int(threads) if threads else max(1, min(2, os.cpu_count() or 1))
         self._ready: collections.deque[LiveSession] = collections.deque()
         self._cv = threading.Condition()

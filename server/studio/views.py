@@ -7,12 +7,17 @@ declare as their ``response_model``: a key added here must be added there too (a
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from annotation_db.models import ApiToken, ExportJob, Grasp, Review, User
+from annotation_db.queries import grasp_to_record
 from server.studio.lifts import lift_state
+
+if TYPE_CHECKING:
+    from annotation_db.models import AnnotationSession
+    from server.studio.sessions import LiveSession
 
 
 def jsonable(value: Any) -> Any:
@@ -94,7 +99,6 @@ def review_view(review: Review, reviewer_name: str | None = None) -> dict[str, A
 
 def grasp_detail(grasp: Grasp, reviews: list[tuple[Review, str | None]] | None = None) -> dict[str, Any]:
     """Every stored field of a grasp (``annotation_db.queries.grasp_to_record``, GraspRecord names) + its reviews: ``replies.GraspDetail``."""
-    from annotation_db.queries import grasp_to_record
 
     record = grasp_to_record(grasp)
     record.pop("contacts", None)
@@ -123,7 +127,7 @@ def job_view(job: ExportJob) -> dict[str, Any]:
     }
 
 
-def live_session_view(live: Any, row: Any | None = None) -> dict[str, Any]:
+def live_session_view(live: LiveSession, row: AnnotationSession | None = None) -> dict[str, Any]:
     """A live session: ``replies.LiveSession`` (``last_frame`` once a frame was accepted, ``started_at`` / ``ended_at``
     with its ``row``)."""
     info = live.info()

@@ -27,6 +27,8 @@ from pathlib import Path
 import sqlalchemy as sa
 from alembic import context, op
 
+from server.core.config import get_settings
+
 revision = "0005"
 down_revision = "0004"
 branch_labels = None
@@ -63,7 +65,6 @@ def _store() -> Path:
     store = context.config.attributes.get("calibration_store")
     if store is not None:
         return Path(store)
-    from server.core.config import get_settings
 
     return get_settings().calibration_store
 

@@ -19,6 +19,7 @@ from server.api.deps import (
 )
 from server.api.replies import DatasetStats, GraspDetail, GraspPage, GraspStats, TemplateAccepted
 from server.api.schemas import ReviewDecision, TemplateAccept
+from server.dataset.stats import collect
 from server.dataset.templates import TemplateError, get_template
 from server.errors import NotFoundError
 from server.studio.review import grasp_view, review
@@ -92,7 +93,6 @@ def grasp_stats(studio: Studio, user: AnnotatorUser) -> dict:
 def dataset_stats(studio: Studio, user: ReviewerUser) -> dict:
     """Reviewer: ``ufg dataset stats`` over every grasp (all annotators, all sources): counts per category, hand,
     source and status, template pass rates from the generator's runs, the disturbance test per hand, diversity."""
-    from server.dataset.stats import collect
 
     return collect(studio.engine)
 

@@ -16,7 +16,9 @@ from annotation_db.models import User
 from server.api.deps import AdminUser, AnnotatorUser, Name, RowId, Studio
 from server.api.replies import ModelInfo, ModelList, ModelSummary, ProposalJob, ProposalReply
 from server.api.schemas import ProposalCreate
-from server.studio.proposals import MAX_PROPOSALS
+from server.learn import store as model_store
+from server.studio import proposals as proposal_runs
+from server.studio.proposals import MAX_PROPOSALS, torch_available
 
 router = APIRouter(tags=["models"])
 
@@ -26,11 +28,8 @@ def list_models(studio: Studio, _: AnnotatorUser) -> dict:
     """Every stored model with its metrics and the data it was trained on; ``active``: the active one's name;
     ``torch``: whether this server can sample from them (the pages hide Propose otherwise). A page that asks is
     about to show Propose: the lift worker loads the active model now (torch's import takes seconds)."""
-    from server.learn.store import active_model, list_models, model_summary
-    from server.studio.proposals import torch_available
-
-    active = active_model()
-    items = [model_summary(name, active) for name in list_models()]
+    active = model_store.active_model()
+    items = [model_store.model_summary(name, active) for name in model_store.list_models()]
     torch = torch_available()
     lifts = studio.lifts
     sha = next((m.get("weights_sha256") for m in items if m.get("name") == active), None)
@@ -42,20 +41,17 @@ def list_models(studio: Studio, _: AnnotatorUser) -> dict:
 @router.get("/api/models/{name}", response_model=ModelInfo, response_model_exclude_unset=True)
 def get_model(name: Name, _: AnnotatorUser) -> dict:
     """One model's ``model.json`` (config, hands with joint names and limits, data manifests, metrics)."""
-    from server.learn.store import active_model, model_summary
 
-    return model_summary(name, active_model(), full=True)
+    return model_store.model_summary(name, model_store.active_model(), full=True)
 
 
 @router.post("/api/models/{name}/activate", response_model=ModelSummary, response_model_exclude_unset=True)
 def activate_model(name: Name, studio: Studio, actor: AdminUser) -> dict:
     """Make it the model proposals sample from (its weights checked first)."""
-    from server.learn.store import activate_model, active_model, model_summary
-
-    record = activate_model(name, by=actor.name)
+    record = model_store.activate_model(name, by=actor.name)
     with session_scope(studio.engine) as s:
         queries.audit(s, s.get(User, actor.id), "model.activate", "model", name, record)
-    return model_summary(name, active_model())
+    return model_store.model_summary(name, model_store.active_model())
 
 
 @router.post(
@@ -70,12 +66,10 @@ def propose(
 ) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
     ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
-    from server.studio.proposals import check_new, check_request, propose
-
     settings = studio.settings
 
     def run(progress=None, on_item=None) -> dict:
-        return propose(
+        return proposal_runs.propose(
             studio.engine,
             body.hand,
             body.object,
@@ -90,8 +84,8 @@ def propose(
             on_item=on_item,
         )
 
-    info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
-    check_new(studio.engine, info, body.hand, body.object, seed, body.n)
+    info, seed = proposal_runs.check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
+    proposal_runs.check_new(studio.engine, info, body.hand, body.object, seed, body.n)
     if body.background:
         return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run), status_code=202)
     return run()

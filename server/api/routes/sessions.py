@@ -15,6 +15,7 @@ from annotation_db import queries
 from annotation_db.engine import session_scope
 from annotation_db.filestore import FileStore
 from annotation_db.models import AnnotationSession, User
+from annotation_db.queries import ForbiddenError
 from server.api.deps import AnnotatorUser, CurrentUser, RowId, Studio
 from server.api.replies import (
     CaptureList,
@@ -26,6 +27,8 @@ from server.api.replies import (
 )
 from server.api.schemas import CaptureCreate, SessionCreate
 from server.errors import NotFoundError
+from server.objects import load_object
+from server.robots import load_hand
 from server.studio.capture import capture_grasp, grasp_to_fix, start_from_grasp
 from server.studio.core import ensure_hand, ensure_object
 from server.studio.state import StudioState
@@ -38,8 +41,6 @@ def owned_session(studio: StudioState, session_id: int, user: CurrentUser):
     """The live session ``session_id`` if ``user`` owns it (or is an admin); 404 / 403 otherwise."""
     live = studio.sessions.get(session_id)
     if live.owner_id != user.id and not user.at_least("admin"):
-        from annotation_db.queries import ForbiddenError
-
         raise ForbiddenError(
             f"session {session_id} belongs to {live.owner_name!r}: only they (or an admin) may use it"
         )
@@ -54,8 +55,6 @@ def create_session(
 ) -> dict:
     """Start a live session of ``hand`` on ``object`` (builds the MuJoCo scene, ~0.3 s); stream to
     ``/api/sessions/{id}/stream``."""
-    from server.objects import load_object
-    from server.robots import load_hand
 
     desc = load_hand(body.hand)  # 404 / 400 before anything is written
     load_object(body.object)
@@ -141,8 +140,6 @@ def _visible_session(s: Session, session_id: int, user: CurrentUser) -> Annotati
     if row is None:
         raise NotFoundError(f"no session {session_id}")
     if row.user_id != user.id and not user.at_least("reviewer"):
-        from annotation_db.queries import ForbiddenError
-
         raise ForbiddenError(f"session {session_id} is another annotator's")
     return row
 

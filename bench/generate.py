@@ -9,12 +9,14 @@ seed 0, plus what ``--categories`` leaves in):
   beside, ``per_category``: tried / validated per category and hand;
 * ``engine local 1 vs 2 workers``: one fixed batch of ``--tasks`` candidates (Inspire on the bundled bottle and
   drill) on 1 and on 2 local processes, candidates per second; ratio = the speed-up (target >= 1.8x);
-* ``engine ray vs local, 2 workers``: the same batch on a local Ray (``ray.init(num_cpus=2)``, started and warmed
-  before timing) against the 2 local processes; ratio = local time / Ray time (1.0 = no overhead; target >= 0.9).
+* ``engine ray vs local, 2 workers``: the same batch on a local Ray (``ray.init(num_cpus=2)``, its two actors
+  started and warmed before timing) against the 2 local processes; ratio = local time / Ray time (1.0 = no
+  overhead; target >= 0.9). The engine cases run interleaved (1 worker, 2 workers, Ray, ``--repeats`` times) and
+  the fastest of each counts.
 
 Every line carries the 1-minute load average (``load_avg``): the machine has 2 cores shared with other work.
 
-    .venv/bin/python bench/generate.py [--hands inspire,shadow,hnu] [--per-object 3] [--tasks 24] [--no-ray]
+    .venv/bin/python bench/generate.py [--hands inspire,shadow,hnu] [--per-object 3] [--tasks 24] [--repeats 3] [--no-ray]
 """
 
 from __future__ import annotations
@@ -51,6 +53,7 @@ def main() -> int:
     ap.add_argument("--per-object", type=int, default=3)
     ap.add_argument("--tasks", type=int, default=24, help="candidates in the engine comparison batch")
     ap.add_argument("--no-ray", action="store_true", help="leave out the Ray line")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved rounds of the engine batch; the fastest counts")
     args = ap.parse_args()
 
     tmp = tempfile.mkdtemp(prefix="ufg-bench-generate-")
@@ -80,27 +83,35 @@ def main() -> int:
     tasks = _tasks(args.tasks)
     one = LocalEngine(1)
     one.map(tasks[:2])  # scenes built, imports done
-    t0 = time.perf_counter()
-    ref = one.map(tasks)
-    t1 = time.perf_counter() - t0
     local2.map(tasks[:4])
-    t0 = time.perf_counter()
-    two = local2.map(tasks)
-    t2 = time.perf_counter() - t0
-    emit(BENCH, "engine local 1 vs 2 workers", len(tasks) / t2, "candidates/s", len(tasks) / t1, "1 worker",
-         ">= 1.8x", rate=True, same_verdicts=[r["ok"] for r in ref] == [r["ok"] for r in two], load_avg=_load())
-    local2.close()
+    engine = None
     if not args.no_ray:
+        engine = RayEngine("local", num_cpus=2)  # its actors started, imports done
+        engine.map(tasks[:4])  # each actor's scenes built, the bundles sent
+    # interleaved: 1 worker, 2 local workers, Ray, again --repeats times; the fastest of each counts (the machine is
+    # shared: every engine sees the same load)
+    best: dict[str, float] = {}
+    out: dict[str, list] = {}
+    for _ in range(args.repeats):
+        for name, eng in (("one", one), ("two", local2), ("ray", engine)):
+            if eng is None:
+                continue
+            t0 = time.perf_counter()
+            out[name] = eng.map(tasks)
+            best[name] = min(best.get(name, float("inf")), time.perf_counter() - t0)
+    verdicts = {k: [r["ok"] for r in v] for k, v in out.items()}
+    emit(BENCH, "engine local 1 vs 2 workers", len(tasks) / best["two"], "candidates/s", len(tasks) / best["one"],
+         "1 worker", ">= 1.8x", rate=True, same_verdicts=verdicts["one"] == verdicts["two"], load_avg=_load(),
+         repeats=args.repeats)  # fmt: skip
+    local2.close()
+    if engine is not None:
         import ray
 
-        engine = RayEngine("local", num_cpus=2)
-        engine.map(tasks[:4])  # workers started and their scenes built
-        t0 = time.perf_counter()
-        remote = engine.map(tasks)
-        tr = time.perf_counter() - t0
-        emit(BENCH, "engine ray vs local, 2 workers", len(tasks) / tr, "candidates/s", len(tasks) / t2,
-             "local 2 workers", "overhead <= 10 % (ratio >= 0.9)", rate=True,
-             same_verdicts=[r["ok"] for r in ref] == [r["ok"] for r in remote], load_avg=_load())
+        emit(BENCH, "engine ray vs local, 2 workers", len(tasks) / best["ray"], "candidates/s",
+             len(tasks) / best["two"], "local 2 workers", "overhead <= 10 % (ratio >= 0.9)", rate=True,
+             same_verdicts=verdicts["one"] == verdicts["ray"], load_avg=_load(), repeats=args.repeats,
+             ray="2 actors (one CPU each), scenes kept, bundles put once")  # fmt: skip
+        engine.close()
         ray.shutdown()
     return 0
 

@@ -10,6 +10,9 @@ timestep. Cases, per bundled hand on its tabled scripted grasp of ``bottle_small
 * ``lift <hand> ceiling, 2 workers``: the rate two workers would reach if a lift test cost nothing but its MuJoCo
   steps (``mjData.timer``'s step time over a whole lift test, times its 1000 steps) and scaled perfectly: the most
   this physics allows on this machine, beside the measured 2-worker rate (ratio = the headroom left);
+* ``lift <hand> per core vs step cost``: one worker's lift tests per second against the rate its MuJoCo steps
+  alone allow on one core (``mjData.timer``'s step time x the steps), the two measured alternately so both see
+  the same load (ratio = the share of a lift test that is stepping; target >= 0.9);
 * ``lift <hand> mixed batch, early stop``: a batch of half holding, half dropped grasps (the same grasp with the
   hand opened) with the default early stop once the object has provably fallen, against the same batch run to full
   length (``stop_when_fallen=False``) as the baseline; 2 workers each;
@@ -129,11 +132,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5, help="batches per case; the fastest counts")
     ap.add_argument("--batch", type=int, default=8, help="lift tests per batch")
     ap.add_argument("--no-verdicts", action="store_true", help="skip the dt=4ms verdict comparison")
+    ap.add_argument("--hands", default="", help="comma-separated hands (default: every tabled hand)")
     args = ap.parse_args()
     warnings.simplefilter("ignore")
     fine, coarse, full = LiftParams(), LiftParams(timestep=0.004), LiftParams(stop_when_fallen=False)
     for hand, table in GRASP_TABLE.items():
-        if "bottle_small" not in table:
+        if "bottle_small" not in table or (args.hands and hand not in args.hands.split(",")):
             continue
         scene, run, grasp = captured(hand, "bottle_small", table["bottle_small"])
         data = mujoco.MjData(scene.model)
@@ -151,6 +155,15 @@ def main() -> None:
         step_s, steps = step_time(scene, run.state, fine, args.repeats)
         line(f"lift {hand} ceiling, 2 workers", 2.0 / (steps * step_s), "lift tests/s", two, "measured, 2 workers",
              TARGET, step_us=round(step_s * 1e6, 2), steps=steps)  # fmt: skip
+        # per core: one worker's rate against the rate its MuJoCo steps alone allow, measured interleaved (a step
+        # batch, a lift batch, ...: both see the same load), the best of each
+        per_core, ceiling = 0.0, 0.0
+        for _ in range(args.repeats):
+            s_s, n_s = step_time(scene, run.state, fine, 1)
+            ceiling = max(ceiling, 1.0 / (n_s * s_s))
+            per_core = max(per_core, best_rate(scene, held, fine, 1, 1))
+        line(f"lift {hand} per core vs step cost", per_core, "lift tests/s", ceiling,
+             "MuJoCo's own step cost, 1 core", ">= 0.9 of the ceiling")  # fmt: skip
         drop = dropped(scene, run.state, grasp)
         mixed = [run.state, drop] * (args.batch // 2)
         slow = best_rate(scene, mixed, full, 2, args.repeats)

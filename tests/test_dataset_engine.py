@@ -1,18 +1,23 @@
 """The batch engines (server/dataset/engine.py): local and Ray give the same verdicts, bit for bit, on real
-candidates (a real local Ray, ``num_cpus=2``, started once for the module); ``--engine ray`` with no cluster is a
-clear error; docker-compose.yml's cluster services."""
+candidates and on the lift tests of real grasps (a real local Ray, ``num_cpus=2``, started once for the module);
+hands and objects travel by content hash; a killed worker's chunk is run again; ``--engine ray`` with no cluster is
+a clear error; docker-compose.yml's cluster services."""
 
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
 import yaml
 
-from server.dataset.engine import EngineError, LocalEngine, RayEngine, make_engine
+from server.dataset.assets import BundleError, hand_bundle, object_bundle, unpack, unpacked
+from server.dataset.engine import EngineError, LocalEngine, RayEngine, make_engine, run_chunk
 
 REPO = Path(__file__).resolve().parents[1]
 TASKS = [{"hand": "inspire", "object": "bottle_small", "template": "bottle_wrap", "seed": 7, "index": i}
@@ -41,6 +46,74 @@ def test_local_and_ray_give_identical_verdicts(ray_engine):
     assert [r["index"] for r in remote] == [0, 1, 2]
     assert [_comparable(r) for r in remote] == [_comparable(r) for r in local]
     assert any(r["ok"] for r in local)  # a real verdict, with a record to compare
+
+
+def _kill_while_running(engine_map, tasks, pid: int) -> list[dict]:
+    """``engine_map(tasks)`` with worker ``pid`` killed (SIGKILL) once the batch is under way."""
+    box: dict = {}
+    runner = threading.Thread(target=lambda: box.setdefault("out", engine_map(tasks)))
+    runner.start()
+    time.sleep(0.5)
+    os.kill(pid, signal.SIGKILL)
+    runner.join(timeout=240)
+    return box["out"]
+
+
+def test_a_killed_ray_actor_loses_nothing(ray_engine):
+    """An actor killed mid-batch is restarted by Ray and its chunk run again: every result, the same."""
+    import ray
+
+    pid = ray.get(ray_engine.actors[0].pid.remote())
+    out = _kill_while_running(ray_engine.map, TASKS, pid)
+    assert [_comparable(r) for r in out] == [_comparable(r) for r in run_chunk(TASKS)]
+    assert ray.get(ray_engine.actors[0].pid.remote()) != pid  # a fresh process took the chunk
+
+
+def test_a_killed_local_worker_loses_nothing():
+    engine = LocalEngine(2)
+    try:
+        engine.map(TASKS[:2])  # the pool's two processes started
+        pid = next(iter(engine._pool._processes))  # type: ignore[union-attr]
+        out = _kill_while_running(engine.map, TASKS, pid)
+        assert [_comparable(r) for r in out] == [_comparable(r) for r in run_chunk(TASKS)]
+    finally:
+        engine.close()
+
+
+def test_workers_get_hands_and_objects_by_content_hash(ray_engine, ufg_env):
+    """A bundle is the same bytes for the same folder (its SHA-256 names it); bytes that do not match the hash are
+    refused; a Ray actor unpacks the bundles it was sent from Ray's object store (not a path)."""
+    import hashlib
+
+    sha, data = object_bundle("bottle_small")
+    assert (sha, data) == object_bundle("bottle_small") and hashlib.sha256(data).hexdigest() == sha
+    assert hand_bundle("inspire_left")[0] == hand_bundle("inspire")[0]  # the left hand: the right one, mirrored
+    with pytest.raises(BundleError, match="do not match"):
+        unpack("0" * 64, data)
+    import ray
+
+    ray_engine.map(TASKS[:1])
+    assert isinstance(ray_engine._sent[sha], ray.ObjectRef)  # put into Ray's object store once
+    assert unpacked(sha) is None  # the driver of a Ray batch unpacks nothing itself; the actors did, in theirs:
+    assert ray.get(ray.remote(num_cpus=0)(lambda: unpacked(sha) is not None).remote())
+
+
+def test_lift_tests_on_ray_are_the_threads_verdicts(ray_engine, ufg_env):
+    """``ufg sim relift --engine ray``'s path: real grasps' lift tests on the actors equal the threads' bit for bit."""
+    import json
+
+    from server.sim.relift import rejudge
+
+    records = []
+    for rec in ray_engine.map(TASKS):
+        if rec["ok"]:
+            records.append(json.loads(json.dumps(rec["record"], default=str)))
+    assert records
+    remote = rejudge(records, engine=ray_engine)
+    local = rejudge(records, workers=1)
+    strip = lambda rs: [{**r.to_dict(), "lift": {**r.to_dict()["lift"], "wall_time_s": 0}} for r in rs]
+    assert strip(remote) == strip(local)
+    assert all(r.result is not None and r.result.passed == r.stored_passed for r in remote)
 
 
 def test_ray_without_a_cluster_is_a_clear_error(ufg_env):

@@ -299,3 +299,27 @@ def test_apply_with_other_criteria_stores_every_verdict_with_them(stored, capsys
     lines = [json.loads(line) for line in (tmp_path / "r.jsonl").read_text().splitlines()]
     assert [x["params_changed"] for x in lines] == [True] * 3 and not any(x["changed"] for x in lines)
     engine.dispose()
+
+
+def test_relift_and_lift_on_the_batch_engine_give_the_threads_verdicts(stored, captures, capsys, tmp_path):
+    """``--engine local`` (one process: the engine's own path, tasks by content hash, ``run_lift``) judges every
+    stored grasp as this process's threads do, to the last bit, the grasp on a removed object included."""
+    rows = {}
+    for name, extra in (("threads", []), ("engine", ["--engine", "local", "--workers", "1"])):
+        out = tmp_path / f"{name}.jsonl"
+        assert main(["sim", "relift", "--workers", "2", "--out", str(out), "--no-progress", *extra]) == 1
+        rows[name] = {r["id"]: r for r in map(json.loads, out.read_text().splitlines())}
+        for r in rows[name].values():
+            if r["lift"]:
+                r["lift"].pop("wall_time_s")
+    capsys.readouterr()
+    assert rows["engine"] == rows["threads"]
+    assert rows["engine"][stored["wrong"]]["changed"] and "gone_bottle" in rows["engine"][stored["gone"]]["error"]
+    files = []
+    for key in ("held", "opened"):
+        files.append(tmp_path / f"{key}.json")
+        files[-1].write_text(json.dumps(captures[key], default=str))
+    assert main(["sim", "lift", *map(str, files), "--json", "--engine", "local", "--workers", "1"]) == 1
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [x["passed"] for x in lines] == [True, False]
+    assert lines[0]["translation_m"] == rows["threads"][stored["held"]]["lift"]["translation_m"]

@@ -2,8 +2,8 @@
 
 ufg sim replay KEYPOINTS --hand H --object O [--out results.jsonl]   whole per-frame pipeline on a recording
 ufg sim grasp --hand H --object O [--pose K=V,...] [--search] [--out grasp.json]   a scripted power grasp
-ufg sim lift GRASP.json [...]                                          the lift test of stored grasps
-ufg sim relift [--hand H] [--status accepted] [--out report.jsonl] [--apply]   the database's grasps judged again
+ufg sim lift GRASP.json [...] [--engine local|ray]                     the lift test of stored grasps
+ufg sim relift [--hand H] [--status accepted] [--out report.jsonl] [--apply] [--engine local|ray]   judged again
 """
 
 from __future__ import annotations
@@ -99,6 +99,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     lt.add_argument("grasp", type=Path, nargs="+",
                     help="grasp JSON files (ufg sim grasp --out, or GraspRecord dicts); several are judged in parallel")
     _add_workers(lt, "for several files")
+    _add_engine(lt)
     lt.add_argument("--json", action="store_true", help="print the result as JSON (one line per file for several)")
     _add_lift_options(lt, "default: the parameters the grasp was judged with (its lift_params), else the studio's "
                           "UFG_LIFT_* settings")  # fmt: skip
@@ -115,6 +116,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     rl.add_argument("--id", type=int, action="append", default=[], dest="ids", help="only this grasp (repeat)")
     rl.add_argument("--limit", type=int, help="at most this many grasps (the oldest first)")
     _add_workers(rl, "")
+    _add_engine(rl)
     rl.add_argument("--out", type=Path, help="write one JSON line per grasp here")
     rl.add_argument("--apply", action="store_true",
                     help="store the new lift result of every grasp whose verdict changed or that had none (audit "
@@ -145,6 +147,24 @@ def _add_workers(p: argparse.ArgumentParser, when: str) -> None:
     """``--workers N``: lift tests run in parallel (checked by :func:`_workers`)."""
     p.add_argument("--workers", type=int, default=min(os.cpu_count() or 1, 8),
                    help=f"lift tests run in parallel{' ' + when if when else ''} (default: the CPU count, at most 8)")
+
+
+def _add_engine(p: argparse.ArgumentParser) -> None:
+    """``--engine local|ray`` and ``--ray-address``: the lift tests on a batch engine (:mod:`server.dataset.engine`)."""
+    p.add_argument("--engine", default=None,
+                   help="run the lift tests on the batch engine: local (--workers processes) or ray (the cluster); "
+                        "default UFG_ENGINE, else this process's --workers threads")  # fmt: skip
+    p.add_argument("--ray-address", default=None, help="with --engine ray: the cluster (default UFG_RAY_ADDRESS or auto)")
+
+
+def _batch_engine(args: argparse.Namespace) -> Any:
+    """The batch engine ``--engine`` / ``UFG_ENGINE`` names, or None (this process's threads)."""
+    name = args.engine or os.environ.get("UFG_ENGINE")
+    if not name:
+        return None
+    from server.dataset.engine import make_engine as make_batch_engine
+
+    return make_batch_engine(name, workers=args.workers, address=args.ray_address)
 
 
 def _workers(args: argparse.Namespace) -> None:
@@ -490,7 +510,12 @@ def cmd_lift(args: argparse.Namespace) -> int:
             raise SimCliError(f"{path}: lift_params must be numbers by lift parameter, got {doc['lift_params']!r}") \
                 from None
     records = [{**doc, "id": None} for doc in docs]  # a file is not a database grasp
-    judged = rejudge(records, override, workers=args.workers, unjudged=unjudged)
+    batch = _batch_engine(args)
+    try:
+        judged = rejudge(records, override, workers=args.workers, unjudged=unjudged, engine=batch)
+    finally:
+        if batch is not None:
+            batch.close()
     for path, r in zip(args.grasp, judged, strict=True):
         if r.result is None:
             raise SimCliError(f"{path}: {r.error}")
@@ -584,9 +609,12 @@ def cmd_relift(args: argparse.Namespace) -> int:
         out = stack.enter_context(args.out.open("w", encoding="utf-8")) if args.out else None
         if bar is not None:
             stack.callback(bar.close)
+        batch = _batch_engine(args)
+        if batch is not None:
+            stack.callback(batch.close)
         for records in _windows(engine, ids):
             window = rejudge(records, override, workers=args.workers, progress=bar.update if bar else None,
-                             scenes=scenes, unjudged=unjudged)  # fmt: skip
+                             scenes=scenes, unjudged=unjudged, engine=batch)  # fmt: skip
             if args.apply:
                 stored, stale = _store_verdicts(engine, window, override)
                 applied += stored
@@ -614,6 +642,7 @@ def cmd_relift(args: argparse.Namespace) -> int:
         "changed": [r.grasp_id for r in changed],
         "not_rebuilt": [r.grasp_id for r in broken],
         "workers": args.workers,
+        "engine": batch.name if batch is not None else "threads",
         "time_s": round(wall, 3),
         "lift_tests_per_s": round(tested / wall, 2) if wall > 0 else None,
         "override": override,

@@ -1,20 +1,29 @@
-"""One engine for batch work: run :func:`server.dataset.judge.run_candidate` tasks locally or on a Ray cluster.
+"""One engine for batch work: run judge tasks (:func:`server.dataset.judge.run_candidate`, a generated candidate;
+:func:`server.dataset.judge.run_lift`, the lift test of a stored grasp) locally or on a Ray cluster.
 
 :class:`Engine` has one method, :meth:`Engine.map`: the results of a list of tasks, in task order. Tasks travel in
-chunks of one (hand, object) pair, so a worker builds that scene once (workers keep their compiled scenes).
+contiguous chunks, one per worker, so a worker builds each (hand, object) scene once and keeps it (a generator's
+round is one pair). Hands and objects travel by content hash (:mod:`server.dataset.assets`): the engine adds
+``hand_sha`` / ``object_sha`` to each task and makes the bundles reachable once; workers load them from there.
 
 - ``local`` (the default): ``workers`` processes (a ``spawn`` pool; the candidate's execution steps MuJoCo from
-  Python, which holds the GIL, so threads would not use a second core); ``workers=1`` runs in this process.
-- ``ray``: the same function as a Ray task per chunk, on the cluster at ``address`` (``--ray-address``,
-  ``UFG_RAY_ADDRESS``: ``auto``, ``ray://host:10001``; ``local`` starts a local one). The workers get this checkout
-  on ``PYTHONPATH`` and the studio's ``UFG_*`` settings. A chunk whose worker died is retried by Ray
-  (``max_retries``), so a killed worker loses nothing. No Ray installed or no cluster reachable is a clear error,
-  never a silent fallback to local.
+  Python, which holds the GIL, so threads would not use a second core); ``workers=1`` runs in this process. The
+  bundles are unpacked into this machine's cache, which the processes share. A chunk whose process died (killed,
+  out of memory) is run again on a fresh pool (:data:`RETRIES` times), so a killed worker loses nothing.
+- ``ray``: ``workers`` long-lived Ray actors (one CPU each) on the cluster at ``address`` (``--ray-address``,
+  ``UFG_RAY_ADDRESS``: ``auto``, ``ray://host:10001``; ``local`` starts a local one), started and warmed (imports
+  done) when the engine is made; each keeps its compiled scenes between calls, and each bundle is put into Ray's
+  object store once (``ray.put``) and fetched by an actor only the first time it needs it. Measured against one
+  Ray task per chunk (``bench/generate.py``): a task's worker is whichever Ray leases, cold imports and scenes
+  included; actors are the same processes every call. The workers get this checkout on ``PYTHONPATH`` and the
+  studio's ``UFG_*`` settings. An actor that died is restarted and its chunk retried by Ray (``max_restarts``,
+  ``max_task_retries``). No Ray installed or no cluster reachable is a clear error, never a silent fallback.
 
-Each result is the same whichever engine ran it: the candidate is a pure function of its task (seeded generator,
+Each result is the same whichever engine ran it: a task is a pure function of its dict (seeded generator,
 deterministic MuJoCo on one thread).
 
-Public: :class:`Engine`, :class:`LocalEngine`, :class:`RayEngine`, :func:`make_engine`, :class:`EngineError`.
+Public: :class:`Engine`, :class:`LocalEngine`, :class:`RayEngine`, :func:`make_engine`, :func:`run_chunk`,
+:class:`EngineError`, :data:`RETRIES`.
 """
 
 from __future__ import annotations
@@ -23,6 +32,7 @@ import multiprocessing
 import os
 from collections.abc import Sequence
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -36,11 +46,43 @@ class EngineError(UserError):
     code = "engine"
 
 
+RETRIES = 3
+
+
+def run_task(task: dict[str, Any]) -> dict[str, Any]:
+    """One task by its ``kind``: ``candidate`` (the default) or ``lift``."""
+    from server.dataset.judge import run_candidate, run_lift
+
+    kind = task.get("kind", "candidate")
+    if kind == "lift":
+        return run_lift(task)
+    if kind != "candidate":
+        raise EngineError(f"unknown task kind {kind!r}", code="task_kind")
+    return run_candidate(task)
+
+
 def run_chunk(tasks: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Run tasks one after the other in this process (the unit an engine sends to a worker)."""
-    from server.dataset.judge import run_candidate
+    return [run_task(t) for t in tasks]
 
-    return [run_candidate(t) for t in tasks]
+
+def _with_bundles(tasks: Sequence[dict[str, Any]], put: Any, sent: dict[str, Any]) -> list[dict[str, Any]]:
+    """The tasks with ``hand_sha`` / ``object_sha``; ``put(sha, data)`` makes a bundle reachable to the workers,
+    called once per bundle (``sent``: sha -> what ``put`` returned)."""
+    from server.dataset.assets import hand_bundle, object_bundle
+
+    shas: dict[tuple[str, str], str] = {}
+
+    def sha_of(kind: str, name: str) -> str:
+        if (kind, name) not in shas:
+            sha, data = (hand_bundle if kind == "hand" else object_bundle)(name)
+            if sha not in sent:
+                sent[sha] = put(sha, data)
+            shas[kind, name] = sha
+        return shas[kind, name]
+
+    return [{**t, "hand_sha": sha_of("hand", str(t["hand"])), "object_sha": sha_of("object", str(t["object"]))}
+            for t in tasks]
 
 
 def _chunks(tasks: Sequence[dict[str, Any]], n: int) -> list[list[dict[str, Any]]]:
@@ -70,18 +112,39 @@ class LocalEngine:
             raise EngineError(f"--workers must be an integer in 1..256, got {workers!r}")
         self.workers = workers
         self._pool: ProcessPoolExecutor | None = None
+        self._sent: dict[str, Any] = {}
+
+    def _new_pool(self) -> ProcessPoolExecutor:
+        self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
+        return self._pool
 
     def map(self, tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+        from server.dataset.assets import unpack
+
         if not tasks:
             return []
+        tasks = _with_bundles(tasks, unpack, self._sent)
         if self.workers == 1:
-            return run_chunk(list(tasks))
-        if self._pool is None:
-            self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"))
-        out: list[dict[str, Any]] = []
-        for part in self._pool.map(run_chunk, _chunks(tasks, self.workers)):
-            out.extend(part)
-        return out
+            return run_chunk(tasks)
+        chunks = _chunks(tasks, self.workers)
+        done: dict[int, list[dict[str, Any]]] = {}
+        for attempt in range(RETRIES + 1):
+            pool = self._pool or self._new_pool()
+            futures = {i: pool.submit(run_chunk, c) for i, c in enumerate(chunks) if i not in done}
+            try:
+                for i, fut in futures.items():
+                    done[i] = fut.result()
+                break
+            except BrokenProcessPool:  # a worker died: the chunks not finished run again on a fresh pool
+                for i, fut in futures.items():
+                    if i not in done and fut.done() and fut.exception() is None:
+                        done[i] = fut.result()
+                pool.shutdown(cancel_futures=True)
+                self._pool = None
+                if attempt == RETRIES:
+                    raise EngineError(f"a local worker died {RETRIES + 1} times in one batch", code="worker_died") \
+                        from None
+        return [r for i in range(len(chunks)) for r in done[i]]
 
     def close(self) -> None:
         if self._pool is not None:
@@ -89,8 +152,28 @@ class LocalEngine:
             self._pool = None
 
 
+class _RayWorker:
+    """A Ray actor: keeps its process (imports, compiled scenes, unpacked bundles) between calls."""
+
+    def __init__(self) -> None:
+        import server.dataset.judge  # noqa: F401 - the imports done before the first batch
+
+    def pid(self) -> int:
+        return os.getpid()
+
+    def run(self, tasks: list[dict[str, Any]], refs: dict[str, Any]) -> list[dict[str, Any]]:
+        import ray
+
+        from server.dataset.assets import unpack, unpacked
+
+        for sha, ref in refs.items():
+            if unpacked(sha) is None:
+                unpack(sha, ray.get(ref))
+        return run_chunk(tasks)
+
+
 class RayEngine:
-    """Chunks as Ray tasks on the cluster at ``address`` (see the module docstring)."""
+    """Chunks on ``workers`` Ray actors on the cluster at ``address`` (see the module docstring)."""
 
     name = "ray"
 
@@ -116,19 +199,25 @@ class RayEngine:
                     "--profile cluster up, or `ray start --head`) or set UFG_RAY_ADDRESS", code="no_cluster",
                 ) from None
         self.workers = int(workers or max(1, int(ray.cluster_resources().get("CPU", 1))))
-        self._remote = ray.remote(max_retries=3)(run_chunk)
+        actor = ray.remote(num_cpus=1, max_restarts=RETRIES, max_task_retries=RETRIES)(_RayWorker)
+        self.actors: list[Any] = [actor.remote() for _ in range(self.workers)]
+        ray.get([a.pid.remote() for a in self.actors])  # started, imports done
+        self._sent: dict[str, Any] = {}
 
     def map(self, tasks: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
         if not tasks:
             return []
-        refs = [self._remote.remote(c) for c in _chunks(tasks, self.workers)]
-        out: list[dict[str, Any]] = []
-        for part in self._ray.get(refs):
-            out.extend(part)
-        return out
+        tasks = _with_bundles(tasks, lambda _sha, data: self._ray.put(data), self._sent)
+        refs = []
+        for actor, chunk in zip(self.actors, _chunks(tasks, self.workers), strict=False):
+            need = {t[k] for t in chunk for k in ("hand_sha", "object_sha")}
+            refs.append(actor.run.remote(chunk, {sha: self._sent[sha] for sha in sorted(need)}))
+        return [r for part in self._ray.get(refs) for r in part]
 
     def close(self) -> None:
-        pass
+        for a in self.actors:
+            self._ray.kill(a)
+        self.actors = []
 
 
 def _check_reachable(address: str) -> None:

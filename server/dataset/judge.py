@@ -11,7 +11,11 @@ open and closed postures the template's human postures retargeted by the hand's 
 :func:`server.sim.grasps.execute_grasp`, judged as :func:`server.sim.grasps.judge` judges (force closure, epsilon,
 then the lift test for a candidate that meets the other criteria).
 
-Public: :class:`JudgeParams`, :func:`functional_verdict`, :func:`run_candidate`, :func:`candidate_rng`.
+The other unit, :func:`run_lift`: a stored grasp record put back into its scene and lift-tested (``ufg sim lift``
+and ``ufg sim relift`` on an engine).
+
+Public: :class:`JudgeParams`, :func:`functional_verdict`, :func:`run_candidate`, :func:`run_lift`,
+:func:`candidate_rng`.
 """
 
 from __future__ import annotations
@@ -74,17 +78,24 @@ def functional_verdict(template: GraspTemplate, contacts: list[Any]) -> tuple[bo
     return not reasons, "; ".join(reasons)
 
 
-_SCENES: dict[tuple[str, str], Any] = {}
+_SCENES: dict[tuple[str, str, str, str, bool], Any] = {}
 
 
-def _scene(hand: str, obj: str) -> Any:
+def _scene(hand: str, obj: str, hand_sha: str | None = None, object_sha: str | None = None,
+           table: bool = False) -> Any:  # fmt: skip
+    """The compiled scene of ``hand`` on ``obj``, kept per (hand, object, table): by content hash when the task
+    carries one (loaded from the unpacked bundle, :mod:`server.dataset.assets`), else by name. The names stay in
+    the key: ``<hand>_left`` is its base hand's bundle, mirrored."""
+    from server.dataset.assets import load_hand_bundle, load_object_bundle, resolve
     from server.sim.scene import build_scene
 
-    key = (hand, obj)
+    key = (hand, hand_sha or "", obj, object_sha or "", table)
     if key not in _SCENES:
         if len(_SCENES) > 64:  # a long batch over many objects: keep memory bounded
             _SCENES.clear()
-        _SCENES[key] = build_scene(hand, obj)
+        h = load_hand_bundle(resolve(hand_sha), hand) if hand_sha else hand
+        o = load_object_bundle(resolve(object_sha)) if object_sha else obj
+        _SCENES[key] = build_scene(h, o, table=table)
     return _SCENES[key]
 
 
@@ -208,7 +219,7 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     hand, obj, index = task["hand"], task["object"], int(task["index"])
     template = for_hand(get_template(task["template"]), hand)
     params = JudgeParams.from_dict(task.get("judge") or {})
-    scene = _scene(hand, obj)
+    scene = _scene(hand, obj, task.get("hand_sha"), task.get("object_sha"))
     rng = candidate_rng(task["seed"], hand, obj, index)
     out: dict[str, Any] = {"index": index, "template": template.name, "record": None}
     try:
@@ -256,3 +267,26 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
         )
         out["record"] = rec.to_dict()
     return out
+
+
+def run_lift(task: dict[str, Any]) -> dict[str, Any]:
+    """The lift test of a stored grasp ``task["record"]`` (a ``GraspRecord`` dict) with ``task["params"]`` (a
+    :class:`server.sim.lift.LiftParams` dict), put back into its scene as :func:`server.sim.relift.rejudge` does
+    (``task["table"]``: the scene has the table). ``{"lift": LiftResult}`` (the result itself, pickled by the
+engine: every field, the final object pose included), or ``{"error": why}`` when the
+    scene or the grasp cannot be rebuilt."""
+    from server.errors import UserError
+    from server.grasp import GraspRecord
+    from server.sim.capture import restore_record
+    from server.sim.lift import LiftParams, lift_test
+
+    try:
+        scene = _scene(task["hand"], task["object"], task.get("hand_sha"), task.get("object_sha"),
+                       bool(task.get("table", False)))  # fmt: skip
+    except UserError as exc:
+        return {"error": f"cannot build the scene of {task['hand']} on {task['object']}: {exc}"}
+    try:
+        _, state = restore_record(scene, GraspRecord.from_dict(task["record"], strict=False))
+    except (UserError, TypeError, ValueError) as exc:
+        return {"error": f"cannot rebuild the grasp: {exc}"}
+    return {"lift": lift_test(scene, state, LiftParams(**task["params"]))}

@@ -111,6 +111,7 @@ def rejudge(
     progress: Callable[[int], None] | None = None,
     scenes: dict[tuple[str, str, bool], Any] | None = None,
     unjudged: LiftParams | None = None,
+    engine: Any = None,
 ) -> list[Rejudged]:
     """Lift-test every grasp record again (results in ``records`` order; see the module docstring).
 
@@ -120,7 +121,9 @@ def rejudge(
     batch with the number of grasps it finished. ``scenes``: a cache of built scenes (or the error that building
     one gave) by ``(hand, object, table)``, for a caller that judges a large set window by window. ``unjudged``:
     the parameters for a record that has none (an imported grasp; default :class:`LiftParams`'s), before
-    ``override``."""
+    ``override``. ``engine``: a batch engine (:mod:`server.dataset.engine`, local processes or Ray) that runs the
+    lift tests instead of this process's ``workers`` threads (:func:`server.dataset.judge.run_lift` per grasp: the
+    same rebuild and lift test, so the same verdicts)."""
     # looked up at each call, not at import: tests/test_sim_relift.py counts the scenes built through it
     from server.sim.scene import build_scene
 
@@ -148,6 +151,8 @@ def rejudge(
             stored_params=_stored_params(rec),
         )
 
+    if engine is not None:
+        return _rejudge_on(engine, records, override, unjudged or LiftParams(), done, verdict, workers)
     # one scene per hand, object and table; one batch per scene and lift parameters
     groups: dict[tuple[str, str, bool], list[int]] = {}
     for i, rec in enumerate(records):
@@ -185,4 +190,47 @@ def rejudge(
                 for (i, _), result in zip(chunk, results, strict=True):
                     out[i] = verdict(records[i], result)
                 done(len(chunk))
+    return [r for r in out if r is not None]
+
+
+def _rejudge_on(
+    engine: Any,
+    records: Sequence[Mapping[str, Any]],
+    override: Mapping[str, Any],
+    unjudged: LiftParams,
+    done: Callable[[int], None],
+    verdict: Callable[..., Rejudged],
+    workers: int,
+) -> list[Rejudged]:
+    """:func:`rejudge` on a batch engine: one ``lift`` task per grasp (parameters checked here, before any work),
+    sent grouped by scene in batches of a few dozen (a progress report each)."""
+    out: list[Rejudged | None] = [None] * len(records)
+    tasks: list[tuple[int, dict[str, Any]]] = []
+    for i, rec in enumerate(records):
+        try:
+            params = _params(rec, override, unjudged)
+            params.validate()
+        except (UserError, TypeError, ValueError) as exc:
+            out[i] = verdict(rec, None, f"cannot rebuild the grasp: {exc}")
+            done(1)
+            continue
+        table = bool((rec.get("meta") or {}).get("table", False))
+        tasks.append((i, {"kind": "lift", "hand": str(rec.get("hand")), "object": str(rec.get("object_name")),
+                          "table": table, "record": dict(rec), "params": params.to_dict()}))  # fmt: skip
+    tasks.sort(key=lambda it: (it[1]["hand"], it[1]["object"], it[1]["table"], it[0]))
+    step = max(32, 8 * int(getattr(engine, "workers", workers)))
+    for start in range(0, len(tasks), step):
+        chunk = tasks[start : start + step]
+        try:
+            results = engine.map([t for _, t in chunk])
+        except UserError:  # a hand or object gone (its bundle cannot be made): that grasp's error, not the batch's
+            results = []
+            for _, t in chunk:
+                try:
+                    results.extend(engine.map([t]))
+                except UserError as exc:
+                    results.append({"error": f"cannot build the scene of {t['hand']} on {t['object']}: {exc}"})
+        for (i, _), res in zip(chunk, results, strict=True):
+            out[i] = verdict(records[i], res.get("lift"), res.get("error", ""))
+        done(len(chunk))
     return [r for r in out if r is not None]

@@ -197,6 +197,12 @@ def test_a_hands_tuning_is_data_next_to_the_template(monkeypatch):
     assert tuned.squeeze == 0.9 and tuned.posture["index_mcp_flex"] == pytest.approx(mug.posture["index_mcp_flex"] + 0.1)
     assert tuned.open_posture == {**T.HUMAN_OPEN, "index_pip_flex": 0.2}
     assert tuned.to_dict()["tuned_for"] == "hnu" and tuned.to_dict()["squeeze"] == 0.9
+    # an entry for some objects only (``<hand>@<glob>``), on top of the hand's own
+    monkeypatch.setitem(T.HAND_TUNING, "mug_handle", {"hnu": {"squeeze": 0.9},
+                                                      "hnu@ycb_*": {"height": (0.4, 0.5)}})  # fmt: skip
+    assert T.for_hand(mug, "hnu", "ycb_025_mug").height == (0.4, 0.5) == T.for_hand(mug, "hnu_left", "ycb_9").height
+    assert T.for_hand(mug, "hnu", "ycb_025_mug").squeeze == 0.9
+    assert T.for_hand(mug, "hnu", "mug_s0000").height == mug.height == T.for_hand(mug, "inspire", "ycb_025_mug").height
     monkeypatch.setitem(T.HAND_TUNING, "mug_handle", {"hnu": {"grip_strength": 2}})
     with pytest.raises(TemplateError) as err:
         T.for_hand(mug, "hnu")

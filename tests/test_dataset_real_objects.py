@@ -68,8 +68,8 @@ def test_a_mesh_without_a_pistol_grip_is_a_clear_error():
 #: The first validated candidate index (seed 0) of each hand on the real YCB objects; the pairs with none yet, with
 #: what was measured (docs/dataset.md, "Real objects"). Every bundled hand is in one of them for both objects.
 YCB_KNOWN = {("inspire", "ycb_025_mug"): 5, ("inspire", "ycb_035_power_drill"): 7, ("hnu", "ycb_035_power_drill"): 0,
-             ("shadow", "ycb_035_power_drill"): 1}  # fmt: skip
-YCB_GAPS = {("hnu", "ycb_025_mug"): "0/40", ("shadow", "ycb_025_mug"): "0/40"}
+             ("shadow", "ycb_035_power_drill"): 1, ("hnu", "ycb_025_mug"): 7}  # fmt: skip
+YCB_GAPS = {("shadow", "ycb_025_mug"): "0/40"}
 
 
 def test_bundled_hands_validate_functional_grasps_on_the_real_ycb_mug_and_drill(ufg_env):

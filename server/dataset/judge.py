@@ -217,7 +217,7 @@ def run_candidate(task: dict[str, Any]) -> dict[str, Any]:
     from server.sim.lift import LiftParams, lift_test
 
     hand, obj, index = task["hand"], task["object"], int(task["index"])
-    template = for_hand(get_template(task["template"]), hand)
+    template = for_hand(get_template(task["template"]), hand, obj)
     params = JudgeParams.from_dict(task.get("judge") or {})
     scene = _scene(hand, obj, task.get("hand_sha"), task.get("object_sha"))
     rng = candidate_rng(task["seed"], hand, obj, index)

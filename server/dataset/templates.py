@@ -157,8 +157,9 @@ TEMPLATES: dict[str, tuple[GraspTemplate, ...]] = {
 #: ``height``, ``azimuth``, ``axis_x``, ``gap``, ``thumb_abduction``, as the template's fields), ``squeeze`` (the
 #: closing's push past contact, a fraction of each drive's force limit, :func:`server.sim.grasps.execute_grasp`),
 #: ``hint`` (False: ignore the hand's tuned scripted grasp of the category) and ``posture`` (small deltas, radians,
-#: added to the template's K2J angles). Read by :func:`for_hand`; every value says what it was measured to fix
-#: (docs/dataset.md, "Tuning a template for a hand").
+#: added to the template's K2J angles). An entry named ``<hand>@<object glob>`` applies on top of the hand's own to
+#: the objects it matches (a real mesh whose proportions the family's ranges miss). Read by :func:`for_hand`; every
+#: value says what it was measured to fix (docs/dataset.md, "Tuning a template for a hand").
 HAND_TUNING: dict[str, dict[str, dict[str, Any]]] = {
     "bottle_wrap": {
         # Shadow (seed 0, 4 bottles x 12 candidates, load ~10): the template's own placement 0/48 (its wraps
@@ -173,21 +174,41 @@ HAND_TUNING: dict[str, dict[str, dict[str, Any]]] = {
     # 12/80 instead of 3/80; on the real YCB drill 3/16 instead of 1/16
     "drill_trigger": {"shadow": {"axis_x": (0.5, 1.5)}},
     "drill_grip": {"shadow": {"axis_x": (0.5, 1.5)}},
+    # HNU on the real YCB mug (seed 0, 24 candidates, load ~20): the template's ranges 0/40 (the hand round the body
+    # closes beside the handle, 19 of 24 without a finger on it); the palm 100-115 deg round from the handle's
+    # opposite, at half height, the axis 0.1-0.6 radii beyond the knuckles, thumb abducted -0.9..-0.7: the thumb
+    # (or the palm's edge) lands on the handle's root, 5/24. The same ranges on the generated mugs: 4/48 against
+    # the template's own 15/48, hence for this object only
+    "mug_handle": {"hnu@ycb_025_mug": {"hint": False, "azimuth": (-115.0, -100.0), "height": (0.45, 0.55),
+                                        "axis_x": (0.1, 0.6), "gap": (-0.008, -0.004),
+                                        "thumb_abduction": (-0.9, -0.7)}},
 }
 
 _TUNABLE = ("height", "azimuth", "axis_x", "gap", "thumb_abduction", "squeeze", "hint", "thumb_up", "posture", "open")
 
 
-def for_hand(template: GraspTemplate, hand: str) -> GraspTemplate:
-    """``template`` with ``hand``'s data from :data:`HAND_TUNING` applied (a left twin reads its right hand's), or
-    ``template`` itself when the hand has none."""
+def for_hand(template: GraspTemplate, hand: str, obj: str | None = None) -> GraspTemplate:
+    """``template`` with ``hand``'s data from :data:`HAND_TUNING` applied (a left twin reads its right hand's), then
+    the ``<hand>@<glob>`` entries whose glob matches ``obj``; ``template`` itself when none applies."""
+    import fnmatch
+
     base = hand.removesuffix("_left")
-    tuning = HAND_TUNING.get(template.name, {}).get(base)
-    if not tuning:
-        return template
+    entries = HAND_TUNING.get(template.name, {})
+    out = template
+    names = [base] + sorted(k for k in entries if obj is not None and k.startswith(base + "@")
+                            and fnmatch.fnmatchcase(obj, k.split("@", 1)[1]))  # fmt: skip
+    for name in names:
+        tuning = entries.get(name)
+        if tuning:
+            out = _tuned(out, template, name, tuning, base)
+    return out
+
+
+def _tuned(out: GraspTemplate, template: GraspTemplate, name: str, tuning: dict[str, Any],
+           base: str) -> GraspTemplate:  # fmt: skip
     unknown = sorted(set(tuning) - set(_TUNABLE))
     if unknown:
-        raise TemplateError(f"HAND_TUNING[{template.name!r}][{base!r}]: unknown keys {unknown} (use "
+        raise TemplateError(f"HAND_TUNING[{template.name!r}][{name!r}]: unknown keys {unknown} (use "
                             f"{', '.join(_TUNABLE)})", code="bad_tuning")  # fmt: skip
     kw: dict[str, Any] = {k: tuple(v) for k, v in tuning.items() if k in _TUNABLE[:5]}
     if "squeeze" in tuning:
@@ -196,12 +217,12 @@ def for_hand(template: GraspTemplate, hand: str) -> GraspTemplate:
         if key in tuning:
             kw[key] = bool(tuning[key])
     if "posture" in tuning:
-        kw["posture"] = {**template.posture,
-                         **{k: template.posture.get(k, 0.0) + float(v) for k, v in tuning["posture"].items()}}
+        kw["posture"] = {**out.posture,
+                         **{k: out.posture.get(k, 0.0) + float(v) for k, v in tuning["posture"].items()}}
     if "open" in tuning:
-        kw["open_posture"] = {**template.open_posture, **{k: template.open_posture.get(k, 0.0) + float(v)
-                                                          for k, v in tuning["open"].items()}}  # fmt: skip
-    return dataclasses.replace(template, tuned_for=base, **kw)
+        kw["open_posture"] = {**out.open_posture, **{k: out.open_posture.get(k, 0.0) + float(v)
+                                                     for k, v in tuning["open"].items()}}  # fmt: skip
+    return dataclasses.replace(out, tuned_for=base, **kw)
 
 
 def templates_for(category: str) -> tuple[GraspTemplate, ...]:

@@ -172,6 +172,12 @@ def test_bad_input_is_a_clear_error_and_writes_nothing(db, capsys):
     assert _generated(db) == []
     with pytest.raises(DatasetError):
         plan(["inspire"], ["bottle_small"], 0, 0)
+    # a count per hand (the seed preset's 70 for Inspire, 30 for the others): every hand needs one, each checked
+    assert len(plan(["inspire", "hnu"], ["bottle_small"], {"inspire": 70, "hnu": 30}, 0)) == 2
+    with pytest.raises(DatasetError, match="no per-object count for hand 'hnu'"):
+        plan(["inspire", "hnu"], ["bottle_small"], {"inspire": 70}, 0)
+    with pytest.raises(DatasetError, match="--per-object"):
+        plan(["inspire", "hnu"], ["bottle_small"], {"inspire": 70, "hnu": 0}, 0)
     needs_little = dataclasses.replace(get_template("knife_handle"), fingers=("little",))
     with pytest.raises(TemplateError, match="needs the little finger"):
         check_hand_fingers(needs_little, {"thumb", "index", "middle", "ring"}, "allegro")

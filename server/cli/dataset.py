@@ -17,8 +17,10 @@ from server.errors import UserError
 #: ``--preset seed``: the default seed set: every family's instances 0..39 (320 objects in 8 categories, generated
 #: first when missing: the same bytes for everyone), the three bundled hands, 70 grasps kept per object.
 PRESETS: dict[str, dict[str, Any]] = {
-    "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s00[0-3][0-9]", "per_object": 70, "seed": 0,
-             "family_count": 40},
+    # the seed set: 70 validated grasps per object for Inspire, 30 for Shadow and HNU (estimated at 1.2-1.4 h
+    # on 2 cores from the measured pass rates and candidate costs; 70 for every hand: ~2.6 h)
+    "seed": {"hands": "inspire,shadow,hnu", "objects": "*_s00[0-3][0-9]",
+             "per_object": {"inspire": 70, "shadow": 30, "hnu": 30}, "seed": 0, "family_count": 40},
 }
 
 
@@ -63,6 +65,8 @@ def _options(args: argparse.Namespace) -> dict:
     hands = args.hands or preset.get("hands")
     objects = args.objects or ([preset["objects"]] if preset else None)
     per = args.per_object if args.per_object is not None else preset.get("per_object")
+    if isinstance(per, dict) and args.hands:  # a preset's counts per hand; another hand gets the largest
+        per = {h.strip(): per.get(h.strip(), max(per.values())) for h in args.hands.split(",") if h.strip()}
     if not hands or not objects or per is None:
         raise UserError("give --hands, --objects and --per-object (or --preset seed)", code="missing_option")
     return {"hands": [h.strip() for h in hands.split(",") if h.strip()], "patterns": objects, "per_object": per,

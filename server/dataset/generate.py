@@ -83,14 +83,26 @@ def _check_int(value: Any, name: str, lo: int, hi: int) -> int:
     return int(value)
 
 
-def plan(hands: list[str], patterns: list[str], per_object: int, seed: int,
+def per_hand(per_object: int | dict[str, int], hand: str) -> int:
+    """The grasps to keep per object for ``hand``: ``per_object`` itself, or its entry for the hand (a preset's
+    ``{"inspire": 70, "shadow": 30, ...}``)."""
+    if isinstance(per_object, dict):
+        if hand not in per_object:
+            raise DatasetError(f"no per-object count for hand {hand!r} (given for {', '.join(per_object)})",
+                               code="bad_per-object")  # fmt: skip
+        return per_object[hand]
+    return per_object
+
+
+def plan(hands: list[str], patterns: list[str], per_object: int | dict[str, int], seed: int,
          templates: list[str] | None = None) -> list[Pair]:  # fmt: skip
     """Check every input before any work: the hands load, the patterns match objects whose category has templates,
     the templates' fingers exist on every hand, the counts are sane. The (hand, object) pairs in order."""
     from server.objects import list_objects, load_object
     from server.robots import load_hand
 
-    _check_int(per_object, "--per-object", 1, MAX_PER_OBJECT)
+    for count in [per_hand(per_object, h) for h in hands] if isinstance(per_object, dict) else [per_object]:
+        _check_int(count, "--per-object", 1, MAX_PER_OBJECT)
     _check_int(seed, "--seed", 0, 2**31 - 1)
     if not hands:
         raise DatasetError("give at least one hand (--hands inspire,shadow,hnu)", code="no_hands")
@@ -209,7 +221,7 @@ def generate(
     db: Any,
     hands: list[str],
     patterns: list[str],
-    per_object: int,
+    per_object: int | dict[str, int],
     seed: int = 0,
     engine: Any = None,
     judge: JudgeParams | None = None,
@@ -220,7 +232,7 @@ def generate(
 ) -> Summary:
     """Generate into the database ``db`` (an SQLAlchemy engine). See the module docstring. ``engine``: a
     :mod:`server.dataset.engine` engine (default local, 2 workers). ``max_rounds``: stop after so many rounds (a
-    test's way of stopping half way)."""
+    test's way of stopping half way). ``per_object``: one count for every hand, or a count per hand."""
     from server.dataset.engine import LocalEngine
 
     pairs = plan(hands, patterns, per_object, seed, templates)
@@ -229,13 +241,14 @@ def generate(
     summary = Summary()
     t0 = time.perf_counter()
     rounds = 0
-    max_tries = per_object * TRY_FACTOR
     for pair in pairs:
+        per = per_hand(per_object, pair.hand)
+        max_tries = per * TRY_FACTOR
         last, kept = _stored(db, pair, seed)
         summary.already += len(kept)
         k = last + 1
         pair_tried = pair_ok = 0
-        while len(kept) < per_object and k < max_tries:
+        while len(kept) < per and k < max_tries:
             if max_rounds is not None and rounds >= max_rounds:
                 summary.seconds = time.perf_counter() - t0
                 return summary
@@ -252,7 +265,7 @@ def generate(
                 est = max(0.1, group["validated"] / group["tried"])
             else:
                 est = None
-            want = workers if est is None else max(workers, math.ceil(1.2 * (per_object - len(kept)) / est))
+            want = workers if est is None else max(workers, math.ceil(1.2 * (per - len(kept)) / est))
             ks = range(k, min(k + min(round_size, want), max_tries))
             tasks = [{"hand": pair.hand, "object": pair.object, "seed": seed, "index": i,
                       "template": pair.templates[i % len(pair.templates)].name, "judge": judge.to_dict()}
@@ -263,7 +276,7 @@ def generate(
             pair_ok += sum(bool(r["ok"]) for r in results)
             new = []
             for r in sorted(results, key=lambda r: r["index"]):
-                if len(kept) >= per_object:
+                if len(kept) >= per:
                     break
                 rec = r["record"]
                 dup = bool(r["ok"]) and is_duplicate(rec, kept)

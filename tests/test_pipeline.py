@@ -130,7 +130,8 @@ def test_a_hand_taking_over_a_stored_pose_blends_from_it_over_a_few_frames(frame
     """``start_at`` (a proposal being fixed): the first tracked palm is anchored on the start pose, and the commanded
     palm and actuator targets go ``k / blend_frames`` of the way from the start to the tracked hand at the ``k``-th
     frame, the tracked hand's own from then on; no teleport. A pipeline with ``blend_frames=0`` jumps."""
-    from server.pipeline import _rotation_exp, _rotation_log
+    from server.grasp.rotations import rotation_exp as _rotation_exp
+    from server.grasp.rotations import rotation_log as _rotation_log
 
     R0, T0 = approach_pose(inspire_bottle)
     R0 = Rotation.from_rotvec([0.0, 0.0, 0.3]).as_matrix() @ np.asarray(R0)

@@ -40,6 +40,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _report import emit
 
 BENCH = "learn"
+#: stored test grasps the ceiling line re-executes (spread evenly over the test split)
+CEILING_GRASPS = 200
 ALLEGRO = Path(os.environ.get("UFG_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 
 
@@ -267,7 +269,7 @@ def _emit_table(args, report, label: str = "", extra: dict | None = None) -> Non
 
 
 def evaluate_and_emit(args, name: str, tables) -> None:
-    from server.learn.evaluate import evaluate, write_report
+    from server.learn.evaluate import evaluate, held, write_report
     from server.learn.sample import grasp_scene, sample_grasps, validate
     from server.learn.train import HandAssets, load_model
     from server.robots.description import quat_to_matrix
@@ -311,23 +313,34 @@ def evaluate_and_emit(args, name: str, tables) -> None:
     for t in tables:
         ha = HandAssets.build(t.hand, 64, 16)
         test_rows = np.flatnonzero(t.splits == "test")
-        rows = test_rows[np.linspace(0, len(test_rows) - 1, min(24, len(test_rows))).astype(int)]
+        rows = test_rows[np.linspace(0, len(test_rows) - 1, min(CEILING_GRASPS, len(test_rows))).astype(int)]
         ok = [
-            validate(
-                grasp_scene(t.hand, t.objects[i], scenes),
-                ha,
-                t.pos[i],
-                quat_to_matrix(t.quat[i : i + 1])[0],
-                t.theta[i],
-            ).lift_passed
+            held(
+                validate(
+                    grasp_scene(t.hand, t.objects[i], scenes),
+                    ha,
+                    t.pos[i],
+                    quat_to_matrix(t.quat[i : i + 1])[0],
+                    t.theta[i],
+                ).to_dict()
+            )
             for i in rows
         ]
+        per_cat = {
+            c: round(
+                100 * float(np.mean([k for k, i in zip(ok, rows, strict=True) if t.categories[i] == c])), 1
+            )
+            for c in sorted({str(t.categories[i]) for i in rows})
+        }
         emit(
             BENCH,
             f"ceiling {t.hand}",
             100 * sum(ok) / max(1, len(ok)),
             "%",
+            target=">= 95 %",
             grasps=len(ok),
+            per_category=per_cat,
+            load=round(os.getloadavg()[0], 1),
             digits=1,
             note="stored test grasps (all held when captured) re-executed from pose + joints: the judge's ceiling",
         )

@@ -29,7 +29,7 @@ from server.learn.sample import grasp_scene, rank_draws, sample_grasps, sample_r
 from server.learn.train import LoadedModel, ObjectAssets
 from server.robots.description import quat_to_matrix
 
-__all__ = ["NN", "RANKED", "evaluate", "nearest_neighbour", "write_report"]
+__all__ = ["MAX_START_PENETRATION_M", "NN", "RANKED", "evaluate", "held", "nearest_neighbour", "write_report"]
 
 NN = "nearest-neighbour"
 #: the suffix of a method's rows with sampling-time selection (best of ``rank_k`` draws by the pre-check)
@@ -56,6 +56,20 @@ def nearest_neighbour(table, test_obj: ObjectAssets, train_objs: dict[str, Objec
     dxy = d[:, :2] * np.maximum(r - shrink, 0.0) / np.maximum(r, 1e-9)
     pos = c_test + np.column_stack([dxy, dz])
     return src.name, pos, quat_to_matrix(table.quat[pick]), table.theta[pick]
+
+
+#: a grasp that starts deeper inside the object than the generator's penetration limit
+#: (``server.dataset.judge.JudgeParams.max_penetration_m``) fails, whatever its lift test says: it is executed from
+#: its joints (:func:`server.learn.sample.plan_grasp`), and no validated grasp was ever in such a state
+MAX_START_PENETRATION_M = 0.005
+
+
+def held(verdict: dict) -> bool:
+    """A judged grasp's lift success: the lift test passed from a start within the penetration limit."""
+    return (
+        bool(verdict["lift_passed"])
+        and float(verdict.get("start_penetration_m", 0.0)) <= MAX_START_PENETRATION_M
+    )
 
 
 def _judge_all(scene, ha, pos, R, theta) -> list[dict]:
@@ -174,7 +188,7 @@ def _row(hand, obj, d, seed, method, verdicts, theta, t, source=None) -> dict:
         "seed": seed,
         "method": method,
         "n": len(verdicts),
-        "lift_success": float(np.mean([v["lift_passed"] for v in verdicts])),
+        "lift_success": float(np.mean([held(v) for v in verdicts])),
         "force_closure": float(np.mean([v["force_closure"] for v in verdicts])),
         "epsilon": float(np.mean(eps)) if eps else 0.0,
         "penetration_m": float(np.mean([v["penetration_m"] for v in verdicts])),
@@ -182,7 +196,8 @@ def _row(hand, obj, d, seed, method, verdicts, theta, t, source=None) -> dict:
         "diversity_rad": float(np.mean(np.std(theta, axis=0))) if len(theta) > 1 else 0.0,
         "time_s": float(t),
         "source": source,
-        "lift_passed": [bool(v["lift_passed"]) for v in verdicts],
+        "lift_passed": [held(v) for v in verdicts],
+        "start_penetration_m": float(np.mean([v.get("start_penetration_m", 0.0) for v in verdicts])),
     }
 
 

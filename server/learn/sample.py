@@ -4,10 +4,11 @@
 frame (palm translation metres, rotation matrix, theta_RH radians within the joint limits). Same model, seed and
 object: the same grasps.
 
-:func:`validate`: each grasp is executed like a scripted one (:func:`server.sim.grasps.execute_grasp`): the hand opens
-behind the palm pose, moves in, closes towards the predicted joint values (past them until each finger touches, then
-squeezes), and is judged with force closure + epsilon, penetration, functional-part contacts and the lift test
-(:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
+:func:`validate`: each grasp is executed the way a validated grasp was judged (:func:`plan_grasp`): the palm at the
+pose and the fingers at the predicted joint values, then each finger squeezes on in the hand's closing direction until
+it touches (:func:`server.sim.grasps.execute_grasp`), released and settled, and is judged with force closure +
+epsilon, penetration (also the interpenetration it starts with: ``Verdict.start_penetration_m``), functional-part
+contacts and the lift test (:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
 
 :func:`sample_ranked`: sampling-time selection. ``k`` latent draws per requested grasp, each given a cheap physics
 pre-check (:func:`precheck`: the same close and squeeze in MuJoCo, then force closure + epsilon of the contacts, and
@@ -200,9 +201,21 @@ def plan_grasp(
     past: str = "travel",
     thumb_abduction: float = -1.3,
 ):
-    """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one proposed grasp (object frame) in ``scene``:
-    the commanded palm pose, the approach and the open and closing actuator targets (plain numpy: a lift worker
-    executes it, ``server.sim.lift_jobs.judge_proposal``)."""
+    """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one grasp given as the paper's grasp vector
+    (palm pose in the object frame, joints theta_RH) in ``scene`` (plain numpy: a lift worker executes it,
+    ``server.sim.lift_jobs.judge_proposal``).
+
+    It is executed the way a validated grasp was judged: the palm at the pose, the fingers at theta
+    (``ScriptedGrasp.start_q``: no approach from an open hand), then each actuator squeezes on in the hand's own
+    closing direction (``closing_posture``'s open -> power posture; a drive those postures leave alone, the thumb's
+    rotation, holds theta's value) until its finger touches, released and settled, as
+    :func:`server.sim.grasps.execute_grasp` closes any grasp. A stored grasp is the state its generator's run
+    captured after the squeeze and the settle, relative to the object where the settle left it (often a centimetre
+    or more from its home pose); approaching that pose again with the fingers open sweeps them through where the
+    object now sits, and closing from a fixed open posture turned the thumb's rotation away from the object, so
+    re-executed stored grasps of the seed set held 71 % of the time instead of all of them (bench/learn.py's
+    ceiling line). ``past``: how far past theta a drive's target goes: ``"travel"`` (its travel from the open
+    posture again, times ``overshoot``) or ``"power"`` (the power posture's travel)."""
     from server.retarget.actuation import Actuation
     from server.robots.description import quat_to_matrix
     from server.sim.grasps import ScriptedGrasp, closing_posture
@@ -212,19 +225,27 @@ def plan_grasp(
     Rw, Tw = Ro @ R, Ro @ pos + home[:3]
     Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
     act = Actuation.from_description(scene.description)
-    u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    lo, hi = act.actuator_ranges[:, 0], act.actuator_ranges[:, 1]
+    u = np.clip(act.J_pinv @ theta, lo, hi)
     u_open, u_power = closing_posture(scene, thumb_abduction)
-    push = (u - u_open) if past == "travel" else (u_power - u_open)
-    u_close = np.clip(u + overshoot * push, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    closing = np.sign(u_power - u_open)
+    # where the closing starts from: the open posture, or theta for a drive the closing leaves alone or one
+    # already past the open posture on the open side
+    start = np.where((closing == 0) | (closing * (u_open - u) > 0), u, u_open)
+    push = (u - start) if past == "travel" else np.where(closing == 0, 0.0, u_power - start)
+    u_close = np.clip(u + overshoot * push, lo, hi)
+    order = {n: i for i, n in enumerate(ha.desc.joint_names)}
+    q = np.array([theta[order[n]] for n in scene.hand.joint_names], dtype=float)
     return ScriptedGrasp(
         hand=scene.hand.name,
         object=scene.obj.name,
         kind="learned",
         palm_R=Rc,
         palm_T=Tc,
-        approach_T=Tc + Rc[:, 2] * 0.05,
-        u_open=u_open,
+        approach_T=Tc,
+        u_open=u,
         u_close=u_close,
+        start_q=q,
     )
 
 

@@ -33,7 +33,7 @@ from server.grasp import evaluate
 from server.human.k2j import HUMAN_JOINT_NAMES
 from server.retarget import Retargeter
 from server.retarget.calibration import active_version, calibration_hand
-from server.sim.contacts import Contact, contact_arrays
+from server.sim.contacts import Contact, contact_arrays, max_penetration
 from server.sim.lift import LiftParams, lift_test
 from server.sim.scene import PALM_FINGER, Scene
 from server.sim.session import SimSession, SimState
@@ -75,7 +75,12 @@ class GraspTarget:
 @dataclass(frozen=True)
 class ScriptedGrasp:
     """A scripted grasp: final palm pose ``(palm_R, palm_T)`` (world), the start of the approach ``approach_T``
-    (the palm backed off along its normal), actuator targets ``u_open`` -> ``u_close``."""
+    (the palm backed off along its normal), actuator targets ``u_open`` -> ``u_close``.
+
+    ``start_q`` (hand joint values, ``scene.hand.joint_names`` order): a grasp given as a pose and joints (a
+    stored grasp, a CVAE proposal: :func:`server.learn.sample.plan_grasp`) starts there, the palm at its pose and
+    the fingers at ``start_q`` with no approach, and squeezes from ``u_open`` (the targets of ``start_q``) towards
+    ``u_close``: the state a validated grasp was in when it was judged, re-entered (see :func:`execute_grasp`)."""
 
     hand: str
     object: str
@@ -87,6 +92,7 @@ class ScriptedGrasp:
     u_close: np.ndarray
     target: GraspTarget | None = None
     params: dict[str, float] = field(default_factory=dict)
+    start_q: np.ndarray | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -99,17 +105,20 @@ class ScriptedGrasp:
             "u_open": self.u_open.tolist(),
             "u_close": self.u_close.tolist(),
             "params": dict(self.params),
+            "start_q": None if self.start_q is None else np.asarray(self.start_q).tolist(),
         }
 
 
 @dataclass
 class GraspRun:
-    """A scripted grasp executed in a session: the captured state and its contacts."""
+    """A scripted grasp executed in a session: the captured state and its contacts; ``start_penetration`` (m): the
+    deepest hand-object interpenetration of a grasp started at ``start_q`` (0 for one that approaches)."""
 
     grasp: ScriptedGrasp
     session: SimSession
     state: SimState
     contacts: list[Contact]
+    start_penetration: float = 0.0
 
     @property
     def fingers(self) -> list[str]:
@@ -767,18 +776,33 @@ def execute_grasp(
     force at its centre of mass) for the settle phase, so it slides into the balance of the finger forces before
     the state is captured; the lift test then turns its weight back on. Without it the captured state keeps the
     weld's reaction (a grasp that only holds because the weld pushes back).
+
+    A grasp with ``start_q`` skips the opening and the approach: the palm is put at its pose and the hand joints at
+    ``start_q`` (velocities zero), then it closes and settles as above. A grasp stored as a pose and joints is the
+    state after the squeeze and the settle of the run that made it, relative to the object where the settle left it
+    (often a centimetre or more from its home: the fingers pull it into the palm); approaching that pose again from
+    an open hand sweeps the fingers through where the object now sits and does not re-make the grasp.
     """
     session = session or SimSession(scene)
     dt = scene.model.opt.timestep * substeps
-    session.teleport(grasp.palm_R, grasp.approach_T, grasp.u_open)
-    for _ in range(max(1, round(open_s / dt))):  # open the hand away from the object
-        session.advance(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
-    n_app = max(1, round(approach_s / dt))
-    for i in range(n_app):
-        s = (i + 1) / n_app
-        session.advance(
-            grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps
-        )
+    start_penetration = 0.0
+    if grasp.start_q is not None:
+        session.teleport(grasp.palm_R, grasp.palm_T, grasp.u_open)
+        d = session.data
+        d.qpos[scene.hand_qpos_adr] = np.asarray(grasp.start_q, dtype=float)
+        d.qvel[:] = 0.0
+        mujoco.mj_forward(scene.model, d)
+        start_penetration = max_penetration(session.contacts())
+    else:
+        session.teleport(grasp.palm_R, grasp.approach_T, grasp.u_open)
+        for _ in range(max(1, round(open_s / dt))):  # open the hand away from the object
+            session.advance(grasp.palm_R, grasp.approach_T, grasp.u_open, substeps)
+        n_app = max(1, round(approach_s / dt))
+        for i in range(n_app):
+            s = (i + 1) / n_app
+            session.advance(
+                grasp.palm_R, grasp.approach_T + s * (grasp.palm_T - grasp.approach_T), grasp.u_open, substeps
+            )
     n_close = max(1, round(close_s / dt))
     direction = np.sign(grasp.u_close - grasp.u_open)
     frozen = np.full(direction.size, np.nan)
@@ -806,7 +830,13 @@ def execute_grasp(
     for _ in range(max(1, round(settle_s / dt))):
         state = session.step(grasp.palm_R, grasp.palm_T, u, substeps)
     d.xfrc_applied[scene.object_body_id] = 0.0
-    return GraspRun(grasp=grasp, session=session, state=state, contacts=session.contacts())
+    return GraspRun(
+        grasp=grasp,
+        session=session,
+        state=state,
+        contacts=session.contacts(),
+        start_penetration=start_penetration,
+    )
 
 
 # ---------------------------------------------------------------------------------------------- search

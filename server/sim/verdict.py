@@ -35,6 +35,8 @@ class Verdict:
     fingers: list[str]
     parts: list[str]
     record: Any
+    #: a grasp started at its joints (``ScriptedGrasp.start_q``): the hand-object interpenetration it starts with
+    start_penetration_m: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -47,6 +49,7 @@ class Verdict:
             "contacts": self.contacts,
             "fingers": self.fingers,
             "parts": self.parts,
+            "start_penetration_m": self.start_penetration_m,
         }
 
 
@@ -66,4 +69,5 @@ def execute_and_judge(scene: Any, grasp: Any, lift_params: Any = None) -> Verdic
         run.fingers,
         sorted({c.part for c in run.contacts if c.part}),
         rec,
+        float(run.start_penetration),
     )

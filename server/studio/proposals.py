@@ -235,7 +235,7 @@ def proposal_tasks(hand: str, obj: str, scene: Any, grasps: list, lift_params: A
     from server.sim.lift_jobs import fingerprint as model_fingerprint
 
     fp = fingerprint or model_fingerprint(scene.model)
-    fields = ("hand", "object", "kind", "palm_R", "palm_T", "approach_T", "u_open", "u_close")
+    fields = ("hand", "object", "kind", "palm_R", "palm_T", "approach_T", "u_open", "u_close", "start_q")
     return [{"hand": hand, "object": obj, "fingerprint": fp, "params": lift_params,
              "grasp": {k: getattr(g, k) for k in fields}} for g in grasps]  # fmt: skip
 

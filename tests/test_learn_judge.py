@@ -18,7 +18,13 @@ from server.robots.description import quat_to_matrix
 
 #: (object, candidate index) of seed 0 that the generator validates for the Inspire hand: fingers through the mugs'
 #: handles (where re-executing by an approach from an open hand failed: 4 of these 4 dropped) and a spray trigger
-CANDIDATES = [("mug_small", 0), ("mug_small", 1), ("mug_small", 2), ("mug_large", 3), ("spray_bottle_small", 0)]
+CANDIDATES = [
+    ("mug_small", 0),
+    ("mug_small", 1),
+    ("mug_small", 2),
+    ("mug_large", 3),
+    ("spray_bottle_small", 0),
+]
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +67,8 @@ def test_the_generators_validated_grasps_hold_when_the_eval_judge_re_executes_th
         v = validate(grasp_scene("inspire", obj, stored["scenes"]), ha, pos, R, theta).to_dict()
         assert held(v), (obj, v)
         assert v["force_closure"] and v["penetration_m"] <= 0.005
-        # it starts where the generator's run ended: touching, hardly inside
-        assert 0.0 < v["start_penetration_m"] < 0.001
+        # it starts where the generator's run ended (the fingers a little open of it): hardly inside the object
+        assert 0.0 <= v["start_penetration_m"] < 0.001
 
 
 def test_a_grasp_that_starts_inside_the_object_fails_whatever_its_lift(stored):

@@ -626,6 +626,10 @@ class Verdict(Reply):
     contacts: int
     fingers: list[str]
     parts: list[str] = Field(description="the object's functional parts touched")
+    start_penetration_m: float = Field(
+        0.0,
+        description="how deep the hand started inside the object (executed from its joints; > 5 mm fails)",
+    )
 
 
 class JudgedProposal(Verdict):

@@ -191,6 +191,12 @@ def _commanded_palm(
     return RW @ R0, RW @ t0 + tW
 
 
+#: how far open of theta a proposed grasp's closing drives start (:func:`plan_grasp`), in units of each drive's
+#: full-force squeeze offset (``server.sim.grasps._squeeze_offsets``): measured on the seed set's 144 stored test
+#: grasps (ceiling 92.4 % at 0.3, 93.1 % at 0, 91.7 % at 0.6) and on 40 of the CVAE's proposals (held 30 at 0.3, 21 at 0)
+BACKOFF = 0.3
+
+
 def plan_grasp(
     scene,
     ha: HandAssets,
@@ -206,8 +212,8 @@ def plan_grasp(
     ``server.sim.lift_jobs.judge_proposal``).
 
     It is executed the way a validated grasp was judged: the palm at the pose, the fingers at theta
-    (``ScriptedGrasp.start_q``: no approach from an open hand), then each actuator squeezes on in the hand's own
-    closing direction (``closing_posture``'s open -> power posture; a drive those postures leave alone, the thumb's
+    (``ScriptedGrasp.start_q``: no approach from an open hand; the closing drives :data:`BACKOFF` open of it), then
+    each actuator closes and squeezes on in the hand's own closing direction (``closing_posture``'s open -> power posture; a drive those postures leave alone, the thumb's
     rotation, holds theta's value) until its finger touches, released and settled, as
     :func:`server.sim.grasps.execute_grasp` closes any grasp. A stored grasp is the state its generator's run
     captured after the squeeze and the settle, relative to the object where the settle left it (often a centimetre
@@ -218,7 +224,7 @@ def plan_grasp(
     posture again, times ``overshoot``) or ``"power"`` (the power posture's travel)."""
     from server.retarget.actuation import Actuation
     from server.robots.description import quat_to_matrix
-    from server.sim.grasps import ScriptedGrasp, closing_posture
+    from server.sim.grasps import ScriptedGrasp, _squeeze_offsets, closing_posture
 
     home = scene.object_home
     Ro = quat_to_matrix(home[3:])
@@ -234,8 +240,14 @@ def plan_grasp(
     start = np.where((closing == 0) | (closing * (u_open - u) > 0), u, u_open)
     push = (u - start) if past == "travel" else np.where(closing == 0, 0.0, u_power - start)
     u_close = np.clip(u + overshoot * push, lo, hi)
+    # the fingers start a little open of theta (BACKOFF of each drive's squeeze travel) and close the last stretch
+    # to contact, as the generator's closed towards its target posture: a stored grasp's fingers touch again where
+    # they touched, a proposal's that sit a few millimetres inside the object start outside it
+    u_start = np.clip(u - closing * BACKOFF * _squeeze_offsets(scene, 1.0), lo, hi)
+    theta_start = theta + act.joints(u_start) - act.joints(u)
     order = {n: i for i, n in enumerate(ha.desc.joint_names)}
-    q = np.array([theta[order[n]] for n in scene.hand.joint_names], dtype=float)
+    q = np.array([theta_start[order[n]] for n in scene.hand.joint_names], dtype=float)
+    u = u_start
     return ScriptedGrasp(
         hand=scene.hand.name,
         object=scene.obj.name,
@@ -272,7 +284,9 @@ PRECHECK_PARTS = True
 def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.ndarray) -> tuple:
     """The cheap pre-check a draw is ranked by: the grasp planned (:func:`plan_grasp`) and closed and squeezed in
     ``scene`` (:func:`server.sim.grasps.execute_grasp`), then the force closure and epsilon of its contacts; no lift
-    test. The score, larger is better: ``(force closure, fingers touching, epsilon, -penetration m)``."""
+    test. The score, larger is better: ``(starts within the penetration limit, force closure, functional parts
+    touched, fingers touching, epsilon, -penetration m)``: a draw that starts deeper inside the object than
+    ``server.learn.evaluate.MAX_START_PENETRATION_M`` fails whatever its lift, so it ranks below every other."""
     from server.grasp import evaluate
     from server.sim.contacts import contact_arrays, max_penetration
     from server.sim.grasps import execute_grasp
@@ -286,7 +300,10 @@ def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.nd
     )
     fingers = len({c.finger for c in run.contacts})
     parts = len({c.part for c in run.contacts if c.part}) if PRECHECK_PARTS else 0
+    from server.learn.evaluate import MAX_START_PENETRATION_M
+
     return (
+        bool(run.start_penetration <= MAX_START_PENETRATION_M),
         bool(q.force_closure),
         parts,
         fingers,

@@ -193,7 +193,8 @@ def _commanded_palm(
 
 #: how far open of theta a proposed grasp's closing drives start (:func:`plan_grasp`), in units of each drive's
 #: full-force squeeze offset (``server.sim.grasps._squeeze_offsets``): measured on the seed set's 144 stored test
-#: grasps (ceiling 92.4 % at 0.3, 93.1 % at 0, 91.7 % at 0.6) and on 40 of the CVAE's proposals (held 30 at 0.3, 21 at 0)
+#: grasps (ceiling 92.4 % at 0.3, 93.1 % at 0, 91.7 % at 0.6) and on 40 of the CVAE's proposals (held 30 at 0.3,
+#: 21 at 0)
 BACKOFF = 0.3
 
 
@@ -213,15 +214,16 @@ def plan_grasp(
 
     It is executed the way a validated grasp was judged: the palm at the pose, the fingers at theta
     (``ScriptedGrasp.start_q``: no approach from an open hand; the closing drives :data:`BACKOFF` open of it), then
-    each actuator closes and squeezes on in the hand's own closing direction (``closing_posture``'s open -> power posture; a drive those postures leave alone, the thumb's
-    rotation, holds theta's value) until its finger touches, released and settled, as
-    :func:`server.sim.grasps.execute_grasp` closes any grasp. A stored grasp is the state its generator's run
-    captured after the squeeze and the settle, relative to the object where the settle left it (often a centimetre
-    or more from its home pose); approaching that pose again with the fingers open sweeps them through where the
-    object now sits, and closing from a fixed open posture turned the thumb's rotation away from the object, so
-    re-executed stored grasps of the seed set held 71 % of the time instead of all of them (bench/learn.py's
-    ceiling line). ``past``: how far past theta a drive's target goes: ``"travel"`` (its travel from the open
-    posture again, times ``overshoot``) or ``"power"`` (the power posture's travel)."""
+    each actuator closes and squeezes on in the hand's own closing direction (``closing_posture``'s open -> power
+    posture; a drive those postures leave alone, the thumb's rotation, holds theta's value) until its finger
+    touches, released and settled, as :func:`server.sim.grasps.execute_grasp` closes any grasp. A stored grasp is
+    the state its generator's run captured after the squeeze and the settle, relative to the object where the
+    settle left it (often a centimetre or more from its home pose); approaching that pose again with the fingers
+    open swept them through where the object now sits, and closing from a fixed open posture turned the thumb's
+    rotation away from the object: the seed set's stored test grasps, all validated, held 71.5 % of the time
+    re-executed that way, 92.4 % now (bench/learn.py's ceiling line). ``past``: how far past theta a drive's target
+    goes: ``"travel"`` (its travel from the open posture again, times ``overshoot``) or ``"power"`` (the power
+    posture's travel)."""
     from server.retarget.actuation import Actuation
     from server.robots.description import quat_to_matrix
     from server.sim.grasps import ScriptedGrasp, _squeeze_offsets, closing_posture

@@ -4,10 +4,11 @@
 frame (palm translation metres, rotation matrix, theta_RH radians within the joint limits). Same model, seed and
 object: the same grasps.
 
-:func:`validate`: each grasp is executed like a scripted one (:func:`server.sim.grasps.execute_grasp`): the hand opens
-behind the palm pose, moves in, closes towards the predicted joint values (past them until each finger touches, then
-squeezes), and is judged with force closure + epsilon, penetration, functional-part contacts and the lift test
-(:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
+:func:`validate`: each grasp is executed the way a validated grasp was judged (:func:`plan_grasp`): the palm at the
+pose and the fingers at the predicted joint values, then each finger squeezes on in the hand's closing direction until
+it touches (:func:`server.sim.grasps.execute_grasp`), released and settled, and is judged with force closure +
+epsilon, penetration (also the interpenetration it starts with: ``Verdict.start_penetration_m``), functional-part
+contacts and the lift test (:func:`server.sim.grasps.judge`); the record is what ``ufg sim lift`` re-judges.
 
 :func:`sample_ranked`: sampling-time selection. ``k`` latent draws per requested grasp, each given a cheap physics
 pre-check (:func:`precheck`: the same close and squeeze in MuJoCo, then force closure + epsilon of the contacts, and
@@ -31,7 +32,7 @@ from server.learn.train import HandAssets, LoadedModel, ObjectAssets, object_inp
 from server.retarget.actuation import Actuation
 from server.robots.description import matrix_to_quat, quat_to_matrix
 from server.sim.contacts import contact_arrays, max_penetration
-from server.sim.grasps import ScriptedGrasp, closing_posture, execute_grasp
+from server.sim.grasps import ScriptedGrasp, _squeeze_offsets, closing_posture, execute_grasp
 from server.sim.scene import build_scene
 from server.sim.session import SimSession
 from server.sim.verdict import Verdict, execute_and_judge
@@ -192,6 +193,13 @@ def _commanded_palm(
     return RW @ R0, RW @ t0 + tW
 
 
+#: how far open of theta a proposed grasp's closing drives start (:func:`plan_grasp`), in units of each drive's
+#: full-force squeeze offset (``server.sim.grasps._squeeze_offsets``): measured on the seed set's 144 stored test
+#: grasps (ceiling 92.4 % at 0.3, 93.1 % at 0, 91.7 % at 0.6) and on 40 of the CVAE's proposals (held 30 at 0.3,
+#: 21 at 0)
+BACKOFF = 0.3
+
+
 def plan_grasp(
     scene,
     ha: HandAssets,
@@ -202,28 +210,55 @@ def plan_grasp(
     past: str = "travel",
     thumb_abduction: float = -1.3,
 ):
-    """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one proposed grasp (object frame) in ``scene``:
-    the commanded palm pose, the approach and the open and closing actuator targets (plain numpy: a lift worker
-    executes it, ``server.sim.lift_jobs.judge_proposal``)."""
+    """The :class:`~server.sim.grasps.ScriptedGrasp` that executes one grasp given as the paper's grasp vector
+    (palm pose in the object frame, joints theta_RH) in ``scene`` (plain numpy: a lift worker executes it,
+    ``server.sim.lift_jobs.judge_proposal``).
+
+    It is executed the way a validated grasp was judged: the palm at the pose, the fingers at theta
+    (``ScriptedGrasp.start_q``: no approach from an open hand; the closing drives :data:`BACKOFF` open of it), then
+    each actuator closes and squeezes on in the hand's own closing direction (``closing_posture``'s open -> power
+    posture; a drive those postures leave alone, the thumb's rotation, holds theta's value) until its finger
+    touches, released and settled, as :func:`server.sim.grasps.execute_grasp` closes any grasp. A stored grasp is
+    the state its generator's run captured after the squeeze and the settle, relative to the object where the
+    settle left it (often a centimetre or more from its home pose); approaching that pose again with the fingers
+    open swept them through where the object now sits, and closing from a fixed open posture turned the thumb's
+    rotation away from the object: the seed set's stored test grasps, all validated, held 71.5 % of the time
+    re-executed that way, 92.4 % now (bench/learn.py's ceiling line). ``past``: how far past theta a drive's target
+    goes: ``"travel"`` (its travel from the open posture again, times ``overshoot``) or ``"power"`` (the power
+    posture's travel)."""
 
     home = scene.object_home
     Ro = quat_to_matrix(home[3:])
     Rw, Tw = Ro @ R, Ro @ pos + home[:3]
     Rc, Tc = _commanded_palm(ha, Rw, Tw, theta)
     act = Actuation.from_description(scene.description)
-    u = np.clip(act.J_pinv @ theta, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    lo, hi = act.actuator_ranges[:, 0], act.actuator_ranges[:, 1]
+    u = np.clip(act.J_pinv @ theta, lo, hi)
     u_open, u_power = closing_posture(scene, thumb_abduction)
-    push = (u - u_open) if past == "travel" else (u_power - u_open)
-    u_close = np.clip(u + overshoot * push, act.actuator_ranges[:, 0], act.actuator_ranges[:, 1])
+    closing = np.sign(u_power - u_open)
+    # where the closing starts from: the open posture, or theta for a drive the closing leaves alone or one
+    # already past the open posture on the open side
+    start = np.where((closing == 0) | (closing * (u_open - u) > 0), u, u_open)
+    push = (u - start) if past == "travel" else np.where(closing == 0, 0.0, u_power - start)
+    u_close = np.clip(u + overshoot * push, lo, hi)
+    # the fingers start a little open of theta (BACKOFF of each drive's squeeze travel) and close the last stretch
+    # to contact, as the generator's closed towards its target posture: a stored grasp's fingers touch again where
+    # they touched, a proposal's that sit a few millimetres inside the object start outside it
+    u_start = np.clip(u - closing * BACKOFF * _squeeze_offsets(scene, 1.0), lo, hi)
+    theta_start = theta + act.joints(u_start) - act.joints(u)
+    order = {n: i for i, n in enumerate(ha.desc.joint_names)}
+    q = np.array([theta_start[order[n]] for n in scene.hand.joint_names], dtype=float)
+    u = u_start
     return ScriptedGrasp(
         hand=scene.hand.name,
         object=scene.obj.name,
         kind="learned",
         palm_R=Rc,
         palm_T=Tc,
-        approach_T=Tc + Rc[:, 2] * 0.05,
-        u_open=u_open,
+        approach_T=Tc,
+        u_open=u,
         u_close=u_close,
+        start_q=q,
     )
 
 
@@ -250,7 +285,9 @@ PRECHECK_PARTS = True
 def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.ndarray) -> tuple:
     """The cheap pre-check a draw is ranked by: the grasp planned (:func:`plan_grasp`) and closed and squeezed in
     ``scene`` (:func:`server.sim.grasps.execute_grasp`), then the force closure and epsilon of its contacts; no lift
-    test. The score, larger is better: ``(force closure, fingers touching, epsilon, -penetration m)``."""
+    test. The score, larger is better: ``(starts within the penetration limit, force closure, functional parts
+    touched, fingers touching, epsilon, -penetration m)``: a draw that starts deeper inside the object than
+    ``server.learn.evaluate.MAX_START_PENETRATION_M`` fails whatever its lift, so it ranks below every other."""
 
     run = execute_grasp(scene, plan_grasp(scene, ha, pos, R, theta), session=SimSession(scene))
     pts, nrm, _ = contact_arrays(run.contacts)
@@ -260,7 +297,10 @@ def precheck(scene, ha: HandAssets, pos: np.ndarray, R: np.ndarray, theta: np.nd
     )
     fingers = len({c.finger for c in run.contacts})
     parts = len({c.part for c in run.contacts if c.part}) if PRECHECK_PARTS else 0
+    from server.learn.evaluate import MAX_START_PENETRATION_M
+
     return (
+        bool(run.start_penetration <= MAX_START_PENETRATION_M),
         bool(q.force_closure),
         parts,
         fingers,

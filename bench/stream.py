@@ -38,7 +38,7 @@ append it to :data:`CASES` (or pass ``--viewer`` to start the viser viewer insid
 ``Studio`` gives the URL, a token and ``new_stream()``.
 
     .venv/bin/python bench/stream.py [--cases single_max,single_60,multi_60,multi8_60] [--hand inspire] [--viewer]
-        [--runs 3] [--workers N] [--frames N] [--no-pin]
+        [--runs 3] [--workers N] [--modes workers,threads,hybrid,slot] [--frames N] [--no-pin]
 """
 
 from __future__ import annotations
@@ -55,7 +55,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -84,8 +84,10 @@ class Studio:
     baseline_p99_ms: float
     paced: dict[int, tuple[float, float]] | None = None  # sessions -> (p50, p99) ms of the in-process 60 Hz baseline
     runs: int = 1  # rounds of each 60 Hz case (stream, then its in-process baseline); medians are reported
-    workers: Studio | None = None  # the same run's server with --workers (its lines beside the in-process ones)
+    extra: list[Studio] = field(default_factory=list)  # the same run's --modes servers (lines beside this one's)
     n_workers: int = 0  # this server's --workers
+    label: str = ""  # its lines' suffix (", session workers", ...)
+    mode: str = "inproc"
     pin_browser: bool = True  # browser_60 runs pinned (taskset) as well as unpinned
 
     def client(self):
@@ -212,10 +214,20 @@ def _kept_alive(busy: list | None = None):
 
 
 def _modes(studio: Studio, r: int) -> list[Studio]:
-    """The servers a round runs on, in-process first on even rounds, the worker-mode one first on odd ones (so
-    neither always runs right after the in-process baseline)."""
-    both = [studio] + ([studio.workers] if studio.workers is not None else [])
-    return both if r % 2 == 0 else both[::-1]
+    """The servers a round runs on (the in-process one and each ``--modes`` one), their order rotated by one each
+    round and reversed on odd rounds (so none always runs right after the in-process baseline)."""
+    every = [studio, *studio.extra]
+    k = r % len(every)
+    order = every[k:] + every[:k]
+    return order if r % 2 == 0 else order[::-1]
+
+
+MODES = {  # --modes: name -> (line suffix, extra environment of its `ufg serve --workers N`)
+    "workers": (", session workers", {}),
+    "threads": (", session workers, reader threads", {"UFG_SESSION_WORKER_THREADS": "1"}),
+    "hybrid": (", session workers, first session in the server", {"UFG_SESSION_WORKERS_HERE": "1"}),
+    "slot": (", session workers, server as a full slot", {"UFG_SESSION_WORKERS_HERE": "64"}),
+}
 
 
 def case_single_max(studio: Studio) -> list[dict]:
@@ -264,15 +276,15 @@ def case_single_max(studio: Studio) -> list[dict]:
             frames=stats.replies,
         )
     ]
-    if studio.workers is not None:
-        w = id(studio.workers)
+    for ws in studio.extra:
+        w = id(ws)
         out.append(line(
-            "single session, full speed, session workers", float(np.median(rates[w])), "frames/s",
+            f"single session, full speed{ws.label}", float(np.median(rates[w])), "frames/s",
             float(np.median(rates[me])), WORKERS_BASELINE, "no slower than in process (ratio >= 1)", rate=True,
             p50_ms=round(float(np.median(p50[w])), 4), server_p50_ms=round(float(np.median(s50[w])), 4),
             rounds=studio.runs, rounds_fps=[round(x, 1) for x in rates[w]],
             baseline_rounds_fps=[round(x, 1) for x in rates[me]], load_rounds=loads,
-            workers=studio.workers.n_workers, frames=stats.replies,
+            workers=ws.n_workers, mode=ws.mode, frames=stats.replies,
         ))  # fmt: skip
     return out
 
@@ -326,14 +338,14 @@ def _round_lines(label: str, target99: str, sessions: int, studio: Studio, out: 
              server_p99_ms=round(med["s99"], 4), rounds_ms=[round(x, 3) for x in out[me]["p99"]],
              baseline_rounds_ms=[round(x, 3) for x in out["base"]["b99"]], **rounds),
     ]  # fmt: skip
-    if studio.workers is not None:
-        w = id(studio.workers)
+    for ws in studio.extra:
+        w = id(ws)
         wm = {k: float(np.median(v)) for k, v in out[w].items()}
         wr = {"rounds": studio.runs, "frames": frames[w], "dropped": dropped[w], "load_rounds": loads,
-              "workers": studio.workers.n_workers}  # fmt: skip
+              "workers": ws.n_workers, "mode": ws.mode}  # fmt: skip
         for q, target in (("p50", "-"), ("p99", workers_target99)):
             lines.append(line(
-                f"{label}, {q}, session workers", wm[q], "ms", med[q], WORKERS_BASELINE, target, rate=False,
+                f"{label}, {q}{ws.label}", wm[q], "ms", med[q], WORKERS_BASELINE, target, rate=False,
                 **{f"server_{q}_ms": round(wm["s" + q[1:]], 4)}, rounds_ms=[round(x, 3) for x in out[w][q]],
                 baseline_rounds_ms=[round(x, 3) for x in out[me][q]], in_process_pipeline_ms=round(base["b" + q[1:]], 4),
                 **wr,
@@ -468,11 +480,11 @@ def case_browser_60(studio: Studio) -> Iterator[dict]:
     two cores while the view moves: unpinned, the figure judges that more than the studio."""
     pins = [True, False] if (os.cpu_count() or 1) >= 2 and studio.pin_browser else [False]
     for pinned in pins:
-        for workers in [0] + ([studio.workers.n_workers] if studio.workers is not None else []):
-            yield _browser_once(studio, workers, pinned)  # each line as it comes (a run takes minutes)
+        for workers, env in [(0, {})] + [(ws.n_workers, MODES[ws.mode][1]) for ws in studio.extra[:1]]:
+            yield _browser_once(studio, workers, pinned, env)  # each line as it comes (a run takes minutes)
 
 
-def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
+def _browser_once(studio: Studio, workers: int, pinned: bool, env: dict[str, str] | None = None) -> dict:
     import httpx
     from playwright.sync_api import sync_playwright
 
@@ -485,7 +497,7 @@ def _browser_once(studio: Studio, workers: int, pinned: bool) -> dict:
     before = os.sched_getaffinity(0)
     with (
         tempfile.TemporaryDirectory(prefix="ufg-bench-viewer-") as data,
-        running_server(Path(data), viewer=True, workers=workers, cpus=server_cpu) as (url, token),
+        running_server(Path(data), viewer=True, workers=workers, cpus=server_cpu, env=env) as (url, token),
     ):
         chromium = "/usr/bin/chromium"
         if pinned:
@@ -609,23 +621,27 @@ def paced_baseline(frames: np.ndarray, hand: str, obj: str, sessions: int = 1, r
 
 
 @contextlib.contextmanager
-def running_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None):
+def running_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None,
+                   env: dict[str, str] | None = None):
     """``ufg serve --workers N`` in its own process (as deployed: the client's threads do not share its GIL) on a
     fresh data folder (``cpus``: under ``taskset -c``, its workers too); yields ``(url, admin token)`` and stops it
     by its pid."""
-    proc, port, log = start_server(data, viewer, workers, cpus)
+    proc, port, log = start_server(data, viewer, workers, cpus, env)
     with serving(proc, port, log) as got:
         yield got
 
 
-def start_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None):
+def start_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = None,
+                 extra_env: dict[str, str] | None = None):
     """Start ``ufg serve`` (see :func:`running_server`); ``(process, port, log)``: :func:`serving` waits for it."""
     from server.api.server import free_port
 
     port = free_port()
     env = {**os.environ, "UFG_DATA_DIR": str(data)}
     env.pop("UFG_DATABASE_URL", None)
-    env.pop("UFG_SESSION_WORKERS", None)
+    for var in ("UFG_SESSION_WORKERS", "UFG_SESSION_WORKERS_HERE", "UFG_SESSION_WORKER_THREADS"):
+        env.pop(var, None)
+    env.update(extra_env or {})
     cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning",
            "--workers", str(workers)]  # fmt: skip
     if cpus is not None:
@@ -687,6 +703,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                         help="a second server with this many session workers, measured beside the in-process one "
                         "in every case (0: the in-process server only; default: the cores)")
+    parser.add_argument("--modes", default="workers",
+                        help=f"the servers with --workers beside the in-process one: {', '.join(MODES)} (comma-separated)")
     parser.add_argument("--frames", type=int, default=0,
                         help="the first N frames of the recording per round (default: all 621; the smoke test's short run)")
     parser.add_argument("--no-pin", action="store_true", help="browser_60: unpinned only (no taskset runs)")
@@ -713,18 +731,21 @@ def main(argv: list[str] | None = None) -> int:
         data = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="ufg-bench-stream-")))
         (data / "inproc").mkdir()
         started = [start_server(data / "inproc", args.viewer, 0)]  # both start at once: their starts overlap
-        if args.workers > 0:
-            (data / "workers").mkdir()
-            started.append(start_server(data / "workers", args.viewer, args.workers))
+        modes = [m.strip() for m in args.modes.split(",") if m.strip()] if args.workers > 0 else []
+        for mode in modes:
+            (data / mode).mkdir()
+            n = max(1, args.workers - 1) if mode == "slot" else args.workers  # slot: the server is one of the N
+            started.append(start_server(data / mode, args.viewer, n, extra_env=MODES[mode][1]))
         for proc, _, _ in started:  # stopped even when the other one fails to start
             stack.callback(_stop, proc)
         served = [stack.enter_context(serving(*s)) for s in started]
         runs = max(1, args.runs)
         studio = Studio(served[0][0], served[0][1], None, args.hand, args.object, frames, fps, p50, p99, paced, runs)
         studio.pin_browser = not args.no_pin
-        if len(served) > 1:
-            studio.workers = Studio(served[1][0], served[1][1], None, args.hand, args.object, frames, fps, p50, p99,
-                                    paced, runs, n_workers=args.workers)  # fmt: skip
+        for mode, (url, token) in zip(modes, served[1:], strict=True):
+            studio.extra.append(Studio(url, token, None, args.hand, args.object, frames, fps, p50, p99, paced, runs,
+                                       n_workers=max(1, args.workers - 1) if mode == "slot" else args.workers,
+                                       label=MODES[mode][0], mode=mode))  # fmt: skip
         for name in cases:
             for result in CASES[name](studio):
                 print(json.dumps(result), flush=True)

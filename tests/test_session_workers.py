@@ -50,6 +50,7 @@ def _close(studio, *sids: int) -> None:
 def test_a_worker_session_gives_the_in_process_frames_bit_for_bit(studio, frames):
     pool = studio.app.state.session_workers
     assert len(pool.pids()) == 2 and os.getpid() not in pool.pids()
+    assert pool._loop is not None and all(w.thread is None or not w.thread.is_alive() for w in pool._slots)
     sid = studio.new_session()
     live = studio.app.state.sessions.get(sid)
     assert pool.worker_of(sid) in pool.pids()
@@ -210,3 +211,29 @@ def test_a_worker_session_started_from_a_stored_grasp_blends_as_in_process(studi
             assert np.array_equal(update.result.state.qpos, mine.state.qpos), i
             assert np.array_equal(update.result.palm_T, mine.palm_T), i
     _close(studio, sid)
+
+
+def test_health_shows_the_workers_and_the_server_slot_takes_the_first_session(studio, frames):
+    """``GET /api/health`` -> ``session_workers``; with ``UFG_SESSION_WORKERS_HERE=1`` the first live session runs
+    in the server process (its own frame pool) and the next ones on the least loaded worker, none moved after."""
+    pool = studio.app.state.session_workers
+    pool.here_limit = 1
+    try:
+        first, second, third = studio.new_session(), studio.new_session(), studio.new_session()
+        sessions = studio.app.state.sessions
+        assert pool.worker_of(first) is None and first in pool.here
+        assert not getattr(sessions.get(first).pipeline, "remote", False)
+        assert {pool.worker_of(second), pool.worker_of(third)} == set(pool.pids())  # one each
+        assert studio.feed(first, frames[:5]).result.ok and studio.feed(second, frames[:5]).result.ok
+        with studio.http("annotator") as c:
+            health = c.get("/api/health").json()["session_workers"]
+        assert health["workers"] == 2 and health["in_server"] == 1 and health["in_server_limit"] == 1
+        assert sorted(w["sessions"] for w in health["per_worker"]) == [1, 1] and health["reader"] == "event loop"
+        assert all(w["ready"] for w in health["per_worker"]) and health["restarts"] >= 0
+        _close(studio, first)
+        assert not pool.here
+        fourth = studio.new_session()  # the server's slot is free again and the least loaded: taken
+        assert pool.worker_of(fourth) is None and fourth in pool.here
+        _close(studio, second, third, fourth)
+    finally:
+        pool.here_limit = 0

@@ -17,6 +17,7 @@ its own port from its own thread). On shutdown ``server.studio.close_studio`` st
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import sys
 import threading
@@ -98,6 +99,8 @@ def create_app(
             sys.setswitchinterval(switch_before)
             raise
         app.state = state  # type: ignore[assignment]  # the routes' request.app.state is the studio's state
+        if state.session_workers is not None:
+            state.session_workers.attach(asyncio.get_running_loop())  # results read by this loop, no thread
         if with_viewer:
             await run_in_threadpool(_start_viewer, state, settings)
         try:

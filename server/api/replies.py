@@ -88,6 +88,25 @@ class LiftWorkers(Reply):
     restarts: int = Field(description="pools replaced after a worker died")
 
 
+class WorkerSlot(Reply):
+    slot: int
+    pid: int
+    ready: bool = Field(description="started and serving")
+    sessions: int = Field(description="live sessions it runs")
+
+
+class SessionWorkers(Reply):
+    """Where live sessions' pipelines run (``UFG_SESSION_WORKERS``; 0 = all in the server process)."""
+
+    workers: int = Field(description="session worker processes (UFG_SESSION_WORKERS)")
+    in_server: int = Field(0, description="live sessions run in the server process itself")
+    in_server_limit: int = Field(0, description="the most it takes (UFG_SESSION_WORKERS_HERE)")
+    per_worker: list[WorkerSlot] = Field(default_factory=list)
+    restarts: int = Field(0, description="workers started again after one died")
+    rebuilt: int = Field(0, description="sessions rebuilt on another worker after theirs died")
+    reader: str | None = Field(None, description="what reads the workers' results: 'event loop' or 'threads'")
+
+
 class Health(Reply):
     status: Literal["ok", "degraded"]
     version: str
@@ -99,6 +118,7 @@ class Health(Reply):
     backups: BackupSchedule
     lift_test: LiftParamsView
     lift_workers: LiftWorkers
+    session_workers: SessionWorkers
 
 
 # -------------------------------------------------------------------------------------------------------- users

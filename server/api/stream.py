@@ -24,6 +24,7 @@ import contextlib
 import json
 import logging
 import struct
+import threading
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Any
 
@@ -234,9 +235,14 @@ async def _serve(ws: WebSocket, live: LiveSession, settings: Settings | None) ->
             outbox.get_nowait()
         outbox.put_nowait(message if message is None or isinstance(message, str) else encode(message))
 
+    here = threading.get_ident()  # the loop's thread
+
     def on_update(update: FrameUpdate) -> None:
-        text = update.encoded()  # in the thread that processed it (or got it from a session worker), off the loop
-        loop.call_soon_threadsafe(put, text)
+        text = update.encoded()  # in the thread that processed it, or in this loop (read from a session worker)
+        if threading.get_ident() == here:
+            put(text)  # a session worker's result, read by this loop (SessionWorkerPool.attach): no thread hop
+        else:
+            loop.call_soon_threadsafe(put, text)
 
     def on_event(message: dict[str, Any]) -> None:  # a capture's lift verdict (server/studio/lifts.py)
         loop.call_soon_threadsafe(put, encode(message))

@@ -80,6 +80,9 @@ class Settings(BaseSettings):
     # least loaded one, a dead one's sessions rebuilt on another from their last frame; 0 = in the server process,
     # on its frame threads (the default for now: see docs/deployment.md for why and when to turn it on)
     session_workers: int = Field(0, ge=0, le=64)
+    # with session workers: the server process counts as one more slot, holding at most this many live sessions
+    # (its frames run there, inline in the event loop when alone: the in-process speed); 0 = every session in a worker
+    session_workers_here: int = Field(0, ge=0, le=64)
     lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
 
     def lift_params(self) -> LiftParams:

@@ -381,6 +381,67 @@ class RemoteFrameUpdate(FrameUpdate):
         return json.loads(self.encoded())
 
 
+class _Reader:
+    """The server's end of one worker's pipe, read without blocking: :meth:`feed` takes what the socket holds
+    (``MSG_DONTWAIT``, so the fd's own blocking mode, which the sends use, is untouched), splits it into
+    ``multiprocessing.Connection`` messages (``!i`` length, ``-1`` + ``!Q`` past 2 GiB) and hands each to
+    ``handle``. Driven by a thread (:meth:`run_thread`, before the pool is attached to an event loop) or by the
+    event loop itself (``loop.add_reader``: the result is published in the loop that writes the reply to the
+    WebSocket, with no thread wake-up between)."""
+
+    def __init__(self, fd: int, handle: Any) -> None:
+        import socket
+
+        self.sock = socket.socket(fileno=os.dup(fd))
+        self.fd = self.sock.fileno()
+        self.handle = handle
+        self.buf = bytearray()
+        self._flags = socket.MSG_DONTWAIT
+
+    def feed(self) -> bool:
+        """Read what is there and handle every whole message; False at the end of the pipe (the worker is gone)."""
+        while True:
+            try:
+                chunk = self.sock.recv(1 << 18, self._flags)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                return False
+            if not chunk:
+                self._drain()
+                return False
+            self.buf += chunk
+            if len(chunk) < 1 << 18:
+                break
+        self._drain()
+        return True
+
+    def _drain(self) -> None:
+        buf = self.buf
+        at = 0
+        while len(buf) - at >= 4:
+            (n,) = struct.unpack_from("!i", buf, at)
+            head = 4
+            if n == -1:
+                if len(buf) - at < 12:
+                    break
+                (n,) = struct.unpack_from("!Q", buf, at + 4)
+                head = 12
+            if len(buf) - at - head < n:
+                break
+            msg = bytes(buf[at + head : at + head + n])
+            at += head + n
+            self.handle(msg)
+        if at:
+            del buf[:at]
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
 class _Worker:
     """One worker process and its pipe (see the module docstring)."""
 
@@ -400,8 +461,19 @@ class _Worker:
         self.send_lock = threading.Lock()
         self.replies: dict[int, dict[str, Any]] = {}
         self.replied = threading.Condition()
-        self.reader = threading.Thread(target=self._read, name=f"ufg-session-worker-{slot}-reader", daemon=True)
-        self.reader.start()
+        self.reader = _Reader(self.conn.fileno(), self._handle)
+        self._ended = False
+        self._mode_lock = threading.Lock()
+        self._loop: Any = None  # the event loop reading the pipe (None: the reader thread)
+        self._stop_r, self._stop_w = os.pipe()  # wakes the reader thread to hand the pipe to the loop
+        self.thread: threading.Thread | None = None
+        loop = pool._loop
+        if loop is not None and not loop.is_closed():
+            self.attach(loop)
+        else:
+            self.thread = threading.Thread(target=self._run_thread, name=f"ufg-session-worker-{slot}-reader",
+                                           daemon=True)  # fmt: skip
+            self.thread.start()
 
     def send(self, data: bytes) -> bool:
         try:
@@ -411,32 +483,108 @@ class _Worker:
         except (OSError, ValueError):
             return False
 
-    def _read(self) -> None:
-        conn = self.conn
+    # -- reading ------------------------------------------------------------------------------------------------
+    def _handle(self, msg: bytes) -> None:
+        kind = msg[:1]
+        if kind == b"R":
+            self.pool._on_result(msg)
+        elif kind == b"c":
+            reply = pickle.loads(msg[1:])
+            with self.replied:
+                self.replies[int(reply["sid"])] = reply
+                self.replied.notify_all()
+        elif kind == b"h":
+            self.ready.set()
+
+    def _run_thread(self) -> None:
+        import select
+
         try:
             while True:
-                msg = conn.recv_bytes()
-                kind = msg[:1]
-                if kind == b"R":
-                    self.pool._on_result(msg)
-                elif kind == b"c":
-                    reply = pickle.loads(msg[1:])
-                    with self.replied:
-                        self.replies[int(reply["sid"])] = reply
-                        self.replied.notify_all()
-                elif kind == b"h":
-                    self.ready.set()
-        except (EOFError, OSError):
-            pass
+                readable, _, _ = select.select([self.reader.fd, self._stop_r], [], [])
+                if self._stop_r in readable:
+                    return  # the event loop reads the pipe from now on (attach)
+                if not self.reader.feed():
+                    break
         except Exception:  # a bug here must not leave the sessions hanging: treat it as the worker's end
             log.exception("session worker %s: its reader failed", self.slot)
+        self._end()
+
+    def attach(self, loop: Any) -> None:
+        """Read the pipe in ``loop`` (``add_reader``) from now on; the reader thread, if any, stops first (what
+        it had read but not handled stays in the buffer)."""
+        thread = self.thread
+        if thread is not None and thread is not threading.current_thread():
+            os.write(self._stop_w, b"x")
+            thread.join()
+        with self._mode_lock:
+            if self._ended:
+                return
+            self._loop = loop
+
+        def add() -> None:
+            with self._mode_lock:
+                if self._ended:
+                    return
+            loop.add_reader(self.reader.fd, self._on_readable)
+            self._on_readable()  # bytes that came while the thread stopped
+
+        if _in_loop(loop):
+            add()
+        else:
+            loop.call_soon_threadsafe(add)
+
+    def _on_readable(self) -> None:
+        try:
+            if self.reader.feed():
+                return
+        except Exception:
+            log.exception("session worker %s: its reader failed", self.slot)
+        self._end()
+
+    def _end(self) -> None:
+        with self._mode_lock:
+            if self._ended:
+                return
+            self._ended = True
+            loop = self._loop
+        if loop is not None and not loop.is_closed():
+            try:
+                if _in_loop(loop):
+                    loop.remove_reader(self.reader.fd)
+                else:
+                    loop.call_soon_threadsafe(loop.remove_reader, self.reader.fd)
+            except (RuntimeError, ValueError):
+                pass
         self.alive = False
         self.ready.set()
         with self.replied:
             self.replied.notify_all()
         self.pool._on_lost(self)
 
+    def pump(self, done: Any, timeout: float) -> bool:
+        """Wait until ``done()`` for at most ``timeout`` s. Called in the event loop that reads this pipe (a
+        session built from a coroutine), the loop cannot read it meanwhile: the pipe is read here."""
+        loop = self._loop
+        if loop is None or not _in_loop(loop):
+            return False
+        import select
+
+        deadline = time.monotonic() + timeout
+        while not done() and not self._ended:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            if select.select([self.reader.fd], [], [], min(left, 0.5))[0] and not self.reader.feed():
+                self._end()
+        return True
+
+    def wait_ready(self, timeout: float) -> bool:
+        self.pump(self.ready.is_set, timeout)
+        return self.ready.wait(timeout)
+
     def wait_reply(self, sid: int, timeout: float) -> dict[str, Any]:
+        self.pump(lambda: sid in self.replies, timeout)
         deadline = time.monotonic() + timeout
         with self.replied:
             while sid not in self.replies:
@@ -456,10 +604,28 @@ class _Worker:
         if self.process.is_alive():
             self.process.kill()
             self.process.join(timeout)
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout)
+        self._end()
+        for fd in (self._stop_r, self._stop_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.reader.close()
         try:
             self.conn.close()
         except OSError:
             pass
+
+
+def _in_loop(loop: Any) -> bool:
+    import asyncio
+
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
 
 
 class SessionWorkerPool(FramePool):
@@ -469,9 +635,13 @@ class SessionWorkerPool(FramePool):
 
     inline = False
 
-    def __init__(self, workers: int | None = None, env: dict[str, str] | None = None, nice: int = 0) -> None:
+    def __init__(self, workers: int | None = None, env: dict[str, str] | None = None, nice: int = 0,
+                 here: int = 0) -> None:  # fmt: skip
         super().__init__(threads=1)
         self.workers = int(workers) if workers else max(1, os.cpu_count() or 1)
+        #: sessions the serving process itself may hold (one more slot of the pool; see :meth:`place_here`)
+        self.here_limit = max(0, int(here))
+        self.here: set[int] = set()
         self.env = dict(env or {})
         self.nice = int(nice)
         self._lock = threading.RLock()
@@ -481,6 +651,7 @@ class SessionWorkerPool(FramePool):
         self._inflight: dict[int, KeypointFrame] = {}
         self._waiters: dict[tuple[int, int], tuple[threading.Event, list[FrameUpdate]]] = {}
         self._closed = False
+        self._loop: Any = None  # the event loop that reads the workers' pipes (attach); None: reader threads
         self.restarts = 0  # workers started again after one died
         self.rebuilt = 0  # sessions rebuilt on another worker after theirs died
 
@@ -495,8 +666,59 @@ class SessionWorkerPool(FramePool):
             slots = [w for w in self._slots if w is not None]
         if wait:
             for w in slots:
-                w.ready.wait(START_TIMEOUT_S)
+                w.wait_ready(START_TIMEOUT_S)
         return self
+
+    def attach(self, loop: Any) -> None:
+        """Read every worker's pipe in ``loop`` (the server's event loop, ``loop.add_reader``) instead of one
+        thread per worker: a result is published, and its reply written to the WebSocket, in the loop that reads
+        it, with no thread wake-up between. Workers started later are read there too. ``UFG_SESSION_WORKER_THREADS``
+        set (to measure against): the reader threads stay."""
+        if os.environ.get("UFG_SESSION_WORKER_THREADS"):
+            return
+        with self._lock:
+            self._loop = loop
+            workers = [w for w in self._slots if w is not None]
+        for w in workers:
+            w.attach(loop)
+
+    def place_here(self, session_id: int) -> bool:
+        """Whether a new session runs in the serving process (its pipeline on the in-process frame pool, inline in
+        the event loop while its stream is the only one there) rather than in a worker: the serving process is one
+        slot of the pool, taken while it holds fewer than :attr:`here_limit` sessions and no worker holds fewer
+        (ties go to it: the first session of a quiet server runs as fast as in process by construction). A session
+        stays where it was placed until it closes (or, in a worker, until that worker dies)."""
+        with self._lock:
+            if self._closed or len(self.here) >= self.here_limit:
+                return False
+            loads = [len(w.sessions) for w in self._slots if w is not None and w.alive]
+            if loads and len(self.here) > min(loads):
+                return False
+            self.here.add(int(session_id))
+            return True
+
+    def left_here(self, session_id: int) -> None:
+        """A session :meth:`place_here` took was closed (or could not be built)."""
+        with self._lock:
+            self.here.discard(int(session_id))
+
+    def sessions_per_worker(self) -> dict[str, Any]:
+        """What ``GET /api/health`` shows: the workers, their sessions and the restarts."""
+        with self._lock:
+            slots = [
+                {"slot": w.slot, "pid": w.pid, "ready": w.ready.is_set() and w.alive, "sessions": len(w.sessions)}
+                for w in self._slots
+                if w is not None
+            ]
+            return {
+                "workers": self.workers,
+                "in_server": len(self.here),
+                "in_server_limit": self.here_limit,
+                "per_worker": slots,
+                "restarts": self.restarts,
+                "rebuilt": self.rebuilt,
+                "reader": "event loop" if self._loop is not None else "threads",
+            }
 
     def pids(self) -> list[int]:
         with self._lock:
@@ -530,7 +752,7 @@ class SessionWorkerPool(FramePool):
         ``meanwhile()`` runs once, while the worker builds (this process's own copy of the scene)."""
         for _ in range(3):
             w = self._least_loaded(ready_first=rebuild)
-            if not w.ready.wait(START_TIMEOUT_S) or not w.alive:
+            if not w.wait_ready(START_TIMEOUT_S) or not w.alive:
                 continue
             with self._lock:
                 w.sessions.add(sid)
@@ -751,4 +973,4 @@ def pool_from_settings(settings: Settings) -> SessionWorkerPool | None:
     env["UFG_DATA_DIR"] = str(settings.resolved_data_dir)
     if settings.database_url:
         env["UFG_DATABASE_URL"] = settings.database_url
-    return SessionWorkerPool(n, env=env).start()
+    return SessionWorkerPool(n, env=env, here=int(settings.session_workers_here)).start()

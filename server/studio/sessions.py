@@ -473,6 +473,13 @@ class FramePool:
     def forget(self, live: LiveSession) -> None:
         """``live`` was closed (nothing to do here: its pipeline is its own)."""
 
+    def place_here(self, session_id: int) -> bool:
+        """Whether a new session runs on the serving process's own frame pool (a worker pool may say no)."""
+        return True
+
+    def left_here(self, session_id: int) -> None:
+        """A session :meth:`place_here` took was closed."""
+
     def process_now(self, live: LiveSession, frame: KeypointFrame) -> FrameUpdate:
         return live._process(frame)
 
@@ -595,11 +602,14 @@ class SessionRegistry:
                     code="too_many_sessions",
                 )
             self._building.append((session_id, owner_id))  # held while the scene compiles (~0.3 s, lock free)
+        here = False
         try:
             remote = self.workers is not None and pipeline is None
+            if remote and self.workers is not None and self.workers.place_here(session_id):
+                remote, here = False, True  # the serving process's own slot (session_workers.place_here)
             if pipeline is not None:
                 pipe = pipeline
-            elif self.workers is not None:  # built in a worker process; this process keeps the scene only
+            elif remote and self.workers is not None:  # built in a worker process; this process keeps the scene only
                 pipe = self.workers.create_pipeline(session_id, hand, obj, calibration, handedness, refine)
             else:
                 pipe = build_pipeline(hand, obj, calibration, handedness, refine)
@@ -609,6 +619,8 @@ class SessionRegistry:
             if remote and self.workers is not None:
                 self.workers.bind(live)
         except BaseException:
+            if here and self.workers is not None:
+                self.workers.left_here(session_id)
             with self._lock:
                 self._building.remove((session_id, owner_id))
             raise
@@ -671,6 +683,8 @@ class SessionRegistry:
         if live is None:
             return False
         live.close()
+        if self.workers is not None:
+            self.workers.left_here(live.id)
         for hook in hooks:
             try:
                 hook(live)

@@ -34,7 +34,15 @@ def health(studio: Studio) -> dict:
         "lift_test": studio.settings.lift_params().to_dict(),
         # where captures' lift tests run (UFG_LIFT_WORKERS; 0 = inline) and how many verdicts are still to come
         "lift_workers": _lift_workers(getattr(studio, "lifts", None)),
+        # where live sessions' pipelines run (UFG_SESSION_WORKERS; 0 = in this process) and how they fare
+        "session_workers": _session_workers(getattr(studio, "session_workers", None), len(studio.sessions)),
     }
+
+
+def _session_workers(pool, live: int) -> dict:
+    if pool is None:
+        return {"workers": 0, "in_server": live, "per_worker": [], "restarts": 0, "rebuilt": 0}
+    return pool.sessions_per_worker()
 
 
 def _lift_workers(runner) -> dict:

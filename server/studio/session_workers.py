@@ -41,6 +41,7 @@ Public: :class:`SessionWorkerPool`, :class:`RemotePipeline`, :class:`RemoteFrame
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -448,11 +449,12 @@ class _Worker:
     def __init__(self, pool: SessionWorkerPool, slot: int) -> None:
         self.pool = pool
         self.slot = slot
-        ctx = multiprocessing.get_context("spawn")
+        ctx = _context()
         self.conn, child = ctx.Pipe(duplex=True)
         self.process = ctx.Process(target=worker_main, args=(child, pool.env, pool.nice), daemon=True,
                                    name=f"ufg-session-worker-{slot}")  # fmt: skip
-        self.process.start()
+        with _one_math_thread():
+            self.process.start()
         child.close()
         self.pid = int(self.process.pid or 0)
         self.ready = threading.Event()
@@ -617,6 +619,36 @@ class _Worker:
             self.conn.close()
         except OSError:
             pass
+
+
+def _context() -> Any:
+    """How workers start: ``forkserver`` (default) forks each from one server process that imported the pipeline
+    once (``set_forkserver_preload``), so N workers cost one import of the simulator stack, and a fresh worker
+    after one died costs a fork, not the imports again; ``UFG_SESSION_WORKER_START=spawn``: each imports it all
+    itself (the way before, measured against)."""
+    method = os.environ.get("UFG_SESSION_WORKER_START", "forkserver")
+    if method not in multiprocessing.get_all_start_methods():
+        method = "spawn"
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload([__name__])  # read when the fork server starts (the first worker)
+    return ctx
+
+
+@contextlib.contextmanager
+def _one_math_thread() -> Any:
+    """One BLAS/OpenMP thread in the process started now (the fork server imports numpy before any worker's
+    ``init_worker`` could say so; a worker's small matrices gain nothing from more)."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    before = {k: os.environ.get(k) for k in names}
+    for k in names:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
 
 
 def _in_loop(loop: Any) -> bool:

@@ -641,6 +641,7 @@ def start_server(data: Path, viewer: bool, workers: int = 0, cpus: str | None = 
     env.pop("UFG_DATABASE_URL", None)
     for var in ("UFG_SESSION_WORKERS", "UFG_SESSION_WORKERS_HERE", "UFG_SESSION_WORKER_THREADS"):
         env.pop(var, None)
+    env.setdefault("UFG_LIFT_WORKERS", "0")  # no capture here: no lift worker process spawning beside each server
     env.update(extra_env or {})
     cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning",
            "--workers", str(workers)]  # fmt: skip
@@ -660,7 +661,7 @@ def serving(proc: subprocess.Popen, port: int, log: Path):
     try:
         import httpx
 
-        deadline = time.monotonic() + 120
+        deadline = time.monotonic() + 300  # several servers and their workers start at once
         while True:
             if proc.poll() is not None or time.monotonic() > deadline:
                 raise RuntimeError(f"ufg serve did not start:\n{log.read_text()}")

@@ -3,9 +3,11 @@
 With the pipelines in the server's own threads every live session shares one GIL: four sessions at 60 Hz in step
 reach a stream p99 of 8-10 ms on two cores, against ~5-6 ms as processes. :class:`SessionWorkerPool` runs each new
 session's :class:`~server.pipeline.FramePipeline` (K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure) in one
-of ``N`` worker processes (``spawn``, started once and warmed in the background when the server starts; a session
-goes to the worker with the fewest sessions). The server process keeps the session's scene (its compiled model,
-for the viewer, the capture record and the hello message), never the worker's ``MjData``.
+of ``N`` worker processes (forked from one ``forkserver`` that imported the pipeline once, started and warmed in
+the background when the server starts; a session goes to the worker with the fewest sessions;
+``UFG_SESSION_WORKERS_HERE`` > 0 makes the server process one more slot, see
+:meth:`SessionWorkerPool.place_here`). The server process keeps the session's scene (its compiled model, for the
+viewer, the capture record and the hello message), never the worker's ``MjData``.
 
 The frame path crosses the process boundary twice, over one duplex pipe per worker (``multiprocessing.Pipe``: a
 Unix socket pair; measured against shared memory with a one-byte doorbell on this machine, ~19 vs ~18 us round
@@ -19,8 +21,11 @@ SIGKILL):
   ``server.studio.stream_text.encode``; the server appends ``latency_ms`` and ``dropped``) + the **state
   snapshot** the force-closure check used (:func:`pack_result`: K2J angles, theta, u, palm poses, the
   ``SimState`` with its qpos/qvel/ctrl, the contacts, the closure and epsilon, the palm placement) as float64
-  arrays. One reader thread per worker takes it, publishes a :class:`RemoteFrameUpdate` (its ``result`` decoded
-  only when someone reads it: the viewer, a capture) and sends the session's next waiting frame.
+  arrays. The server's event loop reads it (:meth:`SessionWorkerPool.attach`: ``add_reader`` on the pipe, a
+  non-blocking :class:`_Reader`; a reader thread per worker only before the loop runs, or with
+  ``UFG_SESSION_WORKER_THREADS`` set, to measure against), publishes a :class:`RemoteFrameUpdate` (its ``result``
+  decoded only when someone reads it: the viewer, a capture), so the stream's subscriber queues the reply in that
+  same loop with no thread hop, and sends the session's next waiting frame.
 
 Nothing per frame is pickled; session creation, parts edits and restores (rare) are.
 

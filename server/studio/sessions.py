@@ -201,6 +201,9 @@ class LiveSession:
         self._finished_at = -math.inf  # when the last frame's processing ended (perf_counter s)
         self._active_at = time.monotonic()  # the last frame, capture, or stream opened or closed (see idle_s)
         self._pool = pool if pool is not None else shared_pool()
+        #: a session worker pool whose streams count too (a session the pool placed in this process, see
+        #: ``SessionWorkerPool.place_here``): while one of them streams, this one's frames leave the event loop
+        self.peers: FramePool | None = None
 
     # -- frames -------------------------------------------------------------------------------------------------
     def submit(self, frame: KeypointFrame, inline: bool = False) -> bool:
@@ -381,7 +384,8 @@ class LiveSession:
     @property
     def alone(self) -> bool:
         """This session's stream is the only open stream on its frame pool (its frames may run inline)."""
-        return self._pool.open_streams <= 1
+        peers = 0 if self.peers is None else self.peers.open_streams
+        return self._pool.open_streams + peers <= 1
 
     @property
     def streaming(self) -> bool:
@@ -616,6 +620,8 @@ class SessionRegistry:
             cal_version = int(getattr(pipe, "calibration_version", 0) or 0)
             live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness,
                                pool=self.workers if remote else None)  # fmt: skip
+            if here:
+                live.peers = self.workers  # its frames inline in the loop only while no worker session streams
             if remote and self.workers is not None:
                 self.workers.bind(live)
         except BaseException:

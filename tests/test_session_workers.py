@@ -225,6 +225,10 @@ def test_health_shows_the_workers_and_the_server_slot_takes_the_first_session(st
         assert not getattr(sessions.get(first).pipeline, "remote", False)
         assert {pool.worker_of(second), pool.worker_of(third)} == set(pool.pids())  # one each
         assert studio.feed(first, frames[:5]).result.ok and studio.feed(second, frames[:5]).result.ok
+        here, there, token = sessions.get(first), sessions.get(second), object()
+        assert here.claim_stream(token) and here.alone  # its frames may run inline in the loop
+        assert there.claim_stream(token) and not here.alone  # a worker session streams: not while it does
+        there.release_stream(token), here.release_stream(token)
         with studio.http("annotator") as c:
             health = c.get("/api/health").json()["session_workers"]
         assert health["workers"] == 2 and health["in_server"] == 1 and health["in_server_limit"] == 1

@@ -239,8 +239,8 @@ async def _serve(ws: WebSocket, live: LiveSession, settings: Settings | None) ->
 
     def on_update(update: FrameUpdate) -> None:
         text = update.encoded()  # in the thread that processed it, or in this loop (read from a session worker)
-        if threading.get_ident() == here:
-            put(text)  # a session worker's result, read by this loop (SessionWorkerPool.attach): no thread hop
+        if threading.get_ident() == here:  # a session worker's result read by this loop (SessionWorkerPool.attach),
+            loop.call_soon(put, text)  # or an inline frame: no self-pipe wake-up, and after any reply still queued
         else:
             loop.call_soon_threadsafe(put, text)
 

@@ -3,9 +3,11 @@
 With the pipelines in the server's own threads every live session shares one GIL: four sessions at 60 Hz in step
 reach a stream p99 of 8-10 ms on two cores, against ~5-6 ms as processes. :class:`SessionWorkerPool` runs each new
 session's :class:`~server.pipeline.FramePipeline` (K2J -> JAM -> RTJ -> MuJoCo -> contacts -> force closure) in one
-of ``N`` worker processes (``spawn``, started once and warmed in the background when the server starts; a session
-goes to the worker with the fewest sessions). The server process keeps the session's scene (its compiled model,
-for the viewer, the capture record and the hello message), never the worker's ``MjData``.
+of ``N`` worker processes (forked from one ``forkserver`` that imported the pipeline once, started and warmed in
+the background when the server starts; a session goes to the worker with the fewest sessions;
+``UFG_SESSION_WORKERS_HERE`` > 0 makes the server process one more slot, see
+:meth:`SessionWorkerPool.place_here`). The server process keeps the session's scene (its compiled model, for the
+viewer, the capture record and the hello message), never the worker's ``MjData``.
 
 The frame path crosses the process boundary twice, over one duplex pipe per worker (``multiprocessing.Pipe``: a
 Unix socket pair; measured against shared memory with a one-byte doorbell on this machine, ~19 vs ~18 us round
@@ -19,8 +21,11 @@ SIGKILL):
   ``server.studio.stream_text.encode``; the server appends ``latency_ms`` and ``dropped``) + the **state
   snapshot** the force-closure check used (:func:`pack_result`: K2J angles, theta, u, palm poses, the
   ``SimState`` with its qpos/qvel/ctrl, the contacts, the closure and epsilon, the palm placement) as float64
-  arrays. One reader thread per worker takes it, publishes a :class:`RemoteFrameUpdate` (its ``result`` decoded
-  only when someone reads it: the viewer, a capture) and sends the session's next waiting frame.
+  arrays. The server's event loop reads it (:meth:`SessionWorkerPool.attach`: ``add_reader`` on the pipe, a
+  non-blocking :class:`_Reader`; a reader thread per worker only before the loop runs, or with
+  ``UFG_SESSION_WORKER_THREADS`` set, to measure against), publishes a :class:`RemoteFrameUpdate` (its ``result``
+  decoded only when someone reads it: the viewer, a capture), so the stream's subscriber queues the reply in that
+  same loop with no thread hop, and sends the session's next waiting frame.
 
 Nothing per frame is pickled; session creation, parts edits and restores (rare) are.
 
@@ -41,11 +46,15 @@ Public: :class:`SessionWorkerPool`, :class:`RemotePipeline`, :class:`RemoteFrame
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import json
 import logging
 import multiprocessing
 import os
 import pickle
+import select
+import socket
 import struct
 import threading
 import time
@@ -373,17 +382,77 @@ class RemoteFrameUpdate(FrameUpdate):
         return json.loads(self.encoded())
 
 
+class _Reader:
+    """The server's end of one worker's pipe, read without blocking: :meth:`feed` takes what the socket holds
+    (``MSG_DONTWAIT``, so the fd's own blocking mode, which the sends use, is untouched), splits it into
+    ``multiprocessing.Connection`` messages (``!i`` length, ``-1`` + ``!Q`` past 2 GiB) and hands each to
+    ``handle``. Driven by a thread (:meth:`run_thread`, before the pool is attached to an event loop) or by the
+    event loop itself (``loop.add_reader``: the result is published in the loop that writes the reply to the
+    WebSocket, with no thread wake-up between)."""
+
+    def __init__(self, fd: int, handle: Any) -> None:
+        self.sock = socket.socket(fileno=os.dup(fd))
+        self.fd = self.sock.fileno()
+        self.handle = handle
+        self.buf = bytearray()
+        self._flags = socket.MSG_DONTWAIT
+
+    def feed(self) -> bool:
+        """Read what is there and handle every whole message; False at the end of the pipe (the worker is gone)."""
+        while True:
+            try:
+                chunk = self.sock.recv(1 << 18, self._flags)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                return False
+            if not chunk:
+                self._drain()
+                return False
+            self.buf += chunk
+            if len(chunk) < 1 << 18:
+                break
+        self._drain()
+        return True
+
+    def _drain(self) -> None:
+        buf = self.buf
+        at = 0
+        while len(buf) - at >= 4:
+            (n,) = struct.unpack_from("!i", buf, at)
+            head = 4
+            if n == -1:
+                if len(buf) - at < 12:
+                    break
+                (n,) = struct.unpack_from("!Q", buf, at + 4)
+                head = 12
+            if len(buf) - at - head < n:
+                break
+            msg = bytes(buf[at + head : at + head + n])
+            at += head + n
+            self.handle(msg)
+        if at:
+            del buf[:at]
+
+    def close(self) -> None:
+        try:
+            self.sock.close()
+        except OSError:
+            pass
+
+
 class _Worker:
     """One worker process and its pipe (see the module docstring)."""
 
     def __init__(self, pool: SessionWorkerPool, slot: int) -> None:
         self.pool = pool
         self.slot = slot
-        ctx = multiprocessing.get_context("spawn")
+        ctx = _context()
         self.conn, child = ctx.Pipe(duplex=True)
         self.process = ctx.Process(target=worker_main, args=(child, pool.env, pool.nice), daemon=True,
                                    name=f"ufg-session-worker-{slot}")  # fmt: skip
-        self.process.start()
+        with _one_math_thread():
+            self.process.start()
         child.close()
         self.pid = int(self.process.pid or 0)
         self.ready = threading.Event()
@@ -392,8 +461,19 @@ class _Worker:
         self.send_lock = threading.Lock()
         self.replies: dict[int, dict[str, Any]] = {}
         self.replied = threading.Condition()
-        self.reader = threading.Thread(target=self._read, name=f"ufg-session-worker-{slot}-reader", daemon=True)
-        self.reader.start()
+        self.reader = _Reader(self.conn.fileno(), self._handle)
+        self._ended = False
+        self._mode_lock = threading.Lock()
+        self._loop: Any = None  # the event loop reading the pipe (None: the reader thread)
+        self._stop_r, self._stop_w = os.pipe()  # wakes the reader thread to hand the pipe to the loop
+        self.thread: threading.Thread | None = None
+        loop = pool._loop
+        if loop is not None and not loop.is_closed():
+            self.attach(loop)
+        else:
+            self.thread = threading.Thread(target=self._run_thread, name=f"ufg-session-worker-{slot}-reader",
+                                           daemon=True)  # fmt: skip
+            self.thread.start()
 
     def send(self, data: bytes) -> bool:
         try:
@@ -403,32 +483,105 @@ class _Worker:
         except (OSError, ValueError):
             return False
 
-    def _read(self) -> None:
-        conn = self.conn
+    # -- reading ------------------------------------------------------------------------------------------------
+    def _handle(self, msg: bytes) -> None:
+        kind = msg[:1]
+        if kind == b"R":
+            self.pool._on_result(msg)
+        elif kind == b"c":
+            reply = pickle.loads(msg[1:])
+            with self.replied:
+                self.replies[int(reply["sid"])] = reply
+                self.replied.notify_all()
+        elif kind == b"h":
+            self.ready.set()
+
+    def _run_thread(self) -> None:
         try:
             while True:
-                msg = conn.recv_bytes()
-                kind = msg[:1]
-                if kind == b"R":
-                    self.pool._on_result(msg)
-                elif kind == b"c":
-                    reply = pickle.loads(msg[1:])
-                    with self.replied:
-                        self.replies[int(reply["sid"])] = reply
-                        self.replied.notify_all()
-                elif kind == b"h":
-                    self.ready.set()
-        except (EOFError, OSError):
-            pass
+                readable, _, _ = select.select([self.reader.fd, self._stop_r], [], [])
+                if self._stop_r in readable:
+                    return  # the event loop reads the pipe from now on (attach)
+                if not self.reader.feed():
+                    break
         except Exception:  # a bug here must not leave the sessions hanging: treat it as the worker's end
             log.exception("session worker %s: its reader failed", self.slot)
+        self._end()
+
+    def attach(self, loop: Any) -> None:
+        """Read the pipe in ``loop`` (``add_reader``) from now on; the reader thread, if any, stops first (what
+        it had read but not handled stays in the buffer)."""
+        thread = self.thread
+        if thread is not None and thread is not threading.current_thread():
+            os.write(self._stop_w, b"x")
+            thread.join()
+        with self._mode_lock:
+            if self._ended:
+                return
+            self._loop = loop
+
+        def add() -> None:
+            with self._mode_lock:
+                if self._ended:
+                    return
+            loop.add_reader(self.reader.fd, self._on_readable)
+            self._on_readable()  # bytes that came while the thread stopped
+
+        if _in_loop(loop):
+            add()
+        else:
+            loop.call_soon_threadsafe(add)
+
+    def _on_readable(self) -> None:
+        try:
+            if self.reader.feed():
+                return
+        except Exception:
+            log.exception("session worker %s: its reader failed", self.slot)
+        self._end()
+
+    def _end(self) -> None:
+        with self._mode_lock:
+            if self._ended:
+                return
+            self._ended = True
+            loop = self._loop
+        if loop is not None and not loop.is_closed():
+            try:
+                if _in_loop(loop):
+                    loop.remove_reader(self.reader.fd)
+                else:
+                    loop.call_soon_threadsafe(loop.remove_reader, self.reader.fd)
+            except (RuntimeError, ValueError):
+                pass
         self.alive = False
         self.ready.set()
         with self.replied:
             self.replied.notify_all()
         self.pool._on_lost(self)
 
+    def pump(self, done: Any, timeout: float) -> bool:
+        """Wait until ``done()`` for at most ``timeout`` s. Called in the event loop that reads this pipe (a
+        session built from a coroutine), the loop cannot read it meanwhile: the pipe is read here."""
+        loop = self._loop
+        if loop is None or not _in_loop(loop):
+            return False
+
+        deadline = time.monotonic() + timeout
+        while not done() and not self._ended:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            if select.select([self.reader.fd], [], [], min(left, 0.5))[0] and not self.reader.feed():
+                self._end()
+        return True
+
+    def wait_ready(self, timeout: float) -> bool:
+        self.pump(self.ready.is_set, timeout)
+        return self.ready.wait(timeout)
+
     def wait_reply(self, sid: int, timeout: float) -> dict[str, Any]:
+        self.pump(lambda: sid in self.replies, timeout)
         deadline = time.monotonic() + timeout
         with self.replied:
             while sid not in self.replies:
@@ -448,10 +601,56 @@ class _Worker:
         if self.process.is_alive():
             self.process.kill()
             self.process.join(timeout)
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout)
+        self._end()
+        for fd in (self._stop_r, self._stop_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self.reader.close()
         try:
             self.conn.close()
         except OSError:
             pass
+
+
+def _context() -> Any:
+    """How workers start: ``forkserver`` (default) forks each from one server process that imported the pipeline
+    once (``set_forkserver_preload``), so N workers cost one import of the simulator stack, and a fresh worker
+    after one died costs a fork, not the imports again; ``UFG_SESSION_WORKER_START=spawn``: each imports it all
+    itself (the way before, measured against)."""
+    method = os.environ.get("UFG_SESSION_WORKER_START", "forkserver")
+    if method not in multiprocessing.get_all_start_methods():
+        method = "spawn"
+    ctx = multiprocessing.get_context(method)
+    if method == "forkserver":
+        ctx.set_forkserver_preload([__name__])  # read when the fork server starts (the first worker)
+    return ctx
+
+
+@contextlib.contextmanager
+def _one_math_thread() -> Any:
+    """One BLAS/OpenMP thread in the process started now (the fork server imports numpy before any worker's
+    ``init_worker`` could say so; a worker's small matrices gain nothing from more)."""
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    before = {k: os.environ.get(k) for k in names}
+    for k in names:
+        os.environ.setdefault(k, "1")
+    try:
+        yield
+    finally:
+        for k, v in before.items():
+            if v is None:
+                os.environ.pop(k, None)
+
+
+def _in_loop(loop: Any) -> bool:
+    try:
+        return asyncio.get_running_loop() is loop
+    except RuntimeError:
+        return False
 
 
 class SessionWorkerPool(FramePool):
@@ -461,9 +660,13 @@ class SessionWorkerPool(FramePool):
 
     inline = False
 
-    def __init__(self, workers: int | None = None, env: dict[str, str] | None = None, nice: int = 0) -> None:
+    def __init__(self, workers: int | None = None, env: dict[str, str] | None = None, nice: int = 0,
+                 here: int = 0) -> None:  # fmt: skip
         super().__init__(threads=1)
         self.workers = int(workers) if workers else max(1, os.cpu_count() or 1)
+        #: sessions the serving process itself may hold (one more slot of the pool; see :meth:`place_here`)
+        self.here_limit = max(0, int(here))
+        self.here: set[int] = set()
         self.env = dict(env or {})
         self.nice = int(nice)
         self._lock = threading.RLock()
@@ -473,6 +676,7 @@ class SessionWorkerPool(FramePool):
         self._inflight: dict[int, KeypointFrame] = {}
         self._waiters: dict[tuple[int, int], tuple[threading.Event, list[FrameUpdate]]] = {}
         self._closed = False
+        self._loop: Any = None  # the event loop that reads the workers' pipes (attach); None: reader threads
         self.restarts = 0  # workers started again after one died
         self.rebuilt = 0  # sessions rebuilt on another worker after theirs died
 
@@ -487,8 +691,59 @@ class SessionWorkerPool(FramePool):
             slots = [w for w in self._slots if w is not None]
         if wait:
             for w in slots:
-                w.ready.wait(START_TIMEOUT_S)
+                w.wait_ready(START_TIMEOUT_S)
         return self
+
+    def attach(self, loop: Any) -> None:
+        """Read every worker's pipe in ``loop`` (the server's event loop, ``loop.add_reader``) instead of one
+        thread per worker: a result is published, and its reply written to the WebSocket, in the loop that reads
+        it, with no thread wake-up between. Workers started later are read there too. ``UFG_SESSION_WORKER_THREADS``
+        set (to measure against): the reader threads stay."""
+        if os.environ.get("UFG_SESSION_WORKER_THREADS"):
+            return
+        with self._lock:
+            self._loop = loop
+            workers = [w for w in self._slots if w is not None]
+        for w in workers:
+            w.attach(loop)
+
+    def place_here(self, session_id: int) -> bool:
+        """Whether a new session runs in the serving process (its pipeline on the in-process frame pool, inline in
+        the event loop while its stream is the only one there) rather than in a worker: the serving process is one
+        slot of the pool, taken while it holds fewer than :attr:`here_limit` sessions and no worker holds fewer
+        (ties go to it: the first session of a quiet server runs as fast as in process by construction). A session
+        stays where it was placed until it closes (or, in a worker, until that worker dies)."""
+        with self._lock:
+            if self._closed or len(self.here) >= self.here_limit:
+                return False
+            loads = [len(w.sessions) for w in self._slots if w is not None and w.alive]
+            if loads and len(self.here) > min(loads):
+                return False
+            self.here.add(int(session_id))
+            return True
+
+    def left_here(self, session_id: int) -> None:
+        """A session :meth:`place_here` took was closed (or could not be built)."""
+        with self._lock:
+            self.here.discard(int(session_id))
+
+    def sessions_per_worker(self) -> dict[str, Any]:
+        """What ``GET /api/health`` shows: the workers, their sessions and the restarts."""
+        with self._lock:
+            slots = [
+                {"slot": w.slot, "pid": w.pid, "ready": w.ready.is_set() and w.alive, "sessions": len(w.sessions)}
+                for w in self._slots
+                if w is not None
+            ]
+            return {
+                "workers": self.workers,
+                "in_server": len(self.here),
+                "in_server_limit": self.here_limit,
+                "per_worker": slots,
+                "restarts": self.restarts,
+                "rebuilt": self.rebuilt,
+                "reader": "event loop" if self._loop is not None else "threads",
+            }
 
     def pids(self) -> list[int]:
         with self._lock:
@@ -522,7 +777,7 @@ class SessionWorkerPool(FramePool):
         ``meanwhile()`` runs once, while the worker builds (this process's own copy of the scene)."""
         for _ in range(3):
             w = self._least_loaded(ready_first=rebuild)
-            if not w.ready.wait(START_TIMEOUT_S) or not w.alive:
+            if not w.wait_ready(START_TIMEOUT_S) or not w.alive:
                 continue
             with self._lock:
                 w.sessions.add(sid)
@@ -743,4 +998,4 @@ def pool_from_settings(settings: Settings) -> SessionWorkerPool | None:
     env["UFG_DATA_DIR"] = str(settings.resolved_data_dir)
     if settings.database_url:
         env["UFG_DATABASE_URL"] = settings.database_url
-    return SessionWorkerPool(n, env=env).start()
+    return SessionWorkerPool(n, env=env, here=int(settings.session_workers_here)).start()

@@ -202,6 +202,9 @@ class LiveSession:
         self._finished_at = -math.inf  # when the last frame's processing ended (perf_counter s)
         self._active_at = time.monotonic()  # the last frame, capture, or stream opened or closed (see idle_s)
         self._pool = pool if pool is not None else shared_pool()
+        #: a session worker pool whose streams count too (a session the pool placed in this process, see
+        #: ``SessionWorkerPool.place_here``): while one of them streams, this one's frames leave the event loop
+        self.peers: FramePool | None = None
 
     # -- frames -------------------------------------------------------------------------------------------------
     def submit(self, frame: KeypointFrame, inline: bool = False) -> bool:
@@ -382,7 +385,8 @@ class LiveSession:
     @property
     def alone(self) -> bool:
         """This session's stream is the only open stream on its frame pool (its frames may run inline)."""
-        return self._pool.open_streams <= 1
+        peers = 0 if self.peers is None else self.peers.open_streams
+        return self._pool.open_streams + peers <= 1
 
     @property
     def streaming(self) -> bool:
@@ -471,6 +475,13 @@ class FramePool:
 
     def forget(self, live: LiveSession) -> None:
         """``live`` was closed (nothing to do here: its pipeline is its own)."""
+
+    def place_here(self, session_id: int) -> bool:
+        """Whether a new session runs on the serving process's own frame pool (a worker pool may say no)."""
+        return True
+
+    def left_here(self, session_id: int) -> None:
+        """A session :meth:`place_here` took was closed."""
 
     def process_now(self, live: LiveSession, frame: KeypointFrame) -> FrameUpdate:
         return live._process(frame)
@@ -594,20 +605,27 @@ class SessionRegistry:
                     code="too_many_sessions",
                 )
             self._building.append((session_id, owner_id))  # held while the scene compiles (~0.3 s, lock free)
+        here = False
         try:
             remote = self.workers is not None and pipeline is None
+            if remote and self.workers is not None and self.workers.place_here(session_id):
+                remote, here = False, True  # the serving process's own slot (session_workers.place_here)
             if pipeline is not None:
                 pipe = pipeline
-            elif self.workers is not None:  # built in a worker process; this process keeps the scene only
+            elif remote and self.workers is not None:  # built in a worker process; this process keeps the scene only
                 pipe = self.workers.create_pipeline(session_id, hand, obj, calibration, handedness, refine)
             else:
                 pipe = build_pipeline(hand, obj, calibration, handedness, refine)
             cal_version = int(getattr(pipe, "calibration_version", 0) or 0)
             live = LiveSession(session_id, owner_id, owner_name, pipe, hand, obj, cal_version, handedness,
                                pool=self.workers if remote else None)  # fmt: skip
+            if here:
+                live.peers = self.workers  # its frames inline in the loop only while no worker session streams
             if remote and self.workers is not None:
                 self.workers.bind(live)
         except BaseException:
+            if here and self.workers is not None:
+                self.workers.left_here(session_id)
             with self._lock:
                 self._building.remove((session_id, owner_id))
             raise
@@ -670,6 +688,8 @@ class SessionRegistry:
         if live is None:
             return False
         live.close()
+        if self.workers is not None:
+            self.workers.left_here(live.id)
         for hook in hooks:
             try:
                 hook(live)

@@ -43,7 +43,14 @@ sys.path.insert(0, str(REPO))
 from server.human.k2j import k2j
 from server.human.model import SEGMENT_LENGTHS
 from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
-from server.retarget.auto import TipObjective, _finger_actuators, damped_steps, recording_split
+from server.retarget.auto import (
+    HAND_OPTIONS,
+    TipObjective,
+    _finger_actuators,
+    damped_steps,
+    options_for,
+    recording_split,
+)
 from server.retarget.mapping import FINGERS
 from server.sim.fk import RobotFK
 
@@ -51,7 +58,7 @@ SHARED = Path(os.environ.get("UFG_SHARED_DATA", REPO.parent / "shared" / "data")
 FRAMES = SHARED / "human" / "recorded_keypoints" / "human_joint_right.npy"
 IMPORTED = {"allegro_hand_menagerie": "right_hand.xml", "shadow_hand_menagerie": "right_hand.xml"}
 TARGETS = {
-    "shadow": {"mean": 0.10, "pinch": 0.05},
+    "shadow": {"mean": 0.10, "pinch": 0.05, "min": 0.10},
     "inspire": {"mean": 0.15, "pinch": 0.08},
     "hnu": {"mean": 0.15, "pinch": 0.08},
 }
@@ -113,7 +120,26 @@ def per_frame_us(fn, items, repeats: int = 3) -> float:
     return best / len(items) * 1e6
 
 
-def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions, repeats: int) -> None:
+def targets_met(name: str, f, t_us: float, target: dict) -> list[str]:
+    """The issue's targets a mapping misses on these figures (``f`` a Fidelity over all frames; ``t_us`` its
+    time per frame): an empty list when it meets every one."""
+    miss = []
+    if f.thumb_finger_error > target["mean"]:
+        miss.append(f"mean {f.thumb_finger_error:.3f} > {target['mean']}")
+    if (f.pinch_gap or 0.0) > target["pinch"]:
+        miss.append(f"pinch gap {f.pinch_gap:.3f} > {target['pinch']}")
+    if "min" in target and (f.min_thumb_index or 0.0) > target["min"]:
+        miss.append(f"min thumb-index {f.min_thumb_index:.3f} > {target['min']}")
+    if (f.closure_correlation or 0.0) < 0.95:
+        miss.append(f"closure r {f.closure_correlation:.3f} < 0.95")
+    limit = 300.0 if "refine" in name else 50.0
+    if t_us > limit:
+        miss.append(f"time {t_us:.0f} us > {limit:.0f}")
+    return miss
+
+
+def bench_hand(desc, kp: np.ndarray, refine_frames: int, overrides: dict, repeats: int) -> None:
+    options = options_for(desc.name, overrides)
     tips_of = ModelTips(desc)
     human = human_tips(kp)
     angles = k2j(kp).angles
@@ -131,6 +157,10 @@ def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions, r
     literal = FingertipRefiner(desc, fk, closure=False)
     results = {"default": u_def @ J.T, "auto": u_auto @ J.T, "auto+refine": refiner.refine_frames(u_auto, human)[0],
                "auto+refine/no-closure": literal.refine_frames(u_auto, human)[0]}
+    row = HAND_OPTIONS.get(desc.name.removesuffix("_left"))
+    if row:  # the hand's own options (HAND_OPTIONS) against the generic defaults, same frames and split
+        generic, _ = auto_calibrate(desc, fk, kp, options=AutoOptions(**overrides))
+        results["auto/generic-options"] = Retargeter.for_hand(desc, calibration=generic).from_angles(angles)[1] @ J.T
     fids = {name: fidelity(human, tips_of(theta), tips_of.fingers) for name, theta in results.items()}
     held = {name: fidelity(human[test], tips_of(theta[test]), tips_of.fingers) for name, theta in results.items()}
     single = [angles[t : t + 1] for t in range(0, angles.shape[0], 3)]
@@ -148,9 +178,10 @@ def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions, r
     target = TARGETS.get(desc.name, {"mean": 0.15, "pinch": 0.08})
     base, hbase = fids["default"], held["default"]
     line = f"{desc.name}"
-    for name in ("auto", "auto+refine", "auto+refine/no-closure"):
+    for name in [n for n in results if n != "default"]:
         f, h = fids[name], held[name]
-        common = {"hand": desc.name, "mapping": name, "frames": f.frames, "heldout_frames": h.frames}
+        common = {"hand": desc.name, "mapping": name, "frames": f.frames, "heldout_frames": h.frames,
+                  "hand_options": row or {}}
         emit("fidelity", f"{line} {name} thumb-finger error mean", f.thumb_finger_error, "hand sizes",
              base.thumb_finger_error, BASELINE, f"<= {target['mean']}", heldout=round(h.thumb_finger_error, 4),
              heldout_baseline=round(hbase.thumb_finger_error, 4), **common)
@@ -168,6 +199,16 @@ def bench_hand(desc, kp: np.ndarray, refine_frames: int, options: AutoOptions, r
              base.inter_finger_angle_error, BASELINE, None, heldout=_r(h.inter_finger_angle_error), **common)
         emit("fidelity", f"{line} {name} closure correlation", f.closure_correlation or 0.0, "r",
              base.closure_correlation, BASELINE, ">= 0.95", rate=True, heldout=_r(h.closure_correlation), **common)
+    times = {"default": t_def, "auto": t_jam, "auto/generic-options": t_jam, "auto+refine": t_new + t_jam,
+             "auto+refine/no-closure": t_new + t_jam}
+    base_miss = targets_met("default", base, t_def, target)
+    for name in results:
+        if name == "default":
+            continue
+        miss = targets_met(name, fids[name], times[name], target)
+        emit("fidelity", f"{line} {name} targets missed", len(miss), "count", len(base_miss), BASELINE,
+             "0 (mean, pinch, min for shadow, closure r, time)", ratio=None, misses=miss, baseline_misses=base_miss,
+             hand=desc.name, mapping=name, load=round(os.getloadavg()[0], 2))
     emit("fidelity", f"{line} auto JAM time per frame", t_jam, "us/frame", t_def, "default JAM + RTJ, same frames",
          "<= 50 us per frame", hand=desc.name, fit_s=round(fit_s, 2))
     emit("fidelity", f"{line} refinement time per frame", t_new + t_jam, "us/frame", t_old + t_jam,
@@ -208,7 +249,8 @@ def main() -> int:
     parser.add_argument("--frames", type=int, default=0, help="use every k-th recorded frame to reach ~N (0: all)")
     parser.add_argument("--refine-frames", type=int, default=60, help="frames timed for the refinement")
     parser.add_argument("--repeats", type=int, default=5, help="interleaved timing passes (best of)")
-    parser.add_argument("--options", default="{}", help='AutoOptions as JSON, e.g. \'{"seed": 1}\' (default: the defaults)')
+    parser.add_argument("--options", default="{}", help='AutoOptions as JSON over each hand\'s own (HAND_OPTIONS), e.g. '
+                        '\'{"seed": 1}\' (default: the hand\'s options)')
     args = parser.parse_args()
     if not FRAMES.exists():
         print(f"# no real frames at {FRAMES}", file=sys.stderr)
@@ -217,7 +259,7 @@ def main() -> int:
     if args.frames and args.frames < kp.shape[0]:
         kp = kp[:: max(1, kp.shape[0] // args.frames)]
     for desc in hands([h for h in args.hands.split(",") if h], args.imported):
-        bench_hand(desc, kp, args.refine_frames, AutoOptions(**json.loads(args.options)), args.repeats)
+        bench_hand(desc, kp, args.refine_frames, json.loads(args.options), args.repeats)
     return 0
 
 

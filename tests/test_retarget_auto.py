@@ -150,17 +150,23 @@ def test_the_pinch_closes_on_the_human_pinch_frames(hand, calibrated):
     assert fit.min_thumb_index < base.min_thumb_index
 
 
-def test_deterministic_for_a_seed(frames):
-    desc = load_hand("inspire")
+@pytest.mark.parametrize("hand", ["inspire", "shadow", "hnu", "allegro"])
+def test_deterministic_for_a_seed(hand, frames, allegro):
+    desc = allegro if hand == "allegro" else load_hand(hand)
     fk = RobotFK(desc)
     small = AutoOptions(seed=3, max_frames=8, jitter_copies=0, iterations=6, geometry_steps=1)
-    a, ra = auto_calibrate(desc, fk, frames[:200], options=small)
-    b, rb = auto_calibrate(desc, fk, frames[:200], options=small)
+    if hand != "inspire":  # the cheapest settings that still run every stage (a few seconds a hand)
+        small = AutoOptions(seed=3, max_frames=4, jitter_copies=0, iterations=3, geometry_steps=1)
+    a, ra = auto_calibrate(desc, fk, frames[:120], options=small)
+    b, rb = auto_calibrate(desc, fk, frames[:120], options=small)
+    assert set(a.blocks) == set(desc.fingers)
     for f in a.blocks:
         np.testing.assert_array_equal(a.blocks[f].W, b.blocks[f].W)
         np.testing.assert_array_equal(a.blocks[f].b, b.blocks[f].b)
     assert ra.to_dict() == rb.to_dict()
-    other, _ = auto_calibrate(desc, fk, frames[:200], options=AutoOptions(**{**small.__dict__, "seed": 4}))
+    if hand != "inspire":
+        return
+    other, _ = auto_calibrate(desc, fk, frames[:120], options=AutoOptions(**{**small.__dict__, "seed": 4}))
     assert any(not np.allclose(a.blocks[f].W, other.blocks[f].W) for f in a.blocks)
     # the seed also fixes the model's jitter
     p1, _ = human_postures(np.random.default_rng(7))
@@ -168,7 +174,7 @@ def test_deterministic_for_a_seed(frames):
     np.testing.assert_array_equal(p1, p2)
 
 
-@pytest.mark.parametrize("hand", ["shadow", "inspire"])
+@pytest.mark.parametrize("hand", ["shadow", "inspire", "hnu", "allegro"])
 def test_respects_joint_limits(hand, frames, calibrated):
     desc, calib, _ = calibrated(hand)
     lim = np.asarray(desc.limits)
@@ -255,3 +261,27 @@ def test_split_is_by_blocks_and_seeded():
     assert not np.array_equal(split_frames(621, seed=1)[1], test)
     # held-out frames come in whole blocks of 20 consecutive frames
     assert all(set(range(b * 20, min(621, b * 20 + 20))) <= set(test) for b in set(test // 20))
+
+
+def test_auto_options_are_per_hand_data_stored_with_the_calibration(calibrated):
+    from dataclasses import asdict
+
+    from server.retarget import Calibration, options_for
+    from server.retarget.auto import HAND_OPTIONS
+
+    # a hand is data: HNU's row of the table, its mirrored twin reads it, an imported hand gets the defaults, a
+    # caller's overrides (seed, held-out share) win over the row, an unknown option is refused
+    assert options_for("hnu").w_closure == HAND_OPTIONS["hnu"]["w_closure"] != AutoOptions().w_closure
+    assert options_for("hnu_left") == options_for("hnu")
+    assert options_for("allegro") == AutoOptions() == options_for("inspire", table={})
+    assert options_for("hnu", {"seed": 5, "w_closure": 1.5}) == AutoOptions(seed=5, w_closure=1.5)
+    assert options_for("shadow", table={"shadow": {"w_pinch": 2.0}}).w_pinch == 2.0
+    with pytest.raises(RetargetError) as err:
+        options_for("hnu", {"w_closur": 2.0})
+    assert err.value.code == "bad_option" and "w_closur" in str(err.value)
+    # the options a calibration ran with are in its report and stored with it (a recorded fit has none)
+    _, calib, report = calibrated("inspire")
+    assert report.options == asdict(MORE_FRAMES["inspire"]) == calib.auto_options
+    again = Calibration.from_json(calib.to_json())
+    assert again.auto_options == calib.auto_options and again.to_dict()["fit"]["auto"]["max_frames"] == 150
+    assert Calibration(hand="x", blocks={}).to_dict()["fit"]["auto"] is None

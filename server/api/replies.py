@@ -225,6 +225,9 @@ class CalibrationFit(Reply):
     weight: float
     regularization: float
     tip_scale: float | None
+    auto: dict[str, Any] | None = Field(
+        None, description="the AutoOptions an auto-calibration ran with (server.retarget.auto.options_for); null: recorded"
+    )
 
 
 class MappingBlockView(Reply):

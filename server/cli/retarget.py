@@ -23,7 +23,7 @@ import numpy as np
 from server.errors import UserError
 from server.human.io import read_keypoints
 from server.human.k2j import rotation_to_quat_wxyz
-from server.retarget.auto import AutoOptions, auto_calibrate
+from server.retarget.auto import AutoOptions, auto_calibrate, options_for
 from server.retarget.calibration import (
     Calibration,
     FingerFit,
@@ -185,6 +185,9 @@ def _print_auto_report(report, out=None) -> None:
           f"recorded frames (seed {report.seed}); {report.heldout_frames} held-out frames", file=out)
     print("thumb reach on the model's pinches (hand sizes): "
           + ", ".join(f"{f} {d:.3f}" for f, d in report.thumb_reach.items()), file=out)
+    own = {k: v for k, v in report.options.items() if getattr(AutoOptions(), k, v) != v}
+    print("options: " + (", ".join(f"{k}={v}" for k, v in own.items()) + " (the hand's row of HAND_OPTIONS and "
+          "what was set here)" if own else "the defaults"), file=out)
     if report.baseline is None or report.fitted is None:
         print("(no recording: give --keypoints FILE to measure the fit on held-out real frames)", file=out)
         return
@@ -217,7 +220,7 @@ def cmd_auto(args: argparse.Namespace) -> int:
     handedness = "right"
     if args.keypoints:
         kp, handedness, _ = load_keypoint_file(args.keypoints, args.handedness)
-    options = AutoOptions(seed=args.seed, heldout=args.heldout, max_frames=args.max_frames)
+    options = options_for(desc.name, {"seed": args.seed, "heldout": args.heldout, "max_frames": args.max_frames})
     bar = None
     progress = None
     if not args.no_progress:

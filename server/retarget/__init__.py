@@ -17,6 +17,7 @@ from server.retarget.auto import (
     AutoReport,
     ThumbCannotOpposeError,
     auto_calibrate,
+    options_for,
 )
 from server.retarget.calibration import (
     Calibration,
@@ -70,6 +71,7 @@ __all__ = [
     "human_tips",
     "list_calibrations",
     "load_calibration",
+    "options_for",
     "pinch_closure",
     "read_samples",
     "save_calibration",

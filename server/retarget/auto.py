@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -129,6 +129,34 @@ class AutoOptions:
     cross_terms: int = 1
     stratify: bool = True
 
+
+HAND_OPTIONS: dict[str, dict[str, Any]] = {
+    # measured on the 621 recorded frames (docs/calibration.md, "Measured"): with the generic defaults HNU's JAM
+    # follows the human's fingertips (mean 0.117, pinch gap 0.028) but its closure correlation is 0.929 (< 0.95);
+    # weighing the fingertip closures (distance from the palm centre) more brings it up and keeps mean and pinch
+    # in their targets: x2 mean 0.100, gap 0.023, r 0.951 (no margin); x2.5 0.098, 0.023, r 0.954. A heavier
+    # closure term opens the Inspire's pinch (x2: gap 0.054 -> 0.122), so it is HNU's alone.
+    "hnu": {"w_closure": 2.5},
+}
+"""Per-hand :class:`AutoOptions` (a hand is data: a table keyed by hand name, a ``<hand>_left`` reads its right
+hand's), applied under what a caller overrides by :func:`options_for`; a hand not named here (an imported one) gets
+the defaults. The options used are stored with the calibration (``Calibration.auto_options``) and its report."""
+
+
+def options_for(hand: str, overrides: dict[str, Any] | None = None, table: dict[str, dict[str, Any]] | None = None,
+                ) -> AutoOptions:
+    """The :class:`AutoOptions` that auto-calibrate ``hand``: the defaults, then the hand's row of
+    :data:`HAND_OPTIONS` (``table``), then ``overrides`` (a caller's seed, held-out share...). An unknown option name
+    is a :class:`RetargetError` ``bad_option``."""
+    rows = HAND_OPTIONS if table is None else table
+    known = {f.name for f in fields(AutoOptions)}
+    row = dict(rows.get(hand.removesuffix("_left"), {}))
+    merged = {**row, **(overrides or {})}
+    unknown = sorted(set(merged) - known)
+    if unknown:
+        raise RetargetError(f"unknown auto-calibration options {unknown} for hand {hand!r} (known: "
+                            f"{', '.join(sorted(known))})", code="bad_option")
+    return AutoOptions(**merged)
 
 
 # -- human postures --------------------------------------------------------------------------------------------------
@@ -396,7 +424,8 @@ def _finger_actuators(desc: Any) -> np.ndarray:
 class AutoReport:
     """What :func:`auto_calibrate` did: the postures it solved, the per-finger fit (``Calibration.residuals``), and
     the fidelity of the mapping before (``baseline``) and after (``fitted``) on the held-out real frames (None
-    without a recording), plus the thumb's closest approach to each fingertip on the model's pinch postures."""
+    without a recording), plus the thumb's closest approach to each fingertip on the model's pinch postures, and
+    the :class:`AutoOptions` it ran with (``options``, as stored with the calibration)."""
 
     hand: str
     model_postures: int
@@ -410,6 +439,7 @@ class AutoReport:
     train_fitted: Fidelity | None = None
     least_squares_cost: float | None = None
     geometry_cost: float | None = None
+    options: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -421,7 +451,8 @@ class AutoReport:
 
 def robot_tips(fk: Any, theta: np.ndarray) -> np.ndarray:
     """Robot tips ``(T, k, 3)`` in hand sizes for joint vectors ``(T, n)`` (``fk.tips`` order)."""
-    tips: NDArray[np.float64] = np.stack([fk.tips_jac(t)[0] for t in np.atleast_2d(theta)]) / float(fk.hand_size)
+    pos = getattr(fk, "tips_pos", None) or (lambda t: fk.tips_jac(t)[0])  # positions only where the FK can
+    tips: NDArray[np.float64] = np.stack([pos(t) for t in np.atleast_2d(theta)]) / float(fk.hand_size)
     return tips
 
 
@@ -439,9 +470,10 @@ def auto_calibrate(
 
     ``fk`` the robot fingertip FK (``RobotFK(desc)``); ``keypoints`` ``(T, 21, 3)`` metres, a real recording whose
     training split joins the model's postures (its held-out split is what the report measures); ``options`` the
-    knobs (:class:`AutoOptions`, the seed among them: the same seed gives the same calibration).
+    knobs (:class:`AutoOptions`, the seed among them: the same seed gives the same calibration; default
+    :func:`options_for` the hand, i.e. its row of :data:`HAND_OPTIONS` if it has one).
     """
-    o = options or AutoOptions()
+    o = options or options_for(desc.name)
     fingers = list(fk.tips)
     if "thumb" not in fingers or len(fingers) < 2:
         raise ThumbCannotOpposeError(
@@ -535,9 +567,10 @@ def auto_calibrate(
             fit.limits_active = fit.limits_active or calib.residuals[f].limits_active
             calib.residuals[f] = fit
     calib.sample_count = S
+    calib.auto_options = asdict(o)
     report = AutoReport(hand=calib.hand, model_postures=n_model, recording_frames=int(train.size),
                         heldout_frames=int(test.size), seed=o.seed, thumb_reach=reach,
-                        least_squares_cost=ls_cost, geometry_cost=geometry_cost)
+                        least_squares_cost=ls_cost, geometry_cost=geometry_cost, options=asdict(o))
     if kp_valid is not None and test.size:
         report.baseline, report.fitted = _compare(desc, fk, calib, kp_valid[test], handedness)
         report.train_baseline, report.train_fitted = _compare(desc, fk, calib, kp_valid[train], handedness)
@@ -675,6 +708,7 @@ def _compare(desc: Any, fk: Any, calib: Any, kp: np.ndarray, handedness: str) ->
 
 
 __all__ = [
+    "HAND_OPTIONS",
     "NAMED_POSTURES",
     "OPPOSE_LIMIT",
     "AutoOptions",
@@ -686,6 +720,7 @@ __all__ = [
     "geometry_fit",
     "human_postures",
     "model_tips",
+    "options_for",
     "pinch_frames",
     "recording_split",
     "robot_tips",

@@ -81,6 +81,8 @@ class Calibration:
     joint_names: list[str] = field(default_factory=list)
     actuator_names: list[str] = field(default_factory=list)
     note: str = ""
+    auto_options: dict[str, Any] | None = None
+    """The ``server.retarget.auto.AutoOptions`` an auto-calibration ran with (None: fitted from recorded pairs)."""
 
     @property
     def joint_rms(self) -> float | None:
@@ -109,6 +111,7 @@ class Calibration:
                 "weight": self.weight,
                 "regularization": self.regularization,
                 "tip_scale": self.tip_scale,
+                "auto": None if self.auto_options is None else dict(self.auto_options),
             },
             "units": {"angles": "rad", "fingertip_error": "mm"},
             "joint_names": self.joint_names,
@@ -145,6 +148,7 @@ class Calibration:
                 joint_names=list(data.get("joint_names", [])),
                 actuator_names=list(data.get("actuator_names", [])),
                 note=str(data.get("note", "")),
+                auto_options=None if fit.get("auto") is None else dict(fit["auto"]),
             )
         except (KeyError, TypeError, ValueError) as exc:
             if isinstance(exc, RetargetError):

@@ -22,7 +22,7 @@ from server.api.schemas import CalibrationCreate
 from server.api.uploads import SAMPLE_SUFFIXES, SAMPLE_TYPES, check_type, saved_upload
 from server.errors import UserError
 from server.retarget import calibration as calib
-from server.retarget.auto import AutoOptions, auto_calibrate
+from server.retarget.auto import auto_calibrate, options_for
 from server.retarget.calibration import Calibration, calibration_hand, check_calibration
 from server.retarget.mapping import FingerBlock
 from server.retarget.samples import read_samples
@@ -207,7 +207,7 @@ def auto_calibration(
         kp = np.asarray(body.keypoints, dtype=float) if body.keypoints else np.zeros((0, 21, 3))
         if kp.ndim != 3 or kp.shape[1:] != (21, 3) or kp.shape[0] < 2:
             raise UserError(f"keypoints must be (T >= 2, 21, 3) metres, got shape {kp.shape}", code="shape")
-    options = AutoOptions(seed=body.seed, heldout=body.heldout, max_frames=body.max_frames)
+    options = options_for(desc.name, {"seed": body.seed, "heldout": body.heldout, "max_frames": body.max_frames})
     cal, report = auto_calibrate(desc, RobotFK(desc), kp, body.handedness, options, author=actor.name,
                                  note=body.note)
     _record(studio, cal, actor, body.activate)

@@ -69,6 +69,38 @@ def test_the_vectorised_residual_is_the_auto_calibration_objective(hand, frames)
         np.testing.assert_allclose(jr.T @ r + ref.residual.R @ d, (j0 @ ref.residual.Jm).T @ r0, atol=1e-6)
 
 
+@pytest.mark.parametrize("hand", ["hnu", "allegro"])
+def test_the_hot_paths_agree_with_the_plain_ones(hand, frames, allegro):
+    """The refinement's shortcuts change no number: positions-only FK (``tips_pos``) and the Jacobian reusing its
+    kinematics equal a fresh ``tips_jac``; a frame with no thumb-finger pair near a pinch prepares the same targets
+    with and without the pinch closure, a pinch frame gets ``pinch_closure`` of the human's distances."""
+    desc = allegro if hand == "allegro" else load_hand(hand)
+    fk, fresh = RobotFK(desc), RobotFK(desc)
+    J = np.asarray(desc.coupling)
+    u = Retargeter.for_hand(desc, calibration=None)(frames[::50]).u
+    for q in u @ J.T:
+        pos = fk.tips_pos(q)
+        p2, j2 = fk.tips_jac(q)  # reuses tips_pos's kinematics
+        p3, j3 = fresh.tips_jac(q.copy())
+        np.testing.assert_allclose(pos, p3, atol=1e-15)
+        np.testing.assert_allclose(p2, p3, atol=1e-15)
+        np.testing.assert_allclose(j2, j3, atol=1e-15)
+    np.testing.assert_allclose(fk.tips_jac((u @ J.T)[0])[1], fresh.tips_jac((u @ J.T)[0])[1], atol=1e-15)
+    human = human_tips(frames)
+    closing, literal = FingertipRefiner(desc, fk), FingertipRefiner(desc, fk, closure=False)
+    res = closing.residual
+    H = human[:, res.rows]  # the robot's fingers, its order
+    others = [i for i in range(res.k) if i != res.thumb]
+    d = np.linalg.norm(H[:, [res.thumb]] - H[:, others], axis=-1)  # thumb-finger distances, (T, K)
+    far, near = np.flatnonzero(d.min(axis=1) > CLOSE_START)[:5], np.flatnonzero(d.min(axis=1) < CLOSE_FULL + 0.02)[:5]
+    assert far.size and near.size
+    for a, b in zip(closing.residual.prepare(human[far]), literal.residual.prepare(human[far])):
+        np.testing.assert_array_equal(a, b)
+    w, wt = res.prepare(human[near])
+    K = res.K
+    np.testing.assert_allclose(wt[:, :K] / w[:, :K], pinch_closure(d[near]), atol=1e-9)
+
+
 @pytest.mark.parametrize("hand", ["allegro", "shadow"])
 def test_refinement_is_never_worse_than_jam(hand, frames, allegro):
     """Each kept step lowers the objective: on every frame the refined cost is at most JAM's, and on the whole the

@@ -7,10 +7,12 @@ distances, weighted up as the human's close, thumb-finger vectors, fingertip dir
 centre, a ridge towards JAM's answer), inside the actuator ranges. A step is kept only if it lowers the objective,
 so the result is never worse than the JAM answer it started from. Off by default, chosen per session.
 
-The residual is written for the hot path (:class:`FastResidual`): one fingertip FK + Jacobian call per step
+The residual is written for the hot path (:class:`FastResidual`): one fingertip FK call per step, positions only
+for a candidate (``fk.tips_pos`` where the FK has it), the Jacobians only at a kept one, reusing its kinematics
 (``fk.tips_jac``), the thumb-finger vectors and the fingertips stacked into one array of rows (a constant
 selection matrix), every norm, direction and Jacobian row computed in one vectorised pass, already in actuator
-space (``J`` folded in), with no loop over fingers.
+space (``J`` folded in), with no loop over fingers; a frame with no thumb-finger pair near a pinch skips the pinch
+closure's arithmetic, and no Jacobian is computed after the last step.
 
 **Pinch closure.** MediaPipe's tip keypoints sit at the nails' ends, so a human pinch whose pads touch still reads
 0.15-0.3 hand sizes between thumb and fingertip (the recording's closest thumb-index approach is 0.159), while a
@@ -21,7 +23,8 @@ human distance) towards :data:`CONTACT` below it, fully at contact at :data:`CLO
 vector target is scaled to the same length, so both terms pull the same way. A pinch therefore closes beyond the
 human's reading, by design (docs/calibration.md, "Pinch closure").
 
-Pure numpy; the FK is any object with ``tips``, ``hand_size`` and ``tips_jac`` (``server.sim.fk.RobotFK``).
+Pure numpy; the FK is any object with ``tips``, ``hand_size`` and ``tips_jac`` (optionally ``tips_pos``), e.g.
+``server.sim.fk.RobotFK``.
 """
 
 from __future__ import annotations
@@ -97,27 +100,37 @@ class FastResidual:
         self.R = self.ridge**2 * (self.Jm.T @ self.Jm)
         self.closure = bool(closure)
         self.wv, self.wd, self.wc = float(o.w_vector), float(o.w_direction), float(o.w_closure)
+        self.size = 4 * K + 4 * k  # residual rows: K + k norms, 3K vectors, 3k directions
+        self._tips_pos = getattr(fk, "tips_pos", None)
+        self._reorder = self.rows != list(range(5))
+        self._w_rows = np.empty((1, self.size))  # the weights of every row but the distances (set per frame)
+        self._w_rows[0, K : K + k] = self.wc
+        self._w_rows[0, K + k : 4 * K + k] = self.wv
+        self._w_rows[0, 4 * K + k :] = self.wd
 
     def prepare(self, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-row weights and weighted targets of human tips ``(T, 5, 3)`` (hand sizes), all frames at once:
         ``(w (T, R), w * target (T, R))`` over the rows of the residual (class docstring)."""
         H = np.asarray(human, dtype=float).reshape(-1, 5, 3)
-        if self.rows != list(range(5)):
+        if self._reorder:
             H = H[:, self.rows]
         T, K, k = H.shape[0], self.K, self.k
         Qh = np.matmul(self.M, H)  # (T, K + k, 3)
         nh = np.sqrt(np.einsum("trc,trc->tr", Qh, Qh)) + 1e-9
         dh = nh[:, :K]
         o = self.options
-        target = pinch_closure(dh) if self.closure else dh
-        w = np.empty((T, K + k + 3 * K + 3 * k))
-        w[:, :K] = o.w_distance + o.w_pinch * np.exp(-dh / 0.2)
-        w[:, K : K + k] = self.wc
-        w[:, K + k : 4 * K + k] = self.wv
-        w[:, 4 * K + k :] = self.wd
-        t = np.concatenate([target, nh[:, K:], (Qh[:, :K] * (target / dh)[..., None]).reshape(T, -1),
-                            (Qh[:, K:] / nh[:, K:, None]).reshape(T, -1)], axis=1)
-        return w, w * t
+        # the pinch closure moves only pairs closer than CLOSE_START: a frame without one keeps the human's targets
+        close = self.closure and K > 0 and float(dh.min()) < CLOSE_START
+        target = pinch_closure(dh) if close else dh
+        w = np.repeat(self._w_rows, T, axis=0)
+        w[:, :K] = o.w_distance + o.w_pinch * np.exp(-dh * 5.0)
+        t = np.empty((T, self.size))
+        t[:, :K] = target
+        t[:, K : K + k] = nh[:, K:]
+        t[:, K + k : 4 * K + k] = (Qh[:, :K] * (target / dh)[..., None] if close else Qh[:, :K]).reshape(T, -1)
+        t[:, 4 * K + k :] = (Qh[:, K:] / nh[:, K:, None]).reshape(T, -1)
+        t *= w
+        return w, t
 
     def __call__(self, u: np.ndarray, w: np.ndarray, wt: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """At actuator commands ``u`` ``(m,)`` against one frame's prepared ``(w, w * target)``: ``(residual, its
@@ -126,25 +139,39 @@ class FastResidual:
         return r, self.jacobian(state, w), state[0]
 
     def evaluate(self, u: np.ndarray, w: np.ndarray, wt: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
-        """The residual at ``u`` (one FK + Jacobian call) and what :meth:`jacobian` needs of it."""
+        """The residual at ``u`` (one fingertip FK call, positions only when the FK has ``tips_pos``) and what
+        :meth:`jacobian` needs of it."""
         theta = self.J @ u
-        pos, jac = self.fk.tips_jac(theta)
+        pos = self._pos(theta)
         Q = self.Ms @ pos  # (K + k, 3) hand sizes
         nq = np.sqrt(np.einsum("rc,rc->r", Q, Q)) + 1e-9
+        buf = np.empty(self.size)
+        K, k = self.K, self.k
+        buf[: K + k] = nq
+        buf[K + k : 4 * K + k] = Q[:K].ravel()
         U = Q / nq[:, None]
-        K = self.K
-        r = np.concatenate([nq, Q[:K].ravel(), U[K:].ravel()]) * w - wt
-        return r, (theta, jac, nq, U)
+        buf[4 * K + k :] = U[K:].ravel()
+        buf *= w
+        buf -= wt
+        return buf, (theta, nq, U)
+
+    def _pos(self, theta: np.ndarray) -> np.ndarray:
+        pos: np.ndarray = self._tips_pos(theta) if self._tips_pos is not None else self.fk.tips_jac(theta)[0]
+        return pos
 
     def jacobian(self, state: tuple[np.ndarray, ...], w: np.ndarray) -> np.ndarray:
-        """The residual's Jacobian w.r.t. the movable actuators ``(rows, m')`` from :meth:`evaluate`'s state."""
-        _, jac, nq, U = state
+        """The residual's Jacobian w.r.t. the movable actuators ``(rows, m')`` at :meth:`evaluate`'s state (the FK's
+        Jacobians at that ``theta``; ``server.sim.fk.RobotFK`` reuses the kinematics :meth:`evaluate` ran)."""
+        theta, nq, U = state
+        jac = self.fk.tips_jac(theta)[1]
         K, k = self.K, self.k
-        JQ = (self.Ms @ (jac.reshape(3 * k, -1) @ self.Jm).reshape(k, -1)).reshape(3 * (K + k), -1)
-        JQ3 = JQ.reshape(K + k, 3, -1)
-        G = np.matmul(U[:, None, :], JQ3)[:, 0]  # d|q| / du, (K + k, m')
-        Jdir = (JQ3[K:] - U[K:, :, None] * G[K:, None, :]) / nq[K:, None, None]
-        Jr: NDArray[np.float64] = np.concatenate([G, JQ[: 3 * K], Jdir.reshape(3 * k, -1)]) * w[:, None]
+        JQ3 = (self.Ms @ (jac.reshape(3 * k, -1) @ self.Jm).reshape(k, -1)).reshape(K + k, 3, -1)
+        G = np.einsum("rc,rcm->rm", U, JQ3)  # d|q| / du, (K + k, m')
+        Jr = np.empty((self.size, JQ3.shape[-1]))
+        Jr[: K + k] = G
+        Jr[K + k : 4 * K + k] = JQ3[:K].reshape(3 * K, -1)
+        Jr[4 * K + k :] = ((JQ3[K:] - U[K:, :, None] * G[K:, None, :]) / nq[K:, None, None]).reshape(3 * k, -1)
+        Jr *= w[:, None]
         return Jr
 
 
@@ -166,31 +193,31 @@ class FingertipRefiner:
         self.steps, self.damping, self.ridge, self.tol = int(steps), float(damping), float(ridge), float(tol)
         self.closure = bool(closure)
         self._eps = np.full(self.idx.size, 1e-6 * float(damping))
+        self._ulo, self._uhi = self.ranges[:, 0].copy(), self.ranges[:, 1].copy()
         self.last_steps = 0  # accepted steps of the last frame refined (diagnostics)
 
     def _refine(self, u0: np.ndarray, w: np.ndarray, wt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = np.minimum(np.maximum(np.asarray(u0, dtype=float), self.ranges[:, 0]), self.ranges[:, 1])
-        idx, R, res = self.idx, self.residual.R, self.residual
+        u = np.minimum(np.maximum(u0, self._ulo), self._uhi)
+        idx, R, res, n = self.idx, self.residual.R, self.residual, self.idx.size
+        diag = slice(None, None, n + 1)
         start = u[idx]
         r, state = res.evaluate(u, w, wt)
         theta = state[0]
         cost = float(r @ r)  # the ridge is 0 at the start
-        Ju = None  # the Jacobian at u, computed when a step needs it
-        g_ridge = np.zeros(idx.size)
+        Ju = res.jacobian(state, w)
+        JtJ = Ju.T @ Ju
+        JtJ += R
+        g = Ju.T @ r
         lam = self.damping
         accepted = 0
-        for _ in range(self.steps):
-            if Ju is None:
-                Ju = res.jacobian(state, w)
-            A = Ju.T @ Ju
-            A += R
-            A.flat[:: idx.size + 1] *= 1.0 + lam  # Levenberg-Marquardt: the diagonal scaled by (1 + lambda)
-            A.flat[:: idx.size + 1] += self._eps
-            step, info = _spd_solve(A, Ju.T @ r + g_ridge)
+        for step_no in range(self.steps):
+            A = JtJ.copy()
+            A.flat[diag] *= 1.0 + lam  # Levenberg-Marquardt: the diagonal scaled by (1 + lambda)
+            A.flat[diag] += self._eps
+            step, info = _spd_solve(A, g)
             if info != 0:  # not positive definite (cannot happen with eps > 0; kept as a guard): stop here
                 break
-            step = -step
-            moved = np.minimum(np.maximum(u[idx] + step, self.lo), self.hi)
+            moved = np.minimum(np.maximum(u[idx] - step, self.lo), self.hi)
             cand = u.copy()
             cand[idx] = moved
             r2, state2 = res.evaluate(cand, w, wt)
@@ -199,10 +226,14 @@ class FingertipRefiner:
             c2 = float(r2 @ r2) + float(d @ Rd)
             if c2 < cost:  # kept only if it lowers the objective: never worse than JAM's answer
                 gain = cost - c2
-                u, r, state, theta, cost, g_ridge, lam, Ju = cand, r2, state2, state2[0], c2, Rd, lam * 0.3, None
+                u, r, state, theta, cost, lam = cand, r2, state2, state2[0], c2, lam * 0.3
                 accepted += 1
-                if gain < self.tol * cost:
+                if gain < self.tol * cost or step_no == self.steps - 1:
                     break
+                Ju = res.jacobian(state, w)  # fresh: keeping JAM's answer's Jacobian cost Inspire 0.02 hand sizes
+                JtJ = Ju.T @ Ju
+                JtJ += R
+                g = Ju.T @ r + Rd
             else:
                 lam *= 10.0
         self.last_steps = accepted
@@ -212,12 +243,15 @@ class FingertipRefiner:
         """``u`` ``(m,)`` RTJ's commands, ``human`` the human tips ``(5, 3)`` in hand sizes -> refined
         ``(theta (n,), u (m,))``."""
         w, wt = self.residual.prepare(human)
-        return self._refine(u, w[0], wt[0])
+        return self._refine(np.asarray(u, dtype=float), w[0], wt[0])
 
     def refine_frames(self, u: np.ndarray, human: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Refine ``(T, m)`` frames against human tips ``(T, 5, 3)``: ``(theta (T, n), u (T, m))``."""
         u = np.atleast_2d(np.asarray(u, dtype=float))
         w, wt = self.residual.prepare(human)
+        if u.shape[0] == 1:  # a live session's one frame
+            th, out1 = self._refine(u[0], w[0], wt[0])
+            return th[None], out1[None]
         theta = np.empty((u.shape[0], self.J.shape[0]))
         out = np.empty_like(u)
         for t in range(u.shape[0]):

@@ -50,12 +50,14 @@ class RobotFK:
         self.palm_rot = quat_to_matrix(np.asarray(desc.palm.quat_wxyz, dtype=float))
         self.flip_y = str(getattr(desc, "handedness", "right")) == "left"
         self.tips: dict[str, tuple[str, int]] = {}
+        self._posed: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (theta, tips, R) the data holds
         for finger, spec in desc.fingers.items():
             kind = getattr(spec, "tip_kind", "body")
             obj = model.site(spec.tip) if kind == "site" else model.body(spec.tip)
             self.tips[finger] = (kind, obj.id)
 
     def _set_rest(self) -> None:
+        self._posed = None
         qpos = self.data.qpos
         qpos[:] = self.model.qpos0
         for name, value in zip(self.joint_names, self.rest):
@@ -139,24 +141,58 @@ class RobotFK:
             return length / float(np.sum(SEGMENT_LENGTHS[FINGERS.index(finger)]))
         return base
 
-    def tips_jac(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Every fingertip ``(k, 3)`` metres (robot palm frame, ``self.tips`` order) and their Jacobians
-        ``(k, 3, n)`` w.r.t. the full joint vector ``theta`` ``(n,)`` (``desc.joint_names`` order); one
-        ``mj_kinematics`` for all fingers (the fingertip solver of ``server.retarget.auto``)."""
+    def _fast_setup(self) -> None:
+        """What :meth:`tips_pos` / :meth:`tips_jac` reuse on every call (built on first use)."""
+        m = self.model
+        self._adr_all = np.array([self.qpos_adr[n] for n in self.joint_names])
+        dof = np.array([int(m.jnt_dofadr[m.joint(n).id]) for n in self.joint_names])
+        self._jacs = np.zeros((len(self.tips), 3, m.nv))
+        self._tip_list = list(self.tips.values())
+        self._sites = all(kind == "site" for kind, _ in self._tip_list)
+        self._site_ids = np.array([i for _, i in self._tip_list])
+        contiguous = dof.size and np.array_equal(dof, np.arange(dof[0], dof[0] + dof.size))
+        self._dof_sel: slice | np.ndarray = slice(int(dof[0]), int(dof[0]) + dof.size) if contiguous else dof
+
+    def _pose(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``mj_kinematics`` at ``theta``: ``(pos (k, 3) palm frame, R palm rotation)``."""
         m, d = self.model, self.data
-        if not hasattr(self, "_adr_all"):
-            self._adr_all = np.array([self.qpos_adr[n] for n in self.joint_names])
-            self._dof_all = np.array([int(m.jnt_dofadr[m.joint(n).id]) for n in self.joint_names])
-            self._jacs = np.zeros((len(self.tips), 3, m.nv))
-            self._tip_list = list(self.tips.values())
-            self._sites = all(kind == "site" for kind, _ in self._tip_list)
-            self._site_ids = np.array([i for _, i in self._tip_list])
-            dof = self._dof_all
-            contiguous = dof.size and np.array_equal(dof, np.arange(dof[0], dof[0] + dof.size))
-            self._dof_sel = slice(int(dof[0]), int(dof[0]) + dof.size) if contiguous else dof
         d.qpos[:] = m.qpos0
         d.qpos[self._adr_all] = theta
         mujoco.mj_kinematics(m, d)
+        Rb = d.xmat[self.palm_body].reshape(3, 3)
+        R = Rb @ self.palm_rot
+        origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
+        world = d.site_xpos[self._site_ids] if self._sites else np.array(
+            [d.site_xpos[i] if kind == "site" else d.xpos[i] for kind, i in self._tip_list])
+        pos = (world - origin) @ R
+        if self.flip_y:
+            pos[:, 1] *= -1.0
+        return pos, R
+
+    def tips_pos(self, theta: np.ndarray) -> np.ndarray:
+        """Every fingertip ``(k, 3)`` metres (robot palm frame, ``self.tips`` order) at the full joint vector
+        ``theta`` ``(n,)``: :meth:`tips_jac` without the Jacobians (one ``mj_kinematics``). A :meth:`tips_jac`
+        call with this very ``theta`` object next reuses the kinematics."""
+        if not hasattr(self, "_adr_all"):
+            self._fast_setup()
+        pos, R = self._pose(theta)
+        self._posed = (theta, pos, R)
+        return pos
+
+    def tips_jac(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every fingertip ``(k, 3)`` metres (robot palm frame, ``self.tips`` order) and their Jacobians
+        ``(k, 3, n)`` w.r.t. the full joint vector ``theta`` ``(n,)`` (``desc.joint_names`` order); one
+        ``mj_kinematics`` for all fingers (the fingertip solver of ``server.retarget.auto``), none when the last
+        call was :meth:`tips_pos` of this same ``theta`` object (the per-frame refinement's accepted step)."""
+        m, d = self.model, self.data
+        if not hasattr(self, "_adr_all"):
+            self._fast_setup()
+        posed = self._posed
+        if posed is not None and posed[0] is theta:
+            pos, R = posed[1], posed[2]
+        else:
+            pos, R = self._pose(theta)
+        self._posed = None
         mujoco.mj_comPos(m, d)
         jacs = self._jacs
         for k, (kind, i) in enumerate(self._tip_list):
@@ -164,15 +200,8 @@ class RobotFK:
                 mujoco.mj_jacSite(m, d, jacs[k], None, i)
             else:
                 mujoco.mj_jacBody(m, d, jacs[k], None, i)
-        Rb = d.xmat[self.palm_body].reshape(3, 3)
-        R = Rb @ self.palm_rot
-        origin = d.xpos[self.palm_body] + Rb @ self.palm_pos
-        world = d.site_xpos[self._site_ids] if self._sites else np.array(
-            [d.site_xpos[i] if kind == "site" else d.xpos[i] for kind, i in self._tip_list])
-        pos = (world - origin) @ R
         jac = np.matmul(R.T, jacs[:, :, self._dof_sel])
         if self.flip_y:
-            pos[:, 1] *= -1.0
             jac[:, 1] *= -1.0
         return pos, jac
 

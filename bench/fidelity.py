@@ -45,6 +45,7 @@ from server.human.model import SEGMENT_LENGTHS
 from server.retarget import AutoOptions, FingertipRefiner, Retargeter, auto_calibrate, fidelity, human_tips
 from server.retarget.auto import (
     HAND_OPTIONS,
+    IMPORTED_OPTIONS,
     TipObjective,
     _finger_actuators,
     damped_steps,
@@ -157,8 +158,8 @@ def bench_hand(desc, kp: np.ndarray, refine_frames: int, overrides: dict, repeat
     literal = FingertipRefiner(desc, fk, closure=False)
     results = {"default": u_def @ J.T, "auto": u_auto @ J.T, "auto+refine": refiner.refine_frames(u_auto, human)[0],
                "auto+refine/no-closure": literal.refine_frames(u_auto, human)[0]}
-    row = HAND_OPTIONS.get(desc.name.removesuffix("_left"))
-    if row:  # the hand's own options (HAND_OPTIONS) against the generic defaults, same frames and split
+    row = HAND_OPTIONS.get(desc.name.removesuffix("_left"), IMPORTED_OPTIONS)
+    if row:  # the hand's own options (HAND_OPTIONS, IMPORTED_OPTIONS) against the generic defaults, same frames
         generic, _ = auto_calibrate(desc, fk, kp, options=AutoOptions(**overrides))
         results["auto/generic-options"] = Retargeter.for_hand(desc, calibration=generic).from_angles(angles)[1] @ J.T
     fids = {name: fidelity(human, tips_of(theta), tips_of.fingers) for name, theta in results.items()}

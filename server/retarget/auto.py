@@ -131,26 +131,35 @@ class AutoOptions:
 
 
 HAND_OPTIONS: dict[str, dict[str, Any]] = {
-    # measured on the 621 recorded frames (docs/calibration.md, "Measured"): with the generic defaults HNU's JAM
-    # follows the human's fingertips (mean 0.117, pinch gap 0.028) but its closure correlation is 0.929 (< 0.95);
-    # weighing the fingertip closures (distance from the palm centre) more brings it up and keeps mean and pinch
-    # in their targets: x2 mean 0.100, gap 0.023, r 0.951 (no margin); x2.5 0.098, 0.023, r 0.954. A heavier
-    # closure term opens the Inspire's pinch (x2: gap 0.054 -> 0.122), so it is HNU's alone.
+    # measured on the 621 recorded frames (docs/calibration.md, "Measured"): the Inspire and Shadow meet their
+    # targets with the defaults; a heavier closure term opens the Inspire's pinch (x2: gap 0.054 -> 0.122)
+    "inspire": {},
+    "shadow": {},
+    # with the defaults HNU's JAM follows the human's fingertips (mean 0.117, pinch gap 0.028) but its closure
+    # correlation is 0.929 (< 0.95); weighing the fingertip closures (distance from the palm centre) more brings it
+    # up and keeps mean and pinch in their targets: x2 mean 0.100, gap 0.023, r 0.951 (no margin); x2.5 0.098,
+    # 0.023, r 0.954
     "hnu": {"w_closure": 2.5},
 }
 """Per-hand :class:`AutoOptions` (a hand is data: a table keyed by hand name, a ``<hand>_left`` reads its right
 hand's), applied under what a caller overrides by :func:`options_for`; a hand not named here (an imported one) gets
-the defaults. The options used are stored with the calibration (``Calibration.auto_options``) and its report."""
+:data:`IMPORTED_OPTIONS`. The options used are stored with the calibration (``Calibration.auto_options``) and its
+report."""
+
+IMPORTED_OPTIONS: dict[str, Any] = {"w_closure": 2.5}
+"""The row of a hand :data:`HAND_OPTIONS` does not name (an imported hand). Measured on the one imported real hand
+at hand, the Menagerie Allegro (621 frames, JAM alone): the defaults give mean 0.056, pinch gap 0.023 but closure
+r 0.908; ``w_closure`` 2.0: 0.082, 0.026, r 0.951; 2.5: 0.088, 0.026, r 0.956 (every target met, as for HNU)."""
 
 
 def options_for(hand: str, overrides: dict[str, Any] | None = None, table: dict[str, dict[str, Any]] | None = None,
                 ) -> AutoOptions:
     """The :class:`AutoOptions` that auto-calibrate ``hand``: the defaults, then the hand's row of
-    :data:`HAND_OPTIONS` (``table``), then ``overrides`` (a caller's seed, held-out share...). An unknown option name
-    is a :class:`RetargetError` ``bad_option``."""
+    :data:`HAND_OPTIONS` (``table``; :data:`IMPORTED_OPTIONS` for a hand it does not name), then ``overrides`` (a
+    caller's seed, held-out share...). An unknown option name is a :class:`RetargetError` ``bad_option``."""
     rows = HAND_OPTIONS if table is None else table
     known = {f.name for f in fields(AutoOptions)}
-    row = dict(rows.get(hand.removesuffix("_left"), {}))
+    row = dict(rows.get(hand.removesuffix("_left"), IMPORTED_OPTIONS))
     merged = {**row, **(overrides or {})}
     unknown = sorted(set(merged) - known)
     if unknown:
@@ -709,6 +718,7 @@ def _compare(desc: Any, fk: Any, calib: Any, kp: np.ndarray, handedness: str) ->
 
 __all__ = [
     "HAND_OPTIONS",
+    "IMPORTED_OPTIONS",
     "NAMED_POSTURES",
     "OPPOSE_LIMIT",
     "AutoOptions",

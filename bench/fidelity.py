@@ -2,14 +2,19 @@
 
 For each bundled hand (inspire, shadow, hnu) and one imported real hand (``../shared/data/hands``, the Allegro by
 default), on the 621 recorded frames: the hand is auto-calibrated (``server.retarget.auto``: the model's postures
-plus the recording's training split) and three mappings are measured on the same frames, the default mapping being
-the baseline of every line:
+plus the recording's training split) with its own options (``options_for``: its row of ``HAND_OPTIONS``, or
+``IMPORTED_OPTIONS``; ``--options`` on top) and these mappings are measured on the same frames, the default mapping
+being the baseline of every line:
 
 * ``default``: the hand's own JAM (the baseline);
 * ``auto``: JAM with the auto-calibrated ``W``, ``b``;
 * ``auto+refine``: the same followed by the per-frame fingertip refinement (``server.retarget.refine``: at most
   2 Levenberg-Marquardt steps, each kept only if it lowers the objective) with its pinch closure;
-* ``auto+refine/no-closure``: the refinement matching the human's thumb-finger distances literally.
+* ``auto+refine/no-closure``: the refinement matching the human's thumb-finger distances literally;
+* ``auto/generic-options``: for a hand whose options differ from the defaults, the JAM fitted with the defaults.
+
+Per mapping a ``targets missed`` line lists the targets of issue #32 it misses (mean, pinch gap, Shadow's closest
+approach, closure correlation, time), the default mapping's misses as its baseline.
 
 Lines per hand and mapping: ``thumb-finger error`` mean and p90, ``pinch thumb-index gap`` (the human's pinch
 frames), ``min thumb-index``, ``inter-finger angle error``, ``closure correlation``; per hand ``auto JAM time per

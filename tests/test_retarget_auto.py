@@ -269,12 +269,13 @@ def test_auto_options_are_per_hand_data_stored_with_the_calibration(calibrated):
     from server.retarget import Calibration, options_for
     from server.retarget.auto import HAND_OPTIONS, IMPORTED_OPTIONS
 
-    # a hand is data: HNU's row of the table, its mirrored twin reads it, the Inspire's row is the defaults, an
+    # a hand is data: HNU's row of the table, its mirrored twin reads it, Shadow's row is the defaults, an
     # imported hand (no row) gets IMPORTED_OPTIONS, a caller's overrides (seed, held-out share) win over the row,
     # an unknown option is refused
     assert options_for("hnu").w_closure == HAND_OPTIONS["hnu"]["w_closure"] != AutoOptions().w_closure
     assert options_for("hnu_left") == options_for("hnu")
-    assert options_for("inspire") == options_for("inspire_left") == AutoOptions()
+    assert options_for("inspire_left") == options_for("inspire") == AutoOptions(**HAND_OPTIONS["inspire"])
+    assert options_for("shadow") == AutoOptions()
     assert options_for("allegro") == AutoOptions(**IMPORTED_OPTIONS) == options_for("inspire", table={})
     assert options_for("hnu", {"seed": 5, "w_closure": 1.5}) == AutoOptions(seed=5, w_closure=1.5)
     assert options_for("shadow", table={"shadow": {"w_pinch": 2.0}}).w_pinch == 2.0

@@ -41,7 +41,7 @@ def test_cli_auto_calibrates_saves_and_reports(recording, capsys, ufg_env):
     assert "auto inspire" in err  # the progress bar
     stored = json.loads((ufg_env / "calibrations" / "inspire" / "v1.json").read_text())
     assert stored["author"] == "ada" and "seed 2" in stored["note"]
-    assert "options: seed=2, max_frames=30 " in out and stored["fit"]["auto"]["seed"] == 2
+    assert "options: seed=2, w_vector=0.2, max_frames=30 " in out and stored["fit"]["auto"]["seed"] == 2
     assert set(stored["residuals"]) == {"thumb", "index", "middle", "ring", "little"}
     # JSON report; --no-save adds no version; --activate makes the next one active and retarget uses it
     code, out, _ = run(capsys, "calibrate", "auto", "inspire", "--no-save", "--json", "--no-progress",
@@ -109,9 +109,9 @@ def test_api_auto_calibration(studio):
         assert report["recording_frames"] == 16 and report["heldout_frames"] > 0
         assert report["fitted"]["thumb_finger_error"] < report["baseline"]["thumb_finger_error"]
         assert set(cal["residuals"]) == {"thumb", "index", "middle", "ring", "little"}
-        # the options it ran with (the Inspire has no row of HAND_OPTIONS: the defaults + what was sent), stored
+        # the options it ran with (the Inspire's row of HAND_OPTIONS + what was sent), stored
         assert cal["fit"]["auto"] == report["options"] and report["options"]["seed"] == 1
-        assert report["options"]["max_frames"] == 16 and report["options"]["w_closure"] == 1.0
+        assert report["options"]["max_frames"] == 16 and report["options"]["w_vector"] == 0.2
         stored = c.get(f"/api/hands/inspire/calibrations/{cal['version']}").json()
         assert stored["fit"]["auto"] == report["options"]
         listed = c.get("/api/hands/inspire/calibrations").json()

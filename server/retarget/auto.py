@@ -131,9 +131,12 @@ class AutoOptions:
 
 
 HAND_OPTIONS: dict[str, dict[str, Any]] = {
-    # measured on the 621 recorded frames (docs/calibration.md, "Measured"): the Inspire and Shadow meet their
-    # targets with the defaults; a heavier closure term opens the Inspire's pinch (x2: gap 0.054 -> 0.122)
-    "inspire": {},
+    # measured on the 621 recorded frames (docs/calibration.md, "Measured"): Shadow meets its JAM targets with the
+    # defaults. The Inspire does too (mean 0.133, pinch gap 0.054) but its held-out mean is 0.176; half the weight
+    # on the thumb-finger vectors gives 0.122, 0.046, held-out 0.150 (seeds 0-3 of the split: held-out 0.133-0.150
+    # against 0.112-0.176, mean 0.122-0.140 against 0.131-0.150). A heavier closure term opens its pinch (x2: gap
+    # 0.054 -> 0.122), so HNU's is not its.
+    "inspire": {"w_vector": 0.2},
     "shadow": {},
     # with the defaults HNU's JAM follows the human's fingertips (mean 0.117, pinch gap 0.028) but its closure
     # correlation is 0.929 (< 0.95); weighing the fingertip closures (distance from the palm centre) more brings it

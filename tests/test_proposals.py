@@ -182,6 +182,96 @@ def test_a_background_proposal_run_is_polled_for_its_progress(studio, active):
     assert _grasps(studio) == before + 3
 
 
+def _progress_messages(stream, until: str = "done", timeout_s: float = 60.0) -> list[dict]:
+    """The ``proposals`` messages on ``stream`` up to the first with ``status`` ``until`` (or ``failed``)."""
+    import time
+
+    got, deadline = [], time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        msg = stream.recv(timeout=max(0.1, deadline - time.monotonic()))
+        if "proposals" in msg:
+            got.append(msg["proposals"])
+            if msg["proposals"]["status"] in (until, "failed"):
+                return got
+    raise AssertionError(f"no {until!r} proposals message within {timeout_s} s: {got}")
+
+
+def test_a_live_sessions_stream_gets_its_proposals_progress_and_only_its_owner_asks(studio, active):
+    """``session``: the annotator's own live session's stream gets one ``proposals`` message per judged proposal,
+    then one once they are stored (background job or plain request); another's session, an admin's ask for it or a
+    session that is not live are refused before any work, nothing stored."""
+    from server.client import StudioClient
+
+    sid = studio.new_session("annotator", obj="mug_small")
+    before = _grasps(studio)
+    with StudioClient(studio.url, studio.tokens["annotator"]) as me, me.stream(sid) as stream:
+        assert stream.hello["session"] == sid
+        with studio.http("annotator") as c:
+            body = {"hand": "inspire", "object": "mug_small", "n": 3, "seed": 31, "session": sid}
+            r = c.post("/api/proposals", json={**body, "background": True})
+            assert r.status_code == 202, r.text
+            job = r.json()["id"]
+            got = _progress_messages(stream)
+            reply = c.get(f"/api/proposals/jobs/{job}").json()["reply"]
+            assert [m["judged"] for m in got] == [1, 2, 3, 3] and {m["of"] for m in got} == {3}
+            assert {m["job"] for m in got} == {job} and [m["status"] for m in got] == ["judging"] * 3 + ["done"]
+            assert [m["stored"] for m in got] == [0, 0, 0, 3] and got[-1]["held"] == reply["held"]
+            r = c.post("/api/proposals", json={**body, "seed": 32, "n": 2})  # answered in its request: no job
+            assert r.status_code == 201, r.text
+            got = _progress_messages(stream)
+            assert [(m["job"], m["status"], m["judged"], m["stored"]) for m in got] == [
+                (None, "judging", 1, 0), (None, "judging", 2, 0), (None, "done", 2, 2)]
+            assert got[-1]["held"] == r.json()["held"]
+        assert _grasps(studio) == before + 5
+        # not yours: refused before any work, nothing sent on the owner's stream, nothing stored
+        refused = {"hand": "inspire", "object": "mug_small", "n": 2, "session": sid}
+        for who in ("annotator2", "admin"):
+            with studio.http(who) as c:
+                r = c.post("/api/proposals", json=refused)
+                assert r.status_code == 403 and "not yours" in r.json()["error"]["message"], r.text
+        with studio.http("annotator") as c:
+            r = c.post("/api/proposals", json={**refused, "session": 10**6, "background": True})
+            assert r.status_code == 404 and r.json()["error"]["code"] == "not_found", r.text
+        assert _grasps(studio) == before + 5
+        assert stream.poll(0.3) is None, "a refused request sent a progress message"
+    with studio.http("annotator") as c:
+        assert c.delete(f"/api/sessions/{sid}").status_code == 200
+
+
+def test_a_failed_run_reports_failed_on_the_stream_and_in_its_job():
+    """:class:`ProposalJobs` with a run that fails: the job says so and the stream's last message is ``failed``
+    with the error's code (in the background and answered in the request)."""
+    import time
+
+    from server.errors import ConflictError
+    from server.studio.auth import CurrentUser
+    from server.studio.proposal_jobs import ProposalJobs, StreamProgress
+
+    def run(progress, _on_item):
+        progress(1, 2)
+        raise ConflictError("changed", code="model_changed")
+
+    sent: list[dict] = []
+    jobs = ProposalJobs(lambda _exc: 409)
+    job = jobs.start(1, 2, run, StreamProgress(sent.append, 2))
+    owner = CurrentUser(id=1, name="a", role="annotator")
+    deadline = time.monotonic() + 10
+    while jobs.get(job["id"], owner)["status"] == "running" and time.monotonic() < deadline:
+        time.sleep(0.01)
+    view = jobs.get(job["id"], owner)
+    assert view["status"] == "failed" and view["error"] == {"code": "model_changed", "message": "changed",
+                                                             "status": 409}  # fmt: skip
+    assert [m["proposals"] for m in sent] == [
+        {"job": job["id"], "status": "judging", "judged": 1, "of": 2, "stored": 0, "held": None},
+        {"job": job["id"], "status": "failed", "judged": 1, "of": 2, "stored": 0, "held": None,
+         "error": "model_changed"},
+    ]  # fmt: skip
+    sent.clear()
+    with pytest.raises(ConflictError):
+        jobs.run_now(run, StreamProgress(sent.append, 2))
+    assert [(m["proposals"]["job"], m["proposals"]["status"]) for m in sent] == [(None, "judging"), (None, "failed")]
+
+
 def _inline_items(seed: int, n: int) -> dict[int, dict]:
     """The same proposals judged in this process (``UFG_LIFT_WORKERS=0``'s path), by their index."""
     from server.core.config import get_settings
@@ -407,6 +497,48 @@ def test_bad_proposals_are_clear_errors_with_nothing_stored(studio, active):
     _refused(studio, {**base, "n": 2, "extra": 1}, 422, "validation")
     with studio.http() as c:
         assert c.post("/api/proposals", json={**base, "n": 2}).status_code == 401
+
+
+def test_a_model_activated_or_retrained_while_proposing_is_409_model_changed(studio, active, trained):
+    """A real second model activated, and a real retraining of the named model, while the proposals are judged
+    (from the first judged proposal's callback, between the sampling and the storing): 409 ``model_changed``,
+    nothing stored; a lift worker asked to sample weights that are not the stored ones refuses as well."""
+    from server.core.config import get_settings
+    from server.errors import ConflictError
+    from server.learn.store import activate_model, read_info
+    from server.studio.proposals import propose
+
+    train = ["learn", "train", "--data", str(trained["export"]), "--preset", "tiny", "--out", "tiny_q",
+             "--no-progress"]  # fmt: skip
+    assert main([*train, "--max-steps", "2"]) == 0
+    engine, lifts, lift = studio.app.state.engine, studio.app.state.lifts, get_settings().lift_params()
+    before = _grasps(studio)
+
+    def once(fn):
+        done: list[int] = []
+        return lambda _item, _verdict: done or (done.append(1), fn())
+
+    try:
+        with pytest.raises(ConflictError) as err:  # the active model asked for; an admin activates another
+            propose(engine, "inspire", "mug_small", 2, seed=41, lift_params=lift, lifts=lifts,
+                    on_item=once(lambda: activate_model("tiny_q", by="test")))  # fmt: skip
+        assert err.value.code == "model_changed" and "tiny_q" in str(err.value) and "activated" in str(err.value)
+    finally:
+        activate_model("tiny_p", by="test")
+    old_sha = read_info("tiny_q")["weights_sha256"]
+    with pytest.raises(ConflictError) as err:  # the model named, retrained under its name meanwhile
+        propose(engine, "inspire", "mug_small", 2, model="tiny_q", seed=42, lift_params=lift, lifts=lifts,
+                on_item=once(lambda: main([*train, "--max-steps", "4"])))  # fmt: skip
+    assert err.value.code == "model_changed" and "retrained" in str(err.value)
+    assert read_info("tiny_q")["weights_sha256"] != old_sha
+    assert _grasps(studio) == before, "a run whose model changed stored grasps"
+    with pytest.raises(ConflictError) as err:  # a worker loading weights that are not the ones asked for refuses
+        lifts.sample_proposals({"model": "tiny_q", "weights_sha256": "0" * 64, "hand": "inspire",
+                                "object": "mug_small", "n": 1, "seed": 0})  # fmt: skip
+    assert err.value.code == "model_changed"
+    # asked again, it proposes from the weights stored now
+    reply = propose(engine, "inspire", "mug_small", 2, model="tiny_q", seed=42, lift_params=lift, lifts=lifts)
+    assert reply["weights_sha256"] == read_info("tiny_q")["weights_sha256"] and _grasps(studio) == before + 2
 
 
 @pytest.mark.postgres

@@ -104,6 +104,10 @@ class ProposalCreate(_Body):
     background: bool = Field(
         False, description="checked at once, then judged in the background: 202 {id, ...}, poll GET /api/proposals/jobs/{id}"
     )
+    session: int | None = Field(
+        None, ge=1, le=2**31 - 1,
+        description="a live session of yours: its stream gets a {\"proposals\": {...}} message as each is judged",
+    )
 
     @field_validator("n")
     @classmethod

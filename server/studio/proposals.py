@@ -166,6 +166,26 @@ def check_new(engine: Any, info: dict, hand: str, obj: str, seed: int, n: int) -
         raise _already(info, hand, obj, seed, n)
 
 
+def check_unchanged(info: dict, asked: str | None) -> None:
+    """409 ``model_changed`` when the model the proposals came from was retrained (its stored weights are not the
+    ones sampled) or, when the request asked for the active model (``asked`` None), another one was activated
+    while they were judged: nothing is stored (each grasp's provenance would name weights that are gone, or the
+    model an admin has just replaced); asked again, the proposals come from the model now stored or active."""
+    from server.learn.store import active_model
+
+    name = info["name"]
+    try:
+        now = resolve_model(name)
+    except UserError:
+        now = {}
+    if now.get("weights_sha256") != info["weights_sha256"]:
+        raise ConflictError(f"model {name!r} was retrained or removed while its proposals were judged: nothing was "
+                            "stored; ask again", code="model_changed")  # fmt: skip
+    if asked is None and active_model() != name:
+        raise ConflictError(f"model {active_model()!r} was activated while {name!r}'s proposals were judged: "
+                            "nothing was stored; ask again (the active model proposes)", code="model_changed")  # fmt: skip
+
+
 def propose(
     engine: Any,
     hand: str,
@@ -180,6 +200,7 @@ def propose(
     progress: Any = None,
     lifts: Any = None,
     on_item: Any = None,
+    checked: tuple[dict, int] | None = None,
 ) -> dict[str, Any]:
     """Propose, judge, rank and store ``n`` grasps of ``hand`` on ``obj`` (module docstring). Returns ``{model,
     weights_sha256, seed, hand, object, n, held, sample_s, judge_s, items}``; ``items`` ranked, each with the stored
@@ -188,12 +209,13 @@ def propose(
     processes, off the serving process (the same verdicts), and samples them there too (torch); None or one with no
     workers: here, inline. ``on_item(item, verdict)``: each proposal as soon as it is judged (unranked, not stored
     yet: the reply's item without ``rank`` and ``grasp_id``; ``verdict.record`` its judged record), so a page shows
-    the first long before the last."""
+    the first long before the last. ``checked``: what :func:`check_request` returned for this request, when the
+    caller checked it already (the route, to answer its errors at once): not checked twice."""
     import sqlalchemy as sa
 
     from annotation_db.engine import session_scope
 
-    info, seed = check_request(hand, obj, n, model, seed)
+    info, seed = checked if checked is not None else check_request(hand, obj, n, model, seed)
     prefix = source_prefix(info, hand, obj, seed, n)
     from annotation_db import queries
     from annotation_db.models import User
@@ -205,13 +227,15 @@ def propose(
         check_new(engine, info, hand, obj, seed, n)
         items, records, sample_s, judge_s = _judge(info, hand, obj, n, seed, prefix, lift_params, progress, lifts,
                                                    on_item)
+        check_unchanged(info, model)
         try:
             with session_scope(engine) as s:
                 ensure_hand(s, hand, file_store)
                 ensure_object(s, obj, file_store)
                 user = s.get(User, annotator_id) if annotator_id is not None else None
-                for item, rec in zip(items, records, strict=True):
-                    item["grasp_id"] = queries.add_grasp(s, rec, annotator=user).id
+                # one INSERT ... RETURNING for the run (a fifth of n add_grasp's CPU here, beside the live streams)
+                for item, grasp_id in zip(items, queries.insert_grasps(s, records, annotator=user), strict=True):
+                    item["grasp_id"] = grasp_id
         except sa.exc.IntegrityError:
             raise _already(info, hand, obj, seed, n) from None
     return {

@@ -69,7 +69,9 @@ def propose(
     body: ProposalCreate, studio: Studio, user: AnnotatorUser
 ) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
-    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
+    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress.
+    ``session``: your live session whose stream gets the run's progress messages."""
+    from server.studio.proposal_jobs import session_progress
     from server.studio.proposals import check_new, check_request, propose
 
     settings = studio.settings
@@ -88,13 +90,15 @@ def propose(
             progress=progress,
             lifts=studio.lifts,
             on_item=on_item,
+            checked=(info, seed),
         )
 
     info, seed = check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
     check_new(studio.engine, info, body.hand, body.object, seed, body.n)
+    stream = session_progress(studio.sessions, body.session, user, body.n)
     if body.background:
-        return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run), status_code=202)
-    return run()
+        return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run, stream), status_code=202)
+    return studio.proposal_jobs.run_now(run, stream)
 
 
 @router.get("/api/proposals/jobs/{job_id}", response_model=ProposalJob, response_model_exclude_unset=True)

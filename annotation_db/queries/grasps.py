@@ -173,6 +173,25 @@ def add_grasp(
     return grasp
 
 
+def insert_grasps(
+    session: Session, records: Iterable[GraspRecord | Mapping[str, Any]], annotator: User | None = None
+) -> list[int]:
+    """Store a few grasps in the caller's transaction with one INSERT ... RETURNING (validated as
+    :func:`add_grasp`, their hand, object and users looked up once); their new ids, in the records' order. For a
+    handful of rows whose ids the caller needs (a model proposal run's, ``server.studio.proposals``): about a fifth of
+    :func:`add_grasp`'s CPU time each, in the process that also serves the live streams."""
+    cache: dict = {}
+    rows = []
+    for record in records:
+        row = _row(session, record, annotator, None, cache)
+        row.update(version=1, reviewed_at=None)
+        rows.append(row)
+    if not rows:
+        return []
+    insert = sa.insert(Grasp).returning(Grasp.id, sort_by_parameter_order=True)
+    return [int(i) for i in session.execute(insert, rows).scalars().all()]
+
+
 def add_grasps(
     session: Session, records: Iterable[GraspRecord | Mapping[str, Any]], annotator: User | None = None, batch: int = 1000
 ) -> int:

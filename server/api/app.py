@@ -18,6 +18,7 @@ its own port from its own thread). On shutdown ``server.studio.close_studio`` st
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 from collections.abc import AsyncIterator
@@ -100,9 +101,14 @@ def create_app(
         app.state = state  # type: ignore[assignment]  # the routes' request.app.state is the studio's state
         if with_viewer:
             await run_in_threadpool(_start_viewer, state, settings)
+        frozen = bool(getattr(settings, "gc_freeze", True))
+        if frozen:  # UFG_GC_FREEZE: full collections skip what the started server holds (config.py)
+            gc.freeze()
         try:
             yield
         finally:
+            if frozen:
+                gc.unfreeze()  # (a test process starts many studios: theirs are collected as before)
             await run_in_threadpool(close_studio, state)
             data_lock.close()
             sys.setswitchinterval(switch_before)

@@ -75,6 +75,11 @@ class Settings(BaseSettings):
     # 10 ms burst of Python every 60 ms, p99 ~11 ms at 5 ms, ~6-8 ms at 0.5 ms; alone, about the same either way
     gil_switch_ms: float = Field(0.5, ge=0.05, le=100.0)
     lift_worker_nice: int = Field(5, ge=0, le=19)
+    # freeze the objects the server holds once it has started (gc.freeze: modules, the studio's state, the warmed
+    # scenes) out of the garbage collector's reach: a full collection then walks only what came after, not the
+    # ~230k startup objects, which took ~40-140 ms of GIL (measured at load 3-24) and stalled every live stream's
+    # frames that long, most often beside a proposal run's or an export's allocations (bench/proposals.py)
+    gc_freeze: bool = True
     # where live sessions' pipelines run (server/studio/session_workers.py): in this many worker processes (frames
     # and results cross a pipe; the viewer and captures read each frame's state snapshot), sessions placed on the
     # least loaded one, a dead one's sessions rebuilt on another from their last frame; 0 = in the server process,

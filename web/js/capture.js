@@ -129,6 +129,7 @@ function onResults(results) {
 function onReply(msg) {
   if (msg.hello) { cap.hello = msg.hello; return; }
   if (msg.verdict) { cap.verdicts = (cap.verdicts || 0) + 1; return; }  // a capture's lift verdict, not a frame
+  if (msg.proposals) { cap.proposals = msg.proposals; if (cap.onProposals) cap.onProposals(msg.proposals); return; }  // progress of proposals asked with this session
   cap.replies += 1;
   cap.lastReply = msg;
   if (msg.error) {

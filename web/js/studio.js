@@ -3,7 +3,15 @@
 // from the active model, and accept or reject the session's captures and the proposals (reviewers accept).
 "use strict";
 
-const one = window.ufgOneScreen = { proposals: [], judged: [], firstShownMs: null, captures: [], decided: [], me: null };
+const one = window.ufgOneScreen = { proposals: [], judged: [], firstShownMs: null, captures: [], decided: [], me: null,
+  streamed: [] };
+
+// POST /api/proposals with the streamed session: its stream says how far the judging is (capture.js hands the
+// {"proposals": ...} messages on), so the count moves without waiting for the next poll
+function onStreamedProposals(p) {
+  one.streamed.push(p);
+  if (p.status === "judging") ufg.el("proposal-result").textContent = `judging the proposals in MuJoCo: ${p.judged} / ${p.of}…`;
+}
 
 function verdictText(g) {
   const fc = ufg.indicatorText(g.force_closure, g.epsilon, g.contacts !== undefined ? g.contacts : (g.contact_bodies || []).length);
@@ -87,9 +95,18 @@ async function propose() {
   const t0 = performance.now();
   try {
     // checked at once, judged in the background: each judged proposal is listed as soon as its verdict is in
-    let job = await ufg.api("/api/proposals", { method: "POST", body: {
-      hand: ufg.el("one-hand").value, object: ufg.el("one-object").value, n: Number(ufg.el("proposal-n").value),
-      background: true } });
+    const body = { hand: ufg.el("one-hand").value, object: ufg.el("one-object").value,
+      n: Number(ufg.el("proposal-n").value), background: true };
+    const cap = window.ufgCapture;
+    cap.onProposals = onStreamedProposals;
+    if (cap.streaming && ufg.el("session").value) body.session = Number(ufg.el("session").value);
+    one.streamed = [];
+    let job;
+    try { job = await ufg.api("/api/proposals", { method: "POST", body }); } catch (e) {
+      if (!body.session || e.status !== 403) throw e;
+      delete body.session;  // another annotator's session (an admin streaming it): progress by polling only
+      job = await ufg.api("/api/proposals", { method: "POST", body });
+    }
     for (;;) {
       if (job.items.length) {
         one.judged.push(...job.items);
@@ -97,7 +114,7 @@ async function propose() {
         showJudged();
       }
       if (job.status !== "running") break;
-      out.textContent = `judging the proposals in MuJoCo: ${job.judged} / ${job.n}…`;
+      if (!one.streamed.length) out.textContent = `judging the proposals in MuJoCo: ${job.judged} / ${job.n}…`;
       await new Promise(resolve => setTimeout(resolve, 100));
       job = await ufg.api(`/api/proposals/jobs/${job.id}?since=${one.judged.length}`);
     }

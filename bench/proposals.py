@@ -22,11 +22,17 @@ exported (``ufg learn seed``), a model trained on them for ``--steps`` steps (``
   the medians reported and every
   round's p99 listed (``rounds_ms``, ``baseline_rounds_ms``): on this shared 2-core machine one round's p99 moves by
   milliseconds. One line per ``--stream-modes`` entry: ``worker`` (``UFG_LIFT_WORKERS=1``: the judging in
-  the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process).
+  the lift worker process) and ``inline`` (``UFG_LIFT_WORKERS=0``: in the serving process); for comparisons,
+  ``worker-nofreeze`` (``UFG_GC_FREEZE=0``: full garbage collections walk every startup object, ~40-140 ms of GIL
+  each), ``worker-nice19`` (``UFG_LIFT_WORKER_NICE=19``: the worker at the lowest CPU priority) and ``base``: the
+  server of another source tree (``--baseline-tree DIR``, e.g. ``git archive <commit> | tar -x -C DIR`` plus
+  ``server/grasp/_polar.so``), lift worker on, interleaved with the others in the same run: a change against its
+  baseline on the same load.
 
 Times are the best of ``--repeats`` runs, each with its own seed (other engineers load this machine).
 
     .venv/bin/python bench/proposals.py [--hand inspire] [--object mug_small] [-n 16] [--preset tiny] [--steps 20]
+        [--stream-modes worker,inline] [--stream-rounds 3] [--baseline-tree DIR]
 """
 
 from __future__ import annotations
@@ -58,7 +64,11 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--stream-modes", default="worker,inline",
-                    help="comma-separated lift modes of the stream case (worker, inline); empty: no stream case")
+                    help="comma-separated modes of the stream case (worker, inline, worker-nofreeze, worker-nice19, "
+                         "base); empty: no stream case")
+    ap.add_argument("--baseline-tree", type=Path, default=None,
+                    help="the 'base' mode's server runs this source tree's code (e.g. git archive of main "
+                         "extracted), lift worker on: the change against its baseline, interleaved in one run")
     ap.add_argument("--stream-n", type=int, default=16, help="proposals per request in the stream case")
     ap.add_argument("--stream-frames", type=int, default=621, help="frames of the recording per stream phase")
     ap.add_argument("--stream-rounds", type=int, default=3,
@@ -152,11 +162,13 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
     from server.client import StudioClient, replay
 
     for mode in modes:
-        if mode not in ("worker", "inline"):
-            raise SystemExit(f"--stream-modes: worker or inline, got {mode!r}")
+        if mode not in ("worker", "inline", "worker-nofreeze", "worker-nice19", "base"):
+            raise SystemExit(f"--stream-modes: worker, inline, worker-nofreeze, worker-nice19 or base, got {mode!r}")
+        if mode == "base" and (args.baseline_tree is None or not (args.baseline_tree / "server").is_dir()):
+            raise SystemExit("--stream-modes base needs --baseline-tree DIR (a source tree with server/ in it)")
     frames = np.load(RECORDING)[: args.stream_frames]
     body = {"hand": args.hand, "object": args.obj, "n": args.stream_n}
-    old = os.environ.get("UFG_LIFT_WORKERS")
+    old = {k: os.environ.get(k) for k in ("UFG_LIFT_WORKERS", "UFG_GC_FREEZE", "UFG_LIFT_WORKER_NICE")}
     live: dict[str, dict] = {}
     try:
         with contextlib.ExitStack() as stack:
@@ -165,8 +177,13 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
                 # its admin token
                 fresh = data.parent / f"data-{mode}"
                 shutil.copytree(data, fresh)
-                os.environ["UFG_LIFT_WORKERS"] = "1" if mode == "worker" else "0"
-                url, token = stack.enter_context(running_server(fresh, viewer=False))
+                os.environ["UFG_LIFT_WORKERS"] = "0" if mode == "inline" else "1"
+                os.environ["UFG_GC_FREEZE"] = "0" if mode == "worker-nofreeze" else "1"
+                os.environ["UFG_LIFT_WORKER_NICE"] = "19" if mode == "worker-nice19" else (old["UFG_LIFT_WORKER_NICE"] or "5")
+                if mode == "base":
+                    url, token = stack.enter_context(serving_from(args.baseline_tree.resolve(), fresh))
+                else:
+                    url, token = stack.enter_context(running_server(fresh, viewer=False))
                 client = stack.enter_context(StudioClient(url, token, timeout=300))
                 client.request("POST", "/api/proposals", json={**body, "n": 1})  # warm: torch, the model, the scenes
                 live[mode] = {"url": url, "token": token, "client": client, "alone": [], "busy": [], "took": [],
@@ -202,10 +219,11 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
                         stop.set()
                     asker.join(300)
     finally:
-        if old is None:
-            os.environ.pop("UFG_LIFT_WORKERS", None)
-        else:
-            os.environ["UFG_LIFT_WORKERS"] = old
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
 
     def med(stats: list, q: float, server: bool = False) -> float:
         return float(np.median([st.percentile(q, server) for st in stats]))
@@ -217,6 +235,7 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
         rows.append({
             "case": f"stream p99 at 60 Hz while proposals are judged ({args.stream_n} a request, in a loop), "
                     f"lift {mode}, {args.hand} on {args.obj}",
+            "mode": mode,
             "value": med(busy, 99),
             "unit": "ms",
             "baseline": med(alone, 99),
@@ -237,10 +256,36 @@ def stream_cases(args, data: Path, modes: list[str]) -> list[dict]:
             "proposal_requests": m["done"],
             "proposal_request_s_p50": round(float(np.median(m["took"])), 3) if m["took"] else None,
             "proposal_errors": m["errors"],
-            "lift_workers": 1 if mode == "worker" else 0,
+            "lift_workers": 0 if mode == "inline" else 1,
+            "gc_freeze": mode not in ("worker-nofreeze", "base"),
+            "worker_nice": 19 if mode == "worker-nice19" else int(old["UFG_LIFT_WORKER_NICE"] or 5),
+            "code": str(args.baseline_tree) if mode == "base" else "this tree",
             "servers_up": len(modes),
         })  # fmt: skip
     return rows
+
+
+@contextlib.contextmanager
+def serving_from(tree: Path, data: Path):
+    """``ufg serve`` of another source tree's code (``--baseline-tree``) on ``data``, as bench/stream.py's
+    ``running_server`` serves this one's: yields ``(url, admin token)``."""
+    import subprocess
+
+    from stream import serving
+
+    from server.api.server import free_port
+
+    port = free_port()
+    env = {**os.environ, "UFG_DATA_DIR": str(data), "PYTHONPATH": str(tree)}
+    env.pop("UFG_DATABASE_URL", None)
+    env.pop("UFG_SESSION_WORKERS", None)
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--log-level", "warning", "--workers",
+           "0", "--no-viewer"]  # fmt: skip
+    log = data / "serve.log"
+    with open(log, "wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tree)
+    with serving(proc, port, log) as got:
+        yield got
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import sys
 import threading
 from collections.abc import AsyncIterator
@@ -103,9 +104,14 @@ def create_app(
             state.session_workers.attach(asyncio.get_running_loop())  # results read by this loop, no thread
         if with_viewer:
             await run_in_threadpool(_start_viewer, state, settings)
+        frozen = bool(getattr(settings, "gc_freeze", True))
+        if frozen:  # UFG_GC_FREEZE: full collections skip what the started server holds (config.py)
+            gc.freeze()
         try:
             yield
         finally:
+            if frozen:
+                gc.unfreeze()  # (a test process starts many studios: theirs are collected as before)
             await run_in_threadpool(close_studio, state)
             data_lock.close()
             sys.setswitchinterval(switch_before)

@@ -18,6 +18,7 @@ from server.api.replies import ModelInfo, ModelList, ModelSummary, ProposalJob, 
 from server.api.schemas import ProposalCreate
 from server.learn import store as model_store
 from server.studio import proposals as proposal_runs
+from server.studio.proposal_jobs import session_progress
 from server.studio.proposals import MAX_PROPOSALS, torch_available
 
 router = APIRouter(tags=["models"])
@@ -65,7 +66,9 @@ def propose(
     body: ProposalCreate, studio: Studio, user: AnnotatorUser
 ) -> dict | JSONResponse:
     """Sample ``n`` grasps, judge each in MuJoCo, store them ranked as pending grasps (``source`` ``model``).
-    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress."""
+    ``background``: checked at once, then run in the background: 202 with a job to poll for its progress.
+    ``session``: your live session whose stream gets the run's progress messages."""
+
     settings = studio.settings
 
     def run(progress=None, on_item=None) -> dict:
@@ -82,13 +85,15 @@ def propose(
             progress=progress,
             lifts=studio.lifts,
             on_item=on_item,
+            checked=(info, seed),
         )
 
     info, seed = proposal_runs.check_request(body.hand, body.object, body.n, body.model, body.seed)  # errors before any work
     proposal_runs.check_new(studio.engine, info, body.hand, body.object, seed, body.n)
+    stream = session_progress(studio.sessions, body.session, user, body.n)
     if body.background:
-        return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run), status_code=202)
-    return run()
+        return JSONResponse(studio.proposal_jobs.start(user.id, body.n, run, stream), status_code=202)
+    return studio.proposal_jobs.run_now(run, stream)
 
 
 @router.get("/api/proposals/jobs/{job_id}", response_model=ProposalJob, response_model_exclude_unset=True)

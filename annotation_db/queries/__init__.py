@@ -42,6 +42,7 @@ from annotation_db.queries.grasps import (
     add_grasps,
     as_grasp_record,
     grasp_row,
+    insert_grasp,
 )
 from annotation_db.queries.hands import (
     LibraryUsage,
@@ -106,7 +107,8 @@ __all__ = [
     "add_grasps", "annotators_with", "as_grasp_record", "audit", "authenticate", "calibration_of",
     "create_session", "create_user", "end_session", "get_calibration", "get_grasp", "get_hand", "get_object",
     "get_or_create_category", "get_user", "grasp_counts", "grasp_filter", "grasp_record", "grasp_reviews",
-    "grasp_row", "grasp_to_record", "grasps_by_id", "hash_token", "import_calibration_files", "issue_token",
+    "grasp_row", "grasp_to_record", "grasps_by_id", "hash_token", "import_calibration_files", "insert_grasp",
+    "issue_token",
     "joined_grasps", "library_usage", "list_audit", "list_calibrations", "list_categories", "list_grasps",
     "list_hands", "list_objects", "list_users", "move_calibration_arrays", "proposal_counts",
     "refresh_calibration_cache",

@@ -29,7 +29,8 @@ from server.errors import NotFoundError
 from server.grasp.errors import GraspRecordError
 from server.grasp.record import CONTACT_COLUMNS, GraspRecord
 
-__all__ = ["CONTACT_COLUMNS", "GraspRecordError", "add_grasp", "add_grasps", "as_grasp_record", "grasp_row"]
+__all__ = ["CONTACT_COLUMNS", "GraspRecordError", "add_grasp", "add_grasps", "as_grasp_record", "grasp_row",
+           "insert_grasp"]
 
 
 def _library_defaults(hand: Hand, obj: GraspObject) -> dict[str, Any]:
@@ -171,6 +172,26 @@ def add_grasp(
     session.add(grasp)
     session.flush()
     return grasp
+
+
+def insert_grasp(
+    session: Session, record: GraspRecord, hand: Hand, obj: GraspObject, annotator_id: int | None,
+    session_id: int | None = None,
+) -> tuple[int, dict[str, Any]]:  # fmt: skip
+    """:func:`add_grasp` for a caller that already holds the hand and object rows the record names (a live
+    session's captures read them once per session) and the annotator's id: the record validated and checked
+    against the hand's joints as there, then one INSERT (no ORM object, nothing read back). Returns the new row's
+    id and the column values as written (every one the database would otherwise fill in: ``version`` 1, the
+    timestamps), from which the caller can show the stored grasp without reading it again. A hand, object or
+    user removed meanwhile fails on its foreign key (``sqlalchemy.exc.IntegrityError``)."""
+    row = grasp_row(record, hand=hand, obj=obj, annotator_id=annotator_id, session_id=session_id)
+    row.update(version=1, reviewer_id=None, reviewed_at=None)
+    if row["created_at"] is None:
+        row["created_at"] = row["updated_at"]
+    key = session.connection().execute(sa.insert(Grasp), row).inserted_primary_key
+    if key is None:
+        raise RuntimeError("the grasp INSERT gave no primary key")
+    return int(key[0]), row
 
 
 def add_grasps(

@@ -164,7 +164,9 @@ def store_capture_verdict(
     session: Session, grasp_id: int, lift: Mapping[str, Any] | None, error: str = ""
 ) -> int:
     """Write a capture's own lift verdict, which came after the capture was committed (``server.studio.lifts``):
-    ``lift`` as ``LiftResult.to_dict()`` gives it, and ``meta.lift_state`` ``done``; or, with ``lift`` None,
+    ``lift`` as ``LiftResult.to_dict()`` gives it, and ``meta.lift_state`` ``done`` (with ``lift["disturbance"]``,
+    the disturbance test's ``DisturbResult.to_dict()``, in ``meta.disturbance``, where the exports read it); or,
+    with ``lift`` None,
     ``lift_state`` ``error`` and ``meta.lift_error`` = ``error`` (the lift columns stay empty).
 
     The row's ``version`` stays: the verdict completes the capture (version 1 is the grasp as captured, with its
@@ -185,6 +187,8 @@ def store_capture_verdict(
         )
         meta.update(lift_state="done", lift_reason=str(lift.get("reason") or ""))
         meta.pop("lift_error", None)
+        if lift.get("disturbance") is not None:  # the capture's disturbance test, run after a passing lift test
+            meta["disturbance"] = dict(lift["disturbance"])
     else:
         meta.update(lift_state="error", lift_error=str(error or "no verdict"))
     values["meta"] = meta

@@ -16,19 +16,32 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from typing import TYPE_CHECKING, Any
+import weakref
+from types import SimpleNamespace
+from typing import TYPE_CHECKING, Any, cast
 
+import sqlalchemy as sa
 from sqlalchemy.engine import Engine
 
-from annotation_db.engine import session_scope
-from annotation_db.queries import ForbiddenError, add_grasp, get_grasp, get_user, grasp_to_record
+from annotation_db.engine import json_dumps, json_loads, session_scope
+from annotation_db.models import Grasp, GraspObject, Hand
+from annotation_db.queries import (
+    ForbiddenError,
+    add_grasp,
+    get_grasp,
+    get_hand,
+    get_object,
+    get_user,
+    grasp_to_record,
+    insert_grasp,
+)
 from server.errors import ConflictError
 from server.grasp import GraspRecord
 from server.human.k2j import HUMAN_JOINT_NAMES
 from server.sim import lift_test
 from server.sim.capture import record_from_state, record_palm_world, restore_record
 from server.sim.contacts import functional_contacts
-from server.sim.lift_jobs import fingerprint
+from server.sim.lift_jobs import disturbance_verdict, fingerprint
 from server.studio.auth import CurrentUser
 from server.studio.lifts import LiftJob, publish, verdict_message
 from server.studio.views import grasp_detail
@@ -62,8 +75,10 @@ def capture_grasp(
         state, contacts, quality = pipeline.snapshot()
         frame, result = last.frame, last.result
     params = app_state.settings.lift_params()
+    disturb = app_state.settings.capture_disturbance_params()
     started = time.perf_counter()
     lift = lift_test(pipeline.scene, state, params) if inline else None
+    disturbance = None if lift is None else disturbance_verdict(pipeline.scene, state, lift.passed, disturb)
     record = record_from_state(
         pipeline.scene,
         state,
@@ -84,37 +99,84 @@ def capture_grasp(
             "lift_reason": "" if lift is None else lift.reason,
             "lift_state": "done" if inline else "pending",
             "functional": functional_contacts(contacts),
+            **({"disturbance": disturbance} if disturbance is not None else {}),
             **({"fixes": live.fixes} if getattr(live, "fixes", None) else {}),
         },
     )
     engine = app_state.engine
-    with session_scope(engine) as s:
-        row = add_grasp(s, record, annotator=get_user(s, user.id), session_id=live.id)
-        grasp_id = row.id
+    grasp_id, view = store_capture(engine, live, record, user)
     if inline:
         if lift is not None:
-            message = verdict_message(grasp_id, 1, lift.to_dict(), "", time.perf_counter() - started)
+            verdict = {**lift.to_dict(), "disturbance": disturbance}
+            message = verdict_message(grasp_id, 1, verdict, "", time.perf_counter() - started)
             publish(getattr(app_state, "sessions", None), live.id, message)
-        with session_scope(engine, readonly=True) as s:
-            return grasp_detail(get_grasp(s, grasp_id))
+        return view
     scene = pipeline.scene
     prints = scene.__dict__.setdefault("_lift_fingerprint", [])  # once per session scene
     if not prints:
         prints.append(fingerprint(scene.model))
     task = {"hand": live.hand, "object": live.object, "table": bool(scene.table), "state": copy.deepcopy(state),
-            "params": params, "fingerprint": prints[0]}  # fmt: skip
+            "params": params, "fingerprint": prints[0], "disturbance": disturb}  # fmt: skip
     job = LiftJob(grasp_id=grasp_id, session_id=live.id, task=task)
     if runner is None:  # not inline: there is a runner
         raise RuntimeError("a queued lift test without a lift runner")
-    if not wait:
-        with session_scope(engine, readonly=True) as s:  # the acknowledged capture, as committed: pending
-            view = grasp_detail(get_grasp(s, grasp_id))
-        runner.submit(job)
-        return view
     runner.submit(job)
+    if not wait:
+        return view  # the acknowledged capture, as committed: pending
     job.done.wait(WAIT_S)
     with session_scope(engine, readonly=True) as s:
         return grasp_detail(get_grasp(s, grasp_id))
+
+
+@dataclasses.dataclass(frozen=True)
+class _SessionRows:
+    """The rows a live session's captures name, read at its first capture (detached, their columns loaded)."""
+
+    hand: Hand
+    obj: GraspObject
+    category: str | None
+
+
+_ROWS: weakref.WeakKeyDictionary[Any, _SessionRows] = weakref.WeakKeyDictionary()
+_JSON_COLUMNS = tuple(c.name for c in Grasp.__table__.columns if isinstance(c.type, sa.JSON))
+
+
+def store_capture(engine: Engine, live: LiveSession, record: GraspRecord, user: CurrentUser) -> tuple[int, dict]:
+    """Store a capture's record as ``user``'s grasp of ``live``'s session in one transaction; returns its id and its
+    API view (``replies.GraspDetail``), built from the values just written, not read back.
+
+    The hand and object rows are read at a session's first capture and kept (a session's scene is built once, of
+    one hand and object); the annotator is the signed-in user (their id): the transaction is one INSERT. A hand,
+    object or user removed meanwhile fails its foreign key: the capture then goes the long way
+    (``annotation_db.queries.add_grasp``), which says which is missing (404) or stores it."""
+    rows = _ROWS.get(live)
+    try:
+        with session_scope(engine) as s:
+            if rows is None:
+                hand, obj = get_hand(s, record.hand), get_object(s, record.object_name)
+                rows = _SessionRows(hand, obj, obj.category.name if obj.category else None)
+            grasp_id, row = insert_grasp(s, record, rows.hand, rows.obj, annotator_id=user.id, session_id=live.id)
+    except sa.exc.IntegrityError:
+        _ROWS.pop(live, None)
+        with session_scope(engine) as s:
+            grasp = add_grasp(s, record, annotator=get_user(s, user.id), session_id=live.id)
+            return grasp.id, grasp_detail(grasp)
+    _ROWS[live] = rows
+    return grasp_id, stored_view(row, grasp_id, rows, user.name)
+
+
+def stored_view(row: dict[str, Any], grasp_id: int, rows: _SessionRows, annotator: str) -> dict[str, Any]:
+    """:func:`server.studio.views.grasp_detail` of the grasp row ``insert_grasp`` wrote, as reading it back would
+    give it: its JSON columns through the database's own JSON text and back, its arrays decoded from the blobs
+    written (``tests/test_capture_lift_async.py`` checks it equals ``GET /api/grasps/{id}``)."""
+    stored = dict(row)
+    for name in _JSON_COLUMNS:
+        stored[name] = json_loads(json_dumps(row[name]))
+    category = None if rows.category is None else SimpleNamespace(name=rows.category)
+    grasp = SimpleNamespace(**stored, id=grasp_id, hand=SimpleNamespace(name=rows.hand.name),
+                            object=SimpleNamespace(name=rows.obj.name, category=category),
+                            annotator=SimpleNamespace(name=annotator), reviewer=None)  # fmt: skip
+    return grasp_detail(cast(Grasp, grasp))
 
 
 class FixMismatchError(ConflictError):

@@ -2,19 +2,22 @@
 
 Reviewers and admins may accept or reject any grasp. An annotator may *reject* their own *pending* grasp (taking a
 bad capture back); nothing else. The decision and the status change are one transaction
-(``annotation_db.queries.review_grasp`` / ``reject_own_grasp``), committed before the reply.
+(``annotation_db.queries.review_grasp`` / ``reject_own_grasp``), committed before the reply; the reply (the
+grasp with its reviews) is read in that same transaction, in two queries.
 """
 
 from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any, cast
 
+import sqlalchemy as sa
 from sqlalchemy.engine import Engine
+from sqlalchemy.orm import Session, joinedload
 
 from annotation_db.engine import session_scope
-from annotation_db.models import User
-from annotation_db.queries import ForbiddenError, get_grasp, grasp_reviews, reject_own_grasp, review_grasp
-from server.errors import UserError
+from annotation_db.models import Grasp, GraspObject, Review, User
+from annotation_db.queries import ForbiddenError, get_grasp, reject_own_grasp, review_grasp
+from server.errors import NotFoundError, UserError
 from server.studio.auth import CurrentUser
 from server.studio.views import grasp_detail
 
@@ -38,12 +41,31 @@ def review(
         else:
             get_grasp(s, grasp_id)
             reject_own_grasp(s, grasp_id, cast(User, s.get(User, user.id)), int(version), note=note or "")
-    return grasp_view(engine, grasp_id)
+        return stored_grasp_view(s, grasp_id)  # as committed: read in the deciding transaction
 
 
 def grasp_view(engine: Engine, grasp_id: int) -> dict[str, Any]:
+    """``GET /api/grasps/{id}``: the grasp with its reviews (``replies.GraspDetail``); 404 when there is none."""
     with session_scope(engine, readonly=True) as s:
-        grasp = get_grasp(s, grasp_id)
-        names = {u.id: u.name for u in s.query(User).all()}
-        reviews = [(r, names.get(r.reviewer_id)) for r in grasp_reviews(s, grasp_id)]
-        return grasp_detail(grasp, reviews)
+        return stored_grasp_view(s, grasp_id)
+
+
+def stored_grasp_view(s: Session, grasp_id: int) -> dict[str, Any]:
+    """The grasp ``grasp_id`` as ``session`` sees it, in two queries: the row with its hand, object (and category)
+    and people joined, and its reviews with their reviewers' names."""
+    grasp = s.scalars(
+        sa.select(Grasp)
+        .where(Grasp.id == grasp_id)
+        .options(joinedload(Grasp.hand), joinedload(Grasp.object).joinedload(GraspObject.category))
+        .options(joinedload(Grasp.annotator), joinedload(Grasp.reviewer))
+        .execution_options(populate_existing=True)
+    ).first()
+    if grasp is None:
+        raise NotFoundError(f"no grasp {grasp_id}")
+    rows = s.execute(
+        sa.select(Review, User.name)
+        .outerjoin(User, User.id == Review.reviewer_id)
+        .where(Review.grasp_id == grasp_id)
+        .order_by(Review.id)
+    ).all()
+    return grasp_detail(grasp, [(r, name) for r, name in rows])

@@ -18,6 +18,8 @@ from server.studio.lifts import lift_state
 def jsonable(value: Any) -> Any:
     """numpy arrays/scalars -> lists/floats, datetimes -> ISO 8601, recursively; non-finite floats -> None."""
     if isinstance(value, np.ndarray):
+        if value.dtype.kind in "biu" or (value.dtype.kind == "f" and bool(np.isfinite(value).all())):
+            return value.tolist()  # Python ints/floats/bools already: no element to change
         return jsonable(value.tolist())
     if isinstance(value, (np.floating, float)):
         f = float(value)

@@ -90,6 +90,8 @@ def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_an
     assert verdict["lift_state"] == "done" and isinstance(verdict["lift_passed"], bool)
     # the verdict completes the capture: the row's version stays (a review of version 1 stands)
     assert verdict["lift_error"] == "" and verdict["version"] == 1 and verdict["wait_ms"] > 0
+    # the disturbance test is run after a passing lift test only (the real recording's grasp drops the object)
+    assert (verdict["disturbance"] is None) is (not verdict["lift_passed"])
     stored = _get(studio, grasp["id"])
     assert stored["lift_state"] == "done" and stored["version"] == 1 and stored["status"] == "pending"
     assert stored["lift_passed"] is verdict["lift_passed"]
@@ -124,6 +126,82 @@ def test_a_review_made_before_the_verdict_stands(studio, frames):
         release.set()
     done = _wait_done(studio, grasp["id"])
     assert done["status"] == "accepted" and done["version"] == 2 and done["lift_state"] == "done"
+
+
+def test_the_capture_reply_is_the_grasp_as_stored(studio, frames):
+    """A capture's reply is built from the values it wrote, not read back (issue 33: less Python beside the
+    streams): it equals ``GET /api/grasps/{id}`` key for key, bit for bit, for a session's first capture (its
+    hand and object rows read) and its next (kept); a review's reply equals the GET after it too."""
+    import threading
+
+    app = studio.app
+    sid = studio.new_session()
+    studio.feed(sid, frames[:180])
+    release = threading.Event()
+    app.state.lifts._writer.submit(release.wait, 60)  # the verdicts wait: the GET shows the grasp as acknowledged
+    try:
+        replies = [_capture(studio, sid)[0] for _ in range(2)]
+        for reply in replies:
+            assert reply == _get(studio, reply["id"])
+            assert reply["lift_state"] == "pending" and reply["annotator"] == "annotator"
+        assert replies[0]["category"] is not None and replies[0]["id"] != replies[1]["id"]
+        with studio.http("reviewer") as c:
+            r = c.post(f"/api/grasps/{replies[0]['id']}/reject", json={"version": 1, "note": "slipped"})
+        assert r.status_code == 200, r.text
+        decided = r.json()
+        assert decided == _get(studio, replies[0]["id"])
+        assert decided["status"] == "rejected" and decided["version"] == 2 and decided["reviewer"] == "reviewer"
+        assert [(v["decision"], v["reviewer"], v["note"]) for v in decided["reviews"]] == [
+            ("reject", "reviewer", "slipped")]  # fmt: skip
+    finally:
+        release.set()
+
+
+def test_the_disturbance_test_runs_in_the_worker_beside_the_lift_test(studio):
+    """A passing grasp's verdict carries the disturbance test (``UFG_CAPTURE_DISTURBANCE``: pushes of 1x the
+    object's weight from six directions), run in the lift worker from the captured state after the lift test: the
+    verdict message has it, ``GET /api/grasps/{id}`` shows it in ``meta.disturbance`` (where the exports read it),
+    and it is what the same function gives inline, to the bit. The state is a scripted power grasp's (the real
+    recording's captures drop the object in the lift test, and a grasp that drops it is not pushed)."""
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import add_grasp, get_user
+    from server.robots import load_hand
+    from server.sim.capture import record_from_state
+    from server.sim.grasps import GRASP_TABLE, execute_grasp, judge, power_grasp
+    from server.sim.lift_jobs import disturbance_verdict, fingerprint, judge_capture
+    from server.sim.scene import build_scene
+    from server.studio.core import ensure_hand, ensure_object
+    from server.studio.lifts import LiftJob
+
+    app = studio.app
+    scene = build_scene(load_hand("inspire"), "bottle_small")
+    run = execute_grasp(scene, power_grasp(scene, **GRASP_TABLE["inspire"].get("bottle_small", {})))
+    params, disturb = app.state.settings.lift_params(), app.state.settings.capture_disturbance_params()
+    assert disturb == {"force_x_weight": 1.0}  # on by default
+    quality, _ = judge(scene, run)
+    record = record_from_state(scene, run.state, run.contacts, quality, None, source="capture",
+                               meta={"lift_state": "pending"})  # fmt: skip
+    with session_scope(app.state.engine) as s:
+        ensure_hand(s, "inspire")
+        ensure_object(s, "bottle_small")
+        gid = add_grasp(s, record, annotator=get_user(s, "annotator")).id
+    task = {"hand": "inspire", "object": "bottle_small", "table": False, "state": run.state, "params": params,
+            "fingerprint": fingerprint(scene.model), "disturbance": disturb}  # fmt: skip
+    job = app.state.lifts.submit(LiftJob(grasp_id=gid, session_id=None, task=task))
+    assert job.done.wait(60) and job.message is not None
+    verdict = job.message["verdict"]
+    assert verdict["lift_state"] == "done" and verdict["lift_passed"] is True, verdict
+    pushed = verdict["disturbance"]
+    assert isinstance(pushed["passed"], bool) and pushed["force_x_weight"] == 1.0
+    assert set(pushed["translation_m"]) == set(pushed["rotation_deg"]) == {"+x", "-x", "+y", "-y", "+z", "-z"}
+    stored = _get(studio, gid)
+    assert stored["lift_state"] == "done" and stored["meta"]["disturbance"]["passed"] is pushed["passed"]
+    assert stored["meta"]["disturbance"]["translation_m"] == pushed["translation_m"]
+    inline = judge_capture(scene, run.state, params, disturb)["disturbance"]
+    assert inline == stored["meta"]["disturbance"]  # the same verdict in the worker and here
+    # a grasp that drops its object in the lift test is not pushed: no disturbance verdict
+    assert disturbance_verdict(scene, run.state, False, disturb) is None
+    assert disturbance_verdict(scene, run.state, True, None) is None  # UFG_CAPTURE_DISTURBANCE=0
 
 
 def test_inline_mode_gives_the_same_verdict_for_the_same_grasp(studio, frames):

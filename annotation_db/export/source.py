@@ -183,7 +183,10 @@ class ExportRow:
 
     def _disturbance_max(self, key: str) -> float | None:
         d = self.disturbance
-        values = [float(v) for v in (d or {}).get(key, {}).values()]
+        found = list((d or {}).get(key, {}).values())
+        if any(v is None for v in found):  # a push that diverged (a capture's stores it as unknown)
+            return None
+        values = [float(v) for v in found]
         return max(values) if values else None
 
     @property

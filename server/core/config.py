@@ -63,6 +63,10 @@ class Settings(BaseSettings):
     # seconds the object settles into the grasp (weight cancelled, annotation weld off) before the lift; 0 = lift
     # straight from the captured state (LiftParams.settle_s)
     lift_settle_s: float = Field(0.0, ge=0.0, le=5.0)
+    # the disturbance test a capture's lift worker runs after a passing lift test (server/sim/disturb.py, the
+    # dataset generator's): pushes of this many times the object's weight from six directions, 0.5 s each, the
+    # grasp holding when the object moved < 2 cm and turned < 10 deg relative to the palm; 0 = not run
+    capture_disturbance: float = Field(1.0, ge=0.0, le=20.0)
     # where a capture's lift test runs (server/studio/lifts.py): in this many worker processes, off the process that
     # serves the streams (the capture is acknowledged first, its verdict follows on the stream and in GET
     # /api/grasps/{id}); 0 = inline in the capture request, before its commit (for debugging: it stalls every
@@ -81,6 +85,10 @@ class Settings(BaseSettings):
     # on its frame threads (the default for now: see docs/deployment.md for why and when to turn it on)
     session_workers: int = Field(0, ge=0, le=64)
     lift_drain_s: float = Field(10.0, ge=0.0, le=300.0)
+
+    def capture_disturbance_params(self) -> dict[str, float] | None:
+        """The disturbance test captures run (``server.sim.disturb.DisturbParams`` fields), None when it is off."""
+        return None if self.capture_disturbance <= 0 else {"force_x_weight": float(self.capture_disturbance)}
 
     def lift_params(self) -> LiftParams:
         """The lift test these settings ask for (the scene's timestep); ``server.sim.lift`` runs it."""

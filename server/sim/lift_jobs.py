@@ -15,11 +15,15 @@ runs :func:`server.sim.verdict.execute_and_judge` on its scene of that hand and 
 too, ``server.learn.worker.sample_proposals`` (the CVAE's part, in server/learn: the simulator imports no learning
 code) and ``plan_and_judge``, in these same worker processes and on the scenes kept here.
 
-Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_proposal`, :func:`scene_for`.
+A capture's disturbance test (``UFG_CAPTURE_DISTURBANCE``, :func:`judge_capture`) runs here after its lift test.
+
+Public: :func:`init_worker`, :func:`warm`, :func:`judge`, :func:`judge_capture`, :func:`judge_proposal`,
+:func:`scene_for`.
 """
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from typing import Any
@@ -120,13 +124,38 @@ def _scene(hand: str, obj: str, table: bool, want: str | None = None) -> Any:
 
 
 def judge(task: dict[str, Any]) -> dict[str, Any]:
-    """The lift test of one captured state: ``LiftResult.to_dict()`` plus ``pid`` (the worker that ran it)."""
+    """The lift test of one captured state (and its disturbance test, when the task asks for one):
+    :func:`judge_capture`'s verdict plus ``pid`` (the worker that ran it)."""
+    scene = _scene(task["hand"], task["object"], task.get("table", False), task.get("fingerprint"))
+    out = judge_capture(scene, task["state"], task["params"], task.get("disturbance"))
+    out["pid"] = os.getpid()
+    return out
+
+
+def judge_capture(scene: Any, state: Any, params: Any, disturbance: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A captured state's verdict: ``LiftResult.to_dict()`` of :func:`server.sim.lift.lift_test`, and under
+    ``disturbance`` :func:`disturbance_verdict`'s."""
     from server.sim.lift import lift_test
 
-    scene = _scene(task["hand"], task["object"], task.get("table", False), task.get("fingerprint"))
-    result = lift_test(scene, task["state"], task["params"])
-    out = result.to_dict()
-    out["pid"] = os.getpid()
+    out = lift_test(scene, state, params).to_dict()
+    out["disturbance"] = disturbance_verdict(scene, state, bool(out["passed"]), disturbance)
+    return out
+
+
+def disturbance_verdict(scene: Any, state: Any, lift_passed: bool,
+                        disturbance: dict[str, Any] | None) -> dict[str, Any] | None:  # fmt: skip
+    """The disturbance test of a captured state (:func:`server.sim.disturb.disturbance_test`,
+    ``DisturbResult.to_dict()``; ``disturbance``: its :class:`~server.sim.disturb.DisturbParams` fields), run from
+    the same state as the lift test when that passed (a grasp that drops its object under its own weight is not
+    pushed, as in the dataset generator's judge, ``server.dataset.judge``); None when not run. The same function
+    inline in a capture (``UFG_LIFT_WORKERS=0``) and in a worker, so both give the same verdict."""
+    if disturbance is None or not lift_passed:
+        return None
+    from server.sim.disturb import DisturbParams, disturbance_test
+
+    out = disturbance_test(scene, state, DisturbParams(**disturbance)).to_dict()
+    for key in ("translation_m", "rotation_deg"):  # a diverged push measures inf, which JSON cannot hold: unknown
+        out[key] = {d: (v if math.isfinite(v) else None) for d, v in out[key].items()}
     return out
 
 

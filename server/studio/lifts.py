@@ -401,10 +401,21 @@ def verdict_message(grasp_id: int, version: int, lift: dict[str, Any] | None, er
         "lift_rotation_deg": None if lift is None else finite(lift["rotation_deg"]),
         "lift_reason": "" if lift is None else str(lift.get("reason") or ""),
         "lift_error": error,
+        # the disturbance test run after a passing lift test (UFG_CAPTURE_DISTURBANCE), else None
+        "disturbance": None if lift is None or lift.get("disturbance") is None else _disturbance(lift["disturbance"]),
     }
     if wait_s is not None:
         body["wait_ms"] = round(1e3 * wait_s, 3)
     return {"verdict": body}
+
+
+def _disturbance(found: dict[str, Any]) -> dict[str, Any]:
+    """A disturbance result for the stream (``GET /api/grasps/{id}`` shows it whole, in ``meta.disturbance``)."""
+    params = found.get("params") or {}
+    return {"passed": bool(found["passed"]), "reason": str(found.get("reason") or ""),
+            "force_x_weight": float(params.get("force_x_weight", 0.0)),
+            "translation_m": dict(found.get("translation_m") or {}),
+            "rotation_deg": dict(found.get("rotation_deg") or {})}  # fmt: skip
 
 
 def publish(sessions: Any, session_id: int, message: dict[str, Any]) -> None:

@@ -8,7 +8,11 @@ annotator's captures (``POST /api/sessions/{id}/captures``, not waiting for the 
 server runs twice: lift tests in a lift worker (``UFG_LIFT_WORKERS=1``, the default) and inline in the request
 (``UFG_LIFT_WORKERS=0``, as before issue 33), side by side: both servers up at once, their rounds interleaved
 (``--rounds``, default 2; medians reported, every round's figure listed), so a neighbour's load on this shared
-machine falls on both alike.
+machine falls on both alike. ``--modes`` picks the servers run side by side: ``worker`` and ``inline`` (above),
+``sessions`` (the lift worker and the live pipelines in two session workers, ``UFG_SESSION_WORKERS=2``) and
+``base`` (the lift worker, on another checkout's code, ``--base-tree DIR``: the same cases on main's code, say,
+``git archive main | tar -x -C DIR``), each line of a mode then carrying the ``base`` server's figures of the same
+rounds (``base_p99_ms``, ``base_p50_ms``, ``base_alone_p99_ms``).
 
 Cases (per backend and lift mode, one JSON line per figure): ``<backend> <mode> <N> annotators, <captures>``:
 ``stream p99`` (median over rounds of the client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
@@ -22,7 +26,7 @@ message on that annotator's stream; target <= 0.5 s). Each line carries ``captur
 seconds) and the server's with its lift workers (``server_cpu_cores``), and ``uptime_load`` at the start.
 
     .venv/bin/python bench/team_load.py [--annotators 6,12] [--captures-every 1,2] [--reviewers 2] [--frames 621]
-        [--backends sqlite,postgresql] [--modes worker,inline]
+        [--backends sqlite,postgresql] [--modes worker,inline,sessions,base] [--base-tree DIR]
 """
 
 from __future__ import annotations
@@ -52,7 +56,12 @@ RECORDING = (
 )
 SCENES = [("inspire", "bottle_small"), ("inspire", "mug_small"), ("inspire", "bottle_large"),
           ("inspire", "spray_bottle_small"), ("inspire", "flashlight_small"), ("inspire", "mug_large")]  # fmt: skip
-MODES = {"worker": "1", "inline": "0"}
+MODES: dict[str, dict[str, str]] = {
+    "worker": {"UFG_LIFT_WORKERS": "1"},  # the default: lift tests in one lift worker
+    "inline": {"UFG_LIFT_WORKERS": "0"},  # as before issue 33: lift tests in the capture request
+    "sessions": {"UFG_LIFT_WORKERS": "1", "UFG_SESSION_WORKERS": "2"},  # and the pipelines in 2 session workers
+    "base": {"UFG_LIFT_WORKERS": "1"},  # the default, on the code of --base-tree (a baseline: main, say)
+}
 
 
 def _free_port() -> int:
@@ -82,20 +91,21 @@ def _cpu_s(pid: int) -> float:
 class Server:
     """``ufg serve`` on ``data`` (and ``db_url``), lift workers ``workers``; admin token from its log."""
 
-    def __init__(self, data: Path, db_url: str | None, workers: str) -> None:
+    def __init__(self, data: Path, db_url: str | None, settings: dict[str, str], tree: Path = ROOT) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = data / f"serve-{self.port}.log"
         data.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0", "UFG_LIFT_WORKERS": workers,
+        env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0", **settings,
                "UFG_MAX_SESSIONS_PER_USER": "0"}  # fmt: skip
+        env.pop("PYTHONPATH", None)
         env.pop("UFG_DATABASE_URL", None)
         if db_url:
             env["UFG_DATABASE_URL"] = db_url
         cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--no-viewer",
                "--log-level", "warning"]  # fmt: skip
         with open(self.log, "ab") as out:
-            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tree)
         import httpx
 
         deadline = time.monotonic() + 180
@@ -276,7 +286,8 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
     servers: dict[str, Server] = {}
     try:
         for mode, url in urls.items():
-            servers[mode] = Server(work / f"{backend}-{mode}", url, MODES[mode])
+            tree = Path(args.base_tree) if mode == "base" else ROOT
+            servers[mode] = Server(work / f"{backend}-{mode}", url, MODES[mode], tree)
         n_max = max(args.annotators)
         users = {}
         for mode, server in servers.items():
@@ -293,7 +304,6 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
                     tag = f"{backend} {mode}"
                     got[mode]["base"].append(run_case(server, *users[mode], frames, n, None, tag))
                     got[mode]["loaded"].append(run_case(server, *users[mode], frames, n, every, tag))
-            inline = got.get("inline")
             for mode in servers:
                 base, loaded = got[mode]["base"], got[mode]["loaded"]
                 label = f"{backend} lift {mode} {n} annotators"
@@ -308,9 +318,11 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
                      **{k: sum(r[k] for r in base) for k in ("frames", "dropped", "errors")})  # fmt: skip
                 name = f"the same {n} streams without captures, same server, same run"
                 extra = {k: sum(r[k] for r in loaded) for k in SUMMED}
-                if inline is not None and mode != "inline":
-                    extra["inline_p99_ms"] = round(_median(inline["loaded"], "p99"), 4)
-                    extra["inline_p50_ms"] = round(_median(inline["loaded"], "p50"), 4)
+                for other in ("inline", "base"):
+                    if other in got and mode != other:  # the other servers' figures of the same rounds
+                        extra[f"{other}_p99_ms"] = round(_median(got[other]["loaded"], "p99"), 4)
+                        extra[f"{other}_p50_ms"] = round(_median(got[other]["loaded"], "p50"), 4)
+                        extra[f"{other}_alone_p99_ms"] = round(_median(got[other]["base"], "p99"), 4)
                 emit("team_load", f"{label}, a capture each every {every:g} s: stream p99", l99, "ms", b99, name,
                      "<= 1.5x without captures; <= 10 ms at 6 annotators", p50_ms=round(_median(loaded, "p50"), 4),
                      rounds_ms=[round(r["p99"], 3) for r in loaded], **common,
@@ -399,7 +411,13 @@ def main() -> int:
     parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
     parser.add_argument("--gil-frames", type=int, default=240, help="frames per run of the GIL case (0: skip it)")
     parser.add_argument("--backends", default="sqlite,postgresql")
-    parser.add_argument("--modes", default="worker,inline")
+    parser.add_argument("--modes", default="worker,inline",
+                        help="servers run side by side, rounds interleaved: worker (lift tests in a lift worker), "
+                             "inline (in the request), sessions (and UFG_SESSION_WORKERS=2), base (worker, on the "
+                             "code of --base-tree)")  # fmt: skip
+    parser.add_argument("--base-tree", default=None,
+                        help="a checkout of the code to compare with (`git archive main | tar -x -C DIR`), for the "
+                             "base mode: the same venv, its own server")  # fmt: skip
     args = parser.parse_args()
     args.annotators = [int(x) for x in args.annotators.split(",")]
     args.captures_every = [float(x) for x in args.captures_every.split(",")]
@@ -407,6 +425,11 @@ def main() -> int:
         parser.error("--captures-every needs one value per --annotators case")
     frames = np.load(RECORDING)[: args.frames]
     modes = [m for m in args.modes.split(",") if m]
+    unknown = sorted(set(modes) - set(MODES))
+    if unknown:
+        parser.error(f"unknown modes {unknown}: choose from {sorted(MODES)}")
+    if "base" in modes and not args.base_tree:
+        parser.error("the base mode needs --base-tree")
     if args.gil_frames:
         gil_case(frames, args.gil_frames, args.rounds)
     with tempfile.TemporaryDirectory(prefix="ufg-team-") as tmp:

@@ -12,7 +12,10 @@ machine falls on both alike. ``--modes`` picks the servers run side by side: ``w
 ``sessions`` (the lift worker and the live pipelines in two session workers, ``UFG_SESSION_WORKERS=2``) and
 ``base`` (the lift worker, on another checkout's code, ``--base-tree DIR``: the same cases on main's code, say,
 ``git archive main | tar -x -C DIR``), each line of a mode then carrying the ``base`` server's figures of the same
-rounds (``base_p99_ms``, ``base_p50_ms``, ``base_alone_p99_ms``).
+rounds (``base_p99_ms``, ``base_p50_ms``, ``base_alone_p99_ms``). ``--requests N``: first, per request kind (a
+capture, a review, ``GET /api/grasps/{id}``, a reviewer's pending list) the server's own CPU and wall time over
+``N`` sequential requests, the server in a process of its own on this code and on ``--base-tree``'s (rounds
+interleaved): the Python each request runs beside the streams.
 
 Cases (per backend and lift mode, one JSON line per figure): ``<backend> <mode> <N> annotators, <captures>``:
 ``stream p99`` (median over rounds of the client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
@@ -27,6 +30,7 @@ seconds) and the server's with its lift workers (``server_cpu_cores``), and ``up
 
     .venv/bin/python bench/team_load.py [--annotators 6,12] [--captures-every 1,2] [--reviewers 2] [--frames 621]
         [--backends sqlite,postgresql] [--modes worker,inline,sessions,base] [--base-tree DIR]
+        [--requests N]
 """
 
 from __future__ import annotations
@@ -44,7 +48,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+TREE = Path(os.environ.get("UFG_BENCH_TREE") or ROOT)  # whose server code a --requests child measures
+sys.path.insert(0, str(TREE))
 
 from _report import emit
 
@@ -401,7 +406,95 @@ def gil_case(frames: np.ndarray, n: int, rounds: int) -> None:
              alone_rounds_ms=[round(x, 3) for x in got[switch, False]])  # fmt: skip
 
 
+def requests_child(n: int) -> dict[str, float]:
+    """In this process (the code of ``TREE``): the real app under uvicorn on a fresh SQLite, one live session fed the
+    real recording, then ``n`` captures (not waiting for the verdict), ``n`` accepts of them, ``n`` ``GET
+    /api/grasps/{id}`` and ``n`` reviewers' ``GET /api/grasps?status=pending&limit=10``, one after another: per
+    request the wall time and the server's CPU (this process's CPU less the client thread's: the request's Python,
+    the part that holds the GIL beside the streams)."""
+    import httpx
+
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import create_user
+    from server.api import create_app
+    from server.api.server import ServerThread
+    from server.core.config import get_settings
+    from server.studio.sessions import KeypointFrame
+
+    frames = np.load(RECORDING)
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="ufg-requests-") as tmp:
+        os.environ.update(UFG_DATA_DIR=tmp, UFG_VIEWER="0", UFG_LIFT_WORKERS="1")
+        os.environ.pop("UFG_DATABASE_URL", None)
+        app = create_app(get_settings(fresh=True), viewer=False)
+        with ServerThread(app) as srv:
+            with session_scope(app.state.engine) as s:
+                tokens = {role: create_user(s, role, role)[1] for role in ("annotator", "reviewer")}
+            ann = httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {tokens['annotator']}"})
+            rev = httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {tokens['reviewer']}"})
+            sid = ann.post("/api/sessions", json={"hand": "inspire", "object": "bottle_small"}).json()["id"]
+            live = app.state.sessions.get(sid)
+            for i, kp in enumerate(frames[:150]):
+                live.process_now(KeypointFrame(seq=i + 1, keypoints=np.asarray(kp, dtype=float)))
+            ids: list[int] = []
+
+            def capture() -> None:
+                r = ann.post(f"/api/sessions/{sid}/captures", json={})
+                r.raise_for_status()
+                ids.append(r.json()["id"])
+
+            def measure(name: str, fn) -> None:
+                for _ in range(3):
+                    fn()  # warm
+                p0, t0, w0 = time.process_time(), time.thread_time(), time.perf_counter()
+                for _ in range(n):
+                    fn()
+                p1, t1, w1 = time.process_time(), time.thread_time(), time.perf_counter()
+                out[f"{name} wall ms"] = 1e3 * (w1 - w0) / n
+                out[f"{name} server CPU ms"] = 1e3 * ((p1 - p0) - (t1 - t0)) / n
+
+            measure("capture", capture)
+            time.sleep(1.0)  # their verdicts in
+            queue = iter(list(ids))
+            measure("review", lambda: rev.post(f"/api/grasps/{next(queue)}/accept", json={"version": 1}).raise_for_status())
+            measure("get", lambda: rev.get(f"/api/grasps/{ids[0]}").raise_for_status())
+            measure("list", lambda: rev.get("/api/grasps", params={"status": "pending", "limit": 10}).raise_for_status())
+            ann.close()
+            rev.close()
+            app.state.lifts.close()
+    return out
+
+
+def requests_case(n: int, rounds: int, base_tree: str | None) -> None:
+    """:func:`requests_child` of this code and of ``base_tree``'s (each in its own process, rounds interleaved);
+    medians over rounds, one line per request kind, the base tree's figure as the baseline."""
+    import json
+
+    trees = {"this": ROOT, **({"base": Path(base_tree)} if base_tree else {})}
+    got: dict[str, list[dict[str, float]]] = {k: [] for k in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            env = {**os.environ, "UFG_BENCH_TREE": str(tree)}
+            env.pop("PYTHONPATH", None)
+            res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--requests-child", str(n)],
+                                 cwd=tree, env=env, capture_output=True, text=True, check=True)  # fmt: skip
+            got[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    load = round(os.getloadavg()[0], 2)
+    for key in got["this"][0]:
+        value = float(np.median([r[key] for r in got["this"]]))
+        base = float(np.median([r[key] for r in got["base"]])) if "base" in got else None
+        emit("team_load", f"requests: {key} per request", value, "ms", base,
+             None if base is None else "the same requests on --base-tree's code", None, requests=n, rounds=rounds,
+             rounds_ms=[round(r[key], 3) for r in got["this"]], uptime_load=load,
+             **({"base_rounds_ms": [round(r[key], 3) for r in got["base"]]} if base is not None else {}))  # fmt: skip
+
+
 def main() -> int:
+    if len(sys.argv) == 3 and sys.argv[1] == "--requests-child":
+        import json
+
+        print(json.dumps(requests_child(int(sys.argv[2]))))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--annotators", default="6,12", help="comma-separated N per case")
     parser.add_argument("--captures-every", default="1,2", help="seconds between one annotator's captures, per case")
@@ -411,6 +504,10 @@ def main() -> int:
     parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
     parser.add_argument("--gil-frames", type=int, default=240, help="frames per run of the GIL case (0: skip it)")
     parser.add_argument("--backends", default="sqlite,postgresql")
+    parser.add_argument("--requests", type=int, default=0,
+                        help="first, per request kind (capture, review, GET a grasp, list pending) the server's CPU "
+                             "over this many requests, in a process of their own (and of --base-tree's code); "
+                             "0: skip")  # fmt: skip
     parser.add_argument("--modes", default="worker,inline",
                         help="servers run side by side, rounds interleaved: worker (lift tests in a lift worker), "
                              "inline (in the request), sessions (and UFG_SESSION_WORKERS=2), base (worker, on the "
@@ -430,6 +527,8 @@ def main() -> int:
         parser.error(f"unknown modes {unknown}: choose from {sorted(MODES)}")
     if "base" in modes and not args.base_tree:
         parser.error("the base mode needs --base-tree")
+    if args.requests:
+        requests_case(args.requests, args.rounds, args.base_tree)
     if args.gil_frames:
         gil_case(frames, args.gil_frames, args.rounds)
     with tempfile.TemporaryDirectory(prefix="ufg-team-") as tmp:

@@ -18,6 +18,7 @@ its own port from its own thread). On shutdown ``server.studio.close_studio`` st
 from __future__ import annotations
 
 import contextlib
+import gc
 import sys
 import threading
 from collections.abc import AsyncIterator
@@ -100,9 +101,15 @@ def create_app(
         app.state = state  # type: ignore[assignment]  # the routes' request.app.state is the studio's state
         if with_viewer:
             await run_in_threadpool(_start_viewer, state, settings)
+        # what the start loaded (the libraries, the studio: ~235k objects) lives as long as the process: kept out of
+        # the cyclic GC's full passes, which otherwise walk it all holding the GIL (~50-300 ms each, a stall of
+        # every live stream; issue 33). Objects made later (sessions, requests) are collected as before.
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()
             await run_in_threadpool(close_studio, state)
             data_lock.close()
             sys.setswitchinterval(switch_before)

@@ -328,3 +328,12 @@ def test_a_worker_refuses_a_scene_that_is_not_the_sessions(studio, frames):
     assert isinstance(good["passed"], bool)
     with pytest.raises(lift_jobs.SceneMismatchError, match="differs from the live session's"):
         lift_jobs.judge({**task, "fingerprint": "0" * 16})
+
+
+def test_what_the_start_loaded_is_kept_out_of_the_gcs_full_passes(studio):
+    """A full pass of the cyclic GC holds the GIL while it walks every object it tracks (~235k after a start, nearly
+    all the libraries'): 180-310 ms measured at load 9, every live stream stalled meanwhile. The lifespan freezes
+    them: a full pass walks only what came after."""
+    import gc
+
+    assert gc.get_freeze_count() > 50_000

@@ -3,10 +3,12 @@
 Steps: (1) under the session lock, snapshot the state of the newest accepted frame (joints, palm pose, actuator
 targets u, contacts, force closure + epsilon, the human keypoints and K2J angles that drove it); (2) build the
 ``GraspRecord`` (``server.sim.capture.record_from_state``) and store it with status ``pending``, annotator and session id
-(``annotation_db.queries.add_grasp``); (3) the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*``
+(``annotation_db.queries.insert_grasp``: one INSERT, the reply built from what it wrote, :func:`store_capture`);
+(3) the lift test (``server.sim.lift_test`` with the server's ``UFG_LIFT_*``
 settings: by default a 10 cm lift over 1 s, 1 s hold, judged relative to the palm) of the captured state runs in a
 lift worker process (``server.studio.lifts``, ``UFG_LIFT_WORKERS``), off the process that serves the streams; its
-verdict is written to the row and sent on the session's stream when it comes. The reply is sent only after the
+verdict (and the disturbance test's after a passing lift test, ``UFG_CAPTURE_DISTURBANCE``) is written to the row
+and sent on the session's stream when it comes. The reply is sent only after the
 commit (an acknowledged capture is on disk), before the verdict (``lift_state`` ``pending``) unless the caller
 asks to wait. ``UFG_LIFT_WORKERS=0``: the lift test runs here, before the commit, as it used to.
 """

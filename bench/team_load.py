@@ -8,7 +8,14 @@ annotator's captures (``POST /api/sessions/{id}/captures``, not waiting for the 
 server runs twice: lift tests in a lift worker (``UFG_LIFT_WORKERS=1``, the default) and inline in the request
 (``UFG_LIFT_WORKERS=0``, as before issue 33), side by side: both servers up at once, their rounds interleaved
 (``--rounds``, default 2; medians reported, every round's figure listed), so a neighbour's load on this shared
-machine falls on both alike.
+machine falls on both alike. ``--modes`` picks the servers run side by side: ``worker`` and ``inline`` (above),
+``sessions`` (the lift worker and the live pipelines in two session workers, ``UFG_SESSION_WORKERS=2``) and
+``base`` (the lift worker, on another checkout's code, ``--base-tree DIR``: the same cases on main's code, say,
+``git archive main | tar -x -C DIR``), each line of a mode then carrying the ``base`` server's figures of the same
+rounds (``base_p99_ms``, ``base_p50_ms``, ``base_alone_p99_ms``). ``--requests N``: first, per request kind (a
+capture, a review, ``GET /api/grasps/{id}``, a reviewer's pending list) the server's own CPU and wall time over
+``N`` sequential requests, the server in a process of its own on this code and on ``--base-tree``'s (rounds
+interleaved): the Python each request runs beside the streams.
 
 Cases (per backend and lift mode, one JSON line per figure): ``<backend> <mode> <N> annotators, <captures>``:
 ``stream p99`` (median over rounds of the client round trip, frame sent -> reply, over every frame of every annotator; baseline: the same N
@@ -22,7 +29,8 @@ message on that annotator's stream; target <= 0.5 s). Each line carries ``captur
 seconds) and the server's with its lift workers (``server_cpu_cores``), and ``uptime_load`` at the start.
 
     .venv/bin/python bench/team_load.py [--annotators 6,12] [--captures-every 1,2] [--reviewers 2] [--frames 621]
-        [--backends sqlite,postgresql] [--modes worker,inline]
+        [--backends sqlite,postgresql] [--modes worker,inline,sessions,base] [--base-tree DIR]
+        [--requests N]
 """
 
 from __future__ import annotations
@@ -40,7 +48,8 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+TREE = Path(os.environ.get("UFG_BENCH_TREE") or ROOT)  # whose server code a --requests child measures
+sys.path.insert(0, str(TREE))
 
 from _report import emit
 
@@ -52,7 +61,12 @@ RECORDING = (
 )
 SCENES = [("inspire", "bottle_small"), ("inspire", "mug_small"), ("inspire", "bottle_large"),
           ("inspire", "spray_bottle_small"), ("inspire", "flashlight_small"), ("inspire", "mug_large")]  # fmt: skip
-MODES = {"worker": "1", "inline": "0"}
+MODES: dict[str, dict[str, str]] = {
+    "worker": {"UFG_LIFT_WORKERS": "1"},  # the default: lift tests in one lift worker
+    "inline": {"UFG_LIFT_WORKERS": "0"},  # as before issue 33: lift tests in the capture request
+    "sessions": {"UFG_LIFT_WORKERS": "1", "UFG_SESSION_WORKERS": "2"},  # and the pipelines in 2 session workers
+    "base": {"UFG_LIFT_WORKERS": "1"},  # the default, on the code of --base-tree (a baseline: main, say)
+}
 
 
 def _free_port() -> int:
@@ -82,20 +96,21 @@ def _cpu_s(pid: int) -> float:
 class Server:
     """``ufg serve`` on ``data`` (and ``db_url``), lift workers ``workers``; admin token from its log."""
 
-    def __init__(self, data: Path, db_url: str | None, workers: str) -> None:
+    def __init__(self, data: Path, db_url: str | None, settings: dict[str, str], tree: Path = ROOT) -> None:
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = data / f"serve-{self.port}.log"
         data.mkdir(parents=True, exist_ok=True)
-        env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0", "UFG_LIFT_WORKERS": workers,
+        env = {**os.environ, "UFG_DATA_DIR": str(data), "UFG_VIEWER": "0", **settings,
                "UFG_MAX_SESSIONS_PER_USER": "0"}  # fmt: skip
+        env.pop("PYTHONPATH", None)
         env.pop("UFG_DATABASE_URL", None)
         if db_url:
             env["UFG_DATABASE_URL"] = db_url
         cmd = [sys.executable, "-m", "server.cli", "serve", "--port", str(self.port), "--no-viewer",
                "--log-level", "warning"]  # fmt: skip
         with open(self.log, "ab") as out:
-            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+            self.proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=tree)
         import httpx
 
         deadline = time.monotonic() + 180
@@ -276,7 +291,8 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
     servers: dict[str, Server] = {}
     try:
         for mode, url in urls.items():
-            servers[mode] = Server(work / f"{backend}-{mode}", url, MODES[mode])
+            tree = Path(args.base_tree) if mode == "base" else ROOT
+            servers[mode] = Server(work / f"{backend}-{mode}", url, MODES[mode], tree)
         n_max = max(args.annotators)
         users = {}
         for mode, server in servers.items():
@@ -293,7 +309,6 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
                     tag = f"{backend} {mode}"
                     got[mode]["base"].append(run_case(server, *users[mode], frames, n, None, tag))
                     got[mode]["loaded"].append(run_case(server, *users[mode], frames, n, every, tag))
-            inline = got.get("inline")
             for mode in servers:
                 base, loaded = got[mode]["base"], got[mode]["loaded"]
                 label = f"{backend} lift {mode} {n} annotators"
@@ -308,9 +323,11 @@ def bench_backend(backend: str, urls: dict[str, str | None], work: Path, args, f
                      **{k: sum(r[k] for r in base) for k in ("frames", "dropped", "errors")})  # fmt: skip
                 name = f"the same {n} streams without captures, same server, same run"
                 extra = {k: sum(r[k] for r in loaded) for k in SUMMED}
-                if inline is not None and mode != "inline":
-                    extra["inline_p99_ms"] = round(_median(inline["loaded"], "p99"), 4)
-                    extra["inline_p50_ms"] = round(_median(inline["loaded"], "p50"), 4)
+                for other in ("inline", "base"):
+                    if other in got and mode != other:  # the other servers' figures of the same rounds
+                        extra[f"{other}_p99_ms"] = round(_median(got[other]["loaded"], "p99"), 4)
+                        extra[f"{other}_p50_ms"] = round(_median(got[other]["loaded"], "p50"), 4)
+                        extra[f"{other}_alone_p99_ms"] = round(_median(got[other]["base"], "p99"), 4)
                 emit("team_load", f"{label}, a capture each every {every:g} s: stream p99", l99, "ms", b99, name,
                      "<= 1.5x without captures; <= 10 ms at 6 annotators", p50_ms=round(_median(loaded, "p50"), 4),
                      rounds_ms=[round(r["p99"], 3) for r in loaded], **common,
@@ -389,7 +406,95 @@ def gil_case(frames: np.ndarray, n: int, rounds: int) -> None:
              alone_rounds_ms=[round(x, 3) for x in got[switch, False]])  # fmt: skip
 
 
+def requests_child(n: int) -> dict[str, float]:
+    """In this process (the code of ``TREE``): the real app under uvicorn on a fresh SQLite, one live session fed the
+    real recording, then ``n`` captures (not waiting for the verdict), ``n`` accepts of them, ``n`` ``GET
+    /api/grasps/{id}`` and ``n`` reviewers' ``GET /api/grasps?status=pending&limit=10``, one after another: per
+    request the wall time and the server's CPU (this process's CPU less the client thread's: the request's Python,
+    the part that holds the GIL beside the streams)."""
+    import httpx
+
+    from annotation_db.engine import session_scope
+    from annotation_db.queries import create_user
+    from server.api import create_app
+    from server.api.server import ServerThread
+    from server.core.config import get_settings
+    from server.studio.sessions import KeypointFrame
+
+    frames = np.load(RECORDING)
+    out: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="ufg-requests-") as tmp:
+        os.environ.update(UFG_DATA_DIR=tmp, UFG_VIEWER="0", UFG_LIFT_WORKERS="1")
+        os.environ.pop("UFG_DATABASE_URL", None)
+        app = create_app(get_settings(fresh=True), viewer=False)
+        with ServerThread(app) as srv:
+            with session_scope(app.state.engine) as s:
+                tokens = {role: create_user(s, role, role)[1] for role in ("annotator", "reviewer")}
+            ann = httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {tokens['annotator']}"})
+            rev = httpx.Client(base_url=srv.url, headers={"Authorization": f"Bearer {tokens['reviewer']}"})
+            sid = ann.post("/api/sessions", json={"hand": "inspire", "object": "bottle_small"}).json()["id"]
+            live = app.state.sessions.get(sid)
+            for i, kp in enumerate(frames[:150]):
+                live.process_now(KeypointFrame(seq=i + 1, keypoints=np.asarray(kp, dtype=float)))
+            ids: list[int] = []
+
+            def capture() -> None:
+                r = ann.post(f"/api/sessions/{sid}/captures", json={})
+                r.raise_for_status()
+                ids.append(r.json()["id"])
+
+            def measure(name: str, fn) -> None:
+                for _ in range(3):
+                    fn()  # warm
+                p0, t0, w0 = time.process_time(), time.thread_time(), time.perf_counter()
+                for _ in range(n):
+                    fn()
+                p1, t1, w1 = time.process_time(), time.thread_time(), time.perf_counter()
+                out[f"{name} wall ms"] = 1e3 * (w1 - w0) / n
+                out[f"{name} server CPU ms"] = 1e3 * ((p1 - p0) - (t1 - t0)) / n
+
+            measure("capture", capture)
+            time.sleep(1.0)  # their verdicts in
+            queue = iter(list(ids))
+            measure("review", lambda: rev.post(f"/api/grasps/{next(queue)}/accept", json={"version": 1}).raise_for_status())
+            measure("get", lambda: rev.get(f"/api/grasps/{ids[0]}").raise_for_status())
+            measure("list", lambda: rev.get("/api/grasps", params={"status": "pending", "limit": 10}).raise_for_status())
+            ann.close()
+            rev.close()
+            app.state.lifts.close()
+    return out
+
+
+def requests_case(n: int, rounds: int, base_tree: str | None) -> None:
+    """:func:`requests_child` of this code and of ``base_tree``'s (each in its own process, rounds interleaved);
+    medians over rounds, one line per request kind, the base tree's figure as the baseline."""
+    import json
+
+    trees = {"this": ROOT, **({"base": Path(base_tree)} if base_tree else {})}
+    got: dict[str, list[dict[str, float]]] = {k: [] for k in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            env = {**os.environ, "UFG_BENCH_TREE": str(tree)}
+            env.pop("PYTHONPATH", None)
+            res = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--requests-child", str(n)],
+                                 cwd=tree, env=env, capture_output=True, text=True, check=True)  # fmt: skip
+            got[name].append(json.loads(res.stdout.strip().splitlines()[-1]))
+    load = round(os.getloadavg()[0], 2)
+    for key in got["this"][0]:
+        value = float(np.median([r[key] for r in got["this"]]))
+        base = float(np.median([r[key] for r in got["base"]])) if "base" in got else None
+        emit("team_load", f"requests: {key} per request", value, "ms", base,
+             None if base is None else "the same requests on --base-tree's code", None, requests=n, rounds=rounds,
+             rounds_ms=[round(r[key], 3) for r in got["this"]], uptime_load=load,
+             **({"base_rounds_ms": [round(r[key], 3) for r in got["base"]]} if base is not None else {}))  # fmt: skip
+
+
 def main() -> int:
+    if len(sys.argv) == 3 and sys.argv[1] == "--requests-child":
+        import json
+
+        print(json.dumps(requests_child(int(sys.argv[2]))))
+        return 0
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--annotators", default="6,12", help="comma-separated N per case")
     parser.add_argument("--captures-every", default="1,2", help="seconds between one annotator's captures, per case")
@@ -399,7 +504,17 @@ def main() -> int:
     parser.add_argument("--warmup-frames", type=int, default=90, help="frames of the unmeasured first round")
     parser.add_argument("--gil-frames", type=int, default=240, help="frames per run of the GIL case (0: skip it)")
     parser.add_argument("--backends", default="sqlite,postgresql")
-    parser.add_argument("--modes", default="worker,inline")
+    parser.add_argument("--requests", type=int, default=0,
+                        help="first, per request kind (capture, review, GET a grasp, list pending) the server's CPU "
+                             "over this many requests, in a process of their own (and of --base-tree's code); "
+                             "0: skip")  # fmt: skip
+    parser.add_argument("--modes", default="worker,inline",
+                        help="servers run side by side, rounds interleaved: worker (lift tests in a lift worker), "
+                             "inline (in the request), sessions (and UFG_SESSION_WORKERS=2), base (worker, on the "
+                             "code of --base-tree)")  # fmt: skip
+    parser.add_argument("--base-tree", default=None,
+                        help="a checkout of the code to compare with (`git archive main | tar -x -C DIR`), for the "
+                             "base mode: the same venv, its own server")  # fmt: skip
     args = parser.parse_args()
     args.annotators = [int(x) for x in args.annotators.split(",")]
     args.captures_every = [float(x) for x in args.captures_every.split(",")]
@@ -407,6 +522,13 @@ def main() -> int:
         parser.error("--captures-every needs one value per --annotators case")
     frames = np.load(RECORDING)[: args.frames]
     modes = [m for m in args.modes.split(",") if m]
+    unknown = sorted(set(modes) - set(MODES))
+    if unknown:
+        parser.error(f"unknown modes {unknown}: choose from {sorted(MODES)}")
+    if "base" in modes and not args.base_tree:
+        parser.error("the base mode needs --base-tree")
+    if args.requests:
+        requests_case(args.requests, args.rounds, args.base_tree)
     if args.gil_frames:
         gil_case(frames, args.gil_frames, args.rounds)
     with tempfile.TemporaryDirectory(prefix="ufg-team-") as tmp:

@@ -105,7 +105,11 @@ def create_app(
         if with_viewer:
             await run_in_threadpool(_start_viewer, state, settings)
         frozen = bool(getattr(settings, "gc_freeze", True))
+        # what the start loaded (the libraries, the studio: ~235k objects) lives as long as the process: kept out of
+        # the cyclic GC's full passes, which otherwise walk it all holding the GIL (~50-300 ms each, a stall of
+        # every live stream; issue 33). Objects made later (sessions, requests) are collected as before.
         if frozen:  # UFG_GC_FREEZE: full collections skip what the started server holds (config.py)
+            gc.collect()
             gc.freeze()
         try:
             yield

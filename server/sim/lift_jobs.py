@@ -38,7 +38,9 @@ from server.robots import load_hand
 from server.sim import build_scene
 from server.sim.disturb import DisturbParams, disturbance_test
 from server.sim.grasps import ScriptedGrasp
-from server.sim.lift import lift_test
+from server.sim.lift import LiftParams, lift_test
+from server.sim.scene import Scene
+from server.sim.session import SimState
 from server.sim.verdict import execute_and_judge
 
 _SCENES: OrderedDict[tuple[str, str, bool], Any] = OrderedDict()
@@ -137,7 +139,9 @@ def judge(task: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def judge_capture(scene: Any, state: Any, params: Any, disturbance: dict[str, Any] | None = None) -> dict[str, Any]:
+def judge_capture(
+    scene: Scene, state: SimState, params: LiftParams | None, disturbance: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """A captured state's verdict: ``LiftResult.to_dict()`` of :func:`server.sim.lift.lift_test`, and under
     ``disturbance`` :func:`disturbance_verdict`'s."""
 
@@ -146,7 +150,7 @@ def judge_capture(scene: Any, state: Any, params: Any, disturbance: dict[str, An
     return out
 
 
-def disturbance_verdict(scene: Any, state: Any, lift_passed: bool,
+def disturbance_verdict(scene: Scene, state: SimState, lift_passed: bool,
                         disturbance: dict[str, Any] | None) -> dict[str, Any] | None:  # fmt: skip
     """The disturbance test of a captured state (:func:`server.sim.disturb.disturbance_test`,
     ``DisturbResult.to_dict()``; ``disturbance``: its :class:`~server.sim.disturb.DisturbParams` fields), run from

@@ -147,13 +147,13 @@ def test_filters_parameters_and_bad_input(stored, captures, capsys):
 
 def test_a_large_set_is_judged_window_by_window_with_the_same_result(stored, capsys, monkeypatch):
     import server.cli.sim as sim_cli
-    import server.sim.scene as scene_module
+    import server.sim.relift as relift_module  # rejudge builds its scenes with the build_scene it imported
 
     assert main(["sim", "relift", "--json", "--no-progress"]) == 1
     whole = json.loads(capsys.readouterr().out)
     built = []
-    real_build = scene_module.build_scene
-    monkeypatch.setattr(scene_module, "build_scene", lambda *a, **k: built.append(a) or real_build(*a, **k))
+    real_build = relift_module.build_scene
+    monkeypatch.setattr(relift_module, "build_scene", lambda *a, **k: built.append(a) or real_build(*a, **k))
     monkeypatch.setattr(sim_cli, "RELIFT_WINDOW", 2)  # 5 grasps: three windows, one transaction each
     assert main(["sim", "relift", "--json", "--no-progress"]) == 1
     windowed = json.loads(capsys.readouterr().out)

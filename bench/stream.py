@@ -677,12 +677,7 @@ def serving(proc: subprocess.Popen, port: int, log: Path):
             print(f"--- {log} (tail) ---\n{log.read_text()[-3000:]}", file=sys.stderr)
             raise
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(30)
+        _stop(proc)
 
 
 def _stop(proc: subprocess.Popen) -> None:

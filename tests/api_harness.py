@@ -23,6 +23,8 @@ import numpy as np
 import pytest
 from conftest import require_shared
 
+from server.client import StreamConnection
+
 ROLES = ("annotator", "reviewer", "admin")
 RECORDING = ("human", "recorded_keypoints", "human_joint_right.npy")
 
@@ -65,6 +67,10 @@ class Studio:
         for i, kp in enumerate(frames):
             update = live.process_now(KeypointFrame(seq=base + i, keypoints=np.asarray(kp, dtype=float)))
         return update
+
+    def stream(self, session_id: int, who: str = "annotator") -> StreamConnection:
+        """The session's keypoint stream, opened with ``who``'s token."""
+        return StreamConnection(f"{self.ws_url}/api/sessions/{session_id}/stream?token={self.tokens[who]}")
 
     def capture(self, session_id: int, who: str = "annotator", wait: bool = True) -> dict:
         """Capture from the session; ``wait`` (default): the reply once the lift verdict is stored, as the tests
@@ -110,7 +116,7 @@ def wait_export(client: httpx.Client, job: int, timeout_s: float = 30.0) -> dict
 
 
 @contextlib.contextmanager
-def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio]:
+def running_studio(data_dir: Path, db_url: str | None = None, env: dict[str, str] | None = None) -> Iterator[Studio]:
     from annotation_db.engine import make_engine, session_scope
     from annotation_db.queries import create_user
     from server.api import create_app
@@ -121,6 +127,8 @@ def running_studio(data_dir: Path, db_url: str | None = None) -> Iterator[Studio
         with pytest.MonkeyPatch.context() as mp:
             mp.setenv("UFG_DATA_DIR", str(data_dir))
             mp.setenv("UFG_VIEWER", "0")
+            for key, value in (env or {}).items():  # settings of the test's own (UFG_SESSION_WORKERS, ...)
+                mp.setenv(key, value)
             if db_url:
                 mp.setenv("UFG_DATABASE_URL", db_url)
                 from annotation_db.migrate import upgrade

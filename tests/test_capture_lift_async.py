@@ -21,19 +21,13 @@ from server.client import StreamConnection
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("UFG_LIFT_WORKERS", "1")
-        with running_studio(tmp_path_factory.mktemp("lift_async")) as s:
-            yield s
+    with running_studio(tmp_path_factory.mktemp("lift_async"), env={"UFG_LIFT_WORKERS": "1"}) as s:
+        yield s
 
 
 @pytest.fixture(scope="module")
 def frames():
     return recorded_frames()
-
-
-def _stream(studio, sid: int) -> StreamConnection:
-    return StreamConnection(f"{studio.ws_url}/api/sessions/{sid}/stream?token={studio.tokens['annotator']}")
 
 
 def _verdict(stream: StreamConnection, grasp_id: int, timeout_s: float = 60.0) -> dict:
@@ -76,7 +70,7 @@ def test_capture_is_acknowledged_before_its_verdict_which_comes_on_the_stream_an
     runner = studio.app.state.lifts
     assert not runner.inline and len(runner.pids()) == 1 and os.getpid() not in runner.pids()
     sid = studio.new_session()
-    with _stream(studio, sid) as stream:
+    with studio.stream(sid) as stream:
         for i, kp in enumerate(frames[:150]):
             assert "error" not in stream.round_trip(i, kp)
         grasp, _ = _capture(studio, sid)
@@ -244,7 +238,7 @@ def test_a_worker_killed_mid_verdict_gives_an_error_verdict_and_the_server_goes_
     # machine), so the kill lands while it runs
     app.state.settings = settings.model_copy(update={"lift_settle_s": 5.0, "lift_duration_s": 5.0, "lift_hold_s": 5.0})
     try:
-        with _stream(studio, sid) as stream:
+        with studio.stream(sid) as stream:
             (victim,) = runner.pids()
             grasp, _ = _capture(studio, sid)
             assert grasp["lift_state"] == "pending"

@@ -18,27 +18,21 @@ import numpy as np
 import pytest
 from api_harness import recorded_frames, running_studio
 
-from server.client import StreamConnection
 from server.studio.sessions import FrameUpdate, build_pipeline
 
 
 @pytest.fixture(scope="module")
 def studio(tmp_path_factory):
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setenv("UFG_SESSION_WORKERS", "2")
-        mp.setenv("UFG_LIFT_WORKERS", "0")  # the lift test inline, on the snapshot (no third process)
-        with running_studio(tmp_path_factory.mktemp("session_workers")) as s:
-            s.app.state.session_workers.start(wait=True)
-            yield s
+    # the lift test inline, on the snapshot (no third process)
+    env = {"UFG_SESSION_WORKERS": "2", "UFG_LIFT_WORKERS": "0"}
+    with running_studio(tmp_path_factory.mktemp("session_workers"), env=env) as s:
+        s.app.state.session_workers.start(wait=True)
+        yield s
 
 
 @pytest.fixture(scope="module")
 def frames():
     return recorded_frames()
-
-
-def _stream(studio, sid: int) -> StreamConnection:
-    return StreamConnection(f"{studio.ws_url}/api/sessions/{sid}/stream?token={studio.tokens['annotator']}")
 
 
 def _close(studio, *sids: int) -> None:
@@ -92,7 +86,7 @@ def test_sessions_go_to_the_least_loaded_worker(studio):
 def test_stream_and_capture_read_the_snapshot(studio, frames):
     sid = studio.new_session()
     live = studio.app.state.sessions.get(sid)
-    with _stream(studio, sid) as stream:
+    with studio.stream(sid) as stream:
         replies = [stream.round_trip(i, kp) for i, kp in enumerate(frames[:150])]
         assert all("error" not in m for m in replies) and replies[-1]["latency_ms"] > 0
         with studio.http("annotator") as c:
@@ -111,7 +105,7 @@ def test_stream_and_capture_read_the_snapshot(studio, frames):
 def test_a_killed_worker_loses_only_its_frame_in_flight(studio, frames):
     pool = studio.app.state.session_workers
     sid = studio.new_session()
-    with _stream(studio, sid) as stream:
+    with studio.stream(sid) as stream:
         for i, kp in enumerate(frames[:120]):
             assert "error" not in stream.round_trip(i, kp)
         with studio.http("annotator") as c:
